@@ -1,0 +1,552 @@
+"""Compiled physics of the QBall2 + rope payload (MODEL.md section 2), over the flat arrays of
+:mod:`sitl.layout`.
+
+The step reads as a pipeline: wind -> forces (thrust, drag) -> constrained accelerations (rope,
+ground) -> RK4 -> rope/ground events -> time.
+
+Translation and swing are integrated in Cartesian coordinates (vehicle position r, payload
+position r1) with the rope as a unilateral constraint |r1 - r| <= L. While the rope is taut
+its tension is the exact closed form of MODEL.md 2.1,
+
+    F = (m M / (M + m)) [ |d'|^2 / L + n . (F_p/m - (U + F_q)/M) ],   n = (r1 - r)/L,
+
+which is the 5x5 mass-matrix solution of the (alpha, beta) chart written without the chart:
+it has no singularity at beta = +-90 deg and the same state holds a slack rope. Tension, ground
+normal forces and their complementarity (a rope only pulls, the ground only pushes) are solved
+together as a 3x3 linear complementarity problem by enumeration. After each step the rope
+length is restored by a centre-of-mass-preserving projection (momentum and potential energy
+unchanged) and a rope that comes taut again takes an inelastic jerk: the relative velocity
+along the rope is removed by an internal impulse, which conserves total momentum and never
+adds energy.
+
+Attitude: quaternion body FLU -> world ENU, I w' = tau - w x I w, with the rotor torques of
+eq. (21). Motors: first-order lag T' = w_m (Mt u - T), u clipped to [0, 1].
+Ground: the plane z = 0 (vehicle reference point and payload), unilateral normal force,
+regularised Coulomb friction, a level-restoring torque while the vehicle rests on it, and
+inelastic touchdown (the downward velocity is removed; nothing goes below z = 0).
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from .layout import (
+    MB_POS, MB_PPOS, MB_QUAT, MB_T, NZ_MOCAP, NZ_TURB, P_MOCAP_ATT_N, P_MOCAP_EVERY, P_MOCAP_POS_N,
+    P_PAY_POS_N,
+    A_ACCEL, A_CONTACT, A_MEAN_WIND, A_NORMAL, A_PCONTACT, A_TAUT, A_TENSION, A_WIND,
+    GUST_WIDTH, N_DYN, P_ARM, P_CDA_H, P_CDA_P, P_CDA_V, P_DT, P_FIXED, P_G, P_GROUND,
+    P_GROUND_C, P_GROUND_K, P_IXX, P_IYY, P_IZZ, P_MASS, P_MT, P_MU, P_MY, P_PAYLOAD, P_PMASS,
+    P_RHO, P_ROPE, P_WM, STATUS_BAD_COMMAND, STATUS_NONFINITE, STATUS_OK, T_C, T_CHOL, T_PHI, T_X, W_DIR,
+    W_DIR_PERIOD, W_DIR_VAR, W_GUST0, W_N_GUSTS, W_ONSET, W_RAMP, W_SPD_PERIOD, W_SPD_VAR,
+    W_SPEED, W_TURB, X_STEP,
+)
+from .turbulence import dryden_advance, gust_1cos
+
+GROUND_TOL_M = 1e-9  # a body at z <= this is in contact with the ground
+ROPE_TOL_M = 1e-9  # a rope within this of its length counts as taut
+FRICTION_V_EPS_M_S = 1e-3  # regularisation speed of Coulomb friction
+
+
+@njit(cache=True)
+def wind_at(t_s, W, TD, noise_row, out_wind, out_mean, turb):
+    """Advance the turbulence filter by one physics step and write the total wind (world ENU,
+    m/s) into ``out_wind`` and the mean wind into ``out_mean``; ``turb`` (3,) is scratch."""
+    # Dryden filter: x <- phi x + chol noise (always advanced, so the noise stream is
+    # consumed one row per physics step whatever the wind settings: determinism).
+    dryden_advance(TD[T_X:T_X + 5], TD[T_PHI:T_PHI + 25].reshape(5, 5),
+                   TD[T_CHOL:T_CHOL + 25].reshape(5, 5), TD[T_C:T_C + 15].reshape(3, 5),
+                   noise_row[NZ_TURB:NZ_TURB + 5], turb)
+    tu = turb[0]
+    tv = turb[1]
+    tw = turb[2]
+
+    mx = 0.0
+    my = 0.0
+    wx = 0.0
+    wy = 0.0
+    wz = 0.0
+    tau = t_s - W[W_ONSET]
+    if W[W_SPEED] > 0.0 and tau >= 0.0:
+        ramp_len = W[W_RAMP]
+        if ramp_len > 0.0 and tau < ramp_len:
+            ramp = 0.5 * (1.0 - math.cos(math.pi * tau / ramp_len))
+        else:
+            ramp = 1.0
+        spd = W[W_SPEED] * ramp
+        if W[W_SPD_PERIOD] > 0.0:
+            spd *= 1.0 + W[W_SPD_VAR] * math.sin(2.0 * math.pi * tau / W[W_SPD_PERIOD])
+        direction = W[W_DIR]
+        if W[W_DIR_PERIOD] > 0.0:
+            direction += W[W_DIR_VAR] * math.sin(2.0 * math.pi * tau / W[W_DIR_PERIOD])
+        c = math.cos(direction)
+        s = math.sin(direction)
+        mx = spd * c
+        my = spd * s
+        wx = mx
+        wy = my
+        if W[W_TURB] > 0.0:
+            wx += ramp * (tu * c - tv * s)
+            wy += ramp * (tu * s + tv * c)
+            wz += ramp * tw
+    n_g = int(W[W_N_GUSTS])
+    for k in range(n_g):
+        base = W_GUST0 + GUST_WIDTH * k
+        gs = gust_1cos(t_s, W[base], W[base + 1], W[base + 2], W[base + 3])
+        if gs != 0.0:
+            wx += gs * math.cos(W[base + 4])
+            wy += gs * math.sin(W[base + 4])
+    out_wind[0] = wx
+    out_wind[1] = wy
+    out_wind[2] = wz
+    out_mean[0] = mx
+    out_mean[1] = my
+    out_mean[2] = 0.0
+
+
+@njit(cache=True)
+def _solve_lcp(A, c, cand, lam):
+    """Solve the linear complementarity problem w = A lam + c >= 0, lam >= 0, lam.w = 0 over
+    the candidate constraints ``cand`` (bool[3]) by enumeration of the active sets (at most 8).
+    A is 3x3 symmetric positive semi-definite. Writes ``lam``; returns True on success."""
+    best_set = -1
+    for mask in range(8):
+        ok = True
+        for i in range(3):
+            if (mask >> i) & 1 and not cand[i]:
+                ok = False
+        if not ok:
+            continue
+        idx = np.empty(3, np.int64)
+        k = 0
+        for i in range(3):
+            if (mask >> i) & 1:
+                idx[k] = i
+                k += 1
+        sol = np.zeros(3)
+        if k == 1:
+            a = A[idx[0], idx[0]]
+            if a <= 1e-300:
+                continue
+            sol[idx[0]] = -c[idx[0]] / a
+        elif k == 2:
+            i0 = idx[0]
+            i1 = idx[1]
+            a00 = A[i0, i0]
+            a01 = A[i0, i1]
+            a11 = A[i1, i1]
+            det = a00 * a11 - a01 * a01
+            if abs(det) <= 1e-12 * (a00 * a11 + 1e-300):
+                continue
+            sol[i0] = (-c[i0] * a11 + c[i1] * a01) / det
+            sol[i1] = (-c[i1] * a00 + c[i0] * a01) / det
+        elif k == 3:
+            det = (A[0, 0] * (A[1, 1] * A[2, 2] - A[1, 2] * A[2, 1])
+                   - A[0, 1] * (A[1, 0] * A[2, 2] - A[1, 2] * A[2, 0])
+                   + A[0, 2] * (A[1, 0] * A[2, 1] - A[1, 1] * A[2, 0]))
+            scale = A[0, 0] * A[1, 1] * A[2, 2] + 1e-300
+            if abs(det) <= 1e-12 * scale:
+                continue
+            inv = np.empty((3, 3))
+            inv[0, 0] = (A[1, 1] * A[2, 2] - A[1, 2] * A[2, 1]) / det
+            inv[0, 1] = (A[0, 2] * A[2, 1] - A[0, 1] * A[2, 2]) / det
+            inv[0, 2] = (A[0, 1] * A[1, 2] - A[0, 2] * A[1, 1]) / det
+            inv[1, 0] = (A[1, 2] * A[2, 0] - A[1, 0] * A[2, 2]) / det
+            inv[1, 1] = (A[0, 0] * A[2, 2] - A[0, 2] * A[2, 0]) / det
+            inv[1, 2] = (A[0, 2] * A[1, 0] - A[0, 0] * A[1, 2]) / det
+            inv[2, 0] = (A[1, 0] * A[2, 1] - A[1, 1] * A[2, 0]) / det
+            inv[2, 1] = (A[0, 1] * A[2, 0] - A[0, 0] * A[2, 1]) / det
+            inv[2, 2] = (A[0, 0] * A[1, 1] - A[0, 1] * A[1, 0]) / det
+            for i in range(3):
+                sol[i] = -(inv[i, 0] * c[0] + inv[i, 1] * c[1] + inv[i, 2] * c[2])
+        valid = True
+        for i in range(3):
+            active = (mask >> i) & 1
+            if active:
+                if sol[i] < -1e-12:
+                    valid = False
+            elif cand[i]:
+                w = c[i] + A[i, 0] * sol[0] + A[i, 1] * sol[1] + A[i, 2] * sol[2]
+                if w < -1e-9:
+                    valid = False
+        if valid:
+            for i in range(3):
+                lam[i] = max(sol[i], 0.0)
+            best_set = mask
+            break
+    if best_set < 0:
+        lam[0] = 0.0
+        lam[1] = 0.0
+        lam[2] = 0.0
+        return False
+    return True
+
+
+@njit(cache=True)
+def rhs(X, P, u, wind, taut, dX, aux, store):
+    """Time derivative of the dynamic state X[0:23] into dX. ``taut``: the rope was taut at the
+    start of the step. With ``store`` the tension, acceleration, contacts and normal force are
+    written to ``aux``."""
+    M = P[P_MASS]
+    m = P[P_PMASS]
+    L = P[P_ROPE]
+    g = P[P_G]
+    fixed = P[P_FIXED] > 0.5
+    has_payload = P[P_PAYLOAD] > 0.5
+    ground = P[P_GROUND] > 0.5
+
+    qw = X[6]
+    qx = X[7]
+    qy = X[8]
+    qz = X[9]
+    # R_world_from_body
+    r00 = 1.0 - 2.0 * (qy * qy + qz * qz)
+    r01 = 2.0 * (qx * qy - qw * qz)
+    r02 = 2.0 * (qx * qz + qw * qy)
+    r10 = 2.0 * (qx * qy + qw * qz)
+    r11 = 1.0 - 2.0 * (qx * qx + qz * qz)
+    r12 = 2.0 * (qy * qz - qw * qx)
+    r20 = 2.0 * (qx * qz - qw * qy)
+    r21 = 2.0 * (qy * qz + qw * qx)
+    r22 = 1.0 - 2.0 * (qx * qx + qy * qy)
+
+    t1 = X[13]
+    t2 = X[14]
+    t3 = X[15]
+    t4 = X[16]
+    tsum = t1 + t2 + t3 + t4
+    ux = tsum * r02
+    uy = tsum * r12
+    uz = tsum * r22
+
+    # --- aerodynamic drag on the vehicle (body-axis drag areas) ---
+    vrx = wind[0] - X[3]
+    vry = wind[1] - X[4]
+    vrz = wind[2] - X[5]
+    vmag = math.sqrt(vrx * vrx + vry * vry + vrz * vrz)
+    k_d = 0.5 * P[P_RHO] * vmag
+    bx = r00 * vrx + r10 * vry + r20 * vrz
+    by = r01 * vrx + r11 * vry + r21 * vrz
+    bz = r02 * vrx + r12 * vry + r22 * vrz
+    fbx = k_d * P[P_CDA_H] * bx
+    fby = k_d * P[P_CDA_H] * by
+    fbz = k_d * P[P_CDA_V] * bz
+    fqx = r00 * fbx + r01 * fby + r02 * fbz
+    fqy = r10 * fbx + r11 * fby + r12 * fbz
+    fqz = r20 * fbx + r21 * fby + r22 * fbz
+
+    inv_m_q = 0.0 if fixed else 1.0 / M
+    aqx = (ux + fqx) * inv_m_q
+    aqy = (uy + fqy) * inv_m_q
+    aqz = (uz + fqz) * inv_m_q - (0.0 if fixed else g)
+
+    # --- payload drag ---
+    apx = 0.0
+    apy = 0.0
+    apz = 0.0
+    nx = 0.0
+    ny = 0.0
+    nz = -1.0
+    dd2 = 0.0
+    if has_payload:
+        pvrx = wind[0] - X[20]
+        pvry = wind[1] - X[21]
+        pvrz = wind[2] - X[22]
+        pk = 0.5 * P[P_RHO] * P[P_CDA_P] * math.sqrt(pvrx * pvrx + pvry * pvry + pvrz * pvrz)
+        apx = pk * pvrx / m
+        apy = pk * pvry / m
+        apz = pk * pvrz / m - g
+        dx = X[17] - X[0]
+        dy = X[18] - X[1]
+        dz = X[19] - X[2]
+        dist = math.sqrt(dx * dx + dy * dy + dz * dz)
+        if dist > 1e-12:
+            nx = dx / dist
+            ny = dy / dist
+            nz = dz / dist
+        ddx = X[20] - X[3]
+        ddy = X[21] - X[4]
+        ddz = X[22] - X[5]
+        dd2 = ddx * ddx + ddy * ddy + ddz * ddz
+
+    # --- constraint forces: rope tension F, payload normal Np, vehicle normal Nq ---
+    rope_on = has_payload and taut
+    cont_p = has_payload and ground and X[19] <= GROUND_TOL_M
+    cont_q = ground and (not fixed) and X[2] <= GROUND_TOL_M
+    F = 0.0
+    Np = 0.0
+    Nq = 0.0
+    inv_m_p = 1.0 / m if has_payload else 0.0
+    if rope_on and not cont_p and not cont_q:
+        # fast path: closed-form tension (MODEL.md 2.1), clamped: a rope only pulls
+        k_r = inv_m_p + inv_m_q
+        F = (dd2 / L + nx * (apx - aqx) + ny * (apy - aqy) + nz * (apz - aqz)) / k_r
+        if F < 0.0:
+            F = 0.0
+    elif rope_on or cont_p or cont_q:
+        A = np.zeros((3, 3))
+        c = np.zeros(3)
+        cand = np.zeros(3, np.bool_)
+        cand[0] = rope_on
+        cand[1] = cont_p
+        cand[2] = cont_q
+        A[0, 0] = inv_m_p + inv_m_q
+        A[0, 1] = -nz * inv_m_p
+        A[0, 2] = nz * inv_m_q
+        A[1, 0] = A[0, 1]
+        A[1, 1] = inv_m_p
+        A[2, 0] = A[0, 2]
+        A[2, 2] = inv_m_q
+        c[0] = -(nx * (apx - aqx) + ny * (apy - aqy) + nz * (apz - aqz)) - dd2 / L
+        c[1] = apz
+        c[2] = aqz
+        lam = np.zeros(3)
+        _solve_lcp(A, c, cand, lam)
+        F = lam[0]
+        Np = lam[1]
+        Nq = lam[2]
+
+    ax = aqx + F * nx * inv_m_q
+    ay = aqy + F * ny * inv_m_q
+    az = aqz + (F * nz + Nq) * inv_m_q
+    a1x = apx - F * nx * inv_m_p
+    a1y = apy - F * ny * inv_m_p
+    a1z = apz + (Np - F * nz) * inv_m_p
+    mu = P[P_MU]
+    if Nq > 0.0:
+        vhx = X[3]
+        vhy = X[4]
+        vh = math.sqrt(vhx * vhx + vhy * vhy + FRICTION_V_EPS_M_S * FRICTION_V_EPS_M_S)
+        ax -= mu * Nq * inv_m_q * vhx / vh
+        ay -= mu * Nq * inv_m_q * vhy / vh
+    if Np > 0.0:
+        vhx = X[20]
+        vhy = X[21]
+        vh = math.sqrt(vhx * vhx + vhy * vhy + FRICTION_V_EPS_M_S * FRICTION_V_EPS_M_S)
+        a1x -= mu * Np * inv_m_p * vhx / vh
+        a1y -= mu * Np * inv_m_p * vhy / vh
+
+    # --- attitude: rotor torques (eq. 21), gyroscopic coupling, ground restoring torque ---
+    p = X[10]
+    q = X[11]
+    r = X[12]
+    l_arm = P[P_ARM]
+    taux = l_arm * (t3 - t4)
+    tauy = l_arm * (t1 - t2)
+    tauz = (P[P_MY] / P[P_MT]) * (t1 + t2 - t3 - t4)
+    if Nq > 0.0:
+        share = min(1.0, Nq / (M * g))
+        # world tilt axis b3 x e_z = (r12, -r02, 0), rotated into the body frame
+        kx = P[P_GROUND_K] * share
+        cg = P[P_GROUND_C] * share
+        taux += kx * (r00 * r12 - r10 * r02) - cg * p
+        tauy += kx * (r01 * r12 - r11 * r02) - cg * q
+        tauz += -cg * r
+    ixx = P[P_IXX]
+    iyy = P[P_IYY]
+    izz = P[P_IZZ]
+    dp = (taux - (q * izz * r - r * iyy * q)) / ixx
+    dq = (tauy - (r * ixx * p - p * izz * r)) / iyy
+    dr = (tauz - (p * iyy * q - q * ixx * p)) / izz
+
+    if fixed:
+        for i in range(13):
+            dX[i] = 0.0
+    else:
+        dX[0] = X[3]
+        dX[1] = X[4]
+        dX[2] = X[5]
+        dX[3] = ax
+        dX[4] = ay
+        dX[5] = az
+        dX[6] = -0.5 * (qx * p + qy * q + qz * r)
+        dX[7] = 0.5 * (qw * p + qy * r - qz * q)
+        dX[8] = 0.5 * (qw * q + qz * p - qx * r)
+        dX[9] = 0.5 * (qw * r + qx * q - qy * p)
+        dX[10] = dp
+        dX[11] = dq
+        dX[12] = dr
+    wm = P[P_WM]
+    mt = P[P_MT]
+    for i in range(4):
+        ui = u[i]
+        if ui < 0.0:
+            ui = 0.0
+        elif ui > 1.0:
+            ui = 1.0
+        dX[13 + i] = wm * (mt * ui - X[13 + i])
+    if has_payload:
+        dX[17] = X[20]
+        dX[18] = X[21]
+        dX[19] = X[22]
+        dX[20] = a1x
+        dX[21] = a1y
+        dX[22] = a1z
+    else:
+        for i in range(3):
+            dX[17 + i] = dX[i]
+            dX[20 + i] = dX[3 + i]
+    if store:
+        aux[A_TENSION] = F
+        aux[A_TAUT] = 1.0 if (rope_on and F > 0.0) else 0.0
+        aux[A_CONTACT] = 1.0 if Nq > 0.0 else 0.0
+        aux[A_PCONTACT] = 1.0 if Np > 0.0 else 0.0
+        aux[A_ACCEL + 0] = dX[3]
+        aux[A_ACCEL + 1] = dX[4]
+        aux[A_ACCEL + 2] = dX[5]
+        aux[A_NORMAL] = Nq
+
+
+@njit(cache=True)
+def rope_is_taut(X, P):
+    if P[P_PAYLOAD] < 0.5:
+        return False
+    dx = X[17] - X[0]
+    dy = X[18] - X[1]
+    dz = X[19] - X[2]
+    return math.sqrt(dx * dx + dy * dy + dz * dz) >= P[P_ROPE] - ROPE_TOL_M
+
+
+@njit(cache=True)
+def _events(X, P):
+    """End-of-step events: quaternion normalisation, rope length and jerk, ground."""
+    nq = math.sqrt(X[6] ** 2 + X[7] ** 2 + X[8] ** 2 + X[9] ** 2)
+    for i in range(6, 10):
+        X[i] /= nq
+    fixed = P[P_FIXED] > 0.5
+    if P[P_PAYLOAD] > 0.5:
+        L = P[P_ROPE]
+        dx = X[17] - X[0]
+        dy = X[18] - X[1]
+        dz = X[19] - X[2]
+        dist = math.sqrt(dx * dx + dy * dy + dz * dz)
+        if dist >= L - ROPE_TOL_M and dist > 0.0:
+            nx = dx / dist
+            ny = dy / dist
+            nz = dz / dist
+            inv_mq = 0.0 if fixed else 1.0 / P[P_MASS]
+            inv_mp = 1.0 / P[P_PMASS]
+            wq = inv_mq / (inv_mq + inv_mp)
+            wp = inv_mp / (inv_mq + inv_mp)
+            delta = dist - L
+            # centre-of-mass-preserving projection back onto |d| = L
+            X[0] += wq * delta * nx
+            X[1] += wq * delta * ny
+            X[2] += wq * delta * nz
+            X[17] -= wp * delta * nx
+            X[18] -= wp * delta * ny
+            X[19] -= wp * delta * nz
+            vr = nx * (X[20] - X[3]) + ny * (X[21] - X[4]) + nz * (X[22] - X[5])
+            if vr > 0.0:
+                # inelastic jerk: internal impulse along the rope, momentum conserved
+                j = vr / (inv_mq + inv_mp)
+                X[3] += inv_mq * j * nx
+                X[4] += inv_mq * j * ny
+                X[5] += inv_mq * j * nz
+                X[20] -= inv_mp * j * nx
+                X[21] -= inv_mp * j * ny
+                X[22] -= inv_mp * j * nz
+    if P[P_GROUND] > 0.5:
+        if X[2] < 0.0 and not fixed:
+            X[2] = 0.0
+            if X[5] < 0.0:
+                X[5] = 0.0
+        if X[19] < 0.0 and P[P_PAYLOAD] > 0.5:
+            X[19] = 0.0
+            if X[22] < 0.0:
+                X[22] = 0.0
+    if P[P_PAYLOAD] < 0.5:
+        for i in range(3):
+            X[17 + i] = X[i]
+            X[20 + i] = X[3 + i]
+
+
+@njit(cache=True)
+def _mocap_sample(X, P, MB, noise_row, t):
+    """Record a motion-capture sample of the current truth (with its noise) in the ring."""
+    every = P[P_MOCAP_EVERY]
+    row = int(X[X_STEP] / every) % MB.shape[0]
+    pn = P[P_MOCAP_POS_N]
+    an = P[P_MOCAP_ATT_N]
+    yn = P[P_PAY_POS_N]
+    MB[row, MB_T] = t
+    for i in range(3):
+        MB[row, MB_POS + i] = X[i] + pn * noise_row[NZ_MOCAP + i]
+        MB[row, MB_PPOS + i] = X[17 + i] + yn * noise_row[NZ_MOCAP + 6 + i]
+    # attitude noise: q (x) [1, d/2] with d ~ N(0, an^2 I3), renormalised
+    dx = 0.5 * an * noise_row[NZ_MOCAP + 3]
+    dy = 0.5 * an * noise_row[NZ_MOCAP + 4]
+    dz = 0.5 * an * noise_row[NZ_MOCAP + 5]
+    qw = X[6]
+    qx = X[7]
+    qy = X[8]
+    qz = X[9]
+    ow = qw - qx * dx - qy * dy - qz * dz
+    ox = qx + qw * dx + qy * dz - qz * dy
+    oy = qy + qw * dy + qz * dx - qx * dz
+    oz = qz + qw * dz + qx * dy - qy * dx
+    nq = math.sqrt(ow * ow + ox * ox + oy * oy + oz * oz)
+    MB[row, MB_QUAT + 0] = ow / nq
+    MB[row, MB_QUAT + 1] = ox / nq
+    MB[row, MB_QUAT + 2] = oy / nq
+    MB[row, MB_QUAT + 3] = oz / nq
+
+
+@njit(cache=True)
+def advance(X, P, W, TD, noise, noise_idx, u, n_steps, aux, MB):
+    """Advance the state by ``n_steps`` physics steps of ``P[P_DT]`` with the motor commands
+    ``u`` (4,) held. Consumes one row of ``noise`` (standard normals, shape (N, N_NOISE)) per
+    step starting at ``noise_idx``; records motion-capture samples into the ring ``MB`` every
+    ``P[P_MOCAP_EVERY]`` steps. Returns (new noise index, status)."""
+    dt = P[P_DT]
+    for i in range(4):
+        if not math.isfinite(u[i]):
+            return noise_idx, STATUS_BAD_COMMAND
+    k1 = np.empty(N_DYN)
+    k2 = np.empty(N_DYN)
+    k3 = np.empty(N_DYN)
+    k4 = np.empty(N_DYN)
+    xt = np.empty(N_DYN)
+    x_prev = np.empty(N_DYN)
+    wind = np.zeros(3)
+    mean = np.zeros(3)
+    turb = np.zeros(3)
+    for _ in range(n_steps):
+        t = X[X_STEP] * dt
+        nrow = noise[noise_idx]
+        wind_at(t, W, TD, nrow, wind, mean, turb)
+        noise_idx += 1
+        taut = rope_is_taut(X, P)
+        for i in range(N_DYN):
+            x_prev[i] = X[i]
+        rhs(X, P, u, wind, taut, k1, aux, False)
+        for i in range(N_DYN):
+            xt[i] = X[i] + 0.5 * dt * k1[i]
+        rhs(xt, P, u, wind, taut, k2, aux, False)
+        for i in range(N_DYN):
+            xt[i] = X[i] + 0.5 * dt * k2[i]
+        rhs(xt, P, u, wind, taut, k3, aux, False)
+        for i in range(N_DYN):
+            xt[i] = X[i] + dt * k3[i]
+        rhs(xt, P, u, wind, taut, k4, aux, False)
+        for i in range(N_DYN):
+            X[i] += dt / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
+        _events(X, P)
+        finite = True
+        for i in range(N_DYN):
+            if not math.isfinite(X[i]):
+                finite = False
+        if not finite:
+            for i in range(N_DYN):  # leave the last good state for the report
+                X[i] = x_prev[i]
+            return noise_idx, STATUS_NONFINITE
+        X[X_STEP] += 1.0
+        if X[X_STEP] % P[P_MOCAP_EVERY] == 0.0:
+            _mocap_sample(X, P, MB, nrow, X[X_STEP] * dt)
+    # sample-instant outputs (IMU acceleration, tension, contacts) at the final state
+    for i in range(3):
+        aux[A_WIND + i] = wind[i]
+        aux[A_MEAN_WIND + i] = mean[i]
+    rhs(X, P, u, wind, rope_is_taut(X, P), k1, aux, True)
+    return noise_idx, STATUS_OK

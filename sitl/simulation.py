@@ -1,0 +1,438 @@
+"""The simulator: a typed object around the compiled kernels.
+
+>>> from sitl.simulation import Simulator
+>>> sim = Simulator()                      # QBall2 + payload defaults, resting on the ground
+>>> sim.step([0.6] * 4, n_steps=4)         # 4 physics steps (4 ms) with u = 0.6 on all rotors
+>>> sim.truth().pos_enu_m                  # ground truth
+>>> sim.sensors().accel_flu_m_s2           # a sensor frame (computed only when read)
+>>> sim.trigger_gust(peak_m_s=3.0, direction_to_deg=90.0, rise_s=0.5, hold_s=1.0)
+
+Frames and units: README "Conventions" (world ENU z up, body FLU, SI). Sim time is the only
+clock: ``t_s = step_count * dt_s`` exactly.
+"""
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import layout as ly
+from .dynamics import advance, rhs, rope_is_taut
+from .params import ConfigError, GustParams, SimConfig, build_section, load_config
+from .sensors import read_sensors, swing_angles
+from .turbulence import dryden_discrete, mil_8785c_low_altitude
+
+log = logging.getLogger(__name__)
+
+NOISE_BLOCK = 8192
+MIN_ADVECTION_SPEED_M_S = 0.5
+
+
+class SimulationError(RuntimeError):
+    """The simulation reached a non-finite state; the message says when and what."""
+
+
+@dataclass(frozen=True)
+class Truth:
+    """Ground truth at ``t_s`` (world ENU, body FLU, SI)."""
+    t_s: float
+    pos_enu_m: np.ndarray
+    vel_enu_m_s: np.ndarray
+    accel_enu_m_s2: np.ndarray
+    quat_wxyz: np.ndarray  # body FLU -> world ENU
+    euler_rpy_rad: np.ndarray  # Z-Y-X (roll, pitch, yaw), paper eq. (1)
+    omega_flu_rad_s: np.ndarray
+    thrust_n: np.ndarray  # rotors 1..4
+    payload_pos_enu_m: np.ndarray
+    payload_vel_enu_m_s: np.ndarray
+    alpha_rad: float
+    beta_rad: float
+    alpha_rate_rad_s: float
+    beta_rate_rad_s: float
+    swing_rad: float  # total rope angle from the vertical, arccos(cos a cos b)
+    rope_tension_n: float
+    rope_taut: bool
+    on_ground: bool
+    payload_on_ground: bool
+    wind_enu_m_s: np.ndarray
+    mean_wind_enu_m_s: np.ndarray
+
+
+@dataclass(frozen=True)
+class SensorFrame:
+    """One sensor read (see :mod:`sitl.sensors`)."""
+    t_s: float
+    accel_flu_m_s2: np.ndarray
+    gyro_flu_rad_s: np.ndarray
+    mag_flu_gauss: np.ndarray
+    abs_pressure_hpa: float
+    temperature_c: float
+    pressure_alt_m: float
+    mocap_t_s: float  # when the delivered mocap sample was taken (-1: none yet)
+    mocap_pos_enu_m: np.ndarray
+    mocap_quat_wxyz: np.ndarray
+    payload_pos_enu_m: np.ndarray
+    alpha_rad: float
+    beta_rad: float
+
+    @classmethod
+    def from_array(cls, s: np.ndarray) -> "SensorFrame":
+        return cls(
+            t_s=float(s[ly.S_T]),
+            accel_flu_m_s2=s[ly.S_ACC:ly.S_ACC + 3].copy(),
+            gyro_flu_rad_s=s[ly.S_GYRO:ly.S_GYRO + 3].copy(),
+            mag_flu_gauss=s[ly.S_MAG:ly.S_MAG + 3].copy(),
+            abs_pressure_hpa=float(s[ly.S_PRESS]),
+            temperature_c=float(s[ly.S_TEMP]),
+            pressure_alt_m=float(s[ly.S_BARO_ALT]),
+            mocap_t_s=float(s[ly.S_MOC_T]),
+            mocap_pos_enu_m=s[ly.S_MOC_POS:ly.S_MOC_POS + 3].copy(),
+            mocap_quat_wxyz=s[ly.S_MOC_QUAT:ly.S_MOC_QUAT + 4].copy(),
+            payload_pos_enu_m=s[ly.S_PAY_POS:ly.S_PAY_POS + 3].copy(),
+            alpha_rad=float(s[ly.S_ALPHA]),
+            beta_rad=float(s[ly.S_BETA]),
+        )
+
+
+def quat_to_euler(q: np.ndarray) -> np.ndarray:
+    """Z-Y-X Euler angles (roll, pitch, yaw) of a quaternion [w, x, y, z]."""
+    w, x, y, z = q
+    roll = math.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
+    sp = max(-1.0, min(1.0, 2.0 * (w * y - z * x)))
+    pitch = math.asin(sp)
+    yaw = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+    return np.array([roll, pitch, yaw])
+
+
+def euler_to_quat(roll: float, pitch: float, yaw: float) -> np.ndarray:
+    cr, sr = math.cos(roll / 2), math.sin(roll / 2)
+    cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
+    cy, sy = math.cos(yaw / 2), math.sin(yaw / 2)
+    return np.array([
+        cr * cp * cy + sr * sp * sy,
+        sr * cp * cy - cr * sp * sy,
+        cr * sp * cy + sr * cp * sy,
+        cr * cp * sy - sr * sp * cy,
+    ])
+
+
+def hover_command(cfg: SimConfig) -> float:
+    """Normalised motor command that holds the vehicle and a hanging payload in hover:
+    u = (M + m) g / (4 Mt)."""
+    m = cfg.payload.mass_kg if cfg.payload.attached else 0.0
+    return (cfg.vehicle.mass_kg + m) * cfg.environment.gravity_m_s2 / (4.0 * cfg.vehicle.max_thrust_n)
+
+
+class Simulator:
+    """QBall2 + rope payload in wind, stepped in sim time.
+
+    ``X``, ``P``, ``W`` are the flat kernel arrays (layout in :mod:`sitl.layout`); tests and
+    tools may read them, and set ``X`` through :meth:`set_state`.
+    """
+
+    def __init__(self, cfg: SimConfig | None = None):
+        self.cfg = cfg if cfg is not None else SimConfig()
+        self.dt_s = self.cfg.dt_s
+        self._every = max(1, int(round(self.cfg.sim.physics_rate_hz / self.cfg.sensors.mocap_rate_hz)))
+        if self.cfg.sensors.mocap_latency_s * self.cfg.sensors.mocap_rate_hz > ly.MB_ROWS - 4:
+            raise ConfigError("sensors.mocap_latency_s is longer than the mocap buffer holds")
+        self.P = self._pack_params()
+        self.S = self._pack_sensor_params()
+        self.reset()
+
+    @classmethod
+    def from_toml(cls, path) -> "Simulator":
+        return cls(load_config(path))
+
+    # --- set-up ------------------------------------------------------------------------------
+    def _pack_params(self) -> np.ndarray:
+        c = self.cfg
+        P = np.zeros(ly.N_PARAM)
+        P[ly.P_MASS] = c.vehicle.mass_kg
+        P[ly.P_PMASS] = c.payload.mass_kg
+        P[ly.P_ROPE] = c.payload.rope_length_m
+        P[ly.P_G] = c.environment.gravity_m_s2
+        P[ly.P_ARM] = c.vehicle.arm_length_m
+        P[ly.P_IXX] = c.vehicle.inertia_xx_kg_m2
+        P[ly.P_IYY] = c.vehicle.inertia_yy_kg_m2
+        P[ly.P_IZZ] = c.vehicle.inertia_zz_kg_m2
+        P[ly.P_MT] = c.vehicle.max_thrust_n
+        P[ly.P_MY] = c.vehicle.max_yaw_torque_n_m
+        P[ly.P_WM] = c.vehicle.motor_bandwidth_rad_s
+        P[ly.P_RHO] = c.environment.air_density_kg_m3
+        P[ly.P_CDA_H] = c.vehicle.drag_area_horizontal_m2
+        P[ly.P_CDA_V] = c.vehicle.drag_area_vertical_m2
+        P[ly.P_CDA_P] = c.payload.drag_area_m2
+        P[ly.P_MU] = c.environment.ground_friction
+        P[ly.P_FIXED] = 1.0 if c.sim.vehicle_fixed else 0.0
+        P[ly.P_PAYLOAD] = 1.0 if c.payload.attached else 0.0
+        P[ly.P_DT] = c.dt_s
+        P[ly.P_GROUND_K] = c.environment.ground_level_stiffness_n_m_rad
+        P[ly.P_GROUND_C] = c.environment.ground_level_damping_n_m_s_rad
+        P[ly.P_GROUND] = 1.0 if c.environment.ground else 0.0
+        P[ly.P_MOCAP_EVERY] = float(self._every)
+        P[ly.P_MOCAP_POS_N] = c.sensors.mocap_pos_noise_m
+        P[ly.P_MOCAP_ATT_N] = c.sensors.mocap_att_noise_rad
+        P[ly.P_PAY_POS_N] = c.sensors.payload_pos_noise_m
+        return P
+
+    def _pack_sensor_params(self) -> np.ndarray:
+        s = self.cfg.sensors
+        e = self.cfg.environment
+        S = np.zeros(ly.N_SPARAM)
+        S[ly.SP_ACC_N] = s.accel_noise_m_s2
+        S[ly.SP_ACC_RW] = s.accel_bias_walk_m_s2_sqrt_s
+        S[ly.SP_GYR_N] = s.gyro_noise_rad_s
+        S[ly.SP_GYR_RW] = s.gyro_bias_walk_rad_s_sqrt_s
+        S[ly.SP_MAG_N] = s.mag_noise_gauss
+        S[ly.SP_BARO_N] = s.baro_noise_hpa
+        S[ly.SP_MOC_LAT] = s.mocap_latency_s
+        S[ly.SP_MAG_E:ly.SP_MAG_E + 3] = (e.mag_east_gauss, e.mag_north_gauss, e.mag_up_gauss)
+        S[ly.SP_P0] = e.sea_level_pressure_hpa
+        S[ly.SP_ALT0] = e.ground_altitude_amsl_m
+        S[ly.SP_TEMP] = e.temperature_c
+        S[ly.SP_G] = e.gravity_m_s2
+        return S
+
+    def reset(self) -> None:
+        """Back to the configured initial state, wind and random streams (same seed)."""
+        c = self.cfg
+        seed = c.sim.seed
+        ss = np.random.SeedSequence(seed)
+        phys_seq, sens_seq, bias_seq = ss.spawn(3)
+        self._rng_phys = np.random.Generator(np.random.PCG64(phys_seq))
+        self._rng_sens = np.random.Generator(np.random.PCG64(sens_seq))
+        rng_bias = np.random.Generator(np.random.PCG64(bias_seq))
+        self._noise = self._rng_phys.standard_normal((NOISE_BLOCK, ly.N_NOISE))
+        self._noise_idx = 0
+        self._snoise = self._rng_sens.standard_normal((NOISE_BLOCK // 4, ly.N_SNOISE))
+        self._snoise_idx = 0
+        self.SS = np.zeros(ly.N_SSTATE)
+        self.SS[ly.SS_ACC_B:ly.SS_ACC_B + 3] = c.sensors.accel_bias_m_s2 * rng_bias.standard_normal(3)
+        self.SS[ly.SS_GYR_B:ly.SS_GYR_B + 3] = c.sensors.gyro_bias_rad_s * rng_bias.standard_normal(3)
+        self.MB = np.full((ly.MB_ROWS, ly.MB_WIDTH), -1.0)
+        self.aux = np.zeros(ly.N_AUX)
+        self.sensor_array = np.zeros(ly.N_SENS)
+
+        X = np.zeros(ly.N_STATE)
+        x0, y0, z0 = c.initial.position_enu_m
+        X[ly.X_POS:ly.X_POS + 3] = (x0, y0, z0)
+        X[ly.X_QUAT:ly.X_QUAT + 4] = euler_to_quat(0.0, 0.0, c.initial.yaw_rad)
+        L = c.payload.rope_length_m
+        if c.initial.payload == "hanging" or z0 >= L or not c.environment.ground:
+            X[ly.X_PPOS:ly.X_PPOS + 3] = (x0, y0, z0 - L)
+            if c.environment.ground and z0 - L < 0.0 and c.payload.attached:
+                raise ConfigError(
+                    f"initial.payload = 'hanging' needs initial.position_enu_m[2] >= "
+                    f"payload.rope_length_m = {L}, got {z0}")
+        else:
+            X[ly.X_PPOS:ly.X_PPOS + 3] = (x0, y0, 0.0)
+        if not c.payload.attached:
+            X[ly.X_PPOS:ly.X_PPOS + 3] = X[ly.X_POS:ly.X_POS + 3]
+        self.X = X
+
+        self.W = np.zeros(ly.N_WIND)
+        self.TD = np.zeros(ly.N_TURB)
+        w = c.wind
+        self._wind_speed = w.mean_speed_m_s
+        self._turb_scale = w.turbulence_scale
+        self.W[ly.W_SPEED] = w.mean_speed_m_s
+        self.W[ly.W_DIR] = math.radians(w.direction_to_deg)
+        self.W[ly.W_SPD_VAR] = w.speed_variation
+        self.W[ly.W_SPD_PERIOD] = w.speed_period_s
+        self.W[ly.W_DIR_VAR] = math.radians(w.direction_variation_deg)
+        self.W[ly.W_DIR_PERIOD] = w.direction_period_s
+        self.W[ly.W_ONSET] = w.onset_s
+        self.W[ly.W_RAMP] = w.ramp_s
+        self.W[ly.W_TURB] = 1.0 if w.turbulence else 0.0
+        self._n_gusts = 0
+        for g in w.gusts:
+            self._add_gust(g)
+        self._rebuild_turbulence(stationary_start=True)
+        self._refresh_aux()
+
+    def _rebuild_turbulence(self, stationary_start: bool = False) -> None:
+        w = self.cfg.wind
+        w20 = self._wind_speed * self._turb_scale
+        scales = mil_8785c_low_altitude(w.turbulence_altitude_m, w20)
+        disc = dryden_discrete(scales, max(self._wind_speed, MIN_ADVECTION_SPEED_M_S), self.dt_s)
+        self.TD[ly.T_PHI:ly.T_PHI + 25] = disc.phi.ravel()
+        self.TD[ly.T_CHOL:ly.T_CHOL + 25] = disc.chol_q.ravel()
+        self.TD[ly.T_C:ly.T_C + 15] = disc.c.ravel()
+        if stationary_start:
+            self.TD[ly.T_X:ly.T_X + 5] = disc.p0_chol @ self._rng_phys.standard_normal(5)
+
+    def _add_gust(self, g: GustParams) -> None:
+        if self._n_gusts >= ly.MAX_GUSTS:
+            # drop the oldest finished gust slot: keep the table bounded
+            self.W[ly.W_GUST0:ly.W_GUST0 + ly.GUST_WIDTH * (ly.MAX_GUSTS - 1)] = \
+                self.W[ly.W_GUST0 + ly.GUST_WIDTH:ly.W_GUST0 + ly.GUST_WIDTH * ly.MAX_GUSTS].copy()
+            self._n_gusts = ly.MAX_GUSTS - 1
+        base = ly.W_GUST0 + ly.GUST_WIDTH * self._n_gusts
+        self.W[base:base + ly.GUST_WIDTH] = (g.start_s, g.rise_s, g.hold_s, g.peak_m_s,
+                                             math.radians(g.direction_to_deg))
+        self._n_gusts += 1
+        self.W[ly.W_N_GUSTS] = self._n_gusts
+
+    def _refresh_aux(self) -> None:
+        u = np.zeros(4)
+        k = np.empty(ly.N_DYN)
+        rhs(self.X, self.P, u, self.aux[ly.A_WIND:ly.A_WIND + 3].copy(), rope_is_taut(self.X, self.P),
+            k, self.aux, True)
+
+    # --- stepping ------------------------------------------------------------------------------
+    @property
+    def t_s(self) -> float:
+        return self.X[ly.X_STEP] * self.dt_s
+
+    @property
+    def step_count(self) -> int:
+        return int(self.X[ly.X_STEP])
+
+    def step(self, u, n_steps: int = 1) -> None:
+        """Hold the motor commands ``u`` (4 normalised PWM values, clipped to [0, 1] by the
+        motors) for ``n_steps`` physics steps. Raises :class:`SimulationError` on a
+        non-finite state or command (the state is left as it was before the bad step)."""
+        if type(u) is not np.ndarray or u.dtype != np.float64 or u.shape != (4,):
+            u = np.asarray(u, dtype=np.float64)
+            if u.shape != (4,):
+                raise ValueError(f"step: u must have 4 entries, got shape {u.shape}")
+        while n_steps > 0:
+            room = NOISE_BLOCK - self._noise_idx
+            if room <= 0:
+                self._noise = self._rng_phys.standard_normal((NOISE_BLOCK, ly.N_NOISE))
+                self._noise_idx = 0
+                room = NOISE_BLOCK
+            n = n_steps if n_steps <= room else room
+            self._noise_idx, status = advance(self.X, self.P, self.W, self.TD, self._noise,
+                                              self._noise_idx, u, n, self.aux, self.MB)
+            if status != ly.STATUS_OK:
+                raise SimulationError(
+                    f"t = {self.t_s:.4f} s: {ly.STATUS_TEXT[status]}; state "
+                    f"{np.round(self.X[:ly.N_DYN], 6).tolist()}, motor command {u.tolist()}")
+            n_steps -= n
+
+    def read_sensor_array(self) -> np.ndarray:
+        """Sample all sensors now into ``self.sensor_array`` (layout ``S_*``) and return it.
+        Fast path for in-process runners; :meth:`sensors` wraps it in a dataclass."""
+        if self._snoise_idx >= self._snoise.shape[0]:
+            self._snoise = self._rng_sens.standard_normal(self._snoise.shape)
+            self._snoise_idx = 0
+        self._snoise_idx = read_sensors(self.X, self.P, self.S, self.SS, self.aux, self.MB,
+                                        self._snoise, self._snoise_idx, self.sensor_array)
+        return self.sensor_array
+
+    def sensors(self) -> SensorFrame:
+        return SensorFrame.from_array(self.read_sensor_array())
+
+    def truth(self) -> Truth:
+        X = self.X
+        q = X[ly.X_QUAT:ly.X_QUAT + 4].copy()
+        d = X[ly.X_PPOS:ly.X_PPOS + 3] - X[ly.X_POS:ly.X_POS + 3]
+        dd = X[ly.X_PVEL:ly.X_PVEL + 3] - X[ly.X_VEL:ly.X_VEL + 3]
+        alpha, beta = swing_angles(d[0], d[1], d[2])
+        alpha_rate, beta_rate = swing_rates(d, dd)
+        return Truth(
+            t_s=self.t_s,
+            pos_enu_m=X[0:3].copy(),
+            vel_enu_m_s=X[3:6].copy(),
+            accel_enu_m_s2=self.aux[ly.A_ACCEL:ly.A_ACCEL + 3].copy(),
+            quat_wxyz=q,
+            euler_rpy_rad=quat_to_euler(q),
+            omega_flu_rad_s=X[10:13].copy(),
+            thrust_n=X[13:17].copy(),
+            payload_pos_enu_m=X[17:20].copy(),
+            payload_vel_enu_m_s=X[20:23].copy(),
+            alpha_rad=alpha,
+            beta_rad=beta,
+            alpha_rate_rad_s=alpha_rate,
+            beta_rate_rad_s=beta_rate,
+            swing_rad=math.acos(max(-1.0, min(1.0, math.cos(alpha) * math.cos(beta)))),
+            rope_tension_n=float(self.aux[ly.A_TENSION]),
+            rope_taut=bool(rope_is_taut(X, self.P)),
+            on_ground=bool(self.cfg.environment.ground and X[2] <= 1e-9),
+            payload_on_ground=bool(self.cfg.environment.ground and X[19] <= 1e-9),
+            wind_enu_m_s=self.aux[ly.A_WIND:ly.A_WIND + 3].copy(),
+            mean_wind_enu_m_s=self.aux[ly.A_MEAN_WIND:ly.A_MEAN_WIND + 3].copy(),
+        )
+
+    def set_state(self, *, pos_enu_m=None, vel_enu_m_s=None, quat_wxyz=None, euler_rpy_rad=None,
+                  omega_flu_rad_s=None, thrust_n=None, payload_pos_enu_m=None,
+                  payload_vel_enu_m_s=None) -> None:
+        """Overwrite parts of the state (tests, tools, initial conditions)."""
+        X = self.X
+        for value, sl in ((pos_enu_m, slice(0, 3)), (vel_enu_m_s, slice(3, 6)),
+                          (quat_wxyz, slice(6, 10)), (omega_flu_rad_s, slice(10, 13)),
+                          (thrust_n, slice(13, 17)), (payload_pos_enu_m, slice(17, 20)),
+                          (payload_vel_enu_m_s, slice(20, 23))):
+            if value is not None:
+                X[sl] = value
+        if euler_rpy_rad is not None:
+            X[6:10] = euler_to_quat(*euler_rpy_rad)
+        X[6:10] /= np.linalg.norm(X[6:10])
+        if not self.cfg.payload.attached:
+            X[17:23] = X[0:6]
+        self._refresh_aux()
+
+    # --- wind commands -------------------------------------------------------------------------
+    def set_wind(self, *, mean_speed_m_s: float | None = None, direction_to_deg: float | None = None,
+                 turbulence_scale: float | None = None, onset_s: float | None = None) -> None:
+        """Change the mean wind / turbulence now (validated; ValueError names the argument).
+        The turbulence filter keeps its state across the change."""
+        for name, v, lo, hi in (("mean_speed_m_s", mean_speed_m_s, 0.0, 40.0),
+                                ("direction_to_deg", direction_to_deg, -360.0, 360.0),
+                                ("turbulence_scale", turbulence_scale, 0.0, 10.0),
+                                ("onset_s", onset_s, 0.0, 1e9)):
+            if v is not None and not (math.isfinite(v) and lo <= v <= hi):
+                raise ValueError(f"set_wind: {name} must be in [{lo}, {hi}], got {v!r}")
+        if mean_speed_m_s is not None:
+            self._wind_speed = float(mean_speed_m_s)
+            self.W[ly.W_SPEED] = self._wind_speed
+        if direction_to_deg is not None:
+            self.W[ly.W_DIR] = math.radians(direction_to_deg)
+        if turbulence_scale is not None:
+            self._turb_scale = float(turbulence_scale)
+        if onset_s is not None:
+            self.W[ly.W_ONSET] = onset_s
+        if mean_speed_m_s is not None or turbulence_scale is not None:
+            self._rebuild_turbulence()
+
+    def trigger_gust(self, *, peak_m_s: float, direction_to_deg: float, rise_s: float,
+                     hold_s: float, start_s: float | None = None) -> float:
+        """Schedule a 1-cos gust (now, or at sim time ``start_s``). Returns its start time."""
+        start = self.t_s if start_s is None else start_s
+        try:
+            g = build_section(GustParams, {"start_s": float(start), "peak_m_s": float(peak_m_s),
+                                    "direction_to_deg": float(direction_to_deg),
+                                    "rise_s": float(rise_s), "hold_s": float(hold_s)}, "gust.")
+        except (TypeError, ValueError) as exc:
+            raise ValueError(str(exc)) from None
+        self._add_gust(g)
+        log.info("t=%.3f s: gust %.2f m/s toward %.0f deg scheduled at %.3f s",
+                 self.t_s, peak_m_s, direction_to_deg, start)
+        return start
+
+    @property
+    def wind_settings(self) -> dict:
+        return {"mean_speed_m_s": self._wind_speed,
+                "direction_to_deg": math.degrees(self.W[ly.W_DIR]),
+                "turbulence_scale": self._turb_scale,
+                "onset_s": float(self.W[ly.W_ONSET])}
+
+
+def swing_rates(d: np.ndarray, dd: np.ndarray) -> tuple[float, float]:
+    """(alpha', beta') from the rope vector d = payload - vehicle and its rate."""
+    dx, dy, dz = d
+    vx, vy, vz = dd
+    r2 = dy * dy + dz * dz
+    dist2 = dx * dx + r2
+    if r2 < 1e-18 or dist2 < 1e-18:
+        return 0.0, 0.0
+    # alpha = atan2(dy, -dz); beta = asin(dx/|d|)
+    alpha_rate = (vy * (-dz) - dy * (-vz)) / r2
+    dist = math.sqrt(dist2)
+    ddist = (dx * vx + dy * vy + dz * vz) / dist
+    beta_rate = (vx * dist - dx * ddist) / (dist2 * math.sqrt(r2) / dist)
+    return alpha_rate, beta_rate
