@@ -42,8 +42,10 @@ from .layout import (
     W_DIR_PERIOD, W_DIR_VAR, W_GUST0, W_N_GUSTS, W_ONSET, W_RAMP, W_SPD_PERIOD, W_SPD_VAR,
     W_SPEED, W_TURB, X_STEP,
 )
+from .sensors import read_sensors
 from .turbulence import dryden_advance, gust_1cos
 
+SCRATCH_ROWS = 7
 GROUND_TOL_M = 1e-9  # a body at z <= this is in contact with the ground
 ROPE_TOL_M = 1e-9  # a rope within this of its length counts as taut
 FRICTION_V_EPS_M_S = 1e-3  # regularisation speed of Coulomb friction
@@ -494,24 +496,25 @@ def _mocap_sample(X, P, MB, noise_row, t):
 
 
 @njit(cache=True)
-def advance(X, P, W, TD, noise, noise_idx, u, n_steps, aux, MB):
+def advance(X, P, W, TD, noise, noise_idx, u, n_steps, aux, MB, scratch):
     """Advance the state by ``n_steps`` physics steps of ``P[P_DT]`` with the motor commands
     ``u`` (4,) held. Consumes one row of ``noise`` (standard normals, shape (N, N_NOISE)) per
     step starting at ``noise_idx``; records motion-capture samples into the ring ``MB`` every
-    ``P[P_MOCAP_EVERY]`` steps. Returns (new noise index, status)."""
+    ``P[P_MOCAP_EVERY]`` steps. ``scratch`` is a (SCRATCH_ROWS, N_DYN) work array.
+    Returns (new noise index, status)."""
     dt = P[P_DT]
     for i in range(4):
         if not math.isfinite(u[i]):
             return noise_idx, STATUS_BAD_COMMAND
-    k1 = np.empty(N_DYN)
-    k2 = np.empty(N_DYN)
-    k3 = np.empty(N_DYN)
-    k4 = np.empty(N_DYN)
-    xt = np.empty(N_DYN)
-    x_prev = np.empty(N_DYN)
-    wind = np.zeros(3)
-    mean = np.zeros(3)
-    turb = np.zeros(3)
+    k1 = scratch[0]
+    k2 = scratch[1]
+    k3 = scratch[2]
+    k4 = scratch[3]
+    xt = scratch[4]
+    x_prev = scratch[5]
+    wind = scratch[6, 0:3]
+    mean = scratch[6, 3:6]
+    turb = scratch[6, 6:9]
     for _ in range(n_steps):
         t = X[X_STEP] * dt
         nrow = noise[noise_idx]
@@ -550,3 +553,15 @@ def advance(X, P, W, TD, noise, noise_idx, u, n_steps, aux, MB):
         aux[A_MEAN_WIND + i] = mean[i]
     rhs(X, P, u, wind, rope_is_taut(X, P), k1, aux, True)
     return noise_idx, STATUS_OK
+
+
+@njit(cache=True)
+def advance_and_sense(X, P, W, TD, noise, noise_idx, u, n_steps, aux, MB, scratch,
+                      S, SS, snoise, snoise_idx, sens_out):
+    """:func:`advance`, then a sensor read into ``sens_out`` (one call from Python instead of
+    two: the in-process runner and the HIL bridge use it every HIL step).
+    Returns (noise index, sensor noise index, status)."""
+    noise_idx, status = advance(X, P, W, TD, noise, noise_idx, u, n_steps, aux, MB, scratch)
+    if status == STATUS_OK:
+        snoise_idx = read_sensors(X, P, S, SS, aux, MB, snoise, snoise_idx, sens_out)
+    return noise_idx, snoise_idx, status

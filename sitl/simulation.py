@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import layout as ly
-from .dynamics import advance, rhs, rope_is_taut
+from .dynamics import SCRATCH_ROWS, advance, advance_and_sense, rhs, rope_is_taut
 from .params import ConfigError, GustParams, SimConfig, build_section, load_config
 from .sensors import read_sensors, swing_angles
 from .turbulence import dryden_discrete, mil_8785c_low_altitude
@@ -214,6 +214,7 @@ class Simulator:
         self.SS[ly.SS_GYR_B:ly.SS_GYR_B + 3] = c.sensors.gyro_bias_rad_s * rng_bias.standard_normal(3)
         self.MB = np.full((ly.MB_ROWS, ly.MB_WIDTH), -1.0)
         self.aux = np.zeros(ly.N_AUX)
+        self._scratch = np.zeros((SCRATCH_ROWS, ly.N_DYN))
         self.sensor_array = np.zeros(ly.N_SENS)
 
         X = np.zeros(ly.N_STATE)
@@ -307,12 +308,31 @@ class Simulator:
                 room = NOISE_BLOCK
             n = n_steps if n_steps <= room else room
             self._noise_idx, status = advance(self.X, self.P, self.W, self.TD, self._noise,
-                                              self._noise_idx, u, n, self.aux, self.MB)
+                                              self._noise_idx, u, n, self.aux, self.MB,
+                                              self._scratch)
             if status != ly.STATUS_OK:
                 raise SimulationError(
                     f"t = {self.t_s:.4f} s: {ly.STATUS_TEXT[status]}; state "
                     f"{np.round(self.X[:ly.N_DYN], 6).tolist()}, motor command {u.tolist()}")
             n_steps -= n
+
+    def step_and_read(self, u: np.ndarray, n_steps: int) -> np.ndarray:
+        """Fast path of :meth:`step` followed by :meth:`read_sensor_array` in one kernel call
+        (``u`` must be a float64 array of 4). Returns the sensor array (a view, overwritten by
+        the next read)."""
+        if (self._noise_idx + n_steps > NOISE_BLOCK
+                or self._snoise_idx >= self._snoise.shape[0]):
+            self.step(u, n_steps)
+            return self.read_sensor_array()
+        self._noise_idx, self._snoise_idx, status = advance_and_sense(
+            self.X, self.P, self.W, self.TD, self._noise, self._noise_idx, u, n_steps, self.aux,
+            self.MB, self._scratch, self.S, self.SS, self._snoise, self._snoise_idx,
+            self.sensor_array)
+        if status != ly.STATUS_OK:
+            raise SimulationError(
+                f"t = {self.t_s:.4f} s: {ly.STATUS_TEXT[status]}; state "
+                f"{np.round(self.X[:ly.N_DYN], 6).tolist()}, motor command {np.asarray(u).tolist()}")
+        return self.sensor_array
 
     def read_sensor_array(self) -> np.ndarray:
         """Sample all sensors now into ``self.sensor_array`` (layout ``S_*``) and return it.
