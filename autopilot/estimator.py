@@ -1,0 +1,336 @@
+"""State estimator: IMU + motion capture (+ payload marker) -> position, velocity, attitude,
+body rates, payload swing and swing rates. Compiled; stepped at the control rate in sim time.
+
+Sensor input ``S`` (autopilot's own copy of the sensor-frame layout; world ENU, body FLU, SI)::
+
+    S[0] t_s  S[1:4] specific force FLU m/s^2  S[4:7] gyro FLU rad/s  S[7:10] mag FLU gauss
+    S[10] pressure hPa  S[11] temperature C  S[12] pressure altitude m
+    S[13] mocap sample time s (-1: none yet)  S[14:17] mocap position ENU m
+    S[17:21] mocap attitude [w, x, y, z] FLU->ENU  S[21:24] payload marker position ENU m
+    S[24] alpha rad  S[25] beta rad (from the markers)
+
+Filters (fixed-gain observers, gains placed as triple/double real poles):
+* attitude: gyro integration (bias-corrected), corrected by the mocap attitude; gyro bias
+  estimated from the same innovation;
+* position/velocity: strapdown prediction with the accelerometer (R f - g e_z), corrected by the
+  mocap position with a third-order observer (position, velocity, accelerometer bias);
+* swing: the exact pendulum kinematics of MODEL.md 2.1 driven by the measured specific force
+  (alpha'' = 2 tan b a' b' - (dn/da).f / (L cos^2 b), beta'' = -sb cb a'^2 - (dn/db).f / L),
+  corrected by the marker angles.
+Every mocap correction is applied against the estimate stored at the sample instant (latency
+compensation over a history ring). The rope counts as taut while the payload marker is off the
+ground and below the vehicle.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from .control.layout import (
+    E_ALPHA, E_ALPHA_D, E_BETA, E_BETA_D, E_EUL, E_OMEGA, E_POS, E_TAUT, E_VEL,
+)
+
+# --- sensor input layout (mirrors the simulator's sensor frame; a test checks they agree) ---
+I_T = 0
+I_ACC = 1
+I_GYRO = 4
+I_MAG = 7
+I_PRESS = 10
+I_TEMP = 11
+I_BARO_ALT = 12
+I_MOC_T = 13
+I_MOC_POS = 14
+I_MOC_QUAT = 17
+I_PAY_POS = 21
+I_ALPHA = 24
+I_BETA = 25
+N_INPUT = 26
+
+# --- estimator state ---
+ES_POS = 0
+ES_VEL = 3
+ES_Q = 6
+ES_GB = 10  # gyro bias, body FLU rad/s
+ES_AB = 13  # accelerometer bias expressed in the world frame, m/s^2
+ES_SW = 16  # alpha, beta, alpha', beta'
+ES_MOC_T = 20  # time of the last mocap sample used
+ES_INIT = 21
+ES_T = 22  # time of the last step
+ES_TAUT = 23
+ES_HIDX = 24
+ES_LAST_MOC_WALL = 25  # sim time at which the last new mocap sample arrived
+HIST_ROWS = 64
+HIST_W = 10  # t, pos(3), quat(4), alpha, beta
+ES_HIST = 26
+N_ESTATE = ES_HIST + HIST_ROWS * HIST_W
+
+# --- estimator gains (array Q) ---
+Q_W_POS = 0  # position observer bandwidth, rad/s
+Q_W_ATT = 1  # attitude correction bandwidth, rad/s
+Q_W_GB = 2  # gyro bias bandwidth, rad/s
+Q_W_SW = 3  # swing observer bandwidth, rad/s
+Q_L = 4  # rope length for the swing model, m
+Q_G = 5
+Q_TAUT_Z = 6  # payload marker above this height counts as lifted, m
+N_QGAIN = 7
+DEFAULT_GAINS = np.array([12.0, 5.0, 0.2, 12.0, 0.4, 9.81, 0.03])
+
+
+@njit(cache=True)
+def _quat_mul(aw, ax, ay, az, bw, bx, by, bz):
+    return (aw * bw - ax * bx - ay * by - az * bz,
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw)
+
+
+@njit(cache=True)
+def _rot(qw, qx, qy, qz, vx, vy, vz):
+    """R(q) v, q body->world."""
+    r00 = 1.0 - 2.0 * (qy * qy + qz * qz)
+    r01 = 2.0 * (qx * qy - qw * qz)
+    r02 = 2.0 * (qx * qz + qw * qy)
+    r10 = 2.0 * (qx * qy + qw * qz)
+    r11 = 1.0 - 2.0 * (qx * qx + qz * qz)
+    r12 = 2.0 * (qy * qz - qw * qx)
+    r20 = 2.0 * (qx * qz - qw * qy)
+    r21 = 2.0 * (qy * qz + qw * qx)
+    r22 = 1.0 - 2.0 * (qx * qx + qy * qy)
+    return (r00 * vx + r01 * vy + r02 * vz, r10 * vx + r11 * vy + r12 * vz,
+            r20 * vx + r21 * vy + r22 * vz)
+
+
+@njit(cache=True)
+def _hist_find(ES, t):
+    """Row of the history entry closest to time t (-1 if none)."""
+    best = -1
+    bd = 1e9
+    for k in range(HIST_ROWS):
+        base = ES_HIST + HIST_W * k
+        tk = ES[base]
+        if tk < 0.0:
+            continue
+        d = abs(tk - t)
+        if d < bd:
+            bd = d
+            best = k
+    return best
+
+
+@njit(cache=True)
+def estimator_step(ES, Q, S, dt, E_out):
+    """Advance the estimate by ``dt`` with the sensor frame ``S``; write the controller's
+    estimate vector ``E_out`` (layout E_* of autopilot.control.layout). Returns True while
+    the estimate is valid (mocap received within the last 0.5 s)."""
+    g = Q[Q_G]
+    if ES[ES_INIT] < 0.5:
+        if S[I_MOC_T] < 0.0:
+            return False
+        for i in range(3):
+            ES[ES_POS + i] = S[I_MOC_POS + i]
+            ES[ES_VEL + i] = 0.0
+            ES[ES_GB + i] = 0.0
+            ES[ES_AB + i] = 0.0
+        for i in range(4):
+            ES[ES_Q + i] = S[I_MOC_QUAT + i]
+        ES[ES_SW + 0] = S[I_ALPHA]
+        ES[ES_SW + 1] = S[I_BETA]
+        ES[ES_SW + 2] = 0.0
+        ES[ES_SW + 3] = 0.0
+        ES[ES_MOC_T] = S[I_MOC_T]
+        ES[ES_LAST_MOC_WALL] = S[I_T]
+        for k in range(HIST_ROWS):
+            ES[ES_HIST + HIST_W * k] = -1.0
+        ES[ES_HIDX] = 0.0
+        ES[ES_INIT] = 1.0
+
+    # ---- prediction: attitude from the gyro ----
+    p = S[I_GYRO + 0] - ES[ES_GB + 0]
+    q = S[I_GYRO + 1] - ES[ES_GB + 1]
+    r = S[I_GYRO + 2] - ES[ES_GB + 2]
+    qw = ES[ES_Q + 0]
+    qx = ES[ES_Q + 1]
+    qy = ES[ES_Q + 2]
+    qz = ES[ES_Q + 3]
+    ang = math.sqrt(p * p + q * q + r * r) * dt
+    if ang > 1e-12:
+        s = math.sin(0.5 * ang) / (ang / dt)
+        dw = math.cos(0.5 * ang)
+        qw, qx, qy, qz = _quat_mul(qw, qx, qy, qz, dw, p * s, q * s, r * s)
+
+    # ---- prediction: position / velocity from the accelerometer ----
+    fx, fy, fz = _rot(qw, qx, qy, qz, S[I_ACC + 0], S[I_ACC + 1], S[I_ACC + 2])
+    ax = fx - ES[ES_AB + 0]
+    ay = fy - ES[ES_AB + 1]
+    az = fz - ES[ES_AB + 2] - g
+    ES[ES_POS + 0] += ES[ES_VEL + 0] * dt + 0.5 * ax * dt * dt
+    ES[ES_POS + 1] += ES[ES_VEL + 1] * dt + 0.5 * ay * dt * dt
+    ES[ES_POS + 2] += ES[ES_VEL + 2] * dt + 0.5 * az * dt * dt
+    ES[ES_VEL + 0] += ax * dt
+    ES[ES_VEL + 1] += ay * dt
+    ES[ES_VEL + 2] += az * dt
+
+    # ---- prediction: swing (exact pendulum kinematics driven by the specific force) ----
+    L = Q[Q_L]
+    al = ES[ES_SW + 0]
+    be = ES[ES_SW + 1]
+    ald = ES[ES_SW + 2]
+    bed = ES[ES_SW + 3]
+    sa = math.sin(al)
+    ca = math.cos(al)
+    sb = math.sin(be)
+    cb = math.cos(be)
+    if cb < 0.2:
+        cb = 0.2
+    sfx = fx - ES[ES_AB + 0]
+    sfy = fy - ES[ES_AB + 1]
+    sfz = fz - ES[ES_AB + 2]
+    taut = ES[ES_TAUT] > 0.5
+    if taut:
+        dna = ca * cb * sfy + sa * cb * sfz
+        dnb = cb * sfx - sa * sb * sfy + ca * sb * sfz
+        aldd = 2.0 * (sb / cb) * ald * bed - dna / (L * cb * cb)
+        bedd = -sb * cb * ald * ald - dnb / L
+    else:
+        aldd = 0.0
+        bedd = 0.0
+    ES[ES_SW + 0] = al + ald * dt + 0.5 * aldd * dt * dt
+    ES[ES_SW + 1] = be + bed * dt + 0.5 * bedd * dt * dt
+    ES[ES_SW + 2] = ald + aldd * dt
+    ES[ES_SW + 3] = bed + bedd * dt
+
+    # ---- corrections with a new (delayed) mocap sample ----
+    t_m = S[I_MOC_T]
+    if t_m > ES[ES_MOC_T] + 1e-9:
+        ES[ES_MOC_T] = t_m
+        ES[ES_LAST_MOC_WALL] = S[I_T]
+        dtm = 0.01
+        row = _hist_find(ES, t_m)
+        if row >= 0:
+            base = ES_HIST + HIST_W * row
+            hp0 = ES[base + 1]
+            hp1 = ES[base + 2]
+            hp2 = ES[base + 3]
+            hqw = ES[base + 4]
+            hqx = ES[base + 5]
+            hqy = ES[base + 6]
+            hqz = ES[base + 7]
+            hal = ES[base + 8]
+            hbe = ES[base + 9]
+        else:
+            hp0 = ES[ES_POS + 0]
+            hp1 = ES[ES_POS + 1]
+            hp2 = ES[ES_POS + 2]
+            hqw = qw
+            hqx = qx
+            hqy = qy
+            hqz = qz
+            hal = ES[ES_SW + 0]
+            hbe = ES[ES_SW + 1]
+        w = Q[Q_W_POS]
+        l1 = 3.0 * w * dtm
+        l2 = 3.0 * w * w * dtm
+        l3 = w * w * w * dtm
+        for i, hp in ((0, hp0), (1, hp1), (2, hp2)):
+            nu = S[I_MOC_POS + i] - hp
+            ES[ES_POS + i] += l1 * nu
+            ES[ES_VEL + i] += l2 * nu
+            ES[ES_AB + i] -= l3 * nu
+        # attitude innovation: small rotation from the estimate (at t_m) to the measurement
+        mw = S[I_MOC_QUAT + 0]
+        mx = S[I_MOC_QUAT + 1]
+        my = S[I_MOC_QUAT + 2]
+        mz = S[I_MOC_QUAT + 3]
+        ew, ex, ey, ez = _quat_mul(hqw, -hqx, -hqy, -hqz, mw, mx, my, mz)
+        if ew < 0.0:
+            ew = -ew
+            ex = -ex
+            ey = -ey
+            ez = -ez
+        dthx = 2.0 * ex
+        dthy = 2.0 * ey
+        dthz = 2.0 * ez
+        ka = min(1.0, Q[Q_W_ATT] * dtm)
+        kb = Q[Q_W_GB] * Q[Q_W_ATT] * dtm
+        cw, cx, cy, cz = _quat_mul(qw, qx, qy, qz, 1.0, 0.5 * ka * dthx, 0.5 * ka * dthy,
+                                   0.5 * ka * dthz)
+        qw, qx, qy, qz = cw, cx, cy, cz
+        ES[ES_GB + 0] -= kb * dthx
+        ES[ES_GB + 1] -= kb * dthy
+        ES[ES_GB + 2] -= kb * dthz
+        # payload: taut detection and swing correction
+        lifted = S[I_PAY_POS + 2] > Q[Q_TAUT_Z] and S[I_PAY_POS + 2] < S[I_MOC_POS + 2]
+        if lifted and not taut:
+            ES[ES_SW + 0] = S[I_ALPHA]
+            ES[ES_SW + 1] = S[I_BETA]
+            ES[ES_SW + 2] = 0.0
+            ES[ES_SW + 3] = 0.0
+        elif lifted:
+            ws = Q[Q_W_SW]
+            k1 = 2.0 * ws * dtm
+            k2 = ws * ws * dtm
+            nua = S[I_ALPHA] - hal
+            nub = S[I_BETA] - hbe
+            ES[ES_SW + 0] += k1 * nua
+            ES[ES_SW + 1] += k1 * nub
+            ES[ES_SW + 2] += k2 * nua
+            ES[ES_SW + 3] += k2 * nub
+        else:
+            ES[ES_SW + 0] = S[I_ALPHA]
+            ES[ES_SW + 1] = S[I_BETA]
+            ES[ES_SW + 2] = 0.0
+            ES[ES_SW + 3] = 0.0
+        ES[ES_TAUT] = 1.0 if lifted else 0.0
+
+    nq = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+    qw /= nq
+    qx /= nq
+    qy /= nq
+    qz /= nq
+    ES[ES_Q + 0] = qw
+    ES[ES_Q + 1] = qx
+    ES[ES_Q + 2] = qy
+    ES[ES_Q + 3] = qz
+    ES[ES_T] = S[I_T]
+
+    # ---- history ring (estimate at this sample instant) ----
+    k = int(ES[ES_HIDX])
+    base = ES_HIST + HIST_W * k
+    ES[base] = S[I_T]
+    for i in range(3):
+        ES[base + 1 + i] = ES[ES_POS + i]
+    ES[base + 4] = qw
+    ES[base + 5] = qx
+    ES[base + 6] = qy
+    ES[base + 7] = qz
+    ES[base + 8] = ES[ES_SW + 0]
+    ES[base + 9] = ES[ES_SW + 1]
+    ES[ES_HIDX] = float((k + 1) % HIST_ROWS)
+
+    # ---- controller estimate ----
+    for i in range(3):
+        E_out[E_POS + i] = ES[ES_POS + i]
+        E_out[E_VEL + i] = ES[ES_VEL + i]
+    E_out[E_EUL + 0] = math.atan2(2.0 * (qw * qx + qy * qz), 1.0 - 2.0 * (qx * qx + qy * qy))
+    sp = 2.0 * (qw * qy - qz * qx)
+    if sp > 1.0:
+        sp = 1.0
+    elif sp < -1.0:
+        sp = -1.0
+    E_out[E_EUL + 1] = math.asin(sp)
+    E_out[E_EUL + 2] = math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
+    E_out[E_OMEGA + 0] = p
+    E_out[E_OMEGA + 1] = q
+    E_out[E_OMEGA + 2] = r
+    E_out[E_ALPHA] = ES[ES_SW + 0]
+    E_out[E_BETA] = ES[ES_SW + 1]
+    E_out[E_ALPHA_D] = ES[ES_SW + 2]
+    E_out[E_BETA_D] = ES[ES_SW + 3]
+    E_out[E_TAUT] = ES[ES_TAUT]
+    return S[I_T] - ES[ES_LAST_MOC_WALL] < 0.5
+
+
+def new_estimator_state() -> np.ndarray:
+    return np.zeros(N_ESTATE)
