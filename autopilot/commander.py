@@ -1,0 +1,362 @@
+"""Commander: arming, flight modes, setpoints and failsafes. Pure logic in sim time, no I/O.
+
+The GCS link turns MAVLink commands into calls of the ``request_*`` methods (each returns a
+MAV_RESULT and a reason for the COMMAND_ACK / STATUSTEXT); the application calls
+:meth:`Commander.update` once per control step with the estimate and gets the reference
+(layout R_* of :mod:`autopilot.control.layout`) and whether the motors are armed.
+
+Modes and their PX4 ``custom_mode`` encoding (main << 16 | sub << 24), which MAVSDK and QGC
+decode for any autopilot type:
+
+============  ===================  ==========================================================
+mode          PX4 (main, sub)      behaviour
+============  ===================  ==========================================================
+POSITION      POSCTL (3, 0)        hold the position where the mode was entered
+HOLD          AUTO.LOITER (4, 3)   same (PX4's "Hold")
+TAKEOFF       AUTO.TAKEOFF (4, 2)  climb to the takeoff altitude above home, then HOLD
+MISSION       AUTO.MISSION (4, 4)  fly the uploaded mission (mission executor)
+RTL           AUTO.RTL (4, 5)      climb to the return altitude, fly home, LAND
+LAND          AUTO.LAND (4, 6)     descend, detect touchdown, disarm
+OFFBOARD      OFFBOARD (6, 0)      follow SET_POSITION_TARGET_LOCAL_NED / an experiment
+============  ===================  ==========================================================
+
+Setpoints for HOLD/TAKEOFF/RTL/LAND/OFFBOARD targets go through a third-order shaper (triple
+pole, velocity limits) so the backstepping feed-forward (velocity, acceleration) is smooth; an
+experiment trajectory (e.g. the paper's helix) or a mission trajectory is passed through as is.
+"""
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from .control import layout as cl
+
+# MAV_RESULT values (kept here so that this module has no MAVLink dependency)
+RESULT_ACCEPTED = 0
+RESULT_TEMPORARILY_REJECTED = 1
+RESULT_DENIED = 2
+RESULT_UNSUPPORTED = 3
+RESULT_FAILED = 4
+
+
+class Mode(enum.Enum):
+    POSITION = (3, 0)
+    HOLD = (4, 3)
+    TAKEOFF = (4, 2)
+    MISSION = (4, 4)
+    RTL = (4, 5)
+    LAND = (4, 6)
+    OFFBOARD = (6, 0)
+
+    @property
+    def custom_mode(self) -> int:
+        main, sub = self.value
+        return (main << 16) | (sub << 24)
+
+    @classmethod
+    def from_px4(cls, main: int, sub: int) -> "Mode | None":
+        for m in cls:
+            if m.value == (main, sub):
+                return m
+        if main == 4 and sub == 0:
+            return cls.HOLD
+        if main in (1, 2, 7):  # MANUAL / ALTCTL / STABILIZED: no stick here, treat as position
+            return cls.POSITION
+        return None
+
+    @classmethod
+    def from_ardupilot(cls, number: int) -> "Mode | None":
+        """ArduCopter mode numbers (what MAVProxy sends)."""
+        return {3: cls.MISSION, 4: cls.OFFBOARD, 5: cls.HOLD, 6: cls.RTL, 9: cls.LAND,
+                16: cls.POSITION, 2: cls.POSITION, 0: cls.POSITION}.get(number)
+
+
+class LandedState(enum.IntEnum):  # values of MAV_LANDED_STATE
+    ON_GROUND = 1
+    IN_AIR = 2
+    TAKEOFF = 3
+    LANDING = 4
+
+
+@dataclass
+class CommanderParams:
+    takeoff_alt_m: float = 1.0
+    rtl_alt_m: float = 1.5
+    climb_speed_m_s: float = 0.5
+    land_speed_m_s: float = 0.3
+    xy_speed_m_s: float = 1.0
+    shaper_bandwidth_rad_s: float = 2.0
+    max_tilt_arm_rad: float = math.radians(10.0)
+    gcs_loss_action: int = 0  # 0 none, 1 hold, 2 RTL, 3 land
+    sensor_loss_timeout_s: float = 0.5
+    sensor_loss_cut_s: float = 5.0
+    landed_disarm_s: float = 1.0
+
+
+class Shaper:
+    """Third-order setpoint shaper per axis: x''' = w^3 (target - x) - 3 w^2 x' - 3 w x'',
+    with velocity limits (xy, z). Gives position, velocity and acceleration references."""
+
+    def __init__(self):
+        self.pos = np.zeros(3)
+        self.vel = np.zeros(3)
+        self.acc = np.zeros(3)
+
+    def reset(self, pos, vel=(0.0, 0.0, 0.0)) -> None:
+        self.pos[:] = pos
+        self.vel[:] = vel
+        self.acc[:] = 0.0
+
+    def step(self, target, dt: float, w: float, vmax_xy: float, vmax_z: float) -> None:
+        jerk = w ** 3 * (np.asarray(target) - self.pos) - 3 * w * w * self.vel - 3 * w * self.acc
+        self.acc += jerk * dt
+        vel_new = self.vel + self.acc * dt
+        h = math.hypot(vel_new[0], vel_new[1])
+        if h > vmax_xy:
+            vel_new[0:2] *= vmax_xy / h
+        vel_new[2] = max(-vmax_z, min(vmax_z, vel_new[2]))
+        self.acc = (vel_new - self.vel) / dt
+        self.pos += 0.5 * (self.vel + vel_new) * dt
+        self.vel = vel_new
+
+
+TrajectoryFn = Callable[[float, np.ndarray], None]  # (t_s, out R) -> fills the reference
+
+
+@dataclass
+class Commander:
+    params: CommanderParams = field(default_factory=CommanderParams)
+    armed: bool = False
+    mode: Mode = Mode.POSITION
+    landed: LandedState = LandedState.ON_GROUND
+    home_enu_m: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    yaw_sp_rad: float = 0.0
+    failsafe: str = ""  # "" or a short reason while a failsafe is active
+    estimate_ok: bool = False
+
+    def __post_init__(self):
+        self.shaper = Shaper()
+        self.target = np.zeros(3)
+        self.R = np.zeros(cl.N_REF)
+        self.trajectory: TrajectoryFn | None = None  # OFFBOARD experiment / MISSION trajectory
+        self.trajectory_t0_s = 0.0
+        self.mission_executor = None  # set by the application (missions issue)
+        self.messages: list[tuple[int, str]] = []  # (MAV_SEVERITY, text) for STATUSTEXT
+        self._t_s = 0.0
+        self._landed_since = None
+        self._est_lost_since = None
+        self._pos = np.zeros(3)
+        self._vel = np.zeros(3)
+        self._eul = np.zeros(3)
+        self._offboard_last_s = -1e9
+        self.gcs_lost = False
+
+    # ----------------------------------------------------------------- requests (GCS link)
+    def say(self, severity: int, text: str) -> None:
+        self.messages.append((severity, text))
+
+    def request_arm(self, arm: bool, force: bool = False) -> tuple[int, str]:
+        if arm:
+            if self.armed:
+                return RESULT_ACCEPTED, "already armed"
+            if not force:
+                if not self.estimate_ok:
+                    return RESULT_DENIED, "preflight: no position estimate (motion capture)"
+                if self.failsafe:
+                    return RESULT_DENIED, f"preflight: failsafe active ({self.failsafe})"
+                if max(abs(self._eul[0]), abs(self._eul[1])) > self.params.max_tilt_arm_rad:
+                    return RESULT_DENIED, "preflight: vehicle not level"
+                if self.landed != LandedState.ON_GROUND:
+                    return RESULT_DENIED, "preflight: not on the ground"
+            self.armed = True
+            self.home_enu_m = self._pos.copy()
+            self.home_enu_m[2] = 0.0 if self.landed == LandedState.ON_GROUND else self._pos[2]
+            self._hold_here()
+            self.say(6, "armed")
+            return RESULT_ACCEPTED, "armed"
+        if not self.armed:
+            return RESULT_ACCEPTED, "already disarmed"
+        if not force and self.landed not in (LandedState.ON_GROUND,):
+            return RESULT_DENIED, "disarm refused in flight (force with 21196)"
+        self._disarm("disarmed")
+        return RESULT_ACCEPTED, "disarmed"
+
+    def request_mode(self, mode: Mode) -> tuple[int, str]:
+        if mode == Mode.MISSION:
+            if self.mission_executor is None or not self.mission_executor.has_mission():
+                return RESULT_DENIED, "no mission uploaded"
+            self.mission_executor.start(self._t_s, self._pos)
+        if mode == Mode.OFFBOARD and self.trajectory is None and \
+                self._t_s - self._offboard_last_s > 1.0:
+            return RESULT_DENIED, "offboard: no setpoint stream"
+        if mode == Mode.TAKEOFF:
+            return self.request_takeoff(self.params.takeoff_alt_m)
+        self._enter(mode)
+        return RESULT_ACCEPTED, f"mode {mode.name}"
+
+    def request_takeoff(self, alt_m: float | None = None) -> tuple[int, str]:
+        if alt_m is None or not math.isfinite(alt_m) or alt_m <= 0.0:
+            alt_m = self.params.takeoff_alt_m
+        if alt_m > 50.0:
+            return RESULT_DENIED, "takeoff altitude above 50 m"
+        if not self.armed:
+            return RESULT_DENIED, "takeoff: not armed"
+        self.target = np.array([self._pos[0], self._pos[1], self.home_enu_m[2] + alt_m])
+        self._enter(Mode.TAKEOFF, keep_target=True)
+        return RESULT_ACCEPTED, f"takeoff to {alt_m:.2f} m"
+
+    def request_land(self) -> tuple[int, str]:
+        if not self.armed:
+            return RESULT_DENIED, "land: not armed"
+        self._enter(Mode.LAND)
+        return RESULT_ACCEPTED, "landing"
+
+    def request_rtl(self) -> tuple[int, str]:
+        if not self.armed:
+            return RESULT_DENIED, "RTL: not armed"
+        self._enter(Mode.RTL)
+        return RESULT_ACCEPTED, "returning to launch"
+
+    def set_offboard_setpoint(self, pos_enu_m, vel_enu_m_s=None, acc_enu_m_s2=None,
+                              yaw_rad: float | None = None) -> None:
+        """A SET_POSITION_TARGET_LOCAL_NED setpoint (already converted to ENU)."""
+        self._offboard_last_s = self._t_s
+        self.target = np.asarray(pos_enu_m, dtype=float).copy()
+        if yaw_rad is not None and math.isfinite(yaw_rad):
+            self.yaw_sp_rad = yaw_rad
+
+    def start_trajectory(self, fn: TrajectoryFn, t0_s: float | None = None) -> None:
+        """Follow ``fn(t - t0, R)`` in OFFBOARD (experiments, e.g. the paper's helix)."""
+        self.trajectory = fn
+        self.trajectory_t0_s = self._t_s if t0_s is None else t0_s
+        self._enter(Mode.OFFBOARD, keep_target=True)
+
+    # --------------------------------------------------------------------- state machine
+    def _hold_here(self) -> None:
+        self.target = self._pos.copy()
+        if self.landed == LandedState.ON_GROUND:
+            self.target[2] = self._pos[2]
+        self.shaper.reset(self._pos, self._vel if self.armed else (0, 0, 0))
+
+    def _enter(self, mode: Mode, keep_target: bool = False) -> None:
+        if mode != Mode.OFFBOARD:
+            self.trajectory = None
+        if not keep_target and mode in (Mode.POSITION, Mode.HOLD):
+            self.target = self._pos.copy()
+        if self.mode != mode:
+            self.say(6, f"mode {mode.name}")
+        self.mode = mode
+        # continue the shaper from the current reference so modes switch smoothly
+        self.shaper.reset(self.R[cl.R_POS:cl.R_POS + 3] if self.armed else self._pos,
+                          self.R[cl.R_VEL:cl.R_VEL + 3] if self.armed else (0, 0, 0))
+
+    def _disarm(self, why: str) -> None:
+        self.armed = False
+        self.trajectory = None
+        self.mode = Mode.POSITION
+        self.say(6, why)
+
+    def update(self, t_s: float, dt_s: float, E: np.ndarray, estimate_ok: bool) -> np.ndarray:
+        """Advance the mode logic; returns the reference R (valid while armed)."""
+        self._t_s = t_s
+        self.estimate_ok = estimate_ok
+        self._pos[:] = E[cl.E_POS:cl.E_POS + 3]
+        self._vel[:] = E[cl.E_VEL:cl.E_VEL + 3]
+        self._eul[:] = E[cl.E_EUL:cl.E_EUL + 3]
+        p = self.params
+        self._update_landed(t_s, dt_s)
+        self._update_failsafes(t_s)
+        if not self.armed:
+            self.R[:] = 0.0
+            self.R[cl.R_POS:cl.R_POS + 3] = self._pos
+            self.shaper.reset(self._pos)
+            return self.R
+
+        mode = self.mode
+        if mode == Mode.OFFBOARD and self.trajectory is not None:
+            self.trajectory(t_s - self.trajectory_t0_s, self.R)
+            return self.R
+        if mode == Mode.MISSION and self.mission_executor is not None:
+            done = self.mission_executor.reference(t_s, self.R)
+            if done:
+                self._enter(Mode.HOLD)
+            return self.R
+        if mode == Mode.OFFBOARD and t_s - self._offboard_last_s > 1.0:
+            self.say(4, "offboard setpoints lost: HOLD")
+            self._enter(Mode.HOLD)
+        if mode == Mode.TAKEOFF and abs(self._pos[2] - self.target[2]) < 0.05 \
+                and abs(self.shaper.pos[2] - self.target[2]) < 0.01:
+            self._enter(Mode.HOLD, keep_target=True)
+        if mode == Mode.RTL:
+            rtl_z = max(self.home_enu_m[2] + p.rtl_alt_m, self.shaper.pos[2])
+            at_home = math.hypot(*(self.shaper.pos[0:2] - self.home_enu_m[0:2])) < 0.05
+            if at_home:
+                self.target = np.array([self.home_enu_m[0], self.home_enu_m[1], rtl_z])
+                if math.hypot(*(self._pos[0:2] - self.home_enu_m[0:2])) < 0.1:
+                    self._enter(Mode.LAND)
+            elif abs(self.shaper.pos[2] - rtl_z) > 0.05:
+                self.target = np.array([self.shaper.pos[0], self.shaper.pos[1], rtl_z])
+            else:
+                self.target = np.array([self.home_enu_m[0], self.home_enu_m[1], rtl_z])
+        if self.mode == Mode.LAND:
+            # descend at the landing speed below the current reference, until touchdown
+            self.target = np.array([self.target[0], self.target[1], self.shaper.pos[2] - 1.0])
+            if self.landed == LandedState.ON_GROUND and self._landed_since is not None \
+                    and t_s - self._landed_since > p.landed_disarm_s:
+                self._disarm("landed: disarmed")
+                return self.R
+        vz = p.land_speed_m_s if self.mode == Mode.LAND else p.climb_speed_m_s
+        self.shaper.step(self.target, dt_s, p.shaper_bandwidth_rad_s, p.xy_speed_m_s, vz)
+        self.R[cl.R_POS:cl.R_POS + 3] = self.shaper.pos
+        self.R[cl.R_VEL:cl.R_VEL + 3] = self.shaper.vel
+        self.R[cl.R_ACC:cl.R_ACC + 3] = self.shaper.acc
+        self.R[cl.R_YAW] = self.yaw_sp_rad
+        return self.R
+
+    def _update_landed(self, t_s: float, dt_s: float) -> None:
+        on_ground = self._pos[2] < 0.03 and abs(self._vel[2]) < 0.15
+        if on_ground:
+            if self._landed_since is None:
+                self._landed_since = t_s
+            if self.mode == Mode.LAND or not self.armed or self.landed == LandedState.ON_GROUND:
+                self.landed = LandedState.ON_GROUND
+        else:
+            self._landed_since = None
+            if self.armed:
+                self.landed = {Mode.TAKEOFF: LandedState.TAKEOFF,
+                               Mode.LAND: LandedState.LANDING}.get(self.mode, LandedState.IN_AIR)
+        if self.armed and self.mode == Mode.LAND and on_ground:
+            self.landed = LandedState.ON_GROUND
+
+    def _update_failsafes(self, t_s: float) -> None:
+        p = self.params
+        if not self.estimate_ok:
+            if self._est_lost_since is None:
+                self._est_lost_since = t_s
+            lost_for = t_s - self._est_lost_since
+            if self.armed and lost_for > p.sensor_loss_timeout_s and self.failsafe != "sensor loss":
+                self.failsafe = "sensor loss"
+                self.say(2, "failsafe: motion capture lost, landing on dead reckoning")
+                if self.landed == LandedState.ON_GROUND:
+                    self._disarm("failsafe: disarmed on the ground")
+                else:
+                    self._enter(Mode.LAND)
+            if self.armed and lost_for > p.sensor_loss_cut_s:
+                self._disarm("failsafe: no estimate for too long, motors cut")
+        else:
+            if self.failsafe == "sensor loss":
+                self.say(5, "motion capture restored")
+                self.failsafe = ""
+            self._est_lost_since = None
+        if self.gcs_lost and self.armed and self.failsafe != "gcs loss" and p.gcs_loss_action:
+            self.failsafe = "gcs loss"
+            action = {1: Mode.HOLD, 2: Mode.RTL, 3: Mode.LAND}.get(p.gcs_loss_action)
+            self.say(2, f"failsafe: GCS lost, {action.name if action else 'no action'}")
+            if action is not None and self.landed != LandedState.ON_GROUND:
+                self._enter(action)
+        if not self.gcs_lost and self.failsafe == "gcs loss":
+            self.failsafe = ""
