@@ -1,0 +1,166 @@
+"""The autopilot application: HIL link -> estimator -> commander -> control cascade -> HIL link,
+with the GCS link served in the same loop.
+
+One control step per HIL_SENSOR frame (lockstep with the SITL). Sim time, taken from the
+frames, is the only clock of estimation and control; the wall clock is read only for link
+timeouts (HIL link lost, GCS heartbeat loss) and for the GCS heartbeat fallback while the sim is
+frozen.
+"""
+from __future__ import annotations
+
+import logging
+import select
+import threading
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .commander import Commander, CommanderParams, Mode
+from .control.params import variant_gains
+from .core import FlightCore
+from .estimator import I_T
+from .hil import HilClient
+from .trajectory import paper_reference
+
+log = logging.getLogger(__name__)
+
+HIL_LOST_WALL_S = 1.0
+HIL_HEARTBEAT_WALL_S = 0.5
+
+
+@dataclass
+class AutopilotOptions:
+    instance: int = 0
+    sitl_host: str = "127.0.0.1"
+    sitl_port: int | None = None  # default 4560 + instance
+    bind_host: str = "127.0.0.1"
+    gcs_port: int | None = None  # local port of the GCS link, default 18570 + instance
+    gcs_outputs: list[tuple[str, int]] | None = None  # default [(127.0.0.1, 14550 + instance)]
+    controller: str = "rbf"
+    hil_rate_hz: float = 250.0
+    speed_factor: float = 1.0
+    experiment: str | None = None  # "paper" | "paper-smooth": fly the paper's scenario from t = 0
+    params_file: str | None = None
+    tlog_path: str | None = None
+    origin: tuple[float, float, float] = (47.397742, 8.545594, 488.0)
+    air_restart: bool = True  # a restarted autopilot that finds itself flying takes over in HOLD
+    gain_overrides: dict = field(default_factory=dict)
+
+    @property
+    def sysid(self) -> int:
+        return 1 + self.instance
+
+
+class Autopilot:
+    def __init__(self, opts: AutopilotOptions):
+        self.opts = opts
+        i = opts.instance
+        self.core = FlightCore(variant_gains(opts.controller, **opts.gain_overrides), opts.hil_rate_hz)
+        self.commander = Commander(CommanderParams())
+        from .gcs_link import GcsLink
+        from .params import ParamStore
+        self.params = ParamStore(self.core, self.commander)
+        if opts.params_file:
+            self.params.load(opts.params_file)
+        self.hil = HilClient((opts.sitl_host, opts.sitl_port or 4560 + i), sysid=opts.sysid,
+                             bind=(opts.bind_host, 0))
+        outputs = opts.gcs_outputs if opts.gcs_outputs is not None else [("127.0.0.1", 14550 + i)]
+        self.gcs = GcsLink(self.commander, self.params, self.core, sysid=opts.sysid, compid=1,
+                           bind=(opts.bind_host, opts.gcs_port if opts.gcs_port is not None else 18570 + i),
+                           outputs=outputs, origin=opts.origin, speed_factor=opts.speed_factor,
+                           tlog_path=opts.tlog_path)
+        self.est_ok = False
+        self.last_t_s = -1.0
+        self.steps = 0
+        self._started_experiment = False
+        self._decided_air_restart = False
+        self._hil_lost = False
+        self._last_frame_wall = time.monotonic()
+        self._last_hb_wall = 0.0
+        self._zero = np.zeros(4)
+
+    # ------------------------------------------------------------------------------------------
+    def _start_experiment(self) -> None:
+        onset = 2.0 if self.opts.experiment == "paper-smooth" else 0.0
+        c = self.commander
+        c.armed = True
+        c.home_enu_m = np.zeros(3)
+
+        def ref(t_s: float, out: np.ndarray) -> None:
+            paper_reference(t_s, onset, 0.0, out)
+
+        c.start_trajectory(ref, t0_s=0.0)
+        c.say(6, f"experiment {self.opts.experiment}: flying the paper's scenario from t = 0")
+        self._started_experiment = True
+
+    def _maybe_air_restart(self) -> None:
+        c = self.commander
+        if self._decided_air_restart or not self.est_ok:
+            return
+        self._decided_air_restart = True
+        if self.opts.air_restart and not c.armed and self.core.E[2] > 0.15:
+            c.armed = True
+            c.home_enu_m = np.array([self.core.E[0], self.core.E[1], 0.0])
+            c.landed = c.landed.IN_AIR
+            c._enter(Mode.HOLD)
+            c.say(4, "autopilot (re)started in flight: holding position")
+
+    def control_step(self) -> None:
+        S = self.hil.S
+        t = float(S[I_T])
+        if t < self.last_t_s - 1e-6:
+            log.warning("t=%.3f s: sim time went back (SITL restarted): resetting the flight core", t)
+            self.core.reset()
+            self.commander.armed = False
+            self.commander.mode = Mode.POSITION
+            self._started_experiment = False
+            self._decided_air_restart = False
+            self.est_ok = False
+        if self.opts.experiment and not self._started_experiment:
+            self._start_experiment()
+        R = self.commander.update(t, self.core.dt_s, self.core.E, self.est_ok)
+        self.est_ok = self.core.step(S, R, self.commander.armed)
+        if not self.opts.experiment:
+            self._maybe_air_restart()
+        self.hil.send_actuators(self.core.u, self.commander.armed)
+        self.last_t_s = t
+        self.steps += 1
+
+    def run(self, stop: threading.Event | None = None, max_steps: int | None = None) -> int:
+        stop = stop or threading.Event()
+        log.info("autopilot %d: HIL to %s:%d, GCS link on %s", self.opts.instance,
+                 self.hil.sitl_addr[0], self.hil.sitl_addr[1], self.gcs.local_address)
+        self.hil.send_heartbeat()
+        socks = [self.hil.sock, self.gcs.sock]
+        try:
+            while not stop.is_set():
+                if max_steps is not None and self.steps >= max_steps:
+                    break
+                r, _, _ = select.select(socks, [], [], 0.02)
+                wall = time.monotonic()
+                if self.gcs.sock in r:
+                    self.gcs.poll(wall)
+                if self.hil.sock in r and self.hil.poll():
+                    if self._hil_lost:
+                        log.info("t=%.3f s: HIL link restored", self.hil.S[I_T])
+                        self.commander.say(5, "simulator link restored")
+                        self._hil_lost = False
+                    self._last_frame_wall = wall
+                    self.control_step()
+                    self.gcs.update(self.last_t_s, wall)
+                    continue
+                if wall - self._last_frame_wall > HIL_LOST_WALL_S and not self._hil_lost:
+                    self._hil_lost = True
+                    log.warning("t=%.3f s: HIL link lost (no sensor frame for %.1f s)",
+                                self.last_t_s, HIL_LOST_WALL_S)
+                    self.commander.say(3, "simulator link lost")
+                if wall - self._last_hb_wall > HIL_HEARTBEAT_WALL_S and \
+                        wall - self._last_frame_wall > 0.1:
+                    self.hil.send_heartbeat()
+                    self._last_hb_wall = wall
+                self.gcs.update(max(self.last_t_s, 0.0), wall)
+        finally:
+            self.gcs.close()
+            self.hil.close()
+        return 0
