@@ -49,6 +49,7 @@ G_Z_K1 = GI["POS_Z_K1"]
 G_Z_K2 = GI["POS_Z_K2"]
 G_Z_MU = GI["POS_Z_MU"]
 G_I_LIM = GI["POS_I_LIM"]
+G_I_SEP = GI["POS_I_SEP"]
 G_ACC_LIM = GI["POS_ACC_LIM"]
 G_SWG_EN = GI["SWG_ENABLE"]
 G_SWG_CP = GI["SWG_C_POS"]
@@ -237,12 +238,16 @@ def cascade_step(C, G, E, R, dt, u_out, D, armed):
         e1 = R[R_POS + ax] - E[E_POS + ax]
         de1 = R[R_VEL + ax] - E[E_VEL + ax]
         gam = C[C_GAMMA + ax]
-        if mu > 0.0 and not frozen:
+        # integral separation: a large transient error (e.g. the paper's velocity jump at
+        # t = 5 s) is not a disturbance to integrate or learn
+        sep = G[G_I_SEP]
+        hold = frozen or (sep > 0.0 and abs(e1) > sep)
+        if mu > 0.0 and not hold:
             gam = _clamp(gam + e1 * dt, -G[G_I_LIM], G[G_I_LIM])
             C[C_GAMMA + ax] = gam
         e2 = de1 + k1 * e1 + mu * gam
         d_hat = disturbance_estimate(C, G, ax, k1 * e1, e2, e2, G[G_ADP_L], G[G_ADP_DMAX],
-                                     G[G_RBF_L], frozen, dt, h)
+                                     G[G_RBF_L], hold, dt, h)
         a_cmd[ax] = (R[R_ACC + ax] + (1.0 - k1 * k1 + mu) * e1 + (k1 + k2) * e2
                      - k1 * mu * gam - d_hat)
         D[D_ERR + ax] = e1
