@@ -1,0 +1,811 @@
+"""The paper's experiment campaign: Bks / Adp / RBF-IBKS on the helix in weak and strong wind.
+
+``qball-experiment paper`` flies every (controller, wind, seed) combination headless and
+in-process (:func:`gcs_tools.inprocess.fly_paper`) on a process pool, then writes
+
+* ``results.csv``: one row per flight with all its metrics;
+* ``summary.json``: mean, sample standard deviation and 95 % confidence interval of the mean
+  (Student t) over the seeds of every (controller, wind) and metric, next to the paper's
+  Tables 2-4, plus the orderings, the paired-seed comparison Rbf <= Adp, the Bks/Adp and
+  Adp/Rbf error ratios and the swing-control on/off comparison of Fig. 13;
+* ``table.md``: the same as Markdown (also printed);
+* ``fig04`` ... ``fig13`` PNG figures equivalent to the paper's, from the seed-0 flights.
+
+Definitions (MODEL.md section 3): the error is r_d - r of the vehicle position, "mean |error|"
+is the mean over the control-rate samples of |error| per axis in the windows [5, 35] s (the
+whole helix, including the abrupt start at 5 s) and [15, 35] s (wind on); the swing is the
+total rope angle from the vertical, arccos(cos alpha cos beta). Statistics skip diverged
+flights; their number is reported next to every group.
+
+The statistics (:func:`summarise`) and the table (:func:`markdown_table`) are pure functions
+of the per-flight rows, so they are tested without flying.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import json
+import logging
+import math
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Iterable, Sequence
+
+import numpy as np
+
+from autopilot.control import layout as cl
+from autopilot.control.params import VARIANTS
+from gcs_tools.inprocess import PAPER_DURATION_S, WIND_LEVELS_M_S, WIND_ONSET_S, fly_paper
+from sitl import layout as sl
+
+log = logging.getLogger(__name__)
+
+__all__ = [
+    "CONTROLLERS",
+    "PAPER_MEAN_ABS_ERR_M",
+    "FlightSpec",
+    "fly_one",
+    "flight_specs",
+    "group_key",
+    "main",
+    "markdown_table",
+    "run_flights",
+    "stats",
+    "summarise",
+    "write_figures",
+]
+
+#: Controller variants, in the paper's table order.
+CONTROLLERS: tuple[str, ...] = tuple(VARIANTS)  # ("bks", "adp", "rbf")
+CONTROLLER_LABELS = {"bks": "Bks", "adp": "Adp", "rbf": "Rbf"}
+#: Wind levels the in-process scenario knows ("none" has no paper numbers).
+WIND_NAMES: tuple[str, ...] = tuple(WIND_LEVELS_M_S)
+AXES = ("x", "y", "z")
+#: Metric windows: key suffix -> label.
+WINDOWS = {"5_35": "[5, 35] s", "15_35": "[15, 35] s"}
+#: Window of the paper comparison, the orderings and the acceptance bounds.
+PRIMARY_WINDOW = "5_35"
+#: ``--onset smooth``: helix start smoothed over this many seconds.
+SMOOTH_ONSET_S = 2.0
+ONSETS_S = {"paper": 0.0, "smooth": SMOOTH_ONSET_S}
+
+#: The paper's "average error" (m), Tables 2 (X), 3 (Y) and 4 (Z): axis -> wind -> controller.
+PAPER_MEAN_ABS_ERR_M: dict[str, dict[str, dict[str, float]]] = {
+    "x": {"weak": {"bks": 0.1062, "adp": 0.0536, "rbf": 0.0489},
+          "strong": {"bks": 0.1878, "adp": 0.1156, "rbf": 0.0962}},
+    "y": {"weak": {"bks": 0.0668, "adp": 0.0181, "rbf": 0.0168},
+          "strong": {"bks": 0.3190, "adp": 0.1355, "rbf": 0.0596}},
+    "z": {"weak": {"bks": 0.0022, "adp": 0.0010, "rbf": 0.0008},
+          "strong": {"bks": 0.0047, "adp": 0.0016, "rbf": 0.0011}},
+}
+PAPER_TABLES = {"x": "Table 2", "y": "Table 3", "z": "Table 4"}
+
+#: Columns that identify a flight (the rest of a row are metrics).
+ID_COLUMNS = ("controller", "wind", "seed", "swing_control", "onset_s", "estimator",
+              "diverged", "error")
+
+_PAPER_ORDER = ("rbf", "adp", "bks")  # the paper's claim: Rbf < Adp < Bks
+
+
+# ---------------------------------------------------------------------------------------------
+# flights
+
+
+@dataclasses.dataclass(frozen=True)
+class FlightSpec:
+    """One flight of the campaign (picklable: it crosses the process boundary)."""
+    controller: str
+    wind: str
+    seed: int
+    swing_control: bool = True
+    onset_s: float = 0.0
+    estimator: str = "observer"
+    keep_log: bool = False  # return the time series for the figures (seed 0 only)
+
+
+def group_key(controller: str, wind: str, swing_control: bool = True) -> str:
+    """Name of a (controller, wind) group: ``"rbf/strong"``, ``"rbf-noswing/strong"``."""
+    return f"{controller}{'' if swing_control else '-noswing'}/{wind}"
+
+
+def flight_specs(controllers: Sequence[str], winds: Sequence[str], seeds: int, *,
+                 onset_s: float = 0.0, estimator: str = "observer",
+                 swing_compare: bool = True) -> list[FlightSpec]:
+    """Every (controller, wind, seed) flight, plus rbf without swing control for every wind and
+    seed when ``swing_compare`` (and rbf is among the controllers). Seed 0 keeps its log."""
+    variants = [(c, True) for c in controllers]
+    if swing_compare and "rbf" in controllers:
+        variants.append(("rbf", False))
+    return [FlightSpec(c, w, s, sw, onset_s, estimator, keep_log=(s == 0))
+            for c, sw in variants for w in winds for s in range(seeds)]
+
+
+def _plot_arrays(flight) -> dict[str, np.ndarray]:
+    """The few time series the figures need, from one flight. The swing angles are NaN while
+    the rope is slack (payload still on the ground before lift-off: angles undefined)."""
+    lg = flight.log
+    swing = lg.swing_angles_rad
+    swing[lg.aux[:, sl.A_TAUT] < 0.5] = np.nan
+    return {
+        "t_s": lg.t_s.copy(),
+        "pos_enu_m": lg.pos_enu_m.copy(),
+        "payload_pos_enu_m": lg.payload_pos_enu_m.copy(),
+        "ref_pos_enu_m": flight.reference[:, 0:3].copy(),
+        "ref_yaw_rad": flight.reference[:, 9].copy(),
+        "euler_rpy_rad": lg.euler_rpy_rad,
+        "euler_setpoint_rpy_rad": flight.diag[:, cl.D_EUL_D:cl.D_EUL_D + 3].copy(),
+        "swing_angles_rad": swing,
+    }
+
+
+def fly_one(spec: FlightSpec) -> tuple[dict, dict | None]:
+    """Fly one flight (the pool's work item). Returns the result row (identification + all
+    metrics) and, when ``spec.keep_log``, the arrays for the figures."""
+    flight = fly_paper(spec.controller, spec.wind, spec.seed, onset_s=spec.onset_s,
+                       swing_control=spec.swing_control, estimator=spec.estimator)
+    metrics = dict(flight.metrics)
+    diverged = bool(metrics.pop("diverged", False))
+    row = {"controller": spec.controller, "wind": spec.wind, "seed": spec.seed,
+           "swing_control": spec.swing_control, "onset_s": spec.onset_s,
+           "estimator": spec.estimator, "diverged": diverged,
+           "error": flight.log.error or ""}
+    row.update(metrics)
+    return row, (_plot_arrays(flight) if spec.keep_log else None)
+
+
+def _row_order(row: dict) -> tuple:
+    c = row["controller"]
+    return (CONTROLLERS.index(c) if c in CONTROLLERS else len(CONTROLLERS),
+            not row["swing_control"],
+            WIND_NAMES.index(row["wind"]) if row["wind"] in WIND_NAMES else len(WIND_NAMES),
+            row["seed"])
+
+
+def run_flights(specs: Sequence[FlightSpec], jobs: int = 1, progress: bool = True
+                ) -> tuple[list[dict], dict[str, dict]]:
+    """Fly ``specs`` on ``jobs`` worker processes (spawned; each imports the flight stack once
+    and keeps it for all its flights). Returns the rows (sorted by controller, wind, seed) and
+    the kept logs by :func:`group_key`."""
+    from tqdm import tqdm
+
+    rows: list[dict] = []
+    logs: dict[str, dict] = {}
+    bar = tqdm(total=len(specs), desc="flights", unit="flight", file=sys.stderr,
+               disable=(None if progress else True), dynamic_ncols=True)
+
+    def collect(result: tuple[dict, dict | None]) -> None:
+        row, arrays = result
+        rows.append(row)
+        if arrays is not None:
+            logs[group_key(row["controller"], row["wind"], row["swing_control"])] = arrays
+        bar.update(1)
+
+    try:
+        jobs = max(1, min(jobs, len(specs)))
+        if jobs == 1:
+            for spec in specs:
+                collect(fly_one(spec))
+        else:
+            import multiprocessing as mp
+
+            chunk = max(1, min(8, math.ceil(len(specs) / (4 * jobs))))
+            with mp.get_context("spawn").Pool(jobs) as pool:
+                for result in pool.imap_unordered(fly_one, specs, chunksize=chunk):
+                    collect(result)
+    finally:
+        bar.close()
+    rows.sort(key=_row_order)
+    return rows, logs
+
+
+# ---------------------------------------------------------------------------------------------
+# statistics (pure)
+
+
+def _t975(dof: int) -> float:
+    """Two-sided 95 % Student-t quantile."""
+    from scipy.stats import t
+
+    return float(t.ppf(0.975, dof))
+
+
+def stats(values: Iterable[float]) -> dict:
+    """n, mean, sample std (ddof = 1) and the 95 % confidence interval of the mean
+    (mean -/+ t(0.975, n - 1) std / sqrt(n)) of the finite values. Undefined entries are None
+    (std and CI need n >= 2)."""
+    v = np.array([float(x) for x in values], dtype=float)
+    v = v[np.isfinite(v)]
+    n = int(v.size)
+    out = {"n": n, "mean": None, "std": None, "ci95_low": None, "ci95_high": None,
+           "min": None, "max": None}
+    if n == 0:
+        return out
+    mean = float(v.mean())
+    out.update(mean=mean, min=float(v.min()), max=float(v.max()))
+    if n >= 2:
+        std = float(v.std(ddof=1))
+        half = _t975(n - 1) * std / math.sqrt(n)
+        out.update(std=std, ci95_low=mean - half, ci95_high=mean + half)
+    return out
+
+
+def _metric_names(rows: Sequence[dict]) -> list[str]:
+    """Numeric metric columns in first-seen order."""
+    names: list[str] = []
+    for r in rows:
+        for k, v in r.items():
+            if (k not in ID_COLUMNS and k not in names and isinstance(v, (int, float))
+                    and not isinstance(v, bool)):
+                names.append(k)
+    return names
+
+
+def _by_seed(rows: Sequence[dict], key: str, metric: str) -> dict[int, float]:
+    """metric per seed of one group, non-diverged flights with a finite value only."""
+    out = {}
+    for r in rows:
+        if group_key(r["controller"], r["wind"], r["swing_control"]) != key or r["diverged"]:
+            continue
+        v = r.get(metric)
+        if isinstance(v, (int, float)) and math.isfinite(v):
+            out[int(r["seed"])] = float(v)
+    return out
+
+
+def paired_fraction_le(rows: Sequence[dict], key_a: str, key_b: str, metric: str) -> dict:
+    """Fraction of the seeds flown by both groups (neither diverged) where a <= b."""
+    a = _by_seed(rows, key_a, metric)
+    b = _by_seed(rows, key_b, metric)
+    seeds = sorted(set(a) & set(b))
+    wins = sum(1 for s in seeds if a[s] <= b[s])
+    return {"n_pairs": len(seeds), "n_le": wins,
+            "fraction": (wins / len(seeds)) if seeds else None}
+
+
+def _ratio(a: float | None, b: float | None) -> float | None:
+    if a is None or b is None or b == 0:
+        return None
+    return a / b
+
+
+def summarise(rows: Sequence[dict]) -> dict:
+    """Statistics over seeds of every group and metric, and the paper comparison.
+
+    ``rows``: one dict per flight with the :data:`ID_COLUMNS` (at least controller, wind, seed,
+    swing_control, diverged) and numeric metrics named like :func:`flight_metrics`'s
+    (``mean_abs_err_x_5_35_m``, ``swing_rms_5_35_deg``, ``saturated_fraction`` ...).
+
+    Returns ``{"groups", "comparisons", "swing_compare", "paper", "diverged_flights"}``:
+
+    * ``groups[key]``: controller, wind, swing_control, n_flights, n_diverged and
+      ``metrics[name]`` = :func:`stats` over the non-diverged seeds;
+    * ``comparisons[wind][window][axis]``: the mean of each controller, the paper's value,
+      whether Rbf < Adp < Bks holds (None unless all three flew), Bks/Adp and Adp/Rbf ratios of
+      the means (and the paper's), and the paired-seed fraction Rbf <= Adp;
+    * ``swing_compare[wind][window]``: rbf RMS swing with and without swing control, the ratio
+      off/on of the means and the statistics of the per-seed ratios.
+    """
+    metrics = _metric_names(rows)
+    groups: dict[str, dict] = {}
+    members: dict[str, list[dict]] = {}
+    for r in rows:
+        key = group_key(r["controller"], r["wind"], r["swing_control"])
+        members.setdefault(key, []).append(r)
+    for key, rs in members.items():
+        ok = [r for r in rs if not r["diverged"]]
+        groups[key] = {
+            "controller": rs[0]["controller"], "wind": rs[0]["wind"],
+            "swing_control": bool(rs[0]["swing_control"]),
+            "n_flights": len(rs), "n_diverged": len(rs) - len(ok),
+            "metrics": {m: stats(r.get(m, math.nan) for r in ok) for m in metrics},
+        }
+
+    def mean_of(key: str, metric: str) -> float | None:
+        g = groups.get(key)
+        return None if g is None or metric not in g["metrics"] else g["metrics"][metric]["mean"]
+
+    winds = [w for w in WIND_NAMES if any(g["wind"] == w for g in groups.values())]
+    winds += sorted({g["wind"] for g in groups.values()} - set(winds))
+    comparisons: dict = {}
+    for wind in winds:
+        comparisons[wind] = {}
+        for win in WINDOWS:
+            comparisons[wind][win] = {}
+            for ax in AXES:
+                metric = f"mean_abs_err_{ax}_{win}_m"
+                means = {c: mean_of(group_key(c, wind), metric) for c in CONTROLLERS
+                         if group_key(c, wind) in groups}
+                paper = PAPER_MEAN_ABS_ERR_M.get(ax, {}).get(wind, {})
+                have_all = all(means.get(c) is not None for c in _PAPER_ORDER)
+                ordering = (bool(means["rbf"] < means["adp"] < means["bks"]) if have_all
+                            else None)
+                paired = (paired_fraction_le(rows, group_key("rbf", wind),
+                                             group_key("adp", wind), metric)
+                          if "rbf" in means and "adp" in means else None)
+                comparisons[wind][win][ax] = {
+                    "metric": metric,
+                    "mean": means,
+                    "paper": dict(paper),
+                    "rbf_lt_adp_lt_bks": ordering,
+                    "paper_rbf_lt_adp_lt_bks": (bool(paper["rbf"] < paper["adp"] < paper["bks"])
+                                                if paper else None),
+                    "bks_over_adp": _ratio(means.get("bks"), means.get("adp")),
+                    "adp_over_rbf": _ratio(means.get("adp"), means.get("rbf")),
+                    "paper_bks_over_adp": _ratio(paper.get("bks"), paper.get("adp")),
+                    "paper_adp_over_rbf": _ratio(paper.get("adp"), paper.get("rbf")),
+                    "paired_rbf_le_adp": paired,
+                }
+
+    swing_compare: dict = {}
+    for wind in winds:
+        on_key, off_key = group_key("rbf", wind, True), group_key("rbf", wind, False)
+        if on_key not in groups or off_key not in groups:
+            continue
+        swing_compare[wind] = {}
+        for win in WINDOWS:
+            entry = {}
+            for what in ("rms", "max"):
+                metric = f"swing_{what}_{win}_deg"
+                on, off = mean_of(on_key, metric), mean_of(off_key, metric)
+                a, b = _by_seed(rows, off_key, metric), _by_seed(rows, on_key, metric)
+                per_seed = [a[s] / b[s] for s in sorted(set(a) & set(b)) if b[s] > 0]
+                entry[what] = {"metric": metric, "on_deg": on, "off_deg": off,
+                               "off_over_on": _ratio(off, on),
+                               "paired_off_over_on": stats(per_seed)}
+            swing_compare[wind][win] = entry
+
+    diverged = [f"{group_key(r['controller'], r['wind'], r['swing_control'])} seed {r['seed']}"
+                + (f": {r['error']}" if r.get("error") else "")
+                for r in rows if r["diverged"]]
+    return {
+        "groups": groups,
+        "comparisons": comparisons,
+        "swing_compare": swing_compare,
+        "paper": {"mean_abs_err_m": PAPER_MEAN_ABS_ERR_M, "tables": PAPER_TABLES},
+        "diverged_flights": diverged,
+    }
+
+
+# ---------------------------------------------------------------------------------------------
+# Markdown (pure)
+
+
+def _f(v: float | None, digits: int = 4) -> str:
+    return "–" if v is None else f"{v:.{digits}f}"
+
+
+def _pm(st: dict | None, digits: int = 4) -> str:
+    """"mean ± std" (just the mean when the std is undefined)."""
+    if not st or st.get("mean") is None:
+        return "–"
+    if st.get("std") is None:
+        return _f(st["mean"], digits)
+    return f"{st['mean']:.{digits}f} ± {st['std']:.{digits}f}"
+
+
+def _yn(b: bool | None) -> str:
+    return "–" if b is None else ("yes" if b else "no")
+
+
+def _label(g: dict) -> str:
+    name = CONTROLLER_LABELS.get(g["controller"], g["controller"])
+    return name if g["swing_control"] else f"{name} (swing control off)"
+
+
+def markdown_table(summary: dict) -> str:
+    """The summary as Markdown: per-axis error tables next to the paper's Tables 2-4, swing and
+    saturation, orderings and ratios, paired-seed comparison, swing control on/off."""
+    groups = summary["groups"]
+    comparisons = summary["comparisons"]
+    winds = list(comparisons)
+    lines: list[str] = []
+    add = lines.append
+    run = summary.get("run", {})
+    add("# Paper reproduction: Bks / Adp / RBF-IBKS on the helix in wind")
+    add("")
+    if run:
+        add(f"Seeds per (controller, wind): {run.get('seeds', '?')}; reference: "
+            f"{run.get('onset', '?')} (helix onset {run.get('onset_s', 0.0):g} s); "
+            f"estimator: {run.get('estimator', '?')}; {run.get('flights', '?')} flights.")
+    add("Mean |error| = mean over the samples of |r_d - r| per axis in the window, as "
+        "mean ± std over seeds (m); swing = total rope angle from the vertical. "
+        "Paper values: its Tables 2-4 (\"average error\", window not stated).")
+    add("")
+    for ax in AXES:
+        add(f"## Mean |error| {ax.upper()} (paper {PAPER_TABLES[ax]}), m")
+        add("")
+        add("| wind | controller | paper | " + " | ".join(WINDOWS.values()) + " |")
+        add("|---|---|---|" + "---|" * len(WINDOWS))
+        for wind in winds:
+            for c in CONTROLLERS:
+                g = groups.get(group_key(c, wind))
+                if g is None:
+                    continue
+                paper = PAPER_MEAN_ABS_ERR_M.get(ax, {}).get(wind, {}).get(c)
+                cells = [_pm(g["metrics"].get(f"mean_abs_err_{ax}_{w}_m")) for w in WINDOWS]
+                add(f"| {wind} | {_label(g)} | {_f(paper)} | " + " | ".join(cells) + " |")
+        add("")
+    add("## Swing and saturation")
+    add("")
+    add("| wind | controller | max swing [5, 35] s, deg | RMS swing [5, 35] s, deg | "
+        "RMS swing [15, 35] s, deg | saturated fraction | flights | diverged |")
+    add("|---|---|---|---|---|---|---|---|")
+    for wind in winds:
+        for key, g in groups.items():
+            if g["wind"] != wind:
+                continue
+            m = g["metrics"]
+            add(f"| {wind} | {_label(g)} | {_pm(m.get('swing_max_5_35_deg'), 2)} | "
+                f"{_pm(m.get('swing_rms_5_35_deg'), 2)} | {_pm(m.get('swing_rms_15_35_deg'), 2)} | "
+                f"{_pm(m.get('saturated_fraction'), 4)} | {g['n_flights']} | {g['n_diverged']} |")
+    add("")
+    add("## Orderings and ratios of the mean errors (X and Y)")
+    add("")
+    add("| wind | window | axis | Rbf < Adp < Bks | Bks/Adp (paper) | Adp/Rbf (paper) | "
+        "Rbf <= Adp, paired seeds |")
+    add("|---|---|---|---|---|---|---|")
+    for wind in winds:
+        for win, wlabel in WINDOWS.items():
+            for ax in ("x", "y"):
+                cmp_ = comparisons[wind][win][ax]
+                p = cmp_["paired_rbf_le_adp"]
+                paired = ("–" if not p or p["fraction"] is None
+                          else f"{p['fraction']:.2f} ({p['n_le']}/{p['n_pairs']})")
+                add(f"| {wind} | {wlabel} | {ax.upper()} | {_yn(cmp_['rbf_lt_adp_lt_bks'])} | "
+                    f"{_f(cmp_['bks_over_adp'], 2)} ({_f(cmp_['paper_bks_over_adp'], 2)}) | "
+                    f"{_f(cmp_['adp_over_rbf'], 2)} ({_f(cmp_['paper_adp_over_rbf'], 2)}) | "
+                    f"{paired} |")
+    add("")
+    if summary.get("swing_compare"):
+        add("## Swing control on/off (Rbf, paper Fig. 13)")
+        add("")
+        add("| wind | window | RMS swing on, deg | RMS swing off, deg | off/on | "
+            "off/on per seed | max swing on, deg | max swing off, deg |")
+        add("|---|---|---|---|---|---|---|---|")
+        for wind, per_win in summary["swing_compare"].items():
+            for win, e in per_win.items():
+                r, mx = e["rms"], e["max"]
+                add(f"| {wind} | {WINDOWS.get(win, win)} | {_f(r['on_deg'], 2)} | "
+                    f"{_f(r['off_deg'], 2)} | {_f(r['off_over_on'], 2)} | "
+                    f"{_pm(r['paired_off_over_on'], 2)} | {_f(mx['on_deg'], 2)} | "
+                    f"{_f(mx['off_deg'], 2)} |")
+        add("")
+    if summary.get("diverged_flights"):
+        add("## Diverged flights")
+        add("")
+        for d in summary["diverged_flights"]:
+            add(f"- {d}")
+        add("")
+    return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------------------------------
+# output files
+
+
+def write_csv(rows: Sequence[dict], path: Path) -> None:
+    columns = list(ID_COLUMNS) + _metric_names(rows)
+    with open(path, "w", encoding="utf-8", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=columns, extrasaction="ignore", lineterminator="\n")
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: r.get(k, "") for k in columns})
+
+
+def _jsonable(obj):
+    """NaN/inf -> None, numpy scalars -> Python (summary.json stays strict JSON)."""
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, (bool, np.bool_)):
+        return bool(obj)
+    if isinstance(obj, (int, np.integer)):
+        return int(obj)
+    if isinstance(obj, (float, np.floating)):
+        return float(obj) if math.isfinite(obj) else None
+    return obj
+
+
+def write_json(summary: dict, path: Path) -> None:
+    with open(path, "w", encoding="utf-8", newline="\n") as f:
+        json.dump(_jsonable(summary), f, indent=2, allow_nan=False)
+        f.write("\n")
+
+
+# ---------------------------------------------------------------------------------------------
+# figures
+
+_COLOURS = {"bks": "tab:pink", "adp": "tab:red", "rbf": "tab:blue"}  # the paper's colours
+
+
+def write_figures(logs: dict[str, dict], winds: Sequence[str], out_dir: Path) -> list[Path]:
+    """The paper's Figs. 4-13 (one PNG per figure and wind level) from the kept seed-0 logs.
+    Returns the files written; an empty list (with a warning) when matplotlib is missing."""
+    try:
+        from matplotlib.backends.backend_agg import FigureCanvasAgg
+        from matplotlib.figure import Figure
+        from mpl_toolkits.mplot3d import Axes3D  # noqa: F401  (registers the 3-D projection)
+    except ImportError:
+        log.warning("matplotlib is not installed: no figures (pip install matplotlib)")
+        return []
+    written: list[Path] = []
+
+    def new(**kw) -> Figure:
+        fig = Figure(figsize=kw.pop("figsize", (8, 5)), layout="constrained", **kw)
+        FigureCanvasAgg(fig)
+        return fig
+
+    def save(fig: Figure, name: str) -> None:
+        path = out_dir / name
+        fig.savefig(path, dpi=110)
+        written.append(path)
+
+    def wind_line(ax) -> None:
+        ax.axvline(WIND_ONSET_S, color="0.5", lw=0.8, ls=":", label="wind on")
+
+    for wind in winds:
+        flights = {c: logs[group_key(c, wind)] for c in CONTROLLERS
+                   if group_key(c, wind) in logs}
+        if not flights:
+            continue
+        title_wind = f"{wind} wind ({WIND_LEVELS_M_S.get(wind, float('nan')):g} m/s mean)"
+        any_log = next(iter(flights.values()))
+        t_ref, ref = any_log["t_s"], any_log["ref_pos_enu_m"]
+        rbf = flights.get("rbf")
+
+        # Fig. 4: 3-D trajectory
+        fig = new(figsize=(7.5, 6.5))
+        ax = fig.add_subplot(projection="3d")
+        ax.plot(*ref.T, "k--", lw=1.2, label="reference")
+        for c, lg in flights.items():
+            ax.plot(*lg["pos_enu_m"].T, color=_COLOURS[c], lw=1.0, label=CONTROLLER_LABELS[c])
+        if rbf is not None:
+            ax.plot(*rbf["payload_pos_enu_m"].T, color="tab:green", ls="--", lw=0.8,
+                    label="payload (Rbf)")
+            for t_mark in (12.0, 22.0, 32.0):  # quad and load at a few sampling moments
+                k = int(np.searchsorted(rbf["t_s"], t_mark))
+                if k < len(rbf["t_s"]):
+                    q, p = rbf["pos_enu_m"][k], rbf["payload_pos_enu_m"][k]
+                    ax.plot([q[0], p[0]], [q[1], p[1]], [q[2], p[2]], color="0.3", lw=1.0)
+                    ax.scatter(*q, color="tab:blue", s=18)
+                    ax.scatter(*p, color="tab:green", s=12)
+        ax.set_xlabel("X (m)")
+        ax.set_ylabel("Y (m)")
+        ax.set_zlabel("Z (m)")
+        ax.set_title(f"Fig. 4: 3-D trajectory, {title_wind}")
+        ax.legend(loc="upper left", fontsize=8)
+        save(fig, f"fig04_trajectory_3d_{wind}.png")
+
+        # Fig. 5: top view
+        fig = new(figsize=(6.5, 6.5))
+        ax = fig.add_subplot()
+        ax.plot(ref[:, 0], ref[:, 1], "k--", lw=1.2, label="reference")
+        for c, lg in flights.items():
+            ax.plot(lg["pos_enu_m"][:, 0], lg["pos_enu_m"][:, 1], color=_COLOURS[c], lw=1.0,
+                    label=CONTROLLER_LABELS[c])
+        if rbf is not None:
+            ax.plot(rbf["payload_pos_enu_m"][:, 0], rbf["payload_pos_enu_m"][:, 1],
+                    color="tab:green", ls="--", lw=0.8, label="payload (Rbf)")
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.set_xlabel("X (m)")
+        ax.set_ylabel("Y (m)")
+        ax.set_title(f"Fig. 5: top view, {title_wind}")
+        ax.grid(True, alpha=0.3)
+        ax.legend(fontsize=8)
+        save(fig, f"fig05_top_view_{wind}.png")
+
+        # Figs. 6-11: each axis and its error over time
+        for i, (ax_name, n_pos, n_err) in enumerate((("X", 6, 7), ("Y", 8, 9), ("Z", 10, 11))):
+            fig = new()
+            ax = fig.add_subplot()
+            ax.plot(t_ref, ref[:, i], "k--", lw=1.2, label="reference")
+            for c, lg in flights.items():
+                ax.plot(lg["t_s"], lg["pos_enu_m"][:, i], color=_COLOURS[c], lw=1.0,
+                        label=CONTROLLER_LABELS[c])
+            wind_line(ax)
+            ax.set_xlabel("time (s)")
+            ax.set_ylabel(f"{ax_name} (m)")
+            ax.set_title(f"Fig. {n_pos}: {ax_name} position, {title_wind}")
+            ax.grid(True, alpha=0.3)
+            ax.legend(fontsize=8)
+            save(fig, f"fig{n_pos:02d}_{ax_name.lower()}_{wind}.png")
+
+            fig = new()
+            ax = fig.add_subplot()
+            for c, lg in flights.items():
+                ax.plot(lg["t_s"], lg["ref_pos_enu_m"][:, i] - lg["pos_enu_m"][:, i],
+                        color=_COLOURS[c], lw=1.0, label=CONTROLLER_LABELS[c])
+            ax.axhline(0.0, color="k", lw=0.6)
+            wind_line(ax)
+            ax.set_xlabel("time (s)")
+            ax.set_ylabel(f"{ax_name} error, reference - actual (m)")
+            ax.set_title(f"Fig. {n_err}: {ax_name} error, {title_wind}")
+            ax.grid(True, alpha=0.3)
+            ax.legend(fontsize=8)
+            save(fig, f"fig{n_err:02d}_{ax_name.lower()}_error_{wind}.png")
+
+        if rbf is None:
+            log.warning("no rbf flight for %s wind: figures 12 and 13 skipped", wind)
+            continue
+
+        # Fig. 12: attitude of rbf with its setpoints
+        fig = new(figsize=(8, 7))
+        axs = fig.subplots(3, 1, sharex=True)
+        for i, name in enumerate(("roll", "pitch", "yaw")):
+            axs[i].plot(rbf["t_s"], np.degrees(rbf["euler_setpoint_rpy_rad"][:, i]), "k--",
+                        lw=1.0, label=f"{name} setpoint")
+            axs[i].plot(rbf["t_s"], np.degrees(rbf["euler_rpy_rad"][:, i]), color="tab:blue",
+                        lw=1.0, label=f"{name} (Rbf)")
+            wind_line(axs[i])
+            axs[i].set_ylabel(f"{name} (deg)")
+            axs[i].grid(True, alpha=0.3)
+            axs[i].legend(fontsize=8, loc="upper right")
+        axs[-1].set_xlabel("time (s)")
+        axs[0].set_title(f"Fig. 12: attitude of Rbf, {title_wind}")
+        save(fig, f"fig12_attitude_{wind}.png")
+
+        # Fig. 13: swing angles with and without swing control
+        off = logs.get(group_key("rbf", wind, False))
+        fig = new(figsize=(8, 6))
+        axs = fig.subplots(2, 1, sharex=True)
+        for i, name in enumerate(("alpha", "beta")):
+            if off is not None:
+                axs[i].plot(off["t_s"], np.degrees(off["swing_angles_rad"][:, i]), color="k",
+                            lw=1.0, label="swing control off")
+            axs[i].plot(rbf["t_s"], np.degrees(rbf["swing_angles_rad"][:, i]), color="tab:red",
+                        lw=1.0, label="swing control on")
+            wind_line(axs[i])
+            axs[i].set_ylabel(f"{name} (deg)")
+            axs[i].grid(True, alpha=0.3)
+            axs[i].legend(fontsize=8, loc="upper right")
+        axs[-1].set_xlabel("time (s)")
+        axs[0].set_title(f"Fig. 13: swing angles of Rbf, {title_wind}")
+        save(fig, f"fig13_swing_{wind}.png")
+    return written
+
+
+# ---------------------------------------------------------------------------------------------
+# command line
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with a one-line error message (exit code 2)."""
+
+    def error(self, message: str):  # type: ignore[override]
+        self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
+
+
+def _names(valid: Sequence[str], what: str):
+    def parse(text: str) -> list[str]:
+        names: list[str] = []
+        for name in (s.strip().lower() for s in text.split(",")):
+            if not name:
+                continue
+            if name not in valid:
+                raise argparse.ArgumentTypeError(
+                    f"unknown {what} {name!r}; choose from {', '.join(valid)}")
+            if name not in names:
+                names.append(name)
+        if not names:
+            raise argparse.ArgumentTypeError(f"no {what} given; choose from {', '.join(valid)}")
+        return names
+    return parse
+
+
+def _positive_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {v}")
+    return v
+
+
+def _build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(
+        prog="qball-experiment",
+        description="Experiment campaigns of the QBall2 + payload flight stack, flown headless "
+                    "in-process.")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    p = sub.add_parser(
+        "paper", help="the paper's Tables 2-4 and Figs. 4-13 over many seeds",
+        description="Fly the paper's scenario (take-off, helix from 5 s, wind from 15 s, 35 s) "
+                    "for every controller, wind level and seed; write results.csv, "
+                    "summary.json, table.md and the figures to --out. Exit code 1 when a "
+                    "flight diverged (the outputs are still written).")
+    p.add_argument("--seeds", type=_positive_int, default=20,
+                   help="turbulence seeds 0 .. N-1 per (controller, wind) (default: %(default)s)")
+    p.add_argument("--controllers", type=_names(CONTROLLERS, "controller"),
+                   default=list(CONTROLLERS), metavar="LIST",
+                   help=f"comma-separated, of {', '.join(CONTROLLERS)} (default: all)")
+    p.add_argument("--wind", type=_names(WIND_NAMES, "wind level"), default=["weak", "strong"],
+                   metavar="LIST",
+                   help=f"comma-separated, of {', '.join(WIND_NAMES)} (default: weak,strong)")
+    p.add_argument("--onset", choices=tuple(ONSETS_S), default="paper",
+                   help="paper: the paper's abrupt helix start at 5 s; smooth: "
+                        f"{SMOOTH_ONSET_S:g} s smoothed onset (default: %(default)s)")
+    p.add_argument("--estimator", choices=("observer", "truth"), default="observer",
+                   help="observer: the autopilot's estimator from sensor frames; truth: the "
+                        "simulator state (default: %(default)s)")
+    p.add_argument("--no-swing-compare", dest="swing_compare", action="store_false",
+                   help="skip the rbf flights without swing control (Fig. 13 on/off ratio)")
+    p.add_argument("--jobs", type=_positive_int, default=os.cpu_count() or 1,
+                   help="worker processes (default: the number of CPUs, %(default)s)")
+    p.add_argument("--out", type=Path, default=Path("results") / "paper",
+                   help="output directory (default: %(default)s)")
+    p.add_argument("--no-plots", dest="plots", action="store_false",
+                   help="do not draw the figures")
+    p.add_argument("--quiet", action="store_true",
+                   help="no progress bar and no table on stdout")
+    return parser
+
+
+def run_paper(args: argparse.Namespace) -> int:
+    out_dir: Path = args.out
+    if out_dir.exists() and not out_dir.is_dir():
+        print(f"qball-experiment paper: error: --out {out_dir} exists and is not a directory",
+              file=sys.stderr)
+        return 2
+    out_dir.mkdir(parents=True, exist_ok=True)
+    onset_s = ONSETS_S[args.onset]
+    specs = flight_specs(args.controllers, args.wind, args.seeds, onset_s=onset_s,
+                         estimator=args.estimator, swing_compare=args.swing_compare)
+    if args.swing_compare and "rbf" not in args.controllers:
+        print("note: swing-control comparison needs rbf in --controllers; skipped",
+              file=sys.stderr)
+    jobs = max(1, min(args.jobs, len(specs)))
+    t0 = time.perf_counter()
+    rows, logs = run_flights(specs, jobs, progress=not args.quiet)
+    flight_wall_s = time.perf_counter() - t0
+
+    summary = summarise(rows)
+    summary["run"] = {
+        "seeds": args.seeds, "controllers": args.controllers, "winds": args.wind,
+        "onset": args.onset, "onset_s": onset_s, "estimator": args.estimator,
+        "swing_compare": bool(args.swing_compare and "rbf" in args.controllers),
+        "flights": len(rows), "jobs": jobs, "duration_s": PAPER_DURATION_S,
+        "wind_onset_s": WIND_ONSET_S, "primary_window": PRIMARY_WINDOW,
+        "flight_wall_time_s": round(flight_wall_s, 2),
+    }
+    table = markdown_table(summary)
+    write_csv(rows, out_dir / "results.csv")
+    write_json(summary, out_dir / "summary.json")
+    (out_dir / "table.md").write_text(table + "\n", encoding="utf-8")
+    if not args.quiet:
+        print(table)
+    written = [out_dir / n for n in ("table.md", "results.csv", "summary.json")]
+    if args.plots:
+        figures = write_figures(logs, args.wind, out_dir)
+        if not figures:
+            print("note: no figures written (matplotlib missing?)", file=sys.stderr)
+        written += figures
+    print(f"{len(rows)} flights in {flight_wall_s:.1f} s with {jobs} job(s); wrote "
+          f"{len(written)} files to {out_dir}", file=sys.stderr)
+    if summary["diverged_flights"]:
+        print(f"{len(summary['diverged_flights'])} flight(s) diverged: "
+              + "; ".join(summary["diverged_flights"]), file=sys.stderr)
+        return 1
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = _build_parser()
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:  # bad usage (2) or --help (0)
+        return exc.code if isinstance(exc.code, int) else 2
+    if args.command is None:
+        parser.print_usage(sys.stderr)
+        print("qball-experiment: error: a command is required (paper)", file=sys.stderr)
+        return 2
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    return run_paper(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
