@@ -17,7 +17,8 @@ together as a 3x3 linear complementarity problem by enumeration. After each step
 length is restored by a centre-of-mass-preserving projection (momentum and potential energy
 unchanged) and a rope that comes taut again takes an inelastic jerk: the relative velocity
 along the rope is removed by an internal impulse, which conserves total momentum and never
-adds energy.
+adds energy (the same impulse removes the tiny relative velocity along a taut rope that the
+integration leaves). A rope at full length whose ends approach each other is slack.
 
 Attitude: quaternion body FLU -> world ENU, I w' = tau - w x I w, with the rotor torques of
 eq. (21). Motors: first-order lag T' = w_m (Mt u - T), u clipped to [0, 1].
@@ -48,7 +49,7 @@ from .turbulence import dryden_advance, gust_1cos
 SCRATCH_ROWS = 7
 GROUND_TOL_M = 1e-9  # a body at z <= this is in contact with the ground
 ROPE_TOL_M = 1e-9  # a rope within this of its length counts as taut
-FRICTION_V_EPS_M_S = 1e-3  # regularisation speed of Coulomb friction
+FRICTION_V_EPS_M_S = 1e-3  # regularisation speed of Coulomb friction (minimum; see rhs)
 
 
 @njit(cache=True)
@@ -315,17 +316,28 @@ def rhs(X, P, u, wind, taut, dX, aux, store):
     a1x = apx - F * nx * inv_m_p
     a1y = apy - F * ny * inv_m_p
     a1z = apz + (Np - F * nz) * inv_m_p
+    # an active contact holds its body's vertical acceleration at exactly 0 (w = 0 in the LCP);
+    # the sum above leaves a rounding residual of ~1e-15 m/s^2 that lifts a resting body
+    if Nq > 0.0:
+        az = 0.0
+    if Np > 0.0:
+        a1z = 0.0
     mu = P[P_MU]
+    # Below the regularisation speed the friction acts as a linear damper of rate
+    # mu (N/mass) / eps; eps is raised so that this rate stays <= 1/dt, where RK4 is stable and
+    # monotone (a stiffer damper makes RK4 chatter or settle on a spurious steady slide).
     if Nq > 0.0:
         vhx = X[3]
         vhy = X[4]
-        vh = math.sqrt(vhx * vhx + vhy * vhy + FRICTION_V_EPS_M_S * FRICTION_V_EPS_M_S)
+        eps = max(FRICTION_V_EPS_M_S, mu * Nq * inv_m_q * P[P_DT])
+        vh = math.sqrt(vhx * vhx + vhy * vhy + eps * eps)
         ax -= mu * Nq * inv_m_q * vhx / vh
         ay -= mu * Nq * inv_m_q * vhy / vh
     if Np > 0.0:
         vhx = X[20]
         vhy = X[21]
-        vh = math.sqrt(vhx * vhx + vhy * vhy + FRICTION_V_EPS_M_S * FRICTION_V_EPS_M_S)
+        eps = max(FRICTION_V_EPS_M_S, mu * Np * inv_m_p * P[P_DT])
+        vh = math.sqrt(vhx * vhx + vhy * vhy + eps * eps)
         a1x -= mu * Np * inv_m_p * vhx / vh
         a1y -= mu * Np * inv_m_p * vhy / vh
 
@@ -402,12 +414,19 @@ def rhs(X, P, u, wind, taut, dX, aux, store):
 
 @njit(cache=True)
 def rope_is_taut(X, P):
+    """The rope is taut when it is at full length and not shortening by more than ROPE_TOL_M
+    per step (a rope at full length whose ends approach each other is going slack: it cannot
+    pull)."""
     if P[P_PAYLOAD] < 0.5:
         return False
     dx = X[17] - X[0]
     dy = X[18] - X[1]
     dz = X[19] - X[2]
-    return math.sqrt(dx * dx + dy * dy + dz * dz) >= P[P_ROPE] - ROPE_TOL_M
+    dist = math.sqrt(dx * dx + dy * dy + dz * dz)
+    if dist < P[P_ROPE] - ROPE_TOL_M:
+        return False
+    vr = (dx * (X[20] - X[3]) + dy * (X[21] - X[4]) + dz * (X[22] - X[5])) / dist
+    return vr * P[P_DT] >= -ROPE_TOL_M
 
 
 @njit(cache=True)
@@ -440,8 +459,13 @@ def _events(X, P):
             X[18] -= wp * delta * ny
             X[19] -= wp * delta * nz
             vr = nx * (X[20] - X[3]) + ny * (X[21] - X[4]) + nz * (X[22] - X[5])
-            if vr > 0.0:
-                # inelastic jerk: internal impulse along the rope, momentum conserved
+            if vr * P[P_DT] > -ROPE_TOL_M:
+                # taut (see rope_is_taut): remove the relative velocity along the rope by an
+                # internal impulse (momentum conserved, energy only removed). For vr > 0 this
+                # is the inelastic jerk of a rope coming taut; for a tiny vr < 0 it is the
+                # velocity-level counterpart of the length projection above (otherwise the
+                # integration error left at low tension persists and the tension does work on
+                # it). A rope shortening faster than that is going slack and is left alone.
                 j = vr / (inv_mq + inv_mp)
                 X[3] += inv_mq * j * nx
                 X[4] += inv_mq * j * ny

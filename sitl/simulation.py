@@ -296,8 +296,9 @@ class Simulator:
         """Hold the motor commands ``u`` (4 normalised PWM values, clipped to [0, 1] by the
         motors) for ``n_steps`` physics steps. Raises :class:`SimulationError` on a
         non-finite state or command (the state is left as it was before the bad step)."""
-        if type(u) is not np.ndarray or u.dtype != np.float64 or u.shape != (4,):
-            u = np.asarray(u, dtype=np.float64)
+        if (type(u) is not np.ndarray or u.dtype != np.float64 or u.shape != (4,)
+                or not u.flags.c_contiguous):
+            u = np.ascontiguousarray(u, dtype=np.float64)
             if u.shape != (4,):
                 raise ValueError(f"step: u must have 4 entries, got shape {u.shape}")
         while n_steps > 0:
@@ -318,8 +319,15 @@ class Simulator:
 
     def step_and_read(self, u: np.ndarray, n_steps: int) -> np.ndarray:
         """Fast path of :meth:`step` followed by :meth:`read_sensor_array` in one kernel call
-        (``u`` must be a float64 array of 4). Returns the sensor array (a view, overwritten by
-        the next read)."""
+        (``u``: 4 commands; a float64 array of 4 is passed through without a copy). Returns the
+        sensor array (a view, overwritten by the next read)."""
+        if (type(u) is not np.ndarray or u.dtype != np.float64 or u.shape != (4,)
+                or not u.flags.c_contiguous):
+            # anything else (a list, float32, a strided view, a wrong shape) would make numba
+            # compile a new specialisation of the kernel, or silently read 4 of a longer array
+            u = np.ascontiguousarray(u, dtype=np.float64)
+            if u.shape != (4,):
+                raise ValueError(f"step_and_read: u must have 4 entries, got shape {u.shape}")
         if (self._noise_idx + n_steps > NOISE_BLOCK
                 or self._snoise_idx >= self._snoise.shape[0]):
             self.step(u, n_steps)
