@@ -61,9 +61,10 @@ ES_T = 22  # time of the last step
 ES_TAUT = 23
 ES_HIDX = 24
 ES_LAST_MOC_WALL = 25  # sim time at which the last new mocap sample arrived
+ES_SWB = 26  # swing angular-acceleration bias (alpha, beta): payload drag, rad/s^2
 HIST_ROWS = 64
 HIST_W = 10  # t, pos(3), quat(4), alpha, beta
-ES_HIST = 26
+ES_HIST = 28
 N_ESTATE = ES_HIST + HIST_ROWS * HIST_W
 
 # --- estimator gains (array Q) ---
@@ -103,20 +104,65 @@ def _rot(qw, qx, qy, qz, vx, vy, vz):
 
 
 @njit(cache=True)
-def _hist_find(ES, t):
-    """Row of the history entry closest to time t (-1 if none)."""
-    best = -1
-    bd = 1e9
+def _hist_interp(ES, t, out):
+    """Estimate at time ``t`` interpolated between the two history rows that bracket it
+    (nearest end row outside the stored span). ``out`` (HIST_W - 1): pos, quat, alpha, beta.
+    Returns False when the history is empty."""
+    lo = -1
+    hi = -1
+    t_lo = -1e300
+    t_hi = 1e300
+    oldest = -1
+    t_old = 1e300
+    newest = -1
+    t_new = -1e300
     for k in range(HIST_ROWS):
         base = ES_HIST + HIST_W * k
         tk = ES[base]
         if tk < 0.0:
             continue
-        d = abs(tk - t)
-        if d < bd:
-            bd = d
-            best = k
-    return best
+        if tk <= t and tk > t_lo:
+            t_lo = tk
+            lo = k
+        if tk >= t and tk < t_hi:
+            t_hi = tk
+            hi = k
+        if tk < t_old:
+            t_old = tk
+            oldest = k
+        if tk > t_new:
+            t_new = tk
+            newest = k
+    if newest < 0:
+        return False
+    if lo < 0:
+        lo = oldest
+        hi = oldest
+    elif hi < 0:
+        lo = newest
+        hi = newest
+    a = ES_HIST + HIST_W * lo
+    b = ES_HIST + HIST_W * hi
+    w = 0.0
+    if hi != lo and ES[b] > ES[a]:
+        w = (t - ES[a]) / (ES[b] - ES[a])
+    for i in range(HIST_W - 1):
+        out[i] = (1.0 - w) * ES[a + 1 + i] + w * ES[b + 1 + i]
+    return True
+
+
+@njit(cache=True)
+def _hist_store(ES, row, t, qw, qx, qy, qz):
+    base = ES_HIST + HIST_W * row
+    ES[base] = t
+    for i in range(3):
+        ES[base + 1 + i] = ES[ES_POS + i]
+    ES[base + 4] = qw
+    ES[base + 5] = qx
+    ES[base + 6] = qy
+    ES[base + 7] = qz
+    ES[base + 8] = ES[ES_SW + 0]
+    ES[base + 9] = ES[ES_SW + 1]
 
 
 @njit(cache=True)
@@ -139,6 +185,8 @@ def estimator_step(ES, Q, S, dt, E_out):
         ES[ES_SW + 1] = S[I_BETA]
         ES[ES_SW + 2] = 0.0
         ES[ES_SW + 3] = 0.0
+        ES[ES_SWB + 0] = 0.0
+        ES[ES_SWB + 1] = 0.0
         ES[ES_MOC_T] = S[I_MOC_T]
         ES[ES_LAST_MOC_WALL] = S[I_T]
         for k in range(HIST_ROWS):
@@ -191,8 +239,8 @@ def estimator_step(ES, Q, S, dt, E_out):
     if taut:
         dna = ca * cb * sfy + sa * cb * sfz
         dnb = cb * sfx - sa * sb * sfy + ca * sb * sfz
-        aldd = 2.0 * (sb / cb) * ald * bed - dna / (L * cb * cb)
-        bedd = -sb * cb * ald * ald - dnb / L
+        aldd = 2.0 * (sb / cb) * ald * bed - dna / (L * cb * cb) + ES[ES_SWB + 0]
+        bedd = -sb * cb * ald * ald - dnb / L + ES[ES_SWB + 1]
     else:
         aldd = 0.0
         bedd = 0.0
@@ -201,34 +249,29 @@ def estimator_step(ES, Q, S, dt, E_out):
     ES[ES_SW + 2] = ald + aldd * dt
     ES[ES_SW + 3] = bed + bedd * dt
 
-    # ---- corrections with a new (delayed) mocap sample ----
+    # the prediction for this instant joins the history (so a zero-latency sample compares
+    # with it), then a new delayed mocap sample is compared with the estimate interpolated at
+    # its sample time
+    row_now = int(ES[ES_HIDX])
+    _hist_store(ES, row_now, S[I_T], qw, qx, qy, qz)
+    ES[ES_HIDX] = float((row_now + 1) % HIST_ROWS)
     t_m = S[I_MOC_T]
     if t_m > ES[ES_MOC_T] + 1e-9:
         ES[ES_MOC_T] = t_m
         ES[ES_LAST_MOC_WALL] = S[I_T]
         dtm = 0.01
-        row = _hist_find(ES, t_m)
-        if row >= 0:
-            base = ES_HIST + HIST_W * row
-            hp0 = ES[base + 1]
-            hp1 = ES[base + 2]
-            hp2 = ES[base + 3]
-            hqw = ES[base + 4]
-            hqx = ES[base + 5]
-            hqy = ES[base + 6]
-            hqz = ES[base + 7]
-            hal = ES[base + 8]
-            hbe = ES[base + 9]
-        else:
-            hp0 = ES[ES_POS + 0]
-            hp1 = ES[ES_POS + 1]
-            hp2 = ES[ES_POS + 2]
-            hqw = qw
-            hqx = qx
-            hqy = qy
-            hqz = qz
-            hal = ES[ES_SW + 0]
-            hbe = ES[ES_SW + 1]
+        hv = np.empty(HIST_W - 1)
+        _hist_interp(ES, t_m, hv)
+        hp0 = hv[0]
+        hp1 = hv[1]
+        hp2 = hv[2]
+        hn = math.sqrt(hv[3] ** 2 + hv[4] ** 2 + hv[5] ** 2 + hv[6] ** 2)
+        hqw = hv[3] / hn
+        hqx = hv[4] / hn
+        hqy = hv[5] / hn
+        hqz = hv[6] / hn
+        hal = hv[7]
+        hbe = hv[8]
         w = Q[Q_W_POS]
         l1 = 3.0 * w * dtm
         l2 = 3.0 * w * w * dtm
@@ -267,16 +310,23 @@ def estimator_step(ES, Q, S, dt, E_out):
             ES[ES_SW + 1] = S[I_BETA]
             ES[ES_SW + 2] = 0.0
             ES[ES_SW + 3] = 0.0
+            ES[ES_SWB + 0] = 0.0
+            ES[ES_SWB + 1] = 0.0
         elif lifted:
+            # third-order observer per angle: angle, rate and a constant angular-acceleration
+            # bias (the payload's drag, which the pendulum model does not know)
             ws = Q[Q_W_SW]
-            k1 = 2.0 * ws * dtm
-            k2 = ws * ws * dtm
+            k1 = 3.0 * ws * dtm
+            k2 = 3.0 * ws * ws * dtm
+            k3 = ws * ws * ws * dtm
             nua = S[I_ALPHA] - hal
             nub = S[I_BETA] - hbe
             ES[ES_SW + 0] += k1 * nua
             ES[ES_SW + 1] += k1 * nub
             ES[ES_SW + 2] += k2 * nua
             ES[ES_SW + 3] += k2 * nub
+            ES[ES_SWB + 0] += k3 * nua
+            ES[ES_SWB + 1] += k3 * nub
         else:
             ES[ES_SW + 0] = S[I_ALPHA]
             ES[ES_SW + 1] = S[I_BETA]
@@ -295,19 +345,8 @@ def estimator_step(ES, Q, S, dt, E_out):
     ES[ES_Q + 3] = qz
     ES[ES_T] = S[I_T]
 
-    # ---- history ring (estimate at this sample instant) ----
-    k = int(ES[ES_HIDX])
-    base = ES_HIST + HIST_W * k
-    ES[base] = S[I_T]
-    for i in range(3):
-        ES[base + 1 + i] = ES[ES_POS + i]
-    ES[base + 4] = qw
-    ES[base + 5] = qx
-    ES[base + 6] = qy
-    ES[base + 7] = qz
-    ES[base + 8] = ES[ES_SW + 0]
-    ES[base + 9] = ES[ES_SW + 1]
-    ES[ES_HIDX] = float((k + 1) % HIST_ROWS)
+    # the history row of this instant holds the corrected estimate
+    _hist_store(ES, row_now, S[I_T], qw, qx, qy, qz)
 
     # ---- controller estimate ----
     for i in range(3):

@@ -91,12 +91,12 @@ def fly_paper(controller: str = "rbf", wind: str = "strong", seed: int = 0, *,
     R = core.R
     step = [0]
     use_truth = estimator == "truth"
-    L_nom = gains.get("PAY_ROPE_LEN")
+    L_true = cfg.payload.rope_length_m  # truth means the simulated vehicle's own rope
 
     def ctrl(t_s: float, sens: np.ndarray) -> np.ndarray:
         paper_reference(t_s, onset_s, 0.0, R)
         if use_truth:
-            truth_estimate(sim.X, core.E, L_nom)
+            truth_estimate(sim.X, core.E, L_true)
         core.step(sens, R, True)
         k = step[0]
         if k < n:

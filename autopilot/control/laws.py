@@ -189,9 +189,12 @@ def mixer(G, thrust_n, tx, ty, tz, t_out):
     elif base + span > mt:
         base = mt - span
         sat = True
-    # yaw with the room left
+    # yaw with the room left for its sign: dy > 0 raises rotors 1, 2 and lowers 3, 4
     dy = tz / (4.0 * k)
-    room = min(base - max(abs(dp), abs(dr)), mt - base - max(abs(dp), abs(dr)))
+    if dy >= 0.0:
+        room = min(mt - base - abs(dp), base - abs(dr))
+    else:
+        room = min(base - abs(dp), mt - base - abs(dr))
     if room < 0.0:
         room = 0.0
     if abs(dy) > room:

@@ -320,8 +320,6 @@ def test_mixer_inverts_eq21_for_feasible_commands():
         assert np.allclose(eq21(out), (thrust, tx, ty, tz), rtol=0, atol=1e-12)
 
 
-@pytest.mark.xfail(strict=True, reason="mixer bug: yaw room is limited by max(|dp|, |dr|) on "
-                   "both rotor pairs and both bounds, not per sign of the yaw differential")
 def test_mixer_reproduces_every_feasible_request():
     """Given a request that rotor thrusts inside [0, Mt] can meet exactly: hover collective
     19.62 N, pitch torque 0.8 N m, yaw torque -0.4545 N m (T = 4.405, 0.405, 7.405, 7.405 N),
@@ -584,9 +582,6 @@ def test_robust_to_a_vehicle_unlike_the_nominal_model(variant, section, values):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="fly_paper bug: with estimator='truth' it judges the true "
-                   "rope taut against the nominal rope length (PAY_ROPE_LEN) instead of the "
-                   "simulated one")
 def test_truth_estimate_flight_sees_a_shorter_rope_as_taut():
     """Given the paper's helix with the true state as estimate and a 0.3 m rope (nominal
     0.4 m),

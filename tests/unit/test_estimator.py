@@ -259,10 +259,6 @@ def test_latency_compensation_on_the_helix():
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="estimator bug: a delayed mocap sample is compared with "
-                   "the nearest stored estimate (no interpolation; the current step's "
-                   "prediction is not yet in the ring), up to one control period older than "
-                   "the sample")
 def test_zero_latency_is_not_less_accurate_than_the_default_latency():
     """Given the paper's helix flown on the estimate,
     when mocap arrives with 0 latency instead of the default 5 ms,
@@ -280,9 +276,6 @@ def test_zero_latency_is_not_less_accurate_than_the_default_latency():
     assert m_pos[0] <= 1.25 * m_pos[1], m_pos
 
 
-@pytest.mark.xfail(strict=True, reason="estimator bug: the swing observer's pendulum model has "
-                   "no payload drag and no disturbance state, so steady wind on the payload "
-                   "becomes a steady swing-rate error")
 def test_swing_rate_estimate_unbiased_in_steady_wind():
     """Given hover at 1 m in a steady 5 m/s wind (no turbulence, from t = 0), rbf on the
     estimate,

@@ -1,0 +1,985 @@
+"""The autopilot's ground-station link: MAVLink 2 over UDP (the only GCS-facing MAVLink module).
+
+pymavlink is used only here, through the generated ``dialects.v20.common`` module on a raw
+non-blocking UDP socket (no ``mavutil``: it is slower and keeps process-wide state and
+environment switches such as ``MAVLINK20``; the generated v2 module needs neither). Frames
+follow README "Conventions": the flight stack is ENU / FLU, the wire is NED / FRD, and the
+conversion lives in the private helpers of this module.
+
+Clocks. Telemetry intervals are sim time (``update(t_s, ...)``): at any speed factor a 50 Hz
+ATTITUDE is 50 messages per simulated second. Wall time (``wall_now_s``, any monotonic clock
+in seconds) is used only where a person or a client program is on the other end: the HEARTBEAT
+is also sent when a wall second has passed (a frozen simulation still shows a live vehicle),
+the parameter list is paced in wall time, and the GCS-loss failsafe compares the wall time
+since the last ground-station HEARTBEAT with ``COM_GCS_TIMEOUT``. Because that clock is the
+human's, it scales with the sim speed by itself (at 10x, 5 s of wall time are 50 s of sim
+time), as PX4 learned the hard way (its PR #12010); ``speed_factor`` only reports that scale.
+
+Peers. Everything is sent to the configured ``outputs`` (QGC and MAVProxy listen on 14550)
+and to every address that sent us a valid message in the last ``PEER_TIMEOUT_S`` wall seconds.
+
+Messages with a ``target_system`` other than ours and not 0 (broadcast), or a
+``target_component`` other than ours and not 0, are ignored and counted
+(``stats["rx_ignored"]``). SET_POSITION_TARGET_LOCAL_NED must name our system exactly.
+Datagrams that do not parse (bad CRC, truncated, garbage) are counted (``stats["rx_bad"]``) and
+dropped; the valid messages in the same datagram are still handled.
+
+Telemetry (default intervals; SET_MESSAGE_INTERVAL (511) changes them: interval µs > 0, 0 back
+to the default, -1 off; REQUEST_MESSAGE (512) sends one now):
+
+====================  ========  ==========================================================
+message               default   content
+====================  ========  ==========================================================
+HEARTBEAT             1 Hz      fixed; QUADROTOR, GENERIC, honest base_mode, PX4 custom_mode
+SYS_STATUS            1 Hz      sensors present/enabled/healthy (vision = estimate valid)
+ATTITUDE (+_QUAT.)    50 Hz     NED/FRD attitude and body rates
+LOCAL_POSITION_NED    30 Hz     position/velocity NED about the world origin
+GLOBAL_POSITION_INT   10 Hz     geodetic about ``origin`` (WGS-84, pymap3d), relative to home
+GPS_RAW_INT           5 Hz      the same position as a 3D fix with 12 satellites
+EXTENDED_SYS_STATE    2 Hz      landed state (commander)
+SERVO_OUTPUT_RAW      10 Hz     1000 + 1000 u µs for motors 1..4
+MISSION_CURRENT       1 Hz      seq 0 (no missions yet)
+NAMED_VALUE_FLOAT     10 Hz     SWG_ALPHA, SWG_BETA (rad), ERR_X/Y/Z (m), DHAT_X/Y/Z (m/s^2),
+                                WNORM_X, SAT: controller internals on the controller's own
+                                axes (x east, y north, z up, as in ``core.D``)
+HOME_POSITION         off       on request and whenever the home changes
+STATUSTEXT            -         every commander message, every command refusal (chunked > 50)
+====================  ========  ==========================================================
+
+Commands (COMMAND_LONG and COMMAND_INT; every one gets a COMMAND_ACK, UNSUPPORTED when
+unknown, and DENIED/FAILED reasons also go out as STATUSTEXT): COMPONENT_ARM_DISARM (400;
+param2 21196 forces), NAV_TAKEOFF (22; COMMAND_LONG param7 = metres above home, NaN or 0 = the
+default MIS_TAKEOFF_ALT; COMMAND_INT z in its frame: GLOBAL[_INT] AMSL,
+GLOBAL_RELATIVE_ALT[_INT] above home, LOCAL_ENU / LOCAL_NED about the origin), NAV_LAND (21),
+NAV_RETURN_TO_LAUNCH (20), MISSION_START (300), DO_SET_MODE (176), DO_CHANGE_SPEED (178),
+GET_HOME_POSITION (410), GET_MESSAGE_INTERVAL (510), SET_MESSAGE_INTERVAL (511),
+REQUEST_MESSAGE (512), REQUEST_AUTOPILOT_CAPABILITIES (520). NaN or inf in a required
+parameter: DENIED. The SET_MODE message (11) is answered by a COMMAND_ACK for command 11, as
+ArduPilot does.
+
+DO_SET_MODE, both dialects. param1 must carry MAV_MODE_FLAG_CUSTOM_MODE_ENABLED. Then, with
+``main = param2`` and ``sub = param3``:
+
+1. PX4 layout (``Mode.from_px4(main, sub)``) if ``sub != 0``, or if any of param4..param7 is
+   NaN: MAVSDK sends PX4 numbers to a non-ArduPilot autopilot and fills every parameter it does
+   not use with NaN (``start_mission`` = (4, 4), ``hold`` = (4, 3), ``offboard.start`` = (6, 0),
+   ``set_flight_mode(POSCTL)`` = (3, 0)).
+2. Otherwise (sub == 0 and param4..param7 finite, what pymavlink's ``set_mode`` and so
+   MAVProxy send: zeros): ArduCopter numbers (``Mode.from_ardupilot``): 3 AUTO, 4 GUIDED,
+   5 LOITER, 6 RTL, 9 LAND, 0/2/16 position hold.
+
+SET_MODE (11): custom_mode >= 65536 is the PX4 layout (main << 16 | sub << 24: PX4 main modes
+are >= 1, so such values are never ArduCopter numbers), smaller values are ArduCopter numbers.
+
+Parameters (parameter protocol; ``param_count`` = ``len(params)``, ``param_index`` = table
+position). Encoding: PARAM_ENCODE_C_CAST (value converted to float). Every parameter, integer
+ones included, is sent as MAV_PARAM_TYPE_REAL32 holding the value: QGC and MAVSDK read integer
+types of a non-ArduPilot autopilot bytewise and MAVProxy reads them C-cast, so any INT32 on the
+wire would be wrong in one of them, while a REAL32 means the same number to all three (and
+C-cast and bytewise agree for REAL32). The store still types and checks integer parameters. A
+PARAM_SET is read as C-cast; an integer ``param_type`` whose float is not a whole number (a
+bytewise integer, e.g. from MAVSDK ``set_param_int``) is reinterpreted bytewise. Received
+floats are taken as the shortest decimal of their float32 (0.85f -> 0.85). Every PARAM_SET
+of a known name is answered by PARAM_VALUE (the old value when refused, with a STATUSTEXT); an
+unknown name by PARAM_ERROR (DOES_NOT_EXIST). PARAM_REQUEST_LIST streams ``PARAM_RATE_HZ``
+parameters per wall second; changes made elsewhere (e.g. DO_CHANGE_SPEED) are announced with
+PARAM_VALUE.
+
+MAVLink FTP (FILE_TRANSFER_PROTOCOL): there is no file system. Every request is answered at
+once so that clients stop waiting (MAVProxy otherwise waits ~11 s before the parameter
+protocol): ResetSessions gets an ACK, everything else a NAK (``req_opcode`` echoed, error in
+data[0]: FileNotFound for requests that name a path, InvalidSession for session operations,
+UnknownCommand otherwise).
+
+``.tlog`` (``tlog_path``): every sent and received message, each prefixed by its wall-clock
+time as a big-endian uint64 in µs since the epoch, the format ``mavutil.mavlink_connection``
+reads.
+"""
+from __future__ import annotations
+
+import hashlib
+import logging
+import math
+import socket
+import struct
+import time
+from collections import deque
+from importlib import metadata
+from pathlib import Path
+from typing import Callable, Sequence
+
+import numpy as np
+import pymap3d
+from pymavlink.dialects.v20 import common as mavlink
+
+from .commander import (RESULT_ACCEPTED, RESULT_DENIED, RESULT_FAILED, RESULT_UNSUPPORTED,
+                        Commander, Mode)
+from .control import layout as cl
+from .params import ParamStore
+
+__all__ = ["GcsLink", "CAPABILITIES", "PEER_TIMEOUT_S", "PARAM_RATE_HZ"]
+
+log = logging.getLogger(__name__)
+
+CAPABILITIES = (mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_INT
+                | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+                | mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+                | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST
+                | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED)
+PEER_TIMEOUT_S = 30.0  # wall s: forget a peer (not an output) that stayed silent this long
+MAX_PEERS = 16
+PARAM_RATE_HZ = 1000.0  # parameter list pacing, wall clock
+PARAM_BURST = 20
+MAX_DATAGRAMS_PER_POLL = 4096
+FORCE_MAGIC = 21196  # COMPONENT_ARM_DISARM param2: force
+
+HEARTBEAT = mavlink.MAVLINK_MSG_ID_HEARTBEAT
+AUTOPILOT_VERSION = mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION
+HOME_POSITION = mavlink.MAVLINK_MSG_ID_HOME_POSITION
+NAMED_VALUE_FLOAT = mavlink.MAVLINK_MSG_ID_NAMED_VALUE_FLOAT
+
+#: message id -> default interval in sim seconds (-1: only on request / change)
+DEFAULT_INTERVALS_S: dict[int, float] = {
+    mavlink.MAVLINK_MSG_ID_SYS_STATUS: 1.0,
+    mavlink.MAVLINK_MSG_ID_ATTITUDE: 1.0 / 50.0,
+    mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: 1.0 / 50.0,
+    mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 1.0 / 30.0,
+    mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 1.0 / 10.0,
+    mavlink.MAVLINK_MSG_ID_GPS_RAW_INT: 1.0 / 5.0,
+    mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 1.0 / 2.0,
+    mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW: 1.0 / 10.0,
+    mavlink.MAVLINK_MSG_ID_MISSION_CURRENT: 1.0,
+    NAMED_VALUE_FLOAT: 1.0 / 10.0,
+    HOME_POSITION: -1.0,
+}
+
+#: NAMED_VALUE_FLOAT names and where they come from: ("E" estimate | "D" diagnostics, index)
+NAMED_VALUES: tuple[tuple[str, str, int], ...] = (
+    ("SWG_ALPHA", "E", cl.E_ALPHA), ("SWG_BETA", "E", cl.E_BETA),
+    ("ERR_X", "D", cl.D_ERR), ("ERR_Y", "D", cl.D_ERR + 1), ("ERR_Z", "D", cl.D_ERR + 2),
+    ("DHAT_X", "D", cl.D_DHAT), ("DHAT_Y", "D", cl.D_DHAT + 1), ("DHAT_Z", "D", cl.D_DHAT + 2),
+    ("WNORM_X", "D", cl.D_WNORM), ("SAT", "D", cl.D_SAT),
+)
+
+_SEV_WARNING = mavlink.MAV_SEVERITY_WARNING
+_SEV_INFO = mavlink.MAV_SEVERITY_INFO
+_UINT16_MAX = 0xFFFF
+_INT_PARAM_TYPES = {
+    mavlink.MAV_PARAM_TYPE_UINT8: "<B", mavlink.MAV_PARAM_TYPE_INT8: "<b",
+    mavlink.MAV_PARAM_TYPE_UINT16: "<H", mavlink.MAV_PARAM_TYPE_INT16: "<h",
+    mavlink.MAV_PARAM_TYPE_UINT32: "<I", mavlink.MAV_PARAM_TYPE_INT32: "<i",
+}
+_SENSORS = (mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+            | mavlink.MAV_SYS_STATUS_SENSOR_3D_MAG
+            | mavlink.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
+            | mavlink.MAV_SYS_STATUS_SENSOR_VISION_POSITION
+            | mavlink.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL
+            | mavlink.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION
+            | mavlink.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL
+            | mavlink.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL
+            | mavlink.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS | mavlink.MAV_SYS_STATUS_AHRS)
+_ESTIMATE_SENSORS = mavlink.MAV_SYS_STATUS_SENSOR_VISION_POSITION | mavlink.MAV_SYS_STATUS_AHRS
+
+# MAVLink FTP (payload: seq u16, session u8, opcode u8, size u8, req_opcode u8,
+# burst_complete u8, padding u8, offset u32, data[239])
+_FTP_HEADER = struct.Struct("<HBBBBBBI")
+_FTP_PAYLOAD_LEN = 251
+_FTP_PATH_OPS = {mavlink.MAV_FTP_OPCODE_LISTDIRECTORY, mavlink.MAV_FTP_OPCODE_OPENFILERO,
+                 mavlink.MAV_FTP_OPCODE_CREATEFILE, mavlink.MAV_FTP_OPCODE_REMOVEFILE,
+                 mavlink.MAV_FTP_OPCODE_CREATEDIRECTORY, mavlink.MAV_FTP_OPCODE_REMOVEDIRECTORY,
+                 mavlink.MAV_FTP_OPCODE_OPENFILEWO, mavlink.MAV_FTP_OPCODE_TRUNCATEFILE,
+                 mavlink.MAV_FTP_OPCODE_RENAME, mavlink.MAV_FTP_OPCODE_CALCFILECRC}
+_FTP_SESSION_OPS = {mavlink.MAV_FTP_OPCODE_TERMINATESESSION, mavlink.MAV_FTP_OPCODE_READFILE,
+                    mavlink.MAV_FTP_OPCODE_WRITEFILE, mavlink.MAV_FTP_OPCODE_BURSTREADFILE}
+
+# SET_POSITION_TARGET_LOCAL_NED type_mask bits
+_IGNORE_POS = 0x7
+_IGNORE_VEL = 0x38
+_IGNORE_ACC = 0x1C0
+_IGNORE_YAW = 0x400
+
+
+# --------------------------------------------------------------- frames (README "Conventions")
+def _ned_from_enu(v) -> tuple[float, float, float]:
+    """World vector ENU -> NED: (north, east, down)."""
+    return float(v[1]), float(v[0]), -float(v[2])
+
+
+def _enu_from_ned(v) -> tuple[float, float, float]:
+    return float(v[1]), float(v[0]), -float(v[2])
+
+
+def _wrap_pi(a: float) -> float:
+    return math.atan2(math.sin(a), math.cos(a))
+
+
+def _euler_ned_frd(roll: float, pitch: float, yaw_enu: float) -> tuple[float, float, float]:
+    """Z-Y-X Euler angles of body FLU in world ENU -> those of body FRD in world NED.
+    Roll keeps its sign (right side down in both), pitch flips (FLU: nose down positive, FRD:
+    nose up), yaw becomes a heading from north, clockwise: pi/2 - yaw."""
+    return roll, -pitch, _wrap_pi(0.5 * math.pi - yaw_enu)
+
+
+def _quat_from_euler(roll: float, pitch: float, yaw: float) -> tuple[float, float, float, float]:
+    """Z-Y-X Euler angles -> quaternion [w, x, y, z] (the same frames as the angles)."""
+    cr, sr = math.cos(0.5 * roll), math.sin(0.5 * roll)
+    cp, sp = math.cos(0.5 * pitch), math.sin(0.5 * pitch)
+    cy, sy = math.cos(0.5 * yaw), math.sin(0.5 * yaw)
+    return (cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy,
+            cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy)
+
+
+def _frd_from_flu(v) -> tuple[float, float, float]:
+    return float(v[0]), -float(v[1]), -float(v[2])
+
+
+def _cdeg(angle_rad: float) -> int:
+    """Angle -> centidegrees in [0, 35999]."""
+    return int(round(math.degrees(angle_rad) * 100.0)) % 36000
+
+
+# ----------------------------------------------------------------------------- decoding
+def mode_from_do_set_mode(params: Sequence[float]) -> tuple[Mode | None, str]:
+    """DO_SET_MODE param1..param7 -> (mode or None, reason). The rule is in the module doc."""
+    p1, p2, p3 = params[0], params[1], params[2]
+    if not (math.isfinite(p1) and math.isfinite(p2)):
+        return None, "DO_SET_MODE: param1 and param2 must be finite"
+    if not int(p1) & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+        return None, "DO_SET_MODE: only custom modes (param1 with MAV_MODE_FLAG_CUSTOM_MODE_ENABLED)"
+    if p2 != int(p2) or (math.isfinite(p3) and p3 != int(p3)):
+        return None, "DO_SET_MODE: mode numbers must be integers"
+    main = int(p2)
+    sub = int(p3) if math.isfinite(p3) else 0
+    px4 = sub != 0 or not math.isfinite(p3) or any(math.isnan(p) for p in params[3:7])
+    if px4:
+        mode = Mode.from_px4(main, sub)
+        return mode, (f"PX4 mode ({main}, {sub})" if mode is not None else
+                      f"DO_SET_MODE: PX4 mode ({main}, {sub}) not supported")
+    mode = Mode.from_ardupilot(main)
+    return mode, (f"ArduCopter mode {main}" if mode is not None else
+                  f"DO_SET_MODE: ArduCopter mode {main} not supported")
+
+
+def mode_from_set_mode(base_mode: int, custom_mode: int) -> tuple[Mode | None, str]:
+    """SET_MODE (message 11) -> (mode or None, reason). The rule is in the module doc."""
+    if not base_mode & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+        return None, "SET_MODE: only custom modes (MAV_MODE_FLAG_CUSTOM_MODE_ENABLED)"
+    if custom_mode >= 1 << 16:
+        main, sub = (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
+        mode = Mode.from_px4(main, sub)
+        return mode, f"SET_MODE: PX4 mode ({main}, {sub})" + (
+            "" if mode is not None else " not supported")
+    mode = Mode.from_ardupilot(custom_mode)
+    return mode, f"SET_MODE: ArduCopter mode {custom_mode}" + (
+        "" if mode is not None else " not supported")
+
+
+def decode_param_value(value: float, param_type: int) -> float:
+    """PARAM_SET value -> number: C-cast, or bytewise for an integer type whose float is not a
+    whole number; floats are taken as the shortest decimal of their float32."""
+    fmt = _INT_PARAM_TYPES.get(param_type)
+    if fmt is not None and not (math.isfinite(value) and value == int(value)):
+        raw = struct.pack("<f", value)
+        size = struct.calcsize(fmt)
+        return float(struct.unpack(fmt, raw[:size])[0])
+    if math.isfinite(value):
+        return float(str(np.float32(value)))
+    return value
+
+
+class _Stream:
+    __slots__ = ("msg_id", "interval_s", "next_s")
+
+    def __init__(self, msg_id: int, interval_s: float):
+        self.msg_id = msg_id
+        self.interval_s = interval_s
+        self.next_s = -math.inf
+
+
+class GcsLink:
+    """MAVLink 2 ground-station link of one autopilot (see the module doc).
+
+    ``commander``: the :class:`Commander`; ``params``: the :class:`ParamStore`; ``core``: the
+    :class:`~autopilot.core.FlightCore` (``E`` estimate, ``D`` diagnostics, ``u`` motors).
+    ``origin``: (lat_deg, lon_deg, alt_m AMSL) of the world-frame origin.
+    """
+
+    def __init__(self, commander: Commander, params: ParamStore, core, *, sysid: int = 1,
+                 compid: int = 1, bind: tuple[str, int] = ("127.0.0.1", 0),
+                 outputs: Sequence[tuple[str, int]] | None = None,
+                 origin: tuple[float, float, float] = (47.397742, 8.545594, 488.0),
+                 speed_factor: float = 1.0, tlog_path: str | Path | None = None):
+        if not (1 <= sysid <= 255 and 0 <= compid <= 255):
+            raise ValueError(f"sysid must be in [1, 255] and compid in [0, 255], "
+                             f"got {sysid}, {compid}")
+        lat, lon, alt = (float(v) for v in origin)
+        if not (all(math.isfinite(v) for v in (lat, lon, alt)) and abs(lat) <= 90.0
+                and abs(lon) <= 180.0):
+            raise ValueError(f"origin must be finite (lat in [-90, 90], lon in [-180, 180]), "
+                             f"got {origin!r}")
+        self.commander = commander
+        self.params = params
+        self.core = core
+        self.sysid = sysid
+        self.compid = compid
+        self.origin = (lat, lon, alt)
+        self.speed_factor = speed_factor
+        self.outputs = [(str(h), int(p)) for h, p in
+                        (outputs if outputs is not None else [("127.0.0.1", 14550)])]
+        self.stats = dict.fromkeys(("rx_datagrams", "rx_msgs", "rx_bad", "rx_ignored",
+                                    "rx_unhandled", "rx_rejected", "tx_msgs", "tx_errors"), 0)
+
+        self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        for opt in (socket.SO_RCVBUF, socket.SO_SNDBUF):
+            try:
+                self._sock.setsockopt(socket.SOL_SOCKET, opt, 1 << 20)
+            except OSError:  # pragma: no cover - best effort
+                pass
+        self._sock.bind(bind)
+        self._sock.setblocking(False)
+        self._tx = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=compid)
+        self._rx = self._new_parser()
+        self._tlog = open(tlog_path, "wb") if tlog_path is not None else None
+
+        self._peers: dict[tuple[str, int], float] = {}
+        self._dests: list[tuple[str, int]] = list(dict.fromkeys(self.outputs))
+        self._t_s = 0.0
+        self._wall_s = 0.0
+        self._t_last_update = -math.inf
+        self._hb_next_t = -math.inf
+        self._hb_next_wall = -math.inf
+        self._streams = {i: _Stream(i, v) for i, v in DEFAULT_INTERVALS_S.items()}
+        self._builders: dict[int, Callable[[], list]] = {
+            HEARTBEAT: self._msg_heartbeat,
+            mavlink.MAVLINK_MSG_ID_SYS_STATUS: self._msg_sys_status,
+            mavlink.MAVLINK_MSG_ID_ATTITUDE: self._msg_attitude,
+            mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: self._msg_attitude_quaternion,
+            mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED: self._msg_local_position,
+            mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: self._msg_global_position,
+            mavlink.MAVLINK_MSG_ID_GPS_RAW_INT: self._msg_gps_raw,
+            mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: self._msg_extended_sys_state,
+            mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW: self._msg_servo_output,
+            mavlink.MAVLINK_MSG_ID_MISSION_CURRENT: self._msg_mission_current,
+            NAMED_VALUE_FLOAT: self._msg_named_values,
+            HOME_POSITION: self._msg_home_position,
+            AUTOPILOT_VERSION: self._msg_autopilot_version,
+        }
+        self._home_sent: tuple[float, float, float] | None = None
+        self._geo_cache: tuple[tuple[float, float, float], tuple[int, int, int]] | None = None
+        self._param_queue: deque[int] = deque()
+        self._param_tokens = float(PARAM_BURST)
+        self._param_wall = None
+        self._in_param_set = False
+        self._gcs_last_wall: float | None = None
+        self._statustext_id = 0
+        self._handlers = {
+            "HEARTBEAT": self._on_heartbeat,
+            "COMMAND_LONG": self._on_command,
+            "COMMAND_INT": self._on_command,
+            "SET_MODE": self._on_set_mode,
+            "PARAM_REQUEST_LIST": self._on_param_request_list,
+            "PARAM_REQUEST_READ": self._on_param_request_read,
+            "PARAM_SET": self._on_param_set,
+            "SET_POSITION_TARGET_LOCAL_NED": self._on_set_position_target,
+            "FILE_TRANSFER_PROTOCOL": self._on_ftp,
+            "TIMESYNC": self._on_timesync,
+            "MISSION_REQUEST_LIST": self._on_mission_request_list,
+            "MISSION_COUNT": self._on_mission_count,
+            "MISSION_CLEAR_ALL": self._on_mission_clear_all,
+        }
+        self._commands = {
+            mavlink.MAV_CMD_COMPONENT_ARM_DISARM: self._cmd_arm,
+            mavlink.MAV_CMD_NAV_TAKEOFF: self._cmd_takeoff,
+            mavlink.MAV_CMD_NAV_LAND: lambda p, m, i: self.commander.request_land(),
+            mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH: lambda p, m, i: self.commander.request_rtl(),
+            mavlink.MAV_CMD_MISSION_START:
+                lambda p, m, i: self.commander.request_mode(Mode.MISSION),
+            mavlink.MAV_CMD_DO_SET_MODE: self._cmd_set_mode,
+            mavlink.MAV_CMD_DO_CHANGE_SPEED: self._cmd_change_speed,
+            mavlink.MAV_CMD_GET_HOME_POSITION: self._cmd_get_home,
+            mavlink.MAV_CMD_GET_MESSAGE_INTERVAL: self._cmd_get_message_interval,
+            mavlink.MAV_CMD_SET_MESSAGE_INTERVAL: self._cmd_set_message_interval,
+            mavlink.MAV_CMD_REQUEST_MESSAGE: self._cmd_request_message,
+            mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: self._cmd_capabilities,
+        }
+        self._followups: list = []  # messages to send right after the COMMAND_ACK
+        params.subscribe(self._on_param_changed)
+        log.info("GCS link sysid %d on udp %s:%d, outputs %s", sysid, *self.address,
+                 ", ".join(f"{h}:{p}" for h, p in self.outputs))
+
+    # ------------------------------------------------------------------------ public
+    @property
+    def address(self) -> tuple[str, int]:
+        """The bound (host, port)."""
+        return self._sock.getsockname()[:2]
+
+    @property
+    def peers(self) -> list[tuple[str, int]]:
+        return list(self._peers)
+
+    def poll(self, wall_now_s: float) -> None:
+        """Receive and handle every pending datagram; never blocks."""
+        self._wall_s = wall_now_s
+        for _ in range(MAX_DATAGRAMS_PER_POLL):
+            try:
+                data, addr = self._sock.recvfrom(65535)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError as exc:  # e.g. an ICMP error surfaced by the OS
+                log.debug("recvfrom: %s", exc)
+                self.stats["rx_bad"] += 1
+                continue
+            self._on_datagram(data, addr[:2], wall_now_s)
+        self._service(wall_now_s)
+
+    def update(self, t_s: float, wall_now_s: float) -> None:
+        """Send what is due at sim time ``t_s`` (telemetry, HEARTBEAT, STATUSTEXT, params)."""
+        if t_s < self._t_last_update:  # the simulation was reset: restart the schedules
+            for s in self._streams.values():
+                s.next_s = -math.inf
+            self._hb_next_t = -math.inf
+        self._t_last_update = t_s
+        self._t_s = t_s
+        self._wall_s = wall_now_s
+        if t_s >= self._hb_next_t - 1e-9 or wall_now_s >= self._hb_next_wall - 1e-9:
+            self._send_all(self._msg_heartbeat())
+            self._hb_next_t = t_s + 1.0
+            self._hb_next_wall = wall_now_s + 1.0
+        for s in self._streams.values():
+            if s.interval_s > 0.0 and t_s >= s.next_s - 1e-9:
+                self._send_all(self._builders[s.msg_id]())
+                s.next_s = s.next_s + s.interval_s if math.isfinite(s.next_s) else t_s + s.interval_s
+                if s.next_s <= t_s:  # fell behind (a jump in sim time): no burst
+                    s.next_s = t_s + s.interval_s
+        home = self.commander.home_enu_m
+        home = (float(home[0]), float(home[1]), float(home[2]))
+        if home != self._home_sent:
+            if self._home_sent is not None:
+                self._send_all(self._msg_home_position())
+            self._home_sent = home
+        self._service(wall_now_s)
+
+    def message_interval_s(self, msg_id: int) -> float:
+        """Current interval of a telemetry stream in sim seconds (-1: off)."""
+        return self._streams[msg_id].interval_s
+
+    def close(self) -> None:
+        self.params.unsubscribe(self._on_param_changed)
+        try:
+            self._sock.close()
+        finally:
+            if self._tlog is not None:
+                self._tlog.close()
+                self._tlog = None
+
+    def __enter__(self) -> "GcsLink":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # ---------------------------------------------------------------------- sending
+    def _send_all(self, msgs) -> None:
+        for msg in msgs:
+            buf = msg.pack(self._tx)
+            self._tx.seq = (self._tx.seq + 1) & 0xFF
+            self.stats["tx_msgs"] += 1
+            if self._tlog is not None:
+                self._tlog.write(struct.pack(">Q", int(time.time() * 1e6)) + buf)
+            for addr in self._dests:
+                try:
+                    self._sock.sendto(buf, addr)
+                except OSError as exc:  # full buffer, unreachable: drop, keep going
+                    self.stats["tx_errors"] += 1
+                    log.debug("sendto %s: %s", addr, exc)
+
+    def _send(self, msg) -> None:
+        self._send_all((msg,))
+
+    def statustext(self, severity: int, text: str) -> None:
+        """Send a STATUSTEXT now (chunked with id / chunk_seq when longer than 50 chars)."""
+        raw = text.encode("ascii", errors="replace")
+        if len(raw) <= 50:
+            self._send(self._tx.statustext_encode(severity, raw))
+            return
+        self._statustext_id = self._statustext_id % 0xFFFF + 1
+        chunks = [raw[i:i + 50] for i in range(0, len(raw), 50)]
+        for seq, chunk in enumerate(chunks):
+            self._send(self._tx.statustext_encode(severity, chunk, self._statustext_id, seq))
+
+    def _service(self, wall_now_s: float) -> None:
+        msgs = self.commander.messages
+        if msgs:
+            pending = list(msgs)
+            del msgs[:]
+            for severity, text in pending:
+                log.info("t=%.3f %s", self._t_s, text)
+                self.statustext(severity, text)
+        self._check_gcs(wall_now_s)
+        self._stream_params(wall_now_s)
+        stale = [a for a, w in self._peers.items() if wall_now_s - w > PEER_TIMEOUT_S]
+        if stale:
+            for a in stale:
+                del self._peers[a]
+            self._update_dests()
+
+    def _update_dests(self) -> None:
+        self._dests = list(dict.fromkeys([*self.outputs, *self._peers]))
+
+    # ------------------------------------------------------------------ telemetry
+    def _time_boot_ms(self) -> int:
+        return int(self._t_s * 1000.0) & 0xFFFFFFFF
+
+    def _time_usec(self) -> int:
+        return int(self._t_s * 1e6)
+
+    def _msg_heartbeat(self) -> list:
+        c = self.commander
+        base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED
+        base |= mavlink.MAV_MODE_FLAG_GUIDED_ENABLED  # every mode flies to positions
+        if c.mode != Mode.POSITION:
+            base |= mavlink.MAV_MODE_FLAG_AUTO_ENABLED  # the autopilot chooses the targets
+        if c.armed:
+            base |= mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+        if c.failsafe:
+            status = mavlink.MAV_STATE_CRITICAL
+        else:
+            status = mavlink.MAV_STATE_ACTIVE if c.armed else mavlink.MAV_STATE_STANDBY
+        return [self._tx.heartbeat_encode(mavlink.MAV_TYPE_QUADROTOR,
+                                          mavlink.MAV_AUTOPILOT_GENERIC, base,
+                                          c.mode.custom_mode, status, 3)]
+
+    def _msg_sys_status(self) -> list:
+        health = _SENSORS if self.commander.estimate_ok else _SENSORS & ~_ESTIMATE_SENSORS
+        return [self._tx.sys_status_encode(_SENSORS, _SENSORS, health, 0, _UINT16_MAX, -1, -1,
+                                           0, min(self.stats["rx_bad"], _UINT16_MAX),
+                                           0, 0, 0, 0)]
+
+    def _attitude_ned(self) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+        E = self.core.E
+        eul = _euler_ned_frd(E[cl.E_EUL], E[cl.E_EUL + 1], E[cl.E_EUL + 2])
+        return eul, _frd_from_flu(E[cl.E_OMEGA:cl.E_OMEGA + 3])
+
+    def _msg_attitude(self) -> list:
+        (r, p, y), (wx, wy, wz) = self._attitude_ned()
+        return [self._tx.attitude_encode(self._time_boot_ms(), r, p, y, wx, wy, wz)]
+
+    def _msg_attitude_quaternion(self) -> list:
+        eul, (wx, wy, wz) = self._attitude_ned()
+        q = _quat_from_euler(*eul)
+        return [self._tx.attitude_quaternion_encode(self._time_boot_ms(), *q, wx, wy, wz)]
+
+    def _msg_local_position(self) -> list:
+        E = self.core.E
+        x, y, z = _ned_from_enu(E[cl.E_POS:cl.E_POS + 3])
+        vx, vy, vz = _ned_from_enu(E[cl.E_VEL:cl.E_VEL + 3])
+        return [self._tx.local_position_ned_encode(self._time_boot_ms(), x, y, z, vx, vy, vz)]
+
+    def _geodetic(self, pos_enu_m) -> tuple[int, int, int]:
+        """ENU position -> (lat 1e7 deg, lon 1e7 deg, alt mm AMSL), WGS-84 via pymap3d (the
+        altitude is used as the height above the ellipsoid, as gcs_tools.geo does, so the
+        ground station's conversions are the exact inverse). Cached for an unchanged position
+        (pymap3d costs ~0.7 ms a call)."""
+        key = (float(pos_enu_m[0]), float(pos_enu_m[1]), float(pos_enu_m[2]))
+        if self._geo_cache is not None and self._geo_cache[0] == key:
+            return self._geo_cache[1]
+        lat0, lon0, alt0 = self.origin
+        lat, lon, alt = pymap3d.enu2geodetic(*key, lat0, lon0, alt0, deg=True)
+        out = (int(round(float(lat) * 1e7)), int(round(float(lon) * 1e7)),
+               int(round(float(alt) * 1000.0)))
+        self._geo_cache = (key, out)
+        return out
+
+    def _msg_global_position(self) -> list:
+        E = self.core.E
+        lat, lon, alt = self._geodetic(E[cl.E_POS:cl.E_POS + 3])
+        rel_mm = int(round((E[cl.E_POS + 2] - self.commander.home_enu_m[2]) * 1000.0))
+        vn, ve, vd = _ned_from_enu(E[cl.E_VEL:cl.E_VEL + 3])
+        hdg = _cdeg(_euler_ned_frd(0.0, 0.0, E[cl.E_EUL + 2])[2])
+        return [self._tx.global_position_int_encode(
+            self._time_boot_ms(), lat, lon, alt, rel_mm, int(round(vn * 100)),
+            int(round(ve * 100)), int(round(vd * 100)), hdg)]
+
+    def _msg_gps_raw(self) -> list:
+        E = self.core.E
+        lat, lon, alt = self._geodetic(E[cl.E_POS:cl.E_POS + 3])
+        vn, ve, _ = _ned_from_enu(E[cl.E_VEL:cl.E_VEL + 3])
+        speed = math.hypot(vn, ve)
+        cog = _cdeg(math.atan2(ve, vn)) if speed > 0.05 else _UINT16_MAX
+        return [self._tx.gps_raw_int_encode(
+            self._time_usec(), mavlink.GPS_FIX_TYPE_3D_FIX, lat, lon, alt, 50, 50,
+            min(int(round(speed * 100)), _UINT16_MAX - 1), cog, 12, alt, 10, 10, 10, 0, 0)]
+
+    def _msg_extended_sys_state(self) -> list:
+        return [self._tx.extended_sys_state_encode(mavlink.MAV_VTOL_STATE_UNDEFINED,
+                                                   int(self.commander.landed))]
+
+    def _msg_servo_output(self) -> list:
+        pwm = [int(round(1000.0 + 1000.0 * min(1.0, max(0.0, float(u))))) for u in self.core.u[:4]]
+        return [self._tx.servo_output_raw_encode(self._time_usec() & 0xFFFFFFFF, 0, *pwm,
+                                                 0, 0, 0, 0)]
+
+    def _msg_mission_current(self) -> list:
+        ex = self.commander.mission_executor
+        has = ex is not None and ex.has_mission()
+        state = mavlink.MISSION_STATE_UNKNOWN if has else mavlink.MISSION_STATE_NO_MISSION
+        return [self._tx.mission_current_encode(0, 0, state, 0)]
+
+    def _msg_named_values(self) -> list:
+        E, D, ms = self.core.E, self.core.D, self._time_boot_ms()
+        return [self._tx.named_value_float_encode(ms, name.encode("ascii"),
+                                                  float((E if src == "E" else D)[i]))
+                for name, src, i in NAMED_VALUES]
+
+    def _msg_home_position(self) -> list:
+        home = self.commander.home_enu_m
+        lat, lon, alt = self._geodetic(home)
+        x, y, z = _ned_from_enu(home)
+        return [self._tx.home_position_encode(lat, lon, alt, x, y, z, [1.0, 0.0, 0.0, 0.0],
+                                              0.0, 0.0, 0.0, self._time_usec())]
+
+    def _msg_autopilot_version(self) -> list:
+        try:
+            parts = [int(p) for p in metadata.version("qball-sitl").split(".")[:3]]
+        except (metadata.PackageNotFoundError, ValueError):
+            parts = [0, 0, 0]
+        parts += [0] * (3 - len(parts))
+        sw = (parts[0] << 24) | (parts[1] << 16) | (parts[2] << 8) | mavlink.FIRMWARE_VERSION_TYPE_DEV
+        uid = int.from_bytes(hashlib.blake2b(f"qball-sitl/{self.sysid}".encode(),
+                                             digest_size=8).digest(), "little")
+        return [self._tx.autopilot_version_encode(CAPABILITIES, sw, 0, 0, 0, [0] * 8, [0] * 8,
+                                                  [0] * 8, 0, 0, uid)]
+
+    def _param_value(self, index: int):
+        name = self.params.name_at(index)
+        return self._tx.param_value_encode(name.encode("ascii"), float(self.params.get(name)),
+                                           mavlink.MAV_PARAM_TYPE_REAL32, len(self.params), index)
+
+    # ------------------------------------------------------------------- receiving
+    def _new_parser(self):
+        rx = mavlink.MAVLink(None, srcSystem=self.sysid, srcComponent=self.compid)
+        rx.robust_parsing = True
+        return rx
+
+    def _on_datagram(self, data: bytes, addr: tuple[str, int], wall_now_s: float) -> None:
+        self.stats["rx_datagrams"] += 1
+        try:
+            msgs = self._rx.parse_buffer(data) or []
+        except Exception as exc:  # defensive: pymavlink raising on odd input
+            log.debug("parse error from %s: %s", addr, exc)
+            self._rx = self._new_parser()
+            self.stats["rx_bad"] += 1
+            return
+        bad = False
+        if self._rx.buf_len() > 0:  # a truncated frame: datagrams never continue each other
+            bad = True
+            self._rx = self._new_parser()
+        good = []
+        for m in msgs:
+            if isinstance(m, mavlink.MAVLink_bad_data):
+                bad = True
+            else:
+                good.append(m)
+        if bad:
+            self.stats["rx_bad"] += 1
+        if not good:
+            return
+        if addr not in self._peers:
+            if len(self._peers) >= MAX_PEERS:
+                del self._peers[min(self._peers, key=self._peers.get)]
+            self._peers[addr] = wall_now_s
+            self._update_dests()
+            log.info("t=%.3f GCS link: new peer %s:%d", self._t_s, *addr)
+        self._peers[addr] = wall_now_s
+        for m in good:
+            self.stats["rx_msgs"] += 1
+            if self._tlog is not None:
+                self._tlog.write(struct.pack(">Q", int(time.time() * 1e6)) + bytes(m.get_msgbuf()))
+            self._dispatch(m, wall_now_s)
+
+    def _dispatch(self, m, wall_now_s: float) -> None:
+        ts = getattr(m, "target_system", 0)
+        tc = getattr(m, "target_component", 0)
+        if ts not in (0, self.sysid) or tc not in (0, self.compid):
+            self.stats["rx_ignored"] += 1
+            return
+        handler = self._handlers.get(m.get_type())
+        if handler is None:
+            self.stats["rx_unhandled"] += 1
+            return
+        handler(m)
+
+    def _on_heartbeat(self, m) -> None:
+        if m.type == mavlink.MAV_TYPE_GCS:
+            self._gcs_last_wall = self._wall_s
+            if self.commander.gcs_lost:
+                self.commander.gcs_lost = False
+                log.warning("t=%.3f GCS heartbeat regained", self._t_s)
+                self.statustext(mavlink.MAV_SEVERITY_NOTICE, "GCS link regained")
+
+    def _check_gcs(self, wall_now_s: float) -> None:
+        if self._gcs_last_wall is None or self.commander.gcs_lost:
+            return
+        timeout = self.params.get("COM_GCS_TIMEOUT")
+        if wall_now_s - self._gcs_last_wall > timeout:
+            self.commander.gcs_lost = True
+            log.warning("t=%.3f GCS lost: no heartbeat for %.1f s wall (%.1f s sim at %gx)",
+                        self._t_s, timeout, timeout * self.speed_factor, self.speed_factor)
+            self.statustext(_SEV_WARNING, f"GCS heartbeat lost for {timeout:g} s")
+
+    # --------------------------------------------------------------------- commands
+    def _on_command(self, m) -> None:
+        is_int = m.get_type() == "COMMAND_INT"
+        if is_int:
+            p = [m.param1, m.param2, m.param3, m.param4, m.x, m.y, m.z]
+        else:
+            p = [m.param1, m.param2, m.param3, m.param4, m.param5, m.param6, m.param7]
+        p = [float(v) for v in p]
+        handler = self._commands.get(m.command)
+        self._followups = []
+        if handler is None:
+            result, reason = RESULT_UNSUPPORTED, f"command {m.command} unsupported"
+        else:
+            try:
+                result, reason = handler(p, m, is_int)
+            except Exception as exc:  # a bug must not kill the link: FAILED, and say why
+                log.exception("command %d failed", m.command)
+                result, reason = RESULT_FAILED, f"command {m.command} failed: {exc}"
+        self._ack(m.command, result, m)
+        if result not in (RESULT_ACCEPTED, RESULT_UNSUPPORTED):
+            self.statustext(_SEV_WARNING, reason)
+        followups, self._followups = self._followups, []
+        self._send_all(followups)
+
+    def _ack(self, command: int, result: int, m) -> None:
+        self._send(self._tx.command_ack_encode(command, result, 0, 0, m.get_srcSystem(),
+                                               m.get_srcComponent()))
+
+    @staticmethod
+    def _finite(p: Sequence[float], *indices: int) -> bool:
+        return all(math.isfinite(p[i]) for i in indices)
+
+    def _cmd_arm(self, p, m, is_int) -> tuple[int, str]:
+        if not self._finite(p, 0) or p[0] not in (0.0, 1.0):
+            return RESULT_DENIED, "arm/disarm: param1 must be 1 (arm) or 0 (disarm)"
+        return self.commander.request_arm(p[0] == 1.0, force=p[1] == FORCE_MAGIC)
+
+    def _cmd_takeoff(self, p, m, is_int) -> tuple[int, str]:
+        z = p[6]
+        if math.isinf(z):
+            return RESULT_DENIED, "takeoff: altitude must be finite"
+        if math.isnan(z):
+            return self.commander.request_takeoff(None)
+        home_up = float(self.commander.home_enu_m[2])
+        if not is_int:
+            alt = z  # a local-only vehicle: metres above home
+        elif m.frame in (mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT,
+                         mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT):
+            alt = z
+        elif m.frame in (mavlink.MAV_FRAME_GLOBAL, mavlink.MAV_FRAME_GLOBAL_INT):
+            alt = z - (self.origin[2] + home_up)
+        elif m.frame == mavlink.MAV_FRAME_LOCAL_ENU:
+            alt = z - home_up
+        elif m.frame == mavlink.MAV_FRAME_LOCAL_NED:
+            alt = -z - home_up
+        else:
+            return RESULT_DENIED, f"takeoff: frame {m.frame} unsupported"
+        if alt < 0.0:
+            return RESULT_DENIED, f"takeoff: altitude {alt:.2f} m is below home"
+        return self.commander.request_takeoff(alt if alt > 0.0 else None)  # 0: the default
+
+    def _request_mode(self, mode: Mode | None, reason: str) -> tuple[int, str]:
+        if mode is None:
+            return RESULT_DENIED, reason
+        return self.commander.request_mode(mode)
+
+    def _cmd_set_mode(self, p, m, is_int) -> tuple[int, str]:
+        return self._request_mode(*mode_from_do_set_mode(p))
+
+    def _on_set_mode(self, m) -> None:
+        if m.target_system != self.sysid:
+            self.stats["rx_ignored"] += 1
+            return
+        result, reason = self._request_mode(*mode_from_set_mode(m.base_mode, m.custom_mode))
+        self._ack(mavlink.MAVLINK_MSG_ID_SET_MODE, result, m)
+        if result != RESULT_ACCEPTED:
+            self.statustext(_SEV_WARNING, reason)
+
+    def _cmd_change_speed(self, p, m, is_int) -> tuple[int, str]:
+        if not self._finite(p, 0, 1):
+            return RESULT_DENIED, "change speed: param1 (type) and param2 (speed) must be finite"
+        name = {0.0: "MPC_XY_VEL_MAX", 1.0: "MPC_XY_VEL_MAX", 2.0: "MPC_Z_VEL_MAX_UP",
+                3.0: "MPC_LAND_SPEED"}.get(p[0])
+        if name is None:
+            return RESULT_DENIED, f"change speed: speed type {p[0]:g} unsupported"
+        if p[1] == -1.0:
+            return RESULT_ACCEPTED, "speed unchanged"
+        ok, msg = self.params.reset(name) if p[1] == -2.0 else self.params.set(name, p[1])
+        return (RESULT_ACCEPTED, msg) if ok else (RESULT_DENIED, f"change speed: {msg}")
+
+    def _msg_id(self, value: float) -> int | None:
+        return int(value) if math.isfinite(value) and value == int(value) and value >= 0 else None
+
+    def _cmd_request_message(self, p, m, is_int) -> tuple[int, str]:
+        msg_id = self._msg_id(p[0])
+        if msg_id is None or msg_id not in self._builders:
+            return RESULT_DENIED, f"request message: {p[0]:g} is not a message this link sends"
+        self._followups = self._builders[msg_id]()
+        return RESULT_ACCEPTED, ""
+
+    def _cmd_capabilities(self, p, m, is_int) -> tuple[int, str]:
+        self._followups = self._msg_autopilot_version()
+        return RESULT_ACCEPTED, ""
+
+    def _cmd_get_home(self, p, m, is_int) -> tuple[int, str]:
+        self._followups = self._msg_home_position()
+        return RESULT_ACCEPTED, ""
+
+    def _cmd_set_message_interval(self, p, m, is_int) -> tuple[int, str]:
+        msg_id = self._msg_id(p[0])
+        stream = self._streams.get(msg_id) if msg_id is not None else None
+        if stream is None:
+            return RESULT_DENIED, f"message interval: {p[0]:g} is not a telemetry stream"
+        us = p[1]
+        if not math.isfinite(us) or us < -1.0:
+            return RESULT_DENIED, "message interval: param2 must be -1, 0 or an interval in us"
+        if us == 0.0:
+            stream.interval_s = DEFAULT_INTERVALS_S[msg_id]
+        elif us == -1.0:
+            stream.interval_s = -1.0
+        else:
+            stream.interval_s = us * 1e-6
+        stream.next_s = self._t_s  # send at the next update
+        return RESULT_ACCEPTED, ""
+
+    def _cmd_get_message_interval(self, p, m, is_int) -> tuple[int, str]:
+        msg_id = self._msg_id(p[0])
+        if msg_id == HEARTBEAT:
+            us = 1_000_000
+        elif msg_id is not None and msg_id in self._streams:
+            iv = self._streams[msg_id].interval_s
+            us = int(round(iv * 1e6)) if iv > 0 else -1
+        else:
+            return RESULT_DENIED, f"message interval: {p[0]:g} is not a telemetry stream"
+        self._followups = [self._tx.message_interval_encode(msg_id, us)]
+        return RESULT_ACCEPTED, ""
+
+    # ------------------------------------------------------------------- parameters
+    def _on_param_request_list(self, m) -> None:
+        self._param_queue = deque(range(len(self.params)))
+
+    def _stream_params(self, wall_now_s: float) -> None:
+        if self._param_wall is not None:
+            dt = max(0.0, wall_now_s - self._param_wall)
+            self._param_tokens = min(float(PARAM_BURST), self._param_tokens + dt * PARAM_RATE_HZ)
+        self._param_wall = wall_now_s
+        while self._param_queue and self._param_tokens >= 1.0:
+            self._param_tokens -= 1.0
+            self._send(self._param_value(self._param_queue.popleft()))
+
+    def _on_param_request_read(self, m) -> None:
+        if m.param_index >= 0:
+            if m.param_index >= len(self.params):
+                self._send(self._tx.param_error_encode(
+                    m.get_srcSystem(), m.get_srcComponent(), b"", m.param_index,
+                    mavlink.MAV_PARAM_ERROR_DOES_NOT_EXIST))
+                return
+            self._send(self._param_value(m.param_index))
+            return
+        name = m.param_id
+        if name not in self.params:
+            self._send(self._tx.param_error_encode(
+                m.get_srcSystem(), m.get_srcComponent(), name.encode("ascii", "replace")[:16],
+                -1, mavlink.MAV_PARAM_ERROR_DOES_NOT_EXIST))
+            return
+        self._send(self._param_value(self.params.index(name)))
+
+    def _on_param_set(self, m) -> None:
+        name = m.param_id
+        if name not in self.params:
+            self._send(self._tx.param_error_encode(
+                m.get_srcSystem(), m.get_srcComponent(), name.encode("ascii", "replace")[:16],
+                -1, mavlink.MAV_PARAM_ERROR_DOES_NOT_EXIST))
+            self.statustext(_SEV_WARNING, f"unknown parameter {name}")
+            return
+        value = decode_param_value(float(m.param_value), m.param_type)
+        self._in_param_set = True
+        try:
+            ok, msg = self.params.set(name, value)
+        finally:
+            self._in_param_set = False
+        self._send(self._param_value(self.params.index(name)))  # new value, or the old one
+        if ok:
+            log.info("t=%.3f param %s", self._t_s, msg)
+        else:
+            log.warning("t=%.3f param refused: %s", self._t_s, msg)
+            self.statustext(_SEV_WARNING, msg)
+
+    def _on_param_changed(self, name: str, value: float) -> None:
+        if not self._in_param_set:  # changed by a command, a file, the application
+            self._send(self._param_value(self.params.index(name)))
+
+    # ------------------------------------------------------------- other messages
+    def _on_set_position_target(self, m) -> None:
+        if m.target_system != self.sysid:
+            self.stats["rx_ignored"] += 1
+            return
+        if m.coordinate_frame != mavlink.MAV_FRAME_LOCAL_NED:
+            self.stats["rx_rejected"] += 1
+            return
+        mask = m.type_mask
+        vals = [m.x, m.y, m.z, m.vx, m.vy, m.vz, m.afx, m.afy, m.afz, m.yaw]
+        used = [not mask & _IGNORE_POS] * 3 + [not mask & _IGNORE_VEL] * 3 \
+            + [not mask & _IGNORE_ACC] * 3 + [not mask & _IGNORE_YAW]
+        if any(u and not math.isfinite(v) for u, v in zip(used, vals)):
+            self.stats["rx_rejected"] += 1
+            return
+        c = self.commander
+        if mask & _IGNORE_POS:  # velocity / acceleration only: keep the current target
+            pos = np.array(c.target, dtype=float)
+        else:
+            pos = np.array(_enu_from_ned((m.x, m.y, m.z)))
+        vel = None if mask & _IGNORE_VEL else np.array(_enu_from_ned((m.vx, m.vy, m.vz)))
+        acc = None if mask & _IGNORE_ACC else np.array(_enu_from_ned((m.afx, m.afy, m.afz)))
+        yaw = None if mask & _IGNORE_YAW else _wrap_pi(0.5 * math.pi - m.yaw)
+        c.set_offboard_setpoint(pos, vel, acc, yaw)
+
+    def _on_ftp(self, m) -> None:
+        req = bytes(m.payload)
+        if len(req) < _FTP_HEADER.size:
+            self.stats["rx_rejected"] += 1
+            return
+        seq, session, opcode, _size, _req_op, _burst, _pad, offset = _FTP_HEADER.unpack_from(req)
+        if opcode == mavlink.MAV_FTP_OPCODE_RESETSESSION:
+            reply_op, data = mavlink.MAV_FTP_OPCODE_ACK, b""
+        else:
+            if opcode in _FTP_PATH_OPS:
+                err = mavlink.MAV_FTP_ERR_FILENOTFOUND
+            elif opcode in _FTP_SESSION_OPS:
+                err = mavlink.MAV_FTP_ERR_INVALIDSESSION
+            else:
+                err = mavlink.MAV_FTP_ERR_UNKNOWNCOMMAND
+            reply_op, data = mavlink.MAV_FTP_OPCODE_NAK, bytes([err])
+        payload = _FTP_HEADER.pack((seq + 1) & 0xFFFF, session, reply_op, len(data), opcode,
+                                   0, 0, offset) + data
+        payload += bytes(_FTP_PAYLOAD_LEN - len(payload))
+        self._send(self._tx.file_transfer_protocol_encode(0, m.get_srcSystem(),
+                                                          m.get_srcComponent(), list(payload)))
+
+    def _on_timesync(self, m) -> None:
+        if m.tc1 == 0:  # a request: answer with our (sim) clock in ns
+            self._send(self._tx.timesync_encode(int(self._t_s * 1e9), m.ts1))
+
+    def _on_mission_request_list(self, m) -> None:
+        # missions are not implemented yet: an honest empty list lets GCSs finish connecting
+        self._send(self._tx.mission_count_encode(m.get_srcSystem(), m.get_srcComponent(), 0,
+                                                 m.mission_type))
+
+    def _on_mission_count(self, m) -> None:
+        self._send(self._tx.mission_ack_encode(m.get_srcSystem(), m.get_srcComponent(),
+                                               mavlink.MAV_MISSION_UNSUPPORTED, m.mission_type))
+        self.statustext(_SEV_WARNING, "mission upload not supported yet")
+
+    def _on_mission_clear_all(self, m) -> None:
+        self._send(self._tx.mission_ack_encode(m.get_srcSystem(), m.get_srcComponent(),
+                                               mavlink.MAV_MISSION_ACCEPTED, m.mission_type))
