@@ -84,10 +84,16 @@ def paper_reference(t_s, onset_s, takeoff_start_s, out):
         out[6 + i] = acc[i] * rate * rate + vel[i] * drate
 
 
+@njit(cache=True)
+def _reference_rows(t_s, onset_s, takeoff_start_s, out):
+    for k in range(t_s.shape[0]):
+        paper_reference(t_s[k], onset_s, takeoff_start_s, out[k])
+
+
 def paper_reference_array(t_s: np.ndarray, onset_s: float = 0.0,
                           takeoff_start_s: float = 0.0) -> np.ndarray:
     """The reference at many times, shape (n, 10) (for plots and metrics)."""
-    out = np.empty((len(t_s), 10))
-    for k, t in enumerate(t_s):
-        paper_reference(float(t), onset_s, takeoff_start_s, out[k])
+    t = np.ascontiguousarray(t_s, dtype=np.float64)
+    out = np.empty((len(t), 10))
+    _reference_rows(t, float(onset_s), float(takeoff_start_s), out)
     return out

@@ -15,17 +15,19 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
+from numba import njit
 
 from autopilot.control import layout as cl
 from autopilot.control.params import variant_gains
-from autopilot.core import FlightCore
+from autopilot.core import FlightCore, core_step
 from autopilot.estimator import N_INPUT
 from autopilot.trajectory import paper_reference, paper_reference_array
 from sitl import layout as sl
 from sitl.params import SimConfig
 from sitl.runner import FlightLog, run_closed_loop
-from sitl.sensors import swing_angles
-from sitl.simulation import Simulator, swing_rates
+from sitl.dynamics import advance_and_sense
+from sitl.sensors import read_sensors, swing_angles, swing_rates
+from sitl.simulation import NOISE_BLOCK, Simulator
 
 assert N_INPUT == sl.N_SENS, "autopilot sensor-input layout must mirror the simulator's"
 
@@ -45,19 +47,63 @@ class PaperFlight:
     metrics: dict = field(default_factory=dict)
 
 
-def truth_estimate(X: np.ndarray, E: np.ndarray, rope_length_m: float) -> None:
+@njit(cache=True)
+def truth_estimate(X, E, rope_length_m):
     """Controller estimate vector from the simulator's true state (experiments only)."""
-    E[0:6] = X[0:6]
-    w, x, y, z = X[6:10]
+    for i in range(6):
+        E[i] = X[i]
+    w = X[6]
+    x = X[7]
+    y = X[8]
+    z = X[9]
     E[cl.E_EUL + 0] = math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
     E[cl.E_EUL + 1] = math.asin(max(-1.0, min(1.0, 2 * (w * y - z * x))))
     E[cl.E_EUL + 2] = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
-    E[cl.E_OMEGA:cl.E_OMEGA + 3] = X[10:13]
-    d = X[17:20] - X[0:3]
-    dd = X[20:23] - X[3:6]
-    E[cl.E_ALPHA], E[cl.E_BETA] = swing_angles(d[0], d[1], d[2])
-    E[cl.E_ALPHA_D], E[cl.E_BETA_D] = swing_rates(d, dd)
-    E[cl.E_TAUT] = 1.0 if X[19] > 1e-6 and np.linalg.norm(d) > rope_length_m - 0.01 else 0.0
+    for i in range(3):
+        E[cl.E_OMEGA + i] = X[10 + i]
+    dx = X[17] - X[0]
+    dy = X[18] - X[1]
+    dz = X[19] - X[2]
+    a, b = swing_angles(dx, dy, dz)
+    ad, bd = swing_rates(dx, dy, dz, X[20] - X[3], X[21] - X[4], X[22] - X[5])
+    E[cl.E_ALPHA] = a
+    E[cl.E_BETA] = b
+    E[cl.E_ALPHA_D] = ad
+    E[cl.E_BETA_D] = bd
+    dist = math.sqrt(dx * dx + dy * dy + dz * dz)
+    E[cl.E_TAUT] = 1.0 if X[19] > 1e-6 and dist > rope_length_m - 0.01 else 0.0
+
+
+@njit(cache=True)
+def _fly_kernel(X, P, W, TD, noise, MB, scratch, aux, S, SS, snoise, snoise_idx, sens,
+                ES, Q, C, G, E, D, R, u, n_ctrl, n_sub, dt_ctrl, onset_s, use_truth, rope_m,
+                t_log, x_log, a_log, u_log, d_log):
+    """The paper flight as one compiled loop: exactly the steps of ``run_closed_loop`` with
+    the flight core as controller (same kernels, same noise streams, same order), without
+    the Python call overhead. Returns (control steps flown, status, sensor noise index)."""
+    dt = P[sl.P_DT]
+    noise_idx = 0
+    for k in range(n_ctrl):
+        t = X[sl.X_STEP] * dt
+        paper_reference(t, onset_s, 0.0, R)
+        if use_truth:
+            truth_estimate(X, E, rope_m)
+        core_step(ES, Q, sens, C, G, R, dt_ctrl, u, D, E, True, not use_truth)
+        noise_idx, snoise_idx, status = advance_and_sense(
+            X, P, W, TD, noise, noise_idx, u, n_sub, aux, MB, scratch, S, SS, snoise,
+            snoise_idx, sens)
+        if status != 0:
+            return k, status, snoise_idx
+        t_log[k] = X[sl.X_STEP] * dt
+        for i in range(X.shape[0]):
+            x_log[k, i] = X[i]
+        for i in range(aux.shape[0]):
+            a_log[k, i] = aux[i]
+        for i in range(4):
+            u_log[k, i] = u[i]
+        for i in range(D.shape[0]):
+            d_log[k, i] = D[i]
+    return n_ctrl, 0, snoise_idx
 
 
 def paper_config(wind: str = "strong", seed: int = 0, **sections) -> SimConfig:
@@ -75,10 +121,14 @@ def paper_config(wind: str = "strong", seed: int = 0, **sections) -> SimConfig:
 def fly_paper(controller: str = "rbf", wind: str = "strong", seed: int = 0, *,
               onset_s: float = 0.0, swing_control: bool = True, estimator: str = "observer",
               control_rate_hz: float = 250.0, duration_s: float = PAPER_DURATION_S,
-              sim_overrides: dict | None = None, gain_overrides: dict | None = None) -> PaperFlight:
+              sim_overrides: dict | None = None, gain_overrides: dict | None = None,
+              compiled: bool = True) -> PaperFlight:
     """Fly the paper's scenario in-process and compute its metrics.
 
-    ``estimator``: "observer" (the autopilot's estimator from sensor frames) or "truth"."""
+    ``estimator``: "observer" (the autopilot's estimator from sensor frames) or "truth".
+    ``compiled``: run the whole flight as one compiled loop (same kernels, noise streams and
+    order as the Python loop of ``sitl.runner.run_closed_loop``, bit-identical results; the
+    tests check it); False runs the Python loop."""
     if estimator not in ("observer", "truth"):
         raise ValueError(f"estimator must be 'observer' or 'truth', got {estimator!r}")
     cfg = paper_config(wind, seed, **(sim_overrides or {}))
@@ -92,6 +142,13 @@ def fly_paper(controller: str = "rbf", wind: str = "strong", seed: int = 0, *,
     step = [0]
     use_truth = estimator == "truth"
     L_true = cfg.payload.rope_length_m  # truth means the simulated vehicle's own rope
+
+    if compiled:
+        log, diag = _fly_compiled(sim, core, n, onset_s, use_truth, L_true, control_rate_hz)
+        ref = paper_reference_array(log.t_s, onset_s)
+        flight = PaperFlight(controller, wind, seed, log, ref, diag)
+        flight.metrics = flight_metrics(log, ref, flight.diag)
+        return flight
 
     def ctrl(t_s: float, sens: np.ndarray) -> np.ndarray:
         paper_reference(t_s, onset_s, 0.0, R)
@@ -110,6 +167,60 @@ def fly_paper(controller: str = "rbf", wind: str = "strong", seed: int = 0, *,
     flight = PaperFlight(controller, wind, seed, log, ref, diag[:len(log.t_s)])
     flight.metrics = flight_metrics(log, ref, flight.diag)
     return flight
+
+
+def _fly_compiled(sim: Simulator, core: FlightCore, n: int, onset_s: float, use_truth: bool,
+                  rope_m: float, control_rate_hz: float) -> tuple[FlightLog, np.ndarray]:
+    n_sub = int(round(sim.cfg.sim.physics_rate_hz / control_rate_hz))
+    if n_sub < 1 or abs(sim.cfg.sim.physics_rate_hz / control_rate_hz - n_sub) > 1e-9:
+        raise ValueError(f"control_rate_hz = {control_rate_hz} must divide the physics rate")
+    # the physics noise stream continues exactly as Simulator.step would draw it: the rest of
+    # the current block, then whole blocks from the same generator
+    rows = n * n_sub
+    parts = [sim._noise[sim._noise_idx:]]
+    have = len(parts[0])
+    while have < rows:
+        blk = sim._rng_phys.standard_normal((NOISE_BLOCK, sl.N_NOISE))
+        parts.append(blk)
+        have += NOISE_BLOCK
+    noise = np.ascontiguousarray(np.concatenate(parts)) if len(parts) > 1 else parts[0]
+    # sensor noise: one row per read, same block-wise stream as Simulator.read_sensor_array
+    sblk = sim._snoise.shape[0]
+    sparts = [sim._snoise]
+    srows = sim._snoise_idx + n + 1
+    shave = sblk
+    while shave < srows:
+        sparts.append(sim._rng_sens.standard_normal((sblk, sl.N_SNOISE)))
+        shave += sblk
+    snoise = np.ascontiguousarray(np.concatenate(sparts)) if len(sparts) > 1 else sparts[0]
+    sidx = read_sensors(sim.X, sim.P, sim.S, sim.SS, sim.aux, sim.MB, snoise, sim._snoise_idx,
+                        sim.sensor_array)
+    t_log = np.empty(n)
+    x_log = np.empty((n, sl.N_STATE))
+    a_log = np.empty((n, sl.N_AUX))
+    u_log = np.empty((n, 4))
+    d_log = np.zeros((n, cl.N_DIAG))
+    k, status, sidx = _fly_kernel(
+        sim.X, sim.P, sim.W, sim.TD, noise, sim.MB, sim._scratch, sim.aux, sim.S, sim.SS,
+        snoise, sidx, sim.sensor_array, core.ES, core.Q, core.C, core.gains.array, core.E,
+        core.D, core.R, core.u, n, n_sub, core.dt_s, onset_s, use_truth, rope_m,
+        t_log, x_log, a_log, u_log, d_log)
+    # leave the simulator's stream bookkeeping where the Python path would have left it
+    used = k * n_sub + (n_sub if status else 0)
+    total = sim._noise_idx + used
+    if len(parts) > 1 and total >= NOISE_BLOCK:
+        blk_i = (total - NOISE_BLOCK) // NOISE_BLOCK + 1
+        sim._noise = parts[min(blk_i, len(parts) - 1)]
+        sim._noise_idx = total - NOISE_BLOCK * blk_i
+    else:
+        sim._noise_idx = total
+    sim._snoise = sparts[min(sidx // sblk, len(sparts) - 1)]
+    sim._snoise_idx = sidx - sblk * min(sidx // sblk, len(sparts) - 1)
+    error = None
+    if status:
+        error = f"t = {sim.t_s:.4f} s: {sl.STATUS_TEXT[status]} (compiled flight)"
+    log = FlightLog(t_s=t_log[:k], state=x_log[:k], aux=a_log[:k], u=u_log[:k], error=error)
+    return log, d_log[:k]
 
 
 def flight_metrics(log: FlightLog, ref: np.ndarray, diag: np.ndarray | None = None) -> dict:

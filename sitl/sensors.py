@@ -57,6 +57,21 @@ def swing_angles(dx, dy, dz):
 
 
 @njit(cache=True)
+def swing_rates(dx, dy, dz, vx, vy, vz):
+    """(alpha', beta') from the rope vector d = payload - vehicle and its rate d'."""
+    r2 = dy * dy + dz * dz
+    dist2 = dx * dx + r2
+    if r2 < 1e-18 or dist2 < 1e-18:
+        return 0.0, 0.0
+    # alpha = atan2(dy, -dz); beta = asin(dx / |d|)
+    alpha_rate = (vy * (-dz) - dy * (-vz)) / r2
+    dist = math.sqrt(dist2)
+    ddist = (dx * vx + dy * vy + dz * vz) / dist
+    beta_rate = (vx * dist - dx * ddist) / (dist * math.sqrt(r2))
+    return alpha_rate, beta_rate
+
+
+@njit(cache=True)
 def read_sensors(X, P, S, SS, aux, MB, noise, noise_idx, out):
     """Fill the sensor frame ``out`` for the current state. Consumes one row of ``noise``
     (N_SNOISE standard normals). Returns the new noise index."""

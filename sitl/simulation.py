@@ -21,7 +21,7 @@ import numpy as np
 from . import layout as ly
 from .dynamics import SCRATCH_ROWS, advance, advance_and_sense, rhs, rope_is_taut
 from .params import ConfigError, GustParams, SimConfig, build_section, load_config
-from .sensors import read_sensors, swing_angles
+from .sensors import read_sensors, swing_angles, swing_rates
 from .turbulence import dryden_discrete, mil_8785c_low_altitude
 
 log = logging.getLogger(__name__)
@@ -361,7 +361,7 @@ class Simulator:
         d = X[ly.X_PPOS:ly.X_PPOS + 3] - X[ly.X_POS:ly.X_POS + 3]
         dd = X[ly.X_PVEL:ly.X_PVEL + 3] - X[ly.X_VEL:ly.X_VEL + 3]
         alpha, beta = swing_angles(d[0], d[1], d[2])
-        alpha_rate, beta_rate = swing_rates(d, dd)
+        alpha_rate, beta_rate = swing_rates(d[0], d[1], d[2], dd[0], dd[1], dd[2])
         return Truth(
             t_s=self.t_s,
             pos_enu_m=X[0:3].copy(),
@@ -448,19 +448,3 @@ class Simulator:
                 "direction_to_deg": math.degrees(self.W[ly.W_DIR]),
                 "turbulence_scale": self._turb_scale,
                 "onset_s": float(self.W[ly.W_ONSET])}
-
-
-def swing_rates(d: np.ndarray, dd: np.ndarray) -> tuple[float, float]:
-    """(alpha', beta') from the rope vector d = payload - vehicle and its rate."""
-    dx, dy, dz = d
-    vx, vy, vz = dd
-    r2 = dy * dy + dz * dz
-    dist2 = dx * dx + r2
-    if r2 < 1e-18 or dist2 < 1e-18:
-        return 0.0, 0.0
-    # alpha = atan2(dy, -dz); beta = asin(dx/|d|)
-    alpha_rate = (vy * (-dz) - dy * (-vz)) / r2
-    dist = math.sqrt(dist2)
-    ddist = (dx * vx + dy * vy + dz * vz) / dist
-    beta_rate = (vx * dist - dx * ddist) / (dist2 * math.sqrt(r2) / dist)
-    return alpha_rate, beta_rate

@@ -74,6 +74,7 @@ removes the small errors of the matrix exponential and of rounding ``phi``, whic
 """
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -264,6 +265,7 @@ def _chol_lower(mat: np.ndarray) -> np.ndarray:
     return np.linalg.cholesky(mat)
 
 
+@functools.lru_cache(maxsize=256)
 def dryden_discrete(scales: DrydenScales, airspeed_m_s: float, dt_s: float) -> DrydenDiscrete:
     """Exactly discretised Dryden filter for the advection speed ``airspeed_m_s`` (> 0; callers
     clamp to a small minimum such as 0.5 m/s) and the step ``dt_s`` (> 0).
