@@ -1,0 +1,201 @@
+"""``qball-sitl``: the QBall2 + payload simulator behind a MAVLink HIL link.
+
+    qball-sitl [--config FILE.toml] [--instance I] [--speed X|max] [--hil-rate HZ]
+               [--bind 127.0.0.1] [--seed N] [--log-level LEVEL]
+
+Instance ``I`` listens for its autopilot on UDP 4560+I (HIL) and for wind/gust control on
+UDP 14560+I (MAVLink system id 1+I); see :mod:`sitl.bridge` for the protocol. Exit codes:
+0 after SIGINT/SIGTERM, 1 when the simulation or the network failed, 2 for a bad command line
+or configuration (the message names the field).
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+import signal
+import sys
+import threading
+
+from .params import ConfigError, load_config
+
+PROG = "qball-sitl"
+log = logging.getLogger("sitl.cli")
+
+
+def _speed(text: str) -> float:
+    if text.strip().lower() in ("max", "inf", "unpaced"):
+        return math.inf
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number > 0 or 'max', got {text!r}") from None
+    if not (math.isfinite(v) and v > 0):
+        raise argparse.ArgumentTypeError(f"expected a number > 0 or 'max', got {text!r}")
+    return v
+
+
+def _positive(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}") from None
+    if not (math.isfinite(v) and v > 0):
+        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}")
+    return v
+
+
+def _origin(text: str) -> tuple[float, ...]:
+    try:
+        parts = tuple(float(p) for p in text.split(","))
+    except ValueError:
+        parts = ()
+    if len(parts) not in (2, 3):
+        raise argparse.ArgumentTypeError(
+            f"expected LAT,LON or LAT,LON,ALT in deg/deg/m, got {text!r}")
+    return parts
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog=PROG,
+        description="Simulate a Quanser QBall2 with a rope-suspended payload in wind and serve "
+                    "it to an autopilot over MAVLink HIL (lockstep: one HIL step per "
+                    "HIL_ACTUATOR_CONTROLS). Wind and gusts are set live through SIM_* "
+                    "parameters on the sim-control endpoint, e.g. "
+                    "'mavproxy.py --master=udpout:127.0.0.1:14560' then "
+                    "'param set SIM_WIND_SPD 6.7'.",
+        epilog="Ports: HIL 4560+I, sim-control 14560+I, system id 1+I. The SITL waits for the "
+               "autopilot's HEARTBEAT on the HIL port before sending sensor data.")
+    p.add_argument("--config", metavar="FILE.toml",
+                   help="simulator configuration (TOML; sections as in sitl.params). "
+                        "Default: the QBall2 of the paper at rest on the ground, payload under it")
+    p.add_argument("--instance", type=int, default=0, metavar="I",
+                   help="vehicle instance: offsets both ports by I, system id 1+I (default 0)")
+    p.add_argument("--speed", type=_speed, default=1.0, metavar="X|max",
+                   help="sim time = wall time * X (default 1 = real time); 'max' runs unpaced, "
+                        "as fast as the autopilot answers")
+    p.add_argument("--hil-rate", type=_positive, default=250.0, metavar="HZ",
+                   help="HIL frames per second of sim time; must divide the physics rate "
+                        "(default 250 with 1000 Hz physics)")
+    p.add_argument("--state-rate", type=_positive, default=None, metavar="HZ",
+                   help="HIL_STATE_QUATERNION (truth) rate, dividing the HIL rate (default: "
+                        "every HIL frame)")
+    p.add_argument("--bind", default="127.0.0.1", metavar="ADDR",
+                   help="address to listen on (default 127.0.0.1; another interface only "
+                        "when you mean it)")
+    p.add_argument("--hil-port", type=int, default=None, metavar="PORT",
+                   help="HIL port (default 4560+I)")
+    p.add_argument("--sim-port", type=int, default=None, metavar="PORT",
+                   help="sim-control port (default 14560+I)")
+    p.add_argument("--seed", type=int, default=None, metavar="N",
+                   help="random seed of turbulence and sensor noise (default: sim.seed of the "
+                        "config, 0)")
+    p.add_argument("--origin", type=_origin, default=None, metavar="LAT,LON[,ALT]",
+                   help="geodetic position of the world origin for HIL_STATE_QUATERNION "
+                        "(default 47.397742,8.545594 and environment.ground_altitude_amsl_m)")
+    p.add_argument("--resend-ms", type=_positive, default=20.0, metavar="MS",
+                   help="re-send the current frame after this much wall time without an "
+                        "answer (default 20, at least 5 HIL periods)")
+    p.add_argument("--link-timeout", type=_positive, default=1.0, metavar="S",
+                   help="report the HIL link lost after this much wall time without any "
+                        "packet from the autopilot (default 1)")
+    p.add_argument("--log-level", default="INFO",
+                   choices=("DEBUG", "INFO", "WARNING", "ERROR"),
+                   help="logging level (default INFO)")
+    return p
+
+
+class _SimTimeFilter(logging.Filter):
+    """Stamps every record with ``sim_t``: the simulator's time in s (0 before it exists)."""
+
+    def __init__(self, holder: dict):
+        super().__init__()
+        self._holder = holder
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        sim = self._holder.get("sim")
+        record.sim_t = float(sim.t_s) if sim is not None else 0.0
+        return True
+
+
+def _error(msg: str) -> int:
+    print(f"{PROG}: error: {msg}", file=sys.stderr)
+    return 2
+
+
+def main(argv: list[str] | None = None) -> int:
+    try:
+        args = build_parser().parse_args(argv)
+    except SystemExit as exc:  # --help (0) or a usage error (2)
+        return exc.code if isinstance(exc.code, int) else 2
+
+    holder: dict = {"sim": None}
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(logging.Formatter(
+        "%(asctime)s t=%(sim_t).3fs %(levelname)s %(name)s: %(message)s"))
+    handler.addFilter(_SimTimeFilter(holder))
+    root = logging.getLogger()
+    old_level = root.level
+    root.setLevel(args.log_level)
+    root.addHandler(handler)
+    try:
+        return _run(args, holder)
+    finally:
+        root.removeHandler(handler)
+        root.setLevel(old_level)
+
+
+def _run(args, holder: dict) -> int:
+    try:
+        cfg = load_config(args.config)
+        if args.seed is not None:
+            cfg = cfg.replace(sim={"seed": args.seed})
+    except ConfigError as exc:
+        return _error(str(exc))
+
+    # the simulator's kernels are compiled (or loaded from the cache) on this import
+    from . import frames
+    from .bridge import BridgeConfig, SitlBridge
+    from .simulation import Simulator
+
+    origin = None
+    try:
+        if args.origin is not None:
+            lat, lon = args.origin[0], args.origin[1]
+            alt = (args.origin[2] if len(args.origin) == 3
+                   else cfg.environment.ground_altitude_amsl_m)
+            origin = frames.GeoOrigin(lat, lon, alt)
+        bcfg = BridgeConfig(instance=args.instance, bind=args.bind, hil_port=args.hil_port,
+                            sim_port=args.sim_port, hil_rate_hz=args.hil_rate,
+                            state_rate_hz=args.state_rate, speed=args.speed,
+                            resend_timeout_s=args.resend_ms / 1000.0,
+                            link_lost_timeout_s=args.link_timeout, origin=origin)
+        bcfg.validate(cfg.sim.physics_rate_hz)
+        sim = Simulator(cfg)
+    except (ConfigError, ValueError) as exc:
+        return _error(str(exc))
+    holder["sim"] = sim
+    try:
+        bridge = SitlBridge(sim, bcfg)
+    except OSError as exc:
+        log.error("%s", exc.strerror or exc)
+        return 1
+
+    previous = {}
+    if threading.current_thread() is threading.main_thread():
+        def _on_signal(signum, _frame):
+            log.info("%s: stopping", signal.Signals(signum).name)
+            bridge.stop()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            previous[sig] = signal.signal(sig, _on_signal)
+    try:
+        return bridge.run()
+    finally:
+        bridge.close()
+        for sig, h in previous.items():
+            signal.signal(sig, h)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,855 @@
+"""qball-sitl over real UDP: the HIL lockstep link and the sim-control endpoint.
+
+Each test starts ``python -m sitl.cli`` as a subprocess on free loopback ports. A test
+autopilot written with raw pymavlink over a UDP socket plays the flight stack: it sends
+HEARTBEAT, then answers each HIL_SENSOR with HIL_ACTUATOR_CONTROLS echoing its time_usec. A
+test GCS talks to the sim-control endpoint. Every wait is bounded in count and wall time, and
+every subprocess is killed in the fixture's finalizer.
+
+The first section checks the frame conversions and the fast MAVLink framing in-process.
+"""
+from __future__ import annotations
+
+import math
+import os
+import random
+import re
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
+
+from sitl import frames  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[2]
+HIL_STEP_US = 4000  # 250 Hz HIL
+FIELDS_UPDATED = 0x7 | 0x38 | 0x1C0 | 0x1A00
+ARMED = mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+SIM_PARAM_NAMES = {"SIM_WIND_SPD", "SIM_WIND_DIR", "SIM_WIND_TURB", "SIM_WIND_T0",
+                   "SIM_GUST_PEAK", "SIM_GUST_DIR", "SIM_GUST_RISE", "SIM_GUST_HOLD",
+                   "SIM_GUST_NOW"}
+STARTUP_S = 60.0  # the first start may compile the physics kernels
+
+
+# ================================================================================================
+# frames: exact round trips and direction checks
+# ================================================================================================
+
+def _rng_quat(rng: np.random.Generator) -> np.ndarray:
+    q = rng.standard_normal(4)
+    return q / np.linalg.norm(q)
+
+
+def _R(q) -> np.ndarray:
+    w, x, y, z = q
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+    ])
+
+
+R_NED_FROM_ENU = np.array([[0.0, 1, 0], [1, 0, 0], [0, 0, -1]])
+R_FLU_FROM_FRD = np.diag([1.0, -1, -1])
+
+
+def test_vector_conversions_round_trip_exactly_and_point_the_right_way():
+    rng = np.random.default_rng(1)
+    for v in rng.standard_normal((200, 3)) * 100:
+        assert frames.ned_to_enu(frames.enu_to_ned(v)) == tuple(v)
+        assert frames.frd_to_flu(frames.flu_to_frd(v)) == tuple(v)
+        np.testing.assert_array_equal(frames.enu_to_ned(v), R_NED_FROM_ENU @ v)
+        np.testing.assert_array_equal(frames.flu_to_frd(v), R_FLU_FROM_FRD @ v)
+    # Given a velocity to the north (ENU +y), When converted, Then NED x (north) is positive
+    assert frames.enu_to_ned((0.0, 2.0, 0.0)) == (2.0, 0.0, -0.0)
+    # up in ENU is negative down in NED; a left body axis is a negative right one
+    assert frames.enu_to_ned((0.0, 0.0, 3.0))[2] == -3.0
+    assert frames.flu_to_frd((0.0, 1.0, 9.81)) == (0.0, -1.0, -9.81)
+
+
+def test_quaternion_conversion_matches_the_rotation_matrices_and_round_trips():
+    rng = np.random.default_rng(2)
+    for _ in range(500):
+        q = _rng_quat(rng)
+        q_ned = np.array(frames.quat_enu_flu_to_ned_frd(q))
+        assert abs(np.linalg.norm(q_ned) - 1.0) < 1e-15
+        # R_ned_frd = R_ned_from_enu R_enu_flu R_flu_from_frd
+        np.testing.assert_allclose(_R(q_ned), R_NED_FROM_ENU @ _R(q) @ R_FLU_FROM_FRD, atol=1e-15)
+        np.testing.assert_allclose(frames.quat_ned_frd_to_enu_flu(q_ned), q, rtol=0, atol=5e-16)
+        # a body vector rotated to the world agrees in both frame pairs
+        v_flu = rng.standard_normal(3)
+        v_enu = _R(q) @ v_flu
+        np.testing.assert_allclose(_R(q_ned) @ frames.flu_to_frd(v_flu), frames.enu_to_ned(v_enu),
+                                   atol=1e-14)
+        np.testing.assert_allclose(frames.rotate_world_to_body(q, v_enu), v_flu, atol=1e-14)
+
+
+def test_identity_attitude_faces_east_which_is_ned_yaw_90_deg():
+    q = frames.quat_enu_flu_to_ned_frd((1.0, 0.0, 0.0, 0.0))
+    yaw = math.atan2(2 * (q[0] * q[3] + q[1] * q[2]), 1 - 2 * (q[2] ** 2 + q[3] ** 2))
+    assert yaw == pytest.approx(math.pi / 2, abs=1e-15)
+    # facing north in ENU (yaw +90 deg, counter-clockwise) is NED yaw 0
+    c = math.cos(math.pi / 4)
+    q = frames.quat_enu_flu_to_ned_frd((c, 0.0, 0.0, c))
+    np.testing.assert_allclose(q, (1.0, 0.0, 0.0, 0.0), atol=1e-15)
+
+
+def test_wind_direction_conversions():
+    # Given ArduPilot's "from" compass directions, Then the direction blown toward (ENU deg)
+    cases = {0.0: -90.0, 90.0: -180.0, 180.0: 90.0, 270.0: 0.0, 225.0: 45.0}
+    for compass_from, to_enu in cases.items():
+        assert frames.direction_to_deg_from_compass_from(compass_from) == pytest.approx(to_enu)
+        back = frames.compass_from_deg_from_direction_to(to_enu)
+        assert back == pytest.approx(compass_from % 360)
+    for d in np.linspace(0.0, 359.9, 1000):
+        to_enu = frames.direction_to_deg_from_compass_from(d)
+        back = frames.compass_from_deg_from_direction_to(to_enu)
+        assert abs((back - d + 180) % 360 - 180) < 1e-12
+
+
+def test_geodetic_fast_path_matches_pymap3d_and_round_trips():
+    rng = np.random.default_rng(3)
+    for origin in (frames.DEFAULT_ORIGIN, frames.GeoOrigin(-35.363261, 149.165230, 584.0),
+                   frames.GeoOrigin(0.0, 179.9999, 0.0), frames.GeoOrigin(89.5, -10.0, 2000.0)):
+        fast = frames.LocalGeodetic(origin)
+        for p in rng.uniform([-500, -500, -20], [500, 500, 300], size=(100, 3)):
+            ref = frames.enu_to_geodetic(p, origin)
+            got = fast.enu_to_geodetic(*p)
+            assert got[0] == pytest.approx(ref[0], abs=1e-10)
+            assert abs((got[1] - ref[1] + 180) % 360 - 180) < 1e-10
+            assert got[2] == pytest.approx(ref[2], abs=1e-6)
+            np.testing.assert_allclose(frames.geodetic_to_enu(*ref, origin), p, atol=1e-6)
+    # north is a larger latitude, east a larger longitude, up a larger altitude
+    o = frames.DEFAULT_ORIGIN
+    lat, lon, alt = frames.LocalGeodetic(o).enu_to_geodetic(1.0, 2.0, 3.0)
+    assert lat > o.lat_deg and lon > o.lon_deg and alt == pytest.approx(o.alt_m + 3.0, abs=1e-5)
+    with pytest.raises(ValueError, match="lat_deg"):
+        frames.GeoOrigin(91.0, 0.0, 0.0)
+
+
+# ================================================================================================
+# fast MAVLink framing == pymavlink
+# ================================================================================================
+
+def test_fast_encoder_is_byte_identical_to_pymavlink():
+    from sitl.bridge import _Encoder
+    rng = random.Random(4)
+    mav = mavlink.MAVLink(None, srcSystem=3, srcComponent=25)
+    for _ in range(200):
+        f = [rng.uniform(-1e3, 1e3) for _ in range(30)]
+        t = rng.randrange(0, 2 ** 40)
+        seq = rng.randrange(256)
+        mav.seq = seq
+        cases = [
+            (mavlink.MAVLink_hil_sensor_message(t, *f[:13], 0x1BFF, 0),
+             (t, *f[:13], 0x1BFF, 0)),
+            (mavlink.MAVLink_hil_state_quaternion_message(
+                t, f[:4], f[4], f[5], f[6], 473977420, -85455940, 488000, -3, 250, 0, 100, 0,
+                -1000, 0, 7), (t, *f[:4], f[4], f[5], f[6], 473977420, -85455940, 488000, -3,
+                               250, 0, 100, 0, -1000, 0, 7)),
+            (mavlink.MAVLink_att_pos_mocap_message(t, f[:4], f[4], f[5], 0.0, [0.0] * 21),
+             (t, *f[:4], f[4], f[5], 0.0, *([0.0] * 21))),
+            (mavlink.MAVLink_debug_vect_message(b"PAYLOAD", t, f[0], f[1], 0.0),
+             (t, f[0], f[1], 0.0, b"PAYLOAD")),
+            (mavlink.MAVLink_debug_vect_message(b"PAYLOAD", 0, 0.0, 0.0, 0.0),
+             (0, 0.0, 0.0, 0.0, b"PAYLOAD")),
+        ]
+        for msg, values in cases:
+            mav.seq = seq
+            assert _Encoder(type(msg), 3, 25).encode(seq, *values) == msg.pack(mav)
+
+
+def test_fast_actuator_decode_matches_pymavlink():
+    from sitl.bridge import BridgeConfig, SitlBridge
+    from sitl.simulation import Simulator
+    bridge = SitlBridge(Simulator(), BridgeConfig(hil_port=0, sim_port=0))
+    try:
+        mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+        peer = ("127.0.0.1", 5)
+        bridge._peer = peer
+        for controls, mode in (([0.557] * 4, ARMED), ([0.0, 0.25, 1.0, 0.5], ARMED),
+                               ([0.9] * 4, 0), ([0.0] * 4, ARMED)):
+            buf = mavlink.MAVLink_hil_actuator_controls_message(
+                12000, controls + [0.0] * 12, mode, 1).pack(mav)
+            bridge._outstanding_us = 12000
+            assert bridge._on_hil(buf, peer) is True
+            want = np.float32(controls) if mode & ARMED else np.zeros(4)
+            np.testing.assert_array_equal(bridge._u, want)
+            # the same message again: stale, ignored
+            assert bridge._on_hil(buf, peer) is False
+        assert bridge.hil_counters.stale == 4
+        # Given a corrupted CRC, Then it is counted and does not answer the frame
+        bad = bytearray(buf)
+        bad[-1] ^= 0xFF
+        bridge._outstanding_us = 12000
+        assert bridge._on_hil(bytes(bad), peer) is False
+        assert bridge.hil_counters.bad_crc == 1
+        # MAVLink 1 framing goes through pymavlink and answers too
+        mav1 = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+        buf1 = mavlink.MAVLink_hil_actuator_controls_message(
+            12000, [0.3] * 16, ARMED, 1).pack(mav1, force_mavlink1=True)
+        assert bridge._on_hil(buf1, peer) is True
+        np.testing.assert_array_equal(bridge._u, np.float32([0.3] * 4))
+    finally:
+        bridge.close()
+
+
+# ================================================================================================
+# harness: the SITL subprocess, a test autopilot, a test GCS
+# ================================================================================================
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class SitlProcess:
+    """``python -m sitl.cli`` on free ports, its stderr collected by a reader thread."""
+
+    def __init__(self, args: list[str], tmp_path: Path, config: str | None = None):
+        self.hil_port = free_udp_port()
+        self.sim_port = free_udp_port()
+        cmd = [sys.executable, "-m", "sitl.cli", "--hil-port", str(self.hil_port),
+               "--sim-port", str(self.sim_port)]
+        if config is not None:
+            path = tmp_path / "sitl.toml"
+            path.write_text(config)
+            cmd += ["--config", str(path)]
+        self.proc = subprocess.Popen(cmd + args, cwd=REPO, stdin=subprocess.DEVNULL,
+                                     stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                                     text=True)
+        self.lines: list[str] = []
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+
+    def _read(self) -> None:
+        for line in self.proc.stderr:
+            self.lines.append(line.rstrip("\n"))
+
+    @property
+    def log(self) -> str:
+        return "\n".join(self.lines)
+
+    def wait_log(self, pattern: str, timeout: float = 5.0) -> str:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            for line in list(self.lines):
+                if re.search(pattern, line):
+                    return line
+            time.sleep(0.01)
+        raise AssertionError(f"no log line matching {pattern!r} in {timeout} s:\n{self.log}")
+
+    def stop(self, sig=signal.SIGTERM, timeout: float = 2.0) -> tuple[int, float]:
+        """Send ``sig``; returns (exit code, seconds until it exited)."""
+        t0 = time.monotonic()
+        self.proc.send_signal(sig)
+        code = self.proc.wait(timeout)
+        self._reader.join(2.0)
+        return code, time.monotonic() - t0
+
+    def kill(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait(5.0)
+        self._reader.join(2.0)
+
+
+@pytest.fixture
+def start_sitl(tmp_path):
+    """Factory ``start_sitl(*args, config=TOML)`` -> SitlProcess; all killed at teardown."""
+    procs: list[SitlProcess] = []
+
+    def _start(*args: str, config: str | None = None) -> SitlProcess:
+        p = SitlProcess(list(args), tmp_path, config)
+        procs.append(p)
+        return p
+
+    yield _start
+    for p in procs:
+        p.kill()
+        print(f"--- qball-sitl {' '.join(p.proc.args[3:])} ---\n{p.log}")  # shown on failure
+
+
+@dataclass
+class Frame:
+    sensor: object
+    state: object = None
+    mocap: object = None
+    debug: object = None
+
+    @property
+    def time_usec(self) -> int:
+        return self.sensor.time_usec
+
+
+@dataclass
+class TestAutopilot:
+    """Plays the autopilot on the HIL link with raw pymavlink over a UDP socket."""
+    hil_port: int
+    sock: socket.socket = field(init=False)
+    current: Frame | None = field(init=False, default=None)
+
+    __test__ = False  # not a test class
+
+    def __post_init__(self):
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.peer = ("127.0.0.1", self.hil_port)
+        self.mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+        self.mav.robust_parsing = True
+        self.pending: deque = deque()
+        self._partial = Frame(sensor=None)
+
+    def close(self):
+        self.sock.close()
+
+    def send(self, msg) -> bytes:
+        buf = msg.pack(self.mav)
+        self.mav.seq = (self.mav.seq + 1) & 0xFF
+        self.sock.sendto(buf, self.peer)
+        return buf
+
+    def send_raw(self, buf: bytes) -> None:
+        self.sock.sendto(buf, self.peer)
+
+    def heartbeat(self) -> None:
+        self.send(mavlink.MAVLink_heartbeat_message(
+            mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_GENERIC, 0, 0,
+            mavlink.MAV_STATE_STANDBY, 3))
+
+    def recv_msg(self, timeout: float):
+        """The next MAVLink message, or None after ``timeout`` s."""
+        deadline = time.monotonic() + timeout
+        while not self.pending:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                return None
+            self.sock.settimeout(left)
+            try:
+                data, _ = self.sock.recvfrom(65535)
+            except socket.timeout:
+                return None
+            for m in self.mav.parse_buffer(data) or []:
+                if m.get_type() != "BAD_DATA":
+                    self.pending.append(m)
+        return self.pending.popleft()
+
+    def next_frame(self, timeout: float = 5.0, after_us: int | None = None) -> Frame | None:
+        """The next complete frame (ending with HIL_SENSOR), skipping frames whose time_usec
+        is <= after_us (re-sends); None after ``timeout``."""
+        deadline = time.monotonic() + timeout
+        for _ in range(100000):
+            m = self.recv_msg(max(0.0, deadline - time.monotonic()))
+            if m is None:
+                return None
+            kind = m.get_type()
+            f = self._partial
+            if kind == "HIL_STATE_QUATERNION":
+                f.state = m
+            elif kind == "ATT_POS_MOCAP":
+                f.mocap = m
+            elif kind == "DEBUG_VECT":
+                f.debug = m
+            elif kind == "HIL_SENSOR":
+                f.sensor = m
+                self._partial = Frame(sensor=None)
+                if after_us is None or m.time_usec > after_us:
+                    return f
+        raise AssertionError("next_frame: too many messages")
+
+    def connect(self, timeout: float = STARTUP_S) -> Frame:
+        """HEARTBEAT until the first frame arrives (the SITL may still be starting)."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            self.heartbeat()
+            f = self.next_frame(timeout=0.25)
+            if f is not None:
+                self.current = f
+                return f
+        raise AssertionError("the SITL sent no HIL frame")
+
+    def answer(self, time_usec: int, u=(0.0, 0.0, 0.0, 0.0), armed: bool = True,
+               lockstep: bool = True) -> bytes:
+        return self.send(mavlink.MAVLink_hil_actuator_controls_message(
+            time_usec, list(u) + [0.0] * 12, ARMED if armed else 0, 1 if lockstep else 0))
+
+    def fly(self, n: int, u=(0.0, 0.0, 0.0, 0.0), armed: bool = True) -> list[Frame]:
+        """Answer the current frame and each following one, n times; returns the n new frames
+        (each the answer to the previous one). Asserts exact lockstep."""
+        out = []
+        for _ in range(n):
+            t = self.current.time_usec
+            self.answer(t, u, armed)
+            f = self.next_frame(after_us=t)
+            assert f is not None, f"no frame after answering t = {t} us"
+            assert f.time_usec == t + HIL_STEP_US, f"stepped {t} -> {f.time_usec} us"
+            out.append(f)
+            self.current = f
+        return out
+
+    def frames_without_answer(self, wall_s: float) -> list[Frame]:
+        """Everything that arrives in ``wall_s`` while not answering."""
+        out = []
+        deadline = time.monotonic() + wall_s
+        while True:
+            f = self.next_frame(timeout=max(0.0, deadline - time.monotonic()))
+            if f is None:
+                return out
+            out.append(f)
+
+
+@pytest.fixture
+def autopilots():
+    made: list[TestAutopilot] = []
+
+    def _make(port: int) -> TestAutopilot:
+        ap = TestAutopilot(port)
+        made.append(ap)
+        return ap
+
+    yield _make
+    for ap in made:
+        ap.close()
+
+
+class TestGcs:
+    """A ground station on the sim-control endpoint."""
+
+    __test__ = False
+
+    def __init__(self, port: int):
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.peer = ("127.0.0.1", port)
+        self.mav = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
+        self.mav.robust_parsing = True
+
+    def close(self):
+        self.sock.close()
+
+    def send(self, msg) -> None:
+        buf = msg.pack(self.mav)
+        self.mav.seq = (self.mav.seq + 1) & 0xFF
+        self.sock.sendto(buf, self.peer)
+
+    def heartbeat(self) -> None:
+        self.send(mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_GCS,
+                                                    mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0, 3))
+
+    def recv(self, kind: str, timeout: float = 3.0, where=lambda m: True):
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            self.sock.settimeout(max(1e-3, deadline - time.monotonic()))
+            try:
+                data, _ = self.sock.recvfrom(65535)
+            except socket.timeout:
+                return None
+            for m in self.mav.parse_buffer(data) or []:
+                if m.get_type() == kind and where(m):
+                    return m
+        return None
+
+    def param_set(self, name: str, value: float, sysid: int = 1):
+        self.send(mavlink.MAVLink_param_set_message(sysid, 0, name.encode(), value,
+                                                    mavlink.MAV_PARAM_TYPE_REAL32))
+        return self.recv("PARAM_VALUE", where=lambda m: m.param_id == name)
+
+    def command(self, command: int, *params: float, sysid: int = 1):
+        p = list(params) + [0.0] * (7 - len(params))
+        self.send(mavlink.MAVLink_command_long_message(sysid, 0, command, 0, *p))
+        return self.recv("COMMAND_ACK", where=lambda m: m.command == command)
+
+
+@pytest.fixture
+def gcs():
+    made: list[TestGcs] = []
+
+    def _make(port: int) -> TestGcs:
+        g = TestGcs(port)
+        made.append(g)
+        return g
+
+    yield _make
+    for g in made:
+        g.close()
+
+
+AIR_START = """
+[initial]
+position_enu_m = [0.0, 0.0, {z}]
+payload = "hanging"
+"""
+
+
+def airspeed_m_s(f: Frame) -> float:
+    return f.state.true_airspeed / 100.0
+
+
+def final_counters(proc: SitlProcess, link: str) -> dict[str, int]:
+    line = proc.wait_log(r"stopped after")
+    part = line.split(f"{link} ")[1].split(";")[0]
+    return {k: int(v) for k, v in re.findall(r"(\w+)=(\d+)", part)}
+
+
+# ================================================================================================
+# command line
+# ================================================================================================
+
+def test_bad_config_exits_2_naming_the_field(tmp_path):
+    path = tmp_path / "bad.toml"
+    path.write_text("[payload]\nrope_length_m = -1.0\n")
+    r = subprocess.run([sys.executable, "-m", "sitl.cli", "--config", str(path)], cwd=REPO,
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2
+    assert "payload.rope_length_m" in r.stderr
+
+
+def test_hil_rate_that_does_not_divide_the_physics_rate_exits_2():
+    r = subprocess.run([sys.executable, "-m", "sitl.cli", "--hil-rate", "300",
+                        "--hil-port", "0", "--sim-port", "0"], cwd=REPO,
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2
+    assert "hil_rate_hz" in r.stderr
+
+
+def test_help_exits_0():
+    from sitl.cli import main
+    assert main(["--help"]) == 0
+    assert main(["--speed", "fast"]) == 2
+
+
+# ================================================================================================
+# HIL link
+# ================================================================================================
+
+def test_lockstep_on_the_ground_with_motors_off(start_sitl, autopilots):
+    # Given the default ground start and an autopilot that answers with motors off
+    sitl = start_sitl("--speed", "max")
+    ap = autopilots(sitl.hil_port)
+    first = ap.connect()
+    # Then the first frame is at sim time 0 and carries truth but no mocap sample yet
+    assert first.time_usec == 0
+    assert first.state is not None and first.mocap is None
+    # When it answers 250 frames (1 s of sim time)
+    fl = ap.fly(250)
+    # Then time advanced exactly 4000 us per answer (asserted in fly), and the IMU reads
+    # gravity as an upward specific force: -9.81 on FRD z
+    zacc = np.array([f.sensor.zacc for f in fl])
+    assert zacc.mean() == pytest.approx(-9.81, abs=0.1)
+    assert abs(np.mean([f.sensor.xacc for f in fl])) < 0.1
+    assert all(f.sensor.fields_updated == FIELDS_UPDATED for f in fl)
+    s = fl[-1].sensor
+    assert s.abs_pressure == pytest.approx(955.9, abs=0.5)  # ISA at 488 m
+    assert s.pressure_alt == pytest.approx(488.0, abs=1.0)
+    assert s.temperature == pytest.approx(15.0)
+    # the magnetic field points north and down: body x faces east (yaw 0 in ENU), so north is
+    # to the left: negative FRD y; down is positive FRD z
+    assert s.ymag < -0.15 and s.zmag > 0.3
+    # truth: at the origin, at rest, facing east (NED yaw 90 deg)
+    st = fl[-1].state
+    assert st.time_usec == s.time_usec
+    assert abs(st.lat - 473977420) <= 1 and abs(st.lon - 85455940) <= 1
+    assert abs(st.alt - 488000) <= 1
+    assert (st.vx, st.vy, st.vz) == (0, 0, 0)
+    np.testing.assert_allclose(st.attitude_quaternion, [math.sqrt(0.5), 0, 0, math.sqrt(0.5)],
+                               atol=1e-6)
+    # mocap: 100 Hz of sim time, sample times on the 10 ms grid, each with a PAYLOAD vector
+    mocap = [f for f in fl if f.mocap is not None]
+    assert 99 <= len(mocap) <= 101
+    t_moc = np.array([f.mocap.time_usec for f in mocap])
+    assert set(np.diff(t_moc)) == {10000}
+    assert all(f.mocap.time_usec <= f.time_usec - 5000 for f in mocap)  # 5 ms latency
+    for f in mocap:
+        assert f.debug is not None and f.debug.name == "PAYLOAD"
+        assert f.debug.time_usec == f.mocap.time_usec
+        np.testing.assert_allclose(f.mocap.q, st.attitude_quaternion, atol=0.01)
+        assert abs(f.mocap.x) < 0.01 and abs(f.mocap.z) < 0.01
+    assert all(f.debug is None for f in fl if f.mocap is None)
+
+
+def test_no_answer_means_resend_and_no_advance_and_duplicates_do_not_double_step(
+        start_sitl, autopilots):
+    sitl = start_sitl("--speed", "max")
+    ap = autopilots(sitl.hil_port)
+    ap.connect()
+    ap.fly(10)
+    t = ap.current.time_usec
+    # When the autopilot stops answering for 150 ms
+    waiting = ap.frames_without_answer(0.15)
+    # Then the SITL re-sends the same frame (same time_usec) and does not advance
+    assert len(waiting) >= 3
+    assert {f.time_usec for f in waiting} == {t}
+    # When an answer arrives twice (a duplicate), Then it steps exactly once
+    buf = ap.answer(t)
+    ap.send_raw(buf)
+    after = ap.frames_without_answer(0.1)
+    assert after, "no frame after the answer"
+    assert {f.time_usec for f in after} == {t + HIL_STEP_US}
+    # When a stale answer (an old time_usec) arrives, Then it does not step either
+    ap.answer(t)
+    ap.answer(t - HIL_STEP_US)
+    assert {f.time_usec for f in ap.frames_without_answer(0.1)} == {t + HIL_STEP_US}
+    ap.current = after[-1]
+    ap.fly(5)
+    code, _ = sitl.stop()
+    assert code == 0
+    c = final_counters(sitl, "HIL link")
+    assert c["stale"] >= 3 and c["resends"] >= 3
+
+
+def test_hover_command_holds_the_vehicle_with_the_payload_hanging(start_sitl, autopilots):
+    # Given a start at 2 m with the payload hanging below (rope 0.4 m)
+    sitl = start_sitl("--speed", "max", config=AIR_START.format(z=2.0))
+    ap = autopilots(sitl.hil_port)
+    first = ap.connect()
+    # the rotors start at zero thrust: the first frame is free fall (specific force ~0)
+    assert abs(first.sensor.zacc) < 0.2
+    # When the autopilot commands the hover trim (M + m) g / (4 Mt) = 0.557 for 0.5 s
+    fl = ap.fly(125, u=(0.557,) * 4)
+    st = fl[-1].state
+    height_m = (st.alt - 488000) / 1000.0
+    # Then it stays in the air: the motor lag costs a few tenths of a metre, no more
+    assert 1.5 < height_m < 2.0
+    assert abs(st.vz) < 100  # cm/s, down positive
+    # and the IMU reads hover: thrust balancing gravity, -9.81 on FRD z
+    assert fl[-1].sensor.zacc == pytest.approx(-9.81, abs=0.3)
+    # the payload hangs straight below the vehicle: +rope length on NED z (down)
+    d = [f.debug for f in fl if f.debug is not None][-1]
+    assert d.z == pytest.approx(0.4, abs=0.01)
+    assert abs(d.x) < 0.01 and abs(d.y) < 0.01
+
+
+def test_disarmed_controls_are_ignored(start_sitl, autopilots):
+    sitl = start_sitl("--speed", "max", config=AIR_START.format(z=3.0))
+    ap = autopilots(sitl.hil_port)
+    ap.connect()
+    # Given full throttle but no SAFETY_ARMED flag, Then the vehicle falls as if motors off
+    fl = ap.fly(50, u=(1.0,) * 4, armed=False)
+    assert fl[-1].state.vz > 150  # cm/s downward after 0.2 s of free fall
+
+
+def test_garbage_is_counted_and_dropped_and_the_link_keeps_working(start_sitl, autopilots, gcs):
+    sitl = start_sitl("--speed", "max")
+    ap = autopilots(sitl.hil_port)
+    ap.connect()
+    ap.fly(5)
+    t = ap.current.time_usec
+    good = ap.mav
+    bad_crc = bytearray(mavlink.MAVLink_hil_actuator_controls_message(
+        t, [0.5] * 16, ARMED, 1).pack(good))
+    bad_crc[-2] ^= 0x55
+    unknown = bytearray(mavlink.MAVLink_heartbeat_message(0, 0, 0, 0, 0, 3).pack(good))
+    unknown[7:10] = bytes([0xEF, 0xCD, 0xAB])  # message id 0xABCDEF: in no dialect
+    garbage = [bytes(random.Random(5).randrange(256) for _ in range(40)), b"\xfd\x09\x00",
+               bytes(bad_crc), bytes(unknown), b"hello"]
+    for g in garbage:
+        ap.send_raw(g)
+    # Then a wrong-CRC answer does not step; only re-sends of the same frame arrive
+    assert {f.time_usec for f in ap.frames_without_answer(0.08)} == {t}
+    ap.fly(20)
+    g = gcs(sitl.sim_port)
+    for b in garbage:
+        g.sock.sendto(b, g.peer)
+    g.heartbeat()
+    assert g.param_set("SIM_WIND_SPD", 2.0).param_value == pytest.approx(2.0)
+    ap.fly(5)
+    code, _ = sitl.stop()
+    assert code == 0
+    for link in ("HIL link", "sim-control"):
+        c = final_counters(sitl, link)
+        assert c["bad_crc"] == 1, (link, c)
+        assert c["unknown_msgid"] == 1, (link, c)
+        assert c["malformed"] >= 3, (link, c)
+
+
+def test_link_lost_restored_and_a_new_autopilot_continues_the_flight(start_sitl, autopilots):
+    sitl = start_sitl("--speed", "max", "--link-timeout", "0.3")
+    ap = autopilots(sitl.hil_port)
+    ap.connect()
+    ap.fly(10)
+    t = ap.current.time_usec
+    # When the autopilot goes silent, Then the SITL reports the lost link once
+    assert {f.time_usec for f in ap.frames_without_answer(0.6)} == {t}
+    sitl.wait_log("HIL link lost", 2.0)
+    # When it talks again, Then the link is restored and the same frame continues
+    ap.heartbeat()
+    sitl.wait_log("HIL link restored", 2.0)
+    f = ap.next_frame(timeout=2.0)
+    assert f is not None and f.time_usec == t
+    ap.fly(10)
+    t = ap.current.time_usec
+    # When a new autopilot (another address) starts while the old one is silent
+    time.sleep(0.1)
+    ap2 = autopilots(sitl.hil_port)
+    f2 = ap2.connect(timeout=5.0)
+    # Then it receives the same flight where it stopped, and lockstep goes on with it
+    assert f2.time_usec == t
+    ap2.fly(10)
+    assert ap2.current.time_usec == t + 10 * HIL_STEP_US
+    assert sitl.log.count("HIL link lost") == 1
+    assert sitl.stop()[0] == 0
+
+
+def test_state_rate_option_sends_truth_less_often(start_sitl, autopilots):
+    sitl = start_sitl("--speed", "max", "--state-rate", "50")
+    ap = autopilots(sitl.hil_port)
+    ap.connect()
+    fl = ap.fly(50)
+    # Then HIL_STATE_QUATERNION comes every 5th frame, HIL_SENSOR every frame
+    assert sum(f.state is not None for f in fl) == 10
+
+
+def test_speed_1_is_paced_to_the_wall_clock(start_sitl, autopilots):
+    sitl = start_sitl("--speed", "1")
+    ap = autopilots(sitl.hil_port)
+    ap.connect()
+    ap.fly(5)
+    t0 = time.monotonic()
+    ap.fly(125)  # 0.5 s of sim time
+    wall = time.monotonic() - t0
+    assert 0.45 < wall < 1.5
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_signal_stops_the_sitl_within_2_s_with_exit_code_0(start_sitl, autopilots, sig):
+    sitl = start_sitl("--speed", "1")
+    ap = autopilots(sitl.hil_port)
+    ap.connect()
+    ap.fly(20)
+    code, took = sitl.stop(sig, timeout=5.0)
+    assert code == 0
+    assert took < 2.0
+    assert "stopped after 20 HIL steps" in sitl.log
+
+
+def test_sigterm_before_any_autopilot(start_sitl):
+    sitl = start_sitl()
+    sitl.wait_log("waiting for the autopilot", STARTUP_S)
+    code, took = sitl.stop()
+    assert code == 0 and took < 2.0
+
+
+# ================================================================================================
+# sim-control endpoint
+# ================================================================================================
+
+def test_heartbeat_and_parameter_protocol(start_sitl, gcs):
+    sitl = start_sitl("--instance", "2")  # system id 3; ports overridden by the harness
+    g = gcs(sitl.sim_port)
+    sitl.wait_log("waiting for the autopilot", STARTUP_S)
+    g.heartbeat()
+    hb = g.recv("HEARTBEAT", timeout=3.0)
+    assert hb is not None
+    assert hb.get_srcSystem() == 3 and hb.get_srcComponent() == mavlink.MAV_COMP_ID_USER1
+    # PARAM_REQUEST_LIST returns every SIM_* parameter once, with count and index
+    g.send(mavlink.MAVLink_param_request_list_message(3, 0))
+    seen = {}
+    for _ in range(50):
+        m = g.recv("PARAM_VALUE", timeout=1.0)
+        if m is None:
+            break
+        seen[m.param_id] = m
+        if len(seen) == len(SIM_PARAM_NAMES):
+            break
+    assert set(seen) == SIM_PARAM_NAMES
+    assert {m.param_count for m in seen.values()} == {len(SIM_PARAM_NAMES)}
+    assert sorted(m.param_index for m in seen.values()) == list(range(len(SIM_PARAM_NAMES)))
+    assert all(m.param_type == mavlink.MAV_PARAM_TYPE_REAL32 for m in seen.values())
+    # defaults: no mean wind; the config's direction_to 30 deg (ENU) comes from compass 240
+    assert seen["SIM_WIND_SPD"].param_value == 0.0
+    assert seen["SIM_WIND_DIR"].param_value == pytest.approx(240.0)
+    assert seen["SIM_GUST_NOW"].param_value == 0.0
+    # PARAM_SET echoes the new value; NaN, inf and out-of-range are refused with the old one
+    spd = pytest.approx(6.7, abs=1e-6)  # float32 on the wire
+    assert g.param_set("SIM_WIND_SPD", 6.7, sysid=3).param_value == spd
+    assert g.param_set("SIM_WIND_SPD", float("nan"), sysid=3).param_value == spd
+    assert g.param_set("SIM_WIND_SPD", float("inf"), sysid=3).param_value == spd
+    assert g.param_set("SIM_WIND_SPD", 100.0, sysid=3).param_value == spd
+    assert g.param_set("SIM_WIND_DIR", -5.0, sysid=3).param_value == pytest.approx(240.0)
+    # read back by name and by index
+    g.send(mavlink.MAVLink_param_request_read_message(3, 0, b"SIM_WIND_SPD", -1))
+    assert g.recv("PARAM_VALUE").param_value == pytest.approx(6.7, abs=1e-6)
+    g.send(mavlink.MAVLink_param_request_read_message(3, 0, b"", seen["SIM_WIND_TURB"].param_index))
+    assert g.recv("PARAM_VALUE").param_id == "SIM_WIND_TURB"
+    # a request for another system is not for this endpoint
+    g.send(mavlink.MAVLink_param_request_read_message(9, 0, b"SIM_WIND_SPD", -1))
+    assert g.recv("PARAM_VALUE", timeout=0.3) is None
+    # every command gets an ACK: unknown ones UNSUPPORTED
+    ack = g.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1.0, sysid=3)
+    assert ack.result == mavlink.MAV_RESULT_UNSUPPORTED
+    # MAVLink FTP (MAVProxy tries it for parameters) gets a NAK at once
+    req = bytearray(251)
+    req[0:2] = (7).to_bytes(2, "little")
+    req[3] = 4  # OpenFileRO
+    g.send(mavlink.MAVLink_file_transfer_protocol_message(0, 3, 0, list(req)))
+    nak = g.recv("FILE_TRANSFER_PROTOCOL")
+    assert nak is not None
+    assert (nak.payload[0], nak.payload[3], nak.payload[5]) == (8, 129, 4)
+    # heartbeats keep coming at 1 Hz to a peer that has talked
+    t0 = time.monotonic()
+    assert g.recv("HEARTBEAT", timeout=2.5) is not None
+    assert time.monotonic() - t0 < 2.5
+
+
+def test_wind_set_by_parameter_starts_at_the_onset_and_blows_from_north(start_sitl, autopilots,
+                                                                        gcs):
+    # Given the vehicle hovering open-loop at 5 m, payload hanging
+    sitl = start_sitl("--speed", "max", config=AIR_START.format(z=5.0))
+    ap = autopilots(sitl.hil_port)
+    ap.connect()
+    g = gcs(sitl.sim_port)
+    # When the GCS sets a 6.7 m/s wind from the north (compass 0), no turbulence, from 0.4 s on
+    for name, value in (("SIM_WIND_TURB", 0.0), ("SIM_WIND_DIR", 0.0), ("SIM_WIND_T0", 0.4),
+                        ("SIM_WIND_SPD", 6.7)):
+        assert g.param_set(name, value).param_value == pytest.approx(value, abs=1e-6)
+    hover = (0.557,) * 4
+    before = ap.fly(75, u=hover)  # to t = 0.3 s
+    # Then before the onset the airspeed is only the vehicle's own sinking speed
+    assert max(airspeed_m_s(f) for f in before) < 1.0
+    after = ap.fly(225, u=hover)  # to t = 1.2 s: onset at 0.4 s + 0.5 s ramp
+    assert airspeed_m_s(after[-1]) == pytest.approx(6.7, abs=1.0)
+    # and the wind from the north pushes the vehicle south: negative NED north velocity
+    st = after[-1].state
+    assert st.vx < -10  # cm/s
+    assert abs(st.vy) < abs(st.vx) / 5
+
+
+def test_gust_command_and_gust_now_parameter(start_sitl, autopilots, gcs):
+    # Given the default ground start without mean wind (no turbulence either: W20 = 0)
+    sitl = start_sitl("--speed", "max")
+    ap = autopilots(sitl.hil_port)
+    ap.connect()
+    g = gcs(sitl.sim_port)
+    assert max(airspeed_m_s(f) for f in ap.fly(25)) < 0.01
+    # invalid gusts are DENIED, other commands UNSUPPORTED
+    user1 = mavlink.MAV_CMD_USER_1
+    assert g.command(user1, float("nan"), 0.0, 0.2, 0.3, 0.0).result == mavlink.MAV_RESULT_DENIED
+    assert g.command(user1, 5.0, 0.0, -0.2, 0.3, 0.0).result == mavlink.MAV_RESULT_DENIED
+    assert g.command(user1, 5.0, 0.0, 0.2, 0.3, -1.0).result == mavlink.MAV_RESULT_DENIED
+    assert g.command(31011, 5.0).result == mavlink.MAV_RESULT_UNSUPPORTED
+    assert max(airspeed_m_s(f) for f in ap.fly(25)) < 0.01
+    # When a 5 m/s gust from the east is commanded now (rise 0.2 s, hold 0.3 s, no delay)
+    ack = g.command(user1, 5.0, 90.0, 0.2, 0.3, 0.0)
+    assert ack.result == mavlink.MAV_RESULT_ACCEPTED
+    fl = ap.fly(250)
+    speeds = np.array([airspeed_m_s(f) for f in fl])
+    # Then the wind rises to the peak, holds, and falls back (the vehicle stays on the ground)
+    assert speeds.max() == pytest.approx(5.0, abs=0.1)
+    assert speeds[-1] < 0.05
+    # When SIM_GUST_NOW is set to 1 with SIM_GUST_PEAK 3, Then it reads back 0 and gusts
+    assert g.param_set("SIM_GUST_PEAK", 3.0).param_value == pytest.approx(3.0)
+    assert g.param_set("SIM_GUST_NOW", 1.0).param_value == 0.0
+    speeds = np.array([airspeed_m_s(f) for f in ap.fly(400)])
+    assert speeds.max() == pytest.approx(3.0, abs=0.1)
