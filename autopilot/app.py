@@ -19,7 +19,7 @@ import numpy as np
 from .commander import Commander, CommanderParams, Mode
 from .control.params import variant_gains
 from .core import FlightCore
-from .estimator import I_T
+from .estimator import I_MOC_T, I_T
 from .hil import HilClient
 from .trajectory import paper_reference
 
@@ -78,7 +78,8 @@ class Autopilot:
         self._hil_lost = False
         self._last_frame_wall = time.monotonic()
         self._last_hb_wall = 0.0
-        self._zero = np.zeros(4)
+        self._answered_usec: int | None = None
+        self.resent_answers = 0
 
     # ------------------------------------------------------------------------------------------
     def _start_experiment(self) -> None:
@@ -108,10 +109,18 @@ class Autopilot:
 
     def control_step(self) -> None:
         S = self.hil.S
+        if self.hil.frame_time_usec == self._answered_usec:
+            # the SITL re-sent a frame whose answer was lost: answer again, do not step twice
+            self.hil.send_actuators(self.core.u, self.commander.armed)
+            self.resent_answers += 1
+            return
+        self._answered_usec = self.hil.frame_time_usec
         t = float(S[I_T])
         if t < self.last_t_s - 1e-6:
             log.warning("t=%.3f s: sim time went back (SITL restarted): resetting the flight core", t)
             self.core.reset()
+            if S[I_MOC_T] > t:  # a mocap sample of the previous run: not valid any more
+                S[I_MOC_T] = -1.0
             self.commander.armed = False
             self.commander.mode = Mode.POSITION
             self._started_experiment = False
