@@ -65,6 +65,7 @@ import numpy as np
 from . import frames
 from . import layout as ly
 from .params import GustParams
+from .truthlog import TruthLogWriter
 from .simulation import SimulationError, Simulator
 
 # pymavlink's global switch: only mavutil reads it, and this module imports the MAVLink 2
@@ -289,6 +290,8 @@ class BridgeConfig:
     link_lost_timeout_s: float = 1.0  # wall clock
     lost_resend_s: float = 0.25  # re-send interval while the link is lost
     origin: frames.GeoOrigin | None = None  # None: DEFAULT_ORIGIN at the configured ground altitude
+    truth_log_path: str | None = None  # binary truth log, one row per HIL step (sitl.truthlog)
+    stop_at_s: float | None = None  # stop (exit code 0) once sim time reaches this
 
     @property
     def sysid(self) -> int:
@@ -396,6 +399,7 @@ class SitlBridge:
         self._sim_peers: dict[tuple[str, int], float] = {}
         self._next_heartbeat = 0.0
         self._steps = 0
+        self._truth_log = TruthLogWriter(cfg.truth_log_path) if cfg.truth_log_path else None
         self._lockstep_flag_warned = False
 
     # --- sockets ---------------------------------------------------------------------------
@@ -431,6 +435,9 @@ class SitlBridge:
         return self._steps
 
     def close(self) -> None:
+        if self._truth_log is not None:
+            self._truth_log.close()
+            self._truth_log = None
         self._hil.close()
         self._ctl.close()
 
@@ -557,6 +564,11 @@ class SitlBridge:
     def _step(self) -> None:
         s = self.sim.step_and_read(self._u, self._n_physics)
         self._steps += 1
+        if self._truth_log is not None:
+            self._truth_log.write(self.sim.X, self.sim.aux, self._u)
+        if self.cfg.stop_at_s is not None and self.sim.t_s >= self.cfg.stop_at_s - 1e-9:
+            log.info("t=%.3f s: reached --stop-at, stopping", self.sim.t_s)
+            self._stop = True
         self._build_frame(s.tolist())
 
     # --- outgoing frame ----------------------------------------------------------------------

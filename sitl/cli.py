@@ -100,6 +100,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--link-timeout", type=_positive, default=1.0, metavar="S",
                    help="report the HIL link lost after this much wall time without any "
                         "packet from the autopilot (default 1)")
+    p.add_argument("--truth-log", default=None, metavar="FILE",
+                   help="write the true state at every HIL step to FILE (read with "
+                        "sitl.truthlog.read_truth_log)")
+    p.add_argument("--stop-at", type=_positive, default=None, metavar="S",
+                   help="stop (exit code 0) when sim time reaches S seconds")
     p.add_argument("--log-level", default="INFO",
                    choices=("DEBUG", "INFO", "WARNING", "ERROR"),
                    help="logging level (default INFO)")
@@ -170,7 +175,8 @@ def _run(args, holder: dict) -> int:
                             sim_port=args.sim_port, hil_rate_hz=args.hil_rate,
                             state_rate_hz=args.state_rate, speed=args.speed,
                             resend_timeout_s=args.resend_ms / 1000.0,
-                            link_lost_timeout_s=args.link_timeout, origin=origin)
+                            link_lost_timeout_s=args.link_timeout, origin=origin,
+                            truth_log_path=args.truth_log, stop_at_s=args.stop_at)
         bcfg.validate(cfg.sim.physics_rate_hz)
         sim = Simulator(cfg)
     except (ConfigError, ValueError) as exc:
