@@ -3,8 +3,9 @@
 pymavlink is used only here, through the generated ``dialects.v20.common`` module on a raw
 non-blocking UDP socket (no ``mavutil``: it is slower and keeps process-wide state and
 environment switches such as ``MAVLINK20``; the generated v2 module needs neither). Frames
-follow README "Conventions": the flight stack is ENU / FLU, the wire is NED / FRD, and the
-conversion lives in the private helpers of this module.
+follow README "Conventions": the flight stack is ENU / FLU, the wire is NED / FRD; the
+conversions are those of :mod:`autopilot.frames` (the autopilot's one frame module, shared
+with the HIL link).
 
 Clocks. Telemetry intervals are sim time (``update(t_s, ...)``): at any speed factor a 50 Hz
 ATTITUDE is 50 messages per simulated second. Wall time (``wall_now_s``, any monotonic clock
@@ -115,6 +116,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from .commander import (RESULT_ACCEPTED, RESULT_DENIED, RESULT_FAILED, RESULT_UNSUPPORTED,
                         Commander, Mode)
 from .control import layout as cl
+from .frames import enu_to_ned, euler_enu_flu_to_ned_frd, flu_to_frd, ned_to_enu
 from .params import ParamStore
 
 __all__ = ["GcsLink", "CAPABILITIES", "PEER_TIMEOUT_S", "PARAM_RATE_HZ"]
@@ -199,27 +201,7 @@ _IGNORE_ACC = 0x1C0
 _IGNORE_YAW = 0x400
 
 
-# --------------------------------------------------------------- frames (README "Conventions")
-def _ned_from_enu(v) -> tuple[float, float, float]:
-    """World vector ENU -> NED: (north, east, down)."""
-    return float(v[1]), float(v[0]), -float(v[2])
-
-
-def _enu_from_ned(v) -> tuple[float, float, float]:
-    return float(v[1]), float(v[0]), -float(v[2])
-
-
-def _wrap_pi(a: float) -> float:
-    return math.atan2(math.sin(a), math.cos(a))
-
-
-def _euler_ned_frd(roll: float, pitch: float, yaw_enu: float) -> tuple[float, float, float]:
-    """Z-Y-X Euler angles of body FLU in world ENU -> those of body FRD in world NED.
-    Roll keeps its sign (right side down in both), pitch flips (FLU: nose down positive, FRD:
-    nose up), yaw becomes a heading from north, clockwise: pi/2 - yaw."""
-    return roll, -pitch, _wrap_pi(0.5 * math.pi - yaw_enu)
-
-
+# ------------------------------------------------------------------------------- helpers
 def _quat_from_euler(roll: float, pitch: float, yaw: float) -> tuple[float, float, float, float]:
     """Z-Y-X Euler angles -> quaternion [w, x, y, z] (the same frames as the angles)."""
     cr, sr = math.cos(0.5 * roll), math.sin(0.5 * roll)
@@ -229,8 +211,22 @@ def _quat_from_euler(roll: float, pitch: float, yaw: float) -> tuple[float, floa
             cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy)
 
 
-def _frd_from_flu(v) -> tuple[float, float, float]:
-    return float(v[0]), -float(v[1]), -float(v[2])
+def _yaw_ned_from_enu(yaw_rad: float) -> float:
+    """Heading from north, clockwise <-> yaw from east, counter-clockwise (pi/2 - yaw, wrapped;
+    the map is its own inverse)."""
+    return euler_enu_flu_to_ned_frd(0.0, 0.0, yaw_rad)[2]
+
+
+def _ned3(v) -> tuple[float, float, float]:
+    return tuple(float(x) for x in enu_to_ned(v))
+
+
+def _enu3(v) -> tuple[float, float, float]:
+    return tuple(float(x) for x in ned_to_enu(v))
+
+
+def _frd3(v) -> tuple[float, float, float]:
+    return tuple(float(x) for x in flu_to_frd(v))
 
 
 def _cdeg(angle_rad: float) -> int:
@@ -245,7 +241,7 @@ def mode_from_do_set_mode(params: Sequence[float]) -> tuple[Mode | None, str]:
     if not (math.isfinite(p1) and math.isfinite(p2)):
         return None, "DO_SET_MODE: param1 and param2 must be finite"
     if not int(p1) & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
-        return None, "DO_SET_MODE: only custom modes (param1 with MAV_MODE_FLAG_CUSTOM_MODE_ENABLED)"
+        return None, "DO_SET_MODE: only custom modes (param1 with CUSTOM_MODE_ENABLED)"
     if p2 != int(p2) or (math.isfinite(p3) and p3 != int(p3)):
         return None, "DO_SET_MODE: mode numbers must be integers"
     main = int(p2)
@@ -404,14 +400,19 @@ class GcsLink:
         }
         self._followups: list = []  # messages to send right after the COMMAND_ACK
         params.subscribe(self._on_param_changed)
-        log.info("GCS link sysid %d on udp %s:%d, outputs %s", sysid, *self.address,
+        log.info("GCS link sysid %d on udp %s:%d, outputs %s", sysid, *self.local_address,
                  ", ".join(f"{h}:{p}" for h, p in self.outputs))
 
     # ------------------------------------------------------------------------ public
     @property
-    def address(self) -> tuple[str, int]:
+    def local_address(self) -> tuple[str, int]:
         """The bound (host, port)."""
         return self._sock.getsockname()[:2]
+
+    @property
+    def sock(self) -> socket.socket:
+        """The UDP socket (for ``select``; read it only through :meth:`poll`)."""
+        return self._sock
 
     @property
     def peers(self) -> list[tuple[str, int]]:
@@ -448,7 +449,7 @@ class GcsLink:
         for s in self._streams.values():
             if s.interval_s > 0.0 and t_s >= s.next_s - 1e-9:
                 self._send_all(self._builders[s.msg_id]())
-                s.next_s = s.next_s + s.interval_s if math.isfinite(s.next_s) else t_s + s.interval_s
+                s.next_s = (s.next_s if math.isfinite(s.next_s) else t_s) + s.interval_s
                 if s.next_s <= t_s:  # fell behind (a jump in sim time): no burst
                     s.next_s = t_s + s.interval_s
         home = self.commander.home_enu_m
@@ -557,8 +558,8 @@ class GcsLink:
 
     def _attitude_ned(self) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
         E = self.core.E
-        eul = _euler_ned_frd(E[cl.E_EUL], E[cl.E_EUL + 1], E[cl.E_EUL + 2])
-        return eul, _frd_from_flu(E[cl.E_OMEGA:cl.E_OMEGA + 3])
+        eul = euler_enu_flu_to_ned_frd(E[cl.E_EUL], E[cl.E_EUL + 1], E[cl.E_EUL + 2])
+        return eul, _frd3(E[cl.E_OMEGA:cl.E_OMEGA + 3])
 
     def _msg_attitude(self) -> list:
         (r, p, y), (wx, wy, wz) = self._attitude_ned()
@@ -571,8 +572,8 @@ class GcsLink:
 
     def _msg_local_position(self) -> list:
         E = self.core.E
-        x, y, z = _ned_from_enu(E[cl.E_POS:cl.E_POS + 3])
-        vx, vy, vz = _ned_from_enu(E[cl.E_VEL:cl.E_VEL + 3])
+        x, y, z = _ned3(E[cl.E_POS:cl.E_POS + 3])
+        vx, vy, vz = _ned3(E[cl.E_VEL:cl.E_VEL + 3])
         return [self._tx.local_position_ned_encode(self._time_boot_ms(), x, y, z, vx, vy, vz)]
 
     def _geodetic(self, pos_enu_m) -> tuple[int, int, int]:
@@ -594,8 +595,8 @@ class GcsLink:
         E = self.core.E
         lat, lon, alt = self._geodetic(E[cl.E_POS:cl.E_POS + 3])
         rel_mm = int(round((E[cl.E_POS + 2] - self.commander.home_enu_m[2]) * 1000.0))
-        vn, ve, vd = _ned_from_enu(E[cl.E_VEL:cl.E_VEL + 3])
-        hdg = _cdeg(_euler_ned_frd(0.0, 0.0, E[cl.E_EUL + 2])[2])
+        vn, ve, vd = _ned3(E[cl.E_VEL:cl.E_VEL + 3])
+        hdg = _cdeg(_yaw_ned_from_enu(E[cl.E_EUL + 2]))
         return [self._tx.global_position_int_encode(
             self._time_boot_ms(), lat, lon, alt, rel_mm, int(round(vn * 100)),
             int(round(ve * 100)), int(round(vd * 100)), hdg)]
@@ -603,7 +604,7 @@ class GcsLink:
     def _msg_gps_raw(self) -> list:
         E = self.core.E
         lat, lon, alt = self._geodetic(E[cl.E_POS:cl.E_POS + 3])
-        vn, ve, _ = _ned_from_enu(E[cl.E_VEL:cl.E_VEL + 3])
+        vn, ve, _ = _ned3(E[cl.E_VEL:cl.E_VEL + 3])
         speed = math.hypot(vn, ve)
         cog = _cdeg(math.atan2(ve, vn)) if speed > 0.05 else _UINT16_MAX
         return [self._tx.gps_raw_int_encode(
@@ -634,7 +635,7 @@ class GcsLink:
     def _msg_home_position(self) -> list:
         home = self.commander.home_enu_m
         lat, lon, alt = self._geodetic(home)
-        x, y, z = _ned_from_enu(home)
+        x, y, z = _ned3(home)
         return [self._tx.home_position_encode(lat, lon, alt, x, y, z, [1.0, 0.0, 0.0, 0.0],
                                               0.0, 0.0, 0.0, self._time_usec())]
 
@@ -644,7 +645,8 @@ class GcsLink:
         except (metadata.PackageNotFoundError, ValueError):
             parts = [0, 0, 0]
         parts += [0] * (3 - len(parts))
-        sw = (parts[0] << 24) | (parts[1] << 16) | (parts[2] << 8) | mavlink.FIRMWARE_VERSION_TYPE_DEV
+        sw = (parts[0] << 24) | (parts[1] << 16) | (parts[2] << 8) \
+            | mavlink.FIRMWARE_VERSION_TYPE_DEV
         uid = int.from_bytes(hashlib.blake2b(f"qball-sitl/{self.sysid}".encode(),
                                              digest_size=8).digest(), "little")
         return [self._tx.autopilot_version_encode(CAPABILITIES, sw, 0, 0, 0, [0] * 8, [0] * 8,
@@ -938,10 +940,10 @@ class GcsLink:
         if mask & _IGNORE_POS:  # velocity / acceleration only: keep the current target
             pos = np.array(c.target, dtype=float)
         else:
-            pos = np.array(_enu_from_ned((m.x, m.y, m.z)))
-        vel = None if mask & _IGNORE_VEL else np.array(_enu_from_ned((m.vx, m.vy, m.vz)))
-        acc = None if mask & _IGNORE_ACC else np.array(_enu_from_ned((m.afx, m.afy, m.afz)))
-        yaw = None if mask & _IGNORE_YAW else _wrap_pi(0.5 * math.pi - m.yaw)
+            pos = np.array(_enu3((m.x, m.y, m.z)))
+        vel = None if mask & _IGNORE_VEL else np.array(_enu3((m.vx, m.vy, m.vz)))
+        acc = None if mask & _IGNORE_ACC else np.array(_enu3((m.afx, m.afy, m.afz)))
+        yaw = None if mask & _IGNORE_YAW else _yaw_ned_from_enu(m.yaw)  # NED -> ENU
         c.set_offboard_setpoint(pos, vel, acc, yaw)
 
     def _on_ftp(self, m) -> None:

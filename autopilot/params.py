@@ -110,14 +110,21 @@ class ParamStore:
     """All MAVLink parameters of one autopilot, bound to its flight core and commander.
 
     ``core`` is the :class:`~autopilot.core.FlightCore` (its ``gains`` receive the controller
-    parameters; ``None``: a private :class:`Gains`), ``commander_params`` the commander's
-    :class:`CommanderParams` *instance* (``commander.params``; ``None``: a private one).
+    parameters; ``None``: a private :class:`Gains`). ``commander`` is the
+    :class:`~autopilot.commander.Commander` (its current ``params`` are used, so replacing
+    ``commander.params`` keeps the binding) or a :class:`CommanderParams` instance
+    (``None``: a private one).
     """
 
-    def __init__(self, core=None, commander_params: CommanderParams | None = None):
+    def __init__(self, core=None, commander=None):
         self._core = core
         self._gains: Gains = core.gains if core is not None else Gains()
-        self._cp = commander_params if commander_params is not None else CommanderParams()
+        if commander is None:
+            commander = CommanderParams()
+        if not isinstance(commander, CommanderParams) and \
+                not isinstance(getattr(commander, "params", None), CommanderParams):
+            raise TypeError(f"commander must be a Commander or CommanderParams, got {commander!r}")
+        self._commander = commander
         entries = [_Entry(s, _GAIN) for s in CONTROL_PARAMS]
         entries += [_Entry(s, _COMMANDER, f) for s, f in COMMANDER_PARAMS]
         entries += [_Entry(s, _LOCAL) for s in LINK_PARAMS]
@@ -130,6 +137,11 @@ class ParamStore:
             self._index[name] = i
         self._local: dict[str, float] = {s.name: float(s.default) for s in LINK_PARAMS}
         self._listeners: list[Listener] = []
+
+    @property
+    def _cp(self) -> CommanderParams:
+        c = self._commander
+        return c if isinstance(c, CommanderParams) else c.params
 
     # ------------------------------------------------------------------------- table
     def __len__(self) -> int:

@@ -1,0 +1,828 @@
+"""The autopilot's GCS link over real UDP on 127.0.0.1.
+
+A :class:`GcsLink` runs in the test process with a real Commander, ParamStore and FlightCore
+(no simulator: the commander is fed an estimate at rest on the ground); a raw pymavlink client
+on its own socket plays the ground station. Sim time advances by the control period per step;
+the wall clock handed to the link is synthetic (it advances with sim time unless a test moves
+it), so rates and timeouts are exact and no test sleeps. Every loop is bounded in steps and in
+real wall time. Frames: README "Conventions" (ENU/FLU inside, NED/FRD on the wire).
+"""
+from __future__ import annotations
+
+import math
+import socket
+import struct
+import time
+
+import numpy as np
+import pytest
+from pymavlink.dialects.v20 import common as mavlink
+
+from autopilot.commander import (RESULT_ACCEPTED, RESULT_DENIED, RESULT_UNSUPPORTED, Commander,
+                                 CommanderParams, LandedState, Mode)
+from autopilot.control import layout as cl
+from autopilot.core import FlightCore
+from autopilot.estimator import Q_G, Q_L
+from autopilot.frames import euler_enu_flu_to_ned_frd
+from autopilot.gcs_link import (CAPABILITIES, GcsLink, _quat_from_euler, decode_param_value,
+                                mode_from_do_set_mode, mode_from_set_mode)
+from autopilot.params import MAV_PARAM_TYPE_INT32, MAV_PARAM_TYPE_REAL32, ParamStore
+
+DT_S = 0.004  # control period (250 Hz)
+REAL_WALL_LIMIT_S = 10.0  # no single wait in this file may take longer in real time
+NAN = math.nan
+ORIGIN = (47.397742, 8.545594, 488.0)
+GCS_SYSID, GCS_COMPID = 255, 190
+
+
+class Client:
+    """A raw pymavlink ground station on its own UDP socket."""
+
+    def __init__(self, sysid: int = GCS_SYSID, compid: int = GCS_COMPID):
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.setblocking(False)
+        self.mav = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=compid)
+        self.mav.robust_parsing = True
+
+    @property
+    def addr(self) -> tuple[str, int]:
+        return self.sock.getsockname()
+
+    def frame(self, msg) -> bytes:
+        buf = msg.pack(self.mav)
+        self.mav.seq = (self.mav.seq + 1) & 0xFF
+        return buf
+
+    def send_raw(self, data: bytes, to) -> None:
+        self.sock.sendto(data, to)
+
+    def drain(self) -> list:
+        out = []
+        while True:
+            try:
+                data, _ = self.sock.recvfrom(65535)
+            except BlockingIOError:
+                return out
+            out += [m for m in self.mav.parse_buffer(data) or []
+                    if not isinstance(m, mavlink.MAVLink_bad_data)]
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+class Bench:
+    """Vehicle side (commander, params, flight core, link) + one client, stepped together."""
+
+    def __init__(self, tlog_path=None, sysid: int = 1):
+        self.commander = Commander()
+        self.core = FlightCore()
+        self.params = ParamStore(self.core, self.commander)
+        self.E = np.zeros(cl.N_EST)  # at rest on the ground at the origin, level, facing east
+        self.estimate_ok = True
+        self.t_s = 0.0
+        self.wall_s = 100.0
+        self.commander.update(self.t_s, DT_S, self.E, self.estimate_ok)
+        self.client = Client()
+        self.link = GcsLink(self.commander, self.params, self.core, sysid=sysid,
+                            outputs=[self.client.addr], origin=ORIGIN, tlog_path=tlog_path)
+        self.received: list = []
+
+    def step(self, n: int = 1, *, advance_sim: bool = True, wall_dt_s: float = DT_S) -> list:
+        """n control steps: commander, link poll + update, client receive. Returns the new
+        messages the client got."""
+        new = []
+        for _ in range(n):
+            if advance_sim:
+                self.t_s += DT_S
+                self.commander.update(self.t_s, DT_S, self.E, self.estimate_ok)
+            self.wall_s += wall_dt_s
+            self.link.poll(self.wall_s)
+            self.link.update(self.t_s, self.wall_s)
+            new += self.client.drain()
+        self.received += new
+        return new
+
+    def send(self, msg) -> None:
+        self.client.send_raw(self.client.frame(msg), self.link.local_address)
+
+    def wait_for(self, pred, max_steps: int = 200) -> list:
+        """Step until a message satisfying ``pred`` arrived; returns everything received."""
+        got = []
+        deadline = time.monotonic() + REAL_WALL_LIMIT_S
+        for _ in range(max_steps):
+            got += self.step()
+            if any(pred(m) for m in got):
+                return got
+            if time.monotonic() > deadline:
+                break
+        raise AssertionError(f"no matching message in {max_steps} steps; got "
+                             f"{sorted({m.get_type() for m in got})}")
+
+    def command(self, command: int, *params: float, is_int: bool = False, frame: int = 0,
+                target: int = 1) -> tuple[int, list]:
+        """Send COMMAND_LONG (or COMMAND_INT) and return (ack result, messages received)."""
+        p = list(params) + [0.0] * (7 - len(params))
+        if is_int:
+            msg = self.client.mav.command_int_encode(target, 1, frame, command, 0, 0, *p[:4],
+                                                     int(p[4]), int(p[5]), p[6])
+        else:
+            msg = self.client.mav.command_long_encode(target, 1, command, 0, *p)
+        self.send(msg)
+        got = self.wait_for(lambda m: is_ack(m, command))
+        acks = [m for m in got if is_ack(m, command)]
+        assert len(acks) == 1, f"command {command}: {len(acks)} acks"
+        got += self.step(2)  # follow-up messages sent after the ACK
+        return acks[0].result, got
+
+    def heartbeat(self, mav_type: int = mavlink.MAV_TYPE_GCS) -> None:
+        self.send(self.client.mav.heartbeat_encode(mav_type, mavlink.MAV_AUTOPILOT_INVALID,
+                                                   0, 0, mavlink.MAV_STATE_ACTIVE))
+
+    def close(self) -> None:
+        self.link.close()
+        self.client.close()
+
+
+def is_ack(m, command: int) -> bool:
+    return m.get_type() == "COMMAND_ACK" and m.command == command
+
+
+def of_type(msgs, name: str) -> list:
+    return [m for m in msgs if m.get_type() == name]
+
+
+def texts(msgs) -> list[str]:
+    return [m.text for m in of_type(msgs, "STATUSTEXT")]
+
+
+@pytest.fixture
+def bench():
+    b = Bench()
+    yield b
+    b.close()
+
+
+def f32(x: float) -> float:
+    return float(np.float32(x))
+
+
+# ------------------------------------------------------------------------- identity
+def test_heartbeat_identifies_a_px4_encoded_generic_quadrotor(bench):
+    # Given a vehicle at rest, disarmed
+    got = bench.wait_for(lambda m: m.get_type() == "HEARTBEAT")
+    hb = of_type(got, "HEARTBEAT")[0]
+    # Then the heartbeat says quadrotor, generic autopilot, custom mode in PX4 layout
+    assert hb.get_srcSystem() == 1 and hb.get_srcComponent() == 1
+    assert hb.type == mavlink.MAV_TYPE_QUADROTOR
+    assert hb.autopilot == mavlink.MAV_AUTOPILOT_GENERIC
+    assert hb.base_mode & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+    assert not hb.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+    assert hb.system_status == mavlink.MAV_STATE_STANDBY
+    assert hb.custom_mode == Mode.POSITION.custom_mode
+    assert ((hb.custom_mode >> 16) & 0xFF, (hb.custom_mode >> 24) & 0xFF) == (3, 0)  # POSCTL
+    assert hb.mavlink_version == 3
+
+    # When armed and switched to HOLD
+    assert bench.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)[0] == RESULT_ACCEPTED
+    bench.commander.request_mode(Mode.HOLD)
+    bench.step(260)  # > 1 s of sim time: a fresh heartbeat
+    hb = of_type(bench.received, "HEARTBEAT")[-1]
+    # Then it is armed, active, in AUTO.LOITER (4, 3), with honest auto/guided flags
+    assert hb.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+    assert hb.base_mode & mavlink.MAV_MODE_FLAG_AUTO_ENABLED
+    assert hb.base_mode & mavlink.MAV_MODE_FLAG_GUIDED_ENABLED
+    assert hb.system_status == mavlink.MAV_STATE_ACTIVE
+    assert ((hb.custom_mode >> 16) & 0xFF, (hb.custom_mode >> 24) & 0xFF) == (4, 3)
+
+
+def test_heartbeat_keeps_coming_while_the_simulation_is_frozen(bench):
+    # Given a frozen simulation (sim time does not move) and 4.1 s of wall time
+    bench.step()
+    before = len(of_type(bench.received, "HEARTBEAT"))
+    got = bench.step(41, advance_sim=False, wall_dt_s=0.1)
+    # Then one heartbeat per wall second still goes out, and no sim-time telemetry
+    assert len(of_type(got, "HEARTBEAT")) == 4
+    assert before == 1
+    assert not of_type(got, "ATTITUDE")
+
+
+def test_autopilot_version_on_request_message_and_on_capabilities_request(bench):
+    result, got = bench.command(mavlink.MAV_CMD_REQUEST_MESSAGE,
+                                mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION)
+    assert result == RESULT_ACCEPTED
+    (v,) = of_type(got, "AUTOPILOT_VERSION")
+    for bit in (mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_INT,
+                mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT,
+                mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2,
+                mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST,
+                mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED):
+        assert v.capabilities & bit
+    assert not v.capabilities & mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
+    assert v.capabilities == CAPABILITIES
+    assert v.uid != 0
+
+    result, got = bench.command(mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES, 1)
+    assert result == RESULT_ACCEPTED
+    (v2,) = of_type(got, "AUTOPILOT_VERSION")
+    assert v2.uid == v.uid  # stable
+
+    other = Bench(sysid=2)
+    try:
+        r, got = other.command(mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES, 1, target=2)
+        assert r == RESULT_ACCEPTED
+        assert of_type(got, "AUTOPILOT_VERSION")[0].uid != v.uid  # one uid per vehicle
+    finally:
+        other.close()
+
+
+# ------------------------------------------------------------------------ telemetry
+def test_telemetry_rates_over_sim_time(bench):
+    # When 10 s of sim time pass at 250 Hz
+    n_steps = 2500
+    bench.step(n_steps)
+    duration_s = n_steps * DT_S
+    counts: dict[str, int] = {}
+    for m in bench.received:
+        counts[m.get_type()] = counts.get(m.get_type(), 0) + 1
+    # Then every stream ran at its default rate (within one message)
+    expected_hz = {"HEARTBEAT": 1, "SYS_STATUS": 1, "ATTITUDE": 50, "ATTITUDE_QUATERNION": 50,
+                   "LOCAL_POSITION_NED": 30, "GLOBAL_POSITION_INT": 10, "GPS_RAW_INT": 5,
+                   "EXTENDED_SYS_STATE": 2, "SERVO_OUTPUT_RAW": 10, "MISSION_CURRENT": 1}
+    for name, hz in expected_hz.items():
+        assert abs(counts.get(name, 0) - hz * duration_s) <= 1, (name, counts.get(name))
+    names: dict[str, int] = {}
+    for m in of_type(bench.received, "NAMED_VALUE_FLOAT"):
+        names[m.name] = names.get(m.name, 0) + 1
+    assert set(names) == {"SWG_ALPHA", "SWG_BETA", "ERR_X", "ERR_Y", "ERR_Z", "DHAT_X",
+                          "DHAT_Y", "DHAT_Z", "WNORM_X", "SAT"}
+    assert all(abs(c - 10 * duration_s) <= 1 for c in names.values()), names
+    assert "HOME_POSITION" not in counts  # only on request / change
+    assert bench.link.stats["tx_errors"] == 0
+
+
+def test_telemetry_is_ned_frd_and_geodetic_about_the_origin(bench):
+    # Given the vehicle 1 m east, 2 m north, 3 m up, moving north at 0.5 m/s, yawed 0
+    # (facing east), pitched nose down by 0.1 rad (FLU), rolling at 0.2 rad/s, motors at 0.557
+    bench.E[cl.E_POS:cl.E_POS + 3] = (1.0, 2.0, 3.0)
+    bench.E[cl.E_VEL:cl.E_VEL + 3] = (0.0, 0.5, 0.0)
+    bench.E[cl.E_EUL:cl.E_EUL + 3] = (0.0, 0.1, 0.0)
+    bench.E[cl.E_OMEGA:cl.E_OMEGA + 3] = (0.2, 0.0, 0.3)
+    bench.E[cl.E_ALPHA] = 0.05
+    bench.core.E[:] = bench.E
+    bench.core.D[cl.D_DHAT] = 0.7
+    bench.core.u[:] = 0.557
+    got = bench.step(30)
+    lp = of_type(got, "LOCAL_POSITION_NED")[-1]
+    # Then NED: x north, y east, z down
+    assert (lp.x, lp.y, lp.z) == pytest.approx((2.0, 1.0, -3.0))
+    assert (lp.vx, lp.vy, lp.vz) == pytest.approx((0.5, 0.0, 0.0))
+    att = of_type(got, "ATTITUDE")[-1]
+    # facing east = heading +90 deg; FLU nose-down pitch is a negative FRD pitch
+    assert att.yaw == pytest.approx(math.pi / 2)
+    assert att.pitch == pytest.approx(-0.1, abs=1e-6)
+    assert (att.rollspeed, att.pitchspeed, att.yawspeed) == pytest.approx((0.2, 0.0, -0.3))
+    gp = of_type(got, "GLOBAL_POSITION_INT")[-1]
+    # east and north of the origin; 3 m above it and above home
+    assert gp.lon > ORIGIN[1] * 1e7 and gp.lat > ORIGIN[0] * 1e7
+    assert gp.relative_alt == 3000
+    assert gp.alt == pytest.approx((ORIGIN[2] + 3.0) * 1000, abs=2)
+    assert gp.hdg == 9000 and gp.vx == 50
+    gps = of_type(got, "GPS_RAW_INT")[-1]
+    assert gps.fix_type == mavlink.GPS_FIX_TYPE_3D_FIX and gps.satellites_visible == 12
+    assert (gps.lat, gps.lon) == pytest.approx((gp.lat, gp.lon), abs=1)
+    servo = of_type(got, "SERVO_OUTPUT_RAW")[-1]
+    assert [servo.servo1_raw, servo.servo2_raw, servo.servo3_raw, servo.servo4_raw] == [1557] * 4
+    nvf = {m.name: m.value for m in of_type(got, "NAMED_VALUE_FLOAT")}
+    assert nvf["SWG_ALPHA"] == pytest.approx(0.05) and nvf["DHAT_X"] == pytest.approx(0.7)
+    state = of_type(got, "EXTENDED_SYS_STATE")[-1]
+    assert state.landed_state == int(LandedState.ON_GROUND)
+
+
+def test_attitude_conversion_agrees_with_the_rotation_matrices():
+    """The telemetry's attitude: R_ned_frd = P R_enu_flu F with P = R_ned_from_enu,
+    F = R_flu_from_frd, as Euler angles and as the ATTITUDE_QUATERNION."""
+    def rx(a):
+        return np.array([[1, 0, 0], [0, math.cos(a), -math.sin(a)], [0, math.sin(a), math.cos(a)]])
+
+    def ry(a):
+        return np.array([[math.cos(a), 0, math.sin(a)], [0, 1, 0], [-math.sin(a), 0, math.cos(a)]])
+
+    def rz(a):
+        return np.array([[math.cos(a), -math.sin(a), 0], [math.sin(a), math.cos(a), 0], [0, 0, 1]])
+
+    def quat_matrix(w, x, y, z):
+        return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                         [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                         [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+
+    P = np.array([[0, 1, 0], [1, 0, 0], [0, 0, -1]])
+    F = np.diag([1, -1, -1])
+    rng = np.random.default_rng(7)
+    for roll, pitch, yaw in rng.uniform([-1, -1, -math.pi], [1, 1, math.pi], (50, 3)):
+        R_ned = P @ rz(yaw) @ ry(pitch) @ rx(roll) @ F
+        r, p, y = euler_enu_flu_to_ned_frd(roll, pitch, yaw)
+        assert np.allclose(rz(y) @ ry(p) @ rx(r), R_ned, atol=1e-12)
+        assert np.allclose(quat_matrix(*_quat_from_euler(r, p, y)), R_ned, atol=1e-12)
+
+
+def test_set_message_interval_changes_disables_and_restores_a_rate(bench):
+    att = mavlink.MAVLINK_MSG_ID_ATTITUDE
+    # When ATTITUDE is set to 10 Hz
+    assert bench.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, att, 100_000)[0] == RESULT_ACCEPTED
+    got = bench.step(500)  # 2 s
+    assert abs(len(of_type(got, "ATTITUDE")) - 20) <= 1
+    result, got = bench.command(mavlink.MAV_CMD_GET_MESSAGE_INTERVAL, att)
+    assert result == RESULT_ACCEPTED
+    assert of_type(got, "MESSAGE_INTERVAL")[0].interval_us == 100_000
+    # When disabled (-1): none; when 0: the default 50 Hz again
+    assert bench.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, att, -1)[0] == RESULT_ACCEPTED
+    assert not of_type(bench.step(250), "ATTITUDE")
+    assert bench.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, att, 0)[0] == RESULT_ACCEPTED
+    assert abs(len(of_type(bench.step(500), "ATTITUDE")) - 100) <= 1
+    # HOME_POSITION, off by default, can be streamed
+    assert bench.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL,
+                         mavlink.MAVLINK_MSG_ID_HOME_POSITION, 500_000)[0] == RESULT_ACCEPTED
+    assert abs(len(of_type(bench.step(500), "HOME_POSITION")) - 4) <= 1
+
+
+def test_statustext_carries_every_commander_message_and_chunks_long_ones(bench):
+    long_text = "payload swing above the limit: " + "x" * 90
+    bench.commander.say(mavlink.MAV_SEVERITY_WARNING, "short one")
+    bench.commander.say(mavlink.MAV_SEVERITY_WARNING, long_text)
+    got = of_type(bench.step(2), "STATUSTEXT")
+    assert got[0].text == "short one" and got[0].id == 0
+    chunks = got[1:]
+    assert len(chunks) == 3 and len({c.id for c in chunks}) == 1 and chunks[0].id != 0
+    assert [c.chunk_seq for c in chunks] == [0, 1, 2]
+    assert "".join(c.text for c in chunks) == long_text
+    assert not bench.commander.messages  # drained
+
+
+# ----------------------------------------------------------------------- parameters
+def test_parameter_list_download_is_complete_with_unique_indices(bench):
+    bench.send(bench.client.mav.param_request_list_encode(1, 1))
+    values = {}
+    deadline = time.monotonic() + REAL_WALL_LIMIT_S
+    for _ in range(500):
+        for m in of_type(bench.step(), "PARAM_VALUE"):
+            values[m.param_index] = m
+        if len(values) == len(bench.params) or time.monotonic() > deadline:
+            break
+    count = len(bench.params)
+    assert count > 50
+    assert sorted(values) == list(range(count))
+    assert all(m.param_count == count for m in values.values())
+    assert [values[i].param_id for i in range(count)] == list(bench.params.names)
+    assert len({m.param_id for m in values.values()}) == count
+    for i, m in values.items():
+        assert m.param_type == mavlink.MAV_PARAM_TYPE_REAL32  # every value C-cast, see gcs_link
+        assert m.param_value == f32(bench.params.get(m.param_id))
+    assert values[bench.params.index("CTL_VARIANT")].param_value == 2.0
+
+
+def param_set(bench, name: str, value: float, ptype: int = mavlink.MAV_PARAM_TYPE_REAL32):
+    bench.send(bench.client.mav.param_set_encode(1, 1, name.encode(), value, ptype))
+    got = bench.wait_for(lambda m: m.get_type() in ("PARAM_VALUE", "PARAM_ERROR"))
+    got += bench.step(2)
+    return got
+
+
+def echoed(got, name: str) -> list[float]:
+    return [m.param_value for m in of_type(got, "PARAM_VALUE") if m.param_id == name]
+
+
+def test_param_set_valid_values_are_applied_and_echoed(bench):
+    got = param_set(bench, "POS_XY_K1", 2.5)
+    assert echoed(got, "POS_XY_K1") == [2.5]
+    assert bench.core.gains.get("POS_XY_K1") == 2.5
+    # the float32 on the wire is read as its shortest decimal: 0.85f -> 0.85 exactly
+    param_set(bench, "POS_XY_MU", 0.85)
+    assert bench.core.gains.get("POS_XY_MU") == 0.85
+    # a commander parameter lands in CommanderParams
+    assert echoed(param_set(bench, "MPC_XY_VEL_MAX", 1.5), "MPC_XY_VEL_MAX") == [1.5]
+    assert bench.commander.params.xy_speed_m_s == 1.5
+    # the range's upper end survives float32 rounding (1.2f > 1.2)
+    param_set(bench, "ATT_TILT_MAX", 1.2)
+    assert bench.core.gains.get("ATT_TILT_MAX") == 1.2
+    # the rope length reaches the estimator's model (sync_model)
+    param_set(bench, "PAY_ROPE_LEN", 0.6)
+    assert bench.core.Q[Q_L] == pytest.approx(0.6)
+    # integers: C-cast float from MAVProxy, bytewise int32 from MAVSDK's set_param_int
+    param_set(bench, "CTL_VARIANT", 1.0)
+    assert bench.core.gains.get("CTL_VARIANT") == 1.0
+    bytewise_zero_or_one = struct.unpack("<f", struct.pack("<i", 0))[0]
+    param_set(bench, "CTL_VARIANT", bytewise_zero_or_one, mavlink.MAV_PARAM_TYPE_INT32)
+    assert bench.core.gains.get("CTL_VARIANT") == 0.0
+    got = param_set(bench, "NAV_GCS_ACT", struct.unpack("<f", struct.pack("<i", 2))[0],
+                    mavlink.MAV_PARAM_TYPE_INT32)
+    assert echoed(got, "NAV_GCS_ACT") == [2.0]
+    assert bench.commander.params.gcs_loss_action == 2
+
+
+@pytest.mark.parametrize("name, bad", [("POS_XY_K1", NAN), ("POS_XY_K1", math.inf),
+                                       ("POS_XY_K1", 100.0), ("CTL_VARIANT", 1.5),
+                                       ("MIS_TAKEOFF_ALT", -1.0)])
+def test_param_set_invalid_values_echo_the_old_value(bench, name, bad):
+    old = bench.params.get(name)
+    got = param_set(bench, name, bad)
+    assert echoed(got, name) == [f32(old)]
+    assert bench.params.get(name) == old
+    assert any(name in t for t in texts(got))  # the reason, as STATUSTEXT
+
+
+def test_param_set_of_an_unknown_name_gets_param_error_and_reads_work(bench):
+    got = param_set(bench, "NO_SUCH_PARAM", 1.0)
+    (err,) = of_type(got, "PARAM_ERROR")
+    assert err.param_id == "NO_SUCH_PARAM" and err.error == mavlink.MAV_PARAM_ERROR_DOES_NOT_EXIST
+    assert not echoed(got, "NO_SUCH_PARAM")
+    # PARAM_REQUEST_READ by name and by index
+    bench.send(bench.client.mav.param_request_read_encode(1, 1, b"MPC_LAND_SPEED", -1))
+    got = bench.wait_for(lambda m: m.get_type() == "PARAM_VALUE")
+    (pv,) = of_type(got, "PARAM_VALUE")
+    assert pv.param_index == bench.params.index("MPC_LAND_SPEED")
+    assert pv.param_value == f32(bench.commander.params.land_speed_m_s)
+    bench.send(bench.client.mav.param_request_read_encode(1, 1, b"", 0))
+    got = bench.wait_for(lambda m: m.get_type() == "PARAM_VALUE")
+    assert of_type(got, "PARAM_VALUE")[0].param_id == bench.params.names[0]
+
+
+def test_int_param_decoding_rule():
+    as_float = struct.unpack("<f", struct.pack("<i", 3))[0]
+    assert decode_param_value(as_float, mavlink.MAV_PARAM_TYPE_INT32) == 3.0  # bytewise
+    assert decode_param_value(3.0, mavlink.MAV_PARAM_TYPE_INT32) == 3.0  # C-cast
+    assert decode_param_value(0.1, mavlink.MAV_PARAM_TYPE_REAL32) == 0.1
+    assert math.isnan(decode_param_value(NAN, mavlink.MAV_PARAM_TYPE_REAL32))
+
+
+# ------------------------------------------------------------------------- commands
+def test_every_command_gets_the_expected_ack(bench):
+    cmd = mavlink
+    table = [  # (what, command, params, expected result), run in this order
+        ("arm NaN", cmd.MAV_CMD_COMPONENT_ARM_DISARM, (NAN,), RESULT_DENIED),
+        ("arm 2", cmd.MAV_CMD_COMPONENT_ARM_DISARM, (2.0,), RESULT_DENIED),
+        ("takeoff disarmed", cmd.MAV_CMD_NAV_TAKEOFF, (0, 0, 0, NAN, NAN, NAN, 1.0),
+         RESULT_DENIED),
+        ("arm", cmd.MAV_CMD_COMPONENT_ARM_DISARM, (1.0,), RESULT_ACCEPTED),
+        ("takeoff inf", cmd.MAV_CMD_NAV_TAKEOFF, (0, 0, 0, 0, 0, 0, math.inf), RESULT_DENIED),
+        ("takeoff below home", cmd.MAV_CMD_NAV_TAKEOFF, (0, 0, 0, 0, 0, 0, -1.0),
+         RESULT_DENIED),
+        ("takeoff default", cmd.MAV_CMD_NAV_TAKEOFF, (NAN,) * 7, RESULT_ACCEPTED),
+        ("land", cmd.MAV_CMD_NAV_LAND, (), RESULT_ACCEPTED),
+        ("rtl", cmd.MAV_CMD_NAV_RETURN_TO_LAUNCH, (), RESULT_ACCEPTED),
+        ("mission start, no mission", cmd.MAV_CMD_MISSION_START, (0, 0), RESULT_DENIED),
+        ("speed 2 m/s", cmd.MAV_CMD_DO_CHANGE_SPEED, (1, 2.0, -1), RESULT_ACCEPTED),
+        ("speed -5", cmd.MAV_CMD_DO_CHANGE_SPEED, (1, -5.0, -1), RESULT_DENIED),
+        ("speed NaN", cmd.MAV_CMD_DO_CHANGE_SPEED, (1, NAN, -1), RESULT_DENIED),
+        ("speed type 7", cmd.MAV_CMD_DO_CHANGE_SPEED, (7, 1.0, -1), RESULT_DENIED),
+        ("speed too fast", cmd.MAV_CMD_DO_CHANGE_SPEED, (1, 1000.0, -1), RESULT_DENIED),
+        ("request version", cmd.MAV_CMD_REQUEST_MESSAGE, (148,), RESULT_ACCEPTED),
+        ("request home", cmd.MAV_CMD_REQUEST_MESSAGE, (242,), RESULT_ACCEPTED),
+        ("request unknown msg", cmd.MAV_CMD_REQUEST_MESSAGE, (60000,), RESULT_DENIED),
+        ("request NaN msg", cmd.MAV_CMD_REQUEST_MESSAGE, (NAN,), RESULT_DENIED),
+        ("interval ok", cmd.MAV_CMD_SET_MESSAGE_INTERVAL, (32, 50_000), RESULT_ACCEPTED),
+        ("interval bad id", cmd.MAV_CMD_SET_MESSAGE_INTERVAL, (60000, 50_000), RESULT_DENIED),
+        ("interval NaN", cmd.MAV_CMD_SET_MESSAGE_INTERVAL, (32, NAN), RESULT_DENIED),
+        ("capabilities", cmd.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES, (1,), RESULT_ACCEPTED),
+        ("get home", cmd.MAV_CMD_GET_HOME_POSITION, (), RESULT_ACCEPTED),
+        ("set mode NaN", cmd.MAV_CMD_DO_SET_MODE, (NAN, 4, 3), RESULT_DENIED),
+        ("unknown command", 31000, (), RESULT_UNSUPPORTED),
+        ("disarm on the ground", cmd.MAV_CMD_COMPONENT_ARM_DISARM, (0.0,), RESULT_ACCEPTED),
+    ]
+    for what, command, params, expected in table:
+        result, got = bench.command(command, *params)
+        assert result == expected, what
+        if expected == RESULT_DENIED:
+            assert texts(got), f"{what}: the reason goes out as STATUSTEXT"
+        if what == "takeoff default":
+            assert bench.commander.mode == Mode.TAKEOFF
+            assert bench.commander.target[2] == pytest.approx(bench.params.get("MIS_TAKEOFF_ALT"))
+        if what == "speed 2 m/s":
+            assert bench.commander.params.xy_speed_m_s == 2.0
+            assert echoed(got, "MPC_XY_VEL_MAX") == [2.0]  # announced as PARAM_VALUE
+        if what == "request home":
+            assert of_type(got, "HOME_POSITION")
+    assert not bench.commander.armed
+    assert bench.link.stats["rx_bad"] == 0
+
+
+def test_command_int_takeoff_in_a_relative_altitude_frame(bench):
+    assert bench.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)[0] == RESULT_ACCEPTED
+    result, _ = bench.command(mavlink.MAV_CMD_NAV_TAKEOFF, NAN, 0, 0, NAN, 0, 0, 2.5,
+                              is_int=True, frame=mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT)
+    assert result == RESULT_ACCEPTED
+    assert bench.commander.target[2] == pytest.approx(2.5)
+    # AMSL frame: 1.5 m above the origin's altitude
+    result, _ = bench.command(mavlink.MAV_CMD_NAV_TAKEOFF, NAN, 0, 0, NAN, 0, 0, ORIGIN[2] + 1.5,
+                              is_int=True, frame=mavlink.MAV_FRAME_GLOBAL_INT)
+    assert result == RESULT_ACCEPTED
+    assert bench.commander.target[2] == pytest.approx(1.5)
+    result, _ = bench.command(31001, is_int=True)
+    assert result == RESULT_UNSUPPORTED
+
+
+def test_arming_is_denied_without_an_estimate_and_accepted_with_one(bench):
+    # Given no position estimate (motion capture not seen)
+    bench.estimate_ok = False
+    bench.step()
+    result, got = bench.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+    assert result == RESULT_DENIED
+    assert any("estimate" in t for t in texts(got))
+    assert not bench.commander.armed
+    # When the estimate is valid
+    bench.estimate_ok = True
+    bench.step()
+    result, got = bench.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+    assert result == RESULT_ACCEPTED
+    assert bench.commander.armed
+    assert "armed" in texts(got)
+    hb = bench.wait_for(lambda m: m.get_type() == "HEARTBEAT" and
+                        m.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED, max_steps=300)
+    assert hb
+
+
+# -------------------------------------------------------------------------- modes
+def test_do_set_mode_rule():
+    cm = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+    mavsdk = [  # PX4 numbers, unused parameters NaN
+        ((cm, 4, 4), Mode.MISSION), ((cm, 4, 3), Mode.HOLD), ((cm, 6, 0), Mode.OFFBOARD),
+        ((cm, 3, 0), Mode.POSITION), ((cm | 128, 4, 6), Mode.LAND), ((cm, 4, 2), Mode.TAKEOFF)]
+    for (p1, p2, p3), mode in mavsdk:
+        assert mode_from_do_set_mode([p1, p2, p3, NAN, NAN, NAN, NAN])[0] == mode
+    mavproxy = [(3, Mode.MISSION), (4, Mode.OFFBOARD), (5, Mode.HOLD), (6, Mode.RTL),
+                (9, Mode.LAND)]  # ArduCopter numbers, zeros
+    for number, mode in mavproxy:
+        assert mode_from_do_set_mode([cm, number, 0, 0, 0, 0, 0])[0] == mode
+    assert mode_from_do_set_mode([cm, 4, 5, 0, 0, 0, 0])[0] == Mode.RTL  # sub != 0: PX4
+    assert mode_from_do_set_mode([0, 4, 3, 0, 0, 0, 0])[0] is None  # no custom flag
+    assert mode_from_do_set_mode([cm, 42, 0, 0, 0, 0, 0])[0] is None
+    assert mode_from_set_mode(cm, Mode.HOLD.custom_mode)[0] == Mode.HOLD
+    assert mode_from_set_mode(cm, 6)[0] == Mode.RTL
+
+
+def test_do_set_mode_both_encodings_reach_the_right_mode(bench):
+    cm = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+    set_mode = mavlink.MAV_CMD_DO_SET_MODE
+    assert bench.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)[0] == RESULT_ACCEPTED
+    steps = [  # (params as the client sends them, expected result, expected mode)
+        ((cm | 128, 4, 3, NAN, NAN, NAN, NAN), RESULT_ACCEPTED, Mode.HOLD),  # MAVSDK hold
+        ((cm | 128, 3, 0, NAN, NAN, NAN, NAN), RESULT_ACCEPTED, Mode.POSITION),  # MAVSDK posctl
+        ((cm, 5, 0, 0, 0, 0, 0), RESULT_ACCEPTED, Mode.HOLD),  # MAVProxy LOITER
+        ((cm, 3, 0, 0, 0, 0, 0), RESULT_DENIED, Mode.HOLD),  # MAVProxy AUTO: no mission
+        ((cm, 6, 0, 0, 0, 0, 0), RESULT_ACCEPTED, Mode.RTL),  # MAVProxy RTL
+        ((cm, 9, 0, 0, 0, 0, 0), RESULT_ACCEPTED, Mode.LAND),  # MAVProxy LAND
+        ((cm | 128, 4, 2, NAN, NAN, NAN, NAN), RESULT_ACCEPTED, Mode.TAKEOFF),  # MAVSDK takeoff
+        ((cm | 128, 4, 4, NAN, NAN, NAN, NAN), RESULT_DENIED, Mode.TAKEOFF),  # start_mission
+    ]
+    for params, result, mode in steps:
+        got_result, got = bench.command(set_mode, *params)
+        assert got_result == result, params
+        # the mode was entered (RTL at home hands over to LAND at once: see the STATUSTEXT)
+        assert bench.commander.mode == mode or f"mode {mode.name}" in texts(got), params
+    # the heartbeat reports the PX4 encoding of the mode
+    hb = of_type(bench.step(260), "HEARTBEAT")[-1]
+    assert hb.custom_mode == Mode.TAKEOFF.custom_mode
+    # old clients: the SET_MODE message, answered by a COMMAND_ACK for message 11
+    bench.send(bench.client.mav.set_mode_encode(1, cm, Mode.HOLD.custom_mode))
+    got = bench.wait_for(lambda m: is_ack(m, mavlink.MAVLINK_MSG_ID_SET_MODE))
+    assert of_type(got, "COMMAND_ACK")[0].result == RESULT_ACCEPTED
+    assert bench.commander.mode == Mode.HOLD
+    bench.send(bench.client.mav.set_mode_encode(1, cm, 9))  # ArduCopter LAND
+    bench.wait_for(lambda m: is_ack(m, mavlink.MAVLINK_MSG_ID_SET_MODE))
+    assert bench.commander.mode == Mode.LAND
+
+
+# -------------------------------------------------------------- other protocols
+def ftp_request(seq: int, opcode: int, data: bytes = b"", session: int = 0) -> list[int]:
+    header = struct.pack("<HBBBBBBI", seq, session, opcode, len(data), 0, 0, 0, 0)
+    payload = header + data
+    return list(payload + bytes(251 - len(payload)))
+
+
+@pytest.mark.parametrize("opcode, reply, error", [
+    (mavlink.MAV_FTP_OPCODE_OPENFILERO, mavlink.MAV_FTP_OPCODE_NAK, mavlink.MAV_FTP_ERR_FILENOTFOUND),
+    (mavlink.MAV_FTP_OPCODE_LISTDIRECTORY, mavlink.MAV_FTP_OPCODE_NAK, mavlink.MAV_FTP_ERR_FILENOTFOUND),
+    (mavlink.MAV_FTP_OPCODE_READFILE, mavlink.MAV_FTP_OPCODE_NAK, mavlink.MAV_FTP_ERR_INVALIDSESSION),
+    (mavlink.MAV_FTP_OPCODE_RESETSESSION, mavlink.MAV_FTP_OPCODE_ACK, None),
+])
+def test_mavlink_ftp_requests_are_answered_at_once(bench, opcode, reply, error):
+    # Given MAVProxy asking for the parameter file over FTP
+    bench.send(bench.client.mav.file_transfer_protocol_encode(
+        0, 1, 1, ftp_request(41, opcode, b"@PARAM/param.pck")))
+    got = bench.wait_for(lambda m: m.get_type() == "FILE_TRANSFER_PROTOCOL")
+    (m,) = of_type(got, "FILE_TRANSFER_PROTOCOL")
+    assert (m.target_system, m.target_component) == (GCS_SYSID, GCS_COMPID)
+    seq, _session, op, size, req_op, _b, _p, _off = struct.unpack_from("<HBBBBBBI", bytes(m.payload))
+    # Then the reply echoes the request's opcode, with seq + 1 and the error in data[0]
+    assert (seq, op, req_op) == (42, reply, opcode)
+    if error is None:
+        assert size == 0
+    else:
+        assert size == 1 and m.payload[12] == error
+
+
+def test_malformed_datagrams_are_counted_and_the_link_keeps_answering(bench):
+    frame = bench.client.frame(bench.client.mav.param_request_read_encode(1, 1, b"", 0))
+    bad_crc = bytearray(frame)
+    bad_crc[-1] ^= 0xFF
+    garbage_then_valid = b"\x00\x01\x02garbage" + frame
+    for data in (b"\x00\x01\x02hello", frame[:-4], bytes(bad_crc), bytes(range(256)),
+                 garbage_then_valid):
+        bench.client.send_raw(data, bench.link.local_address)
+    got = bench.step(3)
+    assert bench.link.stats["rx_bad"] == 5
+    # the valid message after the garbage was still handled
+    assert len(of_type(got, "PARAM_VALUE")) == 1
+    bench.send(bench.client.mav.param_request_read_encode(1, 1, b"", 1))
+    got = bench.wait_for(lambda m: m.get_type() == "PARAM_VALUE")
+    assert of_type(got, "PARAM_VALUE")[0].param_index == 1
+    assert bench.link.stats["rx_bad"] == 5
+
+
+def test_messages_for_another_system_are_ignored(bench):
+    bench.step()
+    ignored = bench.link.stats["rx_ignored"]
+    bench.send(bench.client.mav.command_long_encode(7, 1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM,
+                                                    0, 1, 0, 0, 0, 0, 0, 0))
+    bench.send(bench.client.mav.param_request_read_encode(7, 1, b"", 0))
+    bench.send(bench.client.mav.command_long_encode(1, 100, mavlink.MAV_CMD_NAV_LAND,
+                                                    0, 0, 0, 0, 0, 0, 0, 0))  # a camera
+    got = bench.step(5)
+    assert bench.link.stats["rx_ignored"] == ignored + 3
+    assert not of_type(got, "COMMAND_ACK") and not of_type(got, "PARAM_VALUE")
+    assert not bench.commander.armed
+
+
+def test_offboard_setpoints_are_converted_to_enu_for_our_system_only(bench):
+    mask = 0b1001_1111_1000  # position + yaw used; velocity, acceleration, yaw rate not
+    sp = bench.client.mav.set_position_target_local_ned_encode(
+        0, 1, 1, mavlink.MAV_FRAME_LOCAL_NED, mask, 2.0, 1.0, -1.5, 0, 0, 0, 0, 0, 0, 0.0, 0)
+    bench.send(sp)
+    bench.step(2)
+    # north 2, east 1, down -1.5 -> ENU (1, 2, 1.5); heading north = ENU yaw +90 deg
+    assert bench.commander.target == pytest.approx([1.0, 2.0, 1.5])
+    assert bench.commander.yaw_sp_rad == pytest.approx(math.pi / 2)
+    # the same setpoint for system 2, and one with NaN in a used field, change nothing
+    for target, x in ((2, 5.0), (1, NAN)):
+        bench.send(bench.client.mav.set_position_target_local_ned_encode(
+            0, target, 1, mavlink.MAV_FRAME_LOCAL_NED, mask, x, 1.0, -1.5, 0, 0, 0, 0, 0, 0,
+            0.0, 0))
+    bench.step(2)
+    assert bench.commander.target == pytest.approx([1.0, 2.0, 1.5])
+    assert bench.link.stats["rx_rejected"] == 1 and bench.link.stats["rx_ignored"] >= 1
+
+
+def test_gcs_loss_is_detected_on_the_wall_clock(bench):
+    timeout_s = bench.params.get("COM_GCS_TIMEOUT")
+    bench.params.set("NAV_GCS_ACT", 2)
+    assert bench.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)[0] == RESULT_ACCEPTED
+    # a companion computer's heartbeat is not a ground station
+    bench.heartbeat(mavlink.MAV_TYPE_ONBOARD_CONTROLLER)
+    bench.step(1, wall_dt_s=timeout_s + 1.0)
+    assert not bench.commander.gcs_lost  # no GCS seen yet: nothing to lose
+    # Given a GCS heartbeat, then silence just under the timeout (sim time runs 1 step)
+    bench.heartbeat()
+    bench.step()
+    bench.step(1, wall_dt_s=timeout_s - 0.5)
+    assert not bench.commander.gcs_lost
+    # When the wall clock passes the timeout
+    got = bench.step(1, wall_dt_s=1.0)
+    assert bench.commander.gcs_lost
+    assert any("GCS" in t for t in texts(got))
+    got = bench.step(260)  # the commander's failsafe shows in the heartbeat
+    assert bench.commander.failsafe == "gcs loss"
+    assert of_type(got, "HEARTBEAT")[-1].system_status == mavlink.MAV_STATE_CRITICAL
+    # Then a new GCS heartbeat ends it
+    bench.heartbeat()
+    bench.step(2)
+    assert not bench.commander.gcs_lost
+
+
+def test_home_position_is_sent_when_the_home_changes(bench):
+    # Given the vehicle resting 1 m east of the origin
+    bench.E[cl.E_POS] = 1.0
+    bench.step()
+    # When it arms there (the home moves from the origin to here)
+    got = bench.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)[1]
+    (home,) = of_type(got, "HOME_POSITION")
+    assert (home.x, home.y, home.z) == pytest.approx((0.0, 1.0, 0.0))  # NED: 1 m east
+    assert home.longitude > ORIGIN[1] * 1e7
+    assert not of_type(bench.step(300), "HOME_POSITION")  # unchanged: not repeated
+
+
+def test_whoever_talks_to_the_link_gets_its_messages_too(bench):
+    # Given a second client that is not a configured output
+    other = Client(sysid=254)
+    try:
+        bench.step()
+        assert not other.drain()
+        # When it sends a heartbeat, it receives telemetry and the answers to its requests
+        other.send_raw(other.frame(other.mav.heartbeat_encode(
+            mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0)), bench.link.local_address)
+        bench.step(300)
+        assert {"HEARTBEAT", "ATTITUDE"} <= {m.get_type() for m in other.drain()}
+        assert other.addr in bench.link.peers
+        # and the configured output still gets everything
+        assert of_type(bench.received, "ATTITUDE")
+    finally:
+        other.close()
+
+
+def test_missions_are_reported_empty_until_missions_exist(bench):
+    bench.send(bench.client.mav.mission_request_list_encode(1, 1, 0))
+    got = bench.wait_for(lambda m: m.get_type() == "MISSION_COUNT")
+    assert of_type(got, "MISSION_COUNT")[0].count == 0
+    mc = bench.wait_for(lambda m: m.get_type() == "MISSION_CURRENT", max_steps=300)
+    assert of_type(mc, "MISSION_CURRENT")[-1].seq == 0
+
+
+def test_tlog_is_readable_by_mavutil_with_every_message(tmp_path, monkeypatch):
+    path = tmp_path / "flight.tlog"
+    b = Bench(tlog_path=path)
+    try:
+        b.heartbeat()
+        b.command(mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES, 1)
+        b.send(b.client.mav.param_request_read_encode(1, 1, b"", 3))
+        b.client.send_raw(b"\x00garbage", b.link.local_address)  # not logged
+        b.step(300)
+    finally:
+        b.close()
+    stats = b.link.stats
+    monkeypatch.setenv("MAVLINK20", "1")  # mavutil's global switch, restored after the test
+    from pymavlink import mavutil
+    log = mavutil.mavlink_connection(str(path))
+    types = []
+    for _ in range(100_000):
+        m = log.recv_msg()
+        if m is None:
+            break
+        types.append(m.get_type())
+    log.close()
+    assert len(types) == stats["tx_msgs"] + stats["rx_msgs"]
+    assert "BAD_DATA" not in types
+    assert types.count("COMMAND_LONG") == 1 and "AUTOPILOT_VERSION" in types
+    assert types.count("PARAM_REQUEST_READ") == 1
+
+
+def test_malformed_datagrams_keep_the_received_count_honest(bench):
+    bench.heartbeat()
+    bench.client.send_raw(b"\xfd\x09garbage", bench.link.local_address)
+    bench.step(2)
+    assert bench.link.stats["rx_msgs"] == 1 and bench.link.stats["rx_bad"] == 1
+
+
+# ---------------------------------------------------------------- parameter store
+def test_param_store_refuses_bad_values_and_leaves_them_unchanged():
+    core = FlightCore()
+    store = ParamStore(core, Commander().params)
+    for name, bad in [("POS_XY_K1", NAN), ("POS_XY_K1", math.inf), ("POS_XY_K1", -1.0),
+                      ("CTL_VARIANT", 0.5), ("NAV_GCS_ACT", 4), ("POS_XY_K1", "fast"),
+                      ("NOPE", 1.0)]:
+        before = store.get(name) if name in store else None
+        ok, msg = store.set(name, bad)
+        assert not ok and name in msg
+        if before is not None:
+            assert store.get(name) == before
+    assert store.param_type("CTL_VARIANT") == MAV_PARAM_TYPE_INT32
+    assert store.param_type("POS_XY_K1") == MAV_PARAM_TYPE_REAL32
+    assert all(len(n) <= 16 for n in store.names)
+    # Given a new gravity, the flight core and the estimator's model follow
+    assert store.set("GRAVITY", 9.8)[0]
+    assert core.gains.get("GRAVITY") == 9.8 and core.Q[Q_G] == 9.8
+    # bound to a Commander, the store follows a replaced commander.params
+    commander = Commander()
+    bound = ParamStore(core, commander)
+    commander.params = CommanderParams()
+    assert bound.set("MPC_LAND_SPEED", 0.4)[0]
+    assert commander.params.land_speed_m_s == 0.4
+
+
+def test_param_store_files_round_trip_and_errors_name_the_parameter(tmp_path):
+    commander = Commander()
+    store = ParamStore(FlightCore(), commander)
+    store.set("POS_XY_K1", 1.75)
+    store.set("NAV_GCS_ACT", 3)
+    store.set("COM_GCS_TIMEOUT", 12.5)
+    for name in ("p.toml", "p.parm"):
+        store.save(tmp_path / name)
+        fresh_commander = Commander()
+        fresh = ParamStore(FlightCore(), fresh_commander.params)
+        fresh.load(tmp_path / name)
+        assert fresh.values() == store.values()
+        assert fresh_commander.params.gcs_loss_action == 3
+    # QGC's five-column export and MAVProxy-style lines with comments
+    (tmp_path / "q.params").write_text("# comment\n1\t1\tPOS_XY_K2\t4.5\t9\n\nMPC_LAND_SPEED 0.25\n")
+    assert store.load(tmp_path / "q.params") == ["POS_XY_K2", "MPC_LAND_SPEED"]
+    assert commander.params.land_speed_m_s == 0.25
+    # errors name the file, the line and the parameter; nothing of the file is applied
+    (tmp_path / "bad.parm").write_text("POS_XY_K2 2.0\nPOS_XY_MU 99\n")
+    with pytest.raises(ValueError, match=r"bad.parm:2: POS_XY_MU must be in"):
+        store.load(tmp_path / "bad.parm")
+    assert store.get("POS_XY_K2") == 4.5
+    (tmp_path / "bad.toml").write_text("[params]\nPOS_XY_K1 = 1.0\nNO_SUCH = 2\n")
+    with pytest.raises(ValueError, match="NO_SUCH"):
+        store.load(tmp_path / "bad.toml")
+    (tmp_path / "nan.parm").write_text("ATT_K1 nan\n")
+    with pytest.raises(ValueError, match="ATT_K1 must be finite"):
+        store.load(tmp_path / "nan.parm")
