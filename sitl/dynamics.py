@@ -43,7 +43,7 @@ from .layout import (
     W_DIR_PERIOD, W_DIR_VAR, W_GUST0, W_N_GUSTS, W_ONSET, W_RAMP, W_SPD_PERIOD, W_SPD_VAR,
     W_SPEED, W_TURB, X_STEP,
 )
-from .sensors import read_sensors
+from .sensors import read_sensors, rotation_from_quat
 from .turbulence import dryden_advance, gust_1cos
 
 SCRATCH_ROWS = 7
@@ -203,16 +203,7 @@ def rhs(X, P, u, wind, taut, dX, aux, store):
     qx = X[7]
     qy = X[8]
     qz = X[9]
-    # R_world_from_body
-    r00 = 1.0 - 2.0 * (qy * qy + qz * qz)
-    r01 = 2.0 * (qx * qy - qw * qz)
-    r02 = 2.0 * (qx * qz + qw * qy)
-    r10 = 2.0 * (qx * qy + qw * qz)
-    r11 = 1.0 - 2.0 * (qx * qx + qz * qz)
-    r12 = 2.0 * (qy * qz - qw * qx)
-    r20 = 2.0 * (qx * qz - qw * qy)
-    r21 = 2.0 * (qy * qz + qw * qx)
-    r22 = 1.0 - 2.0 * (qx * qx + qy * qy)
+    r00, r01, r02, r10, r11, r12, r20, r21, r22 = rotation_from_quat(qw, qx, qy, qz)
 
     t1 = X[13]
     t2 = X[14]

@@ -32,6 +32,14 @@ ISA_EXP = 5.25588
 
 
 @njit(cache=True)
+def rotation_from_quat(qw, qx, qy, qz):
+    """Entries of R_world_from_body (row-major) of a unit quaternion [w, x, y, z]."""
+    return (1.0 - 2.0 * (qy * qy + qz * qz), 2.0 * (qx * qy - qw * qz), 2.0 * (qx * qz + qw * qy),
+            2.0 * (qx * qy + qw * qz), 1.0 - 2.0 * (qx * qx + qz * qz), 2.0 * (qy * qz - qw * qx),
+            2.0 * (qx * qz - qw * qy), 2.0 * (qy * qz + qw * qx), 1.0 - 2.0 * (qx * qx + qy * qy))
+
+
+@njit(cache=True)
 def isa_pressure_hpa(p0_hpa, alt_amsl_m):
     return p0_hpa * (1.0 - ISA_LAPSE * alt_amsl_m) ** ISA_EXP
 
@@ -90,15 +98,7 @@ def read_sensors(X, P, S, SS, aux, MB, noise, noise_idx, out):
     qx = X[7]
     qy = X[8]
     qz = X[9]
-    r00 = 1.0 - 2.0 * (qy * qy + qz * qz)
-    r01 = 2.0 * (qx * qy - qw * qz)
-    r02 = 2.0 * (qx * qz + qw * qy)
-    r10 = 2.0 * (qx * qy + qw * qz)
-    r11 = 1.0 - 2.0 * (qx * qx + qz * qz)
-    r12 = 2.0 * (qy * qz - qw * qx)
-    r20 = 2.0 * (qx * qz - qw * qy)
-    r21 = 2.0 * (qy * qz + qw * qx)
-    r22 = 1.0 - 2.0 * (qx * qx + qy * qy)
+    r00, r01, r02, r10, r11, r12, r20, r21, r22 = rotation_from_quat(qw, qx, qy, qz)
 
     fx = aux[A_ACCEL + 0]
     fy = aux[A_ACCEL + 1]
