@@ -229,6 +229,21 @@ class Commander:
         if yaw_rad is not None and math.isfinite(yaw_rad):
             self.yaw_sp_rad = yaw_rad
 
+    def take_over_in_flight(self, E: np.ndarray) -> None:
+        """A (re)started autopilot that finds the vehicle flying: arm and hold where it is
+        (the commander's view of the state is refreshed from ``E`` first)."""
+        self._pos[:] = E[cl.E_POS:cl.E_POS + 3]
+        self._vel[:] = E[cl.E_VEL:cl.E_VEL + 3]
+        self.armed = True
+        self.home_enu_m = np.array([self._pos[0], self._pos[1], 0.0])
+        self.landed = LandedState.IN_AIR
+        self.R[:] = 0.0
+        self.R[cl.R_POS:cl.R_POS + 3] = self._pos
+        self.R[cl.R_VEL:cl.R_VEL + 3] = self._vel
+        self._enter(Mode.HOLD)
+        self.target = self._pos.copy()
+        self.say(4, "autopilot (re)started in flight: holding position")
+
     def start_trajectory(self, fn: TrajectoryFn, t0_s: float | None = None) -> None:
         """Follow ``fn(t - t0, R)`` in OFFBOARD (experiments, e.g. the paper's helix)."""
         self.trajectory = fn
