@@ -159,19 +159,26 @@ class Commander:
     def say(self, severity: int, text: str) -> None:
         self.messages.append((severity, text))
 
+    def preflight_ok(self) -> tuple[bool, str]:
+        """Would an unforced arm be accepted now? (Also SYS_STATUS' pre-arm health bit.)"""
+        if not self.estimate_ok:
+            return False, "preflight: no position estimate (motion capture)"
+        if self.failsafe:
+            return False, f"preflight: failsafe active ({self.failsafe})"
+        if max(abs(self._eul[0]), abs(self._eul[1])) > self.params.max_tilt_arm_rad:
+            return False, "preflight: vehicle not level"
+        if self.landed != LandedState.ON_GROUND:
+            return False, "preflight: not on the ground"
+        return True, "ready to arm"
+
     def request_arm(self, arm: bool, force: bool = False) -> tuple[int, str]:
         if arm:
             if self.armed:
                 return RESULT_ACCEPTED, "already armed"
             if not force:
-                if not self.estimate_ok:
-                    return RESULT_DENIED, "preflight: no position estimate (motion capture)"
-                if self.failsafe:
-                    return RESULT_DENIED, f"preflight: failsafe active ({self.failsafe})"
-                if max(abs(self._eul[0]), abs(self._eul[1])) > self.params.max_tilt_arm_rad:
-                    return RESULT_DENIED, "preflight: vehicle not level"
-                if self.landed != LandedState.ON_GROUND:
-                    return RESULT_DENIED, "preflight: not on the ground"
+                ok, why = self.preflight_ok()
+                if not ok:
+                    return RESULT_DENIED, why
             self.armed = True
             self.home_enu_m = self._pos.copy()
             self.home_enu_m[2] = 0.0 if self.landed == LandedState.ON_GROUND else self._pos[2]
@@ -269,6 +276,13 @@ class Commander:
         self.shaper.reset(self.R[cl.R_POS:cl.R_POS + 3] if self.armed else self._pos,
                           self.R[cl.R_VEL:cl.R_VEL + 3] if self.armed else (0, 0, 0))
 
+    def _mission_handover(self, done) -> None:
+        """The mission executor ended (``True``: HOLD) or hands over (``Mode.LAND`` /
+        ``Mode.RTL``): continue from its last reference, where it came to rest."""
+        self.target = self.R[cl.R_POS:cl.R_POS + 3].copy()
+        self.yaw_sp_rad = float(self.R[cl.R_YAW])
+        self._enter(done if isinstance(done, Mode) else Mode.HOLD, keep_target=True)
+
     def _disarm(self, why: str) -> None:
         self.armed = False
         self.trajectory = None
@@ -297,8 +311,8 @@ class Commander:
             return self.R
         if mode == Mode.MISSION and self.mission_executor is not None:
             done = self.mission_executor.reference(t_s, self.R)
-            if done:
-                self._enter(Mode.HOLD)
+            if done:  # True: the mission ended; Mode.LAND / Mode.RTL: hand-over
+                self._mission_handover(done)
             return self.R
         if mode == Mode.OFFBOARD and t_s - self._offboard_last_s > 1.0:
             self.say(4, "offboard setpoints lost: HOLD")

@@ -1,0 +1,219 @@
+"""MAVSDK (4.x, the native Python binding: ``mavsdk.asyncio``, no mavsdk_server) against
+qball-autopilot and qball-sitl.
+
+MAVSDK talks to a MAV_AUTOPILOT_GENERIC vehicle partly like PX4 (flight modes decoded from the
+PX4 custom_mode layout, DO_SET_MODE with PX4 numbers and NaN for unused parameters, parameters
+read bytewise by type) and partly like ArduPilot (``set_takeoff_altitude`` is kept in the client
+and sent as NAV_TAKEOFF param7). Every MAVSDK call is bounded by ``asyncio.wait_for``; the
+``Mavsdk`` instance is destroyed when each test's event loop ends.
+"""
+from __future__ import annotations
+
+import asyncio
+import math
+import time
+
+import pytest
+
+from . import (MISSIONS, ORIGIN, SYSID, check_landed_flight, float32,  # noqa: F401
+               missions_missing_reason, stack_factory, wait_hover, warm_kernels)
+
+try:
+    from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
+    from mavsdk.asyncio.plugins.action import ActionAsync
+    from mavsdk.asyncio.plugins.mission_raw import MissionRawAsync
+    from mavsdk.asyncio.plugins.param import ParamAsync
+    from mavsdk.asyncio.plugins.telemetry import FlightMode, TelemetryAsync
+    from mavsdk.autopilot import Autopilot
+    from mavsdk.vehicle import Vehicle
+except Exception as exc:  # not installed, the gRPC-based mavsdk < 4, or no native library
+    pytest.skip(f"MAVSDK 4.x (native binding) is not usable: {exc}", allow_module_level=True)
+
+from autopilot.params import ParamStore  # noqa: E402
+
+pytestmark = pytest.mark.interop
+
+CALL_S = 10.0  # wall-clock bound of one MAVSDK call
+DISCOVER_S = 15.0
+
+
+async def call(coro, timeout_s: float = CALL_S):
+    return await asyncio.wait_for(coro, timeout_s)
+
+
+async def until(get, pred, timeout_s: float, what: str, interval_s: float = 0.1):
+    """Poll the async getter ``get`` until ``pred(value)``; returns the value."""
+    deadline = time.monotonic() + timeout_s
+    value = None
+    while True:
+        value = await call(get())
+        if pred(value):
+            return value
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout_s:.0f} s waiting for {what} "
+                                 f"(last: {getattr(value, '__dict__', value)!r})")
+        await asyncio.sleep(interval_s)
+
+
+class Client:
+    """One MAVSDK ground station listening on a UDP port, with the plugins the tests use."""
+
+    def __init__(self, port: int):
+        self.port = port
+
+    async def __aenter__(self) -> "Client":
+        cfg = Configuration.create_with_component_type(ComponentType.GROUND_STATION)
+        self.mavsdk = Mavsdk(cfg)
+        try:
+            await call(self.mavsdk.add_any_connection(f"udpin://127.0.0.1:{self.port}"))
+            self.system = await call(self.mavsdk.first_autopilot(timeout_s=DISCOVER_S),
+                                     DISCOVER_S + 5.0)
+            assert self.system is not None, f"no autopilot discovered within {DISCOVER_S} s"
+            self.telemetry = TelemetryAsync(self.system)
+            self.action = ActionAsync(self.system)
+            self.param = ParamAsync(self.system)
+            self.mission_raw = MissionRawAsync(self.system)
+        except BaseException:
+            self.mavsdk.destroy()
+            raise
+        return self
+
+    async def __aexit__(self, *exc) -> None:
+        self.mavsdk.destroy()
+
+    async def estimate_ready(self) -> None:
+        """The autopilot's estimate is valid (SYS_STATUS vision-position health, which MAVSDK
+        reports as ``is_local_position_ok``): arming's preflight check will pass."""
+        await until(self.telemetry.health, lambda h: h.is_local_position_ok, 15.0,
+                    "health.is_local_position_ok")
+
+
+def run(coro, timeout_s: float = 60.0):
+    """Run one test's coroutine in a fresh event loop, bounded in wall time."""
+    return asyncio.run(asyncio.wait_for(coro, timeout_s))
+
+
+def test_mavsdk_discovers_the_vehicle_and_reads_telemetry_and_parameters(stack_factory):
+    stack = stack_factory()
+
+    async def scenario():
+        async with Client(stack.client_port) as c:
+            # Then the system is a generic-autopilot multicopter with our system id
+            assert await call(c.system.get_system_id()) == SYSID
+            assert await call(c.system.autopilot_type()) == Autopilot.GENERIC
+            assert await call(c.system.vehicle_type()) == Vehicle.MULTICOPTER
+
+            # and its position is the configured origin, on the ground
+            pos = await until(c.telemetry.position, lambda p: math.isfinite(p.latitude_deg),
+                              10.0, "a GLOBAL_POSITION_INT")
+            assert pos.latitude_deg == pytest.approx(ORIGIN[0], abs=1e-6)
+            assert pos.longitude_deg == pytest.approx(ORIGIN[1], abs=1e-6)
+            assert pos.absolute_altitude_m == pytest.approx(ORIGIN[2], abs=0.05)
+            assert pos.relative_altitude_m == pytest.approx(0.0, abs=0.05)
+            # disarmed, in POSCTL (PX4 main mode 3 decoded from the heartbeat)
+            assert await call(c.telemetry.armed()) is False
+            assert await until(c.telemetry.flight_mode, lambda m: m == FlightMode.POSCTL, 5.0,
+                               "flight mode POSCTL") == FlightMode.POSCTL
+            assert await call(c.telemetry.in_air()) is False
+
+            # and the parameters read as floats (every one is REAL32 on the wire)
+            defaults = ParamStore()
+            k1 = await call(c.param.get_param_float("POS_XY_K1"))
+            assert k1 == float32(defaults.get("POS_XY_K1"))
+            assert await call(c.param.get_param_float("CTL_VARIANT")) == 2.0
+            # and a set is confirmed by the echo and reads back
+            await call(c.param.set_param_float("POS_XY_K1", 1.31))
+            assert await call(c.param.get_param_float("POS_XY_K1")) == float32(1.31)
+            every = await call(c.param.get_all_params(), 20.0)
+            assert len(every.float_params) == len(defaults) and not every.int_params
+
+    run(scenario())
+
+
+def test_mavsdk_arms_takes_off_to_1_m_lands_and_the_vehicle_disarms(stack_factory):
+    stack = stack_factory()
+
+    async def scenario():
+        async with Client(stack.client_port) as c:
+            # Given a different takeoff altitude on the vehicle, and MAVSDK's set to 1 m
+            await call(c.param.set_param_float("MIS_TAKEOFF_ALT", 0.7))
+            await call(c.action.set_takeoff_altitude(1.0))
+            await c.estimate_ready()
+
+            # When arming
+            await call(c.action.arm())
+            # Then the heartbeat says armed
+            await until(c.telemetry.armed, bool, 5.0, "armed")
+
+            # When taking off
+            await call(c.action.takeoff())
+            # Then it climbs through TAKEOFF to HOLD at MAVSDK's altitude (NAV_TAKEOFF param7)
+            await until(c.telemetry.flight_mode,
+                        lambda m: m in (FlightMode.TAKEOFF, FlightMode.HOLD), 5.0, "TAKEOFF")
+            await until(c.telemetry.flight_mode, lambda m: m == FlightMode.HOLD, 30.0, "HOLD")
+            assert await call(c.telemetry.in_air()) is True
+            pos = await until(c.telemetry.position,
+                              lambda p: abs(p.relative_altitude_m - 1.0) < 0.1, 10.0,
+                              "relative altitude 1 m")
+            assert pos.latitude_deg == pytest.approx(ORIGIN[0], abs=1e-6)
+            await asyncio.get_running_loop().run_in_executor(
+                None, lambda: wait_hover(stack, 1.0, 0.1))
+
+            # When landing
+            await call(c.action.land())
+            # Then it descends in LAND, touches down and disarms by itself
+            await until(c.telemetry.flight_mode, lambda m: m == FlightMode.LAND, 5.0, "LAND")
+            await until(c.telemetry.armed, lambda a: a is False, 30.0, "disarmed")
+            await until(c.telemetry.in_air, lambda a: a is False, 5.0, "on the ground")
+            await until(c.telemetry.flight_mode, lambda m: m == FlightMode.POSCTL, 5.0,
+                        "POSCTL after disarming")
+            pos = await call(c.telemetry.position())
+            assert pos.relative_altitude_m == pytest.approx(0.0, abs=0.05)
+
+    run(scenario(), 90.0)
+    check_landed_flight(stack, 1.0)
+
+
+def test_mavsdk_health_says_ready_to_fly_when_arming_would_succeed(stack_factory):
+    stack = stack_factory()
+
+    async def scenario():
+        async with Client(stack.client_port) as c:
+            await c.estimate_ready()
+            health = await until(
+                c.telemetry.health,
+                lambda h: h.is_global_position_ok and h.is_home_position_ok and h.is_armable,
+                5.0, "health: global position, home and armable")
+            assert health.is_local_position_ok
+            assert await call(c.telemetry.health_all_ok()) is True
+
+    run(scenario())
+
+
+def test_mavsdk_mission_raw_round_trip_of_the_paper_spiral(stack_factory):
+    reason = missions_missing_reason()
+    if reason:
+        pytest.skip(reason)
+    stack = stack_factory()
+    plan = MISSIONS / "paper_spiral.plan"
+
+    async def scenario():
+        async with Client(stack.client_port) as c:
+            # Given the paper's spiral imported from its QGC plan
+            imported = await call(c.mission_raw.import_qgroundcontrol_mission(str(plan)))
+            items = imported.mission_items
+            assert items, "the plan has no mission items"
+            # When uploading it (the autopilot must answer with MISSION_REQUEST_INT)
+            await call(c.mission_raw.upload_mission(items), 60.0)
+            # Then downloading gives the same items
+            got = await call(c.mission_raw.download_mission(), 60.0)
+            assert len(got) == len(items)
+            for a, b in zip(items, got):
+                assert (a.seq, a.frame, a.command, a.autocontinue, a.x, a.y, a.mission_type) == \
+                       (b.seq, b.frame, b.command, b.autocontinue, b.x, b.y, b.mission_type), a.seq
+                for name in ("param1", "param2", "param3", "param4", "z"):
+                    x, y = getattr(a, name), getattr(b, name)
+                    assert (math.isnan(x) and math.isnan(y)) or \
+                        abs(x - y) <= 1e-6 * max(1.0, abs(x)), f"item {a.seq} {name}: {x} vs {y}"
+
+    run(scenario(), 150.0)
