@@ -848,8 +848,12 @@ def test_gust_command_and_gust_now_parameter(start_sitl, autopilots, gcs):
     # Then the wind rises to the peak, holds, and falls back (the vehicle stays on the ground)
     assert speeds.max() == pytest.approx(5.0, abs=0.1)
     assert speeds[-1] < 0.05
-    # When SIM_GUST_NOW is set to 1 with SIM_GUST_PEAK 3, Then it reads back 0 and gusts
+    # When SIM_GUST_NOW is set to 1 with SIM_GUST_PEAK 3, Then it reads back 1 while that
+    # gust blows (a client re-sending the set, as MAVProxy does until the echo matches, starts
+    # no second gust), the wind gusts to 3 m/s, and it reads 0 again afterwards
     assert g.param_set("SIM_GUST_PEAK", 3.0).param_value == pytest.approx(3.0)
-    assert g.param_set("SIM_GUST_NOW", 1.0).param_value == 0.0
+    assert g.param_set("SIM_GUST_NOW", 1.0).param_value == 1.0
+    assert g.param_set("SIM_GUST_NOW", 1.0).param_value == 1.0
     speeds = np.array([airspeed_m_s(f) for f in ap.fly(400)])
     assert speeds.max() == pytest.approx(3.0, abs=0.1)
+    assert g.param_set("SIM_GUST_NOW", 0.0).param_value == 0.0

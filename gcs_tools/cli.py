@@ -1,0 +1,833 @@
+"""``qball-gcs``: the ground-station command line of the QBall2 SITL flight stack.
+
+    qball-gcs mission spiral|show|validate|upload|download|clear|set-current ...
+    qball-gcs fly [MISSION]          arm, (take off,) fly the mission, land
+    qball-gcs wind set|gust|show     the simulator's wind, through its sim-control endpoint
+    qball-gcs monitor [--once]       a live one-screen view of the vehicle
+    qball-gcs report LOG.tlog        error table and figures of a recorded flight
+    qball-gcs paper-flight           the paper's scenario over MAVLink, end to end
+
+Endpoints default to instance ``--instance I`` on loopback: the vehicle's telemetry is received
+on ``udpin:127.0.0.1:14550+I`` (where qball-autopilot sends it, as QGC and MAVProxy listen),
+the simulator's sim-control endpoint is ``udpout:127.0.0.1:14560+I``. Exit codes: 0 success,
+1 the operation failed (no answer, a refusal, an invalid mission), 2 bad usage or an input
+file that cannot be read, 130 interrupted.
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+import sys
+import time
+from pathlib import Path
+
+PROG = "qball-gcs"
+
+_EPILOG_LINK = ("Connection: --connect udpin:HOST:PORT listens where the autopilot sends "
+                "(default udpin:127.0.0.1:14550+I); --connect udpout:127.0.0.1:18570+I talks "
+                "to the autopilot's own GCS port instead (e.g. while another ground station "
+                "holds 14550).")
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with a one-line error (exit code 2) naming the command."""
+
+    def error(self, message: str):  # type: ignore[override]
+        self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
+
+
+# ------------------------------------------------------------------------------ arg types
+def _endpoint(text: str):
+    from gcs_tools.mavclient import parse_endpoint
+    try:
+        return parse_endpoint(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def _number(text: str, *, lo: float = -math.inf, lo_open: bool = False,
+            what: str = "a number") -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}") from None
+    if not math.isfinite(v) or v < lo or (lo_open and v == lo):
+        raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}")
+    return v
+
+
+def _finite(text: str) -> float:
+    return _number(text, what="a finite number")
+
+
+def _nonneg(text: str) -> float:
+    return _number(text, lo=0.0, what="a number >= 0")
+
+
+def _positive(text: str) -> float:
+    return _number(text, lo=0.0, lo_open=True, what="a number > 0")
+
+
+def _positive_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}")
+    return v
+
+
+def _nonneg_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}") from None
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}")
+    return v
+
+
+def _floats(n_min: int, n_max: int, what: str):
+    def parse(text: str) -> tuple[float, ...]:
+        try:
+            parts = tuple(float(p) for p in text.split(","))
+        except ValueError:
+            parts = ()
+        if not n_min <= len(parts) <= n_max or not all(math.isfinite(p) for p in parts):
+            raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}")
+        return parts
+    return parse
+
+
+def _speed_factor(text: str) -> str:
+    if text.strip().lower() == "max":
+        return "max"
+    return f"{_positive(text):g}"
+
+
+def _windows(text: str):
+    from gcs_tools.report import parse_windows
+    try:
+        return parse_windows(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def _t0(text: str):
+    if text in ("arm", "sim"):
+        return text
+    return _nonneg(text)
+
+
+def _gust_at(text: str):
+    if text.strip().lower() in ("off", "none", "no"):
+        return None
+    return _nonneg(text)
+
+
+# --------------------------------------------------------------------------------- parser
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog=PROG, description=(
+        "Ground station of the QBall2 + payload SITL flight stack: mission files and the "
+        "MAVLink mission protocol, flying missions, wind and gusts in the simulator, a live "
+        "monitor, flight reports, and the paper's scenario end to end."),
+        epilog="Run 'qball-gcs COMMAND --help' for the options of a command. Exit codes: 0 "
+               "ok, 1 failed (timeout, refusal, invalid mission), 2 bad usage or unreadable "
+               "input file, 130 interrupted.")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+
+    link = _Parser(add_help=False)
+    g = link.add_argument_group("vehicle link")
+    g.add_argument("--instance", type=_nonneg_int, default=0, metavar="I",
+                   help="vehicle instance: default ports offset by I (default 0)")
+    g.add_argument("--connect", type=_endpoint, default=None, metavar="ENDPOINT",
+                   help="udpin:HOST:PORT or udpout:HOST:PORT (default udpin:127.0.0.1:14550+I)")
+    g.add_argument("--sysid", type=_positive_int, default=None, metavar="N",
+                   help="only talk to this system id (default: the first vehicle heard)")
+    g.add_argument("--timeout", type=_positive, default=5.0, metavar="S",
+                   help="wall seconds to wait for the vehicle's HEARTBEAT (default 5)")
+
+    simlink = _Parser(add_help=False)
+    g = simlink.add_argument_group("simulator link")
+    g.add_argument("--instance", type=_nonneg_int, default=0, metavar="I",
+                   help="simulator instance: sim-control port 14560+I (default 0)")
+    g.add_argument("--sim", type=_endpoint, default=None, metavar="ENDPOINT",
+                   help="the sim-control endpoint (default udpout:127.0.0.1:14560+I)")
+    g.add_argument("--sim-timeout", type=_positive, default=3.0, metavar="S",
+                   help="wall seconds to wait for its HEARTBEAT (default 3)")
+
+    quiet = _Parser(add_help=False)
+    quiet.add_argument("-q", "--quiet", action="store_true", help="print only errors")
+
+    # --- mission ---------------------------------------------------------------------------
+    pm = sub.add_parser("mission", help="mission files and the mission protocol",
+                        description="Mission files (QGC .plan, QGC WPL 110 .waypoints) and "
+                                    "the MAVLink mission protocol (client side).")
+    msub = pm.add_subparsers(dest="mission_command", metavar="ACTION", parser_class=_Parser)
+
+    from gcs_tools.spiral import PAPER_SPEED_M_S
+    p = msub.add_parser("spiral", help="write a helix mission (default: the paper's)",
+                        description="Write a helix (spiral) mission: NAV_TAKEOFF to the start "
+                                    "altitude, DO_CHANGE_SPEED, equally spaced waypoints along "
+                                    "the helix, NAV_LAND below the last one. The defaults are "
+                                    "the paper's reference (missions/paper_spiral.*). "
+                                    "Positions are world ENU metres about the origin.")
+    p.add_argument("-o", "--output", required=True, type=Path, metavar="FILE",
+                   help="output file: .plan (QGC JSON) or .waypoints (QGC WPL 110)")
+    p.add_argument("--center", type=_floats(2, 2, "EAST,NORTH in m"), default=(0.0, 2.0),
+                   metavar="E,N", help="helix centre, m east and north of the origin "
+                                       "(default 0,2; --center=-1,2 when E is negative)")
+    p.add_argument("--radius", type=_positive, default=2.0, metavar="M",
+                   help="radius, m (default 2)")
+    p.add_argument("--climb-per-turn", type=_finite, default=2.0, metavar="M",
+                   help="climb per turn, m (negative descends; default 2)")
+    p.add_argument("--turns", type=_positive, default=1.5, help="number of turns (default 1.5)")
+    p.add_argument("--start-alt", type=_finite, default=0.5, metavar="M",
+                   help="altitude of the first point above home, m (default 0.5)")
+    p.add_argument("--points-per-turn", type=_positive_int, default=24, metavar="N",
+                   help="waypoints per turn (default 24)")
+    p.add_argument("--speed", type=_positive, default=PAPER_SPEED_M_S, metavar="M_S",
+                   help=f"flight speed along the helix, m/s (default {PAPER_SPEED_M_S:.4f}, "
+                        f"the paper's)")
+    p.add_argument("--start-angle", type=_finite, default=-90.0, metavar="DEG",
+                   help="angle of the first point about the centre, deg from east toward "
+                        "north (default -90: south of the centre)")
+    p.add_argument("--counter-clockwise", action="store_true",
+                   help="turn counter-clockwise seen from above (default clockwise)")
+    p.add_argument("--origin", type=_floats(2, 3, "LAT,LON[,ALT] in deg, deg, m AMSL"),
+                   default=None, metavar="LAT,LON[,ALT]",
+                   help="home / world origin (default 47.397742,8.545594,488; write "
+                        "--origin=-35.36,149.17 for a negative latitude)")
+    p.add_argument("--spline", action="store_true", help="NAV_SPLINE_WAYPOINT items")
+    p.add_argument("--no-takeoff", action="store_true", help="no NAV_TAKEOFF item")
+    p.add_argument("--no-land", action="store_true", help="no NAV_LAND item")
+
+    p = msub.add_parser("show", help="print a mission file as a table",
+                        description="Print the items of a mission file with their world "
+                                    "positions (ENU m about home), the path length and an "
+                                    "estimated flight time, and any validation problems.")
+    p.add_argument("file", type=Path, metavar="FILE")
+
+    p = msub.add_parser("validate", help="check a mission file (exit 1 listing problems)",
+                        description="Check a mission file against what qball-autopilot "
+                                    "supports. Exit 0 when valid, 1 listing the problems, 2 "
+                                    "when the file cannot be read.")
+    p.add_argument("file", type=Path, metavar="FILE")
+    p.add_argument("--max-items", type=_positive_int, default=500, metavar="N")
+    p.add_argument("--alt-max", type=_finite, default=100.0, metavar="M",
+                   help="highest altitude above home, m (default 100)")
+
+    p = msub.add_parser("upload", parents=[link, quiet], help="upload a mission file",
+                        description="Upload a mission to the vehicle (MISSION_COUNT, "
+                                    "MISSION_REQUEST_INT / MISSION_ITEM_INT, MISSION_ACK; "
+                                    "1500 ms for the count and ACK, 250 ms per item, 5 "
+                                    "retries). A rejection names the MAV_MISSION_RESULT.",
+                        epilog=_EPILOG_LINK)
+    p.add_argument("file", type=Path, metavar="FILE")
+    p.add_argument("--force", action="store_true",
+                   help="upload even when the local validation finds problems")
+
+    p = msub.add_parser("download", parents=[link, quiet], help="download the mission",
+                        description="Download the vehicle's mission; print it, or write it "
+                                    "with -o (home = the vehicle's HOME_POSITION when it "
+                                    "answers, else the default origin).",
+                        epilog=_EPILOG_LINK)
+    p.add_argument("-o", "--output", type=Path, default=None, metavar="FILE",
+                   help="write to FILE (.plan or .waypoints) instead of printing")
+
+    p = msub.add_parser("clear", parents=[link, quiet], help="clear the vehicle's mission",
+                        description="MISSION_CLEAR_ALL, confirmed by MISSION_ACK.",
+                        epilog=_EPILOG_LINK)
+
+    p = msub.add_parser("set-current", parents=[link, quiet], help="make an item current",
+                        description="DO_SET_MISSION_CURRENT (or MISSION_SET_CURRENT); SEQ is "
+                                    "the item index (0 = the first item; home is not an item).",
+                        epilog=_EPILOG_LINK)
+    p.add_argument("seq", type=_nonneg_int, metavar="SEQ")
+
+    # --- fly -------------------------------------------------------------------------------
+    p = sub.add_parser("fly", parents=[link, quiet], help="fly a mission",
+                       description="Upload MISSION (or fly the one on the vehicle), arm (retrying "
+                                   "while preflight checks refuse), take off if the mission "
+                                   "has no NAV_TAKEOFF, start it (MISSION_START, else "
+                                   "DO_SET_MODE AUTO.MISSION), follow it (MISSION_ITEM_REACHED"
+                                   ", MISSION_CURRENT) to the end, land and wait for the "
+                                   "disarm. Timeouts are in sim time (the vehicle's "
+                                   "time_boot_ms).",
+                       epilog=_EPILOG_LINK)
+    p.add_argument("mission", type=Path, nargs="?", default=None, metavar="MISSION",
+                   help="mission file to upload first (.plan / .waypoints)")
+    p.add_argument("--takeoff-alt", type=_positive, default=None, metavar="M",
+                   help="take-off altitude when the mission has no NAV_TAKEOFF (default: "
+                        "the first waypoint's)")
+    p.add_argument("--mission-timeout", type=_positive, default=None, metavar="S",
+                   help="sim seconds for the mission (default 2 x its estimated duration "
+                        "+ 60)")
+    p.add_argument("--arm-timeout", type=_positive, default=30.0, metavar="S",
+                   help="sim seconds to keep trying to arm (default 30)")
+    p.add_argument("--start", choices=("auto", "command", "mode"), default="auto",
+                   help="start with MISSION_START (command), DO_SET_MODE AUTO.MISSION "
+                        "(mode), or the first that works (auto, default)")
+    p.add_argument("--no-land", action="store_true",
+                   help="stay in the air (hold) after the mission instead of landing")
+    p.add_argument("--force", action="store_true",
+                   help="fly even when the local validation finds problems")
+
+    # --- wind ------------------------------------------------------------------------------
+    pw = sub.add_parser("wind", help="wind and gusts in the simulator",
+                        description="The simulator's wind through its sim-control endpoint "
+                                    "(SIM_WIND_* parameters, MAV_CMD_USER_1 gusts), as "
+                                    "'param set SIM_WIND_SPD ...' from MAVProxy would.")
+    wsub = pw.add_subparsers(dest="wind_command", metavar="ACTION", parser_class=_Parser)
+    p = wsub.add_parser("set", parents=[simlink, quiet], help="set the mean wind",
+                        description="Set the mean wind; each value is confirmed by the "
+                                    "simulator's PARAM_VALUE echo (exit 1 when it refuses).")
+    p.add_argument("--speed", type=_nonneg, default=None, metavar="M_S",
+                   help="mean wind speed, m/s (SIM_WIND_SPD)")
+    p.add_argument("--dir", type=_finite, default=None, metavar="DEG",
+                   help="compass direction the wind comes FROM, deg (SIM_WIND_DIR; 0 = from "
+                        "north, 270 = from west)")
+    p.add_argument("--turbulence", type=_nonneg, default=None, metavar="X",
+                   help="turbulence intensity (SIM_WIND_TURB; 1 = MIL-F-8785C, 0 = none)")
+    p.add_argument("--t0", type=_nonneg, default=None, metavar="S",
+                   help="sim time at which the mean wind starts (SIM_WIND_T0)")
+
+    p = wsub.add_parser("gust", parents=[simlink, quiet], help="a 1-cos gust",
+                        description="Start a discrete 1-cos gust (MAV_CMD_USER_1), now, after "
+                                    "--delay, or at sim time --at (read from the vehicle's "
+                                    "telemetry, so --at needs the vehicle link --connect).",
+                        epilog=_EPILOG_LINK)
+    p.add_argument("--peak", type=_nonneg, required=True, metavar="M_S", help="peak speed, m/s")
+    p.add_argument("--dir", type=_finite, required=True, metavar="DEG",
+                   help="compass direction the gust comes FROM, deg")
+    p.add_argument("--rise", type=_positive, default=0.5, metavar="S",
+                   help="rise time of the 1-cos, s (default 0.5)")
+    p.add_argument("--hold", type=_nonneg, default=1.0, metavar="S",
+                   help="time at the peak, s (default 1)")
+    when = p.add_mutually_exclusive_group()
+    when.add_argument("--at", type=_nonneg, default=None, metavar="T",
+                      help="sim time of the gust, s")
+    when.add_argument("--delay", type=_nonneg, default=0.0, metavar="S",
+                      help="sim seconds from now (default 0)")
+    p.add_argument("--connect", type=_endpoint, default=None, metavar="ENDPOINT",
+                   help="vehicle link for the sim time of --at (default "
+                        "udpin:127.0.0.1:14550+I)")
+    p.add_argument("--timeout", type=_positive, default=5.0, metavar="S",
+                   help="wall seconds to wait for the vehicle's telemetry (default 5)")
+
+    p = wsub.add_parser("show", parents=[simlink], help="print the SIM_* parameters",
+                        description="Print every SIM_* parameter of the sim-control endpoint.")
+
+    # --- monitor -----------------------------------------------------------------------------
+    p = sub.add_parser("monitor", parents=[link], help="live one-screen view of the vehicle",
+                       description="A one-screen text view from the vehicle's MAVLink "
+                                   "telemetry: mode, arming, position, tracking error, swing, "
+                                   "RBF estimates (NAMED_VALUE_FLOAT), motors, and the wind set "
+                                   "in the simulator; refreshed in place until Ctrl-C.",
+                       epilog=_EPILOG_LINK)
+    p.add_argument("--once", action="store_true",
+                   help="print one complete snapshot and exit")
+    p.add_argument("--rate", type=_positive, default=4.0, metavar="HZ",
+                   help="screen refreshes per wall second (default 4)")
+    p.add_argument("--duration", type=_positive, default=None, metavar="S",
+                   help="stop after S wall seconds")
+    p.add_argument("--sim", type=_endpoint, default=None, metavar="ENDPOINT",
+                   help="sim-control endpoint for the wind (default udpout:127.0.0.1:14560+I)")
+    p.add_argument("--no-sim", action="store_true", help="do not ask the simulator")
+
+    # --- report ------------------------------------------------------------------------------
+    p = sub.add_parser("report", help="error table and figures of a recorded flight",
+                       description="The tracking-error table (mean |error| per axis over the "
+                                   "windows, RMS, max, swing statistics) and figures of a "
+                                   "recorded flight: from the tlog's NAMED_VALUE_FLOAT ERR_* "
+                                   "and, with --truth, from the simulator's truth log against "
+                                   "the reference the autopilot flew (reconstructed from the "
+                                   "tlog). Times are flight time: sim time minus --t0.")
+    p.add_argument("tlog", type=Path, metavar="LOG.tlog", help="qball-autopilot --tlog file")
+    p.add_argument("--truth", type=Path, default=None, metavar="TRUTH.bin",
+                   help="qball-sitl --truth-log file of the same flight")
+    p.add_argument("--windows", type=_windows, default=None, metavar="A:B,...",
+                   help="flight-time windows in s (default 5:35,15:35, the paper's)")
+    p.add_argument("--t0", type=_t0, default="arm", metavar="arm|sim|S",
+                   help="time zero: 'arm' (the arming in the log, default), 'sim' (sim "
+                        "time as is) or a sim time in s")
+    p.add_argument("--out", type=Path, default=None, metavar="DIR",
+                   help="write table.md, table.json and the figures here (default: print "
+                        "the table only)")
+    p.add_argument("--controller", choices=("bks", "adp", "rbf"), default=None,
+                   help="label: compare with the paper's values for this controller")
+    p.add_argument("--wind", choices=("weak", "strong"), default=None,
+                   help="label: the paper's wind level of the flight")
+    p.add_argument("--paper-figures", action="store_true",
+                   help="also draw the paper's Figs. 4-12 (needs --truth, --controller, "
+                        "--wind)")
+    p.add_argument("--no-plots", dest="plots", action="store_false", help="no figures")
+
+    # --- paper-flight -------------------------------------------------------------------------
+    p = sub.add_parser("paper-flight", help="the paper's scenario over MAVLink, end to end",
+                       description="Start qball-sitl (the paper's wind configuration, truth "
+                                   "log) and qball-autopilot (tlog), upload and fly the paper's "
+                                   "spiral mission with wind from t = 15 s and a gust, land, "
+                                   "stop both, and write the error table (Markdown + JSON), "
+                                   "figures and logs to --out. Flight time t = 0 at arming "
+                                   "(the paper's clock).")
+    p.add_argument("--out", type=Path, default=Path("results") / "sitl", metavar="DIR",
+                   help="results directory (default results/sitl)")
+    p.add_argument("--controller", choices=("bks", "adp", "rbf"), default="rbf",
+                   help="flight controller (default rbf: RBF-IBKS)")
+    p.add_argument("--wind", choices=("none", "weak", "strong"), default="strong",
+                   help="the paper's wind level (default strong: 6.7 m/s + turbulence)")
+    p.add_argument("--wind-onset", type=_nonneg, default=15.0, metavar="T",
+                   help="flight time at which the mean wind starts, s (default 15)")
+    p.add_argument("--gust-at", type=_gust_at, default=20.0, metavar="T|off",
+                   help="flight time of the gust, s, or 'off' (default 20)")
+    p.add_argument("--gust-peak", type=_nonneg, default=3.0, metavar="M_S",
+                   help="gust peak, m/s (default 3)")
+    p.add_argument("--gust-dir", type=_finite, default=None, metavar="DEG",
+                   help="compass direction the gust comes from (default: the mean wind's)")
+    p.add_argument("--gust-rise", type=_positive, default=0.5, metavar="S",
+                   help="gust rise time, s (default 0.5)")
+    p.add_argument("--gust-hold", type=_nonneg, default=1.0, metavar="S",
+                   help="gust hold time, s (default 1)")
+    p.add_argument("--speed", type=_speed_factor, default="max", metavar="max|X",
+                   help="simulation speed: 'max' (unpaced, default) or a factor of real time")
+    p.add_argument("--free-ports", action="store_true",
+                   help="run on free loopback ports instead of instance I's default ports")
+    p.add_argument("--instance", type=_nonneg_int, default=0, metavar="I",
+                   help="instance (ports + I, system id 1 + I; default 0)")
+    p.add_argument("--mission", type=Path, default=None, metavar="FILE",
+                   help="mission to fly (default missions/paper_spiral.plan)")
+    p.add_argument("--sim-config", type=Path, default=None, metavar="FILE.toml",
+                   help="simulator configuration (default configs/paper_<wind>.toml)")
+    p.add_argument("--seed", type=int, default=0, help="turbulence and noise seed (default 0)")
+    p.add_argument("--windows", type=_windows, default=None, metavar="A:B,...",
+                   help="table windows, flight time in s (default 5:35,15:35)")
+    p.add_argument("--no-plots", dest="plots", action="store_false", help="no figures")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress lines")
+    return parser
+
+
+# ------------------------------------------------------------------------------- commands
+def _err(msg: str) -> None:
+    print(f"{PROG}: error: {msg}", file=sys.stderr)
+
+
+def _say(args, text: str) -> None:
+    if not getattr(args, "quiet", False):
+        print(text, flush=True)
+
+
+def _load(path: Path):
+    from gcs_tools.mavclient import InputError
+    from gcs_tools.missionfile import MissionFileError, load_mission
+    try:
+        return load_mission(path)
+    except MissionFileError as exc:
+        raise InputError(str(exc)) from None
+    except FileNotFoundError:
+        raise InputError(f"{path}: no such file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError(f"{path}: cannot read: {getattr(exc, 'strerror', None) or exc}") \
+            from None
+
+
+def _vehicle(args):
+    from gcs_tools.mavclient import Connection, vehicle_endpoint
+    ep = args.connect or vehicle_endpoint(args.instance)
+    conn = Connection(ep, want_sysid=args.sysid)
+    try:
+        conn.connect(args.timeout)
+    except BaseException:
+        conn.close()
+        raise
+    return conn
+
+
+def _sim(args):
+    from gcs_tools.mavclient import sim_endpoint
+    from gcs_tools.wind import open_sim
+    return open_sim(args.sim or sim_endpoint(args.instance), timeout_s=args.sim_timeout)
+
+
+class _TransferProgress:
+    """A tqdm bar on a terminal, nothing otherwise."""
+
+    def __init__(self, desc: str, quiet: bool):
+        self.desc = desc
+        self.enabled = not quiet and sys.stderr.isatty()
+        self.bar = None
+
+    def __call__(self, done: int, total: int) -> None:
+        if not self.enabled:
+            return
+        if self.bar is None:
+            from tqdm import tqdm
+            self.bar = tqdm(total=total, desc=self.desc, unit="item", file=sys.stderr,
+                            leave=False, dynamic_ncols=True)
+        self.bar.n = done
+        self.bar.refresh()
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+def _mission_summary(mission) -> str:
+    from gcs_tools.fly import estimate_duration_s
+    length = _path_length_m(mission)
+    return (f"{len(mission.items)} items, path {length:.2f} m, about "
+            f"{estimate_duration_s(mission):.0f} s of flight")
+
+
+def _path_length_m(mission) -> float:
+    from gcs_tools.missionfile import item_position_enu_m
+    total, prev = 0.0, None
+    for item in mission.items:
+        if not item.is_positional:
+            continue
+        try:
+            pos = item_position_enu_m(item, mission.home)
+        except ValueError:
+            continue
+        if prev is not None:
+            total += math.dist(pos, prev)
+        prev = pos
+    return total
+
+
+def _format_items(mission) -> str:
+    from gcs_tools.missionfile import command_name, item_position_enu_m
+    rows = [f"{'seq':>4}  {'command':<22}{'frame':>5}  {'east_m':>8} {'north_m':>8} "
+            f"{'up_m':>7}  params 1-4"]
+    for i, it in enumerate(mission.items):
+        if it.is_positional:
+            try:
+                e, n, u = (round(v, 6) + 0.0 for v in item_position_enu_m(it, mission.home))
+                pos = f"{e:8.3f} {n:8.3f} {u:7.3f}"
+            except ValueError:
+                pos = f"{'?':>8} {'?':>8} {'?':>7}"
+        else:
+            pos = f"{'':>8} {'':>8} {'':>7}"
+        params = " ".join(f"{v:g}" for v in (it.param1, it.param2, it.param3, it.param4))
+        flag = "" if it.autocontinue else "  (no autocontinue)"
+        rows.append(f"{i:>4}  {command_name(it.command):<22}{it.frame:>5}  {pos}  "
+                    f"{params}{flag}")
+    return "\n".join(rows)
+
+
+def cmd_mission(args) -> int:
+    from gcs_tools import mavclient as mc
+    from gcs_tools.missionfile import validate_mission
+
+    action = args.mission_command
+    if action == "spiral":
+        return _mission_spiral(args)
+    if action in ("show", "validate"):
+        mission = _load(args.file)
+        if action == "show":
+            h = mission.home
+            print(f"{args.file}: {_mission_summary(mission)}; home {h.lat_deg:.7f}, "
+                  f"{h.lon_deg:.7f}, {h.alt_m:g} m AMSL")
+            print(_format_items(mission))
+            problems = validate_mission(mission)
+            print("valid" if not problems else "problems:\n  " + "\n  ".join(problems))
+            return 0
+        problems = validate_mission(mission, max_items=args.max_items, alt_max_m=args.alt_max)
+        if problems:
+            print(f"{args.file}: {len(problems)} problem(s):", file=sys.stderr)
+            for p in problems:
+                print(f"  {p}", file=sys.stderr)
+            return 1
+        print(f"{args.file}: valid ({_mission_summary(mission)})")
+        return 0
+    if action == "upload":
+        mission = _load(args.file)
+        problems = validate_mission(mission)
+        if problems and not args.force:
+            raise mc.InputError(f"{args.file} is not valid ({'; '.join(problems[:3])}"
+                                f"{'; ...' if len(problems) > 3 else ''}); fix it or use "
+                                f"--force")
+        conn = _vehicle(args)
+        with conn:
+            bar = _TransferProgress("upload", args.quiet)
+            t0 = time.monotonic()
+            try:
+                resends = mc.upload_mission(conn, mission.items, progress=bar)
+            finally:
+                bar.close()
+            _say(args, f"uploaded {len(mission.items)} items to system {conn.target_system} "
+                       f"in {time.monotonic() - t0:.2f} s"
+                       + (f" ({resends} re-sent)" if resends else ""))
+        return 0
+    if action == "download":
+        conn = _vehicle(args)
+        with conn:
+            bar = _TransferProgress("download", args.quiet)
+            try:
+                items = mc.download_mission(conn, progress=bar)
+            finally:
+                bar.close()
+            home = _vehicle_home(conn)
+        from gcs_tools.geo import DEFAULT_ORIGIN
+        from gcs_tools.missionfile import Mission, save_mission
+        mission = Mission(items=items, home=home or DEFAULT_ORIGIN)
+        if args.output is not None:
+            save_mission(mission, args.output)
+            _say(args, f"downloaded {len(items)} items from system {conn.target_system} to "
+                       f"{args.output}")
+        else:
+            print(f"system {conn.target_system}: {len(items)} items")
+            print(_format_items(mission))
+        return 0
+    if action == "clear":
+        with _vehicle(args) as conn:
+            mc.clear_mission(conn)
+            _say(args, f"cleared the mission of system {conn.target_system}")
+        return 0
+    if action == "set-current":
+        with _vehicle(args) as conn:
+            mc.set_current(conn, args.seq)
+            _say(args, f"item {args.seq} is current on system {conn.target_system}")
+        return 0
+    raise AssertionError(action)
+
+
+def _vehicle_home(conn):
+    """The vehicle's home from HOME_POSITION (REQUEST_MESSAGE 242), or None."""
+    from pymavlink.dialects.v20 import common as mavlink
+
+    from gcs_tools.geo import Origin
+    from gcs_tools.mavclient import GcsError, command_long
+    try:
+        if command_long(conn, mavlink.MAV_CMD_REQUEST_MESSAGE,
+                        (mavlink.MAVLINK_MSG_ID_HOME_POSITION,), timeout_s=0.5,
+                        retries=1) != mavlink.MAV_RESULT_ACCEPTED:
+            return None
+    except GcsError:
+        return None
+    m = conn.wait(lambda m: m.get_msgId() == mavlink.MAVLINK_MSG_ID_HOME_POSITION
+                  and conn.from_target(m), 1.0)
+    if m is None:
+        return None
+    try:
+        return Origin(m.latitude / 1e7, m.longitude / 1e7, m.altitude / 1000.0)
+    except ValueError:
+        return None
+
+
+def _mission_spiral(args) -> int:
+    from gcs_tools.geo import DEFAULT_ORIGIN, Origin
+    from gcs_tools.mavclient import InputError
+    from gcs_tools.missionfile import MissionFileError, save_mission
+    from gcs_tools.spiral import spiral_mission
+
+    origin = DEFAULT_ORIGIN
+    if args.origin is not None:
+        alt = args.origin[2] if len(args.origin) == 3 else DEFAULT_ORIGIN.alt_m
+        try:
+            origin = Origin(args.origin[0], args.origin[1], alt)
+        except ValueError as exc:
+            raise InputError(f"--origin: {exc}") from None
+    try:
+        mission = spiral_mission(
+            center_enu_m=tuple(args.center), radius_m=args.radius,
+            climb_per_turn_m=args.climb_per_turn, turns=args.turns, start_alt_m=args.start_alt,
+            points_per_turn=args.points_per_turn, speed_m_s=args.speed,
+            start_angle_rad=math.radians(args.start_angle),
+            clockwise=not args.counter_clockwise, origin=origin,
+            takeoff=not args.no_takeoff, land=not args.no_land, spline=args.spline)
+        save_mission(mission, args.output)
+    except (ValueError, MissionFileError) as exc:
+        raise InputError(str(exc)) from None
+    print(f"wrote {args.output}: {_mission_summary(mission)} at {args.speed:.4f} m/s")
+    return 0
+
+
+def cmd_fly(args) -> int:
+    from gcs_tools.fly import Console, FlyOptions, fly
+    from gcs_tools.mavclient import InputError
+    from gcs_tools.missionfile import validate_mission
+
+    mission = None
+    if args.mission is not None:
+        mission = _load(args.mission)
+        problems = validate_mission(mission)
+        if problems and not args.force:
+            raise InputError(f"{args.mission} is not valid ({'; '.join(problems[:3])}); "
+                             f"fix it or use --force")
+    opts = FlyOptions(takeoff_alt_m=args.takeoff_alt, mission_timeout_s=args.mission_timeout,
+                      arm_timeout_s=args.arm_timeout, land=not args.no_land, start=args.start)
+    with _vehicle(args) as conn:
+        st = conn.state
+        console = Console(quiet=args.quiet)
+        console.line(f"connected to system {st.sysid} on {conn.endpoint}: mode {st.mode}, "
+                     f"{'armed' if st.armed else 'disarmed'}")
+        fly(conn, mission, opts, console)
+    return 0
+
+
+def cmd_wind(args) -> int:
+    from gcs_tools import wind as w
+    from gcs_tools.mavclient import GcsError
+
+    action = args.wind_command
+    if action == "set":
+        if all(v is None for v in (args.speed, args.dir, args.turbulence, args.t0)):
+            raise _Usage("wind set: give at least one of --speed, --dir, --turbulence, --t0")
+        with _sim(args) as sim:
+            echoed = w.set_wind(sim, speed_m_s=args.speed, dir_from_deg=args.dir,
+                                turbulence=args.turbulence, t0_s=args.t0)
+            for name, value in echoed.items():
+                _say(args, f"{name} = {value:g} (confirmed by the simulator)")
+        return 0
+    if action == "gust":
+        with _sim(args) as sim:
+            kw = dict(peak_m_s=args.peak, dir_from_deg=args.dir, rise_s=args.rise,
+                      hold_s=args.hold)
+            if args.at is not None:
+                now = _vehicle_sim_time(args)
+                delay = w.gust_at(sim, args.at, now, **kw)
+                _say(args, f"gust {args.peak:g} m/s from {args.dir:g} deg at t = {args.at:g} s "
+                           f"(in {delay:.2f} s of sim time) accepted by the simulator")
+            else:
+                w.gust(sim, delay_s=args.delay, **kw)
+                when = f"in {args.delay:g} s of sim time" if args.delay else "now"
+                _say(args, f"gust {args.peak:g} m/s from {args.dir:g} deg {when} (rise "
+                           f"{args.rise:g} s, hold {args.hold:g} s) accepted by the simulator")
+        return 0
+    if action == "show":
+        with _sim(args) as sim:
+            values = w.sim_params(sim)
+        if not values:
+            raise GcsError("the sim endpoint reported no parameters")
+        width = max(len(n) for n in values)
+        for name, value in values.items():
+            print(f"{name:<{width}}  {value:g}")
+        return 0
+    raise AssertionError(action)
+
+
+def _vehicle_sim_time(args) -> float:
+    from gcs_tools.mavclient import Connection, GcsError, vehicle_endpoint
+    ep = args.connect or vehicle_endpoint(args.instance)
+    with Connection(ep) as conn:
+        try:
+            conn.connect(args.timeout)
+        except GcsError as exc:
+            raise GcsError(f"--at needs the sim time from the vehicle's telemetry: {exc}; "
+                           f"or use --delay") from None
+        m = conn.wait(lambda m: conn.from_target(m) and hasattr(m, "time_boot_ms"), args.timeout)
+        if m is None or conn.state.sim_time_s is None:
+            raise GcsError(f"--at: no timed telemetry (time_boot_ms) from the vehicle on {ep}")
+        return conn.state.sim_time_s
+
+
+def cmd_monitor(args) -> int:
+    from gcs_tools.mavclient import Connection, sim_endpoint, vehicle_endpoint
+    from gcs_tools.monitor import monitor
+
+    ep = args.connect or vehicle_endpoint(args.instance)
+    with Connection(ep, want_sysid=args.sysid) as conn:
+        sim = None
+        if not args.no_sim:
+            sim = Connection(args.sim or sim_endpoint(args.instance),
+                             name="simulator (qball-sitl sim-control endpoint)")
+        try:
+            return monitor(conn, sim, once=args.once, rate_hz=args.rate,
+                           duration_s=args.duration, timeout_s=args.timeout)
+        finally:
+            if sim is not None:
+                sim.close()
+
+
+def cmd_report(args) -> int:
+    from gcs_tools.mavclient import InputError
+    from gcs_tools.report import (DEFAULT_WINDOWS, build_report, load_flight, markdown_table,
+                                  write_outputs)
+
+    if not args.tlog.is_file():
+        raise InputError(f"{args.tlog}: no such file")
+    if args.truth is not None and not args.truth.is_file():
+        raise InputError(f"--truth {args.truth}: no such file")
+    if args.paper_figures and (args.truth is None or args.controller is None
+                               or args.wind is None):
+        raise _Usage("report: --paper-figures needs --truth, --controller and --wind")
+    windows = args.windows or list(DEFAULT_WINDOWS)
+    data = load_flight(args.tlog, args.truth, t0=args.t0)
+    report = build_report(data, windows, controller=args.controller, wind=args.wind)
+    print(markdown_table(report))
+    if args.out is not None:
+        if args.out.exists() and not args.out.is_dir():
+            raise InputError(f"--out {args.out} exists and is not a directory")
+        written = write_outputs(report, data, args.out, plots=args.plots,
+                                paper_figures=args.paper_figures)
+        print(f"wrote {len(written)} files to {args.out}", file=sys.stderr)
+    return 0
+
+
+def cmd_paper_flight(args) -> int:
+    from gcs_tools.paper_flight import PaperFlightOptions, run_paper_flight
+    from gcs_tools.report import DEFAULT_WINDOWS
+
+    opts = PaperFlightOptions(
+        out_dir=args.out, controller=args.controller, wind=args.wind,
+        wind_onset_s=args.wind_onset, gust_at_s=args.gust_at, gust_peak_m_s=args.gust_peak,
+        gust_dir_from_deg=args.gust_dir, gust_rise_s=args.gust_rise,
+        gust_hold_s=args.gust_hold, speed=args.speed, free_ports=args.free_ports,
+        instance=args.instance, mission=args.mission, sim_config=args.sim_config,
+        seed=args.seed, windows=args.windows or list(DEFAULT_WINDOWS), plots=args.plots,
+        quiet=args.quiet)
+    return run_paper_flight(opts)
+
+
+class _Usage(Exception):
+    """Bad usage found after parsing (exit code 2)."""
+
+
+_COMMANDS = {"mission": cmd_mission, "fly": cmd_fly, "wind": cmd_wind,
+             "monitor": cmd_monitor, "report": cmd_report, "paper-flight": cmd_paper_flight}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:  # --help (0) or a usage error (2)
+        return exc.code if isinstance(exc.code, int) else 2
+    if args.command is None:
+        parser.print_usage(sys.stderr)
+        _err("a command is required (mission, fly, wind, monitor, report, paper-flight)")
+        return 2
+    for attr, group in (("mission_command", "mission"), ("wind_command", "wind")):
+        if args.command == group and getattr(args, attr, None) is None:
+            choices = ("spiral, show, validate, upload, download, clear, set-current"
+                       if group == "mission" else "set, gust, show")
+            _err(f"{group}: an action is required ({choices})")
+            return 2
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    from gcs_tools.mavclient import GcsError, InputError
+    try:
+        return _COMMANDS[args.command](args)
+    except _Usage as exc:
+        _err(str(exc))
+        return 2
+    except InputError as exc:
+        _err(str(exc))
+        return 2
+    except GcsError as exc:
+        _err(str(exc))
+        return 1
+    except KeyboardInterrupt:
+        print(f"{PROG}: interrupted", file=sys.stderr)
+        return 130
+    except BrokenPipeError:  # e.g. piped into head
+        return 0
+    except OSError as exc:  # an output file or directory that cannot be written
+        _err(f"{getattr(exc, 'filename', None) or ''}: {exc.strerror or exc}".lstrip(": "))
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

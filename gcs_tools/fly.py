@@ -1,0 +1,384 @@
+"""Fly a mission over MAVLink: arm, take off if the mission has no take-off, start the
+mission, follow it to the end, land, wait for the disarm.
+
+Waiting is in sim time where the vehicle tells it (``time_boot_ms`` of qball-autopilot's
+telemetry is sim time), so the same limits hold at any speed factor; two wall-clock watchdogs
+catch what sim time cannot: a silent link (no message from the vehicle) and a frozen
+simulation (sim time not advancing).
+
+Progress comes from MISSION_ITEM_REACHED and MISSION_CURRENT. The mission counts as complete
+when the last item is reached, when MISSION_CURRENT reports MISSION_STATE_COMPLETE, when the
+vehicle leaves AUTO.MISSION at its last item, or when it disarms after starting its last item
+(a mission that ends with NAV_LAND lands and disarms by itself).
+"""
+from __future__ import annotations
+
+import math
+import sys
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Sequence
+
+from pymavlink.dialects.v20 import common as mavlink
+
+from gcs_tools.geo import Origin
+from gcs_tools.mavclient import (CommandRejected, Connection, GcsError, LinkTimeout,
+                                 command_long, download_mission, result_name, upload_mission)
+from gcs_tools.missionfile import (Mission, MissionItem, command_name, item_position_enu_m)
+
+__all__ = ["FlyOptions", "FlightResult", "Console", "wait_until", "wait_sim", "arm",
+           "takeoff", "start_mission", "follow_mission", "land_and_disarm", "fly",
+           "estimate_duration_s"]
+
+_ARM = mavlink.MAV_CMD_COMPONENT_ARM_DISARM
+_AUTO_MISSION = "AUTO.MISSION"
+_LANDING_MODES = ("AUTO.LAND", "AUTO.RTL")
+_DEFAULT_SPEED_M_S = 0.5  # for the duration estimate when the mission sets no speed
+
+
+@dataclass
+class FlyOptions:
+    """Limits in sim seconds (wall seconds for the watchdogs)."""
+    takeoff_alt_m: float | None = None  # when the mission has no take-off (default: first item)
+    arm_timeout_s: float = 30.0
+    takeoff_timeout_s: float = 60.0
+    mission_timeout_s: float | None = None  # None: 2 x the estimated duration + 60 s
+    land: bool = True
+    land_timeout_s: float = 90.0
+    start: str = "auto"  # "command" (MISSION_START), "mode" (DO_SET_MODE AUTO.MISSION), "auto"
+    silent_wall_s: float = 5.0  # no message at all from the vehicle
+    stall_wall_s: float = 10.0  # sim time not advancing
+
+
+@dataclass
+class FlightResult:
+    n_items: int
+    arm_time_s: float | None = None
+    start_time_s: float | None = None
+    complete_time_s: float | None = None
+    disarm_time_s: float | None = None
+    reached: list[int] = field(default_factory=list)
+    how_complete: str = ""
+
+
+class Console:
+    """Where the flight's progress goes: lines on ``out`` and, on a terminal, a tqdm bar."""
+
+    def __init__(self, out=None, quiet: bool = False, bar: bool | None = None):
+        self.out = out or sys.stdout
+        self.quiet = quiet
+        self.bar_enabled = (not quiet) and (sys.stderr.isatty() if bar is None else bar)
+        self._bar = None
+
+    def line(self, text: str) -> None:
+        if self.quiet:
+            return
+        if self._bar is not None:
+            self._bar.write(text, file=self.out)
+        else:
+            print(text, file=self.out, flush=True)
+
+    def start_bar(self, total: int, desc: str) -> None:
+        if not self.bar_enabled:
+            return
+        from tqdm import tqdm
+        self._bar = tqdm(total=total, desc=desc, unit="item", file=sys.stderr,
+                         dynamic_ncols=True, leave=False)
+
+    def bar(self, done: int, postfix: str = "") -> None:
+        if self._bar is not None:
+            self._bar.n = done
+            if postfix:
+                self._bar.set_postfix_str(postfix, refresh=False)
+            self._bar.refresh()
+
+    def close_bar(self) -> None:
+        if self._bar is not None:
+            self._bar.close()
+            self._bar = None
+
+
+def _t(conn: Connection) -> float:
+    """The vehicle's sim time, or the wall clock when it does not tell (s)."""
+    st = conn.state.sim_time_s
+    return st if st is not None else time.monotonic()
+
+
+def _fmt_t(conn: Connection) -> str:
+    st = conn.state.sim_time_s
+    return f"t = {st:.2f} s" if st is not None else "t = ?"
+
+
+def wait_until(conn: Connection, cond: Callable[[], object], sim_timeout_s: float, what: str,
+               opts: FlyOptions | None = None, on_tick: Callable[[], None] | None = None):
+    """Process messages until ``cond()`` is truthy (returns its value). LinkTimeout after
+    ``sim_timeout_s`` of sim time, when the vehicle goes silent or the simulation freezes."""
+    opts = opts or FlyOptions()
+    t_start = _t(conn)
+    while True:
+        value = cond()
+        if value:
+            return value
+        conn.recv(0.05)
+        now = time.monotonic()
+        st = conn.state
+        if on_tick is not None:
+            on_tick()
+        if _t(conn) - t_start > sim_timeout_s:
+            raise LinkTimeout(f"timed out after {sim_timeout_s:g} s of sim time waiting for "
+                              f"{what} (mode {st.mode}, {'armed' if st.armed else 'disarmed'},"
+                              f" {_fmt_t(conn)})")
+        if st.last_message_wall_s is not None and now - st.last_message_wall_s > \
+                opts.silent_wall_s:
+            raise LinkTimeout(f"lost the vehicle while waiting for {what}: no message for "
+                              f"{opts.silent_wall_s:g} s (did qball-autopilot stop?)")
+        if st.sim_time_wall_s is not None and now - st.sim_time_wall_s > opts.stall_wall_s:
+            raise LinkTimeout(f"the simulation stopped advancing at {_fmt_t(conn)} while "
+                              f"waiting for {what} (no new sim time for {opts.stall_wall_s:g} "
+                              f"s wall: did qball-sitl stop?)")
+
+
+def wait_sim(conn: Connection, dt_s: float, opts: FlyOptions | None = None) -> None:
+    """Let ``dt_s`` of sim time pass (at most about 10 dt of wall time when sim time is not
+    known)."""
+    t0 = _t(conn)
+    wall_end = time.monotonic() + max(0.05, 10 * dt_s)
+    wait_until(conn, lambda: _t(conn) - t0 >= dt_s or (conn.state.sim_time_s is None
+                                                      and time.monotonic() > wall_end),
+               dt_s + 5.0, f"{dt_s:g} s to pass", opts)
+
+
+def _refusal(conn: Connection, st0: int, result: int) -> str:
+    conn.drain(0.05)
+    texts = conn.statustexts_since(st0)
+    return result_name(result) + (f": {texts[-1]}" if texts else "")
+
+
+def arm(conn: Connection, opts: FlyOptions, console: Console) -> float:
+    """Arm, retrying while the vehicle's preflight checks refuse (e.g. no position estimate
+    yet); returns the sim time of arming."""
+    t_start = _t(conn)
+    said: set[str] = set()
+    while True:
+        st0 = conn.state.statustext_count
+        result = command_long(conn, _ARM, (1.0,))
+        if result == mavlink.MAV_RESULT_ACCEPTED:
+            # the vehicle said yes: armed from now on, without waiting up to a second for
+            # the HEARTBEAT that says so (the next one confirms it or not)
+            conn.state.base_mode |= mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+            conn.drain(0.0)
+            t = _t(conn)
+            console.line(f"armed at {_fmt_t(conn)}")
+            return t
+        why = _refusal(conn, st0, result)
+        if why not in said:
+            said.add(why)
+            console.line(f"arming refused ({why}); retrying")
+        if result not in (mavlink.MAV_RESULT_DENIED, mavlink.MAV_RESULT_TEMPORARILY_REJECTED):
+            raise CommandRejected(f"the vehicle refused to arm: {why}", result)
+        if _t(conn) - t_start > opts.arm_timeout_s:
+            raise CommandRejected(f"the vehicle still refused to arm after "
+                                  f"{opts.arm_timeout_s:g} s of sim time: {why}", result)
+        wait_sim(conn, 0.1, opts)
+
+
+def _first_positional(items: Sequence[MissionItem]) -> MissionItem | None:
+    return next((it for it in items if it.is_positional), None)
+
+
+def has_takeoff(items: Sequence[MissionItem]) -> bool:
+    first = _first_positional(items)
+    return first is not None and first.command == mavlink.MAV_CMD_NAV_TAKEOFF
+
+
+def takeoff(conn: Connection, alt_m: float, opts: FlyOptions, console: Console) -> None:
+    """NAV_TAKEOFF to ``alt_m`` above home; waits until the climb is done."""
+    st0 = conn.state.statustext_count
+    result = command_long(conn, mavlink.MAV_CMD_NAV_TAKEOFF,
+                          (0, 0, 0, math.nan, math.nan, math.nan, alt_m))
+    if result != mavlink.MAV_RESULT_ACCEPTED:
+        raise CommandRejected(f"the vehicle refused to take off: "
+                              f"{_refusal(conn, st0, result)}", result)
+    console.line(f"taking off to {alt_m:g} m at {_fmt_t(conn)}")
+    st = conn.state
+    wait_until(conn, lambda: (st.relative_alt_m >= alt_m - 0.1
+                              or st.pos_enu_m[2] >= alt_m - 0.1),
+               opts.takeoff_timeout_s, f"the take-off to {alt_m:g} m", opts)
+    console.line(f"at {alt_m:g} m at {_fmt_t(conn)}")
+
+
+def start_mission(conn: Connection, n_items: int, opts: FlyOptions, console: Console) -> str:
+    """MISSION_START (300) and/or DO_SET_MODE AUTO.MISSION (176); returns what worked."""
+    tried = []
+    if opts.start in ("auto", "command"):
+        st0 = conn.state.statustext_count
+        r = command_long(conn, mavlink.MAV_CMD_MISSION_START, (0, max(0, n_items - 1)))
+        if r == mavlink.MAV_RESULT_ACCEPTED:
+            return "MISSION_START"
+        tried.append(f"MISSION_START {_refusal(conn, st0, r)}")
+    if opts.start in ("auto", "mode"):
+        st0 = conn.state.statustext_count
+        r = command_long(conn, mavlink.MAV_CMD_DO_SET_MODE,
+                         (mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 4, 4))  # PX4 AUTO.MISSION
+        if r == mavlink.MAV_RESULT_ACCEPTED:
+            return "DO_SET_MODE AUTO.MISSION"
+        tried.append(f"DO_SET_MODE AUTO.MISSION {_refusal(conn, st0, r)}")
+    raise CommandRejected("the vehicle would not start the mission: " + "; ".join(tried),
+                          mavlink.MAV_RESULT_DENIED)
+
+
+def estimate_duration_s(mission: Mission) -> float:
+    """Rough flight time of a mission: path length at its speed, loiter times, climbs and
+    descents (used for the default timeout)."""
+    speed = _DEFAULT_SPEED_M_S
+    total = 0.0
+    prev = (0.0, 0.0, 0.0)
+    for item in mission.items:
+        if item.command == mavlink.MAV_CMD_DO_CHANGE_SPEED and item.param2 > 0:
+            speed = item.param2
+        elif item.command == mavlink.MAV_CMD_NAV_LOITER_TIME and item.param1 > 0:
+            total += item.param1
+        if item.is_positional:
+            try:
+                pos = item_position_enu_m(item, mission.home)
+            except ValueError:
+                continue
+            horiz = math.hypot(pos[0] - prev[0], pos[1] - prev[1])
+            climb = abs(pos[2] - prev[2])
+            if horiz > 0.05:
+                total += math.hypot(horiz, climb) / max(speed, 0.05)
+            else:  # take-off, landing: at about the climb / landing speed
+                total += climb / 0.3
+            prev = pos
+    return total
+
+
+def follow_mission(conn: Connection, items: Sequence[MissionItem], timeout_s: float,
+                   opts: FlyOptions, console: Console, result: FlightResult,
+                   on_tick: Callable[[], None] | None = None,
+                   reached_before: int | None = None) -> None:
+    """Wait for the mission to complete, reporting every item reached (the MISSION_ITEM_REACHED
+    after the first ``reached_before`` ones, default: from now)."""
+    st = conn.state
+    n = len(items)
+    if reached_before is None:
+        reached_before = len(st.reached)
+    seen_auto = [False]
+    announced: set[int] = set()
+    console.start_bar(n, "mission")
+
+    def report_progress() -> None:
+        for seq in st.reached[reached_before:]:
+            if seq in announced:
+                continue
+            announced.add(seq)
+            name = command_name(items[seq].command) if 0 <= seq < n else "?"
+            console.line(f"  item {seq + 1}/{n} {name} reached at {_fmt_t(conn)}")
+        err = [st.named.get(k, math.nan) for k in ("ERR_X", "ERR_Y", "ERR_Z")]
+        post = f"{_fmt_t(conn)} {st.mode}"
+        if all(math.isfinite(e) for e in err):
+            post += f" |err| {math.sqrt(sum(e * e for e in err)):.3f} m"
+        console.bar(len(announced), post)
+
+    def done() -> str:
+        report_progress()
+        if on_tick is not None:
+            on_tick()
+        if st.mode == _AUTO_MISSION:
+            seen_auto[0] = True
+        if n - 1 in st.reached[reached_before:]:
+            return "last item reached"
+        if seen_auto[0] and st.mission_state == mavlink.MISSION_STATE_COMPLETE:
+            return "MISSION_STATE_COMPLETE"
+        at_last = st.mission_seq is not None and st.mission_seq >= n - 1
+        if seen_auto[0] and st.mode != _AUTO_MISSION:
+            if at_last or st.mode in _LANDING_MODES:
+                return f"switched to {st.mode} at the last item"
+            raise GcsError(f"mission interrupted: the vehicle switched to {st.mode} at item "
+                           f"{(st.mission_seq or 0) + 1}/{n} ({_fmt_t(conn)})")
+        if not st.armed and st.heartbeats:
+            if at_last:
+                return "disarmed after the last item"
+            raise GcsError(f"the vehicle disarmed during the mission at item "
+                           f"{(st.mission_seq or 0) + 1}/{n} ({_fmt_t(conn)})")
+        return ""
+
+    try:
+        how = wait_until(conn, done, timeout_s, "the mission to complete", opts)
+    finally:
+        console.close_bar()
+    report_progress()
+    result.reached = list(st.reached[reached_before:])
+    result.how_complete = how
+    result.complete_time_s = conn.state.sim_time_s
+    console.line(f"mission complete at {_fmt_t(conn)} ({how})")
+
+
+def land_and_disarm(conn: Connection, opts: FlyOptions, console: Console,
+                    result: FlightResult, mission_lands: bool = False) -> None:
+    """Land (unless the vehicle is landing or on the ground already, or ``mission_lands``:
+    its last item, a NAV_LAND, was reached) and wait for the disarm."""
+    st = conn.state
+    if mission_lands and st.armed:
+        console.line(f"landing (the mission's NAV_LAND) at {_fmt_t(conn)}")
+    elif st.armed and opts.land and st.mode not in _LANDING_MODES \
+            and st.landed != "ON_GROUND":
+        st0 = st.statustext_count
+        r = command_long(conn, mavlink.MAV_CMD_NAV_LAND,
+                         (0, 0, 0, math.nan, math.nan, math.nan, math.nan))
+        if r != mavlink.MAV_RESULT_ACCEPTED:
+            raise CommandRejected(f"the vehicle refused to land: {_refusal(conn, st0, r)}", r)
+        console.line(f"landing at {_fmt_t(conn)}")
+    if not opts.land and not mission_lands and st.armed:
+        return
+    wait_until(conn, lambda: not st.armed, opts.land_timeout_s, "the disarm after landing",
+               opts)
+    result.disarm_time_s = st.sim_time_s
+    console.line(f"disarmed at {_fmt_t(conn)} (landed)")
+
+
+def fly(conn: Connection, mission: Mission | None, opts: FlyOptions, console: Console, *,
+        on_armed: Callable[[float], None] | None = None,
+        on_tick: Callable[[], None] | None = None) -> FlightResult:
+    """Fly ``mission`` (uploaded first) or, when None, the mission already on the vehicle
+    (downloaded to follow it). ``on_armed(t_arm_s)`` runs right after arming (e.g. to schedule
+    wind), ``on_tick()`` on every loop while the mission flies."""
+    st = conn.state
+    if mission is not None:
+        t0 = time.monotonic()
+        upload_mission(conn, mission.items)
+        console.line(f"uploaded {len(mission.items)} items in {time.monotonic() - t0:.2f} s")
+        items = list(mission.items)
+    else:
+        items = download_mission(conn)
+        console.line(f"flying the vehicle's mission of {len(items)} items")
+        first = _first_positional(items)  # stands in for home in the duration estimate
+        mission = Mission(items=items, home=Origin(first.lat_deg, first.lon_deg, 0.0)
+                          if first is not None else Origin(0.0, 0.0, 0.0))
+    if not items:
+        raise GcsError("the mission is empty: nothing to fly")
+    result = FlightResult(n_items=len(items))
+    if st.armed:
+        raise GcsError("the vehicle is already armed: land and disarm it first (or fly the "
+                       "mission from the ground)")
+    result.arm_time_s = arm(conn, opts, console)
+    if on_armed is not None:
+        on_armed(result.arm_time_s)
+    if not has_takeoff(items):
+        first = _first_positional(items)
+        alt = opts.takeoff_alt_m
+        if alt is None:
+            alt = first.alt_m if first is not None and first.frame in (3, 6) else 1.0
+        takeoff(conn, max(alt, 0.2), opts, console)
+    reached_before = len(st.reached)
+    how = start_mission(conn, len(items), opts, console)
+    result.start_time_s = st.sim_time_s
+    console.line(f"mission started ({how}) at {_fmt_t(conn)}")
+    timeout = opts.mission_timeout_s
+    if timeout is None:
+        timeout = 2.0 * estimate_duration_s(mission) + 60.0
+    follow_mission(conn, items, timeout, opts, console, result, on_tick, reached_before)
+    mission_lands = (items[-1].command == mavlink.MAV_CMD_NAV_LAND
+                     and len(items) - 1 in result.reached)
+    land_and_disarm(conn, opts, console, result, mission_lands)
+    return result

@@ -1,0 +1,890 @@
+"""The ground station's MAVLink edge: UDP connections, the client side of the command,
+parameter and mission protocols, and reading ``.tlog`` files.
+
+This is the only module of ``qball-gcs`` that speaks MAVLink. pymavlink is used through its
+generated ``dialects.v20.common`` module on a plain UDP socket (no ``mavutil``: it keeps
+process-wide state and environment switches). Frames on the wire are NED / FRD (README
+"Conventions"); the few conversions to the world frame (ENU) happen here, in
+:class:`VehicleState`.
+
+Connection model (QGC / MAVProxy)
+    ``udpin:HOST:PORT`` binds that address and replies to the source of the last datagram:
+    qball-autopilot instance ``i`` sends its telemetry to ``127.0.0.1:14550+i``, so the
+    default ground-station endpoint is ``udpin:127.0.0.1:14550+i``. ``udpout:HOST:PORT``
+    sends to that address from an ephemeral port; the autopilot answers whoever talks to it
+    (its GCS link listens on ``18570+i``) and the simulator's sim-control endpoint listens on
+    ``14560+i``. The vehicle's system and component id are taken from its first HEARTBEAT
+    (optionally only a given system id). We identify as system 255, component 190
+    (MAV_COMP_ID_MISSIONPLANNER) and send a GCS HEARTBEAT once per wall second.
+
+Protocols (client side, per the MAVLink spec)
+    Commands: COMMAND_LONG, re-sent with ``confirmation`` + 1 until a COMMAND_ACK arrives.
+    Parameters: PARAM_SET answered by PARAM_VALUE (the old value when the vehicle refuses).
+    Missions (``mission_type`` 0): upload = MISSION_COUNT -> MISSION_REQUEST_INT(seq) ->
+    MISSION_ITEM_INT(seq) ... -> MISSION_ACK; download = MISSION_REQUEST_LIST -> MISSION_COUNT
+    -> MISSION_REQUEST_INT(seq) -> MISSION_ITEM_INT(seq) ... -> MISSION_ACK; clear =
+    MISSION_CLEAR_ALL -> MISSION_ACK; set current = DO_SET_MISSION_CURRENT (224), falling back
+    to MISSION_SET_CURRENT. Timeouts as QGC and MAVSDK use them: 1500 ms for the count and the
+    final ACK, 250 ms per item, 5 retries of the last message before giving up. A rejection
+    names the MAV_MISSION_RESULT. Sequence numbers are ``Mission.items`` indices (home is not
+    an item, the PX4 convention; see :mod:`gcs_tools.missionfile`).
+
+Timeouts here are wall clock (they are about the link). Sim time, for waiting on the vehicle,
+comes from ``time_boot_ms`` of its telemetry (:attr:`VehicleState.sim_time_s`).
+
+Errors are :class:`GcsError` subclasses whose message is one line saying what failed and,
+where it helps, what to do.
+"""
+from __future__ import annotations
+
+import errno
+import math
+import select
+import socket
+import struct
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Iterator, Sequence
+
+from pymavlink.dialects.v20 import common as mavlink
+
+from gcs_tools.missionfile import MissionItem
+
+__all__ = [
+    "GcsError", "InputError", "LinkTimeout", "CommandRejected", "MissionRejected", "ParamRejected",
+    "Endpoint", "parse_endpoint", "vehicle_endpoint", "sim_endpoint",
+    "Connection", "VehicleState", "px4_mode_name", "result_name", "mission_result_name",
+    "command_long", "param_set", "param_read", "param_list",
+    "upload_mission", "download_mission", "clear_mission", "set_current",
+    "item_to_message", "item_from_message", "read_tlog", "TlogRecord",
+    "request_interval", "GCS_SYSID", "GCS_COMPID",
+]
+
+GCS_SYSID = 255
+GCS_COMPID = mavlink.MAV_COMP_ID_MISSIONPLANNER  # 190
+VEHICLE_OUT_BASE_PORT = 14550  # qball-autopilot sends telemetry here (+ instance)
+VEHICLE_LINK_BASE_PORT = 18570  # qball-autopilot's own GCS-link port (+ instance)
+SIM_BASE_PORT = 14560  # qball-sitl's sim-control endpoint (+ instance)
+
+#: Mission protocol timeouts and retries (QGC / MAVSDK values).
+MISSION_COUNT_TIMEOUT_S = 1.5
+MISSION_ITEM_TIMEOUT_S = 0.25
+MISSION_RETRIES = 5
+
+MISSION_TYPE = mavlink.MAV_MISSION_TYPE_MISSION
+_GLOBAL_FRAMES = frozenset({
+    mavlink.MAV_FRAME_GLOBAL, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT,
+    mavlink.MAV_FRAME_GLOBAL_INT, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
+    mavlink.MAV_FRAME_GLOBAL_TERRAIN_ALT, mavlink.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT,
+})
+_PX4_MAIN = {1: "MANUAL", 2: "ALTCTL", 3: "POSCTL", 4: "AUTO", 5: "ACRO", 6: "OFFBOARD",
+             7: "STABILIZED", 8: "RATTITUDE"}
+_PX4_AUTO_SUB = {1: "READY", 2: "TAKEOFF", 3: "LOITER", 4: "MISSION", 5: "RTL", 6: "LAND",
+                 8: "FOLLOW_TARGET", 9: "PRECLAND"}
+_LANDED = {0: "UNDEFINED", 1: "ON_GROUND", 2: "IN_AIR", 3: "TAKEOFF", 4: "LANDING"}
+_SEVERITY = {0: "EMERGENCY", 1: "ALERT", 2: "CRITICAL", 3: "ERROR", 4: "WARNING",
+             5: "NOTICE", 6: "INFO", 7: "DEBUG"}
+
+
+# ----------------------------------------------------------------------------------- errors
+class GcsError(Exception):
+    """A user-facing failure with a one-line message (the CLI prints it, exit code 1)."""
+
+
+class InputError(GcsError):
+    """An input file or value cannot be used (the CLI exits with code 2, as for bad usage)."""
+
+
+class LinkTimeout(GcsError):
+    """Nothing (or not the expected answer) arrived in time."""
+
+
+class CommandRejected(GcsError):
+    def __init__(self, message: str, result: int):
+        super().__init__(message)
+        self.result = result
+
+
+class MissionRejected(GcsError):
+    def __init__(self, message: str, result: int):
+        super().__init__(message)
+        self.result = result
+        self.result_name = mission_result_name(result)
+
+
+class ParamRejected(GcsError):
+    def __init__(self, message: str, value: float):
+        super().__init__(message)
+        self.value = value
+
+
+def result_name(result: int) -> str:
+    """MAV_RESULT number -> 'ACCEPTED', 'DENIED', ..."""
+    entry = mavlink.enums["MAV_RESULT"].get(result)
+    return entry.name.removeprefix("MAV_RESULT_") if entry else f"result {result}"
+
+
+def mission_result_name(result: int) -> str:
+    """MAV_MISSION_RESULT number -> 'MAV_MISSION_UNSUPPORTED_FRAME', ..."""
+    entry = mavlink.enums["MAV_MISSION_RESULT"].get(result)
+    return entry.name if entry else f"MAV_MISSION_RESULT {result}"
+
+
+def px4_mode_name(custom_mode: int) -> str:
+    """PX4 custom_mode (main << 16 | sub << 24) -> 'AUTO.MISSION', 'POSCTL', ..."""
+    main, sub = (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
+    name = _PX4_MAIN.get(main, f"mode {main}")
+    if main == 4:
+        return f"AUTO.{_PX4_AUTO_SUB.get(sub, sub)}"
+    return name if sub == 0 else f"{name}.{sub}"
+
+
+def landed_name(state: int) -> str:
+    return _LANDED.get(state, str(state))
+
+
+def severity_name(severity: int) -> str:
+    return _SEVERITY.get(severity, str(severity))
+
+
+# -------------------------------------------------------------------------------- endpoints
+@dataclass(frozen=True)
+class Endpoint:
+    """``udpin`` (bind, reply to the sender) or ``udpout`` (send to host:port)."""
+    mode: str
+    host: str
+    port: int
+
+    def __str__(self) -> str:
+        return f"{self.mode}:{self.host}:{self.port}"
+
+
+def parse_endpoint(text: str) -> Endpoint:
+    """``udpin:HOST:PORT`` / ``udp:HOST:PORT`` (= udpin, as mavutil) / ``udpout:HOST:PORT``.
+    ValueError with a one-line message otherwise."""
+    scheme, sep, rest = text.strip().partition(":")
+    scheme = scheme.lower()
+    if not sep or scheme not in ("udpin", "udp", "udpout"):
+        raise ValueError(f"expected udpin:HOST:PORT or udpout:HOST:PORT, got {text!r}")
+    host, sep, port_text = rest.rpartition(":")
+    if not sep or not port_text.isdigit() or not 0 < int(port_text) < 65536:
+        raise ValueError(f"expected udpin:HOST:PORT or udpout:HOST:PORT with a port in "
+                         f"1..65535, got {text!r}")
+    host = host or "127.0.0.1"
+    if scheme == "udpout" and host in ("0.0.0.0", ""):
+        raise ValueError(f"udpout needs a destination host, got {text!r}")
+    return Endpoint("udpout" if scheme == "udpout" else "udpin", host, int(port_text))
+
+
+def vehicle_endpoint(instance: int = 0) -> Endpoint:
+    """Where qball-autopilot instance ``i`` sends its telemetry (we listen there)."""
+    return Endpoint("udpin", "127.0.0.1", VEHICLE_OUT_BASE_PORT + instance)
+
+
+def sim_endpoint(instance: int = 0) -> Endpoint:
+    """The sim-control endpoint of qball-sitl instance ``i``."""
+    return Endpoint("udpout", "127.0.0.1", SIM_BASE_PORT + instance)
+
+
+# ----------------------------------------------------------------------------- vehicle state
+@dataclass
+class VehicleState:
+    """What the target system has told us (world frame ENU, SI units; NaN = not heard yet)."""
+    sysid: int | None = None
+    compid: int | None = None
+    mav_type: int | None = None
+    heartbeats: int = 0
+    base_mode: int = 0
+    custom_mode: int = 0
+    system_status: int = 0
+    last_heartbeat_wall_s: float | None = None
+    last_message_wall_s: float | None = None
+    sim_time_s: float | None = None  # from time_boot_ms (qball-autopilot: sim time)
+    sim_time_wall_s: float | None = None  # wall time when sim_time_s last advanced
+    landed_state: int = 0
+    pos_enu_m: tuple[float, float, float] = (math.nan,) * 3
+    vel_enu_m_s: tuple[float, float, float] = (math.nan,) * 3
+    rpy_ned_rad: tuple[float, float, float] = (math.nan,) * 3
+    relative_alt_m: float = math.nan
+    servo_norm: tuple[float, ...] = ()
+    sensors_health: int | None = None
+    sensors_present: int | None = None
+    mission_seq: int | None = None
+    mission_total: int | None = None
+    mission_state: int = 0
+    reached: list[int] = field(default_factory=list)  # MISSION_ITEM_REACHED seqs, in order
+    named: dict[str, float] = field(default_factory=dict)  # NAMED_VALUE_FLOAT
+    statustext: deque = field(default_factory=lambda: deque(maxlen=50))  # (sim_t, sev, text)
+    statustext_count: int = 0
+
+    @property
+    def armed(self) -> bool:
+        return bool(self.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+
+    @property
+    def mode(self) -> str:
+        if not self.heartbeats:
+            return "?"
+        if not self.base_mode & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+            return f"base mode {self.base_mode}"
+        return px4_mode_name(self.custom_mode)
+
+    @property
+    def landed(self) -> str:
+        return landed_name(self.landed_state)
+
+
+# ------------------------------------------------------------------------------- connection
+class Connection:
+    """One MAVLink 2 link over UDP to one remote system (a vehicle or the sim endpoint).
+
+    ``want_sysid``: accept only this system id as the target (None: the first system that
+    sends a non-GCS HEARTBEAT). Every received message updates :attr:`state` (for the target
+    system) and is passed to the listeners.
+    """
+
+    def __init__(self, endpoint: Endpoint, *, want_sysid: int | None = None,
+                 sysid: int = GCS_SYSID, compid: int = GCS_COMPID,
+                 heartbeat_period_s: float | None = 1.0, name: str = "vehicle",
+                 ignore_ids: frozenset[int] = frozenset(),
+                 expect_from: tuple[str, int] | None = None):
+        self.endpoint = endpoint
+        # udpin: only datagrams from this address count (set to the target's address when it
+        # is discovered), so that another sender on the same port cannot take over the link
+        self.expect_from = expect_from
+        self.foreign = 0
+        self.ignore_ids = ignore_ids  # message ids dropped undecoded (cheap: header peek)
+        self.ignored = 0
+        self.want_sysid = want_sysid
+        self.name = name
+        self.state = VehicleState()
+        self.mav = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=compid)
+        self.mav.robust_parsing = True
+        self.sysid = sysid
+        self.compid = compid
+        self.heartbeat_period_s = heartbeat_period_s
+        self.listeners: list[Callable] = []
+        self.refused = False  # udpout: the OS reported "connection refused" (nothing listens)
+        self._queue: deque = deque()
+        self._next_heartbeat = 0.0
+        self.remote: tuple[str, int] | None = None
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)
+        except OSError:  # pragma: no cover - best effort
+            pass
+        try:
+            if endpoint.mode == "udpin":
+                sock.bind((endpoint.host, endpoint.port))
+            else:
+                sock.connect((endpoint.host, endpoint.port))  # also filters other senders
+                self.remote = (endpoint.host, endpoint.port)
+        except OSError as exc:
+            sock.close()
+            if exc.errno == errno.EADDRINUSE:
+                raise GcsError(
+                    f"cannot listen on {endpoint}: the port is in use (another ground station "
+                    f"or qball-gcs on it? talk to the autopilot's own port instead, e.g. "
+                    f"--connect udpout:127.0.0.1:{VEHICLE_LINK_BASE_PORT})") from None
+            raise GcsError(f"cannot open {endpoint}: {exc.strerror or exc}") from None
+        sock.setblocking(False)
+        self.sock = sock
+
+    # --- plumbing ------------------------------------------------------------------------
+    def fileno(self) -> int:
+        return self.sock.fileno()
+
+    def close(self) -> None:
+        self.sock.close()
+
+    def __enter__(self) -> "Connection":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    @property
+    def target_system(self) -> int:
+        return self.state.sysid if self.state.sysid is not None else (self.want_sysid or 1)
+
+    @property
+    def target_component(self) -> int:
+        return self.state.compid if self.state.compid is not None else 0
+
+    def send(self, msg) -> bool:
+        """Send a message to the remote (False when there is none yet, udpin before the
+        first datagram)."""
+        if self.remote is None:
+            return False
+        buf = msg.pack(self.mav)
+        self.mav.seq = (self.mav.seq + 1) & 0xFF
+        try:
+            if self.endpoint.mode == "udpout":
+                self.sock.send(buf)
+            else:
+                self.sock.sendto(buf, self.remote)
+        except ConnectionRefusedError:
+            self.refused = True
+        except OSError:
+            return False
+        return True
+
+    def heartbeat(self) -> None:
+        self.send(self.mav.heartbeat_encode(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID,
+                                            0, 0, mavlink.MAV_STATE_ACTIVE))
+
+    def _service(self, now: float) -> None:
+        if self.heartbeat_period_s is not None and now >= self._next_heartbeat \
+                and self.remote is not None:
+            self._next_heartbeat = now + self.heartbeat_period_s
+            self.heartbeat()
+
+    def poll(self) -> list:
+        """Read every pending datagram (never blocks); returns the decoded messages (which
+        also went through :meth:`_observe` and the listeners)."""
+        out = []
+        now = time.monotonic()
+        for _ in range(10000):
+            try:
+                data, addr = self.sock.recvfrom(65535)
+            except (BlockingIOError, InterruptedError):
+                break
+            except ConnectionRefusedError:
+                self.refused = True
+                continue
+            except OSError:
+                continue
+            if self.expect_from is not None and addr[:2] != self.expect_from:
+                self.foreign += 1
+                continue
+            if (self.ignore_ids and len(data) >= 12 and data[0] == mavlink.PROTOCOL_MARKER_V2
+                    and len(data) == 12 + data[1] + (13 if data[2] & 1 else 0)
+                    and (data[7] | data[8] << 8 | data[9] << 16) in self.ignore_ids):
+                self.ignored += 1  # exactly one frame in the datagram, of an ignored type
+                continue
+            try:
+                msgs = self.mav.parse_buffer(data) or []
+            except Exception:  # pymavlink may raise on odd input: drop the datagram
+                self.mav = _fresh_parser(self.mav)
+                continue
+            if self.mav.buf_len() > 0:  # a truncated frame: datagrams never continue
+                self.mav = _fresh_parser(self.mav)
+            good = [m for m in msgs if not isinstance(m, mavlink.MAVLink_bad_data)]
+            if not good:
+                continue
+            if self.endpoint.mode == "udpin":
+                self.remote = addr[:2]
+            for m in good:
+                known = self.state.sysid is not None
+                self._observe(m, now)
+                if not known and self.state.sysid is not None and self.endpoint.mode == "udpin":
+                    self.expect_from = addr[:2]  # the target's address from now on
+                for fn in self.listeners:
+                    fn(m)
+            out += good
+        self._service(now)
+        return out
+
+    def recv(self, timeout_s: float) -> object | None:
+        """The next message, waiting up to ``timeout_s`` wall seconds (None on timeout)."""
+        deadline = time.monotonic() + max(0.0, timeout_s)
+        while True:
+            if self._queue:
+                return self._queue.popleft()
+            self._queue.extend(self.poll())
+            if self._queue:
+                return self._queue.popleft()
+            now = time.monotonic()
+            if now >= deadline:
+                return None
+            wait = min(deadline - now, 0.05)
+            if self.heartbeat_period_s is not None:
+                wait = min(wait, max(0.0, self._next_heartbeat - now))
+            select.select([self.sock], [], [], wait)
+
+    def wait(self, pred: Callable[[object], bool], timeout_s: float) -> object | None:
+        """The first message for which ``pred`` is true, within ``timeout_s`` (None)."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                return None
+            m = self.recv(left)
+            if m is not None and pred(m):
+                return m
+
+    def drain(self, duration_s: float = 0.0) -> None:
+        """Process messages for ``duration_s`` (updates the state; discards the queue)."""
+        deadline = time.monotonic() + duration_s
+        while True:
+            self._queue.clear()
+            if self.recv(max(0.0, deadline - time.monotonic())) is None:
+                return
+
+    def from_target(self, m) -> bool:
+        return self.state.sysid is not None and m.get_srcSystem() == self.state.sysid
+
+    def for_us(self, m) -> bool:
+        """From the target and addressed to us (or broadcast)."""
+        return self.from_target(m) and getattr(m, "target_system", 0) in (0, self.sysid)
+
+    # --- target discovery ------------------------------------------------------------------
+    def connect(self, timeout_s: float = 5.0) -> VehicleState:
+        """Wait for the target's HEARTBEAT (announcing ourselves first in udpout mode)."""
+        if self.state.heartbeats:
+            return self.state
+        deadline = time.monotonic() + timeout_s
+        self._next_heartbeat = 0.0
+        t_start = time.monotonic()
+        announce = 0.0
+        while time.monotonic() < deadline:
+            if self.endpoint.mode == "udpout" and time.monotonic() >= announce:
+                announce = time.monotonic() + 0.25  # a remote that is still starting
+                self.heartbeat()
+            self.recv(min(0.1, max(0.0, deadline - time.monotonic())))
+            if self.state.heartbeats:
+                self._queue.clear()
+                return self.state
+            if self.refused and time.monotonic() - t_start > 1.0:
+                break  # the OS says nothing listens there: no point in waiting longer
+        raise LinkTimeout(self._no_heartbeat_message(timeout_s))
+
+    def _no_heartbeat_message(self, timeout_s: float) -> str:
+        who = f"system {self.want_sysid}" if self.want_sysid is not None else "any system"
+        if self.endpoint.mode == "udpin":
+            return (f"no HEARTBEAT from {who} on {self.endpoint} within {timeout_s:g} s: is "
+                    f"the {self.name} running and sending there? (qball-autopilot instance i "
+                    f"sends to 127.0.0.1:{VEHICLE_OUT_BASE_PORT}+i; or use --connect "
+                    f"udpout:127.0.0.1:{VEHICLE_LINK_BASE_PORT}+i)")
+        if self.refused:
+            return (f"no HEARTBEAT from {who} at {self.endpoint}: connection refused, nothing "
+                    f"listens there: is the {self.name} running on that port?")
+        return (f"no HEARTBEAT from {who} at {self.endpoint} within {timeout_s:g} s: is the "
+                f"{self.name} running on that port?")
+
+    def _observe(self, m, now: float) -> None:
+        st = self.state
+        mid = m.get_msgId()
+        src = m.get_srcSystem()
+        if st.sysid is None:
+            if (mid == mavlink.MAVLINK_MSG_ID_HEARTBEAT and m.type != mavlink.MAV_TYPE_GCS
+                    and (self.want_sysid is None or src == self.want_sysid)):
+                st.sysid, st.compid = src, m.get_srcComponent()
+            else:
+                return
+        if src != st.sysid:
+            return
+        st.last_message_wall_s = now
+        t_ms = getattr(m, "time_boot_ms", None)
+        if t_ms is not None:
+            t = t_ms / 1000.0
+            if st.sim_time_s is None or t != st.sim_time_s:
+                st.sim_time_s = t
+                st.sim_time_wall_s = now
+        if mid == mavlink.MAVLINK_MSG_ID_HEARTBEAT:
+            if m.get_srcComponent() != st.compid:
+                return
+            st.heartbeats += 1
+            st.mav_type = m.type
+            st.base_mode = m.base_mode
+            st.custom_mode = m.custom_mode
+            st.system_status = m.system_status
+            st.last_heartbeat_wall_s = now
+        elif mid == mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
+            st.pos_enu_m = (m.y, m.x, -m.z)
+            st.vel_enu_m_s = (m.vy, m.vx, -m.vz)
+        elif mid == mavlink.MAVLINK_MSG_ID_ATTITUDE:
+            st.rpy_ned_rad = (m.roll, m.pitch, m.yaw)
+        elif mid == mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT:
+            st.relative_alt_m = m.relative_alt / 1000.0
+        elif mid == mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE:
+            st.landed_state = m.landed_state
+        elif mid == mavlink.MAVLINK_MSG_ID_NAMED_VALUE_FLOAT:
+            st.named[_text(m.name)] = float(m.value)
+        elif mid == mavlink.MAVLINK_MSG_ID_MISSION_CURRENT:
+            st.mission_seq = m.seq
+            st.mission_total = getattr(m, "total", None)
+            st.mission_state = getattr(m, "mission_state", 0)
+        elif mid == mavlink.MAVLINK_MSG_ID_MISSION_ITEM_REACHED:
+            if not st.reached or st.reached[-1] != m.seq:
+                st.reached.append(m.seq)
+        elif mid == mavlink.MAVLINK_MSG_ID_STATUSTEXT:
+            st.statustext.append((st.sim_time_s, m.severity, _text(m.text)))
+            st.statustext_count += 1
+        elif mid == mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW:
+            st.servo_norm = tuple((v - 1000) / 1000.0 for v in
+                                  (m.servo1_raw, m.servo2_raw, m.servo3_raw, m.servo4_raw))
+        elif mid == mavlink.MAVLINK_MSG_ID_SYS_STATUS:
+            st.sensors_present = m.onboard_control_sensors_present
+            st.sensors_health = m.onboard_control_sensors_health
+
+    # --- convenience ------------------------------------------------------------------------
+    def statustexts_since(self, count: int) -> list[str]:
+        """Texts received after the ``count``-th STATUSTEXT (as counted by the state)."""
+        st = self.state
+        new = st.statustext_count - count
+        if new <= 0:
+            return []
+        return [text for _, _, text in list(st.statustext)[-min(new, len(st.statustext)):]]
+
+
+def _fresh_parser(old):
+    mav = mavlink.MAVLink(None, srcSystem=old.srcSystem, srcComponent=old.srcComponent)
+    mav.robust_parsing = True
+    mav.seq = old.seq
+    return mav
+
+
+def _text(value) -> str:
+    if isinstance(value, bytes):
+        value = value.decode("ascii", "replace")
+    return str(value).split("\x00", 1)[0]
+
+
+# --------------------------------------------------------------------------------- commands
+def command_long(conn: Connection, command: int, params: Sequence[float] = (), *,
+                 timeout_s: float = 1.0, retries: int = 3) -> int:
+    """Send COMMAND_LONG to the target and return the MAV_RESULT of its COMMAND_ACK.
+
+    Re-sent (``confirmation`` + 1) after ``timeout_s`` without an ACK, ``retries`` times;
+    IN_PROGRESS keeps waiting. LinkTimeout when no ACK comes at all."""
+    p = [float(v) for v in params] + [0.0] * (7 - len(params))
+    for confirmation in range(retries + 1):
+        conn.send(conn.mav.command_long_encode(conn.target_system, conn.target_component,
+                                               command, confirmation, *p[:7]))
+        deadline = time.monotonic() + timeout_s
+        while True:
+            m = conn.wait(lambda m: (m.get_msgId() == mavlink.MAVLINK_MSG_ID_COMMAND_ACK
+                                     and m.command == command and conn.for_us(m)),
+                          max(0.0, deadline - time.monotonic()))
+            if m is None:
+                break
+            if m.result == mavlink.MAV_RESULT_IN_PROGRESS:
+                deadline = time.monotonic() + timeout_s
+                continue
+            return m.result
+    raise LinkTimeout(f"no COMMAND_ACK for {_cmd_name(command)} from system "
+                      f"{conn.target_system} after {retries + 1} tries of {timeout_s:g} s")
+
+
+def _cmd_name(command: int) -> str:
+    entry = mavlink.enums["MAV_CMD"].get(command)
+    return entry.name if entry else f"command {command}"
+
+
+def request_interval(conn: Connection, msg_id: int, rate_hz: float) -> int:
+    """SET_MESSAGE_INTERVAL (511) for one message; returns the MAV_RESULT."""
+    interval_us = -1.0 if rate_hz <= 0 else 1e6 / rate_hz
+    return command_long(conn, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, (msg_id, interval_us))
+
+
+# ------------------------------------------------------------------------------- parameters
+def _param_value_for(conn: Connection, name: str) -> Callable[[object], bool]:
+    def pred(m) -> bool:
+        return (m.get_msgId() == mavlink.MAVLINK_MSG_ID_PARAM_VALUE and conn.from_target(m)
+                and _text(m.param_id) == name)
+    return pred
+
+
+def _close(a: float, b: float) -> bool:
+    """Equal up to float32 rounding of a value converted on the way (e.g. deg -> rad)."""
+    return a == b or abs(a - b) <= 1e-5 * max(1.0, abs(b)) or (math.isnan(a) and math.isnan(b))
+
+
+def param_set(conn: Connection, name: str, value: float, *, timeout_s: float = 1.0,
+              retries: int = 3, same: Callable[[float, float], bool] = _close) -> float:
+    """PARAM_SET (REAL32) and wait for the PARAM_VALUE echo; returns the echoed value.
+    ParamRejected when the echo is not the value sent (``same(echo, sent)`` false: the remote
+    kept its old value)."""
+    if len(name) > 16:
+        raise GcsError(f"parameter name {name!r} is longer than 16 characters")
+    want = struct.unpack("<f", struct.pack("<f", float(value)))[0]
+    for _ in range(retries + 1):
+        conn.send(conn.mav.param_set_encode(conn.target_system, conn.target_component,
+                                            name.encode("ascii"), float(value),
+                                            mavlink.MAV_PARAM_TYPE_REAL32))
+        m = conn.wait(_param_value_for(conn, name), timeout_s)
+        if m is None:
+            continue
+        got = float(m.param_value)
+        if not same(got, want):
+            raise ParamRejected(f"{conn.name} refused {name} = {value:g}: it kept {got:g}",
+                                got)
+        return got
+    raise LinkTimeout(f"no PARAM_VALUE echo for {name} from {conn.endpoint} after "
+                      f"{retries + 1} tries of {timeout_s:g} s")
+
+
+def param_read(conn: Connection, name: str, *, timeout_s: float = 1.0,
+               retries: int = 3) -> float:
+    """PARAM_REQUEST_READ by name; returns the value."""
+    for _ in range(retries + 1):
+        conn.send(conn.mav.param_request_read_encode(conn.target_system, conn.target_component,
+                                                     name.encode("ascii"), -1))
+        m = conn.wait(_param_value_for(conn, name), timeout_s)
+        if m is not None:
+            return float(m.param_value)
+    raise LinkTimeout(f"no PARAM_VALUE for {name} from {conn.endpoint} after {retries + 1} "
+                      f"tries of {timeout_s:g} s")
+
+
+def param_list(conn: Connection, *, timeout_s: float = 2.0) -> dict[str, float]:
+    """PARAM_REQUEST_LIST; returns name -> value once param_count values arrived (missing
+    indices are requested one by one)."""
+    conn.send(conn.mav.param_request_list_encode(conn.target_system, conn.target_component))
+    values: dict[int, tuple[str, float]] = {}
+    count = None
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        m = conn.wait(lambda m: m.get_msgId() == mavlink.MAVLINK_MSG_ID_PARAM_VALUE
+                      and conn.from_target(m), 0.3)
+        if m is None:
+            if count is None:
+                conn.send(conn.mav.param_request_list_encode(conn.target_system,
+                                                             conn.target_component))
+                continue
+            for idx in range(count):
+                if idx not in values:
+                    conn.send(conn.mav.param_request_read_encode(
+                        conn.target_system, conn.target_component, b"", idx))
+            continue
+        count = m.param_count
+        values[m.param_index] = (_text(m.param_id), float(m.param_value))
+        if count is not None and len(values) >= count:
+            break
+    if count is None:
+        raise LinkTimeout(f"no PARAM_VALUE from {conn.endpoint} within {timeout_s:g} s")
+    return {name: v for _, (name, v) in sorted(values.items())}
+
+
+# ---------------------------------------------------------------------------------- missions
+def item_to_message(mav, item: MissionItem, seq: int, target_system: int,
+                    target_component: int, *, legacy: bool = False):
+    """MISSION_ITEM_INT (or legacy MISSION_ITEM) for ``Mission.items[seq]``. Global frames
+    carry lat/lon as degE7 integers; other frames param5/6 as plain integers."""
+    if item.frame in _GLOBAL_FRAMES:
+        x, y = int(round(item.lat_deg * 1e7)), int(round(item.lon_deg * 1e7))
+    else:
+        x, y = int(round(item.lat_deg)), int(round(item.lon_deg))
+    args = (target_system, target_component, seq, int(item.frame), int(item.command), 0,
+            1 if item.autocontinue else 0, item.param1, item.param2, item.param3, item.param4)
+    if legacy:
+        return mav.mission_item_encode(*args, float(item.lat_deg), float(item.lon_deg),
+                                       float(item.alt_m), MISSION_TYPE)
+    return mav.mission_item_int_encode(*args, x, y, float(item.alt_m), MISSION_TYPE)
+
+
+def item_from_message(m) -> MissionItem:
+    """MissionItem from MISSION_ITEM_INT / MISSION_ITEM."""
+    if m.get_msgId() == mavlink.MAVLINK_MSG_ID_MISSION_ITEM_INT and m.frame in _GLOBAL_FRAMES:
+        lat, lon = m.x / 1e7, m.y / 1e7
+    else:
+        lat, lon = float(m.x), float(m.y)
+    return MissionItem(int(m.command), int(m.frame), float(m.param1), float(m.param2),
+                       float(m.param3), float(m.param4), lat, lon, float(m.z),
+                       bool(m.autocontinue))
+
+
+_ID = mavlink
+_MISSION_REQUESTS = (_ID.MAVLINK_MSG_ID_MISSION_REQUEST_INT, _ID.MAVLINK_MSG_ID_MISSION_REQUEST)
+
+
+def _mission_msg(conn: Connection, ids: tuple[int, ...]) -> Callable[[object], bool]:
+    def pred(m) -> bool:
+        return (m.get_msgId() in ids and conn.for_us(m)
+                and getattr(m, "mission_type", MISSION_TYPE) == MISSION_TYPE)
+    return pred
+
+
+Progress = Callable[[int, int], None]
+
+
+def upload_mission(conn: Connection, items: Sequence[MissionItem], *,
+                   progress: Progress | None = None,
+                   count_timeout_s: float = MISSION_COUNT_TIMEOUT_S,
+                   item_timeout_s: float = MISSION_ITEM_TIMEOUT_S,
+                   retries: int = MISSION_RETRIES) -> int:
+    """Upload ``items`` (sequence numbers = indices). Returns the number of re-sends needed.
+    MissionRejected with the MAV_MISSION_RESULT name, LinkTimeout after ``retries``."""
+    n = len(items)
+    st0 = conn.state.statustext_count
+    resends = 0
+    sent: set[int] = set()
+    last = None  # the message to re-send on a timeout
+    last_what = "MISSION_COUNT"
+    count_msg = conn.mav.mission_count_encode(conn.target_system, conn.target_component, n,
+                                              MISSION_TYPE)
+    conn.send(count_msg)
+    last = count_msg
+    timeout = count_timeout_s
+    tries = 0
+    pred = _mission_msg(conn, _MISSION_REQUESTS + (_ID.MAVLINK_MSG_ID_MISSION_ACK,))
+    while True:
+        m = conn.wait(pred, timeout)
+        if m is None:
+            tries += 1
+            if tries > retries:
+                waiting = ("the final MISSION_ACK" if len(sent) == n and n
+                           else "MISSION_ACK" if n == 0 else
+                           f"MISSION_REQUEST_INT {min(set(range(n)) - sent, default=0)}")
+                raise LinkTimeout(f"mission upload to system {conn.target_system}: no "
+                                  f"{waiting} after {retries + 1} tries ({last_what} re-sent "
+                                  f"every {timeout * 1000:g} ms)")
+            conn.send(last)
+            resends += 1
+            continue
+        if m.get_msgId() == _ID.MAVLINK_MSG_ID_MISSION_ACK:
+            if m.type != _ID.MAV_MISSION_ACCEPTED:
+                raise MissionRejected(
+                    f"the vehicle rejected the mission: {mission_result_name(m.type)}"
+                    + _reason(conn, st0), m.type)
+            if len(sent) < n:
+                raise MissionRejected(f"the vehicle acknowledged the mission after only "
+                                      f"{len(sent)} of {n} items", _ID.MAV_MISSION_ERROR)
+            return resends
+        seq = m.seq
+        if not 0 <= seq < n:
+            raise MissionRejected(f"the vehicle requested item {seq} of a {n}-item mission",
+                                  _ID.MAV_MISSION_INVALID_SEQUENCE)
+        legacy = m.get_msgId() == _ID.MAVLINK_MSG_ID_MISSION_REQUEST
+        last = item_to_message(conn.mav, items[seq], seq, conn.target_system,
+                               conn.target_component, legacy=legacy)
+        last_what = f"item {seq}"
+        conn.send(last)
+        if seq in sent:
+            resends += 1
+        sent.add(seq)
+        tries = 0
+        timeout = count_timeout_s if seq == n - 1 else item_timeout_s
+        if progress is not None:
+            progress(len(sent), n)
+
+
+def _reason(conn: Connection, since_count: int) -> str:
+    """' (text)' of the vehicle's latest STATUSTEXT received after the ``since_count``-th one
+    (waiting a moment for it: autopilots explain a refusal right after the answer)."""
+    conn.drain(0.05)
+    texts = conn.statustexts_since(since_count)
+    return f" ({texts[-1]})" if texts else ""
+
+
+def download_mission(conn: Connection, *, progress: Progress | None = None,
+                     count_timeout_s: float = MISSION_COUNT_TIMEOUT_S,
+                     item_timeout_s: float = MISSION_ITEM_TIMEOUT_S,
+                     retries: int = MISSION_RETRIES) -> list[MissionItem]:
+    """Download the mission (items in sequence order)."""
+    ts, tc = conn.target_system, conn.target_component
+    ack_or = (_ID.MAVLINK_MSG_ID_MISSION_ACK,)
+    req = conn.mav.mission_request_list_encode(ts, tc, MISSION_TYPE)
+    m = _ask(conn, req, _mission_msg(conn, (_ID.MAVLINK_MSG_ID_MISSION_COUNT,) + ack_or),
+             count_timeout_s, retries, "MISSION_COUNT")
+    if m.get_msgId() == _ID.MAVLINK_MSG_ID_MISSION_ACK:
+        raise MissionRejected(f"the vehicle refused the download: "
+                              f"{mission_result_name(m.type)}", m.type)
+    n = m.count
+    items: list[MissionItem] = []
+    item_ids = (_ID.MAVLINK_MSG_ID_MISSION_ITEM_INT, _ID.MAVLINK_MSG_ID_MISSION_ITEM)
+    for seq in range(n):
+        base = _mission_msg(conn, item_ids + ack_or)
+
+        def pred(m, seq=seq, base=base) -> bool:
+            return base(m) and (m.get_msgId() == _ID.MAVLINK_MSG_ID_MISSION_ACK
+                                or m.seq == seq)
+        m = _ask(conn, conn.mav.mission_request_int_encode(ts, tc, seq, MISSION_TYPE), pred,
+                 item_timeout_s, retries, f"item {seq}")
+        if m.get_msgId() == _ID.MAVLINK_MSG_ID_MISSION_ACK:
+            raise MissionRejected(f"the vehicle aborted the download at item {seq}: "
+                                  f"{mission_result_name(m.type)}", m.type)
+        items.append(item_from_message(m))
+        if progress is not None:
+            progress(seq + 1, n)
+    conn.send(conn.mav.mission_ack_encode(ts, tc, _ID.MAV_MISSION_ACCEPTED, MISSION_TYPE))
+    return items
+
+
+def _ask(conn: Connection, msg, pred, timeout_s: float, retries: int, what: str):
+    for _ in range(retries + 1):
+        conn.send(msg)
+        m = conn.wait(pred, timeout_s)
+        if m is not None:
+            return m
+    raise LinkTimeout(f"no {what} from system {conn.target_system} after {retries + 1} tries "
+                      f"of {timeout_s * 1000:g} ms")
+
+
+def clear_mission(conn: Connection, *, timeout_s: float = MISSION_COUNT_TIMEOUT_S,
+                  retries: int = MISSION_RETRIES) -> None:
+    msg = conn.mav.mission_clear_all_encode(conn.target_system, conn.target_component,
+                                            MISSION_TYPE)
+    m = _ask(conn, msg, _mission_msg(conn, (_ID.MAVLINK_MSG_ID_MISSION_ACK,)), timeout_s,
+             retries, "MISSION_ACK")
+    if m.type != _ID.MAV_MISSION_ACCEPTED:
+        raise MissionRejected(f"the vehicle refused to clear its mission: "
+                              f"{mission_result_name(m.type)}", m.type)
+
+
+def set_current(conn: Connection, seq: int, *, timeout_s: float = MISSION_COUNT_TIMEOUT_S,
+                retries: int = MISSION_RETRIES) -> None:
+    """Make ``seq`` the current item: DO_SET_MISSION_CURRENT (224), or the legacy
+    MISSION_SET_CURRENT message when the command is unsupported; confirmed by
+    MISSION_CURRENT."""
+    st0 = conn.state.statustext_count
+    result = command_long(conn, _ID.MAV_CMD_DO_SET_MISSION_CURRENT, (seq,))
+    if result == _ID.MAV_RESULT_ACCEPTED:
+        return
+    if result != _ID.MAV_RESULT_UNSUPPORTED:
+        raise CommandRejected(f"the vehicle refused to make item {seq} current: "
+                              f"{result_name(result)}" + _reason(conn, st0), result)
+    msg = conn.mav.mission_set_current_encode(conn.target_system, conn.target_component, seq)
+    _ask(conn, msg, lambda m: (m.get_msgId() == _ID.MAVLINK_MSG_ID_MISSION_CURRENT
+                               and conn.from_target(m) and m.seq == seq),
+         timeout_s, retries, f"MISSION_CURRENT {seq}")
+
+
+# ------------------------------------------------------------------------------------ tlogs
+@dataclass(frozen=True)
+class TlogRecord:
+    wall_time_s: float  # the tlog's timestamp (wall clock, s since the epoch)
+    msg: object
+
+
+def read_tlog(path: str | Path) -> Iterator[TlogRecord]:
+    """Messages of a ``.tlog`` (each record: big-endian uint64 µs since the epoch, then one
+    MAVLink 1 or 2 frame). Frames with a bad CRC are skipped; a truncated last record ends
+    the log. InputError when the file cannot be read or holds no MAVLink at all."""
+    try:
+        data = Path(path).read_bytes()
+    except OSError as exc:
+        raise InputError(f"{path}: cannot read: {exc.strerror or exc}") from None
+    mav = mavlink.MAVLink(None)
+    mav.robust_parsing = True
+    i, n = 0, len(data)
+    good = 0
+    while i + 9 <= n:
+        (t_us,) = struct.unpack_from(">Q", data, i)
+        magic = data[i + 8]
+        if magic == mavlink.PROTOCOL_MARKER_V2 and i + 10 <= n:
+            size = 12 + data[i + 9] + (13 if data[i + 10] & mavlink.MAVLINK_IFLAG_SIGNED else 0)
+        elif magic == mavlink.PROTOCOL_MARKER_V1 and i + 10 <= n:
+            size = 8 + data[i + 9]
+        else:
+            if good == 0:
+                raise InputError(f"{path}: not a MAVLink telemetry log (.tlog): no MAVLink frame "
+                               f"at byte {i}")
+            return  # garbage after good data: stop there
+        frame = data[i + 8:i + 8 + size]
+        if len(frame) < size:
+            return  # truncated last record (the writer was killed)
+        i += 8 + size
+        try:
+            msg = mav.decode(bytearray(frame))
+        except Exception:
+            continue
+        if msg is None or msg.get_msgId() < 0:
+            continue
+        good += 1
+        yield TlogRecord(t_us * 1e-6, msg)
+    if good == 0:
+        raise InputError(f"{path}: not a MAVLink telemetry log (.tlog): no complete record")

@@ -1,0 +1,337 @@
+"""``qball-gcs paper-flight``: the paper's scenario flown over MAVLink, end to end.
+
+1. Starts ``qball-sitl`` (the paper's wind configuration, a truth log) and
+   ``qball-autopilot`` (the chosen controller, a tlog) as child processes, on the default
+   ports of instance ``i`` (HIL 4560+i, sim-control 14560+i, GCS 14550+i / 18570+i) or, with
+   ``--free-ports``, on free ports chosen here.
+2. Connects like QGC (listens where the autopilot sends its telemetry), asks for 50 Hz
+   NAMED_VALUE_FLOAT and LOCAL_POSITION_NED (a finer reference for the report), uploads the
+   paper's spiral mission (``missions/paper_spiral.plan``), arms and flies it
+   (:func:`gcs_tools.fly.fly`), lands and waits for the disarm.
+3. The scenario's clock is the paper's: flight time t = 0 at arming, when the take-off starts.
+   The mean wind of the configuration is held back until then and set to start at t = 15 s
+   (SIM_WIND_T0 on the sim-control endpoint); a 1-cos gust is scheduled for t = ``--gust-at``
+   (MAV_CMD_USER_1 with the delay computed from the vehicle's sim time).
+4. Stops both processes and writes the error table (``table.md``, ``table.json``), the
+   figures and the logs (``flight.tlog``, ``truth.bin``, ``sitl.log``, ``autopilot.log``) to
+   ``--out``, and prints the table.
+
+The simulator runs unpaced (``--speed max``): sim time advances as fast as the autopilot
+answers, and every wait of the flight is in sim time, so the result does not depend on the
+machine's speed.
+"""
+from __future__ import annotations
+
+import signal
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from pymavlink.dialects.v20 import common as mavlink
+
+from gcs_tools.fly import Console, FlyOptions, fly
+from gcs_tools.mavclient import (Connection, Endpoint, GcsError, InputError, LinkTimeout,
+                                 param_read, request_interval, result_name)
+from gcs_tools.missionfile import MissionFileError, load_mission
+from gcs_tools.report import DEFAULT_WINDOWS, build_report, load_flight, markdown_table, \
+    write_outputs
+from gcs_tools.wind import gust_at, set_wind
+
+__all__ = ["PaperFlightOptions", "run_paper_flight", "REPO_ROOT"]
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+WIND_CONFIGS = {"weak": "paper_weak.toml", "strong": "paper_strong.toml", "none": None}
+HOLD_WIND_T0_S = 1.0e6  # SIM_WIND_T0 until the flight's t = 0 is known
+_TELEMETRY_HZ = {mavlink.MAVLINK_MSG_ID_NAMED_VALUE_FLOAT: 50.0,
+                 mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 50.0}
+#: what the flight does not need decoded here (it is all in the tlog): spares a CPU core that
+#: the simulator and the autopilot are using
+_NOT_DECODED = frozenset({mavlink.MAVLINK_MSG_ID_NAMED_VALUE_FLOAT,
+                          mavlink.MAVLINK_MSG_ID_ATTITUDE,
+                          mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION,
+                          mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW,
+                          mavlink.MAVLINK_MSG_ID_GPS_RAW_INT})
+
+
+@dataclass
+class PaperFlightOptions:
+    out_dir: Path = Path("results") / "sitl"
+    controller: str = "rbf"
+    wind: str = "strong"
+    wind_onset_s: float = 15.0  # flight time
+    gust_at_s: float | None = 20.0  # flight time; None: no gust
+    gust_peak_m_s: float = 3.0
+    gust_dir_from_deg: float | None = None  # None: where the mean wind comes from
+    gust_rise_s: float = 0.5
+    gust_hold_s: float = 1.0
+    speed: str = "max"
+    free_ports: bool = False
+    instance: int = 0
+    mission: Path | None = None  # default: missions/paper_spiral.plan (or the generator)
+    sim_config: Path | None = None  # default: configs/paper_<wind>.toml
+    seed: int = 0
+    windows: list = field(default_factory=lambda: list(DEFAULT_WINDOWS))
+    startup_timeout_s: float = 120.0  # wall: the first start compiles the numba kernels
+    plots: bool = True
+    quiet: bool = False
+
+
+class Child:
+    """A child process whose output goes to a log file."""
+
+    def __init__(self, name: str, argv: list[str], log_path: Path):
+        self.name = name
+        self.argv = argv
+        self.log_path = log_path
+        self.proc: subprocess.Popen | None = None
+        self._log = None
+
+    def start(self) -> None:
+        self._log = open(self.log_path, "w", encoding="utf-8")
+        self.proc = subprocess.Popen(self.argv, stdin=subprocess.DEVNULL, stdout=self._log,
+                                     stderr=subprocess.STDOUT, start_new_session=True)
+
+    def alive(self) -> bool:
+        return self.proc is not None and self.proc.poll() is None
+
+    def stop(self, timeout_s: float = 5.0) -> int | None:
+        """SIGTERM (the processes close their logs and exit 0), SIGKILL after ``timeout_s``."""
+        if self.proc is None:
+            return None
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(timeout_s)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(5.0)
+        if self._log is not None:
+            self._log.close()
+            self._log = None
+        return self.proc.returncode
+
+    def tail(self, n: int = 5) -> str:
+        try:
+            lines = self.log_path.read_text(encoding="utf-8", errors="replace").splitlines()
+        except OSError:
+            return ""
+        return " | ".join(line.strip() for line in lines[-n:])
+
+
+def _free_udp_ports(n: int) -> list[int]:
+    """``n`` distinct free loopback UDP ports (bound together, then released)."""
+    socks = []
+    try:
+        for _ in range(n):
+            s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            s.bind(("127.0.0.1", 0))
+            socks.append(s)
+        return [s.getsockname()[1] for s in socks]
+    finally:
+        for s in socks:
+            s.close()
+
+
+def _default_mission(path: Path | None):
+    from gcs_tools.spiral import spiral_mission
+
+    if path is None:
+        shipped = REPO_ROOT / "missions" / "paper_spiral.plan"
+        if not shipped.is_file():  # an installed package without the repository's files
+            return spiral_mission(), "the paper's spiral (generated)"
+        path = shipped
+    try:
+        return load_mission(path), str(path)
+    except MissionFileError as exc:
+        raise InputError(str(exc)) from None
+    except OSError as exc:
+        raise InputError(f"{path}: cannot read: {exc.strerror or exc}") from None
+
+
+def _sim_config(opts: PaperFlightOptions) -> Path | None:
+    if opts.sim_config is not None:
+        if not opts.sim_config.is_file():
+            raise InputError(f"--sim-config {opts.sim_config}: no such file")
+        return opts.sim_config
+    name = WIND_CONFIGS[opts.wind]
+    if name is None:
+        return None
+    path = REPO_ROOT / "configs" / name
+    if not path.is_file():
+        raise InputError(f"the wind configuration {path} is missing; give --sim-config FILE")
+    return path
+
+
+def _wait_remote(conn: Connection, children: list[Child], timeout_s: float) -> None:
+    """Wait for the HEARTBEAT of a starting child (which may first compile its kernels)."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        for c in children:
+            if not c.alive():
+                raise GcsError(f"{c.name} exited with code {c.proc.returncode} at start-up: "
+                               f"{c.tail()} (ports in use? try --free-ports)")
+        conn.refused = False
+        try:
+            conn.connect(min(1.0, max(0.05, deadline - time.monotonic())))
+            return
+        except LinkTimeout:
+            if time.monotonic() >= deadline:
+                raise GcsError(f"no HEARTBEAT from the {conn.name} on {conn.endpoint} within "
+                               f"{timeout_s:g} s of starting it") from None
+
+
+def run_paper_flight(opts: PaperFlightOptions, out=None, err=None) -> int:
+    """Fly the scenario and write the results; returns the exit code (see the module doc).
+    GcsError subclasses propagate to the caller after the processes are stopped."""
+    out = out or sys.stdout
+    err = err or sys.stderr
+    wall0 = time.monotonic()
+    if opts.wind not in WIND_CONFIGS:
+        raise InputError(f"--wind must be one of {', '.join(WIND_CONFIGS)}, got {opts.wind!r}")
+    mission, mission_name = _default_mission(opts.mission)
+    sim_config = _sim_config(opts)
+    out_dir = opts.out_dir
+    if out_dir.exists() and not out_dir.is_dir():
+        raise InputError(f"--out {out_dir} exists and is not a directory")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    tlog, truth = out_dir / "flight.tlog", out_dir / "truth.bin"
+    for stale in (tlog, truth):
+        if stale.exists():
+            stale.unlink()
+    console = Console(out=err, quiet=opts.quiet)
+    i = opts.instance
+    py = sys.executable
+
+    # the ground station's port first: a clash is reported before anything starts
+    if opts.free_ports:
+        vehicle = Connection(Endpoint("udpin", "127.0.0.1", 0), want_sysid=1 + i,
+                             ignore_ids=_NOT_DECODED, name="autopilot (qball-autopilot)")
+        gcs_port = vehicle.sock.getsockname()[1]
+        vehicle.endpoint = Endpoint("udpin", "127.0.0.1", gcs_port)
+        hil_port, sim_port, link_port = _free_udp_ports(3)
+    else:
+        gcs_port = 14550 + i
+        vehicle = Connection(Endpoint("udpin", "127.0.0.1", gcs_port), want_sysid=1 + i,
+                             ignore_ids=_NOT_DECODED, name="autopilot (qball-autopilot)")
+        hil_port, sim_port, link_port = 4560 + i, 14560 + i, 18570 + i
+    # our autopilot's GCS link only: another vehicle sending to the same port is ignored
+    vehicle.expect_from = ("127.0.0.1", link_port)
+    sitl_argv = [py, "-m", "sitl.cli", "--instance", str(i), "--speed", opts.speed,
+                 "--hil-port", str(hil_port), "--sim-port", str(sim_port),
+                 "--seed", str(opts.seed), "--truth-log", str(truth)]
+    if sim_config is not None:
+        sitl_argv += ["--config", str(sim_config)]
+    ap_argv = [py, "-m", "autopilot.cli", "--instance", str(i), "--controller", opts.controller,
+               "--speed", opts.speed, "--sitl", f"127.0.0.1:{hil_port}",
+               "--gcs-port", str(link_port), "--out", f"127.0.0.1:{gcs_port}",
+               "--tlog", str(tlog)]
+    children = [Child("qball-sitl", sitl_argv, out_dir / "sitl.log"),
+                Child("qball-autopilot", ap_argv, out_dir / "autopilot.log")]
+    sim = None
+    t_arm: list[float] = []
+    events: list[tuple[float, str]] = []
+    previous = signal.signal(signal.SIGTERM, _raise_interrupt) \
+        if _main_thread() else None
+    try:
+        console.line(f"paper-flight: {opts.controller} controller, {opts.wind} wind, mission "
+                     f"{mission_name}, speed {opts.speed}; vehicle on udpin:127.0.0.1:"
+                     f"{gcs_port}, sim-control udpout:127.0.0.1:{sim_port}")
+        # the simulator first: its clock stands at 0 until an autopilot connects, so the wind
+        # is set up before any sim time passes
+        sitl_child, ap_child = children
+        sitl_child.start()
+        sim = Connection(Endpoint("udpout", "127.0.0.1", sim_port),
+                         name="simulator (qball-sitl sim-control endpoint)")
+        _wait_remote(sim, [sitl_child], opts.startup_timeout_s)
+        dir_from = opts.gust_dir_from_deg
+        if dir_from is None:
+            dir_from = param_read(sim, "SIM_WIND_DIR")
+        if opts.wind == "none":
+            set_wind(sim, speed_m_s=0.0)
+        else:
+            set_wind(sim, t0_s=HOLD_WIND_T0_S)  # until the flight's t = 0 is known
+        ap_child.start()
+        _wait_remote(vehicle, children, opts.startup_timeout_s)
+        for msg_id, hz in _TELEMETRY_HZ.items():
+            r = request_interval(vehicle, msg_id, hz)
+            if r != mavlink.MAV_RESULT_ACCEPTED:
+                console.line(f"note: the autopilot answered {result_name(r)} to a "
+                             f"{hz:g} Hz request for message {msg_id}")
+
+        def on_armed(t_s: float) -> None:
+            t_arm.append(t_s)
+            if opts.wind != "none":
+                set_wind(sim, t0_s=t_s + opts.wind_onset_s)
+                events.append((opts.wind_onset_s, "wind on"))
+            if opts.gust_at_s is not None:
+                vehicle.drain(0.0)
+                gust_at(sim, t_s + opts.gust_at_s, vehicle.state.sim_time_s,
+                        peak_m_s=opts.gust_peak_m_s, dir_from_deg=dir_from,
+                        rise_s=opts.gust_rise_s, hold_s=opts.gust_hold_s)
+                events.append((opts.gust_at_s, f"gust {opts.gust_peak_m_s:g} m/s"))
+            console.line(f"flight time t = 0 at sim t = {t_s:.3f} s"
+                         + (f"; wind from t = {opts.wind_onset_s:g} s"
+                            if opts.wind != "none" else "")
+                         + (f"; gust {opts.gust_peak_m_s:g} m/s from {dir_from:.0f} deg at "
+                            f"t = {opts.gust_at_s:g} s" if opts.gust_at_s is not None else ""))
+
+        result = fly(vehicle, mission, FlyOptions(), console, on_armed=on_armed)
+        sim_end = vehicle.state.sim_time_s
+    finally:
+        for c in reversed(children):
+            code = c.stop()
+            if code not in (0, None, -signal.SIGTERM):
+                console.line(f"note: {c.name} exited with code {code}: {c.tail(3)}")
+        vehicle.close()
+        if sim is not None:
+            sim.close()
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
+    flight_wall_s = time.monotonic() - wall0
+
+    data = load_flight(tlog, truth, t0=t_arm[0], t0_label="arming")
+    flight = {
+        "description": (f"Paper scenario over MAVLink: {opts.controller} controller, "
+                        f"{opts.wind} wind from t = {opts.wind_onset_s:g} s"
+                        + (f", gust {opts.gust_peak_m_s:g} m/s from {dir_from:.0f} deg "
+                           f"(rise {opts.gust_rise_s:g} s, hold {opts.gust_hold_s:g} s) at "
+                           f"t = {opts.gust_at_s:g} s" if opts.gust_at_s is not None else "")
+                        + f"; mission {mission_name}; speed {opts.speed}."),
+        "controller": opts.controller, "wind": opts.wind, "mission": mission_name,
+        "speed": opts.speed, "seed": opts.seed,
+        "sim_config": str(sim_config) if sim_config else None,
+        "arm_sim_s": t_arm[0], "mission_start_sim_s": result.start_time_s,
+        "mission_complete_sim_s": result.complete_time_s,
+        "disarm_sim_s": result.disarm_time_s, "sim_end_s": sim_end,
+        "items": result.n_items,
+        "nav_items": sum(1 for it in mission.items if it.is_positional),
+        "items_reached": len(set(result.reached)),
+        "complete": result.how_complete,
+        "flight_wall_s": round(flight_wall_s, 2),
+    }
+    report = build_report(data, opts.windows, controller=opts.controller,
+                          wind=None if opts.wind == "none" else opts.wind, events=events,
+                          flight=flight)
+    written = write_outputs(report, data, out_dir, plots=opts.plots, paper_figures=True)
+    print(markdown_table(report), file=out, flush=True)
+    total_wall_s = time.monotonic() - wall0
+    console.line(f"paper-flight: flew {sim_end - t_arm[0]:.1f} s of flight time in "
+                 f"{flight_wall_s:.1f} s wall; {len(written)} files and the logs in {out_dir} "
+                 f"({total_wall_s:.1f} s in all)")
+    return 0
+
+
+class _Interrupted(KeyboardInterrupt):
+    pass
+
+
+def _raise_interrupt(signum, frame):
+    raise _Interrupted()
+
+
+def _main_thread() -> bool:
+    import threading
+    return threading.current_thread() is threading.main_thread()

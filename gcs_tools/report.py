@@ -1,0 +1,642 @@
+"""Flight report from a recorded flight: the tracking-error table and paper-style figures.
+
+Inputs: the autopilot's ``.tlog`` (``qball-autopilot --tlog``) and, optionally, the
+simulator's truth log (``qball-sitl --truth-log``).
+
+Tracking error (world frame ENU, m; README "Conventions"), from two sources:
+
+* **controller**: the autopilot's own ``ERR_X/Y/Z`` (NAMED_VALUE_FLOAT) = reference - its
+  position estimate, what the controller flew on;
+* **truth** (with ``--truth``): reference - true position. The reference is the one the
+  autopilot flew (the mission's trajectory), reconstructed from the tlog as the estimate
+  (LOCAL_POSITION_NED, NED -> ENU) + ERR at the same ``time_boot_ms`` and interpolated
+  linearly to the truth samples (at the 10 Hz default telemetry rate the interpolation error
+  is below 0.3 mm on the paper's helix; ``qball-gcs paper-flight`` asks for 50 Hz).
+
+Time: ``time_boot_ms`` of qball-autopilot's telemetry is sim time, the same clock as the truth
+log. The report's time is the *flight time* t = sim time - t0, by default t0 = the arming (the
+COMMAND_ACK that accepted the arm request, or the first armed HEARTBEAT): the paper's t = 0,
+when the take-off begins. Only samples while armed count.
+
+Per window [a, b] (flight time, s): mean |error|, RMS error and max |error| per axis (the
+metric names of :func:`gcs_tools.inprocess.flight_metrics`, e.g. ``mean_abs_err_x_5_35_m``),
+the max norm of the error, and the swing: total rope angle from the vertical,
+arccos(cos alpha cos beta), max and RMS in degrees (controller: its swing estimate SWG_ALPHA /
+SWG_BETA; truth: the true rope angle, while the rope is taut).
+"""
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+from pymavlink.dialects.v20 import common as mavlink
+
+from gcs_tools.mavclient import GcsError, InputError, read_tlog
+
+__all__ = ["DEFAULT_WINDOWS", "TlogSeries", "FlightData", "parse_windows", "read_series",
+           "load_flight", "window_metrics", "build_report", "markdown_table", "write_outputs",
+           "write_plots"]
+
+DEFAULT_WINDOWS: tuple[tuple[float, float], ...] = ((5.0, 35.0), (15.0, 35.0))
+AXES = ("x", "y", "z")
+SOURCES = {"truth": "truth vs reference", "controller": "controller ERR_* (estimate)"}
+_ERR_NAMES = ("ERR_X", "ERR_Y", "ERR_Z")
+_COLOURS = {"truth": "tab:blue", "controller": "tab:orange"}
+
+
+# ------------------------------------------------------------------------------------ input
+def parse_windows(text: str) -> list[tuple[float, float]]:
+    """``"5:35,15:35"`` -> [(5, 35), (15, 35)]; ValueError with a one-line message."""
+    windows = []
+    for part in text.split(","):
+        part = part.strip()
+        if not part:
+            continue
+        lo, sep, hi = part.partition(":")
+        try:
+            a, b = float(lo), float(hi)
+        except ValueError:
+            raise ValueError(f"window {part!r} is not START:END in seconds "
+                             f"(e.g. 5:35,15:35)") from None
+        if not sep or not (math.isfinite(a) and math.isfinite(b)) or b <= a:
+            raise ValueError(f"window {part!r} must be START:END with END > START")
+        windows.append((a, b))
+    if not windows:
+        raise ValueError("no window given (e.g. 5:35,15:35)")
+    return windows
+
+
+def window_key(window: tuple[float, float]) -> str:
+    return f"{window[0]:g}_{window[1]:g}"
+
+
+def window_label(window: tuple[float, float]) -> str:
+    return f"[{window[0]:g}, {window[1]:g}] s"
+
+
+@dataclass
+class TlogSeries:
+    """The time series of one vehicle in a tlog (sim time in s, world frame ENU)."""
+    path: str
+    sysid: int
+    named: dict[str, tuple[np.ndarray, np.ndarray]]  # name -> (t_s, value)
+    pos_t_s: np.ndarray
+    pos_enu_m: np.ndarray  # (n, 3)
+    armed_intervals: list[tuple[float, float]]  # sim s; the last may end at +inf
+    arm_ack_times_s: list[float]
+    modes: list[tuple[float, str]]  # (sim t, PX4 mode name) at each change
+    reached: list[tuple[float, int]]  # MISSION_ITEM_REACHED
+    statustext: list[tuple[float, int, str]]
+    t_end_s: float
+
+    def err(self) -> tuple[np.ndarray, np.ndarray]:
+        """(t_s, ERR (n, 3)) at the times all three components were sent."""
+        if not all(n in self.named for n in _ERR_NAMES):
+            missing = [n for n in _ERR_NAMES if n not in self.named]
+            raise GcsError(f"{self.path}: no NAMED_VALUE_FLOAT {', '.join(missing)} from system "
+                           f"{self.sysid}: not a qball-autopilot log, or telemetry was off")
+        t = self.named["ERR_X"][0]
+        for n in _ERR_NAMES[1:]:
+            t = np.intersect1d(t, self.named[n][0])
+        cols = []
+        for n in _ERR_NAMES:
+            tn, vn = self.named[n]
+            _, idx, _ = np.intersect1d(tn, t, return_indices=True)
+            cols.append(vn[idx])
+        return t, np.stack(cols, axis=1)
+
+    def value(self, name: str) -> tuple[np.ndarray, np.ndarray]:
+        return self.named.get(name, (np.empty(0), np.empty(0)))
+
+    def armed_mask(self, t_s: np.ndarray) -> np.ndarray:
+        m = np.zeros(len(t_s), dtype=bool)
+        for a, b in self.armed_intervals:
+            m |= (t_s >= a) & (t_s <= b)
+        return m
+
+
+def read_series(path: str | Path) -> TlogSeries:
+    """Parse a qball-autopilot tlog. InputError when it is not a tlog at all."""
+    from gcs_tools.mavclient import px4_mode_name
+
+    name = str(path)
+    sysid = compid = None
+    t_last = None
+    named: dict[str, tuple[list, list]] = {}
+    pos_t, pos = [], []
+    armed_since = None
+    armed_intervals: list[tuple[float, float]] = []
+    pending_arm = False
+    ack_t = None
+    arm_acks: list[float] = []
+    modes: list[tuple[float, str]] = []
+    reached: list[tuple[float, int]] = []
+    texts: list[tuple[float, int, str]] = []
+    gcs_ids = set()
+    for rec in read_tlog(path):
+        m = rec.msg
+        mid = m.get_msgId()
+        src = (m.get_srcSystem(), m.get_srcComponent())
+        if sysid is None:
+            if mid == mavlink.MAVLINK_MSG_ID_HEARTBEAT and m.type != mavlink.MAV_TYPE_GCS:
+                sysid, compid = src
+            else:
+                if mid == mavlink.MAVLINK_MSG_ID_HEARTBEAT:
+                    gcs_ids.add(src)
+                continue
+        if src != (sysid, compid):
+            # a ground station's request: remember an arm command to date its ACK
+            if (mid == mavlink.MAVLINK_MSG_ID_COMMAND_LONG
+                    and m.command == mavlink.MAV_CMD_COMPONENT_ARM_DISARM and m.param1 == 1.0):
+                pending_arm = True
+            continue
+        t_ms = getattr(m, "time_boot_ms", None)
+        if t_ms is not None:
+            t_last = t_ms / 1000.0
+        t = t_last if t_last is not None else 0.0
+        if mid == mavlink.MAVLINK_MSG_ID_NAMED_VALUE_FLOAT:
+            key = m.name if isinstance(m.name, str) else m.name.decode("ascii", "replace")
+            key = key.split("\x00", 1)[0]
+            ts, vs = named.setdefault(key, ([], []))
+            ts.append(t)
+            vs.append(float(m.value))
+        elif mid == mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
+            pos_t.append(t)
+            pos.append((m.y, m.x, -m.z))
+        elif mid == mavlink.MAVLINK_MSG_ID_HEARTBEAT:
+            armed = bool(m.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+            if armed and armed_since is None:
+                # heartbeats come at 1 Hz: the ACK of the arm command dates the arming better
+                armed_since = ack_t if ack_t is not None else t
+                ack_t = None
+            elif not armed:
+                if armed_since is not None:
+                    armed_intervals.append((armed_since, t))
+                    armed_since = None
+                if ack_t is not None and t > ack_t + 1.5:
+                    ack_t = None  # armed and disarmed again between two heartbeats
+            mode = px4_mode_name(m.custom_mode)
+            if not modes or modes[-1][1] != mode:
+                modes.append((t, mode))
+        elif mid == mavlink.MAVLINK_MSG_ID_COMMAND_ACK:
+            if (m.command == mavlink.MAV_CMD_COMPONENT_ARM_DISARM and pending_arm
+                    and m.result == mavlink.MAV_RESULT_ACCEPTED):
+                if armed_since is None:
+                    arm_acks.append(t)
+                    ack_t = t
+                pending_arm = False
+        elif mid == mavlink.MAVLINK_MSG_ID_MISSION_ITEM_REACHED:
+            reached.append((t, int(m.seq)))
+        elif mid == mavlink.MAVLINK_MSG_ID_STATUSTEXT:
+            text = m.text if isinstance(m.text, str) else m.text.decode("ascii", "replace")
+            texts.append((t, int(m.severity), text.split("\x00", 1)[0]))
+    if sysid is None:
+        raise InputError(f"{name}: no vehicle HEARTBEAT in the log (only ground stations "
+                         f"{sorted(gcs_ids)})" if gcs_ids else
+                         f"{name}: no vehicle HEARTBEAT in the log")
+    if armed_since is not None:
+        armed_intervals.append((armed_since, math.inf))
+    return TlogSeries(
+        path=name, sysid=sysid,
+        named={k: (np.array(ts), np.array(vs)) for k, (ts, vs) in named.items()},
+        pos_t_s=np.array(pos_t), pos_enu_m=np.array(pos).reshape(-1, 3),
+        armed_intervals=armed_intervals, arm_ack_times_s=arm_acks, modes=modes,
+        reached=reached, statustext=texts, t_end_s=t_last if t_last is not None else 0.0)
+
+
+@dataclass
+class FlightData:
+    """Everything the table and plots need, in flight time (t = sim - t0)."""
+    tlog: TlogSeries
+    t0_sim_s: float
+    t0_source: str
+    ref_t_s: np.ndarray  # reference samples (flight time)
+    ref_enu_m: np.ndarray
+    ctrl_t_s: np.ndarray  # controller error samples (flight time, armed only)
+    ctrl_err_m: np.ndarray
+    ctrl_swing_t_s: np.ndarray
+    ctrl_swing_ab_rad: np.ndarray  # (n, 2) alpha, beta estimates
+    truth: object | None = None  # sitl.runner.FlightLog
+    truth_path: str | None = None
+    truth_t_s: np.ndarray | None = None  # flight time, inside the reference span, armed
+    truth_err_m: np.ndarray | None = None
+    truth_pos_m: np.ndarray | None = None
+    truth_payload_m: np.ndarray | None = None
+    truth_swing_ab_rad: np.ndarray | None = None  # NaN while slack
+    truth_wind_m_s: np.ndarray | None = None
+    truth_euler_rad: np.ndarray | None = None
+    dhat: dict[str, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
+
+
+def load_flight(tlog_path: str | Path, truth_path: str | Path | None = None, *,
+                t0: str | float = "arm", t0_label: str = "the given sim time",
+                truth_dt_s: float = 1e-3) -> FlightData:
+    """Read the logs and line them up (see the module doc). ``t0``: "arm", "sim" (t0 = 0)
+    or a sim time in s (described as ``t0_label``)."""
+    tl = read_series(tlog_path)
+    if t0 == "arm":
+        if tl.armed_intervals:
+            t0_sim, src = tl.armed_intervals[0][0], "arming"
+        else:
+            raise GcsError(f"{tl.path}: the vehicle never armed in this log; give --t0 "
+                           f"(a sim time, or 'sim' for t = sim time)")
+    elif t0 == "sim":
+        t0_sim, src = 0.0, "sim time"
+    else:
+        t0_sim, src = float(t0), t0_label
+    t_err, err = tl.err()
+    if len(tl.pos_t_s) < 2:
+        raise GcsError(f"{tl.path}: fewer than 2 LOCAL_POSITION_NED from system {tl.sysid}")
+    est = np.stack([np.interp(t_err, tl.pos_t_s, tl.pos_enu_m[:, i]) for i in range(3)], axis=1)
+    armed = tl.armed_mask(t_err)
+    inside = (t_err >= tl.pos_t_s[0]) & (t_err <= tl.pos_t_s[-1])
+    keep = armed & inside
+    if not np.any(keep):
+        raise GcsError(f"{tl.path}: no controller samples while the vehicle was armed")
+    ref_t = t_err[keep]
+    ref = est[keep] + err[keep]
+    data = FlightData(tlog=tl, t0_sim_s=t0_sim, t0_source=src, ref_t_s=ref_t - t0_sim,
+                      ref_enu_m=ref, ctrl_t_s=ref_t - t0_sim, ctrl_err_m=err[keep],
+                      ctrl_swing_t_s=np.empty(0), ctrl_swing_ab_rad=np.empty((0, 2)))
+    ta, va = tl.value("SWG_ALPHA")
+    tb, vb = tl.value("SWG_BETA")
+    if len(ta) and len(tb):
+        t_sw = np.intersect1d(ta, tb)
+        _, ia, _ = np.intersect1d(ta, t_sw, return_indices=True)
+        _, ib, _ = np.intersect1d(tb, t_sw, return_indices=True)
+        m = tl.armed_mask(t_sw)
+        data.ctrl_swing_t_s = t_sw[m] - t0_sim
+        data.ctrl_swing_ab_rad = np.stack([va[ia], vb[ib]], axis=1)[m]
+    for name in ("DHAT_X", "DHAT_Y", "DHAT_Z", "WNORM_X", "SAT"):
+        t, v = tl.value(name)
+        if len(t):
+            m = tl.armed_mask(t)
+            data.dhat[name] = (t[m] - t0_sim, v[m])
+    if truth_path is not None:
+        _add_truth(data, truth_path, truth_dt_s)
+    return data
+
+
+def _add_truth(data: FlightData, truth_path: str | Path, dt_s: float) -> None:
+    from sitl import layout as sl
+    from sitl.truthlog import read_truth_log
+
+    try:
+        lg = read_truth_log(truth_path, dt_s)
+    except OSError as exc:
+        raise InputError(f"{truth_path}: cannot read: {exc.strerror or exc}") from None
+    except ValueError as exc:
+        raise InputError(str(exc)) from None
+    if len(lg.t_s) == 0:
+        raise InputError(f"{truth_path}: the truth log has no rows")
+    t_sim = lg.t_s
+    ref_sim = data.ref_t_s + data.t0_sim_s
+    inside = (t_sim >= ref_sim[0]) & (t_sim <= ref_sim[-1]) & data.tlog.armed_mask(t_sim)
+    if not np.any(inside):
+        raise GcsError(f"{truth_path}: no truth sample in the time of the tlog's reference "
+                       f"(sim t {ref_sim[0]:.2f} .. {ref_sim[-1]:.2f} s; truth "
+                       f"{t_sim[0]:.2f} .. {t_sim[-1]:.2f} s): logs of different flights?")
+    ts = t_sim[inside]
+    ref = np.stack([np.interp(ts, ref_sim, data.ref_enu_m[:, i]) for i in range(3)], axis=1)
+    pos = lg.pos_enu_m[inside]
+    swing = lg.swing_angles_rad[inside]
+    swing[lg.aux[inside, sl.A_TAUT] < 0.5] = np.nan
+    data.truth = lg
+    data.truth_path = str(truth_path)
+    data.truth_t_s = ts - data.t0_sim_s
+    data.truth_err_m = ref - pos
+    data.truth_pos_m = pos
+    data.truth_payload_m = lg.payload_pos_enu_m[inside]
+    data.truth_swing_ab_rad = swing
+    data.truth_wind_m_s = lg.wind_enu_m_s[inside]
+    data.truth_euler_rad = lg.euler_rpy_rad[inside]
+
+
+# ---------------------------------------------------------------------------------- metrics
+def _total_swing_deg(ab_rad: np.ndarray) -> np.ndarray:
+    if len(ab_rad) == 0:
+        return np.empty(0)
+    c = np.cos(ab_rad[:, 0]) * np.cos(ab_rad[:, 1])
+    return np.degrees(np.arccos(np.clip(c, -1.0, 1.0)))
+
+
+def window_metrics(t_s: np.ndarray, err_m: np.ndarray, swing_t_s: np.ndarray,
+                   swing_deg: np.ndarray, windows: Sequence[tuple[float, float]]) -> dict:
+    """Metrics per window (key suffix ``a_b``); a window without samples gets n_samples 0
+    and no error values."""
+    out: dict = {}
+    for w in windows:
+        k = window_key(w)
+        m = (t_s >= w[0]) & (t_s <= w[1])
+        out[f"n_samples_{k}"] = int(m.sum())
+        if np.any(m):
+            e = err_m[m]
+            for i, ax in enumerate(AXES):
+                out[f"mean_abs_err_{ax}_{k}_m"] = float(np.abs(e[:, i]).mean())
+                out[f"rms_err_{ax}_{k}_m"] = float(np.sqrt((e[:, i] ** 2).mean()))
+                out[f"max_abs_err_{ax}_{k}_m"] = float(np.abs(e[:, i]).max())
+            out[f"max_err_norm_{k}_m"] = float(np.linalg.norm(e, axis=1).max())
+        ms = (swing_t_s >= w[0]) & (swing_t_s <= w[1])
+        sw = swing_deg[ms]
+        sw = sw[np.isfinite(sw)]
+        if len(sw):
+            out[f"swing_max_{k}_deg"] = float(sw.max())
+            out[f"swing_rms_{k}_deg"] = float(np.sqrt((sw ** 2).mean()))
+    return out
+
+
+def build_report(data: FlightData, windows: Sequence[tuple[float, float]], *,
+                 controller: str | None = None, wind: str | None = None,
+                 events: Sequence[tuple[float, str]] = (), flight: dict | None = None) -> dict:
+    """The report as a JSON-able dict (sources -> metrics, plus context)."""
+    sources: dict = {}
+    if data.truth_t_s is not None:
+        sources["truth"] = window_metrics(data.truth_t_s, data.truth_err_m, data.truth_t_s,
+                                          _total_swing_deg(data.truth_swing_ab_rad), windows)
+    sources["controller"] = window_metrics(data.ctrl_t_s, data.ctrl_err_m, data.ctrl_swing_t_s,
+                                           _total_swing_deg(data.ctrl_swing_ab_rad), windows)
+    tl = data.tlog
+    report = {
+        "tlog": tl.path, "truth": data.truth_path, "system": tl.sysid,
+        "t0_sim_s": data.t0_sim_s, "t0_source": data.t0_source,
+        "windows_s": [list(w) for w in windows],
+        "sources": sources,
+        "events": [{"t_s": t, "what": what} for t, what in events],
+        "armed_intervals_s": [[a - data.t0_sim_s, b - data.t0_sim_s if math.isfinite(b) else None]
+                              for a, b in tl.armed_intervals],
+        "items_reached": [{"t_s": t - data.t0_sim_s, "seq": s} for t, s in tl.reached],
+        "controller": controller, "wind": wind,
+    }
+    if flight:
+        report["flight"] = flight
+    paper = _paper_values(controller, wind)
+    if paper:
+        report["paper_mean_abs_err_m"] = paper
+    return report
+
+
+def _paper_values(controller: str | None, wind: str | None) -> dict | None:
+    from gcs_tools.experiment import PAPER_MEAN_ABS_ERR_M
+
+    if controller is None or wind is None:
+        return None
+    vals = {ax: PAPER_MEAN_ABS_ERR_M[ax].get(wind, {}).get(controller) for ax in AXES}
+    return vals if all(v is not None for v in vals.values()) else None
+
+
+# ---------------------------------------------------------------------------------- output
+def _f(v, digits: int = 4) -> str:
+    return "–" if v is None or not math.isfinite(v) else f"{v:.{digits}f}"
+
+
+def markdown_table(report: dict) -> str:
+    """The report as Markdown (what ``table.md`` holds and the CLI prints)."""
+    windows = [tuple(w) for w in report["windows_s"]]
+    lines: list[str] = []
+    add = lines.append
+    add("# Flight report")
+    add("")
+    truth = f", truth log {report['truth']}" if report.get("truth") else ""
+    add(f"Telemetry log {report['tlog']} (system {report['system']}){truth}. Flight time "
+        f"t = sim time - {report['t0_sim_s']:.3f} s (t = 0 at {report['t0_source']}).")
+    flight = report.get("flight") or {}
+    if flight.get("description"):
+        add(flight["description"])
+    add("Mean |error| = mean over the samples of |r_d - r| per axis (m, world frame ENU) while "
+        "armed; swing = total rope angle from the vertical (deg).")
+    add("")
+    add("## Tracking error, m")
+    add("")
+    add("| source | window | mean abs X | mean abs Y | mean abs Z | RMS X | RMS Y | RMS Z | "
+        "max norm | samples |")
+    add("|---|---|---|---|---|---|---|---|---|---|")
+    for src, label in SOURCES.items():
+        met = report["sources"].get(src)
+        if met is None:
+            continue
+        for w in windows:
+            k = window_key(w)
+            cells = [_f(met.get(f"mean_abs_err_{ax}_{k}_m")) for ax in AXES]
+            cells += [_f(met.get(f"rms_err_{ax}_{k}_m")) for ax in AXES]
+            cells.append(_f(met.get(f"max_err_norm_{k}_m")))
+            add(f"| {label} | {window_label(w)} | " + " | ".join(cells)
+                + f" | {met.get(f'n_samples_{k}', 0)} |")
+    paper = report.get("paper_mean_abs_err_m")
+    if paper:
+        add(f"| paper Tables 2-4 ({report['controller']}, {report['wind']} wind) | "
+            f"window not stated | " + " | ".join(_f(paper[ax]) for ax in AXES)
+            + " | – | – | – | – | – |")
+    add("")
+    add("## Swing, deg")
+    add("")
+    add("| source | window | max | RMS |")
+    add("|---|---|---|---|")
+    for src, label in SOURCES.items():
+        met = report["sources"].get(src)
+        if met is None:
+            continue
+        for w in windows:
+            k = window_key(w)
+            add(f"| {label} | {window_label(w)} | {_f(met.get(f'swing_max_{k}_deg'), 2)} | "
+                f"{_f(met.get(f'swing_rms_{k}_deg'), 2)} |")
+    if report.get("events"):
+        add("")
+        add("Events: " + "; ".join(f"t = {e['t_s']:g} s {e['what']}" for e in report["events"]))
+    return "\n".join(lines)
+
+
+def _jsonable(obj):
+    from gcs_tools.experiment import _jsonable as jsonable
+    return jsonable(obj)
+
+
+def write_outputs(report: dict, data: FlightData, out_dir: Path, *, plots: bool = True,
+                  paper_figures: bool = False) -> list[Path]:
+    """table.md, table.json and the figures; returns the files written."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    md = out_dir / "table.md"
+    md.write_text(markdown_table(report) + "\n", encoding="utf-8")
+    js = out_dir / "table.json"
+    with open(js, "w", encoding="utf-8", newline="\n") as f:
+        json.dump(_jsonable(report), f, indent=2, allow_nan=False)
+        f.write("\n")
+    written = [md, js]
+    if plots:
+        windows = [tuple(w) for w in report["windows_s"]]
+        events = [(e["t_s"], e["what"]) for e in report.get("events", [])]
+        written += write_plots(data, out_dir, windows=windows, events=events)
+        if paper_figures and data.truth_t_s is not None and report.get("controller") \
+                and report.get("wind"):
+            written += write_paper_figures(data, out_dir, report["controller"], report["wind"])
+    return written
+
+
+def write_plots(data: FlightData, out_dir: Path, *,
+                windows: Sequence[tuple[float, float]] = (),
+                events: Sequence[tuple[float, str]] = ()) -> list[Path]:
+    """The report's figures (PNG): error per axis, position per axis, top view and 3-D
+    trajectory, swing angles, RBF estimates and wind. Empty when matplotlib is missing."""
+    try:
+        from matplotlib.backends.backend_agg import FigureCanvasAgg
+        from matplotlib.figure import Figure
+        from mpl_toolkits.mplot3d import Axes3D  # noqa: F401  (registers the 3-D projection)
+    except ImportError:
+        return []
+    written: list[Path] = []
+    has_truth = data.truth_t_s is not None
+
+    def new(**kw) -> Figure:
+        fig = Figure(figsize=kw.pop("figsize", (8, 5)), layout="constrained", **kw)
+        FigureCanvasAgg(fig)
+        return fig
+
+    def save(fig: Figure, name: str) -> None:
+        path = out_dir / name
+        fig.savefig(path, dpi=110)
+        written.append(path)
+
+    def marks(ax, shade: bool = True) -> None:
+        for i, (a, b) in enumerate(windows if shade else ()):
+            ax.axvspan(a, b, color="0.85", alpha=0.25 if i else 0.35, lw=0)
+        for t, what in events:
+            ax.axvline(t, color="0.4", lw=0.8, ls=":")
+            ax.text(t, 1.0, f" {what}", transform=ax.get_xaxis_transform(), fontsize=7,
+                    va="top", color="0.3")
+
+    # tracking error per axis
+    fig = new(figsize=(8, 7.5))
+    axs = fig.subplots(3, 1, sharex=True)
+    for i, name in enumerate("XYZ"):
+        if has_truth:
+            axs[i].plot(data.truth_t_s, data.truth_err_m[:, i], color=_COLOURS["truth"], lw=1.6,
+                        label="truth vs reference")
+        axs[i].plot(data.ctrl_t_s, data.ctrl_err_m[:, i], color=_COLOURS["controller"],
+                    lw=0.8, ls="--" if has_truth else "-", label="controller ERR (estimate)")
+        axs[i].axhline(0.0, color="k", lw=0.6)
+        marks(axs[i])
+        axs[i].set_ylabel(f"{name} error (m)")
+        axs[i].grid(True, alpha=0.3)
+    axs[0].legend(fontsize=8, loc="upper right")
+    axs[0].set_title("Tracking error, reference - actual (windows shaded)")
+    axs[-1].set_xlabel("flight time (s)")
+    save(fig, "error_xyz.png")
+
+    # position per axis against the reference
+    actual_t = data.truth_t_s if has_truth else data.ctrl_t_s
+    actual = data.truth_pos_m if has_truth else data.ref_enu_m - data.ctrl_err_m
+    label = "actual (truth)" if has_truth else "estimate"
+    fig = new(figsize=(8, 7.5))
+    axs = fig.subplots(3, 1, sharex=True)
+    for i, name in enumerate("XYZ"):
+        axs[i].plot(data.ref_t_s, data.ref_enu_m[:, i], "k--", lw=1.2, label="reference")
+        axs[i].plot(actual_t, actual[:, i], color="tab:blue", lw=1.0, label=label)
+        marks(axs[i], shade=False)
+        axs[i].set_ylabel(f"{name} (m)")
+        axs[i].grid(True, alpha=0.3)
+    axs[0].legend(fontsize=8, loc="upper right")
+    axs[0].set_title("Position, world frame ENU")
+    axs[-1].set_xlabel("flight time (s)")
+    save(fig, "position_xyz.png")
+
+    # top view and 3-D trajectory
+    fig = new(figsize=(6.5, 6.5))
+    ax = fig.add_subplot()
+    ax.plot(data.ref_enu_m[:, 0], data.ref_enu_m[:, 1], "k--", lw=1.2, label="reference")
+    ax.plot(actual[:, 0], actual[:, 1], color="tab:blue", lw=1.0, label=label)
+    if has_truth:
+        ax.plot(data.truth_payload_m[:, 0], data.truth_payload_m[:, 1], color="tab:green",
+                ls="--", lw=0.8, label="payload (truth)")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("X east (m)")
+    ax.set_ylabel("Y north (m)")
+    ax.set_title("Top view")
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=8)
+    save(fig, "trajectory_top.png")
+
+    fig = new(figsize=(7.5, 6.5))
+    ax = fig.add_subplot(projection="3d")
+    ax.plot(*data.ref_enu_m.T, "k--", lw=1.2, label="reference")
+    ax.plot(*actual.T, color="tab:blue", lw=1.0, label=label)
+    if has_truth:
+        ax.plot(*data.truth_payload_m.T, color="tab:green", ls="--", lw=0.8,
+                label="payload (truth)")
+    ax.set_xlabel("X (m)")
+    ax.set_ylabel("Y (m)")
+    ax.set_zlabel("Z (m)")
+    ax.set_title("3-D trajectory")
+    ax.legend(loc="upper left", fontsize=8)
+    save(fig, "trajectory_3d.png")
+
+    # swing angles
+    fig = new(figsize=(8, 6))
+    axs = fig.subplots(2, 1, sharex=True)
+    for i, name in enumerate(("alpha", "beta")):
+        if has_truth:
+            axs[i].plot(data.truth_t_s, np.degrees(data.truth_swing_ab_rad[:, i]),
+                        color="tab:red", lw=1.0, label="truth")
+        if len(data.ctrl_swing_t_s):
+            axs[i].plot(data.ctrl_swing_t_s, np.degrees(data.ctrl_swing_ab_rad[:, i]),
+                        color="k", lw=0.8, ls="--", label="estimate (SWG_*)")
+        marks(axs[i], shade=False)
+        axs[i].set_ylabel(f"{name} (deg)")
+        axs[i].grid(True, alpha=0.3)
+        axs[i].legend(fontsize=8, loc="upper right")
+    axs[0].set_title("Payload swing angles")
+    axs[-1].set_xlabel("flight time (s)")
+    save(fig, "swing.png")
+
+    # RBF disturbance estimates and the wind
+    fig = new(figsize=(8, 6.5 if has_truth else 4.5))
+    axs = fig.subplots(2 if has_truth else 1, 1, sharex=True, squeeze=False)[:, 0]
+    for name, colour in (("DHAT_X", "tab:blue"), ("DHAT_Y", "tab:orange"),
+                         ("DHAT_Z", "tab:green")):
+        if name in data.dhat:
+            t, v = data.dhat[name]
+            axs[0].plot(t, v, color=colour, lw=1.0, label=name.lower().replace("_", " "))
+    marks(axs[0], shade=False)
+    axs[0].set_ylabel("disturbance estimate (m/s²)")
+    axs[0].set_title("RBF disturbance estimates" + (" and the wind at the vehicle"
+                                                     if has_truth else ""))
+    axs[0].grid(True, alpha=0.3)
+    axs[0].legend(fontsize=8, loc="upper right")
+    if has_truth:
+        w = data.truth_wind_m_s
+        axs[1].plot(data.truth_t_s, np.linalg.norm(w, axis=1), color="k", lw=1.0,
+                    label="|wind|")
+        for i, (name, colour) in enumerate((("east", "tab:blue"), ("north", "tab:orange"))):
+            axs[1].plot(data.truth_t_s, w[:, i], color=colour, lw=0.8, label=name)
+        marks(axs[1], shade=False)
+        axs[1].set_ylabel("wind (m/s)")
+        axs[1].grid(True, alpha=0.3)
+        axs[1].legend(fontsize=8, loc="upper right")
+    axs[-1].set_xlabel("flight time (s)")
+    save(fig, "rbf_wind.png")
+    return written
+
+
+def write_paper_figures(data: FlightData, out_dir: Path, controller: str,
+                        wind: str) -> list[Path]:
+    """The paper's Figs. 4-12 from the truth log, drawn by qball-experiment's own figure code
+    (so a SITL flight and an in-process flight look alike; the attitude setpoints are not in
+    the telemetry and are left out)."""
+    from gcs_tools.experiment import group_key, write_figures
+
+    n = len(data.truth_t_s)
+    ref = np.stack([np.interp(data.truth_t_s, data.ref_t_s, data.ref_enu_m[:, i])
+                    for i in range(3)], axis=1)
+    arrays = {
+        "t_s": data.truth_t_s,
+        "pos_enu_m": data.truth_pos_m,
+        "payload_pos_enu_m": data.truth_payload_m,
+        "ref_pos_enu_m": ref,
+        "ref_yaw_rad": np.zeros(n),
+        "euler_rpy_rad": data.truth_euler_rad,
+        "euler_setpoint_rpy_rad": np.full((n, 3), np.nan),
+        "swing_angles_rad": data.truth_swing_ab_rad,
+    }
+    return write_figures({group_key(controller, wind): arrays}, [wind], out_dir)

@@ -1,0 +1,985 @@
+"""``qball-gcs`` as users run it: ``python -m gcs_tools.cli`` in a subprocess.
+
+Sections:
+
+* the command line itself: ``--help`` of every command, usage errors (exit 2, one line, no
+  traceback), unreachable endpoints (exit 1 within the timeout);
+* mission files: the spiral generator reproduces the shipped missions, ``show`` and
+  ``validate`` on the shipped and on malformed files;
+* the mission protocol and ``fly`` against :class:`FakeVehicle`, a vehicle written here from the
+  MAVLink spec (mission server with injectable losses and rejections, command ACKs, telemetry
+  in sim time, a scripted flight), so the client is tested independently of the autopilot;
+* wind against a real ``qball-sitl`` (param echo, ACK, and the wind it then simulates, seen
+  in HIL_STATE_QUATERNION.true_airspeed by a test autopilot on the HIL link);
+* the real stack (``qball-sitl`` + ``qball-autopilot``): a gust triggered by ``qball-gcs wind
+  gust --at 20`` raises the truth-log tracking error of a hover and the controller recovers;
+  ``monitor --once``; ``report`` on the recorded tlog + truth log; missions and ``fly`` on the
+  real autopilot and the end-to-end ``paper-flight`` (skipped, with the reason, while the
+  autopilot does not accept missions).
+
+Every process runs on free loopback ports and is killed in a fixture finalizer; every loop is
+bounded in count and wall time.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+from pymavlink.dialects.v20 import common as mavlink
+
+from gcs_tools import mavclient as mc
+from gcs_tools.fly import Console, FlyOptions, arm, takeoff, wait_until
+from gcs_tools.missionfile import load_mission
+
+REPO = Path(__file__).resolve().parents[2]
+MISSIONS = REPO / "missions"
+STARTUP_S = 90.0  # wall: a first start compiles the numba kernels
+CLI_TIMEOUT_S = 60.0
+ARMED = mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+PX4_MODES = {"POSCTL": (3, 0), "AUTO.TAKEOFF": (4, 2), "AUTO.LOITER": (4, 3),
+             "AUTO.MISSION": (4, 4), "AUTO.LAND": (4, 6)}
+
+
+# ================================================================================================
+# harness
+# ================================================================================================
+
+def free_udp_ports(n: int) -> list[int]:
+    socks = []
+    try:
+        for _ in range(n):
+            s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            s.bind(("127.0.0.1", 0))
+            socks.append(s)
+        return [s.getsockname()[1] for s in socks]
+    finally:
+        for s in socks:
+            s.close()
+
+
+def run_cli(*args: str, timeout: float = CLI_TIMEOUT_S) -> subprocess.CompletedProcess:
+    """``python -m gcs_tools.cli ARGS``; asserts that no traceback was printed."""
+    r = subprocess.run([sys.executable, "-m", "gcs_tools.cli", *map(str, args)], cwd=REPO,
+                       stdin=subprocess.DEVNULL, capture_output=True, text=True,
+                       timeout=timeout, env=dict(os.environ, PYTHONUNBUFFERED="1"))
+    assert "Traceback" not in r.stderr, r.stderr
+    assert "Traceback" not in r.stdout, r.stdout
+    return r
+
+
+def error_line(r: subprocess.CompletedProcess) -> str:
+    """The one 'qball-gcs...: error: ...' line of stderr."""
+    lines = [ln for ln in r.stderr.splitlines() if ": error:" in ln]
+    assert len(lines) == 1, f"expected one error line, got:\n{r.stderr}"
+    return lines[0]
+
+
+class Proc:
+    """A subprocess with its output in a file; killed by the ``procs`` fixture."""
+
+    def __init__(self, name: str, argv: list[str], log_path: Path):
+        self.name = name
+        self.log_path = log_path
+        self._fh = open(log_path, "w", encoding="utf-8")
+        self.proc = subprocess.Popen(argv, cwd=REPO, stdin=subprocess.DEVNULL,
+                                     stdout=self._fh, stderr=subprocess.STDOUT,
+                                     env=dict(os.environ, PYTHONUNBUFFERED="1"))
+
+    def stop(self, timeout: float = 5.0) -> int | None:
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(timeout)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(5.0)
+        self._fh.close()
+        return self.proc.returncode
+
+    def text(self) -> str:
+        return self.log_path.read_text(encoding="utf-8", errors="replace")
+
+
+@pytest.fixture
+def procs(tmp_path):
+    """Factory ``procs(name, argv)`` -> Proc; every process is stopped (then killed) at the
+    end and its output shown when the test fails."""
+    made: list[Proc] = []
+
+    def _start(name: str, argv: list[str]) -> Proc:
+        p = Proc(name, argv, tmp_path / f"{name}.log")
+        made.append(p)
+        return p
+
+    yield _start
+    for p in reversed(made):
+        p.stop()
+        print(f"--- {p.name} ---\n{p.text()[-3000:]}")
+
+
+class Stack:
+    """qball-sitl + qball-autopilot on free ports; ``gcs_port`` is where the telemetry goes."""
+
+    def __init__(self, procs, tmp_path: Path, *, speed: str = "max", config: str | None = None,
+                 truth: bool = True, tlog: bool = True):
+        self.hil, self.sim, self.link, self.gcs_port = free_udp_ports(4)
+        self.truth = tmp_path / "truth.bin" if truth else None
+        self.tlog = tmp_path / "flight.tlog" if tlog else None
+        sitl = [sys.executable, "-m", "sitl.cli", "--hil-port", str(self.hil), "--sim-port",
+                str(self.sim), "--speed", speed, "--log-level", "WARNING"]
+        if config is not None:
+            sitl += ["--config", config]
+        if self.truth:
+            sitl += ["--truth-log", str(self.truth)]
+        ap = [sys.executable, "-m", "autopilot.cli", "--sitl", f"127.0.0.1:{self.hil}",
+              "--gcs-port", str(self.link), "--out", f"127.0.0.1:{self.gcs_port}",
+              "--speed", speed, "--log-level", "WARNING"]
+        if self.tlog:
+            ap += ["--tlog", str(self.tlog)]
+        self.sitl_proc = procs("qball-sitl", sitl)
+        self.ap_proc = procs("qball-autopilot", ap)
+
+    @property
+    def vehicle(self) -> str:  # what the telemetry is sent to
+        return f"udpin:127.0.0.1:{self.gcs_port}"
+
+    @property
+    def vehicle_link(self) -> str:  # the autopilot's own port
+        return f"udpout:127.0.0.1:{self.link}"
+
+    @property
+    def sim_endpoint(self) -> str:
+        return f"udpout:127.0.0.1:{self.sim}"
+
+    def stop(self) -> None:
+        self.ap_proc.stop()
+        self.sitl_proc.stop()
+
+
+def wait_stack_up(stack: Stack) -> None:
+    """Until the autopilot answers on its own port (the processes may still be compiling)."""
+    with mc.Connection(mc.parse_endpoint(stack.vehicle_link)) as conn:
+        deadline = time.monotonic() + STARTUP_S
+        while time.monotonic() < deadline:
+            try:
+                conn.connect(1.0)
+                conn.wait(lambda m: hasattr(m, "time_boot_ms"), 5.0)
+                return
+            except mc.LinkTimeout:
+                for p in (stack.sitl_proc, stack.ap_proc):
+                    assert p.proc.poll() is None, f"{p.name} died:\n{p.text()}"
+    raise AssertionError("the stack did not come up")
+
+
+class HilAutopilot:
+    """Plays the autopilot on the SITL's HIL link: answers each frame with zero motors,
+    keeps the last HIL_STATE_QUATERNION (truth)."""
+
+    def __init__(self, hil_port: int):
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.settimeout(0.25)
+        self.peer = ("127.0.0.1", hil_port)
+        self.mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+        self.mav.robust_parsing = True
+        self.sensor_usec: int | None = None
+
+    def close(self) -> None:
+        self.sock.close()
+
+    def _send(self, msg) -> None:
+        buf = msg.pack(self.mav)
+        self.mav.seq = (self.mav.seq + 1) & 0xFF
+        self.sock.sendto(buf, self.peer)
+
+    def _frame(self) -> tuple[int, object] | None:
+        """(HIL_SENSOR time_usec, last HIL_STATE_QUATERNION) of the next frame."""
+        state = None
+        for _ in range(100):
+            try:
+                data, _ = self.sock.recvfrom(65535)
+            except socket.timeout:
+                return None
+            for m in self.mav.parse_buffer(data) or []:
+                if m.get_type() == "HIL_STATE_QUATERNION":
+                    state = m
+                elif m.get_type() == "HIL_SENSOR":
+                    return m.time_usec, state
+        return None
+
+    def connect(self) -> None:
+        deadline = time.monotonic() + STARTUP_S
+        while time.monotonic() < deadline:
+            self._send(mavlink.MAVLink_heartbeat_message(
+                mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_GENERIC, 0, 0, 3, 3))
+            f = self._frame()
+            if f is not None:
+                self.sensor_usec = f[0]
+                return
+        raise AssertionError("the SITL sent no HIL frame")
+
+    def fly(self, n: int) -> list[float]:
+        """Answer n frames (motors off); returns the true airspeed (m/s) of each new frame."""
+        speeds = []
+        for _ in range(n):
+            self._send(mavlink.MAVLink_hil_actuator_controls_message(
+                self.sensor_usec, [0.0] * 16, 0, 1))
+            for _ in range(20):  # re-sent frames have the same time_usec
+                f = self._frame()
+                assert f is not None, "the SITL stopped sending frames"
+                if f[0] > self.sensor_usec:
+                    break
+            self.sensor_usec = f[0]
+            speeds.append(f[1].true_airspeed / 100.0)
+        return speeds
+
+
+# ------------------------------------------------------------------------------- fake vehicle
+class FakeVehicle:
+    """A MAVLink vehicle in a thread, written from the spec (not from the client).
+
+    Mission server (mission_type 0): upload answered with MISSION_REQUEST_INT and a final
+    MISSION_ACK (NO_SPACE above ``max_items`` items, UNSUPPORTED_FRAME for local frames),
+    download, clear, DO_SET_MISSION_CURRENT. ``faults``: "ignore_first_count",
+    "ignore_first_item3", "ignore_first_request1" (download), "silent_missions" (never answer).
+    Commands: arm (DENIED with a STATUSTEXT the first ``deny_arm`` times), takeoff, land,
+    MISSION_START / DO_SET_MODE AUTO.MISSION, SET_MESSAGE_INTERVAL, else UNSUPPORTED.
+    Flight: sim time runs at ``rate`` x wall time; in AUTO.MISSION one item is reached every
+    ``item_s`` sim seconds (MISSION_ITEM_REACHED + MISSION_CURRENT); after a last NAV_LAND it
+    disarms, otherwise it holds. ``interrupt_at``: switch to POSCTL when that item starts.
+    Telemetry goes to 127.0.0.1:``gcs_port`` and to every peer that talked to it.
+    """
+
+    def __init__(self, gcs_port: int, *, sysid: int = 1, max_items: int = 100,
+                 faults: tuple[str, ...] = (), deny_arm: int = 1, item_s: float = 0.5,
+                 rate: float = 10.0, interrupt_at: int | None = None):
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.setblocking(False)
+        self.port = self.sock.getsockname()[1]
+        self.dests = [("127.0.0.1", gcs_port)]
+        self.mav = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=1)
+        self.mav.robust_parsing = True
+        self.sysid = sysid
+        self.max_items, self.faults, self.deny_arm = max_items, set(faults), deny_arm
+        self.item_s, self.rate, self.interrupt_at = item_s, rate, interrupt_at
+        self.items: list = []  # the stored mission (MISSION_ITEM_INT messages)
+        self.counts_received = 0
+        self.items_received: list[int] = []
+        self.commands: list[int] = []
+        self.t = 0.0
+        self.armed = False
+        self.mode = "POSCTL"
+        self.current = 0
+        self.alt = 0.0
+        self._rx: list | None = None
+        self._next = {"hb": 0.0, "fast": 0.0, "mc": 0.0}
+        self._event_t = math.inf
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def __enter__(self) -> "FakeVehicle":
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._thread.join(5.0)
+        self.sock.close()
+
+    @property
+    def link(self) -> str:
+        return f"udpout:127.0.0.1:{self.port}"
+
+    def send(self, msg) -> None:
+        buf = msg.pack(self.mav)
+        self.mav.seq = (self.mav.seq + 1) & 0xFF
+        for d in self.dests:
+            try:
+                self.sock.sendto(buf, d)
+            except OSError:
+                pass
+
+    # --- loop ---------------------------------------------------------------------------
+    def _run(self) -> None:
+        wall = time.monotonic()
+        for _ in range(10_000_000):
+            if self._stop.wait(0.005):
+                return
+            now = time.monotonic()
+            self.t += (now - wall) * self.rate
+            wall = now
+            for _ in range(1000):
+                try:
+                    data, addr = self.sock.recvfrom(65535)
+                except (BlockingIOError, OSError):
+                    break
+                if addr not in self.dests:
+                    self.dests.append(addr)
+                for m in self.mav.parse_buffer(data) or []:
+                    if m.get_type() != "BAD_DATA":
+                        self._handle(m)
+            self._fly()
+            self._telemetry()
+
+    def _telemetry(self) -> None:
+        ms = int(self.t * 1000)
+        main, sub = PX4_MODES[self.mode]
+        if self.t >= self._next["hb"]:
+            self._next["hb"] = self.t + 1.0
+            base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (ARMED if self.armed else 0)
+            self.send(self.mav.heartbeat_encode(mavlink.MAV_TYPE_QUADROTOR,
+                                                mavlink.MAV_AUTOPILOT_GENERIC, base,
+                                                (main << 16) | (sub << 24), 4))
+        if self.t >= self._next["fast"]:
+            self._next["fast"] = self.t + 0.1
+            self.send(self.mav.attitude_encode(ms, 0, 0, 0, 0, 0, 0))
+            self.send(self.mav.local_position_ned_encode(ms, 0, 0, -self.alt, 0, 0, 0))
+            self.send(self.mav.global_position_int_encode(ms, 0, 0, 0, int(self.alt * 1000),
+                                                          0, 0, 0, 0))
+            landed = 2 if self.armed and self.alt > 0 else 1
+            self.send(self.mav.extended_sys_state_encode(0, landed))
+            for name, value in (("ERR_X", 0.012), ("ERR_Y", -0.034), ("ERR_Z", 0.001),
+                                ("SWG_ALPHA", 0.05), ("SWG_BETA", 0.0), ("DHAT_X", 0.25)):
+                self.send(self.mav.named_value_float_encode(ms, name.encode(), value))
+        if self.t >= self._next["mc"]:
+            self._next["mc"] = self.t + 1.0
+            self._mission_current()
+
+    def _mission_current(self) -> None:
+        state = (mavlink.MISSION_STATE_ACTIVE if self.mode == "AUTO.MISSION" else
+                 mavlink.MISSION_STATE_NOT_STARTED if self.items else
+                 mavlink.MISSION_STATE_NO_MISSION)
+        self.send(self.mav.mission_current_encode(self.current, len(self.items), state))
+
+    def _fly(self) -> None:
+        if self.mode == "AUTO.TAKEOFF" and self.t >= self._event_t:
+            self.alt, self.mode = self._takeoff_alt, "AUTO.LOITER"
+        if self.mode == "AUTO.LAND" and self.t >= self._event_t:
+            self.alt, self.armed, self.mode = 0.0, False, "POSCTL"
+        if self.mode != "AUTO.MISSION" or self.t < self._event_t:
+            return
+        self.send(self.mav.mission_item_reached_encode(self.current))
+        if self.current == len(self.items) - 1:
+            if self.items[-1].command == mavlink.MAV_CMD_NAV_LAND:
+                self.alt, self.armed, self.mode = 0.0, False, "POSCTL"
+            else:
+                self.mode = "AUTO.LOITER"
+            self._mission_current()
+            return
+        self.current += 1
+        self.alt = max(self.alt, 1.0)
+        self._event_t = self.t + self.item_s
+        if self.interrupt_at is not None and self.current == self.interrupt_at:
+            self.mode = "POSCTL"
+        self._mission_current()
+
+    # --- messages -----------------------------------------------------------------------
+    def _ack(self, m, result: int) -> None:
+        self.send(self.mav.mission_ack_encode(m.get_srcSystem(), m.get_srcComponent(), result))
+
+    def _first(self, fault: str) -> bool:
+        if fault in self.faults:
+            self.faults.discard(fault)
+            return True
+        return False
+
+    def _handle(self, m) -> None:
+        kind = m.get_type()
+        if getattr(m, "target_system", self.sysid) not in (0, self.sysid):
+            return
+        if kind == "MISSION_COUNT":
+            self.counts_received += 1
+        if kind.startswith("MISSION_") and "silent_missions" in self.faults:
+            return
+        if kind == "MISSION_COUNT":
+            if self._first("ignore_first_count"):
+                return
+            if m.count > self.max_items:
+                self._ack(m, mavlink.MAV_MISSION_NO_SPACE)
+                return
+            self._rx = [None] * m.count
+            if m.count == 0:
+                self.items = []
+                self._ack(m, mavlink.MAV_MISSION_ACCEPTED)
+                return
+            self.send(self.mav.mission_request_int_encode(m.get_srcSystem(),
+                                                          m.get_srcComponent(), 0))
+        elif kind == "MISSION_ITEM_INT" and self._rx is not None:
+            self.items_received.append(m.seq)
+            if m.seq == 3 and self._first("ignore_first_item3"):
+                return
+            expected = next(i for i, v in enumerate(self._rx) if v is None)
+            if m.seq != expected:
+                self.send(self.mav.mission_request_int_encode(m.get_srcSystem(),
+                                                              m.get_srcComponent(), expected))
+                return
+            if m.frame not in (0, 2, 3, 5, 6):
+                self._rx = None
+                self._ack(m, mavlink.MAV_MISSION_UNSUPPORTED_FRAME)
+                return
+            self._rx[m.seq] = m
+            if m.seq == len(self._rx) - 1:
+                self.items, self._rx, self.current = list(self._rx), None, 0
+                self._ack(m, mavlink.MAV_MISSION_ACCEPTED)
+            else:
+                self.send(self.mav.mission_request_int_encode(m.get_srcSystem(),
+                                                              m.get_srcComponent(), m.seq + 1))
+        elif kind == "MISSION_REQUEST_LIST":
+            self.send(self.mav.mission_count_encode(m.get_srcSystem(), m.get_srcComponent(),
+                                                    len(self.items)))
+        elif kind == "MISSION_REQUEST_INT":
+            if m.seq == 1 and self._first("ignore_first_request1"):
+                return
+            if 0 <= m.seq < len(self.items):
+                it = self.items[m.seq]
+                self.send(self.mav.mission_item_int_encode(
+                    m.get_srcSystem(), m.get_srcComponent(), it.seq, it.frame, it.command,
+                    0, it.autocontinue, it.param1, it.param2, it.param3, it.param4, it.x, it.y,
+                    it.z))
+        elif kind == "MISSION_CLEAR_ALL":
+            self.items, self.current = [], 0
+            self._ack(m, mavlink.MAV_MISSION_ACCEPTED)
+        elif kind == "COMMAND_LONG":
+            self.commands.append(m.command)
+            result = self._command(m)
+            self.send(self.mav.command_ack_encode(m.command, result, 0, 0, m.get_srcSystem(),
+                                                  m.get_srcComponent()))
+
+    def _command(self, m) -> int:
+        c = m.command
+        ok, denied = mavlink.MAV_RESULT_ACCEPTED, mavlink.MAV_RESULT_DENIED
+        if c == mavlink.MAV_CMD_COMPONENT_ARM_DISARM:
+            if m.param1 == 1 and self.deny_arm > 0:
+                self.deny_arm -= 1
+                self.send(self.mav.statustext_encode(4, b"preflight: no position estimate"))
+                return denied
+            self.armed = m.param1 == 1
+            return ok
+        if c == mavlink.MAV_CMD_NAV_TAKEOFF:
+            if not self.armed:
+                return denied
+            self._takeoff_alt = m.param7
+            self.mode, self._event_t = "AUTO.TAKEOFF", self.t + 1.0
+            return ok
+        if c == mavlink.MAV_CMD_NAV_LAND:
+            self.mode, self._event_t = "AUTO.LAND", self.t + 1.0
+            return ok
+        if c in (mavlink.MAV_CMD_MISSION_START, mavlink.MAV_CMD_DO_SET_MODE):
+            if c == mavlink.MAV_CMD_DO_SET_MODE and (m.param2, m.param3) != (4, 4):
+                return mavlink.MAV_RESULT_UNSUPPORTED
+            if not self.items or not self.armed:
+                return denied
+            self.mode, self.current, self._event_t = "AUTO.MISSION", 0, self.t + self.item_s
+            return ok
+        if c == mavlink.MAV_CMD_DO_SET_MISSION_CURRENT:
+            if not 0 <= m.param1 < len(self.items):
+                return denied
+            self.current = int(m.param1)
+            self._mission_current()
+            return ok
+        if c == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
+            return ok
+        return mavlink.MAV_RESULT_UNSUPPORTED
+
+
+@pytest.fixture
+def gcs_port() -> int:
+    return free_udp_ports(1)[0]
+
+
+# ================================================================================================
+# the command line
+# ================================================================================================
+
+COMMANDS = [(), ("mission",), ("mission", "spiral"), ("mission", "show"),
+            ("mission", "validate"), ("mission", "upload"), ("mission", "download"),
+            ("mission", "clear"), ("mission", "set-current"), ("fly",), ("wind",),
+            ("wind", "set"), ("wind", "gust"), ("wind", "show"), ("monitor",), ("report",),
+            ("paper-flight",)]
+
+
+def test_every_command_has_help_that_exits_0():
+    from gcs_tools.cli import main
+    import contextlib
+    import io
+    for cmd in COMMANDS:
+        buf = io.StringIO()
+        with contextlib.redirect_stdout(buf):
+            assert main([*cmd, "--help"]) == 0, cmd
+        assert "usage: qball-gcs" in buf.getvalue(), cmd
+
+
+def test_unknown_subcommand_and_bad_usage_exit_2_with_one_line():
+    # Given a subcommand that does not exist, When run, Then exit 2 and a one-line error
+    r = run_cli("takeoff")
+    assert r.returncode == 2
+    assert "invalid choice: 'takeoff'" in error_line(r)
+    r = run_cli("mission", "frobnicate")
+    assert r.returncode == 2 and "invalid choice" in error_line(r)
+    for args, needle in ((("mission",), "action is required"), ((), "command is required"),
+                         (("wind", "set", "--speed", "fast"), "expected a number"),
+                         (("wind", "set"), "at least one of"),
+                         (("mission", "download", "--connect", "tcp:1.2.3.4:5"), "udpin"),
+                         (("report", "x.tlog", "--windows", "35:5"), "END > START")):
+        r = run_cli(*args)
+        assert r.returncode == 2, (args, r.stderr)
+        assert needle in error_line(r), (args, r.stderr)
+
+
+def test_unreachable_endpoints_fail_with_exit_1_within_the_timeout():
+    port = free_udp_ports(1)[0]
+    for args in (("mission", "download", "--connect", f"udpin:127.0.0.1:{port}",
+                  "--timeout", "1"),
+                 ("fly", str(MISSIONS / "hover_test.plan"), "--connect",
+                  f"udpin:127.0.0.1:{port}", "--timeout", "1"),
+                 ("monitor", "--once", "--connect", f"udpout:127.0.0.1:{port}", "--timeout",
+                  "1", "--no-sim")):
+        t0 = time.monotonic()
+        r = run_cli(*args)
+        assert r.returncode == 1, (args, r.stderr)
+        assert "no HEARTBEAT" in error_line(r)
+        assert time.monotonic() - t0 < 8.0
+    # a sim endpoint where nothing listens: the OS says so, the CLI does not wait long
+    t0 = time.monotonic()
+    r = run_cli("wind", "set", "--speed", "3", "--sim", f"udpout:127.0.0.1:{port}")
+    assert r.returncode == 1
+    assert "connection refused" in error_line(r)
+    assert time.monotonic() - t0 < 5.0
+
+
+# ================================================================================================
+# mission files
+# ================================================================================================
+
+def test_spiral_defaults_reproduce_the_shipped_paper_missions(tmp_path):
+    for ext in ("plan", "waypoints"):
+        out = tmp_path / f"spiral.{ext}"
+        r = run_cli("mission", "spiral", "-o", out)
+        assert r.returncode == 0, r.stderr
+        assert "40 items" in r.stdout
+        assert out.read_bytes() == (MISSIONS / f"paper_spiral.{ext}").read_bytes()
+
+
+def test_spiral_options_make_a_valid_mission_of_the_asked_shape(tmp_path):
+    out = tmp_path / "s.waypoints"
+    r = run_cli("mission", "spiral", "-o", out, "--center", "1,1", "--radius", "1.5",
+                "--turns", "2", "--points-per-turn", "8", "--climb-per-turn", "0.5",
+                "--start-alt", "1", "--speed", "0.4", "--spline",
+                "--origin=-35.363261,149.165230,584")
+    assert r.returncode == 0, r.stderr
+    m = load_mission(out)
+    # takeoff, speed, 2 * 8 + 1 spline waypoints, land
+    assert [it.command for it in m.items].count(mavlink.MAV_CMD_NAV_SPLINE_WAYPOINT) == 17
+    assert len(m.items) == 20 and m.home.lat_deg == pytest.approx(-35.363261)
+    assert m.items[1].param2 == pytest.approx(0.4)
+    r = run_cli("mission", "validate", out)
+    assert r.returncode == 0 and "valid" in r.stdout
+    # bad option values are usage errors
+    r = run_cli("mission", "spiral", "-o", out, "--radius", "-1")
+    assert r.returncode == 2 and "--radius" in error_line(r)
+    r = run_cli("mission", "spiral", "-o", tmp_path / "s.kml")
+    assert r.returncode == 2 and "unknown mission file extension" in error_line(r)
+
+
+def test_show_and_validate_the_shipped_missions():
+    for path in sorted(MISSIONS.iterdir()):
+        r = run_cli("mission", "show", path)
+        assert r.returncode == 0, r.stderr
+        n = len(load_mission(path).items)
+        assert f"{n} items" in r.stdout and r.stdout.rstrip().endswith("valid")
+        assert len([ln for ln in r.stdout.splitlines() if ln.strip()[:1].isdigit()]) == n
+        r = run_cli("mission", "validate", path)
+        assert r.returncode == 0, r.stderr
+
+
+MALFORMED = {
+    "bad.plan": '{"fileType": "Plan", "version": 1',
+    "notplan.plan": '{"fileType": "Mission", "version": 1}',
+    "noitems.plan": '{"fileType": "Plan", "version": 1, "mission": {"version": 2, '
+                    '"plannedHomePosition": [47, 8, 488]}}',
+    "header.waypoints": "QGC WPL 100\n0\t1\t0\t16\t0\t0\t0\t0\t47\t8\t488\t1\n",
+    "columns.waypoints": "QGC WPL 110\n0\t1\t0\t16\t0\t0\t0\t0\t47\t8\t488\t1\n1\t0\t3\t16\n",
+    "number.waypoints": "QGC WPL 110\n0\t1\t0\t16\t0\t0\t0\t0\t47\t8\t488\t1\n"
+                        "1\t0\t3\t16\t0\t0\t0\t0\tfoo\t8\t2\t1\n",
+    "empty.waypoints": "",
+    "mission.kml": "<kml/>",
+}
+
+
+@pytest.mark.parametrize("name", sorted(MALFORMED))
+def test_malformed_files_exit_2_with_a_one_line_error_naming_the_file(tmp_path, name):
+    path = tmp_path / name
+    path.write_text(MALFORMED[name])
+    for action in ("show", "validate", "upload"):
+        args = ["mission", action, path]
+        if action == "upload":
+            args += ["--connect", f"udpin:127.0.0.1:{free_udp_ports(1)[0]}", "--timeout", "1"]
+        r = run_cli(*args)
+        assert r.returncode == 2, (action, r.stderr)
+        assert name in error_line(r)
+
+
+def test_binary_and_missing_files_are_usage_errors(tmp_path):
+    path = tmp_path / "blob.plan"
+    path.write_bytes(bytes(range(256)) * 4)
+    r = run_cli("mission", "show", path)
+    assert r.returncode == 2 and "blob.plan" in error_line(r)
+    r = run_cli("mission", "validate", tmp_path / "nope.waypoints")
+    assert r.returncode == 2 and "no such file" in error_line(r)
+
+
+def test_validate_lists_the_problems_and_exits_1(tmp_path):
+    src = (MISSIONS / "hover_test.waypoints").read_text().splitlines()
+    cols = src[2].split("\t")
+    cols[3] = "183"  # DO_SET_SERVO: not supported
+    src[2] = "\t".join(cols)
+    cols = src[3].split("\t")
+    cols[10] = "250.0"  # the loiter 250 m above home
+    src[3] = "\t".join(cols)
+    path = tmp_path / "bad.waypoints"
+    path.write_text("\n".join(src) + "\n")
+    r = run_cli("mission", "validate", path)
+    assert r.returncode == 1
+    assert "2 problem(s)" in r.stderr
+    assert "command 183 is not supported" in r.stderr and "outside [-1, 100] m" in r.stderr
+    # upload refuses it before talking to anything (exit 2: the input is unusable)
+    r = run_cli("mission", "upload", path, "--connect", "udpin:127.0.0.1:9", "--timeout", "1")
+    assert r.returncode == 2 and "--force" in error_line(r)
+
+
+# ================================================================================================
+# the mission protocol and fly, against a vehicle written from the spec
+# ================================================================================================
+
+def _same_items(got, want) -> None:
+    assert len(got) == len(want)
+    for g, w in zip(got, want):
+        assert (g.command, g.frame, g.autocontinue) == (w.command, w.frame, w.autocontinue)
+        for a, b in zip(g.params7[:4], w.params7[:4]):
+            assert (math.isnan(a) and math.isnan(b)) or a == pytest.approx(b, rel=1e-6)
+        assert g.lat_deg == pytest.approx(w.lat_deg, abs=1e-7)
+        assert g.lon_deg == pytest.approx(w.lon_deg, abs=1e-7)
+        assert g.alt_m == pytest.approx(w.alt_m, abs=1e-5)
+
+
+def test_upload_download_clear_set_current_round_trip(tmp_path, gcs_port):
+    want = load_mission(MISSIONS / "paper_spiral.plan")
+    with FakeVehicle(gcs_port) as v:
+        link = ("--connect", f"udpin:127.0.0.1:{gcs_port}")
+        r = run_cli("mission", "upload", MISSIONS / "paper_spiral.plan", *link)
+        assert r.returncode == 0, r.stderr
+        assert "uploaded 40 items to system 1" in r.stdout
+        assert v.items_received == list(range(40))  # no retries needed on a clean link
+        # the vehicle stored what the file says (degE7 on the wire)
+        stored = [mc.item_from_message(m) for m in v.items]
+        _same_items(stored, want.items)
+        out = tmp_path / "down.waypoints"
+        r = run_cli("mission", "download", "-o", out, *link)
+        assert r.returncode == 0, r.stderr
+        _same_items(load_mission(out).items, want.items)
+        r = run_cli("mission", "set-current", "5", *link)
+        assert r.returncode == 0 and v.current == 5
+        r = run_cli("mission", "set-current", "99", *link)
+        assert r.returncode == 1 and "DENIED" in error_line(r)
+        r = run_cli("mission", "clear", *link)
+        assert r.returncode == 0 and v.items == []
+        r = run_cli("mission", "download", *link)
+        assert r.returncode == 0 and "0 items" in r.stdout
+
+
+def test_lost_messages_are_retried_with_the_standard_timeouts(gcs_port):
+    # Given a vehicle that loses the first MISSION_COUNT and the first item 3 of the upload,
+    # and the first request of item 1 of the download
+    faults = ("ignore_first_count", "ignore_first_item3", "ignore_first_request1")
+    want = load_mission(MISSIONS / "square.plan")
+    with FakeVehicle(gcs_port, faults=faults) as v, \
+            mc.Connection(mc.parse_endpoint(f"udpin:127.0.0.1:{gcs_port}")) as conn:
+        conn.connect(5.0)
+        t0 = time.monotonic()
+        resends = mc.upload_mission(conn, want.items)
+        took = time.monotonic() - t0
+        # Then the count is re-sent after 1.5 s and item 3 after 0.25 s, and all arrives
+        assert v.counts_received == 2 and resends == 2
+        assert v.items_received.count(3) == 2
+        assert 1.5 <= took < 3.0
+        _same_items([mc.item_from_message(m) for m in v.items], want.items)
+        t0 = time.monotonic()
+        _same_items(mc.download_mission(conn), want.items)
+        assert 0.25 <= time.monotonic() - t0 < 1.5
+
+
+def test_a_silent_vehicle_times_out_after_5_retries(gcs_port):
+    with FakeVehicle(gcs_port, faults=("silent_missions",)) as v, \
+            mc.Connection(mc.parse_endpoint(f"udpin:127.0.0.1:{gcs_port}")) as conn:
+        conn.connect(5.0)
+        with pytest.raises(mc.LinkTimeout, match=r"no MISSION_REQUEST_INT 0 after 6 tries"):
+            mc.upload_mission(conn, load_mission(MISSIONS / "hover_test.plan").items,
+                              count_timeout_s=0.1)
+        assert v.counts_received == 6  # the first + 5 retries
+        with pytest.raises(mc.LinkTimeout, match="no MISSION_COUNT"):
+            mc.download_mission(conn, count_timeout_s=0.1)
+        with pytest.raises(mc.LinkTimeout, match="no MISSION_ACK"):
+            mc.clear_mission(conn, timeout_s=0.1)
+
+
+def test_rejections_name_the_mav_mission_result(tmp_path, gcs_port):
+    link = ("--connect", f"udpin:127.0.0.1:{gcs_port}")
+    with FakeVehicle(gcs_port, max_items=10):
+        r = run_cli("mission", "upload", MISSIONS / "paper_spiral.plan", *link)
+        assert r.returncode == 1
+        assert "MAV_MISSION_NO_SPACE" in error_line(r)
+        # a local-frame item (validation would refuse it: --force sends it anyway)
+        plan = json.loads((MISSIONS / "hover_test.plan").read_text())
+        plan["mission"]["items"][1]["frame"] = mavlink.MAV_FRAME_LOCAL_NED
+        path = tmp_path / "local.plan"
+        path.write_text(json.dumps(plan))
+        r = run_cli("mission", "upload", path, "--force", *link)
+        assert r.returncode == 1
+        assert "MAV_MISSION_UNSUPPORTED_FRAME" in error_line(r)
+
+
+def test_fly_arms_through_refusals_follows_the_mission_and_lands(gcs_port):
+    with FakeVehicle(gcs_port, deny_arm=2) as v:
+        r = run_cli("fly", MISSIONS / "hover_test.plan", "--connect",
+                    f"udpin:127.0.0.1:{gcs_port}")
+        assert r.returncode == 0, r.stdout + r.stderr
+        out = r.stdout
+        assert "arming refused (DENIED: preflight: no position estimate); retrying" in out
+        assert out.count("arming refused") == 1  # the same reason is said once
+        for k, name in enumerate(("NAV_TAKEOFF", "NAV_LOITER_TIME", "NAV_LAND"), start=1):
+            assert f"item {k}/3 {name} reached" in out
+        assert "mission complete" in out and "disarmed at" in out
+        # the mission has a take-off: no NAV_TAKEOFF command; the vehicle landed by itself
+        assert mavlink.MAV_CMD_NAV_TAKEOFF not in v.commands
+        assert mavlink.MAV_CMD_MISSION_START in v.commands
+        assert not v.armed
+
+
+def test_fly_takes_off_first_when_the_mission_has_no_takeoff_and_lands_after(tmp_path,
+                                                                            gcs_port):
+    m = load_mission(MISSIONS / "square.plan")
+    m.items = [it for it in m.items if it.command not in (mavlink.MAV_CMD_NAV_TAKEOFF,
+                                                          mavlink.MAV_CMD_NAV_LAND)]
+    from gcs_tools.missionfile import save_mission
+    path = tmp_path / "square_no_takeoff.plan"
+    save_mission(m, path)
+    with FakeVehicle(gcs_port, deny_arm=0) as v:
+        r = run_cli("fly", path, "--connect", f"udpin:127.0.0.1:{gcs_port}")
+        assert r.returncode == 0, r.stdout + r.stderr
+        assert "taking off to 1 m" in r.stdout and "landing at" in r.stdout
+        assert v.commands.index(mavlink.MAV_CMD_NAV_TAKEOFF) < \
+            v.commands.index(mavlink.MAV_CMD_MISSION_START) < \
+            v.commands.index(mavlink.MAV_CMD_NAV_LAND)
+        assert not v.armed
+
+
+def test_fly_reports_an_interrupted_mission_and_a_timeout(gcs_port):
+    with FakeVehicle(gcs_port, deny_arm=0, interrupt_at=2) as v:
+        r = run_cli("fly", MISSIONS / "square.plan", "--connect", v.link)
+        assert r.returncode == 1
+        assert "mission interrupted: the vehicle switched to POSCTL at item 3/7" in \
+            error_line(r)
+    with FakeVehicle(gcs_port, deny_arm=0, item_s=100.0) as v:
+        r = run_cli("fly", MISSIONS / "square.plan", "--connect", v.link,
+                    "--mission-timeout", "5")
+        assert r.returncode == 1
+        assert "timed out after 5 s of sim time waiting for the mission" in error_line(r)
+
+
+def test_monitor_once_and_live(gcs_port):
+    with FakeVehicle(gcs_port, deny_arm=0) as v:
+        r = run_cli("monitor", "--once", "--connect", v.link, "--no-sim", "--timeout", "3")
+        assert r.returncode == 0, r.stderr
+        screen = r.stdout
+        assert f"system 1 on {v.link}" in screen
+        assert "mode POSCTL" in screen and "disarmed" in screen
+        assert "tracking error m  x   0.012  y  -0.034  z   0.001   |e|   0.036" in screen
+        assert "swing deg         alpha   2.86" in screen
+        assert "RBF estimate m/s2 x   0.250" in screen
+        assert "wind (sim)        not read (--no-sim)" in screen
+        # live, not on a terminal: one screen after another, for the given duration
+        t0 = time.monotonic()
+        r = run_cli("monitor", "--connect", v.link, "--no-sim", "--duration", "1",
+                    "--rate", "5")
+        assert r.returncode == 0, r.stderr
+        assert 2 <= r.stdout.count("qball monitor:") <= 8
+        assert "\x1b[" not in r.stdout  # no terminal escapes into a pipe
+        assert time.monotonic() - t0 < 6.0
+
+
+# ================================================================================================
+# wind against a real qball-sitl
+# ================================================================================================
+
+@pytest.fixture
+def sitl(procs):
+    """qball-sitl unpaced on free ports (default config: on the ground, no wind) with a test
+    autopilot on its HIL link."""
+    hil, sim = free_udp_ports(2)
+    procs("qball-sitl", [sys.executable, "-m", "sitl.cli", "--hil-port", str(hil),
+                         "--sim-port", str(sim), "--speed", "max", "--log-level", "WARNING"])
+    ap = HilAutopilot(hil)
+    try:
+        ap.connect()
+        yield ap, f"udpout:127.0.0.1:{sim}"
+    finally:
+        ap.close()
+
+
+def test_wind_set_is_confirmed_and_the_simulator_then_blows_it(sitl):
+    ap, sim = sitl
+    assert max(ap.fly(25)) < 0.01  # calm
+    # When the wind is set to 5 m/s from the west, no turbulence, starting now
+    r = run_cli("wind", "set", "--speed", "5", "--dir", "270", "--turbulence", "0",
+                "--t0", "0", "--sim", sim)
+    assert r.returncode == 0, r.stderr
+    for line in ("SIM_WIND_SPD = 5 (confirmed", "SIM_WIND_DIR = 270 (confirmed",
+                 "SIM_WIND_TURB = 0 (confirmed", "SIM_WIND_T0 = 0 (confirmed"):
+        assert line in r.stdout
+    # Then after the 0.5 s ramp the vehicle at rest sees that airspeed (+-10 % slow variation)
+    speeds = ap.fly(250)
+    assert speeds[-1] == pytest.approx(5.0, rel=0.15)
+    r = run_cli("wind", "show", "--sim", sim)
+    assert r.returncode == 0 and "SIM_WIND_SPD   5" in r.stdout
+    # a value the simulator refuses: exit 1, the echo shows the value it kept
+    r = run_cli("wind", "set", "--speed", "55", "--sim", sim)
+    assert r.returncode == 1 and "refused SIM_WIND_SPD = 55: it kept 5" in error_line(r)
+
+
+def test_wind_gust_is_acknowledged_and_blows(sitl):
+    ap, sim = sitl
+    r = run_cli("wind", "gust", "--peak", "4", "--dir", "90", "--rise", "0.2", "--hold", "0.3",
+                "--sim", sim)
+    assert r.returncode == 0, r.stderr
+    assert "accepted by the simulator" in r.stdout
+    speeds = ap.fly(250)  # 1 s: rise 0.2 + hold 0.3 + fall 0.2
+    assert max(speeds) == pytest.approx(4.0, abs=0.1)
+    assert speeds[-1] < 0.05
+    # a delayed gust starts later
+    r = run_cli("wind", "gust", "--peak", "2", "--dir", "0", "--rise", "0.2", "--hold", "0",
+                "--delay", "0.5", "--sim", sim)
+    assert r.returncode == 0
+    speeds = ap.fly(250)
+    assert max(speeds[:100]) < 0.05 and max(speeds[125:]) == pytest.approx(2.0, abs=0.1)
+    r = run_cli("wind", "gust", "--peak", "50", "--dir", "0", "--sim", sim)
+    assert r.returncode == 1 and "DENIED" in error_line(r)
+
+
+# ================================================================================================
+# the real stack
+# ================================================================================================
+
+def test_gust_from_qball_gcs_raises_the_tracking_error_and_the_controller_recovers(
+        procs, tmp_path):
+    # Given the stack at 5x real time (so a CLI started now acts well before t = 20 s),
+    # the vehicle hovering at 1 m in calm air
+    stack = Stack(procs, tmp_path, speed="5")
+    wait_stack_up(stack)
+    console = Console(quiet=True)
+    opts = FlyOptions()
+    with mc.Connection(mc.parse_endpoint(stack.vehicle)) as conn:
+        conn.connect(10.0)
+        arm(conn, opts, console)
+        takeoff(conn, 1.0, opts, console)
+        # the payload's lift-off swing has settled ~10 s after the climb
+        assert conn.state.sim_time_s < 6.0, "started too late for a gust at t = 20 s"
+        # When qball-gcs triggers a 4 m/s gust from the east at t = 20 s (sim time read from
+        # the autopilot's own port, as the ground station holds the telemetry port)
+        r = run_cli("wind", "gust", "--peak", "4", "--dir", "90", "--rise", "0.5", "--hold",
+                    "1", "--at", "20", "--sim", stack.sim_endpoint, "--connect",
+                    stack.vehicle_link)
+        assert r.returncode == 0, r.stderr
+        assert "at t = 20 s" in r.stdout
+        # and the monitor shows the flight (on the autopilot's own port too)
+        r = run_cli("monitor", "--once", "--connect", stack.vehicle_link, "--sim",
+                    stack.sim_endpoint)
+        assert r.returncode == 0, r.stderr
+        assert "mode AUTO.LOITER" in r.stdout and "ARMED" in r.stdout
+        assert "tracking error m" in r.stdout and "RBF estimate" in r.stdout
+        assert "0.00 m/s from" in r.stdout  # the wind setting, read from the simulator
+        wait_until(conn, lambda: conn.state.sim_time_s >= 31.0, 60.0, "t = 31 s", opts)
+    stack.stop()
+    # Then the truth-log error is small before, large during, and small again after the gust
+    out = tmp_path / "report"
+    r = run_cli("report", stack.tlog, "--truth", stack.truth, "--t0", "sim", "--windows",
+                "16:19.9,20:24,27:31", "--out", out)
+    assert r.returncode == 0, r.stderr
+    assert "truth vs reference | [20, 24] s" in r.stdout
+    rep = json.loads((out / "table.json").read_text())
+    truth = rep["sources"]["truth"]
+    before, during, after = (truth[f"max_err_norm_{k}_m"] for k in ("16_19.9", "20_24",
+                                                                     "27_31"))
+    assert during > 0.03 and during > 4 * before, (before, during, after)
+    assert after < 0.3 * during, (before, during, after)
+    # the gust from the east pushes west: the error is along X (east)
+    assert truth["mean_abs_err_x_20_24_m"] > 5 * truth["mean_abs_err_y_20_24_m"]
+    # the controller's own ERR agrees with the truth
+    ctrl = rep["sources"]["controller"]
+    assert ctrl["max_err_norm_20_24_m"] == pytest.approx(during, rel=0.2)
+    for name in ("table.md", "error_xyz.png", "position_xyz.png", "trajectory_top.png",
+                 "trajectory_3d.png", "swing.png", "rbf_wind.png"):
+        assert (out / name).stat().st_size > 0, name
+
+
+def _missions_supported(stack: Stack) -> str | None:
+    """None when the autopilot takes a mission upload, else why not."""
+    r = run_cli("mission", "upload", MISSIONS / "hover_test.plan", "--connect", stack.vehicle)
+    if r.returncode == 0:
+        return None
+    return error_line(r)
+
+
+def test_missions_and_fly_on_the_real_autopilot(procs, tmp_path):
+    stack = Stack(procs, tmp_path, truth=False)
+    wait_stack_up(stack)
+    why = _missions_supported(stack)
+    if why is not None and "MAV_MISSION_UNSUPPORTED" in why:
+        pytest.skip(f"qball-autopilot does not accept missions yet ({why})")
+    assert why is None, why
+    link = ("--connect", stack.vehicle)
+    out = tmp_path / "down.plan"
+    r = run_cli("mission", "download", "-o", out, *link)
+    assert r.returncode == 0, r.stderr
+    _same_items(load_mission(out).items, load_mission(MISSIONS / "hover_test.plan").items)
+    r = run_cli("mission", "clear", *link)
+    assert r.returncode == 0, r.stderr
+    r = run_cli("mission", "download", *link)
+    assert r.returncode == 0 and "0 items" in r.stdout
+    r = run_cli("fly", MISSIONS / "hover_test.plan", *link, timeout=120)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "mission complete" in r.stdout and "disarmed at" in r.stdout
+
+
+@pytest.mark.slow
+def test_paper_flight_end_to_end(tmp_path):
+    import importlib.util
+    if importlib.util.find_spec("autopilot.mission_executor") is None:
+        pytest.skip("qball-autopilot has no mission executor yet (autopilot/mission_executor"
+                    ".py): paper-flight cannot fly the spiral mission")
+    out = tmp_path / "sitl"
+    t0 = time.monotonic()
+    r = run_cli("paper-flight", "--free-ports", "--out", out, timeout=180)
+    wall = time.monotonic() - t0
+    if r.returncode != 0 and "MAV_MISSION_UNSUPPORTED" in r.stderr:
+        pytest.skip(f"qball-autopilot does not accept missions yet: {error_line(r)}")
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert wall < 60.0
+    assert "truth vs reference | [5, 35] s" in r.stdout
+    rep = json.loads((out / "table.json").read_text())
+    truth = rep["sources"]["truth"]
+    for ax in "xyz":
+        assert truth[f"mean_abs_err_{ax}_5_35_m"] < 0.2
+    # every navigation item (all but the DO_CHANGE_SPEED) was reported reached
+    assert rep["flight"]["items_reached"] == rep["flight"]["nav_items"] == 39
+    for name in ("table.md", "flight.tlog", "truth.bin", "error_xyz.png",
+                 "fig04_trajectory_3d_strong.png", "fig07_x_error_strong.png"):
+        assert (out / name).stat().st_size > 0, name
