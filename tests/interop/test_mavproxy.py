@@ -222,11 +222,6 @@ def test_mavproxy_uploads_and_downloads_the_paper_spiral(stack_factory, mavproxy
             assert (x != x and y != y) or abs(x - y) <= tol, f"item {k} param{i + 1}: {x} vs {y}"
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "bug: 'wp load' of a QGC WPL file sends its home row (NAV_WAYPOINT at the home position, "
-    "MAV_FRAME_GLOBAL, ground altitude) as seq 0 (ArduPilot convention); the mission server "
-    "stores it as item 0 (PX4 convention) and the executor flies it: a vehicle hovering at 1 m "
-    "goes down to the ground at home before the mission's takeoff item"))
 def test_mavproxy_mission_from_a_waypoints_file_does_not_fly_to_its_home_row(
         stack_factory, mavproxy_factory):
     reason = missions_missing_reason()

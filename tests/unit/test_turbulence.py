@@ -331,7 +331,7 @@ def test_matrices_are_read_only_c_contiguous_float64(scales):
         arr = getattr(disc, name)
         assert arr.shape == shape and arr.dtype == np.float64 and arr.flags.c_contiguous
         assert not arr.flags.writeable
-    assert disc.airspeed_m_s == V_M_S and disc.dt_s == 1e-3 and disc.scales is scales
+    assert disc.airspeed_m_s == V_M_S and disc.dt_s == 1e-3 and disc.scales == scales
 
 
 # --- gust ----------------------------------------------------------------------------------------
