@@ -8,6 +8,7 @@ frozen.
 """
 from __future__ import annotations
 
+import gc
 import logging
 import select
 import threading
@@ -19,7 +20,7 @@ import numpy as np
 from .commander import Commander, CommanderParams, Mode
 from .control.params import variant_gains
 from .core import FlightCore
-from .estimator import I_MOC_T, I_T
+from .estimator import I_MOC_QUAT, I_MOC_T, I_T
 from .hil import HilClient
 from .trajectory import paper_reference
 
@@ -58,6 +59,10 @@ class Autopilot:
         i = opts.instance
         self.core = FlightCore(variant_gains(opts.controller, **opts.gain_overrides), opts.hil_rate_hz)
         self.commander = Commander(CommanderParams())
+        from .mission_executor import MissionExecutor
+        # missions are global about the origin (home altitude = origin altitude); the GCS
+        # link's mission server fills the executor's store
+        self.commander.mission_executor = MissionExecutor(opts.origin, self.commander)
         from .gcs_link import GcsLink
         from .params import ParamStore
         self.params = ParamStore(self.core, self.commander)
@@ -101,11 +106,7 @@ class Autopilot:
             return
         self._decided_air_restart = True
         if self.opts.air_restart and not c.armed and self.core.E[2] > 0.15:
-            c.armed = True
-            c.home_enu_m = np.array([self.core.E[0], self.core.E[1], 0.0])
-            c.landed = c.landed.IN_AIR
-            c._enter(Mode.HOLD)
-            c.say(4, "autopilot (re)started in flight: holding position")
+            c.take_over_in_flight(self.core.E)
 
     def control_step(self) -> None:
         S = self.hil.S
@@ -140,6 +141,18 @@ class Autopilot:
         stop = stop or threading.Event()
         log.info("autopilot %d: HIL to %s:%d, GCS link on %s", self.opts.instance,
                  self.hil.sitl_addr[0], self.hil.sitl_addr[1], self.gcs.local_address)
+        # load the compiled control and trajectory kernels (from their on-disk cache, ~0.4 s)
+        # before the SITL starts streaming, on scratch state: on the first frame they would
+        # hold up the lockstep and the SITL would re-send that frame every resend timeout
+        scratch = np.zeros_like(self.hil.S)
+        scratch[I_MOC_QUAT] = 1.0  # a valid (level) motion-capture attitude at t = 0
+        FlightCore(self.core.gains, self.opts.hil_rate_hz).step(
+            scratch, np.zeros_like(self.commander.R), False)
+        paper_reference(0.0, 0.0, 0.0, np.zeros_like(self.commander.R))
+        # the objects of start-up (imports, compiled kernels) live as long as the process: keep
+        # the collector from scanning them again and again while flying (a full pass over them
+        # takes tens of ms)
+        gc.freeze()
         self.hil.send_heartbeat()
         socks = [self.hil.sock, self.gcs.sock]
         try:
@@ -159,7 +172,8 @@ class Autopilot:
                     self.control_step()
                     self.gcs.update(self.last_t_s, wall)
                     continue
-                if wall - self._last_frame_wall > HIL_LOST_WALL_S and not self._hil_lost:
+                if (wall - self._last_frame_wall > HIL_LOST_WALL_S and not self._hil_lost
+                        and self.hil.stats["frames"] > 0):
                     self._hil_lost = True
                     log.warning("t=%.3f s: HIL link lost (no sensor frame for %.1f s)",
                                 self.last_t_s, HIL_LOST_WALL_S)

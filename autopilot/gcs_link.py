@@ -39,13 +39,22 @@ GLOBAL_POSITION_INT   10 Hz     geodetic about ``origin`` (WGS-84, pymap3d), rel
 GPS_RAW_INT           5 Hz      the same position as a 3D fix with 12 satellites
 EXTENDED_SYS_STATE    2 Hz      landed state (commander)
 SERVO_OUTPUT_RAW      10 Hz     1000 + 1000 u µs for motors 1..4
-MISSION_CURRENT       1 Hz      seq 0 (no missions yet)
+MISSION_CURRENT       1 Hz      current item, total, state (also at once on a change)
 NAMED_VALUE_FLOAT     10 Hz     SWG_ALPHA, SWG_BETA (rad), ERR_X/Y/Z (m), DHAT_X/Y/Z (m/s^2),
                                 WNORM_X, SAT: controller internals on the controller's own
                                 axes (x east, y north, z up, as in ``core.D``)
 HOME_POSITION         off       on request and whenever the home changes
 STATUSTEXT            -         every commander message, every command refusal (chunked > 50)
 ====================  ========  ==========================================================
+
+Framing: the messages of one send (everything due at one ``update``, a COMMAND_ACK and its
+follow-ups) go to each destination in as few UDP datagrams as fit ``MAX_DATAGRAM_BYTES``,
+several MAVLink messages per datagram as PX4 sends them (QGC, MAVProxy, MAVSDK and pymavlink's
+``parse_buffer`` read them all). The periodic messages (ATTITUDE, ATTITUDE_QUATERNION,
+LOCAL_POSITION_NED, GLOBAL_POSITION_INT, GPS_RAW_INT, SERVO_OUTPUT_RAW, NAMED_VALUE_FLOAT) are
+framed by a :mod:`struct` fast path that makes the bytes pymavlink's ``pack`` makes (unsigned;
+this link does not sign); the geodetic position of the per-step messages uses pymap3d's closed
+form in scalar math (within 1e-10 deg and 1 um of pymap3d), everything else pymavlink.
 
 Commands (COMMAND_LONG and COMMAND_INT; every one gets a COMMAND_ACK, UNSUPPORTED when
 unknown, and DENIED/FAILED reasons also go out as STATUSTEXT): COMPONENT_ARM_DISARM (400;
@@ -92,6 +101,10 @@ protocol): ResetSessions gets an ACK, everything else a NAK (``req_opcode`` echo
 data[0]: FileNotFound for requests that name a path, InvalidSession for session operations,
 UnknownCommand otherwise).
 
+Missions: the mission protocol (upload answered with MISSION_REQUEST_INT, download, clear,
+set current, MISSION_ITEM_REACHED, MISSION_CURRENT) is served by
+:class:`autopilot.missions.MissionServer` (``self.missions``); its executor flies the mission.
+
 ``.tlog`` (``tlog_path``): every sent and received message, each prefixed by its wall-clock
 time as a big-endian uint64 in µs since the epoch, the format ``mavutil.mavlink_connection``
 reads.
@@ -117,6 +130,8 @@ from .commander import (RESULT_ACCEPTED, RESULT_DENIED, RESULT_FAILED, RESULT_UN
                         Commander, Mode)
 from .control import layout as cl
 from .frames import enu_to_ned, euler_enu_flu_to_ned_frd, flu_to_frd, ned_to_enu
+from .hil import Mav2Encoder
+from .missions import MissionServer
 from .params import ParamStore
 
 __all__ = ["GcsLink", "CAPABILITIES", "PEER_TIMEOUT_S", "PARAM_RATE_HZ"]
@@ -133,6 +148,7 @@ MAX_PEERS = 16
 PARAM_RATE_HZ = 1000.0  # parameter list pacing, wall clock
 PARAM_BURST = 20
 MAX_DATAGRAMS_PER_POLL = 4096
+MAX_DATAGRAM_BYTES = 1400  # messages sent together share datagrams up to this size (< MTU)
 FORCE_MAGIC = 21196  # COMPONENT_ARM_DISARM param2: force
 
 HEARTBEAT = mavlink.MAVLINK_MSG_ID_HEARTBEAT
@@ -180,7 +196,11 @@ _SENSORS = (mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink.MAV_SYS_STATUS_SENSO
             | mavlink.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL
             | mavlink.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL
             | mavlink.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS | mavlink.MAV_SYS_STATUS_AHRS)
-_ESTIMATE_SENSORS = mavlink.MAV_SYS_STATUS_SENSOR_VISION_POSITION | mavlink.MAV_SYS_STATUS_AHRS
+# the motion-capture position stands in for GPS: clients (MAVSDK's is_global_position_ok,
+# QGC) read global-position health from the GPS bit; GLOBAL_POSITION_INT is derived from it
+_SENSORS |= mavlink.MAV_SYS_STATUS_SENSOR_GPS | mavlink.MAV_SYS_STATUS_PREARM_CHECK
+_ESTIMATE_SENSORS = (mavlink.MAV_SYS_STATUS_SENSOR_VISION_POSITION | mavlink.MAV_SYS_STATUS_AHRS
+                     | mavlink.MAV_SYS_STATUS_SENSOR_GPS)
 
 # MAVLink FTP (payload: seq u16, session u8, opcode u8, size u8, req_opcode u8,
 # burst_complete u8, padding u8, offset u32, data[239])
@@ -292,6 +312,83 @@ class _Stream:
         self.next_s = -math.inf
 
 
+class _Packed:
+    """A telemetry message framed by a :class:`Mav2Encoder` instead of a pymavlink message
+    object: ``pack(mav)`` gives the bytes pymavlink's ``msg.pack(mav)`` gives (unsigned)."""
+
+    __slots__ = ("_enc", "_values")
+
+    def __init__(self, enc: Mav2Encoder, values: tuple):
+        self._enc = enc
+        self._values = values  # in wire order
+
+    def pack(self, mav) -> bytes:
+        if mav.signing.sign_outgoing:  # pragma: no cover - this link never signs
+            raise NotImplementedError("the GCS telemetry fast path does not sign")
+        return self._enc.encode(mav.seq, *self._values)
+
+
+class _TelemetryEncoders:
+    """The fast-path framers of the periodic telemetry of one link (sysid, compid)."""
+
+    __slots__ = ("attitude", "attitude_quaternion", "local_position", "global_position",
+                 "gps_raw", "servo_output", "named_value_float")
+
+    def __init__(self, sysid: int, compid: int):
+        M = mavlink
+        self.attitude = Mav2Encoder(M.MAVLink_attitude_message, sysid, compid)
+        self.attitude_quaternion = Mav2Encoder(M.MAVLink_attitude_quaternion_message, sysid,
+                                               compid)
+        self.local_position = Mav2Encoder(M.MAVLink_local_position_ned_message, sysid, compid)
+        self.global_position = Mav2Encoder(M.MAVLink_global_position_int_message, sysid, compid)
+        self.gps_raw = Mav2Encoder(M.MAVLink_gps_raw_int_message, sysid, compid)
+        self.servo_output = Mav2Encoder(M.MAVLink_servo_output_raw_message, sysid, compid)
+        self.named_value_float = Mav2Encoder(M.MAVLink_named_value_float_message, sysid, compid)
+
+
+class _LocalGeodetic:
+    """Local ENU (m) -> WGS-84 (lat_deg, lon_deg, height m) about a fixed origin in scalar
+    math, a few microseconds a call (pymap3d takes ~0.2 ms): the origin's ECEF position from
+    pymap3d, ENU -> ECEF the exact rotation, ECEF -> geodetic pymap3d's closed form (You 2000)."""
+
+    __slots__ = ("_x0", "_y0", "_z0", "_r", "_a", "_b", "_e2")
+
+    def __init__(self, lat_deg: float, lon_deg: float, alt_m: float):
+        x0, y0, z0 = pymap3d.geodetic2ecef(lat_deg, lon_deg, alt_m, deg=True)
+        self._x0, self._y0, self._z0 = float(x0), float(y0), float(z0)
+        lat, lon = math.radians(lat_deg), math.radians(lon_deg)
+        sl, cl_, so, co = math.sin(lat), math.cos(lat), math.sin(lon), math.cos(lon)
+        self._r = (-so, -sl * co, cl_ * co, co, -sl * so, cl_ * so, 0.0, cl_, sl)
+        ell = pymap3d.Ellipsoid.from_name("wgs84")
+        self._a, self._b = float(ell.semimajor_axis), float(ell.semiminor_axis)
+        self._e2 = self._a * self._a - self._b * self._b
+
+    def __call__(self, east_m: float, north_m: float, up_m: float
+                 ) -> tuple[float, float, float]:
+        r = self._r
+        x = self._x0 + r[0] * east_m + r[1] * north_m + r[2] * up_m
+        y = self._y0 + r[3] * east_m + r[4] * north_m + r[5] * up_m
+        z = self._z0 + r[6] * east_m + r[7] * north_m + r[8] * up_m
+        a, b, e2 = self._a, self._b, self._e2
+        E = math.sqrt(e2)
+        r2 = x * x + y * y + z * z
+        u = math.sqrt(0.5 * (r2 - e2) + 0.5 * math.hypot(r2 - e2, 2.0 * E * z))
+        hxy = math.hypot(x, y)
+        huE = math.hypot(u, E)
+        if u < 1e-3 or hxy < 1e-3:  # on the axis or at the centre: pymap3d's special cases
+            beta = 0.0 if abs(z) < 1e-9 else math.copysign(math.pi / 2, z)
+        else:
+            beta = math.atan(huE / u * z / hxy)
+            beta += ((b * u - a * huE + e2) * math.sin(beta)) / (
+                a * huE / math.cos(beta) - e2 * math.cos(beta))
+        lat = math.atan(a / b * math.tan(beta))
+        lon = math.atan2(y, x)
+        alt = math.hypot(z - b * math.sin(beta), hxy - a * math.cos(beta))
+        if x * x / (a * a) + y * y / (a * a) + z * z / (b * b) < 1.0:
+            alt = -alt
+        return math.degrees(lat), math.degrees(lon), alt
+
+
 class GcsLink:
     """MAVLink 2 ground-station link of one autopilot (see the module doc).
 
@@ -334,6 +431,8 @@ class GcsLink:
         self._sock.bind(bind)
         self._sock.setblocking(False)
         self._tx = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=compid)
+        self._fast = _TelemetryEncoders(sysid, compid)
+        self._geo = _LocalGeodetic(lat, lon, alt)
         self._rx = self._new_parser()
         self._tlog = open(tlog_path, "wb") if tlog_path is not None else None
 
@@ -368,6 +467,9 @@ class GcsLink:
         self._in_param_set = False
         self._gcs_last_wall: float | None = None
         self._statustext_id = 0
+        self.missions = MissionServer(self._tx, self._send, commander, self.origin,
+                                      wall_clock=lambda: self._wall_s,
+                                      statustext=self.statustext)
         self._handlers = {
             "HEARTBEAT": self._on_heartbeat,
             "COMMAND_LONG": self._on_command,
@@ -379,9 +481,7 @@ class GcsLink:
             "SET_POSITION_TARGET_LOCAL_NED": self._on_set_position_target,
             "FILE_TRANSFER_PROTOCOL": self._on_ftp,
             "TIMESYNC": self._on_timesync,
-            "MISSION_REQUEST_LIST": self._on_mission_request_list,
-            "MISSION_COUNT": self._on_mission_count,
-            "MISSION_CLEAR_ALL": self._on_mission_clear_all,
+            **self.missions.handlers,  # the mission protocol (autopilot.missions)
         }
         self._commands = {
             mavlink.MAV_CMD_COMPONENT_ARM_DISARM: self._cmd_arm,
@@ -442,13 +542,14 @@ class GcsLink:
         self._t_last_update = t_s
         self._t_s = t_s
         self._wall_s = wall_now_s
+        due: list = []  # everything due now is sent together
         if t_s >= self._hb_next_t - 1e-9 or wall_now_s >= self._hb_next_wall - 1e-9:
-            self._send_all(self._msg_heartbeat())
+            due += self._msg_heartbeat()
             self._hb_next_t = t_s + 1.0
             self._hb_next_wall = wall_now_s + 1.0
         for s in self._streams.values():
             if s.interval_s > 0.0 and t_s >= s.next_s - 1e-9:
-                self._send_all(self._builders[s.msg_id]())
+                due += self._builders[s.msg_id]()
                 s.next_s = (s.next_s if math.isfinite(s.next_s) else t_s) + s.interval_s
                 if s.next_s <= t_s:  # fell behind (a jump in sim time): no burst
                     s.next_s = t_s + s.interval_s
@@ -456,8 +557,10 @@ class GcsLink:
         home = (float(home[0]), float(home[1]), float(home[2]))
         if home != self._home_sent:
             if self._home_sent is not None:
-                self._send_all(self._msg_home_position())
+                due += self._msg_home_position()
             self._home_sent = home
+        if due:
+            self._send_all(due)
         self._service(wall_now_s)
 
     def message_interval_s(self, msg_id: int) -> float:
@@ -481,15 +584,33 @@ class GcsLink:
 
     # ---------------------------------------------------------------------- sending
     def _send_all(self, msgs) -> None:
+        """Frame ``msgs`` (pymavlink messages or :class:`_Packed`) in order and send them to
+        every destination, concatenated into datagrams of at most MAX_DATAGRAM_BYTES."""
+        tx = self._tx
+        tlog = self._tlog
+        datagrams = []
+        part: list[bytes] = []
+        size = n = 0
         for msg in msgs:
-            buf = msg.pack(self._tx)
-            self._tx.seq = (self._tx.seq + 1) & 0xFF
-            self.stats["tx_msgs"] += 1
-            if self._tlog is not None:
-                self._tlog.write(struct.pack(">Q", int(time.time() * 1e6)) + buf)
+            buf = msg.pack(tx)
+            tx.seq = (tx.seq + 1) & 0xFF
+            n += 1
+            if tlog is not None:
+                tlog.write(struct.pack(">Q", int(time.time() * 1e6)) + buf)
+            if part and size + len(buf) > MAX_DATAGRAM_BYTES:
+                datagrams.append(b"".join(part))
+                part, size = [], 0
+            part.append(buf)
+            size += len(buf)
+        if not part:
+            return
+        self.stats["tx_msgs"] += n
+        datagrams.append(part[0] if len(part) == 1 else b"".join(part))
+        sendto = self._sock.sendto
+        for data in datagrams:
             for addr in self._dests:
                 try:
-                    self._sock.sendto(buf, addr)
+                    sendto(data, addr)
                 except OSError as exc:  # full buffer, unreachable: drop, keep going
                     self.stats["tx_errors"] += 1
                     log.debug("sendto %s: %s", addr, exc)
@@ -518,6 +639,7 @@ class GcsLink:
                 self.statustext(severity, text)
         self._check_gcs(wall_now_s)
         self._stream_params(wall_now_s)
+        self.missions.update(wall_now_s)  # re-requests, MISSION_ITEM_REACHED, current changes
         stale = [a for a, w in self._peers.items() if wall_now_s - w > PEER_TIMEOUT_S]
         if stale:
             for a in stale:
@@ -529,10 +651,10 @@ class GcsLink:
 
     # ------------------------------------------------------------------ telemetry
     def _time_boot_ms(self) -> int:
-        return int(self._t_s * 1000.0) & 0xFFFFFFFF
+        return int(round(self._t_s * 1000.0)) & 0xFFFFFFFF
 
     def _time_usec(self) -> int:
-        return int(self._t_s * 1e6)
+        return int(round(self._t_s * 1e6))
 
     def _msg_heartbeat(self) -> list:
         c = self.commander
@@ -552,6 +674,10 @@ class GcsLink:
 
     def _msg_sys_status(self) -> list:
         health = _SENSORS if self.commander.estimate_ok else _SENSORS & ~_ESTIMATE_SENSORS
+        if self.commander.armed or not self.commander.preflight_ok()[0]:
+            health &= ~mavlink.MAV_SYS_STATUS_PREARM_CHECK
+        # no geofence: report it healthy (as ArduPilot does) so clients see no breach
+        health |= mavlink.MAV_SYS_STATUS_GEOFENCE
         return [self._tx.sys_status_encode(_SENSORS, _SENSORS, health, 0, _UINT16_MAX, -1, -1,
                                            0, min(self.stats["rx_bad"], _UINT16_MAX),
                                            0, 0, 0, 0)]
@@ -561,31 +687,35 @@ class GcsLink:
         eul = euler_enu_flu_to_ned_frd(E[cl.E_EUL], E[cl.E_EUL + 1], E[cl.E_EUL + 2])
         return eul, _frd3(E[cl.E_OMEGA:cl.E_OMEGA + 3])
 
+    # The fast-path builders give their values in wire order (pymavlink's ordered_fieldnames,
+    # arrays flattened), which differs from the *_encode argument order for GPS_RAW_INT,
+    # SERVO_OUTPUT_RAW and NAMED_VALUE_FLOAT.
     def _msg_attitude(self) -> list:
         (r, p, y), (wx, wy, wz) = self._attitude_ned()
-        return [self._tx.attitude_encode(self._time_boot_ms(), r, p, y, wx, wy, wz)]
+        return [_Packed(self._fast.attitude, (self._time_boot_ms(), r, p, y, wx, wy, wz))]
 
     def _msg_attitude_quaternion(self) -> list:
         eul, (wx, wy, wz) = self._attitude_ned()
-        q = _quat_from_euler(*eul)
-        return [self._tx.attitude_quaternion_encode(self._time_boot_ms(), *q, wx, wy, wz)]
+        q1, q2, q3, q4 = _quat_from_euler(*eul)
+        return [_Packed(self._fast.attitude_quaternion,
+                        (self._time_boot_ms(), q1, q2, q3, q4, wx, wy, wz, 0.0, 0.0, 0.0, 0.0))]
 
     def _msg_local_position(self) -> list:
         E = self.core.E
         x, y, z = _ned3(E[cl.E_POS:cl.E_POS + 3])
         vx, vy, vz = _ned3(E[cl.E_VEL:cl.E_VEL + 3])
-        return [self._tx.local_position_ned_encode(self._time_boot_ms(), x, y, z, vx, vy, vz)]
+        return [_Packed(self._fast.local_position, (self._time_boot_ms(), x, y, z, vx, vy, vz))]
 
     def _geodetic(self, pos_enu_m) -> tuple[int, int, int]:
-        """ENU position -> (lat 1e7 deg, lon 1e7 deg, alt mm AMSL), WGS-84 via pymap3d (the
-        altitude is used as the height above the ellipsoid, as gcs_tools.geo does, so the
-        ground station's conversions are the exact inverse). Cached for an unchanged position
-        (pymap3d costs ~0.7 ms a call)."""
+        """ENU position -> (lat 1e7 deg, lon 1e7 deg, alt mm AMSL), WGS-84 (the altitude is
+        used as the height above the ellipsoid, as gcs_tools.geo does, so the ground
+        station's conversions are the inverse): pymap3d's closed form in scalar math
+        (:class:`_LocalGeodetic`, within 1e-10 deg and 1 um of pymap3d). Cached for an
+        unchanged position."""
         key = (float(pos_enu_m[0]), float(pos_enu_m[1]), float(pos_enu_m[2]))
         if self._geo_cache is not None and self._geo_cache[0] == key:
             return self._geo_cache[1]
-        lat0, lon0, alt0 = self.origin
-        lat, lon, alt = pymap3d.enu2geodetic(*key, lat0, lon0, alt0, deg=True)
+        lat, lon, alt = self._geo(*key)
         out = (int(round(float(lat) * 1e7)), int(round(float(lon) * 1e7)),
                int(round(float(alt) * 1000.0)))
         self._geo_cache = (key, out)
@@ -597,9 +727,9 @@ class GcsLink:
         rel_mm = int(round((E[cl.E_POS + 2] - self.commander.home_enu_m[2]) * 1000.0))
         vn, ve, vd = _ned3(E[cl.E_VEL:cl.E_VEL + 3])
         hdg = _cdeg(_yaw_ned_from_enu(E[cl.E_EUL + 2]))
-        return [self._tx.global_position_int_encode(
+        return [_Packed(self._fast.global_position, (
             self._time_boot_ms(), lat, lon, alt, rel_mm, int(round(vn * 100)),
-            int(round(ve * 100)), int(round(vd * 100)), hdg)]
+            int(round(ve * 100)), int(round(vd * 100)), hdg))]
 
     def _msg_gps_raw(self) -> list:
         E = self.core.E
@@ -607,9 +737,12 @@ class GcsLink:
         vn, ve, _ = _ned3(E[cl.E_VEL:cl.E_VEL + 3])
         speed = math.hypot(vn, ve)
         cog = _cdeg(math.atan2(ve, vn)) if speed > 0.05 else _UINT16_MAX
-        return [self._tx.gps_raw_int_encode(
-            self._time_usec(), mavlink.GPS_FIX_TYPE_3D_FIX, lat, lon, alt, 50, 50,
-            min(int(round(speed * 100)), _UINT16_MAX - 1), cog, 12, alt, 10, 10, 10, 0, 0)]
+        # wire order: time_usec, lat, lon, alt, eph, epv, vel, cog, fix_type,
+        # satellites_visible, alt_ellipsoid, h_acc, v_acc, vel_acc, hdg_acc, yaw
+        return [_Packed(self._fast.gps_raw, (
+            self._time_usec(), lat, lon, alt, 50, 50,
+            min(int(round(speed * 100)), _UINT16_MAX - 1), cog, mavlink.GPS_FIX_TYPE_3D_FIX,
+            12, alt, 10, 10, 10, 0, 0))]
 
     def _msg_extended_sys_state(self) -> list:
         return [self._tx.extended_sys_state_encode(mavlink.MAV_VTOL_STATE_UNDEFINED,
@@ -617,19 +750,18 @@ class GcsLink:
 
     def _msg_servo_output(self) -> list:
         pwm = [int(round(1000.0 + 1000.0 * min(1.0, max(0.0, float(u))))) for u in self.core.u[:4]]
-        return [self._tx.servo_output_raw_encode(self._time_usec() & 0xFFFFFFFF, 0, *pwm,
-                                                 0, 0, 0, 0)]
+        # wire order: time_usec, servo1..8, port (0), servo9..16
+        return [_Packed(self._fast.servo_output, (self._time_usec() & 0xFFFFFFFF, *pwm,
+                                                  0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0))]
 
     def _msg_mission_current(self) -> list:
-        ex = self.commander.mission_executor
-        has = ex is not None and ex.has_mission()
-        state = mavlink.MISSION_STATE_UNKNOWN if has else mavlink.MISSION_STATE_NO_MISSION
-        return [self._tx.mission_current_encode(0, 0, state, 0)]
+        return [self.missions.mission_current_msg()]
 
     def _msg_named_values(self) -> list:
         E, D, ms = self.core.E, self.core.D, self._time_boot_ms()
-        return [self._tx.named_value_float_encode(ms, name.encode("ascii"),
-                                                  float((E if src == "E" else D)[i]))
+        enc = self._fast.named_value_float
+        # wire order: time_boot_ms, value, name
+        return [_Packed(enc, (ms, float((E if src == "E" else D)[i]), name.encode("ascii")))
                 for name, src, i in NAMED_VALUES]
 
     def _msg_home_position(self) -> list:
@@ -971,17 +1103,3 @@ class GcsLink:
     def _on_timesync(self, m) -> None:
         if m.tc1 == 0:  # a request: answer with our (sim) clock in ns
             self._send(self._tx.timesync_encode(int(self._t_s * 1e9), m.ts1))
-
-    def _on_mission_request_list(self, m) -> None:
-        # missions are not implemented yet: an honest empty list lets GCSs finish connecting
-        self._send(self._tx.mission_count_encode(m.get_srcSystem(), m.get_srcComponent(), 0,
-                                                 m.mission_type))
-
-    def _on_mission_count(self, m) -> None:
-        self._send(self._tx.mission_ack_encode(m.get_srcSystem(), m.get_srcComponent(),
-                                               mavlink.MAV_MISSION_UNSUPPORTED, m.mission_type))
-        self.statustext(_SEV_WARNING, "mission upload not supported yet")
-
-    def _on_mission_clear_all(self, m) -> None:
-        self._send(self._tx.mission_ack_encode(m.get_srcSystem(), m.get_srcComponent(),
-                                               mavlink.MAV_MISSION_ACCEPTED, m.mission_type))

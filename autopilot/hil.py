@@ -3,20 +3,33 @@
 The autopilot sends HEARTBEAT to the SITL (UDP 127.0.0.1:4560+i) until frames arrive; each
 HIL step the SITL sends ATT_POS_MOCAP and DEBUG_VECT "PAYLOAD" when a new motion-capture
 sample is delivered, HIL_STATE_QUATERNION (truth, for logs) and HIL_SENSOR; the frame is
-complete when HIL_SENSOR arrives (the SITL sends it last). The autopilot answers each
-HIL_SENSOR with exactly one HIL_ACTUATOR_CONTROLS whose ``time_usec`` echoes the frame's.
+complete when HIL_SENSOR arrives (the SITL sends it last). The messages of a frame may come in
+one UDP datagram or in several (MAVLink over UDP allows both; the SITL sends one datagram per
+frame). The autopilot answers each HIL_SENSOR with exactly one HIL_ACTUATOR_CONTROLS whose
+``time_usec`` echoes the frame's.
 
 Decoding fills the autopilot's sensor-input array (layout ``I_*`` of
 :mod:`autopilot.estimator`, world ENU / body FLU): FRD -> FLU body vectors, NED -> ENU
 positions, quaternions via :mod:`autopilot.frames`; the payload marker arrives as its offset
 from the vehicle marker in NED.
+
+Per-step codec. The four per-step messages are decoded, and HIL_ACTUATOR_CONTROLS is encoded,
+by a fast path on :mod:`struct` with pymavlink's own message layouts (``unpacker``,
+``crc_extra``): unsigned MAVLink 2 frames, CRC checked, trimmed payloads zero-extended, the
+same values (and, encoding, the same bytes) as pymavlink's ``decode`` / ``pack`` (tested in
+``tests/unit/test_hil_codec.py``). Anything else in a datagram (MAVLink 1, signed frames, other
+messages, a bad CRC, a truncated frame) goes, from that frame on, through pymavlink's parser as
+before. HIL_STATE_QUATERNION is kept as bytes and decoded only when :attr:`HilClient.truth` is
+read.
 """
 from __future__ import annotations
 
+import binascii
 import logging
 import math
 import os
 import socket
+import struct
 
 import numpy as np
 
@@ -32,6 +45,76 @@ from .frames import ned_to_enu, quat_ned_frd_to_enu_flu  # noqa: E402
 log = logging.getLogger(__name__)
 
 MAX_DATAGRAM = 65535
+
+# the decoder writes contiguous blocks of the input array: the layout it relies on
+assert (I_ACC, I_GYRO, I_MAG, I_PRESS, I_TEMP, I_BARO_ALT) == tuple(
+    I_T + k for k in (1, 4, 7, 10, 11, 12))
+assert (I_MOC_POS, I_MOC_QUAT) == (I_MOC_T + 1, I_MOC_T + 4)
+assert (I_ALPHA, I_BETA) == (I_PAY_POS + 3, I_PAY_POS + 4)
+_SENSOR_BLOCK = slice(I_T, I_BARO_ALT + 1)
+_MOCAP_BLOCK = slice(I_MOC_T, I_MOC_QUAT + 4)
+_PAYLOAD_BLOCK = slice(I_PAY_POS, I_BETA + 1)
+
+
+# --- MAVLink 2 framing of the per-step messages -------------------------------------------------
+
+try:  # the C implementation pymavlink itself uses when it is installed
+    from fastcrc.crc16 import mcrf4xx as _mcrf4xx
+except ImportError:  # pragma: no cover - depends on the environment
+    _mcrf4xx = None
+
+_BITREV = bytes(int(f"{i:08b}"[::-1], 2) for i in range(256))
+
+
+def x25crc_portable(data) -> int:
+    """MAVLink's checksum (CRC-16/MCRF4XX: X.25 polynomial, reflected, init 0xFFFF) with the
+    standard library only: a reflected CRC is the bit-reversed plain CRC (``binascii.crc_hqx``,
+    same polynomial) of the bit-reversed bytes."""
+    c = binascii.crc_hqx(bytes(data).translate(_BITREV), 0xFFFF)
+    return (_BITREV[c & 0xFF] << 8) | _BITREV[c >> 8]
+
+
+#: ``x25crc(data) -> int``: the MAVLink checksum of ``data`` (C when available)
+x25crc = _mcrf4xx if _mcrf4xx is not None else x25crc_portable
+
+_CRC16 = struct.Struct("<H")
+_ZEROS = bytes(256)
+
+
+class Mav2Encoder:
+    """Packs one message type as an unsigned MAVLink 2 frame, byte for byte what pymavlink's
+    ``msg.pack(mav)`` produces for a MAVLink ``mav`` with this system/component id and
+    sequence number (trailing zero bytes of the payload trimmed, at least one kept).
+    ``values`` in wire order: the type's ``unpacker`` fields (``ordered_fieldnames``, arrays
+    flattened)."""
+
+    __slots__ = ("_pack", "_extra", "_ids")
+
+    def __init__(self, msg_cls, sysid: int, compid: int):
+        self._pack = msg_cls.unpacker.pack
+        self._extra = bytes([msg_cls.crc_extra])
+        mid = msg_cls.id
+        self._ids = bytes([sysid, compid, mid & 0xFF, (mid >> 8) & 0xFF, mid >> 16])
+
+    def encode(self, seq: int, *values) -> bytes:
+        p = self._pack(*values).rstrip(b"\x00") or b"\x00"
+        body = bytes((len(p), 0, 0, seq)) + self._ids + p  # the header after the magic byte
+        return b"\xfd" + body + _CRC16.pack(x25crc(body + self._extra))
+
+
+_SENSOR = mavlink.MAVLink_hil_sensor_message
+_MOCAP = mavlink.MAVLink_att_pos_mocap_message
+_DEBUG = mavlink.MAVLink_debug_vect_message
+_STATE = mavlink.MAVLink_hil_state_quaternion_message
+_ACTUATORS = mavlink.MAVLink_hil_actuator_controls_message
+ID_SENSOR, ID_MOCAP, ID_DEBUG, ID_STATE = _SENSOR.id, _MOCAP.id, _DEBUG.id, _STATE.id
+
+#: message id -> (crc_extra as bytes, payload size, unpack) of the fast decoder
+_FAST_RX = {cls.id: (bytes([cls.crc_extra]), cls.unpacker.size, cls.unpacker.unpack)
+            for cls in (_SENSOR, _MOCAP, _DEBUG, _STATE)}
+_ACT_ZERO12 = (0.0,) * 12
+_ARMED = mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+_PAYLOAD_NAME = b"PAYLOAD"
 
 
 class HilClient:
@@ -49,16 +132,27 @@ class HilClient:
         self.S = np.zeros(N_INPUT)
         self.S[I_MOC_T] = -1.0
         self.frame_time_usec: int | None = None
-        self.truth = None  # last HIL_STATE_QUATERNION (for logs/tests)
         self.stats = {"frames": 0, "bad": 0, "other": 0, "sent": 0}
         self._mocap_pos = (0.0, 0.0, 0.0)
+        self._truth = None  # the last HIL_STATE_QUATERNION: frame bytes, or the decoded message
         self._ready = False
+        self._enc_act = Mav2Encoder(_ACTUATORS, sysid, compid)
 
     def fileno(self) -> int:
         return self.sock.fileno()
 
+    @property
+    def truth(self):
+        """The last HIL_STATE_QUATERNION (a pymavlink message; None before the first one)."""
+        t = self._truth
+        if isinstance(t, bytes):
+            t = self._truth = self.mav.decode(bytearray(t))
+        return t
+
     def _send(self, msg) -> None:
-        buf = msg.pack(self.mav)
+        self._send_buf(msg.pack(self.mav))
+
+    def _send_buf(self, buf: bytes) -> None:
         self.mav.seq = (self.mav.seq + 1) % 256
         try:
             self.sock.sendto(buf, self.sitl_addr)
@@ -71,76 +165,124 @@ class HilClient:
             mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_GENERIC, 0, 0,
             mavlink.MAV_STATE_ACTIVE, 3))
 
+    def actuators_frame(self, u, armed: bool) -> bytes:
+        """The HIL_ACTUATOR_CONTROLS answering the current frame with the next sequence number
+        (lockstep: controls[0..3] = u1..u4, zero when disarmed; flags = lockstep)."""
+        if armed:
+            c = u.tolist() if type(u) is np.ndarray else u
+            c0, c1, c2, c3 = float(c[0]), float(c[1]), float(c[2]), float(c[3])
+            mode = _ARMED
+        else:
+            c0 = c1 = c2 = c3 = 0.0
+            mode = 0
+        return self._enc_act.encode(self.mav.seq, self.frame_time_usec or 0, 1,
+                                    c0, c1, c2, c3, *_ACT_ZERO12, mode)
+
     def send_actuators(self, u: np.ndarray, armed: bool) -> None:
         """Answer the current frame (lockstep): controls[0..3] = u1..u4, zero when disarmed."""
-        controls = [0.0] * 16
-        if armed:
-            for i in range(4):
-                controls[i] = float(u[i])
-        mode = mavlink.MAV_MODE_FLAG_SAFETY_ARMED if armed else 0
-        self._send(mavlink.MAVLink_hil_actuator_controls_message(
-            self.frame_time_usec or 0, controls, mode, 1))
+        self._send_buf(self.actuators_frame(u, armed))
 
     def poll(self) -> bool:
         """Read every pending datagram; True if a new HIL_SENSOR completed a frame."""
-        got = False
+        recv = self.sock.recv
         while True:
             try:
-                data = self.sock.recv(MAX_DATAGRAM)
+                data = recv(MAX_DATAGRAM)
             except (BlockingIOError, InterruptedError):
-                break
+                return False
             except OSError:  # ICMP port unreachable surfaces here on Linux
-                break
-            try:
-                msgs = self.mav.parse_buffer(data) or []
-            except mavlink.MAVError:
-                self.stats["bad"] += 1
-                continue
-            for m in msgs:
-                if self._handle(m):
-                    got = True
-            if got:
+                return False
+            if self._on_datagram(data):
                 # a frame is complete: leave later datagrams for the next poll so that frames
                 # are answered one by one
                 return True
+
+    def _on_datagram(self, data: bytes) -> bool:
+        """Handle one datagram; True if it completed a frame."""
+        got = False
+        i, n = 0, len(data)
+        fast = _FAST_RX
+        while n - i >= 12 and data[i] == 253 and not data[i + 2]:
+            end = i + 12 + data[i + 1]
+            mid = data[i + 7] | (data[i + 8] << 8) | (data[i + 9] << 16)
+            spec = fast.get(mid)
+            if spec is None or end > n:
+                break
+            extra, size, unpack = spec
+            if x25crc(data[i + 1:end - 2] + extra) != data[end - 2] | (data[end - 1] << 8):
+                break  # pymavlink counts it and resynchronises
+            p = data[i + 10:end - 2]
+            plen = end - 12 - i
+            if plen < size:
+                p += _ZEROS[:size - plen]
+            elif plen > size:
+                p = p[:size]
+            if mid == ID_SENSOR:
+                self._on_sensor(unpack(p))
+                got = True
+            elif mid == ID_STATE:
+                self._truth = data[i:end]
+            elif mid == ID_MOCAP:
+                self._on_mocap(unpack(p))
+            else:
+                self._on_debug(unpack(p))
+            i = end
+        if i < n:
+            try:
+                msgs = self.mav.parse_buffer(data[i:] if i else data) or []
+            except mavlink.MAVError:
+                self.stats["bad"] += 1
+                return got
+            for m in msgs:
+                if self._handle(m):
+                    got = True
         return got
 
+    # --- applying the decoded values (wire order of each message) ---------------------------
+    def _on_sensor(self, v) -> None:
+        t_us = v[0]
+        # I_T, I_ACC (FRD -> FLU), I_GYRO, I_MAG, I_PRESS, I_TEMP, I_BARO_ALT
+        self.S[_SENSOR_BLOCK] = (t_us * 1e-6, v[1], -v[2], -v[3], v[4], -v[5], -v[6], v[7],
+                                 -v[8], -v[9], v[10], v[13], v[12])
+        self.frame_time_usec = t_us
+        self.stats["frames"] += 1
+
+    def _on_mocap(self, v) -> None:
+        pos = ned_to_enu((v[5], v[6], v[7]))
+        self._mocap_pos = pos
+        q = quat_ned_frd_to_enu_flu((v[1], v[2], v[3], v[4]))
+        self.S[_MOCAP_BLOCK] = (v[0] * 1e-6, pos[0], pos[1], pos[2], q[0], q[1], q[2], q[3])
+
+    def _on_debug(self, v) -> None:
+        if v[4].rstrip(b"\x00") != _PAYLOAD_NAME:
+            return
+        dx, dy, dz = ned_to_enu((v[1], v[2], v[3]))
+        p = self._mocap_pos
+        dist = math.sqrt(dx * dx + dy * dy + dz * dz)
+        if dist > 1e-9:
+            alpha = math.atan2(dy, -dz)
+            beta = math.asin(max(-1.0, min(1.0, dx / dist)))
+        else:
+            alpha = beta = 0.0
+        self.S[_PAYLOAD_BLOCK] = (p[0] + dx, p[1] + dy, p[2] + dz, alpha, beta)
+
     def _handle(self, m) -> bool:
+        """A message from pymavlink's parser (the path for everything but the fast frames)."""
         t = m.get_type()
-        S = self.S
         if t == "HIL_SENSOR":
-            S[I_T] = m.time_usec * 1e-6
-            S[I_ACC:I_ACC + 3] = (m.xacc, -m.yacc, -m.zacc)
-            S[I_GYRO:I_GYRO + 3] = (m.xgyro, -m.ygyro, -m.zgyro)
-            S[I_MAG:I_MAG + 3] = (m.xmag, -m.ymag, -m.zmag)
-            S[I_PRESS] = m.abs_pressure
-            S[I_TEMP] = m.temperature
-            S[I_BARO_ALT] = m.pressure_alt
-            self.frame_time_usec = m.time_usec
-            self.stats["frames"] += 1
+            self._on_sensor((m.time_usec, m.xacc, m.yacc, m.zacc, m.xgyro, m.ygyro, m.zgyro,
+                             m.xmag, m.ymag, m.zmag, m.abs_pressure, m.diff_pressure,
+                             m.pressure_alt, m.temperature, m.fields_updated, m.id))
             return True
         if t == "ATT_POS_MOCAP":
-            S[I_MOC_T] = m.time_usec * 1e-6
-            pos = ned_to_enu((m.x, m.y, m.z))
-            self._mocap_pos = pos
-            S[I_MOC_POS:I_MOC_POS + 3] = pos
-            S[I_MOC_QUAT:I_MOC_QUAT + 4] = quat_ned_frd_to_enu_flu(m.q)
+            self._on_mocap((m.time_usec, *m.q, m.x, m.y, m.z))
             return False
         if t == "DEBUG_VECT":
-            if m.name.rstrip("\x00") == "PAYLOAD":
-                dx, dy, dz = ned_to_enu((m.x, m.y, m.z))
-                p = self._mocap_pos
-                S[I_PAY_POS:I_PAY_POS + 3] = (p[0] + dx, p[1] + dy, p[2] + dz)
-                dist = math.sqrt(dx * dx + dy * dy + dz * dz)
-                if dist > 1e-9:
-                    S[I_ALPHA] = math.atan2(dy, -dz)
-                    S[I_BETA] = math.asin(max(-1.0, min(1.0, dx / dist)))
-                else:
-                    S[I_ALPHA] = 0.0
-                    S[I_BETA] = 0.0
+            name = m.name.encode("latin-1") if isinstance(m.name, str) else m.name
+            self._on_debug((m.time_usec, m.x, m.y, m.z, name))
             return False
         if t == "HIL_STATE_QUATERNION":
-            self.truth = m
+            self._truth = m
             return False
         if t == "BAD_DATA":
             self.stats["bad"] += 1

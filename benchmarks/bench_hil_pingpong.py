@@ -126,18 +126,20 @@ def bench_sitl(sim_s: float, hil_rate_hz: float = 250.0) -> tuple[float, float, 
         answered = 0
         t0 = None
         last_us = -1
+        mav.robust_parsing = True
         while answered < n_steps:
-            # MAVLink 2 header: message id in bytes 7..9
-            if data[0] == 253 and data[7] == HIL_SENSOR_ID and data[8] == 0 and data[9] == 0:
-                msg = mav.decode(bytearray(data))
-                if msg.time_usec != last_us:  # not a re-send
-                    last_us = msg.time_usec
-                    if t0 is None:
-                        t0 = time.perf_counter()
-                    act.time_usec = msg.time_usec
-                    sock.sendto(act.pack(mav), peer)
-                    mav.seq = (mav.seq + 1) & 0xFF
-                    answered += 1
+            # a frame may arrive as one datagram holding several messages: answer each new
+            # HIL_SENSOR (HIL_SENSOR ends the frame), skip the rest and re-sends
+            for msg in mav.parse_buffer(data) or []:
+                if msg.get_msgId() != HIL_SENSOR_ID or msg.time_usec == last_us:
+                    continue
+                last_us = msg.time_usec
+                if t0 is None:
+                    t0 = time.perf_counter()
+                act.time_usec = msg.time_usec
+                sock.sendto(act.pack(mav), peer)
+                mav.seq = (mav.seq + 1) & 0xFF
+                answered += 1
             data, _ = sock.recvfrom(65535)
         dt = time.perf_counter() - t0
     finally:

@@ -6,7 +6,9 @@ both bound to loopback by default, both served by one single-threaded loop:
 
 HIL link (the SITL listens on ``127.0.0.1:4560+i``)
     The autopilot sends HEARTBEAT first; from then on each HIL step (default 250 Hz = 4 physics
-    steps of 1 ms) the SITL sends one *frame*, in this order:
+    steps of 1 ms) the SITL sends one *frame*, all of it in one UDP datagram (MAVLink over UDP
+    carries any number of whole messages per datagram; parsers such as pymavlink's
+    ``parse_buffer``, MAVProxy's, QGC's and MAVSDK's read them all), in this order:
 
     1. HIL_STATE_QUATERNION (truth; every step, or at ``state_rate_hz``): attitude body FRD ->
        NED, body rates FRD rad/s, lat/lon degE7 and alt mm (AMSL) around the origin, NED
@@ -35,6 +37,10 @@ HIL link (the SITL listens on ``127.0.0.1:4560+i``)
     restored". A HEARTBEAT from a new address is adopted as the autopilot when the current one
     is silent (a restarted autopilot continues the same flight).
 
+    Latency: the wall time from (the first) sending of each frame to the arrival of its answer
+    is kept in a constant-size histogram (:class:`LatencyRecord`, :attr:`SitlBridge.latency`)
+    and its percentiles are logged at exit ("HIL latency ...").
+
 Sim-control endpoint (the SITL listens on ``127.0.0.1:14560+i``; system id 1+i, component
 :data:`SIM_COMPONENT_ID` = MAV_COMP_ID_USER1 (25), MAVLink 2)
     HEARTBEAT at 1 Hz (wall clock) to every peer that has talked to it in the last minute;
@@ -52,6 +58,8 @@ same bytes as pymavlink's ``pack()`` (tested); everything else goes through pyma
 """
 from __future__ import annotations
 
+import binascii
+import gc
 import logging
 import math
 import os
@@ -87,7 +95,23 @@ RHO0_KG_M3 = 1.225  # sea-level density for indicated airspeed
 _ARMED = mavlink.MAV_MODE_FLAG_SAFETY_ARMED
 _HDR = struct.Struct("<BBBBBBBHB")
 _CRC = struct.Struct("<H")
-_x25crc = mavlink.x25crc
+
+try:  # the C checksum pymavlink itself uses when it is installed
+    from fastcrc.crc16 import mcrf4xx as _mcrf4xx
+except ImportError:  # pragma: no cover - depends on the environment
+    _mcrf4xx = None
+_BITREV = bytes(int(f"{i:08b}"[::-1], 2) for i in range(256))
+
+
+def _x25crc_portable(data) -> int:
+    """MAVLink's checksum (CRC-16/MCRF4XX) with the standard library: a reflected CRC is the
+    bit-reversed plain CRC (``binascii.crc_hqx``, same polynomial) of the bit-reversed bytes."""
+    c = binascii.crc_hqx(bytes(data).translate(_BITREV), 0xFFFF)
+    return (_BITREV[c & 0xFF] << 8) | _BITREV[c >> 8]
+
+
+#: ``_x25crc(data) -> int``: the MAVLink checksum of ``data`` (pymavlink's ``x25crc(data).crc``)
+_x25crc = _mcrf4xx if _mcrf4xx is not None else _x25crc_portable
 
 
 # --- fast MAVLink 2 framing for the per-step messages ------------------------------------------
@@ -111,7 +135,7 @@ class _Encoder:
         p = self._payload(*values).rstrip(b"\x00") or b"\x00"  # MAVLink 2 trims trailing zeros
         body = _HDR.pack(253, len(p), 0, 0, seq, self._sysid, self._compid,
                          self._id_lo, self._id_hi) + p
-        return body + _CRC.pack(_x25crc(body[1:] + self._extra).crc)
+        return body + _CRC.pack(_x25crc(body[1:] + self._extra))
 
 
 _ACT = mavlink.MAVLink_hil_actuator_controls_message
@@ -145,6 +169,61 @@ def _frames_of(data: bytes):
         out.append(data[i:i + size])
         i += size
     return out, False
+
+
+# --- latency ----------------------------------------------------------------------------------
+
+class LatencyRecord:
+    """Histogram of wall-clock latencies: 1 us bins up to ``max_s`` (constant memory however
+    long the flight), a count of the ones above, and the exact maximum."""
+
+    __slots__ = ("counts", "n", "over", "max_s", "sum_s", "_bins")
+
+    def __init__(self, max_s: float = 0.02):
+        self._bins = int(round(max_s * 1e6))
+        self.counts = [0] * self._bins
+        self.n = 0
+        self.over = 0
+        self.max_s = 0.0
+        self.sum_s = 0.0
+
+    def add(self, dt_s: float) -> None:
+        k = int(dt_s * 1e6)
+        if k < self._bins:
+            self.counts[k if k > 0 else 0] += 1
+        else:
+            self.over += 1
+        self.n += 1
+        self.sum_s += dt_s
+        if dt_s > self.max_s:
+            self.max_s = dt_s
+
+    def percentile(self, q: float) -> float:
+        """The ``q``-th percentile in s (upper edge of its 1 us bin; ``inf`` when it lies above
+        the histogram's range, ``nan`` when empty)."""
+        if self.n == 0:
+            return math.nan
+        rank = max(1, math.ceil(q / 100.0 * self.n))
+        seen = 0
+        for k, c in enumerate(self.counts):
+            seen += c
+            if seen >= rank:
+                return (k + 1) * 1e-6
+        return math.inf
+
+    def summary(self) -> dict[str, float]:
+        """n, mean, p50, p90, p99, p99.9 and max, in s (n a count)."""
+        out: dict[str, float] = {"n": self.n,
+                                 "mean": self.sum_s / self.n if self.n else math.nan}
+        for q in (50.0, 90.0, 99.0, 99.9):
+            out[f"p{q:g}"] = self.percentile(q)
+        out["max"] = self.max_s if self.n else math.nan
+        return out
+
+    def describe(self) -> str:
+        d = self.summary()
+        parts = [f"n={d['n']}"] + [f"{k}={v * 1e6:.0f}us" for k, v in d.items() if k != "n"]
+        return " ".join(parts)
 
 
 # --- counters ------------------------------------------------------------------------------------
@@ -213,6 +292,7 @@ class SimControl:
         self._gust = {"SIM_GUST_PEAK": g.peak_m_s,
                       "SIM_GUST_DIR": frames.compass_from_deg_from_direction_to(g.direction_to_deg),
                       "SIM_GUST_RISE": g.rise_s, "SIM_GUST_HOLD": g.hold_s}
+        self._gust_now_until_s = -1.0
 
     def get(self, name: str) -> float:
         w = self.sim.wind_settings
@@ -225,7 +305,9 @@ class SimControl:
         if name == "SIM_WIND_T0":
             return w["onset_s"]
         if name == "SIM_GUST_NOW":
-            return 0.0
+            # reads 1 while the gust it started blows, so a client that re-sends the set
+            # (MAVProxy does until the echo matches) neither retries nor starts more gusts
+            return 1.0 if self.sim.t_s < self._gust_now_until_s else 0.0
         return self._gust[name]
 
     def set(self, name: str, value: float) -> tuple[bool, str]:
@@ -246,9 +328,14 @@ class SimControl:
             elif name == "SIM_GUST_NOW":
                 if value not in (0.0, 1.0):
                     return False, f"SIM_GUST_NOW takes 0 or 1, got {value!r}"
-                if value == 1.0:
-                    self.gust(self._gust["SIM_GUST_PEAK"], self._gust["SIM_GUST_DIR"],
-                              self._gust["SIM_GUST_RISE"], self._gust["SIM_GUST_HOLD"], 0.0)
+                if value == 0.0:
+                    self._gust_now_until_s = -1.0  # release the latch (the gust blows on)
+                elif self.sim.t_s >= self._gust_now_until_s:
+                    g = self._gust
+                    self.gust(g["SIM_GUST_PEAK"], g["SIM_GUST_DIR"], g["SIM_GUST_RISE"],
+                              g["SIM_GUST_HOLD"], 0.0)
+                    self._gust_now_until_s = (self.sim.t_s + 2.0 * g["SIM_GUST_RISE"]
+                                              + g["SIM_GUST_HOLD"])
             else:
                 self._gust[name] = value
         except ValueError as exc:
@@ -392,7 +479,7 @@ class SitlBridge:
         self._warned: set = set()
         self._u = np.zeros(4)
         self._outstanding_us: int | None = None
-        self._frame: list[bytes] = []
+        self._frame = b""  # the current frame: every message of it, one datagram
         self._frame_us = 0
         self._last_mocap_t = -1.0
         self._state_countdown = 0
@@ -400,6 +487,8 @@ class SitlBridge:
         self._next_heartbeat = 0.0
         self._steps = 0
         self._truth_log = TruthLogWriter(cfg.truth_log_path) if cfg.truth_log_path else None
+        self._truth_pending = False  # a truth row of the last step not written yet
+        self.latency = LatencyRecord()
         self._lockstep_flag_warned = False
 
     # --- sockets ---------------------------------------------------------------------------
@@ -436,6 +525,8 @@ class SitlBridge:
 
     def close(self) -> None:
         if self._truth_log is not None:
+            if self._truth_pending:
+                self._write_truth()
             self._truth_log.close()
             self._truth_log = None
         self._hil.close()
@@ -451,6 +542,9 @@ class SitlBridge:
         # compile (or load from the cache) the step kernel on a scratch copy now, so that the
         # first lockstep answer is not held up by the JIT
         Simulator(self.sim.cfg).step_and_read(np.zeros(4), self._n_physics)
+        # the start-up objects (imports, compiled kernels) live as long as the process: keep the
+        # collector from scanning them again while serving (a full pass takes tens of ms)
+        gc.freeze()
         log.info("HIL link on %s:%d (waiting for the autopilot's HEARTBEAT), sim-control on "
                  "%s:%d (system %d, component %d); %g Hz HIL, speed %s",
                  *self.hil_address, *self.sim_address, self.cfg.sysid, SIM_COMPONENT_ID,
@@ -462,6 +556,9 @@ class SitlBridge:
         wall0 = sim0 = 0.0
         anchored = False
         code = 0
+        stream_wall0 = None  # wall clock and sim time of the first frame sent
+        stream_sim0 = 0.0
+        steps0 = 0
         try:
             while not self._stop:
                 if self._peer is None:
@@ -479,24 +576,38 @@ class SitlBridge:
                         now = time.monotonic()
                     if self._stop:
                         break
+                sent = time.perf_counter()
+                if stream_wall0 is None:
+                    stream_wall0, stream_sim0, steps0 = sent, self.sim.t_s, self._steps
                 self._send_frame()
+                if self._truth_pending:  # while the autopilot computes its answer
+                    self._write_truth()
                 if not self._await_answer():
                     break
+                self.latency.add(time.perf_counter() - sent)
                 self._step()
         except SimulationError as exc:
             log.error("simulation stopped: %s", exc)
             code = 1
+        stream_end = time.perf_counter()
+        if self._truth_pending:
+            self._write_truth()
         log.info("stopped after %d HIL steps (t = %.3f s); HIL link %s; sim-control %s",
                  self._steps, self.sim.t_s, _fmt_counters(self.hil_counters),
                  _fmt_counters(self.sim_counters))
+        log.info("HIL latency (wall time from sending a frame to its answer): %s",
+                 self.latency.describe())
+        if stream_wall0 is not None:
+            wall = stream_end - stream_wall0
+            sim_s = self.sim.t_s - stream_sim0
+            log.info("HIL stream: %d steps, %.3f s of sim time in %.3f s of wall time since "
+                     "the first frame (x%.2f real time)", self._steps - steps0, sim_s, wall,
+                     sim_s / wall if wall > 0 else math.inf)
         return code
 
     def _send_frame(self) -> None:
-        peer = self._peer
-        sendto = self._hil.sendto
         try:
-            for buf in self._frame:
-                sendto(buf, peer)
+            self._hil.sendto(self._frame, self._peer)
         except OSError:
             self.hil_counters.tx_errors += 1
         self._outstanding_us = self._frame_us
@@ -564,12 +675,18 @@ class SitlBridge:
     def _step(self) -> None:
         s = self.sim.step_and_read(self._u, self._n_physics)
         self._steps += 1
-        if self._truth_log is not None:
-            self._truth_log.write(self.sim.X, self.sim.aux, self._u)
+        # the truth row (state after the step, the command that made it) is written after the
+        # next frame went out, off the lockstep's critical path; X, aux and u stay as they are
+        # until the answer to that frame arrives
+        self._truth_pending = self._truth_log is not None
         if self.cfg.stop_at_s is not None and self.sim.t_s >= self.cfg.stop_at_s - 1e-9:
             log.info("t=%.3f s: reached --stop-at, stopping", self.sim.t_s)
             self._stop = True
         self._build_frame(s.tolist())
+
+    def _write_truth(self) -> None:
+        self._truth_pending = False
+        self._truth_log.write(self.sim.X, self.sim.aux, self._u)
 
     # --- outgoing frame ----------------------------------------------------------------------
     def _build_frame(self, s: list) -> None:
@@ -602,7 +719,7 @@ class SitlBridge:
             seq, t_us, a[0], a[1], a[2], g[0], g[1], g[2], m[0], m[1], m[2],
             s[ly.S_PRESS], 0.0, s[ly.S_BARO_ALT], s[ly.S_TEMP], FIELDS_UPDATED, 0))
         self._seq = (seq + 1) & 0xFF
-        self._frame = frame
+        self._frame = b"".join(frame)
         self._frame_us = t_us
 
     def _encode_state(self, seq: int, t_us: int) -> bytes:
@@ -640,7 +757,7 @@ class SitlBridge:
                 and data[7] == _ACT_ID and data[8] == 0 and data[9] == 0
                 and len(data) == 12 + data[1]):
             n = data[1]
-            if _x25crc(data[1:10 + n] + _ACT_EXTRA).crc != data[10 + n] | (data[11 + n] << 8):
+            if _x25crc(data[1:10 + n] + _ACT_EXTRA) != data[10 + n] | (data[11 + n] << 8):
                 c.bad_crc += 1
                 return False
             p = data[10:10 + n]

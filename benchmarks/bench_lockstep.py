@@ -1,0 +1,445 @@
+"""Lockstep HIL through the real processes: throughput, latency and memory.
+
+(a) Ping-pong ceiling, two processes on UDP loopback, raw sockets and pymavlink ``MAVLink``
+    objects, one lockstep round trip at a time:
+
+    * ``frame``: the same messages and sizes as the HIL link. The pinger packs a HIL frame as
+      qball-sitl sends it (HIL_STATE_QUATERNION, ATT_POS_MOCAP + DEBUG_VECT "PAYLOAD" on 2 of
+      5 steps = 100 Hz of 250 Hz, HIL_SENSOR; one datagram), the ponger parses it
+      (``parse_buffer``) and answers the HIL_SENSOR with a HIL_ACTUATOR_CONTROLS echoing its
+      time_usec, which the pinger decodes. This is the reference of the acceptance ratio.
+    * ``1 msg``: one HIL_SENSOR -> one HIL_ACTUATOR_CONTROLS (as bench_hil_pingpong.py (a)).
+
+(b) The paper's flight through the processes: ``python -m sitl.cli --config
+    configs/paper_strong.toml --speed max --stop-at 35 --truth-log ...`` and ``python -m
+    autopilot.cli --experiment paper`` (telemetry to a bound UDP sink), 250 Hz HIL, 1 kHz
+    physics. HIL steps/s and real-time factor over the stream (the SITL logs its wall time from
+    the first frame to the last step), the ratio to (a) measured in the same repeat, and the
+    truth log checked against the in-process ``gcs_tools.inprocess.fly_paper('rbf', 'strong',
+    0)`` (max |position difference| must stay < 1e-5 m).
+
+(c) The same flight at ``--speed 1``: sensor-to-actuator latency as the SITL measures it (wall
+    time from sending a HIL frame to receiving the HIL_ACTUATOR_CONTROLS that answers it; the
+    percentiles it logs at exit).
+
+(d) Memory: peak RSS of each process (``ru_maxrss`` of the reaped child, i.e. VmHWM) in every
+    flight, and VmRSS sampled over a real-time (``--speed 1``) flight of ``--memory-s``
+    seconds (default 600 = 10 minutes; the paper scenario continues its helix past 35 s).
+    A shorter flight is extrapolated to 10 minutes from its slope, and says so.
+
+(b) and (a) are repeated ``--repeat`` times, interleaved, and reported as medians; this machine
+class is noisy (2 cores, shared), so the ratio is taken per repeat.
+
+    python benchmarks/bench_lockstep.py [--repeat 3] [--pings 10000] [--latency-s 35]
+                                        [--memory-s 600] [--workdir DIR] [--repo DIR]
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import multiprocessing as mp
+import os
+import re
+import signal
+import socket
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+HIL_HZ = 250.0
+PAPER_S = 35.0
+STARTUP_S = 120.0  # a first start may compile the kernels
+ARMED = mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+TEN_MINUTES_S = 600.0
+
+
+def _free_ports(n: int) -> list[int]:
+    socks = []
+    try:
+        for _ in range(n):
+            s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            s.bind(("127.0.0.1", 0))
+            socks.append(s)
+        return [s.getsockname()[1] for s in socks]
+    finally:
+        for s in socks:
+            s.close()
+
+
+# --- (a) ping-pong ------------------------------------------------------------------------------
+
+def _frame_messages():
+    """pymavlink messages of a HIL frame with flight-like (non-zero) values."""
+    M = mavlink
+    state = M.MAVLink_hil_state_quaternion_message(
+        0, [0.7071, 0.01, -0.02, 0.7071], 0.01, -0.02, 0.03, 473977420, 85455940, 488500,
+        -12, 35, 4, 65, 70, 3, -5, -2)
+    cov = [0.0] * 21
+    for k in (0, 6, 11, 15, 18, 20):
+        cov[k] = 1e-6
+    mocap = M.MAVLink_att_pos_mocap_message(0, [0.7071, 0.01, -0.02, 0.7071], 1.25, -0.75,
+                                            -0.5, cov)
+    debug = M.MAVLink_debug_vect_message(b"PAYLOAD", 0, 0.01, -0.02, 0.48)
+    sensor = M.MAVLink_hil_sensor_message(0, 0.1, -0.2, -9.81, 0.01, -0.02, 0.03, 0.2, 0.01,
+                                          0.43, 955.9, 0.0, 488.0, 15.0, 0x1BFF, 0)
+    return state, mocap, debug, sensor
+
+
+def _ponger(port: int, ready, n: int) -> None:
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.bind(("127.0.0.1", port))
+    sock.settimeout(5.0)
+    mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    mav.robust_parsing = True
+    act = mavlink.MAVLink_hil_actuator_controls_message(0, [0.557] * 4 + [0.0] * 12, ARMED, 1)
+    ready.set()
+    try:
+        answered = 0
+        while answered < n:
+            data, addr = sock.recvfrom(65535)
+            for msg in mav.parse_buffer(data) or []:
+                if msg.get_msgId() == mavlink.MAVLINK_MSG_ID_HIL_SENSOR:
+                    act.time_usec = msg.time_usec
+                    sock.sendto(act.pack(mav), addr)
+                    mav.seq = (mav.seq + 1) & 0xFF
+                    answered += 1
+    except socket.timeout:
+        pass
+    finally:
+        sock.close()
+
+
+def bench_pingpong(n: int, full_frame: bool) -> float:
+    """Round trips/s of a pymavlink lockstep ping-pong (see the module doc)."""
+    port = _free_ports(1)[0]
+    ready = mp.Event()
+    proc = mp.Process(target=_ponger, args=(port, ready, n), daemon=True)
+    proc.start()
+    if not ready.wait(30.0):
+        raise RuntimeError("ping-pong partner did not start")
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.bind(("127.0.0.1", 0))
+    sock.settimeout(2.0)
+    mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=25)
+    state, mocap, debug, sensor = _frame_messages()
+    peer = ("127.0.0.1", port)
+
+    def pack(msg) -> bytes:
+        buf = msg.pack(mav)
+        mav.seq = (mav.seq + 1) & 0xFF
+        return buf
+
+    t0 = time.perf_counter()
+    try:
+        for i in range(n):
+            t_us = 4000 * (i + 1)
+            sensor.time_usec = t_us
+            if full_frame:
+                state.time_usec = t_us
+                parts = [pack(state)]
+                if i % 5 in (0, 2):  # a new mocap sample at 100 Hz
+                    mocap.time_usec = debug.time_usec = t_us - 2000
+                    parts += [pack(mocap), pack(debug)]
+                parts.append(pack(sensor))
+                sock.sendto(b"".join(parts), peer)
+            else:
+                sock.sendto(pack(sensor), peer)
+            data, _ = sock.recvfrom(65535)
+            ans = mav.decode(bytearray(data))
+            if ans.time_usec != t_us:
+                raise RuntimeError("ping-pong answer out of step")
+        dt = time.perf_counter() - t0
+    finally:
+        sock.close()
+        proc.join(10.0)
+    return n / dt
+
+
+# --- (b)-(d) the processes --------------------------------------------------------------------
+
+def _status_kb(pid: int, field: str) -> int | None:
+    """A memory field of /proc/<pid>/status in kB (VmRSS: now, VmHWM: peak), None if gone.
+    (Not the reaped child's ru_maxrss: that also counts the parent's memory at the fork.)"""
+    try:
+        with open(f"/proc/{pid}/status") as fh:
+            for line in fh:
+                if line.startswith(field + ":"):
+                    return int(line.split()[1])
+    except OSError:
+        return None
+    return None
+
+
+_TICK_S = 1.0 / os.sysconf("SC_CLK_TCK")
+
+
+def _cpu_s(pid: int) -> float | None:
+    """User + system CPU time of ``pid`` so far, s (/proc/<pid>/stat), None if gone."""
+    try:
+        with open(f"/proc/{pid}/stat") as fh:
+            fields = fh.read().rsplit(")", 1)[1].split()
+    except OSError:
+        return None
+    return (int(fields[11]) + int(fields[12])) * _TICK_S  # utime, stime (fields 14, 15)
+
+
+def _reap(proc: subprocess.Popen) -> int:
+    _, status = os.waitpid(proc.pid, 0)
+    proc.returncode = os.waitstatus_to_exitcode(status)
+    return proc.returncode
+
+
+class Flight:
+    """One paper flight through qball-sitl and qball-autopilot (see the module doc)."""
+
+    def __init__(self, repo: Path, speed: str, stop_at_s: float, workdir: Path, tag: str,
+                 sample_every_s: float = 0.0):
+        self.repo, self.speed, self.stop_at_s = repo, speed, stop_at_s
+        self.truth = workdir / f"{tag}.truth"
+        self.sitl_log = workdir / f"{tag}.sitl.log"
+        self.ap_log = workdir / f"{tag}.autopilot.log"
+        self.sample_every_s = sample_every_s
+        self.samples: list[tuple[float, int | None, int | None]] = []  # (wall s, sitl kB, ap kB)
+
+    def run(self) -> "Flight":
+        hil, sim, gcs, out = _free_ports(4)
+        sink = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)  # the GCS output: a listener
+        sink.bind(("127.0.0.1", out))
+        py = sys.executable
+        config = self.repo / "configs" / "paper_strong.toml"
+        sitl_cmd = [py, "-m", "sitl.cli", "--config", str(config), "--speed", self.speed,
+                    "--stop-at", f"{self.stop_at_s:g}",
+                    "--truth-log", str(self.truth), "--hil-port", str(hil), "--sim-port", str(sim),
+                    "--log-level", "INFO"]
+        ap_cmd = [py, "-m", "autopilot.cli", "--experiment", "paper", "--controller", "rbf",
+                  "--sitl", f"127.0.0.1:{hil}", "--gcs-port", str(gcs), "--out",
+                  f"127.0.0.1:{out}", "--speed", self.speed, "--log-level", "WARNING"]
+        with open(self.sitl_log, "w") as fs, open(self.ap_log, "w") as fa:
+            sitl = subprocess.Popen(sitl_cmd, cwd=self.repo, stdin=subprocess.DEVNULL,
+                                    stdout=subprocess.DEVNULL, stderr=fs)
+            ap = subprocess.Popen(ap_cmd, cwd=self.repo, stdin=subprocess.DEVNULL,
+                                  stdout=subprocess.DEVNULL, stderr=fa)
+            try:
+                paced_s = self.stop_at_s if self.speed == "1" else 0.0
+                limit = time.monotonic() + STARTUP_S + 2.0 * paced_s + 0.5 * self.stop_at_s
+                t0 = time.monotonic()
+                next_sample = t0
+                self.sitl_peak_kb = self.ap_peak_kb = None
+                cpu0 = None  # CPU times of both when the stream started
+                while True:  # the SITL stops itself at --stop-at
+                    pid, status, usage = os.wait4(sitl.pid, os.WNOHANG)
+                    if pid:
+                        sitl.returncode = os.waitstatus_to_exitcode(status)
+                        sitl_cpu = usage.ru_utime + usage.ru_stime
+                        break
+                    now = time.monotonic()
+                    if now > limit:
+                        raise RuntimeError(f"the flight did not end; see {self.sitl_log}")
+                    if cpu0 is None and "starting the HIL stream" in self.sitl_log.read_text():
+                        cpu0 = (_cpu_s(sitl.pid), _cpu_s(ap.pid))
+                    # VmHWM only grows: the last reading before the exit is the peak
+                    self.sitl_peak_kb = _status_kb(sitl.pid, "VmHWM") or self.sitl_peak_kb
+                    if self.sample_every_s and now >= next_sample:
+                        self.samples.append((now - t0, _status_kb(sitl.pid, "VmRSS"),
+                                             _status_kb(ap.pid, "VmRSS")))
+                        next_sample += self.sample_every_s
+                    time.sleep(0.005 if cpu0 is None else 0.05)
+                self.sitl_code = sitl.returncode
+                self.ap_alive = ap.poll() is None
+                self.ap_peak_kb = _status_kb(ap.pid, "VmHWM")
+                ap_cpu = _cpu_s(ap.pid)
+                # CPU seconds of each process from the first frame to the end (the SITL's
+                # includes its last < 50 ms and its exit; both exclude start-up)
+                self.cpu_s = (None if cpu0 is None or None in cpu0 or ap_cpu is None else
+                              (sitl_cpu - cpu0[0], ap_cpu - cpu0[1]))
+                if self.ap_alive:
+                    ap.send_signal(signal.SIGTERM)
+                self.ap_code = _reap(ap) if ap.returncode is None else ap.returncode
+            finally:
+                for p in (sitl, ap):
+                    if p.returncode is None:
+                        p.kill()
+                        _reap(p)
+                sink.close()
+        if self.sitl_code != 0:
+            raise RuntimeError(f"qball-sitl exited {self.sitl_code}; see {self.sitl_log}")
+        self._parse_log()
+        return self
+
+    def _parse_log(self) -> None:
+        text = self.sitl_log.read_text()
+        m = re.search(r"HIL stream: (\d+) steps, ([0-9.]+) s of sim time in ([0-9.]+) s of wall",
+                      text)
+        if m:
+            self.steps, self.sim_s, self.wall_s = int(m.group(1)), float(m.group(2)), \
+                float(m.group(3))
+        else:  # a revision without that line: the log's millisecond timestamps
+            stamps = {}
+            for line in text.splitlines():
+                t = re.match(r"(\d+-\d+-\d+ \d+:\d+:\d+),(\d+)", line)
+                if t is None:
+                    continue
+                wall = time.mktime(time.strptime(t.group(1), "%Y-%m-%d %H:%M:%S")) + \
+                    int(t.group(2)) / 1000.0
+                if "starting the HIL stream" in line:
+                    stamps.setdefault("start", wall)
+                if "reached --stop-at" in line:
+                    stamps["stop"] = wall
+            self.wall_s = stamps["stop"] - stamps["start"]
+            self.sim_s = self.stop_at_s
+            self.steps = int(round(self.stop_at_s * HIL_HZ))
+        self.resends = int(re.search(r"resends=(\d+)", text).group(1))
+        m = re.search(r"HIL latency [^:]*: (.*)$", text, re.MULTILINE)
+        self.latency = dict(re.findall(r"(\S+)=([0-9.]+|inf|nan)", m.group(1))) if m else {}
+
+    def cpu_us_per_step(self) -> tuple[float, float] | None:
+        if self.cpu_s is None:
+            return None
+        return self.cpu_s[0] / self.steps * 1e6, self.cpu_s[1] / self.steps * 1e6
+
+    def cpu_text(self) -> str:
+        c = self.cpu_us_per_step()
+        return "-" if c is None else f"sitl {c[0]:.0f} us + autopilot {c[1]:.0f} us"
+
+    @property
+    def steps_per_s(self) -> float:
+        return self.steps / self.wall_s
+
+    def check_truth(self) -> float:
+        """max |position difference| of the truth log vs the in-process flight, m."""
+        sys.path.insert(0, str(self.repo))
+        import numpy as np
+        from gcs_tools.inprocess import fly_paper
+        from sitl.truthlog import read_truth_log
+        wire = read_truth_log(self.truth)
+        ref = fly_paper("rbf", "strong", 0)
+        n = min(len(wire.t_s), len(ref.log.t_s))
+        if len(wire.t_s) != len(ref.log.t_s) or not np.array_equal(wire.t_s[:n],
+                                                                    ref.log.t_s[:n]):
+            return math.inf
+        return float(np.max(np.abs(wire.pos_enu_m - ref.log.pos_enu_m)))
+
+
+def _mb(kb: int | None) -> str:
+    return "-" if kb is None else f"{kb / 1024:.0f} MB"
+
+
+def _lat(d: dict, key: str) -> str:
+    v = d.get(key)
+    return "-" if v is None else f"{float(v):.0f}"
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--repeat", type=int, default=3,
+                    help="repeats of (a) and (b) (default 3; 0 skips them)")
+    ap.add_argument("--pings", type=int, default=10000, help="round trips per ping-pong")
+    ap.add_argument("--latency-s", type=float, default=PAPER_S,
+                    help="sim seconds of the --speed 1 flight of (c) (default 35; 0 skips)")
+    ap.add_argument("--memory-s", type=float, default=TEN_MINUTES_S,
+                    help="seconds of the --speed 1 memory flight of (d) (default 600; 0 skips; "
+                         "shorter flights are extrapolated to 10 minutes and say so)")
+    ap.add_argument("--workdir", type=Path, default=None,
+                    help="keep the processes' logs and truth logs here (default: a temporary "
+                         "directory, removed)")
+    ap.add_argument("--repo", type=Path, default=REPO,
+                    help="run the processes from this checkout (to measure another revision)")
+    args = ap.parse_args(argv)
+    repo = args.repo.resolve()
+    print(f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.2f}; processes from {repo}")
+
+    with tempfile.TemporaryDirectory(prefix="bench_lockstep_") as tmp:
+        work = Path(tmp) if args.workdir is None else args.workdir
+        work.mkdir(parents=True, exist_ok=True)
+        if args.repeat > 0:
+            rows = []
+            for r in range(args.repeat):
+                pp1 = bench_pingpong(args.pings, full_frame=False)
+                ppf = bench_pingpong(args.pings, full_frame=True)
+                fl = Flight(repo, "max", PAPER_S, work, f"max{r}").run()
+                rows.append((pp1, ppf, fl))
+                print(f"  repeat {r + 1}: ping-pong {pp1:,.0f} (1 msg) / {ppf:,.0f} (frame) round "
+                      f"trips/s; lockstep {fl.steps_per_s:,.0f} steps/s = {fl.wall_s:.3f} s wall "
+                      f"(x{fl.sim_s / fl.wall_s:.1f}), {fl.steps_per_s / ppf:.2f} of frame, "
+                      f"{fl.steps_per_s / pp1:.2f} of 1 msg; resends {fl.resends}; CPU per step "
+                      f"{fl.cpu_text()}; peak RSS sitl {_mb(fl.sitl_peak_kb)}, autopilot "
+                      f"{_mb(fl.ap_peak_kb)}")
+            med = statistics.median
+            pp1 = med(x[0] for x in rows)
+            ppf = med(x[1] for x in rows)
+            fls = [x[2] for x in rows]
+            sps = med(f.steps_per_s for f in fls)
+            wall = med(f.wall_s for f in fls)
+            ratio_f = med(x[2].steps_per_s / x[1] for x in rows)
+            ratio_1 = med(x[2].steps_per_s / x[0] for x in rows)
+            print(f"(a) pymavlink UDP ping-pong, raw socket + MAVLink object: {ppf:,.0f} round "
+                  f"trips/s with the HIL frame's messages and sizes, {pp1:,.0f} with one "
+                  f"HIL_SENSOR (medians of {args.repeat})")
+            print(f"(b) paper flight through the processes, --speed max, 250 Hz HIL / 1 kHz "
+                  f"physics: {sps:,.0f} HIL steps/s, {wall:.3f} s wall for {PAPER_S:g} s = "
+                  f"x{PAPER_S / wall:.1f} real time; {ratio_f:.2f} of the frame ping-pong "
+                  f"({ratio_1:.2f} of the 1-msg one) (medians of the per-repeat values)")
+            dpos = fls[0].check_truth()
+            print(f"    determinism: truth log vs in-process fly_paper('rbf', 'strong', 0): max "
+                  f"|position difference| {dpos:.3g} m ({'ok' if dpos < 1e-5 else 'FAIL'} < 1e-5)")
+            cpus = [f.cpu_us_per_step() for f in fls if f.cpu_us_per_step() is not None]
+            if cpus:
+                print(f"    CPU time per HIL step (medians; the load-independent figure): "
+                      f"qball-sitl {med(c[0] for c in cpus):.0f} us, qball-autopilot "
+                      f"{med(c[1] for c in cpus):.0f} us")
+            print(f"    peak RSS (max over repeats): qball-sitl "
+                  f"{_mb(max(f.sitl_peak_kb or 0 for f in fls))}, qball-autopilot "
+                  f"{_mb(max(f.ap_peak_kb or 0 for f in fls))}")
+
+        if args.latency_s > 0:
+            fl = Flight(repo, "1", args.latency_s, work, "speed1").run()
+            d = fl.latency
+            print(f"(c) --speed 1, {fl.sim_s:g} s (x{fl.sim_s / fl.wall_s:.3f} real time): "
+                  f"sensor-to-actuator latency (HIL_SENSOR sent -> its HIL_ACTUATOR_CONTROLS "
+                  f"received, in the SITL) n={d.get('n', '-')}: p50 {_lat(d, 'p50')} us, "
+                  f"p90 {_lat(d, 'p90')} us, p99 {_lat(d, 'p99')} us, p99.9 "
+                  f"{_lat(d, 'p99.9')} us, max {_lat(d, 'max')} us; resends {fl.resends}; "
+                  f"peak RSS sitl {_mb(fl.sitl_peak_kb)}, autopilot {_mb(fl.ap_peak_kb)}")
+
+        if args.memory_s > 0:
+            every = max(1.0, min(10.0, args.memory_s / 30.0))
+            fl = Flight(repo, "1", args.memory_s, work, "memory", sample_every_s=every).run()
+            s = [x for x in fl.samples if x[1] is not None and x[2] is not None]
+            print(f"(d) memory over a --speed 1 flight of {args.memory_s:g} s "
+                  f"(VmRSS every {every:g} s, {len(s)} samples):")
+            step = max(1, len(s) // 10)
+            for t, a, b in s[::step] + ([s[-1]] if s and (len(s) - 1) % step else []):
+                print(f"    t = {t:6.0f} s   qball-sitl {_mb(a)}   qball-autopilot {_mb(b)}")
+            settle = min(60.0, 0.25 * args.memory_s)
+            late = [x for x in s if x[0] >= settle]
+            if len(late) >= 2:
+                span_min = (late[-1][0] - late[0][0]) / 60.0
+                for name, k, peak in (("qball-sitl", 1, fl.sitl_peak_kb),
+                                      ("qball-autopilot", 2, fl.ap_peak_kb)):
+                    growth = (late[-1][k] - late[0][k]) / 1024.0
+                    slope = growth / span_min if span_min > 0 else 0.0
+                    line = (f"    {name}: peak RSS {_mb(peak)}; {growth:+.1f} MB from "
+                            f"t = {late[0][0]:.0f} s to {late[-1][0]:.0f} s "
+                            f"({slope:+.2f} MB/min)")
+                    if args.memory_s < TEN_MINUTES_S:
+                        line += (f"; extrapolated to 10 minutes: "
+                                 f"{growth + slope * (TEN_MINUTES_S - args.memory_s) / 60.0:+.1f}"
+                                 f" MB (a {args.memory_s:g} s flight, not 10 minutes)")
+                    print(line)
+            d = fl.latency
+            print(f"    latency over that flight n={d.get('n', '-')}: p50 {_lat(d, 'p50')} us, "
+                  f"p99 {_lat(d, 'p99')} us, p99.9 {_lat(d, 'p99.9')} us, max "
+                  f"{_lat(d, 'max')} us; resends {fl.resends}; the autopilot "
+                  f"{'was still running' if fl.ap_alive else 'had exited'} at the end")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
