@@ -47,6 +47,7 @@ class AutopilotOptions:
     origin: tuple[float, float, float] = (47.397742, 8.545594, 488.0)
     air_restart: bool = True  # a restarted autopilot that finds itself flying takes over in HOLD
     gain_overrides: dict = field(default_factory=dict)
+    zenoh: str | None = None  # zenoh endpoint: publish controller internals on the bus
 
     @property
     def sysid(self) -> int:
@@ -84,6 +85,10 @@ class Autopilot:
         self._last_frame_wall = time.monotonic()
         self._last_hb_wall = 0.0
         self._answered_usec: int | None = None
+        self.bus = None
+        if opts.zenoh:
+            from .bus import AutopilotBus, AutopilotBusSettings
+            self.bus = AutopilotBus(opts.sysid, AutopilotBusSettings(connect=(opts.zenoh,)))
         self.resent_answers = 0
 
     # ------------------------------------------------------------------------------------------
@@ -131,6 +136,10 @@ class Autopilot:
             self._start_experiment()
         R = self.commander.update(t, self.core.dt_s, self.core.E, self.est_ok)
         self.est_ok = self.core.step(S, R, self.commander.armed)
+        if self.bus is not None:
+            self.bus.publish_step(t, self.core, armed=self.commander.armed, est_ok=self.est_ok)
+            self.bus.publish_status(t, mode=self.commander.mode.name, armed=self.commander.armed,
+                                    controller=self.opts.controller, est_ok=self.est_ok)
         if not self.opts.experiment:
             self._maybe_air_restart()
         self.hil.send_actuators(self.core.u, self.commander.armed)
@@ -185,5 +194,7 @@ class Autopilot:
                 self.gcs.update(max(self.last_t_s, 0.0), wall)
         finally:
             self.gcs.close()
+            if self.bus is not None:
+                self.bus.close()
             self.hil.close()
         return 0

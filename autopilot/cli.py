@@ -39,6 +39,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="arm at t = 0 and fly the paper's scenario (as the in-process runner does)")
     p.add_argument("--params", default=None, help="parameter file to load at start")
     p.add_argument("--tlog", default=None, help="write a MAVLink telemetry log (.tlog)")
+    p.add_argument("--zenoh", default=None, metavar="ENDPOINT",
+                   help="publish controller internals on the zenoh bus (e.g. tcp/127.0.0.1:7447)")
     p.add_argument("--log-level", default="INFO")
     return p
 
@@ -59,7 +61,8 @@ def main(argv: list[str] | None = None) -> int:
         sitl_port=args.sitl[1] if args.sitl else None,
         bind_host=args.bind, gcs_port=args.gcs_port, gcs_outputs=args.out,
         controller=args.controller, hil_rate_hz=args.hil_rate, speed_factor=speed,
-        experiment=args.experiment, params_file=args.params, tlog_path=args.tlog)
+        experiment=args.experiment, params_file=args.params, tlog_path=args.tlog,
+        zenoh=args.zenoh)
     try:
         ap = Autopilot(opts)
     except (ValueError, KeyError, OSError) as exc:

@@ -336,6 +336,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sim", type=_endpoint, default=None, metavar="ENDPOINT",
                    help="sim-control endpoint for the wind (default udpout:127.0.0.1:14560+I)")
     p.add_argument("--no-sim", action="store_true", help="do not ask the simulator")
+    p.add_argument("--bus", nargs="?", const="tcp/127.0.0.1:7447", default=None,
+                   metavar="ZENOH_ENDPOINT",
+                   help="show every vehicle (and campaign) on the zenoh bus instead of MAVLink")
 
     # --- report ------------------------------------------------------------------------------
     p = sub.add_parser("report", help="error table and figures of a recorded flight",
@@ -725,6 +728,10 @@ def _vehicle_sim_time(args) -> float:
 
 
 def cmd_monitor(args) -> int:
+    if args.bus:
+        from gcs_tools.bus_common import monitor_bus
+        return monitor_bus([args.bus], once=args.once, duration_s=args.duration,
+                           interval_s=1.0 / args.rate)
     from gcs_tools.mavclient import Connection, sim_endpoint, vehicle_endpoint
     from gcs_tools.monitor import monitor
 

@@ -106,7 +106,7 @@ def _fly_kernel(X, P, W, TD, noise, MB, scratch, aux, S, SS, snoise, snoise_idx,
     return n_ctrl, 0, snoise_idx
 
 
-def paper_config(wind: str = "strong", seed: int = 0, **sections) -> SimConfig:
+def paper_config(wind: str = "strong", seed: int = 0, /, **sections) -> SimConfig:
     """The simulator set-up of the paper's scenario: vehicle and payload on the ground, mean
     wind + Dryden turbulence from t = 15 s (MODEL.md defaults)."""
     if wind not in WIND_LEVELS_M_S:

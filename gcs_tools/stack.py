@@ -43,6 +43,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--restart", action="store_true", help="restart a child that dies")
     p.add_argument("--duration", type=float, default=None,
                    help="stop everything after this many wall-clock seconds")
+    p.add_argument("--zenoh", nargs="?", const="tcp/127.0.0.1:7447", default=None,
+                   metavar="ENDPOINT", help="one zenoh router for the whole fleet (started here)")
     p.add_argument("--log-level", default="INFO")
     return p
 
@@ -66,6 +68,9 @@ def children_for(args, i: int) -> list[Child]:
         for o in args.out:
             host, _, port = o.rpartition(":")
             ap += ["--out", f"{host or '127.0.0.1'}:{int(port) + i}"]
+    if args.zenoh:
+        sitl += ["--zenoh", args.zenoh]
+        ap += ["--zenoh", args.zenoh]
     return [Child(f"sitl[{i}]", sitl), Child(f"autopilot[{i}]", ap)]
 
 
@@ -75,6 +80,9 @@ def main(argv: list[str] | None = None) -> int:
         print("qball-stack: --count must be in [1, 100]", file=sys.stderr)
         return 2
     kids: list[Child] = []
+    if args.zenoh:
+        kids.append(Child("router", [sys.executable, "-m", "gcs_tools.router", "--listen",
+                                     args.zenoh, "--log-level", args.log_level]))
     for i in range(args.count):
         kids += children_for(args, i)
     stopping = False

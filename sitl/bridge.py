@@ -427,7 +427,8 @@ class SitlBridge:
     ``run()`` blocks until :meth:`stop` (e.g. from a signal handler) and returns an exit code.
     """
 
-    def __init__(self, sim: Simulator, cfg: BridgeConfig = BridgeConfig()):
+    def __init__(self, sim: Simulator, cfg: BridgeConfig = BridgeConfig(), bus=None):
+        self.bus = bus  # sitl.bus.SimBus or None: truth/wind out, wind/gust commands in
         cfg.validate(sim.cfg.sim.physics_rate_hz)
         self.sim = sim
         self.cfg = cfg
@@ -670,11 +671,15 @@ class SitlBridge:
         now = time.monotonic()
         if now >= self._next_heartbeat:
             self._heartbeat(now)
+        if self.bus is not None:
+            self.bus.apply_pending(self.sim)  # also while sim time is frozen
         return answered
 
     def _step(self) -> None:
         s = self.sim.step_and_read(self._u, self._n_physics)
         self._steps += 1
+        if self.bus is not None:
+            self.bus.after_step(self.sim)
         # the truth row (state after the step, the command that made it) is written after the
         # next frame went out, off the lockstep's critical path; X, aux and u stay as they are
         # until the answer to that frame arrives

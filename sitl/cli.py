@@ -105,6 +105,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "sitl.truthlog.read_truth_log)")
     p.add_argument("--stop-at", type=_positive, default=None, metavar="S",
                    help="stop (exit code 0) when sim time reaches S seconds")
+    p.add_argument("--zenoh", default=None, metavar="ENDPOINT",
+                   help="publish truth/wind on the zenoh bus and take wind/gust commands from "
+                        "it (e.g. tcp/127.0.0.1:7447)")
     p.add_argument("--log-level", default="INFO",
                    choices=("DEBUG", "INFO", "WARNING", "ERROR"),
                    help="logging level (default INFO)")
@@ -183,7 +186,11 @@ def _run(args, holder: dict) -> int:
         return _error(str(exc))
     holder["sim"] = sim
     try:
-        bridge = SitlBridge(sim, bcfg)
+        bus = None
+        if args.zenoh:
+            from .bus import SimBus, SimBusSettings
+            bus = SimBus(bcfg.sysid, SimBusSettings(connect=(args.zenoh,)))
+        bridge = SitlBridge(sim, bcfg, bus=bus)
     except OSError as exc:
         log.error("%s", exc.strerror or exc)
         return 1
@@ -199,6 +206,8 @@ def _run(args, holder: dict) -> int:
         return bridge.run()
     finally:
         bridge.close()
+        if bridge.bus is not None:
+            bridge.bus.close()
         for sig, h in previous.items():
             signal.signal(sig, h)
 

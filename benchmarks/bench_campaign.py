@@ -1,0 +1,478 @@
+"""Campaign throughput over zenoh, memory over a long campaign, and the cost of the bus.
+
+Sections (all by default; or name them):
+
+``ceiling``   bare ``fly_paper`` loops, in 1 and in 2 processes at once, no zenoh: the most
+              flights/minute this machine can fly (the yardstick for the campaign numbers).
+``campaign``  ``qball-campaign run --grid paper --seeds N`` with ``--workers-local 1`` and ``2``
+              (fresh database each, embedded router): flights/minute steady (first to last
+              result) and end to end (command start to finish, worker start-up included).
+``paper``     the paper's comparison, 600 flights (100 seeds per cell), 2 local workers:
+              wall time of the whole command.
+``memory``    a long campaign (``--memory-jobs``, default 10,000) with 2 local workers:
+              resident memory of the coordinator and of each worker sampled every 2 s, printed
+              at 0-100 % progress (flat = results stream to SQLite).
+``lockstep``  the real lockstep: ``sitl.bridge.SitlBridge`` and ``autopilot.app.Autopilot`` as
+              two processes over the MAVLink HIL link (unpaced, the paper's 35 s flight),
+              without and with both buses attached (truth and controller internals at 100 Hz
+              of sim time, a router and a subscriber): real-time factor and its change.
+``bus``       the in-process loop of one vehicle (estimator + cascade + 4 physics steps per
+              250 Hz step, unpaced, in-process: the fastest loop there is, so the worst case)
+              without a bus, with SimBus + AutopilotBus publishing truth and controller
+              internals at 100 Hz of sim time to a router with a subscriber process, and with
+              the router absent: real-time factor and overhead (of ``--repeat``
+              alternating trials; the least disturbed run of each).
+
+    python benchmarks/bench_campaign.py [ceiling|campaign|paper|memory|bus|lockstep ...]
+           [--seeds 50] [--memory-jobs 10000] [--memory-duration 35] [--repeat 7]
+
+This machine class is noisy (2 cores, shared): each section prints the load average next to
+its figures.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import os
+import socket
+import sqlite3
+import statistics
+import subprocess
+import sys
+import tempfile
+import textwrap
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+
+def _load() -> str:
+    try:
+        return "load %.2f %.2f %.2f" % os.getloadavg()
+    except OSError:
+        return "load ?"
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+# --- ceiling ------------------------------------------------------------------------------------
+
+def _bare_loop(n: int, offset: int, out) -> None:
+    from gcs_tools.inprocess import fly_paper
+
+    fly_paper("rbf", "weak", 0, duration_s=0.2)
+    t0 = time.perf_counter()
+    for k in range(n):
+        fly_paper(("bks", "adp", "rbf")[k % 3], ("weak", "strong")[k % 2], offset + k)
+    out.put(time.perf_counter() - t0)
+
+
+def bench_ceiling(n: int) -> dict:
+    ctx = mp.get_context("spawn")
+    res = {}
+    for procs in (1, 2):
+        q = ctx.Queue()
+        ps = [ctx.Process(target=_bare_loop, args=(n, 1000 * i, q)) for i in range(procs)]
+        for p in ps:
+            p.start()
+        walls = [q.get(timeout=600) for _ in ps]
+        for p in ps:
+            p.join(60)
+        fpm = 60.0 * n * procs / max(walls)
+        res[procs] = fpm
+        print(f"ceiling: {procs} process(es) x {n} bare fly_paper flights: "
+              f"{fpm:7.0f} flights/min ({max(walls) / n:.3f} s per flight per process); {_load()}")
+    return res
+
+
+# --- campaigns ----------------------------------------------------------------------------------
+
+def _start_router(port: int) -> subprocess.Popen:
+    """A qball-router on 127.0.0.1:port, once it accepts connections (bounded: 20 s)."""
+    p = subprocess.Popen([sys.executable, "-m", "gcs_tools.router", "--listen",
+                          f"tcp/127.0.0.1:{port}", "--log-level", "WARNING"], cwd=REPO)
+    deadline = time.monotonic() + 20
+    while time.monotonic() < deadline:
+        with socket.socket() as s:
+            if s.connect_ex(("127.0.0.1", port)) == 0:
+                return p
+        time.sleep(0.05)
+    p.kill()
+    raise RuntimeError(f"the router on port {port} did not come up")
+
+
+def run_campaign(tmp: Path, tag: str, workers: int, *args: str, timeout_s: float = 3600.0,
+                 sampler=None) -> dict:
+    db, out = tmp / f"{tag}.sqlite", tmp / f"out-{tag}"
+    ep = f"tcp/127.0.0.1:{_free_port()}"
+    argv = [sys.executable, "-m", "gcs_tools.campaign", "run", "--db", str(db), "--out", str(out),
+            "--workers-local", str(workers), "--listen", ep, "--quiet", "--no-plots",
+            "--name", tag, *args]
+    t0 = time.monotonic()
+    with open(tmp / f"{tag}.log", "wb") as logf:
+        p = subprocess.Popen(argv, cwd=REPO, stdout=logf, stderr=subprocess.STDOUT)
+        try:
+            if sampler is not None:
+                sampler(p, db)
+            rc = p.wait(timeout=timeout_s)
+        finally:
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+    wall = time.monotonic() - t0
+    if rc != 0:
+        tail = (tmp / f"{tag}.log").read_text()[-2000:]
+        raise RuntimeError(f"campaign {tag} failed ({rc}): {tail}")
+    run = json.loads((out / "summary.json").read_text())["run"]
+    run["command_wall_s"] = wall
+    return run
+
+
+def bench_campaign(tmp: Path, seeds: int) -> dict:
+    res = {}
+    for workers in (1, 2):
+        run = run_campaign(tmp, f"w{workers}", workers, "--grid", "paper", "--seeds", str(seeds))
+        n = run["flights_new"]
+        res[workers] = run
+        print(f"campaign: {n} flights, {workers} local worker(s): "
+              f"{run['flights_per_min_steady'] or 0:7.0f} flights/min steady, "
+              f"{60.0 * n / run['command_wall_s']:7.0f} end to end "
+              f"({run['command_wall_s']:.1f} s for the whole command); {_load()}")
+    return res
+
+
+def bench_paper(tmp: Path) -> dict:
+    run = run_campaign(tmp, "paper600", 2, "--grid", "paper", "--seeds", "100")
+    print(f"paper comparison: {run['flights_new']} flights (6 cells x 100 seeds) with 2 local "
+          f"workers in {run['command_wall_s']:.1f} s (whole command; "
+          f"{run['flights_per_min_steady'] or 0:.0f} flights/min steady); {_load()}")
+    return run
+
+
+# --- memory -------------------------------------------------------------------------------------
+
+def _rss_kib(pid: int) -> int | None:
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1])
+    except OSError:
+        return None
+    return None
+
+
+def _children(pid: int) -> list[int]:
+    try:
+        return [int(x) for x in Path(f"/proc/{pid}/task/{pid}/children").read_text().split()]
+    except OSError:
+        return []
+
+
+def bench_memory(tmp: Path, jobs: int, duration_s: float) -> list[tuple]:
+    seeds = max(1, -(-jobs // 6))
+    samples: list[tuple] = []
+
+    def sampler(p: subprocess.Popen, db: Path) -> None:
+        while p.poll() is None:
+            time.sleep(2.0)
+            done = total = 0
+            try:
+                con = sqlite3.connect(f"file:{db}?mode=ro", uri=True, timeout=5.0)
+                row = con.execute("SELECT SUM(state='done'), COUNT(*) FROM jobs").fetchone()
+                con.close()
+                done, total = int(row[0] or 0), int(row[1] or 0)
+            except sqlite3.Error:
+                pass
+            kids = [c for c in _children(p.pid)]
+            samples.append((time.monotonic(), done, total, _rss_kib(p.pid),
+                            [_rss_kib(c) for c in kids]))
+
+    run = run_campaign(tmp, "memory", 2, "--grid", "paper", "--seeds", str(seeds),
+                       "--duration", str(duration_s), timeout_s=6 * 3600, sampler=sampler)
+    print(f"memory: {run['flights_new']} jobs ({duration_s:g} s flights), 2 local workers, "
+          f"{run['command_wall_s']:.0f} s; resident memory (MiB):")
+    print("   progress  coordinator  workers")
+    marks = [0.02, 0.1, 0.25, 0.5, 0.75, 0.9, 1.0]
+    shown = set()
+    for t, done, total, c_rss, w_rss in samples:
+        if not total or c_rss is None:
+            continue
+        frac = done / total
+        for m in marks:
+            if frac >= m and m not in shown:
+                shown.add(m)
+                ws = " ".join(f"{r / 1024:6.1f}" for r in w_rss if r)
+                print(f"   {100 * frac:6.1f} %  {c_rss / 1024:9.1f}    {ws}")
+    return samples
+
+
+# --- bus overhead -------------------------------------------------------------------------------
+
+SUBSCRIBER = textwrap.dedent("""
+    import sys, time
+    from gcs_tools.bus_common import open_session
+    s = open_session("client", [sys.argv[1]])
+    n = [0]
+    subs = [s.declare_subscriber("qball/**", lambda x: n.__setitem__(0, n[0] + 1))]
+    time.sleep(float(sys.argv[2]))
+    print(n[0], flush=True)
+    s.close()
+""")
+
+
+def _lockstep(n_steps: int, buses=()) -> float:
+    from autopilot.control.params import variant_gains
+    from autopilot.core import FlightCore
+    from autopilot.trajectory import paper_reference
+    from gcs_tools.inprocess import paper_config
+    from sitl.simulation import Simulator
+
+    sim = Simulator(paper_config("strong", 0))
+    core = FlightCore(variant_gains("rbf"), 250.0)
+    R = core.R
+    s = sim.read_sensor_array()
+    sb = ab = None
+    if buses:
+        sb, ab = buses
+    t0 = time.perf_counter()
+    for _ in range(n_steps):
+        t = sim.t_s
+        paper_reference(t, 0.0, 0.0, R)
+        ok = core.step(s, R, True)
+        if ab is not None:
+            ab.publish_step(t, core, armed=True, est_ok=ok)
+        s = sim.step_and_read(core.u, 4)
+        if sb is not None:
+            sb.after_step(sim)
+    return time.perf_counter() - t0
+
+
+def bench_bus(repeat: int) -> dict:
+    from autopilot.bus import AutopilotBus, AutopilotBusSettings
+    from sitl.bus import SimBus, SimBusSettings
+
+    n = 8750  # the paper's 35 s flight at 250 Hz
+    port = _free_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    router = _start_router(port)
+    sub = None
+    res = {}
+    try:
+        sub = subprocess.Popen([sys.executable, "-c", SUBSCRIBER, ep, "600"], cwd=REPO,
+                               stdout=subprocess.PIPE)
+        time.sleep(1.5)
+        _lockstep(500)
+        for label, connect in (("router + subscriber", ep),
+                               ("router absent", f"tcp/127.0.0.1:{_free_port()}")):
+            sb = SimBus(1, SimBusSettings(connect=(connect,)))
+            ab = AutopilotBus(1, AutopilotBusSettings(connect=(connect,)))
+            if connect == ep:
+                sb.wait_connected(10)
+                ab.wait_connected(10)
+            base, with_bus, cpu_b, cpu_w = [], [], [], []
+            for _ in range(repeat):
+                c0 = time.process_time()
+                base.append(_lockstep(n))
+                c1 = time.process_time()
+                with_bus.append(_lockstep(n, (sb, ab)))
+                c2 = time.process_time()
+                cpu_b.append(c1 - c0)
+                cpu_w.append(c2 - c1)
+            b, w = min(base), min(with_bus)  # the least disturbed runs
+            cb, cw = min(cpu_b), min(cpu_w)
+            time.sleep(0.3)
+            st = sb.stats
+            sb.close()
+            ab.close()
+            res[label] = (35.0 / b, 35.0 / w, 100.0 * (w - b) / b)
+            print(f"bus ({label}): lockstep RTF {35.0 / b:6.1f} without, {35.0 / w:6.1f} with "
+                  f"truth + controller internals at 100 Hz -> overhead "
+                  f"{100.0 * (w - b) / b:+5.1f} %"
+                  f"; CPU time {100.0 * (cw - cb) / cb:+5.1f} %"
+                  f" (truth samples {st.truth_samples}, published {st.truth_published}, "
+                  f"dropped {st.truth_dropped}); {_load()}")
+    finally:
+        for p in (sub, router):
+            if p is not None and p.poll() is None:
+                p.kill()
+                p.wait()
+    return res
+
+
+LOCKSTEP_SITL = textwrap.dedent("""
+    import json, math, sys, time
+    from gcs_tools.inprocess import paper_config
+    from sitl.bridge import BridgeConfig, SitlBridge
+    from sitl.bus import SimBus, SimBusSettings
+    from sitl.simulation import Simulator
+    hil_port, sim_port, ep = int(sys.argv[1]), int(sys.argv[2]), sys.argv[3]
+    sim = Simulator(paper_config("strong", 0))
+    bus = None if ep == "none" else SimBus(1, SimBusSettings(connect=(ep,)))
+    if bus is not None:
+        bus.wait_connected(10.0)
+    t_first = []
+
+    class Bridge(SitlBridge):          # the attach point proposed for sitl/bridge.py
+        def _step(self):
+            super()._step()
+            if bus is not None:
+                bus.after_step(self.sim)
+            if not t_first:
+                t_first.append(time.perf_counter())
+
+    b = Bridge(sim, BridgeConfig(hil_port=hil_port, sim_port=sim_port, speed=math.inf,
+                                 stop_at_s=35.0))
+    cpu0 = time.process_time()
+    b.run()
+    wall = time.perf_counter() - t_first[0]
+    cpu = time.process_time() - cpu0  # every thread of this process (zenoh's too)
+    b.close()
+    stats = None if bus is None else dict(vars(bus.stats))
+    if bus is not None:
+        bus.close()
+    print(json.dumps({"rtf": (sim.t_s - 0.004) / wall, "wall_s": wall, "cpu_s": cpu,
+                      "bus": stats}), flush=True)
+""")
+
+LOCKSTEP_AUTOPILOT = textwrap.dedent("""
+    import json, math, sys, threading, time
+    from autopilot.app import Autopilot, AutopilotOptions
+    from autopilot.bus import AutopilotBus, AutopilotBusSettings
+    hil_port, gcs_port, out_port = int(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3])
+    ep = sys.argv[4]
+    bus = None if ep == "none" else AutopilotBus(1, AutopilotBusSettings(connect=(ep,)))
+
+    class App(Autopilot):              # the attach point proposed for autopilot/app.py
+        def control_step(self):
+            super().control_step()
+            if bus is not None:
+                bus.publish_step(self.last_t_s, self.core, armed=self.commander.armed,
+                                 est_ok=self.est_ok)
+
+    ap = App(AutopilotOptions(sitl_port=hil_port, gcs_port=gcs_port,
+                              gcs_outputs=[("127.0.0.1", out_port)], experiment="paper",
+                              speed_factor=math.inf))
+    stop = threading.Event()
+    timer = threading.Timer(float(sys.argv[5]), stop.set)
+    timer.daemon = True
+    timer.start()
+    cpu0 = time.process_time()
+    try:
+        ap.run(stop, max_steps=8750)  # the 35 s flight
+    finally:
+        cpu = time.process_time() - cpu0
+        if bus is not None:
+            bus.close()
+    print(json.dumps({"cpu_s": cpu}), flush=True)
+""")
+
+
+def _udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def bench_lockstep(repeat: int) -> dict:
+    """qball-sitl's bridge + the autopilot app over the MAVLink HIL link in lockstep (unpaced),
+    35 s of the paper's flight, without and with both buses (truth + internals at 100 Hz)."""
+    port = _free_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    router = _start_router(port)
+    sub = subprocess.Popen([sys.executable, "-c", SUBSCRIBER, ep, "3600"], cwd=REPO,
+                           stdout=subprocess.DEVNULL)
+    rtf: dict[str, list[float]] = {"none": [], "bus": []}
+    cpu: dict[str, list[float]] = {"none": [], "bus": []}
+    cpu_sitl: dict[str, list[float]] = {"none": [], "bus": []}
+    last = None
+    try:
+        time.sleep(1.5)
+        for _ in range(repeat):
+            for mode in ("none", "bus"):
+                hil, simp, gcs, out = _udp_port(), _udp_port(), _udp_port(), _udp_port()
+                target = "none" if mode == "none" else ep
+                sitl = subprocess.Popen([sys.executable, "-c", LOCKSTEP_SITL, str(hil), str(simp),
+                                         target], cwd=REPO, stdout=subprocess.PIPE,
+                                        stderr=subprocess.DEVNULL)
+                time.sleep(1.0)
+                ap = subprocess.Popen([sys.executable, "-c", LOCKSTEP_AUTOPILOT, str(hil), str(gcs),
+                                       str(out), target, "120"], cwd=REPO,
+                                      stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)
+                try:
+                    line = sitl.communicate(timeout=180)[0].decode().strip().splitlines()[-1]
+                    ap_line = ap.communicate(timeout=60)[0].decode().strip().splitlines()[-1]
+                finally:
+                    for p in (sitl, ap):
+                        if p.poll() is None:
+                            p.kill()
+                            p.wait()
+                res = json.loads(line)
+                rtf[mode].append(res["rtf"])
+                cpu[mode].append(res["cpu_s"] + json.loads(ap_line)["cpu_s"])
+                cpu_sitl[mode].append(res["cpu_s"])
+                if mode == "bus":
+                    last = res["bus"]
+    finally:
+        for p in (sub, router):
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+    a, b = statistics.median(rtf["none"]), statistics.median(rtf["bus"])
+    ca, cb = statistics.median(cpu["none"]), statistics.median(cpu["bus"])
+    best_a, best_b = max(rtf["none"]), max(rtf["bus"])
+    print(f"lockstep, least disturbed runs: RTF {best_a:.1f} without, {best_b:.1f} with the bus "
+          f"({100.0 * (best_a - best_b) / best_a:+.1f} %); CPU per flight {min(cpu['none']):.2f} s"
+          f" -> {min(cpu['bus']):.2f} s "
+          f"({100.0 * (min(cpu['bus']) - min(cpu['none'])) / min(cpu['none']):+.1f} %)")
+    print(f"lockstep (bridge + autopilot over MAVLink HIL, unpaced, 35 s): RTF {a:.1f} without "
+          f"the bus, {b:.1f} with truth + controller internals at 100 Hz on the bus "
+          f"({100.0 * (a - b) / a:+.1f} %; runs {[round(x, 1) for x in rtf['none']]} / "
+          f"{[round(x, 1) for x in rtf['bus']]}); CPU time of both processes per flight "
+          f"{ca:.2f} s -> {cb:.2f} s ({100.0 * (cb - ca) / ca:+.1f} %; the SITL's "
+          f"{statistics.median(cpu_sitl['none']):.2f} s -> "
+          f"{statistics.median(cpu_sitl['bus']):.2f} s); truth published "
+          f"{last and last['truth_published']}, dropped {last and last['truth_dropped']}; "
+          f"{_load()}")
+    return {"none": a, "bus": b}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    names = ["ceiling", "campaign", "paper", "memory", "bus", "lockstep"]
+    ap.add_argument("sections", nargs="*", default=names, choices=names)
+    ap.add_argument("--seeds", type=int, default=50,
+                    help="seeds per cell for 'campaign' (x6 flights)")
+    ap.add_argument("--ceiling-flights", type=int, default=40)
+    ap.add_argument("--memory-jobs", type=int, default=10_000)
+    ap.add_argument("--memory-duration", type=float, default=35.0, metavar="S",
+                    help="flight length of the memory campaign, sim s (default 35)")
+    ap.add_argument("--repeat", type=int, default=7)
+    args = ap.parse_args(argv)
+    os.environ.setdefault("PYTHONPATH", str(REPO))
+    with tempfile.TemporaryDirectory(prefix="bench-campaign-") as d:
+        tmp = Path(d)
+        for section in args.sections:
+            if section == "ceiling":
+                bench_ceiling(args.ceiling_flights)
+            elif section == "campaign":
+                bench_campaign(tmp, args.seeds)
+            elif section == "paper":
+                bench_paper(tmp)
+            elif section == "memory":
+                bench_memory(tmp, args.memory_jobs, args.memory_duration)
+            elif section == "bus":
+                bench_bus(args.repeat)
+            elif section == "lockstep":
+                bench_lockstep(max(1, args.repeat // 2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

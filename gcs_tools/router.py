@@ -1,0 +1,95 @@
+"""``qball-router``: the zenoh router of a fleet or a campaign (a Python session in router mode;
+no separate zenohd is needed).
+
+    qball-router [--listen tcp/127.0.0.1:7447 ...] [--connect tcp/OTHER:7447 ...]
+                 [--duration S] [--log-level LEVEL]
+
+Everything on the bus joins it with an explicit endpoint (multicast scouting is off, on the
+router and on every session of this project). The default listens on loopback only; to take
+workers or observers from other machines listen on an interface they can reach, e.g.
+``--listen tcp/0.0.0.0:7447`` (the bus has no authentication: only on a trusted network).
+Exit codes: 0 after SIGINT/SIGTERM or ``--duration``, 1 when it cannot listen (port taken),
+2 for a bad command line.
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+import threading
+import time
+
+from .bus_common import DEFAULT_ENDPOINT, open_session, parse_endpoint
+
+PROG = "qball-router"
+log = logging.getLogger("gcs_tools.router")
+
+
+def start_router(listen, connect=()):
+    """Open a router-mode session listening on ``listen`` (and joining the routers in
+    ``connect``). The caller closes it. Raises ``zenoh.ZError`` when it cannot listen."""
+    return open_session("router", connect=connect, listen=listen)
+
+
+def _endpoint(text: str) -> str:
+    try:
+        return parse_endpoint(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog=PROG,
+        description="zenoh router for qball fleets (qball/<sysid>/...) and campaigns "
+                    "(qball/campaign/...). Sessions join it with --connect ENDPOINT.",
+        epilog="Two machines: on A 'qball-router --listen tcp/0.0.0.0:7447', on B "
+               "'qball-campaign worker --connect tcp/A:7447' (see docs/ZENOH.md).")
+    p.add_argument("--listen", type=_endpoint, action="append", default=None,
+                   metavar="ENDPOINT",
+                   help=f"endpoint to listen on (default {DEFAULT_ENDPOINT}; repeatable)")
+    p.add_argument("--connect", type=_endpoint, action="append", default=[], metavar="ENDPOINT",
+                   help="another router to join (repeatable)")
+    p.add_argument("--duration", type=float, default=None, metavar="S",
+                   help="stop after S wall seconds (default: until SIGINT/SIGTERM)")
+    p.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    try:
+        args = build_parser().parse_args(argv)
+    except SystemExit as exc:
+        return exc.code if isinstance(exc.code, int) else 2
+    logging.basicConfig(level=args.log_level,
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    listen = args.listen or [DEFAULT_ENDPOINT]
+    try:
+        session = start_router(listen, args.connect)
+    except Exception as exc:  # noqa: BLE001 - zenoh.ZError: e.g. the port is taken
+        print(f"{PROG}: error: cannot listen on {', '.join(listen)}: {exc}", file=sys.stderr)
+        return 1
+    stop = threading.Event()
+    previous = {}
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            previous[sig] = signal.signal(sig, lambda *_: stop.set())
+    log.info("zenoh router %s listening on %s%s", session.zid(), ", ".join(listen),
+             f", joined {', '.join(args.connect)}" if args.connect else "")
+    t_end = None if args.duration is None else time.monotonic() + args.duration
+    try:
+        while not stop.is_set():
+            if t_end is not None and time.monotonic() >= t_end:
+                break
+            stop.wait(0.2)
+    finally:
+        session.close()
+        for sig, h in previous.items():
+            signal.signal(sig, h)
+    log.info("router stopped")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,645 @@
+"""The simulator's zenoh edge: truth and wind out, wind and gust commands in.
+
+This is the only module in :mod:`sitl` that speaks zenoh (keys, schemas and settings: also
+``docs/ZENOH.md``). A :class:`SimBus` never blocks or slows its owner:
+
+* the constructor returns at once; a background thread opens the zenoh session (and keeps
+  retrying every ``retry_s`` while no router answers), so an absent or dead bus costs nothing
+  but that thread;
+* :meth:`SimBus.publish` (call it after every step) copies the raw state into a bounded
+  drop-oldest ring at ``truth_rate_hz`` of sim time (about 1 us per sample; a no-op
+  otherwise). The thread turns the ring into ``qball.truth/1`` batches and puts them, so a
+  slow, stalled or absent subscriber or router only ever drops the oldest samples (counted in
+  :attr:`SimBus.stats`);
+* commands arrive on zenoh's own threads, are validated there and queued (bounded); the owner
+  applies them between steps with :meth:`SimBus.apply_pending` (a no-op when nothing is queued),
+  so the simulator is only ever touched by its own thread. Each command is answered on the ack
+  key.
+
+Keys (``<sysid>`` = MAVLink system id 1+i of instance i)::
+
+    qball/<sysid>/sim/truth     qball.truth/1 (binary batch, below)      SITL -> anyone
+    qball/<sysid>/sim/wind      qball.wind/1 (JSON)                       SITL -> anyone
+    qball/<sysid>/sim/cmd/wind  qball.cmd.wind/1 (JSON)                   anyone -> SITL
+    qball/<sysid>/sim/cmd/gust  qball.cmd.gust/1 (JSON)                   anyone -> SITL
+    qball/<sysid>/sim/ack       qball.ack/1 (JSON), one per command       SITL -> anyone
+    qball/<sysid>/sim/alive     liveliness token while the bus is up
+
+Frames and units: README "Conventions" (world ENU z up, body FLU, SI; wind directions are
+``direction_to_deg``, the direction the air moves toward, from +x toward +y, as in
+:meth:`Simulator.set_wind`; MAVLink's compass "from" convention stays in :mod:`sitl.bridge`).
+
+Binary batch (``qball.truth/1``): one byte ``n`` = length of the schema name, the schema name in
+ASCII, ``<HH`` (number of records, float64 values per record), then the records as
+little-endian float64, each laid out as :data:`TRUTH_FIELDS` (38 values). A reader must check the
+schema name and may ignore values past the ones it knows (a later ``/1`` may append fields; a
+change of meaning bumps the version).
+
+JSON payloads carry ``"schema"``. Commands::
+
+    {"schema": "qball.cmd.wind/1", "id": "w1", "mean_speed_m_s": 6.7, "direction_to_deg": 30.0,
+     "turbulence_scale": 1.0, "onset_s": 0.0}                       # any non-empty subset
+    {"schema": "qball.cmd.gust/1", "id": "g1", "peak_m_s": 3.0, "direction_to_deg": 90.0,
+     "rise_s": 0.5, "hold_s": 1.0, "delay_s": 0.0}                  # or "start_s" (sim time)
+
+``id`` is optional (a string the ack echoes). Reliable delivery: publishers of commands should
+use ``Reliability.RELIABLE`` and ``CongestionControl.BLOCK`` (``gcs_tools.bus_common`` does) and
+may wait for the ack; this module publishes everything with BLOCK from its own thread (a
+blocked put stalls only that thread; the ring then drops the oldest samples).
+"""
+from __future__ import annotations
+
+import collections
+import json
+import logging
+import math
+import struct
+import threading
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from . import layout as ly
+
+log = logging.getLogger(__name__)
+
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+
+SCHEMA_TRUTH = "qball.truth/1"
+SCHEMA_WIND = "qball.wind/1"
+SCHEMA_CMD_WIND = "qball.cmd.wind/1"
+SCHEMA_CMD_GUST = "qball.cmd.gust/1"
+SCHEMA_ACK = "qball.ack/1"
+
+#: (name, number of float64 values) of one ``qball.truth/1`` record, in wire order.
+TRUTH_FIELDS: tuple[tuple[str, int], ...] = (
+    ("t_s", 1),                   # sim time, s
+    ("pos_enu_m", 3),             # vehicle reference point, world ENU
+    ("vel_enu_m_s", 3),
+    ("accel_enu_m_s2", 3),        # kinematic acceleration (gravity not included)
+    ("quat_wxyz", 4),             # body FLU -> world ENU, scalar first
+    ("omega_flu_rad_s", 3),       # body rates
+    ("thrust_n", 4),              # rotors 1..4 (README rotor numbering)
+    ("payload_pos_enu_m", 3),
+    ("payload_vel_enu_m_s", 3),
+    ("alpha_rad", 1),             # swing angles (README "payload swing")
+    ("beta_rad", 1),
+    ("swing_rad", 1),             # total rope angle from the vertical
+    ("rope_tension_n", 1),
+    ("wind_enu_m_s", 3),          # air velocity at the vehicle (mean + turbulence + gusts)
+    ("mean_wind_enu_m_s", 3),
+    ("flags", 1),                 # bit 0 rope taut, 1 vehicle on ground, 2 payload on ground
+)
+TRUTH_SLICES: dict[str, slice] = {}
+_o = 0
+for _name, _n in TRUTH_FIELDS:
+    TRUTH_SLICES[_name] = slice(_o, _o + _n)
+    _o += _n
+TRUTH_WIDTH = _o
+del _o, _name, _n
+FLAG_ROPE_TAUT = 1
+FLAG_ON_GROUND = 2
+FLAG_PAYLOAD_ON_GROUND = 4
+
+WIND_COMMAND_KEYS = ("mean_speed_m_s", "direction_to_deg", "turbulence_scale", "onset_s")
+GUST_COMMAND_KEYS = ("peak_m_s", "direction_to_deg", "rise_s", "hold_s", "delay_s", "start_s")
+GUST_DEFAULTS = {"rise_s": 0.5, "hold_s": 1.0}
+WIND_MAX_WALL_HZ = 20.0  # wind messages per wall second at most (faster-than-real-time runs)
+MAX_BATCH_RECORDS = 256  # records per put (a larger backlog goes out in several puts)
+
+_COUNTS = struct.Struct("<HH")
+
+
+# --- payload encoding --------------------------------------------------------------------------
+
+def encode_batch(schema: str, records: np.ndarray) -> bytes:
+    """The binary batch layout shared by the high-rate streams (module docstring)."""
+    name = schema.encode("ascii")
+    rec = np.ascontiguousarray(records, dtype="<f8")
+    n, width = rec.shape
+    return bytes((len(name),)) + name + _COUNTS.pack(n, width) + rec.tobytes()
+
+
+def decode_batch(payload: bytes, schema: str) -> np.ndarray:
+    """(n, width) float64 records of a binary batch; ValueError when it is not ``schema``."""
+    data = bytes(payload)
+    if not data:
+        raise ValueError("empty payload")
+    k = data[0]
+    got = data[1:1 + k].decode("ascii", "replace")
+    if got != schema:
+        raise ValueError(f"payload schema is {got!r}, expected {schema!r}")
+    off = 1 + k
+    if len(data) < off + _COUNTS.size:
+        raise ValueError("truncated batch header")
+    n, width = _COUNTS.unpack_from(data, off)
+    off += _COUNTS.size
+    if len(data) != off + 8 * n * width:
+        raise ValueError(f"batch of {n} x {width} values has {len(data) - off} bytes")
+    return np.frombuffer(data, dtype="<f8", offset=off).reshape(n, width)
+
+
+def decode_truth(payload: bytes) -> list[dict]:
+    """The records of a ``qball.truth/1`` payload as dicts (arrays for the vector fields)."""
+    rec = decode_batch(payload, SCHEMA_TRUTH)
+    if rec.shape[1] < TRUTH_WIDTH:
+        raise ValueError(f"{SCHEMA_TRUTH} records need {TRUTH_WIDTH} values, got {rec.shape[1]}")
+    out = []
+    for row in rec:
+        d = {}
+        for name, n in TRUTH_FIELDS:
+            s = TRUTH_SLICES[name]
+            d[name] = float(row[s.start]) if n == 1 else row[s].copy()
+        d["flags"] = int(d["flags"])
+        out.append(d)
+    return out
+
+
+def _direct_columns() -> tuple[tuple[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]:
+    """((record columns, state columns), (record columns, aux columns)) of the fields that
+    are copied as they are."""
+    S = TRUTH_SLICES
+    from_x = (("pos_enu_m", ly.X_POS), ("vel_enu_m_s", ly.X_VEL), ("quat_wxyz", ly.X_QUAT),
+              ("omega_flu_rad_s", ly.X_OMEGA), ("thrust_n", ly.X_THRUST),
+              ("payload_pos_enu_m", ly.X_PPOS), ("payload_vel_enu_m_s", ly.X_PVEL))
+    from_a = (("accel_enu_m_s2", ly.A_ACCEL), ("rope_tension_n", ly.A_TENSION),
+              ("wind_enu_m_s", ly.A_WIND), ("mean_wind_enu_m_s", ly.A_MEAN_WIND))
+    out = []
+    for pairs in (from_x, from_a):
+        dst, src = [], []
+        for name, first in pairs:
+            sl = S[name]
+            dst.extend(range(sl.start, sl.stop))
+            src.extend(range(first, first + sl.stop - sl.start))
+        out.append((np.array(dst), np.array(src)))
+    return out[0], out[1]
+
+
+(_X_DST, _X_SRC), (_A_DST, _A_SRC) = _direct_columns()
+_ALPHA, _BETA, _SWING, _FLAGS = (TRUTH_SLICES[k].start for k in
+                                 ("alpha_rad", "beta_rad", "swing_rad", "flags"))
+
+
+def truth_records(X: np.ndarray, A: np.ndarray, dt_s: float, ground: bool) -> np.ndarray:
+    """Wire records (n, TRUTH_WIDTH) from n raw samples: state vectors ``X`` (n, N_STATE) and
+    auxiliary outputs ``A`` (n, N_AUX) as the simulator holds them (vectorised)."""
+    out = np.empty((X.shape[0], TRUTH_WIDTH))
+    out[:, _X_DST] = X[:, _X_SRC]
+    out[:, _A_DST] = A[:, _A_SRC]
+    out[:, 0] = X[:, ly.X_STEP] * dt_s
+    d = X[:, ly.X_PPOS:ly.X_PPOS + 3] - X[:, ly.X_POS:ly.X_POS + 3]
+    dist = np.sqrt(np.einsum("ij,ij->i", d, d))
+    ok = dist >= 1e-9
+    alpha = np.where(ok, np.arctan2(d[:, 1], -d[:, 2]), 0.0)
+    beta = np.where(ok, np.arcsin(np.clip(d[:, 0] / np.where(ok, dist, 1.0), -1.0, 1.0)), 0.0)
+    out[:, _ALPHA] = alpha
+    out[:, _BETA] = beta
+    out[:, _SWING] = np.arccos(np.clip(np.cos(alpha) * np.cos(beta), -1.0, 1.0))
+    flags = (A[:, ly.A_TAUT] > 0.5) * FLAG_ROPE_TAUT
+    if ground:
+        flags = (flags + (X[:, ly.X_POS + 2] <= 1e-9) * FLAG_ON_GROUND
+                 + (X[:, ly.X_PPOS + 2] <= 1e-9) * FLAG_PAYLOAD_ON_GROUND)
+    out[:, _FLAGS] = flags
+    return out
+
+
+def parse_command(kind: str, payload: bytes) -> dict:
+    """Validate a command payload (``kind`` = "wind" or "gust", the last key chunk). Returns
+    ``{"kind", "id", "args"}``; ValueError names what is wrong. Ranges are checked by the
+    simulator when the command is applied."""
+    try:
+        msg = json.loads(bytes(payload).decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ValueError(f"command is not JSON: {exc}") from None
+    if not isinstance(msg, dict):
+        raise ValueError("command must be a JSON object")
+    cid = msg.get("id")
+    if cid is not None and (not isinstance(cid, str) or len(cid) > 64):
+        raise ValueError("id must be a string of at most 64 characters")
+    schemas = {"wind": (SCHEMA_CMD_WIND, WIND_COMMAND_KEYS),
+               "gust": (SCHEMA_CMD_GUST, GUST_COMMAND_KEYS)}
+    if kind not in schemas:
+        raise ValueError(f"unknown command key .../cmd/{kind} (known: wind, gust)")
+    schema, keys = schemas[kind]
+    if msg.get("schema") != schema:
+        raise ValueError(f"schema must be {schema!r}, got {msg.get('schema')!r}")
+    args = {}
+    for k, v in msg.items():
+        if k in ("schema", "id"):
+            continue
+        if k not in keys:
+            raise ValueError(f"{schema}: unknown field {k!r} (known: {', '.join(keys)})")
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            raise ValueError(f"{schema}: {k} must be a finite number, got {v!r}")
+        args[k] = float(v)
+    if kind == "wind" and not args:
+        raise ValueError(f"{schema}: give at least one of {', '.join(WIND_COMMAND_KEYS)}")
+    if kind == "gust":
+        for k in ("peak_m_s", "direction_to_deg"):
+            if k not in args:
+                raise ValueError(f"{schema}: {k} is required")
+        if "delay_s" in args and "start_s" in args:
+            raise ValueError(f"{schema}: give delay_s or start_s, not both")
+        if args.get("delay_s", 0.0) < 0.0:
+            raise ValueError(f"{schema}: delay_s must be >= 0, got {args['delay_s']}")
+        for k, v in GUST_DEFAULTS.items():
+            args.setdefault(k, v)
+    return {"kind": kind, "id": cid, "args": args}
+
+
+# --- the bus ------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class SimBusSettings:
+    """Settings of :class:`SimBus` (rates in sim time unless named wall)."""
+    connect: tuple[str, ...] = (DEFAULT_ENDPOINT,)  # explicit endpoints, e.g. a qball-router
+    mode: str = "client"  # "client" (joins a router) or "peer"
+    truth_rate_hz: float = 100.0  # truth samples per second of sim time
+    wind_rate_hz: float = 10.0  # wind messages per second of sim time (and after each command)
+    max_truth_wall_hz: float | None = None  # optional cap in wall time (None: every sample)
+    ring_samples: int = 4096  # truth samples buffered for the publisher thread (drop-oldest)
+    command_queue: int = 64  # commands waiting for apply_pending (further ones are refused)
+    flush_s: float = 0.05  # publisher thread period, wall s (batches of 50 ms at most)
+    retry_s: float = 2.0  # session (re)open interval while no router answers, wall s
+
+    def validate(self) -> None:
+        if self.mode not in ("client", "peer"):
+            raise ValueError(f"mode must be 'client' or 'peer', got {self.mode!r}")
+        if not self.connect:
+            raise ValueError("connect needs at least one endpoint, e.g. tcp/127.0.0.1:7447")
+        for name in ("truth_rate_hz", "wind_rate_hz", "flush_s", "retry_s"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be > 0, got {v!r}")
+        if self.max_truth_wall_hz is not None and not self.max_truth_wall_hz > 0:
+            raise ValueError(f"max_truth_wall_hz must be > 0 or None, "
+                             f"got {self.max_truth_wall_hz!r}")
+        for name in ("ring_samples", "command_queue"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+
+
+@dataclass
+class SimBusStats:
+    truth_samples: int = 0  # samples taken by publish()
+    truth_published: int = 0  # samples put on the bus
+    truth_dropped: int = 0  # ring overflow or no session: never sent
+    wind_published: int = 0
+    commands_received: int = 0
+    commands_applied: int = 0
+    commands_rejected: int = 0
+    publish_errors: int = 0
+    session_opens: int = 0
+    extra: dict = field(default_factory=dict)
+
+
+def open_session(mode: str, connect, listen=()):
+    """A zenoh session with explicit endpoints and multicast scouting off (peers listen on
+    loopback only unless ``listen`` says otherwise)."""
+    import zenoh
+
+    cfg = zenoh.Config()
+    cfg.insert_json5("mode", json.dumps(mode))
+    cfg.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    if listen or mode == "peer":
+        cfg.insert_json5("listen/endpoints", json.dumps(list(listen) or ["tcp/127.0.0.1:0"]))
+    cfg.insert_json5("scouting/multicast/enabled", "false")
+    return zenoh.open(cfg)
+
+
+class SimBus:
+    """Zenoh publisher/command receiver for one simulator (see the module docstring).
+
+    >>> bus = SimBus(sysid=1)                       # returns at once, connects in the background
+    >>> while flying:
+    ...     sim.step_and_read(u, 4)
+    ...     bus.after_step(sim)                     # = bus.publish(sim); bus.apply_pending(sim)
+    >>> bus.close()
+    """
+
+    def __init__(self, sysid: int = 1, settings: SimBusSettings | None = None, *,
+                 enabled: bool = True):
+        self.sysid = int(sysid)
+        self.settings = settings or SimBusSettings()
+        self.settings.validate()
+        self.enabled = enabled
+        self.stats = SimBusStats()
+        s = self.settings
+        self.prefix = f"qball/{self.sysid}/sim"
+        # single-producer ring of raw samples (the owner writes, the bus thread reads)
+        self._n = s.ring_samples
+        self._ring_x = np.zeros((self._n, ly.N_STATE))
+        self._ring_a = np.zeros((self._n, ly.N_AUX))
+        self._w = 0  # samples written (monotonic)
+        self._r = 0  # samples consumed
+        self._countdown = 0  # calls of publish() until the next check
+        self._armed = 0  # the countdown last set
+        self._due = 0.0  # physics step of the next sample
+        self._last_check = 0.0
+        self._last_sample = -1.0
+        self._truth_every = None  # physics steps between samples, from the first sim seen
+        self._wind_every = None
+        self._next_wind_step = -1.0
+        self._next_wind_wall = 0.0
+        self._wall_period = (1.0 / s.max_truth_wall_hz) if s.max_truth_wall_hz else 0.0
+        self._next_wall = 0.0
+        self._dt_s = None
+        self._ground = True
+        self._wind_msgs: collections.deque = collections.deque(maxlen=4)
+        self._commands: collections.deque = collections.deque()
+        self._acks: collections.deque = collections.deque(maxlen=256)
+        self._stop = threading.Event()
+        self._connected = threading.Event()
+        self._thread = None
+        if enabled:
+            self._thread = threading.Thread(target=self._run, name=f"sim-bus-{self.sysid}",
+                                            daemon=True)
+            self._thread.start()
+
+    # --- owner thread (hot path) ---------------------------------------------------------------
+    @property
+    def connected(self) -> bool:
+        return self._connected.is_set()
+
+    def wait_connected(self, timeout_s: float) -> bool:
+        """Wait (wall clock, bounded) until the session is open; True when it is."""
+        return self._connected.wait(timeout_s)
+
+    def publish(self, sim) -> None:
+        """Take a truth sample if one is due (``truth_rate_hz`` of sim time); call it after
+        every step. Cheap: a countdown of calls between samples (about 0.1 us), a copy of the
+        raw state into the ring when a sample is due (about 1 us)."""
+        self._countdown -= 1
+        if self._countdown > 0:
+            return
+        self._check(sim)
+
+    def _check(self, sim) -> None:
+        if not self.enabled:
+            self._countdown = 1 << 62
+            return
+        step = float(sim.X[ly.X_STEP])
+        if self._truth_every is None:
+            self._attach(sim)
+            self._due = self._next_wind_step = step
+            self._last_check = step
+        # physics steps per call since the last check: how many calls until the next due time
+        per_call = (step - self._last_check) / self._armed if self._armed else 0.0
+        self._last_check = step
+        if step < self._last_sample:  # sim time went back (simulator reset): restart the grid
+            self._due = self._next_wind_step = step
+        elif step > self._due + self._truth_every:  # a jump forward: restart the grid too
+            self._due = step
+        if step < self._due:  # early: the step size shrank; wait for the due time
+            self._arm(per_call, step)
+            return
+        self._due += self._truth_every
+        self._last_sample = step
+        self._arm(per_call, step)
+        if self._wall_period:
+            now = time.monotonic()
+            if now < self._next_wall:
+                return
+            self._next_wall = now + self._wall_period
+        i = self._w % self._n
+        self._ring_x[i] = sim.X
+        self._ring_a[i] = sim.aux
+        self._w += 1  # publishes the row to the consumer (single producer, GIL-ordered)
+        self.stats.truth_samples += 1
+        if step >= self._next_wind_step:
+            nxt = self._next_wind_step + self._wind_every
+            self._next_wind_step = nxt if nxt > step else step + self._wind_every
+            now = time.monotonic()
+            if now >= self._next_wind_wall:  # unpaced runs: at most WIND_MAX_WALL_HZ
+                self._next_wind_wall = now + 1.0 / WIND_MAX_WALL_HZ
+                self._queue_wind(sim)
+
+    def _arm(self, per_call: float, step: float) -> None:
+        n = math.ceil((self._due - step) / per_call - 1e-9) if per_call > 0.0 else 1
+        self._armed = n if n > 1 else 1
+        self._countdown = self._armed
+
+    def apply_pending(self, sim) -> int:
+        """Apply the queued wind/gust commands to ``sim`` (call between steps, on the thread
+        that steps it). Returns the number applied or rejected."""
+        if not self._commands:
+            return 0
+        done = 0
+        while self._commands and done < 64:
+            cmd = self._commands.popleft()
+            done += 1
+            a = cmd["args"]
+            ack = {"schema": SCHEMA_ACK, "id": cmd["id"], "command": cmd["kind"], "ok": True,
+                   "t_s": sim.t_s}
+            try:
+                if cmd["kind"] == "wind":
+                    sim.set_wind(**a)
+                    ack["wind"] = _settings(sim)
+                else:
+                    start = a["start_s"] if "start_s" in a else sim.t_s + a.get("delay_s", 0.0)
+                    ack["start_s"] = sim.trigger_gust(
+                        peak_m_s=a["peak_m_s"], direction_to_deg=a["direction_to_deg"],
+                        rise_s=a["rise_s"], hold_s=a["hold_s"], start_s=start)
+                self.stats.commands_applied += 1
+                log.info("t=%.3f s: bus %s command applied: %s", sim.t_s, cmd["kind"], a)
+            except ValueError as exc:
+                ack.update(ok=False, error=str(exc))
+                self.stats.commands_rejected += 1
+                log.warning("t=%.3f s: bus %s command rejected: %s", sim.t_s, cmd["kind"], exc)
+            self._acks.append(ack)
+        if self._truth_every is not None:
+            self._queue_wind(sim)
+        return done
+
+    def after_step(self, sim) -> None:
+        """:meth:`publish` then :meth:`apply_pending`: the one call per step for an owner."""
+        self._countdown -= 1
+        if self._countdown <= 0:
+            self._check(sim)
+        if self._commands:
+            self.apply_pending(sim)
+
+    def close(self, timeout_s: float = 2.0) -> None:
+        """Flush what is queued (bounded), close the session, join the thread (bounded)."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout_s)
+            if self._thread.is_alive():
+                log.warning("zenoh bus thread did not stop within %.1f s (left as daemon)",
+                            timeout_s)
+            self._thread = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    # --- helpers of the owner thread ---------------------------------------------------------
+    def _attach(self, sim) -> None:
+        rate = sim.cfg.sim.physics_rate_hz
+        self._dt_s = sim.dt_s
+        self._ground = bool(sim.cfg.environment.ground)
+        self._truth_every = max(1.0, round(rate / self.settings.truth_rate_hz))
+        self._wind_every = max(1.0, round(rate / self.settings.wind_rate_hz))
+
+    def _queue_wind(self, sim) -> None:
+        aux = sim.aux
+        self._wind_msgs.append({
+            "schema": SCHEMA_WIND, "t_s": sim.t_s,
+            "wind_enu_m_s": aux[ly.A_WIND:ly.A_WIND + 3].tolist(),
+            "mean_wind_enu_m_s": aux[ly.A_MEAN_WIND:ly.A_MEAN_WIND + 3].tolist(),
+            "settings": _settings(sim)})
+
+    # --- zenoh side ----------------------------------------------------------------------------
+    def _on_command(self, sample) -> None:
+        """zenoh thread: validate and queue (never touches the simulator)."""
+        self.stats.commands_received += 1
+        kind = str(sample.key_expr).rsplit("/", 1)[-1]
+        try:
+            cmd = parse_command(kind, sample.payload.to_bytes())
+        except ValueError as exc:
+            self.stats.commands_rejected += 1
+            cid = None
+            try:
+                cid = json.loads(sample.payload.to_bytes()).get("id")
+            except Exception:  # noqa: BLE001 - the id is best effort on a malformed command
+                pass
+            self._acks.append({"schema": SCHEMA_ACK, "id": cid if isinstance(cid, str) else None,
+                               "command": kind, "ok": False, "error": str(exc)})
+            log.warning("bus command on %s rejected: %s", sample.key_expr, exc)
+            return
+        if len(self._commands) >= self.settings.command_queue:
+            self.stats.commands_rejected += 1
+            self._acks.append({"schema": SCHEMA_ACK, "id": cmd["id"], "command": kind,
+                               "ok": False,
+                               "error": "command queue full (simulator not stepping?)"})
+            return
+        self._commands.append(cmd)
+
+    def _open(self):
+        import zenoh
+
+        session = open_session(self.settings.mode, self.settings.connect)
+        try:
+            block = zenoh.CongestionControl.BLOCK
+            rel = zenoh.Reliability.RELIABLE
+            pubs = {
+                "truth": session.declare_publisher(
+                    f"{self.prefix}/truth", congestion_control=block, reliability=rel,
+                    encoding=zenoh.Encoding.APPLICATION_OCTET_STREAM.with_schema(SCHEMA_TRUTH)),
+                "wind": session.declare_publisher(
+                    f"{self.prefix}/wind", congestion_control=block, reliability=rel,
+                    encoding=zenoh.Encoding.APPLICATION_JSON.with_schema(SCHEMA_WIND)),
+                "ack": session.declare_publisher(
+                    f"{self.prefix}/ack", congestion_control=block, reliability=rel,
+                    encoding=zenoh.Encoding.APPLICATION_JSON.with_schema(SCHEMA_ACK)),
+            }
+            keep = [session.declare_subscriber(f"{self.prefix}/cmd/**", self._on_command),
+                    session.liveliness().declare_token(f"{self.prefix}/alive")]
+        except Exception:
+            session.close()
+            raise
+        return session, pubs, keep
+
+    def _drain(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """(states, aux) of the samples written since the last drain, oldest first. No lock:
+        the owner only ever writes row ``w % n`` and then advances ``w``; rows the owner may
+        have overwritten while they were copied are dropped (counted)."""
+        w, r, n = self._w, self._r, self._n
+        if w == r:
+            return None
+        if w - r > n:
+            self.stats.truth_dropped += w - r - n
+            r = w - n
+        i0, i1 = r % n, w % n
+        if i0 < i1:  # contiguous: plain slices (copies)
+            X, A = self._ring_x[i0:i1].copy(), self._ring_a[i0:i1].copy()
+        else:
+            idx = np.arange(r, w) % n
+            X, A = self._ring_x[idx], self._ring_a[idx]
+        lapped = self._w - n - r  # rows [r, r + lapped) were being overwritten meanwhile
+        if lapped > 0:
+            k = min(lapped, len(X))
+            self.stats.truth_dropped += k
+            X, A = X[k:], A[k:]
+        self._r = w
+        return (X, A) if len(X) else None
+
+    def _run(self) -> None:
+        session = pubs = keep = None
+        next_try = 0.0
+        warned = False
+        try:
+            while True:
+                stopping = self._stop.is_set()
+                now = time.monotonic()
+                if session is None and not stopping and now >= next_try:
+                    try:
+                        session, pubs, keep = self._open()
+                        self.stats.session_opens += 1
+                        self._connected.set()
+                        log.info("zenoh bus up: %s/** via %s", self.prefix,
+                                 ", ".join(self.settings.connect))
+                    except Exception as exc:  # noqa: BLE001 - any failure: stay offline, retry
+                        next_try = now + self.settings.retry_s
+                        if not warned:
+                            log.warning("zenoh bus offline (%s); retrying every %.0f s, the "
+                                        "flight is not affected", exc, self.settings.retry_s)
+                            warned = True
+                self._flush(pubs)
+                if stopping:
+                    break
+                self._stop.wait(self.settings.flush_s)
+        finally:
+            self._connected.clear()
+            if session is not None:
+                for k in keep or ():
+                    try:
+                        k.undeclare()
+                    except Exception:  # noqa: BLE001
+                        pass
+                try:
+                    session.close()
+                except Exception:  # noqa: BLE001
+                    pass
+
+    def _flush(self, pubs) -> None:
+        if pubs is None or self._dt_s is None:  # offline: nothing to copy, just count
+            w = self._w
+            self.stats.truth_dropped += w - self._r
+            self._r = w
+        else:
+            rows = self._drain()
+            if rows is not None:
+                rec = truth_records(rows[0], rows[1], self._dt_s, self._ground)
+                for i in range(0, len(rec), MAX_BATCH_RECORDS):
+                    part = rec[i:i + MAX_BATCH_RECORDS]
+                    if self._put(pubs["truth"], encode_batch(SCHEMA_TRUTH, part)):
+                        self.stats.truth_published += len(part)
+                    else:
+                        self.stats.truth_dropped += len(part)
+        if self._wind_msgs:
+            msg = self._wind_msgs[-1]  # conflate: the latest wind is what matters
+            self._wind_msgs.clear()
+            if pubs is not None and self._put(pubs["wind"], json.dumps(msg).encode()):
+                self.stats.wind_published += 1
+        while self._acks:
+            ack = self._acks.popleft()
+            if pubs is not None:
+                self._put(pubs["ack"], json.dumps(ack).encode())
+
+    def _put(self, pub, data: bytes) -> bool:
+        try:
+            pub.put(data)
+            return True
+        except Exception as exc:  # noqa: BLE001 - a failing put must never reach the owner
+            self.stats.publish_errors += 1
+            if self.stats.publish_errors == 1:
+                log.warning("zenoh put failed: %s", exc)
+            return False
+
+
+def _settings(sim) -> dict:
+    return {k: float(v) for k, v in sim.wind_settings.items()}

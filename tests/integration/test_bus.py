@@ -1,0 +1,520 @@
+"""The zenoh bus with real sessions on 127.0.0.1: truth, wind, commands, controller internals.
+
+Routers are real ``qball-router`` processes (``python -m gcs_tools.router``) on free TCP ports;
+publishers and subscribers live in separate processes or separate sessions. Every wait is
+bounded in wall time, every session is closed and every process is killed in a finalizer.
+Frames and units: README "Conventions" (world ENU, z up; wind ``direction_to_deg`` = the
+direction the air moves toward, from +x toward +y).
+"""
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import textwrap
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from autopilot.bus import CTRL_WIDTH, AutopilotBus, AutopilotBusSettings, decode_ctrl
+from autopilot.control import layout as cl
+from autopilot.control.params import variant_gains
+from autopilot.core import FlightCore
+from autopilot.trajectory import paper_reference
+from gcs_tools.bus_common import BusClient, decode_sample, open_session
+from gcs_tools.inprocess import paper_config
+from sitl.bus import (TRUTH_WIDTH, SimBus, SimBusSettings, decode_truth, encode_batch,
+                      parse_command, SCHEMA_TRUTH)
+from sitl.simulation import Simulator
+
+REPO = Path(__file__).resolve().parents[2]
+STARTUP_S = 60.0  # wall: a first start on a fresh checkout may compile the numba kernels
+
+
+# ================================================================================================
+# harness
+# ================================================================================================
+
+def free_tcp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_tcp(port: int, timeout_s: float) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+            s.settimeout(0.2)
+            if s.connect_ex(("127.0.0.1", port)) == 0:
+                return
+        time.sleep(0.05)
+    raise AssertionError(f"nothing listens on 127.0.0.1:{port} after {timeout_s} s")
+
+
+def wait_for(cond, timeout_s: float, what: str, step_s: float = 0.02):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        v = cond()
+        if v:
+            return v
+        time.sleep(step_s)
+    raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+
+
+class Procs:
+    """Subprocesses with their output in files; all killed at teardown."""
+
+    def __init__(self, tmp: Path):
+        self.tmp = tmp
+        self.items: list[tuple[subprocess.Popen, Path]] = []
+
+    def start(self, name: str, argv: list[str]) -> subprocess.Popen:
+        out = self.tmp / f"{name}.log"
+        f = open(out, "wb")
+        try:
+            p = subprocess.Popen(argv, stdout=f, stderr=subprocess.STDOUT, cwd=REPO,
+                                 stdin=subprocess.DEVNULL)
+        finally:
+            f.close()
+        self.items.append((p, out))
+        return p
+
+    def log(self, p: subprocess.Popen) -> str:
+        for q, path in self.items:
+            if q is p:
+                return path.read_text(errors="replace")
+        return ""
+
+    def kill_all(self) -> None:
+        for p, _ in self.items:
+            if p.poll() is None:
+                with contextlib.suppress(OSError):
+                    os.kill(p.pid, signal.SIGCONT)  # a test may have frozen it
+                p.kill()
+        for p, _ in self.items:
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                p.wait(timeout=10)
+
+
+@pytest.fixture
+def procs(tmp_path):
+    ps = Procs(tmp_path)
+    yield ps
+    ps.kill_all()
+
+
+@pytest.fixture
+def router(procs):
+    """A qball-router on a free port; yields its endpoint."""
+    port = free_tcp_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    procs.start("router", [sys.executable, "-m", "gcs_tools.router", "--listen", ep,
+                           "--log-level", "WARNING"])
+    wait_tcp(port, 20.0)
+    yield ep
+
+
+@pytest.fixture
+def session(router):
+    s = open_session("client", [router])
+    yield s
+    s.close()
+
+
+def calm_sim(**wind) -> Simulator:
+    """The paper's vehicle on the ground, no turbulence, no mean wind (unless given)."""
+    w = {"mean_speed_m_s": 0.0, "turbulence": False, "onset_s": 0.0}
+    w.update(wind)
+    return Simulator(paper_config("none", 0).replace(wind=w))
+
+
+# ================================================================================================
+# payloads (no network)
+# ================================================================================================
+
+def test_truth_batch_round_trip_matches_sim_truth():
+    """Given a simulator that has flown a little, when its raw state goes through the
+    qball.truth/1 encoding, then every field decodes to what Simulator.truth() reports."""
+    sim = Simulator(paper_config("strong", 3))
+    sim.step(np.full(4, 0.7), 300)
+    from sitl.bus import truth_records
+    rec = truth_records(sim.X[None, :], sim.aux[None, :], sim.dt_s, True)
+    assert rec.shape == (1, TRUTH_WIDTH) == (1, 38)
+    (d,) = decode_truth(encode_batch(SCHEMA_TRUTH, rec))
+    tr = sim.truth()
+    assert d["t_s"] == pytest.approx(tr.t_s, abs=1e-12)
+    for name in ("pos_enu_m", "vel_enu_m_s", "accel_enu_m_s2", "quat_wxyz", "omega_flu_rad_s",
+                 "thrust_n", "payload_pos_enu_m", "payload_vel_enu_m_s", "wind_enu_m_s",
+                 "mean_wind_enu_m_s"):
+        np.testing.assert_allclose(d[name], getattr(tr, name), atol=1e-12, err_msg=name)
+    for name in ("alpha_rad", "beta_rad", "swing_rad", "rope_tension_n"):
+        assert d[name] == pytest.approx(getattr(tr, name), abs=1e-9), name
+    assert bool(d["flags"] & 1) == tr.rope_taut
+    assert bool(d["flags"] & 2) == tr.on_ground
+
+
+def test_decoders_refuse_other_schemas_and_bad_commands():
+    rec = np.zeros((2, TRUTH_WIDTH))
+    with pytest.raises(ValueError, match="schema"):
+        decode_ctrl(encode_batch(SCHEMA_TRUTH, rec))
+    with pytest.raises(ValueError, match="bytes"):
+        decode_truth(encode_batch(SCHEMA_TRUTH, rec)[:-3])
+    with pytest.raises(ValueError, match="schema must be"):
+        parse_command("gust", b'{"peak_m_s": 3, "direction_to_deg": 90}')
+    with pytest.raises(ValueError, match="unknown field 'speed'"):
+        parse_command("wind", b'{"schema": "qball.cmd.wind/1", "speed": 3}')
+    with pytest.raises(ValueError, match="direction_to_deg is required"):
+        parse_command("gust", b'{"schema": "qball.cmd.gust/1", "peak_m_s": 3}')
+    with pytest.raises(ValueError, match="finite"):
+        parse_command("wind", b'{"schema": "qball.cmd.wind/1", "mean_speed_m_s": NaN}')
+    cmd = parse_command("gust", b'{"schema": "qball.cmd.gust/1", "id": "g", "peak_m_s": 3, '
+                                b'"direction_to_deg": 90}')
+    assert cmd["args"] == {"peak_m_s": 3.0, "direction_to_deg": 90.0, "rise_s": 0.5, "hold_s": 1.0}
+
+
+@pytest.mark.parametrize("physics_per_call", [4, 1, 10, 7])
+def test_truth_sampling_follows_sim_time(physics_per_call):
+    """Given a bus (no router needed) sampling at 100 Hz of sim time, when the owner calls it
+    after steps of 1, 4 (the 250 Hz HIL step), 7 or 10 physics steps, then it takes 100 samples
+    per sim second; after the simulator is reset (sim time back to 0) it keeps sampling."""
+    bus = SimBus(1, SimBusSettings(connect=(f"tcp/127.0.0.1:{free_tcp_port()}",), retry_s=60))
+    try:
+        sim = calm_sim()
+        u = np.zeros(4)
+        while sim.t_s < 10.0 - 1e-9:
+            sim.step(u, physics_per_call)
+            bus.after_step(sim)
+        assert bus.stats.truth_samples == pytest.approx(1000, abs=2)
+        sim.reset()
+        while sim.t_s < 2.0 - 1e-9:
+            sim.step(u, physics_per_call)
+            bus.after_step(sim)
+        assert bus.stats.truth_samples == pytest.approx(1200, abs=4)
+    finally:
+        bus.close()
+
+
+# ================================================================================================
+# between processes
+# ================================================================================================
+
+SITL_SCRIPT = textwrap.dedent("""
+    import sys, time
+    import numpy as np
+    from gcs_tools.inprocess import paper_config
+    from sitl.bus import SimBus, SimBusSettings
+    from sitl.simulation import Simulator
+    ep, sysid, wall_s = sys.argv[1], int(sys.argv[2]), float(sys.argv[3])
+    sim = Simulator(paper_config("none", 0).replace(
+        wind={"mean_speed_m_s": 0.0, "turbulence": False, "onset_s": 0.0}))
+    bus = SimBus(sysid, SimBusSettings(connect=(ep,), retry_s=0.2))
+    u = np.zeros(4)
+    t_end = time.monotonic() + wall_s
+    print("stepping", flush=True)
+    while time.monotonic() < t_end:          # 10x real time: 250 Hz HIL steps of 4 ms
+        for _ in range(25):
+            sim.step_and_read(u, 4)
+            bus.after_step(sim)
+        time.sleep(0.01)
+    bus.close()
+    print("done", bus.stats, flush=True)
+""")
+
+
+def test_truth_and_commands_between_processes(procs, router, session):
+    """Given a simulator process on the bus, when a ground session subscribes to its truth and
+    sends a wind command and a gust command, then truth arrives in sim-time order at the
+    documented 100 Hz, each command is acknowledged, and the published wind follows them."""
+    procs.start("sitl", [sys.executable, "-c", SITL_SCRIPT, router, "7", "40"])
+    truth, winds = [], []
+    lock = threading.Lock()
+
+    def on(sample):
+        kind, value = decode_sample(str(sample.key_expr), sample.payload.to_bytes())
+        with lock:
+            (truth.extend if kind == "truth" else winds.append)(value)
+
+    subs = [session.declare_subscriber("qball/7/sim/truth", on),
+            session.declare_subscriber("qball/7/sim/wind", on)]
+    try:
+        wait_for(lambda: len(truth) >= 200, STARTUP_S, "200 truth records")
+        with lock:
+            t = np.array([r["t_s"] for r in truth])
+        assert np.all(np.diff(t) > 0), "truth must arrive in sim-time order"
+        rate = (len(t) - 1) / (t[-1] - t[0])
+        assert rate == pytest.approx(100.0, rel=0.05)
+        assert truth[-1]["pos_enu_m"][2] == pytest.approx(0.0, abs=1e-6)  # at rest on the ground
+
+        with BusClient(session=session) as client:
+            ack = client.wind(7, mean_speed_m_s=5.0, direction_to_deg=0.0, timeout_s=10.0)
+            assert ack is not None and ack["ok"], ack
+            assert ack["wind"]["mean_speed_m_s"] == 5.0
+            bad = client.wind(7, mean_speed_m_s=99.0, timeout_s=10.0)
+            assert bad is not None and not bad["ok"] and "mean_speed_m_s" in bad["error"]
+            t_cmd = ack["t_s"]
+
+            # the mean wind ramps up over 0.5 s of sim time, toward +x (direction_to 0 deg), with
+            # the slow speed / direction variation of the wind model (MODEL.md defaults)
+            def blown():
+                with lock:
+                    return [r for r in truth if r["t_s"] > t_cmd + 1.0]
+            late = wait_for(blown, 20.0, "truth 1 s after the wind command")
+            mw = late[-1]["mean_wind_enu_m_s"]
+            assert math.hypot(mw[0], mw[1]) == pytest.approx(5.0, rel=0.15)  # +-10 % variation
+            assert abs(math.degrees(math.atan2(mw[1], mw[0]))) < 25.0  # +-20 deg variation
+            wait_for(lambda: any(w["settings"]["mean_speed_m_s"] == 5.0 for w in winds), 10.0,
+                     "a qball.wind/1 message with the new setting")
+
+            g = client.gust(7, peak_m_s=4.0, direction_to_deg=90.0, rise_s=0.2, hold_s=2.0,
+                            timeout_s=10.0)
+            assert g is not None and g["ok"], g
+            t_peak = g["start_s"] + 0.2 + 1.0  # in the hold phase
+
+            def gusty():
+                with lock:
+                    return [r for r in truth if r["t_s"] >= t_peak]
+            at_peak = wait_for(gusty, 20.0, "truth in the gust's hold phase")[0]
+            # no turbulence: the wind is the mean wind plus the gust, 4 m/s toward +y
+            gust = at_peak["wind_enu_m_s"] - at_peak["mean_wind_enu_m_s"]
+            np.testing.assert_allclose(gust, [0.0, 4.0, 0.0], atol=1e-6)
+    finally:
+        for s in subs:
+            s.undeclare()
+
+
+def test_gust_command_from_another_process_changes_the_sitl_wind(procs, router):
+    """Given a simulator stepped in this process with a SimBus attached (commands applied
+    between steps), when another process publishes a gust command toward +y, then the
+    simulator's wind follows the 1-cos gust: 0 before, the peak toward +y in the hold."""
+    sim = calm_sim()
+    bus = SimBus(1, SimBusSettings(connect=(router,), retry_s=0.2))
+    try:
+        assert bus.wait_connected(20.0), "the bus did not connect to the router"
+        u = np.zeros(4)
+        sender = procs.start("gust", [
+            sys.executable, "-m", "gcs_tools.bus_common", "gust", "--connect", router,
+            "--sysid", "1", "--peak", "3.5", "--direction-to", "90", "--rise", "0.25",
+            "--hold", "1.0", "--timeout", "30"])
+        deadline = time.monotonic() + STARTUP_S
+        applied_at = None
+        while time.monotonic() < deadline and applied_at is None:  # about real time
+            sim.step_and_read(u, 4)
+            before = bus.stats.commands_applied
+            bus.after_step(sim)
+            if bus.stats.commands_applied > before:
+                applied_at = sim.t_s
+            time.sleep(0.002)
+        assert applied_at is not None, "no gust command arrived: " + procs.log(sender)
+        assert np.allclose(sim.truth().wind_enu_m_s, 0.0, atol=1e-9), "no wind before the gust"
+        while sim.t_s < applied_at + 0.25 + 0.5:  # into the hold phase
+            sim.step_and_read(u, 4)
+            bus.after_step(sim)
+        w = sim.truth().wind_enu_m_s
+        assert w[1] == pytest.approx(3.5, abs=1e-6)  # toward +y (north)
+        assert abs(w[0]) < 1e-6
+        assert sender.wait(timeout=30) == 0, procs.log(sender)
+        ack = json.loads(procs.log(sender).strip().splitlines()[-1])
+        assert ack["ok"] and ack["command"] == "gust"
+        assert ack["start_s"] == pytest.approx(applied_at, abs=1e-9)
+    finally:
+        bus.close()
+
+
+# ================================================================================================
+# a bus that is down or absent never stops or slows a flight
+# ================================================================================================
+
+def _lockstep_wall_s(sim: Simulator, core: FlightCore, n: int, bus=None) -> float:
+    """Wall time of ``n`` 250 Hz control steps (estimator + cascade + 4 physics steps)."""
+    R = core.R
+    s = sim.read_sensor_array()
+    t0 = time.perf_counter()
+    for _ in range(n):
+        paper_reference(sim.t_s, 0.0, 0.0, R)
+        core.step(s, R, True)
+        s = sim.step_and_read(core.u, 4)
+        if bus is not None:
+            bus.after_step(sim)
+    return time.perf_counter() - t0
+
+
+def _fresh():
+    return Simulator(paper_config("strong", 0)), FlightCore(variant_gains("rbf"), 250.0)
+
+
+def test_absent_router_costs_the_flight_nothing():
+    """Given no router at the endpoint, when a flight runs with a SimBus and an AutopilotBus
+    attached, then the constructors return at once, the flight is as fast as without (within
+    CI noise; the benchmark measures < 5 %), nothing is published and close() is prompt."""
+    ep = f"tcp/127.0.0.1:{free_tcp_port()}"  # nobody listens here
+    _lockstep_wall_s(*_fresh(), 200)  # warm the kernels
+    t0 = time.perf_counter()
+    bus = SimBus(1, SimBusSettings(connect=(ep,), retry_s=0.1))
+    ap = AutopilotBus(1, AutopilotBusSettings(connect=(ep,), retry_s=0.1))
+    assert time.perf_counter() - t0 < 0.05
+    try:
+        base, with_bus = [], []
+        for _ in range(5):  # interleaved; the minimum is the least disturbed run
+            base.append(_lockstep_wall_s(*_fresh(), 3000))
+            with_bus.append(_lockstep_wall_s(*_fresh(), 3000, bus))
+        assert min(with_bus) < 1.3 * min(base), (base, with_bus)
+        assert not bus.connected and not ap.connected
+        assert bus.stats.truth_samples > 0 and bus.stats.truth_published == 0
+    finally:
+        t0 = time.perf_counter()
+        bus.close()
+        ap.close()
+        assert time.perf_counter() - t0 < 1.5
+
+
+def test_frozen_router_never_stops_the_flight(procs, router):
+    """Given a bus connected to a router with a subscriber, when the router process freezes
+    (SIGSTOP) mid-flight, then stepping goes on at full speed; the bus drops the oldest samples
+    instead of blocking, and delivers again once the router runs again."""
+    port = int(router.rsplit(":", 1)[1])
+    rproc = next(p for p, path in procs.items if path.name == "router.log")
+    got = []
+    obs = open_session("client", [router])
+    sub = obs.declare_subscriber("qball/3/sim/truth",
+                                 lambda s: got.extend(decode_truth(s.payload.to_bytes())))
+    bus = SimBus(3, SimBusSettings(connect=(router,), ring_samples=256))
+    try:
+        assert bus.wait_connected(20.0)
+        sim, core = _fresh()
+        _lockstep_wall_s(sim, core, 500, bus)
+        wait_for(lambda: len(got) > 50, 10.0, "truth before the freeze")
+        os.kill(rproc.pid, signal.SIGSTOP)
+        try:
+            t0 = time.perf_counter()
+            steps = 0
+            while time.perf_counter() - t0 < 2.0 and steps < 200_000:  # 2 s of wall time
+                _lockstep_wall_s(sim, core, 2500, bus)
+                steps += 2500
+            frozen_s = time.perf_counter() - t0
+            dropped = bus.stats.truth_dropped
+        finally:
+            os.kill(rproc.pid, signal.SIGCONT)
+        # as fast as ever (>= 20x real time even on a slow CI machine) ...
+        assert steps * 0.004 / frozen_s > 20.0, (steps, frozen_s)
+        # ... while the publisher thread sat blocked and its ring overflowed
+        assert dropped > 0, bus.stats
+        n_before = len(got)
+        _lockstep_wall_s(sim, core, 500, bus)
+        wait_for(lambda: len(got) > n_before, 20.0, "truth after the router thawed")
+        assert port  # the same router
+    finally:
+        bus.close()
+        sub.undeclare()
+        obs.close()
+
+
+def test_bus_connects_when_the_router_comes_up_later(procs):
+    """Given a SimBus started before any router exists, when a router comes up on its
+    endpoint, then the bus connects by itself and truth flows."""
+    port = free_tcp_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    bus = SimBus(4, SimBusSettings(connect=(ep,), retry_s=0.2))
+    sim = calm_sim()
+    try:
+        for _ in range(100):
+            sim.step_and_read(np.zeros(4), 4)
+            bus.after_step(sim)
+        assert not bus.connected
+        procs.start("router-late", [sys.executable, "-m", "gcs_tools.router", "--listen", ep,
+                                    "--log-level", "WARNING"])
+        wait_tcp(port, 20.0)
+        assert bus.wait_connected(20.0)
+        got = []
+        with open_session("client", [ep]) as obs:
+            sub = obs.declare_subscriber("qball/4/sim/truth",
+                                         lambda s: got.extend(decode_truth(s.payload.to_bytes())))
+            deadline = time.monotonic() + 20.0
+            while not got and time.monotonic() < deadline:
+                for _ in range(25):
+                    sim.step_and_read(np.zeros(4), 4)
+                    bus.after_step(sim)
+                time.sleep(0.01)
+            sub.undeclare()
+        assert got and got[-1]["t_s"] > 0.4
+    finally:
+        bus.close()
+
+
+# ================================================================================================
+# autopilot internals and the fleet monitor
+# ================================================================================================
+
+def test_autopilot_internals_and_monitor_show_two_vehicles(procs, router):
+    """Given two vehicles (simulator + flight core in this process) publishing truth and
+    controller internals, when a monitor process and a subscriber watch the bus, then the
+    internals decode to the flight core's own diagnostics (errors, RBF disturbance estimates,
+    weight norms) and the monitor lists both vehicles alive."""
+    got: dict[int, list] = {1: [], 2: []}
+    obs = open_session("client", [router])
+    sub = obs.declare_subscriber(
+        "qball/*/autopilot/ctrl",
+        lambda s: got[int(str(s.key_expr).split("/")[1])].extend(decode_ctrl(s.payload.to_bytes())))
+    fleet = []
+    for sysid in (1, 2):
+        sim, core = _fresh()
+        sim.read_sensor_array()
+        fleet.append((sim, core, SimBus(sysid, SimBusSettings(connect=(router,))),
+                      AutopilotBus(sysid, AutopilotBusSettings(connect=(router,)))))
+    try:
+        for *_, sb, ab in fleet:
+            assert sb.wait_connected(20.0) and ab.wait_connected(20.0)
+        mon = procs.start("monitor", [sys.executable, "-m", "gcs_tools.bus_common", "monitor",
+                                      "--connect", router, "--once", "--duration", "4"])
+        deadline = time.monotonic() + 3.0
+        last_D = {}
+        while time.monotonic() < deadline:  # about 8x real time, both vehicles
+            for sim, core, sb, ab in fleet:
+                R = core.R
+                for _ in range(20):
+                    paper_reference(sim.t_s, 0.0, 0.0, R)
+                    ok = core.step(sim.sensor_array, R, True)
+                    ab.publish_step(sim.t_s, core, armed=True, est_ok=ok)
+                    sim.step_and_read(core.u, 4)
+                    sb.after_step(sim)
+                ab.publish_status(sim.t_s, mode="MISSION", armed=True, controller="rbf")
+                last_D[sb.sysid] = (sim.t_s, core.D.copy())
+            time.sleep(0.01)
+        assert mon.wait(timeout=30) == 0
+        text = procs.log(mon)
+        lines = {ln.split()[0]: ln for ln in text.splitlines() if ln.strip()[:1].isdigit()}
+        assert set(lines) == {"1", "2"}, text
+        for sysid in ("1", "2"):
+            assert " SA " in lines[sysid] and "MISSION" in lines[sysid], text
+        wait_for(lambda: all(len(v) > 100 for v in got.values()), 10.0, "controller internals")
+        for sysid, recs in got.items():
+            t = np.array([r["t_s"] for r in recs])
+            assert np.all(np.diff(t) > 0)
+            assert (len(t) - 1) / (t[-1] - t[0]) == pytest.approx(100.0, rel=0.05)
+            r = recs[-1]
+            assert r["flags"] & 1  # armed
+            assert len(r["rbf_weight_norm"]) == 6 and len(r["dhat_pos_m_s2"]) == 3
+            assert np.all(np.isfinite(r["pos_err_enu_m"]))
+        # the record layout is the flight core's D, u, E in order
+        sim, core, *_ = fleet[0]
+        rec = np.zeros((1, CTRL_WIDTH))
+        from autopilot.bus import SCHEMA_CTRL, encode_batch as enc
+        rec[0, 1:1 + cl.N_DIAG] = core.D
+        (d,) = decode_ctrl(enc(SCHEMA_CTRL, rec))
+        np.testing.assert_array_equal(d["dhat_pos_m_s2"], core.D[cl.D_DHAT:cl.D_DHAT + 3])
+        np.testing.assert_array_equal(d["rbf_weight_norm"], core.D[cl.D_WNORM:cl.D_WNORM + 6])
+        assert d["saturated"] == core.D[cl.D_SAT]
+    finally:
+        for *_, sb, ab in fleet:
+            sb.close()
+            ab.close()
+        sub.undeclare()
+        obs.close()
