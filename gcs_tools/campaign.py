@@ -46,7 +46,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import csv
-import functools
 import hashlib
 import itertools
 import json
@@ -363,8 +362,6 @@ def validate_grid(grid: Grid) -> None:
     from gcs_tools import inprocess
     from sitl.params import ConfigError
 
-    _wind_section_compat()
-
     seen = set()
     n_cells = grid.n_jobs // grid.seeds  # expand() is seed-major: the first seed has every cell
     for spec in itertools.islice(expand(grid), n_cells):
@@ -393,37 +390,11 @@ def _sim_overrides(spec: dict) -> dict:
 # one flight (worker side)
 # =============================================================================================
 
-@functools.cache
-def _wind_section_compat() -> None:
-    """``gcs_tools.inprocess.paper_config(wind, seed, **sections)`` names its first parameter
-    ``wind``, so a ``wind`` section (gusts, turbulence) passed through ``fly_paper``'s
-    ``sim_overrides`` raises TypeError. Until that parameter is positional-only, wrap it with
-    the same semantics (the section is merged over the paper's wind settings). Inert once
-    fixed. Runs once per process."""
-    from gcs_tools import inprocess
-
-    try:
-        inprocess.paper_config("none", 0, wind={})
-        return
-    except TypeError:
-        pass
-    original = inprocess.paper_config
-
-    def paper_config(wind: str = "strong", seed: int = 0, /, **sections):
-        wind_section = sections.pop("wind", None)
-        cfg = original(wind, seed, **sections)
-        return cfg.replace(wind=wind_section) if wind_section else cfg
-
-    paper_config.__doc__ = original.__doc__
-    inprocess.paper_config = paper_config
-
-
 def fly_job(spec: dict) -> dict:
     """Fly one job headless and in-process; returns ``{"status", "error", "metrics",
     "wall_s"}`` (status ok / diverged / error; an exception becomes status error)."""
     from gcs_tools.inprocess import fly_paper
 
-    _wind_section_compat()
     t0 = time.perf_counter()
     try:
         flight = fly_paper(spec["controller"], spec["wind"], int(spec["seed"]),

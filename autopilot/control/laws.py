@@ -310,8 +310,7 @@ def cascade_step(C, G, E, R, dt, u_out, D, armed):
         Ux += s * nx
         Uy += s * ny
         Uz += s * nz
-    elif m > 0.0:
-        pass  # payload resting on the ground: the vehicle carries only itself
+    # (payload resting on the ground: the vehicle carries only itself)
 
     # ---------------- attitude setpoint from the thrust direction ----------------
     psi_d = R[R_YAW]
