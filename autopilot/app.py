@@ -26,7 +26,13 @@ from .trajectory import paper_reference
 
 log = logging.getLogger(__name__)
 
-HIL_LOST_WALL_S = 1.0
+HIL_LOST_WALL_S = 0.5  # default at --speed 1; see hil_timeout_for
+
+
+def hil_timeout_for(speed: float) -> float:
+    """Wall time without a sensor frame after which the SITL is reported lost: 0.5 s at real
+    time, shorter when faster (at most 1 s of sim time up to 5x), never below 0.2 s."""
+    return max(0.2, HIL_LOST_WALL_S / speed)
 HIL_HEARTBEAT_WALL_S = 0.5
 
 
@@ -48,6 +54,8 @@ class AutopilotOptions:
     air_restart: bool = True  # a restarted autopilot that finds itself flying takes over in HOLD
     gain_overrides: dict = field(default_factory=dict)
     zenoh: str | None = None  # zenoh endpoint: publish controller internals on the bus
+    signing_key_file: str | None = None  # MAVLink 2 signing of the GCS link (qball_common.signing)
+    hil_timeout_s: float | None = None  # None: hil_timeout_for(speed_factor)
 
     @property
     def sysid(self) -> int:
@@ -71,11 +79,19 @@ class Autopilot:
             self.params.load(opts.params_file)
         self.hil = HilClient((opts.sitl_host, opts.sitl_port or 4560 + i), sysid=opts.sysid,
                              bind=(opts.bind_host, 0))
+        signing = None
+        if opts.signing_key_file is not None:
+            from qball_common.signing import SigningConfig, key_file_is_private
+            signing = SigningConfig.from_file(opts.signing_key_file)  # ValueError: bad file
+            if not key_file_is_private(opts.signing_key_file):
+                log.warning("signing key file %s is readable by group/others (chmod 600 it)",
+                            opts.signing_key_file)
+            log.info("GCS link: MAVLink 2 signing on (key %s)", signing.fingerprint)
         outputs = opts.gcs_outputs if opts.gcs_outputs is not None else [("127.0.0.1", 14550 + i)]
         self.gcs = GcsLink(self.commander, self.params, self.core, sysid=opts.sysid, compid=1,
                            bind=(opts.bind_host, opts.gcs_port if opts.gcs_port is not None else 18570 + i),
                            outputs=outputs, origin=opts.origin, speed_factor=opts.speed_factor,
-                           tlog_path=opts.tlog_path)
+                           tlog_path=opts.tlog_path, signing=signing)
         self.est_ok = False
         self.last_t_s = -1.0
         self.steps = 0
@@ -90,6 +106,7 @@ class Autopilot:
             from .bus import AutopilotBus, AutopilotBusSettings
             self.bus = AutopilotBus(opts.sysid, AutopilotBusSettings(connect=(opts.zenoh,)))
         self.resent_answers = 0
+        self.numerical_faults = 0
 
     # ------------------------------------------------------------------------------------------
     def _start_experiment(self) -> None:
@@ -136,6 +153,13 @@ class Autopilot:
             self._start_experiment()
         R = self.commander.update(t, self.core.dt_s, self.core.E, self.est_ok)
         self.est_ok = self.core.step(S, R, self.commander.armed)
+        if not self.core.outputs_finite():  # never send or keep a NaN: reset, failsafe
+            self.numerical_faults += 1
+            log.error("t=%.3f s: non-finite motor command or estimate: flight core reset", t)
+            self.core.reset()
+            self.core.E[:] = 0.0
+            self.est_ok = False
+            self.commander.numerical_fault()
         if self.bus is not None:
             self.bus.publish_step(t, self.core, armed=self.commander.armed, est_ok=self.est_ok)
             self.bus.publish_status(t, mode=self.commander.mode.name, armed=self.commander.armed,
@@ -148,8 +172,9 @@ class Autopilot:
 
     def run(self, stop: threading.Event | None = None, max_steps: int | None = None) -> int:
         stop = stop or threading.Event()
-        log.info("autopilot %d: HIL to %s:%d, GCS link on %s", self.opts.instance,
-                 self.hil.sitl_addr[0], self.hil.sitl_addr[1], self.gcs.local_address)
+        log.info("autopilot %d: HIL client on %s:%d to %s:%d, GCS link on %s", self.opts.instance,
+                 *self.hil.sock.getsockname()[:2], self.hil.sitl_addr[0], self.hil.sitl_addr[1],
+                 self.gcs.local_address)
         # load the compiled control and trajectory kernels (from their on-disk cache, ~0.4 s)
         # before the SITL starts streaming, on scratch state: on the first frame they would
         # hold up the lockstep and the SITL would re-send that frame every resend timeout
@@ -164,6 +189,8 @@ class Autopilot:
         gc.freeze()
         self.hil.send_heartbeat()
         socks = [self.hil.sock, self.gcs.sock]
+        hil_timeout = (self.opts.hil_timeout_s if self.opts.hil_timeout_s is not None
+                       else hil_timeout_for(self.opts.speed_factor))
         try:
             while not stop.is_set():
                 if max_steps is not None and self.steps >= max_steps:
@@ -181,11 +208,11 @@ class Autopilot:
                     self.control_step()
                     self.gcs.update(self.last_t_s, wall)
                     continue
-                if (wall - self._last_frame_wall > HIL_LOST_WALL_S and not self._hil_lost
+                if (wall - self._last_frame_wall > hil_timeout and not self._hil_lost
                         and self.hil.stats["frames"] > 0):
                     self._hil_lost = True
                     log.warning("t=%.3f s: HIL link lost (no sensor frame for %.1f s)",
-                                self.last_t_s, HIL_LOST_WALL_S)
+                                self.last_t_s, hil_timeout)
                     self.commander.say(3, "simulator link lost")
                 if wall - self._last_hb_wall > HIL_HEARTBEAT_WALL_S and \
                         wall - self._last_frame_wall > 0.1:
@@ -193,6 +220,13 @@ class Autopilot:
                     self._last_hb_wall = wall
                 self.gcs.update(max(self.last_t_s, 0.0), wall)
         finally:
+            log.info("stopped after %d control steps (t = %.3f s); GCS link %s; HIL link %s",
+                     self.steps, self.last_t_s,
+                     " ".join(f"{k}={v}" for k, v in self.gcs.stats.items()),
+                     " ".join(f"{k}={v}" for k, v in self.hil.stats.items()))
+            if self.gcs.signing_counters is not None:
+                log.info("GCS link signing: %s", " ".join(
+                    f"{k}={v}" for k, v in self.gcs.signing_counters.as_dict().items()))
             self.gcs.close()
             if self.bus is not None:
                 self.bus.close()

@@ -41,6 +41,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tlog", default=None, help="write a MAVLink telemetry log (.tlog)")
     p.add_argument("--zenoh", default=None, metavar="ENDPOINT",
                    help="publish controller internals on the zenoh bus (e.g. tcp/127.0.0.1:7447)")
+    p.add_argument("--signing-key", default=None, metavar="FILE",
+                   help="MAVLink 2 signing key of the GCS link (64 hex characters, 32 bytes, or a "
+                        "passphrase as MAVProxy's 'signing setup'): sign everything, obey only "
+                        "signed commands (qball-gcs signing keygen makes one)")
+    p.add_argument("--hil-timeout", type=float, default=None, metavar="S",
+                   help="report the simulator link lost after this much wall time without a "
+                        "sensor frame (default 0.5 / speed, at least 0.2)")
+    p.add_argument("--realtime", action="store_true",
+                   help="ask for real-time scheduling (SCHED_FIFO, else nice -10; needs the "
+                        "privilege, says so otherwise): steadier lockstep on a busy machine")
     p.add_argument("--log-level", default="INFO")
     return p
 
@@ -55,6 +65,10 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError:
         print(f"qball-autopilot: --speed must be a number or 'max', got {args.speed!r}", file=sys.stderr)
         return 2
+    if args.hil_timeout is not None and not (0.0 < args.hil_timeout < float("inf")):
+        print(f"qball-autopilot: --hil-timeout must be a positive number of seconds, got "
+              f"{args.hil_timeout}", file=sys.stderr)
+        return 2
     opts = AutopilotOptions(
         instance=args.instance,
         sitl_host=args.sitl[0] if args.sitl else "127.0.0.1",
@@ -62,12 +76,15 @@ def main(argv: list[str] | None = None) -> int:
         bind_host=args.bind, gcs_port=args.gcs_port, gcs_outputs=args.out,
         controller=args.controller, hil_rate_hz=args.hil_rate, speed_factor=speed,
         experiment=args.experiment, params_file=args.params, tlog_path=args.tlog,
-        zenoh=args.zenoh)
+        zenoh=args.zenoh, signing_key_file=args.signing_key, hil_timeout_s=args.hil_timeout)
     try:
         ap = Autopilot(opts)
     except (ValueError, KeyError, OSError) as exc:
         print(f"qball-autopilot: {exc}", file=sys.stderr)
         return 2
+    if args.realtime:
+        from qball_common.realtime import raise_priority
+        logging.getLogger("autopilot.cli").info("scheduling: %s", raise_priority())
     stop = threading.Event()
 
     def _stop(signum, frame):

@@ -287,7 +287,24 @@ class Commander:
         self.armed = False
         self.trajectory = None
         self.mode = Mode.POSITION
+        if self.failsafe == "numerical fault":  # nothing left to protect: may arm again
+            self.failsafe = ""
         self.say(6, why)
+
+    def numerical_fault(self) -> None:
+        """The flight core produced a non-finite command or estimate and was reset: failsafe
+        "numerical fault", landing (disarm when already on the ground). It ends with the
+        disarm."""
+        if self.failsafe != "numerical fault":
+            self.failsafe = "numerical fault"
+            self.say(2, "failsafe: non-finite estimate or motor command, controller reset, "
+                        "landing")
+        if not self.armed:
+            return
+        if self.landed == LandedState.ON_GROUND:
+            self._disarm("failsafe: disarmed on the ground")
+        elif self.mode != Mode.LAND:
+            self._enter(Mode.LAND)
 
     def update(self, t_s: float, dt_s: float, E: np.ndarray, estimate_ok: bool) -> np.ndarray:
         """Advance the mode logic; returns the reference R (valid while armed)."""

@@ -31,6 +31,18 @@ def core_step(ES, Q, S, C, G, R, dt, u, D, E, armed, use_estimator):
     return True
 
 
+@njit(cache=True)
+def all_finite(u, E):
+    """True when every motor command and every estimate is a finite number."""
+    for i in range(u.shape[0]):
+        if not np.isfinite(u[i]):
+            return False
+    for i in range(E.shape[0]):
+        if not np.isfinite(E[i]):
+            return False
+    return True
+
+
 class FlightCore:
     """Estimator + cascade state for one vehicle."""
 
@@ -64,3 +76,8 @@ class FlightCore:
         """One control step. ``reference`` layout R_*; result in ``self.u``."""
         return core_step(self.ES, self.Q, sensors, self.C, self.gains.array, reference,
                          self.dt_s, self.u, self.D, self.E, armed, self.use_estimator)
+
+    def outputs_finite(self) -> bool:
+        """False when the last step produced a NaN/inf motor command or estimate (then the
+        caller resets the core and enters the numerical-fault failsafe)."""
+        return all_finite(self.u, self.E)

@@ -252,7 +252,9 @@ def estimator_step(ES, Q, S, dt, E_out):
     # the prediction for this instant joins the history (so a zero-latency sample compares
     # with it), then a new delayed mocap sample is compared with the estimate interpolated at
     # its sample time
-    row_now = int(ES[ES_HIDX])
+    h = ES[ES_HIDX]
+    # an index from a float: never out of bounds, even from a corrupted (NaN) state
+    row_now = int(h) if 0.0 <= h < HIST_ROWS else 0
     _hist_store(ES, row_now, S[I_T], qw, qx, qy, qz)
     ES[ES_HIDX] = float((row_now + 1) % HIST_ROWS)
     t_m = S[I_MOC_T]

@@ -52,8 +52,8 @@ follow-ups) go to each destination in as few UDP datagrams as fit ``MAX_DATAGRAM
 several MAVLink messages per datagram as PX4 sends them (QGC, MAVProxy, MAVSDK and pymavlink's
 ``parse_buffer`` read them all). The periodic messages (ATTITUDE, ATTITUDE_QUATERNION,
 LOCAL_POSITION_NED, GLOBAL_POSITION_INT, GPS_RAW_INT, SERVO_OUTPUT_RAW, NAMED_VALUE_FLOAT) are
-framed by a :mod:`struct` fast path that makes the bytes pymavlink's ``pack`` makes (unsigned;
-this link does not sign); the geodetic position of the per-step messages uses pymap3d's closed
+framed by a :mod:`struct` fast path that makes the bytes pymavlink's ``pack`` makes (signed
+through :func:`qball_common.signing.sign_frame` when signing is on); the geodetic position of the per-step messages uses pymap3d's closed
 form in scalar math (within 1e-10 deg and 1 um of pymap3d), everything else pymavlink.
 
 Commands (COMMAND_LONG and COMMAND_INT; every one gets a COMMAND_ACK, UNSUPPORTED when
@@ -105,6 +105,15 @@ Missions: the mission protocol (upload answered with MISSION_REQUEST_INT, downlo
 set current, MISSION_ITEM_REACHED, MISSION_CURRENT) is served by
 :class:`autopilot.missions.MissionServer` (``self.missions``); its executor flies the mission.
 
+MAVLink 2 signing (``signing``: a :class:`~qball_common.signing.SigningConfig`,
+``qball-autopilot --signing-key FILE``): every message sent is signed; only validly signed,
+fresh messages are obeyed (commands, modes, missions, parameters, offboard setpoints, even
+parameter and mission reads). Unsigned, forged and replayed messages are dropped and counted
+(``stats["rx_unauthenticated"]``; by cause in :attr:`GcsLink.signing_counters`). The one
+exception is an unsigned HEARTBEAT: it makes its sender a telemetry peer, so an observer without
+the key (QGC, a logger) still sees the vehicle, but it does not count as a ground station for the
+GCS-loss failsafe. Rules and key files: :mod:`qball_common.signing`.
+
 ``.tlog`` (``tlog_path``): every sent and received message, each prefixed by its wall-clock
 time as a big-endian uint64 in µs since the epoch, the format ``mavutil.mavlink_connection``
 reads.
@@ -125,6 +134,8 @@ from typing import Callable, Sequence
 import numpy as np
 import pymap3d
 from pymavlink.dialects.v20 import common as mavlink
+
+from qball_common.signing import SigningConfig, enable_signing, is_verified, sign_frame
 
 from .commander import (RESULT_ACCEPTED, RESULT_DENIED, RESULT_FAILED, RESULT_UNSUPPORTED,
                         Commander, Mode)
@@ -323,9 +334,10 @@ class _Packed:
         self._values = values  # in wire order
 
     def pack(self, mav) -> bytes:
-        if mav.signing.sign_outgoing:  # pragma: no cover - this link never signs
-            raise NotImplementedError("the GCS telemetry fast path does not sign")
-        return self._enc.encode(mav.seq, *self._values)
+        frame = self._enc.encode(mav.seq, *self._values)
+        if mav.signing.sign_outgoing:
+            return sign_frame(frame, self._enc.crc_extra, mav.signing)
+        return frame
 
 
 class _TelemetryEncoders:
@@ -401,7 +413,8 @@ class GcsLink:
                  compid: int = 1, bind: tuple[str, int] = ("127.0.0.1", 0),
                  outputs: Sequence[tuple[str, int]] | None = None,
                  origin: tuple[float, float, float] = (47.397742, 8.545594, 488.0),
-                 speed_factor: float = 1.0, tlog_path: str | Path | None = None):
+                 speed_factor: float = 1.0, tlog_path: str | Path | None = None,
+                 signing: SigningConfig | None = None):
         if not (1 <= sysid <= 255 and 0 <= compid <= 255):
             raise ValueError(f"sysid must be in [1, 255] and compid in [0, 255], "
                              f"got {sysid}, {compid}")
@@ -420,7 +433,8 @@ class GcsLink:
         self.outputs = [(str(h), int(p)) for h, p in
                         (outputs if outputs is not None else [("127.0.0.1", 14550)])]
         self.stats = dict.fromkeys(("rx_datagrams", "rx_msgs", "rx_bad", "rx_ignored",
-                                    "rx_unhandled", "rx_rejected", "tx_msgs", "tx_errors"), 0)
+                                    "rx_unhandled", "rx_rejected", "rx_unauthenticated",
+                                    "tx_msgs", "tx_errors"), 0)
 
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         for opt in (socket.SO_RCVBUF, socket.SO_SNDBUF):
@@ -431,6 +445,9 @@ class GcsLink:
         self._sock.bind(bind)
         self._sock.setblocking(False)
         self._tx = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=compid)
+        self.signing = signing
+        self.signing_counters = (enable_signing(self._tx, signing) if signing is not None
+                                 else None)
         self._fast = _TelemetryEncoders(sysid, compid)
         self._geo = _LocalGeodetic(lat, lon, alt)
         self._rx = self._new_parser()
@@ -549,7 +566,7 @@ class GcsLink:
             self._hb_next_wall = wall_now_s + 1.0
         for s in self._streams.values():
             if s.interval_s > 0.0 and t_s >= s.next_s - 1e-9:
-                due += self._builders[s.msg_id]()
+                due += self._build(self._builders[s.msg_id])
                 s.next_s = (s.next_s if math.isfinite(s.next_s) else t_s) + s.interval_s
                 if s.next_s <= t_s:  # fell behind (a jump in sim time): no burst
                     s.next_s = t_s + s.interval_s
@@ -592,7 +609,11 @@ class GcsLink:
         part: list[bytes] = []
         size = n = 0
         for msg in msgs:
-            buf = msg.pack(tx)
+            try:
+                buf = msg.pack(tx)
+            except (struct.error, ValueError, OverflowError) as exc:  # a value out of range
+                self._tx_fault(exc)
+                continue
             tx.seq = (tx.seq + 1) & 0xFF
             n += 1
             if tlog is not None:
@@ -617,6 +638,21 @@ class GcsLink:
 
     def _send(self, msg) -> None:
         self._send_all((msg,))
+
+    def _build(self, builder) -> list:
+        """A telemetry builder's messages; none when the state it reports cannot be encoded
+        (NaN, beyond the field's range: a diverged estimate must not stop the link)."""
+        try:
+            return builder()
+        except (ValueError, OverflowError, struct.error) as exc:
+            self._tx_fault(exc)
+            return []
+
+    def _tx_fault(self, exc: Exception) -> None:
+        self.stats["tx_errors"] += 1
+        if self.stats["tx_errors"] & (self.stats["tx_errors"] - 1) == 0:  # 1, 2, 4, 8, ...
+            log.warning("t=%.3f telemetry not encodable (%s; %d so far): dropped",
+                        self._t_s, exc, self.stats["tx_errors"])
 
     def statustext(self, severity: int, text: str) -> None:
         """Send a STATUSTEXT now (chunked with id / chunk_seq when longer than 50 chars)."""
@@ -793,6 +829,8 @@ class GcsLink:
     def _new_parser(self):
         rx = mavlink.MAVLink(None, srcSystem=self.sysid, srcComponent=self.compid)
         rx.robust_parsing = True
+        if self.signing is not None:  # continues the link's signing state (replay window)
+            enable_signing(rx, self.signing, self.signing_counters, share_from=self._tx)
         return rx
 
     def _on_datagram(self, data: bytes, addr: tuple[str, int], wall_now_s: float) -> None:
@@ -811,7 +849,12 @@ class GcsLink:
         good = []
         for m in msgs:
             if isinstance(m, mavlink.MAVLink_bad_data):
-                bad = True
+                if m.reason == "Invalid signature":
+                    self.stats["rx_unauthenticated"] += 1
+                else:
+                    bad = True
+            elif isinstance(m, mavlink.MAVLink_unknown):
+                bad = True  # an id we do not know: no CRC or signature was checked
             else:
                 good.append(m)
         if bad:
@@ -844,7 +887,7 @@ class GcsLink:
         handler(m)
 
     def _on_heartbeat(self, m) -> None:
-        if m.type == mavlink.MAV_TYPE_GCS:
+        if m.type == mavlink.MAV_TYPE_GCS and (self.signing is None or is_verified(m)):
             self._gcs_last_wall = self._wall_s
             if self.commander.gcs_lost:
                 self.commander.gcs_lost = False

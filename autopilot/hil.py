@@ -21,6 +21,24 @@ same values (and, encoding, the same bytes) as pymavlink's ``decode`` / ``pack``
 messages, a bad CRC, a truncated frame) goes, from that frame on, through pymavlink's parser as
 before. HIL_STATE_QUATERNION is kept as bytes and decoded only when :attr:`HilClient.truth` is
 read.
+
+Hostile input. The socket is connected to the SITL's address, so the kernel drops datagrams
+from anyone else. Values that no sensor can produce never reach the estimator: a HIL_SENSOR
+with a NaN/inf or beyond any IMU's range (|a|_1 > ``ACC_L1_MAX_M_S2``, |w|_1 >
+``GYRO_L1_MAX_RAD_S``) is a sensor dropout (the frame is answered, its time taken, the previous
+readings kept); such a motion-capture pose (non-finite, |p| > ``MOCAP_POS_MAX_M``, quaternion
+norm off by 50 %) or payload vector (> ``PAYLOAD_VEC_MAX_M``) is dropped, as a lost sample
+would be (the estimator's motion-capture-loss failsafe covers a lasting loss). All are counted
+in ``stats["nonfinite"]``.
+
+Late copies. UDP may deliver a re-sent frame behind the next one. ``time_usec`` is therefore
+kept monotonic: a HIL_SENSOR older than the newest one taken is not a frame (not answered,
+counted in ``stats["stale"]``), and an older ATT_POS_MOCAP / DEBUG_VECT sample or
+HIL_STATE_QUATERNION is dropped. The one exception is a restarted simulator, whose clock starts
+again at 0: it streams only after it heard our HEARTBEAT, so an older frame that comes after
+:meth:`HilClient.send_heartbeat` (which the autopilot calls only when frames stopped) starts a
+new stream. A re-sent copy of the current frame (same ``time_usec``) is a frame again, so that
+the autopilot can repeat its answer.
 """
 from __future__ import annotations
 
@@ -55,6 +73,28 @@ _SENSOR_BLOCK = slice(I_T, I_BARO_ALT + 1)
 _MOCAP_BLOCK = slice(I_MOC_T, I_MOC_QUAT + 4)
 _PAYLOAD_BLOCK = slice(I_PAY_POS, I_BETA + 1)
 
+#: plausibility limits of the HIL inputs (beyond any sensor of this vehicle class)
+ACC_L1_MAX_M_S2 = 500.0  # |ax| + |ay| + |az|: 3 x 16 g is 471
+GYRO_L1_MAX_RAD_S = 120.0  # |p| + |q| + |r|: 3 x 2000 deg/s is 105
+MOCAP_POS_MAX_M = 1.0e4
+PAYLOAD_VEC_MAX_M = 100.0
+
+
+def _sensor_values_ok(v) -> bool:
+    """HIL_SENSOR values (wire order) finite and within the IMU limits."""
+    s = v[1] + v[2] + v[3] + v[4] + v[5] + v[6] + v[7] + v[8] + v[9] + v[10] + v[12] + v[13]
+    if s - s != 0.0:  # NaN or inf in any of them (an overflowing sum is absurd input too)
+        return False
+    return (abs(v[1]) + abs(v[2]) + abs(v[3]) <= ACC_L1_MAX_M_S2
+            and abs(v[4]) + abs(v[5]) + abs(v[6]) <= GYRO_L1_MAX_RAD_S)
+
+
+def _mocap_values_ok(v) -> bool:
+    """ATT_POS_MOCAP values (time, q[4], x, y, z) finite and plausible."""
+    qq = v[1] * v[1] + v[2] * v[2] + v[3] * v[3] + v[4] * v[4]
+    pp = v[5] * v[5] + v[6] * v[6] + v[7] * v[7]
+    return 0.25 <= qq <= 2.25 and pp <= MOCAP_POS_MAX_M * MOCAP_POS_MAX_M  # False for NaN
+
 
 # --- MAVLink 2 framing of the per-step messages -------------------------------------------------
 
@@ -88,10 +128,11 @@ class Mav2Encoder:
     ``values`` in wire order: the type's ``unpacker`` fields (``ordered_fieldnames``, arrays
     flattened)."""
 
-    __slots__ = ("_pack", "_extra", "_ids")
+    __slots__ = ("_pack", "_extra", "_ids", "crc_extra")
 
     def __init__(self, msg_cls, sysid: int, compid: int):
         self._pack = msg_cls.unpacker.pack
+        self.crc_extra = msg_cls.crc_extra
         self._extra = bytes([msg_cls.crc_extra])
         mid = msg_cls.id
         self._ids = bytes([sysid, compid, mid & 0xFF, (mid >> 8) & 0xFF, mid >> 16])
@@ -126,13 +167,21 @@ class HilClient:
         self.sitl_addr = sitl_addr
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind(bind)
+        self.sock.connect(sitl_addr)  # only the SITL's datagrams are received
+        try:
+            self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+        except OSError:  # pragma: no cover - best effort
+            pass
         self.sock.setblocking(False)
         self.mav = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=compid)
         self.mav.robust_parsing = True
         self.S = np.zeros(N_INPUT)
         self.S[I_MOC_T] = -1.0
         self.frame_time_usec: int | None = None
-        self.stats = {"frames": 0, "bad": 0, "other": 0, "sent": 0}
+        self.stats = {"frames": 0, "bad": 0, "other": 0, "nonfinite": 0, "stale": 0,
+                      "sent": 0}
+        self._newest_mocap_us = -1
+        self._new_stream_ok = True  # a HEARTBEAT went out since the last frame was taken
         self._mocap_pos = (0.0, 0.0, 0.0)
         self._truth = None  # the last HIL_STATE_QUATERNION: frame bytes, or the decoded message
         self._ready = False
@@ -155,12 +204,13 @@ class HilClient:
     def _send_buf(self, buf: bytes) -> None:
         self.mav.seq = (self.mav.seq + 1) % 256
         try:
-            self.sock.sendto(buf, self.sitl_addr)
+            self.sock.send(buf)
             self.stats["sent"] += 1
         except OSError as exc:  # SITL not there (yet): keep going, it is UDP
             log.debug("HIL send failed: %s", exc)
 
     def send_heartbeat(self) -> None:
+        self._new_stream_ok = True  # whatever streams after this may be a restarted SITL
         self._send(mavlink.MAVLink_heartbeat_message(
             mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_GENERIC, 0, 0,
             mavlink.MAV_STATE_ACTIVE, 3))
@@ -192,7 +242,14 @@ class HilClient:
                 return False
             except OSError:  # ICMP port unreachable surfaces here on Linux
                 return False
-            if self._on_datagram(data):
+            try:
+                done = self._on_datagram(data)
+            except Exception as exc:  # a decoder bug on odd input must not stop the autopilot
+                log.debug("HIL datagram dropped: %r", exc)
+                self.stats["bad"] += 1
+                self._reset_parser()
+                continue
+            if done:
                 # a frame is complete: leave later datagrams for the next poll so that frames
                 # are answered one by one
                 return True
@@ -218,10 +275,11 @@ class HilClient:
             elif plen > size:
                 p = p[:size]
             if mid == ID_SENSOR:
-                self._on_sensor(unpack(p))
-                got = True
+                if self._on_sensor(unpack(p)):
+                    got = True
             elif mid == ID_STATE:
-                self._truth = data[i:end]
+                if self._fresh(unpack(p)[0]):
+                    self._truth = data[i:end]
             elif mid == ID_MOCAP:
                 self._on_mocap(unpack(p))
             else:
@@ -232,33 +290,77 @@ class HilClient:
                 msgs = self.mav.parse_buffer(data[i:] if i else data) or []
             except mavlink.MAVError:
                 self.stats["bad"] += 1
+                self._reset_parser()
                 return got
+            if self.mav.buf_len() > 0:  # a truncated frame: datagrams never continue each other
+                self.stats["bad"] += 1
+                self._reset_parser()
             for m in msgs:
                 if self._handle(m):
                     got = True
         return got
 
+    def _reset_parser(self) -> None:
+        seq = self.mav.seq
+        self.mav = mavlink.MAVLink(None, srcSystem=self.mav.srcSystem,
+                                   srcComponent=self.mav.srcComponent)
+        self.mav.robust_parsing = True
+        self.mav.seq = seq
+
     # --- applying the decoded values (wire order of each message) ---------------------------
-    def _on_sensor(self, v) -> None:
+    def _fresh(self, t_us: int) -> bool:
+        """Not older than the newest frame taken (or a new stream may start)."""
+        f = self.frame_time_usec
+        return f is None or t_us >= f or self._new_stream_ok
+
+    def _on_sensor(self, v) -> bool:
+        """Take a HIL_SENSOR; False when it is a late copy of an older frame (not a frame)."""
         t_us = v[0]
-        # I_T, I_ACC (FRD -> FLU), I_GYRO, I_MAG, I_PRESS, I_TEMP, I_BARO_ALT
-        self.S[_SENSOR_BLOCK] = (t_us * 1e-6, v[1], -v[2], -v[3], v[4], -v[5], -v[6], v[7],
-                                 -v[8], -v[9], v[10], v[13], v[12])
+        if not self._fresh(t_us):
+            self.stats["stale"] += 1
+            return False
+        if self.frame_time_usec is not None and t_us < self.frame_time_usec:
+            self._newest_mocap_us = -1  # a new stream (restarted SITL): its own clock
+        self._new_stream_ok = False
+        if _sensor_values_ok(v):
+            # I_T, I_ACC (FRD -> FLU), I_GYRO, I_MAG, I_PRESS, I_TEMP, I_BARO_ALT
+            self.S[_SENSOR_BLOCK] = (t_us * 1e-6, v[1], -v[2], -v[3], v[4], -v[5], -v[6], v[7],
+                                     -v[8], -v[9], v[10], v[13], v[12])
+        else:  # a dropout: the frame's time, the last good readings
+            self.S[I_T] = t_us * 1e-6
+            self.stats["nonfinite"] += 1
         self.frame_time_usec = t_us
         self.stats["frames"] += 1
+        return True
+
+    def _sample_fresh(self, t_us: int) -> bool:
+        """A motion-capture sample (or its payload vector) not older than the newest one."""
+        if t_us >= self._newest_mocap_us or self._new_stream_ok:
+            return True
+        self.stats["stale"] += 1
+        return False
 
     def _on_mocap(self, v) -> None:
+        if not _mocap_values_ok(v):
+            self.stats["nonfinite"] += 1
+            return
+        if not self._sample_fresh(v[0]):
+            return
+        self._newest_mocap_us = v[0]
         pos = ned_to_enu((v[5], v[6], v[7]))
         self._mocap_pos = pos
         q = quat_ned_frd_to_enu_flu((v[1], v[2], v[3], v[4]))
         self.S[_MOCAP_BLOCK] = (v[0] * 1e-6, pos[0], pos[1], pos[2], q[0], q[1], q[2], q[3])
 
     def _on_debug(self, v) -> None:
-        if v[4].rstrip(b"\x00") != _PAYLOAD_NAME:
+        if v[4].rstrip(b"\x00") != _PAYLOAD_NAME or not self._sample_fresh(v[0]):
             return
         dx, dy, dz = ned_to_enu((v[1], v[2], v[3]))
         p = self._mocap_pos
         dist = math.sqrt(dx * dx + dy * dy + dz * dz)
+        if not dist <= PAYLOAD_VEC_MAX_M:  # also NaN
+            self.stats["nonfinite"] += 1
+            return
         if dist > 1e-9:
             alpha = math.atan2(dy, -dz)
             beta = math.asin(max(-1.0, min(1.0, dx / dist)))
@@ -270,19 +372,20 @@ class HilClient:
         """A message from pymavlink's parser (the path for everything but the fast frames)."""
         t = m.get_type()
         if t == "HIL_SENSOR":
-            self._on_sensor((m.time_usec, m.xacc, m.yacc, m.zacc, m.xgyro, m.ygyro, m.zgyro,
-                             m.xmag, m.ymag, m.zmag, m.abs_pressure, m.diff_pressure,
-                             m.pressure_alt, m.temperature, m.fields_updated, m.id))
-            return True
+            return self._on_sensor((m.time_usec, m.xacc, m.yacc, m.zacc, m.xgyro, m.ygyro,
+                                    m.zgyro, m.xmag, m.ymag, m.zmag, m.abs_pressure,
+                                    m.diff_pressure, m.pressure_alt, m.temperature,
+                                    m.fields_updated, m.id))
         if t == "ATT_POS_MOCAP":
             self._on_mocap((m.time_usec, *m.q, m.x, m.y, m.z))
             return False
         if t == "DEBUG_VECT":
-            name = m.name.encode("latin-1") if isinstance(m.name, str) else m.name
+            name = m.name.encode("utf-8", "replace") if isinstance(m.name, str) else m.name
             self._on_debug((m.time_usec, m.x, m.y, m.z, name))
             return False
         if t == "HIL_STATE_QUATERNION":
-            self._truth = m
+            if self._fresh(m.time_usec):
+                self._truth = m
             return False
         if t == "BAD_DATA":
             self.stats["bad"] += 1

@@ -14,8 +14,12 @@ uploads/downloads are answered with MISSION_ACK ``MAV_MISSION_UNSUPPORTED``):
   sends legacy MISSION_ITEM: MAVSDK times out on legacy MISSION_REQUEST) -> MISSION_ACK
   ACCEPTED after the last one. Both MISSION_ITEM_INT and MISSION_ITEM are accepted. The vehicle
   re-requests an item when it has not arrived ``item_timeout_s`` (0.25 s wall) after the
-  request, and cancels the transfer with MISSION_ACK ``MAV_MISSION_OPERATION_CANCELLED`` after
-  ``retries`` (5) re-requests. A repeated item (the client re-sent it because our request got
+  request, and cancels the transfer with MISSION_ACK ``MAV_MISSION_OPERATION_CANCELLED`` when
+  the upload has made no progress (no new item) through ``retries`` (20) re-requests, i.e. for
+  (``retries`` + 1) x ``item_timeout_s`` (5.25 s: PX4's 5 s mission protocol timeout at its
+  250 ms retry) -- also when the client keeps repeating an old item meanwhile. Robust on lossy
+  links: at 30 % loss each way one exchange fails with probability 0.51, 21 failures in a row
+  with 7e-7. A repeated item (the client re-sent it because our request got
   lost) is answered with the current request again, a repeat of the last item after the end
   with the final MISSION_ACK again (ours was lost). A MISSION_COUNT from the same client
   restarts the transfer; one from another client while a transfer runs gets
@@ -31,8 +35,9 @@ uploads/downloads are answered with MISSION_ACK ``MAV_MISSION_UNSUPPORTED``):
   brakes smoothly and flies the new mission from item 0.
 * Download: MISSION_REQUEST_LIST -> MISSION_COUNT; MISSION_REQUEST_INT -> MISSION_ITEM_INT,
   legacy MISSION_REQUEST -> MISSION_ITEM, for any ``seq`` < count in any order (the client
-  drives; its final MISSION_ACK needs no answer); ``seq`` >= count -> MISSION_ACK
-  ``MAV_MISSION_INVALID_SEQUENCE``.
+  drives; its final MISSION_ACK needs no answer, and an ACCEPTED one never cancels an upload
+  -- only a MISSION_ACK with an error result from the uploading client does); ``seq`` >=
+  count -> MISSION_ACK ``MAV_MISSION_INVALID_SEQUENCE``.
 * ArduPilot's home row (item 0 a NAV_WAYPOINT in MAV_FRAME_GLOBAL, ``current`` 1, at ground
   level at home: what MAVProxy's ``wp load`` sends first) is stored but not flown
   (:func:`is_home_item`).
@@ -80,7 +85,7 @@ log = logging.getLogger(__name__)
 
 MAX_ITEMS = 1000  # NO_SPACE above this
 ITEM_TIMEOUT_S = 0.25  # wall s: re-request an item that has not arrived
-MAX_RETRIES = 5  # re-requests of one item before the upload is cancelled
+MAX_RETRIES = 20  # re-requests without progress before the upload is cancelled (PX4: 5 s)
 ALT_MIN_M = -0.01  # altitude limits of positional items, m above home (1 cm below: rounding)
 ALT_MAX_M = 50.0
 SPEED_MAX_M_S = 10.0  # DO_CHANGE_SPEED limit (the range of MPC_XY_VEL_MAX)
@@ -425,7 +430,8 @@ class MissionStore:
 
 # ------------------------------------------------------------------------------- server
 class _Upload:
-    __slots__ = ("partner", "count", "items", "next_seq", "sent_wall", "retries")
+    __slots__ = ("partner", "count", "items", "next_seq", "sent_wall", "retries",
+                 "progress_wall")
 
     def __init__(self, partner: tuple[int, int], count: int, wall_s: float):
         self.partner = partner
@@ -433,7 +439,8 @@ class _Upload:
         self.items: list[StoredItem] = []
         self.next_seq = 0
         self.sent_wall = wall_s
-        self.retries = 0
+        self.retries = 0  # re-requests since the last progress
+        self.progress_wall = wall_s  # wall time of the count or of the newest item
 
 
 class MissionServer:
@@ -584,6 +591,7 @@ class MissionServer:
         up.items.append(item)
         up.next_seq += 1
         up.retries = 0
+        up.progress_wall = self._wall()
         if up.next_seq < up.count:
             self._request(up)
             return
@@ -602,7 +610,10 @@ class MissionServer:
 
     def _on_ack(self, m) -> None:
         up = self._upload
-        if up is not None and up.partner == self._partner(m):
+        # ACCEPTED is how a client ends a download; only an error result gives an upload up
+        # (a late download ACK arriving after the next MISSION_COUNT must not cancel it)
+        if up is not None and up.partner == self._partner(m) and \
+                m.type != mavlink.MAV_MISSION_ACCEPTED:
             self._upload = None  # the client gave up the upload
             self.stats["uploads_cancelled"] += 1
             log.info("mission upload cancelled by the client (%s)", result_name(m.type))
@@ -612,14 +623,18 @@ class MissionServer:
         """Re-request a missing item / cancel a stalled upload; report reached items and a
         change of the current item."""
         up = self._upload
-        if up is not None and wall_now_s - up.sent_wall >= self.item_timeout_s:
-            if up.retries >= self.retries:
+        # no progress for this long: cancel, even if the client keeps repeating an old item
+        # (each repeat is answered with the request again, which postpones the re-request)
+        stalled = up is not None and \
+            wall_now_s - up.progress_wall >= (self.retries + 1) * self.item_timeout_s
+        if up is not None and (stalled or wall_now_s - up.sent_wall >= self.item_timeout_s):
+            if up.retries >= self.retries or stalled:
                 self._upload = None
                 self.stats["uploads_cancelled"] += 1
                 self._refuse(up.partner, mavlink.MAV_MISSION_OPERATION_CANCELLED,
                              f"mission upload cancelled: item {up.next_seq} not received "
-                             f"after {self.retries} re-requests",
-                             mavlink.MAV_MISSION_TYPE_MISSION)
+                             f"in {wall_now_s - up.progress_wall:.1f} s ({up.retries} "
+                             f"re-requests)", mavlink.MAV_MISSION_TYPE_MISSION)
             else:
                 up.retries += 1
                 self.stats["rerequests"] += 1

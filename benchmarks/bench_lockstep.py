@@ -35,6 +35,7 @@ class is noisy (2 cores, shared), so the ratio is taken per repeat.
 """
 from __future__ import annotations
 
+from qball_common.net import free_udp_ports  # noqa: E402
 import argparse
 import math
 import multiprocessing as mp
@@ -58,19 +59,7 @@ PAPER_S = 35.0
 STARTUP_S = 120.0  # a first start may compile the kernels
 ARMED = mavlink.MAV_MODE_FLAG_SAFETY_ARMED
 TEN_MINUTES_S = 600.0
-
-
-def _free_ports(n: int) -> list[int]:
-    socks = []
-    try:
-        for _ in range(n):
-            s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-            s.bind(("127.0.0.1", 0))
-            socks.append(s)
-        return [s.getsockname()[1] for s in socks]
-    finally:
-        for s in socks:
-            s.close()
+EXTRA_ARGS: list[str] = []  # given to both processes (--realtime)
 
 
 # --- (a) ping-pong ------------------------------------------------------------------------------
@@ -118,7 +107,7 @@ def _ponger(port: int, ready, n: int) -> None:
 
 def bench_pingpong(n: int, full_frame: bool) -> float:
     """Round trips/s of a pymavlink lockstep ping-pong (see the module doc)."""
-    port = _free_ports(1)[0]
+    port = free_udp_ports(1)[0]
     ready = mp.Event()
     proc = mp.Process(target=_ponger, args=(port, ready, n), daemon=True)
     proc.start()
@@ -209,7 +198,7 @@ class Flight:
         self.samples: list[tuple[float, int | None, int | None]] = []  # (wall s, sitl kB, ap kB)
 
     def run(self) -> "Flight":
-        hil, sim, gcs, out = _free_ports(4)
+        hil, sim, gcs, out = free_udp_ports(4)
         sink = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)  # the GCS output: a listener
         sink.bind(("127.0.0.1", out))
         py = sys.executable
@@ -217,10 +206,11 @@ class Flight:
         sitl_cmd = [py, "-m", "sitl.cli", "--config", str(config), "--speed", self.speed,
                     "--stop-at", f"{self.stop_at_s:g}",
                     "--truth-log", str(self.truth), "--hil-port", str(hil), "--sim-port", str(sim),
-                    "--log-level", "INFO"]
+                    "--log-level", "INFO", *EXTRA_ARGS]
         ap_cmd = [py, "-m", "autopilot.cli", "--experiment", "paper", "--controller", "rbf",
                   "--sitl", f"127.0.0.1:{hil}", "--gcs-port", str(gcs), "--out",
-                  f"127.0.0.1:{out}", "--speed", self.speed, "--log-level", "WARNING"]
+                  f"127.0.0.1:{out}", "--speed", self.speed, "--log-level", "WARNING",
+                  *EXTRA_ARGS]
         with open(self.sitl_log, "w") as fs, open(self.ap_log, "w") as fa:
             sitl = subprocess.Popen(sitl_cmd, cwd=self.repo, stdin=subprocess.DEVNULL,
                                     stdout=subprocess.DEVNULL, stderr=fs)
@@ -297,7 +287,7 @@ class Flight:
             self.steps = int(round(self.stop_at_s * HIL_HZ))
         self.resends = int(re.search(r"resends=(\d+)", text).group(1))
         m = re.search(r"HIL latency [^:]*: (.*)$", text, re.MULTILINE)
-        self.latency = dict(re.findall(r"(\S+)=([0-9.]+|inf|nan)", m.group(1))) if m else {}
+        self.latency = dict(re.findall(r"(\S+)=(>?[0-9.]+|inf|nan)", m.group(1))) if m else {}
 
     def cpu_us_per_step(self) -> tuple[float, float] | None:
         if self.cpu_s is None:
@@ -333,7 +323,9 @@ def _mb(kb: int | None) -> str:
 
 def _lat(d: dict, key: str) -> str:
     v = d.get(key)
-    return "-" if v is None else f"{float(v):.0f}"
+    if v is None:
+        return "-"
+    return v if v.startswith(">") else f"{float(v):.0f}"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -349,10 +341,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--workdir", type=Path, default=None,
                     help="keep the processes' logs and truth logs here (default: a temporary "
                          "directory, removed)")
+    ap.add_argument("--realtime", action="store_true",
+                    help="run both processes with --realtime (SCHED_FIFO when permitted)")
     ap.add_argument("--repo", type=Path, default=REPO,
                     help="run the processes from this checkout (to measure another revision)")
     args = ap.parse_args(argv)
     repo = args.repo.resolve()
+    if args.realtime:
+        EXTRA_ARGS.append("--realtime")
     print(f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.2f}; processes from {repo}")
 
     with tempfile.TemporaryDirectory(prefix="bench_lockstep_") as tmp:

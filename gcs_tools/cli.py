@@ -148,6 +148,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="only talk to this system id (default: the first vehicle heard)")
     g.add_argument("--timeout", type=_positive, default=5.0, metavar="S",
                    help="wall seconds to wait for the vehicle's HEARTBEAT (default 5)")
+    g.add_argument("--signing-key", default=None, metavar="FILE",
+                   help="MAVLink 2 signing key shared with the vehicle (and its simulator): "
+                        "sign everything, believe only signed messages")
 
     simlink = _Parser(add_help=False)
     g = simlink.add_argument_group("simulator link")
@@ -157,6 +160,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the sim-control endpoint (default udpout:127.0.0.1:14560+I)")
     g.add_argument("--sim-timeout", type=_positive, default=3.0, metavar="S",
                    help="wall seconds to wait for its HEARTBEAT (default 3)")
+    g.add_argument("--signing-key", default=None, metavar="FILE",
+                   help="MAVLink 2 signing key of the sim-control endpoint")
 
     quiet = _Parser(add_help=False)
     quiet.add_argument("-q", "--quiet", action="store_true", help="print only errors")
@@ -369,6 +374,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-plots", dest="plots", action="store_false", help="no figures")
 
     # --- paper-flight -------------------------------------------------------------------------
+    # --- signing ---------------------------------------------------------------------------
+    ps = sub.add_parser("signing", help="MAVLink 2 signing keys",
+                        description="Make and inspect the key files of --signing-key "
+                                    "(qball-autopilot, qball-sitl, qball-stack and qball-gcs "
+                                    "take the same file).")
+    ssub = ps.add_subparsers(dest="signing_command", metavar="ACTION", parser_class=_Parser)
+    p = ssub.add_parser("keygen", help="write a new random key file (hex, mode 0600)")
+    p.add_argument("file", metavar="FILE")
+    p.add_argument("--force", action="store_true", help="replace an existing file")
+    p = ssub.add_parser("show", help="check a key file and print its fingerprint (never the key)")
+    p.add_argument("file", metavar="FILE")
+
     p = sub.add_parser("paper-flight", help="the paper's scenario over MAVLink, end to end",
                        description="Start qball-sitl (the paper's wind configuration, truth "
                                    "log) and qball-autopilot (tlog), upload and fly the paper's "
@@ -436,10 +453,23 @@ def _load(path: Path):
             from None
 
 
+def _signing(args):
+    """The SigningConfig of ``--signing-key`` (None without it); InputError when unusable."""
+    path = getattr(args, "signing_key", None)
+    if path is None:
+        return None
+    from gcs_tools.mavclient import InputError
+    from qball_common.signing import SigningConfig, SigningKeyError
+    try:
+        return SigningConfig.from_file(path)
+    except SigningKeyError as exc:
+        raise InputError(str(exc)) from None
+
+
 def _vehicle(args):
     from gcs_tools.mavclient import Connection, vehicle_endpoint
     ep = args.connect or vehicle_endpoint(args.instance)
-    conn = Connection(ep, want_sysid=args.sysid)
+    conn = Connection(ep, want_sysid=args.sysid, signing=_signing(args))
     try:
         conn.connect(args.timeout)
     except BaseException:
@@ -451,7 +481,8 @@ def _vehicle(args):
 def _sim(args):
     from gcs_tools.mavclient import sim_endpoint
     from gcs_tools.wind import open_sim
-    return open_sim(args.sim or sim_endpoint(args.instance), timeout_s=args.sim_timeout)
+    return open_sim(args.sim or sim_endpoint(args.instance), timeout_s=args.sim_timeout,
+                    signing=_signing(args))
 
 
 class _TransferProgress:
@@ -557,7 +588,8 @@ def cmd_mission(args) -> int:
             bar = _TransferProgress("upload", args.quiet)
             t0 = time.monotonic()
             try:
-                resends = mc.upload_mission(conn, mission.items, progress=bar)
+                resends = mc.upload_mission(conn, mission.items, progress=bar,
+                                            patience_s=mc.MISSION_PATIENCE_S)
             finally:
                 bar.close()
             _say(args, f"uploaded {len(mission.items)} items to system {conn.target_system} "
@@ -569,7 +601,8 @@ def cmd_mission(args) -> int:
         with conn:
             bar = _TransferProgress("download", args.quiet)
             try:
-                items = mc.download_mission(conn, progress=bar)
+                items = mc.download_mission(conn, progress=bar,
+                                            patience_s=mc.MISSION_PATIENCE_S)
             finally:
                 bar.close()
             home = _vehicle_home(conn)
@@ -715,7 +748,7 @@ def cmd_wind(args) -> int:
 def _vehicle_sim_time(args) -> float:
     from gcs_tools.mavclient import Connection, GcsError, vehicle_endpoint
     ep = args.connect or vehicle_endpoint(args.instance)
-    with Connection(ep) as conn:
+    with Connection(ep, signing=_signing(args)) as conn:
         try:
             conn.connect(args.timeout)
         except GcsError as exc:
@@ -736,11 +769,13 @@ def cmd_monitor(args) -> int:
     from gcs_tools.monitor import monitor
 
     ep = args.connect or vehicle_endpoint(args.instance)
-    with Connection(ep, want_sysid=args.sysid) as conn:
+    signing = _signing(args)
+    with Connection(ep, want_sysid=args.sysid, signing=signing) as conn:
         sim = None
         if not args.no_sim:
             sim = Connection(args.sim or sim_endpoint(args.instance),
-                             name="simulator (qball-sitl sim-control endpoint)")
+                             name="simulator (qball-sitl sim-control endpoint)",
+                             signing=signing)
         try:
             return monitor(conn, sim, once=args.once, rate_hz=args.rate,
                            duration_s=args.duration, timeout_s=args.timeout)
@@ -793,7 +828,25 @@ class _Usage(Exception):
     """Bad usage found after parsing (exit code 2)."""
 
 
-_COMMANDS = {"mission": cmd_mission, "fly": cmd_fly, "wind": cmd_wind,
+def cmd_signing(args) -> int:
+    from gcs_tools.mavclient import InputError
+    from qball_common.signing import (SigningKeyError, key_file_is_private, key_fingerprint,
+                                      load_key, write_key_file)
+    try:
+        if args.signing_command == "keygen":
+            key = write_key_file(args.file, overwrite=args.force)
+            print(f"wrote {args.file} (key {key_fingerprint(key)}, mode 0600)")
+            return 0
+        key = load_key(args.file)
+    except SigningKeyError as exc:
+        raise InputError(str(exc)) from None
+    private = key_file_is_private(args.file)
+    print(f"{args.file}: key {key_fingerprint(key)}"
+          + ("" if private else " (WARNING: readable by group/others; chmod 600 it)"))
+    return 0
+
+
+_COMMANDS = {"mission": cmd_mission, "fly": cmd_fly, "wind": cmd_wind, "signing": cmd_signing,
              "monitor": cmd_monitor, "report": cmd_report, "paper-flight": cmd_paper_flight}
 
 
@@ -805,12 +858,13 @@ def main(argv: list[str] | None = None) -> int:
         return exc.code if isinstance(exc.code, int) else 2
     if args.command is None:
         parser.print_usage(sys.stderr)
-        _err("a command is required (mission, fly, wind, monitor, report, paper-flight)")
+        _err("a command is required (mission, fly, wind, monitor, report, paper-flight, signing)")
         return 2
-    for attr, group in (("mission_command", "mission"), ("wind_command", "wind")):
+    for attr, group in (("mission_command", "mission"), ("wind_command", "wind"),
+                        ("signing_command", "signing")):
         if args.command == group and getattr(args, attr, None) is None:
-            choices = ("spiral, show, validate, upload, download, clear, set-current"
-                       if group == "mission" else "set, gust, show")
+            choices = {"mission": "spiral, show, validate, upload, download, clear, set-current",
+                       "wind": "set, gust, show", "signing": "keygen, show"}[group]
             _err(f"{group}: an action is required ({choices})")
             return 2
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")

@@ -22,8 +22,9 @@ from typing import Callable, Sequence
 from pymavlink.dialects.v20 import common as mavlink
 
 from gcs_tools.geo import Origin
-from gcs_tools.mavclient import (CommandRejected, Connection, GcsError, LinkTimeout,
-                                 command_long, download_mission, result_name, upload_mission)
+from gcs_tools.mavclient import (MISSION_PATIENCE_S, CommandRejected, Connection, GcsError,
+                                 LinkTimeout, command_long, download_mission, result_name,
+                                 upload_mission)
 from gcs_tools.missionfile import (Mission, MissionItem, command_name, item_position_enu_m)
 
 __all__ = ["FlyOptions", "FlightResult", "Console", "wait_until", "wait_sim", "arm",
@@ -346,11 +347,11 @@ def fly(conn: Connection, mission: Mission | None, opts: FlyOptions, console: Co
     st = conn.state
     if mission is not None:
         t0 = time.monotonic()
-        upload_mission(conn, mission.items)
+        upload_mission(conn, mission.items, patience_s=MISSION_PATIENCE_S)
         console.line(f"uploaded {len(mission.items)} items in {time.monotonic() - t0:.2f} s")
         items = list(mission.items)
     else:
-        items = download_mission(conn)
+        items = download_mission(conn, patience_s=MISSION_PATIENCE_S)
         console.line(f"flying the vehicle's mission of {len(items)} items")
         first = _first_positional(items)  # stands in for home in the duration estimate
         mission = Mission(items=items, home=Origin(first.lat_deg, first.lon_deg, 0.0)

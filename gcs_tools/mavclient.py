@@ -25,9 +25,22 @@ Protocols (client side, per the MAVLink spec)
     -> MISSION_REQUEST_INT(seq) -> MISSION_ITEM_INT(seq) ... -> MISSION_ACK; clear =
     MISSION_CLEAR_ALL -> MISSION_ACK; set current = DO_SET_MISSION_CURRENT (224), falling back
     to MISSION_SET_CURRENT. Timeouts as QGC and MAVSDK use them: 1500 ms for the count and the
-    final ACK, 250 ms per item, 5 retries of the last message before giving up. A rejection
-    names the MAV_MISSION_RESULT. Sequence numbers are ``Mission.items`` indices (home is not
+    final ACK, 250 ms per item, 5 retries of the last message before giving up; on a lossy
+    link ``patience_s`` (upload, download) gives up only when the transfer has also made no
+    progress for that long (e.g. 5 s, PX4's mission protocol timeout: at 30 % loss each way
+    one exchange fails with probability 0.51, so 6 tries per item are not enough for 200
+    items). Messages that cannot belong to the running transfer (a request beyond the next
+    item, an ACCEPTED ACK before the vehicle asked for anything, an ACCEPTED ACK during a
+    download: late copies from an earlier transfer) are ignored. A rejection names the
+    MAV_MISSION_RESULT. Sequence numbers are ``Mission.items`` indices (home is not
     an item, the PX4 convention; see :mod:`gcs_tools.missionfile`).
+
+Signing (``signing=``, ``qball-gcs ... --signing-key FILE``): with a key every message sent is
+MAVLink 2 signed and only validly signed, fresh messages from the remote are accepted (unsigned
+ones, even HEARTBEATs, are dropped and counted: a ground station that holds the key trusts only
+the vehicle that holds it). Rules and key files: :mod:`qball_common.signing`. A timeout names
+the likely cause when signing does not match (the vehicle signs but we have no key, or we sign
+and the vehicle answers unsigned).
 
 Timeouts here are wall clock (they are about the link). Sim time, for waiting on the vehicle,
 comes from ``time_boot_ms`` of its telemetry (:attr:`VehicleState.sim_time_s`).
@@ -51,6 +64,7 @@ from typing import Callable, Iterator, Sequence
 from pymavlink.dialects.v20 import common as mavlink
 
 from gcs_tools.missionfile import MissionItem
+from qball_common.signing import SigningConfig, enable_signing
 
 __all__ = [
     "GcsError", "InputError", "LinkTimeout", "CommandRejected", "MissionRejected", "ParamRejected",
@@ -72,6 +86,9 @@ SIM_BASE_PORT = 14560  # qball-sitl's sim-control endpoint (+ instance)
 MISSION_COUNT_TIMEOUT_S = 1.5
 MISSION_ITEM_TIMEOUT_S = 0.25
 MISSION_RETRIES = 5
+#: qball-gcs gives up a mission transfer only after this long without progress, too (the
+#: vehicle re-requests for 5.25 s): a 200-item transfer survives 30 % loss each way
+MISSION_PATIENCE_S = 5.0
 
 MISSION_TYPE = mavlink.MAV_MISSION_TYPE_MISSION
 _GLOBAL_FRAMES = frozenset({
@@ -249,7 +266,8 @@ class Connection:
                  sysid: int = GCS_SYSID, compid: int = GCS_COMPID,
                  heartbeat_period_s: float | None = 1.0, name: str = "vehicle",
                  ignore_ids: frozenset[int] = frozenset(),
-                 expect_from: tuple[str, int] | None = None):
+                 expect_from: tuple[str, int] | None = None,
+                 signing: SigningConfig | None = None):
         self.endpoint = endpoint
         # udpin: only datagrams from this address count (set to the target's address when it
         # is discovered), so that another sender on the same port cannot take over the link
@@ -262,6 +280,12 @@ class Connection:
         self.state = VehicleState()
         self.mav = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=compid)
         self.mav.robust_parsing = True
+        self.signing = signing
+        self.signing_counters = None
+        if signing is not None:  # strict: nothing unsigned is believed
+            self.signing_counters = enable_signing(
+                self.mav, SigningConfig(signing.key, signing.link_id, frozenset()))
+        self.rx_signed_datagrams = 0  # datagrams whose first frame carries a signature
         self.sysid = sysid
         self.compid = compid
         self.heartbeat_period_s = heartbeat_period_s
@@ -359,6 +383,8 @@ class Connection:
             if self.expect_from is not None and addr[:2] != self.expect_from:
                 self.foreign += 1
                 continue
+            if len(data) >= 3 and data[0] == mavlink.PROTOCOL_MARKER_V2 and data[2] & 1:
+                self.rx_signed_datagrams += 1
             if (self.ignore_ids and len(data) >= 12 and data[0] == mavlink.PROTOCOL_MARKER_V2
                     and len(data) == 12 + data[1] + (13 if data[2] & 1 else 0)
                     and (data[7] | data[8] << 8 | data[9] << 16) in self.ignore_ids):
@@ -451,7 +477,28 @@ class Connection:
                 break  # the OS says nothing listens there: no point in waiting longer
         raise LinkTimeout(self._no_heartbeat_message(timeout_s))
 
+    def signing_hint(self) -> str:
+        """Why a remote may be ignoring us or we it, when signing does not match ('' if it
+        does not look like a signing problem)."""
+        c = self.signing_counters
+        if c is not None and c.rejected_unsigned:
+            return (f" ({c.rejected_unsigned} unsigned messages from it were dropped: it does "
+                    f"not sign; start it with the same --signing-key, or drop ours)")
+        if c is not None and c.rejected_bad_signature:
+            return (f" ({c.rejected_bad_signature} messages with a wrong signature were "
+                    f"dropped: are both sides using the same key?)")
+        if c is None and self.rx_signed_datagrams:
+            return (" (it signs its messages and so obeys only signed commands: pass "
+                    "--signing-key with its key)")
+        if c is not None and c.accepted_signed == 0:
+            return (f" (we sign with key {self.signing.fingerprint}: a remote with another key "
+                    f"ignores us; compare with 'qball-gcs signing show FILE')")
+        return ""
+
     def _no_heartbeat_message(self, timeout_s: float) -> str:
+        return self._no_heartbeat_reason(timeout_s) + self.signing_hint()
+
+    def _no_heartbeat_reason(self, timeout_s: float) -> str:
         who = f"system {self.want_sysid}" if self.want_sysid is not None else "any system"
         if self.endpoint.mode == "udpin":
             return (f"no HEARTBEAT from {who} on {self.endpoint} within {timeout_s:g} s: is "
@@ -534,6 +581,9 @@ def _fresh_parser(old):
     mav = mavlink.MAVLink(None, srcSystem=old.srcSystem, srcComponent=old.srcComponent)
     mav.robust_parsing = True
     mav.seq = old.seq
+    verifier = getattr(old, "_qb_verifier", None)
+    if verifier is not None:  # the same signing state: no replay window re-opens
+        enable_signing(mav, verifier.config, verifier.counters, share_from=old)
     return mav
 
 
@@ -566,7 +616,8 @@ def command_long(conn: Connection, command: int, params: Sequence[float] = (), *
                 continue
             return m.result
     raise LinkTimeout(f"no COMMAND_ACK for {_cmd_name(command)} from system "
-                      f"{conn.target_system} after {retries + 1} tries of {timeout_s:g} s")
+                      f"{conn.target_system} after {retries + 1} tries of {timeout_s:g} s"
+                      f"{conn.signing_hint()}")
 
 
 def _cmd_name(command: int) -> str:
@@ -614,7 +665,7 @@ def param_set(conn: Connection, name: str, value: float, *, timeout_s: float = 1
                                 got)
         return got
     raise LinkTimeout(f"no PARAM_VALUE echo for {name} from {conn.endpoint} after "
-                      f"{retries + 1} tries of {timeout_s:g} s")
+                      f"{retries + 1} tries of {timeout_s:g} s{conn.signing_hint()}")
 
 
 def param_read(conn: Connection, name: str, *, timeout_s: float = 1.0,
@@ -627,7 +678,7 @@ def param_read(conn: Connection, name: str, *, timeout_s: float = 1.0,
         if m is not None:
             return float(m.param_value)
     raise LinkTimeout(f"no PARAM_VALUE for {name} from {conn.endpoint} after {retries + 1} "
-                      f"tries of {timeout_s:g} s")
+                      f"tries of {timeout_s:g} s{conn.signing_hint()}")
 
 
 def param_list(conn: Connection, *, timeout_s: float = 2.0) -> dict[str, float]:
@@ -655,7 +706,8 @@ def param_list(conn: Connection, *, timeout_s: float = 2.0) -> dict[str, float]:
         if count is not None and len(values) >= count:
             break
     if count is None:
-        raise LinkTimeout(f"no PARAM_VALUE from {conn.endpoint} within {timeout_s:g} s")
+        raise LinkTimeout(f"no PARAM_VALUE from {conn.endpoint} within {timeout_s:g} s"
+                          f"{conn.signing_hint()}")
     return {name: v for _, (name, v) in sorted(values.items())}
 
 
@@ -705,13 +757,18 @@ def upload_mission(conn: Connection, items: Sequence[MissionItem], *,
                    progress: Progress | None = None,
                    count_timeout_s: float = MISSION_COUNT_TIMEOUT_S,
                    item_timeout_s: float = MISSION_ITEM_TIMEOUT_S,
-                   retries: int = MISSION_RETRIES) -> int:
+                   retries: int = MISSION_RETRIES,
+                   patience_s: float | None = None) -> int:
     """Upload ``items`` (sequence numbers = indices). Returns the number of re-sends needed.
-    MissionRejected with the MAV_MISSION_RESULT name, LinkTimeout after ``retries``."""
+    MissionRejected with the MAV_MISSION_RESULT name; LinkTimeout after ``retries`` re-sends
+    of the last message without an answer (and, with ``patience_s``, no progress -- no new
+    item requested, no final ACK -- for ``patience_s`` wall seconds)."""
     n = len(items)
     st0 = conn.state.statustext_count
     resends = 0
     sent: set[int] = set()
+    highest = -1  # the highest item the vehicle has requested in this transfer
+    progress_wall = time.monotonic()
     last = None  # the message to re-send on a timeout
     last_what = "MISSION_COUNT"
     count_msg = conn.mav.mission_count_encode(conn.target_system, conn.target_component, n,
@@ -725,13 +782,14 @@ def upload_mission(conn: Connection, items: Sequence[MissionItem], *,
         m = conn.wait(pred, timeout)
         if m is None:
             tries += 1
-            if tries > retries:
+            if tries > retries and (patience_s is None
+                                    or time.monotonic() - progress_wall >= patience_s):
                 waiting = ("the final MISSION_ACK" if len(sent) == n and n
                            else "MISSION_ACK" if n == 0 else
                            f"MISSION_REQUEST_INT {min(set(range(n)) - sent, default=0)}")
                 raise LinkTimeout(f"mission upload to system {conn.target_system}: no "
-                                  f"{waiting} after {retries + 1} tries ({last_what} re-sent "
-                                  f"every {timeout * 1000:g} ms)")
+                                  f"{waiting} after {tries} tries ({last_what} re-sent "
+                                  f"every {timeout * 1000:g} ms){conn.signing_hint()}")
             conn.send(last)
             resends += 1
             continue
@@ -740,11 +798,15 @@ def upload_mission(conn: Connection, items: Sequence[MissionItem], *,
                 raise MissionRejected(
                     f"the vehicle rejected the mission: {mission_result_name(m.type)}"
                     + _reason(conn, st0), m.type)
+            if n and highest < 0:
+                continue  # before any request: the late ACK of an earlier upload
             if len(sent) < n:
                 raise MissionRejected(f"the vehicle acknowledged the mission after only "
                                       f"{len(sent)} of {n} items", _ID.MAV_MISSION_ERROR)
             return resends
         seq = m.seq
+        if seq > highest + 1:
+            continue  # the vehicle requests in order: a late request of an earlier transfer
         if not 0 <= seq < n:
             raise MissionRejected(f"the vehicle requested item {seq} of a {n}-item mission",
                                   _ID.MAV_MISSION_INVALID_SEQUENCE)
@@ -757,6 +819,9 @@ def upload_mission(conn: Connection, items: Sequence[MissionItem], *,
             resends += 1
         sent.add(seq)
         tries = 0
+        if seq > highest:
+            highest = seq
+            progress_wall = time.monotonic()
         timeout = count_timeout_s if seq == n - 1 else item_timeout_s
         if progress is not None:
             progress(len(sent), n)
@@ -773,13 +838,23 @@ def _reason(conn: Connection, since_count: int) -> str:
 def download_mission(conn: Connection, *, progress: Progress | None = None,
                      count_timeout_s: float = MISSION_COUNT_TIMEOUT_S,
                      item_timeout_s: float = MISSION_ITEM_TIMEOUT_S,
-                     retries: int = MISSION_RETRIES) -> list[MissionItem]:
-    """Download the mission (items in sequence order)."""
+                     retries: int = MISSION_RETRIES,
+                     patience_s: float | None = None) -> list[MissionItem]:
+    """Download the mission (items in sequence order). LinkTimeout after ``retries`` re-sends
+    of a request without an answer (and, with ``patience_s``, that many wall seconds without
+    it); a MISSION_ACK ACCEPTED meanwhile is a late copy from an upload and is ignored."""
     ts, tc = conn.target_system, conn.target_component
     ack_or = (_ID.MAVLINK_MSG_ID_MISSION_ACK,)
+
+    def refusal(base):
+        def pred(m) -> bool:
+            return base(m) and not (m.get_msgId() == _ID.MAVLINK_MSG_ID_MISSION_ACK
+                                    and m.type == _ID.MAV_MISSION_ACCEPTED)
+        return pred
     req = conn.mav.mission_request_list_encode(ts, tc, MISSION_TYPE)
-    m = _ask(conn, req, _mission_msg(conn, (_ID.MAVLINK_MSG_ID_MISSION_COUNT,) + ack_or),
-             count_timeout_s, retries, "MISSION_COUNT")
+    m = _ask(conn, req,
+             refusal(_mission_msg(conn, (_ID.MAVLINK_MSG_ID_MISSION_COUNT,) + ack_or)),
+             count_timeout_s, retries, "MISSION_COUNT", patience_s)
     if m.get_msgId() == _ID.MAVLINK_MSG_ID_MISSION_ACK:
         raise MissionRejected(f"the vehicle refused the download: "
                               f"{mission_result_name(m.type)}", m.type)
@@ -787,13 +862,13 @@ def download_mission(conn: Connection, *, progress: Progress | None = None,
     items: list[MissionItem] = []
     item_ids = (_ID.MAVLINK_MSG_ID_MISSION_ITEM_INT, _ID.MAVLINK_MSG_ID_MISSION_ITEM)
     for seq in range(n):
-        base = _mission_msg(conn, item_ids + ack_or)
+        base = refusal(_mission_msg(conn, item_ids + ack_or))
 
         def pred(m, seq=seq, base=base) -> bool:
             return base(m) and (m.get_msgId() == _ID.MAVLINK_MSG_ID_MISSION_ACK
                                 or m.seq == seq)
         m = _ask(conn, conn.mav.mission_request_int_encode(ts, tc, seq, MISSION_TYPE), pred,
-                 item_timeout_s, retries, f"item {seq}")
+                 item_timeout_s, retries, f"item {seq}", patience_s)
         if m.get_msgId() == _ID.MAVLINK_MSG_ID_MISSION_ACK:
             raise MissionRejected(f"the vehicle aborted the download at item {seq}: "
                                   f"{mission_result_name(m.type)}", m.type)
@@ -804,14 +879,21 @@ def download_mission(conn: Connection, *, progress: Progress | None = None,
     return items
 
 
-def _ask(conn: Connection, msg, pred, timeout_s: float, retries: int, what: str):
-    for _ in range(retries + 1):
+def _ask(conn: Connection, msg, pred, timeout_s: float, retries: int, what: str,
+         patience_s: float | None = None):
+    """Send ``msg`` until an answer with ``pred`` comes: ``retries`` + 1 tries, and with
+    ``patience_s`` for at least that many wall seconds."""
+    t0 = time.monotonic()
+    tries = 0
+    while tries <= retries or (patience_s is not None
+                               and time.monotonic() - t0 < patience_s):
+        tries += 1
         conn.send(msg)
         m = conn.wait(pred, timeout_s)
         if m is not None:
             return m
-    raise LinkTimeout(f"no {what} from system {conn.target_system} after {retries + 1} tries "
-                      f"of {timeout_s * 1000:g} ms")
+    raise LinkTimeout(f"no {what} from system {conn.target_system} after {tries} tries "
+                      f"of {timeout_s * 1000:g} ms{conn.signing_hint()}")
 
 
 def clear_mission(conn: Connection, *, timeout_s: float = MISSION_COUNT_TIMEOUT_S,

@@ -32,6 +32,8 @@ from pathlib import Path
 
 from pymavlink.dialects.v20 import common as mavlink
 
+from qball_common.net import free_udp_ports
+
 from gcs_tools.fly import Console, FlyOptions, fly
 from gcs_tools.mavclient import (Connection, Endpoint, GcsError, InputError, LinkTimeout,
                                  param_read, request_interval, result_name)
@@ -121,20 +123,6 @@ class Child:
         return " | ".join(line.strip() for line in lines[-n:])
 
 
-def _free_udp_ports(n: int) -> list[int]:
-    """``n`` distinct free loopback UDP ports (bound together, then released)."""
-    socks = []
-    try:
-        for _ in range(n):
-            s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-            s.bind(("127.0.0.1", 0))
-            socks.append(s)
-        return [s.getsockname()[1] for s in socks]
-    finally:
-        for s in socks:
-            s.close()
-
-
 def _default_mission(path: Path | None):
     from gcs_tools.spiral import spiral_mission
 
@@ -211,7 +199,7 @@ def run_paper_flight(opts: PaperFlightOptions, out=None, err=None) -> int:
                              ignore_ids=_NOT_DECODED, name="autopilot (qball-autopilot)")
         gcs_port = vehicle.sock.getsockname()[1]
         vehicle.endpoint = Endpoint("udpin", "127.0.0.1", gcs_port)
-        hil_port, sim_port, link_port = _free_udp_ports(3)
+        hil_port, sim_port, link_port = free_udp_ports(3)
     else:
         gcs_port = 14550 + i
         vehicle = Connection(Endpoint("udpin", "127.0.0.1", gcs_port), want_sysid=1 + i,

@@ -45,6 +45,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="stop everything after this many wall-clock seconds")
     p.add_argument("--zenoh", nargs="?", const="tcp/127.0.0.1:7447", default=None,
                    metavar="ENDPOINT", help="one zenoh router for the whole fleet (started here)")
+    p.add_argument("--signing-key", default=None, metavar="FILE",
+                   help="MAVLink 2 signing key for every autopilot's GCS link and every "
+                        "simulator's sim-control endpoint (qball-gcs signing keygen FILE)")
+    p.add_argument("--realtime", action="store_true",
+                   help="pass --realtime to every simulator and autopilot")
     p.add_argument("--log-level", default="INFO")
     return p
 
@@ -71,6 +76,12 @@ def children_for(args, i: int) -> list[Child]:
     if args.zenoh:
         sitl += ["--zenoh", args.zenoh]
         ap += ["--zenoh", args.zenoh]
+    if args.realtime:
+        sitl.append("--realtime")
+        ap.append("--realtime")
+    if args.signing_key:
+        sitl += ["--signing-key", args.signing_key]
+        ap += ["--signing-key", args.signing_key]
     return [Child(f"sitl[{i}]", sitl), Child(f"autopilot[{i}]", ap)]
 
 
@@ -79,6 +90,13 @@ def main(argv: list[str] | None = None) -> int:
     if args.count < 1 or args.count > 100:
         print("qball-stack: --count must be in [1, 100]", file=sys.stderr)
         return 2
+    if args.signing_key:
+        from qball_common.signing import SigningKeyError, load_key
+        try:
+            load_key(args.signing_key)  # fail here, once, rather than in every child
+        except SigningKeyError as exc:
+            print(f"qball-stack: {exc}", file=sys.stderr)
+            return 2
     kids: list[Child] = []
     if args.zenoh:
         kids.append(Child("router", [sys.executable, "-m", "gcs_tools.router", "--listen",

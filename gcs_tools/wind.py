@@ -45,9 +45,11 @@ class WindSetting:
                 f"{self.turbulence:g}, from t = {self.t0_s:g} s")
 
 
-def open_sim(endpoint: Endpoint, *, timeout_s: float = 3.0) -> Connection:
-    """Connect to a sim-control endpoint (waits for its HEARTBEAT)."""
-    conn = Connection(endpoint, name="simulator (qball-sitl sim-control endpoint)")
+def open_sim(endpoint: Endpoint, *, timeout_s: float = 3.0, signing=None) -> Connection:
+    """Connect to a sim-control endpoint (waits for its HEARTBEAT); ``signing``: a
+    :class:`qball_common.signing.SigningConfig` when the endpoint requires signed commands."""
+    conn = Connection(endpoint, name="simulator (qball-sitl sim-control endpoint)",
+                      signing=signing)
     try:
         conn.connect(timeout_s)
     except GcsError:

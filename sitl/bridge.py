@@ -31,11 +31,13 @@ HIL link (the SITL listens on ``127.0.0.1:4560+i``)
     the outstanding frame's (duplicates, stale ones) are counted and ignored. If no answer comes
     within ``resend_timeout_s`` (wall clock) the identical frame bytes are sent again (an
     autopilot that sees a HIL_SENSOR time_usec it already answered should repeat its answer,
-    not run its controller again). After ``link_lost_timeout_s`` without any packet from the
+    not run its controller again). After ``link_lost_timeout_s`` (0.5 s; qball-sitl: 0.5 / speed,
+    at least 0.2 s) without any packet from the
     autopilot the SITL logs "HIL link lost" once and keeps waiting with sim time frozen (and
     the frame re-sent every ``lost_resend_s``); the next packet from it logs "HIL link
-    restored". A HEARTBEAT from a new address is adopted as the autopilot when the current one
-    is silent (a restarted autopilot continues the same flight).
+    restored". A HEARTBEAT from a new address is adopted as the autopilot only when there is
+    none yet or the current one is lost (a restarted autopilot continues the same flight);
+    while the link is up, other senders are counted (``foreign``) and ignored.
 
     Latency: the wall time from (the first) sending of each frame to the arrival of its answer
     is kept in a constant-size histogram (:class:`LatencyRecord`, :attr:`SitlBridge.latency`)
@@ -51,6 +53,13 @@ Sim-control endpoint (the SITL listens on ``127.0.0.1:14560+i``; system id 1+i, 
     NaN/negative/out-of-range params; every other COMMAND_LONG/COMMAND_INT is acknowledged
     UNSUPPORTED; MAVLink FTP requests get a NAK (clients then fall back to PARAM_REQUEST_LIST).
     Messages addressed to another system id are ignored.
+
+    MAVLink 2 signing (``BridgeConfig.signing``, ``qball-sitl --signing-key FILE``): everything
+    this endpoint sends is signed, and it obeys only validly signed, fresh messages; unsigned
+    messages other than HEARTBEAT, forged signatures and replays are counted
+    (``unauthenticated``, and by cause in :attr:`SitlBridge.signing_counters`) and dropped
+    (rules in :mod:`qball_common.signing`). The HIL link is not signed: it carries no commands
+    from a ground station, it is bound to loopback, and a HEARTBEAT only takes over a silent one.
 
 Malformed, wrong-CRC and unknown datagrams are counted (:attr:`SitlBridge.counters`) and
 dropped. Encoding and decoding of the per-step messages use a fast path that produces the
@@ -71,6 +80,7 @@ from dataclasses import dataclass, fields
 import numpy as np
 
 from . import frames
+from . import hilframe
 from . import layout as ly
 from .params import GustParams
 from .truthlog import TruthLogWriter
@@ -80,6 +90,8 @@ from .simulation import SimulationError, Simulator
 # dialect directly; set it anyway so that any mavutil use in this process agrees.
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
+
+from qball_common.signing import SigningConfig, enable_signing  # noqa: E402
 
 log = logging.getLogger(__name__)
 
@@ -222,7 +234,9 @@ class LatencyRecord:
 
     def describe(self) -> str:
         d = self.summary()
-        parts = [f"n={d['n']}"] + [f"{k}={v * 1e6:.0f}us" for k, v in d.items() if k != "n"]
+        parts = [f"n={d['n']}"] + [
+            f"{k}={v * 1e6:.0f}us" if math.isfinite(v) or math.isnan(v) else f"{k}=>{self._bins}us"
+            for k, v in d.items() if k != "n"]
         return " ".join(parts)
 
 
@@ -239,6 +253,8 @@ class LinkCounters:
     foreign: int = 0  # valid messages from an address that is not the autopilot (HIL link)
     stale: int = 0  # actuator answers that do not match the outstanding frame
     bad_controls: int = 0  # actuator answers with non-finite controls
+    unauthenticated: int = 0  # unsigned, badly signed or replayed messages (signing on)
+    wrong_target: int = 0  # messages addressed to another system (sim-control)
     resends: int = 0  # frames sent again after a timeout
     tx_errors: int = 0
 
@@ -247,7 +263,7 @@ class LinkCounters:
 
     @property
     def dropped(self) -> int:
-        return self.malformed + self.bad_crc + self.unknown_msgid
+        return self.malformed + self.bad_crc + self.unknown_msgid + self.unauthenticated
 
 
 # --- sim-control parameters ------------------------------------------------------------------
@@ -373,12 +389,13 @@ class BridgeConfig:
     hil_rate_hz: float = 250.0
     state_rate_hz: float | None = None  # HIL_STATE_QUATERNION rate; None = every HIL step
     speed: float = 1.0  # sim time = wall time * speed; math.inf = unpaced
-    resend_timeout_s: float = 0.02  # wall clock; raised to 5 HIL periods at low HIL rates
-    link_lost_timeout_s: float = 1.0  # wall clock
+    resend_timeout_s: float | None = None  # wall clock; None: 20 ms, at least 5 HIL periods
+    link_lost_timeout_s: float = 0.5  # wall clock (qball-sitl: max(0.2, 0.5 / speed))
     lost_resend_s: float = 0.25  # re-send interval while the link is lost
     origin: frames.GeoOrigin | None = None  # None: DEFAULT_ORIGIN at the configured ground altitude
     truth_log_path: str | None = None  # binary truth log, one row per HIL step (sitl.truthlog)
     stop_at_s: float | None = None  # stop (exit code 0) once sim time reaches this
+    signing: SigningConfig | None = None  # MAVLink 2 signing of the sim-control endpoint
 
     @property
     def sysid(self) -> int:
@@ -414,6 +431,8 @@ class BridgeConfig:
             raise ValueError(f"speed must be > 0 (or inf for unpaced), got {self.speed}")
         for name in ("resend_timeout_s", "link_lost_timeout_s", "lost_resend_s"):
             v = getattr(self, name)
+            if v is None and name == "resend_timeout_s":
+                continue
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be > 0, got {v}")
         for name, port in (("hil_port", self.hil_port), ("sim_port", self.sim_port)):
@@ -438,7 +457,8 @@ class SitlBridge:
         self._n_physics = int(round(sim.cfg.sim.physics_rate_hz / cfg.hil_rate_hz))
         self._state_every = (1 if cfg.state_rate_hz is None
                              else max(1, int(round(cfg.hil_rate_hz / cfg.state_rate_hz))))
-        self._resend_s = max(cfg.resend_timeout_s, 5.0 / cfg.hil_rate_hz)
+        self._resend_s = (max(0.02, 5.0 / cfg.hil_rate_hz) if cfg.resend_timeout_s is None
+                          else cfg.resend_timeout_s)
         origin = cfg.origin or frames.GeoOrigin(frames.DEFAULT_ORIGIN.lat_deg,
                                                 frames.DEFAULT_ORIGIN.lon_deg,
                                                 sim.cfg.environment.ground_altitude_amsl_m)
@@ -458,11 +478,26 @@ class SitlBridge:
                                    SIM_COMPONENT_ID)
         self._enc_mocap = _Encoder(mavlink.MAVLink_att_pos_mocap_message, sysid, SIM_COMPONENT_ID)
         self._enc_debug = _Encoder(mavlink.MAVLink_debug_vect_message, sysid, SIM_COMPONENT_ID)
+        # the compiled frame encoder (sitl.hilframe): its tables hold the constants and the
+        # frame state that it and the Python reference encoder both advance (sequence number,
+        # HIL_STATE_QUATERNION countdown, time of the last mocap sample sent)
+        frame_msgs = (mavlink.MAVLink_hil_state_quaternion_message,
+                      mavlink.MAVLink_att_pos_mocap_message, mavlink.MAVLink_debug_vect_message,
+                      mavlink.MAVLink_hil_sensor_message)
+        self._frame_f, self._frame_i = hilframe.frame_tables(
+            sysid=sysid, compid=SIM_COMPONENT_ID, state_every=self._state_every, geo=self._geo,
+            ias_scale=self._ias_scale, mg_per_m_s2=1000.0 / G0_M_S2, mocap_cov=self._mocap_cov,
+            fields_updated=FIELDS_UPDATED, debug_name=PAYLOAD_DEBUG_NAME,
+            msg_ids=[m.id for m in frame_msgs], crc_extras=[m.crc_extra for m in frame_msgs])
+        self._frame_buf = np.zeros(hilframe.FRAME_BYTES, dtype=np.uint8)
+        # pymavlink's payload layouts are the ones the kernel writes (else: the Python encoder)
+        self._frame_compiled = tuple(m.unpacker.format for m in frame_msgs) == hilframe.FORMATS
         self._mav_hil = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=SIM_COMPONENT_ID)
         self._mav_sim = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=SIM_COMPONENT_ID)
         self._mav_hil.robust_parsing = True
         self._mav_sim.robust_parsing = True
-        self._seq = 0
+        self.signing_counters = (enable_signing(self._mav_sim, cfg.signing)
+                                 if cfg.signing is not None else None)
 
         self._hil = self._open(cfg.hil_address, "HIL")
         try:
@@ -482,8 +517,6 @@ class SitlBridge:
         self._outstanding_us: int | None = None
         self._frame = b""  # the current frame: every message of it, one datagram
         self._frame_us = 0
-        self._last_mocap_t = -1.0
-        self._state_countdown = 0
         self._sim_peers: dict[tuple[str, int], float] = {}
         self._next_heartbeat = 0.0
         self._steps = 0
@@ -596,6 +629,9 @@ class SitlBridge:
         log.info("stopped after %d HIL steps (t = %.3f s); HIL link %s; sim-control %s",
                  self._steps, self.sim.t_s, _fmt_counters(self.hil_counters),
                  _fmt_counters(self.sim_counters))
+        if self.signing_counters is not None:
+            log.info("sim-control signing: %s", " ".join(
+                f"{k}={v}" for k, v in self.signing_counters.as_dict().items()))
         log.info("HIL latency (wall time from sending a frame to its answer): %s",
                  self.latency.describe())
         if stream_wall0 is not None:
@@ -676,36 +712,58 @@ class SitlBridge:
         return answered
 
     def _step(self) -> None:
-        s = self.sim.step_and_read(self._u, self._n_physics)
+        sim = self.sim
+        s = sim.step_and_read(self._u, self._n_physics)
         self._steps += 1
         if self.bus is not None:
-            self.bus.after_step(self.sim)
+            self.bus.after_step(sim)
         # the truth row (state after the step, the command that made it) is written after the
         # next frame went out, off the lockstep's critical path; X, aux and u stay as they are
         # until the answer to that frame arrives
         self._truth_pending = self._truth_log is not None
-        if self.cfg.stop_at_s is not None and self.sim.t_s >= self.cfg.stop_at_s - 1e-9:
-            log.info("t=%.3f s: reached --stop-at, stopping", self.sim.t_s)
+        stop_at_s = self.cfg.stop_at_s
+        if stop_at_s is not None and sim.t_s >= stop_at_s - 1e-9:
+            log.info("t=%.3f s: reached --stop-at, stopping", sim.t_s)
             self._stop = True
-        self._build_frame(s.tolist())
+        self._build_frame(s)
 
     def _write_truth(self) -> None:
         self._truth_pending = False
         self._truth_log.write(self.sim.X, self.sim.aux, self._u)
 
     # --- outgoing frame ----------------------------------------------------------------------
-    def _build_frame(self, s: list) -> None:
+    def _build_frame(self, s) -> None:
+        """The frame of the sensor array ``s`` (``sim.sensor_array``, or a list of its values)
+        and the state of ``sim`` into ``self._frame``: one call of the compiled encoder
+        (:func:`sitl.hilframe.encode_frame`), the bytes of :meth:`_build_frame_reference`."""
+        if self._frame_compiled:
+            if type(s) is not np.ndarray:
+                s = np.asarray(s, dtype=np.float64)
+            n, t_us = hilframe.encode_frame(self.sim.X, self.sim.aux, s, self._frame_f,
+                                            self._frame_i, self._frame_buf)
+            if n >= 0:
+                self._frame = self._frame_buf[:n].tobytes()
+                self._frame_us = t_us
+                return
+        # a value the kernel does not pack (non-finite, out of range): Python decides
+        self._build_frame_reference(s.tolist() if type(s) is np.ndarray else list(s))
+
+    def _build_frame_reference(self, s: list) -> None:
+        """:meth:`_build_frame` in Python with :class:`_Encoder` (the reference of the compiled
+        encoder, and its fallback); ``s`` the sensor array as a list. Advances the same frame
+        state (``_frame_i``, ``_frame_f``)."""
+        fi, ff = self._frame_i, self._frame_f
         t_us = int(round(s[ly.S_T] * 1e6))
         frame = []
-        seq = self._seq
-        self._state_countdown -= 1
-        if self._state_countdown <= 0:
-            self._state_countdown = self._state_every
+        seq = int(fi[hilframe.I_SEQ])
+        fi[hilframe.I_COUNTDOWN] -= 1
+        if fi[hilframe.I_COUNTDOWN] <= 0:
+            fi[hilframe.I_COUNTDOWN] = self._state_every
             frame.append(self._encode_state(seq, t_us))
             seq = (seq + 1) & 0xFF
         mt = s[ly.S_MOC_T]
-        if mt >= 0.0 and mt != self._last_mocap_t:
-            self._last_mocap_t = mt
+        if mt >= 0.0 and mt != ff[hilframe.F_LAST_MOCAP_T]:
+            ff[hilframe.F_LAST_MOCAP_T] = mt
             m_us = int(round(mt * 1e6))
             q = frames.quat_enu_flu_to_ned_frd(s[ly.S_MOC_QUAT:ly.S_MOC_QUAT + 4])
             p = frames.enu_to_ned(s[ly.S_MOC_POS:ly.S_MOC_POS + 3])
@@ -723,7 +781,7 @@ class SitlBridge:
         frame.append(self._enc_sensor.encode(
             seq, t_us, a[0], a[1], a[2], g[0], g[1], g[2], m[0], m[1], m[2],
             s[ly.S_PRESS], 0.0, s[ly.S_BARO_ALT], s[ly.S_TEMP], FIELDS_UPDATED, 0))
-        self._seq = (seq + 1) & 0xFF
+        fi[hilframe.I_SEQ] = (seq + 1) & 0xFF
         self._frame = b"".join(frame)
         self._frame_us = t_us
 
@@ -800,7 +858,7 @@ class SitlBridge:
 
     def _adopt(self, addr, msg) -> bool:
         now = time.monotonic()
-        if self._peer is not None and not self._lost and now - self._peer_rx_wall < self._resend_s:
+        if self._peer is not None and not self._lost:  # only a lost autopilot is replaced
             self.hil_counters.foreign += 1
             if addr not in self._warned:
                 self._warned.add(addr)
@@ -861,8 +919,11 @@ class SitlBridge:
             try:
                 msg = mav.decode(bytearray(f))
             except mavlink.MAVError as exc:
-                if "CRC" in str(exc):
+                reason = str(exc)
+                if "CRC" in reason:
                     c.bad_crc += 1
+                elif "signature" in reason:
+                    c.unauthenticated += 1
                 else:
                     c.malformed += 1
                 continue
@@ -896,7 +957,11 @@ class SitlBridge:
 
     def _targets_me(self, msg) -> bool:
         ts = getattr(msg, "target_system", 0)
-        return ts in (0, self.cfg.sysid)
+        tc = getattr(msg, "target_component", 0)
+        if ts in (0, self.cfg.sysid) and tc in (0, SIM_COMPONENT_ID):
+            return True
+        self.sim_counters.wrong_target += 1
+        return False
 
     def _handle_sim_message(self, msg, addr) -> None:
         mid = msg.get_msgId()

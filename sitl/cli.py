@@ -94,17 +94,26 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--origin", type=_origin, default=None, metavar="LAT,LON[,ALT]",
                    help="geodetic position of the world origin for HIL_STATE_QUATERNION "
                         "(default 47.397742,8.545594 and environment.ground_altitude_amsl_m)")
-    p.add_argument("--resend-ms", type=_positive, default=20.0, metavar="MS",
+    p.add_argument("--resend-ms", type=_positive, default=None, metavar="MS",
                    help="re-send the current frame after this much wall time without an "
-                        "answer (default 20, at least 5 HIL periods)")
-    p.add_argument("--link-timeout", type=_positive, default=1.0, metavar="S",
+                        "answer (default 20, at least 5 HIL periods; a value given is used as "
+                        "is, e.g. 5 on a lossy loopback link)")
+    p.add_argument("--link-timeout", type=_positive, default=None, metavar="S",
                    help="report the HIL link lost after this much wall time without any "
-                        "packet from the autopilot (default 1)")
+                        "packet from the autopilot (default 0.5 / speed, at least 0.2: within "
+                        "1 s of sim time up to --speed 5)")
     p.add_argument("--truth-log", default=None, metavar="FILE",
                    help="write the true state at every HIL step to FILE (read with "
                         "sitl.truthlog.read_truth_log)")
     p.add_argument("--stop-at", type=_positive, default=None, metavar="S",
                    help="stop (exit code 0) when sim time reaches S seconds")
+    p.add_argument("--signing-key", default=None, metavar="FILE",
+                   help="MAVLink 2 signing key of the sim-control endpoint (64 hex characters, "
+                        "32 bytes, or a passphrase as MAVProxy's 'signing setup'); with it, "
+                        "only signed commands are obeyed (qball-gcs signing keygen makes one)")
+    p.add_argument("--realtime", action="store_true",
+                   help="ask for real-time scheduling (SCHED_FIFO, else nice -10; needs the "
+                        "privilege, says so otherwise): steadier lockstep on a busy machine")
     p.add_argument("--zenoh", default=None, metavar="ENDPOINT",
                    help="publish truth/wind on the zenoh bus and take wind/gust commands from "
                         "it (e.g. tcp/127.0.0.1:7447)")
@@ -125,6 +134,12 @@ class _SimTimeFilter(logging.Filter):
         sim = self._holder.get("sim")
         record.sim_t = float(sim.t_s) if sim is not None else 0.0
         return True
+
+
+def link_timeout_for(speed: float) -> float:
+    """Default wall time after which a silent peer is reported lost: 0.5 s at real time,
+    shorter when faster (at most 1 s of sim time up to 5x), never below 0.2 s."""
+    return max(0.2, 0.5 / speed)
 
 
 def _error(msg: str) -> int:
@@ -161,6 +176,17 @@ def _run(args, holder: dict) -> int:
             cfg = cfg.replace(sim={"seed": args.seed})
     except ConfigError as exc:
         return _error(str(exc))
+    signing = None
+    if args.signing_key is not None:
+        from qball_common.signing import SigningConfig, SigningKeyError, key_file_is_private
+        try:
+            signing = SigningConfig.from_file(args.signing_key)
+        except SigningKeyError as exc:
+            return _error(str(exc))
+        if not key_file_is_private(args.signing_key):
+            log.warning("signing key file %s is readable by group/others (chmod 600 it)",
+                        args.signing_key)
+        log.info("sim-control endpoint: MAVLink 2 signing on (key %s)", signing.fingerprint)
 
     # the simulator's kernels are compiled (or loaded from the cache) on this import
     from . import frames
@@ -177,14 +203,21 @@ def _run(args, holder: dict) -> int:
         bcfg = BridgeConfig(instance=args.instance, bind=args.bind, hil_port=args.hil_port,
                             sim_port=args.sim_port, hil_rate_hz=args.hil_rate,
                             state_rate_hz=args.state_rate, speed=args.speed,
-                            resend_timeout_s=args.resend_ms / 1000.0,
-                            link_lost_timeout_s=args.link_timeout, origin=origin,
-                            truth_log_path=args.truth_log, stop_at_s=args.stop_at)
+                            resend_timeout_s=(None if args.resend_ms is None
+                                              else args.resend_ms / 1000.0),
+                            link_lost_timeout_s=(args.link_timeout if args.link_timeout
+                                                 else link_timeout_for(args.speed)),
+                            origin=origin,
+                            truth_log_path=args.truth_log, stop_at_s=args.stop_at,
+                            signing=signing)
         bcfg.validate(cfg.sim.physics_rate_hz)
         sim = Simulator(cfg)
     except (ConfigError, ValueError) as exc:
         return _error(str(exc))
     holder["sim"] = sim
+    if args.realtime:
+        from qball_common.realtime import raise_priority
+        log.info("scheduling: %s", raise_priority())
     try:
         bus = None
         if args.zenoh:

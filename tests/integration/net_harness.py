@@ -5,10 +5,7 @@ import socket
 import time
 
 
-def free_tcp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+from qball_common.net import free_tcp_port, free_udp_ports  # noqa: E402,F401 (re-exported)
 
 
 def wait_tcp(port: int, timeout_s: float) -> None:

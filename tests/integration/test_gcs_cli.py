@@ -22,6 +22,7 @@ bounded in count and wall time.
 """
 from __future__ import annotations
 
+from qball_common.net import free_udp_ports  # noqa: E402
 import json
 import math
 import os
@@ -51,19 +52,6 @@ PX4_MODES = {"POSCTL": (3, 0), "AUTO.TAKEOFF": (4, 2), "AUTO.LOITER": (4, 3),
 # ================================================================================================
 # harness
 # ================================================================================================
-
-def free_udp_ports(n: int) -> list[int]:
-    socks = []
-    try:
-        for _ in range(n):
-            s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-            s.bind(("127.0.0.1", 0))
-            socks.append(s)
-        return [s.getsockname()[1] for s in socks]
-    finally:
-        for s in socks:
-            s.close()
-
 
 def run_cli(*args: str, timeout: float = CLI_TIMEOUT_S) -> subprocess.CompletedProcess:
     """``python -m gcs_tools.cli ARGS``; asserts that no traceback was printed."""

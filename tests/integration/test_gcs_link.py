@@ -75,7 +75,7 @@ class Client:
 class Bench:
     """Vehicle side (commander, params, flight core, link) + one client, stepped together."""
 
-    def __init__(self, tlog_path=None, sysid: int = 1):
+    def __init__(self, tlog_path=None, sysid: int = 1, signing=None):
         self.commander = Commander()
         self.core = FlightCore()
         self.params = ParamStore(self.core, self.commander)
@@ -86,7 +86,8 @@ class Bench:
         self.commander.update(self.t_s, DT_S, self.E, self.estimate_ok)
         self.client = Client()
         self.link = GcsLink(self.commander, self.params, self.core, sysid=sysid,
-                            outputs=[self.client.addr], origin=ORIGIN, tlog_path=tlog_path)
+                            outputs=[self.client.addr], origin=ORIGIN, tlog_path=tlog_path,
+                            signing=signing)
         self.received: list = []
 
     def step(self, n: int = 1, *, advance_sim: bool = True, wall_dt_s: float = DT_S) -> list:
@@ -826,3 +827,35 @@ def test_param_store_files_round_trip_and_errors_name_the_parameter(tmp_path):
     (tmp_path / "nan.parm").write_text("ATT_K1 nan\n")
     with pytest.raises(ValueError, match="ATT_K1 must be finite"):
         store.load(tmp_path / "nan.parm")
+
+
+def test_a_diverged_estimate_does_not_stop_the_telemetry(bench):
+    # Given an estimate (the flight core's, what telemetry reports) that no integer telemetry
+    # field can carry (NaN velocity, a position 1e12 m off)
+    bench.core.E[cl.E_VEL] = NAN
+    bench.core.E[cl.E_POS] = 1e12
+    # Then the link keeps running: what can be encoded is sent, the rest dropped and counted
+    got = bench.step(300)
+    kinds = {m.get_type() for m in got}
+    assert {"HEARTBEAT", "ATTITUDE", "SYS_STATUS", "LOCAL_POSITION_NED"} <= kinds
+    errors = bench.link.stats["tx_errors"]
+    assert errors > 0  # the integer fields (cm/s, degE7) could not take it
+    # and it recovers when the estimate does
+    bench.core.E[cl.E_VEL] = 0.0
+    bench.core.E[cl.E_POS] = 0.0
+    bench.step(100)
+    assert bench.link.stats["tx_errors"] == errors
+    assert "GPS_RAW_INT" in {m.get_type() for m in bench.step(100)}
+
+
+def test_unknown_message_ids_are_dropped_and_make_no_peer(bench):
+    # A frame of a message id nobody defines: pymavlink returns it without any CRC check
+    stranger = Client()
+    try:
+        stranger.send_raw(bytes.fromhex("fd000000000000ffffff0000"), bench.link.local_address)
+        got = bench.step(50)
+        assert bench.link.stats["rx_bad"] == 1 and bench.link.stats["rx_msgs"] == 0
+        assert stranger.addr not in bench.link.peers and not stranger.drain()
+        assert got  # the configured output still gets its telemetry
+    finally:
+        stranger.close()

@@ -694,11 +694,31 @@ def test_link_lost_restored_and_a_new_autopilot_continues_the_flight(start_sitl,
     time.sleep(0.1)
     ap2 = autopilots(sitl.hil_port)
     f2 = ap2.connect(timeout=5.0)
-    # Then it receives the same flight where it stopped, and lockstep goes on with it
+    # Then it takes over only once the old one is reported lost (a HEARTBEAT from anyone must
+    # not hijack a live link), and receives the same flight where it stopped
+    assert sitl.log.count("HIL link lost") == 2
+    assert sitl.log.index("HIL link restored: new autopilot") > sitl.log.rindex("HIL link lost")
     assert f2.time_usec == t
     ap2.fly(10)
     assert ap2.current.time_usec == t + 10 * HIL_STEP_US
-    assert sitl.log.count("HIL link lost") == 1
+    assert sitl.stop()[0] == 0
+
+
+def test_a_heartbeat_from_elsewhere_does_not_take_over_a_live_link(start_sitl, autopilots):
+    sitl = start_sitl("--speed", "max", "--link-timeout", "0.5")
+    ap = autopilots(sitl.hil_port)
+    ap.connect()
+    ap.fly(5)
+    intruder = autopilots(sitl.hil_port)
+    intruder.heartbeat()
+    # the real autopilot answers a little slower than the re-send timeout: still its link
+    for _ in range(5):
+        time.sleep(0.03)
+        intruder.heartbeat()
+        ap.fly(1)
+    ap.fly(20)
+    assert "new autopilot" not in sitl.log and "HIL link lost" not in sitl.log
+    assert "ignoring a second autopilot" in sitl.log
     assert sitl.stop()[0] == 0
 
 

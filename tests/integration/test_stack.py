@@ -13,6 +13,7 @@ Frames are those of README "Conventions": the wire is NED (z down), so 1 m up is
 """
 from __future__ import annotations
 
+from qball_common.net import free_udp_ports  # noqa: E402
 import math
 import os
 import re
@@ -70,20 +71,6 @@ def px4_mode(custom_mode: int) -> str:
 # ================================================================================================
 # harness
 # ================================================================================================
-
-def free_udp_ports(n: int) -> list[int]:
-    """``n`` distinct free loopback UDP ports (all bound at once, then released)."""
-    socks = []
-    try:
-        for _ in range(n):
-            s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-            s.bind(("127.0.0.1", 0))
-            socks.append(s)
-        return [s.getsockname()[1] for s in socks]
-    finally:
-        for s in socks:
-            s.close()
-
 
 class Proc:
     """A subprocess with stdout + stderr in a file (no pipe to fill up)."""

@@ -14,6 +14,7 @@ Frames and units follow README "Conventions" (truth log: world ENU, z up, SI uni
 """
 from __future__ import annotations
 
+from qball_common.net import free_udp_ports  # noqa: E402
 import importlib.util
 import os
 import re
@@ -58,20 +59,6 @@ def missions_missing_reason() -> str | None:
         return ("autopilot/missions.py exists but the autopilot does not use it yet (the GCS "
                 "link still answers mission uploads with MAV_MISSION_UNSUPPORTED)")
     return None
-
-
-def free_udp_ports(n: int) -> list[int]:
-    """``n`` distinct UDP ports that are free on 127.0.0.1 right now."""
-    socks = []
-    try:
-        for _ in range(n):
-            s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-            s.bind(("127.0.0.1", 0))
-            socks.append(s)
-        return [s.getsockname()[1] for s in socks]
-    finally:
-        for s in socks:
-            s.close()
 
 
 def wait_until(fn: Callable[[], T], timeout_s: float, what: str, interval_s: float = 0.1,
@@ -140,8 +127,10 @@ class Stack:
     received.
     """
 
-    def __init__(self, workdir: Path, client_port: int | None = None, speed: float = SPEED):
+    def __init__(self, workdir: Path, client_port: int | None = None, speed: float = SPEED,
+                 signing_key: Path | None = None):
         self.workdir = workdir
+        self.signing_args = ["--signing-key", str(signing_key)] if signing_key else []
         self.hil_port, self.sim_port, self.gcs_port, spare = free_udp_ports(4)
         self.client_port = client_port if client_port is not None else spare
         self.speed = speed
@@ -155,11 +144,11 @@ class Stack:
         self.sitl = Proc("qball-sitl", [
             py, "-m", "sitl.cli", "--hil-port", str(self.hil_port),
             "--sim-port", str(self.sim_port), "--speed", f"{self.speed:g}",
-            "--truth-log", str(self.truth_path)], self.workdir / "sitl.log")
+            "--truth-log", str(self.truth_path), *self.signing_args], self.workdir / "sitl.log")
         self.autopilot = Proc("qball-autopilot", [
             py, "-m", "autopilot.cli", "--sitl", f"127.0.0.1:{self.hil_port}",
             "--gcs-port", str(self.gcs_port), "--out", f"127.0.0.1:{self.client_port}",
-            "--speed", f"{self.speed:g}", "--tlog", str(self.tlog_path)],
+            "--speed", f"{self.speed:g}", "--tlog", str(self.tlog_path), *self.signing_args],
             self.workdir / "autopilot.log")
 
         def up():
@@ -397,8 +386,9 @@ def stack_factory(tmp_path, warm_kernels):
     """``make(client_port=None)`` -> a started :class:`Stack`; all are stopped afterwards."""
     stacks: list[Stack] = []
 
-    def make(client_port: int | None = None, speed: float = SPEED) -> Stack:
-        s = Stack(tmp_path, client_port=client_port, speed=speed)
+    def make(client_port: int | None = None, speed: float = SPEED,
+             signing_key: Path | None = None) -> Stack:
+        s = Stack(tmp_path, client_port=client_port, speed=speed, signing_key=signing_key)
         stacks.append(s)
         return s.start()
 

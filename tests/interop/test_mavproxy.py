@@ -270,3 +270,28 @@ def test_mavproxy_reports_no_fence_breach_on_connect(stack_factory, mavproxy_fac
     mp, *_ = _connect(mavproxy_factory, stack.client_port)
     time.sleep(2.5)  # two more SYS_STATUS at 1 Hz of sim time
     assert "fence breach" not in mp.output()
+
+
+def test_mavproxy_commands_a_signing_vehicle_only_with_the_key(stack_factory, mavproxy_factory,
+                                                              tmp_path):
+    """The key file holds a passphrase, the way MAVProxy's ``signing key`` makes its key."""
+    passphrase = "qball-interop-passphrase"
+    key_file = tmp_path / "fleet.key"
+    key_file.write_text(passphrase + "\n")
+    key_file.chmod(0o600)
+    # Given a stack that signs and obeys only signed commands
+    stack = stack_factory(signing_key=key_file)
+    mp = mavproxy_factory(f"udpin:127.0.0.1:{stack.client_port}")
+    # Then MAVProxy without the key still sees the vehicle (its telemetry goes to --out) ...
+    mp.expect(rf"Detected vehicle {SYSID}:1 on link", CONNECT_S)
+    # ... but arming it gets no answer at all
+    mark = mp.send("arm throttle")
+    with pytest.raises(AssertionError):
+        mp.expect(r"COMPONENT_ARM_DISARM: (\w+)", 4.0, since=mark)
+    assert "ARMED" not in mp.output(mark).replace("DISARMED", "")
+    # When MAVProxy takes the passphrase
+    mp.send(f"signing key {passphrase}")
+    # Then the same command is obeyed
+    _arm(mp)
+    mp.expect(r"\bARMED\b", 10.0, since=mark)
+    assert passphrase not in stack.autopilot.log() and passphrase not in stack.sitl.log()

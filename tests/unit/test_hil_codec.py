@@ -179,7 +179,11 @@ def _reference_client() -> HilClient:
 
     def slow(data: bytes) -> bool:
         got = False
-        for m in c.mav.parse_buffer(data) or []:
+        msgs = c.mav.parse_buffer(data) or []
+        if c.mav.buf_len() > 0:  # the product's rule: a truncated frame is dropped, counted
+            c.stats["bad"] += 1
+            c._reset_parser()
+        for m in msgs:
             got = c._handle(m) or got
         return got
     c._on_datagram = slow

@@ -1,0 +1,320 @@
+"""MAVLink 2 signing on the endpoints that obey commands, over real UDP on 127.0.0.1.
+
+1. The autopilot's GCS link (in-process :class:`GcsLink`, the bench of test_gcs_link): a matrix
+   of command-type messages (arm, COMMAND_INT, DO_SET_MODE, SET_MODE, PARAM_SET, mission
+   upload/clear, offboard setpoints, parameter reads) each sent unsigned, signed with a wrong
+   key, and as a replay of a genuine signed frame: none is obeyed or answered, each is counted;
+   the same message signed with the key is obeyed. Unsigned observers get telemetry but are not
+   a ground station for the GCS-loss failsafe.
+2. ``qball-sitl --signing-key``: the sim-control endpoint obeys only signed PARAM_SET and gust
+   commands; ``qball-gcs wind set`` works with the key and fails with a one-line hint without.
+3. ``qball-autopilot --signing-key``: ``qball-gcs mission upload`` with the key succeeds, without
+   it fails naming signing; keys appear in no log.
+
+Every wait is bounded in steps and wall time; every process started is killed in a finalizer.
+"""
+from __future__ import annotations
+
+import math
+import os
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
+
+from qball_common.signing import SigningConfig, enable_signing, write_key_file  # noqa: E402
+from test_gcs_link import Bench, Client, of_type  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[2]
+KEY = bytes(range(100, 132))
+WRONG = bytes(range(1, 33))
+ARM = mavlink.MAV_CMD_COMPONENT_ARM_DISARM
+STARTUP_S = 60.0
+QUIET_STEPS = 25  # control steps (0.1 s of sim time) in which an answer would have arrived
+
+
+def _client(key: bytes | None) -> Client:
+    c = Client()
+    if key is not None:
+        enable_signing(c.mav, SigningConfig(key))
+    return c
+
+
+@pytest.fixture
+def signed_bench():
+    b = Bench(signing=SigningConfig(KEY))
+    enable_signing(b.client.mav, SigningConfig(KEY))  # the bench's own client holds the key
+    yield b
+    b.close()
+
+
+def _answers(bench, clients, pred, steps=QUIET_STEPS) -> list:
+    """What arrives in ``steps`` control steps at the bench's client (it steps with the bench)
+    and at ``clients`` that satisfies ``pred``."""
+    got = []
+    for _ in range(steps):
+        got += [m for m in bench.step() if pred(m)]
+        for c in clients:
+            if c is not bench.client:
+                got += [m for m in c.drain() if pred(m)]
+    return got
+
+
+# Each case: (name, build(mav) -> message, is this message an answer to it?, obeyed?(bench))
+def _cases():
+    M = mavlink
+    ack = lambda cmd: (lambda m: m.get_type() == "COMMAND_ACK" and m.command == cmd)  # noqa: E731
+    return [
+        ("arm COMMAND_LONG", lambda mav: mav.command_long_encode(1, 1, ARM, 0, 1, 0, 0, 0, 0, 0, 0),
+         ack(ARM), lambda b: b.commander.armed),
+        ("takeoff COMMAND_INT",
+         lambda mav: mav.command_int_encode(1, 1, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
+                                            M.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, math.nan,
+                                            0, 0, 1.0),
+         ack(M.MAV_CMD_NAV_TAKEOFF), None),
+        ("DO_SET_MODE land", lambda mav: mav.command_long_encode(
+            1, 1, M.MAV_CMD_DO_SET_MODE, 0, 1, 9, 0, 0, 0, 0, 0),
+         ack(M.MAV_CMD_DO_SET_MODE), None),
+        ("SET_MODE", lambda mav: mav.set_mode_encode(1, 1, 5),
+         ack(11), None),
+        ("PARAM_SET", lambda mav: mav.param_set_encode(1, 1, b"MIS_TAKEOFF_ALT", 2.5,
+                                                       M.MAV_PARAM_TYPE_REAL32),
+         lambda m: m.get_type() == "PARAM_VALUE" and m.param_id == "MIS_TAKEOFF_ALT",
+         lambda b: b.params.get("MIS_TAKEOFF_ALT") == 2.5),
+        ("PARAM_REQUEST_READ", lambda mav: mav.param_request_read_encode(1, 1, b"MIS_TAKEOFF_ALT",
+                                                                         -1),
+         lambda m: m.get_type() == "PARAM_VALUE", None),
+        ("MISSION_COUNT", lambda mav: mav.mission_count_encode(1, 1, 3, 0),
+         lambda m: m.get_type() in ("MISSION_REQUEST_INT", "MISSION_REQUEST"), None),
+        ("MISSION_CLEAR_ALL", lambda mav: mav.mission_clear_all_encode(1, 1, 0),
+         lambda m: m.get_type() == "MISSION_ACK", None),
+    ]
+
+
+@pytest.mark.parametrize("case", _cases(), ids=[c[0] for c in _cases()])
+def test_only_signed_commands_are_obeyed(signed_bench, case):
+    name, build, is_answer, obeyed = case
+    bench = signed_bench
+    good = bench.client
+    unsigned, forger = _client(None), _client(WRONG)
+    try:
+        to = bench.link.local_address
+        before = bench.link.stats["rx_unauthenticated"]
+        # unsigned and badly signed: not answered, not obeyed, counted
+        for i, c in enumerate((unsigned, forger)):
+            c.send_raw(c.frame(build(c.mav)), to)
+            assert _answers(bench, [c, good], is_answer) == [], f"{name}: answered sender {i}"
+            assert bench.link.stats["rx_unauthenticated"] == before + i + 1
+            if obeyed is not None:
+                assert not obeyed(bench), f"{name}: obeyed an unauthenticated sender"
+        counters = bench.link.signing_counters
+        assert counters.rejected_unsigned >= 1 and counters.rejected_bad_signature >= 1
+        # signed with the key: answered (signed) and obeyed
+        frame = good.frame(build(good.mav))
+        good.send_raw(frame, to)
+        got = _answers(bench, [good], is_answer)
+        assert got, f"{name}: the signed message got no answer"
+        assert all(m.get_signed() for m in got)  # the answers are signed and verified
+        if obeyed is not None:
+            assert obeyed(bench)
+        # the very same bytes again (a replay): not answered
+        replays = counters.rejected_replay
+        good.send_raw(frame, to)
+        assert _answers(bench, [good], is_answer) == [], f"{name}: a replay was answered"
+        assert counters.rejected_replay == replays + 1
+    finally:
+        unsigned.close()
+        forger.close()
+
+
+def test_replayed_arm_does_not_rearm(signed_bench):
+    bench = signed_bench
+    c = bench.client
+    to = bench.link.local_address
+    arm = c.frame(c.mav.command_long_encode(1, 1, ARM, 0, 1, 0, 0, 0, 0, 0, 0))
+    c.send_raw(arm, to)
+    bench.step(5)
+    assert bench.commander.armed
+    c.send_raw(c.frame(c.mav.command_long_encode(1, 1, ARM, 0, 0, 0, 0, 0, 0, 0, 0)), to)
+    bench.step(5)
+    assert not bench.commander.armed
+    c.send_raw(arm, to)  # an attacker who recorded the arm command plays it back
+    bench.step(QUIET_STEPS)
+    assert not bench.commander.armed and bench.link.signing_counters.rejected_replay == 1
+
+
+def test_unsigned_observer_sees_telemetry_but_is_no_ground_station(signed_bench):
+    bench = signed_bench
+    obs = _client(None)
+    try:
+        bench.params.set("NAV_GCS_ACT", 2)
+        timeout_s = bench.params.get("COM_GCS_TIMEOUT")
+        to = bench.link.local_address
+        hb = lambda c: c.frame(c.mav.heartbeat_encode(  # noqa: E731
+            mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, mavlink.MAV_STATE_ACTIVE))
+        obs.send_raw(hb(obs), to)
+        got = _answers(bench, [obs], lambda m: m.get_type() == "ATTITUDE", steps=50)
+        assert got, "the unsigned observer got no telemetry"
+        # (it parses signed telemetry without the key: pymavlink ignores the signature)
+        assert bench.link.signing_counters.accepted_unsigned == 1
+        # its HEARTBEAT does not start the GCS-loss clock (nothing to lose yet) ...
+        bench.step(1, wall_dt_s=timeout_s + 1.0)
+        assert not bench.commander.gcs_lost
+        # ... while the signed ground station's does, and silence then trips the failsafe
+        bench.client.send_raw(hb(bench.client), to)
+        bench.step()
+        for _ in range(3):  # the observer keeps talking: it cannot keep the link "alive"
+            obs.send_raw(hb(obs), to)
+            bench.step(1, wall_dt_s=timeout_s / 2.0)
+        assert bench.commander.gcs_lost
+    finally:
+        obs.close()
+
+
+# ---------------------------------------------------------------------------- processes
+def _free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class _Procs:
+    def __init__(self, tmp: Path):
+        self.tmp = tmp
+        self.procs: list[tuple[subprocess.Popen, Path]] = []
+
+    def start(self, name: str, args: list[str]) -> Path:
+        log = self.tmp / f"{name}.log"
+        f = open(log, "wb")
+        p = subprocess.Popen([sys.executable, *args], stdout=f, stderr=subprocess.STDOUT,
+                             cwd=REPO)
+        f.close()
+        self.procs.append((p, log))
+        return log
+
+    def stop(self) -> None:
+        for p, _ in self.procs:
+            if p.poll() is None:
+                p.terminate()
+        for p, _ in self.procs:
+            try:
+                p.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+
+
+@pytest.fixture
+def procs(tmp_path):
+    p = _Procs(tmp_path)
+    yield p
+    p.stop()
+
+
+def _gcs(*args: str, timeout_s: float = 60.0) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "gcs_tools.cli", *args], capture_output=True,
+                          text=True, timeout=timeout_s, cwd=REPO)
+
+
+def _wait_log(log: Path, text: str, timeout_s: float) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if log.exists() and text in log.read_text(errors="replace"):
+            return
+        time.sleep(0.05)
+    raise AssertionError(f"{text!r} not in {log.name} within {timeout_s} s:\n"
+                         + (log.read_text(errors="replace")[-2000:] if log.exists() else ""))
+
+
+def test_sitl_sim_endpoint_obeys_only_signed_wind_commands(procs, tmp_path):
+    key = tmp_path / "fleet.key"
+    secret = write_key_file(key)
+    hil, sim = _free_udp_port(), _free_udp_port()
+    log = procs.start("sitl", ["-m", "sitl.cli", "--hil-port", str(hil), "--sim-port", str(sim),
+                               "--signing-key", str(key), "--speed", "max"])
+    _wait_log(log, "signing on", STARTUP_S)
+    ep = f"udpout:127.0.0.1:{sim}"
+    # without the key: the signed HEARTBEAT is seen, the PARAM_SET is not obeyed -> exit 1
+    r = _gcs("wind", "set", "--speed", "6.5", "--sim", ep, "--sim-timeout", "10")
+    assert r.returncode == 1, r.stdout + r.stderr
+    assert "signing-key" in r.stderr and r.stderr.count("\n") == 1, r.stderr
+    # a wrong key: the vehicle's messages fail verification -> exit 1, naming the key
+    wrong = tmp_path / "wrong.key"
+    write_key_file(wrong)
+    r = _gcs("wind", "set", "--speed", "6.5", "--sim", ep, "--sim-timeout", "2",
+             "--signing-key", str(wrong))
+    assert r.returncode == 1 and "key" in r.stderr, r.stderr
+    # with the key: accepted, confirmed by the signed PARAM_VALUE echo
+    r = _gcs("wind", "set", "--speed", "6.5", "--sim", ep, "--sim-timeout", "10",
+             "--signing-key", str(key))
+    assert r.returncode == 0, r.stdout + r.stderr
+    r = _gcs("wind", "show", "--sim", ep, "--signing-key", str(key))
+    assert r.returncode == 0 and any(
+        line.split()[:2] == ["SIM_WIND_SPD", "6.5"] for line in r.stdout.splitlines()), r.stdout
+    r = _gcs("wind", "gust", "--peak", "2", "--dir", "90", "--sim", ep, "--signing-key", str(key))
+    assert r.returncode == 0, r.stdout + r.stderr
+    r = _gcs("wind", "gust", "--peak", "2", "--dir", "90", "--sim", ep, "--sim-timeout", "3")
+    assert r.returncode == 1, r.stdout + r.stderr
+    procs.stop()
+    text = log.read_text(errors="replace")
+    assert "Traceback" not in text
+    assert secret.hex() not in text and secret.hex()[:16] not in text
+    counts = dict(kv.split("=") for kv in text.split("sim-control signing: ")[1].split()[:5])
+    assert int(counts["rejected_unsigned"]) >= 2 and int(counts["rejected_bad_signature"]) >= 1
+    assert int(counts["accepted_signed"]) >= 3
+
+
+def test_autopilot_mission_upload_needs_the_key(procs, tmp_path):
+    key = tmp_path / "fleet.key"
+    secret = write_key_file(key)
+    gcs_port, out_port, hil_port = _free_udp_port(), _free_udp_port(), _free_udp_port()
+    log = procs.start("autopilot", ["-m", "autopilot.cli", "--sitl", f"127.0.0.1:{hil_port}",
+                                    "--gcs-port", str(gcs_port), "--out",
+                                    f"127.0.0.1:{out_port}", "--signing-key", str(key),
+                                    "--tlog", str(tmp_path / "ap.tlog")])
+    _wait_log(log, "signing on", STARTUP_S)
+    mission = REPO / "missions" / "hover_test.plan"
+    ep = f"udpout:127.0.0.1:{gcs_port}"
+    r = _gcs("mission", "upload", str(mission), "--connect", ep, "--timeout", "20")
+    assert r.returncode == 1, r.stdout + r.stderr
+    assert "signing-key" in r.stderr, r.stderr
+    r = _gcs("mission", "upload", str(mission), "--connect", ep, "--timeout", "20",
+             "--signing-key", str(key))
+    assert r.returncode == 0, r.stdout + r.stderr
+    r = _gcs("mission", "download", "-o", str(tmp_path / "back.plan"), "--connect", ep,
+             "--signing-key", str(key))
+    assert r.returncode == 0, r.stdout + r.stderr
+    procs.stop()
+    text = log.read_text(errors="replace")
+    assert "Traceback" not in text and secret.hex() not in text
+    assert "rejected_unsigned=" in text and "rx_unauthenticated=0" not in text
+    assert secret not in (tmp_path / "ap.tlog").read_bytes()  # the tlog holds no key
+
+
+def test_signing_keygen_and_show(tmp_path):
+    key = tmp_path / "k.key"
+    r = _gcs("signing", "keygen", str(key))
+    assert r.returncode == 0 and key.exists(), r.stderr
+    secret = key.read_text().strip()
+    r = _gcs("signing", "show", str(key))
+    assert r.returncode == 0 and secret not in r.stdout and "key " in r.stdout
+    r = _gcs("signing", "keygen", str(key))
+    assert r.returncode == 2 and "exists" in r.stderr
+    (tmp_path / "empty.key").write_text("")
+    r = _gcs("signing", "show", str(tmp_path / "empty.key"))
+    assert r.returncode == 2 and "empty" in r.stderr
+    # a bad key file stops the vehicle processes with exit code 2, naming the file
+    r = subprocess.run([sys.executable, "-m", "sitl.cli", "--signing-key",
+                        str(tmp_path / "none.key")], capture_output=True, text=True, timeout=60,
+                       cwd=REPO)
+    assert r.returncode == 2 and "none.key" in r.stderr
+    r = subprocess.run([sys.executable, "-m", "autopilot.cli", "--signing-key",
+                        str(tmp_path / "empty.key"), "--gcs-port", str(_free_udp_port())],
+                       capture_output=True, text=True, timeout=60, cwd=REPO)
+    assert r.returncode == 2 and "empty.key" in r.stderr

@@ -1,0 +1,71 @@
+"""Commander failsafes in sim time: motion-capture (estimate) loss and its documented action.
+
+README "Autopilot": motion-capture loss -> after ``COM_POS_LOSS_T`` (0.5 s) land on dead
+reckoning; after ``COM_POS_CUT_T`` (5 s) without an estimate the motors are cut; an estimate
+that comes back ends the failsafe. The commander is pure logic on the sim
+clock, stepped here at 250 Hz with an estimate ``E`` of a vehicle hovering at 1 m.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from autopilot.commander import Commander, LandedState, Mode
+from autopilot.control import layout as cl
+
+DT_S = 0.004
+
+
+def _hovering() -> tuple[Commander, np.ndarray]:
+    c = Commander()
+    E = np.zeros(cl.N_EST)
+    E[cl.E_POS + 2] = 1.0
+    c.update(0.0, DT_S, E, True)
+    c.take_over_in_flight(E)  # armed, holding at 1 m
+    assert c.armed and c.mode == Mode.HOLD
+    return c, E
+
+
+def _run(c: Commander, E: np.ndarray, t0: float, seconds: float, ok: bool) -> float:
+    t = t0
+    for _ in range(int(round(seconds / DT_S))):
+        t += DT_S
+        c.update(t, DT_S, E, ok)
+    return t
+
+
+def test_estimate_loss_lands_then_recovers():
+    c, E = _hovering()
+    p = c.params
+    t = _run(c, E, 0.0, 1.0, True)
+    # a loss shorter than the timeout does nothing
+    t = _run(c, E, t, p.sensor_loss_timeout_s - 0.1, False)
+    assert c.failsafe == "" and c.mode == Mode.HOLD
+    t = _run(c, E, t, 0.2, True)
+    # a longer one: failsafe, LAND (dead reckoning), said on the link
+    t = _run(c, E, t, p.sensor_loss_timeout_s + 0.1, False)
+    assert c.failsafe == "sensor loss" and c.mode == Mode.LAND and c.armed
+    assert any("motion capture lost" in text for _, text in c.messages)
+    assert not c.preflight_ok()[0]
+    # the estimate returns: the failsafe ends (the vehicle keeps landing, as commanded)
+    t = _run(c, E, t, 0.1, True)
+    assert c.failsafe == "" and c.mode == Mode.LAND
+    assert any("restored" in text for _, text in c.messages)
+
+
+def test_estimate_lost_for_too_long_cuts_the_motors():
+    c, E = _hovering()
+    t = _run(c, E, 0.0, c.params.sensor_loss_cut_s - 0.1, False)
+    assert c.armed and c.mode == Mode.LAND
+    _run(c, E, t, 0.2, False)
+    assert not c.armed
+    assert any("motors cut" in text for _, text in c.messages)
+
+
+def test_estimate_loss_on_the_ground_disarms():
+    c = Commander()
+    E = np.zeros(cl.N_EST)
+    c.update(0.0, DT_S, E, True)
+    assert c.request_arm(True)[0] == 0
+    assert c.armed and c.landed == LandedState.ON_GROUND
+    _run(c, E, 0.0, c.params.sensor_loss_timeout_s + 0.1, False)
+    assert not c.armed and c.failsafe == "sensor loss"
