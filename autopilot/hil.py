@@ -22,6 +22,19 @@ messages, a bad CRC, a truncated frame) goes, from that frame on, through pymavl
 before. HIL_STATE_QUATERNION is kept as bytes and decoded only when :attr:`HilClient.truth` is
 read.
 
+Compiled codec. In front of that fast path, the compiled kernels of :mod:`autopilot.hilframe`
+do the same work in one call each: ``decode_frames`` walks the datagram (a ``bytes``) and
+applies the frames it takes to :attr:`HilClient.S` and the link state, bit for bit as the
+Python code below does (same arithmetic in the same order, same plausibility, monotonic and
+new-stream rules, same counters; ``tests/unit/test_hil_decode_kernel.py``), and stops at the
+first frame it does not take as it is (the odd frames above, a time_usec beyond int64): the
+Python fast path, the reference, goes on from there as before. ``encode_actuators`` writes the
+HIL_ACTUATOR_CONTROLS bytes of :class:`Mav2Encoder`, or leaves odd input (non-finite controls,
+not a float64 array) to it. The link state (frame time, newest mocap sample, new-stream flag,
+last mocap position) lives in the kernels' tables; the attributes of the Python path read and
+write it there. pymavlink's layouts are checked against the kernels' at import; when they
+differ, only the Python path runs.
+
 Hostile input. The socket is connected to the SITL's address, so the kernel drops datagrams
 from anyone else. Values that no sensor can produce never reach the estimator: a HIL_SENSOR
 with a NaN/inf or beyond any IMU's range (|a|_1 > ``ACC_L1_MAX_M_S2``, |w|_1 >
@@ -59,6 +72,7 @@ from .estimator import (  # noqa: E402
     I_PAY_POS, I_PRESS, I_T, I_TEMP, N_INPUT,
 )
 from .frames import ned_to_enu, quat_ned_frd_to_enu_flu  # noqa: E402
+from . import hilframe as _hf  # noqa: E402
 
 log = logging.getLogger(__name__)
 
@@ -157,6 +171,21 @@ _ACT_ZERO12 = (0.0,) * 12
 _ARMED = mavlink.MAV_MODE_FLAG_SAFETY_ARMED
 _PAYLOAD_NAME = b"PAYLOAD"
 
+_RX_CLASSES = (_SENSOR, _MOCAP, _DEBUG, _STATE)  # the order of hilframe.FORMATS
+#: the compiled codec reads and writes pymavlink's layouts of these messages
+COMPILED = (tuple(c.unpacker.format for c in _RX_CLASSES) == _hf.FORMATS
+            and _ACTUATORS.unpacker.format == _hf.ACT_FORMAT)
+_decode_frames = _hf.decode_frames
+_encode_actuators = _hf.encode_actuators
+_R_OFF = _hf.R_OFFSET
+_R_FRAMES, _R_NONFINITE, _R_STALE = _hf.R_FRAMES, _hf.R_NONFINITE, _hf.R_STALE
+_R_CNT, _R_TRUTH = _hf.R_COUNT_MASK, _hf.R_TRUTH
+_K_FT, _K_HAVE_FT, _K_MOCAP_US, _K_MOCAP_PY, _K_NEW_STREAM = (
+    _hf.K_FT, _hf.K_HAVE_FT, _hf.K_MOCAP_US, _hf.K_MOCAP_PY, _hf.K_NEW_STREAM)
+_K_TRUTH_A, _K_TRUTH_B, _K_SEQ, _K_MODE = _hf.K_TRUTH_A, _hf.K_TRUTH_B, _hf.K_SEQ, _hf.K_MODE
+_F_POS = slice(_hf.F_MOCAP_POS, _hf.F_MOCAP_POS + 3)
+_I64_MIN, _I64_MAX = -(1 << 63), (1 << 63) - 1
+
 
 class HilClient:
     """UDP client of the SITL's HIL endpoint. Non-blocking; :meth:`poll` returns True when a
@@ -175,9 +204,21 @@ class HilClient:
         self.sock.setblocking(False)
         self.mav = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=compid)
         self.mav.robust_parsing = True
+        # the compiled codec's tables: constants and the link state (the properties below)
+        self._k, self._f = _hf.tables(
+            msg_ids=[c.id for c in _RX_CLASSES], crc_extras=[c.crc_extra for c in _RX_CLASSES],
+            debug_name=_PAYLOAD_NAME, sysid=sysid, compid=compid, act_id=_ACTUATORS.id,
+            act_crc_extra=_ACTUATORS.crc_extra, acc_l1_max=ACC_L1_MAX_M_S2,
+            gyro_l1_max=GYRO_L1_MAX_RAD_S, mocap_pos_max=MOCAP_POS_MAX_M,
+            payload_vec_max=PAYLOAD_VEC_MAX_M)
+        self._ft_py = self._newest_mocap_py = None  # state values beyond the tables
+        self._compiled = COMPILED  # False: the Python codec only (the reference)
+        self._act_buf = np.zeros(_hf.ACT_BYTES, dtype=np.uint8)
+        self._act_view = memoryview(self._act_buf)
+        self._u_off = np.zeros(4)
         self.S = np.zeros(N_INPUT)
         self.S[I_MOC_T] = -1.0
-        self.frame_time_usec: int | None = None
+        self.frame_time_usec = None
         self.stats = {"frames": 0, "bad": 0, "other": 0, "nonfinite": 0, "stale": 0,
                       "sent": 0}
         self._newest_mocap_us = -1
@@ -189,6 +230,58 @@ class HilClient:
 
     def fileno(self) -> int:
         return self.sock.fileno()
+
+    # --- the link state, held in the compiled codec's tables --------------------------------
+    @property
+    def frame_time_usec(self) -> int | None:
+        """time_usec of the newest frame taken (None before the first)."""
+        k = self._k
+        h = k.item(_K_HAVE_FT)
+        if h == 1:
+            return k.item(_K_FT)
+        return None if h == 0 else self._ft_py
+
+    @frame_time_usec.setter
+    def frame_time_usec(self, v) -> None:
+        k = self._k
+        if v is None:
+            k[_K_HAVE_FT] = 0
+        elif type(v) is int and _I64_MIN <= v <= _I64_MAX:
+            k[_K_FT] = v
+            k[_K_HAVE_FT] = 1
+        else:  # only the Python codec handles it
+            self._ft_py = v
+            k[_K_HAVE_FT] = 2
+
+    @property
+    def _newest_mocap_us(self):
+        return self._newest_mocap_py if self._k.item(_K_MOCAP_PY) else self._k.item(_K_MOCAP_US)
+
+    @_newest_mocap_us.setter
+    def _newest_mocap_us(self, v) -> None:
+        if type(v) is int and _I64_MIN <= v <= _I64_MAX:
+            self._k[_K_MOCAP_US] = v
+            self._k[_K_MOCAP_PY] = 0
+        else:
+            self._newest_mocap_py = v
+            self._k[_K_MOCAP_PY] = 1
+
+    @property
+    def _new_stream_ok(self) -> bool:
+        """A HEARTBEAT went out since the last frame was taken."""
+        return self._k.item(_K_NEW_STREAM) != 0
+
+    @_new_stream_ok.setter
+    def _new_stream_ok(self, v) -> None:
+        self._k[_K_NEW_STREAM] = 1 if v else 0
+
+    @property
+    def _mocap_pos(self) -> tuple:
+        return tuple(self._f[_F_POS].tolist())
+
+    @_mocap_pos.setter
+    def _mocap_pos(self, v) -> None:
+        self._f[_F_POS] = v
 
     @property
     def truth(self):
@@ -218,6 +311,27 @@ class HilClient:
     def actuators_frame(self, u, armed: bool) -> bytes:
         """The HIL_ACTUATOR_CONTROLS answering the current frame with the next sequence number
         (lockstep: controls[0..3] = u1..u4, zero when disarmed; flags = lockstep)."""
+        seq = self.mav.seq
+        if self._compiled and type(seq) is int and 0 <= seq <= 255:
+            k = self._k
+            k[_K_SEQ] = seq
+            if armed:
+                k[_K_MODE] = _ARMED
+                n = -1
+                if type(u) is np.ndarray:
+                    try:
+                        n = _encode_actuators(self._act_buf, u, k)
+                    except TypeError:  # not a 1-d float64 array: Python's rules
+                        pass
+            else:
+                k[_K_MODE] = 0
+                n = _encode_actuators(self._act_buf, self._u_off, k)
+            if n > 0:
+                return self._act_view[:n].tobytes()
+        return self._actuators_frame_py(u, armed)
+
+    def _actuators_frame_py(self, u, armed) -> bytes:
+        """:meth:`actuators_frame` in Python (the reference; odd input)."""
         if armed:
             c = u.tolist() if type(u) is np.ndarray else u
             c0, c1, c2, c3 = float(c[0]), float(c[1]), float(c[2]), float(c[3])
@@ -256,8 +370,37 @@ class HilClient:
 
     def _on_datagram(self, data: bytes) -> bool:
         """Handle one datagram; True if it completed a frame."""
+        if not self._compiled or type(data) is not bytes:
+            return self._on_datagram_py(data, 0, False)
+        try:
+            r = _decode_frames(data, self.S, self._k, self._f)
+        except TypeError:  # S is not a float64 array any more: Python's rules
+            return self._on_datagram_py(data, 0, False)
+        i = r & _R_OFF
         got = False
-        i, n = 0, len(data)
+        if r > _R_OFF:  # something taken: its counts and the truth
+            stats = self.stats
+            c = (r >> _R_FRAMES) & _R_CNT
+            if c:
+                stats["frames"] += c
+                got = True
+            c = (r >> _R_NONFINITE) & _R_CNT
+            if c:
+                stats["nonfinite"] += c
+            c = (r >> _R_STALE) & _R_CNT
+            if c:
+                stats["stale"] += c
+            if r & _R_TRUTH:
+                k = self._k
+                self._truth = data[k.item(_K_TRUTH_A):k.item(_K_TRUTH_B)]
+        if i == len(data):
+            return got
+        return self._on_datagram_py(data, i, got)
+
+    def _on_datagram_py(self, data: bytes, i: int, got: bool) -> bool:
+        """:meth:`_on_datagram` in Python from offset ``i`` on (the reference; ``got``: a
+        frame was completed before ``i``)."""
+        n = len(data)
         fast = _FAST_RX
         while n - i >= 12 and data[i] == 253 and not data[i + 2]:
             end = i + 12 + data[i + 1]

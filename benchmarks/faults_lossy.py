@@ -17,13 +17,14 @@
     --speed max --stop-at 35 --seed 0`` + ``qball-autopilot --experiment paper --controller
     rbf``) once without the proxy and once with it on the HIL link: ``--hil-loss`` (10 %) each
     way, ``--hil-dup`` (2 %) each way, ``--hil-reorder`` (2 %) of the actuator answers, and
-    ``--hil-sensor-reorder`` (0) of the sensor frames. Printed: the tracking table (mean
+    ``--hil-sensor-reorder`` (2 %) of the sensor frames; the SITL re-sends after
+    ``--resend-ms`` (5) ms. Printed: the tracking table (mean
     |error| over [5, 35] s per axis) of both flights against the in-process flight
     ``fly_paper('rbf', 'strong', 0)`` and the issue's bounds, max |position difference| to the
     in-process flight, HIL steps and whether each step is exactly one HIL period, wall time,
     the SITL's re-sent frames and ignored answers, and whether the autopilot reset itself
-    (``sim time went back``: what a late copy of an old sensor frame does to it today, so
-    ``--hil-sensor-reorder`` > 0 shows the autopilot defect the strict-xfail test documents).
+    (``sim time went back``: what a late copy of an old sensor frame did before the autopilot
+    kept ``time_usec`` monotonic; with ``--hil-sensor-reorder`` > 0 it must stay at 0).
 
     python benchmarks/faults_lossy.py [--trials 100] [--qgc-trials 1] [--skip-upload]
                                       [--skip-flight] [--hil-sensor-reorder 0.02] [--workdir DIR]
@@ -50,24 +51,12 @@ from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
 from gcs_tools import mavclient as mc  # noqa: E402
 from gcs_tools.netem import Impairment, UdpProxy  # noqa: E402
+from qball_common.net import free_udp_ports  # noqa: E402
 
 STARTUP_S = 120.0  # a first start may compile the kernels
 PAPER_CONFIG = REPO / "configs" / "paper_strong.toml"
 BOUNDS_M = {"x": 0.045, "y": 0.030, "z": 0.003}  # rbf, strong wind, [5, 35] s
 HIL_STEPS = 35 * 250
-
-
-def _free_ports(n: int) -> list[int]:
-    socks = []
-    try:
-        for _ in range(n):
-            s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-            s.bind(("127.0.0.1", 0))
-            socks.append(s)
-        return [s.getsockname()[1] for s in socks]
-    finally:
-        for s in socks:
-            s.close()
 
 
 class _Procs:
@@ -94,6 +83,8 @@ class _Procs:
             except subprocess.TimeoutExpired:  # pragma: no cover
                 pass
 
+
+RESEND_MS = [5.0]  # qball-sitl --resend-ms of the flights (set from the command line)
 
 def _wait_log(log: Path, pattern: str, timeout_s: float) -> None:
     rx = re.compile(pattern)
@@ -166,7 +157,7 @@ def run_uploads(args, workdir: Path) -> bool:
     mission = load_mission(plan)
     assert len(mission.items) == 200, len(mission.items)
     procs = _Procs(workdir)
-    hil, sim, gcs, out = _free_ports(4)
+    hil, sim, gcs, out = free_udp_ports(4)
     sink = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sink.bind(("127.0.0.1", out))
     imp = Impairment(loss=args.loss, dup=args.dup, reorder=args.reorder)
@@ -216,7 +207,7 @@ def _fly(workdir: Path, name: str, proxy_kw: dict | None, seed: int) -> dict:
     from gcs_tools.inprocess import flight_metrics
     from sitl.truthlog import read_truth_log
     procs = _Procs(workdir)
-    hil, sim, gcs, out = _free_ports(4)
+    hil, sim, gcs, out = free_udp_ports(4)
     sink = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sink.bind(("127.0.0.1", out))
     truth = workdir / f"{name}.truth"
@@ -230,7 +221,7 @@ def _fly(workdir: Path, name: str, proxy_kw: dict | None, seed: int) -> dict:
         sitl, sitl_log = procs.start(f"{name}-sitl", [
             sys.executable, "-m", "sitl.cli", "--hil-port", str(hil), "--sim-port", str(sim),
             "--config", str(PAPER_CONFIG), "--speed", "max", "--stop-at", "35",
-            "--truth-log", str(truth), "--seed", "0"])
+            "--truth-log", str(truth), "--seed", "0", "--resend-ms", f"{RESEND_MS[0]:g}"])
         _, ap_log = procs.start(f"{name}-autopilot", [
             sys.executable, "-m", "autopilot.cli", "--sitl", f"127.0.0.1:{ap_target}",
             "--gcs-port", str(gcs), "--out", f"127.0.0.1:{out}", "--experiment", "paper",
@@ -330,13 +321,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--hil-loss", type=float, default=0.1)
     p.add_argument("--hil-dup", type=float, default=0.02)
     p.add_argument("--hil-reorder", type=float, default=0.02)
-    p.add_argument("--hil-sensor-reorder", type=float, default=0.0)
+    p.add_argument("--hil-sensor-reorder", type=float, default=0.02)
+    p.add_argument("--resend-ms", type=float, default=5.0,
+                   help="qball-sitl --resend-ms of the flights (default 5: loopback)")
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--skip-upload", action="store_true")
     p.add_argument("--skip-flight", action="store_true")
     p.add_argument("--workdir", type=Path, default=None,
                    help="keep logs and truth logs here (default: a temporary directory)")
     args = p.parse_args(argv)
+    RESEND_MS[0] = args.resend_ms
     t0 = time.monotonic()
     with tempfile.TemporaryDirectory(prefix="faults_lossy_") as tmp:
         workdir = args.workdir or Path(tmp)

@@ -83,6 +83,7 @@ import numpy as np
 
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
+from qball_common.net import free_udp_ports  # noqa: E402
 
 __all__ = ["KINDS", "DEFAULT_WEIGHTS", "ENDPOINTS", "STREAMS", "EndpointProfile", "FuzzSet",
            "Blaster", "HilTap", "CampaignOptions", "CampaignResult", "endpoint_profile",
@@ -1322,19 +1323,6 @@ def _kv(text: str) -> dict:
     return {k: int(v) for k, v in re.findall(r"(\w+)=(-?\d+)\b", text)}
 
 
-def _free_udp_ports(n: int) -> list[int]:
-    socks = []
-    try:
-        for _ in range(n):
-            s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-            s.bind(("127.0.0.1", 0))
-            socks.append(s)
-        return [s.getsockname()[1] for s in socks]
-    finally:
-        for s in socks:
-            s.close()
-
-
 class _Child:
     def __init__(self, name: str, argv: list, log_path, cwd):
         import subprocess
@@ -1502,7 +1490,7 @@ def run_campaign(opts: CampaignOptions, progress=None, cache: dict | None = None
     speed_arg = "max" if math.isinf(opts.speed) else f"{opts.speed:g}"
     flight_wall = (opts.stop_at_s / opts.speed) if math.isfinite(opts.speed) else opts.stop_at_s
     flight_timeout = opts.flight_timeout_s or 4.0 * flight_wall + 60.0
-    hil_port, sim_port, gcs_port, out_port = _free_udp_ports(4)
+    hil_port, sim_port, gcs_port, out_port = free_udp_ports(4)
     truth = work / "truth.bin"
     if truth.exists():
         truth.unlink()

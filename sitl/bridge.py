@@ -290,6 +290,9 @@ SIM_PARAMS: tuple[SimParam, ...] = (
     SimParam("SIM_GUST_RISE", "s", 0.01, 60.0, "1-cos rise time of the next gust"),
     SimParam("SIM_GUST_HOLD", "s", 0.0, 600.0, "time the next gust holds its peak"),
     SimParam("SIM_GUST_NOW", "", 0.0, 1.0, "set to 1: start a gust with SIM_GUST_* now (reads 0)"),
+    SimParam("SIM_MOCAP_DROP", "", 0.0, 1.0,
+             "1: the motion-capture system loses the vehicle (no ATT_POS_MOCAP / payload "
+             "DEBUG_VECT is sent) until set to 0; for failsafe tests"),
 )
 _PARAM_INDEX = {p.name: i for i, p in enumerate(SIM_PARAMS)}
 
@@ -309,6 +312,7 @@ class SimControl:
                       "SIM_GUST_DIR": frames.compass_from_deg_from_direction_to(g.direction_to_deg),
                       "SIM_GUST_RISE": g.rise_s, "SIM_GUST_HOLD": g.hold_s}
         self._gust_now_until_s = -1.0
+        self.mocap_drop = False  # SIM_MOCAP_DROP: motion-capture samples are not delivered
 
     def get(self, name: str) -> float:
         w = self.sim.wind_settings
@@ -324,6 +328,8 @@ class SimControl:
             # reads 1 while the gust it started blows, so a client that re-sends the set
             # (MAVProxy does until the echo matches) neither retries nor starts more gusts
             return 1.0 if self.sim.t_s < self._gust_now_until_s else 0.0
+        if name == "SIM_MOCAP_DROP":
+            return 1.0 if self.mocap_drop else 0.0
         return self._gust[name]
 
     def set(self, name: str, value: float) -> tuple[bool, str]:
@@ -341,6 +347,10 @@ class SimControl:
                 self.sim.set_wind(turbulence_scale=value)
             elif name == "SIM_WIND_T0":
                 self.sim.set_wind(onset_s=value)
+            elif name == "SIM_MOCAP_DROP":
+                if value not in (0.0, 1.0):
+                    return False, f"SIM_MOCAP_DROP takes 0 or 1, got {value!r}"
+                self.mocap_drop = value == 1.0
             elif name == "SIM_GUST_NOW":
                 if value not in (0.0, 1.0):
                     return False, f"SIM_GUST_NOW takes 0 or 1, got {value!r}"
@@ -736,6 +746,8 @@ class SitlBridge:
         """The frame of the sensor array ``s`` (``sim.sensor_array``, or a list of its values)
         and the state of ``sim`` into ``self._frame``: one call of the compiled encoder
         (:func:`sitl.hilframe.encode_frame`), the bytes of :meth:`_build_frame_reference`."""
+        if self.control.mocap_drop:  # the sample "was sent": nothing new for the frame
+            self._frame_f[hilframe.F_LAST_MOCAP_T] = s[ly.S_MOC_T]
         if self._frame_compiled:
             if type(s) is not np.ndarray:
                 s = np.asarray(s, dtype=np.float64)

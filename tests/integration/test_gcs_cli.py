@@ -837,7 +837,8 @@ def test_wind_set_is_confirmed_and_the_simulator_then_blows_it(sitl):
     speeds = ap.fly(250)
     assert speeds[-1] == pytest.approx(5.0, rel=0.15)
     r = run_cli("wind", "show", "--sim", sim)
-    assert r.returncode == 0 and "SIM_WIND_SPD   5" in r.stdout
+    assert r.returncode == 0 and ["SIM_WIND_SPD", "5"] in [ln.split() for ln in
+                                                            r.stdout.splitlines()]
     # a value the simulator refuses: exit 1, the echo shows the value it kept
     r = run_cli("wind", "set", "--speed", "55", "--sim", sim)
     assert r.returncode == 1 and "refused SIM_WIND_SPD = 55: it kept 5" in error_line(r)

@@ -391,7 +391,8 @@ class KillTrials:
         return -hover.z
 
 
-TEST_TRIALS = 12  # 7-8 s each at --speed 1 on 2 quiet cores: ~100 s with the start and end
+TEST_TRIALS = 8  # 7-8 s each at --speed 1 on 2 quiet cores: ~70 s with the start and end (the
+# script runs the 20 of the acceptance)
 
 
 @pytest.mark.slow

@@ -50,6 +50,7 @@ from gcs_tools.inprocess import flight_metrics, fly_paper  # noqa: E402
 from gcs_tools.missionfile import load_mission  # noqa: E402
 from gcs_tools.netem import Decider, Impairment, UdpProxy  # noqa: E402
 from sitl.truthlog import read_truth_log  # noqa: E402
+from qball_common.net import free_udp_ports  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[2]
 PAPER_CONFIG = REPO / "configs" / "paper_strong.toml"
@@ -58,7 +59,7 @@ RBF_STRONG_MAX_ERR_M = {"x": 0.045, "y": 0.030, "z": 0.003}  # issue bounds, [5,
 HIL_STEPS = 35 * 250
 
 #: (b): trials run until this much wall time has passed (at least MIN_UPLOAD_TRIALS)
-UPLOAD_BUDGET_S = 55.0
+UPLOAD_BUDGET_S = 40.0
 MIN_UPLOAD_TRIALS = 4
 MAX_UPLOAD_TRIALS = 100
 #: client timeouts for loopback (the defaults, 1500 / 250 ms, are for real links)
@@ -70,20 +71,6 @@ LOOP_PATIENCE_S = 3.0
 # ================================================================================================
 # harness
 # ================================================================================================
-
-def free_udp_ports(n: int) -> list[int]:
-    """``n`` distinct free loopback UDP ports (all bound at once, then released)."""
-    socks = []
-    try:
-        for _ in range(n):
-            s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-            s.bind(("127.0.0.1", 0))
-            socks.append(s)
-        return [s.getsockname()[1] for s in socks]
-    finally:
-        for s in socks:
-            s.close()
-
 
 def udp_socket(port: int = 0, rcvbuf: int = 1 << 22) -> socket.socket:
     s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)

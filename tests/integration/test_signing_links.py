@@ -239,6 +239,9 @@ def test_sitl_sim_endpoint_obeys_only_signed_wind_commands(procs, tmp_path):
     log = procs.start("sitl", ["-m", "sitl.cli", "--hil-port", str(hil), "--sim-port", str(sim),
                                "--signing-key", str(key), "--speed", "max"])
     _wait_log(log, "signing on", STARTUP_S)
+    # by default both endpoints are bound to loopback only
+    _wait_log(log, f"HIL link on 127.0.0.1:{hil}", 10.0)
+    _wait_log(log, f"sim-control on 127.0.0.1:{sim}", 10.0)
     ep = f"udpout:127.0.0.1:{sim}"
     # without the key: the signed HEARTBEAT is seen, the PARAM_SET is not obeyed -> exit 1
     r = _gcs("wind", "set", "--speed", "6.5", "--sim", ep, "--sim-timeout", "10")
@@ -279,6 +282,7 @@ def test_autopilot_mission_upload_needs_the_key(procs, tmp_path):
                                     f"127.0.0.1:{out_port}", "--signing-key", str(key),
                                     "--tlog", str(tmp_path / "ap.tlog")])
     _wait_log(log, "signing on", STARTUP_S)
+    _wait_log(log, f"on udp 127.0.0.1:{gcs_port}", 10.0)  # bound to loopback by default
     mission = REPO / "missions" / "hover_test.plan"
     ep = f"udpout:127.0.0.1:{gcs_port}"
     r = _gcs("mission", "upload", str(mission), "--connect", ep, "--timeout", "20")
