@@ -1,11 +1,95 @@
-"""Small loopback helpers shared by the zenoh tests (free ports, bounded waits)."""
+"""Helpers shared by the integration tests: free loopback ports, bounded waits, and the
+subprocesses they start (output in a file, killed at teardown)."""
 from __future__ import annotations
 
+import os
+import re
 import socket
+import subprocess
 import time
+from pathlib import Path
+
+from qball_common.net import free_tcp_port, free_udp_ports  # noqa: F401 (re-exported)
+
+REPO = Path(__file__).resolve().parents[2]
 
 
-from qball_common.net import free_tcp_port, free_udp_ports  # noqa: E402,F401 (re-exported)
+class Proc:
+    """A subprocess with stdout + stderr in a file (no pipe to fill up), run from the repo."""
+
+    def __init__(self, name: str, argv: list[str], log_path: Path):
+        self.name = name
+        self.argv = argv
+        self.log_path = log_path
+        self._fh = open(log_path, "w", encoding="utf-8")
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        self.proc = subprocess.Popen(argv, cwd=REPO, env=env, stdin=subprocess.DEVNULL,
+                                     stdout=self._fh, stderr=subprocess.STDOUT)
+
+    @property
+    def pid(self) -> int:
+        return self.proc.pid
+
+    def alive(self) -> bool:
+        return self.proc.poll() is None
+
+    def text(self) -> str:
+        return self.log_path.read_text(encoding="utf-8", errors="replace")
+
+    def wait_log(self, pattern: str, timeout: float, start: int = 0) -> re.Match:
+        """Wait for ``pattern`` in the output after character ``start``; returns the match.
+        Gives up early when the process has exited without printing it."""
+        deadline = time.monotonic() + timeout
+        rx = re.compile(pattern)
+        for _ in range(int(timeout / 0.02) + 2):
+            m = rx.search(self.text(), start)
+            if m:
+                return m
+            if time.monotonic() > deadline or not self.alive():
+                break
+            time.sleep(0.02)
+        m = rx.search(self.text(), start)
+        if m:
+            return m
+        raise AssertionError(f"{self.name}: no output matching {pattern!r} within {timeout} s:\n"
+                             f"{self.text()[-4000:]}")
+
+    def wait(self, timeout: float) -> int:
+        return self.proc.wait(timeout)
+
+    def signal(self, sig: int) -> None:
+        if self.alive():
+            self.proc.send_signal(sig)
+
+    def kill(self) -> None:
+        if self.alive():
+            self.proc.kill()
+        try:
+            self.proc.wait(5.0)
+        except subprocess.TimeoutExpired:  # pragma: no cover - SIGKILL cannot be ignored
+            pass
+        self._fh.close()
+
+
+class Procs:
+    """Starts :class:`Proc` s with their logs under ``tmp``; :meth:`close` kills them all and
+    prints their output (pytest shows it for a failed test)."""
+
+    def __init__(self, tmp: Path):
+        self.tmp = tmp
+        self.procs: list[Proc] = []
+
+    def start(self, name: str, argv: list[str]) -> Proc:
+        safe = re.sub(r"[^A-Za-z0-9_.-]", "_", name)
+        p = Proc(name, argv, self.tmp / f"{len(self.procs):02d}-{safe}.log")
+        self.procs.append(p)
+        return p
+
+    def close(self) -> None:
+        for p in self.procs:
+            p.kill()
+        for p in self.procs:
+            print(f"--- {p.name}: exit {p.proc.returncode} ---\n{p.text()[-3000:]}")
 
 
 def wait_tcp(port: int, timeout_s: float) -> None:

@@ -50,6 +50,7 @@ from gcs_tools.inprocess import flight_metrics, fly_paper  # noqa: E402
 from gcs_tools.missionfile import load_mission  # noqa: E402
 from gcs_tools.netem import Decider, Impairment, UdpProxy  # noqa: E402
 from sitl.truthlog import read_truth_log  # noqa: E402
+from net_harness import Procs  # noqa: E402
 from qball_common.net import free_udp_ports  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[2]
@@ -78,72 +79,6 @@ def udp_socket(port: int = 0, rcvbuf: int = 1 << 22) -> socket.socket:
     s.bind(("127.0.0.1", port))
     s.setblocking(False)
     return s
-
-
-class Proc:
-    """A subprocess with stdout + stderr in a file (no pipe to fill up)."""
-
-    def __init__(self, name: str, argv: list[str], log_path: Path):
-        self.name = name
-        self.log_path = log_path
-        self._fh = open(log_path, "w", encoding="utf-8")
-        env = dict(os.environ, PYTHONUNBUFFERED="1")
-        self.proc = subprocess.Popen(argv, cwd=REPO, env=env, stdin=subprocess.DEVNULL,
-                                     stdout=self._fh, stderr=subprocess.STDOUT)
-
-    def alive(self) -> bool:
-        return self.proc.poll() is None
-
-    def text(self) -> str:
-        return self.log_path.read_text(encoding="utf-8", errors="replace")
-
-    def wait_log(self, pattern: str, timeout: float) -> re.Match:
-        rx = re.compile(pattern)
-        deadline = time.monotonic() + timeout
-        for _ in range(int(timeout / 0.02) + 2):
-            m = rx.search(self.text())
-            if m:
-                return m
-            if time.monotonic() > deadline or not self.alive():
-                break
-            time.sleep(0.02)
-        m = rx.search(self.text())
-        if m:
-            return m
-        raise AssertionError(f"{self.name}: no output matching {pattern!r} within {timeout} s:"
-                             f"\n{self.text()[-4000:]}")
-
-    def wait(self, timeout: float) -> int:
-        return self.proc.wait(timeout)
-
-    def kill(self) -> None:
-        if self.alive():
-            self.proc.kill()
-        try:
-            self.proc.wait(5.0)
-        except subprocess.TimeoutExpired:  # pragma: no cover - SIGKILL cannot be ignored
-            pass
-        self._fh.close()
-
-
-class Procs:
-    """Starts processes; kills them all (and prints their output) in :meth:`close`."""
-
-    def __init__(self, tmp: Path):
-        self.tmp = tmp
-        self.procs: list[Proc] = []
-
-    def start(self, name: str, argv: list[str]) -> Proc:
-        safe = re.sub(r"[^A-Za-z0-9_.-]", "_", name)
-        p = Proc(name, argv, self.tmp / f"{len(self.procs):02d}-{safe}.log")
-        self.procs.append(p)
-        return p
-
-    def close(self) -> None:
-        for p in self.procs:
-            p.kill()
-        for p in self.procs:
-            print(f"--- {p.name}: exit {p.proc.returncode} ---\n{p.text()[-3000:]}")
 
 
 @pytest.fixture

@@ -17,11 +17,9 @@ from __future__ import annotations
 
 import math
 import os
-import socket
+import signal
 import subprocess
 import sys
-import time
-from pathlib import Path
 
 import pytest
 
@@ -29,9 +27,9 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
 from qball_common.signing import SigningConfig, enable_signing, write_key_file  # noqa: E402
-from test_gcs_link import Bench, Client, of_type  # noqa: E402
+from net_harness import REPO, Procs, free_udp_ports  # noqa: E402
+from test_gcs_link import Bench, Client  # noqa: E402
 
-REPO = Path(__file__).resolve().parents[2]
 KEY = bytes(range(100, 132))
 WRONG = bytes(range(1, 33))
 ARM = mavlink.MAV_CMD_COMPONENT_ARM_DISARM
@@ -178,43 +176,18 @@ def test_unsigned_observer_sees_telemetry_but_is_no_ground_station(signed_bench)
 
 
 # ---------------------------------------------------------------------------- processes
-def _free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-class _Procs:
-    def __init__(self, tmp: Path):
-        self.tmp = tmp
-        self.procs: list[tuple[subprocess.Popen, Path]] = []
-
-    def start(self, name: str, args: list[str]) -> Path:
-        log = self.tmp / f"{name}.log"
-        f = open(log, "wb")
-        p = subprocess.Popen([sys.executable, *args], stdout=f, stderr=subprocess.STDOUT,
-                             cwd=REPO)
-        f.close()
-        self.procs.append((p, log))
-        return log
-
-    def stop(self) -> None:
-        for p, _ in self.procs:
-            if p.poll() is None:
-                p.terminate()
-        for p, _ in self.procs:
-            try:
-                p.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait()
-
-
 @pytest.fixture
 def procs(tmp_path):
-    p = _Procs(tmp_path)
-    yield p
-    p.stop()
+    ps = Procs(tmp_path)
+    yield ps
+    ps.close()
+
+
+def _stop(proc) -> str:
+    """SIGTERM (the process logs its counters on the way out); returns its whole output."""
+    proc.signal(signal.SIGTERM)
+    proc.wait(10.0)
+    return proc.text()
 
 
 def _gcs(*args: str, timeout_s: float = 60.0) -> subprocess.CompletedProcess:
@@ -222,26 +195,17 @@ def _gcs(*args: str, timeout_s: float = 60.0) -> subprocess.CompletedProcess:
                           text=True, timeout=timeout_s, cwd=REPO)
 
 
-def _wait_log(log: Path, text: str, timeout_s: float) -> None:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if log.exists() and text in log.read_text(errors="replace"):
-            return
-        time.sleep(0.05)
-    raise AssertionError(f"{text!r} not in {log.name} within {timeout_s} s:\n"
-                         + (log.read_text(errors="replace")[-2000:] if log.exists() else ""))
-
-
 def test_sitl_sim_endpoint_obeys_only_signed_wind_commands(procs, tmp_path):
     key = tmp_path / "fleet.key"
     secret = write_key_file(key)
-    hil, sim = _free_udp_port(), _free_udp_port()
-    log = procs.start("sitl", ["-m", "sitl.cli", "--hil-port", str(hil), "--sim-port", str(sim),
-                               "--signing-key", str(key), "--speed", "max"])
-    _wait_log(log, "signing on", STARTUP_S)
+    hil, sim = free_udp_ports(2)
+    sitl = procs.start("sitl", [sys.executable, "-m", "sitl.cli", "--hil-port", str(hil),
+                                "--sim-port", str(sim), "--signing-key", str(key),
+                                "--speed", "max"])
+    sitl.wait_log("signing on", STARTUP_S)
     # by default both endpoints are bound to loopback only
-    _wait_log(log, f"HIL link on 127.0.0.1:{hil}", 10.0)
-    _wait_log(log, f"sim-control on 127.0.0.1:{sim}", 10.0)
+    sitl.wait_log(f"HIL link on 127.0.0.1:{hil}", 10.0)
+    sitl.wait_log(f"sim-control on 127.0.0.1:{sim}", 10.0)
     ep = f"udpout:127.0.0.1:{sim}"
     # without the key: the signed HEARTBEAT is seen, the PARAM_SET is not obeyed -> exit 1
     r = _gcs("wind", "set", "--speed", "6.5", "--sim", ep, "--sim-timeout", "10")
@@ -264,8 +228,7 @@ def test_sitl_sim_endpoint_obeys_only_signed_wind_commands(procs, tmp_path):
     assert r.returncode == 0, r.stdout + r.stderr
     r = _gcs("wind", "gust", "--peak", "2", "--dir", "90", "--sim", ep, "--sim-timeout", "3")
     assert r.returncode == 1, r.stdout + r.stderr
-    procs.stop()
-    text = log.read_text(errors="replace")
+    text = _stop(sitl)
     assert "Traceback" not in text
     assert secret.hex() not in text and secret.hex()[:16] not in text
     counts = dict(kv.split("=") for kv in text.split("sim-control signing: ")[1].split()[:5])
@@ -276,13 +239,13 @@ def test_sitl_sim_endpoint_obeys_only_signed_wind_commands(procs, tmp_path):
 def test_autopilot_mission_upload_needs_the_key(procs, tmp_path):
     key = tmp_path / "fleet.key"
     secret = write_key_file(key)
-    gcs_port, out_port, hil_port = _free_udp_port(), _free_udp_port(), _free_udp_port()
-    log = procs.start("autopilot", ["-m", "autopilot.cli", "--sitl", f"127.0.0.1:{hil_port}",
-                                    "--gcs-port", str(gcs_port), "--out",
-                                    f"127.0.0.1:{out_port}", "--signing-key", str(key),
-                                    "--tlog", str(tmp_path / "ap.tlog")])
-    _wait_log(log, "signing on", STARTUP_S)
-    _wait_log(log, f"on udp 127.0.0.1:{gcs_port}", 10.0)  # bound to loopback by default
+    gcs_port, out_port, hil_port = free_udp_ports(3)
+    ap = procs.start("autopilot", [sys.executable, "-m", "autopilot.cli", "--sitl",
+                                   f"127.0.0.1:{hil_port}", "--gcs-port", str(gcs_port), "--out",
+                                   f"127.0.0.1:{out_port}", "--signing-key", str(key),
+                                   "--tlog", str(tmp_path / "ap.tlog")])
+    ap.wait_log("signing on", STARTUP_S)
+    ap.wait_log(f"on udp 127.0.0.1:{gcs_port}", 10.0)  # bound to loopback by default
     mission = REPO / "missions" / "hover_test.plan"
     ep = f"udpout:127.0.0.1:{gcs_port}"
     r = _gcs("mission", "upload", str(mission), "--connect", ep, "--timeout", "20")
@@ -294,8 +257,7 @@ def test_autopilot_mission_upload_needs_the_key(procs, tmp_path):
     r = _gcs("mission", "download", "-o", str(tmp_path / "back.plan"), "--connect", ep,
              "--signing-key", str(key))
     assert r.returncode == 0, r.stdout + r.stderr
-    procs.stop()
-    text = log.read_text(errors="replace")
+    text = _stop(ap)
     assert "Traceback" not in text and secret.hex() not in text
     assert "rejected_unsigned=" in text and "rx_unauthenticated=0" not in text
     assert secret not in (tmp_path / "ap.tlog").read_bytes()  # the tlog holds no key
@@ -319,6 +281,6 @@ def test_signing_keygen_and_show(tmp_path):
                        cwd=REPO)
     assert r.returncode == 2 and "none.key" in r.stderr
     r = subprocess.run([sys.executable, "-m", "autopilot.cli", "--signing-key",
-                        str(tmp_path / "empty.key"), "--gcs-port", str(_free_udp_port())],
+                        str(tmp_path / "empty.key"), "--gcs-port", str(free_udp_ports(1)[0])],
                        capture_output=True, text=True, timeout=60, cwd=REPO)
     assert r.returncode == 2 and "empty.key" in r.stderr

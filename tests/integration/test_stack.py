@@ -13,7 +13,6 @@ Frames are those of README "Conventions": the wire is NED (z down), so 1 m up is
 """
 from __future__ import annotations
 
-from qball_common.net import free_udp_ports  # noqa: E402
 import math
 import os
 import re
@@ -34,6 +33,8 @@ from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 from autopilot.trajectory import paper_reference_array  # noqa: E402
 from gcs_tools.inprocess import fly_paper, flight_metrics  # noqa: E402
 from sitl.truthlog import read_truth_log  # noqa: E402
+from net_harness import Proc  # noqa: E402
+from qball_common.net import free_udp_ports  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[2]
 PAPER_CONFIG = REPO / "configs" / "paper_strong.toml"
@@ -71,59 +72,6 @@ def px4_mode(custom_mode: int) -> str:
 # ================================================================================================
 # harness
 # ================================================================================================
-
-class Proc:
-    """A subprocess with stdout + stderr in a file (no pipe to fill up)."""
-
-    def __init__(self, name: str, argv: list[str], log_path: Path):
-        self.name = name
-        self.argv = argv
-        self.log_path = log_path
-        self._fh = open(log_path, "w", encoding="utf-8")
-        env = dict(os.environ, PYTHONUNBUFFERED="1")
-        self.proc = subprocess.Popen(argv, cwd=REPO, env=env, stdin=subprocess.DEVNULL,
-                                     stdout=self._fh, stderr=subprocess.STDOUT)
-
-    @property
-    def pid(self) -> int:
-        return self.proc.pid
-
-    def alive(self) -> bool:
-        return self.proc.poll() is None
-
-    def text(self) -> str:
-        return self.log_path.read_text(encoding="utf-8", errors="replace")
-
-    def wait_log(self, pattern: str, timeout: float, start: int = 0) -> re.Match:
-        """Wait for ``pattern`` in the output after character ``start``; returns the match."""
-        deadline = time.monotonic() + timeout
-        rx = re.compile(pattern)
-        for _ in range(int(timeout / 0.02) + 2):
-            m = rx.search(self.text(), start)
-            if m:
-                return m
-            if time.monotonic() > deadline:
-                break
-            time.sleep(0.02)
-        raise AssertionError(f"{self.name}: no output matching {pattern!r} within {timeout} s:\n"
-                             f"{self.text()[-4000:]}")
-
-    def wait(self, timeout: float) -> int:
-        return self.proc.wait(timeout)
-
-    def signal(self, sig: int) -> None:
-        if self.alive():
-            self.proc.send_signal(sig)
-
-    def kill(self) -> None:
-        if self.alive():
-            self.proc.kill()
-        try:
-            self.proc.wait(5.0)
-        except subprocess.TimeoutExpired:  # pragma: no cover - SIGKILL cannot be ignored
-            pass
-        self._fh.close()
-
 
 class Stack:
     """One SITL + autopilot pair on free ports; ``gcs`` is the ground station's port."""

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import math
 import os
+import select
 import socket
 
 import numpy as np
@@ -98,11 +99,13 @@ def test_only_the_simulator_address_is_heard():
         for _ in range(50):
             intruder.sendto(frame, addr)
         sitl.sendto(_pack(_sensor(8000)), addr)
-        deadline = 200
-        while not client.poll() and deadline:
-            deadline -= 1
-            socket.socket().close()  # yield a little without sleeping on the sim clock
-        assert client.frame_time_usec == 8000 and client.stats["frames"] == 1
+        got = False
+        for _ in range(50):  # bounded: the SITL's datagram is there within one wait
+            select.select([client.sock], [], [], 0.1)
+            got = client.poll()
+            if got:
+                break
+        assert got and client.frame_time_usec == 8000 and client.stats["frames"] == 1
         assert not client.poll()  # nothing from the intruder is queued behind it
     finally:
         client.close()
@@ -159,5 +162,5 @@ def test_a_corrupted_history_index_never_indexes_out_of_bounds(bad_index):
     S = np.zeros(N_INPUT)
     S[I_T], S[I_MOC_T] = 0.004, -1.0
     estimator_step(ES[:N_ESTATE], DEFAULT_GAINS.copy(), S, 0.004, np.zeros(cl.N_EST))
-    assert ES[ES_HIDX] == 1.0 and 0 < HIST_ROWS
+    assert ES[ES_HIDX] == 1.0 % HIST_ROWS  # row 0 was used, the next is row 1
     assert not ES[N_ESTATE:].any()  # nothing written past the state
