@@ -53,8 +53,9 @@ several MAVLink messages per datagram as PX4 sends them (QGC, MAVProxy, MAVSDK a
 ``parse_buffer`` read them all). The periodic messages (ATTITUDE, ATTITUDE_QUATERNION,
 LOCAL_POSITION_NED, GLOBAL_POSITION_INT, GPS_RAW_INT, SERVO_OUTPUT_RAW, NAMED_VALUE_FLOAT) are
 framed by a :mod:`struct` fast path that makes the bytes pymavlink's ``pack`` makes (signed
-through :func:`qball_common.signing.sign_frame` when signing is on); the geodetic position of the per-step messages uses pymap3d's closed
-form in scalar math (within 1e-10 deg and 1 um of pymap3d), everything else pymavlink.
+through :func:`qball_common.signing.sign_frame` when signing is on); the geodetic position of
+the per-step messages uses :class:`qball_common.geodesy.LocalGeodetic` (pymap3d's closed form
+in scalar math, within 1e-10 deg and 1 um of pymap3d), everything else pymavlink.
 
 Commands (COMMAND_LONG and COMMAND_INT; every one gets a COMMAND_ACK, UNSUPPORTED when
 unknown, and DENIED/FAILED reasons also go out as STATUSTEXT): COMPONENT_ARM_DISARM (400;
@@ -132,9 +133,9 @@ from pathlib import Path
 from typing import Callable, Sequence
 
 import numpy as np
-import pymap3d
 from pymavlink.dialects.v20 import common as mavlink
 
+from qball_common.geodesy import LocalGeodetic as _LocalGeodetic
 from qball_common.signing import SigningConfig, enable_signing, is_verified, sign_frame
 
 from .commander import (RESULT_ACCEPTED, RESULT_DENIED, RESULT_FAILED, RESULT_UNSUPPORTED,
@@ -356,49 +357,6 @@ class _TelemetryEncoders:
         self.gps_raw = Mav2Encoder(M.MAVLink_gps_raw_int_message, sysid, compid)
         self.servo_output = Mav2Encoder(M.MAVLink_servo_output_raw_message, sysid, compid)
         self.named_value_float = Mav2Encoder(M.MAVLink_named_value_float_message, sysid, compid)
-
-
-class _LocalGeodetic:
-    """Local ENU (m) -> WGS-84 (lat_deg, lon_deg, height m) about a fixed origin in scalar
-    math, a few microseconds a call (pymap3d takes ~0.2 ms): the origin's ECEF position from
-    pymap3d, ENU -> ECEF the exact rotation, ECEF -> geodetic pymap3d's closed form (You 2000)."""
-
-    __slots__ = ("_x0", "_y0", "_z0", "_r", "_a", "_b", "_e2")
-
-    def __init__(self, lat_deg: float, lon_deg: float, alt_m: float):
-        x0, y0, z0 = pymap3d.geodetic2ecef(lat_deg, lon_deg, alt_m, deg=True)
-        self._x0, self._y0, self._z0 = float(x0), float(y0), float(z0)
-        lat, lon = math.radians(lat_deg), math.radians(lon_deg)
-        sl, cl_, so, co = math.sin(lat), math.cos(lat), math.sin(lon), math.cos(lon)
-        self._r = (-so, -sl * co, cl_ * co, co, -sl * so, cl_ * so, 0.0, cl_, sl)
-        ell = pymap3d.Ellipsoid.from_name("wgs84")
-        self._a, self._b = float(ell.semimajor_axis), float(ell.semiminor_axis)
-        self._e2 = self._a * self._a - self._b * self._b
-
-    def __call__(self, east_m: float, north_m: float, up_m: float
-                 ) -> tuple[float, float, float]:
-        r = self._r
-        x = self._x0 + r[0] * east_m + r[1] * north_m + r[2] * up_m
-        y = self._y0 + r[3] * east_m + r[4] * north_m + r[5] * up_m
-        z = self._z0 + r[6] * east_m + r[7] * north_m + r[8] * up_m
-        a, b, e2 = self._a, self._b, self._e2
-        E = math.sqrt(e2)
-        r2 = x * x + y * y + z * z
-        u = math.sqrt(0.5 * (r2 - e2) + 0.5 * math.hypot(r2 - e2, 2.0 * E * z))
-        hxy = math.hypot(x, y)
-        huE = math.hypot(u, E)
-        if u < 1e-3 or hxy < 1e-3:  # on the axis or at the centre: pymap3d's special cases
-            beta = 0.0 if abs(z) < 1e-9 else math.copysign(math.pi / 2, z)
-        else:
-            beta = math.atan(huE / u * z / hxy)
-            beta += ((b * u - a * huE + e2) * math.sin(beta)) / (
-                a * huE / math.cos(beta) - e2 * math.cos(beta))
-        lat = math.atan(a / b * math.tan(beta))
-        lon = math.atan2(y, x)
-        alt = math.hypot(z - b * math.sin(beta), hxy - a * math.cos(beta))
-        if x * x / (a * a) + y * y / (a * a) + z * z / (b * b) < 1.0:
-            alt = -alt
-        return math.degrees(lat), math.degrees(lon), alt
 
 
 class GcsLink:
@@ -746,8 +704,8 @@ class GcsLink:
         """ENU position -> (lat 1e7 deg, lon 1e7 deg, alt mm AMSL), WGS-84 (the altitude is
         used as the height above the ellipsoid, as gcs_tools.geo does, so the ground
         station's conversions are the inverse): pymap3d's closed form in scalar math
-        (:class:`_LocalGeodetic`, within 1e-10 deg and 1 um of pymap3d). Cached for an
-        unchanged position."""
+        (:class:`qball_common.geodesy.LocalGeodetic`, within 1e-10 deg and 1 um of pymap3d).
+        Cached for an unchanged position."""
         key = (float(pos_enu_m[0]), float(pos_enu_m[1]), float(pos_enu_m[2]))
         if self._geo_cache is not None and self._geo_cache[0] == key:
             return self._geo_cache[1]

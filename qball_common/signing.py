@@ -193,6 +193,7 @@ class _Verifier:
         signing = self.mav.signing
         if len(msgbuf) < 13 + 10:
             self.verdict = "bad"
+            self.counters.rejected_bad_signature += 1
             return False
         link_id, t_low, t_high = _SIG_HEAD.unpack_from(msgbuf, len(msgbuf) - 13)
         timestamp = t_low | (t_high << 32)

@@ -34,6 +34,8 @@ from typing import Sequence
 
 import pymap3d
 
+from qball_common.geodesy import LocalGeodetic as _LocalGeodetic
+
 __all__ = [
     "GeoOrigin", "DEFAULT_ORIGIN", "LocalGeodetic",
     "enu_to_ned", "ned_to_enu", "flu_to_frd", "frd_to_flu",
@@ -158,56 +160,12 @@ def geodetic_to_enu(lat_deg: float, lon_deg: float, alt_m: float,
     return float(e), float(n), float(u)
 
 
-class LocalGeodetic:
-    """Fast local ENU -> geodetic around a fixed origin (a few microseconds per call).
+class LocalGeodetic(_LocalGeodetic):
+    """Fast local ENU -> geodetic around a fixed :class:`GeoOrigin` (a few microseconds per
+    call): :class:`qball_common.geodesy.LocalGeodetic` (pymap3d's closed form in scalar math)."""
 
-    The origin's ECEF position comes from pymap3d; ENU -> ECEF is the exact rotation, and
-    ECEF -> geodetic is pymap3d's closed form (You 2000, eqs. 4a-4c, 7, 13) in scalar math.
-    """
-
-    __slots__ = ("origin", "_x0", "_y0", "_z0", "_r", "_a", "_b", "_e2ab")
+    __slots__ = ("origin",)
 
     def __init__(self, origin: GeoOrigin = DEFAULT_ORIGIN):
+        super().__init__(origin.lat_deg, origin.lon_deg, origin.alt_m)
         self.origin = origin
-        x0, y0, z0 = pymap3d.geodetic2ecef(origin.lat_deg, origin.lon_deg, origin.alt_m, deg=True)
-        self._x0, self._y0, self._z0 = float(x0), float(y0), float(z0)
-        lat = math.radians(origin.lat_deg)
-        lon = math.radians(origin.lon_deg)
-        sl, cl = math.sin(lat), math.cos(lat)
-        so, co = math.sin(lon), math.cos(lon)
-        # columns: east, north, up unit vectors in ECEF
-        self._r = (-so, -sl * co, cl * co,
-                   co, -sl * so, cl * so,
-                   0.0, cl, sl)
-        ell = pymap3d.Ellipsoid.from_name("wgs84")
-        self._a = float(ell.semimajor_axis)
-        self._b = float(ell.semiminor_axis)
-        self._e2ab = self._a * self._a - self._b * self._b  # E^2
-
-    def enu_to_geodetic(self, east_m: float, north_m: float, up_m: float
-                        ) -> tuple[float, float, float]:
-        """(east, north, up) in m -> (lat_deg, lon_deg, alt_m)."""
-        r = self._r
-        x = self._x0 + r[0] * east_m + r[1] * north_m + r[2] * up_m
-        y = self._y0 + r[3] * east_m + r[4] * north_m + r[5] * up_m
-        z = self._z0 + r[6] * east_m + r[7] * north_m + r[8] * up_m
-        a, b, e2 = self._a, self._b, self._e2ab
-        E = math.sqrt(e2)
-        r2 = x * x + y * y + z * z
-        u = math.sqrt(0.5 * (r2 - e2) + 0.5 * math.hypot(r2 - e2, 2.0 * E * z))
-        hxy = math.hypot(x, y)
-        huE = math.hypot(u, E)
-        if u < 1e-3 or hxy < 1e-3:  # on the axis or at the centre: the pymap3d special cases
-            beta = 0.0 if abs(z) < 1e-9 else math.copysign(math.pi / 2, z)
-        else:
-            beta = math.atan(huE / u * z / hxy)
-            beta += ((b * u - a * huE + e2) * math.sin(beta)) / (
-                a * huE / math.cos(beta) - e2 * math.cos(beta))
-        lat = math.atan(a / b * math.tan(beta))
-        lon = math.atan2(y, x)
-        cos_beta = math.cos(beta)
-        alt = math.hypot(z - b * math.sin(beta), hxy - a * cos_beta)
-        inside = x * x / a ** 2 + y * y / a ** 2 + z * z / b ** 2 < 1.0
-        if inside:
-            alt = -alt
-        return math.degrees(lat), math.degrees(lon), alt
