@@ -29,18 +29,19 @@ from __future__ import annotations
 import json
 import logging
 import math
-import struct
 import threading
 import time
 from dataclasses import dataclass
 
 import numpy as np
 
+from qball_common.bus import (DEFAULT_ENDPOINT, MAX_BATCH_RECORDS,  # noqa: F401 (re-exported)
+                              decode_batch, encode_batch, open_session)
+
 from .control import layout as cl
 
 log = logging.getLogger(__name__)
 
-DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 SCHEMA_CTRL = "qball.autopilot.ctrl/1"
 SCHEMA_STATUS = "qball.autopilot.status/1"
 
@@ -82,36 +83,7 @@ _U0 = _D0 + cl.N_DIAG
 _E0 = _U0 + 4
 _F0 = _E0 + cl.N_EST
 assert _F0 == CTRL_WIDTH - 1 and CTRL_SLICES["flags"].start == _F0
-MAX_BATCH_RECORDS = 256
 
-_COUNTS = struct.Struct("<HH")
-
-
-def encode_batch(schema: str, records: np.ndarray) -> bytes:
-    """Binary batch: schema-name length byte, schema name, ``<HH`` counts, float64 records."""
-    name = schema.encode("ascii")
-    rec = np.ascontiguousarray(records, dtype="<f8")
-    n, width = rec.shape
-    return bytes((len(name),)) + name + _COUNTS.pack(n, width) + rec.tobytes()
-
-
-def decode_batch(payload: bytes, schema: str) -> np.ndarray:
-    """(n, width) float64 records; ValueError when the payload is not ``schema``."""
-    data = bytes(payload)
-    if not data:
-        raise ValueError("empty payload")
-    k = data[0]
-    got = data[1:1 + k].decode("ascii", "replace")
-    if got != schema:
-        raise ValueError(f"payload schema is {got!r}, expected {schema!r}")
-    off = 1 + k
-    if len(data) < off + _COUNTS.size:
-        raise ValueError("truncated batch header")
-    n, width = _COUNTS.unpack_from(data, off)
-    off += _COUNTS.size
-    if len(data) != off + 8 * n * width:
-        raise ValueError(f"batch of {n} x {width} values has {len(data) - off} bytes")
-    return np.frombuffer(data, dtype="<f8", offset=off).reshape(n, width)
 
 
 def decode_ctrl(payload: bytes) -> list[dict]:
@@ -162,19 +134,6 @@ class AutopilotBusStats:
     status_published: int = 0
     publish_errors: int = 0
     session_opens: int = 0
-
-
-def open_session(mode: str, connect, listen=()):
-    """A zenoh session with explicit endpoints and multicast scouting off."""
-    import zenoh
-
-    cfg = zenoh.Config()
-    cfg.insert_json5("mode", json.dumps(mode))
-    cfg.insert_json5("connect/endpoints", json.dumps(list(connect)))
-    if listen or mode == "peer":
-        cfg.insert_json5("listen/endpoints", json.dumps(list(listen) or ["tcp/127.0.0.1:0"]))
-    cfg.insert_json5("scouting/multicast/enabled", "false")
-    return zenoh.open(cfg)
 
 
 class AutopilotBus:

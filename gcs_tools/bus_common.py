@@ -31,11 +31,12 @@ import uuid
 from dataclasses import dataclass, field
 
 from autopilot.bus import SCHEMA_STATUS, decode_ctrl
+from qball_common.bus import DEFAULT_ENDPOINT
+from qball_common.bus import open_session as _open_session
 from sitl.bus import SCHEMA_ACK, SCHEMA_CMD_GUST, SCHEMA_CMD_WIND, SCHEMA_WIND, decode_truth
 
 log = logging.getLogger(__name__)
 
-DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 _ENDPOINT_RE = re.compile(
     r"^(tcp|udp|tls|quic|ws)/(\[[0-9a-fA-F:.]+\]|[A-Za-z0-9_.\-]+):(\d{1,5})$")
 
@@ -56,21 +57,13 @@ def open_session(mode: str = "client", connect=(), listen=()):
     """A zenoh session in ``mode`` ("client", "peer" or "router") with explicit endpoints and
     multicast scouting off. Raises ``zenoh.ZError`` when it cannot open (e.g. a client and no
     router answering, or a router whose listen port is taken)."""
-    import zenoh
-
     if mode not in ("client", "peer", "router"):
         raise ValueError(f"mode must be client, peer or router, got {mode!r}")
     connect = [parse_endpoint(e) for e in connect]
     listen = [parse_endpoint(e) for e in listen]
     if mode == "client" and not connect:
         raise ValueError("a client session needs a --connect endpoint, e.g. tcp/127.0.0.1:7447")
-    cfg = zenoh.Config()
-    cfg.insert_json5("mode", json.dumps(mode))
-    cfg.insert_json5("connect/endpoints", json.dumps(connect))
-    if mode != "client":
-        cfg.insert_json5("listen/endpoints", json.dumps(listen or ["tcp/127.0.0.1:0"]))
-    cfg.insert_json5("scouting/multicast/enabled", "false")
-    return zenoh.open(cfg)
+    return _open_session(mode, connect, listen)
 
 
 def decode_sample(key: str, payload: bytes):

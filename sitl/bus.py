@@ -53,18 +53,19 @@ import collections
 import json
 import logging
 import math
-import struct
 import threading
 import time
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from qball_common.bus import (DEFAULT_ENDPOINT, MAX_BATCH_RECORDS,  # noqa: F401 (re-exported)
+                              decode_batch, encode_batch, open_session)
+
 from . import layout as ly
 
 log = logging.getLogger(__name__)
 
-DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 
 SCHEMA_TRUTH = "qball.truth/1"
 SCHEMA_WIND = "qball.wind/1"
@@ -106,39 +107,10 @@ WIND_COMMAND_KEYS = ("mean_speed_m_s", "direction_to_deg", "turbulence_scale", "
 GUST_COMMAND_KEYS = ("peak_m_s", "direction_to_deg", "rise_s", "hold_s", "delay_s", "start_s")
 GUST_DEFAULTS = {"rise_s": 0.5, "hold_s": 1.0}
 WIND_MAX_WALL_HZ = 20.0  # wind messages per wall second at most (faster-than-real-time runs)
-MAX_BATCH_RECORDS = 256  # records per put (a larger backlog goes out in several puts)
 
-_COUNTS = struct.Struct("<HH")
 
 
 # --- payload encoding --------------------------------------------------------------------------
-
-def encode_batch(schema: str, records: np.ndarray) -> bytes:
-    """The binary batch layout shared by the high-rate streams (module docstring)."""
-    name = schema.encode("ascii")
-    rec = np.ascontiguousarray(records, dtype="<f8")
-    n, width = rec.shape
-    return bytes((len(name),)) + name + _COUNTS.pack(n, width) + rec.tobytes()
-
-
-def decode_batch(payload: bytes, schema: str) -> np.ndarray:
-    """(n, width) float64 records of a binary batch; ValueError when it is not ``schema``."""
-    data = bytes(payload)
-    if not data:
-        raise ValueError("empty payload")
-    k = data[0]
-    got = data[1:1 + k].decode("ascii", "replace")
-    if got != schema:
-        raise ValueError(f"payload schema is {got!r}, expected {schema!r}")
-    off = 1 + k
-    if len(data) < off + _COUNTS.size:
-        raise ValueError("truncated batch header")
-    n, width = _COUNTS.unpack_from(data, off)
-    off += _COUNTS.size
-    if len(data) != off + 8 * n * width:
-        raise ValueError(f"batch of {n} x {width} values has {len(data) - off} bytes")
-    return np.frombuffer(data, dtype="<f8", offset=off).reshape(n, width)
-
 
 def decode_truth(payload: bytes) -> list[dict]:
     """The records of a ``qball.truth/1`` payload as dicts (arrays for the vector fields)."""
@@ -292,20 +264,6 @@ class SimBusStats:
     publish_errors: int = 0
     session_opens: int = 0
     extra: dict = field(default_factory=dict)
-
-
-def open_session(mode: str, connect, listen=()):
-    """A zenoh session with explicit endpoints and multicast scouting off (peers listen on
-    loopback only unless ``listen`` says otherwise)."""
-    import zenoh
-
-    cfg = zenoh.Config()
-    cfg.insert_json5("mode", json.dumps(mode))
-    cfg.insert_json5("connect/endpoints", json.dumps(list(connect)))
-    if listen or mode == "peer":
-        cfg.insert_json5("listen/endpoints", json.dumps(list(listen) or ["tcp/127.0.0.1:0"]))
-    cfg.insert_json5("scouting/multicast/enabled", "false")
-    return zenoh.open(cfg)
 
 
 class SimBus:
