@@ -2,10 +2,13 @@
 subprocesses they start (output in a file, killed at teardown)."""
 from __future__ import annotations
 
+import contextlib
 import os
 import re
+import signal
 import socket
 import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -111,3 +114,44 @@ def wait_for(cond, timeout_s: float, what: str, step_s: float = 0.02):
             return v
         time.sleep(step_s)
     raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+
+
+class PopenProcs:
+    """Plain :class:`subprocess.Popen` children with their output in ``tmp/NAME.log`` (appended:
+    a restarted child of the same name continues its file); :meth:`kill_all` resumes stopped
+    ones (a test may have frozen one with SIGSTOP) and kills them all."""
+
+    def __init__(self, tmp: Path):
+        self.tmp = tmp
+        self.items: list[tuple[subprocess.Popen, Path]] = []
+
+    def start(self, name: str, argv: list[str]) -> subprocess.Popen:
+        out = self.tmp / f"{name}.log"
+        with open(out, "ab") as f:
+            p = subprocess.Popen(argv, stdout=f, stderr=subprocess.STDOUT, cwd=REPO,
+                                 stdin=subprocess.DEVNULL)
+        self.items.append((p, out))
+        return p
+
+    def log(self, p: subprocess.Popen) -> str:
+        return next((path.read_text(errors="replace") for q, path in self.items if q is p), "")
+
+    def kill_all(self) -> None:
+        for p, _ in self.items:
+            if p.poll() is None:
+                with contextlib.suppress(OSError):
+                    os.kill(p.pid, signal.SIGCONT)
+                p.kill()
+        for p, _ in self.items:
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                p.wait(timeout=10)
+
+
+def start_router(procs: PopenProcs) -> str:
+    """A qball-router on a free loopback port, up and listening; returns its endpoint."""
+    port = free_tcp_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    procs.start("router", [sys.executable, "-m", "gcs_tools.router", "--listen", ep,
+                           "--log-level", "WARNING"])
+    wait_tcp(port, 20.0)
+    return ep

@@ -8,13 +8,11 @@ direction the air moves toward, from +x toward +y).
 """
 from __future__ import annotations
 
-import contextlib
 import json
 import math
 import os
 import signal
 import socket
-import subprocess
 import sys
 import textwrap
 import threading
@@ -43,60 +41,20 @@ STARTUP_S = 60.0  # wall: a first start on a fresh checkout may compile the numb
 # harness
 # ================================================================================================
 
-from net_harness import free_tcp_port, wait_for, wait_tcp  # noqa: E402
-
-
-class Procs:
-    """Subprocesses with their output in files; all killed at teardown."""
-
-    def __init__(self, tmp: Path):
-        self.tmp = tmp
-        self.items: list[tuple[subprocess.Popen, Path]] = []
-
-    def start(self, name: str, argv: list[str]) -> subprocess.Popen:
-        out = self.tmp / f"{name}.log"
-        f = open(out, "wb")
-        try:
-            p = subprocess.Popen(argv, stdout=f, stderr=subprocess.STDOUT, cwd=REPO,
-                                 stdin=subprocess.DEVNULL)
-        finally:
-            f.close()
-        self.items.append((p, out))
-        return p
-
-    def log(self, p: subprocess.Popen) -> str:
-        for q, path in self.items:
-            if q is p:
-                return path.read_text(errors="replace")
-        return ""
-
-    def kill_all(self) -> None:
-        for p, _ in self.items:
-            if p.poll() is None:
-                with contextlib.suppress(OSError):
-                    os.kill(p.pid, signal.SIGCONT)  # a test may have frozen it
-                p.kill()
-        for p, _ in self.items:
-            with contextlib.suppress(subprocess.TimeoutExpired):
-                p.wait(timeout=10)
+from net_harness import PopenProcs, free_tcp_port, start_router, wait_for, wait_tcp  # noqa: E402
 
 
 @pytest.fixture
 def procs(tmp_path):
-    ps = Procs(tmp_path)
+    ps = PopenProcs(tmp_path)
     yield ps
     ps.kill_all()
 
 
 @pytest.fixture
 def router(procs):
-    """A qball-router on a free port; yields its endpoint."""
-    port = free_tcp_port()
-    ep = f"tcp/127.0.0.1:{port}"
-    procs.start("router", [sys.executable, "-m", "gcs_tools.router", "--listen", ep,
-                           "--log-level", "WARNING"])
-    wait_tcp(port, 20.0)
-    yield ep
+    """A qball-router on a free port; its endpoint."""
+    return start_router(procs)
 
 
 @pytest.fixture

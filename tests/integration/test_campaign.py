@@ -8,9 +8,7 @@ SIGCONT, in case a test froze it) in a finalizer.
 """
 from __future__ import annotations
 
-import contextlib
 import json
-import os
 import signal
 import socket
 import sqlite3
@@ -32,51 +30,20 @@ CAMPAIGN_S = 180.0  # wall: bound on any one coordinator run in these tests
 # harness
 # ================================================================================================
 
-from net_harness import free_tcp_port, wait_for, wait_tcp  # noqa: E402
-
-
-class Procs:
-    def __init__(self, tmp: Path):
-        self.tmp = tmp
-        self.items: list[tuple[subprocess.Popen, Path]] = []
-
-    def start(self, name: str, argv: list[str]) -> subprocess.Popen:
-        out = self.tmp / f"{name}.log"
-        with open(out, "ab") as f:
-            p = subprocess.Popen(argv, stdout=f, stderr=subprocess.STDOUT, cwd=REPO,
-                                 stdin=subprocess.DEVNULL)
-        self.items.append((p, out))
-        return p
-
-    def log(self, p: subprocess.Popen) -> str:
-        return next((path.read_text(errors="replace") for q, path in self.items if q is p), "")
-
-    def kill_all(self) -> None:
-        for p, _ in self.items:
-            if p.poll() is None:
-                with contextlib.suppress(OSError):
-                    os.kill(p.pid, signal.SIGCONT)
-                p.kill()
-        for p, _ in self.items:
-            with contextlib.suppress(subprocess.TimeoutExpired):
-                p.wait(timeout=10)
+from net_harness import PopenProcs, free_tcp_port, start_router, wait_for, wait_tcp  # noqa: E402
 
 
 @pytest.fixture
 def procs(tmp_path):
-    ps = Procs(tmp_path)
+    ps = PopenProcs(tmp_path)
     yield ps
     ps.kill_all()
 
 
 @pytest.fixture
 def router(procs):
-    port = free_tcp_port()
-    ep = f"tcp/127.0.0.1:{port}"
-    procs.start("router", [sys.executable, "-m", "gcs_tools.router", "--listen", ep,
-                           "--log-level", "WARNING"])
-    wait_tcp(port, 20.0)
-    return ep
+    """A qball-router on a free port; its endpoint."""
+    return start_router(procs)
 
 
 def campaign_argv(*args: str) -> list[str]:
