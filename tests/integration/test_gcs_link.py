@@ -58,6 +58,9 @@ class Client:
     def send_raw(self, data: bytes, to) -> None:
         self.sock.sendto(data, to)
 
+    def send(self, msg, to) -> None:
+        self.send_raw(self.frame(msg), to)
+
     def drain(self) -> list:
         out = []
         while True:

@@ -13,7 +13,6 @@ in real wall time. Frames: README "Conventions".
 from __future__ import annotations
 
 import math
-import socket
 import struct
 import time
 from pathlib import Path
@@ -29,6 +28,7 @@ from autopilot.gcs_link import GcsLink
 from autopilot.missions import ITEM_TIMEOUT_S, MAX_ITEMS, MAX_RETRIES
 from autopilot.params import ParamStore
 from gcs_tools.missionfile import MissionItem, load_mission
+from test_gcs_link import Client
 
 DT_S = 0.004
 REAL_WALL_LIMIT_S = 20.0  # no single wait in this file may take longer in real time
@@ -38,40 +38,6 @@ MISSION_FILES = sorted(p.name for p in MISSIONS.iterdir() if p.suffix in (".plan
 M = mavlink
 NAN = math.nan
 REL = M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT
-
-
-class Client:
-    """A raw pymavlink ground station on its own UDP socket."""
-
-    def __init__(self, sysid: int = 255, compid: int = 190):
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)
-        self.sock.bind(("127.0.0.1", 0))
-        self.sock.setblocking(False)
-        self.mav = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=compid)
-        self.mav.robust_parsing = True
-
-    @property
-    def addr(self):
-        return self.sock.getsockname()
-
-    def send(self, msg, to) -> None:
-        buf = msg.pack(self.mav)
-        self.mav.seq = (self.mav.seq + 1) & 0xFF
-        self.sock.sendto(buf, to)
-
-    def drain(self) -> list:
-        out = []
-        while True:
-            try:
-                data, _ = self.sock.recvfrom(65535)
-            except BlockingIOError:
-                return out
-            out += [m for m in self.mav.parse_buffer(data) or []
-                    if not isinstance(m, mavlink.MAVLink_bad_data)]
-
-    def close(self) -> None:
-        self.sock.close()
 
 
 class Bench:
