@@ -99,6 +99,8 @@ class Autopilot:
         self._decided_air_restart = False
         self._hil_lost = False
         self._last_frame_wall = time.monotonic()
+        self._last_link_wall = self._last_frame_wall  # a frame or a HEARTBEAT from the SITL
+        self._hil_heartbeats = 0
         self._last_hb_wall = 0.0
         self._answered_usec: int | None = None
         self.bus = None
@@ -200,6 +202,7 @@ class Autopilot:
                 if self.gcs.sock in r:
                     self.gcs.poll(wall)
                 if self.hil.sock in r and self.hil.poll():
+                    self._last_link_wall = wall
                     if self._hil_lost:
                         log.info("t=%.3f s: HIL link restored", self.hil.S[I_T])
                         self.commander.say(5, "simulator link restored")
@@ -208,7 +211,16 @@ class Autopilot:
                     self.control_step()
                     self.gcs.update(self.last_t_s, wall)
                     continue
-                if (wall - self._last_frame_wall > hil_timeout and not self._hil_lost
+                hbs = self.hil.stats["heartbeats"]
+                if hbs != self._hil_heartbeats:  # the SITL holds its clock: alive, no frames
+                    self._hil_heartbeats = hbs
+                    self._last_link_wall = wall
+                    if self._hil_lost:
+                        log.info("t=%.3f s: HIL link restored (simulator clock held)",
+                                 self.hil.S[I_T])
+                        self.commander.say(5, "simulator link restored")
+                        self._hil_lost = False
+                if (wall - self._last_link_wall > hil_timeout and not self._hil_lost
                         and self.hil.stats["frames"] > 0):
                     self._hil_lost = True
                     log.warning("t=%.3f s: HIL link lost (no sensor frame for %.1f s)",

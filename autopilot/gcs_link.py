@@ -315,6 +315,13 @@ def decode_param_value(value: float, param_type: int) -> float:
     return value
 
 
+def next_on_grid(t_s: float, interval_s: float) -> float:
+    """The first multiple of ``interval_s`` after sim time ``t_s``. Telemetry is sampled on this
+    grid of sim time, so a flight's telemetry is the same samples at any speed and whenever a
+    ground station asked for the stream."""
+    return (math.floor(t_s / interval_s + 1e-6) + 1.0) * interval_s
+
+
 class _Stream:
     __slots__ = ("msg_id", "interval_s", "next_s")
 
@@ -418,6 +425,7 @@ class GcsLink:
         self._t_last_update = -math.inf
         self._hb_next_t = -math.inf
         self._hb_next_wall = -math.inf
+        self._hb_state = None  # (armed, mode, failsafe) of the last HEARTBEAT sent
         self._streams = {i: _Stream(i, v) for i, v in DEFAULT_INTERVALS_S.items()}
         self._builders: dict[int, Callable[[], list]] = {
             HEARTBEAT: self._msg_heartbeat,
@@ -518,16 +526,23 @@ class GcsLink:
         self._t_s = t_s
         self._wall_s = wall_now_s
         due: list = []  # everything due now is sent together
-        if t_s >= self._hb_next_t - 1e-9 or wall_now_s >= self._hb_next_wall - 1e-9:
+        # HEARTBEAT: at 1 Hz of sim time, at once when arming, mode or status change, and on
+        # the wall clock (1 Hz) only while sim time stands still
+        c = self.commander
+        hb_state = (c.armed, c.mode, c.failsafe)
+        if t_s >= self._hb_next_t - 1e-9 or hb_state != self._hb_state:
             due += self._msg_heartbeat()
-            self._hb_next_t = t_s + 1.0
+            if t_s >= self._hb_next_t - 1e-9:
+                self._hb_next_t = next_on_grid(t_s, 1.0)
+            self._hb_next_wall = wall_now_s + 1.0
+            self._hb_state = hb_state
+        elif wall_now_s >= self._hb_next_wall - 1e-9:
+            due += self._msg_heartbeat()
             self._hb_next_wall = wall_now_s + 1.0
         for s in self._streams.values():
             if s.interval_s > 0.0 and t_s >= s.next_s - 1e-9:
                 due += self._build(self._builders[s.msg_id])
-                s.next_s = (s.next_s if math.isfinite(s.next_s) else t_s) + s.interval_s
-                if s.next_s <= t_s:  # fell behind (a jump in sim time): no burst
-                    s.next_s = t_s + s.interval_s
+                s.next_s = next_on_grid(t_s, s.interval_s)  # no burst after a jump
         home = self.commander.home_enu_m
         home = (float(home[0]), float(home[1]), float(home[2]))
         if home != self._home_sent:

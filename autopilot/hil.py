@@ -220,7 +220,7 @@ class HilClient:
         self.S[I_MOC_T] = -1.0
         self.frame_time_usec = None
         self.stats = {"frames": 0, "bad": 0, "other": 0, "nonfinite": 0, "stale": 0,
-                      "sent": 0}
+                      "sent": 0, "heartbeats": 0}
         self._newest_mocap_us = -1
         self._new_stream_ok = True  # a HEARTBEAT went out since the last frame was taken
         self._mocap_pos = (0.0, 0.0, 0.0)
@@ -529,6 +529,9 @@ class HilClient:
         if t == "HIL_STATE_QUATERNION":
             if self._fresh(m.time_usec):
                 self._truth = m
+            return False
+        if t == "HEARTBEAT":  # the SITL holds its clock: the link is alive, sim time stands
+            self.stats["heartbeats"] += 1
             return False
         if t == "BAD_DATA":
             self.stats["bad"] += 1

@@ -121,6 +121,14 @@ def _t0(text: str):
     return _nonneg(text)
 
 
+def _when(text: str):
+    from gcs_tools.wind import parse_when
+    try:
+        return parse_when(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
 def _gust_at(text: str):
     if text.strip().lower() in ("off", "none", "no"):
         return None
@@ -296,14 +304,16 @@ def build_parser() -> argparse.ArgumentParser:
                         "north, 270 = from west)")
     p.add_argument("--turbulence", type=_nonneg, default=None, metavar="X",
                    help="turbulence intensity (SIM_WIND_TURB; 1 = MIL-F-8785C, 0 = none)")
-    p.add_argument("--t0", type=_nonneg, default=None, metavar="S",
-                   help="sim time at which the mean wind starts (SIM_WIND_T0)")
+    p.add_argument("--onset", "--t0", dest="t0", type=_nonneg, default=None, metavar="T",
+                   help="flight time (s since arming) at which the mean wind starts "
+                        "(SIM_WIND_T0; the air is calm before the first arming; set while the "
+                        "vehicle flies, it counts from that flight's arming)")
 
     p = wsub.add_parser("gust", parents=[simlink, quiet], help="a 1-cos gust",
-                        description="Start a discrete 1-cos gust (MAV_CMD_USER_1), now, after "
-                                    "--delay, or at sim time --at (read from the vehicle's "
-                                    "telemetry, so --at needs the vehicle link --connect).",
-                        epilog=_EPILOG_LINK)
+                        description="A discrete 1-cos gust (MAV_CMD_USER_1), now, at a flight "
+                                    "time (--at T: T s after arming; given before the arming "
+                                    "it waits for it) or some sim seconds from now (--at +S). "
+                                    "The simulator places it on its own clock.")
     p.add_argument("--peak", type=_nonneg, required=True, metavar="M_S", help="peak speed, m/s")
     p.add_argument("--dir", type=_finite, required=True, metavar="DEG",
                    help="compass direction the gust comes FROM, deg")
@@ -312,15 +322,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--hold", type=_nonneg, default=1.0, metavar="S",
                    help="time at the peak, s (default 1)")
     when = p.add_mutually_exclusive_group()
-    when.add_argument("--at", type=_nonneg, default=None, metavar="T",
-                      help="sim time of the gust, s")
-    when.add_argument("--delay", type=_nonneg, default=0.0, metavar="S",
-                      help="sim seconds from now (default 0)")
-    p.add_argument("--connect", type=_endpoint, default=None, metavar="ENDPOINT",
-                   help="vehicle link for the sim time of --at (default "
-                        "udpin:127.0.0.1:14550+I)")
-    p.add_argument("--timeout", type=_positive, default=5.0, metavar="S",
-                   help="wall seconds to wait for the vehicle's telemetry (default 5)")
+    when.add_argument("--at", type=_when, default=None, metavar="T|+S",
+                      help="T: flight time of the gust (s since arming); +S: S sim seconds "
+                           "from now (default: now)")
+    when.add_argument("--delay", type=_nonneg, default=None, metavar="S",
+                      help="the same as --at +S")
 
     p = wsub.add_parser("show", parents=[simlink], help="print the SIM_* parameters",
                         description="Print every SIM_* parameter of the sim-control endpoint.")
@@ -719,19 +725,15 @@ def cmd_wind(args) -> int:
                 _say(args, f"{name} = {value:g} (confirmed by the simulator)")
         return 0
     if action == "gust":
+        when = args.at
+        if when is None:
+            when = w.When(args.delay or 0.0, from_now=True)
         with _sim(args) as sim:
-            kw = dict(peak_m_s=args.peak, dir_from_deg=args.dir, rise_s=args.rise,
-                      hold_s=args.hold)
-            if args.at is not None:
-                now = _vehicle_sim_time(args)
-                delay = w.gust_at(sim, args.at, now, **kw)
-                _say(args, f"gust {args.peak:g} m/s from {args.dir:g} deg at t = {args.at:g} s "
-                           f"(in {delay:.2f} s of sim time) accepted by the simulator")
-            else:
-                w.gust(sim, delay_s=args.delay, **kw)
-                when = f"in {args.delay:g} s of sim time" if args.delay else "now"
-                _say(args, f"gust {args.peak:g} m/s from {args.dir:g} deg {when} (rise "
-                           f"{args.rise:g} s, hold {args.hold:g} s) accepted by the simulator")
+            w.gust(sim, peak_m_s=args.peak, dir_from_deg=args.dir, rise_s=args.rise,
+                   hold_s=args.hold, when=when)
+        said = "now" if when.from_now and when.t_s == 0 else when.describe()
+        _say(args, f"gust {args.peak:g} m/s from {args.dir:g} deg {said} (rise "
+                   f"{args.rise:g} s, hold {args.hold:g} s) accepted by the simulator")
         return 0
     if action == "show":
         with _sim(args) as sim:
@@ -743,21 +745,6 @@ def cmd_wind(args) -> int:
             print(f"{name:<{width}}  {value:g}")
         return 0
     raise AssertionError(action)
-
-
-def _vehicle_sim_time(args) -> float:
-    from gcs_tools.mavclient import Connection, GcsError, vehicle_endpoint
-    ep = args.connect or vehicle_endpoint(args.instance)
-    with Connection(ep, signing=_signing(args)) as conn:
-        try:
-            conn.connect(args.timeout)
-        except GcsError as exc:
-            raise GcsError(f"--at needs the sim time from the vehicle's telemetry: {exc}; "
-                           f"or use --delay") from None
-        m = conn.wait(lambda m: conn.from_target(m) and hasattr(m, "time_boot_ms"), args.timeout)
-        if m is None or conn.state.sim_time_s is None:
-            raise GcsError(f"--at: no timed telemetry (time_boot_ms) from the vehicle on {ep}")
-        return conn.state.sim_time_s
 
 
 def cmd_monitor(args) -> int:

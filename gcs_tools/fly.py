@@ -47,6 +47,7 @@ class FlyOptions:
     land: bool = True
     land_timeout_s: float = 90.0
     start: str = "auto"  # "command" (MISSION_START), "mode" (DO_SET_MODE AUTO.MISSION), "auto"
+    retry_arm: bool = True  # False: a refused arming is an error at once (e.g. clock held)
     silent_wall_s: float = 5.0  # no message at all from the vehicle
     stall_wall_s: float = 10.0  # sim time not advancing
 
@@ -175,7 +176,8 @@ def arm(conn: Connection, opts: FlyOptions, console: Console) -> float:
         if why not in said:
             said.add(why)
             console.line(f"arming refused ({why}); retrying")
-        if result not in (mavlink.MAV_RESULT_DENIED, mavlink.MAV_RESULT_TEMPORARILY_REJECTED):
+        if not opts.retry_arm or result not in (mavlink.MAV_RESULT_DENIED,
+                                                mavlink.MAV_RESULT_TEMPORARILY_REJECTED):
             raise CommandRejected(f"the vehicle refused to arm: {why}", result)
         if _t(conn) - t_start > opts.arm_timeout_s:
             raise CommandRejected(f"the vehicle still refused to arm after "
@@ -312,6 +314,8 @@ def follow_mission(conn: Connection, items: Sequence[MissionItem], timeout_s: fl
     result.reached = list(st.reached[reached_before:])
     result.how_complete = how
     result.complete_time_s = conn.state.sim_time_s
+    if how == "last item reached":  # the sim time the vehicle said so, not when we looked
+        result.complete_time_s = st.reached_t_s[reached_before + result.reached.index(n - 1)]
     console.line(f"mission complete at {_fmt_t(conn)} ({how})")
 
 
@@ -340,10 +344,12 @@ def land_and_disarm(conn: Connection, opts: FlyOptions, console: Console,
 
 def fly(conn: Connection, mission: Mission | None, opts: FlyOptions, console: Console, *,
         on_armed: Callable[[float], None] | None = None,
+        on_started: Callable[[], None] | None = None,
         on_tick: Callable[[], None] | None = None) -> FlightResult:
     """Fly ``mission`` (uploaded first) or, when None, the mission already on the vehicle
     (downloaded to follow it). ``on_armed(t_arm_s)`` runs right after arming (e.g. to schedule
-    wind), ``on_tick()`` on every loop while the mission flies."""
+    wind), ``on_started()`` right after the vehicle accepted the mission start (e.g. to release
+    a held simulator clock), ``on_tick()`` on every loop while the mission flies."""
     st = conn.state
     if mission is not None:
         t0 = time.monotonic()
@@ -374,6 +380,8 @@ def fly(conn: Connection, mission: Mission | None, opts: FlyOptions, console: Co
     reached_before = len(st.reached)
     how = start_mission(conn, len(items), opts, console)
     result.start_time_s = st.sim_time_s
+    if on_started is not None:
+        on_started()
     console.line(f"mission started ({how}) at {_fmt_t(conn)}")
     timeout = opts.mission_timeout_s
     if timeout is None:

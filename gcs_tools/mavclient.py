@@ -232,6 +232,7 @@ class VehicleState:
     mission_total: int | None = None
     mission_state: int = 0
     reached: list[int] = field(default_factory=list)  # MISSION_ITEM_REACHED seqs, in order
+    reached_t_s: list = field(default_factory=list)  # the sim time each of them arrived at
     named: dict[str, float] = field(default_factory=dict)  # NAMED_VALUE_FLOAT
     statustext: deque = field(default_factory=lambda: deque(maxlen=50))  # (sim_t, sev, text)
     statustext_count: int = 0
@@ -557,6 +558,7 @@ class Connection:
         elif mid == mavlink.MAVLINK_MSG_ID_MISSION_ITEM_REACHED:
             if not st.reached or st.reached[-1] != m.seq:
                 st.reached.append(m.seq)
+                st.reached_t_s.append(st.sim_time_s)
         elif mid == mavlink.MAVLINK_MSG_ID_STATUSTEXT:
             st.statustext.append((st.sim_time_s, m.severity, _text(m.text)))
             st.statustext_count += 1

@@ -9,19 +9,27 @@
    paper's spiral mission (``missions/paper_spiral.plan``), arms and flies it
    (:func:`gcs_tools.fly.fly`), lands and waits for the disarm.
 3. The scenario's clock is the paper's: flight time t = 0 at arming, when the take-off starts.
-   The mean wind of the configuration is held back until then and set to start at t = 15 s
-   (SIM_WIND_T0 on the sim-control endpoint); a 1-cos gust is scheduled for t = ``--gust-at``
-   (MAV_CMD_USER_1 with the delay computed from the vehicle's sim time).
+   The simulator places the wind's onset (SIM_WIND_T0 = 15 s of flight time) and the 1-cos gust
+   (MAV_CMD_USER_1 at flight time ``--gust-at``) on its own clock, counted from the arming it
+   sees in the autopilot's answers.
+   The flight is reproducible: qball-sitl runs with ``--hold-at 2 --hold-on-disarm``. Its
+   clock stops at sim time :data:`HOLD_AT_S`; while it stands still this tool uploads the
+   mission, arms and starts it, then releases the clock (SIM_HOLD = 0). The vehicle arms on
+   the frame of t = 2 s exactly, flies the mission (take-off to landing) on its own, and the
+   simulator holds again at the disarm, so the truth log ends at the same step whenever the
+   processes are stopped. Same seed, same inputs: the same truth log, byte for byte, and the
+   same ``table.json`` at any ``--speed``.
 4. Stops both processes and writes the error table (``table.md``, ``table.json``), the
    figures and the logs (``flight.tlog``, ``truth.bin``, ``sitl.log``, ``autopilot.log``) to
    ``--out``, and prints the table.
 
-The simulator runs unpaced (``--speed max``): sim time advances as fast as the autopilot
-answers, and every wait of the flight is in sim time, so the result does not depend on the
-machine's speed.
+The simulator runs unpaced (``--speed max``) by default: sim time advances as fast as the
+autopilot answers. How long it took is in ``run.json`` (wall time, speed), kept out of the
+table so that the table depends on nothing but the flight.
 """
 from __future__ import annotations
 
+import json
 import signal
 import socket
 import subprocess
@@ -36,17 +44,19 @@ from qball_common.net import free_udp_ports
 
 from gcs_tools.fly import Console, FlyOptions, fly
 from gcs_tools.mavclient import (Connection, Endpoint, GcsError, InputError, LinkTimeout,
-                                 param_read, request_interval, result_name)
+                                 param_read, param_set, request_interval, result_name)
 from gcs_tools.missionfile import MissionFileError, load_mission
 from gcs_tools.report import DEFAULT_WINDOWS, build_report, load_flight, markdown_table, \
     write_outputs
-from gcs_tools.wind import gust_at, set_wind
+from gcs_tools.wind import When, gust, set_wind
 
 __all__ = ["PaperFlightOptions", "run_paper_flight", "REPO_ROOT"]
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 WIND_CONFIGS = {"weak": "paper_weak.toml", "strong": "paper_strong.toml", "none": None}
-HOLD_WIND_T0_S = 1.0e6  # SIM_WIND_T0 until the flight's t = 0 is known
+#: sim time at which the simulator holds its clock for the upload, arming and start: the
+#: estimator has converged on the ground by then (motion capture at 100 Hz)
+HOLD_AT_S = 2.0
 _TELEMETRY_HZ = {mavlink.MAVLINK_MSG_ID_NAMED_VALUE_FLOAT: 50.0,
                  mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 50.0}
 #: what the flight does not need decoded here (it is all in the tlog): spares a CPU core that
@@ -171,6 +181,22 @@ def _wait_remote(conn: Connection, children: list[Child], timeout_s: float) -> N
                                f"{timeout_s:g} s of starting it") from None
 
 
+def _wait_held(sim: Connection, vehicle: Connection, children: list[Child],
+               timeout_s: float) -> None:
+    """Wait until the simulator's clock stands at :data:`HOLD_AT_S` (SIM_HOLD reads 1)."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        for c in children:
+            if not c.alive():
+                raise GcsError(f"{c.name} exited with code {c.proc.returncode}: {c.tail()}")
+        if param_read(sim, "SIM_HOLD") == 1.0:
+            return
+        if time.monotonic() >= deadline:
+            raise GcsError(f"the simulator's clock did not reach t = {HOLD_AT_S:g} s within "
+                           f"{timeout_s:g} s of starting the autopilot")
+        vehicle.drain(0.1)
+
+
 def run_paper_flight(opts: PaperFlightOptions, out=None, err=None) -> int:
     """Fly the scenario and write the results; returns the exit code (see the module doc).
     GcsError subclasses propagate to the caller after the processes are stopped."""
@@ -209,7 +235,8 @@ def run_paper_flight(opts: PaperFlightOptions, out=None, err=None) -> int:
     vehicle.expect_from = ("127.0.0.1", link_port)
     sitl_argv = [py, "-m", "sitl.cli", "--instance", str(i), "--speed", opts.speed,
                  "--hil-port", str(hil_port), "--sim-port", str(sim_port),
-                 "--seed", str(opts.seed), "--truth-log", str(truth)]
+                 "--seed", str(opts.seed), "--truth-log", str(truth),
+                 "--hold-at", f"{HOLD_AT_S:g}", "--hold-on-disarm"]
     if sim_config is not None:
         sitl_argv += ["--config", str(sim_config)]
     ap_argv = [py, "-m", "autopilot.cli", "--instance", str(i), "--controller", opts.controller,
@@ -237,10 +264,17 @@ def run_paper_flight(opts: PaperFlightOptions, out=None, err=None) -> int:
         dir_from = opts.gust_dir_from_deg
         if dir_from is None:
             dir_from = param_read(sim, "SIM_WIND_DIR")
+        # the world's changes, placed on the simulator's clock in flight time before anything
+        # flies: calm until the arming, the mean wind from t = wind onset, the gust
         if opts.wind == "none":
             set_wind(sim, speed_m_s=0.0)
         else:
-            set_wind(sim, t0_s=HOLD_WIND_T0_S)  # until the flight's t = 0 is known
+            set_wind(sim, t0_s=opts.wind_onset_s)
+            events.append((opts.wind_onset_s, "wind on"))
+        if opts.gust_at_s is not None:
+            gust(sim, peak_m_s=opts.gust_peak_m_s, dir_from_deg=dir_from,
+                 rise_s=opts.gust_rise_s, hold_s=opts.gust_hold_s, when=When(opts.gust_at_s))
+            events.append((opts.gust_at_s, f"gust {opts.gust_peak_m_s:g} m/s"))
         ap_child.start()
         _wait_remote(vehicle, children, opts.startup_timeout_s)
         for msg_id, hz in _TELEMETRY_HZ.items():
@@ -248,25 +282,23 @@ def run_paper_flight(opts: PaperFlightOptions, out=None, err=None) -> int:
             if r != mavlink.MAV_RESULT_ACCEPTED:
                 console.line(f"note: the autopilot answered {result_name(r)} to a "
                              f"{hz:g} Hz request for message {msg_id}")
+        _wait_held(sim, vehicle, children, opts.startup_timeout_s)
+        console.line(f"simulator clock held at t = {HOLD_AT_S:g} s: uploading, arming and "
+                     f"starting the mission")
 
         def on_armed(t_s: float) -> None:
-            t_arm.append(t_s)
-            if opts.wind != "none":
-                set_wind(sim, t0_s=t_s + opts.wind_onset_s)
-                events.append((opts.wind_onset_s, "wind on"))
-            if opts.gust_at_s is not None:
-                vehicle.drain(0.0)
-                gust_at(sim, t_s + opts.gust_at_s, vehicle.state.sim_time_s,
-                        peak_m_s=opts.gust_peak_m_s, dir_from_deg=dir_from,
-                        rise_s=opts.gust_rise_s, hold_s=opts.gust_hold_s)
-                events.append((opts.gust_at_s, f"gust {opts.gust_peak_m_s:g} m/s"))
-            console.line(f"flight time t = 0 at sim t = {t_s:.3f} s"
+            t_arm.append(HOLD_AT_S)  # the vehicle arms on the frame of the held sim time
+            console.line(f"flight time t = 0 at sim t = {HOLD_AT_S:.3f} s"
                          + (f"; wind from t = {opts.wind_onset_s:g} s"
                             if opts.wind != "none" else "")
                          + (f"; gust {opts.gust_peak_m_s:g} m/s from {dir_from:.0f} deg at "
                             f"t = {opts.gust_at_s:g} s" if opts.gust_at_s is not None else ""))
 
-        result = fly(vehicle, mission, FlyOptions(), console, on_armed=on_armed)
+        def on_started() -> None:
+            param_set(sim, "SIM_HOLD", 0.0)  # release the clock: the flight starts
+
+        result = fly(vehicle, mission, FlyOptions(retry_arm=False), console, on_armed=on_armed,
+                     on_started=on_started)
         sim_end = vehicle.state.sim_time_s
     finally:
         for c in reversed(children):
@@ -287,9 +319,9 @@ def run_paper_flight(opts: PaperFlightOptions, out=None, err=None) -> int:
                         + (f", gust {opts.gust_peak_m_s:g} m/s from {dir_from:.0f} deg "
                            f"(rise {opts.gust_rise_s:g} s, hold {opts.gust_hold_s:g} s) at "
                            f"t = {opts.gust_at_s:g} s" if opts.gust_at_s is not None else "")
-                        + f"; mission {mission_name}; speed {opts.speed}."),
+                        + f"; mission {mission_name}."),
         "controller": opts.controller, "wind": opts.wind, "mission": mission_name,
-        "speed": opts.speed, "seed": opts.seed,
+        "seed": opts.seed, "hold_at_sim_s": HOLD_AT_S,
         "sim_config": str(sim_config) if sim_config else None,
         "arm_sim_s": t_arm[0], "mission_start_sim_s": result.start_time_s,
         "mission_complete_sim_s": result.complete_time_s,
@@ -298,12 +330,17 @@ def run_paper_flight(opts: PaperFlightOptions, out=None, err=None) -> int:
         "nav_items": sum(1 for it in mission.items if it.is_positional),
         "items_reached": len(set(result.reached)),
         "complete": result.how_complete,
-        "flight_wall_s": round(flight_wall_s, 2),
     }
     report = build_report(data, opts.windows, controller=opts.controller,
                           wind=None if opts.wind == "none" else opts.wind, events=events,
                           flight=flight)
+    # the logs beside the table, by name: the table of a flight is the same wherever it is
+    report["tlog"], report["truth"] = tlog.name, truth.name
     written = write_outputs(report, data, out_dir, plots=opts.plots, paper_figures=True)
+    # how this run went on this machine: not part of the flight, so not in the table
+    (out_dir / "run.json").write_text(json.dumps({
+        "speed": opts.speed, "flight_wall_s": round(flight_wall_s, 2),
+        "sim_end_s": sim_end}, indent=2) + "\n", encoding="utf-8")
     print(markdown_table(report), file=out, flush=True)
     total_wall_s = time.monotonic() - wall0
     console.line(f"paper-flight: flew {sim_end - t_arm[0]:.1f} s of flight time in "

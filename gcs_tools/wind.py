@@ -3,15 +3,17 @@
 The same effect as MAVProxy connected to the endpoint (``param set SIM_WIND_SPD 6.7``): the
 mean wind is set with the ArduPilot-compatible parameters SIM_WIND_SPD (m/s), SIM_WIND_DIR
 (compass direction the wind comes FROM, deg), SIM_WIND_TURB (turbulence intensity, 1 =
-MIL-F-8785C with W20 = the mean speed) and SIM_WIND_T0 (sim time at which the mean wind
-starts, s); each PARAM_SET is confirmed by its PARAM_VALUE echo (the old value when the
-simulator refuses it). A discrete 1-cos gust is COMMAND_LONG MAV_CMD_USER_1 (param1 peak m/s,
-param2 compass direction FROM deg, param3 rise s, param4 hold s, param5 delay s of sim time),
-confirmed by COMMAND_ACK ACCEPTED (DENIED for invalid values).
+MIL-F-8785C with W20 = the mean speed) and SIM_WIND_T0 (flight time since arming at which the
+mean wind starts, s; calm before the first arming); each PARAM_SET is confirmed by its
+PARAM_VALUE echo (the old value when the simulator refuses it). A discrete 1-cos gust is
+COMMAND_LONG MAV_CMD_USER_1 (param1 peak m/s, param2 compass direction FROM deg, param3 rise s,
+param4 hold s, param5 time s, param6 0 = param5 sim seconds from now, 1 = param5 flight time
+since arming), confirmed by COMMAND_ACK ACCEPTED (DENIED for invalid values, or a flight time
+the current flight has passed).
 
-A gust "at sim time T" needs the simulation's clock, which the sim endpoint does not send: it
-is read from the vehicle's telemetry (``time_boot_ms`` of qball-autopilot is sim time) and
-the gust is scheduled with delay T - now.
+Every time a user gives is one of two kinds (:func:`parse_when`): ``T`` is flight time since
+arming (a gust given before the arming waits for it), ``+S`` is S sim seconds from now. The
+simulator places both on its own clock, so nothing depends on when the command arrives.
 """
 from __future__ import annotations
 
@@ -23,13 +25,39 @@ from pymavlink.dialects.v20 import common as mavlink
 from gcs_tools.mavclient import (CommandRejected, Connection, Endpoint, GcsError, command_long,
                                  param_list, param_read, param_set, result_name)
 
-__all__ = ["WIND_PARAMS", "GUST_COMMAND", "WindSetting", "open_sim", "set_wind", "read_wind",
-           "gust", "gust_at", "sim_params"]
+__all__ = ["WIND_PARAMS", "GUST_COMMAND", "WindSetting", "When", "parse_when", "open_sim",
+           "set_wind", "read_wind", "gust", "sim_params"]
 
 #: SIM_* parameter per keyword of :func:`set_wind`.
 WIND_PARAMS = {"speed_m_s": "SIM_WIND_SPD", "dir_from_deg": "SIM_WIND_DIR",
                "turbulence": "SIM_WIND_TURB", "t0_s": "SIM_WIND_T0"}
 GUST_COMMAND = mavlink.MAV_CMD_USER_1
+_GUST_FROM_NOW, _GUST_FLIGHT_TIME = 0.0, 1.0  # param6 of the gust command
+
+
+@dataclass(frozen=True)
+class When:
+    """A user-facing time: ``t_s`` of flight time since arming, or ``t_s`` from now."""
+    t_s: float
+    from_now: bool = False
+
+    def describe(self) -> str:
+        return f"+{self.t_s:g} s from now" if self.from_now else f"flight time {self.t_s:g} s"
+
+
+def parse_when(text: str) -> When:
+    """``T`` (flight time since arming, s) or ``+S`` (sim seconds from now). ValueError with
+    the reason otherwise."""
+    raw = text.strip()
+    from_now = raw.startswith("+")
+    try:
+        v = float(raw[1:] if from_now else raw)
+    except ValueError:
+        raise ValueError(f"expected T (flight time since arming, s) or +S (seconds from now), "
+                         f"got {text!r}") from None
+    if not (math.isfinite(v) and v >= 0.0):
+        raise ValueError(f"expected a time >= 0 s (T, or +S from now), got {text!r}")
+    return When(v, from_now)
 
 
 @dataclass(frozen=True)
@@ -38,11 +66,11 @@ class WindSetting:
     speed_m_s: float
     dir_from_deg: float  # compass direction the wind comes from
     turbulence: float
-    t0_s: float  # sim time of the onset
+    t0_s: float  # flight time (since arming) of the onset
 
     def describe(self) -> str:
         return (f"{self.speed_m_s:.2f} m/s from {self.dir_from_deg:.0f} deg, turbulence "
-                f"{self.turbulence:g}, from t = {self.t0_s:g} s")
+                f"{self.turbulence:g}, from flight time {self.t0_s:g} s")
 
 
 def open_sim(endpoint: Endpoint, *, timeout_s: float = 3.0, signing=None) -> Connection:
@@ -93,28 +121,20 @@ def sim_params(conn: Connection) -> dict[str, float]:
 
 
 def gust(conn: Connection, *, peak_m_s: float, dir_from_deg: float, rise_s: float,
-         hold_s: float, delay_s: float = 0.0) -> None:
-    """Start a 1-cos gust after ``delay_s`` of sim time (CommandRejected unless ACCEPTED)."""
+         hold_s: float, when: When = When(0.0, from_now=True)) -> None:
+    """A 1-cos gust at ``when`` (CommandRejected unless ACCEPTED)."""
     for name, v in (("peak", peak_m_s), ("direction", dir_from_deg), ("rise", rise_s),
-                    ("hold", hold_s), ("delay", delay_s)):
+                    ("hold", hold_s), ("time", when.t_s)):
         if not math.isfinite(v):
             raise GcsError(f"gust {name} must be a finite number, got {v!r}")
     dir_from_deg %= 360.0
+    ref = _GUST_FROM_NOW if when.from_now else _GUST_FLIGHT_TIME
+    st0 = conn.state.statustext_count
     result = command_long(conn, GUST_COMMAND,
-                          (peak_m_s, dir_from_deg, rise_s, hold_s, delay_s))
+                          (peak_m_s, dir_from_deg, rise_s, hold_s, when.t_s, ref))
     if result != mavlink.MAV_RESULT_ACCEPTED:
         raise CommandRejected(
             f"the simulator answered {result_name(result)} to the gust (peak {peak_m_s:g} m/s, "
-            f"from {dir_from_deg:g} deg, rise {rise_s:g} s, hold {hold_s:g} s, delay {delay_s:g} s; "
-            f"it needs 0 <= peak <= 40, rise > 0, hold >= 0, delay >= 0)", result)
-
-
-def gust_at(conn: Connection, at_s: float, now_s: float, **kw: float) -> float:
-    """Schedule a gust at sim time ``at_s`` given the current sim time ``now_s``; returns the
-    delay used. GcsError when ``at_s`` has passed."""
-    delay = at_s - now_s
-    if delay < 0.0:
-        raise GcsError(f"gust at t = {at_s:g} s is in the past: the simulation is at "
-                       f"t = {now_s:.3f} s")
-    gust(conn, delay_s=delay, **kw)
-    return delay
+            f"from {dir_from_deg:g} deg, rise {rise_s:g} s, hold {hold_s:g} s, "
+            f"{when.describe()}; it needs 0 <= peak <= 40, rise > 0, hold >= 0, and a flight "
+            f"time the current flight has not passed)", result)

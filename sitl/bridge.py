@@ -49,10 +49,19 @@ Sim-control endpoint (the SITL listens on ``127.0.0.1:14560+i``; system id 1+i, 
     the parameter protocol for the SIM_* parameters of :data:`SIM_PARAMS` (every PARAM_SET is
     answered by PARAM_VALUE, with the old value when rejected); COMMAND_LONG MAV_CMD_USER_1
     (31010) = start a 1-cos gust (param1 peak m/s, param2 direction the gust comes FROM, compass
-    deg, param3 rise s, param4 hold s, param5 delay s) acknowledged ACCEPTED, or DENIED for
-    NaN/negative/out-of-range params; every other COMMAND_LONG/COMMAND_INT is acknowledged
+    deg, param3 rise s, param4 hold s, param5 time s, param6 what param5 counts: 0 = sim
+    seconds from now, 1 = flight time since arming, see :mod:`sitl.flightclock`) acknowledged
+    ACCEPTED, or DENIED for NaN/negative/out-of-range params or a flight time already past;
+    every other COMMAND_LONG/COMMAND_INT is acknowledged
     UNSUPPORTED; MAVLink FTP requests get a NAK (clients then fall back to PARAM_REQUEST_LIST).
     Messages addressed to another system id are ignored.
+
+    Flight time and the clock hold (:mod:`sitl.flightclock`): the SITL takes the arming from the
+    armed flag of the answers; SIM_WIND_T0 is the mean wind's onset in flight time (calm until
+    the first arming). SIM_HOLD_AT (``--hold-at``) holds the clock at a sim time, SIM_HOLD_DISARM
+    (``--hold-on-disarm``) when the vehicle disarms; SIM_HOLD reads 1 while held and releases
+    it when set to 0. While held no frame is sent; the HIL link gets a HEARTBEAT
+    (MAV_STATE_STANDBY) every 0.1 s instead, and this endpoint's HEARTBEAT says STANDBY.
 
     MAVLink 2 signing (``BridgeConfig.signing``, ``qball-sitl --signing-key FILE``): everything
     this endpoint sends is signed, and it obeys only validly signed, fresh messages; unsigned
@@ -82,6 +91,7 @@ import numpy as np
 from . import frames
 from . import hilframe
 from . import layout as ly
+from .flightclock import FlightClock
 from .params import GustParams
 from .truthlog import TruthLogWriter
 from .simulation import SimulationError, Simulator
@@ -99,6 +109,9 @@ HIL_BASE_PORT = 4560
 SIM_BASE_PORT = 14560
 SIM_COMPONENT_ID = mavlink.MAV_COMP_ID_USER1
 GUST_COMMAND = mavlink.MAV_CMD_USER_1  # 31010
+#: param6 of the gust command: what param5 counts
+GUST_FROM_NOW = 0  # sim seconds from now
+GUST_FLIGHT_TIME = 1  # flight time since arming (waits for the arming while disarmed)
 FIELDS_UPDATED = 0x7 | 0x38 | 0x1C0 | 0x1A00  # accel, gyro, mag, abs pressure + alt + temp
 PAYLOAD_DEBUG_NAME = b"PAYLOAD"
 G0_M_S2 = 9.80665  # the "G" of MAVLink's mG unit
@@ -284,12 +297,19 @@ SIM_PARAMS: tuple[SimParam, ...] = (
              "compass direction the mean wind comes FROM, 0 = from north (ArduPilot)"),
     SimParam("SIM_WIND_TURB", "", 0.0, 10.0,
              "turbulence intensity scale, 1 = MIL-F-8785C with W20 = mean speed"),
-    SimParam("SIM_WIND_T0", "s", 0.0, 1.0e6, "sim time at which the mean wind starts"),
+    SimParam("SIM_WIND_T0", "s", 0.0, 1.0e6,
+             "flight time (since arming) at which the mean wind starts; calm before"),
     SimParam("SIM_GUST_PEAK", "m/s", 0.0, 40.0, "peak speed of the next gust"),
     SimParam("SIM_GUST_DIR", "deg", 0.0, 360.0, "compass direction the next gust comes FROM"),
     SimParam("SIM_GUST_RISE", "s", 0.01, 60.0, "1-cos rise time of the next gust"),
     SimParam("SIM_GUST_HOLD", "s", 0.0, 600.0, "time the next gust holds its peak"),
     SimParam("SIM_GUST_NOW", "", 0.0, 1.0, "set to 1: start a gust with SIM_GUST_* now (reads 0)"),
+    SimParam("SIM_HOLD", "", 0.0, 1.0,
+             "reads 1 while the clock is held (sim time frozen); set 0 to release, 1 to hold"),
+    SimParam("SIM_HOLD_AT", "s", -1.0, 1.0e6,
+             "hold the clock when sim time reaches this (-1: no hold pending)"),
+    SimParam("SIM_HOLD_DISARM", "", 0.0, 1.0,
+             "1: hold the clock when the vehicle disarms after a flight"),
     SimParam("SIM_MOCAP_DROP", "", 0.0, 1.0,
              "1: the motion-capture system loses the vehicle (no ATT_POS_MOCAP / payload "
              "DEBUG_VECT is sent) until set to 0; for failsafe tests"),
@@ -307,6 +327,7 @@ class SimControl:
 
     def __init__(self, sim: Simulator):
         self.sim = sim
+        self.clock = FlightClock(sim)  # arming, flight time, wind onset, gusts, clock hold
         g = sim.cfg.wind.gusts[0] if sim.cfg.wind.gusts else GustParams()
         self._gust = {"SIM_GUST_PEAK": g.peak_m_s,
                       "SIM_GUST_DIR": frames.compass_from_deg_from_direction_to(g.direction_to_deg),
@@ -323,7 +344,13 @@ class SimControl:
         if name == "SIM_WIND_TURB":
             return w["turbulence_scale"]
         if name == "SIM_WIND_T0":
-            return w["onset_s"]
+            return self.clock.wind_onset_flight_s
+        if name == "SIM_HOLD":
+            return 1.0 if self.clock.held else 0.0
+        if name == "SIM_HOLD_AT":
+            return -1.0 if self.clock.hold_at_s is None else self.clock.hold_at_s
+        if name == "SIM_HOLD_DISARM":
+            return 1.0 if self.clock.hold_on_disarm else 0.0
         if name == "SIM_GUST_NOW":
             # reads 1 while the gust it started blows, so a client that re-sends the set
             # (MAVProxy does until the echo matches) neither retries nor starts more gusts
@@ -346,11 +373,23 @@ class SimControl:
             elif name == "SIM_WIND_TURB":
                 self.sim.set_wind(turbulence_scale=value)
             elif name == "SIM_WIND_T0":
-                self.sim.set_wind(onset_s=value)
-            elif name == "SIM_MOCAP_DROP":
+                self.clock.set_wind_onset(value)
+            elif name in ("SIM_MOCAP_DROP", "SIM_HOLD", "SIM_HOLD_DISARM"):
                 if value not in (0.0, 1.0):
-                    return False, f"SIM_MOCAP_DROP takes 0 or 1, got {value!r}"
-                self.mocap_drop = value == 1.0
+                    return False, f"{name} takes 0 or 1, got {value!r}"
+                on = value == 1.0
+                if name == "SIM_MOCAP_DROP":
+                    self.mocap_drop = on
+                elif name == "SIM_HOLD_DISARM":
+                    self.clock.hold_on_disarm = on
+                elif on:
+                    self.clock.held = True
+                else:
+                    self.clock.release()
+            elif name == "SIM_HOLD_AT":
+                if value < 0.0 and value != -1.0:
+                    return False, f"SIM_HOLD_AT takes a sim time >= 0 s or -1 (none), got {value!r}"
+                self.clock.hold_at_s = None if value < 0.0 else value
             elif name == "SIM_GUST_NOW":
                 if value not in (0.0, 1.0):
                     return False, f"SIM_GUST_NOW takes 0 or 1, got {value!r}"
@@ -369,22 +408,29 @@ class SimControl:
         return True, ""
 
     def gust(self, peak_m_s: float, compass_from_deg: float, rise_s: float, hold_s: float,
-             delay_s: float) -> float:
-        """Start a 1-cos gust after ``delay_s`` of sim time. Raises ValueError on invalid
-        arguments (NaN, negative, direction outside [-360, 360], rise 0)."""
+             at_s: float, reference: int = GUST_FROM_NOW) -> float | None:
+        """A 1-cos gust at ``at_s``: sim seconds from now (``reference`` GUST_FROM_NOW) or
+        flight time since arming (GUST_FLIGHT_TIME; waits for the next arming while disarmed).
+        Returns its sim start time, or None while it waits for an arming. Raises ValueError on
+        invalid arguments (NaN, negative, direction outside [-360, 360], rise 0, a flight time
+        already past)."""
         for name, v in (("peak", peak_m_s), ("direction", compass_from_deg), ("rise", rise_s),
-                        ("hold", hold_s), ("delay", delay_s)):
+                        ("hold", hold_s), ("time", at_s)):
             if not math.isfinite(v):
                 raise ValueError(f"gust {name} must be finite, got {v!r}")
-        if peak_m_s < 0 or rise_s <= 0 or hold_s < 0 or delay_s < 0 or peak_m_s > 40.0:
-            raise ValueError(f"gust needs 0 <= peak <= 40 m/s, rise > 0, hold >= 0, delay >= 0; "
-                             f"got {peak_m_s}, {rise_s}, {hold_s}, {delay_s}")
+        if peak_m_s < 0 or rise_s <= 0 or hold_s < 0 or at_s < 0 or peak_m_s > 40.0:
+            raise ValueError(f"gust needs 0 <= peak <= 40 m/s, rise > 0, hold >= 0, time >= 0; "
+                             f"got {peak_m_s}, {rise_s}, {hold_s}, {at_s}")
         if not -360.0 <= compass_from_deg <= 360.0:
             raise ValueError(f"gust direction must be in [-360, 360] deg, got {compass_from_deg}")
-        return self.sim.trigger_gust(
-            peak_m_s=peak_m_s, rise_s=rise_s, hold_s=hold_s,
-            direction_to_deg=frames.direction_to_deg_from_compass_from(compass_from_deg),
-            start_s=self.sim.t_s + delay_s)
+        shape = {"peak_m_s": float(peak_m_s), "rise_s": float(rise_s), "hold_s": float(hold_s),
+                 "direction_to_deg": frames.direction_to_deg_from_compass_from(compass_from_deg)}
+        if reference == GUST_FLIGHT_TIME:
+            return self.clock.gust_at_flight_time(at_s, **shape)
+        if reference != GUST_FROM_NOW:
+            raise ValueError(f"gust time reference must be {GUST_FROM_NOW} (from now) or "
+                             f"{GUST_FLIGHT_TIME} (flight time), got {reference!r}")
+        return self.clock.gust_in(at_s, **shape)
 
 
 # --- the bridge --------------------------------------------------------------------------------
@@ -405,6 +451,8 @@ class BridgeConfig:
     origin: frames.GeoOrigin | None = None  # None: DEFAULT_ORIGIN at the configured ground altitude
     truth_log_path: str | None = None  # binary truth log, one row per HIL step (sitl.truthlog)
     stop_at_s: float | None = None  # stop (exit code 0) once sim time reaches this
+    hold_at_s: float | None = None  # hold the clock when sim time reaches this (SIM_HOLD_AT)
+    hold_on_disarm: bool = False  # hold the clock when the vehicle disarms (SIM_HOLD_DISARM)
     signing: SigningConfig | None = None  # MAVLink 2 signing of the sim-control endpoint
 
     @property
@@ -462,6 +510,9 @@ class SitlBridge:
         self.sim = sim
         self.cfg = cfg
         self.control = SimControl(sim)
+        self.clock = self.control.clock
+        self.clock.hold_at_s = cfg.hold_at_s
+        self.clock.hold_on_disarm = cfg.hold_on_disarm
         self.hil_counters = LinkCounters()
         self.sim_counters = LinkCounters()
         self._n_physics = int(round(sim.cfg.sim.physics_rate_hz / cfg.hil_rate_hz))
@@ -596,6 +647,7 @@ class SitlBridge:
                  "max" if math.isinf(self.cfg.speed) else f"{self.cfg.speed:g}")
         self._build_frame(self.sim.read_sensor_array().tolist())
         speed = self.cfg.speed
+        clock = self.clock
         paced = not math.isinf(speed)
         wall0 = sim0 = 0.0
         anchored = False
@@ -607,6 +659,11 @@ class SitlBridge:
             while not self._stop:
                 if self._peer is None:
                     self._poll(0.05)
+                    anchored = False
+                    continue
+                if clock.held or (clock.hold_at_s is not None
+                                  and clock.hold_due(self.sim.t_s)):
+                    self._serve_held()  # until released or stopped; sim time stands still
                     anchored = False
                     continue
                 if paced:
@@ -651,6 +708,25 @@ class SitlBridge:
                      "the first frame (x%.2f real time)", self._steps - steps0, sim_s, wall,
                      sim_s / wall if wall > 0 else math.inf)
         return code
+
+    def _serve_held(self) -> None:
+        """While the clock is held: serve both endpoints, and tell the autopilot every 0.1 s
+        that the link is alive (HEARTBEAT, MAV_STATE_STANDBY) so that it does not report the
+        simulator lost."""
+        log.info("t=%.3f s: clock held; set SIM_HOLD 0 to release", self._frame_us * 1e-6)
+        hb = self._heartbeat_msg(mavlink.MAV_STATE_STANDBY).pack(self._mav_hil)
+        next_hb = 0.0
+        while self.clock.held and not self._stop:
+            now = time.monotonic()
+            if now >= next_hb and self._peer is not None:
+                next_hb = now + 0.1
+                try:
+                    self._hil.sendto(hb, self._peer)
+                except OSError:
+                    self.hil_counters.tx_errors += 1
+            self._poll(0.05)
+        if not self._stop:
+            log.info("t=%.3f s: clock released", self._frame_us * 1e-6)
 
     def _send_frame(self) -> None:
         try:
@@ -897,7 +973,10 @@ class SitlBridge:
             self.hil_counters.stale += 1
             return False
         u = self._u
-        if mode & _ARMED:
+        armed = bool(mode & _ARMED)
+        if armed is not self.clock.armed:  # the flight clock starts (or ends) here
+            self.clock.set_armed(armed, self.sim.t_s)  # the frame's time
+        if armed:
             c0, c1, c2, c3 = controls
             if not (math.isfinite(c0) and math.isfinite(c1) and math.isfinite(c2)
                     and math.isfinite(c3)):
@@ -1021,12 +1100,18 @@ class SitlBridge:
         M = mavlink
         result = M.MAV_RESULT_UNSUPPORTED
         if msg.get_msgId() == M.MAVLINK_MSG_ID_COMMAND_LONG and msg.command == GUST_COMMAND:
+            ref = msg.param6
             try:
+                if not (math.isfinite(ref) and ref in (GUST_FROM_NOW, GUST_FLIGHT_TIME)):
+                    raise ValueError(f"gust param6 (time reference) must be {GUST_FROM_NOW} "
+                                     f"(from now) or {GUST_FLIGHT_TIME} (flight time), got {ref!r}")
                 start = self.control.gust(msg.param1, msg.param2, msg.param3, msg.param4,
-                                          msg.param5)
+                                          msg.param5, int(ref))
                 result = M.MAV_RESULT_ACCEPTED
                 log.info("sim-control: gust %.2f m/s from %.0f deg (rise %.2f s, hold %.2f s) "
-                         "at t = %.3f s", msg.param1, msg.param2, msg.param3, msg.param4, start)
+                         "%s", msg.param1, msg.param2, msg.param3, msg.param4,
+                         f"at t = {start:.3f} s" if start is not None else
+                         f"at flight time {msg.param5:g} s of the next flight")
             except ValueError as exc:
                 result = M.MAV_RESULT_DENIED
                 log.warning("sim-control: gust command denied: %s", exc)
@@ -1066,11 +1151,12 @@ class SitlBridge:
     def _heartbeat_to(self, addr) -> None:
         self._sim_send(self._heartbeat_msg(), (addr,))
 
-    @staticmethod
-    def _heartbeat_msg():
+    def _heartbeat_msg(self, state: int | None = None):
         M = mavlink
+        if state is None:
+            state = M.MAV_STATE_STANDBY if self.clock.held else M.MAV_STATE_ACTIVE
         return M.MAVLink_heartbeat_message(M.MAV_TYPE_GENERIC, M.MAV_AUTOPILOT_GENERIC, 0, 0,
-                                           M.MAV_STATE_ACTIVE, 3)
+                                           state, 3)
 
     def _sim_send(self, msg, addrs) -> None:
         mav = self._mav_sim

@@ -45,6 +45,16 @@ def _positive(text: str) -> float:
     return v
 
 
+def _nonneg(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {text!r}") from None
+    if not (math.isfinite(v) and v >= 0):
+        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {text!r}")
+    return v
+
+
 def _origin(text: str) -> tuple[float, ...]:
     try:
         parts = tuple(float(p) for p in text.split(","))
@@ -107,6 +117,13 @@ def build_parser() -> argparse.ArgumentParser:
                         "sitl.truthlog.read_truth_log)")
     p.add_argument("--stop-at", type=_positive, default=None, metavar="S",
                    help="stop (exit code 0) when sim time reaches S seconds")
+    p.add_argument("--hold-at", type=_nonneg, default=None, metavar="S",
+                   help="hold the clock (sim time frozen, no frame sent) when sim time reaches "
+                        "S seconds, until SIM_HOLD is set to 0 on the sim-control endpoint: a "
+                        "ground station uploads, arms and starts a flight at a defined sim time")
+    p.add_argument("--hold-on-disarm", action="store_true",
+                   help="hold the clock when the vehicle disarms after a flight (SIM_HOLD_DISARM): "
+                        "the run, and its truth log, end at the disarm however late it is stopped")
     p.add_argument("--signing-key", default=None, metavar="FILE",
                    help="MAVLink 2 signing key of the sim-control endpoint (64 hex characters, "
                         "32 bytes, or a passphrase as MAVProxy's 'signing setup'); with it, "
@@ -209,6 +226,7 @@ def _run(args, holder: dict) -> int:
                                                  else link_timeout_for(args.speed)),
                             origin=origin,
                             truth_log_path=args.truth_log, stop_at_s=args.stop_at,
+                            hold_at_s=args.hold_at, hold_on_disarm=args.hold_on_disarm,
                             signing=signing)
         bcfg.validate(cfg.sim.physics_rate_hz)
         sim = Simulator(cfg)
