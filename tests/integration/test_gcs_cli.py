@@ -214,12 +214,14 @@ class HilAutopilot:
                 return
         raise AssertionError("the SITL sent no HIL frame")
 
-    def fly(self, n: int) -> list[float]:
-        """Answer n frames (motors off); returns the true airspeed (m/s) of each new frame."""
+    def fly(self, n: int, armed: bool = False) -> list[float]:
+        """Answer n frames (motors off; ``armed``: with the armed flag, as an armed vehicle on
+        the ground); returns the true airspeed (m/s) of each new frame."""
         speeds = []
+        mode = mavlink.MAV_MODE_FLAG_SAFETY_ARMED if armed else 0
         for _ in range(n):
             self._send(mavlink.MAVLink_hil_actuator_controls_message(
-                self.sensor_usec, [0.0] * 16, 0, 1))
+                self.sensor_usec, [0.0] * 16, mode, 1))
             for _ in range(20):  # re-sent frames have the same time_usec
                 f = self._frame()
                 assert f is not None, "the SITL stopped sending frames"
@@ -826,15 +828,19 @@ def sitl(procs):
 def test_wind_set_is_confirmed_and_the_simulator_then_blows_it(sitl):
     ap, sim = sitl
     assert max(ap.fly(25)) < 0.01  # calm
-    # When the wind is set to 5 m/s from the west, no turbulence, starting now
+    # When the wind is set to 5 m/s from the west, no turbulence, from flight time 0.2 s
     r = run_cli("wind", "set", "--speed", "5", "--dir", "270", "--turbulence", "0",
-                "--t0", "0", "--sim", sim)
+                "--onset", "0.2", "--sim", sim)
     assert r.returncode == 0, r.stderr
     for line in ("SIM_WIND_SPD = 5 (confirmed", "SIM_WIND_DIR = 270 (confirmed",
-                 "SIM_WIND_TURB = 0 (confirmed", "SIM_WIND_T0 = 0 (confirmed"):
+                 "SIM_WIND_TURB = 0 (confirmed", "SIM_WIND_T0 = 0.2 (confirmed"):
         assert line in r.stdout
-    # Then after the 0.5 s ramp the vehicle at rest sees that airspeed (+-10 % slow variation)
-    speeds = ap.fly(250)
+    # Then the air stays calm while the vehicle is disarmed, however long it waits
+    assert max(ap.fly(250)) < 0.01
+    # and once it arms, calm for 0.2 s of flight time, then after the 0.5 s ramp the vehicle at
+    # rest sees that airspeed (+-10 % slow variation)
+    assert max(ap.fly(50, armed=True)) < 0.01
+    speeds = ap.fly(250, armed=True)
     assert speeds[-1] == pytest.approx(5.0, rel=0.15)
     r = run_cli("wind", "show", "--sim", sim)
     assert r.returncode == 0 and ["SIM_WIND_SPD", "5"] in [ln.split() for ln in
@@ -863,6 +869,24 @@ def test_wind_gust_is_acknowledged_and_blows(sitl):
     assert r.returncode == 1 and "DENIED" in error_line(r)
 
 
+def test_a_gust_at_a_flight_time_waits_for_the_arming(sitl):
+    ap, sim = sitl
+    # Given a gust at flight time 0.5 s, sent while the vehicle is disarmed
+    r = run_cli("wind", "gust", "--peak", "3", "--dir", "90", "--rise", "0.2", "--hold", "0.2",
+                "--at", "0.5", "--sim", sim)
+    assert r.returncode == 0, r.stderr
+    assert "flight time 0.5 s" in r.stdout
+    # Then nothing blows while it waits on the ground, disarmed
+    assert max(ap.fly(250)) < 0.01
+    # and after the arming it arrives 0.5 s later (the first armed answer is flight time 0)
+    speeds = ap.fly(250, armed=True)
+    assert max(speeds[:125]) < 0.01
+    assert max(speeds[125:]) == pytest.approx(3.0, abs=0.1)
+    # a flight time the flight has passed is refused, and says why
+    r = run_cli("wind", "gust", "--peak", "3", "--dir", "90", "--at", "0.2", "--sim", sim)
+    assert r.returncode == 1 and "DENIED" in error_line(r)
+
+
 # ================================================================================================
 # the real stack
 # ================================================================================================
@@ -877,17 +901,16 @@ def test_gust_from_qball_gcs_raises_the_tracking_error_and_the_controller_recove
     opts = FlyOptions()
     with mc.Connection(mc.parse_endpoint(stack.vehicle)) as conn:
         conn.connect(10.0)
-        arm(conn, opts, console)
+        t_arm = arm(conn, opts, console)
         takeoff(conn, 1.0, opts, console)
         # the payload's lift-off swing has settled ~10 s after the climb
-        assert conn.state.sim_time_s < 6.0, "started too late for a gust at t = 20 s"
-        # When qball-gcs triggers a 4 m/s gust from the east at t = 20 s (sim time read from
-        # the autopilot's own port, as the ground station holds the telemetry port)
+        assert conn.state.sim_time_s - t_arm < 6.0, "started too late for a gust at 20 s"
+        # When qball-gcs triggers a 4 m/s gust from the east at flight time 20 s (the
+        # simulator counts it from the arming it saw)
         r = run_cli("wind", "gust", "--peak", "4", "--dir", "90", "--rise", "0.5", "--hold",
-                    "1", "--at", "20", "--sim", stack.sim_endpoint, "--connect",
-                    stack.vehicle_link)
+                    "1", "--at", "20", "--sim", stack.sim_endpoint)
         assert r.returncode == 0, r.stderr
-        assert "at t = 20 s" in r.stdout
+        assert "flight time 20 s" in r.stdout
         # and the monitor shows the flight (on the autopilot's own port too)
         r = run_cli("monitor", "--once", "--connect", stack.vehicle_link, "--sim",
                     stack.sim_endpoint)
@@ -895,11 +918,13 @@ def test_gust_from_qball_gcs_raises_the_tracking_error_and_the_controller_recove
         assert "mode AUTO.LOITER" in r.stdout and "ARMED" in r.stdout
         assert "tracking error m" in r.stdout and "RBF estimate" in r.stdout
         assert "0.00 m/s from" in r.stdout  # the wind setting, read from the simulator
-        wait_until(conn, lambda: conn.state.sim_time_s >= 31.0, 60.0, "t = 31 s", opts)
+        wait_until(conn, lambda: conn.state.sim_time_s - t_arm >= 31.0, 60.0,
+                   "flight time 31 s", opts)
     stack.stop()
     # Then the truth-log error is small before, large during, and small again after the gust
+    # (flight time: the report counts from the arming, as the simulator does)
     out = tmp_path / "report"
-    r = run_cli("report", stack.tlog, "--truth", stack.truth, "--t0", "sim", "--windows",
+    r = run_cli("report", stack.tlog, "--truth", stack.truth, "--windows",
                 "16:19.9,20:24,27:31", "--out", out)
     assert r.returncode == 0, r.stderr
     assert "truth vs reference | [20, 24] s" in r.stdout
@@ -931,9 +956,7 @@ def test_missions_and_fly_on_the_real_autopilot(procs, tmp_path):
     stack = Stack(procs, tmp_path, truth=False)
     wait_stack_up(stack)
     why = _missions_supported(stack)
-    if why is not None and "MAV_MISSION_UNSUPPORTED" in why:
-        pytest.skip(f"qball-autopilot does not accept missions yet ({why})")
-    assert why is None, why
+    assert why is None, why  # a refused upload (e.g. MAV_MISSION_UNSUPPORTED) is a failure
     link = ("--connect", stack.vehicle)
     out = tmp_path / "down.plan"
     r = run_cli("mission", "download", "-o", out, *link)
@@ -948,27 +971,60 @@ def test_missions_and_fly_on_the_real_autopilot(procs, tmp_path):
     assert "mission complete" in r.stdout and "disarmed at" in r.stdout
 
 
+def _readme_sitl_figures() -> dict[str, float]:
+    """The figures the README states for the main job (its "Results" section)."""
+    import re
+    text = (REPO / "README.md").read_text(encoding="utf-8")
+    m = re.search(r"qball-gcs paper-flight` \(seed 0\).*?X\s+([0-9.]+),\s+Y\s+([0-9.]+),\s+"
+                  r"Z\s+([0-9.]+)\s+m\s+over\s+\[5, 35\] s", text, re.S)
+    assert m, "the README states no main-job figures"
+    return dict(zip("xyz", (float(v) for v in m.groups())))
+
+
 @pytest.mark.slow
-def test_paper_flight_end_to_end(tmp_path):
-    import importlib.util
-    if importlib.util.find_spec("autopilot.mission_executor") is None:
-        pytest.skip("qball-autopilot has no mission executor yet (autopilot/mission_executor"
-                    ".py): paper-flight cannot fly the spiral mission")
-    out = tmp_path / "sitl"
-    t0 = time.monotonic()
-    r = run_cli("paper-flight", "--free-ports", "--out", out, timeout=180)
-    wall = time.monotonic() - t0
-    if r.returncode != 0 and "MAV_MISSION_UNSUPPORTED" in r.stderr:
-        pytest.skip(f"qball-autopilot does not accept missions yet: {error_line(r)}")
-    assert r.returncode == 0, r.stdout + r.stderr
-    assert wall < 60.0
-    assert "truth vs reference | [5, 35] s" in r.stdout
-    rep = json.loads((out / "table.json").read_text())
-    truth = rep["sources"]["truth"]
-    for ax in "xyz":
-        assert truth[f"mean_abs_err_{ax}_5_35_m"] < 0.2
-    # every navigation item (all but the DO_CHANGE_SPEED) was reported reached
+def test_paper_flight_is_reproducible_and_equals_its_in_process_twin(tmp_path):
+    """The main job, three times (speed max twice, speed 4): the same truth log byte for byte
+    and the same table.json; the flight equals its in-process twin to 1e-6 m, the table's
+    figures too, and they are the README's."""
+    import numpy as np
+
+    from gcs_tools.inprocess_mission import fly_mission_inprocess, twin_truth_metrics
+    from sitl.params import load_config
+    from sitl.truthlog import read_truth_log
+
+    outs = []
+    for i, speed in enumerate(("max", "max", "4")):
+        out = tmp_path / f"run{i}"
+        extra = () if i == 0 else ("--no-plots",)
+        r = run_cli("paper-flight", "--free-ports", "--out", out, "--speed", speed, *extra,
+                    timeout=240)
+        # a refused mission, arming or start is a failure here, never a skip
+        assert r.returncode == 0, r.stdout + r.stderr
+        outs.append(out)
+    first = outs[0]
+    for other in outs[1:]:
+        assert (other / "truth.bin").read_bytes() == (first / "truth.bin").read_bytes()
+        assert (other / "table.json").read_bytes() == (first / "table.json").read_bytes()
+    rep = json.loads((first / "table.json").read_text())
     assert rep["flight"]["items_reached"] == rep["flight"]["nav_items"] == 39
-    for name in ("table.md", "flight.tlog", "truth.bin", "error_xyz.png",
+    assert rep["flight"]["arm_sim_s"] == 2.0
+    for name in ("table.md", "flight.tlog", "truth.bin", "run.json", "error_xyz.png",
                  "fig04_trajectory_3d_strong.png", "fig07_x_error_strong.png"):
-        assert (out / name).stat().st_size > 0, name
+        assert (first / name).stat().st_size > 0, name
+
+    # the in-process twin: the same mission, scenario and seed, no sockets
+    cfg = load_config(REPO / "configs" / "paper_strong.toml").replace(sim={"seed": 0})
+    twin = fly_mission_inprocess(load_mission(MISSIONS / "paper_spiral.plan"), cfg)
+    lg = read_truth_log(first / "truth.bin")
+    assert len(lg.t_s) == len(twin.log.t_s)  # the same steps, to the disarm
+    assert np.abs(lg.pos_enu_m - twin.log.pos_enu_m).max() <= 1e-6
+    assert np.abs(lg.payload_pos_enu_m - twin.log.payload_pos_enu_m).max() <= 1e-6
+    windows = [tuple(w) for w in rep["windows_s"]]
+    tw = twin_truth_metrics(twin, windows)
+    truth = rep["sources"]["truth"]
+    for key, value in truth.items():
+        if key.endswith("_m"):
+            assert value == pytest.approx(tw[key], abs=1e-6), key
+    # and these are the figures the README gives (to its 4 decimals)
+    for ax, value in _readme_sitl_figures().items():
+        assert round(truth[f"mean_abs_err_{ax}_5_35_m"], 4) == value, ax
