@@ -794,7 +794,7 @@ class SitlBridge:
         if now >= self._next_heartbeat:
             self._heartbeat(now)
         if self.bus is not None:
-            self.bus.apply_pending(self.sim)  # also while sim time is frozen
+            self.bus.apply_pending(self.sim, self.clock)  # also while sim time is frozen
         return answered
 
     def _step(self) -> None:

@@ -40,7 +40,12 @@ JSON payloads carry ``"schema"``. Commands::
     {"schema": "qball.cmd.wind/1", "id": "w1", "mean_speed_m_s": 6.7, "direction_to_deg": 30.0,
      "turbulence_scale": 1.0, "onset_s": 0.0}                       # any non-empty subset
     {"schema": "qball.cmd.gust/1", "id": "g1", "peak_m_s": 3.0, "direction_to_deg": 90.0,
-     "rise_s": 0.5, "hold_s": 1.0, "delay_s": 0.0}                  # or "start_s" (sim time)
+     "rise_s": 0.5, "hold_s": 1.0, "delay_s": 0.0}                  # or "flight_time_s"
+
+Times: in a SITL (qball-sitl --zenoh) ``onset_s`` and ``flight_time_s`` are flight time since
+arming, as everywhere a user gives a time (:mod:`sitl.flightclock`); ``delay_s`` is sim seconds
+from now; ``start_s`` (an absolute sim time) is for scripts that step a Simulator themselves.
+A gust at a flight time given before the arming is acknowledged with ``"start_s": null``.
 
 ``id`` is optional (a string the ack echoes). Reliable delivery: publishers of commands should
 use ``Reliability.RELIABLE`` and ``CongestionControl.BLOCK`` (``gcs_tools.bus_common`` does) and
@@ -104,7 +109,8 @@ FLAG_ON_GROUND = 2
 FLAG_PAYLOAD_ON_GROUND = 4
 
 WIND_COMMAND_KEYS = ("mean_speed_m_s", "direction_to_deg", "turbulence_scale", "onset_s")
-GUST_COMMAND_KEYS = ("peak_m_s", "direction_to_deg", "rise_s", "hold_s", "delay_s", "start_s")
+GUST_COMMAND_KEYS = ("peak_m_s", "direction_to_deg", "rise_s", "hold_s", "delay_s",
+                     "flight_time_s", "start_s")
 GUST_DEFAULTS = {"rise_s": 0.5, "hold_s": 1.0}
 WIND_MAX_WALL_HZ = 20.0  # wind messages per wall second at most (faster-than-real-time runs)
 
@@ -211,10 +217,13 @@ def parse_command(kind: str, payload: bytes) -> dict:
         for k in ("peak_m_s", "direction_to_deg"):
             if k not in args:
                 raise ValueError(f"{schema}: {k} is required")
-        if "delay_s" in args and "start_s" in args:
-            raise ValueError(f"{schema}: give delay_s or start_s, not both")
-        if args.get("delay_s", 0.0) < 0.0:
-            raise ValueError(f"{schema}: delay_s must be >= 0, got {args['delay_s']}")
+        when = [k for k in ("delay_s", "flight_time_s", "start_s") if k in args]
+        if len(when) > 1:
+            raise ValueError(f"{schema}: give one of delay_s, flight_time_s, start_s, not "
+                             f"{' and '.join(when)}")
+        for k in ("delay_s", "flight_time_s"):
+            if args.get(k, 0.0) < 0.0:
+                raise ValueError(f"{schema}: {k} must be >= 0, got {args[k]}")
         for k, v in GUST_DEFAULTS.items():
             args.setdefault(k, v)
     return {"kind": kind, "id": cid, "args": args}
@@ -378,9 +387,12 @@ class SimBus:
         self._armed = n if n > 1 else 1
         self._countdown = self._armed
 
-    def apply_pending(self, sim) -> int:
+    def apply_pending(self, sim, clock=None) -> int:
         """Apply the queued wind/gust commands to ``sim`` (call between steps, on the thread
-        that steps it). Returns the number applied or rejected."""
+        that steps it). Returns the number applied or rejected. ``clock``: the
+        :class:`sitl.flightclock.FlightClock` of a SITL, which places ``onset_s`` and
+        ``flight_time_s`` in flight time (without one, ``onset_s`` is sim time and
+        ``flight_time_s`` is refused)."""
         if not self._commands:
             return 0
         done = 0
@@ -392,13 +404,23 @@ class SimBus:
                    "t_s": sim.t_s}
             try:
                 if cmd["kind"] == "wind":
-                    sim.set_wind(**a)
+                    if clock is not None and "onset_s" in a:
+                        a = dict(a)
+                        clock.set_wind_onset(a.pop("onset_s"))
+                    if a:
+                        sim.set_wind(**a)
                     ack["wind"] = _settings(sim)
                 else:
-                    start = a["start_s"] if "start_s" in a else sim.t_s + a.get("delay_s", 0.0)
-                    ack["start_s"] = sim.trigger_gust(
-                        peak_m_s=a["peak_m_s"], direction_to_deg=a["direction_to_deg"],
-                        rise_s=a["rise_s"], hold_s=a["hold_s"], start_s=start)
+                    shape = {k: a[k] for k in ("peak_m_s", "direction_to_deg", "rise_s",
+                                               "hold_s")}
+                    if "flight_time_s" in a:
+                        if clock is None:
+                            raise ValueError("flight_time_s needs a SITL (its flight clock)")
+                        ack["start_s"] = clock.gust_at_flight_time(a["flight_time_s"], **shape)
+                    else:
+                        start = (a["start_s"] if "start_s" in a
+                                 else sim.t_s + a.get("delay_s", 0.0))
+                        ack["start_s"] = sim.trigger_gust(start_s=start, **shape)
                 self.stats.commands_applied += 1
                 log.info("t=%.3f s: bus %s command applied: %s", sim.t_s, cmd["kind"], a)
             except ValueError as exc:

@@ -94,7 +94,10 @@ class WindParams:
     speed_period_s: float = _f(12.0, ge=0.0)
     direction_variation_deg: float = _f(20.0, ge=0.0, le=180.0)
     direction_period_s: float = _f(30.0, ge=0.0)
-    onset_s: float = _f(15.0, ge=0.0)
+    onset_s: float = _f(15.0, ge=0.0,
+                        doc="start of the mean wind: flight time (s since arming) in qball-sitl, "
+                            "which keeps the air calm until the first arming; sim time for a "
+                            "headless Simulator (whose flights start at t = 0)")
     ramp_s: float = _f(0.5, ge=0.0)
     turbulence: bool = True
     turbulence_scale: float = _f(1.0, ge=0.0, le=10.0,
@@ -248,9 +251,41 @@ def build_section(cls, data: dict, prefix: str):
     return _build(cls, data, prefix)
 
 
+def _compass_directions(data: dict) -> dict:
+    """Accept ``direction_from_deg`` (the compass direction the wind comes FROM, as MAVLink's
+    SIM_WIND_DIR and ``qball-gcs wind --dir``) wherever ``direction_to_deg`` is a field: in
+    ``[wind]`` and in each ``[[wind.gusts]]``."""
+    from .frames import direction_to_deg_from_compass_from
+
+    def convert(section: dict, where: str) -> dict:
+        if not isinstance(section, dict) or "direction_from_deg" not in section:
+            return section
+        out = dict(section)
+        v = out.pop("direction_from_deg")
+        if "direction_to_deg" in out:
+            raise ConfigError(f"{where}direction_from_deg: give direction_from_deg (compass, "
+                              f"where the wind comes from) or direction_to_deg, not both")
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not (
+                math.isfinite(v) and -360.0 <= v <= 360.0):
+            raise ConfigError(f"{where}direction_from_deg: expected a number in [-360, 360] "
+                              f"deg (compass, 0 = from north, 90 = from east), got {v!r}")
+        out["direction_to_deg"] = direction_to_deg_from_compass_from(float(v))
+        return out
+
+    wind = data.get("wind")
+    if not isinstance(wind, dict):
+        return data
+    wind = convert(wind, "wind.")
+    gusts = wind.get("gusts")
+    if isinstance(gusts, list):
+        wind = dict(wind, gusts=[convert(g, f"wind.gusts[{i}].") for i, g in enumerate(gusts)])
+    return dict(data, wind=wind)
+
+
 def from_dict(data: dict) -> SimConfig:
-    """Build a validated :class:`SimConfig` from nested dicts (e.g. parsed TOML)."""
-    return _build(SimConfig, data, "")
+    """Build a validated :class:`SimConfig` from nested dicts (e.g. parsed TOML; directions as
+    ``direction_to_deg`` or as the compass ``direction_from_deg``)."""
+    return _build(SimConfig, _compass_directions(data), "")
 
 
 def to_dict(cfg) -> dict:

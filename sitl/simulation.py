@@ -438,8 +438,8 @@ class Simulator:
         except (TypeError, ValueError) as exc:
             raise ValueError(str(exc)) from None
         self._add_gust(g)
-        log.info("t=%.3f s: gust %.2f m/s toward %.0f deg scheduled at %.3f s",
-                 self.t_s, peak_m_s, direction_to_deg, start)
+        log.info("t=%.3f s: gust %.2f m/s from %.0f deg (compass) scheduled at %.3f s",
+                 self.t_s, peak_m_s, (-90.0 - direction_to_deg) % 360.0, start)
         return start
 
     @property
