@@ -84,7 +84,7 @@ TRUTH_FIELDS: tuple[tuple[str, int], ...] = (
     ("thrust_n", 4),              # rotors 1..4 (README rotor numbering)
     ("payload_pos_enu_m", 3),
     ("payload_vel_enu_m_s", 3),
-    ("alpha_rad", 1),             # swing angles (README "payload swing")
+    ("alpha_rad", 1),             # swing angles (README "Conventions")
     ("beta_rad", 1),
     ("swing_rad", 1),             # total rope angle from the vertical
     ("rope_tension_n", 1),

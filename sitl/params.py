@@ -2,7 +2,7 @@
 
 Every physical parameter of the simulator lives here as a field of a frozen dataclass with its
 unit in the name and its valid range in the field metadata. Defaults are the QBall2 of the
-paper's Table 1 and the wind/drag/sensor defaults of the design notes (MODEL.md 2.4-2.5).
+paper's Table 1 and the wind/drag/sensor defaults of docs/MODEL.md §2.4-2.6.
 
 A TOML file mirrors the dataclass tree (``[vehicle]``, ``[payload]``, ``[wind]``,
 ``[[wind.gusts]]``, ``[sensors]``, ``[sim]``, ``[initial]``); any key that is left out keeps its

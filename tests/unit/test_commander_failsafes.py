@@ -1,6 +1,6 @@
 """Commander failsafes in sim time: motion-capture (estimate) loss and its documented action.
 
-README "Autopilot": motion-capture loss -> after ``COM_POS_LOSS_T`` (0.5 s) land on dead
+README "Reliability": motion-capture loss -> after ``COM_POS_LOSS_T`` (0.5 s) land on dead
 reckoning; after ``COM_POS_CUT_T`` (5 s) without an estimate the motors are cut; an estimate
 that comes back ends the failsafe. The commander is pure logic on the sim
 clock, stepped here at 250 Hz with an estimate ``E`` of a vehicle hovering at 1 m.
