@@ -974,7 +974,8 @@ def test_missions_and_fly_on_the_real_autopilot(procs, tmp_path):
 def _readme_sitl_figures() -> dict[str, float]:
     """The figures the README states for the main job (its "Results" section)."""
     import re
-    text = (REPO / "README.md").read_text(encoding="utf-8")
+    readme = REPO / "README.md"
+    text = readme.read_text(encoding="utf-8")
     m = re.search(r"qball-gcs paper-flight` \(seed 0\).*?X\s+([0-9.]+),\s+Y\s+([0-9.]+),\s+"
                   r"Z\s+([0-9.]+)\s+m\s+over\s+\[5, 35\] s", text, re.S)
     assert m, "the README states no main-job figures"
