@@ -725,8 +725,8 @@ class SitlBridge:
                 except OSError:
                     self.hil_counters.tx_errors += 1
             self._poll(0.05)
-        if not self._stop:
-            log.info("t=%.3f s: clock released", self._frame_us * 1e-6)
+        # the autopilot had nothing to answer while held: its silence does not count as lost
+        self._peer_rx_wall = max(self._peer_rx_wall, time.monotonic())
 
     def _send_frame(self) -> None:
         try:
