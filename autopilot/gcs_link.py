@@ -426,6 +426,7 @@ class GcsLink:
         self._hb_next_t = -math.inf
         self._hb_next_wall = -math.inf
         self._hb_state = None  # (armed, mode, failsafe) of the last HEARTBEAT sent
+        self._t_moved_wall = -math.inf  # wall time at which sim time last advanced
         self._streams = {i: _Stream(i, v) for i, v in DEFAULT_INTERVALS_S.items()}
         self._builders: dict[int, Callable[[], list]] = {
             HEARTBEAT: self._msg_heartbeat,
@@ -522,6 +523,8 @@ class GcsLink:
             for s in self._streams.values():
                 s.next_s = -math.inf
             self._hb_next_t = -math.inf
+        if t_s > self._t_last_update:
+            self._t_moved_wall = wall_now_s  # sim time is advancing
         self._t_last_update = t_s
         self._t_s = t_s
         self._wall_s = wall_now_s
@@ -536,7 +539,8 @@ class GcsLink:
                 self._hb_next_t = next_on_grid(t_s, 1.0)
             self._hb_next_wall = wall_now_s + 1.0
             self._hb_state = hb_state
-        elif wall_now_s >= self._hb_next_wall - 1e-9:
+        elif (wall_now_s >= self._hb_next_wall - 1e-9
+              and wall_now_s - self._t_moved_wall >= 1.0):  # sim time stands still
             due += self._msg_heartbeat()
             self._hb_next_wall = wall_now_s + 1.0
         for s in self._streams.values():

@@ -38,7 +38,8 @@ FIELDS_UPDATED = 0x7 | 0x38 | 0x1C0 | 0x1A00
 ARMED = mavlink.MAV_MODE_FLAG_SAFETY_ARMED
 SIM_PARAM_NAMES = {"SIM_WIND_SPD", "SIM_WIND_DIR", "SIM_WIND_TURB", "SIM_WIND_T0",
                    "SIM_GUST_PEAK", "SIM_GUST_DIR", "SIM_GUST_RISE", "SIM_GUST_HOLD",
-                   "SIM_GUST_NOW", "SIM_MOCAP_DROP"}
+                   "SIM_GUST_NOW", "SIM_HOLD", "SIM_HOLD_AT", "SIM_HOLD_DISARM",
+                   "SIM_MOCAP_DROP"}
 STARTUP_S = 60.0  # the first start may compile the physics kernels
 
 
