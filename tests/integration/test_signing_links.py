@@ -1,11 +1,14 @@
 """MAVLink 2 signing on the endpoints that obey commands, over real UDP on 127.0.0.1.
 
-1. The autopilot's GCS link (in-process :class:`GcsLink`, the bench of test_gcs_link): a matrix
-   of command-type messages (arm, COMMAND_INT, DO_SET_MODE, SET_MODE, PARAM_SET, mission
-   upload/clear, offboard setpoints, parameter reads) each sent unsigned, signed with a wrong
-   key, and as a replay of a genuine signed frame: none is obeyed or answered, each is counted;
-   the same message signed with the key is obeyed. Unsigned observers get telemetry but are not
-   a ground station for the GCS-loss failsafe.
+1. The autopilot's GCS link (in-process :class:`GcsLink`, the bench of test_gcs_link): each of
+   the eight command kinds (arm, takeoff by COMMAND_INT, DO_SET_MODE, SET_MODE, PARAM_SET,
+   PARAM_REQUEST_READ, MISSION_COUNT, MISSION_CLEAR_ALL) sent unsigned, signed with a wrong key,
+   and as a replay of a genuine signed frame is not answered and not obeyed: the state it would
+   change (armed, mode, parameter value, stored mission), read back from the vehicle over
+   MAVLink, is unchanged; each is counted. The same message signed with the key is answered and
+   obeyed: the state read back is the commanded one (for PARAM_REQUEST_READ, whose only effect
+   is its answer, the PARAM_VALUE arrives). Unsigned observers get telemetry but are not a
+   ground station for the GCS-loss failsafe.
 2. ``qball-sitl --signing-key``: the sim-control endpoint obeys only signed PARAM_SET and gust
    commands; ``qball-gcs wind set`` works with the key and fails with a one-line hint without.
 3. ``qball-autopilot --signing-key``: ``qball-gcs mission upload`` with the key succeeds, without
@@ -20,15 +23,23 @@ import os
 import signal
 import subprocess
 import sys
+from dataclasses import dataclass
+from typing import Callable
 
 import pytest
 
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
+from autopilot.commander import RESULT_ACCEPTED, Mode  # noqa: E402
+from autopilot.control import layout as cl  # noqa: E402
+from gcs_tools.missionfile import load_mission  # noqa: E402
 from qball_common.signing import SigningConfig, enable_signing, write_key_file  # noqa: E402
 from net_harness import REPO, Procs, free_udp_ports  # noqa: E402
-from test_gcs_link import Bench, Client  # noqa: E402
+from test_gcs_link import Bench, Client, is_ack  # noqa: E402
+from test_missions import item_msg  # noqa: E402
+
+M = mavlink
 
 KEY = bytes(range(100, 132))
 WRONG = bytes(range(1, 33))
@@ -64,68 +75,196 @@ def _answers(bench, clients, pred, steps=QUIET_STEPS) -> list:
     return got
 
 
-# Each case: (name, build(mav) -> message, is this message an answer to it?, obeyed?(bench))
-def _cases():
-    M = mavlink
-    ack = lambda cmd: (lambda m: m.get_type() == "COMMAND_ACK" and m.command == cmd)  # noqa: E731
-    return [
-        ("arm COMMAND_LONG", lambda mav: mav.command_long_encode(1, 1, ARM, 0, 1, 0, 0, 0, 0, 0, 0),
-         ack(ARM), lambda b: b.commander.armed),
-        ("takeoff COMMAND_INT",
+# ------------------------------------------------------------ reading the vehicle back
+# What a command changed is read back from the vehicle over MAVLink by the signed client (never
+# from the objects in this process), so the test sees what a ground station would see.
+PX4_POSCTL = Mode.POSITION.custom_mode
+
+
+def _heartbeat(bench):
+    """A HEARTBEAT built now (REQUEST_MESSAGE for it, or the 1 Hz one if it comes first)."""
+    bench.send(bench.client.mav.command_long_encode(1, 1, M.MAV_CMD_REQUEST_MESSAGE, 0,
+                                                    M.MAVLINK_MSG_ID_HEARTBEAT, 0, 0, 0, 0, 0, 0))
+    got = bench.wait_for(lambda m: m.get_type() == "HEARTBEAT")
+    return [m for m in got if m.get_type() == "HEARTBEAT"][-1]
+
+
+def _armed(bench) -> bool:
+    return bool(_heartbeat(bench).base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED)
+
+
+def _mode(bench) -> int:
+    """The PX4-layout custom_mode the vehicle reports."""
+    return _heartbeat(bench).custom_mode
+
+
+def _param(bench, name: str) -> float:
+    bench.send(bench.client.mav.param_request_read_encode(1, 1, name.encode(), -1))
+    is_it = lambda m: m.get_type() == "PARAM_VALUE" and m.param_id == name  # noqa: E731
+    return [m for m in bench.wait_for(is_it) if is_it(m)][-1].param_value
+
+
+def _mission_count(bench) -> int:
+    bench.send(bench.client.mav.mission_request_list_encode(1, 1, 0))
+    got = bench.wait_for(lambda m: m.get_type() == "MISSION_COUNT")
+    return [m for m in got if m.get_type() == "MISSION_COUNT"][-1].count
+
+
+# ------------------------------------------------- bringing the vehicle to a known state
+MISSION = load_mission(REPO / "missions" / "hover_test.plan").items
+
+
+def _ok(result: int, what: str) -> None:
+    assert result == RESULT_ACCEPTED, f"{what}: result {result}"
+
+
+def _arm(bench) -> None:
+    _ok(bench.command(ARM, 1)[0], "arm")
+
+
+def _disarm(bench) -> None:
+    _ok(bench.command(ARM, 0)[0], "disarm")
+
+
+def _airborne(bench) -> None:
+    """Armed, the estimate 1 m above the ground (in the air: a LAND does not touch down and
+    disarm at once, which would hide the mode it set)."""
+    _arm(bench)
+    bench.E[cl.E_POS + 2] = 1.0
+    bench.step(5)
+
+
+def _posctl(bench) -> None:
+    bench.send(bench.client.mav.set_mode_encode(1, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+                                                PX4_POSCTL))
+    got = bench.wait_for(lambda m: is_ack(m, M.MAVLINK_MSG_ID_SET_MODE))
+    _ok([m for m in got if is_ack(m, M.MAVLINK_MSG_ID_SET_MODE)][-1].result, "POSCTL")
+
+
+def _send_items(bench) -> None:
+    """The signed ground station sends the mission's items in order, each after a few steps:
+    they complete an upload if, and only if, the vehicle has opened one (by obeying a
+    MISSION_COUNT), so an obeyed count from anyone shows in the stored mission."""
+    for seq, item in enumerate(MISSION):
+        bench.send(item_msg(bench.client.mav, item, seq))
+        bench.step(3)
+
+
+def _upload(bench) -> None:
+    bench.send(bench.client.mav.mission_count_encode(1, 1, len(MISSION), 0))
+    bench.step(2)
+    _send_items(bench)
+    assert _mission_count(bench) == len(MISSION)
+
+
+def _clear(bench) -> None:
+    bench.send(bench.client.mav.mission_clear_all_encode(1, 1, 0))
+    bench.wait_for(lambda m: m.get_type() == "MISSION_ACK")
+    assert _mission_count(bench) == 0
+
+
+def _nothing(bench) -> None:
+    pass
+
+
+@dataclass(frozen=True)
+class Case:
+    """One command kind. ``read(bench)`` is the vehicle state the command changes (None: a read
+    whose only effect is its answer); ``setup`` brings the vehicle where the command changes it
+    to ``expect``; ``restore`` puts the state back with signed commands before the replay;
+    ``then`` is what the signed ground station sends next (the items after a count)."""
+    name: str
+    build: Callable  # mav -> the command message
+    is_answer: Callable  # message -> is it the vehicle's answer to the command?
+    read: Callable | None
+    expect: object
+    setup: Callable = _nothing
+    restore: Callable = _nothing
+    then: Callable = _nothing
+
+
+def _ack(cmd):
+    return lambda m: is_ack(m, cmd)
+
+
+CASES = [
+    Case("arm COMMAND_LONG", lambda mav: mav.command_long_encode(1, 1, ARM, 0, 1, 0, 0, 0, 0, 0, 0),
+         _ack(ARM), _armed, True, restore=_disarm),
+    Case("takeoff COMMAND_INT",
          lambda mav: mav.command_int_encode(1, 1, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
                                             M.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, math.nan,
                                             0, 0, 1.0),
-         ack(M.MAV_CMD_NAV_TAKEOFF), None),
-        ("DO_SET_MODE land", lambda mav: mav.command_long_encode(
-            1, 1, M.MAV_CMD_DO_SET_MODE, 0, 1, 9, 0, 0, 0, 0, 0),
-         ack(M.MAV_CMD_DO_SET_MODE), None),
-        ("SET_MODE", lambda mav: mav.set_mode_encode(1, 1, 5),
-         ack(11), None),
-        ("PARAM_SET", lambda mav: mav.param_set_encode(1, 1, b"MIS_TAKEOFF_ALT", 2.5,
+         _ack(M.MAV_CMD_NAV_TAKEOFF), _mode, Mode.TAKEOFF.custom_mode, setup=_arm,
+         restore=_posctl),
+    Case("DO_SET_MODE land", lambda mav: mav.command_long_encode(
+        1, 1, M.MAV_CMD_DO_SET_MODE, 0, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 9, 0, 0, 0, 0, 0),
+         _ack(M.MAV_CMD_DO_SET_MODE), _mode, Mode.LAND.custom_mode, setup=_airborne,
+         restore=_posctl),
+    Case("SET_MODE hold", lambda mav: mav.set_mode_encode(
+        1, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 5),  # ArduCopter LOITER
+         _ack(M.MAVLINK_MSG_ID_SET_MODE), _mode, Mode.HOLD.custom_mode, setup=_airborne,
+         restore=_posctl),
+    Case("PARAM_SET", lambda mav: mav.param_set_encode(1, 1, b"MIS_TAKEOFF_ALT", 2.5,
                                                        M.MAV_PARAM_TYPE_REAL32),
          lambda m: m.get_type() == "PARAM_VALUE" and m.param_id == "MIS_TAKEOFF_ALT",
-         lambda b: b.params.get("MIS_TAKEOFF_ALT") == 2.5),
-        ("PARAM_REQUEST_READ", lambda mav: mav.param_request_read_encode(1, 1, b"MIS_TAKEOFF_ALT",
+         lambda b: _param(b, "MIS_TAKEOFF_ALT"), 2.5,
+         restore=lambda b: b.send(b.client.mav.param_set_encode(
+             1, 1, b"MIS_TAKEOFF_ALT", 1.0, M.MAV_PARAM_TYPE_REAL32))),
+    Case("PARAM_REQUEST_READ", lambda mav: mav.param_request_read_encode(1, 1, b"MIS_TAKEOFF_ALT",
                                                                          -1),
-         lambda m: m.get_type() == "PARAM_VALUE", None),
-        ("MISSION_COUNT", lambda mav: mav.mission_count_encode(1, 1, 3, 0),
-         lambda m: m.get_type() in ("MISSION_REQUEST_INT", "MISSION_REQUEST"), None),
-        ("MISSION_CLEAR_ALL", lambda mav: mav.mission_clear_all_encode(1, 1, 0),
-         lambda m: m.get_type() == "MISSION_ACK", None),
-    ]
+         lambda m: m.get_type() == "PARAM_VALUE", None, None),
+    Case("MISSION_COUNT", lambda mav: mav.mission_count_encode(1, 1, len(MISSION), 0),
+         lambda m: m.get_type() in ("MISSION_REQUEST_INT", "MISSION_REQUEST"), _mission_count,
+         len(MISSION), restore=_clear, then=_send_items),
+    Case("MISSION_CLEAR_ALL", lambda mav: mav.mission_clear_all_encode(1, 1, 0),
+         lambda m: m.get_type() == "MISSION_ACK", _mission_count, 0, setup=_upload,
+         restore=_upload),
+]
 
 
-@pytest.mark.parametrize("case", _cases(), ids=[c[0] for c in _cases()])
+@pytest.mark.parametrize("case", CASES, ids=[c.name for c in CASES])
 def test_only_signed_commands_are_obeyed(signed_bench, case):
-    name, build, is_answer, obeyed = case
+    """Each command kind, sent unsigned, signed with another key and replayed, is neither
+    answered nor obeyed (the state read back is unchanged) and is counted; signed with the key
+    it is answered (signed) and obeyed (the state read back is the commanded one)."""
     bench = signed_bench
     good = bench.client
     unsigned, forger = _client(None), _client(WRONG)
     try:
         to = bench.link.local_address
-        before = bench.link.stats["rx_unauthenticated"]
+        case.setup(bench)
+        state = (lambda: case.read(bench)) if case.read is not None else (lambda: None)
+        before = state()
+        assert case.read is None or before != case.expect, f"{case.name}: nothing to change"
+        n_unauth = bench.link.stats["rx_unauthenticated"]
         # unsigned and badly signed: not answered, not obeyed, counted
         for i, c in enumerate((unsigned, forger)):
-            c.send_raw(c.frame(build(c.mav)), to)
-            assert _answers(bench, [c, good], is_answer) == [], f"{name}: answered sender {i}"
-            assert bench.link.stats["rx_unauthenticated"] == before + i + 1
-            if obeyed is not None:
-                assert not obeyed(bench), f"{name}: obeyed an unauthenticated sender"
+            c.send_raw(c.frame(case.build(c.mav)), to)
+            assert _answers(bench, [c, good], case.is_answer) == [], \
+                f"{case.name}: answered sender {i}"
+            assert bench.link.stats["rx_unauthenticated"] == n_unauth + i + 1
+            case.then(bench)
+            assert state() == before, f"{case.name}: obeyed an unauthenticated sender {i}"
         counters = bench.link.signing_counters
         assert counters.rejected_unsigned >= 1 and counters.rejected_bad_signature >= 1
         # signed with the key: answered (signed) and obeyed
-        frame = good.frame(build(good.mav))
+        frame = good.frame(case.build(good.mav))
         good.send_raw(frame, to)
-        got = _answers(bench, [good], is_answer)
-        assert got, f"{name}: the signed message got no answer"
+        got = _answers(bench, [good], case.is_answer)
+        assert got, f"{case.name}: the signed message got no answer"
         assert all(m.get_signed() for m in got)  # the answers are signed and verified
-        if obeyed is not None:
-            assert obeyed(bench)
-        # the very same bytes again (a replay): not answered
+        case.then(bench)
+        if case.read is not None:
+            assert state() == case.expect, f"{case.name}: the signed command was not obeyed"
+        # put the state back, then the very same bytes again (a replay): not answered, not obeyed
+        case.restore(bench)
+        assert state() == before, f"{case.name}: could not restore the state"
         replays = counters.rejected_replay
         good.send_raw(frame, to)
-        assert _answers(bench, [good], is_answer) == [], f"{name}: a replay was answered"
+        assert _answers(bench, [good], case.is_answer) == [], f"{case.name}: a replay was answered"
         assert counters.rejected_replay == replays + 1
+        case.then(bench)
+        assert state() == before, f"{case.name}: a replay was obeyed"
     finally:
         unsigned.close()
         forger.close()
@@ -204,7 +343,7 @@ def test_sitl_sim_endpoint_obeys_only_signed_wind_commands(procs, tmp_path):
                                 "--speed", "max"])
     sitl.wait_log("signing on", STARTUP_S)
     # by default both endpoints are bound to loopback only
-    sitl.wait_log(f"HIL link on 127.0.0.1:{hil}", 10.0)
+    sitl.wait_log(f"HIL link on 127.0.0.1:{hil}", STARTUP_S)  # after the kernels compile
     sitl.wait_log(f"sim-control on 127.0.0.1:{sim}", 10.0)
     ep = f"udpout:127.0.0.1:{sim}"
     # without the key: the signed HEARTBEAT is seen, the PARAM_SET is not obeyed -> exit 1
