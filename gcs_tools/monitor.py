@@ -23,7 +23,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from gcs_tools.mavclient import Connection, GcsError, VehicleState, severity_name
 from gcs_tools.wind import WIND_PARAMS, WindSetting
 
-__all__ = ["WindView", "render", "snapshot_ready", "monitor"]
+__all__ = ["WindView", "render", "missing_telemetry", "snapshot_ready", "monitor"]
 
 _MISSION_STATES = {0: "", 1: "no mission", 2: "not started", 3: "active", 4: "paused",
                    5: "complete"}
@@ -130,10 +130,37 @@ def render(st: VehicleState, *, source: str = "", wind_line: str = "",
     return "\n".join(lines)
 
 
+#: NAMED_VALUE_FLOAT names the screen shows (qball-autopilot sends them all in one burst)
+SCREEN_NAMED = ("ERR_X", "ERR_Y", "ERR_Z", "SWG_ALPHA", "SWG_BETA", "DHAT_X", "DHAT_Y", "DHAT_Z",
+                "WNORM_X", "SAT")
+
+#: What one ``--once`` snapshot waits for: (what is missing, in words; has it been heard?).
+#: One entry per part of the screen, so a snapshot never shows "-" for telemetry that was
+#: merely late (the telemetry arrives spread over up to a second: SYS_STATUS and
+#: MISSION_CURRENT come at 1 Hz, the rest at 10-50 Hz).
+_SNAPSHOT_NEEDS = (
+    ("HEARTBEAT (mode, arming)", lambda st: st.heartbeats > 0),
+    ("time_boot_ms (sim time)", lambda st: st.sim_time_s is not None),
+    ("SYS_STATUS (estimate health)", lambda st: st.sensors_health is not None),
+    ("MISSION_CURRENT (mission)", lambda st: st.mission_seq is not None),
+    ("LOCAL_POSITION_NED (position, velocity)", lambda st: math.isfinite(st.pos_enu_m[0])),
+    ("ATTITUDE", lambda st: math.isfinite(st.rpy_ned_rad[0])),
+    ("SERVO_OUTPUT_RAW (motors)", lambda st: bool(st.servo_norm)),
+)
+
+
+def missing_telemetry(st: VehicleState) -> list[str]:
+    """The parts of the screen not heard yet (empty: the snapshot is complete)."""
+    missing = [what for what, heard in _SNAPSHOT_NEEDS if not heard(st)]
+    names = [n for n in SCREEN_NAMED if n not in st.named]
+    if names:
+        missing.append("NAMED_VALUE_FLOAT " + "/".join(names))
+    return missing
+
+
 def snapshot_ready(st: VehicleState) -> bool:
-    """Enough heard for a meaningful screen: heartbeat, position and controller values."""
-    return (st.heartbeats > 0 and math.isfinite(st.pos_enu_m[0]) and "ERR_X" in st.named
-            and st.sim_time_s is not None)
+    """Everything the screen shows has been heard at least once."""
+    return not missing_telemetry(st)
 
 
 def _ask_wind(sim: Connection, view: WindView) -> None:
@@ -145,8 +172,13 @@ def _ask_wind(sim: Connection, view: WindView) -> None:
 def monitor(conn: Connection, sim: Connection | None, *, once: bool = False,
             rate_hz: float = 4.0, duration_s: float | None = None, timeout_s: float = 5.0,
             out=None) -> int:
-    """Show the screen (refreshed in place on a terminal) until Ctrl-C or ``duration_s``;
-    with ``once`` print one snapshot as soon as it is complete (within ``timeout_s``)."""
+    """Show the screen (refreshed in place on a terminal) until Ctrl-C or ``duration_s``.
+
+    With ``once``: print one snapshot as soon as everything it shows has arrived (every part
+    of :func:`missing_telemetry`, and the wind when ``sim`` is given), so that what it prints
+    does not depend on the order in which the telemetry happened to arrive. When something is
+    still missing ``timeout_s`` wall seconds after the vehicle's first HEARTBEAT, print the
+    partial screen and raise :class:`GcsError` naming what is missing (exit code 1)."""
     out = out or sys.stdout
     view = WindView(endpoint=str(sim.endpoint) if sim is not None else "")
     if sim is not None:
@@ -157,32 +189,34 @@ def monitor(conn: Connection, sim: Connection | None, *, once: bool = False,
     tty = hasattr(out, "isatty") and out.isatty()
     t_start = time.monotonic()
     next_draw = t_start
-    next_wind = t_start
+    next_wind = t_start if sim is not None else math.inf
     period = 1.0 / max(rate_hz, 0.1)
     while True:
         now = time.monotonic()
         if sim is not None and now >= next_wind:
             _ask_wind(sim, view)
             next_wind = now + 2.0
-        select.select(socks, [], [], max(0.0, min(next_draw, next_wind) - now))
+        # wake for new data, the next wind request, and the next screen (``once``: the deadline)
+        wake = min(next_wind, t_start + timeout_s if once else next_draw)
+        select.select(socks, [], [], max(0.0, wake - now))
         conn.poll()
         if sim is not None:
             sim.poll()
         now = time.monotonic()
         if once:
-            wind_done = sim is None or view.setting is not None or (
-                view.asked_wall_s is not None and now - t_start > 1.0)
-            if snapshot_ready(conn.state) and wind_done:
+            missing = missing_telemetry(conn.state)
+            if sim is not None and view.setting is None:
+                missing.append(f"the wind (SIM_WIND_* from {sim.endpoint})")
+            if not missing:
                 print(render(conn.state, source=str(conn.endpoint),
                              wind_line=view.line(now), now_wall_s=now), file=out, flush=True)
                 return 0
             if now - t_start > timeout_s:
-                if conn.state.heartbeats:  # partial, but say what is there
-                    print(render(conn.state, source=str(conn.endpoint),
-                                 wind_line=view.line(now), now_wall_s=now), file=out,
-                          flush=True)
-                    return 0
-                raise GcsError(f"no telemetry from {conn.endpoint} within {timeout_s:g} s")
+                # say what is there, then what never came
+                print(render(conn.state, source=str(conn.endpoint), wind_line=view.line(now),
+                             now_wall_s=now), file=out, flush=True)
+                raise GcsError(f"incomplete snapshot of {conn.endpoint}: still missing after "
+                               f"{timeout_s:g} s: {'; '.join(missing)}")
             continue
         if now >= next_draw:
             next_draw = now + period

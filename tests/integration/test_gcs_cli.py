@@ -336,11 +336,19 @@ class FakeVehicle:
             landed = 2 if self.armed and self.alt > 0 else 1
             self.send(self.mav.extended_sys_state_encode(0, landed))
             for name, value in (("ERR_X", 0.012), ("ERR_Y", -0.034), ("ERR_Z", 0.001),
-                                ("SWG_ALPHA", 0.05), ("SWG_BETA", 0.0), ("DHAT_X", 0.25)):
+                                ("SWG_ALPHA", 0.05), ("SWG_BETA", 0.0), ("DHAT_X", 0.25),
+                                ("DHAT_Y", -0.5), ("DHAT_Z", 0.0), ("WNORM_X", 1.5),
+                                ("SAT", 0.0)):
                 self.send(self.mav.named_value_float_encode(ms, name.encode(), value))
+            pwm = 1557 if self.armed else 1000
+            self.send(self.mav.servo_output_raw_encode(ms * 1000 & 0xFFFFFFFF, 0, *[pwm] * 4,
+                                                       0, 0, 0, 0))
         if self.t >= self._next["mc"]:
             self._next["mc"] = self.t + 1.0
             self._mission_current()
+            vision = mavlink.MAV_SYS_STATUS_SENSOR_VISION_POSITION
+            self.send(self.mav.sys_status_encode(vision, vision, vision, 0, 0, -1, -1, 0, 0, 0,
+                                                 0, 0, 0))
 
     def _mission_current(self) -> None:
         state = (mavlink.MISSION_STATE_ACTIVE if self.mode == "AUTO.MISSION" else
@@ -785,23 +793,81 @@ def test_fly_reports_an_interrupted_mission_and_a_timeout(gcs_port):
 
 def test_monitor_once_and_live(gcs_port):
     with FakeVehicle(gcs_port, deny_arm=0) as v:
-        r = run_cli("monitor", "--once", "--connect", v.link, "--no-sim", "--timeout", "3")
+        # --once waits until every part of the screen has been heard (the telemetry arrives
+        # spread over a second: SYS_STATUS and MISSION_CURRENT at 1 Hz), so what it shows does
+        # not depend on arrival order; the timeout only bounds a vehicle that never sends it
+        r = run_cli("monitor", "--once", "--connect", v.link, "--no-sim", "--timeout", "20")
         assert r.returncode == 0, r.stderr
         screen = r.stdout
         assert f"system 1 on {v.link}" in screen
         assert "mode POSCTL" in screen and "disarmed" in screen
+        assert "estimate ok" in screen and "mission none" in screen
         assert "tracking error m  x   0.012  y  -0.034  z   0.001   |e|   0.036" in screen
-        assert "swing deg         alpha   2.86" in screen
-        assert "RBF estimate m/s2 x   0.250" in screen
+        assert "swing deg         alpha   2.86  beta   0.00  total   2.86" in screen
+        assert "RBF estimate m/s2 x   0.250  y  -0.500  z   0.000   |W|  1.500  saturated no" \
+            in screen
+        assert "motors u1..u4     0.000 0.000 0.000 0.000" in screen
         assert "wind (sim)        not read (--no-sim)" in screen
-        # live, not on a terminal: one screen after another, for the given duration
-        t0 = time.monotonic()
+        # live, not on a terminal: one screen after another, for the given duration (the first
+        # at once, then every 0.2 s until 1 s: 2 to 6 screens however slow the machine is)
         r = run_cli("monitor", "--connect", v.link, "--no-sim", "--duration", "1",
                     "--rate", "5")
         assert r.returncode == 0, r.stderr
-        assert 2 <= r.stdout.count("qball monitor:") <= 8
+        assert 2 <= r.stdout.count("qball monitor:") <= 6
         assert "\x1b[" not in r.stdout  # no terminal escapes into a pipe
-        assert time.monotonic() - t0 < 6.0
+
+
+def test_monitor_once_names_the_telemetry_that_never_came(gcs_port):
+    """A vehicle that sends only HEARTBEATs (time_boot_ms-less, no position, no controller
+    values): after the timeout, the partial screen and one error line naming what is missing,
+    exit code 1; and with a sim endpoint that never answers, the wind is named too."""
+    vehicle = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sim = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    vehicle.bind(("127.0.0.1", 0))
+    sim.bind(("127.0.0.1", 0))  # bound, so no "connection refused": it just never answers
+    mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    stop = threading.Event()
+
+    def heartbeats() -> None:
+        peers = {("127.0.0.1", gcs_port)}
+        vehicle.settimeout(0.1)
+        for _ in range(3000):  # 0.1 s each: at most 300 s
+            if stop.is_set():
+                return
+            try:
+                peers.add(vehicle.recvfrom(65535)[1])
+            except (TimeoutError, OSError):
+                pass
+            buf = mav.heartbeat_encode(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_GENERIC,
+                                       mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 3 << 16,
+                                       3).pack(mav)
+            for p in peers:
+                try:
+                    vehicle.sendto(buf, p)
+                except OSError:
+                    pass
+
+    thread = threading.Thread(target=heartbeats, daemon=True)
+    thread.start()
+    try:
+        link = f"udpout:127.0.0.1:{vehicle.getsockname()[1]}"
+        r = run_cli("monitor", "--once", "--connect", link, "--no-sim", "--timeout", "1.5")
+        assert r.returncode == 1, r.stdout + r.stderr
+        assert "mode POSCTL" in r.stdout  # what is there is shown
+        err = error_line(r)
+        assert f"incomplete snapshot of {link}: still missing after 1.5 s" in err
+        for what in ("LOCAL_POSITION_NED", "ATTITUDE", "SERVO_OUTPUT_RAW", "SYS_STATUS",
+                     "MISSION_CURRENT", "NAMED_VALUE_FLOAT ERR_X/ERR_Y/ERR_Z/SWG_ALPHA"):
+            assert what in err, err
+        assert "HEARTBEAT" not in err.split("still missing")[1] and "wind" not in err
+        sim_ep = f"udpout:127.0.0.1:{sim.getsockname()[1]}"
+        r = run_cli("monitor", "--once", "--connect", link, "--sim", sim_ep, "--timeout", "1.5")
+        assert r.returncode == 1 and f"the wind (SIM_WIND_* from {sim_ep})" in error_line(r)
+    finally:
+        stop.set()
+        thread.join(5.0)
+        vehicle.close()
+        sim.close()
 
 
 # ================================================================================================
