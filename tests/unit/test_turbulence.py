@@ -9,7 +9,6 @@ least-squares fit of that shape to the sample autocorrelation (about the known z
 from __future__ import annotations
 
 import math
-import time
 from fractions import Fraction
 
 import numpy as np
@@ -26,6 +25,7 @@ from sitl.turbulence import (
     mil_8785c_low_altitude,
     validate_gust_1cos,
 )
+from sitl.turbulence import _generate_kernel  # the compiled loop behind generate()
 
 V_M_S = 6.7  # strong-wind case of MODEL.md 2.5: advection speed = W20 = mean wind
 W20_M_S = 6.7
@@ -309,17 +309,17 @@ def test_advance_is_phi_x_plus_chol_noise(scales):
     np.testing.assert_allclose(out, disc.c @ want_x, rtol=0, atol=1e-15)
 
 
-def test_generate_two_million_steps_is_fast(scales):
-    """Given a compiled kernel,
-    when 2e6 steps are generated,
-    then it takes less than a second (about 0.3 s measured) and returns (n, 3) float64."""
+def test_generate_runs_the_compiled_kernel_for_two_million_steps(scales):
+    """Given a discrete model,
+    when 2e6 steps (31 noise chunks) are generated,
+    then they are (n, 3) float64 and finite, and they came from the numba-compiled loop (it has
+    a compiled signature), not from a Python loop. Their speed (about 0.3 s for 2e6 steps)
+    is a benchmark figure, ``python benchmarks/bench_turbulence.py``: a test on a shared
+    machine cannot time it."""
     disc = dryden_discrete(scales, V_M_S, 1e-3)
-    generate(disc, 10, seed=0)  # compile / load cache outside the timing
-    t0 = time.perf_counter()
     y = generate(disc, 2_000_000, seed=1)
-    elapsed_s = time.perf_counter() - t0
-    assert y.shape == (2_000_000, 3) and y.dtype == np.float64
-    assert elapsed_s < 1.0
+    assert y.shape == (2_000_000, 3) and y.dtype == np.float64 and np.isfinite(y).all()
+    assert _generate_kernel.signatures  # (dryden_advance is compiled into it)
 
 
 def test_matrices_are_read_only_c_contiguous_float64(scales):
