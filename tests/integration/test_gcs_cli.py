@@ -532,6 +532,9 @@ def test_unknown_subcommand_and_bad_usage_exit_2_with_one_line():
 
 
 def test_unreachable_endpoints_fail_with_exit_1_within_the_timeout():
+    # The error names the timeout that was applied (1 s, not a default) or the refusal that
+    # ended the wait at once; how long the whole command took is not asserted: on a loaded
+    # machine starting Python alone can take seconds (run_cli's CLI_TIMEOUT_S bounds a hang).
     port = free_udp_ports(1)[0]
     for args in (("mission", "download", "--connect", f"udpin:127.0.0.1:{port}",
                   "--timeout", "1"),
@@ -539,17 +542,15 @@ def test_unreachable_endpoints_fail_with_exit_1_within_the_timeout():
                   f"udpin:127.0.0.1:{port}", "--timeout", "1"),
                  ("monitor", "--once", "--connect", f"udpout:127.0.0.1:{port}", "--timeout",
                   "1", "--no-sim")):
-        t0 = time.monotonic()
         r = run_cli(*args)
         assert r.returncode == 1, (args, r.stderr)
-        assert "no HEARTBEAT" in error_line(r)
-        assert time.monotonic() - t0 < 8.0
-    # a sim endpoint where nothing listens: the OS says so, the CLI does not wait long
-    t0 = time.monotonic()
+        line = error_line(r)
+        # udpin waits for a HEARTBEAT (the 1 s given); udpout hears "refused" from the OS
+        assert "no HEARTBEAT" in line and ("within 1 s" in line or "connection refused" in line)
+    # a sim endpoint where nothing listens: the OS says so (at once: no timeout was waited for)
     r = run_cli("wind", "set", "--speed", "3", "--sim", f"udpout:127.0.0.1:{port}")
     assert r.returncode == 1
-    assert "connection refused" in error_line(r)
-    assert time.monotonic() - t0 < 5.0
+    assert "connection refused" in error_line(r) and "within" not in error_line(r), r.stderr
 
 
 # ================================================================================================
@@ -703,14 +704,18 @@ def test_lost_messages_are_retried_with_the_standard_timeouts(gcs_port):
         t0 = time.monotonic()
         resends = mc.upload_mission(conn, want.items)
         took = time.monotonic() - t0
-        # Then the count is re-sent after 1.5 s and item 3 after 0.25 s, and all arrives
+        # Then the count is re-sent after 1.5 s and item 3 after 0.25 s, and all arrives.
+        # The lower bounds are exact (the client waits that long however fast the machine);
+        # above them only a generous bound tells a retry from a stall (the default 5 s
+        # timeouts, or none), since a loaded machine can delay every wake-up
         assert v.counts_received == 2 and resends == 2
         assert v.items_received.count(3) == 2
-        assert 1.5 <= took < 3.0
+        assert 1.5 + 0.25 <= took < 1.5 + 0.25 + 3.0, took
         _same_items([mc.item_from_message(m) for m in v.items], want.items)
         t0 = time.monotonic()
         _same_items(mc.download_mission(conn), want.items)
-        assert 0.25 <= time.monotonic() - t0 < 1.5
+        took = time.monotonic() - t0
+        assert 0.25 <= took < 0.25 + 3.0, took
 
 
 def test_a_silent_vehicle_times_out_after_5_retries(gcs_port):

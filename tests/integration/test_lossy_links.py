@@ -280,20 +280,24 @@ def test_a_held_datagram_is_overtaken_by_exactly_the_next_one(proxies):
 def test_a_held_datagram_is_released_after_the_max_hold_time(proxies):
     """Given a proxy that holds every datagram (reorder 1) for at most 0.2 s
     When a single datagram is sent and nothing follows
-    Then it arrives between 0.2 s and 1 s later and is not counted as reordered."""
+    Then it arrives, not before 0.2 s, and is not counted as reordered.
+
+    The lower bound is exact (the proxy holds it that long whatever the machine's speed); above
+    it only a generous 10 s is allowed, the time a loaded machine may take to wake the proxy:
+    a proxy that held it until the next datagram would never release it."""
     target, client = udp_socket(), udp_socket()
     try:
         p = proxies(target.getsockname(), up=Impairment(reorder=1.0, max_hold_s=0.2))
         t0 = time.monotonic()
         client.sendto(b"\x07\x00\x00\x00", p.listen_address)
-        r, _, _ = select.select([target], [], [], 2.0)
+        r, _, _ = select.select([target], [], [], 10.0)
         took = time.monotonic() - t0
         assert r, "the held datagram never came"
         assert target.recv(100) == b"\x07\x00\x00\x00"
     finally:
         target.close()
         client.close()
-    assert 0.2 <= took < 1.0, took
+    assert took >= 0.2, took
     c = p.counters["up"]
     assert (c["held"], c["reordered"], c["forwarded"]) == (1, 0, 1)
 

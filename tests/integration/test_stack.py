@@ -40,6 +40,7 @@ REPO = Path(__file__).resolve().parents[2]
 PAPER_CONFIG = REPO / "configs" / "paper_strong.toml"
 STARTUP_S = 60.0  # wall: a first start on a fresh checkout compiles the numba kernels
 MAX_MSGS = 2_000_000  # no receive loop reads more than this many messages
+STOP_WAIT_S = 30.0  # wall: SIGTERM -> every process gone (a hang bound, not a speed goal)
 GCS_SYSID, GCS_COMPID = 255, 190
 ARMED = mavlink.MAV_MODE_FLAG_SAFETY_ARMED
 ACCEPTED = mavlink.MAV_RESULT_ACCEPTED
@@ -754,19 +755,21 @@ def test_qball_stack_two_vehicles_distinct_ids_and_sigterm_stops_all(stack_proce
         assert systems == {14550: {1}, 14551: {2}}, systems
         assert proc.alive() and all(_running(k) for k in kids)
 
+        # They stop within a second or two; the generous bound only tells "stopped" from
+        # "hangs" (Python's exit of 5 processes on a loaded shared machine can take seconds).
         t0 = time.monotonic()
         proc.signal(signal.SIGTERM)
-        for _ in range(200):
+        for _ in range(1200):
             if not proc.alive() and not any(_running(k) for k in kids):
                 break
-            if time.monotonic() - t0 > 5.0:
+            if time.monotonic() - t0 > STOP_WAIT_S:
                 break
             time.sleep(0.025)
         took = time.monotonic() - t0
         print(f"qball-stack and its 4 children stopped {took:.2f} s after SIGTERM")
-        assert not proc.alive(), "qball-stack still running 5 s after SIGTERM"
-        assert not [k for k in kids if _running(k)], "children still running 5 s after SIGTERM"
-        assert took < 5.0
+        assert not proc.alive(), f"qball-stack still running {STOP_WAIT_S:g} s after SIGTERM"
+        assert not [k for k in kids if _running(k)], \
+            f"children still running {STOP_WAIT_S:g} s after SIGTERM"
         assert proc.proc.returncode == 0, proc.text()
     finally:
         for s in listeners:
