@@ -35,6 +35,9 @@ from sitl.simulation import Simulator
 
 REPO = Path(__file__).resolve().parents[2]
 STARTUP_S = 60.0  # wall: a first start on a fresh checkout may compile the numba kernels
+HANG_S = 5.0  # wall: bounds what takes milliseconds (a hang bound, not a speed goal)
+FROZEN_STEPS = 30_000  # 250 Hz control steps flown while the router is frozen: 120 s of sim
+FROZEN_FLIGHT_LIMIT_S = 120.0  # wall: ~2 s on 2 loaded cores; only a held-up flight exceeds it
 
 
 # ================================================================================================
@@ -288,13 +291,19 @@ def _fresh():
 def test_absent_router_costs_the_flight_nothing():
     """Given no router at the endpoint, when a flight runs with a SimBus and an AutopilotBus
     attached, then the constructors return at once, the flight is as fast as without (within
-    CI noise; the benchmark measures < 5 %), nothing is published and close() is prompt."""
+    CI noise; the benchmark measures < 5 %), nothing is published and close() is prompt.
+
+    Wall-clock bounds here are hang bounds or a ratio of two timings of this machine, not
+    speed goals: the constructors and close() take milliseconds (bounded by 5 s, for the
+    scheduling of a loaded machine: one that waited for the absent router would retry every
+    0.1 s forever); the flight with the bus is compared with the flight without it, run after
+    run interleaved, the least disturbed of each (the overhead goal is bench_campaign.py's)."""
     ep = f"tcp/127.0.0.1:{free_tcp_port()}"  # nobody listens here
     _lockstep_wall_s(*_fresh(), 200)  # warm the kernels
     t0 = time.perf_counter()
     bus = SimBus(1, SimBusSettings(connect=(ep,), retry_s=0.1))
     ap = AutopilotBus(1, AutopilotBusSettings(connect=(ep,), retry_s=0.1))
-    assert time.perf_counter() - t0 < 0.05
+    assert time.perf_counter() - t0 < HANG_S
     try:
         base, with_bus = [], []
         for _ in range(5):  # interleaved; the minimum is the least disturbed run
@@ -307,7 +316,7 @@ def test_absent_router_costs_the_flight_nothing():
         t0 = time.perf_counter()
         bus.close()
         ap.close()
-        assert time.perf_counter() - t0 < 1.5
+        assert time.perf_counter() - t0 < HANG_S
 
 
 def test_frozen_router_never_stops_the_flight(procs, router):
@@ -327,18 +336,21 @@ def test_frozen_router_never_stops_the_flight(procs, router):
         _lockstep_wall_s(sim, core, 500, bus)
         wait_for(lambda: len(got) > 50, 10.0, "truth before the freeze")
         os.kill(rproc.pid, signal.SIGSTOP)
+        # 120 s of sim time flown while the router is frozen, in a thread, so that a flight
+        # held up by the bus is seen (and the router thawed) instead of hanging the test: a
+        # publisher that blocked the flight would hold it until the thaw. The bound is
+        # generous (the flight takes ~2 s on 2 loaded cores); its speed is not asserted.
+        flight = threading.Thread(target=_lockstep_wall_s, args=(sim, core, FROZEN_STEPS, bus),
+                                  daemon=True)
         try:
-            t0 = time.perf_counter()
-            steps = 0
-            while time.perf_counter() - t0 < 2.0 and steps < 200_000:  # 2 s of wall time
-                _lockstep_wall_s(sim, core, 2500, bus)
-                steps += 2500
-            frozen_s = time.perf_counter() - t0
+            flight.start()
+            flight.join(FROZEN_FLIGHT_LIMIT_S)
+            held_up = flight.is_alive()
             dropped = bus.stats.truth_dropped
         finally:
             os.kill(rproc.pid, signal.SIGCONT)
-        # as fast as ever (>= 20x real time even on a slow CI machine) ...
-        assert steps * 0.004 / frozen_s > 20.0, (steps, frozen_s)
+            flight.join(FROZEN_FLIGHT_LIMIT_S)
+        assert not held_up, f"the frozen router held the flight up for {FROZEN_FLIGHT_LIMIT_S} s"
         # ... while the publisher thread sat blocked and its ring overflowed
         assert dropped > 0, bus.stats
         n_before = len(got)
