@@ -53,8 +53,6 @@ from __future__ import annotations
 
 import math
 import os
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -75,15 +73,6 @@ SYSID, COMPID = 1, 1
 #: the sim-control endpoint's message types whose target it checks (and counts when wrong)
 SIM_TARGETED = frozenset({"PARAM_REQUEST_LIST", "PARAM_REQUEST_READ", "PARAM_SET",
                           "COMMAND_LONG", "COMMAND_INT", "FILE_TRANSFER_PROTOCOL"})
-
-
-def _cli_has_signing() -> bool:
-    for mod in ("sitl.cli", "autopilot.cli"):
-        out = subprocess.run([sys.executable, "-m", mod, "--help"], capture_output=True,
-                             text=True, timeout=60)
-        if "--signing-key" not in out.stdout:
-            return False
-    return True
 
 
 @pytest.fixture(scope="module")
@@ -122,8 +111,6 @@ def _misaddressed(m, sysid: int, compid: int | None) -> bool:
                                             (True, ("sitl-sim", "autopilot-gcs"))],
                          ids=["unsigned", "signed"])
 def test_fuzz_every_endpoint_during_the_paper_flight(tmp_path, set_cache, signed, streams):
-    if signed and not _cli_has_signing():
-        pytest.skip("qball-sitl / qball-autopilot have no --signing-key")
     res = run_campaign(CampaignOptions(workdir=tmp_path, count=COUNT, counts=EXTRA, seed=SEED,
                                        speed=SPEED, signed=signed, streams=streams),
                        progress=lambda text: print(f".. {text}", flush=True), cache=set_cache)

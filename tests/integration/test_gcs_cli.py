@@ -1002,9 +1002,7 @@ def test_missions_and_fly_on_the_real_autopilot(procs, tmp_path):
     stack = Stack(procs, tmp_path, truth=False)
     wait_stack_up(stack)
     why = _missions_supported(stack)
-    if why is not None and "MAV_MISSION_UNSUPPORTED" in why:
-        pytest.skip(f"qball-autopilot does not accept missions yet ({why})")
-    assert why is None, why
+    assert why is None, f"qball-autopilot did not accept the mission: {why}"
     link = ("--connect", stack.vehicle)
     out = tmp_path / "down.plan"
     r = run_cli("mission", "download", "-o", out, *link)

@@ -43,24 +43,6 @@ SYSID = 1
 T = TypeVar("T")
 
 
-_MISSION_WIRING = re.compile(r"\bMissionServer\b|\bfrom \.missions import|\bautopilot\.missions\b")
-
-
-def missions_missing_reason() -> str | None:
-    """Why mission tests must skip, or None when the autopilot serves missions: the mission
-    server module exists and the autopilot's GCS link or application refers to it (read from
-    their sources, so that a lazy import counts and nothing is imported here)."""
-    if importlib.util.find_spec("autopilot.missions") is None:
-        return ("autopilot/missions.py (the mission server) does not exist yet: the autopilot "
-                "answers every mission upload with MISSION_ACK MAV_MISSION_UNSUPPORTED")
-    sources = [Path(importlib.util.find_spec(m).origin).read_text()
-               for m in ("autopilot.gcs_link", "autopilot.app")]
-    if not any(_MISSION_WIRING.search(text) for text in sources):
-        return ("autopilot/missions.py exists but the autopilot does not use it yet (the GCS "
-                "link still answers mission uploads with MAV_MISSION_UNSUPPORTED)")
-    return None
-
-
 def wait_until(fn: Callable[[], T], timeout_s: float, what: str, interval_s: float = 0.1,
                diagnostics: Callable[[], str] | None = None) -> T:
     """Poll ``fn`` until it returns something truthy (returned); AssertionError after

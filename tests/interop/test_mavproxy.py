@@ -15,7 +15,7 @@ import time
 import pytest
 
 from . import (MISSIONS, SYSID, check_landed_flight, float32, mavproxy_command,  # noqa: F401
-               mavproxy_factory, missions_missing_reason, read_tlog, stack_factory,
+               mavproxy_factory, read_tlog, stack_factory,
                wait_hover, wait_until, warm_kernels)
 
 pytest.importorskip("MAVProxy", reason="MAVProxy is not installed (pip install --no-deps MAVProxy)")
@@ -186,9 +186,6 @@ def test_mavproxy_sets_the_wind_on_the_sim_control_endpoint(stack_factory, mavpr
 
 def test_mavproxy_uploads_and_downloads_the_paper_spiral(stack_factory, mavproxy_factory,
                                                          tmp_path):
-    reason = missions_missing_reason()
-    if reason:
-        pytest.skip(reason)
     from gcs_tools.missionfile import read_waypoints
 
     # Given MAVProxy connected to the stack
@@ -224,9 +221,6 @@ def test_mavproxy_uploads_and_downloads_the_paper_spiral(stack_factory, mavproxy
 
 def test_mavproxy_mission_from_a_waypoints_file_does_not_fly_to_its_home_row(
         stack_factory, mavproxy_factory):
-    reason = missions_missing_reason()
-    if reason:
-        pytest.skip(reason)
     # Given the paper's spiral loaded with MAVProxy, the vehicle hovering at 1 m
     stack = stack_factory()
     mp, *_ = _connect(mavproxy_factory, stack.client_port)

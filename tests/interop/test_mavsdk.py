@@ -16,8 +16,12 @@ import time
 import pytest
 
 from . import (MISSIONS, ORIGIN, SYSID, check_landed_flight, float32,  # noqa: F401
-               missions_missing_reason, stack_factory, wait_hover, warm_kernels)
+               stack_factory, wait_hover, warm_kernels)
 
+# Skipped only when MAVSDK-Python is not installed at all. Installed, it must be the native
+# 4.x binding the test extra pins (mavsdk>=4.1): the gRPC-based 3.x line, or a native library
+# that does not load, is a broken test environment and an error here, never a silent skip.
+pytest.importorskip("mavsdk", reason="MAVSDK-Python is not installed (pip install 'mavsdk>=4.1')")
 try:
     from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
     from mavsdk.asyncio.plugins.action import ActionAsync
@@ -26,8 +30,10 @@ try:
     from mavsdk.asyncio.plugins.telemetry import FlightMode, TelemetryAsync
     from mavsdk.autopilot import Autopilot
     from mavsdk.vehicle import Vehicle
-except Exception as exc:  # not installed, the gRPC-based mavsdk < 4, or no native library
-    pytest.skip(f"MAVSDK 4.x (native binding) is not usable: {exc}", allow_module_level=True)
+except ImportError as exc:
+    from importlib.metadata import version as _version
+    raise ImportError(f"mavsdk {_version('mavsdk')} is installed but is not the native 4.x "
+                      f"binding these tests need (pip install 'mavsdk>=4.1'): {exc}") from exc
 
 from autopilot.params import ParamStore  # noqa: E402
 
@@ -191,9 +197,6 @@ def test_mavsdk_health_says_ready_to_fly_when_arming_would_succeed(stack_factory
 
 
 def test_mavsdk_mission_raw_round_trip_of_the_paper_spiral(stack_factory):
-    reason = missions_missing_reason()
-    if reason:
-        pytest.skip(reason)
     stack = stack_factory()
     plan = MISSIONS / "paper_spiral.plan"
 
