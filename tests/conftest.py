@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import settings
 
 from sitl import layout as ly
 from sitl.params import SimConfig
@@ -66,3 +67,11 @@ def linear_momentum():
         X = sim.X
         return M * X[ly.X_VEL:ly.X_VEL + 3] + m * X[ly.X_PVEL:ly.X_PVEL + 3]
     return _momentum
+
+
+# Property tests (hypothesis): derandomized, so every run (and CI) checks the same examples and
+# a failure reproduces; no example database; no per-example deadline (a wall-clock limit that
+# a loaded machine would break). Test functions set a moderate ``max_examples`` of their own.
+settings.register_profile("qball", derandomize=True, database=None, deadline=None,
+                          print_blob=True)
+settings.load_profile("qball")
