@@ -7,12 +7,14 @@ rounding.
 
 :func:`fly_paper` flies the paper's scenario (take-off, helix, wind from t = 15 s) and returns
 the log and its metrics (mean |error| per axis over [5, 35] and [15, 35] s, swing statistics,
-saturation fraction).
+saturation fraction); :func:`flight_verdict` (re-exported from :mod:`gcs_tools.verdict`) says
+whether such a flight failed.
 """
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Sequence
 
 import numpy as np
 from numba import njit
@@ -22,6 +24,8 @@ from autopilot.control.params import variant_gains
 from autopilot.core import FlightCore, core_step
 from autopilot.estimator import N_INPUT
 from autopilot.trajectory import paper_reference, paper_reference_array
+from gcs_tools.verdict import (DEFAULT_WINDOWS_S, FlightLimits, Verdict,  # noqa: F401
+                               flight_verdict, rope_loaded, window_metrics)
 from sitl import layout as sl
 from sitl.params import SimConfig
 from sitl.runner import FlightLog, run_closed_loop
@@ -223,23 +227,19 @@ def _fly_compiled(sim: Simulator, core: FlightCore, n: int, onset_s: float, use_
     return log, d_log[:k]
 
 
-def flight_metrics(log: FlightLog, ref: np.ndarray, diag: np.ndarray | None = None) -> dict:
-    """Mean |error| per axis over [5, 35] and [15, 35] s, RMS error, swing max/RMS (total rope
-    angle from the vertical, deg), saturation fraction, and whether the flight diverged."""
-    t = log.t_s
-    err = ref[:, 0:3] - log.pos_enu_m
+def flight_metrics(log: FlightLog, ref: np.ndarray, diag: np.ndarray | None = None,
+                   windows: Sequence[tuple[float, float]] = DEFAULT_WINDOWS_S) -> dict:
+    """Metrics of one flight log (names: :mod:`gcs_tools.verdict`), per window [lo, hi] s
+    (default the paper's [5, 35] and [15, 35] s: keys ``..._5_35_...``, ``..._15_35_...``):
+    mean |error|, RMS and max error per axis, swing max/RMS (total rope angle from the
+    vertical, deg) only while the rope is taut and the payload off the ground, and the
+    fraction of the window left out of the swing; the saturation fraction and the largest
+    RBF weight norm over the whole flight (with ``diag``); and whether the flight diverged
+    (stopped early or a non-finite state). Judge it with :func:`flight_verdict`."""
     out: dict = {"diverged": log.error is not None or not np.all(np.isfinite(log.state))}
-    for name, lo in (("5_35", 5.0), ("15_35", 15.0)):
-        m = t >= lo
-        if not np.any(m):
-            continue
-        e = np.abs(err[m])
-        for i, ax in enumerate("xyz"):
-            out[f"mean_abs_err_{ax}_{name}_m"] = float(e[:, i].mean())
-            out[f"rms_err_{ax}_{name}_m"] = float(np.sqrt((err[m][:, i] ** 2).mean()))
-        sw = np.degrees(log.swing_rad[m])
-        out[f"swing_max_{name}_deg"] = float(sw.max())
-        out[f"swing_rms_{name}_deg"] = float(np.sqrt((sw ** 2).mean()))
+    out.update(window_metrics(log.t_s, ref[:, 0:3] - log.pos_enu_m, windows,
+                              swing_deg=np.degrees(log.swing_rad),
+                              swing_loaded=rope_loaded(log.aux)))
     if diag is not None and len(diag):
         out["saturated_fraction"] = float(diag[:, cl.D_SAT].mean())
         out["max_rbf_weight_norm"] = float(diag[:, cl.D_WNORM:cl.D_WNORM + 6].max())

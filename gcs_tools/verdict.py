@@ -1,0 +1,193 @@
+"""Flight metrics over explicit time windows, and the one definition of a failed flight.
+
+Both the in-process flights (:func:`gcs_tools.inprocess.flight_metrics`, the experiment and
+campaign tables) and the SITL flight report (:mod:`gcs_tools.report`) compute their numbers
+with :func:`window_metrics` and judge them with :func:`flight_verdict`, so "failed" means the
+same thing everywhere. This module needs only numpy (the report imports it without loading
+the compiled simulator).
+
+Metric names (window [lo, hi] s -> key suffix ``f"{lo:g}_{hi:g}"``, e.g. ``5_35``):
+
+* ``n_samples_K``; ``mean_abs_err_{x,y,z}_K_m``, ``rms_err_{x,y,z}_K_m``,
+  ``max_abs_err_{x,y,z}_K_m``, ``max_err_norm_K_m``: tracking error r_d - r (world ENU, m)
+  over the samples with lo <= t <= hi;
+* ``swing_max_K_deg``, ``swing_rms_K_deg``: total rope angle from the vertical, only over
+  the samples where the rope carries the payload (taut, payload off the ground): a payload
+  lying on the ground or a slack rope has no meaningful swing angle (a payload resting next to
+  a landed vehicle reads 90 deg). Left out when no such sample is in the window;
+* ``swing_excluded_fraction_K``: the fraction of the window's samples left out of the swing.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from typing import Mapping, Sequence
+
+import numpy as np
+
+__all__ = ["DEFAULT_WINDOWS_S", "FlightLimits", "Verdict", "flight_verdict", "rope_loaded",
+           "window_key", "window_label", "window_metrics"]
+
+#: The paper's windows: the whole helix (abrupt start at 5 s included) and wind on.
+DEFAULT_WINDOWS_S: tuple[tuple[float, float], ...] = ((5.0, 35.0), (15.0, 35.0))
+AXES = ("x", "y", "z")
+
+
+def window_key(window: tuple[float, float]) -> str:
+    """Key suffix of a window: (5, 35) -> ``"5_35"``."""
+    return f"{window[0]:g}_{window[1]:g}"
+
+
+def window_label(window: tuple[float, float]) -> str:
+    return f"[{window[0]:g}, {window[1]:g}] s"
+
+
+def check_windows(windows: Sequence[tuple[float, float]]) -> list[tuple[float, float]]:
+    """The windows as float pairs; ValueError (one line) unless each is finite with hi > lo."""
+    out = []
+    for w in windows:
+        try:
+            lo, hi = (float(v) for v in w)
+        except (TypeError, ValueError):
+            raise ValueError(f"window {w!r} is not a pair (lo, hi) of seconds") from None
+        if not (math.isfinite(lo) and math.isfinite(hi)) or hi <= lo:
+            raise ValueError(f"window {w!r} must be finite with hi > lo")
+        out.append((lo, hi))
+    if not out:
+        raise ValueError("no window given")
+    return out
+
+
+def rope_loaded(aux: np.ndarray) -> np.ndarray:
+    """Per row of a truth log's aux array: True where the rope is taut and the payload is off
+    the ground (sitl.layout A_TAUT / A_PCONTACT), i.e. where a swing angle means something."""
+    from sitl import layout as sl  # lazy: the simulator package loads numba
+
+    return (aux[:, sl.A_TAUT] > 0.5) & (aux[:, sl.A_PCONTACT] < 0.5)
+
+
+def window_metrics(t_s: np.ndarray, err_m: np.ndarray,
+                   windows: Sequence[tuple[float, float]] = DEFAULT_WINDOWS_S, *,
+                   swing_t_s: np.ndarray | None = None, swing_deg: np.ndarray | None = None,
+                   swing_loaded: np.ndarray | None = None) -> dict:
+    """Error and swing metrics per window (names in the module doc).
+
+    ``err_m`` (n, 3) at ``t_s``; the swing (deg) at ``swing_t_s`` (default ``t_s``) counts
+    only where ``swing_loaded`` is True (default: everywhere) and the value is finite.
+    Non-finite errors are kept, so a flight that blew up gets NaN means, never a flattering
+    number from the samples that happened to stay finite. A window without samples gets
+    ``n_samples_K = 0`` and no error values."""
+    t_s = np.asarray(t_s, dtype=float)
+    err_m = np.asarray(err_m, dtype=float).reshape(-1, 3)
+    if swing_deg is not None:
+        swing_deg = np.asarray(swing_deg, dtype=float)
+        swing_t_s = t_s if swing_t_s is None else np.asarray(swing_t_s, dtype=float)
+        usable = np.isfinite(swing_deg)
+        if swing_loaded is not None:
+            usable &= np.asarray(swing_loaded, dtype=bool)
+    out: dict = {}
+    for w in check_windows(windows):
+        k = window_key(w)
+        m = (t_s >= w[0]) & (t_s <= w[1])
+        out[f"n_samples_{k}"] = int(m.sum())
+        if np.any(m):
+            e = err_m[m]
+            for i, ax in enumerate(AXES):
+                out[f"mean_abs_err_{ax}_{k}_m"] = float(np.abs(e[:, i]).mean())
+                out[f"rms_err_{ax}_{k}_m"] = float(np.sqrt((e[:, i] ** 2).mean()))
+                out[f"max_abs_err_{ax}_{k}_m"] = float(np.abs(e[:, i]).max())
+            out[f"max_err_norm_{k}_m"] = float(np.linalg.norm(e, axis=1).max())
+        if swing_deg is None:
+            continue
+        ms = (swing_t_s >= w[0]) & (swing_t_s <= w[1])
+        n_win = int(ms.sum())
+        sw = swing_deg[ms & usable]
+        if n_win:
+            out[f"swing_excluded_fraction_{k}"] = 1.0 - len(sw) / n_win
+        if len(sw):
+            out[f"swing_max_{k}_deg"] = float(sw.max())
+            out[f"swing_rms_{k}_deg"] = float(np.sqrt((sw ** 2).mean()))
+    return out
+
+
+@dataclass(frozen=True)
+class FlightLimits:
+    """What a flight may not exceed and still count as flown (not failed).
+
+    Chosen from measured flights with margin (20 seeds of the paper's scenario per
+    controller and wind, README "Flight verdicts"): nominal flights reach at most 0.22 m mean
+    |error| X/Y (Bks, strong wind; Rbf 0.06 m), 0.006 m Z, 0.6 % saturated steps and 18 deg
+    swing with swing control (37 deg without it). A failed flight is one that no longer
+    tracks, rides its limits, or lets the payload swing out of control."""
+    window_s: tuple[float, float] = (5.0, 35.0)  # the window the limits apply to, s
+    max_mean_abs_err_xy_m: float = 0.30  # mean |error| X and Y each, m
+    max_mean_abs_err_z_m: float = 0.05  # mean |error| Z, m
+    max_saturated_fraction: float = 0.05  # fraction of control steps with a limit active
+    max_swing_deg: float = 60.0  # max total rope angle while the rope carries the payload
+
+    def __post_init__(self) -> None:
+        check_windows([self.window_s])
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if f.name != "window_s" and not (isinstance(v, (int, float)) and v > 0
+                                             and math.isfinite(v)):
+                raise ValueError(f"FlightLimits.{f.name} must be a positive finite number, "
+                                 f"got {v!r}")
+
+    def as_dict(self) -> dict:
+        return {f.name: (list(getattr(self, f.name)) if f.name == "window_s"
+                         else getattr(self, f.name)) for f in dataclasses.fields(self)}
+
+
+@dataclass(frozen=True)
+class Verdict:
+    failed: bool
+    reasons: tuple[str, ...] = ()
+
+    def __str__(self) -> str:
+        return "failed: " + "; ".join(self.reasons) if self.failed else "ok"
+
+
+def _number(v) -> float | None:
+    if isinstance(v, bool) or not isinstance(v, (int, float, np.floating, np.integer)):
+        return None
+    return float(v)
+
+
+def flight_verdict(metrics: Mapping, limits: FlightLimits = FlightLimits()) -> Verdict:
+    """Judge one flight from its metrics (a :func:`window_metrics` / ``flight_metrics`` dict
+    or an experiment result row: the same names).
+
+    Failed when: ``diverged`` is true (non-finite state; the row's ``error`` text is quoted),
+    the window has no error samples, a mean |error| is not finite or above its limit, the
+    saturated fraction is above its limit, or the max swing (loaded rope only) is above its
+    limit. Saturation and swing are judged only when present (a telemetry log without the
+    controller's diagnostics has no saturation; a window where the payload never hung has no
+    swing)."""
+    reasons: list[str] = []
+    if metrics.get("diverged"):
+        err = metrics.get("error")
+        reasons.append("diverged" + (f" ({err})" if isinstance(err, str) and err else
+                                     " (non-finite state)"))
+    w = limits.window_s
+    k = window_key(w)
+    label = window_label(w)
+    for ax in AXES:
+        bound = limits.max_mean_abs_err_z_m if ax == "z" else limits.max_mean_abs_err_xy_m
+        v = _number(metrics.get(f"mean_abs_err_{ax}_{k}_m"))
+        if v is None:
+            reasons.append(f"no tracking error over {label}")
+            break
+        if not math.isfinite(v):
+            reasons.append(f"mean |error| {ax.upper()} over {label} is not finite")
+        elif v > bound:
+            reasons.append(f"mean |error| {ax.upper()} {v:.3f} m > {bound:g} m over {label}")
+    sat = _number(metrics.get("saturated_fraction"))
+    if sat is not None and not sat <= limits.max_saturated_fraction:
+        reasons.append(f"saturated {100 * sat:.1f} % of the steps > "
+                       f"{100 * limits.max_saturated_fraction:g} %")
+    sw = _number(metrics.get(f"swing_max_{k}_deg"))
+    if sw is not None and not sw <= limits.max_swing_deg:
+        reasons.append(f"swing {sw:.1f} deg > {limits.max_swing_deg:g} deg over {label}")
+    return Verdict(bool(reasons), tuple(dict.fromkeys(reasons)))
