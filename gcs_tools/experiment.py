@@ -14,8 +14,15 @@ in-process (:func:`gcs_tools.inprocess.fly_paper`) on a process pool, then write
 Definitions (MODEL.md section 3): the error is r_d - r of the vehicle position, "mean |error|"
 is the mean over the control-rate samples of |error| per axis in the windows [5, 35] s (the
 whole helix, including the abrupt start at 5 s) and [15, 35] s (wind on); the swing is the
-total rope angle from the vertical, arccos(cos alpha cos beta). Statistics skip diverged
-flights; their number is reported next to every group.
+total rope angle from the vertical, arccos(cos alpha cos beta), only while the rope carries the
+payload. Statistics skip diverged flights; their number is reported next to every group.
+
+Every flight gets a verdict (:func:`gcs_tools.verdict.flight_verdict` with
+:class:`gcs_tools.verdict.FlightLimits`: diverged, mean |error| X/Y or Z, saturation or swing
+above its limit over [5, 35] s). The rows carry ``failed`` and ``failure`` (the reasons), every
+group its ``n_failed``, every table a "failed" column, and the summary the list of failed
+flights; ``qball-experiment paper`` exits with code 1 when a flight failed. Failed flights that
+did not diverge stay in the statistics (leaving them out would flatter the means).
 
 The statistics (:func:`summarise`) and the table (:func:`markdown_table`) are pure functions
 of the per-flight rows, so they are tested without flying.
@@ -39,7 +46,7 @@ import numpy as np
 from autopilot.control import layout as cl
 from autopilot.control.params import VARIANTS
 from gcs_tools.inprocess import PAPER_DURATION_S, WIND_LEVELS_M_S, WIND_ONSET_S, fly_paper
-from sitl import layout as sl
+from gcs_tools.verdict import FlightLimits, flight_verdict, rope_loaded
 
 log = logging.getLogger(__name__)
 
@@ -85,7 +92,7 @@ PAPER_TABLES = {"x": "Table 2", "y": "Table 3", "z": "Table 4"}
 
 #: Columns that identify a flight (the rest of a row are metrics).
 ID_COLUMNS = ("controller", "wind", "seed", "swing_control", "onset_s", "estimator",
-              "diverged", "error")
+              "diverged", "error", "failed", "failure")
 
 _PAPER_ORDER = ("rbf", "adp", "bks")  # the paper's claim: Rbf < Adp < Bks
 
@@ -125,10 +132,10 @@ def flight_specs(controllers: Sequence[str], winds: Sequence[str], seeds: int, *
 
 def _plot_arrays(flight) -> dict[str, np.ndarray]:
     """The few time series the figures need, from one flight. The swing angles are NaN while
-    the rope is slack (payload still on the ground before lift-off: angles undefined)."""
+    the rope carries no load (slack, or the payload on the ground: angles undefined)."""
     lg = flight.log
     swing = lg.swing_angles_rad
-    swing[lg.aux[:, sl.A_TAUT] < 0.5] = np.nan
+    swing[~rope_loaded(lg.aux)] = np.nan
     return {
         "t_s": lg.t_s.copy(),
         "pos_enu_m": lg.pos_enu_m.copy(),
@@ -153,6 +160,9 @@ def fly_one(spec: FlightSpec) -> tuple[dict, dict | None]:
            "estimator": spec.estimator, "diverged": diverged,
            "error": flight.log.error or ""}
     row.update(metrics)
+    verdict = flight_verdict(row)
+    row["failed"] = verdict.failed
+    row["failure"] = "; ".join(verdict.reasons)
     return row, (_plot_arrays(flight) if spec.keep_log else None)
 
 
@@ -271,17 +281,19 @@ def _ratio(a: float | None, b: float | None) -> float | None:
     return a / b
 
 
-def summarise(rows: Sequence[dict]) -> dict:
+def summarise(rows: Sequence[dict], limits: FlightLimits = FlightLimits()) -> dict:
     """Statistics over seeds of every group and metric, and the paper comparison.
 
     ``rows``: one dict per flight with the :data:`ID_COLUMNS` (at least controller, wind, seed,
     swing_control, diverged) and numeric metrics named like :func:`flight_metrics`'s
     (``mean_abs_err_x_5_35_m``, ``swing_rms_5_35_deg``, ``saturated_fraction`` ...).
 
-    Returns ``{"groups", "comparisons", "swing_compare", "paper", "diverged_flights"}``:
+    Returns ``{"groups", "comparisons", "swing_compare", "paper", "diverged_flights",
+    "failed_flights", "limits"}``:
 
-    * ``groups[key]``: controller, wind, swing_control, n_flights, n_diverged and
-      ``metrics[name]`` = :func:`stats` over the non-diverged seeds;
+    * ``groups[key]``: controller, wind, swing_control, n_flights, n_diverged, n_failed (the
+      verdict of every row, judged here with ``limits`` from its metrics, so rows from any
+      source count alike) and ``metrics[name]`` = :func:`stats` over the non-diverged seeds;
     * ``comparisons[wind][window][axis]``: the mean of each controller, the paper's value,
       whether Rbf < Adp < Bks holds (None unless all three flew), Bks/Adp and Adp/Rbf ratios of
       the means (and the paper's), and the paired-seed fraction Rbf <= Adp;
@@ -291,15 +303,22 @@ def summarise(rows: Sequence[dict]) -> dict:
     metrics = _metric_names(rows)
     groups: dict[str, dict] = {}
     members: dict[str, list[dict]] = {}
+    failed: list[str] = []
+    n_failed: dict[str, int] = {}
     for r in rows:
         key = group_key(r["controller"], r["wind"], r["swing_control"])
         members.setdefault(key, []).append(r)
+        verdict = flight_verdict(r, limits)
+        n_failed[key] = n_failed.get(key, 0) + int(verdict.failed)
+        if verdict.failed:
+            failed.append(f"{key} seed {r['seed']}: {'; '.join(verdict.reasons)}")
     for key, rs in members.items():
         ok = [r for r in rs if not r["diverged"]]
         groups[key] = {
             "controller": rs[0]["controller"], "wind": rs[0]["wind"],
             "swing_control": bool(rs[0]["swing_control"]),
             "n_flights": len(rs), "n_diverged": len(rs) - len(ok),
+            "n_failed": n_failed[key],
             "metrics": {m: stats(r.get(m, math.nan) for r in ok) for m in metrics},
         }
 
@@ -366,6 +385,8 @@ def summarise(rows: Sequence[dict]) -> dict:
         "swing_compare": swing_compare,
         "paper": {"mean_abs_err_m": PAPER_MEAN_ABS_ERR_M, "tables": PAPER_TABLES},
         "diverged_flights": diverged,
+        "failed_flights": failed,
+        "limits": limits.as_dict(),
     }
 
 
@@ -395,6 +416,11 @@ def _label(g: dict) -> str:
     return name if g["swing_control"] else f"{name} (swing control off)"
 
 
+def _failed_cell(g: dict | None) -> str:
+    """"failed/flights" of a group ("–" when the group was not flown)."""
+    return "–" if g is None else f"{g.get('n_failed', 0)}/{g['n_flights']}"
+
+
 def markdown_table(summary: dict) -> str:
     """The summary as Markdown: per-axis error tables next to the paper's Tables 2-4, swing and
     saturation, orderings and ratios, paired-seed comparison, swing control on/off."""
@@ -413,12 +439,19 @@ def markdown_table(summary: dict) -> str:
     add("Mean |error| = mean over the samples of |r_d - r| per axis in the window, as "
         "mean ± std over seeds (m); swing = total rope angle from the vertical. "
         "Paper values: its Tables 2-4 (\"average error\", window not stated).")
+    lim = summary.get("limits")
+    if lim:
+        add(f"Failed flight: diverged, or over [{lim['window_s'][0]:g}, {lim['window_s'][1]:g}] "
+            f"s mean |error| X or Y > {lim['max_mean_abs_err_xy_m']:g} m, Z > "
+            f"{lim['max_mean_abs_err_z_m']:g} m, saturated > "
+            f"{100 * lim['max_saturated_fraction']:g} % of the steps or swing > "
+            f"{lim['max_swing_deg']:g} deg (swing only while the rope carries the payload).")
     add("")
     for ax in AXES:
         add(f"## Mean |error| {ax.upper()} (paper {PAPER_TABLES[ax]}), m")
         add("")
-        add("| wind | controller | paper | " + " | ".join(WINDOWS.values()) + " |")
-        add("|---|---|---|" + "---|" * len(WINDOWS))
+        add("| wind | controller | paper | " + " | ".join(WINDOWS.values()) + " | failed |")
+        add("|---|---|---|" + "---|" * len(WINDOWS) + "---|")
         for wind in winds:
             for c in CONTROLLERS:
                 g = groups.get(group_key(c, wind))
@@ -426,13 +459,14 @@ def markdown_table(summary: dict) -> str:
                     continue
                 paper = PAPER_MEAN_ABS_ERR_M.get(ax, {}).get(wind, {}).get(c)
                 cells = [_pm(g["metrics"].get(f"mean_abs_err_{ax}_{w}_m")) for w in WINDOWS]
-                add(f"| {wind} | {_label(g)} | {_f(paper)} | " + " | ".join(cells) + " |")
+                add(f"| {wind} | {_label(g)} | {_f(paper)} | " + " | ".join(cells)
+                    + f" | {_failed_cell(g)} |")
         add("")
     add("## Swing and saturation")
     add("")
     add("| wind | controller | max swing [5, 35] s, deg | RMS swing [5, 35] s, deg | "
-        "RMS swing [15, 35] s, deg | saturated fraction | flights | diverged |")
-    add("|---|---|---|---|---|---|---|---|")
+        "RMS swing [15, 35] s, deg | saturated fraction | flights | diverged | failed |")
+    add("|---|---|---|---|---|---|---|---|---|")
     for wind in winds:
         for key, g in groups.items():
             if g["wind"] != wind:
@@ -440,38 +474,49 @@ def markdown_table(summary: dict) -> str:
             m = g["metrics"]
             add(f"| {wind} | {_label(g)} | {_pm(m.get('swing_max_5_35_deg'), 2)} | "
                 f"{_pm(m.get('swing_rms_5_35_deg'), 2)} | {_pm(m.get('swing_rms_15_35_deg'), 2)} | "
-                f"{_pm(m.get('saturated_fraction'), 4)} | {g['n_flights']} | {g['n_diverged']} |")
+                f"{_pm(m.get('saturated_fraction'), 4)} | {g['n_flights']} | {g['n_diverged']} | "
+                f"{g.get('n_failed', 0)} |")
     add("")
     add("## Orderings and ratios of the mean errors (X and Y)")
     add("")
     add("| wind | window | axis | Rbf < Adp < Bks | Bks/Adp (paper) | Adp/Rbf (paper) | "
-        "Rbf <= Adp, paired seeds |")
-    add("|---|---|---|---|---|---|---|")
+        "Rbf <= Adp, paired seeds | failed (Bks, Adp, Rbf) |")
+    add("|---|---|---|---|---|---|---|---|")
     for wind in winds:
         for win, wlabel in WINDOWS.items():
             for ax in ("x", "y"):
                 cmp_ = comparisons[wind][win][ax]
+                fails = ", ".join(_failed_cell(groups.get(group_key(c, wind)))
+                                  for c in CONTROLLERS)
                 p = cmp_["paired_rbf_le_adp"]
                 paired = ("–" if not p or p["fraction"] is None
                           else f"{p['fraction']:.2f} ({p['n_le']}/{p['n_pairs']})")
                 add(f"| {wind} | {wlabel} | {ax.upper()} | {_yn(cmp_['rbf_lt_adp_lt_bks'])} | "
                     f"{_f(cmp_['bks_over_adp'], 2)} ({_f(cmp_['paper_bks_over_adp'], 2)}) | "
                     f"{_f(cmp_['adp_over_rbf'], 2)} ({_f(cmp_['paper_adp_over_rbf'], 2)}) | "
-                    f"{paired} |")
+                    f"{paired} | {fails} |")
     add("")
     if summary.get("swing_compare"):
         add("## Swing control on/off (Rbf, paper Fig. 13)")
         add("")
         add("| wind | window | RMS swing on, deg | RMS swing off, deg | off/on | "
-            "off/on per seed | max swing on, deg | max swing off, deg |")
-        add("|---|---|---|---|---|---|---|---|")
+            "off/on per seed | max swing on, deg | max swing off, deg | failed on, off |")
+        add("|---|---|---|---|---|---|---|---|---|")
         for wind, per_win in summary["swing_compare"].items():
             for win, e in per_win.items():
                 r, mx = e["rms"], e["max"]
                 add(f"| {wind} | {WINDOWS.get(win, win)} | {_f(r['on_deg'], 2)} | "
                     f"{_f(r['off_deg'], 2)} | {_f(r['off_over_on'], 2)} | "
                     f"{_pm(r['paired_off_over_on'], 2)} | {_f(mx['on_deg'], 2)} | "
-                    f"{_f(mx['off_deg'], 2)} |")
+                    f"{_f(mx['off_deg'], 2)} | "
+                    f"{_failed_cell(groups.get(group_key('rbf', wind, True)))}, "
+                    f"{_failed_cell(groups.get(group_key('rbf', wind, False)))} |")
+        add("")
+    if summary.get("failed_flights"):
+        add("## Failed flights")
+        add("")
+        for d in summary["failed_flights"]:
+            add(f"- {d}")
         add("")
     if summary.get("diverged_flights"):
         add("## Diverged flights")
@@ -717,7 +762,8 @@ def _build_parser() -> argparse.ArgumentParser:
         description="Fly the paper's scenario (take-off, helix from 5 s, wind from 15 s, 35 s) "
                     "for every controller, wind level and seed; write results.csv, "
                     "summary.json, table.md and the figures to --out. Exit code 1 when a "
-                    "flight diverged (the outputs are still written).")
+                    "flight failed: diverged, or error, saturation or swing over its limit "
+                    "(README \"Flight verdicts\"; the outputs are still written).")
     p.add_argument("--seeds", type=_positive_int, default=20,
                    help="turbulence seeds 0 .. N-1 per (controller, wind) (default: %(default)s)")
     p.add_argument("--controllers", type=_names(CONTROLLERS, "controller"),
@@ -786,9 +832,9 @@ def run_paper(args: argparse.Namespace) -> int:
         written += figures
     print(f"{len(rows)} flights in {flight_wall_s:.1f} s with {jobs} job(s); wrote "
           f"{len(written)} files to {out_dir}", file=sys.stderr)
-    if summary["diverged_flights"]:
-        print(f"{len(summary['diverged_flights'])} flight(s) diverged: "
-              + "; ".join(summary["diverged_flights"]), file=sys.stderr)
+    if summary["failed_flights"]:
+        print(f"{len(summary['failed_flights'])} flight(s) failed: "
+              + " | ".join(summary["failed_flights"]), file=sys.stderr)
         return 1
     return 0
 
