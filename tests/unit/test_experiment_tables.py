@@ -184,6 +184,53 @@ def test_markdown_table_has_the_papers_numbers_and_mean_pm_std():
     assert "swing control off" in text
 
 
+def test_failed_flights_are_counted_in_every_table_and_in_the_json(tmp_path):
+    """Given one adp strong flight that tracks badly without diverging (0.94 m, 88 % of the
+    steps saturated, the issue's example) and one bks weak flight that diverged
+    When summarised
+    Then the verdict (gcs_tools.verdict) fails both: the groups count them (n_failed), the
+    summary lists them with their reasons and the limits used, the failed-but-finite flight
+    stays in the statistics, and every Markdown table carries a failed count."""
+    rows = campaign_rows()
+    bad = make_row("adp", "strong", 4, 0.94, 0.02, sat=0.88)
+    rows += [bad, make_row("bks", "weak", 4, 0.2, diverged=True)]
+    s = summarise(rows)
+    g = s["groups"][group_key("adp", "strong")]
+    assert (g["n_flights"], g["n_diverged"], g["n_failed"]) == (5, 0, 1)
+    assert g["metrics"]["mean_abs_err_x_5_35_m"]["max"] == 0.94  # still averaged
+    assert s["groups"][group_key("bks", "weak")]["n_failed"] == 1
+    assert s["groups"][group_key("rbf", "weak")]["n_failed"] == 0
+    assert s["failed_flights"] == [
+        "adp/strong seed 4: mean |error| X 0.940 m > 0.3 m over [5, 35] s; "
+        "saturated 88.0 % of the steps > 5 %",
+        "bks/weak seed 4: diverged (non-finite state at t = 20 s)"]
+    assert s["limits"]["max_saturated_fraction"] == 0.05
+    text = markdown_table(s)
+    tables = [blk for blk in text.split("\n## ") if "|---" in blk]
+    assert len(tables) == 6  # X, Y, Z, swing/saturation, orderings, swing on/off
+    for blk in tables:
+        assert "failed" in blk.splitlines()[2], blk.splitlines()[0]
+    assert "| strong | Adp | 0.1156 |" in text and " | 1/5 |" in text
+    assert "## Failed flights" in text and "- adp/strong seed 4: mean |error| X" in text
+    assert "saturated > 5 % of the steps" in text  # the definition is stated
+    write_json(s, tmp_path / "summary.json")
+    loaded = json.loads((tmp_path / "summary.json").read_text(encoding="utf-8"))
+    assert loaded["groups"]["adp/strong"]["n_failed"] == 1
+    assert len(loaded["failed_flights"]) == 2 and loaded["limits"]["window_s"] == [5.0, 35.0]
+
+
+def test_other_limits_judge_the_same_rows_differently():
+    """The campaign code passes its own limits to the same table builder."""
+    from gcs_tools.verdict import FlightLimits
+
+    rows = campaign_rows()
+    assert summarise(rows)["failed_flights"] == []
+    strict = summarise(rows, FlightLimits(max_mean_abs_err_xy_m=0.2))
+    # bks strong: 2 (0.10 + 0.01 s) > 0.2 m for seeds 1-3
+    assert strict["groups"]["bks/strong"]["n_failed"] == 3
+    assert strict["limits"]["max_mean_abs_err_xy_m"] == 0.2
+
+
 def test_markdown_table_lists_diverged_flights():
     rows = campaign_rows() + [make_row("bks", "strong", 9, 1.0, diverged=True)]
     text = markdown_table(summarise(rows))
@@ -263,6 +310,23 @@ def test_cli_wind_names_are_the_scenarios():
     """The CLI offers exactly the wind levels the in-process scenario knows."""
     from gcs_tools.experiment import WIND_NAMES
     assert set(WIND_NAMES) == set(WIND_LEVELS_M_S)
+
+
+def test_a_failed_flight_that_did_not_diverge_exits_1(tmp_path, monkeypatch, capsys):
+    """Given a campaign whose only bad flight is finite but saturated 30 % of the time
+    When main runs
+    Then it returns 1 and names the flight and why; results.csv says failed for that row."""
+    import gcs_tools.experiment as experiment
+
+    rows = campaign_rows() + [make_row("rbf", "strong", 4, 0.05, sat=0.3)]
+    monkeypatch.setattr(experiment, "run_flights", lambda specs, jobs, progress: (rows, {}))
+    out = tmp_path / "out"
+    assert main(["paper", "--seeds", "5", "--out", str(out), "--no-plots", "--quiet"]) == 1
+    err = capsys.readouterr().err
+    assert "1 flight(s) failed: rbf/strong seed 4: saturated 30.0 % of the steps > 5 %" in err
+    monkeypatch.setattr(experiment, "run_flights",
+                        lambda specs, jobs, progress: (campaign_rows(), {}))
+    assert main(["paper", "--seeds", "4", "--out", str(out), "--no-plots", "--quiet"]) == 0
 
 
 def test_a_diverged_flight_exits_1_and_still_writes_the_outputs(tmp_path, monkeypatch, capsys):
