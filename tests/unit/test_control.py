@@ -10,6 +10,7 @@ positive roll = right side down (accelerates toward -y).
 """
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -21,7 +22,7 @@ from autopilot.control.params import (
     CONTROL_PARAMS, GI, N_GAINS, SPECS, Gains, variant_gains,
 )
 from autopilot.core import FlightCore
-from gcs_tools.inprocess import fly_paper, truth_estimate
+from gcs_tools.inprocess import flight_verdict, fly_paper, truth_estimate
 from sitl.params import SimConfig
 from sitl.runner import FlightLog, run_closed_loop
 from sitl.simulation import Simulator
@@ -561,24 +562,61 @@ ROBUSTNESS_CASES = [
     ("payload", {"rope_length_m": 0.3}, "rope 0.3 m"),
     ("payload", {"rope_length_m": 0.5}, "rope 0.5 m"),
 ]
+ROBUSTNESS_SEEDS = (0, 1, 2)
+# Off-nominal mean |error| X and Y may grow to this multiple of the nominal flight's of the same
+# seed. Measured over seeds 0-9 (180 pairs, strong wind, observer): the light payload
+# (0.1 kg against the model's 0.2 kg: it swings about twice as much) is the worst case,
+# up to 1.53 (adp, seed 2, Y) and 1.41 (rbf, seed 6); the short rope up to 1.31 (adp), the slow
+# motors 1.23 (rbf, seed 2); every other case <= 1.07. 1.75 keeps a 14 % margin over the worst
+# pair and is still a tenth of what the old absolute bound (0.3 m) allowed an rbf flight.
+ROBUST_ERR_RATIO = 1.75
+# Saturated control steps, as a fraction of the flight: nominal flights 0.3-0.6 %, nearly all
+# of it in the take-off and the abrupt helix start (0-5.2 s).
+ROBUST_MAX_SATURATED = 0.05
+# Known finding, kept visible: rbf with 10 rad/s motors (the lag pre-compensation assumes 15)
+# falls into a saturating limit cycle at the end of seed 2's flight: 8.4 % of all steps
+# saturated, 53 % of the steps of 30-35 s, the error growing to 0.23 m (seed 6: 1.3 %, seeds
+# 0, 1, 3-5, 7-9 <= 2.2 %). adp and bks with these motors stay <= 0.6 % on seeds 0-9.
+KNOWN_ROBUSTNESS_FAILURES = {
+    ("rbf", "motor 10 rad/s", 2): "rbf + 10 rad/s motors, seed 2: saturating limit cycle at "
+                                  "30-35 s (8.4 % of the steps saturated)",
+}
+
+
+@functools.lru_cache(maxsize=None)
+def nominal_helix(variant: str, seed: int) -> dict:
+    """Metrics of the nominal vehicle's paper flight (strong wind, observer), flown once."""
+    return fly_paper(variant, "strong", seed).metrics
+
+
+def _robustness_params():
+    for variant in ("bks", "adp", "rbf"):
+        for section, values, name in ROBUSTNESS_CASES:
+            for seed in ROBUSTNESS_SEEDS:
+                known = KNOWN_ROBUSTNESS_FAILURES.get((variant, name, seed))
+                marks = [pytest.mark.xfail(reason=known, strict=True)] if known else []
+                yield pytest.param(variant, section, values, seed, marks=marks,
+                                   id=f"{variant}-{name}-seed {seed}")
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("variant", ["bks", "adp", "rbf"])
-@pytest.mark.parametrize("section, values", [c[:2] for c in ROBUSTNESS_CASES],
-                         ids=[c[2] for c in ROBUSTNESS_CASES])
-def test_robust_to_a_vehicle_unlike_the_nominal_model(variant, section, values):
+@pytest.mark.parametrize("variant, section, values, seed", list(_robustness_params()))
+def test_robust_to_a_vehicle_unlike_the_nominal_model(variant, section, values, seed):
     """Given the autopilot's nominal model unchanged (15 rad/s motors, 0.2 kg, 0.4 m rope) and a
     simulated vehicle that differs in one respect, strong wind, the observer in the loop,
-    when the paper's helix is flown,
-    then it stays stable and bounded: no divergence, mean |error| X, Y < 0.3 m, max swing
-    < 35 deg."""
-    f = fly_paper(variant, "strong", 0, sim_overrides={section: values})
-    m = f.metrics
-    assert not m["diverged"]
-    ex, ey = mean_xy_error(f)
-    assert ex < 0.3 and ey < 0.3, (ex, ey)
-    assert m["swing_max_5_35_deg"] < 35.0
+    when the paper's helix is flown with a seed, and the nominal vehicle with the same seed,
+    then neither flight fails (gcs_tools.verdict), the off-nominal mean |error| X and Y over
+    [5, 35] s are <= ROBUST_ERR_RATIO x the nominal flight's, and the limits are active on
+    <= 5 % of its steps."""
+    nominal = nominal_helix(variant, seed)
+    assert not flight_verdict(nominal).failed, flight_verdict(nominal)
+    m = fly_paper(variant, "strong", seed, sim_overrides={section: values}).metrics
+    verdict = flight_verdict(m)
+    assert not verdict.failed, verdict
+    for ax in "xy":
+        key = f"mean_abs_err_{ax}_5_35_m"
+        assert m[key] <= ROBUST_ERR_RATIO * nominal[key], (ax, m[key], nominal[key])
+    assert m["saturated_fraction"] <= ROBUST_MAX_SATURATED, m["saturated_fraction"]
 
 
 @pytest.mark.slow
