@@ -18,11 +18,19 @@ log. The report's time is the *flight time* t = sim time - t0, by default t0 = t
 COMMAND_ACK that accepted the arm request, or the first armed HEARTBEAT): the paper's t = 0,
 when the take-off begins. Only samples while armed count.
 
-Per window [a, b] (flight time, s): mean |error|, RMS error and max |error| per axis (the
-metric names of :func:`gcs_tools.inprocess.flight_metrics`, e.g. ``mean_abs_err_x_5_35_m``),
-the max norm of the error, and the swing: total rope angle from the vertical,
-arccos(cos alpha cos beta), max and RMS in degrees (controller: its swing estimate SWG_ALPHA /
-SWG_BETA; truth: the true rope angle, while the rope is taut).
+Per window [a, b] (flight time, s), computed by :func:`gcs_tools.verdict.window_metrics` like
+the in-process flights' metrics (same names, e.g. ``mean_abs_err_x_5_35_m``): mean |error|, RMS
+error and max |error| per axis, the max norm of the error, and the swing: total rope angle from
+the vertical, arccos(cos alpha cos beta), max and RMS in degrees (controller: its swing
+estimate SWG_ALPHA / SWG_BETA; truth: the true rope angle). The swing counts only while the
+rope carries the payload (taut and the payload off the ground, from the truth log; the share of
+the window left out is ``swing_excluded_fraction_K``): a payload resting on the ground after
+landing has no swing, not 90 deg. Without a truth log the controller's swing cannot be checked
+for that and the report says so.
+
+The verdict (:func:`gcs_tools.verdict.flight_verdict`, the same rule as qball-experiment's) is
+judged on the truth (else the controller's) error over its window, the SAT telemetry (fraction
+of samples with a limit active while armed) and the loaded-rope swing.
 """
 from __future__ import annotations
 
@@ -36,12 +44,15 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
 from gcs_tools.mavclient import GcsError, InputError, read_tlog
+from gcs_tools.verdict import (DEFAULT_WINDOWS_S, FlightLimits, flight_verdict, window_key,
+                               window_label)
+from gcs_tools.verdict import window_metrics as _window_metrics
 
 __all__ = ["DEFAULT_WINDOWS", "TlogSeries", "FlightData", "parse_windows", "read_series",
-           "load_flight", "window_metrics", "build_report", "markdown_table", "write_outputs",
-           "write_plots"]
+           "load_flight", "window_metrics", "report_verdict", "build_report", "markdown_table",
+           "write_outputs", "write_plots"]
 
-DEFAULT_WINDOWS: tuple[tuple[float, float], ...] = ((5.0, 35.0), (15.0, 35.0))
+DEFAULT_WINDOWS: tuple[tuple[float, float], ...] = DEFAULT_WINDOWS_S
 AXES = ("x", "y", "z")
 SOURCES = {"truth": "truth vs reference", "controller": "controller ERR_* (estimate)"}
 _ERR_NAMES = ("ERR_X", "ERR_Y", "ERR_Z")
@@ -68,14 +79,6 @@ def parse_windows(text: str) -> list[tuple[float, float]]:
     if not windows:
         raise ValueError("no window given (e.g. 5:35,15:35)")
     return windows
-
-
-def window_key(window: tuple[float, float]) -> str:
-    return f"{window[0]:g}_{window[1]:g}"
-
-
-def window_label(window: tuple[float, float]) -> str:
-    return f"[{window[0]:g}, {window[1]:g}] s"
 
 
 @dataclass
@@ -220,13 +223,15 @@ class FlightData:
     ctrl_err_m: np.ndarray
     ctrl_swing_t_s: np.ndarray
     ctrl_swing_ab_rad: np.ndarray  # (n, 2) alpha, beta estimates
+    ctrl_swing_loaded: np.ndarray | None = None  # rope carrying the payload (truth), per sample
     truth: object | None = None  # sitl.runner.FlightLog
     truth_path: str | None = None
     truth_t_s: np.ndarray | None = None  # flight time, inside the reference span, armed
     truth_err_m: np.ndarray | None = None
     truth_pos_m: np.ndarray | None = None
     truth_payload_m: np.ndarray | None = None
-    truth_swing_ab_rad: np.ndarray | None = None  # NaN while slack
+    truth_swing_ab_rad: np.ndarray | None = None  # NaN while the rope carries no load
+    truth_loaded: np.ndarray | None = None  # rope taut and payload off the ground
     truth_wind_m_s: np.ndarray | None = None
     truth_euler_rad: np.ndarray | None = None
     dhat: dict[str, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
@@ -282,7 +287,7 @@ def load_flight(tlog_path: str | Path, truth_path: str | Path | None = None, *,
 
 
 def _add_truth(data: FlightData, truth_path: str | Path, dt_s: float) -> None:
-    from sitl import layout as sl
+    from gcs_tools.verdict import rope_loaded
     from sitl.truthlog import read_truth_log
 
     try:
@@ -304,7 +309,8 @@ def _add_truth(data: FlightData, truth_path: str | Path, dt_s: float) -> None:
     ref = np.stack([np.interp(ts, ref_sim, data.ref_enu_m[:, i]) for i in range(3)], axis=1)
     pos = lg.pos_enu_m[inside]
     swing = lg.swing_angles_rad[inside]
-    swing[lg.aux[inside, sl.A_TAUT] < 0.5] = np.nan
+    loaded = rope_loaded(lg.aux[inside])
+    swing[~loaded] = np.nan
     data.truth = lg
     data.truth_path = str(truth_path)
     data.truth_t_s = ts - data.t0_sim_s
@@ -312,6 +318,13 @@ def _add_truth(data: FlightData, truth_path: str | Path, dt_s: float) -> None:
     data.truth_pos_m = pos
     data.truth_payload_m = lg.payload_pos_enu_m[inside]
     data.truth_swing_ab_rad = swing
+    data.truth_loaded = loaded
+    # the controller's swing samples: loaded as the truth at (or just before) their time;
+    # outside the truth's span there is nothing to check them against
+    tc = data.ctrl_swing_t_s
+    k = np.searchsorted(data.truth_t_s, tc, side="right") - 1
+    covered = (k >= 0) & (tc <= data.truth_t_s[-1])
+    data.ctrl_swing_loaded = covered & loaded[np.clip(k, 0, len(loaded) - 1)]
     data.truth_wind_m_s = lg.wind_enu_m_s[inside]
     data.truth_euler_rad = lg.euler_rpy_rad[inside]
 
@@ -325,46 +338,58 @@ def _total_swing_deg(ab_rad: np.ndarray) -> np.ndarray:
 
 
 def window_metrics(t_s: np.ndarray, err_m: np.ndarray, swing_t_s: np.ndarray,
-                   swing_deg: np.ndarray, windows: Sequence[tuple[float, float]]) -> dict:
-    """Metrics per window (key suffix ``a_b``); a window without samples gets n_samples 0
-    and no error values."""
-    out: dict = {}
-    for w in windows:
-        k = window_key(w)
-        m = (t_s >= w[0]) & (t_s <= w[1])
-        out[f"n_samples_{k}"] = int(m.sum())
-        if np.any(m):
-            e = err_m[m]
-            for i, ax in enumerate(AXES):
-                out[f"mean_abs_err_{ax}_{k}_m"] = float(np.abs(e[:, i]).mean())
-                out[f"rms_err_{ax}_{k}_m"] = float(np.sqrt((e[:, i] ** 2).mean()))
-                out[f"max_abs_err_{ax}_{k}_m"] = float(np.abs(e[:, i]).max())
-            out[f"max_err_norm_{k}_m"] = float(np.linalg.norm(e, axis=1).max())
-        ms = (swing_t_s >= w[0]) & (swing_t_s <= w[1])
-        sw = swing_deg[ms]
-        sw = sw[np.isfinite(sw)]
-        if len(sw):
-            out[f"swing_max_{k}_deg"] = float(sw.max())
-            out[f"swing_rms_{k}_deg"] = float(np.sqrt((sw ** 2).mean()))
-    return out
+                   swing_deg: np.ndarray, windows: Sequence[tuple[float, float]],
+                   swing_loaded: np.ndarray | None = None) -> dict:
+    """Metrics per window (key suffix ``a_b``; :func:`gcs_tools.verdict.window_metrics`): a
+    window without samples gets n_samples 0 and no error values; the swing counts where
+    ``swing_loaded`` (default: everywhere) and finite."""
+    return _window_metrics(t_s, err_m, windows, swing_t_s=swing_t_s, swing_deg=swing_deg,
+                           swing_loaded=swing_loaded)
+
+
+def _source_metrics(data: FlightData, source: str,
+                    windows: Sequence[tuple[float, float]]) -> dict:
+    if source == "truth":
+        return window_metrics(data.truth_t_s, data.truth_err_m, data.truth_t_s,
+                              _total_swing_deg(data.truth_swing_ab_rad), windows,
+                              data.truth_loaded)
+    return window_metrics(data.ctrl_t_s, data.ctrl_err_m, data.ctrl_swing_t_s,
+                          _total_swing_deg(data.ctrl_swing_ab_rad), windows,
+                          data.ctrl_swing_loaded)
+
+
+def report_verdict(data: FlightData, limits: FlightLimits = FlightLimits()) -> dict:
+    """The flight's verdict (:func:`gcs_tools.verdict.flight_verdict`) from the truth (else
+    the controller's) error and swing over ``limits.window_s``, whatever windows the table
+    shows, and the saturated fraction of the SAT telemetry while armed."""
+    source = "truth" if data.truth_t_s is not None else "controller"
+    metrics = _source_metrics(data, source, [limits.window_s])
+    err = data.truth_err_m if source == "truth" else data.ctrl_err_m
+    metrics["diverged"] = not bool(np.all(np.isfinite(err)))
+    if "SAT" in data.dhat and len(data.dhat["SAT"][1]):
+        metrics["saturated_fraction"] = float(np.mean(data.dhat["SAT"][1] > 0.5))
+    v = flight_verdict(metrics, limits)
+    return {"failed": v.failed, "reasons": list(v.reasons), "source": source,
+            "saturated_fraction": metrics.get("saturated_fraction"),
+            "swing_load_checked": data.truth_t_s is not None, "limits": limits.as_dict()}
 
 
 def build_report(data: FlightData, windows: Sequence[tuple[float, float]], *,
                  controller: str | None = None, wind: str | None = None,
-                 events: Sequence[tuple[float, str]] = (), flight: dict | None = None) -> dict:
-    """The report as a JSON-able dict (sources -> metrics, plus context)."""
+                 events: Sequence[tuple[float, str]] = (), flight: dict | None = None,
+                 limits: FlightLimits = FlightLimits()) -> dict:
+    """The report as a JSON-able dict (sources -> metrics, the verdict, plus context)."""
     sources: dict = {}
     if data.truth_t_s is not None:
-        sources["truth"] = window_metrics(data.truth_t_s, data.truth_err_m, data.truth_t_s,
-                                          _total_swing_deg(data.truth_swing_ab_rad), windows)
-    sources["controller"] = window_metrics(data.ctrl_t_s, data.ctrl_err_m, data.ctrl_swing_t_s,
-                                           _total_swing_deg(data.ctrl_swing_ab_rad), windows)
+        sources["truth"] = _source_metrics(data, "truth", windows)
+    sources["controller"] = _source_metrics(data, "controller", windows)
     tl = data.tlog
     report = {
         "tlog": tl.path, "truth": data.truth_path, "system": tl.sysid,
         "t0_sim_s": data.t0_sim_s, "t0_source": data.t0_source,
         "windows_s": [list(w) for w in windows],
         "sources": sources,
+        "verdict": report_verdict(data, limits),
         "events": [{"t_s": t, "what": what} for t, what in events],
         "armed_intervals_s": [[a - data.t0_sim_s, b - data.t0_sim_s if math.isfinite(b) else None]
                               for a, b in tl.armed_intervals],
@@ -433,16 +458,40 @@ def markdown_table(report: dict) -> str:
     add("")
     add("## Swing, deg")
     add("")
-    add("| source | window | max | RMS |")
-    add("|---|---|---|---|")
+    checked = bool(report.get("truth"))
+    add("Only while the rope carries the payload (taut, payload off the ground); \"not loaded\" "
+        "is the share of the window left out" + ("." if checked else
+                                                 ": without a truth log the controller's swing "
+                                                 "cannot be checked for that (nothing left out)."))
+    add("")
+    add("| source | window | max | RMS | not loaded |")
+    add("|---|---|---|---|---|")
     for src, label in SOURCES.items():
         met = report["sources"].get(src)
         if met is None:
             continue
         for w in windows:
             k = window_key(w)
+            excl = met.get(f"swing_excluded_fraction_{k}")
             add(f"| {label} | {window_label(w)} | {_f(met.get(f'swing_max_{k}_deg'), 2)} | "
-                f"{_f(met.get(f'swing_rms_{k}_deg'), 2)} |")
+                f"{_f(met.get(f'swing_rms_{k}_deg'), 2)} | "
+                f"{'–' if excl is None else f'{100 * excl:.1f} %'} |")
+    verdict = report.get("verdict")
+    if verdict:
+        lim = verdict["limits"]
+        add("")
+        add("## Verdict")
+        add("")
+        add(("**FAILED**: " + "; ".join(verdict["reasons"])) if verdict["failed"] else "**ok**")
+        sat = verdict.get("saturated_fraction")
+        add("")
+        add(f"Judged on the {verdict['source']} over [{lim['window_s'][0]:g}, "
+            f"{lim['window_s'][1]:g}] s: failed when diverged, mean |error| X or Y > "
+            f"{lim['max_mean_abs_err_xy_m']:g} m, Z > {lim['max_mean_abs_err_z_m']:g} m, "
+            f"saturated > {100 * lim['max_saturated_fraction']:g} % of the samples "
+            + (f"(this flight: {100 * sat:.2f} %) " if sat is not None else "(no SAT "
+               "telemetry: not judged) ")
+            + f"or swing > {lim['max_swing_deg']:g} deg.")
     if report.get("events"):
         add("")
         add("Events: " + "; ".join(f"t = {e['t_s']:g} s {e['what']}" for e in report["events"]))

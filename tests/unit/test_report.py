@@ -50,7 +50,8 @@ def _frame(mav, msg) -> bytes:
     return buf
 
 
-def write_tlog(path: Path, *, with_err: bool = True, t_end_s: float = T_END_S) -> None:
+def write_tlog(path: Path, *, with_err: bool = True, t_end_s: float = T_END_S,
+               sat_from_s: float = math.inf) -> None:
     veh = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
     gcs = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
     out = bytearray()
@@ -80,7 +81,7 @@ def write_tlog(path: Path, *, with_err: bool = True, t_end_s: float = T_END_S) -
             for name, value in (("ERR_X", ex), ("ERR_Y", ey), ("ERR_Z", ez),
                                 ("SWG_ALPHA", SWING_RAD), ("SWG_BETA", 0.0),
                                 ("DHAT_X", 0.5), ("DHAT_Y", -0.2), ("DHAT_Z", 0.0),
-                                ("WNORM_X", 1.0), ("SAT", 0.0)):
+                                ("WNORM_X", 1.0), ("SAT", float(t >= sat_from_s))):
                 rec(veh, veh.named_value_float_encode(ms, name.encode(), value))
         if ms == int(T_ARM_S * 1000):
             rec(gcs, gcs.command_long_encode(1, 1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0,
@@ -93,9 +94,12 @@ def write_tlog(path: Path, *, with_err: bool = True, t_end_s: float = T_END_S) -
     path.write_bytes(bytes(out))
 
 
-def write_truth(path: Path, t_from_s: float = 0.0, t_to_s: float = T_END_S) -> None:
+def write_truth(path: Path, t_from_s: float = 0.0, t_to_s: float = T_END_S, *,
+                grounded_from_s: float = math.inf) -> None:
     """Truth rows every 4 ms: reference (estimate + ERR, interpolated the report's way)
-    minus the offset; payload 0.5 m below; wind 3 m/s east."""
+    minus the offset; payload 0.5 m below; wind 3 m/s east. From sim time
+    ``grounded_from_s`` on the payload lies on the ground with the rope stretched out level
+    (90 deg from the vertical, payload contact flag set), as beside a landed vehicle."""
     t_err = np.arange(0, int(T_END_S * 10) + 1) / 10.0
     err = np.array([err_enu(t) for t in t_err])
     w = TruthLogWriter(path)
@@ -110,6 +114,10 @@ def write_truth(path: Path, t_from_s: float = 0.0, t_to_s: float = T_END_S) -> N
         pos = ref - TRUTH_OFFSET_M
         X[sl.X_POS:sl.X_POS + 3] = pos
         X[sl.X_PPOS:sl.X_PPOS + 3] = pos - [0.0, 0.0, 0.5]
+        aux[sl.A_PCONTACT] = 0.0
+        if t >= grounded_from_s:
+            X[sl.X_PPOS:sl.X_PPOS + 3] = pos + [0.5, 0.0, 0.0]
+            aux[sl.A_PCONTACT] = 1.0
         X[sl.X_STEP] = step
         w.write(X, aux, np.zeros(4))
     w.close()
@@ -174,6 +182,61 @@ def test_controller_and_truth_errors_per_window(logs):
     assert truth["max_err_norm_15_35_m"] == pytest.approx(np.linalg.norm(TRUTH_OFFSET_M),
                                                           abs=2e-6)
     assert truth["swing_max_5_35_deg"] == pytest.approx(0.0, abs=1e-6)
+
+
+def test_swing_while_the_payload_rests_on_the_ground_is_left_out(tmp_path, logs):
+    """Given the truth payload on the ground, rope level (90 deg), from sim time 30 s (flight
+    time 27.5 s) to the end, hanging straight below before
+    When reported
+    Then the truth swing over [5, 35] s is 0 deg, not 90, the share left out is that of
+    [27.5, 35] s, the controller's swing estimate (0.1 rad throughout) is left out at the same
+    samples, and the flight passes its verdict. Without a truth log the controller's swing
+    cannot be checked, and the table says so."""
+    truth = tmp_path / "grounded.bin"
+    write_truth(truth, grounded_from_s=30.0)
+    data = load_flight(logs[0], truth)
+    rep = build_report(data, [(5.0, 35.0), (0.0, 20.0)])
+    tr, ctrl = rep["sources"]["truth"], rep["sources"]["controller"]
+    assert np.degrees(data.truth.swing_rad).max() > 89.9  # what an unmasked angle reads
+    assert tr["swing_max_5_35_deg"] == pytest.approx(0.0, abs=1e-6)
+    t = data.truth_t_s[(data.truth_t_s >= 5.0) & (data.truth_t_s <= 35.0)]
+    assert tr["swing_excluded_fraction_5_35"] == pytest.approx(np.mean(t >= 27.5))
+    assert tr["swing_excluded_fraction_0_20"] == 0.0
+    assert ctrl["swing_max_5_35_deg"] == pytest.approx(math.degrees(SWING_RAD), rel=1e-6)
+    # controller samples at 10 Hz: 5.0 .. 27.4 kept (225), 27.5 .. 35.0 left out (76)
+    assert ctrl["swing_excluded_fraction_5_35"] == pytest.approx(76 / 301)
+    assert rep["verdict"]["failed"] is False and rep["verdict"]["source"] == "truth"
+    md = markdown_table(rep)
+    assert "| truth vs reference | [5, 35] s | 0.00 | 0.00 | 25.0 % |" in md
+    alone = markdown_table(build_report(load_flight(logs[0]), [(5.0, 35.0)]))
+    assert "without a truth log the controller's swing cannot be checked" in alone
+
+
+def test_the_report_judges_the_flight_like_the_experiments(tmp_path, logs):
+    """Given the SAT telemetry saying a limit is active from sim time 20 s to the end
+    When reported
+    Then the verdict (gcs_tools.verdict, the experiments' rule) fails for saturation: the
+    fraction is that of the armed SAT samples, named in the table and the JSON; the same
+    flight without it passes."""
+    tlog = tmp_path / "sat.tlog"
+    write_tlog(tlog, sat_from_s=20.0)
+    data = load_flight(tlog, logs[1])
+    rep = build_report(data, [(5.0, 35.0)])
+    t_sat, v_sat = data.dhat["SAT"]
+    assert rep["verdict"]["saturated_fraction"] == pytest.approx(np.mean(v_sat > 0.5))
+    expected = np.mean(t_sat + T_ARM_S >= 20.0)
+    assert rep["verdict"]["saturated_fraction"] == pytest.approx(expected)
+    assert rep["verdict"]["failed"] is True
+    assert rep["verdict"]["reasons"] == [f"saturated {100 * expected:.1f} % of the steps > 5 %"]
+    md = markdown_table(rep)
+    assert "## Verdict" in md and "**FAILED**: saturated" in md
+    write_outputs(rep, data, tmp_path / "out", plots=False)
+    doc = json.loads((tmp_path / "out" / "table.json").read_text())
+    assert doc["verdict"]["failed"] is True and doc["verdict"]["limits"]["max_swing_deg"] == 60
+    ok = build_report(load_flight(*logs), [(5.0, 35.0)])
+    assert ok["verdict"] == {**ok["verdict"], "failed": False, "reasons": [],
+                             "saturated_fraction": 0.0}
+    assert "**ok**" in markdown_table(ok)
 
 
 def test_time_zero_can_be_sim_time_or_given(logs):
