@@ -348,7 +348,7 @@ def test_paper_flight_through_the_processes_matches_the_in_process_flight(stack,
         if isinstance(a, bool):
             assert a == b, k
             continue
-        rel = abs(a - b) / abs(a)
+        rel = abs(a - b) / abs(a) if a else abs(b)  # e.g. swing_excluded_fraction = 0
         worst = max(worst, rel)
         assert rel <= 1e-6, f"{k}: in-process {a!r}, through the processes {b!r}"
     print(f"worst relative metric difference: {worst:.3g}")
