@@ -361,17 +361,23 @@ def _source_metrics(data: FlightData, source: str,
 def report_verdict(data: FlightData, limits: FlightLimits = FlightLimits()) -> dict:
     """The flight's verdict (:func:`gcs_tools.verdict.flight_verdict`) from the truth (else
     the controller's) error and swing over ``limits.window_s``, whatever windows the table
-    shows, and the saturated fraction of the SAT telemetry while armed."""
+    shows, and the saturated fraction of the SAT telemetry while armed. A log with no sample
+    in that window (another scenario, a short test) is not judged: ``failed`` is None."""
     source = "truth" if data.truth_t_s is not None else "controller"
     metrics = _source_metrics(data, source, [limits.window_s])
+    common = {"source": source, "swing_load_checked": data.truth_t_s is not None,
+              "limits": limits.as_dict()}
+    if metrics[f"n_samples_{window_key(limits.window_s)}"] == 0:
+        return {"failed": None, "saturated_fraction": None,
+                "reasons": [f"not judged: no sample in {window_label(limits.window_s)}"],
+                **common}
     err = data.truth_err_m if source == "truth" else data.ctrl_err_m
     metrics["diverged"] = not bool(np.all(np.isfinite(err)))
     if "SAT" in data.dhat and len(data.dhat["SAT"][1]):
         metrics["saturated_fraction"] = float(np.mean(data.dhat["SAT"][1] > 0.5))
     v = flight_verdict(metrics, limits)
-    return {"failed": v.failed, "reasons": list(v.reasons), "source": source,
-            "saturated_fraction": metrics.get("saturated_fraction"),
-            "swing_load_checked": data.truth_t_s is not None, "limits": limits.as_dict()}
+    return {"failed": v.failed, "reasons": list(v.reasons),
+            "saturated_fraction": metrics.get("saturated_fraction"), **common}
 
 
 def build_report(data: FlightData, windows: Sequence[tuple[float, float]], *,
@@ -482,7 +488,12 @@ def markdown_table(report: dict) -> str:
         add("")
         add("## Verdict")
         add("")
-        add(("**FAILED**: " + "; ".join(verdict["reasons"])) if verdict["failed"] else "**ok**")
+        if verdict["failed"] is None:
+            add(f"**{'; '.join(verdict['reasons'])}**")
+        elif verdict["failed"]:
+            add("**FAILED**: " + "; ".join(verdict["reasons"]))
+        else:
+            add("**ok**")
         sat = verdict.get("saturated_fraction")
         add("")
         add(f"Judged on the {verdict['source']} over [{lim['window_s'][0]:g}, "

@@ -237,6 +237,11 @@ def test_the_report_judges_the_flight_like_the_experiments(tmp_path, logs):
     assert ok["verdict"] == {**ok["verdict"], "failed": False, "reasons": [],
                              "saturated_fraction": 0.0}
     assert "**ok**" in markdown_table(ok)
+    # a log with nothing in the verdict's window (another scenario) is not judged at all
+    early = build_report(load_flight(logs[0], t0=40.0), [(-30.0, -5.0)])
+    assert early["verdict"]["failed"] is None
+    assert early["verdict"]["reasons"] == ["not judged: no sample in [5, 35] s"]
+    assert "**not judged: no sample in [5, 35] s**" in markdown_table(early)
 
 
 def test_time_zero_can_be_sim_time_or_given(logs):
