@@ -168,6 +168,7 @@ def twin_truth_metrics(flight: MissionFlight, windows, telemetry_hz: float = 50.
     LOCAL_POSITION_NED + ERR_* (float32, sampled on the sim-time grid of ``telemetry_hz``, what
     paper-flight asks for) interpolated at the truth rows; flight time from the arming."""
     from gcs_tools.report import _total_swing_deg, window_metrics
+    from gcs_tools.verdict import rope_loaded
 
     t = flight.ctrl_t_s
     period = 1.0 / telemetry_hz
@@ -183,6 +184,7 @@ def twin_truth_metrics(flight: MissionFlight, windows, telemetry_hz: float = 50.
     ts = lg.t_s[inside]
     ref_i = np.stack([np.interp(ts, t_ref, ref[:, i]) for i in range(3)], axis=1)
     swing = lg.swing_angles_rad[inside]
-    swing[lg.aux[inside, sl.A_TAUT] < 0.5] = np.nan
+    loaded = rope_loaded(lg.aux[inside])
+    swing[~loaded] = np.nan
     return window_metrics(ts - flight.t_arm_s, ref_i - lg.pos_enu_m[inside], ts - flight.t_arm_s,
-                          _total_swing_deg(swing), windows)
+                          _total_swing_deg(swing), windows, loaded)

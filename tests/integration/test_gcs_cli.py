@@ -1080,6 +1080,7 @@ def test_paper_flight_is_reproducible_and_equals_its_in_process_twin(tmp_path):
     rep = json.loads((first / "table.json").read_text())
     assert rep["flight"]["items_reached"] == rep["flight"]["nav_items"] == 39
     assert rep["flight"]["arm_sim_s"] == 2.0
+    assert not rep["verdict"]["failed"], rep["verdict"]["reasons"]
     for name in ("table.md", "flight.tlog", "truth.bin", "run.json", "error_xyz.png",
                  "fig04_trajectory_3d_strong.png", "fig07_x_error_strong.png"):
         assert (first / name).stat().st_size > 0, name
@@ -1094,9 +1095,14 @@ def test_paper_flight_is_reproducible_and_equals_its_in_process_twin(tmp_path):
     windows = [tuple(w) for w in rep["windows_s"]]
     tw = twin_truth_metrics(twin, windows)
     truth = rep["sources"]["truth"]
+    assert set(truth) == set(tw)
     for key, value in truth.items():
         if key.endswith("_m"):
             assert value == pytest.approx(tw[key], abs=1e-6), key
+        elif key.endswith("_deg"):  # swing: the same rows, angles to float32 rounding
+            assert value == pytest.approx(tw[key], abs=1e-4), key
+        else:  # sample counts, fractions excluded
+            assert value == pytest.approx(tw[key], abs=1e-9), key
     # and these are the figures the README gives (to its 4 decimals)
     for ax, value in _readme_sitl_figures().items():
         assert round(truth[f"mean_abs_err_{ax}_5_35_m"], 4) == value, ax
