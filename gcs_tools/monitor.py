@@ -2,7 +2,7 @@
 
 Shows the flight mode and arming state (HEARTBEAT, PX4 custom_mode), landed state, mission
 progress (MISSION_CURRENT), position and velocity (LOCAL_POSITION_NED, shown in the world
-frame ENU), attitude (ATTITUDE, NED/FRD as sent), the controller internals of qball-autopilot
+frame ENU), attitude (ATTITUDE, converted from NED/FRD to the same ENU/FLU frames), the controller internals of qball-autopilot
 (NAMED_VALUE_FLOAT: ERR_* tracking error = reference - estimate in m, SWG_ALPHA/SWG_BETA swing
 angles, DHAT_* RBF disturbance estimates in m/s^2, WNORM_X the RBF weight norm, SAT
 saturation), motor commands (SERVO_OUTPUT_RAW), the wind the simulator is set to (SIM_WIND_*
@@ -101,9 +101,13 @@ def render(st: VehicleState, *, source: str = "", wind_line: str = "",
     vx, vy, vz = st.vel_enu_m_s
     lines.append(f"position ENU m    x {_f(x)}  y {_f(y)}  z {_f(z)}   "
                  f"velocity m/s {_f(vx, '6.2f')} {_f(vy, '6.2f')} {_f(vz, '6.2f')}")
+    # the same frames as the position: the project's ENU/FLU Euler angles (README
+    # "Conventions"), converted from ATTITUDE's NED/FRD (roll the same, pitch and yaw mirrored)
     r, p, yaw = (math.degrees(a) if math.isfinite(a) else math.nan for a in st.rpy_ned_rad)
+    p = -p
+    yaw = (90.0 - yaw + 180.0) % 360.0 - 180.0 if math.isfinite(yaw) else math.nan
     lines.append(f"attitude deg      roll {_f(r, '6.1f')}  pitch {_f(p, '6.1f')}  "
-                 f"yaw {_f(yaw, '6.1f')} (NED)")
+                 f"yaw {_f(yaw, '6.1f')} (ENU/FLU)")
     n = st.named
     ex, ey, ez = (n.get(k, math.nan) for k in ("ERR_X", "ERR_Y", "ERR_Z"))
     norm = math.sqrt(ex * ex + ey * ey + ez * ez)

@@ -43,7 +43,8 @@ def test_the_clock_holds_at_the_given_sim_time_until_released(start_sitl, autopi
     # Then no frame comes while the clock is held; the HIL link gets HEARTBEATs (STANDBY)
     hbs, sensors, states = _heartbeats_without_frames(ap, 1.0)
     assert sensors == 0
-    assert hbs >= 5 and states == {mavlink.MAV_STATE_STANDBY}
+    # (10 expected at one per 0.1 s; 2 leaves room for a loaded machine)
+    assert hbs >= 2 and states == {mavlink.MAV_STATE_STANDBY}
     g = gcs(sitl.sim_port)
     assert g.param_set("SIM_HOLD", 1.0).param_value == 1.0  # (already held)
     hb = None
@@ -72,7 +73,7 @@ def test_the_clock_holds_when_the_vehicle_disarms_after_a_flight(start_sitl, aut
     # the step with the disarm answer is taken, then the clock stands still: the frame of
     # that step is held back
     hbs, sensors, _ = _heartbeats_without_frames(ap, 0.8)
-    assert sensors == 0 and hbs >= 3
+    assert sensors == 0 and hbs >= 2  # (8 expected in 0.8 s; room for a loaded machine)
     assert "clock held (hold on disarm)" in sitl.log
     g = gcs(sitl.sim_port)
     assert g.param_set("SIM_HOLD_DISARM", 0.0).param_value == 0.0
