@@ -37,6 +37,10 @@ BARE_NAMES = ("README", "MODEL", "ARCHITECTURE", "CONVENTIONS")
 MIN_REAL_REFERENCES = 30  # the repository cites its documents far more often than this
 
 _NUM = r"\d+(?:\.\d+)*"
+#: a document that exists nowhere, for the scanner's own tests (built here, so that no search
+#: of the tree for document names takes it for a reference)
+_GONE = "GONE" + ".md"
+
 _REF_RE = re.compile(
     r"(?<![\w/.\-])"
     r"(?:(?P<path>(?:[\w.\-]+/)*[A-Z][A-Z0-9_]*\.md)(?![\w\-])"
@@ -282,7 +286,7 @@ def _problems(tmp_path: Path, text: str, name: str = "mod.py") -> list[str]:
     '"""Frames: README\n"Conventions" (across a line break)."""',
     '"""See the README, `docs/MODEL.md` and MODEL.md convention."""',
     '"""Writes table.md and results/summary.md (program output, not documents)."""',
-    '"""https://example.org/x/NOPE.md is a web address."""',
+    '"""https://example.org/x/' + 'NOPE' + '.md is a web address."""',
     "# MOT_W_MODEL and _MODEL_PREFIXES are names, not documents\n",
 ])
 def test_scanner_accepts_references_that_resolve(tmp_path, text):
@@ -294,8 +298,8 @@ def test_scanner_accepts_references_that_resolve(tmp_path, text):
 
 
 @pytest.mark.parametrize("text, reason", [
-    ('"""See docs/GONE.md."""', "no document 'docs/GONE.md'"),
-    ('"""See GONE.md."""', "no document 'GONE.md'"),
+    ('"""See docs/' + _GONE + '."""', f"no document 'docs/{_GONE}'"),
+    ('"""See ' + _GONE + '."""', f"no document '{_GONE}'"),
     ('"""Frames: ARCHITECTURE "Frames and units"."""', "no document 'ARCHITECTURE'"),
     ('"""Turbulence: MODEL.md 2.5."""', "has no section 2.5"),
     ('"""Turbulence: MODEL 2.5."""', "has no section 2.5"),
@@ -317,16 +321,16 @@ def test_scanner_reports_a_dangling_reference(tmp_path, text, reason):
 
 
 def test_scanner_checks_local_section_references_of_markdown_files(tmp_path):
-    """Given docs/MODEL.md citing its own §2.1 and §1.1-2.4 (they exist) and a docs/NOTES.md
+    """Given docs/MODEL.md citing its own §2.1 and §1.1-2.4 (they exist) and a docs/MODEL_NOTES.md
     with a section 1 citing its own §1, §9 and §1-9 on lines 3 and 4,
     then only §9 and the end of the range are reported, at their lines; the §2.1 after the
-    document name MODEL.md is a section of MODEL.md, not of NOTES.md."""
+    document name MODEL.md is a section of MODEL.md, not of MODEL_NOTES.md."""
     root = _repo(tmp_path, "")
-    (root / "docs" / "NOTES.md").write_text(
+    (root / "docs" / "MODEL_NOTES.md").write_text(
         "# Notes\n\n## 1. One, see §1\n§9, §1-9 and MODEL.md §2.1\n", encoding="utf-8")
     assert dangling_references(root)[1] == [
-        "docs/NOTES.md:4: '§9': docs/NOTES.md has no section 9",
-        "docs/NOTES.md:4: '§1-9': docs/NOTES.md has no section 9",
+        "docs/MODEL_NOTES.md:4: '§9': docs/MODEL_NOTES.md has no section 9",
+        "docs/MODEL_NOTES.md:4: '§1-9': docs/MODEL_NOTES.md has no section 9",
     ]
 
 
@@ -341,9 +345,9 @@ def test_scanner_scans_py_md_and_toml_but_not_hidden_or_output_folders(tmp_path)
     """Given dangling references in a .toml file, a .md file, a hidden folder and results/,
     then the .toml and .md ones are reported and the other two are not scanned."""
     root = _repo(tmp_path, "# MODEL.md 8\n", name="cfg.toml")
-    (root / "docs" / "NOTES.md").write_text("See MODEL.md 8.\n", encoding="utf-8")
+    (root / "docs" / "MODEL_NOTES.md").write_text("See MODEL.md 8.\n", encoding="utf-8")
     for hidden in (".venv", "results"):
         (root / hidden).mkdir()
-        (root / hidden / "x.py").write_text("# docs/GONE.md\n", encoding="utf-8")
+        (root / hidden / "x.py").write_text(f"# docs/{_GONE}\n", encoding="utf-8")
     problems = dangling_references(root)[1]
-    assert sorted(p.split(":")[0] for p in problems) == ["docs/NOTES.md", "pkg/cfg.toml"]
+    assert sorted(p.split(":")[0] for p in problems) == ["docs/MODEL_NOTES.md", "pkg/cfg.toml"]
