@@ -242,8 +242,8 @@ def test_odd_frames_go_through_pymavlink_and_count_as_before():
                 bad = bytearray(_pack(state, tx))
                 bad[-1] ^= 0x55
                 d = bytes(bad) + _pack(mocap, tx) + _pack(sensor, tx)
-            elif case == 3:  # another message type (HEARTBEAT) between them
-                hb = mavlink.MAVLink_heartbeat_message(6, 8, 0, 0, 4, 3)
+            elif case == 3:  # another message type between them
+                hb = mavlink.MAVLink_system_time_message(1, 2)  # (a HEARTBEAT counts apart)
                 d = _pack(mocap, tx) + _pack(debug, tx) + _pack(hb, tx) + _pack(sensor, tx)
             elif case == 4:  # a truncated last message: the frame does not complete
                 d = _pack(state, tx) + _pack(sensor, tx)[:-5]

@@ -373,7 +373,7 @@ def test_odd_frames_of_the_codec_tests(pair):
             bad[-1] ^= 0x55
             d = bytes(bad) + _pack(mocap) + _pack(sensor)
         elif case == 3:
-            hb = mavlink.MAVLink_heartbeat_message(6, 8, 0, 0, 4, 3)
+            hb = mavlink.MAVLink_system_time_message(1, 2)  # (a HEARTBEAT counts apart)
             d = _pack(mocap) + _pack(debug) + _pack(hb) + _pack(sensor)
         elif case == 4:
             d = _pack(state) + _pack(sensor)[:-5]
