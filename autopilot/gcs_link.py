@@ -620,6 +620,8 @@ class GcsLink:
             return
         self._statustext_id = self._statustext_id % 0xFFFF + 1
         chunks = [raw[i:i + 50] for i in range(0, len(raw), 50)]
+        if len(chunks[-1]) == 50:  # a multiple of 50: an empty chunk terminates the text
+            chunks.append(b"")
         for seq, chunk in enumerate(chunks):
             self._send(self._tx.statustext_encode(severity, chunk, self._statustext_id, seq))
 

@@ -72,8 +72,10 @@ import numpy as np
 import pymap3d
 from pymavlink.dialects.v20 import common as mavlink
 
+from qball_common import mission_limits as limits
+
 __all__ = [
-    "MAX_ITEMS", "ITEM_TIMEOUT_S", "MAX_RETRIES", "ALT_MIN_M", "ALT_MAX_M",
+    "MAX_ITEMS", "ITEM_TIMEOUT_S", "MAX_RETRIES", "ALT_MIN_M", "ALT_MAX_M", "MAX_DISTANCE_M",
     "NAV_COMMANDS", "POSITIONAL_COMMANDS", "NON_POSITIONAL_COMMANDS", "SUPPORTED_COMMANDS",
     "GLOBAL_FRAMES", "RELATIVE_ALT_FRAMES", "AMSL_FRAMES",
     "StoredItem", "MissionStore", "MissionServer",
@@ -83,13 +85,16 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-MAX_ITEMS = 1000  # NO_SPACE above this
+# the mission limits (items, altitude, distance from home, speeds) are the table shared with
+# the ground station's validation: qball_common.mission_limits
+MAX_ITEMS = limits.MAX_ITEMS  # NO_SPACE above this
 ITEM_TIMEOUT_S = 0.25  # wall s: re-request an item that has not arrived
 MAX_RETRIES = 20  # re-requests without progress before the upload is cancelled (PX4: 5 s)
-ALT_MIN_M = -0.01  # altitude limits of positional items, m above home (1 cm below: rounding)
-ALT_MAX_M = 50.0
-SPEED_MAX_M_S = 10.0  # DO_CHANGE_SPEED limit (the range of MPC_XY_VEL_MAX)
-CLIMB_SPEED_MAX_M_S = 5.0  # DO_CHANGE_SPEED climb / descent limit (MPC_Z_VEL_MAX_UP range)
+ALT_MIN_M = limits.ALT_MIN_M  # altitude limits of positional items, m above home
+ALT_MAX_M = limits.ALT_MAX_M
+MAX_DISTANCE_M = limits.MAX_DISTANCE_M  # horizontal distance from home (the origin)
+SPEED_MAX_M_S = limits.SPEED_MAX_M_S  # DO_CHANGE_SPEED limit (the range of MPC_XY_VEL_MAX)
+CLIMB_SPEED_MAX_M_S = limits.CLIMB_SPEED_MAX_M_S  # DO_CHANGE_SPEED climb / descent limit
 _UINT16_MAX = 0xFFFF
 _INT32_MAX = 0x7FFFFFFF
 
@@ -316,7 +321,8 @@ def is_home_item(item: StoredItem, seq: int, origin_alt_m: float) -> bool:
 
 
 def validate_item(item: StoredItem, seq: int, count: int,
-                  origin_alt_m: float = 0.0) -> tuple[int, str]:
+                  origin_alt_m: float = 0.0,
+                  origin_latlon_deg: tuple[float, float] | None = None) -> tuple[int, str]:
     """(MAV_MISSION_RESULT, reason) for one item of a mission of ``count`` items;
     ``MAV_MISSION_ACCEPTED`` and "" when the item can be flown.
 
@@ -325,8 +331,10 @@ def validate_item(item: StoredItem, seq: int, count: int,
     acceptance radius, negative loiter time, speed type / speed out of range, relative speed,
     DO_JUMP target not an item of this mission or the jump itself (param1), repeat count not an
     integer >= -1 (param2)), then for positional items latitude finite and in [-90, 90]
-    (INVALID_PARAM5_X), longitude finite and in [-180, 180] (INVALID_PARAM6_Y), altitude
-    finite and within [ALT_MIN_M, ALT_MAX_M] above home (INVALID_PARAM7).
+    (INVALID_PARAM5_X), longitude finite and in [-180, 180] (INVALID_PARAM6_Y), with
+    ``origin_latlon_deg`` within MAX_DISTANCE_M of home horizontally (INVALID_PARAM5_X),
+    altitude finite and within [ALT_MIN_M, ALT_MAX_M] above home (INVALID_PARAM7). The limits
+    are :mod:`qball_common.mission_limits`, the ground station's too.
     """
     name = _command_name(item.command)
     where = f"item {seq} ({name})"
@@ -380,6 +388,11 @@ def validate_item(item: StoredItem, seq: int, count: int,
     if not (math.isfinite(lon) and abs(lon) <= 180.0):
         return C.MAV_MISSION_INVALID_PARAM6_Y, f"{where}: longitude {lon!r} must be finite, " \
                                                 f"in [-180, 180]"
+    if origin_latlon_deg is not None and not is_home_item(item, seq, origin_alt_m):
+        dist = limits.horizontal_distance_m(origin_latlon_deg[0], origin_latlon_deg[1], lat, lon)
+        if dist > MAX_DISTANCE_M:
+            return C.MAV_MISSION_INVALID_PARAM5_X, f"{where}: {dist:.0f} m from home, more " \
+                                                    f"than {MAX_DISTANCE_M:g} m"
     if not math.isfinite(z):
         return C.MAV_MISSION_INVALID_PARAM7, f"{where}: altitude {z!r} must be finite"
     above = item.alt_above_home_m(origin_alt_m)
@@ -581,7 +594,8 @@ class MissionServer:
                          mavlink.MAV_MISSION_TYPE_MISSION)
             return
         item = StoredItem.from_msg(m)
-        result, reason = validate_item(item, m.seq, up.count, self.origin[2])
+        result, reason = validate_item(item, m.seq, up.count, self.origin[2],
+                                       self.origin[:2])
         if result != mavlink.MAV_MISSION_ACCEPTED:
             self._upload = None
             self.stats["uploads_rejected"] += 1

@@ -69,10 +69,11 @@ from qball_common.signing import SigningConfig, enable_signing
 __all__ = [
     "GcsError", "InputError", "LinkTimeout", "CommandRejected", "MissionRejected", "ParamRejected",
     "Endpoint", "parse_endpoint", "vehicle_endpoint", "sim_endpoint",
-    "Connection", "VehicleState", "px4_mode_name", "result_name", "mission_result_name",
+    "Connection", "VehicleState", "StatustextAssembler", "px4_mode_name", "result_name", "mission_result_name",
     "command_long", "param_set", "param_read", "param_list",
     "upload_mission", "download_mission", "clear_mission", "set_current",
-    "item_to_message", "item_from_message", "read_tlog", "TlogRecord",
+    "item_to_message", "item_from_message", "check_item", "check_items", "read_tlog",
+    "TlogRecord", "MAX_SEQ",
     "request_interval", "GCS_SYSID", "GCS_COMPID",
 ]
 
@@ -253,6 +254,39 @@ class VehicleState:
         return landed_name(self.landed_state)
 
 
+# ------------------------------------------------------------------------------- statustext
+class StatustextAssembler:
+    """Long STATUSTEXTs (MAVLink 2 ``id`` / ``chunk_seq``) put back together.
+
+    ``id`` 0 is a complete text. Otherwise the chunks of one ``id`` (50 characters each,
+    ``chunk_seq`` 0, 1, ...) are joined until a chunk shorter than 50 characters (the
+    terminating one; an empty chunk ends a text that is a multiple of 50 long). A missing middle
+    chunk is shown as ``...``; a text whose terminating chunk never comes is dropped once
+    :attr:`MAX_PENDING` newer texts wait, so the memory stays bounded whatever arrives."""
+
+    CHUNK = 50
+    MAX_PENDING = 4
+
+    def __init__(self):
+        self._pending: dict[int, dict[int, str]] = {}  # id -> chunk_seq -> text
+
+    def add(self, m) -> str | None:
+        """The complete text when ``m`` completes one (None while chunks are missing)."""
+        text = _text(m.text)
+        ident = getattr(m, "id", 0) or 0
+        seq = getattr(m, "chunk_seq", 0) or 0
+        if ident == 0:
+            return text
+        chunks = self._pending.setdefault(ident, {})
+        chunks[seq] = text
+        if len(text) >= self.CHUNK:
+            if len(self._pending) > self.MAX_PENDING:  # drop the oldest unfinished text
+                self._pending.pop(next(iter(self._pending)))
+            return None
+        del self._pending[ident]
+        return "".join(chunks.get(k, "...") for k in range(max(chunks) + 1))
+
+
 # ------------------------------------------------------------------------------- connection
 class Connection:
     """One MAVLink 2 link over UDP to one remote system (a vehicle or the sim endpoint).
@@ -292,6 +326,7 @@ class Connection:
         self.listeners: list[Callable] = []
         self.refused = False  # udpout: the OS reported "connection refused" (nothing listens)
         self._queue: deque = deque()
+        self._chunks = StatustextAssembler()
         self._next_heartbeat = 0.0
         self.remote: tuple[str, int] | None = None
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -558,8 +593,10 @@ class Connection:
             if not st.reached or st.reached[-1] != m.seq:
                 st.reached.append(m.seq)
         elif mid == mavlink.MAVLINK_MSG_ID_STATUSTEXT:
-            st.statustext.append((st.sim_time_s, m.severity, _text(m.text)))
-            st.statustext_count += 1
+            text = self._chunks.add(m)
+            if text is not None:
+                st.statustext.append((st.sim_time_s, m.severity, text))
+                st.statustext_count += 1
         elif mid == mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW:
             st.servo_norm = tuple((v - 1000) / 1000.0 for v in
                                   (m.servo1_raw, m.servo2_raw, m.servo3_raw, m.servo4_raw))
@@ -712,10 +749,52 @@ def param_list(conn: Connection, *, timeout_s: float = 2.0) -> dict[str, float]:
 
 
 # ---------------------------------------------------------------------------------- missions
+MAX_SEQ = 0xFFFF  # mission sequence numbers and counts are uint16 on the wire
+_INT32 = (-2 ** 31, 2 ** 31 - 1)
+_FLOAT32_MAX = 3.4028234663852886e38
+
+
+def check_item(item: MissionItem, seq: int) -> None:
+    """InputError naming the item and the field when ``item`` cannot be packed into a
+    MISSION_ITEM_INT (a value outside int32 / float32 / uint16 / uint8): checked for every
+    item before an upload starts, so that a bad file never fails half-way through."""
+    where = f"item {seq}"
+
+    def bad(name: str, value, rule: str):
+        return InputError(f"{where}: {name} {value!r} cannot be sent: {rule}")
+    for name, value, lo, hi in (("command", item.command, 0, 0xFFFF),
+                                ("frame", item.frame, 0, 0xFF)):
+        if isinstance(value, bool) or not (value == int(value) and lo <= value <= hi):
+            raise bad(name, value, f"must be an integer in {lo}..{hi}")
+    for k, v in enumerate((item.param1, item.param2, item.param3, item.param4), start=1):
+        if math.isfinite(v) and abs(v) > _FLOAT32_MAX:
+            raise bad(f"param{k}", v, "beyond the float32 range")
+    scale = 1e7 if item.frame in _GLOBAL_FRAMES else 1.0
+    for name, v, rule in (("lat_deg", item.lat_deg, "latitude in [-90, 90] deg"),
+                          ("lon_deg", item.lon_deg, "longitude in [-180, 180] deg")):
+        if not math.isfinite(v):
+            raise bad(name, v, "must be finite")
+        x = round(v * scale)
+        if not _INT32[0] <= x <= _INT32[1]:
+            raise bad(name, v, rule if scale != 1.0 else "x/y must fit an int32")
+    if not math.isfinite(item.alt_m) or abs(item.alt_m) > _FLOAT32_MAX:
+        raise bad("alt_m", item.alt_m, "must be a finite float32")
+
+
+def check_items(items: Sequence[MissionItem]) -> None:
+    """:func:`check_item` for every item, and at most MAX_SEQ items (uint16 count)."""
+    if len(items) > MAX_SEQ:
+        raise InputError(f"mission of {len(items)} items cannot be sent: MISSION_COUNT "
+                         f"holds at most {MAX_SEQ}")
+    for seq, item in enumerate(items):
+        check_item(item, seq)
+
+
 def item_to_message(mav, item: MissionItem, seq: int, target_system: int,
                     target_component: int, *, legacy: bool = False):
     """MISSION_ITEM_INT (or legacy MISSION_ITEM) for ``Mission.items[seq]``. Global frames
-    carry lat/lon as degE7 integers; other frames param5/6 as plain integers."""
+    carry lat/lon as degE7 integers; other frames param5/6 as plain integers. The values must
+    fit the wire types (:func:`check_item`)."""
     if item.frame in _GLOBAL_FRAMES:
         x, y = int(round(item.lat_deg * 1e7)), int(round(item.lon_deg * 1e7))
     else:
@@ -763,6 +842,7 @@ def upload_mission(conn: Connection, items: Sequence[MissionItem], *,
     MissionRejected with the MAV_MISSION_RESULT name; LinkTimeout after ``retries`` re-sends
     of the last message without an answer (and, with ``patience_s``, no progress -- no new
     item requested, no final ACK -- for ``patience_s`` wall seconds)."""
+    check_items(items)  # before anything is sent: no struct.error half-way through
     n = len(items)
     st0 = conn.state.statustext_count
     resends = 0
@@ -908,14 +988,16 @@ def clear_mission(conn: Connection, *, timeout_s: float = MISSION_COUNT_TIMEOUT_
 
 
 def set_current(conn: Connection, seq: int, *, timeout_s: float = MISSION_COUNT_TIMEOUT_S,
-                retries: int = MISSION_RETRIES) -> None:
+                retries: int = MISSION_RETRIES) -> str:
     """Make ``seq`` the current item: DO_SET_MISSION_CURRENT (224), or the legacy
     MISSION_SET_CURRENT message when the command is unsupported; confirmed by
-    MISSION_CURRENT."""
+    MISSION_CURRENT. Returns the vehicle's answer ('COMMAND_ACK ACCEPTED', ...)."""
+    if not 0 <= seq <= MAX_SEQ:
+        raise InputError(f"mission item {seq} is not a sequence number (0..{MAX_SEQ})")
     st0 = conn.state.statustext_count
     result = command_long(conn, _ID.MAV_CMD_DO_SET_MISSION_CURRENT, (seq,))
     if result == _ID.MAV_RESULT_ACCEPTED:
-        return
+        return f"COMMAND_ACK {result_name(result)}"
     if result != _ID.MAV_RESULT_UNSUPPORTED:
         raise CommandRejected(f"the vehicle refused to make item {seq} current: "
                               f"{result_name(result)}" + _reason(conn, st0), result)
@@ -923,6 +1005,7 @@ def set_current(conn: Connection, seq: int, *, timeout_s: float = MISSION_COUNT_
     _ask(conn, msg, lambda m: (m.get_msgId() == _ID.MAVLINK_MSG_ID_MISSION_CURRENT
                                and conn.from_target(m) and m.seq == seq),
          timeout_s, retries, f"MISSION_CURRENT {seq}")
+    return f"MISSION_CURRENT {seq} (DO_SET_MISSION_CURRENT unsupported)"
 
 
 # ------------------------------------------------------------------------------------ tlogs

@@ -39,6 +39,7 @@ from typing import Any, Union
 from pymavlink.dialects.v20 import common as mavlink
 
 from gcs_tools.geo import Origin, enu_to_geodetic, geodetic_to_enu
+from qball_common import mission_limits as limits
 
 __all__ = [
     "MissionItem",
@@ -651,13 +652,17 @@ def save_mission(mission: Mission, path: PathLike) -> None:
 
 def validate_mission(
     mission: Mission,
-    max_items: int = 500,
-    alt_min_m: float = -1.0,
-    alt_max_m: float = 100.0,
+    max_items: int = limits.MAX_ITEMS,
+    alt_min_m: float = limits.ALT_MIN_M,
+    alt_max_m: float = limits.ALT_MAX_M,
+    max_distance_m: float = limits.MAX_DISTANCE_M,
 ) -> list[str]:
     """Problems that would make the autopilot reject or misfly the mission ([] if none).
 
-    Altitude limits are metres above home, whatever the item's frame.
+    The default limits are the vehicle's own (:mod:`qball_common.mission_limits`, the table
+    qball-autopilot's mission server checks uploads against), so a mission valid here is
+    accepted there; tighter limits may be passed. Altitude limits are metres above home,
+    whatever the item's frame; the distance limit is horizontal, from home.
     """
     problems: list[str] = []
     n = len(mission.items)
@@ -688,12 +693,20 @@ def validate_mission(
                 problems.append(f"{label}: lat_deg {item.lat_deg!r} is outside [-90, 90]")
             if abs(item.lon_deg) > 180.0:
                 problems.append(f"{label}: lon_deg {item.lon_deg!r} is outside [-180, 180]")
+            elif abs(item.lat_deg) <= 90.0:
+                dist_m = limits.horizontal_distance_m(mission.home.lat_deg,
+                                                      mission.home.lon_deg,
+                                                      item.lat_deg, item.lon_deg)
+                if dist_m > max_distance_m:
+                    problems.append(f"{label}: {dist_m:.0f} m from home, more than "
+                                    f"{max_distance_m:g} m")
             if item.frame in SUPPORTED_FRAMES:
                 above_home_m = (item.alt_m - mission.home.alt_m
                                 if item.frame in AMSL_FRAMES else item.alt_m)
                 if not alt_min_m <= above_home_m <= alt_max_m:
+                    lo_m = 0.0 if -0.05 < alt_min_m < 0.0 else alt_min_m  # rounding slack
                     problems.append(f"{label}: altitude {above_home_m:g} m above home is "
-                                    f"outside [{alt_min_m:g}, {alt_max_m:g}] m")
+                                    f"outside [{lo_m:g}, {alt_max_m:g}] m")
         if item.command == mavlink.MAV_CMD_DO_JUMP:
             target, repeat = item.param1, item.param2
             if not (math.isfinite(target) and target == int(target) and 0 <= target < n):
@@ -705,8 +718,13 @@ def validate_mission(
                 problems.append(f"{label}: repeat count {repeat!r} must be an integer >= -1")
         elif item.command == mavlink.MAV_CMD_DO_CHANGE_SPEED:
             speed = item.param2
-            if not (speed > 0 or speed in (-1.0, -2.0)):
-                problems.append(f"{label}: speed {speed!r} m/s must be > 0 "
+            vmax = (limits.SPEED_MAX_M_S if item.param1 in (0.0, 1.0)
+                    else limits.CLIMB_SPEED_MAX_M_S)
+            if item.param1 not in (0.0, 1.0, 2.0, 3.0):
+                problems.append(f"{label}: speed type {item.param1!r} must be 0 (air), 1 "
+                                f"(ground), 2 (climb) or 3 (descent)")
+            elif not (0 < speed <= vmax or speed in (-1.0, -2.0)):
+                problems.append(f"{label}: speed {speed!r} m/s must be in (0, {vmax:g}] "
                                 f"(or -1 no change, -2 default)")
         elif item.command == mavlink.MAV_CMD_NAV_LOITER_TIME:
             if not item.param1 >= 0:

@@ -27,6 +27,7 @@ from pathlib import Path
 from pymavlink.dialects.v20 import common as mavlink
 
 from gcs_tools.geo import DEFAULT_ORIGIN, Origin
+from qball_common import mission_limits as limits
 from gcs_tools.missionfile import (
     Mission,
     MissionItem,
@@ -111,7 +112,9 @@ def spiral_points(
     """Points equally spaced along a helix, as (t_s since the first point, pos_enu_m).
 
     The helix has constant speed ``speed_m_s``; there are
-    ceil(turns * points_per_turn) segments, both ends included.
+    ceil(turns * points_per_turn) segments, both ends included. More waypoints than a
+    mission may hold (:data:`qball_common.mission_limits.MAX_ITEMS`) are refused
+    (ValueError) before anything is computed.
     """
     _check_positive("spiral_points", radius_m=radius_m, turns=turns, speed_m_s=speed_m_s)
     _check_finite("spiral_points", climb_per_turn_m=climb_per_turn_m,
@@ -121,6 +124,12 @@ def spiral_points(
             or points_per_turn < 1:
         raise ValueError(f"spiral_points: points_per_turn must be an integer >= 1, "
                          f"got {points_per_turn!r}")
+    waypoints = turns * points_per_turn + 1
+    if waypoints > limits.MAX_ITEMS:  # refused before any point is computed
+        raise ValueError(f"spiral_points: {turns:g} turns x {points_per_turn} points per turn "
+                         f"make {math.ceil(waypoints)} waypoints, more than the "
+                         f"{limits.MAX_ITEMS} items a mission may have; use fewer turns or "
+                         f"points per turn")
     segments = max(1, math.ceil(turns * points_per_turn - 1e-9))
     turn_length_m = math.hypot(2.0 * math.pi * radius_m, climb_per_turn_m)
     turn_time_s = turn_length_m / speed_m_s

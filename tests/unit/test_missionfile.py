@@ -453,9 +453,9 @@ def test_a_good_mission_has_no_problems():
          "item 2 (NAV_WAYPOINT): param1 is -inf"),
         (with_item(2, wp(91.0, 8.5456, 2.0)), "lat_deg 91.0 is outside [-90, 90]"),
         (with_item(2, wp(47.3978, 8.5456, 100.5)),
-         "item 2 (NAV_WAYPOINT): altitude 100.5 m above home is outside [-1, 100] m"),
+         "item 2 (NAV_WAYPOINT): altitude 100.5 m above home is outside [0, 50] m"),
         (with_item(2, wp(47.3978, 8.5456, -2.0)),
-         "altitude -2 m above home is outside [-1, 100] m"),
+         "altitude -2 m above home is outside [0, 50] m"),
         (with_item(3, wp(47.3978, 8.5456, 600.0, frame=AMSL)),
          "item 3 (NAV_WAYPOINT): altitude 112 m above home is outside"),
         (with_item(4, MissionItem(JUMP, MISSION_FRAME, 8.0, 1.0, 0, 0, 0, 0, 0)),
@@ -467,7 +467,7 @@ def test_a_good_mission_has_no_problems():
         (with_item(4, MissionItem(JUMP, MISSION_FRAME, 2.0, -3.0, 0, 0, 0, 0, 0)),
          "item 4 (DO_JUMP): repeat count -3.0 must be an integer >= -1"),
         (with_item(1, MissionItem(SPEED, MISSION_FRAME, 1.0, 0.0, -1.0, 0, 0, 0, 0)),
-         "item 1 (DO_CHANGE_SPEED): speed 0.0 m/s must be > 0"),
+         "item 1 (DO_CHANGE_SPEED): speed 0.0 m/s must be in (0, 10]"),
         (with_item(5, MissionItem(mavlink.MAV_CMD_NAV_LOITER_TIME, REL, -5.0, 0, 0, 0,
                                   47.3978, 8.5456, 2.0)),
          "item 5 (NAV_LOITER_TIME): loiter time -5.0 s must be >= 0"),
@@ -486,14 +486,17 @@ def test_validation_reports_each_problem(mission, expected):
 
 
 def test_validation_reports_too_many_items_and_honours_limits():
-    """Given a 501-item mission, and a mission at 2 m with alt_max_m = 1.5
+    """Given a mission one item above the vehicle's limit, and a mission at 2 m with
+    alt_max_m = 1.5
     When validated
     Then the item count and the altitude are reported."""
-    many = Mission([wp(47.3978, 8.5456, 2.0)] * 501, HOME)
-    assert validate_mission(many) == ["mission has 501 items, more than max_items=500"]
-    assert validate_mission(many, max_items=501) == []
+    from qball_common.mission_limits import MAX_ITEMS
+    many = Mission([wp(47.3978, 8.5456, 2.0)] * (MAX_ITEMS + 1), HOME)
+    assert validate_mission(many) == [f"mission has {MAX_ITEMS + 1} items, more than "
+                                      f"max_items={MAX_ITEMS}"]
+    assert validate_mission(many, max_items=MAX_ITEMS + 1) == []
     low_ceiling = validate_mission(good_mission(), alt_max_m=1.5)
-    assert len(low_ceiling) == 3 and all("outside [-1, 1.5] m" in p for p in low_ceiling)
+    assert len(low_ceiling) == 3 and all("outside [0, 1.5] m" in p for p in low_ceiling)
 
 
 # --------------------------------------------------------------------- model and geo

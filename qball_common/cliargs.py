@@ -1,0 +1,175 @@
+"""argparse argument types and the one-line-error parser shared by every console script.
+
+Every console script (qball-sitl, qball-autopilot, qball-gcs, qball-stack, ...) parses its
+command line with these, so that the same kind of value is checked the same way everywhere
+and a bad value is refused while parsing, before anything starts: argparse then prints ONE
+line naming the argument (``qball-autopilot: error: argument --instance: expected an
+instance in 0..253, got '70000' (see --help)``) and exits with code 2 -- never a traceback
+from deep inside (an ``OverflowError`` of a port beyond 65535, a ``ZeroDivisionError`` of a
+rate of 0).
+
+Instances: instance ``I`` uses the ports ``base + I`` of every process and MAVLink system
+id ``1 + I``; system ids are 1..255 and 255 is the ground station's, so ``I`` is at most
+:data:`MAX_INSTANCE` (253) -- which also keeps every ``base + I`` port below 65536.
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+from typing import Callable
+
+__all__ = [
+    "MAX_INSTANCE", "LOG_LEVELS", "MAX_RATE_HZ", "OneLineParser",
+    "port", "listen_port", "instance", "finite_float", "positive_float", "nonneg_float",
+    "positive_int", "nonneg_int", "int_in", "float_in", "seed", "rate_hz", "log_level",
+    "probability", "speed_factor", "host_port", "listen_host_port", "float_list",
+    "check_port_offset",
+]
+
+#: the highest instance: system id 1 + I must stay below the ground station's 255
+MAX_INSTANCE = 253
+#: logging levels a ``--log-level`` takes (any case)
+LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR")
+#: an upper bound for rates in Hz (control / HIL / telemetry): above it a "rate" is a typo
+MAX_RATE_HZ = 100_000.0
+#: seeds are used by numpy's SeedSequence / Generator: any non-negative integer below 2**63
+_SEED_MAX = 2 ** 63 - 1
+
+
+class OneLineParser(argparse.ArgumentParser):
+    """argparse with a one-line error (exit code 2) naming the program and the argument,
+    instead of the usage block followed by the error."""
+
+    def error(self, message: str):  # type: ignore[override]
+        self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
+
+
+def _fail(what: str, text: str):
+    return argparse.ArgumentTypeError(f"expected {what}, got {text!r}")
+
+
+def _int(text: str, what: str) -> int:
+    try:
+        return int(str(text).strip(), 10)
+    except ValueError:
+        raise _fail(what, text) from None
+
+
+def _float(text: str, what: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise _fail(what, text) from None
+    if not math.isfinite(v):
+        raise _fail(what, text)
+    return v
+
+
+# ------------------------------------------------------------------------------ integers
+def int_in(lo: int, hi: int | None = None, what: str | None = None) -> Callable[[str], int]:
+    """An integer in [lo, hi] (no upper bound when ``hi`` is None)."""
+    what = what or (f"an integer in {lo}..{hi}" if hi is not None else f"an integer >= {lo}")
+
+    def parse(text: str) -> int:
+        v = _int(text, what)
+        if v < lo or (hi is not None and v > hi):
+            raise _fail(what, text)
+        return v
+    parse.__name__ = "integer"  # argparse names the type in its own messages
+    return parse
+
+
+positive_int = int_in(1)
+nonneg_int = int_in(0)
+port = int_in(1, 65535, "a UDP port in 1..65535")
+#: a port to listen on: 0 = any free port
+listen_port = int_in(0, 65535, "a UDP port in 0..65535 (0: any free port)")
+instance = int_in(0, MAX_INSTANCE, f"an instance in 0..{MAX_INSTANCE} (system id 1 + I)")
+seed = int_in(0, _SEED_MAX, "a seed: an integer >= 0")
+
+
+def check_port_offset(base: int, inst: int, what: str = "port") -> int:
+    """``base + inst`` as a port, ValueError with a one-line message beyond 65535."""
+    p = base + inst
+    if not 0 < p < 65536:
+        raise ValueError(f"{what} {base} + instance {inst} = {p} is not a UDP port (1..65535)")
+    return p
+
+
+# -------------------------------------------------------------------------------- floats
+def float_in(lo: float = -math.inf, hi: float = math.inf, *, lo_open: bool = False,
+             hi_open: bool = False, what: str | None = None) -> Callable[[str], float]:
+    """A finite number in [lo, hi] (open ends with ``lo_open`` / ``hi_open``)."""
+    if what is None:
+        lo_txt = "" if lo == -math.inf else f"{'>' if lo_open else '>='} {lo:g}"
+        hi_txt = "" if hi == math.inf else f"{'<' if hi_open else '<='} {hi:g}"
+        what = "a number" + (" " + " and ".join(t for t in (lo_txt, hi_txt) if t)
+                             if lo_txt or hi_txt else "")
+
+    def parse(text: str) -> float:
+        v = _float(text, what)
+        if v < lo or v > hi or (lo_open and v == lo) or (hi_open and v == hi):
+            raise _fail(what, text)
+        return v
+    parse.__name__ = "number"
+    return parse
+
+
+finite_float = float_in(what="a finite number")
+positive_float = float_in(0.0, lo_open=True)
+nonneg_float = float_in(0.0)
+probability = float_in(0.0, 1.0, what="a probability in [0, 1]")
+rate_hz = float_in(0.0, MAX_RATE_HZ, lo_open=True,
+                   what=f"a rate in Hz, > 0 and <= {MAX_RATE_HZ:g}")
+
+
+def speed_factor(text: str) -> float:
+    """A sim speed factor: a number > 0 (1 = real time) or 'max' (unpaced: inf)."""
+    if str(text).strip().lower() in ("max", "inf", "unpaced"):
+        return math.inf
+    v = float_in(0.0, lo_open=True, what="a number > 0 or 'max'")(text)
+    return v
+
+
+def float_list(n_min: int, n_max: int, what: str) -> Callable[[str], tuple[float, ...]]:
+    """``n_min`` .. ``n_max`` comma-separated finite numbers."""
+    def parse(text: str) -> tuple[float, ...]:
+        try:
+            parts = tuple(float(p) for p in str(text).split(","))
+        except ValueError:
+            parts = ()
+        if not n_min <= len(parts) <= n_max or not all(math.isfinite(p) for p in parts):
+            raise _fail(what, text)
+        return parts
+    parse.__name__ = "list"
+    return parse
+
+
+# -------------------------------------------------------------------------------- others
+def log_level(text: str) -> str:
+    """A logging level name, any case -> the upper-case name logging takes."""
+    name = str(text).strip().upper()
+    if name not in LOG_LEVELS or not isinstance(logging.getLevelName(name), int):
+        raise _fail(f"a log level ({', '.join(LOG_LEVELS)})", text)
+    return name
+
+
+def _host_port(text: str, lo_port: int) -> tuple[str, int]:
+    what = f"HOST:PORT with a port in {lo_port}..65535"
+    host, sep, port_text = str(text).strip().rpartition(":")
+    if not sep or not port_text.isdigit() or not lo_port <= int(port_text) <= 65535:
+        raise _fail(what, text)
+    if any(c.isspace() for c in host):
+        raise _fail(what, text)
+    return host or "127.0.0.1", int(port_text)
+
+
+def host_port(text: str) -> tuple[str, int]:
+    """``HOST:PORT`` (an empty HOST is 127.0.0.1) with a port in 1..65535."""
+    return _host_port(text, 1)
+
+
+def listen_host_port(text: str) -> tuple[str, int]:
+    """``HOST:PORT`` to listen on; port 0 = any free port."""
+    return _host_port(text, 0)
