@@ -18,9 +18,13 @@ from __future__ import annotations
 import argparse
 import logging
 import math
+import os
 import sys
 import time
 from pathlib import Path
+
+from qball_common import cliargs as ca
+from qball_common import mission_limits
 
 PROG = "qball-gcs"
 
@@ -30,14 +34,19 @@ _EPILOG_LINK = ("Connection: --connect udpin:HOST:PORT listens where the autopil
                 "holds 14550).")
 
 
-class _Parser(argparse.ArgumentParser):
-    """argparse with a one-line error (exit code 2) naming the command."""
-
-    def error(self, message: str):  # type: ignore[override]
-        self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
+_Parser = ca.OneLineParser  # one-line errors (exit code 2) naming the command
 
 
 # ------------------------------------------------------------------------------ arg types
+# the shared argument types (one module for every console script): qball_common.cliargs
+_finite = ca.finite_float
+_nonneg = ca.nonneg_float
+_positive = ca.positive_float
+_positive_int = ca.positive_int
+_nonneg_int = ca.nonneg_int
+_floats = ca.float_list
+
+
 def _endpoint(text: str):
     from gcs_tools.mavclient import parse_endpoint
     try:
@@ -46,65 +55,17 @@ def _endpoint(text: str):
         raise argparse.ArgumentTypeError(str(exc)) from None
 
 
-def _number(text: str, *, lo: float = -math.inf, lo_open: bool = False,
-            what: str = "a number") -> float:
+def _mode_name(text: str) -> str:
+    from gcs_tools.fly import mode_from_name
     try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}") from None
-    if not math.isfinite(v) or v < lo or (lo_open and v == lo):
-        raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}")
-    return v
-
-
-def _finite(text: str) -> float:
-    return _number(text, what="a finite number")
-
-
-def _nonneg(text: str) -> float:
-    return _number(text, lo=0.0, what="a number >= 0")
-
-
-def _positive(text: str) -> float:
-    return _number(text, lo=0.0, lo_open=True, what="a number > 0")
-
-
-def _positive_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}")
-    return v
-
-
-def _nonneg_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}") from None
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}")
-    return v
-
-
-def _floats(n_min: int, n_max: int, what: str):
-    def parse(text: str) -> tuple[float, ...]:
-        try:
-            parts = tuple(float(p) for p in text.split(","))
-        except ValueError:
-            parts = ()
-        if not n_min <= len(parts) <= n_max or not all(math.isfinite(p) for p in parts):
-            raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}")
-        return parts
-    return parse
+        return mode_from_name(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 def _speed_factor(text: str) -> str:
-    if text.strip().lower() == "max":
-        return "max"
-    return f"{_positive(text):g}"
+    v = ca.speed_factor(text)
+    return "max" if math.isinf(v) else f"{v:g}"
 
 
 def _windows(text: str):
@@ -128,6 +89,53 @@ def _gust_at(text: str):
 
 
 # --------------------------------------------------------------------------------- parser
+def _wait_options(p, what: str, default_s: float) -> None:
+    p.add_argument("--no-wait", dest="wait", action="store_false",
+                   help=f"return after the vehicle's answer instead of waiting {what}")
+    p.add_argument("--wait-timeout", type=_positive, default=None, metavar="S",
+                   help=f"sim seconds to wait {what} (default {default_s:g})")
+
+
+#: operator commands: (name, help, what the command waits for, default sim seconds)
+_OPERATOR = (
+    ("arm", "arm the motors (the vehicle's preflight checks may refuse)",
+     "until the vehicle reports armed", 5.0),
+    ("disarm", "disarm the motors (on the ground; --force also in the air)",
+     "until the vehicle reports disarmed", 5.0),
+    ("takeoff", "take off to ALT m above home (arm it first)",
+     "until the vehicle is at the altitude", 60.0),
+    ("land", "land where it is (it disarms after touchdown)",
+     "until touchdown and disarm", 90.0),
+    ("rtl", "return to launch: climb, fly home, land", "until the vehicle is in AUTO.RTL", 5.0),
+    ("hold", "hold the position (PX4 Hold, AUTO.LOITER)",
+     "until the vehicle is in AUTO.LOITER", 5.0),
+    ("mode", "switch to a PX4 flight mode", "until the vehicle reports the mode", 5.0),
+)
+
+
+def _operator_parsers(sub, link, quiet) -> None:
+    from gcs_tools.fly import PX4_MODES
+    for name, text, what, default_s in _OPERATOR:
+        p = sub.add_parser(name, parents=[link, quiet], help=text,
+                           description=f"{text[0].upper()}{text[1:]}. Prints the vehicle's "
+                                       f"COMMAND_ACK result (and its STATUSTEXT reason when it "
+                                       f"refuses: exit 1), then waits {what} (sim time).",
+                           epilog=_EPILOG_LINK)
+        if name == "disarm":
+            p.add_argument("--force", action="store_true",
+                           help="disarm even in the air (param2 21196): the vehicle falls")
+        elif name == "takeoff":
+            p.add_argument("alt", type=ca.float_in(0.0, mission_limits.ALT_MAX_M,
+                                                  lo_open=True),
+                           metavar="ALT", help=f"metres above home, in (0, "
+                                               f"{mission_limits.ALT_MAX_M:g}]")
+        elif name == "mode":
+            p.add_argument("mode", type=_mode_name, metavar="NAME",
+                           help=f"one of {', '.join(PX4_MODES)} (any case; HOLD, RTL, LAND, "
+                                f"MISSION, POSITION also work)")
+        _wait_options(p, what, default_s)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog=PROG, description=(
         "Ground station of the QBall2 + payload SITL flight stack: mission files and the "
@@ -140,11 +148,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     link = _Parser(add_help=False)
     g = link.add_argument_group("vehicle link")
-    g.add_argument("--instance", type=_nonneg_int, default=0, metavar="I",
+    g.add_argument("--instance", type=ca.instance, default=0, metavar="I",
                    help="vehicle instance: default ports offset by I (default 0)")
     g.add_argument("--connect", type=_endpoint, default=None, metavar="ENDPOINT",
                    help="udpin:HOST:PORT or udpout:HOST:PORT (default udpin:127.0.0.1:14550+I)")
-    g.add_argument("--sysid", type=_positive_int, default=None, metavar="N",
+    g.add_argument("--sysid", type=ca.int_in(1, 255), default=None, metavar="N",
                    help="only talk to this system id (default: the first vehicle heard)")
     g.add_argument("--timeout", type=_positive, default=5.0, metavar="S",
                    help="wall seconds to wait for the vehicle's HEARTBEAT (default 5)")
@@ -154,7 +162,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     simlink = _Parser(add_help=False)
     g = simlink.add_argument_group("simulator link")
-    g.add_argument("--instance", type=_nonneg_int, default=0, metavar="I",
+    g.add_argument("--instance", type=ca.instance, default=0, metavar="I",
                    help="simulator instance: sim-control port 14560+I (default 0)")
     g.add_argument("--sim", type=_endpoint, default=None, metavar="ENDPOINT",
                    help="the sim-control endpoint (default udpout:127.0.0.1:14560+I)")
@@ -208,6 +216,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--spline", action="store_true", help="NAV_SPLINE_WAYPOINT items")
     p.add_argument("--no-takeoff", action="store_true", help="no NAV_TAKEOFF item")
     p.add_argument("--no-land", action="store_true", help="no NAV_LAND item")
+    p.add_argument("--force", action="store_true",
+                   help="write the file even when the vehicle would reject the mission "
+                        f"({mission_limits.describe()})")
 
     p = msub.add_parser("show", help="print a mission file as a table",
                         description="Print the items of a mission file with their world "
@@ -220,9 +231,15 @@ def build_parser() -> argparse.ArgumentParser:
                                     "supports. Exit 0 when valid, 1 listing the problems, 2 "
                                     "when the file cannot be read.")
     p.add_argument("file", type=Path, metavar="FILE")
-    p.add_argument("--max-items", type=_positive_int, default=500, metavar="N")
-    p.add_argument("--alt-max", type=_finite, default=100.0, metavar="M",
-                   help="highest altitude above home, m (default 100)")
+    p.add_argument("--max-items", type=_positive_int, default=mission_limits.MAX_ITEMS,
+                   metavar="N", help=f"most items allowed (default {mission_limits.MAX_ITEMS}, "
+                                     f"the vehicle's limit)")
+    p.add_argument("--alt-max", type=_finite, default=mission_limits.ALT_MAX_M, metavar="M",
+                   help=f"highest altitude above home, m (default "
+                        f"{mission_limits.ALT_MAX_M:g}, the vehicle's limit)")
+    p.add_argument("--max-distance", type=_positive, default=mission_limits.MAX_DISTANCE_M,
+                   metavar="M", help=f"farthest horizontal distance from home, m (default "
+                                     f"{mission_limits.MAX_DISTANCE_M:g}, the vehicle's limit)")
 
     p = msub.add_parser("upload", parents=[link, quiet], help="upload a mission file",
                         description="Upload a mission to the vehicle (MISSION_COUNT, "
@@ -250,7 +267,9 @@ def build_parser() -> argparse.ArgumentParser:
                         description="DO_SET_MISSION_CURRENT (or MISSION_SET_CURRENT); SEQ is "
                                     "the item index (0 = the first item; home is not an item).",
                         epilog=_EPILOG_LINK)
-    p.add_argument("seq", type=_nonneg_int, metavar="SEQ")
+    p.add_argument("seq", type=ca.int_in(0, mission_limits.MAX_ITEMS - 1), metavar="SEQ",
+                   help="index of the item to fly next")
+    _wait_options(p, "until MISSION_CURRENT reports the item", 5.0)
 
     # --- fly -------------------------------------------------------------------------------
     p = sub.add_parser("fly", parents=[link, quiet], help="fly a mission",
@@ -279,6 +298,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="stay in the air (hold) after the mission instead of landing")
     p.add_argument("--force", action="store_true",
                    help="fly even when the local validation finds problems")
+    p.add_argument("--on-interrupt", choices=("land", "hold"), default="land",
+                   help="what Ctrl-C does to a vehicle in the air: land it (default) or hold "
+                        "its position; on the ground an armed vehicle is disarmed")
+
+    # --- operator commands --------------------------------------------------------------------
+    _operator_parsers(sub, link, quiet)
 
     # --- wind ------------------------------------------------------------------------------
     pw = sub.add_parser("wind", help="wind and gusts in the simulator",
@@ -415,7 +440,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="simulation speed: 'max' (unpaced, default) or a factor of real time")
     p.add_argument("--free-ports", action="store_true",
                    help="run on free loopback ports instead of instance I's default ports")
-    p.add_argument("--instance", type=_nonneg_int, default=0, metavar="I",
+    p.add_argument("--instance", type=ca.instance, default=0, metavar="I",
                    help="instance (ports + I, system id 1 + I; default 0)")
     p.add_argument("--mission", type=Path, default=None, metavar="FILE",
                    help="mission to fly (default missions/paper_spiral.plan)")
@@ -567,8 +592,9 @@ def cmd_mission(args) -> int:
             print(_format_items(mission))
             problems = validate_mission(mission)
             print("valid" if not problems else "problems:\n  " + "\n  ".join(problems))
-            return 0
-        problems = validate_mission(mission, max_items=args.max_items, alt_max_m=args.alt_max)
+            return 0 if not problems else 1
+        problems = validate_mission(mission, max_items=args.max_items, alt_max_m=args.alt_max,
+                                    max_distance_m=args.max_distance)
         if problems:
             print(f"{args.file}: {len(problems)} problem(s):", file=sys.stderr)
             for p in problems:
@@ -583,6 +609,7 @@ def cmd_mission(args) -> int:
             raise mc.InputError(f"{args.file} is not valid ({'; '.join(problems[:3])}"
                                 f"{'; ...' if len(problems) > 3 else ''}); fix it or use "
                                 f"--force")
+        mc.check_items(mission.items)  # what cannot be packed fails here, before connecting
         conn = _vehicle(args)
         with conn:
             bar = _TransferProgress("upload", args.quiet)
@@ -623,9 +650,18 @@ def cmd_mission(args) -> int:
             _say(args, f"cleared the mission of system {conn.target_system}")
         return 0
     if action == "set-current":
+        from gcs_tools.fly import wait_until
         with _vehicle(args) as conn:
-            mc.set_current(conn, args.seq)
-            _say(args, f"item {args.seq} is current on system {conn.target_system}")
+            how = mc.set_current(conn, args.seq)
+            _say(args, f"set-current {args.seq}: {how}")
+            if args.wait:
+                st = conn.state
+                wait_until(conn, lambda: st.mission_seq == args.seq,
+                           args.wait_timeout or 5.0, f"MISSION_CURRENT {args.seq}")
+                _say(args, f"item {args.seq} is current on system {conn.target_system} "
+                           f"(MISSION_CURRENT {st.mission_seq}"
+                           + (f" of {st.mission_total}" if st.mission_total is not None
+                              and st.mission_total != 0xFFFF else "") + ")")
         return 0
     raise AssertionError(action)
 
@@ -656,7 +692,7 @@ def _vehicle_home(conn):
 def _mission_spiral(args) -> int:
     from gcs_tools.geo import DEFAULT_ORIGIN, Origin
     from gcs_tools.mavclient import InputError
-    from gcs_tools.missionfile import MissionFileError, save_mission
+    from gcs_tools.missionfile import MissionFileError, save_mission, validate_mission
     from gcs_tools.spiral import spiral_mission
 
     origin = DEFAULT_ORIGIN
@@ -674,10 +710,21 @@ def _mission_spiral(args) -> int:
             start_angle_rad=math.radians(args.start_angle),
             clockwise=not args.counter_clockwise, origin=origin,
             takeoff=not args.no_takeoff, land=not args.no_land, spline=args.spline)
+    except ValueError as exc:
+        raise InputError(str(exc).removeprefix("spiral_points: ")) from None
+    problems = validate_mission(mission)
+    if problems and not args.force:
+        raise InputError(f"the vehicle would reject this mission ({'; '.join(problems[:2])}"
+                         f"{'; ...' if len(problems) > 2 else ''}): change the options, or "
+                         f"--force to write it anyway")
+    try:
         save_mission(mission, args.output)
     except (ValueError, MissionFileError) as exc:
         raise InputError(str(exc)) from None
-    print(f"wrote {args.output}: {_mission_summary(mission)} at {args.speed:.4f} m/s")
+    for p in problems:
+        print(f"{PROG}: warning: {p}", file=sys.stderr)
+    print(f"wrote {args.output}: {_mission_summary(mission)} at {args.speed:.4f} m/s"
+          + (f" ({len(problems)} problem(s): the vehicle will reject it)" if problems else ""))
     return 0
 
 
@@ -693,6 +740,8 @@ def cmd_fly(args) -> int:
         if problems and not args.force:
             raise InputError(f"{args.mission} is not valid ({'; '.join(problems[:3])}); "
                              f"fix it or use --force")
+        from gcs_tools.mavclient import check_items
+        check_items(mission.items)
     opts = FlyOptions(takeoff_alt_m=args.takeoff_alt, mission_timeout_s=args.mission_timeout,
                       arm_timeout_s=args.arm_timeout, land=not args.no_land, start=args.start)
     with _vehicle(args) as conn:
@@ -700,8 +749,34 @@ def cmd_fly(args) -> int:
         console = Console(quiet=args.quiet)
         console.line(f"connected to system {st.sysid} on {conn.endpoint}: mode {st.mode}, "
                      f"{'armed' if st.armed else 'disarmed'}")
-        fly(conn, mission, opts, console)
+        try:
+            fly(conn, mission, opts, console)
+        except KeyboardInterrupt:
+            return _fly_interrupted(conn, console, hold=args.on_interrupt == "hold")
     return 0
+
+
+def _fly_interrupted(conn, console, *, hold: bool) -> int:
+    """Ctrl-C during ``fly``: leave the vehicle in a safe, stated state (landing, holding, or
+    disarmed), say so and what to do next; exit code 130. A second Ctrl-C gives up at once."""
+    from gcs_tools.fly import make_safe
+    from gcs_tools.mavclient import GcsError
+    console.close_bar()
+    print(f"{PROG}: interrupted; making the vehicle safe ({'hold' if hold else 'land'} if "
+          f"airborne)", file=sys.stderr, flush=True)
+    try:
+        outcome = make_safe(conn, console, hold=hold)
+    except KeyboardInterrupt:
+        st = conn.state
+        outcome = (f"interrupted again: the vehicle was left as it was (mode {st.mode}, "
+                   f"{'armed' if st.armed else 'disarmed'}); 'qball-gcs land' or "
+                   f"'qball-gcs hold' to command it")
+    except GcsError as exc:
+        st = conn.state
+        outcome = (f"could not make the vehicle safe ({exc}); it was left in mode {st.mode}, "
+                   f"{'armed' if st.armed else 'disarmed'}: 'qball-gcs land' to land it")
+    print(f"{PROG}: {outcome}", file=sys.stderr, flush=True)
+    return 130
 
 
 def cmd_wind(args) -> int:
@@ -834,6 +909,9 @@ def cmd_signing(args) -> int:
                                       load_key, write_key_file)
     try:
         if args.signing_command == "keygen":
+            if not args.force and os.path.lexists(args.file):
+                raise InputError(f"signing key file {args.file}: exists; --force replaces it "
+                                 f"(every vehicle with the old key then needs the new one)")
             key = write_key_file(args.file, overwrite=args.force)
             print(f"wrote {args.file} (key {key_fingerprint(key)}, mode 0600)")
             return 0
@@ -846,8 +924,19 @@ def cmd_signing(args) -> int:
     return 0
 
 
+def cmd_operator(args) -> int:
+    from gcs_tools.fly import Console, operator_command
+    with _vehicle(args) as conn:
+        console = Console(quiet=args.quiet, bar=False)
+        operator_command(conn, args.command, console, alt_m=getattr(args, "alt", None),
+                         mode=getattr(args, "mode", None), force=getattr(args, "force", False),
+                         wait=args.wait, timeout_s=args.wait_timeout)
+    return 0
+
+
 _COMMANDS = {"mission": cmd_mission, "fly": cmd_fly, "wind": cmd_wind, "signing": cmd_signing,
              "monitor": cmd_monitor, "report": cmd_report, "paper-flight": cmd_paper_flight}
+_COMMANDS.update({name: cmd_operator for name, *_ in _OPERATOR})
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -858,7 +947,7 @@ def main(argv: list[str] | None = None) -> int:
         return exc.code if isinstance(exc.code, int) else 2
     if args.command is None:
         parser.print_usage(sys.stderr)
-        _err("a command is required (mission, fly, wind, monitor, report, paper-flight, signing)")
+        _err(f"a command is required ({', '.join(sorted(_COMMANDS))})")
         return 2
     for attr, group in (("mission_command", "mission"), ("wind_command", "wind"),
                         ("signing_command", "signing")):

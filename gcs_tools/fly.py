@@ -29,7 +29,8 @@ from gcs_tools.missionfile import (Mission, MissionItem, command_name, item_posi
 
 __all__ = ["FlyOptions", "FlightResult", "Console", "wait_until", "wait_sim", "arm",
            "takeoff", "start_mission", "follow_mission", "land_and_disarm", "fly",
-           "estimate_duration_s"]
+           "estimate_duration_s", "PX4_MODES", "mode_from_name", "operator_command",
+           "make_safe"]
 
 _ARM = mavlink.MAV_CMD_COMPONENT_ARM_DISARM
 _AUTO_MISSION = "AUTO.MISSION"
@@ -360,8 +361,9 @@ def fly(conn: Connection, mission: Mission | None, opts: FlyOptions, console: Co
         raise GcsError("the mission is empty: nothing to fly")
     result = FlightResult(n_items=len(items))
     if st.armed:
-        raise GcsError("the vehicle is already armed: land and disarm it first (or fly the "
-                       "mission from the ground)")
+        raise GcsError(f"the vehicle is already armed ({st.mode}, {st.landed.lower()}): "
+                       f"'qball-gcs land' lands it (then it disarms), 'qball-gcs disarm' "
+                       f"disarms it on the ground; then fly again")
     result.arm_time_s = arm(conn, opts, console)
     if on_armed is not None:
         on_armed(result.arm_time_s)
@@ -383,3 +385,123 @@ def fly(conn: Connection, mission: Mission | None, opts: FlyOptions, console: Co
                      and len(items) - 1 in result.reached)
     land_and_disarm(conn, opts, console, result, mission_lands)
     return result
+
+
+# ------------------------------------------------------------------------- operator commands
+#: The PX4 mode names qball-autopilot supports (``qball-gcs mode NAME``), as (main, sub) of
+#: PX4's custom_mode; HOLD and the short names are aliases.
+PX4_MODES = {"POSCTL": (3, 0), "AUTO.LOITER": (4, 3), "AUTO.TAKEOFF": (4, 2),
+             "AUTO.MISSION": (4, 4), "AUTO.RTL": (4, 5), "AUTO.LAND": (4, 6),
+             "OFFBOARD": (6, 0)}
+_MODE_ALIASES = {"POSITION": "POSCTL", "HOLD": "AUTO.LOITER", "LOITER": "AUTO.LOITER",
+                 "TAKEOFF": "AUTO.TAKEOFF", "MISSION": "AUTO.MISSION", "RTL": "AUTO.RTL",
+                 "LAND": "AUTO.LAND"}
+
+
+def mode_from_name(text: str) -> str:
+    """The canonical PX4 mode name of ``text`` (any case, aliases accepted); ValueError."""
+    name = str(text).strip().upper()
+    name = _MODE_ALIASES.get(name, name)
+    if name not in PX4_MODES:
+        raise ValueError(f"unknown mode {text!r}; choose from {', '.join(PX4_MODES)} (or "
+                         f"{', '.join(_MODE_ALIASES)})")
+    return name
+
+
+def _send(conn: Connection, command: int, params: Sequence[float], what: str,
+          console: Console) -> None:
+    """COMMAND_LONG; prints the vehicle's answer; CommandRejected (with the STATUSTEXT
+    reason) unless ACCEPTED."""
+    st0 = conn.state.statustext_count
+    r = command_long(conn, command, params)
+    if r != mavlink.MAV_RESULT_ACCEPTED:
+        raise CommandRejected(f"{what}: the vehicle answered {_refusal(conn, st0, r)}", r)
+    conn.drain(0.05)
+    texts = conn.statustexts_since(st0)
+    console.line(f"{what}: {result_name(r)}" + (f" ({texts[-1]})" if texts else ""))
+
+
+def _mode_params(name: str) -> tuple[float, ...]:
+    main, sub = PX4_MODES[name]
+    # NaN in param4..7: the PX4 reading of DO_SET_MODE also for sub-mode 0 (POSCTL, OFFBOARD)
+    return (float(mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), float(main), float(sub),
+            math.nan, math.nan, math.nan, math.nan)
+
+
+def operator_command(conn: Connection, action: str, console: Console, *,
+                     alt_m: float | None = None, mode: str | None = None, force: bool = False,
+                     wait: bool = True, timeout_s: float | None = None,
+                     opts: FlyOptions | None = None) -> None:
+    """One operator command (``arm``, ``disarm``, ``takeoff``, ``land``, ``rtl``, ``hold``,
+    ``mode``): sends it, prints the COMMAND_ACK result (CommandRejected with the vehicle's
+    STATUSTEXT reason on a refusal) and, with ``wait``, waits in sim time (at most
+    ``timeout_s``) for the state it asked for: armed / disarmed, the take-off altitude, the
+    touchdown and disarm, the mode."""
+    opts = opts or FlyOptions()
+    st = conn.state
+    if action == "arm":
+        _send(conn, _ARM, (1.0,), "arm", console)
+        target, cond = "armed", lambda: st.armed
+        default_s = 5.0
+    elif action == "disarm":
+        _send(conn, _ARM, (0.0, 21196.0 if force else 0.0), "disarm" + (" (forced)" if force
+                                                                         else ""), console)
+        target, cond = "disarmed", lambda: not st.armed
+        default_s = 5.0
+    elif action == "takeoff":
+        assert alt_m is not None
+        _send(conn, mavlink.MAV_CMD_NAV_TAKEOFF, (0, 0, 0, math.nan, math.nan, math.nan, alt_m),
+              f"takeoff to {alt_m:g} m", console)
+        target = f"{alt_m:g} m above home"
+        cond = lambda: (st.relative_alt_m >= alt_m - 0.1  # noqa: E731
+                        or st.pos_enu_m[2] >= alt_m - 0.1)
+        default_s = opts.takeoff_timeout_s
+    elif action == "land":
+        _send(conn, mavlink.MAV_CMD_NAV_LAND, (0, 0, 0, math.nan, math.nan, math.nan, math.nan),
+              "land", console)
+        target, cond = "touchdown and disarm", lambda: not st.armed
+        default_s = opts.land_timeout_s
+    elif action == "rtl":
+        _send(conn, mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH, (), "rtl", console)
+        target, cond = "mode AUTO.RTL", lambda: st.mode in ("AUTO.RTL", "AUTO.LAND") \
+            or not st.armed
+        default_s = 5.0
+    elif action in ("hold", "mode"):
+        name = "AUTO.LOITER" if action == "hold" else mode_from_name(mode or "")
+        _send(conn, mavlink.MAV_CMD_DO_SET_MODE, _mode_params(name), f"mode {name}", console)
+        target, cond = f"mode {name}", lambda: st.mode == name
+        default_s = 5.0
+    else:
+        raise ValueError(action)
+    if not wait:
+        return
+    wait_until(conn, cond, default_s if timeout_s is None else timeout_s, target, opts)
+    console.line(f"{target} at {_fmt_t(conn)} (mode {st.mode}, "
+                 f"{'armed' if st.armed else 'disarmed'}, {st.landed.lower()})")
+
+
+def make_safe(conn: Connection, console: Console, *, hold: bool = False) -> str:
+    """After an interrupted flight: leave the vehicle in a safe, stated state and return the
+    line that says so (and what to do next). In the air it lands (or holds, ``hold``); armed
+    on the ground it disarms; disarmed it is left alone."""
+    st = conn.state
+    conn.drain(0.1)  # the latest HEARTBEAT / EXTENDED_SYS_STATE
+    airborne = st.landed != "ON_GROUND" or st.relative_alt_m > 0.1
+    if not st.armed:
+        return "the vehicle is disarmed; nothing to do"
+    if not airborne:
+        _send(conn, _ARM, (0.0,), "disarm", console)
+        return "the vehicle was armed on the ground and is now disarming"
+    if st.mode in _LANDING_MODES and not hold:
+        return (f"the vehicle is already in {st.mode}; 'qball-gcs disarm' after touchdown if "
+                f"it stays armed")
+    if hold:
+        _send(conn, mavlink.MAV_CMD_DO_SET_MODE, _mode_params("AUTO.LOITER"),
+              "mode AUTO.LOITER", console)
+        return ("the vehicle is holding its position in the air (AUTO.LOITER): 'qball-gcs "
+                "land' to land it, 'qball-gcs rtl' to bring it home, 'qball-gcs fly' does "
+                "not start from the air")
+    _send(conn, mavlink.MAV_CMD_NAV_LAND, (0, 0, 0, math.nan, math.nan, math.nan, math.nan),
+          "land", console)
+    return ("the vehicle is landing (AUTO.LAND) and disarms after touchdown; 'qball-gcs "
+            "disarm' if it stays armed on the ground")
