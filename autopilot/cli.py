@@ -2,85 +2,95 @@
 from __future__ import annotations
 
 import argparse
+import errno
 import logging
 import signal
 import sys
 import threading
 
-
-def _hostport(text: str) -> tuple[str, int]:
-    host, sep, port = text.rpartition(":")
-    if not sep or not port.isdigit() or not (0 < int(port) < 65536):
-        raise argparse.ArgumentTypeError(f"expected HOST:PORT, got {text!r}")
-    return host or "127.0.0.1", int(port)
+from qball_common import cliargs as ca
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+    p = ca.OneLineParser(
         prog="qball-autopilot",
         description="QBall2 flight stack: estimator, Bks/Adp/RBF-IBKS cascade, commander, "
                     "MAVLink GCS link; flies qball-sitl over the MAVLink HIL link in lockstep.")
-    p.add_argument("--instance", type=int, default=0,
+    p.add_argument("--instance", type=ca.instance, default=0, metavar="I",
                    help="instance i: SITL port 4560+i, GCS output 14550+i, GCS port 18570+i, "
                         "system id 1+i (default 0)")
-    p.add_argument("--sitl", type=_hostport, default=None,
+    p.add_argument("--sitl", type=ca.host_port, default=None, metavar="HOST:PORT",
                    help="HIL endpoint of qball-sitl (default 127.0.0.1:4560+i)")
-    p.add_argument("--gcs-port", type=int, default=None,
+    p.add_argument("--gcs-port", type=ca.port, default=None, metavar="PORT",
                    help="local UDP port of the GCS link (default 18570+i)")
-    p.add_argument("--out", type=_hostport, action="append", default=None,
+    p.add_argument("--out", type=ca.host_port, action="append", default=None,
+                   metavar="HOST:PORT",
                    help="send GCS telemetry to HOST:PORT (repeatable; default 127.0.0.1:14550+i; "
                         "add 127.0.0.1:14540+i for MAVSDK)")
-    p.add_argument("--bind", default="127.0.0.1", help="local address (default 127.0.0.1)")
-    p.add_argument("--controller", choices=("bks", "adp", "rbf"), default="rbf")
-    p.add_argument("--hil-rate", type=float, default=250.0, help="HIL/control rate, Hz (default 250)")
-    p.add_argument("--speed", default="1", help="sim speed factor of the SITL (informational: "
-                   "scales nothing in control; the GCS-loss timeout runs on the wall clock)")
+    p.add_argument("--bind", type=ca.local_address, default="127.0.0.1", metavar="ADDR",
+                   help="local address (default 127.0.0.1)")
+    p.add_argument("--controller", choices=("bks", "adp", "rbf"), default="rbf",
+                   help="position/swing controller: bks (backstepping), adp (adaptive), rbf "
+                        "(RBF-IBKS, the paper's; default)")
+    p.add_argument("--hil-rate", type=ca.rate_hz, default=250.0, metavar="HZ",
+                   help="HIL/control rate, Hz (default 250)")
+    p.add_argument("--speed", type=ca.speed_factor, default=1.0, metavar="X|max",
+                   help="sim speed factor of the SITL (informational: scales nothing in "
+                        "control; the GCS-loss timeout runs on the wall clock)")
     p.add_argument("--experiment", choices=("paper", "paper-smooth"), default=None,
-                   help="arm at t = 0 and fly the paper's scenario (as the in-process runner does)")
-    p.add_argument("--params", default=None, help="parameter file to load at start")
-    p.add_argument("--tlog", default=None, help="write a MAVLink telemetry log (.tlog)")
+                   help="arm at t = 0 and fly the paper's scenario (as the in-process runner "
+                        "does): paper = its abrupt helix start, paper-smooth = a smoothed one")
+    p.add_argument("--params", default=None, metavar="FILE",
+                   help="parameter file applied at start: TOML (.toml) or plain 'NAME value' "
+                        "lines; a bad name or value refuses to start, naming the line")
+    p.add_argument("--tlog", default=None, metavar="FILE",
+                   help="write a MAVLink telemetry log (.tlog)")
     p.add_argument("--zenoh", default=None, metavar="ENDPOINT",
                    help="publish controller internals on the zenoh bus (e.g. tcp/127.0.0.1:7447)")
     p.add_argument("--signing-key", default=None, metavar="FILE",
                    help="MAVLink 2 signing key of the GCS link (64 hex characters, 32 bytes, or a "
                         "passphrase as MAVProxy's 'signing setup'): sign everything, obey only "
                         "signed commands (qball-gcs signing keygen makes one)")
-    p.add_argument("--hil-timeout", type=float, default=None, metavar="S",
+    p.add_argument("--hil-timeout", type=ca.positive_float, default=None, metavar="S",
                    help="report the simulator link lost after this much wall time without a "
                         "sensor frame (default 0.5 / speed, at least 0.2)")
     p.add_argument("--realtime", action="store_true",
                    help="ask for real-time scheduling (SCHED_FIFO, else nice -10; needs the "
                         "privilege, says so otherwise): steadier lockstep on a busy machine")
-    p.add_argument("--log-level", default="INFO")
+    p.add_argument("--log-level", type=ca.log_level, default="INFO", metavar="LEVEL",
+                   help=f"logging level: {', '.join(ca.LOG_LEVELS)} (default INFO)")
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    logging.basicConfig(level=getattr(logging, str(args.log_level).upper(), logging.INFO),
+    try:
+        args = build_parser().parse_args(argv)
+    except SystemExit as exc:  # --help (0) or a usage error (2)
+        return exc.code if isinstance(exc.code, int) else 2
+    logging.basicConfig(level=args.log_level,
                         format="%(asctime)s %(name)s %(levelname)s: %(message)s")
     from .app import Autopilot, AutopilotOptions
-    try:
-        speed = float("inf") if args.speed == "max" else float(args.speed)
-    except ValueError:
-        print(f"qball-autopilot: --speed must be a number or 'max', got {args.speed!r}", file=sys.stderr)
-        return 2
-    if args.hil_timeout is not None and not (0.0 < args.hil_timeout < float("inf")):
-        print(f"qball-autopilot: --hil-timeout must be a positive number of seconds, got "
-              f"{args.hil_timeout}", file=sys.stderr)
-        return 2
     opts = AutopilotOptions(
         instance=args.instance,
         sitl_host=args.sitl[0] if args.sitl else "127.0.0.1",
         sitl_port=args.sitl[1] if args.sitl else None,
         bind_host=args.bind, gcs_port=args.gcs_port, gcs_outputs=args.out,
-        controller=args.controller, hil_rate_hz=args.hil_rate, speed_factor=speed,
+        controller=args.controller, hil_rate_hz=args.hil_rate, speed_factor=args.speed,
         experiment=args.experiment, params_file=args.params, tlog_path=args.tlog,
         zenoh=args.zenoh, signing_key_file=args.signing_key, hil_timeout_s=args.hil_timeout)
     try:
         ap = Autopilot(opts)
-    except (ValueError, KeyError, OSError) as exc:
-        print(f"qball-autopilot: {exc}", file=sys.stderr)
+    except OSError as exc:
+        if exc.errno == errno.EADDRINUSE:
+            gcs_port = args.gcs_port if args.gcs_port is not None else 18570 + args.instance
+            print(f"qball-autopilot: error: cannot listen on {args.bind}:{gcs_port} (the GCS "
+                  f"link): the port is in use: another qball-autopilot on instance "
+                  f"{args.instance}? choose another --instance or --gcs-port", file=sys.stderr)
+            return 1
+        print(f"qball-autopilot: error: {_why(exc)}", file=sys.stderr)
+        return 2
+    except (ValueError, KeyError) as exc:
+        print(f"qball-autopilot: error: {_why(exc)}", file=sys.stderr)
         return 2
     if args.realtime:
         from qball_common.realtime import raise_priority
@@ -93,6 +103,16 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGINT, _stop)
     signal.signal(signal.SIGTERM, _stop)
     return ap.run(stop)
+
+
+def _why(exc: BaseException) -> str:
+    """One line for a start-up failure: an OSError names its file or address."""
+    if isinstance(exc, OSError):
+        where = exc.filename or ""
+        return f"{where}: {exc.strerror or exc}" if where else f"{exc.strerror or exc}"
+    if isinstance(exc, KeyError):
+        return f"unknown name {exc.args[0]!r}" if exc.args else "unknown name"
+    return str(exc).splitlines()[0] if str(exc) else type(exc).__name__
 
 
 if __name__ == "__main__":

@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import logging
 import math
+import socket
 from typing import Callable
 
 __all__ = [
@@ -24,7 +25,7 @@ __all__ = [
     "port", "listen_port", "instance", "finite_float", "positive_float", "nonneg_float",
     "positive_int", "nonneg_int", "int_in", "float_in", "seed", "rate_hz", "log_level",
     "probability", "speed_factor", "host_port", "listen_host_port", "float_list",
-    "check_port_offset",
+    "local_address",
 ]
 
 #: the highest instance: system id 1 + I must stay below the ground station's 255
@@ -87,14 +88,6 @@ port = int_in(1, 65535, "a UDP port in 1..65535")
 listen_port = int_in(0, 65535, "a UDP port in 0..65535 (0: any free port)")
 instance = int_in(0, MAX_INSTANCE, f"an instance in 0..{MAX_INSTANCE} (system id 1 + I)")
 seed = int_in(0, _SEED_MAX, "a seed: an integer >= 0")
-
-
-def check_port_offset(base: int, inst: int, what: str = "port") -> int:
-    """``base + inst`` as a port, ValueError with a one-line message beyond 65535."""
-    p = base + inst
-    if not 0 < p < 65536:
-        raise ValueError(f"{what} {base} + instance {inst} = {p} is not a UDP port (1..65535)")
-    return p
 
 
 # -------------------------------------------------------------------------------- floats
@@ -173,3 +166,22 @@ def host_port(text: str) -> tuple[str, int]:
 def listen_host_port(text: str) -> tuple[str, int]:
     """``HOST:PORT`` to listen on; port 0 = any free port."""
     return _host_port(text, 0)
+
+
+def local_address(text: str) -> str:
+    """An IPv4 address (or host name) of this machine to bind to: tried with a throw-away UDP
+    socket on port 0, so that a typo or another machine's address is refused here, with a
+    message that says so, and a later bind error can only mean a port in use."""
+    host = str(text).strip()
+    what = "an IPv4 address of this machine (e.g. 127.0.0.1, 0.0.0.0)"
+    if not host:
+        raise _fail(what, text)
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        sock.bind((host, 0))
+    except (OSError, UnicodeError) as exc:
+        why = getattr(exc, "strerror", None) or str(exc)
+        raise argparse.ArgumentTypeError(f"expected {what}, got {text!r} ({why})") from None
+    finally:
+        sock.close()
+    return host

@@ -17,47 +17,21 @@ import signal
 import sys
 import threading
 
+from qball_common import cliargs as ca
+
 from .params import ConfigError, load_config
 
 PROG = "qball-sitl"
 log = logging.getLogger("sitl.cli")
 
 
-def _speed(text: str) -> float:
-    if text.strip().lower() in ("max", "inf", "unpaced"):
-        return math.inf
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number > 0 or 'max', got {text!r}") from None
-    if not (math.isfinite(v) and v > 0):
-        raise argparse.ArgumentTypeError(f"expected a number > 0 or 'max', got {text!r}")
-    return v
-
-
-def _positive(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}") from None
-    if not (math.isfinite(v) and v > 0):
-        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}")
-    return v
-
-
-def _origin(text: str) -> tuple[float, ...]:
-    try:
-        parts = tuple(float(p) for p in text.split(","))
-    except ValueError:
-        parts = ()
-    if len(parts) not in (2, 3):
-        raise argparse.ArgumentTypeError(
-            f"expected LAT,LON or LAT,LON,ALT in deg/deg/m, got {text!r}")
-    return parts
+_speed = ca.speed_factor  # the shared argument types: qball_common.cliargs
+_positive = ca.positive_float
+_origin = ca.float_list(2, 3, "LAT,LON or LAT,LON,ALT in deg/deg/m")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+    p = ca.OneLineParser(
         prog=PROG,
         description="Simulate a Quanser QBall2 with a rope-suspended payload in wind and serve "
                     "it to an autopilot over MAVLink HIL (lockstep: one HIL step per "
@@ -70,25 +44,25 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", metavar="FILE.toml",
                    help="simulator configuration (TOML; sections as in sitl.params). "
                         "Default: the QBall2 of the paper at rest on the ground, payload under it")
-    p.add_argument("--instance", type=int, default=0, metavar="I",
+    p.add_argument("--instance", type=ca.instance, default=0, metavar="I",
                    help="vehicle instance: offsets both ports by I, system id 1+I (default 0)")
     p.add_argument("--speed", type=_speed, default=1.0, metavar="X|max",
                    help="sim time = wall time * X (default 1 = real time); 'max' runs unpaced, "
                         "as fast as the autopilot answers")
-    p.add_argument("--hil-rate", type=_positive, default=250.0, metavar="HZ",
+    p.add_argument("--hil-rate", type=ca.rate_hz, default=250.0, metavar="HZ",
                    help="HIL frames per second of sim time; must divide the physics rate "
                         "(default 250 with 1000 Hz physics)")
-    p.add_argument("--state-rate", type=_positive, default=None, metavar="HZ",
+    p.add_argument("--state-rate", type=ca.rate_hz, default=None, metavar="HZ",
                    help="HIL_STATE_QUATERNION (truth) rate, dividing the HIL rate (default: "
                         "every HIL frame)")
-    p.add_argument("--bind", default="127.0.0.1", metavar="ADDR",
+    p.add_argument("--bind", type=ca.local_address, default="127.0.0.1", metavar="ADDR",
                    help="address to listen on (default 127.0.0.1; another interface only "
                         "when you mean it)")
-    p.add_argument("--hil-port", type=int, default=None, metavar="PORT",
+    p.add_argument("--hil-port", type=ca.port, default=None, metavar="PORT",
                    help="HIL port (default 4560+I)")
-    p.add_argument("--sim-port", type=int, default=None, metavar="PORT",
+    p.add_argument("--sim-port", type=ca.port, default=None, metavar="PORT",
                    help="sim-control port (default 14560+I)")
-    p.add_argument("--seed", type=int, default=None, metavar="N",
+    p.add_argument("--seed", type=ca.seed, default=None, metavar="N",
                    help="random seed of turbulence and sensor noise (default: sim.seed of the "
                         "config, 0)")
     p.add_argument("--origin", type=_origin, default=None, metavar="LAT,LON[,ALT]",
@@ -117,9 +91,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--zenoh", default=None, metavar="ENDPOINT",
                    help="publish truth/wind on the zenoh bus and take wind/gust commands from "
                         "it (e.g. tcp/127.0.0.1:7447)")
-    p.add_argument("--log-level", default="INFO",
-                   choices=("DEBUG", "INFO", "WARNING", "ERROR"),
-                   help="logging level (default INFO)")
+    p.add_argument("--log-level", type=ca.log_level, default="INFO", metavar="LEVEL",
+                   help=f"logging level: {', '.join(ca.LOG_LEVELS)} (default INFO)")
     return p
 
 

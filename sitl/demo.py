@@ -20,8 +20,8 @@ matplotlib is optional (the ``plot`` extra): without it the plot is skipped.
 """
 from __future__ import annotations
 
-import argparse
 import math
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -272,24 +272,29 @@ def plot(hover: HoverResult, swing: SwingResult, gust: GustResult, out_dir: Path
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(
+    from qball_common import cliargs as ca
+    parser = ca.OneLineParser(
         prog="qball-demo",
         description="Headless demonstration of the QBall2 + payload simulator: trimmed hover, "
                     "pendulum period, and a gust against a PD hover hold. Prints a summary and "
                     "writes demo.png (needs matplotlib, the 'plot' extra).")
-    parser.add_argument("--out", type=Path, default=Path("results/demo"),
+    parser.add_argument("--out", type=Path, default=Path("results/demo"), metavar="DIR",
                         help="directory for the plot (default: results/demo)")
-    parser.add_argument("--seed", type=int, default=0,
+    parser.add_argument("--seed", type=ca.seed, default=0, metavar="N",
                         help="seed of the simulator's random streams (default 0)")
-    parser.add_argument("--gust-m-s", type=float, default=3.0,
-                        help="peak speed of the 1-cos gust in (3), m/s (default 3)")
-    parser.add_argument("--wind-m-s", type=float, default=0.0,
-                        help="mean wind with turbulence under the gust in (3), m/s (default 0)")
-    args = parser.parse_args(argv)
-    if args.seed < 0:
-        parser.error("--seed must be >= 0")
-    if not (0.0 <= args.gust_m_s <= 15.0) or not (0.0 <= args.wind_m_s <= 10.0):
-        parser.error("--gust-m-s must be in [0, 15] and --wind-m-s in [0, 10]")
+    parser.add_argument("--gust-m-s", type=ca.float_in(0.0, 15.0), default=3.0, metavar="M_S",
+                        help="peak speed of the 1-cos gust in (3), m/s, 0..15 (default 3)")
+    parser.add_argument("--wind-m-s", type=ca.float_in(0.0, 10.0), default=0.0, metavar="M_S",
+                        help="mean wind with turbulence under the gust in (3), m/s, 0..10 "
+                             "(default 0)")
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:  # --help (0) or a usage error (2)
+        return exc.code if isinstance(exc.code, int) else 2
+    if args.out.exists() and not args.out.is_dir():
+        print(f"qball-demo: error: --out {args.out} exists and is not a directory",
+              file=sys.stderr)
+        return 2
 
     hover = run_hover(args.seed)
     print(f"(1) trimmed hover, u = (M + m) g / (4 Mt) = {hover.u_hover:.5f}, payload hanging, "
@@ -315,7 +320,12 @@ def main(argv: list[str] | None = None) -> int:
           + f": {'ok' if gust.ok else 'FAILED'}"
           + (f" ({gust.log.error})" if gust.log.error else ""))
 
-    path = plot(hover, swing, gust, args.out)
+    try:
+        path = plot(hover, swing, gust, args.out)
+    except OSError as exc:
+        print(f"qball-demo: error: cannot write the plot to {args.out}: "
+              f"{exc.strerror or exc}", file=sys.stderr)
+        return 1
     if path is None:
         print("matplotlib is not installed (pip install 'qball-sitl[plot]'): plot skipped")
     else:
