@@ -1,17 +1,37 @@
 """``qball-stack``: start N simulator + autopilot pairs and stop them together.
 
-Instance i: SITL HIL port 4560+i, sim-control port 14560+i, autopilot GCS output 14550+i,
-GCS link port 18570+i, MAVLink system id 1+i. Every child gets the same lifetime: Ctrl-C or
-SIGTERM stops all of them; a child that dies is reported (and restarted with ``--restart``).
+Vehicle k (k = 0 .. count-1) is instance i = ``--instance`` + k: SITL HIL port 4560+i,
+sim-control port 14560+i, autopilot GCS output 14550+i, GCS link port 18570+i, MAVLink system
+id 1+i. With ``--free-ports`` every one of those ports is a free loopback port chosen here
+instead (printed; the system id stays 1+i), so a stack can run beside another one or beside
+anything holding the default ports.
+
+"Up" means heard: every autopilot also sends its telemetry to a private port of qball-stack,
+and the stack reports the vehicles up only once each has sent a HEARTBEAT and telemetry
+whose sim time (``time_boot_ms``) has advanced, i.e. its simulator is stepping it. A child
+that exits before that, or at any time after (unless ``--restart``), is reported with its last
+log line and the stack stops everything and exits 1; a child that does not come up within
+``--startup-timeout`` wall seconds (the first start compiles the numba kernels) likewise.
+Ctrl-C or SIGTERM stops all of them (exit 0).
 """
 from __future__ import annotations
 
-import argparse
+import math
+import select
 import signal
+import socket
 import subprocess
 import sys
+import threading
 import time
-from dataclasses import dataclass
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from qball_common import cliargs as ca
+
+PROG = "qball-stack"
+HIL_BASE, SIM_BASE, GCS_OUT_BASE, GCS_LINK_BASE = 4560, 14560, 14550, 18570
 
 
 @dataclass
@@ -20,29 +40,94 @@ class Child:
     argv: list[str]
     proc: subprocess.Popen | None = None
     restarts: int = 0
+    last_lines: deque = field(default_factory=lambda: deque(maxlen=5))
+    _reader: threading.Thread | None = None
 
     def start(self) -> None:
-        self.proc = subprocess.Popen(self.argv)
+        """Start it; its output goes on to our stderr, line by line, and the last lines are
+        kept for the report of a failure."""
+        self.proc = subprocess.Popen(self.argv, stdin=subprocess.DEVNULL,
+                                     stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                                     text=True, errors="replace", bufsize=1)
+        self._reader = threading.Thread(target=self._forward, args=(self.proc,), daemon=True,
+                                        name=f"{self.name} output")
+        self._reader.start()
+
+    def _forward(self, proc: subprocess.Popen) -> None:
+        for line in proc.stdout:  # ends at EOF, when the child exits
+            if line.strip():
+                self.last_lines.append(line.rstrip())
+            try:
+                sys.stderr.write(line)
+                sys.stderr.flush()
+            except (OSError, ValueError):  # our stderr is gone: keep draining the pipe
+                pass
 
     def alive(self) -> bool:
         return self.proc is not None and self.proc.poll() is None
 
+    def last_line(self) -> str:
+        if self._reader is not None:
+            self._reader.join(1.0)  # the rest of its output after it exited
+        return self.last_lines[-1] if self.last_lines else "(no output)"
 
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="qball-stack",
-                                description="Run qball-sitl + qball-autopilot pairs together.")
-    p.add_argument("--count", type=int, default=1, help="number of vehicles (default 1)")
-    p.add_argument("--speed", default="1", help="sim speed: factor of real time or 'max' (default 1)")
-    p.add_argument("--config", default=None, help="simulator TOML config for every instance")
-    p.add_argument("--controller", choices=("bks", "adp", "rbf"), default="rbf")
-    p.add_argument("--experiment", choices=("paper", "paper-smooth"), default=None)
-    p.add_argument("--seed", type=int, default=0, help="base seed (instance i uses seed + i)")
-    p.add_argument("--tlog-dir", default=None, help="write one .tlog per autopilot here")
-    p.add_argument("--out", action="append", default=None,
-                   help="extra GCS output HOST:PORT for every autopilot (e.g. 127.0.0.1:14540)")
-    p.add_argument("--restart", action="store_true", help="restart a child that dies")
-    p.add_argument("--duration", type=float, default=None,
+
+@dataclass
+class Vehicle:
+    """The ports of one simulator + autopilot pair."""
+    instance: int
+    hil_port: int
+    sim_port: int
+    gcs_out_port: int
+    gcs_link_port: int
+    watch_port: int  # qball-stack's private telemetry port for this vehicle
+
+    @property
+    def sysid(self) -> int:
+        return 1 + self.instance
+
+
+def _count(text: str) -> int:
+    return ca.int_in(1, 100, "a number of vehicles in 1..100")(text)
+
+
+def build_parser():
+    p = ca.OneLineParser(
+        prog=PROG, description="Run qball-sitl + qball-autopilot pairs together; report them "
+                               "up once their heartbeats arrive; stop them together.",
+        epilog="Exit codes: 0 after Ctrl-C / SIGTERM / --duration, 1 when a child failed "
+               "(its last log line is shown) or did not come up, 2 bad usage.")
+    p.add_argument("--count", type=_count, default=1, metavar="N",
+                   help="number of vehicles (default 1)")
+    p.add_argument("--instance", type=ca.instance, default=0, metavar="I",
+                   help="instance of the first vehicle: vehicle k is instance I+k (ports + I+k, "
+                        "system id 1+I+k; default 0)")
+    p.add_argument("--free-ports", action="store_true",
+                   help="run every vehicle on free loopback ports chosen here (printed) "
+                        "instead of the default ports of its instance")
+    p.add_argument("--speed", type=ca.speed_factor, default=1.0, metavar="X|max",
+                   help="sim speed: a factor of real time or 'max' (default 1)")
+    p.add_argument("--config", default=None, metavar="FILE.toml",
+                   help="simulator TOML config for every instance")
+    p.add_argument("--controller", choices=("bks", "adp", "rbf"), default="rbf",
+                   help="flight controller of every autopilot (default rbf: RBF-IBKS)")
+    p.add_argument("--experiment", choices=("paper", "paper-smooth"), default=None,
+                   help="every autopilot arms at t = 0 and flies the paper's scenario")
+    p.add_argument("--seed", type=ca.seed, default=0, metavar="N",
+                   help="base seed (instance i uses seed + i; default 0)")
+    p.add_argument("--tlog-dir", default=None, metavar="DIR",
+                   help="write one .tlog per autopilot here")
+    p.add_argument("--out", type=ca.host_port, action="append", default=None,
+                   metavar="HOST:PORT",
+                   help="extra GCS output for every autopilot, port + i (e.g. 127.0.0.1:14540 "
+                        "for MAVSDK; repeatable)")
+    p.add_argument("--restart", action="store_true",
+                   help="restart a child that dies (at most 10 times each)")
+    p.add_argument("--duration", type=ca.positive_float, default=None, metavar="S",
                    help="stop everything after this many wall-clock seconds")
+    p.add_argument("--startup-timeout", type=ca.positive_float, default=120.0, metavar="S",
+                   help="wall seconds for every vehicle to come up (default 120: a first "
+                        "start compiles the numba kernels)")
     p.add_argument("--zenoh", nargs="?", const="tcp/127.0.0.1:7447", default=None,
                    metavar="ENDPOINT", help="one zenoh router for the whole fleet (started here)")
     p.add_argument("--signing-key", default=None, metavar="FILE",
@@ -50,29 +135,51 @@ def build_parser() -> argparse.ArgumentParser:
                         "simulator's sim-control endpoint (qball-gcs signing keygen FILE)")
     p.add_argument("--realtime", action="store_true",
                    help="pass --realtime to every simulator and autopilot")
-    p.add_argument("--log-level", default="INFO")
+    p.add_argument("--log-level", type=ca.log_level, default="INFO", metavar="LEVEL",
+                   help=f"logging level of every child: {', '.join(ca.LOG_LEVELS)} "
+                        f"(default INFO)")
     return p
 
 
-def children_for(args, i: int) -> list[Child]:
+def _speed_text(speed: float) -> str:
+    return "max" if math.isinf(speed) else f"{speed:g}"
+
+
+def plan_vehicles(args, watch_ports: list[int]) -> list[Vehicle]:
+    """The ports of every vehicle: the instance defaults, or free ones (``--free-ports``)."""
+    out = []
+    free = None
+    if args.free_ports:
+        from qball_common.net import free_udp_ports
+        free = iter(free_udp_ports(4 * args.count))
+    for k in range(args.count):
+        i = args.instance + k
+        if free is not None:
+            ports = [next(free) for _ in range(4)]
+        else:
+            ports = [HIL_BASE + i, SIM_BASE + i, GCS_OUT_BASE + i, GCS_LINK_BASE + i]
+        out.append(Vehicle(i, *ports, watch_ports[k]))
+    return out
+
+
+def children_for(args, v: Vehicle) -> list[Child]:
     py = sys.executable
-    sitl = [py, "-m", "sitl.cli", "--instance", str(i), "--speed", str(args.speed),
-            "--seed", str(args.seed + i), "--log-level", args.log_level]
+    speed = _speed_text(args.speed)
+    sitl = [py, "-m", "sitl.cli", "--instance", str(v.instance), "--hil-port", str(v.hil_port),
+            "--sim-port", str(v.sim_port), "--speed", speed, "--seed", str(args.seed + v.instance),
+            "--log-level", args.log_level]
     if args.config:
         sitl += ["--config", args.config]
-    ap = [py, "-m", "autopilot.cli", "--instance", str(i), "--controller", args.controller,
-          "--speed", str(args.speed), "--log-level", args.log_level]
+    ap = [py, "-m", "autopilot.cli", "--instance", str(v.instance),
+          "--sitl", f"127.0.0.1:{v.hil_port}", "--gcs-port", str(v.gcs_link_port),
+          "--controller", args.controller, "--speed", speed, "--log-level", args.log_level,
+          "--out", f"127.0.0.1:{v.gcs_out_port}", "--out", f"127.0.0.1:{v.watch_port}"]
     if args.experiment:
         ap += ["--experiment", args.experiment]
     if args.tlog_dir:
-        from pathlib import Path
-        Path(args.tlog_dir).mkdir(parents=True, exist_ok=True)
-        ap += ["--tlog", str(Path(args.tlog_dir) / f"vehicle{i + 1}.tlog")]
-    if args.out:
-        ap += ["--out", f"127.0.0.1:{14550 + i}"]
-        for o in args.out:
-            host, _, port = o.rpartition(":")
-            ap += ["--out", f"{host or '127.0.0.1'}:{int(port) + i}"]
+        ap += ["--tlog", str(Path(args.tlog_dir) / f"vehicle{v.sysid}.tlog")]
+    for host, port in args.out or ():
+        ap += ["--out", f"{host}:{port + v.instance}"]
     if args.zenoh:
         sitl += ["--zenoh", args.zenoh]
         ap += ["--zenoh", args.zenoh]
@@ -82,71 +189,211 @@ def children_for(args, i: int) -> list[Child]:
     if args.signing_key:
         sitl += ["--signing-key", args.signing_key]
         ap += ["--signing-key", args.signing_key]
-    return [Child(f"sitl[{i}]", sitl), Child(f"autopilot[{i}]", ap)]
+    return [Child(f"sitl[{v.instance}]", sitl), Child(f"autopilot[{v.instance}]", ap)]
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    if args.count < 1 or args.count > 100:
-        print("qball-stack: --count must be in [1, 100]", file=sys.stderr)
-        return 2
+class Watcher:
+    """Reads the telemetry every autopilot also sends to the stack's private ports: a vehicle
+    is up once its HEARTBEAT came and the sim time of its telemetry advanced. Signed telemetry
+    (``--signing-key``) is parsed without checking signatures: it is only watched here."""
+
+    def __init__(self, n: int):
+        from pymavlink.dialects.v20 import common as mavlink
+        self._mavlink = mavlink
+        self.socks = []
+        try:
+            for _ in range(n):
+                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                self.socks.append(s)
+                s.bind(("127.0.0.1", 0))
+                s.setblocking(False)
+        except OSError:
+            self.close()
+            raise
+        self.ports = [s.getsockname()[1] for s in self.socks]
+        self.parsers = []
+        for _ in range(n):
+            mav = mavlink.MAVLink(None)
+            mav.robust_parsing = True
+            self.parsers.append(mav)
+        self.heartbeat = [False] * n
+        self.t0_ms: list[int | None] = [None] * n
+        self.up = [False] * n
+
+    def poll(self, timeout_s: float) -> None:
+        """Read what arrived (waiting up to ``timeout_s``); discards everything after up."""
+        r, _, _ = select.select(self.socks, [], [], timeout_s)
+        for k, s in enumerate(self.socks):
+            if s not in r:
+                continue
+            for _ in range(1000):
+                try:
+                    data = s.recv(65535)
+                except (BlockingIOError, InterruptedError):
+                    break
+                except OSError:
+                    break
+                if self.up[k]:
+                    continue
+                try:
+                    msgs = self.parsers[k].parse_buffer(data) or []
+                except Exception:  # noqa: BLE001 - a bad datagram: skip it
+                    continue
+                for m in msgs:
+                    if m.get_type() == "HEARTBEAT":
+                        self.heartbeat[k] = True
+                    t = getattr(m, "time_boot_ms", None)
+                    if t is not None:
+                        if self.t0_ms[k] is None:
+                            self.t0_ms[k] = t
+                        elif t > self.t0_ms[k] and self.heartbeat[k]:
+                            self.up[k] = True
+
+    def close(self) -> None:
+        for s in self.socks:
+            s.close()
+
+
+def _err(msg: str) -> None:
+    print(f"{PROG}: error: {msg}", file=sys.stderr, flush=True)
+
+
+def _check_inputs(args) -> str | None:
+    """What is wrong with the inputs the children would only refuse one by one (None: ok)."""
+    last = args.instance + args.count - 1
+    if last > ca.MAX_INSTANCE:
+        return (f"--instance {args.instance} with --count {args.count} needs instances up to "
+                f"{last}; the highest is {ca.MAX_INSTANCE}")
+    for host, port in args.out or ():
+        if port + last > 65535:
+            return f"--out {host}:{port} + instance {last} is beyond port 65535"
     if args.signing_key:
         from qball_common.signing import SigningKeyError, load_key
         try:
             load_key(args.signing_key)  # fail here, once, rather than in every child
         except SigningKeyError as exc:
-            print(f"qball-stack: {exc}", file=sys.stderr)
-            return 2
+            return str(exc)
+    if args.config:
+        from sitl.params import ConfigError, load_config
+        try:
+            load_config(args.config)
+        except ConfigError as exc:
+            return str(exc)
+    if args.tlog_dir:
+        try:
+            Path(args.tlog_dir).mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            return f"--tlog-dir {args.tlog_dir}: {exc.strerror or exc}"
+    return None
+
+
+def _describe(v: Vehicle) -> str:
+    return (f"system {v.sysid}: telemetry to udp 127.0.0.1:{v.gcs_out_port} (qball-gcs "
+            f"--connect udpin:127.0.0.1:{v.gcs_out_port}), GCS link udpout:127.0.0.1:"
+            f"{v.gcs_link_port}, sim-control udpout:127.0.0.1:{v.sim_port}, HIL {v.hil_port}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    try:
+        args = build_parser().parse_args(argv)
+    except SystemExit as exc:  # --help (0) or a usage error (2)
+        return exc.code if isinstance(exc.code, int) else 2
+    problem = _check_inputs(args)
+    if problem is not None:
+        _err(problem)
+        return 2
+    try:
+        watcher = Watcher(args.count)
+    except OSError as exc:
+        _err(f"cannot open a loopback port to watch the vehicles: {exc.strerror or exc}")
+        return 1
+    vehicles = plan_vehicles(args, watcher.ports)
     kids: list[Child] = []
     if args.zenoh:
         kids.append(Child("router", [sys.executable, "-m", "gcs_tools.router", "--listen",
                                      args.zenoh, "--log-level", args.log_level]))
-    for i in range(args.count):
-        kids += children_for(args, i)
+    for v in vehicles:
+        kids += children_for(args, v)
     stopping = False
 
     def _stop(signum, frame):
         nonlocal stopping
         stopping = True
 
-    signal.signal(signal.SIGINT, _stop)
-    signal.signal(signal.SIGTERM, _stop)
-    for k in kids:
-        k.start()
-    print(f"qball-stack: {args.count} vehicle(s) up; GCS on udp 127.0.0.1:14550"
-          f"{'..' + str(14550 + args.count - 1) if args.count > 1 else ''}; Ctrl-C stops",
-          file=sys.stderr)
-    t0 = time.monotonic()
+    previous = {sig: signal.signal(sig, _stop) for sig in (signal.SIGINT, signal.SIGTERM)}
     code = 0
     try:
-        while not stopping:
-            if args.duration is not None and time.monotonic() - t0 > args.duration:
-                break
-            for k in kids:
-                if not k.alive():
-                    rc = k.proc.returncode if k.proc else None
-                    print(f"qball-stack: {k.name} exited with code {rc}", file=sys.stderr)
-                    if args.restart and k.restarts < 10:
-                        k.restarts += 1
-                        k.start()
-                    else:
-                        code = 1
-                        stopping = True
-            time.sleep(0.1)
+        for k in kids:
+            k.start()
+        code = _supervise(args, kids, vehicles, watcher, lambda: stopping)
     finally:
+        _stop_all(kids)
+        watcher.close()
+        for sig, h in previous.items():
+            signal.signal(sig, h)
+    return code
+
+
+def _supervise(args, kids: list[Child], vehicles: list[Vehicle], watcher: Watcher,
+               stopping) -> int:
+    """Wait for every vehicle to come up, then watch the children until told to stop."""
+    t0 = time.monotonic()
+    reported = False
+    for _ in range(10_000_000):  # bounded: at 0.05 s a round, far beyond any duration
+        if stopping():
+            return 0
+        now = time.monotonic()
+        if args.duration is not None and now - t0 > args.duration:
+            return 0
+        watcher.poll(0.05 if not reported else 0.0)
         for k in kids:
             if k.alive():
-                k.proc.terminate()
-        deadline = time.monotonic() + 5.0
-        for k in kids:
-            if k.proc is None:
                 continue
-            try:
-                k.proc.wait(timeout=max(0.1, deadline - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                k.proc.kill()
-                k.proc.wait()
-    return code
+            rc = k.proc.returncode if k.proc else None
+            line = k.last_line()
+            if args.restart and reported and k.restarts < 10:
+                k.restarts += 1
+                print(f"{PROG}: {k.name} exited with code {rc} ({line}); restart "
+                      f"{k.restarts}/10", file=sys.stderr, flush=True)
+                k.start()
+                continue
+            when = "" if reported else " before its vehicle came up"
+            _err(f"{k.name} exited with code {rc}{when}: {line}")
+            return 1
+        if not reported:
+            if all(watcher.up):
+                reported = True
+                print(f"{PROG}: {len(vehicles)} vehicle(s) up after "
+                      f"{time.monotonic() - t0:.1f} s (heartbeats and advancing sim time "
+                      f"heard); Ctrl-C stops", file=sys.stderr, flush=True)
+                for v in vehicles:
+                    print(f"{PROG}:   {_describe(v)}", file=sys.stderr, flush=True)
+            elif now - t0 > args.startup_timeout:
+                missing = [f"system {v.sysid}" for v, up in zip(vehicles, watcher.up)
+                           if not up]
+                _err(f"{', '.join(missing)} not up within {args.startup_timeout:g} s (no "
+                     f"HEARTBEAT with advancing sim time); stopping")
+                return 1
+        else:
+            time.sleep(0.1)
+    return 0
+
+
+def _stop_all(kids: list[Child]) -> None:
+    for k in kids:
+        if k.alive():
+            k.proc.terminate()
+    deadline = time.monotonic() + 5.0
+    for k in kids:
+        if k.proc is None:
+            continue
+        try:
+            k.proc.wait(timeout=max(0.1, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            k.proc.kill()
+            k.proc.wait()
+        if k._reader is not None:
+            k._reader.join(1.0)
 
 
 if __name__ == "__main__":
