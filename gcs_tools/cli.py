@@ -946,8 +946,7 @@ def main(argv: list[str] | None = None) -> int:
     except SystemExit as exc:  # --help (0) or a usage error (2)
         return exc.code if isinstance(exc.code, int) else 2
     if args.command is None:
-        parser.print_usage(sys.stderr)
-        _err(f"a command is required ({', '.join(sorted(_COMMANDS))})")
+        _err(f"a command is required ({', '.join(_COMMANDS)}; see --help)")
         return 2
     for attr, group in (("mission_command", "mission"), ("wind_command", "wind"),
                         ("signing_command", "signing")):

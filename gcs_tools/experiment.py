@@ -39,6 +39,7 @@ import numpy as np
 from autopilot.control import layout as cl
 from autopilot.control.params import VARIANTS
 from gcs_tools.inprocess import PAPER_DURATION_S, WIND_LEVELS_M_S, WIND_ONSET_S, fly_paper
+from qball_common import cliargs as ca
 from sitl import layout as sl
 
 log = logging.getLogger(__name__)
@@ -672,11 +673,7 @@ def write_figures(logs: dict[str, dict], winds: Sequence[str], out_dir: Path) ->
 # command line
 
 
-class _Parser(argparse.ArgumentParser):
-    """argparse with a one-line error message (exit code 2)."""
-
-    def error(self, message: str):  # type: ignore[override]
-        self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
+_Parser = ca.OneLineParser
 
 
 def _names(valid: Sequence[str], what: str):
@@ -696,29 +693,20 @@ def _names(valid: Sequence[str], what: str):
     return parse
 
 
-def _positive_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {v}")
-    return v
-
-
 def _build_parser() -> argparse.ArgumentParser:
     parser = _Parser(
         prog="qball-experiment",
         description="Experiment campaigns of the QBall2 + payload flight stack, flown headless "
                     "in-process.")
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     p = sub.add_parser(
         "paper", help="the paper's Tables 2-4 and Figs. 4-13 over many seeds",
         description="Fly the paper's scenario (take-off, helix from 5 s, wind from 15 s, 35 s) "
                     "for every controller, wind level and seed; write results.csv, "
                     "summary.json, table.md and the figures to --out. Exit code 1 when a "
                     "flight diverged (the outputs are still written).")
-    p.add_argument("--seeds", type=_positive_int, default=20,
+    p.add_argument("--seeds", type=ca.int_in(1, 10_000, "a number of seeds in 1..10000"),
+                   default=20, metavar="N",
                    help="turbulence seeds 0 .. N-1 per (controller, wind) (default: %(default)s)")
     p.add_argument("--controllers", type=_names(CONTROLLERS, "controller"),
                    default=list(CONTROLLERS), metavar="LIST",
@@ -734,9 +722,10 @@ def _build_parser() -> argparse.ArgumentParser:
                         "simulator state (default: %(default)s)")
     p.add_argument("--no-swing-compare", dest="swing_compare", action="store_false",
                    help="skip the rbf flights without swing control (Fig. 13 on/off ratio)")
-    p.add_argument("--jobs", type=_positive_int, default=os.cpu_count() or 1,
+    p.add_argument("--jobs", type=ca.int_in(1, 256, "a number of jobs in 1..256"),
+                   default=os.cpu_count() or 1, metavar="N",
                    help="worker processes (default: the number of CPUs, %(default)s)")
-    p.add_argument("--out", type=Path, default=Path("results") / "paper",
+    p.add_argument("--out", type=Path, default=Path("results") / "paper", metavar="DIR",
                    help="output directory (default: %(default)s)")
     p.add_argument("--no-plots", dest="plots", action="store_false",
                    help="do not draw the figures")
@@ -751,7 +740,12 @@ def run_paper(args: argparse.Namespace) -> int:
         print(f"qball-experiment paper: error: --out {out_dir} exists and is not a directory",
               file=sys.stderr)
         return 2
-    out_dir.mkdir(parents=True, exist_ok=True)
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        print(f"qball-experiment paper: error: --out {out_dir}: {exc.strerror or exc}",
+              file=sys.stderr)
+        return 2
     onset_s = ONSETS_S[args.onset]
     specs = flight_specs(args.controllers, args.wind, args.seeds, onset_s=onset_s,
                          estimator=args.estimator, swing_compare=args.swing_compare)
@@ -800,8 +794,8 @@ def main(argv: list[str] | None = None) -> int:
     except SystemExit as exc:  # bad usage (2) or --help (0)
         return exc.code if isinstance(exc.code, int) else 2
     if args.command is None:
-        parser.print_usage(sys.stderr)
-        print("qball-experiment: error: a command is required (paper)", file=sys.stderr)
+        print("qball-experiment: error: a command is required (paper; see --help)",
+              file=sys.stderr)
         return 2
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     return run_paper(args)

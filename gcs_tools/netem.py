@@ -64,6 +64,8 @@ import time
 from dataclasses import dataclass, fields
 from typing import Sequence
 
+from qball_common import cliargs as ca
+
 __all__ = ["Impairment", "Decision", "Decider", "DirectionCounters", "UdpProxy",
            "parse_hostport", "main", "DIRECTIONS"]
 
@@ -434,11 +436,7 @@ class UdpProxy:
 PROG = "qball-netem"
 
 
-class _Parser(argparse.ArgumentParser):
-    """argparse with a one-line error (exit code 2)."""
-
-    def error(self, message: str):  # type: ignore[override]
-        self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
+_Parser = ca.OneLineParser
 
 
 def parse_hostport(text: str) -> tuple[str, int]:
@@ -449,41 +447,12 @@ def parse_hostport(text: str) -> tuple[str, int]:
     return host or "127.0.0.1", int(port)
 
 
-def _hostport(text: str) -> tuple[str, int]:
-    try:
-        return parse_hostport(text)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None
+_hostport = ca.listen_host_port
 
 
-def _probability(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        v = math.nan
-    if not 0.0 <= v <= 1.0:
-        raise argparse.ArgumentTypeError(f"expected a probability in [0, 1], got {text!r}")
-    return v
-
-
-def _milliseconds(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        v = math.nan
-    if not (math.isfinite(v) and v >= 0.0):
-        raise argparse.ArgumentTypeError(f"expected a number of ms >= 0, got {text!r}")
-    return v
-
-
-def _seconds(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        v = math.nan
-    if not (math.isfinite(v) and v > 0.0):
-        raise argparse.ArgumentTypeError(f"expected a number of s > 0, got {text!r}")
-    return v
+_probability = ca.probability  # the shared argument types: qball_common.cliargs
+_milliseconds = ca.float_in(0.0, what="a number of ms >= 0")
+_seconds = ca.float_in(0.0, lo_open=True, what="a number of s > 0")
 
 
 _KNOBS = (("loss", _probability, "probability that a datagram is dropped"),
@@ -508,7 +477,7 @@ def build_parser() -> argparse.ArgumentParser:
                "then qball-gcs mission upload FILE --connect udpout:127.0.0.1:14600")
     p.add_argument("--listen", type=_hostport, default=("127.0.0.1", 0), metavar="HOST:PORT",
                    help="address to listen on (default 127.0.0.1 and a free port, printed)")
-    p.add_argument("--target", type=_hostport, required=True, metavar="HOST:PORT",
+    p.add_argument("--target", type=ca.host_port, required=True, metavar="HOST:PORT",
                    help="where datagrams from the client go")
     for name, kind, text in _KNOBS:
         p.add_argument(f"--{name}", type=kind, default=0.0, metavar="X",
@@ -521,17 +490,17 @@ def build_parser() -> argparse.ArgumentParser:
                            help=f"{text}")
     p.add_argument("--max-hold-ms", type=_milliseconds, default=50.0, metavar="MS",
                    help="longest time a datagram is held back for reordering (default 50)")
-    p.add_argument("--max-queue", type=int, default=4096, metavar="N",
+    p.add_argument("--max-queue", type=ca.int_in(1, 1_000_000), default=4096, metavar="N",
                    help="datagrams waiting per direction at most; more are dropped "
                         "(default 4096)")
-    p.add_argument("--seed", type=int, default=0, metavar="N",
+    p.add_argument("--seed", type=ca.seed, default=0, metavar="N",
                    help="seed of the random decisions (default 0)")
     p.add_argument("--duration", type=_seconds, default=None, metavar="S",
                    help="stop after S wall seconds (default: run until SIGINT/SIGTERM)")
     p.add_argument("--stats-every", type=_seconds, default=None, metavar="S",
                    help="also print the counters every S seconds")
-    p.add_argument("--log-level", default="WARNING",
-                   choices=("DEBUG", "INFO", "WARNING", "ERROR"), help="default WARNING")
+    p.add_argument("--log-level", type=ca.log_level, default="WARNING", metavar="LEVEL",
+                   help=f"logging level: {', '.join(ca.LOG_LEVELS)} (default WARNING)")
     return p
 
 
@@ -560,16 +529,11 @@ def _describe(imp: Impairment) -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    try:
+        args = build_parser().parse_args(argv)
+    except SystemExit as exc:  # --help (0) or a usage error (2)
+        return exc.code if isinstance(exc.code, int) else 2
     logging.basicConfig(level=args.log_level, format="%(name)s: %(message)s")
-    if args.max_queue < 1:
-        print(f"{PROG}: error: --max-queue must be >= 1, got {args.max_queue} (see --help)",
-              file=sys.stderr)
-        return 2
-    if args.target[1] == 0:
-        print(f"{PROG}: error: --target needs a port in 1..65535, got 0 (see --help)",
-              file=sys.stderr)
-        return 2
     try:
         up, down = _impairment(args, "up"), _impairment(args, "down")
     except ValueError as exc:  # pragma: no cover - the argument types check the ranges

@@ -20,6 +20,8 @@ import sys
 import threading
 import time
 
+from qball_common import cliargs as ca
+
 from .bus_common import DEFAULT_ENDPOINT, open_session, parse_endpoint
 
 PROG = "qball-router"
@@ -40,7 +42,7 @@ def _endpoint(text: str) -> str:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+    p = ca.OneLineParser(
         prog=PROG,
         description="zenoh router for qball fleets (qball/<sysid>/...) and campaigns "
                     "(qball/campaign/...). Sessions join it with --connect ENDPOINT.",
@@ -51,9 +53,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"endpoint to listen on (default {DEFAULT_ENDPOINT}; repeatable)")
     p.add_argument("--connect", type=_endpoint, action="append", default=[], metavar="ENDPOINT",
                    help="another router to join (repeatable)")
-    p.add_argument("--duration", type=float, default=None, metavar="S",
+    p.add_argument("--duration", type=ca.positive_float, default=None, metavar="S",
                    help="stop after S wall seconds (default: until SIGINT/SIGTERM)")
-    p.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
+    p.add_argument("--log-level", type=ca.log_level, default="INFO", metavar="LEVEL",
+                   help=f"logging level: {', '.join(ca.LOG_LEVELS)} (default INFO)")
     return p
 
 
