@@ -492,7 +492,8 @@ COMMANDS = [(), ("mission",), ("mission", "spiral"), ("mission", "show"),
             ("mission", "validate"), ("mission", "upload"), ("mission", "download"),
             ("mission", "clear"), ("mission", "set-current"), ("fly",), ("wind",),
             ("wind", "set"), ("wind", "gust"), ("wind", "show"), ("monitor",), ("report",),
-            ("paper-flight",)]
+            ("paper-flight",), ("arm",), ("disarm",), ("takeoff",), ("land",), ("rtl",),
+            ("hold",), ("mode",)]
 
 
 def test_every_command_has_help_that_exits_0():
@@ -508,9 +509,9 @@ def test_every_command_has_help_that_exits_0():
 
 def test_unknown_subcommand_and_bad_usage_exit_2_with_one_line():
     # Given a subcommand that does not exist, When run, Then exit 2 and a one-line error
-    r = run_cli("takeoff")
+    r = run_cli("frobnicate")
     assert r.returncode == 2
-    assert "invalid choice: 'takeoff'" in error_line(r)
+    assert "invalid choice: 'frobnicate'" in error_line(r)
     r = run_cli("mission", "frobnicate")
     assert r.returncode == 2 and "invalid choice" in error_line(r)
     for args, needle in ((("mission",), "action is required"), ((), "command is required"),

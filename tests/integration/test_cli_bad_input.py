@@ -1,0 +1,244 @@
+"""No console script prints a traceback for a bad argument or input file.
+
+Every script of ``pyproject.toml`` ``[project.scripts]`` (but qball-campaign, covered by its
+own tests) and every ``qball-gcs`` subcommand runs, as a subprocess through its entry point,
+against a table of bad arguments and bad files. Each must exit with code 2 and print exactly
+one line on stderr that names the argument (or the file), and no "Traceback" anywhere.
+
+Fast by construction: every bad value here is refused while parsing or while reading the
+inputs, before a socket, a simulator or a flight starts (a case that did start something would
+run into the per-case timeout and fail). Nothing listens on the ports these commands would use:
+a command that got past its checks would time out and exit 1, which fails the case too.
+"""
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import tomllib
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[2]
+CASE_TIMEOUT_S = 60.0  # wall, generous for a loaded machine; a parse error takes < 1 s
+NOT_HERE = {"qball-campaign"}  # rewritten elsewhere, with its own bad-input tests
+
+
+def _scripts() -> dict[str, str]:
+    with open(REPO / "pyproject.toml", "rb") as f:
+        return dict(tomllib.load(f)["project"]["scripts"])
+
+
+SCRIPTS = _scripts()
+
+
+@pytest.fixture(scope="module")
+def files(tmp_path_factory) -> dict[str, str]:
+    """Bad input files, by name."""
+    d = tmp_path_factory.mktemp("bad_inputs")
+    out = {}
+
+    def put(name: str, data: bytes | str) -> None:
+        p = d / name
+        p.write_bytes(data if isinstance(data, bytes) else data.encode())
+        out[name] = str(p)
+
+    home = "0\t1\t0\t16\t0\t0\t0\t0\t47.397742\t8.545594\t488.0\t1\n"
+    put("far_lat.waypoints", "QGC WPL 110\n" + home
+        + "1\t0\t3\t16\t0\t0.1\t0\t0\t1e30\t8.5456\t1.5\t1\n")
+    rows = "".join(f"{k}\t0\t3\t16\t0\t0.1\t0\t0\t47.3978\t8.5456\t1.5\t1\n"
+                   for k in range(1, 65537))
+    put("huge.waypoints", "QGC WPL 110\n" + home + rows)
+    put("binary.plan", bytes(range(256)) * 4)
+    put("not_json.plan", "{ this is not json")
+    put("garbage.tlog", b"\x00\x01garbage" * 100)
+    put("bad.toml", "[sim]\nphysics_rate_hz = 'x'\n")
+    put("broken.toml", "[sim\n")
+    put("bad.key", "two lines\nare no passphrase\n")
+    put("bad.params", "NO_SUCH_PARAM 1\n")
+    put("a_file", "x")
+    out["missing"] = str(d / "missing.plan")
+    out["dir"] = str(d)
+    return out
+
+
+# (script, args, what the one error line must contain); {name} is a file of ``files``
+LINK = ("--timeout", "0.5")
+CASES: list[tuple[str, tuple[str, ...], str]] = [
+    # --- qball-autopilot
+    ("qball-autopilot", ("--gcs-port", "70000"), "--gcs-port"),
+    ("qball-autopilot", ("--instance", "70000"), "--instance"),
+    ("qball-autopilot", ("--instance", "-1"), "--instance"),
+    ("qball-autopilot", ("--hil-rate", "0"), "--hil-rate"),
+    ("qball-autopilot", ("--hil-rate", "-5"), "--hil-rate"),
+    ("qball-autopilot", ("--hil-rate", "nan"), "--hil-rate"),
+    ("qball-autopilot", ("--log-level", "FOO"), "--log-level"),
+    ("qball-autopilot", ("--speed", "0"), "--speed"),
+    ("qball-autopilot", ("--sitl", "nowhere"), "--sitl"),
+    ("qball-autopilot", ("--out", "127.0.0.1:99999"), "--out"),
+    ("qball-autopilot", ("--bind", "192.0.2.1"), "--bind"),
+    ("qball-autopilot", ("--hil-timeout", "inf"), "--hil-timeout"),
+    ("qball-autopilot", ("--controller", "pid"), "--controller"),
+    ("qball-autopilot", ("--params", "{missing}"), "missing.plan"),
+    ("qball-autopilot", ("--params", "{bad.params}"), "NO_SUCH_PARAM"),
+    ("qball-autopilot", ("--signing-key", "{bad.key}"), "bad.key"),
+    # --- qball-sitl
+    ("qball-sitl", ("--instance", "70000"), "--instance"),
+    ("qball-sitl", ("--hil-port", "0"), "--hil-port"),
+    ("qball-sitl", ("--sim-port", "65536"), "--sim-port"),
+    ("qball-sitl", ("--hil-rate", "0"), "--hil-rate"),
+    ("qball-sitl", ("--seed", "-1"), "--seed"),
+    ("qball-sitl", ("--log-level", "loud"), "--log-level"),
+    ("qball-sitl", ("--speed", "-2"), "--speed"),
+    ("qball-sitl", ("--origin", "a,b"), "--origin"),
+    ("qball-sitl", ("--origin", "91,0"), "lat_deg"),
+    ("qball-sitl", ("--bind", "192.0.2.1"), "--bind"),
+    ("qball-sitl", ("--config", "{missing}"), "missing.plan"),
+    ("qball-sitl", ("--config", "{bad.toml}"), "physics_rate_hz"),
+    ("qball-sitl", ("--config", "{broken.toml}"), "broken.toml"),
+    ("qball-sitl", ("--signing-key", "{bad.key}"), "bad.key"),
+    # --- qball-demo
+    ("qball-demo", ("--seed", "-1"), "--seed"),
+    ("qball-demo", ("--gust-m-s", "20"), "--gust-m-s"),
+    ("qball-demo", ("--wind-m-s", "x"), "--wind-m-s"),
+    ("qball-demo", ("--out", "{a_file}"), "--out"),
+    # --- qball-experiment
+    ("qball-experiment", (), "command is required"),
+    ("qball-experiment", ("paper", "--seeds", "0"), "--seeds"),
+    ("qball-experiment", ("paper", "--jobs", "many"), "--jobs"),
+    ("qball-experiment", ("paper", "--controllers", "pid"), "--controllers"),
+    ("qball-experiment", ("paper", "--wind", "gale"), "--wind"),
+    ("qball-experiment", ("paper", "--out", "{a_file}"), "--out"),
+    # --- qball-stack
+    ("qball-stack", ("--count", "0"), "--count"),
+    ("qball-stack", ("--count", "1000"), "--count"),
+    ("qball-stack", ("--instance", "70000"), "--instance"),
+    ("qball-stack", ("--instance", "250", "--count", "5"), "--instance"),
+    ("qball-stack", ("--speed", "0"), "--speed"),
+    ("qball-stack", ("--seed", "x"), "--seed"),
+    ("qball-stack", ("--out", "x"), "--out"),
+    ("qball-stack", ("--duration", "-1"), "--duration"),
+    ("qball-stack", ("--log-level", "FOO"), "--log-level"),
+    ("qball-stack", ("--config", "{bad.toml}"), "physics_rate_hz"),
+    ("qball-stack", ("--config", "{missing}"), "missing.plan"),
+    ("qball-stack", ("--signing-key", "{bad.key}"), "bad.key"),
+    ("qball-stack", ("--tlog-dir", "{a_file}"), "--tlog-dir"),
+    # --- qball-router
+    ("qball-router", ("--listen", "nowhere"), "--listen"),
+    ("qball-router", ("--connect", "tcp/"), "--connect"),
+    ("qball-router", ("--duration", "0"), "--duration"),
+    ("qball-router", ("--log-level", "x"), "--log-level"),
+    # --- qball-netem
+    ("qball-netem", ("--target", "x"), "--target"),
+    ("qball-netem", ("--target", "127.0.0.1:9", "--loss", "2"), "--loss"),
+    ("qball-netem", ("--target", "127.0.0.1:9", "--listen", "127.0.0.1:99999"), "--listen"),
+    ("qball-netem", ("--target", "127.0.0.1:9", "--max-queue", "0"), "--max-queue"),
+    ("qball-netem", ("--target", "127.0.0.1:9", "--seed", "-1"), "--seed"),
+    ("qball-netem", ("--target", "127.0.0.1:9", "--log-level", "x"), "--log-level"),
+    # --- qball-gcs: the command itself
+    ("qball-gcs", (), "command is required"),
+    ("qball-gcs", ("frobnicate",), "invalid choice"),
+    # mission
+    ("qball-gcs", ("mission",), "action is required"),
+    ("qball-gcs", ("mission", "spiral", "-o", "x.plan", "--turns", "100000"), "turns"),
+    ("qball-gcs", ("mission", "spiral", "-o", "x.plan", "--points-per-turn", "0"),
+     "--points-per-turn"),
+    ("qball-gcs", ("mission", "spiral", "-o", "x.plan", "--radius", "500"), "from home"),
+    ("qball-gcs", ("mission", "spiral", "-o", "x.plan", "--origin", "95,0"), "--origin"),
+    ("qball-gcs", ("mission", "show", "{binary.plan}"), "binary.plan"),
+    ("qball-gcs", ("mission", "show", "{missing}"), "missing.plan"),
+    ("qball-gcs", ("mission", "validate", "{not_json.plan}"), "not_json.plan"),
+    ("qball-gcs", ("mission", "validate", "{dir}"), "bad_inputs"),
+    ("qball-gcs", ("mission", "validate", "x.plan", "--max-items", "0"), "--max-items"),
+    ("qball-gcs", ("mission", "upload", "{far_lat.waypoints}", "--force", *LINK), "lat_deg"),
+    ("qball-gcs", ("mission", "upload", "{huge.waypoints}", "--force", *LINK), "65535"),
+    ("qball-gcs", ("mission", "upload", "{far_lat.waypoints}", *LINK), "--force"),
+    ("qball-gcs", ("mission", "upload", "x.plan", "--instance", "70000"), "--instance"),
+    ("qball-gcs", ("mission", "download", "--connect", "tcp:1.2.3.4:5"), "--connect"),
+    ("qball-gcs", ("mission", "download", "--sysid", "256"), "--sysid"),
+    ("qball-gcs", ("mission", "clear", "--timeout", "0"), "--timeout"),
+    ("qball-gcs", ("mission", "clear", "--signing-key", "{bad.key}", *LINK), "bad.key"),
+    ("qball-gcs", ("mission", "set-current", "-1"), "SEQ"),
+    ("qball-gcs", ("mission", "set-current", "70000"), "SEQ"),
+    # fly and the operator commands
+    ("qball-gcs", ("fly", "{far_lat.waypoints}", "--force", *LINK), "lat_deg"),
+    ("qball-gcs", ("fly", "--instance", "70000"), "--instance"),
+    ("qball-gcs", ("fly", "--takeoff-alt", "-1"), "--takeoff-alt"),
+    ("qball-gcs", ("fly", "--on-interrupt", "panic"), "--on-interrupt"),
+    ("qball-gcs", ("arm", "--instance", "70000"), "--instance"),
+    ("qball-gcs", ("disarm", "--wait-timeout", "0"), "--wait-timeout"),
+    ("qball-gcs", ("takeoff",), "ALT"),
+    ("qball-gcs", ("takeoff", "1e30"), "ALT"),
+    ("qball-gcs", ("takeoff", "nan"), "ALT"),
+    ("qball-gcs", ("land", "--connect", "udpout:127.0.0.1:99999"), "--connect"),
+    ("qball-gcs", ("rtl", "--instance", "x"), "--instance"),
+    ("qball-gcs", ("hold", "--sysid", "0"), "--sysid"),
+    ("qball-gcs", ("mode", "ACRO"), "NAME"),
+    ("qball-gcs", ("mode",), "NAME"),
+    # wind
+    ("qball-gcs", ("wind",), "action is required"),
+    ("qball-gcs", ("wind", "set"), "at least one of"),
+    ("qball-gcs", ("wind", "set", "--speed", "-3"), "--speed"),
+    ("qball-gcs", ("wind", "gust", "--peak", "3"), "--dir"),
+    ("qball-gcs", ("wind", "show", "--instance", "70000"), "--instance"),
+    # monitor, report, paper-flight, signing
+    ("qball-gcs", ("monitor", "--rate", "0"), "--rate"),
+    ("qball-gcs", ("report", "{missing}"), "missing.plan"),
+    ("qball-gcs", ("report", "{garbage.tlog}"), "garbage.tlog"),
+    ("qball-gcs", ("report", "x.tlog", "--windows", "35:5"), "--windows"),
+    ("qball-gcs", ("paper-flight", "--instance", "70000"), "--instance"),
+    ("qball-gcs", ("paper-flight", "--gust-at", "soon"), "--gust-at"),
+    ("qball-gcs", ("signing",), "action is required"),
+    ("qball-gcs", ("signing", "keygen", "{a_file}"), "--force"),
+    ("qball-gcs", ("signing", "show", "{bad.key}"), "bad.key"),
+]
+
+
+def run_script(script: str, args: list[str]) -> subprocess.CompletedProcess:
+    """The console script through its entry point (``module:function`` of pyproject.toml),
+    with ``sys.argv[0]`` its name, as the installed wrapper runs it."""
+    module, func = SCRIPTS[script].split(":")
+    code = (f"import sys; sys.argv[0] = {script!r}; from {module} import {func}; "
+            f"sys.exit({func}())")
+    return subprocess.run([sys.executable, "-c", code, *args], cwd=REPO,
+                          stdin=subprocess.DEVNULL, capture_output=True, text=True,
+                          timeout=CASE_TIMEOUT_S, env=dict(os.environ, PYTHONUNBUFFERED="1"))
+
+
+def test_the_table_covers_every_script_and_every_qball_gcs_subcommand():
+    assert {s for s, _, _ in CASES} == set(SCRIPTS) - NOT_HERE
+    import argparse
+
+    from gcs_tools.cli import build_parser
+
+    def leaves(parser, path=()):
+        subs = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
+        if not subs:
+            yield path
+            return
+        for name, p in subs[0].choices.items():
+            yield from leaves(p, path + (name,))
+    wanted = set(leaves(build_parser()))
+    covered = set()
+    for script, args, _ in CASES:
+        if script == "qball-gcs":
+            for path in wanted:
+                if tuple(args[:len(path)]) == path:
+                    covered.add(path)
+    assert wanted - covered == set(), f"qball-gcs subcommands without a bad-input case: " \
+                                      f"{sorted(wanted - covered)}"
+
+
+@pytest.mark.parametrize(("script", "args", "what"), CASES,
+                         ids=[f"{s} {' '.join(a)}"[:80] for s, a, _ in CASES])
+def test_bad_input_exits_2_with_one_line_naming_it(script, args, what, files, tmp_path):
+    args = [files[a[1:-1]] if a.startswith("{") else a for a in args]
+    args = [str(tmp_path / a) if a == "x.plan" else a for a in args]
+    r = run_script(script, args)
+    assert "Traceback" not in r.stderr + r.stdout, r.stderr
+    assert r.returncode == 2, f"exit {r.returncode}\nstdout: {r.stdout}\nstderr: {r.stderr}"
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1, f"expected one line on stderr, got:\n{r.stderr}"
+    assert what in lines[0], lines[0]
+    assert "error" in lines[0], lines[0]
