@@ -639,7 +639,7 @@ def test_validate_lists_the_problems_and_exits_1(tmp_path):
     r = run_cli("mission", "validate", path)
     assert r.returncode == 1
     assert "2 problem(s)" in r.stderr
-    assert "command 183 is not supported" in r.stderr and "outside [-1, 100] m" in r.stderr
+    assert "command 183 is not supported" in r.stderr and "outside [0, 50] m" in r.stderr
     # upload refuses it before talking to anything (exit 2: the input is unusable)
     r = run_cli("mission", "upload", path, "--connect", "udpin:127.0.0.1:9", "--timeout", "1")
     assert r.returncode == 2 and "--force" in error_line(r)
