@@ -196,7 +196,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="radius, m (default 2)")
     p.add_argument("--climb-per-turn", type=_finite, default=2.0, metavar="M",
                    help="climb per turn, m (negative descends; default 2)")
-    p.add_argument("--turns", type=_positive, default=1.5, help="number of turns (default 1.5)")
+    p.add_argument("--turns", type=_positive, default=1.5, metavar="N",
+                   help="number of turns (default 1.5; the mission may have at most "
+                        f"{mission_limits.MAX_ITEMS} items)")
     p.add_argument("--start-alt", type=_finite, default=0.5, metavar="M",
                    help="altitude of the first point above home, m (default 0.5)")
     p.add_argument("--points-per-turn", type=_positive_int, default=24, metavar="N",

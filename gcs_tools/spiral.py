@@ -127,7 +127,7 @@ def spiral_points(
     waypoints = turns * points_per_turn + 1
     if waypoints > limits.MAX_ITEMS:  # refused before any point is computed
         raise ValueError(f"spiral_points: {turns:g} turns x {points_per_turn} points per turn "
-                         f"make {math.ceil(waypoints)} waypoints, more than the "
+                         f"make {waypoints:.0f} waypoints, more than the "
                          f"{limits.MAX_ITEMS} items a mission may have; use fewer turns or "
                          f"points per turn")
     segments = max(1, math.ceil(turns * points_per_turn - 1e-9))
