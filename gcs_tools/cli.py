@@ -2,6 +2,7 @@
 
     qball-gcs mission spiral|show|validate|upload|download|clear|set-current ...
     qball-gcs fly [MISSION]          arm, (take off,) fly the mission, land
+    qball-gcs arm|disarm|takeoff ALT|land|rtl|hold|mode NAME   one operator command
     qball-gcs wind set|gust|show     the simulator's wind, through its sim-control endpoint
     qball-gcs monitor [--once]       a live one-screen view of the vehicle
     qball-gcs report LOG.tlog        error table and figures of a recorded flight
@@ -43,7 +44,6 @@ _finite = ca.finite_float
 _nonneg = ca.nonneg_float
 _positive = ca.positive_float
 _positive_int = ca.positive_int
-_nonneg_int = ca.nonneg_int
 _floats = ca.float_list
 
 
@@ -96,26 +96,24 @@ def _wait_options(p, what: str, default_s: float) -> None:
                    help=f"sim seconds to wait {what} (default {default_s:g})")
 
 
-#: operator commands: (name, help, what the command waits for, default sim seconds)
+#: operator commands: (name, help, what the command waits for)
 _OPERATOR = (
     ("arm", "arm the motors (the vehicle's preflight checks may refuse)",
-     "until the vehicle reports armed", 5.0),
+     "until the vehicle reports armed"),
     ("disarm", "disarm the motors (on the ground; --force also in the air)",
-     "until the vehicle reports disarmed", 5.0),
+     "until the vehicle reports disarmed"),
     ("takeoff", "take off to ALT m above home (arm it first)",
-     "until the vehicle is at the altitude", 60.0),
-    ("land", "land where it is (it disarms after touchdown)",
-     "until touchdown and disarm", 90.0),
-    ("rtl", "return to launch: climb, fly home, land", "until the vehicle is in AUTO.RTL", 5.0),
-    ("hold", "hold the position (PX4 Hold, AUTO.LOITER)",
-     "until the vehicle is in AUTO.LOITER", 5.0),
-    ("mode", "switch to a PX4 flight mode", "until the vehicle reports the mode", 5.0),
+     "until the vehicle is at the altitude"),
+    ("land", "land where it is (it disarms after touchdown)", "until touchdown and disarm"),
+    ("rtl", "return to launch: climb, fly home, land", "until the vehicle is in AUTO.RTL"),
+    ("hold", "hold the position (PX4 Hold, AUTO.LOITER)", "until the vehicle is in AUTO.LOITER"),
+    ("mode", "switch to a PX4 flight mode", "until the vehicle reports the mode"),
 )
 
 
 def _operator_parsers(sub, link, quiet) -> None:
-    from gcs_tools.fly import PX4_MODES
-    for name, text, what, default_s in _OPERATOR:
+    from gcs_tools.fly import OPERATOR_WAIT_S, PX4_MODES
+    for name, text, what in _OPERATOR:
         p = sub.add_parser(name, parents=[link, quiet], help=text,
                            description=f"{text[0].upper()}{text[1:]}. Prints the vehicle's "
                                        f"COMMAND_ACK result (and its STATUSTEXT reason when it "
@@ -133,7 +131,7 @@ def _operator_parsers(sub, link, quiet) -> None:
             p.add_argument("mode", type=_mode_name, metavar="NAME",
                            help=f"one of {', '.join(PX4_MODES)} (any case; HOLD, RTL, LAND, "
                                 f"MISSION, POSITION also work)")
-        _wait_options(p, what, default_s)
+        _wait_options(p, what, OPERATOR_WAIT_S[name])
 
 
 def build_parser() -> argparse.ArgumentParser:

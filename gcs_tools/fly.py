@@ -10,6 +10,12 @@ Progress comes from MISSION_ITEM_REACHED and MISSION_CURRENT. The mission counts
 when the last item is reached, when MISSION_CURRENT reports MISSION_STATE_COMPLETE, when the
 vehicle leaves AUTO.MISSION at its last item, or when it disarms after starting its last item
 (a mission that ends with NAV_LAND lands and disarms by itself).
+
+The operator's single commands (``qball-gcs arm``, ``takeoff``, ``land``, ``mode``, ...:
+:func:`operator_command`) use the same waits: each prints the vehicle's COMMAND_ACK result and
+then waits, in sim time, for the state it asked for, because an ACCEPTED only says the vehicle
+will try. :func:`make_safe` is what an interrupted ``fly`` leaves behind: a vehicle that lands
+(or holds), never one that keeps flying a mission nobody watches.
 """
 from __future__ import annotations
 
@@ -29,7 +35,8 @@ from gcs_tools.missionfile import (Mission, MissionItem, command_name, item_posi
 
 __all__ = ["FlyOptions", "FlightResult", "Console", "wait_until", "wait_sim", "arm",
            "takeoff", "start_mission", "follow_mission", "land_and_disarm", "fly",
-           "estimate_duration_s", "PX4_MODES", "mode_from_name", "operator_command",
+           "estimate_duration_s", "PX4_MODES", "OPERATOR_WAIT_S", "mode_from_name",
+           "operator_command",
            "make_safe"]
 
 _ARM = mavlink.MAV_CMD_COMPONENT_ARM_DISARM
@@ -398,6 +405,11 @@ _MODE_ALIASES = {"POSITION": "POSCTL", "HOLD": "AUTO.LOITER", "LOITER": "AUTO.LO
                  "LAND": "AUTO.LAND"}
 
 
+#: How long each operator command waits for its state by default (sim seconds).
+OPERATOR_WAIT_S = {"arm": 5.0, "disarm": 5.0, "takeoff": FlyOptions.takeoff_timeout_s,
+                   "land": FlyOptions.land_timeout_s, "rtl": 5.0, "hold": 5.0, "mode": 5.0}
+
+
 def mode_from_name(text: str) -> str:
     """The canonical PX4 mode name of ``text`` (any case, aliases accepted); ValueError."""
     name = str(text).strip().upper()
@@ -442,12 +454,10 @@ def operator_command(conn: Connection, action: str, console: Console, *,
     if action == "arm":
         _send(conn, _ARM, (1.0,), "arm", console)
         target, cond = "armed", lambda: st.armed
-        default_s = 5.0
     elif action == "disarm":
         _send(conn, _ARM, (0.0, 21196.0 if force else 0.0), "disarm" + (" (forced)" if force
                                                                          else ""), console)
         target, cond = "disarmed", lambda: not st.armed
-        default_s = 5.0
     elif action == "takeoff":
         assert alt_m is not None
         _send(conn, mavlink.MAV_CMD_NAV_TAKEOFF, (0, 0, 0, math.nan, math.nan, math.nan, alt_m),
@@ -455,27 +465,24 @@ def operator_command(conn: Connection, action: str, console: Console, *,
         target = f"{alt_m:g} m above home"
         cond = lambda: (st.relative_alt_m >= alt_m - 0.1  # noqa: E731
                         or st.pos_enu_m[2] >= alt_m - 0.1)
-        default_s = opts.takeoff_timeout_s
     elif action == "land":
         _send(conn, mavlink.MAV_CMD_NAV_LAND, (0, 0, 0, math.nan, math.nan, math.nan, math.nan),
               "land", console)
         target, cond = "touchdown and disarm", lambda: not st.armed
-        default_s = opts.land_timeout_s
     elif action == "rtl":
         _send(conn, mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH, (), "rtl", console)
         target, cond = "mode AUTO.RTL", lambda: st.mode in ("AUTO.RTL", "AUTO.LAND") \
             or not st.armed
-        default_s = 5.0
     elif action in ("hold", "mode"):
         name = "AUTO.LOITER" if action == "hold" else mode_from_name(mode or "")
         _send(conn, mavlink.MAV_CMD_DO_SET_MODE, _mode_params(name), f"mode {name}", console)
         target, cond = f"mode {name}", lambda: st.mode == name
-        default_s = 5.0
     else:
         raise ValueError(action)
     if not wait:
         return
-    wait_until(conn, cond, default_s if timeout_s is None else timeout_s, target, opts)
+    wait_until(conn, cond, OPERATOR_WAIT_S[action] if timeout_s is None else timeout_s, target,
+               opts)
     console.line(f"{target} at {_fmt_t(conn)} (mode {st.mode}, "
                  f"{'armed' if st.armed else 'disarmed'}, {st.landed.lower()})")
 
