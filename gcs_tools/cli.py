@@ -928,9 +928,17 @@ def cmd_operator(args) -> int:
     from gcs_tools.fly import Console, operator_command
     with _vehicle(args) as conn:
         console = Console(quiet=args.quiet, bar=False)
-        operator_command(conn, args.command, console, alt_m=getattr(args, "alt", None),
-                         mode=getattr(args, "mode", None), force=getattr(args, "force", False),
-                         wait=args.wait, timeout_s=args.wait_timeout)
+        try:
+            operator_command(conn, args.command, console, alt_m=getattr(args, "alt", None),
+                             mode=getattr(args, "mode", None),
+                             force=getattr(args, "force", False), wait=args.wait,
+                             timeout_s=args.wait_timeout)
+        except KeyboardInterrupt:  # only the wait is cut short: say where the vehicle is
+            st = conn.state
+            print(f"{PROG}: interrupted while waiting; the vehicle goes on as commanded "
+                  f"(mode {st.mode}, {'armed' if st.armed else 'disarmed'}, "
+                  f"{st.landed.lower()})", file=sys.stderr)
+            return 130
     return 0
 
 

@@ -230,12 +230,27 @@ def test_the_table_covers_every_script_and_every_qball_gcs_subcommand():
                                       f"{sorted(wanted - covered)}"
 
 
-@pytest.mark.parametrize(("script", "args", "what"), CASES,
+@pytest.fixture(scope="module")
+def results(files, tmp_path_factory) -> dict[int, subprocess.CompletedProcess]:
+    """Every case run once, a few at a time (each is a short-lived process that mostly waits
+    for its imports), by index into CASES."""
+    from concurrent.futures import ThreadPoolExecutor
+    out_dir = tmp_path_factory.mktemp("outputs")
+
+    def run(index: int) -> subprocess.CompletedProcess:
+        script, args, _ = CASES[index]
+        args = [files[a[1:-1]] if a.startswith("{") else a for a in args]
+        args = [str(out_dir / f"{index}.plan") if a == "x.plan" else a for a in args]
+        return run_script(script, args)
+    with ThreadPoolExecutor(max_workers=4) as pool:
+        return dict(zip(range(len(CASES)), pool.map(run, range(len(CASES)))))
+
+
+@pytest.mark.parametrize(("index", "script", "args", "what"),
+                         [(k, *case) for k, case in enumerate(CASES)],
                          ids=[f"{s} {' '.join(a)}"[:80] for s, a, _ in CASES])
-def test_bad_input_exits_2_with_one_line_naming_it(script, args, what, files, tmp_path):
-    args = [files[a[1:-1]] if a.startswith("{") else a for a in args]
-    args = [str(tmp_path / a) if a == "x.plan" else a for a in args]
-    r = run_script(script, args)
+def test_bad_input_exits_2_with_one_line_naming_it(index, script, args, what, results):
+    r = results[index]
     assert "Traceback" not in r.stderr + r.stdout, r.stderr
     assert r.returncode == 2, f"exit {r.returncode}\nstdout: {r.stdout}\nstderr: {r.stderr}"
     lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
