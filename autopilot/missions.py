@@ -24,7 +24,9 @@ uploads/downloads are answered with MISSION_ACK ``MAV_MISSION_UNSUPPORTED``):
   with the final MISSION_ACK again (ours was lost). A MISSION_COUNT from the same client
   restarts the transfer; one from another client while a transfer runs gets
   ``MAV_MISSION_DENIED``. ``count`` 0 clears the mission (ACCEPTED), ``count`` above
-  ``max_items`` (1000) gets ``MAV_MISSION_NO_SPACE``.
+  ``max_items`` (1000) gets ``MAV_MISSION_NO_SPACE``. The limits (items, altitude, horizontal
+  distance from home, speeds) are the table :mod:`qball_common.mission_limits`, which the
+  ground station's ``mission validate`` checks too.
 * Every item is validated when it arrives (:func:`validate_item`); the first invalid one ends
   the transfer with the exact MAV_MISSION_RESULT (and a STATUSTEXT saying why); a few checks
   that need the whole mission (a DO_JUMP loop without any navigation item) run after the last
