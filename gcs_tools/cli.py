@@ -105,7 +105,8 @@ _OPERATOR = (
     ("takeoff", "take off to ALT m above home (arm it first)",
      "until the vehicle is at the altitude"),
     ("land", "land where it is (it disarms after touchdown)", "until touchdown and disarm"),
-    ("rtl", "return to launch: climb, fly home, land", "until the vehicle is in AUTO.RTL"),
+    ("rtl", "return to launch: climb, fly home, land",
+     "until the vehicle is in AUTO.RTL (or already in AUTO.LAND)"),
     ("hold", "hold the position (PX4 Hold, AUTO.LOITER)", "until the vehicle is in AUTO.LOITER"),
     ("mode", "switch to a PX4 flight mode", "until the vehicle reports the mode"),
 )

@@ -429,8 +429,8 @@ def _send(conn: Connection, command: int, params: Sequence[float], what: str,
     if r != mavlink.MAV_RESULT_ACCEPTED:
         raise CommandRejected(f"{what}: the vehicle answered {_refusal(conn, st0, r)}", r)
     conn.drain(0.05)
-    texts = conn.statustexts_since(st0)
-    console.line(f"{what}: {result_name(r)}" + (f" ({texts[-1]})" if texts else ""))
+    texts = conn.statustexts_since(st0)  # what the vehicle said about it, in order
+    console.line(f"{what}: {result_name(r)}" + (f" ({'; '.join(texts)})" if texts else ""))
 
 
 def _mode_params(name: str) -> tuple[float, ...]:
@@ -471,7 +471,7 @@ def operator_command(conn: Connection, action: str, console: Console, *,
         target, cond = "touchdown and disarm", lambda: not st.armed
     elif action == "rtl":
         _send(conn, mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH, (), "rtl", console)
-        target, cond = "mode AUTO.RTL", lambda: st.mode in ("AUTO.RTL", "AUTO.LAND") \
+        target, cond = "return under way", lambda: st.mode in ("AUTO.RTL", "AUTO.LAND") \
             or not st.armed
     elif action in ("hold", "mode"):
         name = "AUTO.LOITER" if action == "hold" else mode_from_name(mode or "")
