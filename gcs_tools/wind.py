@@ -129,7 +129,6 @@ def gust(conn: Connection, *, peak_m_s: float, dir_from_deg: float, rise_s: floa
             raise GcsError(f"gust {name} must be a finite number, got {v!r}")
     dir_from_deg %= 360.0
     ref = _GUST_FROM_NOW if when.from_now else _GUST_FLIGHT_TIME
-    st0 = conn.state.statustext_count
     result = command_long(conn, GUST_COMMAND,
                           (peak_m_s, dir_from_deg, rise_s, hold_s, when.t_s, ref))
     if result != mavlink.MAV_RESULT_ACCEPTED:

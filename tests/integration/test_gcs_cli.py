@@ -502,7 +502,8 @@ COMMANDS = [(), ("mission",), ("mission", "spiral"), ("mission", "show"),
             ("mission", "validate"), ("mission", "upload"), ("mission", "download"),
             ("mission", "clear"), ("mission", "set-current"), ("fly",), ("wind",),
             ("wind", "set"), ("wind", "gust"), ("wind", "show"), ("monitor",), ("report",),
-            ("paper-flight",)]
+            ("paper-flight",), ("arm",), ("disarm",), ("takeoff",), ("land",), ("rtl",),
+            ("hold",), ("mode",)]
 
 
 def test_every_command_has_help_that_exits_0():
@@ -518,9 +519,9 @@ def test_every_command_has_help_that_exits_0():
 
 def test_unknown_subcommand_and_bad_usage_exit_2_with_one_line():
     # Given a subcommand that does not exist, When run, Then exit 2 and a one-line error
-    r = run_cli("takeoff")
+    r = run_cli("frobnicate")
     assert r.returncode == 2
-    assert "invalid choice: 'takeoff'" in error_line(r)
+    assert "invalid choice: 'frobnicate'" in error_line(r)
     r = run_cli("mission", "frobnicate")
     assert r.returncode == 2 and "invalid choice" in error_line(r)
     for args, needle in ((("mission",), "action is required"), ((), "command is required"),
@@ -649,7 +650,7 @@ def test_validate_lists_the_problems_and_exits_1(tmp_path):
     r = run_cli("mission", "validate", path)
     assert r.returncode == 1
     assert "2 problem(s)" in r.stderr
-    assert "command 183 is not supported" in r.stderr and "outside [-1, 100] m" in r.stderr
+    assert "command 183 is not supported" in r.stderr and "outside [0, 50] m" in r.stderr
     # upload refuses it before talking to anything (exit 2: the input is unusable)
     r = run_cli("mission", "upload", path, "--connect", "udpin:127.0.0.1:9", "--timeout", "1")
     assert r.returncode == 2 and "--force" in error_line(r)
