@@ -453,7 +453,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="mission to fly (default missions/paper_spiral.plan)")
     p.add_argument("--sim-config", type=Path, default=None, metavar="FILE.toml",
                    help="simulator configuration (default configs/paper_<wind>.toml)")
-    p.add_argument("--seed", type=int, default=0, help="turbulence and noise seed (default 0)")
+    p.add_argument("--seed", type=ca.seed, default=0, metavar="N",
+                   help="turbulence and noise seed (default 0): the same seed, the same flight")
     p.add_argument("--windows", type=_windows, default=None, metavar="A:B,...",
                    help="table windows, flight time in s (default 5:35,15:35)")
     p.add_argument("--no-plots", dest="plots", action="store_false", help="no figures")

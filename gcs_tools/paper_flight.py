@@ -168,8 +168,11 @@ def _wait_remote(conn: Connection, children: list[Child], timeout_s: float) -> N
     while True:
         for c in children:
             if not c.alive():
+                tail = c.tail()
+                hint = (" (ports in use? try --free-ports)"
+                        if "cannot bind" in tail or "in use" in tail else "")
                 raise GcsError(f"{c.name} exited with code {c.proc.returncode} at start-up: "
-                               f"{c.tail()} (ports in use? try --free-ports)")
+                               f"{tail}{hint}")
         conn.refused = False
         try:
             conn.connect(min(1.0, max(0.05, deadline - time.monotonic())))
