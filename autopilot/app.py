@@ -56,6 +56,7 @@ class AutopilotOptions:
     zenoh: str | None = None  # zenoh endpoint: publish controller internals on the bus
     signing_key_file: str | None = None  # MAVLink 2 signing of the GCS link (qball_common.signing)
     hil_timeout_s: float | None = None  # None: hil_timeout_for(speed_factor)
+    identity: str = "px4"  # HEARTBEAT autopilot type: "px4" or "generic" (gcs_link.IDENTITIES)
 
     @property
     def sysid(self) -> int:
@@ -91,7 +92,8 @@ class Autopilot:
         self.gcs = GcsLink(self.commander, self.params, self.core, sysid=opts.sysid, compid=1,
                            bind=(opts.bind_host, opts.gcs_port if opts.gcs_port is not None else 18570 + i),
                            outputs=outputs, origin=opts.origin, speed_factor=opts.speed_factor,
-                           tlog_path=opts.tlog_path, signing=signing)
+                           tlog_path=opts.tlog_path, signing=signing,
+                           identity=opts.identity)
         self.est_ok = False
         self.last_t_s = -1.0
         self.steps = 0

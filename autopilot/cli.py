@@ -51,6 +51,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--realtime", action="store_true",
                    help="ask for real-time scheduling (SCHED_FIFO, else nice -10; needs the "
                         "privilege, says so otherwise): steadier lockstep on a busy machine")
+    p.add_argument("--identity", choices=("px4", "generic"), default="px4",
+                   help="what the HEARTBEAT says the autopilot is: px4 (default: QGroundControl "
+                        "and MAVProxy use their PX4 support, mode names, guided actions) or "
+                        "generic (MAV_AUTOPILOT_GENERIC)")
     p.add_argument("--log-level", default="INFO")
     return p
 
@@ -76,7 +80,8 @@ def main(argv: list[str] | None = None) -> int:
         bind_host=args.bind, gcs_port=args.gcs_port, gcs_outputs=args.out,
         controller=args.controller, hil_rate_hz=args.hil_rate, speed_factor=speed,
         experiment=args.experiment, params_file=args.params, tlog_path=args.tlog,
-        zenoh=args.zenoh, signing_key_file=args.signing_key, hil_timeout_s=args.hil_timeout)
+        zenoh=args.zenoh, signing_key_file=args.signing_key, hil_timeout_s=args.hil_timeout,
+        identity=args.identity)
     try:
         ap = Autopilot(opts)
     except (ValueError, KeyError, OSError) as exc:

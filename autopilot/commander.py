@@ -20,6 +20,17 @@ LAND          AUTO.LAND (4, 6)     descend, detect touchdown, disarm
 OFFBOARD      OFFBOARD (6, 0)      follow SET_POSITION_TARGET_LOCAL_NED / an experiment
 ============  ===================  ==========================================================
 
+Offboard setpoints (:meth:`Commander.offboard_setpoint`) follow PX4's rule: a stream of valid
+setpoints is what makes OFFBOARD selectable (the mode is refused unless one arrived in the last
+second of sim time), but only OFFBOARD obeys them. In any other mode a setpoint is checked and
+remembered (it keeps the stream "alive" for a later switch to OFFBOARD, whose first target it
+becomes) and changes nothing: a stray stream cannot move a holding vehicle or a landing's
+touchdown. Every setpoint must be finite, within sane magnitudes (``OFFBOARD_MAX_*``) and inside
+the geofence: a cylinder about home of radius ``fence_radius_m`` (``GF_MAX_HOR_DIST``) from
+home's altitude up to ``fence_alt_m`` (``GF_MAX_VER_DIST``) above it. A refused setpoint is
+not remembered either, so a stream of refused setpoints does not keep OFFBOARD selectable, and a
+vehicle already in OFFBOARD falls back to HOLD after one second without a valid one.
+
 Setpoints for HOLD/TAKEOFF/RTL/LAND/OFFBOARD targets go through a third-order shaper (triple
 pole, velocity limits) so the backstepping feed-forward (velocity, acceleration) is smooth; an
 experiment trajectory (e.g. the paper's helix) or a mission trajectory is passed through as is.
@@ -91,7 +102,11 @@ class CommanderParams:
     xy_speed_m_s: float = 1.0
     shaper_bandwidth_rad_s: float = 2.0
     max_tilt_arm_rad: float = math.radians(10.0)
-    gcs_loss_action: int = 0  # 0 none, 1 hold, 2 RTL, 3 land
+    # 3 = land, as PX4 and ArduPilot do by default; it fires only after a ground station was
+    # heard and then went silent (a vehicle that never had one cannot lose it)
+    gcs_loss_action: int = 3  # 0 none, 1 hold, 2 RTL, 3 land
+    fence_radius_m: float = 6.0  # offboard setpoints: horizontal distance from home
+    fence_alt_m: float = 6.0  # offboard setpoints: height above home
     sensor_loss_timeout_s: float = 0.5
     sensor_loss_cut_s: float = 5.0
     landed_disarm_s: float = 1.0
@@ -124,6 +139,17 @@ class Shaper:
         self.vel = vel_new
 
 
+#: Offboard setpoints beyond these magnitudes are refused whatever the fence says (a finite
+#: 1e30 is not a setpoint but a bug or an attack).
+OFFBOARD_MAX_VEL_M_S = 20.0
+OFFBOARD_MAX_ACC_M_S2 = 50.0
+OFFBOARD_MAX_YAW_RAD = 4.0 * math.pi
+
+#: :meth:`Commander.offboard_setpoint` outcomes
+SP_APPLIED = "applied"  # in OFFBOARD: the new target
+SP_HELD = "held"  # valid, another mode: remembered for OFFBOARD, nothing moves
+SP_REFUSED = "refused"  # out of range or outside the fence: ignored
+
 TrajectoryFn = Callable[[float, np.ndarray], None]  # (t_s, out R) -> fills the reference
 
 
@@ -153,6 +179,8 @@ class Commander:
         self._vel = np.zeros(3)
         self._eul = np.zeros(3)
         self._offboard_last_s = -1e9
+        self._offboard_sp: tuple[np.ndarray | None, float | None] | None = None
+        self._takeoff_alt_m: float | None = None  # TAKEOFF selected while disarmed
         self.gcs_lost = False
 
     # ----------------------------------------------------------------- requests (GCS link)
@@ -183,6 +211,11 @@ class Commander:
             self.home_enu_m = self._pos.copy()
             self.home_enu_m[2] = 0.0 if self.landed == LandedState.ON_GROUND else self._pos[2]
             self._hold_here()
+            if self.mode == Mode.TAKEOFF and self._takeoff_alt_m is not None:
+                # NAV_TAKEOFF came before the arm (PX4 and QGC do it in this order): climb now
+                self.target = np.array([self._pos[0], self._pos[1],
+                                        self.home_enu_m[2] + self._takeoff_alt_m])
+            self._takeoff_alt_m = None
             self.say(6, "armed")
             return RESULT_ACCEPTED, "armed"
         if not self.armed:
@@ -197,21 +230,38 @@ class Commander:
             if self.mission_executor is None or not self.mission_executor.has_mission():
                 return RESULT_DENIED, "no mission uploaded"
             self.mission_executor.start(self._t_s, self._pos)
-        if mode == Mode.OFFBOARD and self.trajectory is None and \
-                self._t_s - self._offboard_last_s > 1.0:
-            return RESULT_DENIED, "offboard: no setpoint stream"
+        if mode == Mode.OFFBOARD and self.trajectory is None:
+            if self._t_s - self._offboard_last_s > 1.0 or self._offboard_sp is None:
+                return RESULT_DENIED, "offboard: no setpoint stream (stream setpoints first)"
+            self._enter(Mode.OFFBOARD)
+            pos, yaw = self._offboard_sp
+            if pos is not None:
+                self.target = pos.copy()
+            if yaw is not None:
+                self.yaw_sp_rad = yaw
+            return RESULT_ACCEPTED, "mode OFFBOARD"
         if mode == Mode.TAKEOFF:
-            return self.request_takeoff(self.params.takeoff_alt_m)
+            return self.request_takeoff(self.params.takeoff_alt_m, allow_disarmed=True)
         self._enter(mode)
         return RESULT_ACCEPTED, f"mode {mode.name}"
 
-    def request_takeoff(self, alt_m: float | None = None) -> tuple[int, str]:
+    def request_takeoff(self, alt_m: float | None = None, *,
+                        allow_disarmed: bool = False) -> tuple[int, str]:
+        """Climb to ``alt_m`` above home (None: ``takeoff_alt_m``). ``allow_disarmed``: on the
+        ground and disarmed, select TAKEOFF and climb at the arm (PX4's order, which QGC uses:
+        NAV_TAKEOFF, then arm); otherwise a disarmed vehicle refuses."""
         if alt_m is None or not math.isfinite(alt_m) or alt_m <= 0.0:
             alt_m = self.params.takeoff_alt_m
         if alt_m > 50.0:
             return RESULT_DENIED, "takeoff altitude above 50 m"
         if not self.armed:
-            return RESULT_DENIED, "takeoff: not armed"
+            if not allow_disarmed:
+                return RESULT_DENIED, "takeoff: not armed"
+            if self.landed != LandedState.ON_GROUND:
+                return RESULT_DENIED, "takeoff: not on the ground"
+            self._enter(Mode.TAKEOFF)
+            self._takeoff_alt_m = alt_m
+            return RESULT_ACCEPTED, f"takeoff to {alt_m:.2f} m at the arm"
         self.target = np.array([self._pos[0], self._pos[1], self.home_enu_m[2] + alt_m])
         self._enter(Mode.TAKEOFF, keep_target=True)
         return RESULT_ACCEPTED, f"takeoff to {alt_m:.2f} m"
@@ -228,13 +278,66 @@ class Commander:
         self._enter(Mode.RTL)
         return RESULT_ACCEPTED, "returning to launch"
 
-    def set_offboard_setpoint(self, pos_enu_m, vel_enu_m_s=None, acc_enu_m_s2=None,
-                              yaw_rad: float | None = None) -> None:
-        """A SET_POSITION_TARGET_LOCAL_NED setpoint (already converted to ENU)."""
+    def fence_violation(self, pos_enu_m) -> str:
+        """Why ``pos_enu_m`` is outside the geofence about home ("" when inside or on it)."""
+        p = self.params
+        pos = np.asarray(pos_enu_m, dtype=float)
+        if not np.all(np.isfinite(pos)):
+            return "position not finite"
+        dist = math.hypot(pos[0] - self.home_enu_m[0], pos[1] - self.home_enu_m[1])
+        height = float(pos[2] - self.home_enu_m[2])
+        if dist > p.fence_radius_m:
+            return (f"{dist:.3g} m from home, fence radius {p.fence_radius_m:g} m "
+                    f"(GF_MAX_HOR_DIST)")
+        if height > p.fence_alt_m:
+            return f"{height:.3g} m above home, fence height {p.fence_alt_m:g} m (GF_MAX_VER_DIST)"
+        if height < -1e-3:
+            return f"{-height:.3g} m below home"
+        return ""
+
+    def offboard_setpoint(self, pos_enu_m=None, vel_enu_m_s=None, acc_enu_m_s2=None,
+                          yaw_rad: float | None = None) -> tuple[str, str]:
+        """A SET_POSITION_TARGET_* setpoint, already in ENU (None: a field the sender does not
+        use; ``pos_enu_m`` None keeps the current target). Returns ``(SP_*, reason)``: applied
+        in OFFBOARD, held (remembered, nothing moves) in every other mode, refused with the
+        reason when a value is not finite, beyond ``OFFBOARD_MAX_*`` or outside the fence."""
+        checks = ((pos_enu_m, "position", math.inf), (vel_enu_m_s, "velocity", OFFBOARD_MAX_VEL_M_S),
+                  (acc_enu_m_s2, "acceleration", OFFBOARD_MAX_ACC_M_S2))
+        for vec, what, limit in checks:
+            if vec is None:
+                continue
+            v = np.asarray(vec, dtype=float)
+            if not np.all(np.isfinite(v)):
+                return SP_REFUSED, f"offboard setpoint refused: {what} not finite"
+            if float(np.max(np.abs(v))) > limit:
+                return SP_REFUSED, (f"offboard setpoint refused: {what} beyond "
+                                    f"{limit:g} (SI units)")
+        if yaw_rad is not None and not (math.isfinite(yaw_rad)
+                                        and abs(yaw_rad) <= OFFBOARD_MAX_YAW_RAD):
+            return SP_REFUSED, "offboard setpoint refused: yaw not finite or beyond 4 pi"
+        pos = None if pos_enu_m is None else np.asarray(pos_enu_m, dtype=float).copy()
+        if pos is not None:
+            why = self.fence_violation(pos)
+            if why:
+                return SP_REFUSED, f"offboard setpoint refused: outside the geofence ({why})"
         self._offboard_last_s = self._t_s
-        self.target = np.asarray(pos_enu_m, dtype=float).copy()
-        if yaw_rad is not None and math.isfinite(yaw_rad):
+        self._offboard_sp = (pos, yaw_rad)
+        if self.mode != Mode.OFFBOARD or self.trajectory is not None:
+            return SP_HELD, ""
+        if pos is not None:
+            self.target = pos
+        if yaw_rad is not None:
             self.yaw_sp_rad = yaw_rad
+        return SP_APPLIED, ""
+
+    def request_reposition(self, pos_enu_m) -> tuple[int, str]:
+        """Fly to ``pos_enu_m`` and hold there (HOLD; MAVLink DO_REPOSITION). The caller checks
+        the fence."""
+        if not self.armed or self.landed == LandedState.ON_GROUND:
+            return RESULT_DENIED, "reposition: not flying"
+        self.target = np.asarray(pos_enu_m, dtype=float).copy()
+        self._enter(Mode.HOLD, keep_target=True)
+        return RESULT_ACCEPTED, "holding at the new position"
 
     def take_over_in_flight(self, E: np.ndarray) -> None:
         """A (re)started autopilot that finds the vehicle flying: arm and hold where it is
@@ -267,6 +370,8 @@ class Commander:
     def _enter(self, mode: Mode, keep_target: bool = False) -> None:
         if mode != Mode.OFFBOARD:
             self.trajectory = None
+        if mode != Mode.TAKEOFF:
+            self._takeoff_alt_m = None
         if not keep_target and mode in (Mode.POSITION, Mode.HOLD):
             self.target = self._pos.copy()
         if self.mode != mode:

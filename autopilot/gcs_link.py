@@ -133,20 +133,22 @@ from pathlib import Path
 from typing import Callable, Sequence
 
 import numpy as np
+import pymap3d
 from pymavlink.dialects.v20 import common as mavlink
 
 from qball_common.geodesy import LocalGeodetic as _LocalGeodetic
 from qball_common.signing import SigningConfig, enable_signing, is_verified, sign_frame
 
 from .commander import (RESULT_ACCEPTED, RESULT_DENIED, RESULT_FAILED, RESULT_UNSUPPORTED,
-                        Commander, Mode)
+                        SP_APPLIED, SP_HELD, Commander, LandedState, Mode)
 from .control import layout as cl
 from .frames import enu_to_ned, euler_enu_flu_to_ned_frd, flu_to_frd, ned_to_enu
 from .hil import Mav2Encoder
 from .missions import MissionServer
 from .params import ParamStore
 
-__all__ = ["GcsLink", "CAPABILITIES", "PEER_TIMEOUT_S", "PARAM_RATE_HZ"]
+__all__ = ["GcsLink", "CAPABILITIES", "IDENTITIES", "PEER_TIMEOUT_S", "PARAM_RATE_HZ",
+           "PX4_COMPAT_VERSION"]
 
 log = logging.getLogger(__name__)
 
@@ -154,7 +156,16 @@ CAPABILITIES = (mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_INT
                 | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
                 | mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2
                 | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST
-                | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED)
+                | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
+                | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_GLOBAL_INT)
+#: the HEARTBEAT's ``autopilot`` field: "px4" (MAV_AUTOPILOT_PX4, the default: ground stations
+#: load their PX4 support) or "generic" (MAV_AUTOPILOT_GENERIC)
+IDENTITIES = ("px4", "generic")
+#: the PX4 release whose MAVLink interface this link follows, reported as flight_sw_version under
+#: the px4 identity (QGC warns below PX4 1.4.1); our own version goes in flight_custom_version
+PX4_COMPAT_VERSION = (1, 15, 0)
+MAVLINK_VERSION = 200  # PROTOCOL_VERSION: MAVLink 2 only
+SP_TEXT_INTERVAL_S = 1.0  # wall s: at most one STATUSTEXT per this about refused setpoints
 PEER_TIMEOUT_S = 30.0  # wall s: forget a peer (not an output) that stayed silent this long
 MAX_PEERS = 16
 PARAM_RATE_HZ = 1000.0  # parameter list pacing, wall clock
@@ -167,6 +178,17 @@ HEARTBEAT = mavlink.MAVLINK_MSG_ID_HEARTBEAT
 AUTOPILOT_VERSION = mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION
 HOME_POSITION = mavlink.MAVLINK_MSG_ID_HOME_POSITION
 NAMED_VALUE_FLOAT = mavlink.MAVLINK_MSG_ID_NAMED_VALUE_FLOAT
+VFR_HUD = mavlink.MAVLINK_MSG_ID_VFR_HUD
+PROTOCOL_VERSION = 300  # not in pymavlink's common dialect: framed by _ProtocolVersionSpec
+
+
+class _ProtocolVersionSpec:
+    """PROTOCOL_VERSION (300) as :class:`Mav2Encoder` needs it: version, min_version,
+    max_version (uint16), spec_version_hash[8], library_version_hash[8] (uint8); CRC extra 217
+    (the MAVLink definition's hash, as mavgen computes it)."""
+    id = PROTOCOL_VERSION
+    crc_extra = 217
+    unpacker = struct.Struct("<HHH8B8B")
 
 #: message id -> default interval in sim seconds (-1: only on request / change)
 DEFAULT_INTERVALS_S: dict[int, float] = {
@@ -180,6 +202,7 @@ DEFAULT_INTERVALS_S: dict[int, float] = {
     mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW: 1.0 / 10.0,
     mavlink.MAVLINK_MSG_ID_MISSION_CURRENT: 1.0,
     NAMED_VALUE_FLOAT: 1.0 / 10.0,
+    VFR_HUD: 1.0 / 4.0,
     HOME_POSITION: -1.0,
 }
 
@@ -267,8 +290,10 @@ def _cdeg(angle_rad: float) -> int:
 
 
 # ----------------------------------------------------------------------------- decoding
-def mode_from_do_set_mode(params: Sequence[float]) -> tuple[Mode | None, str]:
-    """DO_SET_MODE param1..param7 -> (mode or None, reason). The rule is in the module doc."""
+def mode_from_do_set_mode(params: Sequence[float], px4_only: bool = False
+                          ) -> tuple[Mode | None, str]:
+    """DO_SET_MODE param1..param7 -> (mode or None, reason). The rule is in the module doc;
+    ``px4_only`` (the px4 identity): always the PX4 layout, as clients then send it."""
     p1, p2, p3 = params[0], params[1], params[2]
     if not (math.isfinite(p1) and math.isfinite(p2)):
         return None, "DO_SET_MODE: param1 and param2 must be finite"
@@ -278,7 +303,8 @@ def mode_from_do_set_mode(params: Sequence[float]) -> tuple[Mode | None, str]:
         return None, "DO_SET_MODE: mode numbers must be integers"
     main = int(p2)
     sub = int(p3) if math.isfinite(p3) else 0
-    px4 = sub != 0 or not math.isfinite(p3) or any(math.isnan(p) for p in params[3:7])
+    px4 = px4_only or sub != 0 or not math.isfinite(p3) or \
+        any(math.isnan(p) for p in params[3:7])
     if px4:
         mode = Mode.from_px4(main, sub)
         return mode, (f"PX4 mode ({main}, {sub})" if mode is not None else
@@ -288,11 +314,13 @@ def mode_from_do_set_mode(params: Sequence[float]) -> tuple[Mode | None, str]:
                   f"DO_SET_MODE: ArduCopter mode {main} not supported")
 
 
-def mode_from_set_mode(base_mode: int, custom_mode: int) -> tuple[Mode | None, str]:
-    """SET_MODE (message 11) -> (mode or None, reason). The rule is in the module doc."""
+def mode_from_set_mode(base_mode: int, custom_mode: int, px4_only: bool = False
+                       ) -> tuple[Mode | None, str]:
+    """SET_MODE (message 11) -> (mode or None, reason). The rule is in the module doc;
+    ``px4_only`` (the px4 identity): always the PX4 layout."""
     if not base_mode & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
         return None, "SET_MODE: only custom modes (MAV_MODE_FLAG_CUSTOM_MODE_ENABLED)"
-    if custom_mode >= 1 << 16:
+    if custom_mode >= 1 << 16 or px4_only:
         main, sub = (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
         mode = Mode.from_px4(main, sub)
         return mode, f"SET_MODE: PX4 mode ({main}, {sub})" + (
@@ -372,7 +400,9 @@ class GcsLink:
                  outputs: Sequence[tuple[str, int]] | None = None,
                  origin: tuple[float, float, float] = (47.397742, 8.545594, 488.0),
                  speed_factor: float = 1.0, tlog_path: str | Path | None = None,
-                 signing: SigningConfig | None = None):
+                 signing: SigningConfig | None = None, identity: str = "px4"):
+        if identity not in IDENTITIES:
+            raise ValueError(f"identity must be one of {', '.join(IDENTITIES)}, got {identity!r}")
         if not (1 <= sysid <= 255 and 0 <= compid <= 255):
             raise ValueError(f"sysid must be in [1, 255] and compid in [0, 255], "
                              f"got {sysid}, {compid}")
@@ -388,11 +418,18 @@ class GcsLink:
         self.compid = compid
         self.origin = (lat, lon, alt)
         self.speed_factor = speed_factor
+        self.identity = identity
+        self._px4 = identity == "px4"
+        self._autopilot_type = (mavlink.MAV_AUTOPILOT_PX4 if self._px4
+                                else mavlink.MAV_AUTOPILOT_GENERIC)
         self.outputs = [(str(h), int(p)) for h, p in
                         (outputs if outputs is not None else [("127.0.0.1", 14550)])]
         self.stats = dict.fromkeys(("rx_datagrams", "rx_msgs", "rx_bad", "rx_ignored",
                                     "rx_unhandled", "rx_rejected", "rx_unauthenticated",
-                                    "tx_msgs", "tx_errors"), 0)
+                                    "tx_msgs", "tx_errors", "sp_applied", "sp_held",
+                                    "sp_refused"), 0)
+        self._sp_text_wall = -math.inf  # last STATUSTEXT about a refused setpoint
+        self._sp_refused_quiet = 0  # refusals since then that got no STATUSTEXT
 
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         for opt in (socket.SO_RCVBUF, socket.SO_SNDBUF):
@@ -400,7 +437,13 @@ class GcsLink:
                 self._sock.setsockopt(socket.SOL_SOCKET, opt, 1 << 20)
             except OSError:  # pragma: no cover - best effort
                 pass
-        self._sock.bind(bind)
+        try:
+            self._sock.bind(bind)
+        except OSError as exc:  # name the port: "[Errno 98] Address already in use" does not
+            self._sock.close()
+            raise OSError(exc.errno, f"GCS link: cannot bind udp {bind[0]}:{bind[1]}: "
+                                     f"{exc.strerror or exc} (another qball-autopilot on this "
+                                     f"port? --instance or --gcs-port choose another)") from exc
         self._sock.setblocking(False)
         self._tx = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=compid)
         self.signing = signing
@@ -431,9 +474,12 @@ class GcsLink:
             mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW: self._msg_servo_output,
             mavlink.MAVLINK_MSG_ID_MISSION_CURRENT: self._msg_mission_current,
             NAMED_VALUE_FLOAT: self._msg_named_values,
+            VFR_HUD: self._msg_vfr_hud,
             HOME_POSITION: self._msg_home_position,
             AUTOPILOT_VERSION: self._msg_autopilot_version,
+            PROTOCOL_VERSION: self._msg_protocol_version,
         }
+        self._protocol_version = Mav2Encoder(_ProtocolVersionSpec, sysid, compid)
         self._home_sent: tuple[float, float, float] | None = None
         self._geo_cache: tuple[tuple[float, float, float], tuple[int, int, int]] | None = None
         self._param_queue: deque[int] = deque()
@@ -454,6 +500,7 @@ class GcsLink:
             "PARAM_REQUEST_READ": self._on_param_request_read,
             "PARAM_SET": self._on_param_set,
             "SET_POSITION_TARGET_LOCAL_NED": self._on_set_position_target,
+            "SET_POSITION_TARGET_GLOBAL_INT": self._on_set_position_target,
             "FILE_TRANSFER_PROTOCOL": self._on_ftp,
             "TIMESYNC": self._on_timesync,
             **self.missions.handlers,  # the mission protocol (autopilot.missions)
@@ -472,11 +519,13 @@ class GcsLink:
             mavlink.MAV_CMD_SET_MESSAGE_INTERVAL: self._cmd_set_message_interval,
             mavlink.MAV_CMD_REQUEST_MESSAGE: self._cmd_request_message,
             mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: self._cmd_capabilities,
+            mavlink.MAV_CMD_REQUEST_PROTOCOL_VERSION: self._cmd_protocol_version,
+            mavlink.MAV_CMD_DO_REPOSITION: self._cmd_reposition,
         }
         self._followups: list = []  # messages to send right after the COMMAND_ACK
         params.subscribe(self._on_param_changed)
-        log.info("GCS link sysid %d on udp %s:%d, outputs %s", sysid, *self.local_address,
-                 ", ".join(f"{h}:{p}" for h, p in self.outputs))
+        log.info("GCS link sysid %d (%s identity) on udp %s:%d, outputs %s", sysid, identity,
+                 *self.local_address, ", ".join(f"{h}:{p}" for h, p in self.outputs))
 
     # ------------------------------------------------------------------------ public
     @property
@@ -662,9 +711,8 @@ class GcsLink:
             status = mavlink.MAV_STATE_CRITICAL
         else:
             status = mavlink.MAV_STATE_ACTIVE if c.armed else mavlink.MAV_STATE_STANDBY
-        return [self._tx.heartbeat_encode(mavlink.MAV_TYPE_QUADROTOR,
-                                          mavlink.MAV_AUTOPILOT_GENERIC, base,
-                                          c.mode.custom_mode, status, 3)]
+        return [self._tx.heartbeat_encode(mavlink.MAV_TYPE_QUADROTOR, self._autopilot_type,
+                                          base, c.mode.custom_mode, status, 3)]
 
     def _msg_sys_status(self) -> list:
         health = _SENSORS if self.commander.estimate_ok else _SENSORS & ~_ESTIMATE_SENSORS
@@ -758,6 +806,24 @@ class GcsLink:
         return [_Packed(enc, (ms, float((E if src == "E" else D)[i]), name.encode("ascii")))
                 for name, src, i in NAMED_VALUES]
 
+    def _msg_vfr_hud(self) -> list:
+        """VFR_HUD: ground speed, heading, throttle (mean motor command, %), altitude AMSL,
+        climb rate; airspeed is the ground speed (no air-data sensor: the wind is unknown)."""
+        E = self.core.E
+        vel = E[cl.E_VEL:cl.E_VEL + 3]
+        ground_m_s = math.hypot(float(vel[0]), float(vel[1]))
+        hdg_deg = math.degrees(_yaw_ned_from_enu(float(E[cl.E_EUL + 2]))) % 360.0
+        u = [min(1.0, max(0.0, float(x))) for x in self.core.u[:4]]
+        throttle = int(round(100.0 * sum(u) / 4.0))
+        alt_m = self.origin[2] + float(E[cl.E_POS + 2])
+        return [self._tx.vfr_hud_encode(ground_m_s, ground_m_s, int(round(hdg_deg)) % 360,
+                                        throttle, alt_m, float(vel[2]))]
+
+    def _msg_protocol_version(self) -> list:
+        """PROTOCOL_VERSION: MAVLink 2 only (QGC falls back to MAVLink 1 without it)."""
+        return [_Packed(self._protocol_version, (MAVLINK_VERSION, MAVLINK_VERSION,
+                                                 MAVLINK_VERSION, *([0] * 16)))]
+
     def _msg_home_position(self) -> list:
         home = self.commander.home_enu_m
         lat, lon, alt = self._geodetic(home)
@@ -766,16 +832,22 @@ class GcsLink:
                                               0.0, 0.0, 0.0, self._time_usec())]
 
     def _msg_autopilot_version(self) -> list:
+        """AUTOPILOT_VERSION. flight_sw_version: our package version (generic identity) or
+        :data:`PX4_COMPAT_VERSION` (px4 identity: QGC's PX4 support checks it), release type DEV
+        (not an official PX4 build); flight_custom_version: our version as PX4 stores its own
+        there (bytes 2, 1, 0 = major, minor, patch, which QGC shows)."""
         try:
             parts = [int(p) for p in metadata.version("qball-sitl").split(".")[:3]]
         except (metadata.PackageNotFoundError, ValueError):
             parts = [0, 0, 0]
         parts += [0] * (3 - len(parts))
-        sw = (parts[0] << 24) | (parts[1] << 16) | (parts[2] << 8) \
-            | mavlink.FIRMWARE_VERSION_TYPE_DEV
+        parts = [min(255, max(0, v)) for v in parts]
+        major, minor, patch = PX4_COMPAT_VERSION if self._px4 else parts
+        sw = (major << 24) | (minor << 16) | (patch << 8) | mavlink.FIRMWARE_VERSION_TYPE_DEV
+        custom = [parts[2], parts[1], parts[0], 0, 0, 0, 0, 0]
         uid = int.from_bytes(hashlib.blake2b(f"qball-sitl/{self.sysid}".encode(),
                                              digest_size=8).digest(), "little")
-        return [self._tx.autopilot_version_encode(CAPABILITIES, sw, 0, 0, 0, [0] * 8, [0] * 8,
+        return [self._tx.autopilot_version_encode(CAPABILITIES, sw, 0, 0, 0, custom, [0] * 8,
                                                   [0] * 8, 0, 0, uid)]
 
     def _param_value(self, index: int):
@@ -858,8 +930,12 @@ class GcsLink:
         timeout = self.params.get("COM_GCS_TIMEOUT")
         if wall_now_s - self._gcs_last_wall > timeout:
             self.commander.gcs_lost = True
-            log.warning("t=%.3f GCS lost: no heartbeat for %.1f s wall (%.1f s sim at %gx)",
-                        self._t_s, timeout, timeout * self.speed_factor, self.speed_factor)
+            if math.isfinite(self.speed_factor):
+                scale = f"{timeout * self.speed_factor:.1f} s sim at {self.speed_factor:g}x"
+            else:
+                scale = "sim time unpaced: --speed max"
+            log.warning("t=%.3f GCS lost: no heartbeat for %.1f s wall (%s)", self._t_s, timeout,
+                        scale)
             self.statustext(_SEV_WARNING, f"GCS heartbeat lost for {timeout:g} s")
 
     # --------------------------------------------------------------------- commands
@@ -901,12 +977,15 @@ class GcsLink:
 
     def _cmd_takeoff(self, p, m, is_int) -> tuple[int, str]:
         z = p[6]
+        px4 = self._px4  # PX4: take off from the ground disarmed too (QGC arms after the ACK)
         if math.isinf(z):
             return RESULT_DENIED, "takeoff: altitude must be finite"
         if math.isnan(z):
-            return self.commander.request_takeoff(None)
+            return self.commander.request_takeoff(None, allow_disarmed=px4)
         home_up = float(self.commander.home_enu_m[2])
-        if not is_int:
+        if not is_int and px4:
+            alt = z - (self.origin[2] + home_up)  # PX4 (QGC, MAVSDK): param7 is AMSL
+        elif not is_int:
             alt = z  # a local-only vehicle: metres above home
         elif m.frame in (mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT,
                          mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT):
@@ -921,7 +1000,8 @@ class GcsLink:
             return RESULT_DENIED, f"takeoff: frame {m.frame} unsupported"
         if alt < 0.0:
             return RESULT_DENIED, f"takeoff: altitude {alt:.2f} m is below home"
-        return self.commander.request_takeoff(alt if alt > 0.0 else None)  # 0: the default
+        return self.commander.request_takeoff(alt if alt > 0.0 else None,  # 0: the default
+                                              allow_disarmed=px4)
 
     def _request_mode(self, mode: Mode | None, reason: str) -> tuple[int, str]:
         if mode is None:
@@ -929,13 +1009,14 @@ class GcsLink:
         return self.commander.request_mode(mode)
 
     def _cmd_set_mode(self, p, m, is_int) -> tuple[int, str]:
-        return self._request_mode(*mode_from_do_set_mode(p))
+        return self._request_mode(*mode_from_do_set_mode(p, px4_only=self._px4))
 
     def _on_set_mode(self, m) -> None:
         if m.target_system != self.sysid:
             self.stats["rx_ignored"] += 1
             return
-        result, reason = self._request_mode(*mode_from_set_mode(m.base_mode, m.custom_mode))
+        result, reason = self._request_mode(*mode_from_set_mode(m.base_mode, m.custom_mode,
+                                                                px4_only=self._px4))
         self._ack(mavlink.MAVLINK_MSG_ID_SET_MODE, result, m)
         if result != RESULT_ACCEPTED:
             self.statustext(_SEV_WARNING, reason)
@@ -965,6 +1046,61 @@ class GcsLink:
     def _cmd_capabilities(self, p, m, is_int) -> tuple[int, str]:
         self._followups = self._msg_autopilot_version()
         return RESULT_ACCEPTED, ""
+
+    def _cmd_protocol_version(self, p, m, is_int) -> tuple[int, str]:
+        self._followups = self._msg_protocol_version()
+        return RESULT_ACCEPTED, ""
+
+    def _global_to_enu(self, lat_deg: float, lon_deg: float, alt_m: float, frame: int
+                       ) -> tuple[float, float, float] | None:
+        """A global position in a MAVLink frame -> world ENU (None: frame unsupported, or not a
+        position on Earth). Altitudes: AMSL (GLOBAL*) or above home (GLOBAL_RELATIVE_ALT*),
+        home altitude = origin altitude + home height, the conventions of the missions."""
+        if not (abs(lat_deg) <= 90.0 and abs(lon_deg) <= 180.0 and math.isfinite(alt_m)):
+            return None
+        home_up = float(self.commander.home_enu_m[2])
+        if frame in (mavlink.MAV_FRAME_GLOBAL, mavlink.MAV_FRAME_GLOBAL_INT):
+            h = alt_m
+        elif frame in (mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT,
+                       mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT):
+            h = alt_m + self.origin[2] + home_up
+        else:
+            return None
+        e, n, u = pymap3d.geodetic2enu(lat_deg, lon_deg, h, *self.origin, deg=True)
+        return float(e), float(n), float(u)
+
+    def _cmd_reposition(self, p, m, is_int) -> tuple[int, str]:
+        """DO_REPOSITION (QGC's PX4 "Pause", "Go to location", "Change altitude"): fly to the
+        position and hold there (HOLD); NaN latitude/longitude/altitude (COMMAND_INT: x, y =
+        INT32_MAX or 0) keep the current one. Inside the geofence only."""
+        c = self.commander
+        if not c.armed or c.landed == LandedState.ON_GROUND:
+            return RESULT_DENIED, "reposition: not flying"
+        if is_int:
+            lat = p[4] * 1e-7 if p[4] not in (0.0, float(0x7FFFFFFF)) else math.nan
+            lon = p[5] * 1e-7 if p[5] not in (0.0, float(0x7FFFFFFF)) else math.nan
+            frame = m.frame
+        else:
+            lat, lon, frame = p[4], p[5], mavlink.MAV_FRAME_GLOBAL  # COMMAND_LONG: AMSL
+        alt = p[6]
+        if any(math.isinf(v) for v in (lat, lon, alt)) or math.isnan(lat) != math.isnan(lon):
+            return RESULT_DENIED, "reposition: latitude and longitude both given or both NaN"
+        pos = np.array(c.R[cl.R_POS:cl.R_POS + 3], dtype=float)  # where the reference is now
+        if not (math.isnan(lat) and math.isnan(alt)):
+            q = self._global_to_enu(lat if not math.isnan(lat) else self.origin[0],
+                                    lon if not math.isnan(lon) else self.origin[1],
+                                    alt if not math.isnan(alt) else 0.0, frame)
+            if q is None:
+                return RESULT_DENIED, (f"reposition: frame {frame} unsupported or not a "
+                                       f"position on Earth")
+            if not math.isnan(lat):
+                pos[0:2] = q[0:2]
+            if not math.isnan(alt):
+                pos[2] = q[2]
+        why = c.fence_violation(pos)
+        if why:
+            return RESULT_DENIED, f"reposition refused: outside the geofence ({why})"
+        return c.request_reposition(pos)
 
     def _cmd_get_home(self, p, m, is_int) -> tuple[int, str]:
         self._followups = self._msg_home_position()
@@ -1056,28 +1192,67 @@ class GcsLink:
 
     # ------------------------------------------------------------- other messages
     def _on_set_position_target(self, m) -> None:
+        """SET_POSITION_TARGET_LOCAL_NED (frame LOCAL_NED) and SET_POSITION_TARGET_GLOBAL_INT
+        (frames GLOBAL_INT, GLOBAL_RELATIVE_ALT_INT). The commander decides: obeyed in
+        OFFBOARD, remembered in other modes, refused outside the fence or when absurd
+        (counted: stats sp_applied / sp_held / sp_refused; refusals as STATUSTEXT, at most one
+        per SP_TEXT_INTERVAL_S wall seconds)."""
         if m.target_system != self.sysid:
             self.stats["rx_ignored"] += 1
             return
-        if m.coordinate_frame != mavlink.MAV_FRAME_LOCAL_NED:
-            self.stats["rx_rejected"] += 1
-            return
+        is_global = m.get_type() == "SET_POSITION_TARGET_GLOBAL_INT"
         mask = m.type_mask
-        vals = [m.x, m.y, m.z, m.vx, m.vy, m.vz, m.afx, m.afy, m.afz, m.yaw]
-        used = [not mask & _IGNORE_POS] * 3 + [not mask & _IGNORE_VEL] * 3 \
-            + [not mask & _IGNORE_ACC] * 3 + [not mask & _IGNORE_YAW]
-        if any(u and not math.isfinite(v) for u, v in zip(used, vals)):
-            self.stats["rx_rejected"] += 1
-            return
-        c = self.commander
-        if mask & _IGNORE_POS:  # velocity / acceleration only: keep the current target
-            pos = np.array(c.target, dtype=float)
+        use_pos, use_vel = not mask & _IGNORE_POS, not mask & _IGNORE_VEL
+        use_acc, use_yaw = not mask & _IGNORE_ACC, not mask & _IGNORE_YAW
+        pos = vel = acc = yaw = None
+        frame = m.coordinate_frame
+        if is_global:
+            ok_frame = frame in (mavlink.MAV_FRAME_GLOBAL_INT,
+                                 mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT)
         else:
-            pos = np.array(_enu3((m.x, m.y, m.z)))
-        vel = None if mask & _IGNORE_VEL else np.array(_enu3((m.vx, m.vy, m.vz)))
-        acc = None if mask & _IGNORE_ACC else np.array(_enu3((m.afx, m.afy, m.afz)))
-        yaw = None if mask & _IGNORE_YAW else _yaw_ned_from_enu(m.yaw)  # NED -> ENU
-        c.set_offboard_setpoint(pos, vel, acc, yaw)
+            ok_frame = frame == mavlink.MAV_FRAME_LOCAL_NED
+        if not ok_frame:
+            self._refuse_setpoint(f"offboard setpoint refused: frame {frame} unsupported")
+            return
+        if use_pos:
+            if is_global:
+                q = self._global_to_enu(m.lat_int * 1e-7, m.lon_int * 1e-7, float(m.alt),
+                                        frame)
+                if q is None:
+                    self._refuse_setpoint("offboard setpoint refused: not a position on Earth "
+                                          "(latitude, longitude or altitude)")
+                    return
+                pos = np.array(q)
+            else:
+                pos = np.array(_enu3((m.x, m.y, m.z)))
+        if use_vel:
+            vel = np.array(_enu3((m.vx, m.vy, m.vz)))
+        if use_acc:
+            acc = np.array(_enu3((m.afx, m.afy, m.afz)))
+        if use_yaw:
+            yaw = float(m.yaw)
+            if math.isfinite(yaw):
+                yaw = _yaw_ned_from_enu(yaw)  # NED heading -> ENU yaw
+        status, reason = self.commander.offboard_setpoint(pos, vel, acc, yaw)
+        if status == SP_APPLIED:
+            self.stats["sp_applied"] += 1
+        elif status == SP_HELD:
+            self.stats["sp_held"] += 1
+        else:
+            self._refuse_setpoint(reason)
+
+    def _refuse_setpoint(self, reason: str) -> None:
+        self.stats["sp_refused"] += 1
+        self.stats["rx_rejected"] += 1
+        if self._wall_s - self._sp_text_wall < SP_TEXT_INTERVAL_S:
+            self._sp_refused_quiet += 1
+            return
+        if self._sp_refused_quiet:
+            reason += f" (+{self._sp_refused_quiet} refused)"
+        log.warning("t=%.3f %s", self._t_s, reason)
+        self.statustext(_SEV_WARNING, reason)
+        self._sp_text_wall = self._wall_s
+        self._sp_refused_quiet = 0
 
     def _on_ftp(self, m) -> None:
         req = bytes(m.payload)

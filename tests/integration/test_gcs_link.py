@@ -78,7 +78,7 @@ class Client:
 class Bench:
     """Vehicle side (commander, params, flight core, link) + one client, stepped together."""
 
-    def __init__(self, tlog_path=None, sysid: int = 1, signing=None):
+    def __init__(self, tlog_path=None, sysid: int = 1, signing=None, identity: str = "px4"):
         self.commander = Commander()
         self.core = FlightCore()
         self.params = ParamStore(self.core, self.commander)
@@ -90,7 +90,7 @@ class Bench:
         self.client = Client()
         self.link = GcsLink(self.commander, self.params, self.core, sysid=sysid,
                             outputs=[self.client.addr], origin=ORIGIN, tlog_path=tlog_path,
-                            signing=signing)
+                            signing=signing, identity=identity)
         self.received: list = []
 
     def step(self, n: int = 1, *, advance_sim: bool = True, wall_dt_s: float = DT_S) -> list:
@@ -173,14 +173,24 @@ def f32(x: float) -> float:
 
 
 # ------------------------------------------------------------------------- identity
-def test_heartbeat_identifies_a_px4_encoded_generic_quadrotor(bench):
+@pytest.mark.parametrize("identity, autopilot", [("px4", mavlink.MAV_AUTOPILOT_PX4),
+                                                 ("generic", mavlink.MAV_AUTOPILOT_GENERIC)])
+def test_heartbeat_identifies_a_px4_encoded_quadrotor(identity, autopilot):
+    bench = Bench(identity=identity)
+    try:
+        _check_heartbeat(bench, autopilot)
+    finally:
+        bench.close()
+
+
+def _check_heartbeat(bench, autopilot):
     # Given a vehicle at rest, disarmed
     got = bench.wait_for(lambda m: m.get_type() == "HEARTBEAT")
     hb = of_type(got, "HEARTBEAT")[0]
-    # Then the heartbeat says quadrotor, generic autopilot, custom mode in PX4 layout
+    # Then the heartbeat says quadrotor, the identity's autopilot, custom mode in PX4 layout
     assert hb.get_srcSystem() == 1 and hb.get_srcComponent() == 1
     assert hb.type == mavlink.MAV_TYPE_QUADROTOR
-    assert hb.autopilot == mavlink.MAV_AUTOPILOT_GENERIC
+    assert hb.autopilot == autopilot
     assert hb.base_mode & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
     assert not hb.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED
     assert hb.system_status == mavlink.MAV_STATE_STANDBY
@@ -461,7 +471,16 @@ def test_int_param_decoding_rule():
 
 
 # ------------------------------------------------------------------------- commands
-def test_every_command_gets_the_expected_ack(bench):
+@pytest.fixture
+def generic_bench():
+    b = Bench(identity="generic")
+    yield b
+    b.close()
+
+
+def test_every_command_gets_the_expected_ack(generic_bench):
+    # the generic identity: NAV_TAKEOFF's param7 is metres above home, takeoff needs an arm
+    bench = generic_bench
     cmd = mavlink
     table = [  # (what, command, params, expected result), run in this order
         ("arm NaN", cmd.MAV_CMD_COMPONENT_ARM_DISARM, (NAN,), RESULT_DENIED),
@@ -490,6 +509,7 @@ def test_every_command_gets_the_expected_ack(bench):
         ("interval NaN", cmd.MAV_CMD_SET_MESSAGE_INTERVAL, (32, NAN), RESULT_DENIED),
         ("capabilities", cmd.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES, (1,), RESULT_ACCEPTED),
         ("get home", cmd.MAV_CMD_GET_HOME_POSITION, (), RESULT_ACCEPTED),
+        ("protocol version", cmd.MAV_CMD_REQUEST_PROTOCOL_VERSION, (1,), RESULT_ACCEPTED),
         ("set mode NaN", cmd.MAV_CMD_DO_SET_MODE, (NAN, 4, 3), RESULT_DENIED),
         ("unknown command", 31000, (), RESULT_UNSUPPORTED),
         ("disarm on the ground", cmd.MAV_CMD_COMPONENT_ARM_DISARM, (0.0,), RESULT_ACCEPTED),
@@ -563,9 +583,35 @@ def test_do_set_mode_rule():
     assert mode_from_do_set_mode([cm, 42, 0, 0, 0, 0, 0])[0] is None
     assert mode_from_set_mode(cm, Mode.HOLD.custom_mode)[0] == Mode.HOLD
     assert mode_from_set_mode(cm, 6)[0] == Mode.RTL
+    # the px4 identity: always PX4 numbers, as pymavlink's set_mode_px4 (MAVProxy) and QGC
+    # send them to a PX4 autopilot: (main, 0) with zeros is POSCTL / OFFBOARD, not ArduCopter
+    px4 = [((cm, 3, 0), Mode.POSITION), ((cm, 6, 0), Mode.OFFBOARD), ((cm, 4, 3), Mode.HOLD),
+           ((cm | 28, 4, 4), Mode.MISSION), ((cm, 4, 6), Mode.LAND), ((cm, 4, 5), Mode.RTL)]
+    for (p1, p2, p3), mode in px4:
+        assert mode_from_do_set_mode([p1, p2, p3, 0, 0, 0, 0], px4_only=True)[0] == mode
+    assert mode_from_do_set_mode([cm, 9, 0, 0, 0, 0, 0], px4_only=True)[0] is None
+    assert mode_from_set_mode(cm, 9, px4_only=True)[0] is None
+    assert mode_from_set_mode(cm, Mode.RTL.custom_mode, px4_only=True)[0] == Mode.RTL
 
 
-def test_do_set_mode_both_encodings_reach_the_right_mode(bench):
+def test_px4_identity_takes_off_from_the_ground_as_qgc_commands_it(bench):
+    # QGC's PX4 take-off: NAV_TAKEOFF (COMMAND_LONG, param7 = AMSL altitude) while disarmed,
+    # then the arm; the vehicle climbs to that altitude above home at the arm
+    amsl_m = ORIGIN[2] + 1.7
+    result, _ = bench.command(mavlink.MAV_CMD_NAV_TAKEOFF, -1, 0, 0, NAN, NAN, NAN, amsl_m)
+    assert result == RESULT_ACCEPTED
+    assert bench.commander.mode == Mode.TAKEOFF and not bench.commander.armed
+    assert bench.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)[0] == RESULT_ACCEPTED
+    bench.step(2)
+    assert bench.commander.mode == Mode.TAKEOFF
+    assert bench.commander.target[2] == pytest.approx(1.7, abs=1e-4)  # float32 of an AMSL alt
+    # an AMSL altitude below home is refused
+    result, got = bench.command(mavlink.MAV_CMD_NAV_TAKEOFF, -1, 0, 0, NAN, NAN, NAN, 1.0)
+    assert result == RESULT_DENIED and any("below home" in t for t in texts(got))
+
+
+def test_do_set_mode_both_encodings_reach_the_right_mode(generic_bench):
+    bench = generic_bench  # ArduCopter numbers are understood under the generic identity only
     cm = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
     set_mode = mavlink.MAV_CMD_DO_SET_MODE
     assert bench.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)[0] == RESULT_ACCEPTED
@@ -664,6 +710,10 @@ def test_offboard_setpoints_are_converted_to_enu_for_our_system_only(bench):
         0, 1, 1, mavlink.MAV_FRAME_LOCAL_NED, mask, 2.0, 1.0, -1.5, 0, 0, 0, 0, 0, 0, 0.0, 0)
     bench.send(sp)
     bench.step(2)
+    # outside OFFBOARD the setpoint is only remembered (tests/integration/test_offboard_safety)
+    assert bench.commander.target == pytest.approx([0.0, 0.0, 0.0])
+    assert bench.link.stats["sp_held"] == 1
+    assert bench.commander.request_mode(Mode.OFFBOARD)[0] == RESULT_ACCEPTED
     # north 2, east 1, down -1.5 -> ENU (1, 2, 1.5); heading north = ENU yaw +90 deg
     assert bench.commander.target == pytest.approx([1.0, 2.0, 1.5])
     assert bench.commander.yaw_sp_rad == pytest.approx(math.pi / 2)
