@@ -279,7 +279,8 @@ class Commander:
         return RESULT_ACCEPTED, "returning to launch"
 
     def fence_violation(self, pos_enu_m) -> str:
-        """Why ``pos_enu_m`` is outside the geofence about home ("" when inside or on it)."""
+        """Why ``pos_enu_m`` is outside the geofence about home ("" when inside or on it);
+        short, so that a STATUSTEXT with a prefix stays one message (50 characters)."""
         p = self.params
         pos = np.asarray(pos_enu_m, dtype=float)
         if not np.all(np.isfinite(pos)):
@@ -287,10 +288,9 @@ class Commander:
         dist = math.hypot(pos[0] - self.home_enu_m[0], pos[1] - self.home_enu_m[1])
         height = float(pos[2] - self.home_enu_m[2])
         if dist > p.fence_radius_m:
-            return (f"{dist:.3g} m from home, fence radius {p.fence_radius_m:g} m "
-                    f"(GF_MAX_HOR_DIST)")
+            return f"{dist:.3g} m > GF_MAX_HOR_DIST {p.fence_radius_m:g} m"
         if height > p.fence_alt_m:
-            return f"{height:.3g} m above home, fence height {p.fence_alt_m:g} m (GF_MAX_VER_DIST)"
+            return f"{height:.3g} m up > GF_MAX_VER_DIST {p.fence_alt_m:g} m"
         if height < -1e-3:
             return f"{-height:.3g} m below home"
         return ""
@@ -301,25 +301,25 @@ class Commander:
         use; ``pos_enu_m`` None keeps the current target). Returns ``(SP_*, reason)``: applied
         in OFFBOARD, held (remembered, nothing moves) in every other mode, refused with the
         reason when a value is not finite, beyond ``OFFBOARD_MAX_*`` or outside the fence."""
-        checks = ((pos_enu_m, "position", math.inf), (vel_enu_m_s, "velocity", OFFBOARD_MAX_VEL_M_S),
+        checks = ((pos_enu_m, "position", math.inf),
+                  (vel_enu_m_s, "velocity", OFFBOARD_MAX_VEL_M_S),
                   (acc_enu_m_s2, "acceleration", OFFBOARD_MAX_ACC_M_S2))
         for vec, what, limit in checks:
             if vec is None:
                 continue
             v = np.asarray(vec, dtype=float)
             if not np.all(np.isfinite(v)):
-                return SP_REFUSED, f"offboard setpoint refused: {what} not finite"
+                return SP_REFUSED, f"offboard refused: {what} not finite"
             if float(np.max(np.abs(v))) > limit:
-                return SP_REFUSED, (f"offboard setpoint refused: {what} beyond "
-                                    f"{limit:g} (SI units)")
+                return SP_REFUSED, f"offboard refused: {what} beyond {limit:g}"
         if yaw_rad is not None and not (math.isfinite(yaw_rad)
                                         and abs(yaw_rad) <= OFFBOARD_MAX_YAW_RAD):
-            return SP_REFUSED, "offboard setpoint refused: yaw not finite or beyond 4 pi"
+            return SP_REFUSED, "offboard refused: yaw not finite or beyond 4 pi"
         pos = None if pos_enu_m is None else np.asarray(pos_enu_m, dtype=float).copy()
         if pos is not None:
             why = self.fence_violation(pos)
             if why:
-                return SP_REFUSED, f"offboard setpoint refused: outside the geofence ({why})"
+                return SP_REFUSED, f"offboard refused: {why}"
         self._offboard_last_s = self._t_s
         self._offboard_sp = (pos, yaw_rad)
         if self.mode != Mode.OFFBOARD or self.trajectory is not None:

@@ -140,7 +140,8 @@ from qball_common.geodesy import LocalGeodetic as _LocalGeodetic
 from qball_common.signing import SigningConfig, enable_signing, is_verified, sign_frame
 
 from .commander import (RESULT_ACCEPTED, RESULT_DENIED, RESULT_FAILED, RESULT_UNSUPPORTED,
-                        SP_APPLIED, SP_HELD, Commander, LandedState, Mode)
+                        OFFBOARD_MAX_YAW_RAD, SP_APPLIED, SP_HELD, Commander, LandedState,
+                        Mode)
 from .control import layout as cl
 from .frames import enu_to_ned, euler_enu_flu_to_ned_frd, flu_to_frd, ned_to_enu
 from .hil import Mav2Encoder
@@ -983,10 +984,14 @@ class GcsLink:
         if math.isnan(z):
             return self.commander.request_takeoff(None, allow_disarmed=px4)
         home_up = float(self.commander.home_enu_m[2])
-        if not is_int and px4:
-            alt = z - (self.origin[2] + home_up)  # PX4 (QGC, MAVSDK): param7 is AMSL
+        home_amsl_m = self.origin[2] + home_up
+        if not is_int and px4 and z >= home_amsl_m:
+            alt = z - home_amsl_m  # PX4 (QGC): param7 is AMSL
         elif not is_int:
-            alt = z  # a local-only vehicle: metres above home
+            # metres above home (MAVProxy, qball-gcs; a local-only vehicle); under the px4
+            # identity a value below home's AMSL altitude cannot be an AMSL take-off altitude,
+            # so it is read this way too (unambiguous while home is more than 50 m AMSL)
+            alt = z
         elif m.frame in (mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT,
                          mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT):
             alt = z
@@ -1099,7 +1104,7 @@ class GcsLink:
                 pos[2] = q[2]
         why = c.fence_violation(pos)
         if why:
-            return RESULT_DENIED, f"reposition refused: outside the geofence ({why})"
+            return RESULT_DENIED, f"reposition refused: {why}"
         return c.request_reposition(pos)
 
     def _cmd_get_home(self, p, m, is_int) -> tuple[int, str]:
@@ -1212,15 +1217,14 @@ class GcsLink:
         else:
             ok_frame = frame == mavlink.MAV_FRAME_LOCAL_NED
         if not ok_frame:
-            self._refuse_setpoint(f"offboard setpoint refused: frame {frame} unsupported")
+            self._refuse_setpoint(f"offboard refused: frame {frame} unsupported")
             return
         if use_pos:
             if is_global:
                 q = self._global_to_enu(m.lat_int * 1e-7, m.lon_int * 1e-7, float(m.alt),
                                         frame)
                 if q is None:
-                    self._refuse_setpoint("offboard setpoint refused: not a position on Earth "
-                                          "(latitude, longitude or altitude)")
+                    self._refuse_setpoint("offboard refused: not a position on Earth")
                     return
                 pos = np.array(q)
             else:
@@ -1231,7 +1235,7 @@ class GcsLink:
             acc = np.array(_enu3((m.afx, m.afy, m.afz)))
         if use_yaw:
             yaw = float(m.yaw)
-            if math.isfinite(yaw):
+            if math.isfinite(yaw) and abs(yaw) <= OFFBOARD_MAX_YAW_RAD:  # else: refused
                 yaw = _yaw_ned_from_enu(yaw)  # NED heading -> ENU yaw
         status, reason = self.commander.offboard_setpoint(pos, vel, acc, yaw)
         if status == SP_APPLIED:
@@ -1247,9 +1251,9 @@ class GcsLink:
         if self._wall_s - self._sp_text_wall < SP_TEXT_INTERVAL_S:
             self._sp_refused_quiet += 1
             return
-        if self._sp_refused_quiet:
-            reason += f" (+{self._sp_refused_quiet} refused)"
-        log.warning("t=%.3f %s", self._t_s, reason)
+        # the STATUSTEXT is the reason (one message); the log also counts the quiet ones
+        log.warning("t=%.3f %s (%d more refused since the last report, %d in all)", self._t_s,
+                    reason, self._sp_refused_quiet, self.stats["sp_refused"])
         self.statustext(_SEV_WARNING, reason)
         self._sp_text_wall = self._wall_s
         self._sp_refused_quiet = 0

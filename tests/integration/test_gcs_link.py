@@ -605,9 +605,14 @@ def test_px4_identity_takes_off_from_the_ground_as_qgc_commands_it(bench):
     bench.step(2)
     assert bench.commander.mode == Mode.TAKEOFF
     assert bench.commander.target[2] == pytest.approx(1.7, abs=1e-4)  # float32 of an AMSL alt
-    # an AMSL altitude below home is refused
-    result, got = bench.command(mavlink.MAV_CMD_NAV_TAKEOFF, -1, 0, 0, NAN, NAN, NAN, 1.0)
-    assert result == RESULT_DENIED and any("below home" in t for t in texts(got))
+    # a value below home's AMSL altitude is metres above home (MAVProxy's "takeoff 1"),
+    # AMSL more than 50 m above home is refused
+    result, got = bench.command(mavlink.MAV_CMD_NAV_TAKEOFF, -1, 0, 0, NAN, NAN, NAN, 1.2)
+    assert result == RESULT_ACCEPTED
+    assert bench.commander.target[2] == pytest.approx(1.2)
+    result, got = bench.command(mavlink.MAV_CMD_NAV_TAKEOFF, -1, 0, 0, NAN, NAN, NAN,
+                                ORIGIN[2] + 60.0)
+    assert result == RESULT_DENIED and any("above 50 m" in t for t in texts(got))
 
 
 def test_do_set_mode_both_encodings_reach_the_right_mode(generic_bench):

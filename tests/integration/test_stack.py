@@ -363,7 +363,7 @@ def test_paper_flight_through_the_processes_matches_the_in_process_flight(stack,
 def test_heartbeat_and_telemetry_rates_in_sim_time(stack, ground_station, speed):
     """Given the stack at --speed 1 and at --speed 5 (vehicle on the ground) and a raw client on
     the autopilot's --out port
-    Then HEARTBEAT comes at ~1 Hz of sim time from a QUADROTOR / GENERIC autopilot whose
+    Then HEARTBEAT comes at ~1 Hz of sim time from a QUADROTOR / PX4 autopilot whose
     custom_mode decodes to a PX4 mode (POSCTL while disarmed), and each telemetry stream
     comes at its documented rate per second of *sim* time (time_boot_ms; messages without a
     time field are placed on the sim clock of the newest timed one), whatever the speed."""
@@ -375,7 +375,7 @@ def test_heartbeat_and_telemetry_rates_in_sim_time(stack, ground_station, speed)
     gcs.wait_sim_running()
     assert hb.get_srcSystem() == 1 and hb.get_srcComponent() == 1
     assert hb.type == mavlink.MAV_TYPE_QUADROTOR
-    assert hb.autopilot == mavlink.MAV_AUTOPILOT_GENERIC
+    assert hb.autopilot == mavlink.MAV_AUTOPILOT_PX4  # the default --identity px4
     assert hb.mavlink_version == 3
     assert px4_mode(hb.custom_mode) == "POSCTL"
     assert hb.base_mode & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
