@@ -12,16 +12,35 @@ ATTITUDE is 50 messages per simulated second. Wall time (``wall_now_s``, any mon
 in seconds) is used only where a person or a client program is on the other end: the HEARTBEAT
 is also sent when a wall second has passed (a frozen simulation still shows a live vehicle),
 the parameter list is paced in wall time, and the GCS-loss failsafe compares the wall time
-since the last ground-station HEARTBEAT with ``COM_GCS_TIMEOUT``. Because that clock is the
+since the last ground-station HEARTBEAT with ``COM_GCS_TIMEOUT`` (only once a ground station
+has been heard: a vehicle flown without one, e.g. ``--experiment paper``, never loses it;
+``NAV_GCS_ACT`` then says what the commander does, land by default). Because that clock is the
 human's, it scales with the sim speed by itself (at 10x, 5 s of wall time are 50 s of sim
 time), as PX4 learned the hard way (its PR #12010); ``speed_factor`` only reports that scale.
 
 Peers. Everything is sent to the configured ``outputs`` (QGC and MAVProxy listen on 14550)
 and to every address that sent us a valid message in the last ``PEER_TIMEOUT_S`` wall seconds.
 
+Identity (``identity``, ``qball-autopilot --identity``): "px4" (the default) says
+MAV_AUTOPILOT_PX4 in the HEARTBEAT, so that QGC loads its PX4 plugin (mode menu, guided
+actions) and MAVProxy names the modes; "generic" says MAV_AUTOPILOT_GENERIC. The custom modes
+are PX4's either way. What changes with it: the HEARTBEAT's ``autopilot``, the
+AUTOPILOT_VERSION ``flight_sw_version`` (:data:`PX4_COMPAT_VERSION`, or our version), the
+DO_SET_MODE / SET_MODE rule below (PX4 numbers only, under px4), and NAV_TAKEOFF (under px4
+it is accepted on the ground while disarmed and climbs at the arm, as QGC sends it, and a
+COMMAND_LONG param7 at or above home's AMSL altitude is AMSL).
+
 Messages with a ``target_system`` other than ours and not 0 (broadcast), or a
 ``target_component`` other than ours and not 0, are ignored and counted
-(``stats["rx_ignored"]``). SET_POSITION_TARGET_LOCAL_NED must name our system exactly.
+(``stats["rx_ignored"]``). SET_POSITION_TARGET_* must name our system exactly.
+
+Offboard setpoints (SET_POSITION_TARGET_LOCAL_NED in LOCAL_NED, SET_POSITION_TARGET_GLOBAL_INT
+in GLOBAL_INT / GLOBAL_RELATIVE_ALT_INT): the commander obeys them only in OFFBOARD and only
+inside its geofence (:meth:`autopilot.commander.Commander.offboard_setpoint`); in other modes
+they only keep the stream alive for a switch to OFFBOARD. Counted in ``stats``: ``sp_applied``,
+``sp_held`` (another mode), ``sp_refused`` (non-finite, absurd, outside the fence, another
+frame; also counted in ``rx_rejected``). A refusal goes out as a STATUSTEXT of at most 50
+characters, at most one per ``SP_TEXT_INTERVAL_S`` wall second (the log counts the others).
 Datagrams that do not parse (bad CRC, truncated, garbage) are counted (``stats["rx_bad"]``) and
 dropped; the valid messages in the same datagram are still handled.
 
@@ -31,7 +50,8 @@ to the default, -1 off; REQUEST_MESSAGE (512) sends one now):
 ====================  ========  ==========================================================
 message               default   content
 ====================  ========  ==========================================================
-HEARTBEAT             1 Hz      fixed; QUADROTOR, GENERIC, honest base_mode, PX4 custom_mode
+HEARTBEAT             1 Hz      fixed; QUADROTOR, PX4 or GENERIC (identity), honest
+                                base_mode, PX4 custom_mode
 SYS_STATUS            1 Hz      sensors present/enabled/healthy (vision = estimate valid)
 ATTITUDE (+_QUAT.)    50 Hz     NED/FRD attitude and body rates
 LOCAL_POSITION_NED    30 Hz     position/velocity NED about the world origin
@@ -39,11 +59,13 @@ GLOBAL_POSITION_INT   10 Hz     geodetic about ``origin`` (WGS-84, pymap3d), rel
 GPS_RAW_INT           5 Hz      the same position as a 3D fix with 12 satellites
 EXTENDED_SYS_STATE    2 Hz      landed state (commander)
 SERVO_OUTPUT_RAW      10 Hz     1000 + 1000 u µs for motors 1..4
+VFR_HUD               4 Hz      ground speed (also as airspeed), heading, throttle %, AMSL, climb
 MISSION_CURRENT       1 Hz      current item, total, state (also at once on a change)
 NAMED_VALUE_FLOAT     10 Hz     SWG_ALPHA, SWG_BETA (rad), ERR_X/Y/Z (m), DHAT_X/Y/Z (m/s^2),
                                 WNORM_X, SAT: controller internals on the controller's own
                                 axes (x east, y north, z up, as in ``core.D``)
 HOME_POSITION         off       on request and whenever the home changes
+AUTOPILOT_VERSION     off       on request; PROTOCOL_VERSION (300, MAVLink 2) on request
 STATUSTEXT            -         every commander message, every command refusal (chunked > 50)
 ====================  ========  ==========================================================
 
@@ -64,12 +86,18 @@ default MIS_TAKEOFF_ALT; COMMAND_INT z in its frame: GLOBAL[_INT] AMSL,
 GLOBAL_RELATIVE_ALT[_INT] above home, LOCAL_ENU / LOCAL_NED about the origin), NAV_LAND (21),
 NAV_RETURN_TO_LAUNCH (20), MISSION_START (300), DO_SET_MODE (176), DO_CHANGE_SPEED (178),
 GET_HOME_POSITION (410), GET_MESSAGE_INTERVAL (510), SET_MESSAGE_INTERVAL (511),
-REQUEST_MESSAGE (512), REQUEST_AUTOPILOT_CAPABILITIES (520). NaN or inf in a required
-parameter: DENIED. The SET_MODE message (11) is answered by a COMMAND_ACK for command 11, as
+REQUEST_MESSAGE (512), REQUEST_PROTOCOL_VERSION (519), REQUEST_AUTOPILOT_CAPABILITIES (520),
+DO_REPOSITION (192: fly to the position and HOLD there, NaN keeps a coordinate: QGC's PX4
+"Pause", "Go to location", "Change altitude"; inside the geofence only). NaN or inf in a
+required parameter: DENIED. REQUEST_MESSAGE of a message this link does not send (e.g.
+COMPONENT_INFORMATION, COMPONENT_METADATA, AVAILABLE_MODES) is DENIED at once, so that QGC
+moves on without waiting for its timeouts. The SET_MODE message (11) is answered by a COMMAND_ACK for command 11, as
 ArduPilot does.
 
-DO_SET_MODE, both dialects. param1 must carry MAV_MODE_FLAG_CUSTOM_MODE_ENABLED. Then, with
-``main = param2`` and ``sub = param3``:
+DO_SET_MODE. param1 must carry MAV_MODE_FLAG_CUSTOM_MODE_ENABLED. Under the px4 identity
+``(main, sub) = (param2, param3)`` are always PX4 numbers (what QGC's PX4 plugin, MAVSDK and
+pymavlink's ``set_mode_px4`` / MAVProxy send to a PX4 autopilot). Under the generic identity
+both dialects are understood, with ``main = param2`` and ``sub = param3``:
 
 1. PX4 layout (``Mode.from_px4(main, sub)``) if ``sub != 0``, or if any of param4..param7 is
    NaN: MAVSDK sends PX4 numbers to a non-ArduPilot autopilot and fills every parameter it does
@@ -80,7 +108,8 @@ DO_SET_MODE, both dialects. param1 must carry MAV_MODE_FLAG_CUSTOM_MODE_ENABLED.
    5 LOITER, 6 RTL, 9 LAND, 0/2/16 position hold.
 
 SET_MODE (11): custom_mode >= 65536 is the PX4 layout (main << 16 | sub << 24: PX4 main modes
-are >= 1, so such values are never ArduCopter numbers), smaller values are ArduCopter numbers.
+are >= 1, so such values are never ArduCopter numbers), smaller values are ArduCopter numbers
+(generic identity only; under px4 they are refused).
 
 Parameters (parameter protocol; ``param_count`` = ``len(params)``, ``param_index`` = table
 position). Encoding: PARAM_ENCODE_C_CAST (value converted to float). Every parameter, integer

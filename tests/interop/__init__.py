@@ -128,9 +128,11 @@ class Stack:
     """
 
     def __init__(self, workdir: Path, client_port: int | None = None, speed: float = SPEED,
-                 signing_key: Path | None = None):
+                 signing_key: Path | None = None, identity: str | None = None):
         self.workdir = workdir
         self.signing_args = ["--signing-key", str(signing_key)] if signing_key else []
+        # None: the autopilot's default identity (px4)
+        self.identity_args = ["--identity", identity] if identity else []
         self.hil_port, self.sim_port, self.gcs_port, spare = free_udp_ports(4)
         self.client_port = client_port if client_port is not None else spare
         self.speed = speed
@@ -148,8 +150,8 @@ class Stack:
         self.autopilot = Proc("qball-autopilot", [
             py, "-m", "autopilot.cli", "--sitl", f"127.0.0.1:{self.hil_port}",
             "--gcs-port", str(self.gcs_port), "--out", f"127.0.0.1:{self.client_port}",
-            "--speed", f"{self.speed:g}", "--tlog", str(self.tlog_path), *self.signing_args],
-            self.workdir / "autopilot.log")
+            "--speed", f"{self.speed:g}", "--tlog", str(self.tlog_path), *self.signing_args,
+            *self.identity_args], self.workdir / "autopilot.log")
 
         def up():
             for p in (self.sitl, self.autopilot):
@@ -387,8 +389,9 @@ def stack_factory(tmp_path, warm_kernels):
     stacks: list[Stack] = []
 
     def make(client_port: int | None = None, speed: float = SPEED,
-             signing_key: Path | None = None) -> Stack:
-        s = Stack(tmp_path, client_port=client_port, speed=speed, signing_key=signing_key)
+             signing_key: Path | None = None, identity: str | None = None) -> Stack:
+        s = Stack(tmp_path, client_port=client_port, speed=speed, signing_key=signing_key,
+                  identity=identity)
         stacks.append(s)
         return s.start()
 

@@ -1,12 +1,15 @@
 """MAVProxy against qball-autopilot and qball-sitl, driven through its stdin as a person would.
 
-MAVProxy treats the vehicle as it treats any MAV_AUTOPILOT_GENERIC quadrotor: ArduCopter mode
-numbers for ``mode N`` (DO_SET_MODE with param3 = 0), C-cast parameters, MISSION_ITEM_INT,
-and it tries MAVLink FTP for the parameter list first. It prints the heartbeat's custom_mode
-as a number (``Mode(196608)``): the autopilot uses the PX4 layout (main << 16 | sub << 24),
-which MAVProxy names only for MAV_AUTOPILOT_PX4. Commands are typed only after the parameter
-list has arrived (``--cmd`` would run before the first heartbeat). ``wp load`` sends every row
-of a QGC WPL file, the home row included as seq 0 (the ArduPilot convention).
+Under the default identity (``--identity px4``, MAV_AUTOPILOT_PX4) MAVProxy (pymavlink's
+``interpret_px4_mode`` / ``px4_map``) names the modes from the PX4 custom_mode layout
+(main << 16 | sub << 24: POSCTL, LOITER = Hold, TAKEOFF, MISSION, RTL, LAND, OFFBOARD) and
+``mode NAME`` sends DO_SET_MODE with PX4's (main, sub) numbers. Under ``--identity generic``
+it treats the vehicle as any MAV_AUTOPILOT_GENERIC quadrotor: ArduCopter mode numbers for
+``mode N`` (DO_SET_MODE with param3 = 0), and it prints the custom_mode as a number
+(``Mode(196608)``). Either way: C-cast parameters, MISSION_ITEM_INT, and it tries MAVLink FTP
+for the parameter list first. Commands are typed only after the parameter list has arrived
+(``--cmd`` would run before the first heartbeat). ``wp load`` sends every row of a QGC WPL
+file, the home row included as seq 0 (the ArduPilot convention).
 """
 from __future__ import annotations
 
@@ -33,6 +36,25 @@ PARAMS_S = 20.0  # wall-clock bound: parameter list complete after the first hea
 # FTP give-up would even end
 PARAMS_AFTER_HEARTBEAT_S = 7.0
 FLOAT = r"(-?\d+(?:\.\d*)?(?:[eE][-+]?\d+)?)"
+IDENTITIES = ("px4", "generic")
+#: how MAVProxy shows our modes under the px4 identity (pymavlink's interpret_px4_mode)
+PX4_NAMES = {Mode.POSITION: "POSCTL", Mode.HOLD: "LOITER", Mode.TAKEOFF: "TAKEOFF",
+             Mode.MISSION: "MISSION", Mode.RTL: "RTL", Mode.LAND: "LAND",
+             Mode.OFFBOARD: "OFFBOARD"}
+#: ArduCopter numbers MAVProxy sends for ``mode N`` under the generic identity
+ARDUCOPTER = {Mode.MISSION: 3, Mode.OFFBOARD: 4, Mode.HOLD: 5, Mode.RTL: 6, Mode.LAND: 9}
+
+
+def shown(mode: Mode, identity: str) -> str:
+    """A regex for MAVProxy's display of ``mode`` (prompt / "Mode ..." announcement; not the
+    autopilot's own "AP: mode ..." STATUSTEXT)."""
+    if identity == "px4":
+        return rf"(?<!AP: mode )\b{PX4_NAMES[mode]}\b"
+    return rf"Mode\({mode.custom_mode}\)"
+
+
+def mode_command(mode: Mode, identity: str) -> str:
+    return f"mode {PX4_NAMES[mode] if identity == 'px4' else ARDUCOPTER[mode]}"
 
 
 def _connect(mavproxy_factory, port: int, compid: int = 1):
@@ -56,16 +78,22 @@ def _arm(mp, timeout_s: float = 15.0) -> None:
         time.sleep(0.5)
 
 
+@pytest.mark.parametrize("identity", IDENTITIES)
 def test_mavproxy_sees_the_vehicle_and_gets_the_parameters_without_waiting_on_ftp(
-        stack_factory, mavproxy_factory):
+        stack_factory, mavproxy_factory, identity):
     # Given the stack sending its telemetry to MAVProxy
-    stack = stack_factory()
+    stack = stack_factory(identity=identity)
     # When MAVProxy connects
     mp, t_seen, t_params, n_params = _connect(mavproxy_factory, stack.client_port)
 
-    # Then it shows the vehicle's mode number: POSCTL in the PX4 layout (3 << 16)
-    mode = int(mp.expect(r"Mode\((\d+)\)", 5.0)[0].group(1))
-    assert mode == Mode.POSITION.custom_mode == 3 << 16
+    if identity == "px4":
+        # Then it names the vehicle's mode: POSCTL, never a number
+        mp.expect(r"(?<!AP: mode )\bPOSCTL\b", 5.0)
+        assert "Mode(" not in mp.output(), mp.tail()
+    else:
+        # Then it shows the vehicle's mode number: POSCTL in the PX4 layout (3 << 16)
+        mode = int(mp.expect(r"Mode\((\d+)\)", 5.0)[0].group(1))
+        assert mode == Mode.POSITION.custom_mode == 3 << 16
     # and it has the whole parameter list, soon after the first heartbeat (no FTP wait)
     assert n_params == len(ParamStore())
     assert t_params - t_seen < PARAMS_AFTER_HEARTBEAT_S, \
@@ -103,10 +131,12 @@ def test_mavproxy_sees_the_vehicle_and_gets_the_parameters_without_waiting_on_ft
     assert gap is not None and gap < 3.0, f"PARAM_REQUEST_LIST {gap} s after the first FTP request"
 
 
+@pytest.mark.parametrize("identity", IDENTITIES)
 def test_mavproxy_arms_takes_off_to_1_m_lands_and_the_vehicle_disarms(stack_factory,
-                                                                        mavproxy_factory):
+                                                                        mavproxy_factory,
+                                                                        identity):
     # Given MAVProxy connected to the stack, parameters downloaded
-    stack = stack_factory()
+    stack = stack_factory(identity=identity)
     mp, *_ = _connect(mavproxy_factory, stack.client_port)
 
     # When arming
@@ -115,26 +145,27 @@ def test_mavproxy_arms_takes_off_to_1_m_lands_and_the_vehicle_disarms(stack_fact
     # Then MAVProxy sees the armed flag in the heartbeat
     mp.expect(r"\bARMED\b", 10.0, since=mark)
 
-    # When taking off to 1 m
+    # When taking off to 1 m (param7 = 1: metres above home under either identity)
     mark = mp.mark()
     assert mp.command("takeoff 1", r"NAV_TAKEOFF: (\w+)").group(1) == "ACCEPTED"
     # Then the vehicle goes through TAKEOFF to HOLD
-    mp.expect(rf"Mode\({Mode.TAKEOFF.custom_mode}\)", 10.0, since=mark)
+    mp.expect(shown(Mode.TAKEOFF, identity), 10.0, since=mark)
     mp.expect(r"AP: mode HOLD", 30.0, since=mark)
-    mp.expect(rf"Mode\({Mode.HOLD.custom_mode}\)", 5.0, since=mark)
+    mp.expect(shown(Mode.HOLD, identity), 5.0, since=mark)
     # and it truly hovers at 1 m (truth log of the SITL)
     wait_hover(stack, 1.0, 0.1)
     # and MAVProxy's view agrees (GLOBAL_POSITION_INT relative_alt in mm)
     m = mp.command("status GLOBAL_POSITION_INT", r"relative_alt : (-?\d+)")
     assert int(m.group(1)) == pytest.approx(1000, abs=100)
 
-    # When switching to LAND by its ArduCopter number
+    # When switching to LAND (by name under px4, by its ArduCopter number under generic)
     mark = mp.mark()
-    assert mp.command("mode 9", r"DO_SET_MODE: (\w+)").group(1) == "ACCEPTED"
+    assert mp.command(mode_command(Mode.LAND, identity),
+                      r"DO_SET_MODE: (\w+)").group(1) == "ACCEPTED"
     # Then it lands and disarms by itself
-    mp.expect(rf"Mode\({Mode.LAND.custom_mode}\)", 10.0, since=mark)
+    mp.expect(shown(Mode.LAND, identity), 10.0, since=mark)
     mp.expect(r"\bDISARMED\b", 30.0, since=mark)
-    mp.expect(rf"Mode\({Mode.POSITION.custom_mode}\)", 10.0, since=mark)
+    mp.expect(shown(Mode.POSITION, identity), 10.0, since=mark)
     check_landed_flight(stack, 1.0)
 
 
@@ -222,13 +253,14 @@ def test_mavproxy_uploads_and_downloads_the_paper_spiral(stack_factory, mavproxy
             assert (x != x and y != y) or abs(x - y) <= tol, f"item {k} param{i + 1}: {x} vs {y}"
 
 
+@pytest.mark.parametrize("identity", IDENTITIES)
 def test_mavproxy_mission_from_a_waypoints_file_does_not_fly_to_its_home_row(
-        stack_factory, mavproxy_factory):
+        stack_factory, mavproxy_factory, identity):
     reason = missions_missing_reason()
     if reason:
         pytest.skip(reason)
     # Given the paper's spiral loaded with MAVProxy, the vehicle hovering at 1 m
-    stack = stack_factory()
+    stack = stack_factory(identity=identity)
     mp, *_ = _connect(mavproxy_factory, stack.client_port)
     mark = mp.send(f"wp load {MISSIONS / 'paper_spiral.waypoints'}")
     result = mp.expect(r"Got MISSION_ACK: TYPE_MISSION: (\w+)", 30.0, since=mark)[0].group(1)
@@ -237,9 +269,10 @@ def test_mavproxy_mission_from_a_waypoints_file_does_not_fly_to_its_home_row(
     assert mp.command("takeoff 1", r"NAV_TAKEOFF: (\w+)").group(1) == "ACCEPTED"
     wait_hover(stack, 1.0, 0.1, hold_sim_s=0.5)
     t0 = stack.truth().t_s[-1]
-    # When starting the mission (AUTO by its ArduCopter number)
+    # When starting the mission (MISSION by name, or AUTO by its ArduCopter number)
     mark = mp.mark()
-    assert mp.command("mode 3", r"DO_SET_MODE: (\w+)").group(1) == "ACCEPTED"
+    assert mp.command(mode_command(Mode.MISSION, identity),
+                      r"DO_SET_MODE: (\w+)").group(1) == "ACCEPTED"
     mp.expect(r"AP: mode MISSION", 10.0, since=mark)
     # Then over the next 4 s (sim) it flies the mission from the air: the first items are
     # the takeoff to 0.5 m and the spiral's start at 0.5 m, nothing near the ground

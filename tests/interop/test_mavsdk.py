@@ -1,11 +1,14 @@
 """MAVSDK (4.x, the native Python binding: ``mavsdk.asyncio``, no mavsdk_server) against
 qball-autopilot and qball-sitl.
 
-MAVSDK talks to a MAV_AUTOPILOT_GENERIC vehicle partly like PX4 (flight modes decoded from the
+Under the default identity (``--identity px4``) MAVSDK treats the vehicle as PX4
+(``set_takeoff_altitude`` sets the MIS_TAKEOFF_ALT parameter). Under ``--identity generic`` it
+talks to the MAV_AUTOPILOT_GENERIC vehicle partly like PX4 (flight modes decoded from the
 PX4 custom_mode layout, DO_SET_MODE with PX4 numbers and NaN for unused parameters, parameters
-read bytewise by type) and partly like ArduPilot (``set_takeoff_altitude`` is kept in the client
-and sent as NAV_TAKEOFF param7). Every MAVSDK call is bounded by ``asyncio.wait_for``; the
-``Mavsdk`` instance is destroyed when each test's event loop ends.
+read bytewise by type) and partly like ArduPilot (``set_takeoff_altitude`` is kept in the
+client and sent as NAV_TAKEOFF param7). The tests that depend on it run under both. Every
+MAVSDK call is bounded by ``asyncio.wait_for``; the ``Mavsdk`` instance is destroyed when each
+test's event loop ends.
 """
 from __future__ import annotations
 
@@ -34,6 +37,7 @@ from autopilot.params import ParamStore  # noqa: E402
 pytestmark = pytest.mark.interop
 
 CALL_S = 10.0  # wall-clock bound of one MAVSDK call
+IDENTITIES = ("px4", "generic")
 DISCOVER_S = 15.0
 
 
@@ -93,14 +97,17 @@ def run(coro, timeout_s: float = 60.0):
     return asyncio.run(asyncio.wait_for(coro, timeout_s))
 
 
-def test_mavsdk_discovers_the_vehicle_and_reads_telemetry_and_parameters(stack_factory):
-    stack = stack_factory()
+@pytest.mark.parametrize("identity", IDENTITIES)
+def test_mavsdk_discovers_the_vehicle_and_reads_telemetry_and_parameters(stack_factory,
+                                                                         identity):
+    stack = stack_factory(identity=identity)
 
     async def scenario():
         async with Client(stack.client_port) as c:
-            # Then the system is a generic-autopilot multicopter with our system id
+            # Then the system is a multicopter of the chosen autopilot type with our system id
             assert await call(c.system.get_system_id()) == SYSID
-            assert await call(c.system.autopilot_type()) == Autopilot.GENERIC
+            assert await call(c.system.autopilot_type()) == \
+                (Autopilot.PX4 if identity == "px4" else Autopilot.GENERIC)
             assert await call(c.system.vehicle_type()) == Vehicle.MULTICOPTER
 
             # and its position is the configured origin, on the ground
@@ -130,8 +137,9 @@ def test_mavsdk_discovers_the_vehicle_and_reads_telemetry_and_parameters(stack_f
     run(scenario())
 
 
-def test_mavsdk_arms_takes_off_to_1_m_lands_and_the_vehicle_disarms(stack_factory):
-    stack = stack_factory()
+@pytest.mark.parametrize("identity", IDENTITIES)
+def test_mavsdk_arms_takes_off_to_1_m_lands_and_the_vehicle_disarms(stack_factory, identity):
+    stack = stack_factory(identity=identity)
 
     async def scenario():
         async with Client(stack.client_port) as c:
@@ -147,7 +155,8 @@ def test_mavsdk_arms_takes_off_to_1_m_lands_and_the_vehicle_disarms(stack_factor
 
             # When taking off
             await call(c.action.takeoff())
-            # Then it climbs through TAKEOFF to HOLD at MAVSDK's altitude (NAV_TAKEOFF param7)
+            # Then it climbs through TAKEOFF to HOLD at MAVSDK's altitude (NAV_TAKEOFF param7,
+            # or MIS_TAKEOFF_ALT set by MAVSDK for a PX4 autopilot)
             await until(c.telemetry.flight_mode,
                         lambda m: m in (FlightMode.TAKEOFF, FlightMode.HOLD), 5.0, "TAKEOFF")
             await until(c.telemetry.flight_mode, lambda m: m == FlightMode.HOLD, 30.0, "HOLD")
