@@ -758,6 +758,60 @@ def test_gcs_loss_is_detected_on_the_wall_clock(bench):
     assert not bench.commander.gcs_lost
 
 
+def test_gcs_loss_lands_by_default_but_only_after_a_gcs_was_heard(bench, caplog):
+    # NAV_GCS_ACT's default is 3 (land)
+    assert bench.params.get("NAV_GCS_ACT") == 3 == bench.params.spec("NAV_GCS_ACT").default
+    bench.link.speed_factor = math.inf  # as with --speed max: the log must not say "inf s"
+    # Given a vehicle flying at 1 m in HOLD that never heard a ground station
+    assert bench.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)[0] == RESULT_ACCEPTED
+    bench.E[cl.E_POS + 2] = 1.0
+    bench.step(5)
+    bench.commander.request_mode(Mode.HOLD)
+    timeout_s = bench.params.get("COM_GCS_TIMEOUT")
+    # When a long time passes without any GCS (the paper experiment flies like this)
+    bench.step(10, wall_dt_s=10.0 * timeout_s)
+    # Then there is no GCS loss: nothing was there to lose
+    assert not bench.commander.gcs_lost and bench.commander.mode == Mode.HOLD
+    # Given a GCS that heart-beats, When it goes silent beyond the timeout
+    bench.heartbeat()
+    bench.step(2)
+    with caplog.at_level("WARNING", logger="autopilot.gcs_link"):
+        got = bench.step(2, wall_dt_s=timeout_s)
+        got += bench.step(5)
+    # Then the vehicle lands, and says so
+    assert bench.commander.gcs_lost and bench.commander.failsafe == "gcs loss"
+    assert bench.commander.mode == Mode.LAND
+    assert any("GCS lost, LAND" in t for t in texts(got)), texts(got)
+    lost = [r.getMessage() for r in caplog.records if "GCS lost" in r.getMessage()]
+    assert lost and "inf" not in lost[0] and "--speed max" in lost[0], lost
+
+
+def test_a_busy_port_is_named_in_the_bind_error():
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as busy:
+        busy.bind(("127.0.0.1", 0))
+        port = busy.getsockname()[1]
+        commander = Commander()
+        with pytest.raises(OSError, match=rf"cannot bind udp 127.0.0.1:{port}"):
+            GcsLink(commander, ParamStore(None, commander), FlightCore(),
+                    bind=("127.0.0.1", port), outputs=[])
+
+
+def test_qball_autopilot_on_a_busy_gcs_port_exits_2_naming_the_port(tmp_path):
+    import subprocess
+    import sys
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as busy:
+        busy.bind(("127.0.0.1", 0))
+        port = busy.getsockname()[1]
+        # generous bound: a cold start loads the compiled kernels first
+        r = subprocess.run([sys.executable, "-m", "autopilot.cli", "--gcs-port", str(port),
+                            "--sitl", "127.0.0.1:9", "--out", "127.0.0.1:9"],
+                           capture_output=True, text=True, timeout=180, cwd=tmp_path)
+    assert r.returncode == 2, r.stderr[-2000:]
+    errors = [line for line in r.stderr.splitlines() if line.startswith("qball-autopilot:")]
+    assert len(errors) == 1 and f"127.0.0.1:{port}" in errors[0], r.stderr[-2000:]
+    assert "Traceback" not in r.stderr
+
+
 def test_home_position_is_sent_when_the_home_changes(bench):
     # Given the vehicle resting 1 m east of the origin
     bench.E[cl.E_POS] = 1.0
