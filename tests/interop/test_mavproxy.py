@@ -54,7 +54,14 @@ def shown(mode: Mode, identity: str) -> str:
 
 
 def mode_command(mode: Mode, identity: str) -> str:
-    return f"mode {PX4_NAMES[mode] if identity == 'px4' else ARDUCOPTER[mode]}"
+    """What to type to select ``mode``. Under px4: DO_SET_MODE with PX4's (main, sub) through
+    ``long``, because MAVProxy 1.8's ``mode NAME`` for a PX4 vehicle hands pymavlink's
+    ``set_mode_px4`` the (base, main, sub) tuple of ``px4_map`` instead of the name and fails
+    in the client ("required argument is not a float"); nothing is sent."""
+    if identity == "px4":
+        main, sub = mode.value
+        return f"long DO_SET_MODE 1 {main} {sub}"
+    return f"mode {ARDUCOPTER[mode]}"
 
 
 def _connect(mavproxy_factory, port: int, compid: int = 1):
@@ -158,7 +165,7 @@ def test_mavproxy_arms_takes_off_to_1_m_lands_and_the_vehicle_disarms(stack_fact
     m = mp.command("status GLOBAL_POSITION_INT", r"relative_alt : (-?\d+)")
     assert int(m.group(1)) == pytest.approx(1000, abs=100)
 
-    # When switching to LAND (by name under px4, by its ArduCopter number under generic)
+    # When switching to LAND (PX4 numbers under px4, its ArduCopter number under generic)
     mark = mp.mark()
     assert mp.command(mode_command(Mode.LAND, identity),
                       r"DO_SET_MODE: (\w+)").group(1) == "ACCEPTED"
@@ -269,11 +276,12 @@ def test_mavproxy_mission_from_a_waypoints_file_does_not_fly_to_its_home_row(
     assert mp.command("takeoff 1", r"NAV_TAKEOFF: (\w+)").group(1) == "ACCEPTED"
     wait_hover(stack, 1.0, 0.1, hold_sim_s=0.5)
     t0 = stack.truth().t_s[-1]
-    # When starting the mission (MISSION by name, or AUTO by its ArduCopter number)
+    # When starting the mission (PX4's AUTO.MISSION, or AUTO by its ArduCopter number)
     mark = mp.mark()
     assert mp.command(mode_command(Mode.MISSION, identity),
                       r"DO_SET_MODE: (\w+)").group(1) == "ACCEPTED"
     mp.expect(r"AP: mode MISSION", 10.0, since=mark)
+    mp.expect(shown(Mode.MISSION, identity), 10.0, since=mark)  # "MISSION" or Mode(67371008)
     # Then over the next 4 s (sim) it flies the mission from the air: the first items are
     # the takeoff to 0.5 m and the spiral's start at 0.5 m, nothing near the ground
     def four_seconds_flown():
