@@ -1100,8 +1100,12 @@ class GcsLink:
             h = alt_m + self.origin[2] + home_up
         else:
             return None
-        e, n, u = pymap3d.geodetic2enu(lat_deg, lon_deg, h, *self.origin, deg=True)
-        return float(e), float(n), float(u)
+        try:
+            e, n, u = pymap3d.geodetic2enu(lat_deg, lon_deg, h, *self.origin, deg=True)
+        except (ValueError, ArithmeticError):  # an absurd altitude: not a position on Earth
+            return None
+        out = (float(e), float(n), float(u))
+        return out if all(math.isfinite(v) for v in out) else None
 
     def _cmd_reposition(self, p, m, is_int) -> tuple[int, str]:
         """DO_REPOSITION (QGC's PX4 "Pause", "Go to location", "Change altitude"): fly to the
