@@ -25,6 +25,7 @@ try:
     from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
     from mavsdk.asyncio.plugins.action import ActionAsync
     from mavsdk.asyncio.plugins.mission_raw import MissionRawAsync
+    from mavsdk.asyncio.plugins.offboard import OffboardAsync, OffboardError, PositionNedYaw
     from mavsdk.asyncio.plugins.param import ParamAsync
     from mavsdk.asyncio.plugins.telemetry import FlightMode, TelemetryAsync
     from mavsdk.autopilot import Autopilot
@@ -181,6 +182,47 @@ def test_mavsdk_arms_takes_off_to_1_m_lands_and_the_vehicle_disarms(stack_factor
 
     run(scenario(), 90.0)
     check_landed_flight(stack, 1.0)
+
+
+def test_mavsdk_offboard_needs_a_setpoint_first_then_flies_to_it_and_the_fence_holds(
+        stack_factory):
+    """PX4's offboard rule, as MAVSDK expects it: ``start()`` without a setpoint fails, with
+    one (MAVSDK streams it at 20 Hz) it enters OFFBOARD and the vehicle flies there; a
+    setpoint outside the geofence is refused and the vehicle stays where it is."""
+    stack = stack_factory()
+
+    async def scenario():
+        async with Client(stack.client_port) as c:
+            offboard = OffboardAsync(c.system)
+            await c.estimate_ready()
+            await call(c.action.set_takeoff_altitude(1.0))
+            await call(c.action.arm())
+            await call(c.action.takeoff())
+            await until(c.telemetry.flight_mode, lambda m: m == FlightMode.HOLD, 30.0, "HOLD")
+            # MAVSDK itself refuses start() before a setpoint was set
+            with pytest.raises(OffboardError):
+                await call(offboard.start())
+            # With a setpoint 1 m north at 1 m, OFFBOARD starts and the vehicle flies there
+            await call(offboard.set_position_ned(PositionNedYaw(1.0, 0.0, -1.0, 90.0)))
+            await call(offboard.start())
+            await until(c.telemetry.flight_mode, lambda m: m == FlightMode.OFFBOARD, 5.0,
+                        "OFFBOARD")
+            await until(c.telemetry.position_velocity_ned,
+                        lambda pv: abs(pv.position.north_m - 1.0) < 0.1, 20.0, "1 m north")
+            # A setpoint 100 m north is refused: the vehicle stays about 1 m north
+            await call(offboard.set_position_ned(PositionNedYaw(100.0, 0.0, -1.0, 90.0)))
+            await asyncio.sleep(2.0 / stack.speed)  # 2 s of sim time at the stack's speed
+            pv = await call(c.telemetry.position_velocity_ned())
+            assert abs(pv.position.north_m - 1.0) < 0.2, pv.position
+            # the stream goes on but is refused: OFFBOARD ends in HOLD after 1 s without a
+            # valid setpoint
+            await until(c.telemetry.flight_mode, lambda m: m == FlightMode.HOLD, 10.0, "HOLD")
+            await call(c.action.land())
+            await until(c.telemetry.armed, lambda a: a is False, 30.0, "disarmed")
+
+    run(scenario(), 120.0)
+    assert "offboard refused" in stack.autopilot.log() and "GF_MAX_HOR_DIST" in \
+        stack.autopilot.log()
 
 
 def test_mavsdk_health_says_ready_to_fly_when_arming_would_succeed(stack_factory):
