@@ -1,11 +1,14 @@
 """MAVSDK (4.x, the native Python binding: ``mavsdk.asyncio``, no mavsdk_server) against
 qball-autopilot and qball-sitl.
 
-MAVSDK talks to a MAV_AUTOPILOT_GENERIC vehicle partly like PX4 (flight modes decoded from the
+Under the default identity (``--identity px4``) MAVSDK treats the vehicle as PX4
+(``set_takeoff_altitude`` sets the MIS_TAKEOFF_ALT parameter). Under ``--identity generic`` it
+talks to the MAV_AUTOPILOT_GENERIC vehicle partly like PX4 (flight modes decoded from the
 PX4 custom_mode layout, DO_SET_MODE with PX4 numbers and NaN for unused parameters, parameters
-read bytewise by type) and partly like ArduPilot (``set_takeoff_altitude`` is kept in the client
-and sent as NAV_TAKEOFF param7). Every MAVSDK call is bounded by ``asyncio.wait_for``; the
-``Mavsdk`` instance is destroyed when each test's event loop ends.
+read bytewise by type) and partly like ArduPilot (``set_takeoff_altitude`` is kept in the
+client and sent as NAV_TAKEOFF param7). The tests that depend on it run under both. Every
+MAVSDK call is bounded by ``asyncio.wait_for``; the ``Mavsdk`` instance is destroyed when each
+test's event loop ends.
 """
 from __future__ import annotations
 
@@ -26,6 +29,7 @@ try:
     from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
     from mavsdk.asyncio.plugins.action import ActionAsync
     from mavsdk.asyncio.plugins.mission_raw import MissionRawAsync
+    from mavsdk.asyncio.plugins.offboard import OffboardAsync, OffboardError, PositionNedYaw
     from mavsdk.asyncio.plugins.param import ParamAsync
     from mavsdk.asyncio.plugins.telemetry import FlightMode, TelemetryAsync
     from mavsdk.autopilot import Autopilot
@@ -40,6 +44,7 @@ from autopilot.params import ParamStore  # noqa: E402
 pytestmark = pytest.mark.interop
 
 CALL_S = 10.0  # wall-clock bound of one MAVSDK call
+IDENTITIES = ("px4", "generic")
 DISCOVER_S = 15.0
 
 
@@ -99,14 +104,17 @@ def run(coro, timeout_s: float = 60.0):
     return asyncio.run(asyncio.wait_for(coro, timeout_s))
 
 
-def test_mavsdk_discovers_the_vehicle_and_reads_telemetry_and_parameters(stack_factory):
-    stack = stack_factory()
+@pytest.mark.parametrize("identity", IDENTITIES)
+def test_mavsdk_discovers_the_vehicle_and_reads_telemetry_and_parameters(stack_factory,
+                                                                         identity):
+    stack = stack_factory(identity=identity)
 
     async def scenario():
         async with Client(stack.client_port) as c:
-            # Then the system is a generic-autopilot multicopter with our system id
+            # Then the system is a multicopter of the chosen autopilot type with our system id
             assert await call(c.system.get_system_id()) == SYSID
-            assert await call(c.system.autopilot_type()) == Autopilot.GENERIC
+            assert await call(c.system.autopilot_type()) == \
+                (Autopilot.PX4 if identity == "px4" else Autopilot.GENERIC)
             assert await call(c.system.vehicle_type()) == Vehicle.MULTICOPTER
 
             # and its position is the configured origin, on the ground
@@ -136,8 +144,9 @@ def test_mavsdk_discovers_the_vehicle_and_reads_telemetry_and_parameters(stack_f
     run(scenario())
 
 
-def test_mavsdk_arms_takes_off_to_1_m_lands_and_the_vehicle_disarms(stack_factory):
-    stack = stack_factory()
+@pytest.mark.parametrize("identity", IDENTITIES)
+def test_mavsdk_arms_takes_off_to_1_m_lands_and_the_vehicle_disarms(stack_factory, identity):
+    stack = stack_factory(identity=identity)
 
     async def scenario():
         async with Client(stack.client_port) as c:
@@ -153,7 +162,8 @@ def test_mavsdk_arms_takes_off_to_1_m_lands_and_the_vehicle_disarms(stack_factor
 
             # When taking off
             await call(c.action.takeoff())
-            # Then it climbs through TAKEOFF to HOLD at MAVSDK's altitude (NAV_TAKEOFF param7)
+            # Then it climbs through TAKEOFF to HOLD at MAVSDK's altitude (NAV_TAKEOFF param7,
+            # or MIS_TAKEOFF_ALT set by MAVSDK for a PX4 autopilot)
             await until(c.telemetry.flight_mode,
                         lambda m: m in (FlightMode.TAKEOFF, FlightMode.HOLD), 5.0, "TAKEOFF")
             await until(c.telemetry.flight_mode, lambda m: m == FlightMode.HOLD, 30.0, "HOLD")
@@ -178,6 +188,47 @@ def test_mavsdk_arms_takes_off_to_1_m_lands_and_the_vehicle_disarms(stack_factor
 
     run(scenario(), 90.0)
     check_landed_flight(stack, 1.0)
+
+
+def test_mavsdk_offboard_needs_a_setpoint_first_then_flies_to_it_and_the_fence_holds(
+        stack_factory):
+    """PX4's offboard rule, as MAVSDK expects it: ``start()`` without a setpoint fails, with
+    one (MAVSDK streams it at 20 Hz) it enters OFFBOARD and the vehicle flies there; a
+    setpoint outside the geofence is refused and the vehicle stays where it is."""
+    stack = stack_factory()
+
+    async def scenario():
+        async with Client(stack.client_port) as c:
+            offboard = OffboardAsync(c.system)
+            await c.estimate_ready()
+            await call(c.action.set_takeoff_altitude(1.0))
+            await call(c.action.arm())
+            await call(c.action.takeoff())
+            await until(c.telemetry.flight_mode, lambda m: m == FlightMode.HOLD, 30.0, "HOLD")
+            # MAVSDK itself refuses start() before a setpoint was set
+            with pytest.raises(OffboardError):
+                await call(offboard.start())
+            # With a setpoint 1 m north at 1 m, OFFBOARD starts and the vehicle flies there
+            await call(offboard.set_position_ned(PositionNedYaw(1.0, 0.0, -1.0, 90.0)))
+            await call(offboard.start())
+            await until(c.telemetry.flight_mode, lambda m: m == FlightMode.OFFBOARD, 5.0,
+                        "OFFBOARD")
+            await until(c.telemetry.position_velocity_ned,
+                        lambda pv: abs(pv.position.north_m - 1.0) < 0.1, 20.0, "1 m north")
+            # A setpoint 100 m north is refused: the vehicle stays about 1 m north
+            await call(offboard.set_position_ned(PositionNedYaw(100.0, 0.0, -1.0, 90.0)))
+            await asyncio.sleep(2.0 / stack.speed)  # 2 s of sim time at the stack's speed
+            pv = await call(c.telemetry.position_velocity_ned())
+            assert abs(pv.position.north_m - 1.0) < 0.2, pv.position
+            # the stream goes on but is refused: OFFBOARD ends in HOLD after 1 s without a
+            # valid setpoint
+            await until(c.telemetry.flight_mode, lambda m: m == FlightMode.HOLD, 10.0, "HOLD")
+            await call(c.action.land())
+            await until(c.telemetry.armed, lambda a: a is False, 30.0, "disarmed")
+
+    run(scenario(), 120.0)
+    assert "offboard refused" in stack.autopilot.log() and "GF_MAX_HOR_DIST" in \
+        stack.autopilot.log()
 
 
 def test_mavsdk_health_says_ready_to_fly_when_arming_would_succeed(stack_factory):
