@@ -399,6 +399,13 @@ def fly(conn: Connection, mission: Mission | None, opts: FlyOptions, console: Co
     mission_lands = (items[-1].command == mavlink.MAV_CMD_NAV_LAND
                      and len(items) - 1 in result.reached)
     land_and_disarm(conn, opts, console, result, mission_lands)
+    # the vehicle's reports as they stand at the end, when all it sent before the disarm has
+    # arrived: the same account of the flight however its messages were batched on the way
+    result.reached = list(st.reached[reached_before:])
+    last = len(items) - 1
+    if last in result.reached:
+        result.how_complete = "last item reached"
+        result.complete_time_s = st.reached_t_s[reached_before + result.reached.index(last)]
     return result
 
 
@@ -470,6 +477,10 @@ def operator_command(conn: Connection, action: str, console: Console, *,
         assert alt_m is not None
         _send(conn, mavlink.MAV_CMD_NAV_TAKEOFF, (0, 0, 0, math.nan, math.nan, math.nan, alt_m),
               f"takeoff to {alt_m:g} m", console)
+        if not st.armed:  # PX4's order (QGC's too): the vehicle climbs when it is armed
+            console.line(f"the vehicle is disarmed: it takes off to {alt_m:g} m when armed "
+                         f"('qball-gcs arm')")
+            return
         target = f"{alt_m:g} m above home"
         cond = lambda: (st.relative_alt_m >= alt_m - 0.1  # noqa: E731
                         or st.pos_enu_m[2] >= alt_m - 0.1)

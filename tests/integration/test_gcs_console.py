@@ -71,7 +71,7 @@ def _state(stack: Stack) -> mc.VehicleState:
 
 def test_operator_commands_fly_the_vehicle_up_and_down(procs, tmp_path, ground_station):
     """Given the real stack, vehicle disarmed on the ground
-    When the operator runs disarm, takeoff (refused: not armed), arm, takeoff 1.5, hold,
+    When the operator runs takeoff (before the arm: waits for it), disarm, arm, takeoff 1.5, hold,
     mode POSCTL, mode AUTO.LOITER, mode OFFBOARD (refused: no setpoints), land
     Then each prints the vehicle's COMMAND_ACK result and the state it waited for; refusals exit
     1 with the vehicle's reason; at the end the vehicle is disarmed on the ground."""
@@ -80,9 +80,13 @@ def test_operator_commands_fly_the_vehicle_up_and_down(procs, tmp_path, ground_s
     ground_station(stack)
     link = ("--connect", stack.vehicle_link)
 
+    # take-off before the arm (PX4's and QGC's order): accepted, the climb waits for the arm
     r = run_cli("takeoff", "1.5", *link)
-    assert r.returncode == 1, r.stdout + r.stderr
-    assert "DENIED" in r.stderr and "not armed" in r.stderr, r.stderr
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "takeoff to 1.5 m: ACCEPTED" in r.stdout and "when armed" in r.stdout, r.stdout
+    assert _state(stack).mode == "AUTO.TAKEOFF"
+    r = run_cli("mode", "posctl", *link)  # back on the ground in POSCTL for what follows
+    assert r.returncode == 0, r.stdout + r.stderr
 
     r = run_cli("disarm", *link)  # already disarmed: accepted, nothing to wait for
     assert r.returncode == 0 and "disarm: ACCEPTED" in r.stdout, r.stdout + r.stderr
