@@ -1,58 +1,50 @@
-"""``qball-campaign``: Monte Carlo campaigns of in-process flights, distributed over zenoh.
+"""``qball-campaign``: Monte Carlo campaigns of in-process flights on Dask distributed.
 
-    qball-campaign run --grid paper --seeds 100 --workers-local 2 --db campaign.sqlite --out DIR
-    qball-campaign worker --connect tcp/HOST:7447
+    qball-campaign run --grid paper --seeds 100 --db campaign.sqlite --out DIR
+    qball-campaign run --grid paper --seeds 100 --scheduler tcp://HOST:8786 --db ... --out ...
     qball-campaign status --db campaign.sqlite
     qball-campaign report --db campaign.sqlite --out DIR
 
 A *grid* (controllers x wind levels x gust settings x seeds x parameter sweeps, see
-:func:`load_grid`) expands into *jobs*, one headless flight each
-(:func:`gcs_tools.inprocess.fly_paper`). The *coordinator* (``run``) keeps every job and result
-in an embedded SQLite database and hands jobs out over zenoh; *workers* on any host joined to
-the router fly them and send back the metrics. Then the coordinator writes the statistics
-table (mean, std, 95 % CI per cell, and the paper's comparison for the plain scenario), a CSV of
-every flight, ``summary.json`` and plots.
+:func:`load_grid`) expands into flights, one headless in-process flight each
+(:func:`gcs_tools.inprocess.fly_paper`). ``run`` sends the flights that the database does not
+hold yet, a few per task, to a Dask cluster: an embedded ``LocalCluster`` (one single-threaded
+worker process per core) by default, or any running cluster (``--scheduler`` /
+``--scheduler-file``: ``dask scheduler`` + ``dask worker``, SSH, SLURM, Kubernetes ...). The
+scheduling, the re-run of the tasks of a lost worker and the transport are Dask's; this module
+owns the grid, the flight identity, the store and the report.
 
 Guarantees (each has an integration test):
 
-* **Exactly once.** A job's identity is a hash of everything that defines its flight; results
-  are stored under it with ``INSERT OR IGNORE``, and a job turns ``done`` in one conditional
-  update, so a duplicate result (a re-issued job whose first worker comes back) is acknowledged
-  and ignored: no job is ever counted twice.
-* **Nothing lost.** Jobs are *leased* to a worker. A lease ends when the worker is gone (its
-  liveliness token disappears: killed, crashed, disconnected), when its heartbeats stop for
-  ``lease_timeout_s`` (stalled, frozen, partitioned) or when a job runs longer than
-  ``job_timeout_s``; its unfinished jobs go back to the queue. A job lost ``max_attempts``
-  times is recorded as ``lost`` rather than retried forever.
-* **Resumable.** Re-running the same command on the same database skips every job that has a
-  result (a job id found in the results of any campaign in the file is not flown again).
-* **Flat memory.** Results stream into SQLite; the coordinator holds only the open leases, a
-  worker only the results of its current lease.
+* **Stored once.** A flight's id is (controller, wind, seed, hash of everything else that
+  defines it) (:func:`flight_id`). Results are stored under it, so a flight that Dask re-runs
+  after a lost worker, or that another campaign in the same file already flew, is stored once.
+* **Resumable.** ``run`` on an existing database flies only the flights without a result
+  (failed flights are flown again; ok and diverged ones never).
+* **Bounded flights.** Every flight runs in a child process of the Dask worker thread
+  (:class:`FlightProcess`): a flight that exceeds ``--flight-timeout`` wall seconds is killed
+  and recorded as a failure row (the flight's id, the reason, the worker); a flight that raises
+  is recorded the same way. Neither stops the other flights.
+* **Flat memory.** At most a few tasks per worker thread are in flight; results stream into
+  SQLite as each task finishes.
 
-Protocol (JSON, ``schema`` in every payload; keys under ``qball/campaign/<name>``):
-
-* ``.../work`` (queryable of the coordinator): a worker's get with
-  ``{"schema": "qball.campaign.work/1", "worker", "want", "results": [...]}`` is answered by
-  ``{"schema": "qball.campaign.lease/1", "state", "ack": [job ids stored], "lease", "jobs":
-  [{"id", "spec"}], "retry_s", "heartbeat_s", "done", "total"}``. Results go with the next
-  request and stay in the worker until acknowledged, so a lost reply only costs a resend.
-* ``.../heartbeat/<worker>``: ``qball.campaign.heartbeat/1`` every ``heartbeat_s`` (lease, job,
-  job_elapsed_s), put with CongestionControl.BLOCK.
-* ``.../status``: ``qball.campaign.status/1`` progress, 1 Hz, for monitors.
-* liveliness token ``qball/workers/<worker>`` while a worker is up.
+The campaign's progress may be published on the zenoh bus (``--zenoh``) for
+``qball-gcs monitor --bus``: ``qball/campaign/<name>/status``, schema
+``qball.campaign.status/1``.
 """
 from __future__ import annotations
 
 import argparse
+import asyncio
 import contextlib
 import csv
 import hashlib
+import io
 import itertools
 import json
 import logging
 import math
 import os
-import queue
 import signal
 import socket
 import sqlite3
@@ -60,23 +52,16 @@ import subprocess
 import sys
 import threading
 import time
-import uuid
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator, Sequence
-
-from .bus_common import DEFAULT_ENDPOINT, open_session, parse_endpoint
+from typing import Iterable, Iterator, Sequence
 
 log = logging.getLogger(__name__)
 
 PROG = "qball-campaign"
-SCHEMA_WORK = "qball.campaign.work/1"
-SCHEMA_LEASE = "qball.campaign.lease/1"
-SCHEMA_HEARTBEAT = "qball.campaign.heartbeat/1"
 SCHEMA_STATUS = "qball.campaign.status/1"
-DB_SCHEMA_VERSION = "1"
+DB_SCHEMA_VERSION = "2"
 KEY_ROOT = "qball/campaign"
-WORKER_TOKENS = "qball/workers"
 
 CONTROLLERS = ("bks", "adp", "rbf")
 WINDS = ("none", "weak", "strong")
@@ -88,11 +73,18 @@ TABLE_METRICS = (("mean_abs_err_x_5_35_m", "mean abs err x [5,35] s, m", 4),
                  ("mean_abs_err_z_5_35_m", "mean abs err z [5,35] s, m", 4),
                  ("swing_rms_5_35_deg", "RMS swing [5,35] s, deg", 2),
                  ("saturated_fraction", "saturated fraction", 4))
-FLIGHT_STATUSES = ("ok", "diverged", "error", "lost")
+#: ``ok`` and ``diverged`` are final; ``error`` (the flight raised, its process died, or Dask
+#: gave up on its task) and ``timeout`` are failure rows, flown again by the next ``run``.
+FLIGHT_STATUSES = ("ok", "diverged", "error", "timeout")
+FINAL_STATUSES = ("ok", "diverged")
+#: Default wall-time bound of one flight (a 35 s paper flight takes 0.1-0.5 s on one core).
+DEFAULT_FLIGHT_TIMEOUT_S = 120.0
+#: Bound on starting a flight process (interpreter, imports, loading the compiled kernels;
+#: compiling them on a cold cache takes about a minute on a loaded core).
+FLIGHT_PROCESS_START_S = 600.0
 
-__all__ = ["CampaignDB", "Coordinator", "CoordinatorSettings", "Grid", "Worker",
-           "WorkerSettings", "cell_label", "expand", "fly_job", "job_id", "load_grid", "main",
-           "write_report"]
+__all__ = ["CampaignDB", "FlightProcess", "Grid", "GridError", "cell_label", "expand",
+           "fly_batch", "fly_job", "flight_id", "load_grid", "main", "write_report"]
 
 
 # =============================================================================================
@@ -109,6 +101,8 @@ class Grid:
     :mod:`autopilot.control.params`), ``sim.SECTION.FIELD`` (a simulator config field, e.g.
     ``sim.payload.mass_kg``), or ``swing_control`` / ``onset_s`` / ``estimator`` /
     ``duration_s``; every combination of the sweep values is one parameter set.
+    ``swing_compare``: also fly rbf without swing control in every wind and gust setting (the
+    extra flights of ``qball-experiment paper``'s Fig. 13 comparison).
     """
     controllers: tuple[str, ...] = CONTROLLERS
     wind: tuple[str, ...] = ("weak", "strong")
@@ -120,6 +114,7 @@ class Grid:
     onset_s: float = 0.0
     estimator: str = "observer"
     duration_s: float = 35.0
+    swing_compare: bool = False
 
     def to_dict(self) -> dict:
         return {"controllers": list(self.controllers), "wind": list(self.wind),
@@ -127,14 +122,21 @@ class Grid:
                 "gusts": {n: g for n, g in self.gusts},
                 "sweep": {k: list(v) for k, v in self.sweep},
                 "swing_control": self.swing_control, "onset_s": self.onset_s,
-                "estimator": self.estimator, "duration_s": self.duration_s}
+                "estimator": self.estimator, "duration_s": self.duration_s,
+                "swing_compare": self.swing_compare}
 
     @property
-    def n_jobs(self) -> int:
-        n = len(self.controllers) * len(self.wind) * len(self.gusts) * self.seeds
+    def n_cells(self) -> int:
+        variants = len(self.controllers) + (1 if self.swing_compare and "rbf" in
+                                            self.controllers else 0)
+        n = variants * len(self.wind) * len(self.gusts)
         for _, v in self.sweep:
             n *= len(v)
         return n
+
+    @property
+    def n_flights(self) -> int:
+        return self.n_cells * self.seeds
 
 
 class GridError(ValueError):
@@ -221,10 +223,11 @@ def grid_from_dict(d: dict) -> Grid:
                 raise GridError(f"sweep.{k}: give at least one value")
             items.append((_sweep_key(k), vals))
         kw["sweep"] = tuple(items)
-    if "swing_control" in d:
-        if not isinstance(d["swing_control"], bool):
-            raise GridError("swing_control must be true or false")
-        kw["swing_control"] = d["swing_control"]
+    for k in ("swing_control", "swing_compare"):
+        if k in d:
+            if not isinstance(d[k], bool):
+                raise GridError(f"{k} must be true or false")
+            kw[k] = d[k]
     for k in ("onset_s", "duration_s"):
         if k in d:
             v = d[k]
@@ -270,7 +273,10 @@ def load_grid(spec: str) -> Grid:
         if path.suffix.lower() == ".json":
             data = json.loads(text)
         else:
-            import tomllib
+            try:
+                import tomllib
+            except ImportError:  # Python 3.10: the same parser as the tomli package
+                import tomli as tomllib
             data = tomllib.loads(text)
     except Exception as exc:  # noqa: BLE001 - TOML/JSON syntax error
         raise GridError(f"{path}: {exc}") from None
@@ -306,12 +312,15 @@ def expand(grid: Grid) -> Iterator[dict]:
     keys = [k for k, _ in grid.sweep]
     combos = list(itertools.product(*[v for _, v in grid.sweep])) or [()]
     cells = []
-    for c in grid.controllers:
+    variants = [(c, grid.swing_control) for c in grid.controllers]
+    if grid.swing_compare and "rbf" in grid.controllers:
+        variants.append(("rbf", False))
+    for c, swing in variants:
         for w in grid.wind:
             for gname, gust in grid.gusts:
                 for combo in combos:
                     spec = {"controller": c, "wind": w, "gust_name": gname, "gust": gust,
-                            "swing_control": grid.swing_control, "onset_s": grid.onset_s,
+                            "swing_control": swing, "onset_s": grid.onset_s,
                             "estimator": grid.estimator, "duration_s": grid.duration_s,
                             "gains": {}, "sim": {}}
                     for k, v in zip(keys, combo, strict=True):
@@ -322,10 +331,14 @@ def expand(grid: Grid) -> Iterator[dict]:
             yield {**cell, "seed": seed}
 
 
-def job_id(spec: dict) -> str:
-    """Identity of a flight: a hash of everything that defines it (not of its labels)."""
-    ident = {k: v for k, v in spec.items() if k != "gust_name"}
-    return hashlib.sha256(_canonical(ident).encode()).hexdigest()[:24]
+def flight_id(spec: dict) -> str:
+    """Identity of a flight: ``CONTROLLER-WIND-sSEED-HASH``, the hash over everything else
+    that defines the flight (gust, sweep values, swing control, onset, estimator, duration;
+    not its labels), so two campaigns that contain the same flight share its result."""
+    rest = {k: v for k, v in spec.items()
+            if k not in ("gust_name", "controller", "wind", "seed")}
+    h = hashlib.sha256(_canonical(rest).encode()).hexdigest()[:12]
+    return f"{spec['controller']}-{spec['wind']}-s{int(spec['seed'])}-{h}"
 
 
 def cell_of(spec: dict) -> dict:
@@ -350,10 +363,13 @@ def cell_label(spec: dict) -> str:
     return "/".join(parts)
 
 
-def is_plain(spec: dict) -> bool:
-    """The paper's scenario (no gust, no parameter change): the paper comparison applies."""
+def is_plain(spec: dict, grid: Grid) -> bool:
+    """The paper's scenario (no gust, no parameter change, the paper's 35 s, the grid's
+    onset and estimator): ``qball-experiment paper``'s table and figures apply."""
     return (spec.get("gust") is None and not spec.get("gains") and not spec.get("sim")
-            and spec.get("onset_s", 0.0) == 0.0 and spec.get("duration_s", 35.0) == 35.0)
+            and spec.get("onset_s", 0.0) == grid.onset_s
+            and spec.get("estimator", "observer") == grid.estimator
+            and spec.get("duration_s", 35.0) == 35.0)
 
 
 def validate_grid(grid: Grid) -> None:
@@ -363,8 +379,8 @@ def validate_grid(grid: Grid) -> None:
     from sitl.params import ConfigError
 
     seen = set()
-    n_cells = grid.n_jobs // grid.seeds  # expand() is seed-major: the first seed has every cell
-    for spec in itertools.islice(expand(grid), n_cells):
+    # expand() is seed-major: the first seed has every cell
+    for spec in itertools.islice(expand(grid), grid.n_cells):
         key = _canonical(cell_of(spec))
         if key in seen:
             continue
@@ -386,13 +402,25 @@ def _sim_overrides(spec: dict) -> dict:
     return sim
 
 
+
 # =============================================================================================
-# one flight (worker side)
+# one flight, in a child process of the Dask worker
 # =============================================================================================
 
-def fly_job(spec: dict) -> dict:
-    """Fly one job headless and in-process; returns ``{"status", "error", "metrics",
-    "wall_s"}`` (status ok / diverged / error; an exception becomes status error)."""
+def _plain_number(v):
+    """numpy scalars -> Python (NaN kept: the CSV shows it as the experiment's does)."""
+    if hasattr(v, "item") and not isinstance(v, (list, dict)):
+        return v.item()
+    return v
+
+
+def fly_job(spec: dict, keep_log: bool = False) -> dict:
+    """Fly one flight headless and in-process; returns ``{"status", "error", "metrics",
+    "wall_s", "arrays"}``: status ok / diverged / error (an exception becomes a failure row,
+    never an exception of the caller). ``metrics`` are :func:`flight_metrics`'s, in its order,
+    ``diverged`` included; ``arrays`` (``keep_log``) the compressed time series of the
+    experiment's figures."""
+    from gcs_tools.experiment import _plot_arrays
     from gcs_tools.inprocess import fly_paper
 
     t0 = time.perf_counter()
@@ -404,14 +432,180 @@ def fly_job(spec: dict) -> dict:
                            duration_s=float(spec.get("duration_s", 35.0)),
                            sim_overrides=_sim_overrides(spec) or None,
                            gain_overrides=dict(spec.get("gains", {})) or None)
-        metrics = dict(flight.metrics)
-        diverged = bool(metrics.pop("diverged", False))
-        out = {"status": "diverged" if diverged else "ok", "error": flight.log.error or "",
-               "metrics": metrics}
+        metrics = {k: _plain_number(v) for k, v in flight.metrics.items()}
+        out = {"status": "diverged" if metrics.get("diverged") else "ok",
+               "error": flight.log.error or "", "metrics": metrics, "arrays": None}
+        if keep_log:
+            import numpy as np
+
+            buf = io.BytesIO()
+            np.savez_compressed(buf, **_plot_arrays(flight))
+            out["arrays"] = buf.getvalue()
         del flight
-    except Exception as exc:  # noqa: BLE001 - a bad job must not kill the worker
-        out = {"status": "error", "error": f"{type(exc).__name__}: {exc}", "metrics": {}}
+    except Exception as exc:  # noqa: BLE001 - a bad flight must not stop the others
+        out = {"status": "error", "error": f"{type(exc).__name__}: {exc}", "metrics": {},
+               "arrays": None}
     out["wall_s"] = time.perf_counter() - t0
+    return out
+
+
+def flight_process_main(rx_fd: int, tx_fd: int) -> None:
+    """Body of a :class:`FlightProcess` child: load the flight kernels, say ready, then fly
+    every (spec, keep_log) received and send back its result, until the parent's end of the
+    pipe closes (the worker finished, or died: the child never outlives it by more than the
+    flight it is flying)."""
+    from multiprocessing.connection import Connection
+
+    rx = Connection(rx_fd, writable=False)
+    tx = Connection(tx_fd, readable=False)
+    from gcs_tools.inprocess import fly_paper
+
+    fly_paper("rbf", "weak", 0, duration_s=0.2)  # load (or compile) the kernels
+    tx.send(("ready", os.getpid()))
+    while True:
+        try:
+            spec, keep_log = rx.recv()
+        except (EOFError, OSError):
+            return
+        try:
+            tx.send(fly_job(spec, keep_log))
+        except (BrokenPipeError, OSError):
+            return
+
+
+class FlightTimeout(Exception):
+    """A flight ran longer than the per-flight timeout."""
+
+
+class FlightProcessDied(Exception):
+    """The flight process exited (crashed, was killed) while flying."""
+
+
+class FlightProcess:
+    """One child process that flies flights for one worker thread.
+
+    Why a child: a flight is one compiled loop that cannot be interrupted from Python, so the
+    only way to bound it is to kill the process flying it. The child is started once (about
+    1-3 s: interpreter, imports, cached kernels) and reused; after a timeout or a crash the
+    next flight starts a new one. It talks over two pipes (``multiprocessing.connection``
+    framing) and exits when the parent's end closes.
+    """
+
+    def __init__(self, start_timeout_s: float = FLIGHT_PROCESS_START_S):
+        self.start_timeout_s = start_timeout_s
+        self.proc: subprocess.Popen | None = None
+        self._rx = self._tx = None
+
+    def _start(self) -> None:
+        from multiprocessing.connection import Connection
+
+        p2c_r, p2c_w = os.pipe()
+        c2p_r, c2p_w = os.pipe()
+        code = (f"from gcs_tools.campaign import flight_process_main; "
+                f"flight_process_main({p2c_r}, {c2p_w})")
+        try:
+            self.proc = subprocess.Popen([sys.executable, "-c", code], pass_fds=(p2c_r, c2p_w),
+                                         stdin=subprocess.DEVNULL)
+        finally:
+            os.close(p2c_r)
+            os.close(c2p_w)
+        self._tx = Connection(p2c_w, readable=False)
+        self._rx = Connection(c2p_r, writable=False)
+        try:
+            if not self._rx.poll(self.start_timeout_s):
+                raise FlightProcessDied(f"the flight process did not start within "
+                                        f"{self.start_timeout_s:g} s")
+            self._rx.recv()
+        except (EOFError, OSError):
+            code_ = self._reap()
+            raise FlightProcessDied(f"the flight process exited while starting (exit code "
+                                    f"{code_})") from None
+        except FlightProcessDied:
+            self._reap()
+            raise
+
+    def _reap(self) -> int | None:
+        for c in (self._rx, self._tx):
+            if c is not None:
+                with contextlib.suppress(OSError):
+                    c.close()
+        self._rx = self._tx = None
+        code = None
+        if self.proc is not None:
+            if self.proc.poll() is None:
+                self.proc.kill()
+            code = self.proc.wait()
+            self.proc = None
+        return code
+
+    def fly(self, spec: dict, keep_log: bool, timeout_s: float) -> dict:
+        """The result of one flight (fly_job's dict); raises FlightTimeout (the child is
+        killed) or FlightProcessDied."""
+        if self.proc is None or self.proc.poll() is not None:
+            self._reap()
+            self._start()
+        try:
+            self._tx.send((spec, keep_log))
+            if not self._rx.poll(timeout_s):
+                self._reap()
+                raise FlightTimeout(f"no result after {timeout_s:g} s (flight process killed)")
+            return self._rx.recv()
+        except (EOFError, OSError, BrokenPipeError):
+            code = self._reap()
+            raise FlightProcessDied(f"the flight process died while flying (exit code "
+                                    f"{code})") from None
+
+    def close(self) -> None:
+        self._reap()
+
+
+_local = threading.local()
+_all_flight_processes: list[FlightProcess] = []
+_fp_lock = threading.Lock()
+
+
+def _flight_process() -> FlightProcess:
+    fp = getattr(_local, "fp", None)
+    if fp is None:
+        fp = _local.fp = FlightProcess()
+        with _fp_lock:
+            if not _all_flight_processes:
+                import atexit
+
+                atexit.register(lambda: [f.close() for f in list(_all_flight_processes)])
+            _all_flight_processes.append(fp)
+    return fp
+
+
+def _worker_id() -> str:
+    try:
+        from distributed import get_worker
+
+        return get_worker().address
+    except (ImportError, ValueError):
+        return f"{socket.gethostname()}:{os.getpid()}"
+
+
+def fly_batch(items: list[tuple[str, dict, bool]], timeout_s: float) -> list[dict]:
+    """The Dask task: fly ``items`` (flight id, spec, keep_log) one after the other in this
+    thread's :class:`FlightProcess`. Never raises for a flight: each one's result or failure
+    row (id, status, error, worker) is in the returned list."""
+    worker = _worker_id()
+    fp = _flight_process()
+    out = []
+    for fid, spec, keep_log in items:
+        t0 = time.perf_counter()
+        try:
+            r = fp.fly(spec, keep_log, timeout_s)
+        except FlightTimeout as exc:
+            r = {"status": "timeout", "error": f"FlightTimeout: {exc}", "metrics": {},
+                 "arrays": None, "wall_s": time.perf_counter() - t0}
+        except FlightProcessDied as exc:
+            r = {"status": "error", "error": f"FlightProcessDied: {exc}", "metrics": {},
+                 "arrays": None, "wall_s": time.perf_counter() - t0}
+        r["id"] = fid
+        r["worker"] = worker
+        out.append(r)
     return out
 
 
@@ -420,12 +614,12 @@ def fly_job(spec: dict) -> dict:
 # =============================================================================================
 
 class CampaignDB:
-    """The coordinator's SQLite store (one coordinator per file: a lock file enforces it).
+    """The campaign's SQLite store (one ``run`` per file at a time: a lock file enforces it).
 
-    Tables: ``campaigns(name, grid, n_jobs, created, updated)``; ``jobs(campaign, job_id, seq,
-    cell, spec, state pending|leased|done, attempts, lease, worker)``; ``results(job_id,
-    status, error, metrics JSON, worker, wall_s, recorded)``. WAL journal: readers (``status``,
-    tests) never block the coordinator.
+    Tables: ``campaigns(name, grid, n_flights, created, updated)``; ``results(flight_id,
+    status, error, metrics JSON, worker, wall_s, recorded)``: one row per flight, whichever
+    campaign flew it; ``logs(flight_id, arrays)``: the figures' time series of the seed-0
+    flights (compressed npz). WAL journal: readers (``status``, tests) never block ``run``.
     """
 
     def __init__(self, path: str | Path, *, lock: bool = True):
@@ -436,25 +630,23 @@ class CampaignDB:
         self.con = sqlite3.connect(str(self.path), timeout=30.0, isolation_level=None)
         self.con.execute("PRAGMA journal_mode=WAL")
         self.con.execute("PRAGMA synchronous=NORMAL")
+        row = None
+        with contextlib.suppress(sqlite3.OperationalError):
+            row = self.con.execute("SELECT value FROM meta WHERE key='schema'").fetchone()
+        if row is not None and row[0] != DB_SCHEMA_VERSION:
+            self.close()
+            raise RuntimeError(f"{self.path}: database schema {row[0]} (an older "
+                               f"{PROG}); this version reads schema {DB_SCHEMA_VERSION}: use "
+                               f"another --db")
         self.con.executescript("""
             CREATE TABLE IF NOT EXISTS meta(key TEXT PRIMARY KEY, value TEXT);
             CREATE TABLE IF NOT EXISTS campaigns(name TEXT PRIMARY KEY, grid TEXT NOT NULL,
-                n_jobs INTEGER NOT NULL, created REAL, updated REAL);
-            CREATE TABLE IF NOT EXISTS jobs(campaign TEXT NOT NULL, job_id TEXT NOT NULL,
-                seq INTEGER NOT NULL, cell TEXT NOT NULL, spec TEXT NOT NULL,
-                state TEXT NOT NULL DEFAULT 'pending', attempts INTEGER NOT NULL DEFAULT 0,
-                lease TEXT, worker TEXT, PRIMARY KEY(campaign, job_id));
-            CREATE INDEX IF NOT EXISTS jobs_state ON jobs(campaign, state, seq);
-            CREATE INDEX IF NOT EXISTS jobs_id ON jobs(job_id);
-            CREATE TABLE IF NOT EXISTS results(job_id TEXT PRIMARY KEY, status TEXT NOT NULL,
+                n_flights INTEGER NOT NULL, created REAL, updated REAL);
+            CREATE TABLE IF NOT EXISTS results(flight_id TEXT PRIMARY KEY, status TEXT NOT NULL,
                 error TEXT, metrics TEXT NOT NULL, worker TEXT, wall_s REAL, recorded REAL);
+            CREATE TABLE IF NOT EXISTS logs(flight_id TEXT PRIMARY KEY, arrays BLOB NOT NULL);
         """)
-        row = self.con.execute("SELECT value FROM meta WHERE key='schema'").fetchone()
-        if row is None:
-            self.con.execute("INSERT INTO meta VALUES('schema', ?)", (DB_SCHEMA_VERSION,))
-        elif row[0] != DB_SCHEMA_VERSION:
-            raise RuntimeError(f"{self.path}: database schema {row[0]}, this version reads "
-                               f"{DB_SCHEMA_VERSION}")
+        self.con.execute("INSERT OR IGNORE INTO meta VALUES('schema', ?)", (DB_SCHEMA_VERSION,))
 
     def _take_lock(self) -> None:
         try:
@@ -466,7 +658,7 @@ class CampaignDB:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError:
             os.close(fd)
-            raise RuntimeError(f"{self.path} is in use by another coordinator (one per "
+            raise RuntimeError(f"{self.path} is in use by another {PROG} run (one per "
                                f"database)") from None
         self._lock_fd = fd
 
@@ -486,10 +678,9 @@ class CampaignDB:
             raise
         self.con.execute("COMMIT")
 
-    # --- campaign set-up ----------------------------------------------------------------------
-    def register(self, name: str, grid: Grid) -> dict:
-        """Create the campaign (or find it again: resume) and its jobs; leases of an earlier
-        coordinator are void. Returns counts."""
+    def register(self, name: str, grid: Grid) -> None:
+        """Create the campaign, or find it again (resume); another grid under the same name
+        is a GridError."""
         gtext = _canonical(grid.to_dict())
         now = time.time()
         with self.tx() as c:
@@ -498,574 +689,270 @@ class CampaignDB:
                 raise GridError(f"campaign {name!r} in {self.path} has another grid; use "
                                 f"another --name (or --db)")
             if row is None:
-                c.execute("INSERT INTO campaigns VALUES(?,?,?,?,?)", (name, gtext, 0, now, now))
+                c.execute("INSERT INTO campaigns VALUES(?,?,?,?,?)",
+                          (name, gtext, grid.n_flights, now, now))
+            else:
+                c.execute("UPDATE campaigns SET updated=? WHERE name=?", (now, name))
 
-                def rows():
-                    for seq, spec in enumerate(expand(grid)):
-                        yield (name, job_id(spec), seq, _canonical(cell_of(spec)), _canonical(spec))
-                c.executemany("INSERT OR IGNORE INTO jobs(campaign, job_id, seq, cell, spec) "
-                              "VALUES(?,?,?,?,?)", rows())
-                n = c.execute("SELECT COUNT(*) FROM jobs WHERE campaign=?", (name,)).fetchone()[0]
-                c.execute("UPDATE campaigns SET n_jobs=? WHERE name=?", (n, name))
-            c.execute("UPDATE jobs SET state='pending', lease=NULL, worker=NULL "
-                      "WHERE campaign=? AND state='leased'", (name,))
-            c.execute("UPDATE jobs SET state='done' WHERE campaign=? AND state!='done' AND "
-                      "job_id IN (SELECT job_id FROM results)", (name,))
-            c.execute("UPDATE campaigns SET updated=? WHERE name=?", (now, name))
-        return self.counts(name)
-
-    def counts(self, name: str) -> dict:
-        out = {"pending": 0, "leased": 0, "done": 0}
-        for state, n in self.con.execute("SELECT state, COUNT(*) FROM jobs WHERE campaign=? "
-                                         "GROUP BY state", (name,)):
-            out[state] = n
-        out["total"] = sum(out.values())
-        return out
+    def grid(self, name: str) -> Grid:
+        row = self.con.execute("SELECT grid FROM campaigns WHERE name=?", (name,)).fetchone()
+        if row is None:
+            raise KeyError(name)
+        return grid_from_dict(json.loads(row[0]))
 
     def campaigns(self) -> list[str]:
         return [r[0] for r in self.con.execute("SELECT name FROM campaigns ORDER BY created")]
 
-    # --- leases ---------------------------------------------------------------------------------
-    def lease(self, name: str, lease_id: str, worker: str, n: int) -> list[tuple[str, str]]:
-        with self.tx() as c:
-            rows = c.execute("SELECT job_id, spec FROM jobs WHERE campaign=? AND state='pending' "
-                             "ORDER BY seq LIMIT ?", (name, n)).fetchall()
-            c.executemany("UPDATE jobs SET state='leased', lease=?, worker=?, "
-                          "attempts=attempts+1 WHERE campaign=? AND job_id=?",
-                          [(lease_id, worker, name, j) for j, _ in rows])
-        return rows
+    def status_of(self, fid: str) -> str | None:
+        row = self.con.execute("SELECT status FROM results WHERE flight_id=?", (fid,)).fetchone()
+        return None if row is None else row[0]
 
-    def release(self, name: str, lease_id: str, max_attempts: int) -> tuple[int, int]:
-        """End a lease: its unfinished jobs back to pending, or recorded ``lost`` after
-        ``max_attempts`` leases. Returns (re-queued, lost)."""
-        with self.tx() as c:
-            rows = c.execute("SELECT job_id, attempts FROM jobs WHERE campaign=? AND lease=? "
-                             "AND state='leased'", (name, lease_id)).fetchall()
-            lost = [j for j, a in rows if a >= max_attempts]
-            again = [j for j, a in rows if a < max_attempts]
-            c.executemany("UPDATE jobs SET state='pending', lease=NULL, worker=NULL "
-                          "WHERE campaign=? AND job_id=?", [(name, j) for j in again])
-            now = time.time()
-            for j in lost:
-                c.execute("INSERT OR IGNORE INTO results VALUES(?,?,?,?,?,?,?)",
-                          (j, "lost", f"lease lost {max_attempts} times (a worker died or "
-                              f"stalled on this job each time)", "{}", None, None, now))
-                c.execute("UPDATE jobs SET state='done' WHERE job_id=?", (j,))
-        return len(again), len(lost)
+    def missing(self, grid: Grid) -> Iterator[tuple[str, dict]]:
+        """(id, spec) of every flight of the grid without a final result, in grid order (a
+        generator: nothing is held in memory)."""
+        for spec in expand(grid):
+            fid = flight_id(spec)
+            if self.status_of(fid) not in FINAL_STATUSES:
+                yield fid, spec
 
-    def record(self, name: str, worker: str, results: list[dict]) -> tuple[list[str], int]:
-        """Store results (idempotent). Returns (job ids acknowledged, jobs of ``name`` newly
-        done). A result for a job that already has one is acknowledged and ignored."""
-        acked = []
-        newly = 0
+    def counts(self, grid: Grid) -> dict:
+        """Flights of the grid by status, plus ``missing`` and ``total``."""
+        out = dict.fromkeys(FLIGHT_STATUSES, 0)
+        out["missing"] = 0
+        for spec in expand(grid):
+            st = self.status_of(flight_id(spec))
+            out["missing" if st is None else st] = out.get(st or "missing", 0) + 1
+        out["total"] = grid.n_flights
+        out["done"] = out["ok"] + out["diverged"]
+        out["failed"] = out["error"] + out["timeout"]
+        return out
+
+    def record(self, results: Iterable[dict]) -> tuple[int, int]:
+        """Store results. A final result (ok / diverged) replaces a failure row, never another
+        final result. Returns (rows written, results ignored because the flight already had a
+        final result: duplicates)."""
+        written = ignored = 0
         now = time.time()
         with self.tx() as c:
             for r in results:
-                jid = r.get("id")
-                status = r.get("status")
-                if not isinstance(jid, str) or status not in ("ok", "diverged", "error"):
-                    continue  # malformed (or a status only the coordinator may give): not acked
-                metrics = r.get("metrics") if isinstance(r.get("metrics"), dict) else {}
-                c.execute("INSERT OR IGNORE INTO results VALUES(?,?,?,?,?,?,?)",
-                          (jid, status, str(r.get("error") or ""), json.dumps(metrics), worker,
+                fid = r["id"]
+                st = c.execute("SELECT status FROM results WHERE flight_id=?",
+                               (fid,)).fetchone()
+                if st is not None and (st[0] in FINAL_STATUSES
+                                       or r["status"] not in FINAL_STATUSES):
+                    if st[0] in FINAL_STATUSES:
+                        ignored += 1
+                        continue
+                c.execute("INSERT OR REPLACE INTO results VALUES(?,?,?,?,?,?,?)",
+                          (fid, r["status"], str(r.get("error") or ""),
+                           json.dumps(r.get("metrics") or {}), r.get("worker"),
                            float(r.get("wall_s") or 0.0), now))
-                cur = c.execute("UPDATE jobs SET state='done', lease=NULL WHERE job_id=? AND "
-                                "state!='done' AND campaign=?", (jid, name))
-                newly += cur.rowcount
-                c.execute("UPDATE jobs SET state='done', lease=NULL WHERE job_id=? AND "
-                          "state!='done'", (jid,))
-                acked.append(jid)
-        return acked, newly
+                if r.get("arrays") is not None:
+                    c.execute("INSERT OR REPLACE INTO logs VALUES(?,?)", (fid, r["arrays"]))
+                written += 1
+        return written, ignored
 
-    def job_counts_by_worker(self, name: str) -> dict:
-        return dict(self.con.execute(
-            "SELECT r.worker, COUNT(*) FROM jobs j JOIN results r USING(job_id) "
-            "WHERE j.campaign=? GROUP BY r.worker", (name,)).fetchall())
+    def result(self, fid: str):
+        """(status, error, metrics dict, worker, wall_s) or None."""
+        row = self.con.execute("SELECT status, error, metrics, worker, wall_s FROM results "
+                               "WHERE flight_id=?", (fid,)).fetchone()
+        if row is None:
+            return None
+        return row[0], row[1], json.loads(row[2]), row[3], row[4]
 
-    def iter_results(self, name: str, plain_only: bool = False):
-        """(spec dict, status, error, metrics dict, worker, wall_s) of every finished job of
-        the campaign, ordered by cell then seed (a cursor: nothing is held in memory)."""
-        cur = self.con.execute(
-            "SELECT j.spec, r.status, r.error, r.metrics, r.worker, r.wall_s FROM jobs j "
-            "JOIN results r USING(job_id) WHERE j.campaign=? ORDER BY j.cell, j.seq", (name,))
-        for spec, status, error, metrics, worker, wall in cur:
-            s = json.loads(spec)
-            if plain_only and not is_plain(s):
-                continue
-            yield s, status, error, json.loads(metrics), worker, wall
+    def arrays(self, fid: str) -> dict | None:
+        row = self.con.execute("SELECT arrays FROM logs WHERE flight_id=?", (fid,)).fetchone()
+        if row is None:
+            return None
+        import numpy as np
+
+        with np.load(io.BytesIO(row[0])) as z:
+            return {k: z[k] for k in z.files}
 
 
 # =============================================================================================
-# coordinator
+# running on Dask
 # =============================================================================================
 
-@dataclass(frozen=True)
-class CoordinatorSettings:
-    lease_timeout_s: float = 10.0  # wall s without heartbeat before a lease is re-issued
-    job_timeout_s: float = 300.0  # wall s one job may run before its lease is re-issued
-    heartbeat_s: float = 1.0  # what workers are told to use
-    max_attempts: int = 5  # leases per job before it is recorded as lost
-    max_batch: int = 64  # jobs per lease at most
-    retry_s: float = 0.2  # what idle workers are told to wait
-    status_s: float = 1.0  # progress messages on .../status
-
-    def validate(self) -> None:
-        for k in ("lease_timeout_s", "job_timeout_s", "heartbeat_s", "retry_s", "status_s"):
-            v = getattr(self, k)
-            if not (math.isfinite(v) and v > 0):
-                raise ValueError(f"{k} must be > 0, got {v!r}")
-        if self.heartbeat_s * 2 > self.lease_timeout_s:
-            raise ValueError(f"lease_timeout_s ({self.lease_timeout_s}) must be at least twice "
-                             f"heartbeat_s ({self.heartbeat_s})")
-        if self.max_attempts < 1 or self.max_batch < 1:
-            raise ValueError("max_attempts and max_batch must be >= 1")
-
-
 @dataclass
-class Lease:
-    lease_id: str
-    worker: str
-    jobs: set[str]
-    expiry: float
-    started: float
+class RunStats:
+    """What one ``run`` did (``summary.json`` -> ``run``)."""
+    flights_new: int = 0
+    flights_resumed: int = 0
+    failed: int = 0
+    duplicates_ignored: int = 0
+    wall_s: float = 0.0
+    flights_per_min_end_to_end: float | None = None
+    flights_per_min_steady: float | None = None
+    worker_threads: int = 0
+    batch: int = 0
+    cluster: str = ""
+    by_worker: dict | None = None
 
 
-@dataclass
-class WorkerInfo:
-    last_seen: float
-    alive: bool = True
-    host: str = ""
+class BusStatus:
+    """Campaign progress on the zenoh bus (best effort: a bus that is down never stops or
+    slows the campaign)."""
 
-
-class Coordinator:
-    """Serves one campaign of a :class:`CampaignDB` over a zenoh session (single-threaded:
-    zenoh callbacks only queue what arrives; this object's :meth:`step` does the rest)."""
-
-    def __init__(self, db: CampaignDB, name: str, session,
-                 settings: CoordinatorSettings | None = None):
-        import zenoh
-
-        self.db = db
+    def __init__(self, endpoint: str | None, name: str):
+        self.key = f"{KEY_ROOT}/{name}/status"
         self.name = name
-        self.session = session
-        self.settings = settings or CoordinatorSettings()
-        self.settings.validate()
-        self.inbox: queue.Queue = queue.Queue()
-        self.leases: dict[str, Lease] = {}
-        self.workers: dict[str, WorkerInfo] = {}
-        self.told_finished: set[str] = set()
-        c = db.counts(name)
-        self.total = c["total"]
-        self.done = c["done"]
-        self.done_at_start = self.done
-        self.leased = 0
-        self.reissued = 0
-        self.duplicates = 0
-        self.lost = 0
-        self.first_result_wall: float | None = None
-        self.last_result_wall: float | None = None
-        self.t0 = time.monotonic()
-        self._next_house = 0.0
-        self._next_status = 0.0
-        prefix = f"{KEY_ROOT}/{name}"
-        self.work_key = f"{prefix}/work"
-        block = zenoh.CongestionControl.BLOCK
-        self._status_pub = session.declare_publisher(
-            f"{prefix}/status", congestion_control=block, reliability=zenoh.Reliability.RELIABLE,
-            encoding=zenoh.Encoding.APPLICATION_JSON)
-        self._decls = [
-            session.declare_queryable(self.work_key, lambda q: self.inbox.put(("work", q))),
-            session.declare_subscriber(f"{prefix}/heartbeat/*",
-                                       lambda s: self.inbox.put(("hb", s.payload.to_bytes()))),
-            session.liveliness().declare_subscriber(
-                f"{WORKER_TOKENS}/*", lambda s: self.inbox.put(
-                    ("live", str(s.key_expr).rsplit("/", 1)[-1], s.kind == zenoh.SampleKind.PUT)),
-                history=True),
-            self._status_pub,
-        ]
+        self.session = None
+        self._last = 0.0
+        if endpoint:
+            try:
+                from .bus_common import open_session
+
+                self.session = open_session("client", [endpoint])
+            except Exception as exc:  # noqa: BLE001 - zenoh.ZError: no router there
+                log.warning("campaign progress not published: zenoh at %s: %s", endpoint, exc)
+
+    def publish(self, counts: dict, workers: int, fpm: float | None, state: str,
+                force: bool = False) -> None:
+        now = time.monotonic()
+        if self.session is None or (not force and now - self._last < 1.0):
+            return
+        self._last = now
+        msg = {"schema": SCHEMA_STATUS, "campaign": self.name, "state": state,
+               "done": counts["done"], "failed": counts["failed"], "total": counts["total"],
+               "workers": workers, "flights_per_min": fpm}
+        with contextlib.suppress(Exception):
+            self.session.put(self.key, json.dumps(msg).encode())
 
     def close(self) -> None:
-        for d in self._decls:
+        if self.session is not None:
             with contextlib.suppress(Exception):
-                d.undeclare()
-        self._decls = []
+                self.session.close()
 
-    @property
-    def finished(self) -> bool:
-        return self.done >= self.total
 
-    @property
-    def active_workers(self) -> int:
-        now = time.monotonic()
-        return sum(1 for w in self.workers.values()
-                   if w.alive and now - w.last_seen < self.settings.lease_timeout_s)
+def open_client(scheduler: str | None, scheduler_file: Path | None, workers: int):
+    """A Dask client: of the cluster at ``scheduler`` / in ``scheduler_file``, or of a new
+    LocalCluster with ``workers`` single-threaded worker processes (no dashboard: no port to
+    collide with). Returns (client, cluster or None, description)."""
+    from distributed import Client, LocalCluster
 
-    def step(self, timeout_s: float) -> int:
-        """Handle what arrived (waiting at most ``timeout_s``) and do the housekeeping.
-        Returns the number of results newly recorded."""
-        before = self.done
-        try:
-            item = self.inbox.get(timeout=timeout_s)
-        except queue.Empty:
-            item = None
-        n = 0
-        while item is not None and n < 200:
-            self._handle(item)
-            n += 1
-            try:
-                item = self.inbox.get_nowait()
-            except queue.Empty:
-                item = None
-        now = time.monotonic()
-        if now >= self._next_house:
-            self._next_house = now + 0.2
-            self._expire(now)
-        if now >= self._next_status:
-            self._next_status = now + self.settings.status_s
-            self.publish_status()
-        return self.done - before
+    if scheduler:
+        return Client(scheduler, timeout="30s"), None, scheduler
+    if scheduler_file:
+        return Client(scheduler_file=str(scheduler_file), timeout="30s"), None, \
+            f"scheduler file {scheduler_file}"
+    cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
+                           dashboard_address=None, silence_logs=logging.ERROR)
+    return Client(cluster), cluster, f"local cluster, {workers} worker(s)"
 
-    def _handle(self, item) -> None:
-        kind = item[0]
-        if kind == "work":
-            query = item[1]
-            try:
-                reply = self._on_work(query)
-                query.reply(self.work_key, json.dumps(reply).encode())
-            except Exception as exc:  # noqa: BLE001 - a bad request must not stop the campaign
-                log.warning("work request rejected: %s", exc)
-                with contextlib.suppress(Exception):
-                    query.reply_err(json.dumps({"error": str(exc)}).encode())
-            finally:
-                query.drop()
-        elif kind == "hb":
-            self._on_heartbeat(item[1])
-        elif kind == "live":
-            wid, alive = item[1], item[2]
-            info = self.workers.setdefault(wid, WorkerInfo(time.monotonic()))
-            info.alive = alive
-            info.last_seen = time.monotonic()
-            if not alive:
-                for lease in [x for x in self.leases.values() if x.worker == wid]:
-                    log.warning("worker %s left with %d job(s) leased: re-issuing them", wid,
-                                len(lease.jobs))
-                    self._end_lease(lease)
 
-    def _on_work(self, query) -> dict:
-        payload = query.payload.to_bytes() if query.payload is not None else b"{}"
-        req = json.loads(payload)
-        if not isinstance(req, dict) or req.get("schema") != SCHEMA_WORK:
-            raise ValueError(f"expected schema {SCHEMA_WORK}")
-        wid = str(req.get("worker", ""))[:128]
-        if not wid:
-            raise ValueError("worker id missing")
-        now = time.monotonic()
-        info = self.workers.setdefault(wid, WorkerInfo(now))
-        info.last_seen = now
-        info.alive = True
-        info.host = str(req.get("host", ""))[:128]
-        results = req.get("results") or []
-        acked: list[str] = []
-        if results:
-            acked, newly = self.db.record(self.name, wid, results)
-            self.duplicates += len(acked) - newly
-            self.done += newly
-            if newly:
-                self.first_result_wall = self.first_result_wall or now
-                self.last_result_wall = now
-            for lease in list(self.leases.values()):
-                lease.jobs.difference_update(acked)
-                if lease.worker == wid:
-                    lease.expiry = now + self.settings.lease_timeout_s
-                if not lease.jobs:
-                    del self.leases[lease.lease_id]
-            self.leased = sum(len(x.jobs) for x in self.leases.values())
-        want = max(0, min(int(req.get("want", 0)), self.settings.max_batch))
-        if self.finished:
-            self.told_finished.add(wid)
-        reply = {"schema": SCHEMA_LEASE, "campaign": self.name, "ack": acked, "lease": None,
-                 "jobs": [], "retry_s": self.settings.retry_s,
-                 "heartbeat_s": self.settings.heartbeat_s, "done": self.done, "total": self.total,
-                 "state": "finished" if self.finished else "running"}
-        if want and not self.finished:
-            pending = self.total - self.done - self.leased
-            # small leases near the end so that the tail is shared by every worker
-            fair = max(1, math.ceil(pending / (2 * max(1, self.active_workers))))
-            n = min(want, fair)
-            lease_id = uuid.uuid4().hex[:16]
-            rows = self.db.lease(self.name, lease_id, wid, n) if pending > 0 else []
-            if rows:
-                self.leases[lease_id] = Lease(lease_id, wid, {j for j, _ in rows},
-                                              now + self.settings.lease_timeout_s, now)
-                self.leased += len(rows)
-                reply["lease"] = lease_id
-                reply["jobs"] = [{"id": j, "spec": json.loads(s)} for j, s in rows]
-            else:
-                reply["state"] = "waiting"  # everything left is leased: ask again soon
-        return reply
+def _keep_log(spec: dict, grid: Grid) -> bool:
+    return spec["seed"] == 0 and is_plain(spec, grid)
 
-    def _on_heartbeat(self, payload: bytes) -> None:
-        try:
-            hb = json.loads(payload)
-        except (json.JSONDecodeError, UnicodeDecodeError):
+
+def _batches(items: Iterator[tuple[str, dict]], grid: Grid, size: int):
+    while True:
+        chunk = [(fid, spec, _keep_log(spec, grid)) for fid, spec in itertools.islice(items, size)]
+        if not chunk:
             return
-        if not isinstance(hb, dict) or hb.get("schema") != SCHEMA_HEARTBEAT:
-            return
-        wid = str(hb.get("worker", ""))
+        yield chunk
+
+
+def run_campaign(db: CampaignDB, name: str, grid: Grid, client, *, batch: int = 0,
+                 flight_timeout_s: float = DEFAULT_FLIGHT_TIMEOUT_S,
+                 timeout_s: float | None = None, progress: bool = True,
+                 bus: BusStatus | None = None, stop: threading.Event | None = None) -> RunStats:
+    """Fly every missing flight of the campaign on ``client``'s cluster and store the
+    results. At most ``3 x worker threads`` tasks are queued at a time (memory stays flat over
+    any number of flights); a task that Dask gives up on (its workers kept dying) becomes a
+    failure row for each of its flights. Raises KeyboardInterrupt when ``stop`` is set."""
+    from distributed import wait
+    from tqdm import tqdm
+
+    t_start = time.monotonic()
+    stats = RunStats()
+    counts = db.counts(grid)
+    total = counts["total"]
+    stats.flights_resumed = counts["done"]
+    threads = max(1, sum(client.nthreads().values()))
+    stats.worker_threads = threads
+    if batch <= 0:  # about 8 tasks per thread: a short tail, little per-task overhead
+        batch = max(1, min(16, math.ceil((total - counts["done"]) / (8 * threads))))
+    stats.batch = batch
+    window = 3 * threads
+    bar = tqdm(total=total, initial=counts["done"], desc=name, unit="flight", file=sys.stderr,
+               disable=None if progress else True, dynamic_ncols=True)
+    tally = {"done": counts["done"], "failed": 0, "new": 0}
+    by_worker: dict[str, int] = {}
+    first: list[float] = []  # wall time and flights of the first finished task
+    pending: dict = {}
+    source = _batches(db.missing(grid), grid, batch)
+
+    def submit_more() -> None:
+        while len(pending) < window:
+            chunk = next(source, None)
+            if chunk is None:
+                return
+            fut = client.submit(fly_batch, chunk, flight_timeout_s, pure=False)
+            pending[fut] = [fid for fid, _, _ in chunk]
+
+    def rate() -> float | None:
+        el = time.monotonic() - t_start
+        return 60.0 * tally["new"] / el if tally["new"] and el > 0 else None
+
+    def handle(fut, ids: list[str]) -> None:
+        if fut.status == "finished":
+            results = fut.result()
+        else:  # the task itself failed (e.g. KilledWorker): a failure row per flight
+            exc = fut.exception()
+            results = [{"id": fid, "status": "error", "error": f"{type(exc).__name__}: {exc}",
+                        "metrics": {}, "worker": "", "wall_s": 0.0} for fid in ids]
+        fut.release()
+        _, ignored = db.record(results)
+        stats.duplicates_ignored += ignored
+        n_ok = sum(r["status"] in FINAL_STATUSES for r in results)
+        tally["done"] += n_ok
+        tally["failed"] += len(results) - n_ok
+        tally["new"] += len(results)
+        for r in results:
+            w = r.get("worker") or "?"
+            by_worker[w] = by_worker.get(w, 0) + 1
+            if r["status"] not in FINAL_STATUSES:
+                log.warning("flight %s failed on %s: %s", r["id"], w, r.get("error"))
         now = time.monotonic()
-        info = self.workers.setdefault(wid, WorkerInfo(now))
-        info.last_seen = now
-        info.alive = True
-        elapsed = hb.get("job_elapsed_s")
-        stuck = isinstance(elapsed, (int, float)) and elapsed > self.settings.job_timeout_s
-        for lease in self.leases.values():
-            if lease.worker == wid and not stuck:
-                lease.expiry = now + self.settings.lease_timeout_s
+        if not first:
+            first.extend((now, tally["new"]))
+        elif now > first[0]:
+            stats.flights_per_min_steady = 60.0 * (tally["new"] - first[1]) / (now - first[0])
+        bar.update(n_ok)
+        r_ = rate()
+        bar.set_postfix_str(f"done {tally['done']} failed {tally['failed']} left "
+                            f"{total - tally['done'] - tally['failed']}"
+                            + (f", {r_:.0f} flights/min" if r_ else ""), refresh=False)
+        if bus is not None:
+            bus.publish({"done": tally["done"], "failed": tally["failed"], "total": total},
+                        len(client.nthreads()), r_, "running")
 
-    def _expire(self, now: float) -> None:
-        for lease in [x for x in self.leases.values() if now >= x.expiry]:
-            log.warning("worker %s silent for %.1f s with %d job(s) leased: re-issuing them",
-                        lease.worker, self.settings.lease_timeout_s, len(lease.jobs))
-            self._end_lease(lease)
-
-    def _end_lease(self, lease: Lease) -> None:
-        self.leases.pop(lease.lease_id, None)
-        again, lost = self.db.release(self.name, lease.lease_id, self.settings.max_attempts)
-        self.reissued += again
-        self.lost += lost
-        self.done += lost
-        self.leased = sum(len(x.jobs) for x in self.leases.values())
-
-    def untold_workers(self) -> list[str]:
-        """Workers seen recently (and alive) that have not been told the campaign is over."""
-        now = time.monotonic()
-        return [w for w, info in self.workers.items()
-                if info.alive and now - info.last_seen < self.settings.lease_timeout_s
-                and w not in self.told_finished]
-
-    def flights_per_min(self) -> float | None:
-        if self.first_result_wall is None or self.last_result_wall is None:
-            return None
-        span = self.last_result_wall - self.first_result_wall
-        n = self.done - self.done_at_start
-        return 60.0 * n / span if span > 0 and n > 1 else None
-
-    def publish_status(self, state: str | None = None) -> None:
-        msg = {"schema": SCHEMA_STATUS, "campaign": self.name,
-               "state": state or ("finished" if self.finished else "running"),
-               "done": self.done, "total": self.total, "leased": self.leased,
-               "workers": self.active_workers, "reissued": self.reissued,
-               "duplicates": self.duplicates, "flights_per_min": self.flights_per_min(),
-               "elapsed_s": time.monotonic() - self.t0}
-        with contextlib.suppress(Exception):
-            self._status_pub.put(json.dumps(msg).encode())
-
-
-# =============================================================================================
-# worker
-# =============================================================================================
-
-@dataclass(frozen=True)
-class WorkerSettings:
-    name: str | None = None  # worker id (default host-pid-random)
-    campaign: str | None = None  # only this campaign (default: whichever runs)
-    batch: int = 0  # jobs per lease; 0 = about target_lease_s of work
-    target_lease_s: float = 2.0
-    exit_when_done: bool = False  # exit when the campaign it worked on is finished
-    max_idle_s: float | None = None  # exit after this long without work
-    max_jobs: int | None = None  # exit after this many flights
-    request_timeout_s: float = 10.0
-    parent_pid: int | None = None  # exit when this process is gone
-
-
-class Worker:
-    """Takes jobs from whichever coordinator answers, flies them, returns the metrics."""
-
-    def __init__(self, session, settings: WorkerSettings | None = None):
-        self.session = session
-        self.settings = settings or WorkerSettings()
-        s = self.settings
-        wid = s.name or f"{socket.gethostname()}-{os.getpid()}-{uuid.uuid4().hex[:4]}"
-        self.wid = "".join(ch if ch.isalnum() or ch in "-_." else "_" for ch in wid)[:96]
-        self.outbox: list[dict] = []
-        self.flown = 0
-        self.campaign: str | None = s.campaign
-        self._stop = threading.Event()
-        self._hb_lock = threading.Lock()
-        self._lease: str | None = None
-        self._job: str | None = None
-        self._job_t0: float | None = None
-        self._heartbeat_s = 1.0
-        self._mean_wall_s = 0.15
-        self._worked_on: set[str] = set()
-
-    def stop(self) -> None:
-        self._stop.set()
-
-    def _heartbeats(self) -> None:
-        import zenoh
-
-        while not self._stop.wait(self._heartbeat_s):
-            with self._hb_lock:
-                camp, lease, job, t0 = self.campaign, self._lease, self._job, self._job_t0
-            if camp is None:
-                continue
-            msg = {"schema": SCHEMA_HEARTBEAT, "worker": self.wid, "campaign": camp,
-                   "lease": lease, "job": job,
-                   "job_elapsed_s": None if t0 is None else time.monotonic() - t0,
-                   "flown": self.flown}
-            with contextlib.suppress(Exception):
-                self.session.put(f"{KEY_ROOT}/{camp}/heartbeat/{self.wid}",
-                                 json.dumps(msg).encode(),
-                                 congestion_control=zenoh.CongestionControl.BLOCK)
-
-    def _request(self, key: str, want: int, consolidate: bool = True) -> list[dict]:
-        import zenoh
-
-        camp = key.split("/")[2]
-        body = {"schema": SCHEMA_WORK, "worker": self.wid, "host": socket.gethostname(),
-                "want": want, "results": [r for r in self.outbox if r["campaign"] == camp]}
-        replies = []
-        kw = {} if consolidate else {"consolidation": zenoh.ConsolidationMode.NONE}
-        try:
-            for r in self.session.get(key, payload=json.dumps(body).encode(),
-                                      timeout=self.settings.request_timeout_s,
-                                      congestion_control=zenoh.CongestionControl.BLOCK, **kw):
-                if r.ok is None:
-                    continue
-                try:
-                    msg = json.loads(r.ok.payload.to_bytes())
-                except (json.JSONDecodeError, UnicodeDecodeError):
-                    continue
-                if isinstance(msg, dict) and msg.get("schema") == SCHEMA_LEASE:
-                    replies.append(msg)
-        except Exception as exc:  # noqa: BLE001 - zenoh error: treat as no answer
-            log.debug("work request failed: %s", exc)
-        return replies
-
-    def _discover(self) -> str | None:
-        key = f"{KEY_ROOT}/{self.settings.campaign or '*'}/work"
-        replies = self._request(key, 0, consolidate=False)  # "*": carries no results
-        live = sorted(r["campaign"] for r in replies if r.get("state") != "finished")
-        if not live:
-            if any(r.get("campaign") in self._worked_on for r in replies):
-                self._campaign_finished = True
-            return None
-        return live[0]
-
-    def _want(self) -> int:
-        if self.settings.batch:
-            return self.settings.batch
-        return max(1, min(64, round(self.settings.target_lease_s / max(1e-3, self._mean_wall_s))))
-
-    def run(self) -> int:
-        """Until stopped, ``max_jobs``, ``max_idle_s`` or (``exit_when_done``) the end of the
-        campaign. Returns an exit code (0)."""
-        s = self.settings
-        token = self.session.liveliness().declare_token(f"{WORKER_TOKENS}/{self.wid}")
-        hb = threading.Thread(target=self._heartbeats, name="campaign-heartbeat", daemon=True)
-        hb.start()
-        idle_since = time.monotonic()
-        backoff = 0.2
-        self._campaign_finished = False
-        log.info("worker %s up", self.wid)
-        try:
-            while not self._stop.is_set():
-                if s.parent_pid is not None and not _parent_alive(s.parent_pid):
-                    log.warning("coordinator process %d is gone: stopping", s.parent_pid)
-                    break
-                if s.max_jobs is not None and self.flown >= s.max_jobs and not self.outbox:
-                    break
-                if self.campaign is None:
-                    self.campaign = self._discover()
-                    if self.campaign is None:
-                        if s.exit_when_done and self._campaign_finished:
-                            break
-                        idle = time.monotonic() - idle_since
-                        if s.max_idle_s is not None and idle > s.max_idle_s:
-                            log.info("no work for %.0f s: stopping", s.max_idle_s)
-                            break
-                        self._stop.wait(backoff)
-                        backoff = min(2.0, backoff * 1.5)
-                        continue
-                    stale = [r for r in self.outbox if r["campaign"] != self.campaign]
-                    if stale:  # their coordinator is gone; it re-issues them if it returns
-                        log.warning("dropping %d result(s) of campaign %s", len(stale),
-                                    stale[0]["campaign"])
-                        self.outbox = [r for r in self.outbox if r["campaign"] == self.campaign]
-                    log.info("joined campaign %s", self.campaign)
-                want = 0 if (s.max_jobs is not None and self.flown >= s.max_jobs) else self._want()
-                replies = self._request(f"{KEY_ROOT}/{self.campaign}/work", want)
-                if not replies:  # the coordinator is gone (or restarting): keep the results
-                    log.info("campaign %s does not answer", self.campaign)
-                    self.campaign = s.campaign
-                    self._stop.wait(backoff)
-                    backoff = min(2.0, backoff * 1.5)
-                    continue
-                rep = replies[0]
-                backoff = 0.2
-                acked = set(rep.get("ack") or ())
-                self.outbox = [r for r in self.outbox if r["id"] not in acked]
-                self._heartbeat_s = float(rep.get("heartbeat_s") or 1.0)
-                jobs = rep.get("jobs") or []
-                if not jobs:
-                    if rep.get("state") == "finished":
-                        self._worked_on.add(rep["campaign"])
-                        if not self.outbox:
-                            log.info("campaign %s finished", rep["campaign"])
-                            if s.exit_when_done:
-                                break
-                            self.campaign = s.campaign
-                            self._campaign_finished = True
-                    if s.max_idle_s is not None and time.monotonic() - idle_since > s.max_idle_s:
-                        break
-                    self._stop.wait(float(rep.get("retry_s") or 0.2))
-                    continue
-                self._worked_on.add(rep["campaign"])
-                self._fly(rep["lease"], jobs)
-                idle_since = time.monotonic()
-            if self.outbox and self.campaign:  # hand in what is finished (best effort)
-                self._request(f"{KEY_ROOT}/{self.campaign}/work", 0)
-        finally:
-            self._stop.set()
-            hb.join(2.0)
-            with contextlib.suppress(Exception):
-                token.undeclare()
-        log.info("worker %s: %d flight(s)", self.wid, self.flown)
-        return 0
-
-    def _fly(self, lease: str, jobs: list[dict]) -> None:
-        for job in jobs:
-            if self._stop.is_set():
+    try:
+        submit_more()
+        while pending:
+            if stop is not None and stop.is_set():
+                raise KeyboardInterrupt
+            if timeout_s is not None and time.monotonic() - t_start > timeout_s:
+                print(f"{PROG} run: --timeout {timeout_s:g} s reached", file=sys.stderr)
                 break
-            with self._hb_lock:
-                self._lease, self._job, self._job_t0 = lease, job["id"], time.monotonic()
-            res = fly_job(job["spec"])
-            with self._hb_lock:
-                self._job = self._job_t0 = None
-            res["id"] = job["id"]
-            res["lease"] = lease
-            res["campaign"] = self.campaign
-            self.outbox.append(res)
-            self.flown += 1
-            self._mean_wall_s = 0.8 * self._mean_wall_s + 0.2 * res["wall_s"]
-        with self._hb_lock:
-            self._lease = None
-
-
-def _parent_alive(pid: int) -> bool:
-    """True while ``pid`` is still this process's parent (a worker started by a coordinator
-    stops when the coordinator is gone, whichever way it went)."""
-    return os.getppid() == pid
-
-
-def warm_up() -> float:
-    """Load (or compile) the flight kernels with a short flight; returns the wall time."""
-    from gcs_tools.inprocess import fly_paper
-
-    t0 = time.perf_counter()
-    fly_paper("rbf", "weak", 0, duration_s=0.2)
-    return time.perf_counter() - t0
+            try:  # wake up at least every second for --timeout and Ctrl-C
+                finished = wait(list(pending), timeout=1.0, return_when="FIRST_COMPLETED").done
+            except (TimeoutError, asyncio.TimeoutError):  # distinct types before Python 3.11
+                continue
+            for fut in finished:
+                handle(fut, pending.pop(fut))
+            submit_more()
+    finally:
+        for fut in pending:
+            fut.cancel()
+        bar.close()
+        stats.flights_new = tally["new"]
+        stats.failed = tally["failed"]
+        stats.wall_s = round(time.monotonic() - t_start, 3)
+        stats.flights_per_min_end_to_end = rate()
+        stats.by_worker = by_worker
+    return stats
 
 
 # =============================================================================================
@@ -1087,97 +974,140 @@ def _fmt_stat(st: dict | None, digits: int) -> str:
             f"[{st['ci95_low']:.{digits}f}, {st['ci95_high']:.{digits}f}]")
 
 
-def write_report(db: CampaignDB, name: str, out_dir: Path, *, plots: bool = True,
-                 run_info: dict | None = None) -> tuple[str, dict]:
-    """results.csv, summary.json, table.md (+ plots) from the database, streaming the rows.
-    Returns (table markdown, summary)."""
-    from gcs_tools.experiment import markdown_table, summarise, write_json
+def _onset_name(onset_s: float) -> str:
+    from gcs_tools.experiment import ONSETS_S
+
+    return next((k for k, v in ONSETS_S.items() if v == onset_s), f"{onset_s:g} s")
+
+
+def write_paper_outputs(rows: list[dict], logs: dict[str, dict], grid: Grid, out_dir: Path,
+                        *, plots: bool = True) -> tuple[str, dict, list[Path]]:
+    """The plain-scenario flights as ``qball-experiment paper`` writes them (its own code:
+    :func:`~gcs_tools.experiment.summarise`, ``markdown_table``, ``write_csv``,
+    ``write_figures``): table.md, results.csv, summary.json and Figs. 4-13 in ``out_dir``.
+    For the same flights the table and the CSV are the experiment's, byte for byte."""
+    from gcs_tools.experiment import (markdown_table, row_order, summarise, write_csv,
+                                      write_figures, write_json)
 
     out_dir.mkdir(parents=True, exist_ok=True)
-    grid = json.loads(db.con.execute("SELECT grid FROM campaigns WHERE name=?",
-                                     (name,)).fetchone()[0])
-    counts = db.counts(name)
-    metric_names: list[str] = []
-    for (m,) in db.con.execute("SELECT r.metrics FROM jobs j JOIN results r USING(job_id) "
-                               "WHERE j.campaign=? AND r.status IN ('ok', 'diverged') LIMIT 1",
-                               (name,)):
-        metric_names = list(json.loads(m))
+    rows = sorted(rows, key=row_order)
+    summary = summarise(rows)
+    summary["run"] = {"seeds": grid.seeds, "onset": _onset_name(grid.onset_s),
+                      "onset_s": grid.onset_s, "estimator": grid.estimator,
+                      "flights": len(rows), "controllers": list(grid.controllers),
+                      "winds": list(grid.wind), "swing_compare": grid.swing_compare}
+    table = markdown_table(summary)
+    write_csv(rows, out_dir / "results.csv")
+    write_json(summary, out_dir / "summary.json")
+    (out_dir / "table.md").write_text(table + "\n", encoding="utf-8")
+    figures = write_figures(logs, list(grid.wind), out_dir) if plots and logs else []
+    return table, summary, figures
+
+
+def write_report(db: CampaignDB, name: str, out_dir: Path, *, plots: bool = True,
+                 run_info: dict | None = None) -> tuple[str, dict]:
+    """From the database: ``results.csv`` (every flight of the campaign: id, status, error,
+    worker, metrics), ``table.md`` and ``summary.json`` (counts, failures, the cell table of
+    every grid cell), ``campaign_*.png``; and in ``paper/`` the experiment's table, CSV,
+    summary and figures of the plain-scenario flights (:func:`write_paper_outputs`). Returns
+    (table markdown, summary)."""
+    from gcs_tools.experiment import FlightSpec, flight_row, group_key, write_json
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    grid = db.grid(name)
+    counts = db.counts(grid)
     cells: dict[str, dict] = {}
-    status_counts = dict.fromkeys(FLIGHT_STATUSES, 0)
+    metric_names: list[str] | None = None
     plain_rows: list[dict] = []
-    plain_metrics = [m for m in metric_names if m.startswith(("mean_abs_err_", "swing_",
-                                                              "saturated"))]
-    cols = ["cell", "controller", "wind", "gust", "seed", "status", "error", "worker", "wall_s"]
-    cur_label, cur_spec, cur_vals, cur_n = None, None, None, None
-
-    def close_cell():
-        if cur_label is not None:
-            cells[cur_label] = {"spec": cell_of(cur_spec), "n_flights": sum(cur_n.values()),
-                                **{f"n_{k}": v for k, v in cur_n.items()},
-                                "metrics": _cell_stats(cur_vals)}
-
+    logs: dict[str, dict] = {}
+    failures: list[str] = []
+    cols = ["flight_id", "cell", "controller", "wind", "gust", "seed", "status", "error",
+            "worker", "wall_s"]
     with open(out_dir / "results.csv", "w", encoding="utf-8", newline="") as f:
         w = csv.writer(f, lineterminator="\n")
-        w.writerow(cols + metric_names)
-        for spec, status, error, metrics, worker, wall in db.iter_results(name):
+        header_written = False
+        for spec in expand(grid):
+            fid = flight_id(spec)
+            res = db.result(fid)
+            if res is None:
+                continue
+            status, error, metrics, worker, wall = res
+            if metric_names is None and status in FINAL_STATUSES:
+                metric_names = [m for m in metrics if m != "diverged"]
+            if not header_written and metric_names is not None:
+                w.writerow(cols + metric_names)
+                header_written = True
             label = cell_label(spec)
-            if label != cur_label:
-                close_cell()
-                cur_label, cur_spec = label, spec
-                cur_vals = {m: [] for m in metric_names}
-                cur_n = dict.fromkeys(FLIGHT_STATUSES, 0)
-            cur_n[status] = cur_n.get(status, 0) + 1
-            status_counts[status] = status_counts.get(status, 0) + 1
+            c = cells.setdefault(label, {"spec": cell_of(spec), "n_flights": 0,
+                                         **{f"n_{s}": 0 for s in FLIGHT_STATUSES},
+                                         "_vals": {m: [] for m, _, _ in TABLE_METRICS}})
+            c["n_flights"] += 1
+            c[f"n_{status}"] = c.get(f"n_{status}", 0) + 1
             if status == "ok":
-                for m in metric_names:
+                for m in c["_vals"]:
                     v = metrics.get(m)
-                    if isinstance(v, (int, float)):
-                        cur_vals[m].append(float(v))
-            w.writerow([label, spec["controller"], spec["wind"], spec.get("gust_name", "none"),
-                        spec["seed"], status, error, worker,
-                        "" if wall is None else f"{wall:.4f}"]
-                       + [metrics.get(m, "") for m in metric_names])
-            if is_plain(spec) and status in ("ok", "diverged"):
-                row = {"controller": spec["controller"], "wind": spec["wind"],
-                       "seed": spec["seed"], "swing_control": spec["swing_control"],
-                       "onset_s": spec["onset_s"], "estimator": spec["estimator"],
-                       "diverged": status == "diverged", "error": error or ""}
-                row.update({m: metrics[m] for m in plain_metrics if m in metrics})
-                plain_rows.append(row)
-        close_cell()
+                    if isinstance(v, (int, float)) and not isinstance(v, bool):
+                        c["_vals"][m].append(float(v))
+            if status not in FINAL_STATUSES:
+                failures.append(f"{fid} ({label}, seed {spec['seed']}) on {worker or '?'}: "
+                                f"{status}: {error}")
+            if header_written:
+                w.writerow([fid, label, spec["controller"], spec["wind"],
+                            spec.get("gust_name", "none"), spec["seed"], status, error, worker,
+                            "" if wall is None else f"{wall:.4f}"]
+                           + [metrics.get(m, "") for m in metric_names])
+            if is_plain(spec, grid) and status in FINAL_STATUSES:
+                fs = FlightSpec(spec["controller"], spec["wind"], spec["seed"],
+                                spec["swing_control"], spec["onset_s"], spec["estimator"])
+                plain_rows.append(flight_row(fs, metrics, error or ""))
+                if spec["seed"] == 0:
+                    arrays = db.arrays(fid)
+                    if arrays is not None:
+                        logs[group_key(spec["controller"], spec["wind"],
+                                       spec["swing_control"])] = arrays
+        if not header_written:
+            w.writerow(cols)
+    for c in cells.values():
+        c["metrics"] = _cell_stats(c.pop("_vals"))
 
     lines = [f"# Campaign {name}", ""]
-    lines.append(f"{counts['done']} of {counts['total']} flights finished "
-                 f"({status_counts['ok']} ok, {status_counts['diverged']} diverged, "
-                 f"{status_counts['error']} errors, {status_counts['lost']} lost); "
-                 f"{len(cells)} cell(s). Cells: mean ± sample std [95 % CI of the mean, "
-                 f"Student t] over the seeds, flights that finished without diverging.")
+    lines.append(f"{counts['done']} of {counts['total']} flights finished ({counts['ok']} ok, "
+                 f"{counts['diverged']} diverged), {counts['failed']} failed "
+                 f"({counts['error']} errors, {counts['timeout']} timeouts), "
+                 f"{counts['missing']} not flown yet; {len(cells)} cell(s). Cells: mean ± "
+                 f"sample std [95 % CI of the mean, Student t] over the seeds that finished "
+                 f"without diverging.")
     lines.append("")
-    lines.append("| cell | flights | diverged | errors | "
+    lines.append("| cell | flights | diverged | failed | "
                  + " | ".join(lbl for _, lbl, _ in TABLE_METRICS) + " |")
     lines.append("|---|---|---|---|" + "---|" * len(TABLE_METRICS))
     for label, c in cells.items():
         lines.append(f"| {label} | {c['n_flights']} | {c['n_diverged']} | "
-                     f"{c['n_error'] + c['n_lost']} | "
+                     f"{c['n_error'] + c['n_timeout']} | "
                      + " | ".join(_fmt_stat(c["metrics"].get(m), d) for m, _, d in TABLE_METRICS)
                      + " |")
     lines.append("")
-    summary: dict = {"campaign": name, "grid": grid, "counts": counts,
-                     "statuses": status_counts, "cells": cells}
+    if failures:
+        lines.append("## Failed flights (flown again by the next run)")
+        lines.append("")
+        lines += [f"- {x}" for x in failures]
+        lines.append("")
+    summary: dict = {"campaign": name, "grid": grid.to_dict(), "counts": counts,
+                     "cells": cells, "failures": failures}
     if plain_rows:
-        paper = summarise(plain_rows)
-        paper["run"] = {"seeds": grid.get("seeds"), "onset": "paper", "onset_s": 0.0,
-                        "estimator": grid.get("estimator"), "flights": len(plain_rows)}
-        summary["paper"] = paper
-        lines.append(markdown_table(paper).replace(
-            "# Paper reproduction", "## Paper comparison (plain scenario)", 1))
+        ptable, psummary, figures = write_paper_outputs(plain_rows, logs, grid,
+                                                        out_dir / "paper", plots=plots)
+        summary["paper"] = {k: v for k, v in psummary.items() if k != "paper"}
+        summary["paper_figures"] = [str(p) for p in figures]
+        lines.append(ptable.replace("# Paper reproduction", "## Paper comparison (plain "
+                                    "scenario; also in paper/)", 1))
     if run_info:
         summary["run"] = run_info
     table = "\n".join(lines)
     (out_dir / "table.md").write_text(table + "\n", encoding="utf-8")
-    write_json(summary, out_dir / "summary.json")
     if plots:
         summary["figures"] = [str(p) for p in write_plots(cells, out_dir)]
+    write_json(summary, out_dir / "summary.json")
     return table, summary
 
 
@@ -1235,13 +1165,6 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
 
 
-def _endpoint(text: str) -> str:
-    try:
-        return parse_endpoint(text)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None
-
-
 def _pos_int(text: str) -> int:
     try:
         v = int(text)
@@ -1260,6 +1183,26 @@ def _pos_float(text: str) -> float:
     if not (math.isfinite(v) and v > 0):
         raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}")
     return v
+
+
+def _scheduler(text: str) -> str:
+    t = text.strip()
+    proto, sep, rest = t.partition("://")
+    host, _, port = rest.rpartition(":")
+    if not sep or proto not in ("tcp", "tls", "ws", "wss", "inproc", "ucx") or not host \
+            or not port.isdigit() or not 0 < int(port) < 65536:
+        raise argparse.ArgumentTypeError(f"expected a Dask scheduler address like "
+                                         f"tcp://HOST:8786, got {text!r}")
+    return t
+
+
+def _zenoh_endpoint(text: str) -> str:
+    from .bus_common import parse_endpoint
+
+    try:
+        return parse_endpoint(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 def _parse_kv(text: str) -> tuple[str, list]:
@@ -1301,17 +1244,20 @@ def _parse_gust(text: str) -> tuple[str, dict | None]:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = _Parser(prog=PROG, description="Monte Carlo campaigns of headless in-process flights, "
-                "distributed over zenoh (coordinator + workers on any host).")
+    p = _Parser(prog=PROG, description="Monte Carlo campaigns of headless in-process flights "
+                "on Dask distributed: an embedded local cluster, or any running cluster.")
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
-    r = sub.add_parser("run", help="coordinate a campaign (and optionally run local workers)",
-                       description="Expand the grid into jobs, store them in --db, hand them to "
-                       "workers over zenoh, store every result, then write table.md, "
-                       "results.csv, summary.json and plots to --out. Re-running the same "
-                       "command resumes: finished jobs are skipped.")
+    r = sub.add_parser("run", help="fly a campaign (the flights the database does not hold)",
+                       description="Expand the grid into flights, fly those without a result "
+                       "in --db on a Dask cluster (a local one with one worker per core by "
+                       "default), store every result, then write table.md, results.csv, "
+                       "summary.json, plots and paper/ to --out. Re-running the same command "
+                       "resumes: finished flights are skipped, failed ones flown again. Exit "
+                       "code 0 when every flight finished, 1 when some failed or the run was "
+                       "stopped, 2 for a bad command line or grid.")
     r.add_argument("--grid", default="paper",
                    help="'paper' (Bks/Adp/Rbf x weak/strong, the paper's comparison) or a "
-                        "TOML/JSON grid file (see docs/ZENOH.md) (default: %(default)s)")
+                        "TOML/JSON grid file (see the README) (default: %(default)s)")
     r.add_argument("--seeds", type=_pos_int, default=None,
                    help="seeds per cell (overrides the grid)")
     r.add_argument("--seed-start", type=_pos_int, default=None, help="first seed (default 0)")
@@ -1323,6 +1269,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--sweep", type=_parse_kv, action="append", default=None, metavar="KEY=V,...",
                    help="parameter sweep, repeatable: gain.NAME=..., sim.SECTION.FIELD=..., "
                         "swing_control=true,false")
+    r.add_argument("--swing-compare", action="store_true", default=None,
+                   help="also fly rbf without swing control in every wind (the paper's Fig. 13 "
+                        "comparison, as qball-experiment paper does)")
     r.add_argument("--duration", type=_pos_float, default=None, metavar="S",
                    help="flight length, sim s (default 35, the paper's)")
     r.add_argument("--name", default=None, help="campaign name (default: from the grid hash)")
@@ -1330,45 +1279,30 @@ def build_parser() -> argparse.ArgumentParser:
                    help="SQLite database (default: %(default)s)")
     r.add_argument("--out", type=Path, default=Path("results") / "campaign",
                    help="output directory (default: %(default)s)")
-    net = r.add_mutually_exclusive_group()
-    net.add_argument("--listen", type=_endpoint, action="append", default=None,
-                     metavar="ENDPOINT",
-                     help=f"be the zenoh router, listening here (default {DEFAULT_ENDPOINT} "
-                          f"unless --connect)")
-    net.add_argument("--connect", type=_endpoint, action="append", default=None,
-                     metavar="ENDPOINT", help="join a running qball-router instead")
-    r.add_argument("--workers-local", type=_pos_int, default=0, metavar="K",
-                   help="start K worker processes on this machine (default 0)")
-    r.add_argument("--lease-timeout", type=_pos_float, default=10.0, metavar="S",
-                   help="re-issue a worker's jobs after S wall s without heartbeat (default 10)")
-    r.add_argument("--job-timeout", type=_pos_float, default=300.0, metavar="S",
-                   help="re-issue a job that runs longer than S wall s (default 300)")
-    r.add_argument("--max-attempts", type=_pos_int, default=5,
-                   help="leases per job before it is recorded as lost (default 5)")
+    where = r.add_mutually_exclusive_group()
+    where.add_argument("--scheduler", type=_scheduler, default=None, metavar="ADDRESS",
+                       help="a running Dask scheduler, e.g. tcp://HOST:8786 (default: start a "
+                            "local cluster)")
+    where.add_argument("--scheduler-file", type=Path, default=None, metavar="FILE",
+                       help="the scheduler file of a running Dask cluster")
+    where.add_argument("--workers", type=_pos_int, default=None, metavar="K",
+                       help=f"worker processes of the local cluster (default: the number of "
+                            f"cores, {os.cpu_count() or 1})")
+    r.add_argument("--batch", type=_pos_int, default=0, metavar="N",
+                   help="flights per Dask task (default 0: about 8 tasks per worker thread, "
+                        "at most 16 flights each)")
+    r.add_argument("--flight-timeout", type=_pos_float, default=DEFAULT_FLIGHT_TIMEOUT_S,
+                   metavar="S", help="wall seconds one flight may take before it is killed and "
+                   "recorded as a timeout (default %(default)g)")
     r.add_argument("--timeout", type=_pos_float, default=None, metavar="S",
                    help="give up after S wall s (results so far are kept; re-run to resume)")
+    r.add_argument("--zenoh", type=_zenoh_endpoint, default=None, metavar="ENDPOINT",
+                   help="publish progress on the zenoh bus via this router, for "
+                        "'qball-gcs monitor --bus' (e.g. tcp/127.0.0.1:7447)")
     r.add_argument("--no-plots", dest="plots", action="store_false", help="skip the plots")
     r.add_argument("--quiet", action="store_true", help="no progress bar, no table on stdout")
     r.add_argument("--log-level", default="WARNING",
                    choices=("DEBUG", "INFO", "WARNING", "ERROR"))
-
-    w = sub.add_parser("worker", help="fly jobs for whichever campaign runs on the router",
-                       description="Join the router, take jobs, fly them headless, return the "
-                       "metrics. Runs until Ctrl-C (or --exit-when-done / --max-idle).")
-    w.add_argument("--connect", type=_endpoint, action="append", default=None,
-                   metavar="ENDPOINT", help=f"zenoh router (default {DEFAULT_ENDPOINT})")
-    w.add_argument("--name", default=None, help="worker id (default host-pid-random)")
-    w.add_argument("--campaign", default=None, help="only this campaign (default: any)")
-    w.add_argument("--batch", type=_pos_int, default=0,
-                   help="jobs per lease (default 0: about 2 s of flights)")
-    w.add_argument("--exit-when-done", action="store_true",
-                   help="exit when the campaign it worked on is finished")
-    w.add_argument("--max-idle", type=_pos_float, default=None, metavar="S",
-                   help="exit after S wall s without work")
-    w.add_argument("--max-jobs", type=_pos_int, default=None, help="exit after N flights")
-    w.add_argument("--exit-with-parent", type=int, default=None, metavar="PID",
-                   help=argparse.SUPPRESS)
-    w.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
 
     s = sub.add_parser("status", help="progress of the campaigns in a database")
     s.add_argument("--db", type=Path, default=Path("campaign.sqlite"))
@@ -1396,29 +1330,11 @@ def grid_from_args(args) -> Grid:
         d["gusts"] = {n: g for n, g in args.gust}
     if args.sweep:
         d["sweep"] = {**d["sweep"], **{k: v for k, v in args.sweep}}
+    if args.swing_compare:
+        d["swing_compare"] = True
     if args.duration is not None:
         d["duration_s"] = args.duration
     return grid_from_dict(d)
-
-
-def _local_endpoint(ep: str) -> str:
-    proto, _, rest = ep.partition("/")
-    host, _, port = rest.rpartition(":")
-    if host in ("0.0.0.0", "[::]"):
-        host = "127.0.0.1"
-    return f"{proto}/{host}:{port}"
-
-
-def _spawn_worker(i: int, endpoint: str, name: str, log_dir: Path) -> subprocess.Popen:
-    argv = [sys.executable, "-m", "gcs_tools.campaign", "worker", "--connect", endpoint,
-            "--campaign", name, "--exit-when-done", "--exit-with-parent", str(os.getpid()),
-            "--name", f"local{i}-{os.getpid()}", "--log-level", "INFO"]
-    logf = open(log_dir / f"worker-local{i}.log", "ab")  # noqa: SIM115 - owned by the child
-    try:
-        return subprocess.Popen(argv, stdout=logf, stderr=subprocess.STDOUT,
-                                stdin=subprocess.DEVNULL)
-    finally:
-        logf.close()
 
 
 def cmd_run(args) -> int:
@@ -1432,202 +1348,128 @@ def cmd_run(args) -> int:
     if not all(ch.isalnum() or ch in "-_" for ch in name):
         print(f"{PROG} run: error: --name may hold letters, digits, - and _ only", file=sys.stderr)
         return 2
+    if args.out.exists() and not args.out.is_dir():
+        print(f"{PROG} run: error: --out {args.out} exists and is not a directory",
+              file=sys.stderr)
+        return 2
+    if args.scheduler_file is not None and not args.scheduler_file.is_file():
+        print(f"{PROG} run: error: --scheduler-file {args.scheduler_file}: no such file",
+              file=sys.stderr)
+        return 2
     args.out.mkdir(parents=True, exist_ok=True)
     try:
         db = CampaignDB(args.db)
     except (RuntimeError, sqlite3.Error) as exc:
         print(f"{PROG} run: error: {exc}", file=sys.stderr)
         return 1
-    procs: list[subprocess.Popen] = []
-    session = coord = None
     stop = threading.Event()
     previous = {}
+    client = cluster = bus = None
     try:
         try:
-            counts = db.register(name, grid)
+            db.register(name, grid)
         except GridError as exc:
             print(f"{PROG} run: error: {exc}", file=sys.stderr)
             return 2
-        resumed = counts["done"]
-        listen = args.listen or ([] if args.connect else [DEFAULT_ENDPOINT])
-        try:
-            session = (open_session("router", connect=[], listen=listen) if listen
-                       else open_session("client", connect=args.connect))
-        except Exception as exc:  # noqa: BLE001 - zenoh.ZError
-            where = ", ".join(listen or args.connect)
-            hint = (f" (a router already there? then use --connect {listen[0]})" if listen
-                    else f" (start one: qball-router --listen {args.connect[0]})")
-            print(f"{PROG} run: error: zenoh at {where}: {exc}{hint}", file=sys.stderr)
-            return 1
-        settings = CoordinatorSettings(lease_timeout_s=args.lease_timeout,
-                                       job_timeout_s=args.job_timeout,
-                                       max_attempts=max(1, args.max_attempts))
-        try:
-            settings.validate()
-        except ValueError as exc:
-            print(f"{PROG} run: error: {exc}", file=sys.stderr)
-            return 2
-        coord = Coordinator(db, name, session, settings)
-        endpoint = _local_endpoint((listen or args.connect)[0])
-        print(f"campaign {name}: {coord.total} jobs ({resumed} already done) in {args.db}; "
-              f"workers join with: {PROG} worker --connect {endpoint}", file=sys.stderr)
+        counts = db.counts(grid)
+        print(f"campaign {name}: {counts['total']} flights ({counts['done']} already done) in "
+              f"{args.db}", file=sys.stderr)
         if threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGINT, signal.SIGTERM):
                 previous[sig] = signal.signal(sig, lambda *_: stop.set())
-        t_start = time.monotonic()
-        if not coord.finished:
-            for i in range(args.workers_local):
-                procs.append(_spawn_worker(i, endpoint, name, args.out))
-        from tqdm import tqdm
-
-        bar = tqdm(total=coord.total, initial=coord.done, desc=name, unit="flight",
-                   file=sys.stderr, disable=True if args.quiet else None, dynamic_ncols=True)
-        respawns = 0
-        next_warn = time.monotonic() + 30.0
-        try:
-            while not coord.finished and not stop.is_set():
-                if args.timeout is not None and time.monotonic() - t_start > args.timeout:
-                    print(f"{PROG} run: --timeout {args.timeout:g} s reached", file=sys.stderr)
-                    break
-                n = coord.step(0.05)
-                if n:
-                    bar.update(n)
-                    bar.set_postfix(workers=coord.active_workers, refresh=False)
-                for i, pr in enumerate(procs):
-                    if pr.poll() is not None and not coord.finished and respawns < 3 * len(procs):
-                        respawns += 1
-                        log.warning("local worker %d exited with %s: restarting it", i,
-                                    pr.returncode)
-                        procs[i] = _spawn_worker(i, endpoint, name, args.out)
-                now = time.monotonic()
-                if now > next_warn and coord.active_workers == 0:
-                    next_warn = now + 30.0
-                    print(f"{PROG} run: no worker connected; start one with: {PROG} worker "
-                          f"--connect {endpoint}", file=sys.stderr)
-        finally:
-            bar.close()
-        flying_s = time.monotonic() - t_start
-        # let every worker learn that the campaign is over (bounded: 3 s)
-        t_end = time.monotonic() + (3.0 if coord.finished else 0.0)
-        while time.monotonic() < t_end and (coord.untold_workers()
-                                            or any(p.poll() is None for p in procs)):
-            coord.step(0.05)
-        coord.publish_status("finished" if coord.finished else "stopped")
-        new = coord.done - resumed
-        run_info = {"flights_new": new, "flights_resumed": resumed, "wall_s": round(flying_s, 2),
-                    "flights_per_min_steady": coord.flights_per_min(),
-                    "flights_per_min_end_to_end": (60.0 * new / flying_s) if flying_s > 0 else None,
-                    "workers_seen": len(coord.workers), "reissued": coord.reissued,
-                    "duplicates_ignored": coord.duplicates, "lost": coord.lost,
-                    "by_worker": db.job_counts_by_worker(name)}
-        table, summary = write_report(db, name, args.out, plots=args.plots, run_info=run_info)
+        t0 = time.monotonic()
+        stats = RunStats(flights_resumed=counts["done"])
+        if counts["done"] < counts["total"]:
+            try:
+                client, cluster, where = open_client(args.scheduler, args.scheduler_file,
+                                                     args.workers or os.cpu_count() or 1)
+            except (OSError, TimeoutError, ValueError) as exc:
+                print(f"{PROG} run: error: no Dask cluster at "
+                      f"{args.scheduler or args.scheduler_file}: {exc}", file=sys.stderr)
+                return 1
+            bus = BusStatus(args.zenoh, name)
+            try:
+                stats = run_campaign(db, name, grid, client, batch=args.batch,
+                                     flight_timeout_s=args.flight_timeout,
+                                     timeout_s=args.timeout, progress=not args.quiet,
+                                     bus=bus, stop=stop)
+            except KeyboardInterrupt:
+                print(f"{PROG} run: stopped", file=sys.stderr)
+            stats.cluster = where
+        counts = db.counts(grid)
+        finished = counts["done"] == counts["total"]
+        if bus is not None:
+            bus.publish(counts, 0, stats.flights_per_min_end_to_end,
+                        "finished" if finished else "stopped", force=True)
+        run_info = {k: getattr(stats, k) for k in RunStats.__dataclass_fields__}
+        run_info["command_wall_s"] = round(time.monotonic() - t0, 3)
+        table, _ = write_report(db, name, args.out, plots=args.plots, run_info=run_info)
         if not args.quiet:
             print(table)
-        fpm = run_info["flights_per_min_end_to_end"]
-        print(f"campaign {name}: {coord.done}/{coord.total} done ({new} flown now, {resumed} "
-              f"resumed) in {flying_s:.1f} s"
-              + (f", {fpm:.0f} flights/min" if fpm and new else "")
-              + f"; {coord.reissued} re-issued, {coord.duplicates} duplicate result(s) ignored; "
-              f"wrote {args.out}", file=sys.stderr)
-        if not coord.finished:
-            print(f"{PROG} run: incomplete ({coord.done}/{coord.total}); re-run the same "
-                  f"command to resume", file=sys.stderr)
+        fpm = stats.flights_per_min_end_to_end
+        print(f"campaign {name}: {counts['done']}/{counts['total']} done "
+              f"({stats.flights_new} flown now, {stats.flights_resumed} resumed, "
+              f"{counts['failed']} failed) in {stats.wall_s:.1f} s"
+              + (f", {fpm:.0f} flights/min" if fpm else "") + f"; wrote {args.out}",
+              file=sys.stderr)
+        if not finished:
+            print(f"{PROG} run: incomplete ({counts['done']}/{counts['total']}, "
+                  f"{counts['failed']} failed); re-run the same command to fly the rest",
+                  file=sys.stderr)
             return 1
-        bad = summary["statuses"].get("error", 0) + summary["statuses"].get("lost", 0)
-        return 1 if bad else 0
+        return 0
     finally:
-        for pr in procs:
-            if pr.poll() is None:
-                pr.terminate()
-        for pr in procs:
-            try:
-                pr.wait(timeout=5.0)
-            except subprocess.TimeoutExpired:
-                pr.kill()
-                pr.wait()
-        if coord is not None:
-            coord.close()
-        if session is not None:
-            session.close()
+        if client is not None:
+            with contextlib.suppress(Exception):
+                client.close(timeout=10)
+        if cluster is not None:
+            with contextlib.suppress(Exception):
+                cluster.close(timeout=10)
+        if bus is not None:
+            bus.close()
         db.close()
         for sig, h in previous.items():
             signal.signal(sig, h)
 
 
-def cmd_worker(args) -> int:
-    connect = args.connect or [DEFAULT_ENDPOINT]
-    stop = threading.Event()
-    worker: Worker | None = None
-
-    def _on_signal(*_):
-        stop.set()
-        if worker is not None:
-            worker.stop()
-
-    previous = {}
-    if threading.current_thread() is threading.main_thread():
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            previous[sig] = signal.signal(sig, _on_signal)
-    session = None
+def _open_existing(args, what: str) -> CampaignDB | None:
+    if not args.db.is_file():
+        print(f"{PROG} {what}: error: no database {args.db}", file=sys.stderr)
+        return None
     try:
-        t = warm_up()
-        log.info("flight kernels ready in %.1f s", t)
-        deadline = time.monotonic() + (args.max_idle if args.max_idle else math.inf)
-        while session is None:  # wait for the router (until stopped / --max-idle)
-            try:
-                session = open_session("client", connect)
-            except Exception as exc:  # noqa: BLE001 - zenoh.ZError: no router (yet)
-                gone = (args.exit_with_parent is not None
-                        and not _parent_alive(args.exit_with_parent))
-                if stop.is_set() or gone or time.monotonic() > deadline:
-                    print(f"{PROG} worker: no zenoh router at {', '.join(connect)}: {exc}",
-                          file=sys.stderr)
-                    return 0 if stop.is_set() else 1
-                log.info("waiting for the router at %s", ", ".join(connect))
-                stop.wait(1.0)
-        worker = Worker(session, WorkerSettings(
-            name=args.name, campaign=args.campaign, batch=args.batch,
-            exit_when_done=args.exit_when_done, max_idle_s=args.max_idle,
-            max_jobs=args.max_jobs, parent_pid=args.exit_with_parent))
-        if stop.is_set():
-            return 0
-        return worker.run()
-    finally:
-        if session is not None:
-            session.close()
-        for sig, h in previous.items():
-            signal.signal(sig, h)
+        return CampaignDB(args.db, lock=False)
+    except (RuntimeError, sqlite3.Error) as exc:
+        print(f"{PROG} {what}: error: {exc}", file=sys.stderr)
+        return None
 
 
 def cmd_status(args) -> int:
-    if not args.db.exists():
-        print(f"{PROG} status: no database {args.db}", file=sys.stderr)
+    db = _open_existing(args, "status")
+    if db is None:
         return 1
-    db = CampaignDB(args.db, lock=False)
     try:
         names = db.campaigns()
         if not names:
             print("no campaign in the database")
         for name in names:
-            c = db.counts(name)
-            print(f"{name}: {c['done']}/{c['total']} done, {c['pending']} pending, "
-                  f"{c['leased']} leased")
+            c = db.counts(db.grid(name))
+            print(f"{name}: {c['done']}/{c['total']} done ({c['ok']} ok, {c['diverged']} "
+                  f"diverged), {c['failed']} failed, {c['missing']} not flown yet")
     finally:
         db.close()
     return 0
 
 
 def cmd_report(args) -> int:
-    if not args.db.exists():
-        print(f"{PROG} report: no database {args.db}", file=sys.stderr)
+    db = _open_existing(args, "report")
+    if db is None:
         return 1
-    db = CampaignDB(args.db, lock=False)
     try:
         names = db.campaigns()
         name = args.name or (names[-1] if names else None)
         if name not in names:
-            print(f"{PROG} report: no campaign {name!r} in {args.db} (have: {', '.join(names)})",
-                  file=sys.stderr)
+            print(f"{PROG} report: error: no campaign {name!r} in {args.db} (have: "
+                  f"{', '.join(names) or 'none'})", file=sys.stderr)
             return 1
         table, _ = write_report(db, name, args.out, plots=args.plots)
         print(table)
@@ -1644,13 +1486,13 @@ def main(argv: list[str] | None = None) -> int:
         return exc.code if isinstance(exc.code, int) else 2
     if args.command is None:
         parser.print_usage(sys.stderr)
-        print(f"{PROG}: error: a command is required (run, worker, status, report)",
-              file=sys.stderr)
+        print(f"{PROG}: error: a command is required (run, status, report)", file=sys.stderr)
         return 2
-    logging.basicConfig(level=getattr(args, "log_level", "WARNING"),
-                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    return {"run": cmd_run, "worker": cmd_worker, "status": cmd_status,
-            "report": cmd_report}[args.command](args)
+    level = getattr(args, "log_level", "WARNING")
+    logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    if level not in ("DEBUG", "INFO"):  # Dask's own chatter (the failure rows say what failed)
+        logging.getLogger("distributed").setLevel(logging.ERROR)
+    return {"run": cmd_run, "status": cmd_status, "report": cmd_report}[args.command](args)
 
 
 if __name__ == "__main__":

@@ -48,10 +48,12 @@ __all__ = [
     "PAPER_MEAN_ABS_ERR_M",
     "FlightSpec",
     "fly_one",
+    "flight_row",
     "flight_specs",
     "group_key",
     "main",
     "markdown_table",
+    "row_order",
     "run_flights",
     "stats",
     "summarise",
@@ -146,17 +148,25 @@ def fly_one(spec: FlightSpec) -> tuple[dict, dict | None]:
     metrics) and, when ``spec.keep_log``, the arrays for the figures."""
     flight = fly_paper(spec.controller, spec.wind, spec.seed, onset_s=spec.onset_s,
                        swing_control=spec.swing_control, estimator=spec.estimator)
-    metrics = dict(flight.metrics)
-    diverged = bool(metrics.pop("diverged", False))
-    row = {"controller": spec.controller, "wind": spec.wind, "seed": spec.seed,
-           "swing_control": spec.swing_control, "onset_s": spec.onset_s,
-           "estimator": spec.estimator, "diverged": diverged,
-           "error": flight.log.error or ""}
-    row.update(metrics)
+    row = flight_row(spec, flight.metrics, flight.log.error or "")
     return row, (_plot_arrays(flight) if spec.keep_log else None)
 
 
-def _row_order(row: dict) -> tuple:
+def flight_row(spec: FlightSpec, metrics: dict, error: str) -> dict:
+    """The result row of one flight from its :func:`flight_metrics` (also used by
+    ``qball-campaign``, whose flights come back from other processes, so that both build
+    their tables from the same rows)."""
+    metrics = dict(metrics)
+    diverged = bool(metrics.pop("diverged", False))
+    row = {"controller": spec.controller, "wind": spec.wind, "seed": spec.seed,
+           "swing_control": spec.swing_control, "onset_s": spec.onset_s,
+           "estimator": spec.estimator, "diverged": diverged, "error": error}
+    row.update(metrics)
+    return row
+
+
+def row_order(row: dict) -> tuple:
+    """Sort key of the result rows: controller, swing control on first, wind, seed."""
     c = row["controller"]
     return (CONTROLLERS.index(c) if c in CONTROLLERS else len(CONTROLLERS),
             not row["swing_control"],
@@ -197,7 +207,7 @@ def run_flights(specs: Sequence[FlightSpec], jobs: int = 1, progress: bool = Tru
                     collect(result)
     finally:
         bar.close()
-    rows.sort(key=_row_order)
+    rows.sort(key=row_order)
     return rows, logs
 
 
