@@ -882,13 +882,16 @@ def run_campaign(db: CampaignDB, name: str, grid: Grid, client, *, batch: int = 
     first: list[float] = []  # wall time and flights of the first finished task
     pending: dict = {}
     source = _batches(db.missing(grid), grid, batch)
+    # the task by its importable name: under ``python -m gcs_tools.campaign`` this module is
+    # __main__, whose functions Dask would have to pickle by value
+    import gcs_tools.campaign as importable
 
     def submit_more() -> None:
         while len(pending) < window:
             chunk = next(source, None)
             if chunk is None:
                 return
-            fut = client.submit(fly_batch, chunk, flight_timeout_s, pure=False)
+            fut = client.submit(importable.fly_batch, chunk, flight_timeout_s, pure=False)
             pending[fut] = [fid for fid, _, _ in chunk]
 
     def rate() -> float | None:

@@ -1,16 +1,17 @@
-"""``qball-campaign`` with real zenoh sessions on 127.0.0.1: coordinator, workers, router.
+"""``qball-campaign`` on a real Dask cluster on 127.0.0.1.
 
-Routers (``python -m gcs_tools.router``), coordinators (``python -m gcs_tools.campaign run``)
-and workers (``... worker``) are real processes on free TCP ports with their output in files
-under the test's ``tmp_path``; the tests read the coordinator's SQLite database read-only
-while it runs (WAL). Every wait is bounded in wall time; every process is killed (after a
-SIGCONT, in case a test froze it) in a finalizer.
+A ``dask scheduler`` and two ``dask worker`` processes (``python -m distributed.cli...``, no
+nanny: the process a test kills is the worker itself) run on free TCP ports for the module;
+campaigns run as real ``qball-campaign run`` processes with their output in files under the
+test's ``tmp_path``. The tests read the campaign's SQLite database read-only while it runs
+(WAL). Every wait is bounded in wall time; every process is killed in a finalizer, and a killed
+worker's flight process is waited for.
 """
 from __future__ import annotations
 
 import json
+import os
 import signal
-import socket
 import sqlite3
 import subprocess
 import sys
@@ -19,76 +20,17 @@ from pathlib import Path
 
 import pytest
 
-from gcs_tools.campaign import (CampaignDB, GridError, cell_label, expand, grid_from_dict,
-                                job_id, load_grid, main, validate_grid)
+from gcs_tools.campaign import (CampaignDB, GridError, cell_label, expand, flight_id,
+                                grid_from_dict, load_grid, main, validate_grid)
 
 REPO = Path(__file__).resolve().parents[2]
-CAMPAIGN_S = 180.0  # wall: bound on any one coordinator run in these tests
-
-
-# ================================================================================================
-# harness
-# ================================================================================================
+CAMPAIGN_S = 300.0  # wall: bound on any one campaign run in these tests (2 loaded cores)
 
 from net_harness import PopenProcs, free_tcp_port, start_router, wait_for, wait_tcp  # noqa: E402
 
 
-@pytest.fixture
-def procs(tmp_path):
-    ps = PopenProcs(tmp_path)
-    yield ps
-    ps.kill_all()
-
-
-@pytest.fixture
-def router(procs):
-    """A qball-router on a free port; its endpoint."""
-    return start_router(procs)
-
-
-def campaign_argv(*args: str) -> list[str]:
-    return [sys.executable, "-m", "gcs_tools.campaign", *args]
-
-
-def start_worker(procs, ep: str, name: str, *extra: str) -> subprocess.Popen:
-    return procs.start(name, campaign_argv("worker", "--connect", ep, "--name", name,
-                                           "--log-level", "INFO", *extra))
-
-
-def sql(db: Path, query: str, *params):
-    """One read-only query against the coordinator's database (it may be writing)."""
-    if not db.exists():
-        return None
-    con = sqlite3.connect(f"file:{db}?mode=ro", uri=True, timeout=10.0)
-    try:
-        return con.execute(query, params).fetchall()
-    except sqlite3.OperationalError:
-        return None  # tables not created yet
-    finally:
-        con.close()
-
-
-def scalar(db: Path, query: str, *params) -> int:
-    rows = sql(db, query, *params)
-    return rows[0][0] if rows else 0
-
-
-def assert_exactly_once(db: Path, name: str, n_jobs: int) -> None:
-    """Every job of the campaign is done and has exactly one result; nothing else is there."""
-    assert scalar(db, "SELECT COUNT(*) FROM jobs WHERE campaign=?", name) == n_jobs
-    assert scalar(db, "SELECT COUNT(*) FROM jobs WHERE campaign=? AND state!='done'", name) == 0
-    assert scalar(db, "SELECT COUNT(*) FROM jobs j JOIN results r USING(job_id) "
-                      "WHERE j.campaign=?", name) == n_jobs
-    assert scalar(db, "SELECT COUNT(*) FROM results") == n_jobs
-    assert scalar(db, "SELECT COUNT(*) FROM results WHERE status NOT IN ('ok', 'diverged')") == 0
-
-
-def summary(out: Path) -> dict:
-    return json.loads((out / "summary.json").read_text())
-
-
 # ================================================================================================
-# grid and database (no network)
+# grid and database (no cluster)
 # ================================================================================================
 
 def test_grid_expands_every_combination_seed_major():
@@ -96,17 +38,23 @@ def test_grid_expands_every_combination_seed_major():
                         "gusts": {"none": {}, "side": {"peak_m_s": 3.0, "direction_to_deg": 90}},
                         "sweep": {"gain.RBF_LAMBDA": [1.0, 4.0]}})
     specs = list(expand(g))
-    assert len(specs) == g.n_jobs == 2 * 1 * 2 * 2 * 3
+    assert len(specs) == g.n_flights == 2 * 1 * 2 * 2 * 3
     assert [s["seed"] for s in specs[:8]] == [0] * 8  # every cell of seed 0 first
-    ids = {job_id(s) for s in specs}
+    ids = {flight_id(s) for s in specs}
     assert len(ids) == len(specs)
     labels = {cell_label(s) for s in specs}
     assert "rbf/strong/gust=side/RBF_LAMBDA=4" in labels and "bks/strong/RBF_LAMBDA=1" in labels
-    # the identity is the flight, not its label
+    # the identity is the flight (controller, wind, seed, hash of the rest), not its label
     s = dict(specs[0])
-    assert job_id({**s, "gust_name": "renamed"}) == job_id(s)
-    assert job_id({**s, "seed": 99}) != job_id(s)
-    assert load_grid("paper").n_jobs == 600
+    assert flight_id({**s, "gust_name": "renamed"}) == flight_id(s)
+    assert flight_id({**s, "seed": 99}) != flight_id(s)
+    assert flight_id(s).startswith(f"{s['controller']}-strong-s0-")
+    assert load_grid("paper").n_flights == 600
+    # the experiment's swing-control comparison: rbf without swing control in every wind
+    sc = grid_from_dict({"controllers": ["bks", "rbf"], "wind": ["weak"], "seeds": 2,
+                         "swing_compare": True})
+    assert sc.n_flights == 6
+    assert {cell_label(x) for x in expand(sc)} == {"bks/weak", "rbf/weak", "rbf/weak/noswing"}
 
 
 @pytest.mark.parametrize("grid, match", [
@@ -115,10 +63,27 @@ def test_grid_expands_every_combination_seed_major():
     ({"sweep": {"foo": [1]}}, "sweep key 'foo'"),
     ({"gusts": {"g": {"peak": 3}}}, "gusts.g.peak: unknown"),
     ({"seeds": 0}, "seeds must be"),
+    ({"swing_compare": "yes"}, "swing_compare must be true or false"),
 ])
 def test_bad_grids_are_named(grid, match):
     with pytest.raises(GridError, match=match):
         grid_from_dict(grid)
+
+
+def test_grid_file_loads(tmp_path):
+    """A TOML grid file (read with tomllib, or tomli on Python 3.10) and a JSON one."""
+    f = tmp_path / "g.toml"
+    f.write_text('controllers = ["rbf"]\nwind = ["weak"]\nseeds = 3\n[gusts.none]\n'
+                 '[gusts.side]\npeak_m_s = 2.0\n[sweep]\n"sim.payload.mass_kg" = [0.2, 0.3]\n')
+    g = load_grid(str(f))
+    assert g.n_flights == 1 * 1 * 2 * 2 * 3
+    j = tmp_path / "g.json"
+    j.write_text(json.dumps(g.to_dict()))
+    assert load_grid(str(j)) == g
+    bad = tmp_path / "bad.toml"
+    bad.write_text("controllers = [\n")
+    with pytest.raises(GridError, match="bad.toml"):
+        load_grid(str(bad))
 
 
 def test_grid_validation_names_the_bad_parameter():
@@ -130,192 +95,330 @@ def test_grid_validation_names_the_bad_parameter():
                                   "sweep": {"sim.payload.mass_kg": [0.3]}}))
 
 
-def test_cli_bad_usage_exits_2(tmp_path):
-    assert main(["run", "--grid", "no-such-grid", "--db", str(tmp_path / "x.sqlite")]) == 2
-    assert main(["run", "--sweep", "gain.NOPE=1", "--db", str(tmp_path / "x.sqlite")]) == 2
-    assert main(["worker", "--connect", "nonsense"]) == 2
+def test_cli_bad_usage_exits_2(tmp_path, capsys):
+    db = str(tmp_path / "x.sqlite")
+    assert main(["run", "--grid", "no-such-grid", "--db", db]) == 2
+    assert main(["run", "--sweep", "gain.NOPE=1", "--db", db]) == 2
+    assert main(["run", "--scheduler", "nonsense", "--db", db]) == 2
+    assert main(["run", "--scheduler", "tcp://127.0.0.1:1", "--workers", "2", "--db", db]) == 2
+    assert main(["run", "--scheduler-file", str(tmp_path / "none.json"), "--db", db]) == 2
+    assert main(["worker"]) == 2  # the zenoh worker command is gone: Dask workers fly
     assert main([]) == 2
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and "tcp://HOST:8786" in err
 
 
-def test_database_records_each_job_once(tmp_path):
-    """Given a registered campaign, when the same result arrives twice (a re-issued job whose
-    first worker comes back), then it is acknowledged both times and counted once; a job lost
-    too often is recorded as lost; registering again (resume) adds nothing."""
+def test_database_stores_each_flight_once(tmp_path):
+    """A final result is never replaced (a second copy counts as a duplicate); a failure row
+    is replaced by the flight's result when a later run flies it."""
     db = CampaignDB(tmp_path / "c.sqlite")
     try:
-        grid = grid_from_dict({"controllers": ["rbf"], "wind": ["weak"], "seeds": 3})
-        assert db.register("t", grid)["total"] == 3
-        (jid, _), = db.lease("t", "L1", "wA", 1)
-        res = {"id": jid, "status": "ok", "metrics": {"m": 1.0}, "wall_s": 0.1}
-        assert db.record("t", "wA", [res]) == ([jid], 1)
-        assert db.record("t", "wB", [dict(res, metrics={"m": 2.0})]) == ([jid], 0)
-        assert json.loads(db.con.execute("SELECT metrics FROM results WHERE job_id=?",
-                                         (jid,)).fetchone()[0]) == {"m": 1.0}
-        rows = db.lease("t", "L2", "wA", 2)
-        assert len(rows) == 2 and jid not in {j for j, _ in rows}
-        assert db.release("t", "L2", max_attempts=1) == (0, 2)  # each lost once: recorded lost
-        assert db.counts("t") == {"pending": 0, "leased": 0, "done": 3, "total": 3}
-        assert db.register("t", grid)["total"] == 3
-        with pytest.raises(GridError, match="another grid"):
-            db.register("t", grid_from_dict({"seeds": 4}))
-        with pytest.raises(RuntimeError, match="in use by another coordinator"):
-            CampaignDB(tmp_path / "c.sqlite")
+        ok = {"id": "rbf-weak-s0-x", "status": "ok", "error": "", "metrics": {"a": 1.5},
+              "worker": "w1", "wall_s": 0.1}
+        assert db.record([ok]) == (1, 0)
+        assert db.record([{**ok, "metrics": {"a": 9.0}, "worker": "w2"}]) == (0, 1)
+        assert db.result("rbf-weak-s0-x")[2] == {"a": 1.5}
+        bad = {"id": "rbf-weak-s1-x", "status": "timeout", "error": "FlightTimeout: ...",
+               "metrics": {}, "worker": "w1", "wall_s": 5.0}
+        assert db.record([bad]) == (1, 0)
+        assert db.record([{**ok, "id": "rbf-weak-s1-x", "worker": "w2"}]) == (1, 0)
+        assert db.result("rbf-weak-s1-x")[0] == "ok"
+        assert db.con.execute("SELECT COUNT(*) FROM results").fetchone()[0] == 2
     finally:
         db.close()
-    CampaignDB(tmp_path / "c.sqlite").close()  # free again
+    with pytest.raises(RuntimeError, match="in use"):
+        a = CampaignDB(tmp_path / "d.sqlite")
+        try:
+            CampaignDB(tmp_path / "d.sqlite")
+        finally:
+            a.close()
 
 
 # ================================================================================================
-# campaigns over zenoh
+# the cluster
 # ================================================================================================
 
-def run_coordinator(procs, name: str, db: Path, out: Path, *args: str) -> subprocess.Popen:
-    return procs.start(name, campaign_argv("run", "--db", str(db), "--out", str(out),
-                                           "--quiet", "--no-plots", *args))
-
-
-def test_campaign_with_two_workers_completes(procs, router, tmp_path):
-    """Given two workers joined to a router, when a coordinator runs a 24-flight grid there,
-    then it completes with every job flown once, both workers took part, and it writes the
-    statistics table, the CSV, the JSON summary and the plots."""
-    wa = start_worker(procs, router, "wA", "--exit-when-done")
-    wb = start_worker(procs, router, "wB", "--exit-when-done")
-    db, out = tmp_path / "c.sqlite", tmp_path / "out"
-    coord = procs.start("coord", campaign_argv(
-        "run", "--grid", "paper", "--seeds", "4", "--connect", router, "--name", "two",
-        "--db", str(db), "--out", str(out), "--quiet"))
-    assert coord.wait(timeout=CAMPAIGN_S) == 0, procs.log(coord)
-    assert_exactly_once(db, "two", 24)
-    s = summary(out)
-    assert set(s["run"]["by_worker"]) == {"wA", "wB"}, s["run"]["by_worker"]
-    assert sum(s["run"]["by_worker"].values()) == 24
-    assert len(s["cells"]) == 6 and all(c["n_ok"] == 4 for c in s["cells"].values())
-    st = s["cells"]["rbf/strong"]["metrics"]["mean_abs_err_y_5_35_m"]
-    assert st["n"] == 4 and st["ci95_low"] < st["mean"] < st["ci95_high"]
-    table = (out / "table.md").read_text()
-    assert "| rbf/strong | 4 | 0 | 0 |" in table and "Paper comparison" in table
-    assert len((out / "results.csv").read_text().splitlines()) == 25
-    assert (out / "campaign_errors.png").stat().st_size > 1000
-    for w in (wa, wb):  # --exit-when-done
-        assert w.wait(timeout=30) == 0, procs.log(w)
-
-
-def test_killed_worker_jobs_are_flown_exactly_once(procs, router, tmp_path):
-    """Given a campaign with two workers, when one is killed (SIGKILL) while it holds a lease,
-    then its jobs are re-issued, the campaign completes and every job has exactly one result."""
-    db, out = tmp_path / "c.sqlite", tmp_path / "out"
-    coord = run_coordinator(procs, "coord", db, out, "--grid", "paper", "--seeds", "8",
-                            "--connect", router, "--name", "kill", "--lease-timeout", "3")
-    wa = start_worker(procs, router, "wA", "--batch", "6")
-    start_worker(procs, router, "wB", "--exit-when-done")
-    wait_for(lambda: scalar(db, "SELECT COUNT(*) FROM results WHERE worker='wA'") >= 1
-             and scalar(db, "SELECT COUNT(*) FROM jobs WHERE worker='wA' AND state='leased'") >= 2,
-             60.0, "worker A to hold a lease after a first result")
-    wa.send_signal(signal.SIGKILL)
-    wa.wait(timeout=10)
-    killed_with = scalar(db, "SELECT COUNT(*) FROM jobs WHERE worker='wA' AND state='leased'")
-    assert coord.wait(timeout=CAMPAIGN_S) == 0, procs.log(coord)
-    assert_exactly_once(db, "kill", 48)
-    assert scalar(db, "SELECT COUNT(*) FROM jobs WHERE attempts >= 2") >= min(1, killed_with)
-    run = summary(out)["run"]
-    assert run["reissued"] >= 1 and run["lost"] == 0
-    assert "left with" in procs.log(coord) or "silent" in procs.log(coord)
-
-
-def test_stalled_worker_is_reissued_and_its_late_results_ignored(procs, router, tmp_path):
-    """Given a campaign with two workers, when one freezes (SIGSTOP) holding a lease, then its
-    lease expires after --lease-timeout and the other worker flies those jobs; when it thaws
-    and hands in the same jobs, the duplicates are acknowledged but not counted."""
-    db, out = tmp_path / "c.sqlite", tmp_path / "out"
-    coord = run_coordinator(procs, "coord", db, out, "--grid", "paper", "--seeds", "10",
-                            "--connect", router, "--name", "stall", "--lease-timeout", "2")
-    wa = start_worker(procs, router, "wA", "--batch", "8")
-    start_worker(procs, router, "wB", "--exit-when-done")
-    leased_a = "SELECT COUNT(*) FROM jobs WHERE worker='wA' AND state='leased'"
-    wait_for(lambda: scalar(db, leased_a) >= 4
-             and scalar(db, "SELECT COUNT(*) FROM results WHERE worker='wB'") >= 1,
-             60.0, "worker A to hold a lease while B works")
-    wa.send_signal(signal.SIGSTOP)
+def sql(db: Path, query: str, *params):
+    """One read-only query against the campaign's database (it may be writing)."""
+    if not db.exists():
+        return None
+    con = sqlite3.connect(f"file:{db}?mode=ro", uri=True, timeout=10.0)
     try:
-        frozen = {r[0] for r in sql(db, "SELECT job_id FROM jobs WHERE worker='wA' AND "
-                                        "state='leased'")}
-        assert frozen
-        # B takes over A's jobs once the lease expires
-        wait_for(lambda: scalar(db, "SELECT COUNT(*) FROM jobs WHERE attempts >= 2") >= 1,
-                 30.0, "A's lease to be re-issued")
+        return con.execute(query, params).fetchall()
+    except sqlite3.OperationalError:
+        return None  # tables not created yet
     finally:
-        wa.send_signal(signal.SIGCONT)
-    assert coord.wait(timeout=CAMPAIGN_S) == 0, procs.log(coord)
-    assert_exactly_once(db, "stall", 60)
-    run = summary(out)["run"]
-    assert run["reissued"] >= 1
-    assert run["duplicates_ignored"] >= 1, run
-    assert "silent" in procs.log(coord)
+        con.close()
 
 
-def test_restarted_coordinator_resumes_from_the_database(procs, router, tmp_path):
-    """Given a campaign whose coordinator is killed part-way, when the same command runs
-    again on the same database, then it skips the finished jobs, the workers (still running)
-    join it again, and every job ends with exactly one result."""
+def n_results(db: Path) -> int:
+    rows = sql(db, "SELECT COUNT(*) FROM results")
+    return rows[0][0] if rows else 0
+
+
+def children(pid: int) -> list[int]:
+    """Child processes of ``pid`` (of any of its threads: the flight process is started by a
+    worker thread, and Linux lists children per thread)."""
+    out = []
+    for task in Path(f"/proc/{pid}/task").glob("*"):
+        try:
+            out += [int(x) for x in (task / "children").read_text().split()]
+        except OSError:
+            pass
+    return out
+
+
+def pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    # a zombie (exited, not yet reaped by its parent) counts as gone
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().split(")")[-1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+class Cluster:
+    """``dask scheduler`` + ``dask worker`` processes on 127.0.0.1."""
+
+    def __init__(self, procs: PopenProcs):
+        self.procs = procs
+        self.port = free_tcp_port()
+        self.address = f"tcp://127.0.0.1:{self.port}"
+        self.workers: dict[str, subprocess.Popen] = {}
+        procs.start("scheduler", [sys.executable, "-m", "distributed.cli.dask_scheduler",
+                                  "--host", "127.0.0.1", "--port", str(self.port),
+                                  "--no-dashboard"])
+        wait_tcp(self.port, 60.0)
+
+    def start_worker(self, name: str) -> subprocess.Popen:
+        p = self.procs.start(name, [sys.executable, "-m", "distributed.cli.dask_worker",
+                                    self.address, "--nthreads", "1", "--no-nanny",
+                                    "--no-dashboard", "--host", "127.0.0.1", "--name", name])
+        self.workers[name] = p
+        return p
+
+    def ensure_workers(self, names=("w0", "w1")) -> None:
+        """Every named worker up (restarted if a test killed it) and known to the scheduler."""
+        from distributed import Client
+
+        for n in names:
+            if n not in self.workers or self.workers[n].poll() is not None:
+                self.start_worker(n)
+        with Client(self.address, timeout="30s") as c:
+            c.wait_for_workers(len(names), timeout=120)
+            wait_for(lambda: len(c.scheduler_info()["workers"]) == len(names), 60.0,
+                     "the scheduler to forget killed workers", step_s=0.2)
+
+    def address_of(self, name: str) -> str:
+        from distributed import Client
+
+        with Client(self.address, timeout="30s") as c:
+            return next(a for a, w in c.scheduler_info()["workers"].items()
+                        if w["name"] == name)
+
+
+@pytest.fixture(scope="module")
+def cluster(tmp_path_factory):
+    procs = PopenProcs(tmp_path_factory.mktemp("dask"))
+    try:
+        cl = Cluster(procs)
+        cl.ensure_workers()
+        yield cl
+    finally:
+        procs.kill_all()
+
+
+@pytest.fixture
+def procs(tmp_path):
+    ps = PopenProcs(tmp_path)
+    yield ps
+    ps.kill_all()
+
+
+def campaign_argv(*args: str) -> list[str]:
+    return [sys.executable, "-m", "gcs_tools.campaign", *args]
+
+
+def run_campaign(procs, name: str, db: Path, out: Path, *args: str) -> subprocess.Popen:
+    return procs.start(name, campaign_argv("run", "--db", str(db), "--out", str(out),
+                                           "--quiet", "--no-plots", "--log-level", "WARNING",
+                                           *args))
+
+
+def summary(out: Path) -> dict:
+    return json.loads((out / "summary.json").read_text())
+
+
+def assert_stored_once(db: Path, grid_args: dict) -> None:
+    """Every flight of the grid has exactly one final result, and nothing else is there."""
+    want = {flight_id(s) for s in expand(grid_from_dict(grid_args))}
+    rows = sql(db, "SELECT flight_id, status FROM results")
+    assert len(rows) == len(want)
+    assert {r[0] for r in rows} == want
+    assert {r[1] for r in rows} <= {"ok", "diverged"}
+
+
+GRID_36 = {"controllers": ["bks", "adp", "rbf"], "wind": ["weak", "strong"], "seeds": 6}
+GRID_36_ARGS = ("--controllers", "bks,adp,rbf", "--wind", "weak,strong", "--seeds", "6")
+
+
+def test_killed_worker_loses_and_duplicates_nothing(cluster, procs, tmp_path):
+    """Given a 36-flight campaign on the two workers (one flight per task), when one worker
+    is killed with SIGKILL once it has stored its first results, then the other worker flies
+    the rest (Dask re-runs the lost task), every flight is stored exactly once, the campaign
+    exits 0, and the killed worker's flight process exits too."""
+    cluster.ensure_workers()
+    victim = cluster.workers["w0"]
+    victim_addr = cluster.address_of("w0")
     db, out = tmp_path / "c.sqlite", tmp_path / "out"
-    args = ("--grid", "paper", "--seeds", "10", "--connect", router, "--name", "resume")
-    start_worker(procs, router, "wA", "--max-idle", "60")
-    start_worker(procs, router, "wB", "--max-idle", "60")
-    first = run_coordinator(procs, "coord1", db, out, *args)
-    wait_for(lambda: scalar(db, "SELECT COUNT(*) FROM results") >= 15, 90.0, "15 results")
-    first.send_signal(signal.SIGKILL)
+    run = run_campaign(procs, "campaign", db, out, "--scheduler", cluster.address,
+                       "--batch", "1", "--name", "kill", *GRID_36_ARGS)
+    def victim_flew():
+        rows = sql(db, "SELECT COUNT(*) FROM results WHERE worker=?", victim_addr)
+        return (rows and rows[0][0] >= 1) or run.poll() is not None
+
+    wait_for(victim_flew, CAMPAIGN_S, "the first results of the worker to kill")
+    flyers = children(victim.pid)
+    os.kill(victim.pid, signal.SIGKILL)
+    victim.wait(timeout=10)
+    at_kill = n_results(db)
+    assert at_kill < 36, "the campaign finished before the kill: nothing was tested"
+    assert run.wait(timeout=CAMPAIGN_S) == 0, procs.log(run)
+    assert_stored_once(db, GRID_36)
+    s = summary(out)
+    assert s["counts"]["done"] == 36 and s["counts"]["failed"] == 0
+    assert s["run"]["flights_new"] == 36
+    by_worker = s["run"]["by_worker"]
+    assert sum(by_worker.values()) == 36
+    assert victim_addr in by_worker and len(by_worker) == 2  # both flew; the survivor the rest
+    assert flyers, "the worker had no flight process"
+    wait_for(lambda: not any(pid_alive(p) for p in flyers), 60.0,
+             "the killed worker's flight process to exit", step_s=0.1)
+    # status and report keep working on the finished database
+    assert main(["status", "--db", str(db)]) == 0
+    assert main(["report", "--db", str(db), "--out", str(tmp_path / "rep"), "--no-plots"]) == 0
+    assert (tmp_path / "rep" / "results.csv").read_text() == (out / "results.csv").read_text()
+
+
+def test_killed_client_resumes_flying_only_the_missing(cluster, procs, tmp_path):
+    """Given a 36-flight campaign on the cluster, when the client (``qball-campaign run``) is
+    killed with SIGKILL after some results are stored, then the same command run again flies
+    exactly the missing flights and the database holds each flight once."""
+    cluster.ensure_workers()
+    db, out = tmp_path / "c.sqlite", tmp_path / "out"
+    args = ("--scheduler", cluster.address, "--batch", "1", "--name", "resume", *GRID_36_ARGS)
+    first = run_campaign(procs, "first", db, out, *args)
+    wait_for(lambda: n_results(db) >= 3 or first.poll() is not None, CAMPAIGN_S,
+             "the first results")
+    first.kill()
     first.wait(timeout=10)
-    done_before = scalar(db, "SELECT COUNT(*) FROM results")
-    assert 15 <= done_before < 60
-    second = run_coordinator(procs, "coord2", db, out, *args)
+    k = n_results(db)
+    assert 3 <= k < 36, f"{k} results at the kill: nothing was tested"
+    second = run_campaign(procs, "second", db, out, *args)
     assert second.wait(timeout=CAMPAIGN_S) == 0, procs.log(second)
-    assert_exactly_once(db, "resume", 60)
-    run = summary(out)["run"]
-    assert run["flights_resumed"] >= done_before
-    assert run["flights_new"] + run["flights_resumed"] == 60
-    assert f"({run['flights_resumed']} already done)" in procs.log(second)
+    s = summary(out)
+    assert s["run"]["flights_resumed"] == k
+    assert s["run"]["flights_new"] == 36 - k
+    assert_stored_once(db, GRID_36)
+    # a third run has nothing to fly (and does not even need the cluster)
+    third = run_campaign(procs, "third", db, out, *args)
+    assert third.wait(timeout=CAMPAIGN_S) == 0, procs.log(third)
+    assert summary(out)["run"]["flights_new"] == 0
 
 
-def test_local_workers_fly_gusts_and_sweeps(procs, tmp_path):
-    """Given ``run --workers-local 2`` (the coordinator is the router), when the grid has two
-    gust settings and a parameter sweep, then every cell is flown and a gust changes the
-    result of the same seed."""
-    ep = f"tcp/127.0.0.1:{free_tcp_port()}"
+def test_timed_out_flights_are_failure_rows_and_do_not_stop_the_others(cluster, procs,
+                                                                         tmp_path):
+    """Given four flights in one task, two of them at 100 kHz physics (100 times the work of
+    a paper flight: 5-30 s of CPU) and a 4 s per-flight timeout (a paper flight takes 0.1-0.5
+    s: a 10-40x margin on a loaded core), then the two slow flights become ``timeout`` rows
+    naming the flight, the error and the worker, the two others are flown (the flight process
+    is restarted after each kill), and ``run`` exits 1 for the incomplete campaign."""
+    cluster.ensure_workers()
     db, out = tmp_path / "c.sqlite", tmp_path / "out"
-    coord = run_coordinator(
-        procs, "coord", db, out, "--grid", "paper", "--seeds", "2", "--controllers", "rbf",
-        "--wind", "strong", "--gust", "none", "--gust",
+    run = run_campaign(procs, "campaign", db, out, "--scheduler", cluster.address,
+                       "--controllers", "rbf", "--wind", "weak", "--seeds", "2",
+                       "--sweep", "sim.sim.physics_rate_hz=1000,100000", "--batch", "4",
+                       "--flight-timeout", "4")
+    assert run.wait(timeout=CAMPAIGN_S) == 1, procs.log(run)
+    rows = {r[0]: r[1:] for r in sql(db, "SELECT flight_id, status, error, worker FROM results")}
+    assert len(rows) == 4
+    slow = {fid for fid, (st, err, w) in rows.items() if st == "timeout"}
+    assert len(slow) == 2
+    for fid, (st, err, worker) in rows.items():
+        assert worker.startswith("tcp://127.0.0.1:")
+        if fid in slow:
+            assert "FlightTimeout" in err and "4 s" in err
+        else:
+            assert st == "ok"
+    table = (out / "table.md").read_text()
+    for fid in slow:
+        assert fid in table
+    s = summary(out)
+    assert s["counts"]["timeout"] == 2 and s["counts"]["ok"] == 2
+    assert "incomplete" in procs.log(run)
+
+
+def test_gusts_and_sweeps_fly_every_cell(cluster, procs, tmp_path):
+    """Given two gust settings and a gain sweep, then every cell is flown and a gust changes
+    the result of the same seed."""
+    cluster.ensure_workers()
+    db, out = tmp_path / "c.sqlite", tmp_path / "out"
+    run = run_campaign(
+        procs, "campaign", db, out, "--scheduler", cluster.address, "--seeds", "2",
+        "--controllers", "rbf", "--wind", "strong", "--gust", "none", "--gust",
         "side:peak_m_s=4,direction_to_deg=90,start_s=20,rise_s=0.5,hold_s=2",
-        "--sweep", "gain.RBF_LAMBDA=1,4", "--workers-local", "2", "--listen", ep)
-    assert coord.wait(timeout=CAMPAIGN_S) == 0, procs.log(coord)
+        "--sweep", "gain.RBF_LAMBDA=1,4")
+    assert run.wait(timeout=CAMPAIGN_S) == 0, procs.log(run)
     s = summary(out)
     assert set(s["cells"]) == {"rbf/strong/RBF_LAMBDA=1", "rbf/strong/RBF_LAMBDA=4",
                                "rbf/strong/gust=side/RBF_LAMBDA=1",
                                "rbf/strong/gust=side/RBF_LAMBDA=4"}
-    assert_exactly_once(db, scalar(db, "SELECT name FROM campaigns"), 8)
-    m = {c: v["metrics"]["mean_abs_err_y_15_35_m"]["mean"] for c, v in s["cells"].items()}
+    m = {c: v["metrics"]["mean_abs_err_y_5_35_m"]["mean"] for c, v in s["cells"].items()}
     assert m["rbf/strong/gust=side/RBF_LAMBDA=1"] > m["rbf/strong/RBF_LAMBDA=1"]
     assert "paper" not in s  # no plain-scenario cell: no paper comparison
 
 
-@pytest.mark.slow
-def test_paper_comparison_600_flights_under_two_minutes(procs, tmp_path):
-    """Given ``qball-campaign run --grid paper --seeds 100 --workers-local 2`` (600 flights),
-    then it finishes in under 2 minutes of wall time and reproduces the paper's ordering
-    Rbf < Adp < Bks of the mean position errors in strong wind."""
-    ep = f"tcp/127.0.0.1:{free_tcp_port()}"
-    db, out = tmp_path / "c.sqlite", tmp_path / "out"
-    t0 = time.monotonic()
-    coord = run_coordinator(procs, "coord", db, out, "--grid", "paper", "--seeds", "100",
-                            "--workers-local", "2", "--listen", ep, "--name", "paper")
-    assert coord.wait(timeout=CAMPAIGN_S) == 0, procs.log(coord)
-    wall_s = time.monotonic() - t0
-    assert wall_s < 120.0, f"600 flights took {wall_s:.0f} s"
-    assert_exactly_once(db, "paper", 600)
+# ================================================================================================
+# the embedded local cluster, against qball-experiment
+# ================================================================================================
+
+def test_local_cluster_equals_qball_experiment(procs, tmp_path):
+    """Given ``qball-campaign run`` on its embedded local cluster (no scheduler given) and
+    ``qball-experiment paper`` for the same flights (Bks and Rbf in weak wind, 2 seeds, with
+    the swing-control comparison), then the campaign's paper/ table and per-flight CSV are the
+    experiment's byte for byte (identical numbers), its figures are written, and its progress
+    reaches ``qball-gcs monitor --bus`` over zenoh."""
+    from gcs_tools.bus_common import Monitor, open_session
+
+    ep = start_router(procs)
+    session = open_session("client", [ep])
+    mon = Monitor(session)
+    try:
+        db, out = tmp_path / "c.sqlite", tmp_path / "out"
+        run = procs.start("campaign", campaign_argv(
+            "run", "--db", str(db), "--out", str(out), "--quiet", "--workers", "1",
+            "--controllers", "bks,rbf", "--wind", "weak", "--seeds", "2", "--swing-compare",
+            "--name", "eq", "--zenoh", ep))
+        exp = procs.start("experiment", [sys.executable, "-m", "gcs_tools.experiment", "paper",
+                                         "--controllers", "bks,rbf", "--wind", "weak",
+                                         "--seeds", "2", "--jobs", "1", "--quiet",
+                                         "--no-plots", "--out", str(tmp_path / "exp")])
+        assert exp.wait(timeout=CAMPAIGN_S) == 0, procs.log(exp)
+        assert run.wait(timeout=CAMPAIGN_S) == 0, procs.log(run)
+        wait_for(lambda: mon.state.campaigns.get("eq", {}).get("state") == "finished", 20.0,
+                 "the campaign's final status on the bus")
+        st = mon.state.campaigns["eq"]
+        assert st["done"] == st["total"] == 6 and st["failed"] == 0
+    finally:
+        mon.close()
+        session.close()
+    for f in ("results.csv", "table.md"):
+        assert (out / "paper" / f).read_bytes() == (tmp_path / "exp" / f).read_bytes(), f
+    figs = {p.name for p in (out / "paper").glob("fig*.png")}
+    assert {"fig04_trajectory_3d_weak.png", "fig13_swing_weak.png"} <= figs
     s = summary(out)
-    assert len(s["run"]["by_worker"]) == 2
-    for ax in ("x", "y"):
-        assert s["paper"]["comparisons"]["strong"]["5_35"][ax]["rbf_lt_adp_lt_bks"] is True
-    for c in ("bks", "adp", "rbf"):
-        for w in ("weak", "strong"):
-            assert s["cells"][f"{c}/{w}"]["n_ok"] == 100
+    assert s["counts"]["done"] == 6
+    assert s["run"]["cluster"].startswith("local cluster")
