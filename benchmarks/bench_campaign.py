@@ -1,17 +1,20 @@
-"""Campaign throughput over zenoh, memory over a long campaign, and the cost of the bus.
+"""Campaign throughput on Dask, memory over a long campaign, and the cost of the zenoh bus.
 
 Sections (all by default; or name them):
 
-``ceiling``   bare ``fly_paper`` loops, in 1 and in 2 processes at once, no zenoh: the most
+``ceiling``   bare ``fly_paper`` loops, in 1 and in 2 processes at once, no Dask: the most
               flights/minute this machine can fly (the yardstick for the campaign numbers).
-``campaign``  ``qball-campaign run --grid paper --seeds N`` with ``--workers-local 1`` and ``2``
-              (fresh database each, embedded router): flights/minute steady (first to last
-              result) and end to end (command start to finish, worker start-up included).
-``paper``     the paper's comparison, 600 flights (100 seeds per cell), 2 local workers:
-              wall time of the whole command.
-``memory``    a long campaign (``--memory-jobs``, default 10,000) with 2 local workers:
-              resident memory of the coordinator and of each worker sampled every 2 s, printed
-              at 0-100 % progress (flat = results stream to SQLite).
+``campaign``  ``qball-campaign run --grid paper --seeds N`` on its embedded local cluster with
+              ``--workers 1`` and ``2`` (fresh database each): flights/minute steady (from the
+              first finished task to the last) and end to end (command start to finish,
+              cluster and flight-process start-up included), and the steady figure as a
+              fraction of the ceiling (when ``ceiling`` ran first).
+``paper``     the paper's comparison, 600 flights (100 seeds per cell), local cluster of 2
+              workers: wall time of the whole command.
+``memory``    a long campaign (``--memory-jobs``, default 10,000) on a local cluster of 2
+              workers: resident memory of the client (with the in-process scheduler), of each
+              worker process and of each flight process, sampled every 2 s, printed at
+              0-100 % progress (flat = results stream to SQLite, few tasks queued).
 ``lockstep``  the real lockstep: ``sitl.bridge.SitlBridge`` and ``autopilot.app.Autopilot`` as
               two processes over the MAVLink HIL link (unpaced, the paper's 35 s flight),
               without and with both buses attached (truth and controller internals at 100 Hz
@@ -94,27 +97,13 @@ def bench_ceiling(n: int) -> dict:
 
 # --- campaigns ----------------------------------------------------------------------------------
 
-def _start_router(port: int) -> subprocess.Popen:
-    """A qball-router on 127.0.0.1:port, once it accepts connections (bounded: 20 s)."""
-    p = subprocess.Popen([sys.executable, "-m", "gcs_tools.router", "--listen",
-                          f"tcp/127.0.0.1:{port}", "--log-level", "WARNING"], cwd=REPO)
-    deadline = time.monotonic() + 20
-    while time.monotonic() < deadline:
-        with socket.socket() as s:
-            if s.connect_ex(("127.0.0.1", port)) == 0:
-                return p
-        time.sleep(0.05)
-    p.kill()
-    raise RuntimeError(f"the router on port {port} did not come up")
-
-
 def run_campaign(tmp: Path, tag: str, workers: int, *args: str, timeout_s: float = 3600.0,
                  sampler=None) -> dict:
+    """``qball-campaign run`` on its embedded local cluster with ``workers`` worker processes
+    (fresh database); its summary's ``run`` entry plus the wall time of the whole command."""
     db, out = tmp / f"{tag}.sqlite", tmp / f"out-{tag}"
-    ep = f"tcp/127.0.0.1:{_free_port()}"
     argv = [sys.executable, "-m", "gcs_tools.campaign", "run", "--db", str(db), "--out", str(out),
-            "--workers-local", str(workers), "--listen", ep, "--quiet", "--no-plots",
-            "--name", tag, *args]
+            "--workers", str(workers), "--quiet", "--no-plots", "--name", tag, *args]
     t0 = time.monotonic()
     with open(tmp / f"{tag}.log", "wb") as logf:
         p = subprocess.Popen(argv, cwd=REPO, stdout=logf, stderr=subprocess.STDOUT)
@@ -135,23 +124,26 @@ def run_campaign(tmp: Path, tag: str, workers: int, *args: str, timeout_s: float
     return run
 
 
-def bench_campaign(tmp: Path, seeds: int) -> dict:
+def bench_campaign(tmp: Path, seeds: int, ceiling: dict) -> dict:
     res = {}
     for workers in (1, 2):
         run = run_campaign(tmp, f"w{workers}", workers, "--grid", "paper", "--seeds", str(seeds))
         n = run["flights_new"]
         res[workers] = run
-        print(f"campaign: {n} flights, {workers} local worker(s): "
-              f"{run['flights_per_min_steady'] or 0:7.0f} flights/min steady, "
+        steady = run["flights_per_min_steady"] or 0.0
+        ratio = (f"; {steady / ceiling[workers]:.2f} of the ceiling"
+                 if ceiling.get(workers) else "")
+        print(f"campaign: {n} flights, local cluster of {workers} worker(s), {run['batch']} "
+              f"flights per task: {steady:7.0f} flights/min steady, "
               f"{60.0 * n / run['command_wall_s']:7.0f} end to end "
-              f"({run['command_wall_s']:.1f} s for the whole command); {_load()}")
+              f"({run['command_wall_s']:.1f} s for the whole command){ratio}; {_load()}")
     return res
 
 
 def bench_paper(tmp: Path) -> dict:
     run = run_campaign(tmp, "paper600", 2, "--grid", "paper", "--seeds", "100")
-    print(f"paper comparison: {run['flights_new']} flights (6 cells x 100 seeds) with 2 local "
-          f"workers in {run['command_wall_s']:.1f} s (whole command; "
+    print(f"paper comparison: {run['flights_new']} flights (6 cells x 100 seeds), local "
+          f"cluster of 2 workers, in {run['command_wall_s']:.1f} s (whole command; "
           f"{run['flights_per_min_steady'] or 0:.0f} flights/min steady); {_load()}")
     return run
 
@@ -169,48 +161,86 @@ def _rss_kib(pid: int) -> int | None:
 
 
 def _children(pid: int) -> list[int]:
+    """Children of every thread of ``pid`` (Linux lists them per thread)."""
+    out = []
+    for task in Path(f"/proc/{pid}/task").glob("*"):
+        try:
+            out += [int(x) for x in (task / "children").read_text().split()]
+        except OSError:
+            pass
+    return out
+
+
+def _descendants(pid: int) -> list[int]:
+    out, todo = [], [pid]
+    for _ in range(10_000):  # bounded walk of the process tree
+        if not todo:
+            break
+        kids = _children(todo.pop())
+        out += kids
+        todo += kids
+    return out
+
+
+def _name(pid: int) -> str:
     try:
-        return [int(x) for x in Path(f"/proc/{pid}/task/{pid}/children").read_text().split()]
+        cmd = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
     except OSError:
-        return []
+        return "?"
+    text = b" ".join(cmd).decode(errors="replace")
+    return "flight" if "flight_process_main" in text else "worker"
 
 
 def bench_memory(tmp: Path, jobs: int, duration_s: float) -> list[tuple]:
     seeds = max(1, -(-jobs // 6))
+    total = 6 * seeds
     samples: list[tuple] = []
 
     def sampler(p: subprocess.Popen, db: Path) -> None:
         while p.poll() is None:
             time.sleep(2.0)
-            done = total = 0
+            done = 0
             try:
                 con = sqlite3.connect(f"file:{db}?mode=ro", uri=True, timeout=5.0)
-                row = con.execute("SELECT SUM(state='done'), COUNT(*) FROM jobs").fetchone()
+                done = int(con.execute("SELECT COUNT(*) FROM results").fetchone()[0] or 0)
                 con.close()
-                done, total = int(row[0] or 0), int(row[1] or 0)
             except sqlite3.Error:
                 pass
-            kids = [c for c in _children(p.pid)]
-            samples.append((time.monotonic(), done, total, _rss_kib(p.pid),
-                            [_rss_kib(c) for c in kids]))
+            kids = {c: (_name(c), _rss_kib(c)) for c in _descendants(p.pid)}
+            samples.append((time.monotonic(), done, total, _rss_kib(p.pid), kids))
 
     run = run_campaign(tmp, "memory", 2, "--grid", "paper", "--seeds", str(seeds),
                        "--duration", str(duration_s), timeout_s=6 * 3600, sampler=sampler)
-    print(f"memory: {run['flights_new']} jobs ({duration_s:g} s flights), 2 local workers, "
-          f"{run['command_wall_s']:.0f} s; resident memory (MiB):")
-    print("   progress  coordinator  workers")
+    print(f"memory: {run['flights_new']} flights ({duration_s:g} s), local cluster of 2 "
+          f"workers, {run['command_wall_s']:.0f} s; resident memory (MiB):")
+    print("   progress  client (+scheduler)  worker processes (nanny, worker)  flight processes")
     marks = [0.02, 0.1, 0.25, 0.5, 0.75, 0.9, 1.0]
     shown = set()
-    for t, done, total, c_rss, w_rss in samples:
-        if not total or c_rss is None:
+    for _, done, total_, c_rss, kids in samples:
+        if not total_ or c_rss is None:
             continue
-        frac = done / total
+        frac = done / total_
         for m in marks:
             if frac >= m and m not in shown:
                 shown.add(m)
-                ws = " ".join(f"{r / 1024:6.1f}" for r in w_rss if r)
-                print(f"   {100 * frac:6.1f} %  {c_rss / 1024:9.1f}    {ws}")
+                ws = " ".join(f"{r / 1024:6.1f}" for n, r in kids.values() if r and n == "worker")
+                fs = " ".join(f"{r / 1024:6.1f}" for n, r in kids.values() if r and n == "flight")
+                print(f"   {100 * frac:6.1f} %  {c_rss / 1024:9.1f}            {ws}    {fs}")
     return samples
+
+
+def _start_router(port: int) -> subprocess.Popen:
+    """A qball-router on 127.0.0.1:port, once it accepts connections (bounded: 20 s)."""
+    p = subprocess.Popen([sys.executable, "-m", "gcs_tools.router", "--listen",
+                          f"tcp/127.0.0.1:{port}", "--log-level", "WARNING"], cwd=REPO)
+    deadline = time.monotonic() + 20
+    while time.monotonic() < deadline:
+        with socket.socket() as s:
+            if s.connect_ex(("127.0.0.1", port)) == 0:
+                return p
+        time.sleep(0.05)
+    p.kill()
+    raise RuntimeError(f"the router on port {port} did not come up")
 
 
 # --- bus overhead -------------------------------------------------------------------------------
@@ -456,13 +486,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--repeat", type=int, default=7)
     args = ap.parse_args(argv)
     os.environ.setdefault("PYTHONPATH", str(REPO))
+    ceiling: dict = {}
     with tempfile.TemporaryDirectory(prefix="bench-campaign-") as d:
         tmp = Path(d)
         for section in args.sections:
             if section == "ceiling":
-                bench_ceiling(args.ceiling_flights)
+                ceiling = bench_ceiling(args.ceiling_flights)
             elif section == "campaign":
-                bench_campaign(tmp, args.seeds)
+                bench_campaign(tmp, args.seeds, ceiling)
             elif section == "paper":
                 bench_paper(tmp)
             elif section == "memory":

@@ -306,7 +306,7 @@ class Monitor:
                 lines.append("(no vehicle on the bus yet)")
             for name, c in sorted(camps.items()):
                 lines.append(f"campaign {name}: {c.get('done', '?')}/{c.get('total', '?')} done, "
-                             f"{c.get('workers', '?')} worker(s), "
+                             f"{c.get('failed', 0)} failed, {c.get('workers', '?')} worker(s), "
                              f"{_num(c.get('flights_per_min'), 1, 0).strip()} flights/min, "
                              f"{c.get('state', '?')}")
             return "\n".join(lines)

@@ -1,12 +1,12 @@
-"""``qball-router``: the zenoh router of a fleet or a campaign (a Python session in router mode;
-no separate zenohd is needed).
+"""``qball-router``: the zenoh router of a fleet's telemetry bus (a Python session in router
+mode; no separate zenohd is needed).
 
     qball-router [--listen tcp/127.0.0.1:7447 ...] [--connect tcp/OTHER:7447 ...]
                  [--duration S] [--log-level LEVEL]
 
 Everything on the bus joins it with an explicit endpoint (multicast scouting is off, on the
 router and on every session of this project). The default listens on loopback only; to take
-workers or observers from other machines listen on an interface they can reach, e.g.
+vehicles or observers from other machines listen on an interface they can reach, e.g.
 ``--listen tcp/0.0.0.0:7447`` (the bus has no authentication: only on a trusted network).
 Exit codes: 0 after SIGINT/SIGTERM or ``--duration``, 1 when it cannot listen (port taken),
 2 for a bad command line.
@@ -42,10 +42,10 @@ def _endpoint(text: str) -> str:
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog=PROG,
-        description="zenoh router for qball fleets (qball/<sysid>/...) and campaigns "
-                    "(qball/campaign/...). Sessions join it with --connect ENDPOINT.",
+        description="zenoh router for qball fleets (qball/<sysid>/...) and campaign progress "
+                    "(qball/campaign/<name>/status). Sessions join it with --connect ENDPOINT.",
         epilog="Two machines: on A 'qball-router --listen tcp/0.0.0.0:7447', on B "
-               "'qball-campaign worker --connect tcp/A:7447' (see docs/ZENOH.md).")
+               "'qball-gcs monitor --bus --connect tcp/A:7447' (see docs/ZENOH.md).")
     p.add_argument("--listen", type=_endpoint, action="append", default=None,
                    metavar="ENDPOINT",
                    help=f"endpoint to listen on (default {DEFAULT_ENDPOINT}; repeatable)")
