@@ -71,10 +71,10 @@ def _bare_loop(n: int, offset: int, out) -> None:
     from gcs_tools.inprocess import fly_paper
 
     fly_paper("rbf", "weak", 0, duration_s=0.2)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     for k in range(n):
         fly_paper(("bks", "adp", "rbf")[k % 3], ("weak", "strong")[k % 2], offset + k)
-    out.put(time.perf_counter() - t0)
+    out.put((time.perf_counter() - t0, time.process_time() - c0))
 
 
 def bench_ceiling(n: int) -> dict:
@@ -85,13 +85,16 @@ def bench_ceiling(n: int) -> dict:
         ps = [ctx.Process(target=_bare_loop, args=(n, 1000 * i, q)) for i in range(procs)]
         for p in ps:
             p.start()
-        walls = [q.get(timeout=600) for _ in ps]
+        got = [q.get(timeout=1800) for _ in ps]
         for p in ps:
             p.join(60)
+        walls = [w for w, _ in got]
         fpm = 60.0 * n * procs / max(walls)
         res[procs] = fpm
+        res[f"cpu_s_per_flight_{procs}"] = sum(c for _, c in got) / (n * procs)
         print(f"ceiling: {procs} process(es) x {n} bare fly_paper flights: "
-              f"{fpm:7.0f} flights/min ({max(walls) / n:.3f} s per flight per process); {_load()}")
+              f"{fpm:7.0f} flights/min ({max(walls) / n:.3f} s per flight per process; "
+              f"{res[f'cpu_s_per_flight_{procs}']:.3f} CPU s per flight); {_load()}")
     return res
 
 
@@ -105,11 +108,16 @@ def run_campaign(tmp: Path, tag: str, workers: int, *args: str, timeout_s: float
     argv = [sys.executable, "-m", "gcs_tools.campaign", "run", "--db", str(db), "--out", str(out),
             "--workers", str(workers), "--quiet", "--no-plots", "--name", tag, *args]
     t0 = time.monotonic()
+    cpu: dict[int, float] = {}
     with open(tmp / f"{tag}.log", "wb") as logf:
         p = subprocess.Popen(argv, cwd=REPO, stdout=logf, stderr=subprocess.STDOUT)
         try:
             if sampler is not None:
-                sampler(p, db)
+                sampler(p, db, cpu)
+            else:
+                while p.poll() is None and time.monotonic() - t0 < timeout_s:
+                    _sample_cpu(p.pid, cpu)
+                    time.sleep(0.25)
             rc = p.wait(timeout=timeout_s)
         finally:
             if p.poll() is None:
@@ -121,7 +129,26 @@ def run_campaign(tmp: Path, tag: str, workers: int, *args: str, timeout_s: float
         raise RuntimeError(f"campaign {tag} failed ({rc}): {tail}")
     run = json.loads((out / "summary.json").read_text())["run"]
     run["command_wall_s"] = wall
+    run["cpu_s_tree"] = sum(cpu.values())
     return run
+
+
+def _cpu_s(pid: int) -> float | None:
+    """User + system CPU seconds of one process so far (``/proc/PID/stat``)."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return None
+
+
+def _sample_cpu(root: int, cpu: dict[int, float]) -> None:
+    """The latest CPU time of ``root`` and each of its descendants (a process's last quarter
+    second before it exits is missed: a small undercount)."""
+    for pid in [root, *_descendants(root)]:
+        c = _cpu_s(pid)
+        if c is not None:
+            cpu[pid] = max(c, cpu.get(pid, 0.0))
 
 
 def bench_campaign(tmp: Path, seeds: int, ceiling: dict) -> dict:
@@ -133,10 +160,15 @@ def bench_campaign(tmp: Path, seeds: int, ceiling: dict) -> dict:
         steady = run["flights_per_min_steady"] or 0.0
         ratio = (f"; {steady / ceiling[workers]:.2f} of the ceiling"
                  if ceiling.get(workers) else "")
+        cpu_pf = run["cpu_s_tree"] / max(1, n)
+        bare = ceiling.get(f"cpu_s_per_flight_{workers}")
+        cpu_ratio = f", bare/campaign {bare / cpu_pf:.2f}" if bare else ""
         print(f"campaign: {n} flights, local cluster of {workers} worker(s), {run['batch']} "
               f"flights per task: {steady:7.0f} flights/min steady, "
               f"{60.0 * n / run['command_wall_s']:7.0f} end to end "
-              f"({run['command_wall_s']:.1f} s for the whole command){ratio}; {_load()}")
+              f"({run['command_wall_s']:.1f} s for the whole command){ratio}; CPU of the "
+              f"whole process tree {cpu_pf:.3f} s per flight (start-up and report included"
+              f"{cpu_ratio}); {_load()}")
     return res
 
 
@@ -144,7 +176,9 @@ def bench_paper(tmp: Path) -> dict:
     run = run_campaign(tmp, "paper600", 2, "--grid", "paper", "--seeds", "100")
     print(f"paper comparison: {run['flights_new']} flights (6 cells x 100 seeds), local "
           f"cluster of 2 workers, in {run['command_wall_s']:.1f} s (whole command; "
-          f"{run['flights_per_min_steady'] or 0:.0f} flights/min steady); {_load()}")
+          f"{run['flights_per_min_steady'] or 0:.0f} flights/min steady; CPU of the whole "
+          f"process tree {run['cpu_s_tree']:.1f} s, "
+          f"{run['cpu_s_tree'] / max(1, run['flights_new']):.3f} s per flight); {_load()}")
     return run
 
 
@@ -196,9 +230,10 @@ def bench_memory(tmp: Path, jobs: int, duration_s: float) -> list[tuple]:
     total = 6 * seeds
     samples: list[tuple] = []
 
-    def sampler(p: subprocess.Popen, db: Path) -> None:
+    def sampler(p: subprocess.Popen, db: Path, cpu: dict) -> None:
         while p.poll() is None:
             time.sleep(2.0)
+            _sample_cpu(p.pid, cpu)
             done = 0
             try:
                 con = sqlite3.connect(f"file:{db}?mode=ro", uri=True, timeout=5.0)

@@ -9,7 +9,7 @@ A *grid* (controllers x wind levels x gust settings x seeds x parameter sweeps, 
 :func:`load_grid`) expands into flights, one headless in-process flight each
 (:func:`gcs_tools.inprocess.fly_paper`). ``run`` sends the flights that the database does not
 hold yet, a few per task, to a Dask cluster: an embedded ``LocalCluster`` (one single-threaded
-worker process per core) by default, or any running cluster (``--scheduler`` /
+worker per core, each driving its flight process) by default, or any running cluster (``--scheduler`` /
 ``--scheduler-file``: ``dask scheduler`` + ``dask worker``, SSH, SLURM, Kubernetes ...). The
 scheduling, the re-run of the tasks of a lost worker and the transport are Dask's; this module
 owns the grid, the flight identity, the store and the report.
@@ -787,6 +787,7 @@ class RunStats:
     worker_threads: int = 0
     batch: int = 0
     cluster: str = ""
+    stopped: bool = False
     by_worker: dict | None = None
 
 
@@ -827,8 +828,13 @@ class BusStatus:
 
 def open_client(scheduler: str | None, scheduler_file: Path | None, workers: int):
     """A Dask client: of the cluster at ``scheduler`` / in ``scheduler_file``, or of a new
-    LocalCluster with ``workers`` single-threaded worker processes (no dashboard: no port to
-    collide with). Returns (client, cluster or None, description)."""
+    LocalCluster of ``workers`` single-threaded workers (no dashboard: no port to collide
+    with). Returns (client, cluster or None, description).
+
+    The local workers run in this process (``processes=False``): every flight already runs in
+    a child process of its worker thread (:class:`FlightProcess`), so worker processes would
+    only add interpreters to start (a nanny and a worker each, about 1.5 CPU s) and a hop for
+    every task and result."""
     from distributed import Client, LocalCluster
 
     if scheduler:
@@ -836,7 +842,7 @@ def open_client(scheduler: str | None, scheduler_file: Path | None, workers: int
     if scheduler_file:
         return Client(scheduler_file=str(scheduler_file), timeout="30s"), None, \
             f"scheduler file {scheduler_file}"
-    cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
+    cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=False,
                            dashboard_address=None, silence_logs=logging.ERROR)
     return Client(cluster), cluster, f"local cluster, {workers} worker(s)"
 
@@ -860,7 +866,7 @@ def run_campaign(db: CampaignDB, name: str, grid: Grid, client, *, batch: int = 
     """Fly every missing flight of the campaign on ``client``'s cluster and store the
     results. At most ``3 x worker threads`` tasks are queued at a time (memory stays flat over
     any number of flights); a task that Dask gives up on (its workers kept dying) becomes a
-    failure row for each of its flights. Raises KeyboardInterrupt when ``stop`` is set."""
+    failure row for each of its flights. Returns early (``stopped``) when ``stop`` is set."""
     from distributed import wait
     from tqdm import tqdm
 
@@ -935,7 +941,9 @@ def run_campaign(db: CampaignDB, name: str, grid: Grid, client, *, batch: int = 
         submit_more()
         while pending:
             if stop is not None and stop.is_set():
-                raise KeyboardInterrupt
+                print(f"{PROG} run: stopped", file=sys.stderr)
+                stats.stopped = True
+                break
             if timeout_s is not None and time.monotonic() - t_start > timeout_s:
                 print(f"{PROG} run: --timeout {timeout_s:g} s reached", file=sys.stderr)
                 break
@@ -1391,13 +1399,9 @@ def cmd_run(args) -> int:
                       f"{args.scheduler or args.scheduler_file}: {exc}", file=sys.stderr)
                 return 1
             bus = BusStatus(args.zenoh, name)
-            try:
-                stats = run_campaign(db, name, grid, client, batch=args.batch,
-                                     flight_timeout_s=args.flight_timeout,
-                                     timeout_s=args.timeout, progress=not args.quiet,
-                                     bus=bus, stop=stop)
-            except KeyboardInterrupt:
-                print(f"{PROG} run: stopped", file=sys.stderr)
+            stats = run_campaign(db, name, grid, client, batch=args.batch,
+                                 flight_timeout_s=args.flight_timeout, timeout_s=args.timeout,
+                                 progress=not args.quiet, bus=bus, stop=stop)
             stats.cluster = where
         counts = db.counts(grid)
         finished = counts["done"] == counts["total"]
@@ -1494,6 +1498,7 @@ def main(argv: list[str] | None = None) -> int:
     level = getattr(args, "log_level", "WARNING")
     logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     if level not in ("DEBUG", "INFO"):  # Dask's own chatter (the failure rows say what failed)
+        os.environ.setdefault("DASK_LOGGING__DISTRIBUTED", "error")  # read at its import
         logging.getLogger("distributed").setLevel(logging.ERROR)
     return {"run": cmd_run, "status": cmd_status, "report": cmd_report}[args.command](args)
 
