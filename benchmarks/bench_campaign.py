@@ -12,9 +12,9 @@ Sections (all by default; or name them):
 ``paper``     the paper's comparison, 600 flights (100 seeds per cell), local cluster of 2
               workers: wall time of the whole command.
 ``memory``    a long campaign (``--memory-jobs``, default 10,000) on a local cluster of 2
-              workers: resident memory of the client (with the in-process scheduler), of each
-              worker process and of each flight process, sampled every 2 s, printed at
-              0-100 % progress (flat = results stream to SQLite, few tasks queued).
+              workers: resident memory of the client (with the in-process scheduler and
+              workers) and of each flight process, sampled every 2 s, printed at 0-100 %
+              progress (flat = results stream to SQLite, few tasks queued).
 ``lockstep``  the real lockstep: ``sitl.bridge.SitlBridge`` and ``autopilot.app.Autopilot`` as
               two processes over the MAVLink HIL link (unpaced, the paper's 35 s flight),
               without and with both buses attached (truth and controller internals at 100 Hz
@@ -102,8 +102,8 @@ def bench_ceiling(n: int) -> dict:
 
 def run_campaign(tmp: Path, tag: str, workers: int, *args: str, timeout_s: float = 3600.0,
                  sampler=None) -> dict:
-    """``qball-campaign run`` on its embedded local cluster with ``workers`` worker processes
-    (fresh database); its summary's ``run`` entry plus the wall time of the whole command."""
+    """``qball-campaign run`` on its embedded local cluster with ``workers`` workers (fresh
+    database); its summary's ``run`` entry plus the wall time of the whole command."""
     db, out = tmp / f"{tag}.sqlite", tmp / f"out-{tag}"
     argv = [sys.executable, "-m", "gcs_tools.campaign", "run", "--db", str(db), "--out", str(out),
             "--workers", str(workers), "--quiet", "--no-plots", "--name", tag, *args]
@@ -216,15 +216,6 @@ def _descendants(pid: int) -> list[int]:
     return out
 
 
-def _name(pid: int) -> str:
-    try:
-        cmd = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
-    except OSError:
-        return "?"
-    text = b" ".join(cmd).decode(errors="replace")
-    return "flight" if "flight_process_main" in text else "worker"
-
-
 def bench_memory(tmp: Path, jobs: int, duration_s: float) -> list[tuple]:
     seeds = max(1, -(-jobs // 6))
     total = 6 * seeds
@@ -241,14 +232,16 @@ def bench_memory(tmp: Path, jobs: int, duration_s: float) -> list[tuple]:
                 con.close()
             except sqlite3.Error:
                 pass
-            kids = {c: (_name(c), _rss_kib(c)) for c in _descendants(p.pid)}
+            kids = {c: _rss_kib(c) for c in _descendants(p.pid)}
             samples.append((time.monotonic(), done, total, _rss_kib(p.pid), kids))
 
     run = run_campaign(tmp, "memory", 2, "--grid", "paper", "--seeds", str(seeds),
                        "--duration", str(duration_s), timeout_s=6 * 3600, sampler=sampler)
     print(f"memory: {run['flights_new']} flights ({duration_s:g} s), local cluster of 2 "
           f"workers, {run['command_wall_s']:.0f} s; resident memory (MiB):")
-    print("   progress  client (+scheduler)  worker processes (nanny, worker)  flight processes")
+    # the local cluster's workers and scheduler run in the client process; its children are
+    # the flight processes (one per worker thread)
+    print("   progress  client (scheduler, workers)  flight processes")
     marks = [0.02, 0.1, 0.25, 0.5, 0.75, 0.9, 1.0]
     shown = set()
     for _, done, total_, c_rss, kids in samples:
@@ -258,9 +251,8 @@ def bench_memory(tmp: Path, jobs: int, duration_s: float) -> list[tuple]:
         for m in marks:
             if frac >= m and m not in shown:
                 shown.add(m)
-                ws = " ".join(f"{r / 1024:6.1f}" for n, r in kids.values() if r and n == "worker")
-                fs = " ".join(f"{r / 1024:6.1f}" for n, r in kids.values() if r and n == "flight")
-                print(f"   {100 * frac:6.1f} %  {c_rss / 1024:9.1f}            {ws}    {fs}")
+                fs = " ".join(f"{r / 1024:6.1f}" for r in kids.values() if r)
+                print(f"   {100 * frac:6.1f} %  {c_rss / 1024:9.1f}                    {fs}")
     return samples
 
 

@@ -402,7 +402,6 @@ def _sim_overrides(spec: dict) -> dict:
     return sim
 
 
-
 # =============================================================================================
 # one flight, in a child process of the Dask worker
 # =============================================================================================
@@ -420,7 +419,7 @@ def fly_job(spec: dict, keep_log: bool = False) -> dict:
     never an exception of the caller). ``metrics`` are :func:`flight_metrics`'s, in its order,
     ``diverged`` included; ``arrays`` (``keep_log``) the compressed time series of the
     experiment's figures."""
-    from gcs_tools.experiment import _plot_arrays
+    from gcs_tools.experiment import plot_arrays
     from gcs_tools.inprocess import fly_paper
 
     t0 = time.perf_counter()
@@ -439,7 +438,7 @@ def fly_job(spec: dict, keep_log: bool = False) -> dict:
             import numpy as np
 
             buf = io.BytesIO()
-            np.savez_compressed(buf, **_plot_arrays(flight))
+            np.savez_compressed(buf, **plot_arrays(flight))
             out["arrays"] = buf.getvalue()
         del flight
     except Exception as exc:  # noqa: BLE001 - a bad flight must not stop the others

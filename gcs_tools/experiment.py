@@ -125,7 +125,7 @@ def flight_specs(controllers: Sequence[str], winds: Sequence[str], seeds: int, *
             for c, sw in variants for w in winds for s in range(seeds)]
 
 
-def _plot_arrays(flight) -> dict[str, np.ndarray]:
+def plot_arrays(flight) -> dict[str, np.ndarray]:
     """The few time series the figures need, from one flight. The swing angles are NaN while
     the rope is slack (payload still on the ground before lift-off: angles undefined)."""
     lg = flight.log
@@ -149,7 +149,7 @@ def fly_one(spec: FlightSpec) -> tuple[dict, dict | None]:
     flight = fly_paper(spec.controller, spec.wind, spec.seed, onset_s=spec.onset_s,
                        swing_control=spec.swing_control, estimator=spec.estimator)
     row = flight_row(spec, flight.metrics, flight.log.error or "")
-    return row, (_plot_arrays(flight) if spec.keep_log else None)
+    return row, (plot_arrays(flight) if spec.keep_log else None)
 
 
 def flight_row(spec: FlightSpec, metrics: dict, error: str) -> dict:
