@@ -841,6 +841,12 @@ def open_client(scheduler: str | None, scheduler_file: Path | None, workers: int
     if scheduler_file:
         return Client(scheduler_file=str(scheduler_file), timeout="30s"), None, \
             f"scheduler file {scheduler_file}"
+    import dask
+
+    # The workers' and scheduler's debugging logs keep the last N events each, and with
+    # in-process workers an event holds the task's arguments (the flight specs): at Dask's
+    # default of 1000 that is ~10 MB that fills up over the first 10,000 flights.
+    dask.config.set({"distributed.admin.low-level-log-length": 50})
     cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=False,
                            dashboard_address=None, silence_logs=logging.ERROR)
     return Client(cluster), cluster, f"local cluster, {workers} worker(s)"
