@@ -9,10 +9,10 @@ A *grid* (controllers x wind levels x gust settings x seeds x parameter sweeps, 
 :func:`load_grid`) expands into flights, one headless in-process flight each
 (:func:`gcs_tools.inprocess.fly_paper`). ``run`` sends the flights that the database does not
 hold yet, a few per task, to a Dask cluster: an embedded ``LocalCluster`` (one single-threaded
-worker per core, each driving its flight process) by default, or any running cluster (``--scheduler`` /
-``--scheduler-file``: ``dask scheduler`` + ``dask worker``, SSH, SLURM, Kubernetes ...). The
-scheduling, the re-run of the tasks of a lost worker and the transport are Dask's; this module
-owns the grid, the flight identity, the store and the report.
+worker per core, each driving its flight process) by default, or any running cluster
+(``--scheduler`` / ``--scheduler-file``: ``dask scheduler`` + ``dask worker``, SSH, SLURM,
+Kubernetes ...). The scheduling, the re-run of the tasks of a lost worker and the transport
+are Dask's; this module owns the grid, the flight identity, the store and the report.
 
 Guarantees (each has an integration test):
 
