@@ -5,8 +5,8 @@ Sections (all by default; or name them):
 ``ceiling``   bare ``fly_paper`` loops, in 1 and in 2 processes at once, no Dask: the most
               flights/minute this machine can fly (the yardstick for the campaign numbers).
 ``campaign``  ``qball-campaign run --grid paper --seeds N`` on its embedded local cluster with
-              ``--workers 1`` and ``2`` (fresh database each): flights/minute steady (from the
-              first finished task to the last) and end to end (command start to finish,
+              ``--workers 1`` and ``2`` (fresh database each): flights/minute steady (from 10 %
+              to 90 % of the flights) and end to end (command start to finish,
               cluster and flight-process start-up included), and the steady figure as a
               fraction of the ceiling (when ``ceiling`` ran first).
 ``paper``     the paper's comparison, 600 flights (100 seeds per cell), local cluster of 2

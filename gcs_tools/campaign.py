@@ -890,7 +890,8 @@ def run_campaign(db: CampaignDB, name: str, grid: Grid, client, *, batch: int = 
                disable=None if progress else True, dynamic_ncols=True)
     tally = {"done": counts["done"], "failed": 0, "new": 0}
     by_worker: dict[str, int] = {}
-    first: list[float] = []  # wall time and flights of the first finished task
+    to_fly = total - counts["done"]
+    marks: dict[str, tuple[float, int]] = {}  # "lo" / "hi": (wall time, flights) at 10 / 90 %
     pending: dict = {}
     source = _batches(db.missing(grid), grid, batch)
     # the task by its importable name: under ``python -m gcs_tools.campaign`` this module is
@@ -928,11 +929,15 @@ def run_campaign(db: CampaignDB, name: str, grid: Grid, client, *, batch: int = 
             by_worker[w] = by_worker.get(w, 0) + 1
             if r["status"] not in FINAL_STATUSES:
                 log.warning("flight %s failed on %s: %s", r["id"], w, r.get("error"))
+        # steady rate: from 10 % to 90 % of the flights to fly (start-up and tail excluded;
+        # the work in flight at the two marks about cancels)
         now = time.monotonic()
-        if not first:
-            first.extend((now, tally["new"]))
-        elif now > first[0]:
-            stats.flights_per_min_steady = 60.0 * (tally["new"] - first[1]) / (now - first[0])
+        for m, frac in (("lo", 0.1), ("hi", 0.9)):
+            if m not in marks and tally["new"] >= frac * to_fly:
+                marks[m] = (now, tally["new"])
+        if "lo" in marks and "hi" in marks and marks["hi"][0] > marks["lo"][0]:
+            (t0, n0), (t1, n1) = marks["lo"], marks["hi"]
+            stats.flights_per_min_steady = 60.0 * (n1 - n0) / (t1 - t0)
         bar.update(n_ok)
         r_ = rate()
         bar.set_postfix_str(f"done {tally['done']} failed {tally['failed']} left "
