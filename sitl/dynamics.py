@@ -23,8 +23,24 @@ integration leaves). A rope at full length whose ends approach each other is sla
 Attitude: quaternion body FLU -> world ENU, I w' = tau - w x I w, with the rotor torques of
 eq. (21). Motors: first-order lag T' = w_m (Mt u - T), u clipped to [0, 1].
 Ground: the plane z = 0 (vehicle reference point and payload), unilateral normal force,
-regularised Coulomb friction, a level-restoring torque while the vehicle rests on it, and
-inelastic touchdown (the downward velocity is removed; nothing goes below z = 0).
+Coulomb friction with stick and slip, a level-restoring torque while the vehicle rests on it,
+and inelastic touchdown (the downward velocity is removed; nothing goes below z = 0).
+
+Friction (see :func:`_friction`). A body in contact whose horizontal velocity is exactly zero
+at the start of a step sticks while the horizontal force on it is at most mu_s N: its
+horizontal acceleration is exactly zero in every RK4 stage, so a resting body does not move at
+all (no creep: a regularised Coulomb law, velocity-proportional below a small speed, lets a
+constant force push a body at force / damping rate forever). Beyond mu_s N it breaks away
+along the force against mu_k N. A sliding body feels mu_k N against its velocity at the start
+of the step, the same direction in all four stages (friction is discontinuous at v = 0, and
+RK4 stages that straddle it chatter or settle on a spurious steady slide); when that velocity
+reverses within a step the body has stopped, and its horizontal velocity is set to exactly
+zero, i.e. it sticks again. Stick is a property of the state (in contact, horizontal velocity
+exactly zero), not a separate flag, so lifting off leaves it by itself. While a stuck body
+hangs on a taut rope, the rope tension is solved with that body's horizontal motion blocked,
+and the rope's length projection and jerk move it only vertically (the ground and friction
+take the horizontal part). Sliding friction is applied after the contact LCP (it does not
+enter the rope tension of that stage).
 """
 from __future__ import annotations
 
@@ -38,7 +54,8 @@ from .layout import (
     P_PAY_POS_N,
     A_ACCEL, A_CONTACT, A_MEAN_WIND, A_NORMAL, A_PCONTACT, A_TAUT, A_TENSION, A_WIND,
     GUST_WIDTH, N_DYN, P_ARM, P_CDA_H, P_CDA_P, P_CDA_V, P_DT, P_FIXED, P_G, P_GROUND,
-    P_GROUND_C, P_GROUND_K, P_IXX, P_IYY, P_IZZ, P_MASS, P_MT, P_MU, P_MY, P_PAYLOAD, P_PMASS,
+    P_GROUND_C, P_GROUND_K, P_IXX, P_IYY, P_IZZ, P_MASS, P_MT, P_MU, P_MU_STATIC, P_MY,
+    P_PAYLOAD, P_PMASS,
     P_RHO, P_ROPE, P_WM, STATUS_BAD_COMMAND, STATUS_NONFINITE, STATUS_OK, T_C, T_CHOL, T_PHI, T_X, W_DIR,
     W_DIR_PERIOD, W_DIR_VAR, W_GUST0, W_N_GUSTS, W_ONSET, W_RAMP, W_SPD_PERIOD, W_SPD_VAR,
     W_SPEED, W_TURB, X_STEP,
@@ -49,7 +66,6 @@ from .turbulence import dryden_advance, gust_1cos
 SCRATCH_ROWS = 7
 GROUND_TOL_M = 1e-9  # a body at z <= this is in contact with the ground
 ROPE_TOL_M = 1e-9  # a rope within this of its length counts as taut
-FRICTION_V_EPS_M_S = 1e-3  # regularisation speed of Coulomb friction (minimum; see rhs)
 
 
 @njit(cache=True)
@@ -187,10 +203,67 @@ def _solve_lcp(A, c, cand, lam):
 
 
 @njit(cache=True)
+def _friction(ahx, ahy, v0x, v0y, n_acc, mu_s, mu_k):
+    """Horizontal acceleration (ahx, ahy) of a body in contact with friction added. ``ahx,
+    ahy``: its horizontal acceleration without friction; ``v0x, v0y``: its horizontal velocity
+    at the start of the step; ``n_acc``: its normal force over its mass, m/s^2.
+
+    Stick (v0 exactly zero, |a| <= mu_s n_acc): exactly zero. Break-away (v0 zero, beyond the
+    static limit): mu_k n_acc against the force. Slip: mu_k n_acc against v0."""
+    if v0x == 0.0 and v0y == 0.0:
+        a2 = ahx * ahx + ahy * ahy
+        lim = mu_s * n_acc
+        if a2 <= lim * lim:
+            return 0.0, 0.0
+        k = mu_k * n_acc / math.sqrt(a2)
+        return ahx - k * ahx, ahy - k * ahy
+    k = mu_k * n_acc / math.sqrt(v0x * v0x + v0y * v0y)
+    return ahx - k * v0x, ahy - k * v0y
+
+
+@njit(cache=True)
+def _contact_lcp(inv_m_p, inv_m_q, nx, ny, nz, apx, apy, apz, aqx, aqy, aqz, dd2, L,
+                 rope_on, cont_p, cont_q, block_p, block_q, lam):
+    """Rope tension and ground normal forces lam = (F, Np, Nq) as a 3x3 LCP (a rope only
+    pulls, the ground only pushes). ``block_p`` / ``block_q``: that body sticks on the ground,
+    its horizontal acceleration is held at zero by friction (only its vertical motion answers
+    the rope)."""
+    hp = 0.0 if block_p else 1.0
+    hq = 0.0 if block_q else 1.0
+    A = np.zeros((3, 3))
+    c = np.zeros(3)
+    cand = np.zeros(3, np.bool_)
+    cand[0] = rope_on
+    cand[1] = cont_p
+    cand[2] = cont_q
+    kp = inv_m_p * nz * nz if block_p else inv_m_p
+    kq = inv_m_q * nz * nz if block_q else inv_m_q
+    A[0, 0] = kp + kq
+    A[0, 1] = -nz * inv_m_p
+    A[0, 2] = nz * inv_m_q
+    A[1, 0] = A[0, 1]
+    A[1, 1] = inv_m_p
+    A[2, 0] = A[0, 2]
+    A[2, 2] = inv_m_q
+    c[0] = -(nx * (hp * apx - hq * aqx) + ny * (hp * apy - hq * aqy) + nz * (apz - aqz)) - dd2 / L
+    c[1] = apz
+    c[2] = aqz
+    _solve_lcp(A, c, cand, lam)
+
+
+@njit(cache=True)
 def rhs(X, P, u, wind, taut, dX, aux, store):
     """Time derivative of the dynamic state X[0:23] into dX. ``taut``: the rope was taut at the
     start of the step. With ``store`` the tension, acceleration, contacts and normal force are
-    written to ``aux``."""
+    written to ``aux``. The state is its own start of step (friction: see :func:`rhs_step`)."""
+    rhs_step(X, X, P, u, wind, taut, dX, aux, store)
+
+
+@njit(cache=True)
+def rhs_step(X, X0, P, u, wind, taut, dX, aux, store):
+    """:func:`rhs` at the RK4 stage state ``X`` of a step that started at ``X0``: whether a
+    body in contact sticks, and the direction of sliding friction, come from its horizontal
+    velocity in ``X0`` (fixed for the whole step; see the module docstring)."""
     M = P[P_MASS]
     m = P[P_PMASS]
     L = P[P_ROPE]
@@ -279,27 +352,28 @@ def rhs(X, P, u, wind, taut, dX, aux, store):
         if F < 0.0:
             F = 0.0
     elif rope_on or cont_p or cont_q:
-        A = np.zeros((3, 3))
-        c = np.zeros(3)
-        cand = np.zeros(3, np.bool_)
-        cand[0] = rope_on
-        cand[1] = cont_p
-        cand[2] = cont_q
-        A[0, 0] = inv_m_p + inv_m_q
-        A[0, 1] = -nz * inv_m_p
-        A[0, 2] = nz * inv_m_q
-        A[1, 0] = A[0, 1]
-        A[1, 1] = inv_m_p
-        A[2, 0] = A[0, 2]
-        A[2, 2] = inv_m_q
-        c[0] = -(nx * (apx - aqx) + ny * (apy - aqy) + nz * (apz - aqz)) - dd2 / L
-        c[1] = apz
-        c[2] = aqz
         lam = np.zeros(3)
-        _solve_lcp(A, c, cand, lam)
+        _contact_lcp(inv_m_p, inv_m_q, nx, ny, nz, apx, apy, apz, aqx, aqy, aqz, dd2, L,
+                     rope_on, cont_p, cont_q, False, False, lam)
         F = lam[0]
         Np = lam[1]
         Nq = lam[2]
+        if rope_on:
+            # a body that sticks does not follow the rope sideways: solve again with its
+            # horizontal motion blocked, if it still sticks under the first solution's load
+            mu_s = P[P_MU_STATIC]
+            blk_q = (Nq > 0.0 and X0[3] == 0.0 and X0[4] == 0.0
+                     and (aqx + F * nx * inv_m_q) ** 2 + (aqy + F * ny * inv_m_q) ** 2
+                     <= (mu_s * Nq * inv_m_q) ** 2)
+            blk_p = (Np > 0.0 and X0[20] == 0.0 and X0[21] == 0.0
+                     and (apx - F * nx * inv_m_p) ** 2 + (apy - F * ny * inv_m_p) ** 2
+                     <= (mu_s * Np * inv_m_p) ** 2)
+            if blk_q or blk_p:
+                _contact_lcp(inv_m_p, inv_m_q, nx, ny, nz, apx, apy, apz, aqx, aqy, aqz, dd2,
+                             L, rope_on, cont_p, cont_q, blk_p, blk_q, lam)
+                F = lam[0]
+                Np = lam[1]
+                Nq = lam[2]
 
     ax = aqx + F * nx * inv_m_q
     ay = aqy + F * ny * inv_m_q
@@ -313,24 +387,11 @@ def rhs(X, P, u, wind, taut, dX, aux, store):
         az = 0.0
     if Np > 0.0:
         a1z = 0.0
-    mu = P[P_MU]
-    # Below the regularisation speed the friction acts as a linear damper of rate
-    # mu (N/mass) / eps; eps is raised so that this rate stays <= 1/dt, where RK4 is stable and
-    # monotone (a stiffer damper makes RK4 chatter or settle on a spurious steady slide).
+    # Coulomb friction, stick or slip (see _friction and the module docstring)
     if Nq > 0.0:
-        vhx = X[3]
-        vhy = X[4]
-        eps = max(FRICTION_V_EPS_M_S, mu * Nq * inv_m_q * P[P_DT])
-        vh = math.sqrt(vhx * vhx + vhy * vhy + eps * eps)
-        ax -= mu * Nq * inv_m_q * vhx / vh
-        ay -= mu * Nq * inv_m_q * vhy / vh
+        ax, ay = _friction(ax, ay, X0[3], X0[4], Nq * inv_m_q, P[P_MU_STATIC], P[P_MU])
     if Np > 0.0:
-        vhx = X[20]
-        vhy = X[21]
-        eps = max(FRICTION_V_EPS_M_S, mu * Np * inv_m_p * P[P_DT])
-        vh = math.sqrt(vhx * vhx + vhy * vhy + eps * eps)
-        a1x -= mu * Np * inv_m_p * vhx / vh
-        a1y -= mu * Np * inv_m_p * vhy / vh
+        a1x, a1y = _friction(a1x, a1y, X0[20], X0[21], Np * inv_m_p, P[P_MU_STATIC], P[P_MU])
 
     # --- attitude: rotor torques (eq. 21), gyroscopic coupling, ground restoring torque ---
     p = X[10]
@@ -421,12 +482,36 @@ def rope_is_taut(X, P):
 
 
 @njit(cache=True)
-def _events(X, P):
-    """End-of-step events: quaternion normalisation, rope length and jerk, ground."""
+def _stop_if_reversed(X, X0, i):
+    """A body sliding on the ground whose horizontal velocity (X[i], X[i + 1]) turned against
+    its velocity at the start of the step has stopped within the step: it sticks (velocity
+    exactly zero). Returns True when the body sticks after the step."""
+    v0x = X0[i]
+    v0y = X0[i + 1]
+    if v0x == 0.0 and v0y == 0.0:
+        return X[i] == 0.0 and X[i + 1] == 0.0
+    if X[i] * v0x + X[i + 1] * v0y <= 0.0:
+        X[i] = 0.0
+        X[i + 1] = 0.0
+        return True
+    return False
+
+
+@njit(cache=True)
+def _events(X, X0, P):
+    """End-of-step events (``X0``: the state at the start of the step): quaternion
+    normalisation, friction stops, rope length and jerk, ground."""
     nq = math.sqrt(X[6] ** 2 + X[7] ** 2 + X[8] ** 2 + X[9] ** 2)
     for i in range(6, 10):
         X[i] /= nq
     fixed = P[P_FIXED] > 0.5
+    stuck_q = False
+    stuck_p = False
+    if P[P_GROUND] > 0.5:
+        if not fixed and X[2] <= GROUND_TOL_M:
+            stuck_q = _stop_if_reversed(X, X0, 3)
+        if P[P_PAYLOAD] > 0.5 and X[19] <= GROUND_TOL_M:
+            stuck_p = _stop_if_reversed(X, X0, 20)
     if P[P_PAYLOAD] > 0.5:
         L = P[P_ROPE]
         dx = X[17] - X[0]
@@ -439,30 +524,39 @@ def _events(X, P):
             nz = dz / dist
             inv_mq = 0.0 if fixed else 1.0 / P[P_MASS]
             inv_mp = 1.0 / P[P_PMASS]
-            wq = inv_mq / (inv_mq + inv_mp)
-            wp = inv_mp / (inv_mq + inv_mp)
+            # a body stuck on the ground moves only vertically (ground and friction take the
+            # horizontal part): its inverse mass along the rope is inv_m nz^2
+            hq = 0.0 if stuck_q else 1.0
+            hp = 0.0 if stuck_p else 1.0
+            kq = inv_mq * nz * nz if stuck_q else inv_mq
+            kp = inv_mp * nz * nz if stuck_p else inv_mp
+            k_sum = kq + kp
+            if k_sum <= 1e-12 * (inv_mq + inv_mp):  # both stuck, rope level: nothing moves
+                k_sum = 0.0
+            wq = inv_mq / k_sum if k_sum > 0.0 else 0.0
+            wp = inv_mp / k_sum if k_sum > 0.0 else 0.0
             delta = dist - L
             # centre-of-mass-preserving projection back onto |d| = L
-            X[0] += wq * delta * nx
-            X[1] += wq * delta * ny
+            X[0] += hq * wq * delta * nx
+            X[1] += hq * wq * delta * ny
             X[2] += wq * delta * nz
-            X[17] -= wp * delta * nx
-            X[18] -= wp * delta * ny
+            X[17] -= hp * wp * delta * nx
+            X[18] -= hp * wp * delta * ny
             X[19] -= wp * delta * nz
             vr = nx * (X[20] - X[3]) + ny * (X[21] - X[4]) + nz * (X[22] - X[5])
-            if vr * P[P_DT] > -ROPE_TOL_M:
+            if vr * P[P_DT] > -ROPE_TOL_M and k_sum > 0.0:
                 # taut (see rope_is_taut): remove the relative velocity along the rope by an
                 # internal impulse (momentum conserved, energy only removed). For vr > 0 this
                 # is the inelastic jerk of a rope coming taut; for a tiny vr < 0 it is the
                 # velocity-level counterpart of the length projection above (otherwise the
                 # integration error left at low tension persists and the tension does work on
                 # it). A rope shortening faster than that is going slack and is left alone.
-                j = vr / (inv_mq + inv_mp)
-                X[3] += inv_mq * j * nx
-                X[4] += inv_mq * j * ny
+                j = vr / k_sum
+                X[3] += hq * inv_mq * j * nx
+                X[4] += hq * inv_mq * j * ny
                 X[5] += inv_mq * j * nz
-                X[20] -= inv_mp * j * nx
-                X[21] -= inv_mp * j * ny
+                X[20] -= hp * inv_mp * j * nx
+                X[21] -= hp * inv_mp * j * ny
                 X[22] -= inv_mp * j * nz
     if P[P_GROUND] > 0.5:
         if X[2] < 0.0 and not fixed:
@@ -538,19 +632,19 @@ def advance(X, P, W, TD, noise, noise_idx, u, n_steps, aux, MB, scratch):
         taut = rope_is_taut(X, P)
         for i in range(N_DYN):
             x_prev[i] = X[i]
-        rhs(X, P, u, wind, taut, k1, aux, False)
+        rhs_step(x_prev, x_prev, P, u, wind, taut, k1, aux, False)
         for i in range(N_DYN):
             xt[i] = X[i] + 0.5 * dt * k1[i]
-        rhs(xt, P, u, wind, taut, k2, aux, False)
+        rhs_step(xt, x_prev, P, u, wind, taut, k2, aux, False)
         for i in range(N_DYN):
             xt[i] = X[i] + 0.5 * dt * k2[i]
-        rhs(xt, P, u, wind, taut, k3, aux, False)
+        rhs_step(xt, x_prev, P, u, wind, taut, k3, aux, False)
         for i in range(N_DYN):
             xt[i] = X[i] + dt * k3[i]
-        rhs(xt, P, u, wind, taut, k4, aux, False)
+        rhs_step(xt, x_prev, P, u, wind, taut, k4, aux, False)
         for i in range(N_DYN):
             X[i] += dt / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
-        _events(X, P)
+        _events(X, x_prev, P)
         finite = True
         for i in range(N_DYN):
             if not math.isfinite(X[i]):

@@ -58,7 +58,7 @@ P_RHO = 11  # air density, kg/m^3
 P_CDA_H = 12  # vehicle drag area, horizontal (body x/y), m^2
 P_CDA_V = 13  # vehicle drag area, vertical (body z), m^2
 P_CDA_P = 14  # payload drag area, m^2
-P_MU = 15  # Coulomb friction coefficient on the ground
+P_MU = 15  # kinetic (sliding) Coulomb friction coefficient on the ground
 P_FIXED = 16  # 1.0: vehicle held fixed (test stand), payload free
 P_PAYLOAD = 17  # 1.0: payload attached
 P_DT = 18  # physics step, s
@@ -69,7 +69,8 @@ P_MOCAP_EVERY = 22  # motion capture samples every this many physics steps
 P_MOCAP_POS_N = 23  # mocap position noise, m (1 sigma)
 P_MOCAP_ATT_N = 24  # mocap attitude noise, rad (1 sigma, per axis)
 P_PAY_POS_N = 25  # payload marker position noise, m
-N_PARAM = 26
+P_MU_STATIC = 26  # static Coulomb friction coefficient on the ground (>= P_MU)
+N_PARAM = 27
 
 # --- noise stream consumed by the physics step (one row per physics step) ------------------
 NZ_TURB = 0  # 5 standard normals for the Dryden filter

@@ -61,7 +61,15 @@ class EnvironmentParams:
     gravity_m_s2: float = _f(9.81, gt=0.0)
     air_density_kg_m3: float = _f(1.225, ge=0.0)
     ground: bool = True
-    ground_friction: float = _f(0.5, ge=0.0, doc="Coulomb friction coefficient")
+    # Coulomb friction of the ground on the vehicle and the payload (dimensionless). A resting
+    # body stays exactly where it is while the horizontal force on it is at most
+    # static * N (N: its normal force; 0.5 holds the 1.8 kg QBall2 against 8.8 N, the drag of
+    # a 13.4 m/s wind); beyond that it slides against kinetic * N. Dry contacts have kinetic
+    # friction below static, typically 0.7-0.9 of it.
+    ground_friction_static: float = _f(0.5, ge=0.0, le=2.0,
+                                       doc="static friction coefficient mu_s")
+    ground_friction_kinetic: float = _f(0.4, ge=0.0, le=2.0,
+                                        doc="kinetic (sliding) friction coefficient mu_k <= mu_s")
     ground_level_stiffness_n_m_rad: float = _f(20.0, ge=0.0)
     ground_level_damping_n_m_s_rad: float = _f(1.5, ge=0.0)
     # magnetic field, world ENU, gauss (default: mid-latitude Europe, inclination ~63 deg)
@@ -239,6 +247,11 @@ def _validate_cross(obj, prefix: str) -> None:
     if isinstance(obj, InitialParams):
         if obj.payload not in ("ground", "hanging"):
             raise ConfigError(f"{prefix}payload must be 'ground' or 'hanging', got {obj.payload!r}")
+    if (isinstance(obj, EnvironmentParams)
+            and obj.ground_friction_kinetic > obj.ground_friction_static):
+        raise ConfigError(
+            f"{prefix}ground_friction_kinetic must be <= ground_friction_static = "
+            f"{obj.ground_friction_static}, got {obj.ground_friction_kinetic!r}")
     if isinstance(obj, WindParams) and len(obj.gusts) > 16:
         raise ConfigError(f"{prefix}gusts: at most 16 gusts, got {len(obj.gusts)}")
 

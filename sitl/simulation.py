@@ -165,7 +165,8 @@ class Simulator:
         P[ly.P_CDA_H] = c.vehicle.drag_area_horizontal_m2
         P[ly.P_CDA_V] = c.vehicle.drag_area_vertical_m2
         P[ly.P_CDA_P] = c.payload.drag_area_m2
-        P[ly.P_MU] = c.environment.ground_friction
+        P[ly.P_MU] = c.environment.ground_friction_kinetic
+        P[ly.P_MU_STATIC] = c.environment.ground_friction_static
         P[ly.P_FIXED] = 1.0 if c.sim.vehicle_fixed else 0.0
         P[ly.P_PAYLOAD] = 1.0 if c.payload.attached else 0.0
         P[ly.P_DT] = c.dt_s
