@@ -525,24 +525,49 @@ def _events(X, X0, P):
             inv_mq = 0.0 if fixed else 1.0 / P[P_MASS]
             inv_mp = 1.0 / P[P_PMASS]
             # a body stuck on the ground moves only vertically (ground and friction take the
-            # horizontal part): its inverse mass along the rope is inv_m nz^2
+            # horizontal part): its inverse mass along the rope is inv_m nz^2, and as its
+            # displacement is not along the rope the projection is repeated (it converges
+            # quadratically) to bring |d| back to L to rounding
             hq = 0.0 if stuck_q else 1.0
             hp = 0.0 if stuck_p else 1.0
-            kq = inv_mq * nz * nz if stuck_q else inv_mq
-            kp = inv_mp * nz * nz if stuck_p else inv_mp
-            k_sum = kq + kp
-            if k_sum <= 1e-12 * (inv_mq + inv_mp):  # both stuck, rope level: nothing moves
-                k_sum = 0.0
-            wq = inv_mq / k_sum if k_sum > 0.0 else 0.0
-            wp = inv_mp / k_sum if k_sum > 0.0 else 0.0
-            delta = dist - L
-            # centre-of-mass-preserving projection back onto |d| = L
-            X[0] += hq * wq * delta * nx
-            X[1] += hq * wq * delta * ny
-            X[2] += wq * delta * nz
-            X[17] -= hp * wp * delta * nx
-            X[18] -= hp * wp * delta * ny
-            X[19] -= wp * delta * nz
+            n_proj = 4 if (stuck_q or stuck_p) else 1
+            k_sum = 0.0
+            for it in range(n_proj):
+                if it > 0:
+                    dx = X[17] - X[0]
+                    dy = X[18] - X[1]
+                    dz = X[19] - X[2]
+                    dist = math.sqrt(dx * dx + dy * dy + dz * dz)
+                    nx = dx / dist
+                    ny = dy / dist
+                    nz = dz / dist
+                kq = inv_mq * nz * nz if stuck_q else inv_mq
+                kp = inv_mp * nz * nz if stuck_p else inv_mp
+                k_sum = kq + kp
+                if k_sum <= 1e-12 * (inv_mq + inv_mp):  # both stuck, rope level: nothing moves
+                    k_sum = 0.0
+                    break
+                wq = inv_mq / k_sum
+                wp = inv_mp / k_sum
+                delta = dist - L
+                # centre-of-mass-preserving projection back onto |d| = L
+                X[0] += hq * wq * delta * nx
+                X[1] += hq * wq * delta * ny
+                X[2] += wq * delta * nz
+                X[17] -= hp * wp * delta * nx
+                X[18] -= hp * wp * delta * ny
+                X[19] -= wp * delta * nz
+            if n_proj > 1 and k_sum > 0.0:  # the rope direction after the last correction
+                dx = X[17] - X[0]
+                dy = X[18] - X[1]
+                dz = X[19] - X[2]
+                dist = math.sqrt(dx * dx + dy * dy + dz * dz)
+                nx = dx / dist
+                ny = dy / dist
+                nz = dz / dist
+                kq = inv_mq * nz * nz if stuck_q else inv_mq
+                kp = inv_mp * nz * nz if stuck_p else inv_mp
+                k_sum = kq + kp
             vr = nx * (X[20] - X[3]) + ny * (X[21] - X[4]) + nz * (X[22] - X[5])
             if vr * P[P_DT] > -ROPE_TOL_M and k_sum > 0.0:
                 # taut (see rope_is_taut): remove the relative velocity along the rope by an
