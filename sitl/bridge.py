@@ -83,7 +83,7 @@ from . import frames
 from . import hilframe
 from . import layout as ly
 from .params import GustParams
-from .truthlog import TruthLogWriter
+from .truthlog import DEFAULT_MAX_MB, TruthLogWriter
 from .simulation import SimulationError, Simulator
 
 # pymavlink's global switch: only mavutil reads it, and this module imports the MAVLink 2
@@ -404,6 +404,7 @@ class BridgeConfig:
     lost_resend_s: float = 0.25  # re-send interval while the link is lost
     origin: frames.GeoOrigin | None = None  # None: DEFAULT_ORIGIN at the configured ground altitude
     truth_log_path: str | None = None  # binary truth log, one row per HIL step (sitl.truthlog)
+    truth_log_max_bytes: int | None = int(DEFAULT_MAX_MB * 1e6)  # it stops there; None: no limit
     stop_at_s: float | None = None  # stop (exit code 0) once sim time reaches this
     signing: SigningConfig | None = None  # MAVLink 2 signing of the sim-control endpoint
 
@@ -530,7 +531,8 @@ class SitlBridge:
         self._sim_peers: dict[tuple[str, int], float] = {}
         self._next_heartbeat = 0.0
         self._steps = 0
-        self._truth_log = TruthLogWriter(cfg.truth_log_path) if cfg.truth_log_path else None
+        self._truth_log = (TruthLogWriter(cfg.truth_log_path, cfg.truth_log_max_bytes)
+                           if cfg.truth_log_path else None)
         self._truth_pending = False  # a truth row of the last step not written yet
         self.latency = LatencyRecord()
         self._lockstep_flag_warned = False

@@ -105,6 +105,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--truth-log", default=None, metavar="FILE",
                    help="write the true state at every HIL step to FILE (read with "
                         "sitl.truthlog.read_truth_log)")
+    p.add_argument("--truth-log-max-mb", type=_positive, default=512.0, metavar="MB",
+                   help="stop writing the truth log when it would pass MB megabytes (10^6 "
+                        "bytes), with a warning; the flight goes on (default 512: 1.7 h of "
+                        "sim time at 250 Hz)")
     p.add_argument("--stop-at", type=_positive, default=None, metavar="S",
                    help="stop (exit code 0) when sim time reaches S seconds")
     p.add_argument("--signing-key", default=None, metavar="FILE",
@@ -209,6 +213,7 @@ def _run(args, holder: dict) -> int:
                                                  else link_timeout_for(args.speed)),
                             origin=origin,
                             truth_log_path=args.truth_log, stop_at_s=args.stop_at,
+                            truth_log_max_bytes=math.ceil(args.truth_log_max_mb * 1e6),
                             signing=signing)
         bcfg.validate(cfg.sim.physics_rate_hz)
         sim = Simulator(cfg)
