@@ -252,6 +252,34 @@ def _contact_lcp(inv_m_p, inv_m_q, nx, ny, nz, apx, apy, apz, aqx, aqy, aqz, dd2
 
 
 @njit(cache=True)
+def _contact_forces(inv_m_p, inv_m_q, nx, ny, nz, apx, apy, apz, aqx, aqy, aqz, dd2, L,
+                    rope_on, cont_p, cont_q, X0, mu_s):
+    """(F, Np, Nq) of :func:`_contact_lcp`; a body that sticks (resting at the start of the
+    step, its load under the first solution within mu_s N) does not follow the rope sideways:
+    then the LCP is solved again with its horizontal motion blocked."""
+    lam = np.zeros(3)
+    _contact_lcp(inv_m_p, inv_m_q, nx, ny, nz, apx, apy, apz, aqx, aqy, aqz, dd2, L,
+                 rope_on, cont_p, cont_q, False, False, lam)
+    F = lam[0]
+    Np = lam[1]
+    Nq = lam[2]
+    if rope_on:
+        blk_q = (Nq > 0.0 and X0[3] == 0.0 and X0[4] == 0.0
+                 and (aqx + F * nx * inv_m_q) ** 2 + (aqy + F * ny * inv_m_q) ** 2
+                 <= (mu_s * Nq * inv_m_q) ** 2)
+        blk_p = (Np > 0.0 and X0[20] == 0.0 and X0[21] == 0.0
+                 and (apx - F * nx * inv_m_p) ** 2 + (apy - F * ny * inv_m_p) ** 2
+                 <= (mu_s * Np * inv_m_p) ** 2)
+        if blk_q or blk_p:
+            _contact_lcp(inv_m_p, inv_m_q, nx, ny, nz, apx, apy, apz, aqx, aqy, aqz, dd2, L,
+                         rope_on, cont_p, cont_q, blk_p, blk_q, lam)
+            F = lam[0]
+            Np = lam[1]
+            Nq = lam[2]
+    return F, Np, Nq
+
+
+@njit(cache=True)
 def rhs(X, P, u, wind, taut, dX, aux, store):
     """Time derivative of the dynamic state X[0:23] into dX. ``taut``: the rope was taut at the
     start of the step. With ``store`` the tension, acceleration, contacts and normal force are
@@ -352,28 +380,8 @@ def rhs_step(X, X0, P, u, wind, taut, dX, aux, store):
         if F < 0.0:
             F = 0.0
     elif rope_on or cont_p or cont_q:
-        lam = np.zeros(3)
-        _contact_lcp(inv_m_p, inv_m_q, nx, ny, nz, apx, apy, apz, aqx, aqy, aqz, dd2, L,
-                     rope_on, cont_p, cont_q, False, False, lam)
-        F = lam[0]
-        Np = lam[1]
-        Nq = lam[2]
-        if rope_on:
-            # a body that sticks does not follow the rope sideways: solve again with its
-            # horizontal motion blocked, if it still sticks under the first solution's load
-            mu_s = P[P_MU_STATIC]
-            blk_q = (Nq > 0.0 and X0[3] == 0.0 and X0[4] == 0.0
-                     and (aqx + F * nx * inv_m_q) ** 2 + (aqy + F * ny * inv_m_q) ** 2
-                     <= (mu_s * Nq * inv_m_q) ** 2)
-            blk_p = (Np > 0.0 and X0[20] == 0.0 and X0[21] == 0.0
-                     and (apx - F * nx * inv_m_p) ** 2 + (apy - F * ny * inv_m_p) ** 2
-                     <= (mu_s * Np * inv_m_p) ** 2)
-            if blk_q or blk_p:
-                _contact_lcp(inv_m_p, inv_m_q, nx, ny, nz, apx, apy, apz, aqx, aqy, aqz, dd2,
-                             L, rope_on, cont_p, cont_q, blk_p, blk_q, lam)
-                F = lam[0]
-                Np = lam[1]
-                Nq = lam[2]
+        F, Np, Nq = _contact_forces(inv_m_p, inv_m_q, nx, ny, nz, apx, apy, apz, aqx, aqy, aqz,
+                                    dd2, L, rope_on, cont_p, cont_q, X0, P[P_MU_STATIC])
 
     ax = aqx + F * nx * inv_m_q
     ay = aqy + F * ny * inv_m_q
@@ -498,6 +506,51 @@ def _stop_if_reversed(X, X0, i):
 
 
 @njit(cache=True)
+def _rope_events_stuck(X, P, inv_mq, inv_mp, stuck_q, stuck_p, dist, nx, ny, nz):
+    """The rope length projection and jerk of :func:`_events` when a body is stuck on the
+    ground: it moves only vertically (ground and friction take the horizontal part), so its
+    inverse mass along the rope is inv_m nz^2; as its displacement is not along the rope the
+    projection is repeated (it converges quadratically) to bring |d| back to L to rounding."""
+    L = P[P_ROPE]
+    hq = 0.0 if stuck_q else 1.0
+    hp = 0.0 if stuck_p else 1.0
+    for it in range(5):
+        if it > 0:
+            dx = X[17] - X[0]
+            dy = X[18] - X[1]
+            dz = X[19] - X[2]
+            dist = math.sqrt(dx * dx + dy * dy + dz * dz)
+            nx = dx / dist
+            ny = dy / dist
+            nz = dz / dist
+        kq = inv_mq * nz * nz if stuck_q else inv_mq
+        kp = inv_mp * nz * nz if stuck_p else inv_mp
+        k_sum = kq + kp
+        if k_sum <= 1e-12 * (inv_mq + inv_mp):  # both stuck, rope level: nothing moves
+            return
+        if it == 4:  # the last pass only measures the direction for the jerk
+            break
+        wq = inv_mq / k_sum
+        wp = inv_mp / k_sum
+        delta = dist - L
+        X[0] += hq * wq * delta * nx
+        X[1] += hq * wq * delta * ny
+        X[2] += wq * delta * nz
+        X[17] -= hp * wp * delta * nx
+        X[18] -= hp * wp * delta * ny
+        X[19] -= wp * delta * nz
+    vr = nx * (X[20] - X[3]) + ny * (X[21] - X[4]) + nz * (X[22] - X[5])
+    if vr * P[P_DT] > -ROPE_TOL_M:
+        j = vr / k_sum
+        X[3] += hq * inv_mq * j * nx
+        X[4] += hq * inv_mq * j * ny
+        X[5] += inv_mq * j * nz
+        X[20] -= hp * inv_mp * j * nx
+        X[21] -= hp * inv_mp * j * ny
+        X[22] -= inv_mp * j * nz
+
+
+@njit(cache=True)
 def _events(X, X0, P):
     """End-of-step events (``X0``: the state at the start of the step): quaternion
     normalisation, friction stops, rope length and jerk, ground."""
@@ -524,65 +577,35 @@ def _events(X, X0, P):
             nz = dz / dist
             inv_mq = 0.0 if fixed else 1.0 / P[P_MASS]
             inv_mp = 1.0 / P[P_PMASS]
-            # a body stuck on the ground moves only vertically (ground and friction take the
-            # horizontal part): its inverse mass along the rope is inv_m nz^2, and as its
-            # displacement is not along the rope the projection is repeated (it converges
-            # quadratically) to bring |d| back to L to rounding
-            hq = 0.0 if stuck_q else 1.0
-            hp = 0.0 if stuck_p else 1.0
-            n_proj = 4 if (stuck_q or stuck_p) else 1
-            k_sum = 0.0
-            for it in range(n_proj):
-                if it > 0:
-                    dx = X[17] - X[0]
-                    dy = X[18] - X[1]
-                    dz = X[19] - X[2]
-                    dist = math.sqrt(dx * dx + dy * dy + dz * dz)
-                    nx = dx / dist
-                    ny = dy / dist
-                    nz = dz / dist
-                kq = inv_mq * nz * nz if stuck_q else inv_mq
-                kp = inv_mp * nz * nz if stuck_p else inv_mp
-                k_sum = kq + kp
-                if k_sum <= 1e-12 * (inv_mq + inv_mp):  # both stuck, rope level: nothing moves
-                    k_sum = 0.0
-                    break
-                wq = inv_mq / k_sum
-                wp = inv_mp / k_sum
+            if stuck_q or stuck_p:
+                _rope_events_stuck(X, P, inv_mq, inv_mp, stuck_q, stuck_p, dist, nx, ny, nz)
+            else:
+                wq = inv_mq / (inv_mq + inv_mp)
+                wp = inv_mp / (inv_mq + inv_mp)
                 delta = dist - L
                 # centre-of-mass-preserving projection back onto |d| = L
-                X[0] += hq * wq * delta * nx
-                X[1] += hq * wq * delta * ny
+                X[0] += wq * delta * nx
+                X[1] += wq * delta * ny
                 X[2] += wq * delta * nz
-                X[17] -= hp * wp * delta * nx
-                X[18] -= hp * wp * delta * ny
+                X[17] -= wp * delta * nx
+                X[18] -= wp * delta * ny
                 X[19] -= wp * delta * nz
-            if n_proj > 1 and k_sum > 0.0:  # the rope direction after the last correction
-                dx = X[17] - X[0]
-                dy = X[18] - X[1]
-                dz = X[19] - X[2]
-                dist = math.sqrt(dx * dx + dy * dy + dz * dz)
-                nx = dx / dist
-                ny = dy / dist
-                nz = dz / dist
-                kq = inv_mq * nz * nz if stuck_q else inv_mq
-                kp = inv_mp * nz * nz if stuck_p else inv_mp
-                k_sum = kq + kp
-            vr = nx * (X[20] - X[3]) + ny * (X[21] - X[4]) + nz * (X[22] - X[5])
-            if vr * P[P_DT] > -ROPE_TOL_M and k_sum > 0.0:
-                # taut (see rope_is_taut): remove the relative velocity along the rope by an
-                # internal impulse (momentum conserved, energy only removed). For vr > 0 this
-                # is the inelastic jerk of a rope coming taut; for a tiny vr < 0 it is the
-                # velocity-level counterpart of the length projection above (otherwise the
-                # integration error left at low tension persists and the tension does work on
-                # it). A rope shortening faster than that is going slack and is left alone.
-                j = vr / k_sum
-                X[3] += hq * inv_mq * j * nx
-                X[4] += hq * inv_mq * j * ny
-                X[5] += inv_mq * j * nz
-                X[20] -= hp * inv_mp * j * nx
-                X[21] -= hp * inv_mp * j * ny
-                X[22] -= inv_mp * j * nz
+                vr = nx * (X[20] - X[3]) + ny * (X[21] - X[4]) + nz * (X[22] - X[5])
+                if vr * P[P_DT] > -ROPE_TOL_M:
+                    # taut (see rope_is_taut): remove the relative velocity along the rope by
+                    # an internal impulse (momentum conserved, energy only removed). For
+                    # vr > 0 this is the inelastic jerk of a rope coming taut; for a tiny
+                    # vr < 0 it is the velocity-level counterpart of the length projection
+                    # above (otherwise the integration error left at low tension persists and
+                    # the tension does work on it). A rope shortening faster than that is
+                    # going slack and is left alone.
+                    j = vr / (inv_mq + inv_mp)
+                    X[3] += inv_mq * j * nx
+                    X[4] += inv_mq * j * ny
+                    X[5] += inv_mq * j * nz
+                    X[20] -= inv_mp * j * nx
+                    X[21] -= inv_mp * j * ny
+                    X[22] -= inv_mp * j * nz
     if P[P_GROUND] > 0.5:
         if X[2] < 0.0 and not fixed:
             X[2] = 0.0

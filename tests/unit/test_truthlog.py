@@ -82,3 +82,28 @@ def test_a_limit_below_one_row_keeps_a_readable_empty_log(tmp_path):
     assert read_truth_log(path).state.shape == (0, ly.N_STATE)
     with pytest.raises(ValueError, match="must be > 0 bytes"):
         TruthLogWriter(tmp_path / "other.bin", max_bytes=0)
+
+
+def test_a_report_reads_a_log_that_stopped_at_its_limit(tmp_path, monkeypatch):
+    """Given the synthetic flight of test_report (truth every 4 ms to sim t = 40 s, the true
+    vehicle a known offset from the reference) written by a writer limited to 5000 rows (sim
+    t <= 20 s),
+    when the flight report is built,
+    then the truth errors are those of the rows written: 3126 samples in flight time 5-35 s
+    (sim 7.5-20.0 s), each the known offset."""
+    import functools
+
+    import test_report as tr
+    from gcs_tools.report import build_report, load_flight
+
+    monkeypatch.setattr(tr, "TruthLogWriter", functools.partial(
+        TruthLogWriter, max_bytes=HEADER_BYTES + 5000 * ROW_BYTES))
+    tr.write_tlog(tmp_path / "flight.tlog")
+    tr.write_truth(tmp_path / "truth.bin")
+    rep = build_report(load_flight(tmp_path / "flight.tlog", tmp_path / "truth.bin"),
+                       [(5.0, 35.0)])
+    truth = rep["sources"]["truth"]
+    assert truth["n_samples_5_35"] == 3126
+    for i, ax in enumerate("xyz"):
+        assert truth[f"mean_abs_err_{ax}_5_35_m"] == pytest.approx(abs(tr.TRUTH_OFFSET_M[i]),
+                                                                   abs=2e-6)
