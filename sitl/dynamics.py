@@ -217,66 +217,57 @@ def _friction(ahx, ahy, v0x, v0y, n_acc, mu_s, mu_k):
             return 0.0, 0.0
         k = mu_k * n_acc / math.sqrt(a2)
         return ahx - k * ahx, ahy - k * ahy
-    k = mu_k * n_acc / math.sqrt(v0x * v0x + v0y * v0y)
-    return ahx - k * v0x, ahy - k * v0y
+    v0 = math.hypot(v0x, v0y)  # (no underflow: the direction of a tiny velocity is exact)
+    f = mu_k * n_acc
+    return ahx - f * (v0x / v0), ahy - f * (v0y / v0)
 
 
 @njit(cache=True)
-def _contact_lcp(inv_m_p, inv_m_q, nx, ny, nz, apx, apy, apz, aqx, aqy, aqz, dd2, L,
-                 rope_on, cont_p, cont_q, block_p, block_q, lam):
-    """Rope tension and ground normal forces lam = (F, Np, Nq) as a 3x3 LCP (a rope only
-    pulls, the ground only pushes). ``block_p`` / ``block_q``: that body sticks on the ground,
-    its horizontal acceleration is held at zero by friction (only its vertical motion answers
-    the rope)."""
-    hp = 0.0 if block_p else 1.0
-    hq = 0.0 if block_q else 1.0
+def _contact_forces(inv_m_p, inv_m_q, nx, ny, nz, apx, apy, apz, aqx, aqy, aqz, dd2, L,
+                    rope_on, cont_p, cont_q, v0q_rest, v0p_rest, mu_s):
+    """Rope tension and ground normal forces (F, Np, Nq) as a 3x3 LCP (a rope only pulls, the
+    ground only pushes). A body that sticks (``v0*_rest``: at rest at the start of the step,
+    and its load under the first solution within mu_s N) does not follow the rope sideways:
+    then the LCP is solved again with its horizontal acceleration held at zero by friction
+    (only its vertical motion answers the rope)."""
     A = np.zeros((3, 3))
     c = np.zeros(3)
     cand = np.zeros(3, np.bool_)
+    lam = np.zeros(3)
     cand[0] = rope_on
     cand[1] = cont_p
     cand[2] = cont_q
-    kp = inv_m_p * nz * nz if block_p else inv_m_p
-    kq = inv_m_q * nz * nz if block_q else inv_m_q
-    A[0, 0] = kp + kq
     A[0, 1] = -nz * inv_m_p
     A[0, 2] = nz * inv_m_q
     A[1, 0] = A[0, 1]
     A[1, 1] = inv_m_p
     A[2, 0] = A[0, 2]
     A[2, 2] = inv_m_q
-    c[0] = -(nx * (hp * apx - hq * aqx) + ny * (hp * apy - hq * aqy) + nz * (apz - aqz)) - dd2 / L
     c[1] = apz
     c[2] = aqz
-    _solve_lcp(A, c, cand, lam)
-
-
-@njit(cache=True)
-def _contact_forces(inv_m_p, inv_m_q, nx, ny, nz, apx, apy, apz, aqx, aqy, aqz, dd2, L,
-                    rope_on, cont_p, cont_q, X0, mu_s):
-    """(F, Np, Nq) of :func:`_contact_lcp`; a body that sticks (resting at the start of the
-    step, its load under the first solution within mu_s N) does not follow the rope sideways:
-    then the LCP is solved again with its horizontal motion blocked."""
-    lam = np.zeros(3)
-    _contact_lcp(inv_m_p, inv_m_q, nx, ny, nz, apx, apy, apz, aqx, aqy, aqz, dd2, L,
-                 rope_on, cont_p, cont_q, False, False, lam)
-    F = lam[0]
-    Np = lam[1]
-    Nq = lam[2]
-    if rope_on:
-        blk_q = (Nq > 0.0 and X0[3] == 0.0 and X0[4] == 0.0
+    blk_p = False
+    blk_q = False
+    for attempt in range(2):
+        kp = inv_m_p * nz * nz if blk_p else inv_m_p
+        kq = inv_m_q * nz * nz if blk_q else inv_m_q
+        hp = 0.0 if blk_p else 1.0
+        hq = 0.0 if blk_q else 1.0
+        A[0, 0] = kp + kq
+        c[0] = (-(nx * (hp * apx - hq * aqx) + ny * (hp * apy - hq * aqy) + nz * (apz - aqz))
+                - dd2 / L)
+        _solve_lcp(A, c, cand, lam)
+        if attempt == 1 or not rope_on:
+            break
+        F = lam[0]
+        blk_q = (lam[2] > 0.0 and v0q_rest
                  and (aqx + F * nx * inv_m_q) ** 2 + (aqy + F * ny * inv_m_q) ** 2
-                 <= (mu_s * Nq * inv_m_q) ** 2)
-        blk_p = (Np > 0.0 and X0[20] == 0.0 and X0[21] == 0.0
+                 <= (mu_s * lam[2] * inv_m_q) ** 2)
+        blk_p = (lam[1] > 0.0 and v0p_rest
                  and (apx - F * nx * inv_m_p) ** 2 + (apy - F * ny * inv_m_p) ** 2
-                 <= (mu_s * Np * inv_m_p) ** 2)
-        if blk_q or blk_p:
-            _contact_lcp(inv_m_p, inv_m_q, nx, ny, nz, apx, apy, apz, aqx, aqy, aqz, dd2, L,
-                         rope_on, cont_p, cont_q, blk_p, blk_q, lam)
-            F = lam[0]
-            Np = lam[1]
-            Nq = lam[2]
-    return F, Np, Nq
+                 <= (mu_s * lam[1] * inv_m_p) ** 2)
+        if not (blk_q or blk_p):
+            break
+    return lam[0], lam[1], lam[2]
 
 
 @njit(cache=True)
@@ -284,14 +275,16 @@ def rhs(X, P, u, wind, taut, dX, aux, store):
     """Time derivative of the dynamic state X[0:23] into dX. ``taut``: the rope was taut at the
     start of the step. With ``store`` the tension, acceleration, contacts and normal force are
     written to ``aux``. The state is its own start of step (friction: see :func:`rhs_step`)."""
-    rhs_step(X, X, P, u, wind, taut, dX, aux, store)
+    rhs_step(X, P, u, wind, taut, dX, aux, store, X[3], X[4], X[20], X[21])
 
 
 @njit(cache=True)
-def rhs_step(X, X0, P, u, wind, taut, dX, aux, store):
-    """:func:`rhs` at the RK4 stage state ``X`` of a step that started at ``X0``: whether a
-    body in contact sticks, and the direction of sliding friction, come from its horizontal
-    velocity in ``X0`` (fixed for the whole step; see the module docstring)."""
+def rhs_step(X, P, u, wind, taut, dX, aux, store, v0qx, v0qy, v0px, v0py):
+    """:func:`rhs` at the RK4 stage state ``X`` of a step that started with the horizontal
+    velocities (v0qx, v0qy) of the vehicle and (v0px, v0py) of the payload: whether a body in
+    contact sticks, and the direction of sliding friction, come from them (fixed for the whole
+    step; see the module docstring). They are scalars, not the start state: an extra array
+    argument costs reference counting in every call, 5-9 % of the whole step)."""
     M = P[P_MASS]
     m = P[P_PMASS]
     L = P[P_ROPE]
@@ -381,7 +374,9 @@ def rhs_step(X, X0, P, u, wind, taut, dX, aux, store):
             F = 0.0
     elif rope_on or cont_p or cont_q:
         F, Np, Nq = _contact_forces(inv_m_p, inv_m_q, nx, ny, nz, apx, apy, apz, aqx, aqy, aqz,
-                                    dd2, L, rope_on, cont_p, cont_q, X0, P[P_MU_STATIC])
+                                    dd2, L, rope_on, cont_p, cont_q,
+                                    v0qx == 0.0 and v0qy == 0.0, v0px == 0.0 and v0py == 0.0,
+                                    P[P_MU_STATIC])
 
     ax = aqx + F * nx * inv_m_q
     ay = aqy + F * ny * inv_m_q
@@ -397,9 +392,9 @@ def rhs_step(X, X0, P, u, wind, taut, dX, aux, store):
         a1z = 0.0
     # Coulomb friction, stick or slip (see _friction and the module docstring)
     if Nq > 0.0:
-        ax, ay = _friction(ax, ay, X0[3], X0[4], Nq * inv_m_q, P[P_MU_STATIC], P[P_MU])
+        ax, ay = _friction(ax, ay, v0qx, v0qy, Nq * inv_m_q, P[P_MU_STATIC], P[P_MU])
     if Np > 0.0:
-        a1x, a1y = _friction(a1x, a1y, X0[20], X0[21], Np * inv_m_p, P[P_MU_STATIC], P[P_MU])
+        a1x, a1y = _friction(a1x, a1y, v0px, v0py, Np * inv_m_p, P[P_MU_STATIC], P[P_MU])
 
     # --- attitude: rotor torques (eq. 21), gyroscopic coupling, ground restoring torque ---
     p = X[10]
@@ -490,12 +485,10 @@ def rope_is_taut(X, P):
 
 
 @njit(cache=True)
-def _stop_if_reversed(X, X0, i):
+def _stop_if_reversed(X, i, v0x, v0y):
     """A body sliding on the ground whose horizontal velocity (X[i], X[i + 1]) turned against
-    its velocity at the start of the step has stopped within the step: it sticks (velocity
-    exactly zero). Returns True when the body sticks after the step."""
-    v0x = X0[i]
-    v0y = X0[i + 1]
+    its velocity at the start of the step (v0x, v0y) has stopped within the step: it sticks
+    (velocity exactly zero). Returns True when the body sticks after the step."""
     if v0x == 0.0 and v0y == 0.0:
         return X[i] == 0.0 and X[i + 1] == 0.0
     if X[i] * v0x + X[i + 1] * v0y <= 0.0:
@@ -551,9 +544,10 @@ def _rope_events_stuck(X, P, inv_mq, inv_mp, stuck_q, stuck_p, dist, nx, ny, nz)
 
 
 @njit(cache=True)
-def _events(X, X0, P):
-    """End-of-step events (``X0``: the state at the start of the step): quaternion
-    normalisation, friction stops, rope length and jerk, ground."""
+def _events(X, P, v0qx, v0qy, v0px, v0py):
+    """End-of-step events (v0..: the horizontal velocities at the start of the step, as in
+    :func:`rhs_step`): quaternion normalisation, friction stops, rope length and jerk,
+    ground."""
     nq = math.sqrt(X[6] ** 2 + X[7] ** 2 + X[8] ** 2 + X[9] ** 2)
     for i in range(6, 10):
         X[i] /= nq
@@ -562,9 +556,9 @@ def _events(X, X0, P):
     stuck_p = False
     if P[P_GROUND] > 0.5:
         if not fixed and X[2] <= GROUND_TOL_M:
-            stuck_q = _stop_if_reversed(X, X0, 3)
+            stuck_q = _stop_if_reversed(X, 3, v0qx, v0qy)
         if P[P_PAYLOAD] > 0.5 and X[19] <= GROUND_TOL_M:
-            stuck_p = _stop_if_reversed(X, X0, 20)
+            stuck_p = _stop_if_reversed(X, 20, v0px, v0py)
     if P[P_PAYLOAD] > 0.5:
         L = P[P_ROPE]
         dx = X[17] - X[0]
@@ -680,19 +674,23 @@ def advance(X, P, W, TD, noise, noise_idx, u, n_steps, aux, MB, scratch):
         taut = rope_is_taut(X, P)
         for i in range(N_DYN):
             x_prev[i] = X[i]
-        rhs_step(x_prev, x_prev, P, u, wind, taut, k1, aux, False)
+        v0qx = X[3]
+        v0qy = X[4]
+        v0px = X[20]
+        v0py = X[21]
+        rhs_step(X, P, u, wind, taut, k1, aux, False, v0qx, v0qy, v0px, v0py)
         for i in range(N_DYN):
             xt[i] = X[i] + 0.5 * dt * k1[i]
-        rhs_step(xt, x_prev, P, u, wind, taut, k2, aux, False)
+        rhs_step(xt, P, u, wind, taut, k2, aux, False, v0qx, v0qy, v0px, v0py)
         for i in range(N_DYN):
             xt[i] = X[i] + 0.5 * dt * k2[i]
-        rhs_step(xt, x_prev, P, u, wind, taut, k3, aux, False)
+        rhs_step(xt, P, u, wind, taut, k3, aux, False, v0qx, v0qy, v0px, v0py)
         for i in range(N_DYN):
             xt[i] = X[i] + dt * k3[i]
-        rhs_step(xt, x_prev, P, u, wind, taut, k4, aux, False)
+        rhs_step(xt, P, u, wind, taut, k4, aux, False, v0qx, v0qy, v0px, v0py)
         for i in range(N_DYN):
             X[i] += dt / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
-        _events(X, x_prev, P)
+        _events(X, P, v0qx, v0qy, v0px, v0py)
         finite = True
         for i in range(N_DYN):
             if not math.isfinite(X[i]):
