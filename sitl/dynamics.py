@@ -706,7 +706,7 @@ def advance(X, P, W, TD, noise, noise_idx, u, n_steps, aux, MB, scratch):
     for i in range(3):
         aux[A_WIND + i] = wind[i]
         aux[A_MEAN_WIND + i] = mean[i]
-    rhs(X, P, u, wind, rope_is_taut(X, P), k1, aux, True)
+    rhs_step(X, P, u, wind, rope_is_taut(X, P), k1, aux, True, X[3], X[4], X[20], X[21])
     return noise_idx, STATUS_OK
 
 
