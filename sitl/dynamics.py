@@ -283,8 +283,8 @@ def rhs_step(X, P, u, wind, taut, dX, aux, store, v0qx, v0qy, v0px, v0py):
     """:func:`rhs` at the RK4 stage state ``X`` of a step that started with the horizontal
     velocities (v0qx, v0qy) of the vehicle and (v0px, v0py) of the payload: whether a body in
     contact sticks, and the direction of sliding friction, come from them (fixed for the whole
-    step; see the module docstring). They are scalars, not the start state: an extra array
-    argument costs reference counting in every call, 5-9 % of the whole step)."""
+    step; see the module docstring). They are scalars, not the start state, because an extra
+    array argument costs reference counting in every call: 5-9 % of the whole step."""
     M = P[P_MASS]
     m = P[P_PMASS]
     L = P[P_ROPE]
