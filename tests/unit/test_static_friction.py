@@ -173,6 +173,31 @@ def test_payload_below_and_above_its_static_limit(make_sim):
     assert x[0] == pytest.approx(0.5 * a0 * t[0] ** 2, rel=1e-3)
 
 
+def test_payload_on_a_taut_rope_holds_below_its_limit(make_sim):
+    """Given the vehicle held on the test stand 0.3 m east of the payload and high enough that
+    the rope (0.4 m) is exactly taut at 41 deg from the vertical, the payload resting on the
+    ground, and a steady wind blowing it away from the vehicle (west) with 0.9 mu_s m g,
+    when 10 s pass,
+    then static friction holds it exactly where it is (< 1e-9 m, velocity exactly zero), the
+    rope keeps its length to 1e-12 m and carries no tension (friction, not the rope, holds
+    the payload against the wind)."""
+    z_q = math.sqrt(0.4 ** 2 - 0.3 ** 2)
+    wind = wind_for_drag(0.9 * MU_S * M_P_KG * G, CDA_P_M2)
+    sim = make_sim(wind=steady_wind(wind, 180.0), sim={"vehicle_fixed": True},
+                   initial={"position_enu_m": [0.3, 0.0, z_q]})
+    sim.set_state(payload_pos_enu_m=[0.0, 0.0, 0.0])
+    assert sim.truth().rope_taut
+    p0 = sim.X[ly.X_PPOS:ly.X_PPOS + 3].copy()
+    for _ in range(100):
+        sim.step(np.zeros(4), 100)
+        assert np.max(np.abs(sim.X[ly.X_PPOS:ly.X_PPOS + 3] - p0)) < STILL_M
+        assert np.all(sim.X[ly.X_PVEL:ly.X_PVEL + 3] == 0.0)
+        rope = np.linalg.norm(sim.X[ly.X_PPOS:ly.X_PPOS + 3] - sim.X[ly.X_POS:ly.X_POS + 3])
+        assert abs(rope - 0.4) < 1e-12
+        assert sim.aux[ly.A_TENSION] == 0.0
+    assert sim.truth().payload_on_ground
+
+
 def test_sliding_vehicle_stops_where_kinetic_friction_says_and_then_sticks(make_sim):
     """Given the vehicle (payload detached, no air) on the ground moving at 1 m/s toward
     30 deg with the motors off,
