@@ -37,9 +37,9 @@ RK4 stages that straddle it chatter or settle on a spurious steady slide); when 
 reverses within a step the body has stopped, and its horizontal velocity is set to exactly
 zero, i.e. it sticks again. Stick is a property of the state (in contact, horizontal velocity
 exactly zero), not a separate flag, so lifting off leaves it by itself. While a stuck body
-hangs on a taut rope, the rope tension is solved with that body's horizontal motion blocked
-(the ground carries what it can, the rope the rest), and the rope's length projection and jerk
-move it only vertically (the ground and friction take the horizontal part). Sliding friction is applied after the contact LCP (it does not
+hangs on a taut rope, the rope tension is solved with that body's horizontal motion blocked,
+and the rope's length projection and jerk move it only vertically (the ground and friction
+take the horizontal part). Sliding friction is applied after the contact LCP (it does not
 enter the rope tension of that stage).
 """
 from __future__ import annotations
@@ -125,18 +125,12 @@ def wind_at(t_s, W, TD, noise_row, out_wind, out_mean, turb):
 
 
 @njit(cache=True)
-def _solve_lcp(A, c, cand, lam, rope_last=False):
+def _solve_lcp(A, c, cand, lam):
     """Solve the linear complementarity problem w = A lam + c >= 0, lam >= 0, lam.w = 0 over
     the candidate constraints ``cand`` (bool[3]) by enumeration of the active sets (at most 8).
-    A is 3x3 symmetric positive semi-definite. Writes ``lam``; returns True on success.
-
-    Where A is singular the solution can be ambiguous: the first valid active set in the
-    enumeration wins. ``rope_last`` tries the sets without the rope (constraint 0) first, so
-    that the ground carries what it can and the rope only the rest (a body stuck on the
-    ground has only its vertical motion left, on which rope and ground act alike)."""
+    A is 3x3 symmetric positive semi-definite. Writes ``lam``; returns True on success."""
     best_set = -1
-    for k_mask in range(8):
-        mask = ((k_mask << 1) & 7) | (k_mask >> 2) if rope_last else k_mask
+    for mask in range(8):
         ok = True
         for i in range(3):
             if (mask >> i) & 1 and not cand[i]:
@@ -235,8 +229,7 @@ def _contact_forces(inv_m_p, inv_m_q, nx, ny, nz, apx, apy, apz, aqx, aqy, aqz, 
     ground only pushes). A body that sticks (``v0*_rest``: at rest at the start of the step,
     and its load under the first solution within mu_s N) does not follow the rope sideways:
     then the LCP is solved again with its horizontal acceleration held at zero by friction
-    (only its vertical motion answers the rope, and as the ground acts on the same motion the
-    solution is ambiguous: the ground carries what it can, see ``rope_last``)."""
+    (only its vertical motion answers the rope)."""
     A = np.zeros((3, 3))
     c = np.zeros(3)
     cand = np.zeros(3, np.bool_)
@@ -262,7 +255,7 @@ def _contact_forces(inv_m_p, inv_m_q, nx, ny, nz, apx, apy, apz, aqx, aqy, aqz, 
         A[0, 0] = kp + kq
         c[0] = (-(nx * (hp * apx - hq * aqx) + ny * (hp * apy - hq * aqy) + nz * (apz - aqz))
                 - dd2 / L)
-        _solve_lcp(A, c, cand, lam, attempt == 1)
+        _solve_lcp(A, c, cand, lam)
         if attempt == 1 or not rope_on:
             break
         F = lam[0]
@@ -272,7 +265,11 @@ def _contact_forces(inv_m_p, inv_m_q, nx, ny, nz, apx, apy, apz, aqx, aqy, aqz, 
         blk_p = (lam[1] > 0.0 and v0p_rest
                  and (apx - F * nx * inv_m_p) ** 2 + (apy - F * ny * inv_m_p) ** 2
                  <= (mu_s * lam[1] * inv_m_p) ** 2)
-        if not (blk_q or blk_p):
+        # Blocked, a body has only its vertical motion left, on which the rope and the ground
+        # act alike: if the other end cannot move either (test stand, or stuck too) the split
+        # between rope and ground is undetermined, and the first solution (the rope anchored,
+        # friction only for what the two leave) is kept.
+        if not (blk_q or blk_p) or (blk_q and blk_p) or (blk_p and inv_m_q == 0.0):
             break
     return lam[0], lam[1], lam[2]
 

@@ -173,18 +173,20 @@ def test_payload_below_and_above_its_static_limit(make_sim):
     assert x[0] == pytest.approx(0.5 * a0 * t[0] ** 2, rel=1e-3)
 
 
-def test_payload_on_a_taut_rope_holds_below_its_limit(make_sim):
+@pytest.mark.parametrize("drag_over_limit", [0.9, 2.0])
+def test_payload_on_a_taut_rope_to_the_test_stand_stays_put(make_sim, drag_over_limit):
     """Given the vehicle held on the test stand 0.3 m east of the payload and high enough that
-    the rope (0.4 m) is exactly taut at 41 deg from the vertical, the payload resting on the
-    ground, and a steady wind blowing it away from the vehicle (west) with 0.9 mu_s m g,
+    the rope (0.4 m) is exactly taut at theta = 48.6 deg from the vertical, the payload resting
+    on the ground, and a steady wind blowing it away from the vehicle (west) with 0.9 or 2.0
+    times mu_s m g (below m g tan(theta) = 2.2 N, where it would swing up),
     when 10 s pass,
-    then static friction holds it exactly where it is (< 1e-9 m, velocity exactly zero), the
-    rope keeps its length to 1e-12 m and carries no tension (friction, not the rope, holds
-    the payload against the wind)."""
+    then it stays exactly where it is (< 1e-9 m, velocity exactly zero) and the rope keeps its
+    length to 1e-12 m, carrying the drag: tension = drag / sin(theta) (the anchored rope holds
+    it; the ground carries the rest of its weight, and friction is not needed)."""
     z_q = math.sqrt(0.4 ** 2 - 0.3 ** 2)
-    wind = wind_for_drag(0.9 * MU_S * M_P_KG * G, CDA_P_M2)
-    sim = make_sim(wind=steady_wind(wind, 180.0), sim={"vehicle_fixed": True},
-                   initial={"position_enu_m": [0.3, 0.0, z_q]})
+    drag = drag_over_limit * MU_S * M_P_KG * G
+    sim = make_sim(wind=steady_wind(wind_for_drag(drag, CDA_P_M2), 180.0),
+                   sim={"vehicle_fixed": True}, initial={"position_enu_m": [0.3, 0.0, z_q]})
     sim.set_state(payload_pos_enu_m=[0.0, 0.0, 0.0])
     assert sim.truth().rope_taut
     p0 = sim.X[ly.X_PPOS:ly.X_PPOS + 3].copy()
@@ -194,8 +196,45 @@ def test_payload_on_a_taut_rope_holds_below_its_limit(make_sim):
         assert np.all(sim.X[ly.X_PVEL:ly.X_PVEL + 3] == 0.0)
         rope = np.linalg.norm(sim.X[ly.X_PPOS:ly.X_PPOS + 3] - sim.X[ly.X_POS:ly.X_POS + 3])
         assert abs(rope - 0.4) < 1e-12
-        assert sim.aux[ly.A_TENSION] == 0.0
+        assert sim.aux[ly.A_TENSION] == pytest.approx(drag / 0.75, rel=1e-9)
     assert sim.truth().payload_on_ground
+
+
+def test_a_stuck_payload_anchors_the_rope_of_the_flying_vehicle(make_sim):
+    """Given the vehicle in the air, level, its thrust M g, 0.3 m east of the payload that
+    rests on the ground, the rope (0.4 m) exactly taut, both at rest, and a steady 3 m/s wind
+    toward the east (drag D = 0.44 N on the vehicle; the payload's horizontal load, 0.28 N,
+    is below its friction limit),
+    when the forces are evaluated,
+    then the payload sticks and anchors the rope: the tension is D e_x . e (e: the unit vector
+    from the payload to the vehicle), the vehicle's acceleration is the anchored pendulum's,
+    (D e_x - tension e) / M, perpendicular to the rope (to 1e-9), and the payload's is zero;
+    and over 0.2 s of flight it stays put (horizontally exactly) while the vehicle swings on
+    the rope."""
+    z_q = math.sqrt(0.4 ** 2 - 0.3 ** 2)
+    e = np.array([0.3, 0.0, z_q]) / 0.4
+    sim = make_sim(wind=steady_wind(3.0, 0.0), initial={"position_enu_m": [0.3, 0.0, z_q]})
+    sim.step(np.zeros(4), 1)  # the wind reaches the kernel's outputs
+    thrust = np.full(4, M_KG * G / 4.0)
+    sim.set_state(pos_enu_m=[0.3, 0.0, z_q], vel_enu_m_s=[0.0, 0.0, 0.0],
+                  quat_wxyz=[1.0, 0.0, 0.0, 0.0], omega_flu_rad_s=[0.0, 0.0, 0.0],
+                  thrust_n=thrust, payload_pos_enu_m=[0.0, 0.0, 0.0],
+                  payload_vel_enu_m_s=[0.0, 0.0, 0.0])
+    drag = 0.5 * RHO * CDA_H_M2 * 3.0 ** 2
+    tension = drag * e[0]
+    assert sim.aux[ly.A_TENSION] == pytest.approx(tension, rel=1e-9)
+    a_ref = (np.array([drag, 0.0, 0.0]) - tension * e) / M_KG
+    np.testing.assert_allclose(sim.aux[ly.A_ACCEL:ly.A_ACCEL + 3], a_ref, rtol=0, atol=1e-9)
+    assert sim.aux[ly.A_PCONTACT] == 1.0
+
+    u = thrust / sim.cfg.vehicle.max_thrust_n
+    for _ in range(200):
+        sim.step(u, 1)
+        assert np.all(sim.X[ly.X_PPOS:ly.X_PPOS + 2] == 0.0)
+        assert 0.0 <= sim.X[ly.X_PPOS + 2] < 1e-12  # (the rope's length projection: rounding)
+        rope = np.linalg.norm(sim.X[ly.X_PPOS:ly.X_PPOS + 3] - sim.X[ly.X_POS:ly.X_POS + 3])
+        assert abs(rope - 0.4) < 1e-12
+    assert sim.X[ly.X_POS] > 0.3 + 1e-3  # it swung east on the rope
 
 
 def test_sliding_vehicle_stops_where_kinetic_friction_says_and_then_sticks(make_sim):
