@@ -24,7 +24,7 @@ part of the integer table (``K_*``), the plausibility limits in the float table 
 checks that pymavlink's payload formats are :data:`FORMATS`, the layouts these kernels read and
 write. The tables also hold the link state (``K_FT`` ... ``K_NEW_STREAM``, ``F_MOCAP_POS``),
 which the client exposes as its attributes so that both paths share it. Kernels are compiled by
-numba with ``cache=True`` (cache directory keyed by :mod:`autopilot._jit_cache`), for the
+numba with ``cache=True`` (cache directory keyed by :mod:`qball_common.jit_cache`), for the
 argument types given (other types raise ``TypeError`` at the call: the caller falls back).
 """
 from __future__ import annotations

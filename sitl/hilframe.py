@@ -24,7 +24,7 @@ integer table (``I_*``), and checks that pymavlink's payload formats are :data:`
 layouts this kernel writes. The float table (``F_*``) holds the geodetic origin, the unit
 scales and the mocap covariance, and the time of the last mocap sample sent; the integer table
 also holds the sequence number and the HIL_STATE_QUATERNION countdown. Kernels are compiled by
-numba with ``cache=True`` (cache directory keyed by :mod:`sitl._jit_cache`).
+numba with ``cache=True`` (cache directory keyed by :mod:`qball_common.jit_cache`).
 """
 from __future__ import annotations
 

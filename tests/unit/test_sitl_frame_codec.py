@@ -103,7 +103,7 @@ def test_geodetic_is_local_geodetic_to_the_bit(origin):
 
 
 def test_the_kernel_module_is_part_of_the_cache_key():
-    """sitl._jit_cache keys the cache directory by the sources that mention numba."""
+    """qball_common.jit_cache keys the cache directory by the sources that mention numba."""
     assert b"numba" in Path(hilframe.__file__).read_bytes()
 
 

@@ -1,0 +1,38 @@
+"""The compiled-kernel cache is keyed by every kernel source of the project, across packages:
+the in-process flight loop compiles the simulator's physics into its own kernel, so an edit of
+the physics must not leave a stale in-process flight behind."""
+from __future__ import annotations
+
+from pathlib import Path
+
+from qball_common.jit_cache import KERNEL_PACKAGES, cache_dir
+
+
+def _tree(root: Path) -> None:
+    for package, text in (("sitl", "from numba import njit\nPHYSICS = 1\n"),
+                          ("autopilot", "import numba\nGAINS = 1\n"),
+                          ("gcs_tools", "from numba import njit  # flight loop\n")):
+        (root / package).mkdir(parents=True)
+        (root / package / "kernels.py").write_text(text, encoding="utf-8")
+        (root / package / "plain.py").write_text("X = 1\n", encoding="utf-8")
+
+
+def test_any_kernel_source_of_any_package_selects_a_fresh_cache(tmp_path):
+    _tree(tmp_path)
+    first = cache_dir(tmp_path)
+    assert cache_dir(tmp_path) == first  # the same sources, the same directory
+    (tmp_path / "sitl" / "plain.py").write_text("X = 2\n", encoding="utf-8")
+    assert cache_dir(tmp_path) == first  # a module without kernels is not part of the key
+    seen = {first}
+    for package in KERNEL_PACKAGES:
+        src = tmp_path / package / "kernels.py"
+        src.write_text(src.read_text(encoding="utf-8") + "# edited\n", encoding="utf-8")
+        d = cache_dir(tmp_path)
+        assert d not in seen, package  # e.g. a physics edit invalidates the in-process loop
+        seen.add(d)
+
+
+def test_the_project_s_kernel_modules_are_in_the_key():
+    root = Path(__file__).resolve().parents[2]
+    for module in ("sitl/dynamics.py", "autopilot/control/laws.py", "gcs_tools/inprocess.py"):
+        assert b"numba" in (root / module).read_bytes(), module
