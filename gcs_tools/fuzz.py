@@ -1291,7 +1291,7 @@ class CampaignResult:
     metrics: dict = field(default_factory=dict)
     ref_metrics: dict = field(default_factory=dict)
     max_pos_diff_m: float = math.nan
-    worst_metric_rel: float = math.nan
+    worst_metric_rel: float = math.nan  # relative; lengths relative to at least 0.1 m
     wall_s: dict = field(default_factory=dict)
     cpu_s: dict = field(default_factory=dict)  # this process; its children (generator
     # workers, qball-sitl, qball-autopilot), user + system
@@ -1704,7 +1704,10 @@ def _compare_flight(res: CampaignResult, truth) -> None:
         b = res.metrics.get(k)
         if b is None or isinstance(a, bool) or not a:
             continue
-        worst = max(worst, abs(a - b) / abs(a))
+        # a length relative to at least 0.1 m: a maximum of |error| follows the wire's float32
+        # rounding of one sample (~1e-8 m), a large share of a 1 cm maximum
+        scale = max(abs(a), 0.1) if k.endswith("_m") else abs(a)
+        worst = max(worst, abs(a - b) / scale)
     res.worst_metric_rel = worst
 
 

@@ -59,10 +59,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--bind", type=ca.local_address, default="127.0.0.1", metavar="ADDR",
                    help="address to listen on (default 127.0.0.1; another interface only "
                         "when you mean it)")
-    p.add_argument("--hil-port", type=ca.port, default=None, metavar="PORT",
-                   help="HIL port (default 4560+I)")
-    p.add_argument("--sim-port", type=ca.port, default=None, metavar="PORT",
-                   help="sim-control port (default 14560+I)")
+    p.add_argument("--hil-port", type=ca.listen_port, default=None, metavar="PORT",
+                   help="HIL port (default 4560+I; 0: any free port, logged at start)")
+    p.add_argument("--sim-port", type=ca.listen_port, default=None, metavar="PORT",
+                   help="sim-control port (default 14560+I; 0: any free port, logged at start)")
     p.add_argument("--seed", type=ca.seed, default=None, metavar="N",
                    help="random seed of turbulence and sensor noise (default: sim.seed of the "
                         "config, 0)")

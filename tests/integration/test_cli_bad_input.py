@@ -85,7 +85,7 @@ CASES: list[tuple[str, tuple[str, ...], str]] = [
     ("qball-autopilot", ("--signing-key", "{bad.key}"), "bad.key"),
     # --- qball-sitl
     ("qball-sitl", ("--instance", "70000"), "--instance"),
-    ("qball-sitl", ("--hil-port", "0"), "--hil-port"),
+    ("qball-sitl", ("--hil-port", "-1"), "--hil-port"),
     ("qball-sitl", ("--sim-port", "65536"), "--sim-port"),
     ("qball-sitl", ("--hil-rate", "0"), "--hil-rate"),
     ("qball-sitl", ("--seed", "-1"), "--seed"),

@@ -796,7 +796,7 @@ def test_a_busy_port_is_named_in_the_bind_error():
                     bind=("127.0.0.1", port), outputs=[])
 
 
-def test_qball_autopilot_on_a_busy_gcs_port_exits_2_naming_the_port(tmp_path):
+def test_qball_autopilot_on_a_busy_gcs_port_exits_1_naming_the_port(tmp_path):
     import subprocess
     import sys
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as busy:
@@ -806,7 +806,8 @@ def test_qball_autopilot_on_a_busy_gcs_port_exits_2_naming_the_port(tmp_path):
         r = subprocess.run([sys.executable, "-m", "autopilot.cli", "--gcs-port", str(port),
                             "--sitl", "127.0.0.1:9", "--out", "127.0.0.1:9"],
                            capture_output=True, text=True, timeout=180, cwd=tmp_path)
-    assert r.returncode == 2, r.stderr[-2000:]
+    # 1: the network failed (2 is for a bad command line), as qball-sitl
+    assert r.returncode == 1, r.stderr[-2000:]
     errors = [line for line in r.stderr.splitlines() if line.startswith("qball-autopilot:")]
     assert len(errors) == 1 and f"127.0.0.1:{port}" in errors[0], r.stderr[-2000:]
     assert "Traceback" not in r.stderr

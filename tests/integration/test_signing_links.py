@@ -197,11 +197,12 @@ CASES = [
          _ack(M.MAV_CMD_NAV_TAKEOFF), _mode, Mode.TAKEOFF.custom_mode, setup=_arm,
          restore=_posctl),
     Case("DO_SET_MODE land", lambda mav: mav.command_long_encode(
-        1, 1, M.MAV_CMD_DO_SET_MODE, 0, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 9, 0, 0, 0, 0, 0),
+        1, 1, M.MAV_CMD_DO_SET_MODE, 0, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 4, 6, 0, 0, 0, 0),
+    # (PX4 numbers: AUTO.LAND = main 4, sub 6; the default identity is PX4's)
          _ack(M.MAV_CMD_DO_SET_MODE), _mode, Mode.LAND.custom_mode, setup=_airborne,
          restore=_posctl),
     Case("SET_MODE hold", lambda mav: mav.set_mode_encode(
-        1, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 5),  # ArduCopter LOITER
+        1, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, Mode.HOLD.custom_mode),  # PX4 AUTO.LOITER
          _ack(M.MAVLINK_MSG_ID_SET_MODE), _mode, Mode.HOLD.custom_mode, setup=_airborne,
          restore=_posctl),
     Case("PARAM_SET", lambda mav: mav.param_set_encode(1, 1, b"MIS_TAKEOFF_ALT", 2.5,

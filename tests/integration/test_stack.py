@@ -307,7 +307,7 @@ def test_paper_flight_through_the_processes_matches_the_in_process_flight(stack,
     and qball-autopilot --experiment paper until --stop-at 35
     Then the SITL's truth log has as many HIL steps as the in-process ``fly_paper`` flight, at
     the same sim times, and the vehicle positions agree to 1e-5 m, and every metric that the
-    truth log determines agrees to 1e-6 relative.
+    truth log determines agrees to 1e-6 relative (lengths: or 1e-7 m).
 
     Tolerance: the two flights are the same computation except that the HIL wire carries
     sensor values and motor commands as float32 (relative rounding 6e-8); the closed loop
@@ -351,7 +351,10 @@ def test_paper_flight_through_the_processes_matches_the_in_process_flight(stack,
             continue
         rel = abs(a - b) / abs(a) if a else abs(b)  # e.g. swing_excluded_fraction = 0
         worst = max(worst, rel)
-        assert rel <= 1e-6, f"{k}: in-process {a!r}, through the processes {b!r}"
+        # lengths also to 1e-7 m absolute: a maximum of |error| follows the float32 rounding of
+        # one sample, ~1e-8 m on a 1 cm maximum, more than 1e-6 of it
+        ok = rel <= 1e-6 or (k.endswith("_m") and abs(a - b) <= 1e-7)
+        assert ok, f"{k}: in-process {a!r}, through the processes {b!r}"
     print(f"worst relative metric difference: {worst:.3g}")
     assert ref.metrics["diverged"] is False
 

@@ -29,7 +29,7 @@ def test_truth_log_stops_at_its_size_limit_and_the_flight_goes_on(start_sitl, au
     ap.fly(100)  # asserts the lockstep of every step
     line = sitl.wait_log("reached its size limit", timeout=5.0)
     assert "after 29 rows" in line and "WARNING" in line
-    code, _ = sitl.stop()
+    code = sitl.stop()
     assert code == 0
     assert sum("reached its size limit" in ln for ln in sitl.lines) == 1
     n_rows = (10_000 - HEADER_BYTES) // ROW_BYTES

@@ -198,7 +198,17 @@ def test_mavproxy_sets_the_wind_on_the_sim_control_endpoint(stack_factory, mavpr
     m = mp.command("param show SIM_WIND_SPD", rf"SIM_WIND_SPD\s+{FLOAT}")
     assert float(m.group(1)) == pytest.approx(float32(6.7), abs=1e-9)
 
-    # and the simulation blows it: the mean wind in the truth log (slow variation +- 10 %)
+    # and, from the onset (SIM_WIND_T0: flight time since arming; the air is calm before the
+    # first arming), the simulation blows it once the vehicle is armed
+    m = mp.command("param set SIM_WIND_T0 0", rf"> SIM_WIND_T0={FLOAT}")
+    assert float(m.group(1)) == 0.0
+    from gcs_tools import mavclient as mc
+    from gcs_tools.fly import Console, FlyOptions, arm
+    with mc.Connection(mc.parse_endpoint(f"udpout:127.0.0.1:{stack.gcs_port}")) as conn:
+        conn.connect(CONNECT_S)
+        arm(conn, FlyOptions(), Console(quiet=True))
+
+    # the mean wind in the truth log (slow variation +- 10 %)
     def mean_wind_m_s():
         log = stack.truth()
         w = log.aux[:, ly.A_MEAN_WIND:ly.A_MEAN_WIND + 3]

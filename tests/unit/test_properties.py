@@ -237,8 +237,23 @@ BOUNDED = [x for x in FIELDS if any(x[2].metadata.get(k) is not None
                                     for k in ("gt", "ge", "lt", "le"))]
 
 
+#: fields with a rule across fields: the companion value that keeps the rule for ``value``
+#: (kinetic friction <= static friction, sitl.params), so that only the field itself is tested
+_COMPANIONS = {
+    ("environment", "ground_friction_static"):
+        lambda v: ("ground_friction_kinetic", min(v, 0.4) if isinstance(v, float) else 0.0),
+    ("environment", "ground_friction_kinetic"):
+        lambda v: ("ground_friction_static", max(v, 0.5) if isinstance(v, float) else 2.0),
+}
+
+
 def _toml(sec: str, name: str, value) -> str:
     text = f"{name} = {value!r}\n" if not isinstance(value, str) else f"{name} = {value}\n"
+    companion = _COMPANIONS.get((sec, name))
+    if companion is not None:
+        other, v = companion(value)
+        if isinstance(v, float) and math.isfinite(v):
+            text += f"{other} = {v!r}\n"
     if sec == "wind.gusts[0]":
         return f"[[wind.gusts]]\n{text}"
     return f"[{sec}]\n{text}"
