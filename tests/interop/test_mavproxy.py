@@ -200,6 +200,7 @@ def test_mavproxy_sets_the_wind_on_the_sim_control_endpoint(stack_factory, mavpr
 
     # and, from the onset (SIM_WIND_T0: flight time since arming; the air is calm before the
     # first arming), the simulation blows it once the vehicle is armed
+    mp.send("param watch SIM_WIND_T0")
     m = mp.command("param set SIM_WIND_T0 0", rf"> SIM_WIND_T0={FLOAT}")
     assert float(m.group(1)) == 0.0
     from gcs_tools import mavclient as mc
