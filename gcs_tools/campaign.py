@@ -52,9 +52,12 @@ import subprocess
 import sys
 import threading
 import time
+
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable, Iterator, Sequence
+
+from qball_common import cliargs as ca
 
 log = logging.getLogger(__name__)
 
@@ -1186,24 +1189,8 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
 
 
-def _pos_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {v}")
-    return v
-
-
-def _pos_float(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not (math.isfinite(v) and v > 0):
-        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}")
-    return v
+_pos_int = ca.nonneg_int  # the shared argument types (qball_common.cliargs)
+_pos_float = ca.positive_float
 
 
 def _scheduler(text: str) -> str:
@@ -1306,7 +1293,7 @@ def build_parser() -> argparse.ArgumentParser:
                             "local cluster)")
     where.add_argument("--scheduler-file", type=Path, default=None, metavar="FILE",
                        help="the scheduler file of a running Dask cluster")
-    where.add_argument("--workers", type=_pos_int, default=None, metavar="K",
+    where.add_argument("--workers", type=ca.positive_int, default=None, metavar="K",
                        help=f"worker processes of the local cluster (default: the number of "
                             f"cores, {os.cpu_count() or 1})")
     r.add_argument("--batch", type=_pos_int, default=0, metavar="N",
@@ -1449,21 +1436,23 @@ def cmd_run(args) -> int:
             signal.signal(sig, h)
 
 
-def _open_existing(args, what: str) -> CampaignDB | None:
+def _open_existing(args, what: str) -> CampaignDB | int:
+    """The campaign database of ``--db``, or the exit code: 2 when there is none (a bad
+    argument), 1 when it cannot be read."""
     if not args.db.is_file():
-        print(f"{PROG} {what}: error: no database {args.db}", file=sys.stderr)
-        return None
+        print(f"{PROG} {what}: error: argument --db: no database {args.db}", file=sys.stderr)
+        return 2
     try:
         return CampaignDB(args.db, lock=False)
     except (RuntimeError, sqlite3.Error) as exc:
         print(f"{PROG} {what}: error: {exc}", file=sys.stderr)
-        return None
+        return 1
 
 
 def cmd_status(args) -> int:
     db = _open_existing(args, "status")
-    if db is None:
-        return 1
+    if isinstance(db, int):
+        return db
     try:
         names = db.campaigns()
         if not names:
@@ -1479,8 +1468,8 @@ def cmd_status(args) -> int:
 
 def cmd_report(args) -> int:
     db = _open_existing(args, "report")
-    if db is None:
-        return 1
+    if isinstance(db, int):
+        return db
     try:
         names = db.campaigns()
         name = args.name or (names[-1] if names else None)

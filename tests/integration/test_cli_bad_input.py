@@ -22,7 +22,7 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[2]
 CASE_TIMEOUT_S = 60.0  # wall, generous for a loaded machine; a parse error takes < 1 s
-NOT_HERE = {"qball-campaign"}  # rewritten elsewhere, with its own bad-input tests
+NOT_HERE: set[str] = set()  # every script has its cases here
 
 
 def _scripts() -> dict[str, str]:
@@ -124,6 +124,12 @@ CASES: list[tuple[str, tuple[str, ...], str]] = [
     ("qball-stack", ("--config", "{missing}"), "missing.plan"),
     ("qball-stack", ("--signing-key", "{bad.key}"), "bad.key"),
     ("qball-stack", ("--tlog-dir", "{a_file}"), "--tlog-dir"),
+    # --- qball-campaign
+    ("qball-campaign", ("run", "--seeds", "x"), "--seeds"),
+    ("qball-campaign", ("run", "--workers", "0"), "--workers"),
+    ("qball-campaign", ("run", "--flight-timeout", "-1"), "--flight-timeout"),
+    ("qball-campaign", ("run", "--scheduler", "nonsense"), "--scheduler"),
+    ("qball-campaign", ("status", "--db", "{missing}"), "no database"),
     # --- qball-router
     ("qball-router", ("--listen", "nowhere"), "--listen"),
     ("qball-router", ("--connect", "tcp/"), "--connect"),
