@@ -330,9 +330,10 @@ def test_killed_client_resumes_flying_only_the_missing(cluster, procs, tmp_path)
 
 def test_timed_out_flights_are_failure_rows_and_do_not_stop_the_others(cluster, procs,
                                                                          tmp_path):
-    """Given four flights in one task, two of them at 100 kHz physics (100 times the work of
-    a paper flight: 5-30 s of CPU) and a 4 s per-flight timeout (a paper flight takes 0.1-0.5
-    s: a 10-40x margin on a loaded core), then the two slow flights become ``timeout`` rows
+    """Given four flights of 105 s in one task, two of them at 100 kHz physics (100 times the
+    work: at least 10 s of CPU even on a fast idle core, whose 1 kHz flights take 0.2 s) and a
+    4 s per-flight timeout (the 1 kHz flights take 0.2-1.5 s: a 2.7x margin on a loaded core,
+    and the slow ones are at least 2.5x over the limit), then the two slow flights become ``timeout`` rows
     naming the flight, the error and the worker, the two others are flown (the flight process
     is restarted after each kill), and ``run`` exits 1 for the incomplete campaign."""
     cluster.ensure_workers()
@@ -340,7 +341,7 @@ def test_timed_out_flights_are_failure_rows_and_do_not_stop_the_others(cluster, 
     run = run_campaign(procs, "campaign", db, out, "--scheduler", cluster.address,
                        "--controllers", "rbf", "--wind", "weak", "--seeds", "2",
                        "--sweep", "sim.sim.physics_rate_hz=1000,100000", "--batch", "4",
-                       "--flight-timeout", "4")
+                       "--duration", "105", "--flight-timeout", "4")
     assert run.wait(timeout=CAMPAIGN_S) == 1, procs.log(run)
     rows = {r[0]: r[1:] for r in sql(db, "SELECT flight_id, status, error, worker FROM results")}
     assert len(rows) == 4
