@@ -607,6 +607,7 @@ class GcsLink:
         self._t_last_update = t_s
         self._t_s = t_s
         self._wall_s = wall_now_s
+        self._flush_texts()
         due: list = []  # everything due now is sent together
         # HEARTBEAT: at 1 Hz of sim time, at once when arming, mode or status change, and on
         # the wall clock (1 Hz) only while sim time stands still
@@ -723,7 +724,9 @@ class GcsLink:
         for seq, chunk in enumerate(chunks):
             self._send(self._tx.statustext_encode(severity, chunk, self._statustext_id, seq))
 
-    def _service(self, wall_now_s: float) -> None:
+    def _flush_texts(self) -> None:
+        """The commander's STATUSTEXTs, now: before the HEARTBEAT of a state change they
+        explain ("disarmed" arrives no later than the disarmed HEARTBEAT)."""
         msgs = self.commander.messages
         if msgs:
             pending = list(msgs)
@@ -731,6 +734,9 @@ class GcsLink:
             for severity, text in pending:
                 log.info("t=%.3f %s", self._t_s, text)
                 self.statustext(severity, text)
+
+    def _service(self, wall_now_s: float) -> None:
+        self._flush_texts()
         self._check_gcs(wall_now_s)
         self._stream_params(wall_now_s)
         self.missions.update(wall_now_s)  # re-requests, MISSION_ITEM_REACHED, current changes
