@@ -51,6 +51,8 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from qball_common.proctree import children  # noqa: E402
+
 
 def _load() -> str:
     try:
@@ -194,23 +196,12 @@ def _rss_kib(pid: int) -> int | None:
     return None
 
 
-def _children(pid: int) -> list[int]:
-    """Children of every thread of ``pid`` (Linux lists them per thread)."""
-    out = []
-    for task in Path(f"/proc/{pid}/task").glob("*"):
-        try:
-            out += [int(x) for x in (task / "children").read_text().split()]
-        except OSError:
-            pass
-    return out
-
-
 def _descendants(pid: int) -> list[int]:
     out, todo = [], [pid]
     for _ in range(10_000):  # bounded walk of the process tree
         if not todo:
             break
-        kids = _children(todo.pop())
+        kids = children(todo.pop())
         out += kids
         todo += kids
     return out

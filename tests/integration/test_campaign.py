@@ -25,6 +25,7 @@ from gcs_tools.campaign import (CampaignDB, GridError, cell_label, expand, fligh
 REPO = Path(__file__).resolve().parents[2]
 CAMPAIGN_S = 300.0  # wall: bound on any one campaign run in these tests (2 loaded cores)
 
+from qball_common.proctree import children  # noqa: E402
 from net_harness import PopenProcs, free_tcp_port, start_router, wait_for, wait_tcp  # noqa: E402
 
 
@@ -153,18 +154,6 @@ def sql(db: Path, query: str, *params):
 def n_results(db: Path) -> int:
     rows = sql(db, "SELECT COUNT(*) FROM results")
     return rows[0][0] if rows else 0
-
-
-def children(pid: int) -> list[int]:
-    """Child processes of ``pid`` (of any of its threads: the flight process is started by a
-    worker thread, and Linux lists children per thread)."""
-    out = []
-    for task in Path(f"/proc/{pid}/task").glob("*"):
-        try:
-            out += [int(x) for x in (task / "children").read_text().split()]
-        except OSError:
-            pass
-    return out
 
 
 def pid_alive(pid: int) -> bool:
