@@ -307,7 +307,7 @@ class Flight:
         sys.path.insert(0, str(self.repo))
         import numpy as np
         from gcs_tools.inprocess import fly_paper
-        from sitl.truthlog import read_truth_log
+        from qball_common.truthlog import read_truth_log
         wire = read_truth_log(self.truth)
         ref = fly_paper("rbf", "strong", 0)
         n = min(len(wire.t_s), len(ref.log.t_s))

@@ -205,7 +205,7 @@ def _fly(workdir: Path, name: str, proxy_kw: dict | None, seed: int) -> dict:
     import numpy as np
     from autopilot.trajectory import paper_reference_array
     from gcs_tools.inprocess import flight_metrics
-    from sitl.truthlog import read_truth_log
+    from qball_common.truthlog import read_truth_log
     procs = _Procs(workdir)
     hil, sim, gcs, out = free_udp_ports(4)
     sink = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)

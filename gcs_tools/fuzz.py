@@ -1690,7 +1690,7 @@ def _collect_logs(res: CampaignResult, children) -> None:
 def _compare_flight(res: CampaignResult, truth) -> None:
     from autopilot.trajectory import paper_reference_array
     from gcs_tools.inprocess import flight_metrics, fly_paper
-    from sitl.truthlog import read_truth_log
+    from qball_common.truthlog import read_truth_log
     wire = read_truth_log(truth)
     res.truth_rows = len(wire.t_s)
     res.metrics = flight_metrics(wire, paper_reference_array(wire.t_s, 0.0))

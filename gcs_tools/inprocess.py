@@ -28,7 +28,8 @@ from gcs_tools.verdict import (DEFAULT_WINDOWS_S, FlightLimits, Verdict,  # noqa
                                flight_verdict, rope_loaded, window_metrics)
 from sitl import layout as sl
 from sitl.params import SimConfig
-from sitl.runner import FlightLog, run_closed_loop
+from sitl.runner import run_closed_loop
+from qball_common.flightlog import FlightLog
 from sitl.dynamics import advance_and_sense
 from sitl.sensors import read_sensors, swing_angles, swing_rates
 from sitl.simulation import NOISE_BLOCK, Simulator

@@ -40,7 +40,7 @@ from gcs_tools.missionfile import Mission
 from sitl import layout as sl
 from sitl.bridge import GUST_FLIGHT_TIME, SimControl
 from sitl.params import SimConfig
-from sitl.runner import FlightLog
+from qball_common.flightlog import FlightLog
 from sitl.simulation import Simulator
 
 __all__ = ["MissionFlight", "fly_mission_inprocess", "stored_items"]

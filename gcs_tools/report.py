@@ -224,7 +224,7 @@ class FlightData:
     ctrl_swing_t_s: np.ndarray
     ctrl_swing_ab_rad: np.ndarray  # (n, 2) alpha, beta estimates
     ctrl_swing_loaded: np.ndarray | None = None  # rope carrying the payload (truth), per sample
-    truth: object | None = None  # sitl.runner.FlightLog
+    truth: object | None = None  # qball_common.flightlog.FlightLog
     truth_path: str | None = None
     truth_t_s: np.ndarray | None = None  # flight time, inside the reference span, armed
     truth_err_m: np.ndarray | None = None
@@ -288,7 +288,7 @@ def load_flight(tlog_path: str | Path, truth_path: str | Path | None = None, *,
 
 def _add_truth(data: FlightData, truth_path: str | Path, dt_s: float) -> None:
     from gcs_tools.verdict import rope_loaded
-    from sitl.truthlog import read_truth_log
+    from qball_common.truthlog import read_truth_log
 
     try:
         lg = read_truth_log(truth_path, dt_s)

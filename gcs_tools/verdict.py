@@ -61,8 +61,8 @@ def check_windows(windows: Sequence[tuple[float, float]]) -> list[tuple[float, f
 
 def rope_loaded(aux: np.ndarray) -> np.ndarray:
     """Per row of a truth log's aux array: True where the rope is taut and the payload is off
-    the ground (sitl.layout A_TAUT / A_PCONTACT), i.e. where a swing angle means something."""
-    from sitl import layout as sl  # lazy: the simulator package loads numba
+    the ground (truth layout A_TAUT / A_PCONTACT), i.e. where a swing angle means something."""
+    from qball_common import truth_layout as sl
 
     return (aux[:, sl.A_TAUT] > 0.5) & (aux[:, sl.A_PCONTACT] < 0.5)
 

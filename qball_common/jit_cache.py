@@ -19,6 +19,8 @@ __all__ = ["configure", "cache_dir", "KERNEL_PACKAGES"]
 
 #: the packages whose numba modules make up the key
 KERNEL_PACKAGES = ("sitl", "autopilot", "gcs_tools")
+#: shared modules the kernels read at compile time (layouts), also part of the key
+KERNEL_INPUTS = ("qball_common/truth_layout.py",)
 _ROOT = Path(__file__).resolve().parents[1]
 _configured: Path | None = None
 
@@ -34,6 +36,9 @@ def cache_dir(root: Path = _ROOT) -> Path:
                 continue
             digest.update(src.relative_to(root).as_posix().encode())
             digest.update(text)
+    for rel in KERNEL_INPUTS:
+        digest.update(rel.encode())
+        digest.update((root / rel).read_bytes())
     base = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "qball-sitl"
     return base / f"kernels-{digest.hexdigest()[:16]}"
 

@@ -93,7 +93,7 @@ from . import hilframe
 from . import layout as ly
 from .flightclock import FlightClock
 from .params import GustParams
-from .truthlog import DEFAULT_MAX_MB, TruthLogWriter
+from qball_common.truthlog import DEFAULT_MAX_MB, TruthLogWriter
 from .simulation import SimulationError, Simulator
 
 # pymavlink's global switch: only mavutil reads it, and this module imports the MAVLink 2
@@ -449,7 +449,7 @@ class BridgeConfig:
     link_lost_timeout_s: float = 0.5  # wall clock (qball-sitl: max(0.2, 0.5 / speed))
     lost_resend_s: float = 0.25  # re-send interval while the link is lost
     origin: frames.GeoOrigin | None = None  # None: DEFAULT_ORIGIN at the configured ground altitude
-    truth_log_path: str | None = None  # binary truth log, one row per HIL step (sitl.truthlog)
+    truth_log_path: str | None = None  # binary truth log, one row per HIL step (qball_common.truthlog)
     truth_log_max_bytes: int | None = int(DEFAULT_MAX_MB * 1e6)  # it stops there; None: no limit
     stop_at_s: float | None = None  # stop (exit code 0) once sim time reaches this
     hold_at_s: float | None = None  # hold the clock when sim time reaches this (SIM_HOLD_AT)

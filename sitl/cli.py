@@ -79,7 +79,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "1 s of sim time up to --speed 5)")
     p.add_argument("--truth-log", default=None, metavar="FILE",
                    help="write the true state at every HIL step to FILE (read with "
-                        "sitl.truthlog.read_truth_log)")
+                        "qball_common.truthlog.read_truth_log)")
     p.add_argument("--truth-log-max-mb", type=_positive, default=512.0, metavar="MB",
                    help="stop writing the truth log when it would pass MB megabytes (10^6 "
                         "bytes), with a warning; the flight goes on (default 512: 1.7 h of "

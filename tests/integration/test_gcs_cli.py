@@ -1063,7 +1063,7 @@ def test_paper_flight_is_reproducible_and_equals_its_in_process_twin(tmp_path):
 
     from gcs_tools.inprocess_mission import fly_mission_inprocess, twin_truth_metrics
     from sitl.params import load_config
-    from sitl.truthlog import read_truth_log
+    from qball_common.truthlog import read_truth_log
 
     outs = []
     for i, speed in enumerate(("max", "max", "4")):

@@ -49,7 +49,7 @@ from gcs_tools import mavclient as mc  # noqa: E402
 from gcs_tools.inprocess import flight_metrics, fly_paper  # noqa: E402
 from gcs_tools.missionfile import load_mission  # noqa: E402
 from gcs_tools.netem import Decider, Impairment, UdpProxy  # noqa: E402
-from sitl.truthlog import read_truth_log  # noqa: E402
+from qball_common.truthlog import read_truth_log  # noqa: E402
 from net_harness import Procs  # noqa: E402
 from qball_common.net import free_udp_ports  # noqa: E402
 

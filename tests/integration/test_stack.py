@@ -32,7 +32,7 @@ from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
 from autopilot.trajectory import paper_reference_array  # noqa: E402
 from gcs_tools.inprocess import fly_paper, flight_metrics  # noqa: E402
-from sitl.truthlog import read_truth_log  # noqa: E402
+from qball_common.truthlog import read_truth_log  # noqa: E402
 from net_harness import Proc  # noqa: E402
 from qball_common.net import free_udp_ports  # noqa: E402
 

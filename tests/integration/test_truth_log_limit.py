@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from sitl import layout as ly
-from sitl.truthlog import HEADER_BYTES, ROW_BYTES, read_truth_log
+from qball_common.truthlog import HEADER_BYTES, ROW_BYTES, read_truth_log
 from test_sitl_bridge import REPO, autopilots, start_sitl  # noqa: F401  (fixtures)
 
 

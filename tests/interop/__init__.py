@@ -150,7 +150,7 @@ class Stack:
 
     def truth(self):
         """The SITL's truth log so far (rows still in its write buffer are not there yet)."""
-        from sitl.truthlog import read_truth_log
+        from qball_common.truthlog import read_truth_log
         return read_truth_log(self.truth_path, dt_s=PHYSICS_DT_S)
 
     def stop_sitl(self) -> None:

@@ -24,7 +24,8 @@ from autopilot.control.params import (
 from autopilot.core import FlightCore
 from gcs_tools.inprocess import flight_verdict, fly_paper, truth_estimate
 from sitl.params import SimConfig
-from sitl.runner import FlightLog, run_closed_loop
+from sitl.runner import run_closed_loop
+from qball_common.flightlog import FlightLog
 from sitl.simulation import Simulator
 
 DT_S = 1.0 / 250.0  # control period

@@ -16,7 +16,7 @@ from gcs_tools.inprocess import flight_metrics
 from gcs_tools.verdict import (DEFAULT_WINDOWS_S, FlightLimits, Verdict, flight_verdict,
                                window_key, window_metrics)
 from sitl import layout as sl
-from sitl.runner import FlightLog
+from qball_common.flightlog import FlightLog
 
 DT_S = 0.004
 N = int(round(35.0 / DT_S))

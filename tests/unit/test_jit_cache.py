@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from qball_common.jit_cache import KERNEL_PACKAGES, cache_dir
+from qball_common.jit_cache import KERNEL_INPUTS, KERNEL_PACKAGES, cache_dir
 
 
 def _tree(root: Path) -> None:
@@ -15,6 +15,9 @@ def _tree(root: Path) -> None:
         (root / package).mkdir(parents=True)
         (root / package / "kernels.py").write_text(text, encoding="utf-8")
         (root / package / "plain.py").write_text("X = 1\n", encoding="utf-8")
+    for rel in KERNEL_INPUTS:  # shared layouts the kernels read at compile time
+        (root / rel).parent.mkdir(parents=True, exist_ok=True)
+        (root / rel).write_text("N = 1\n", encoding="utf-8")
 
 
 def test_any_kernel_source_of_any_package_selects_a_fresh_cache(tmp_path):
@@ -29,6 +32,11 @@ def test_any_kernel_source_of_any_package_selects_a_fresh_cache(tmp_path):
         src.write_text(src.read_text(encoding="utf-8") + "# edited\n", encoding="utf-8")
         d = cache_dir(tmp_path)
         assert d not in seen, package  # e.g. a physics edit invalidates the in-process loop
+        seen.add(d)
+    for rel in KERNEL_INPUTS:  # a layout edit changes every kernel that indexes with it
+        (tmp_path / rel).write_text("N = 2\n", encoding="utf-8")
+        d = cache_dir(tmp_path)
+        assert d not in seen, rel
         seen.add(d)
 
 

@@ -26,7 +26,7 @@ from gcs_tools.mavclient import GcsError, InputError, read_tlog
 from gcs_tools.report import (build_report, load_flight, markdown_table, parse_windows,
                               read_series, write_outputs)
 from sitl import layout as sl
-from sitl.truthlog import TruthLogWriter
+from qball_common.truthlog import TruthLogWriter
 
 T_ARM_S = 2.5
 T_DISARM_HB_S = 38.0  # first heartbeat that says disarmed

@@ -1,5 +1,5 @@
 """The truth log's size limit: the writer stops at it with one warning, the reader reads what
-was written (sitl.truthlog)."""
+was written (qball_common.truthlog)."""
 from __future__ import annotations
 
 import logging
@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from sitl import layout as ly
-from sitl.truthlog import (FLAG_SIZE_LIMIT, HEADER_BYTES, ROW, ROW_BYTES, TruthLogWriter,
+from qball_common.truthlog import (FLAG_SIZE_LIMIT, HEADER_BYTES, ROW, ROW_BYTES, TruthLogWriter,
                            read_truth_log)
 
 
@@ -34,7 +34,7 @@ def test_writer_stops_at_the_size_limit_with_one_warning_and_the_reader_reads_th
     limit = HEADER_BYTES + int(10.5 * ROW_BYTES)
     w = TruthLogWriter(path, max_bytes=limit)
     written = []
-    with caplog.at_level(logging.WARNING, logger="sitl.truthlog"):
+    with caplog.at_level(logging.WARNING, logger="qball_common.truthlog"):
         for k, (X, aux, u) in enumerate(rows(40)):
             ok = w.write(X, aux, u)
             assert ok == (k < 10)
@@ -50,7 +50,7 @@ def test_writer_stops_at_the_size_limit_with_one_warning_and_the_reader_reads_th
     assert struct.unpack("<II", data[8:16]) == (ROW, FLAG_SIZE_LIMIT)
 
     caplog.clear()
-    with caplog.at_level(logging.WARNING, logger="sitl.truthlog"):
+    with caplog.at_level(logging.WARNING, logger="qball_common.truthlog"):
         lg = read_truth_log(path, dt_s=1e-3)
     assert "stopped at its size limit after 10 rows (t = 0.040 s)" in caplog.text
     assert lg.state.shape == (10, ly.N_STATE)
@@ -64,7 +64,7 @@ def test_writer_stops_at_the_size_limit_with_one_warning_and_the_reader_reads_th
 def test_without_a_limit_every_row_is_written_and_read_silently(tmp_path, caplog):
     path = tmp_path / "truth.bin"
     w = TruthLogWriter(path)
-    with caplog.at_level(logging.WARNING, logger="sitl.truthlog"):
+    with caplog.at_level(logging.WARNING, logger="qball_common.truthlog"):
         for X, aux, u in rows(300):
             assert w.write(X, aux, u)
         w.close()

@@ -1,9 +1,9 @@
 """Binary truth log of a SITL flight: one row per HIL step, written as it flies.
 
 File layout: an 16-byte header ``b"QBTRUTH1"`` + uint32 row width + uint32 flags, then rows
-of float64 ``[state X (N_STATE), aux (N_AUX), u (4)]`` (layouts in :mod:`sitl.layout`). Rows are
+of float64 ``[state X (N_STATE), aux (N_AUX), u (4)]`` (layouts in :mod:`qball_common.truth_layout`). Rows are
 appended with one ``write`` each (no growth in memory, however long the flight).
-:func:`read_truth_log` returns a :class:`sitl.runner.FlightLog`, the same type an in-process
+:func:`read_truth_log` returns a :class:`qball_common.flightlog.FlightLog`, the same type an in-process
 flight produces, so the two can be compared directly.
 
 Size limit. The file would otherwise grow without bound (336 bytes per HIL step: 84 kB per
@@ -24,8 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
-from . import layout as ly
-from .runner import FlightLog
+from . import truth_layout as ly
+from .flightlog import FlightLog
 
 log = logging.getLogger(__name__)
 
