@@ -56,7 +56,7 @@ class AutopilotOptions:
     zenoh: str | None = None  # zenoh endpoint: publish controller internals on the bus
     signing_key_file: str | None = None  # MAVLink 2 signing of the GCS link (qball_common.signing)
     hil_timeout_s: float | None = None  # None: hil_timeout_for(speed_factor)
-    identity: str = "px4"  # HEARTBEAT autopilot type: "px4" or "generic" (gcs_link.IDENTITIES)
+    identity: str = "px4"  # HEARTBEAT autopilot type: "px4" or "generic" (gcs.link.IDENTITIES)
 
     @property
     def sysid(self) -> int:
@@ -73,7 +73,7 @@ class Autopilot:
         # missions are global about the origin (home altitude = origin altitude); the GCS
         # link's mission server fills the executor's store
         self.commander.mission_executor = MissionExecutor(opts.origin, self.commander)
-        from .gcs_link import GcsLink
+        from .gcs.link import GcsLink
         from .params import ParamStore
         self.params = ParamStore(self.core, self.commander)
         if opts.params_file:

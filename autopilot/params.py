@@ -15,7 +15,7 @@ commander fields, so there is one source of truth. Each parameter has a MAVLink 
 (``MAV_PARAM_TYPE_INT32`` for integer parameters, ``MAV_PARAM_TYPE_REAL32`` otherwise), a
 default, a range and a unit (SI, README "Conventions"). :meth:`ParamStore.set` refuses NaN, inf,
 out-of-range, non-integer values of integer parameters and unknown names, leaving the value
-unchanged. No MAVLink here: the wire encoding lives in :mod:`autopilot.gcs_link`.
+unchanged. No MAVLink here: the wire encoding lives in :mod:`autopilot.gcs.parameters`.
 
 Files (``--params FILE``): ``.toml`` files hold ``NAME = value`` pairs (top level or in a
 ``[params]`` table); any other file is plain text, one ``NAME value`` per line (``#`` comments,

@@ -24,8 +24,11 @@ from autopilot.control import layout as cl
 from autopilot.core import FlightCore
 from autopilot.estimator import Q_G, Q_L
 from autopilot.frames import euler_enu_flu_to_ned_frd
-from autopilot.gcs_link import (CAPABILITIES, GcsLink, _quat_from_euler, decode_param_value,
-                                mode_from_do_set_mode, mode_from_set_mode)
+from autopilot.gcs.commands import mode_from_do_set_mode, mode_from_set_mode
+from autopilot.gcs.link import GcsLink
+from autopilot.gcs.parameters import decode_param_value
+from autopilot.gcs.telemetry import CAPABILITIES
+from autopilot.gcs.wire import quat_from_euler as _quat_from_euler
 from autopilot.params import MAV_PARAM_TYPE_INT32, MAV_PARAM_TYPE_REAL32, ParamStore
 
 DT_S = 0.004  # control period (250 Hz)
@@ -391,7 +394,7 @@ def test_parameter_list_download_is_complete_with_unique_indices(bench):
     assert [values[i].param_id for i in range(count)] == list(bench.params.names)
     assert len({m.param_id for m in values.values()}) == count
     for i, m in values.items():
-        assert m.param_type == mavlink.MAV_PARAM_TYPE_REAL32  # every value C-cast, see gcs_link
+        assert m.param_type == mavlink.MAV_PARAM_TYPE_REAL32  # every value C-cast, see autopilot.gcs.parameters
         assert m.param_value == f32(bench.params.get(m.param_id))
     assert values[bench.params.index("CTL_VARIANT")].param_value == 2.0
 
@@ -775,7 +778,7 @@ def test_gcs_loss_lands_by_default_but_only_after_a_gcs_was_heard(bench, caplog)
     # Given a GCS that heart-beats, When it goes silent beyond the timeout
     bench.heartbeat()
     bench.step(2)
-    with caplog.at_level("WARNING", logger="autopilot.gcs_link"):
+    with caplog.at_level("WARNING", logger="autopilot.gcs"):
         got = bench.step(2, wall_dt_s=timeout_s)
         got += bench.step(5)
     # Then the vehicle lands, and says so

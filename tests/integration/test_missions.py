@@ -24,7 +24,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from autopilot.commander import RESULT_ACCEPTED, Commander, Mode
 from autopilot.control import layout as cl
 from autopilot.core import FlightCore
-from autopilot.gcs_link import GcsLink
+from autopilot.gcs.link import GcsLink
 from autopilot.missions import ITEM_TIMEOUT_S, MAX_ITEMS, MAX_RETRIES
 from autopilot.params import ParamStore
 from gcs_tools.missionfile import MissionItem, load_mission
@@ -403,7 +403,7 @@ def test_a_second_client_is_denied_while_an_upload_runs(bench):
     other = Client(sysid=254)
     bench.others.append(other)
     bench.link.outputs.append(other.addr)
-    bench.link._update_dests()
+    bench.link.transport.update_dests()
     bench.send(bench.client.mav.mission_count_encode(1, 1, 2, 0))
     bench.wait_for(lambda m: m.get_type() == "MISSION_REQUEST_INT")
     bench.send(other.mav.mission_count_encode(1, 1, 2, 0), other)

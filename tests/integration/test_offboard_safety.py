@@ -21,7 +21,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from autopilot.commander import RESULT_ACCEPTED, RESULT_DENIED, LandedState, Mode
 from autopilot.control import layout as cl
-from autopilot.gcs_link import SP_TEXT_INTERVAL_S
+from autopilot.gcs.offboard import SP_TEXT_INTERVAL_S
 from test_gcs_link import ORIGIN, Bench, of_type, texts
 from test_stack import (  # noqa: F401  (start, stack, ground_station: fixtures used here)
     ARMED, GroundStation, ground_station, px4_mode, stack, start, take_off)

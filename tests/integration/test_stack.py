@@ -52,7 +52,7 @@ PX4_MAIN = {1: "MANUAL", 2: "ALTCTL", 3: "POSCTL", 4: "AUTO", 5: "ACRO", 6: "OFF
 PX4_AUTO_SUB = {1: "READY", 2: "TAKEOFF", 3: "LOITER", 4: "MISSION", 5: "RTL", 6: "LAND",
                 8: "FOLLOW_TARGET", 9: "PRECLAND"}
 
-#: message -> default rate (Hz of sim time) documented in autopilot.gcs_link
+#: message -> default rate (Hz of sim time) documented in autopilot.gcs.telemetry
 TELEMETRY_HZ = {"ATTITUDE": 50.0, "LOCAL_POSITION_NED": 30.0, "GLOBAL_POSITION_INT": 10.0,
                 "SYS_STATUS": 1.0, "EXTENDED_SYS_STATE": 2.0, "SERVO_OUTPUT_RAW": 10.0,
                 "HEARTBEAT": 1.0}

@@ -31,7 +31,9 @@ from autopilot import hil  # noqa: E402
 from autopilot.commander import Commander  # noqa: E402
 from autopilot.control import layout as cl  # noqa: E402
 from autopilot.core import FlightCore  # noqa: E402
-from autopilot.gcs_link import MAX_DATAGRAM_BYTES, GcsLink, _LocalGeodetic  # noqa: E402
+from autopilot.gcs.link import GcsLink  # noqa: E402
+from autopilot.gcs.transport import MAX_DATAGRAM_BYTES  # noqa: E402
+from qball_common.geodesy import LocalGeodetic as _LocalGeodetic  # noqa: E402
 from autopilot.hil import HilClient, Mav2Encoder  # noqa: E402
 from autopilot.params import ParamStore  # noqa: E402
 

@@ -122,8 +122,8 @@ def test_a_lost_middle_chunk_is_marked_and_pending_texts_are_bounded():
 
 
 def test_the_autopilot_terminates_a_multiple_of_50_with_an_empty_chunk():
-    """autopilot.gcs_link.GcsLink.statustext: same id, chunk_seq 0, 1, ..., a short last."""
-    from autopilot.gcs_link import GcsLink
+    """autopilot.gcs.link.GcsLink.statustext: same id, chunk_seq 0, 1, ..., a short last."""
+    from autopilot.gcs.link import GcsLink
     sent = []
     link = GcsLink.__new__(GcsLink)  # only the STATUSTEXT path: a sender and a tx encoder
     link._tx = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)

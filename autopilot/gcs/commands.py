@@ -1,0 +1,314 @@
+"""The GCS link's commands: COMMAND_LONG and COMMAND_INT, and the SET_MODE message. No sockets:
+the replies go out through the link.
+
+Every command gets a COMMAND_ACK, UNSUPPORTED when unknown, and DENIED/FAILED reasons also go
+out as STATUSTEXT: COMPONENT_ARM_DISARM (400; param2 21196 forces), NAV_TAKEOFF (22;
+COMMAND_LONG param7 = metres above home, NaN or 0 = the default MIS_TAKEOFF_ALT; COMMAND_INT z
+in its frame: GLOBAL[_INT] AMSL, GLOBAL_RELATIVE_ALT[_INT] above home, LOCAL_ENU / LOCAL_NED
+about the origin), NAV_LAND (21), NAV_RETURN_TO_LAUNCH (20), MISSION_START (300), DO_SET_MODE
+(176), DO_CHANGE_SPEED (178), GET_HOME_POSITION (410), GET_MESSAGE_INTERVAL (510),
+SET_MESSAGE_INTERVAL (511), REQUEST_MESSAGE (512), REQUEST_PROTOCOL_VERSION (519),
+REQUEST_AUTOPILOT_CAPABILITIES (520), DO_REPOSITION (192: fly to the position and HOLD there,
+NaN keeps a coordinate: QGC's PX4 "Pause", "Go to location", "Change altitude"; inside the
+geofence only). NaN or inf in a required parameter: DENIED. REQUEST_MESSAGE of a message this
+link does not send (e.g. COMPONENT_INFORMATION, COMPONENT_METADATA, AVAILABLE_MODES) is DENIED
+at once, so that QGC moves on without waiting for its timeouts. The SET_MODE message (11) is
+answered by a COMMAND_ACK for command 11, as ArduPilot does.
+
+Identity: under "px4" NAV_TAKEOFF is accepted on the ground while disarmed and climbs at the
+arm, as QGC sends it, and a COMMAND_LONG param7 at or above home's AMSL altitude is AMSL.
+
+DO_SET_MODE. param1 must carry MAV_MODE_FLAG_CUSTOM_MODE_ENABLED. Under the px4 identity
+``(main, sub) = (param2, param3)`` are always PX4 numbers (what QGC's PX4 plugin, MAVSDK and
+pymavlink's ``set_mode_px4`` / MAVProxy send to a PX4 autopilot). Under the generic identity
+both dialects are understood, with ``main = param2`` and ``sub = param3``:
+
+1. PX4 layout (``Mode.from_px4(main, sub)``) if ``sub != 0``, or if any of param4..param7 is
+   NaN: MAVSDK sends PX4 numbers to a non-ArduPilot autopilot and fills every parameter it does
+   not use with NaN (``start_mission`` = (4, 4), ``hold`` = (4, 3), ``offboard.start`` = (6, 0),
+   ``set_flight_mode(POSCTL)`` = (3, 0)).
+2. Otherwise (sub == 0 and param4..param7 finite, what pymavlink's ``set_mode`` and so
+   MAVProxy send: zeros): ArduCopter numbers (``Mode.from_ardupilot``): 3 AUTO, 4 GUIDED,
+   5 LOITER, 6 RTL, 9 LAND, 0/2/16 position hold.
+
+SET_MODE (11): custom_mode >= 65536 is the PX4 layout (main << 16 | sub << 24: PX4 main modes
+are >= 1, so such values are never ArduCopter numbers), smaller values are ArduCopter numbers
+(generic identity only; under px4 they are refused).
+"""
+from __future__ import annotations
+
+import logging
+import math
+from typing import Sequence
+
+import numpy as np
+
+from ..commander import (RESULT_ACCEPTED, RESULT_DENIED, RESULT_FAILED, RESULT_UNSUPPORTED,
+                         LandedState, Mode)
+from ..control import layout as cl
+from .offboard import global_to_enu
+from .telemetry import DEFAULT_INTERVALS_S, HEARTBEAT
+from .wire import SEV_WARNING, mavlink
+
+__all__ = ["Commands", "mode_from_do_set_mode", "mode_from_set_mode", "FORCE_MAGIC"]
+
+log = logging.getLogger(__name__)
+
+FORCE_MAGIC = 21196  # COMPONENT_ARM_DISARM param2: force
+
+
+def mode_from_do_set_mode(params: Sequence[float], px4_only: bool = False
+                          ) -> tuple[Mode | None, str]:
+    """DO_SET_MODE param1..param7 -> (mode or None, reason). The rule is in the module doc;
+    ``px4_only`` (the px4 identity): always the PX4 layout, as clients then send it."""
+    p1, p2, p3 = params[0], params[1], params[2]
+    if not (math.isfinite(p1) and math.isfinite(p2)):
+        return None, "DO_SET_MODE: param1 and param2 must be finite"
+    if not int(p1) & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+        return None, "DO_SET_MODE: only custom modes (param1 with CUSTOM_MODE_ENABLED)"
+    if p2 != int(p2) or (math.isfinite(p3) and p3 != int(p3)):
+        return None, "DO_SET_MODE: mode numbers must be integers"
+    main = int(p2)
+    sub = int(p3) if math.isfinite(p3) else 0
+    px4 = px4_only or sub != 0 or not math.isfinite(p3) or \
+        any(math.isnan(p) for p in params[3:7])
+    if px4:
+        mode = Mode.from_px4(main, sub)
+        return mode, (f"PX4 mode ({main}, {sub})" if mode is not None else
+                      f"DO_SET_MODE: PX4 mode ({main}, {sub}) not supported")
+    mode = Mode.from_ardupilot(main)
+    return mode, (f"ArduCopter mode {main}" if mode is not None else
+                  f"DO_SET_MODE: ArduCopter mode {main} not supported")
+
+
+def mode_from_set_mode(base_mode: int, custom_mode: int, px4_only: bool = False
+                       ) -> tuple[Mode | None, str]:
+    """SET_MODE (message 11) -> (mode or None, reason). The rule is in the module doc;
+    ``px4_only`` (the px4 identity): always the PX4 layout."""
+    if not base_mode & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+        return None, "SET_MODE: only custom modes (MAV_MODE_FLAG_CUSTOM_MODE_ENABLED)"
+    if custom_mode >= 1 << 16 or px4_only:
+        main, sub = (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
+        mode = Mode.from_px4(main, sub)
+        return mode, f"SET_MODE: PX4 mode ({main}, {sub})" + (
+            "" if mode is not None else " not supported")
+    mode = Mode.from_ardupilot(custom_mode)
+    return mode, f"SET_MODE: ArduCopter mode {custom_mode}" + (
+        "" if mode is not None else " not supported")
+
+
+def _finite(p: Sequence[float], *indices: int) -> bool:
+    return all(math.isfinite(p[i]) for i in indices)
+
+
+def _msg_id(value: float) -> int | None:
+    return int(value) if math.isfinite(value) and value == int(value) and value >= 0 else None
+
+
+class Commands:
+    """COMMAND_LONG / COMMAND_INT and SET_MODE of one link (see the module doc). ``link``: the
+    :class:`~autopilot.gcs.link.GcsLink` (commander, params, origin, telemetry, sending)."""
+
+    def __init__(self, link):
+        self.link = link
+        self._tx = link.transport.tx
+        c = link.commander
+        self.handlers = {"COMMAND_LONG": self._on_command, "COMMAND_INT": self._on_command,
+                         "SET_MODE": self._on_set_mode}
+        self._commands = {
+            mavlink.MAV_CMD_COMPONENT_ARM_DISARM: self._cmd_arm,
+            mavlink.MAV_CMD_NAV_TAKEOFF: self._cmd_takeoff,
+            mavlink.MAV_CMD_NAV_LAND: lambda p, m, i: c.request_land(),
+            mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH: lambda p, m, i: c.request_rtl(),
+            mavlink.MAV_CMD_MISSION_START: lambda p, m, i: c.request_mode(Mode.MISSION),
+            mavlink.MAV_CMD_DO_SET_MODE: self._cmd_set_mode,
+            mavlink.MAV_CMD_DO_CHANGE_SPEED: self._cmd_change_speed,
+            mavlink.MAV_CMD_GET_HOME_POSITION: self._cmd_get_home,
+            mavlink.MAV_CMD_GET_MESSAGE_INTERVAL: self._cmd_get_message_interval,
+            mavlink.MAV_CMD_SET_MESSAGE_INTERVAL: self._cmd_set_message_interval,
+            mavlink.MAV_CMD_REQUEST_MESSAGE: self._cmd_request_message,
+            mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: self._cmd_capabilities,
+            mavlink.MAV_CMD_REQUEST_PROTOCOL_VERSION: self._cmd_protocol_version,
+            mavlink.MAV_CMD_DO_REPOSITION: self._cmd_reposition,
+        }
+        self._followups: list = []  # messages to send right after the COMMAND_ACK
+
+    def _on_command(self, m) -> None:
+        is_int = m.get_type() == "COMMAND_INT"
+        if is_int:
+            p = [m.param1, m.param2, m.param3, m.param4, m.x, m.y, m.z]
+        else:
+            p = [m.param1, m.param2, m.param3, m.param4, m.param5, m.param6, m.param7]
+        p = [float(v) for v in p]
+        handler = self._commands.get(m.command)
+        self._followups = []
+        if handler is None:
+            result, reason = RESULT_UNSUPPORTED, f"command {m.command} unsupported"
+        else:
+            try:
+                result, reason = handler(p, m, is_int)
+            except Exception as exc:  # a bug must not kill the link: FAILED, and say why
+                log.exception("command %d failed", m.command)
+                result, reason = RESULT_FAILED, f"command {m.command} failed: {exc}"
+        self._ack(m.command, result, m)
+        if result not in (RESULT_ACCEPTED, RESULT_UNSUPPORTED):
+            self.link.statustext(SEV_WARNING, reason)
+        followups, self._followups = self._followups, []
+        self.link.transport.send_all(followups)
+
+    def _ack(self, command: int, result: int, m) -> None:
+        self.link.transport.send(self._tx.command_ack_encode(
+            command, result, 0, 0, m.get_srcSystem(), m.get_srcComponent()))
+
+    def _cmd_arm(self, p, m, is_int) -> tuple[int, str]:
+        if not _finite(p, 0) or p[0] not in (0.0, 1.0):
+            return RESULT_DENIED, "arm/disarm: param1 must be 1 (arm) or 0 (disarm)"
+        return self.link.commander.request_arm(p[0] == 1.0, force=p[1] == FORCE_MAGIC)
+
+    def _cmd_takeoff(self, p, m, is_int) -> tuple[int, str]:
+        z = p[6]
+        px4 = self.link.px4  # PX4: take off from the ground disarmed too (QGC arms after the ACK)
+        commander, origin = self.link.commander, self.link.origin
+        if math.isinf(z):
+            return RESULT_DENIED, "takeoff: altitude must be finite"
+        if math.isnan(z):
+            return commander.request_takeoff(None, allow_disarmed=px4)
+        home_up = float(commander.home_enu_m[2])
+        home_amsl_m = origin[2] + home_up
+        if not is_int and px4 and z >= home_amsl_m:
+            alt = z - home_amsl_m  # PX4 (QGC): param7 is AMSL
+        elif not is_int:
+            # metres above home (MAVProxy, qball-gcs; a local-only vehicle); under the px4
+            # identity a value below home's AMSL altitude cannot be an AMSL take-off altitude,
+            # so it is read this way too (unambiguous while home is more than 50 m AMSL)
+            alt = z
+        elif m.frame in (mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT,
+                         mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT):
+            alt = z
+        elif m.frame in (mavlink.MAV_FRAME_GLOBAL, mavlink.MAV_FRAME_GLOBAL_INT):
+            alt = z - (origin[2] + home_up)
+        elif m.frame == mavlink.MAV_FRAME_LOCAL_ENU:
+            alt = z - home_up
+        elif m.frame == mavlink.MAV_FRAME_LOCAL_NED:
+            alt = -z - home_up
+        else:
+            return RESULT_DENIED, f"takeoff: frame {m.frame} unsupported"
+        if alt < 0.0:
+            return RESULT_DENIED, f"takeoff: altitude {alt:.2f} m is below home"
+        return commander.request_takeoff(alt if alt > 0.0 else None,  # 0: the default
+                                         allow_disarmed=px4)
+
+    def _request_mode(self, mode: Mode | None, reason: str) -> tuple[int, str]:
+        if mode is None:
+            return RESULT_DENIED, reason
+        return self.link.commander.request_mode(mode)
+
+    def _cmd_set_mode(self, p, m, is_int) -> tuple[int, str]:
+        return self._request_mode(*mode_from_do_set_mode(p, px4_only=self.link.px4))
+
+    def _on_set_mode(self, m) -> None:
+        if m.target_system != self.link.sysid:
+            self.link.stats["rx_ignored"] += 1
+            return
+        result, reason = self._request_mode(*mode_from_set_mode(m.base_mode, m.custom_mode,
+                                                                px4_only=self.link.px4))
+        self._ack(mavlink.MAVLINK_MSG_ID_SET_MODE, result, m)
+        if result != RESULT_ACCEPTED:
+            self.link.statustext(SEV_WARNING, reason)
+
+    def _cmd_change_speed(self, p, m, is_int) -> tuple[int, str]:
+        if not _finite(p, 0, 1):
+            return RESULT_DENIED, "change speed: param1 (type) and param2 (speed) must be finite"
+        name = {0.0: "MPC_XY_VEL_MAX", 1.0: "MPC_XY_VEL_MAX", 2.0: "MPC_Z_VEL_MAX_UP",
+                3.0: "MPC_LAND_SPEED"}.get(p[0])
+        if name is None:
+            return RESULT_DENIED, f"change speed: speed type {p[0]:g} unsupported"
+        if p[1] == -1.0:
+            return RESULT_ACCEPTED, "speed unchanged"
+        params = self.link.params
+        ok, msg = params.reset(name) if p[1] == -2.0 else params.set(name, p[1])
+        return (RESULT_ACCEPTED, msg) if ok else (RESULT_DENIED, f"change speed: {msg}")
+
+    def _cmd_request_message(self, p, m, is_int) -> tuple[int, str]:
+        msg_id = _msg_id(p[0])
+        builders = self.link.telemetry.builders
+        if msg_id is None or msg_id not in builders:
+            return RESULT_DENIED, f"request message: {p[0]:g} is not a message this link sends"
+        self._followups = builders[msg_id]()
+        return RESULT_ACCEPTED, ""
+
+    def _cmd_capabilities(self, p, m, is_int) -> tuple[int, str]:
+        self._followups = self.link.telemetry.msg_autopilot_version()
+        return RESULT_ACCEPTED, ""
+
+    def _cmd_protocol_version(self, p, m, is_int) -> tuple[int, str]:
+        self._followups = self.link.telemetry.msg_protocol_version()
+        return RESULT_ACCEPTED, ""
+
+    def _cmd_reposition(self, p, m, is_int) -> tuple[int, str]:
+        """DO_REPOSITION (QGC's PX4 "Pause", "Go to location", "Change altitude"): fly to the
+        position and hold there (HOLD); NaN latitude/longitude/altitude (COMMAND_INT: x, y =
+        INT32_MAX or 0) keep the current one. Inside the geofence only."""
+        c, origin = self.link.commander, self.link.origin
+        if not c.armed or c.landed == LandedState.ON_GROUND:
+            return RESULT_DENIED, "reposition: not flying"
+        if is_int:
+            lat = p[4] * 1e-7 if p[4] not in (0.0, float(0x7FFFFFFF)) else math.nan
+            lon = p[5] * 1e-7 if p[5] not in (0.0, float(0x7FFFFFFF)) else math.nan
+            frame = m.frame
+        else:
+            lat, lon, frame = p[4], p[5], mavlink.MAV_FRAME_GLOBAL  # COMMAND_LONG: AMSL
+        alt = p[6]
+        if any(math.isinf(v) for v in (lat, lon, alt)) or math.isnan(lat) != math.isnan(lon):
+            return RESULT_DENIED, "reposition: latitude and longitude both given or both NaN"
+        pos = np.array(c.R[cl.R_POS:cl.R_POS + 3], dtype=float)  # where the reference is now
+        if not (math.isnan(lat) and math.isnan(alt)):
+            q = global_to_enu(lat if not math.isnan(lat) else origin[0],
+                              lon if not math.isnan(lon) else origin[1],
+                              alt if not math.isnan(alt) else 0.0, frame,
+                              origin, float(c.home_enu_m[2]))
+            if q is None:
+                return RESULT_DENIED, (f"reposition: frame {frame} unsupported or not a "
+                                       f"position on Earth")
+            if not math.isnan(lat):
+                pos[0:2] = q[0:2]
+            if not math.isnan(alt):
+                pos[2] = q[2]
+        why = c.fence_violation(pos)
+        if why:
+            return RESULT_DENIED, f"reposition refused: {why}"
+        return c.request_reposition(pos)
+
+    def _cmd_get_home(self, p, m, is_int) -> tuple[int, str]:
+        self._followups = self.link.telemetry.msg_home_position()
+        return RESULT_ACCEPTED, ""
+
+    def _cmd_set_message_interval(self, p, m, is_int) -> tuple[int, str]:
+        msg_id = _msg_id(p[0])
+        stream = self.link.telemetry.streams.get(msg_id) if msg_id is not None else None
+        if stream is None:
+            return RESULT_DENIED, f"message interval: {p[0]:g} is not a telemetry stream"
+        us = p[1]
+        if not math.isfinite(us) or us < -1.0:
+            return RESULT_DENIED, "message interval: param2 must be -1, 0 or an interval in us"
+        if us == 0.0:
+            stream.interval_s = DEFAULT_INTERVALS_S[msg_id]
+        elif us == -1.0:
+            stream.interval_s = -1.0
+        else:
+            stream.interval_s = us * 1e-6
+        stream.next_s = self.link.t_s  # send at the next update
+        return RESULT_ACCEPTED, ""
+
+    def _cmd_get_message_interval(self, p, m, is_int) -> tuple[int, str]:
+        msg_id = _msg_id(p[0])
+        streams = self.link.telemetry.streams
+        if msg_id == HEARTBEAT:
+            us = 1_000_000
+        elif msg_id is not None and msg_id in streams:
+            iv = streams[msg_id].interval_s
+            us = int(round(iv * 1e6)) if iv > 0 else -1
+        else:
+            return RESULT_DENIED, f"message interval: {p[0]:g} is not a telemetry stream"
+        self._followups = [self._tx.message_interval_encode(msg_id, us)]
+        return RESULT_ACCEPTED, ""

@@ -1,0 +1,130 @@
+"""The GCS link's offboard setpoints: SET_POSITION_TARGET_LOCAL_NED (frame LOCAL_NED) and
+SET_POSITION_TARGET_GLOBAL_INT (frames GLOBAL_INT, GLOBAL_RELATIVE_ALT_INT), and the global ->
+world conversion they share with DO_REPOSITION. No sockets: refusals go out through the link.
+
+The commander obeys them only in OFFBOARD and only inside its geofence
+(:meth:`autopilot.commander.Commander.offboard_setpoint`); in other modes they only keep the
+stream alive for a switch to OFFBOARD. They must name our system exactly. Counted in the link's
+``stats``: ``sp_applied``, ``sp_held`` (another mode), ``sp_refused`` (non-finite, absurd,
+outside the fence, another frame; also counted in ``rx_rejected``). A refusal goes out as a
+STATUSTEXT of at most 50 characters, at most one per ``SP_TEXT_INTERVAL_S`` wall second (the
+log counts the others).
+"""
+from __future__ import annotations
+
+import logging
+import math
+
+import numpy as np
+import pymap3d
+
+from ..commander import OFFBOARD_MAX_YAW_RAD, SP_APPLIED, SP_HELD
+from .wire import SEV_WARNING, enu3, mavlink, yaw_ned_from_enu
+
+__all__ = ["Offboard", "global_to_enu", "SP_TEXT_INTERVAL_S"]
+
+log = logging.getLogger(__name__)
+
+SP_TEXT_INTERVAL_S = 1.0  # wall s: at most one STATUSTEXT per this about refused setpoints
+
+# SET_POSITION_TARGET_LOCAL_NED type_mask bits
+_IGNORE_POS = 0x7
+_IGNORE_VEL = 0x38
+_IGNORE_ACC = 0x1C0
+_IGNORE_YAW = 0x400
+
+
+def global_to_enu(lat_deg: float, lon_deg: float, alt_m: float, frame: int,
+                  origin: tuple[float, float, float], home_up_m: float
+                  ) -> tuple[float, float, float] | None:
+    """A global position in a MAVLink frame -> world ENU about ``origin`` (None: frame
+    unsupported, or not a position on Earth). Altitudes: AMSL (GLOBAL*) or above home
+    (GLOBAL_RELATIVE_ALT*), home altitude = origin altitude + home height ``home_up_m``, the
+    conventions of the missions."""
+    if not (abs(lat_deg) <= 90.0 and abs(lon_deg) <= 180.0 and math.isfinite(alt_m)):
+        return None
+    if frame in (mavlink.MAV_FRAME_GLOBAL, mavlink.MAV_FRAME_GLOBAL_INT):
+        h = alt_m
+    elif frame in (mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT,
+                   mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT):
+        h = alt_m + origin[2] + home_up_m
+    else:
+        return None
+    try:
+        e, n, u = pymap3d.geodetic2enu(lat_deg, lon_deg, h, *origin, deg=True)
+    except (ValueError, ArithmeticError):  # an absurd altitude: not a position on Earth
+        return None
+    out = (float(e), float(n), float(u))
+    return out if all(math.isfinite(v) for v in out) else None
+
+
+class Offboard:
+    """The offboard setpoints of one link (see the module doc)."""
+
+    def __init__(self, link):
+        self.link = link
+        self._sp_text_wall = -math.inf  # last STATUSTEXT about a refused setpoint
+        self._sp_refused_quiet = 0  # refusals since then that got no STATUSTEXT
+        self.handlers = {"SET_POSITION_TARGET_LOCAL_NED": self._on_set_position_target,
+                         "SET_POSITION_TARGET_GLOBAL_INT": self._on_set_position_target}
+
+    def _on_set_position_target(self, m) -> None:
+        """The commander decides: obeyed in OFFBOARD, remembered in other modes, refused outside
+        the fence or when absurd."""
+        link = self.link
+        if m.target_system != link.sysid:
+            link.stats["rx_ignored"] += 1
+            return
+        is_global = m.get_type() == "SET_POSITION_TARGET_GLOBAL_INT"
+        mask = m.type_mask
+        use_pos, use_vel = not mask & _IGNORE_POS, not mask & _IGNORE_VEL
+        use_acc, use_yaw = not mask & _IGNORE_ACC, not mask & _IGNORE_YAW
+        pos = vel = acc = yaw = None
+        frame = m.coordinate_frame
+        if is_global:
+            ok_frame = frame in (mavlink.MAV_FRAME_GLOBAL_INT,
+                                 mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT)
+        else:
+            ok_frame = frame == mavlink.MAV_FRAME_LOCAL_NED
+        if not ok_frame:
+            self._refuse_setpoint(f"offboard refused: frame {frame} unsupported")
+            return
+        if use_pos:
+            if is_global:
+                q = global_to_enu(m.lat_int * 1e-7, m.lon_int * 1e-7, float(m.alt), frame,
+                                  link.origin, float(link.commander.home_enu_m[2]))
+                if q is None:
+                    self._refuse_setpoint("offboard refused: not a position on Earth")
+                    return
+                pos = np.array(q)
+            else:
+                pos = np.array(enu3((m.x, m.y, m.z)))
+        if use_vel:
+            vel = np.array(enu3((m.vx, m.vy, m.vz)))
+        if use_acc:
+            acc = np.array(enu3((m.afx, m.afy, m.afz)))
+        if use_yaw:
+            yaw = float(m.yaw)
+            if math.isfinite(yaw) and abs(yaw) <= OFFBOARD_MAX_YAW_RAD:  # else: refused
+                yaw = yaw_ned_from_enu(yaw)  # NED heading -> ENU yaw
+        status, reason = link.commander.offboard_setpoint(pos, vel, acc, yaw)
+        if status == SP_APPLIED:
+            link.stats["sp_applied"] += 1
+        elif status == SP_HELD:
+            link.stats["sp_held"] += 1
+        else:
+            self._refuse_setpoint(reason)
+
+    def _refuse_setpoint(self, reason: str) -> None:
+        stats, wall_s = self.link.stats, self.link.wall_s
+        stats["sp_refused"] += 1
+        stats["rx_rejected"] += 1
+        if wall_s - self._sp_text_wall < SP_TEXT_INTERVAL_S:
+            self._sp_refused_quiet += 1
+            return
+        # the STATUSTEXT is the reason (one message); the log also counts the quiet ones
+        log.warning("t=%.3f %s (%d more refused since the last report, %d in all)",
+                    self.link.t_s, reason, self._sp_refused_quiet, stats["sp_refused"])
+        self.link.statustext(SEV_WARNING, reason)
+        self._sp_text_wall = wall_s
+        self._sp_refused_quiet = 0

@@ -1,0 +1,136 @@
+"""The GCS link's parameter protocol (PARAM_REQUEST_LIST / _READ, PARAM_SET, PARAM_VALUE,
+PARAM_ERROR) over the :class:`~autopilot.params.ParamStore`. No sockets: replies go out through
+the link.
+
+``param_count`` = ``len(params)``, ``param_index`` = table position. Encoding:
+PARAM_ENCODE_C_CAST (value converted to float). Every parameter, integer ones included, is sent
+as MAV_PARAM_TYPE_REAL32 holding the value: QGC and MAVSDK read integer types of a
+non-ArduPilot autopilot bytewise and MAVProxy reads them C-cast, so any INT32 on the wire would
+be wrong in one of them, while a REAL32 means the same number to all three (and C-cast and
+bytewise agree for REAL32). The store still types and checks integer parameters. A PARAM_SET is
+read as C-cast; an integer ``param_type`` whose float is not a whole number (a bytewise
+integer, e.g. from MAVSDK ``set_param_int``) is reinterpreted bytewise. Received floats are
+taken as the shortest decimal of their float32 (0.85f -> 0.85). Every PARAM_SET of a known name
+is answered by PARAM_VALUE (the old value when refused, with a STATUSTEXT); an unknown name by
+PARAM_ERROR (DOES_NOT_EXIST). PARAM_REQUEST_LIST streams ``PARAM_RATE_HZ`` parameters per wall
+second (the list is paced in wall time: a person or a client program waits for it); changes
+made elsewhere (e.g. DO_CHANGE_SPEED) are announced with PARAM_VALUE.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import struct
+from collections import deque
+
+import numpy as np
+
+from .wire import SEV_WARNING, mavlink
+
+__all__ = ["ParameterProtocol", "decode_param_value", "PARAM_RATE_HZ", "PARAM_BURST"]
+
+log = logging.getLogger(__name__)
+
+PARAM_RATE_HZ = 1000.0  # parameter list pacing, wall clock
+PARAM_BURST = 20
+
+_INT_PARAM_TYPES = {
+    mavlink.MAV_PARAM_TYPE_UINT8: "<B", mavlink.MAV_PARAM_TYPE_INT8: "<b",
+    mavlink.MAV_PARAM_TYPE_UINT16: "<H", mavlink.MAV_PARAM_TYPE_INT16: "<h",
+    mavlink.MAV_PARAM_TYPE_UINT32: "<I", mavlink.MAV_PARAM_TYPE_INT32: "<i",
+}
+
+
+def decode_param_value(value: float, param_type: int) -> float:
+    """PARAM_SET value -> number: C-cast, or bytewise for an integer type whose float is not a
+    whole number; floats are taken as the shortest decimal of their float32."""
+    fmt = _INT_PARAM_TYPES.get(param_type)
+    if fmt is not None and not (math.isfinite(value) and value == int(value)):
+        raw = struct.pack("<f", value)
+        size = struct.calcsize(fmt)
+        return float(struct.unpack(fmt, raw[:size])[0])
+    if math.isfinite(value):
+        return float(str(np.float32(value)))
+    return value
+
+
+class ParameterProtocol:
+    """The parameter protocol of one link (see the module doc). Subscribes to the store's
+    changes until :meth:`close`."""
+
+    def __init__(self, link):
+        self.link = link
+        self.params = link.params
+        self._tx = link.transport.tx
+        self._send = link.transport.send
+        self._queue: deque[int] = deque()
+        self._tokens = float(PARAM_BURST)
+        self._wall = None
+        self._in_param_set = False
+        self.handlers = {"PARAM_REQUEST_LIST": self._on_param_request_list,
+                         "PARAM_REQUEST_READ": self._on_param_request_read,
+                         "PARAM_SET": self._on_param_set}
+        self.params.subscribe(self._on_param_changed)
+
+    def close(self) -> None:
+        self.params.unsubscribe(self._on_param_changed)
+
+    def stream(self, wall_now_s: float) -> None:
+        """Send the next parameters of a requested list, paced at PARAM_RATE_HZ wall time."""
+        if self._wall is not None:
+            dt = max(0.0, wall_now_s - self._wall)
+            self._tokens = min(float(PARAM_BURST), self._tokens + dt * PARAM_RATE_HZ)
+        self._wall = wall_now_s
+        while self._queue and self._tokens >= 1.0:
+            self._tokens -= 1.0
+            self._send(self._param_value(self._queue.popleft()))
+
+    def _param_value(self, index: int):
+        name = self.params.name_at(index)
+        return self._tx.param_value_encode(name.encode("ascii"), float(self.params.get(name)),
+                                           mavlink.MAV_PARAM_TYPE_REAL32, len(self.params), index)
+
+    def _on_param_request_list(self, m) -> None:
+        self._queue = deque(range(len(self.params)))
+
+    def _on_param_request_read(self, m) -> None:
+        if m.param_index >= 0:
+            if m.param_index >= len(self.params):
+                self._send(self._tx.param_error_encode(
+                    m.get_srcSystem(), m.get_srcComponent(), b"", m.param_index,
+                    mavlink.MAV_PARAM_ERROR_DOES_NOT_EXIST))
+                return
+            self._send(self._param_value(m.param_index))
+            return
+        name = m.param_id
+        if name not in self.params:
+            self._send(self._tx.param_error_encode(
+                m.get_srcSystem(), m.get_srcComponent(), name.encode("ascii", "replace")[:16],
+                -1, mavlink.MAV_PARAM_ERROR_DOES_NOT_EXIST))
+            return
+        self._send(self._param_value(self.params.index(name)))
+
+    def _on_param_set(self, m) -> None:
+        name = m.param_id
+        if name not in self.params:
+            self._send(self._tx.param_error_encode(
+                m.get_srcSystem(), m.get_srcComponent(), name.encode("ascii", "replace")[:16],
+                -1, mavlink.MAV_PARAM_ERROR_DOES_NOT_EXIST))
+            self.link.statustext(SEV_WARNING, f"unknown parameter {name}")
+            return
+        value = decode_param_value(float(m.param_value), m.param_type)
+        self._in_param_set = True
+        try:
+            ok, msg = self.params.set(name, value)
+        finally:
+            self._in_param_set = False
+        self._send(self._param_value(self.params.index(name)))  # new value, or the old one
+        if ok:
+            log.info("t=%.3f param %s", self.link.t_s, msg)
+        else:
+            log.warning("t=%.3f param refused: %s", self.link.t_s, msg)
+            self.link.statustext(SEV_WARNING, msg)
+
+    def _on_param_changed(self, name: str, value: float) -> None:
+        if not self._in_param_set:  # changed by a command, a file, the application
+            self._send(self._param_value(self.params.index(name)))

@@ -1,0 +1,53 @@
+"""What the GCS link's protocol modules share at the wire: the MAVLink 2 dialect, severities,
+and the ENU/FLU -> NED/FRD conversions of README "Conventions" as wire-ready tuples (those of
+:mod:`autopilot.frames`, the autopilot's one frame module, shared with the HIL link).
+
+pymavlink is used only through the generated ``dialects.v20.common`` module (no ``mavutil``: it
+is slower and keeps process-wide state and environment switches such as ``MAVLINK20``; the
+generated v2 module needs neither).
+"""
+from __future__ import annotations
+
+import math
+
+from pymavlink.dialects.v20 import common as mavlink
+
+from ..frames import enu_to_ned, euler_enu_flu_to_ned_frd, flu_to_frd, ned_to_enu
+
+__all__ = ["mavlink"]
+
+SEV_WARNING = mavlink.MAV_SEVERITY_WARNING
+SEV_INFO = mavlink.MAV_SEVERITY_INFO
+UINT16_MAX = 0xFFFF
+
+
+def quat_from_euler(roll: float, pitch: float, yaw: float) -> tuple[float, float, float, float]:
+    """Z-Y-X Euler angles -> quaternion [w, x, y, z] (the same frames as the angles)."""
+    cr, sr = math.cos(0.5 * roll), math.sin(0.5 * roll)
+    cp, sp = math.cos(0.5 * pitch), math.sin(0.5 * pitch)
+    cy, sy = math.cos(0.5 * yaw), math.sin(0.5 * yaw)
+    return (cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy,
+            cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy)
+
+
+def yaw_ned_from_enu(yaw_rad: float) -> float:
+    """Heading from north, clockwise <-> yaw from east, counter-clockwise (pi/2 - yaw, wrapped;
+    the map is its own inverse)."""
+    return euler_enu_flu_to_ned_frd(0.0, 0.0, yaw_rad)[2]
+
+
+def ned3(v) -> tuple[float, float, float]:
+    return tuple(float(x) for x in enu_to_ned(v))
+
+
+def enu3(v) -> tuple[float, float, float]:
+    return tuple(float(x) for x in ned_to_enu(v))
+
+
+def frd3(v) -> tuple[float, float, float]:
+    return tuple(float(x) for x in flu_to_frd(v))
+
+
+def cdeg(angle_rad: float) -> int:
+    """Angle -> centidegrees in [0, 35999]."""
+    return int(round(math.degrees(angle_rad) * 100.0)) % 36000
