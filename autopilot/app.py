@@ -69,10 +69,10 @@ class Autopilot:
         i = opts.instance
         self.core = FlightCore(variant_gains(opts.controller, **opts.gain_overrides), opts.hil_rate_hz)
         self.commander = Commander(CommanderParams())
-        from .mission_executor import MissionExecutor
+        from .mission.executor import attach_executor
         # missions are global about the origin (home altitude = origin altitude); the GCS
         # link's mission server fills the executor's store
-        self.commander.mission_executor = MissionExecutor(opts.origin, self.commander)
+        attach_executor(self.commander, opts.origin)
         from .gcs.link import GcsLink
         from .params import ParamStore
         self.params = ParamStore(self.core, self.commander)

@@ -33,8 +33,8 @@ from autopilot.commander import Commander, CommanderParams, Mode
 from autopilot.control import layout as cl
 from autopilot.control.params import variant_gains
 from autopilot.core import FlightCore
-from autopilot.mission_executor import MissionExecutor
-from autopilot.missions import StoredItem, result_name, validate_mission
+from autopilot.mission.executor import MissionExecutor
+from autopilot.mission.items import StoredItem, result_name, validate_mission
 from gcs_tools.mavclient import item_to_message
 from gcs_tools.missionfile import Mission
 from sitl import layout as sl

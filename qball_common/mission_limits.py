@@ -1,6 +1,6 @@
 """The mission limits: one table for the vehicle and the ground station.
 
-The vehicle's mission server (:mod:`autopilot.missions`) refuses an upload that breaks one of
+The vehicle's mission server (:mod:`autopilot.gcs.missions`) refuses an upload that breaks one of
 these; ``qball-gcs mission validate`` / ``upload`` / ``fly`` check a file against the same
 numbers before sending it, and ``qball-gcs mission spiral`` refuses to write a mission the
 vehicle would reject (or a generator size that would take minutes to build). Keeping them in

@@ -1,7 +1,7 @@
 """The autopilot's ground-station link: MAVLink 2 over UDP (the only GCS-facing MAVLink code),
 composed of one part per job: :mod:`~autopilot.gcs.transport` (socket, peers, signing,
 framing), :mod:`~autopilot.gcs.telemetry`, :mod:`~autopilot.gcs.commands`,
-:mod:`~autopilot.gcs.parameters`, the mission protocol (:class:`MissionServer`),
+:mod:`~autopilot.gcs.parameters`, :mod:`~autopilot.gcs.missions`,
 :mod:`~autopilot.gcs.ftp` and :mod:`~autopilot.gcs.offboard`; each module's doc has its rules.
 This module dispatches the received messages, keeps the clocks and the GCS-loss failsafe, and
 sends STATUSTEXT. Frames follow README "Conventions": the flight stack is ENU / FLU, the wire is
@@ -46,10 +46,10 @@ from typing import Sequence
 from qball_common.signing import SigningConfig, is_verified
 
 from ..commander import Commander
-from ..missions import MissionServer
 from ..params import ParamStore
 from .commands import Commands
 from .ftp import Ftp
+from .missions import MissionServer
 from .offboard import Offboard
 from .parameters import ParameterProtocol
 from .telemetry import Telemetry

@@ -25,7 +25,7 @@ from autopilot.commander import RESULT_ACCEPTED, Commander, Mode
 from autopilot.control import layout as cl
 from autopilot.core import FlightCore
 from autopilot.gcs.link import GcsLink
-from autopilot.missions import ITEM_TIMEOUT_S, MAX_ITEMS, MAX_RETRIES
+from autopilot.gcs.missions import ITEM_TIMEOUT_S, MAX_ITEMS, MAX_RETRIES
 from autopilot.params import ParamStore
 from gcs_tools.missionfile import MissionItem, load_mission
 from test_gcs_link import Client

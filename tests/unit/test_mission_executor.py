@@ -19,9 +19,10 @@ from scipy.spatial import cKDTree
 
 from autopilot.commander import Commander, CommanderParams, Mode
 from autopilot.control import layout as cl
-from autopilot.mission_executor import (ACC_MAX_M_S2, JERK_MAX_M_S3, LAT_ACC_MAX_M_S2,
-                                        MissionExecutor, SpeedProfile, fit_curve, ramp_time)
-from autopilot.missions import MissionStore, StoredItem
+from autopilot.mission.curve import fit_curve
+from autopilot.mission.executor import LAT_ACC_MAX_M_S2, MissionExecutor
+from autopilot.mission.items import MissionStore, StoredItem
+from autopilot.mission.timing import ACC_MAX_M_S2, JERK_MAX_M_S3, SpeedProfile, ramp_time
 from gcs_tools.missionfile import load_mission
 from gcs_tools.spiral import PAPER_SPEED_M_S, PAPER_T_END_S, PAPER_T_START_S, helix_point
 

@@ -8,7 +8,7 @@ import math
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
-from autopilot import missions as vehicle
+from autopilot.mission import items as vehicle
 from gcs_tools import mavclient as mc
 from gcs_tools.geo import Origin, enu_to_geodetic
 from gcs_tools.missionfile import Mission, MissionItem, validate_mission

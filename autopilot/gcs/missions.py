@@ -1,0 +1,352 @@
+"""The GCS link's mission protocol server (the vehicle side): the accepted mission goes into
+the :class:`~autopilot.mission.items.MissionStore` of the commander's mission executor
+(:mod:`autopilot.mission.executor`). The item model and its validation are
+:mod:`autopilot.mission.items`. No sockets: messages go out through ``send``.
+
+Protocol (MAVLink mission protocol, ``mission_type`` MISSION only; FENCE, RALLY and ALL
+uploads/downloads are answered with MISSION_ACK ``MAV_MISSION_UNSUPPORTED``):
+
+* Upload: MISSION_COUNT -> MISSION_REQUEST_INT for every item in order (also when the client
+  sends legacy MISSION_ITEM: MAVSDK times out on legacy MISSION_REQUEST) -> MISSION_ACK
+  ACCEPTED after the last one. Both MISSION_ITEM_INT and MISSION_ITEM are accepted. The vehicle
+  re-requests an item when it has not arrived ``item_timeout_s`` (0.25 s wall) after the
+  request, and cancels the transfer with MISSION_ACK ``MAV_MISSION_OPERATION_CANCELLED`` when
+  the upload has made no progress (no new item) through ``retries`` (20) re-requests, i.e. for
+  (``retries`` + 1) x ``item_timeout_s`` (5.25 s: PX4's 5 s mission protocol timeout at its
+  250 ms retry) -- also when the client keeps repeating an old item meanwhile. Robust on lossy
+  links: at 30 % loss each way one exchange fails with probability 0.51, 21 failures in a row
+  with 7e-7. A repeated item (the client re-sent it because our request got
+  lost) is answered with the current request again, a repeat of the last item after the end
+  with the final MISSION_ACK again (ours was lost). A MISSION_COUNT from the same client
+  restarts the transfer; one from another client while a transfer runs gets
+  ``MAV_MISSION_DENIED``. ``count`` 0 clears the mission (ACCEPTED), ``count`` above
+  ``max_items`` (1000) gets ``MAV_MISSION_NO_SPACE``. The limits (items, altitude, horizontal
+  distance from home, speeds) are the table :mod:`qball_common.mission_limits`, which the
+  ground station's ``mission validate`` checks too.
+* Every item is validated when it arrives (:func:`validate_item`); the first invalid one ends
+  the transfer with the exact MAV_MISSION_RESULT (and a STATUSTEXT saying why); a few checks
+  that need the whole mission (a DO_JUMP loop without any navigation item) run after the last
+  item (:func:`validate_mission`). An item whose ``seq`` is ahead of the one requested ends the
+  transfer with ``MAV_MISSION_INVALID_SEQUENCE``.
+* Atomic replacement: the items of a transfer are kept aside; the stored mission (and so a
+  mission being flown) changes only when the whole upload is accepted. Then the executor
+  brakes smoothly and flies the new mission from item 0.
+* Download: MISSION_REQUEST_LIST -> MISSION_COUNT; MISSION_REQUEST_INT -> MISSION_ITEM_INT,
+  legacy MISSION_REQUEST -> MISSION_ITEM, for any ``seq`` < count in any order (the client
+  drives; its final MISSION_ACK needs no answer, and an ACCEPTED one never cancels an upload
+  -- only a MISSION_ACK with an error result from the uploading client does); ``seq`` >=
+  count -> MISSION_ACK ``MAV_MISSION_INVALID_SEQUENCE``.
+* ArduPilot's home row (item 0 a NAV_WAYPOINT in MAV_FRAME_GLOBAL, ``current`` 1, at ground
+  level at home: what MAVProxy's ``wp load`` sends first) is stored but not flown
+  (:func:`is_home_item`).
+* Items are stored as received (:class:`StoredItem`, ``encoding`` "int" or "float32"), so a
+  download with the message kind of the upload returns the same bytes (int32 degE7 stay int32,
+  float32 params stay float32, NaN stays NaN). Across kinds the values are converted
+  (degE7 <-> float32 degrees).
+* MISSION_CLEAR_ALL (MISSION or ALL) -> MISSION_ACK ACCEPTED. MISSION_SET_CURRENT -> the
+  executor continues at that item (braking first when flying) and MISSION_CURRENT is sent at
+  once; an out-of-range ``seq`` changes nothing and is reported by STATUSTEXT (and the unchanged
+  MISSION_CURRENT).
+* MISSION_CURRENT (streamed by the link, 1 Hz, and at once whenever the current item changes):
+  ``seq``, ``total`` (UINT16_MAX without a mission), ``mission_state`` and ``mission_mode``
+  (1 while the commander is in MISSION mode, 2 otherwise). MISSION_ITEM_REACHED for every
+  navigation item the executor reports reached.
+
+Sequence numbers: item ``k`` is ``seq`` k (no home item, the PX4 / MAVSDK convention); a
+DO_JUMP's ``param1`` is a ``seq``.
+
+Clocks: protocol timeouts use the wall clock handed to :meth:`MissionServer.update` (the
+client is a program on the wall clock, as for the GCS link).
+"""
+from __future__ import annotations
+
+import logging
+from typing import Callable
+
+from pymavlink.dialects.v20 import common as mavlink
+
+from ..mission.executor import attach_executor
+from ..mission.items import (MAX_ITEMS, MissionStore, StoredItem, result_name, validate_item,
+                             validate_mission)
+
+__all__ = ["MissionServer", "MAX_ITEMS", "ITEM_TIMEOUT_S", "MAX_RETRIES"]
+
+log = logging.getLogger(__name__)
+
+ITEM_TIMEOUT_S = 0.25  # wall s: re-request an item that has not arrived
+MAX_RETRIES = 20  # re-requests without progress before the upload is cancelled (PX4: 5 s)
+_UINT16_MAX = 0xFFFF
+
+
+class _Upload:
+    __slots__ = ("partner", "count", "items", "next_seq", "sent_wall", "retries",
+                 "progress_wall")
+
+    def __init__(self, partner: tuple[int, int], count: int, wall_s: float):
+        self.partner = partner
+        self.count = count
+        self.items: list[StoredItem] = []
+        self.next_seq = 0
+        self.sent_wall = wall_s
+        self.retries = 0  # re-requests since the last progress
+        self.progress_wall = wall_s  # wall time of the count or of the newest item
+
+
+class MissionServer:
+    """The vehicle side of the mission protocol (see the module doc).
+
+    ``mav``: the link's ``MAVLink`` encoder; ``send``: sends one message to the link's
+    destinations; ``commander``: its ``mission_executor`` flies the store (one is created and
+    attached when it has none); ``origin``: (lat_deg, lon_deg, alt_m AMSL) of the world frame;
+    ``wall_clock``: the link's current wall time in s (read when a message is handled);
+    ``statustext(severity, text)``: tells the operator why something was refused.
+    """
+
+    def __init__(self, mav: mavlink.MAVLink, send: Callable, commander,
+                 origin: tuple[float, float, float], *, wall_clock: Callable[[], float],
+                 statustext: Callable[[int, str], None] | None = None,
+                 max_items: int = MAX_ITEMS, item_timeout_s: float = ITEM_TIMEOUT_S,
+                 retries: int = MAX_RETRIES):
+        self._mav = mav
+        self._send = send
+        self.commander = commander
+        self.origin = tuple(float(v) for v in origin)
+        self._wall = wall_clock
+        self._say = statustext or (lambda severity, text: None)
+        self.max_items = max_items
+        self.item_timeout_s = item_timeout_s
+        self.retries = retries
+        self.executor = attach_executor(commander, self.origin)
+        self._upload: _Upload | None = None
+        self._done: tuple[tuple[int, int], int, int] | None = None  # last upload: (client,
+        # count, result), to answer a repeat of its last item with the same MISSION_ACK
+        self._last_current: tuple[int, int] | None = None
+        self.stats = dict.fromkeys(("uploads_accepted", "uploads_rejected", "uploads_cancelled",
+                                    "rerequests", "items_sent", "duplicates"), 0)
+        self.handlers: dict[str, Callable] = {
+            "MISSION_COUNT": self._on_count,
+            "MISSION_ITEM_INT": self._on_item,
+            "MISSION_ITEM": self._on_item,
+            "MISSION_REQUEST_LIST": self._on_request_list,
+            "MISSION_REQUEST_INT": self._on_request,
+            "MISSION_REQUEST": self._on_request,
+            "MISSION_ACK": self._on_ack,
+            "MISSION_CLEAR_ALL": self._on_clear_all,
+            "MISSION_SET_CURRENT": self._on_set_current,
+        }
+
+    @property
+    def store(self) -> MissionStore:
+        return self.executor.store
+
+    @property
+    def uploading(self) -> bool:
+        return self._upload is not None
+
+    # ------------------------------------------------------------------------ helpers
+    def _ack(self, partner: tuple[int, int], result: int,
+             mission_type: int = mavlink.MAV_MISSION_TYPE_MISSION) -> None:
+        self._send(self._mav.mission_ack_encode(partner[0], partner[1], result, mission_type))
+
+    def _refuse(self, partner, result: int, reason: str, mission_type: int) -> None:
+        log.warning("mission: %s (%s)", reason, result_name(result))
+        self._ack(partner, result, mission_type)
+        self._say(mavlink.MAV_SEVERITY_WARNING, reason)
+
+    @staticmethod
+    def _partner(m) -> tuple[int, int]:
+        return m.get_srcSystem(), m.get_srcComponent()
+
+    def _unsupported_type(self, m) -> bool:
+        mt = getattr(m, "mission_type", mavlink.MAV_MISSION_TYPE_MISSION)
+        if mt == mavlink.MAV_MISSION_TYPE_MISSION:
+            return False
+        self._refuse(self._partner(m), mavlink.MAV_MISSION_UNSUPPORTED,
+                     f"mission type {mt} not supported (missions only)", mt)
+        return True
+
+    def _request(self, up: _Upload) -> None:
+        up.sent_wall = self._wall()
+        self._send(self._mav.mission_request_int_encode(up.partner[0], up.partner[1],
+                                                        up.next_seq,
+                                                        mavlink.MAV_MISSION_TYPE_MISSION))
+
+    # ------------------------------------------------------------------------- upload
+    def _on_count(self, m) -> None:
+        if self._unsupported_type(m):
+            return
+        partner = self._partner(m)
+        up = self._upload
+        if up is not None and up.partner != partner:
+            self._refuse(partner, mavlink.MAV_MISSION_DENIED,
+                         "mission upload refused: another upload is in progress",
+                         mavlink.MAV_MISSION_TYPE_MISSION)
+            return
+        self._upload = None  # the same client starting again: restart
+        self._done = None
+        if m.count > self.max_items:
+            self.stats["uploads_rejected"] += 1
+            self._refuse(partner, mavlink.MAV_MISSION_NO_SPACE,
+                         f"mission of {m.count} items refused: at most {self.max_items}",
+                         mavlink.MAV_MISSION_TYPE_MISSION)
+            return
+        if m.count == 0:
+            self.store.clear()
+            self.stats["uploads_accepted"] += 1
+            self._ack(partner, mavlink.MAV_MISSION_ACCEPTED)
+            log.info("mission cleared by an empty upload")
+            return
+        self._upload = _Upload(partner, int(m.count), self._wall())
+        self._request(self._upload)
+
+    def _on_item(self, m) -> None:
+        up = self._upload
+        partner = self._partner(m)
+        mt = getattr(m, "mission_type", mavlink.MAV_MISSION_TYPE_MISSION)
+        if up is None or up.partner != partner or mt != mavlink.MAV_MISSION_TYPE_MISSION:
+            done = self._done
+            if mt != mavlink.MAV_MISSION_TYPE_MISSION:
+                self._refuse(partner, mavlink.MAV_MISSION_UNSUPPORTED,
+                             f"mission type {mt} not supported (missions only)", mt)
+            elif up is None and done is not None and done[0] == partner and \
+                    m.seq == done[1] - 1:
+                self.stats["duplicates"] += 1
+                self._ack(partner, done[2])  # our final ACK was lost: the same answer again
+            else:
+                log.debug("mission item %d from %s outside an upload: ignored", m.seq, partner)
+            return
+        if m.seq < up.next_seq:  # a repeat: our request for next_seq was lost
+            self.stats["duplicates"] += 1
+            self._request(up)
+            return
+        if m.seq > up.next_seq:
+            self._upload = None
+            self.stats["uploads_rejected"] += 1
+            self._refuse(partner, mavlink.MAV_MISSION_INVALID_SEQUENCE,
+                         f"mission upload: item {m.seq} received, {up.next_seq} expected",
+                         mavlink.MAV_MISSION_TYPE_MISSION)
+            return
+        item = StoredItem.from_msg(m)
+        result, reason = validate_item(item, m.seq, up.count, self.origin[2],
+                                       self.origin[:2])
+        if result != mavlink.MAV_MISSION_ACCEPTED:
+            self._upload = None
+            self.stats["uploads_rejected"] += 1
+            self._refuse(partner, result, f"mission rejected: {reason}",
+                         mavlink.MAV_MISSION_TYPE_MISSION)
+            return
+        up.items.append(item)
+        up.next_seq += 1
+        up.retries = 0
+        up.progress_wall = self._wall()
+        if up.next_seq < up.count:
+            self._request(up)
+            return
+        self._upload = None
+        result, reason = validate_mission(up.items)
+        self._done = (partner, up.count, result)
+        if result != mavlink.MAV_MISSION_ACCEPTED:
+            self.stats["uploads_rejected"] += 1
+            self._refuse(partner, result, f"mission rejected: {reason}",
+                         mavlink.MAV_MISSION_TYPE_MISSION)
+            return
+        self.store.replace(up.items)  # atomic: the executor sees the whole new mission
+        self.stats["uploads_accepted"] += 1
+        self._ack(partner, mavlink.MAV_MISSION_ACCEPTED)
+        log.info("mission of %d items accepted", len(up.items))
+
+    def _on_ack(self, m) -> None:
+        up = self._upload
+        # ACCEPTED is how a client ends a download; only an error result gives an upload up
+        # (a late download ACK arriving after the next MISSION_COUNT must not cancel it)
+        if up is not None and up.partner == self._partner(m) and \
+                m.type != mavlink.MAV_MISSION_ACCEPTED:
+            self._upload = None  # the client gave up the upload
+            self.stats["uploads_cancelled"] += 1
+            log.info("mission upload cancelled by the client (%s)", result_name(m.type))
+        # otherwise: the end of a download, nothing to do
+
+    def update(self, wall_now_s: float) -> None:
+        """Re-request a missing item / cancel a stalled upload; report reached items and a
+        change of the current item."""
+        up = self._upload
+        # no progress for this long: cancel, even if the client keeps repeating an old item
+        # (each repeat is answered with the request again, which postpones the re-request)
+        stalled = up is not None and \
+            wall_now_s - up.progress_wall >= (self.retries + 1) * self.item_timeout_s
+        if up is not None and (stalled or wall_now_s - up.sent_wall >= self.item_timeout_s):
+            if up.retries >= self.retries or stalled:
+                self._upload = None
+                self.stats["uploads_cancelled"] += 1
+                self._refuse(up.partner, mavlink.MAV_MISSION_OPERATION_CANCELLED,
+                             f"mission upload cancelled: item {up.next_seq} not received "
+                             f"in {wall_now_s - up.progress_wall:.1f} s ({up.retries} "
+                             f"re-requests)", mavlink.MAV_MISSION_TYPE_MISSION)
+            else:
+                up.retries += 1
+                self.stats["rerequests"] += 1
+                self._request(up)
+        for seq in self.executor.pop_reached():
+            self._send(self._mav.mission_item_reached_encode(seq))
+        key = (self.executor.current_seq, self.store.version)
+        if key != self._last_current:
+            if self._last_current is not None:
+                self._send(self.mission_current_msg())
+            self._last_current = key
+
+    # ------------------------------------------------------------------------ download
+    def _on_request_list(self, m) -> None:
+        if self._unsupported_type(m):
+            return
+        p = self._partner(m)
+        self._send(self._mav.mission_count_encode(p[0], p[1], len(self.store),
+                                                  mavlink.MAV_MISSION_TYPE_MISSION))
+
+    def _on_request(self, m) -> None:
+        if self._unsupported_type(m):
+            return
+        p = self._partner(m)
+        items = self.store.items
+        if m.seq >= len(items):
+            self._refuse(p, mavlink.MAV_MISSION_INVALID_SEQUENCE,
+                         f"mission download: item {m.seq} requested, the mission has "
+                         f"{len(items)}", mavlink.MAV_MISSION_TYPE_MISSION)
+            return
+        as_int = m.get_type() == "MISSION_REQUEST_INT"
+        self.stats["items_sent"] += 1
+        self._send(items[m.seq].encode(self._mav, m.seq, p[0], p[1], as_int))
+
+    # ------------------------------------------------------------------- clear / current
+    def _on_clear_all(self, m) -> None:
+        mt = getattr(m, "mission_type", mavlink.MAV_MISSION_TYPE_MISSION)
+        p = self._partner(m)
+        if mt not in (mavlink.MAV_MISSION_TYPE_MISSION, mavlink.MAV_MISSION_TYPE_ALL):
+            self._refuse(p, mavlink.MAV_MISSION_UNSUPPORTED,
+                         f"mission type {mt} not supported (missions only)", mt)
+            return
+        self.store.clear()
+        self._ack(p, mavlink.MAV_MISSION_ACCEPTED, mt)
+        log.info("mission cleared")
+
+    def _on_set_current(self, m) -> None:
+        if not self.executor.set_current(int(m.seq)):
+            reason = f"set current: item {m.seq} is not in the mission of {len(self.store)}"
+            log.warning("mission: %s", reason)
+            self._say(mavlink.MAV_SEVERITY_WARNING, reason)
+        self._send(self.mission_current_msg())
+        self._last_current = (self.executor.current_seq, self.store.version)
+
+    def mission_current_msg(self):
+        """MISSION_CURRENT now (the link streams it at 1 Hz)."""
+        ex = self.executor
+        n = len(self.store)
+        state = ex.mission_state
+        if state == mavlink.MISSION_STATE_ACTIVE and not self._in_mission_mode():
+            state = mavlink.MISSION_STATE_PAUSED
+        mode = 1 if self._in_mission_mode() else 2
+        return self._mav.mission_current_encode(ex.current_seq if n else 0,
+                                                n if n else _UINT16_MAX, state, mode)
+
+    def _in_mission_mode(self) -> bool:
+        mode = getattr(self.commander, "mode", None)
+        return mode is not None and mode.name == "MISSION"
