@@ -38,7 +38,7 @@ from autopilot.mission.items import StoredItem, result_name, validate_mission
 from gcs_tools.mavclient import item_to_message
 from gcs_tools.missionfile import Mission
 from sitl import layout as sl
-from sitl.bridge import GUST_FLIGHT_TIME, SimControl
+from sitl.simcontrol import GUST_FLIGHT_TIME, SimControl
 from sitl.params import SimConfig
 from qball_common.flightlog import FlightLog
 from sitl.simulation import Simulator

@@ -1,4 +1,6 @@
-"""The simulator's MAVLink edge: the HIL link to the autopilot and the sim-control endpoint.
+"""The simulator's MAVLink edge: the HIL link to the autopilot, and the loop that serves it and
+the sim-control endpoint (:mod:`sitl.simcontrol_link`).
+
 
 This is the only module in :mod:`sitl` that speaks MAVLink (pymavlink and its environment
 switches stay in here). Frame conversions go through :mod:`sitl.frames`. Two UDP endpoints,
@@ -43,394 +45,42 @@ HIL link (the SITL listens on ``127.0.0.1:4560+i``)
     is kept in a constant-size histogram (:class:`LatencyRecord`, :attr:`SitlBridge.latency`)
     and its percentiles are logged at exit ("HIL latency ...").
 
-Sim-control endpoint (the SITL listens on ``127.0.0.1:14560+i``; system id 1+i, component
-:data:`SIM_COMPONENT_ID` = MAV_COMP_ID_USER1 (25), MAVLink 2)
-    HEARTBEAT at 1 Hz (wall clock) to every peer that has talked to it in the last minute;
-    the parameter protocol for the SIM_* parameters of :data:`SIM_PARAMS` (every PARAM_SET is
-    answered by PARAM_VALUE, with the old value when rejected); COMMAND_LONG MAV_CMD_USER_1
-    (31010) = start a 1-cos gust (param1 peak m/s, param2 direction the gust comes FROM, compass
-    deg, param3 rise s, param4 hold s, param5 time s, param6 what param5 counts: 0 = sim
-    seconds from now, 1 = flight time since arming, see :mod:`sitl.flightclock`) acknowledged
-    ACCEPTED, or DENIED for NaN/negative/out-of-range params or a flight time already past;
-    every other COMMAND_LONG/COMMAND_INT is acknowledged
-    UNSUPPORTED; MAVLink FTP requests get a NAK (clients then fall back to PARAM_REQUEST_LIST).
-    Messages addressed to another system id are ignored.
 
-    Flight time and the clock hold (:mod:`sitl.flightclock`): the SITL takes the arming from the
-    armed flag of the answers; SIM_WIND_T0 is the mean wind's onset in flight time (calm until
-    the first arming). SIM_HOLD_AT (``--hold-at``) holds the clock at a sim time, SIM_HOLD_DISARM
-    (``--hold-on-disarm``) when the vehicle disarms; SIM_HOLD reads 1 while held and releases
-    it when set to 0. While held no frame is sent; the HIL link gets a HEARTBEAT
-    (MAV_STATE_STANDBY) every 0.1 s instead, and this endpoint's HEARTBEAT says STANDBY.
-
-    MAVLink 2 signing (``BridgeConfig.signing``, ``qball-sitl --signing-key FILE``): everything
-    this endpoint sends is signed, and it obeys only validly signed, fresh messages; unsigned
-    messages other than HEARTBEAT, forged signatures and replays are counted
-    (``unauthenticated``, and by cause in :attr:`SitlBridge.signing_counters`) and dropped
-    (rules in :mod:`qball_common.signing`). The HIL link is not signed: it carries no commands
-    from a ground station, it is bound to loopback, and a HEARTBEAT only takes over a silent one.
-
-Malformed, wrong-CRC and unknown datagrams are counted (:attr:`SitlBridge.counters`) and
-dropped. Encoding and decoding of the per-step messages use a fast path that produces the
-same bytes as pymavlink's ``pack()`` (tested); everything else goes through pymavlink.
+The sim-control endpoint shares this loop: its socket is polled here and its datagrams go to
+:class:`sitl.simcontrol_link.SimControlLink`. The wire (dialect, fast framing, decoding) is
+:mod:`sitl.mavwire`; frame conversions go through :mod:`sitl.frames`.
 """
 from __future__ import annotations
 
-import binascii
 import gc
 import logging
 import math
-import os
 import select
 import socket
-import struct
 import time
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
+
 import numpy as np
 
 from . import frames
 from . import hilframe
 from . import layout as ly
-from .flightclock import FlightClock
-from .params import GustParams
 from qball_common.truthlog import DEFAULT_MAX_MB, TruthLogWriter
+from qball_common.signing import SigningConfig
+from .linkstats import LatencyRecord, LinkCounters, fmt_counters as _fmt_counters
+from .mavwire import (FIELDS_UPDATED, G0_M_S2, HIL_BASE_PORT, PAYLOAD_DEBUG_NAME, SIM_BASE_PORT,
+                      SIM_COMPONENT_ID, _ACT_EXTRA, _ACT_ID, _ACT_SIZE, _ACT_UNPACK, _Encoder,
+                      _x25crc, decode_datagram, mavlink)
+from .simcontrol import SimControl
+from .simcontrol_link import SimControlLink, heartbeat_msg
 from .simulation import SimulationError, Simulator
 
-# pymavlink's global switch: only mavutil reads it, and this module imports the MAVLink 2
-# dialect directly; set it anyway so that any mavutil use in this process agrees.
-os.environ.setdefault("MAVLINK20", "1")
-from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
-
-from qball_common.signing import SigningConfig, enable_signing  # noqa: E402
+__all__ = ["SitlBridge", "BridgeConfig"]
 
 log = logging.getLogger(__name__)
 
-HIL_BASE_PORT = 4560
-SIM_BASE_PORT = 14560
-SIM_COMPONENT_ID = mavlink.MAV_COMP_ID_USER1
-GUST_COMMAND = mavlink.MAV_CMD_USER_1  # 31010
-#: param6 of the gust command: what param5 counts
-GUST_FROM_NOW = 0  # sim seconds from now
-GUST_FLIGHT_TIME = 1  # flight time since arming (waits for the arming while disarmed)
-FIELDS_UPDATED = 0x7 | 0x38 | 0x1C0 | 0x1A00  # accel, gyro, mag, abs pressure + alt + temp
-PAYLOAD_DEBUG_NAME = b"PAYLOAD"
-G0_M_S2 = 9.80665  # the "G" of MAVLink's mG unit
 RHO0_KG_M3 = 1.225  # sea-level density for indicated airspeed
-
 _ARMED = mavlink.MAV_MODE_FLAG_SAFETY_ARMED
-_HDR = struct.Struct("<BBBBBBBHB")
-_CRC = struct.Struct("<H")
-
-try:  # the C checksum pymavlink itself uses when it is installed
-    from fastcrc.crc16 import mcrf4xx as _mcrf4xx
-except ImportError:  # pragma: no cover - depends on the environment
-    _mcrf4xx = None
-_BITREV = bytes(int(f"{i:08b}"[::-1], 2) for i in range(256))
-
-
-def _x25crc_portable(data) -> int:
-    """MAVLink's checksum (CRC-16/MCRF4XX) with the standard library: a reflected CRC is the
-    bit-reversed plain CRC (``binascii.crc_hqx``, same polynomial) of the bit-reversed bytes."""
-    c = binascii.crc_hqx(bytes(data).translate(_BITREV), 0xFFFF)
-    return (_BITREV[c & 0xFF] << 8) | _BITREV[c >> 8]
-
-
-#: ``_x25crc(data) -> int``: the MAVLink checksum of ``data`` (pymavlink's ``x25crc(data).crc``)
-_x25crc = _mcrf4xx if _mcrf4xx is not None else _x25crc_portable
-
-
-# --- fast MAVLink 2 framing for the per-step messages ------------------------------------------
-
-class _Encoder:
-    """Packs one message type as unsigned MAVLink 2 frames, byte for byte what pymavlink's
-    ``msg.pack(mav)`` produces; ``values`` in wire order (pymavlink's ``ordered_fieldnames``,
-    arrays flattened)."""
-
-    __slots__ = ("_payload", "_extra", "_id_lo", "_id_hi", "_sysid", "_compid")
-
-    def __init__(self, msg_cls, sysid: int, compid: int):
-        self._payload = msg_cls.unpacker.pack
-        self._extra = bytes([msg_cls.crc_extra])
-        self._id_lo = msg_cls.id & 0xFFFF
-        self._id_hi = msg_cls.id >> 16
-        self._sysid = sysid
-        self._compid = compid
-
-    def encode(self, seq: int, *values) -> bytes:
-        p = self._payload(*values).rstrip(b"\x00") or b"\x00"  # MAVLink 2 trims trailing zeros
-        body = _HDR.pack(253, len(p), 0, 0, seq, self._sysid, self._compid,
-                         self._id_lo, self._id_hi) + p
-        return body + _CRC.pack(_x25crc(body[1:] + self._extra))
-
-
-_ACT = mavlink.MAVLink_hil_actuator_controls_message
-_ACT_ID = _ACT.id
-_ACT_SIZE = _ACT.unpacker.size
-_ACT_UNPACK = _ACT.unpacker.unpack
-_ACT_EXTRA = bytes([_ACT.crc_extra])
-
-
-def _frames_of(data: bytes):
-    """Split a datagram into MAVLink frames. Returns (frames, malformed) where malformed is
-    True when bytes were left that are not a complete frame."""
-    out = []
-    i, n = 0, len(data)
-    while i < n:
-        magic = data[i]
-        if magic == 253:
-            if n - i < 12:
-                return out, True
-            if data[i + 2] & ~mavlink.MAVLINK_IFLAG_SIGNED:
-                return out, True
-            size = 12 + data[i + 1] + (13 if data[i + 2] & mavlink.MAVLINK_IFLAG_SIGNED else 0)
-        elif magic == 254:
-            if n - i < 8:
-                return out, True
-            size = 8 + data[i + 1]
-        else:
-            return out, True
-        if i + size > n:
-            return out, True
-        out.append(data[i:i + size])
-        i += size
-    return out, False
-
-
-# --- latency ----------------------------------------------------------------------------------
-
-class LatencyRecord:
-    """Histogram of wall-clock latencies: 1 us bins up to ``max_s`` (constant memory however
-    long the flight), a count of the ones above, and the exact maximum."""
-
-    __slots__ = ("counts", "n", "over", "max_s", "sum_s", "_bins")
-
-    def __init__(self, max_s: float = 0.02):
-        self._bins = int(round(max_s * 1e6))
-        self.counts = [0] * self._bins
-        self.n = 0
-        self.over = 0
-        self.max_s = 0.0
-        self.sum_s = 0.0
-
-    def add(self, dt_s: float) -> None:
-        k = int(dt_s * 1e6)
-        if k < self._bins:
-            self.counts[k if k > 0 else 0] += 1
-        else:
-            self.over += 1
-        self.n += 1
-        self.sum_s += dt_s
-        if dt_s > self.max_s:
-            self.max_s = dt_s
-
-    def percentile(self, q: float) -> float:
-        """The ``q``-th percentile in s (upper edge of its 1 us bin; ``inf`` when it lies above
-        the histogram's range, ``nan`` when empty)."""
-        if self.n == 0:
-            return math.nan
-        rank = max(1, math.ceil(q / 100.0 * self.n))
-        seen = 0
-        for k, c in enumerate(self.counts):
-            seen += c
-            if seen >= rank:
-                return (k + 1) * 1e-6
-        return math.inf
-
-    def summary(self) -> dict[str, float]:
-        """n, mean, p50, p90, p99, p99.9 and max, in s (n a count)."""
-        out: dict[str, float] = {"n": self.n,
-                                 "mean": self.sum_s / self.n if self.n else math.nan}
-        for q in (50.0, 90.0, 99.0, 99.9):
-            out[f"p{q:g}"] = self.percentile(q)
-        out["max"] = self.max_s if self.n else math.nan
-        return out
-
-    def describe(self) -> str:
-        d = self.summary()
-        parts = [f"n={d['n']}"] + [
-            f"{k}={v * 1e6:.0f}us" if math.isfinite(v) or math.isnan(v) else f"{k}=>{self._bins}us"
-            for k, v in d.items() if k != "n"]
-        return " ".join(parts)
-
-
-# --- counters ------------------------------------------------------------------------------------
-
-@dataclass(slots=True)
-class LinkCounters:
-    """What one endpoint received and dropped (all counts since start)."""
-    datagrams: int = 0
-    messages: int = 0  # well-formed MAVLink messages decoded
-    malformed: int = 0  # datagrams (or their tails) that are not MAVLink framing
-    bad_crc: int = 0
-    unknown_msgid: int = 0
-    foreign: int = 0  # valid messages from an address that is not the autopilot (HIL link)
-    stale: int = 0  # actuator answers that do not match the outstanding frame
-    bad_controls: int = 0  # actuator answers with non-finite controls
-    unauthenticated: int = 0  # unsigned, badly signed or replayed messages (signing on)
-    wrong_target: int = 0  # messages addressed to another system (sim-control)
-    resends: int = 0  # frames sent again after a timeout
-    tx_errors: int = 0
-
-    def as_dict(self) -> dict[str, int]:
-        return {f.name: getattr(self, f.name) for f in fields(self)}
-
-    @property
-    def dropped(self) -> int:
-        return self.malformed + self.bad_crc + self.unknown_msgid + self.unauthenticated
-
-
-# --- sim-control parameters ------------------------------------------------------------------
-
-@dataclass(frozen=True)
-class SimParam:
-    """One SIM_* parameter of the sim-control endpoint (sent as MAV_PARAM_TYPE_REAL32)."""
-    name: str
-    unit: str
-    min: float
-    max: float
-    doc: str
-
-
-SIM_PARAMS: tuple[SimParam, ...] = (
-    SimParam("SIM_WIND_SPD", "m/s", 0.0, 40.0, "mean wind speed (ArduPilot SIM_WIND_SPD)"),
-    SimParam("SIM_WIND_DIR", "deg", 0.0, 360.0,
-             "compass direction the mean wind comes FROM, 0 = from north (ArduPilot)"),
-    SimParam("SIM_WIND_TURB", "", 0.0, 10.0,
-             "turbulence intensity scale, 1 = MIL-F-8785C with W20 = mean speed"),
-    SimParam("SIM_WIND_T0", "s", 0.0, 1.0e6,
-             "flight time (since arming) at which the mean wind starts; calm before"),
-    SimParam("SIM_GUST_PEAK", "m/s", 0.0, 40.0, "peak speed of the next gust"),
-    SimParam("SIM_GUST_DIR", "deg", 0.0, 360.0, "compass direction the next gust comes FROM"),
-    SimParam("SIM_GUST_RISE", "s", 0.01, 60.0, "1-cos rise time of the next gust"),
-    SimParam("SIM_GUST_HOLD", "s", 0.0, 600.0, "time the next gust holds its peak"),
-    SimParam("SIM_GUST_NOW", "", 0.0, 1.0, "set to 1: start a gust with SIM_GUST_* now (reads 0)"),
-    SimParam("SIM_HOLD", "", 0.0, 1.0,
-             "reads 1 while the clock is held (sim time frozen); set 0 to release, 1 to hold"),
-    SimParam("SIM_HOLD_AT", "s", -1.0, 1.0e6,
-             "hold the clock when sim time reaches this (-1: no hold pending)"),
-    SimParam("SIM_HOLD_DISARM", "", 0.0, 1.0,
-             "1: hold the clock when the vehicle disarms after a flight"),
-    SimParam("SIM_MOCAP_DROP", "", 0.0, 1.0,
-             "1: the motion-capture system loses the vehicle (no ATT_POS_MOCAP / payload "
-             "DEBUG_VECT is sent) until set to 0; for failsafe tests"),
-)
-_PARAM_INDEX = {p.name: i for i, p in enumerate(SIM_PARAMS)}
-
-
-def _f32(v: float) -> float:
-    return struct.unpack("<f", struct.pack("<f", v))[0]
-
-
-class SimControl:
-    """The sim-control logic: SIM_* parameters and the gust command, applied to a simulator.
-    No sockets: :class:`SitlBridge` feeds it decoded messages and sends what it returns."""
-
-    def __init__(self, sim: Simulator):
-        self.sim = sim
-        self.clock = FlightClock(sim)  # arming, flight time, wind onset, gusts, clock hold
-        g = sim.cfg.wind.gusts[0] if sim.cfg.wind.gusts else GustParams()
-        self._gust = {"SIM_GUST_PEAK": g.peak_m_s,
-                      "SIM_GUST_DIR": frames.compass_from_deg_from_direction_to(g.direction_to_deg),
-                      "SIM_GUST_RISE": g.rise_s, "SIM_GUST_HOLD": g.hold_s}
-        self._gust_now_until_s = -1.0
-        self.mocap_drop = False  # SIM_MOCAP_DROP: motion-capture samples are not delivered
-
-    def get(self, name: str) -> float:
-        w = self.sim.wind_settings
-        if name == "SIM_WIND_SPD":
-            return w["mean_speed_m_s"]
-        if name == "SIM_WIND_DIR":
-            return frames.compass_from_deg_from_direction_to(w["direction_to_deg"])
-        if name == "SIM_WIND_TURB":
-            return w["turbulence_scale"]
-        if name == "SIM_WIND_T0":
-            return self.clock.wind_onset_flight_s
-        if name == "SIM_HOLD":
-            return 1.0 if self.clock.held else 0.0
-        if name == "SIM_HOLD_AT":
-            return -1.0 if self.clock.hold_at_s is None else self.clock.hold_at_s
-        if name == "SIM_HOLD_DISARM":
-            return 1.0 if self.clock.hold_on_disarm else 0.0
-        if name == "SIM_GUST_NOW":
-            # reads 1 while the gust it started blows, so a client that re-sends the set
-            # (MAVProxy does until the echo matches) neither retries nor starts more gusts
-            return 1.0 if self.sim.t_s < self._gust_now_until_s else 0.0
-        if name == "SIM_MOCAP_DROP":
-            return 1.0 if self.mocap_drop else 0.0
-        return self._gust[name]
-
-    def set(self, name: str, value: float) -> tuple[bool, str]:
-        """Apply a parameter; returns (accepted, reason). The caller answers with
-        :meth:`get` (the new value, or the old one when rejected)."""
-        p = SIM_PARAMS[_PARAM_INDEX[name]]
-        if not math.isfinite(value) or not p.min <= value <= p.max:
-            return False, f"{name} must be in [{p.min:g}, {p.max:g}] {p.unit}, got {value!r}"
-        try:
-            if name == "SIM_WIND_SPD":
-                self.sim.set_wind(mean_speed_m_s=value)
-            elif name == "SIM_WIND_DIR":
-                self.sim.set_wind(direction_to_deg=frames.direction_to_deg_from_compass_from(value))
-            elif name == "SIM_WIND_TURB":
-                self.sim.set_wind(turbulence_scale=value)
-            elif name == "SIM_WIND_T0":
-                self.clock.set_wind_onset(value)
-            elif name in ("SIM_MOCAP_DROP", "SIM_HOLD", "SIM_HOLD_DISARM"):
-                if value not in (0.0, 1.0):
-                    return False, f"{name} takes 0 or 1, got {value!r}"
-                on = value == 1.0
-                if name == "SIM_MOCAP_DROP":
-                    self.mocap_drop = on
-                elif name == "SIM_HOLD_DISARM":
-                    self.clock.hold_on_disarm = on
-                elif on:
-                    self.clock.held = True
-                else:
-                    self.clock.release()
-            elif name == "SIM_HOLD_AT":
-                if value < 0.0 and value != -1.0:
-                    return False, f"SIM_HOLD_AT takes a sim time >= 0 s or -1 (none), got {value!r}"
-                self.clock.hold_at_s = None if value < 0.0 else value
-            elif name == "SIM_GUST_NOW":
-                if value not in (0.0, 1.0):
-                    return False, f"SIM_GUST_NOW takes 0 or 1, got {value!r}"
-                if value == 0.0:
-                    self._gust_now_until_s = -1.0  # release the latch (the gust blows on)
-                elif self.sim.t_s >= self._gust_now_until_s:
-                    g = self._gust
-                    self.gust(g["SIM_GUST_PEAK"], g["SIM_GUST_DIR"], g["SIM_GUST_RISE"],
-                              g["SIM_GUST_HOLD"], 0.0)
-                    self._gust_now_until_s = (self.sim.t_s + 2.0 * g["SIM_GUST_RISE"]
-                                              + g["SIM_GUST_HOLD"])
-            else:
-                self._gust[name] = value
-        except ValueError as exc:
-            return False, str(exc)
-        return True, ""
-
-    def gust(self, peak_m_s: float, compass_from_deg: float, rise_s: float, hold_s: float,
-             at_s: float, reference: int = GUST_FROM_NOW) -> float | None:
-        """A 1-cos gust at ``at_s``: sim seconds from now (``reference`` GUST_FROM_NOW) or
-        flight time since arming (GUST_FLIGHT_TIME; waits for the next arming while disarmed).
-        Returns its sim start time, or None while it waits for an arming. Raises ValueError on
-        invalid arguments (NaN, negative, direction outside [-360, 360], rise 0, a flight time
-        already past)."""
-        for name, v in (("peak", peak_m_s), ("direction", compass_from_deg), ("rise", rise_s),
-                        ("hold", hold_s), ("time", at_s)):
-            if not math.isfinite(v):
-                raise ValueError(f"gust {name} must be finite, got {v!r}")
-        if peak_m_s < 0 or rise_s <= 0 or hold_s < 0 or at_s < 0 or peak_m_s > 40.0:
-            raise ValueError(f"gust needs 0 <= peak <= 40 m/s, rise > 0, hold >= 0, time >= 0; "
-                             f"got {peak_m_s}, {rise_s}, {hold_s}, {at_s}")
-        if not -360.0 <= compass_from_deg <= 360.0:
-            raise ValueError(f"gust direction must be in [-360, 360] deg, got {compass_from_deg}")
-        shape = {"peak_m_s": float(peak_m_s), "rise_s": float(rise_s), "hold_s": float(hold_s),
-                 "direction_to_deg": frames.direction_to_deg_from_compass_from(compass_from_deg)}
-        if reference == GUST_FLIGHT_TIME:
-            return self.clock.gust_at_flight_time(at_s, **shape)
-        if reference != GUST_FROM_NOW:
-            raise ValueError(f"gust time reference must be {GUST_FROM_NOW} (from now) or "
-                             f"{GUST_FLIGHT_TIME} (flight time), got {reference!r}")
-        return self.clock.gust_in(at_s, **shape)
 
 
 # --- the bridge --------------------------------------------------------------------------------
@@ -499,6 +149,7 @@ class BridgeConfig:
                 raise ValueError(f"{name} must be in [0, 65535], got {port}")
 
 
+
 class SitlBridge:
     """Serves one simulator over the HIL link and the sim-control endpoint.
 
@@ -555,11 +206,7 @@ class SitlBridge:
         # pymavlink's payload layouts are the ones the kernel writes (else: the Python encoder)
         self._frame_compiled = tuple(m.unpacker.format for m in frame_msgs) == hilframe.FORMATS
         self._mav_hil = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=SIM_COMPONENT_ID)
-        self._mav_sim = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=SIM_COMPONENT_ID)
         self._mav_hil.robust_parsing = True
-        self._mav_sim.robust_parsing = True
-        self.signing_counters = (enable_signing(self._mav_sim, cfg.signing)
-                                 if cfg.signing is not None else None)
 
         self._hil = self._open(cfg.hil_address, "HIL")
         try:
@@ -568,6 +215,10 @@ class SitlBridge:
             self._hil.close()
             raise
         self._rlist = [self._hil, self._ctl]
+        self.sim_link = SimControlLink(self._ctl, self.control, sysid, self.sim_counters,
+                                       cfg.signing)
+        #: the sim-control endpoint's signing counters by cause (None without signing)
+        self.signing_counters = self.sim_link.signing_counters
 
         self._stop = False
         self._peer: tuple[str, int] | None = None
@@ -579,8 +230,6 @@ class SitlBridge:
         self._outstanding_us: int | None = None
         self._frame = b""  # the current frame: every message of it, one datagram
         self._frame_us = 0
-        self._sim_peers: dict[tuple[str, int], float] = {}
-        self._next_heartbeat = 0.0
         self._steps = 0
         self._truth_log = (TruthLogWriter(cfg.truth_log_path, cfg.truth_log_max_bytes)
                            if cfg.truth_log_path else None)
@@ -716,7 +365,7 @@ class SitlBridge:
         that the link is alive (HEARTBEAT, MAV_STATE_STANDBY) so that it does not report the
         simulator lost."""
         log.info("t=%.3f s: clock held; set SIM_HOLD 0 to release", self._frame_us * 1e-6)
-        hb = self._heartbeat_msg(mavlink.MAV_STATE_STANDBY).pack(self._mav_hil)
+        hb = heartbeat_msg(mavlink.MAV_STATE_STANDBY).pack(self._mav_hil)
         next_hb = 0.0
         while self.clock.held and not self._stop:
             now = time.monotonic()
@@ -791,10 +440,8 @@ class SitlBridge:
             if sock is self._hil:
                 answered = self._on_hil(data, addr) or answered
             else:
-                self._on_sim(data, addr)
-        now = time.monotonic()
-        if now >= self._next_heartbeat:
-            self._heartbeat(now)
+                self.sim_link.on_datagram(data, addr)
+        self.sim_link.service(time.monotonic())
         if self.bus is not None:
             self.bus.apply_pending(self.sim, self.clock)  # also while sim time is frozen
         return answered
@@ -920,7 +567,7 @@ class SitlBridge:
             c.messages += 1
             return self._on_peer_packet() or self._on_actuators(v[0], v[2:6], v[18], v[1])
         answered = False
-        for msg in self._decode(self._mav_hil, data, c):
+        for msg in decode_datagram(self._mav_hil, data, c):
             answered = self._on_hil_message(msg, addr) or answered
         return answered
 
@@ -1000,176 +647,3 @@ class SitlBridge:
                         "flags bit 0); this SITL always steps in lockstep")
         self._outstanding_us = None
         return True
-
-    # --- decoding (both endpoints) ------------------------------------------------------------
-    @staticmethod
-    def _decode(mav, data: bytes, c: LinkCounters) -> list:
-        frames_, malformed = _frames_of(data)
-        if malformed:
-            c.malformed += 1
-        out = []
-        for f in frames_:
-            try:
-                msg = mav.decode(bytearray(f))
-            except mavlink.MAVError as exc:
-                reason = str(exc)
-                if "CRC" in reason:
-                    c.bad_crc += 1
-                elif "signature" in reason:
-                    c.unauthenticated += 1
-                else:
-                    c.malformed += 1
-                continue
-            except Exception:  # pymavlink may raise others on odd payloads
-                c.malformed += 1
-                continue
-            if msg.get_msgId() < 0:  # MAVLink_unknown / bad data
-                c.unknown_msgid += 1
-                continue
-            c.messages += 1
-            out.append(msg)
-        return out
-
-    # --- sim-control endpoint ----------------------------------------------------------------
-    def _on_sim(self, data: bytes, addr) -> None:
-        c = self.sim_counters
-        c.datagrams += 1
-        msgs = self._decode(self._mav_sim, data, c)
-        if not msgs:
-            return
-        now = time.monotonic()
-        if addr not in self._sim_peers:
-            log.info("sim-control: new peer %s:%d", *addr)
-            if len(self._sim_peers) >= 16:  # bounded: forget the longest-silent peer
-                del self._sim_peers[min(self._sim_peers, key=self._sim_peers.get)]
-            self._sim_peers[addr] = now
-            self._heartbeat_to(addr)
-        self._sim_peers[addr] = now
-        for msg in msgs:
-            self._handle_sim_message(msg, addr)
-
-    def _targets_me(self, msg) -> bool:
-        ts = getattr(msg, "target_system", 0)
-        tc = getattr(msg, "target_component", 0)
-        if ts in (0, self.cfg.sysid) and tc in (0, SIM_COMPONENT_ID):
-            return True
-        self.sim_counters.wrong_target += 1
-        return False
-
-    def _handle_sim_message(self, msg, addr) -> None:
-        mid = msg.get_msgId()
-        M = mavlink
-        if mid == M.MAVLINK_MSG_ID_PARAM_REQUEST_LIST:
-            if self._targets_me(msg):
-                for i in range(len(SIM_PARAMS)):
-                    self._send_param(i, addr)
-        elif mid == M.MAVLINK_MSG_ID_PARAM_REQUEST_READ:
-            if self._targets_me(msg):
-                idx = msg.param_index
-                if idx < 0:
-                    idx = _PARAM_INDEX.get(msg.param_id, -1)
-                if 0 <= idx < len(SIM_PARAMS):
-                    self._send_param(idx, addr)
-                else:
-                    log.warning("sim-control: PARAM_REQUEST_READ of unknown %r/%d from %s:%d",
-                                msg.param_id, msg.param_index, *addr)
-        elif mid == M.MAVLINK_MSG_ID_PARAM_SET:
-            if self._targets_me(msg):
-                self._param_set(msg, addr)
-        elif mid in (M.MAVLINK_MSG_ID_COMMAND_LONG, M.MAVLINK_MSG_ID_COMMAND_INT):
-            if self._targets_me(msg):
-                self._command(msg, addr)
-        elif mid == M.MAVLINK_MSG_ID_FILE_TRANSFER_PROTOCOL:
-            if self._targets_me(msg):
-                self._ftp_nak(msg, addr)
-
-    def _param_set(self, msg, addr) -> None:
-        name = msg.param_id
-        idx = _PARAM_INDEX.get(name)
-        if idx is None:
-            log.warning("sim-control: PARAM_SET of unknown parameter %r from %s:%d ignored",
-                        name, *addr)
-            return
-        ok, reason = self.control.set(name, float(msg.param_value))
-        if ok:
-            log.info("sim-control: %s = %g (from %s:%d)", name, self.control.get(name), *addr)
-        else:
-            log.warning("sim-control: PARAM_SET rejected: %s", reason)
-        for peer in list(self._sim_peers):  # PARAM_VALUE goes to everyone, as autopilots do
-            self._send_param(idx, peer)
-
-    def _command(self, msg, addr) -> None:
-        M = mavlink
-        result = M.MAV_RESULT_UNSUPPORTED
-        if msg.get_msgId() == M.MAVLINK_MSG_ID_COMMAND_LONG and msg.command == GUST_COMMAND:
-            ref = msg.param6
-            try:
-                if not (math.isfinite(ref) and ref in (GUST_FROM_NOW, GUST_FLIGHT_TIME)):
-                    raise ValueError(f"gust param6 (time reference) must be {GUST_FROM_NOW} "
-                                     f"(from now) or {GUST_FLIGHT_TIME} (flight time), got {ref!r}")
-                start = self.control.gust(msg.param1, msg.param2, msg.param3, msg.param4,
-                                          msg.param5, int(ref))
-                result = M.MAV_RESULT_ACCEPTED
-                log.info("sim-control: gust %.2f m/s from %.0f deg (rise %.2f s, hold %.2f s) "
-                         "%s", msg.param1, msg.param2, msg.param3, msg.param4,
-                         f"at t = {start:.3f} s" if start is not None else
-                         f"at flight time {msg.param5:g} s of the next flight")
-            except ValueError as exc:
-                result = M.MAV_RESULT_DENIED
-                log.warning("sim-control: gust command denied: %s", exc)
-        ack = M.MAVLink_command_ack_message(msg.command, result, 0, 0, msg.get_srcSystem(),
-                                            msg.get_srcComponent())
-        self._sim_send(ack, (addr,))
-
-    def _ftp_nak(self, msg, addr) -> None:
-        req = bytes(msg.payload)
-        seq = req[0] | (req[1] << 8)
-        out = bytearray(251)
-        out[0:2] = ((seq + 1) & 0xFFFF).to_bytes(2, "little")
-        out[2] = req[2]  # session
-        out[3] = 129  # NAK
-        out[4] = 1  # size
-        out[5] = req[3]  # the request's opcode
-        out[12] = 10  # MAV_FTP_ERR_FILENOTFOUND
-        nak = mavlink.MAVLink_file_transfer_protocol_message(0, msg.get_srcSystem(),
-                                                             msg.get_srcComponent(), list(out))
-        self._sim_send(nak, (addr,))
-
-    def _send_param(self, idx: int, addr) -> None:
-        p = SIM_PARAMS[idx]
-        pv = mavlink.MAVLink_param_value_message(
-            p.name.encode(), _f32(self.control.get(p.name)), mavlink.MAV_PARAM_TYPE_REAL32,
-            len(SIM_PARAMS), idx)
-        self._sim_send(pv, (addr,))
-
-    def _heartbeat(self, now: float) -> None:
-        self._next_heartbeat = now + 1.0
-        for addr, seen in list(self._sim_peers.items()):
-            if now - seen > 60.0:
-                del self._sim_peers[addr]
-        if self._sim_peers:
-            self._sim_send(self._heartbeat_msg(), tuple(self._sim_peers))
-
-    def _heartbeat_to(self, addr) -> None:
-        self._sim_send(self._heartbeat_msg(), (addr,))
-
-    def _heartbeat_msg(self, state: int | None = None):
-        M = mavlink
-        if state is None:
-            state = M.MAV_STATE_STANDBY if self.clock.held else M.MAV_STATE_ACTIVE
-        return M.MAVLink_heartbeat_message(M.MAV_TYPE_GENERIC, M.MAV_AUTOPILOT_GENERIC, 0, 0,
-                                           state, 3)
-
-    def _sim_send(self, msg, addrs) -> None:
-        mav = self._mav_sim
-        buf = msg.pack(mav)
-        mav.seq = (mav.seq + 1) & 0xFF
-        for addr in addrs:
-            try:
-                self._ctl.sendto(buf, addr)
-            except OSError:
-                self.sim_counters.tx_errors += 1
-
-
-def _fmt_counters(c: LinkCounters) -> str:
-    return " ".join(f"{k}={v}" for k, v in c.as_dict().items())

@@ -27,7 +27,7 @@ Keys (``<sysid>`` = MAVLink system id 1+i of instance i)::
 
 Frames and units: README "Conventions" (world ENU z up, body FLU, SI; wind directions are
 ``direction_to_deg``, the direction the air moves toward, from +x toward +y, as in
-:meth:`Simulator.set_wind`; MAVLink's compass "from" convention stays in :mod:`sitl.bridge`).
+:meth:`Simulator.set_wind`; MAVLink's compass "from" convention stays in :mod:`sitl.simcontrol`).
 
 Binary batch (``qball.truth/1``): one byte ``n`` = length of the schema name, the schema name in
 ASCII, ``<HH`` (number of records, float64 values per record), then the records as

@@ -4,7 +4,7 @@
                [--bind 127.0.0.1] [--seed N] [--log-level LEVEL]
 
 Instance ``I`` listens for its autopilot on UDP 4560+I (HIL) and for wind/gust control on
-UDP 14560+I (MAVLink system id 1+I); see :mod:`sitl.bridge` for the protocol. Exit codes:
+UDP 14560+I (MAVLink system id 1+I); see :mod:`sitl.bridge` and :mod:`sitl.simcontrol_link` for the protocol. Exit codes:
 0 after SIGINT/SIGTERM, 1 when the simulation or the network failed, 2 for a bad command line
 or configuration (the message names the field).
 """

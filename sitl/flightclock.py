@@ -24,7 +24,7 @@ reproducible: the simulator holds at a fixed sim time, the ground station upload
 starts the mission while the clock stands still, then releases it; with hold-on-disarm the run
 ends at the disarm. No wall-clock time then enters the flight.
 
-No sockets here: :class:`sitl.bridge.SimControl` exposes this through SIM_* parameters and the
+No sockets here: :class:`sitl.simcontrol.SimControl` exposes this through SIM_* parameters and the
 gust command, and in-process flights use it directly.
 """
 from __future__ import annotations

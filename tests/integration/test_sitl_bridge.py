@@ -147,7 +147,7 @@ def test_geodetic_fast_path_matches_pymap3d_and_round_trips():
 # ================================================================================================
 
 def test_fast_encoder_is_byte_identical_to_pymavlink():
-    from sitl.bridge import _Encoder
+    from sitl.mavwire import _Encoder
     rng = random.Random(4)
     mav = mavlink.MAVLink(None, srcSystem=3, srcComponent=25)
     for _ in range(200):

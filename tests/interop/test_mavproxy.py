@@ -177,7 +177,8 @@ def test_mavproxy_arms_takes_off_to_1_m_lands_and_the_vehicle_disarms(stack_fact
 
 
 def test_mavproxy_sets_the_wind_on_the_sim_control_endpoint(stack_factory, mavproxy_factory):
-    from sitl.bridge import SIM_COMPONENT_ID, SIM_PARAMS
+    from sitl.mavwire import SIM_COMPONENT_ID
+    from sitl.simparams import SIM_PARAMS
     from sitl.params import load_config
     from sitl import layout as ly
 

@@ -1,4 +1,4 @@
-"""The simulator's flight clock (sitl.flightclock, through sitl.bridge.SimControl): arming,
+"""The simulator's flight clock (sitl.flightclock, through sitl.simcontrol.SimControl): arming,
 flight time, the wind onset and gusts placed in flight time or from now, and the clock hold."""
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from sitl import layout as ly
-from sitl.bridge import GUST_FLIGHT_TIME, GUST_FROM_NOW, SimControl
+from sitl.simcontrol import GUST_FLIGHT_TIME, GUST_FROM_NOW, SimControl
 from sitl.flightclock import CALM_UNTIL_S
 from sitl.simulation import Simulator
 

@@ -60,15 +60,15 @@ def _wire_values(msg) -> list:
 
 def test_checksums_are_pymavlinks():
     rng = random.Random(1)
-    from sitl import bridge
+    from sitl import mavwire
     for n in [0, 1, 2, 9, 10, 63, 64, 65, 255, 300] + [rng.randrange(400) for _ in range(50)]:
         data = bytes(rng.randrange(256) for _ in range(n))
         want = mavlink.x25crc(data).crc
         assert hil.x25crc(data) == want
         assert hil.x25crc_portable(data) == want
         assert hil.x25crc_portable(bytearray(data)) == want
-        assert bridge._x25crc(data) == want
-        assert bridge._x25crc_portable(data) == want
+        assert mavwire._x25crc(data) == want
+        assert mavwire._x25crc_portable(data) == want
 
 
 # --- encoding -----------------------------------------------------------------------------------
@@ -110,7 +110,7 @@ FAST_TYPES = (mavlink.MAVLink_hil_actuator_controls_message, mavlink.MAVLink_att
 
 @pytest.mark.parametrize("cls", FAST_TYPES, ids=lambda c: c.msgname)
 def test_fast_encoders_are_byte_identical_to_pymavlink(cls):
-    from sitl.bridge import _Encoder
+    from sitl.mavwire import _Encoder
     rng = random.Random(cls.id)
     for _ in range(200):
         sysid, compid, seq = rng.randrange(1, 256), rng.randrange(256), rng.randrange(256)
@@ -329,11 +329,12 @@ def test_fast_telemetry_decodes_to_what_it_means_and_re_encodes_byte_identically
     E[cl.E_ALPHA] = 0.05
     core.D[cl.D_DHAT] = 0.7
     core.u[:] = (0.557, 0.6, 0.0, 1.0)
-    g._t_s = 12.3456
+    tm = g.telemetry
+    tm._t_s = 12.3456
     rx = mavlink.MAVLink(None, 255, 190)
-    for builder in (g._msg_attitude, g._msg_attitude_quaternion, g._msg_local_position,
-                    g._msg_global_position, g._msg_gps_raw, g._msg_servo_output,
-                    g._msg_named_values):
+    for builder in (tm._msg_attitude, tm._msg_attitude_quaternion, tm._msg_local_position,
+                    tm._msg_global_position, tm._msg_gps_raw, tm._msg_servo_output,
+                    tm._msg_named_values):
         for packed in builder():
             seq = g._tx.seq
             buf = packed.pack(g._tx)
@@ -374,12 +375,12 @@ def test_fast_telemetry_decodes_to_what_it_means_and_re_encodes_byte_identically
 
 def test_messages_sent_together_share_datagrams_in_order_and_the_tlog_has_each(link, tmp_path):
     g, sink = link
-    g._tlog = open(tmp_path / "t.tlog", "wb")
+    g.transport._tlog = open(tmp_path / "t.tlog", "wb")
     msgs = [g._tx.statustext_encode(6, f"message {i:03d}".encode()) for i in range(60)]
     before = g.stats["tx_msgs"]
-    g._send_all(msgs)
-    g._tlog.close()
-    g._tlog = None
+    g.transport.send_all(msgs)
+    g.transport._tlog.close()
+    g.transport._tlog = None
     datagrams = _received(sink)
     assert 1 < len(datagrams) < 60
     assert all(len(d) <= MAX_DATAGRAM_BYTES for d in datagrams)
@@ -427,7 +428,7 @@ def test_scalar_geodetic_agrees_with_pymap3d():
 # --- the SITL's latency record ------------------------------------------------------------------
 
 def test_latency_record_percentiles():
-    from sitl.bridge import LatencyRecord
+    from sitl.linkstats import LatencyRecord
     r = LatencyRecord(max_s=0.01)
     assert math.isnan(r.percentile(50))
     for us in range(1, 1001):  # 1 .. 1000 us

@@ -29,8 +29,8 @@ from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
 from sitl import frames, hilframe  # noqa: E402
 from sitl import layout as ly  # noqa: E402
-from sitl.bridge import (FIELDS_UPDATED, G0_M_S2, SIM_COMPONENT_ID, BridgeConfig,  # noqa: E402
-                         SitlBridge)
+from sitl.bridge import BridgeConfig, SitlBridge  # noqa: E402
+from sitl.mavwire import FIELDS_UPDATED, G0_M_S2, SIM_COMPONENT_ID  # noqa: E402
 from sitl.params import SimConfig  # noqa: E402
 from sitl.simulation import Simulator  # noqa: E402
 

@@ -1,0 +1,51 @@
+"""The SIM_* parameter table of the sim-control endpoint: name, unit, range and meaning of every
+parameter (sent as MAV_PARAM_TYPE_REAL32). :class:`sitl.simcontrol.SimControl` applies them,
+:mod:`sitl.simcontrol_link` serves them over MAVLink."""
+from __future__ import annotations
+
+import struct
+from dataclasses import dataclass
+
+__all__ = ["SimParam", "SIM_PARAMS", "PARAM_INDEX", "f32"]
+
+
+@dataclass(frozen=True)
+class SimParam:
+    """One SIM_* parameter of the sim-control endpoint (sent as MAV_PARAM_TYPE_REAL32)."""
+    name: str
+    unit: str
+    min: float
+    max: float
+    doc: str
+
+
+SIM_PARAMS: tuple[SimParam, ...] = (
+    SimParam("SIM_WIND_SPD", "m/s", 0.0, 40.0, "mean wind speed (ArduPilot SIM_WIND_SPD)"),
+    SimParam("SIM_WIND_DIR", "deg", 0.0, 360.0,
+             "compass direction the mean wind comes FROM, 0 = from north (ArduPilot)"),
+    SimParam("SIM_WIND_TURB", "", 0.0, 10.0,
+             "turbulence intensity scale, 1 = MIL-F-8785C with W20 = mean speed"),
+    SimParam("SIM_WIND_T0", "s", 0.0, 1.0e6,
+             "flight time (since arming) at which the mean wind starts; calm before"),
+    SimParam("SIM_GUST_PEAK", "m/s", 0.0, 40.0, "peak speed of the next gust"),
+    SimParam("SIM_GUST_DIR", "deg", 0.0, 360.0, "compass direction the next gust comes FROM"),
+    SimParam("SIM_GUST_RISE", "s", 0.01, 60.0, "1-cos rise time of the next gust"),
+    SimParam("SIM_GUST_HOLD", "s", 0.0, 600.0, "time the next gust holds its peak"),
+    SimParam("SIM_GUST_NOW", "", 0.0, 1.0, "set to 1: start a gust with SIM_GUST_* now (reads 0)"),
+    SimParam("SIM_HOLD", "", 0.0, 1.0,
+             "reads 1 while the clock is held (sim time frozen); set 0 to release, 1 to hold"),
+    SimParam("SIM_HOLD_AT", "s", -1.0, 1.0e6,
+             "hold the clock when sim time reaches this (-1: no hold pending)"),
+    SimParam("SIM_HOLD_DISARM", "", 0.0, 1.0,
+             "1: hold the clock when the vehicle disarms after a flight"),
+    SimParam("SIM_MOCAP_DROP", "", 0.0, 1.0,
+             "1: the motion-capture system loses the vehicle (no ATT_POS_MOCAP / payload "
+             "DEBUG_VECT is sent) until set to 0; for failsafe tests"),
+)
+#: parameter name -> its index in SIM_PARAMS (the PARAM_VALUE param_index)
+PARAM_INDEX = {p.name: i for i, p in enumerate(SIM_PARAMS)}
+
+
+def f32(v: float) -> float:
+    """The float32 value of a float (what a MAVLink float field holds)."""
+    return struct.unpack("<f", struct.pack("<f", v))[0]
