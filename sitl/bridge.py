@@ -1,10 +1,10 @@
 """The simulator's MAVLink edge: the HIL link to the autopilot, and the loop that serves it and
 the sim-control endpoint (:mod:`sitl.simcontrol_link`).
 
-
-This is the only module in :mod:`sitl` that speaks MAVLink (pymavlink and its environment
-switches stay in here). Frame conversions go through :mod:`sitl.frames`. Two UDP endpoints,
-both bound to loopback by default, both served by one single-threaded loop:
+The simulator speaks MAVLink only here and in :mod:`sitl.simcontrol_link`, both through
+:mod:`sitl.mavwire` (pymavlink and its environment switch stay in there). Frame conversions go
+through :mod:`sitl.frames`. Two UDP endpoints, both bound to loopback by default, both served
+by one single-threaded loop:
 
 HIL link (the SITL listens on ``127.0.0.1:4560+i``)
     The autopilot sends HEARTBEAT first; from then on each HIL step (default 250 Hz = 4 physics
@@ -42,9 +42,8 @@ HIL link (the SITL listens on ``127.0.0.1:4560+i``)
     while the link is up, other senders are counted (``foreign``) and ignored.
 
     Latency: the wall time from (the first) sending of each frame to the arrival of its answer
-    is kept in a constant-size histogram (:class:`LatencyRecord`, :attr:`SitlBridge.latency`)
-    and its percentiles are logged at exit ("HIL latency ...").
-
+    is kept in a constant-size histogram (:class:`sitl.linkstats.LatencyRecord`,
+    :attr:`SitlBridge.latency`) and its percentiles are logged at exit ("HIL latency ...").
 
 The sim-control endpoint shares this loop: its socket is polled here and its datagrams go to
 :class:`sitl.simcontrol_link.SimControlLink`. The wire (dialect, fast framing, decoding) is

@@ -3,9 +3,8 @@ stay in here), the port and id numbers of the two endpoints, a fast MAVLink 2 fr
 per-step messages, the split of a datagram into frames and their decoding with the counting of
 what is dropped. No sockets and no simulator here.
 
-
-Malformed, wrong-CRC and unknown datagrams are counted (:attr:`SitlBridge.counters`) and
-dropped. Encoding and decoding of the per-step messages use a fast path that produces the
+Malformed, wrong-CRC and unknown datagrams are counted (:attr:`sitl.bridge.SitlBridge.counters`)
+and dropped. Encoding and decoding of the per-step messages use a fast path that produces the
 same bytes as pymavlink's ``pack()`` (tested); everything else goes through pymavlink.
 """
 from __future__ import annotations

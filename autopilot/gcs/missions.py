@@ -23,11 +23,12 @@ uploads/downloads are answered with MISSION_ACK ``MAV_MISSION_UNSUPPORTED``):
   ``max_items`` (1000) gets ``MAV_MISSION_NO_SPACE``. The limits (items, altitude, horizontal
   distance from home, speeds) are the table :mod:`qball_common.mission_limits`, which the
   ground station's ``mission validate`` checks too.
-* Every item is validated when it arrives (:func:`validate_item`); the first invalid one ends
-  the transfer with the exact MAV_MISSION_RESULT (and a STATUSTEXT saying why); a few checks
-  that need the whole mission (a DO_JUMP loop without any navigation item) run after the last
-  item (:func:`validate_mission`). An item whose ``seq`` is ahead of the one requested ends the
-  transfer with ``MAV_MISSION_INVALID_SEQUENCE``.
+* Every item is validated when it arrives (:func:`~autopilot.mission.items.validate_item`);
+  the first invalid one ends the transfer with the exact MAV_MISSION_RESULT (and a STATUSTEXT
+  saying why); a few checks that need the whole mission (a DO_JUMP loop without any
+  navigation item) run after the last item (:func:`~autopilot.mission.items.validate_mission`).
+  An item whose ``seq`` is ahead of the one requested ends the transfer with
+  ``MAV_MISSION_INVALID_SEQUENCE``.
 * Atomic replacement: the items of a transfer are kept aside; the stored mission (and so a
   mission being flown) changes only when the whole upload is accepted. Then the executor
   brakes smoothly and flies the new mission from item 0.
@@ -38,11 +39,11 @@ uploads/downloads are answered with MISSION_ACK ``MAV_MISSION_UNSUPPORTED``):
   count -> MISSION_ACK ``MAV_MISSION_INVALID_SEQUENCE``.
 * ArduPilot's home row (item 0 a NAV_WAYPOINT in MAV_FRAME_GLOBAL, ``current`` 1, at ground
   level at home: what MAVProxy's ``wp load`` sends first) is stored but not flown
-  (:func:`is_home_item`).
-* Items are stored as received (:class:`StoredItem`, ``encoding`` "int" or "float32"), so a
-  download with the message kind of the upload returns the same bytes (int32 degE7 stay int32,
-  float32 params stay float32, NaN stays NaN). Across kinds the values are converted
-  (degE7 <-> float32 degrees).
+  (:func:`~autopilot.mission.items.is_home_item`).
+* Items are stored as received (:class:`~autopilot.mission.items.StoredItem`, ``encoding``
+  "int" or "float32"), so a download with the message kind of the upload returns the same
+  bytes (int32 degE7 stay int32, float32 params stay float32, NaN stays NaN). Across kinds
+  the values are converted (degE7 <-> float32 degrees).
 * MISSION_CLEAR_ALL (MISSION or ALL) -> MISSION_ACK ACCEPTED. MISSION_SET_CURRENT -> the
   executor continues at that item (braking first when flying) and MISSION_CURRENT is sent at
   once; an out-of-range ``seq`` changes nothing and is reported by STATUSTEXT (and the unchanged
