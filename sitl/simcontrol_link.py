@@ -6,16 +6,16 @@ parameters, the gust command, FTP refusals, signing). The socket is opened and p
 
 Sim-control endpoint (the SITL listens on ``127.0.0.1:14560+i``; system id 1+i, component
 :data:`~sitl.mavwire.SIM_COMPONENT_ID` = MAV_COMP_ID_USER1 (25), MAVLink 2)
-    HEARTBEAT at 1 Hz (wall clock) to every peer that has talked to it in the last minute;
-    the parameter protocol for the SIM_* parameters of :data:`sitl.simparams.SIM_PARAMS`
-    (every PARAM_SET is answered by PARAM_VALUE, with the old value when rejected);
-    COMMAND_LONG MAV_CMD_USER_1 (31010) = start a 1-cos gust (param1 peak m/s, param2
-    direction the gust comes FROM, compass deg, param3 rise s, param4 hold s, param5 time s,
-    param6 what param5 counts: 0 = sim seconds from now, 1 = flight time since arming, see :mod:`sitl.flightclock`) acknowledged
-    ACCEPTED, or DENIED for NaN/negative/out-of-range params or a flight time already past;
-    every other COMMAND_LONG/COMMAND_INT is acknowledged
-    UNSUPPORTED; MAVLink FTP requests get a NAK (clients then fall back to PARAM_REQUEST_LIST).
-    Messages addressed to another system id are ignored.
+    HEARTBEAT at 1 Hz (wall clock) to every peer that has talked to it in the last minute; the
+    parameter protocol for the SIM_* parameters of :data:`sitl.simparams.SIM_PARAMS` (every
+    PARAM_SET is answered by PARAM_VALUE, with the old value when rejected); COMMAND_LONG
+    MAV_CMD_USER_1 (31010) = start a 1-cos gust (param1 peak m/s, param2 direction the gust
+    comes FROM, compass deg, param3 rise s, param4 hold s, param5 time s, param6 what param5
+    counts: 0 = sim seconds from now, 1 = flight time since arming, see :mod:`sitl.flightclock`)
+    acknowledged ACCEPTED, or DENIED for NaN/negative/out-of-range params or a flight time
+    already past; every other COMMAND_LONG/COMMAND_INT is acknowledged UNSUPPORTED; MAVLink FTP
+    requests get a NAK (clients then fall back to PARAM_REQUEST_LIST). Messages addressed to
+    another system id are ignored.
 
     Flight time and the clock hold (:mod:`sitl.flightclock`): the SITL takes the arming from the
     armed flag of the answers; SIM_WIND_T0 is the mean wind's onset in flight time (calm until
