@@ -70,7 +70,7 @@ def _free_port() -> int:
 # --- ceiling ------------------------------------------------------------------------------------
 
 def _bare_loop(n: int, offset: int, out) -> None:
-    from gcs_tools.inprocess import fly_paper
+    from qball_flights.inprocess import fly_paper
 
     fly_paper("rbf", "weak", 0, duration_s=0.2)
     t0, c0 = time.perf_counter(), time.process_time()
@@ -107,8 +107,9 @@ def run_campaign(tmp: Path, tag: str, workers: int, *args: str, timeout_s: float
     """``qball-campaign run`` on its embedded local cluster with ``workers`` workers (fresh
     database); its summary's ``run`` entry plus the wall time of the whole command."""
     db, out = tmp / f"{tag}.sqlite", tmp / f"out-{tag}"
-    argv = [sys.executable, "-m", "gcs_tools.campaign", "run", "--db", str(db), "--out", str(out),
-            "--workers", str(workers), "--quiet", "--no-plots", "--name", tag, *args]
+    argv = [sys.executable, "-m", "qball_experiments.campaign", "run", "--db", str(db),
+            "--out", str(out), "--workers", str(workers), "--quiet", "--no-plots", "--name", tag,
+            *args]
     t0 = time.monotonic()
     cpu: dict[int, float] = {}
     with open(tmp / f"{tag}.log", "wb") as logf:
@@ -279,7 +280,7 @@ def _lockstep(n_steps: int, buses=()) -> float:
     from autopilot.control.params import variant_gains
     from autopilot.core import FlightCore
     from autopilot.trajectory import paper_reference
-    from gcs_tools.inprocess import paper_config
+    from qball_flights.inprocess import paper_config
     from sitl.simulation import Simulator
 
     sim = Simulator(paper_config("strong", 0))
@@ -356,7 +357,7 @@ def bench_bus(repeat: int) -> dict:
 
 LOCKSTEP_SITL = textwrap.dedent("""
     import json, math, sys, time
-    from gcs_tools.inprocess import paper_config
+    from qball_flights.inprocess import paper_config
     from sitl.bridge import BridgeConfig, SitlBridge
     from sitl.bus import SimBus, SimBusSettings
     from sitl.simulation import Simulator

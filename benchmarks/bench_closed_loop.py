@@ -1,6 +1,6 @@
 """Closed-loop throughput: the paper's flight in-process, simulator + flight core on one core.
 
-Scenario: ``gcs_tools.inprocess.fly_paper("rbf", "strong", estimator="observer")``: take-off,
+Scenario: ``qball_flights.inprocess.fly_paper("rbf", "strong", estimator="observer")``: take-off,
 helix, 6.7 m/s wind with MIL-F-8785C turbulence from 15 s; physics at 1 kHz (RK4), the
 autopilot's estimator + RBF-IBKS cascade at 250 Hz on the simulator's sensor frames; 35 s of
 sim time. Printed:
@@ -69,7 +69,7 @@ def _bare_loop(duration_s: float, seed: int) -> float:
     from autopilot.control.params import variant_gains
     from autopilot.core import FlightCore
     from autopilot.trajectory import paper_reference
-    from gcs_tools.inprocess import paper_config
+    from qball_flights.inprocess import paper_config
     from sitl.runner import run_closed_loop
     from sitl.simulation import Simulator
 
@@ -122,7 +122,7 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
     import numpy as np
 
-    from gcs_tools.inprocess import fly_paper
+    from qball_flights.inprocess import fly_paper
     t_import = time.perf_counter() - t0
 
     # --- numba: compile or load from cache (first call of every kernel on the path) ---
@@ -150,7 +150,7 @@ def main(argv: list[str] | None = None) -> int:
     n_ctrl = int(round(args.duration_s * CONTROL_HZ))
     print(f"python {sys.version.split()[0]}, numpy {np.__version__}, "
           f"numba {__import__('numba').__version__}; {pin}")
-    print(f"import of gcs_tools.inprocess (simulator + autopilot): {t_import:.3f} s")
+    print(f"import of qball_flights.inprocess (simulator + autopilot): {t_import:.3f} s")
     source = (f"compiled {misses} kernel signature(s), loaded {hits}" if misses
               else f"loaded {hits} kernel signature(s) from the cache")
     print(f"numba before the first step: {t_jit:.3f} s ({source})")

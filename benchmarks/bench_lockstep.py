@@ -15,7 +15,7 @@
     autopilot.cli --experiment paper`` (telemetry to a bound UDP sink), 250 Hz HIL, 1 kHz
     physics. HIL steps/s and real-time factor over the stream (the SITL logs its wall time from
     the first frame to the last step), the ratio to (a) measured in the same repeat, and the
-    truth log checked against the in-process ``gcs_tools.inprocess.fly_paper('rbf', 'strong',
+    truth log checked against the in-process ``qball_flights.inprocess.fly_paper('rbf', 'strong',
     0)`` (max |position difference| must stay < 1e-5 m).
 
 (c) The same flight at ``--speed 1``: sensor-to-actuator latency as the SITL measures it (wall
@@ -306,7 +306,7 @@ class Flight:
         """max |position difference| of the truth log vs the in-process flight, m."""
         sys.path.insert(0, str(self.repo))
         import numpy as np
-        from gcs_tools.inprocess import fly_paper
+        from qball_flights.inprocess import fly_paper
         from qball_common.truthlog import read_truth_log
         wire = read_truth_log(self.truth)
         ref = fly_paper("rbf", "strong", 0)

@@ -3,7 +3,7 @@
 (a) GCS link. A 200-item spiral mission (``qball-gcs mission spiral --turns 2
     --points-per-turn 98``: takeoff, speed, 197 helix waypoints, land) is uploaded to a real
     qball-autopilot (its vehicle on the ground in a qball-sitl at --speed 1) through
-    :class:`gcs_tools.netem.UdpProxy` at ``--loss`` (30 %) each way, plus ``--dup`` and
+    :class:`qball_faults.netem.UdpProxy` at ``--loss`` (30 %) each way, plus ``--dup`` and
     ``--reorder`` (5 %), downloaded through it again and compared item by item on the wire,
     ``--trials`` times (100). Client timeouts for loopback (``--count-timeout-ms`` 50,
     ``--item-timeout-ms`` 10, ``--patience-s`` 3: give up only after that long without
@@ -50,7 +50,7 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
 from gcs_tools import mavclient as mc  # noqa: E402
-from gcs_tools.netem import Impairment, UdpProxy  # noqa: E402
+from qball_faults.netem import Impairment, UdpProxy  # noqa: E402
 from qball_common.net import free_udp_ports  # noqa: E402
 
 STARTUP_S = 120.0  # a first start may compile the kernels
@@ -204,7 +204,7 @@ def run_uploads(args, workdir: Path) -> bool:
 def _fly(workdir: Path, name: str, proxy_kw: dict | None, seed: int) -> dict:
     import numpy as np
     from autopilot.trajectory import paper_reference_array
-    from gcs_tools.inprocess import flight_metrics
+    from qball_flights.inprocess import flight_metrics
     from qball_common.truthlog import read_truth_log
     procs = _Procs(workdir)
     hil, sim, gcs, out = free_udp_ports(4)
@@ -261,7 +261,7 @@ def _fly(workdir: Path, name: str, proxy_kw: dict | None, seed: int) -> dict:
 
 def run_flights(args, workdir: Path) -> bool:
     import numpy as np
-    from gcs_tools.inprocess import fly_paper
+    from qball_flights.inprocess import fly_paper
     ref = fly_paper("rbf", "strong", 0)
     up = Impairment(loss=args.hil_loss, dup=args.hil_dup, reorder=args.hil_reorder,
                     max_hold_s=0.05)

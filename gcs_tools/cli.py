@@ -874,7 +874,7 @@ def cmd_report(args) -> int:
 
 
 def cmd_paper_flight(args) -> int:
-    from gcs_tools.paper_flight import PaperFlightOptions, run_paper_flight
+    from qball_flights.paper_flight import PaperFlightOptions, run_paper_flight
     from gcs_tools.report import DEFAULT_WINDOWS
 
     opts = PaperFlightOptions(

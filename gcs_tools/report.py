@@ -411,7 +411,7 @@ def build_report(data: FlightData, windows: Sequence[tuple[float, float]], *,
 
 
 def _paper_values(controller: str | None, wind: str | None) -> dict | None:
-    from gcs_tools.experiment import PAPER_MEAN_ABS_ERR_M
+    from qball_experiments.experiment import PAPER_MEAN_ABS_ERR_M
 
     if controller is None or wind is None:
         return None
@@ -510,7 +510,7 @@ def markdown_table(report: dict) -> str:
 
 
 def _jsonable(obj):
-    from gcs_tools.experiment import _jsonable as jsonable
+    from qball_experiments.experiment import _jsonable as jsonable
     return jsonable(obj)
 
 
@@ -684,7 +684,7 @@ def write_paper_figures(data: FlightData, out_dir: Path, controller: str,
     """The paper's Figs. 4-12 from the truth log, drawn by qball-experiment's own figure code
     (so a SITL flight and an in-process flight look alike; the attitude setpoints are not in
     the telemetry and are left out)."""
-    from gcs_tools.experiment import group_key, write_figures
+    from qball_experiments.experiment import group_key, write_figures
 
     n = len(data.truth_t_s)
     ref = np.stack([np.interp(data.truth_t_s, data.ref_t_s, data.ref_enu_m[:, i])

@@ -1,6 +1,6 @@
 """Flight metrics over explicit time windows, and the one definition of a failed flight.
 
-Both the in-process flights (:func:`gcs_tools.inprocess.flight_metrics`, the experiment and
+Both the in-process flights (:func:`qball_flights.inprocess.flight_metrics`, the experiment and
 campaign tables) and the SITL flight report (:mod:`gcs_tools.report`) compute their numbers
 with :func:`window_metrics` and judge them with :func:`flight_verdict`, so "failed" means the
 same thing everywhere. This module needs only numpy (the report imports it without loading

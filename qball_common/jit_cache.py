@@ -2,12 +2,12 @@
 
 numba invalidates a cached kernel when its own file changes, but not when a kernel it calls in
 another file changes, and kernels call across packages: the in-process flight loop
-(``gcs_tools.inprocess``) compiles the simulator's physics and the autopilot's control into one
-function. So every kernel of the project is cached in one directory named by a hash of all the
-kernel sources (the modules of ``sitl``, ``autopilot`` and ``gcs_tools`` that mention numba): an
-edit of any of them selects a fresh directory for all. ``configure`` must run before any kernel
-module is imported (the ``sitl`` and ``autopilot`` package ``__init__`` call it; the second call
-does nothing). ``NUMBA_CACHE_DIR`` set by the user wins.
+(``qball_flights.inprocess``) compiles the simulator's physics and the autopilot's control
+into one function. So every kernel of the project is cached in one directory named by a hash of
+all the kernel sources (the modules of ``sitl``, ``autopilot`` and ``qball_flights`` that
+mention numba): an edit of any of them selects a fresh directory for all. ``configure`` must
+run before any kernel module is imported (the ``sitl`` and ``autopilot`` package ``__init__``
+call it; the second call does nothing). ``NUMBA_CACHE_DIR`` set by the user wins.
 """
 from __future__ import annotations
 
@@ -18,7 +18,7 @@ from pathlib import Path
 __all__ = ["configure", "cache_dir", "KERNEL_PACKAGES"]
 
 #: the packages whose numba modules make up the key
-KERNEL_PACKAGES = ("sitl", "autopilot", "gcs_tools")
+KERNEL_PACKAGES = ("sitl", "autopilot", "qball_flights")
 #: shared modules the kernels read at compile time (layouts), also part of the key
 KERNEL_INPUTS = ("qball_common/truth_layout.py",)
 _ROOT = Path(__file__).resolve().parents[1]

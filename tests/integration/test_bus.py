@@ -28,7 +28,7 @@ from autopilot.control.params import variant_gains
 from autopilot.core import FlightCore
 from autopilot.trajectory import paper_reference
 from gcs_tools.bus_common import BusClient, decode_sample, open_session
-from gcs_tools.inprocess import paper_config
+from qball_flights.inprocess import paper_config
 from sitl.bus import (TRUTH_WIDTH, SimBus, SimBusSettings, decode_truth, encode_batch,
                       parse_command, SCHEMA_TRUTH)
 from sitl.simulation import Simulator
@@ -147,7 +147,7 @@ def test_truth_sampling_follows_sim_time(physics_per_call):
 SITL_SCRIPT = textwrap.dedent("""
     import sys, time
     import numpy as np
-    from gcs_tools.inprocess import paper_config
+    from qball_flights.inprocess import paper_config
     from sitl.bus import SimBus, SimBusSettings
     from sitl.simulation import Simulator
     ep, sysid, wall_s = sys.argv[1], int(sys.argv[2]), float(sys.argv[3])

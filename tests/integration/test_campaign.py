@@ -19,7 +19,7 @@ from pathlib import Path
 
 import pytest
 
-from gcs_tools.campaign import (CampaignDB, GridError, cell_label, expand, flight_id,
+from qball_experiments.campaign import (CampaignDB, GridError, cell_label, expand, flight_id,
                                 grid_from_dict, load_grid, main, validate_grid)
 
 REPO = Path(__file__).resolve().parents[2]
@@ -227,7 +227,7 @@ def procs(tmp_path):
 
 
 def campaign_argv(*args: str) -> list[str]:
-    return [sys.executable, "-m", "gcs_tools.campaign", *args]
+    return [sys.executable, "-m", "qball_experiments.campaign", *args]
 
 
 def run_campaign(procs, name: str, db: Path, out: Path, *args: str) -> subprocess.Popen:
@@ -391,7 +391,8 @@ def test_local_cluster_equals_qball_experiment(procs, tmp_path):
             "run", "--db", str(db), "--out", str(out), "--quiet", "--workers", "1",
             "--controllers", "bks,rbf", "--wind", "weak", "--seeds", "2", "--swing-compare",
             "--name", "eq", "--zenoh", ep))
-        exp = procs.start("experiment", [sys.executable, "-m", "gcs_tools.experiment", "paper",
+        exp = procs.start("experiment", [sys.executable, "-m", "qball_experiments.experiment",
+                                         "paper",
                                          "--controllers", "bks,rbf", "--wind", "weak",
                                          "--seeds", "2", "--jobs", "1", "--quiet",
                                          "--no-plots", "--out", str(tmp_path / "exp")])

@@ -2,7 +2,8 @@
 
 One run of ``qball-experiment paper`` (module fixture) and one test per claim, so that a
 failing bound names itself. The bounds are the project's acceptance targets on the [5, 35] s
-window (the whole helix, abrupt start included); see gcs_tools.experiment for the definitions.
+window (the whole helix, abrupt start included); see qball_experiments.experiment for the
+definitions.
 """
 from __future__ import annotations
 
@@ -10,7 +11,7 @@ import json
 
 import pytest
 
-from gcs_tools.experiment import CONTROLLERS, main
+from qball_experiments.experiment import CONTROLLERS, main
 
 pytestmark = pytest.mark.slow
 

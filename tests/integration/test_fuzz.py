@@ -5,9 +5,9 @@ malformed, truncated, wrong-CRC, wrong-target and oversized datagrams and keeps 
 
 Given ``qball-sitl`` and ``qball-autopilot --experiment paper`` (strong wind, rbf, seed 0,
 ``--stop-at 35``) on free loopback ports, in lockstep at ``--speed 2``, the autopilot's HIL
-link running through an in-path tap (:class:`gcs_tools.fuzz.HilTap`: the autopilot's ``--sitl``
+link running through an in-path tap (:class:`qball_faults.fuzz.HilTap`: the autopilot's ``--sitl``
 points at it; it forwards every datagram unchanged),
-When :func:`gcs_tools.fuzz.run_campaign` sends seeded hostile datagrams (:mod:`gcs_tools.fuzz`:
+When :func:`qball_faults.fuzz.run_campaign` sends seeded hostile datagrams (:mod:`qball_faults.fuzz`:
 random and oversized bytes, CRC-valid frames of random message types with random fields,
 mutated real frames: bit flips, truncation, extension, wrong CRC, wrong target, wrong start
 byte, lying length, unknown flags, garbage signatures, concatenations), spread over sim time
@@ -30,11 +30,11 @@ was followed by "restored" (no hang), at least 100 000 datagrams of each stream 
 socket (kernel drops subtracted; the sender keeps within each receiver's free kernel queue),
 every endpoint's
 counters (the exit log lines of both processes) account for what it dropped, and the flight is
-the flight flown in-process by ``gcs_tools.inprocess.fly_paper`` (the acceptance: every mean
+the flight flown in-process by ``qball_flights.inprocess.fly_paper`` (the acceptance: every mean
 tracking error within 10 %; in fact, lockstep being deterministic and every fuzz datagram
 dropped, the same flight to 1e-5 m, as test_stack's clean comparison).
 
-Obeyed frames are kept out (:func:`gcs_tools.fuzz.endpoint_profile`): a CRC-valid disarm
+Obeyed frames are kept out (:func:`qball_faults.fuzz.endpoint_profile`): a CRC-valid disarm
 addressed to the autopilot, a SIM_WIND_SPD set, a sensor frame sent by the SITL's own address
 or a HEARTBEAT that takes over the SITL's silent HIL link would legitimately be obeyed; such
 frames are re-addressed or broken. With MAVLink 2 signing (the ``signed`` case,
@@ -60,7 +60,7 @@ import pytest
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
-from gcs_tools.fuzz import (KINDS, STREAMS, CampaignOptions, format_result,  # noqa: E402
+from qball_faults.fuzz import (KINDS, STREAMS, CampaignOptions, format_result,  # noqa: E402
                             run_campaign)
 
 COUNT = 101_000  # per endpoint: 1 % above the acceptance's 100 000 for kernel drops

@@ -1061,7 +1061,7 @@ def test_paper_flight_is_reproducible_and_equals_its_in_process_twin(tmp_path):
     figures too, and they are the README's."""
     import numpy as np
 
-    from gcs_tools.inprocess_mission import fly_mission_inprocess, twin_truth_metrics
+    from qball_flights.inprocess_mission import fly_mission_inprocess, twin_truth_metrics
     from sitl.params import load_config
     from qball_common.truthlog import read_truth_log
 

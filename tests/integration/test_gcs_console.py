@@ -184,7 +184,7 @@ def test_qball_stack_free_ports_reports_up_after_heartbeats_and_fails_with_the_l
     Then it exits 1 naming the child and its last log line, without claiming a vehicle up."""
     log = tmp_path / "stack.log"
     with open(log, "w") as fh:
-        proc = subprocess.Popen([sys.executable, "-m", "gcs_tools.stack", "--free-ports",
+        proc = subprocess.Popen([sys.executable, "-m", "qball_flights.stack", "--free-ports",
                                  "--speed", "max", "--log-level", "WARNING"], cwd=REPO,
                                 stdin=subprocess.DEVNULL, stdout=fh, stderr=subprocess.STDOUT)
         try:
@@ -214,7 +214,7 @@ def test_qball_stack_free_ports_reports_up_after_heartbeats_and_fails_with_the_l
                 break
             except OSError:
                 continue
-        r = subprocess.run([sys.executable, "-m", "gcs_tools.stack", "--instance", str(inst),
+        r = subprocess.run([sys.executable, "-m", "qball_flights.stack", "--instance", str(inst),
                             "--speed", "max", "--log-level", "WARNING"], cwd=REPO,
                            stdin=subprocess.DEVNULL, capture_output=True, text=True,
                            timeout=STARTUP_S + 30)

@@ -2,10 +2,10 @@
 
 Everything is real UDP on 127.0.0.1 with free ports (bound to port 0 first, then handed over).
 The processes (``python -m sitl.cli``, ``python -m autopilot.cli``, ``python -m
-gcs_tools.netem``) write their output to files under the test's ``tmp_path`` and are killed in
+qball_faults.netem``) write their output to files under the test's ``tmp_path`` and are killed in
 fixture finalizers; every loop is bounded in count and in wall time.
 
-(a) The proxy (:class:`gcs_tools.netem.UdpProxy`): measured loss and duplication rates are
+(a) The proxy (:class:`qball_faults.netem.UdpProxy`): measured loss and duplication rates are
     within 4 standard deviations of the set probabilities, a held datagram is overtaken by
     exactly one later one, the same seed gives the same decisions (and the command line's
     counters are the ones its seed predicts), memory is bounded, ``stop()`` cleans up.
@@ -46,9 +46,9 @@ from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
 from autopilot.trajectory import paper_reference_array  # noqa: E402
 from gcs_tools import mavclient as mc  # noqa: E402
-from gcs_tools.inprocess import flight_metrics, fly_paper  # noqa: E402
+from qball_flights.inprocess import flight_metrics, fly_paper  # noqa: E402
 from gcs_tools.missionfile import load_mission  # noqa: E402
-from gcs_tools.netem import Decider, Impairment, UdpProxy  # noqa: E402
+from qball_faults.netem import Decider, Impairment, UdpProxy  # noqa: E402
 from qball_common.truthlog import read_truth_log  # noqa: E402
 from net_harness import Procs  # noqa: E402
 from qball_common.net import free_udp_ports  # noqa: E402
@@ -406,7 +406,7 @@ def test_the_command_line_forwards_and_prints_the_counters_its_seed_predicts(pro
     client = udp_socket()
     try:
         p = procs.start("qball-netem", [
-            sys.executable, "-m", "gcs_tools.netem", "--listen", f"127.0.0.1:{listen}",
+            sys.executable, "-m", "qball_faults.netem", "--listen", f"127.0.0.1:{listen}",
             "--target", f"127.0.0.1:{target.getsockname()[1]}", "--loss", "0.3",
             "--dup", "0.05", "--seed", "7"])
         p.wait_log(r"listening on 127\.0\.0\.1:\d+", 20.0)
@@ -439,7 +439,7 @@ def test_the_command_line_forwards_and_prints_the_counters_its_seed_predicts(pro
     (["--target", "127.0.0.1:0"], "--target"),
 ])
 def test_bad_arguments_give_one_line_and_exit_code_2(args, what):
-    r = subprocess.run([sys.executable, "-m", "gcs_tools.netem", *args], cwd=REPO,
+    r = subprocess.run([sys.executable, "-m", "qball_faults.netem", *args], cwd=REPO,
                        capture_output=True, text=True, timeout=30)
     assert r.returncode == 2
     lines = r.stderr.strip().splitlines()

@@ -31,7 +31,7 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
 from autopilot.trajectory import paper_reference_array  # noqa: E402
-from gcs_tools.inprocess import fly_paper, flight_metrics  # noqa: E402
+from qball_flights.inprocess import fly_paper, flight_metrics  # noqa: E402
 from qball_common.truthlog import read_truth_log  # noqa: E402
 from net_harness import Proc  # noqa: E402
 from qball_common.net import free_udp_ports  # noqa: E402
@@ -665,7 +665,7 @@ def stack_process(tmp_path):
     holder: dict = {"proc": None, "children": set()}
 
     def _run(*args: str) -> Proc:
-        p = Proc("qball-stack", [sys.executable, "-m", "gcs_tools.stack", *args],
+        p = Proc("qball-stack", [sys.executable, "-m", "qball_flights.stack", *args],
                  tmp_path / "qball-stack.log")
         holder["proc"] = p
         return p

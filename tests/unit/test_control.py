@@ -22,7 +22,7 @@ from autopilot.control.params import (
     CONTROL_PARAMS, GI, N_GAINS, SPECS, Gains, variant_gains,
 )
 from autopilot.core import FlightCore
-from gcs_tools.inprocess import flight_verdict, fly_paper, truth_estimate
+from qball_flights.inprocess import flight_verdict, fly_paper, truth_estimate
 from sitl.params import SimConfig
 from sitl.runner import run_closed_loop
 from qball_common.flightlog import FlightLog

@@ -18,7 +18,7 @@ from autopilot.control import layout as cl
 from autopilot.control.laws import cascade_step
 from autopilot.control.params import variant_gains
 from autopilot.trajectory import paper_reference
-from gcs_tools.inprocess import truth_estimate
+from qball_flights.inprocess import truth_estimate
 from sitl import layout as sl
 from sitl.params import SimConfig
 from sitl.simulation import Simulator

@@ -7,7 +7,7 @@ import math
 
 import pytest
 
-from gcs_tools.experiment import (
+from qball_experiments.experiment import (
     CONTROLLERS,
     PAPER_MEAN_ABS_ERR_M,
     flight_specs,
@@ -20,7 +20,7 @@ from gcs_tools.experiment import (
     write_csv,
     write_json,
 )
-from gcs_tools.inprocess import WIND_LEVELS_M_S
+from qball_flights.inprocess import WIND_LEVELS_M_S
 
 T975_DOF4 = 2.7764451051977987  # Student t, two-sided 95 %, 4 degrees of freedom
 
@@ -308,7 +308,7 @@ def test_help_exits_0(capsys):
 
 def test_cli_wind_names_are_the_scenarios():
     """The CLI offers exactly the wind levels the in-process scenario knows."""
-    from gcs_tools.experiment import WIND_NAMES
+    from qball_experiments.experiment import WIND_NAMES
     assert set(WIND_NAMES) == set(WIND_LEVELS_M_S)
 
 
@@ -316,7 +316,7 @@ def test_a_failed_flight_that_did_not_diverge_exits_1(tmp_path, monkeypatch, cap
     """Given a campaign whose only bad flight is finite but saturated 30 % of the time
     When main runs
     Then it returns 1 and names the flight and why; results.csv says failed for that row."""
-    import gcs_tools.experiment as experiment
+    import qball_experiments.experiment as experiment
 
     rows = campaign_rows() + [make_row("rbf", "strong", 4, 0.05, sat=0.3)]
     monkeypatch.setattr(experiment, "run_flights", lambda specs, jobs, progress: (rows, {}))
@@ -333,7 +333,7 @@ def test_a_diverged_flight_exits_1_and_still_writes_the_outputs(tmp_path, monkey
     """Given a campaign in which one flight diverged (flights replaced by synthetic rows)
     When main runs
     Then it returns 1, names the flight, and writes table, CSV and summary all the same."""
-    import gcs_tools.experiment as experiment
+    import qball_experiments.experiment as experiment
 
     rows = campaign_rows() + [make_row("bks", "strong", 4, 5.0, diverged=True)]
     monkeypatch.setattr(experiment, "run_flights", lambda specs, jobs, progress: (rows, {}))

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from autopilot.control import layout as cl
-from gcs_tools.inprocess import flight_metrics
+from qball_flights.inprocess import flight_metrics
 from gcs_tools.verdict import (DEFAULT_WINDOWS_S, FlightLimits, Verdict, flight_verdict,
                                window_key, window_metrics)
 from sitl import layout as sl

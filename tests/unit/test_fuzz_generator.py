@@ -1,4 +1,4 @@
-"""The fuzz generator and sender of :mod:`gcs_tools.fuzz` (the campaign itself:
+"""The fuzz generator and sender of :mod:`qball_faults.fuzz` (the campaign itself:
 tests/integration/test_fuzz.py).
 
 * Seeded: the same seed gives the same datagrams, another seed other ones.
@@ -24,7 +24,7 @@ import pytest
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
-from gcs_tools import fuzz  # noqa: E402
+from qball_faults import fuzz  # noqa: E402
 
 N = 6000
 

@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from gcs_tools.inprocess import fly_paper
+from qball_flights.inprocess import fly_paper
 
 
 @pytest.mark.parametrize("estimator", ["observer", "truth"])

@@ -11,7 +11,7 @@ from qball_common.jit_cache import KERNEL_INPUTS, KERNEL_PACKAGES, cache_dir
 def _tree(root: Path) -> None:
     for package, text in (("sitl", "from numba import njit\nPHYSICS = 1\n"),
                           ("autopilot", "import numba\nGAINS = 1\n"),
-                          ("gcs_tools", "from numba import njit  # flight loop\n")):
+                          ("qball_flights", "from numba import njit  # flight loop\n")):
         (root / package).mkdir(parents=True)
         (root / package / "kernels.py").write_text(text, encoding="utf-8")
         (root / package / "plain.py").write_text("X = 1\n", encoding="utf-8")
@@ -42,5 +42,26 @@ def test_any_kernel_source_of_any_package_selects_a_fresh_cache(tmp_path):
 
 def test_the_project_s_kernel_modules_are_in_the_key():
     root = Path(__file__).resolve().parents[2]
-    for module in ("sitl/dynamics.py", "autopilot/control/laws.py", "gcs_tools/inprocess.py"):
+    for module in ("sitl/dynamics.py", "autopilot/control/laws.py", "qball_flights/inprocess.py"):
         assert b"numba" in (root / module).read_bytes(), module
+
+
+def test_every_package_that_compiles_kernels_is_in_the_key():
+    """A package of the project that compiles a kernel (calls numba's njit/jit) and is not in
+    KERNEL_PACKAGES would keep a stale compiled kernel after an edit of its source."""
+    import ast
+
+    compilers = {"njit", "jit", "vectorize", "guvectorize"}
+    root = Path(__file__).resolve().parents[2]
+    holders = set()
+    for init in root.glob("*/__init__.py"):
+        package = init.parent.name
+        if package in ("tests", "benchmarks"):
+            continue
+        for src in init.parent.rglob("*.py"):
+            for node in ast.walk(ast.parse(src.read_text(encoding="utf-8"))):
+                if (isinstance(node, ast.Name) and node.id in compilers
+                        or isinstance(node, ast.Attribute) and node.attr in compilers):
+                    holders.add(package)
+    assert {"sitl", "autopilot", "qball_flights"} <= holders  # physics, control, flight loop
+    assert holders <= set(KERNEL_PACKAGES), sorted(holders - set(KERNEL_PACKAGES))

@@ -61,7 +61,7 @@ it; ``tests/integration/test_fuzz.py`` asserts it).
 
 Command line (one endpoint, e.g. a running autopilot's GCS link)::
 
-    python -m gcs_tools.fuzz --endpoint autopilot-gcs --to 127.0.0.1:18570 --count 100000 \\
+    python -m qball_faults.fuzz --endpoint autopilot-gcs --to 127.0.0.1:18570 --count 100000 \\
         --rate 5000 --seed 1
 """
 from __future__ import annotations
@@ -1689,7 +1689,7 @@ def _collect_logs(res: CampaignResult, children) -> None:
 
 def _compare_flight(res: CampaignResult, truth) -> None:
     from autopilot.trajectory import paper_reference_array
-    from gcs_tools.inprocess import flight_metrics, fly_paper
+    from qball_flights.inprocess import flight_metrics, fly_paper
     from qball_common.truthlog import read_truth_log
     wire = read_truth_log(truth)
     res.truth_rows = len(wire.t_s)
@@ -1783,7 +1783,7 @@ def _hostport(text: str) -> tuple[str, int]:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(
-        prog="python -m gcs_tools.fuzz",
+        prog="python -m qball_faults.fuzz",
         description="Send seeded hostile datagrams (random, valid, mutated MAVLink) to one UDP "
                     "endpoint of the stack at a bounded rate, or print what would be sent.")
     ap.add_argument("--endpoint", choices=ENDPOINTS, default="autopilot-gcs",

@@ -1,7 +1,7 @@
 """The paper's experiment campaign: Bks / Adp / RBF-IBKS on the helix in weak and strong wind.
 
 ``qball-experiment paper`` flies every (controller, wind, seed) combination headless and
-in-process (:func:`gcs_tools.inprocess.fly_paper`) on a process pool, then writes
+in-process (:func:`qball_flights.inprocess.fly_paper`) on a process pool, then writes
 
 * ``results.csv``: one row per flight with all its metrics;
 * ``summary.json``: mean, sample standard deviation and 95 % confidence interval of the mean
@@ -45,7 +45,7 @@ import numpy as np
 
 from autopilot.control import layout as cl
 from autopilot.control.params import VARIANTS
-from gcs_tools.inprocess import PAPER_DURATION_S, WIND_LEVELS_M_S, WIND_ONSET_S, fly_paper
+from qball_flights.inprocess import PAPER_DURATION_S, WIND_LEVELS_M_S, WIND_ONSET_S, fly_paper
 from gcs_tools.verdict import FlightLimits, flight_verdict, rope_loaded
 from qball_common import cliargs as ca
 

@@ -7,7 +7,7 @@
 
 A *grid* (controllers x wind levels x gust settings x seeds x parameter sweeps, see
 :func:`load_grid`) expands into flights, one headless in-process flight each
-(:func:`gcs_tools.inprocess.fly_paper`). ``run`` sends the flights that the database does not
+(:func:`qball_flights.inprocess.fly_paper`). ``run`` sends the flights that the database does not
 hold yet, a few per task, to a Dask cluster: an embedded ``LocalCluster`` (one single-threaded
 worker per core, each driving its flight process) by default, or any running cluster
 (``--scheduler`` / ``--scheduler-file``: ``dask scheduler`` + ``dask worker``, SSH, SLURM,
@@ -70,7 +70,7 @@ CONTROLLERS = ("bks", "adp", "rbf")
 WINDS = ("none", "weak", "strong")
 ESTIMATORS = ("observer", "truth")
 GUST_FIELDS = ("start_s", "peak_m_s", "direction_to_deg", "rise_s", "hold_s")
-#: Metrics of the cell table (and plots), from :func:`gcs_tools.inprocess.flight_metrics`.
+#: Metrics of the cell table (and plots), from :func:`qball_flights.inprocess.flight_metrics`.
 TABLE_METRICS = (("mean_abs_err_x_5_35_m", "mean abs err x [5,35] s, m", 4),
                  ("mean_abs_err_y_5_35_m", "mean abs err y [5,35] s, m", 4),
                  ("mean_abs_err_z_5_35_m", "mean abs err z [5,35] s, m", 4),
@@ -378,7 +378,7 @@ def is_plain(spec: dict, grid: Grid) -> bool:
 def validate_grid(grid: Grid) -> None:
     """Build every cell's gains and simulator config once: GridError names a bad entry."""
     from autopilot.control.params import variant_gains
-    from gcs_tools import inprocess
+    from qball_flights import inprocess
     from sitl.params import ConfigError
 
     seen = set()
@@ -422,8 +422,8 @@ def fly_job(spec: dict, keep_log: bool = False) -> dict:
     never an exception of the caller). ``metrics`` are :func:`flight_metrics`'s, in its order,
     ``diverged`` included; ``arrays`` (``keep_log``) the compressed time series of the
     experiment's figures."""
-    from gcs_tools.experiment import plot_arrays
-    from gcs_tools.inprocess import fly_paper
+    from qball_experiments.experiment import plot_arrays
+    from qball_flights.inprocess import fly_paper
 
     t0 = time.perf_counter()
     try:
@@ -460,7 +460,7 @@ def flight_process_main(rx_fd: int, tx_fd: int) -> None:
 
     rx = Connection(rx_fd, writable=False)
     tx = Connection(tx_fd, readable=False)
-    from gcs_tools.inprocess import fly_paper
+    from qball_flights.inprocess import fly_paper
 
     fly_paper("rbf", "weak", 0, duration_s=0.2)  # load (or compile) the kernels
     tx.send(("ready", os.getpid()))
@@ -503,7 +503,7 @@ class FlightProcess:
 
         p2c_r, p2c_w = os.pipe()
         c2p_r, c2p_w = os.pipe()
-        code = (f"from gcs_tools.campaign import flight_process_main; "
+        code = (f"from qball_experiments.campaign import flight_process_main; "
                 f"flight_process_main({p2c_r}, {c2p_w})")
         try:
             self.proc = subprocess.Popen([sys.executable, "-c", code], pass_fds=(p2c_r, c2p_w),
@@ -804,7 +804,7 @@ class BusStatus:
         self._last = 0.0
         if endpoint:
             try:
-                from .bus_common import open_session
+                from gcs_tools.bus_common import open_session
 
                 self.session = open_session("client", [endpoint])
             except Exception as exc:  # noqa: BLE001 - zenoh.ZError: no router there
@@ -897,9 +897,9 @@ def run_campaign(db: CampaignDB, name: str, grid: Grid, client, *, batch: int = 
     marks: dict[str, tuple[float, int]] = {}  # "lo" / "hi": (wall time, flights) at 10 / 90 %
     pending: dict = {}
     source = _batches(db.missing(grid), grid, batch)
-    # the task by its importable name: under ``python -m gcs_tools.campaign`` this module is
+    # the task by its importable name: under ``python -m qball_experiments.campaign`` this module is
     # __main__, whose functions Dask would have to pickle by value
-    import gcs_tools.campaign as importable
+    import qball_experiments.campaign as importable
 
     def submit_more() -> None:
         while len(pending) < window:
@@ -984,7 +984,7 @@ def run_campaign(db: CampaignDB, name: str, grid: Grid, client, *, batch: int = 
 # =============================================================================================
 
 def _cell_stats(values: dict[str, list[float]]) -> dict:
-    from gcs_tools.experiment import stats
+    from qball_experiments.experiment import stats
 
     return {m: stats(v) for m, v in values.items()}
 
@@ -999,7 +999,7 @@ def _fmt_stat(st: dict | None, digits: int) -> str:
 
 
 def _onset_name(onset_s: float) -> str:
-    from gcs_tools.experiment import ONSETS_S
+    from qball_experiments.experiment import ONSETS_S
 
     return next((k for k, v in ONSETS_S.items() if v == onset_s), f"{onset_s:g} s")
 
@@ -1007,10 +1007,10 @@ def _onset_name(onset_s: float) -> str:
 def write_paper_outputs(rows: list[dict], logs: dict[str, dict], grid: Grid, out_dir: Path,
                         *, plots: bool = True) -> tuple[str, dict, list[Path]]:
     """The plain-scenario flights as ``qball-experiment paper`` writes them (its own code:
-    :func:`~gcs_tools.experiment.summarise`, ``markdown_table``, ``write_csv``,
+    :func:`~qball_experiments.experiment.summarise`, ``markdown_table``, ``write_csv``,
     ``write_figures``): table.md, results.csv, summary.json and Figs. 4-13 in ``out_dir``.
     For the same flights the table and the CSV are the experiment's, byte for byte."""
-    from gcs_tools.experiment import (markdown_table, row_order, summarise, write_csv,
+    from qball_experiments.experiment import (markdown_table, row_order, summarise, write_csv,
                                       write_figures, write_json)
 
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -1035,7 +1035,7 @@ def write_report(db: CampaignDB, name: str, out_dir: Path, *, plots: bool = True
     every grid cell), ``campaign_*.png``; and in ``paper/`` the experiment's table, CSV,
     summary and figures of the plain-scenario flights (:func:`write_paper_outputs`). Returns
     (table markdown, summary)."""
-    from gcs_tools.experiment import FlightSpec, flight_row, group_key, write_json
+    from qball_experiments.experiment import FlightSpec, flight_row, group_key, write_json
 
     out_dir.mkdir(parents=True, exist_ok=True)
     grid = db.grid(name)
@@ -1205,7 +1205,7 @@ def _scheduler(text: str) -> str:
 
 
 def _zenoh_endpoint(text: str) -> str:
-    from .bus_common import parse_endpoint
+    from gcs_tools.bus_common import parse_endpoint
 
     try:
         return parse_endpoint(text)

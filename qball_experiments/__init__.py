@@ -1,0 +1,1 @@
+"""Experiments and campaigns: many in-process flights, their statistics, tables and figures."""

@@ -1,0 +1,1 @@
+"""Fault tooling: hostile input (fuzzing) and impaired links (network emulation)."""
