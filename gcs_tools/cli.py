@@ -6,7 +6,6 @@
     qball-gcs wind set|gust|show     the simulator's wind, through its sim-control endpoint
     qball-gcs monitor [--once]       a live one-screen view of the vehicle
     qball-gcs report LOG.tlog        error table and figures of a recorded flight
-    qball-gcs paper-flight           the paper's scenario over MAVLink, end to end
 
 Endpoints default to instance ``--instance I`` on loopback: the vehicle's telemetry is received
 on ``udpin:127.0.0.1:14550+I`` (where qball-autopilot sends it, as QGC and MAVProxy listen),
@@ -90,12 +89,6 @@ def _when(text: str):
         raise argparse.ArgumentTypeError(str(exc)) from None
 
 
-def _gust_at(text: str):
-    if text.strip().lower() in ("off", "none", "no"):
-        return None
-    return _nonneg(text)
-
-
 # --------------------------------------------------------------------------------- parser
 def _wait_options(p, what: str, default_s: float) -> None:
     p.add_argument("--no-wait", dest="wait", action="store_false",
@@ -147,7 +140,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog=PROG, description=(
         "Ground station of the QBall2 + payload SITL flight stack: mission files and the "
         "MAVLink mission protocol, flying missions, wind and gusts in the simulator, a live "
-        "monitor, flight reports, and the paper's scenario end to end."),
+        "monitor and flight reports (the paper's scenario end to end: qball-paper-flight)."),
         epilog="Run 'qball-gcs COMMAND --help' for the options of a command. Exit codes: 0 "
                "ok, 1 failed (timeout, refusal, invalid mission), 2 bad usage or unreadable "
                "input file, 130 interrupted.")
@@ -405,7 +398,6 @@ def build_parser() -> argparse.ArgumentParser:
                         "--wind)")
     p.add_argument("--no-plots", dest="plots", action="store_false", help="no figures")
 
-    # --- paper-flight -------------------------------------------------------------------------
     # --- signing ---------------------------------------------------------------------------
     ps = sub.add_parser("signing", help="MAVLink 2 signing keys",
                         description="Make and inspect the key files of --signing-key "
@@ -418,47 +410,6 @@ def build_parser() -> argparse.ArgumentParser:
     p = ssub.add_parser("show", help="check a key file and print its fingerprint (never the key)")
     p.add_argument("file", metavar="FILE")
 
-    p = sub.add_parser("paper-flight", help="the paper's scenario over MAVLink, end to end",
-                       description="Start qball-sitl (the paper's wind configuration, truth "
-                                   "log) and qball-autopilot (tlog), upload and fly the paper's "
-                                   "spiral mission with wind from t = 15 s and a gust, land, "
-                                   "stop both, and write the error table (Markdown + JSON), "
-                                   "figures and logs to --out. Flight time t = 0 at arming "
-                                   "(the paper's clock).")
-    p.add_argument("--out", type=Path, default=Path("results") / "sitl", metavar="DIR",
-                   help="results directory (default results/sitl)")
-    p.add_argument("--controller", choices=("bks", "adp", "rbf"), default="rbf",
-                   help="flight controller (default rbf: RBF-IBKS)")
-    p.add_argument("--wind", choices=("none", "weak", "strong"), default="strong",
-                   help="the paper's wind level (default strong: 6.7 m/s + turbulence)")
-    p.add_argument("--wind-onset", type=_nonneg, default=15.0, metavar="T",
-                   help="flight time at which the mean wind starts, s (default 15)")
-    p.add_argument("--gust-at", type=_gust_at, default=20.0, metavar="T|off",
-                   help="flight time of the gust, s, or 'off' (default 20)")
-    p.add_argument("--gust-peak", type=_nonneg, default=3.0, metavar="M_S",
-                   help="gust peak, m/s (default 3)")
-    p.add_argument("--gust-dir", type=_finite, default=None, metavar="DEG",
-                   help="compass direction the gust comes from (default: the mean wind's)")
-    p.add_argument("--gust-rise", type=_positive, default=0.5, metavar="S",
-                   help="gust rise time, s (default 0.5)")
-    p.add_argument("--gust-hold", type=_nonneg, default=1.0, metavar="S",
-                   help="gust hold time, s (default 1)")
-    p.add_argument("--speed", type=_speed_factor, default="max", metavar="max|X",
-                   help="simulation speed: 'max' (unpaced, default) or a factor of real time")
-    p.add_argument("--free-ports", action="store_true",
-                   help="run on free loopback ports instead of instance I's default ports")
-    p.add_argument("--instance", type=ca.instance, default=0, metavar="I",
-                   help="instance (ports + I, system id 1 + I; default 0)")
-    p.add_argument("--mission", type=Path, default=None, metavar="FILE",
-                   help="mission to fly (default missions/paper_spiral.plan)")
-    p.add_argument("--sim-config", type=Path, default=None, metavar="FILE.toml",
-                   help="simulator configuration (default configs/paper_<wind>.toml)")
-    p.add_argument("--seed", type=ca.seed, default=0, metavar="N",
-                   help="turbulence and noise seed (default 0): the same seed, the same flight")
-    p.add_argument("--windows", type=_windows, default=None, metavar="A:B,...",
-                   help="table windows, flight time in s (default 5:35,15:35)")
-    p.add_argument("--no-plots", dest="plots", action="store_false", help="no figures")
-    p.add_argument("-q", "--quiet", action="store_true", help="no progress lines")
     return parser
 
 
@@ -873,21 +824,6 @@ def cmd_report(args) -> int:
     return 0
 
 
-def cmd_paper_flight(args) -> int:
-    from qball_flights.paper_flight import PaperFlightOptions, run_paper_flight
-    from gcs_tools.report import DEFAULT_WINDOWS
-
-    opts = PaperFlightOptions(
-        out_dir=args.out, controller=args.controller, wind=args.wind,
-        wind_onset_s=args.wind_onset, gust_at_s=args.gust_at, gust_peak_m_s=args.gust_peak,
-        gust_dir_from_deg=args.gust_dir, gust_rise_s=args.gust_rise,
-        gust_hold_s=args.gust_hold, speed=args.speed, free_ports=args.free_ports,
-        instance=args.instance, mission=args.mission, sim_config=args.sim_config,
-        seed=args.seed, windows=args.windows or list(DEFAULT_WINDOWS), plots=args.plots,
-        quiet=args.quiet)
-    return run_paper_flight(opts)
-
-
 class _Usage(Exception):
     """Bad usage found after parsing (exit code 2)."""
 
@@ -932,11 +868,20 @@ def cmd_operator(args) -> int:
 
 
 _COMMANDS = {"mission": cmd_mission, "fly": cmd_fly, "wind": cmd_wind, "signing": cmd_signing,
-             "monitor": cmd_monitor, "report": cmd_report, "paper-flight": cmd_paper_flight}
+             "monitor": cmd_monitor, "report": cmd_report}
 _COMMANDS.update({name: cmd_operator for name, *_ in _OPERATOR})
 
 
+#: commands that have their own console script now: name -> that script
+_MOVED = {"paper-flight": "qball-paper-flight"}
+
+
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv and argv[0] in _MOVED:
+        command = " ".join([_MOVED[argv[0]], *argv[1:]])
+        _err(f"{argv[0]} is a command of its own now: run '{command}' instead")
+        return 2
     parser = build_parser()
     try:
         args = parser.parse_args(argv)

@@ -11,7 +11,7 @@ Tracking error (world frame ENU, m; README "Conventions"), from two sources:
   autopilot flew (the mission's trajectory), reconstructed from the tlog as the estimate
   (LOCAL_POSITION_NED, NED -> ENU) + ERR at the same ``time_boot_ms`` and interpolated
   linearly to the truth samples (at the 10 Hz default telemetry rate the interpolation error
-  is below 0.3 mm on the paper's helix; ``qball-gcs paper-flight`` asks for 50 Hz).
+  is below 0.3 mm on the paper's helix; ``qball-paper-flight`` asks for 50 Hz).
 
 Time: ``time_boot_ms`` of qball-autopilot's telemetry is sim time, the same clock as the truth
 log. The report's time is the *flight time* t = sim time - t0, by default t0 = the arming (the

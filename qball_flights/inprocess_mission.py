@@ -1,4 +1,4 @@
-"""The in-process twin of ``qball-gcs paper-flight``: the same mission, scenario and clock as the
+"""The in-process twin of ``qball-paper-flight``: the same mission, scenario and clock as the
 flight through the processes, with function calls where the processes exchange datagrams.
 
 What the processes do, and what the twin does instead:
@@ -84,7 +84,7 @@ def fly_mission_inprocess(mission: Mission, cfg: SimConfig, *, controller: str =
                           gust_rise_s: float = 0.5, gust_hold_s: float = 1.0,
                           control_rate_hz: float = 250.0,
                           max_sim_s: float = 600.0) -> MissionFlight:
-    """Fly ``mission`` as ``qball-gcs paper-flight`` does (see the module doc). ``wind``:
+    """Fly ``mission`` as ``qball-paper-flight`` does (see the module doc). ``wind``:
     False sets SIM_WIND_SPD 0 (``--wind none``). Raises RuntimeError when the vehicle refuses the
     mission, the arming or the start, or has not disarmed after ``max_sim_s``."""
     sim = Simulator(cfg)

@@ -1,4 +1,6 @@
-"""``qball-gcs paper-flight``: the paper's scenario flown over MAVLink, end to end.
+"""``qball-paper-flight``: the paper's scenario flown over MAVLink, end to end (the main job).
+
+    qball-paper-flight [--free-ports] [--out DIR] [--controller bks|adp|rbf] [--wind LEVEL] ...
 
 1. Starts ``qball-sitl`` (the paper's wind configuration, a truth log) and
    ``qball-autopilot`` (the chosen controller, a tlog) as child processes, on the default
@@ -29,7 +31,10 @@ table so that the table depends on nothing but the flight.
 """
 from __future__ import annotations
 
+import argparse
 import json
+import logging
+import math
 import signal
 import subprocess
 import sys
@@ -39,6 +44,7 @@ from pathlib import Path
 
 from pymavlink.dialects.v20 import common as mavlink
 
+from qball_common import cliargs as ca
 from qball_common.net import free_udp_ports
 
 from gcs_tools.fly import Console, FlyOptions, fly
@@ -46,10 +52,12 @@ from gcs_tools.mavclient import (Connection, Endpoint, GcsError, InputError, Lin
                                  param_read, param_set, request_interval, result_name)
 from gcs_tools.missionfile import MissionFileError, load_mission
 from gcs_tools.report import DEFAULT_WINDOWS, build_report, load_flight, markdown_table, \
-    write_outputs
+    parse_windows, write_outputs
 from gcs_tools.wind import When, gust, set_wind
 
-__all__ = ["PaperFlightOptions", "run_paper_flight", "REPO_ROOT"]
+__all__ = ["PaperFlightOptions", "build_parser", "main", "run_paper_flight", "REPO_ROOT"]
+
+PROG = "qball-paper-flight"
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 WIND_CONFIGS = {"weak": "paper_weak.toml", "strong": "paper_strong.toml", "none": None}
@@ -362,3 +370,110 @@ def _raise_interrupt(signum, frame):
 def _main_thread() -> bool:
     import threading
     return threading.current_thread() is threading.main_thread()
+
+
+# ------------------------------------------------------------------------------ command line
+def _speed_factor(text: str) -> str:
+    v = ca.speed_factor(text)
+    return "max" if math.isinf(v) else f"{v:g}"
+
+
+def _windows(text: str):
+    try:
+        return parse_windows(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def _gust_at(text: str):
+    if text.strip().lower() in ("off", "none", "no"):
+        return None
+    return ca.nonneg_float(text)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = ca.OneLineParser(
+        prog=PROG,
+        description="Start qball-sitl (the paper's wind configuration, truth log) and "
+                    "qball-autopilot (tlog), upload and fly the paper's spiral mission with "
+                    "wind from t = 15 s and a gust, land, stop both, and write the error table "
+                    "(Markdown + JSON), figures and logs to --out. Flight time t = 0 at arming "
+                    "(the paper's clock).",
+        epilog="Exit codes: 0 flown and reported, 1 the flight failed (no answer, a refusal, "
+               "a process that died), 2 bad usage or an input file that cannot be read, "
+               "130 interrupted.")
+    p.add_argument("--out", type=Path, default=Path("results") / "sitl", metavar="DIR",
+                   help="results directory (default results/sitl)")
+    p.add_argument("--controller", choices=("bks", "adp", "rbf"), default="rbf",
+                   help="flight controller (default rbf: RBF-IBKS)")
+    p.add_argument("--wind", choices=("none", "weak", "strong"), default="strong",
+                   help="the paper's wind level (default strong: 6.7 m/s + turbulence)")
+    p.add_argument("--wind-onset", type=ca.nonneg_float, default=15.0, metavar="T",
+                   help="flight time at which the mean wind starts, s (default 15)")
+    p.add_argument("--gust-at", type=_gust_at, default=20.0, metavar="T|off",
+                   help="flight time of the gust, s, or 'off' (default 20)")
+    p.add_argument("--gust-peak", type=ca.nonneg_float, default=3.0, metavar="M_S",
+                   help="gust peak, m/s (default 3)")
+    p.add_argument("--gust-dir", type=ca.finite_float, default=None, metavar="DEG",
+                   help="compass direction the gust comes from (default: the mean wind's)")
+    p.add_argument("--gust-rise", type=ca.positive_float, default=0.5, metavar="S",
+                   help="gust rise time, s (default 0.5)")
+    p.add_argument("--gust-hold", type=ca.nonneg_float, default=1.0, metavar="S",
+                   help="gust hold time, s (default 1)")
+    p.add_argument("--speed", type=_speed_factor, default="max", metavar="max|X",
+                   help="simulation speed: 'max' (unpaced, default) or a factor of real time")
+    p.add_argument("--free-ports", action="store_true",
+                   help="run on free loopback ports instead of instance I's default ports")
+    p.add_argument("--instance", type=ca.instance, default=0, metavar="I",
+                   help="instance (ports + I, system id 1 + I; default 0)")
+    p.add_argument("--mission", type=Path, default=None, metavar="FILE",
+                   help="mission to fly (default missions/paper_spiral.plan)")
+    p.add_argument("--sim-config", type=Path, default=None, metavar="FILE.toml",
+                   help="simulator configuration (default configs/paper_<wind>.toml)")
+    p.add_argument("--seed", type=ca.seed, default=0, metavar="N",
+                   help="turbulence and noise seed (default 0): the same seed, the same flight")
+    p.add_argument("--windows", type=_windows, default=None, metavar="A:B,...",
+                   help="table windows, flight time in s (default 5:35,15:35)")
+    p.add_argument("--no-plots", dest="plots", action="store_false", help="no figures")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress lines")
+    return p
+
+
+def _err(msg: str) -> None:
+    print(f"{PROG}: error: {msg}", file=sys.stderr)
+
+
+def main(argv: list[str] | None = None) -> int:
+    try:
+        args = build_parser().parse_args(argv)
+    except SystemExit as exc:  # --help (0) or a usage error (2)
+        return exc.code if isinstance(exc.code, int) else 2
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    opts = PaperFlightOptions(
+        out_dir=args.out, controller=args.controller, wind=args.wind,
+        wind_onset_s=args.wind_onset, gust_at_s=args.gust_at, gust_peak_m_s=args.gust_peak,
+        gust_dir_from_deg=args.gust_dir, gust_rise_s=args.gust_rise,
+        gust_hold_s=args.gust_hold, speed=args.speed, free_ports=args.free_ports,
+        instance=args.instance, mission=args.mission, sim_config=args.sim_config,
+        seed=args.seed, windows=args.windows or list(DEFAULT_WINDOWS), plots=args.plots,
+        quiet=args.quiet)
+    try:
+        return run_paper_flight(opts)
+    except InputError as exc:
+        _err(str(exc))
+        return 2
+    except GcsError as exc:
+        _err(str(exc))
+        return 1
+    except KeyboardInterrupt:
+        print(f"{PROG}: interrupted", file=sys.stderr)
+        return 130
+    except BrokenPipeError:  # e.g. piped into head
+        return 0
+    except OSError as exc:  # an output file or directory that cannot be written
+        _err(f"{getattr(exc, 'filename', None) or ''}: {exc.strerror or exc}".lstrip(": "))
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

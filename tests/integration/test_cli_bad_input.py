@@ -142,6 +142,10 @@ CASES: list[tuple[str, tuple[str, ...], str]] = [
     ("qball-netem", ("--target", "127.0.0.1:9", "--max-queue", "0"), "--max-queue"),
     ("qball-netem", ("--target", "127.0.0.1:9", "--seed", "-1"), "--seed"),
     ("qball-netem", ("--target", "127.0.0.1:9", "--log-level", "x"), "--log-level"),
+    # --- qball-paper-flight (the main job)
+    ("qball-paper-flight", ("--instance", "70000"), "--instance"),
+    ("qball-paper-flight", ("--gust-at", "soon"), "--gust-at"),
+    ("qball-paper-flight", ("--wind", "gale"), "--wind"),
     # --- qball-gcs: the command itself
     ("qball-gcs", (), "command is required"),
     ("qball-gcs", ("frobnicate",), "invalid choice"),
@@ -188,13 +192,12 @@ CASES: list[tuple[str, tuple[str, ...], str]] = [
     ("qball-gcs", ("wind", "set", "--speed", "-3"), "--speed"),
     ("qball-gcs", ("wind", "gust", "--peak", "3"), "--dir"),
     ("qball-gcs", ("wind", "show", "--instance", "70000"), "--instance"),
-    # monitor, report, paper-flight, signing
+    # monitor, report, signing; paper-flight moved to qball-paper-flight
     ("qball-gcs", ("monitor", "--rate", "0"), "--rate"),
     ("qball-gcs", ("report", "{missing}"), "missing.plan"),
     ("qball-gcs", ("report", "{garbage.tlog}"), "garbage.tlog"),
     ("qball-gcs", ("report", "x.tlog", "--windows", "35:5"), "--windows"),
-    ("qball-gcs", ("paper-flight", "--instance", "70000"), "--instance"),
-    ("qball-gcs", ("paper-flight", "--gust-at", "soon"), "--gust-at"),
+    ("qball-gcs", ("paper-flight", "--free-ports"), "qball-paper-flight --free-ports"),
     ("qball-gcs", ("signing",), "action is required"),
     ("qball-gcs", ("signing", "keygen", "{a_file}"), "--force"),
     ("qball-gcs", ("signing", "show", "{bad.key}"), "bad.key"),

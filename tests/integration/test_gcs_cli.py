@@ -14,7 +14,7 @@ Sections:
 * the real stack (``qball-sitl`` + ``qball-autopilot``): a gust triggered by ``qball-gcs wind
   gust --at 20`` raises the truth-log tracking error of a hover and the controller recovers;
   ``monitor --once``; ``report`` on the recorded tlog + truth log; missions and ``fly`` on the
-  real autopilot and the end-to-end ``paper-flight`` (skipped, with the reason, while the
+  real autopilot and the end-to-end ``qball-paper-flight`` (skipped, with the reason, while the
   autopilot does not accept missions).
 
 Every process runs on free loopback ports and is killed in a fixture finalizer; every loop is
@@ -60,6 +60,16 @@ def run_cli(*args: str, timeout: float = CLI_TIMEOUT_S) -> subprocess.CompletedP
                        timeout=timeout, env=dict(os.environ, PYTHONUNBUFFERED="1"))
     assert "Traceback" not in r.stderr, r.stderr
     assert "Traceback" not in r.stdout, r.stdout
+    return r
+
+
+def run_paper_flight(*args: str, timeout: float) -> subprocess.CompletedProcess:
+    """``python -m qball_flights.paper_flight ARGS`` (the main job, ``qball-paper-flight``);
+    asserts that no traceback was printed."""
+    r = subprocess.run([sys.executable, "-m", "qball_flights.paper_flight", *map(str, args)],
+                       cwd=REPO, stdin=subprocess.DEVNULL, capture_output=True, text=True,
+                       timeout=timeout, env=dict(os.environ, PYTHONUNBUFFERED="1"))
+    assert "Traceback" not in r.stderr + r.stdout, r.stderr
     return r
 
 
@@ -502,7 +512,7 @@ COMMANDS = [(), ("mission",), ("mission", "spiral"), ("mission", "show"),
             ("mission", "validate"), ("mission", "upload"), ("mission", "download"),
             ("mission", "clear"), ("mission", "set-current"), ("fly",), ("wind",),
             ("wind", "set"), ("wind", "gust"), ("wind", "show"), ("monitor",), ("report",),
-            ("paper-flight",), ("arm",), ("disarm",), ("takeoff",), ("land",), ("rtl",),
+            ("arm",), ("disarm",), ("takeoff",), ("land",), ("rtl",),
             ("hold",), ("mode",)]
 
 
@@ -1048,7 +1058,7 @@ def _readme_sitl_figures() -> dict[str, float]:
     import re
     readme = REPO / "README.md"
     text = readme.read_text(encoding="utf-8")
-    m = re.search(r"qball-gcs paper-flight` \(seed 0\).*?X\s+([0-9.]+),\s+Y\s+([0-9.]+),\s+"
+    m = re.search(r"qball-paper-flight` \(seed 0\).*?X\s+([0-9.]+),\s+Y\s+([0-9.]+),\s+"
                   r"Z\s+([0-9.]+)\s+m\s+over\s+\[5, 35\] s", text, re.S)
     assert m, "the README states no main-job figures"
     return dict(zip("xyz", (float(v) for v in m.groups())))
@@ -1069,8 +1079,8 @@ def test_paper_flight_is_reproducible_and_equals_its_in_process_twin(tmp_path):
     for i, speed in enumerate(("max", "max", "4")):
         out = tmp_path / f"run{i}"
         extra = () if i == 0 else ("--no-plots",)
-        r = run_cli("paper-flight", "--free-ports", "--out", out, "--speed", speed, *extra,
-                    timeout=240)
+        r = run_paper_flight("--free-ports", "--out", out, "--speed", speed, *extra,
+                             timeout=240)
         # a refused mission, arming or start is a failure here, never a skip
         assert r.returncode == 0, r.stdout + r.stderr
         outs.append(out)
