@@ -43,20 +43,23 @@ from typing import Sequence
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
+from gcs_tools.figures import group_key, write_flight_figures
+from gcs_tools.figures import write_paper_figures as _paper_figures
 from gcs_tools.mavclient import GcsError, InputError, read_tlog
 from gcs_tools.verdict import (DEFAULT_WINDOWS_S, FlightLimits, flight_verdict, window_key,
                                window_label)
 from gcs_tools.verdict import window_metrics as _window_metrics
+from qball_common.jsonable import jsonable
+from qball_common.paper import PAPER_MEAN_ABS_ERR_M
 
 __all__ = ["DEFAULT_WINDOWS", "TlogSeries", "FlightData", "parse_windows", "read_series",
            "load_flight", "window_metrics", "report_verdict", "build_report", "markdown_table",
-           "write_outputs", "write_plots"]
+           "write_outputs", "write_paper_figures"]
 
 DEFAULT_WINDOWS: tuple[tuple[float, float], ...] = DEFAULT_WINDOWS_S
 AXES = ("x", "y", "z")
 SOURCES = {"truth": "truth vs reference", "controller": "controller ERR_* (estimate)"}
 _ERR_NAMES = ("ERR_X", "ERR_Y", "ERR_Z")
-_COLOURS = {"truth": "tab:blue", "controller": "tab:orange"}
 
 
 # ------------------------------------------------------------------------------------ input
@@ -411,8 +414,6 @@ def build_report(data: FlightData, windows: Sequence[tuple[float, float]], *,
 
 
 def _paper_values(controller: str | None, wind: str | None) -> dict | None:
-    from qball_experiments.experiment import PAPER_MEAN_ABS_ERR_M
-
     if controller is None or wind is None:
         return None
     vals = {ax: PAPER_MEAN_ABS_ERR_M[ax].get(wind, {}).get(controller) for ax in AXES}
@@ -509,11 +510,6 @@ def markdown_table(report: dict) -> str:
     return "\n".join(lines)
 
 
-def _jsonable(obj):
-    from qball_experiments.experiment import _jsonable as jsonable
-    return jsonable(obj)
-
-
 def write_outputs(report: dict, data: FlightData, out_dir: Path, *, plots: bool = True,
                   paper_figures: bool = False) -> list[Path]:
     """table.md, table.json and the figures; returns the files written."""
@@ -522,170 +518,24 @@ def write_outputs(report: dict, data: FlightData, out_dir: Path, *, plots: bool 
     md.write_text(markdown_table(report) + "\n", encoding="utf-8")
     js = out_dir / "table.json"
     with open(js, "w", encoding="utf-8", newline="\n") as f:
-        json.dump(_jsonable(report), f, indent=2, allow_nan=False)
+        json.dump(jsonable(report), f, indent=2, allow_nan=False)
         f.write("\n")
     written = [md, js]
     if plots:
         windows = [tuple(w) for w in report["windows_s"]]
         events = [(e["t_s"], e["what"]) for e in report.get("events", [])]
-        written += write_plots(data, out_dir, windows=windows, events=events)
+        written += write_flight_figures(data, out_dir, windows=windows, events=events)
         if paper_figures and data.truth_t_s is not None and report.get("controller") \
                 and report.get("wind"):
             written += write_paper_figures(data, out_dir, report["controller"], report["wind"])
     return written
 
 
-def write_plots(data: FlightData, out_dir: Path, *,
-                windows: Sequence[tuple[float, float]] = (),
-                events: Sequence[tuple[float, str]] = ()) -> list[Path]:
-    """The report's figures (PNG): error per axis, position per axis, top view and 3-D
-    trajectory, swing angles, RBF estimates and wind. Empty when matplotlib is missing."""
-    try:
-        from matplotlib.backends.backend_agg import FigureCanvasAgg
-        from matplotlib.figure import Figure
-        from mpl_toolkits.mplot3d import Axes3D  # noqa: F401  (registers the 3-D projection)
-    except ImportError:
-        return []
-    written: list[Path] = []
-    has_truth = data.truth_t_s is not None
-
-    def new(**kw) -> Figure:
-        fig = Figure(figsize=kw.pop("figsize", (8, 5)), layout="constrained", **kw)
-        FigureCanvasAgg(fig)
-        return fig
-
-    def save(fig: Figure, name: str) -> None:
-        path = out_dir / name
-        fig.savefig(path, dpi=110)
-        written.append(path)
-
-    def marks(ax, shade: bool = True) -> None:
-        for i, (a, b) in enumerate(windows if shade else ()):
-            ax.axvspan(a, b, color="0.85", alpha=0.25 if i else 0.35, lw=0)
-        for t, what in events:
-            ax.axvline(t, color="0.4", lw=0.8, ls=":")
-            ax.text(t, 1.0, f" {what}", transform=ax.get_xaxis_transform(), fontsize=7,
-                    va="top", color="0.3")
-
-    # tracking error per axis
-    fig = new(figsize=(8, 7.5))
-    axs = fig.subplots(3, 1, sharex=True)
-    for i, name in enumerate("XYZ"):
-        if has_truth:
-            axs[i].plot(data.truth_t_s, data.truth_err_m[:, i], color=_COLOURS["truth"], lw=1.6,
-                        label="truth vs reference")
-        axs[i].plot(data.ctrl_t_s, data.ctrl_err_m[:, i], color=_COLOURS["controller"],
-                    lw=0.8, ls="--" if has_truth else "-", label="controller ERR (estimate)")
-        axs[i].axhline(0.0, color="k", lw=0.6)
-        marks(axs[i])
-        axs[i].set_ylabel(f"{name} error (m)")
-        axs[i].grid(True, alpha=0.3)
-    axs[0].legend(fontsize=8, loc="upper right")
-    axs[0].set_title("Tracking error, reference - actual (windows shaded)")
-    axs[-1].set_xlabel("flight time (s)")
-    save(fig, "error_xyz.png")
-
-    # position per axis against the reference
-    actual_t = data.truth_t_s if has_truth else data.ctrl_t_s
-    actual = data.truth_pos_m if has_truth else data.ref_enu_m - data.ctrl_err_m
-    label = "actual (truth)" if has_truth else "estimate"
-    fig = new(figsize=(8, 7.5))
-    axs = fig.subplots(3, 1, sharex=True)
-    for i, name in enumerate("XYZ"):
-        axs[i].plot(data.ref_t_s, data.ref_enu_m[:, i], "k--", lw=1.2, label="reference")
-        axs[i].plot(actual_t, actual[:, i], color="tab:blue", lw=1.0, label=label)
-        marks(axs[i], shade=False)
-        axs[i].set_ylabel(f"{name} (m)")
-        axs[i].grid(True, alpha=0.3)
-    axs[0].legend(fontsize=8, loc="upper right")
-    axs[0].set_title("Position, world frame ENU")
-    axs[-1].set_xlabel("flight time (s)")
-    save(fig, "position_xyz.png")
-
-    # top view and 3-D trajectory
-    fig = new(figsize=(6.5, 6.5))
-    ax = fig.add_subplot()
-    ax.plot(data.ref_enu_m[:, 0], data.ref_enu_m[:, 1], "k--", lw=1.2, label="reference")
-    ax.plot(actual[:, 0], actual[:, 1], color="tab:blue", lw=1.0, label=label)
-    if has_truth:
-        ax.plot(data.truth_payload_m[:, 0], data.truth_payload_m[:, 1], color="tab:green",
-                ls="--", lw=0.8, label="payload (truth)")
-    ax.set_aspect("equal", adjustable="datalim")
-    ax.set_xlabel("X east (m)")
-    ax.set_ylabel("Y north (m)")
-    ax.set_title("Top view")
-    ax.grid(True, alpha=0.3)
-    ax.legend(fontsize=8)
-    save(fig, "trajectory_top.png")
-
-    fig = new(figsize=(7.5, 6.5))
-    ax = fig.add_subplot(projection="3d")
-    ax.plot(*data.ref_enu_m.T, "k--", lw=1.2, label="reference")
-    ax.plot(*actual.T, color="tab:blue", lw=1.0, label=label)
-    if has_truth:
-        ax.plot(*data.truth_payload_m.T, color="tab:green", ls="--", lw=0.8,
-                label="payload (truth)")
-    ax.set_xlabel("X (m)")
-    ax.set_ylabel("Y (m)")
-    ax.set_zlabel("Z (m)")
-    ax.set_title("3-D trajectory")
-    ax.legend(loc="upper left", fontsize=8)
-    save(fig, "trajectory_3d.png")
-
-    # swing angles
-    fig = new(figsize=(8, 6))
-    axs = fig.subplots(2, 1, sharex=True)
-    for i, name in enumerate(("alpha", "beta")):
-        if has_truth:
-            axs[i].plot(data.truth_t_s, np.degrees(data.truth_swing_ab_rad[:, i]),
-                        color="tab:red", lw=1.0, label="truth")
-        if len(data.ctrl_swing_t_s):
-            axs[i].plot(data.ctrl_swing_t_s, np.degrees(data.ctrl_swing_ab_rad[:, i]),
-                        color="k", lw=0.8, ls="--", label="estimate (SWG_*)")
-        marks(axs[i], shade=False)
-        axs[i].set_ylabel(f"{name} (deg)")
-        axs[i].grid(True, alpha=0.3)
-        axs[i].legend(fontsize=8, loc="upper right")
-    axs[0].set_title("Payload swing angles")
-    axs[-1].set_xlabel("flight time (s)")
-    save(fig, "swing.png")
-
-    # RBF disturbance estimates and the wind
-    fig = new(figsize=(8, 6.5 if has_truth else 4.5))
-    axs = fig.subplots(2 if has_truth else 1, 1, sharex=True, squeeze=False)[:, 0]
-    for name, colour in (("DHAT_X", "tab:blue"), ("DHAT_Y", "tab:orange"),
-                         ("DHAT_Z", "tab:green")):
-        if name in data.dhat:
-            t, v = data.dhat[name]
-            axs[0].plot(t, v, color=colour, lw=1.0, label=name.lower().replace("_", " "))
-    marks(axs[0], shade=False)
-    axs[0].set_ylabel("disturbance estimate (m/s²)")
-    axs[0].set_title("RBF disturbance estimates" + (" and the wind at the vehicle"
-                                                     if has_truth else ""))
-    axs[0].grid(True, alpha=0.3)
-    axs[0].legend(fontsize=8, loc="upper right")
-    if has_truth:
-        w = data.truth_wind_m_s
-        axs[1].plot(data.truth_t_s, np.linalg.norm(w, axis=1), color="k", lw=1.0,
-                    label="|wind|")
-        for i, (name, colour) in enumerate((("east", "tab:blue"), ("north", "tab:orange"))):
-            axs[1].plot(data.truth_t_s, w[:, i], color=colour, lw=0.8, label=name)
-        marks(axs[1], shade=False)
-        axs[1].set_ylabel("wind (m/s)")
-        axs[1].grid(True, alpha=0.3)
-        axs[1].legend(fontsize=8, loc="upper right")
-    axs[-1].set_xlabel("flight time (s)")
-    save(fig, "rbf_wind.png")
-    return written
-
-
 def write_paper_figures(data: FlightData, out_dir: Path, controller: str,
                         wind: str) -> list[Path]:
-    """The paper's Figs. 4-12 from the truth log, drawn by qball-experiment's own figure code
-    (so a SITL flight and an in-process flight look alike; the attitude setpoints are not in
-    the telemetry and are left out)."""
-    from qball_experiments.experiment import group_key, write_figures
-
+    """The paper's Figs. 4-12 from the truth log, drawn by the experiment's figure code
+    (:func:`gcs_tools.figures.write_paper_figures`: a SITL flight and an in-process flight look
+    alike; the attitude setpoints are not in the telemetry and are left out)."""
     n = len(data.truth_t_s)
     ref = np.stack([np.interp(data.truth_t_s, data.ref_t_s, data.ref_enu_m[:, i])
                     for i in range(3)], axis=1)
@@ -699,4 +549,4 @@ def write_paper_figures(data: FlightData, out_dir: Path, controller: str,
         "euler_setpoint_rpy_rad": np.full((n, 3), np.nan),
         "swing_angles_rad": data.truth_swing_ab_rad,
     }
-    return write_figures({group_key(controller, wind): arrays}, [wind], out_dir)
+    return _paper_figures({group_key(controller, wind): arrays}, [wind], out_dir)

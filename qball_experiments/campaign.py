@@ -377,9 +377,7 @@ def is_plain(spec: dict, grid: Grid) -> bool:
 
 def validate_grid(grid: Grid) -> None:
     """Build every cell's gains and simulator config once: GridError names a bad entry."""
-    from autopilot.control.params import variant_gains
-    from qball_flights import inprocess
-    from sitl.params import ConfigError
+    from qball_flights.inprocess_api import ConfigError, paper_config, variant_gains
 
     seen = set()
     # expand() is seed-major: the first seed has every cell
@@ -393,7 +391,7 @@ def validate_grid(grid: Grid) -> None:
         except (KeyError, ValueError) as exc:
             raise GridError(f"cell {cell_label(spec)}: {exc}") from None
         try:
-            inprocess.paper_config(spec["wind"], 0, **_sim_overrides(spec))
+            paper_config(spec["wind"], 0, **_sim_overrides(spec))
         except (ConfigError, ValueError, TypeError) as exc:
             raise GridError(f"cell {cell_label(spec)}: {exc}") from None
 
@@ -422,8 +420,7 @@ def fly_job(spec: dict, keep_log: bool = False) -> dict:
     never an exception of the caller). ``metrics`` are :func:`flight_metrics`'s, in its order,
     ``diverged`` included; ``arrays`` (``keep_log``) the compressed time series of the
     experiment's figures."""
-    from qball_experiments.experiment import plot_arrays
-    from qball_flights.inprocess import fly_paper
+    from qball_flights.inprocess_api import fly_paper, plot_arrays
 
     t0 = time.perf_counter()
     try:
@@ -460,7 +457,7 @@ def flight_process_main(rx_fd: int, tx_fd: int) -> None:
 
     rx = Connection(rx_fd, writable=False)
     tx = Connection(tx_fd, readable=False)
-    from qball_flights.inprocess import fly_paper
+    from qball_flights.inprocess_api import fly_paper
 
     fly_paper("rbf", "weak", 0, duration_s=0.2)  # load (or compile) the kernels
     tx.send(("ready", os.getpid()))
@@ -1008,10 +1005,12 @@ def write_paper_outputs(rows: list[dict], logs: dict[str, dict], grid: Grid, out
                         *, plots: bool = True) -> tuple[str, dict, list[Path]]:
     """The plain-scenario flights as ``qball-experiment paper`` writes them (its own code:
     :func:`~qball_experiments.experiment.summarise`, ``markdown_table``, ``write_csv``,
-    ``write_figures``): table.md, results.csv, summary.json and Figs. 4-13 in ``out_dir``.
+    :func:`gcs_tools.figures.write_paper_figures`): table.md, results.csv, summary.json and
+    Figs. 4-13 in ``out_dir``.
     For the same flights the table and the CSV are the experiment's, byte for byte."""
-    from qball_experiments.experiment import (markdown_table, row_order, summarise, write_csv,
-                                      write_figures, write_json)
+    from gcs_tools.figures import write_paper_figures
+    from qball_common.jsonable import write_json
+    from qball_experiments.experiment import markdown_table, row_order, summarise, write_csv
 
     out_dir.mkdir(parents=True, exist_ok=True)
     rows = sorted(rows, key=row_order)
@@ -1024,7 +1023,7 @@ def write_paper_outputs(rows: list[dict], logs: dict[str, dict], grid: Grid, out
     write_csv(rows, out_dir / "results.csv")
     write_json(summary, out_dir / "summary.json")
     (out_dir / "table.md").write_text(table + "\n", encoding="utf-8")
-    figures = write_figures(logs, list(grid.wind), out_dir) if plots and logs else []
+    figures = write_paper_figures(logs, list(grid.wind), out_dir) if plots and logs else []
     return table, summary, figures
 
 
@@ -1035,7 +1034,9 @@ def write_report(db: CampaignDB, name: str, out_dir: Path, *, plots: bool = True
     every grid cell), ``campaign_*.png``; and in ``paper/`` the experiment's table, CSV,
     summary and figures of the plain-scenario flights (:func:`write_paper_outputs`). Returns
     (table markdown, summary)."""
-    from qball_experiments.experiment import FlightSpec, flight_row, group_key, write_json
+    from gcs_tools.figures import group_key, write_cell_figures
+    from qball_common.jsonable import write_json
+    from qball_experiments.experiment import FlightSpec, flight_row
 
     out_dir.mkdir(parents=True, exist_ok=True)
     grid = db.grid(name)
@@ -1130,54 +1131,9 @@ def write_report(db: CampaignDB, name: str, out_dir: Path, *, plots: bool = True
     table = "\n".join(lines)
     (out_dir / "table.md").write_text(table + "\n", encoding="utf-8")
     if plots:
-        summary["figures"] = [str(p) for p in write_plots(cells, out_dir)]
+        summary["figures"] = [str(p) for p in write_cell_figures(cells, out_dir)]
     write_json(summary, out_dir / "summary.json")
     return table, summary
-
-
-def write_plots(cells: dict[str, dict], out_dir: Path) -> list[Path]:
-    """Bar charts of the cell means with their 95 % CI (errors per axis; swing, saturation)."""
-    try:
-        from matplotlib.backends.backend_agg import FigureCanvasAgg
-        from matplotlib.figure import Figure
-    except ImportError:
-        log.warning("matplotlib is not installed: no plots (pip install matplotlib)")
-        return []
-    if not cells:
-        return []
-    labels = list(cells)
-    written = []
-    groups = ((("mean_abs_err_x_5_35_m", "mean abs err x, m"),
-               ("mean_abs_err_y_5_35_m", "mean abs err y, m"),
-               ("mean_abs_err_z_5_35_m", "mean abs err z, m")),
-              (("swing_rms_5_35_deg", "RMS swing, deg"),
-               ("saturated_fraction", "saturated fraction")))
-    for fname, metrics in zip(("campaign_errors.png", "campaign_swing.png"), groups, strict=True):
-        fig = Figure(figsize=(max(7.0, 0.45 * len(labels) + 3), 2.6 * len(metrics) + 1.5),
-                     layout="constrained")
-        FigureCanvasAgg(fig)
-        axs = fig.subplots(len(metrics), 1, sharex=True, squeeze=False)[:, 0]
-        x = list(range(len(labels)))
-        colours = {"bks": "tab:pink", "adp": "tab:red", "rbf": "tab:blue"}
-        for ax, (m, ylabel) in zip(axs, metrics, strict=True):
-            means, lo, hi, col = [], [], [], []
-            for lbl in labels:
-                st = cells[lbl]["metrics"].get(m) or {}
-                mean = st.get("mean")
-                means.append(math.nan if mean is None else mean)
-                lo.append(0.0 if st.get("ci95_low") is None else mean - st["ci95_low"])
-                hi.append(0.0 if st.get("ci95_high") is None else st["ci95_high"] - mean)
-                col.append(colours.get(cells[lbl]["spec"]["controller"], "tab:gray"))
-            ax.bar(x, means, yerr=[lo, hi], color=col, capsize=3)
-            ax.set_ylabel(ylabel)
-            ax.grid(True, axis="y", alpha=0.3)
-        axs[-1].set_xticks(x)
-        axs[-1].set_xticklabels(labels, rotation=60, ha="right", fontsize=7)
-        axs[0].set_title("cell means with 95 % confidence intervals over seeds")
-        path = out_dir / fname
-        fig.savefig(path, dpi=100)
-        written.append(path)
-    return written
 
 
 # =============================================================================================

@@ -32,7 +32,6 @@ from __future__ import annotations
 import argparse
 import csv
 import dataclasses
-import json
 import logging
 import math
 import os
@@ -43,11 +42,13 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
-from autopilot.control import layout as cl
-from autopilot.control.params import VARIANTS
-from qball_flights.inprocess import PAPER_DURATION_S, WIND_LEVELS_M_S, WIND_ONSET_S, fly_paper
-from gcs_tools.verdict import FlightLimits, flight_verdict, rope_loaded
+from gcs_tools.figures import CONTROLLER_LABELS, group_key, write_paper_figures
+from gcs_tools.verdict import FlightLimits, flight_verdict
 from qball_common import cliargs as ca
+from qball_common.jsonable import write_json
+from qball_common.paper import (PAPER_DURATION_S, PAPER_MEAN_ABS_ERR_M, PAPER_TABLES,
+                                WIND_LEVELS_M_S, WIND_ONSET_S)
+from qball_flights.inprocess_api import CONTROLLERS, fly_paper, plot_arrays
 
 log = logging.getLogger(__name__)
 
@@ -58,19 +59,14 @@ __all__ = [
     "fly_one",
     "flight_row",
     "flight_specs",
-    "group_key",
     "main",
     "markdown_table",
     "row_order",
     "run_flights",
     "stats",
     "summarise",
-    "write_figures",
 ]
 
-#: Controller variants, in the paper's table order.
-CONTROLLERS: tuple[str, ...] = tuple(VARIANTS)  # ("bks", "adp", "rbf")
-CONTROLLER_LABELS = {"bks": "Bks", "adp": "Adp", "rbf": "Rbf"}
 #: Wind levels the in-process scenario knows ("none" has no paper numbers).
 WIND_NAMES: tuple[str, ...] = tuple(WIND_LEVELS_M_S)
 AXES = ("x", "y", "z")
@@ -81,17 +77,6 @@ PRIMARY_WINDOW = "5_35"
 #: ``--onset smooth``: helix start smoothed over this many seconds.
 SMOOTH_ONSET_S = 2.0
 ONSETS_S = {"paper": 0.0, "smooth": SMOOTH_ONSET_S}
-
-#: The paper's "average error" (m), Tables 2 (X), 3 (Y) and 4 (Z): axis -> wind -> controller.
-PAPER_MEAN_ABS_ERR_M: dict[str, dict[str, dict[str, float]]] = {
-    "x": {"weak": {"bks": 0.1062, "adp": 0.0536, "rbf": 0.0489},
-          "strong": {"bks": 0.1878, "adp": 0.1156, "rbf": 0.0962}},
-    "y": {"weak": {"bks": 0.0668, "adp": 0.0181, "rbf": 0.0168},
-          "strong": {"bks": 0.3190, "adp": 0.1355, "rbf": 0.0596}},
-    "z": {"weak": {"bks": 0.0022, "adp": 0.0010, "rbf": 0.0008},
-          "strong": {"bks": 0.0047, "adp": 0.0016, "rbf": 0.0011}},
-}
-PAPER_TABLES = {"x": "Table 2", "y": "Table 3", "z": "Table 4"}
 
 #: Columns that identify a flight (the rest of a row are metrics).
 ID_COLUMNS = ("controller", "wind", "seed", "swing_control", "onset_s", "estimator",
@@ -116,11 +101,6 @@ class FlightSpec:
     keep_log: bool = False  # return the time series for the figures (seed 0 only)
 
 
-def group_key(controller: str, wind: str, swing_control: bool = True) -> str:
-    """Name of a (controller, wind) group: ``"rbf/strong"``, ``"rbf-noswing/strong"``."""
-    return f"{controller}{'' if swing_control else '-noswing'}/{wind}"
-
-
 def flight_specs(controllers: Sequence[str], winds: Sequence[str], seeds: int, *,
                  onset_s: float = 0.0, estimator: str = "observer",
                  swing_compare: bool = True) -> list[FlightSpec]:
@@ -131,24 +111,6 @@ def flight_specs(controllers: Sequence[str], winds: Sequence[str], seeds: int, *
         variants.append(("rbf", False))
     return [FlightSpec(c, w, s, sw, onset_s, estimator, keep_log=(s == 0))
             for c, sw in variants for w in winds for s in range(seeds)]
-
-
-def plot_arrays(flight) -> dict[str, np.ndarray]:
-    """The few time series the figures need, from one flight. The swing angles are NaN while
-    the rope carries no load (slack, or the payload on the ground: angles undefined)."""
-    lg = flight.log
-    swing = lg.swing_angles_rad
-    swing[~rope_loaded(lg.aux)] = np.nan
-    return {
-        "t_s": lg.t_s.copy(),
-        "pos_enu_m": lg.pos_enu_m.copy(),
-        "payload_pos_enu_m": lg.payload_pos_enu_m.copy(),
-        "ref_pos_enu_m": flight.reference[:, 0:3].copy(),
-        "ref_yaw_rad": flight.reference[:, 9].copy(),
-        "euler_rpy_rad": lg.euler_rpy_rad,
-        "euler_setpoint_rpy_rad": flight.diag[:, cl.D_EUL_D:cl.D_EUL_D + 3].copy(),
-        "swing_angles_rad": swing,
-    }
 
 
 def fly_one(spec: FlightSpec) -> tuple[dict, dict | None]:
@@ -551,179 +513,6 @@ def write_csv(rows: Sequence[dict], path: Path) -> None:
             w.writerow({k: r.get(k, "") for k in columns})
 
 
-def _jsonable(obj):
-    """NaN/inf -> None, numpy scalars -> Python (summary.json stays strict JSON)."""
-    if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, (bool, np.bool_)):
-        return bool(obj)
-    if isinstance(obj, (int, np.integer)):
-        return int(obj)
-    if isinstance(obj, (float, np.floating)):
-        return float(obj) if math.isfinite(obj) else None
-    return obj
-
-
-def write_json(summary: dict, path: Path) -> None:
-    with open(path, "w", encoding="utf-8", newline="\n") as f:
-        json.dump(_jsonable(summary), f, indent=2, allow_nan=False)
-        f.write("\n")
-
-
-# ---------------------------------------------------------------------------------------------
-# figures
-
-_COLOURS = {"bks": "tab:pink", "adp": "tab:red", "rbf": "tab:blue"}  # the paper's colours
-
-
-def write_figures(logs: dict[str, dict], winds: Sequence[str], out_dir: Path) -> list[Path]:
-    """The paper's Figs. 4-13 (one PNG per figure and wind level) from the kept seed-0 logs.
-    Returns the files written; an empty list (with a warning) when matplotlib is missing."""
-    try:
-        from matplotlib.backends.backend_agg import FigureCanvasAgg
-        from matplotlib.figure import Figure
-        from mpl_toolkits.mplot3d import Axes3D  # noqa: F401  (registers the 3-D projection)
-    except ImportError:
-        log.warning("matplotlib is not installed: no figures (pip install matplotlib)")
-        return []
-    written: list[Path] = []
-
-    def new(**kw) -> Figure:
-        fig = Figure(figsize=kw.pop("figsize", (8, 5)), layout="constrained", **kw)
-        FigureCanvasAgg(fig)
-        return fig
-
-    def save(fig: Figure, name: str) -> None:
-        path = out_dir / name
-        fig.savefig(path, dpi=110)
-        written.append(path)
-
-    def wind_line(ax) -> None:
-        ax.axvline(WIND_ONSET_S, color="0.5", lw=0.8, ls=":", label="wind on")
-
-    for wind in winds:
-        flights = {c: logs[group_key(c, wind)] for c in CONTROLLERS
-                   if group_key(c, wind) in logs}
-        if not flights:
-            continue
-        title_wind = f"{wind} wind ({WIND_LEVELS_M_S.get(wind, float('nan')):g} m/s mean)"
-        any_log = next(iter(flights.values()))
-        t_ref, ref = any_log["t_s"], any_log["ref_pos_enu_m"]
-        rbf = flights.get("rbf")
-
-        # Fig. 4: 3-D trajectory
-        fig = new(figsize=(7.5, 6.5))
-        ax = fig.add_subplot(projection="3d")
-        ax.plot(*ref.T, "k--", lw=1.2, label="reference")
-        for c, lg in flights.items():
-            ax.plot(*lg["pos_enu_m"].T, color=_COLOURS[c], lw=1.0, label=CONTROLLER_LABELS[c])
-        if rbf is not None:
-            ax.plot(*rbf["payload_pos_enu_m"].T, color="tab:green", ls="--", lw=0.8,
-                    label="payload (Rbf)")
-            for t_mark in (12.0, 22.0, 32.0):  # quad and load at a few sampling moments
-                k = int(np.searchsorted(rbf["t_s"], t_mark))
-                if k < len(rbf["t_s"]):
-                    q, p = rbf["pos_enu_m"][k], rbf["payload_pos_enu_m"][k]
-                    ax.plot([q[0], p[0]], [q[1], p[1]], [q[2], p[2]], color="0.3", lw=1.0)
-                    ax.scatter(*q, color="tab:blue", s=18)
-                    ax.scatter(*p, color="tab:green", s=12)
-        ax.set_xlabel("X (m)")
-        ax.set_ylabel("Y (m)")
-        ax.set_zlabel("Z (m)")
-        ax.set_title(f"Fig. 4: 3-D trajectory, {title_wind}")
-        ax.legend(loc="upper left", fontsize=8)
-        save(fig, f"fig04_trajectory_3d_{wind}.png")
-
-        # Fig. 5: top view
-        fig = new(figsize=(6.5, 6.5))
-        ax = fig.add_subplot()
-        ax.plot(ref[:, 0], ref[:, 1], "k--", lw=1.2, label="reference")
-        for c, lg in flights.items():
-            ax.plot(lg["pos_enu_m"][:, 0], lg["pos_enu_m"][:, 1], color=_COLOURS[c], lw=1.0,
-                    label=CONTROLLER_LABELS[c])
-        if rbf is not None:
-            ax.plot(rbf["payload_pos_enu_m"][:, 0], rbf["payload_pos_enu_m"][:, 1],
-                    color="tab:green", ls="--", lw=0.8, label="payload (Rbf)")
-        ax.set_aspect("equal", adjustable="datalim")
-        ax.set_xlabel("X (m)")
-        ax.set_ylabel("Y (m)")
-        ax.set_title(f"Fig. 5: top view, {title_wind}")
-        ax.grid(True, alpha=0.3)
-        ax.legend(fontsize=8)
-        save(fig, f"fig05_top_view_{wind}.png")
-
-        # Figs. 6-11: each axis and its error over time
-        for i, (ax_name, n_pos, n_err) in enumerate((("X", 6, 7), ("Y", 8, 9), ("Z", 10, 11))):
-            fig = new()
-            ax = fig.add_subplot()
-            ax.plot(t_ref, ref[:, i], "k--", lw=1.2, label="reference")
-            for c, lg in flights.items():
-                ax.plot(lg["t_s"], lg["pos_enu_m"][:, i], color=_COLOURS[c], lw=1.0,
-                        label=CONTROLLER_LABELS[c])
-            wind_line(ax)
-            ax.set_xlabel("time (s)")
-            ax.set_ylabel(f"{ax_name} (m)")
-            ax.set_title(f"Fig. {n_pos}: {ax_name} position, {title_wind}")
-            ax.grid(True, alpha=0.3)
-            ax.legend(fontsize=8)
-            save(fig, f"fig{n_pos:02d}_{ax_name.lower()}_{wind}.png")
-
-            fig = new()
-            ax = fig.add_subplot()
-            for c, lg in flights.items():
-                ax.plot(lg["t_s"], lg["ref_pos_enu_m"][:, i] - lg["pos_enu_m"][:, i],
-                        color=_COLOURS[c], lw=1.0, label=CONTROLLER_LABELS[c])
-            ax.axhline(0.0, color="k", lw=0.6)
-            wind_line(ax)
-            ax.set_xlabel("time (s)")
-            ax.set_ylabel(f"{ax_name} error, reference - actual (m)")
-            ax.set_title(f"Fig. {n_err}: {ax_name} error, {title_wind}")
-            ax.grid(True, alpha=0.3)
-            ax.legend(fontsize=8)
-            save(fig, f"fig{n_err:02d}_{ax_name.lower()}_error_{wind}.png")
-
-        if rbf is None:
-            log.warning("no rbf flight for %s wind: figures 12 and 13 skipped", wind)
-            continue
-
-        # Fig. 12: attitude of rbf with its setpoints
-        fig = new(figsize=(8, 7))
-        axs = fig.subplots(3, 1, sharex=True)
-        for i, name in enumerate(("roll", "pitch", "yaw")):
-            axs[i].plot(rbf["t_s"], np.degrees(rbf["euler_setpoint_rpy_rad"][:, i]), "k--",
-                        lw=1.0, label=f"{name} setpoint")
-            axs[i].plot(rbf["t_s"], np.degrees(rbf["euler_rpy_rad"][:, i]), color="tab:blue",
-                        lw=1.0, label=f"{name} (Rbf)")
-            wind_line(axs[i])
-            axs[i].set_ylabel(f"{name} (deg)")
-            axs[i].grid(True, alpha=0.3)
-            axs[i].legend(fontsize=8, loc="upper right")
-        axs[-1].set_xlabel("time (s)")
-        axs[0].set_title(f"Fig. 12: attitude of Rbf, {title_wind}")
-        save(fig, f"fig12_attitude_{wind}.png")
-
-        # Fig. 13: swing angles with and without swing control
-        off = logs.get(group_key("rbf", wind, False))
-        fig = new(figsize=(8, 6))
-        axs = fig.subplots(2, 1, sharex=True)
-        for i, name in enumerate(("alpha", "beta")):
-            if off is not None:
-                axs[i].plot(off["t_s"], np.degrees(off["swing_angles_rad"][:, i]), color="k",
-                            lw=1.0, label="swing control off")
-            axs[i].plot(rbf["t_s"], np.degrees(rbf["swing_angles_rad"][:, i]), color="tab:red",
-                        lw=1.0, label="swing control on")
-            wind_line(axs[i])
-            axs[i].set_ylabel(f"{name} (deg)")
-            axs[i].grid(True, alpha=0.3)
-            axs[i].legend(fontsize=8, loc="upper right")
-        axs[-1].set_xlabel("time (s)")
-        axs[0].set_title(f"Fig. 13: swing angles of Rbf, {title_wind}")
-        save(fig, f"fig13_swing_{wind}.png")
-    return written
-
-
 # ---------------------------------------------------------------------------------------------
 # command line
 
@@ -830,7 +619,7 @@ def run_paper(args: argparse.Namespace) -> int:
         print(table)
     written = [out_dir / n for n in ("table.md", "results.csv", "summary.json")]
     if args.plots:
-        figures = write_figures(logs, args.wind, out_dir)
+        figures = write_paper_figures(logs, args.wind, out_dir)
         if not figures:
             print("note: no figures written (matplotlib missing?)", file=sys.stderr)
         written += figures

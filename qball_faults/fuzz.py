@@ -1688,9 +1688,8 @@ def _collect_logs(res: CampaignResult, children) -> None:
 
 
 def _compare_flight(res: CampaignResult, truth) -> None:
-    from autopilot.trajectory import paper_reference_array
-    from qball_flights.inprocess import flight_metrics, fly_paper
     from qball_common.truthlog import read_truth_log
+    from qball_flights.inprocess_api import flight_metrics, fly_paper, paper_reference_array
     wire = read_truth_log(truth)
     res.truth_rows = len(wire.t_s)
     res.metrics = flight_metrics(wire, paper_reference_array(wire.t_s, 0.0))

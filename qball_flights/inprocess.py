@@ -30,15 +30,12 @@ from sitl import layout as sl
 from sitl.params import SimConfig
 from sitl.runner import run_closed_loop
 from qball_common.flightlog import FlightLog
+from qball_common.paper import PAPER_DURATION_S, WIND_LEVELS_M_S, WIND_ONSET_S
 from sitl.dynamics import advance_and_sense
 from sitl.sensors import read_sensors, swing_angles, swing_rates
 from sitl.simulation import NOISE_BLOCK, Simulator
 
 assert N_INPUT == sl.N_SENS, "autopilot sensor-input layout must mirror the simulator's"
-
-WIND_LEVELS_M_S = {"none": 0.0, "weak": 4.4, "strong": 6.7}
-PAPER_DURATION_S = 35.0
-WIND_ONSET_S = 15.0
 
 
 @dataclass

@@ -7,20 +7,19 @@ import math
 
 import pytest
 
+from gcs_tools.figures import group_key
+from qball_common.jsonable import write_json
+from qball_common.paper import PAPER_MEAN_ABS_ERR_M, WIND_LEVELS_M_S
 from qball_experiments.experiment import (
     CONTROLLERS,
-    PAPER_MEAN_ABS_ERR_M,
     flight_specs,
-    group_key,
     main,
     markdown_table,
     paired_fraction_le,
     stats,
     summarise,
     write_csv,
-    write_json,
 )
-from qball_flights.inprocess import WIND_LEVELS_M_S
 
 T975_DOF4 = 2.7764451051977987  # Student t, two-sided 95 %, 4 degrees of freedom
 

@@ -1,0 +1,41 @@
+"""The in-process flights as the packages above this one use them.
+
+``qball_experiments`` (experiments, campaigns) and ``qball_faults`` (the fuzz campaign's
+reference flight) import neither the simulator nor the autopilot: what they need of them comes
+through here (the controller variants and their gains, the simulator's config error, the paper
+flight and its reference trajectory, its metrics and the time series of the paper's figures).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from autopilot.control import layout as cl
+from autopilot.control.params import VARIANTS, variant_gains
+from autopilot.trajectory import paper_reference_array
+from gcs_tools.verdict import rope_loaded
+from qball_flights.inprocess import PaperFlight, flight_metrics, fly_paper, paper_config
+from sitl.params import ConfigError
+
+__all__ = ["CONTROLLERS", "ConfigError", "PaperFlight", "flight_metrics", "fly_paper",
+           "paper_config", "paper_reference_array", "plot_arrays", "variant_gains"]
+
+#: Controller variants, in the paper's table order ("bks", "adp", "rbf").
+CONTROLLERS: tuple[str, ...] = tuple(VARIANTS)
+
+
+def plot_arrays(flight: PaperFlight) -> dict[str, np.ndarray]:
+    """The few time series the figures need, from one flight. The swing angles are NaN while
+    the rope carries no load (slack, or the payload on the ground: angles undefined)."""
+    lg = flight.log
+    swing = lg.swing_angles_rad
+    swing[~rope_loaded(lg.aux)] = np.nan
+    return {
+        "t_s": lg.t_s.copy(),
+        "pos_enu_m": lg.pos_enu_m.copy(),
+        "payload_pos_enu_m": lg.payload_pos_enu_m.copy(),
+        "ref_pos_enu_m": flight.reference[:, 0:3].copy(),
+        "ref_yaw_rad": flight.reference[:, 9].copy(),
+        "euler_rpy_rad": lg.euler_rpy_rad,
+        "euler_setpoint_rpy_rad": flight.diag[:, cl.D_EUL_D:cl.D_EUL_D + 3].copy(),
+        "swing_angles_rad": swing,
+    }
