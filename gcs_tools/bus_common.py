@@ -30,6 +30,8 @@ import time
 import uuid
 from dataclasses import dataclass, field
 
+# moved by homes: the two schema imports below read qball_common/bus_schema.py after the merge
+# (the one known exception of tests/unit/test_layering.py, removed with them)
 from autopilot.bus import SCHEMA_STATUS, decode_ctrl
 from qball_common.bus import DEFAULT_ENDPOINT
 from qball_common.bus import open_session as _open_session
