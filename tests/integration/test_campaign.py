@@ -19,8 +19,10 @@ from pathlib import Path
 
 import pytest
 
-from qball_experiments.campaign import (CampaignDB, GridError, cell_label, expand, flight_id,
-                                grid_from_dict, load_grid, main, validate_grid)
+from qball_experiments.campaign.cli import main
+from qball_experiments.campaign.grid import (GridError, cell_label, expand, flight_id,
+                                             grid_from_dict, load_grid, validate_grid)
+from qball_experiments.campaign.store import CampaignDB
 
 REPO = Path(__file__).resolve().parents[2]
 CAMPAIGN_S = 300.0  # wall: bound on any one campaign run in these tests (2 loaded cores)

@@ -1,0 +1,347 @@
+"""``qball-campaign``: the command line (``run``, ``status``, ``report``) over the grid, the
+store, the Dask run and the report.
+"""
+from __future__ import annotations
+import argparse
+import contextlib
+import hashlib
+import logging
+import os
+import signal
+import sqlite3
+import sys
+import threading
+import time
+from pathlib import Path
+
+from qball_common import cliargs as ca
+from qball_experiments.campaign.grid import (Grid, GridError, _canonical, grid_from_dict, load_grid,
+                                             validate_grid)
+from qball_experiments.campaign.report import write_report
+from qball_experiments.campaign.run import (BusStatus, DEFAULT_FLIGHT_TIMEOUT_S, RunStats,
+                                            open_client, run_campaign)
+from qball_experiments.campaign.store import CampaignDB, PROG
+
+log = logging.getLogger(__name__)
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str):  # type: ignore[override]
+        self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
+
+
+_pos_int = ca.nonneg_int  # the shared argument types (qball_common.cliargs)
+_pos_float = ca.positive_float
+
+
+def _scheduler(text: str) -> str:
+    t = text.strip()
+    proto, sep, rest = t.partition("://")
+    host, _, port = rest.rpartition(":")
+    if not sep or proto not in ("tcp", "tls", "ws", "wss", "inproc", "ucx") or not host \
+            or not port.isdigit() or not 0 < int(port) < 65536:
+        raise argparse.ArgumentTypeError(f"expected a Dask scheduler address like "
+                                         f"tcp://HOST:8786, got {text!r}")
+    return t
+
+
+def _zenoh_endpoint(text: str) -> str:
+    from gcs_tools.bus_common import parse_endpoint
+
+    try:
+        return parse_endpoint(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def _parse_kv(text: str) -> tuple[str, list]:
+    key, sep, vals = text.partition("=")
+    if not sep or not key or not vals:
+        raise argparse.ArgumentTypeError(f"expected KEY=V1,V2,..., got {text!r}")
+    out = []
+    for v in vals.split(","):
+        v = v.strip()
+        low = v.lower()
+        if low in ("true", "false"):
+            out.append(low == "true")
+            continue
+        try:
+            out.append(int(v) if v.lstrip("-").isdigit() else float(v))
+        except ValueError:
+            out.append(v)
+    return key.strip(), out
+
+
+def _parse_gust(text: str) -> tuple[str, dict | None]:
+    """``none`` or ``NAME:peak_m_s=3,direction_to_deg=90,start_s=20`` (or without NAME)."""
+    if text.strip().lower() == "none":
+        return "none", None
+    name, sep, rest = text.partition(":")
+    if not sep:
+        name, rest = "", text
+    g = {}
+    for part in rest.split(","):
+        k, s, v = part.partition("=")
+        if not s:
+            raise argparse.ArgumentTypeError(f"gust: expected KEY=VALUE, got {part!r}")
+        try:
+            g[k.strip()] = float(v)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"gust: {k} must be a number, got {v!r}") from None
+    name = name.strip() or f"peak{g.get('peak_m_s', 0):g}_dir{g.get('direction_to_deg', 90):g}"
+    return name, g
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog=PROG, description="Monte Carlo campaigns of headless in-process flights "
+                "on Dask distributed: an embedded local cluster, or any running cluster.")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND")
+    r = sub.add_parser("run", help="fly a campaign (the flights the database does not hold)",
+                       description="Expand the grid into flights, fly those without a result "
+                       "in --db on a Dask cluster (a local one with one worker per core by "
+                       "default), store every result, then write table.md, results.csv, "
+                       "summary.json, plots and paper/ to --out. Re-running the same command "
+                       "resumes: finished flights are skipped, failed ones flown again. Exit "
+                       "code 0 when every flight finished, 1 when some failed or the run was "
+                       "stopped, 2 for a bad command line or grid.")
+    r.add_argument("--grid", default="paper",
+                   help="'paper' (Bks/Adp/Rbf x weak/strong, the paper's comparison) or a "
+                        "TOML/JSON grid file (see the README) (default: %(default)s)")
+    r.add_argument("--seeds", type=_pos_int, default=None,
+                   help="seeds per cell (overrides the grid)")
+    r.add_argument("--seed-start", type=_pos_int, default=None, help="first seed (default 0)")
+    r.add_argument("--controllers", default=None, metavar="LIST", help="e.g. bks,adp,rbf")
+    r.add_argument("--wind", default=None, metavar="LIST", help="e.g. weak,strong")
+    r.add_argument("--gust", type=_parse_gust, action="append", default=None, metavar="SPEC",
+                   help="gust setting, repeatable: 'none' or "
+                        "'NAME:peak_m_s=3,direction_to_deg=90,start_s=20,rise_s=0.5,hold_s=1'")
+    r.add_argument("--sweep", type=_parse_kv, action="append", default=None, metavar="KEY=V,...",
+                   help="parameter sweep, repeatable: gain.NAME=..., sim.SECTION.FIELD=..., "
+                        "swing_control=true,false")
+    r.add_argument("--swing-compare", action="store_true", default=None,
+                   help="also fly rbf without swing control in every wind (the paper's Fig. 13 "
+                        "comparison, as qball-experiment paper does)")
+    r.add_argument("--duration", type=_pos_float, default=None, metavar="S",
+                   help="flight length, sim s (default 35, the paper's)")
+    r.add_argument("--name", default=None, help="campaign name (default: from the grid hash)")
+    r.add_argument("--db", type=Path, default=Path("campaign.sqlite"),
+                   help="SQLite database (default: %(default)s)")
+    r.add_argument("--out", type=Path, default=Path("results") / "campaign",
+                   help="output directory (default: %(default)s)")
+    where = r.add_mutually_exclusive_group()
+    where.add_argument("--scheduler", type=_scheduler, default=None, metavar="ADDRESS",
+                       help="a running Dask scheduler, e.g. tcp://HOST:8786 (default: start a "
+                            "local cluster)")
+    where.add_argument("--scheduler-file", type=Path, default=None, metavar="FILE",
+                       help="the scheduler file of a running Dask cluster")
+    where.add_argument("--workers", type=ca.positive_int, default=None, metavar="K",
+                       help=f"worker processes of the local cluster (default: the number of "
+                            f"cores, {os.cpu_count() or 1})")
+    r.add_argument("--batch", type=_pos_int, default=0, metavar="N",
+                   help="flights per Dask task (default 0: about 8 tasks per worker thread, "
+                        "at most 16 flights each)")
+    r.add_argument("--flight-timeout", type=_pos_float, default=DEFAULT_FLIGHT_TIMEOUT_S,
+                   metavar="S", help="wall seconds one flight may take before it is killed and "
+                   "recorded as a timeout (default %(default)g)")
+    r.add_argument("--timeout", type=_pos_float, default=None, metavar="S",
+                   help="give up after S wall s (results so far are kept; re-run to resume)")
+    r.add_argument("--zenoh", type=_zenoh_endpoint, default=None, metavar="ENDPOINT",
+                   help="publish progress on the zenoh bus via this router, for "
+                        "'qball-gcs monitor --bus' (e.g. tcp/127.0.0.1:7447)")
+    r.add_argument("--no-plots", dest="plots", action="store_false", help="skip the plots")
+    r.add_argument("--quiet", action="store_true", help="no progress bar, no table on stdout")
+    r.add_argument("--log-level", default="WARNING",
+                   choices=("DEBUG", "INFO", "WARNING", "ERROR"))
+
+    s = sub.add_parser("status", help="progress of the campaigns in a database")
+    s.add_argument("--db", type=Path, default=Path("campaign.sqlite"))
+
+    rp = sub.add_parser("report", help="write the table, CSV, JSON and plots from a database")
+    rp.add_argument("--db", type=Path, default=Path("campaign.sqlite"))
+    rp.add_argument("--name", default=None, help="campaign (default: the latest)")
+    rp.add_argument("--out", type=Path, default=Path("results") / "campaign")
+    rp.add_argument("--no-plots", dest="plots", action="store_false")
+    return p
+
+
+def grid_from_args(args) -> Grid:
+    grid = load_grid(args.grid)
+    d = grid.to_dict()
+    if args.seeds is not None:
+        d["seeds"] = args.seeds
+    if args.seed_start is not None:
+        d["seed_start"] = args.seed_start
+    if args.controllers:
+        d["controllers"] = args.controllers
+    if args.wind:
+        d["wind"] = args.wind
+    if args.gust:
+        d["gusts"] = {n: g for n, g in args.gust}
+    if args.sweep:
+        d["sweep"] = {**d["sweep"], **{k: v for k, v in args.sweep}}
+    if args.swing_compare:
+        d["swing_compare"] = True
+    if args.duration is not None:
+        d["duration_s"] = args.duration
+    return grid_from_dict(d)
+
+
+def cmd_run(args) -> int:
+    try:
+        grid = grid_from_args(args)
+        validate_grid(grid)
+    except GridError as exc:
+        print(f"{PROG} run: error: {exc}", file=sys.stderr)
+        return 2
+    name = args.name or "c" + hashlib.sha256(_canonical(grid.to_dict()).encode()).hexdigest()[:10]
+    if not all(ch.isalnum() or ch in "-_" for ch in name):
+        print(f"{PROG} run: error: --name may hold letters, digits, - and _ only", file=sys.stderr)
+        return 2
+    if args.out.exists() and not args.out.is_dir():
+        print(f"{PROG} run: error: --out {args.out} exists and is not a directory",
+              file=sys.stderr)
+        return 2
+    if args.scheduler_file is not None and not args.scheduler_file.is_file():
+        print(f"{PROG} run: error: --scheduler-file {args.scheduler_file}: no such file",
+              file=sys.stderr)
+        return 2
+    args.out.mkdir(parents=True, exist_ok=True)
+    try:
+        db = CampaignDB(args.db)
+    except (RuntimeError, sqlite3.Error) as exc:
+        print(f"{PROG} run: error: {exc}", file=sys.stderr)
+        return 1
+    stop = threading.Event()
+    previous = {}
+    client = cluster = bus = None
+    try:
+        try:
+            db.register(name, grid)
+        except GridError as exc:
+            print(f"{PROG} run: error: {exc}", file=sys.stderr)
+            return 2
+        counts = db.counts(grid)
+        print(f"campaign {name}: {counts['total']} flights ({counts['done']} already done) in "
+              f"{args.db}", file=sys.stderr)
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                previous[sig] = signal.signal(sig, lambda *_: stop.set())
+        t0 = time.monotonic()
+        stats = RunStats(flights_resumed=counts["done"])
+        if counts["done"] < counts["total"]:
+            try:
+                client, cluster, where = open_client(args.scheduler, args.scheduler_file,
+                                                     args.workers or os.cpu_count() or 1)
+            except (OSError, TimeoutError, ValueError) as exc:
+                print(f"{PROG} run: error: no Dask cluster at "
+                      f"{args.scheduler or args.scheduler_file}: {exc}", file=sys.stderr)
+                return 1
+            bus = BusStatus(args.zenoh, name)
+            stats = run_campaign(db, name, grid, client, batch=args.batch,
+                                 flight_timeout_s=args.flight_timeout, timeout_s=args.timeout,
+                                 progress=not args.quiet, bus=bus, stop=stop)
+            stats.cluster = where
+        counts = db.counts(grid)
+        finished = counts["done"] == counts["total"]
+        if bus is not None:
+            bus.publish(counts, 0, stats.flights_per_min_end_to_end,
+                        "finished" if finished else "stopped", force=True)
+        run_info = {k: getattr(stats, k) for k in RunStats.__dataclass_fields__}
+        run_info["command_wall_s"] = round(time.monotonic() - t0, 3)
+        table, _ = write_report(db, name, args.out, plots=args.plots, run_info=run_info)
+        if not args.quiet:
+            print(table)
+        fpm = stats.flights_per_min_end_to_end
+        print(f"campaign {name}: {counts['done']}/{counts['total']} done "
+              f"({stats.flights_new} flown now, {stats.flights_resumed} resumed, "
+              f"{counts['failed']} failed) in {stats.wall_s:.1f} s"
+              + (f", {fpm:.0f} flights/min" if fpm else "") + f"; wrote {args.out}",
+              file=sys.stderr)
+        if not finished:
+            print(f"{PROG} run: incomplete ({counts['done']}/{counts['total']}, "
+                  f"{counts['failed']} failed); re-run the same command to fly the rest",
+                  file=sys.stderr)
+            return 1
+        return 0
+    finally:
+        if client is not None:
+            with contextlib.suppress(Exception):
+                client.close(timeout=10)
+        if cluster is not None:
+            with contextlib.suppress(Exception):
+                cluster.close(timeout=10)
+        if bus is not None:
+            bus.close()
+        db.close()
+        for sig, h in previous.items():
+            signal.signal(sig, h)
+
+
+def _open_existing(args, what: str) -> CampaignDB | int:
+    """The campaign database of ``--db``, or the exit code: 2 when there is none (a bad
+    argument), 1 when it cannot be read."""
+    if not args.db.is_file():
+        print(f"{PROG} {what}: error: argument --db: no database {args.db}", file=sys.stderr)
+        return 2
+    try:
+        return CampaignDB(args.db, lock=False)
+    except (RuntimeError, sqlite3.Error) as exc:
+        print(f"{PROG} {what}: error: {exc}", file=sys.stderr)
+        return 1
+
+
+def cmd_status(args) -> int:
+    db = _open_existing(args, "status")
+    if isinstance(db, int):
+        return db
+    try:
+        names = db.campaigns()
+        if not names:
+            print("no campaign in the database")
+        for name in names:
+            c = db.counts(db.grid(name))
+            print(f"{name}: {c['done']}/{c['total']} done ({c['ok']} ok, {c['diverged']} "
+                  f"diverged), {c['failed']} failed, {c['missing']} not flown yet")
+    finally:
+        db.close()
+    return 0
+
+
+def cmd_report(args) -> int:
+    db = _open_existing(args, "report")
+    if isinstance(db, int):
+        return db
+    try:
+        names = db.campaigns()
+        name = args.name or (names[-1] if names else None)
+        if name not in names:
+            print(f"{PROG} report: error: no campaign {name!r} in {args.db} (have: "
+                  f"{', '.join(names) or 'none'})", file=sys.stderr)
+            return 1
+        table, _ = write_report(db, name, args.out, plots=args.plots)
+        print(table)
+    finally:
+        db.close()
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:
+        return exc.code if isinstance(exc.code, int) else 2
+    if args.command is None:
+        parser.print_usage(sys.stderr)
+        print(f"{PROG}: error: a command is required (run, status, report)", file=sys.stderr)
+        return 2
+    level = getattr(args, "log_level", "WARNING")
+    logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    if level not in ("DEBUG", "INFO"):  # Dask's own chatter (the failure rows say what failed)
+        os.environ.setdefault("DASK_LOGGING__DISTRIBUTED", "error")  # read at its import
+        logging.getLogger("distributed").setLevel(logging.ERROR)
+    return {"run": cmd_run, "status": cmd_status, "report": cmd_report}[args.command](args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

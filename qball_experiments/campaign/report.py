@@ -1,0 +1,172 @@
+"""A campaign's report from its store: the cell table with confidence intervals over seeds, and
+for the plain paper scenario the experiment's own table, CSV, summary and figures.
+"""
+from __future__ import annotations
+import csv
+from pathlib import Path
+
+from qball_experiments.campaign.grid import Grid, cell_label, cell_of, expand, flight_id, is_plain
+from qball_experiments.campaign.store import CampaignDB, FINAL_STATUSES, FLIGHT_STATUSES
+
+#: Metrics of the cell table (and plots), from :func:`qball_flights.inprocess.flight_metrics`.
+TABLE_METRICS = (("mean_abs_err_x_5_35_m", "mean abs err x [5,35] s, m", 4),
+                 ("mean_abs_err_y_5_35_m", "mean abs err y [5,35] s, m", 4),
+                 ("mean_abs_err_z_5_35_m", "mean abs err z [5,35] s, m", 4),
+                 ("swing_rms_5_35_deg", "RMS swing [5,35] s, deg", 2),
+                 ("saturated_fraction", "saturated fraction", 4))
+
+
+def _cell_stats(values: dict[str, list[float]]) -> dict:
+    from qball_experiments.experiment import stats
+
+    return {m: stats(v) for m, v in values.items()}
+
+
+def _fmt_stat(st: dict | None, digits: int) -> str:
+    if not st or st.get("mean") is None:
+        return "–"
+    if st.get("std") is None:
+        return f"{st['mean']:.{digits}f}"
+    return (f"{st['mean']:.{digits}f} ± {st['std']:.{digits}f} "
+            f"[{st['ci95_low']:.{digits}f}, {st['ci95_high']:.{digits}f}]")
+
+
+def _onset_name(onset_s: float) -> str:
+    from qball_experiments.experiment import ONSETS_S
+
+    return next((k for k, v in ONSETS_S.items() if v == onset_s), f"{onset_s:g} s")
+
+
+def write_paper_outputs(rows: list[dict], logs: dict[str, dict], grid: Grid, out_dir: Path,
+                        *, plots: bool = True) -> tuple[str, dict, list[Path]]:
+    """The plain-scenario flights as ``qball-experiment paper`` writes them (its own code:
+    :func:`~qball_experiments.experiment.summarise`, ``markdown_table``, ``write_csv``,
+    :func:`gcs_tools.figures.write_paper_figures`): table.md, results.csv, summary.json and
+    Figs. 4-13 in ``out_dir``.
+    For the same flights the table and the CSV are the experiment's, byte for byte."""
+    from gcs_tools.figures import write_paper_figures
+    from qball_common.jsonable import write_json
+    from qball_experiments.experiment import markdown_table, row_order, summarise, write_csv
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    rows = sorted(rows, key=row_order)
+    summary = summarise(rows)
+    summary["run"] = {"seeds": grid.seeds, "onset": _onset_name(grid.onset_s),
+                      "onset_s": grid.onset_s, "estimator": grid.estimator,
+                      "flights": len(rows), "controllers": list(grid.controllers),
+                      "winds": list(grid.wind), "swing_compare": grid.swing_compare}
+    table = markdown_table(summary)
+    write_csv(rows, out_dir / "results.csv")
+    write_json(summary, out_dir / "summary.json")
+    (out_dir / "table.md").write_text(table + "\n", encoding="utf-8")
+    figures = write_paper_figures(logs, list(grid.wind), out_dir) if plots and logs else []
+    return table, summary, figures
+
+
+def write_report(db: CampaignDB, name: str, out_dir: Path, *, plots: bool = True,
+                 run_info: dict | None = None) -> tuple[str, dict]:
+    """From the database: ``results.csv`` (every flight of the campaign: id, status, error,
+    worker, metrics), ``table.md`` and ``summary.json`` (counts, failures, the cell table of
+    every grid cell), ``campaign_*.png``; and in ``paper/`` the experiment's table, CSV,
+    summary and figures of the plain-scenario flights (:func:`write_paper_outputs`). Returns
+    (table markdown, summary)."""
+    from gcs_tools.figures import group_key, write_cell_figures
+    from qball_common.jsonable import write_json
+    from qball_experiments.experiment import FlightSpec, flight_row
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    grid = db.grid(name)
+    counts = db.counts(grid)
+    cells: dict[str, dict] = {}
+    metric_names: list[str] | None = None
+    plain_rows: list[dict] = []
+    logs: dict[str, dict] = {}
+    failures: list[str] = []
+    cols = ["flight_id", "cell", "controller", "wind", "gust", "seed", "status", "error",
+            "worker", "wall_s"]
+    with open(out_dir / "results.csv", "w", encoding="utf-8", newline="") as f:
+        w = csv.writer(f, lineterminator="\n")
+        header_written = False
+        for spec in expand(grid):
+            fid = flight_id(spec)
+            res = db.result(fid)
+            if res is None:
+                continue
+            status, error, metrics, worker, wall = res
+            if metric_names is None and status in FINAL_STATUSES:
+                metric_names = [m for m in metrics if m != "diverged"]
+            if not header_written and metric_names is not None:
+                w.writerow(cols + metric_names)
+                header_written = True
+            label = cell_label(spec)
+            c = cells.setdefault(label, {"spec": cell_of(spec), "n_flights": 0,
+                                         **{f"n_{s}": 0 for s in FLIGHT_STATUSES},
+                                         "_vals": {m: [] for m, _, _ in TABLE_METRICS}})
+            c["n_flights"] += 1
+            c[f"n_{status}"] = c.get(f"n_{status}", 0) + 1
+            if status == "ok":
+                for m in c["_vals"]:
+                    v = metrics.get(m)
+                    if isinstance(v, (int, float)) and not isinstance(v, bool):
+                        c["_vals"][m].append(float(v))
+            if status not in FINAL_STATUSES:
+                failures.append(f"{fid} ({label}, seed {spec['seed']}) on {worker or '?'}: "
+                                f"{status}: {error}")
+            if header_written:
+                w.writerow([fid, label, spec["controller"], spec["wind"],
+                            spec.get("gust_name", "none"), spec["seed"], status, error, worker,
+                            "" if wall is None else f"{wall:.4f}"]
+                           + [metrics.get(m, "") for m in metric_names])
+            if is_plain(spec, grid) and status in FINAL_STATUSES:
+                fs = FlightSpec(spec["controller"], spec["wind"], spec["seed"],
+                                spec["swing_control"], spec["onset_s"], spec["estimator"])
+                plain_rows.append(flight_row(fs, metrics, error or ""))
+                if spec["seed"] == 0:
+                    arrays = db.arrays(fid)
+                    if arrays is not None:
+                        logs[group_key(spec["controller"], spec["wind"],
+                                       spec["swing_control"])] = arrays
+        if not header_written:
+            w.writerow(cols)
+    for c in cells.values():
+        c["metrics"] = _cell_stats(c.pop("_vals"))
+
+    lines = [f"# Campaign {name}", ""]
+    lines.append(f"{counts['done']} of {counts['total']} flights finished ({counts['ok']} ok, "
+                 f"{counts['diverged']} diverged), {counts['failed']} failed "
+                 f"({counts['error']} errors, {counts['timeout']} timeouts), "
+                 f"{counts['missing']} not flown yet; {len(cells)} cell(s). Cells: mean ± "
+                 f"sample std [95 % CI of the mean, Student t] over the seeds that finished "
+                 f"without diverging.")
+    lines.append("")
+    lines.append("| cell | flights | diverged | failed | "
+                 + " | ".join(lbl for _, lbl, _ in TABLE_METRICS) + " |")
+    lines.append("|---|---|---|---|" + "---|" * len(TABLE_METRICS))
+    for label, c in cells.items():
+        lines.append(f"| {label} | {c['n_flights']} | {c['n_diverged']} | "
+                     f"{c['n_error'] + c['n_timeout']} | "
+                     + " | ".join(_fmt_stat(c["metrics"].get(m), d) for m, _, d in TABLE_METRICS)
+                     + " |")
+    lines.append("")
+    if failures:
+        lines.append("## Failed flights (flown again by the next run)")
+        lines.append("")
+        lines += [f"- {x}" for x in failures]
+        lines.append("")
+    summary: dict = {"campaign": name, "grid": grid.to_dict(), "counts": counts,
+                     "cells": cells, "failures": failures}
+    if plain_rows:
+        ptable, psummary, figures = write_paper_outputs(plain_rows, logs, grid,
+                                                        out_dir / "paper", plots=plots)
+        summary["paper"] = {k: v for k, v in psummary.items() if k != "paper"}
+        summary["paper_figures"] = [str(p) for p in figures]
+        lines.append(ptable.replace("# Paper reproduction", "## Paper comparison (plain "
+                                    "scenario; also in paper/)", 1))
+    if run_info:
+        summary["run"] = run_info
+    table = "\n".join(lines)
+    (out_dir / "table.md").write_text(table + "\n", encoding="utf-8")
+    if plots:
+        summary["figures"] = [str(p) for p in write_cell_figures(cells, out_dir)]
+    write_json(summary, out_dir / "summary.json")
+    return table, summary
