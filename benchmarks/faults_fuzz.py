@@ -2,7 +2,7 @@
 
 The paper's flight (``qball-autopilot --experiment paper``, strong wind, rbf, seed 0) through
 ``qball-sitl`` and ``qball-autopilot`` in lockstep at ``--speed``, while
-:func:`qball_faults.fuzz.run_campaign` sends ``--count`` seeded hostile datagrams
+:func:`qball_faults.fuzz.campaign.run_campaign` sends ``--count`` seeded hostile datagrams
 (:mod:`qball_faults.fuzz`: random and oversized bytes, valid frames of random types with random
 fields, mutated real frames) into each of the four endpoints, and ``--extra-count`` into each
 of two extra streams (+), spread over sim time 0.5..30 s (the campaign of
@@ -37,7 +37,8 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from qball_faults.fuzz import STREAMS, CampaignOptions, format_result, run_campaign  # noqa: E402
+from qball_faults.fuzz.campaign import (STREAMS, CampaignOptions, format_result,  # noqa: E402
+                                        run_campaign)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -5,14 +5,14 @@ malformed, truncated, wrong-CRC, wrong-target and oversized datagrams and keeps 
 
 Given ``qball-sitl`` and ``qball-autopilot --experiment paper`` (strong wind, rbf, seed 0,
 ``--stop-at 35``) on free loopback ports, in lockstep at ``--speed 2``, the autopilot's HIL
-link running through an in-path tap (:class:`qball_faults.fuzz.HilTap`: the autopilot's ``--sitl``
-points at it; it forwards every datagram unchanged),
-When :func:`qball_faults.fuzz.run_campaign` sends seeded hostile datagrams (:mod:`qball_faults.fuzz`:
-random and oversized bytes, CRC-valid frames of random message types with random fields,
-mutated real frames: bit flips, truncation, extension, wrong CRC, wrong target, wrong start
-byte, lying length, unknown flags, garbage signatures, concatenations), spread over sim time
-0.5..30 s of the flight, 101 000 into each of the four endpoints and 20 000 more in each of two
-extra streams (marked +):
+link running through an in-path tap (:class:`qball_faults.fuzz.senders.HilTap`: the
+autopilot's ``--sitl`` points at it; it forwards every datagram unchanged),
+When :func:`qball_faults.fuzz.campaign.run_campaign` sends seeded hostile datagrams
+(:mod:`qball_faults.fuzz`: random and oversized bytes, CRC-valid frames of random message
+types with random fields, mutated real frames: bit flips, truncation, extension, wrong CRC,
+wrong target, wrong start byte, lying length, unknown flags, garbage signatures,
+concatenations), spread over sim time 0.5..30 s of the flight, 101 000 into each of the four
+endpoints and 20 000 more in each of two extra streams (marked +):
 
 * ``sitl-hil``: the SITL's HIL port from addresses that are not its autopilot's,
 * ``sitl-hil-peer`` (+): the SITL's HIL port from its autopilot's address (through the tap),
@@ -34,7 +34,7 @@ the flight flown in-process by ``qball_flights.inprocess.fly_paper`` (the accept
 tracking error within 10 %; in fact, lockstep being deterministic and every fuzz datagram
 dropped, the same flight to 1e-5 m, as test_stack's clean comparison).
 
-Obeyed frames are kept out (:func:`qball_faults.fuzz.endpoint_profile`): a CRC-valid disarm
+Obeyed frames are kept out (:func:`qball_faults.fuzz.corpora.endpoint_profile`): a CRC-valid disarm
 addressed to the autopilot, a SIM_WIND_SPD set, a sensor frame sent by the SITL's own address
 or a HEARTBEAT that takes over the SITL's silent HIL link would legitimately be obeyed; such
 frames are re-addressed or broken. With MAVLink 2 signing (the ``signed`` case,
@@ -60,8 +60,9 @@ import pytest
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
-from qball_faults.fuzz import (KINDS, STREAMS, CampaignOptions, format_result,  # noqa: E402
-                            run_campaign)
+from qball_faults.fuzz.campaign import (STREAMS, CampaignOptions, format_result,  # noqa: E402
+                                        run_campaign)
+from qball_faults.fuzz.generator import KINDS  # noqa: E402
 
 COUNT = 101_000  # per endpoint: 1 % above the acceptance's 100 000 for kernel drops
 AT_LEAST = 100_000

@@ -24,7 +24,7 @@ import pytest
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
-from qball_faults import fuzz  # noqa: E402
+from qball_faults.fuzz import corpora, generator, senders  # noqa: E402
 
 N = 6000
 
@@ -56,31 +56,31 @@ def _every_frame(data: bytes):
 
 
 def test_same_seed_same_datagrams_other_seed_others():
-    prof = fuzz.endpoint_profile("autopilot-gcs")
-    a = fuzz.generate(2000, 7, prof)
-    b = fuzz.generate(2000, 7, prof)
-    c = fuzz.generate(2000, 8, prof)
+    prof = corpora.endpoint_profile("autopilot-gcs")
+    a = generator.generate(2000, 7, prof)
+    b = generator.generate(2000, 7, prof)
+    c = generator.generate(2000, 8, prof)
     assert a.datagrams == b.datagrams and (a.kinds == b.kinds).all()
     assert sum(x != y for x, y in zip(a.datagrams, c.datagrams)) > 1900
 
 
 def test_every_kind_sizes_and_valid_frames():
-    fs = fuzz.generate(20_000, 1, fuzz.endpoint_profile("sitl-sim"))
+    fs = generator.generate(20_000, 1, corpora.endpoint_profile("sitl-sim"))
     s = fs.summary()
-    for kind in fuzz.KINDS:
+    for kind in generator.KINDS:
         assert s[kind] > (0 if kind == "jumbo" else 300), (kind, s)
     lengths = [len(d) for d in fs.datagrams]
     assert min(lengths) == 0 and max(lengths) > 20_000
     assert fs.n_oversized > 2000  # longer than the largest MAVLink frame (280 bytes)
     assert s["bad_start"] > 3000
     # the "valid" kind: one CRC-correct frame of a random type, MAVLink 1 and 2
-    valid = [d for d, k in zip(fs.datagrams, fs.kinds.tolist()) if fuzz.KINDS[k] == "valid"]
+    valid = [d for d, k in zip(fs.datagrams, fs.kinds.tolist()) if generator.KINDS[k] == "valid"]
     decoded = [m for d in valid for m in _every_frame(d) if len(m.get_msgbuf()) == len(d)]
     assert len(decoded) >= 0.95 * len(valid)
     assert len({m.get_type() for m in decoded}) > 150  # random types of the common dialect
     assert sum(d[0] == 0xFE for d in valid) > 0.2 * len(valid)
     # a bad CRC never decodes
-    bad = [d for d, k in zip(fs.datagrams, fs.kinds.tolist()) if fuzz.KINDS[k] == "bad_crc"]
+    bad = [d for d, k in zip(fs.datagrams, fs.kinds.tolist()) if generator.KINDS[k] == "bad_crc"]
     assert not any(len(m.get_msgbuf()) == len(d) for d in bad[:500] for m in _every_frame(d))
 
 
@@ -88,8 +88,8 @@ def test_every_kind_sizes_and_valid_frames():
                                              ("autopilot-gcs", False), ("autopilot-hil", False),
                                              ("sitl-sim", True), ("autopilot-gcs", True)])
 def test_no_datagram_holds_a_frame_the_endpoint_would_obey(endpoint, signed):
-    prof = fuzz.endpoint_profile(endpoint, 1, signed=signed)
-    fs = fuzz.generate(N, 3, prof)
+    prof = corpora.endpoint_profile(endpoint, 1, signed=signed)
+    fs = generator.generate(N, 3, prof)
     obeyed = [(i, m.get_type()) for i, d in enumerate(fs.datagrams) for m in _every_frame(d)
               if prof.obeys(m)]
     assert obeyed == []
@@ -104,9 +104,9 @@ def test_no_datagram_holds_a_frame_the_endpoint_would_obey(endpoint, signed):
 
 
 def test_with_signing_crc_valid_commands_to_the_vehicle_stay_in():
-    prof = fuzz.endpoint_profile("autopilot-gcs", 1, signed=True)
-    plain = fuzz.endpoint_profile("autopilot-gcs", 1)
-    fs = fuzz.generate(N, 4, prof)
+    prof = corpora.endpoint_profile("autopilot-gcs", 1, signed=True)
+    plain = corpora.endpoint_profile("autopilot-gcs", 1)
+    fs = generator.generate(N, 4, prof)
     commands = [m for d in fs.datagrams for m in _every_frame(d) if plain.obeys(m)
                 and m.get_type() in ("COMMAND_LONG", "PARAM_SET", "SET_MODE", "MISSION_COUNT")]
     assert len(commands) > 100
@@ -114,12 +114,12 @@ def test_with_signing_crc_valid_commands_to_the_vehicle_stay_in():
 
 
 def test_avoid_and_keep_all():
-    prof = fuzz.endpoint_profile("autopilot-hil", avoid=("DEBUG_VECT",))
-    fs = fuzz.generate(N, 5, prof)
+    prof = corpora.endpoint_profile("autopilot-hil", avoid=("DEBUG_VECT",))
+    fs = generator.generate(N, 5, prof)
     assert not any(m.get_type() == "DEBUG_VECT" for d in fs.datagrams for m in _every_frame(d))
-    everything = fuzz.endpoint_profile("autopilot-hil", keep_all=True)
-    fs = fuzz.generate(N, 5, everything)
-    strict = fuzz.endpoint_profile("autopilot-hil")
+    everything = corpora.endpoint_profile("autopilot-hil", keep_all=True)
+    fs = generator.generate(N, 5, everything)
+    strict = corpora.endpoint_profile("autopilot-hil")
     assert sum(strict.obeys(m) for d in fs.datagrams for m in _every_frame(d)) > 100
 
 
@@ -131,7 +131,7 @@ def test_blaster_keeps_its_rate_bound_and_order():
     rx.settimeout(0.5)
     try:
         t0 = time.monotonic()
-        r = fuzz.blast(data, rx.getsockname(), rate_hz=3000.0, max_wall_s=10.0, sources=1)
+        r = senders.blast(data, rx.getsockname(), rate_hz=3000.0, max_wall_s=10.0, sources=1)
         wall = time.monotonic() - t0
         got = []
         for _ in range(len(data)):
@@ -154,7 +154,7 @@ def test_tap_forwards_both_ways_and_injects_from_the_trusted_addresses():
     client = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     client.bind(("127.0.0.1", 0))
     client.settimeout(1.0)
-    with fuzz.HilTap(sitl.getsockname()) as tap:
+    with senders.HilTap(sitl.getsockname()) as tap:
         client.connect(tap.listen_address)  # as the autopilot's HIL client does
         try:
             client.send(b"up")
