@@ -136,16 +136,9 @@ def _operator_parsers(sub, link, quiet) -> None:
         _wait_options(p, what, OPERATOR_WAIT_S[name])
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog=PROG, description=(
-        "Ground station of the QBall2 + payload SITL flight stack: mission files and the "
-        "MAVLink mission protocol, flying missions, wind and gusts in the simulator, a live "
-        "monitor and flight reports (the paper's scenario end to end: qball-paper-flight)."),
-        epilog="Run 'qball-gcs COMMAND --help' for the options of a command. Exit codes: 0 "
-               "ok, 1 failed (timeout, refusal, invalid mission), 2 bad usage or unreadable "
-               "input file, 130 interrupted.")
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
-
+def _link_parents() -> tuple[argparse.ArgumentParser, argparse.ArgumentParser,
+                             argparse.ArgumentParser]:
+    """The shared option groups: the vehicle link, the simulator link and ``--quiet``."""
     link = _Parser(add_help=False)
     g = link.add_argument_group("vehicle link")
     g.add_argument("--instance", type=ca.instance, default=0, metavar="I",
@@ -173,13 +166,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     quiet = _Parser(add_help=False)
     quiet.add_argument("-q", "--quiet", action="store_true", help="print only errors")
+    return link, simlink, quiet
 
-    # --- mission ---------------------------------------------------------------------------
-    pm = sub.add_parser("mission", help="mission files and the mission protocol",
-                        description="Mission files (QGC .plan, QGC WPL 110 .waypoints) and "
-                                    "the MAVLink mission protocol (client side).")
-    msub = pm.add_subparsers(dest="mission_command", metavar="ACTION", parser_class=_Parser)
 
+def _mission_spiral_parser(msub) -> None:
+    """``mission spiral``: the helix generator's options (defaults: the paper's helix)."""
     from gcs_tools.spiral import PAPER_SPEED_M_S
     p = msub.add_parser("spiral", help="write a helix mission (default: the paper's)",
                         description="Write a helix (spiral) mission: NAV_TAKEOFF to the start "
@@ -221,6 +212,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--force", action="store_true",
                    help="write the file even when the vehicle would reject the mission "
                         f"({mission_limits.describe()})")
+
+
+def _mission_parsers(sub, link, quiet) -> None:
+    """``mission spiral|show|validate|upload|download|clear|set-current``."""
+    pm = sub.add_parser("mission", help="mission files and the mission protocol",
+                        description="Mission files (QGC .plan, QGC WPL 110 .waypoints) and "
+                                    "the MAVLink mission protocol (client side).")
+    msub = pm.add_subparsers(dest="mission_command", metavar="ACTION", parser_class=_Parser)
+
+    _mission_spiral_parser(msub)
 
     p = msub.add_parser("show", help="print a mission file as a table",
                         description="Print the items of a mission file with their world "
@@ -273,7 +274,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="index of the item to fly next")
     _wait_options(p, "until MISSION_CURRENT reports the item", 5.0)
 
-    # --- fly -------------------------------------------------------------------------------
+
+def _fly_parser(sub, link, quiet) -> None:
+    """``fly [MISSION]``."""
     p = sub.add_parser("fly", parents=[link, quiet], help="fly a mission",
                        description="Upload MISSION (or fly the one on the vehicle), arm (retrying "
                                    "while preflight checks refuse), take off if the mission "
@@ -304,10 +307,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="what Ctrl-C does to a vehicle in the air: land it (default) or hold "
                         "its position; on the ground an armed vehicle is disarmed")
 
-    # --- operator commands --------------------------------------------------------------------
-    _operator_parsers(sub, link, quiet)
 
-    # --- wind ------------------------------------------------------------------------------
+def _wind_parsers(sub, simlink, quiet) -> None:
+    """``wind set|gust|show``."""
     pw = sub.add_parser("wind", help="wind and gusts in the simulator",
                         description="The simulator's wind through its sim-control endpoint "
                                     "(SIM_WIND_* parameters, MAV_CMD_USER_1 gusts), as "
@@ -350,7 +352,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = wsub.add_parser("show", parents=[simlink], help="print the SIM_* parameters",
                         description="Print every SIM_* parameter of the sim-control endpoint.")
 
-    # --- monitor -----------------------------------------------------------------------------
+
+def _monitor_parser(sub, link) -> None:
+    """``monitor``: MAVLink (one vehicle) or the zenoh bus (every vehicle)."""
     p = sub.add_parser("monitor", parents=[link], help="live one-screen view of the vehicle",
                        description="A one-screen text view from the vehicle's MAVLink "
                                    "telemetry: mode, arming, position, tracking error, swing, "
@@ -370,7 +374,9 @@ def build_parser() -> argparse.ArgumentParser:
                    metavar="ZENOH_ENDPOINT",
                    help="show every vehicle (and campaign) on the zenoh bus instead of MAVLink")
 
-    # --- report ------------------------------------------------------------------------------
+
+def _report_parser(sub) -> None:
+    """``report LOG.tlog``."""
     p = sub.add_parser("report", help="error table and figures of a recorded flight",
                        description="The tracking-error table (mean |error| per axis over the "
                                    "windows, RMS, max, swing statistics) and figures of a "
@@ -398,7 +404,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "--wind)")
     p.add_argument("--no-plots", dest="plots", action="store_false", help="no figures")
 
-    # --- signing ---------------------------------------------------------------------------
+
+def _signing_parsers(sub) -> None:
+    """``signing keygen|show``."""
     ps = sub.add_parser("signing", help="MAVLink 2 signing keys",
                         description="Make and inspect the key files of --signing-key "
                                     "(qball-autopilot, qball-sitl, qball-stack and qball-gcs "
@@ -410,6 +418,25 @@ def build_parser() -> argparse.ArgumentParser:
     p = ssub.add_parser("show", help="check a key file and print its fingerprint (never the key)")
     p.add_argument("file", metavar="FILE")
 
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog=PROG, description=(
+        "Ground station of the QBall2 + payload SITL flight stack: mission files and the "
+        "MAVLink mission protocol, flying missions, wind and gusts in the simulator, a live "
+        "monitor and flight reports (the paper's scenario end to end: qball-paper-flight)."),
+        epilog="Run 'qball-gcs COMMAND --help' for the options of a command. Exit codes: 0 "
+               "ok, 1 failed (timeout, refusal, invalid mission), 2 bad usage or unreadable "
+               "input file, 130 interrupted.")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+
+    link, simlink, quiet = _link_parents()
+    _mission_parsers(sub, link, quiet)
+    _fly_parser(sub, link, quiet)
+    _operator_parsers(sub, link, quiet)
+    _wind_parsers(sub, simlink, quiet)
+    _monitor_parser(sub, link)
+    _report_parser(sub)
+    _signing_parsers(sub)
     return parser
 
 
