@@ -62,11 +62,6 @@ def _mode_name(text: str) -> str:
         raise argparse.ArgumentTypeError(str(exc)) from None
 
 
-def _speed_factor(text: str) -> str:
-    v = ca.speed_factor(text)
-    return "max" if math.isinf(v) else f"{v:g}"
-
-
 def _windows(text: str):
     from gcs_tools.report import parse_windows
     try:
