@@ -22,9 +22,9 @@ Guarantees (each has an integration test):
 * **Resumable.** ``run`` on an existing database flies only the flights without a result
   (failed flights are flown again; ok and diverged ones never).
 * **Bounded flights.** Every flight runs in a child process of the Dask worker thread
-  (:class:`.worker.FlightProcess`): a flight that exceeds ``--flight-timeout`` wall seconds is killed
-  and recorded as a failure row (the flight's id, the reason, the worker); a flight that raises
-  is recorded the same way. Neither stops the other flights.
+  (:class:`.worker.FlightProcess`): a flight that exceeds ``--flight-timeout`` wall seconds is
+  killed and recorded as a failure row (the flight's id, the reason, the worker); a flight that
+  raises is recorded the same way. Neither stops the other flights.
 * **Flat memory.** At most a few tasks per worker thread are in flight; results stream into
   SQLite as each task finishes.
 

@@ -2,6 +2,7 @@
 store, the Dask run and the report.
 """
 from __future__ import annotations
+
 import argparse
 import contextlib
 import hashlib
@@ -23,6 +24,8 @@ from qball_experiments.campaign.run import (BusStatus, DEFAULT_FLIGHT_TIMEOUT_S,
 from qball_experiments.campaign.store import CampaignDB, PROG
 
 log = logging.getLogger(__name__)
+
+__all__ = ["build_parser", "cmd_report", "cmd_run", "cmd_status", "grid_from_args", "main"]
 
 
 class _Parser(argparse.ArgumentParser):

@@ -2,6 +2,7 @@
 parameter sweeps), its expansion into flights and every flight's identity (:func:`flight_id`).
 """
 from __future__ import annotations
+
 import hashlib
 import itertools
 import json
@@ -9,6 +10,10 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator, Sequence
+
+__all__ = ["BUILTIN_GRIDS", "CONTROLLERS", "ESTIMATORS", "GUST_FIELDS", "WINDS", "cell_label",
+           "cell_of", "expand", "flight_id", "Grid", "grid_from_dict", "GridError", "is_plain",
+           "load_grid", "validate_grid"]
 
 CONTROLLERS = ("bks", "adp", "rbf")
 WINDS = ("none", "weak", "strong")

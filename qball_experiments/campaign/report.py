@@ -2,11 +2,14 @@
 for the plain paper scenario the experiment's own table, CSV, summary and figures.
 """
 from __future__ import annotations
+
 import csv
 from pathlib import Path
 
 from qball_experiments.campaign.grid import Grid, cell_label, cell_of, expand, flight_id, is_plain
 from qball_experiments.campaign.store import CampaignDB, FINAL_STATUSES, FLIGHT_STATUSES
+
+__all__ = ["TABLE_METRICS", "write_paper_outputs", "write_report"]
 
 #: Metrics of the cell table (and plots), from :func:`qball_flights.inprocess.flight_metrics`.
 TABLE_METRICS = (("mean_abs_err_x_5_35_m", "mean abs err x [5,35] s, m", 4),

@@ -3,6 +3,7 @@ scheduler), the flights in batches with a bounded window of tasks, the results s
 the store, and the progress on the zenoh bus (``qball/campaign/<name>/status``).
 """
 from __future__ import annotations
+
 import asyncio
 import contextlib
 import itertools
@@ -21,6 +22,10 @@ from qball_experiments.campaign.store import CampaignDB, FINAL_STATUSES, PROG
 from qball_experiments.campaign.worker import fly_batch
 
 log = logging.getLogger(__name__)
+
+__all__ = ["DEFAULT_FLIGHT_TIMEOUT_S", "KEY_ROOT", "SCHEMA_STATUS", "BusStatus", "open_client",
+           "run_campaign", "RunStats"]
+
 SCHEMA_STATUS = "qball.campaign.status/1"
 KEY_ROOT = "qball/campaign"
 #: Default wall-time bound of one flight (a 35 s paper flight takes 0.1-0.5 s on one core).

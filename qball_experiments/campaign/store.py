@@ -2,6 +2,7 @@
 once, so a run resumes where the last one stopped.
 """
 from __future__ import annotations
+
 import contextlib
 import io
 import json
@@ -13,6 +14,8 @@ from typing import Iterable, Iterator
 
 from qball_experiments.campaign.grid import (Grid, GridError, _canonical, expand, flight_id,
                                              grid_from_dict)
+
+__all__ = ["DB_SCHEMA_VERSION", "FINAL_STATUSES", "FLIGHT_STATUSES", "PROG", "CampaignDB"]
 
 PROG = "qball-campaign"
 DB_SCHEMA_VERSION = "2"

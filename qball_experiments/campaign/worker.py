@@ -3,6 +3,7 @@ thread (:class:`FlightProcess`): bounded by a wall-time limit, a flight that rai
 becomes a failure row, never an exception of the worker.
 """
 from __future__ import annotations
+
 import contextlib
 import io
 import logging
@@ -16,6 +17,10 @@ import time
 from qball_experiments.campaign.grid import _sim_overrides
 
 log = logging.getLogger(__name__)
+
+__all__ = ["FLIGHT_PROCESS_START_S", "flight_process_main", "FlightProcess", "FlightProcessDied",
+           "FlightTimeout", "fly_batch", "fly_job"]
+
 #: Bound on starting a flight process (interpreter, imports, loading the compiled kernels;
 #: compiling them on a cold cache takes about a minute on a loaded core).
 FLIGHT_PROCESS_START_S = 600.0

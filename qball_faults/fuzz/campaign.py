@@ -23,6 +23,9 @@ from qball_faults.fuzz.generator import FuzzSet, generate
 from qball_faults.fuzz.senders import Blaster, HilTap, kernel_udp_stats
 from qball_faults.fuzz.frames import _SIGNED, _V2
 
+__all__ = ["STREAMS", "CampaignOptions", "CampaignResult", "format_result", "run_campaign",
+           "stream_profile"]
+
 
 # --- the campaign: every endpoint fuzzed during the paper flight ---------------------------------
 

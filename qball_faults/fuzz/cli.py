@@ -9,6 +9,8 @@ from qball_faults.fuzz.corpora import ENDPOINTS, endpoint_profile
 from qball_faults.fuzz.generator import generate
 from qball_faults.fuzz.senders import blast
 
+__all__ = ["main"]
+
 
 # --- command line --------------------------------------------------------------------------------
 

@@ -12,6 +12,9 @@ from typing import Callable, Iterable
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 from qball_faults.fuzz.frames import (_BY_NAME, MsgType, _rec_from_msg, _SIGNED, TYPES, _V2, x25crc)
+
+__all__ = ["ENDPOINTS", "endpoint_profile", "EndpointProfile", "obeyed_frames"]
+
 ENDPOINTS = ("sitl-hil", "sitl-sim", "autopilot-gcs", "autopilot-hil")
 
 

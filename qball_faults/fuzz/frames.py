@@ -15,6 +15,8 @@ from typing import Callable
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
+__all__ = ["TYPES", "frame_v1", "frame_v2", "MsgType", "x25crc"]
+
 _V1, _V2 = 0xFE, 0xFD
 _SIGNED = 0x01
 

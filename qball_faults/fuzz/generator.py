@@ -19,6 +19,9 @@ from qball_faults.fuzz.corpora import (EndpointProfile, _frame_at, _magic_positi
 from qball_faults.fuzz.frames import (_SIGNED, MsgType, TYPES, _ALL_IDS, _F32_SPECIAL, _F64_SPECIAL,
                                       _INT_SPECIAL, _Rec, _STR_SPECIAL, _V1, _V1_IDS, _V2, x25crc)
 
+__all__ = ["DEFAULT_WEIGHTS", "KINDS", "MAVLINK_MAX_FRAME", "UDP_MAX_PAYLOAD", "FuzzSet",
+           "generate"]
+
 KINDS = ("random", "jumbo", "valid", "bitflip", "truncate", "extend", "bad_crc", "wrong_target",
          "bad_magic", "length_lie", "bad_flags", "signed_garbage", "concat")
 DEFAULT_WEIGHTS = {"random": 0.20, "jumbo": 0.0005, "valid": 0.16, "bitflip": 0.08,

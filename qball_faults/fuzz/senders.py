@@ -14,6 +14,8 @@ from typing import Iterable, Sequence
 
 from qball_faults.fuzz.frames import _SIGNED, _V2
 
+__all__ = ["blast", "Blaster", "HilTap", "kernel_bytes", "kernel_udp_stats"]
+
 
 # --- sending -------------------------------------------------------------------------------------
 
