@@ -6,7 +6,6 @@
     qball-gcs wind set|gust|show     the simulator's wind, through its sim-control endpoint
     qball-gcs monitor [--once]       a live one-screen view of the vehicle
     qball-gcs report LOG.tlog        error table and figures of a recorded flight
-    qball-gcs paper-flight           the paper's scenario over MAVLink, end to end
 
 Endpoints default to instance ``--instance I`` on loopback: the vehicle's telemetry is received
 on ``udpin:127.0.0.1:14550+I`` (where qball-autopilot sends it, as QGC and MAVProxy listen),
@@ -63,11 +62,6 @@ def _mode_name(text: str) -> str:
         raise argparse.ArgumentTypeError(str(exc)) from None
 
 
-def _speed_factor(text: str) -> str:
-    v = ca.speed_factor(text)
-    return "max" if math.isinf(v) else f"{v:g}"
-
-
 def _windows(text: str):
     from gcs_tools.report import parse_windows
     try:
@@ -88,12 +82,6 @@ def _when(text: str):
         return parse_when(text)
     except ValueError as exc:
         raise argparse.ArgumentTypeError(str(exc)) from None
-
-
-def _gust_at(text: str):
-    if text.strip().lower() in ("off", "none", "no"):
-        return None
-    return _nonneg(text)
 
 
 # --------------------------------------------------------------------------------- parser
@@ -143,16 +131,9 @@ def _operator_parsers(sub, link, quiet) -> None:
         _wait_options(p, what, OPERATOR_WAIT_S[name])
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog=PROG, description=(
-        "Ground station of the QBall2 + payload SITL flight stack: mission files and the "
-        "MAVLink mission protocol, flying missions, wind and gusts in the simulator, a live "
-        "monitor, flight reports, and the paper's scenario end to end."),
-        epilog="Run 'qball-gcs COMMAND --help' for the options of a command. Exit codes: 0 "
-               "ok, 1 failed (timeout, refusal, invalid mission), 2 bad usage or unreadable "
-               "input file, 130 interrupted.")
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
-
+def _link_parents() -> tuple[argparse.ArgumentParser, argparse.ArgumentParser,
+                             argparse.ArgumentParser]:
+    """The shared option groups: the vehicle link, the simulator link and ``--quiet``."""
     link = _Parser(add_help=False)
     g = link.add_argument_group("vehicle link")
     g.add_argument("--instance", type=ca.instance, default=0, metavar="I",
@@ -180,13 +161,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     quiet = _Parser(add_help=False)
     quiet.add_argument("-q", "--quiet", action="store_true", help="print only errors")
+    return link, simlink, quiet
 
-    # --- mission ---------------------------------------------------------------------------
-    pm = sub.add_parser("mission", help="mission files and the mission protocol",
-                        description="Mission files (QGC .plan, QGC WPL 110 .waypoints) and "
-                                    "the MAVLink mission protocol (client side).")
-    msub = pm.add_subparsers(dest="mission_command", metavar="ACTION", parser_class=_Parser)
 
+def _mission_spiral_parser(msub) -> None:
+    """``mission spiral``: the helix generator's options (defaults: the paper's helix)."""
     from gcs_tools.spiral import PAPER_SPEED_M_S
     p = msub.add_parser("spiral", help="write a helix mission (default: the paper's)",
                         description="Write a helix (spiral) mission: NAV_TAKEOFF to the start "
@@ -228,6 +207,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--force", action="store_true",
                    help="write the file even when the vehicle would reject the mission "
                         f"({mission_limits.describe()})")
+
+
+def _mission_parsers(sub, link, quiet) -> None:
+    """``mission spiral|show|validate|upload|download|clear|set-current``."""
+    pm = sub.add_parser("mission", help="mission files and the mission protocol",
+                        description="Mission files (QGC .plan, QGC WPL 110 .waypoints) and "
+                                    "the MAVLink mission protocol (client side).")
+    msub = pm.add_subparsers(dest="mission_command", metavar="ACTION", parser_class=_Parser)
+
+    _mission_spiral_parser(msub)
 
     p = msub.add_parser("show", help="print a mission file as a table",
                         description="Print the items of a mission file with their world "
@@ -280,7 +269,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="index of the item to fly next")
     _wait_options(p, "until MISSION_CURRENT reports the item", 5.0)
 
-    # --- fly -------------------------------------------------------------------------------
+
+def _fly_parser(sub, link, quiet) -> None:
+    """``fly [MISSION]``."""
     p = sub.add_parser("fly", parents=[link, quiet], help="fly a mission",
                        description="Upload MISSION (or fly the one on the vehicle), arm (retrying "
                                    "while preflight checks refuse), take off if the mission "
@@ -311,10 +302,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="what Ctrl-C does to a vehicle in the air: land it (default) or hold "
                         "its position; on the ground an armed vehicle is disarmed")
 
-    # --- operator commands --------------------------------------------------------------------
-    _operator_parsers(sub, link, quiet)
 
-    # --- wind ------------------------------------------------------------------------------
+def _wind_parsers(sub, simlink, quiet) -> None:
+    """``wind set|gust|show``."""
     pw = sub.add_parser("wind", help="wind and gusts in the simulator",
                         description="The simulator's wind through its sim-control endpoint "
                                     "(SIM_WIND_* parameters, MAV_CMD_USER_1 gusts), as "
@@ -357,7 +347,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = wsub.add_parser("show", parents=[simlink], help="print the SIM_* parameters",
                         description="Print every SIM_* parameter of the sim-control endpoint.")
 
-    # --- monitor -----------------------------------------------------------------------------
+
+def _monitor_parser(sub, link) -> None:
+    """``monitor``: MAVLink (one vehicle) or the zenoh bus (every vehicle)."""
     p = sub.add_parser("monitor", parents=[link], help="live one-screen view of the vehicle",
                        description="A one-screen text view from the vehicle's MAVLink "
                                    "telemetry: mode, arming, position, tracking error, swing, "
@@ -377,7 +369,9 @@ def build_parser() -> argparse.ArgumentParser:
                    metavar="ZENOH_ENDPOINT",
                    help="show every vehicle (and campaign) on the zenoh bus instead of MAVLink")
 
-    # --- report ------------------------------------------------------------------------------
+
+def _report_parser(sub) -> None:
+    """``report LOG.tlog``."""
     p = sub.add_parser("report", help="error table and figures of a recorded flight",
                        description="The tracking-error table (mean |error| per axis over the "
                                    "windows, RMS, max, swing statistics) and figures of a "
@@ -405,8 +399,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "--wind)")
     p.add_argument("--no-plots", dest="plots", action="store_false", help="no figures")
 
-    # --- paper-flight -------------------------------------------------------------------------
-    # --- signing ---------------------------------------------------------------------------
+
+def _signing_parsers(sub) -> None:
+    """``signing keygen|show``."""
     ps = sub.add_parser("signing", help="MAVLink 2 signing keys",
                         description="Make and inspect the key files of --signing-key "
                                     "(qball-autopilot, qball-sitl, qball-stack and qball-gcs "
@@ -418,47 +413,25 @@ def build_parser() -> argparse.ArgumentParser:
     p = ssub.add_parser("show", help="check a key file and print its fingerprint (never the key)")
     p.add_argument("file", metavar="FILE")
 
-    p = sub.add_parser("paper-flight", help="the paper's scenario over MAVLink, end to end",
-                       description="Start qball-sitl (the paper's wind configuration, truth "
-                                   "log) and qball-autopilot (tlog), upload and fly the paper's "
-                                   "spiral mission with wind from t = 15 s and a gust, land, "
-                                   "stop both, and write the error table (Markdown + JSON), "
-                                   "figures and logs to --out. Flight time t = 0 at arming "
-                                   "(the paper's clock).")
-    p.add_argument("--out", type=Path, default=Path("results") / "sitl", metavar="DIR",
-                   help="results directory (default results/sitl)")
-    p.add_argument("--controller", choices=("bks", "adp", "rbf"), default="rbf",
-                   help="flight controller (default rbf: RBF-IBKS)")
-    p.add_argument("--wind", choices=("none", "weak", "strong"), default="strong",
-                   help="the paper's wind level (default strong: 6.7 m/s + turbulence)")
-    p.add_argument("--wind-onset", type=_nonneg, default=15.0, metavar="T",
-                   help="flight time at which the mean wind starts, s (default 15)")
-    p.add_argument("--gust-at", type=_gust_at, default=20.0, metavar="T|off",
-                   help="flight time of the gust, s, or 'off' (default 20)")
-    p.add_argument("--gust-peak", type=_nonneg, default=3.0, metavar="M_S",
-                   help="gust peak, m/s (default 3)")
-    p.add_argument("--gust-dir", type=_finite, default=None, metavar="DEG",
-                   help="compass direction the gust comes from (default: the mean wind's)")
-    p.add_argument("--gust-rise", type=_positive, default=0.5, metavar="S",
-                   help="gust rise time, s (default 0.5)")
-    p.add_argument("--gust-hold", type=_nonneg, default=1.0, metavar="S",
-                   help="gust hold time, s (default 1)")
-    p.add_argument("--speed", type=_speed_factor, default="max", metavar="max|X",
-                   help="simulation speed: 'max' (unpaced, default) or a factor of real time")
-    p.add_argument("--free-ports", action="store_true",
-                   help="run on free loopback ports instead of instance I's default ports")
-    p.add_argument("--instance", type=ca.instance, default=0, metavar="I",
-                   help="instance (ports + I, system id 1 + I; default 0)")
-    p.add_argument("--mission", type=Path, default=None, metavar="FILE",
-                   help="mission to fly (default missions/paper_spiral.plan)")
-    p.add_argument("--sim-config", type=Path, default=None, metavar="FILE.toml",
-                   help="simulator configuration (default configs/paper_<wind>.toml)")
-    p.add_argument("--seed", type=ca.seed, default=0, metavar="N",
-                   help="turbulence and noise seed (default 0): the same seed, the same flight")
-    p.add_argument("--windows", type=_windows, default=None, metavar="A:B,...",
-                   help="table windows, flight time in s (default 5:35,15:35)")
-    p.add_argument("--no-plots", dest="plots", action="store_false", help="no figures")
-    p.add_argument("-q", "--quiet", action="store_true", help="no progress lines")
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog=PROG, description=(
+        "Ground station of the QBall2 + payload SITL flight stack: mission files and the "
+        "MAVLink mission protocol, flying missions, wind and gusts in the simulator, a live "
+        "monitor and flight reports (the paper's scenario end to end: qball-paper-flight)."),
+        epilog="Run 'qball-gcs COMMAND --help' for the options of a command. Exit codes: 0 "
+               "ok, 1 failed (timeout, refusal, invalid mission), 2 bad usage or unreadable "
+               "input file, 130 interrupted.")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+
+    link, simlink, quiet = _link_parents()
+    _mission_parsers(sub, link, quiet)
+    _fly_parser(sub, link, quiet)
+    _operator_parsers(sub, link, quiet)
+    _wind_parsers(sub, simlink, quiet)
+    _monitor_parser(sub, link)
+    _report_parser(sub)
+    _signing_parsers(sub)
     return parser
 
 
@@ -873,21 +846,6 @@ def cmd_report(args) -> int:
     return 0
 
 
-def cmd_paper_flight(args) -> int:
-    from gcs_tools.paper_flight import PaperFlightOptions, run_paper_flight
-    from gcs_tools.report import DEFAULT_WINDOWS
-
-    opts = PaperFlightOptions(
-        out_dir=args.out, controller=args.controller, wind=args.wind,
-        wind_onset_s=args.wind_onset, gust_at_s=args.gust_at, gust_peak_m_s=args.gust_peak,
-        gust_dir_from_deg=args.gust_dir, gust_rise_s=args.gust_rise,
-        gust_hold_s=args.gust_hold, speed=args.speed, free_ports=args.free_ports,
-        instance=args.instance, mission=args.mission, sim_config=args.sim_config,
-        seed=args.seed, windows=args.windows or list(DEFAULT_WINDOWS), plots=args.plots,
-        quiet=args.quiet)
-    return run_paper_flight(opts)
-
-
 class _Usage(Exception):
     """Bad usage found after parsing (exit code 2)."""
 
@@ -932,11 +890,20 @@ def cmd_operator(args) -> int:
 
 
 _COMMANDS = {"mission": cmd_mission, "fly": cmd_fly, "wind": cmd_wind, "signing": cmd_signing,
-             "monitor": cmd_monitor, "report": cmd_report, "paper-flight": cmd_paper_flight}
+             "monitor": cmd_monitor, "report": cmd_report}
 _COMMANDS.update({name: cmd_operator for name, *_ in _OPERATOR})
 
 
+#: commands that have their own console script now: name -> that script
+_MOVED = {"paper-flight": "qball-paper-flight"}
+
+
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv and argv[0] in _MOVED:
+        command = " ".join([_MOVED[argv[0]], *argv[1:]])
+        _err(f"{argv[0]} is a command of its own now: run '{command}' instead")
+        return 2
     parser = build_parser()
     try:
         args = parser.parse_args(argv)
