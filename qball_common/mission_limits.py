@@ -28,7 +28,7 @@ altitude = origin altitude; README "Conventions"), so "from home" is "from the o
 """
 from __future__ import annotations
 
-import math
+from qball_common.geodesy import horizontal_distance_m
 
 __all__ = ["MAX_ITEMS", "ALT_MIN_M", "ALT_MAX_M", "MAX_DISTANCE_M", "SPEED_MAX_M_S",
            "CLIMB_SPEED_MAX_M_S", "MAX_SEQ", "horizontal_distance_m", "describe"]
@@ -41,27 +41,6 @@ SPEED_MAX_M_S = 10.0
 CLIMB_SPEED_MAX_M_S = 5.0
 #: the largest sequence number (and item count) the mission protocol can carry (uint16)
 MAX_SEQ = 0xFFFF
-
-# WGS-84
-_A_M = 6378137.0
-_E2 = 6.69437999014e-3
-
-
-def horizontal_distance_m(lat0_deg: float, lon0_deg: float, lat_deg: float,
-                          lon_deg: float) -> float:
-    """Horizontal distance between two geodetic points, m: the local tangent plane at the
-    first (WGS-84 radii of curvature), exact to < 0.1 % within a few km -- what a distance
-    limit of this size needs. inf for non-finite input."""
-    if not all(math.isfinite(v) for v in (lat0_deg, lon0_deg, lat_deg, lon_deg)):
-        return math.inf
-    s = math.sin(math.radians(lat0_deg))
-    w = math.sqrt(1.0 - _E2 * s * s)
-    north_m_per_rad = _A_M * (1.0 - _E2) / (w * w * w)
-    east_m_per_rad = _A_M / w * math.cos(math.radians(lat0_deg))
-    dlon = (lon_deg - lon0_deg + 180.0) % 360.0 - 180.0
-    return math.hypot(math.radians(lat_deg - lat0_deg) * north_m_per_rad,
-                      math.radians(dlon) * east_m_per_rad)
-
 
 def describe() -> str:
     """One line of the limits, for help texts and messages."""

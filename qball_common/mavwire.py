@@ -1,0 +1,85 @@
+"""The MAVLink wire helpers: the MAVLink 2 dialect set up once, the X.25 checksum with the
+messages' ``crc_extra``, and float32 rounding. The one home of each, for every package.
+
+* :data:`mavlink`: pymavlink's generated MAVLink 2 ``common`` dialect. pymavlink's global
+  switch ``MAVLINK20`` (only ``mavutil`` reads it) is set here, before the first pymavlink
+  import, so that any ``mavutil`` connection in the process speaks MAVLink 2 as well; import
+  this module (or :data:`mavlink` from it) instead of setting the variable.
+* :func:`x25crc`: MAVLink's checksum (CRC-16/MCRF4XX: X.25 polynomial, reflected, init 0xFFFF)
+  of ``data``, pymavlink's ``x25crc(data).crc``: the C implementation pymavlink itself uses when
+  ``fastcrc`` is installed, else :func:`x25crc_portable` (standard library only).
+  :func:`frame_crc` is the checksum of a frame: the bytes after the magic byte, then the
+  message's ``crc_extra``.
+* :func:`x25_accumulate`: one byte into the running checksum, in plain integer arithmetic that
+  numba compiles; the compiled kernels (the HIL frame codecs) call :data:`x25_accumulate_jit`,
+  built on first use (numba is imported only then).
+* :func:`f32`: a float rounded to float32 and back, what a MAVLink ``float`` field carries.
+"""
+from __future__ import annotations
+
+import binascii
+import os
+import struct
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
+
+__all__ = ["mavlink", "x25crc", "x25crc_portable", "frame_crc", "x25_accumulate", "f32",
+           "X25_INIT"]
+
+#: the checksum's initial value
+X25_INIT = 0xFFFF
+
+try:  # the C implementation pymavlink itself uses when it is installed
+    from fastcrc.crc16 import mcrf4xx as _mcrf4xx
+except ImportError:  # pragma: no cover - depends on the environment
+    _mcrf4xx = None
+
+_BITREV = bytes(int(f"{i:08b}"[::-1], 2) for i in range(256))
+
+
+def x25crc_portable(data) -> int:
+    """MAVLink's checksum with the standard library only: a reflected CRC is the bit-reversed
+    plain CRC (``binascii.crc_hqx``, same polynomial) of the bit-reversed bytes."""
+    c = binascii.crc_hqx(bytes(data).translate(_BITREV), X25_INIT)
+    return (_BITREV[c & 0xFF] << 8) | _BITREV[c >> 8]
+
+
+#: ``x25crc(data) -> int``: the MAVLink checksum of ``data`` (C when available)
+x25crc = _mcrf4xx if _mcrf4xx is not None else x25crc_portable
+
+
+def frame_crc(after_magic: bytes, crc_extra: int) -> int:
+    """The checksum a frame ends with: of its bytes after the magic byte (header and payload)
+    followed by the message type's ``crc_extra``."""
+    return x25crc(bytes(after_magic) + bytes((crc_extra,)))
+
+
+def x25_accumulate(crc: int, b: int) -> int:
+    """The running checksum ``crc`` after the byte ``b`` (start from :data:`X25_INIT`)."""
+    tmp = (b ^ (crc & 0xFF)) & 0xFF
+    tmp = (tmp ^ (tmp << 4)) & 0xFF
+    return ((crc >> 8) ^ (tmp << 8) ^ (tmp << 3) ^ (tmp >> 4)) & 0xFFFF
+
+
+_F32 = struct.Struct("<f")
+
+
+def f32(v: float) -> float:
+    """``v`` rounded to float32 (nearest, as a MAVLink ``float`` field carries it)."""
+    return _F32.unpack(_F32.pack(float(v)))[0]
+
+
+_jit = None
+
+
+def __getattr__(name: str):
+    # x25_accumulate_jit: compiled on first use, so that importing the wire helpers does not
+    # import numba (the ground station does not need it)
+    global _jit
+    if name == "x25_accumulate_jit":
+        if _jit is None:
+            from numba import njit
+            _jit = njit(cache=True)(x25_accumulate)
+        return _jit
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

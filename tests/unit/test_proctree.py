@@ -1,0 +1,55 @@
+"""qball_common.proctree: a child with its log, stopped by SIGTERM or, when it ignores that,
+by SIGKILL; its grandchildren stopped with it."""
+from __future__ import annotations
+
+import os
+import signal
+import sys
+import time
+
+from qball_common.proctree import ChildProcess, children, descendants
+
+
+def _wait_for(cond, timeout_s=20.0):
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        if cond():
+            return True
+        time.sleep(0.02)
+    return False
+
+
+def test_a_child_logs_and_exits_on_sigterm(tmp_path):
+    c = ChildProcess("echo", [sys.executable, "-u", "-c",
+                              "import os, time; print('hello', os.environ['QB_X']); "
+                              "time.sleep(60)"], tmp_path / "c.log", env={"QB_X": "42"})
+    c.start()
+    assert c.alive()
+    assert _wait_for(lambda: "hello 42" in c.tail())
+    assert c.stop(timeout_s=10.0) == -signal.SIGTERM
+    assert not c.alive()
+    assert c.tail(1) == "hello 42"
+
+
+def test_a_child_that_ignores_sigterm_is_killed_with_its_children(tmp_path):
+    code = ("import signal, subprocess, sys, time; signal.signal(signal.SIGTERM, signal.SIG_IGN);"
+            "subprocess.Popen([sys.executable, '-c', 'import signal, time; "
+            "signal.signal(signal.SIGTERM, signal.SIG_IGN); time.sleep(60)']);"
+            "print('up', flush=True); time.sleep(60)")
+    with ChildProcess("stubborn", [sys.executable, "-c", code], tmp_path / "s.log") as c:
+        assert _wait_for(lambda: "up" in c.tail() and children(c.pid))
+        grandchild = descendants(c.pid)[0]
+        assert c.stop(timeout_s=0.5) == -signal.SIGKILL
+    assert _wait_for(lambda: not _exists(grandchild))
+
+
+def _exists(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    try:  # a zombie (not reaped by its parent yet) is gone for our purpose
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().split(")")[-1].split()[0] != "Z"
+    except OSError:
+        return False
