@@ -17,6 +17,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from qball_common.controllers import DEFAULT_CONTROLLER
+from qball_common.geodesy import DEFAULT_ORIGIN
+from qball_common.ports import LOOPBACK, ports_for_instance
+
 from .commander import Commander, CommanderParams, Mode
 from .control.params import variant_gains
 from .core import FlightCore
@@ -44,13 +48,13 @@ class AutopilotOptions:
     bind_host: str = "127.0.0.1"
     gcs_port: int | None = None  # local port of the GCS link, default 18570 + instance
     gcs_outputs: list[tuple[str, int]] | None = None  # default [(127.0.0.1, 14550 + instance)]
-    controller: str = "rbf"
+    controller: str = DEFAULT_CONTROLLER
     hil_rate_hz: float = 250.0
     speed_factor: float = 1.0
     experiment: str | None = None  # "paper" | "paper-smooth": fly the paper's scenario from t = 0
     params_file: str | None = None
     tlog_path: str | None = None
-    origin: tuple[float, float, float] = (47.397742, 8.545594, 488.0)
+    origin: tuple[float, float, float] = DEFAULT_ORIGIN.as_tuple()
     air_restart: bool = True  # a restarted autopilot that finds itself flying takes over in HOLD
     gain_overrides: dict = field(default_factory=dict)
     zenoh: str | None = None  # zenoh endpoint: publish controller internals on the bus
@@ -67,6 +71,7 @@ class Autopilot:
     def __init__(self, opts: AutopilotOptions):
         self.opts = opts
         i = opts.instance
+        ports = ports_for_instance(i)
         self.core = FlightCore(variant_gains(opts.controller, **opts.gain_overrides), opts.hil_rate_hz)
         self.commander = Commander(CommanderParams())
         from .mission_executor import MissionExecutor
@@ -78,7 +83,7 @@ class Autopilot:
         self.params = ParamStore(self.core, self.commander)
         if opts.params_file:
             self.params.load(opts.params_file)
-        self.hil = HilClient((opts.sitl_host, opts.sitl_port or 4560 + i), sysid=opts.sysid,
+        self.hil = HilClient((opts.sitl_host, opts.sitl_port or ports.hil), sysid=opts.sysid,
                              bind=(opts.bind_host, 0))
         signing = None
         if opts.signing_key_file is not None:
@@ -88,9 +93,9 @@ class Autopilot:
                 log.warning("signing key file %s is readable by group/others (chmod 600 it)",
                             opts.signing_key_file)
             log.info("GCS link: MAVLink 2 signing on (key %s)", signing.fingerprint)
-        outputs = opts.gcs_outputs if opts.gcs_outputs is not None else [("127.0.0.1", 14550 + i)]
+        outputs = opts.gcs_outputs if opts.gcs_outputs is not None else [(LOOPBACK, ports.gcs_out)]
         self.gcs = GcsLink(self.commander, self.params, self.core, sysid=opts.sysid, compid=1,
-                           bind=(opts.bind_host, opts.gcs_port if opts.gcs_port is not None else 18570 + i),
+                           bind=(opts.bind_host, opts.gcs_port if opts.gcs_port is not None else ports.gcs_link),
                            outputs=outputs, origin=opts.origin, speed_factor=opts.speed_factor,
                            tlog_path=opts.tlog_path, signing=signing,
                            identity=opts.identity)

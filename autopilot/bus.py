@@ -29,77 +29,32 @@ from __future__ import annotations
 import json
 import logging
 import math
-import threading
 import time
 from dataclasses import dataclass
 
 import numpy as np
 
-from qball_common.bus import (DEFAULT_ENDPOINT, MAX_BATCH_RECORDS,  # noqa: F401 (re-exported)
+from qball_common.bus import (DEFAULT_ENDPOINT, MAX_BATCH_RECORDS, ThreadedPublisher,
                               decode_batch, encode_batch, open_session)
+from qball_common.bus_schema import (CTRL_FIELDS, CTRL_SLICES, CTRL_WIDTH, FLAG_ARMED,
+                                     FLAG_EST_OK, SCHEMA_CTRL, SCHEMA_STATUS, decode_ctrl)
 
 from .control import layout as cl
 
+__all__ = ["AutopilotBus", "AutopilotBusSettings", "AutopilotBusStats",
+           # re-exported from qball_common.bus and qball_common.bus_schema
+           "DEFAULT_ENDPOINT", "MAX_BATCH_RECORDS", "decode_batch", "encode_batch",
+           "open_session", "CTRL_FIELDS", "CTRL_SLICES", "CTRL_WIDTH", "FLAG_ARMED",
+           "FLAG_EST_OK", "SCHEMA_CTRL", "SCHEMA_STATUS", "decode_ctrl"]
+
 log = logging.getLogger(__name__)
 
-SCHEMA_CTRL = "qball.autopilot.ctrl/1"
-SCHEMA_STATUS = "qball.autopilot.status/1"
-
-#: (name, number of float64 values) of one ``qball.autopilot.ctrl/1`` record, in wire order.
-CTRL_FIELDS: tuple[tuple[str, int], ...] = (
-    ("t_s", 1),                       # sim time of the control step, s
-    ("pos_err_enu_m", 3),             # D_ERR: r_d - r
-    ("dhat_pos_m_s2", 3),             # D_DHAT: disturbance estimates x, y, z
-    ("dhat_att_rad_s2", 3),           # D_DHAT: roll, pitch, yaw
-    ("rbf_weight_norm", 6),           # D_WNORM: |W| per network (x, y, z, roll, pitch, yaw)
-    ("saturated", 1),                 # D_SAT: 1 while a motor / tilt / acceleration limit acts
-    ("euler_setpoint_rpy_rad", 3),    # D_EUL_D
-    ("thrust_n", 1),                  # D_THRUST: collective thrust command
-    ("torque_flu_n_m", 3),            # D_TAU: body torque command
-    ("swing_acc_xy_m_s2", 2),         # D_SWING_ACC: swing feedback acceleration x, y
-    ("motor_pwm_norm", 4),            # u1..u4 in [0, 1]
-    ("est_pos_enu_m", 3),             # E: the estimate the cascade used
-    ("est_vel_enu_m_s", 3),
-    ("est_euler_rpy_rad", 3),
-    ("est_omega_flu_rad_s", 3),
-    ("est_alpha_rad", 1),
-    ("est_beta_rad", 1),
-    ("est_alpha_rate_rad_s", 1),
-    ("est_beta_rate_rad_s", 1),
-    ("est_rope_taut", 1),
-    ("flags", 1),                     # bit 0 armed, bit 1 estimate valid
-)
-CTRL_SLICES: dict[str, slice] = {}
-_o = 0
-for _name, _n in CTRL_FIELDS:
-    CTRL_SLICES[_name] = slice(_o, _o + _n)
-    _o += _n
-CTRL_WIDTH = _o
-del _o, _name, _n
-FLAG_ARMED = 1
-FLAG_EST_OK = 2
 _D0 = 1  # record offset of D
 _U0 = _D0 + cl.N_DIAG
 _E0 = _U0 + 4
 _F0 = _E0 + cl.N_EST
 assert _F0 == CTRL_WIDTH - 1 and CTRL_SLICES["flags"].start == _F0
 
-
-
-def decode_ctrl(payload: bytes) -> list[dict]:
-    """The records of a ``qball.autopilot.ctrl/1`` payload as dicts."""
-    rec = decode_batch(payload, SCHEMA_CTRL)
-    if rec.shape[1] < CTRL_WIDTH:
-        raise ValueError(f"{SCHEMA_CTRL} records need {CTRL_WIDTH} values, got {rec.shape[1]}")
-    out = []
-    for row in rec:
-        d = {}
-        for name, n in CTRL_FIELDS:
-            s = CTRL_SLICES[name]
-            d[name] = float(row[s.start]) if n == 1 else row[s].copy()
-        d["flags"] = int(d["flags"])
-        out.append(d)
-    return out
 
 
 @dataclass(frozen=True)
@@ -136,7 +91,7 @@ class AutopilotBusStats:
     session_opens: int = 0
 
 
-class AutopilotBus:
+class AutopilotBus(ThreadedPublisher):
     """Publishes one flight core's internals (see the module docstring).
 
     >>> bus = AutopilotBus(sysid=1)
@@ -145,6 +100,8 @@ class AutopilotBus:
     >>> bus.publish_status(t_s, mode="MISSION", armed=True)   # throttled to status_rate_hz
     >>> bus.close()
     """
+
+    unaffected = "control is not affected"
 
     def __init__(self, sysid: int = 1, settings: AutopilotBusSettings | None = None, *,
                  enabled: bool = True):
@@ -167,20 +124,7 @@ class AutopilotBus:
         self._next_t = -math.inf
         self._status = None
         self._next_status_wall = 0.0
-        self._stop = threading.Event()
-        self._connected = threading.Event()
-        self._thread = None
-        if enabled:
-            self._thread = threading.Thread(target=self._run, name=f"autopilot-bus-{self.sysid}",
-                                            daemon=True)
-            self._thread.start()
-
-    @property
-    def connected(self) -> bool:
-        return self._connected.is_set()
-
-    def wait_connected(self, timeout_s: float) -> bool:
-        return self._connected.wait(timeout_s)
+        self._start(enabled, f"autopilot-bus-{self.sysid}")
 
     # --- owner thread (hot path) ---------------------------------------------------------------
     def publish_step(self, t_s: float, core, *, armed: bool, est_ok: bool) -> None:
@@ -218,42 +162,22 @@ class AutopilotBus:
         msg.update(fields)
         self._status = msg
 
-    def close(self, timeout_s: float = 2.0) -> None:
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout_s)
-            if self._thread.is_alive():
-                log.warning("zenoh bus thread did not stop within %.1f s (left as daemon)",
-                            timeout_s)
-            self._thread = None
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
-
     # --- zenoh side ----------------------------------------------------------------------------
-    def _open(self):
+    def _declare(self, session):
         import zenoh
 
-        session = open_session(self.settings.mode, self.settings.connect)
-        try:
-            block = zenoh.CongestionControl.BLOCK
-            rel = zenoh.Reliability.RELIABLE
-            pubs = {
-                "ctrl": session.declare_publisher(
-                    f"{self.prefix}/ctrl", congestion_control=block, reliability=rel,
-                    encoding=zenoh.Encoding.APPLICATION_OCTET_STREAM.with_schema(SCHEMA_CTRL)),
-                "status": session.declare_publisher(
-                    f"{self.prefix}/status", congestion_control=block, reliability=rel,
-                    encoding=zenoh.Encoding.APPLICATION_JSON.with_schema(SCHEMA_STATUS)),
-            }
-            keep = [session.liveliness().declare_token(f"{self.prefix}/alive")]
-        except Exception:
-            session.close()
-            raise
-        return session, pubs, keep
+        block = zenoh.CongestionControl.BLOCK
+        rel = zenoh.Reliability.RELIABLE
+        pubs = {
+            "ctrl": session.declare_publisher(
+                f"{self.prefix}/ctrl", congestion_control=block, reliability=rel,
+                encoding=zenoh.Encoding.APPLICATION_OCTET_STREAM.with_schema(SCHEMA_CTRL)),
+            "status": session.declare_publisher(
+                f"{self.prefix}/status", congestion_control=block, reliability=rel,
+                encoding=zenoh.Encoding.APPLICATION_JSON.with_schema(SCHEMA_STATUS)),
+        }
+        keep = [session.liveliness().declare_token(f"{self.prefix}/alive")]
+        return pubs, keep
 
     def _drain(self) -> np.ndarray | None:
         """Records written since the last drain, oldest first (no lock: rows the owner may
@@ -279,44 +203,6 @@ class AutopilotBus:
         self._r = w
         return rec if len(rec) else None
 
-    def _run(self) -> None:
-        session = pubs = keep = None
-        next_try = 0.0
-        warned = False
-        try:
-            while True:
-                stopping = self._stop.is_set()
-                now = time.monotonic()
-                if session is None and not stopping and now >= next_try:
-                    try:
-                        session, pubs, keep = self._open()
-                        self.stats.session_opens += 1
-                        self._connected.set()
-                        log.info("zenoh bus up: %s/** via %s", self.prefix,
-                                 ", ".join(self.settings.connect))
-                    except Exception as exc:  # noqa: BLE001 - stay offline, retry later
-                        next_try = now + self.settings.retry_s
-                        if not warned:
-                            log.warning("zenoh bus offline (%s); retrying every %.0f s, "
-                                        "control is not affected", exc, self.settings.retry_s)
-                            warned = True
-                self._flush(pubs)
-                if stopping:
-                    break
-                self._stop.wait(self.settings.flush_s)
-        finally:
-            self._connected.clear()
-            if session is not None:
-                for k in keep or ():
-                    try:
-                        k.undeclare()
-                    except Exception:  # noqa: BLE001
-                        pass
-                try:
-                    session.close()
-                except Exception:  # noqa: BLE001
-                    pass
-
     def _flush(self, pubs) -> None:
         if pubs is None:  # offline: nothing to copy, just count
             w = self._w
@@ -335,13 +221,3 @@ class AutopilotBus:
         if msg is not None and pubs is not None:
             if self._put(pubs["status"], json.dumps(msg).encode()):
                 self.stats.status_published += 1
-
-    def _put(self, pub, data: bytes) -> bool:
-        try:
-            pub.put(data)
-            return True
-        except Exception as exc:  # noqa: BLE001 - a failing put must never reach the owner
-            self.stats.publish_errors += 1
-            if self.stats.publish_errors == 1:
-                log.warning("zenoh put failed: %s", exc)
-            return False

@@ -9,6 +9,8 @@ import sys
 import threading
 
 from qball_common import cliargs as ca
+from qball_common import ports as P
+from qball_common.controllers import CONTROLLERS, DEFAULT_CONTROLLER
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -17,19 +19,21 @@ def build_parser() -> argparse.ArgumentParser:
         description="QBall2 flight stack: estimator, Bks/Adp/RBF-IBKS cascade, commander, "
                     "MAVLink GCS link; flies qball-sitl over the MAVLink HIL link in lockstep.")
     p.add_argument("--instance", type=ca.instance, default=0, metavar="I",
-                   help="instance i: SITL port 4560+i, GCS output 14550+i, GCS port 18570+i, "
+                   help=f"instance i: SITL port {P.HIL_BASE_PORT}+i, GCS output "
+                        f"{P.GCS_OUT_BASE_PORT}+i, GCS port {P.GCS_LINK_BASE_PORT}+i, "
                         "system id 1+i (default 0)")
     p.add_argument("--sitl", type=ca.host_port, default=None, metavar="HOST:PORT",
-                   help="HIL endpoint of qball-sitl (default 127.0.0.1:4560+i)")
+                   help=f"HIL endpoint of qball-sitl (default {P.LOOPBACK}:{P.HIL_BASE_PORT}+i)")
     p.add_argument("--gcs-port", type=ca.port, default=None, metavar="PORT",
-                   help="local UDP port of the GCS link (default 18570+i)")
+                   help=f"local UDP port of the GCS link (default {P.GCS_LINK_BASE_PORT}+i)")
     p.add_argument("--out", type=ca.host_port, action="append", default=None,
                    metavar="HOST:PORT",
-                   help="send GCS telemetry to HOST:PORT (repeatable; default 127.0.0.1:14550+i; "
+                   help=f"send GCS telemetry to HOST:PORT (repeatable; default {P.LOOPBACK}:"
+                        f"{P.GCS_OUT_BASE_PORT}+i; "
                         "add 127.0.0.1:14540+i for MAVSDK)")
     p.add_argument("--bind", type=ca.local_address, default="127.0.0.1", metavar="ADDR",
                    help="local address (default 127.0.0.1)")
-    p.add_argument("--controller", choices=("bks", "adp", "rbf"), default="rbf",
+    p.add_argument("--controller", choices=CONTROLLERS, default=DEFAULT_CONTROLLER,
                    help="position/swing controller: bks (backstepping), adp (adaptive), rbf "
                         "(RBF-IBKS, the paper's; default)")
     p.add_argument("--hil-rate", type=ca.rate_hz, default=250.0, metavar="HZ",
@@ -87,7 +91,8 @@ def main(argv: list[str] | None = None) -> int:
         ap = Autopilot(opts)
     except OSError as exc:
         if exc.errno == errno.EADDRINUSE:
-            gcs_port = args.gcs_port if args.gcs_port is not None else 18570 + args.instance
+            gcs_port = (args.gcs_port if args.gcs_port is not None
+                        else P.ports_for_instance(args.instance).gcs_link)
             print(f"qball-autopilot: error: cannot listen on {args.bind}:{gcs_port} (the GCS "
                   f"link): the port is in use: another qball-autopilot on instance "
                   f"{args.instance}? choose another --instance or --gcs-port", file=sys.stderr)

@@ -1,10 +1,10 @@
 """The autopilot's ground-station link: MAVLink 2 over UDP (the only GCS-facing MAVLink module).
 
-pymavlink is used only here, through the generated ``dialects.v20.common`` module on a raw
-non-blocking UDP socket (no ``mavutil``: it is slower and keeps process-wide state and
-environment switches such as ``MAVLINK20``; the generated v2 module needs neither). Frames
+pymavlink is used only here, through the generated ``dialects.v20.common`` module
+(:data:`qball_common.mavwire.mavlink`) on a raw non-blocking UDP socket (no ``mavutil``: it is
+slower and keeps process-wide state). Frames
 follow README "Conventions": the flight stack is ENU / FLU, the wire is NED / FRD; the
-conversions are those of :mod:`autopilot.frames` (the autopilot's one frame module, shared
+conversions are those of :mod:`qball_common.frames` (the project's one frame module, shared
 with the HIL link).
 
 Clocks. Telemetry intervals are sim time (``update(t_s, ...)``): at any speed factor a 50 Hz
@@ -163,16 +163,17 @@ from typing import Callable, Sequence
 
 import numpy as np
 import pymap3d
-from pymavlink.dialects.v20 import common as mavlink
-
+from qball_common.frames import enu_to_ned, euler_enu_flu_to_ned_frd, flu_to_frd, ned_to_enu
+from qball_common.geodesy import DEFAULT_ORIGIN
 from qball_common.geodesy import LocalGeodetic as _LocalGeodetic
+from qball_common.mavwire import mavlink
+from qball_common.ports import GCS_OUT_BASE_PORT, LOOPBACK
 from qball_common.signing import SigningConfig, enable_signing, is_verified, sign_frame
 
 from .commander import (RESULT_ACCEPTED, RESULT_DENIED, RESULT_FAILED, RESULT_UNSUPPORTED,
                         OFFBOARD_MAX_YAW_RAD, SP_APPLIED, SP_HELD, Commander, LandedState,
                         Mode)
 from .control import layout as cl
-from .frames import enu_to_ned, euler_enu_flu_to_ned_frd, flu_to_frd, ned_to_enu
 from .hil import Mav2Encoder
 from .missions import MissionServer
 from .params import ParamStore
@@ -435,7 +436,7 @@ class GcsLink:
     def __init__(self, commander: Commander, params: ParamStore, core, *, sysid: int = 1,
                  compid: int = 1, bind: tuple[str, int] = ("127.0.0.1", 0),
                  outputs: Sequence[tuple[str, int]] | None = None,
-                 origin: tuple[float, float, float] = (47.397742, 8.545594, 488.0),
+                 origin: tuple[float, float, float] = DEFAULT_ORIGIN.as_tuple(),
                  speed_factor: float = 1.0, tlog_path: str | Path | None = None,
                  signing: SigningConfig | None = None, identity: str = "px4"):
         if identity not in IDENTITIES:
@@ -460,7 +461,7 @@ class GcsLink:
         self._autopilot_type = (mavlink.MAV_AUTOPILOT_PX4 if self._px4
                                 else mavlink.MAV_AUTOPILOT_GENERIC)
         self.outputs = [(str(h), int(p)) for h, p in
-                        (outputs if outputs is not None else [("127.0.0.1", 14550)])]
+                        (outputs if outputs is not None else [(LOOPBACK, GCS_OUT_BASE_PORT)])]
         self.stats = dict.fromkeys(("rx_datagrams", "rx_msgs", "rx_bad", "rx_ignored",
                                     "rx_unhandled", "rx_rejected", "rx_unauthenticated",
                                     "tx_msgs", "tx_errors", "sp_applied", "sp_held",
@@ -807,7 +808,7 @@ class GcsLink:
 
     def _geodetic(self, pos_enu_m) -> tuple[int, int, int]:
         """ENU position -> (lat 1e7 deg, lon 1e7 deg, alt mm AMSL), WGS-84 (the altitude is
-        used as the height above the ellipsoid, as gcs_tools.geo does, so the ground
+        used as the height above the ellipsoid, as qball_common.geodesy does, so the ground
         station's conversions are the inverse): pymap3d's closed form in scalar math
         (:class:`qball_common.geodesy.LocalGeodetic`, within 1e-10 deg and 1 um of pymap3d).
         Cached for an unchanged position."""

@@ -10,7 +10,7 @@ frame). The autopilot answers each HIL_SENSOR with exactly one HIL_ACTUATOR_CONT
 
 Decoding fills the autopilot's sensor-input array (layout ``I_*`` of
 :mod:`autopilot.estimator`, world ENU / body FLU): FRD -> FLU body vectors, NED -> ENU
-positions, quaternions via :mod:`autopilot.frames`; the payload marker arrives as its offset
+positions, quaternions via :mod:`qball_common.frames`; the payload marker arrives as its offset
 from the vehicle marker in NED.
 
 Per-step codec. The four per-step messages are decoded, and HIL_ACTUATOR_CONTROLS is encoded,
@@ -55,24 +55,21 @@ the autopilot can repeat its answer.
 """
 from __future__ import annotations
 
-import binascii
 import logging
 import math
-import os
 import socket
 import struct
 
 import numpy as np
 
-os.environ.setdefault("MAVLINK20", "1")
-from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
+from qball_common.frames import ned_to_enu, quat_ned_frd_to_enu_flu
+from qball_common.mavwire import mavlink, x25crc
 
-from .estimator import (  # noqa: E402
+from .estimator import (
     I_ACC, I_ALPHA, I_BARO_ALT, I_BETA, I_GYRO, I_MAG, I_MOC_POS, I_MOC_QUAT, I_MOC_T,
     I_PAY_POS, I_PRESS, I_T, I_TEMP, N_INPUT,
 )
-from .frames import ned_to_enu, quat_ned_frd_to_enu_flu  # noqa: E402
-from . import hilframe as _hf  # noqa: E402
+from . import hilframe as _hf
 
 log = logging.getLogger(__name__)
 
@@ -111,25 +108,6 @@ def _mocap_values_ok(v) -> bool:
 
 
 # --- MAVLink 2 framing of the per-step messages -------------------------------------------------
-
-try:  # the C implementation pymavlink itself uses when it is installed
-    from fastcrc.crc16 import mcrf4xx as _mcrf4xx
-except ImportError:  # pragma: no cover - depends on the environment
-    _mcrf4xx = None
-
-_BITREV = bytes(int(f"{i:08b}"[::-1], 2) for i in range(256))
-
-
-def x25crc_portable(data) -> int:
-    """MAVLink's checksum (CRC-16/MCRF4XX: X.25 polynomial, reflected, init 0xFFFF) with the
-    standard library only: a reflected CRC is the bit-reversed plain CRC (``binascii.crc_hqx``,
-    same polynomial) of the bit-reversed bytes."""
-    c = binascii.crc_hqx(bytes(data).translate(_BITREV), 0xFFFF)
-    return (_BITREV[c & 0xFF] << 8) | _BITREV[c >> 8]
-
-
-#: ``x25crc(data) -> int``: the MAVLink checksum of ``data`` (C when available)
-x25crc = _mcrf4xx if _mcrf4xx is not None else x25crc_portable
 
 _CRC16 = struct.Struct("<H")
 _ZEROS = bytes(256)

@@ -6,7 +6,7 @@ the unsigned MAVLink 2 frames of one datagram (HIL_SENSOR, ATT_POS_MOCAP, DEBUG_
 HIL_STATE_QUATERNION), checks each one's X.25 checksum with its crc_extra, zero-extends trimmed
 payloads and applies them to the input array ``S`` and the link state exactly as the Python
 decoder of :mod:`autopilot.hil` does: the same arithmetic in the same order (FRD -> FLU,
-NED -> ENU, the quaternion conversion of :mod:`autopilot.frames`, the payload angles with the
+NED -> ENU, the quaternion conversion of :mod:`qball_common.frames`, the payload angles with the
 same libm ``atan2`` / ``asin``), the same plausibility rules and the same monotonic-time and
 new-stream rules, so that ``S`` is bit for bit what the Python decoder writes
 (``tests/unit/test_hil_decode_kernel.py``). It stops at the first frame it does not take as it
@@ -33,6 +33,8 @@ import math
 
 import numpy as np
 from numba import njit, types
+
+from qball_common.mavwire import x25_accumulate_jit as _crc_byte  # the checksum, compiled
 
 from .estimator import I_MOC_T, I_PAY_POS, I_T, N_INPUT
 
@@ -87,7 +89,7 @@ R_FRAMES, R_NONFINITE, R_STALE = (_OFF_BITS, _OFF_BITS + _CNT_BITS,
 R_COUNT_MASK = _CNT_MASK
 R_TRUTH = 1 << (_OFF_BITS + 3 * _CNT_BITS)  # a HIL_STATE_QUATERNION was taken: K_TRUTH_A/B
 
-_SQRT_HALF = math.sqrt(0.5)  # autopilot.frames' quaternion conversion factor
+_SQRT_HALF = math.sqrt(0.5)  # qball_common.frames' quaternion conversion factor
 
 
 def tables(*, msg_ids, crc_extras, debug_name: bytes, sysid: int, compid: int, act_id: int,
@@ -118,13 +120,6 @@ def unpack_result(r: int) -> tuple[int, int, int, int, bool]:
     """(offset, frames, nonfinite, stale, truth taken) of a :func:`decode_frames` result."""
     return (r & _MAX_N, (r >> _OFF_BITS) & _CNT_MASK, (r >> (_OFF_BITS + _CNT_BITS)) & _CNT_MASK,
             (r >> (_OFF_BITS + 2 * _CNT_BITS)) & _CNT_MASK, bool(r & R_TRUTH))
-
-
-@njit(cache=True)
-def _crc_byte(crc, b):
-    tmp = (b ^ (crc & 0xFF)) & 0xFF
-    tmp = (tmp ^ (tmp << 4)) & 0xFF
-    return ((crc >> 8) ^ (tmp << 8) ^ (tmp << 3) ^ (tmp >> 4)) & 0xFFFF
 
 
 @njit(cache=True)

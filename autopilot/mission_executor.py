@@ -86,6 +86,8 @@ from scipy import sparse
 from scipy.interpolate import BPoly, BSpline, PPoly, make_interp_spline
 from scipy.linalg import LinAlgError, solveh_banded
 
+from qball_common.geodesy import DEFAULT_ORIGIN
+
 from .commander import Mode
 from .control import layout as cl
 from .missions import MissionStore, is_home_item, position_sigmas_m, positions_enu_m
@@ -826,7 +828,7 @@ class MissionExecutor:
     read when a run is planned).
     """
 
-    def __init__(self, origin: tuple[float, float, float] = (47.397742, 8.545594, 488.0),
+    def __init__(self, origin: tuple[float, float, float] = DEFAULT_ORIGIN.as_tuple(),
                  params=None, store: MissionStore | None = None, *,
                  acc_max_m_s2: float = ACC_MAX_M_S2, jerk_max_m_s3: float = JERK_MAX_M_S3,
                  lat_acc_max_m_s2: float = LAT_ACC_MAX_M_S2,

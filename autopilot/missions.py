@@ -66,15 +66,14 @@ from __future__ import annotations
 
 import logging
 import math
-import struct
 from dataclasses import dataclass
 from typing import Callable, Iterable, Sequence
 
 import numpy as np
 import pymap3d
-from pymavlink.dialects.v20 import common as mavlink
-
 from qball_common import mission_limits as limits
+from qball_common.geodesy import WGS84_A_M as _WGS84_A_M, WGS84_E2 as _WGS84_E2
+from qball_common.mavwire import f32 as _f32, mavlink
 
 __all__ = [
     "MAX_ITEMS", "ITEM_TIMEOUT_S", "MAX_RETRIES", "ALT_MIN_M", "ALT_MAX_M", "MAX_DISTANCE_M",
@@ -127,10 +126,6 @@ _INVALID_PARAM = (C.MAV_MISSION_INVALID_PARAM1, C.MAV_MISSION_INVALID_PARAM2,
                   C.MAV_MISSION_INVALID_PARAM5_X, C.MAV_MISSION_INVALID_PARAM6_Y,
                   C.MAV_MISSION_INVALID_PARAM7)
 
-# WGS-84, for the metres per degree of the position resolution
-_WGS84_A_M = 6378137.0
-_WGS84_E2 = 6.69437999014e-3
-
 
 def result_name(result: int) -> str:
     """'MAV_MISSION_INVALID_PARAM7' for 12."""
@@ -141,11 +136,6 @@ def result_name(result: int) -> str:
 def _command_name(command: int) -> str:
     entry = mavlink.enums["MAV_CMD"].get(command)
     return entry.name[len("MAV_CMD_"):] if entry is not None else f"command {command}"
-
-
-def _f32(value: float) -> float:
-    """The float32 value of a float (what a MAVLink float field holds)."""
-    return struct.unpack("<f", struct.pack("<f", value))[0]
 
 
 # ---------------------------------------------------------------------------------- items
@@ -255,7 +245,7 @@ class StoredItem:
 def positions_enu_m(items: Sequence[StoredItem], origin: tuple[float, float, float]) -> np.ndarray:
     """World ENU positions (n, 3) of the items about ``origin`` (lat_deg, lon_deg, alt_m AMSL;
     home altitude = origin altitude); rows of non-positional items are NaN. WGS-84 via
-    pymap3d, the same convention as ``gcs_tools.geo`` (altitudes used as ellipsoidal heights)."""
+    pymap3d, the convention of :mod:`qball_common.geodesy` (altitudes used as ellipsoidal heights)."""
     out = np.full((len(items), 3), np.nan)
     idx = [i for i, it in enumerate(items) if it.is_positional and it.frame in GLOBAL_FRAMES]
     if not idx:

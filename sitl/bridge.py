@@ -1,7 +1,8 @@
 """The simulator's MAVLink edge: the HIL link to the autopilot and the sim-control endpoint.
 
-This is the only module in :mod:`sitl` that speaks MAVLink (pymavlink and its environment
-switches stay in here). Frame conversions go through :mod:`sitl.frames`. Two UDP endpoints,
+This is the only module in :mod:`sitl` that speaks MAVLink (the dialect and the wire helpers
+come from :mod:`qball_common.mavwire`). Frame conversions go through :mod:`qball_common.frames`,
+the origin and geodesy through :mod:`qball_common.geodesy`. Two UDP endpoints,
 both bound to loopback by default, both served by one single-threaded loop:
 
 HIL link (the SITL listens on ``127.0.0.1:4560+i``)
@@ -76,11 +77,9 @@ same bytes as pymavlink's ``pack()`` (tested); everything else goes through pyma
 """
 from __future__ import annotations
 
-import binascii
 import gc
 import logging
 import math
-import os
 import select
 import socket
 import struct
@@ -88,7 +87,7 @@ import time
 from dataclasses import dataclass, fields
 import numpy as np
 
-from . import frames
+from qball_common import frames, geodesy
 from . import hilframe
 from . import layout as ly
 from .flightclock import FlightClock
@@ -96,17 +95,14 @@ from .params import GustParams
 from qball_common.truthlog import DEFAULT_MAX_MB, TruthLogWriter
 from .simulation import SimulationError, Simulator
 
-# pymavlink's global switch: only mavutil reads it, and this module imports the MAVLink 2
-# dialect directly; set it anyway so that any mavutil use in this process agrees.
-os.environ.setdefault("MAVLINK20", "1")
-from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
+from qball_common.mavwire import f32 as _f32, mavlink, x25crc as _x25crc  # noqa: E402
+from qball_common.ports import HIL_BASE_PORT, SIM_BASE_PORT  # noqa: E402
+from qball_common.wind import GUST_PEAK_MAX_M_S, MEAN_SPEED_MAX_M_S  # noqa: E402
 
 from qball_common.signing import SigningConfig, enable_signing  # noqa: E402
 
 log = logging.getLogger(__name__)
 
-HIL_BASE_PORT = 4560
-SIM_BASE_PORT = 14560
 SIM_COMPONENT_ID = mavlink.MAV_COMP_ID_USER1
 GUST_COMMAND = mavlink.MAV_CMD_USER_1  # 31010
 #: param6 of the gust command: what param5 counts
@@ -120,23 +116,6 @@ RHO0_KG_M3 = 1.225  # sea-level density for indicated airspeed
 _ARMED = mavlink.MAV_MODE_FLAG_SAFETY_ARMED
 _HDR = struct.Struct("<BBBBBBBHB")
 _CRC = struct.Struct("<H")
-
-try:  # the C checksum pymavlink itself uses when it is installed
-    from fastcrc.crc16 import mcrf4xx as _mcrf4xx
-except ImportError:  # pragma: no cover - depends on the environment
-    _mcrf4xx = None
-_BITREV = bytes(int(f"{i:08b}"[::-1], 2) for i in range(256))
-
-
-def _x25crc_portable(data) -> int:
-    """MAVLink's checksum (CRC-16/MCRF4XX) with the standard library: a reflected CRC is the
-    bit-reversed plain CRC (``binascii.crc_hqx``, same polynomial) of the bit-reversed bytes."""
-    c = binascii.crc_hqx(bytes(data).translate(_BITREV), 0xFFFF)
-    return (_BITREV[c & 0xFF] << 8) | _BITREV[c >> 8]
-
-
-#: ``_x25crc(data) -> int``: the MAVLink checksum of ``data`` (pymavlink's ``x25crc(data).crc``)
-_x25crc = _mcrf4xx if _mcrf4xx is not None else _x25crc_portable
 
 
 # --- fast MAVLink 2 framing for the per-step messages ------------------------------------------
@@ -292,14 +271,14 @@ class SimParam:
 
 
 SIM_PARAMS: tuple[SimParam, ...] = (
-    SimParam("SIM_WIND_SPD", "m/s", 0.0, 40.0, "mean wind speed (ArduPilot SIM_WIND_SPD)"),
+    SimParam("SIM_WIND_SPD", "m/s", 0.0, MEAN_SPEED_MAX_M_S, "mean wind speed (ArduPilot SIM_WIND_SPD)"),
     SimParam("SIM_WIND_DIR", "deg", 0.0, 360.0,
              "compass direction the mean wind comes FROM, 0 = from north (ArduPilot)"),
     SimParam("SIM_WIND_TURB", "", 0.0, 10.0,
              "turbulence intensity scale, 1 = MIL-F-8785C with W20 = mean speed"),
     SimParam("SIM_WIND_T0", "s", 0.0, 1.0e6,
              "flight time (since arming) at which the mean wind starts; calm before"),
-    SimParam("SIM_GUST_PEAK", "m/s", 0.0, 40.0, "peak speed of the next gust"),
+    SimParam("SIM_GUST_PEAK", "m/s", 0.0, GUST_PEAK_MAX_M_S, "peak speed of the next gust"),
     SimParam("SIM_GUST_DIR", "deg", 0.0, 360.0, "compass direction the next gust comes FROM"),
     SimParam("SIM_GUST_RISE", "s", 0.01, 60.0, "1-cos rise time of the next gust"),
     SimParam("SIM_GUST_HOLD", "s", 0.0, 600.0, "time the next gust holds its peak"),
@@ -315,10 +294,6 @@ SIM_PARAMS: tuple[SimParam, ...] = (
              "DEBUG_VECT is sent) until set to 0; for failsafe tests"),
 )
 _PARAM_INDEX = {p.name: i for i, p in enumerate(SIM_PARAMS)}
-
-
-def _f32(v: float) -> float:
-    return struct.unpack("<f", struct.pack("<f", v))[0]
 
 
 class SimControl:
@@ -418,8 +393,8 @@ class SimControl:
                         ("hold", hold_s), ("time", at_s)):
             if not math.isfinite(v):
                 raise ValueError(f"gust {name} must be finite, got {v!r}")
-        if peak_m_s < 0 or rise_s <= 0 or hold_s < 0 or at_s < 0 or peak_m_s > 40.0:
-            raise ValueError(f"gust needs 0 <= peak <= 40 m/s, rise > 0, hold >= 0, time >= 0; "
+        if peak_m_s < 0 or rise_s <= 0 or hold_s < 0 or at_s < 0 or peak_m_s > GUST_PEAK_MAX_M_S:
+            raise ValueError(f"gust needs 0 <= peak <= {GUST_PEAK_MAX_M_S:g} m/s, rise > 0, hold >= 0, time >= 0; "
                              f"got {peak_m_s}, {rise_s}, {hold_s}, {at_s}")
         if not -360.0 <= compass_from_deg <= 360.0:
             raise ValueError(f"gust direction must be in [-360, 360] deg, got {compass_from_deg}")
@@ -448,7 +423,7 @@ class BridgeConfig:
     resend_timeout_s: float | None = None  # wall clock; None: 20 ms, at least 5 HIL periods
     link_lost_timeout_s: float = 0.5  # wall clock (qball-sitl: max(0.2, 0.5 / speed))
     lost_resend_s: float = 0.25  # re-send interval while the link is lost
-    origin: frames.GeoOrigin | None = None  # None: DEFAULT_ORIGIN at the configured ground altitude
+    origin: geodesy.GeoOrigin | None = None  # None: DEFAULT_ORIGIN at the configured ground altitude
     truth_log_path: str | None = None  # binary truth log, one row per HIL step (qball_common.truthlog)
     truth_log_max_bytes: int | None = int(DEFAULT_MAX_MB * 1e6)  # it stops there; None: no limit
     stop_at_s: float | None = None  # stop (exit code 0) once sim time reaches this
@@ -521,11 +496,11 @@ class SitlBridge:
                              else max(1, int(round(cfg.hil_rate_hz / cfg.state_rate_hz))))
         self._resend_s = (max(0.02, 5.0 / cfg.hil_rate_hz) if cfg.resend_timeout_s is None
                           else cfg.resend_timeout_s)
-        origin = cfg.origin or frames.GeoOrigin(frames.DEFAULT_ORIGIN.lat_deg,
-                                                frames.DEFAULT_ORIGIN.lon_deg,
+        origin = cfg.origin or geodesy.GeoOrigin(geodesy.DEFAULT_ORIGIN.lat_deg,
+                                                geodesy.DEFAULT_ORIGIN.lon_deg,
                                                 sim.cfg.environment.ground_altitude_amsl_m)
         self.origin = origin
-        self._geo = frames.LocalGeodetic(origin)
+        self._geo = geodesy.LocalGeodetic(origin)
         self._ias_scale = math.sqrt(sim.cfg.environment.air_density_kg_m3 / RHO0_KG_M3)
         s = sim.cfg.sensors
         cov = [0.0] * 21

@@ -58,81 +58,36 @@ import collections
 import json
 import logging
 import math
-import threading
 import time
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from qball_common.bus import (DEFAULT_ENDPOINT, MAX_BATCH_RECORDS,  # noqa: F401 (re-exported)
+from qball_common.bus import (DEFAULT_ENDPOINT, MAX_BATCH_RECORDS, ThreadedPublisher,
                               decode_batch, encode_batch, open_session)
+from qball_common.bus_schema import (  # the schemas (defined there, for every reader)
+    FLAG_ON_GROUND, FLAG_PAYLOAD_ON_GROUND, FLAG_ROPE_TAUT, GUST_COMMAND_KEYS, GUST_DEFAULTS,
+    SCHEMA_ACK, SCHEMA_CMD_GUST, SCHEMA_CMD_WIND, SCHEMA_TRUTH, SCHEMA_WIND, TRUTH_FIELDS,
+    TRUTH_SLICES, TRUTH_WIDTH, WIND_COMMAND_KEYS, decode_truth, parse_command)
 
 from . import layout as ly
+
+__all__ = ["SimBus", "SimBusSettings", "SimBusStats", "truth_records", "WIND_MAX_WALL_HZ",
+           # re-exported from qball_common.bus and qball_common.bus_schema
+           "DEFAULT_ENDPOINT", "MAX_BATCH_RECORDS", "decode_batch", "encode_batch",
+           "open_session", "FLAG_ON_GROUND", "FLAG_PAYLOAD_ON_GROUND", "FLAG_ROPE_TAUT",
+           "GUST_COMMAND_KEYS", "GUST_DEFAULTS", "SCHEMA_ACK", "SCHEMA_CMD_GUST",
+           "SCHEMA_CMD_WIND", "SCHEMA_TRUTH", "SCHEMA_WIND", "TRUTH_FIELDS", "TRUTH_SLICES",
+           "TRUTH_WIDTH", "WIND_COMMAND_KEYS", "decode_truth", "parse_command"]
 
 log = logging.getLogger(__name__)
 
 
-SCHEMA_TRUTH = "qball.truth/1"
-SCHEMA_WIND = "qball.wind/1"
-SCHEMA_CMD_WIND = "qball.cmd.wind/1"
-SCHEMA_CMD_GUST = "qball.cmd.gust/1"
-SCHEMA_ACK = "qball.ack/1"
-
-#: (name, number of float64 values) of one ``qball.truth/1`` record, in wire order.
-TRUTH_FIELDS: tuple[tuple[str, int], ...] = (
-    ("t_s", 1),                   # sim time, s
-    ("pos_enu_m", 3),             # vehicle reference point, world ENU
-    ("vel_enu_m_s", 3),
-    ("accel_enu_m_s2", 3),        # kinematic acceleration (gravity not included)
-    ("quat_wxyz", 4),             # body FLU -> world ENU, scalar first
-    ("omega_flu_rad_s", 3),       # body rates
-    ("thrust_n", 4),              # rotors 1..4 (README rotor numbering)
-    ("payload_pos_enu_m", 3),
-    ("payload_vel_enu_m_s", 3),
-    ("alpha_rad", 1),             # swing angles (README "Conventions")
-    ("beta_rad", 1),
-    ("swing_rad", 1),             # total rope angle from the vertical
-    ("rope_tension_n", 1),
-    ("wind_enu_m_s", 3),          # air velocity at the vehicle (mean + turbulence + gusts)
-    ("mean_wind_enu_m_s", 3),
-    ("flags", 1),                 # bit 0 rope taut, 1 vehicle on ground, 2 payload on ground
-)
-TRUTH_SLICES: dict[str, slice] = {}
-_o = 0
-for _name, _n in TRUTH_FIELDS:
-    TRUTH_SLICES[_name] = slice(_o, _o + _n)
-    _o += _n
-TRUTH_WIDTH = _o
-del _o, _name, _n
-FLAG_ROPE_TAUT = 1
-FLAG_ON_GROUND = 2
-FLAG_PAYLOAD_ON_GROUND = 4
-
-WIND_COMMAND_KEYS = ("mean_speed_m_s", "direction_to_deg", "turbulence_scale", "onset_s")
-GUST_COMMAND_KEYS = ("peak_m_s", "direction_to_deg", "rise_s", "hold_s", "delay_s",
-                     "flight_time_s", "start_s")
-GUST_DEFAULTS = {"rise_s": 0.5, "hold_s": 1.0}
 WIND_MAX_WALL_HZ = 20.0  # wind messages per wall second at most (faster-than-real-time runs)
 
 
 
 # --- payload encoding --------------------------------------------------------------------------
-
-def decode_truth(payload: bytes) -> list[dict]:
-    """The records of a ``qball.truth/1`` payload as dicts (arrays for the vector fields)."""
-    rec = decode_batch(payload, SCHEMA_TRUTH)
-    if rec.shape[1] < TRUTH_WIDTH:
-        raise ValueError(f"{SCHEMA_TRUTH} records need {TRUTH_WIDTH} values, got {rec.shape[1]}")
-    out = []
-    for row in rec:
-        d = {}
-        for name, n in TRUTH_FIELDS:
-            s = TRUTH_SLICES[name]
-            d[name] = float(row[s.start]) if n == 1 else row[s].copy()
-        d["flags"] = int(d["flags"])
-        out.append(d)
-    return out
-
 
 def _direct_columns() -> tuple[tuple[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]:
     """((record columns, state columns), (record columns, aux columns)) of the fields that
@@ -182,53 +137,6 @@ def truth_records(X: np.ndarray, A: np.ndarray, dt_s: float, ground: bool) -> np
     return out
 
 
-def parse_command(kind: str, payload: bytes) -> dict:
-    """Validate a command payload (``kind`` = "wind" or "gust", the last key chunk). Returns
-    ``{"kind", "id", "args"}``; ValueError names what is wrong. Ranges are checked by the
-    simulator when the command is applied."""
-    try:
-        msg = json.loads(bytes(payload).decode("utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ValueError(f"command is not JSON: {exc}") from None
-    if not isinstance(msg, dict):
-        raise ValueError("command must be a JSON object")
-    cid = msg.get("id")
-    if cid is not None and (not isinstance(cid, str) or len(cid) > 64):
-        raise ValueError("id must be a string of at most 64 characters")
-    schemas = {"wind": (SCHEMA_CMD_WIND, WIND_COMMAND_KEYS),
-               "gust": (SCHEMA_CMD_GUST, GUST_COMMAND_KEYS)}
-    if kind not in schemas:
-        raise ValueError(f"unknown command key .../cmd/{kind} (known: wind, gust)")
-    schema, keys = schemas[kind]
-    if msg.get("schema") != schema:
-        raise ValueError(f"schema must be {schema!r}, got {msg.get('schema')!r}")
-    args = {}
-    for k, v in msg.items():
-        if k in ("schema", "id"):
-            continue
-        if k not in keys:
-            raise ValueError(f"{schema}: unknown field {k!r} (known: {', '.join(keys)})")
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-            raise ValueError(f"{schema}: {k} must be a finite number, got {v!r}")
-        args[k] = float(v)
-    if kind == "wind" and not args:
-        raise ValueError(f"{schema}: give at least one of {', '.join(WIND_COMMAND_KEYS)}")
-    if kind == "gust":
-        for k in ("peak_m_s", "direction_to_deg"):
-            if k not in args:
-                raise ValueError(f"{schema}: {k} is required")
-        when = [k for k in ("delay_s", "flight_time_s", "start_s") if k in args]
-        if len(when) > 1:
-            raise ValueError(f"{schema}: give one of delay_s, flight_time_s, start_s, not "
-                             f"{' and '.join(when)}")
-        for k in ("delay_s", "flight_time_s"):
-            if args.get(k, 0.0) < 0.0:
-                raise ValueError(f"{schema}: {k} must be >= 0, got {args[k]}")
-        for k, v in GUST_DEFAULTS.items():
-            args.setdefault(k, v)
-    return {"kind": kind, "id": cid, "args": args}
-
-
 # --- the bus ------------------------------------------------------------------------------------
 
 @dataclass(frozen=True)
@@ -275,8 +183,9 @@ class SimBusStats:
     extra: dict = field(default_factory=dict)
 
 
-class SimBus:
-    """Zenoh publisher/command receiver for one simulator (see the module docstring).
+class SimBus(ThreadedPublisher):
+    """Zenoh publisher/command receiver for one simulator (see the module docstring); the
+    session thread is :class:`qball_common.bus.ThreadedPublisher`'s.
 
     >>> bus = SimBus(sysid=1)                       # returns at once, connects in the background
     >>> while flying:
@@ -284,6 +193,8 @@ class SimBus:
     ...     bus.after_step(sim)                     # = bus.publish(sim); bus.apply_pending(sim)
     >>> bus.close()
     """
+
+    unaffected = "the flight is not affected"
 
     def __init__(self, sysid: int = 1, settings: SimBusSettings | None = None, *,
                  enabled: bool = True):
@@ -316,23 +227,9 @@ class SimBus:
         self._wind_msgs: collections.deque = collections.deque(maxlen=4)
         self._commands: collections.deque = collections.deque()
         self._acks: collections.deque = collections.deque(maxlen=256)
-        self._stop = threading.Event()
-        self._connected = threading.Event()
-        self._thread = None
-        if enabled:
-            self._thread = threading.Thread(target=self._run, name=f"sim-bus-{self.sysid}",
-                                            daemon=True)
-            self._thread.start()
+        self._start(enabled, f"sim-bus-{self.sysid}")
 
     # --- owner thread (hot path) ---------------------------------------------------------------
-    @property
-    def connected(self) -> bool:
-        return self._connected.is_set()
-
-    def wait_connected(self, timeout_s: float) -> bool:
-        """Wait (wall clock, bounded) until the session is open; True when it is."""
-        return self._connected.wait(timeout_s)
-
     def publish(self, sim) -> None:
         """Take a truth sample if one is due (``truth_rate_hz`` of sim time); call it after
         every step. Cheap: a countdown of calls between samples (about 0.1 us), a copy of the
@@ -440,22 +337,6 @@ class SimBus:
         if self._commands:
             self.apply_pending(sim)
 
-    def close(self, timeout_s: float = 2.0) -> None:
-        """Flush what is queued (bounded), close the session, join the thread (bounded)."""
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout_s)
-            if self._thread.is_alive():
-                log.warning("zenoh bus thread did not stop within %.1f s (left as daemon)",
-                            timeout_s)
-            self._thread = None
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
-
     # --- helpers of the owner thread ---------------------------------------------------------
     def _attach(self, sim) -> None:
         rate = sim.cfg.sim.physics_rate_hz
@@ -498,30 +379,25 @@ class SimBus:
             return
         self._commands.append(cmd)
 
-    def _open(self):
+    def _declare(self, session):
         import zenoh
 
-        session = open_session(self.settings.mode, self.settings.connect)
-        try:
-            block = zenoh.CongestionControl.BLOCK
-            rel = zenoh.Reliability.RELIABLE
-            pubs = {
-                "truth": session.declare_publisher(
-                    f"{self.prefix}/truth", congestion_control=block, reliability=rel,
-                    encoding=zenoh.Encoding.APPLICATION_OCTET_STREAM.with_schema(SCHEMA_TRUTH)),
-                "wind": session.declare_publisher(
-                    f"{self.prefix}/wind", congestion_control=block, reliability=rel,
-                    encoding=zenoh.Encoding.APPLICATION_JSON.with_schema(SCHEMA_WIND)),
-                "ack": session.declare_publisher(
-                    f"{self.prefix}/ack", congestion_control=block, reliability=rel,
-                    encoding=zenoh.Encoding.APPLICATION_JSON.with_schema(SCHEMA_ACK)),
-            }
-            keep = [session.declare_subscriber(f"{self.prefix}/cmd/**", self._on_command),
-                    session.liveliness().declare_token(f"{self.prefix}/alive")]
-        except Exception:
-            session.close()
-            raise
-        return session, pubs, keep
+        block = zenoh.CongestionControl.BLOCK
+        rel = zenoh.Reliability.RELIABLE
+        pubs = {
+            "truth": session.declare_publisher(
+                f"{self.prefix}/truth", congestion_control=block, reliability=rel,
+                encoding=zenoh.Encoding.APPLICATION_OCTET_STREAM.with_schema(SCHEMA_TRUTH)),
+            "wind": session.declare_publisher(
+                f"{self.prefix}/wind", congestion_control=block, reliability=rel,
+                encoding=zenoh.Encoding.APPLICATION_JSON.with_schema(SCHEMA_WIND)),
+            "ack": session.declare_publisher(
+                f"{self.prefix}/ack", congestion_control=block, reliability=rel,
+                encoding=zenoh.Encoding.APPLICATION_JSON.with_schema(SCHEMA_ACK)),
+        }
+        keep = [session.declare_subscriber(f"{self.prefix}/cmd/**", self._on_command),
+                session.liveliness().declare_token(f"{self.prefix}/alive")]
+        return pubs, keep
 
     def _drain(self) -> tuple[np.ndarray, np.ndarray] | None:
         """(states, aux) of the samples written since the last drain, oldest first. No lock:
@@ -547,44 +423,6 @@ class SimBus:
         self._r = w
         return (X, A) if len(X) else None
 
-    def _run(self) -> None:
-        session = pubs = keep = None
-        next_try = 0.0
-        warned = False
-        try:
-            while True:
-                stopping = self._stop.is_set()
-                now = time.monotonic()
-                if session is None and not stopping and now >= next_try:
-                    try:
-                        session, pubs, keep = self._open()
-                        self.stats.session_opens += 1
-                        self._connected.set()
-                        log.info("zenoh bus up: %s/** via %s", self.prefix,
-                                 ", ".join(self.settings.connect))
-                    except Exception as exc:  # noqa: BLE001 - any failure: stay offline, retry
-                        next_try = now + self.settings.retry_s
-                        if not warned:
-                            log.warning("zenoh bus offline (%s); retrying every %.0f s, the "
-                                        "flight is not affected", exc, self.settings.retry_s)
-                            warned = True
-                self._flush(pubs)
-                if stopping:
-                    break
-                self._stop.wait(self.settings.flush_s)
-        finally:
-            self._connected.clear()
-            if session is not None:
-                for k in keep or ():
-                    try:
-                        k.undeclare()
-                    except Exception:  # noqa: BLE001
-                        pass
-                try:
-                    session.close()
-                except Exception:  # noqa: BLE001
-                    pass
-
     def _flush(self, pubs) -> None:
         if pubs is None or self._dt_s is None:  # offline: nothing to copy, just count
             w = self._w
@@ -609,16 +447,6 @@ class SimBus:
             ack = self._acks.popleft()
             if pubs is not None:
                 self._put(pubs["ack"], json.dumps(ack).encode())
-
-    def _put(self, pub, data: bytes) -> bool:
-        try:
-            pub.put(data)
-            return True
-        except Exception as exc:  # noqa: BLE001 - a failing put must never reach the owner
-            self.stats.publish_errors += 1
-            if self.stats.publish_errors == 1:
-                log.warning("zenoh put failed: %s", exc)
-            return False
 
 
 def _settings(sim) -> dict:

@@ -174,7 +174,7 @@ def _run(args, holder: dict) -> int:
         log.info("sim-control endpoint: MAVLink 2 signing on (key %s)", signing.fingerprint)
 
     # the simulator's kernels are compiled (or loaded from the cache) on this import
-    from . import frames
+    from qball_common.geodesy import GeoOrigin
     from .bridge import BridgeConfig, SitlBridge
     from .simulation import Simulator
 
@@ -184,7 +184,7 @@ def _run(args, holder: dict) -> int:
             lat, lon = args.origin[0], args.origin[1]
             alt = (args.origin[2] if len(args.origin) == 3
                    else cfg.environment.ground_altitude_amsl_m)
-            origin = frames.GeoOrigin(lat, lon, alt)
+            origin = GeoOrigin(lat, lon, alt)
         bcfg = BridgeConfig(instance=args.instance, bind=args.bind, hil_port=args.hil_port,
                             sim_port=args.sim_port, hil_rate_hz=args.hil_rate,
                             state_rate_hz=args.state_rate, speed=args.speed,

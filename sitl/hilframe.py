@@ -9,8 +9,8 @@ preallocated ``uint8`` buffer, and returns its length. Python then only slices t
 
 The bytes are the ones the Python encoder of the bridge (``SitlBridge._build_frame_reference``
 with its ``_Encoder``) produces, bit for bit: the same arithmetic in the same order (world ENU /
-body FLU -> NED / FRD as :mod:`sitl.frames` converts, the geodetic closed form of
-:class:`sitl.frames.LocalGeodetic` with CPython's correctly rounded ``math.hypot`` reproduced),
+body FLU -> NED / FRD as :mod:`qball_common.frames` converts, the geodetic closed form of
+:class:`qball_common.geodesy.LocalGeodetic` with CPython's correctly rounded ``math.hypot`` reproduced),
 float32 rounding of the ``float`` fields, round-half-even for the integer fields (Python's
 ``round``), the int16 saturation at +-32767 and the airspeed saturation at 65535
 (``tests/unit/test_sitl_frame_codec.py``). Where the Python encoder would fail or would pack a
@@ -32,6 +32,8 @@ import math
 
 import numpy as np
 from numba import njit
+
+from qball_common.mavwire import x25_accumulate_jit as _crc_byte  # the checksum, compiled
 
 from .layout import (
     A_ACCEL, A_WIND, S_ACC, S_BARO_ALT, S_GYRO, S_MAG, S_MOC_POS, S_MOC_QUAT, S_MOC_T, S_PAY_POS,
@@ -77,7 +79,7 @@ I_SEQ = 22  # state: sequence number of the next message
 I_COUNTDOWN = 23  # state: frames until the next HIL_STATE_QUATERNION (sent when it reaches 0)
 N_I = 24
 
-_SQRT_HALF = math.sqrt(0.5)  # sitl.frames' quaternion conversion factor
+_SQRT_HALF = math.sqrt(0.5)  # qball_common.frames' quaternion conversion factor
 _RAD2DEG = math.degrees(1.0)  # math.degrees(x) = x * (180 / pi)
 _DBL_MIN = 2.2250738585072014e-308
 _SPLIT = 134217729.0  # 2^27 + 1, Veltkamp's splitting constant
@@ -88,7 +90,7 @@ def frame_tables(*, sysid: int, compid: int, state_every: int, geo, ias_scale: f
                  msg_ids, crc_extras) -> tuple[np.ndarray, np.ndarray]:
     """The (float, integer) tables of :func:`encode_frame`, frame state reset (sequence 0, a
     HIL_STATE_QUATERNION in the first frame, no mocap sample sent). ``geo`` is the bridge's
-    :class:`sitl.frames.LocalGeodetic`; ``msg_ids`` and ``crc_extras`` in frame order
+    :class:`qball_common.geodesy.LocalGeodetic`; ``msg_ids`` and ``crc_extras`` in frame order
     (HIL_STATE_QUATERNION, ATT_POS_MOCAP, DEBUG_VECT, HIL_SENSOR)."""
     F = np.zeros(N_F)
     F[F_X0:F_X0 + 3] = (geo._x0, geo._y0, geo._z0)
@@ -189,7 +191,7 @@ def hypot(x, y):
 
 @njit(cache=True)
 def enu_to_geodetic(F, east_m, north_m, up_m):
-    """:meth:`sitl.frames.LocalGeodetic.enu_to_geodetic`, operation for operation:
+    """:meth:`qball_common.geodesy.LocalGeodetic.enu_to_geodetic`, operation for operation:
     (east, north, up) m -> (lat_deg, lon_deg, alt_m)."""
     x = F[F_X0] + F[F_R] * east_m + F[F_R + 1] * north_m + F[F_R + 2] * up_m
     y = F[F_X0 + 1] + F[F_R + 3] * east_m + F[F_R + 4] * north_m + F[F_R + 5] * up_m
@@ -219,13 +221,6 @@ def enu_to_geodetic(F, east_m, north_m, up_m):
 
 
 # --- MAVLink 2 framing --------------------------------------------------------------------------
-
-@njit(cache=True)
-def _crc_byte(crc, b):
-    tmp = (b ^ (crc & 0xFF)) & 0xFF
-    tmp = (tmp ^ (tmp << 4)) & 0xFF
-    return ((crc >> 8) ^ (tmp << 8) ^ (tmp << 3) ^ (tmp >> 4)) & 0xFFFF
-
 
 @njit(cache=True)
 def _emit(buf, o, pay, plen, seq, I, k):
@@ -343,7 +338,7 @@ def encode_frame(X, aux, s, F, I, buf):
         ay = X[X_VEL + 1] - aux[A_WIND + 1]
         az = X[X_VEL + 2] - aux[A_WIND + 2]
         tas = math.sqrt(ax * ax + ay * ay + az * az) * 100.0
-        # sitl.frames.rotate_world_to_body(q, aux[A_ACCEL:]), then FLU -> FRD
+        # qball_common.frames.rotate_world_to_body(q, aux[A_ACCEL:]), then FLU -> FRD
         w, x, y, z = qw, qx, qy, qz
         vx = aux[A_ACCEL]
         vy = aux[A_ACCEL + 1]

@@ -18,6 +18,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, get_type_hints
 
+from qball_common.wind import DIRECTION_LIMIT_DEG, GUST_PEAK_MAX_M_S, MEAN_SPEED_MAX_M_S
+
 if sys.version_info >= (3, 11):
     import tomllib
 else:  # pragma: no cover
@@ -85,7 +87,7 @@ class EnvironmentParams:
 class GustParams:
     """A discrete 1-cos gust scheduled in sim time."""
     start_s: float = _f(20.0, ge=0.0)
-    peak_m_s: float = _f(3.0, ge=0.0)
+    peak_m_s: float = _f(3.0, ge=0.0, le=GUST_PEAK_MAX_M_S)
     direction_to_deg: float = _f(90.0, ge=-360.0, le=360.0,
                                  doc="direction the gust blows toward, from +x toward +y")
     rise_s: float = _f(0.5, gt=0.0)
@@ -95,7 +97,7 @@ class GustParams:
 @dataclass(frozen=True)
 class WindParams:
     """Mean wind with slow speed/direction variation + Dryden turbulence + gusts (MODEL 2.5)."""
-    mean_speed_m_s: float = _f(0.0, ge=0.0, le=40.0)
+    mean_speed_m_s: float = _f(0.0, ge=0.0, le=MEAN_SPEED_MAX_M_S)
     direction_to_deg: float = _f(30.0, ge=-360.0, le=360.0,
                                  doc="direction the wind blows toward, from +x toward +y")
     speed_variation: float = _f(0.1, ge=0.0, le=1.0, doc="relative amplitude")
@@ -268,7 +270,7 @@ def _compass_directions(data: dict) -> dict:
     """Accept ``direction_from_deg`` (the compass direction the wind comes FROM, as MAVLink's
     SIM_WIND_DIR and ``qball-gcs wind --dir``) wherever ``direction_to_deg`` is a field: in
     ``[wind]`` and in each ``[[wind.gusts]]``."""
-    from .frames import direction_to_deg_from_compass_from
+    from qball_common.frames import direction_to_deg_from_compass_from
 
     def convert(section: dict, where: str) -> dict:
         if not isinstance(section, dict) or "direction_from_deg" not in section:
@@ -279,7 +281,7 @@ def _compass_directions(data: dict) -> dict:
             raise ConfigError(f"{where}direction_from_deg: give direction_from_deg (compass, "
                               f"where the wind comes from) or direction_to_deg, not both")
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not (
-                math.isfinite(v) and -360.0 <= v <= 360.0):
+                math.isfinite(v) and -DIRECTION_LIMIT_DEG <= v <= DIRECTION_LIMIT_DEG):
             raise ConfigError(f"{where}direction_from_deg: expected a number in [-360, 360] "
                               f"deg (compass, 0 = from north, 90 = from east), got {v!r}")
         out["direction_to_deg"] = direction_to_deg_from_compass_from(float(v))

@@ -23,6 +23,7 @@ from .dynamics import SCRATCH_ROWS, advance, advance_and_sense, rhs, rope_is_tau
 from .params import ConfigError, GustParams, SimConfig, build_section, load_config
 from .sensors import read_sensors, swing_angles, swing_rates
 from .turbulence import dryden_discrete, mil_8785c_low_altitude
+from qball_common.wind import MEAN_SPEED_MAX_M_S
 
 log = logging.getLogger(__name__)
 
@@ -410,7 +411,7 @@ class Simulator:
                  turbulence_scale: float | None = None, onset_s: float | None = None) -> None:
         """Change the mean wind / turbulence now (validated; ValueError names the argument).
         The turbulence filter keeps its state across the change."""
-        for name, v, lo, hi in (("mean_speed_m_s", mean_speed_m_s, 0.0, 40.0),
+        for name, v, lo, hi in (("mean_speed_m_s", mean_speed_m_s, 0.0, MEAN_SPEED_MAX_M_S),
                                 ("direction_to_deg", direction_to_deg, -360.0, 360.0),
                                 ("turbulence_scale", turbulence_scale, 0.0, 10.0),
                                 ("onset_s", onset_s, 0.0, 1e9)):

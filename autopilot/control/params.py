@@ -16,6 +16,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from qball_common.controllers import CONTROLLER_IDS
+
 
 @dataclass(frozen=True)
 class ParamSpec:
@@ -123,7 +125,7 @@ class Gains:
         return g
 
 
-VARIANTS = {"bks": 0, "adp": 1, "rbf": 2}
+VARIANTS = CONTROLLER_IDS  # {"bks": 0, "adp": 1, "rbf": 2}: qball_common.controllers
 
 
 def variant_gains(variant: str, **overrides: float) -> Gains:

@@ -23,7 +23,7 @@ from autopilot.commander import (RESULT_ACCEPTED, RESULT_DENIED, RESULT_UNSUPPOR
 from autopilot.control import layout as cl
 from autopilot.core import FlightCore
 from autopilot.estimator import Q_G, Q_L
-from autopilot.frames import euler_enu_flu_to_ned_frd
+from qball_common.frames import euler_enu_flu_to_ned_frd
 from autopilot.gcs_link import (CAPABILITIES, GcsLink, _quat_from_euler, decode_param_value,
                                 mode_from_do_set_mode, mode_from_set_mode)
 from autopilot.params import MAV_PARAM_TYPE_INT32, MAV_PARAM_TYPE_REAL32, ParamStore

@@ -6,12 +6,12 @@ HEARTBEAT, then answers each HIL_SENSOR with HIL_ACTUATOR_CONTROLS echoing its t
 test GCS talks to the sim-control endpoint. Every wait is bounded in count and wall time, and
 every subprocess is killed in the fixture's finalizer.
 
-The first section checks the frame conversions and the fast MAVLink framing in-process.
+The first section checks the fast MAVLink framing in-process (the frame conversions are
+``tests/unit/test_frames.py``).
 """
 from __future__ import annotations
 
 import math
-import os
 import random
 import re
 import signal
@@ -27,10 +27,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-os.environ.setdefault("MAVLINK20", "1")
-from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
-
-from sitl import frames  # noqa: E402
+from qball_common.mavwire import mavlink
 
 REPO = Path(__file__).resolve().parents[2]
 HIL_STEP_US = 4000  # 250 Hz HIL
@@ -44,102 +41,6 @@ STARTUP_S = 60.0  # the first start may compile the physics kernels
 # A signalled SITL stops within one 50 ms poll; this generous bound only tells "stopped" from
 # "hangs" (Python's exit under the load of a shared 2-core machine can take seconds).
 STOP_S = 30.0
-
-
-# ================================================================================================
-# frames: exact round trips and direction checks
-# ================================================================================================
-
-def _rng_quat(rng: np.random.Generator) -> np.ndarray:
-    q = rng.standard_normal(4)
-    return q / np.linalg.norm(q)
-
-
-def _R(q) -> np.ndarray:
-    w, x, y, z = q
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ])
-
-
-R_NED_FROM_ENU = np.array([[0.0, 1, 0], [1, 0, 0], [0, 0, -1]])
-R_FLU_FROM_FRD = np.diag([1.0, -1, -1])
-
-
-def test_vector_conversions_round_trip_exactly_and_point_the_right_way():
-    rng = np.random.default_rng(1)
-    for v in rng.standard_normal((200, 3)) * 100:
-        assert frames.ned_to_enu(frames.enu_to_ned(v)) == tuple(v)
-        assert frames.frd_to_flu(frames.flu_to_frd(v)) == tuple(v)
-        np.testing.assert_array_equal(frames.enu_to_ned(v), R_NED_FROM_ENU @ v)
-        np.testing.assert_array_equal(frames.flu_to_frd(v), R_FLU_FROM_FRD @ v)
-    # Given a velocity to the north (ENU +y), When converted, Then NED x (north) is positive
-    assert frames.enu_to_ned((0.0, 2.0, 0.0)) == (2.0, 0.0, -0.0)
-    # up in ENU is negative down in NED; a left body axis is a negative right one
-    assert frames.enu_to_ned((0.0, 0.0, 3.0))[2] == -3.0
-    assert frames.flu_to_frd((0.0, 1.0, 9.81)) == (0.0, -1.0, -9.81)
-
-
-def test_quaternion_conversion_matches_the_rotation_matrices_and_round_trips():
-    rng = np.random.default_rng(2)
-    for _ in range(500):
-        q = _rng_quat(rng)
-        q_ned = np.array(frames.quat_enu_flu_to_ned_frd(q))
-        assert abs(np.linalg.norm(q_ned) - 1.0) < 1e-15
-        # R_ned_frd = R_ned_from_enu R_enu_flu R_flu_from_frd
-        np.testing.assert_allclose(_R(q_ned), R_NED_FROM_ENU @ _R(q) @ R_FLU_FROM_FRD, atol=1e-15)
-        np.testing.assert_allclose(frames.quat_ned_frd_to_enu_flu(q_ned), q, rtol=0, atol=5e-16)
-        # a body vector rotated to the world agrees in both frame pairs
-        v_flu = rng.standard_normal(3)
-        v_enu = _R(q) @ v_flu
-        np.testing.assert_allclose(_R(q_ned) @ frames.flu_to_frd(v_flu), frames.enu_to_ned(v_enu),
-                                   atol=1e-14)
-        np.testing.assert_allclose(frames.rotate_world_to_body(q, v_enu), v_flu, atol=1e-14)
-
-
-def test_identity_attitude_faces_east_which_is_ned_yaw_90_deg():
-    q = frames.quat_enu_flu_to_ned_frd((1.0, 0.0, 0.0, 0.0))
-    yaw = math.atan2(2 * (q[0] * q[3] + q[1] * q[2]), 1 - 2 * (q[2] ** 2 + q[3] ** 2))
-    assert yaw == pytest.approx(math.pi / 2, abs=1e-15)
-    # facing north in ENU (yaw +90 deg, counter-clockwise) is NED yaw 0
-    c = math.cos(math.pi / 4)
-    q = frames.quat_enu_flu_to_ned_frd((c, 0.0, 0.0, c))
-    np.testing.assert_allclose(q, (1.0, 0.0, 0.0, 0.0), atol=1e-15)
-
-
-def test_wind_direction_conversions():
-    # Given ArduPilot's "from" compass directions, Then the direction blown toward (ENU deg)
-    cases = {0.0: -90.0, 90.0: -180.0, 180.0: 90.0, 270.0: 0.0, 225.0: 45.0}
-    for compass_from, to_enu in cases.items():
-        assert frames.direction_to_deg_from_compass_from(compass_from) == pytest.approx(to_enu)
-        back = frames.compass_from_deg_from_direction_to(to_enu)
-        assert back == pytest.approx(compass_from % 360)
-    for d in np.linspace(0.0, 359.9, 1000):
-        to_enu = frames.direction_to_deg_from_compass_from(d)
-        back = frames.compass_from_deg_from_direction_to(to_enu)
-        assert abs((back - d + 180) % 360 - 180) < 1e-12
-
-
-def test_geodetic_fast_path_matches_pymap3d_and_round_trips():
-    rng = np.random.default_rng(3)
-    for origin in (frames.DEFAULT_ORIGIN, frames.GeoOrigin(-35.363261, 149.165230, 584.0),
-                   frames.GeoOrigin(0.0, 179.9999, 0.0), frames.GeoOrigin(89.5, -10.0, 2000.0)):
-        fast = frames.LocalGeodetic(origin)
-        for p in rng.uniform([-500, -500, -20], [500, 500, 300], size=(100, 3)):
-            ref = frames.enu_to_geodetic(p, origin)
-            got = fast.enu_to_geodetic(*p)
-            assert got[0] == pytest.approx(ref[0], abs=1e-10)
-            assert abs((got[1] - ref[1] + 180) % 360 - 180) < 1e-10
-            assert got[2] == pytest.approx(ref[2], abs=1e-6)
-            np.testing.assert_allclose(frames.geodetic_to_enu(*ref, origin), p, atol=1e-6)
-    # north is a larger latitude, east a larger longitude, up a larger altitude
-    o = frames.DEFAULT_ORIGIN
-    lat, lon, alt = frames.LocalGeodetic(o).enu_to_geodetic(1.0, 2.0, 3.0)
-    assert lat > o.lat_deg and lon > o.lon_deg and alt == pytest.approx(o.alt_m + 3.0, abs=1e-5)
-    with pytest.raises(ValueError, match="lat_deg"):
-        frames.GeoOrigin(91.0, 0.0, 0.0)
 
 
 # ================================================================================================

@@ -58,15 +58,15 @@ def _wire_values(msg) -> list:
 
 def test_checksums_are_pymavlinks():
     rng = random.Random(1)
+    from qball_common.mavwire import x25crc_portable
     from sitl import bridge
     for n in [0, 1, 2, 9, 10, 63, 64, 65, 255, 300] + [rng.randrange(400) for _ in range(50)]:
         data = bytes(rng.randrange(256) for _ in range(n))
         want = mavlink.x25crc(data).crc
-        assert hil.x25crc(data) == want
-        assert hil.x25crc_portable(data) == want
-        assert hil.x25crc_portable(bytearray(data)) == want
+        assert hil.x25crc(data) == want  # both links use the one checksum of the wire helpers
         assert bridge._x25crc(data) == want
-        assert bridge._x25crc_portable(data) == want
+        assert x25crc_portable(data) == want
+        assert x25crc_portable(bytearray(data)) == want
 
 
 # --- encoding -----------------------------------------------------------------------------------

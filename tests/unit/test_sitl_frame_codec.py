@@ -1,7 +1,7 @@
 """The compiled HIL frame encoder (:mod:`sitl.hilframe`) against the bridge's Python encoder.
 
 * the kernel's ``hypot`` is CPython's ``math.hypot`` and its geodetic conversion is
-  :class:`sitl.frames.LocalGeodetic`, to the last bit;
+  :class:`qball_common.geodesy.LocalGeodetic`, to the last bit;
 * on thousands of random and edge-case states (NaN-free: trailing zero bytes and all-zero
   payloads, velocities and accelerations that saturate the int16 fields, airspeeds that
   saturate at 65535, values exactly half-way between integers, steps with and without a new
@@ -27,7 +27,8 @@ import pytest
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
-from sitl import frames, hilframe  # noqa: E402
+from qball_common import frames, geodesy  # noqa: E402
+from sitl import hilframe  # noqa: E402
 from sitl import layout as ly  # noqa: E402
 from sitl.bridge import (FIELDS_UPDATED, G0_M_S2, SIM_COMPONENT_ID, BridgeConfig,  # noqa: E402
                          SitlBridge)
@@ -35,7 +36,7 @@ from sitl.params import SimConfig  # noqa: E402
 from sitl.simulation import Simulator  # noqa: E402
 
 NOISELESS = SimConfig().replace(sensors={"mocap_pos_noise_m": 0.0, "mocap_att_noise_rad": 0.0})
-ZERO_ORIGIN = frames.GeoOrigin(0.0, 0.0, 0.0)
+ZERO_ORIGIN = geodesy.GeoOrigin(0.0, 0.0, 0.0)
 
 
 @pytest.fixture
@@ -84,7 +85,7 @@ def test_hypot_is_cpythons_to_the_bit():
                                     (89.99, -10.0, 2000.0), (90.0, 0.0, 0.0),
                                     (-90.0, 45.0, 100.0)])
 def test_geodetic_is_local_geodetic_to_the_bit(origin):
-    geo = frames.LocalGeodetic(frames.GeoOrigin(*origin))
+    geo = geodesy.LocalGeodetic(geodesy.GeoOrigin(*origin))
     F, _ = hilframe.frame_tables(sysid=1, compid=25, state_every=1, geo=geo, ias_scale=1.0,
                                  mg_per_m_s2=1.0, mocap_cov=[0.0] * 21, fields_updated=0,
                                  debug_name=b"", msg_ids=[0] * 4, crc_extras=[0] * 4)
