@@ -27,8 +27,10 @@ import time
 for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
+from qball_common.controllers import DEFAULT_CONTROLLER  # noqa: E402
+
 CONTROL_HZ = 250.0
-CONTROLLER = "rbf"
+CONTROLLER = DEFAULT_CONTROLLER
 WIND = "strong"
 
 

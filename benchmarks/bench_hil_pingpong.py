@@ -17,15 +17,13 @@ from __future__ import annotations
 
 import argparse
 import multiprocessing as mp
-import os
 import socket
 import statistics
 import subprocess
 import sys
 import time
 
-os.environ.setdefault("MAVLINK20", "1")
-from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
+from qball_common.mavwire import mavlink  # the MAVLink 2 dialect, set up once
 
 HIL_SENSOR_ID = mavlink.MAVLINK_MSG_ID_HIL_SENSOR
 ARMED = mavlink.MAV_MODE_FLAG_SAFETY_ARMED

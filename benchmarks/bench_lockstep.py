@@ -50,8 +50,7 @@ import tempfile
 import time
 from pathlib import Path
 
-os.environ.setdefault("MAVLINK20", "1")
-from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
+from qball_common.mavwire import mavlink  # noqa: E402 (the MAVLink 2 dialect, set up once)
 
 REPO = Path(__file__).resolve().parents[1]
 HIL_HZ = 250.0

@@ -46,8 +46,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-os.environ.setdefault("MAVLINK20", "1")
-from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
+from qball_common.mavwire import mavlink  # noqa: E402 (the MAVLink 2 dialect, set up once)
 
 from gcs_tools import mavclient as mc  # noqa: E402
 from gcs_tools.netem import Impairment, UdpProxy  # noqa: E402

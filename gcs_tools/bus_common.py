@@ -1,8 +1,9 @@
 """Ground-side zenoh helpers: sessions, decoding, commands and the fleet monitor.
 
-The payload schemas are defined where they are produced (:mod:`sitl.bus` for truth, wind,
-commands and acks; :mod:`autopilot.bus` for the controller internals); this module only reads
-them, so there is one definition of each. Keys, schemas and settings: ``docs/ZENOH.md``.
+The payload schemas are defined once, in :mod:`qball_common.bus_schema` (truth, wind, commands
+and acks of the simulator; the controller internals of the autopilot), which the producers use
+too; this module only reads them and imports neither the simulator nor the autopilot. Keys,
+schemas and settings: ``docs/ZENOH.md``.
 
 * :func:`open_session`: explicit endpoints, multicast scouting off, any mode (router too);
   endpoints are validated first (:func:`parse_endpoint`).
@@ -14,8 +15,16 @@ them, so there is one definition of each. Keys, schemas and settings: ``docs/ZEN
 Command line (also what ``qball-gcs monitor`` runs)::
 
     python -m gcs_tools.bus_common monitor [--connect tcp/127.0.0.1:7447] [--duration S] [--once]
-    python -m gcs_tools.bus_common wind --sysid 1 --speed 6.7 --direction-to 30
-    python -m gcs_tools.bus_common gust --sysid 1 --peak 3 --direction-to 90 [--rise 0.5] [--hold 1]
+    python -m gcs_tools.bus_common wind --sysid 1 --speed 6.7 --dir 240
+    python -m gcs_tools.bus_common gust --sysid 1 --peak 3 --dir 180 [--rise 0.5] [--hold 1]
+
+Directions on the command line are those of ``qball-gcs wind`` and the TOML configs
+(:mod:`qball_common.wind`): ``--dir`` is the compass direction the wind comes FROM (0 = from
+north, 90 = from east; the TOML's ``direction_from_deg``); ``--direction-to`` (the TOML's
+``direction_to_deg``) is the direction the air moves TOWARD, deg from +x (east) toward +y. The
+command's payload carries ``direction_to_deg`` (:mod:`qball_common.bus_schema`), converted by
+:mod:`qball_common.frames`; :meth:`BusClient.wind` and :meth:`BusClient.gust` take either
+``direction_from_deg`` or ``direction_to_deg`` the same way.
 """
 from __future__ import annotations
 
@@ -30,10 +39,12 @@ import time
 import uuid
 from dataclasses import dataclass, field
 
-from autopilot.bus import SCHEMA_STATUS, decode_ctrl
 from qball_common.bus import DEFAULT_ENDPOINT
 from qball_common.bus import open_session as _open_session
-from sitl.bus import SCHEMA_ACK, SCHEMA_CMD_GUST, SCHEMA_CMD_WIND, SCHEMA_WIND, decode_truth
+from qball_common.bus_schema import (SCHEMA_ACK, SCHEMA_CMD_GUST, SCHEMA_CMD_WIND, SCHEMA_STATUS,
+                                     SCHEMA_WIND, decode_ctrl, decode_truth)
+from qball_common.frames import direction_to_deg_from_compass_from
+from qball_common.wind import DIRECTION_FROM_HELP, DIRECTION_TO_HELP
 
 log = logging.getLogger(__name__)
 
@@ -168,12 +179,28 @@ class BusClient:
             return self._acks.pop(cid)
 
     def wind(self, sysid: int, *, timeout_s: float = 5.0, **args) -> dict | None:
-        """``mean_speed_m_s``, ``direction_to_deg``, ``turbulence_scale``, ``onset_s``."""
-        return self.send(sysid, "wind", args, timeout_s=timeout_s)
+        """``mean_speed_m_s``, ``direction_from_deg`` (compass, FROM) or ``direction_to_deg``
+        (ENU, TOWARD), ``turbulence_scale``, ``onset_s``."""
+        return self.send(sysid, "wind", _direction_to(args), timeout_s=timeout_s)
 
     def gust(self, sysid: int, *, timeout_s: float = 5.0, **args) -> dict | None:
-        """``peak_m_s``, ``direction_to_deg``, ``rise_s``, ``hold_s``, ``delay_s``/``start_s``."""
-        return self.send(sysid, "gust", args, timeout_s=timeout_s)
+        """``peak_m_s``, ``direction_from_deg`` or ``direction_to_deg``, ``rise_s``,
+        ``hold_s``, ``delay_s``/``start_s``."""
+        return self.send(sysid, "gust", _direction_to(args), timeout_s=timeout_s)
+
+
+def _direction_to(args: dict) -> dict:
+    """``args`` with a compass ``direction_from_deg`` given as the payload's
+    ``direction_to_deg`` (ValueError when both are given)."""
+    if "direction_from_deg" not in args:
+        return args
+    out = dict(args)
+    v = out.pop("direction_from_deg")
+    if "direction_to_deg" in out:
+        raise ValueError("give direction_from_deg (compass, where the wind comes from) or "
+                         "direction_to_deg, not both")
+    out["direction_to_deg"] = direction_to_deg_from_compass_from(float(v))
+    return out
 
 
 # --- monitor ----------------------------------------------------------------------------------
@@ -397,8 +424,11 @@ def _build_parser() -> argparse.ArgumentParser:
         q.add_argument("--sysid", type=int, default=1, help="vehicle system id 1+i (default 1)")
         q.add_argument("--timeout", type=float, default=5.0, metavar="S",
                        help="wait this long for the simulator's ack (default 5)")
-        q.add_argument("--direction-to", type=float, default=None, metavar="DEG",
-                       help="direction the air moves TOWARD, deg from +x (east) toward +y")
+        d = q.add_mutually_exclusive_group()
+        d.add_argument("--dir", type=float, default=None, metavar="DEG",
+                       help=DIRECTION_FROM_HELP + " (as qball-gcs wind)")
+        d.add_argument("--direction-to", type=float, default=None, metavar="DEG",
+                       help=DIRECTION_TO_HELP)
         if name == "wind":
             q.add_argument("--speed", type=float, default=None, metavar="M_S")
             q.add_argument("--turbulence", type=float, default=None, metavar="SCALE")
@@ -424,14 +454,16 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     if args.command == "monitor":
         return run_monitor(args)
+    direction_to = (args.direction_to if args.dir is None
+                    else direction_to_deg_from_compass_from(args.dir))
     if args.command == "wind":
-        cmd = {"mean_speed_m_s": args.speed, "direction_to_deg": args.direction_to,
+        cmd = {"mean_speed_m_s": args.speed, "direction_to_deg": direction_to,
                "turbulence_scale": args.turbulence, "onset_s": args.onset}
     else:
-        if args.direction_to is None:
-            print("gust: --direction-to is required", file=sys.stderr)
+        if direction_to is None:
+            print("gust: --dir (or --direction-to) is required", file=sys.stderr)
             return 2
-        cmd = {"peak_m_s": args.peak, "direction_to_deg": args.direction_to,
+        cmd = {"peak_m_s": args.peak, "direction_to_deg": direction_to,
                "rise_s": args.rise, "hold_s": args.hold, "delay_s": args.delay}
     cmd = {k: v for k, v in cmd.items() if v is not None}
     if not cmd:

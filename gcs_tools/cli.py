@@ -26,13 +26,16 @@ from pathlib import Path
 
 from qball_common import cliargs as ca
 from qball_common import mission_limits
+from qball_common import ports as P
+from qball_common.controllers import CONTROLLERS, DEFAULT_CONTROLLER
 
 PROG = "qball-gcs"
 
 _EPILOG_LINK = ("Connection: --connect udpin:HOST:PORT listens where the autopilot sends "
-                "(default udpin:127.0.0.1:14550+I); --connect udpout:127.0.0.1:18570+I talks "
+                f"(default udpin:{P.LOOPBACK}:{P.GCS_OUT_BASE_PORT}+I); --connect "
+                f"udpout:{P.LOOPBACK}:{P.GCS_LINK_BASE_PORT}+I talks "
                 "to the autopilot's own GCS port instead (e.g. while another ground station "
-                "holds 14550).")
+                f"holds {P.GCS_OUT_BASE_PORT}).")
 
 
 _Parser = ca.OneLineParser  # one-line errors (exit code 2) naming the command
@@ -158,7 +161,8 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--instance", type=ca.instance, default=0, metavar="I",
                    help="vehicle instance: default ports offset by I (default 0)")
     g.add_argument("--connect", type=_endpoint, default=None, metavar="ENDPOINT",
-                   help="udpin:HOST:PORT or udpout:HOST:PORT (default udpin:127.0.0.1:14550+I)")
+                   help="udpin:HOST:PORT or udpout:HOST:PORT (default "
+                        f"udpin:{P.LOOPBACK}:{P.GCS_OUT_BASE_PORT}+I)")
     g.add_argument("--sysid", type=ca.int_in(1, 255), default=None, metavar="N",
                    help="only talk to this system id (default: the first vehicle heard)")
     g.add_argument("--timeout", type=_positive, default=5.0, metavar="S",
@@ -170,9 +174,9 @@ def build_parser() -> argparse.ArgumentParser:
     simlink = _Parser(add_help=False)
     g = simlink.add_argument_group("simulator link")
     g.add_argument("--instance", type=ca.instance, default=0, metavar="I",
-                   help="simulator instance: sim-control port 14560+I (default 0)")
+                   help=f"simulator instance: sim-control port {P.SIM_BASE_PORT}+I (default 0)")
     g.add_argument("--sim", type=_endpoint, default=None, metavar="ENDPOINT",
-                   help="the sim-control endpoint (default udpout:127.0.0.1:14560+I)")
+                   help=f"the sim-control endpoint (default udpout:{P.LOOPBACK}:{P.SIM_BASE_PORT}+I)")
     g.add_argument("--sim-timeout", type=_positive, default=3.0, metavar="S",
                    help="wall seconds to wait for its HEARTBEAT (default 3)")
     g.add_argument("--signing-key", default=None, metavar="FILE",
@@ -371,7 +375,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=_positive, default=None, metavar="S",
                    help="stop after S wall seconds")
     p.add_argument("--sim", type=_endpoint, default=None, metavar="ENDPOINT",
-                   help="sim-control endpoint for the wind (default udpout:127.0.0.1:14560+I)")
+                   help="sim-control endpoint for the wind (default "
+                        f"udpout:{P.LOOPBACK}:{P.SIM_BASE_PORT}+I)")
     p.add_argument("--no-sim", action="store_true", help="do not ask the simulator")
     p.add_argument("--bus", nargs="?", const="tcp/127.0.0.1:7447", default=None,
                    metavar="ZENOH_ENDPOINT",
@@ -396,7 +401,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, default=None, metavar="DIR",
                    help="write table.md, table.json and the figures here (default: print "
                         "the table only)")
-    p.add_argument("--controller", choices=("bks", "adp", "rbf"), default=None,
+    p.add_argument("--controller", choices=CONTROLLERS, default=None,
                    help="label: compare with the paper's values for this controller")
     p.add_argument("--wind", choices=("weak", "strong"), default=None,
                    help="label: the paper's wind level of the flight")
@@ -427,7 +432,7 @@ def build_parser() -> argparse.ArgumentParser:
                                    "(the paper's clock).")
     p.add_argument("--out", type=Path, default=Path("results") / "sitl", metavar="DIR",
                    help="results directory (default results/sitl)")
-    p.add_argument("--controller", choices=("bks", "adp", "rbf"), default="rbf",
+    p.add_argument("--controller", choices=CONTROLLERS, default=DEFAULT_CONTROLLER,
                    help="flight controller (default rbf: RBF-IBKS)")
     p.add_argument("--wind", choices=("none", "weak", "strong"), default="strong",
                    help="the paper's wind level (default strong: 6.7 m/s + turbulence)")
@@ -641,7 +646,7 @@ def cmd_mission(args) -> int:
             finally:
                 bar.close()
             home = _vehicle_home(conn)
-        from gcs_tools.geo import DEFAULT_ORIGIN
+        from qball_common.geodesy import DEFAULT_ORIGIN
         from gcs_tools.missionfile import Mission, save_mission
         mission = Mission(items=items, home=home or DEFAULT_ORIGIN)
         if args.output is not None:
@@ -678,7 +683,7 @@ def _vehicle_home(conn):
     """The vehicle's home from HOME_POSITION (REQUEST_MESSAGE 242), or None."""
     from pymavlink.dialects.v20 import common as mavlink
 
-    from gcs_tools.geo import Origin
+    from qball_common.geodesy import GeoOrigin
     from gcs_tools.mavclient import GcsError, command_long
     try:
         if command_long(conn, mavlink.MAV_CMD_REQUEST_MESSAGE,
@@ -692,13 +697,13 @@ def _vehicle_home(conn):
     if m is None:
         return None
     try:
-        return Origin(m.latitude / 1e7, m.longitude / 1e7, m.altitude / 1000.0)
+        return GeoOrigin(m.latitude / 1e7, m.longitude / 1e7, m.altitude / 1000.0)
     except ValueError:
         return None
 
 
 def _mission_spiral(args) -> int:
-    from gcs_tools.geo import DEFAULT_ORIGIN, Origin
+    from qball_common.geodesy import DEFAULT_ORIGIN, GeoOrigin
     from gcs_tools.mavclient import InputError
     from gcs_tools.missionfile import MissionFileError, save_mission, validate_mission
     from gcs_tools.spiral import spiral_mission
@@ -707,7 +712,7 @@ def _mission_spiral(args) -> int:
     if args.origin is not None:
         alt = args.origin[2] if len(args.origin) == 3 else DEFAULT_ORIGIN.alt_m
         try:
-            origin = Origin(args.origin[0], args.origin[1], alt)
+            origin = GeoOrigin(args.origin[0], args.origin[1], alt)
         except ValueError as exc:
             raise InputError(f"--origin: {exc}") from None
     try:

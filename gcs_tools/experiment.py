@@ -44,10 +44,10 @@ from typing import Iterable, Sequence
 import numpy as np
 
 from autopilot.control import layout as cl
-from autopilot.control.params import VARIANTS
 from gcs_tools.inprocess import PAPER_DURATION_S, WIND_LEVELS_M_S, WIND_ONSET_S, fly_paper
 from gcs_tools.verdict import FlightLimits, flight_verdict, rope_loaded
 from qball_common import cliargs as ca
+from qball_common.controllers import CONTROLLER_LABELS, CONTROLLERS  # noqa: F401 (re-exported)
 
 log = logging.getLogger(__name__)
 
@@ -68,9 +68,8 @@ __all__ = [
     "write_figures",
 ]
 
-#: Controller variants, in the paper's table order.
-CONTROLLERS: tuple[str, ...] = tuple(VARIANTS)  # ("bks", "adp", "rbf")
-CONTROLLER_LABELS = {"bks": "Bks", "adp": "Adp", "rbf": "Rbf"}
+#: Controller variants, in the paper's table order (CONTROLLERS, CONTROLLER_LABELS):
+#: qball_common.controllers.
 #: Wind levels the in-process scenario knows ("none" has no paper numbers).
 WIND_NAMES: tuple[str, ...] = tuple(WIND_LEVELS_M_S)
 AXES = ("x", "y", "z")

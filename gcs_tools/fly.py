@@ -27,7 +27,7 @@ from typing import Callable, Sequence
 
 from pymavlink.dialects.v20 import common as mavlink
 
-from gcs_tools.geo import Origin
+from qball_common.geodesy import GeoOrigin
 from gcs_tools.mavclient import (MISSION_PATIENCE_S, CommandRejected, Connection, GcsError,
                                  LinkTimeout, command_long, download_mission, result_name,
                                  upload_mission)
@@ -368,8 +368,8 @@ def fly(conn: Connection, mission: Mission | None, opts: FlyOptions, console: Co
         items = download_mission(conn, patience_s=MISSION_PATIENCE_S)
         console.line(f"flying the vehicle's mission of {len(items)} items")
         first = _first_positional(items)  # stands in for home in the duration estimate
-        mission = Mission(items=items, home=Origin(first.lat_deg, first.lon_deg, 0.0)
-                          if first is not None else Origin(0.0, 0.0, 0.0))
+        mission = Mission(items=items, home=GeoOrigin(first.lat_deg, first.lon_deg, 0.0)
+                          if first is not None else GeoOrigin(0.0, 0.0, 0.0))
     if not items:
         raise GcsError("the mission is empty: nothing to fly")
     result = FlightResult(n_items=len(items))

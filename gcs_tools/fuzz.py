@@ -67,7 +67,6 @@ Command line (one endpoint, e.g. a running autopilot's GCS link)::
 from __future__ import annotations
 
 import argparse
-import binascii
 import math
 import os
 import random
@@ -81,9 +80,10 @@ from typing import Callable, Iterable, Sequence
 
 import numpy as np
 
-os.environ.setdefault("MAVLINK20", "1")
-from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
-from qball_common.net import free_udp_ports  # noqa: E402
+from qball_common.controllers import DEFAULT_CONTROLLER
+from qball_common.mavwire import mavlink
+from qball_common.mavwire import x25crc as _x25crc
+from qball_common.net import free_udp_ports
 
 __all__ = ["KINDS", "DEFAULT_WEIGHTS", "ENDPOINTS", "STREAMS", "EndpointProfile", "FuzzSet",
            "Blaster", "HilTap", "CampaignOptions", "CampaignResult", "endpoint_profile",
@@ -105,22 +105,8 @@ _SIGNED = 0x01
 
 # --- checksum ------------------------------------------------------------------------------------
 
-try:  # the C implementation pymavlink uses when it is installed
-    from fastcrc.crc16 import mcrf4xx as _mcrf4xx
-except ImportError:  # pragma: no cover - depends on the environment
-    _mcrf4xx = None
-_BITREV = bytes(int(f"{i:08b}"[::-1], 2) for i in range(256))
-
-
-def _x25crc_portable(data: bytes) -> int:
-    # CRC-16/MCRF4XX is reflected: the plain CRC (binascii.crc_hqx, same polynomial) of the
-    # bit-reversed bytes, bit-reversed
-    c = binascii.crc_hqx(bytes(data).translate(_BITREV), 0xFFFF)
-    return (_BITREV[c & 0xFF] << 8) | _BITREV[c >> 8]
-
-
-#: ``x25crc(data) -> int``: MAVLink's checksum (CRC-16/MCRF4XX)
-x25crc: Callable[[bytes], int] = _mcrf4xx if _mcrf4xx is not None else _x25crc_portable
+#: ``x25crc(data) -> int``: MAVLink's checksum (CRC-16/MCRF4XX), qball_common.mavwire's
+x25crc: Callable[[bytes], int] = _x25crc
 
 
 # --- message layouts -----------------------------------------------------------------------------
@@ -1232,7 +1218,7 @@ class CampaignOptions:
     flight_seed: int = 0
     speed: float = 1.0
     signed: bool = False  # MAVLink 2 signing on the GCS link and the sim-control endpoint
-    controller: str = "rbf"
+    controller: str = DEFAULT_CONTROLLER
     stop_at_s: float = 35.0
     fuzz_from_s: float = 0.5
     fuzz_until_s: float = 30.0

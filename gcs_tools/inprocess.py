@@ -29,6 +29,7 @@ from gcs_tools.verdict import (DEFAULT_WINDOWS_S, FlightLimits, Verdict,  # noqa
 from sitl import layout as sl
 from sitl.params import SimConfig
 from sitl.runner import run_closed_loop
+from qball_common.controllers import DEFAULT_CONTROLLER
 from qball_common.flightlog import FlightLog
 from sitl.dynamics import advance_and_sense
 from sitl.sensors import read_sensors, swing_angles, swing_rates
@@ -123,7 +124,7 @@ def paper_config(wind: str = "strong", seed: int = 0, /, **sections) -> SimConfi
     return SimConfig().replace(**base)
 
 
-def fly_paper(controller: str = "rbf", wind: str = "strong", seed: int = 0, *,
+def fly_paper(controller: str = DEFAULT_CONTROLLER, wind: str = "strong", seed: int = 0, *,
               onset_s: float = 0.0, swing_control: bool = True, estimator: str = "observer",
               control_rate_hz: float = 250.0, duration_s: float = PAPER_DURATION_S,
               sim_overrides: dict | None = None, gain_overrides: dict | None = None,

@@ -23,7 +23,6 @@ lost or doubled step).
 from __future__ import annotations
 
 import math
-import struct
 from dataclasses import dataclass
 
 import numpy as np
@@ -41,15 +40,13 @@ from sitl import layout as sl
 from sitl.bridge import GUST_FLIGHT_TIME, SimControl
 from sitl.params import SimConfig
 from qball_common.flightlog import FlightLog
+from qball_common.geodesy import DEFAULT_ORIGIN
+from qball_common.mavwire import f32 as _f32
 from sitl.simulation import Simulator
 
 __all__ = ["MissionFlight", "fly_mission_inprocess", "stored_items"]
 
-ORIGIN = (47.397742, 8.545594, 488.0)  # qball-autopilot's default origin (lat, lon, alt AMSL)
-
-
-def _f32(v: float) -> float:
-    return struct.unpack("<f", struct.pack("<f", float(v)))[0]
+ORIGIN = DEFAULT_ORIGIN.as_tuple()  # qball-autopilot's default origin (lat, lon, alt AMSL)
 
 
 @dataclass

@@ -64,6 +64,7 @@ from typing import Callable, Iterator, Sequence
 from pymavlink.dialects.v20 import common as mavlink
 
 from gcs_tools.missionfile import MissionItem
+from qball_common.ports import GCS_LINK_BASE_PORT, GCS_OUT_BASE_PORT, SIM_BASE_PORT
 from qball_common.signing import SigningConfig, enable_signing
 
 __all__ = [
@@ -79,9 +80,8 @@ __all__ = [
 
 GCS_SYSID = 255
 GCS_COMPID = mavlink.MAV_COMP_ID_MISSIONPLANNER  # 190
-VEHICLE_OUT_BASE_PORT = 14550  # qball-autopilot sends telemetry here (+ instance)
-VEHICLE_LINK_BASE_PORT = 18570  # qball-autopilot's own GCS-link port (+ instance)
-SIM_BASE_PORT = 14560  # qball-sitl's sim-control endpoint (+ instance)
+VEHICLE_OUT_BASE_PORT = GCS_OUT_BASE_PORT  # qball-autopilot sends telemetry here (+ instance)
+VEHICLE_LINK_BASE_PORT = GCS_LINK_BASE_PORT  # qball-autopilot's own GCS-link port (+ instance)
 
 #: Mission protocol timeouts and retries (QGC / MAVSDK values).
 MISSION_COUNT_TIMEOUT_S = 1.5

@@ -38,7 +38,7 @@ from typing import Any, Union
 
 from pymavlink.dialects.v20 import common as mavlink
 
-from gcs_tools.geo import Origin, enu_to_geodetic, geodetic_to_enu
+from qball_common.geodesy import GeoOrigin, enu_to_geodetic, geodetic_to_enu
 from qball_common import mission_limits as limits
 
 __all__ = [
@@ -196,7 +196,7 @@ class Mission:
     """Mission items (home excluded) and the home position (AMSL)."""
 
     items: list[MissionItem]
-    home: Origin
+    home: GeoOrigin
 
 
 def command_name(command: int) -> str:
@@ -219,7 +219,7 @@ def _frame_name(frame: int) -> str:
 def item_at_enu_m(
     command: int,
     pos_enu_m: tuple[float, float, float],
-    home: Origin,
+    home: GeoOrigin,
     *,
     frame: int = mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
     param1: float = 0.0,
@@ -242,7 +242,7 @@ def item_at_enu_m(
 
 
 def item_position_enu_m(
-    item: MissionItem, home: Origin, origin: Origin | None = None
+    item: MissionItem, home: GeoOrigin, origin: GeoOrigin | None = None
 ) -> tuple[float, float, float]:
     """World-frame position (ENU m about ``origin``, default ``home``) of a positional item."""
     if item.frame in RELATIVE_ALT_FRAMES:
@@ -316,7 +316,7 @@ def read_waypoints(path: PathLike) -> Mission:
         raise MissionFileError(f"{name}:1: header {header[:40]!r} is not {WPL_HEADER!r}",
                                path=name, line=1, field="header")
 
-    home: Origin | None = None
+    home: GeoOrigin | None = None
     items: list[MissionItem] = []
     for line_no, raw in enumerate(lines[1:], start=2):
         stripped = raw.strip()
@@ -350,7 +350,7 @@ def read_waypoints(path: PathLike) -> Mission:
 
         if home is None:
             try:
-                home = Origin(values[4], values[5], values[6])
+                home = GeoOrigin(values[4], values[5], values[6])
             except ValueError as exc:
                 raise MissionFileError(f"{where}: home row: {exc}", path=name,
                                        line=line_no, field="home") from None
@@ -472,7 +472,7 @@ def read_plan(path: PathLike) -> Mission:
         raise _plan_error(name, "mission.plannedHomePosition",
                           f"expected [lat, lon, alt], got {home_json!r}"[:120])
     try:
-        home = Origin(float(home_json[0]), float(home_json[1]), float(home_json[2]))
+        home = GeoOrigin(float(home_json[0]), float(home_json[1]), float(home_json[2]))
     except ValueError as exc:
         raise _plan_error(name, "mission.plannedHomePosition", str(exc)) from None
     items_json = _require(mission, "items", (list,), name, "mission")

@@ -31,7 +31,6 @@ from __future__ import annotations
 
 import json
 import signal
-import subprocess
 import sys
 import time
 from dataclasses import dataclass, field
@@ -39,7 +38,10 @@ from pathlib import Path
 
 from pymavlink.dialects.v20 import common as mavlink
 
+from qball_common.controllers import DEFAULT_CONTROLLER
 from qball_common.net import free_udp_ports
+from qball_common.ports import ports_for_instance
+from qball_common.proctree import ChildProcess as Child
 
 from gcs_tools.fly import Console, FlyOptions, fly
 from gcs_tools.mavclient import (Connection, Endpoint, GcsError, InputError, LinkTimeout,
@@ -70,7 +72,7 @@ _NOT_DECODED = frozenset({mavlink.MAVLINK_MSG_ID_NAMED_VALUE_FLOAT,
 @dataclass
 class PaperFlightOptions:
     out_dir: Path = Path("results") / "sitl"
-    controller: str = "rbf"
+    controller: str = DEFAULT_CONTROLLER
     wind: str = "strong"
     wind_onset_s: float = 15.0  # flight time
     gust_at_s: float | None = 20.0  # flight time; None: no gust
@@ -88,48 +90,6 @@ class PaperFlightOptions:
     startup_timeout_s: float = 120.0  # wall: the first start compiles the numba kernels
     plots: bool = True
     quiet: bool = False
-
-
-class Child:
-    """A child process whose output goes to a log file."""
-
-    def __init__(self, name: str, argv: list[str], log_path: Path):
-        self.name = name
-        self.argv = argv
-        self.log_path = log_path
-        self.proc: subprocess.Popen | None = None
-        self._log = None
-
-    def start(self) -> None:
-        self._log = open(self.log_path, "w", encoding="utf-8")
-        self.proc = subprocess.Popen(self.argv, stdin=subprocess.DEVNULL, stdout=self._log,
-                                     stderr=subprocess.STDOUT, start_new_session=True)
-
-    def alive(self) -> bool:
-        return self.proc is not None and self.proc.poll() is None
-
-    def stop(self, timeout_s: float = 5.0) -> int | None:
-        """SIGTERM (the processes close their logs and exit 0), SIGKILL after ``timeout_s``."""
-        if self.proc is None:
-            return None
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(timeout_s)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(5.0)
-        if self._log is not None:
-            self._log.close()
-            self._log = None
-        return self.proc.returncode
-
-    def tail(self, n: int = 5) -> str:
-        try:
-            lines = self.log_path.read_text(encoding="utf-8", errors="replace").splitlines()
-        except OSError:
-            return ""
-        return " | ".join(line.strip() for line in lines[-n:])
 
 
 def _default_mission(path: Path | None):
@@ -229,10 +189,11 @@ def run_paper_flight(opts: PaperFlightOptions, out=None, err=None) -> int:
         vehicle.endpoint = Endpoint("udpin", "127.0.0.1", gcs_port)
         hil_port, sim_port, link_port = free_udp_ports(3)
     else:
-        gcs_port = 14550 + i
+        ports = ports_for_instance(i)
+        gcs_port = ports.gcs_out
         vehicle = Connection(Endpoint("udpin", "127.0.0.1", gcs_port), want_sysid=1 + i,
                              ignore_ids=_NOT_DECODED, name="autopilot (qball-autopilot)")
-        hil_port, sim_port, link_port = 4560 + i, 14560 + i, 18570 + i
+        hil_port, sim_port, link_port = ports.hil, ports.sim, ports.gcs_link
     # our autopilot's GCS link only: another vehicle sending to the same port is ignored
     vehicle.expect_from = ("127.0.0.1", link_port)
     sitl_argv = [py, "-m", "sitl.cli", "--instance", str(i), "--speed", opts.speed,

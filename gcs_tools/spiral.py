@@ -26,7 +26,7 @@ from pathlib import Path
 
 from pymavlink.dialects.v20 import common as mavlink
 
-from gcs_tools.geo import DEFAULT_ORIGIN, Origin
+from qball_common.geodesy import DEFAULT_ORIGIN, GeoOrigin
 from qball_common import mission_limits as limits
 from gcs_tools.missionfile import (
     Mission,
@@ -71,7 +71,7 @@ _ALT_DECIMALS = 9
 _Frame = int
 
 
-def _at_enu_m(command: int, pos_enu_m: tuple[float, float, float], origin: Origin,
+def _at_enu_m(command: int, pos_enu_m: tuple[float, float, float], origin: GeoOrigin,
               frame: _Frame, **params: float) -> MissionItem:
     item = item_at_enu_m(command, pos_enu_m, origin, frame=frame, **params)
     return MissionItem(item.command, item.frame, item.param1, item.param2, item.param3,
@@ -146,19 +146,19 @@ def spiral_points(
     return points
 
 
-def _takeoff(pos_enu_m: tuple[float, float, float], origin: Origin, frame: _Frame) -> MissionItem:
+def _takeoff(pos_enu_m: tuple[float, float, float], origin: GeoOrigin, frame: _Frame) -> MissionItem:
     # param1 pitch 0, param4 yaw NaN = keep the current heading
     return _at_enu_m(mavlink.MAV_CMD_NAV_TAKEOFF, pos_enu_m, origin, frame,
                      param4=math.nan)
 
 
-def _land(pos_enu_m: tuple[float, float, float], origin: Origin, frame: _Frame) -> MissionItem:
+def _land(pos_enu_m: tuple[float, float, float], origin: GeoOrigin, frame: _Frame) -> MissionItem:
     # param1 abort altitude 0 (default), param2 precision landing off, param4 yaw NaN
     return _at_enu_m(mavlink.MAV_CMD_NAV_LAND, pos_enu_m, origin, frame,
                      param4=math.nan)
 
 
-def _waypoint(pos_enu_m: tuple[float, float, float], origin: Origin, frame: _Frame,
+def _waypoint(pos_enu_m: tuple[float, float, float], origin: GeoOrigin, frame: _Frame,
               spline: bool = False) -> MissionItem:
     if spline:  # param1 hold 0 s, params 2-4 unused
         return _at_enu_m(mavlink.MAV_CMD_NAV_SPLINE_WAYPOINT, pos_enu_m, origin, frame)
@@ -184,7 +184,7 @@ def spiral_mission(
     speed_m_s: float = PAPER_SPEED_M_S,
     start_angle_rad: float = -math.pi / 2.0,
     clockwise: bool = True,
-    origin: Origin = DEFAULT_ORIGIN,
+    origin: GeoOrigin = DEFAULT_ORIGIN,
     takeoff: bool = True,
     land: bool = True,
     spline: bool = False,
@@ -216,7 +216,7 @@ def square_mission(
     corner_enu_m: tuple[float, float] = (0.0, 0.0),
     speed_m_s: float = 0.5,
     clockwise: bool = False,
-    origin: Origin = DEFAULT_ORIGIN,
+    origin: GeoOrigin = DEFAULT_ORIGIN,
     frame: _Frame = mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
 ) -> Mission:
     """Take off at a corner, fly a square (east first, counter-clockwise by default), land.
@@ -241,7 +241,7 @@ def hover_mission(
     position_enu_m: tuple[float, float] = (0.0, 0.0),
     alt_m: float = 1.0,
     hold_s: float = 10.0,
-    origin: Origin = DEFAULT_ORIGIN,
+    origin: GeoOrigin = DEFAULT_ORIGIN,
     frame: _Frame = mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
 ) -> Mission:
     """Take off to ``alt_m``, hold position for ``hold_s`` (NAV_LOITER_TIME), land."""

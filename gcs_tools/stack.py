@@ -29,9 +29,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from qball_common import cliargs as ca
+from qball_common import ports as P
 
 PROG = "qball-stack"
-HIL_BASE, SIM_BASE, GCS_OUT_BASE, GCS_LINK_BASE = 4560, 14560, 14550, 18570
+HIL_BASE, SIM_BASE, GCS_OUT_BASE, GCS_LINK_BASE = (P.HIL_BASE_PORT, P.SIM_BASE_PORT,
+                                                   P.GCS_OUT_BASE_PORT, P.GCS_LINK_BASE_PORT)
 
 
 @dataclass

@@ -22,6 +22,8 @@ from dataclasses import dataclass
 
 from pymavlink.dialects.v20 import common as mavlink
 
+from qball_common.wind import GUST_PEAK_MAX_M_S
+
 from gcs_tools.mavclient import (CommandRejected, Connection, Endpoint, GcsError, command_long,
                                  param_list, param_read, param_set, result_name)
 
@@ -135,5 +137,5 @@ def gust(conn: Connection, *, peak_m_s: float, dir_from_deg: float, rise_s: floa
         raise CommandRejected(
             f"the simulator answered {result_name(result)} to the gust (peak {peak_m_s:g} m/s, "
             f"from {dir_from_deg:g} deg, rise {rise_s:g} s, hold {hold_s:g} s, "
-            f"{when.describe()}; it needs 0 <= peak <= 40, rise > 0, hold >= 0, and a flight "
+            f"{when.describe()}; it needs 0 <= peak <= {GUST_PEAK_MAX_M_S:g}, rise > 0, hold >= 0, and a flight "
             f"time the current flight has not passed)", result)

@@ -27,19 +27,23 @@ from typing import Sequence
 
 import pymap3d
 
-__all__ = ["WGS84_A_M", "WGS84_E2", "GeoOrigin", "DEFAULT_ORIGIN", "enu_to_geodetic",
+__all__ = ["WGS84_A_M", "WGS84_E2", "SIM_ALT_RANGE_M", "GeoOrigin", "DEFAULT_ORIGIN", "enu_to_geodetic",
            "geodetic_to_enu", "LocalGeodetic", "horizontal_distance_m"]
 
 #: WGS-84 semi-major axis, m
 WGS84_A_M = 6378137.0
 #: WGS-84 first eccentricity squared (to the precision of the mission limits' distance check)
 WGS84_E2 = 6.69437999014e-3
+#: the altitudes (m AMSL) of an origin the simulator flies at
+SIM_ALT_RANGE_M = (-1000.0, 20000.0)
 
 
 @dataclass(frozen=True)
 class GeoOrigin:
     """Geodetic position of the world-frame origin (also home; WGS-84): latitude and longitude
-    in degrees, altitude in m above mean sea level (used as the ellipsoid height)."""
+    in degrees, altitude in m above mean sea level (used as the ellipsoid height). Any finite
+    altitude is an origin (a mission file may name any home); the simulator takes only those
+    of :data:`SIM_ALT_RANGE_M` (:meth:`check_simulated`)."""
     lat_deg: float
     lon_deg: float
     alt_m: float
@@ -47,14 +51,22 @@ class GeoOrigin:
     def __post_init__(self) -> None:
         for name in ("lat_deg", "lon_deg", "alt_m"):
             v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-                raise ValueError(f"GeoOrigin.{name} must be a finite number, got {v!r}")
+            if isinstance(v, bool) or not isinstance(v, (int, float)):
+                raise ValueError(f"GeoOrigin.{name} must be a number, got {v!r}")
+            if not math.isfinite(v):
+                raise ValueError(f"GeoOrigin.{name} must be finite, got {v!r}")
         if not -90.0 <= self.lat_deg <= 90.0:
             raise ValueError(f"GeoOrigin.lat_deg must be in [-90, 90], got {self.lat_deg!r}")
         if not -180.0 <= self.lon_deg <= 180.0:
             raise ValueError(f"GeoOrigin.lon_deg must be in [-180, 180], got {self.lon_deg!r}")
-        if not -1000.0 <= self.alt_m <= 20000.0:
-            raise ValueError(f"GeoOrigin.alt_m must be in [-1000, 20000], got {self.alt_m!r}")
+
+    def check_simulated(self) -> "GeoOrigin":
+        """``self`` if the simulator can fly at its altitude (:data:`SIM_ALT_RANGE_M`);
+        ValueError naming the field otherwise."""
+        lo, hi = SIM_ALT_RANGE_M
+        if not lo <= self.alt_m <= hi:
+            raise ValueError(f"GeoOrigin.alt_m must be in [{lo:g}, {hi:g}], got {self.alt_m!r}")
+        return self
 
     def as_tuple(self) -> tuple[float, float, float]:
         """(lat_deg, lon_deg, alt_m)."""

@@ -18,6 +18,7 @@ import sys
 import threading
 
 from qball_common import cliargs as ca
+from qball_common import ports as P
 
 from .params import ConfigError, load_config
 
@@ -40,7 +41,8 @@ def build_parser() -> argparse.ArgumentParser:
                     "parameters on the sim-control endpoint, e.g. "
                     "'mavproxy.py --master=udpout:127.0.0.1:14560' then "
                     "'param set SIM_WIND_SPD 6.7'.",
-        epilog="Ports: HIL 4560+I, sim-control 14560+I, system id 1+I. The SITL waits for the "
+        epilog=f"Ports: HIL {P.HIL_BASE_PORT}+I, sim-control {P.SIM_BASE_PORT}+I, system id 1+I. "
+               "The SITL waits for the "
                "autopilot's HEARTBEAT on the HIL port before sending sensor data.")
     p.add_argument("--config", metavar="FILE.toml",
                    help="simulator configuration (TOML; sections as in sitl.params). "
@@ -60,9 +62,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="address to listen on (default 127.0.0.1; another interface only "
                         "when you mean it)")
     p.add_argument("--hil-port", type=ca.listen_port, default=None, metavar="PORT",
-                   help="HIL port (default 4560+I; 0: any free port, logged at start)")
+                   help=f"HIL port (default {P.HIL_BASE_PORT}+I; 0: any free port, logged at start)")
     p.add_argument("--sim-port", type=ca.listen_port, default=None, metavar="PORT",
-                   help="sim-control port (default 14560+I; 0: any free port, logged at start)")
+                   help=f"sim-control port (default {P.SIM_BASE_PORT}+I; 0: any free port, logged at "
+                        "start)")
     p.add_argument("--seed", type=ca.seed, default=None, metavar="N",
                    help="random seed of turbulence and sensor noise (default: sim.seed of the "
                         "config, 0)")
@@ -184,7 +187,7 @@ def _run(args, holder: dict) -> int:
             lat, lon = args.origin[0], args.origin[1]
             alt = (args.origin[2] if len(args.origin) == 3
                    else cfg.environment.ground_altitude_amsl_m)
-            origin = GeoOrigin(lat, lon, alt)
+            origin = GeoOrigin(lat, lon, alt).check_simulated()
         bcfg = BridgeConfig(instance=args.instance, bind=args.bind, hil_port=args.hil_port,
                             sim_port=args.sim_port, hil_rate_hz=args.hil_rate,
                             state_rate_hz=args.state_rate, speed=args.speed,

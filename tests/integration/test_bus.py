@@ -231,7 +231,9 @@ def test_truth_and_commands_between_processes(procs, router, session):
 def test_gust_command_from_another_process_changes_the_sitl_wind(procs, router):
     """Given a simulator stepped in this process with a SimBus attached (commands applied
     between steps), when another process publishes a gust command toward +y, then the
-    simulator's wind follows the 1-cos gust: 0 before, the peak toward +y in the hold."""
+    simulator's wind follows the 1-cos gust: 0 before, the peak toward +y in the hold. The
+    command line takes the compass direction the gust comes FROM (180: from the south), as
+    qball-gcs wind does."""
     sim = calm_sim()
     bus = SimBus(1, SimBusSettings(connect=(router,), retry_s=0.2))
     try:
@@ -239,7 +241,7 @@ def test_gust_command_from_another_process_changes_the_sitl_wind(procs, router):
         u = np.zeros(4)
         sender = procs.start("gust", [
             sys.executable, "-m", "gcs_tools.bus_common", "gust", "--connect", router,
-            "--sysid", "1", "--peak", "3.5", "--direction-to", "90", "--rise", "0.25",
+            "--sysid", "1", "--peak", "3.5", "--dir", "180", "--rise", "0.25",
             "--hold", "1.0", "--timeout", "30"])
         deadline = time.monotonic() + STARTUP_S
         applied_at = None

@@ -20,6 +20,13 @@ def test_the_default_origin_is_px4_sitl_home():
     assert DEFAULT_ORIGIN.as_tuple() == (47.397742, 8.545594, 488.0)
 
 
+def test_the_simulator_takes_origins_of_its_altitude_range():
+    assert GeoOrigin(0.0, 0.0, 30000.0).alt_m == 30000.0  # a mission file may name any home
+    assert GeoOrigin(0.0, 0.0, 488.0).check_simulated() == GeoOrigin(0.0, 0.0, 488.0)
+    with pytest.raises(ValueError, match=r"GeoOrigin.alt_m must be in \[-1000, 20000\]"):
+        GeoOrigin(0.0, 0.0, 30000.0).check_simulated()
+
+
 def test_wgs84_constants_are_pymap3d_ellipsoid():
     ell = pymap3d.Ellipsoid.from_name("wgs84")
     assert WGS84_A_M == ell.semimajor_axis
@@ -28,7 +35,7 @@ def test_wgs84_constants_are_pymap3d_ellipsoid():
 
 
 @pytest.mark.parametrize("field,value", [("lat_deg", 91.0), ("lon_deg", -180.5),
-                                         ("alt_m", 30000.0), ("lat_deg", math.nan),
+                                         ("alt_m", math.inf), ("lat_deg", math.nan),
                                          ("lon_deg", True)])
 def test_an_origin_out_of_range_is_refused_naming_the_field(field, value):
     args = dict(lat_deg=0.0, lon_deg=0.0, alt_m=0.0)

@@ -10,11 +10,11 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from autopilot import missions as vehicle
 from gcs_tools import mavclient as mc
-from gcs_tools.geo import Origin, enu_to_geodetic
+from qball_common.geodesy import GeoOrigin, enu_to_geodetic
 from gcs_tools.missionfile import Mission, MissionItem, validate_mission
 from qball_common import mission_limits as limits
 
-HOME = Origin(47.397742, 8.545594, 488.0)
+HOME = GeoOrigin(47.397742, 8.545594, 488.0)
 REL_INT = mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT
 WAYPOINT = mavlink.MAV_CMD_NAV_WAYPOINT
 

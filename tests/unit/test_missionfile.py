@@ -8,7 +8,7 @@ import math
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
-from gcs_tools.geo import DEFAULT_ORIGIN, Origin, enu_to_geodetic, geodetic_to_enu
+from qball_common.geodesy import DEFAULT_ORIGIN, GeoOrigin, enu_to_geodetic, geodetic_to_enu
 from gcs_tools.missionfile import (
     Mission,
     MissionFileError,
@@ -34,7 +34,7 @@ LAND = mavlink.MAV_CMD_NAV_LAND
 JUMP = mavlink.MAV_CMD_DO_JUMP
 SPEED = mavlink.MAV_CMD_DO_CHANGE_SPEED
 
-HOME = Origin(47.397742, 8.545594, 488.0)
+HOME = GeoOrigin(47.397742, 8.545594, 488.0)
 
 
 def wp(lat_deg: float, lon_deg: float, alt_m: float, frame: int = REL_INT,
@@ -59,7 +59,7 @@ def awkward_mission() -> Mission:
             MissionItem(JUMP, MISSION_FRAME, 2.0, 3.0, 0.0, 0.0, 0.0, 0.0, 0.0),
             wp(47.39777797537217, 8.545593999999998, 1e-300, command=LAND),
         ],
-        home=Origin(47.397742000000001, 8.545594, 488.123456789),
+        home=GeoOrigin(47.397742000000001, 8.545594, 488.123456789),
     )
 
 
@@ -201,7 +201,7 @@ def test_reads_a_plan_as_qgc_writes_it(tmp_path):
     }
     path = write_text(tmp_path, "qgc.plan", json.dumps(doc, indent=4))
     mission = load_mission(path)
-    assert mission.home == Origin(47.3977419, 8.5455938, 487.9)
+    assert mission.home == GeoOrigin(47.3977419, 8.5455938, 487.9)
     assert [it.command for it in mission.items] == [22, 178, 16, 177, 20]
     assert math.isnan(mission.items[0].param4)
     assert mission.items[2].lat_deg == 47.3978 and mission.items[2].frame == REL
@@ -224,7 +224,7 @@ def test_reads_a_waypoints_file_as_mavproxy_writes_it(tmp_path):
             "3\t0\t3\t177\t2.000000\t1.000000\t0.000000\t0.000000\t0.000000\t0.000000"
             "\t0.000000\t1\r\n")
     mission = read_waypoints(write_text(tmp_path, "mp.txt", text))
-    assert mission.home == Origin(-35.363262, 149.165237, 584.090027)
+    assert mission.home == GeoOrigin(-35.363262, 149.165237, 584.090027)
     assert [it.command for it in mission.items] == [TAKEOFF, WAYPOINT, JUMP]
     assert mission.items[1].lat_deg == -35.36
     assert mission.items[2].param1 == 1.0
@@ -256,7 +256,7 @@ def test_reads_a_waypoints_file_as_mavproxy_writes_it(tmp_path):
         ("QGC WPL 110\n" + HOME_ROW + "\n1\t0\t3\t16\t0\t0\t0\t0\t47.3\t8.5\t1\t2\n", 3,
          "column AUTOCONTINUE: must be 0 or 1"),
         ("QGC WPL 110\n0\t1\t0\t16\t0\t0\t0\t0\t95.0\t8.5\t488\t1\n", 2,
-         "home row: Origin.lat_deg must be in [-90, 90]"),
+         "home row: GeoOrigin.lat_deg must be in [-90, 90]"),
     ],
     ids=["empty", "header", "no-home", "columns", "lat-text", "lat-nan", "alt-inf",
          "command-float", "param-text", "index", "autocontinue", "home-lat"],
@@ -516,11 +516,11 @@ def test_items_with_nan_params_compare_equal_and_hash_alike():
 @pytest.mark.parametrize(
     ("args", "message"),
     [
-        ((math.nan, 8.0, 488.0), "Origin.lat_deg must be finite"),
-        ((90.5, 8.0, 488.0), "Origin.lat_deg must be in [-90, 90], got 90.5"),
-        ((47.0, -180.5, 488.0), "Origin.lon_deg must be in [-180, 180], got -180.5"),
-        ((47.0, 8.0, math.inf), "Origin.alt_m must be finite"),
-        ((47.0, "8", 488.0), "Origin.lon_deg must be a number"),
+        ((math.nan, 8.0, 488.0), "GeoOrigin.lat_deg must be finite"),
+        ((90.5, 8.0, 488.0), "GeoOrigin.lat_deg must be in [-90, 90], got 90.5"),
+        ((47.0, -180.5, 488.0), "GeoOrigin.lon_deg must be in [-180, 180], got -180.5"),
+        ((47.0, 8.0, math.inf), "GeoOrigin.alt_m must be finite"),
+        ((47.0, "8", 488.0), "GeoOrigin.lon_deg must be a number"),
     ],
 )
 def test_origin_is_validated(args, message):
@@ -528,7 +528,7 @@ def test_origin_is_validated(args, message):
     When it is constructed
     Then ValueError names the field and the value."""
     with pytest.raises(ValueError) as info:
-        Origin(*args)
+        GeoOrigin(*args)
     assert message in str(info.value)
 
 
@@ -537,7 +537,7 @@ def test_enu_geodetic_round_trip_and_directions():
     When converted to geodetic and back
     Then they round-trip to 1e-8 m, north raises latitude by ~1 m / 111 km,
     east raises longitude, up raises altitude."""
-    assert DEFAULT_ORIGIN == Origin(47.397742, 8.545594, 488.0)
+    assert DEFAULT_ORIGIN == GeoOrigin(47.397742, 8.545594, 488.0)
     for pos in [(0.0, 0.0, 0.0), (2.0, 0.0, 0.0), (0.0, 4.0, 3.5), (-150.0, 80.0, -1.0)]:
         back = geodetic_to_enu(*enu_to_geodetic(pos))
         assert max(abs(a - b) for a, b in zip(back, pos)) < 1e-8

@@ -37,7 +37,7 @@ from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
 from autopilot import hil  # noqa: E402
 from autopilot.hil import HilClient  # noqa: E402
-from gcs_tools.geo import Origin  # noqa: E402
+from qball_common.geodesy import GeoOrigin  # noqa: E402
 from gcs_tools.missionfile import (NON_POSITIONAL_FRAMES, POSITIONAL_COMMANDS,  # noqa: E402
                                    SUPPORTED_COMMANDS, SUPPORTED_FRAMES, Mission, MissionItem,
                                    load_mission, save_mission)
@@ -197,7 +197,7 @@ def missions(draw):
             command, frame, p1, draw(PARAM), draw(PARAM), draw(PARAM),
             draw(st.floats(-90.0, 90.0)), draw(st.floats(-180.0, 180.0)), draw(COORD),
             draw(st.booleans())))
-    home = Origin(draw(st.floats(-90.0, 90.0)), draw(st.floats(-180.0, 180.0)), draw(COORD))
+    home = GeoOrigin(draw(st.floats(-90.0, 90.0)), draw(st.floats(-180.0, 180.0)), draw(COORD))
     return Mission(items=items, home=home)
 
 

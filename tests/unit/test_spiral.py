@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
-from gcs_tools.geo import DEFAULT_ORIGIN, Origin
+from qball_common.geodesy import DEFAULT_ORIGIN, GeoOrigin
 from gcs_tools.missionfile import (
     format_plan,
     format_waypoints,
@@ -163,7 +163,7 @@ def test_spiral_options_change_the_items():
     assert spline.items[0].command == mavlink.MAV_CMD_DO_CHANGE_SPEED
     assert {it.command for it in spline.items[1:]} == {mavlink.MAV_CMD_NAV_SPLINE_WAYPOINT}
     assert len(spline.items) == 38
-    other_home = Origin(-35.363262, 149.165237, 584.0)
+    other_home = GeoOrigin(-35.363262, 149.165237, 584.0)
     moved = spiral_mission(origin=other_home)
     assert moved.home == other_home
     assert enu(helix_items(moved)[-1], other_home) == pytest.approx((0.0, 4.0, 3.5), abs=1e-6)

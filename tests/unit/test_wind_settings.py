@@ -32,3 +32,16 @@ def test_values_in_range_pass_as_floats():
     assert check_setting("gust", "rise_s", 0.01) == 0.01
     with pytest.raises(ValueError, match="unknown gust setting"):
         check_setting("gust", "speed", 1.0)
+
+
+def test_the_bus_commands_take_the_compass_direction_as_qball_gcs_wind_does():
+    from gcs_tools.bus_common import _build_parser, _direction_to
+
+    # Given the wind FROM the south (compass 180), Then the payload blows TOWARD +y (90 deg)
+    assert _direction_to({"direction_from_deg": 180.0, "peak_m_s": 3.0}) == {
+        "direction_to_deg": 90.0, "peak_m_s": 3.0}
+    assert _direction_to({"direction_to_deg": 30.0}) == {"direction_to_deg": 30.0}
+    with pytest.raises(ValueError, match="not both"):
+        _direction_to({"direction_from_deg": 0.0, "direction_to_deg": 0.0})
+    args = _build_parser().parse_args(["wind", "--speed", "6.7", "--dir", "240"])
+    assert args.dir == 240.0 and args.direction_to is None
