@@ -32,14 +32,14 @@ import argparse
 import json
 import logging
 import math
-import re
 import sys
 import threading
 import time
 import uuid
 from dataclasses import dataclass, field
 
-from qball_common.bus import DEFAULT_ENDPOINT
+from qball_common import cliargs as ca
+from qball_common.bus import DEFAULT_ENDPOINT, parse_endpoint
 from qball_common.bus import open_session as _open_session
 from qball_common.bus_schema import (SCHEMA_ACK, SCHEMA_CMD_GUST, SCHEMA_CMD_WIND, SCHEMA_STATUS,
                                      SCHEMA_WIND, decode_ctrl, decode_truth)
@@ -48,20 +48,8 @@ from qball_common.wind import DIRECTION_FROM_HELP, DIRECTION_TO_HELP
 
 log = logging.getLogger(__name__)
 
-_ENDPOINT_RE = re.compile(
-    r"^(tcp|udp|tls|quic|ws)/(\[[0-9a-fA-F:.]+\]|[A-Za-z0-9_.\-]+):(\d{1,5})$")
-
 __all__ = ["DEFAULT_ENDPOINT", "BusClient", "Monitor", "add_monitor_arguments", "decode_sample",
            "main", "monitor_bus", "open_session", "parse_endpoint", "run_monitor"]
-
-
-def parse_endpoint(text: str) -> str:
-    """``tcp/HOST:PORT`` (or udp/tls/quic/ws), validated; ValueError says what is expected."""
-    t = text.strip()
-    m = _ENDPOINT_RE.match(t)
-    if not m or not 0 <= int(m.group(3)) <= 65535:
-        raise ValueError(f"expected a zenoh endpoint like tcp/127.0.0.1:7447, got {text!r}")
-    return t
 
 
 def open_session(mode: str = "client", connect=(), listen=()):
@@ -347,16 +335,9 @@ def _num(v, width: int, digits: int) -> str:
 
 # --- command line -----------------------------------------------------------------------------
 
-def _endpoint_arg(text: str) -> str:
-    try:
-        return parse_endpoint(text)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None
-
-
 def add_monitor_arguments(p: argparse.ArgumentParser) -> None:
     """The options of ``monitor`` (shared with ``qball-gcs monitor``)."""
-    p.add_argument("--connect", type=_endpoint_arg, action="append", default=None,
+    p.add_argument("--connect", type=ca.zenoh_endpoint, action="append", default=None,
                    metavar="ENDPOINT",
                    help=f"zenoh router to join (default {DEFAULT_ENDPOINT}; repeatable)")
     p.add_argument("--interval", type=float, default=1.0, metavar="S",
@@ -410,8 +391,12 @@ def monitor_bus(connect=(DEFAULT_ENDPOINT,), *, once: bool = False,
     return 0
 
 
+#: a vehicle's MAVLink system id, 1 + instance
+_SYSID = ca.int_in(1, ca.MAX_INSTANCE + 1, f"a system id in 1..{ca.MAX_INSTANCE + 1}")
+
+
 def _build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+    p = ca.OneLineParser(
         prog="python -m gcs_tools.bus_common",
         description="zenoh bus tools: monitor the fleet, send wind and gust commands.")
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
@@ -419,25 +404,25 @@ def _build_parser() -> argparse.ArgumentParser:
     for name, helptext in (("wind", "change the mean wind / turbulence of a simulator"),
                            ("gust", "start a 1-cos gust on a simulator")):
         q = sub.add_parser(name, help=helptext)
-        q.add_argument("--connect", type=_endpoint_arg, action="append", default=None,
+        q.add_argument("--connect", type=ca.zenoh_endpoint, action="append", default=None,
                        metavar="ENDPOINT", help=f"zenoh router (default {DEFAULT_ENDPOINT})")
-        q.add_argument("--sysid", type=int, default=1, help="vehicle system id 1+i (default 1)")
-        q.add_argument("--timeout", type=float, default=5.0, metavar="S",
+        q.add_argument("--sysid", type=_SYSID, default=1, help="vehicle system id 1+i (default 1)")
+        q.add_argument("--timeout", type=ca.positive_float, default=5.0, metavar="S",
                        help="wait this long for the simulator's ack (default 5)")
         d = q.add_mutually_exclusive_group()
-        d.add_argument("--dir", type=float, default=None, metavar="DEG",
+        d.add_argument("--dir", type=ca.finite_float, default=None, metavar="DEG",
                        help=DIRECTION_FROM_HELP + " (as qball-gcs wind)")
-        d.add_argument("--direction-to", type=float, default=None, metavar="DEG",
+        d.add_argument("--direction-to", type=ca.finite_float, default=None, metavar="DEG",
                        help=DIRECTION_TO_HELP)
         if name == "wind":
-            q.add_argument("--speed", type=float, default=None, metavar="M_S")
-            q.add_argument("--turbulence", type=float, default=None, metavar="SCALE")
-            q.add_argument("--onset", type=float, default=None, metavar="S")
+            q.add_argument("--speed", type=ca.finite_float, default=None, metavar="M_S")
+            q.add_argument("--turbulence", type=ca.finite_float, default=None, metavar="SCALE")
+            q.add_argument("--onset", type=ca.finite_float, default=None, metavar="S")
         else:
-            q.add_argument("--peak", type=float, required=True, metavar="M_S")
-            q.add_argument("--rise", type=float, default=None, metavar="S")
-            q.add_argument("--hold", type=float, default=None, metavar="S")
-            q.add_argument("--delay", type=float, default=None, metavar="S",
+            q.add_argument("--peak", type=ca.finite_float, required=True, metavar="M_S")
+            q.add_argument("--rise", type=ca.finite_float, default=None, metavar="S")
+            q.add_argument("--hold", type=ca.finite_float, default=None, metavar="S")
+            q.add_argument("--delay", type=ca.finite_float, default=None, metavar="S",
                            help="start after this much sim time (default now)")
     return p
 

@@ -1204,15 +1204,6 @@ def _scheduler(text: str) -> str:
     return t
 
 
-def _zenoh_endpoint(text: str) -> str:
-    from .bus_common import parse_endpoint
-
-    try:
-        return parse_endpoint(text)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None
-
-
 def _parse_kv(text: str) -> tuple[str, list]:
     key, sep, vals = text.partition("=")
     if not sep or not key or not vals:
@@ -1304,7 +1295,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "recorded as a timeout (default %(default)g)")
     r.add_argument("--timeout", type=_pos_float, default=None, metavar="S",
                    help="give up after S wall s (results so far are kept; re-run to resume)")
-    r.add_argument("--zenoh", type=_zenoh_endpoint, default=None, metavar="ENDPOINT",
+    r.add_argument("--zenoh", type=ca.zenoh_endpoint, default=None, metavar="ENDPOINT",
                    help="publish progress on the zenoh bus via this router, for "
                         "'qball-gcs monitor --bus' (e.g. tcp/127.0.0.1:7447)")
     r.add_argument("--no-plots", dest="plots", action="store_false", help="skip the plots")

@@ -66,9 +66,7 @@ Command line (one endpoint, e.g. a running autopilot's GCS link)::
 """
 from __future__ import annotations
 
-import argparse
 import math
-import os
 import random
 import re
 import socket
@@ -80,10 +78,12 @@ from typing import Callable, Iterable, Sequence
 
 import numpy as np
 
+from qball_common import cliargs as ca
 from qball_common.controllers import DEFAULT_CONTROLLER
 from qball_common.mavwire import mavlink
 from qball_common.mavwire import x25crc as _x25crc
 from qball_common.net import free_udp_ports
+from qball_common.proctree import ChildProcess
 
 __all__ = ["KINDS", "DEFAULT_WEIGHTS", "ENDPOINTS", "STREAMS", "EndpointProfile", "FuzzSet",
            "Blaster", "HilTap", "CampaignOptions", "CampaignResult", "endpoint_profile",
@@ -1309,18 +1309,12 @@ def _kv(text: str) -> dict:
     return {k: int(v) for k, v in re.findall(r"(\w+)=(-?\d+)\b", text)}
 
 
-class _Child:
-    def __init__(self, name: str, argv: list, log_path, cwd):
-        import subprocess
-        self.name = name
-        self.log_path = log_path
-        self._fh = open(log_path, "w", encoding="utf-8")
-        env = dict(os.environ, PYTHONUNBUFFERED="1")
-        self.proc = subprocess.Popen(argv, cwd=str(cwd), env=env, stdin=subprocess.DEVNULL,
-                                     stdout=self._fh, stderr=subprocess.STDOUT)
+class _Child(ChildProcess):
+    """A stack process of a fuzz campaign (started at once, unbuffered output in its log)."""
 
-    def alive(self) -> bool:
-        return self.proc.poll() is None
+    def __init__(self, name: str, argv: list, log_path, cwd):
+        super().__init__(name, argv, log_path, env={"PYTHONUNBUFFERED": "1"}, cwd=cwd)
+        self.start()
 
     def text(self) -> str:
         try:
@@ -1344,27 +1338,7 @@ class _Child:
         return None
 
     def stop(self, timeout_s: float = 10.0) -> int | None:
-        import signal
-        import subprocess
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(timeout_s)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(10.0)
-        self._fh.close()
-        return self.proc.returncode
-
-    def kill(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.kill()
-            try:
-                self.proc.wait(10.0)
-            except Exception:  # noqa: BLE001 - SIGKILL cannot be refused
-                pass
-        if not self._fh.closed:
-            self._fh.close()
+        return super().stop(timeout_s)
 
 
 class _Telemetry:
@@ -1760,32 +1734,23 @@ def format_result(res: CampaignResult) -> str:
 
 # --- command line --------------------------------------------------------------------------------
 
-def _hostport(text: str) -> tuple[str, int]:
-    host, sep, port = text.rpartition(":")
-    if not sep or not port.isdigit() or not 0 < int(port) < 65536:
-        raise argparse.ArgumentTypeError(f"expected HOST:PORT, got {text!r}")
-    return host or "127.0.0.1", int(port)
-
-
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(
+    ap = ca.OneLineParser(
         prog="python -m gcs_tools.fuzz",
         description="Send seeded hostile datagrams (random, valid, mutated MAVLink) to one UDP "
                     "endpoint of the stack at a bounded rate, or print what would be sent.")
     ap.add_argument("--endpoint", choices=ENDPOINTS, default="autopilot-gcs",
                     help="which endpoint's protocol and obeyed messages to use")
-    ap.add_argument("--to", type=_hostport, default=None, help="HOST:PORT to send to")
-    ap.add_argument("--count", type=int, default=100_000)
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--rate", type=float, default=5000.0, help="datagrams per second at most")
-    ap.add_argument("--sysid", type=int, default=1, help="the vehicle's system id (1+instance)")
+    ap.add_argument("--to", type=ca.host_port, default=None, help="HOST:PORT to send to")
+    ap.add_argument("--count", type=ca.nonneg_int, default=100_000)
+    ap.add_argument("--seed", type=ca.seed, default=0)
+    ap.add_argument("--rate", type=ca.positive_float, default=5000.0, help="datagrams per second at most")
+    ap.add_argument("--sysid", type=ca.int_in(1, ca.MAX_INSTANCE + 1), default=1, help="the vehicle's system id (1+instance)")
     ap.add_argument("--signed", action="store_true",
                     help="the endpoint runs MAVLink 2 signing: keep CRC-valid commands in")
-    ap.add_argument("--max-len", type=int, default=2000)
-    ap.add_argument("--max-wall", type=float, default=600.0, help="give up after this many s")
+    ap.add_argument("--max-len", type=ca.positive_int, default=2000)
+    ap.add_argument("--max-wall", type=ca.positive_float, default=600.0, help="give up after this many s")
     args = ap.parse_args(argv)
-    if args.count < 0:
-        ap.error("--count must be >= 0")
     prof = endpoint_profile(args.endpoint, args.sysid, signed=args.signed)
     fs = generate(args.count, args.seed, prof, max_len=args.max_len)
     print(" ".join(f"{k}={v}" for k, v in fs.summary().items()))

@@ -22,7 +22,7 @@ import time
 
 from qball_common import cliargs as ca
 
-from .bus_common import DEFAULT_ENDPOINT, open_session, parse_endpoint
+from .bus_common import DEFAULT_ENDPOINT, open_session
 
 PROG = "qball-router"
 log = logging.getLogger("gcs_tools.router")
@@ -34,13 +34,6 @@ def start_router(listen, connect=()):
     return open_session("router", connect=connect, listen=listen)
 
 
-def _endpoint(text: str) -> str:
-    try:
-        return parse_endpoint(text)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None
-
-
 def build_parser() -> argparse.ArgumentParser:
     p = ca.OneLineParser(
         prog=PROG,
@@ -48,10 +41,10 @@ def build_parser() -> argparse.ArgumentParser:
                     "(qball/campaign/<name>/status). Sessions join it with --connect ENDPOINT.",
         epilog="Two machines: on A 'qball-router --listen tcp/0.0.0.0:7447', on B "
                "'qball-gcs monitor --bus --connect tcp/A:7447' (see docs/ZENOH.md).")
-    p.add_argument("--listen", type=_endpoint, action="append", default=None,
+    p.add_argument("--listen", type=ca.zenoh_endpoint, action="append", default=None,
                    metavar="ENDPOINT",
                    help=f"endpoint to listen on (default {DEFAULT_ENDPOINT}; repeatable)")
-    p.add_argument("--connect", type=_endpoint, action="append", default=[], metavar="ENDPOINT",
+    p.add_argument("--connect", type=ca.zenoh_endpoint, action="append", default=[], metavar="ENDPOINT",
                    help="another router to join (repeatable)")
     p.add_argument("--duration", type=ca.positive_float, default=None, metavar="S",
                    help="stop after S wall seconds (default: until SIGINT/SIGTERM)")

@@ -19,13 +19,13 @@ mission files (``--check`` only compares them).
 
 from __future__ import annotations
 
-import argparse
 import math
 import sys
 from pathlib import Path
 
 from pymavlink.dialects.v20 import common as mavlink
 
+from qball_common import cliargs as ca
 from qball_common.geodesy import DEFAULT_ORIGIN, GeoOrigin
 from qball_common import mission_limits as limits
 from gcs_tools.missionfile import (
@@ -275,7 +275,7 @@ def shipped_files() -> dict[str, str]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(
+    parser = ca.OneLineParser(
         prog="python -m gcs_tools.spiral",
         description="Write the reference missions (paper spiral, hover test, square) as "
                     "QGC .plan and QGC WPL 110 .waypoints files, or check existing ones.")

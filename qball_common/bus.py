@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import logging
+import re
 import struct
 import threading
 import time
@@ -22,6 +23,17 @@ DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 MAX_BATCH_RECORDS = 256  # records per put (a larger backlog goes out in several puts)
 
 _COUNTS = struct.Struct("<HH")
+_ENDPOINT_RE = re.compile(
+    r"^(tcp|udp|tls|quic|ws)/(\[[0-9a-fA-F:.]+\]|[A-Za-z0-9_.\-]+):(\d{1,5})$")
+
+
+def parse_endpoint(text: str) -> str:
+    """``tcp/HOST:PORT`` (or udp/tls/quic/ws), validated; ValueError says what is expected."""
+    t = text.strip()
+    m = _ENDPOINT_RE.match(t)
+    if not m or not 0 <= int(m.group(3)) <= 65535:
+        raise ValueError(f"expected a zenoh endpoint like tcp/127.0.0.1:7447, got {text!r}")
+    return t
 
 
 def encode_batch(schema: str, records: np.ndarray) -> bytes:

@@ -25,7 +25,7 @@ __all__ = [
     "port", "listen_port", "instance", "finite_float", "positive_float", "nonneg_float",
     "positive_int", "nonneg_int", "int_in", "float_in", "seed", "rate_hz", "log_level",
     "probability", "speed_factor", "host_port", "listen_host_port", "float_list",
-    "local_address",
+    "local_address", "zenoh_endpoint",
 ]
 
 #: the highest instance: system id 1 + I must stay below the ground station's 255
@@ -185,3 +185,13 @@ def local_address(text: str) -> str:
     finally:
         sock.close()
     return host
+
+
+def zenoh_endpoint(text: str) -> str:
+    """A zenoh endpoint such as ``tcp/127.0.0.1:7447`` (:func:`qball_common.bus.parse_endpoint`)."""
+    from qball_common.bus import parse_endpoint
+
+    try:
+        return parse_endpoint(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None

@@ -92,6 +92,21 @@ class ChildProcess:
             self._log = None
         return self.proc.returncode
 
+    def kill(self) -> int | None:
+        """SIGKILL to the process group at once (no clean stop); the exit code."""
+        if self.proc is None:
+            return None
+        if self.proc.poll() is None:
+            self._signal(signal.SIGKILL)
+            try:
+                self.proc.wait(10.0)
+            except subprocess.TimeoutExpired:  # pragma: no cover - SIGKILL is not refused
+                pass
+        if self._log is not None:
+            self._log.close()
+            self._log = None
+        return self.proc.returncode
+
     def _signal(self, sig: int) -> None:
         try:
             os.killpg(self.proc.pid, sig)  # its own session: the group id is its pid

@@ -53,3 +53,13 @@ def _exists(pid: int) -> bool:
             return f.read().split(")")[-1].split()[0] != "Z"
     except OSError:
         return False
+
+
+def test_kill_stops_at_once_without_a_clean_stop(tmp_path):
+    code = ("import signal, time; signal.signal(signal.SIGTERM, lambda *a: print('term', "
+            "flush=True)); print('up', flush=True); time.sleep(60)")
+    c = ChildProcess("k", [sys.executable, "-c", code], tmp_path / "k.log").start()
+    assert _wait_for(lambda: "up" in c.tail())
+    assert c.kill() == -signal.SIGKILL
+    assert "term" not in c.tail(5)
+    assert ChildProcess("never", ["true"], tmp_path / "n.log").kill() is None
