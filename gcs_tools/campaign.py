@@ -58,6 +58,7 @@ from pathlib import Path
 from typing import Iterable, Iterator, Sequence
 
 from qball_common import cliargs as ca
+from qball_common.controllers import CONTROLLERS
 
 log = logging.getLogger(__name__)
 
@@ -66,7 +67,6 @@ SCHEMA_STATUS = "qball.campaign.status/1"
 DB_SCHEMA_VERSION = "2"
 KEY_ROOT = "qball/campaign"
 
-CONTROLLERS = ("bks", "adp", "rbf")
 WINDS = ("none", "weak", "strong")
 ESTIMATORS = ("observer", "truth")
 GUST_FIELDS = ("start_s", "peak_m_s", "direction_to_deg", "rise_s", "hold_s")

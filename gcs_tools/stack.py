@@ -30,6 +30,7 @@ from pathlib import Path
 
 from qball_common import cliargs as ca
 from qball_common import ports as P
+from qball_common.controllers import CONTROLLERS, DEFAULT_CONTROLLER
 
 PROG = "qball-stack"
 HIL_BASE, SIM_BASE, GCS_OUT_BASE, GCS_LINK_BASE = (P.HIL_BASE_PORT, P.SIM_BASE_PORT,
@@ -111,7 +112,7 @@ def build_parser():
                    help="sim speed: a factor of real time or 'max' (default 1)")
     p.add_argument("--config", default=None, metavar="FILE.toml",
                    help="simulator TOML config for every instance")
-    p.add_argument("--controller", choices=("bks", "adp", "rbf"), default="rbf",
+    p.add_argument("--controller", choices=CONTROLLERS, default=DEFAULT_CONTROLLER,
                    help="flight controller of every autopilot (default rbf: RBF-IBKS)")
     p.add_argument("--experiment", choices=("paper", "paper-smooth"), default=None,
                    help="every autopilot arms at t = 0 and flies the paper's scenario")

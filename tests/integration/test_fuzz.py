@@ -52,13 +52,11 @@ Every wait is bounded in wall time; both processes are killed in the campaign's 
 from __future__ import annotations
 
 import math
-import os
 from pathlib import Path
 
 import pytest
 
-os.environ.setdefault("MAVLINK20", "1")
-from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
+from qball_common.mavwire import mavlink  # noqa: E402
 
 from gcs_tools.fuzz import (KINDS, STREAMS, CampaignOptions, format_result,  # noqa: E402
                             run_campaign)

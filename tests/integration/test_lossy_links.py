@@ -25,7 +25,6 @@ fixture finalizers; every loop is bounded in count and in wall time.
 from __future__ import annotations
 
 import math
-import os
 import re
 import select
 import signal
@@ -41,8 +40,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-os.environ.setdefault("MAVLINK20", "1")
-from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
+from qball_common.mavwire import mavlink  # noqa: E402
 
 from autopilot.trajectory import paper_reference_array  # noqa: E402
 from gcs_tools import mavclient as mc  # noqa: E402

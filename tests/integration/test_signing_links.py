@@ -19,7 +19,6 @@ Every wait is bounded in steps and wall time; every process started is killed in
 from __future__ import annotations
 
 import math
-import os
 import signal
 import subprocess
 import sys
@@ -28,8 +27,7 @@ from typing import Callable
 
 import pytest
 
-os.environ.setdefault("MAVLINK20", "1")
-from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
+from qball_common.mavwire import mavlink  # noqa: E402
 
 from autopilot.commander import RESULT_ACCEPTED, Mode  # noqa: E402
 from autopilot.control import layout as cl  # noqa: E402

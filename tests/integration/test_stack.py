@@ -27,8 +27,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-os.environ.setdefault("MAVLINK20", "1")
-from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
+from qball_common.mavwire import mavlink  # noqa: E402
 
 from autopilot.trajectory import paper_reference_array  # noqa: E402
 from gcs_tools.inprocess import fly_paper, flight_metrics  # noqa: E402

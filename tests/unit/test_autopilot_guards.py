@@ -6,15 +6,13 @@ simulator's address, so a third party's datagrams never arrive), the real flight
 from __future__ import annotations
 
 import math
-import os
 import select
 import socket
 
 import numpy as np
 import pytest
 
-os.environ.setdefault("MAVLINK20", "1")
-from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
+from qball_common.mavwire import mavlink  # noqa: E402
 
 from autopilot.app import Autopilot, AutopilotOptions  # noqa: E402
 from autopilot.commander import LandedState, Mode  # noqa: E402

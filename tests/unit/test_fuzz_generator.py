@@ -15,14 +15,12 @@ Every receive loop is bounded in count and wall time.
 """
 from __future__ import annotations
 
-import os
 import socket
 import time
 
 import pytest
 
-os.environ.setdefault("MAVLINK20", "1")
-from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
+from qball_common.mavwire import mavlink  # noqa: E402
 
 from gcs_tools import fuzz  # noqa: E402
 

@@ -15,7 +15,6 @@
 from __future__ import annotations
 
 import math
-import os
 import random
 import re
 import socket
@@ -24,8 +23,7 @@ import numpy as np
 import pymap3d
 import pytest
 
-os.environ.setdefault("MAVLINK20", "1")
-from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
+from qball_common.mavwire import mavlink  # noqa: E402
 
 from autopilot import hil  # noqa: E402
 from autopilot.commander import Commander  # noqa: E402

@@ -12,15 +12,13 @@ int64, odd frames of every kind among them) and on the cases of ``test_hil_codec
 from __future__ import annotations
 
 import math
-import os
 import random
 import struct
 
 import numpy as np
 import pytest
 
-os.environ.setdefault("MAVLINK20", "1")
-from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
+from qball_common.mavwire import mavlink  # noqa: E402
 
 from autopilot import hil, hilframe  # noqa: E402
 from autopilot.hil import HilClient  # noqa: E402

@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import os
 import tempfile
 from pathlib import Path
 from typing import get_type_hints
@@ -32,8 +31,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-os.environ.setdefault("MAVLINK20", "1")
-from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
+from qball_common.mavwire import mavlink  # noqa: E402
 
 from autopilot import hil  # noqa: E402
 from autopilot.hil import HilClient  # noqa: E402

@@ -5,14 +5,12 @@ Parsers are real pymavlink ``MAVLink`` objects; frames are made by pymavlink's o
 from __future__ import annotations
 
 import hashlib
-import os
 import stat
 import struct
 
 import pytest
 
-os.environ.setdefault("MAVLINK20", "1")
-from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
+from qball_common.mavwire import mavlink  # noqa: E402
 
 from autopilot.hil import Mav2Encoder  # noqa: E402
 from qball_common.signing import (HEARTBEAT_ID, SigningConfig, SigningKeyError,  # noqa: E402

@@ -16,7 +16,6 @@
 from __future__ import annotations
 
 import math
-import os
 import struct
 from pathlib import Path
 
@@ -24,8 +23,7 @@ import numpy as np
 import pymap3d
 import pytest
 
-os.environ.setdefault("MAVLINK20", "1")
-from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
+from qball_common.mavwire import mavlink  # noqa: E402
 
 from qball_common import frames, geodesy  # noqa: E402
 from sitl import hilframe  # noqa: E402
