@@ -89,7 +89,7 @@ WIND_SETTINGS: dict[str, WindSetting] = {s.name: s for s in (
     WindSetting("turbulence_scale", "", 0.0, TURBULENCE_SCALE_MAX,
                 "turbulence intensity scale, 1 = MIL-F-8785C with W20 = mean speed"),
     WindSetting("onset_s", "s", 0.0, ONSET_MAX_S,
-                "flight time (s since arming) at which the mean wind starts; calm before"),
+                "flight time (since arming) at which the mean wind starts; calm before"),
 )}
 
 GUST_SETTINGS: dict[str, WindSetting] = {s.name: s for s in (

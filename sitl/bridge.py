@@ -97,7 +97,8 @@ from .simulation import SimulationError, Simulator
 
 from qball_common.mavwire import f32 as _f32, mavlink, x25crc as _x25crc  # noqa: E402
 from qball_common.ports import HIL_BASE_PORT, SIM_BASE_PORT  # noqa: E402
-from qball_common.wind import GUST_PEAK_MAX_M_S, MEAN_SPEED_MAX_M_S  # noqa: E402
+from qball_common.wind import (GUST_PEAK_MAX_M_S, MEAN_SPEED_MAX_M_S,  # noqa: E402
+                               TURBULENCE_SCALE_MAX, WIND_SETTINGS)
 
 from qball_common.signing import SigningConfig, enable_signing  # noqa: E402
 
@@ -274,10 +275,9 @@ SIM_PARAMS: tuple[SimParam, ...] = (
     SimParam("SIM_WIND_SPD", "m/s", 0.0, MEAN_SPEED_MAX_M_S, "mean wind speed (ArduPilot SIM_WIND_SPD)"),
     SimParam("SIM_WIND_DIR", "deg", 0.0, 360.0,
              "compass direction the mean wind comes FROM, 0 = from north (ArduPilot)"),
-    SimParam("SIM_WIND_TURB", "", 0.0, 10.0,
-             "turbulence intensity scale, 1 = MIL-F-8785C with W20 = mean speed"),
-    SimParam("SIM_WIND_T0", "s", 0.0, 1.0e6,
-             "flight time (since arming) at which the mean wind starts; calm before"),
+    SimParam("SIM_WIND_TURB", "", 0.0, TURBULENCE_SCALE_MAX,
+             WIND_SETTINGS["turbulence_scale"].doc),
+    SimParam("SIM_WIND_T0", "s", 0.0, 1.0e6, WIND_SETTINGS["onset_s"].doc),
     SimParam("SIM_GUST_PEAK", "m/s", 0.0, GUST_PEAK_MAX_M_S, "peak speed of the next gust"),
     SimParam("SIM_GUST_DIR", "deg", 0.0, 360.0, "compass direction the next gust comes FROM"),
     SimParam("SIM_GUST_RISE", "s", 0.01, 60.0, "1-cos rise time of the next gust"),

@@ -23,7 +23,8 @@ from .dynamics import SCRATCH_ROWS, advance, advance_and_sense, rhs, rope_is_tau
 from .params import ConfigError, GustParams, SimConfig, build_section, load_config
 from .sensors import read_sensors, swing_angles, swing_rates
 from .turbulence import dryden_discrete, mil_8785c_low_altitude
-from qball_common.wind import MEAN_SPEED_MAX_M_S
+from qball_common.wind import (DIRECTION_LIMIT_DEG, MEAN_SPEED_MAX_M_S, ONSET_MAX_S,
+                               TURBULENCE_SCALE_MAX)
 
 log = logging.getLogger(__name__)
 
@@ -412,9 +413,10 @@ class Simulator:
         """Change the mean wind / turbulence now (validated; ValueError names the argument).
         The turbulence filter keeps its state across the change."""
         for name, v, lo, hi in (("mean_speed_m_s", mean_speed_m_s, 0.0, MEAN_SPEED_MAX_M_S),
-                                ("direction_to_deg", direction_to_deg, -360.0, 360.0),
-                                ("turbulence_scale", turbulence_scale, 0.0, 10.0),
-                                ("onset_s", onset_s, 0.0, 1e9)):
+                                ("direction_to_deg", direction_to_deg, -DIRECTION_LIMIT_DEG,
+                                 DIRECTION_LIMIT_DEG),
+                                ("turbulence_scale", turbulence_scale, 0.0, TURBULENCE_SCALE_MAX),
+                                ("onset_s", onset_s, 0.0, ONSET_MAX_S)):
             if v is not None and not (math.isfinite(v) and lo <= v <= hi):
                 raise ValueError(f"set_wind: {name} must be in [{lo}, {hi}], got {v!r}")
         if mean_speed_m_s is not None:
