@@ -32,12 +32,12 @@ from autopilot.commander import Commander, CommanderParams, Mode
 from autopilot.control import layout as cl
 from autopilot.control.params import variant_gains
 from autopilot.core import FlightCore
-from autopilot.mission_executor import MissionExecutor
-from autopilot.missions import StoredItem, result_name, validate_mission
+from autopilot.mission.executor import MissionExecutor
+from autopilot.mission.items import StoredItem, result_name, validate_mission
 from gcs_tools.mavclient import item_to_message
 from gcs_tools.missionfile import Mission
 from sitl import layout as sl
-from sitl.bridge import GUST_FLIGHT_TIME, SimControl
+from sitl.simcontrol import GUST_FLIGHT_TIME, SimControl
 from sitl.params import SimConfig
 from qball_common.flightlog import FlightLog
 from qball_common.geodesy import DEFAULT_ORIGIN
