@@ -21,6 +21,7 @@ from typing import Sequence
 
 import numpy as np
 
+from qball_common.controllers import CONTROLLER_LABELS
 from qball_common.paper import WIND_LEVELS_M_S, WIND_ONSET_S
 
 log = logging.getLogger(__name__)
@@ -29,7 +30,6 @@ __all__ = ["CONTROLLER_LABELS", "PAPER_COLOURS", "group_key", "write_cell_figure
            "write_flight_figures", "write_paper_figures"]
 
 #: The paper's controllers in its table order, with their labels and colours.
-CONTROLLER_LABELS = {"bks": "Bks", "adp": "Adp", "rbf": "Rbf"}
 PAPER_COLOURS = {"bks": "tab:pink", "adp": "tab:red", "rbf": "tab:blue"}
 _FLIGHT_COLOURS = {"truth": "tab:blue", "controller": "tab:orange"}
 

@@ -42,13 +42,14 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
-from gcs_tools.figures import CONTROLLER_LABELS, group_key, write_paper_figures
+from gcs_tools.figures import group_key, write_paper_figures
 from gcs_tools.verdict import FlightLimits, flight_verdict
 from qball_common import cliargs as ca
 from qball_common.jsonable import write_json
 from qball_common.paper import (PAPER_DURATION_S, PAPER_MEAN_ABS_ERR_M, PAPER_TABLES,
                                 WIND_LEVELS_M_S, WIND_ONSET_S)
-from qball_flights.inprocess_api import CONTROLLERS, fly_paper, plot_arrays
+from qball_common.controllers import CONTROLLER_LABELS, CONTROLLERS  # noqa: F401 (re-exported)
+from qball_flights.inprocess_api import fly_paper, plot_arrays
 
 log = logging.getLogger(__name__)
 
@@ -67,6 +68,8 @@ __all__ = [
     "summarise",
 ]
 
+#: Controller variants, in the paper's table order (CONTROLLERS, CONTROLLER_LABELS):
+#: qball_common.controllers.
 #: Wind levels the in-process scenario knows ("none" has no paper numbers).
 WIND_NAMES: tuple[str, ...] = tuple(WIND_LEVELS_M_S)
 AXES = ("x", "y", "z")

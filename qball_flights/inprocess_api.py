@@ -10,9 +10,10 @@ from __future__ import annotations
 import numpy as np
 
 from autopilot.control import layout as cl
-from autopilot.control.params import VARIANTS, variant_gains
+from autopilot.control.params import variant_gains
 from autopilot.trajectory import paper_reference_array
 from gcs_tools.verdict import rope_loaded
+from qball_common.controllers import CONTROLLERS
 from qball_flights.inprocess import PaperFlight, flight_metrics, fly_paper, paper_config
 from sitl.params import ConfigError
 
@@ -20,7 +21,6 @@ __all__ = ["CONTROLLERS", "ConfigError", "PaperFlight", "flight_metrics", "fly_p
            "paper_config", "paper_reference_array", "plot_arrays", "variant_gains"]
 
 #: Controller variants, in the paper's table order ("bks", "adp", "rbf").
-CONTROLLERS: tuple[str, ...] = tuple(VARIANTS)
 
 
 def plot_arrays(flight: PaperFlight) -> dict[str, np.ndarray]:

@@ -3,7 +3,7 @@ the sim-control endpoint (:mod:`sitl.simcontrol_link`).
 
 The simulator speaks MAVLink only here and in :mod:`sitl.simcontrol_link`, both through
 :mod:`sitl.mavwire` (pymavlink and its environment switch stay in there). Frame conversions go
-through :mod:`sitl.frames`. Two UDP endpoints, both bound to loopback by default, both served
+through :mod:`qball_common.frames`. Two UDP endpoints, both bound to loopback by default, both served
 by one single-threaded loop:
 
 HIL link (the SITL listens on ``127.0.0.1:4560+i``)
@@ -47,7 +47,7 @@ HIL link (the SITL listens on ``127.0.0.1:4560+i``)
 
 The sim-control endpoint shares this loop: its socket is polled here and its datagrams go to
 :class:`sitl.simcontrol_link.SimControlLink`. The wire (dialect, fast framing, decoding) is
-:mod:`sitl.mavwire`; frame conversions go through :mod:`sitl.frames`.
+:mod:`sitl.mavwire`; frame conversions go through :mod:`qball_common.frames`.
 """
 from __future__ import annotations
 
@@ -61,7 +61,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import frames
+from qball_common import frames, geodesy
 from . import hilframe
 from . import layout as ly
 from qball_common.truthlog import DEFAULT_MAX_MB, TruthLogWriter
@@ -97,7 +97,7 @@ class BridgeConfig:
     resend_timeout_s: float | None = None  # wall clock; None: 20 ms, at least 5 HIL periods
     link_lost_timeout_s: float = 0.5  # wall clock (qball-sitl: max(0.2, 0.5 / speed))
     lost_resend_s: float = 0.25  # re-send interval while the link is lost
-    origin: frames.GeoOrigin | None = None  # None: DEFAULT_ORIGIN at the configured ground altitude
+    origin: geodesy.GeoOrigin | None = None  # None: DEFAULT_ORIGIN at the configured ground altitude
     truth_log_path: str | None = None  # binary truth log, one row per HIL step (qball_common.truthlog)
     truth_log_max_bytes: int | None = int(DEFAULT_MAX_MB * 1e6)  # it stops there; None: no limit
     stop_at_s: float | None = None  # stop (exit code 0) once sim time reaches this
@@ -171,11 +171,11 @@ class SitlBridge:
                              else max(1, int(round(cfg.hil_rate_hz / cfg.state_rate_hz))))
         self._resend_s = (max(0.02, 5.0 / cfg.hil_rate_hz) if cfg.resend_timeout_s is None
                           else cfg.resend_timeout_s)
-        origin = cfg.origin or frames.GeoOrigin(frames.DEFAULT_ORIGIN.lat_deg,
-                                                frames.DEFAULT_ORIGIN.lon_deg,
+        origin = cfg.origin or geodesy.GeoOrigin(geodesy.DEFAULT_ORIGIN.lat_deg,
+                                                geodesy.DEFAULT_ORIGIN.lon_deg,
                                                 sim.cfg.environment.ground_altitude_amsl_m)
         self.origin = origin
-        self._geo = frames.LocalGeodetic(origin)
+        self._geo = geodesy.LocalGeodetic(origin)
         self._ias_scale = math.sqrt(sim.cfg.environment.air_density_kg_m3 / RHO0_KG_M3)
         s = sim.cfg.sensors
         cov = [0.0] * 21

@@ -1,5 +1,6 @@
-"""The simulator's MAVLink wire: the MAVLink 2 dialect (pymavlink and its environment switch
-stay in here), the port and id numbers of the two endpoints, a fast MAVLink 2 framer for the
+"""The simulator's MAVLink wire: the MAVLink 2 dialect and the checksum (set up once in
+:mod:`qball_common.mavwire`), the port (:mod:`qball_common.ports`) and id numbers of the two
+endpoints, a fast MAVLink 2 framer for the
 per-step messages, the split of a datagram into frames and their decoding with the counting of
 what is dropped. No sockets and no simulator here.
 
@@ -9,23 +10,18 @@ same bytes as pymavlink's ``pack()`` (tested); everything else goes through pyma
 """
 from __future__ import annotations
 
-import binascii
-import os
 import struct
 
 from .linkstats import LinkCounters
 
 
-# pymavlink's global switch: only mavutil reads it, and this module imports the MAVLink 2
-# dialect directly; set it anyway so that any mavutil use in this process agrees.
-os.environ.setdefault("MAVLINK20", "1")
-from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
+# the dialect, the checksum and the port map have one home each in qball_common
+from qball_common.mavwire import mavlink, x25crc as _x25crc  # noqa: E402
+from qball_common.ports import HIL_BASE_PORT, SIM_BASE_PORT  # noqa: E402
 
 __all__ = ["mavlink", "HIL_BASE_PORT", "SIM_BASE_PORT", "SIM_COMPONENT_ID", "FIELDS_UPDATED",
            "PAYLOAD_DEBUG_NAME", "G0_M_S2", "decode_datagram"]
 
-HIL_BASE_PORT = 4560
-SIM_BASE_PORT = 14560
 SIM_COMPONENT_ID = mavlink.MAV_COMP_ID_USER1
 FIELDS_UPDATED = 0x7 | 0x38 | 0x1C0 | 0x1A00  # accel, gyro, mag, abs pressure + alt + temp
 PAYLOAD_DEBUG_NAME = b"PAYLOAD"
@@ -33,24 +29,6 @@ G0_M_S2 = 9.80665  # the "G" of MAVLink's mG unit
 
 _HDR = struct.Struct("<BBBBBBBHB")
 _CRC = struct.Struct("<H")
-
-try:  # the C checksum pymavlink itself uses when it is installed
-    from fastcrc.crc16 import mcrf4xx as _mcrf4xx
-except ImportError:  # pragma: no cover - depends on the environment
-    _mcrf4xx = None
-_BITREV = bytes(int(f"{i:08b}"[::-1], 2) for i in range(256))
-
-
-def _x25crc_portable(data) -> int:
-    """MAVLink's checksum (CRC-16/MCRF4XX) with the standard library: a reflected CRC is the
-    bit-reversed plain CRC (``binascii.crc_hqx``, same polynomial) of the bit-reversed bytes."""
-    c = binascii.crc_hqx(bytes(data).translate(_BITREV), 0xFFFF)
-    return (_BITREV[c & 0xFF] << 8) | _BITREV[c >> 8]
-
-
-#: ``_x25crc(data) -> int``: the MAVLink checksum of ``data`` (pymavlink's ``x25crc(data).crc``)
-_x25crc = _mcrf4xx if _mcrf4xx is not None else _x25crc_portable
-
 
 # --- fast MAVLink 2 framing for the per-step messages ------------------------------------------
 

@@ -3,8 +3,11 @@ parameter (sent as MAV_PARAM_TYPE_REAL32). :class:`sitl.simcontrol.SimControl` a
 :mod:`sitl.simcontrol_link` serves them over MAVLink."""
 from __future__ import annotations
 
-import struct
 from dataclasses import dataclass
+
+from qball_common.mavwire import f32  # the float32 of a MAVLink float field (re-exported)
+from qball_common.wind import (GUST_PEAK_MAX_M_S, MEAN_SPEED_MAX_M_S, TURBULENCE_SCALE_MAX,
+                               WIND_SETTINGS)
 
 __all__ = ["SimParam", "SIM_PARAMS", "PARAM_INDEX", "f32"]
 
@@ -20,14 +23,13 @@ class SimParam:
 
 
 SIM_PARAMS: tuple[SimParam, ...] = (
-    SimParam("SIM_WIND_SPD", "m/s", 0.0, 40.0, "mean wind speed (ArduPilot SIM_WIND_SPD)"),
+    SimParam("SIM_WIND_SPD", "m/s", 0.0, MEAN_SPEED_MAX_M_S, "mean wind speed (ArduPilot SIM_WIND_SPD)"),
     SimParam("SIM_WIND_DIR", "deg", 0.0, 360.0,
              "compass direction the mean wind comes FROM, 0 = from north (ArduPilot)"),
-    SimParam("SIM_WIND_TURB", "", 0.0, 10.0,
-             "turbulence intensity scale, 1 = MIL-F-8785C with W20 = mean speed"),
-    SimParam("SIM_WIND_T0", "s", 0.0, 1.0e6,
-             "flight time (since arming) at which the mean wind starts; calm before"),
-    SimParam("SIM_GUST_PEAK", "m/s", 0.0, 40.0, "peak speed of the next gust"),
+    SimParam("SIM_WIND_TURB", "", 0.0, TURBULENCE_SCALE_MAX,
+             WIND_SETTINGS["turbulence_scale"].doc),
+    SimParam("SIM_WIND_T0", "s", 0.0, 1.0e6, WIND_SETTINGS["onset_s"].doc),
+    SimParam("SIM_GUST_PEAK", "m/s", 0.0, GUST_PEAK_MAX_M_S, "peak speed of the next gust"),
     SimParam("SIM_GUST_DIR", "deg", 0.0, 360.0, "compass direction the next gust comes FROM"),
     SimParam("SIM_GUST_RISE", "s", 0.01, 60.0, "1-cos rise time of the next gust"),
     SimParam("SIM_GUST_HOLD", "s", 0.0, 600.0, "time the next gust holds its peak"),
@@ -44,8 +46,3 @@ SIM_PARAMS: tuple[SimParam, ...] = (
 )
 #: parameter name -> its index in SIM_PARAMS (the PARAM_VALUE param_index)
 PARAM_INDEX = {p.name: i for i, p in enumerate(SIM_PARAMS)}
-
-
-def f32(v: float) -> float:
-    """The float32 value of a float (what a MAVLink float field holds)."""
-    return struct.unpack("<f", struct.pack("<f", v))[0]

@@ -43,6 +43,8 @@ import socket
 from pathlib import Path
 from typing import Sequence
 
+from qball_common.geodesy import DEFAULT_ORIGIN
+from qball_common.ports import GCS_OUT_BASE_PORT, LOOPBACK
 from qball_common.signing import SigningConfig, is_verified
 
 from ..commander import Commander
@@ -76,7 +78,7 @@ class GcsLink:
     def __init__(self, commander: Commander, params: ParamStore, core, *, sysid: int = 1,
                  compid: int = 1, bind: tuple[str, int] = ("127.0.0.1", 0),
                  outputs: Sequence[tuple[str, int]] | None = None,
-                 origin: tuple[float, float, float] = (47.397742, 8.545594, 488.0),
+                 origin: tuple[float, float, float] = DEFAULT_ORIGIN.as_tuple(),
                  speed_factor: float = 1.0, tlog_path: str | Path | None = None,
                  signing: SigningConfig | None = None, identity: str = "px4"):
         if identity not in IDENTITIES:
@@ -105,7 +107,7 @@ class GcsLink:
         self.t_s = 0.0  # sim time of the last update
         self.wall_s = 0.0  # wall time of the last poll or update
         self.transport = Transport(
-            sysid, compid, bind, outputs if outputs is not None else [("127.0.0.1", 14550)],
+            sysid, compid, bind, outputs if outputs is not None else [(LOOPBACK, GCS_OUT_BASE_PORT)],
             self.stats, self._dispatch, signing=signing, tlog_path=tlog_path)
         self.signing = signing
         self._tx = self.transport.tx  # the encoder of STATUSTEXT

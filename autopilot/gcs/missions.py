@@ -64,7 +64,7 @@ from __future__ import annotations
 import logging
 from typing import Callable
 
-from pymavlink.dialects.v20 import common as mavlink
+from qball_common.mavwire import mavlink
 
 from ..mission.executor import attach_executor
 from ..mission.items import (MAX_ITEMS, MissionStore, StoredItem, result_name, validate_item,

@@ -50,12 +50,12 @@ import struct
 from importlib import metadata
 from typing import Callable
 
+from qball_common.frames import euler_enu_flu_to_ned_frd
 from qball_common.geodesy import LocalGeodetic as _LocalGeodetic
 from qball_common.signing import sign_frame
 
 from ..commander import Mode
 from ..control import layout as cl
-from ..frames import euler_enu_flu_to_ned_frd
 from ..hil import Mav2Encoder
 from .wire import UINT16_MAX, cdeg, frd3, mavlink, ned3, quat_from_euler, yaw_ned_from_enu
 
@@ -325,7 +325,7 @@ class Telemetry:
 
     def _geodetic(self, pos_enu_m) -> tuple[int, int, int]:
         """ENU position -> (lat 1e7 deg, lon 1e7 deg, alt mm AMSL), WGS-84 (the altitude is
-        used as the height above the ellipsoid, as gcs_tools.geo does, so the ground
+        used as the height above the ellipsoid, as qball_common.geodesy does, so the ground
         station's conversions are the inverse): pymap3d's closed form in scalar math
         (:class:`qball_common.geodesy.LocalGeodetic`, within 1e-10 deg and 1 um of pymap3d).
         Cached for an unchanged position."""

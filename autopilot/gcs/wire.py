@@ -1,18 +1,17 @@
 """What the GCS link's protocol modules share at the wire: the MAVLink 2 dialect, severities,
 and the ENU/FLU -> NED/FRD conversions of README "Conventions" as wire-ready tuples (those of
-:mod:`autopilot.frames`, the autopilot's one frame module, shared with the HIL link).
+:mod:`qball_common.frames`, the project's one frame module, shared with the HIL link).
 
-pymavlink is used only through the generated ``dialects.v20.common`` module (no ``mavutil``: it
-is slower and keeps process-wide state and environment switches such as ``MAVLINK20``; the
-generated v2 module needs neither).
+pymavlink is used only through the generated ``dialects.v20.common`` module
+(:data:`qball_common.mavwire.mavlink`; no ``mavutil``: it is slower and keeps process-wide
+state).
 """
 from __future__ import annotations
 
 import math
 
-from pymavlink.dialects.v20 import common as mavlink
-
-from ..frames import enu_to_ned, euler_enu_flu_to_ned_frd, flu_to_frd, ned_to_enu
+from qball_common.frames import enu_to_ned, euler_enu_flu_to_ned_frd, flu_to_frd, ned_to_enu
+from qball_common.mavwire import mavlink
 
 __all__ = ["mavlink"]
 

@@ -60,6 +60,8 @@ from collections import deque
 
 import numpy as np
 
+from qball_common.geodesy import DEFAULT_ORIGIN
+
 from ..control import layout as cl
 from .actions import (STATE_ACTIVE, STATE_COMPLETE, STATE_NO_MISSION, STATE_NOT_STARTED,
                       STATE_PAUSED, _Action, _BrakeAction, _Cursor, _Handover, _Item)
@@ -86,7 +88,7 @@ class MissionExecutor(MissionPlanner):
     read when a run is planned).
     """
 
-    def __init__(self, origin: tuple[float, float, float] = (47.397742, 8.545594, 488.0),
+    def __init__(self, origin: tuple[float, float, float] = DEFAULT_ORIGIN.as_tuple(),
                  params=None, store: MissionStore | None = None, *,
                  acc_max_m_s2: float = ACC_MAX_M_S2, jerk_max_m_s3: float = JERK_MAX_M_S3,
                  lat_acc_max_m_s2: float = LAT_ACC_MAX_M_S2,

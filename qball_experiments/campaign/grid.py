@@ -11,11 +11,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator, Sequence
 
+from qball_common.controllers import CONTROLLERS
+
 __all__ = ["BUILTIN_GRIDS", "CONTROLLERS", "ESTIMATORS", "GUST_FIELDS", "WINDS", "cell_label",
            "cell_of", "expand", "flight_id", "Grid", "grid_from_dict", "GridError", "is_plain",
            "load_grid", "validate_grid"]
 
-CONTROLLERS = ("bks", "adp", "rbf")
 WINDS = ("none", "weak", "strong")
 ESTIMATORS = ("observer", "truth")
 GUST_FIELDS = ("start_s", "peak_m_s", "direction_to_deg", "rise_s", "hold_s")

@@ -6,7 +6,6 @@ flight compared with the same flight flown in-process.
 from __future__ import annotations
 
 import math
-import os
 import re
 import socket
 import struct
@@ -17,7 +16,9 @@ from typing import Iterable
 
 import numpy as np
 
+from qball_common.controllers import DEFAULT_CONTROLLER
 from qball_common.net import free_udp_ports
+from qball_common.proctree import ChildProcess
 from qball_faults.fuzz.corpora import EndpointProfile, endpoint_profile
 from qball_faults.fuzz.generator import FuzzSet, generate
 from qball_faults.fuzz.senders import Blaster, HilTap, kernel_udp_stats
@@ -68,7 +69,7 @@ class CampaignOptions:
     flight_seed: int = 0
     speed: float = 1.0
     signed: bool = False  # MAVLink 2 signing on the GCS link and the sim-control endpoint
-    controller: str = "rbf"
+    controller: str = DEFAULT_CONTROLLER
     stop_at_s: float = 35.0
     fuzz_from_s: float = 0.5
     fuzz_until_s: float = 30.0
@@ -159,18 +160,12 @@ def _kv(text: str) -> dict:
     return {k: int(v) for k, v in re.findall(r"(\w+)=(-?\d+)\b", text)}
 
 
-class _Child:
-    def __init__(self, name: str, argv: list, log_path, cwd):
-        import subprocess
-        self.name = name
-        self.log_path = log_path
-        self._fh = open(log_path, "w", encoding="utf-8")
-        env = dict(os.environ, PYTHONUNBUFFERED="1")
-        self.proc = subprocess.Popen(argv, cwd=str(cwd), env=env, stdin=subprocess.DEVNULL,
-                                     stdout=self._fh, stderr=subprocess.STDOUT)
+class _Child(ChildProcess):
+    """A stack process of a fuzz campaign (started at once, unbuffered output in its log)."""
 
-    def alive(self) -> bool:
-        return self.proc.poll() is None
+    def __init__(self, name: str, argv: list, log_path, cwd):
+        super().__init__(name, argv, log_path, env={"PYTHONUNBUFFERED": "1"}, cwd=cwd)
+        self.start()
 
     def text(self) -> str:
         try:
@@ -194,27 +189,7 @@ class _Child:
         return None
 
     def stop(self, timeout_s: float = 10.0) -> int | None:
-        import signal
-        import subprocess
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(timeout_s)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(10.0)
-        self._fh.close()
-        return self.proc.returncode
-
-    def kill(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.kill()
-            try:
-                self.proc.wait(10.0)
-            except Exception:  # noqa: BLE001 - SIGKILL cannot be refused
-                pass
-        if not self._fh.closed:
-            self._fh.close()
+        return super().stop(timeout_s)
 
 
 class _Telemetry:

@@ -5,12 +5,10 @@
 from __future__ import annotations
 
 import math
-import os
 from dataclasses import dataclass
 from typing import Callable, Iterable
 
-os.environ.setdefault("MAVLINK20", "1")
-from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
+from qball_common.mavwire import mavlink
 from qball_faults.fuzz.frames import (_BY_NAME, MsgType, _rec_from_msg, _SIGNED, TYPES, _V2, x25crc)
 
 __all__ = ["ENDPOINTS", "endpoint_profile", "EndpointProfile", "obeyed_frames"]

@@ -4,16 +4,14 @@ payload layout of the common dialect (:data:`TYPES`), and MAVLink 1 / 2 framing
 """
 from __future__ import annotations
 
-import binascii
 import math
-import os
 import re
 import struct
 from dataclasses import dataclass
 from typing import Callable
 
-os.environ.setdefault("MAVLINK20", "1")
-from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
+from qball_common.mavwire import mavlink
+from qball_common.mavwire import x25crc as _x25crc
 
 __all__ = ["TYPES", "frame_v1", "frame_v2", "MsgType", "x25crc"]
 
@@ -23,22 +21,8 @@ _SIGNED = 0x01
 
 # --- checksum ------------------------------------------------------------------------------------
 
-try:  # the C implementation pymavlink uses when it is installed
-    from fastcrc.crc16 import mcrf4xx as _mcrf4xx
-except ImportError:  # pragma: no cover - depends on the environment
-    _mcrf4xx = None
-_BITREV = bytes(int(f"{i:08b}"[::-1], 2) for i in range(256))
-
-
-def _x25crc_portable(data: bytes) -> int:
-    # CRC-16/MCRF4XX is reflected: the plain CRC (binascii.crc_hqx, same polynomial) of the
-    # bit-reversed bytes, bit-reversed
-    c = binascii.crc_hqx(bytes(data).translate(_BITREV), 0xFFFF)
-    return (_BITREV[c & 0xFF] << 8) | _BITREV[c >> 8]
-
-
-#: ``x25crc(data) -> int``: MAVLink's checksum (CRC-16/MCRF4XX)
-x25crc: Callable[[bytes], int] = _mcrf4xx if _mcrf4xx is not None else _x25crc_portable
+#: ``x25crc(data) -> int``: MAVLink's checksum (CRC-16/MCRF4XX), qball_common.mavwire's
+x25crc: Callable[[bytes], int] = _x25crc
 
 
 # --- message layouts -----------------------------------------------------------------------------

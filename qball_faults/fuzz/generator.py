@@ -4,7 +4,6 @@ every obeyed frame repaired out (:class:`FuzzSet`).
 """
 from __future__ import annotations
 
-import os
 import random
 import struct
 import time
@@ -12,8 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-os.environ.setdefault("MAVLINK20", "1")
-from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
+from qball_common.mavwire import mavlink
 from qball_faults.fuzz.corpora import (EndpointProfile, _frame_at, _magic_positions,
                                        _repair, endpoint_profile)
 from qball_faults.fuzz.frames import (_SIGNED, MsgType, TYPES, _ALL_IDS, _F32_SPECIAL, _F64_SPECIAL,

@@ -23,12 +23,12 @@ from autopilot.commander import (RESULT_ACCEPTED, RESULT_DENIED, RESULT_UNSUPPOR
 from autopilot.control import layout as cl
 from autopilot.core import FlightCore
 from autopilot.estimator import Q_G, Q_L
-from autopilot.frames import euler_enu_flu_to_ned_frd
 from autopilot.gcs.commands import mode_from_do_set_mode, mode_from_set_mode
 from autopilot.gcs.link import GcsLink
 from autopilot.gcs.parameters import decode_param_value
 from autopilot.gcs.telemetry import CAPABILITIES
 from autopilot.gcs.wire import quat_from_euler as _quat_from_euler
+from qball_common.frames import euler_enu_flu_to_ned_frd
 from autopilot.params import MAV_PARAM_TYPE_INT32, MAV_PARAM_TYPE_REAL32, ParamStore
 
 DT_S = 0.004  # control period (250 Hz)

@@ -47,8 +47,9 @@ def test_the_project_s_kernel_modules_are_in_the_key():
 
 
 def test_every_package_that_compiles_kernels_is_in_the_key():
-    """A package of the project that compiles a kernel (calls numba's njit/jit) and is not in
-    KERNEL_PACKAGES would keep a stale compiled kernel after an edit of its source."""
+    """A module of the project that compiles a kernel (calls numba's njit/jit) whose package is
+    not in KERNEL_PACKAGES, and is not itself one of the KERNEL_INPUTS, would keep a stale
+    compiled kernel after an edit of its source."""
     import ast
 
     compilers = {"njit", "jit", "vectorize", "guvectorize"}
@@ -59,6 +60,8 @@ def test_every_package_that_compiles_kernels_is_in_the_key():
         if package in ("tests", "benchmarks"):
             continue
         for src in init.parent.rglob("*.py"):
+            if src.relative_to(root).as_posix() in KERNEL_INPUTS:
+                continue  # keyed file by file
             for node in ast.walk(ast.parse(src.read_text(encoding="utf-8"))):
                 if (isinstance(node, ast.Name) and node.id in compilers
                         or isinstance(node, ast.Attribute) and node.attr in compilers):

@@ -37,10 +37,8 @@ FORBIDDEN: dict[str, set[str]] = {
 }
 #: the one package that wires the simulator and the autopilot together
 WIRING = "qball_flights"
-#: (file, imported module) pairs allowed for now. moved by homes: the zenoh schemas move to
-#: qball_common/bus_schema.py and bus_common reads them there; the lead removes these at merge.
-KNOWN_EXCEPTIONS = {("gcs_tools/bus_common.py", "sitl.bus"),
-                    ("gcs_tools/bus_common.py", "autopilot.bus")}
+#: (file, imported module) pairs allowed despite the rules: none
+KNOWN_EXCEPTIONS: set[tuple[str, str]] = set()
 
 
 def imports_of(src: Path, root: Path) -> list[tuple[str, int]]:
@@ -91,12 +89,6 @@ def test_every_package_of_the_project_is_layered():
     """A new package must take its place in the rules (else nothing checks it)."""
     found = {p.parent.name for p in REPO.glob("*/__init__.py")} - set(NOT_LAYERED)
     assert found == set(PACKAGES), sorted(found ^ set(PACKAGES))
-
-
-def test_the_known_exceptions_still_exist():
-    """An exception whose import is gone must be removed from the list."""
-    for rel, module in KNOWN_EXCEPTIONS:
-        assert module in {m for m, _ in imports_of(REPO / rel, REPO)}, (rel, module)
 
 
 def _tree(root: Path, extra: dict[str, str] | None = None) -> Path:
