@@ -6,6 +6,8 @@ no clock: ``dt_s`` is the control period in sim time.
 """
 from __future__ import annotations
 
+from collections import namedtuple
+
 import numpy as np
 from numba import njit
 
@@ -15,19 +17,29 @@ from .control.params import Gains
 from .estimator import DEFAULT_GAINS, N_ESTATE, N_QGAIN, Q_G, Q_L, estimator_step
 
 
+#: The flight core's arrays as one group (numba types a namedtuple by its fields: a group
+#: cannot be passed where another is expected, and the kernels read every array by name):
+#: estimator state ``ES`` and gains ``Q`` (:mod:`autopilot.layout`), controller state ``C``,
+#: gains ``G``, estimate ``E``, diagnostics ``D``, reference ``R`` (:mod:`autopilot.control.layout`)
+#: and the motor commands ``u`` (4, normalised).
+CoreArrays = namedtuple("CoreArrays", "ES Q C G E D R u")
+
+
 @njit(cache=True)
-def core_step(ES, Q, S, C, G, R, dt, u, D, E, armed, use_estimator):
-    """Estimate (unless ``use_estimator`` is False: E is given, e.g. truth) and control.
+def core_step(core, S, dt, armed, use_estimator):
+    """Estimate from the sensor input ``S`` (unless ``use_estimator`` is False: ``core.E`` is
+    given, e.g. truth) and control toward ``core.R``; ``core`` is a :data:`CoreArrays`.
     Returns False while the estimate is not valid (no mocap yet / lost): motors are then
     commanded to zero by the caller's failsafe logic."""
     ok = True
     if use_estimator:
-        ok = estimator_step(ES, Q, S, dt, E)
+        ok = estimator_step(core.ES, core.Q, S, dt, core.E)
+    u = core.u
     if not ok:
         for i in range(4):
             u[i] = 0.0
         return False
-    cascade_step(C, G, E, R, dt, u, D, armed)
+    cascade_step(core.C, core.G, core.E, core.R, dt, u, core.D, armed)
     return True
 
 
@@ -59,6 +71,8 @@ class FlightCore:
         self.D = np.zeros(cl.N_DIAG)
         self.R = np.zeros(cl.N_REF)
         self.u = np.zeros(4)
+        self.arrays = CoreArrays(self.ES, self.Q, self.C, self.gains.array, self.E, self.D,
+                                 self.R, self.u)
         self.sync_model()
 
     def sync_model(self) -> None:
@@ -73,9 +87,11 @@ class FlightCore:
         self.u[:] = 0.0
 
     def step(self, sensors: np.ndarray, reference: np.ndarray, armed: bool) -> bool:
-        """One control step. ``reference`` layout R_*; result in ``self.u``."""
-        return core_step(self.ES, self.Q, sensors, self.C, self.gains.array, reference,
-                         self.dt_s, self.u, self.D, self.E, armed, self.use_estimator)
+        """One control step. ``reference`` layout R_* (copied into ``self.R`` unless it is
+        that array); result in ``self.u``."""
+        if reference is not self.R:
+            self.R[:] = reference
+        return core_step(self.arrays, sensors, self.dt_s, armed, self.use_estimator)
 
     def outputs_finite(self) -> bool:
         """False when the last step produced a NaN/inf motor command or estimate (then the

@@ -32,50 +32,17 @@ from .control.layout import (
     E_ALPHA, E_ALPHA_D, E_BETA, E_BETA_D, E_EUL, E_OMEGA, E_POS, E_TAUT, E_VEL,
 )
 
-# --- sensor input layout (mirrors the simulator's sensor frame; a test checks they agree) ---
-I_T = 0
-I_ACC = 1
-I_GYRO = 4
-I_MAG = 7
-I_PRESS = 10
-I_TEMP = 11
-I_BARO_ALT = 12
-I_MOC_T = 13
-I_MOC_POS = 14
-I_MOC_QUAT = 17
-I_PAY_POS = 21
-I_ALPHA = 24
-I_BETA = 25
-N_INPUT = 26
+# the flat-array layouts (sensor input I_*, state ES_*, history row H_*, gains Q_*)
+from .layout import (  # noqa: E402,F401  (re-exported)
+    ESTATE, HIST_ROW, HIST_ROWS, INPUT, QGAINS,
+    I_T, I_ACC, I_GYRO, I_MAG, I_PRESS, I_TEMP, I_BARO_ALT, I_MOC_T, I_MOC_POS, I_MOC_QUAT,
+    I_PAY_POS, I_ALPHA, I_BETA, N_INPUT,
+    H_T, H_POS, H_QUAT, H_ALPHA, H_BETA, HIST_W,
+    ES_POS, ES_VEL, ES_Q, ES_GB, ES_AB, ES_SW, ES_MOC_T, ES_INIT, ES_T, ES_TAUT, ES_HIDX,
+    ES_LAST_MOC_WALL, ES_SWB, ES_HIST, N_ESTATE,
+    Q_W_POS, Q_W_ATT, Q_W_GB, Q_W_SW, Q_L, Q_G, Q_TAUT_Z, N_QGAIN,
+)
 
-# --- estimator state ---
-ES_POS = 0
-ES_VEL = 3
-ES_Q = 6
-ES_GB = 10  # gyro bias, body FLU rad/s
-ES_AB = 13  # accelerometer bias expressed in the world frame, m/s^2
-ES_SW = 16  # alpha, beta, alpha', beta'
-ES_MOC_T = 20  # time of the last mocap sample used
-ES_INIT = 21
-ES_T = 22  # time of the last step
-ES_TAUT = 23
-ES_HIDX = 24
-ES_LAST_MOC_WALL = 25  # sim time at which the last new mocap sample arrived
-ES_SWB = 26  # swing angular-acceleration bias (alpha, beta): payload drag, rad/s^2
-HIST_ROWS = 64
-HIST_W = 10  # t, pos(3), quat(4), alpha, beta
-ES_HIST = 28
-N_ESTATE = ES_HIST + HIST_ROWS * HIST_W
-
-# --- estimator gains (array Q) ---
-Q_W_POS = 0  # position observer bandwidth, rad/s
-Q_W_ATT = 1  # attitude correction bandwidth, rad/s
-Q_W_GB = 2  # gyro bias bandwidth, rad/s
-Q_W_SW = 3  # swing observer bandwidth, rad/s
-Q_L = 4  # rope length for the swing model, m
-Q_G = 5
-Q_TAUT_Z = 6  # payload marker above this height counts as lifted, m
-N_QGAIN = 7
 DEFAULT_GAINS = np.array([12.0, 5.0, 0.2, 12.0, 0.4, 9.81, 0.03])
 
 
@@ -106,7 +73,8 @@ def _rot(qw, qx, qy, qz, vx, vy, vz):
 @njit(cache=True)
 def _hist_interp(ES, t, out):
     """Estimate at time ``t`` interpolated between the two history rows that bracket it
-    (nearest end row outside the stored span). ``out`` (HIST_W - 1): pos, quat, alpha, beta.
+    (nearest end row outside the stored span). ``out`` (HIST_W - H_POS): the row from H_POS
+    on (pos, quat, alpha, beta).
     Returns False when the history is empty."""
     lo = -1
     hi = -1
@@ -118,7 +86,7 @@ def _hist_interp(ES, t, out):
     t_new = -1e300
     for k in range(HIST_ROWS):
         base = ES_HIST + HIST_W * k
-        tk = ES[base]
+        tk = ES[base + H_T]
         if tk < 0.0:
             continue
         if tk <= t and tk > t_lo:
@@ -144,25 +112,25 @@ def _hist_interp(ES, t, out):
     a = ES_HIST + HIST_W * lo
     b = ES_HIST + HIST_W * hi
     w = 0.0
-    if hi != lo and ES[b] > ES[a]:
-        w = (t - ES[a]) / (ES[b] - ES[a])
-    for i in range(HIST_W - 1):
-        out[i] = (1.0 - w) * ES[a + 1 + i] + w * ES[b + 1 + i]
+    if hi != lo and ES[b + H_T] > ES[a + H_T]:
+        w = (t - ES[a + H_T]) / (ES[b + H_T] - ES[a + H_T])
+    for i in range(HIST_W - H_POS):
+        out[i] = (1.0 - w) * ES[a + H_POS + i] + w * ES[b + H_POS + i]
     return True
 
 
 @njit(cache=True)
 def _hist_store(ES, row, t, qw, qx, qy, qz):
     base = ES_HIST + HIST_W * row
-    ES[base] = t
+    ES[base + H_T] = t
     for i in range(3):
-        ES[base + 1 + i] = ES[ES_POS + i]
-    ES[base + 4] = qw
-    ES[base + 5] = qx
-    ES[base + 6] = qy
-    ES[base + 7] = qz
-    ES[base + 8] = ES[ES_SW + 0]
-    ES[base + 9] = ES[ES_SW + 1]
+        ES[base + H_POS + i] = ES[ES_POS + i]
+    ES[base + H_QUAT + 0] = qw
+    ES[base + H_QUAT + 1] = qx
+    ES[base + H_QUAT + 2] = qy
+    ES[base + H_QUAT + 3] = qz
+    ES[base + H_ALPHA] = ES[ES_SW + 0]
+    ES[base + H_BETA] = ES[ES_SW + 1]
 
 
 @njit(cache=True)
@@ -190,7 +158,7 @@ def estimator_step(ES, Q, S, dt, E_out):
         ES[ES_MOC_T] = S[I_MOC_T]
         ES[ES_LAST_MOC_WALL] = S[I_T]
         for k in range(HIST_ROWS):
-            ES[ES_HIST + HIST_W * k] = -1.0
+            ES[ES_HIST + HIST_W * k + H_T] = -1.0
         ES[ES_HIDX] = 0.0
         ES[ES_INIT] = 1.0
 
@@ -262,18 +230,19 @@ def estimator_step(ES, Q, S, dt, E_out):
         ES[ES_MOC_T] = t_m
         ES[ES_LAST_MOC_WALL] = S[I_T]
         dtm = 0.01
-        hv = np.empty(HIST_W - 1)
+        hv = np.empty(HIST_W - H_POS)  # a history row from H_POS on: hv[k] = row[H_POS + k]
         _hist_interp(ES, t_m, hv)
-        hp0 = hv[0]
-        hp1 = hv[1]
-        hp2 = hv[2]
-        hn = math.sqrt(hv[3] ** 2 + hv[4] ** 2 + hv[5] ** 2 + hv[6] ** 2)
-        hqw = hv[3] / hn
-        hqx = hv[4] / hn
-        hqy = hv[5] / hn
-        hqz = hv[6] / hn
-        hal = hv[7]
-        hbe = hv[8]
+        hp0 = hv[H_POS - H_POS + 0]
+        hp1 = hv[H_POS - H_POS + 1]
+        hp2 = hv[H_POS - H_POS + 2]
+        hq = H_QUAT - H_POS
+        hn = math.sqrt(hv[hq + 0] ** 2 + hv[hq + 1] ** 2 + hv[hq + 2] ** 2 + hv[hq + 3] ** 2)
+        hqw = hv[hq + 0] / hn
+        hqx = hv[hq + 1] / hn
+        hqy = hv[hq + 2] / hn
+        hqz = hv[hq + 3] / hn
+        hal = hv[H_ALPHA - H_POS]
+        hbe = hv[H_BETA - H_POS]
         w = Q[Q_W_POS]
         l1 = 3.0 * w * dtm
         l2 = 3.0 * w * w * dtm

@@ -177,9 +177,9 @@ COMPILED = (tuple(c.unpacker.format for c in _RX_CLASSES) == _hf.FORMATS
             and _ACTUATORS.unpacker.format == _hf.ACT_FORMAT)
 _decode_frames = _hf.decode_frames
 _encode_actuators = _hf.encode_actuators
-_R_OFF = _hf.R_OFFSET
-_R_FRAMES, _R_NONFINITE, _R_STALE = _hf.R_FRAMES, _hf.R_NONFINITE, _hf.R_STALE
-_R_CNT, _R_TRUTH = _hf.R_COUNT_MASK, _hf.R_TRUTH
+_R_OFF = _hf.DR_OFFSET
+_R_FRAMES, _R_NONFINITE, _R_STALE = _hf.DR_FRAMES, _hf.DR_NONFINITE, _hf.DR_STALE
+_R_CNT, _R_TRUTH = _hf.DR_COUNT_MASK, _hf.DR_TRUTH
 _K_FT, _K_HAVE_FT, _K_MOCAP_US, _K_MOCAP_PY, _K_NEW_STREAM = (
     _hf.K_FT, _hf.K_HAVE_FT, _hf.K_MOCAP_US, _hf.K_MOCAP_PY, _hf.K_NEW_STREAM)
 _K_TRUTH_A, _K_TRUTH_B, _K_SEQ, _K_MODE = _hf.K_TRUTH_A, _hf.K_TRUTH_B, _hf.K_SEQ, _hf.K_MODE

@@ -34,7 +34,12 @@ import math
 import numpy as np
 from numba import njit, types
 
-from .estimator import I_MOC_T, I_PAY_POS, I_T, N_INPUT
+from .layout import (
+    F_ACC_L1, F_GYRO_L1, F_MOCAP_POS, F_PAY, F_POS2, I_ACC, I_ALPHA, I_BARO_ALT, I_BETA, I_GYRO,
+    I_MAG, I_MOC_POS, I_MOC_QUAT, I_MOC_T, I_PAY_POS, I_PRESS, I_T, I_TEMP, K_ACT_EXTRA,
+    K_ACT_ID, K_COMPID, K_EXTRA, K_FT, K_HAVE_FT, K_ID, K_MOCAP_PY, K_MOCAP_US, K_MODE, K_NAME,
+    K_NEW_STREAM, K_SEQ, K_SYSID, K_TRUTH_A, K_TRUTH_B, N_F, N_INPUT, N_K,
+)
 
 __all__ = ["FORMATS", "ACT_FORMAT", "ACT_BYTES", "tables", "decode_frames", "encode_actuators",
            "unpack_result"]
@@ -49,43 +54,16 @@ ACT_BYTES = 128  # the encoder's output buffer (12 bytes of framing + 81 of payl
 # payload bytes the decoder reads of each message (the fields it uses)
 _NEED_SENSOR, _NEED_MOCAP, _NEED_DEBUG, _NEED_STATE = 60, 36, 30, 8
 
-# --- integer table: link state, then constants -------------------------------------------------
-K_FT = 0  # frame_time_usec
-K_HAVE_FT = 1  # 0: None, 1: K_FT, 2: a value only Python holds (beyond int64 or not an int)
-K_MOCAP_US = 2  # time of the newest motion-capture sample taken (-1: none)
-K_MOCAP_PY = 3  # 1: the newest mocap time is a value only Python holds
-K_NEW_STREAM = 4  # 1: a HEARTBEAT went out since the last frame was taken
-K_TRUTH_A = 5  # the last HIL_STATE_QUATERNION taken by the last call: data[A:B]
-K_TRUTH_B = 6
-K_ID = 7  # message ids: HIL_SENSOR, ATT_POS_MOCAP, DEBUG_VECT, HIL_STATE_QUATERNION (4)
-K_EXTRA = 11  # their crc_extra (4)
-K_NAME = 15  # the DEBUG_VECT name of the payload vector, 10 bytes zero-padded
-K_SYSID = 25  # our system / component id (HIL_ACTUATOR_CONTROLS)
-K_COMPID = 26
-K_ACT_ID = 27
-K_ACT_EXTRA = 28
-K_SEQ = 29  # per call of encode_actuators: sequence number
-K_MODE = 30  # and mode (MAV_MODE_FLAG_SAFETY_ARMED or 0)
-N_K = 31
-
-# --- float table ------------------------------------------------------------------------------
-F_ACC_L1 = 0  # ACC_L1_MAX_M_S2
-F_GYRO_L1 = 1  # GYRO_L1_MAX_RAD_S
-F_POS2 = 2  # MOCAP_POS_MAX_M ** 2 (as the Python rule computes it)
-F_PAY = 3  # PAYLOAD_VEC_MAX_M
-F_MOCAP_POS = 4  # state: position of the last mocap sample taken, ENU (3)
-N_F = 7
-
 # --- result of decode_frames ------------------------------------------------------------------
 _OFF_BITS = 17  # offset where decoding stopped (a datagram is at most 65535 bytes)
 _CNT_BITS = 13  # frames, nonfinite and stale counts
 _CNT_MASK = (1 << _CNT_BITS) - 1
 _MAX_N = (1 << _OFF_BITS) - 1
-R_OFFSET = _MAX_N  # mask of the offset
-R_FRAMES, R_NONFINITE, R_STALE = (_OFF_BITS, _OFF_BITS + _CNT_BITS,
+DR_OFFSET = _MAX_N  # mask of the offset
+DR_FRAMES, DR_NONFINITE, DR_STALE = (_OFF_BITS, _OFF_BITS + _CNT_BITS,
                                   _OFF_BITS + 2 * _CNT_BITS)  # shifts of the counts
-R_COUNT_MASK = _CNT_MASK
-R_TRUTH = 1 << (_OFF_BITS + 3 * _CNT_BITS)  # a HIL_STATE_QUATERNION was taken: K_TRUTH_A/B
+DR_COUNT_MASK = _CNT_MASK
+DR_TRUTH = 1 << (_OFF_BITS + 3 * _CNT_BITS)  # a HIL_STATE_QUATERNION was taken: K_TRUTH_A/B
 
 _SQRT_HALF = math.sqrt(0.5)  # autopilot.frames' quaternion conversion factor
 
@@ -117,7 +95,7 @@ def tables(*, msg_ids, crc_extras, debug_name: bytes, sysid: int, compid: int, a
 def unpack_result(r: int) -> tuple[int, int, int, int, bool]:
     """(offset, frames, nonfinite, stale, truth taken) of a :func:`decode_frames` result."""
     return (r & _MAX_N, (r >> _OFF_BITS) & _CNT_MASK, (r >> (_OFF_BITS + _CNT_BITS)) & _CNT_MASK,
-            (r >> (_OFF_BITS + 2 * _CNT_BITS)) & _CNT_MASK, bool(r & R_TRUTH))
+            (r >> (_OFF_BITS + 2 * _CNT_BITS)) & _CNT_MASK, bool(r & DR_TRUTH))
 
 
 @njit(cache=True)
@@ -142,7 +120,7 @@ def decode_frames(data, S, K, F):
     """Apply the frames of ``data`` from its start to ``S`` and the link state in ``K``, ``F``
     until the first one that is not taken here; returns that offset (``len(data)`` when all
     were taken) with the counts of frames, sensor dropouts / implausible samples (nonfinite)
-    and late copies (stale) of the frames taken, and :data:`R_TRUTH` (see
+    and late copies (stale) of the frames taken, and :data:`DR_TRUTH` (see
     :func:`unpack_result`)."""
     n = len(data)
     if (n > _MAX_N or S.shape[0] < N_INPUT or K.shape[0] < N_K or F.shape[0] < N_F
@@ -224,18 +202,18 @@ def decode_frames(data, S, K, F):
                       and abs(v4) + abs(v5) + abs(v6) <= F[F_GYRO_L1])
             if ok:
                 S[I_T] = t * 1e-6
-                S[I_T + 1] = v1
-                S[I_T + 2] = -v2
-                S[I_T + 3] = -v3
-                S[I_T + 4] = v4
-                S[I_T + 5] = -v5
-                S[I_T + 6] = -v6
-                S[I_T + 7] = v7
-                S[I_T + 8] = -v8
-                S[I_T + 9] = -v9
-                S[I_T + 10] = v10
-                S[I_T + 11] = v13
-                S[I_T + 12] = v12
+                S[I_ACC + 0] = v1
+                S[I_ACC + 1] = -v2
+                S[I_ACC + 2] = -v3
+                S[I_GYRO + 0] = v4
+                S[I_GYRO + 1] = -v5
+                S[I_GYRO + 2] = -v6
+                S[I_MAG + 0] = v7
+                S[I_MAG + 1] = -v8
+                S[I_MAG + 2] = -v9
+                S[I_PRESS] = v10
+                S[I_TEMP] = v13
+                S[I_BARO_ALT] = v12
             else:  # a dropout: the frame's time, the last good readings
                 S[I_T] = t * 1e-6
                 nonfinite += 1
@@ -246,7 +224,7 @@ def decode_frames(data, S, K, F):
             if have == 0 or t >= f or new_ok:
                 K[K_TRUTH_A] = i
                 K[K_TRUTH_B] = end
-                truth = R_TRUTH
+                truth = DR_TRUTH
         elif k == 1:  # ATT_POS_MOCAP
             v1 = np.float64(f4[2])
             v2 = np.float64(f4[3])
@@ -276,13 +254,13 @@ def decode_frames(data, S, K, F):
                 if w < 0.0:
                     w, x, y, z = -w, -x, -y, -z
                 S[I_MOC_T] = t * 1e-6
-                S[I_MOC_T + 1] = p0
-                S[I_MOC_T + 2] = p1
-                S[I_MOC_T + 3] = p2
-                S[I_MOC_T + 4] = w
-                S[I_MOC_T + 5] = x
-                S[I_MOC_T + 6] = y
-                S[I_MOC_T + 7] = z
+                S[I_MOC_POS + 0] = p0
+                S[I_MOC_POS + 1] = p1
+                S[I_MOC_POS + 2] = p2
+                S[I_MOC_QUAT + 0] = w
+                S[I_MOC_QUAT + 1] = x
+                S[I_MOC_QUAT + 2] = y
+                S[I_MOC_QUAT + 3] = z
         else:  # DEBUG_VECT: the payload marker's offset from the vehicle marker, NED
             named = True
             for j in range(10):
@@ -315,8 +293,8 @@ def decode_frames(data, S, K, F):
                         S[I_PAY_POS] = F[F_MOCAP_POS] + dx
                         S[I_PAY_POS + 1] = F[F_MOCAP_POS + 1] + dy
                         S[I_PAY_POS + 2] = F[F_MOCAP_POS + 2] + dz
-                        S[I_PAY_POS + 3] = alpha
-                        S[I_PAY_POS + 4] = beta
+                        S[I_ALPHA] = alpha
+                        S[I_BETA] = beta
         i = end
     return _result(i, frames, nonfinite, stale, truth)
 

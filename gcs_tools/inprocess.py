@@ -13,6 +13,7 @@ whether such a flight failed.
 from __future__ import annotations
 
 import math
+from collections import namedtuple
 from dataclasses import dataclass, field
 from typing import Sequence
 
@@ -32,7 +33,7 @@ from sitl.runner import run_closed_loop
 from qball_common.flightlog import FlightLog
 from sitl.dynamics import advance_and_sense
 from sitl.sensors import read_sensors, swing_angles, swing_rates
-from sitl.simulation import NOISE_BLOCK, Simulator
+from sitl.simulation import Simulator
 
 assert N_INPUT == sl.N_SENS, "autopilot sensor-input layout must mirror the simulator's"
 
@@ -55,60 +56,77 @@ class PaperFlight:
 @njit(cache=True)
 def truth_estimate(X, E, rope_length_m):
     """Controller estimate vector from the simulator's true state (experiments only)."""
-    for i in range(6):
-        E[i] = X[i]
-    w = X[6]
-    x = X[7]
-    y = X[8]
-    z = X[9]
+    for i in range(3):
+        E[cl.E_POS + i] = X[sl.X_POS + i]
+        E[cl.E_VEL + i] = X[sl.X_VEL + i]
+    w = X[sl.X_QUAT + 0]
+    x = X[sl.X_QUAT + 1]
+    y = X[sl.X_QUAT + 2]
+    z = X[sl.X_QUAT + 3]
     E[cl.E_EUL + 0] = math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
     E[cl.E_EUL + 1] = math.asin(max(-1.0, min(1.0, 2 * (w * y - z * x))))
     E[cl.E_EUL + 2] = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
     for i in range(3):
-        E[cl.E_OMEGA + i] = X[10 + i]
-    dx = X[17] - X[0]
-    dy = X[18] - X[1]
-    dz = X[19] - X[2]
+        E[cl.E_OMEGA + i] = X[sl.X_OMEGA + i]
+    dx = X[sl.X_PPOS + 0] - X[sl.X_POS + 0]
+    dy = X[sl.X_PPOS + 1] - X[sl.X_POS + 1]
+    dz = X[sl.X_PPOS + 2] - X[sl.X_POS + 2]
     a, b = swing_angles(dx, dy, dz)
-    ad, bd = swing_rates(dx, dy, dz, X[20] - X[3], X[21] - X[4], X[22] - X[5])
+    ad, bd = swing_rates(dx, dy, dz, X[sl.X_PVEL + 0] - X[sl.X_VEL + 0],
+                         X[sl.X_PVEL + 1] - X[sl.X_VEL + 1], X[sl.X_PVEL + 2] - X[sl.X_VEL + 2])
     E[cl.E_ALPHA] = a
     E[cl.E_BETA] = b
     E[cl.E_ALPHA_D] = ad
     E[cl.E_BETA_D] = bd
     dist = math.sqrt(dx * dx + dy * dy + dz * dz)
-    E[cl.E_TAUT] = 1.0 if X[19] > 1e-6 and dist > rope_length_m - 0.01 else 0.0
+    E[cl.E_TAUT] = 1.0 if X[sl.X_PPOS + 2] > 1e-6 and dist > rope_length_m - 0.01 else 0.0
+
+
+#: the flight logs a compiled flight writes, one row per control step: time (s), state X,
+#: AUX, motor commands u and controller diagnostics D
+FlightLogArrays = namedtuple("FlightLogArrays", "t_s state aux u diag")
+#: the settings of a compiled flight: control steps, physics steps per control step, control
+#: period (s), reference onset (s), truth instead of the estimator, rope length for the truth
+#: estimate (m), first sensor-noise row
+FlightRun = namedtuple("FlightRun", "n_ctrl n_sub dt_ctrl_s onset_s use_truth rope_m snoise_idx")
 
 
 @njit(cache=True)
-def _fly_kernel(X, P, W, TD, noise, MB, scratch, aux, S, SS, snoise, snoise_idx, sens,
-                ES, Q, C, G, E, D, R, u, n_ctrl, n_sub, dt_ctrl, onset_s, use_truth, rope_m,
-                t_log, x_log, a_log, u_log, d_log):
+def _fly_kernel(sim, core, logs, run):
     """The paper flight as one compiled loop: exactly the steps of ``run_closed_loop`` with
     the flight core as controller (same kernels, same noise streams, same order), without
-    the Python call overhead. Returns (control steps flown, status, sensor noise index)."""
-    dt = P[sl.P_DT]
+    the Python call overhead. ``sim``: :data:`sitl.simulation.SimArrays`, ``core``:
+    :data:`autopilot.core.CoreArrays`, ``logs``: :data:`FlightLogArrays`, ``run``:
+    :data:`FlightRun` (numba types each group by its fields: one passed for another does not
+    compile). Returns (control steps flown, status, sensor noise index)."""
+    X = sim.X
+    aux = sim.aux
+    D = core.D
+    u = core.u
+    dt = sim.P[sl.P_DT]
     noise_idx = 0
-    for k in range(n_ctrl):
+    snoise_idx = run.snoise_idx
+    for k in range(run.n_ctrl):
         t = X[sl.X_STEP] * dt
-        paper_reference(t, onset_s, 0.0, R)
-        if use_truth:
-            truth_estimate(X, E, rope_m)
-        core_step(ES, Q, sens, C, G, R, dt_ctrl, u, D, E, True, not use_truth)
+        paper_reference(t, run.onset_s, 0.0, core.R)
+        if run.use_truth:
+            truth_estimate(X, core.E, run.rope_m)
+        core_step(core, sim.sens, run.dt_ctrl_s, True, not run.use_truth)
         noise_idx, snoise_idx, status = advance_and_sense(
-            X, P, W, TD, noise, noise_idx, u, n_sub, aux, MB, scratch, S, SS, snoise,
-            snoise_idx, sens)
+            X, sim.P, sim.W, sim.TD, sim.noise, noise_idx, u, run.n_sub, aux, sim.MB,
+            sim.scratch, sim.S, sim.SS, sim.snoise, snoise_idx, sim.sens)
         if status != 0:
             return k, status, snoise_idx
-        t_log[k] = X[sl.X_STEP] * dt
+        logs.t_s[k] = X[sl.X_STEP] * dt
         for i in range(X.shape[0]):
-            x_log[k, i] = X[i]
+            logs.state[k, i] = X[i]
         for i in range(aux.shape[0]):
-            a_log[k, i] = aux[i]
+            logs.aux[k, i] = aux[i]
         for i in range(4):
-            u_log[k, i] = u[i]
+            logs.u[k, i] = u[i]
         for i in range(D.shape[0]):
-            d_log[k, i] = D[i]
-    return n_ctrl, 0, snoise_idx
+            logs.diag[k, i] = D[i]
+    return run.n_ctrl, 0, snoise_idx
 
 
 def paper_config(wind: str = "strong", seed: int = 0, /, **sections) -> SimConfig:
@@ -179,53 +197,23 @@ def _fly_compiled(sim: Simulator, core: FlightCore, n: int, onset_s: float, use_
     n_sub = int(round(sim.cfg.sim.physics_rate_hz / control_rate_hz))
     if n_sub < 1 or abs(sim.cfg.sim.physics_rate_hz / control_rate_hz - n_sub) > 1e-9:
         raise ValueError(f"control_rate_hz = {control_rate_hz} must divide the physics rate")
-    # the physics noise stream continues exactly as Simulator.step would draw it: the rest of
-    # the current block, then whole blocks from the same generator
-    rows = n * n_sub
-    parts = [sim._noise[sim._noise_idx:]]
-    have = len(parts[0])
-    while have < rows:
-        blk = sim._rng_phys.standard_normal((NOISE_BLOCK, sl.N_NOISE))
-        parts.append(blk)
-        have += NOISE_BLOCK
-    noise = np.ascontiguousarray(np.concatenate(parts)) if len(parts) > 1 else parts[0]
-    # sensor noise: one row per read, same block-wise stream as Simulator.read_sensor_array
-    sblk = sim._snoise.shape[0]
-    sparts = [sim._snoise]
-    srows = sim._snoise_idx + n + 1
-    shave = sblk
-    while shave < srows:
-        sparts.append(sim._rng_sens.standard_normal((sblk, sl.N_SNOISE)))
-        shave += sblk
-    snoise = np.ascontiguousarray(np.concatenate(sparts)) if len(sparts) > 1 else sparts[0]
-    sidx = read_sensors(sim.X, sim.P, sim.S, sim.SS, sim.aux, sim.MB, snoise, sim._snoise_idx,
+    # the simulator's arrays and its random streams, continued exactly as Simulator.step and
+    # read_sensor_array would draw them (one sensor read before the loop, one per step)
+    arrays, sidx = sim.begin_compiled_run(n * n_sub, n + 1)
+    sidx = read_sensors(sim.X, sim.P, sim.S, sim.SS, sim.aux, sim.MB, arrays.snoise, sidx,
                         sim.sensor_array)
-    t_log = np.empty(n)
-    x_log = np.empty((n, sl.N_STATE))
-    a_log = np.empty((n, sl.N_AUX))
-    u_log = np.empty((n, 4))
-    d_log = np.zeros((n, cl.N_DIAG))
-    k, status, sidx = _fly_kernel(
-        sim.X, sim.P, sim.W, sim.TD, noise, sim.MB, sim._scratch, sim.aux, sim.S, sim.SS,
-        snoise, sidx, sim.sensor_array, core.ES, core.Q, core.C, core.gains.array, core.E,
-        core.D, core.R, core.u, n, n_sub, core.dt_s, onset_s, use_truth, rope_m,
-        t_log, x_log, a_log, u_log, d_log)
+    logs = FlightLogArrays(np.empty(n), np.empty((n, sl.N_STATE)), np.empty((n, sl.N_AUX)),
+                           np.empty((n, 4)), np.zeros((n, cl.N_DIAG)))
+    run = FlightRun(n, n_sub, core.dt_s, onset_s, use_truth, rope_m, sidx)
+    k, status, sidx = _fly_kernel(arrays, core.arrays, logs, run)
     # leave the simulator's stream bookkeeping where the Python path would have left it
-    used = k * n_sub + (n_sub if status else 0)
-    total = sim._noise_idx + used
-    if len(parts) > 1 and total >= NOISE_BLOCK:
-        blk_i = (total - NOISE_BLOCK) // NOISE_BLOCK + 1
-        sim._noise = parts[min(blk_i, len(parts) - 1)]
-        sim._noise_idx = total - NOISE_BLOCK * blk_i
-    else:
-        sim._noise_idx = total
-    sim._snoise = sparts[min(sidx // sblk, len(sparts) - 1)]
-    sim._snoise_idx = sidx - sblk * min(sidx // sblk, len(sparts) - 1)
+    sim.end_compiled_run(k * n_sub + (n_sub if status else 0), sidx)
     error = None
     if status:
         error = f"t = {sim.t_s:.4f} s: {sl.STATUS_TEXT[status]} (compiled flight)"
-    log = FlightLog(t_s=t_log[:k], state=x_log[:k], aux=a_log[:k], u=u_log[:k], error=error)
-    return log, d_log[:k]
+    log = FlightLog(t_s=logs.t_s[:k], state=logs.state[:k], aux=logs.aux[:k], u=logs.u[:k],
+                    error=error)
+    return log, logs.diag[:k]
 
 
 def flight_metrics(log: FlightLog, ref: np.ndarray, diag: np.ndarray | None = None,

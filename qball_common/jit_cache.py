@@ -20,7 +20,7 @@ __all__ = ["configure", "cache_dir", "KERNEL_PACKAGES"]
 #: the packages whose numba modules make up the key
 KERNEL_PACKAGES = ("sitl", "autopilot", "gcs_tools")
 #: shared modules the kernels read at compile time (layouts), also part of the key
-KERNEL_INPUTS = ("qball_common/truth_layout.py",)
+KERNEL_INPUTS = ("qball_common/truth_layout.py", "qball_common/layouts.py")
 _ROOT = Path(__file__).resolve().parents[1]
 _configured: Path | None = None
 

@@ -5,50 +5,37 @@ The simulator's kernels write these arrays (:mod:`sitl.layout` re-exports the na
 log (:mod:`qball_common.truthlog`), flight logs (:mod:`qball_common.flightlog`), metrics and reports
 read them, so every reader has the format without importing the simulator. Frames and units
 follow the README "Conventions" section: world ENU (z up), body FLU, SI units, quaternions
-scalar-first ``[w, x, y, z]`` rotating body to world.
-
-State vector ``X`` (``N_STATE`` entries)::
-
-    X[0:3]    vehicle position, world ENU, m
-    X[3:6]    vehicle velocity, world ENU, m/s
-    X[6:10]   attitude quaternion body FLU -> world ENU, [w, x, y, z]
-    X[10:13]  body rates p, q, r in body FLU, rad/s
-    X[13:17]  rotor thrusts T1..T4, N (first-order motor lag state)
-    X[17:20]  payload position, world ENU, m
-    X[20:23]  payload velocity, world ENU, m/s
-    X[23]     physics step counter k (sim time t = k * dt); exact integer stored as float
-
-Auxiliary output ``AUX`` (written by the kernel after every step, read by the Python side)::
-
-    AUX[0:3]   wind velocity at the vehicle, world ENU, m/s (mean + turbulence + gusts)
-    AUX[3]     rope tension at the end of the step, N (0 when slack)
-    AUX[4]     1.0 when the rope is taut
-    AUX[5]     1.0 when the vehicle touches the ground
-    AUX[6]     1.0 when the payload touches the ground
-    AUX[7:10]  vehicle acceleration, world ENU, m/s^2 (for the IMU: specific force = a + g e_z)
-    AUX[10:13] mean wind (no turbulence, no gust), world ENU, m/s
-    AUX[13]    ground normal force on the vehicle, N
+scalar-first ``[w, x, y, z]`` rotating body to world. The offsets are generated from the tables
+below (:mod:`qball_common.layouts`) as plain ints, which numba reads as compile-time constants.
 """
+from qball_common.layouts import Field, Layout
 
-# --- state -------------------------------------------------------------------------------
-X_POS = 0
-X_VEL = 3
-X_QUAT = 6
-X_OMEGA = 10
-X_THRUST = 13
-X_PPOS = 17
-X_PVEL = 20
-X_STEP = 23
-N_STATE = 24
-N_DYN = 23  # entries integrated by RK4 (everything but the step counter)
+STATE = Layout("X", "X_", "N_STATE", "State vector", (
+    Field("POS", 3, "m", "world ENU", "vehicle position"),
+    Field("VEL", 3, "m/s", "world ENU", "vehicle velocity"),
+    Field("QUAT", 4, "", "body FLU -> world ENU", "attitude quaternion [w, x, y, z]"),
+    Field("OMEGA", 3, "rad/s", "body FLU", "body rates p, q, r"),
+    Field("THRUST", 4, "N", "", "rotor thrusts T1..T4 (first-order motor lag state)"),
+    Field("PPOS", 3, "m", "world ENU", "payload position"),
+    Field("PVEL", 3, "m/s", "world ENU", "payload velocity"),
+    Field("STEP", 1, "", "", "physics step counter k (sim time t = k * dt); exact integer "
+          "stored as float"),
+))
+STATE.export(globals())
+N_DYN = STATE.offsets["X_STEP"]  # entries integrated by RK4 (everything before the step counter)
 
-# --- auxiliary outputs -------------------------------------------------------------------------
-A_WIND = 0
-A_TENSION = 3
-A_TAUT = 4
-A_CONTACT = 5
-A_PCONTACT = 6
-A_ACCEL = 7
-A_MEAN_WIND = 10
-A_NORMAL = 13
-N_AUX = 14
+AUX = Layout("AUX", "A_", "N_AUX", "Auxiliary output (written by the kernel after every step)", (
+    Field("WIND", 3, "m/s", "world ENU", "wind velocity at the vehicle (mean + turbulence + "
+          "gusts)"),
+    Field("TENSION", 1, "N", "", "rope tension at the end of the step (0 when slack)"),
+    Field("TAUT", 1, "", "", "1.0 when the rope is taut"),
+    Field("CONTACT", 1, "", "", "1.0 when the vehicle touches the ground"),
+    Field("PCONTACT", 1, "", "", "1.0 when the payload touches the ground"),
+    Field("ACCEL", 3, "m/s^2", "world ENU", "vehicle acceleration (for the IMU: specific force "
+          "= a + g e_z)"),
+    Field("MEAN_WIND", 3, "m/s", "world ENU", "mean wind (no turbulence, no gust)"),
+    Field("NORMAL", 1, "N", "", "ground normal force on the vehicle"),
+))
+AUX.export(globals())
+
+__doc__ = (__doc__ or "") + "\n" + STATE.summary() + "\n" + AUX.summary()

@@ -825,7 +825,7 @@ class SitlBridge:
         and the state of ``sim`` into ``self._frame``: one call of the compiled encoder
         (:func:`sitl.hilframe.encode_frame`), the bytes of :meth:`_build_frame_reference`."""
         if self.control.mocap_drop:  # the sample "was sent": nothing new for the frame
-            self._frame_f[hilframe.F_LAST_MOCAP_T] = s[ly.S_MOC_T]
+            self._frame_f[hilframe.FF_LAST_MOCAP_T] = s[ly.S_MOC_T]
         if self._frame_compiled:
             if type(s) is not np.ndarray:
                 s = np.asarray(s, dtype=np.float64)
@@ -845,15 +845,15 @@ class SitlBridge:
         fi, ff = self._frame_i, self._frame_f
         t_us = int(round(s[ly.S_T] * 1e6))
         frame = []
-        seq = int(fi[hilframe.I_SEQ])
-        fi[hilframe.I_COUNTDOWN] -= 1
-        if fi[hilframe.I_COUNTDOWN] <= 0:
-            fi[hilframe.I_COUNTDOWN] = self._state_every
+        seq = int(fi[hilframe.FI_SEQ])
+        fi[hilframe.FI_COUNTDOWN] -= 1
+        if fi[hilframe.FI_COUNTDOWN] <= 0:
+            fi[hilframe.FI_COUNTDOWN] = self._state_every
             frame.append(self._encode_state(seq, t_us))
             seq = (seq + 1) & 0xFF
         mt = s[ly.S_MOC_T]
-        if mt >= 0.0 and mt != ff[hilframe.F_LAST_MOCAP_T]:
-            ff[hilframe.F_LAST_MOCAP_T] = mt
+        if mt >= 0.0 and mt != ff[hilframe.FF_LAST_MOCAP_T]:
+            ff[hilframe.FF_LAST_MOCAP_T] = mt
             m_us = int(round(mt * 1e6))
             q = frames.quat_enu_flu_to_ned_frd(s[ly.S_MOC_QUAT:ly.S_MOC_QUAT + 4])
             p = frames.enu_to_ned(s[ly.S_MOC_POS:ly.S_MOC_POS + 3])
@@ -871,7 +871,7 @@ class SitlBridge:
         frame.append(self._enc_sensor.encode(
             seq, t_us, a[0], a[1], a[2], g[0], g[1], g[2], m[0], m[1], m[2],
             s[ly.S_PRESS], 0.0, s[ly.S_BARO_ALT], s[ly.S_TEMP], FIELDS_UPDATED, 0))
-        fi[hilframe.I_SEQ] = (seq + 1) & 0xFF
+        fi[hilframe.FI_SEQ] = (seq + 1) & 0xFF
         self._frame = b"".join(frame)
         self._frame_us = t_us
 

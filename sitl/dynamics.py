@@ -58,7 +58,8 @@ from .layout import (
     P_PAYLOAD, P_PMASS,
     P_RHO, P_ROPE, P_WM, STATUS_BAD_COMMAND, STATUS_NONFINITE, STATUS_OK, T_C, T_CHOL, T_PHI, T_X, W_DIR,
     W_DIR_PERIOD, W_DIR_VAR, W_GUST0, W_N_GUSTS, W_ONSET, W_RAMP, W_SPD_PERIOD, W_SPD_VAR,
-    W_SPEED, W_TURB, X_STEP,
+    W_SPEED, W_TURB, X_STEP, X_POS, X_VEL, X_QUAT, X_OMEGA, X_THRUST, X_PPOS, X_PVEL,
+    NZ_MOCAP_ATT, NZ_MOCAP_PAY, GUST_START, GUST_RISE, GUST_HOLD, GUST_PEAK, GUST_DIR, N_TURB,
 )
 from .sensors import read_sensors, rotation_from_quat
 from .turbulence import dryden_advance, gust_1cos
@@ -74,9 +75,9 @@ def wind_at(t_s, W, TD, noise_row, out_wind, out_mean, turb):
     m/s) into ``out_wind`` and the mean wind into ``out_mean``; ``turb`` (3,) is scratch."""
     # Dryden filter: x <- phi x + chol noise (always advanced, so the noise stream is
     # consumed one row per physics step whatever the wind settings: determinism).
-    dryden_advance(TD[T_X:T_X + 5], TD[T_PHI:T_PHI + 25].reshape(5, 5),
-                   TD[T_CHOL:T_CHOL + 25].reshape(5, 5), TD[T_C:T_C + 15].reshape(3, 5),
-                   noise_row[NZ_TURB:NZ_TURB + 5], turb)
+    dryden_advance(TD[T_X:T_PHI], TD[T_PHI:T_CHOL].reshape(5, 5),
+                   TD[T_CHOL:T_C].reshape(5, 5), TD[T_C:N_TURB].reshape(3, 5),
+                   noise_row[NZ_TURB:NZ_MOCAP], turb)
     tu = turb[0]
     tv = turb[1]
     tw = turb[2]
@@ -112,10 +113,11 @@ def wind_at(t_s, W, TD, noise_row, out_wind, out_mean, turb):
     n_g = int(W[W_N_GUSTS])
     for k in range(n_g):
         base = W_GUST0 + GUST_WIDTH * k
-        gs = gust_1cos(t_s, W[base], W[base + 1], W[base + 2], W[base + 3])
+        gs = gust_1cos(t_s, W[base + GUST_START], W[base + GUST_RISE], W[base + GUST_HOLD],
+                       W[base + GUST_PEAK])
         if gs != 0.0:
-            wx += gs * math.cos(W[base + 4])
-            wy += gs * math.sin(W[base + 4])
+            wx += gs * math.cos(W[base + GUST_DIR])
+            wy += gs * math.sin(W[base + GUST_DIR])
     out_wind[0] = wx
     out_wind[1] = wy
     out_wind[2] = wz
@@ -276,10 +278,10 @@ def _contact_forces(inv_m_p, inv_m_q, nx, ny, nz, apx, apy, apz, aqx, aqy, aqz, 
 
 @njit(cache=True)
 def rhs(X, P, u, wind, taut, dX, aux, store):
-    """Time derivative of the dynamic state X[0:23] into dX. ``taut``: the rope was taut at the
+    """Time derivative of the dynamic state X[0:N_DYN] into dX. ``taut``: the rope was taut at the
     start of the step. With ``store`` the tension, acceleration, contacts and normal force are
     written to ``aux``. The state is its own start of step (friction: see :func:`rhs_step`)."""
-    rhs_step(X, P, u, wind, taut, dX, aux, store, X[3], X[4], X[20], X[21])
+    rhs_step(X, P, u, wind, taut, dX, aux, store, X[X_VEL + 0], X[X_VEL + 1], X[X_PVEL + 0], X[X_PVEL + 1])
 
 
 @njit(cache=True)
@@ -297,25 +299,25 @@ def rhs_step(X, P, u, wind, taut, dX, aux, store, v0qx, v0qy, v0px, v0py):
     has_payload = P[P_PAYLOAD] > 0.5
     ground = P[P_GROUND] > 0.5
 
-    qw = X[6]
-    qx = X[7]
-    qy = X[8]
-    qz = X[9]
+    qw = X[X_QUAT + 0]
+    qx = X[X_QUAT + 1]
+    qy = X[X_QUAT + 2]
+    qz = X[X_QUAT + 3]
     r00, r01, r02, r10, r11, r12, r20, r21, r22 = rotation_from_quat(qw, qx, qy, qz)
 
-    t1 = X[13]
-    t2 = X[14]
-    t3 = X[15]
-    t4 = X[16]
+    t1 = X[X_THRUST + 0]
+    t2 = X[X_THRUST + 1]
+    t3 = X[X_THRUST + 2]
+    t4 = X[X_THRUST + 3]
     tsum = t1 + t2 + t3 + t4
     ux = tsum * r02
     uy = tsum * r12
     uz = tsum * r22
 
     # --- aerodynamic drag on the vehicle (body-axis drag areas) ---
-    vrx = wind[0] - X[3]
-    vry = wind[1] - X[4]
-    vrz = wind[2] - X[5]
+    vrx = wind[0] - X[X_VEL + 0]
+    vry = wind[1] - X[X_VEL + 1]
+    vrz = wind[2] - X[X_VEL + 2]
     vmag = math.sqrt(vrx * vrx + vry * vry + vrz * vrz)
     k_d = 0.5 * P[P_RHO] * vmag
     bx = r00 * vrx + r10 * vry + r20 * vrz
@@ -342,30 +344,30 @@ def rhs_step(X, P, u, wind, taut, dX, aux, store, v0qx, v0qy, v0px, v0py):
     nz = -1.0
     dd2 = 0.0
     if has_payload:
-        pvrx = wind[0] - X[20]
-        pvry = wind[1] - X[21]
-        pvrz = wind[2] - X[22]
+        pvrx = wind[0] - X[X_PVEL + 0]
+        pvry = wind[1] - X[X_PVEL + 1]
+        pvrz = wind[2] - X[X_PVEL + 2]
         pk = 0.5 * P[P_RHO] * P[P_CDA_P] * math.sqrt(pvrx * pvrx + pvry * pvry + pvrz * pvrz)
         apx = pk * pvrx / m
         apy = pk * pvry / m
         apz = pk * pvrz / m - g
-        dx = X[17] - X[0]
-        dy = X[18] - X[1]
-        dz = X[19] - X[2]
+        dx = X[X_PPOS + 0] - X[X_POS + 0]
+        dy = X[X_PPOS + 1] - X[X_POS + 1]
+        dz = X[X_PPOS + 2] - X[X_POS + 2]
         dist = math.sqrt(dx * dx + dy * dy + dz * dz)
         if dist > 1e-12:
             nx = dx / dist
             ny = dy / dist
             nz = dz / dist
-        ddx = X[20] - X[3]
-        ddy = X[21] - X[4]
-        ddz = X[22] - X[5]
+        ddx = X[X_PVEL + 0] - X[X_VEL + 0]
+        ddy = X[X_PVEL + 1] - X[X_VEL + 1]
+        ddz = X[X_PVEL + 2] - X[X_VEL + 2]
         dd2 = ddx * ddx + ddy * ddy + ddz * ddz
 
     # --- constraint forces: rope tension F, payload normal Np, vehicle normal Nq ---
     rope_on = has_payload and taut
-    cont_p = has_payload and ground and X[19] <= GROUND_TOL_M
-    cont_q = ground and (not fixed) and X[2] <= GROUND_TOL_M
+    cont_p = has_payload and ground and X[X_PPOS + 2] <= GROUND_TOL_M
+    cont_q = ground and (not fixed) and X[X_POS + 2] <= GROUND_TOL_M
     F = 0.0
     Np = 0.0
     Nq = 0.0
@@ -401,9 +403,9 @@ def rhs_step(X, P, u, wind, taut, dX, aux, store, v0qx, v0qy, v0px, v0py):
         a1x, a1y = _friction(a1x, a1y, v0px, v0py, Np * inv_m_p, P[P_MU_STATIC], P[P_MU])
 
     # --- attitude: rotor torques (eq. 21), gyroscopic coupling, ground restoring torque ---
-    p = X[10]
-    q = X[11]
-    r = X[12]
+    p = X[X_OMEGA + 0]
+    q = X[X_OMEGA + 1]
+    r = X[X_OMEGA + 2]
     l_arm = P[P_ARM]
     taux = l_arm * (t3 - t4)
     tauy = l_arm * (t1 - t2)
@@ -424,22 +426,22 @@ def rhs_step(X, P, u, wind, taut, dX, aux, store, v0qx, v0qy, v0px, v0py):
     dr = (tauz - (p * iyy * q - q * ixx * p)) / izz
 
     if fixed:
-        for i in range(13):
+        for i in range(X_POS, X_THRUST):  # position, velocity, attitude, rates
             dX[i] = 0.0
     else:
-        dX[0] = X[3]
-        dX[1] = X[4]
-        dX[2] = X[5]
-        dX[3] = ax
-        dX[4] = ay
-        dX[5] = az
-        dX[6] = -0.5 * (qx * p + qy * q + qz * r)
-        dX[7] = 0.5 * (qw * p + qy * r - qz * q)
-        dX[8] = 0.5 * (qw * q + qz * p - qx * r)
-        dX[9] = 0.5 * (qw * r + qx * q - qy * p)
-        dX[10] = dp
-        dX[11] = dq
-        dX[12] = dr
+        dX[X_POS + 0] = X[X_VEL + 0]
+        dX[X_POS + 1] = X[X_VEL + 1]
+        dX[X_POS + 2] = X[X_VEL + 2]
+        dX[X_VEL + 0] = ax
+        dX[X_VEL + 1] = ay
+        dX[X_VEL + 2] = az
+        dX[X_QUAT + 0] = -0.5 * (qx * p + qy * q + qz * r)
+        dX[X_QUAT + 1] = 0.5 * (qw * p + qy * r - qz * q)
+        dX[X_QUAT + 2] = 0.5 * (qw * q + qz * p - qx * r)
+        dX[X_QUAT + 3] = 0.5 * (qw * r + qx * q - qy * p)
+        dX[X_OMEGA + 0] = dp
+        dX[X_OMEGA + 1] = dq
+        dX[X_OMEGA + 2] = dr
     wm = P[P_WM]
     mt = P[P_MT]
     for i in range(4):
@@ -448,26 +450,26 @@ def rhs_step(X, P, u, wind, taut, dX, aux, store, v0qx, v0qy, v0px, v0py):
             ui = 0.0
         elif ui > 1.0:
             ui = 1.0
-        dX[13 + i] = wm * (mt * ui - X[13 + i])
+        dX[X_THRUST + i] = wm * (mt * ui - X[X_THRUST + i])
     if has_payload:
-        dX[17] = X[20]
-        dX[18] = X[21]
-        dX[19] = X[22]
-        dX[20] = a1x
-        dX[21] = a1y
-        dX[22] = a1z
+        dX[X_PPOS + 0] = X[X_PVEL + 0]
+        dX[X_PPOS + 1] = X[X_PVEL + 1]
+        dX[X_PPOS + 2] = X[X_PVEL + 2]
+        dX[X_PVEL + 0] = a1x
+        dX[X_PVEL + 1] = a1y
+        dX[X_PVEL + 2] = a1z
     else:
         for i in range(3):
-            dX[17 + i] = dX[i]
-            dX[20 + i] = dX[3 + i]
+            dX[X_PPOS + i] = dX[X_POS + i]
+            dX[X_PVEL + i] = dX[X_VEL + i]
     if store:
         aux[A_TENSION] = F
         aux[A_TAUT] = 1.0 if (rope_on and F > 0.0) else 0.0
         aux[A_CONTACT] = 1.0 if Nq > 0.0 else 0.0
         aux[A_PCONTACT] = 1.0 if Np > 0.0 else 0.0
-        aux[A_ACCEL + 0] = dX[3]
-        aux[A_ACCEL + 1] = dX[4]
-        aux[A_ACCEL + 2] = dX[5]
+        aux[A_ACCEL + 0] = dX[X_VEL + 0]
+        aux[A_ACCEL + 1] = dX[X_VEL + 1]
+        aux[A_ACCEL + 2] = dX[X_VEL + 2]
         aux[A_NORMAL] = Nq
 
 
@@ -478,13 +480,13 @@ def rope_is_taut(X, P):
     pull)."""
     if P[P_PAYLOAD] < 0.5:
         return False
-    dx = X[17] - X[0]
-    dy = X[18] - X[1]
-    dz = X[19] - X[2]
+    dx = X[X_PPOS + 0] - X[X_POS + 0]
+    dy = X[X_PPOS + 1] - X[X_POS + 1]
+    dz = X[X_PPOS + 2] - X[X_POS + 2]
     dist = math.sqrt(dx * dx + dy * dy + dz * dz)
     if dist < P[P_ROPE] - ROPE_TOL_M:
         return False
-    vr = (dx * (X[20] - X[3]) + dy * (X[21] - X[4]) + dz * (X[22] - X[5])) / dist
+    vr = (dx * (X[X_PVEL + 0] - X[X_VEL + 0]) + dy * (X[X_PVEL + 1] - X[X_VEL + 1]) + dz * (X[X_PVEL + 2] - X[X_VEL + 2])) / dist
     return vr * P[P_DT] >= -ROPE_TOL_M
 
 
@@ -513,9 +515,9 @@ def _rope_events_stuck(X, P, inv_mq, inv_mp, stuck_q, stuck_p, dist, nx, ny, nz)
     hp = 0.0 if stuck_p else 1.0
     for it in range(5):
         if it > 0:
-            dx = X[17] - X[0]
-            dy = X[18] - X[1]
-            dz = X[19] - X[2]
+            dx = X[X_PPOS + 0] - X[X_POS + 0]
+            dy = X[X_PPOS + 1] - X[X_POS + 1]
+            dz = X[X_PPOS + 2] - X[X_POS + 2]
             dist = math.sqrt(dx * dx + dy * dy + dz * dz)
             nx = dx / dist
             ny = dy / dist
@@ -530,21 +532,21 @@ def _rope_events_stuck(X, P, inv_mq, inv_mp, stuck_q, stuck_p, dist, nx, ny, nz)
         wq = inv_mq / k_sum
         wp = inv_mp / k_sum
         delta = dist - L
-        X[0] += hq * wq * delta * nx
-        X[1] += hq * wq * delta * ny
-        X[2] += wq * delta * nz
-        X[17] -= hp * wp * delta * nx
-        X[18] -= hp * wp * delta * ny
-        X[19] -= wp * delta * nz
-    vr = nx * (X[20] - X[3]) + ny * (X[21] - X[4]) + nz * (X[22] - X[5])
+        X[X_POS + 0] += hq * wq * delta * nx
+        X[X_POS + 1] += hq * wq * delta * ny
+        X[X_POS + 2] += wq * delta * nz
+        X[X_PPOS + 0] -= hp * wp * delta * nx
+        X[X_PPOS + 1] -= hp * wp * delta * ny
+        X[X_PPOS + 2] -= wp * delta * nz
+    vr = nx * (X[X_PVEL + 0] - X[X_VEL + 0]) + ny * (X[X_PVEL + 1] - X[X_VEL + 1]) + nz * (X[X_PVEL + 2] - X[X_VEL + 2])
     if vr * P[P_DT] > -ROPE_TOL_M:
         j = vr / k_sum
-        X[3] += hq * inv_mq * j * nx
-        X[4] += hq * inv_mq * j * ny
-        X[5] += inv_mq * j * nz
-        X[20] -= hp * inv_mp * j * nx
-        X[21] -= hp * inv_mp * j * ny
-        X[22] -= inv_mp * j * nz
+        X[X_VEL + 0] += hq * inv_mq * j * nx
+        X[X_VEL + 1] += hq * inv_mq * j * ny
+        X[X_VEL + 2] += inv_mq * j * nz
+        X[X_PVEL + 0] -= hp * inv_mp * j * nx
+        X[X_PVEL + 1] -= hp * inv_mp * j * ny
+        X[X_PVEL + 2] -= inv_mp * j * nz
 
 
 @njit(cache=True)
@@ -552,22 +554,22 @@ def _events(X, P, v0qx, v0qy, v0px, v0py):
     """End-of-step events (v0..: the horizontal velocities at the start of the step, as in
     :func:`rhs_step`): quaternion normalisation, friction stops, rope length and jerk,
     ground."""
-    nq = math.sqrt(X[6] ** 2 + X[7] ** 2 + X[8] ** 2 + X[9] ** 2)
-    for i in range(6, 10):
+    nq = math.sqrt(X[X_QUAT + 0] ** 2 + X[X_QUAT + 1] ** 2 + X[X_QUAT + 2] ** 2 + X[X_QUAT + 3] ** 2)
+    for i in range(X_QUAT, X_QUAT + 4):
         X[i] /= nq
     fixed = P[P_FIXED] > 0.5
     stuck_q = False
     stuck_p = False
     if P[P_GROUND] > 0.5:
-        if not fixed and X[2] <= GROUND_TOL_M:
-            stuck_q = _stop_if_reversed(X, 3, v0qx, v0qy)
-        if P[P_PAYLOAD] > 0.5 and X[19] <= GROUND_TOL_M:
-            stuck_p = _stop_if_reversed(X, 20, v0px, v0py)
+        if not fixed and X[X_POS + 2] <= GROUND_TOL_M:
+            stuck_q = _stop_if_reversed(X, X_VEL, v0qx, v0qy)
+        if P[P_PAYLOAD] > 0.5 and X[X_PPOS + 2] <= GROUND_TOL_M:
+            stuck_p = _stop_if_reversed(X, X_PVEL, v0px, v0py)
     if P[P_PAYLOAD] > 0.5:
         L = P[P_ROPE]
-        dx = X[17] - X[0]
-        dy = X[18] - X[1]
-        dz = X[19] - X[2]
+        dx = X[X_PPOS + 0] - X[X_POS + 0]
+        dy = X[X_PPOS + 1] - X[X_POS + 1]
+        dz = X[X_PPOS + 2] - X[X_POS + 2]
         dist = math.sqrt(dx * dx + dy * dy + dz * dz)
         if dist >= L - ROPE_TOL_M and dist > 0.0:
             nx = dx / dist
@@ -582,13 +584,13 @@ def _events(X, P, v0qx, v0qy, v0px, v0py):
                 wp = inv_mp / (inv_mq + inv_mp)
                 delta = dist - L
                 # centre-of-mass-preserving projection back onto |d| = L
-                X[0] += wq * delta * nx
-                X[1] += wq * delta * ny
-                X[2] += wq * delta * nz
-                X[17] -= wp * delta * nx
-                X[18] -= wp * delta * ny
-                X[19] -= wp * delta * nz
-                vr = nx * (X[20] - X[3]) + ny * (X[21] - X[4]) + nz * (X[22] - X[5])
+                X[X_POS + 0] += wq * delta * nx
+                X[X_POS + 1] += wq * delta * ny
+                X[X_POS + 2] += wq * delta * nz
+                X[X_PPOS + 0] -= wp * delta * nx
+                X[X_PPOS + 1] -= wp * delta * ny
+                X[X_PPOS + 2] -= wp * delta * nz
+                vr = nx * (X[X_PVEL + 0] - X[X_VEL + 0]) + ny * (X[X_PVEL + 1] - X[X_VEL + 1]) + nz * (X[X_PVEL + 2] - X[X_VEL + 2])
                 if vr * P[P_DT] > -ROPE_TOL_M:
                     # taut (see rope_is_taut): remove the relative velocity along the rope by
                     # an internal impulse (momentum conserved, energy only removed). For
@@ -598,25 +600,25 @@ def _events(X, P, v0qx, v0qy, v0px, v0py):
                     # the tension does work on it). A rope shortening faster than that is
                     # going slack and is left alone.
                     j = vr / (inv_mq + inv_mp)
-                    X[3] += inv_mq * j * nx
-                    X[4] += inv_mq * j * ny
-                    X[5] += inv_mq * j * nz
-                    X[20] -= inv_mp * j * nx
-                    X[21] -= inv_mp * j * ny
-                    X[22] -= inv_mp * j * nz
+                    X[X_VEL + 0] += inv_mq * j * nx
+                    X[X_VEL + 1] += inv_mq * j * ny
+                    X[X_VEL + 2] += inv_mq * j * nz
+                    X[X_PVEL + 0] -= inv_mp * j * nx
+                    X[X_PVEL + 1] -= inv_mp * j * ny
+                    X[X_PVEL + 2] -= inv_mp * j * nz
     if P[P_GROUND] > 0.5:
-        if X[2] < 0.0 and not fixed:
-            X[2] = 0.0
-            if X[5] < 0.0:
-                X[5] = 0.0
-        if X[19] < 0.0 and P[P_PAYLOAD] > 0.5:
-            X[19] = 0.0
-            if X[22] < 0.0:
-                X[22] = 0.0
+        if X[X_POS + 2] < 0.0 and not fixed:
+            X[X_POS + 2] = 0.0
+            if X[X_VEL + 2] < 0.0:
+                X[X_VEL + 2] = 0.0
+        if X[X_PPOS + 2] < 0.0 and P[P_PAYLOAD] > 0.5:
+            X[X_PPOS + 2] = 0.0
+            if X[X_PVEL + 2] < 0.0:
+                X[X_PVEL + 2] = 0.0
     if P[P_PAYLOAD] < 0.5:
         for i in range(3):
-            X[17 + i] = X[i]
-            X[20 + i] = X[3 + i]
+            X[X_PPOS + i] = X[X_POS + i]
+            X[X_PVEL + i] = X[X_VEL + i]
 
 
 @njit(cache=True)
@@ -629,16 +631,16 @@ def _mocap_sample(X, P, MB, noise_row, t):
     yn = P[P_PAY_POS_N]
     MB[row, MB_T] = t
     for i in range(3):
-        MB[row, MB_POS + i] = X[i] + pn * noise_row[NZ_MOCAP + i]
-        MB[row, MB_PPOS + i] = X[17 + i] + yn * noise_row[NZ_MOCAP + 6 + i]
+        MB[row, MB_POS + i] = X[X_POS + i] + pn * noise_row[NZ_MOCAP + i]
+        MB[row, MB_PPOS + i] = X[X_PPOS + i] + yn * noise_row[NZ_MOCAP_PAY + i]
     # attitude noise: q (x) [1, d/2] with d ~ N(0, an^2 I3), renormalised
-    dx = 0.5 * an * noise_row[NZ_MOCAP + 3]
-    dy = 0.5 * an * noise_row[NZ_MOCAP + 4]
-    dz = 0.5 * an * noise_row[NZ_MOCAP + 5]
-    qw = X[6]
-    qx = X[7]
-    qy = X[8]
-    qz = X[9]
+    dx = 0.5 * an * noise_row[NZ_MOCAP_ATT + 0]
+    dy = 0.5 * an * noise_row[NZ_MOCAP_ATT + 1]
+    dz = 0.5 * an * noise_row[NZ_MOCAP_ATT + 2]
+    qw = X[X_QUAT + 0]
+    qx = X[X_QUAT + 1]
+    qy = X[X_QUAT + 2]
+    qz = X[X_QUAT + 3]
     ow = qw - qx * dx - qy * dy - qz * dz
     ox = qx + qw * dx + qy * dz - qz * dy
     oy = qy + qw * dy + qz * dx - qx * dz
@@ -678,10 +680,10 @@ def advance(X, P, W, TD, noise, noise_idx, u, n_steps, aux, MB, scratch):
         taut = rope_is_taut(X, P)
         for i in range(N_DYN):
             x_prev[i] = X[i]
-        v0qx = X[3]
-        v0qy = X[4]
-        v0px = X[20]
-        v0py = X[21]
+        v0qx = X[X_VEL + 0]
+        v0qy = X[X_VEL + 1]
+        v0px = X[X_PVEL + 0]
+        v0py = X[X_PVEL + 1]
         rhs_step(X, P, u, wind, taut, k1, aux, False, v0qx, v0qy, v0px, v0py)
         for i in range(N_DYN):
             xt[i] = X[i] + 0.5 * dt * k1[i]
@@ -710,7 +712,7 @@ def advance(X, P, W, TD, noise, noise_idx, u, n_steps, aux, MB, scratch):
     for i in range(3):
         aux[A_WIND + i] = wind[i]
         aux[A_MEAN_WIND + i] = mean[i]
-    rhs_step(X, P, u, wind, rope_is_taut(X, P), k1, aux, True, X[3], X[4], X[20], X[21])
+    rhs_step(X, P, u, wind, rope_is_taut(X, P), k1, aux, True, X[X_VEL + 0], X[X_VEL + 1], X[X_PVEL + 0], X[X_PVEL + 1])
     return noise_idx, STATUS_OK
 
 

@@ -20,8 +20,8 @@ the Python encoder, which behaves as it always did.
 
 pymavlink is not imported here (it stays in :mod:`sitl.bridge`): the bridge passes the message
 ids, crc_extra bytes, system/component ids, FIELDS_UPDATED and the DEBUG_VECT name in the
-integer table (``I_*``), and checks that pymavlink's payload formats are :data:`FORMATS`, the
-layouts this kernel writes. The float table (``F_*``) holds the geodetic origin, the unit
+integer table (``FI_*``; both tables are laid out in :mod:`sitl.layout`), and checks that
+pymavlink's payload formats are :data:`FORMATS`, the layouts this kernel writes. The float table (``FF_*``) holds the geodetic origin, the unit
 scales and the mocap covariance, and the time of the last mocap sample sent; the integer table
 also holds the sequence number and the HIL_STATE_QUATERNION countdown. Kernels are compiled by
 numba with ``cache=True`` (cache directory keyed by :mod:`qball_common.jit_cache`).
@@ -34,6 +34,9 @@ import numpy as np
 from numba import njit
 
 from .layout import (
+    FF_A, FF_A2, FF_B, FF_B2, FF_COV, FF_E, FF_E2, FF_IAS, FF_LAST_MOCAP_T, FF_MG, FF_R, FF_X0,
+    FI_COMPID, FI_COUNTDOWN, FI_EXTRA, FI_FIELDS, FI_ID, FI_NAME, FI_SEQ, FI_STATE_EVERY,
+    FI_SYSID, N_FF, N_FI,
     A_ACCEL, A_WIND, S_ACC, S_BARO_ALT, S_GYRO, S_MAG, S_MOC_POS, S_MOC_QUAT, S_MOC_T, S_PAY_POS,
     S_PRESS, S_T, S_TEMP, X_OMEGA, X_POS, X_QUAT, X_VEL,
 )
@@ -50,33 +53,6 @@ _LEN_STATE, _LEN_MOCAP, _LEN_DEBUG, _LEN_SENSOR = 64, 120, 30, 65
 #: the largest frame: 4 messages of 12 bytes framing each plus their payloads (327), rounded up
 FRAME_BYTES = 512
 
-# --- float table ----------------------------------------------------------------------------
-F_X0 = 0  # origin in ECEF, m (3)
-F_R = 3  # ENU -> ECEF rotation, row-major (9): LocalGeodetic._r
-F_A = 12  # WGS-84 semi-major axis, m
-F_B = 13  # semi-minor axis, m
-F_E2 = 14  # a^2 - b^2
-F_E = 15  # sqrt(a^2 - b^2)
-F_A2 = 16  # a ** 2 (as Python computes it)
-F_B2 = 17  # b ** 2
-F_IAS = 18  # indicated / true airspeed
-F_MG = 19  # mG per m/s^2 (1000 / g0)
-F_COV = 20  # ATT_POS_MOCAP covariance (21)
-F_LAST_MOCAP_T = 41  # state: time of the last mocap sample sent, s (-1: none)
-N_F = 42
-
-# --- integer table --------------------------------------------------------------------------
-I_SYSID = 0
-I_COMPID = 1
-I_STATE_EVERY = 2  # HIL_STATE_QUATERNION every this many frames
-I_FIELDS = 3  # HIL_SENSOR.fields_updated
-I_ID = 4  # message ids (4, frame order)
-I_EXTRA = 8  # crc_extra (4, frame order)
-I_NAME = 12  # DEBUG_VECT name, 10 bytes zero-padded
-I_SEQ = 22  # state: sequence number of the next message
-I_COUNTDOWN = 23  # state: frames until the next HIL_STATE_QUATERNION (sent when it reaches 0)
-N_I = 24
-
 _SQRT_HALF = math.sqrt(0.5)  # sitl.frames' quaternion conversion factor
 _RAD2DEG = math.degrees(1.0)  # math.degrees(x) = x * (180 / pi)
 _DBL_MIN = 2.2250738585072014e-308
@@ -90,30 +66,30 @@ def frame_tables(*, sysid: int, compid: int, state_every: int, geo, ias_scale: f
     HIL_STATE_QUATERNION in the first frame, no mocap sample sent). ``geo`` is the bridge's
     :class:`sitl.frames.LocalGeodetic`; ``msg_ids`` and ``crc_extras`` in frame order
     (HIL_STATE_QUATERNION, ATT_POS_MOCAP, DEBUG_VECT, HIL_SENSOR)."""
-    F = np.zeros(N_F)
-    F[F_X0:F_X0 + 3] = (geo._x0, geo._y0, geo._z0)
-    F[F_R:F_R + 9] = geo._r
+    F = np.zeros(N_FF)
+    F[FF_X0:FF_X0 + 3] = (geo._x0, geo._y0, geo._z0)
+    F[FF_R:FF_R + 9] = geo._r
     a, b, e2 = geo._a, geo._b, geo._e2ab
-    F[F_A], F[F_B], F[F_E2] = a, b, e2
-    F[F_E] = math.sqrt(e2)
-    F[F_A2], F[F_B2] = a ** 2, b ** 2
-    F[F_IAS] = ias_scale
-    F[F_MG] = mg_per_m_s2
+    F[FF_A], F[FF_B], F[FF_E2] = a, b, e2
+    F[FF_E] = math.sqrt(e2)
+    F[FF_A2], F[FF_B2] = a ** 2, b ** 2
+    F[FF_IAS] = ias_scale
+    F[FF_MG] = mg_per_m_s2
     if len(mocap_cov) != 21:
         raise ValueError(f"mocap_cov must have 21 entries, got {len(mocap_cov)}")
-    F[F_COV:F_COV + 21] = mocap_cov
-    F[F_LAST_MOCAP_T] = -1.0
-    I = np.zeros(N_I, dtype=np.int64)
-    I[I_SYSID], I[I_COMPID] = sysid, compid
-    I[I_STATE_EVERY] = state_every
-    I[I_FIELDS] = fields_updated
-    I[I_ID:I_ID + 4] = msg_ids
-    I[I_EXTRA:I_EXTRA + 4] = crc_extras
+    F[FF_COV:FF_COV + 21] = mocap_cov
+    F[FF_LAST_MOCAP_T] = -1.0
+    I = np.zeros(N_FI, dtype=np.int64)
+    I[FI_SYSID], I[FI_COMPID] = sysid, compid
+    I[FI_STATE_EVERY] = state_every
+    I[FI_FIELDS] = fields_updated
+    I[FI_ID:FI_ID + 4] = msg_ids
+    I[FI_EXTRA:FI_EXTRA + 4] = crc_extras
     if len(debug_name) > 10:
         raise ValueError(f"DEBUG_VECT name is at most 10 bytes, got {debug_name!r}")
-    I[I_NAME:I_NAME + len(debug_name)] = list(debug_name)
-    I[I_SEQ] = 0
-    I[I_COUNTDOWN] = 0
+    I[FI_NAME:FI_NAME + len(debug_name)] = list(debug_name)
+    I[FI_SEQ] = 0
+    I[FI_COUNTDOWN] = 0
     return F, I
 
 
@@ -191,13 +167,13 @@ def hypot(x, y):
 def enu_to_geodetic(F, east_m, north_m, up_m):
     """:meth:`sitl.frames.LocalGeodetic.enu_to_geodetic`, operation for operation:
     (east, north, up) m -> (lat_deg, lon_deg, alt_m)."""
-    x = F[F_X0] + F[F_R] * east_m + F[F_R + 1] * north_m + F[F_R + 2] * up_m
-    y = F[F_X0 + 1] + F[F_R + 3] * east_m + F[F_R + 4] * north_m + F[F_R + 5] * up_m
-    z = F[F_X0 + 2] + F[F_R + 6] * east_m + F[F_R + 7] * north_m + F[F_R + 8] * up_m
-    a = F[F_A]
-    b = F[F_B]
-    e2 = F[F_E2]
-    E = F[F_E]
+    x = F[FF_X0] + F[FF_R] * east_m + F[FF_R + 1] * north_m + F[FF_R + 2] * up_m
+    y = F[FF_X0 + 1] + F[FF_R + 3] * east_m + F[FF_R + 4] * north_m + F[FF_R + 5] * up_m
+    z = F[FF_X0 + 2] + F[FF_R + 6] * east_m + F[FF_R + 7] * north_m + F[FF_R + 8] * up_m
+    a = F[FF_A]
+    b = F[FF_B]
+    e2 = F[FF_E2]
+    E = F[FF_E]
     r2 = x * x + y * y + z * z
     u = math.sqrt(0.5 * (r2 - e2) + 0.5 * hypot(r2 - e2, 2.0 * E * z))
     hxy = hypot(x, y)
@@ -212,7 +188,7 @@ def enu_to_geodetic(F, east_m, north_m, up_m):
     lon = math.atan2(y, x)
     cos_beta = math.cos(beta)
     alt = hypot(z - b * math.sin(beta), hxy - a * cos_beta)
-    inside = x * x / F[F_A2] + y * y / F[F_A2] + z * z / F[F_B2] < 1.0
+    inside = x * x / F[FF_A2] + y * y / F[FF_A2] + z * z / F[FF_B2] < 1.0
     if inside:
         alt = -alt
     return lat * _RAD2DEG, lon * _RAD2DEG, alt
@@ -235,14 +211,14 @@ def _emit(buf, o, pay, plen, seq, I, k):
     n = plen
     while n > 1 and pay[n - 1] == 0:
         n -= 1
-    mid = I[I_ID + k]
+    mid = I[FI_ID + k]
     buf[o] = 253
     buf[o + 1] = n
     buf[o + 2] = 0
     buf[o + 3] = 0
     buf[o + 4] = seq
-    buf[o + 5] = I[I_SYSID]
-    buf[o + 6] = I[I_COMPID]
+    buf[o + 5] = I[FI_SYSID]
+    buf[o + 6] = I[FI_COMPID]
     buf[o + 7] = mid & 0xFF
     buf[o + 8] = (mid >> 8) & 0xFF
     buf[o + 9] = (mid >> 16) & 0xFF
@@ -251,7 +227,7 @@ def _emit(buf, o, pay, plen, seq, I, k):
     crc = 0xFFFF
     for i in range(o + 1, o + 10 + n):
         crc = _crc_byte(crc, np.int64(buf[i]))
-    crc = _crc_byte(crc, I[I_EXTRA + k])
+    crc = _crc_byte(crc, I[FI_EXTRA + k])
     buf[o + 10 + n] = crc & 0xFF
     buf[o + 11 + n] = crc >> 8
     return o + 12 + n
@@ -306,9 +282,9 @@ def encode_frame(X, aux, s, F, I, buf):
     u2 = pay.view(np.uint16)
     q8 = pay.view(np.int64)
     ok = True
-    seq = I[I_SEQ]
-    countdown = I[I_COUNTDOWN] - 1
-    last_mt = F[F_LAST_MOCAP_T]
+    seq = I[FI_SEQ]
+    countdown = I[FI_COUNTDOWN] - 1
+    last_mt = F[FF_LAST_MOCAP_T]
     t_us, good = _round_i(s[S_T] * 1e6, 0.0, 9.2e18)
     if not good:
         return -1, 0
@@ -316,7 +292,7 @@ def encode_frame(X, aux, s, F, I, buf):
 
     # --- HIL_STATE_QUATERNION ---
     if countdown <= 0:
-        countdown = I[I_STATE_EVERY]
+        countdown = I[FI_STATE_EVERY]
         qw = X[X_QUAT]
         qx = X[X_QUAT + 1]
         qy = X[X_QUAT + 2]
@@ -354,7 +330,7 @@ def encode_frame(X, aux, s, F, I, buf):
               + 2.0 * (y * z + w * x) * vz)
         r2 = (2.0 * (x * z + w * y) * vx + 2.0 * (y * z - w * x) * vy
               + (1.0 - 2.0 * (x * x + y * y)) * vz)
-        k = F[F_MG]
+        k = F[FF_MG]
         v, good = _sat_i16(X[X_VEL + 1] * 100.0)
         ok &= good
         i2[24] = v
@@ -364,7 +340,7 @@ def encode_frame(X, aux, s, F, I, buf):
         v, good = _sat_i16(-X[X_VEL + 2] * 100.0)
         ok &= good
         i2[26] = v
-        ias = tas * F[F_IAS]
+        ias = tas * F[FF_IAS]
         if ias < 65535.0:
             v, good = _round_i(ias, 0.0, 65535.0)
             ok &= good
@@ -410,7 +386,7 @@ def encode_frame(X, aux, s, F, I, buf):
         ok &= _f32(f4, 7, s[S_MOC_POS])
         ok &= _f32(f4, 8, -s[S_MOC_POS + 2])
         for i in range(21):
-            ok &= _f32(f4, 9 + i, F[F_COV + i])
+            ok &= _f32(f4, 9 + i, F[FF_COV + i])
         if not ok:
             return -1, 0
         o = _emit(buf, o, pay, _LEN_MOCAP, seq, I, 1)
@@ -420,7 +396,7 @@ def encode_frame(X, aux, s, F, I, buf):
         ok &= _f32(f4, 3, s[S_PAY_POS] - s[S_MOC_POS])
         ok &= _f32(f4, 4, -(s[S_PAY_POS + 2] - s[S_MOC_POS + 2]))
         for i in range(10):
-            pay[20 + i] = I[I_NAME + i]
+            pay[20 + i] = I[FI_NAME + i]
         if not ok:
             return -1, 0
         o = _emit(buf, o, pay, _LEN_DEBUG, seq, I, 2)
@@ -441,12 +417,12 @@ def encode_frame(X, aux, s, F, I, buf):
     f4[12] = 0.0  # diff_pressure
     ok &= _f32(f4, 13, s[S_BARO_ALT])
     ok &= _f32(f4, 14, s[S_TEMP])
-    u4[15] = I[I_FIELDS]
+    u4[15] = I[FI_FIELDS]
     pay[64] = 0  # id
     if not ok:
         return -1, 0
     o = _emit(buf, o, pay, _LEN_SENSOR, seq, I, 3)
-    I[I_SEQ] = (seq + 1) & 0xFF
-    I[I_COUNTDOWN] = countdown
-    F[F_LAST_MOCAP_T] = last_mt
+    I[FI_SEQ] = (seq + 1) & 0xFF
+    I[FI_COUNTDOWN] = countdown
+    F[FF_LAST_MOCAP_T] = last_mt
     return o, t_us

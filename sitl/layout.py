@@ -5,120 +5,195 @@ Python objects in the hot loop; everything around them is typed (see :mod:`sitl.
 :mod:`sitl.simulation`). Frames and units follow the README "Conventions" section: world ENU
 (z up), body FLU, SI units, quaternions scalar-first ``[w, x, y, z]`` rotating body to world.
 
-State vector ``X`` and auxiliary output ``AUX``: :mod:`qball_common.truth_layout`.
-
-Parameter vector ``P`` (``N_PARAM`` entries): see the ``P_*`` names below.
+Each array is one table (:mod:`qball_common.layouts`) from which its offsets (``P_MASS``, ...)
+and size (``N_PARAM``) are generated as plain module-level ints: numba reads them as
+compile-time constants. State vector ``X`` and auxiliary output ``AUX``:
+:mod:`qball_common.truth_layout` (re-exported here).
 """
-
+from qball_common.layouts import Field, Layout, reserved
 
 # the truth record (state X and AUX) is defined once, where every reader can use it
 from qball_common.truth_layout import (  # noqa: F401  (re-exported)
-    X_POS, X_VEL, X_QUAT, X_OMEGA, X_THRUST, X_PPOS, X_PVEL, X_STEP, N_STATE, N_DYN, A_WIND, A_TENSION, A_TAUT, A_CONTACT, A_PCONTACT, A_ACCEL, A_MEAN_WIND, A_NORMAL, N_AUX)
+    AUX, STATE, X_POS, X_VEL, X_QUAT, X_OMEGA, X_THRUST, X_PPOS, X_PVEL, X_STEP, N_STATE, N_DYN,
+    A_WIND, A_TENSION, A_TAUT, A_CONTACT, A_PCONTACT, A_ACCEL, A_MEAN_WIND, A_NORMAL, N_AUX)
 
-# --- parameters ----------------------------------------------------------------------------
-P_MASS = 0  # vehicle mass M, kg
-P_PMASS = 1  # payload mass m, kg
-P_ROPE = 2  # rope length L, m
-P_G = 3  # gravity, m/s^2
-P_ARM = 4  # arm length l, m
-P_IXX = 5  # inertia, kg m^2
-P_IYY = 6
-P_IZZ = 7
-P_MT = 8  # thrust per rotor at u = 1, N
-P_MY = 9  # yaw reaction torque per rotor at u = 1, N m
-P_WM = 10  # motor bandwidth, rad/s
-P_RHO = 11  # air density, kg/m^3
-P_CDA_H = 12  # vehicle drag area, horizontal (body x/y), m^2
-P_CDA_V = 13  # vehicle drag area, vertical (body z), m^2
-P_CDA_P = 14  # payload drag area, m^2
-P_MU = 15  # kinetic (sliding) Coulomb friction coefficient on the ground
-P_FIXED = 16  # 1.0: vehicle held fixed (test stand), payload free
-P_PAYLOAD = 17  # 1.0: payload attached
-P_DT = 18  # physics step, s
-P_GROUND_K = 19  # level-restoring stiffness of the ground on the vehicle, N m / rad
-P_GROUND_C = 20  # rate damping of the ground on the vehicle, N m s / rad
-P_GROUND = 21  # 1.0: ground plane z = 0 present
-P_MOCAP_EVERY = 22  # motion capture samples every this many physics steps
-P_MOCAP_POS_N = 23  # mocap position noise, m (1 sigma)
-P_MOCAP_ATT_N = 24  # mocap attitude noise, rad (1 sigma, per axis)
-P_PAY_POS_N = 25  # payload marker position noise, m
-P_MU_STATIC = 26  # static Coulomb friction coefficient on the ground (>= P_MU)
-N_PARAM = 27
+PARAMS = Layout("P", "P_", "N_PARAM", "Physics parameters", (
+    Field("MASS", 1, "kg", "", "vehicle mass M"),
+    Field("PMASS", 1, "kg", "", "payload mass m"),
+    Field("ROPE", 1, "m", "", "rope length L"),
+    Field("G", 1, "m/s^2", "", "gravity"),
+    Field("ARM", 1, "m", "", "arm length l"),
+    Field("IXX", 1, "kg m^2", "body FLU", "inertia about x"),
+    Field("IYY", 1, "kg m^2", "body FLU", "inertia about y"),
+    Field("IZZ", 1, "kg m^2", "body FLU", "inertia about z"),
+    Field("MT", 1, "N", "", "thrust per rotor at u = 1"),
+    Field("MY", 1, "N m", "", "yaw reaction torque per rotor at u = 1"),
+    Field("WM", 1, "rad/s", "", "motor bandwidth"),
+    Field("RHO", 1, "kg/m^3", "", "air density"),
+    Field("CDA_H", 1, "m^2", "body x/y", "vehicle drag area, horizontal"),
+    Field("CDA_V", 1, "m^2", "body z", "vehicle drag area, vertical"),
+    Field("CDA_P", 1, "m^2", "", "payload drag area"),
+    Field("MU", 1, "", "", "kinetic (sliding) Coulomb friction coefficient on the ground"),
+    Field("FIXED", 1, "", "", "1.0: vehicle held fixed (test stand), payload free"),
+    Field("PAYLOAD", 1, "", "", "1.0: payload attached"),
+    Field("DT", 1, "s", "", "physics step"),
+    Field("GROUND_K", 1, "N m/rad", "", "level-restoring stiffness of the ground on the vehicle"),
+    Field("GROUND_C", 1, "N m s/rad", "", "rate damping of the ground on the vehicle"),
+    Field("GROUND", 1, "", "", "1.0: ground plane z = 0 present"),
+    Field("MOCAP_EVERY", 1, "", "", "motion capture samples every this many physics steps"),
+    Field("MOCAP_POS_N", 1, "m", "", "mocap position noise (1 sigma)"),
+    Field("MOCAP_ATT_N", 1, "rad", "", "mocap attitude noise (1 sigma, per axis)"),
+    Field("PAY_POS_N", 1, "m", "", "payload marker position noise (1 sigma)"),
+    Field("MU_STATIC", 1, "", "", "static Coulomb friction coefficient on the ground (>= P_MU)"),
+))
+PARAMS.export(globals())
 
-# --- noise stream consumed by the physics step (one row per physics step) ------------------
-NZ_TURB = 0  # 5 standard normals for the Dryden filter
-NZ_MOCAP = 5  # 9 standard normals for a mocap sample: pos(3), attitude(3), payload pos(3)
-N_NOISE = 14
+NOISE = Layout("noise row", "NZ_", "N_NOISE",
+               "Noise stream consumed by the physics step (one row of standard normals per "
+               "physics step)", (
+    Field("TURB", 5, "", "", "Dryden filter input"),
+    Field("MOCAP", 3, "", "world ENU", "mocap vehicle position"),
+    Field("MOCAP_ATT", 3, "", "body FLU", "mocap attitude (small rotation)"),
+    Field("MOCAP_PAY", 3, "", "world ENU", "mocap payload marker position"),
+))
+NOISE.export(globals())
 
-# --- motion-capture ring buffer rows (sampled inside the physics step, with noise) -----------
-MB_T = 0  # sample time, s (-1: empty)
-MB_POS = 1  # vehicle position ENU, m
-MB_QUAT = 4  # vehicle attitude [w, x, y, z]
-MB_PPOS = 8  # payload marker position ENU, m
-MB_WIDTH = 11
-MB_ROWS = 128
+MOCAP_ROW = Layout("MB row", "MB_", "MB_WIDTH",
+                   "Motion-capture ring buffer row (sampled inside the physics step, with noise)",
+                   (
+    Field("T", 1, "s", "", "sample time (-1: empty)"),
+    Field("POS", 3, "m", "world ENU", "vehicle position"),
+    Field("QUAT", 4, "", "body FLU -> world ENU", "vehicle attitude [w, x, y, z]"),
+    Field("PPOS", 3, "m", "world ENU", "payload marker position"),
+))
+MOCAP_ROW.export(globals())
+MB_ROWS = 128  # rows of the ring
 
-# --- wind parameters -----------------------------------------------------------------------
-W_SPEED = 0  # mean wind speed, m/s
-W_DIR = 1  # mean direction the wind blows TOWARD, rad from +x toward +y
-W_SPD_VAR = 2  # relative speed variation amplitude (0.1 = +-10 %)
-W_SPD_PERIOD = 3  # s
-W_DIR_VAR = 4  # direction variation amplitude, rad
-W_DIR_PERIOD = 5  # s
-W_ONSET = 6  # time the mean wind starts, s
-W_RAMP = 7  # 1-cos ramp length of the onset, s
-W_TURB = 8  # 1.0: turbulence on
-W_N_GUSTS = 9  # number of gusts in the table that follows
-W_GUST0 = 10  # gust rows start here
-GUST_WIDTH = 5  # start_s, rise_s, hold_s, peak_m_s, direction_to_rad
+GUST = Layout("gust row", "GUST_", "GUST_WIDTH", "One gust of the wind table", (
+    Field("START", 1, "s", "", "start time"),
+    Field("RISE", 1, "s", "", "1-cos rise time"),
+    Field("HOLD", 1, "s", "", "hold time at the peak"),
+    Field("PEAK", 1, "m/s", "", "peak speed"),
+    Field("DIR", 1, "rad", "world ENU", "direction the gust blows TOWARD, from +x toward +y"),
+))
+GUST.export(globals())
 MAX_GUSTS = 16
-N_WIND = W_GUST0 + GUST_WIDTH * MAX_GUSTS
 
-# --- turbulence data (see sitl.turbulence) ---------------------------------------------------
-T_X = 0  # filter state (5)
-T_PHI = 5  # 5x5 row-major
-T_CHOL = 30  # 5x5 row-major
-T_C = 55  # 3x5 row-major
-N_TURB = 70
+WIND = Layout("W", "W_", "N_WIND", "Wind parameters", (
+    Field("SPEED", 1, "m/s", "", "mean wind speed"),
+    Field("DIR", 1, "rad", "world ENU", "mean direction the wind blows TOWARD, from +x toward +y"),
+    Field("SPD_VAR", 1, "", "", "relative speed variation amplitude (0.1 = +-10 %)"),
+    Field("SPD_PERIOD", 1, "s", "", "speed variation period"),
+    Field("DIR_VAR", 1, "rad", "", "direction variation amplitude"),
+    Field("DIR_PERIOD", 1, "s", "", "direction variation period"),
+    Field("ONSET", 1, "s", "", "time the mean wind starts"),
+    Field("RAMP", 1, "s", "", "1-cos ramp length of the onset"),
+    Field("TURB", 1, "", "", "1.0: turbulence on"),
+    Field("N_GUSTS", 1, "", "", "number of gusts in the table that follows"),
+    Field("GUST0", GUST.size * MAX_GUSTS, "", "",
+          f"gust table: {MAX_GUSTS} rows of GUST_* (see the gust row)"),
+))
+WIND.export(globals())
 
-# --- sensor frame (FLU / ENU, SI units; MAVLink conversion happens only in the bridge) -------
-S_T = 0  # sample time, s
-S_ACC = 1  # specific force, body FLU, m/s^2
-S_GYRO = 4  # body rates, body FLU, rad/s
-S_MAG = 7  # magnetic field, body FLU, gauss
-S_PRESS = 10  # absolute pressure, hPa
-S_TEMP = 11  # temperature, deg C
-S_BARO_ALT = 12  # pressure altitude AMSL, m
-S_MOC_T = 13  # time the delivered mocap sample was taken, s (-1: none yet)
-S_MOC_POS = 14  # mocap vehicle position ENU, m
-S_MOC_QUAT = 17  # mocap vehicle attitude [w, x, y, z] body FLU -> world ENU
-S_PAY_POS = 21  # mocap payload marker position ENU, m
-S_ALPHA = 24  # payload swing alpha, rad (MODEL.md convention), from the mocap markers
-S_BETA = 25  # payload swing beta, rad
-N_SENS = 26
+TURB = Layout("TD", "T_", "N_TURB", "Turbulence data (see sitl.turbulence)", (
+    Field("X", 5, "m/s", "", "Dryden filter state"),
+    Field("PHI", 25, "", "", "transition matrix, 5x5 row-major"),
+    Field("CHOL", 25, "", "", "Cholesky factor of the process noise, 5x5 row-major"),
+    Field("C", 15, "", "", "output matrix (u, v, w from the state), 3x5 row-major"),
+))
+TURB.export(globals())
 
-# --- sensor parameters / state ------------------------------------------------------------------
-SP_ACC_N = 0
-SP_ACC_RW = 1
-SP_GYR_N = 2
-SP_GYR_RW = 3
-SP_MAG_N = 4
-SP_BARO_N = 5
-SP_MOC_LAT = 6
-SP_MAG_E = 7  # world field east/north/up, gauss
-SP_P0 = 10  # sea-level pressure, hPa
-SP_ALT0 = 11  # ground altitude AMSL, m
-SP_TEMP = 12  # deg C
-SP_G = 13
-N_SPARAM = 14
-SS_ACC_B = 0  # accelerometer bias (3)
-SS_GYR_B = 3  # gyro bias (3)
-SS_T_LAST = 6  # time of the last read, s
-N_SSTATE = 7
-N_SNOISE = 19  # normals per sensor read
+SENSORS = Layout("S", "S_", "N_SENS",
+                 "Sensor frame (FLU / ENU, SI units; MAVLink conversion happens only in the "
+                 "bridge)", (
+    Field("T", 1, "s", "", "sample time"),
+    Field("ACC", 3, "m/s^2", "body FLU", "specific force"),
+    Field("GYRO", 3, "rad/s", "body FLU", "body rates"),
+    Field("MAG", 3, "gauss", "body FLU", "magnetic field"),
+    Field("PRESS", 1, "hPa", "", "absolute pressure"),
+    Field("TEMP", 1, "deg C", "", "temperature"),
+    Field("BARO_ALT", 1, "m", "AMSL", "pressure altitude"),
+    Field("MOC_T", 1, "s", "", "time the delivered mocap sample was taken (-1: none yet)"),
+    Field("MOC_POS", 3, "m", "world ENU", "mocap vehicle position"),
+    Field("MOC_QUAT", 4, "", "body FLU -> world ENU", "mocap vehicle attitude [w, x, y, z]"),
+    Field("PAY_POS", 3, "m", "world ENU", "mocap payload marker position"),
+    Field("ALPHA", 1, "rad", "rope swing", "payload swing alpha, from the mocap markers"),
+    Field("BETA", 1, "rad", "rope swing", "payload swing beta"),
+))
+SENSORS.export(globals())
+
+SENSOR_PARAMS = Layout("sensor params", "SP_", "N_SPARAM", "Sensor parameters", (
+    Field("ACC_N", 1, "m/s^2", "", "accelerometer white noise (1 sigma)"),
+    Field("ACC_RW", 1, "m/s^2/sqrt(s)", "", "accelerometer bias random walk"),
+    Field("GYR_N", 1, "rad/s", "", "gyro white noise (1 sigma)"),
+    Field("GYR_RW", 1, "rad/s/sqrt(s)", "", "gyro bias random walk"),
+    Field("MAG_N", 1, "gauss", "", "magnetometer white noise (1 sigma)"),
+    Field("BARO_N", 1, "hPa", "", "barometer white noise (1 sigma)"),
+    Field("MOC_LAT", 1, "s", "", "mocap latency"),
+    Field("MAG_E", 3, "gauss", "world ENU", "world magnetic field east/north/up"),
+    Field("P0", 1, "hPa", "", "sea-level pressure"),
+    Field("ALT0", 1, "m", "AMSL", "ground altitude"),
+    Field("TEMP", 1, "deg C", "", "temperature"),
+    Field("G", 1, "m/s^2", "", "gravity"),
+))
+SENSOR_PARAMS.export(globals())
+
+SENSOR_STATE = Layout("SS", "SS_", "N_SSTATE", "Sensor state", (
+    Field("ACC_B", 3, "m/s^2", "body FLU", "accelerometer bias"),
+    Field("GYR_B", 3, "rad/s", "body FLU", "gyro bias"),
+    Field("T_LAST", 1, "s", "", "time of the last read"),
+))
+SENSOR_STATE.export(globals())
+
+SENSOR_NOISE = Layout("sensor noise row", "SN_", "N_SNOISE",
+                      "Standard normals consumed by one sensor read", (
+    Field("ACC", 3, "", "body FLU", "accelerometer white noise"),
+    Field("ACC_RW", 3, "", "body FLU", "accelerometer bias walk"),
+    Field("GYR", 3, "", "body FLU", "gyro white noise"),
+    Field("GYR_RW", 3, "", "body FLU", "gyro bias walk"),
+    Field("MAG", 3, "", "body FLU", "magnetometer white noise"),
+    Field("BARO", 1, "", "", "barometer white noise"),
+    reserved(3, "drawn, not used (keeps the stream of earlier versions)"),
+))
+SENSOR_NOISE.export(globals())
+
+FRAME_FLOATS = Layout("frame floats", "FF_", "N_FF",
+                      "HIL frame encoder float table (sitl.hilframe)", (
+    Field("X0", 3, "m", "ECEF", "geodetic origin"),
+    Field("R", 9, "", "ENU -> ECEF", "rotation, row-major (LocalGeodetic._r)"),
+    Field("A", 1, "m", "WGS-84", "semi-major axis"),
+    Field("B", 1, "m", "WGS-84", "semi-minor axis"),
+    Field("E2", 1, "m^2", "WGS-84", "a^2 - b^2"),
+    Field("E", 1, "m", "WGS-84", "sqrt(a^2 - b^2)"),
+    Field("A2", 1, "m^2", "WGS-84", "a ** 2 (as Python computes it)"),
+    Field("B2", 1, "m^2", "WGS-84", "b ** 2"),
+    Field("IAS", 1, "", "", "indicated / true airspeed"),
+    Field("MG", 1, "mG/(m/s^2)", "", "mG per m/s^2 (1000 / g0)"),
+    Field("COV", 21, "", "", "ATT_POS_MOCAP covariance"),
+    Field("LAST_MOCAP_T", 1, "s", "", "state: time of the last mocap sample sent (-1: none)"),
+))
+FRAME_FLOATS.export(globals())
+
+FRAME_INTS = Layout("frame ints", "FI_", "N_FI",
+                    "HIL frame encoder integer table (sitl.hilframe)", (
+    Field("SYSID", 1, "", "", "system id"),
+    Field("COMPID", 1, "", "", "component id"),
+    Field("STATE_EVERY", 1, "", "", "HIL_STATE_QUATERNION every this many frames"),
+    Field("FIELDS", 1, "", "", "HIL_SENSOR.fields_updated"),
+    Field("ID", 4, "", "", "message ids (frame order)"),
+    Field("EXTRA", 4, "", "", "crc_extra (frame order)"),
+    Field("NAME", 10, "", "", "DEBUG_VECT name, zero-padded bytes"),
+    Field("SEQ", 1, "", "", "state: sequence number of the next message"),
+    Field("COUNTDOWN", 1, "", "", "state: frames until the next HIL_STATE_QUATERNION (sent at 0)"),
+))
+FRAME_INTS.export(globals())
 
 # --- kernel status codes -------------------------------------------------------------------------
 STATUS_OK = 0
 STATUS_NONFINITE = 1
 STATUS_BAD_COMMAND = 2
 STATUS_TEXT = ("ok", "the state became non-finite", "non-finite motor command")
+
+__doc__ = (__doc__ or "") + "".join("\n" + t.summary() for t in (
+    PARAMS, NOISE, MOCAP_ROW, GUST, WIND, TURB, SENSORS, SENSOR_PARAMS, SENSOR_STATE,
+    SENSOR_NOISE, FRAME_FLOATS, FRAME_INTS))

@@ -24,7 +24,8 @@ from .layout import (
     MB_PPOS, MB_POS, MB_QUAT, MB_T, S_ACC, S_ALPHA, S_BARO_ALT, S_BETA, S_GYRO, S_MAG,
     S_MOC_POS, S_MOC_QUAT, S_MOC_T, S_PAY_POS, S_PRESS, S_T, S_TEMP, SP_ACC_N, SP_ACC_RW,
     SP_ALT0, SP_BARO_N, SP_G, SP_GYR_N, SP_GYR_RW, SP_MAG_E, SP_MAG_N, SP_MOC_LAT, SP_P0,
-    SP_TEMP, SS_ACC_B, SS_GYR_B, SS_T_LAST, X_STEP, A_ACCEL, P_DT,
+    SP_TEMP, SS_ACC_B, SS_GYR_B, SS_T_LAST, X_STEP, A_ACCEL, P_DT, X_POS, X_QUAT, X_OMEGA,
+    SN_ACC, SN_ACC_RW, SN_GYR, SN_GYR_RW, SN_MAG, SN_BARO,
 )
 
 ISA_LAPSE = 2.25577e-5  # 1/m
@@ -91,31 +92,31 @@ def read_sensors(X, P, S, SS, aux, MB, noise, noise_idx, out):
     SS[SS_T_LAST] = t
     sq = math.sqrt(dt_read)
     for i in range(3):
-        SS[SS_ACC_B + i] += S[SP_ACC_RW] * sq * nz[3 + i]
-        SS[SS_GYR_B + i] += S[SP_GYR_RW] * sq * nz[9 + i]
+        SS[SS_ACC_B + i] += S[SP_ACC_RW] * sq * nz[SN_ACC_RW + i]
+        SS[SS_GYR_B + i] += S[SP_GYR_RW] * sq * nz[SN_GYR_RW + i]
 
-    qw = X[6]
-    qx = X[7]
-    qy = X[8]
-    qz = X[9]
+    qw = X[X_QUAT + 0]
+    qx = X[X_QUAT + 1]
+    qy = X[X_QUAT + 2]
+    qz = X[X_QUAT + 3]
     r00, r01, r02, r10, r11, r12, r20, r21, r22 = rotation_from_quat(qw, qx, qy, qz)
 
     fx = aux[A_ACCEL + 0]
     fy = aux[A_ACCEL + 1]
     fz = aux[A_ACCEL + 2] + S[SP_G]
     out[S_T] = t
-    out[S_ACC + 0] = r00 * fx + r10 * fy + r20 * fz + SS[SS_ACC_B + 0] + S[SP_ACC_N] * nz[0]
-    out[S_ACC + 1] = r01 * fx + r11 * fy + r21 * fz + SS[SS_ACC_B + 1] + S[SP_ACC_N] * nz[1]
-    out[S_ACC + 2] = r02 * fx + r12 * fy + r22 * fz + SS[SS_ACC_B + 2] + S[SP_ACC_N] * nz[2]
+    out[S_ACC + 0] = r00 * fx + r10 * fy + r20 * fz + SS[SS_ACC_B + 0] + S[SP_ACC_N] * nz[SN_ACC + 0]
+    out[S_ACC + 1] = r01 * fx + r11 * fy + r21 * fz + SS[SS_ACC_B + 1] + S[SP_ACC_N] * nz[SN_ACC + 1]
+    out[S_ACC + 2] = r02 * fx + r12 * fy + r22 * fz + SS[SS_ACC_B + 2] + S[SP_ACC_N] * nz[SN_ACC + 2]
     for i in range(3):
-        out[S_GYRO + i] = X[10 + i] + SS[SS_GYR_B + i] + S[SP_GYR_N] * nz[6 + i]
-    me = S[SP_MAG_E]
+        out[S_GYRO + i] = X[X_OMEGA + i] + SS[SS_GYR_B + i] + S[SP_GYR_N] * nz[SN_GYR + i]
+    me = S[SP_MAG_E + 0]
     mn = S[SP_MAG_E + 1]
     mu = S[SP_MAG_E + 2]
-    out[S_MAG + 0] = r00 * me + r10 * mn + r20 * mu + S[SP_MAG_N] * nz[12]
-    out[S_MAG + 1] = r01 * me + r11 * mn + r21 * mu + S[SP_MAG_N] * nz[13]
-    out[S_MAG + 2] = r02 * me + r12 * mn + r22 * mu + S[SP_MAG_N] * nz[14]
-    p = isa_pressure_hpa(S[SP_P0], S[SP_ALT0] + X[2]) + S[SP_BARO_N] * nz[15]
+    out[S_MAG + 0] = r00 * me + r10 * mn + r20 * mu + S[SP_MAG_N] * nz[SN_MAG + 0]
+    out[S_MAG + 1] = r01 * me + r11 * mn + r21 * mu + S[SP_MAG_N] * nz[SN_MAG + 1]
+    out[S_MAG + 2] = r02 * me + r12 * mn + r22 * mu + S[SP_MAG_N] * nz[SN_MAG + 2]
+    p = isa_pressure_hpa(S[SP_P0], S[SP_ALT0] + X[X_POS + 2]) + S[SP_BARO_N] * nz[SN_BARO]
     out[S_PRESS] = p
     out[S_TEMP] = S[SP_TEMP]
     out[S_BARO_ALT] = isa_altitude_m(S[SP_P0], p)
@@ -136,7 +137,7 @@ def read_sensors(X, P, S, SS, aux, MB, noise, noise_idx, out):
             out[S_PAY_POS + i] = MB[best, MB_PPOS + i]
         for i in range(4):
             out[S_MOC_QUAT + i] = MB[best, MB_QUAT + i]
-        a, b = swing_angles(MB[best, MB_PPOS] - MB[best, MB_POS],
+        a, b = swing_angles(MB[best, MB_PPOS + 0] - MB[best, MB_POS + 0],
                             MB[best, MB_PPOS + 1] - MB[best, MB_POS + 1],
                             MB[best, MB_PPOS + 2] - MB[best, MB_POS + 2])
         out[S_ALPHA] = a

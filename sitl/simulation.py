@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import logging
 import math
+from collections import namedtuple
 from dataclasses import dataclass
 
 import numpy as np
@@ -28,6 +29,14 @@ log = logging.getLogger(__name__)
 
 NOISE_BLOCK = 8192
 MIN_ADVECTION_SPEED_M_S = 0.5
+
+
+#: The simulator's kernel arrays as one group, for compiled loops outside the simulator (e.g.
+#: an in-process flight): numba types a namedtuple by its fields, so a group cannot be passed
+#: where another is expected, and the kernel reads every array by name. ``X`` ... ``sens`` are
+#: the simulator's own arrays (written in place); ``noise`` (physics, one row per step from
+#: row 0) and ``snoise`` (sensors, one row per read) are the continuation of its random streams.
+SimArrays = namedtuple("SimArrays", "X P W TD noise MB scratch aux S SS snoise sens")
 
 
 class SimulationError(RuntimeError):
@@ -217,6 +226,7 @@ class Simulator:
         self.aux = np.zeros(ly.N_AUX)
         self._scratch = np.zeros((SCRATCH_ROWS, ly.N_DYN))
         self.sensor_array = np.zeros(ly.N_SENS)
+        self._compiled_run = None  # the streams handed out by begin_compiled_run
 
         X = np.zeros(ly.N_STATE)
         x0, y0, z0 = c.initial.position_enu_m
@@ -343,6 +353,53 @@ class Simulator:
                 f"{np.round(self.X[:ly.N_DYN], 6).tolist()}, motor command {np.asarray(u).tolist()}")
         return self.sensor_array
 
+    # --- compiled runs outside the simulator ---------------------------------------------------
+    def begin_compiled_run(self, physics_steps: int, sensor_reads: int) -> tuple[SimArrays, int]:
+        """The kernel arrays for a compiled loop of at most ``physics_steps`` physics steps and
+        ``sensor_reads`` sensor reads that runs the simulator's kernels itself (an in-process
+        flight): the simulator's own arrays, and its random streams continued exactly as
+        :meth:`step` and :meth:`read_sensor_array` would draw them (``noise`` from row 0: the
+        rest of the current block, then whole blocks from the same generator; ``snoise`` from
+        the returned row index). Returns (arrays, first sensor-noise row). After the loop,
+        :meth:`end_compiled_run` hands back how much of the streams it used."""
+        parts = [self._noise[self._noise_idx:]]
+        have = len(parts[0])
+        while have < physics_steps:
+            parts.append(self._rng_phys.standard_normal((NOISE_BLOCK, ly.N_NOISE)))
+            have += NOISE_BLOCK
+        noise = np.ascontiguousarray(np.concatenate(parts)) if len(parts) > 1 else parts[0]
+        sblk = self._snoise.shape[0]
+        sparts = [self._snoise]
+        srows = self._snoise_idx + sensor_reads
+        shave = sblk
+        while shave < srows:
+            sparts.append(self._rng_sens.standard_normal((sblk, ly.N_SNOISE)))
+            shave += sblk
+        snoise = np.ascontiguousarray(np.concatenate(sparts)) if len(sparts) > 1 else sparts[0]
+        self._compiled_run = (parts, sparts)
+        arrays = SimArrays(self.X, self.P, self.W, self.TD, noise, self.MB, self._scratch,
+                           self.aux, self.S, self.SS, snoise, self.sensor_array)
+        return arrays, self._snoise_idx
+
+    def end_compiled_run(self, physics_steps_used: int, sensor_noise_idx: int) -> None:
+        """Leave the random streams where :meth:`step` and :meth:`read_sensor_array` would
+        have left them after the compiled run begun by :meth:`begin_compiled_run`, which used
+        ``physics_steps_used`` physics noise rows and ended at sensor-noise row
+        ``sensor_noise_idx`` (of its ``snoise``)."""
+        parts, sparts = self._compiled_run
+        self._compiled_run = None
+        total = self._noise_idx + physics_steps_used
+        if len(parts) > 1 and total >= NOISE_BLOCK:
+            blk_i = (total - NOISE_BLOCK) // NOISE_BLOCK + 1
+            self._noise = parts[min(blk_i, len(parts) - 1)]
+            self._noise_idx = total - NOISE_BLOCK * blk_i
+        else:
+            self._noise_idx = total
+        sblk = self._snoise.shape[0]
+        k = min(sensor_noise_idx // sblk, len(sparts) - 1)
+        self._snoise = sparts[k]
+        self._snoise_idx = sensor_noise_idx - sblk * k
+
     def read_sensor_array(self) -> np.ndarray:
         """Sample all sensors now into ``self.sensor_array`` (layout ``S_*``) and return it.
         Fast path for in-process runners; :meth:`sensors` wraps it in a dataclass."""
@@ -365,15 +422,15 @@ class Simulator:
         alpha_rate, beta_rate = swing_rates(d[0], d[1], d[2], dd[0], dd[1], dd[2])
         return Truth(
             t_s=self.t_s,
-            pos_enu_m=X[0:3].copy(),
-            vel_enu_m_s=X[3:6].copy(),
+            pos_enu_m=X[ly.X_POS:ly.X_POS + 3].copy(),
+            vel_enu_m_s=X[ly.X_VEL:ly.X_VEL + 3].copy(),
             accel_enu_m_s2=self.aux[ly.A_ACCEL:ly.A_ACCEL + 3].copy(),
             quat_wxyz=q,
             euler_rpy_rad=quat_to_euler(q),
-            omega_flu_rad_s=X[10:13].copy(),
-            thrust_n=X[13:17].copy(),
-            payload_pos_enu_m=X[17:20].copy(),
-            payload_vel_enu_m_s=X[20:23].copy(),
+            omega_flu_rad_s=X[ly.X_OMEGA:ly.X_OMEGA + 3].copy(),
+            thrust_n=X[ly.X_THRUST:ly.X_THRUST + 4].copy(),
+            payload_pos_enu_m=X[ly.X_PPOS:ly.X_PPOS + 3].copy(),
+            payload_vel_enu_m_s=X[ly.X_PVEL:ly.X_PVEL + 3].copy(),
             alpha_rad=alpha,
             beta_rad=beta,
             alpha_rate_rad_s=alpha_rate,
@@ -381,8 +438,8 @@ class Simulator:
             swing_rad=math.acos(max(-1.0, min(1.0, math.cos(alpha) * math.cos(beta)))),
             rope_tension_n=float(self.aux[ly.A_TENSION]),
             rope_taut=bool(rope_is_taut(X, self.P)),
-            on_ground=bool(self.cfg.environment.ground and X[2] <= 1e-9),
-            payload_on_ground=bool(self.cfg.environment.ground and X[19] <= 1e-9),
+            on_ground=bool(self.cfg.environment.ground and X[ly.X_POS + 2] <= 1e-9),
+            payload_on_ground=bool(self.cfg.environment.ground and X[ly.X_PPOS + 2] <= 1e-9),
             wind_enu_m_s=self.aux[ly.A_WIND:ly.A_WIND + 3].copy(),
             mean_wind_enu_m_s=self.aux[ly.A_MEAN_WIND:ly.A_MEAN_WIND + 3].copy(),
         )
@@ -392,17 +449,18 @@ class Simulator:
                   payload_vel_enu_m_s=None) -> None:
         """Overwrite parts of the state (tests, tools, initial conditions)."""
         X = self.X
-        for value, sl in ((pos_enu_m, slice(0, 3)), (vel_enu_m_s, slice(3, 6)),
-                          (quat_wxyz, slice(6, 10)), (omega_flu_rad_s, slice(10, 13)),
-                          (thrust_n, slice(13, 17)), (payload_pos_enu_m, slice(17, 20)),
-                          (payload_vel_enu_m_s, slice(20, 23))):
+        st = ly.STATE
+        for value, name in ((pos_enu_m, "POS"), (vel_enu_m_s, "VEL"), (quat_wxyz, "QUAT"),
+                            (omega_flu_rad_s, "OMEGA"), (thrust_n, "THRUST"),
+                            (payload_pos_enu_m, "PPOS"), (payload_vel_enu_m_s, "PVEL")):
             if value is not None:
-                X[sl] = value
+                X[st.slice(name)] = value
+        quat = st.slice("QUAT")
         if euler_rpy_rad is not None:
-            X[6:10] = euler_to_quat(*euler_rpy_rad)
-        X[6:10] /= np.linalg.norm(X[6:10])
+            X[quat] = euler_to_quat(*euler_rpy_rad)
+        X[quat] /= np.linalg.norm(X[quat])
         if not self.cfg.payload.attached:
-            X[17:23] = X[0:6]
+            X[ly.X_PPOS:ly.X_PVEL + 3] = X[ly.X_POS:ly.X_VEL + 3]
         self._refresh_aux()
 
     # --- wind commands -------------------------------------------------------------------------

@@ -3,62 +3,58 @@
 Frames and units: world ENU (z up), body FLU, SI, Euler angles Z-Y-X (roll, pitch, yaw) as in
 the paper's eq. (1); swing angles (alpha, beta) as in MODEL.md (n = (sb, sa cb, -ca cb)).
 
-Estimate ``E`` (input)::
-
-    E[0:3] position ENU m      E[3:6] velocity ENU m/s     E[6:9] roll, pitch, yaw rad
-    E[9:12] body rates FLU rad/s
-    E[12] alpha rad  E[13] beta rad  E[14] alpha' rad/s  E[15] beta' rad/s
-    E[16] 1.0 when the rope is taut (payload hanging)
-
-Reference ``R`` (input)::
-
-    R[0:3] position ENU m  R[3:6] velocity m/s  R[6:9] acceleration m/s^2  R[9] yaw rad
-
-Diagnostics ``D`` (output)::
-
-    D[0:3] position error r_d - r, m          D[3:9] disturbance estimates x, y, z (m/s^2),
-    roll, pitch, yaw (rad/s^2)                D[9:15] |W| of each RBF network
-    D[15] 1.0 while any limit (motor, tilt, acceleration) is active
-    D[16:19] roll, pitch, yaw setpoint rad    D[19] collective thrust N
-    D[20:23] body torque command N m          D[23:25] swing feedback acceleration x, y m/s^2
+Each array is one table (:mod:`qball_common.layouts`) from which its offsets and size are
+generated as plain module-level ints, which numba reads as compile-time constants. The gains
+``G`` are the table ``CONTROL_PARAMS`` of :mod:`autopilot.control.params`.
 """
+from qball_common.layouts import Field, Layout
 
-E_POS = 0
-E_VEL = 3
-E_EUL = 6
-E_OMEGA = 9
-E_ALPHA = 12
-E_BETA = 13
-E_ALPHA_D = 14
-E_BETA_D = 15
-E_TAUT = 16
-N_EST = 17
+ESTIMATE = Layout("E", "E_", "N_EST", "Estimate (input)", (
+    Field("POS", 3, "m", "world ENU", "position"),
+    Field("VEL", 3, "m/s", "world ENU", "velocity"),
+    Field("EUL", 3, "rad", "Z-Y-X", "roll, pitch, yaw"),
+    Field("OMEGA", 3, "rad/s", "body FLU", "body rates"),
+    Field("ALPHA", 1, "rad", "rope swing", "swing angle alpha"),
+    Field("BETA", 1, "rad", "rope swing", "swing angle beta"),
+    Field("ALPHA_D", 1, "rad/s", "rope swing", "alpha'"),
+    Field("BETA_D", 1, "rad/s", "rope swing", "beta'"),
+    Field("TAUT", 1, "", "", "1.0 when the rope is taut (payload hanging)"),
+))
+ESTIMATE.export(globals())
 
-R_POS = 0
-R_VEL = 3
-R_ACC = 6
-R_YAW = 9
-N_REF = 10
+REFERENCE = Layout("R", "R_", "N_REF", "Reference (input)", (
+    Field("POS", 3, "m", "world ENU", "position"),
+    Field("VEL", 3, "m/s", "world ENU", "velocity"),
+    Field("ACC", 3, "m/s^2", "world ENU", "acceleration"),
+    Field("YAW", 1, "rad", "", "yaw"),
+))
+REFERENCE.export(globals())
 
-D_ERR = 0
-D_DHAT = 3
-D_WNORM = 9
-D_SAT = 15
-D_EUL_D = 16
-D_THRUST = 19
-D_TAU = 20
-D_SWING_ACC = 23
-N_DIAG = 25
+DIAG = Layout("D", "D_", "N_DIAG", "Diagnostics (output)", (
+    Field("ERR", 3, "m", "world ENU", "position error r_d - r"),
+    Field("DHAT", 6, "m/s^2, rad/s^2", "", "disturbance estimates x, y, z, roll, pitch, yaw"),
+    Field("WNORM", 6, "", "", "|W| of each RBF network"),
+    Field("SAT", 1, "", "", "1.0 while any limit (motor, tilt, acceleration) is active"),
+    Field("EUL_D", 3, "rad", "Z-Y-X", "roll, pitch, yaw setpoint"),
+    Field("THRUST", 1, "N", "", "collective thrust"),
+    Field("TAU", 3, "N m", "body FLU", "body torque command"),
+    Field("SWING_ACC", 2, "m/s^2", "world ENU", "swing feedback acceleration x, y"),
+))
+DIAG.export(globals())
 
-# controller state C
-C_GAMMA = 0  # position error integrals (3)
-C_DHAT = 3  # adp estimates (6: x, y, z, roll, pitch, yaw)
-C_W = 9  # RBF weights, 6 networks x 9 nodes
-N_NODES = 9
-C_GAMMA_ATT = C_W + 6 * N_NODES  # 63: attitude integrals (3)
-C_CF = C_GAMMA_ATT + 3  # 66: command filter: roll (value, rate), pitch (value, rate)
-C_LP = C_CF + 4  # 70: swing washout low-pass states (alpha, beta)
-C_THAT = C_LP + 2  # 72: internal motor model thrusts (4)
-C_SAT = C_THAT + 4  # 76: limit flag of the previous step
-C_INIT = C_SAT + 1  # 77: 0 until the first step initialised the filters
-N_CSTATE = C_INIT + 1
+N_NODES = 9  # nodes of each RBF network
+CSTATE = Layout("C", "C_", "N_CSTATE", "Controller state", (
+    Field("GAMMA", 3, "m s", "world ENU", "position error integrals"),
+    Field("DHAT", 6, "", "", "adp estimates (x, y, z, roll, pitch, yaw)"),
+    Field("W", 6 * N_NODES, "", "", f"RBF weights, 6 networks x {N_NODES} nodes"),
+    Field("GAMMA_ATT", 3, "rad s", "", "attitude integrals"),
+    Field("CF", 4, "rad, rad/s", "", "command filter: roll (value, rate), pitch (value, rate)"),
+    Field("LP", 2, "rad", "", "swing washout low-pass states (alpha, beta)"),
+    Field("THAT", 4, "N", "", "internal motor model thrusts"),
+    Field("SAT", 1, "", "", "limit flag of the previous step"),
+    Field("INIT", 1, "", "", "0 until the first step initialised the filters"),
+))
+CSTATE.export(globals())
+
+__doc__ = (__doc__ or "") + "".join("\n" + t.summary() for t in (ESTIMATE, REFERENCE, DIAG,
+                                                                    CSTATE))

@@ -16,6 +16,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from qball_common.layouts import Field, Layout
+
 
 @dataclass(frozen=True)
 class ParamSpec:
@@ -88,8 +90,11 @@ CONTROL_PARAMS: tuple[ParamSpec, ...] = (
 
 N_RBF_NODES = 9  # 3 x 3 grid over the two network inputs
 
-GI: dict[str, int] = {p.name: i for i, p in enumerate(CONTROL_PARAMS)}
-N_GAINS = len(CONTROL_PARAMS)
+#: the gain array ``G``: one entry per parameter, in table order
+GAINS = Layout("G", "G_", "N_GAINS", "Controller gains", tuple(
+    Field(p.name, 1, p.unit, "", p.doc) for p in CONTROL_PARAMS))
+GI: dict[str, int] = {p.name: GAINS.offsets["G_" + p.name] for p in CONTROL_PARAMS}
+N_GAINS = GAINS.size
 SPECS: dict[str, ParamSpec] = {p.name: p for p in CONTROL_PARAMS}
 
 

@@ -104,7 +104,7 @@ def test_sitl_frames_are_what_pymavlink_packs(bridge, state):
     s[ly.S_MOC_POS:ly.S_MOC_POS + 3] = state["mocap_pos"]
     s[ly.S_MOC_QUAT:ly.S_MOC_QUAT + 4] = state["mocap_quat"]
     s[ly.S_PAY_POS:ly.S_PAY_POS + 3] = state["payload_pos"]
-    seq0 = int(bridge._frame_i[hilframe.I_SEQ])
+    seq0 = int(bridge._frame_i[hilframe.FI_SEQ])
     # the compiled kernel and the bridge's Python encoder: the same bytes and frame state ...
     data, t_us, ref, ref_us = _encode_both(bridge, s)
     assert data == ref and t_us == ref_us

@@ -164,7 +164,7 @@ def _randomise(b: SitlBridge, rng: np.random.Generator, case: int) -> np.ndarray
     s[ly.S_PRESS] = 0.0 if kind == 0 else float(rng.uniform(800.0, 1100.0))
     s[ly.S_TEMP] = 0.0 if kind in (0, 1) else float(rng.uniform(-40.0, 50.0))
     s[ly.S_BARO_ALT] = 0.0 if kind in (0, 1) else float(rng.uniform(-100.0, 5000.0))
-    last = float(b._frame_f[hilframe.F_LAST_MOCAP_T])
+    last = float(b._frame_f[hilframe.FF_LAST_MOCAP_T])
     r = rng.random()
     if r < 0.2:
         s[ly.S_MOC_T] = -1.0  # no sample delivered yet
@@ -280,7 +280,7 @@ def test_random_frames_are_byte_identical_to_the_python_encoder(make_bridge, set
     sizes = set()
     for case in range(1500):
         s = _randomise(b, rng, case)
-        seq0 = int(b._frame_i[hilframe.I_SEQ])
+        seq0 = int(b._frame_i[hilframe.FI_SEQ])
         got, t_us, ref, ref_us = _encode_both(b, s)
         assert got == ref, (case, got.hex(), ref.hex())
         assert t_us == ref_us
@@ -329,7 +329,7 @@ def test_edge_cases_saturation_ties_and_all_zero_payloads(make_bridge):
         aux[ly.A_ACCEL:ly.A_ACCEL + 3] = acc
         aux[ly.A_WIND:ly.A_WIND + 3] = wind
         s[ly.S_T] += 0.004
-        b._frame_i[hilframe.I_COUNTDOWN] = 0
+        b._frame_i[hilframe.FI_COUNTDOWN] = 0
         m = rx.parse_buffer(frame())[0]
         assert m.get_type() == "HIL_STATE_QUATERNION"
         v = frames.enu_to_ned(vel)
@@ -403,6 +403,6 @@ def test_unpackable_values_take_the_python_path(make_bridge):
     s[:] = base
     X = b.sim.X
     X[ly.X_VEL] = math.inf  # round(inf) in HIL_STATE_QUATERNION
-    b._frame_i[hilframe.I_COUNTDOWN] = 0
+    b._frame_i[hilframe.FI_COUNTDOWN] = 0
     with pytest.raises(OverflowError):
         b._build_frame(s)
