@@ -31,15 +31,23 @@ def core_step(core, S, dt, armed, use_estimator):
     given, e.g. truth) and control toward ``core.R``; ``core`` is a :data:`CoreArrays`.
     Returns False while the estimate is not valid (no mocap yet / lost): motors are then
     commanded to zero by the caller's failsafe logic."""
+    return _core_step(core.ES, core.Q, S, core.C, core.G, core.E, core.D, core.R, core.u, dt,
+                      armed, use_estimator)
+
+
+@njit(cache=True)
+def _core_step(ES, Q, S, C, G, E, D, R, u, dt, armed, use_estimator):
+    """The body of :func:`core_step` on separate arrays, for its two callers, which pass every
+    array by its name: :func:`core_step` and :meth:`FlightCore.step` (numba's dispatcher types
+    a namedtuple argument from Python in Python, microseconds per call; separate arrays in C)."""
     ok = True
     if use_estimator:
-        ok = estimator_step(core.ES, core.Q, S, dt, core.E)
-    u = core.u
+        ok = estimator_step(ES, Q, S, dt, E)
     if not ok:
         for i in range(4):
             u[i] = 0.0
         return False
-    cascade_step(core.C, core.G, core.E, core.R, dt, u, core.D, armed)
+    cascade_step(C, G, E, R, dt, u, D, armed)
     return True
 
 
@@ -71,9 +79,13 @@ class FlightCore:
         self.D = np.zeros(cl.N_DIAG)
         self.R = np.zeros(cl.N_REF)
         self.u = np.zeros(4)
-        self.arrays = CoreArrays(self.ES, self.Q, self.C, self.gains.array, self.E, self.D,
-                                 self.R, self.u)
         self.sync_model()
+
+    @property
+    def arrays(self) -> CoreArrays:
+        """The flight core's arrays as one group, for compiled loops (:data:`CoreArrays`)."""
+        return CoreArrays(self.ES, self.Q, self.C, self.gains.array, self.E, self.D, self.R,
+                          self.u)
 
     def sync_model(self) -> None:
         """Copy the nominal rope length and gravity from the gains to the estimator."""
@@ -87,11 +99,9 @@ class FlightCore:
         self.u[:] = 0.0
 
     def step(self, sensors: np.ndarray, reference: np.ndarray, armed: bool) -> bool:
-        """One control step. ``reference`` layout R_* (copied into ``self.R`` unless it is
-        that array); result in ``self.u``."""
-        if reference is not self.R:
-            self.R[:] = reference
-        return core_step(self.arrays, sensors, self.dt_s, armed, self.use_estimator)
+        """One control step. ``reference`` layout R_*; result in ``self.u``."""
+        return _core_step(self.ES, self.Q, sensors, self.C, self.gains.array, self.E, self.D,
+                          reference, self.u, self.dt_s, armed, self.use_estimator)
 
     def outputs_finite(self) -> bool:
         """False when the last step produced a NaN/inf motor command or estimate (then the

@@ -100,7 +100,7 @@ class Layout:
                 raise LayoutError(f"{name} is already {namespace[name]}, the table says {value}")
             namespace[name] = int(value)
 
-    def field(self, name: str) -> Field:
+    def get_field(self, name: str) -> Field:
         for f in self.fields:
             if f.name == name and not f.gap:
                 return f
@@ -109,7 +109,7 @@ class Layout:
     def slice(self, name: str) -> slice:
         """The index range of one field."""
         start = self.offsets[self.prefix + name]
-        return slice(start, start + self.field(name).size)
+        return slice(start, start + self.get_field(name).size)
 
     def summary(self) -> str:
         """A docstring block: one line per field (range, name, unit, frame, description)."""
