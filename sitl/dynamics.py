@@ -56,7 +56,8 @@ from .layout import (
     GUST_WIDTH, N_DYN, P_ARM, P_CDA_H, P_CDA_P, P_CDA_V, P_DT, P_FIXED, P_G, P_GROUND,
     P_GROUND_C, P_GROUND_K, P_IXX, P_IYY, P_IZZ, P_MASS, P_MT, P_MU, P_MU_STATIC, P_MY,
     P_PAYLOAD, P_PMASS,
-    P_RHO, P_ROPE, P_WM, STATUS_BAD_COMMAND, STATUS_NONFINITE, STATUS_OK, T_C, T_CHOL, T_PHI, T_X, W_DIR,
+    P_RHO, P_ROPE, P_WM, STATUS_BAD_COMMAND, STATUS_NONFINITE, STATUS_OK, T_C, T_CHOL, T_PHI, T_X,
+    W_DIR,
     W_DIR_PERIOD, W_DIR_VAR, W_GUST0, W_N_GUSTS, W_ONSET, W_RAMP, W_SPD_PERIOD, W_SPD_VAR,
     W_SPEED, W_TURB, X_STEP, X_POS, X_VEL, X_QUAT, X_OMEGA, X_THRUST, X_PPOS, X_PVEL,
     NZ_MOCAP_ATT, NZ_MOCAP_PAY, GUST_START, GUST_RISE, GUST_HOLD, GUST_PEAK, GUST_DIR, N_TURB,
@@ -281,7 +282,8 @@ def rhs(X, P, u, wind, taut, dX, aux, store):
     """Time derivative of the dynamic state X[0:N_DYN] into dX. ``taut``: the rope was taut at the
     start of the step. With ``store`` the tension, acceleration, contacts and normal force are
     written to ``aux``. The state is its own start of step (friction: see :func:`rhs_step`)."""
-    rhs_step(X, P, u, wind, taut, dX, aux, store, X[X_VEL + 0], X[X_VEL + 1], X[X_PVEL + 0], X[X_PVEL + 1])
+    rhs_step(X, P, u, wind, taut, dX, aux, store, X[X_VEL + 0], X[X_VEL + 1], X[X_PVEL + 0],
+             X[X_PVEL + 1])
 
 
 @njit(cache=True)
@@ -486,7 +488,8 @@ def rope_is_taut(X, P):
     dist = math.sqrt(dx * dx + dy * dy + dz * dz)
     if dist < P[P_ROPE] - ROPE_TOL_M:
         return False
-    vr = (dx * (X[X_PVEL + 0] - X[X_VEL + 0]) + dy * (X[X_PVEL + 1] - X[X_VEL + 1]) + dz * (X[X_PVEL + 2] - X[X_VEL + 2])) / dist
+    vr = (dx * (X[X_PVEL + 0] - X[X_VEL + 0]) + dy * (X[X_PVEL + 1] - X[X_VEL + 1])
+          + dz * (X[X_PVEL + 2] - X[X_VEL + 2])) / dist
     return vr * P[P_DT] >= -ROPE_TOL_M
 
 
@@ -538,7 +541,8 @@ def _rope_events_stuck(X, P, inv_mq, inv_mp, stuck_q, stuck_p, dist, nx, ny, nz)
         X[X_PPOS + 0] -= hp * wp * delta * nx
         X[X_PPOS + 1] -= hp * wp * delta * ny
         X[X_PPOS + 2] -= wp * delta * nz
-    vr = nx * (X[X_PVEL + 0] - X[X_VEL + 0]) + ny * (X[X_PVEL + 1] - X[X_VEL + 1]) + nz * (X[X_PVEL + 2] - X[X_VEL + 2])
+    vr = (nx * (X[X_PVEL + 0] - X[X_VEL + 0]) + ny * (X[X_PVEL + 1] - X[X_VEL + 1])
+          + nz * (X[X_PVEL + 2] - X[X_VEL + 2]))
     if vr * P[P_DT] > -ROPE_TOL_M:
         j = vr / k_sum
         X[X_VEL + 0] += hq * inv_mq * j * nx
@@ -554,7 +558,8 @@ def _events(X, P, v0qx, v0qy, v0px, v0py):
     """End-of-step events (v0..: the horizontal velocities at the start of the step, as in
     :func:`rhs_step`): quaternion normalisation, friction stops, rope length and jerk,
     ground."""
-    nq = math.sqrt(X[X_QUAT + 0] ** 2 + X[X_QUAT + 1] ** 2 + X[X_QUAT + 2] ** 2 + X[X_QUAT + 3] ** 2)
+    nq = math.sqrt(X[X_QUAT + 0] ** 2 + X[X_QUAT + 1] ** 2 + X[X_QUAT + 2] ** 2
+                   + X[X_QUAT + 3] ** 2)
     for i in range(X_QUAT, X_QUAT + 4):
         X[i] /= nq
     fixed = P[P_FIXED] > 0.5
@@ -590,7 +595,8 @@ def _events(X, P, v0qx, v0qy, v0px, v0py):
                 X[X_PPOS + 0] -= wp * delta * nx
                 X[X_PPOS + 1] -= wp * delta * ny
                 X[X_PPOS + 2] -= wp * delta * nz
-                vr = nx * (X[X_PVEL + 0] - X[X_VEL + 0]) + ny * (X[X_PVEL + 1] - X[X_VEL + 1]) + nz * (X[X_PVEL + 2] - X[X_VEL + 2])
+                vr = (nx * (X[X_PVEL + 0] - X[X_VEL + 0]) + ny * (X[X_PVEL + 1] - X[X_VEL + 1])
+                      + nz * (X[X_PVEL + 2] - X[X_VEL + 2]))
                 if vr * P[P_DT] > -ROPE_TOL_M:
                     # taut (see rope_is_taut): remove the relative velocity along the rope by
                     # an internal impulse (momentum conserved, energy only removed). For
@@ -712,7 +718,8 @@ def advance(X, P, W, TD, noise, noise_idx, u, n_steps, aux, MB, scratch):
     for i in range(3):
         aux[A_WIND + i] = wind[i]
         aux[A_MEAN_WIND + i] = mean[i]
-    rhs_step(X, P, u, wind, rope_is_taut(X, P), k1, aux, True, X[X_VEL + 0], X[X_VEL + 1], X[X_PVEL + 0], X[X_PVEL + 1])
+    rhs_step(X, P, u, wind, rope_is_taut(X, P), k1, aux, True, X[X_VEL + 0], X[X_VEL + 1],
+             X[X_PVEL + 0], X[X_PVEL + 1])
     return noise_idx, STATUS_OK
 
 

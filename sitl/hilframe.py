@@ -21,10 +21,11 @@ the Python encoder, which behaves as it always did.
 pymavlink is not imported here (it stays in :mod:`sitl.bridge`): the bridge passes the message
 ids, crc_extra bytes, system/component ids, FIELDS_UPDATED and the DEBUG_VECT name in the
 integer table (``FI_*``; both tables are laid out in :mod:`sitl.layout`), and checks that
-pymavlink's payload formats are :data:`FORMATS`, the layouts this kernel writes. The float table (``FF_*``) holds the geodetic origin, the unit
-scales and the mocap covariance, and the time of the last mocap sample sent; the integer table
-also holds the sequence number and the HIL_STATE_QUATERNION countdown. Kernels are compiled by
-numba with ``cache=True`` (cache directory keyed by :mod:`qball_common.jit_cache`).
+pymavlink's payload formats are :data:`FORMATS`, the layouts this kernel writes. The float
+table (``FF_*``) holds the geodetic origin, the unit scales and the mocap covariance, and the
+time of the last mocap sample sent; the integer table also holds the sequence number and the
+HIL_STATE_QUATERNION countdown. Kernels are compiled by numba with ``cache=True`` (cache
+directory keyed by :mod:`qball_common.jit_cache`).
 """
 from __future__ import annotations
 

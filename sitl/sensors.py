@@ -105,9 +105,12 @@ def read_sensors(X, P, S, SS, aux, MB, noise, noise_idx, out):
     fy = aux[A_ACCEL + 1]
     fz = aux[A_ACCEL + 2] + S[SP_G]
     out[S_T] = t
-    out[S_ACC + 0] = r00 * fx + r10 * fy + r20 * fz + SS[SS_ACC_B + 0] + S[SP_ACC_N] * nz[SN_ACC + 0]
-    out[S_ACC + 1] = r01 * fx + r11 * fy + r21 * fz + SS[SS_ACC_B + 1] + S[SP_ACC_N] * nz[SN_ACC + 1]
-    out[S_ACC + 2] = r02 * fx + r12 * fy + r22 * fz + SS[SS_ACC_B + 2] + S[SP_ACC_N] * nz[SN_ACC + 2]
+    out[S_ACC + 0] = (r00 * fx + r10 * fy + r20 * fz + SS[SS_ACC_B + 0]
+                      + S[SP_ACC_N] * nz[SN_ACC + 0])
+    out[S_ACC + 1] = (r01 * fx + r11 * fy + r21 * fz + SS[SS_ACC_B + 1]
+                      + S[SP_ACC_N] * nz[SN_ACC + 1])
+    out[S_ACC + 2] = (r02 * fx + r12 * fy + r22 * fz + SS[SS_ACC_B + 2]
+                      + S[SP_ACC_N] * nz[SN_ACC + 2])
     for i in range(3):
         out[S_GYRO + i] = X[X_OMEGA + i] + SS[SS_GYR_B + i] + S[SP_GYR_N] * nz[SN_GYR + i]
     me = S[SP_MAG_E + 0]
