@@ -138,7 +138,9 @@ class Simulator:
     """QBall2 + rope payload in wind, stepped in sim time.
 
     ``X``, ``P``, ``W`` are the flat kernel arrays (layout in :mod:`sitl.layout`); tests and
-    tools may read them, and set ``X`` through :meth:`set_state`.
+    tools may read them, and set ``X`` through :meth:`set_state`. A compiled loop that runs the
+    kernels itself (an in-process flight) takes the arrays and the continued noise streams from
+    :meth:`begin_compiled_run` and hands back what it used with :meth:`end_compiled_run`.
     """
 
     def __init__(self, cfg: SimConfig | None = None):
