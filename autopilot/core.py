@@ -6,6 +6,8 @@ no clock: ``dt_s`` is the control period in sim time.
 """
 from __future__ import annotations
 
+from collections import namedtuple
+
 import numpy as np
 from numba import njit
 
@@ -15,11 +17,29 @@ from .control.params import Gains
 from .estimator import DEFAULT_GAINS, N_ESTATE, N_QGAIN, Q_G, Q_L, estimator_step
 
 
+#: The flight core's arrays as one group (numba types a namedtuple by its fields: a group
+#: cannot be passed where another is expected, and the kernels read every array by name):
+#: estimator state ``ES`` and gains ``Q`` (:mod:`autopilot.layout`), controller state ``C``,
+#: gains ``G``, estimate ``E``, diagnostics ``D``, reference ``R`` (:mod:`autopilot.control.layout`)
+#: and the motor commands ``u`` (4, normalised).
+CoreArrays = namedtuple("CoreArrays", "ES Q C G E D R u")
+
+
 @njit(cache=True)
-def core_step(ES, Q, S, C, G, R, dt, u, D, E, armed, use_estimator):
-    """Estimate (unless ``use_estimator`` is False: E is given, e.g. truth) and control.
+def core_step(core, S, dt, armed, use_estimator):
+    """Estimate from the sensor input ``S`` (unless ``use_estimator`` is False: ``core.E`` is
+    given, e.g. truth) and control toward ``core.R``; ``core`` is a :data:`CoreArrays`.
     Returns False while the estimate is not valid (no mocap yet / lost): motors are then
     commanded to zero by the caller's failsafe logic."""
+    return _core_step(core.ES, core.Q, S, core.C, core.G, core.E, core.D, core.R, core.u, dt,
+                      armed, use_estimator)
+
+
+@njit(cache=True)
+def _core_step(ES, Q, S, C, G, E, D, R, u, dt, armed, use_estimator):
+    """The body of :func:`core_step` on separate arrays, for its two callers, which pass every
+    array by its name: :func:`core_step` and :meth:`FlightCore.step` (numba's dispatcher types
+    a namedtuple argument from Python in Python, microseconds per call; separate arrays in C)."""
     ok = True
     if use_estimator:
         ok = estimator_step(ES, Q, S, dt, E)
@@ -61,6 +81,12 @@ class FlightCore:
         self.u = np.zeros(4)
         self.sync_model()
 
+    @property
+    def arrays(self) -> CoreArrays:
+        """The flight core's arrays as one group, for compiled loops (:data:`CoreArrays`)."""
+        return CoreArrays(self.ES, self.Q, self.C, self.gains.array, self.E, self.D, self.R,
+                          self.u)
+
     def sync_model(self) -> None:
         """Copy the nominal rope length and gravity from the gains to the estimator."""
         self.Q[Q_L] = self.gains.get("PAY_ROPE_LEN")
@@ -74,8 +100,8 @@ class FlightCore:
 
     def step(self, sensors: np.ndarray, reference: np.ndarray, armed: bool) -> bool:
         """One control step. ``reference`` layout R_*; result in ``self.u``."""
-        return core_step(self.ES, self.Q, sensors, self.C, self.gains.array, reference,
-                         self.dt_s, self.u, self.D, self.E, armed, self.use_estimator)
+        return _core_step(self.ES, self.Q, sensors, self.C, self.gains.array, self.E, self.D,
+                          reference, self.u, self.dt_s, armed, self.use_estimator)
 
     def outputs_finite(self) -> bool:
         """False when the last step produced a NaN/inf motor command or estimate (then the
