@@ -34,7 +34,7 @@ import numpy as np
 from numba import njit
 
 from .layout import (
-    C_CF, C_DHAT, C_GAMMA, C_GAMMA_ATT, C_INIT, C_LP, C_SAT, C_THAT, C_W, D_DHAT, D_ERR,
+    C_CF, C_DHAT, C_DOB, C_GAMMA, C_GAMMA_ATT, C_INIT, C_LP, C_SAT, C_THAT, C_W, D_DHAT, D_ERR,
     D_EUL_D, D_SAT, D_SWING_ACC, D_TAU, D_THRUST, D_WNORM, E_ALPHA, E_ALPHA_D, E_BETA,
     E_BETA_D, E_EUL, E_OMEGA, E_POS, E_TAUT, E_VEL, N_NODES, R_ACC, R_POS, R_VEL, R_YAW,
 )
@@ -48,6 +48,8 @@ G_XY_MU = GI["POS_XY_MU"]
 G_Z_K1 = GI["POS_Z_K1"]
 G_Z_K2 = GI["POS_Z_K2"]
 G_Z_MU = GI["POS_Z_MU"]
+G_Z_DOB_WN = GI["POS_Z_DOB_WN"]
+G_Z_DOB_MAX = GI["POS_Z_DOB_MAX"]
 G_I_LIM = GI["POS_I_LIM"]
 G_I_SEP = GI["POS_I_SEP"]
 G_ACC_LIM = GI["POS_ACC_LIM"]
@@ -145,6 +147,36 @@ def disturbance_estimate(C, G, ch, x1, x2, e2, lam_adp, dmax, lam_rbf, frozen, d
                     C[base + k] *= wmax / nrm
         return d
     return 0.0
+
+
+@njit(cache=True)
+def vertical_disturbance_observer(C, G, vz_m_s, frozen, dt):
+    """The z disturbance observer's estimate (m/s^2) and its update.
+
+    The measured vertical acceleration is the step-to-step change of the estimated v_z (the
+    estimator's strapdown velocity: the IMU specific force, corrected by motion capture); the
+    expected one is the commanded a_z through the actuator as the cascade models it (first
+    order at MOT_W_EFF with lag pre-compensation, MOT_W_MODEL without). Their difference,
+    low-passed at POS_Z_DOB_WN, is the vertical disturbance (turbulence on the rotor discs,
+    thrust lost to tilt, model errors) that the plant r'' = a + d adds; the cascade subtracts
+    it. The estimate holds while a limit is active (the command was not applied) and is
+    clamped to POS_Z_DOB_MAX. POS_Z_DOB_WN = 0: off (estimate 0)."""
+    if C[C_INIT] < 0.5:
+        C[C_DOB + 0] = vz_m_s
+        C[C_DOB + 1] = 0.0
+        C[C_DOB + 2] = 0.0
+    a_meas = (vz_m_s - C[C_DOB + 0]) / dt
+    C[C_DOB + 0] = vz_m_s
+    wn = G[G_Z_DOB_WN]
+    if wn <= 0.0:
+        C[C_DOB + 2] = 0.0
+        return 0.0
+    d = C[C_DOB + 2]
+    if not frozen:
+        d += (a_meas - C[C_DOB + 1] - d) * (1.0 - math.exp(-wn * dt))
+        d = _clamp(d, -G[G_Z_DOB_MAX], G[G_Z_DOB_MAX])
+        C[C_DOB + 2] = d
+    return d
 
 
 @njit(cache=True)
@@ -253,6 +285,10 @@ def cascade_step(C, G, E, R, dt, u_out, D, armed):
                                      G[G_RBF_L], hold, dt, h)
         a_cmd[ax] = (R[R_ACC + ax] + (1.0 - k1 * k1 + mu) * e1 + (k1 + k2) * e2
                      - k1 * mu * gam - d_hat)
+        if ax == 2:
+            d_dob = vertical_disturbance_observer(C, G, E[E_VEL + 2], frozen, dt)
+            a_cmd[2] -= d_dob
+            d_hat += d_dob
         D[D_ERR + ax] = e1
         D[D_DHAT + ax] = d_hat
 
@@ -294,6 +330,9 @@ def cascade_step(C, G, E, R, dt, u_out, D, armed):
     if Az < 0.1 * g:
         Az = 0.1 * g
         sat = True
+    # the z disturbance observer's actuator model follows the command actually applied
+    w_act = G[G_W_EFF] if G[G_LAG_COMP] > 0.5 else G[G_W_MODEL]
+    C[C_DOB + 1] += (Az - g - C[C_DOB + 1]) * (1.0 - math.exp(-w_act * dt))
     Ux = M * Ax
     Uy = M * Ay
     Uz = M * Az

@@ -61,4 +61,5 @@ C_LP = C_CF + 4  # 70: swing washout low-pass states (alpha, beta)
 C_THAT = C_LP + 2  # 72: internal motor model thrusts (4)
 C_SAT = C_THAT + 4  # 76: limit flag of the previous step
 C_INIT = C_SAT + 1  # 77: 0 until the first step initialised the filters
-N_CSTATE = C_INIT + 1
+C_DOB = C_INIT + 1  # 78: z disturbance observer: previous v_z, expected a_z, estimate (3)
+N_CSTATE = C_DOB + 3
