@@ -29,7 +29,7 @@ import numpy as np
 from numba import njit
 
 from .control.layout import (
-    E_ALPHA, E_ALPHA_D, E_BETA, E_BETA_D, E_EUL, E_OMEGA, E_POS, E_TAUT, E_VEL,
+    E_ACC, E_ALPHA, E_ALPHA_D, E_BETA, E_BETA_D, E_EUL, E_OMEGA, E_POS, E_TAUT, E_VEL,
 )
 
 # --- sensor input layout (mirrors the simulator's sensor frame; a test checks they agree) ---
@@ -370,6 +370,11 @@ def estimator_step(ES, Q, S, dt, E_out):
     E_out[E_ALPHA_D] = ES[ES_SW + 2]
     E_out[E_BETA_D] = ES[ES_SW + 3]
     E_out[E_TAUT] = ES[ES_TAUT]
+    # the measured acceleration of this step's prediction (specific force in the world frame,
+    # bias-corrected, gravity removed), without the motion-capture corrections
+    E_out[E_ACC + 0] = ax
+    E_out[E_ACC + 1] = ay
+    E_out[E_ACC + 2] = az
     return S[I_T] - ES[ES_LAST_MOC_WALL] < 0.5
 
 

@@ -53,8 +53,9 @@ class PaperFlight:
 
 
 @njit(cache=True)
-def truth_estimate(X, E, rope_length_m):
-    """Controller estimate vector from the simulator's true state (experiments only)."""
+def truth_estimate(X, E, rope_length_m, aux):
+    """Controller estimate vector from the simulator's true state and its auxiliary record
+    (the vehicle's acceleration; experiments only)."""
     for i in range(6):
         E[i] = X[i]
     w = X[6]
@@ -77,6 +78,8 @@ def truth_estimate(X, E, rope_length_m):
     E[cl.E_BETA_D] = bd
     dist = math.sqrt(dx * dx + dy * dy + dz * dz)
     E[cl.E_TAUT] = 1.0 if X[19] > 1e-6 and dist > rope_length_m - 0.01 else 0.0
+    for i in range(3):
+        E[cl.E_ACC + i] = aux[sl.A_ACCEL + i]
 
 
 @njit(cache=True)
@@ -92,7 +95,7 @@ def _fly_kernel(X, P, W, TD, noise, MB, scratch, aux, S, SS, snoise, snoise_idx,
         t = X[sl.X_STEP] * dt
         paper_reference(t, onset_s, 0.0, R)
         if use_truth:
-            truth_estimate(X, E, rope_m)
+            truth_estimate(X, E, rope_m, aux)
         core_step(ES, Q, sens, C, G, R, dt_ctrl, u, D, E, True, not use_truth)
         noise_idx, snoise_idx, status = advance_and_sense(
             X, P, W, TD, noise, noise_idx, u, n_sub, aux, MB, scratch, S, SS, snoise,
@@ -158,7 +161,7 @@ def fly_paper(controller: str = "rbf", wind: str = "strong", seed: int = 0, *,
     def ctrl(t_s: float, sens: np.ndarray) -> np.ndarray:
         paper_reference(t_s, onset_s, 0.0, R)
         if use_truth:
-            truth_estimate(sim.X, core.E, L_true)
+            truth_estimate(sim.X, core.E, L_true, sim.aux)
         core.step(sens, R, True)
         k = step[0]
         if k < n:

@@ -35,7 +35,7 @@ from numba import njit
 
 from .layout import (
     C_CF, C_DHAT, C_DOB, C_GAMMA, C_GAMMA_ATT, C_INIT, C_LP, C_SAT, C_THAT, C_W, D_DHAT, D_ERR,
-    D_EUL_D, D_SAT, D_SWING_ACC, D_TAU, D_THRUST, D_WNORM, E_ALPHA, E_ALPHA_D, E_BETA,
+    D_EUL_D, D_SAT, D_SWING_ACC, D_TAU, D_THRUST, D_WNORM, E_ACC, E_ALPHA, E_ALPHA_D, E_BETA,
     E_BETA_D, E_EUL, E_OMEGA, E_POS, E_TAUT, E_VEL, N_NODES, R_ACC, R_POS, R_VEL, R_YAW,
 )
 from .params import GI
@@ -150,32 +150,30 @@ def disturbance_estimate(C, G, ch, x1, x2, e2, lam_adp, dmax, lam_rbf, frozen, d
 
 
 @njit(cache=True)
-def vertical_disturbance_observer(C, G, vz_m_s, frozen, dt):
+def vertical_disturbance_observer(C, G, az_m_s2, frozen, dt):
     """The z disturbance observer's estimate (m/s^2) and its update.
 
-    The measured vertical acceleration is the step-to-step change of the estimated v_z (the
-    estimator's strapdown velocity: the IMU specific force, corrected by motion capture); the
-    expected one is the commanded a_z through the actuator as the cascade models it (first
-    order at MOT_W_EFF with lag pre-compensation, MOT_W_MODEL without). Their difference,
-    low-passed at POS_Z_DOB_WN, is the vertical disturbance (turbulence on the rotor discs,
-    thrust lost to tilt, model errors) that the plant r'' = a + d adds; the cascade subtracts
-    it. The estimate holds while a limit is active (the command was not applied) and is
-    clamped to POS_Z_DOB_MAX. POS_Z_DOB_WN = 0: off (estimate 0)."""
+    ``az_m_s2`` is the measured vertical acceleration (E_ACC: the IMU specific force in the
+    world frame, bias-corrected, gravity removed); the expected one is the commanded specific
+    force a_z + g scaled by the share of the commanded collective that the internal motor
+    model of the lag pre-compensation delivers, minus g (stored by the previous step). Their
+    difference, low-passed at POS_Z_DOB_WN, is
+    the vertical disturbance (turbulence on the rotor discs, thrust lost to tilt, model
+    errors) that the plant r'' = a + d adds; the cascade subtracts it. The estimate holds
+    while a limit is active (the command was not applied) and is clamped to POS_Z_DOB_MAX.
+    POS_Z_DOB_WN = 0: off (estimate 0)."""
     if C[C_INIT] < 0.5:
-        C[C_DOB + 0] = vz_m_s
+        C[C_DOB + 0] = 0.0
         C[C_DOB + 1] = 0.0
-        C[C_DOB + 2] = 0.0
-    a_meas = (vz_m_s - C[C_DOB + 0]) / dt
-    C[C_DOB + 0] = vz_m_s
     wn = G[G_Z_DOB_WN]
     if wn <= 0.0:
-        C[C_DOB + 2] = 0.0
+        C[C_DOB + 1] = 0.0
         return 0.0
-    d = C[C_DOB + 2]
+    d = C[C_DOB + 1]
     if not frozen:
-        d += (a_meas - C[C_DOB + 1] - d) * (1.0 - math.exp(-wn * dt))
+        d += (az_m_s2 - C[C_DOB + 0] - d) * (1.0 - math.exp(-wn * dt))
         d = _clamp(d, -G[G_Z_DOB_MAX], G[G_Z_DOB_MAX])
-        C[C_DOB + 2] = d
+        C[C_DOB + 1] = d
     return d
 
 
@@ -286,7 +284,7 @@ def cascade_step(C, G, E, R, dt, u_out, D, armed):
         a_cmd[ax] = (R[R_ACC + ax] + (1.0 - k1 * k1 + mu) * e1 + (k1 + k2) * e2
                      - k1 * mu * gam - d_hat)
         if ax == 2:
-            d_dob = vertical_disturbance_observer(C, G, E[E_VEL + 2], frozen, dt)
+            d_dob = vertical_disturbance_observer(C, G, E[E_ACC + 2], frozen, dt)
             a_cmd[2] -= d_dob
             d_hat += d_dob
         D[D_ERR + ax] = e1
@@ -330,9 +328,6 @@ def cascade_step(C, G, E, R, dt, u_out, D, armed):
     if Az < 0.1 * g:
         Az = 0.1 * g
         sat = True
-    # the z disturbance observer's actuator model follows the command actually applied
-    w_act = G[G_W_EFF] if G[G_LAG_COMP] > 0.5 else G[G_W_MODEL]
-    C[C_DOB + 1] += (Az - g - C[C_DOB + 1]) * (1.0 - math.exp(-w_act * dt))
     Ux = M * Ax
     Uy = M * Ay
     Uz = M * Az
@@ -493,6 +488,11 @@ def cascade_step(C, G, E, R, dt, u_out, D, armed):
         u_out[i] = ui
         C[C_THAT + i] = mt * ui + (that - mt * ui) * decay
     C[C_SAT] = 1.0 if sat else 0.0
+    # the vertical acceleration the z disturbance observer expects at the next step: the
+    # commanded specific force scaled by the share of the commanded collective that the
+    # internal motor model delivers (its lag, and any clipping of the commands sent)
+    t_model = C[C_THAT + 0] + C[C_THAT + 1] + C[C_THAT + 2] + C[C_THAT + 3]
+    C[C_DOB + 0] = (t_model / thrust) * Az - g if thrust > 1e-6 else -g
 
     for i in range(6):
         nrm = 0.0

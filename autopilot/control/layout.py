@@ -9,6 +9,9 @@ Estimate ``E`` (input)::
     E[9:12] body rates FLU rad/s
     E[12] alpha rad  E[13] beta rad  E[14] alpha' rad/s  E[15] beta' rad/s
     E[16] 1.0 when the rope is taut (payload hanging)
+    E[17:20] acceleration ENU m/s^2 (the IMU specific force in the world frame, bias-corrected,
+    gravity removed: the measurement the vertical disturbance observer compares with its
+    command)
 
 Reference ``R`` (input)::
 
@@ -32,7 +35,8 @@ E_BETA = 13
 E_ALPHA_D = 14
 E_BETA_D = 15
 E_TAUT = 16
-N_EST = 17
+E_ACC = 17
+N_EST = 20
 
 R_POS = 0
 R_VEL = 3
@@ -61,5 +65,5 @@ C_LP = C_CF + 4  # 70: swing washout low-pass states (alpha, beta)
 C_THAT = C_LP + 2  # 72: internal motor model thrusts (4)
 C_SAT = C_THAT + 4  # 76: limit flag of the previous step
 C_INIT = C_SAT + 1  # 77: 0 until the first step initialised the filters
-C_DOB = C_INIT + 1  # 78: z disturbance observer: previous v_z, expected a_z, estimate (3)
-N_CSTATE = C_DOB + 3
+C_DOB = C_INIT + 1  # 78: z disturbance observer: expected a_z, estimate (2)
+N_CSTATE = C_DOB + 2

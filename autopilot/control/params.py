@@ -7,6 +7,8 @@ parameters by the autopilot's GCS link (names are <= 16 characters, MAVLink styl
 Defaults follow MODEL.md section 3: position IBS gains (k1, k2, mu) = (1.29, 3.91, 0.85), i.e.
 Kp = 1 + mu + k1 k2 = 6.90, Kd = k1 + k2 = 5.20, Ki = k2 mu = 3.30; swing feedback
 c_pos = +7.64 m/s^2/rad, c_vel = +1.47 m/s^2/(rad/s) (quad moves toward the swung payload);
+vertical (k1, k2, mu) = (4, 10, 3) with a disturbance observer on the measured vertical
+acceleration at 15 rad/s (docs/VERTICAL_CHANNEL.md);
 motor-lag pre-compensation to 60 rad/s; tilt limit 30 deg.
 """
 from __future__ import annotations
@@ -35,11 +37,11 @@ CONTROL_PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("POS_XY_K1", 1.29, 0.05, 20.0, "1/s", "x/y backstepping gain k1"),
     ParamSpec("POS_XY_K2", 3.91, 0.05, 30.0, "1/s", "x/y backstepping gain k2"),
     ParamSpec("POS_XY_MU", 0.85, 0.0, 20.0, "1/s", "x/y integral gain mu (0 for bks)"),
-    ParamSpec("POS_Z_K1", 3.0, 0.05, 20.0, "1/s", "z backstepping gain k1"),
-    ParamSpec("POS_Z_K2", 8.0, 0.05, 30.0, "1/s", "z backstepping gain k2"),
-    ParamSpec("POS_Z_MU", 2.0, 0.0, 20.0, "1/s", "z integral gain mu"),
-    ParamSpec("POS_Z_DOB_WN", 0.0, 0.0, 100.0, "rad/s", "z disturbance observer on the measured vertical acceleration: low-pass bandwidth (0: off)"),
-    ParamSpec("POS_Z_DOB_MAX", 3.0, 0.0, 20.0, "m/s^2", "clamp of the z disturbance-observer estimate"),
+    ParamSpec("POS_Z_K1", 4.0, 0.05, 20.0, "1/s", "z backstepping gain k1"),
+    ParamSpec("POS_Z_K2", 10.0, 0.05, 30.0, "1/s", "z backstepping gain k2"),
+    ParamSpec("POS_Z_MU", 3.0, 0.0, 20.0, "1/s", "z integral gain mu"),
+    ParamSpec("POS_Z_DOB_WN", 15.0, 0.0, 100.0, "rad/s", "z disturbance observer on the measured vertical acceleration: low-pass bandwidth (0: off; off for bks)"),
+    ParamSpec("POS_Z_DOB_MAX", 0.5, 0.0, 20.0, "m/s^2", "clamp of the z disturbance-observer estimate (larger steady loads are left to the integral)"),
     ParamSpec("POS_I_LIM", 2.0, 0.0, 20.0, "m s", "clamp of each position error integral"),
     ParamSpec("POS_I_SEP", 0.2, 0.0, 10.0, "m", "integral separation: position integrals and disturbance adaptation pause while |e1| exceeds this (0: off)"),
     ParamSpec("POS_ACC_LIM", 6.0, 0.5, 20.0, "m/s^2", "horizontal acceleration command limit"),
@@ -130,12 +132,12 @@ VARIANTS = {"bks": 0, "adp": 1, "rbf": 2}
 
 def variant_gains(variant: str, **overrides: float) -> Gains:
     """Defaults for a controller variant. ``bks`` is plain backstepping: no integral, no
-    adaptation (POS_*_MU = ATT_MU = YAW_MU = 0)."""
+    adaptation, no disturbance observer (POS_*_MU = ATT_MU = YAW_MU = POS_Z_DOB_WN = 0)."""
     if variant not in VARIANTS:
         raise ValueError(f"controller must be one of {', '.join(VARIANTS)}, got {variant!r}")
     g = Gains(CTL_VARIANT=VARIANTS[variant])
     if variant == "bks":
-        for n in ("POS_XY_MU", "POS_Z_MU", "ATT_MU", "YAW_MU"):
+        for n in ("POS_XY_MU", "POS_Z_MU", "ATT_MU", "YAW_MU", "POS_Z_DOB_WN"):
             g.set(n, 0.0)
     for k, v in overrides.items():
         g.set(k, v)

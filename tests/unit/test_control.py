@@ -44,9 +44,13 @@ HOVER_POS_M = (0.0, 0.0, 1.0)
 
 class Cascade:
     """A bare cascade_step with its arrays: the estimate ``E`` is set by the test (held between
-    steps), the controller state starts fresh."""
+    steps), the controller state starts fresh. The vertical disturbance observer is off unless
+    a test sets POS_Z_DOB_WN: with the estimate held, the measured acceleration does not answer
+    the command, so the observer would take any command for a disturbance (it is tested in
+    closed loop with the simulator)."""
 
     def __init__(self, variant: str = "rbf", **gain_overrides: float):
+        gain_overrides.setdefault("POS_Z_DOB_WN", 0.0)
         self.G = variant_gains(variant, **gain_overrides).array
         self.C = np.zeros(cl.N_CSTATE)
         self.E = np.zeros(cl.N_EST)
@@ -100,7 +104,7 @@ def hover_flight(variant: str, duration_s: float, *, wind: dict | None = None,
 
     def ctrl(t_s: float, sens: np.ndarray) -> np.ndarray:
         if estimator == "truth":
-            truth_estimate(sim.X, core.E, L_true)
+            truth_estimate(sim.X, core.E, L_true, sim.aux)
         core.step(sens, core.R, True)
         if k[0] < n:
             diag[k[0]] = core.D
@@ -263,8 +267,8 @@ def test_z_channel_is_the_ibs_pid_with_model_gains(variant):
     c.R[cl.R_POS + 2] = HOVER_POS_M[2] + e
     c.R[cl.R_VEL + 2] = de
     c.step(1)
-    k1, k2 = 3.0, 8.0
-    mu = 0.0 if variant == "bks" else 2.0
+    k1, k2 = SPECS["POS_Z_K1"].default, SPECS["POS_Z_K2"].default
+    mu = 0.0 if variant == "bks" else SPECS["POS_Z_MU"].default
     gamma = e * DT_S
     d_hat = 0.0 if variant == "bks" else -2.0 * (de + k1 * e + mu * gamma) * DT_S
     assert c.D[cl.D_DHAT + 2] == pytest.approx(d_hat, abs=1e-15)
@@ -519,6 +523,32 @@ def test_integral_action_removes_steady_hover_offset_in_constant_wind(variant, i
         assert np.all(log.pos_enu_m[m, 0] > 0.0) and np.all(log.pos_enu_m[m, 1] > 0.0)
 
 
+@pytest.mark.parametrize("dob_wn, max_sag_m", [(0.0, None), (15.0, 1e-3)],
+                         ids=["observer off", "observer on"])
+def test_vertical_disturbance_observer_removes_the_sag_of_an_unmodelled_payload(dob_wn,
+                                                                                max_sag_m):
+    """Given bks (no integral action) hovering with a 0.25 kg payload the nominal model takes
+    for 0.2 kg (a constant vertical disturbance of -0.05 g / (M + m) = -0.24 m/s^2 on the
+    vehicle, inside the observer's clamp POS_Z_DOB_MAX), no wind, the observer in the loop,
+    when hovering has settled (6-8 s),
+    then without the vertical disturbance observer the vehicle sags by about d / Kp
+    (Kp = 1 + k1 k2), and with it (POS_Z_DOB_WN = 15 rad/s) it holds the height within 1 mm
+    and the observer's estimate, part of the z disturbance estimate, is the disturbance."""
+    log, diag = hover_flight("bks", 8.0, gains={"POS_Z_DOB_WN": dob_wn},
+                             payload={"mass_kg": 0.25})
+    assert log.error is None
+    m = log.t_s >= 6.0
+    sag = HOVER_POS_M[2] - log.pos_enu_m[m, 2]
+    d = -0.05 * G / (M_KG + 0.25)
+    if max_sag_m is None:
+        k1, k2 = SPECS["POS_Z_K1"].default, SPECS["POS_Z_K2"].default
+        assert sag.mean() == pytest.approx(-d / (1 + k1 * k2), rel=0.15)
+        assert np.all(diag[m, cl.D_DHAT + 2] == 0.0)
+    else:
+        assert np.abs(sag).max() < max_sag_m
+        assert diag[m, cl.D_DHAT + 2].mean() == pytest.approx(d, rel=0.1)
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("w_max", [10.0, 0.3], ids=["default bound", "binding bound"])
 def test_rbf_weights_stay_bounded_in_long_turbulent_wind(w_max):
@@ -626,7 +656,7 @@ def test_truth_estimate_flight_sees_a_shorter_rope_as_taut():
     0.4 m),
     when flown,
     then the controller's swing feedback is active once the payload hangs (after 5 s).
-    (fly_paper calls truth_estimate(sim.X, E, L_nom) with L_nom = 0.4 m; truth_estimate marks
+    (fly_paper calls truth_estimate(sim.X, E, L_nom, sim.aux) with L_nom = 0.4 m; truth_estimate marks
     the rope taut only if |payload - vehicle| > L - 0.01 = 0.39 m, never true for a 0.3 m
     rope: E_TAUT stays 0, so neither the payload inverse nor the swing feedback is used
     (swing feedback active 0 % of the steps, max swing 18.4 deg against 10.9 deg on the
@@ -682,13 +712,14 @@ def test_gains_reject_unknown_name_and_non_integer_switch():
 
 
 def test_variant_gains():
-    """bks has no integral gains; adp and rbf keep them; overrides are validated; an unknown
+    """bks has no integral gains and no vertical disturbance observer; adp and rbf keep them; overrides are validated; an unknown
     variant is rejected with the list of valid names."""
     bks = variant_gains("bks")
     assert bks.get("CTL_VARIANT") == 0
-    for n in ("POS_XY_MU", "POS_Z_MU", "ATT_MU", "YAW_MU"):
+    for n in ("POS_XY_MU", "POS_Z_MU", "ATT_MU", "YAW_MU", "POS_Z_DOB_WN"):
         assert bks.get(n) == 0.0
     assert variant_gains("adp").get("CTL_VARIANT") == 1
+    assert variant_gains("adp").get("POS_Z_DOB_WN") == variant_gains("rbf").get("POS_Z_DOB_WN") > 0
     rbf = variant_gains("rbf", RBF_W_MAX=3.0)
     assert rbf.get("CTL_VARIANT") == 2 and rbf.get("POS_XY_MU") == 0.85
     assert rbf.get("RBF_W_MAX") == 3.0

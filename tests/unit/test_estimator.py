@@ -94,7 +94,7 @@ def fly(cfg: SimConfig, duration_s: float, reference=None) -> EstimatorRun:
         out.t_s[k] = t
         out.valid[k] = ok
         out.E[k] = E
-        truth_estimate(sim.X, out.E_true[k], L_true)
+        truth_estimate(sim.X, out.E_true[k], L_true, sim.aux)
         out.payload_z_m[k] = sim.X[sl.X_PPOS + 2]
         if reference is not None and ok:
             reference(t, R)
