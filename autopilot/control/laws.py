@@ -13,6 +13,9 @@ r'' = a + d. ``bks``: mu = 0, d_hat = 0. ``adp``: d_hat' = -lambda e2 (projectio
 ``rbf``: d_hat = W^T h(k1 e1, e2) with Gaussian nodes, W' = -lambda (e2 h + sigma W) (corrected
 sign, sigma-modification, norm bound). Adaptation and integration freeze while a limit is active.
 
+Vertical: a disturbance observer on the measured acceleration (E_ACC) against the one the
+cascade expected, low-passed, is subtracted from a_z (POS_Z_DOB_*; off for bks).
+
 Swing (MODEL.md section 3): a_x += c_pos HP(beta - beta_ff) + c_vel beta',
 a_y += c_pos HP(alpha - alpha_ff) + c_vel alpha', HP = washout, (alpha_ff, beta_ff) the
 quasi-static swing of the reference acceleration.
@@ -150,7 +153,7 @@ def disturbance_estimate(C, G, ch, x1, x2, e2, lam_adp, dmax, lam_rbf, frozen, d
 
 
 @njit(cache=True)
-def vertical_disturbance_observer(C, G, az_m_s2, frozen, dt):
+def vertical_disturbance_observer(C, G, az_m_s2, hold, dt):
     """The z disturbance observer's estimate (m/s^2) and its update.
 
     ``az_m_s2`` is the measured vertical acceleration (E_ACC: the IMU specific force in the
@@ -160,8 +163,10 @@ def vertical_disturbance_observer(C, G, az_m_s2, frozen, dt):
     difference, low-passed at POS_Z_DOB_WN, is
     the vertical disturbance (turbulence on the rotor discs, thrust lost to tilt, model
     errors) that the plant r'' = a + d adds; the cascade subtracts it. The estimate holds
-    while a limit is active (the command was not applied) and is clamped to POS_Z_DOB_MAX.
-    POS_Z_DOB_WN = 0: off (estimate 0)."""
+    (``hold``) while a limit is active (the command was not applied) and while the rope is not
+    taut (on the ground the acceleration does not answer the command, and while the rope takes
+    up the payload's weight the load changes before the estimator calls the rope taut), and is
+    clamped to POS_Z_DOB_MAX. POS_Z_DOB_WN = 0: off (estimate 0)."""
     if C[C_INIT] < 0.5:
         C[C_DOB + 0] = 0.0
         C[C_DOB + 1] = 0.0
@@ -170,7 +175,7 @@ def vertical_disturbance_observer(C, G, az_m_s2, frozen, dt):
         C[C_DOB + 1] = 0.0
         return 0.0
     d = C[C_DOB + 1]
-    if not frozen:
+    if not hold:
         d += (az_m_s2 - C[C_DOB + 0] - d) * (1.0 - math.exp(-wn * dt))
         d = _clamp(d, -G[G_Z_DOB_MAX], G[G_Z_DOB_MAX])
         C[C_DOB + 1] = d
@@ -284,7 +289,7 @@ def cascade_step(C, G, E, R, dt, u_out, D, armed):
         a_cmd[ax] = (R[R_ACC + ax] + (1.0 - k1 * k1 + mu) * e1 + (k1 + k2) * e2
                      - k1 * mu * gam - d_hat)
         if ax == 2:
-            d_dob = vertical_disturbance_observer(C, G, E[E_ACC + 2], frozen, dt)
+            d_dob = vertical_disturbance_observer(C, G, E[E_ACC + 2], frozen or E[E_TAUT] < 0.5, dt)
             a_cmd[2] -= d_dob
             d_hat += d_dob
         D[D_ERR + ax] = e1

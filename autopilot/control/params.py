@@ -41,7 +41,7 @@ CONTROL_PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("POS_Z_K2", 10.0, 0.05, 30.0, "1/s", "z backstepping gain k2"),
     ParamSpec("POS_Z_MU", 3.0, 0.0, 20.0, "1/s", "z integral gain mu"),
     ParamSpec("POS_Z_DOB_WN", 15.0, 0.0, 100.0, "rad/s", "z disturbance observer on the measured vertical acceleration: low-pass bandwidth (0: off; off for bks)"),
-    ParamSpec("POS_Z_DOB_MAX", 0.5, 0.0, 20.0, "m/s^2", "clamp of the z disturbance-observer estimate (larger steady loads are left to the integral)"),
+    ParamSpec("POS_Z_DOB_MAX", 2.0, 0.0, 20.0, "m/s^2", "clamp of the z disturbance-observer estimate"),
     ParamSpec("POS_I_LIM", 2.0, 0.0, 20.0, "m s", "clamp of each position error integral"),
     ParamSpec("POS_I_SEP", 0.2, 0.0, 10.0, "m", "integral separation: position integrals and disturbance adaptation pause while |e1| exceeds this (0: off)"),
     ParamSpec("POS_ACC_LIM", 6.0, 0.5, 20.0, "m/s^2", "horizontal acceleration command limit"),
