@@ -52,8 +52,9 @@ class PaperFlight:
 
 
 @njit(cache=True)
-def truth_estimate(X, E, rope_length_m):
-    """Controller estimate vector from the simulator's true state (experiments only)."""
+def truth_estimate(X, E, rope_length_m, aux):
+    """Controller estimate vector from the simulator's true state and its auxiliary record
+    (the vehicle's acceleration; experiments only)."""
     for i in range(3):
         E[cl.E_POS + i] = X[sl.X_POS + i]
         E[cl.E_VEL + i] = X[sl.X_VEL + i]
@@ -78,6 +79,8 @@ def truth_estimate(X, E, rope_length_m):
     E[cl.E_BETA_D] = bd
     dist = math.sqrt(dx * dx + dy * dy + dz * dz)
     E[cl.E_TAUT] = 1.0 if X[sl.X_PPOS + 2] > 1e-6 and dist > rope_length_m - 0.01 else 0.0
+    for i in range(3):
+        E[cl.E_ACC + i] = aux[sl.A_ACCEL + i]
 
 
 #: the flight logs a compiled flight writes, one row per control step: time (s), state X,
@@ -108,7 +111,7 @@ def _fly_kernel(sim, core, logs, run):
         t = X[sl.X_STEP] * dt
         paper_reference(t, run.onset_s, 0.0, core.R)
         if run.use_truth:
-            truth_estimate(X, core.E, run.rope_m)
+            truth_estimate(X, core.E, run.rope_m, sim.aux)
         core_step(core, sim.sens, run.dt_ctrl_s, True, not run.use_truth)
         noise_idx, snoise_idx, status = advance_and_sense(
             X, sim.P, sim.W, sim.TD, sim.noise, noise_idx, u, run.n_sub, aux, sim.MB,
@@ -174,7 +177,7 @@ def fly_paper(controller: str = DEFAULT_CONTROLLER, wind: str = "strong", seed: 
     def ctrl(t_s: float, sens: np.ndarray) -> np.ndarray:
         paper_reference(t_s, onset_s, 0.0, R)
         if use_truth:
-            truth_estimate(sim.X, core.E, L_true)
+            truth_estimate(sim.X, core.E, L_true, sim.aux)
         core.step(sens, R, True)
         k = step[0]
         if k < n:

@@ -13,6 +13,9 @@ r'' = a + d. ``bks``: mu = 0, d_hat = 0. ``adp``: d_hat' = -lambda e2 (projectio
 ``rbf``: d_hat = W^T h(k1 e1, e2) with Gaussian nodes, W' = -lambda (e2 h + sigma W) (corrected
 sign, sigma-modification, norm bound). Adaptation and integration freeze while a limit is active.
 
+Vertical: a disturbance observer on the measured acceleration (E_ACC) against the one the
+cascade expected, low-passed, is subtracted from a_z (POS_Z_DOB_*; off for bks).
+
 Swing (MODEL.md section 3): a_x += c_pos HP(beta - beta_ff) + c_vel beta',
 a_y += c_pos HP(alpha - alpha_ff) + c_vel alpha', HP = washout, (alpha_ff, beta_ff) the
 quasi-static swing of the reference acceleration.
@@ -34,8 +37,8 @@ import numpy as np
 from numba import njit
 
 from .layout import (
-    C_CF, C_DHAT, C_GAMMA, C_GAMMA_ATT, C_INIT, C_LP, C_SAT, C_THAT, C_W, D_DHAT, D_ERR,
-    D_EUL_D, D_SAT, D_SWING_ACC, D_TAU, D_THRUST, D_WNORM, E_ALPHA, E_ALPHA_D, E_BETA,
+    C_CF, C_DHAT, C_DOB, C_GAMMA, C_GAMMA_ATT, C_INIT, C_LP, C_SAT, C_THAT, C_W, D_DHAT, D_ERR,
+    D_EUL_D, D_SAT, D_SWING_ACC, D_TAU, D_THRUST, D_WNORM, E_ACC, E_ALPHA, E_ALPHA_D, E_BETA,
     E_BETA_D, E_EUL, E_OMEGA, E_POS, E_TAUT, E_VEL, N_NODES, R_ACC, R_POS, R_VEL, R_YAW,
 )
 from .params import GI
@@ -48,6 +51,8 @@ G_XY_MU = GI["POS_XY_MU"]
 G_Z_K1 = GI["POS_Z_K1"]
 G_Z_K2 = GI["POS_Z_K2"]
 G_Z_MU = GI["POS_Z_MU"]
+G_Z_DOB_WN = GI["POS_Z_DOB_WN"]
+G_Z_DOB_MAX = GI["POS_Z_DOB_MAX"]
 G_I_LIM = GI["POS_I_LIM"]
 G_I_SEP = GI["POS_I_SEP"]
 G_ACC_LIM = GI["POS_ACC_LIM"]
@@ -145,6 +150,36 @@ def disturbance_estimate(C, G, ch, x1, x2, e2, lam_adp, dmax, lam_rbf, frozen, d
                     C[base + k] *= wmax / nrm
         return d
     return 0.0
+
+
+@njit(cache=True)
+def vertical_disturbance_observer(C, G, az_m_s2, hold, dt):
+    """The z disturbance observer's estimate (m/s^2) and its update.
+
+    ``az_m_s2`` is the measured vertical acceleration (E_ACC: the IMU specific force in the
+    world frame, bias-corrected, gravity removed); the expected one is the commanded specific
+    force a_z + g scaled by the share of the commanded collective that the internal motor
+    model of the lag pre-compensation delivers, minus g (stored by the previous step). Their
+    difference, low-passed at POS_Z_DOB_WN, is
+    the vertical disturbance (turbulence on the rotor discs, thrust lost to tilt, model
+    errors) that the plant r'' = a + d adds; the cascade subtracts it. The estimate holds
+    (``hold``) while a limit is active (the command was not applied) and while the rope is not
+    taut (on the ground the acceleration does not answer the command, and while the rope takes
+    up the payload's weight the load changes before the estimator calls the rope taut), and is
+    clamped to POS_Z_DOB_MAX. POS_Z_DOB_WN = 0: off (estimate 0)."""
+    if C[C_INIT] < 0.5:
+        C[C_DOB + 0] = 0.0
+        C[C_DOB + 1] = 0.0
+    wn = G[G_Z_DOB_WN]
+    if wn <= 0.0:
+        C[C_DOB + 1] = 0.0
+        return 0.0
+    d = C[C_DOB + 1]
+    if not hold:
+        d += (az_m_s2 - C[C_DOB + 0] - d) * (1.0 - math.exp(-wn * dt))
+        d = _clamp(d, -G[G_Z_DOB_MAX], G[G_Z_DOB_MAX])
+        C[C_DOB + 1] = d
+    return d
 
 
 @njit(cache=True)
@@ -253,6 +288,10 @@ def cascade_step(C, G, E, R, dt, u_out, D, armed):
                                      G[G_RBF_L], hold, dt, h)
         a_cmd[ax] = (R[R_ACC + ax] + (1.0 - k1 * k1 + mu) * e1 + (k1 + k2) * e2
                      - k1 * mu * gam - d_hat)
+        if ax == 2:
+            d_dob = vertical_disturbance_observer(C, G, E[E_ACC + 2], frozen or E[E_TAUT] < 0.5, dt)
+            a_cmd[2] -= d_dob
+            d_hat += d_dob
         D[D_ERR + ax] = e1
         D[D_DHAT + ax] = d_hat
 
@@ -454,6 +493,11 @@ def cascade_step(C, G, E, R, dt, u_out, D, armed):
         u_out[i] = ui
         C[C_THAT + i] = mt * ui + (that - mt * ui) * decay
     C[C_SAT] = 1.0 if sat else 0.0
+    # the vertical acceleration the z disturbance observer expects at the next step: the
+    # commanded specific force scaled by the share of the commanded collective that the
+    # internal motor model delivers (its lag, and any clipping of the commands sent)
+    t_model = C[C_THAT + 0] + C[C_THAT + 1] + C[C_THAT + 2] + C[C_THAT + 3]
+    C[C_DOB + 0] = (t_model / thrust) * Az - g if thrust > 1e-6 else -g
 
     for i in range(6):
         nrm = 0.0

@@ -19,6 +19,9 @@ ESTIMATE = Layout("E", "E_", "N_EST", "Estimate (input)", (
     Field("ALPHA_D", 1, "rad/s", "rope swing", "alpha'"),
     Field("BETA_D", 1, "rad/s", "rope swing", "beta'"),
     Field("TAUT", 1, "", "", "1.0 when the rope is taut (payload hanging)"),
+    Field("ACC", 3, "m/s^2", "world ENU", "acceleration: the IMU specific force in the world "
+          "frame, bias-corrected, gravity removed (the vertical disturbance observer's "
+          "measurement)"),
 ))
 ESTIMATE.export(globals())
 
@@ -53,6 +56,7 @@ CSTATE = Layout("C", "C_", "N_CSTATE", "Controller state", (
     Field("THAT", 4, "N", "", "internal motor model thrusts"),
     Field("SAT", 1, "", "", "limit flag of the previous step"),
     Field("INIT", 1, "", "", "0 until the first step initialised the filters"),
+    Field("DOB", 2, "m/s^2", "world ENU", "z disturbance observer: expected a_z, estimate"),
 ))
 CSTATE.export(globals())
 
