@@ -1,0 +1,920 @@
+"""A simulator + autopilot pair for a user's own test: start it, fly it, wait on it, stop it.
+
+::
+
+    from qball_flights.harness import start_stack
+
+    with start_stack(controller="rbf", seed=0, speed="max") as stack:
+        stack.gcs.arm()
+        stack.gcs.takeoff(1.0)
+        stack.wait_altitude(1.0, tol_m=0.1, timeout_s=30)
+        stack.gcs.land()
+        stack.wait_disarmed(timeout_s=60)
+
+:func:`start_stack` starts ``qball-sitl`` and ``qball-autopilot`` (``python -m sitl.cli`` /
+``python -m autopilot.cli`` of the running interpreter, so an installed package works as well
+as a checkout) on free loopback ports, connects a ground station to the autopilot and to the
+simulator's sim-control endpoint, and returns once the vehicle's HEARTBEAT has come and its
+sim time advances. The :class:`SitlStack` it returns offers
+
+* ``stack.gcs``: the project's ground-station client (:mod:`gcs_tools.mavclient`) on the
+  vehicle, as :class:`GcsClient`: arm / disarm, modes, take-off, land, RTL, missions,
+  parameters; every command answers with the vehicle's COMMAND_ACK or raises
+  :class:`gcs_tools.mavclient.CommandRejected` with the vehicle's reason;
+* the simulator's world: :meth:`SitlStack.set_wind`, :meth:`SitlStack.gust`, the clock hold
+  (:meth:`SitlStack.wait_held`, :meth:`SitlStack.release_hold`);
+* the waits of :mod:`qball_flights.waits` as methods (sim-time timeouts, :class:`NotAchieved`);
+* the truth: the truth log (:attr:`SitlStack.truth_log_path`, :meth:`SitlStack.read_truth`),
+  and with ``zenoh=True`` the live truth stream (:meth:`SitlStack.truth_stream`);
+* the ports and the addresses for other clients: :attr:`SitlStack.mavsdk_address`
+  (``udpin://127.0.0.1:P``, MAVSDK-Python's ``add_any_connection``) and
+  :attr:`SitlStack.mavproxy_master` (``udpin:127.0.0.1:Q``, ``mavproxy.py --master=...``),
+  each a telemetry output of its own.
+
+Several stacks at once do not collide: each has its own free ports and, within one Python
+process, its own instance (system id 1 + instance: the lowest one no live stack uses).
+
+Stopping. ``with`` stops the stack on any exit (an exception, a failed assertion, Ctrl-C);
+:meth:`SitlStack.close` does it by hand. A stack that is never closed is stopped when it is
+garbage-collected and, at the latest, when the interpreter exits (``weakref.finalize``, which
+runs at exit). Stopping sends SIGTERM (the processes close their logs and exit), waits
+:data:`TERMINATE_TIMEOUT_S`, then kills what is left together with every process it started
+(:mod:`qball_common.proctree`, and the process group). On Linux the children also get SIGTERM
+when the Python process that started them dies without cleaning up (``PR_SET_PDEATHSIG``).
+
+Reproducible flights (README "Reproducible flights"): with ``hold_at_s`` the simulator stops
+its clock at that sim time (``--hold-at``, and ``--hold-on-disarm``), a test uploads, arms and
+starts while it stands (:meth:`SitlStack.wait_held`), then releases it: the same seed and the
+same commands give the same truth log, byte for byte, at any speed.
+"""
+from __future__ import annotations
+
+import contextlib
+import math
+import os
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import sysconfig
+import tempfile
+import threading
+import time
+import weakref
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Sequence
+
+from pymavlink.dialects.v20 import common as mavlink
+
+from gcs_tools import mavclient as mc
+from gcs_tools.fly import PX4_MODES, mode_from_name
+from gcs_tools.missionfile import Mission, MissionItem, load_mission
+from gcs_tools.wind import When, gust as _gust, set_wind as _set_wind
+from qball_common import proctree
+from qball_common.net import free_tcp_port, free_udp_ports
+from qball_common.signing import SigningConfig
+
+from .waits import NotAchieved, Seen, SwingTracker, wait_for
+
+__all__ = ["StackOptions", "SitlStack", "GcsClient", "TruthStream", "StackError",
+           "NotAchieved", "start_stack", "shipped_config", "TERMINATE_TIMEOUT_S"]
+
+#: wall seconds a process has to exit after SIGTERM before it is killed
+TERMINATE_TIMEOUT_S = 5.0
+#: wall seconds for the processes to come up (a first start compiles the numba kernels)
+STARTUP_TIMEOUT_S = 180.0
+_PROJECT_DATA = "qball-sitl"  # share/<this>/configs in an installed package
+_CONFIG_NAMES = ("paper_strong", "paper_weak")
+
+
+class StackError(RuntimeError):
+    """The stack could not be started (a process exited, a port was taken, no HEARTBEAT):
+    the message names the process and its last log lines."""
+
+
+def shipped_config(name: str) -> Path:
+    """The path of a simulator configuration shipped with the project (``"paper_strong"``,
+    ``"paper_weak"``): ``configs/`` of a checkout, or the copy an installed package puts under
+    ``<prefix>/share/qball-sitl/configs``. FileNotFoundError when neither has it."""
+    stem = name.removesuffix(".toml")
+    candidates = [Path(__file__).resolve().parents[1] / "configs" / f"{stem}.toml",
+                  Path(sysconfig.get_path("data")) / "share" / _PROJECT_DATA / "configs"
+                  / f"{stem}.toml"]
+    for p in candidates:
+        if p.is_file():
+            return p
+    raise FileNotFoundError(f"no shipped simulator configuration {name!r} (shipped: "
+                            f"{', '.join(_CONFIG_NAMES)}); looked in "
+                            f"{', '.join(str(c.parent) for c in candidates)}")
+
+
+def _config_path(config: str | os.PathLike | None) -> Path | None:
+    if config is None:
+        return None
+    p = Path(config)
+    if p.is_file():
+        return p
+    if isinstance(config, str) and "/" not in config and os.sep not in config:
+        return shipped_config(config)
+    raise FileNotFoundError(f"simulator configuration {config}: no such file")
+
+
+def _speed(speed: str | float) -> tuple[str, float]:
+    """('max', inf) or ('5', 5.0) from "max" or a factor > 0."""
+    if isinstance(speed, str) and speed.strip().lower() == "max":
+        return "max", math.inf
+    v = float(speed)
+    if math.isinf(v) and v > 0:
+        return "max", math.inf
+    if not (v > 0.0 and math.isfinite(v)):
+        raise ValueError(f"speed must be 'max' or a factor > 0 of real time, got {speed!r}")
+    return f"{v:g}", v
+
+
+@dataclass(frozen=True)
+class StackOptions:
+    """How to start a stack (the keywords of :func:`start_stack`)."""
+    controller: str = "rbf"  # bks, adp or rbf
+    config: str | os.PathLike | None = None  # TOML file, or a shipped name ("paper_strong")
+    seed: int = 0
+    speed: str | float = "max"  # "max" (unpaced) or a factor of real time
+    signing_key: str | os.PathLike | None = None  # key file for the GCS and sim-control links
+    zenoh: bool = False  # start a zenoh router and publish truth / internals on it
+    hold_at_s: float | None = None  # hold the sim clock at this sim time (and at the disarm)
+    hold_on_disarm: bool | None = None  # None: when hold_at_s is given
+    log_dir: str | os.PathLike | None = None  # None: a temporary directory, removed at close
+    identity: str = "px4"  # the autopilot's HEARTBEAT identity (px4 or generic)
+    params: str | os.PathLike | None = None  # autopilot parameter file applied at start
+    startup_timeout_s: float = STARTUP_TIMEOUT_S  # wall seconds
+    log_level: str = "INFO"
+
+    def __post_init__(self):
+        if self.controller not in ("bks", "adp", "rbf"):
+            raise ValueError(f"controller must be bks, adp or rbf, got {self.controller!r}")
+        if self.identity not in ("px4", "generic"):
+            raise ValueError(f"identity must be px4 or generic, got {self.identity!r}")
+        if isinstance(self.seed, bool) or int(self.seed) != self.seed or self.seed < 0:
+            raise ValueError(f"seed must be an integer >= 0, got {self.seed!r}")
+        _speed(self.speed)
+        if self.hold_at_s is not None and not (math.isfinite(self.hold_at_s)
+                                               and self.hold_at_s >= 0.0):
+            raise ValueError(f"hold_at_s must be a sim time >= 0 s, got {self.hold_at_s!r}")
+
+
+@dataclass(frozen=True)
+class Ports:
+    """The loopback UDP ports of one stack (TCP for the zenoh router)."""
+    hil: int  # qball-sitl's HIL link
+    sim_control: int  # qball-sitl's sim-control endpoint (wind, gusts, clock hold)
+    gcs_link: int  # qball-autopilot's own GCS-link port (udpout:127.0.0.1:PORT talks to it)
+    gcs: int  # where the autopilot sends telemetry to the harness's own client
+    mavsdk: int  # a telemetry output for MAVSDK (udpin://127.0.0.1:PORT)
+    mavproxy: int  # a telemetry output for MAVProxy (--master=udpin:127.0.0.1:PORT)
+    zenoh: int | None = None
+
+
+# ----------------------------------------------------------------------------- instances
+_instances_lock = threading.Lock()
+_live_instances: set[int] = set()
+
+
+def _take_instance() -> int:
+    with _instances_lock:
+        i = next(k for k in range(254) if k not in _live_instances)
+        _live_instances.add(i)
+        return i
+
+
+def _give_instance(i: int) -> None:
+    with _instances_lock:
+        _live_instances.discard(i)
+
+
+# ----------------------------------------------------------------------------- processes
+def _load_prctl():
+    """libc's prctl, looked up here and not in the forked child (no import after fork)."""
+    if sys.platform != "linux":
+        return None
+    try:
+        import ctypes
+        return ctypes.CDLL(None, use_errno=True).prctl
+    except (OSError, AttributeError):
+        return None
+
+
+_PRCTL = _load_prctl()
+_PR_SET_PDEATHSIG = 1
+
+
+def _die_with_parent() -> None:  # pragma: no cover - runs in the child before exec
+    """SIGTERM to this child when the thread that started it dies (Linux)."""
+    _PRCTL(_PR_SET_PDEATHSIG, int(signal.SIGTERM))
+
+
+@dataclass
+class _Child:
+    name: str
+    argv: list[str]
+    log_path: Path
+    proc: subprocess.Popen | None = None
+    _log: object | None = None
+
+    def start(self, env: dict) -> None:
+        self._log = open(self.log_path, "w", encoding="utf-8")
+        main_thread = threading.current_thread() is threading.main_thread()
+        self.proc = subprocess.Popen(
+            self.argv, stdin=subprocess.DEVNULL, stdout=self._log, stderr=subprocess.STDOUT,
+            env=env, start_new_session=True,
+            preexec_fn=_die_with_parent if main_thread and _PRCTL is not None else None)
+
+    def alive(self) -> bool:
+        return self.proc is not None and self.proc.poll() is None
+
+    def tail(self, n: int = 5) -> str:
+        try:
+            lines = self.log_path.read_text(encoding="utf-8", errors="replace").splitlines()
+        except OSError:
+            return "(no log)"
+        return " | ".join(line.strip() for line in lines[-n:] if line.strip()) or "(no output)"
+
+
+def _descendants(pid: int) -> list[int]:
+    out, todo = [], [pid]
+    for _ in range(10_000):  # bounded: a process tree is far smaller
+        if not todo:
+            break
+        kids = proctree.children(todo.pop())
+        out += kids
+        todo += kids
+    return out
+
+
+def _stop_children(children: Sequence[_Child], timeout_s: float) -> None:
+    """SIGTERM every child, wait ``timeout_s`` in all, then SIGKILL each one still running
+    with its process group and every process it started."""
+    trees = {}
+    for c in children:
+        if c.alive():
+            trees[c.name] = _descendants(c.proc.pid)
+            with contextlib.suppress(OSError):
+                c.proc.send_signal(signal.SIGTERM)
+    deadline = time.monotonic() + timeout_s
+    for c in children:
+        if c.proc is None:
+            continue
+        try:
+            c.proc.wait(max(0.05, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            pass
+        if c.proc.poll() is None:
+            for pid in trees.get(c.name, []) + _descendants(c.proc.pid):
+                with contextlib.suppress(OSError):
+                    os.kill(pid, signal.SIGKILL)
+            with contextlib.suppress(OSError):
+                os.killpg(c.proc.pid, signal.SIGKILL)
+            c.proc.kill()
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                c.proc.wait(10.0)
+        else:  # it exited: whatever it left in its group goes too
+            for pid in trees.get(c.name, []):
+                with contextlib.suppress(OSError):
+                    os.kill(pid, signal.SIGKILL)
+        if c._log is not None:
+            c._log.close()
+            c._log = None
+
+
+class _Resources:
+    """Everything a stack holds that must be released: what ``weakref.finalize`` closes when
+    the stack itself is gone (it must not refer to the stack)."""
+
+    def __init__(self):
+        self.children: list[_Child] = []
+        self.connections: list[mc.Connection] = []
+        self.closers: list = []  # zenoh sessions, subscribers
+        self.pump_stop = threading.Event()
+        self.pump: threading.Thread | None = None
+        self.instance: int | None = None
+        self.temp_dir: Path | None = None
+        self.stopped = False
+        self.closed = False
+        self.lock = threading.Lock()
+
+    def stop(self) -> None:
+        with self.lock:
+            if self.stopped:
+                return
+            self.stopped = True
+        self.pump_stop.set()
+        if self.pump is not None and self.pump is not threading.current_thread():
+            self.pump.join(5.0)
+        for fn in reversed(self.closers):
+            with contextlib.suppress(Exception):
+                fn()
+        self.closers.clear()
+        _stop_children(self.children, TERMINATE_TIMEOUT_S)
+        for c in self.connections:
+            with contextlib.suppress(OSError):
+                c.close()
+        if self.instance is not None:
+            _give_instance(self.instance)
+            self.instance = None
+
+    def close(self) -> None:
+        self.stop()
+        self.closed = True
+        if self.temp_dir is not None:
+            shutil.rmtree(self.temp_dir, ignore_errors=True)
+            self.temp_dir = None
+
+
+# ------------------------------------------------------------------------- the GCS client
+class GcsClient:
+    """The project's ground-station client (:class:`gcs_tools.mavclient.Connection`) on one
+    vehicle, with the operator's commands as methods. Each command returns once the vehicle
+    answered ACCEPTED (CommandRejected with its reason otherwise); what the command leads to
+    is for the stack's waits. ``conn`` is the connection itself, ``state`` what the vehicle
+    told (:class:`gcs_tools.mavclient.VehicleState`). A background thread reads the link
+    between calls, so the vehicle keeps hearing the ground station's HEARTBEAT (no GCS-loss
+    failsafe while a test does something else)."""
+
+    def __init__(self, conn: mc.Connection):
+        self.conn = conn
+        self.lock = threading.RLock()
+        self.swing = SwingTracker()
+        conn.listeners.append(self.swing)
+
+    @property
+    def state(self) -> mc.VehicleState:
+        return self.conn.state
+
+    # --- commands ---------------------------------------------------------------------
+    def command(self, command: int, params: Sequence[float] = (), what: str = "") -> int:
+        """COMMAND_LONG; returns MAV_RESULT_ACCEPTED, CommandRejected (with the vehicle's
+        STATUSTEXT reason) for any other answer."""
+        with self.lock:
+            st0 = self.state.statustext_count
+            r = mc.command_long(self.conn, command, params)
+            if r != mavlink.MAV_RESULT_ACCEPTED:
+                self.conn.drain(0.05)
+                texts = self.conn.statustexts_since(st0)
+                raise mc.CommandRejected(
+                    f"{what or command}: the vehicle answered {mc.result_name(r)}"
+                    + (f": {texts[-1]}" if texts else ""), r)
+            return r
+
+    def arm(self, force: bool = False, retry_s: float = 5.0) -> None:
+        """Arm. While the preflight checks refuse (DENIED / TEMPORARILY_REJECTED, e.g. no
+        position estimate in the first sim second) it tries again every 0.1 s of sim time
+        for up to ``retry_s`` sim seconds (0: one try), then raises CommandRejected with the
+        vehicle's reason."""
+        t0 = self.state.sim_time_s
+        for _ in range(100_000):  # bounded by retry_s (and the wall limit of _let_pass)
+            try:
+                self.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM,
+                             (1.0, 21196.0 if force else 0.0), "arm")
+                return
+            except mc.CommandRejected as exc:
+                t = self.state.sim_time_s
+                if (exc.result not in (mavlink.MAV_RESULT_DENIED,
+                                       mavlink.MAV_RESULT_TEMPORARILY_REJECTED)
+                        or t is None or t0 is None or t - t0 >= retry_s):
+                    raise
+                if not self._let_pass(0.1):
+                    raise
+        raise mc.CommandRejected("arm: still refused", mavlink.MAV_RESULT_DENIED)
+
+    def _let_pass(self, dt_s: float, wall_limit_s: float = 10.0) -> bool:
+        """Read the link until ``dt_s`` of sim time passed (False: it did not within
+        ``wall_limit_s``, e.g. the clock is held)."""
+        with self.lock:
+            t0 = self.state.sim_time_s or 0.0
+            deadline = time.monotonic() + wall_limit_s
+            while (self.state.sim_time_s or 0.0) - t0 < dt_s:
+                if time.monotonic() > deadline:
+                    return False
+                self.conn.recv(0.05)
+            return True
+
+    def disarm(self, force: bool = False) -> None:
+        self.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, (0.0, 21196.0 if force else 0.0),
+                     "disarm")
+
+    def set_mode(self, name: str) -> None:
+        """A PX4 mode by name: POSCTL, HOLD, TAKEOFF, MISSION, RTL, LAND, OFFBOARD (or the
+        AUTO.* names)."""
+        canonical = mode_from_name(name)
+        main, sub = PX4_MODES[canonical]
+        self.command(mavlink.MAV_CMD_DO_SET_MODE,
+                     (float(mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), float(main), float(sub),
+                      math.nan, math.nan, math.nan, math.nan), f"mode {canonical}")
+
+    def takeoff(self, alt_m: float) -> None:
+        """NAV_TAKEOFF to ``alt_m`` above home (armed: climbs now; disarmed: at the arm)."""
+        self.command(mavlink.MAV_CMD_NAV_TAKEOFF,
+                     (0, 0, 0, math.nan, math.nan, math.nan, float(alt_m)),
+                     f"takeoff to {alt_m:g} m")
+
+    def land(self) -> None:
+        self.command(mavlink.MAV_CMD_NAV_LAND, (0, 0, 0, math.nan, math.nan, math.nan, math.nan),
+                     "land")
+
+    def rtl(self) -> None:
+        self.command(mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH, (), "rtl")
+
+    def start_mission(self, first: int = 0, last: int | None = None) -> None:
+        """MISSION_START (items ``first`` .. ``last``; default: to the end)."""
+        n = self.state.mission_total
+        self.command(mavlink.MAV_CMD_MISSION_START,
+                     (first, last if last is not None else max(0, (n or 1) - 1)),
+                     "mission start")
+
+    # --- missions and parameters ------------------------------------------------------
+    def upload_mission(self, mission: Mission | Sequence[MissionItem] | str | os.PathLike
+                       ) -> None:
+        """Upload a :class:`gcs_tools.missionfile.Mission`, a list of items or a mission
+        file (.plan / .waypoints). MissionRejected (``.result``, ``.result_name``: the
+        vehicle's MAV_MISSION_RESULT) when the vehicle refuses it."""
+        if isinstance(mission, (str, os.PathLike)):
+            mission = load_mission(mission)
+        items = mission.items if isinstance(mission, Mission) else list(mission)
+        with self.lock:
+            mc.upload_mission(self.conn, items, patience_s=mc.MISSION_PATIENCE_S)
+            self.state.mission_total = len(items)
+
+    def download_mission(self) -> list[MissionItem]:
+        with self.lock:
+            return mc.download_mission(self.conn)
+
+    def clear_mission(self) -> None:
+        with self.lock:
+            mc.clear_mission(self.conn)
+
+    def param_get(self, name: str) -> float:
+        with self.lock:
+            return mc.param_read(self.conn, name)
+
+    def param_set(self, name: str, value: float) -> float:
+        """Set a parameter; returns the value the vehicle echoed (ParamRejected when it kept
+        the old one)."""
+        with self.lock:
+            return mc.param_set(self.conn, name, value)
+
+    def request_interval(self, msg_id: int, rate_hz: float) -> int:
+        with self.lock:
+            return mc.request_interval(self.conn, msg_id, rate_hz)
+
+    def pump(self) -> None:
+        """Read what arrived (never blocks)."""
+        with self.lock:
+            self.conn.drain(0.0)
+
+
+# ---------------------------------------------------------------------------- truth stream
+class TruthStream:
+    """The simulator's truth on the zenoh bus (``qball/<sysid>/sim/truth``, 100 Hz of sim
+    time; docs/ZENOH.md "Keys"): every record received, as the dicts of
+    :func:`sitl.bus.decode_truth` (``t_s``, ``pos_enu_m``, ...), in arrival order."""
+
+    def __init__(self, session, sysid: int):
+        from sitl.bus import decode_truth
+
+        self.key = f"qball/{sysid}/sim/truth"
+        self._decode = decode_truth
+        self._lock = threading.Lock()
+        self.records: list[dict] = []
+        self._sub = session.declare_subscriber(self.key, self._on_sample)
+
+    def _on_sample(self, sample) -> None:
+        try:
+            recs = self._decode(bytes(sample.payload.to_bytes()))
+        except (ValueError, AttributeError):
+            return
+        with self._lock:
+            self.records.extend(recs)
+
+    def snapshot(self) -> list[dict]:
+        with self._lock:
+            return list(self.records)
+
+    def close(self) -> None:
+        with contextlib.suppress(Exception):
+            self._sub.undeclare()
+
+
+# ------------------------------------------------------------------------------- the stack
+@dataclass
+class SitlStack:
+    """One running simulator + autopilot pair (see the module doc). Made by
+    :func:`start_stack`."""
+    options: StackOptions
+    instance: int
+    ports: Ports
+    log_dir: Path
+    gcs: GcsClient
+    sim: mc.Connection
+    _res: _Resources = field(repr=False)
+    _zenoh_session: object | None = field(default=None, repr=False)
+    _truth_stream: TruthStream | None = field(default=None, repr=False)
+
+    # --- identity and addresses ------------------------------------------------------------
+    @property
+    def sysid(self) -> int:
+        return 1 + self.instance
+
+    @property
+    def speed_factor(self) -> float:
+        return _speed(self.options.speed)[1]
+
+    @property
+    def mavsdk_address(self) -> str:
+        """For MAVSDK-Python: ``await mavsdk.add_any_connection(stack.mavsdk_address)``."""
+        return f"udpin://127.0.0.1:{self.ports.mavsdk}"
+
+    @property
+    def mavproxy_master(self) -> str:
+        """For MAVProxy: ``mavproxy.py --master=<this>``."""
+        return f"udpin:127.0.0.1:{self.ports.mavproxy}"
+
+    @property
+    def gcs_link_address(self) -> str:
+        """The autopilot's own GCS-link port (any client that talks first is answered)."""
+        return f"udpout:127.0.0.1:{self.ports.gcs_link}"
+
+    @property
+    def sim_control_address(self) -> str:
+        return f"udpout:127.0.0.1:{self.ports.sim_control}"
+
+    @property
+    def zenoh_endpoint(self) -> str | None:
+        return None if self.ports.zenoh is None else f"tcp/127.0.0.1:{self.ports.zenoh}"
+
+    # --- logs --------------------------------------------------------------------------------
+    @property
+    def truth_log_path(self) -> Path:
+        return self.log_dir / "truth.bin"
+
+    @property
+    def tlog_path(self) -> Path:
+        return self.log_dir / "flight.tlog"
+
+    @property
+    def process_log_paths(self) -> list[Path]:
+        return [c.log_path for c in self._res.children]
+
+    @property
+    def log_paths(self) -> list[Path]:
+        """Every log of this stack: tlog, truth log, the process logs."""
+        return [self.tlog_path, self.truth_log_path, *self.process_log_paths]
+
+    def read_truth(self):
+        """The truth log as a :class:`qball_common.flightlog.FlightLog` (complete once the
+        stack is stopped; while it runs, the rows written so far)."""
+        from qball_common.truthlog import read_truth_log
+        return read_truth_log(self.truth_log_path)
+
+    def truth_stream(self) -> TruthStream:
+        """The live truth on zenoh (needs ``zenoh=True``); one per stack, started on the
+        first call, so start it before the part of the flight it should see."""
+        if self._zenoh_session is None:
+            raise RuntimeError("the truth stream needs start_stack(..., zenoh=True)")
+        if self._truth_stream is None:
+            self._truth_stream = TruthStream(self._zenoh_session, self.sysid)
+            self._res.closers.append(self._truth_stream.close)
+        return self._truth_stream
+
+    def flight_report(self, windows: Sequence[tuple[float, float]] = ((5.0, 35.0),), *,
+                      t0_sim_s: float | str = "arm") -> dict:
+        """The flight's error table as ``qball-gcs report`` computes it
+        (:func:`gcs_tools.report.build_report`: mean |error| per axis, swing, the verdict per
+        window of flight time), from the tlog and the truth log. Stops the stack first (the
+        logs are complete then). ``t0_sim_s``: the sim time of flight time 0 ("arm": the
+        arming the tlog shows)."""
+        from gcs_tools.report import build_report, load_flight
+        self.stop()
+        data = load_flight(self.tlog_path, self.truth_log_path, t0=t0_sim_s)
+        return build_report(data, list(windows), controller=self.options.controller)
+
+    # --- the world ----------------------------------------------------------------------------
+    def set_wind(self, *, speed_m_s: float | None = None, dir_from_deg: float | None = None,
+                 turbulence: float | None = None, t0_s: float | None = None) -> dict:
+        """The mean wind (SIM_WIND_*): speed, compass direction it comes from, turbulence
+        scale, onset in flight time; returns what the simulator echoed."""
+        return _set_wind(self.sim, speed_m_s=speed_m_s, dir_from_deg=dir_from_deg,
+                         turbulence=turbulence, t0_s=t0_s)
+
+    def gust(self, *, peak_m_s: float, dir_from_deg: float, rise_s: float = 0.5,
+             hold_s: float = 1.0, at_s: float | None = None, in_s: float | None = None) -> None:
+        """A 1 - cos gust at flight time ``at_s`` or ``in_s`` sim seconds from now (default:
+        now)."""
+        if at_s is not None and in_s is not None:
+            raise ValueError("give at_s (flight time) or in_s (from now), not both")
+        when = When(at_s) if at_s is not None else When(in_s or 0.0, from_now=True)
+        _gust(self.sim, peak_m_s=peak_m_s, dir_from_deg=dir_from_deg, rise_s=rise_s,
+              hold_s=hold_s, when=when)
+
+    def sim_param_get(self, name: str) -> float:
+        return mc.param_read(self.sim, name)
+
+    def sim_param_set(self, name: str, value: float) -> float:
+        return mc.param_set(self.sim, name, value)
+
+    @property
+    def clock_held(self) -> bool:
+        """The simulator says its clock is held (sim-control HEARTBEAT MAV_STATE_STANDBY)."""
+        return self.sim.state.heartbeats > 0 and \
+            self.sim.state.system_status == mavlink.MAV_STATE_STANDBY
+
+    def wait_held(self, timeout_wall_s: float = 120.0) -> None:
+        """Wait until the simulator holds its clock (``hold_at_s`` reached, SIM_HOLD reads 1);
+        StackError when a process exits or it does not within ``timeout_wall_s``."""
+        deadline = time.monotonic() + timeout_wall_s
+        while True:
+            dead = self.dead_process()
+            if dead:
+                raise StackError(dead)
+            if mc.param_read(self.sim, "SIM_HOLD") == 1.0:
+                return
+            if time.monotonic() > deadline:
+                raise StackError(f"the simulator did not hold its clock within "
+                                 f"{timeout_wall_s:g} s (hold_at_s={self.options.hold_at_s})")
+            self.gcs.pump()
+            time.sleep(0.05)
+
+    def release_hold(self) -> None:
+        """Let the held clock run (SIM_HOLD = 0)."""
+        mc.param_set(self.sim, "SIM_HOLD", 0.0)
+
+    def hold(self) -> None:
+        """Hold the clock now (SIM_HOLD = 1)."""
+        mc.param_set(self.sim, "SIM_HOLD", 1.0)
+
+    # --- what is seen ---------------------------------------------------------------------------
+    @property
+    def sim_time_s(self) -> float | None:
+        return self.gcs.state.sim_time_s
+
+    def seen(self) -> Seen:
+        st = self.gcs.state
+        return Seen(sim_time_s=st.sim_time_s, mode=st.mode, armed=st.armed, landed=st.landed,
+                    pos_enu_m=tuple(st.pos_enu_m), relative_alt_m=st.relative_alt_m,
+                    swing_deg=self.gcs.swing.deg, mission_seq=st.mission_seq,
+                    reached=tuple(st.reached), clock_held=self.clock_held)
+
+    def recent_statustexts(self, n: int = 8) -> list[str]:
+        """The vehicle's last ``n`` STATUSTEXTs as ``[t=S] SEVERITY: text``."""
+        out = []
+        for t, sev, text in list(self.gcs.state.statustext)[-n:]:
+            ts = "?" if t is None else f"{t:.2f}"
+            out.append(f"[t={ts}] {mc.severity_name(sev)}: {text}")
+        return out
+
+    def dead_process(self) -> str | None:
+        """A line naming a process of the stack that exited (None while all run)."""
+        for c in self._res.children:
+            if not c.alive() and not self._res.stopped:
+                return f"{c.name} exited with code {c.proc.returncode}: {c.tail(3)}"
+        return None
+
+    def _sim_poll(self) -> None:
+        self.sim.drain(0.0)
+
+    # --- waits (sim-time timeouts; NotAchieved) -------------------------------------------------
+    def wait_mode(self, name: str, timeout_s: float = 10.0) -> float:
+        """Until the HEARTBEAT shows mode ``name`` (POSCTL, HOLD, TAKEOFF, MISSION, RTL,
+        LAND, OFFBOARD or the AUTO.* names); returns the sim time."""
+        canonical = mode_from_name(name)
+        st = self.gcs.state
+        return wait_for(self, lambda: st.mode == canonical, timeout_s, f"mode {canonical}")
+
+    def wait_armed(self, timeout_s: float = 10.0) -> float:
+        st = self.gcs.state
+        return wait_for(self, lambda: st.armed, timeout_s, "armed")
+
+    def wait_disarmed(self, timeout_s: float = 60.0) -> float:
+        st = self.gcs.state
+        return wait_for(self, lambda: not st.armed, timeout_s, "disarmed")
+
+    def wait_position(self, enu_m: Sequence[float], tol_m: float = 0.2,
+                      timeout_s: float = 30.0) -> float:
+        """Until the estimated position (LOCAL_POSITION_NED, as ENU) is within ``tol_m``
+        of ``enu_m`` (3-D distance)."""
+        target = tuple(float(v) for v in enu_m)
+        if len(target) != 3:
+            raise ValueError(f"enu_m needs 3 values (east, north, up), got {enu_m!r}")
+        st = self.gcs.state
+        return wait_for(self, lambda: math.dist(st.pos_enu_m, target) <= tol_m, timeout_s,
+                        f"position ENU ({target[0]:g}, {target[1]:g}, {target[2]:g}) m within "
+                        f"{tol_m:g} m")
+
+    def wait_altitude(self, alt_m: float, tol_m: float = 0.1, timeout_s: float = 30.0) -> float:
+        """Until the height above home (the ENU up of the local position) is within
+        ``tol_m`` of ``alt_m``."""
+        st = self.gcs.state
+        return wait_for(self, lambda: abs(st.pos_enu_m[2] - alt_m) <= tol_m, timeout_s,
+                        f"altitude {alt_m:g} m within {tol_m:g} m")
+
+    def wait_mission_item_reached(self, seq: int, timeout_s: float = 60.0) -> float:
+        """Until MISSION_ITEM_REACHED ``seq`` has arrived (during this stack's life)."""
+        st = self.gcs.state
+        return wait_for(self, lambda: seq in st.reached, timeout_s,
+                        f"mission item {seq} reached")
+
+    def wait_landed(self, timeout_s: float = 60.0) -> float:
+        """Until EXTENDED_SYS_STATE says ON_GROUND."""
+        st = self.gcs.state
+        return wait_for(self, lambda: st.landed_state == mavlink.MAV_LANDED_STATE_ON_GROUND,
+                        timeout_s, "landed (ON_GROUND)")
+
+    def wait_swing_below(self, deg: float, timeout_s: float = 30.0) -> float:
+        """Until the controller's swing estimate (total rope angle, SWG_ALPHA / SWG_BETA)
+        is below ``deg``, on a sample that arrived after the wait began."""
+        sw = self.gcs.swing
+        n0 = sw.samples
+        return wait_for(self, lambda: sw.deg < deg, timeout_s, f"swing below {deg:g} deg",
+                        fresh=lambda: sw.samples > n0)
+
+    def wait_sim_time(self, t_s: float) -> float:
+        """Until the vehicle's sim time reaches ``t_s`` (s since the simulator started)."""
+        st = self.gcs.state
+        now = st.sim_time_s or 0.0
+        return wait_for(self, lambda: (st.sim_time_s or 0.0) >= t_s, max(0.0, t_s - now) + 1.0,
+                        f"sim time {t_s:g} s")
+
+    # --- stopping -------------------------------------------------------------------------------
+    @property
+    def running(self) -> bool:
+        return not self._res.stopped
+
+    def stop(self) -> None:
+        """Stop the processes (logs complete, files kept); idempotent."""
+        self._res.stop()
+
+    def close(self) -> None:
+        """Stop, and remove the temporary log directory if the stack made one."""
+        self._res.close()
+
+    def __enter__(self) -> "SitlStack":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+# ------------------------------------------------------------------------------- starting
+def _pump(gcs: GcsClient, sim: mc.Connection, stop: threading.Event) -> None:
+    """Between the test's calls: read both links (state, HEARTBEATs to the vehicle)."""
+    while not stop.wait(0.1):
+        try:
+            if gcs.lock.acquire(timeout=0.2):
+                try:
+                    gcs.conn.drain(0.0)
+                    sim.drain(0.0)
+                finally:
+                    gcs.lock.release()
+        except (OSError, ValueError):  # a socket closed under us: the stack is stopping
+            return
+
+
+def _wait_heartbeat(conn: mc.Connection, children: Sequence[_Child], timeout_s: float) -> None:
+    deadline = time.monotonic() + timeout_s
+    while True:
+        for c in children:
+            if not c.alive():
+                raise StackError(f"{c.name} exited with code {c.proc.returncode} at start-up: "
+                                 f"{c.tail()}")
+        conn.refused = False
+        try:
+            conn.connect(min(1.0, max(0.05, deadline - time.monotonic())))
+            return
+        except mc.LinkTimeout:
+            if time.monotonic() >= deadline:
+                raise StackError(f"no HEARTBEAT from the {conn.name} on {conn.endpoint} within "
+                                 f"{timeout_s:g} s of starting it{conn.signing_hint()}") from None
+
+
+def _wait_sim_time(conn: mc.Connection, children: Sequence[_Child], timeout_s: float) -> None:
+    """Until the vehicle's telemetry carries a sim time (its simulator steps it)."""
+    deadline = time.monotonic() + timeout_s
+    while conn.state.sim_time_s is None:
+        for c in children:
+            if not c.alive():
+                raise StackError(f"{c.name} exited with code {c.proc.returncode} at start-up: "
+                                 f"{c.tail()}")
+        if time.monotonic() > deadline:
+            raise StackError(f"the vehicle's telemetry carries no sim time within "
+                             f"{timeout_s:g} s of starting it")
+        conn.recv(0.05)
+
+
+def start_stack(**options) -> SitlStack:
+    """Start a stack with the :class:`StackOptions` given as keywords (``controller``,
+    ``config``, ``seed``, ``speed``, ``signing_key``, ``zenoh``, ``hold_at_s``, ``log_dir``,
+    ...) and return it once the vehicle is up; use it as a context manager. StackError when
+    it does not come up (nothing is left running then)."""
+    opts = StackOptions(**options)
+    config = _config_path(opts.config)
+    speed_text, _ = _speed(opts.speed)
+    signing = SigningConfig.from_file(opts.signing_key) if opts.signing_key else None
+    res = _Resources()
+    try:
+        if opts.log_dir is None:
+            res.temp_dir = Path(tempfile.mkdtemp(prefix="qball-stack-"))
+            log_dir = res.temp_dir
+        else:
+            log_dir = Path(opts.log_dir)
+            log_dir.mkdir(parents=True, exist_ok=True)
+        res.instance = i = _take_instance()
+        # our listening port first (bound here, so it cannot be taken between probe and use)
+        vehicle = mc.Connection(mc.Endpoint("udpin", "127.0.0.1", 0), want_sysid=1 + i,
+                                name="autopilot (qball-autopilot)", signing=signing)
+        res.connections.append(vehicle)
+        gcs_port = vehicle.sock.getsockname()[1]
+        vehicle.endpoint = mc.Endpoint("udpin", "127.0.0.1", gcs_port)
+        hil, sim_port, link, mavsdk_port, mavproxy_port = free_udp_ports(5)
+        vehicle.expect_from = ("127.0.0.1", link)
+        zenoh_port = free_tcp_port() if opts.zenoh else None
+        ports = Ports(hil, sim_port, link, gcs_port, mavsdk_port, mavproxy_port, zenoh_port)
+        py = sys.executable
+        common = ["--instance", str(i), "--speed", speed_text, "--log-level", opts.log_level]
+        sitl = [py, "-m", "sitl.cli", *common, "--hil-port", str(hil), "--sim-port",
+                str(sim_port), "--seed", str(opts.seed), "--truth-log",
+                str(log_dir / "truth.bin")]
+        if config is not None:
+            sitl += ["--config", str(config)]
+        if opts.hold_at_s is not None:
+            sitl += ["--hold-at", f"{opts.hold_at_s:g}"]
+        if opts.hold_on_disarm or (opts.hold_on_disarm is None and opts.hold_at_s is not None):
+            sitl.append("--hold-on-disarm")
+        ap = [py, "-m", "autopilot.cli", *common, "--controller", opts.controller,
+              "--sitl", f"127.0.0.1:{hil}", "--gcs-port", str(link),
+              "--out", f"127.0.0.1:{gcs_port}", "--out", f"127.0.0.1:{mavsdk_port}",
+              "--out", f"127.0.0.1:{mavproxy_port}", "--tlog", str(log_dir / "flight.tlog"),
+              "--identity", opts.identity]
+        if opts.params is not None:
+            ap += ["--params", str(opts.params)]
+        if signing is not None:
+            sitl += ["--signing-key", str(opts.signing_key)]
+            ap += ["--signing-key", str(opts.signing_key)]
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        if opts.zenoh:
+            ep = f"tcp/127.0.0.1:{zenoh_port}"
+            router = _Child("qball-router", [py, "-m", "gcs_tools.router", "--listen", ep,
+                                             "--log-level", "WARNING"], log_dir / "router.log")
+            res.children.append(router)
+            router.start(env)
+            _wait_tcp(zenoh_port, router, opts.startup_timeout_s)
+            sitl += ["--zenoh", ep]
+            ap += ["--zenoh", ep]
+        sitl_child = _Child("qball-sitl", sitl, log_dir / "sitl.log")
+        ap_child = _Child("qball-autopilot", ap, log_dir / "autopilot.log")
+        res.children += [sitl_child, ap_child]
+        # the simulator first: its clock stands at 0 until an autopilot connects
+        sitl_child.start(env)
+        sim = mc.Connection(mc.Endpoint("udpout", "127.0.0.1", sim_port), signing=signing,
+                            name="simulator (qball-sitl sim-control endpoint)")
+        res.connections.append(sim)
+        _wait_heartbeat(sim, [sitl_child], opts.startup_timeout_s)
+        ap_child.start(env)
+        _wait_heartbeat(vehicle, [sitl_child, ap_child], opts.startup_timeout_s)
+        _wait_sim_time(vehicle, [sitl_child, ap_child], opts.startup_timeout_s)
+        gcs = GcsClient(vehicle)
+        session = None
+        if opts.zenoh:
+            from qball_common.bus import open_session
+            session = open_session("client", [f"tcp/127.0.0.1:{zenoh_port}"])
+            res.closers.append(session.close)
+        res.pump = threading.Thread(target=_pump, args=(gcs, sim, res.pump_stop), daemon=True,
+                                    name=f"qball stack {i} link reader")
+        res.pump.start()
+        stack = SitlStack(options=opts, instance=i, ports=ports, log_dir=log_dir, gcs=gcs,
+                          sim=sim, _res=res, _zenoh_session=session)
+    except BaseException:
+        res.close()
+        raise
+    weakref.finalize(stack, res.close)  # at garbage collection, and at interpreter exit
+    return stack
+
+
+def _wait_tcp(port: int, child: _Child, timeout_s: float) -> None:
+    import socket
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if not child.alive():
+            raise StackError(f"{child.name} exited with code {child.proc.returncode} at "
+                             f"start-up: {child.tail()}")
+        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+            s.settimeout(0.2)
+            if s.connect_ex(("127.0.0.1", port)) == 0:
+                return
+        time.sleep(0.05)
+    raise StackError(f"the zenoh router does not listen on 127.0.0.1:{port} after "
+                     f"{timeout_s:g} s")
+
+
+def safe_name(text: str) -> str:
+    """``text`` as one file-name component (a test id as a log folder)."""
+    return re.sub(r"[^A-Za-z0-9_.-]+", "_", text).strip("_.") or "test"
+
