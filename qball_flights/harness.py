@@ -561,6 +561,11 @@ class SitlStack:
         return self.log_dir / "flight.tlog"
 
     @property
+    def pids(self) -> dict[str, int]:
+        """Process name -> pid of every process the stack started."""
+        return {c.name: c.proc.pid for c in self._res.children if c.proc is not None}
+
+    @property
     def process_log_paths(self) -> list[Path]:
         return [c.log_path for c in self._res.children]
 

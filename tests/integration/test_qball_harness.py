@@ -1,0 +1,94 @@
+"""qball_flights.harness: the stack a user's test starts. Determinism across speeds (README
+"Reproducible flights"), the waits' sim-time answers, and that no process outlives a stack
+(closed by ``with`` on an interrupt, by garbage collection, at interpreter exit, killed when
+it ignores SIGTERM)."""
+from __future__ import annotations
+
+import gc
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+
+import pytest
+
+from gcs_tools.spiral import hover_mission
+from qball_flights.harness import start_stack
+
+
+def _gone(pid: int) -> bool:
+    """The process has exited (and been reaped, or is a zombie of ours)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().split(") ", 1)[1].startswith("Z")
+    except FileNotFoundError:
+        return True
+
+
+def _wait_gone(pids, timeout_s: float = 30.0) -> list[int]:
+    """The pids still running after ``timeout_s`` (a hang bound: stopping takes < 6 s)."""
+    deadline = time.monotonic() + timeout_s
+    left = list(pids)
+    while left and time.monotonic() < deadline:
+        left = [p for p in left if not _gone(p)]
+        time.sleep(0.05)
+    return left
+
+
+def _fly_held(speed, log_dir) -> dict:
+    """A short hover mission with a gust, started while the clock is held at t = 2 s."""
+    with start_stack(seed=4, speed=speed, hold_at_s=2.0, log_dir=log_dir) as stack:
+        stack.wait_held()  # the world is changed while the clock stands: same sim time
+        stack.set_wind(speed_m_s=2.0, dir_from_deg=90.0, t0_s=1.0)
+        stack.gust(peak_m_s=2.0, dir_from_deg=180.0, rise_s=0.3, hold_s=0.5, at_s=2.5)
+        stack.gcs.upload_mission(hover_mission(alt_m=0.6, hold_s=1.0))
+        stack.gcs.arm(retry_s=0.0)
+        stack.gcs.start_mission()
+        stack.release_hold()
+        t_takeoff = stack.wait_mission_item_reached(0, timeout_s=20)
+        t_disarm = stack.wait_disarmed(timeout_s=40)
+        stack.stop()
+        truth = stack.truth_log_path.read_bytes()
+        flight = stack.read_truth()
+    return {"truth": truth, "t_takeoff": t_takeoff, "t_disarm": t_disarm, "flight": flight}
+
+
+def test_same_seed_same_flight_at_max_and_finite_speed(tmp_path):
+    a = _fly_held("max", tmp_path / "max")
+    b = _fly_held(5, tmp_path / "x5")
+    assert a["flight"].pos_enu_m[:, 2].max() > 0.5  # it flew
+    assert len(a["truth"]) > 100_000
+    assert a["truth"] == b["truth"]  # byte for byte: every state of every step
+    assert (a["t_takeoff"], a["t_disarm"]) == (b["t_takeoff"], b["t_disarm"])
+
+
+def test_no_process_left_after_interrupt_gc_and_a_process_ignoring_sigterm(tmp_path):
+    with pytest.raises(KeyboardInterrupt):
+        with start_stack(log_dir=tmp_path / "a") as stack:
+            pids = list(stack.pids.values())
+            raise KeyboardInterrupt
+    assert len(pids) == 2 and _wait_gone(pids, 1.0) == []  # stopped before `with` ended
+
+    stack = start_stack(log_dir=tmp_path / "b")
+    pids = list(stack.pids.values())
+    os.kill(stack.pids["qball-sitl"], signal.SIGSTOP)  # cannot act on SIGTERM: killed
+    del stack
+    gc.collect()
+    assert _wait_gone(pids) == []
+
+
+def test_no_process_left_at_interpreter_exit(tmp_path):
+    script = textwrap.dedent("""
+        from qball_flights.harness import start_stack
+        stack = start_stack()
+        print(*stack.pids.values(), flush=True)
+        # exits with the stack still open: the finalizer stops it at exit
+    """)
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                         timeout=600, cwd=tmp_path)
+    assert out.returncode == 0, out.stderr
+    pids = [int(p) for p in out.stdout.split()]
+    assert len(pids) == 2
+    assert _wait_gone(pids) == []
