@@ -1,0 +1,83 @@
+"""The pytest plugin (qball_flights.pytest_plugin, registered by the package's ``pytest11``
+entry point), run the way a user runs it: a test file in an empty folder, its own pytest
+process, real stacks."""
+from __future__ import annotations
+
+import os
+import textwrap
+import time
+
+pytest_plugins = ["pytester"]
+
+USER_TESTS = textwrap.dedent('''
+    import json
+    import os
+
+    import pytest
+
+    from gcs_tools import mavclient as mc
+
+    def _record(stack):
+        with open(os.environ["QBALL_PIDS_FILE"], "a") as f:
+            f.write(json.dumps(list(stack.pids.values())) + "\\n")
+
+    @pytest.mark.qball_stack(controller="adp", seed=3)
+    @pytest.mark.parametrize("qball_stack", [{"seed": 5}], indirect=True)
+    def test_options_and_client_addresses(qball_stack):
+        _record(qball_stack)
+        assert qball_stack.options.controller == "adp"  # from the marker
+        assert qball_stack.options.seed == 5  # the parameter overrides the marker
+        assert qball_stack.sysid == 1
+        for address in (qball_stack.mavproxy_master,
+                        qball_stack.mavsdk_address.replace("://", ":")):
+            with mc.Connection(mc.parse_endpoint(address)) as other:
+                assert other.connect(30.0).sysid == qball_stack.sysid
+        qball_stack.gcs.arm()
+        qball_stack.wait_armed(timeout_s=2.0)
+
+    def test_two_vehicles_then_a_wait_that_fails(qball_stack_factory):
+        a = qball_stack_factory()
+        b = qball_stack_factory(controller="bks")
+        _record(a)
+        _record(b)
+        assert {a.sysid, b.sysid} == {1, 2}
+        assert not set(a.ports.__dict__.values()) & set(b.ports.__dict__.values()) - {None}
+        a.wait_mode("MISSION", timeout_s=1.0)  # never selected: NotAchieved
+''')
+
+
+def _all_gone(pids, timeout_s: float = 30.0) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if not any(os.path.exists(f"/proc/{p}") for p in pids):
+            return True
+        time.sleep(0.05)
+    return False
+
+
+def test_fixtures_keep_the_logs_of_failed_tests_only(pytester, tmp_path, monkeypatch):
+    pids_file = tmp_path / "pids.jsonl"
+    monkeypatch.setenv("QBALL_PIDS_FILE", str(pids_file))
+    pytester.makepyfile(test_user=USER_TESTS)
+    keep = tmp_path / "kept"
+    result = pytester.runpytest_subprocess("--qball-keep-logs", str(keep), "-p",
+                                           "no:cacheprovider", timeout=900)
+    out = result.stdout.str()
+    result.assert_outcomes(passed=1, failed=1)
+    # the failure says what was expected and what was seen
+    assert "not achieved: mode AUTO.MISSION (not within 1 s of sim time" in out
+    assert "last seen at t = " in out and "mode POSCTL, disarmed" in out
+    assert "recent STATUSTEXT" in out
+    # the failed test's logs are kept, under its id, and named in its report
+    failed_dir = keep / "test_user.py_test_two_vehicles_then_a_wait_that_fails"
+    for k in (0, 1):
+        names = {p.name for p in (failed_dir / f"stack{k}").iterdir()}
+        assert {"flight.tlog", "truth.bin", "sitl.log", "autopilot.log"} <= names
+        assert (failed_dir / f"stack{k}" / "truth.bin").stat().st_size > 16
+    assert "qball logs" in out and f"{failed_dir}/stack1/" in out
+    # the passing test's are not
+    assert sorted(p.name for p in keep.iterdir()) == [failed_dir.name]
+    # and no process of any of the three stacks is left
+    pids = [p for line in pids_file.read_text().splitlines() for p in __import__("json").loads(line)]
+    assert len(pids) == 6
+    assert _all_gone(pids)
