@@ -62,6 +62,7 @@ import tempfile
 import threading
 import time
 import weakref
+from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Sequence
@@ -331,18 +332,61 @@ class _Resources:
 
 
 # ------------------------------------------------------------------------- the GCS client
+class _BufferedSocket:
+    """The vehicle link's UDP socket with a queue in front: between the test's calls a
+    thread moves what arrives into the queue (:meth:`buffer`) without decoding it, and the
+    connection reads the queue first. So a wait sees every message the vehicle sent since the
+    previous call, in order, however far an unpaced simulation ran ahead of the test, and the
+    kernel's receive buffer never overflows while the test does something else.
+    :data:`MAX_QUEUED` datagrams at most (the oldest are dropped and counted beyond that)."""
+
+    MAX_QUEUED = 1_000_000
+
+    def __init__(self, sock):
+        self._sock = sock
+        self._queue: deque = deque()
+        self._lock = threading.Lock()
+        self.dropped = 0
+
+    def buffer(self) -> None:
+        with self._lock:
+            for _ in range(100_000):
+                try:
+                    item = self._sock.recvfrom(65535)
+                except (BlockingIOError, InterruptedError):
+                    return
+                except OSError:  # ECONNREFUSED and the like: the connection's business
+                    return
+                if len(self._queue) >= self.MAX_QUEUED:
+                    self._queue.popleft()
+                    self.dropped += 1
+                self._queue.append(item)
+
+    def recvfrom(self, n: int):
+        with self._lock:
+            if self._queue:
+                return self._queue.popleft()
+        return self._sock.recvfrom(n)
+
+    def __getattr__(self, name):  # send, sendto, fileno, close, getsockname, ...
+        return getattr(self._sock, name)
+
+
 class GcsClient:
     """The project's ground-station client (:class:`gcs_tools.mavclient.Connection`) on one
     vehicle, with the operator's commands as methods. Each command returns once the vehicle
     answered ACCEPTED (CommandRejected with its reason otherwise); what the command leads to
     is for the stack's waits. ``conn`` is the connection itself, ``state`` what the vehicle
-    told (:class:`gcs_tools.mavclient.VehicleState`). A background thread reads the link
-    between calls, so the vehicle keeps hearing the ground station's HEARTBEAT (no GCS-loss
-    failsafe while a test does something else)."""
+    told (:class:`gcs_tools.mavclient.VehicleState`), as of the last message read: the link
+    is read by the calls (commands, waits, :meth:`pump`), in order. Between calls a
+    background thread queues what arrives and keeps sending the ground station's HEARTBEAT,
+    so the vehicle does not see a GCS loss while a test does something else."""
 
     def __init__(self, conn: mc.Connection):
         self.conn = conn
         self.lock = threading.RLock()
+        self.buffered = _BufferedSocket(conn.sock)
+        conn.sock = self.buffered
         self.swing = SwingTracker()
         conn.listeners.append(self.swing)
 
@@ -375,6 +419,9 @@ class GcsClient:
             try:
                 self.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM,
                              (1.0, 21196.0 if force else 0.0), "arm")
+                # the vehicle said yes: armed from now on, without waiting for the HEARTBEAT
+                # that says so (a wait_disarmed() right after must not pass on the old one)
+                self.state.base_mode |= mavlink.MAV_MODE_FLAG_SAFETY_ARMED
                 return
             except mc.CommandRejected as exc:
                 t = self.state.sim_time_s
@@ -401,6 +448,7 @@ class GcsClient:
     def disarm(self, force: bool = False) -> None:
         self.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, (0.0, 21196.0 if force else 0.0),
                      "disarm")
+        self.state.base_mode &= ~mavlink.MAV_MODE_FLAG_SAFETY_ARMED
 
     def set_mode(self, name: str) -> None:
         """A PX4 mode by name: POSCTL, HOLD, TAKEOFF, MISSION, RTL, LAND, OFFBOARD (or the
@@ -467,9 +515,19 @@ class GcsClient:
             return mc.request_interval(self.conn, msg_id, rate_hz)
 
     def pump(self) -> None:
-        """Read what arrived (never blocks)."""
+        """Read everything that arrived (never blocks): :attr:`state` is then up to date."""
         with self.lock:
             self.conn.drain(0.0)
+
+    def _background(self) -> None:
+        """What the background thread does between calls: queue, HEARTBEAT when due."""
+        self.buffered.buffer()
+        now = time.monotonic()
+        if now >= self._next_heartbeat_wall_s:
+            self._next_heartbeat_wall_s = now + 1.0
+            self.conn.heartbeat()
+
+    _next_heartbeat_wall_s = 0.0
 
 
 # ---------------------------------------------------------------------------- truth stream
@@ -607,8 +665,9 @@ class SitlStack:
                  turbulence: float | None = None, t0_s: float | None = None) -> dict:
         """The mean wind (SIM_WIND_*): speed, compass direction it comes from, turbulence
         scale, onset in flight time; returns what the simulator echoed."""
-        return _set_wind(self.sim, speed_m_s=speed_m_s, dir_from_deg=dir_from_deg,
-                         turbulence=turbulence, t0_s=t0_s)
+        with self.gcs.lock:
+            return _set_wind(self.sim, speed_m_s=speed_m_s, dir_from_deg=dir_from_deg,
+                             turbulence=turbulence, t0_s=t0_s)
 
     def gust(self, *, peak_m_s: float, dir_from_deg: float, rise_s: float = 0.5,
              hold_s: float = 1.0, at_s: float | None = None, in_s: float | None = None) -> None:
@@ -617,14 +676,17 @@ class SitlStack:
         if at_s is not None and in_s is not None:
             raise ValueError("give at_s (flight time) or in_s (from now), not both")
         when = When(at_s) if at_s is not None else When(in_s or 0.0, from_now=True)
-        _gust(self.sim, peak_m_s=peak_m_s, dir_from_deg=dir_from_deg, rise_s=rise_s,
-              hold_s=hold_s, when=when)
+        with self.gcs.lock:
+            _gust(self.sim, peak_m_s=peak_m_s, dir_from_deg=dir_from_deg, rise_s=rise_s,
+                  hold_s=hold_s, when=when)
 
     def sim_param_get(self, name: str) -> float:
-        return mc.param_read(self.sim, name)
+        with self.gcs.lock:
+            return mc.param_read(self.sim, name)
 
     def sim_param_set(self, name: str, value: float) -> float:
-        return mc.param_set(self.sim, name, value)
+        with self.gcs.lock:
+            return mc.param_set(self.sim, name, value)
 
     @property
     def clock_held(self) -> bool:
@@ -640,7 +702,7 @@ class SitlStack:
             dead = self.dead_process()
             if dead:
                 raise StackError(dead)
-            if mc.param_read(self.sim, "SIM_HOLD") == 1.0:
+            if self.sim_param_get("SIM_HOLD") == 1.0:
                 return
             if time.monotonic() > deadline:
                 raise StackError(f"the simulator did not hold its clock within "
@@ -650,11 +712,11 @@ class SitlStack:
 
     def release_hold(self) -> None:
         """Let the held clock run (SIM_HOLD = 0)."""
-        mc.param_set(self.sim, "SIM_HOLD", 0.0)
+        self.sim_param_set("SIM_HOLD", 0.0)
 
     def hold(self) -> None:
         """Hold the clock now (SIM_HOLD = 1)."""
-        mc.param_set(self.sim, "SIM_HOLD", 1.0)
+        self.sim_param_set("SIM_HOLD", 1.0)
 
     # --- what is seen ---------------------------------------------------------------------------
     @property
@@ -770,12 +832,13 @@ class SitlStack:
 
 # ------------------------------------------------------------------------------- starting
 def _pump(gcs: GcsClient, sim: mc.Connection, stop: threading.Event) -> None:
-    """Between the test's calls: read both links (state, HEARTBEATs to the vehicle)."""
-    while not stop.wait(0.1):
+    """Between the test's calls: queue the vehicle's messages, send our HEARTBEAT, read the
+    simulator's (its clock-hold state)."""
+    while not stop.wait(0.05):
         try:
             if gcs.lock.acquire(timeout=0.2):
                 try:
-                    gcs.conn.drain(0.0)
+                    gcs._background()
                     sim.drain(0.0)
                 finally:
                     gcs.lock.release()
