@@ -1,0 +1,73 @@
+"""The package as a user gets it: build a wheel, install it into a fresh virtual environment
+(its dependencies from the package index, as CI installs them), copy the example tests of
+``examples/`` into an empty folder outside the checkout and run pytest there. The harness,
+the pytest plugin (``pytest11`` entry point) and the shipped simulator configuration must all
+come from the installed package."""
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+import venv
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[2]
+#: what a wheel is built from: the packaging files and everything they ship
+SOURCES = ("pyproject.toml", "README.md", "sitl", "autopilot", "gcs_tools", "qball_common",
+           "qball_flights", "configs", "missions")
+#: wall seconds for pip (downloads on a cold cache) and for the example flights: hang bounds
+PIP_TIMEOUT_S = 1200
+RUN_TIMEOUT_S = 900
+
+
+def _run(argv, cwd, timeout_s, env=None) -> subprocess.CompletedProcess:
+    out = subprocess.run(argv, cwd=cwd, env=env, capture_output=True, text=True,
+                         timeout=timeout_s)
+    assert out.returncode == 0, (f"{' '.join(map(str, argv))} exited with {out.returncode}:\n"
+                                 f"{out.stdout[-4000:]}\n{out.stderr[-4000:]}")
+    return out
+
+
+@pytest.mark.slow
+def test_examples_pass_from_an_installed_wheel(tmp_path):
+    src = tmp_path / "src"
+    src.mkdir()
+    ignore = shutil.ignore_patterns("__pycache__", "*.pyc", "*.egg-info")
+    for name in SOURCES:
+        p = REPO / name
+        if p.is_dir():
+            shutil.copytree(p, src / name, ignore=ignore)
+        else:
+            shutil.copy2(p, src / name)
+    wheels = tmp_path / "wheels"
+    _run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "-w", str(wheels), str(src)],
+         tmp_path, PIP_TIMEOUT_S)
+    (wheel,) = wheels.glob("qball_sitl-*.whl")
+
+    env_dir = tmp_path / "venv"
+    venv.EnvBuilder(with_pip=True).create(env_dir)
+    py = env_dir / "bin" / "python"
+    # --no-compile: no .pyc of the dependencies now (they are compiled as they are imported)
+    _run([str(py), "-m", "pip", "install", "-q", "--no-compile", str(wheel), "pytest"], tmp_path,
+         PIP_TIMEOUT_S)
+
+    user = tmp_path / "user"  # an empty folder: no conftest, no checkout on the path
+    user.mkdir()
+    for example in sorted((REPO / "examples").glob("test_*.py")):
+        shutil.copy2(example, user / example.name)
+    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "PYTHONHOME")}
+    where = _run([str(py), "-c", "import qball_flights, sitl; "
+                  "from qball_flights.harness import shipped_config; "
+                  "print(qball_flights.__file__); print(sitl.__file__); "
+                  "print(shipped_config('paper_strong'))"], user, 120, env).stdout.split()
+    for path in where:  # all from the new environment, none from the checkout
+        assert Path(path).resolve().is_relative_to(env_dir.resolve()), where
+
+    out = _run([str(py), "-m", "pytest", "-q", "-p", "no:cacheprovider",
+                "--qball-keep-logs", str(tmp_path / "kept")], user, RUN_TIMEOUT_S, env)
+    n = len(list(user.glob("test_*.py")))
+    assert f"{n} passed" in out.stdout, out.stdout[-3000:]
+    assert not (tmp_path / "kept").exists() or not any((tmp_path / "kept").iterdir())
