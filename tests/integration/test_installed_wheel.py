@@ -16,8 +16,8 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[2]
 #: what a wheel is built from: the packaging files and everything they ship
-SOURCES = ("pyproject.toml", "README.md", "sitl", "autopilot", "gcs_tools", "qball_common",
-           "qball_flights", "configs", "missions")
+SOURCES = ("pyproject.toml", "sitl", "autopilot", "gcs_tools", "qball_common", "qball_flights",
+           "configs", "missions", "README.md")
 #: wall seconds for pip (downloads on a cold cache) and for the example flights: hang bounds
 PIP_TIMEOUT_S = 1200
 RUN_TIMEOUT_S = 900
