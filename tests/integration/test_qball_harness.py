@@ -92,3 +92,29 @@ def test_no_process_left_at_interpreter_exit(tmp_path):
     pids = [int(p) for p in out.stdout.split()]
     assert len(pids) == 2
     assert _wait_gone(pids) == []
+
+
+def test_signed_links_and_the_zenoh_truth_stream(tmp_path):
+    from qball_common.signing import write_key_file
+
+    key = tmp_path / "key.hex"
+    write_key_file(key)
+    with start_stack(signing_key=key, zenoh=True, log_dir=tmp_path / "logs") as stack:
+        stream = stack.truth_stream()
+        # both signed endpoints obey the harness: sim-control (the wind) and the vehicle
+        assert stack.set_wind(speed_m_s=1.5)["SIM_WIND_SPD"] == 1.5
+        stack.gcs.arm()
+        stack.gcs.takeoff(0.5)
+        t_up = stack.wait_altitude(0.5, tol_m=0.1, timeout_s=20)
+        stack.wait_sim_time(t_up + 1.0)
+        stack.stop()
+        records = stream.snapshot()
+        flight = stack.read_truth()
+    assert len(records) > 50
+    t = [r["t_s"] for r in records]
+    assert t == sorted(t) and t[-1] > t_up
+    # the stream is the truth log, sampled: the same position at the same sim time
+    last = records[-1]
+    k = int(round(last["t_s"] / 0.004)) - 1  # truth-log rows are HIL steps of 4 ms from 4 ms
+    assert abs(flight.t_s[k] - last["t_s"]) < 1e-9
+    assert max(abs(a - b) for a, b in zip(flight.pos_enu_m[k], last["pos_enu_m"])) < 1e-6
