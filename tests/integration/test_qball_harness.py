@@ -61,7 +61,10 @@ def test_same_seed_same_flight_at_max_and_finite_speed(tmp_path):
     assert a["flight"].pos_enu_m[:, 2].max() > 0.5  # it flew
     assert len(a["truth"]) > 100_000
     assert a["truth"] == b["truth"]  # byte for byte: every state of every step
-    assert (a["t_takeoff"], a["t_disarm"]) == (b["t_takeoff"], b["t_disarm"])
+    # a wait returns the sim time of the telemetry before the message it waited for: which
+    # sample that is may differ by one period of the 50 Hz streams (20 ms)
+    assert a["t_takeoff"] == pytest.approx(b["t_takeoff"], abs=0.021)
+    assert a["t_disarm"] == pytest.approx(b["t_disarm"], abs=0.021)
 
 
 def test_no_process_left_after_interrupt_gc_and_a_process_ignoring_sigterm(tmp_path):

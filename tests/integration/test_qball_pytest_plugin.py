@@ -3,11 +3,17 @@ entry point), run the way a user runs it: a test file in an empty folder, its ow
 process, real stacks."""
 from __future__ import annotations
 
+import json
 import os
 import textwrap
 import time
+from pathlib import Path
 
 pytest_plugins = ["pytester"]
+
+#: pytester gives the inner run a HOME of its own: point it at the real kernel cache (read
+#: here, at import, before pytester changes HOME), or it compiles every numba kernel again
+_CACHE_HOME = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
 
 USER_TESTS = textwrap.dedent('''
     import json
@@ -58,6 +64,7 @@ def _all_gone(pids, timeout_s: float = 30.0) -> bool:
 def test_fixtures_keep_the_logs_of_failed_tests_only(pytester, tmp_path, monkeypatch):
     pids_file = tmp_path / "pids.jsonl"
     monkeypatch.setenv("QBALL_PIDS_FILE", str(pids_file))
+    monkeypatch.setenv("XDG_CACHE_HOME", _CACHE_HOME)
     pytester.makepyfile(test_user=USER_TESTS)
     keep = tmp_path / "kept"
     result = pytester.runpytest_subprocess("--qball-keep-logs", str(keep), "-p",
@@ -78,6 +85,6 @@ def test_fixtures_keep_the_logs_of_failed_tests_only(pytester, tmp_path, monkeyp
     # the passing test's are not
     assert sorted(p.name for p in keep.iterdir()) == [failed_dir.name]
     # and no process of any of the three stacks is left
-    pids = [p for line in pids_file.read_text().splitlines() for p in __import__("json").loads(line)]
+    pids = [p for line in pids_file.read_text().splitlines() for p in json.loads(line)]
     assert len(pids) == 6
     assert _all_gone(pids)
