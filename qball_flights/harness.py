@@ -43,9 +43,11 @@ runs at exit). Stopping sends SIGTERM (the processes close their logs and exit),
 when the Python process that started them dies without cleaning up (``PR_SET_PDEATHSIG``).
 
 Reproducible flights (README "Reproducible flights"): with ``hold_at_s`` the simulator stops
-its clock at that sim time (``--hold-at``, and ``--hold-on-disarm``), a test uploads, arms and
-starts while it stands (:meth:`SitlStack.wait_held`), then releases it: the same seed and the
-same commands give the same truth log, byte for byte, at any speed.
+its clock at that sim time (``--hold-at``, and ``--hold-on-disarm``); a test sets the wind and
+gusts, uploads, arms and starts while it stands (:meth:`SitlStack.wait_held`), then releases
+it: the same seed and the same commands give the same truth log, byte for byte, at any speed.
+What is changed while the clock runs takes effect at a sim time that depends on when it
+arrived (also the wind before the arming: the air is calm, but the setting is not).
 """
 from __future__ import annotations
 
@@ -338,9 +340,10 @@ class _BufferedSocket:
     connection reads the queue first. So a wait sees every message the vehicle sent since the
     previous call, in order, however far an unpaced simulation ran ahead of the test, and the
     kernel's receive buffer never overflows while the test does something else.
-    :data:`MAX_QUEUED` datagrams at most (the oldest are dropped and counted beyond that)."""
+    :data:`MAX_QUEUED` datagrams at most (the oldest are dropped and counted beyond that:
+    about half an hour of unpaced flight that nobody reads, tens of MB)."""
 
-    MAX_QUEUED = 1_000_000
+    MAX_QUEUED = 200_000
 
     def __init__(self, sock):
         self._sock = sock
