@@ -107,8 +107,10 @@ def test_signed_links_and_the_zenoh_truth_stream(tmp_path):
         # both signed endpoints obey the harness: sim-control (the wind) and the vehicle
         assert stack.set_wind(speed_m_s=1.5)["SIM_WIND_SPD"] == 1.5
         stack.gcs.arm()
-        stack.gcs.takeoff(0.5)
-        t_up = stack.wait_altitude(0.5, tol_m=0.1, timeout_s=20)
+        stack.gcs.takeoff(1.0)
+        t_up = stack.wait_altitude(1.0, tol_m=0.1, timeout_s=20)
+        stack.wait_position((0.0, 0.0, 1.0), tol_m=0.15, timeout_s=10)
+        stack.wait_swing_below(10.0, timeout_s=10)  # the payload hangs under the hover
         stack.wait_sim_time(t_up + 1.0)
         stack.stop()
         records = stream.snapshot()
