@@ -569,18 +569,29 @@ def _wait_heartbeat(conn: mc.Connection, children: Sequence[Child], timeout_s: f
                                  f"{timeout_s:g} s of starting it{conn.signing_hint()}") from None
 
 
-def _wait_sim_time(conn: mc.Connection, children: Sequence[Child], timeout_s: float) -> None:
-    """Until the vehicle's telemetry carries a sim time (its simulator steps it)."""
+def _wait_sim_time(conn: mc.Connection, sim: mc.Connection, children: Sequence[Child],
+                   timeout_s: float) -> None:
+    """Until the sim time of the vehicle's telemetry advances (its simulator steps it), or the
+    simulator says it holds its clock (``hold_at_s`` 0)."""
     deadline = time.monotonic() + timeout_s
-    while conn.state.sim_time_s is None:
+    first = None
+    for _ in range(100_000_000):  # bounded by the deadline
+        t = conn.state.sim_time_s
+        if first is None:
+            first = t
+        elif t is not None and t > first:
+            return
+        if sim.state.system_status == mavlink.MAV_STATE_STANDBY and t is not None:
+            return
         for c in children:
             if not c.alive():
                 raise StackError(f"{c.name} exited with code {c.proc.returncode} at start-up: "
                                  f"{c.tail()}")
         if time.monotonic() > deadline:
-            raise StackError(f"the vehicle's telemetry carries no sim time within "
-                             f"{timeout_s:g} s of starting it")
+            raise StackError(f"the vehicle's sim time did not advance within {timeout_s:g} s "
+                             f"of starting it (last: {t})")
         conn.recv(0.05)
+        sim.drain(0.0)
 
 
 def start_stack(**options) -> SitlStack:
@@ -653,7 +664,7 @@ def start_stack(**options) -> SitlStack:
         _wait_heartbeat(sim, [sitl_child], opts.startup_timeout_s)
         ap_child.start(env)
         _wait_heartbeat(vehicle, [sitl_child, ap_child], opts.startup_timeout_s)
-        _wait_sim_time(vehicle, [sitl_child, ap_child], opts.startup_timeout_s)
+        _wait_sim_time(vehicle, sim, [sitl_child, ap_child], opts.startup_timeout_s)
         gcs = GcsClient(vehicle)
         session = None
         if opts.zenoh:
