@@ -1,0 +1,125 @@
+"""qball_flights.harness: the stack a user's test starts. Determinism across speeds (README
+"Reproducible flights"), the waits' sim-time answers, and that no process outlives a stack
+(closed by ``with`` on an interrupt, by garbage collection, at interpreter exit, killed when
+it ignores SIGTERM)."""
+from __future__ import annotations
+
+import gc
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+
+import pytest
+
+from gcs_tools.spiral import hover_mission
+from qball_flights.harness import start_stack
+
+
+def _gone(pid: int) -> bool:
+    """The process has exited (and been reaped, or is a zombie of ours)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().split(") ", 1)[1].startswith("Z")
+    except FileNotFoundError:
+        return True
+
+
+def _wait_gone(pids, timeout_s: float = 30.0) -> list[int]:
+    """The pids still running after ``timeout_s`` (a hang bound: stopping takes < 6 s)."""
+    deadline = time.monotonic() + timeout_s
+    left = list(pids)
+    while left and time.monotonic() < deadline:
+        left = [p for p in left if not _gone(p)]
+        time.sleep(0.05)
+    return left
+
+
+def _fly_held(speed, log_dir) -> dict:
+    """A short hover mission with a gust, started while the clock is held at t = 2 s."""
+    with start_stack(seed=4, speed=speed, hold_at_s=2.0, log_dir=log_dir) as stack:
+        stack.wait_held()  # the world is changed while the clock stands: same sim time
+        stack.set_wind(speed_m_s=2.0, dir_from_deg=90.0, t0_s=1.0)
+        stack.gust(peak_m_s=2.0, dir_from_deg=180.0, rise_s=0.3, hold_s=0.5, at_s=2.5)
+        stack.gcs.upload_mission(hover_mission(alt_m=0.6, hold_s=1.0))
+        stack.gcs.arm(retry_s=0.0)
+        stack.gcs.start_mission()
+        stack.release_hold()
+        t_takeoff = stack.wait_mission_item_reached(0, timeout_s=20)
+        t_disarm = stack.wait_disarmed(timeout_s=40)
+        stack.stop()
+        truth = stack.truth_log_path.read_bytes()
+        flight = stack.read_truth()
+    return {"truth": truth, "t_takeoff": t_takeoff, "t_disarm": t_disarm, "flight": flight}
+
+
+def test_same_seed_same_flight_at_max_and_finite_speed(tmp_path):
+    a = _fly_held("max", tmp_path / "max")
+    b = _fly_held(5, tmp_path / "x5")
+    assert a["flight"].pos_enu_m[:, 2].max() > 0.5  # it flew
+    assert len(a["truth"]) > 100_000
+    assert a["truth"] == b["truth"]  # byte for byte: every state of every step
+    # a wait returns the sim time of the telemetry before the message it waited for: which
+    # sample that is may differ by one period of the 50 Hz streams (20 ms)
+    assert a["t_takeoff"] == pytest.approx(b["t_takeoff"], abs=0.021)
+    assert a["t_disarm"] == pytest.approx(b["t_disarm"], abs=0.021)
+
+
+def test_no_process_left_after_interrupt_gc_and_a_process_ignoring_sigterm(tmp_path):
+    with pytest.raises(KeyboardInterrupt):
+        with start_stack(log_dir=tmp_path / "a") as stack:
+            pids = list(stack.pids.values())
+            raise KeyboardInterrupt
+    assert len(pids) == 2 and _wait_gone(pids, 1.0) == []  # stopped before `with` ended
+
+    stack = start_stack(log_dir=tmp_path / "b")
+    pids = list(stack.pids.values())
+    os.kill(stack.pids["qball-sitl"], signal.SIGSTOP)  # cannot act on SIGTERM: killed
+    del stack
+    gc.collect()
+    assert _wait_gone(pids) == []
+
+
+def test_no_process_left_at_interpreter_exit(tmp_path):
+    script = textwrap.dedent("""
+        from qball_flights.harness import start_stack
+        stack = start_stack()
+        print(*stack.pids.values(), flush=True)
+        # exits with the stack still open: the finalizer stops it at exit
+    """)
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                         timeout=600, cwd=tmp_path)
+    assert out.returncode == 0, out.stderr
+    pids = [int(p) for p in out.stdout.split()]
+    assert len(pids) == 2
+    assert _wait_gone(pids) == []
+
+
+def test_signed_links_and_the_zenoh_truth_stream(tmp_path):
+    from qball_common.signing import write_key_file
+
+    key = tmp_path / "key.hex"
+    write_key_file(key)
+    with start_stack(signing_key=key, zenoh=True, log_dir=tmp_path / "logs") as stack:
+        stream = stack.truth_stream()
+        # both signed endpoints obey the harness: sim-control (the wind) and the vehicle
+        assert stack.set_wind(speed_m_s=1.5)["SIM_WIND_SPD"] == 1.5
+        stack.gcs.arm()
+        stack.gcs.takeoff(1.0)
+        t_up = stack.wait_altitude(1.0, tol_m=0.1, timeout_s=20)
+        stack.wait_position((0.0, 0.0, 1.0), tol_m=0.15, timeout_s=10)
+        stack.wait_swing_below(10.0, timeout_s=10)  # the payload hangs under the hover
+        stack.wait_sim_time(t_up + 1.0)
+        stack.stop()
+        records = stream.snapshot()
+        flight = stack.read_truth()
+    assert len(records) > 50
+    t = [r["t_s"] for r in records]
+    assert t == sorted(t) and t[-1] > t_up
+    # the stream is the truth log, sampled: the same position at the same sim time
+    last = records[-1]
+    k = int(round(last["t_s"] / 0.004)) - 1  # truth-log rows are HIL steps of 4 ms from 4 ms
+    assert abs(flight.t_s[k] - last["t_s"]) < 1e-9
+    assert max(abs(a - b) for a, b in zip(flight.pos_enu_m[k], last["pos_enu_m"])) < 1e-6
