@@ -13,7 +13,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from gcs_tools.mavclient import MissionRejected
 from gcs_tools.missionfile import item_at_enu_m
-from gcs_tools.geo import DEFAULT_ORIGIN
+from qball_common.geodesy import DEFAULT_ORIGIN
 from gcs_tools.spiral import hover_mission
 
 
