@@ -7,11 +7,11 @@ simulator's bus, an :class:`AutopilotBus` never blocks or slows its owner: the c
 returns at once and a background thread opens the session (retrying every ``retry_s`` while no
 router answers); :meth:`AutopilotBus.publish_step` copies one row into a bounded drop-oldest
 ring at ``ctrl_rate_hz`` of sim time (about 1-2 us; a compare otherwise) and the thread sends
-the ring as ``qball.autopilot.ctrl/1`` batches.
+the ring as ``qball.autopilot.ctrl/2`` batches.
 
 Keys (``<sysid>`` = MAVLink system id 1+i)::
 
-    qball/<sysid>/autopilot/ctrl     qball.autopilot.ctrl/1 (binary batch)   autopilot -> anyone
+    qball/<sysid>/autopilot/ctrl     qball.autopilot.ctrl/2 (binary batch)   autopilot -> anyone
     qball/<sysid>/autopilot/status   qball.autopilot.status/1 (JSON)         autopilot -> anyone
     qball/<sysid>/autopilot/alive    liveliness token while the bus is up
 
