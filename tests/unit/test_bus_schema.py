@@ -14,7 +14,15 @@ from qball_common.bus_schema import (CTRL_FIELDS, CTRL_WIDTH, SCHEMA_CTRL, SCHEM
 
 def test_record_widths():
     assert TRUTH_WIDTH == sum(n for _, n in TRUTH_FIELDS) == 38
-    assert CTRL_WIDTH == sum(n for _, n in CTRL_FIELDS) == 48
+    assert CTRL_WIDTH == sum(n for _, n in CTRL_FIELDS) == 51  # the numbers docs/ZENOH.md states
+
+
+def test_the_ctrl_record_is_the_flight_core_s_arrays():
+    """t, D, u, E and the flags: the record follows the control layout, so a new estimate or
+    diagnostic entry cannot be left off the bus unnoticed."""
+    from autopilot.control import layout as cl
+
+    assert CTRL_WIDTH == 1 + cl.N_DIAG + 4 + cl.N_EST + 1
 
 
 def test_truth_and_ctrl_round_trip():
