@@ -22,8 +22,8 @@ from qball_common.geodesy import DEFAULT_ORIGIN
 from qball_common.ports import LOOPBACK, ports_for_instance
 
 from .commander import Commander, CommanderParams, Mode
-from .control.params import variant_gains
 from .core import FlightCore
+from .external_core import controller_gains, make_flight_core
 from .estimator import I_MOC_QUAT, I_MOC_T, I_T
 from .hil import HilClient
 from .trajectory import paper_reference
@@ -72,7 +72,10 @@ class Autopilot:
         self.opts = opts
         i = opts.instance
         ports = ports_for_instance(i)
-        self.core = FlightCore(variant_gains(opts.controller, **opts.gain_overrides), opts.hil_rate_hz)
+        # the controller is chosen here: a built-in's compiled cascade, or module:Name
+        self.core = make_flight_core(opts.controller,
+                                     controller_gains(opts.controller, **opts.gain_overrides),
+                                     opts.hil_rate_hz)
         self.commander = Commander(CommanderParams())
         from .mission.executor import attach_executor
         # missions are global about the origin (home altitude = origin altitude); the GCS

@@ -10,7 +10,7 @@ import threading
 
 from qball_common import cliargs as ca
 from qball_common import ports as P
-from qball_common.controllers import CONTROLLERS, DEFAULT_CONTROLLER
+from qball_common.controllers import DEFAULT_CONTROLLER
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -33,9 +33,11 @@ def build_parser() -> argparse.ArgumentParser:
                         "add 127.0.0.1:14540+i for MAVSDK)")
     p.add_argument("--bind", type=ca.local_address, default="127.0.0.1", metavar="ADDR",
                    help="local address (default 127.0.0.1)")
-    p.add_argument("--controller", choices=CONTROLLERS, default=DEFAULT_CONTROLLER,
+    p.add_argument("--controller", type=ca.controller,
+                   default=DEFAULT_CONTROLLER, metavar="NAME|MODULE:NAME",
                    help="position/swing controller: bks (backstepping), adp (adaptive), rbf "
-                        "(RBF-IBKS, the paper's; default)")
+                        "(RBF-IBKS, the paper's; default), or one of your own: module:Name or "
+                        "path/to/file.py:Name (the interface: autopilot.control.external)")
     p.add_argument("--hil-rate", type=ca.rate_hz, default=250.0, metavar="HZ",
                    help="HIL/control rate, Hz (default 250)")
     p.add_argument("--speed", type=ca.speed_factor, default=1.0, metavar="X|max",

@@ -25,7 +25,7 @@ __all__ = [
     "port", "listen_port", "instance", "finite_float", "positive_float", "nonneg_float",
     "positive_int", "nonneg_int", "int_in", "float_in", "seed", "rate_hz", "log_level",
     "probability", "speed_factor", "host_port", "listen_host_port", "float_list",
-    "local_address", "zenoh_endpoint",
+    "local_address", "zenoh_endpoint", "controller",
 ]
 
 #: the highest instance: system id 1 + I must stay below the ground station's 255
@@ -140,6 +140,16 @@ def float_list(n_min: int, n_max: int, what: str) -> Callable[[str], tuple[float
 
 
 # -------------------------------------------------------------------------------- others
+def controller(text: str) -> str:
+    """A controller: bks, adp, rbf, or one of the user's own as ``module:Name`` /
+    ``path/to/file.py:Name`` (the form only: it is imported where the flight core is built)."""
+    from .controllers import CONTROLLERS, check_controller_spec
+    try:
+        return check_controller_spec(str(text).strip())
+    except ValueError:
+        raise _fail(f"{', '.join(CONTROLLERS)} or module:Name", text) from None
+
+
 def log_level(text: str) -> str:
     """A logging level name, any case -> the upper-case name logging takes."""
     name = str(text).strip().upper()

@@ -49,7 +49,8 @@ from qball_common.jsonable import write_json
 from qball_common.paper import (PAPER_DURATION_S, PAPER_MEAN_ABS_ERR_M, PAPER_TABLES,
                                 WIND_LEVELS_M_S, WIND_ONSET_S)
 from qball_common.controllers import CONTROLLER_LABELS, CONTROLLERS  # noqa: F401 (re-exported)
-from qball_flights.inprocess_api import fly_paper, plot_arrays
+from qball_common.controllers import check_controller_spec, is_external
+from qball_flights.inprocess_api import fly_paper, load_controller, plot_arrays
 
 log = logging.getLogger(__name__)
 
@@ -311,7 +312,8 @@ def summarise(rows: Sequence[dict], limits: FlightLimits = FlightLimits()) -> di
             comparisons[wind][win] = {}
             for ax in AXES:
                 metric = f"mean_abs_err_{ax}_{win}_m"
-                means = {c: mean_of(group_key(c, wind), metric) for c in CONTROLLERS
+                means = {c: mean_of(group_key(c, wind), metric)
+                         for c in _controllers_of(groups.values())
                          if group_key(c, wind) in groups}
                 paper = PAPER_MEAN_ABS_ERR_M.get(ax, {}).get(wind, {})
                 have_all = all(means.get(c) is not None for c in _PAPER_ORDER)
@@ -429,7 +431,7 @@ def markdown_table(summary: dict) -> str:
         add("| wind | controller | paper | " + " | ".join(WINDOWS.values()) + " | failed |")
         add("|---|---|---|" + "---|" * len(WINDOWS) + "---|")
         for wind in winds:
-            for c in CONTROLLERS:
+            for c in _controllers_of(groups.values()):
                 g = groups.get(group_key(c, wind))
                 if g is None:
                     continue
@@ -523,6 +525,35 @@ def write_csv(rows: Sequence[dict], path: Path) -> None:
 _Parser = ca.OneLineParser
 
 
+def _controllers_of(groups: Iterable[dict]) -> list[str]:
+    """The controllers of the groups: the built-ins in the paper's table order, then the
+    user's own (``module:Name``) in first-seen order."""
+    seen = {g["controller"] for g in groups}
+    return [c for c in CONTROLLERS if c in seen] + sorted(seen - set(CONTROLLERS))
+
+
+def _controller_names(text: str) -> list[str]:
+    """``--controllers``: comma-separated built-in names (any case) and ``module:Name``."""
+    names: list[str] = []
+    for name in (s.strip() for s in text.split(",")):
+        if not name:
+            continue
+        if not is_external(name):
+            name = name.lower()
+        try:
+            check_controller_spec(name)
+        except ValueError:
+            raise argparse.ArgumentTypeError(
+                f"unknown controller {name!r}; choose from {', '.join(CONTROLLERS)} or "
+                "module:Name") from None
+        if name not in names:
+            names.append(name)
+    if not names:
+        raise argparse.ArgumentTypeError(f"no controller given; choose from "
+                                         f"{', '.join(CONTROLLERS)} or module:Name")
+    return names
+
+
 def _names(valid: Sequence[str], what: str):
     def parse(text: str) -> list[str]:
         names: list[str] = []
@@ -556,9 +587,11 @@ def _build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seeds", type=ca.int_in(1, 10_000, "a number of seeds in 1..10000"),
                    default=20, metavar="N",
                    help="turbulence seeds 0 .. N-1 per (controller, wind) (default: %(default)s)")
-    p.add_argument("--controllers", type=_names(CONTROLLERS, "controller"),
+    p.add_argument("--controllers", type=_controller_names,
                    default=list(CONTROLLERS), metavar="LIST",
-                   help=f"comma-separated, of {', '.join(CONTROLLERS)} (default: all)")
+                   help=f"comma-separated, of {', '.join(CONTROLLERS)} (default: all) and "
+                        "controllers of your own, module:Name or path/to/file.py:Name "
+                        "(autopilot.control.external)")
     p.add_argument("--wind", type=_names(WIND_NAMES, "wind level"), default=["weak", "strong"],
                    metavar="LIST",
                    help=f"comma-separated, of {', '.join(WIND_NAMES)} (default: weak,strong)")
@@ -583,6 +616,13 @@ def _build_parser() -> argparse.ArgumentParser:
 
 
 def run_paper(args: argparse.Namespace) -> int:
+    for c in args.controllers:
+        if is_external(c):
+            try:
+                load_controller(c)
+            except ValueError as exc:
+                print(f"qball-experiment paper: error: --controllers: {exc}", file=sys.stderr)
+                return 2
     out_dir: Path = args.out
     if out_dir.exists() and not out_dir.is_dir():
         print(f"qball-experiment paper: error: --out {out_dir} exists and is not a directory",

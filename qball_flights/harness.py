@@ -71,6 +71,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from gcs_tools import mavclient as mc
 from gcs_tools.fly import mode_from_name
 from gcs_tools.wind import When, gust as _gust, set_wind as _set_wind
+from qball_common.controllers import check_controller_spec
 from qball_common.net import free_tcp_port, free_udp_ports
 from qball_common.signing import SigningConfig
 
@@ -136,7 +137,7 @@ def _speed(speed: str | float) -> tuple[str, float]:
 @dataclass(frozen=True)
 class StackOptions:
     """How to start a stack (the keywords of :func:`start_stack`)."""
-    controller: str = "rbf"  # bks, adp or rbf
+    controller: str = "rbf"  # bks, adp, rbf or the user's own module:Name / path/file.py:Name
     config: str | os.PathLike | None = None  # TOML file, or a shipped name ("paper_strong")
     seed: int = 0
     speed: str | float = "max"  # "max" (unpaced) or a factor of real time
@@ -151,8 +152,7 @@ class StackOptions:
     log_level: str = "INFO"
 
     def __post_init__(self):
-        if self.controller not in ("bks", "adp", "rbf"):
-            raise ValueError(f"controller must be bks, adp or rbf, got {self.controller!r}")
+        check_controller_spec(self.controller)
         if self.identity not in ("px4", "generic"):
             raise ValueError(f"identity must be px4 or generic, got {self.identity!r}")
         if isinstance(self.seed, bool) or int(self.seed) != self.seed or self.seed < 0:

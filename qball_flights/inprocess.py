@@ -21,8 +21,8 @@ import numpy as np
 from numba import njit
 
 from autopilot.control import layout as cl
-from autopilot.control.params import variant_gains
 from autopilot.core import FlightCore, core_step
+from autopilot.external_core import controller_gains, is_external, make_flight_core
 from autopilot.estimator import N_INPUT
 from autopilot.trajectory import paper_reference, paper_reference_array
 from gcs_tools.verdict import (DEFAULT_WINDOWS_S, FlightLimits, Verdict,  # noqa: F401
@@ -152,14 +152,18 @@ def fly_paper(controller: str = DEFAULT_CONTROLLER, wind: str = "strong", seed: 
     ``estimator``: "observer" (the autopilot's estimator from sensor frames) or "truth".
     ``compiled``: run the whole flight as one compiled loop (same kernels, noise streams and
     order as the Python loop of ``sitl.runner.run_closed_loop``, bit-identical results; the
-    tests check it); False runs the Python loop."""
+    tests check it); False runs the Python loop. ``controller``: bks, adp, rbf, or a controller
+    of the user's own, ``module:Name`` / ``path/file.py:Name``
+    (:mod:`autopilot.control.external`), which always flies the Python loop."""
     if estimator not in ("observer", "truth"):
         raise ValueError(f"estimator must be 'observer' or 'truth', got {estimator!r}")
     cfg = paper_config(wind, seed, **(sim_overrides or {}))
     sim = Simulator(cfg)
-    gains = variant_gains(controller, SWG_ENABLE=1 if swing_control else 0,
-                          **(gain_overrides or {}))
-    core = FlightCore(gains, control_rate_hz, use_estimator=(estimator == "observer"))
+    gains = controller_gains(controller, SWG_ENABLE=1 if swing_control else 0,
+                             **(gain_overrides or {}))
+    core = make_flight_core(controller, gains, control_rate_hz,
+                            use_estimator=(estimator == "observer"))
+    compiled = compiled and not is_external(controller)
     n = int(round(duration_s * control_rate_hz))
     diag = np.zeros((n, cl.N_DIAG))
     R = core.R

@@ -44,7 +44,7 @@ from pathlib import Path
 from pymavlink.dialects.v20 import common as mavlink
 
 from qball_common import cliargs as ca
-from qball_common.controllers import CONTROLLERS, DEFAULT_CONTROLLER
+from qball_common.controllers import DEFAULT_CONTROLLER
 from qball_common.net import free_udp_ports
 from qball_common.ports import ports_for_instance
 from qball_common.proctree import ChildProcess as Child
@@ -365,8 +365,10 @@ def build_parser() -> argparse.ArgumentParser:
                "130 interrupted.")
     p.add_argument("--out", type=Path, default=Path("results") / "sitl", metavar="DIR",
                    help="results directory (default results/sitl)")
-    p.add_argument("--controller", choices=CONTROLLERS, default=DEFAULT_CONTROLLER,
-                   help="flight controller (default rbf: RBF-IBKS)")
+    p.add_argument("--controller", type=ca.controller, default=DEFAULT_CONTROLLER,
+                   metavar="NAME|MODULE:NAME",
+                   help="flight controller: bks, adp, rbf (default: RBF-IBKS) or module:Name "
+                        "(a controller of your own, autopilot.control.external)")
     p.add_argument("--wind", choices=("none", "weak", "strong"), default="strong",
                    help="the paper's wind level (default strong: 6.7 m/s + turbulence)")
     p.add_argument("--wind-onset", type=ca.nonneg_float, default=15.0, metavar="T",

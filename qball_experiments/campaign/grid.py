@@ -11,7 +11,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator, Sequence
 
-from qball_common.controllers import CONTROLLERS
+from qball_common.controllers import CONTROLLERS, check_controller_spec, is_external
 
 __all__ = ["BUILTIN_GRIDS", "CONTROLLERS", "ESTIMATORS", "GUST_FIELDS", "WINDS", "cell_label",
            "cell_of", "expand", "flight_id", "Grid", "grid_from_dict", "GridError", "is_plain",
@@ -74,14 +74,31 @@ class GridError(ValueError):
     """A grid that cannot be flown; the message names the entry."""
 
 
-def _names(value, valid: Sequence[str], what: str) -> tuple[str, ...]:
+def _controller_names(value) -> tuple[str, ...]:
+    """The grid's controllers: built-in names and the user's own ``module:Name`` (their
+    import is checked by :func:`validate_grid`)."""
+    if isinstance(value, (list, tuple)):
+        value = [v.strip() if isinstance(v, str) else v for v in value]
+    names = _names(value, None, "controllers")
+    for v in names:
+        try:
+            if not isinstance(v, str):
+                raise ValueError(v)
+            check_controller_spec(v)
+        except ValueError:
+            raise GridError(f"controllers: unknown {v!r} (choose from {', '.join(CONTROLLERS)} "
+                            "or module:Name)") from None
+    return names
+
+
+def _names(value, valid: Sequence[str] | None, what: str) -> tuple[str, ...]:
     if isinstance(value, str):
         value = [v.strip() for v in value.split(",") if v.strip()]
     if not isinstance(value, (list, tuple)) or not value:
-        raise GridError(f"{what}: give a non-empty list of {', '.join(valid)}")
+        raise GridError(f"{what}: give a non-empty list of {', '.join(valid or CONTROLLERS)}")
     out = []
     for v in value:
-        if v not in valid:
+        if valid is not None and v not in valid:
             raise GridError(f"{what}: unknown {v!r} (choose from {', '.join(valid)})")
         if v not in out:
             out.append(v)
@@ -125,7 +142,7 @@ def grid_from_dict(d: dict) -> Grid:
     g = Grid()
     kw: dict = {}
     if "controllers" in d:
-        kw["controllers"] = _names(d["controllers"], CONTROLLERS, "controllers")
+        kw["controllers"] = _controller_names(d["controllers"])
     if "wind" in d:
         kw["wind"] = _names(d["wind"], WINDS, "wind")
     for k in ("seeds", "seed_start"):
@@ -305,8 +322,15 @@ def is_plain(spec: dict, grid: Grid) -> bool:
 
 def validate_grid(grid: Grid) -> None:
     """Build every cell's gains and simulator config once: GridError names a bad entry."""
-    from qball_flights.inprocess_api import ConfigError, paper_config, variant_gains
+    from qball_flights.inprocess_api import (ConfigError, controller_gains, load_controller,
+                                             paper_config)
 
+    for c in grid.controllers:
+        if is_external(c):
+            try:
+                load_controller(c)
+            except ValueError as exc:
+                raise GridError(f"controllers: {exc}") from None
     seen = set()
     # expand() is seed-major: the first seed has every cell
     for spec in itertools.islice(expand(grid), grid.n_cells):
@@ -315,7 +339,7 @@ def validate_grid(grid: Grid) -> None:
             continue
         seen.add(key)
         try:
-            variant_gains(spec["controller"], **spec["gains"])
+            controller_gains(spec["controller"], **spec["gains"])
         except (KeyError, ValueError) as exc:
             raise GridError(f"cell {cell_label(spec)}: {exc}") from None
         try:

@@ -1,0 +1,250 @@
+"""Bring your own controller: the Python interface a controller of the user's own implements,
+next to the compiled built-ins Bks / Adp / Rbf.
+
+A controller is any object with a ``name``, a ``reset`` and a ``step`` (:class:`Controller`);
+it is named ``module:Name`` (an importable module) or ``path/to/file.py:Name`` (a module file)
+wherever a built-in name is taken: ``qball-autopilot --controller``, the in-process flights
+(``fly_paper``), ``qball-experiment --controllers`` and campaign grids. ``Name`` is called
+without arguments (a class, or a factory) and the result is checked against the interface.
+The flight core around it is the built-ins' (same sensors, estimator, reference, seeds): only
+the position / swing cascade is replaced.
+
+Units and frames (README "Conventions"): SI; world frame ENU (z up); body frame FLU; Euler
+angles Z-Y-X (roll, pitch, yaw) of body FLU -> world ENU; quaternion [w, x, y, z] of the same
+rotation; swing angles (alpha, beta) as in MODEL.md (rope direction
+n = (sin b, sin a cos b, -cos a cos b)).
+
+Per control step (``dt_s``, sim time) the controller gets an :class:`Estimate` and a
+:class:`Reference`: read-only views over the flight core's estimate and reference arrays (no
+copy per step; copy what you keep) and returns a command, one of
+
+* :class:`MotorCommands`: u1..u4 in [0, 1] (normalised rotor thrusts, clipped to [0, 1]), or
+* :class:`ThrustAttitude`: collective thrust (N, along body z) and a roll / pitch / yaw
+  setpoint (rad), which the built-in attitude loop and mixer
+  (:mod:`autopilot.control.attitude`) turn into motor commands.
+
+``reset(params)`` is called before the first armed step and again after every disarm, with the
+controller parameters (name -> value, :mod:`autopilot.control.params`: masses, rope length,
+gravity, inertia, motor constants, ...).
+"""
+from __future__ import annotations
+
+import importlib
+import importlib.util
+import math
+import os
+import sys
+from dataclasses import dataclass
+from typing import Mapping, Protocol, Union, runtime_checkable
+
+import numpy as np
+
+from qball_common.controllers import check_controller_spec, is_external  # noqa: F401
+
+from . import layout as cl
+
+__all__ = ["Command", "Controller", "Estimate", "MotorCommands", "Reference", "ThrustAttitude",
+           "is_external", "load_controller"]
+
+
+class Estimate:
+    """Read-only view of the estimate array E (:mod:`autopilot.control.layout`)."""
+
+    __slots__ = ("_e",)
+
+    def __init__(self, E: np.ndarray):
+        self._e = E
+
+    def _v(self, i: int, n: int) -> np.ndarray:
+        v = self._e[i:i + n]
+        v.flags.writeable = False
+        return v
+
+    @property
+    def pos_enu_m(self) -> np.ndarray:
+        """Position, world ENU, m (3)."""
+        return self._v(cl.E_POS, 3)
+
+    @property
+    def vel_enu_m_s(self) -> np.ndarray:
+        """Velocity, world ENU, m/s (3)."""
+        return self._v(cl.E_VEL, 3)
+
+    @property
+    def euler_rpy_rad(self) -> np.ndarray:
+        """Roll, pitch, yaw (Z-Y-X) of body FLU -> world ENU, rad (3)."""
+        return self._v(cl.E_EUL, 3)
+
+    @property
+    def quat_wxyz(self) -> np.ndarray:
+        """Attitude quaternion [w, x, y, z] of body FLU -> world ENU (computed: a new array)."""
+        r, p, y = (float(a) / 2.0 for a in self._e[cl.E_EUL:cl.E_EUL + 3])
+        cr, sr, cp, sp, cy, sy = (math.cos(r), math.sin(r), math.cos(p), math.sin(p),
+                                  math.cos(y), math.sin(y))
+        return np.array([cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy,
+                         cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy])
+
+    @property
+    def omega_flu_rad_s(self) -> np.ndarray:
+        """Body rates p, q, r, body FLU, rad/s (3)."""
+        return self._v(cl.E_OMEGA, 3)
+
+    @property
+    def acc_enu_m_s2(self) -> np.ndarray:
+        """Measured acceleration, world ENU, m/s^2 (IMU specific force, gravity removed) (3)."""
+        return self._v(cl.E_ACC, 3)
+
+    @property
+    def alpha_rad(self) -> float:
+        """Swing angle alpha, rad."""
+        return float(self._e[cl.E_ALPHA])
+
+    @property
+    def beta_rad(self) -> float:
+        """Swing angle beta, rad."""
+        return float(self._e[cl.E_BETA])
+
+    @property
+    def alpha_rate_rad_s(self) -> float:
+        return float(self._e[cl.E_ALPHA_D])
+
+    @property
+    def beta_rate_rad_s(self) -> float:
+        return float(self._e[cl.E_BETA_D])
+
+    @property
+    def rope_taut(self) -> bool:
+        """True while the rope carries the payload (the swing angles mean something)."""
+        return bool(self._e[cl.E_TAUT] > 0.5)
+
+
+class Reference:
+    """Read-only view of the reference array R (:mod:`autopilot.control.layout`)."""
+
+    __slots__ = ("_r",)
+
+    def __init__(self, R: np.ndarray):
+        self._r = R
+
+    def _v(self, i: int) -> np.ndarray:
+        v = self._r[i:i + 3]
+        v.flags.writeable = False
+        return v
+
+    @property
+    def pos_enu_m(self) -> np.ndarray:
+        return self._v(cl.R_POS)
+
+    @property
+    def vel_enu_m_s(self) -> np.ndarray:
+        return self._v(cl.R_VEL)
+
+    @property
+    def acc_enu_m_s2(self) -> np.ndarray:
+        return self._v(cl.R_ACC)
+
+    @property
+    def yaw_rad(self) -> float:
+        return float(self._r[cl.R_YAW])
+
+
+@dataclass(frozen=True)
+class MotorCommands:
+    """Normalised motor commands u1..u4, each in [0, 1] (clipped; rotor order of the mixer)."""
+    u1: float
+    u2: float
+    u3: float
+    u4: float
+
+
+@dataclass(frozen=True)
+class ThrustAttitude:
+    """Collective thrust (N, along body z, >= 0) and an attitude setpoint (rad, Z-Y-X Euler
+    angles of body FLU -> world ENU; roll and pitch clamped to ATT_TILT_MAX)."""
+    thrust_n: float
+    roll_rad: float
+    pitch_rad: float
+    yaw_rad: float
+
+
+#: what :meth:`Controller.step` returns
+Command = Union[MotorCommands, ThrustAttitude]
+
+
+@runtime_checkable
+class Controller(Protocol):
+    """A position / swing controller of the user's own (see the module docstring)."""
+
+    name: str
+
+    def reset(self, params: Mapping[str, float]) -> None:
+        """Forget every state; ``params``: the controller parameters, name -> value."""
+
+    def step(self, t_s: float, est: Estimate, ref: Reference, dt_s: float) -> Command:
+        """One control step at sim time ``t_s`` (s), ``dt_s`` after the previous one."""
+
+
+def _import(module: str):
+    if module.endswith(".py") or os.sep in module or "/" in module:
+        path = os.path.abspath(module)
+        if not os.path.isfile(path):
+            raise ValueError(f"no controller module file {module!r}")
+        name = "qball_user_controller_" + "".join(
+            c if c.isalnum() else "_" for c in os.path.splitext(os.path.basename(path))[0])
+        spec = importlib.util.spec_from_file_location(name, path)
+        if spec is None or spec.loader is None:
+            raise ValueError(f"controller module file {module!r} is not a Python file (.py)")
+        mod = importlib.util.module_from_spec(spec)
+        sys.modules[name] = mod
+        try:
+            spec.loader.exec_module(mod)
+        except BaseException:
+            sys.modules.pop(name, None)
+            raise
+        return mod
+    try:
+        return importlib.import_module(module)
+    except ModuleNotFoundError as exc:
+        # as ``python -m`` would: a module under the working directory
+        if exc.name is None or not module.startswith(exc.name) or os.getcwd() in sys.path:
+            raise
+        sys.path.insert(0, os.getcwd())
+        return importlib.import_module(module)
+
+
+def load_controller(spec: str) -> Controller:
+    """Import ``module:Name`` (or ``path/to/file.py:Name``), call ``Name()`` and check the
+    result implements :class:`Controller`. ValueError with a one-line reason otherwise."""
+    check_controller_spec(spec)
+    module, _, attr = spec.rpartition(":")
+    if not is_external(spec):
+        raise ValueError(f"controller {spec!r} is a built-in: it has no Python interface")
+    try:
+        mod = _import(module)
+    except ValueError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - any failure of the user's module is one line
+        raise ValueError(f"controller {spec!r}: cannot import {module!r}: "
+                         f"{type(exc).__name__}: {_first_line(exc)}") from None
+    factory = getattr(mod, attr, None)
+    if factory is None:
+        raise ValueError(f"controller {spec!r}: module {module!r} has no {attr!r}")
+    if not callable(factory):
+        raise ValueError(f"controller {spec!r}: {attr!r} is not a class or a factory")
+    try:
+        ctrl = factory()
+    except Exception as exc:  # noqa: BLE001
+        raise ValueError(f"controller {spec!r}: {attr}() failed: {type(exc).__name__}: "
+                         f"{_first_line(exc)}") from None
+    missing = [m for m in ("reset", "step") if not callable(getattr(ctrl, m, None))]
+    if not isinstance(getattr(ctrl, "name", None), str):
+        missing.insert(0, "name (str)")
+    if missing:
+        raise ValueError(f"controller {spec!r}: {attr} does not implement the controller "
+                         f"interface: missing {', '.join(missing)}")
+    return ctrl
+
+
+def _first_line(exc: BaseException) -> str:
+    text = str(exc)
+    return text.splitlines()[0] if text else ""

@@ -1,0 +1,156 @@
+"""A controller of the user's own (autopilot.control.external): loading ``module:Name`` and
+``path/file.py:Name`` with a one-line refusal of anything else, the read-only views over the
+flight core's arrays, the two command forms, and the example PD flying the paper's scenario
+in-process next to Rbf."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from autopilot.control import layout as cl
+from autopilot.control.external import (MotorCommands, ThrustAttitude, is_external,
+                                        load_controller)
+from autopilot.estimator import I_T, N_INPUT
+from autopilot.external_core import ExternalFlightCore, controller_gains, make_flight_core
+from autopilot.core import FlightCore
+from qball_flights.inprocess import flight_verdict, fly_paper
+
+REPO = Path(__file__).resolve().parents[2]
+PD_FILE = REPO / "examples" / "controllers" / "pd_hover.py"
+PD_SPEC = f"{PD_FILE}:PD"
+
+
+def test_the_example_loads_by_file_and_by_module(monkeypatch):
+    assert load_controller(PD_SPEC).name == "pd"
+    monkeypatch.chdir(REPO)  # as ``python -m`` from the checkout: the module under it
+    assert load_controller("examples.controllers.pd_hover:PD").name == "pd"
+    assert is_external(PD_SPEC) and not is_external("rbf")
+    assert isinstance(make_flight_core(PD_SPEC, controller_gains(PD_SPEC)), ExternalFlightCore)
+    built_in = make_flight_core("adp", controller_gains("adp"))
+    assert type(built_in) is FlightCore and built_in.gains.get("CTL_VARIANT") == 1
+
+
+def _write(tmp_path: Path, name: str, text: str) -> str:
+    p = tmp_path / name
+    p.write_text(text)
+    return str(p)
+
+
+@pytest.mark.parametrize("make_spec, what", [
+    (lambda d: "json:nope", "has no 'nope'"),
+    (lambda d: "json:JSONDecoder", "missing name (str), reset, step"),
+    (lambda d: "no_such_module_q:Ctl", "No module named 'no_such_module_q'"),
+    (lambda d: "rbf", "is a built-in"),
+    (lambda d: "pid", "bks, adp, rbf or module:Name"),
+    (lambda d: "json:", "bks, adp, rbf or module:Name"),
+    (lambda d: f"{d}/missing.py:C", "no controller module file"),
+    (lambda d: _write(d, "broken.py", "def (:\n") + ":C", "SyntaxError"),
+    (lambda d: _write(d, "raises.py", "class C:\n    def __init__(self):\n"
+                      "        raise RuntimeError('no\\nsecond line')\n") + ":C",
+     "C() failed: RuntimeError: no"),
+    (lambda d: _write(d, "nostep.py", "class C:\n    name = 'c'\n"
+                      "    def reset(self, p): pass\n") + ":C", "missing step"),
+])
+def test_a_bad_controller_is_refused_in_one_line(tmp_path, make_spec, what):
+    spec = make_spec(tmp_path)
+    with pytest.raises(ValueError) as exc:
+        load_controller(spec)
+    msg = str(exc.value)
+    assert what in msg and "\n" not in msg
+
+
+class _Recorder:
+    """Records its calls; commands fixed motor values (some outside [0, 1])."""
+
+    name = "recorder"
+
+    def __init__(self):
+        self.resets: list[dict] = []
+        self.steps: list[tuple] = []
+
+    def reset(self, params):
+        self.resets.append(dict(params))
+
+    def step(self, t_s, est, ref, dt_s):
+        self.steps.append((t_s, est.pos_enu_m.copy(), ref.pos_enu_m.copy(), dt_s))
+        self.est, self.ref = est, ref
+        return MotorCommands(1.5, -0.2, 0.25, 0.5)
+
+
+def _truth_core(ctrl) -> ExternalFlightCore:
+    return ExternalFlightCore(ctrl, controller_gains("pd:X"), 250.0, use_estimator=False)
+
+
+def test_views_read_the_arrays_and_motor_commands_are_clipped():
+    ctrl = _Recorder()
+    core = _truth_core(ctrl)
+    S = np.zeros(N_INPUT)
+    R = np.zeros(cl.N_REF)
+    core.E[cl.E_POS:cl.E_POS + 3] = (1.0, 2.0, 3.0)
+    R[cl.R_POS:cl.R_POS + 3] = (1.5, 2.0, 2.0)
+    S[I_T] = 0.5
+    assert core.step(S, R, armed=False) and list(core.u) == [0.0] * 4 and not ctrl.resets
+    assert core.step(S, R, armed=True)
+    assert list(core.u) == [1.0, 0.0, 0.25, 0.5]
+    assert core.D[cl.D_SAT] == 1.0
+    assert np.allclose(core.D[cl.D_ERR:cl.D_ERR + 3], (0.5, 0.0, -1.0))
+    t_s, pos, ref_pos, dt_s = ctrl.steps[0]
+    assert t_s == 0.5 and dt_s == pytest.approx(1 / 250) and list(pos) == [1.0, 2.0, 3.0]
+    assert list(ref_pos) == [1.5, 2.0, 2.0]
+    # views, not copies: they follow the core's arrays, and cannot write them
+    core.E[cl.E_POS] = 7.0
+    assert ctrl.est.pos_enu_m[0] == 7.0
+    with pytest.raises(ValueError):
+        ctrl.est.pos_enu_m[0] = 0.0
+    with pytest.raises(ValueError):
+        ctrl.ref.vel_enu_m_s[0] = 0.0
+    # reset once before the first armed step, again after a disarm, with the parameters
+    core.step(S, R, armed=True)
+    assert len(ctrl.resets) == 1 and ctrl.resets[0]["VEH_MASS"] == pytest.approx(1.8)
+    core.step(S, R, armed=False)
+    core.step(S, R, armed=True)
+    assert len(ctrl.resets) == 2
+
+
+def test_a_level_hover_command_gives_equal_motors_and_a_wrong_type_is_named():
+    class Hover:
+        name = "hover"
+
+        def reset(self, params):
+            self.t = params["MOT_MT"] * 2.0  # half of the four rotors' thrust
+
+        def step(self, t_s, est, ref, dt_s):
+            return ThrustAttitude(self.t, 0.0, 0.0, 0.0)
+
+    core = _truth_core(Hover())
+    core.step(np.zeros(N_INPUT), np.zeros(cl.N_REF), armed=True)
+    assert np.allclose(core.u, core.u[0]) and 0.0 < core.u[0] <= 1.0
+    assert core.D[cl.D_THRUST] == pytest.approx(2.0 * core.gains.get("MOT_MT"))
+
+    class Wrong(Hover):
+        def step(self, t_s, est, ref, dt_s):
+            return (0.5, 0.5, 0.5, 0.5)
+
+    with pytest.raises(TypeError, match="returned tuple, not MotorCommands or ThrustAttitude"):
+        _truth_core(Wrong()).step(np.zeros(N_INPUT), np.zeros(cl.N_REF), armed=True)
+
+
+def test_the_pd_example_flies_the_paper_and_rbf_beats_it_in_x_and_y():
+    """Strong wind, seed 0, the same sensors, estimator, reference and seed for both. The PD
+    (no integral, no disturbance estimate, no swing feedback) measures X 0.134, Y 0.092,
+    Z 0.016 m mean |error| over [5, 35] s and 14.8 deg largest swing; Rbf X 0.028, Y 0.019 m.
+    The bounds keep margin over the PD's numbers; the verdict must not fail."""
+    pd = fly_paper(PD_SPEC, "strong", 0)
+    rbf = fly_paper("rbf", "strong", 0)
+    m, r = pd.metrics, rbf.metrics
+    assert pd.controller == PD_SPEC and not m["diverged"]
+    assert not flight_verdict(m).failed, flight_verdict(m).reasons
+    assert m["mean_abs_err_x_5_35_m"] < 0.2 and m["mean_abs_err_y_5_35_m"] < 0.15
+    assert m["mean_abs_err_z_5_35_m"] < 0.03 and m["swing_max_5_35_deg"] < 25.0
+    for ax in "xy":
+        assert r[f"mean_abs_err_{ax}_5_35_m"] < 0.5 * m[f"mean_abs_err_{ax}_5_35_m"], ax
+    # same seed, same flight: the Python path of a controller of one's own is deterministic
+    again = fly_paper(PD_SPEC, "strong", 0, duration_s=8.0)
+    assert np.array_equal(again.log.state, pd.log.state[:len(again.log.state)])
