@@ -80,6 +80,11 @@ CASES: list[tuple[str, tuple[str, ...], str]] = [
     ("qball-autopilot", ("--bind", "192.0.2.1"), "--bind"),
     ("qball-autopilot", ("--hil-timeout", "inf"), "--hil-timeout"),
     ("qball-autopilot", ("--controller", "pid"), "--controller"),
+    ("qball-autopilot", ("--controller", "json:"), "--controller"),
+    ("qball-autopilot", ("--controller", "no_such_module_q:Ctl"), "no_such_module_q"),
+    ("qball-autopilot", ("--controller", "json:NoSuchName"), "NoSuchName"),
+    ("qball-autopilot", ("--controller", "json:JSONDecoder"), "controller interface"),
+    ("qball-autopilot", ("--controller", "no/such/file.py:Ctl"), "no/such/file.py"),
     ("qball-autopilot", ("--params", "{missing}"), "missing.plan"),
     ("qball-autopilot", ("--params", "{bad.params}"), "NO_SUCH_PARAM"),
     ("qball-autopilot", ("--signing-key", "{bad.key}"), "bad.key"),
@@ -108,6 +113,7 @@ CASES: list[tuple[str, tuple[str, ...], str]] = [
     ("qball-experiment", ("paper", "--seeds", "0"), "--seeds"),
     ("qball-experiment", ("paper", "--jobs", "many"), "--jobs"),
     ("qball-experiment", ("paper", "--controllers", "pid"), "--controllers"),
+    ("qball-experiment", ("paper", "--controllers", "rbf,json:JSONDecoder"), "--controllers"),
     ("qball-experiment", ("paper", "--wind", "gale"), "--wind"),
     ("qball-experiment", ("paper", "--out", "{a_file}"), "--out"),
     # --- qball-stack
@@ -143,6 +149,7 @@ CASES: list[tuple[str, tuple[str, ...], str]] = [
     ("qball-netem", ("--target", "127.0.0.1:9", "--seed", "-1"), "--seed"),
     ("qball-netem", ("--target", "127.0.0.1:9", "--log-level", "x"), "--log-level"),
     # --- qball-paper-flight (the main job)
+    ("qball-paper-flight", ("--controller", "pid"), "--controller"),
     ("qball-paper-flight", ("--instance", "70000"), "--instance"),
     ("qball-paper-flight", ("--gust-at", "soon"), "--gust-at"),
     ("qball-paper-flight", ("--wind", "gale"), "--wind"),
