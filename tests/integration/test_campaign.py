@@ -414,3 +414,40 @@ def test_local_cluster_equals_qball_experiment(procs, tmp_path):
     s = summary(out)
     assert s["counts"]["done"] == 6
     assert s["run"]["cluster"].startswith("local cluster")
+
+
+# ================================================================================================
+# a controller of the user's own next to Rbf
+# ================================================================================================
+
+PD_SPEC = f"{REPO / 'examples' / 'controllers' / 'pd_hover.py'}:PD"
+
+
+def test_a_controller_of_ones_own_is_checked_when_the_grid_is():
+    """A grid names a user's controller as module:Name; its form is checked when the grid is
+    read, its import and interface when the grid is validated (before anything flies)."""
+    with pytest.raises(GridError, match="unknown 'x:'"):
+        grid_from_dict({"controllers": ["rbf", "x:"]})
+    with pytest.raises(GridError, match="controller interface"):
+        validate_grid(grid_from_dict({"controllers": ["rbf", "json:JSONDecoder"]}))
+    g = grid_from_dict({"controllers": f"rbf,{PD_SPEC}", "wind": ["strong"], "seeds": 1})
+    assert g.controllers == ("rbf", PD_SPEC)
+    validate_grid(g)
+    assert {cell_label(s) for s in expand(g)} == {"rbf/strong", f"{PD_SPEC}/strong"}
+
+
+def test_campaign_compares_a_controller_of_ones_own_with_rbf(procs, tmp_path):
+    """Given ``qball-campaign run --controllers rbf,FILE:PD`` (strong wind, one seed, the
+    embedded local cluster), then both are flown and stored, the paper table has a row for
+    each, and Rbf's mean |error| is below the PD's in X and Y."""
+    db, out = tmp_path / "c.sqlite", tmp_path / "out"
+    run = run_campaign(procs, "byoc", db, out, "--workers", "1", "--controllers",
+                       f"rbf,{PD_SPEC}", "--wind", "strong", "--seeds", "1", "--name", "byoc")
+    assert run.wait(timeout=CAMPAIGN_S) == 0, procs.log(run)
+    assert sorted(r[0] for r in sql(db, "SELECT status FROM results")) == ["ok", "ok"]
+    paper = json.loads((out / "paper" / "summary.json").read_text())
+    for ax in "xy":
+        means = paper["comparisons"]["strong"]["5_35"][ax]["mean"]
+        assert means["rbf"] < means[PD_SPEC], (ax, means)
+    table = (out / "paper" / "table.md").read_text()
+    assert f"| strong | {PD_SPEC} |" in table and "| strong | Rbf |" in table
