@@ -30,8 +30,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from autopilot.commander import Commander, CommanderParams, Mode
 from autopilot.control import layout as cl
-from autopilot.control.params import variant_gains
-from autopilot.core import FlightCore
+from autopilot.external_core import controller_gains, make_flight_core
 from autopilot.mission.executor import MissionExecutor
 from autopilot.mission.items import StoredItem, result_name, validate_mission
 from gcs_tools.mavclient import item_to_message
@@ -97,7 +96,7 @@ def fly_mission_inprocess(mission: Mission, cfg: SimConfig, *, controller: str =
         ctl.gust(_f32(gust_peak_m_s), dir_from, _f32(gust_rise_s), _f32(gust_hold_s),
                  _f32(gust_at_s), GUST_FLIGHT_TIME)
 
-    core = FlightCore(variant_gains(controller), control_rate_hz)
+    core = make_flight_core(controller, controller_gains(controller), control_rate_hz)
     commander = Commander(CommanderParams())
     executor = MissionExecutor(ORIGIN, commander)
     commander.mission_executor = executor

@@ -272,6 +272,8 @@ def test_flight_specs_add_swing_off_rbf_and_keep_only_seed_0_logs():
     (["paper", "--jobs", "two"], "--jobs"),
     (["paper", "--onset", "sudden"], "--onset"),
     (["paper", "--estimator", "oracle"], "--estimator"),
+    (["paper", "--controllers", "rbf,json:JSONDecoder"], "does not implement the controller"),
+    (["paper", "--controllers", "rbf,no_such_module_q:C"], "cannot import 'no_such_module_q'"),
     (["fly-everything"], "invalid choice"),
     ([], "a command is required"),
 ])
@@ -283,6 +285,7 @@ def test_bad_usage_exits_2_with_a_one_line_message(argv, expected, capsys, tmp_p
     err = capsys.readouterr().err
     assert rc == 2
     assert expected in err
+    assert not (tmp_path / "out").exists()
     assert not (tmp_path / "out").exists()
 
 
