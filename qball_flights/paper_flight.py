@@ -1,6 +1,6 @@
 """``qball-paper-flight``: the paper's scenario flown over MAVLink, end to end (the main job).
 
-    qball-paper-flight [--free-ports] [--out DIR] [--controller bks|adp|rbf] [--wind LEVEL] ...
+    qball-paper-flight [--free-ports] [--out DIR] [--controller bks|adp|rbf|MODULE:NAME] [--wind LEVEL] ...
 
 1. Starts ``qball-sitl`` (the paper's wind configuration, a truth log) and
    ``qball-autopilot`` (the chosen controller, a tlog) as child processes, on the default
