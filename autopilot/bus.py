@@ -7,17 +7,17 @@ simulator's bus, an :class:`AutopilotBus` never blocks or slows its owner: the c
 returns at once and a background thread opens the session (retrying every ``retry_s`` while no
 router answers); :meth:`AutopilotBus.publish_step` copies one row into a bounded drop-oldest
 ring at ``ctrl_rate_hz`` of sim time (about 1-2 us; a compare otherwise) and the thread sends
-the ring as ``qball.autopilot.ctrl/2`` batches.
+the ring as ``qball.autopilot.ctrl/3`` batches.
 
 Keys (``<sysid>`` = MAVLink system id 1+i)::
 
-    qball/<sysid>/autopilot/ctrl     qball.autopilot.ctrl/2 (binary batch)   autopilot -> anyone
+    qball/<sysid>/autopilot/ctrl     qball.autopilot.ctrl/3 (binary batch)   autopilot -> anyone
     qball/<sysid>/autopilot/status   qball.autopilot.status/1 (JSON)         autopilot -> anyone
     qball/<sysid>/autopilot/alive    liveliness token while the bus is up
 
 Binary batch: one byte ``n`` = length of the schema name, the schema name in ASCII, ``<HH``
 (records, float64 values per record), the records as little-endian float64 laid out as
-:data:`CTRL_FIELDS` (48 values; frames and units of :mod:`autopilot.control.layout`: world ENU,
+:data:`CTRL_FIELDS` (56 values; frames and units of :mod:`autopilot.control.layout`: world ENU,
 body FLU, SI). Readers check the schema name and may ignore values past the ones they know.
 
 Status JSON: ``{"schema": "qball.autopilot.status/1", "t_s": ..., ...}`` with whatever fields

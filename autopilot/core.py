@@ -15,6 +15,7 @@ from .control import layout as cl
 from .control.laws import cascade_step
 from .control.params import Gains
 from .estimator import DEFAULT_GAINS, N_ESTATE, N_QGAIN, Q_G, Q_L, estimator_step
+from .payload_id import payload_id_step
 
 
 #: The flight core's arrays as one group (numba types a namedtuple by its fields: a group
@@ -47,6 +48,8 @@ def _core_step(ES, Q, S, C, G, E, D, R, u, dt, armed, use_estimator):
         for i in range(4):
             u[i] = 0.0
         return False
+    # the payload the cascade uses: identified in flight or the parameters (PAY_EST)
+    payload_id_step(ES, G, S, E, C, dt, armed)
     cascade_step(C, G, E, R, dt, u, D, armed)
     return True
 

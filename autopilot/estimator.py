@@ -19,7 +19,11 @@ Filters (fixed-gain observers, gains placed as triple/double real poles):
   corrected by the marker angles.
 Every mocap correction is applied against the estimate stored at the sample instant (latency
 compensation over a history ring). The rope counts as taut while the payload marker is off the
-ground and below the vehicle.
+ground, below the vehicle and at least ``SLACK_FRACTION`` of the rope length away from it; a
+marker off the ground but closer is a slack rope (ES_ROPE / E_ROPE: 0 on the ground, 1 taut,
+2 slack). The rope length is the one :mod:`autopilot.payload_id` identifies in flight (ES_PID_L),
+Q_L until it has one. While the rope is not taut the swing angles follow the markers and mean
+nothing (the cascade and the flight report ignore them there).
 """
 from __future__ import annotations
 
@@ -29,7 +33,8 @@ import numpy as np
 from numba import njit
 
 from .control.layout import (
-    E_ACC, E_ALPHA, E_ALPHA_D, E_BETA, E_BETA_D, E_EUL, E_OMEGA, E_POS, E_TAUT, E_VEL,
+    E_ACC, E_ALPHA, E_ALPHA_D, E_BETA, E_BETA_D, E_EUL, E_OMEGA, E_PAY_L, E_PAY_M, E_POS, E_ROPE,
+    E_TAUT, E_VEL,
 )
 
 # the flat-array layouts (sensor input I_*, state ES_*, history row H_*, gains Q_*)
@@ -39,11 +44,18 @@ from .layout import (  # noqa: E402,F401  (re-exported)
     I_PAY_POS, I_ALPHA, I_BETA, N_INPUT,
     H_T, H_POS, H_QUAT, H_ALPHA, H_BETA, HIST_W,
     ES_POS, ES_VEL, ES_Q, ES_GB, ES_AB, ES_SW, ES_MOC_T, ES_INIT, ES_T, ES_TAUT, ES_HIDX,
-    ES_LAST_MOC_WALL, ES_SWB, ES_HIST, N_ESTATE,
+    ES_LAST_MOC_WALL, ES_SWB, ES_ROPE, ES_PID_L, ES_PID_M, ES_HIST, N_ESTATE,
     Q_W_POS, Q_W_ATT, Q_W_GB, Q_W_SW, Q_L, Q_G, Q_TAUT_Z, N_QGAIN,
 )
 
 DEFAULT_GAINS = np.array([12.0, 5.0, 0.2, 12.0, 0.4, 9.81, 0.03])
+
+#: a payload marker off the ground nearer to the vehicle than this share of the rope length
+#: hangs on a slack rope
+SLACK_FRACTION = 0.5
+ROPE_ON_GROUND = 0.0
+ROPE_TAUT = 1.0
+ROPE_SLACK = 2.0
 
 
 @njit(cache=True)
@@ -189,7 +201,7 @@ def estimator_step(ES, Q, S, dt, E_out):
     ES[ES_VEL + 2] += az * dt
 
     # ---- prediction: swing (exact pendulum kinematics driven by the specific force) ----
-    L = Q[Q_L]
+    L = ES[ES_PID_L] if ES[ES_PID_L] > 0.0 else Q[Q_L]
     al = ES[ES_SW + 0]
     be = ES[ES_SW + 1]
     ald = ES[ES_SW + 2]
@@ -275,7 +287,12 @@ def estimator_step(ES, Q, S, dt, E_out):
         ES[ES_GB + 1] -= kb * dthy
         ES[ES_GB + 2] -= kb * dthz
         # payload: taut detection and swing correction
-        lifted = S[I_PAY_POS + 2] > Q[Q_TAUT_Z] and S[I_PAY_POS + 2] < S[I_MOC_POS + 2]
+        off_ground = S[I_PAY_POS + 2] > Q[Q_TAUT_Z]
+        pdx = S[I_PAY_POS + 0] - S[I_MOC_POS + 0]
+        pdy = S[I_PAY_POS + 1] - S[I_MOC_POS + 1]
+        pdz = S[I_PAY_POS + 2] - S[I_MOC_POS + 2]
+        stretched = pdx * pdx + pdy * pdy + pdz * pdz >= (SLACK_FRACTION * L) ** 2
+        lifted = off_ground and pdz < 0.0 and stretched
         if lifted and not taut:
             ES[ES_SW + 0] = S[I_ALPHA]
             ES[ES_SW + 1] = S[I_BETA]
@@ -304,6 +321,7 @@ def estimator_step(ES, Q, S, dt, E_out):
             ES[ES_SW + 2] = 0.0
             ES[ES_SW + 3] = 0.0
         ES[ES_TAUT] = 1.0 if lifted else 0.0
+        ES[ES_ROPE] = ROPE_TAUT if lifted else (ROPE_SLACK if off_ground else ROPE_ON_GROUND)
 
     nq = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
     qw /= nq
@@ -339,6 +357,10 @@ def estimator_step(ES, Q, S, dt, E_out):
     E_out[E_ALPHA_D] = ES[ES_SW + 2]
     E_out[E_BETA_D] = ES[ES_SW + 3]
     E_out[E_TAUT] = ES[ES_TAUT]
+    E_out[E_ROPE] = ES[ES_ROPE]
+    # the payload in use (autopilot.payload_id updates it next; L = 0: none yet)
+    E_out[E_PAY_M] = ES[ES_PID_M]
+    E_out[E_PAY_L] = ES[ES_PID_L]
     # the measured acceleration of this step's prediction (specific force in the world frame,
     # bias-corrected, gravity removed), without the motion-capture corrections
     E_out[E_ACC + 0] = ax

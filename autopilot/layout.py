@@ -53,6 +53,14 @@ ESTATE = Layout("ES", "ES_", "N_ESTATE", "Estimator state", (
     Field("LAST_MOC_WALL", 1, "s", "", "sim time at which the last new mocap sample arrived"),
     Field("SWB", 2, "rad/s^2", "rope swing", "swing angular-acceleration bias (alpha, beta): "
           "payload drag"),
+    Field("ROPE", 1, "", "", "rope state: 0 payload on the ground, 1 taut, 2 slack (payload "
+          "off the ground, closer than the rope length)"),
+    Field("PID_L", 1, "m", "", "rope length in use (0: none yet; autopilot.payload_id)"),
+    Field("PID_M", 1, "kg", "", "payload mass in use"),
+    Field("PID_LSUM", 2, "m, 1", "", "rope length estimator: weighted sum of |p - r|, weight"),
+    Field("PID_MSUM", 2, "kg (m/s^2)^2, (m/s^2)^2", "", "payload mass estimator: weighted "
+          "sums x y and x x of the vertical force balance"),
+    Field("PID_TAUT_T", 1, "s", "", "time the rope has been taut without a break"),
     Field("HIST", HIST_ROWS * HIST_ROW.size, "", "",
           f"history ring: {HIST_ROWS} rows of H_* (see the history row)"),
 ))

@@ -7,7 +7,7 @@ autopilot. Keys, schemas and settings: ``docs/ZENOH.md``.
   ``qball.wind/1`` (JSON), the commands ``qball.cmd.wind/1`` and ``qball.cmd.gust/1`` (JSON,
   validated by :func:`parse_command`; directions as ``direction_to_deg``, the direction the air
   moves TOWARD, :mod:`qball_common.wind`) and their acks ``qball.ack/1``;
-* the autopilot's: ``qball.autopilot.ctrl/2`` (binary batch of :data:`CTRL_FIELDS` records)
+* the autopilot's: ``qball.autopilot.ctrl/3`` (binary batch of :data:`CTRL_FIELDS` records)
   and ``qball.autopilot.status/1`` (JSON).
 
 The binary batch itself is :func:`qball_common.bus.encode_batch` / ``decode_batch``.
@@ -127,10 +127,10 @@ def parse_command(kind: str, payload: bytes) -> dict:
 
 # --- the autopilot's payloads ----------------------------------------------------------------
 
-SCHEMA_CTRL = "qball.autopilot.ctrl/2"
+SCHEMA_CTRL = "qball.autopilot.ctrl/3"
 SCHEMA_STATUS = "qball.autopilot.status/1"
 
-#: (name, number of float64 values) of one ``qball.autopilot.ctrl/2`` record, in wire order.
+#: (name, number of float64 values) of one ``qball.autopilot.ctrl/3`` record, in wire order.
 CTRL_FIELDS: tuple[tuple[str, int], ...] = (
     ("t_s", 1),                       # sim time of the control step, s
     ("pos_err_enu_m", 3),             # D_ERR: r_d - r
@@ -142,6 +142,7 @@ CTRL_FIELDS: tuple[tuple[str, int], ...] = (
     ("thrust_n", 1),                  # D_THRUST: collective thrust command
     ("torque_flu_n_m", 3),            # D_TAU: body torque command
     ("swing_acc_xy_m_s2", 2),         # D_SWING_ACC: swing feedback acceleration x, y
+    ("payload_mass_rope_len", 2),     # D_PAY: payload mass (kg) and rope length (m) used
     ("motor_pwm_norm", 4),            # u1..u4 in [0, 1]
     ("est_pos_enu_m", 3),             # E: the estimate the cascade used
     ("est_vel_enu_m_s", 3),
@@ -153,6 +154,9 @@ CTRL_FIELDS: tuple[tuple[str, int], ...] = (
     ("est_beta_rate_rad_s", 1),
     ("est_rope_taut", 1),
     ("est_acc_enu_m_s2", 3),          # E_ACC: the measured acceleration (z disturbance observer)
+    ("est_rope_state", 1),            # E_ROPE: 0 payload on the ground, 1 taut, 2 slack
+    ("est_payload_mass_kg", 1),       # E_PAY_M: identified (PAY_EST 1) or the parameter
+    ("est_rope_length_m", 1),         # E_PAY_L
     ("flags", 1),                     # bit 0 armed, bit 1 estimate valid
 )
 CTRL_SLICES: dict[str, slice] = {}
@@ -167,7 +171,7 @@ FLAG_EST_OK = 2
 
 
 def decode_ctrl(payload: bytes) -> list[dict]:
-    """The records of a ``qball.autopilot.ctrl/2`` payload as dicts."""
+    """The records of a ``qball.autopilot.ctrl/3`` payload as dicts."""
     rec = decode_batch(payload, SCHEMA_CTRL)
     if rec.shape[1] < CTRL_WIDTH:
         raise ValueError(f"{SCHEMA_CTRL} records need {CTRL_WIDTH} values, got {rec.shape[1]}")

@@ -21,7 +21,8 @@ a_y += c_pos HP(alpha - alpha_ff) + c_vel alpha', HP = washout, (alpha_ff, beta_
 quasi-static swing of the reference acceleration.
 
 Thrust vector, exact payload inverse (no alpha'', beta''):
-U = M (a + g e_z) + m [n.(a + g e_z) - L |n'|^2] n while the rope is taut.
+U = M (a + g e_z) + m [n.(a + g e_z) - L |n'|^2] n while the rope is taut, with m and L the
+payload the flight core identified in flight or was told (E_PAY_M / E_PAY_L, autopilot.payload_id).
 
 Attitude: roll/pitch setpoints from the thrust direction (tilt limit), through a slew-limited
 second-order command filter (its rate and acceleration feed forward), integral backstepping on
@@ -38,8 +39,9 @@ from numba import njit
 
 from .layout import (
     C_CF, C_DHAT, C_DOB, C_GAMMA, C_GAMMA_ATT, C_INIT, C_LP, C_SAT, C_THAT, C_W, D_DHAT, D_ERR,
-    D_EUL_D, D_SAT, D_SWING_ACC, D_TAU, D_THRUST, D_WNORM, E_ACC, E_ALPHA, E_ALPHA_D, E_BETA,
-    E_BETA_D, E_EUL, E_OMEGA, E_POS, E_TAUT, E_VEL, N_NODES, R_ACC, R_POS, R_VEL, R_YAW,
+    D_EUL_D, D_PAY, D_SAT, D_SWING_ACC, D_TAU, D_THRUST, D_WNORM, E_ACC, E_ALPHA, E_ALPHA_D, E_BETA,
+    E_BETA_D, E_EUL, E_OMEGA, E_PAY_L, E_PAY_M, E_POS, E_TAUT, E_VEL, N_NODES, R_ACC, R_POS,
+    R_VEL, R_YAW,
 )
 from .params import GI
 
@@ -256,8 +258,14 @@ def cascade_step(C, G, E, R, dt, u_out, D, armed):
         return
     g = G[G_G]
     M = G[G_M]
-    m = G[G_PM]
-    L = G[G_L]
+    # the payload: the one the flight core identified or was told (E_PAY_*), else the
+    # parameters (an estimate from elsewhere that leaves E_PAY_L at 0)
+    if E[E_PAY_L] > 0.0:
+        m = E[E_PAY_M]
+        L = E[E_PAY_L]
+    else:
+        m = G[G_PM]
+        L = G[G_L]
     frozen = C[C_SAT] > 0.5
     h = np.empty(N_NODES)
     sat = False
@@ -505,6 +513,8 @@ def cascade_step(C, G, E, R, dt, u_out, D, armed):
             nrm += C[C_W + N_NODES * i + k] ** 2
         D[D_WNORM + i] = math.sqrt(nrm)
     D[D_SAT] = 1.0 if sat else 0.0
+    D[D_PAY + 0] = m
+    D[D_PAY + 1] = L
     D[D_THRUST] = thrust
     D[D_TAU + 0] = tx
     D[D_TAU + 1] = ty

@@ -22,6 +22,11 @@ ESTIMATE = Layout("E", "E_", "N_EST", "Estimate (input)", (
     Field("ACC", 3, "m/s^2", "world ENU", "acceleration: the IMU specific force in the world "
           "frame, bias-corrected, gravity removed (the vertical disturbance observer's "
           "measurement)"),
+    Field("ROPE", 1, "", "", "rope state: 0 payload on the ground, 1 taut, 2 slack (the swing "
+          "angles mean nothing unless 1)"),
+    Field("PAY_M", 1, "kg", "", "payload mass the cascade uses (autopilot.payload_id)"),
+    Field("PAY_L", 1, "m", "", "rope length the cascade uses (0: not given, the PAY_MASS / "
+          "PAY_ROPE_LEN parameters)"),
 ))
 ESTIMATE.export(globals())
 
@@ -42,6 +47,7 @@ DIAG = Layout("D", "D_", "N_DIAG", "Diagnostics (output)", (
     Field("THRUST", 1, "N", "", "collective thrust"),
     Field("TAU", 3, "N m", "body FLU", "body torque command"),
     Field("SWING_ACC", 2, "m/s^2", "world ENU", "swing feedback acceleration x, y"),
+    Field("PAY", 2, "kg, m", "", "payload mass and rope length the cascade used"),
 ))
 DIAG.export(globals())
 

@@ -14,7 +14,7 @@ from qball_common.bus_schema import (CTRL_FIELDS, CTRL_WIDTH, SCHEMA_CTRL, SCHEM
 
 def test_record_widths():
     assert TRUTH_WIDTH == sum(n for _, n in TRUTH_FIELDS) == 38
-    assert CTRL_WIDTH == sum(n for _, n in CTRL_FIELDS) == 51  # the numbers docs/ZENOH.md states
+    assert CTRL_WIDTH == sum(n for _, n in CTRL_FIELDS) == 56  # the numbers docs/ZENOH.md states
 
 
 def test_the_ctrl_record_is_the_flight_core_s_arrays():

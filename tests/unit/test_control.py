@@ -528,13 +528,13 @@ def test_integral_action_removes_steady_hover_offset_in_constant_wind(variant, i
 def test_vertical_disturbance_observer_removes_the_sag_of_an_unmodelled_payload(dob_wn,
                                                                                 max_sag_m):
     """Given bks (no integral action) hovering with a 0.25 kg payload the nominal model takes
-    for 0.2 kg (a constant vertical disturbance of -0.05 g / (M + m) = -0.24 m/s^2 on the
+    for 0.2 kg (payload identification off, PAY_EST = 0: a constant vertical disturbance of -0.05 g / (M + m) = -0.24 m/s^2 on the
     vehicle, inside the observer's clamp POS_Z_DOB_MAX), no wind, the observer in the loop,
     when hovering has settled (6-8 s),
     then without the vertical disturbance observer the vehicle sags by about d / Kp
     (Kp = 1 + k1 k2), and with it (POS_Z_DOB_WN = 15 rad/s) it holds the height within 1 mm
     and the observer's estimate, part of the z disturbance estimate, is the disturbance."""
-    log, diag = hover_flight("bks", 8.0, gains={"POS_Z_DOB_WN": dob_wn},
+    log, diag = hover_flight("bks", 8.0, gains={"POS_Z_DOB_WN": dob_wn, "PAY_EST": 0},
                              payload={"mass_kg": 0.25})
     assert log.error is None
     m = log.t_s >= 6.0
@@ -614,10 +614,16 @@ KNOWN_ROBUSTNESS_FAILURES = {
 }
 
 
+# The cascade's own robustness: the autopilot is not told the payload and does not identify it
+# (PAY_EST = 0, its model stays at 0.2 kg and 0.4 m). With the identification on, the same
+# comparison is in tests/unit/test_payload_id.py.
+NOT_IDENTIFIED = {"PAY_EST": 0}
+
+
 @functools.lru_cache(maxsize=None)
 def nominal_helix(variant: str, seed: int) -> dict:
     """Metrics of the nominal vehicle's paper flight (strong wind, observer), flown once."""
-    return fly_paper(variant, "strong", seed).metrics
+    return fly_paper(variant, "strong", seed, gain_overrides=NOT_IDENTIFIED).metrics
 
 
 def _robustness_params():
@@ -633,7 +639,8 @@ def _robustness_params():
 @pytest.mark.slow
 @pytest.mark.parametrize("variant, section, values, seed", list(_robustness_params()))
 def test_robust_to_a_vehicle_unlike_the_nominal_model(variant, section, values, seed):
-    """Given the autopilot's nominal model unchanged (15 rad/s motors, 0.2 kg, 0.4 m rope) and a
+    """Given the autopilot's nominal model unchanged (15 rad/s motors, 0.2 kg, 0.4 m rope, no
+    payload identification) and a
     simulated vehicle that differs in one respect, strong wind, the observer in the loop,
     when the paper's helix is flown with a seed, and the nominal vehicle with the same seed,
     then neither flight fails (gcs_tools.verdict), the off-nominal mean |error| X and Y over
@@ -641,7 +648,8 @@ def test_robust_to_a_vehicle_unlike_the_nominal_model(variant, section, values, 
     <= 5 % of its steps."""
     nominal = nominal_helix(variant, seed)
     assert not flight_verdict(nominal).failed, flight_verdict(nominal)
-    m = fly_paper(variant, "strong", seed, sim_overrides={section: values}).metrics
+    m = fly_paper(variant, "strong", seed, sim_overrides={section: values},
+                  gain_overrides=NOT_IDENTIFIED).metrics
     verdict = flight_verdict(m)
     assert not verdict.failed, verdict
     for ax in "xy":
