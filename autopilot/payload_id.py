@@ -57,7 +57,7 @@ G_M = GI["VEH_MASS"]
 G_G = GI["GRAVITY"]
 
 #: the parameters' weight in the fits at the start, as seconds of data
-PRIOR_WEIGHT_S = 0.1
+PRIOR_WEIGHT_S = 0.02
 #: the fits wait this long after the rope became taut (lift-off transient)
 SETTLE_S = 1.0
 #: bounds of the mass estimate, kg (the PAY_MASS parameter's range)

@@ -1,0 +1,137 @@
+"""Payload identification in flight (autopilot.payload_id, docs/PAYLOAD_ID.md): the autopilot
+flies a payload it was not told about and finds its mass and rope length; the rope state of the
+estimate says when the swing angles mean nothing (payload on the ground, slack rope).
+
+Flights in-process (qball_flights.inprocess), the paper's scenario in strong wind unless said.
+"""
+from __future__ import annotations
+
+import functools
+
+import numpy as np
+import pytest
+
+from autopilot.control import layout as cl
+from autopilot.control.params import variant_gains
+from autopilot.core import FlightCore
+from autopilot.estimator import ROPE_ON_GROUND, ROPE_TAUT
+from qball_flights.inprocess import flight_verdict, fly_paper, rope_loaded
+from sitl.params import SimConfig
+from sitl.runner import run_closed_loop
+from sitl.simulation import Simulator
+
+DT_S = 1.0 / 250.0
+#: the identification must be this close from this long after the payload left the ground
+ID_REL_TOL = 0.05
+ID_AFTER_LIFT_OFF_S = 3.0
+#: mean |error| of a flight that identifies the payload against one that was told it
+TOLD_ERR_RATIO = 1.2
+AXES = "xyz"
+
+
+def lift_off_s(f) -> float:
+    """Sim time at which the rope first carries the payload (truth)."""
+    loaded = rope_loaded(f.log.aux)
+    assert loaded.any()
+    return float(f.log.t_s[np.argmax(loaded)])
+
+
+@functools.lru_cache(maxsize=None)
+def told_flight(mass_kg: float, rope_m: float) -> dict:
+    """The same flight with the autopilot told the payload (parameters = truth, no
+    identification)."""
+    return fly_paper("rbf", "strong", 0,
+                     sim_overrides={"payload": {"mass_kg": mass_kg, "rope_length_m": rope_m}},
+                     gain_overrides={"PAY_EST": 0, "PAY_MASS": mass_kg,
+                                     "PAY_ROPE_LEN": rope_m}).metrics
+
+
+@pytest.mark.parametrize("mass_kg", [0.1, 0.2, 0.3])
+@pytest.mark.parametrize("rope_m", [0.3, 0.5])
+def test_an_untold_payload_is_identified_and_flown_as_if_told(mass_kg, rope_m):
+    """Given the autopilot at its defaults (PAY_EST = 1 from PAY_MASS 0.2 kg, PAY_ROPE_LEN
+    0.4 m) and a simulated payload of another mass / rope length, rbf, strong wind, seed 0,
+    when the paper's scenario is flown,
+    then from 3 s after the payload left the ground to the end the payload the cascade uses
+    (D_PAY) is within 5 % of the truth, the flight does not fail, and the mean |error| X, Y, Z
+    over [5, 35] s are <= 1.2 x those of the same flight with the autopilot told the payload."""
+    f = fly_paper("rbf", "strong", 0,
+                  sim_overrides={"payload": {"mass_kg": mass_kg, "rope_length_m": rope_m}})
+    assert not flight_verdict(f.metrics).failed, flight_verdict(f.metrics)
+    after = f.log.t_s >= lift_off_s(f) + ID_AFTER_LIFT_OFF_S
+    assert after.sum() > 0.7 * len(after)
+    m_hat = f.diag[after, cl.D_PAY]
+    L_hat = f.diag[after, cl.D_PAY + 1]
+    assert np.abs(m_hat / mass_kg - 1.0).max() < ID_REL_TOL, (m_hat.min(), m_hat.max())
+    assert np.abs(L_hat / rope_m - 1.0).max() < ID_REL_TOL, (L_hat.min(), L_hat.max())
+    told = told_flight(mass_kg, rope_m)
+    for ax in AXES:
+        key = f"mean_abs_err_{ax}_5_35_m"
+        assert f.metrics[key] <= TOLD_ERR_RATIO * told[key], (ax, f.metrics[key], told[key])
+
+
+def test_without_identification_the_parameters_are_used_as_given():
+    """Given PAY_EST = 0 and PAY_MASS / PAY_ROPE_LEN set to 0.25 kg / 0.45 m, a simulated
+    payload of 0.3 kg on 0.5 m,
+    when flown,
+    then the cascade uses 0.25 kg and 0.45 m at every step it ran (from the first motion-capture
+    sample on)."""
+    f = fly_paper("rbf", "weak", 0,
+                  sim_overrides={"payload": {"mass_kg": 0.3, "rope_length_m": 0.5}},
+                  gain_overrides={"PAY_EST": 0, "PAY_MASS": 0.25, "PAY_ROPE_LEN": 0.45})
+    ran = f.diag[:, cl.D_THRUST] > 0.0
+    assert ran.mean() > 0.99
+    assert np.all(f.diag[ran, cl.D_PAY] == 0.25)
+    assert np.all(f.diag[ran, cl.D_PAY + 1] == 0.45)
+
+
+def landing_flight(duration_s: float, descend_at_s: float, mass_kg: float):
+    """Hover at 1 m with the payload hanging (0.4 m rope), then go down to 0.2 m: the payload
+    comes to rest on the ground. Returns the log, the estimates E and the diagnostics D per
+    control step (rbf, no wind, the estimator in the loop)."""
+    cfg = SimConfig().replace(initial={"position_enu_m": [0.0, 0.0, 1.0], "payload": "hanging"},
+                              wind={"mean_speed_m_s": 0.0}, payload={"mass_kg": mass_kg})
+    sim = Simulator(cfg)
+    core = FlightCore(variant_gains("rbf"), 1.0 / DT_S)
+    n = int(round(duration_s / DT_S))
+    E = np.zeros((n, cl.N_EST))
+    D = np.zeros((n, cl.N_DIAG))
+    k = [0]
+
+    def ctrl(t_s: float, sens: np.ndarray) -> np.ndarray:
+        core.R[:] = 0.0
+        core.R[cl.R_POS + 2] = 1.0 if t_s < descend_at_s else 0.2
+        core.step(sens, core.R, True)
+        if k[0] < n:
+            E[k[0]] = core.E
+            D[k[0]] = core.D
+        k[0] += 1
+        return core.u
+
+    log = run_closed_loop(sim, ctrl, duration_s, 1.0 / DT_S)
+    return log, E[:len(log.t_s)], D[:len(log.t_s)]
+
+
+def test_a_payload_that_lands_is_on_the_ground_not_swung_and_its_identification_holds():
+    """Given the vehicle hovering with a 0.25 kg payload it was told is 0.2 kg, identifying it,
+    when it goes down until the payload rests on the ground (8 s on),
+    then while it hangs (3-8 s) the rope state is taut and the mass is identified (within 5 %),
+    and once the payload rests on the ground (truth) the rope state is "on ground" on >= 95 %
+    of those steps (the swing angles there mean nothing and are not used), the swing feedback
+    is off there, and the identified mass and rope length hold at what they were before the
+    landing."""
+    log, E, D = landing_flight(14.0, 8.0, 0.25)
+    assert log.error is None
+    t = log.t_s
+    hanging = (t >= 3.0) & (t < 8.0)
+    assert np.all(E[hanging, cl.E_ROPE] == ROPE_TAUT)
+    assert np.abs(E[(t >= 6.0) & (t < 8.0), cl.E_PAY_M] / 0.25 - 1.0).max() < ID_REL_TOL
+    from qball_common import truth_layout as tl
+    resting = (log.aux[:, tl.A_PCONTACT] > 0.5) & (t > 8.0)
+    assert resting.sum() > 0.3 * (t > 8.0).sum()  # the payload did land
+    assert np.mean(E[resting, cl.E_ROPE] == ROPE_ON_GROUND) >= 0.95
+    assert np.all(D[resting & (E[:, cl.E_ROPE] == ROPE_ON_GROUND),
+                    cl.D_SWING_ACC:cl.D_SWING_ACC + 2] == 0.0)
+    k_before = np.searchsorted(t, 8.0)
+    assert np.all(E[resting, cl.E_PAY_M] == E[k_before, cl.E_PAY_M])
+    assert np.all(E[resting, cl.E_PAY_L] == E[k_before, cl.E_PAY_L])
