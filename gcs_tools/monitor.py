@@ -115,8 +115,13 @@ def render(st: VehicleState, *, source: str = "", wind_line: str = "",
     a, b = n.get("SWG_ALPHA", math.nan), n.get("SWG_BETA", math.nan)
     total = math.degrees(math.acos(max(-1.0, min(1.0, math.cos(a) * math.cos(b))))) \
         if math.isfinite(a) and math.isfinite(b) else math.nan
-    lines.append(f"swing deg         alpha {_f(math.degrees(a), '6.2f')}  beta "
-                 f"{_f(math.degrees(b), '6.2f')}  total {_f(total, '6.2f')}")
+    rope = n.get("ROPE", math.nan)  # an autopilot that does not send it: the angles
+    if rope == 0.0 or rope == 2.0:
+        # the rope carries no load: the angles mean nothing (a landed payload is no 90 deg)
+        lines.append(f"swing deg         {'on ground' if rope == 0.0 else 'slack'}")
+    else:
+        lines.append(f"swing deg         alpha {_f(math.degrees(a), '6.2f')}  beta "
+                     f"{_f(math.degrees(b), '6.2f')}  total {_f(total, '6.2f')}")
     dx, dy, dz = (n.get(k, math.nan) for k in ("DHAT_X", "DHAT_Y", "DHAT_Z"))
     sat = n.get("SAT", math.nan)
     sat_text = "-" if not math.isfinite(sat) else ("yes" if sat > 0.5 else "no")

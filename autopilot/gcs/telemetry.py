@@ -24,7 +24,7 @@ SERVO_OUTPUT_RAW      10 Hz     1000 + 1000 u µs for motors 1..4
 VFR_HUD               4 Hz      ground speed (also as airspeed), heading, throttle %, AMSL, climb
 MISSION_CURRENT       1 Hz      current item, total, state (also at once on a change)
 NAMED_VALUE_FLOAT     10 Hz     SWG_ALPHA, SWG_BETA (rad), ERR_X/Y/Z (m), DHAT_X/Y/Z (m/s^2),
-                                WNORM_X, SAT: controller internals on the controller's own
+                                WNORM_X, SAT, ROPE (0 on ground, 1 taut, 2 slack): controller internals on the controller's own
                                 axes (x east, y north, z up, as in ``core.D``)
 HOME_POSITION         off       on request and whenever the home changes
 AUTOPILOT_VERSION     off       on request; PROTOCOL_VERSION (300, MAVLink 2) on request
@@ -111,6 +111,9 @@ NAMED_VALUES: tuple[tuple[str, str, int], ...] = (
     ("ERR_X", "D", cl.D_ERR), ("ERR_Y", "D", cl.D_ERR + 1), ("ERR_Z", "D", cl.D_ERR + 2),
     ("DHAT_X", "D", cl.D_DHAT), ("DHAT_Y", "D", cl.D_DHAT + 1), ("DHAT_Z", "D", cl.D_DHAT + 2),
     ("WNORM_X", "D", cl.D_WNORM), ("SAT", "D", cl.D_SAT),
+    # rope state: 0 payload on the ground, 1 taut, 2 slack (the swing angles mean something
+    # only at 1)
+    ("ROPE", "E", cl.E_ROPE),
 )
 
 _SENSORS = (mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink.MAV_SYS_STATUS_SENSOR_3D_ACCEL

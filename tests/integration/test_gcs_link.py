@@ -273,7 +273,7 @@ def test_telemetry_rates_over_sim_time(bench):
     for m in of_type(bench.received, "NAMED_VALUE_FLOAT"):
         names[m.name] = names.get(m.name, 0) + 1
     assert set(names) == {"SWG_ALPHA", "SWG_BETA", "ERR_X", "ERR_Y", "ERR_Z", "DHAT_X",
-                          "DHAT_Y", "DHAT_Z", "WNORM_X", "SAT"}
+                          "DHAT_Y", "DHAT_Z", "WNORM_X", "SAT", "ROPE"}
     assert all(abs(c - 10 * duration_s) <= 1 for c in names.values()), names
     assert "HOME_POSITION" not in counts  # only on request / change
     assert bench.link.stats["tx_errors"] == 0

@@ -407,7 +407,7 @@ def test_an_update_sends_everything_due_in_one_datagram(link):
     rx = mavlink.MAVLink(None, 255, 190)
     kinds = [m.get_type() for m in rx.parse_buffer(datagrams[0])]
     assert kinds[0] == "HEARTBEAT" and "ATTITUDE" in kinds and "GPS_RAW_INT" in kinds
-    assert kinds.count("NAMED_VALUE_FLOAT") == 10
+    assert kinds.count("NAMED_VALUE_FLOAT") == 11
 
 
 def test_scalar_geodetic_agrees_with_pymap3d():

@@ -135,3 +135,26 @@ def test_a_payload_that_lands_is_on_the_ground_not_swung_and_its_identification_
     k_before = np.searchsorted(t, 8.0)
     assert np.all(E[resting, cl.E_PAY_M] == E[k_before, cl.E_PAY_M])
     assert np.all(E[resting, cl.E_PAY_L] == E[k_before, cl.E_PAY_L])
+
+
+@pytest.mark.parametrize("rope, shown", [(0.0, "swing deg         on ground"),
+                                         (2.0, "swing deg         slack"),
+                                         (1.0, "swing deg         alpha  90.00"),
+                                         (None, "swing deg         alpha  90.00")])
+def test_the_monitor_says_on_ground_or_slack_instead_of_an_angle(rope, shown):
+    """Given the swing estimate at 90 deg (a payload lying beside the vehicle) and the rope state
+    the autopilot sends (NAMED_VALUE_FLOAT ROPE; None: an autopilot that does not send it),
+    when the monitor draws its screen,
+    then it prints "on ground" / "slack" instead of the angle, and the angle while taut (or
+    when the state is unknown)."""
+    from gcs_tools.mavclient import VehicleState
+    from gcs_tools.monitor import render
+
+    st = VehicleState()
+    st.named.update({"SWG_ALPHA": np.pi / 2, "SWG_BETA": 0.0})
+    if rope is not None:
+        st.named["ROPE"] = rope
+    screen = render(st, now_wall_s=0.0)
+    assert shown in screen
+    if rope in (0.0, 2.0):
+        assert "90.00" not in screen
