@@ -158,3 +158,60 @@ def test_the_monitor_says_on_ground_or_slack_instead_of_an_angle(rope, shown):
     assert shown in screen
     if rope in (0.0, 2.0):
         assert "90.00" not in screen
+
+
+ROBUSTNESS_CASES = [
+    ("vehicle", {"motor_bandwidth_rad_s": 10.0}, "motor 10 rad/s"),
+    ("vehicle", {"motor_bandwidth_rad_s": 20.0}, "motor 20 rad/s"),
+    ("payload", {"mass_kg": 0.1}, "payload 0.1 kg"),
+    ("payload", {"mass_kg": 0.3}, "payload 0.3 kg"),
+    ("payload", {"rope_length_m": 0.3}, "rope 0.3 m"),
+    ("payload", {"rope_length_m": 0.5}, "rope 0.5 m"),
+]
+# Off-nominal mean |error| X and Y against the nominal flight of the same seed, both with the
+# payload identified (the default). Measured over seeds 0-2 (54 pairs, strong wind): the light
+# payload is the worst case, up to 1.90 (adp, seed 2, against 1.54 with the model left at
+# 0.2 kg) and 1.26 (rbf, seed 2); the 0.3 m rope 1.25 (adp); the heavier payload and the longer
+# rope fly better than nominal (0.94-1.03); the motors 1.00-1.13. 2.1 keeps a 10 % margin over
+# the worst pair (docs/PAYLOAD_ID.md says why the light payload is worse once it is known).
+ROBUST_ERR_RATIO_IDENTIFIED = 2.1
+ROBUST_MAX_SATURATED = 0.05
+KNOWN_ROBUSTNESS_FAILURES = {  # the same one as tests/unit/test_control.py: not the payload's
+    ("rbf", "motor 10 rad/s", 2): "rbf + 10 rad/s motors, seed 2: saturating limit cycle at "
+                                  "30-35 s",
+}
+
+
+@functools.lru_cache(maxsize=None)
+def nominal_identified(variant: str, seed: int) -> dict:
+    return fly_paper(variant, "strong", seed).metrics
+
+
+def _robustness_params():
+    for variant in ("bks", "adp", "rbf"):
+        for section, values, name in ROBUSTNESS_CASES:
+            for seed in (0, 1, 2):
+                known = KNOWN_ROBUSTNESS_FAILURES.get((variant, name, seed))
+                marks = [pytest.mark.xfail(reason=known, strict=True)] if known else []
+                yield pytest.param(variant, section, values, seed, marks=marks,
+                                   id=f"{variant}-{name}-seed {seed}")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("variant, section, values, seed", list(_robustness_params()))
+def test_robust_with_the_payload_identified(variant, section, values, seed):
+    """Given the autopilot at its defaults (payload identified in flight) and a simulated
+    vehicle that differs from the nominal one in one respect, strong wind, the observer in the
+    loop,
+    when the paper's helix is flown with a seed, and the nominal vehicle with the same seed,
+    then neither flight fails, the off-nominal mean |error| X and Y over [5, 35] s are
+    <= ROBUST_ERR_RATIO_IDENTIFIED x the nominal flight's, and the limits are active on <= 5 %
+    of its steps."""
+    nominal = nominal_identified(variant, seed)
+    assert not flight_verdict(nominal).failed, flight_verdict(nominal)
+    m = fly_paper(variant, "strong", seed, sim_overrides={section: values}).metrics
+    assert not flight_verdict(m).failed, flight_verdict(m)
+    for ax in "xy":
+        key = f"mean_abs_err_{ax}_5_35_m"
+        assert m[key] <= ROBUST_ERR_RATIO_IDENTIFIED * nominal[key], (ax, m[key], nominal[key])
+    assert m["saturated_fraction"] <= ROBUST_MAX_SATURATED, m["saturated_fraction"]
