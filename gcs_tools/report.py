@@ -25,8 +25,9 @@ the vertical, arccos(cos alpha cos beta), max and RMS in degrees (controller: it
 estimate SWG_ALPHA / SWG_BETA; truth: the true rope angle). The swing counts only while the
 rope carries the payload (taut and the payload off the ground, from the truth log; the share of
 the window left out is ``swing_excluded_fraction_K``): a payload resting on the ground after
-landing has no swing, not 90 deg. Without a truth log the controller's swing cannot be checked
-for that and the report says so.
+landing has no swing, not 90 deg. Without a truth log the autopilot's own rope state (the
+ROPE telemetry: on ground / taut / slack) decides for the controller's swing; without either it
+cannot be checked for that and the report says so.
 
 The verdict (:func:`gcs_tools.verdict.flight_verdict`, the same rule as qball-experiment's) is
 judged on the truth (else the controller's) error over its window, the SAT telemetry (fraction
@@ -279,6 +280,13 @@ def load_flight(tlog_path: str | Path, truth_path: str | Path | None = None, *,
         m = tl.armed_mask(t_sw)
         data.ctrl_swing_t_s = t_sw[m] - t0_sim
         data.ctrl_swing_ab_rad = np.stack([va[ia], vb[ib]], axis=1)[m]
+        # the autopilot's own rope state (NAMED_VALUE_FLOAT ROPE: 0 on ground, 1 taut,
+        # 2 slack) at (or just before) each swing sample: its swing counts only while taut.
+        # A truth log, when given, decides instead.
+        tr, vr = tl.value("ROPE")
+        if len(tr):
+            k = np.searchsorted(tr, t_sw[m], side="right") - 1
+            data.ctrl_swing_loaded = (k >= 0) & (vr[np.clip(k, 0, len(vr) - 1)] == 1.0)
     for name in ("DHAT_X", "DHAT_Y", "DHAT_Z", "WNORM_X", "SAT"):
         t, v = tl.value(name)
         if len(t):

@@ -51,7 +51,10 @@ def _frame(mav, msg) -> bytes:
 
 
 def write_tlog(path: Path, *, with_err: bool = True, t_end_s: float = T_END_S,
-               sat_from_s: float = math.inf) -> None:
+               sat_from_s: float = math.inf, rope_on_ground_from_s: float | None = None) -> None:
+    """A 50 Hz tlog of the flight. ``rope_on_ground_from_s``: the autopilot also sends its
+    rope state ROPE (1 taut, then 0 on the ground from that sim time, when its swing estimate
+    reads 90 deg)."""
     veh = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
     gcs = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
     out = bytearray()
@@ -78,11 +81,16 @@ def write_tlog(path: Path, *, with_err: bool = True, t_end_s: float = T_END_S,
                                           0, 0, 4))
         if ms % 100 == 0 and with_err:
             ex, ey, ez = err_enu(t)
+            down = rope_on_ground_from_s is not None and t >= rope_on_ground_from_s
+            # a payload lying beside the vehicle: the swing estimate reads 90 deg
+            alpha = math.pi / 2 if down else SWING_RAD
             for name, value in (("ERR_X", ex), ("ERR_Y", ey), ("ERR_Z", ez),
-                                ("SWG_ALPHA", SWING_RAD), ("SWG_BETA", 0.0),
+                                ("SWG_ALPHA", alpha), ("SWG_BETA", 0.0),
                                 ("DHAT_X", 0.5), ("DHAT_Y", -0.2), ("DHAT_Z", 0.0),
                                 ("WNORM_X", 1.0), ("SAT", float(t >= sat_from_s))):
                 rec(veh, veh.named_value_float_encode(ms, name.encode(), value))
+            if rope_on_ground_from_s is not None:
+                rec(veh, veh.named_value_float_encode(ms, b"ROPE", 0.0 if down else 1.0))
         if ms == int(T_ARM_S * 1000):
             rec(gcs, gcs.command_long_encode(1, 1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0,
                                              1, 0, 0, 0, 0, 0, 0))
@@ -210,6 +218,20 @@ def test_swing_while_the_payload_rests_on_the_ground_is_left_out(tmp_path, logs)
     assert "| truth vs reference | [5, 35] s | 0.00 | 0.00 | 25.0 % |" in md
     alone = markdown_table(build_report(load_flight(logs[0]), [(5.0, 35.0)]))
     assert "without a truth log the controller's swing cannot be checked" in alone
+
+
+def test_without_a_truth_log_the_autopilots_rope_state_leaves_out_the_unloaded_swing(tmp_path):
+    """Given a tlog whose autopilot sends its rope state (ROPE), on the ground from sim time 30 s
+    (flight time 27.5 s) on, where its swing estimate reads 90 deg, and no truth log,
+    When reported
+    Then the controller's swing over [5, 35] s is the 0.1 rad of the loaded part, not 90 deg,
+    and the samples left out are those at which the rope state said "on ground"."""
+    tlog = tmp_path / "landed.tlog"
+    write_tlog(tlog, rope_on_ground_from_s=30.0)
+    rep = build_report(load_flight(tlog), [(5.0, 35.0)])
+    ctrl = rep["sources"]["controller"]
+    assert ctrl["swing_max_5_35_deg"] == pytest.approx(math.degrees(SWING_RAD), rel=1e-6)
+    assert ctrl["swing_excluded_fraction_5_35"] == pytest.approx(76 / 301)
 
 
 def test_the_report_judges_the_flight_like_the_experiments(tmp_path, logs):
