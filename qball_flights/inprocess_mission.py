@@ -4,7 +4,7 @@ flight through the processes, with function calls where the processes exchange d
 What the processes do, and what the twin does instead:
 
 * qball-sitl: the same :class:`~sitl.simulation.Simulator` (configuration, seed) and the same
-  :class:`~sitl.bridge.SimControl` (flight clock, wind onset and gust in flight time, SIM_*
+  :class:`~sitl.simcontrol.SimControl` (flight clock, wind onset and gust in flight time, SIM_*
   values rounded to float32 as PARAM_SET and COMMAND_LONG carry them); one HIL step = the
   physics steps of one control period with the motor command of the answer (zero thrust while
   disarmed), one truth row per step.
@@ -32,7 +32,7 @@ from autopilot.commander import Commander, CommanderParams, Mode
 from autopilot.control import layout as cl
 from autopilot.control.params import variant_gains
 from autopilot.core import FlightCore
-from autopilot.mission.executor import MissionExecutor
+from autopilot.mission.executor import attach_executor
 from autopilot.mission.items import StoredItem, result_name, validate_mission
 from gcs_tools.mavclient import item_to_message
 from gcs_tools.missionfile import Mission
@@ -99,8 +99,7 @@ def fly_mission_inprocess(mission: Mission, cfg: SimConfig, *, controller: str =
 
     core = FlightCore(variant_gains(controller), control_rate_hz)
     commander = Commander(CommanderParams())
-    executor = MissionExecutor(ORIGIN, commander)
-    commander.mission_executor = executor
+    executor = attach_executor(commander, ORIGIN)
     items = stored_items(mission)
 
     n_sub = int(round(cfg.sim.physics_rate_hz / control_rate_hz))
