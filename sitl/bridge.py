@@ -45,8 +45,9 @@ HIL link (the SITL listens on ``127.0.0.1:4560+i``)
     is kept in a constant-size histogram (:class:`sitl.linkstats.LatencyRecord`,
     :attr:`SitlBridge.latency`) and its percentiles are logged at exit ("HIL latency ...").
 
-The sim-control endpoint shares this loop: its socket is polled here and its datagrams go to
-:class:`sitl.simcontrol_link.SimControlLink`. The wire (dialect, fast framing, decoding) is
+The frames are built by :class:`sitl.hilframe_builder.HilFrameBuilder` (the bridge owns the
+sockets and the lockstep, the builder the bytes). The sim-control endpoint shares this loop: its
+socket is polled here and its datagrams go to :class:`sitl.simcontrol_link.SimControlLink`. The wire (dialect, fast framing, decoding) is
 :mod:`sitl.mavwire`; frame conversions go through :mod:`qball_common.frames`.
 """
 from __future__ import annotations
@@ -61,15 +62,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from qball_common import frames, geodesy
-from . import hilframe
-from . import layout as ly
+from qball_common import geodesy
 from qball_common.truthlog import DEFAULT_MAX_MB, TruthLogWriter
 from qball_common.signing import SigningConfig
 from .linkstats import LatencyRecord, LinkCounters, fmt_counters as _fmt_counters
-from .mavwire import (FIELDS_UPDATED, G0_M_S2, HIL_BASE_PORT, PAYLOAD_DEBUG_NAME, SIM_BASE_PORT,
-                      SIM_COMPONENT_ID, _ACT_EXTRA, _ACT_ID, _ACT_SIZE, _ACT_UNPACK, _Encoder,
-                      _x25crc, decode_datagram, mavlink)
+from .hilframe_builder import HilFrameBuilder
+from .mavwire import (HIL_BASE_PORT, SIM_BASE_PORT, SIM_COMPONENT_ID, _ACT_EXTRA, _ACT_ID,
+                      _ACT_SIZE, _ACT_UNPACK, _x25crc, decode_datagram, mavlink)
 from .simcontrol import SimControl
 from .simcontrol_link import SimControlLink, heartbeat_msg
 from .simulation import SimulationError, Simulator
@@ -77,8 +76,6 @@ from .simulation import SimulationError, Simulator
 __all__ = ["SitlBridge", "BridgeConfig"]
 
 log = logging.getLogger(__name__)
-
-RHO0_KG_M3 = 1.225  # sea-level density for indicated airspeed
 _ARMED = mavlink.MAV_MODE_FLAG_SAFETY_ARMED
 
 
@@ -148,7 +145,6 @@ class BridgeConfig:
                 raise ValueError(f"{name} must be in [0, 65535], got {port}")
 
 
-
 class SitlBridge:
     """Serves one simulator over the HIL link and the sim-control endpoint.
 
@@ -167,43 +163,18 @@ class SitlBridge:
         self.hil_counters = LinkCounters()
         self.sim_counters = LinkCounters()
         self._n_physics = int(round(sim.cfg.sim.physics_rate_hz / cfg.hil_rate_hz))
-        self._state_every = (1 if cfg.state_rate_hz is None
-                             else max(1, int(round(cfg.hil_rate_hz / cfg.state_rate_hz))))
         self._resend_s = (max(0.02, 5.0 / cfg.hil_rate_hz) if cfg.resend_timeout_s is None
                           else cfg.resend_timeout_s)
         origin = cfg.origin or geodesy.GeoOrigin(geodesy.DEFAULT_ORIGIN.lat_deg,
                                                 geodesy.DEFAULT_ORIGIN.lon_deg,
                                                 sim.cfg.environment.ground_altitude_amsl_m)
         self.origin = origin
-        self._geo = geodesy.LocalGeodetic(origin)
-        self._ias_scale = math.sqrt(sim.cfg.environment.air_density_kg_m3 / RHO0_KG_M3)
-        s = sim.cfg.sensors
-        cov = [0.0] * 21
-        for k, var in zip((0, 6, 11, 15, 18, 20), (s.mocap_pos_noise_m ** 2,) * 3
-                          + (s.mocap_att_noise_rad ** 2,) * 3, strict=True):
-            cov[k] = var
-        self._mocap_cov = tuple(cov)
-
+        state_every = (1 if cfg.state_rate_hz is None
+                       else max(1, int(round(cfg.hil_rate_hz / cfg.state_rate_hz))))
         sysid = cfg.sysid
-        self._enc_sensor = _Encoder(mavlink.MAVLink_hil_sensor_message, sysid, SIM_COMPONENT_ID)
-        self._enc_state = _Encoder(mavlink.MAVLink_hil_state_quaternion_message, sysid,
-                                   SIM_COMPONENT_ID)
-        self._enc_mocap = _Encoder(mavlink.MAVLink_att_pos_mocap_message, sysid, SIM_COMPONENT_ID)
-        self._enc_debug = _Encoder(mavlink.MAVLink_debug_vect_message, sysid, SIM_COMPONENT_ID)
-        # the compiled frame encoder (sitl.hilframe): its tables hold the constants and the
-        # frame state that it and the Python reference encoder both advance (sequence number,
-        # HIL_STATE_QUATERNION countdown, time of the last mocap sample sent)
-        frame_msgs = (mavlink.MAVLink_hil_state_quaternion_message,
-                      mavlink.MAVLink_att_pos_mocap_message, mavlink.MAVLink_debug_vect_message,
-                      mavlink.MAVLink_hil_sensor_message)
-        self._frame_f, self._frame_i = hilframe.frame_tables(
-            sysid=sysid, compid=SIM_COMPONENT_ID, state_every=self._state_every, geo=self._geo,
-            ias_scale=self._ias_scale, mg_per_m_s2=1000.0 / G0_M_S2, mocap_cov=self._mocap_cov,
-            fields_updated=FIELDS_UPDATED, debug_name=PAYLOAD_DEBUG_NAME,
-            msg_ids=[m.id for m in frame_msgs], crc_extras=[m.crc_extra for m in frame_msgs])
-        self._frame_buf = np.zeros(hilframe.FRAME_BYTES, dtype=np.uint8)
-        # pymavlink's payload layouts are the ones the kernel writes (else: the Python encoder)
-        self._frame_compiled = tuple(m.unpacker.format for m in frame_msgs) == hilframe.FORMATS
+        #: the outgoing frame (its bytes, its encoders and frame state)
+        self.frame_builder = HilFrameBuilder(sim, sysid=sysid, state_every=state_every,
+                                      geo=geodesy.LocalGeodetic(origin))
         self._mav_hil = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=SIM_COMPONENT_ID)
         self._mav_hil.robust_parsing = True
 
@@ -227,8 +198,6 @@ class SitlBridge:
         self._warned: set = set()
         self._u = np.zeros(4)
         self._outstanding_us: int | None = None
-        self._frame = b""  # the current frame: every message of it, one datagram
-        self._frame_us = 0
         self._steps = 0
         self._truth_log = (TruthLogWriter(cfg.truth_log_path, cfg.truth_log_max_bytes)
                            if cfg.truth_log_path else None)
@@ -295,7 +264,7 @@ class SitlBridge:
                  *self.hil_address, *self.sim_address, self.cfg.sysid, SIM_COMPONENT_ID,
                  self.cfg.hil_rate_hz,
                  "max" if math.isinf(self.cfg.speed) else f"{self.cfg.speed:g}")
-        self._build_frame(self.sim.read_sensor_array().tolist())
+        self.frame_builder.build(self.sim.read_sensor_array().tolist(), self.control.mocap_drop)
         speed = self.cfg.speed
         clock = self.clock
         paced = not math.isinf(speed)
@@ -317,7 +286,7 @@ class SitlBridge:
                     anchored = False
                     continue
                 if paced:
-                    t = self._frame_us * 1e-6
+                    t = self.frame_builder.t_us * 1e-6
                     now = time.monotonic()
                     if not anchored or now - (wall0 + (t - sim0) / speed) > 0.2:
                         wall0, sim0, anchored = now, t, True  # start, or fell behind: re-anchor
@@ -363,7 +332,7 @@ class SitlBridge:
         """While the clock is held: serve both endpoints, and tell the autopilot every 0.1 s
         that the link is alive (HEARTBEAT, MAV_STATE_STANDBY) so that it does not report the
         simulator lost."""
-        log.info("t=%.3f s: clock held; set SIM_HOLD 0 to release", self._frame_us * 1e-6)
+        log.info("t=%.3f s: clock held; set SIM_HOLD 0 to release", self.frame_builder.t_us * 1e-6)
         hb = heartbeat_msg(mavlink.MAV_STATE_STANDBY).pack(self._mav_hil)
         next_hb = 0.0
         while self.clock.held and not self._stop:
@@ -380,10 +349,10 @@ class SitlBridge:
 
     def _send_frame(self) -> None:
         try:
-            self._hil.sendto(self._frame, self._peer)
+            self._hil.sendto(self.frame_builder.frame, self._peer)
         except OSError:
             self.hil_counters.tx_errors += 1
-        self._outstanding_us = self._frame_us
+        self._outstanding_us = self.frame_builder.t_us
         self._resend_now = False
 
     def _await_answer(self) -> bool:
@@ -409,12 +378,12 @@ class SitlBridge:
                 self._lost = True
                 log.warning("HIL link lost: no packet from the autopilot at %s:%d for %.1f s; "
                             "sim time frozen at %.3f s, waiting", *self._peer,
-                            now - self._peer_rx_wall, self._frame_us * 1e-6)
+                            now - self._peer_rx_wall, self.frame_builder.t_us * 1e-6)
             elif not self._lost and now >= waited_warn:
                 waited_warn = math.inf
                 log.warning("the autopilot at %s:%d talks but has not answered HIL_SENSOR "
                             "time_usec=%d for %.1f s (is it in lockstep and echoing time_usec?)",
-                            *self._peer, self._frame_us, self.cfg.link_lost_timeout_s)
+                            *self._peer, self.frame_builder.t_us, self.cfg.link_lost_timeout_s)
             if now >= next_resend:
                 self._send_frame()
                 self.hil_counters.resends += 1
@@ -459,93 +428,11 @@ class SitlBridge:
         if stop_at_s is not None and sim.t_s >= stop_at_s - 1e-9:
             log.info("t=%.3f s: reached --stop-at, stopping", sim.t_s)
             self._stop = True
-        self._build_frame(s)
+        self.frame_builder.build(s, self.control.mocap_drop)
 
     def _write_truth(self) -> None:
         self._truth_pending = False
         self._truth_log.write(self.sim.X, self.sim.aux, self._u)
-
-    # --- outgoing frame ----------------------------------------------------------------------
-    def _build_frame(self, s) -> None:
-        """The frame of the sensor array ``s`` (``sim.sensor_array``, or a list of its values)
-        and the state of ``sim`` into ``self._frame``: one call of the compiled encoder
-        (:func:`sitl.hilframe.encode_frame`), the bytes of :meth:`_build_frame_reference`."""
-        if self.control.mocap_drop:  # the sample "was sent": nothing new for the frame
-            self._frame_f[hilframe.FF_LAST_MOCAP_T] = s[ly.S_MOC_T]
-        if self._frame_compiled:
-            if type(s) is not np.ndarray:
-                s = np.asarray(s, dtype=np.float64)
-            n, t_us = hilframe.encode_frame(self.sim.X, self.sim.aux, s, self._frame_f,
-                                            self._frame_i, self._frame_buf)
-            if n >= 0:
-                self._frame = self._frame_buf[:n].tobytes()
-                self._frame_us = t_us
-                return
-        # a value the kernel does not pack (non-finite, out of range): Python decides
-        self._build_frame_reference(s.tolist() if type(s) is np.ndarray else list(s))
-
-    def _build_frame_reference(self, s: list) -> None:
-        """:meth:`_build_frame` in Python with :class:`_Encoder` (the reference of the compiled
-        encoder, and its fallback); ``s`` the sensor array as a list. Advances the same frame
-        state (``_frame_i``, ``_frame_f``)."""
-        fi, ff = self._frame_i, self._frame_f
-        t_us = int(round(s[ly.S_T] * 1e6))
-        frame = []
-        seq = int(fi[hilframe.FI_SEQ])
-        fi[hilframe.FI_COUNTDOWN] -= 1
-        if fi[hilframe.FI_COUNTDOWN] <= 0:
-            fi[hilframe.FI_COUNTDOWN] = self._state_every
-            frame.append(self._encode_state(seq, t_us))
-            seq = (seq + 1) & 0xFF
-        mt = s[ly.S_MOC_T]
-        if mt >= 0.0 and mt != ff[hilframe.FF_LAST_MOCAP_T]:
-            ff[hilframe.FF_LAST_MOCAP_T] = mt
-            m_us = int(round(mt * 1e6))
-            q = frames.quat_enu_flu_to_ned_frd(s[ly.S_MOC_QUAT:ly.S_MOC_QUAT + 4])
-            p = frames.enu_to_ned(s[ly.S_MOC_POS:ly.S_MOC_POS + 3])
-            frame.append(self._enc_mocap.encode(seq, m_us, q[0], q[1], q[2], q[3],
-                                                p[0], p[1], p[2], *self._mocap_cov))
-            seq = (seq + 1) & 0xFF
-            d = frames.enu_to_ned((s[ly.S_PAY_POS] - s[ly.S_MOC_POS],
-                                   s[ly.S_PAY_POS + 1] - s[ly.S_MOC_POS + 1],
-                                   s[ly.S_PAY_POS + 2] - s[ly.S_MOC_POS + 2]))
-            frame.append(self._enc_debug.encode(seq, m_us, d[0], d[1], d[2], PAYLOAD_DEBUG_NAME))
-            seq = (seq + 1) & 0xFF
-        a = frames.flu_to_frd(s[ly.S_ACC:ly.S_ACC + 3])
-        g = frames.flu_to_frd(s[ly.S_GYRO:ly.S_GYRO + 3])
-        m = frames.flu_to_frd(s[ly.S_MAG:ly.S_MAG + 3])
-        frame.append(self._enc_sensor.encode(
-            seq, t_us, a[0], a[1], a[2], g[0], g[1], g[2], m[0], m[1], m[2],
-            s[ly.S_PRESS], 0.0, s[ly.S_BARO_ALT], s[ly.S_TEMP], FIELDS_UPDATED, 0))
-        fi[hilframe.FI_SEQ] = (seq + 1) & 0xFF
-        self._frame = b"".join(frame)
-        self._frame_us = t_us
-
-    def _encode_state(self, seq: int, t_us: int) -> bytes:
-        X = self.sim.X.tolist()
-        aux = self.sim.aux.tolist()
-        q_enu = X[ly.X_QUAT:ly.X_QUAT + 4]
-        q = frames.quat_enu_flu_to_ned_frd(q_enu)
-        w = frames.flu_to_frd(X[ly.X_OMEGA:ly.X_OMEGA + 3])
-        lat, lon, alt = self._geo.enu_to_geodetic(X[0], X[1], X[2])
-        v = frames.enu_to_ned(X[ly.X_VEL:ly.X_VEL + 3])
-        ax = X[3] - aux[ly.A_WIND]
-        ay = X[4] - aux[ly.A_WIND + 1]
-        az = X[5] - aux[ly.A_WIND + 2]
-        tas = math.sqrt(ax * ax + ay * ay + az * az) * 100.0
-        acc = frames.flu_to_frd(frames.rotate_world_to_body(q_enu, aux[ly.A_ACCEL:ly.A_ACCEL + 3]))
-        k = 1000.0 / G0_M_S2
-        # int16 fields: cm/s and mG saturate at +-327 m/s and +-33 g (only a diverging run)
-        i16 = (round(v[0] * 100.0), round(v[1] * 100.0), round(v[2] * 100.0),
-               round(acc[0] * k), round(acc[1] * k), round(acc[2] * k))
-        if not (-32767 <= min(i16) and max(i16) <= 32767):
-            i16 = tuple(-32767 if x < -32767 else (32767 if x > 32767 else x) for x in i16)
-        tas_cm = round(tas) if tas < 65535.0 else 65535
-        ias_cm = round(tas * self._ias_scale) if tas * self._ias_scale < 65535.0 else 65535
-        return self._enc_state.encode(
-            seq, t_us, q[0], q[1], q[2], q[3], w[0], w[1], w[2],
-            round(lat * 1e7), round(lon * 1e7), round(alt * 1000.0),
-            i16[0], i16[1], i16[2], ias_cm, tas_cm, i16[3], i16[4], i16[5])
 
     # --- HIL link input ----------------------------------------------------------------------
     def _on_hil(self, data: bytes, addr) -> bool:
@@ -577,7 +464,7 @@ class SitlBridge:
             self._lost = False
             self._resend_now = True
             log.info("HIL link restored: autopilot at %s:%d; resuming at t = %.3f s",
-                     *self._peer, self._frame_us * 1e-6)
+                     *self._peer, self.frame_builder.t_us * 1e-6)
         return False
 
     def _on_hil_message(self, msg, addr) -> bool:
@@ -610,10 +497,10 @@ class SitlBridge:
         self._warned.discard(addr)
         if old is None:
             log.info("autopilot (system %d) at %s:%d: starting the HIL stream at t = %.3f s",
-                     msg.get_srcSystem(), *addr, self._frame_us * 1e-6)
+                     msg.get_srcSystem(), *addr, self.frame_builder.t_us * 1e-6)
         else:
             log.info("HIL link restored: new autopilot (system %d) at %s:%d continues the "
-                     "flight at t = %.3f s", msg.get_srcSystem(), *addr, self._frame_us * 1e-6)
+                     "flight at t = %.3f s", msg.get_srcSystem(), *addr, self.frame_builder.t_us * 1e-6)
         return False
 
     def _on_actuators(self, time_usec: int, controls, mode: int, flags: int) -> bool:

@@ -7,19 +7,19 @@ sample was delivered, HIL_SENSOR last, each an unsigned MAVLink 2 frame (trailin
 the payload trimmed, at least one kept; X.25 checksum with the message's crc_extra), into a
 preallocated ``uint8`` buffer, and returns its length. Python then only slices the buffer.
 
-The bytes are the ones the Python encoder of the bridge (``SitlBridge._build_frame_reference``
-with its ``_Encoder``) produces, bit for bit: the same arithmetic in the same order (world ENU /
+The bytes are the ones the Python encoder (``sitl.hilframe_builder.HilFrameBuilder``'s
+``build_reference`` with its ``_Encoder``) produces, bit for bit: the same arithmetic in the same order (world ENU /
 body FLU -> NED / FRD as :mod:`qball_common.frames` converts, the geodetic closed form of
 :class:`qball_common.geodesy.LocalGeodetic` with CPython's correctly rounded ``math.hypot`` reproduced),
 float32 rounding of the ``float`` fields, round-half-even for the integer fields (Python's
 ``round``), the int16 saturation at +-32767 and the airspeed saturation at 65535
 (``tests/unit/test_sitl_frame_codec.py``). Where the Python encoder would fail or would pack a
 non-finite float (NaN or infinite inputs, a float beyond float32, an integer outside its field)
-the kernel writes nothing, leaves the frame state alone and returns -1: the bridge then runs
+the kernel writes nothing, leaves the frame state alone and returns -1: the builder then runs
 the Python encoder, which behaves as it always did.
 
-pymavlink is not imported here (it stays in :mod:`sitl.bridge`): the bridge passes the message
-ids, crc_extra bytes, system/component ids, FIELDS_UPDATED and the DEBUG_VECT name in the
+pymavlink is not imported here (it stays in :mod:`sitl.mavwire`): the frame builder passes the
+message ids, crc_extra bytes, system/component ids, FIELDS_UPDATED and the DEBUG_VECT name in the
 integer table (``FI_*``; both tables are laid out in :mod:`sitl.layout`), and checks that
 pymavlink's payload formats are :data:`FORMATS`, the layouts this kernel writes. The float
 table (``FF_*``) holds the geodetic origin, the unit scales and the mocap covariance, and the

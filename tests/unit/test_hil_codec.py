@@ -275,7 +275,7 @@ def test_the_sitl_frame_datagram_decodes_to_the_simulators_sensors():
         mocap_frames = 0
         for _ in range(60):
             bridge._step()
-            frame = bridge._frame
+            frame = bridge.frame_builder.frame
             assert fast._on_datagram(frame) is True
             assert ref._on_datagram(frame) is True
             np.testing.assert_array_equal(fast.S, ref.S)

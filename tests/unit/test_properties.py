@@ -1,6 +1,6 @@
 """Round-trip properties, checked by hypothesis on generated inputs.
 
-* The SITL's HIL frame encoder (:mod:`sitl.hilframe`, behind ``SitlBridge._build_frame``)
+* The SITL's HIL frame encoder (:mod:`sitl.hilframe`, behind ``HilFrameBuilder.build``)
   against pymavlink: for any packable simulator state the datagram is the Python reference
   encoder's, byte for byte, pymavlink decodes it to the intended field values and packs those
   messages back to the very same bytes.
@@ -102,7 +102,7 @@ def test_sitl_frames_are_what_pymavlink_packs(bridge, state):
     s[ly.S_MOC_POS:ly.S_MOC_POS + 3] = state["mocap_pos"]
     s[ly.S_MOC_QUAT:ly.S_MOC_QUAT + 4] = state["mocap_quat"]
     s[ly.S_PAY_POS:ly.S_PAY_POS + 3] = state["payload_pos"]
-    seq0 = int(bridge._frame_i[hilframe.FI_SEQ])
+    seq0 = int(bridge.frame_builder.frame_i[hilframe.FI_SEQ])
     # the compiled kernel and the bridge's Python encoder: the same bytes and frame state ...
     data, t_us, ref, ref_us = _encode_both(bridge, s)
     assert data == ref and t_us == ref_us

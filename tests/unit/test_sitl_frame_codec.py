@@ -1,4 +1,5 @@
-"""The compiled HIL frame encoder (:mod:`sitl.hilframe`) against the bridge's Python encoder.
+"""The compiled HIL frame encoder (:mod:`sitl.hilframe`) against its Python reference
+(:meth:`sitl.hilframe_builder.HilFrameBuilder.build_reference`).
 
 * the kernel's ``hypot`` is CPython's ``math.hypot`` and its geodetic conversion is
   :class:`qball_common.geodesy.LocalGeodetic`, to the last bit;
@@ -6,7 +7,7 @@
   payloads, velocities and accelerations that saturate the int16 fields, airspeeds that
   saturate at 65535, values exactly half-way between integers, steps with and without a new
   mocap sample, HIL_STATE_QUATERNION every step and at a lower rate) the datagram is byte for
-  byte the one ``SitlBridge._build_frame_reference`` builds from the same frame state, and the
+  byte the one ``HilFrameBuilder.build_reference`` builds from the same frame state, and the
   frame state (sequence number, countdown, last mocap sample) advances the same way;
 * pymavlink decodes the datagram to the intended field values and re-frames it identically;
 * a flight through ``SitlBridge._step`` sends the same frames with either encoder;
@@ -163,7 +164,7 @@ def _randomise(b: SitlBridge, rng: np.random.Generator, case: int) -> np.ndarray
     s[ly.S_PRESS] = 0.0 if kind == 0 else float(rng.uniform(800.0, 1100.0))
     s[ly.S_TEMP] = 0.0 if kind in (0, 1) else float(rng.uniform(-40.0, 50.0))
     s[ly.S_BARO_ALT] = 0.0 if kind in (0, 1) else float(rng.uniform(-100.0, 5000.0))
-    last = float(b._frame_f[hilframe.FF_LAST_MOCAP_T])
+    last = float(b.frame_builder.frame_f[hilframe.FF_LAST_MOCAP_T])
     r = rng.random()
     if r < 0.2:
         s[ly.S_MOC_T] = -1.0  # no sample delivered yet
@@ -184,24 +185,24 @@ def _randomise(b: SitlBridge, rng: np.random.Generator, case: int) -> np.ndarray
 def _encode_both(b: SitlBridge, s: np.ndarray):
     """The compiled and the reference frame of ``s`` from the same frame state. Leaves the
     bridge in the state after the frame; asserts both advanced it identically."""
-    fi, ff = b._frame_i.copy(), b._frame_f.copy()
-    b._build_frame_reference(s.tolist())
-    ref, ref_us = b._frame, b._frame_us
-    fi_ref, ff_ref = b._frame_i.copy(), b._frame_f.copy()
-    b._frame_i[:] = fi
-    b._frame_f[:] = ff
-    n, t_us = hilframe.encode_frame(b.sim.X, b.sim.aux, s, b._frame_f, b._frame_i,
-                                    b._frame_buf)
+    fi, ff = b.frame_builder.frame_i.copy(), b.frame_builder.frame_f.copy()
+    b.frame_builder.build_reference(s.tolist())
+    ref, ref_us = b.frame_builder.frame, b.frame_builder.t_us
+    fi_ref, ff_ref = b.frame_builder.frame_i.copy(), b.frame_builder.frame_f.copy()
+    b.frame_builder.frame_i[:] = fi
+    b.frame_builder.frame_f[:] = ff
+    fb = b.frame_builder
+    n, t_us = hilframe.encode_frame(b.sim.X, b.sim.aux, s, fb.frame_f, fb.frame_i, fb.buf)
     assert n >= 0, "the kernel declined a packable state"
-    got = b._frame_buf[:n].tobytes()
-    np.testing.assert_array_equal(b._frame_i, fi_ref)
-    np.testing.assert_array_equal(b._frame_f, ff_ref)
+    got = b.frame_builder.buf[:n].tobytes()
+    np.testing.assert_array_equal(b.frame_builder.frame_i, fi_ref)
+    np.testing.assert_array_equal(b.frame_builder.frame_f, ff_ref)
     # and the bridge's own entry point, from the same state again
-    b._frame_i[:] = fi
-    b._frame_f[:] = ff
-    b._build_frame(s)
-    assert b._frame == ref and b._frame_us == ref_us
-    np.testing.assert_array_equal(b._frame_i, fi_ref)
+    b.frame_builder.frame_i[:] = fi
+    b.frame_builder.frame_f[:] = ff
+    b.frame_builder.build(s)
+    assert b.frame_builder.frame == ref and b.frame_builder.t_us == ref_us
+    np.testing.assert_array_equal(b.frame_builder.frame_i, fi_ref)
     return got, t_us, ref, ref_us
 
 
@@ -243,7 +244,7 @@ def _check_decoded(b: SitlBridge, data: bytes, s: np.ndarray, seq0: int) -> list
             assert m.time_usec == t_us
             assert m.attitude_quaternion == [_f32(v) for v in frames.quat_enu_flu_to_ned_frd(
                 X[ly.X_QUAT:ly.X_QUAT + 4])]
-            lat, lon, alt = b._geo.enu_to_geodetic(X[0], X[1], X[2])
+            lat, lon, alt = b.frame_builder.geo.enu_to_geodetic(X[0], X[1], X[2])
             assert (m.lat, m.lon, m.alt) == (round(lat * 1e7), round(lon * 1e7),
                                              round(alt * 1000.0))
             v = frames.enu_to_ned(X[ly.X_VEL:ly.X_VEL + 3])
@@ -254,7 +255,7 @@ def _check_decoded(b: SitlBridge, data: bytes, s: np.ndarray, seq0: int) -> list
             assert m.time_usec == round(s[ly.S_MOC_T] * 1e6)
             assert [m.x, m.y, m.z] == [_f32(v) for v in frames.enu_to_ned(
                 s[ly.S_MOC_POS:ly.S_MOC_POS + 3].tolist())]
-            assert m.covariance == [_f32(c) for c in b._mocap_cov]
+            assert m.covariance == [_f32(c) for c in b.frame_builder.mocap_cov]
         else:
             assert m.name == "PAYLOAD" and m.time_usec == round(s[ly.S_MOC_T] * 1e6)
     assert again == data  # pymavlink frames the decoded messages to the same bytes
@@ -279,7 +280,7 @@ def test_random_frames_are_byte_identical_to_the_python_encoder(make_bridge, set
     sizes = set()
     for case in range(1500):
         s = _randomise(b, rng, case)
-        seq0 = int(b._frame_i[hilframe.FI_SEQ])
+        seq0 = int(b.frame_builder.frame_i[hilframe.FI_SEQ])
         got, t_us, ref, ref_us = _encode_both(b, s)
         assert got == ref, (case, got.hex(), ref.hex())
         assert t_us == ref_us
@@ -328,7 +329,7 @@ def test_edge_cases_saturation_ties_and_all_zero_payloads(make_bridge):
         aux[ly.A_ACCEL:ly.A_ACCEL + 3] = acc
         aux[ly.A_WIND:ly.A_WIND + 3] = wind
         s[ly.S_T] += 0.004
-        b._frame_i[hilframe.FI_COUNTDOWN] = 0
+        b.frame_builder.frame_i[hilframe.FI_COUNTDOWN] = 0
         m = rx.parse_buffer(frame())[0]
         assert m.get_type() == "HIL_STATE_QUATERNION"
         v = frames.enu_to_ned(vel)
@@ -350,19 +351,19 @@ def test_edge_cases_saturation_ties_and_all_zero_payloads(make_bridge):
 def test_a_flight_sends_the_same_frames_with_either_encoder(make_bridge):
     for kw in ({}, {"state_rate_hz": 50.0}):
         fast, ref = make_bridge(**kw), make_bridge(**kw)
-        ref._frame_compiled = False  # the Python encoder
-        fast._build_frame(fast.sim.read_sensor_array().tolist())  # as run() starts
-        ref._build_frame(ref.sim.read_sensor_array().tolist())
-        assert fast._frame == ref._frame
+        ref.frame_builder.compiled = False  # the Python encoder
+        fast.frame_builder.build(fast.sim.read_sensor_array().tolist())  # as run() starts
+        ref.frame_builder.build(ref.sim.read_sensor_array().tolist())
+        assert fast.frame_builder.frame == ref.frame_builder.frame
         mocap = 0
         for k in range(1500):
             u = 0.62 if k < 700 else 0.5
             fast._u[:] = ref._u[:] = u
             fast._step()
             ref._step()
-            assert fast._frame == ref._frame, k
-            assert fast._frame_us == ref._frame_us
-            mocap += len(fast._frame) > 200
+            assert fast.frame_builder.frame == ref.frame_builder.frame, k
+            assert fast.frame_builder.t_us == ref.frame_builder.t_us
+            mocap += len(fast.frame_builder.frame) > 200
         np.testing.assert_array_equal(fast.sim.X, ref.sim.X)
         assert fast.sim.X[2] > 1.0 and mocap > 500
 
@@ -377,31 +378,31 @@ def test_unpackable_values_take_the_python_path(make_bridge):
                               (ly.S_T, -1.0, struct.error)):
         s[:] = base
         s[idx] = value
-        fi, ff = b._frame_i.copy(), b._frame_f.copy()
-        n, _ = hilframe.encode_frame(b.sim.X, b.sim.aux, s, b._frame_f, b._frame_i,
-                                     b._frame_buf)
+        fi, ff = b.frame_builder.frame_i.copy(), b.frame_builder.frame_f.copy()
+        fb = b.frame_builder
+        n, _ = hilframe.encode_frame(b.sim.X, b.sim.aux, s, fb.frame_f, fb.frame_i, fb.buf)
         assert n == -1  # declined, nothing changed
-        np.testing.assert_array_equal(b._frame_i, fi)
-        np.testing.assert_array_equal(b._frame_f, ff)
+        np.testing.assert_array_equal(b.frame_builder.frame_i, fi)
+        np.testing.assert_array_equal(b.frame_builder.frame_f, ff)
         if error is None:
-            b._build_frame_reference(s.tolist())
-            want = b._frame
-            b._frame_i[:] = fi
-            b._frame_f[:] = ff
-            b._build_frame(s)
-            assert b._frame == want
+            b.frame_builder.build_reference(s.tolist())
+            want = b.frame_builder.frame
+            b.frame_builder.frame_i[:] = fi
+            b.frame_builder.frame_f[:] = ff
+            b.frame_builder.build(s)
+            assert b.frame_builder.frame == want
         else:
             with pytest.raises(error):
-                b._build_frame_reference(s.tolist())
-            b._frame_i[:] = fi
-            b._frame_f[:] = ff
+                b.frame_builder.build_reference(s.tolist())
+            b.frame_builder.frame_i[:] = fi
+            b.frame_builder.frame_f[:] = ff
             with pytest.raises(error):
-                b._build_frame(s)
-        b._frame_i[:] = fi
-        b._frame_f[:] = ff
+                b.frame_builder.build(s)
+        b.frame_builder.frame_i[:] = fi
+        b.frame_builder.frame_f[:] = ff
     s[:] = base
     X = b.sim.X
     X[ly.X_VEL] = math.inf  # round(inf) in HIL_STATE_QUATERNION
-    b._frame_i[hilframe.FI_COUNTDOWN] = 0
+    b.frame_builder.frame_i[hilframe.FI_COUNTDOWN] = 0
     with pytest.raises(OverflowError):
-        b._build_frame(s)
+        b.frame_builder.build(s)
