@@ -44,7 +44,7 @@ from qball_common.bus import open_session as _open_session
 from qball_common.bus_schema import (SCHEMA_ACK, SCHEMA_CMD_GUST, SCHEMA_CMD_WIND, SCHEMA_STATUS,
                                      SCHEMA_WIND, decode_ctrl, decode_truth)
 from qball_common.frames import direction_to_deg_from_compass_from
-from qball_common.wind import DIRECTION_FROM_HELP, DIRECTION_TO_HELP
+from qball_common.wind import setting_help
 
 log = logging.getLogger(__name__)
 
@@ -411,17 +411,23 @@ def _build_parser() -> argparse.ArgumentParser:
                        help="wait this long for the simulator's ack (default 5)")
         d = q.add_mutually_exclusive_group()
         d.add_argument("--dir", type=ca.finite_float, default=None, metavar="DEG",
-                       help=DIRECTION_FROM_HELP + " (as qball-gcs wind)")
+                       help=setting_help(name, "direction_from_deg", "as qball-gcs wind"))
         d.add_argument("--direction-to", type=ca.finite_float, default=None, metavar="DEG",
-                       help=DIRECTION_TO_HELP)
+                       help=setting_help(name, "direction_to_deg"))
         if name == "wind":
-            q.add_argument("--speed", type=ca.finite_float, default=None, metavar="M_S")
-            q.add_argument("--turbulence", type=ca.finite_float, default=None, metavar="SCALE")
-            q.add_argument("--onset", type=ca.finite_float, default=None, metavar="S")
+            q.add_argument("--speed", type=ca.finite_float, default=None, metavar="M_S",
+                           help=setting_help("wind", "mean_speed_m_s"))
+            q.add_argument("--turbulence", type=ca.finite_float, default=None, metavar="SCALE",
+                           help=setting_help("wind", "turbulence_scale"))
+            q.add_argument("--onset", type=ca.finite_float, default=None, metavar="S",
+                           help=setting_help("wind", "onset_s"))
         else:
-            q.add_argument("--peak", type=ca.finite_float, required=True, metavar="M_S")
-            q.add_argument("--rise", type=ca.finite_float, default=None, metavar="S")
-            q.add_argument("--hold", type=ca.finite_float, default=None, metavar="S")
+            q.add_argument("--peak", type=ca.finite_float, required=True, metavar="M_S",
+                           help=setting_help("gust", "peak_m_s"))
+            q.add_argument("--rise", type=ca.finite_float, default=None, metavar="S",
+                           help=setting_help("gust", "rise_s"))
+            q.add_argument("--hold", type=ca.finite_float, default=None, metavar="S",
+                           help=setting_help("gust", "hold_s"))
             q.add_argument("--delay", type=ca.finite_float, default=None, metavar="S",
                            help="start after this much sim time (default now)")
     return p

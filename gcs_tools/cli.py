@@ -27,6 +27,7 @@ from qball_common import cliargs as ca
 from qball_common import mission_limits
 from qball_common import ports as P
 from qball_common.controllers import CONTROLLERS
+from qball_common.wind import setting_help
 
 PROG = "qball-gcs"
 
@@ -318,29 +319,28 @@ def _wind_parsers(sub, simlink, quiet) -> None:
                         description="Set the mean wind; each value is confirmed by the "
                                     "simulator's PARAM_VALUE echo (exit 1 when it refuses).")
     p.add_argument("--speed", type=_nonneg, default=None, metavar="M_S",
-                   help="mean wind speed, m/s (SIM_WIND_SPD)")
+                   help=setting_help("wind", "mean_speed_m_s", "SIM_WIND_SPD"))
     p.add_argument("--dir", type=_finite, default=None, metavar="DEG",
-                   help="compass direction the wind comes FROM, deg (SIM_WIND_DIR; 0 = from "
-                        "north, 270 = from west)")
+                   help=setting_help("wind", "direction_from_deg", "SIM_WIND_DIR"))
     p.add_argument("--turbulence", type=_nonneg, default=None, metavar="X",
-                   help="turbulence intensity (SIM_WIND_TURB; 1 = MIL-F-8785C, 0 = none)")
+                   help=setting_help("wind", "turbulence_scale", "SIM_WIND_TURB; 0 = none"))
     p.add_argument("--onset", "--t0", dest="t0", type=_nonneg, default=None, metavar="T",
-                   help="flight time (s since arming) at which the mean wind starts "
-                        "(SIM_WIND_T0; the air is calm before the first arming; set while the "
-                        "vehicle flies, it counts from that flight's arming)")
+                   help=setting_help("wind", "onset_s", "SIM_WIND_T0; set while the vehicle "
+                                     "flies, it counts from that flight's arming"))
 
     p = wsub.add_parser("gust", parents=[simlink, quiet], help="a 1-cos gust",
                         description="A discrete 1-cos gust (MAV_CMD_USER_1), now, at a flight "
                                     "time (--at T: T s after arming; given before the arming "
                                     "it waits for it) or some sim seconds from now (--at +S). "
                                     "The simulator places it on its own clock.")
-    p.add_argument("--peak", type=_nonneg, required=True, metavar="M_S", help="peak speed, m/s")
+    p.add_argument("--peak", type=_nonneg, required=True, metavar="M_S",
+                   help=setting_help("gust", "peak_m_s"))
     p.add_argument("--dir", type=_finite, required=True, metavar="DEG",
-                   help="compass direction the gust comes FROM, deg")
+                   help=setting_help("gust", "direction_from_deg"))
     p.add_argument("--rise", type=_positive, default=0.5, metavar="S",
-                   help="rise time of the 1-cos, s (default 0.5)")
+                   help=setting_help("gust", "rise_s", "default 0.5"))
     p.add_argument("--hold", type=_nonneg, default=1.0, metavar="S",
-                   help="time at the peak, s (default 1)")
+                   help=setting_help("gust", "hold_s", "default 1"))
     when = p.add_mutually_exclusive_group()
     when.add_argument("--at", type=_when, default=None, metavar="T|+S",
                       help="T: flight time of the gust (s since arming); +S: S sim seconds "

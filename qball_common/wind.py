@@ -3,8 +3,10 @@ conventions, for every place that takes a wind or a gust.
 
 Who reads it: the simulator's configuration (``sitl.params``: the TOML ``[wind]`` and
 ``[[gusts]]`` tables), :meth:`Simulator.set_wind`, the sim-control endpoint's ``SIM_WIND_*`` /
-``SIM_GUST_*`` parameters and gust command (``sitl.bridge``), ``qball-gcs wind`` and the bus
-wind and gust commands (``gcs_tools.bus_common``), and the docs.
+``SIM_GUST_*`` parameters (``sitl.simparams``) and gust command (``sitl.simcontrol``), the
+``--help`` of every command line that takes a wind or a gust (:func:`setting_help`:
+``qball-gcs wind``, the bus wind and gust commands of ``gcs_tools.bus_common``,
+``qball-paper-flight``), and the docs.
 
 Directions (the conversions are :mod:`qball_common.frames`):
 
@@ -39,7 +41,7 @@ from dataclasses import dataclass
 
 __all__ = ["MEAN_SPEED_MAX_M_S", "GUST_PEAK_MAX_M_S", "DIRECTION_LIMIT_DEG",
            "TURBULENCE_SCALE_MAX", "ONSET_MAX_S", "WindSetting", "WIND_SETTINGS",
-           "GUST_SETTINGS", "check_setting", "DIRECTION_TO_HELP", "DIRECTION_FROM_HELP"]
+           "GUST_SETTINGS", "check_setting", "setting_help"]
 
 #: the largest mean wind speed any input accepts, m/s
 MEAN_SPEED_MAX_M_S = 40.0
@@ -49,9 +51,6 @@ GUST_PEAK_MAX_M_S = 40.0
 DIRECTION_LIMIT_DEG = 360.0
 TURBULENCE_SCALE_MAX = 10.0
 ONSET_MAX_S = 1.0e9
-
-DIRECTION_TO_HELP = "direction the air moves TOWARD, deg from +x (east) toward +y (north)"
-DIRECTION_FROM_HELP = "compass direction the wind comes FROM, deg (0 = from north, 90 = from east)"
 
 
 @dataclass(frozen=True)
@@ -79,13 +78,27 @@ class WindSetting:
                              f"got {value!r}")
         return float(value)
 
+    def help(self, extra: str = "") -> str:
+        """The ``--help`` text of an option that takes this setting: the description, then the
+        unit and the range of the speeds and of the turbulence scale (the limits that catch a
+        unit mistake), then ``extra`` (the parameter it sets, the default). Times and
+        directions show only their unit: each input that takes them has its own bounds (the
+        SIM_* parameter ranges) or normalises the angle."""
+        text = self.doc
+        if self.unit in ("m/s", ""):
+            unit = f"{self.unit}, " if self.unit else ""
+            text += f" [{unit}{self.lo:g} to {self.hi:g}]"
+        elif self.unit != "deg":  # the direction descriptions name their unit
+            text += f" [{self.unit}]"
+        return f"{text} ({extra})" if extra else text
+
 
 WIND_SETTINGS: dict[str, WindSetting] = {s.name: s for s in (
     WindSetting("mean_speed_m_s", "m/s", 0.0, MEAN_SPEED_MAX_M_S, "mean wind speed"),
     WindSetting("direction_to_deg", "deg", -DIRECTION_LIMIT_DEG, DIRECTION_LIMIT_DEG,
-                DIRECTION_TO_HELP),
+                "direction the air moves TOWARD, deg from +x (east) toward +y (north)"),
     WindSetting("direction_from_deg", "deg", -DIRECTION_LIMIT_DEG, DIRECTION_LIMIT_DEG,
-                DIRECTION_FROM_HELP),
+                "compass direction the wind comes FROM, deg (0 = from north, 90 = from east)"),
     WindSetting("turbulence_scale", "", 0.0, TURBULENCE_SCALE_MAX,
                 "turbulence intensity scale, 1 = MIL-F-8785C with W20 = mean speed"),
     WindSetting("onset_s", "s", 0.0, ONSET_MAX_S,
@@ -98,14 +111,24 @@ GUST_SETTINGS: dict[str, WindSetting] = {s.name: s for s in (
                 "direction the gust blows TOWARD, deg from +x (east) toward +y (north)"),
     WindSetting("direction_from_deg", "deg", -DIRECTION_LIMIT_DEG, DIRECTION_LIMIT_DEG,
                 "compass direction the gust comes FROM, deg (0 = from north)"),
-    WindSetting("rise_s", "s", 0.0, math.inf, "1-cos rise time", lo_open=True),
+    WindSetting("rise_s", "s", 0.0, math.inf, "rise time of the 1-cos", lo_open=True),
     WindSetting("hold_s", "s", 0.0, math.inf, "time the gust holds its peak"),
 )}
 
 
-def check_setting(kind: str, name: str, value: float, where: str = "") -> float:
-    """Check ``value`` of the ``kind`` ("wind" or "gust") setting ``name`` (the tables)."""
+def _setting(kind: str, name: str, where: str = "") -> WindSetting:
     table = {"wind": WIND_SETTINGS, "gust": GUST_SETTINGS}[kind]
     if name not in table:
         raise ValueError(f"{where}{name}: unknown {kind} setting (known: {', '.join(table)})")
-    return table[name].check(value, where)
+    return table[name]
+
+
+def check_setting(kind: str, name: str, value: float, where: str = "") -> float:
+    """Check ``value`` of the ``kind`` ("wind" or "gust") setting ``name`` (the tables)."""
+    return _setting(kind, name, where).check(value, where)
+
+
+def setting_help(kind: str, name: str, extra: str = "") -> str:
+    """The ``--help`` text of the ``kind`` ("wind" or "gust") setting ``name``
+    (:meth:`WindSetting.help`): every command line describes a wind setting with this."""
+    return _setting(kind, name).help(extra)

@@ -48,6 +48,7 @@ from qball_common.controllers import CONTROLLERS, DEFAULT_CONTROLLER
 from qball_common.net import free_udp_ports
 from qball_common.ports import ports_for_instance
 from qball_common.proctree import ChildProcess as Child
+from qball_common.wind import setting_help
 
 from gcs_tools.fly import Console, FlyOptions, fly
 from gcs_tools.mavclient import (Connection, Endpoint, GcsError, InputError, LinkTimeout,
@@ -370,17 +371,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--wind", choices=("none", "weak", "strong"), default="strong",
                    help="the paper's wind level (default strong: 6.7 m/s + turbulence)")
     p.add_argument("--wind-onset", type=ca.nonneg_float, default=15.0, metavar="T",
-                   help="flight time at which the mean wind starts, s (default 15)")
+                   help=setting_help("wind", "onset_s", "default 15"))
     p.add_argument("--gust-at", type=_gust_at, default=20.0, metavar="T|off",
                    help="flight time of the gust, s, or 'off' (default 20)")
     p.add_argument("--gust-peak", type=ca.nonneg_float, default=3.0, metavar="M_S",
-                   help="gust peak, m/s (default 3)")
+                   help=setting_help("gust", "peak_m_s", "default 3"))
     p.add_argument("--gust-dir", type=ca.finite_float, default=None, metavar="DEG",
-                   help="compass direction the gust comes from (default: the mean wind's)")
+                   help=setting_help("gust", "direction_from_deg", "default: the mean wind's"))
     p.add_argument("--gust-rise", type=ca.positive_float, default=0.5, metavar="S",
-                   help="gust rise time, s (default 0.5)")
+                   help=setting_help("gust", "rise_s", "default 0.5"))
     p.add_argument("--gust-hold", type=ca.nonneg_float, default=1.0, metavar="S",
-                   help="gust hold time, s (default 1)")
+                   help=setting_help("gust", "hold_s", "default 1"))
     p.add_argument("--speed", type=_speed_factor, default="max", metavar="max|X",
                    help="simulation speed: 'max' (unpaced, default) or a factor of real time")
     p.add_argument("--free-ports", action="store_true",

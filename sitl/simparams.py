@@ -6,8 +6,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from qball_common.mavwire import f32  # the float32 of a MAVLink float field (re-exported)
-from qball_common.wind import (GUST_PEAK_MAX_M_S, MEAN_SPEED_MAX_M_S, TURBULENCE_SCALE_MAX,
-                               WIND_SETTINGS)
+from qball_common.wind import (GUST_PEAK_MAX_M_S, GUST_SETTINGS, MEAN_SPEED_MAX_M_S,
+                               TURBULENCE_SCALE_MAX, WIND_SETTINGS)
 
 __all__ = ["SimParam", "SIM_PARAMS", "PARAM_INDEX", "f32"]
 
@@ -23,16 +23,19 @@ class SimParam:
 
 
 SIM_PARAMS: tuple[SimParam, ...] = (
-    SimParam("SIM_WIND_SPD", "m/s", 0.0, MEAN_SPEED_MAX_M_S, "mean wind speed (ArduPilot SIM_WIND_SPD)"),
+    SimParam("SIM_WIND_SPD", "m/s", 0.0, MEAN_SPEED_MAX_M_S,
+             WIND_SETTINGS["mean_speed_m_s"].doc + " (as ArduPilot's)"),
     SimParam("SIM_WIND_DIR", "deg", 0.0, 360.0,
-             "compass direction the mean wind comes FROM, 0 = from north (ArduPilot)"),
+             WIND_SETTINGS["direction_from_deg"].doc + " (as ArduPilot's)"),
     SimParam("SIM_WIND_TURB", "", 0.0, TURBULENCE_SCALE_MAX,
              WIND_SETTINGS["turbulence_scale"].doc),
     SimParam("SIM_WIND_T0", "s", 0.0, 1.0e6, WIND_SETTINGS["onset_s"].doc),
-    SimParam("SIM_GUST_PEAK", "m/s", 0.0, GUST_PEAK_MAX_M_S, "peak speed of the next gust"),
-    SimParam("SIM_GUST_DIR", "deg", 0.0, 360.0, "compass direction the next gust comes FROM"),
-    SimParam("SIM_GUST_RISE", "s", 0.01, 60.0, "1-cos rise time of the next gust"),
-    SimParam("SIM_GUST_HOLD", "s", 0.0, 600.0, "time the next gust holds its peak"),
+    SimParam("SIM_GUST_PEAK", "m/s", 0.0, GUST_PEAK_MAX_M_S,
+             GUST_SETTINGS["peak_m_s"].doc + " (the next one)"),
+    SimParam("SIM_GUST_DIR", "deg", 0.0, 360.0,
+             GUST_SETTINGS["direction_from_deg"].doc + " (the next one)"),
+    SimParam("SIM_GUST_RISE", "s", 0.01, 60.0, GUST_SETTINGS["rise_s"].doc + " (the next gust)"),
+    SimParam("SIM_GUST_HOLD", "s", 0.0, 600.0, GUST_SETTINGS["hold_s"].doc + " (the next one)"),
     SimParam("SIM_GUST_NOW", "", 0.0, 1.0, "set to 1: start a gust with SIM_GUST_* now (reads 0)"),
     SimParam("SIM_HOLD", "", 0.0, 1.0,
              "reads 1 while the clock is held (sim time frozen); set 0 to release, 1 to hold"),

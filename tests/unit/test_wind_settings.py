@@ -45,3 +45,38 @@ def test_the_bus_commands_take_the_compass_direction_as_qball_gcs_wind_does():
         _direction_to({"direction_from_deg": 0.0, "direction_to_deg": 0.0})
     args = _build_parser().parse_args(["wind", "--speed", "6.7", "--dir", "240"])
     assert args.dir == 240.0 and args.direction_to is None
+
+
+def _option_help(parser, *path: str) -> dict[str, str]:
+    """The help text of every option of the (sub)parser at ``path``."""
+    import argparse
+    for name in path:
+        sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+        parser = sub.choices[name]
+    return {opt: a.help for a in parser._actions for opt in a.option_strings}
+
+
+def test_every_command_line_describes_a_wind_setting_with_the_tables_text():
+    from gcs_tools.bus_common import _build_parser as bus_parser
+    from gcs_tools.cli import build_parser as gcs_parser
+    from qball_common.wind import setting_help
+    from qball_flights.paper_flight import build_parser as paper_parser
+
+    # Given the help of qball-gcs wind set/gust, the bus commands and qball-paper-flight
+    wind_set = _option_help(gcs_parser(), "wind", "set")
+    gust = _option_help(gcs_parser(), "wind", "gust")
+    bus_wind, bus_gust = _option_help(bus_parser(), "wind"), _option_help(bus_parser(), "gust")
+    paper = _option_help(paper_parser())
+    # Then each speed names the table's limit, and the same setting reads the same everywhere
+    limit = f"0 to {MEAN_SPEED_MAX_M_S:g}"
+    for text in (wind_set["--speed"], gust["--peak"], bus_wind["--speed"], bus_gust["--peak"],
+                 paper["--gust-peak"]):
+        assert limit in text and "m/s" in text
+    assert wind_set["--speed"].startswith(setting_help("wind", "mean_speed_m_s"))
+    assert bus_wind["--speed"] == setting_help("wind", "mean_speed_m_s")
+    for a, b in ((gust["--rise"], paper["--gust-rise"]), (gust["--hold"], paper["--gust-hold"]),
+                 (wind_set["--onset"], paper["--wind-onset"])):
+        assert a.split("] (")[0] == b.split("] (")[0] and "] (" in a
+    assert bus_gust["--dir"].startswith(GUST_SETTINGS["direction_from_deg"].doc)
+    with pytest.raises(ValueError, match="unknown wind setting"):
+        setting_help("wind", "speed")
