@@ -20,59 +20,29 @@ import math
 import select
 import signal
 import socket
-import subprocess
 import sys
-import threading
 import time
-from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 from qball_common import cliargs as ca
 from qball_common import ports as P
 from qball_common.controllers import CONTROLLERS, DEFAULT_CONTROLLER
+from qball_common.proctree import ChildProcess
 
 PROG = "qball-stack"
 HIL_BASE, SIM_BASE, GCS_OUT_BASE, GCS_LINK_BASE = (P.HIL_BASE_PORT, P.SIM_BASE_PORT,
                                                    P.GCS_OUT_BASE_PORT, P.GCS_LINK_BASE_PORT)
 
 
-@dataclass
-class Child:
-    name: str
-    argv: list[str]
-    proc: subprocess.Popen | None = None
-    restarts: int = 0
-    last_lines: deque = field(default_factory=lambda: deque(maxlen=5))
-    _reader: threading.Thread | None = None
+def _child(name: str, argv: list[str]) -> ChildProcess:
+    """A child of the stack: in our process group (Ctrl-C in the terminal reaches it too), its
+    output on to our stderr line by line, its last lines kept for the report of a failure."""
+    return ChildProcess(name, argv, forward_to=sys.stderr, new_session=False)
 
-    def start(self) -> None:
-        """Start it; its output goes on to our stderr, line by line, and the last lines are
-        kept for the report of a failure."""
-        self.proc = subprocess.Popen(self.argv, stdin=subprocess.DEVNULL,
-                                     stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                                     text=True, errors="replace", bufsize=1)
-        self._reader = threading.Thread(target=self._forward, args=(self.proc,), daemon=True,
-                                        name=f"{self.name} output")
-        self._reader.start()
 
-    def _forward(self, proc: subprocess.Popen) -> None:
-        for line in proc.stdout:  # ends at EOF, when the child exits
-            if line.strip():
-                self.last_lines.append(line.rstrip())
-            try:
-                sys.stderr.write(line)
-                sys.stderr.flush()
-            except (OSError, ValueError):  # our stderr is gone: keep draining the pipe
-                pass
-
-    def alive(self) -> bool:
-        return self.proc is not None and self.proc.poll() is None
-
-    def last_line(self) -> str:
-        if self._reader is not None:
-            self._reader.join(1.0)  # the rest of its output after it exited
-        return self.last_lines[-1] if self.last_lines else "(no output)"
+def _last_line(k: ChildProcess) -> str:
+    return k.tail(1) or "(no output)"
 
 
 @dataclass
@@ -165,7 +135,7 @@ def plan_vehicles(args, watch_ports: list[int]) -> list[Vehicle]:
     return out
 
 
-def children_for(args, v: Vehicle) -> list[Child]:
+def children_for(args, v: Vehicle) -> list[ChildProcess]:
     py = sys.executable
     speed = _speed_text(args.speed)
     sitl = [py, "-m", "sitl.cli", "--instance", str(v.instance), "--hil-port", str(v.hil_port),
@@ -192,7 +162,7 @@ def children_for(args, v: Vehicle) -> list[Child]:
     if args.signing_key:
         sitl += ["--signing-key", args.signing_key]
         ap += ["--signing-key", args.signing_key]
-    return [Child(f"sitl[{v.instance}]", sitl), Child(f"autopilot[{v.instance}]", ap)]
+    return [_child(f"sitl[{v.instance}]", sitl), _child(f"autopilot[{v.instance}]", ap)]
 
 
 class Watcher:
@@ -311,10 +281,10 @@ def main(argv: list[str] | None = None) -> int:
         _err(f"cannot open a loopback port to watch the vehicles: {exc.strerror or exc}")
         return 1
     vehicles = plan_vehicles(args, watcher.ports)
-    kids: list[Child] = []
+    kids: list[ChildProcess] = []
     if args.zenoh:
-        kids.append(Child("router", [sys.executable, "-m", "gcs_tools.router", "--listen",
-                                     args.zenoh, "--log-level", args.log_level]))
+        kids.append(_child("router", [sys.executable, "-m", "gcs_tools.router", "--listen",
+                                      args.zenoh, "--log-level", args.log_level]))
     for v in vehicles:
         kids += children_for(args, v)
     stopping = False
@@ -337,9 +307,10 @@ def main(argv: list[str] | None = None) -> int:
     return code
 
 
-def _supervise(args, kids: list[Child], vehicles: list[Vehicle], watcher: Watcher,
+def _supervise(args, kids: list[ChildProcess], vehicles: list[Vehicle], watcher: Watcher,
                stopping) -> int:
     """Wait for every vehicle to come up, then watch the children until told to stop."""
+    restarts = {id(k): 0 for k in kids}
     t0 = time.monotonic()
     reported = False
     for _ in range(10_000_000):  # bounded: at 0.05 s a round, far beyond any duration
@@ -352,12 +323,12 @@ def _supervise(args, kids: list[Child], vehicles: list[Vehicle], watcher: Watche
         for k in kids:
             if k.alive():
                 continue
-            rc = k.proc.returncode if k.proc else None
-            line = k.last_line()
-            if args.restart and reported and k.restarts < 10:
-                k.restarts += 1
+            rc = k.returncode
+            line = _last_line(k)
+            if args.restart and reported and restarts[id(k)] < 10:
+                restarts[id(k)] += 1
                 print(f"{PROG}: {k.name} exited with code {rc} ({line}); restart "
-                      f"{k.restarts}/10", file=sys.stderr, flush=True)
+                      f"{restarts[id(k)]}/10", file=sys.stderr, flush=True)
                 k.start()
                 continue
             when = "" if reported else " before its vehicle came up"
@@ -382,21 +353,13 @@ def _supervise(args, kids: list[Child], vehicles: list[Vehicle], watcher: Watche
     return 0
 
 
-def _stop_all(kids: list[Child]) -> None:
+def _stop_all(kids: list[ChildProcess]) -> None:
+    """SIGTERM to all at once, then each stopped (SIGKILL) when 5 s have passed in all."""
     for k in kids:
-        if k.alive():
-            k.proc.terminate()
+        k.terminate()
     deadline = time.monotonic() + 5.0
     for k in kids:
-        if k.proc is None:
-            continue
-        try:
-            k.proc.wait(timeout=max(0.1, deadline - time.monotonic()))
-        except subprocess.TimeoutExpired:
-            k.proc.kill()
-            k.proc.wait()
-        if k._reader is not None:
-            k._reader.join(1.0)
+        k.stop(timeout_s=max(0.1, deadline - time.monotonic()))
 
 
 if __name__ == "__main__":

@@ -9,11 +9,11 @@ import io
 import logging
 import os
 import socket
-import subprocess
 import sys
 import threading
 import time
 
+from qball_common.proctree import ChildProcess
 from qball_experiments.campaign.grid import _sim_overrides
 
 log = logging.getLogger(__name__)
@@ -111,7 +111,7 @@ class FlightProcess:
 
     def __init__(self, start_timeout_s: float = FLIGHT_PROCESS_START_S):
         self.start_timeout_s = start_timeout_s
-        self.proc: subprocess.Popen | None = None
+        self.proc: ChildProcess | None = None
         self._rx = self._tx = None
 
     def _start(self) -> None:
@@ -122,8 +122,9 @@ class FlightProcess:
         code = (f"from qball_experiments.campaign.worker import flight_process_main; "
                 f"flight_process_main({p2c_r}, {c2p_w})")
         try:
-            self.proc = subprocess.Popen([sys.executable, "-c", code], pass_fds=(p2c_r, c2p_w),
-                                         stdin=subprocess.DEVNULL)
+            # its output is the worker's; it stays in the worker's process group
+            self.proc = ChildProcess("flight process", [sys.executable, "-c", code],
+                                     pass_fds=(p2c_r, c2p_w), new_session=False).start()
         finally:
             os.close(p2c_r)
             os.close(c2p_w)
@@ -150,16 +151,14 @@ class FlightProcess:
         self._rx = self._tx = None
         code = None
         if self.proc is not None:
-            if self.proc.poll() is None:
-                self.proc.kill()
-            code = self.proc.wait()
+            code = self.proc.kill()
             self.proc = None
         return code
 
     def fly(self, spec: dict, keep_log: bool, timeout_s: float) -> dict:
         """The result of one flight (fly_job's dict); raises FlightTimeout (the child is
         killed) or FlightProcessDied."""
-        if self.proc is None or self.proc.poll() is not None:
+        if self.proc is None or not self.proc.alive():
             self._reap()
             self._start()
         try:
