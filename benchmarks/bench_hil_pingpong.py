@@ -17,13 +17,15 @@ from __future__ import annotations
 
 import argparse
 import multiprocessing as mp
+import os
 import socket
 import statistics
-import subprocess
 import sys
+import tempfile
 import time
 
 from qball_common.mavwire import mavlink  # the MAVLink 2 dialect, set up once
+from qball_common.proctree import ChildProcess
 
 HIL_SENSOR_ID = mavlink.MAVLINK_MSG_ID_HIL_SENSOR
 ARMED = mavlink.MAV_MODE_FLAG_SAFETY_ARMED
@@ -96,8 +98,9 @@ def bench_sitl(sim_s: float, hil_rate_hz: float = 250.0) -> tuple[float, float, 
     hil_port, sim_port = _free_port(), _free_port()
     cmd = [sys.executable, "-m", "sitl.cli", "--speed", "max", "--hil-port", str(hil_port),
            "--sim-port", str(sim_port), "--hil-rate", str(hil_rate_hz), "--log-level", "WARNING"]
-    proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.PIPE, text=True)
+    fd, log = tempfile.mkstemp(prefix="bench_hil_pingpong_", suffix=".log")
+    os.close(fd)
+    proc = ChildProcess("qball-sitl", cmd, log, new_session=False).start()
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sock.bind(("127.0.0.1", 0))
     peer = ("127.0.0.1", hil_port)
@@ -111,8 +114,8 @@ def bench_sitl(sim_s: float, hil_rate_hz: float = 250.0) -> tuple[float, float, 
         deadline = time.monotonic() + 60.0
         first = None
         while first is None:
-            if time.monotonic() > deadline or proc.poll() is not None:
-                err = proc.stderr.read() if proc.poll() is not None else ""
+            if time.monotonic() > deadline or not proc.alive():
+                err = proc.tail(20) if not proc.alive() else ""
                 raise RuntimeError(f"qball-sitl did not start: {err}")
             sock.sendto(hb, peer)
             try:
@@ -142,12 +145,8 @@ def bench_sitl(sim_s: float, hil_rate_hz: float = 250.0) -> tuple[float, float, 
         dt = time.perf_counter() - t0
     finally:
         sock.close()
-        proc.terminate()
-        try:
-            proc.wait(5.0)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
+        proc.stop(5.0)
+        os.unlink(log)
     steps_s = n_steps / dt
     return steps_s, steps_s / hil_rate_hz, n_steps
 
