@@ -34,14 +34,13 @@ its figures.
 """
 from __future__ import annotations
 
-import argparse
 import json
 import multiprocessing as mp
 import os
 import socket
 import sqlite3
 import statistics
-import subprocess
+import shutil
 import sys
 import tempfile
 import textwrap
@@ -51,7 +50,8 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from qball_common.proctree import children  # noqa: E402
+from qball_common import cliargs as ca  # noqa: E402
+from qball_common.proctree import ChildProcess, children  # noqa: E402
 
 
 def _load() -> str:
@@ -112,20 +112,17 @@ def run_campaign(tmp: Path, tag: str, workers: int, *args: str, timeout_s: float
             *args]
     t0 = time.monotonic()
     cpu: dict[int, float] = {}
-    with open(tmp / f"{tag}.log", "wb") as logf:
-        p = subprocess.Popen(argv, cwd=REPO, stdout=logf, stderr=subprocess.STDOUT)
-        try:
-            if sampler is not None:
-                sampler(p, db, cpu)
-            else:
-                while p.poll() is None and time.monotonic() - t0 < timeout_s:
-                    _sample_cpu(p.pid, cpu)
-                    time.sleep(0.25)
-            rc = p.wait(timeout=timeout_s)
-        finally:
-            if p.poll() is None:
-                p.kill()
-                p.wait()
+    p = _child(tag, argv, tmp / f"{tag}.log")
+    try:
+        if sampler is not None:
+            sampler(p, db, cpu)
+        else:
+            while p.alive() and time.monotonic() - t0 < timeout_s:
+                _sample_cpu(p.pid, cpu)
+                time.sleep(0.25)
+        rc = p.wait(timeout_s)
+    finally:
+        p.kill()
     wall = time.monotonic() - t0
     if rc != 0:
         tail = (tmp / f"{tag}.log").read_text()[-2000:]
@@ -213,8 +210,8 @@ def bench_memory(tmp: Path, jobs: int, duration_s: float) -> list[tuple]:
     total = 6 * seeds
     samples: list[tuple] = []
 
-    def sampler(p: subprocess.Popen, db: Path, cpu: dict) -> None:
-        while p.poll() is None:
+    def sampler(p: ChildProcess, db: Path, cpu: dict) -> None:
+        while p.alive():
             time.sleep(2.0)
             _sample_cpu(p.pid, cpu)
             done = 0
@@ -248,10 +245,24 @@ def bench_memory(tmp: Path, jobs: int, duration_s: float) -> list[tuple]:
     return samples
 
 
-def _start_router(port: int) -> subprocess.Popen:
+def _child(name: str, argv: list[str], log: Path | None = None) -> ChildProcess:
+    """A child of the benchmark, started from the repository in this process's group, its
+    output in ``log`` (None: this process's output)."""
+    return ChildProcess(name, argv, log, cwd=REPO, new_session=False).start()
+
+
+def _last_json(p: ChildProcess, timeout_s: float):
+    """The last JSON line ``p`` printed, once it exited (TimeoutExpired after ``timeout_s``)."""
+    p.wait(timeout_s)
+    p.kill()  # closes its log
+    lines = p.log_path.read_text(errors="replace").splitlines()
+    return json.loads(next(line for line in reversed(lines) if line.startswith("{")))
+
+
+def _start_router(port: int) -> ChildProcess:
     """A qball-router on 127.0.0.1:port, once it accepts connections (bounded: 20 s)."""
-    p = subprocess.Popen([sys.executable, "-m", "gcs_tools.router", "--listen",
-                          f"tcp/127.0.0.1:{port}", "--log-level", "WARNING"], cwd=REPO)
+    p = _child("router", [sys.executable, "-m", "gcs_tools.router", "--listen",
+                          f"tcp/127.0.0.1:{port}", "--log-level", "WARNING"])
     deadline = time.monotonic() + 20
     while time.monotonic() < deadline:
         with socket.socket() as s:
@@ -314,8 +325,8 @@ def bench_bus(repeat: int) -> dict:
     sub = None
     res = {}
     try:
-        sub = subprocess.Popen([sys.executable, "-c", SUBSCRIBER, ep, "600"], cwd=REPO,
-                               stdout=subprocess.PIPE)
+        sub = _child("subscriber", [sys.executable, "-c", SUBSCRIBER, ep, "600"],
+                     Path(os.devnull))
         time.sleep(1.5)
         _lockstep(500)
         for label, connect in (("router + subscriber", ep),
@@ -349,9 +360,8 @@ def bench_bus(repeat: int) -> dict:
                   f"dropped {st.truth_dropped}); {_load()}")
     finally:
         for p in (sub, router):
-            if p is not None and p.poll() is None:
+            if p is not None:
                 p.kill()
-                p.wait()
     return res
 
 
@@ -435,8 +445,8 @@ def bench_lockstep(repeat: int) -> dict:
     port = _free_port()
     ep = f"tcp/127.0.0.1:{port}"
     router = _start_router(port)
-    sub = subprocess.Popen([sys.executable, "-c", SUBSCRIBER, ep, "3600"], cwd=REPO,
-                           stdout=subprocess.DEVNULL)
+    sub = _child("subscriber", [sys.executable, "-c", SUBSCRIBER, ep, "3600"], Path(os.devnull))
+    logs = Path(tempfile.mkdtemp(prefix="bench_campaign_"))
     rtf: dict[str, list[float]] = {"none": [], "bus": []}
     cpu: dict[str, list[float]] = {"none": [], "bus": []}
     cpu_sitl: dict[str, list[float]] = {"none": [], "bus": []}
@@ -447,32 +457,27 @@ def bench_lockstep(repeat: int) -> dict:
             for mode in ("none", "bus"):
                 hil, simp, gcs, out = _udp_port(), _udp_port(), _udp_port(), _udp_port()
                 target = "none" if mode == "none" else ep
-                sitl = subprocess.Popen([sys.executable, "-c", LOCKSTEP_SITL, str(hil), str(simp),
-                                         target], cwd=REPO, stdout=subprocess.PIPE,
-                                        stderr=subprocess.DEVNULL)
+                sitl = _child("sitl", [sys.executable, "-c", LOCKSTEP_SITL, str(hil), str(simp),
+                                       target], logs / f"sitl-{mode}.log")
                 time.sleep(1.0)
-                ap = subprocess.Popen([sys.executable, "-c", LOCKSTEP_AUTOPILOT, str(hil), str(gcs),
-                                       str(out), target, "120"], cwd=REPO,
-                                      stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)
+                ap = _child("autopilot", [sys.executable, "-c", LOCKSTEP_AUTOPILOT, str(hil),
+                                          str(gcs), str(out), target, "120"],
+                            logs / f"autopilot-{mode}.log")
                 try:
-                    line = sitl.communicate(timeout=180)[0].decode().strip().splitlines()[-1]
-                    ap_line = ap.communicate(timeout=60)[0].decode().strip().splitlines()[-1]
+                    res = _last_json(sitl, 180)
+                    ap_res = _last_json(ap, 60)
                 finally:
                     for p in (sitl, ap):
-                        if p.poll() is None:
-                            p.kill()
-                            p.wait()
-                res = json.loads(line)
+                        p.kill()
                 rtf[mode].append(res["rtf"])
-                cpu[mode].append(res["cpu_s"] + json.loads(ap_line)["cpu_s"])
+                cpu[mode].append(res["cpu_s"] + ap_res["cpu_s"])
                 cpu_sitl[mode].append(res["cpu_s"])
                 if mode == "bus":
                     last = res["bus"]
     finally:
         for p in (sub, router):
-            if p.poll() is None:
-                p.kill()
-                p.wait()
+            p.kill()
+        shutil.rmtree(logs, ignore_errors=True)
     a, b = statistics.median(rtf["none"]), statistics.median(rtf["bus"])
     ca, cb = statistics.median(cpu["none"]), statistics.median(cpu["bus"])
     best_a, best_b = max(rtf["none"]), max(rtf["bus"])
@@ -493,16 +498,16 @@ def bench_lockstep(repeat: int) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap = ca.OneLineParser(description=__doc__.split("\n\n")[0])
     names = ["ceiling", "campaign", "paper", "memory", "bus", "lockstep"]
     ap.add_argument("sections", nargs="*", default=names, choices=names)
-    ap.add_argument("--seeds", type=int, default=50,
+    ap.add_argument("--seeds", type=ca.positive_int, default=50,
                     help="seeds per cell for 'campaign' (x6 flights)")
-    ap.add_argument("--ceiling-flights", type=int, default=40)
-    ap.add_argument("--memory-jobs", type=int, default=10_000)
-    ap.add_argument("--memory-duration", type=float, default=35.0, metavar="S",
+    ap.add_argument("--ceiling-flights", type=ca.positive_int, default=40)
+    ap.add_argument("--memory-jobs", type=ca.positive_int, default=10_000)
+    ap.add_argument("--memory-duration", type=ca.positive_float, default=35.0, metavar="S",
                     help="flight length of the memory campaign, sim s (default 35)")
-    ap.add_argument("--repeat", type=int, default=7)
+    ap.add_argument("--repeat", type=ca.positive_int, default=7)
     args = ap.parse_args(argv)
     os.environ.setdefault("PYTHONPATH", str(REPO))
     ceiling: dict = {}

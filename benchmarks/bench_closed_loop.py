@@ -17,7 +17,6 @@ sim time. Printed:
 """
 from __future__ import annotations
 
-import argparse
 import os
 import statistics
 import sys
@@ -27,6 +26,7 @@ import time
 for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
+from qball_common import cliargs as ca  # noqa: E402
 from qball_common.controllers import DEFAULT_CONTROLLER  # noqa: E402
 
 CONTROL_HZ = 250.0
@@ -100,13 +100,13 @@ def _summary(name: str, walls: list[float], duration_s: float) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(
+    parser = ca.OneLineParser(
         description="Wall time and real-time factor of the in-process closed-loop paper flight "
                     "(physics 1 kHz + control 250 Hz, rbf, strong wind, observer).")
-    parser.add_argument("--repeats", type=int, default=7, help="runs per case (default 7)")
-    parser.add_argument("--flights", type=int, default=20,
+    parser.add_argument("--repeats", type=ca.positive_int, default=7, help="runs per case (default 7)")
+    parser.add_argument("--flights", type=ca.positive_int, default=20,
                         help="flights back to back for the flights/s figure (default 20)")
-    parser.add_argument("--duration-s", type=float, default=35.0,
+    parser.add_argument("--duration-s", type=ca.positive_float, default=35.0,
                         help="sim time per flight, s (default 35, the paper's flight)")
     parser.add_argument("--cold", action="store_true",
                         help="compile the kernels into an empty cache (measures a real compile)")

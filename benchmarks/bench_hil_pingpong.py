@@ -15,7 +15,6 @@ each the median of ``--repeat`` runs (this machine class is noisy).
 """
 from __future__ import annotations
 
-import argparse
 import multiprocessing as mp
 import os
 import socket
@@ -24,6 +23,7 @@ import sys
 import tempfile
 import time
 
+from qball_common import cliargs as ca  # noqa: E402
 from qball_common.mavwire import mavlink  # the MAVLink 2 dialect, set up once
 from qball_common.proctree import ChildProcess
 
@@ -152,10 +152,10 @@ def bench_sitl(sim_s: float, hil_rate_hz: float = 250.0) -> tuple[float, float, 
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--sim-s", type=float, default=35.0, help="sim time to fly in (b), s")
-    ap.add_argument("--pings", type=int, default=20000, help="round trips in (a)")
-    ap.add_argument("--repeat", type=int, default=3,
+    ap = ca.OneLineParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--sim-s", type=ca.positive_float, default=35.0, help="sim time to fly in (b), s")
+    ap.add_argument("--pings", type=ca.positive_int, default=20000, help="round trips in (a)")
+    ap.add_argument("--repeat", type=ca.positive_int, default=3,
                     help="runs of each measurement; the median is reported (default 3)")
     args = ap.parse_args(argv)
     rtts = sorted(bench_pingpong(args.pings) for _ in range(args.repeat))

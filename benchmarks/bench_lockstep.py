@@ -35,8 +35,8 @@ class is noisy (2 cores, shared), so the ratio is taken per repeat.
 """
 from __future__ import annotations
 
+from qball_common import cliargs as ca  # noqa: E402
 from qball_common.net import free_udp_ports  # noqa: E402
-import argparse
 import math
 import multiprocessing as mp
 import os
@@ -44,13 +44,13 @@ import re
 import signal
 import socket
 import statistics
-import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
 
 from qball_common.mavwire import mavlink  # noqa: E402 (the MAVLink 2 dialect, set up once)
+from qball_common.proctree import ChildProcess  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 HIL_HZ = 250.0
@@ -178,10 +178,11 @@ def _cpu_s(pid: int) -> float | None:
     return (int(fields[11]) + int(fields[12])) * _TICK_S  # utime, stime (fields 14, 15)
 
 
-def _reap(proc: subprocess.Popen) -> int:
-    _, status = os.waitpid(proc.pid, 0)
-    proc.returncode = os.waitstatus_to_exitcode(status)
-    return proc.returncode
+def _reap(child: ChildProcess) -> int:
+    """Wait for ``child`` (started, not reaped yet) and keep its exit code where Popen does."""
+    _, status = os.waitpid(child.pid, 0)
+    child.proc.returncode = os.waitstatus_to_exitcode(status)
+    return child.proc.returncode
 
 
 class Flight:
@@ -210,53 +211,52 @@ class Flight:
                   "--sitl", f"127.0.0.1:{hil}", "--gcs-port", str(gcs), "--out",
                   f"127.0.0.1:{out}", "--speed", self.speed, "--log-level", "WARNING",
                   *EXTRA_ARGS]
-        with open(self.sitl_log, "w") as fs, open(self.ap_log, "w") as fa:
-            sitl = subprocess.Popen(sitl_cmd, cwd=self.repo, stdin=subprocess.DEVNULL,
-                                    stdout=subprocess.DEVNULL, stderr=fs)
-            ap = subprocess.Popen(ap_cmd, cwd=self.repo, stdin=subprocess.DEVNULL,
-                                  stdout=subprocess.DEVNULL, stderr=fa)
-            try:
-                paced_s = self.stop_at_s if self.speed == "1" else 0.0
-                limit = time.monotonic() + STARTUP_S + 2.0 * paced_s + 0.5 * self.stop_at_s
-                t0 = time.monotonic()
-                next_sample = t0
-                self.sitl_peak_kb = self.ap_peak_kb = None
-                cpu0 = None  # CPU times of both when the stream started
-                while True:  # the SITL stops itself at --stop-at
-                    pid, status, usage = os.wait4(sitl.pid, os.WNOHANG)
-                    if pid:
-                        sitl.returncode = os.waitstatus_to_exitcode(status)
-                        sitl_cpu = usage.ru_utime + usage.ru_stime
-                        break
-                    now = time.monotonic()
-                    if now > limit:
-                        raise RuntimeError(f"the flight did not end; see {self.sitl_log}")
-                    if cpu0 is None and "starting the HIL stream" in self.sitl_log.read_text():
-                        cpu0 = (_cpu_s(sitl.pid), _cpu_s(ap.pid))
-                    # VmHWM only grows: the last reading before the exit is the peak
-                    self.sitl_peak_kb = _status_kb(sitl.pid, "VmHWM") or self.sitl_peak_kb
-                    if self.sample_every_s and now >= next_sample:
-                        self.samples.append((now - t0, _status_kb(sitl.pid, "VmRSS"),
-                                             _status_kb(ap.pid, "VmRSS")))
-                        next_sample += self.sample_every_s
-                    time.sleep(0.005 if cpu0 is None else 0.05)
-                self.sitl_code = sitl.returncode
-                self.ap_alive = ap.poll() is None
-                self.ap_peak_kb = _status_kb(ap.pid, "VmHWM")
-                ap_cpu = _cpu_s(ap.pid)
-                # CPU seconds of each process from the first frame to the end (the SITL's
-                # includes its last < 50 ms and its exit; both exclude start-up)
-                self.cpu_s = (None if cpu0 is None or None in cpu0 or ap_cpu is None else
-                              (sitl_cpu - cpu0[0], ap_cpu - cpu0[1]))
-                if self.ap_alive:
-                    ap.send_signal(signal.SIGTERM)
-                self.ap_code = _reap(ap) if ap.returncode is None else ap.returncode
-            finally:
-                for p in (sitl, ap):
-                    if p.returncode is None:
-                        p.kill()
-                        _reap(p)
-                sink.close()
+        # each with its output in its log, in this process's group (reaped here: os.wait4
+        # gives the SITL's CPU time)
+        sitl = ChildProcess("sitl", sitl_cmd, self.sitl_log, cwd=self.repo, new_session=False)
+        ap = ChildProcess("autopilot", ap_cmd, self.ap_log, cwd=self.repo, new_session=False)
+        sitl.start()
+        ap.start()
+        try:
+            paced_s = self.stop_at_s if self.speed == "1" else 0.0
+            limit = time.monotonic() + STARTUP_S + 2.0 * paced_s + 0.5 * self.stop_at_s
+            t0 = time.monotonic()
+            next_sample = t0
+            self.sitl_peak_kb = self.ap_peak_kb = None
+            cpu0 = None  # CPU times of both when the stream started
+            while True:  # the SITL stops itself at --stop-at
+                pid, status, usage = os.wait4(sitl.pid, os.WNOHANG)
+                if pid:
+                    sitl.proc.returncode = os.waitstatus_to_exitcode(status)
+                    sitl_cpu = usage.ru_utime + usage.ru_stime
+                    break
+                now = time.monotonic()
+                if now > limit:
+                    raise RuntimeError(f"the flight did not end; see {self.sitl_log}")
+                if cpu0 is None and "starting the HIL stream" in self.sitl_log.read_text():
+                    cpu0 = (_cpu_s(sitl.pid), _cpu_s(ap.pid))
+                # VmHWM only grows: the last reading before the exit is the peak
+                self.sitl_peak_kb = _status_kb(sitl.pid, "VmHWM") or self.sitl_peak_kb
+                if self.sample_every_s and now >= next_sample:
+                    self.samples.append((now - t0, _status_kb(sitl.pid, "VmRSS"),
+                                         _status_kb(ap.pid, "VmRSS")))
+                    next_sample += self.sample_every_s
+                time.sleep(0.005 if cpu0 is None else 0.05)
+            self.sitl_code = sitl.proc.returncode
+            self.ap_alive = ap.alive()
+            self.ap_peak_kb = _status_kb(ap.pid, "VmHWM")
+            ap_cpu = _cpu_s(ap.pid)
+            # CPU seconds of each process from the first frame to the end (the SITL's
+            # includes its last < 50 ms and its exit; both exclude start-up)
+            self.cpu_s = (None if cpu0 is None or None in cpu0 or ap_cpu is None else
+                          (sitl_cpu - cpu0[0], ap_cpu - cpu0[1]))
+            if self.ap_alive:
+                ap.signal(signal.SIGTERM)
+            self.ap_code = _reap(ap) if ap.proc.returncode is None else ap.proc.returncode
+        finally:
+            for p in (sitl, ap):
+                p.kill()  # what is still running (the exit codes above stay)
+            sink.close()
         if self.sitl_code != 0:
             raise RuntimeError(f"qball-sitl exited {self.sitl_code}; see {self.sitl_log}")
         self._parse_log()
@@ -328,13 +328,13 @@ def _lat(d: dict, key: str) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--repeat", type=int, default=3,
+    ap = ca.OneLineParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--repeat", type=ca.nonneg_int, default=3,
                     help="repeats of (a) and (b) (default 3; 0 skips them)")
-    ap.add_argument("--pings", type=int, default=10000, help="round trips per ping-pong")
-    ap.add_argument("--latency-s", type=float, default=PAPER_S,
+    ap.add_argument("--pings", type=ca.positive_int, default=10000, help="round trips per ping-pong")
+    ap.add_argument("--latency-s", type=ca.nonneg_float, default=PAPER_S,
                     help="sim seconds of the --speed 1 flight of (c) (default 35; 0 skips)")
-    ap.add_argument("--memory-s", type=float, default=TEN_MINUTES_S,
+    ap.add_argument("--memory-s", type=ca.nonneg_float, default=TEN_MINUTES_S,
                     help="seconds of the --speed 1 memory flight of (d) (default 600; 0 skips; "
                          "shorter flights are extrapolated to 10 minutes and say so)")
     ap.add_argument("--workdir", type=Path, default=None,

@@ -19,12 +19,13 @@ directory so that it is a real compile.
 """
 from __future__ import annotations
 
-import argparse
 import os
 import statistics
 import sys
 import tempfile
 import time
+
+from qball_common import cliargs as ca
 
 # one core: keep the numerical libraries single-threaded (set before numpy is imported)
 for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS"):
@@ -67,10 +68,10 @@ def _kernel_dispatchers():
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(
+    parser = ca.OneLineParser(
         description="Physics steps per second of the simulator core (one vehicle, one core).")
-    parser.add_argument("--repeats", type=int, default=7, help="runs per case (default 7)")
-    parser.add_argument("--duration-s", type=float, default=35.0,
+    parser.add_argument("--repeats", type=ca.positive_int, default=7, help="runs per case (default 7)")
+    parser.add_argument("--duration-s", type=ca.positive_float, default=35.0,
                         help="sim time per run, s (default 35, the paper's flight)")
     parser.add_argument("--cold", action="store_true",
                         help="compile the kernels into an empty cache (measures a real compile)")

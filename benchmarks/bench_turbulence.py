@@ -11,11 +11,12 @@ series with its own seed, and the best and the median are printed.
 """
 from __future__ import annotations
 
-import argparse
 import os
 import statistics
 import sys
 import time
+
+from qball_common import cliargs as ca
 
 # one core: keep the numerical libraries single-threaded (set before numpy is imported)
 for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS"):
@@ -26,22 +27,12 @@ ALTITUDE_M = 0.5
 DT_S = 1e-3
 
 
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
-    return value
-
-
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(
+    parser = ca.OneLineParser(
         description="Steps per second of the Dryden turbulence generator (one core).")
-    parser.add_argument("--steps", type=_positive_int, default=2_000_000,
+    parser.add_argument("--steps", type=ca.positive_int, default=2_000_000,
                         help="steps per run (default 2000000)")
-    parser.add_argument("--repeats", type=_positive_int, default=7,
+    parser.add_argument("--repeats", type=ca.positive_int, default=7,
                         help="runs (default 7)")
     args = parser.parse_args(argv)
 

@@ -18,11 +18,12 @@ smoke run, not the acceptance figures).
 """
 from __future__ import annotations
 
-import argparse
-import subprocess
 import sys
 import time
 from pathlib import Path
+
+from qball_common import cliargs as ca
+from qball_common.proctree import ChildProcess
 
 HERE = Path(__file__).resolve().parent
 CAMPAIGNS = {
@@ -37,7 +38,7 @@ CAMPAIGNS = {
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap = ca.OneLineParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--only", default=",".join(CAMPAIGNS),
                     help=f"comma-separated campaigns (default all: {','.join(CAMPAIGNS)})")
     ap.add_argument("--quick", action="store_true", help="fewer trials: a smoke run")
@@ -52,7 +53,8 @@ def main(argv: list[str] | None = None) -> int:
         cmd = [sys.executable, str(HERE / script), *(quick if args.quick else full)]
         print(f"=== {name}: {' '.join(cmd[1:])}", flush=True)
         t0 = time.monotonic()
-        code = subprocess.call(cmd)
+        # its output is ours; in our process group, so Ctrl-C stops it with us
+        code = ChildProcess(name, cmd, new_session=False).start().wait()
         results.append((name, code, time.monotonic() - t0))
     print("=== summary")
     for name, code, wall in results:

@@ -28,7 +28,6 @@ Exit code 0 when nothing crashed or hung and the flight error is within 10 % of 
 """
 from __future__ import annotations
 
-import argparse
 import math
 import sys
 import tempfile
@@ -37,18 +36,19 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from qball_common import cliargs as ca  # noqa: E402
 from qball_faults.fuzz.campaign import (STREAMS, CampaignOptions, format_result,  # noqa: E402
                                         run_campaign)
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--count", type=int, default=101_000, help="datagrams per endpoint")
-    ap.add_argument("--extra-count", type=int, default=20_000,
+    ap = ca.OneLineParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--count", type=ca.nonneg_int, default=101_000, help="datagrams per endpoint")
+    ap.add_argument("--extra-count", type=ca.nonneg_int, default=20_000,
                     help="datagrams in each of the streams sitl-hil-peer, autopilot-hil-foreign")
-    ap.add_argument("--seed", type=int, default=0, help="fuzz seed")
-    ap.add_argument("--flight-seed", type=int, default=0, help="the SITL's --seed")
-    ap.add_argument("--speed", type=float, default=2.0,
+    ap.add_argument("--seed", type=ca.seed, default=0, help="fuzz seed")
+    ap.add_argument("--flight-seed", type=ca.seed, default=0, help="the SITL's --seed")
+    ap.add_argument("--speed", type=ca.positive_float, default=2.0,
                     help="sim speed factor (lockstep: the flight is the same at any speed)")
     ap.add_argument("--signed", action="store_true",
                     help="MAVLink 2 signing on the GCS link and the sim-control endpoint "
@@ -57,7 +57,7 @@ def main(argv: list[str] | None = None) -> int:
                     help="fuzz only these streams (repeatable; default all)")
     ap.add_argument("--avoid", action="append", default=[], metavar="STREAM:MESSAGE",
                     help="keep a message type out of a stream (e.g. to bisect a crash)")
-    ap.add_argument("--max-rate", type=float, default=20_000.0, help="per stream, Hz")
+    ap.add_argument("--max-rate", type=ca.rate_hz, default=20_000.0, help="per stream, Hz")
     ap.add_argument("--workdir", type=Path, default=None,
                     help="logs, truth log and key here (default: a temporary directory)")
     args = ap.parse_args(argv)

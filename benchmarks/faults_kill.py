@@ -32,7 +32,6 @@ to compare another ``qball-sitl --link-timeout``.
 """
 from __future__ import annotations
 
-import argparse
 import re
 import sys
 import tempfile
@@ -42,6 +41,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "tests" / "integration"))
 
+from qball_common import cliargs as ca  # noqa: E402
 from test_kill_trials import KillTrials, summary  # noqa: E402
 from test_stack import GroundStation, Proc, Stack  # noqa: E402
 
@@ -69,10 +69,10 @@ class _Pair:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--trials", type=int, default=20)
-    ap.add_argument("--seed", type=int, default=1)
-    ap.add_argument("--speed", type=float, default=1.0,
+    ap = ca.OneLineParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--trials", type=ca.positive_int, default=20)
+    ap.add_argument("--seed", type=ca.seed, default=1)
+    ap.add_argument("--speed", type=ca.positive_float, default=1.0,
                    help="qball-sitl --speed (paced; the bound is 1 s / speed of wall time)")
     ap.add_argument("--workdir", type=Path, default=None,
                    help="keep the process logs here (default: a temporary directory)")

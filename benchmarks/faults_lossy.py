@@ -31,8 +31,6 @@
 """
 from __future__ import annotations
 
-import argparse
-import os
 import re
 import socket
 import statistics
@@ -46,11 +44,13 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from qball_common import cliargs as ca  # noqa: E402
 from qball_common.mavwire import mavlink  # noqa: E402 (the MAVLink 2 dialect, set up once)
 
 from gcs_tools import mavclient as mc  # noqa: E402
 from qball_faults.netem import Impairment, UdpProxy  # noqa: E402
 from qball_common.net import free_udp_ports  # noqa: E402
+from qball_common.proctree import ChildProcess  # noqa: E402
 
 STARTUP_S = 120.0  # a first start may compile the kernels
 PAPER_CONFIG = REPO / "configs" / "paper_strong.toml"
@@ -59,28 +59,22 @@ HIL_STEPS = 35 * 250
 
 
 class _Procs:
+    """The benchmark's children, each with its output in ``workdir/NN-name.log``."""
+
     def __init__(self, workdir: Path):
         self.workdir = workdir
-        self.procs: list[tuple[str, subprocess.Popen, Path]] = []
+        self.procs: list[ChildProcess] = []
 
-    def start(self, name: str, argv: list[str]) -> tuple[subprocess.Popen, Path]:
+    def start(self, name: str, argv: list[str]) -> tuple[ChildProcess, Path]:
         log = self.workdir / f"{len(self.procs):02d}-{name}.log"
-        fh = open(log, "w", encoding="utf-8")
-        p = subprocess.Popen(argv, cwd=REPO, stdin=subprocess.DEVNULL, stdout=fh,
-                             stderr=subprocess.STDOUT, env=dict(os.environ, PYTHONUNBUFFERED="1"))
-        fh.close()
-        self.procs.append((name, p, log))
+        p = ChildProcess(name, argv, log, cwd=REPO, env={"PYTHONUNBUFFERED": "1"},
+                         new_session=False).start()
+        self.procs.append(p)
         return p, log
 
     def close(self) -> None:
-        for _, p, _ in self.procs:
-            if p.poll() is None:
-                p.kill()
-        for _, p, _ in self.procs:
-            try:
-                p.wait(5.0)
-            except subprocess.TimeoutExpired:  # pragma: no cover
-                pass
+        for p in self.procs:
+            p.kill()
 
 
 RESEND_MS = [5.0]  # qball-sitl --resend-ms of the flights (set from the command line)
@@ -307,23 +301,23 @@ def run_flights(args, workdir: Path) -> bool:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--trials", type=int, default=100)
-    p.add_argument("--loss", type=float, default=0.3)
-    p.add_argument("--dup", type=float, default=0.05)
-    p.add_argument("--reorder", type=float, default=0.05)
-    p.add_argument("--count-timeout-ms", type=float, default=50.0)
-    p.add_argument("--item-timeout-ms", type=float, default=10.0)
-    p.add_argument("--patience-s", type=float, default=3.0)
-    p.add_argument("--qgc-trials", type=int, default=1)
-    p.add_argument("--qgc-patience-s", type=float, default=10.0)
-    p.add_argument("--hil-loss", type=float, default=0.1)
-    p.add_argument("--hil-dup", type=float, default=0.02)
-    p.add_argument("--hil-reorder", type=float, default=0.02)
-    p.add_argument("--hil-sensor-reorder", type=float, default=0.02)
-    p.add_argument("--resend-ms", type=float, default=5.0,
+    p = ca.OneLineParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--trials", type=ca.positive_int, default=100)
+    p.add_argument("--loss", type=ca.probability, default=0.3)
+    p.add_argument("--dup", type=ca.probability, default=0.05)
+    p.add_argument("--reorder", type=ca.probability, default=0.05)
+    p.add_argument("--count-timeout-ms", type=ca.positive_float, default=50.0)
+    p.add_argument("--item-timeout-ms", type=ca.positive_float, default=10.0)
+    p.add_argument("--patience-s", type=ca.positive_float, default=3.0)
+    p.add_argument("--qgc-trials", type=ca.nonneg_int, default=1)
+    p.add_argument("--qgc-patience-s", type=ca.positive_float, default=10.0)
+    p.add_argument("--hil-loss", type=ca.probability, default=0.1)
+    p.add_argument("--hil-dup", type=ca.probability, default=0.02)
+    p.add_argument("--hil-reorder", type=ca.probability, default=0.02)
+    p.add_argument("--hil-sensor-reorder", type=ca.probability, default=0.02)
+    p.add_argument("--resend-ms", type=ca.positive_float, default=5.0,
                    help="qball-sitl --resend-ms of the flights (default 5: loopback)")
-    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--seed", type=ca.seed, default=1)
     p.add_argument("--skip-upload", action="store_true")
     p.add_argument("--skip-flight", action="store_true")
     p.add_argument("--workdir", type=Path, default=None,

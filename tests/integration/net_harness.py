@@ -2,8 +2,6 @@
 subprocesses they start (output in a file, killed at teardown)."""
 from __future__ import annotations
 
-import contextlib
-import os
 import re
 import signal
 import socket
@@ -13,28 +11,29 @@ import time
 from pathlib import Path
 
 from qball_common.net import free_tcp_port, free_udp_ports  # noqa: F401 (re-exported)
+from qball_common.proctree import ChildProcess
 
 REPO = Path(__file__).resolve().parents[2]
 
 
 class Proc:
-    """A subprocess with stdout + stderr in a file (no pipe to fill up), run from the repo."""
+    """A child (:class:`qball_common.proctree.ChildProcess`) with stdout + stderr in a file (no
+    pipe to fill up), run from the repo in the test's process group."""
 
     def __init__(self, name: str, argv: list[str], log_path: Path):
         self.name = name
         self.argv = argv
         self.log_path = log_path
-        self._fh = open(log_path, "w", encoding="utf-8")
-        env = dict(os.environ, PYTHONUNBUFFERED="1")
-        self.proc = subprocess.Popen(argv, cwd=REPO, env=env, stdin=subprocess.DEVNULL,
-                                     stdout=self._fh, stderr=subprocess.STDOUT)
+        self.child = ChildProcess(name, argv, log_path, cwd=REPO,
+                                  env={"PYTHONUNBUFFERED": "1"}, new_session=False).start()
+        self.proc = self.child.proc
 
     @property
     def pid(self) -> int:
-        return self.proc.pid
+        return self.child.pid
 
     def alive(self) -> bool:
-        return self.proc.poll() is None
+        return self.child.alive()
 
     def text(self) -> str:
         return self.log_path.read_text(encoding="utf-8", errors="replace")
@@ -58,20 +57,13 @@ class Proc:
                              f"{self.text()[-4000:]}")
 
     def wait(self, timeout: float) -> int:
-        return self.proc.wait(timeout)
+        return self.child.wait(timeout)
 
     def signal(self, sig: int) -> None:
-        if self.alive():
-            self.proc.send_signal(sig)
+        self.child.signal(sig)
 
     def kill(self) -> None:
-        if self.alive():
-            self.proc.kill()
-        try:
-            self.proc.wait(5.0)
-        except subprocess.TimeoutExpired:  # pragma: no cover - SIGKILL cannot be ignored
-            pass
-        self._fh.close()
+        self.child.kill()
 
 
 class Procs:
@@ -117,34 +109,31 @@ def wait_for(cond, timeout_s: float, what: str, step_s: float = 0.02):
 
 
 class PopenProcs:
-    """Plain :class:`subprocess.Popen` children with their output in ``tmp/NAME.log`` (appended:
-    a restarted child of the same name continues its file); :meth:`kill_all` resumes stopped
-    ones (a test may have frozen one with SIGSTOP) and kills them all."""
+    """Children with their output in ``tmp/NAME.log`` (appended: a restarted child of the same
+    name continues its file); :meth:`start` returns the child's :class:`subprocess.Popen` for
+    tests that poll and signal it; :meth:`kill_all` resumes stopped ones (a test may have
+    frozen one with SIGSTOP) and kills them all."""
 
     def __init__(self, tmp: Path):
         self.tmp = tmp
-        self.items: list[tuple[subprocess.Popen, Path]] = []
+        self.children: list[ChildProcess] = []
+        self.items: list[tuple[subprocess.Popen, Path]] = []  # (Popen, its log) per start
 
     def start(self, name: str, argv: list[str]) -> subprocess.Popen:
-        out = self.tmp / f"{name}.log"
-        with open(out, "ab") as f:
-            p = subprocess.Popen(argv, stdout=f, stderr=subprocess.STDOUT, cwd=REPO,
-                                 stdin=subprocess.DEVNULL)
-        self.items.append((p, out))
-        return p
+        child = ChildProcess(name, argv, self.tmp / f"{name}.log", cwd=REPO, append=True,
+                             new_session=False).start()
+        self.children.append(child)
+        self.items.append((child.proc, child.log_path))
+        return child.proc
 
     def log(self, p: subprocess.Popen) -> str:
         return next((path.read_text(errors="replace") for q, path in self.items if q is p), "")
 
     def kill_all(self) -> None:
-        for p, _ in self.items:
-            if p.poll() is None:
-                with contextlib.suppress(OSError):
-                    os.kill(p.pid, signal.SIGCONT)
-                p.kill()
-        for p, _ in self.items:
-            with contextlib.suppress(subprocess.TimeoutExpired):
-                p.wait(timeout=10)
+        for c in self.children:
+            c.signal(signal.SIGCONT)
+        for c in self.children:
+            c.kill()
 
 
 def start_router(procs: PopenProcs) -> str:

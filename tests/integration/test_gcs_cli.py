@@ -37,6 +37,7 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
 from gcs_tools import mavclient as mc
+from qball_common.proctree import ChildProcess
 from gcs_tools.fly import Console, FlyOptions, arm, takeoff, wait_until
 from gcs_tools.missionfile import load_mission
 
@@ -81,26 +82,18 @@ def error_line(r: subprocess.CompletedProcess) -> str:
 
 
 class Proc:
-    """A subprocess with its output in a file; killed by the ``procs`` fixture."""
+    """A child (:class:`qball_common.proctree.ChildProcess`) with its output in a file; killed
+    by the ``procs`` fixture."""
 
     def __init__(self, name: str, argv: list[str], log_path: Path):
         self.name = name
         self.log_path = log_path
-        self._fh = open(log_path, "w", encoding="utf-8")
-        self.proc = subprocess.Popen(argv, cwd=REPO, stdin=subprocess.DEVNULL,
-                                     stdout=self._fh, stderr=subprocess.STDOUT,
-                                     env=dict(os.environ, PYTHONUNBUFFERED="1"))
+        self.child = ChildProcess(name, argv, log_path, cwd=REPO,
+                                  env={"PYTHONUNBUFFERED": "1"}, new_session=False).start()
+        self.proc = self.child.proc
 
     def stop(self, timeout: float = 5.0) -> int | None:
-        if self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(timeout)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(5.0)
-        self._fh.close()
-        return self.proc.returncode
+        return self.child.stop(timeout)
 
     def text(self) -> str:
         return self.log_path.read_text(encoding="utf-8", errors="replace")

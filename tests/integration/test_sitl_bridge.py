@@ -18,7 +18,6 @@ import signal
 import socket
 import subprocess
 import sys
-import threading
 import time
 from collections import deque
 from dataclasses import dataclass, field
@@ -28,6 +27,7 @@ import numpy as np
 import pytest
 
 from qball_common.mavwire import mavlink
+from qball_common.proctree import ChildProcess
 
 REPO = Path(__file__).resolve().parents[2]
 HIL_STEP_US = 4000  # 250 Hz HIL
@@ -121,7 +121,8 @@ def free_udp_port() -> int:
 
 
 class SitlProcess:
-    """``python -m sitl.cli`` on free ports, its stderr collected by a reader thread."""
+    """``python -m sitl.cli`` on free ports (a :class:`qball_common.proctree.ChildProcess`),
+    its output collected line by line in :attr:`lines`."""
 
     def __init__(self, args: list[str], tmp_path: Path, config: str | None = None):
         self.hil_port = free_udp_port()
@@ -132,16 +133,16 @@ class SitlProcess:
             path = tmp_path / "sitl.toml"
             path.write_text(config)
             cmd += ["--config", str(path)]
-        self.proc = subprocess.Popen(cmd + args, cwd=REPO, stdin=subprocess.DEVNULL,
-                                     stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                                     text=True)
-        self.lines: list[str] = []
-        self._reader = threading.Thread(target=self._read, daemon=True)
-        self._reader.start()
+        self.lines: list[str] = []  # its output, line by line as it arrives
+        self.child = ChildProcess("qball-sitl", cmd + args, cwd=REPO, forward_to=self,
+                                  new_session=False).start()
+        self.proc = self.child.proc
 
-    def _read(self) -> None:
-        for line in self.proc.stderr:
-            self.lines.append(line.rstrip("\n"))
+    def write(self, line: str) -> None:  # the stream the child's output is forwarded to
+        self.lines.append(line.rstrip("\n"))
+
+    def flush(self) -> None:
+        pass
 
     @property
     def log(self) -> str:
@@ -160,15 +161,12 @@ class SitlProcess:
         """Send ``sig``; returns the exit code (raises when it has not exited in ``timeout``
         wall seconds: a hang)."""
         self.proc.send_signal(sig)
-        code = self.proc.wait(timeout)
-        self._reader.join(2.0)
+        code = self.child.wait(timeout)
+        self.child.kill()  # nothing left to kill: the rest of its output read
         return code
 
     def kill(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.kill()
-            self.proc.wait(5.0)
-        self._reader.join(2.0)
+        self.child.kill()
 
 
 @pytest.fixture

@@ -19,7 +19,6 @@ import importlib.util
 import os
 import re
 import shutil
-import signal
 import socket
 import struct
 import subprocess
@@ -30,6 +29,8 @@ from pathlib import Path
 from typing import Callable, TypeVar
 
 import pytest
+
+from qball_common.proctree import ChildProcess
 
 REPO = Path(__file__).resolve().parents[2]
 MISSIONS = REPO / "missions"
@@ -69,15 +70,16 @@ def _tail(path: Path, n_chars: int = 3000) -> str:
 
 
 class Proc:
-    """A subprocess with its output in a log file; :meth:`stop` never waits forever."""
+    """A child (:class:`qball_common.proctree.ChildProcess`) with its output in a log file;
+    :meth:`stop` never waits forever (SIGTERM, SIGKILL after STOP_S)."""
 
     def __init__(self, name: str, argv: list[str], log_path: Path, cwd: Path = REPO,
-                 env: dict | None = None, stdin=subprocess.DEVNULL):
+                 env: dict | None = None):
         self.name = name
         self.log_path = log_path
-        self._log = open(log_path, "wb")
-        self.proc = subprocess.Popen(argv, cwd=cwd, stdin=stdin, stdout=self._log,
-                                     stderr=subprocess.STDOUT, env=env)
+        self.child = ChildProcess(name, argv, log_path, cwd=cwd, env=env,
+                                  new_session=False).start()
+        self.proc = self.child.proc
 
     def log(self) -> str:
         return self.log_path.read_text(errors="replace")
@@ -87,17 +89,10 @@ class Proc:
         return f"{head}\n{_tail(self.log_path, n_chars)}"
 
     def alive(self) -> bool:
-        return self.proc.poll() is None
+        return self.child.alive()
 
     def stop(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(STOP_S)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(STOP_S)
-        self._log.close()
+        self.child.stop(STOP_S)
 
 
 class Stack:
