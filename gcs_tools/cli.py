@@ -29,6 +29,8 @@ from qball_common import ports as P
 from qball_common.controllers import CONTROLLERS
 from qball_common.wind import setting_help
 
+from gcs_tools.errors import print_error, run_command
+
 PROG = "qball-gcs"
 
 _EPILOG_LINK = ("Connection: --connect udpin:HOST:PORT listens where the autopilot sends "
@@ -442,7 +444,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 # ------------------------------------------------------------------------------- commands
 def _err(msg: str) -> None:
-    print(f"{PROG}: error: {msg}", file=sys.stderr)
+    print_error(PROG, msg)
 
 
 def _say(args, text: str) -> None:
@@ -654,7 +656,7 @@ def cmd_mission(args) -> int:
 
 def _vehicle_home(conn):
     """The vehicle's home from HOME_POSITION (REQUEST_MESSAGE 242), or None."""
-    from pymavlink.dialects.v20 import common as mavlink
+    from qball_common.mavwire import mavlink  # the MAVLink 2 dialect, set up once
 
     from qball_common.geodesy import GeoOrigin
     from gcs_tools.mavclient import GcsError, command_long
@@ -925,26 +927,7 @@ def main(argv: list[str] | None = None) -> int:
             _err(f"{group}: an action is required ({choices})")
             return 2
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
-    from gcs_tools.mavclient import GcsError, InputError
-    try:
-        return _COMMANDS[args.command](args)
-    except _Usage as exc:
-        _err(str(exc))
-        return 2
-    except InputError as exc:
-        _err(str(exc))
-        return 2
-    except GcsError as exc:
-        _err(str(exc))
-        return 1
-    except KeyboardInterrupt:
-        print(f"{PROG}: interrupted", file=sys.stderr)
-        return 130
-    except BrokenPipeError:  # e.g. piped into head
-        return 0
-    except OSError as exc:  # an output file or directory that cannot be written
-        _err(f"{getattr(exc, 'filename', None) or ''}: {exc.strerror or exc}".lstrip(": "))
-        return 1
+    return run_command(PROG, lambda: _COMMANDS[args.command](args), (_Usage,))
 
 
 if __name__ == "__main__":

@@ -25,7 +25,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Callable, Sequence
 
-from pymavlink.dialects.v20 import common as mavlink
+from qball_common.mavwire import mavlink  # the MAVLink 2 dialect, set up once
 
 from qball_common.geodesy import GeoOrigin
 from gcs_tools.mavclient import (MISSION_PATIENCE_S, CommandRejected, Connection, GcsError,

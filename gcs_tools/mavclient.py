@@ -1,5 +1,5 @@
 """The ground station's MAVLink edge: UDP connections, the client side of the command,
-parameter and mission protocols, and reading ``.tlog`` files.
+parameter and mission protocols (``.tlog`` files are read by :mod:`gcs_tools.tlog`).
 
 This is the only module of ``qball-gcs`` that speaks MAVLink. pymavlink is used through its
 generated ``dialects.v20.common`` module on a plain UDP socket (no ``mavutil``: it keeps
@@ -58,11 +58,11 @@ import struct
 import time
 from collections import deque
 from dataclasses import dataclass, field
-from pathlib import Path
-from typing import Callable, Iterator, Sequence
+from typing import Callable, Sequence
 
-from pymavlink.dialects.v20 import common as mavlink
+from qball_common.mavwire import mavlink  # the MAVLink 2 dialect, set up once
 
+from gcs_tools.errors import GcsError, InputError  # noqa: F401 (raised by every client here)
 from gcs_tools.missionfile import MissionItem
 from qball_common.ports import GCS_LINK_BASE_PORT, GCS_OUT_BASE_PORT, SIM_BASE_PORT
 from qball_common.signing import SigningConfig, enable_signing
@@ -73,8 +73,7 @@ __all__ = [
     "Connection", "VehicleState", "StatustextAssembler", "px4_mode_name", "result_name", "mission_result_name",
     "command_long", "param_set", "param_read", "param_list",
     "upload_mission", "download_mission", "clear_mission", "set_current",
-    "item_to_message", "item_from_message", "check_item", "check_items", "read_tlog",
-    "TlogRecord", "MAX_SEQ",
+    "item_to_message", "item_from_message", "check_item", "check_items", "MAX_SEQ",
     "request_interval", "GCS_SYSID", "GCS_COMPID",
 ]
 
@@ -107,14 +106,6 @@ _SEVERITY = {0: "EMERGENCY", 1: "ALERT", 2: "CRITICAL", 3: "ERROR", 4: "WARNING"
 
 
 # ----------------------------------------------------------------------------------- errors
-class GcsError(Exception):
-    """A user-facing failure with a one-line message (the CLI prints it, exit code 1)."""
-
-
-class InputError(GcsError):
-    """An input file or value cannot be used (the CLI exits with code 2, as for bad usage)."""
-
-
 class LinkTimeout(GcsError):
     """Nothing (or not the expected answer) arrived in time."""
 
@@ -1008,50 +999,3 @@ def set_current(conn: Connection, seq: int, *, timeout_s: float = MISSION_COUNT_
                                and conn.from_target(m) and m.seq == seq),
          timeout_s, retries, f"MISSION_CURRENT {seq}")
     return f"MISSION_CURRENT {seq} (DO_SET_MISSION_CURRENT unsupported)"
-
-
-# ------------------------------------------------------------------------------------ tlogs
-@dataclass(frozen=True)
-class TlogRecord:
-    wall_time_s: float  # the tlog's timestamp (wall clock, s since the epoch)
-    msg: object
-
-
-def read_tlog(path: str | Path) -> Iterator[TlogRecord]:
-    """Messages of a ``.tlog`` (each record: big-endian uint64 µs since the epoch, then one
-    MAVLink 1 or 2 frame). Frames with a bad CRC are skipped; a truncated last record ends
-    the log. InputError when the file cannot be read or holds no MAVLink at all."""
-    try:
-        data = Path(path).read_bytes()
-    except OSError as exc:
-        raise InputError(f"{path}: cannot read: {exc.strerror or exc}") from None
-    mav = mavlink.MAVLink(None)
-    mav.robust_parsing = True
-    i, n = 0, len(data)
-    good = 0
-    while i + 9 <= n:
-        (t_us,) = struct.unpack_from(">Q", data, i)
-        magic = data[i + 8]
-        if magic == mavlink.PROTOCOL_MARKER_V2 and i + 10 <= n:
-            size = 12 + data[i + 9] + (13 if data[i + 10] & mavlink.MAVLINK_IFLAG_SIGNED else 0)
-        elif magic == mavlink.PROTOCOL_MARKER_V1 and i + 10 <= n:
-            size = 8 + data[i + 9]
-        else:
-            if good == 0:
-                raise InputError(f"{path}: not a MAVLink telemetry log (.tlog): no MAVLink frame "
-                               f"at byte {i}")
-            return  # garbage after good data: stop there
-        frame = data[i + 8:i + 8 + size]
-        if len(frame) < size:
-            return  # truncated last record (the writer was killed)
-        i += 8 + size
-        try:
-            msg = mav.decode(bytearray(frame))
-        except Exception:
-            continue
-        if msg is None or msg.get_msgId() < 0:
-            continue
-        good += 1
-        yield TlogRecord(t_us * 1e-6, msg)
-    if good == 0:
-        raise InputError(f"{path}: not a MAVLink telemetry log (.tlog): no complete record")

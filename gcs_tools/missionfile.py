@@ -36,7 +36,7 @@ from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any, Union
 
-from pymavlink.dialects.v20 import common as mavlink
+from qball_common.mavwire import mavlink  # the MAVLink 2 dialect, set up once
 
 from qball_common.geodesy import GeoOrigin, enu_to_geodetic, geodetic_to_enu
 from qball_common import mission_limits as limits

@@ -18,7 +18,7 @@ import sys
 import time
 from dataclasses import dataclass, field
 
-from pymavlink.dialects.v20 import common as mavlink
+from qball_common.mavwire import mavlink  # the MAVLink 2 dialect, set up once
 
 from gcs_tools.mavclient import Connection, GcsError, VehicleState, severity_name
 from gcs_tools.wind import WIND_PARAMS, WindSetting

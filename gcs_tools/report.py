@@ -41,11 +41,12 @@ from pathlib import Path
 from typing import Sequence
 
 import numpy as np
-from pymavlink.dialects.v20 import common as mavlink
+from qball_common.mavwire import mavlink  # the MAVLink 2 dialect, set up once
 
 from gcs_tools.figures import group_key, write_flight_figures
 from gcs_tools.figures import write_paper_figures as _paper_figures
-from gcs_tools.mavclient import GcsError, InputError, read_tlog
+from gcs_tools.mavclient import GcsError, InputError
+from gcs_tools.tlog import read_tlog
 from gcs_tools.verdict import (DEFAULT_WINDOWS_S, FlightLimits, flight_verdict, window_key,
                                window_label)
 from gcs_tools.verdict import window_metrics as _window_metrics

@@ -23,7 +23,7 @@ import math
 import sys
 from pathlib import Path
 
-from pymavlink.dialects.v20 import common as mavlink
+from qball_common.mavwire import mavlink  # the MAVLink 2 dialect, set up once
 
 from qball_common import cliargs as ca
 from qball_common.geodesy import DEFAULT_ORIGIN, GeoOrigin

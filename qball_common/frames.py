@@ -36,7 +36,7 @@ from typing import Sequence
 __all__ = [
     "enu_to_ned", "ned_to_enu", "flu_to_frd", "frd_to_flu",
     "quat_enu_flu_to_ned_frd", "quat_ned_frd_to_enu_flu", "euler_enu_flu_to_ned_frd",
-    "rotate_world_to_body",
+    "rotate_world_to_body", "quat_from_euler",
     "direction_to_deg_from_compass_from", "compass_from_deg_from_direction_to",
     "direction_to_rad_from_compass_from",
 ]
@@ -98,6 +98,17 @@ def euler_enu_flu_to_ned_frd(roll: float, pitch: float, yaw: float
     yaw_ned = math.pi / 2.0 - yaw
     yaw_ned = math.atan2(math.sin(yaw_ned), math.cos(yaw_ned))
     return (roll, -pitch, yaw_ned)
+
+
+def quat_from_euler(roll: float, pitch: float, yaw: float
+                    ) -> tuple[float, float, float, float]:
+    """Z-Y-X Euler angles (rad) -> quaternion ``[w, x, y, z]`` in the same frames as the angles
+    (ENU/FLU angles give the simulator's attitude, NED/FRD ones the wire's)."""
+    cr, sr = math.cos(0.5 * roll), math.sin(0.5 * roll)
+    cp, sp = math.cos(0.5 * pitch), math.sin(0.5 * pitch)
+    cy, sy = math.cos(0.5 * yaw), math.sin(0.5 * yaw)
+    return (cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy,
+            cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy)
 
 
 def rotate_world_to_body(q_wxyz: Sequence[float], v_world: Sequence[float]

@@ -26,7 +26,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from pymavlink.dialects.v20 import common as mavlink
+from qball_common.mavwire import mavlink  # the MAVLink 2 dialect, set up once
 
 from autopilot.commander import Commander, CommanderParams, Mode
 from autopilot.control import layout as cl

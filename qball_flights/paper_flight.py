@@ -41,7 +41,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from pymavlink.dialects.v20 import common as mavlink
+from qball_common.mavwire import mavlink  # the MAVLink 2 dialect, set up once
 
 from qball_common import cliargs as ca
 from qball_common.controllers import CONTROLLERS, DEFAULT_CONTROLLER
@@ -50,6 +50,7 @@ from qball_common.ports import ports_for_instance
 from qball_common.proctree import ChildProcess as Child
 from qball_common.wind import setting_help
 
+from gcs_tools.errors import print_error, run_command
 from gcs_tools.fly import Console, FlyOptions, fly
 from gcs_tools.mavclient import (Connection, Endpoint, GcsError, InputError, LinkTimeout,
                                  param_read, param_set, request_interval, result_name)
@@ -402,7 +403,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _err(msg: str) -> None:
-    print(f"{PROG}: error: {msg}", file=sys.stderr)
+    print_error(PROG, msg)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -419,22 +420,7 @@ def main(argv: list[str] | None = None) -> int:
         instance=args.instance, mission=args.mission, sim_config=args.sim_config,
         seed=args.seed, windows=args.windows or list(DEFAULT_WINDOWS), plots=args.plots,
         quiet=args.quiet)
-    try:
-        return run_paper_flight(opts)
-    except InputError as exc:
-        _err(str(exc))
-        return 2
-    except GcsError as exc:
-        _err(str(exc))
-        return 1
-    except KeyboardInterrupt:
-        print(f"{PROG}: interrupted", file=sys.stderr)
-        return 130
-    except BrokenPipeError:  # e.g. piped into head
-        return 0
-    except OSError as exc:  # an output file or directory that cannot be written
-        _err(f"{getattr(exc, 'filename', None) or ''}: {exc.strerror or exc}".lstrip(": "))
-        return 1
+    return run_command(PROG, lambda: run_paper_flight(opts))
 
 
 if __name__ == "__main__":

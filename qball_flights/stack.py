@@ -171,7 +171,7 @@ class Watcher:
     (``--signing-key``) is parsed without checking signatures: it is only watched here."""
 
     def __init__(self, n: int):
-        from pymavlink.dialects.v20 import common as mavlink
+        from qball_common.mavwire import mavlink  # the MAVLink 2 dialect, set up once
         self._mavlink = mavlink
         self.socks = []
         try:

@@ -63,12 +63,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from qball_common import geodesy
+from qball_common.ports import HIL_BASE_PORT, SIM_BASE_PORT
 from qball_common.truthlog import DEFAULT_MAX_MB, TruthLogWriter
 from qball_common.signing import SigningConfig
 from .linkstats import LatencyRecord, LinkCounters, fmt_counters as _fmt_counters
 from .hilframe_builder import HilFrameBuilder
-from .mavwire import (HIL_BASE_PORT, SIM_BASE_PORT, SIM_COMPONENT_ID, _ACT_EXTRA, _ACT_ID,
-                      _ACT_SIZE, _ACT_UNPACK, _x25crc, decode_datagram, mavlink)
+from .mavwire import (SIM_COMPONENT_ID, _ACT_EXTRA, _ACT_ID, _ACT_SIZE, _ACT_UNPACK, _x25crc,
+                      decode_datagram, mavlink)
 from .simcontrol import SimControl
 from .simcontrol_link import SimControlLink, heartbeat_msg
 from .simulation import SimulationError, Simulator

@@ -1,8 +1,8 @@
-"""The simulator's MAVLink wire: the MAVLink 2 dialect and the checksum (set up once in
-:mod:`qball_common.mavwire`), the port (:mod:`qball_common.ports`) and id numbers of the two
-endpoints, a fast MAVLink 2 framer for the
-per-step messages, the split of a datagram into frames and their decoding with the counting of
-what is dropped. No sockets and no simulator here.
+"""The simulator's own MAVLink wire: the id numbers of its endpoints, a fast MAVLink 2 framer
+for the per-step messages, the split of a datagram into frames and their decoding with the
+counting of what is dropped. The dialect and the checksum come from their home,
+:mod:`qball_common.mavwire`; the ports from :mod:`qball_common.ports`. No sockets and no
+simulator here.
 
 Malformed, wrong-CRC and unknown datagrams are counted (:attr:`sitl.bridge.SitlBridge.counters`)
 and dropped. Encoding and decoding of the per-step messages use a fast path that produces the
@@ -15,12 +15,11 @@ import struct
 from .linkstats import LinkCounters
 
 
-# the dialect, the checksum and the port map have one home each in qball_common
+# the dialect and the checksum have one home each in qball_common
 from qball_common.mavwire import mavlink, x25crc as _x25crc  # noqa: E402
-from qball_common.ports import HIL_BASE_PORT, SIM_BASE_PORT  # noqa: E402
 
-__all__ = ["mavlink", "HIL_BASE_PORT", "SIM_BASE_PORT", "SIM_COMPONENT_ID", "FIELDS_UPDATED",
-           "PAYLOAD_DEBUG_NAME", "G0_M_S2", "decode_datagram"]
+__all__ = ["mavlink", "SIM_COMPONENT_ID", "FIELDS_UPDATED", "PAYLOAD_DEBUG_NAME", "G0_M_S2",
+           "decode_datagram"]
 
 SIM_COMPONENT_ID = mavlink.MAV_COMP_ID_USER1
 FIELDS_UPDATED = 0x7 | 0x38 | 0x1C0 | 0x1A00  # accel, gyro, mag, abs pressure + alt + temp

@@ -24,6 +24,7 @@ from .dynamics import SCRATCH_ROWS, advance, advance_and_sense, rhs, rope_is_tau
 from .params import ConfigError, GustParams, SimConfig, build_section, load_config
 from .sensors import read_sensors, swing_angles, swing_rates
 from .turbulence import dryden_discrete, mil_8785c_low_altitude
+from qball_common import frames
 from qball_common.wind import (DIRECTION_LIMIT_DEG, MEAN_SPEED_MAX_M_S, ONSET_MAX_S,
                                TURBULENCE_SCALE_MAX)
 
@@ -118,15 +119,9 @@ def quat_to_euler(q: np.ndarray) -> np.ndarray:
 
 
 def euler_to_quat(roll: float, pitch: float, yaw: float) -> np.ndarray:
-    cr, sr = math.cos(roll / 2), math.sin(roll / 2)
-    cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
-    cy, sy = math.cos(yaw / 2), math.sin(yaw / 2)
-    return np.array([
-        cr * cp * cy + sr * sp * sy,
-        sr * cp * cy - cr * sp * sy,
-        cr * sp * cy + sr * cp * sy,
-        cr * cp * sy - sr * sp * cy,
-    ])
+    """Z-Y-X Euler angles (ENU/FLU, rad) -> attitude quaternion ``[w, x, y, z]`` as an array
+    (:func:`qball_common.frames.quat_from_euler`)."""
+    return np.array(frames.quat_from_euler(roll, pitch, yaw))
 
 
 def hover_command(cfg: SimConfig) -> float:

@@ -50,14 +50,14 @@ import struct
 from importlib import metadata
 from typing import Callable
 
-from qball_common.frames import euler_enu_flu_to_ned_frd
+from qball_common.frames import euler_enu_flu_to_ned_frd, quat_from_euler
 from qball_common.geodesy import LocalGeodetic as _LocalGeodetic
 from qball_common.signing import sign_frame
 
 from ..commander import Mode
 from ..control import layout as cl
 from ..hil import Mav2Encoder
-from .wire import UINT16_MAX, cdeg, frd3, mavlink, ned3, quat_from_euler, yaw_ned_from_enu
+from .wire import UINT16_MAX, cdeg, frd3, mavlink, ned3, yaw_ned_from_enu
 
 __all__ = ["Telemetry", "CAPABILITIES", "PX4_COMPAT_VERSION", "DEFAULT_INTERVALS_S",
            "NAMED_VALUES", "next_on_grid"]

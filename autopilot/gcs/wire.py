@@ -20,15 +20,6 @@ SEV_INFO = mavlink.MAV_SEVERITY_INFO
 UINT16_MAX = 0xFFFF
 
 
-def quat_from_euler(roll: float, pitch: float, yaw: float) -> tuple[float, float, float, float]:
-    """Z-Y-X Euler angles -> quaternion [w, x, y, z] (the same frames as the angles)."""
-    cr, sr = math.cos(0.5 * roll), math.sin(0.5 * roll)
-    cp, sp = math.cos(0.5 * pitch), math.sin(0.5 * pitch)
-    cy, sy = math.cos(0.5 * yaw), math.sin(0.5 * yaw)
-    return (cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy,
-            cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy)
-
-
 def yaw_ned_from_enu(yaw_rad: float) -> float:
     """Heading from north, clockwise <-> yaw from east, counter-clockwise (pi/2 - yaw, wrapped;
     the map is its own inverse)."""

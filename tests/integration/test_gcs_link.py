@@ -27,7 +27,7 @@ from autopilot.gcs.commands import mode_from_do_set_mode, mode_from_set_mode
 from autopilot.gcs.link import GcsLink
 from autopilot.gcs.parameters import decode_param_value
 from autopilot.gcs.telemetry import CAPABILITIES
-from autopilot.gcs.wire import quat_from_euler as _quat_from_euler
+from qball_common.frames import quat_from_euler as _quat_from_euler
 from qball_common.frames import euler_enu_flu_to_ned_frd
 from autopilot.params import MAV_PARAM_TYPE_INT32, MAV_PARAM_TYPE_REAL32, ParamStore
 

@@ -22,7 +22,8 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
 from gcs_tools.cli import main
-from gcs_tools.mavclient import GcsError, InputError, read_tlog
+from gcs_tools.mavclient import GcsError, InputError
+from gcs_tools.tlog import read_tlog
 from gcs_tools.report import (build_report, load_flight, markdown_table, parse_windows,
                               read_series, write_outputs)
 from sitl import layout as sl
