@@ -1,9 +1,10 @@
 """The ground station's MAVLink edge: UDP connections, the client side of the command,
 parameter and mission protocols (``.tlog`` files are read by :mod:`gcs_tools.tlog`).
 
-This is the only module of ``qball-gcs`` that speaks MAVLink. pymavlink is used through its
-generated ``dialects.v20.common`` module on a plain UDP socket (no ``mavutil``: it keeps
-process-wide state and environment switches). Frames on the wire are NED / FRD (README
+This is the only module of ``qball-gcs`` that talks MAVLink to a vehicle or a simulator
+(:mod:`gcs_tools.tlog` reads recorded MAVLink). pymavlink is used through its generated
+``dialects.v20.common`` module (:data:`qball_common.mavwire.mavlink`) on a plain UDP socket
+(no ``mavutil``: it keeps process-wide state and environment switches). Frames on the wire are NED / FRD (README
 "Conventions"); the few conversions to the world frame (ENU) happen here, in
 :class:`VehicleState`.
 
