@@ -4,9 +4,9 @@ parameter and mission protocols (``.tlog`` files are read by :mod:`gcs_tools.tlo
 This is the only module of ``qball-gcs`` that talks MAVLink to a vehicle or a simulator
 (:mod:`gcs_tools.tlog` reads recorded MAVLink). pymavlink is used through its generated
 ``dialects.v20.common`` module (:data:`qball_common.mavwire.mavlink`) on a plain UDP socket
-(no ``mavutil``: it keeps process-wide state and environment switches). Frames on the wire are NED / FRD (README
-"Conventions"); the few conversions to the world frame (ENU) happen here, in
-:class:`VehicleState`.
+(no ``mavutil``: it keeps process-wide state and environment switches). Frames on the wire
+are NED / FRD (README "Conventions"); the few conversions to the world frame (ENU) happen
+here, in :class:`VehicleState`.
 
 Connection model (QGC / MAVProxy)
     ``udpin:HOST:PORT`` binds that address and replies to the source of the last datagram:
