@@ -41,14 +41,16 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from pymavlink.dialects.v20 import common as mavlink
+from qball_common.mavwire import mavlink  # the MAVLink 2 dialect, set up once
 
 from qball_common import cliargs as ca
 from qball_common.controllers import DEFAULT_CONTROLLER
 from qball_common.net import free_udp_ports
 from qball_common.ports import ports_for_instance
 from qball_common.proctree import ChildProcess as Child
+from qball_common.wind import setting_help
 
+from gcs_tools.errors import print_error, run_command
 from gcs_tools.fly import Console, FlyOptions, fly
 from gcs_tools.mavclient import (Connection, Endpoint, GcsError, InputError, LinkTimeout,
                                  param_read, param_set, request_interval, result_name)
@@ -372,17 +374,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--wind", choices=("none", "weak", "strong"), default="strong",
                    help="the paper's wind level (default strong: 6.7 m/s + turbulence)")
     p.add_argument("--wind-onset", type=ca.nonneg_float, default=15.0, metavar="T",
-                   help="flight time at which the mean wind starts, s (default 15)")
+                   help=setting_help("wind", "onset_s", "default 15"))
     p.add_argument("--gust-at", type=_gust_at, default=20.0, metavar="T|off",
                    help="flight time of the gust, s, or 'off' (default 20)")
     p.add_argument("--gust-peak", type=ca.nonneg_float, default=3.0, metavar="M_S",
-                   help="gust peak, m/s (default 3)")
+                   help=setting_help("gust", "peak_m_s", "default 3"))
     p.add_argument("--gust-dir", type=ca.finite_float, default=None, metavar="DEG",
-                   help="compass direction the gust comes from (default: the mean wind's)")
+                   help=setting_help("gust", "direction_from_deg", "default: the mean wind's"))
     p.add_argument("--gust-rise", type=ca.positive_float, default=0.5, metavar="S",
-                   help="gust rise time, s (default 0.5)")
+                   help=setting_help("gust", "rise_s", "default 0.5"))
     p.add_argument("--gust-hold", type=ca.nonneg_float, default=1.0, metavar="S",
-                   help="gust hold time, s (default 1)")
+                   help=setting_help("gust", "hold_s", "default 1"))
     p.add_argument("--speed", type=_speed_factor, default="max", metavar="max|X",
                    help="simulation speed: 'max' (unpaced, default) or a factor of real time")
     p.add_argument("--free-ports", action="store_true",
@@ -403,7 +405,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _err(msg: str) -> None:
-    print(f"{PROG}: error: {msg}", file=sys.stderr)
+    print_error(PROG, msg)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -420,22 +422,7 @@ def main(argv: list[str] | None = None) -> int:
         instance=args.instance, mission=args.mission, sim_config=args.sim_config,
         seed=args.seed, windows=args.windows or list(DEFAULT_WINDOWS), plots=args.plots,
         quiet=args.quiet)
-    try:
-        return run_paper_flight(opts)
-    except InputError as exc:
-        _err(str(exc))
-        return 2
-    except GcsError as exc:
-        _err(str(exc))
-        return 1
-    except KeyboardInterrupt:
-        print(f"{PROG}: interrupted", file=sys.stderr)
-        return 130
-    except BrokenPipeError:  # e.g. piped into head
-        return 0
-    except OSError as exc:  # an output file or directory that cannot be written
-        _err(f"{getattr(exc, 'filename', None) or ''}: {exc.strerror or exc}".lstrip(": "))
-        return 1
+    return run_command(PROG, lambda: run_paper_flight(opts))
 
 
 if __name__ == "__main__":
