@@ -245,6 +245,135 @@ def mixer(G, thrust_n, tx, ty, tz, t_out):
 
 
 @njit(cache=True)
+def attitude_to_motors(C, G, E, phi_cmd, theta_cmd, psi_d, thrust, frozen, dt, h, u_out, D):
+    """The attitude half of the cascade: the slew-limited command filter toward the roll/pitch
+    setpoint (``phi_cmd``, ``theta_cmd``, rad) and yaw ``psi_d`` (rad), integral backstepping on
+    the Euler angles with the variant's disturbance estimate, the exact rigid-body inversion,
+    the mixer with the collective ``thrust`` (N, along body z), and the motor-lag
+    pre-compensation around the internal motor model. Writes ``u_out`` (4, in [0, 1]) and the
+    attitude diagnostics (EUL_D, DHAT of roll/pitch/yaw). ``h``: RBF feature scratch.
+    Returns (any limit active, body torque x, y, z in N m). Used by :func:`cascade_step` and by
+    the thrust + attitude commands of a controller of one's own
+    (:mod:`autopilot.control.attitude`)."""
+    sat = False
+    # slew-limited second-order command filter -> setpoint, rate, acceleration
+    wn = G[G_CF_WN]
+    slew = G[G_SLEW]
+    if C[C_INIT] < 0.5:
+        C[C_CF + 0] = E[E_EUL + 0]
+        C[C_CF + 1] = 0.0
+        C[C_CF + 2] = E[E_EUL + 1]
+        C[C_CF + 3] = 0.0
+        for i in range(4):
+            C[C_THAT + i] = 0.0
+        C[C_INIT] = 1.0
+    eul_d = np.empty(3)
+    rate_d = np.empty(3)
+    acc_d = np.empty(3)
+    for i in range(2):
+        cmd = phi_cmd if i == 0 else theta_cmd
+        x = C[C_CF + 2 * i]
+        v = C[C_CF + 2 * i + 1]
+        acc = wn * wn * (cmd - x) - 1.6 * wn * v  # zeta = 0.8
+        v_new = _clamp(v + acc * dt, -slew, slew)
+        acc = (v_new - v) / dt
+        x += v_new * dt
+        C[C_CF + 2 * i] = x
+        C[C_CF + 2 * i + 1] = v_new
+        eul_d[i] = x
+        rate_d[i] = v_new
+        acc_d[i] = acc
+    eul_d[2] = psi_d
+    rate_d[2] = 0.0
+    acc_d[2] = 0.0
+
+    # ---------------- attitude loop: IBS on Euler angles + exact inversion ----------------
+    phi = E[E_EUL + 0]
+    theta = E[E_EUL + 1]
+    psi = E[E_EUL + 2]
+    p = E[E_OMEGA + 0]
+    q = E[E_OMEGA + 1]
+    r = E[E_OMEGA + 2]
+    sphi = math.sin(phi)
+    cphi = math.cos(phi)
+    cth = math.cos(theta)
+    if abs(cth) < 0.1:
+        cth = 0.1 if cth >= 0.0 else -0.1
+    sth = math.sin(theta)
+    tth = sth / cth
+    phid = p + (q * sphi + r * cphi) * tth
+    thd = q * cphi - r * sphi
+    psid = (q * sphi + r * cphi) / cth
+    eta = (phi, theta, psi)
+    etad = (phid, thd, psid)
+    etadd = np.empty(3)
+    for i in range(3):
+        if i < 2:
+            k1 = G[G_ATT_K1]
+            k2 = G[G_ATT_K2]
+            mu = G[G_ATT_MU]
+        else:
+            k1 = G[G_YAW_K1]
+            k2 = G[G_YAW_K2]
+            mu = G[G_YAW_MU]
+        e1 = eul_d[i] - eta[i]
+        if i == 2:
+            e1 = math.atan2(math.sin(e1), math.cos(e1))
+        de1 = rate_d[i] - etad[i]
+        gam = C[C_GAMMA_ATT + i]
+        if mu > 0.0 and not frozen:
+            gam = _clamp(gam + e1 * dt, -G[G_ATT_I_LIM], G[G_ATT_I_LIM])
+            C[C_GAMMA_ATT + i] = gam
+        e2 = de1 + k1 * e1 + mu * gam
+        scale = G[G_RBF_AS]
+        d_hat = disturbance_estimate(C, G, 3 + i, k1 * e1 / scale, e2 / scale, e2,
+                                     G[G_ADP_LA], G[G_ADP_DAMAX], G[G_RBF_LA], frozen, dt, h)
+        etadd[i] = acc_d[i] + (1.0 - k1 * k1 + mu) * e1 + (k1 + k2) * e2 - k1 * mu * gam - d_hat
+        D[D_DHAT + 3 + i] = d_hat
+        D[D_EUL_D + i] = eul_d[i]
+    # W' w (derivative of the Euler-rate matrix times the body rates)
+    w0 = (cphi * phid * tth + sphi * thd / (cth * cth)) * q + (-sphi * phid * tth + cphi * thd / (cth * cth)) * r
+    w1 = -sphi * phid * q - cphi * phid * r
+    w2 = ((cphi * phid * cth + sphi * sth * thd) * q + (-sphi * phid * cth + cphi * sth * thd) * r) / (cth * cth)
+    b0 = etadd[0] - w0
+    b1 = etadd[1] - w1
+    b2 = etadd[2] - w2
+    # omega' = W^-1 b
+    dp_ = b0 - sth * b2
+    dq_ = cphi * b1 + sphi * cth * b2
+    dr_ = -sphi * b1 + cphi * cth * b2
+    ixx = G[G_IXX]
+    iyy = G[G_IYY]
+    izz = G[G_IZZ]
+    tx = ixx * dp_ + (q * izz * r - r * iyy * q)
+    ty = iyy * dq_ + (r * ixx * p - p * izz * r)
+    tz = izz * dr_ + (p * iyy * q - q * ixx * p)
+
+    t_des = np.empty(4)
+    if mixer(G, thrust, tx, ty, tz, t_des):
+        sat = True
+
+    # ---------------- motor-lag pre-compensation ----------------
+    mt = G[G_MT]
+    wm = G[G_W_MODEL]
+    ratio = G[G_W_EFF] / wm if G[G_LAG_COMP] > 0.5 else 1.0
+    decay = math.exp(-wm * dt)
+    for i in range(4):
+        that = C[C_THAT + i]
+        ui = (that + ratio * (t_des[i] - that)) / mt
+        if ui < 0.0:
+            ui = 0.0
+            if ratio > 1.0 and t_des[i] > 0.02 * mt:
+                sat = True
+        elif ui > 1.0:
+            ui = 1.0
+            sat = True
+        u_out[i] = ui
+        C[C_THAT + i] = mt * ui + (that - mt * ui) * decay
+    return sat, tx, ty, tz
+
+
+@njit(cache=True)
 def cascade_step(C, G, E, R, dt, u_out, D, armed):
     """One control step. Writes the motor commands ``u_out`` (4, in [0, 1]) and the
     diagnostics ``D``. ``armed`` False: outputs zero and resets every integrator/estimate."""
@@ -378,100 +507,17 @@ def cascade_step(C, G, E, R, dt, u_out, D, armed):
     phi_cmd = math.asin(_clamp(fx * sp - fy * cp, -1.0, 1.0))
     theta_cmd = math.atan2(fx * cp + fy * sp, fz)
 
-    # slew-limited second-order command filter -> setpoint, rate, acceleration
-    wn = G[G_CF_WN]
-    slew = G[G_SLEW]
-    if C[C_INIT] < 0.5:
-        C[C_CF + 0] = E[E_EUL + 0]
-        C[C_CF + 1] = 0.0
-        C[C_CF + 2] = E[E_EUL + 1]
-        C[C_CF + 3] = 0.0
-        for i in range(4):
-            C[C_THAT + i] = 0.0
-        C[C_INIT] = 1.0
-    eul_d = np.empty(3)
-    rate_d = np.empty(3)
-    acc_d = np.empty(3)
-    for i in range(2):
-        cmd = phi_cmd if i == 0 else theta_cmd
-        x = C[C_CF + 2 * i]
-        v = C[C_CF + 2 * i + 1]
-        acc = wn * wn * (cmd - x) - 1.6 * wn * v  # zeta = 0.8
-        v_new = _clamp(v + acc * dt, -slew, slew)
-        acc = (v_new - v) / dt
-        x += v_new * dt
-        C[C_CF + 2 * i] = x
-        C[C_CF + 2 * i + 1] = v_new
-        eul_d[i] = x
-        rate_d[i] = v_new
-        acc_d[i] = acc
-    eul_d[2] = psi_d
-    rate_d[2] = 0.0
-    acc_d[2] = 0.0
-
-    # ---------------- attitude loop: IBS on Euler angles + exact inversion ----------------
+    # collective thrust along the current body z axis (cos(theta) bounded away from 0 as in
+    # the attitude loop's Euler-rate inversion)
     phi = E[E_EUL + 0]
     theta = E[E_EUL + 1]
     psi = E[E_EUL + 2]
-    p = E[E_OMEGA + 0]
-    q = E[E_OMEGA + 1]
-    r = E[E_OMEGA + 2]
     sphi = math.sin(phi)
     cphi = math.cos(phi)
     cth = math.cos(theta)
     if abs(cth) < 0.1:
         cth = 0.1 if cth >= 0.0 else -0.1
     sth = math.sin(theta)
-    tth = sth / cth
-    phid = p + (q * sphi + r * cphi) * tth
-    thd = q * cphi - r * sphi
-    psid = (q * sphi + r * cphi) / cth
-    eta = (phi, theta, psi)
-    etad = (phid, thd, psid)
-    etadd = np.empty(3)
-    for i in range(3):
-        if i < 2:
-            k1 = G[G_ATT_K1]
-            k2 = G[G_ATT_K2]
-            mu = G[G_ATT_MU]
-        else:
-            k1 = G[G_YAW_K1]
-            k2 = G[G_YAW_K2]
-            mu = G[G_YAW_MU]
-        e1 = eul_d[i] - eta[i]
-        if i == 2:
-            e1 = math.atan2(math.sin(e1), math.cos(e1))
-        de1 = rate_d[i] - etad[i]
-        gam = C[C_GAMMA_ATT + i]
-        if mu > 0.0 and not frozen:
-            gam = _clamp(gam + e1 * dt, -G[G_ATT_I_LIM], G[G_ATT_I_LIM])
-            C[C_GAMMA_ATT + i] = gam
-        e2 = de1 + k1 * e1 + mu * gam
-        scale = G[G_RBF_AS]
-        d_hat = disturbance_estimate(C, G, 3 + i, k1 * e1 / scale, e2 / scale, e2,
-                                     G[G_ADP_LA], G[G_ADP_DAMAX], G[G_RBF_LA], frozen, dt, h)
-        etadd[i] = acc_d[i] + (1.0 - k1 * k1 + mu) * e1 + (k1 + k2) * e2 - k1 * mu * gam - d_hat
-        D[D_DHAT + 3 + i] = d_hat
-        D[D_EUL_D + i] = eul_d[i]
-    # W' w (derivative of the Euler-rate matrix times the body rates)
-    w0 = (cphi * phid * tth + sphi * thd / (cth * cth)) * q + (-sphi * phid * tth + cphi * thd / (cth * cth)) * r
-    w1 = -sphi * phid * q - cphi * phid * r
-    w2 = ((cphi * phid * cth + sphi * sth * thd) * q + (-sphi * phid * cth + cphi * sth * thd) * r) / (cth * cth)
-    b0 = etadd[0] - w0
-    b1 = etadd[1] - w1
-    b2 = etadd[2] - w2
-    # omega' = W^-1 b
-    dp_ = b0 - sth * b2
-    dq_ = cphi * b1 + sphi * cth * b2
-    dr_ = -sphi * b1 + cphi * cth * b2
-    ixx = G[G_IXX]
-    iyy = G[G_IYY]
-    izz = G[G_IZZ]
-    tx = ixx * dp_ + (q * izz * r - r * iyy * q)
-    ty = iyy * dq_ + (r * ixx * p - p * izz * r)
-    tz = izz * dr_ + (p * iyy * q - q * ixx * p)
-
-    # collective thrust along the current body z axis
     b3x = cphi * sth * math.cos(psi) + sphi * math.sin(psi)
     b3y = cphi * sth * math.sin(psi) - sphi * math.cos(psi)
     b3z = cphi * cth
@@ -479,27 +525,10 @@ def cascade_step(C, G, E, R, dt, u_out, D, armed):
     if thrust < 0.0:
         thrust = 0.0
 
-    t_des = np.empty(4)
-    if mixer(G, thrust, tx, ty, tz, t_des):
+    sat_att, tx, ty, tz = attitude_to_motors(C, G, E, phi_cmd, theta_cmd, psi_d, thrust, frozen,
+                                             dt, h, u_out, D)
+    if sat_att:
         sat = True
-
-    # ---------------- motor-lag pre-compensation ----------------
-    mt = G[G_MT]
-    wm = G[G_W_MODEL]
-    ratio = G[G_W_EFF] / wm if G[G_LAG_COMP] > 0.5 else 1.0
-    decay = math.exp(-wm * dt)
-    for i in range(4):
-        that = C[C_THAT + i]
-        ui = (that + ratio * (t_des[i] - that)) / mt
-        if ui < 0.0:
-            ui = 0.0
-            if ratio > 1.0 and t_des[i] > 0.02 * mt:
-                sat = True
-        elif ui > 1.0:
-            ui = 1.0
-            sat = True
-        u_out[i] = ui
-        C[C_THAT + i] = mt * ui + (that - mt * ui) * decay
     C[C_SAT] = 1.0 if sat else 0.0
     # the vertical acceleration the z disturbance observer expects at the next step: the
     # commanded specific force scaled by the share of the commanded collective that the
