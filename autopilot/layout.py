@@ -7,23 +7,11 @@ Each array is one table (:mod:`qball_common.layouts`) from which its offsets and
 generated as plain module-level ints, which numba reads as compile-time constants.
 """
 from qball_common.layouts import Field, Layout
+from qball_common.sensor_frame import SENSOR_FIELDS
 
-# --- sensor input layout (mirrors the simulator's sensor frame; a test checks they agree) ---
-INPUT = Layout("S", "I_", "N_INPUT", "Sensor input (the simulator's sensor frame, as decoded)", (
-    Field("T", 1, "s", "", "sample time"),
-    Field("ACC", 3, "m/s^2", "body FLU", "specific force"),
-    Field("GYRO", 3, "rad/s", "body FLU", "body rates"),
-    Field("MAG", 3, "gauss", "body FLU", "magnetic field"),
-    Field("PRESS", 1, "hPa", "", "absolute pressure"),
-    Field("TEMP", 1, "deg C", "", "temperature"),
-    Field("BARO_ALT", 1, "m", "AMSL", "pressure altitude"),
-    Field("MOC_T", 1, "s", "", "mocap sample time (-1: none yet)"),
-    Field("MOC_POS", 3, "m", "world ENU", "mocap position"),
-    Field("MOC_QUAT", 4, "", "body FLU -> world ENU", "mocap attitude [w, x, y, z]"),
-    Field("PAY_POS", 3, "m", "world ENU", "payload marker position"),
-    Field("ALPHA", 1, "rad", "rope swing", "swing alpha, from the markers"),
-    Field("BETA", 1, "rad", "rope swing", "swing beta, from the markers"),
-))
+# --- sensor input layout: the simulator's sensor frame (qball_common.sensor_frame) ---
+INPUT = Layout("S", "I_", "N_INPUT", "Sensor input (the simulator's sensor frame, as decoded)",
+               SENSOR_FIELDS)
 INPUT.export(globals())
 
 # --- estimate history ring: one row per control step ---

@@ -21,7 +21,7 @@ __all__ = ["configure", "cache_dir", "KERNEL_PACKAGES"]
 KERNEL_PACKAGES = ("sitl", "autopilot", "qball_flights")
 #: shared modules the kernels read at compile time (layouts), also part of the key
 KERNEL_INPUTS = ("qball_common/truth_layout.py", "qball_common/layouts.py",
-                 "qball_common/mavwire.py")
+                 "qball_common/mavwire.py", "qball_common/sensor_frame.py")
 _ROOT = Path(__file__).resolve().parents[1]
 _configured: Path | None = None
 

@@ -11,6 +11,7 @@ compile-time constants. State vector ``X`` and auxiliary output ``AUX``:
 :mod:`qball_common.truth_layout` (re-exported here).
 """
 from qball_common.layouts import Field, Layout, reserved
+from qball_common.sensor_frame import SENSOR_FIELDS
 
 # the truth record (state X and AUX) is defined once, where every reader can use it
 from qball_common.truth_layout import (  # noqa: F401  (re-exported)
@@ -105,21 +106,7 @@ TURB.export(globals())
 
 SENSORS = Layout("S", "S_", "N_SENS",
                  "Sensor frame (FLU / ENU, SI units; MAVLink conversion happens only in the "
-                 "bridge)", (
-    Field("T", 1, "s", "", "sample time"),
-    Field("ACC", 3, "m/s^2", "body FLU", "specific force"),
-    Field("GYRO", 3, "rad/s", "body FLU", "body rates"),
-    Field("MAG", 3, "gauss", "body FLU", "magnetic field"),
-    Field("PRESS", 1, "hPa", "", "absolute pressure"),
-    Field("TEMP", 1, "deg C", "", "temperature"),
-    Field("BARO_ALT", 1, "m", "AMSL", "pressure altitude"),
-    Field("MOC_T", 1, "s", "", "time the delivered mocap sample was taken (-1: none yet)"),
-    Field("MOC_POS", 3, "m", "world ENU", "mocap vehicle position"),
-    Field("MOC_QUAT", 4, "", "body FLU -> world ENU", "mocap vehicle attitude [w, x, y, z]"),
-    Field("PAY_POS", 3, "m", "world ENU", "mocap payload marker position"),
-    Field("ALPHA", 1, "rad", "rope swing", "payload swing alpha, from the mocap markers"),
-    Field("BETA", 1, "rad", "rope swing", "payload swing beta"),
-))
+                 "bridge): qball_common.sensor_frame", SENSOR_FIELDS)
 SENSORS.export(globals())
 
 SENSOR_PARAMS = Layout("sensor params", "SP_", "N_SPARAM", "Sensor parameters", (
