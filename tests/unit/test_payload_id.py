@@ -36,6 +36,10 @@ def lift_off_s(f) -> float:
     return float(f.log.t_s[np.argmax(loaded)])
 
 
+#: the identification on (it is off by default: PAY_EST = 0)
+IDENTIFIED = {"PAY_EST": 1}
+
+
 @functools.lru_cache(maxsize=None)
 def told_flight(mass_kg: float, rope_m: float) -> dict:
     """The same flight with the autopilot told the payload (parameters = truth, no
@@ -49,14 +53,15 @@ def told_flight(mass_kg: float, rope_m: float) -> dict:
 @pytest.mark.parametrize("mass_kg", [0.1, 0.2, 0.3])
 @pytest.mark.parametrize("rope_m", [0.3, 0.5])
 def test_an_untold_payload_is_identified_and_flown_as_if_told(mass_kg, rope_m):
-    """Given the autopilot at its defaults (PAY_EST = 1 from PAY_MASS 0.2 kg, PAY_ROPE_LEN
-    0.4 m) and a simulated payload of another mass / rope length, rbf, strong wind, seed 0,
+    """Given the autopilot with the identification on (PAY_EST = 1, from its default PAY_MASS
+    0.2 kg, PAY_ROPE_LEN 0.4 m) and a simulated payload of another mass / rope length, rbf, strong wind, seed 0,
     when the paper's scenario is flown,
     then from 3 s after the payload left the ground to the end the payload the cascade uses
     (D_PAY) is within 5 % of the truth, the flight does not fail, and the mean |error| X, Y, Z
     over [5, 35] s are <= 1.2 x those of the same flight with the autopilot told the payload."""
     f = fly_paper("rbf", "strong", 0,
-                  sim_overrides={"payload": {"mass_kg": mass_kg, "rope_length_m": rope_m}})
+                  sim_overrides={"payload": {"mass_kg": mass_kg, "rope_length_m": rope_m}},
+                  gain_overrides=IDENTIFIED)
     assert not flight_verdict(f.metrics).failed, flight_verdict(f.metrics)
     after = f.log.t_s >= lift_off_s(f) + ID_AFTER_LIFT_OFF_S
     assert after.sum() > 0.7 * len(after)
@@ -92,7 +97,7 @@ def landing_flight(duration_s: float, descend_at_s: float, mass_kg: float):
     cfg = SimConfig().replace(initial={"position_enu_m": [0.0, 0.0, 1.0], "payload": "hanging"},
                               wind={"mean_speed_m_s": 0.0}, payload={"mass_kg": mass_kg})
     sim = Simulator(cfg)
-    core = FlightCore(variant_gains("rbf"), 1.0 / DT_S)
+    core = FlightCore(variant_gains("rbf", **IDENTIFIED), 1.0 / DT_S)
     n = int(round(duration_s / DT_S))
     E = np.zeros((n, cl.N_EST))
     D = np.zeros((n, cl.N_DIAG))
@@ -184,7 +189,7 @@ KNOWN_ROBUSTNESS_FAILURES = {  # the same one as tests/unit/test_control.py: not
 
 @functools.lru_cache(maxsize=None)
 def nominal_identified(variant: str, seed: int) -> dict:
-    return fly_paper(variant, "strong", seed).metrics
+    return fly_paper(variant, "strong", seed, gain_overrides=IDENTIFIED).metrics
 
 
 def _robustness_params():
@@ -200,7 +205,7 @@ def _robustness_params():
 @pytest.mark.slow
 @pytest.mark.parametrize("variant, section, values, seed", list(_robustness_params()))
 def test_robust_with_the_payload_identified(variant, section, values, seed):
-    """Given the autopilot at its defaults (payload identified in flight) and a simulated
+    """Given the autopilot with the payload identified in flight (PAY_EST = 1) and a simulated
     vehicle that differs from the nominal one in one respect, strong wind, the observer in the
     loop,
     when the paper's helix is flown with a seed, and the nominal vehicle with the same seed,
@@ -209,7 +214,8 @@ def test_robust_with_the_payload_identified(variant, section, values, seed):
     of its steps."""
     nominal = nominal_identified(variant, seed)
     assert not flight_verdict(nominal).failed, flight_verdict(nominal)
-    m = fly_paper(variant, "strong", seed, sim_overrides={section: values}).metrics
+    m = fly_paper(variant, "strong", seed, sim_overrides={section: values},
+                  gain_overrides=IDENTIFIED).metrics
     assert not flight_verdict(m).failed, flight_verdict(m)
     for ax in "xy":
         key = f"mean_abs_err_{ax}_5_35_m"
