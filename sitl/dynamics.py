@@ -47,7 +47,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+from numba import boolean, float64, int64, njit, void
 
 from .layout import (
     MB_POS, MB_PPOS, MB_QUAT, MB_T, NZ_MOCAP, NZ_TURB, P_MOCAP_ATT_N, P_MOCAP_EVERY, P_MOCAP_POS_N,
@@ -68,6 +68,14 @@ from .turbulence import dryden_advance, gust_1cos
 SCRATCH_ROWS = 7
 GROUND_TOL_M = 1e-9  # a body at z <= this is in contact with the ground
 ROPE_TOL_M = 1e-9  # a rope within this of its length counts as taut
+
+# Explicit signatures of the helpers that callers reach with constant arguments: without one,
+# numba compiles a separate specialisation for every literal (``store`` False / True, the
+# index of each body), each as long to compile as the first. One signature, one compile.
+_F8 = float64[::1]
+_RHS_STEP_SIG = void(_F8, _F8, _F8, _F8, boolean, _F8, _F8, boolean, float64, float64, float64,
+                     float64)
+_STOP_SIG = boolean(_F8, int64, float64, float64)
 
 
 @njit(cache=True)
@@ -286,7 +294,7 @@ def rhs(X, P, u, wind, taut, dX, aux, store):
              X[X_PVEL + 1])
 
 
-@njit(cache=True)
+@njit(_RHS_STEP_SIG, cache=True)
 def rhs_step(X, P, u, wind, taut, dX, aux, store, v0qx, v0qy, v0px, v0py):
     """:func:`rhs` at the RK4 stage state ``X`` of a step that started with the horizontal
     velocities (v0qx, v0qy) of the vehicle and (v0px, v0py) of the payload: whether a body in
@@ -493,7 +501,7 @@ def rope_is_taut(X, P):
     return vr * P[P_DT] >= -ROPE_TOL_M
 
 
-@njit(cache=True)
+@njit(_STOP_SIG, cache=True)
 def _stop_if_reversed(X, i, v0x, v0y):
     """A body sliding on the ground whose horizontal velocity (X[i], X[i + 1]) turned against
     its velocity at the start of the step (v0x, v0y) has stopped within the step: it sticks

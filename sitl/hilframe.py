@@ -32,7 +32,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+from numba import boolean, float32, float64, int64, njit, uint8
 
 from qball_common.mavwire import x25_accumulate_jit as _crc_byte  # the checksum, compiled
 
@@ -60,6 +60,11 @@ _SQRT_HALF = math.sqrt(0.5)  # qball_common.frames' quaternion conversion factor
 _RAD2DEG = math.degrees(1.0)  # math.degrees(x) = x * (180 / pi)
 _DBL_MIN = 2.2250738585072014e-308
 _SPLIT = 134217729.0  # 2^27 + 1, Veltkamp's splitting constant
+# Explicit signatures of the helpers that the encoder calls with constant arguments (field
+# index, payload length, message number): without one numba compiles a specialisation per
+# literal, 13 of _f32 and 4 of _emit, which is most of this module's compile time.
+_EMIT_SIG = int64(uint8[::1], int64, uint8[::1], int64, int64, int64[::1], int64)
+_F32_SIG = boolean(float32[::1], int64, float64)
 
 
 def frame_tables(*, sysid: int, compid: int, state_every: int, geo, ias_scale: float,
@@ -199,7 +204,7 @@ def enu_to_geodetic(F, east_m, north_m, up_m):
 
 # --- MAVLink 2 framing --------------------------------------------------------------------------
 
-@njit(cache=True)
+@njit(_EMIT_SIG, cache=True)
 def _emit(buf, o, pay, plen, seq, I, k):
     """Frame the payload ``pay[:plen]`` as message ``k`` (frame order) at ``buf[o:]``: MAVLink 2
     header, the payload with its trailing zeros trimmed (one byte kept), checksum. Returns the
@@ -229,7 +234,7 @@ def _emit(buf, o, pay, plen, seq, I, k):
     return o + 12 + n
 
 
-@njit(cache=True)
+@njit(_F32_SIG, cache=True)
 def _f32(f4, i, v):
     """Store float32(v) at f4[i]; False when Python would fail or pack a non-finite value."""
     if not math.isfinite(v):
