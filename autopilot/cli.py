@@ -77,6 +77,13 @@ def main(argv: list[str] | None = None) -> int:
         return exc.code if isinstance(exc.code, int) else 2
     logging.basicConfig(level=args.log_level,
                         format="%(asctime)s %(name)s %(levelname)s: %(message)s")
+    # the flight stack's kernels are compiled (or loaded from the cache) on these imports and
+    # the warm-up; a first run says so while it compiles them, and marks them compiled
+    from qball_common import jit_cache
+    if jit_cache.announce(("autopilot",), "qball-autopilot"):
+        from . import warmup
+        warmup.compile_all()
+        jit_cache.mark_ready("autopilot")
     from .app import Autopilot, AutopilotOptions
     opts = AutopilotOptions(
         instance=args.instance,

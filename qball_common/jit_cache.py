@@ -8,20 +8,32 @@ all the kernel sources (the modules of ``sitl``, ``autopilot`` and ``qball_fligh
 mention numba): an edit of any of them selects a fresh directory for all. ``configure`` must
 run before any kernel module is imported (the ``sitl`` and ``autopilot`` package ``__init__``
 call it; the second call does nothing). ``NUMBA_CACHE_DIR`` set by the user wins.
+
+A first run compiles for tens of seconds, so the wait is announced: each group of kernels
+(``sitl``: the simulator's, ``autopilot``: the flight stack's) leaves a marker file in the
+cache directory once all its kernels are compiled (:func:`mark_ready`); a process that finds
+no marker (an empty cache, or a fresh directory after an edit of a kernel source) prints one
+line on stderr while it compiles (:func:`announce`), a warm start prints nothing.
 """
 from __future__ import annotations
 
 import hashlib
 import os
+import sys
 from pathlib import Path
 
-__all__ = ["configure", "cache_dir", "KERNEL_PACKAGES"]
+__all__ = ["configure", "cache_dir", "current_dir", "is_ready", "mark_ready", "announce",
+           "KERNEL_PACKAGES", "KERNEL_GROUPS"]
 
 #: the packages whose numba modules make up the key
 KERNEL_PACKAGES = ("sitl", "autopilot", "qball_flights")
 #: shared modules the kernels read at compile time (layouts), also part of the key
 KERNEL_INPUTS = ("qball_common/truth_layout.py", "qball_common/layouts.py",
                  "qball_common/mavwire.py")
+#: the groups of kernels that are compiled (and marked ready) together, with what they are and
+#: the compile time of a first run on an idle core of a 2-core machine, s (for the notice)
+KERNEL_GROUPS = {"sitl": ("the simulator's kernels", 15),
+                 "autopilot": ("the flight stack's kernels", 8)}
 _ROOT = Path(__file__).resolve().parents[1]
 _configured: Path | None = None
 
@@ -52,3 +64,51 @@ def configure() -> None:
 
     _configured = cache_dir()
     numba.config.CACHE_DIR = str(_configured)
+
+
+def current_dir() -> Path:
+    """The directory the kernels of this process are cached in (``NUMBA_CACHE_DIR`` if set)."""
+    user = os.environ.get("NUMBA_CACHE_DIR")
+    if user:
+        return Path(user)
+    return _configured if _configured is not None else cache_dir()
+
+
+def _marker(group: str, where: Path | None) -> Path:
+    if group not in KERNEL_GROUPS:
+        raise ValueError(f"unknown kernel group {group!r}; one of {', '.join(KERNEL_GROUPS)}")
+    return (where if where is not None else current_dir()) / f"ready-{group}"
+
+
+def is_ready(group: str, where: Path | None = None) -> bool:
+    """Whether all kernels of ``group`` were compiled into the cache directory ``where``
+    (default :func:`current_dir`): a start then loads them in about a second."""
+    return _marker(group, where).is_file()
+
+
+def mark_ready(group: str, where: Path | None = None) -> None:
+    """Record that all kernels of ``group`` are in the cache (after compiling them)."""
+    marker = _marker(group, where)
+    marker.parent.mkdir(parents=True, exist_ok=True)
+    marker.write_text("compiled\n", encoding="utf-8")
+
+
+def announce(groups, prog: str, stream=None, where: Path | None = None) -> list[str]:
+    """Print one line on ``stream`` (default stderr) when some of ``groups`` are not compiled
+    yet, naming them, roughly how long it takes and where they are kept. Returns the groups
+    to compile (empty on a warm cache: nothing is printed)."""
+    todo = [g for g in groups if not is_ready(g, where)]
+    if todo:
+        what = " and ".join(KERNEL_GROUPS[g][0] for g in todo)
+        about_s = sum(KERNEL_GROUPS[g][1] for g in todo)
+        home = where if where is not None else current_dir()
+        print(f"{prog}: compiling {what} (first run, about {about_s} s; cached afterwards in "
+              f"{_home_relative(home)})", file=stream or sys.stderr, flush=True)
+    return todo
+
+
+def _home_relative(path: Path) -> str:
+    try:
+        return "~/" + path.relative_to(Path.home()).as_posix()
+    except ValueError:
+        return str(path)

@@ -44,10 +44,12 @@ from pathlib import Path
 from pymavlink.dialects.v20 import common as mavlink
 
 from qball_common import cliargs as ca
+from qball_common import jit_cache
 from qball_common.controllers import CONTROLLERS, DEFAULT_CONTROLLER
 from qball_common.net import free_udp_ports
 from qball_common.ports import ports_for_instance
 from qball_common.proctree import ChildProcess as Child
+from qball_flights.precompile import precompile
 
 from gcs_tools.fly import Console, FlyOptions, fly
 from gcs_tools.mavclient import (Connection, Endpoint, GcsError, InputError, LinkTimeout,
@@ -225,6 +227,10 @@ def run_paper_flight(opts: PaperFlightOptions, out=None, err=None) -> int:
         console.line(f"paper-flight: {opts.controller} controller, {opts.wind} wind, mission "
                      f"{mission_name}, speed {opts.speed}; vehicle on udpin:127.0.0.1:"
                      f"{gcs_port}, sim-control udpout:127.0.0.1:{sim_port}")
+        # a first run (empty or stale kernel cache) compiles both processes' kernels here, in
+        # parallel worker processes, and says so; the processes then load them from the cache
+        if jit_cache.announce(("sitl", "autopilot"), PROG, stream=err):
+            precompile()
         # the simulator first: its clock stands at 0 until an autopilot connects, so the wind
         # is set up before any sim time passes
         sitl_child, ap_child = children

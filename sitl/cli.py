@@ -176,10 +176,17 @@ def _run(args, holder: dict) -> int:
                         args.signing_key)
         log.info("sim-control endpoint: MAVLink 2 signing on (key %s)", signing.fingerprint)
 
-    # the simulator's kernels are compiled (or loaded from the cache) on this import
+    # the simulator's kernels are compiled (or loaded from the cache) on this import; a first
+    # run says so while it compiles them, and marks them compiled for the next start
+    from qball_common import jit_cache
+    first_run = bool(jit_cache.announce(("sitl",), PROG))
     from qball_common.geodesy import GeoOrigin
     from .bridge import BridgeConfig, SitlBridge
     from .simulation import Simulator
+    if first_run:
+        from . import warmup
+        warmup.compile_all()
+        jit_cache.mark_ready("sitl")
 
     origin = None
     try:

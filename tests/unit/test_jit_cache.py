@@ -68,3 +68,43 @@ def test_every_package_that_compiles_kernels_is_in_the_key():
                     holders.add(package)
     assert {"sitl", "autopilot", "qball_flights"} <= holders  # physics, control, flight loop
     assert holders <= set(KERNEL_PACKAGES), sorted(holders - set(KERNEL_PACKAGES))
+
+
+def test_a_first_run_is_announced_once_and_a_warm_cache_is_silent(tmp_path, monkeypatch):
+    """The line while kernels compile: printed when a group has no ready marker in the cache
+    directory (empty or stale: a fresh directory after an edit), not once it is marked, and a
+    tiny kernel compiled into that directory is found there by numba."""
+    import io
+
+    import numba
+
+    from qball_common import jit_cache
+
+    monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path))
+    assert jit_cache.current_dir() == tmp_path
+    err = io.StringIO()
+    assert jit_cache.announce(("sitl", "autopilot"), "prog", stream=err) == ["sitl", "autopilot"]
+    line = err.getvalue()
+    assert line.count("\n") == 1 and line.startswith("prog: compiling the simulator's kernels "
+                                                     "and the flight stack's kernels (first run")
+    assert str(tmp_path) in line
+
+    monkeypatch.setattr(numba.config, "CACHE_DIR", str(tmp_path))
+
+    def twice(x):
+        return 2.0 * x
+
+    kernel = numba.njit("float64(float64)", cache=True)(twice)
+    assert kernel(1.5) == 3.0
+    assert any(tmp_path.rglob("*.nbi"))  # numba's index of the cached kernel
+    jit_cache.mark_ready("sitl")
+    err = io.StringIO()
+    assert jit_cache.announce(("sitl", "autopilot"), "prog", stream=err) == ["autopilot"]
+    assert "the flight stack's kernels" in err.getvalue()
+    assert "simulator" not in err.getvalue()
+    jit_cache.mark_ready("autopilot")
+    err = io.StringIO()
+    assert jit_cache.announce(("sitl", "autopilot"), "prog", stream=err) == []
+    assert err.getvalue() == ""  # warm: silent
+    fresh = tmp_path / "kernels-after-an-edit"  # a stale cache is a fresh directory
+    assert jit_cache.announce(("sitl",), "prog", stream=err, where=fresh) == ["sitl"]
