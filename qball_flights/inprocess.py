@@ -21,8 +21,8 @@ import numpy as np
 from numba import njit
 
 from autopilot.control import layout as cl
-from autopilot.control.params import variant_gains
 from autopilot.core import FlightCore, core_step
+from autopilot.external_core import controller_gains, is_external, make_flight_core
 from autopilot.estimator import N_INPUT
 from autopilot.trajectory import paper_reference, paper_reference_array
 from gcs_tools.verdict import (DEFAULT_WINDOWS_S, FlightLimits, Verdict,  # noqa: F401
@@ -52,8 +52,9 @@ class PaperFlight:
 
 
 @njit(cache=True)
-def truth_estimate(X, E, rope_length_m):
-    """Controller estimate vector from the simulator's true state (experiments only)."""
+def truth_estimate(X, E, rope_length_m, aux):
+    """Controller estimate vector from the simulator's true state and its auxiliary record
+    (the vehicle's acceleration; experiments only)."""
     for i in range(3):
         E[cl.E_POS + i] = X[sl.X_POS + i]
         E[cl.E_VEL + i] = X[sl.X_VEL + i]
@@ -78,6 +79,8 @@ def truth_estimate(X, E, rope_length_m):
     E[cl.E_BETA_D] = bd
     dist = math.sqrt(dx * dx + dy * dy + dz * dz)
     E[cl.E_TAUT] = 1.0 if X[sl.X_PPOS + 2] > 1e-6 and dist > rope_length_m - 0.01 else 0.0
+    for i in range(3):
+        E[cl.E_ACC + i] = aux[sl.A_ACCEL + i]
 
 
 #: the flight logs a compiled flight writes, one row per control step: time (s), state X,
@@ -108,7 +111,7 @@ def _fly_kernel(sim, core, logs, run):
         t = X[sl.X_STEP] * dt
         paper_reference(t, run.onset_s, 0.0, core.R)
         if run.use_truth:
-            truth_estimate(X, core.E, run.rope_m)
+            truth_estimate(X, core.E, run.rope_m, sim.aux)
         core_step(core, sim.sens, run.dt_ctrl_s, True, not run.use_truth)
         noise_idx, snoise_idx, status = advance_and_sense(
             X, sim.P, sim.W, sim.TD, sim.noise, noise_idx, u, run.n_sub, aux, sim.MB,
@@ -149,14 +152,18 @@ def fly_paper(controller: str = DEFAULT_CONTROLLER, wind: str = "strong", seed: 
     ``estimator``: "observer" (the autopilot's estimator from sensor frames) or "truth".
     ``compiled``: run the whole flight as one compiled loop (same kernels, noise streams and
     order as the Python loop of ``sitl.runner.run_closed_loop``, bit-identical results; the
-    tests check it); False runs the Python loop."""
+    tests check it); False runs the Python loop. ``controller``: bks, adp, rbf, or a controller
+    of the user's own, ``module:Name`` / ``path/file.py:Name``
+    (:mod:`autopilot.control.external`), which always flies the Python loop."""
     if estimator not in ("observer", "truth"):
         raise ValueError(f"estimator must be 'observer' or 'truth', got {estimator!r}")
     cfg = paper_config(wind, seed, **(sim_overrides or {}))
     sim = Simulator(cfg)
-    gains = variant_gains(controller, SWG_ENABLE=1 if swing_control else 0,
-                          **(gain_overrides or {}))
-    core = FlightCore(gains, control_rate_hz, use_estimator=(estimator == "observer"))
+    gains = controller_gains(controller, SWG_ENABLE=1 if swing_control else 0,
+                             **(gain_overrides or {}))
+    core = make_flight_core(controller, gains, control_rate_hz,
+                            use_estimator=(estimator == "observer"))
+    compiled = compiled and not is_external(controller)
     n = int(round(duration_s * control_rate_hz))
     diag = np.zeros((n, cl.N_DIAG))
     R = core.R
@@ -174,7 +181,7 @@ def fly_paper(controller: str = DEFAULT_CONTROLLER, wind: str = "strong", seed: 
     def ctrl(t_s: float, sens: np.ndarray) -> np.ndarray:
         paper_reference(t_s, onset_s, 0.0, R)
         if use_truth:
-            truth_estimate(sim.X, core.E, L_true)
+            truth_estimate(sim.X, core.E, L_true, sim.aux)
         core.step(sens, R, True)
         k = step[0]
         if k < n:

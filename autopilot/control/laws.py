@@ -13,12 +13,16 @@ r'' = a + d. ``bks``: mu = 0, d_hat = 0. ``adp``: d_hat' = -lambda e2 (projectio
 ``rbf``: d_hat = W^T h(k1 e1, e2) with Gaussian nodes, W' = -lambda (e2 h + sigma W) (corrected
 sign, sigma-modification, norm bound). Adaptation and integration freeze while a limit is active.
 
+Vertical: a disturbance observer on the measured acceleration (E_ACC) against the one the
+cascade expected, low-passed, is subtracted from a_z (POS_Z_DOB_*; off for bks).
+
 Swing (MODEL.md section 3): a_x += c_pos HP(beta - beta_ff) + c_vel beta',
 a_y += c_pos HP(alpha - alpha_ff) + c_vel alpha', HP = washout, (alpha_ff, beta_ff) the
 quasi-static swing of the reference acceleration.
 
 Thrust vector, exact payload inverse (no alpha'', beta''):
-U = M (a + g e_z) + m [n.(a + g e_z) - L |n'|^2] n while the rope is taut.
+U = M (a + g e_z) + m [n.(a + g e_z) - L |n'|^2] n while the rope is taut, with m and L the
+payload the flight core identified in flight or was told (E_PAY_M / E_PAY_L, autopilot.payload_id).
 
 Attitude: roll/pitch setpoints from the thrust direction (tilt limit), through a slew-limited
 second-order command filter (its rate and acceleration feed forward), integral backstepping on
@@ -34,9 +38,10 @@ import numpy as np
 from numba import njit
 
 from .layout import (
-    C_CF, C_DHAT, C_GAMMA, C_GAMMA_ATT, C_INIT, C_LP, C_SAT, C_THAT, C_W, D_DHAT, D_ERR,
-    D_EUL_D, D_SAT, D_SWING_ACC, D_TAU, D_THRUST, D_WNORM, E_ALPHA, E_ALPHA_D, E_BETA,
-    E_BETA_D, E_EUL, E_OMEGA, E_POS, E_TAUT, E_VEL, N_NODES, R_ACC, R_POS, R_VEL, R_YAW,
+    C_CF, C_DHAT, C_DOB, C_GAMMA, C_GAMMA_ATT, C_INIT, C_LP, C_SAT, C_THAT, C_W, D_DHAT, D_ERR,
+    D_EUL_D, D_PAY, D_SAT, D_SWING_ACC, D_TAU, D_THRUST, D_WNORM, E_ACC, E_ALPHA, E_ALPHA_D, E_BETA,
+    E_BETA_D, E_EUL, E_OMEGA, E_PAY_L, E_PAY_M, E_POS, E_TAUT, E_VEL, N_NODES, R_ACC, R_POS,
+    R_VEL, R_YAW,
 )
 from .params import GI
 
@@ -48,6 +53,8 @@ G_XY_MU = GI["POS_XY_MU"]
 G_Z_K1 = GI["POS_Z_K1"]
 G_Z_K2 = GI["POS_Z_K2"]
 G_Z_MU = GI["POS_Z_MU"]
+G_Z_DOB_WN = GI["POS_Z_DOB_WN"]
+G_Z_DOB_MAX = GI["POS_Z_DOB_MAX"]
 G_I_LIM = GI["POS_I_LIM"]
 G_I_SEP = GI["POS_I_SEP"]
 G_ACC_LIM = GI["POS_ACC_LIM"]
@@ -148,6 +155,36 @@ def disturbance_estimate(C, G, ch, x1, x2, e2, lam_adp, dmax, lam_rbf, frozen, d
 
 
 @njit(cache=True)
+def vertical_disturbance_observer(C, G, az_m_s2, hold, dt):
+    """The z disturbance observer's estimate (m/s^2) and its update.
+
+    ``az_m_s2`` is the measured vertical acceleration (E_ACC: the IMU specific force in the
+    world frame, bias-corrected, gravity removed); the expected one is the commanded specific
+    force a_z + g scaled by the share of the commanded collective that the internal motor
+    model of the lag pre-compensation delivers, minus g (stored by the previous step). Their
+    difference, low-passed at POS_Z_DOB_WN, is
+    the vertical disturbance (turbulence on the rotor discs, thrust lost to tilt, model
+    errors) that the plant r'' = a + d adds; the cascade subtracts it. The estimate holds
+    (``hold``) while a limit is active (the command was not applied) and while the rope is not
+    taut (on the ground the acceleration does not answer the command, and while the rope takes
+    up the payload's weight the load changes before the estimator calls the rope taut), and is
+    clamped to POS_Z_DOB_MAX. POS_Z_DOB_WN = 0: off (estimate 0)."""
+    if C[C_INIT] < 0.5:
+        C[C_DOB + 0] = 0.0
+        C[C_DOB + 1] = 0.0
+    wn = G[G_Z_DOB_WN]
+    if wn <= 0.0:
+        C[C_DOB + 1] = 0.0
+        return 0.0
+    d = C[C_DOB + 1]
+    if not hold:
+        d += (az_m_s2 - C[C_DOB + 0] - d) * (1.0 - math.exp(-wn * dt))
+        d = _clamp(d, -G[G_Z_DOB_MAX], G[G_Z_DOB_MAX])
+        C[C_DOB + 1] = d
+    return d
+
+
+@njit(cache=True)
 def _clamp(x, lo, hi):
     if x < lo:
         return lo
@@ -208,129 +245,17 @@ def mixer(G, thrust_n, tx, ty, tz, t_out):
 
 
 @njit(cache=True)
-def cascade_step(C, G, E, R, dt, u_out, D, armed):
-    """One control step. Writes the motor commands ``u_out`` (4, in [0, 1]) and the
-    diagnostics ``D``. ``armed`` False: outputs zero and resets every integrator/estimate."""
-    if not armed:
-        for i in range(C.shape[0]):
-            C[i] = 0.0
-        for i in range(4):
-            u_out[i] = 0.0
-        for i in range(D.shape[0]):
-            D[i] = 0.0
-        return
-    g = G[G_G]
-    M = G[G_M]
-    m = G[G_PM]
-    L = G[G_L]
-    frozen = C[C_SAT] > 0.5
-    h = np.empty(N_NODES)
+def attitude_to_motors(C, G, E, phi_cmd, theta_cmd, psi_d, thrust, frozen, dt, h, u_out, D):
+    """The attitude half of the cascade: the slew-limited command filter toward the roll/pitch
+    setpoint (``phi_cmd``, ``theta_cmd``, rad) and yaw ``psi_d`` (rad), integral backstepping on
+    the Euler angles with the variant's disturbance estimate, the exact rigid-body inversion,
+    the mixer with the collective ``thrust`` (N, along body z), and the motor-lag
+    pre-compensation around the internal motor model. Writes ``u_out`` (4, in [0, 1]) and the
+    attitude diagnostics (EUL_D, DHAT of roll/pitch/yaw). ``h``: RBF feature scratch.
+    Returns (any limit active, body torque x, y, z in N m). Used by :func:`cascade_step` and by
+    the thrust + attitude commands of a controller of one's own
+    (:mod:`autopilot.control.attitude`)."""
     sat = False
-
-    # ---------------- position loop (integral backstepping per axis) ----------------
-    a_cmd = np.empty(3)
-    for ax in range(3):
-        if ax < 2:
-            k1 = G[G_XY_K1]
-            k2 = G[G_XY_K2]
-            mu = G[G_XY_MU]
-        else:
-            k1 = G[G_Z_K1]
-            k2 = G[G_Z_K2]
-            mu = G[G_Z_MU]
-        e1 = R[R_POS + ax] - E[E_POS + ax]
-        de1 = R[R_VEL + ax] - E[E_VEL + ax]
-        gam = C[C_GAMMA + ax]
-        # integral separation: a large transient error (e.g. the paper's velocity jump at
-        # t = 5 s) is not a disturbance to integrate or learn
-        sep = G[G_I_SEP]
-        hold = frozen or (sep > 0.0 and abs(e1) > sep)
-        if mu > 0.0 and not hold:
-            gam = _clamp(gam + e1 * dt, -G[G_I_LIM], G[G_I_LIM])
-            C[C_GAMMA + ax] = gam
-        e2 = de1 + k1 * e1 + mu * gam
-        d_hat = disturbance_estimate(C, G, ax, k1 * e1, e2, e2, G[G_ADP_L], G[G_ADP_DMAX],
-                                     G[G_RBF_L], hold, dt, h)
-        a_cmd[ax] = (R[R_ACC + ax] + (1.0 - k1 * k1 + mu) * e1 + (k1 + k2) * e2
-                     - k1 * mu * gam - d_hat)
-        D[D_ERR + ax] = e1
-        D[D_DHAT + ax] = d_hat
-
-    # ---------------- swing suppression ----------------
-    taut = E[E_TAUT] > 0.5
-    alpha = E[E_ALPHA]
-    beta = E[E_BETA]
-    gz = R[R_ACC + 2] + g
-    beta_ff = math.asin(_clamp(-R[R_ACC + 0] / math.sqrt(R[R_ACC + 0] ** 2 + R[R_ACC + 1] ** 2 + gz * gz), -1.0, 1.0))
-    alpha_ff = math.atan2(-R[R_ACC + 1], gz)
-    lim = G[G_SWG_LIM]
-    ea = _clamp(alpha - alpha_ff, -lim, lim)
-    eb = _clamp(beta - beta_ff, -lim, lim)
-    if C[C_INIT] < 0.5:
-        C[C_LP + 0] = ea
-        C[C_LP + 1] = eb
-    tau_w = G[G_SWG_TAU]
-    C[C_LP + 0] += (ea - C[C_LP + 0]) * dt / tau_w
-    C[C_LP + 1] += (eb - C[C_LP + 1]) * dt / tau_w
-    sw_x = 0.0
-    sw_y = 0.0
-    if G[G_SWG_EN] > 0.5 and taut:
-        sw_x = G[G_SWG_CP] * (eb - C[C_LP + 1]) + G[G_SWG_CV] * E[E_BETA_D]
-        sw_y = G[G_SWG_CP] * (ea - C[C_LP + 0]) + G[G_SWG_CV] * E[E_ALPHA_D]
-    a_cmd[0] += sw_x
-    a_cmd[1] += sw_y
-    D[D_SWING_ACC + 0] = sw_x
-    D[D_SWING_ACC + 1] = sw_y
-    ah = math.sqrt(a_cmd[0] ** 2 + a_cmd[1] ** 2)
-    if ah > G[G_ACC_LIM]:
-        a_cmd[0] *= G[G_ACC_LIM] / ah
-        a_cmd[1] *= G[G_ACC_LIM] / ah
-        sat = True
-
-    # ---------------- thrust vector with the exact payload inverse ----------------
-    Ax = a_cmd[0]
-    Ay = a_cmd[1]
-    Az = a_cmd[2] + g
-    if Az < 0.1 * g:
-        Az = 0.1 * g
-        sat = True
-    Ux = M * Ax
-    Uy = M * Ay
-    Uz = M * Az
-    if taut and m > 0.0:
-        sa = math.sin(alpha)
-        ca = math.cos(alpha)
-        sb = math.sin(beta)
-        cb = math.cos(beta)
-        nx = sb
-        ny = sa * cb
-        nz = -ca * cb
-        nd2 = E[E_BETA_D] ** 2 + cb * cb * E[E_ALPHA_D] ** 2
-        s = m * (nx * Ax + ny * Ay + nz * Az - L * nd2)
-        Ux += s * nx
-        Uy += s * ny
-        Uz += s * nz
-    # (payload resting on the ground: the vehicle carries only itself)
-
-    # ---------------- attitude setpoint from the thrust direction ----------------
-    psi_d = R[R_YAW]
-    un = math.sqrt(Ux * Ux + Uy * Uy + Uz * Uz)
-    fx = Ux / un
-    fy = Uy / un
-    fz = Uz / un
-    tilt = math.acos(_clamp(fz, -1.0, 1.0))
-    tmax = G[G_TILT]
-    if tilt > tmax:
-        hn = math.sqrt(fx * fx + fy * fy)
-        fx = fx / hn * math.sin(tmax)
-        fy = fy / hn * math.sin(tmax)
-        fz = math.cos(tmax)
-        sat = True
-    sp = math.sin(psi_d)
-    cp = math.cos(psi_d)
-    phi_cmd = math.asin(_clamp(fx * sp - fy * cp, -1.0, 1.0))
-    theta_cmd = math.atan2(fx * cp + fy * sp, fz)
-
     # slew-limited second-order command filter -> setpoint, rate, acceleration
     wn = G[G_CF_WN]
     slew = G[G_SLEW]
@@ -424,14 +349,6 @@ def cascade_step(C, G, E, R, dt, u_out, D, armed):
     ty = iyy * dq_ + (r * ixx * p - p * izz * r)
     tz = izz * dr_ + (p * iyy * q - q * ixx * p)
 
-    # collective thrust along the current body z axis
-    b3x = cphi * sth * math.cos(psi) + sphi * math.sin(psi)
-    b3y = cphi * sth * math.sin(psi) - sphi * math.cos(psi)
-    b3z = cphi * cth
-    thrust = Ux * b3x + Uy * b3y + Uz * b3z
-    if thrust < 0.0:
-        thrust = 0.0
-
     t_des = np.empty(4)
     if mixer(G, thrust, tx, ty, tz, t_des):
         sat = True
@@ -453,7 +370,171 @@ def cascade_step(C, G, E, R, dt, u_out, D, armed):
             sat = True
         u_out[i] = ui
         C[C_THAT + i] = mt * ui + (that - mt * ui) * decay
+    return sat, tx, ty, tz
+
+
+@njit(cache=True)
+def cascade_step(C, G, E, R, dt, u_out, D, armed):
+    """One control step. Writes the motor commands ``u_out`` (4, in [0, 1]) and the
+    diagnostics ``D``. ``armed`` False: outputs zero and resets every integrator/estimate."""
+    if not armed:
+        for i in range(C.shape[0]):
+            C[i] = 0.0
+        for i in range(4):
+            u_out[i] = 0.0
+        for i in range(D.shape[0]):
+            D[i] = 0.0
+        return
+    g = G[G_G]
+    M = G[G_M]
+    # the payload: the one the flight core identified or was told (E_PAY_*), else the
+    # parameters (an estimate from elsewhere that leaves E_PAY_L at 0)
+    if E[E_PAY_L] > 0.0:
+        m = E[E_PAY_M]
+        L = E[E_PAY_L]
+    else:
+        m = G[G_PM]
+        L = G[G_L]
+    frozen = C[C_SAT] > 0.5
+    h = np.empty(N_NODES)
+    sat = False
+
+    # ---------------- position loop (integral backstepping per axis) ----------------
+    a_cmd = np.empty(3)
+    for ax in range(3):
+        if ax < 2:
+            k1 = G[G_XY_K1]
+            k2 = G[G_XY_K2]
+            mu = G[G_XY_MU]
+        else:
+            k1 = G[G_Z_K1]
+            k2 = G[G_Z_K2]
+            mu = G[G_Z_MU]
+        e1 = R[R_POS + ax] - E[E_POS + ax]
+        de1 = R[R_VEL + ax] - E[E_VEL + ax]
+        gam = C[C_GAMMA + ax]
+        # integral separation: a large transient error (e.g. the paper's velocity jump at
+        # t = 5 s) is not a disturbance to integrate or learn
+        sep = G[G_I_SEP]
+        hold = frozen or (sep > 0.0 and abs(e1) > sep)
+        if mu > 0.0 and not hold:
+            gam = _clamp(gam + e1 * dt, -G[G_I_LIM], G[G_I_LIM])
+            C[C_GAMMA + ax] = gam
+        e2 = de1 + k1 * e1 + mu * gam
+        d_hat = disturbance_estimate(C, G, ax, k1 * e1, e2, e2, G[G_ADP_L], G[G_ADP_DMAX],
+                                     G[G_RBF_L], hold, dt, h)
+        a_cmd[ax] = (R[R_ACC + ax] + (1.0 - k1 * k1 + mu) * e1 + (k1 + k2) * e2
+                     - k1 * mu * gam - d_hat)
+        if ax == 2:
+            d_dob = vertical_disturbance_observer(C, G, E[E_ACC + 2], frozen or E[E_TAUT] < 0.5, dt)
+            a_cmd[2] -= d_dob
+            d_hat += d_dob
+        D[D_ERR + ax] = e1
+        D[D_DHAT + ax] = d_hat
+
+    # ---------------- swing suppression ----------------
+    taut = E[E_TAUT] > 0.5
+    alpha = E[E_ALPHA]
+    beta = E[E_BETA]
+    gz = R[R_ACC + 2] + g
+    beta_ff = math.asin(_clamp(-R[R_ACC + 0] / math.sqrt(R[R_ACC + 0] ** 2 + R[R_ACC + 1] ** 2 + gz * gz), -1.0, 1.0))
+    alpha_ff = math.atan2(-R[R_ACC + 1], gz)
+    lim = G[G_SWG_LIM]
+    ea = _clamp(alpha - alpha_ff, -lim, lim)
+    eb = _clamp(beta - beta_ff, -lim, lim)
+    if C[C_INIT] < 0.5:
+        C[C_LP + 0] = ea
+        C[C_LP + 1] = eb
+    tau_w = G[G_SWG_TAU]
+    C[C_LP + 0] += (ea - C[C_LP + 0]) * dt / tau_w
+    C[C_LP + 1] += (eb - C[C_LP + 1]) * dt / tau_w
+    sw_x = 0.0
+    sw_y = 0.0
+    if G[G_SWG_EN] > 0.5 and taut:
+        sw_x = G[G_SWG_CP] * (eb - C[C_LP + 1]) + G[G_SWG_CV] * E[E_BETA_D]
+        sw_y = G[G_SWG_CP] * (ea - C[C_LP + 0]) + G[G_SWG_CV] * E[E_ALPHA_D]
+    a_cmd[0] += sw_x
+    a_cmd[1] += sw_y
+    D[D_SWING_ACC + 0] = sw_x
+    D[D_SWING_ACC + 1] = sw_y
+    ah = math.sqrt(a_cmd[0] ** 2 + a_cmd[1] ** 2)
+    if ah > G[G_ACC_LIM]:
+        a_cmd[0] *= G[G_ACC_LIM] / ah
+        a_cmd[1] *= G[G_ACC_LIM] / ah
+        sat = True
+
+    # ---------------- thrust vector with the exact payload inverse ----------------
+    Ax = a_cmd[0]
+    Ay = a_cmd[1]
+    Az = a_cmd[2] + g
+    if Az < 0.1 * g:
+        Az = 0.1 * g
+        sat = True
+    Ux = M * Ax
+    Uy = M * Ay
+    Uz = M * Az
+    if taut and m > 0.0:
+        sa = math.sin(alpha)
+        ca = math.cos(alpha)
+        sb = math.sin(beta)
+        cb = math.cos(beta)
+        nx = sb
+        ny = sa * cb
+        nz = -ca * cb
+        nd2 = E[E_BETA_D] ** 2 + cb * cb * E[E_ALPHA_D] ** 2
+        s = m * (nx * Ax + ny * Ay + nz * Az - L * nd2)
+        Ux += s * nx
+        Uy += s * ny
+        Uz += s * nz
+    # (payload resting on the ground: the vehicle carries only itself)
+
+    # ---------------- attitude setpoint from the thrust direction ----------------
+    psi_d = R[R_YAW]
+    un = math.sqrt(Ux * Ux + Uy * Uy + Uz * Uz)
+    fx = Ux / un
+    fy = Uy / un
+    fz = Uz / un
+    tilt = math.acos(_clamp(fz, -1.0, 1.0))
+    tmax = G[G_TILT]
+    if tilt > tmax:
+        hn = math.sqrt(fx * fx + fy * fy)
+        fx = fx / hn * math.sin(tmax)
+        fy = fy / hn * math.sin(tmax)
+        fz = math.cos(tmax)
+        sat = True
+    sp = math.sin(psi_d)
+    cp = math.cos(psi_d)
+    phi_cmd = math.asin(_clamp(fx * sp - fy * cp, -1.0, 1.0))
+    theta_cmd = math.atan2(fx * cp + fy * sp, fz)
+
+    # collective thrust along the current body z axis (cos(theta) bounded away from 0 as in
+    # the attitude loop's Euler-rate inversion)
+    phi = E[E_EUL + 0]
+    theta = E[E_EUL + 1]
+    psi = E[E_EUL + 2]
+    sphi = math.sin(phi)
+    cphi = math.cos(phi)
+    cth = math.cos(theta)
+    if abs(cth) < 0.1:
+        cth = 0.1 if cth >= 0.0 else -0.1
+    sth = math.sin(theta)
+    b3x = cphi * sth * math.cos(psi) + sphi * math.sin(psi)
+    b3y = cphi * sth * math.sin(psi) - sphi * math.cos(psi)
+    b3z = cphi * cth
+    thrust = Ux * b3x + Uy * b3y + Uz * b3z
+    if thrust < 0.0:
+        thrust = 0.0
+
+    sat_att, tx, ty, tz = attitude_to_motors(C, G, E, phi_cmd, theta_cmd, psi_d, thrust, frozen,
+                                             dt, h, u_out, D)
+    if sat_att:
+        sat = True
     C[C_SAT] = 1.0 if sat else 0.0
+    # the vertical acceleration the z disturbance observer expects at the next step: the
+    # commanded specific force scaled by the share of the commanded collective that the
+    # internal motor model delivers (its lag, and any clipping of the commands sent)
+    t_model = C[C_THAT + 0] + C[C_THAT + 1] + C[C_THAT + 2] + C[C_THAT + 3]
+    C[C_DOB + 0] = (t_model / thrust) * Az - g if thrust > 1e-6 else -g
 
     for i in range(6):
         nrm = 0.0
@@ -461,6 +542,8 @@ def cascade_step(C, G, E, R, dt, u_out, D, armed):
             nrm += C[C_W + N_NODES * i + k] ** 2
         D[D_WNORM + i] = math.sqrt(nrm)
     D[D_SAT] = 1.0 if sat else 0.0
+    D[D_PAY + 0] = m
+    D[D_PAY + 1] = L
     D[D_THRUST] = thrust
     D[D_TAU + 0] = tx
     D[D_TAU + 1] = ty

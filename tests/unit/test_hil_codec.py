@@ -275,7 +275,7 @@ def test_the_sitl_frame_datagram_decodes_to_the_simulators_sensors():
         mocap_frames = 0
         for _ in range(60):
             bridge._step()
-            frame = bridge._frame
+            frame = bridge.frame_builder.frame
             assert fast._on_datagram(frame) is True
             assert ref._on_datagram(frame) is True
             np.testing.assert_array_equal(fast.S, ref.S)
@@ -407,7 +407,7 @@ def test_an_update_sends_everything_due_in_one_datagram(link):
     rx = mavlink.MAVLink(None, 255, 190)
     kinds = [m.get_type() for m in rx.parse_buffer(datagrams[0])]
     assert kinds[0] == "HEARTBEAT" and "ATTITUDE" in kinds and "GPS_RAW_INT" in kinds
-    assert kinds.count("NAMED_VALUE_FLOAT") == 10
+    assert kinds.count("NAMED_VALUE_FLOAT") == 11
 
 
 def test_scalar_geodetic_agrees_with_pymap3d():
