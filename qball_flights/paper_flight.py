@@ -44,11 +44,13 @@ from pathlib import Path
 from qball_common.mavwire import mavlink  # the MAVLink 2 dialect, set up once
 
 from qball_common import cliargs as ca
+from qball_common import jit_cache
 from qball_common.controllers import DEFAULT_CONTROLLER
 from qball_common.net import free_udp_ports
 from qball_common.ports import ports_for_instance
 from qball_common.proctree import ChildProcess as Child
 from qball_common.wind import setting_help
+from qball_flights.precompile import precompile
 
 from gcs_tools.errors import print_error, run_command
 from gcs_tools.fly import Console, FlyOptions, fly
@@ -227,6 +229,10 @@ def run_paper_flight(opts: PaperFlightOptions, out=None, err=None) -> int:
         console.line(f"paper-flight: {opts.controller} controller, {opts.wind} wind, mission "
                      f"{mission_name}, speed {opts.speed}; vehicle on udpin:127.0.0.1:"
                      f"{gcs_port}, sim-control udpout:127.0.0.1:{sim_port}")
+        # a first run (empty or stale kernel cache) compiles both processes' kernels here, in
+        # parallel worker processes, and says so; the processes then load them from the cache
+        if jit_cache.announce(("sitl", "autopilot"), PROG, stream=err):
+            precompile()
         # the simulator first: its clock stands at 0 until an autopilot connects, so the wind
         # is set up before any sim time passes
         sitl_child, ap_child = children
