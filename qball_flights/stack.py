@@ -26,9 +26,11 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from qball_common import cliargs as ca
+from qball_common import jit_cache
 from qball_common import ports as P
 from qball_common.controllers import CONTROLLERS, DEFAULT_CONTROLLER
 from qball_common.proctree import ChildProcess
+from qball_flights.precompile import precompile
 
 PROG = "qball-stack"
 HIL_BASE, SIM_BASE, GCS_OUT_BASE, GCS_LINK_BASE = (P.HIL_BASE_PORT, P.SIM_BASE_PORT,
@@ -296,6 +298,10 @@ def main(argv: list[str] | None = None) -> int:
     previous = {sig: signal.signal(sig, _stop) for sig in (signal.SIGINT, signal.SIGTERM)}
     code = 0
     try:
+        # one parallel compile on an empty cache, instead of every pair compiling the same
+        # kernels at once (and printing its own notice)
+        if jit_cache.announce(("sitl", "autopilot"), PROG, stream=sys.stderr):
+            precompile()
         for k in kids:
             k.start()
         code = _supervise(args, kids, vehicles, watcher, lambda: stopping)
