@@ -112,6 +112,14 @@ def test_signed_links_and_the_zenoh_truth_stream(tmp_path):
         stack.wait_position((0.0, 0.0, 1.0), tol_m=0.15, timeout_s=10)
         stack.wait_swing_below(10.0, timeout_s=10)  # the payload hangs under the hover
         stack.wait_sim_time(t_up + 1.0)
+        # the bus delivers in batches (50 ms of wall time) after the sim time it carries: let
+        # the stream catch up before the stack stops (a hang bound, not a timing claim)
+        deadline = time.monotonic() + 10.0
+        while time.monotonic() < deadline:
+            seen = stream.snapshot()
+            if seen and seen[-1]["t_s"] > t_up:
+                break
+            time.sleep(0.05)
         stack.stop()
         records = stream.snapshot()
         flight = stack.read_truth()
