@@ -45,8 +45,8 @@ from numba import njit
 
 from .control.layout import C_SAT, C_THAT, E_ACC, E_EUL, E_PAY_L, E_PAY_M, E_TAUT
 from .control.params import GI
-from .layout import (ES_INIT, ES_PID_L, ES_PID_LSUM, ES_PID_M, ES_PID_MSUM, ES_PID_TAUT_T, I_MOC_POS,
-                     I_MOC_T, I_PAY_POS)
+from .layout import (ES_PID_L, ES_PID_LSUM, ES_PID_M, ES_PID_MSUM, ES_PID_TAUT_T, I_MOC_POS, I_MOC_T,
+                     I_PAY_POS)
 
 G_PAY_EST = GI["PAY_EST"]
 G_PAY_TAU = GI["PAY_EST_TAU"]
@@ -77,16 +77,17 @@ def payload_id_step(ES, G, S, E, C, dt, armed):
         ES[ES_PID_LSUM + 1] = w0
         ES[ES_PID_MSUM + 0] = w0 * g * g * G[G_PM]
         ES[ES_PID_MSUM + 1] = w0 * g * g
-        # -1: the rope has not been seen carrying no load yet, so a taut rope is no lift-off
-        # (an autopilot restarted in the air keeps the parameters rather than fit a transient)
-        ES[ES_PID_TAUT_T] = -1.0
+        # a fresh start opens a window like a lift-off: on the ground at the first one, in the
+        # air (an autopilot restarted in flight, the payload hanging) SETTLE_S after it is armed
+        # with the rope taut (the estimate and the motor model have settled by then)
+        ES[ES_PID_TAUT_T] = 0.0
     taut = armed and E[E_TAUT] > 0.5
-    if ES[ES_INIT] > 0.5 and E[E_TAUT] < 0.5:
-        ES[ES_PID_TAUT_T] = 0.0  # payload on the ground or rope slack: the next taut is a lift-off
-    elif taut and ES[ES_PID_TAUT_T] >= 0.0:
+    if taut:
         ES[ES_PID_TAUT_T] += dt
-    elif not taut and ES[ES_PID_TAUT_T] > 0.0:
-        ES[ES_PID_TAUT_T] = 0.0  # disarmed with the payload hanging: a new window at the next arming
+    else:
+        # payload on the ground, rope slack, or disarmed with the payload hanging: the next
+        # armed taut rope opens a new window
+        ES[ES_PID_TAUT_T] = 0.0
     t_taut = ES[ES_PID_TAUT_T]
     win = G[G_PAY_WIN]
     if taut and t_taut >= SETTLE_S and (win <= 0.0 or t_taut < SETTLE_S + win):

@@ -16,6 +16,7 @@ from autopilot.control.params import variant_gains
 from autopilot.core import FlightCore
 from autopilot.estimator import ROPE_ON_GROUND, ROPE_TAUT
 from qball_flights.inprocess import flight_verdict, fly_paper, rope_loaded
+from sitl import layout as sl
 from sitl.params import SimConfig
 from sitl.runner import run_closed_loop
 from sitl.simulation import Simulator
@@ -140,6 +141,96 @@ def test_a_payload_that_lands_is_on_the_ground_not_swung_and_its_identification_
     k_before = np.searchsorted(t, 8.0)
     assert np.all(E[resting, cl.E_PAY_M] == E[k_before, cl.E_PAY_M])
     assert np.all(E[resting, cl.E_PAY_L] == E[k_before, cl.E_PAY_L])
+
+
+def test_with_the_truth_estimate_an_untold_payload_is_identified_too():
+    """Given the identification on and the simulator's true state as the estimate (the
+    experiments' "truth" estimator: the flight core's own estimator does not run), a simulated
+    payload of 0.3 kg on 0.5 m, rbf, strong wind, seed 0,
+    when the paper's scenario is flown,
+    then from 3 s after the payload left the ground to the end the payload the cascade uses is
+    within 5 % of the truth (a window opens at the lift-off whatever the estimate's source)."""
+    f = fly_paper("rbf", "strong", 0, estimator="truth",
+                  sim_overrides={"payload": {"mass_kg": 0.3, "rope_length_m": 0.5}},
+                  gain_overrides=IDENTIFIED)
+    assert not flight_verdict(f.metrics).failed, flight_verdict(f.metrics)
+    after = f.log.t_s >= lift_off_s(f) + ID_AFTER_LIFT_OFF_S
+    assert np.abs(f.diag[after, cl.D_PAY] / 0.3 - 1.0).max() < ID_REL_TOL
+    assert np.abs(f.diag[after, cl.D_PAY + 1] / 0.5 - 1.0).max() < ID_REL_TOL
+
+
+#: the restarted autopilot of take_over_flight takes over at this sim time (hovering at 1 m)
+TAKE_OVER_AT_S = 8.0
+
+
+def take_over_flight(mass_kg: float, rope_m: float, gains: dict, duration_s: float = 26.0):
+    """Arm and take off to 1 m with a payload of ``mass_kg`` on ``rope_m`` (the autopilot not
+    told, unless ``gains`` say so); at TAKE_OVER_AT_S the autopilot is replaced by a fresh one
+    (a process killed and started again: new flight core and commander, the sim time goes on)
+    that takes over in flight as autopilot.app does (its first valid estimate disarmed, then
+    ``take_over_in_flight``, then NAV_TAKEOFF to 1 m). rbf, no wind, the estimator in the loop.
+    Returns per control step: sim time, true altitude and vertical velocity, the payload the
+    cascade uses (D_PAY) and whether the commander was armed."""
+    from autopilot.commander import Commander, CommanderParams
+    from autopilot.external_core import controller_gains, make_flight_core
+
+    cfg = SimConfig().replace(payload={"mass_kg": mass_kg, "rope_length_m": rope_m})
+    sim = Simulator(cfg)
+    n_sub = int(round(cfg.sim.physics_rate_hz * DT_S))
+
+    def autopilot():
+        return (make_flight_core("rbf", controller_gains("rbf", **gains), 1.0 / DT_S),
+                Commander(CommanderParams()))
+
+    core, com = autopilot()
+    S = sim.read_sensor_array().copy()
+    est_ok = launched = restarted = decided = False
+    rows = []
+    while sim.t_s < duration_s:
+        t = sim.t_s
+        if not launched and t >= 0.5 and com.preflight_ok()[0]:
+            assert com.request_arm(True)[0] == 0 and com.request_takeoff(1.0)[0] == 0
+            launched = True
+        if not restarted and t >= TAKE_OVER_AT_S:
+            core, com = autopilot()
+            est_ok = False
+            restarted = True
+        R = com.update(t, core.dt_s, core.E, est_ok)
+        est_ok = core.step(S, R, com.armed)
+        if restarted and not decided and est_ok:
+            decided = True
+            assert not com.armed and core.E[cl.E_POS + 2] > 0.15
+            com.take_over_in_flight(core.E)
+            assert com.request_takeoff(1.0)[0] == 0
+        u = core.u if com.armed else np.zeros(4)
+        S = sim.step_and_read(u, n_sub).copy()
+        rows.append((t, sim.X[sl.X_POS + 2], sim.X[sl.X_VEL + 2], core.D[cl.D_PAY],
+                     core.D[cl.D_PAY + 1], com.armed))
+    return np.array(rows)
+
+
+def test_an_autopilot_restarted_in_the_air_identifies_the_hanging_payload_and_hovers():
+    """Given a vehicle hovering at 1 m with a 0.3 kg payload on a 0.5 m rope it was not told
+    about (identification on, from PAY_MASS 0.2 kg / PAY_ROPE_LEN 0.4 m),
+    when its autopilot is replaced at 8 s by a fresh one that takes over in flight (the
+    autopilot killed and restarted: it never saw the payload on the ground),
+    then the vehicle stays armed and above 0.6 m, the new autopilot identifies the payload
+    within 5 % from 3 s after the take-over on (its window opens SETTLE_S after it armed with
+    the rope taut), and the vehicle hovers at 1 m (within 0.05 m and 0.05 m/s, the kill trials'
+    steady hover) over the last 5 s, as the same take-over with the autopilot told the payload
+    does."""
+    from autopilot.payload_id import SETTLE_S
+
+    for gains in (IDENTIFIED, {"PAY_EST": 0, "PAY_MASS": 0.3, "PAY_ROPE_LEN": 0.5}):
+        a = take_over_flight(0.3, 0.5, gains)
+        t, z, vz = a[:, 0], a[:, 1], a[:, 2]
+        after = t >= TAKE_OVER_AT_S + 0.1
+        assert np.all(a[after, 5] == 1.0) and z[after].min() > 0.6, gains
+        known = t >= TAKE_OVER_AT_S + SETTLE_S + 2.0
+        assert np.abs(a[known, 3] / 0.3 - 1.0).max() < ID_REL_TOL, (gains, a[known, 3].min())
+        assert np.abs(a[known, 4] / 0.5 - 1.0).max() < ID_REL_TOL, (gains, a[known, 4].min())
+        last = t >= t[-1] - 5.0
+        assert np.abs(z[last] - 1.0).max() < 0.05 and np.abs(vz[last]).max() < 0.05, gains
 
 
 @pytest.mark.parametrize("rope, shown", [(0.0, "swing deg         on ground"),
