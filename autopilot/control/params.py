@@ -72,7 +72,7 @@ CONTROL_PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("VEH_MASS", 1.8, 0.1, 20.0, "kg", "nominal vehicle mass M"),
     ParamSpec("PAY_MASS", 0.2, 0.0, 5.0, "kg", "nominal payload mass m"),
     ParamSpec("PAY_ROPE_LEN", 0.4, 0.05, 5.0, "m", "nominal rope length L"),
-    ParamSpec("PAY_EST", 0, 0, 1, "", "1: identify payload mass and rope length in flight (PAY_MASS / PAY_ROPE_LEN are the start values); 0: use PAY_MASS / PAY_ROPE_LEN as given", True),
+    ParamSpec("PAY_EST", 1, 0, 1, "", "1: identify payload mass and rope length in flight (PAY_MASS / PAY_ROPE_LEN are the start values); 0: use PAY_MASS / PAY_ROPE_LEN as given", True),
     ParamSpec("PAY_EST_TAU", 4.0, 0.1, 100.0, "s", "forgetting time constant of the payload identification"),
     ParamSpec("PAY_EST_WIN", 6.0, 0.0, 1000.0, "s", "the payload is identified over this long after each lift-off, then held (0: never held)"),
     ParamSpec("VEH_ARM", 0.2, 0.01, 2.0, "m", "arm length l"),

@@ -37,7 +37,7 @@ def lift_off_s(f) -> float:
     return float(f.log.t_s[np.argmax(loaded)])
 
 
-#: the identification on (it is off by default: PAY_EST = 0)
+#: the identification on (the default, said explicitly: these tests are about it)
 IDENTIFIED = {"PAY_EST": 1}
 
 
