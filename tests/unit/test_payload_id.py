@@ -233,6 +233,60 @@ def test_an_autopilot_restarted_in_the_air_identifies_the_hanging_payload_and_ho
         assert np.abs(z[last] - 1.0).max() < 0.05 and np.abs(vz[last]).max() < 0.05, gains
 
 
+def side_lift_off_flight(controller: str, gains: dict, side_m: float, duration_s: float = 30.0):
+    """Arm and take off to 1 m (commander NAV_TAKEOFF, no wind, the estimator in the loop) with
+    the payload resting ``side_m`` east of the vehicle (where a landing with the payload swinging
+    can leave it; 0.4 m rope). Returns per control step: sim time, true position (ENU) and the
+    estimated roll and pitch."""
+    from autopilot.commander import Commander, CommanderParams
+    from autopilot.external_core import controller_gains, make_flight_core
+
+    cfg = SimConfig()
+    sim = Simulator(cfg)
+    sim.X[sl.X_PPOS:sl.X_PPOS + 3] = (side_m, 0.0, 0.0)
+    n_sub = int(round(cfg.sim.physics_rate_hz * DT_S))
+    core = make_flight_core(controller, controller_gains(controller, **gains), 1.0 / DT_S)
+    com = Commander(CommanderParams())
+    S = sim.read_sensor_array().copy()
+    est_ok = launched = False
+    rows = []
+    while sim.t_s < duration_s:
+        t = sim.t_s
+        if not launched and t >= 0.5 and com.preflight_ok()[0]:
+            assert com.request_arm(True)[0] == 0 and com.request_takeoff(1.0)[0] == 0
+            launched = True
+        R = com.update(t, core.dt_s, core.E, est_ok)
+        est_ok = core.step(S, R, com.armed)
+        S = sim.step_and_read(core.u if com.armed else np.zeros(4), n_sub).copy()
+        rows.append((t, *sim.X[sl.X_POS:sl.X_POS + 3], core.E[cl.E_EUL], core.E[cl.E_EUL + 1]))
+    return np.array(rows)
+
+
+SIDE_LIFT_OFF_LIMIT_CYCLE = ("Rbf's swing feedback falls into a saturating limit cycle (tilt "
+                             "+-30 deg) after lifting a payload from about a rope length to the "
+                             "side, with or without the identification (the kill trials' "
+                             "occasional missing hover; autopilot/control/laws.py)")
+
+
+@pytest.mark.parametrize("controller", [
+    "bks", pytest.param("rbf", marks=pytest.mark.xfail(reason=SIDE_LIFT_OFF_LIMIT_CYCLE,
+                                                       strict=True))])
+@pytest.mark.parametrize("pay_est", [0, 1])
+def test_a_lift_off_with_the_payload_a_rope_length_to_the_side_settles(controller, pay_est):
+    """Given the payload resting 0.38 m to the side of the vehicle (0.4 m rope), the
+    identification on or off,
+    when the vehicle takes off to 1 m (the payload swings up from about 70 deg),
+    then over the last 10 s of 30 s it hovers: tilt below 5 deg and within 0.05 m of where it
+    took off horizontally. (Rbf does not yet: a known limit cycle of the swing feedback that
+    the identification has no part in, see docs/PAYLOAD_ID.md.)"""
+    a = side_lift_off_flight(controller, {"PAY_EST": pay_est}, 0.38)
+    last = a[:, 0] >= a[-1, 0] - 10.0
+    tilt_deg = np.degrees(np.abs(a[last, 4:6]).max())
+    off_m = np.hypot(a[last, 1] - a[0, 1], a[last, 2] - a[0, 2]).max()
+    assert tilt_deg < 5.0 and off_m < 0.05, (tilt_deg, off_m)
+    assert np.abs(a[last, 3] - 1.0).max() < 0.05
+
+
 @pytest.mark.parametrize("rope, shown", [(0.0, "swing deg         on ground"),
                                          (2.0, "swing deg         slack"),
                                          (1.0, "swing deg         alpha  90.00"),
