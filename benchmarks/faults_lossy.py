@@ -48,6 +48,7 @@ from qball_common import cliargs as ca  # noqa: E402
 from qball_common.mavwire import mavlink  # noqa: E402 (the MAVLink 2 dialect, set up once)
 
 from gcs_tools import mavclient as mc  # noqa: E402
+from gcs_tools import mission_client  # noqa: E402
 from qball_faults.netem import Impairment, UdpProxy  # noqa: E402
 from qball_common.net import free_udp_ports  # noqa: E402
 from qball_common.proctree import ChildProcess  # noqa: E402
@@ -90,7 +91,7 @@ def _wait_log(log: Path, pattern: str, timeout_s: float) -> None:
 
 
 def _wire(item) -> tuple:
-    m = mc.item_to_message(mavlink.MAVLink(None), item, 0, 1, 1)
+    m = mission_client.item_to_message(mavlink.MAVLink(None), item, 0, 1, 1)
     return (m.command, m.frame, m.autocontinue, m.x, m.y,
             struct.pack("<5f", m.param1, m.param2, m.param3, m.param4, m.z))
 
@@ -108,9 +109,9 @@ def _trials(conn, mission, n: int, kw: dict, label: str) -> list[tuple]:
     for trial in range(n):
         t0 = time.monotonic()
         try:
-            resends = mc.upload_mission(conn, mission.items, **kw)
+            resends = mission_client.upload_mission(conn, mission.items, **kw)
             t1 = time.monotonic()
-            got = [_wire(it) for it in mc.download_mission(conn, **kw)]
+            got = [_wire(it) for it in mission_client.download_mission(conn, **kw)]
             error = None if got == want else f"{sum(a != b for a, b in zip(got, want))} " \
                                               f"items differ of {len(got)}"
         except mc.GcsError as exc:

@@ -11,7 +11,7 @@ Run with ``pytest`` once the package is installed: the ``qball_stack`` fixture c
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
-from gcs_tools.mavclient import MissionRejected
+from gcs_tools.mission_client import MissionRejected
 from gcs_tools.missionfile import item_at_enu_m
 from qball_common.geodesy import DEFAULT_ORIGIN
 from gcs_tools.spiral import hover_mission

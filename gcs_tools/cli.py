@@ -566,6 +566,7 @@ def _format_items(mission) -> str:
 
 def cmd_mission(args) -> int:
     from gcs_tools import mavclient as mc
+    from gcs_tools import mission_client
     from gcs_tools.missionfile import validate_mission
 
     action = args.mission_command
@@ -597,14 +598,14 @@ def cmd_mission(args) -> int:
             raise mc.InputError(f"{args.file} is not valid ({'; '.join(problems[:3])}"
                                 f"{'; ...' if len(problems) > 3 else ''}); fix it or use "
                                 f"--force")
-        mc.check_items(mission.items)  # what cannot be packed fails here, before connecting
+        mission_client.check_items(mission.items)  # what cannot be packed fails here, before connecting
         conn = _vehicle(args)
         with conn:
             bar = _TransferProgress("upload", args.quiet)
             t0 = time.monotonic()
             try:
-                resends = mc.upload_mission(conn, mission.items, progress=bar,
-                                            patience_s=mc.MISSION_PATIENCE_S)
+                resends = mission_client.upload_mission(conn, mission.items, progress=bar,
+                                            patience_s=mission_client.MISSION_PATIENCE_S)
             finally:
                 bar.close()
             _say(args, f"uploaded {len(mission.items)} items to system {conn.target_system} "
@@ -616,8 +617,8 @@ def cmd_mission(args) -> int:
         with conn:
             bar = _TransferProgress("download", args.quiet)
             try:
-                items = mc.download_mission(conn, progress=bar,
-                                            patience_s=mc.MISSION_PATIENCE_S)
+                items = mission_client.download_mission(conn, progress=bar,
+                                            patience_s=mission_client.MISSION_PATIENCE_S)
             finally:
                 bar.close()
             home = _vehicle_home(conn)
@@ -634,13 +635,13 @@ def cmd_mission(args) -> int:
         return 0
     if action == "clear":
         with _vehicle(args) as conn:
-            mc.clear_mission(conn)
+            mission_client.clear_mission(conn)
             _say(args, f"cleared the mission of system {conn.target_system}")
         return 0
     if action == "set-current":
         from gcs_tools.fly import wait_until
         with _vehicle(args) as conn:
-            how = mc.set_current(conn, args.seq)
+            how = mission_client.set_current(conn, args.seq)
             _say(args, f"set-current {args.seq}: {how}")
             if args.wait:
                 st = conn.state
@@ -728,7 +729,7 @@ def cmd_fly(args) -> int:
         if problems and not args.force:
             raise InputError(f"{args.mission} is not valid ({'; '.join(problems[:3])}); "
                              f"fix it or use --force")
-        from gcs_tools.mavclient import check_items
+        from gcs_tools.mission_client import check_items
         check_items(mission.items)
     opts = FlyOptions(takeoff_alt_m=args.takeoff_alt, mission_timeout_s=args.mission_timeout,
                       arm_timeout_s=args.arm_timeout, land=not args.no_land, start=args.start)

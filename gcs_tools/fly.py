@@ -28,9 +28,9 @@ from typing import Callable, Sequence
 from qball_common.mavwire import mavlink  # the MAVLink 2 dialect, set up once
 
 from qball_common.geodesy import GeoOrigin
-from gcs_tools.mavclient import (MISSION_PATIENCE_S, CommandRejected, Connection, GcsError,
-                                 LinkTimeout, command_long, download_mission, result_name,
-                                 upload_mission)
+from gcs_tools.mavclient import (CommandRejected, Connection, GcsError, LinkTimeout,
+                                 command_long, result_name)
+from gcs_tools.mission_client import MISSION_PATIENCE_S, download_mission, upload_mission
 from gcs_tools.missionfile import (Mission, MissionItem, command_name, item_position_enu_m)
 
 __all__ = ["FlyOptions", "FlightResult", "Console", "wait_until", "wait_sim", "arm",

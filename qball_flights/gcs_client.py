@@ -13,6 +13,7 @@ from typing import Sequence
 from pymavlink.dialects.v20 import common as mavlink
 
 from gcs_tools import mavclient as mc
+from gcs_tools import mission_client
 from gcs_tools.fly import PX4_MODES, mode_from_name
 from gcs_tools.missionfile import Mission, MissionItem, load_mission
 
@@ -179,16 +180,16 @@ class GcsClient:
             mission = load_mission(mission)
         items = mission.items if isinstance(mission, Mission) else list(mission)
         with self.lock:
-            mc.upload_mission(self.conn, items, patience_s=mc.MISSION_PATIENCE_S)
+            mission_client.upload_mission(self.conn, items, patience_s=mission_client.MISSION_PATIENCE_S)
             self.state.mission_total = len(items)
 
     def download_mission(self) -> list[MissionItem]:
         with self.lock:
-            return mc.download_mission(self.conn)
+            return mission_client.download_mission(self.conn)
 
     def clear_mission(self) -> None:
         with self.lock:
-            mc.clear_mission(self.conn)
+            mission_client.clear_mission(self.conn)
 
     def param_get(self, name: str) -> float:
         with self.lock:

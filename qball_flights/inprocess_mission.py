@@ -33,7 +33,7 @@ from autopilot.control import layout as cl
 from autopilot.external_core import controller_gains, make_flight_core
 from autopilot.mission.executor import attach_executor
 from autopilot.mission.items import StoredItem, result_name, validate_mission
-from gcs_tools.mavclient import item_to_message
+from gcs_tools.mission_client import item_to_message
 from gcs_tools.missionfile import Mission
 from sitl import layout as sl
 from sitl.simcontrol import GUST_FLIGHT_TIME, SimControl

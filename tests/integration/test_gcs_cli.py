@@ -37,6 +37,7 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
 from gcs_tools import mavclient as mc
+from gcs_tools import mission_client
 from qball_common.proctree import ChildProcess
 from gcs_tools.fly import Console, FlyOptions, arm, takeoff, wait_until
 from gcs_tools.missionfile import load_mission
@@ -683,7 +684,7 @@ def test_upload_download_clear_set_current_round_trip(tmp_path, gcs_port):
         assert "uploaded 40 items to system 1" in r.stdout
         assert v.items_received == list(range(40))  # no retries needed on a clean link
         # the vehicle stored what the file says (degE7 on the wire)
-        stored = [mc.item_from_message(m) for m in v.items]
+        stored = [mission_client.item_from_message(m) for m in v.items]
         _same_items(stored, want.items)
         out = tmp_path / "down.waypoints"
         r = run_cli("mission", "download", "-o", out, *link)
@@ -708,7 +709,7 @@ def test_lost_messages_are_retried_with_the_standard_timeouts(gcs_port):
             mc.Connection(mc.parse_endpoint(f"udpin:127.0.0.1:{gcs_port}")) as conn:
         conn.connect(5.0)
         t0 = time.monotonic()
-        resends = mc.upload_mission(conn, want.items)
+        resends = mission_client.upload_mission(conn, want.items)
         took = time.monotonic() - t0
         # Then the count is re-sent after 1.5 s and item 3 after 0.25 s, and all arrives.
         # The lower bounds are exact (the client waits that long however fast the machine);
@@ -717,9 +718,9 @@ def test_lost_messages_are_retried_with_the_standard_timeouts(gcs_port):
         assert v.counts_received == 2 and resends == 2
         assert v.items_received.count(3) == 2
         assert 1.5 + 0.25 <= took < 1.5 + 0.25 + 3.0, took
-        _same_items([mc.item_from_message(m) for m in v.items], want.items)
+        _same_items([mission_client.item_from_message(m) for m in v.items], want.items)
         t0 = time.monotonic()
-        _same_items(mc.download_mission(conn), want.items)
+        _same_items(mission_client.download_mission(conn), want.items)
         took = time.monotonic() - t0
         assert 0.25 <= took < 0.25 + 3.0, took
 
@@ -729,13 +730,13 @@ def test_a_silent_vehicle_times_out_after_5_retries(gcs_port):
             mc.Connection(mc.parse_endpoint(f"udpin:127.0.0.1:{gcs_port}")) as conn:
         conn.connect(5.0)
         with pytest.raises(mc.LinkTimeout, match=r"no MISSION_REQUEST_INT 0 after 6 tries"):
-            mc.upload_mission(conn, load_mission(MISSIONS / "hover_test.plan").items,
+            mission_client.upload_mission(conn, load_mission(MISSIONS / "hover_test.plan").items,
                               count_timeout_s=0.1)
         assert v.counts_received == 6  # the first + 5 retries
         with pytest.raises(mc.LinkTimeout, match="no MISSION_COUNT"):
-            mc.download_mission(conn, count_timeout_s=0.1)
+            mission_client.download_mission(conn, count_timeout_s=0.1)
         with pytest.raises(mc.LinkTimeout, match="no MISSION_ACK"):
-            mc.clear_mission(conn, timeout_s=0.1)
+            mission_client.clear_mission(conn, timeout_s=0.1)
 
 
 def test_rejections_name_the_mav_mission_result(tmp_path, gcs_port):

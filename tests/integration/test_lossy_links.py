@@ -44,6 +44,7 @@ from qball_common.mavwire import mavlink  # noqa: E402
 
 from autopilot.trajectory import paper_reference_array  # noqa: E402
 from gcs_tools import mavclient as mc  # noqa: E402
+from gcs_tools import mission_client  # noqa: E402
 from qball_flights.inprocess import flight_metrics, fly_paper  # noqa: E402
 from gcs_tools.missionfile import load_mission  # noqa: E402
 from qball_faults.netem import Decider, Impairment, UdpProxy  # noqa: E402
@@ -483,7 +484,7 @@ def spiral_200(tmp: Path):
 
 def wire(item) -> tuple:
     """What MISSION_ITEM_INT carries for an item (float32 fields as bits: NaN == NaN)."""
-    m = mc.item_to_message(mavlink.MAVLink(None), item, 0, 1, 1)
+    m = mission_client.item_to_message(mavlink.MAVLink(None), item, 0, 1, 1)
     return (m.command, m.frame, m.autocontinue, m.x, m.y,
             struct.pack("<5f", m.param1, m.param2, m.param3, m.param4, m.z))
 
@@ -523,9 +524,9 @@ def test_a_200_item_spiral_uploads_completely_at_30_percent_loss_each_way(vehicl
                 break
             t0 = time.monotonic()
             try:
-                resends = mc.upload_mission(conn, mission.items, **kw)
+                resends = mission_client.upload_mission(conn, mission.items, **kw)
                 t1 = time.monotonic()
-                got = [wire(it) for it in mc.download_mission(conn, **kw)]
+                got = [wire(it) for it in mission_client.download_mission(conn, **kw)]
                 error = None if got == want else (
                     f"{sum(a != b for a, b in zip(got, want))} items differ, "
                     f"{len(got)} downloaded")
@@ -560,14 +561,14 @@ def test_a_late_download_ack_does_not_cancel_the_next_upload(vehicle):
         mission = load_mission(REPO / "missions" / "hover_test.plan")
         n = len(mission.items)
         ts, tc = conn.target_system, conn.target_component
-        is_req = mc._mission_msg(conn, (mavlink.MAVLINK_MSG_ID_MISSION_REQUEST_INT,
+        is_req = mission_client._mission_msg(conn, (mavlink.MAVLINK_MSG_ID_MISSION_REQUEST_INT,
                                         mavlink.MAVLINK_MSG_ID_MISSION_ACK))
         conn.send(conn.mav.mission_count_encode(ts, tc, n, 0))
         m = conn.wait(is_req, 5.0)
         assert m is not None and m.get_type() == "MISSION_REQUEST_INT" and m.seq == 0
         conn.send(conn.mav.mission_ack_encode(ts, tc, mavlink.MAV_MISSION_ACCEPTED, 0))
         for seq in range(n):
-            conn.send(mc.item_to_message(conn.mav, mission.items[seq], seq, ts, tc))
+            conn.send(mission_client.item_to_message(conn.mav, mission.items[seq], seq, ts, tc))
             # the answer: the next request or the final ACK (a re-request of this item, if
             # the vehicle's timer fired meanwhile, is skipped)
             m = conn.wait(lambda m: is_req(m) and (m.get_type() == "MISSION_ACK"
@@ -576,7 +577,7 @@ def test_a_late_download_ack_does_not_cancel_the_next_upload(vehicle):
             if seq < n - 1:
                 assert (m.get_type(), m.seq) == ("MISSION_REQUEST_INT", seq + 1), m
         assert m.get_type() == "MISSION_ACK" and m.type == mavlink.MAV_MISSION_ACCEPTED
-        assert [wire(it) for it in mc.download_mission(conn)] == [
+        assert [wire(it) for it in mission_client.download_mission(conn)] == [
             wire(it) for it in mission.items]
     finally:
         conn.close()
@@ -670,8 +671,8 @@ def test_the_client_ignores_late_copies_of_earlier_transfers():
     try:
         mission = load_mission(REPO / "missions" / "square.plan")
         with connect(v.port) as conn:
-            mc.upload_mission(conn, mission.items, count_timeout_s=0.5, item_timeout_s=0.2)
-            got = mc.download_mission(conn, count_timeout_s=0.5, item_timeout_s=0.2)
+            mission_client.upload_mission(conn, mission.items, count_timeout_s=0.5, item_timeout_s=0.2)
+            got = mission_client.download_mission(conn, count_timeout_s=0.5, item_timeout_s=0.2)
     finally:
         v.close()
     assert not v.errors

@@ -10,6 +10,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from autopilot.mission import items as vehicle
 from gcs_tools import mavclient as mc
+from gcs_tools import mission_client
 from qball_common.geodesy import GeoOrigin, enu_to_geodetic
 from gcs_tools.missionfile import Mission, MissionItem, validate_mission
 from qball_common import mission_limits as limits
@@ -27,7 +28,7 @@ def waypoint_at(east_m: float, north_m: float, up_m: float) -> MissionItem:
 def vehicle_verdict(item: MissionItem, seq: int = 0, count: int = 1) -> int:
     """The vehicle's MAV_MISSION_RESULT for the item as it arrives in MISSION_ITEM_INT."""
     mav = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
-    msg = mc.item_to_message(mav, item, seq, 1, 1)
+    msg = mission_client.item_to_message(mav, item, seq, 1, 1)
     stored = vehicle.StoredItem.from_msg(msg)
     result, _ = vehicle.validate_item(stored, seq, count, HOME.alt_m,
                                       (HOME.lat_deg, HOME.lon_deg))
@@ -151,9 +152,9 @@ def test_the_autopilot_terminates_a_multiple_of_50_with_an_empty_chunk():
 ])
 def test_unpackable_items_are_refused_naming_item_and_field(item, field):
     with pytest.raises(mc.InputError, match=rf"^item 4: {field} "):
-        mc.check_items([waypoint_at(0, 0, 1)] * 4 + [item])
+        mission_client.check_items([waypoint_at(0, 0, 1)] * 4 + [item])
 
 
 def test_more_items_than_a_uint16_count_are_refused_before_sending():
     with pytest.raises(mc.InputError, match="MISSION_COUNT holds at most 65535"):
-        mc.check_items([waypoint_at(0, 0, 1)] * (mc.MAX_SEQ + 1))
+        mission_client.check_items([waypoint_at(0, 0, 1)] * (mission_client.MAX_SEQ + 1))
