@@ -9,6 +9,9 @@ in-process (:func:`qball_flights.inprocess.fly_paper`) on a process pool, then w
   Tables 2-4, plus the orderings, the paired-seed comparison Rbf <= Adp, the Bks/Adp and
   Adp/Rbf error ratios and the swing-control on/off comparison of Fig. 13;
 * ``table.md``: the same as Markdown (also printed);
+* ``readme_results.md``: the README's results block (:func:`results_block`): the X/Y/Z table
+  with confidence intervals and the paper's values, the ordering, the swing with and without
+  swing control, failed flights and saturation, between markers naming the command;
 * ``fig04`` ... ``fig13`` PNG figures equivalent to the paper's, from the seed-0 flights.
 
 Definitions (MODEL.md section 3): the error is r_d - r of the vehicle position, "mean |error|"
@@ -24,8 +27,10 @@ group its ``n_failed``, every table a "failed" column, and the summary the list 
 flights; ``qball-experiment paper`` exits with code 1 when a flight failed. Failed flights that
 did not diverge stay in the statistics (leaving them out would flatter the means).
 
-The statistics (:func:`summarise`) and the table (:func:`markdown_table`) are pure functions
-of the per-flight rows, so they are tested without flying.
+The statistics (:func:`summarise`), the table (:func:`markdown_table`) and the README block
+(:func:`results_block`) are pure functions of the per-flight rows, so they are tested without
+flying. ``qball-experiment readme`` runs the command the README's block names and puts the
+fresh block in its place (``--check``: only compare).
 """
 from __future__ import annotations
 
@@ -63,6 +68,10 @@ __all__ = [
     "flight_specs",
     "main",
     "markdown_table",
+    "replace_results_block",
+    "results_block",
+    "results_block_argv",
+    "results_command",
     "row_order",
     "run_flights",
     "stats",
@@ -87,6 +96,8 @@ ID_COLUMNS = ("controller", "wind", "seed", "swing_control", "onset_s", "estimat
               "diverged", "error", "failed", "failure")
 
 _PAPER_ORDER = ("rbf", "adp", "bks")  # the paper's claim: Rbf < Adp < Bks
+#: The README's results block as a run renders it (:func:`results_block`).
+README_RESULTS = "readme_results.md"
 
 
 # ---------------------------------------------------------------------------------------------
@@ -273,7 +284,7 @@ def summarise(rows: Sequence[dict], limits: FlightLimits = FlightLimits()) -> di
       source count alike) and ``metrics[name]`` = :func:`stats` over the non-diverged seeds;
     * ``comparisons[wind][window][axis]``: the mean of each controller, the paper's value,
       whether Rbf < Adp < Bks holds (None unless all three flew), Bks/Adp and Adp/Rbf ratios of
-      the means (and the paper's), and the paired-seed fraction Rbf <= Adp;
+      the means (and the paper's), and the paired-seed fractions Rbf <= Adp and Adp <= Bks;
     * ``swing_compare[wind][window]``: rbf RMS swing with and without swing control, the ratio
       off/on of the means and the statistics of the per-seed ratios.
     """
@@ -322,6 +333,9 @@ def summarise(rows: Sequence[dict], limits: FlightLimits = FlightLimits()) -> di
                 paired = (paired_fraction_le(rows, group_key("rbf", wind),
                                              group_key("adp", wind), metric)
                           if "rbf" in means and "adp" in means else None)
+                paired_ab = (paired_fraction_le(rows, group_key("adp", wind),
+                                                group_key("bks", wind), metric)
+                             if "adp" in means and "bks" in means else None)
                 comparisons[wind][win][ax] = {
                     "metric": metric,
                     "mean": means,
@@ -334,6 +348,7 @@ def summarise(rows: Sequence[dict], limits: FlightLimits = FlightLimits()) -> di
                     "paper_bks_over_adp": _ratio(paper.get("bks"), paper.get("adp")),
                     "paper_adp_over_rbf": _ratio(paper.get("adp"), paper.get("rbf")),
                     "paired_rbf_le_adp": paired,
+                    "paired_adp_le_bks": paired_ab,
                 }
 
     swing_compare: dict = {}
@@ -506,6 +521,226 @@ def markdown_table(summary: dict) -> str:
 
 
 # ---------------------------------------------------------------------------------------------
+# README results block (pure)
+
+#: The README's results block sits between these markers; the opening one names the command
+#: that rendered it (``qball-experiment readme`` reads it there and runs it again).
+RESULTS_BEGIN = "<!-- results: "
+RESULTS_END = "<!-- /results -->"
+#: Swing figures of the block, Rbf with and without swing control: (label, metric). A metric
+#: that no group has is left out, so a new swing metric only needs a line here.
+RESULTS_SWING: tuple[tuple[str, str], ...] = (
+    ("RMS", f"swing_rms_{PRIMARY_WINDOW}_deg"),
+    ("max", f"swing_max_{PRIMARY_WINDOW}_deg"),
+)
+_ESTIMATOR_TEXT = {"observer": "the autopilot's estimator from sensor frames",
+                   "truth": "the simulator's state as the estimate"}
+_ONSET_TEXT = {"paper": "the paper's abrupt helix start",
+               "smooth": f"the helix start smoothed over {SMOOTH_ONSET_S:g} s"}
+
+
+def results_command(run: dict) -> str:
+    """The ``qball-experiment paper`` command of a run (``summary["run"]``), with the options
+    that shape the results block and ``--jobs``; the output options (``--out``, ``--quiet``,
+    ``--no-plots``) leave the block as it is and are not named."""
+    words = ["qball-experiment", "paper", "--seeds", str(run["seeds"])]
+    if list(run["controllers"]) != list(CONTROLLERS):
+        words += ["--controllers", ",".join(run["controllers"])]
+    if list(run["winds"]) != ["weak", "strong"]:
+        words += ["--wind", ",".join(run["winds"])]
+    if run["onset"] != "paper":
+        words += ["--onset", run["onset"]]
+    if run["estimator"] != "observer":
+        words += ["--estimator", run["estimator"]]
+    if not run["swing_compare"] and "rbf" in run["controllers"]:
+        words += ["--no-swing-compare"]
+    words += ["--jobs", str(run["jobs"])]
+    return " ".join(words)
+
+
+def _pm_ci(st: dict | None, digits: int) -> str:
+    """"mean ± std [CI low, CI high]" of :func:`stats` (what is defined of it)."""
+    if not st or st.get("ci95_low") is None:
+        return _pm(st, digits)
+    return (f"{_pm(st, digits)} [{st['ci95_low']:.{digits}f}, "
+            f"{st['ci95_high']:.{digits}f}]")
+
+
+def _span(values: Sequence[float], digits: int, unit: str = "") -> str:
+    """"low–high" of the values ("v" when they are all equal at ``digits``)."""
+    lo, hi = f"{min(values):.{digits}f}", f"{max(values):.{digits}f}"
+    return (lo if lo == hi else f"{lo}–{hi}") + unit
+
+
+def _count_of(n_true: int, n: int) -> str:
+    return f"{n_true} of {n}"
+
+
+def results_block(summary: dict) -> str:
+    """The README's results block, markers included, from a :func:`summarise` summary with its
+    ``run``: per wind and controller the X/Y/Z mean |error| over [5, 35] s (mean ± std over
+    the seeds, the 95 % confidence interval of the mean, the paper's value, failed flights);
+    Rbf against the paper; the ordering Rbf < Adp < Bks with the paired seeds; the swing with
+    and without swing control; the failed flights and the saturated steps. Every figure comes
+    from the summary (no wall time: it is not the same twice)."""
+    groups = summary["groups"]
+    comparisons = summary["comparisons"]
+    run = summary["run"]
+    win = PRIMARY_WINDOW
+    wlabel = WINDOWS[win]
+    winds = list(comparisons)
+    controllers = _controllers_of(groups.values())
+    lines: list[str] = []
+    add = lines.append
+    n_flights = sum(g["n_flights"] for g in groups.values())
+    add(f"{RESULTS_BEGIN}{results_command(run)} -->")
+    swing_off = (" including Rbf without swing control" if run.get("swing_compare") else "")
+    add(f"`{results_command(run)}`: {run['seeds']} seeds per (controller, wind), "
+        f"{n_flights} flights{swing_off}; "
+        f"{_ONSET_TEXT.get(run['onset'], run['onset'])}, "
+        f"{_ESTIMATOR_TEXT.get(run['estimator'], run['estimator'])}. Mean |error| over "
+        f"{wlabel} (m): mean ± std over the seeds [95 % confidence interval of the mean] "
+        "(the paper's value, its Tables 2-4):")
+    add("")
+    add("| wind | controller | X | Y | Z | failed |")
+    add("|---|---|---|---|---|---|")
+    for wind in winds:
+        for c in controllers:
+            g = groups.get(group_key(c, wind))
+            if g is None:
+                continue
+            cells = []
+            for ax in AXES:
+                cell = _pm_ci(g["metrics"].get(f"mean_abs_err_{ax}_{win}_m"), 5)
+                paper = PAPER_MEAN_ABS_ERR_M.get(ax, {}).get(wind, {}).get(c)
+                cells.append(cell if paper is None else f"{cell} ({_f(paper)})")
+            add(f"| {wind} | {_label(g)} | " + " | ".join(cells) + f" | {_failed_cell(g)} |")
+    add("")
+
+    # Rbf against the paper's Rbf, every column
+    below, below_ci, cols, worst = 0, 0, 0, []
+    for wind in winds:
+        g = groups.get(group_key("rbf", wind))
+        for ax in AXES:
+            paper = PAPER_MEAN_ABS_ERR_M.get(ax, {}).get(wind, {}).get("rbf")
+            st = g["metrics"].get(f"mean_abs_err_{ax}_{win}_m") if g else None
+            if paper is None or not st or st.get("mean") is None:
+                continue
+            cols += 1
+            below += int(st["mean"] < paper)
+            high = st["ci95_high"] if st.get("ci95_high") is not None else st["mean"]
+            below_ci += int(high < paper)
+            if ax == "z":
+                worst.append(f"{st['max']:.5f} m ({wind}; paper {_f(paper)} m)")
+    if cols:
+        add(f"* Rbf below the paper's Rbf in {_count_of(below, cols)} columns (X, Y, Z; "
+            f"{' and '.join(winds)} wind), the upper end of the confidence interval too in "
+            f"{_count_of(below_ci, cols)}; Z on its worst seed: {', '.join(worst)}.")
+
+    # ordering and paired seeds
+    def cases(axes: Sequence[str], windows: Sequence[str]) -> list[dict]:
+        return [comparisons[w][wi][ax] for w in winds for wi in windows for ax in axes]
+
+    xy = [c for c in cases(("x", "y"), tuple(WINDOWS)) if c["rbf_lt_adp_lt_bks"] is not None]
+    z = [c for c in cases(("z",), (win,)) if c["rbf_lt_adp_lt_bks"] is not None]
+    if xy:
+        n_xy = sum(bool(c["rbf_lt_adp_lt_bks"]) for c in xy)
+        n_z = sum(bool(c["rbf_lt_adp_lt_bks"]) for c in z)
+        primary = cases(("x", "y"), (win,))
+        paired = []
+        for name, key in (("Rbf ≤ Adp", "paired_rbf_le_adp"), ("Adp ≤ Bks", "paired_adp_le_bks")):
+            ps = [c[key] for c in primary if c.get(key) and c[key]["n_pairs"]]
+            if ps:
+                counts = [p["n_le"] for p in ps]
+                lo, hi = min(counts), max(counts)
+                paired.append(f"{name} on {lo if lo == hi else f'{lo}–{hi}'} of "
+                              f"{max(p['n_pairs'] for p in ps)}")
+        bks_adp = [c["bks_over_adp"] for c in primary if c["bks_over_adp"] is not None]
+        adp_rbf = [c["adp_over_rbf"] for c in primary if c["adp_over_rbf"] is not None]
+        add(f"* Ordering of the means Rbf < Adp < Bks: in X and Y in {_count_of(n_xy, len(xy))}"
+            f" cases ({' and '.join(winds)} wind, {' and '.join(WINDOWS.values())}), in Z "
+            f"over {wlabel} in {_count_of(n_z, len(z))}. Paired seeds, X and Y over "
+            f"{wlabel}: {', '.join(paired)}; Bks/Adp {_span(bks_adp, 2)}, Adp/Rbf "
+            f"{_span(adp_rbf, 2)}.")
+
+    # swing with and without swing control
+    swing_rows = []
+    for wind in winds:
+        on = groups.get(group_key("rbf", wind, True))
+        off = groups.get(group_key("rbf", wind, False))
+        if on is None or off is None:
+            continue
+        for label, metric in RESULTS_SWING:
+            a, b = on["metrics"].get(metric), off["metrics"].get(metric)
+            if not a or not b or a.get("mean") is None or b.get("mean") is None:
+                continue
+            ratio = _ratio(b["mean"], a["mean"])
+            per = summary.get("swing_compare", {}).get(wind, {}).get(win, {})
+            per_seed = next((e["paired_off_over_on"] for e in per.values()
+                             if e.get("metric") == metric), None)
+            swing_rows.append(f"| {wind} | {label} | {_pm_ci(a, 2)} | {_pm_ci(b, 2)} | "
+                              f"{_f(ratio, 2)} | {_pm(per_seed, 2)} |")
+    if swing_rows:
+        add("")
+        add(f"Swing of the payload (total rope angle while the rope carries it), Rbf, over "
+            f"{wlabel} (deg), mean ± std [95 % confidence interval]:")
+        add("")
+        add("| wind | swing | with swing control | without | without/with (means) | "
+            "without/with, per seed |")
+        add("|---|---|---|---|---|---|")
+        lines.extend(swing_rows)
+        add("")
+
+    # failed flights and saturation
+    n_failed = sum(g.get("n_failed", 0) for g in groups.values())
+    n_div = sum(g["n_diverged"] for g in groups.values())
+    add(f"* Failed flights (README \"Flight verdicts\"): {n_failed} of {n_flights}"
+        f"{'' if not n_div else f', {n_div} of them diverged'}" + (":" if n_failed else "."))
+    for d in summary.get("failed_flights", []):
+        add(f"  * {d}")
+    sat = [g["metrics"]["saturated_fraction"] for g in groups.values()
+           if g["metrics"].get("saturated_fraction", {}).get("mean") is not None]
+    if sat:
+        add(f"* Saturated steps (a control limit active): "
+            f"{_span([100 * s['mean'] for s in sat], 2, ' %')} on average per group, at most "
+            f"{max(100 * s['max'] for s in sat):.2f} % in one flight.")
+    add(RESULTS_END)
+    return "\n".join(lines)
+
+
+def results_block_span(text: str) -> tuple[int, int]:
+    """Start and end offsets of the results block (markers included) in ``text``; ValueError
+    when it has none, or not exactly one."""
+    start = text.find(RESULTS_BEGIN)
+    if start < 0 or text.find(RESULTS_BEGIN, start + 1) >= 0:
+        raise ValueError(f"no single results block ({RESULTS_BEGIN.strip()} ... -->)")
+    end = text.find(RESULTS_END, start)
+    if end < 0:
+        raise ValueError(f"the results block has no closing {RESULTS_END}")
+    return start, end + len(RESULTS_END)
+
+
+def results_block_argv(text: str) -> list[str]:
+    """The arguments after ``qball-experiment`` of the command the results block in ``text``
+    names (``["paper", "--seeds", "100", ...]``)."""
+    import shlex
+
+    start, _ = results_block_span(text)
+    head = text[start + len(RESULTS_BEGIN):text.index("\n", start)]
+    words = shlex.split(head.removesuffix("-->"))
+    if words[:2] != ["qball-experiment", "paper"]:
+        raise ValueError(f"the results block names {' '.join(words[:2])!r}, not "
+                         "'qball-experiment paper'")
+    return words[1:]
+
+
+def replace_results_block(text: str, block: str) -> str:
+    """``text`` with its results block replaced by ``block``."""
+    start, end = results_block_span(text)
+    return text[:start] + block + text[end:]
+
+
+# ---------------------------------------------------------------------------------------------
 # output files
 
 
@@ -612,6 +847,18 @@ def _build_parser() -> argparse.ArgumentParser:
                    help="do not draw the figures")
     p.add_argument("--quiet", action="store_true",
                    help="no progress bar and no table on stdout")
+    r = sub.add_parser(
+        "readme", help="regenerate README's results block with the command it names",
+        description="Run the qball-experiment paper command named in FILE's results block "
+                    f"({RESULTS_BEGIN}COMMAND -->) and replace the block with the one it "
+                    f"renders ({README_RESULTS}). Exit code 1 when a flight failed or, with "
+                    "--check, when the block differs from the fresh run.")
+    r.add_argument("file", nargs="?", type=Path, default=Path("README.md"), metavar="FILE",
+                   help="the Markdown file with the block (default: %(default)s)")
+    r.add_argument("--check", action="store_true",
+                   help="only compare the block with a fresh run (print the difference)")
+    r.add_argument("--out", type=Path, default=Path("results") / "readme", metavar="DIR",
+                   help="output directory of the run (default: %(default)s)")
     return parser
 
 
@@ -658,9 +905,10 @@ def run_paper(args: argparse.Namespace) -> int:
     write_csv(rows, out_dir / "results.csv")
     write_json(summary, out_dir / "summary.json")
     (out_dir / "table.md").write_text(table + "\n", encoding="utf-8")
+    (out_dir / README_RESULTS).write_text(results_block(summary) + "\n", encoding="utf-8")
     if not args.quiet:
         print(table)
-    written = [out_dir / n for n in ("table.md", "results.csv", "summary.json")]
+    written = [out_dir / n for n in ("table.md", README_RESULTS, "results.csv", "summary.json")]
     if args.plots:
         figures = write_paper_figures(logs, args.wind, out_dir)
         if not figures:
@@ -675,6 +923,56 @@ def run_paper(args: argparse.Namespace) -> int:
     return 0
 
 
+def run_readme(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    """``qball-experiment readme``: run the command the file's results block names (output to
+    ``--out``, no figures) and put the block it renders in place of the old one, or with
+    ``--check`` only compare them. Exit code 1 when a flight failed (the block is still
+    written and lists them) or, with ``--check``, when the blocks differ."""
+    import difflib
+
+    path: Path = args.file
+    try:
+        text = path.read_text(encoding="utf-8")
+        argv = results_block_argv(text)
+    except (OSError, ValueError) as exc:
+        print(f"qball-experiment readme: error: {path}: {getattr(exc, 'strerror', None) or exc}",
+              file=sys.stderr)
+        return 2
+    try:
+        paper_args = parser.parse_args(argv + ["--out", str(args.out), "--quiet", "--no-plots"])
+    except SystemExit:
+        print(f"qball-experiment readme: error: {path}: the results block names a command "
+              f"qball-experiment cannot run: {' '.join(argv)}", file=sys.stderr)
+        return 2
+    print(f"qball-experiment {' '.join(argv)} (results block of {path})", file=sys.stderr)
+    load_before = os.getloadavg()[0]
+    t0 = time.perf_counter()
+    rc = run_paper(paper_args)
+    wall_s = time.perf_counter() - t0
+    if rc == 2:
+        return rc
+    block = (args.out / README_RESULTS).read_text(encoding="utf-8").rstrip("\n")
+    start, end = results_block_span(text)
+    print(f"the command took {wall_s:.1f} s wall (load average {load_before:.1f} before, "
+          f"{os.getloadavg()[0]:.1f} after)", file=sys.stderr)
+    if args.check:
+        if text[start:end] != block:
+            sys.stderr.writelines(difflib.unified_diff(
+                text[start:end].splitlines(keepends=True), (block + "\n").splitlines(True),
+                f"{path} (committed)", "fresh run"))
+            print(f"\nqball-experiment readme: the results block of {path} differs from a "
+                  "fresh run", file=sys.stderr)
+            return 1
+        print(f"the results block of {path} is the fresh run's", file=sys.stderr)
+        return rc
+    new_text = replace_results_block(text, block)
+    if new_text != text:
+        path.write_text(new_text, encoding="utf-8")
+    print(f"{'rewrote' if new_text != text else 'unchanged:'} the results block of {path}",
+          file=sys.stderr)
+    return rc
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = _build_parser()
     try:
@@ -682,10 +980,12 @@ def main(argv: list[str] | None = None) -> int:
     except SystemExit as exc:  # bad usage (2) or --help (0)
         return exc.code if isinstance(exc.code, int) else 2
     if args.command is None:
-        print("qball-experiment: error: a command is required (paper; see --help)",
+        print("qball-experiment: error: a command is required (paper or readme; see --help)",
               file=sys.stderr)
         return 2
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    if args.command == "readme":
+        return run_readme(args, parser)
     return run_paper(args)
 
 
