@@ -98,6 +98,8 @@ ID_COLUMNS = ("controller", "wind", "seed", "swing_control", "onset_s", "estimat
 _PAPER_ORDER = ("rbf", "adp", "bks")  # the paper's claim: Rbf < Adp < Bks
 #: The README's results block as a run renders it (:func:`results_block`).
 README_RESULTS = "readme_results.md"
+#: ``qball-experiment readme``: the file whose block it regenerates by default.
+DEFAULT_README = Path("README.md")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -853,7 +855,7 @@ def _build_parser() -> argparse.ArgumentParser:
                     f"({RESULTS_BEGIN}COMMAND -->) and replace the block with the one it "
                     f"renders ({README_RESULTS}). Exit code 1 when a flight failed or, with "
                     "--check, when the block differs from the fresh run.")
-    r.add_argument("file", nargs="?", type=Path, default=Path("README.md"), metavar="FILE",
+    r.add_argument("file", nargs="?", type=Path, default=DEFAULT_README, metavar="FILE",
                    help="the Markdown file with the block (default: %(default)s)")
     r.add_argument("--check", action="store_true",
                    help="only compare the block with a fresh run (print the difference)")

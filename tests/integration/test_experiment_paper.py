@@ -1,20 +1,31 @@
-"""The paper campaign end to end: two seeds of every controller and wind level, figures on.
+"""The paper campaign end to end: the command README's results block names (100 seeds of every
+controller and wind level, and Rbf without swing control), figures on.
 
-One run of ``qball-experiment paper`` (module fixture) and one test per claim, so that a
-failing bound names itself. The bounds are the project's acceptance targets on the [5, 35] s
-window (the whole helix, abrupt start included); see qball_experiments.experiment for the
-definitions.
+One run of that command (module fixture) and one test per claim, so that a failing bound names
+itself: the README block is the run's, character for character; Rbf beats the paper's Rbf in
+every column; the ordering Rbf < Adp < Bks; no failed flight. The bounds are the project's
+acceptance targets on the [5, 35] s window (the whole helix, abrupt start included); see
+qball_experiments.experiment for the definitions. The run costs about 116 s of CPU (800
+flights, kernels cached): about a minute on 2 free cores.
+
+When a change to the controllers or the flights moves the figures, ``qball-experiment readme``
+regenerates the README block (README "Results").
 """
 from __future__ import annotations
 
+import difflib
 import json
+from pathlib import Path
 
 import pytest
 
-from qball_experiments.experiment import CONTROLLERS, main
+from qball_common.paper import PAPER_MEAN_ABS_ERR_M
+from qball_experiments.experiment import (CONTROLLERS, README_RESULTS, main,
+                                          results_block_argv, results_block_span)
 
 pytestmark = pytest.mark.slow
 
+README = Path(__file__).resolve().parents[2] / "README.md"
 WINDS = ("weak", "strong")
 WINDOW = "5_35"
 FIGURES = ("fig04_trajectory_3d", "fig05_top_view", "fig06_x", "fig07_x_error", "fig08_y",
@@ -22,30 +33,66 @@ FIGURES = ("fig04_trajectory_3d", "fig05_top_view", "fig06_x", "fig07_x_error", 
 RBF_STRONG_MAX_ERR_M = {"x": 0.045, "y": 0.030, "z": 0.003}
 
 
+def readme_argv() -> list[str]:
+    return results_block_argv(README.read_text(encoding="utf-8"))
+
+
 @pytest.fixture(scope="module")
 def campaign(tmp_path_factory):
-    """Given two seeds per (controller, wind) and the swing-control-off rbf flights
-    When the campaign runs on two worker processes with figures
+    """Given the command README's results block names
+    When it runs, with its output in a temporary directory and figures on
     Then its exit code, summary.json and output directory are returned."""
     out = tmp_path_factory.mktemp("paper")
-    rc = main(["paper", "--seeds", "2", "--jobs", "2", "--out", str(out), "--quiet"])
+    rc = main(readme_argv() + ["--out", str(out), "--quiet"])
     summary = json.loads((out / "summary.json").read_text(encoding="utf-8"))
     return rc, summary, out
 
 
+def test_readme_results_block_is_the_runs(campaign):
+    """Then README's results block is the one the run renders, character for character
+    (regenerate it with ``qball-experiment readme`` after a change that moves the figures)."""
+    text = README.read_text(encoding="utf-8")
+    start, end = results_block_span(text)
+    committed = text[start:end]
+    fresh = (campaign[2] / README_RESULTS).read_text(encoding="utf-8").rstrip("\n")
+    diff = "".join(difflib.unified_diff(committed.splitlines(True),
+                                        (fresh + "\n").splitlines(True), README.name, "run"))
+    assert committed == fresh, "README results block differs from the run:\n" + diff
+
+
 def test_no_flight_diverged(campaign):
-    rc, summary, _ = campaign
+    summary = campaign[1]
     assert summary["diverged_flights"] == []
     assert all(g["n_diverged"] == 0 for g in summary["groups"].values())
+    seeds = summary["run"]["seeds"]
+    assert summary["run"]["flights"] == (len(CONTROLLERS) + 1) * len(WINDS) * seeds
+
+
+def test_no_flight_failed(campaign):
+    """Then no flight failed (README "Flight verdicts") and the command exits 0."""
+    rc, summary, _ = campaign
+    assert summary["failed_flights"] == []
+    assert all(g["n_failed"] == 0 for g in summary["groups"].values())
     assert rc == 0
-    assert summary["run"]["flights"] == (len(CONTROLLERS) + 1) * len(WINDS) * 2
 
 
 @pytest.mark.parametrize("wind", WINDS)
+@pytest.mark.parametrize("axis", ("x", "y", "z"))
+def test_rbf_beats_the_papers_rbf_in_every_column(campaign, wind, axis):
+    """Then Rbf's mean |error| is below the paper's Rbf (Tables 2-4; Z 0.0008 m weak, 0.0011 m
+    strong) in X, Y and Z in both winds, the upper end of its 95 % confidence interval too."""
+    mean = campaign[1]["groups"][f"rbf/{wind}"]["metrics"][f"mean_abs_err_{axis}_{WINDOW}_m"]
+    paper = PAPER_MEAN_ABS_ERR_M[axis][wind]["rbf"]
+    assert mean["ci95_high"] < paper, (mean, paper)
+
+
+@pytest.mark.parametrize("wind", WINDS)
+@pytest.mark.parametrize("window", ("5_35", "15_35"))
 @pytest.mark.parametrize("axis", ("x", "y"))
-def test_mean_error_ordering_rbf_adp_bks(campaign, wind, axis):
-    """Then the mean X and Y errors are ordered Rbf < Adp < Bks, as in the paper."""
-    c = campaign[1]["comparisons"][wind][WINDOW][axis]
+def test_mean_error_ordering_rbf_adp_bks(campaign, wind, window, axis):
+    """Then the mean X and Y errors are ordered Rbf < Adp < Bks, as in the paper, in both
+    windows."""
+    c = campaign[1]["comparisons"][wind][window][axis]
     assert c["rbf_lt_adp_lt_bks"], c["mean"]
 
 
