@@ -597,8 +597,9 @@ def results_block(summary: dict) -> str:
     n_flights = sum(g["n_flights"] for g in groups.values())
     add(f"{RESULTS_BEGIN}{results_command(run)} -->")
     swing_off = (" including Rbf without swing control" if run.get("swing_compare") else "")
-    add(f"`{results_command(run)}`: {run['seeds']} seeds per (controller, wind), "
-        f"{n_flights} flights{swing_off}; "
+    add(f"`{results_command(run)}`: {run['seeds']} seed{'' if run['seeds'] == 1 else 's'} "
+        f"per (controller, wind), {n_flights} flight{'' if n_flights == 1 else 's'}"
+        f"{swing_off}; "
         f"{_ONSET_TEXT.get(run['onset'], run['onset'])}, "
         f"{_ESTIMATOR_TEXT.get(run['estimator'], run['estimator'])}. Mean |error| over "
         f"{wlabel} (m): mean ± std over the seeds [95 % confidence interval of the mean] "

@@ -132,3 +132,30 @@ def test_all_figures_and_tables_written(campaign):
                or (out / f"{fig}_{wind}.png").stat().st_size == 0]
     assert missing == []
     assert "0.0962" in (out / "table.md").read_text(encoding="utf-8")
+
+
+def test_qball_experiment_readme_checks_and_rewrites_a_block(tmp_path, capsys):
+    """Given a file whose results block names a one-flight command and holds stale text
+    When ``qball-experiment readme --check`` runs, then ``qball-experiment readme``, then
+    ``--check`` again
+    Then the first check exits 1 with the difference and leaves the file as it was, the
+    rewrite puts the run's block between the text around it, and the second check passes."""
+    command = "qball-experiment paper --seeds 1 --controllers rbf --wind weak --no-swing-compare"
+    stale = f"# Title\n\n<!-- results: {command} --jobs 1 -->\nstale\n<!-- /results -->\n\nrest\n"
+    path = tmp_path / "DOC.md"
+    path.write_text(stale, encoding="utf-8")
+    out = tmp_path / "out"
+
+    assert main(["readme", str(path), "--check", "--out", str(out)]) == 1
+    assert "-stale" in capsys.readouterr().err
+    assert path.read_text(encoding="utf-8") == stale
+
+    assert main(["readme", str(path), "--out", str(out)]) == 0
+    text = path.read_text(encoding="utf-8")
+    block = (out / README_RESULTS).read_text(encoding="utf-8")
+    assert text == "# Title\n\n" + block + "\nrest\n"
+    assert f"`{command} --jobs 1`: 1 seed per (controller, wind), 1 flight;" in block
+    assert "| weak | Rbf | " in block and "stale" not in text
+
+    assert main(["readme", str(path), "--check", "--out", str(out)]) == 0
+    assert path.read_text(encoding="utf-8") == text
