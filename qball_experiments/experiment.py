@@ -955,7 +955,13 @@ def run_readme(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int
     if rc == 2:
         return rc
     block = (args.out / README_RESULTS).read_text(encoding="utf-8").rstrip("\n")
-    start, end = results_block_span(text)
+    try:  # the file as it is now: edited while the flights ran, the edits stay
+        text = path.read_text(encoding="utf-8")
+        start, end = results_block_span(text)
+    except (OSError, ValueError) as exc:
+        print(f"qball-experiment readme: error: {path}: {getattr(exc, 'strerror', None) or exc}",
+              file=sys.stderr)
+        return 2
     print(f"the command took {wall_s:.1f} s wall (load average {load_before:.1f} before, "
           f"{os.getloadavg()[0]:.1f} after)", file=sys.stderr)
     if args.check:

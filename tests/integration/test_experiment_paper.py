@@ -142,7 +142,7 @@ def test_qball_experiment_readme_checks_and_rewrites_a_block(tmp_path, capsys):
     rewrite puts the run's block between the text around it, and the second check passes."""
     command = "qball-experiment paper --seeds 1 --controllers rbf --wind weak --no-swing-compare"
     stale = f"# Title\n\n<!-- results: {command} --jobs 1 -->\nstale\n<!-- /results -->\n\nrest\n"
-    path = tmp_path / "DOC.md"
+    path = tmp_path / "notes.md"
     path.write_text(stale, encoding="utf-8")
     out = tmp_path / "out"
 
@@ -159,3 +159,26 @@ def test_qball_experiment_readme_checks_and_rewrites_a_block(tmp_path, capsys):
 
     assert main(["readme", str(path), "--check", "--out", str(out)]) == 0
     assert path.read_text(encoding="utf-8") == text
+
+
+def test_qball_experiment_readme_keeps_edits_made_while_the_flights_ran(tmp_path, monkeypatch):
+    """Given a file whose block names a one-flight command
+    When the text around the block is edited while the command runs
+    Then the rewrite keeps the edit and replaces only the block."""
+    from qball_experiments import experiment
+
+    command = "qball-experiment paper --seeds 1 --controllers rbf --wind weak --no-swing-compare"
+    path = tmp_path / "notes.md"
+    path.write_text(f"old intro\n<!-- results: {command} -->\nstale\n<!-- /results -->\n",
+                    encoding="utf-8")
+    run_paper = experiment.run_paper
+
+    def edit_then_run(args):
+        path.write_text(path.read_text(encoding="utf-8").replace("old intro", "new intro"),
+                        encoding="utf-8")
+        return run_paper(args)
+
+    monkeypatch.setattr(experiment, "run_paper", edit_then_run)
+    assert main(["readme", str(path), "--out", str(tmp_path / "out")]) == 0
+    text = path.read_text(encoding="utf-8")
+    assert text.startswith("new intro\n<!-- results: ") and "stale" not in text

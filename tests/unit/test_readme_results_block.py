@@ -142,3 +142,18 @@ def test_readme_has_one_block_naming_a_paper_command():
     argv = results_block_argv(README.read_text(encoding="utf-8"))
     args = _build_parser().parse_args(argv)
     assert args.command == "paper"
+
+
+def test_a_swing_metric_listed_for_the_block_appears_once_the_groups_have_it(monkeypatch):
+    """RESULTS_SWING is the one place a new swing metric is named: a metric no group has is
+    left out of the block, one they have gets its row."""
+    from qball_experiments import experiment
+
+    monkeypatch.setattr(experiment, "RESULTS_SWING",
+                        experiment.RESULTS_SWING + (("dyn RMS", "swing_dyn_rms_5_35_deg"),))
+    assert "| dyn RMS |" not in block_of(campaign_rows())
+    rows = campaign_rows()
+    for r in rows:
+        r["swing_dyn_rms_5_35_deg"] = 1.0 if r["swing_control"] else 3.0
+    assert "| strong | dyn RMS | 1.00 ± 0.00 [1.00, 1.00] | 3.00 ± 0.00 [3.00, 3.00] | 3.00 | – |" \
+        in block_of(rows)
