@@ -1,0 +1,537 @@
+"""``qball-sitl-fleet``: many simulated vehicles in one process, served by one event loop.
+
+    qball-sitl-fleet --count N [--instance I] [--hil-ports P,P,..] [--sim-ports P,P,..]
+                     [--seed S] [--truth-log 'DIR/vehicle{sysid}.truth.bin'] [qball-sitl options]
+
+Vehicle k (k = 0 .. N-1) is instance i = I + k and is exactly the vehicle that ``qball-sitl
+--instance i --seed S+k`` would serve: its own :class:`sitl.bridge.SitlBridge` (simulator,
+flight clock, HIL link on its own port, sim-control endpoint on its own port, MAVLink system
+id 1+i, truth log), its own seed. What is shared is the process (the interpreter, numpy and
+the compiled kernels are loaded once instead of N times) and the loop: one selector over
+all 2N sockets, and each vehicle is stepped when its own autopilot's answer arrives (lockstep
+per vehicle, paced per vehicle at ``--speed``). A vehicle's HIL steps, and so its truth log,
+are the ones it would have alone: nothing of one vehicle reaches another.
+
+The loop drives each bridge through the same methods as :meth:`SitlBridge.run` (send the
+frame, decode a datagram, step, write the truth row) and keeps, per vehicle, the state that
+``run`` keeps on its stack: the pacing anchor, the outstanding frame's send time, the re-send
+and link-lost deadlines, the held clock. ``run``'s blocking waits become deadlines in one
+timer heap. Exit codes as ``qball-sitl``: 0 after SIGINT/SIGTERM (or when every vehicle
+reached ``--stop-at``), 1 when a simulation or the network failed, 2 for bad input.
+"""
+from __future__ import annotations
+
+import gc
+import heapq
+import logging
+import math
+import selectors
+import signal
+import sys
+import threading
+import time
+
+import numpy as np
+
+from qball_common import cliargs as ca
+
+from .bridge import BridgeConfig, SitlBridge
+from .mavwire import mavlink
+from .simcontrol_link import heartbeat_msg
+from .simulation import SimulationError, Simulator
+
+__all__ = ["SitlFleet", "main"]
+
+PROG = "qball-sitl-fleet"
+log = logging.getLogger(__name__)
+_blog = logging.getLogger("sitl.bridge")  # the bridge's own messages, as qball-sitl logs them
+
+# the states of one vehicle in the loop
+_WAIT_PEER, _DUE, _AWAIT, _HELD, _DONE = range(5)
+_SWEEP_S = 0.05  # sim-control heartbeats, bus commands: at least this often (as run()'s polls)
+
+
+class _Vehicle:
+    """What :meth:`SitlBridge.run` keeps in its locals, for one vehicle of the fleet."""
+
+    __slots__ = ("bridge", "index", "state", "deadline", "gen", "anchored", "wall0", "sim0",
+                 "sent", "next_resend", "waited_warn", "next_hb", "hb", "stream_wall0",
+                 "stream_sim0", "steps0", "stream_end", "code")
+
+    def __init__(self, bridge: SitlBridge, index: int):
+        self.bridge = bridge
+        self.index = index
+        self.state = _WAIT_PEER
+        self.deadline = math.inf
+        self.gen = 0
+        self.anchored = False
+        self.wall0 = self.sim0 = 0.0
+        self.sent = 0.0
+        self.next_resend = self.waited_warn = self.next_hb = 0.0
+        self.hb = b""
+        self.stream_wall0: float | None = None
+        self.stream_sim0 = 0.0
+        self.steps0 = 0
+        self.stream_end = 0.0
+        self.code = 0
+
+
+class SitlFleet:
+    """Serves the given bridges in one loop until :meth:`stop` or until all are stopped
+    (``stop_at_s``). The bridges are closed by :meth:`close`, not by :meth:`run`."""
+
+    def __init__(self, bridges: list[SitlBridge]):
+        if not bridges:
+            raise ValueError("a fleet needs at least one vehicle")
+        self.bridges = list(bridges)
+        self._v = [_Vehicle(b, k) for k, b in enumerate(self.bridges)]
+        self._stop = False
+        self._heap: list = []
+        self._seq = 0
+        self._sel: selectors.BaseSelector | None = None
+        #: the vehicle being served (its sysid and sim time stamp the log records)
+        self.current: SitlBridge | None = None
+
+    def stop(self) -> None:
+        """Ask :meth:`run` to return (safe from a signal handler)."""
+        self._stop = True
+
+    def close(self) -> None:
+        for b in self.bridges:
+            b.close()
+
+    # --- timers ------------------------------------------------------------------------------
+    def _at(self, v: _Vehicle, deadline: float) -> None:
+        v.deadline = deadline
+        v.gen += 1
+        if deadline < math.inf:
+            self._seq += 1
+            heapq.heappush(self._heap, (deadline, self._seq, v.gen, v))
+
+    # --- the loop ----------------------------------------------------------------------------
+    def run(self) -> int:
+        """Serve until :meth:`stop` or until every vehicle stopped. Returns 0, or 1 when a
+        simulation failed."""
+        first = self.bridges[0]
+        # compile (or load) the step kernel on a scratch copy now, as SitlBridge.run does
+        Simulator(first.sim.cfg).step_and_read(np.zeros(4), first._n_physics)
+        gc.freeze()
+        self._sel = sel = selectors.DefaultSelector()
+        for v in self._v:
+            b = v.bridge
+            self.current = b
+            sel.register(b._hil, selectors.EVENT_READ, (v, True))
+            sel.register(b._ctl, selectors.EVENT_READ, (v, False))
+            _blog.info("HIL link on %s:%d (waiting for the autopilot's HEARTBEAT), sim-control "
+                       "on %s:%d (system %d); %g Hz HIL, speed %s", *b.hil_address,
+                       *b.sim_address, b.cfg.sysid, b.cfg.hil_rate_hz,
+                       "max" if math.isinf(b.cfg.speed) else f"{b.cfg.speed:g}")
+            b.frame_builder.build(b.sim.read_sensor_array().tolist(), b.control.mocap_drop)
+            v.hb = heartbeat_msg(mavlink.MAV_STATE_STANDBY).pack(b._mav_hil)
+        self.current = None
+        log.info("%d vehicles in one loop (systems %d..%d)", len(self._v),
+                 self.bridges[0].cfg.sysid, self.bridges[-1].cfg.sysid)
+        active = len(self._v)
+        heap = self._heap
+        next_sweep = 0.0
+        select = sel.select
+        monotonic = time.monotonic
+        try:
+            while not self._stop and active:
+                now = monotonic()
+                timeout = next_sweep - now
+                if heap and heap[0][0] - now < timeout:
+                    timeout = heap[0][0] - now
+                for key, _ in select(timeout if timeout > 0.0 else 0.0):
+                    v, is_hil = key.data
+                    if v.state == _DONE:
+                        continue
+                    b = v.bridge
+                    self.current = b
+                    try:
+                        data, addr = key.fileobj.recvfrom(65535)
+                    except (BlockingIOError, InterruptedError):
+                        continue
+                    except OSError:  # e.g. ICMP port unreachable reported on some platforms
+                        continue
+                    if is_hil:
+                        if b._on_hil(data, addr):
+                            if v.state == _AWAIT:
+                                b.latency.add(time.perf_counter() - v.sent)
+                                if self._stepped(v):
+                                    active -= 1
+                                continue
+                    else:
+                        b.sim_link.on_datagram(data, addr)
+                        if b.bus is not None:
+                            b.bus.apply_pending(b.sim, b.clock)
+                    if self._after_input(v, monotonic()):
+                        active -= 1
+                now = monotonic()
+                while heap and heap[0][0] <= now:
+                    _, _, gen, v = heapq.heappop(heap)
+                    if gen != v.gen or v.state == _DONE:
+                        continue
+                    self.current = v.bridge
+                    if self._on_timer(v, now):
+                        active -= 1
+                if now >= next_sweep:
+                    next_sweep = now + _SWEEP_S
+                    for v in self._v:
+                        if v.state == _DONE:
+                            continue
+                        b = v.bridge
+                        self.current = b
+                        b.sim_link.service(now)
+                        if b.bus is not None:
+                            b.bus.apply_pending(b.sim, b.clock)
+                        if v.state == _HELD and self._held_check(v, now):
+                            active -= 1
+        finally:
+            sel.close()
+            code = 0
+            end = time.perf_counter()
+            for v in self._v:
+                self.current = v.bridge
+                if v.state != _DONE:
+                    v.stream_end = end
+                self._finish(v)
+                code = max(code, v.code)
+            self.current = None
+        return code
+
+    # --- one vehicle's transitions -------------------------------------------------------------
+    def _advance(self, v: _Vehicle, now: float) -> bool:
+        """Between two steps of ``v`` (or after its peer came): hold, wait for the pacing time
+        or send the next frame -- what the top of SitlBridge.run's loop does. True when the
+        vehicle is done."""
+        b = v.bridge
+        if b._stop:
+            return self._done(v)
+        if b._peer is None:
+            v.state = _WAIT_PEER
+            v.anchored = False
+            self._at(v, math.inf)
+            return False
+        clock = b.clock
+        if clock.held or (clock.hold_at_s is not None and clock.hold_due(b.sim.t_s)):
+            _blog.info("t=%.3f s: clock held; set SIM_HOLD 0 to release",
+                       b.frame_builder.t_us * 1e-6)
+            v.state = _HELD
+            v.anchored = False
+            v.next_hb = 0.0
+            return self._held_check(v, now)
+        speed = b.cfg.speed
+        if not math.isinf(speed):
+            t = b.frame_builder.t_us * 1e-6
+            if not v.anchored or now - (v.wall0 + (t - v.sim0) / speed) > 0.2:
+                v.wall0, v.sim0, v.anchored = now, t, True  # start, or fell behind: re-anchor
+            target = v.wall0 + (t - v.sim0) / speed
+            if now < target:
+                v.state = _DUE
+                self._at(v, target)
+                return False
+        self._send(v, now)
+        return False
+
+    def _send(self, v: _Vehicle, now: float) -> None:
+        b = v.bridge
+        v.sent = time.perf_counter()
+        if v.stream_wall0 is None:
+            v.stream_wall0, v.stream_sim0, v.steps0 = v.sent, b.sim.t_s, b._steps
+        b._send_frame()
+        if b._truth_pending:  # while the autopilot computes its answer
+            b._write_truth()
+        v.state = _AWAIT
+        v.next_resend = now + b._resend_s
+        v.waited_warn = now + b.cfg.link_lost_timeout_s
+        self._at(v, min(v.next_resend, now + _SWEEP_S))
+
+    def _stepped(self, v: _Vehicle) -> bool:
+        """The outstanding frame of ``v`` was answered: step it and go on. True when done."""
+        b = v.bridge
+        try:
+            b._step()
+        except SimulationError as exc:
+            _blog.error("simulation stopped: %s", exc)
+            v.code = 1
+            return self._done(v)
+        return self._advance(v, time.monotonic())
+
+    def _after_input(self, v: _Vehicle, now: float) -> bool:
+        """A datagram for ``v`` that answered nothing: what run()'s waits do after a poll."""
+        if v.state == _WAIT_PEER:
+            if v.bridge._peer is not None:
+                return self._advance(v, now)
+        elif v.state == _AWAIT:
+            if v.bridge._resend_now:
+                return self._on_timer(v, now)
+        elif v.state == _HELD:
+            return self._held_check(v, now)
+        elif v.bridge._stop:
+            return self._done(v)
+        return False
+
+    def _on_timer(self, v: _Vehicle, now: float) -> bool:
+        if v.state == _DUE:
+            if v.bridge._stop:
+                return self._done(v)
+            self._send(v, now)
+            return False
+        if v.state == _HELD:
+            return self._held_check(v, now)
+        if v.state != _AWAIT:
+            return False
+        # SitlBridge._await_answer's timeouts
+        b = v.bridge
+        lost_s = b.cfg.link_lost_timeout_s
+        if b._resend_now:
+            b._resend_now = False
+            v.next_resend = now  # restored / new autopilot: send the frame at once
+            v.waited_warn = now + lost_s
+        if not b._lost and now - b._peer_rx_wall >= lost_s:
+            b._lost = True
+            _blog.warning("HIL link lost: no packet from the autopilot at %s:%d for %.1f s; "
+                          "sim time frozen at %.3f s, waiting", *b._peer, now - b._peer_rx_wall,
+                          b.frame_builder.t_us * 1e-6)
+        elif not b._lost and now >= v.waited_warn:
+            v.waited_warn = math.inf
+            _blog.warning("the autopilot at %s:%d talks but has not answered HIL_SENSOR "
+                          "time_usec=%d for %.1f s (is it in lockstep and echoing time_usec?)",
+                          *b._peer, b.frame_builder.t_us, lost_s)
+        if now >= v.next_resend:
+            b._send_frame()
+            b.hil_counters.resends += 1
+            v.next_resend = now + (b.cfg.lost_resend_s if b._lost else b._resend_s)
+        self._at(v, min(v.next_resend, now + _SWEEP_S))
+        return False
+
+    def _held_check(self, v: _Vehicle, now: float) -> bool:
+        """While the clock of ``v`` is held: a HEARTBEAT to its autopilot every 0.1 s (as
+        SitlBridge._serve_held); once released, go on stepping."""
+        b = v.bridge
+        if b._stop:
+            return self._done(v)
+        if not b.clock.held:
+            # the autopilot had nothing to answer while held: its silence does not count as lost
+            b._peer_rx_wall = max(b._peer_rx_wall, now)
+            v.state = _DUE
+            return self._advance(v, now)
+        if now >= v.next_hb and b._peer is not None:
+            v.next_hb = now + 0.1
+            try:
+                b._hil.sendto(v.hb, b._peer)
+            except OSError:
+                b.hil_counters.tx_errors += 1
+        self._at(v, v.next_hb if b._peer is not None else now + _SWEEP_S)
+        return False
+
+    def _done(self, v: _Vehicle) -> bool:
+        if v.state == _DONE:
+            return False
+        v.state = _DONE
+        v.stream_end = time.perf_counter()
+        self._at(v, math.inf)
+        for sock in (v.bridge._hil, v.bridge._ctl):  # nothing more is read for it
+            self._sel.unregister(sock)
+        return True
+
+    def _finish(self, v: _Vehicle) -> None:
+        """What SitlBridge.run logs at its end, for one vehicle."""
+        b = v.bridge
+        if b._truth_pending:
+            b._write_truth()
+        _blog.info("stopped after %d HIL steps (t = %.3f s); HIL link %s; sim-control %s",
+                   b._steps, b.sim.t_s, " ".join(f"{k}={x}" for k, x in b.counters["hil"].items()),
+                   " ".join(f"{k}={x}" for k, x in b.counters["sim"].items()))
+        if b.signing_counters is not None:
+            _blog.info("sim-control signing: %s", " ".join(
+                f"{k}={x}" for k, x in b.signing_counters.as_dict().items()))
+        _blog.info("HIL latency (wall time from sending a frame to its answer): %s",
+                   b.latency.describe())
+        if v.stream_wall0 is not None:
+            wall = v.stream_end - v.stream_wall0
+            sim_s = b.sim.t_s - v.stream_sim0
+            _blog.info("HIL stream: %d steps, %.3f s of sim time in %.3f s of wall time since "
+                       "the first frame (x%.2f real time)", b._steps - v.steps0, sim_s, wall,
+                       sim_s / wall if wall > 0 else math.inf)
+
+
+# --- command line ----------------------------------------------------------------------------
+
+def _port_list(text: str) -> list[int]:
+    out = []
+    for part in str(text).split(","):
+        out.append(ca.listen_port(part))
+    return out
+
+
+def build_parser():
+    from .cli import build_parser as sitl_parser
+    p = sitl_parser()
+    p.prog = PROG
+    p.description = ("Serve N simulated QBall2 vehicles from one process and one event loop: "
+                     "vehicle k is the one 'qball-sitl --instance I+k --seed S+k' serves, on "
+                     "its own ports, with its own MAVLink system id, seed and truth log.")
+    p.add_argument("--count", type=ca.int_in(1, 255, "a number of vehicles in 1..255"),
+                   default=1, metavar="N", help="number of vehicles (default 1)")
+    p.add_argument("--hil-ports", type=_port_list, default=None, metavar="P,P,..",
+                   help="the HIL port of every vehicle (default 4560+i)")
+    p.add_argument("--sim-ports", type=_port_list, default=None, metavar="P,P,..",
+                   help="the sim-control port of every vehicle (default 14560+i)")
+    return p
+
+
+def _truth_path(pattern: str | None, instance: int) -> str | None:
+    if pattern is None:
+        return None
+    return pattern.replace("{sysid}", str(1 + instance)).replace("{instance}", str(instance))
+
+
+class _VehicleFilter(logging.Filter):
+    """Stamps every record with the served vehicle's system id and sim time."""
+
+    def __init__(self, fleet_holder: dict):
+        super().__init__()
+        self._holder = fleet_holder
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        fleet = self._holder.get("fleet")
+        b = fleet.current if fleet is not None else None
+        record.vehicle = f"[{b.cfg.sysid}]" if b is not None else ""
+        record.sim_t = float(b.sim.t_s) if b is not None else 0.0
+        return True
+
+
+def _error(msg: str) -> int:
+    print(f"{PROG}: error: {msg}", file=sys.stderr)
+    return 2
+
+
+def main(argv: list[str] | None = None) -> int:
+    try:
+        args = build_parser().parse_args(argv)
+    except SystemExit as exc:  # --help (0) or a usage error (2)
+        return exc.code if isinstance(exc.code, int) else 2
+    holder: dict = {"fleet": None}
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(logging.Formatter(
+        "%(asctime)s t=%(sim_t).3fs %(levelname)s %(name)s%(vehicle)s: %(message)s"))
+    handler.addFilter(_VehicleFilter(holder))
+    root = logging.getLogger()
+    old_level = root.level
+    root.setLevel(args.log_level)
+    root.addHandler(handler)
+    try:
+        return _run(args, holder)
+    finally:
+        root.removeHandler(handler)
+        root.setLevel(old_level)
+
+
+def _run(args, holder: dict) -> int:
+    from .params import ConfigError, load_config
+    n = args.count
+    for name in ("hil_ports", "sim_ports"):
+        ports = getattr(args, name)
+        if ports is not None and len(ports) != n:
+            return _error(f"--{name.replace('_', '-')} lists {len(ports)} ports for "
+                          f"--count {n} vehicles")
+    if n > 1 and (args.hil_port is not None or args.sim_port is not None):
+        return _error("--hil-port/--sim-port name one vehicle's port: with --count > 1 use "
+                      "--hil-ports/--sim-ports")
+    if args.truth_log and n > 1 and "{sysid}" not in args.truth_log \
+            and "{instance}" not in args.truth_log:
+        return _error("--truth-log with --count > 1 must name every vehicle's file with "
+                      "{sysid} or {instance}, e.g. vehicle{sysid}.truth.bin")
+    if args.instance + n - 1 > ca.MAX_INSTANCE:
+        return _error(f"--instance {args.instance} with --count {n} needs instances up to "
+                      f"{args.instance + n - 1}; the highest is {ca.MAX_INSTANCE}")
+    try:
+        base_cfg = load_config(args.config)
+    except ConfigError as exc:
+        return _error(str(exc))
+    base_seed = args.seed if args.seed is not None else base_cfg.sim.seed
+    signing = None
+    if args.signing_key is not None:
+        from qball_common.signing import SigningConfig, SigningKeyError
+        try:
+            signing = SigningConfig.from_file(args.signing_key)
+        except SigningKeyError as exc:
+            return _error(str(exc))
+
+    from qball_common import jit_cache
+    if jit_cache.announce(("sitl",), PROG):
+        from . import warmup
+        warmup.compile_all()
+        jit_cache.mark_ready("sitl")
+    from qball_common.geodesy import GeoOrigin
+    from .cli import link_timeout_for
+
+    bridges: list[SitlBridge] = []
+    fleet = None
+    try:
+        for k in range(n):
+            i = args.instance + k
+            cfg = base_cfg.replace(sim={"seed": base_seed + k})
+            origin = None
+            if args.origin is not None:
+                alt = (args.origin[2] if len(args.origin) == 3
+                       else cfg.environment.ground_altitude_amsl_m)
+                origin = GeoOrigin(args.origin[0], args.origin[1], alt).check_simulated()
+            hil_port = args.hil_ports[k] if args.hil_ports else args.hil_port
+            sim_port = args.sim_ports[k] if args.sim_ports else args.sim_port
+            bcfg = BridgeConfig(instance=i, bind=args.bind, hil_port=hil_port, sim_port=sim_port,
+                                hil_rate_hz=args.hil_rate, state_rate_hz=args.state_rate,
+                                speed=args.speed,
+                                resend_timeout_s=(None if args.resend_ms is None
+                                                  else args.resend_ms / 1000.0),
+                                link_lost_timeout_s=(args.link_timeout if args.link_timeout
+                                                     else link_timeout_for(args.speed)),
+                                origin=origin, truth_log_path=_truth_path(args.truth_log, i),
+                                stop_at_s=args.stop_at, hold_at_s=args.hold_at,
+                                hold_on_disarm=args.hold_on_disarm,
+                                truth_log_max_bytes=math.ceil(args.truth_log_max_mb * 1e6),
+                                signing=signing)
+            bcfg.validate(cfg.sim.physics_rate_hz)
+            bus = None
+            if args.zenoh:
+                from .bus import SimBus, SimBusSettings
+                bus = SimBus(bcfg.sysid, SimBusSettings(connect=(args.zenoh,)))
+            bridges.append(SitlBridge(Simulator(cfg), bcfg, bus=bus))
+        fleet = SitlFleet(bridges)
+    except (ConfigError, ValueError) as exc:
+        _close(bridges)
+        return _error(str(exc))
+    except OSError as exc:
+        _close(bridges)
+        log.error("%s", exc.strerror or exc)
+        return 1
+    holder["fleet"] = fleet
+    if args.realtime:
+        from qball_common.realtime import raise_priority
+        log.info("scheduling: %s", raise_priority())
+    previous = {}
+    if threading.current_thread() is threading.main_thread():
+        def _on_signal(signum, _frame):
+            log.info("%s: stopping", signal.Signals(signum).name)
+            fleet.stop()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            previous[sig] = signal.signal(sig, _on_signal)
+    try:
+        return fleet.run()
+    finally:
+        _close(bridges)
+        for sig, h in previous.items():
+            signal.signal(sig, h)
+
+
+def _close(bridges: list[SitlBridge]) -> None:
+    for b in bridges:
+        b.close()
+        if b.bus is not None:
+            b.bus.close()
+
+
+if __name__ == "__main__":
+    sys.exit(main())
