@@ -13,6 +13,14 @@ that exits before that, or at any time after (unless ``--restart``), is reported
 log line and the stack stops everything and exits 1; a child that does not come up within
 ``--startup-timeout`` wall seconds (the first start compiles the numba kernels) likewise.
 Ctrl-C or SIGTERM stops all of them (exit 0).
+
+``--processes pairs`` (the default) runs one ``qball-sitl`` and one ``qball-autopilot`` per
+vehicle. ``--processes shared`` runs the same vehicles, on the same ports and with the same
+seeds, in two processes whatever their number: one ``qball-sitl-fleet`` (:mod:`sitl.fleet`)
+serving every simulator and one ``qball-autopilot-fleet`` (:mod:`autopilot.fleet`) running every
+flight stack, each in one event loop; the interpreter, numpy and the compiled kernels are then
+loaded twice instead of 2N times. Each vehicle is still its own MAVLink system on its own ports.
+With ``--restart`` a shared process that dies is restarted with all its vehicles.
 """
 from __future__ import annotations
 
@@ -80,6 +88,11 @@ def build_parser():
     p.add_argument("--free-ports", action="store_true",
                    help="run every vehicle on free loopback ports chosen here (printed) "
                         "instead of the default ports of its instance")
+    p.add_argument("--processes", choices=("pairs", "shared"), default="pairs",
+                   help="pairs: one qball-sitl + qball-autopilot per vehicle (default); shared: "
+                        "one simulator process serving every vehicle and one autopilot process "
+                        "running every flight stack (same ports, ids and seeds; far less memory "
+                        "and CPU per vehicle)")
     p.add_argument("--speed", type=ca.speed_factor, default=1.0, metavar="X|max",
                    help="sim speed: a factor of real time or 'max' (default 1)")
     p.add_argument("--config", default=None, metavar="FILE.toml",
@@ -165,6 +178,46 @@ def children_for(args, v: Vehicle) -> list[ChildProcess]:
         sitl += ["--signing-key", args.signing_key]
         ap += ["--signing-key", args.signing_key]
     return [_child(f"sitl[{v.instance}]", sitl), _child(f"autopilot[{v.instance}]", ap)]
+
+
+def shared_children_for(args, vehicles: list[Vehicle]) -> list[ChildProcess]:
+    """The two processes of ``--processes shared``: every vehicle's simulator in one, every
+    vehicle's flight stack in the other, with the arguments :func:`children_for` gives a pair."""
+    py = sys.executable
+    speed = _speed_text(args.speed)
+
+    def ports(attr: str) -> str:
+        return ",".join(str(getattr(v, attr)) for v in vehicles)
+
+    def outs(attr: str) -> str:
+        return ",".join(f"127.0.0.1:{getattr(v, attr)}" for v in vehicles)
+
+    n = str(len(vehicles))
+    sitl = [py, "-m", "sitl.fleet", "--count", n, "--instance", str(args.instance),
+            "--hil-ports", ports("hil_port"), "--sim-ports", ports("sim_port"), "--speed", speed,
+            "--seed", str(args.seed + args.instance), "--log-level", args.log_level]
+    if args.config:
+        sitl += ["--config", args.config]
+    ap = [py, "-m", "autopilot.fleet", "--count", n, "--instance", str(args.instance),
+          "--sitl-ports", ports("hil_port"), "--gcs-ports", ports("gcs_link_port"),
+          "--controller", args.controller, "--speed", speed, "--log-level", args.log_level,
+          "--outs", outs("gcs_out_port"), "--outs", outs("watch_port")]
+    if args.experiment:
+        ap += ["--experiment", args.experiment]
+    if args.tlog_dir:
+        ap += ["--tlog", str(Path(args.tlog_dir) / "vehicle{sysid}.tlog")]
+    for host, port in args.out or ():
+        ap += ["--out", f"{host}:{port + args.instance}"]  # vehicle k: port + instance + k
+    if args.zenoh:
+        sitl += ["--zenoh", args.zenoh]
+        ap += ["--zenoh", args.zenoh]
+    if args.realtime:
+        sitl.append("--realtime")
+        ap.append("--realtime")
+    if args.signing_key:
+        sitl += ["--signing-key", args.signing_key]
+        ap += ["--signing-key", args.signing_key]
+    return [_child("sitl-fleet", sitl), _child("autopilot-fleet", ap)]
 
 
 class Watcher:
@@ -287,8 +340,11 @@ def main(argv: list[str] | None = None) -> int:
     if args.zenoh:
         kids.append(_child("router", [sys.executable, "-m", "gcs_tools.router", "--listen",
                                       args.zenoh, "--log-level", args.log_level]))
-    for v in vehicles:
-        kids += children_for(args, v)
+    if args.processes == "shared":
+        kids += shared_children_for(args, vehicles)
+    else:
+        for v in vehicles:
+            kids += children_for(args, v)
     stopping = False
 
     def _stop(signum, frame):

@@ -12,6 +12,9 @@ all 2N sockets, and each vehicle is stepped when its own autopilot's answer arri
 per vehicle, paced per vehicle at ``--speed``). A vehicle's HIL steps, and so its truth log,
 are the ones it would have alone: nothing of one vehicle reaches another.
 
+Paced vehicles (``--speed`` X) send their frames spread evenly over the HIL period rather than
+all at the same instant, so that one answer does not queue behind every other vehicle's step.
+
 The loop drives each bridge through the same methods as :meth:`SitlBridge.run` (send the
 frame, decode a datagram, step, write the truth row) and keeps, per vehicle, the state that
 ``run`` keeps on its stack: the pacing anchor, the outstanding frame's send time, the re-send
@@ -56,7 +59,7 @@ class _Vehicle:
 
     __slots__ = ("bridge", "index", "state", "deadline", "gen", "anchored", "wall0", "sim0",
                  "sent", "next_resend", "waited_warn", "next_hb", "hb", "stream_wall0",
-                 "stream_sim0", "steps0", "stream_end", "code")
+                 "stream_sim0", "steps0", "stream_end", "code", "phase_s")
 
     def __init__(self, bridge: SitlBridge, index: int):
         self.bridge = bridge
@@ -74,6 +77,7 @@ class _Vehicle:
         self.steps0 = 0
         self.stream_end = 0.0
         self.code = 0
+        self.phase_s = 0.0  # wall offset of this vehicle's frames within a HIL period (paced)
 
 
 class SitlFleet:
@@ -85,6 +89,13 @@ class SitlFleet:
             raise ValueError("a fleet needs at least one vehicle")
         self.bridges = list(bridges)
         self._v = [_Vehicle(b, k) for k, b in enumerate(self.bridges)]
+        n = len(self._v)
+        for v in self._v:
+            # paced vehicles send their frames spread over the HIL period, not all at once:
+            # an answer then does not wait behind every other vehicle's step
+            cfg = v.bridge.cfg
+            if not math.isinf(cfg.speed):
+                v.phase_s = v.index / n / cfg.hil_rate_hz / cfg.speed
         self._stop = False
         self._heap: list = []
         self._seq = 0
@@ -225,7 +236,8 @@ class SitlFleet:
         if not math.isinf(speed):
             t = b.frame_builder.t_us * 1e-6
             if not v.anchored or now - (v.wall0 + (t - v.sim0) / speed) > 0.2:
-                v.wall0, v.sim0, v.anchored = now, t, True  # start, or fell behind: re-anchor
+                # start, or fell behind: re-anchor
+                v.wall0, v.sim0, v.anchored = now + v.phase_s, t, True
             target = v.wall0 + (t - v.sim0) / speed
             if now < target:
                 v.state = _DUE

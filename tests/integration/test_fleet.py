@@ -1,0 +1,249 @@
+"""Many vehicles in shared processes: ``python -m sitl.fleet`` serving every simulator and
+``python -m autopilot.fleet`` running every flight stack, over loopback UDP.
+
+The test picks free loopback ports for every vehicle (HIL, sim-control, GCS link) and binds a
+ground-station connection per vehicle (:class:`gcs_tools.mavclient.Connection`, udpin) whose port
+it hands to the autopilots as their telemetry output. Every process is killed in a fixture
+finalizer; every wait is bounded in wall time.
+"""
+from __future__ import annotations
+
+import re
+import signal
+import socket
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from gcs_tools import mavclient as mc
+from gcs_tools.spiral import hover_mission
+from qball_common.mavwire import mavlink
+from qball_common.net import free_udp_ports
+from qball_flights.gcs_client import GcsClient
+from net_harness import Procs
+
+REPO = Path(__file__).resolve().parents[2]
+STARTUP_S = 120.0  # wall: a first start compiles the numba kernels; the machine may be busy
+N = 3
+ARMED = mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+
+
+class Fleet:
+    """3 vehicles in one simulator process and one autopilot process, at --speed max."""
+
+    def __init__(self, tmp: Path, *, sitl_args=(), ap_args=(), gcs: bool = True):
+        self.procs = Procs(tmp)
+        ports = free_udp_ports(3 * N)
+        self.hil, self.sim, self.link = ports[:N], ports[N:2 * N], ports[2 * N:]
+        self.conns: list[mc.Connection] = []
+        self.gcs: list[GcsClient] = []
+        self._stop = threading.Event()
+        self._pumps: list[threading.Thread] = []
+        outs = []
+        if not gcs:  # telemetry to free ports nobody listens on (not to the default ones)
+            outs = [f"127.0.0.1:{p}" for p in free_udp_ports(N)]
+        else:
+            for k in range(N):
+                c = mc.Connection(mc.Endpoint("udpin", "127.0.0.1", 0), want_sysid=1 + k,
+                                  name=f"vehicle {1 + k}")
+                port = c.sock.getsockname()[1]
+                c.endpoint = mc.Endpoint("udpin", "127.0.0.1", port)
+                c.expect_from = ("127.0.0.1", self.link[k])
+                self.conns.append(c)
+                outs.append(f"127.0.0.1:{port}")
+        py = sys.executable
+        self.sitl = self.procs.start("sitl-fleet", [
+            py, "-m", "sitl.fleet", "--count", str(N), "--speed", "max", "--seed", "0",
+            "--hil-ports", ",".join(map(str, self.hil)),
+            "--sim-ports", ",".join(map(str, self.sim)), *sitl_args])
+        self.sitl.wait_log(r"3 vehicles in one loop", STARTUP_S)
+        ap = [py, "-m", "autopilot.fleet", "--count", str(N), "--speed", "max",
+              "--sitl-ports", ",".join(map(str, self.hil)),
+              "--gcs-ports", ",".join(map(str, self.link)), *ap_args]
+        if outs:
+            ap += ["--outs", ",".join(outs)]
+        self.autopilot = self.procs.start("autopilot-fleet", ap)
+
+    def connect(self) -> None:
+        for c in self.conns:
+            c.connect(STARTUP_S)
+            g = GcsClient(c)
+            self.gcs.append(g)
+            t = threading.Thread(target=self._pump, args=(g,), daemon=True)
+            t.start()
+            self._pumps.append(t)
+
+    def _pump(self, g: GcsClient) -> None:
+        """Between the test's calls: queue the vehicle's messages, send our HEARTBEAT."""
+        while not self._stop.wait(0.05):
+            try:
+                if g.lock.acquire(timeout=0.2):
+                    try:
+                        g._background()
+                    finally:
+                        g.lock.release()
+            except (OSError, ValueError):
+                return
+
+    def sim_time(self, k: int) -> float:
+        g = self.gcs[k]
+        g.pump()
+        return g.state.sim_time_s or 0.0
+
+    def close(self) -> None:
+        self._stop.set()
+        for t in self._pumps:
+            t.join(2.0)
+        for c in self.conns:
+            c.close()
+        self.procs.close()
+
+
+@pytest.fixture(scope="module")
+def fleet(tmp_path_factory):
+    f = Fleet(tmp_path_factory.mktemp("fleet"))
+    try:
+        f.connect()
+        yield f
+    finally:
+        f.close()
+
+
+def _wait(cond, timeout_s: float, what: str, step_s: float = 0.02):
+    deadline = time.monotonic() + timeout_s
+    for _ in range(int(timeout_s / step_s) + 2):
+        v = cond()
+        if v:
+            return v
+        if time.monotonic() > deadline:
+            break
+        time.sleep(step_s)
+    raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+
+
+def test_each_vehicle_answers_heartbeat_with_its_own_system_id_on_its_own_port(fleet):
+    """Given 3 vehicles in shared processes
+    When a ground station sends HEARTBEAT to vehicle k's GCS link port
+    Then the answer on that socket comes from system 1+k, and no other system is heard on it."""
+    heard: dict[int, set[int]] = {}
+    for k in range(N):
+        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            s.bind(("127.0.0.1", 0))
+            s.settimeout(0.1)
+            mav = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
+            mav.robust_parsing = True
+            hb = mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_GCS,
+                                                   mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0, 3)
+            systems: set[int] = set()
+            deadline = time.monotonic() + 20.0
+            heartbeats = 0
+            for _ in range(2000):
+                if time.monotonic() > deadline or heartbeats >= 5:
+                    break
+                s.sendto(hb.pack(mav), ("127.0.0.1", fleet.link[k]))
+                try:
+                    data = s.recv(65535)
+                except socket.timeout:
+                    continue
+                for m in mav.parse_buffer(data) or []:
+                    if m.get_type() == "HEARTBEAT":
+                        systems.add(m.get_srcSystem())
+                        heartbeats += 1
+            heard[k] = systems
+        finally:
+            s.close()
+    assert heard == {0: {1}, 1: {2}, 2: {3}}, heard
+
+
+def test_mission_upload_arm_and_takeoff_on_vehicle_2_flies_only_vehicle_2(fleet):
+    """Given 3 vehicles at rest on the ground
+    When vehicle 2 gets a hover mission, is armed and takes off to 1 m
+    Then it climbs to 1 m while vehicles 1 and 3 stay disarmed on the ground."""
+    g2 = fleet.gcs[1]
+    g2.upload_mission(hover_mission(alt_m=1.0, hold_s=30.0))
+    assert g2.download_mission()  # the mission is vehicle 2's
+    for k in (0, 2):
+        assert fleet.gcs[k].download_mission() == []
+    g2.arm()
+    g2.takeoff(1.0)
+    t0 = fleet.sim_time(1)
+
+    def up() -> bool:
+        g2.pump()
+        return abs(g2.state.pos_enu_m[2] - 1.0) < 0.15
+
+    _wait(up, 60.0, "vehicle 2 at 1 m")
+    # the others have run as long (they step in the same loop) and are still on the ground
+    _wait(lambda: all(fleet.sim_time(k) > t0 + 1.0 for k in (0, 2)), 30.0,
+          "the sim time of vehicles 1 and 3 to advance")
+    for k in (0, 2):
+        st = fleet.gcs[k].state
+        assert not st.base_mode & ARMED, f"vehicle {k + 1} armed"
+        assert abs(st.pos_enu_m[2]) < 0.05, f"vehicle {k + 1} at {st.pos_enu_m}"
+    assert g2.state.base_mode & ARMED
+
+
+def test_a_malformed_datagram_is_counted_and_dropped_and_every_vehicle_keeps_stepping(fleet):
+    """Given 3 vehicles stepping
+    When garbage arrives on vehicle 1's HIL port
+    Then all three keep stepping, and when the simulator process stops, vehicle 1's HIL link
+    counts it as malformed and vehicles 2 and 3 count nothing malformed."""
+    t0 = [fleet.sim_time(k) for k in range(N)]
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.sendto(b"\x00not mavlink\xff" * 4, ("127.0.0.1", fleet.hil[0]))
+    _wait(lambda: all(fleet.sim_time(k) > t0[k] + 2.0 for k in range(N)), 60.0,
+          "every vehicle's sim time to advance 2 s")
+    fleet.sitl.signal(signal.SIGTERM)
+    assert fleet.sitl.wait(30.0) == 0
+    text = fleet.sitl.text()
+    malformed = {int(m.group(1)): int(m.group(2)) for m in re.finditer(
+        r"sitl\.bridge\[(\d+)\]: stopped after \d+ HIL steps .*?HIL link .*?malformed=(\d+)",
+        text)}
+    assert malformed == {1: 1, 2: 0, 3: 0}, text[-3000:]
+
+
+def _truth(tmp: Path, fleet_run: bool) -> bytes:
+    """Vehicle 2 (seed 0+1) flying the paper experiment for 2 s of sim time at --speed max:
+    in the shared processes with vehicles 1 and 3 beside it, or alone."""
+    stop = ["--stop-at", "2"]
+    if fleet_run:
+        f = Fleet(tmp, gcs=False, sitl_args=[*stop, "--truth-log", str(tmp / "v{sysid}.bin")],
+                  ap_args=["--experiment", "paper"])
+        try:
+            assert f.sitl.wait(STARTUP_S) == 0, f.sitl.text()[-3000:]
+        finally:
+            f.close()
+        return (tmp / "v2.bin").read_bytes()
+    procs = Procs(tmp)
+    hil, sim, link = free_udp_ports(3)
+    py = sys.executable
+    try:
+        sitl = procs.start("sitl", [py, "-m", "sitl.cli", "--instance", "1", "--speed", "max",
+                                    "--seed", "1", "--hil-port", str(hil), "--sim-port",
+                                    str(sim), *stop, "--truth-log", str(tmp / "solo.bin")])
+        sitl.wait_log(r"HIL link on", STARTUP_S)
+        procs.start("autopilot", [py, "-m", "autopilot.cli", "--instance", "1", "--speed",
+                                  "max", "--sitl", f"127.0.0.1:{hil}", "--gcs-port", str(link),
+                                  "--out", f"127.0.0.1:{free_udp_ports(1)[0]}",
+                                  "--experiment", "paper"])
+        assert sitl.wait(STARTUP_S) == 0, sitl.text()[-3000:]
+    finally:
+        procs.close()
+    return (tmp / "solo.bin").read_bytes()
+
+
+def test_a_vehicles_truth_log_in_the_shared_processes_is_the_solo_flights(tmp_path):
+    """Given vehicle 2 (seed 1) flying the paper experiment for 2 s at --speed max
+    When it flies in the shared processes beside vehicles 1 and 3, and when it flies alone
+    (qball-sitl + qball-autopilot)
+    Then its truth logs are byte-identical."""
+    (tmp_path / "fleet").mkdir()
+    (tmp_path / "solo").mkdir()
+    shared = _truth(tmp_path / "fleet", True)
+    solo = _truth(tmp_path / "solo", False)
+    assert len(solo) > 400 * 50  # 500 HIL steps of rows
+    assert shared == solo
