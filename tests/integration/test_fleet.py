@@ -247,3 +247,75 @@ def test_a_vehicles_truth_log_in_the_shared_processes_is_the_solo_flights(tmp_pa
     solo = _truth(tmp_path / "solo", False)
     assert len(solo) > 400 * 50  # 500 HIL steps of rows
     assert shared == solo
+
+
+def _children_of(pid: int) -> list[int]:
+    out = []
+    for p in Path("/proc").iterdir():
+        if not p.name.isdigit():
+            continue
+        try:
+            stat = (p / "stat").read_text()
+        except OSError:
+            continue
+        if int(stat[stat.rindex(")") + 2:].split()[1]) == pid:
+            out.append(int(p.name))
+    return out
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc for child pids")
+def test_qball_stack_shared_processes_runs_two_processes_for_three_vehicles(tmp_path):
+    """Given ``qball-stack --count 3 --processes shared --free-ports --speed max``
+    Then it starts two children (sitl.fleet and autopilot.fleet), reports the three vehicles
+    up, and each vehicle's telemetry port hears HEARTBEATs of its own system id only;
+    When it gets SIGTERM
+    Then it exits 0 and both children are gone."""
+    procs = Procs(tmp_path)
+    try:
+        stack = procs.start("qball-stack", [
+            sys.executable, "-m", "qball_flights.stack", "--count", str(N), "--processes",
+            "shared", "--free-ports", "--speed", "max", "--log-level", "WARNING"])
+        stack.wait_log(r"3 vehicle\(s\) up", STARTUP_S)
+        kids = _children_of(stack.pid)
+        cmdlines = sorted(Path("/proc", str(k), "cmdline").read_bytes().split(b"\0")[2]
+                          for k in kids)
+        assert cmdlines == [b"autopilot.fleet", b"sitl.fleet"], cmdlines
+        ports = {int(m.group(1)): int(m.group(2)) for m in re.finditer(
+            r"system (\d+): telemetry to udp 127\.0\.0\.1:(\d+)", stack.text())}
+        assert sorted(ports) == [1, 2, 3]
+        socks = {}
+        try:
+            for sysid, port in ports.items():
+                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                socks[sysid] = s
+                s.bind(("127.0.0.1", port))
+                s.settimeout(0.1)
+            heard = {}
+            for sysid, s in socks.items():
+                mav = mavlink.MAVLink(None)
+                mav.robust_parsing = True
+                seen: set[int] = set()
+                deadline = time.monotonic() + 20.0
+                n_hb = 0
+                for _ in range(100_000):
+                    if n_hb >= 3 or time.monotonic() > deadline:
+                        break
+                    try:
+                        data = s.recv(65535)
+                    except socket.timeout:
+                        continue
+                    for m in mav.parse_buffer(data) or []:
+                        if m.get_type() == "HEARTBEAT":
+                            seen.add(m.get_srcSystem())
+                            n_hb += 1
+                heard[sysid] = seen
+        finally:
+            for s in socks.values():
+                s.close()
+        assert heard == {1: {1}, 2: {2}, 3: {3}}, heard
+        stack.signal(signal.SIGTERM)
+        assert stack.wait(30.0) == 0
+        _wait(lambda: not any(Path("/proc", str(k)).exists() for k in kids), 10.0,
+              "the children to be gone")
+    finally:
+        procs.close()
