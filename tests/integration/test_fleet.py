@@ -319,3 +319,26 @@ def test_qball_stack_shared_processes_runs_two_processes_for_three_vehicles(tmp_
               "the children to be gone")
     finally:
         procs.close()
+
+
+def test_the_harness_fleet_flies_one_vehicle_and_leaves_the_other_on_the_ground(tmp_path):
+    """Given ``start_fleet(2)`` (two vehicles in the shared processes, the harness's stacks)
+    When the second one arms and takes off to 1 m
+    Then it reaches 1 m, the first stays disarmed on the ground, and each truth log (under
+    its own vehicle folder) says so."""
+    from qball_flights.fleet_harness import start_fleet
+
+    with start_fleet(2, speed="max", log_dir=tmp_path, startup_timeout_s=STARTUP_S) as fleet:
+        a, b = fleet.vehicles
+        assert b.sysid == a.sysid + 1
+        assert a.truth_log_path != b.truth_log_path
+        b.gcs.arm()
+        b.gcs.takeoff(1.0)
+        b.wait_altitude(1.0, tol_m=0.15, timeout_s=30)
+        a.gcs.pump()
+        assert not a.gcs.state.base_mode & ARMED
+        fleet.stop()
+        ta, tb = a.read_truth(), b.read_truth()
+    assert float(tb.pos_enu_m[:, 2].max()) > 0.85
+    assert float(abs(ta.pos_enu_m[:, 2]).max()) < 0.05
+    assert len(ta.t_s) > 0

@@ -1,0 +1,202 @@
+"""Several vehicles for a user's own test, in two shared processes: :func:`start_fleet`.
+
+::
+
+    from qball_flights.fleet_harness import start_fleet
+
+    with start_fleet(3, seed=0, speed="max") as fleet:
+        v2 = fleet.vehicles[1]
+        v2.gcs.arm()
+        v2.gcs.takeoff(1.0)
+        v2.wait_altitude(1.0, tol_m=0.1, timeout_s=30)
+
+:func:`start_fleet` starts one ``qball-sitl-fleet`` (:mod:`sitl.fleet`) serving every
+vehicle's simulator and one ``qball-autopilot-fleet`` (:mod:`autopilot.fleet`) running every
+vehicle's flight stack, on free loopback ports, connects a ground station to every vehicle
+and to every simulator's sim-control endpoint, and returns once every vehicle's HEARTBEAT has
+come and its sim time advances. Each of :attr:`SitlFleet.vehicles` is a
+:class:`qball_flights.harness.SitlStack` with everything a lone stack offers (its own ``gcs``,
+wind and gusts, clock hold, waits, truth log and tlog under ``log_dir/vehicle<sysid>/``, the
+MAVSDK and MAVProxy addresses), with one difference: the processes are shared, so stopping one
+vehicle (``stop``, ``close``, ``flight_report``) stops the whole fleet. Vehicle k has the
+instance I + k of a block of free instances (system id 1 + I + k) and the seed ``seed + k``,
+exactly the vehicle ``start_stack(seed=seed + k)`` would fly alone.
+"""
+from __future__ import annotations
+
+import os
+import sys
+import tempfile
+import threading
+import weakref
+from dataclasses import dataclass
+from pathlib import Path
+
+from gcs_tools import mavclient as mc
+from qball_common.net import free_udp_ports
+from qball_common.signing import SigningConfig
+
+from . import harness as h
+from .gcs_client import GcsClient
+from .processes import Child
+
+__all__ = ["SitlFleet", "start_fleet"]
+
+
+class _FleetResources(h._Resources):
+    """A fleet's resources: one pump thread per vehicle, a block of instances."""
+
+    def __init__(self):
+        super().__init__()
+        self.pumps: list[threading.Thread] = []
+        self.instances: list[int] = []
+
+    def stop(self) -> None:
+        self.pump_stop.set()
+        for t in self.pumps:
+            if t is not threading.current_thread():
+                t.join(5.0)
+        super().stop()
+        for i in self.instances:
+            h._give_instance(i)
+        self.instances = []
+
+
+def _take_instances(n: int) -> list[int]:
+    """The lowest block of ``n`` consecutive instances no live stack or fleet uses."""
+    with h._instances_lock:
+        for first in range(254 - n + 1):
+            block = range(first, first + n)
+            if not any(i in h._live_instances for i in block):
+                h._live_instances.update(block)
+                return list(block)
+    raise h.StackError(f"no {n} consecutive free instances (system ids) left")
+
+
+@dataclass
+class SitlFleet:
+    """The running fleet: :attr:`vehicles` in vehicle order (made by :func:`start_fleet`)."""
+    vehicles: list[h.SitlStack]
+    log_dir: Path
+    _res: _FleetResources
+
+    @property
+    def running(self) -> bool:
+        return not self._res.stopped
+
+    def stop(self) -> None:
+        """Stop both processes (logs complete, files kept); idempotent."""
+        self._res.stop()
+
+    def close(self) -> None:
+        """Stop, and remove the temporary log directory if the fleet made one."""
+        self._res.close()
+
+    def __enter__(self) -> "SitlFleet":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def start_fleet(count: int, **options) -> SitlFleet:
+    """Start ``count`` vehicles in two shared processes with the
+    :class:`qball_flights.harness.StackOptions` given as keywords (``controller``, ``config``,
+    ``seed`` of the first vehicle, ``speed``, ``signing_key``, ``hold_at_s``, ``log_dir``,
+    ...; not ``zenoh``) and return the fleet once every vehicle is up. StackError when one does
+    not come up (nothing is left running then)."""
+    if not (isinstance(count, int) and 1 <= count <= 254):
+        raise ValueError(f"count must be an integer in 1..254, got {count!r}")
+    opts = h.StackOptions(**options)
+    if opts.zenoh:
+        raise ValueError("start_fleet does not start a zenoh router; use start_stack for the "
+                         "bus, or qball-stack --processes shared --zenoh")
+    config = h._config_path(opts.config)
+    speed_text, _ = h._speed(opts.speed)
+    signing = SigningConfig.from_file(opts.signing_key) if opts.signing_key else None
+    res = _FleetResources()
+    try:
+        if opts.log_dir is None:
+            res.temp_dir = Path(tempfile.mkdtemp(prefix="qball-fleet-"))
+            log_dir = res.temp_dir
+        else:
+            log_dir = Path(opts.log_dir)
+            log_dir.mkdir(parents=True, exist_ok=True)
+        res.instances = instances = _take_instances(count)
+        first = instances[0]
+        conns, ports = [], []
+        for i in instances:
+            (log_dir / f"vehicle{1 + i}").mkdir(exist_ok=True)
+            vehicle = mc.Connection(mc.Endpoint("udpin", "127.0.0.1", 0), want_sysid=1 + i,
+                                    name=f"autopilot of system {1 + i} (qball-autopilot-fleet)",
+                                    signing=signing)
+            res.connections.append(vehicle)
+            gcs_port = vehicle.sock.getsockname()[1]
+            vehicle.endpoint = mc.Endpoint("udpin", "127.0.0.1", gcs_port)
+            hil, sim_port, link, mavsdk_port, mavproxy_port = free_udp_ports(5)
+            vehicle.expect_from = ("127.0.0.1", link)
+            conns.append(vehicle)
+            ports.append(h.Ports(hil, sim_port, link, gcs_port, mavsdk_port, mavproxy_port))
+
+        def plist(attr: str) -> str:
+            return ",".join(str(getattr(p, attr)) for p in ports)
+
+        def olist(attr: str) -> str:
+            return ",".join(f"127.0.0.1:{getattr(p, attr)}" for p in ports)
+
+        py = sys.executable
+        common = ["--count", str(count), "--instance", str(first), "--speed", speed_text,
+                  "--log-level", opts.log_level]
+        sitl = [py, "-m", "sitl.fleet", *common, "--hil-ports", plist("hil"), "--sim-ports",
+                plist("sim_control"), "--seed", str(opts.seed), "--truth-log",
+                str(log_dir / "vehicle{sysid}" / "truth.bin")]
+        if config is not None:
+            sitl += ["--config", str(config)]
+        if opts.hold_at_s is not None:
+            sitl += ["--hold-at", f"{opts.hold_at_s:g}"]
+        if opts.hold_on_disarm or (opts.hold_on_disarm is None and opts.hold_at_s is not None):
+            sitl.append("--hold-on-disarm")
+        ap = [py, "-m", "autopilot.fleet", *common, "--controller", opts.controller,
+              "--sitl-ports", plist("hil"), "--gcs-ports", plist("gcs_link"),
+              "--outs", olist("gcs"), "--outs", olist("mavsdk"), "--outs", olist("mavproxy"),
+              "--tlog", str(log_dir / "vehicle{sysid}" / "flight.tlog"),
+              "--identity", opts.identity]
+        if opts.params is not None:
+            ap += ["--params", str(opts.params)]
+        if signing is not None:
+            sitl += ["--signing-key", str(opts.signing_key)]
+            ap += ["--signing-key", str(opts.signing_key)]
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        sitl_child = Child("qball-sitl-fleet", sitl, log_dir / "sitl-fleet.log")
+        ap_child = Child("qball-autopilot-fleet", ap, log_dir / "autopilot-fleet.log")
+        res.children += [sitl_child, ap_child]
+        sitl_child.start(env)  # the simulators first: their clocks stand until an autopilot talks
+        sims = []
+        for i, p in zip(instances, ports):
+            sim = mc.Connection(mc.Endpoint("udpout", "127.0.0.1", p.sim_control),
+                                signing=signing,
+                                name=f"simulator of system {1 + i} (sim-control endpoint)")
+            res.connections.append(sim)
+            sims.append(sim)
+            h._wait_heartbeat(sim, [sitl_child], opts.startup_timeout_s)
+        ap_child.start(env)
+        vehicles = []
+        for i, p, conn, sim in zip(instances, ports, conns, sims):
+            kids = [sitl_child, ap_child]
+            h._wait_heartbeat(conn, kids, opts.startup_timeout_s)
+            h._wait_sim_time(conn, sim, kids, opts.startup_timeout_s)
+            gcs = GcsClient(conn)
+            pump = threading.Thread(target=h._pump, args=(gcs, sim, res.pump_stop), daemon=True,
+                                    name=f"qball fleet vehicle {i} link reader")
+            res.pumps.append(pump)
+            pump.start()
+            vehicles.append(h.SitlStack(
+                options=h.StackOptions(**{**options, "seed": opts.seed + i - first}),
+                instance=i, ports=p, log_dir=log_dir / f"vehicle{1 + i}", gcs=gcs, sim=sim,
+                _res=res))
+        fleet = SitlFleet(vehicles=vehicles, log_dir=log_dir, _res=res)
+    except BaseException:
+        res.close()
+        raise
+    weakref.finalize(fleet, res.close)  # at garbage collection, and at interpreter exit
+    return fleet
