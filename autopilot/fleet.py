@@ -11,8 +11,8 @@ to its own outputs), so QGroundControl, MAVProxy and MAVSDK fly each one as they
 vehicle. What is shared is the process (interpreter, numpy, the compiled kernels) and the
 loop: one selector over the 2N sockets; a vehicle's control step runs when its own frame is
 complete, its GCS link is served when a datagram for it arrives, and the wall-clock duties
-(HIL heartbeat, link-lost report, telemetry due) are swept every 20 ms, the period of
-:meth:`Autopilot.run`'s own wait.
+(HIL heartbeat, link-lost report, telemetry due) of the vehicles without a frame in the last
+20 ms are swept every 20 ms, the timeout of :meth:`Autopilot.run`'s own wait.
 """
 from __future__ import annotations
 
@@ -97,6 +97,8 @@ class AutopilotFleet:
                 if wall >= next_sweep:
                     next_sweep = wall + _SWEEP_S
                     for ap in aps:
+                        if wall - ap._last_frame_wall < _SWEEP_S:
+                            continue  # streaming: Autopilot.run's wait would not time out
                         self.current = ap
                         self._idle(ap, wall, timeouts[id(ap)])
         finally:

@@ -186,8 +186,8 @@ def report(runs: list[dict]) -> None:
           f"sim s ({_fmt([r['cpu_total_per_sim_s'] / r0['n'] for r in runs], '.4f')} per vehicle)")
     print(f"  total RSS          {_fmt([r['rss_mb'] for r in runs], '.0f')} MB "
           f"({_fmt([r['rss_mb'] / r0['n'] for r in runs], '.1f')} MB per vehicle)")
-    print(f"  machine            load (1 min) {', '.join(f'{a:.2f} -> {b:.2f}' for a, b in (r['load'] for r in runs))} on "
-          f"{os.cpu_count()} cores")
+    loads = ", ".join(f"{a:.2f} -> {b:.2f}" for a, b in (r["load"] for r in runs))
+    print(f"  machine            load (1 min) {loads} on {os.cpu_count()} cores")
 
 
 def main(argv: list[str] | None = None) -> int:
