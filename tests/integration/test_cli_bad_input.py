@@ -103,6 +103,22 @@ CASES: list[tuple[str, tuple[str, ...], str]] = [
     ("qball-sitl", ("--config", "{bad.toml}"), "physics_rate_hz"),
     ("qball-sitl", ("--config", "{broken.toml}"), "broken.toml"),
     ("qball-sitl", ("--signing-key", "{bad.key}"), "bad.key"),
+    # --- qball-sitl-fleet
+    ("qball-sitl-fleet", ("--count", "0"), "--count"),
+    ("qball-sitl-fleet", ("--count", "3", "--hil-ports", "4560,4561"), "--hil-ports"),
+    ("qball-sitl-fleet", ("--count", "2", "--hil-port", "4560"), "--hil-port"),
+    ("qball-sitl-fleet", ("--count", "2", "--truth-log", "t.bin"), "--truth-log"),
+    ("qball-sitl-fleet", ("--instance", "253", "--count", "2"), "--instance"),
+    ("qball-sitl-fleet", ("--config", "{bad.toml}"), "physics_rate_hz"),
+    ("qball-sitl-fleet", ("--signing-key", "{bad.key}"), "bad.key"),
+    # --- qball-autopilot-fleet
+    ("qball-autopilot-fleet", ("--count", "0"), "--count"),
+    ("qball-autopilot-fleet", ("--count", "2", "--sitl-ports", "4560"), "--sitl-ports"),
+    ("qball-autopilot-fleet", ("--count", "2", "--gcs-ports", "1,2,3"), "--gcs-ports"),
+    ("qball-autopilot-fleet", ("--count", "2", "--outs", "127.0.0.1:14550"), "--outs"),
+    ("qball-autopilot-fleet", ("--outs", "127.0.0.1:99999"), "--outs"),
+    ("qball-autopilot-fleet", ("--count", "2", "--tlog", "f.tlog"), "--tlog"),
+    ("qball-autopilot-fleet", ("--instance", "253", "--count", "2"), "--instance"),
     # --- qball-demo
     ("qball-demo", ("--seed", "-1"), "--seed"),
     ("qball-demo", ("--gust-m-s", "20"), "--gust-m-s"),
@@ -130,6 +146,7 @@ CASES: list[tuple[str, tuple[str, ...], str]] = [
     ("qball-stack", ("--config", "{missing}"), "missing.plan"),
     ("qball-stack", ("--signing-key", "{bad.key}"), "bad.key"),
     ("qball-stack", ("--tlog-dir", "{a_file}"), "--tlog-dir"),
+    ("qball-stack", ("--processes", "threads"), "--processes"),
     # --- qball-campaign
     ("qball-campaign", ("run", "--seeds", "x"), "--seeds"),
     ("qball-campaign", ("run", "--workers", "0"), "--workers"),
