@@ -36,7 +36,7 @@ from .trajectory import paper_reference
 __all__ = ["AutopilotFleet", "main"]
 
 PROG = "qball-autopilot-fleet"
-log = logging.getLogger(__name__)
+log = logging.getLogger("autopilot.fleet")  # also when run as __main__
 _alog = logging.getLogger("autopilot.app")  # the autopilot's own messages
 _SWEEP_S = 0.02  # as Autopilot.run's select timeout
 
@@ -196,7 +196,7 @@ class _VehicleFilter(logging.Filter):
 
     def filter(self, record: logging.LogRecord) -> bool:
         fleet = self._holder.get("fleet")
-        ap = fleet.current if fleet is not None else None
+        ap = fleet.current if fleet is not None and record.name != log.name else None
         record.vehicle = f"[{ap.opts.sysid}]" if ap is not None else ""
         return True
 

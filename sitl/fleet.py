@@ -46,7 +46,7 @@ from .simulation import SimulationError, Simulator
 __all__ = ["SitlFleet", "main"]
 
 PROG = "qball-sitl-fleet"
-log = logging.getLogger(__name__)
+log = logging.getLogger("sitl.fleet")  # also when run as __main__
 _blog = logging.getLogger("sitl.bridge")  # the bridge's own messages, as qball-sitl logs them
 
 # the states of one vehicle in the loop
@@ -401,7 +401,8 @@ def _truth_path(pattern: str | None, instance: int) -> str | None:
 
 
 class _VehicleFilter(logging.Filter):
-    """Stamps every record with the served vehicle's system id and sim time."""
+    """Stamps every record with the served vehicle's system id and sim time (not the fleet's
+    own records: they are about all vehicles)."""
 
     def __init__(self, fleet_holder: dict):
         super().__init__()
@@ -409,7 +410,7 @@ class _VehicleFilter(logging.Filter):
 
     def filter(self, record: logging.LogRecord) -> bool:
         fleet = self._holder.get("fleet")
-        b = fleet.current if fleet is not None else None
+        b = fleet.current if fleet is not None and record.name != log.name else None
         record.vehicle = f"[{b.cfg.sysid}]" if b is not None else ""
         record.sim_t = float(b.sim.t_s) if b is not None else 0.0
         return True
