@@ -342,3 +342,22 @@ def test_the_harness_fleet_flies_one_vehicle_and_leaves_the_other_on_the_ground(
     assert float(tb.pos_enu_m[:, 2].max()) > 0.85
     assert float(abs(ta.pos_enu_m[:, 2]).max()) < 0.05
     assert len(ta.t_s) > 0
+
+
+def test_each_vehicle_of_a_fleet_has_its_own_clock_hold(tmp_path):
+    """Given ``start_fleet(2, hold_at_s=1)``: both clocks hold at t = 1 s
+    When only the first vehicle's hold is released (SIM_HOLD 0 on its sim-control endpoint)
+    Then its sim time runs on past 2 s while the second vehicle's stays held at 1 s."""
+    from qball_flights.fleet_harness import start_fleet
+
+    with start_fleet(2, speed="max", hold_at_s=1.0, log_dir=tmp_path,
+                     startup_timeout_s=STARTUP_S) as fleet:
+        a, b = fleet.vehicles
+        a.wait_held()
+        b.wait_held()
+        a.release_hold()
+        a.wait_sim_time(2.0)
+        assert b.clock_held
+        assert b.sim_param_get("SIM_HOLD") == 1.0
+        b.gcs.pump()
+        assert (b.gcs.state.sim_time_s or 0.0) <= 1.0 + 1e-6
