@@ -15,7 +15,10 @@ experiment at real time); then SIGTERM. Per run it prints:
   factor), in total and per vehicle;
 * total RSS: VmRSS summed over the stack and all its descendants (``/proc/PID/status``) at the
   end of the window;
-* the machine: its load average (1 min) at the start and end of the run, and the cores.
+* the machine: its load average (1 min) at the start and end of the run, the cores, and how
+  much of them the stack's processes got (their CPU seconds per wall second over the window:
+  on a busy machine, below what real time needs, the real-time factor and the latency then
+  show the machine's load rather than the stack's cost).
 
 Modes: ``shared`` (one simulator process serving every vehicle, one autopilot process running
 every flight stack: :mod:`sitl.fleet`, :mod:`autopilot.fleet`) for N = 1, 8, 32, 64 and
@@ -157,6 +160,7 @@ def run_one(mode: str, n: int, window_s: float, workdir: Path) -> dict:
             "p50_us": statistics.median(p50), "p99_us": statistics.median(p99),
             "p99_worst_us": max(p99), "cpu_per_sim_s": {k: v / sim_s for k, v in cpu.items()},
             "cpu_total_per_sim_s": sum(cpu.values()) / sim_s, "rss_mb": rss,
+            "cores_used": sum(cpu.values()) / wall,
             "load": (load0, load1), "wall_s": wall}
 
 
@@ -186,6 +190,8 @@ def report(runs: list[dict]) -> None:
           f"sim s ({_fmt([r['cpu_total_per_sim_s'] / r0['n'] for r in runs], '.4f')} per vehicle)")
     print(f"  total RSS          {_fmt([r['rss_mb'] for r in runs], '.0f')} MB "
           f"({_fmt([r['rss_mb'] / r0['n'] for r in runs], '.1f')} MB per vehicle)")
+    print(f"  cores the stack got {_fmt([r['cores_used'] for r in runs], '.2f')} (CPU s per wall s "
+          f"over the window)")
     loads = ", ".join(f"{a:.2f} -> {b:.2f}" for a, b in (r["load"] for r in runs))
     print(f"  machine            load (1 min) {loads} on {os.cpu_count()} cores")
 
