@@ -10,6 +10,15 @@
       time_usec, which the pinger decodes. This is the reference of the acceptance ratio.
     * ``1 msg``: one HIL_SENSOR -> one HIL_ACTUATOR_CONTROLS (as bench_hil_pingpong.py (a)).
 
+    * ``bare UDP echo``: no MAVLink at all. A child process (:class:`ChildProcess`, this
+      script with ``--udp-echo PORT``) answers every datagram with one fixed datagram of the
+      HIL_ACTUATOR_CONTROLS size, the pinger sends datagrams of exactly the HIL frame's sizes
+      (with and without the mocap messages, in the 250 Hz / 100 Hz pattern), prepacked, one
+      blocking ``recv_into`` / ``sendto`` each way: the sockets' own cost of one HIL step, the
+      floor of any lockstep. It is measured before every flight of (b) and once after the
+      last, and each flight is divided by the mean of the two echoes around it ("lockstep =
+      R x of the bare UDP echo"), so that the machine's drift cancels.
+
 (b) The paper's flight through the processes: ``python -m sitl.cli --config
     configs/paper_strong.toml --speed max --stop-at 35 --truth-log ...`` and ``python -m
     autopilot.cli --experiment paper`` (telemetry to a bound UDP sink), 250 Hz HIL, 1 kHz
@@ -30,8 +39,9 @@
 (b) and (a) are repeated ``--repeat`` times, interleaved, and reported as medians; this machine
 class is noisy (2 cores, shared), so the ratio is taken per repeat.
 
-    python benchmarks/bench_lockstep.py [--repeat 3] [--pings 10000] [--latency-s 35]
-                                        [--memory-s 600] [--workdir DIR] [--repo DIR]
+    python benchmarks/bench_lockstep.py [--repeat 3] [--pings 10000] [--echoes 10000]
+                                        [--latency-s 35] [--memory-s 600] [--workdir DIR]
+                                        [--repo DIR]
 """
 from __future__ import annotations
 
@@ -44,6 +54,7 @@ import re
 import signal
 import socket
 import statistics
+import subprocess
 import sys
 import tempfile
 import time
@@ -148,6 +159,94 @@ def bench_pingpong(n: int, full_frame: bool) -> float:
         sock.close()
         proc.join(10.0)
     return n / dt
+
+
+# --- (a) the bare UDP echo: the sockets' own floor -------------------------------------------
+
+def hil_datagram_sizes() -> tuple[list[int], int]:
+    """The datagram sizes of five HIL steps (250 Hz HIL, a new mocap sample on 2 of 5 = 100 Hz)
+    from the SITL to the autopilot, and the size of the autopilot's answer, in bytes, of
+    frames packed as qball-sitl and qball-autopilot pack them (the same trimming of trailing
+    zero bytes as pymavlink)."""
+    mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=25)
+    state, mocap, debug, sensor = _frame_messages()
+    plain = len(state.pack(mav)) + len(sensor.pack(mav))
+    with_mocap = plain + len(mocap.pack(mav)) + len(debug.pack(mav))
+    act = mavlink.MAVLink_hil_actuator_controls_message(0, [0.557] * 4 + [0.0] * 12, ARMED, 1)
+    return [with_mocap if i in (0, 2) else plain for i in range(5)], len(act.pack(mav))
+
+
+def _udp_echo_child(port: int, answer_bytes: int) -> int:
+    """The echo partner (``--udp-echo``): answer every datagram with ``answer_bytes`` bytes,
+    until a datagram of 1 byte (or 10 s of silence)."""
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.bind(("127.0.0.1", port))
+    sock.settimeout(10.0)
+    buf = bytearray(65535)
+    answer = bytes(answer_bytes)
+    recv_into, sendto = sock.recvfrom_into, sock.sendto
+    print("ready", flush=True)
+    try:
+        while True:
+            n, addr = recv_into(buf)
+            if n == 1:
+                return 0
+            sendto(answer, addr)
+    except socket.timeout:
+        return 1
+    finally:
+        sock.close()
+
+
+def bench_udp_echo(n: int, workdir: Path) -> float:
+    """Round trips/s of a bare two-process UDP echo with the HIL step's datagram sizes (see
+    the module doc)."""
+    sizes, answer_bytes = hil_datagram_sizes()
+    port = free_udp_ports(1)[0]
+    log_path = workdir / "udp_echo.log"
+    child = ChildProcess("udp-echo", [sys.executable, str(Path(__file__).resolve()),
+                                      "--udp-echo", str(port), str(answer_bytes)], log_path)
+    child.start()
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        deadline = time.monotonic() + 30.0
+        while "ready" not in (log_path.read_text() if log_path.exists() else ""):
+            if time.monotonic() > deadline or not child.alive():
+                raise RuntimeError(f"the UDP echo partner did not start; see {log_path}")
+            time.sleep(0.01)
+        sock.bind(("127.0.0.1", 0))
+        sock.settimeout(2.0)
+        sock.connect(("127.0.0.1", port))
+        out = [bytes(k) for k in sizes]
+        buf = bytearray(65535)
+        send, recv_into = sock.send, sock.recv_into
+        for i in range(min(n, 200)):  # warm up both ends
+            send(out[i % 5])
+            recv_into(buf)
+        t0 = time.perf_counter()
+        for i in range(n):
+            send(out[i % 5])
+            if recv_into(buf) != answer_bytes:
+                raise RuntimeError("UDP echo answer of the wrong size")
+        dt = time.perf_counter() - t0
+        send(b"\x00")
+    finally:
+        sock.close()
+        try:
+            child.wait(5.0)  # it exits on the 1-byte datagram
+        except subprocess.TimeoutExpired:
+            pass
+        child.stop()  # reaps it (or stops it) and closes its log
+    return n / dt
+
+
+def _load() -> str:
+    """The machine's load averages (1, 5, 15 min) as /proc/loadavg has them."""
+    try:
+        with open("/proc/loadavg") as fh:
+            return " ".join(fh.read().split()[:3])
+    except OSError:
+        return " ".join(f"{x:.2f}" for x in os.getloadavg())
 
 
 # --- (b)-(d) the processes --------------------------------------------------------------------
@@ -328,10 +427,15 @@ def _lat(d: dict, key: str) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ["--udp-echo"]:  # the echo partner of bench_udp_echo, a child
+        return _udp_echo_child(int(argv[1]), int(argv[2]))
     ap = ca.OneLineParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--repeat", type=ca.nonneg_int, default=3,
                     help="repeats of (a) and (b) (default 3; 0 skips them)")
     ap.add_argument("--pings", type=ca.positive_int, default=10000, help="round trips per ping-pong")
+    ap.add_argument("--echoes", type=ca.positive_int, default=10000,
+                    help="round trips per bare UDP echo")
     ap.add_argument("--latency-s", type=ca.nonneg_float, default=PAPER_S,
                     help="sim seconds of the --speed 1 flight of (c) (default 35; 0 skips)")
     ap.add_argument("--memory-s", type=ca.nonneg_float, default=TEN_MINUTES_S,
@@ -348,21 +452,27 @@ def main(argv: list[str] | None = None) -> int:
     repo = args.repo.resolve()
     if args.realtime:
         EXTRA_ARGS.append("--realtime")
-    print(f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.2f}; processes from {repo}")
+    print(f"{os.cpu_count()} CPUs, load average (1, 5, 15 min) {_load()}; processes from {repo}")
 
     with tempfile.TemporaryDirectory(prefix="bench_lockstep_") as tmp:
         work = Path(tmp) if args.workdir is None else args.workdir
         work.mkdir(parents=True, exist_ok=True)
         if args.repeat > 0:
             rows = []
+            echoes = [bench_udp_echo(args.echoes, work)]
             for r in range(args.repeat):
                 pp1 = bench_pingpong(args.pings, full_frame=False)
                 ppf = bench_pingpong(args.pings, full_frame=True)
                 fl = Flight(repo, "max", PAPER_S, work, f"max{r}").run()
-                rows.append((pp1, ppf, fl))
-                print(f"  repeat {r + 1}: ping-pong {pp1:,.0f} (1 msg) / {ppf:,.0f} (frame) round "
-                      f"trips/s; lockstep {fl.steps_per_s:,.0f} steps/s = {fl.wall_s:.3f} s wall "
-                      f"(x{fl.sim_s / fl.wall_s:.1f}), {fl.steps_per_s / ppf:.2f} of frame, "
+                echoes.append(bench_udp_echo(args.echoes, work))
+                echo = 0.5 * (echoes[-2] + echoes[-1])  # the two echoes around this flight
+                rows.append((pp1, ppf, fl, echo))
+                print(f"  repeat {r + 1} (load {_load()}): bare UDP echo {echo:,.0f} round trips/s "
+                      f"(mean of {echoes[-2]:,.0f} before, {echoes[-1]:,.0f} after); ping-pong "
+                      f"{pp1:,.0f} (1 msg) / {ppf:,.0f} (frame) round trips/s; lockstep "
+                      f"{fl.steps_per_s:,.0f} steps/s = {fl.wall_s:.3f} s wall "
+                      f"(x{fl.sim_s / fl.wall_s:.1f}), {fl.steps_per_s / echo:.2f} of the bare "
+                      f"UDP echo, {fl.steps_per_s / ppf:.2f} of frame, "
                       f"{fl.steps_per_s / pp1:.2f} of 1 msg; resends {fl.resends}; CPU per step "
                       f"{fl.cpu_text()}; peak RSS sitl {_mb(fl.sitl_peak_kb)}, autopilot "
                       f"{_mb(fl.ap_peak_kb)}")
@@ -374,13 +484,22 @@ def main(argv: list[str] | None = None) -> int:
             wall = med(f.wall_s for f in fls)
             ratio_f = med(x[2].steps_per_s / x[1] for x in rows)
             ratio_1 = med(x[2].steps_per_s / x[0] for x in rows)
-            print(f"(a) pymavlink UDP ping-pong, raw socket + MAVLink object: {ppf:,.0f} round "
+            ratios_e = [x[2].steps_per_s / x[3] for x in rows]
+            print(f"(a) bare two-process UDP echo with the HIL step's datagram sizes "
+                  f"({'/'.join(str(k) for k in hil_datagram_sizes()[0])} bytes out, "
+                  f"{hil_datagram_sizes()[1]} back): {med(echoes):,.0f} round trips/s "
+                  f"(median of {len(echoes)}, {min(echoes):,.0f} to {max(echoes):,.0f})")
+            print(f"    pymavlink UDP ping-pong, raw socket + MAVLink object: {ppf:,.0f} round "
                   f"trips/s with the HIL frame's messages and sizes, {pp1:,.0f} with one "
                   f"HIL_SENSOR (medians of {args.repeat})")
             print(f"(b) paper flight through the processes, --speed max, 250 Hz HIL / 1 kHz "
-                  f"physics: {sps:,.0f} HIL steps/s, {wall:.3f} s wall for {PAPER_S:g} s = "
-                  f"x{PAPER_S / wall:.1f} real time; {ratio_f:.2f} of the frame ping-pong "
+                  f"physics: {sps:,.0f} HIL steps/s ({min(f.steps_per_s for f in fls):,.0f} to "
+                  f"{max(f.steps_per_s for f in fls):,.0f}), {wall:.3f} s wall for {PAPER_S:g} s "
+                  f"= x{PAPER_S / wall:.1f} real time; {ratio_f:.2f} of the frame ping-pong "
                   f"({ratio_1:.2f} of the 1-msg one) (medians of the per-repeat values)")
+            print(f"    lockstep = {med(ratios_e):.2f} x of the bare UDP echo (median of "
+                  f"{len(ratios_e)} repeats, {min(ratios_e):.2f} to {max(ratios_e):.2f}; load "
+                  f"at the end {_load()})")
             dpos = fls[0].check_truth()
             print(f"    determinism: truth log vs in-process fly_paper('rbf', 'strong', 0): max "
                   f"|position difference| {dpos:.3g} m ({'ok' if dpos < 1e-5 else 'FAIL'} < 1e-5)")
