@@ -38,6 +38,12 @@ def hil_timeout_for(speed: float) -> float:
     time, shorter when faster (at most 1 s of sim time up to 5x), never below 0.2 s."""
     return max(0.2, HIL_LOST_WALL_S / speed)
 HIL_HEARTBEAT_WALL_S = 0.5
+#: the kernel timeout of the lockstep wait for a frame on the HIL socket alone (wall clock;
+#: the wait on both sockets had this timeout too)
+HIL_WAIT_SLICE_S = 0.02
+#: while frames stream, the GCS link's socket is read at least this often (wall clock), by a
+#: wait on both sockets as every wait was before
+GCS_POLL_EVERY_S = 0.005
 
 
 @dataclass
@@ -172,13 +178,15 @@ class Autopilot:
             self.core.E[:] = 0.0
             self.est_ok = False
             self.commander.numerical_fault()
-        if self.bus is not None:
-            self.bus.publish_step(t, self.core, armed=self.commander.armed, est_ok=self.est_ok)
-            self.bus.publish_status(t, mode=self.commander.mode.name, armed=self.commander.armed,
-                                    controller=self.opts.controller, est_ok=self.est_ok)
+        # the bus sees the state of this step as before, published after the answer went out
+        armed, mode = self.commander.armed, self.commander.mode
         if not self.opts.experiment:
             self._maybe_air_restart()
         self.hil.send_actuators(self.core.u, self.commander.armed)
+        if self.bus is not None:
+            self.bus.publish_step(t, self.core, armed=armed, est_ok=self.est_ok)
+            self.bus.publish_status(t, mode=mode.name, armed=armed,
+                                    controller=self.opts.controller, est_ok=self.est_ok)
         self.last_t_s = t
         self.steps += 1
 
@@ -203,15 +211,27 @@ class Autopilot:
         socks = [self.hil.sock, self.gcs.sock]
         hil_timeout = (self.opts.hil_timeout_s if self.opts.hil_timeout_s is not None
                        else hil_timeout_for(self.opts.speed_factor))
+        # lockstep: the next frame is awaited on the HIL socket alone (one blocking recv), and
+        # on both sockets (select) at least every GCS_POLL_EVERY_S and whenever none came
+        self.hil.set_wait_timeout(HIL_WAIT_SLICE_S)
+        next_select = 0.0
         try:
             while not stop.is_set():
                 if max_steps is not None and self.steps >= max_steps:
                     break
-                r, _, _ = select.select(socks, [], [], 0.02)
                 wall = time.monotonic()
-                if self.gcs.sock in r:
-                    self.gcs.poll(wall)
-                if self.hil.sock in r and self.hil.poll():
+                if (wall < next_select and wall - self._last_frame_wall < 0.1
+                        and self.hil.wait()):  # frames stream: the fast path
+                    got = True
+                    wall = time.monotonic()
+                else:
+                    next_select = wall + GCS_POLL_EVERY_S
+                    r, _, _ = select.select(socks, [], [], 0.02)
+                    wall = time.monotonic()
+                    if self.gcs.sock in r:
+                        self.gcs.poll(wall)
+                    got = self.hil.sock in r and self.hil.poll()
+                if got:
                     self._last_link_wall = wall
                     if self._hil_lost:
                         log.info("t=%.3f s: HIL link restored", self.hil.S[I_T])

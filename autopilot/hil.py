@@ -74,6 +74,7 @@ from . import hilframe as _hf
 log = logging.getLogger(__name__)
 
 MAX_DATAGRAM = 65535
+_DONTWAIT = socket.MSG_DONTWAIT
 
 # the decoder writes contiguous blocks of the input array: the layout it relies on
 assert (I_ACC, I_GYRO, I_MAG, I_PRESS, I_TEMP, I_BARO_ALT) == tuple(
@@ -167,7 +168,12 @@ _I64_MIN, _I64_MAX = -(1 << 63), (1 << 63) - 1
 
 class HilClient:
     """UDP client of the SITL's HIL endpoint. Non-blocking; :meth:`poll` returns True when a
-    complete sensor frame is ready in :attr:`S`."""
+    complete sensor frame is ready in :attr:`S`.
+
+    :meth:`wait` is :meth:`poll` that first blocks for the next datagram, up to the kernel
+    timeout set by :meth:`set_wait_timeout` (a lockstep loop that waits on this socket alone:
+    one ``recv`` per frame, no ``select``). Every other call on the socket passes
+    ``MSG_DONTWAIT``, so :meth:`poll` and the sends never block in either mode."""
 
     def __init__(self, sitl_addr: tuple[str, int], sysid: int = 1, compid: int = 1,
                  bind: tuple[str, int] = ("127.0.0.1", 0)):
@@ -180,6 +186,7 @@ class HilClient:
         except OSError:  # pragma: no cover - best effort
             pass
         self.sock.setblocking(False)
+        self.wait_timeout_s = 0.0  # the kernel timeout of wait(); 0: wait() is poll()
         self.mav = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=compid)
         self.mav.robust_parsing = True
         # the compiled codec's tables: constants and the link state (the properties below)
@@ -208,6 +215,21 @@ class HilClient:
 
     def fileno(self) -> int:
         return self.sock.fileno()
+
+    def set_wait_timeout(self, timeout_s: float) -> None:
+        """Let :meth:`wait` block up to ``timeout_s`` (wall clock, > 0; 0: never block) for
+        the next datagram: the socket becomes blocking with that kernel receive timeout
+        (``SO_RCVTIMEO``); :meth:`poll` and the sends stay non-blocking."""
+        if not (timeout_s >= 0.0 and math.isfinite(timeout_s)):
+            raise ValueError(f"wait timeout must be a finite number >= 0 s, got {timeout_s!r}")
+        if timeout_s == 0.0:
+            self.sock.setblocking(False)
+        else:
+            us = max(1, int(round(timeout_s * 1e6)))
+            self.sock.setblocking(True)
+            self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVTIMEO,
+                                 struct.pack("@ll", us // 1_000_000, us % 1_000_000))
+        self.wait_timeout_s = float(timeout_s)
 
     # --- the link state, held in the compiled codec's tables --------------------------------
     @property
@@ -275,7 +297,7 @@ class HilClient:
     def _send_buf(self, buf: bytes) -> None:
         self.mav.seq = (self.mav.seq + 1) % 256
         try:
-            self.sock.send(buf)
+            self.sock.send(buf, _DONTWAIT)
             self.stats["sent"] += 1
         except OSError as exc:  # SITL not there (yet): keep going, it is UDP
             log.debug("HIL send failed: %s", exc)
@@ -329,22 +351,34 @@ class HilClient:
         recv = self.sock.recv
         while True:
             try:
-                data = recv(MAX_DATAGRAM)
+                data = recv(MAX_DATAGRAM, _DONTWAIT)
             except (BlockingIOError, InterruptedError):
                 return False
             except OSError:  # ICMP port unreachable surfaces here on Linux
                 return False
-            try:
-                done = self._on_datagram(data)
-            except Exception as exc:  # a decoder bug on odd input must not stop the autopilot
-                log.debug("HIL datagram dropped: %r", exc)
-                self.stats["bad"] += 1
-                self._reset_parser()
-                continue
-            if done:
+            if self._take(data):
                 # a frame is complete: leave later datagrams for the next poll so that frames
                 # are answered one by one
                 return True
+
+    def wait(self) -> bool:
+        """Block up to :attr:`wait_timeout_s` for the next datagram, then as :meth:`poll`:
+        True if a new HIL_SENSOR completed a frame (False after the timeout)."""
+        try:
+            data = self.sock.recv(MAX_DATAGRAM)  # non-blocking unless set_wait_timeout
+        except OSError:  # the timeout (EAGAIN), or ICMP port unreachable
+            return False
+        return self._take(data) or self.poll()
+
+    def _take(self, data: bytes) -> bool:
+        """One datagram through the decoder; True if it completed a frame."""
+        try:
+            return self._on_datagram(data)
+        except Exception as exc:  # a decoder bug on odd input must not stop the autopilot
+            log.debug("HIL datagram dropped: %r", exc)
+            self.stats["bad"] += 1
+            self._reset_parser()
+            return False
 
     def _on_datagram(self, data: bytes) -> bool:
         """Handle one datagram; True if it completed a frame."""

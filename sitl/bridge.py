@@ -57,6 +57,7 @@ import logging
 import math
 import select
 import socket
+import struct
 import time
 from dataclasses import dataclass
 
@@ -78,6 +79,13 @@ __all__ = ["SitlBridge", "BridgeConfig"]
 
 log = logging.getLogger(__name__)
 _ARMED = mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+_DONTWAIT = socket.MSG_DONTWAIT
+#: the kernel timeout of the blocking wait for an answer on the HIL socket alone (wall clock):
+#: at most this late are the re-send and link-lost checks of a frame whose answer is late
+WAIT_SLICE_S = 0.002
+#: during a fast lockstep the sim-control endpoint (and the sim-control HEARTBEAT) is served
+#: at least this often (wall clock), by a step that waits on both sockets as all steps did
+SERVICE_EVERY_S = 0.005
 
 
 # --- the bridge --------------------------------------------------------------------------------
@@ -186,6 +194,13 @@ class SitlBridge:
             self._hil.close()
             raise
         self._rlist = [self._hil, self._ctl]
+        # the HIL socket blocks with a kernel timeout (one recvfrom per answer, no select);
+        # every other call on it passes MSG_DONTWAIT, so it behaves as a non-blocking socket
+        self._hil.setblocking(True)
+        slice_s = min(WAIT_SLICE_S, self._resend_s)
+        self._hil.setsockopt(socket.SOL_SOCKET, socket.SO_RCVTIMEO, struct.pack(
+            "@ll", int(slice_s), max(1, int(round((slice_s % 1.0) * 1e6)))))
+        self._next_service = 0.0  # wall clock: the next step that also serves sim-control
         self.sim_link = SimControlLink(self._ctl, self.control, sysid, self.sim_counters,
                                        cfg.signing)
         #: the sim-control endpoint's signing counters by cause (None without signing)
@@ -341,7 +356,7 @@ class SitlBridge:
             if now >= next_hb and self._peer is not None:
                 next_hb = now + 0.1
                 try:
-                    self._hil.sendto(hb, self._peer)
+                    self._hil.sendto(hb, _DONTWAIT, self._peer)
                 except OSError:
                     self.hil_counters.tx_errors += 1
             self._poll(0.05)
@@ -350,7 +365,7 @@ class SitlBridge:
 
     def _send_frame(self) -> None:
         try:
-            self._hil.sendto(self.frame_builder.frame, self._peer)
+            self._hil.sendto(self.frame_builder.frame, _DONTWAIT, self._peer)
         except OSError:
             self.hil_counters.tx_errors += 1
         self._outstanding_us = self.frame_builder.t_us
@@ -358,10 +373,29 @@ class SitlBridge:
 
     def _await_answer(self) -> bool:
         """Wait for the answer to the outstanding frame (re-sending it on timeouts). Returns
-        False when stopped."""
+        False when stopped.
+
+        The answer of a lockstep step is awaited on the HIL socket alone: one blocking
+        ``recvfrom`` (kernel timeout :data:`WAIT_SLICE_S`), the system calls of a bare UDP
+        echo. At least every :data:`SERVICE_EVERY_S` of wall time, and whenever that one
+        datagram is not the answer (late, stale, from another sender), the wait goes on on both
+        sockets (:meth:`_poll`), serving the sim-control endpoint as before."""
         now = time.monotonic()
         next_resend = now + self._resend_s
         waited_warn = now + self.cfg.link_lost_timeout_s
+        if now < self._next_service:
+            try:
+                data, addr = self._hil.recvfrom(65535)
+            except OSError:  # the kernel timeout (EAGAIN), or an ICMP error
+                pass
+            else:
+                if self._on_hil(data, addr):
+                    if self.bus is not None:
+                        self.bus.apply_pending(self.sim, self.clock)
+                    return True
+            now = time.monotonic()
+        else:
+            self._next_service = now + SERVICE_EVERY_S
         while not self._stop:
             timeout = next_resend - now
             if timeout > 0.05:
@@ -401,7 +435,7 @@ class SitlBridge:
             readable = ()
         for sock in readable:
             try:
-                data, addr = sock.recvfrom(65535)
+                data, addr = sock.recvfrom(65535, _DONTWAIT)
             except (BlockingIOError, InterruptedError):
                 continue
             except OSError:  # e.g. ICMP port unreachable reported on some platforms
