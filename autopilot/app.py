@@ -5,6 +5,12 @@ One control step per HIL_SENSOR frame (lockstep with the SITL). Sim time, taken 
 frames, is the only clock of estimation and control; the wall clock is read only for link
 timeouts (HIL link lost, GCS heartbeat loss) and for the GCS heartbeat fallback while the sim is
 frozen.
+
+While frames stream, each one is awaited on the HIL socket alone (:meth:`HilClient.wait`: one
+blocking receive, no ``select``) and answered with one datagram; the GCS socket is read by a
+``select`` on both sockets at least every ``GCS_POLL_EVERY_S`` of wall time and whenever no
+frame came within ``HIL_WAIT_SLICE_S``; once no frame came for 0.1 s every wait is that
+``select``, as before.
 """
 from __future__ import annotations
 

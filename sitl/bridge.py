@@ -45,6 +45,11 @@ HIL link (the SITL listens on ``127.0.0.1:4560+i``)
     is kept in a constant-size histogram (:class:`sitl.linkstats.LatencyRecord`,
     :attr:`SitlBridge.latency`) and its percentiles are logged at exit ("HIL latency ...").
 
+    System calls: one ``sendto`` per frame and one ``recvfrom`` per answer. The answer is
+    awaited on the HIL socket alone (blocking, kernel timeout :data:`WAIT_SLICE_S`); at least
+    every :data:`SERVICE_EVERY_S` of wall time, and whenever that receive brings no answer,
+    the wait goes on with a ``select`` on both sockets, which serves the sim-control endpoint.
+
 The frames are built by :class:`sitl.hilframe_builder.HilFrameBuilder` (the bridge owns the
 sockets and the lockstep, the builder the bytes). The sim-control endpoint shares this loop: its
 socket is polled here and its datagrams go to :class:`sitl.simcontrol_link.SimControlLink`. The wire (dialect, fast framing, decoding) is
