@@ -30,6 +30,7 @@ import logging
 import math
 import selectors
 import signal
+import socket
 import sys
 import threading
 import time
@@ -160,7 +161,9 @@ class SitlFleet:
                     b = v.bridge
                     self.current = b
                     try:
-                        data, addr = key.fileobj.recvfrom(65535)
+                        # MSG_DONTWAIT: a bridge's HIL socket blocks (with a short kernel
+                        # timeout) for its own lockstep wait; this loop never waits in a read
+                        data, addr = key.fileobj.recvfrom(65535, socket.MSG_DONTWAIT)
                     except (BlockingIOError, InterruptedError):
                         continue
                     except OSError:  # e.g. ICMP port unreachable reported on some platforms
