@@ -15,7 +15,14 @@ Metric names (window [lo, hi] s -> key suffix ``f"{lo:g}_{hi:g}"``, e.g. ``5_35`
   the samples where the rope carries the payload (taut, payload off the ground): a payload
   lying on the ground or a slack rope has no meaningful swing angle (a payload resting next to
   a landed vehicle reads 90 deg). Left out when no such sample is in the window;
-* ``swing_excluded_fraction_K``: the fraction of the window's samples left out of the swing.
+* ``swing_excluded_fraction_K``: the fraction of the window's samples left out of the swing;
+* ``swing_dyn_max_K_deg``, ``swing_dyn_rms_K_deg``: the dynamic swing, the angle between the
+  rope and its quasi-static direction (:func:`quasi_static_rope_dir`: where a payload in
+  equilibrium would hang, given its drag in the air it sees and the reference's
+  acceleration) -- the part of the swing a controller can remove; same samples as the swing;
+* ``swing_qs_rms_K_deg``: RMS of the quasi-static angle from the vertical over the same
+  samples, the lowest total-angle RMS any controller could reach (dynamic swing zero).
+  These three only where the truth (payload velocity, wind) and the reference are given.
 """
 from __future__ import annotations
 
@@ -26,8 +33,9 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
-__all__ = ["DEFAULT_WINDOWS_S", "FlightLimits", "Verdict", "flight_verdict", "rope_loaded",
-           "window_key", "window_label", "window_metrics"]
+__all__ = ["DEFAULT_WINDOWS_S", "FlightLimits", "PayloadAero", "Verdict", "flight_verdict",
+           "quasi_static_rope_dir", "rope_loaded", "swing_decomposition_deg", "window_key",
+           "window_label", "window_metrics"]
 
 #: The paper's windows: the whole helix (abrupt start at 5 s included) and wind on.
 DEFAULT_WINDOWS_S: tuple[tuple[float, float], ...] = ((5.0, 35.0), (15.0, 35.0))
@@ -67,14 +75,60 @@ def rope_loaded(aux: np.ndarray) -> np.ndarray:
     return (aux[:, sl.A_TAUT] > 0.5) & (aux[:, sl.A_PCONTACT] < 0.5)
 
 
+@dataclass(frozen=True)
+class PayloadAero:
+    """What the quasi-static rope direction needs of the payload and the air (the simulator's
+    defaults, MODEL.md section 2.4: a 0.2 kg package of CdA 0.005 m^2 in air of 1.225 kg/m^3)."""
+    mass_kg: float = 0.2
+    drag_area_m2: float = 0.005  # Cd * A of the payload, m^2
+    air_density_kg_m3: float = 1.225
+    gravity_m_s2: float = 9.81
+
+
+def quasi_static_rope_dir(payload_vel_enu_m_s: np.ndarray, wind_enu_m_s: np.ndarray,
+                          ref_acc_enu_m_s2: np.ndarray,
+                          aero: PayloadAero = PayloadAero()) -> np.ndarray:
+    """Unit vectors (n, 3), vehicle -> payload, world ENU: the direction of a rope whose payload
+    is in equilibrium with its drag and the reference's acceleration.
+
+    A payload that moves with the vehicle (acceleration a = the reference's) and feels the
+    drag F = 1/2 rho CdA |w - v_p| (w - v_p) (relative airspeed of its own velocity v_p) is
+    held by the rope tension T = m (a + g e_z) - F along the rope, so the rope points along
+    F / m - a - g e_z from the vehicle. No controller can remove this angle: it is the swing a
+    perfectly damped payload still has (the drag angle atan(F / (m g)) in steady wind, the
+    centripetal lean on the helix)."""
+    v_rel = np.asarray(wind_enu_m_s, float) - np.asarray(payload_vel_enu_m_s, float)
+    k = 0.5 * aero.air_density_kg_m3 * aero.drag_area_m2 / aero.mass_kg
+    d = (k * np.linalg.norm(v_rel, axis=1, keepdims=True) * v_rel
+         - np.asarray(ref_acc_enu_m_s2, float))
+    d[:, 2] -= aero.gravity_m_s2
+    return d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
+
+
+def swing_decomposition_deg(rope_enu_m: np.ndarray, qs_dir: np.ndarray) -> tuple[np.ndarray,
+                                                                                np.ndarray]:
+    """(dynamic swing, quasi-static angle) in degrees per sample: the angle between the rope
+    ``rope_enu_m`` (vehicle -> payload, any length) and its quasi-static direction ``qs_dir``
+    (unit, :func:`quasi_static_rope_dir`), and the angle of ``qs_dir`` from the vertical."""
+    rope = np.asarray(rope_enu_m, float)
+    n = rope / np.maximum(np.linalg.norm(rope, axis=1, keepdims=True), 1e-12)
+    dyn = np.degrees(np.arccos(np.clip(np.sum(n * qs_dir, axis=1), -1.0, 1.0)))
+    qs = np.degrees(np.arccos(np.clip(-qs_dir[:, 2], -1.0, 1.0)))
+    return dyn, qs
+
+
 def window_metrics(t_s: np.ndarray, err_m: np.ndarray,
                    windows: Sequence[tuple[float, float]] = DEFAULT_WINDOWS_S, *,
                    swing_t_s: np.ndarray | None = None, swing_deg: np.ndarray | None = None,
-                   swing_loaded: np.ndarray | None = None) -> dict:
+                   swing_loaded: np.ndarray | None = None,
+                   swing_dyn_deg: np.ndarray | None = None,
+                   swing_qs_deg: np.ndarray | None = None) -> dict:
     """Error and swing metrics per window (names in the module doc).
 
     ``err_m`` (n, 3) at ``t_s``; the swing (deg) at ``swing_t_s`` (default ``t_s``) counts
-    only where ``swing_loaded`` is True (default: everywhere) and the value is finite.
+    only where ``swing_loaded`` is True (default: everywhere) and the value is finite. The
+    dynamic swing and the quasi-static angle (deg, :func:`swing_decomposition_deg`), when
+    given, are sampled with the swing and count over the same samples.
     Non-finite errors are kept, so a flight that blew up gets NaN means, never a flattering
     number from the samples that happened to stay finite. A window without samples gets
     ``n_samples_K = 0`` and no error values."""
@@ -108,6 +162,13 @@ def window_metrics(t_s: np.ndarray, err_m: np.ndarray,
         if len(sw):
             out[f"swing_max_{k}_deg"] = float(sw.max())
             out[f"swing_rms_{k}_deg"] = float(np.sqrt((sw ** 2).mean()))
+            if swing_dyn_deg is not None:
+                dyn = np.asarray(swing_dyn_deg, dtype=float)[ms & usable]
+                out[f"swing_dyn_max_{k}_deg"] = float(dyn.max())
+                out[f"swing_dyn_rms_{k}_deg"] = float(np.sqrt((dyn ** 2).mean()))
+            if swing_qs_deg is not None:
+                qs = np.asarray(swing_qs_deg, dtype=float)[ms & usable]
+                out[f"swing_qs_rms_{k}_deg"] = float(np.sqrt((qs ** 2).mean()))
     return out
 
 

@@ -25,8 +25,9 @@ from autopilot.core import FlightCore, core_step
 from autopilot.external_core import controller_gains, is_external, make_flight_core
 from autopilot.estimator import N_INPUT
 from autopilot.trajectory import paper_reference, paper_reference_array
-from gcs_tools.verdict import (DEFAULT_WINDOWS_S, FlightLimits, Verdict,  # noqa: F401
-                               flight_verdict, rope_loaded, window_metrics)
+from gcs_tools.verdict import (DEFAULT_WINDOWS_S, FlightLimits, PayloadAero,  # noqa: F401
+                               Verdict, flight_verdict, quasi_static_rope_dir, rope_loaded,
+                               swing_decomposition_deg, window_metrics)
 from sitl import layout as sl
 from sitl.params import SimConfig
 from sitl.runner import run_closed_loop
@@ -175,7 +176,7 @@ def fly_paper(controller: str = DEFAULT_CONTROLLER, wind: str = "strong", seed: 
         log, diag = _fly_compiled(sim, core, n, onset_s, use_truth, L_true, control_rate_hz)
         ref = paper_reference_array(log.t_s, onset_s)
         flight = PaperFlight(controller, wind, seed, log, ref, diag)
-        flight.metrics = flight_metrics(log, ref, flight.diag)
+        flight.metrics = flight_metrics(log, ref, flight.diag, aero=payload_aero(cfg))
         return flight
 
     def ctrl(t_s: float, sens: np.ndarray) -> np.ndarray:
@@ -193,7 +194,7 @@ def fly_paper(controller: str = DEFAULT_CONTROLLER, wind: str = "strong", seed: 
     # the reference at the instant of each logged state
     ref = paper_reference_array(log.t_s, onset_s)
     flight = PaperFlight(controller, wind, seed, log, ref, diag[:len(log.t_s)])
-    flight.metrics = flight_metrics(log, ref, flight.diag)
+    flight.metrics = flight_metrics(log, ref, flight.diag, aero=payload_aero(cfg))
     return flight
 
 
@@ -221,19 +222,34 @@ def _fly_compiled(sim: Simulator, core: FlightCore, n: int, onset_s: float, use_
     return log, logs.diag[:k]
 
 
+def payload_aero(cfg: SimConfig) -> PayloadAero:
+    """The simulated payload and air, for the quasi-static rope direction of the metrics."""
+    return PayloadAero(mass_kg=cfg.payload.mass_kg, drag_area_m2=cfg.payload.drag_area_m2,
+                       air_density_kg_m3=cfg.environment.air_density_kg_m3,
+                       gravity_m_s2=cfg.environment.gravity_m_s2)
+
+
 def flight_metrics(log: FlightLog, ref: np.ndarray, diag: np.ndarray | None = None,
-                   windows: Sequence[tuple[float, float]] = DEFAULT_WINDOWS_S) -> dict:
+                   windows: Sequence[tuple[float, float]] = DEFAULT_WINDOWS_S, *,
+                   aero: PayloadAero | None = None) -> dict:
     """Metrics of one flight log (names: :mod:`gcs_tools.verdict`), per window [lo, hi] s
     (default the paper's [5, 35] and [15, 35] s: keys ``..._5_35_...``, ``..._15_35_...``):
     mean |error|, RMS and max error per axis, swing max/RMS (total rope angle from the
     vertical, deg) only while the rope is taut and the payload off the ground, and the
-    fraction of the window left out of the swing; the saturation fraction and the largest
+    fraction of the window left out of the swing; the dynamic swing (the rope's angle from
+    its quasi-static direction, ``aero``: the simulated payload, default the simulator's) and
+    the quasi-static angle's RMS, the floor any controller could reach; the saturation fraction and the largest
     RBF weight norm over the whole flight (with ``diag``); and whether the flight diverged
     (stopped early or a non-finite state). Judge it with :func:`flight_verdict`."""
     out: dict = {"diverged": log.error is not None or not np.all(np.isfinite(log.state))}
+    qs_dir = quasi_static_rope_dir(log.state[:, sl.X_PVEL:sl.X_PVEL + 3],
+                                   log.aux[:, sl.A_WIND:sl.A_WIND + 3], ref[:, cl.R_ACC:cl.R_ACC + 3],
+                                   PayloadAero() if aero is None else aero)
+    dyn_deg, qs_deg = swing_decomposition_deg(log.payload_pos_enu_m - log.pos_enu_m, qs_dir)
     out.update(window_metrics(log.t_s, ref[:, 0:3] - log.pos_enu_m, windows,
                               swing_deg=np.degrees(log.swing_rad),
-                              swing_loaded=rope_loaded(log.aux)))
+                              swing_loaded=rope_loaded(log.aux),
+                              swing_dyn_deg=dyn_deg, swing_qs_deg=qs_deg))
     if diag is not None and len(diag):
         out["saturated_fraction"] = float(diag[:, cl.D_SAT].mean())
         out["max_rbf_weight_norm"] = float(diag[:, cl.D_WNORM:cl.D_WNORM + 6].max())
