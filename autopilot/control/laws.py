@@ -13,6 +13,10 @@ r'' = a + d. ``bks``: mu = 0, d_hat = 0. ``adp``: d_hat' = -lambda e2 (projectio
 ``rbf``: d_hat = W^T h(k1 e1, e2) with Gaussian nodes, W' = -lambda (e2 h + sigma W) (corrected
 sign, sigma-modification, norm bound). Adaptation and integration freeze while a limit is active.
 
+Reference hand-off (REF_HO_WN > 0; off by default): a jump of the horizontal reference
+velocity is absorbed into an offset that returns to zero in two shaped halves, so the position
+loop tracks a continuous reference (:func:`reference_handoff`).
+
 Vertical: a disturbance observer on the measured acceleration (E_ACC) against the one the
 cascade expected, low-passed, is subtracted from a_z (POS_Z_DOB_*; off for bks).
 
@@ -38,7 +42,8 @@ import numpy as np
 from numba import njit
 
 from .layout import (
-    C_CF, C_DHAT, C_DOB, C_GAMMA, C_GAMMA_ATT, C_INIT, C_LP, C_SAT, C_THAT, C_W, D_DHAT, D_ERR,
+    C_CF, C_DHAT, C_DOB, C_GAMMA, C_GAMMA_ATT, C_HO, C_HO_HOLD, C_HO_PREV, C_INIT, C_LP, C_SAT,
+    C_THAT, C_W, D_DHAT, D_ERR,
     D_EUL_D, D_PAY, D_SAT, D_SWING_ACC, D_TAU, D_THRUST, D_WNORM, E_ACC, E_ALPHA, E_ALPHA_D, E_BETA,
     E_BETA_D, E_EUL, E_OMEGA, E_PAY_L, E_PAY_M, E_POS, E_TAUT, E_VEL, N_NODES, R_ACC, R_POS,
     R_VEL, R_YAW,
@@ -58,6 +63,8 @@ G_Z_DOB_MAX = GI["POS_Z_DOB_MAX"]
 G_I_LIM = GI["POS_I_LIM"]
 G_I_SEP = GI["POS_I_SEP"]
 G_ACC_LIM = GI["POS_ACC_LIM"]
+G_HO_WN = GI["REF_HO_WN"]
+G_JUMP_MIN = GI["REF_JUMP_MIN"]
 G_SWG_EN = GI["SWG_ENABLE"]
 G_SWG_CP = GI["SWG_C_POS"]
 G_SWG_CV = GI["SWG_C_VEL"]
@@ -182,6 +189,68 @@ def vertical_disturbance_observer(C, G, az_m_s2, hold, dt):
         d = _clamp(d, -G[G_Z_DOB_MAX], G[G_Z_DOB_MAX])
         C[C_DOB + 1] = d
     return d
+
+
+@njit(cache=True)
+def reference_handoff(C, G, R, omega_p, dt, r_t):
+    """The horizontal reference the position loop tracks (``r_t``: pos, vel, acc of x and y,
+    6 entries), and the hand-off's update.
+
+    A reference whose velocity jumps (the paper's helix starts at 0.63 m/s from hover) asks
+    the vehicle for a velocity step: the position loop answers with a hard acceleration pulse
+    and the payload swings out (about 11 deg at the helix start). Instead, a jump in the
+    horizontal velocity (and the acceleration jump that comes with it) by more than
+    REF_JUMP_MIN beyond what the reference's own acceleration explains is absorbed into an
+    offset, so the tracked reference r_d + delta stays continuous, and the offset returns to
+    zero through the critically damped third order (s + REF_HO_WN)^3. It is split into two
+    halves, the second released half a pendulum period (pi / ``omega_p``) after the first: a
+    zero-vibration shaper, the swing the first half starts the second half cancels. While
+    half 2 waits it keeps the absorbed velocity and acceleration (the tracked reference
+    continues the vehicle's motion). REF_HO_WN = 0: off (r_t = the reference)."""
+    wn = G[G_HO_WN]
+    if C[C_INIT] < 0.5:
+        for i in range(12):
+            C[C_HO + i] = 0.0
+        C[C_HO_HOLD] = 0.0
+        for ax in range(2):
+            C[C_HO_PREV + ax] = R[R_VEL + ax]
+            C[C_HO_PREV + 2 + ax] = R[R_ACC + ax]
+    if wn > 0.0:
+        jx = C[C_HO_PREV + 0] + C[C_HO_PREV + 2] * dt - R[R_VEL + 0]
+        jy = C[C_HO_PREV + 1] + C[C_HO_PREV + 3] * dt - R[R_VEL + 1]
+        if math.sqrt(jx * jx + jy * jy) > G[G_JUMP_MIN]:
+            for ax in range(2):
+                jv = jx if ax == 0 else jy
+                ja = C[C_HO_PREV + 2 + ax] - R[R_ACC + ax]
+                for half in range(2):
+                    b = C_HO + 6 * half + 3 * ax
+                    C[b + 1] += 0.5 * jv
+                    C[b + 2] += 0.5 * ja
+            C[C_HO_HOLD] = math.pi / omega_p
+        # propagate: half 0 always, half 1 after its hold
+        c3 = wn * wn * wn
+        c2 = 3.0 * wn * wn
+        c1 = 3.0 * wn
+        for half in range(2):
+            hold = half == 1 and C[C_HO_HOLD] > 0.0
+            for ax in range(2):
+                b = C_HO + 6 * half + 3 * ax
+                jerk = 0.0 if hold else -(c3 * C[b] + c2 * C[b + 1] + c1 * C[b + 2])
+                C[b + 2] += jerk * dt
+                C[b + 1] += C[b + 2] * dt
+                C[b] += C[b + 1] * dt
+        if C[C_HO_HOLD] > 0.0:
+            C[C_HO_HOLD] = max(C[C_HO_HOLD] - dt, 0.0)
+    else:
+        for i in range(12):
+            C[C_HO + i] = 0.0
+        C[C_HO_HOLD] = 0.0
+    for ax in range(2):
+        C[C_HO_PREV + ax] = R[R_VEL + ax]
+        C[C_HO_PREV + 2 + ax] = R[R_ACC + ax]
+        for k in range(3):
+            r_t[3 * ax + k] = (R[(R_POS, R_VEL, R_ACC)[k] + ax] + C[C_HO + 3 * ax + k]
+                               + C[C_HO + 6 + 3 * ax + k])
 
 
 @njit(cache=True)
@@ -399,8 +468,14 @@ def cascade_step(C, G, E, R, dt, u_out, D, armed):
     h = np.empty(N_NODES)
     sat = False
 
+    # ---------------- reference hand-off (horizontal velocity jumps) ----------------
+    r_t = np.empty(6)
+    omega_p = math.sqrt(g / L * (M + m) / M) if L > 0.0 else math.sqrt(g / G[G_L])
+    reference_handoff(C, G, R, omega_p, dt, r_t)
+
     # ---------------- position loop (integral backstepping per axis) ----------------
     a_cmd = np.empty(3)
+    ref_acc = np.empty(3)
     for ax in range(3):
         if ax < 2:
             k1 = G[G_XY_K1]
@@ -410,8 +485,14 @@ def cascade_step(C, G, E, R, dt, u_out, D, armed):
             k1 = G[G_Z_K1]
             k2 = G[G_Z_K2]
             mu = G[G_Z_MU]
-        e1 = R[R_POS + ax] - E[E_POS + ax]
-        de1 = R[R_VEL + ax] - E[E_VEL + ax]
+        if ax < 2:
+            e1 = r_t[3 * ax] - E[E_POS + ax]
+            de1 = r_t[3 * ax + 1] - E[E_VEL + ax]
+            ref_acc[ax] = r_t[3 * ax + 2]
+        else:
+            e1 = R[R_POS + ax] - E[E_POS + ax]
+            de1 = R[R_VEL + ax] - E[E_VEL + ax]
+            ref_acc[ax] = R[R_ACC + ax]
         gam = C[C_GAMMA + ax]
         # integral separation: a large transient error (e.g. the paper's velocity jump at
         # t = 5 s) is not a disturbance to integrate or learn
@@ -423,7 +504,7 @@ def cascade_step(C, G, E, R, dt, u_out, D, armed):
         e2 = de1 + k1 * e1 + mu * gam
         d_hat = disturbance_estimate(C, G, ax, k1 * e1, e2, e2, G[G_ADP_L], G[G_ADP_DMAX],
                                      G[G_RBF_L], hold, dt, h)
-        a_cmd[ax] = (R[R_ACC + ax] + (1.0 - k1 * k1 + mu) * e1 + (k1 + k2) * e2
+        a_cmd[ax] = (ref_acc[ax] + (1.0 - k1 * k1 + mu) * e1 + (k1 + k2) * e2
                      - k1 * mu * gam - d_hat)
         if ax == 2:
             d_dob = vertical_disturbance_observer(C, G, E[E_ACC + 2], frozen or E[E_TAUT] < 0.5, dt)
@@ -436,9 +517,9 @@ def cascade_step(C, G, E, R, dt, u_out, D, armed):
     taut = E[E_TAUT] > 0.5
     alpha = E[E_ALPHA]
     beta = E[E_BETA]
-    gz = R[R_ACC + 2] + g
-    beta_ff = math.asin(_clamp(-R[R_ACC + 0] / math.sqrt(R[R_ACC + 0] ** 2 + R[R_ACC + 1] ** 2 + gz * gz), -1.0, 1.0))
-    alpha_ff = math.atan2(-R[R_ACC + 1], gz)
+    gz = ref_acc[2] + g
+    beta_ff = math.asin(_clamp(-ref_acc[0] / math.sqrt(ref_acc[0] ** 2 + ref_acc[1] ** 2 + gz * gz), -1.0, 1.0))
+    alpha_ff = math.atan2(-ref_acc[1], gz)
     lim = G[G_SWG_LIM]
     ea = _clamp(alpha - alpha_ff, -lim, lim)
     eb = _clamp(beta - beta_ff, -lim, lim)

@@ -63,6 +63,11 @@ CSTATE = Layout("C", "C_", "N_CSTATE", "Controller state", (
     Field("SAT", 1, "", "", "limit flag of the previous step"),
     Field("INIT", 1, "", "", "0 until the first step initialised the filters"),
     Field("DOB", 2, "m/s^2", "world ENU", "z disturbance observer: expected a_z, estimate"),
+    Field("HO_PREV", 4, "m/s, m/s^2", "world ENU", "reference hand-off: the previous step's "
+          "reference velocity x, y and acceleration x, y"),
+    Field("HO", 12, "m, m/s, m/s^2", "world ENU", "reference hand-off: offset (value, rate, "
+          "acceleration) of the tracked reference, 2 shaper halves x (x, y)"),
+    Field("HO_HOLD", 1, "s", "", "reference hand-off: time until the second shaper half starts"),
 ))
 CSTATE.export(globals())
 

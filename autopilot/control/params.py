@@ -48,6 +48,8 @@ CONTROL_PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("POS_I_LIM", 2.0, 0.0, 20.0, "m s", "clamp of each position error integral"),
     ParamSpec("POS_I_SEP", 0.2, 0.0, 10.0, "m", "integral separation: position integrals and disturbance adaptation pause while |e1| exceeds this (0: off)"),
     ParamSpec("POS_ACC_LIM", 6.0, 0.5, 20.0, "m/s^2", "horizontal acceleration command limit"),
+    ParamSpec("REF_HO_WN", 0.0, 0.0, 50.0, "rad/s", "reference hand-off: a horizontal reference velocity jump is absorbed into an offset that returns to zero through (s + wn)^3, split in two halves half a pendulum period apart (0: off, the jump goes to the position loop)"),
+    ParamSpec("REF_JUMP_MIN", 0.05, 0.001, 10.0, "m/s", "reference hand-off: a change of the horizontal reference velocity in one step by more than this (beyond the reference's own acceleration) is a jump"),
     # swing suppression
     ParamSpec("SWG_ENABLE", 1, 0, 1, "", "1: payload swing feedback on", True),
     ParamSpec("SWG_C_POS", 7.64, -50.0, 50.0, "m/s^2/rad", "swing angle feedback"),

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from autopilot.control import layout as cl
-from autopilot.control.laws import cascade_step, mixer
+from autopilot.control.laws import cascade_step, mixer, reference_handoff
 from autopilot.control.params import (
     CONTROL_PARAMS, GI, N_GAINS, SPECS, Gains, variant_gains,
 )
@@ -673,6 +673,81 @@ def test_truth_estimate_flight_sees_a_shorter_rope_as_taut():
                   sim_overrides={"payload": {"rope_length_m": 0.3}})
     sw = f.diag[f.log.t_s > 5.0, cl.D_SWING_ACC:cl.D_SWING_ACC + 2]
     assert np.mean(np.abs(sw).sum(axis=1) > 0.0) > 0.9
+
+
+# --- reference hand-off ------------------------------------------------------------------------
+
+HO_DT_S = 1.0 / 250.0
+HO_OMEGA_P = math.sqrt(9.81 / 0.4 * 2.0 / 1.8)  # pendulum on the vehicle, nominal payload
+
+
+def handoff_run(wn_rad_s: float, v_jump_m_s: float = -0.63, t_jump_s: float = 0.2,
+                duration_s: float = 6.0):
+    """The tracked reference (n, 6: x pos/vel/acc, y pos/vel/acc) of a reference at rest that
+    jumps to moving at ``v_jump_m_s`` along x at ``t_jump_s``."""
+    C = np.zeros(cl.N_CSTATE)
+    G = variant_gains("rbf", REF_HO_WN=wn_rad_s).array
+    R = np.zeros(cl.N_REF)
+    r_t = np.zeros(6)
+    out = []
+    t = np.arange(int(round(duration_s / HO_DT_S))) * HO_DT_S
+    for tk in t:
+        moving = tk >= t_jump_s
+        R[cl.R_POS] = v_jump_m_s * (tk - t_jump_s) if moving else 0.0
+        R[cl.R_VEL] = v_jump_m_s if moving else 0.0
+        reference_handoff(C, G, R, HO_OMEGA_P, HO_DT_S, r_t)
+        C[cl.C_INIT] = 1.0  # (cascade_step's attitude half sets it after the first step)
+        out.append(r_t.copy())
+    return t, np.array(out)
+
+
+def test_reference_handoff_off_tracks_the_reference_itself():
+    """Given REF_HO_WN = 0 (the default) and a reference whose velocity jumps,
+    then the tracked reference is the reference."""
+    assert variant_gains("rbf").get("REF_HO_WN") == 0.0
+    t, rt = handoff_run(0.0)
+    moving = t >= 0.2
+    assert np.array_equal(rt[:, 1], np.where(moving, -0.63, 0.0))
+    assert np.array_equal(rt[:, 0], np.where(moving, -0.63 * (t - 0.2), 0.0))
+
+
+def test_reference_handoff_absorbs_a_velocity_jump_in_two_halves_and_returns_to_it():
+    """Given REF_HO_WN = 3 rad/s and a reference that jumps from rest to 0.63 m/s,
+    when the hand-off runs,
+    then the tracked velocity does not jump (no step larger than the filter's acceleration
+    over one step), until half a pendulum period later it has gained about half of
+    the jump (the first half only), and after 5 s the tracked reference is the reference within 1 mm and 1 mm/s."""
+    t, rt = handoff_run(3.0)
+    dv = np.abs(np.diff(rt[:, 1]))
+    assert dv.max() < 0.05  # the reference itself jumps by 0.63 m/s
+    k0 = np.searchsorted(t, 0.2)
+    kh = np.searchsorted(t, 0.2 + math.pi / HO_OMEGA_P)
+    # before the second half starts, the tracked velocity has gained about half the jump (the
+    # third-order return overshoots a little), not the whole
+    assert -0.45 < rt[kh - 2, 1] < -0.2
+    assert rt[k0, 1] > -0.01
+    late = t >= 5.2
+    ref_pos = -0.63 * (t[late] - 0.2)
+    assert np.max(np.abs(rt[late, 0] - ref_pos)) < 1e-3
+    assert np.max(np.abs(rt[late, 1] + 0.63)) < 1e-3
+    assert np.all(rt[:, 3:] == 0.0)  # y untouched
+
+
+@pytest.mark.slow
+def test_reference_handoff_lowers_the_helix_start_swing():
+    """Given the paper's helix (rbf, strong wind, seed 0), whose abrupt start at 5 s asks for
+    a 0.63 m/s velocity step,
+    when flown with REF_HO_WN = 3 rad/s and with it off,
+    then the maximum swing over [5, 8] s is lower with the hand-off (measured 11.1 deg off),
+    at the cost of a larger X error over the hand-off (the reason it is off by default)."""
+    def start(f):
+        m = (f.log.t_s >= 5.0) & (f.log.t_s <= 8.0)
+        return (np.degrees(f.log.swing_rad[m]).max(),
+                np.abs(f.reference[m, 0] - f.log.pos_enu_m[m, 0]).mean())
+    sw_off, ex_off = start(fly_paper("rbf", "strong", 0))
+    sw_on, ex_on = start(fly_paper("rbf", "strong", 0, gain_overrides={"REF_HO_WN": 3.0}))
+    assert sw_on < sw_off - 1.0, (sw_on, sw_off)
+    assert ex_on > ex_off, (ex_on, ex_off)
 
 
 # --- parameter table -------------------------------------------------------------------------
