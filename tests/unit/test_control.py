@@ -550,7 +550,7 @@ def test_vertical_disturbance_observer_removes_the_sag_of_an_unmodelled_payload(
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("w_max", [10.0, 0.3], ids=["default bound", "binding bound"])
+@pytest.mark.parametrize("w_max", [1.5, 0.3], ids=["default bound", "binding bound"])
 def test_rbf_weights_stay_bounded_in_long_turbulent_wind(w_max):
     """Given rbf hovering 120 s in strong turbulent wind (6.7 m/s mean + Dryden, from t = 0),
     with the default weight bound and with a bound (0.3) small enough to be reached,
@@ -604,14 +604,13 @@ ROBUST_ERR_RATIO = 1.75
 # Saturated control steps, as a fraction of the flight: nominal flights 0.3-0.6 %, nearly all
 # of it in the take-off and the abrupt helix start (0-5.2 s).
 ROBUST_MAX_SATURATED = 0.05
-# Known finding, kept visible: rbf with 10 rad/s motors (the lag pre-compensation assumes 15)
-# falls into a saturating limit cycle at the end of seed 2's flight: 8.4 % of all steps
-# saturated, 53 % of the steps of 30-35 s, the error growing to 0.23 m (seed 6: 1.3 %, seeds
-# 0, 1, 3-5, 7-9 <= 2.2 %). adp and bks with these motors stay <= 0.6 % on seeds 0-9.
-KNOWN_ROBUSTNESS_FAILURES = {
-    ("rbf", "motor 10 rad/s", 2): "rbf + 10 rad/s motors, seed 2: saturating limit cycle at "
-                                  "30-35 s (8.4 % of the steps saturated)",
-}
+# Once a known finding: rbf with 10 rad/s motors (the lag pre-compensation assumes 15) fell
+# into a saturating limit cycle at the end of seed 2's flight (8.4 % of all steps saturated,
+# 53 % of 30-35 s) while its x network's weight norm drifted to 1.64 under the old, never
+# active bound of 10. The bound RBF_W_MAX = 1.5 (nominal flights reach 0.9 in weak and up to
+# 1.7 in strong wind over 40 seeds, their means unchanged to 5 digits) stops the drift:
+# seed 2 saturates 2.1 % of its steps, seed 6 1.7 %.
+KNOWN_ROBUSTNESS_FAILURES: dict = {}
 
 
 # The cascade's own robustness: the autopilot is not told the payload and does not identify it
