@@ -181,10 +181,9 @@ ROBUSTNESS_CASES = [
 # the worst pair (docs/PAYLOAD_ID.md says why the light payload is worse once it is known).
 ROBUST_ERR_RATIO_IDENTIFIED = 2.1
 ROBUST_MAX_SATURATED = 0.05
-KNOWN_ROBUSTNESS_FAILURES = {  # the same one as tests/unit/test_control.py: not the payload's
-    ("rbf", "motor 10 rad/s", 2): "rbf + 10 rad/s motors, seed 2: saturating limit cycle at "
-                                  "30-35 s",
-}
+# (rbf + 10 rad/s motors, seed 2 was a known failure here as in tests/unit/test_control.py:
+# the RBF weight bound RBF_W_MAX = 1.5 removed its limit cycle, MODEL.md section 3.7)
+KNOWN_ROBUSTNESS_FAILURES: dict = {}
 
 
 @functools.lru_cache(maxsize=None)
