@@ -160,3 +160,25 @@ def test_window_metrics_report_dynamic_swing_and_the_floor_over_the_loaded_sampl
     assert m["swing_dyn_rms_5_8_deg"] == pytest.approx(math.sqrt(3.0))
     assert m["swing_qs_rms_5_8_deg"] == pytest.approx(4.0)
     assert "swing_dyn_rms_9_10_deg" not in m and "swing_qs_rms_9_10_deg" not in m
+
+
+@pytest.mark.slow
+def test_paper_flight_metrics_split_the_swing_into_floor_and_dynamic_swing():
+    """Given the paper's helix (rbf, strong wind, seed 0) flown in-process with and without
+    swing control,
+    then its metrics carry the dynamic swing and the quasi-static floor per window, the total
+    RMS is the root sum of squares of the two within 3 % (the dynamic swing is the deviation
+    from the floor's direction), the floor is the same with and without swing control within
+    5 % (it is set by the wind and the reference, not the controller), and swing control
+    lowers the dynamic swing RMS at least 2x."""
+    from qball_flights.inprocess import fly_paper
+
+    on = fly_paper("rbf", "strong", 0).metrics
+    off = fly_paper("rbf", "strong", 0, swing_control=False).metrics
+    for m in (on, off):
+        for k in ("5_35", "15_35"):
+            total, qs, dyn = (m[f"swing_rms_{k}_deg"], m[f"swing_qs_rms_{k}_deg"],
+                              m[f"swing_dyn_rms_{k}_deg"])
+            assert math.hypot(qs, dyn) == pytest.approx(total, rel=0.03), (k, total, qs, dyn)
+    assert on["swing_qs_rms_5_35_deg"] == pytest.approx(off["swing_qs_rms_5_35_deg"], rel=0.05)
+    assert off["swing_dyn_rms_5_35_deg"] >= 2.0 * on["swing_dyn_rms_5_35_deg"]
