@@ -534,6 +534,9 @@ RESULTS_END = "<!-- /results -->"
 RESULTS_SWING: tuple[tuple[str, str], ...] = (
     ("RMS", f"swing_rms_{PRIMARY_WINDOW}_deg"),
     ("max", f"swing_max_{PRIMARY_WINDOW}_deg"),
+    ("dynamic RMS", f"swing_dyn_rms_{PRIMARY_WINDOW}_deg"),
+    ("dynamic max", f"swing_dyn_max_{PRIMARY_WINDOW}_deg"),
+    ("quasi-static RMS", f"swing_qs_rms_{PRIMARY_WINDOW}_deg"),
 )
 _ESTIMATOR_TEXT = {"observer": "the autopilot's estimator from sensor frames",
                    "truth": "the simulator's state as the estimate"}
@@ -685,8 +688,11 @@ def results_block(summary: dict) -> str:
                               f"{_f(ratio, 2)} | {_pm(per_seed, 2)} |")
     if swing_rows:
         add("")
-        add(f"Swing of the payload (total rope angle while the rope carries it), Rbf, over "
-            f"{wlabel} (deg), mean ± std [95 % confidence interval]:")
+        add(f"Swing of the payload while the rope carries it, Rbf, over {wlabel} (deg), "
+            f"mean ± std [95 % confidence interval]: the total rope angle (RMS, max), the "
+            f"dynamic swing about the rope's quasi-static direction (where the payload would "
+            f"hang in equilibrium with its drag and the reference's acceleration) and that "
+            f"direction's own angle, the floor no controller removes (docs/MODEL.md 3.3):")
         add("")
         add("| wind | swing | with swing control | without | without/with (means) | "
             "without/with, per seed |")
