@@ -11,6 +11,11 @@ sim time. Printed:
 * one flight: wall time, best and median of ``--repeats`` runs, and the real-time factor
   (sim time / wall time), for the whole ``fly_paper`` call (loop + log + metrics) and for the
   bare loop (``run_closed_loop`` with the flight core, no metrics);
+* the anchor, measured in the same run, interleaved with those repeats: the physics kernel
+  alone for the same number of physics steps (``bench_sim.py``'s "kernel only" case, one
+  ``Simulator.step`` call), and the median (and range) over the repeats of the ratio
+  fly_paper / kernel, printed as "... x the physics kernel" (the machine's speed drifts
+  between runs; the ratio of neighbours does not);
 * ``--flights`` flights back to back in this process (seeds 0, 1, ...): flights per second.
 
     python benchmarks/bench_closed_loop.py [--repeats 7] [--flights 20] [--cold] [--no-pin]
@@ -26,6 +31,7 @@ import time
 for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
+from bench_sim import kernel_only_wall_s  # noqa: E402
 from qball_common import cliargs as ca  # noqa: E402
 from qball_common.controllers import DEFAULT_CONTROLLER  # noqa: E402
 
@@ -95,8 +101,17 @@ def _bare_loop(duration_s: float, seed: int) -> float:
 
 def _summary(name: str, walls: list[float], duration_s: float) -> str:
     best, med = min(walls), statistics.median(walls)
-    return (f"  {name:<34s} best {best * 1e3:8.1f} ms  median {med * 1e3:8.1f} ms   "
+    return (f"  {name:<34s} best {best * 1e3:8.1f} ms  median {med * 1e3:8.1f} ms  "
+            f"(range {best * 1e3:.1f}-{max(walls) * 1e3:.1f})   "
             f"real-time factor best x{duration_s / best:6.1f}  median x{duration_s / med:6.1f}")
+
+
+def _loadavg() -> str:
+    try:
+        with open("/proc/loadavg") as fh:
+            return "load average " + " ".join(fh.read().split()[:3])
+    except OSError:
+        return "load average not available"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -130,12 +145,17 @@ def main(argv: list[str] | None = None) -> int:
     # --- numba: compile or load from cache (first call of every kernel on the path) ---
     t0 = time.perf_counter()
     fly_paper(CONTROLLER, WIND, 0, duration_s=0.1)
+    kernel_only_wall_s(0.1)
     t_jit = time.perf_counter() - t0
     hits, misses = _cache_stats()
+    load_before = _loadavg()
 
-    whole, bare = [], []
+    # interleaved: the physics kernel alone, the whole flight, the bare loop; one of each per
+    # repeat, so that the ratio compares neighbours in time
+    whole, bare, kernel = [], [], []
     metrics = None
     for _ in range(args.repeats):
+        kernel.append(kernel_only_wall_s(args.duration_s))
         t0 = time.perf_counter()
         f = fly_paper(CONTROLLER, WIND, 0, duration_s=args.duration_s)
         whole.append(time.perf_counter() - t0)
@@ -161,11 +181,17 @@ def main(argv: list[str] | None = None) -> int:
           f"{args.repeats} runs")
     print(_summary("fly_paper (loop + log + metrics)", whole, args.duration_s))
     print(_summary("closed loop only", bare, args.duration_s))
+    print(_summary("physics kernel alone (bench_sim)", kernel, args.duration_s))
+    ratios = sorted(w / k for w, k in zip(whole, kernel))
+    print(f"  fly_paper = median {statistics.median(ratios):.2f} x the physics kernel "
+          f"(range {ratios[0]:.2f}-{ratios[-1]:.2f} over {len(ratios)} interleaved repeats, "
+          f"{n_ctrl * 4} physics steps each)")
     best = min(bare)
     print(f"  per control step (loop only, best): {best / n_ctrl * 1e6:.1f} us")
     print(f"{args.flights} flights back to back (seeds 0..{args.flights - 1}): "
           f"{t_batch:.2f} s = {args.flights / t_batch:.2f} flights/s on one core "
           f"({diverged} diverged)")
+    print(f"machine: {load_before} before the repeats, {_loadavg()} at the end")
     if metrics is not None:
         print(f"  seed 0 check: mean |error| x {metrics['mean_abs_err_x_5_35_m'] * 100:.2f} cm, "
               f"y {metrics['mean_abs_err_y_5_35_m'] * 100:.2f} cm over [5, 35] s")

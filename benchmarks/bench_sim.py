@@ -56,6 +56,20 @@ def _make_sim(Simulator, SimConfig, hover_command):
     return sim, u
 
 
+def kernel_only_wall_s(duration_s: float = 35.0) -> float:
+    """Wall time (s) of the "kernel only" case: one ``Simulator.step(u, n)`` call over
+    ``duration_s`` of sim time on a fresh simulator (hover in the strong wind, as above). The
+    closed-loop benchmark measures it interleaved with its flights as their anchor."""
+    from sitl.params import SimConfig
+    from sitl.simulation import Simulator, hover_command
+
+    sim, u = _make_sim(Simulator, SimConfig, hover_command)
+    n_steps = int(round(duration_s * PHYSICS_HZ))
+    t0 = time.perf_counter()
+    sim.step(u, n_steps)
+    return time.perf_counter() - t0
+
+
 def _kernel_dispatchers():
     from sitl import dynamics, sensors, turbulence
 
@@ -110,10 +124,7 @@ def main(argv: list[str] | None = None) -> int:
 
     kernel_rates, sensed_rates = [], []
     for _ in range(args.repeats):
-        sim, u = _make_sim(Simulator, SimConfig, hover_command)
-        t0 = time.perf_counter()
-        sim.step(u, n_steps)
-        kernel_rates.append(n_steps / (time.perf_counter() - t0))
+        kernel_rates.append(n_steps / kernel_only_wall_s(args.duration_s))
 
         sim, u = _make_sim(Simulator, SimConfig, hover_command)
         step_and_read = sim.step_and_read
