@@ -13,6 +13,7 @@ whether such a flight failed.
 from __future__ import annotations
 
 import math
+import threading
 from collections import namedtuple
 from dataclasses import dataclass, field
 from typing import Sequence
@@ -35,7 +36,7 @@ from qball_common.flightlog import FlightLog
 from qball_common.paper import PAPER_DURATION_S, WIND_LEVELS_M_S, WIND_ONSET_S
 from sitl.dynamics import advance_and_sense
 from sitl.sensors import read_sensors, swing_angles, swing_rates
-from sitl.simulation import Simulator
+from sitl.simulation import Simulator, StreamBuffers
 
 assert N_INPUT == sl.N_SENS, "autopilot sensor-input layout must mirror the simulator's"
 
@@ -130,6 +131,18 @@ def _fly_kernel(sim, core, logs, run):
     return run.n_ctrl, 0, snoise_idx
 
 
+#: the random-stream memory of this thread's compiled flights, reused from one flight to the
+#: next (its simulator is discarded after the flight; campaigns fly many in one process)
+_STREAMS = threading.local()
+
+
+def _stream_buffers() -> StreamBuffers:
+    buffers = getattr(_STREAMS, "buffers", None)
+    if buffers is None:
+        buffers = _STREAMS.buffers = StreamBuffers()
+    return buffers
+
+
 def paper_config(wind: str = "strong", seed: int = 0, /, **sections) -> SimConfig:
     """The simulator set-up of the paper's scenario: vehicle and payload on the ground, mean
     wind + Dryden turbulence from t = 15 s (MODEL.md defaults)."""
@@ -204,7 +217,7 @@ def _fly_compiled(sim: Simulator, core: FlightCore, n: int, onset_s: float, use_
         raise ValueError(f"control_rate_hz = {control_rate_hz} must divide the physics rate")
     # the simulator's arrays and its random streams, continued exactly as Simulator.step and
     # read_sensor_array would draw them (one sensor read before the loop, one per step)
-    arrays, sidx = sim.begin_compiled_run(n * n_sub, n + 1)
+    arrays, sidx = sim.begin_compiled_run(n * n_sub, n + 1, _stream_buffers())
     sidx = read_sensors(sim.X, sim.P, sim.S, sim.SS, sim.aux, sim.MB, arrays.snoise, sidx,
                         sim.sensor_array)
     logs = FlightLogArrays(np.empty(n), np.empty((n, sl.N_STATE)), np.empty((n, sl.N_AUX)),

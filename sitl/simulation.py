@@ -42,6 +42,23 @@ MIN_ADVECTION_SPEED_M_S = 0.5
 SimArrays = namedtuple("SimArrays", "X P W TD noise MB scratch aux S SS snoise sens")
 
 
+class StreamBuffers:
+    """Memory for the random streams of compiled runs (:meth:`Simulator.begin_compiled_run`),
+    kept by a caller that flies one run after another (e.g. one per thread): each stream's
+    array grows to the largest run asked for and is reused, so a run draws its numbers into
+    memory that is already mapped. One run at a time per instance."""
+
+    def __init__(self) -> None:
+        self._arrays: dict[str, np.ndarray] = {}
+
+    def take(self, name: str, rows: int, width: int) -> np.ndarray:
+        """A C-contiguous (rows, width) float64 view of the buffer ``name``."""
+        buf = self._arrays.get(name)
+        if buf is None or buf.shape[1] != width or buf.shape[0] < rows:
+            buf = self._arrays[name] = np.empty((rows, width))
+        return buf[:rows]
+
+
 class SimulationError(RuntimeError):
     """The simulation reached a non-finite state; the message says when and what."""
 
@@ -353,29 +370,44 @@ class Simulator:
         return self.sensor_array
 
     # --- compiled runs outside the simulator ---------------------------------------------------
-    def begin_compiled_run(self, physics_steps: int, sensor_reads: int) -> tuple[SimArrays, int]:
+    def begin_compiled_run(self, physics_steps: int, sensor_reads: int,
+                           buffers: "StreamBuffers | None" = None) -> tuple[SimArrays, int]:
         """The kernel arrays for a compiled loop of at most ``physics_steps`` physics steps and
         ``sensor_reads`` sensor reads that runs the simulator's kernels itself (an in-process
         flight): the simulator's own arrays, and its random streams continued exactly as
         :meth:`step` and :meth:`read_sensor_array` would draw them (``noise`` from row 0: the
         rest of the current block, then whole blocks from the same generator; ``snoise`` from
         the returned row index). Returns (arrays, first sensor-noise row). After the loop,
-        :meth:`end_compiled_run` hands back how much of the streams it used."""
-        parts = [self._noise[self._noise_idx:]]
-        have = len(parts[0])
-        while have < physics_steps:
-            parts.append(self._rng_phys.standard_normal((NOISE_BLOCK, ly.N_NOISE)))
-            have += NOISE_BLOCK
-        noise = np.ascontiguousarray(np.concatenate(parts)) if len(parts) > 1 else parts[0]
+        :meth:`end_compiled_run` hands back how much of the streams it used.
+
+        The blocks are drawn straight into one array per stream (no concatenation), in
+        ``buffers`` when given: memory kept from one run to the next (fresh memory costs page
+        faults of about the time it takes to draw the numbers into it). The simulator holds
+        no reference into ``buffers`` after :meth:`end_compiled_run`."""
+        rest = NOISE_BLOCK - self._noise_idx
+        n_new = -(-max(0, physics_steps - rest) // NOISE_BLOCK)
+        if n_new == 0:
+            noise = self._noise[self._noise_idx:]
+        else:
+            rows = rest + n_new * NOISE_BLOCK
+            noise = (np.empty((rows, ly.N_NOISE)) if buffers is None
+                     else buffers.take("noise", rows, ly.N_NOISE))
+            noise[:rest] = self._noise[self._noise_idx:]
+            for i in range(n_new):
+                a = rest + i * NOISE_BLOCK
+                self._rng_phys.standard_normal(out=noise[a:a + NOISE_BLOCK])
         sblk = self._snoise.shape[0]
-        sparts = [self._snoise]
-        srows = self._snoise_idx + sensor_reads
-        shave = sblk
-        while shave < srows:
-            sparts.append(self._rng_sens.standard_normal((sblk, ly.N_SNOISE)))
-            shave += sblk
-        snoise = np.ascontiguousarray(np.concatenate(sparts)) if len(sparts) > 1 else sparts[0]
-        self._compiled_run = (parts, sparts)
+        ns_new = -(-max(0, self._snoise_idx + sensor_reads - sblk) // sblk)
+        if ns_new == 0:
+            snoise = self._snoise
+        else:
+            rows = (1 + ns_new) * sblk
+            snoise = (np.empty((rows, ly.N_SNOISE)) if buffers is None
+                      else buffers.take("snoise", rows, ly.N_SNOISE))
+            snoise[:sblk] = self._snoise
+            for i in range(1, 1 + ns_new):
+                self._rng_sens.standard_normal(out=snoise[i * sblk:(i + 1) * sblk])
+        self._compiled_run = (rest, n_new, noise, ns_new, snoise, buffers is not None)
         arrays = SimArrays(self.X, self.P, self.W, self.TD, noise, self.MB, self._scratch,
                            self.aux, self.S, self.SS, snoise, self.sensor_array)
         return arrays, self._snoise_idx
@@ -385,18 +417,22 @@ class Simulator:
         have left them after the compiled run begun by :meth:`begin_compiled_run`, which used
         ``physics_steps_used`` physics noise rows and ended at sensor-noise row
         ``sensor_noise_idx`` (of its ``snoise``)."""
-        parts, sparts = self._compiled_run
+        rest, n_new, noise, ns_new, snoise, borrowed = self._compiled_run
         self._compiled_run = None
-        total = self._noise_idx + physics_steps_used
-        if len(parts) > 1 and total >= NOISE_BLOCK:
-            blk_i = (total - NOISE_BLOCK) // NOISE_BLOCK + 1
-            self._noise = parts[min(blk_i, len(parts) - 1)]
-            self._noise_idx = total - NOISE_BLOCK * blk_i
+        keep = np.copy if borrowed else (lambda a: a)
+        if physics_steps_used < rest or n_new == 0:
+            self._noise_idx += physics_steps_used
         else:
-            self._noise_idx = total
+            # new block i (1-based) holds rows [rest + (i - 1) NB, rest + i NB) of ``noise``;
+            # a run that used every row leaves the last block at its end (the next step draws)
+            blk_i = min((physics_steps_used - rest) // NOISE_BLOCK + 1, n_new)
+            a = rest + (blk_i - 1) * NOISE_BLOCK
+            self._noise = keep(noise[a:a + NOISE_BLOCK])
+            self._noise_idx = physics_steps_used - a
         sblk = self._snoise.shape[0]
-        k = min(sensor_noise_idx // sblk, len(sparts) - 1)
-        self._snoise = sparts[k]
+        k = min(sensor_noise_idx // sblk, ns_new)
+        if k > 0:
+            self._snoise = keep(snoise[k * sblk:(k + 1) * sblk])
         self._snoise_idx = sensor_noise_idx - sblk * k
 
     def read_sensor_array(self) -> np.ndarray:
