@@ -12,6 +12,7 @@ default. Unknown keys, wrong types, NaN/inf and out-of-range values stop with a
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import sys
 from dataclasses import dataclass, field
@@ -196,11 +197,18 @@ def _check_number(name: str, value: Any, meta: dict, want_int: bool) -> float | 
     return int(value) if want_int else float(value)
 
 
+@functools.lru_cache(maxsize=None)
+def _fields_and_hints(cls) -> tuple[dict, dict]:
+    """The fields of a config dataclass by name, and their resolved types: resolving the
+    (string) annotations compiles each one, three quarters of a config's construction, and
+    they never change."""
+    return {f.name: f for f in dataclasses.fields(cls)}, get_type_hints(cls)
+
+
 def _build(cls, data: Any, prefix: str):
     if not isinstance(data, dict):
         raise ConfigError(f"{prefix or 'config'} must be a table, got {data!r}")
-    hints = get_type_hints(cls)
-    known = {f.name: f for f in dataclasses.fields(cls)}
+    known, hints = _fields_and_hints(cls)
     for key in data:
         if key not in known:
             raise ConfigError(f"{prefix}{key}: unknown key (known: {', '.join(known)})")
