@@ -15,7 +15,8 @@ sim time. Printed:
   alone for the same number of physics steps (``bench_sim.py``'s "kernel only" case, one
   ``Simulator.step`` call), and the median (and range) over the repeats of the ratio
   fly_paper / kernel, printed as "... x the physics kernel" (the machine's speed drifts
-  between runs; the ratio of neighbours does not);
+  between runs; the ratio of neighbours does not), of wall time and of the thread's CPU time
+  (which leaves out the waits for a core of a shared machine);
 * ``--flights`` flights back to back in this process (seeds 0, 1, ...): flights per second.
 
     python benchmarks/bench_closed_loop.py [--repeats 7] [--flights 20] [--cold] [--no-pin]
@@ -31,7 +32,7 @@ import time
 for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
-from bench_sim import kernel_only_wall_s  # noqa: E402
+from bench_sim import kernel_only_s  # noqa: E402
 from qball_common import cliargs as ca  # noqa: E402
 from qball_common.controllers import DEFAULT_CONTROLLER  # noqa: E402
 
@@ -145,7 +146,7 @@ def main(argv: list[str] | None = None) -> int:
     # --- numba: compile or load from cache (first call of every kernel on the path) ---
     t0 = time.perf_counter()
     fly_paper(CONTROLLER, WIND, 0, duration_s=0.1)
-    kernel_only_wall_s(0.1)
+    kernel_only_s(0.1)
     t_jit = time.perf_counter() - t0
     hits, misses = _cache_stats()
     load_before = _loadavg()
@@ -153,12 +154,17 @@ def main(argv: list[str] | None = None) -> int:
     # interleaved: the physics kernel alone, the whole flight, the bare loop; one of each per
     # repeat, so that the ratio compares neighbours in time
     whole, bare, kernel = [], [], []
+    whole_cpu, kernel_cpu = [], []
     metrics = None
     for _ in range(args.repeats):
-        kernel.append(kernel_only_wall_s(args.duration_s))
+        wall, cpu = kernel_only_s(args.duration_s)
+        kernel.append(wall)
+        kernel_cpu.append(cpu)
+        c0 = time.thread_time()
         t0 = time.perf_counter()
         f = fly_paper(CONTROLLER, WIND, 0, duration_s=args.duration_s)
         whole.append(time.perf_counter() - t0)
+        whole_cpu.append(time.thread_time() - c0)
         metrics = f.metrics
         bare.append(_bare_loop(args.duration_s, 0))
 
@@ -182,10 +188,12 @@ def main(argv: list[str] | None = None) -> int:
     print(_summary("fly_paper (loop + log + metrics)", whole, args.duration_s))
     print(_summary("closed loop only", bare, args.duration_s))
     print(_summary("physics kernel alone (bench_sim)", kernel, args.duration_s))
-    ratios = sorted(w / k for w, k in zip(whole, kernel))
-    print(f"  fly_paper = median {statistics.median(ratios):.2f} x the physics kernel "
-          f"(range {ratios[0]:.2f}-{ratios[-1]:.2f} over {len(ratios)} interleaved repeats, "
-          f"{n_ctrl * 4} physics steps each)")
+    for what, num, den in (("wall", whole, kernel), ("CPU", whole_cpu, kernel_cpu)):
+        ratios = sorted(w / k for w, k in zip(num, den))
+        print(f"  fly_paper = median {statistics.median(ratios):.2f} x the physics kernel "
+              f"({what} time; range {ratios[0]:.2f}-{ratios[-1]:.2f} over {len(ratios)} "
+              f"interleaved repeats of {n_ctrl * 4} physics steps; kernel median "
+              f"{statistics.median(den) * 1e3:.1f} ms, fly_paper {statistics.median(num) * 1e3:.1f} ms)")
     best = min(bare)
     print(f"  per control step (loop only, best): {best / n_ctrl * 1e6:.1f} us")
     print(f"{args.flights} flights back to back (seeds 0..{args.flights - 1}): "

@@ -56,18 +56,21 @@ def _make_sim(Simulator, SimConfig, hover_command):
     return sim, u
 
 
-def kernel_only_wall_s(duration_s: float = 35.0) -> float:
-    """Wall time (s) of the "kernel only" case: one ``Simulator.step(u, n)`` call over
+def kernel_only_s(duration_s: float = 35.0) -> tuple[float, float]:
+    """(wall, CPU) time in s of the "kernel only" case: one ``Simulator.step(u, n)`` call over
     ``duration_s`` of sim time on a fresh simulator (hover in the strong wind, as above). The
-    closed-loop benchmark measures it interleaved with its flights as their anchor."""
+    closed-loop benchmark measures it interleaved with its flights as their anchor. The CPU
+    time is this thread's (``time.thread_time``): on a shared machine it leaves out the time
+    the thread waited for a core."""
     from sitl.params import SimConfig
     from sitl.simulation import Simulator, hover_command
 
     sim, u = _make_sim(Simulator, SimConfig, hover_command)
     n_steps = int(round(duration_s * PHYSICS_HZ))
+    c0 = time.thread_time()
     t0 = time.perf_counter()
     sim.step(u, n_steps)
-    return time.perf_counter() - t0
+    return time.perf_counter() - t0, time.thread_time() - c0
 
 
 def _kernel_dispatchers():
@@ -124,7 +127,7 @@ def main(argv: list[str] | None = None) -> int:
 
     kernel_rates, sensed_rates = [], []
     for _ in range(args.repeats):
-        kernel_rates.append(n_steps / kernel_only_wall_s(args.duration_s))
+        kernel_rates.append(n_steps / kernel_only_s(args.duration_s)[0])
 
         sim, u = _make_sim(Simulator, SimConfig, hover_command)
         step_and_read = sim.step_and_read
