@@ -136,10 +136,13 @@ def wind_at(t_s, W, TD, noise_row, out_wind, out_mean, turb):
 
 
 @njit(cache=True)
-def _solve_lcp(A, c, cand, lam):
+def _solve_lcp(A, c, cand, lam, idx, sol):
     """Solve the linear complementarity problem w = A lam + c >= 0, lam >= 0, lam.w = 0 over
     the candidate constraints ``cand`` (bool[3]) by enumeration of the active sets (at most 8).
-    A is 3x3 symmetric positive semi-definite. Writes ``lam``; returns True on success."""
+    A is 3x3 symmetric positive semi-definite. Writes ``lam``; returns True on success.
+    ``idx`` (int64[3]) and ``sol`` (float64[3]) are work arrays of the caller (an allocation
+    per active set tried cost more than the solve: the payload rests on the ground for the
+    first seconds of every flight)."""
     best_set = -1
     for mask in range(8):
         ok = True
@@ -148,13 +151,13 @@ def _solve_lcp(A, c, cand, lam):
                 ok = False
         if not ok:
             continue
-        idx = np.empty(3, np.int64)
         k = 0
         for i in range(3):
             if (mask >> i) & 1:
                 idx[k] = i
                 k += 1
-        sol = np.zeros(3)
+        for i in range(3):
+            sol[i] = 0.0
         if k == 1:
             a = A[idx[0], idx[0]]
             if a <= 1e-300:
@@ -241,10 +244,15 @@ def _contact_forces(inv_m_p, inv_m_q, nx, ny, nz, apx, apy, apz, aqx, aqy, aqz, 
     and its load under the first solution within mu_s N) does not follow the rope sideways:
     then the LCP is solved again with its horizontal acceleration held at zero by friction
     (only its vertical motion answers the rope)."""
-    A = np.zeros((3, 3))
-    c = np.zeros(3)
+    # one float work array (A, c, lam, the solver's sol) and one of indices: three allocations
+    # per call instead of four plus two per active set tried
+    work = np.zeros(18)
+    A = work[0:9].reshape((3, 3))
+    c = work[9:12]
+    lam = work[12:15]
+    sol = work[15:18]
+    idx = np.empty(3, np.int64)
     cand = np.zeros(3, np.bool_)
-    lam = np.zeros(3)
     cand[0] = rope_on
     cand[1] = cont_p
     cand[2] = cont_q
@@ -266,7 +274,7 @@ def _contact_forces(inv_m_p, inv_m_q, nx, ny, nz, apx, apy, apz, aqx, aqy, aqz, 
         A[0, 0] = kp + kq
         c[0] = (-(nx * (hp * apx - hq * aqx) + ny * (hp * apy - hq * aqy) + nz * (apz - aqz))
                 - dd2 / L)
-        _solve_lcp(A, c, cand, lam)
+        _solve_lcp(A, c, cand, lam, idx, sol)
         if attempt == 1 or not rope_on:
             break
         F = lam[0]
