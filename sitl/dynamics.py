@@ -396,6 +396,13 @@ def rhs_step(X, P, u, wind, taut, dX, aux, store, v0qx, v0qy, v0px, v0py):
         F = (dd2 / L + nx * (apx - aqx) + ny * (apy - aqy) + nz * (apz - aqz)) / k_r
         if F < 0.0:
             F = 0.0
+    elif cont_p and not rope_on and not cont_q:
+        # the payload alone on the ground under a slack rope (the take-off): the LCP's one
+        # candidate in closed form, exactly as _solve_lcp finds it (no contact force when the
+        # payload is not pressed into the ground: w = apz >= 0 within its tolerance; else
+        # the normal force that holds it, Np / m = -apz)
+        if apz < -1e-9 and inv_m_p > 1e-300:
+            Np = max(-apz / inv_m_p, 0.0)
     elif rope_on or cont_p or cont_q:
         F, Np, Nq = _contact_forces(inv_m_p, inv_m_q, nx, ny, nz, apx, apy, apz, aqx, aqy, aqz,
                                     dd2, L, rope_on, cont_p, cont_q,
