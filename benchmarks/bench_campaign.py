@@ -8,7 +8,9 @@ Sections (all by default; or name them):
               ``--workers 1`` and ``2`` (fresh database each): flights/minute steady (from 10 %
               to 90 % of the flights) and end to end (command start to finish,
               cluster and flight-process start-up included), and the steady figure as a
-              fraction of the ceiling (when ``ceiling`` ran first).
+              fraction of the ceiling (when ``ceiling`` ran first); the CPU time of the whole
+              process tree per flight, over the whole command and steady (10-90 %), against
+              the bare flights' (the load-proof form of the same ratio).
 ``paper``     the paper's comparison, 600 flights (100 seeds per cell), local cluster of 2
               workers: wall time of the whole command.
 ``memory``    a long campaign (``--memory-jobs``, default 10,000) on a local cluster of 2
@@ -151,10 +153,43 @@ def _sample_cpu(root: int, cpu: dict[int, float]) -> None:
             cpu[pid] = max(c, cpu.get(pid, 0.0))
 
 
+def _done_flights(db: Path) -> int:
+    """Result rows in the campaign database so far (0 before it exists)."""
+    try:
+        con = sqlite3.connect(f"file:{db}?mode=ro", uri=True, timeout=5.0)
+        try:
+            return int(con.execute("SELECT COUNT(*) FROM results").fetchone()[0] or 0)
+        finally:
+            con.close()
+    except sqlite3.Error:
+        return 0
+
+
+def _steady_cpu_s_per_flight(samples: list[tuple[int, float]], total: int) -> float | None:
+    """CPU seconds of the whole process tree per flight from 10 % to 90 % of the flights
+    (``samples``: (flights done, tree CPU s) over time): the campaign's cost per flight without
+    its start-up and report, on a shared machine a steadier figure than flights per minute
+    (the CPU a flight takes does not count the waits for a core)."""
+    lo = next(((d, c) for d, c in samples if d >= 0.1 * total), None)
+    hi = next(((d, c) for d, c in reversed(samples) if d <= 0.9 * total), None)
+    if lo is None or hi is None or hi[0] <= lo[0]:
+        return None
+    return (hi[1] - lo[1]) / (hi[0] - lo[0])
+
+
 def bench_campaign(tmp: Path, seeds: int, ceiling: dict) -> dict:
     res = {}
     for workers in (1, 2):
-        run = run_campaign(tmp, f"w{workers}", workers, "--grid", "paper", "--seeds", str(seeds))
+        samples: list[tuple[int, float]] = []
+
+        def sampler(p: ChildProcess, db: Path, cpu: dict) -> None:
+            while p.alive():
+                _sample_cpu(p.pid, cpu)
+                samples.append((_done_flights(db), sum(cpu.values())))
+                time.sleep(0.25)
+
+        run = run_campaign(tmp, f"w{workers}", workers, "--grid", "paper", "--seeds", str(seeds),
+                           sampler=sampler)
         n = run["flights_new"]
         res[workers] = run
         steady = run["flights_per_min_steady"] or 0.0
@@ -163,12 +198,17 @@ def bench_campaign(tmp: Path, seeds: int, ceiling: dict) -> dict:
         cpu_pf = run["cpu_s_tree"] / max(1, n)
         bare = ceiling.get(f"cpu_s_per_flight_{workers}")
         cpu_ratio = f", bare/campaign {bare / cpu_pf:.2f}" if bare else ""
+        cpu_steady = _steady_cpu_s_per_flight(samples, n)
+        run["cpu_s_per_flight_steady"] = cpu_steady
+        steady_cpu = ("" if cpu_steady is None else
+                      f"; steady (10-90 % of the flights) {cpu_steady:.3f} s per flight"
+                      + (f", bare/campaign {bare / cpu_steady:.2f}" if bare else ""))
         print(f"campaign: {n} flights, local cluster of {workers} worker(s), {run['batch']} "
               f"flights per task: {steady:7.0f} flights/min steady, "
               f"{60.0 * n / run['command_wall_s']:7.0f} end to end "
               f"({run['command_wall_s']:.1f} s for the whole command){ratio}; CPU of the "
               f"whole process tree {cpu_pf:.3f} s per flight (start-up and report included"
-              f"{cpu_ratio}); {_load()}")
+              f"{cpu_ratio}){steady_cpu}; {_load()}")
     return res
 
 

@@ -237,6 +237,18 @@ def _friction(ahx, ahy, v0x, v0y, n_acc, mu_s, mu_k):
 
 
 @njit(cache=True)
+def _payload_ground_force(apz, inv_m_p):
+    """The ground's normal force on the payload alone in contact under a slack rope (every
+    take-off): the contact LCP with its one candidate in closed form, bit for bit what
+    :func:`_contact_forces` returns for it (no force when the payload is not pressed into the
+    ground, w = apz >= 0 within the solver's tolerance; else the force that holds it,
+    Np / m = -apz), at half the cost of a physics step spent in the solver."""
+    if apz < -1e-9 and inv_m_p > 1e-300:
+        return max(-apz / inv_m_p, 0.0)
+    return 0.0
+
+
+@njit(cache=True)
 def _contact_forces(inv_m_p, inv_m_q, nx, ny, nz, apx, apy, apz, aqx, aqy, aqz, dd2, L,
                     rope_on, cont_p, cont_q, v0q_rest, v0p_rest, mu_s):
     """Rope tension and ground normal forces (F, Np, Nq) as a 3x3 LCP (a rope only pulls, the
@@ -397,12 +409,7 @@ def rhs_step(X, P, u, wind, taut, dX, aux, store, v0qx, v0qy, v0px, v0py):
         if F < 0.0:
             F = 0.0
     elif cont_p and not rope_on and not cont_q:
-        # the payload alone on the ground under a slack rope (the take-off): the LCP's one
-        # candidate in closed form, exactly as _solve_lcp finds it (no contact force when the
-        # payload is not pressed into the ground: w = apz >= 0 within its tolerance; else
-        # the normal force that holds it, Np / m = -apz)
-        if apz < -1e-9 and inv_m_p > 1e-300:
-            Np = max(-apz / inv_m_p, 0.0)
+        Np = _payload_ground_force(apz, inv_m_p)
     elif rope_on or cont_p or cont_q:
         F, Np, Nq = _contact_forces(inv_m_p, inv_m_q, nx, ny, nz, apx, apy, apz, aqx, aqy, aqz,
                                     dd2, L, rope_on, cont_p, cont_q,

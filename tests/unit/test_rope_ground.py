@@ -255,3 +255,21 @@ def test_dropped_vehicle_comes_to_rest(make_sim):
     assert np.all(np.abs(tr.vel_enu_m_s) < 1e-9)
     assert np.all(np.abs(tr.omega_flu_rad_s) < 1e-3)
     assert abs(tr.euler_rpy_rad[0]) < 1e-3 and abs(tr.euler_rpy_rad[1]) < 1e-3
+
+
+@pytest.mark.parametrize("apz", [-G, -1e-3, -1.0000001e-9, -1e-9, -0.5e-9, -0.0, 0.0, 1e-12, 3.0,
+                                 math.inf, -math.inf, math.nan])
+@pytest.mark.parametrize("inv_m_p", [1.0 / M_P_KG, 1e-300, 0.0])
+def test_the_payload_alone_on_the_ground_gets_the_lcps_normal_force_bit_for_bit(apz, inv_m_p):
+    """Given the payload alone in contact with the ground under a slack rope (every take-off
+    starts so), with its vertical acceleration without contact ``apz`` on either side of the
+    solver's tolerance, zero of both signs, non-finite,
+    when its normal force comes from the closed form instead of the contact LCP,
+    then it is the LCP's to the bit, and the LCP gives no rope or vehicle force."""
+    from sitl.dynamics import _contact_forces, _payload_ground_force
+
+    F, Np, Nq = _contact_forces(inv_m_p, 1.0 / M_KG, 0.3, -0.2, -0.9, 0.1, -0.2, apz, 0.0, 0.0,
+                                -G, 0.5, L_M, False, True, False, False, True, 0.6)
+    assert F == 0.0 and Nq == 0.0
+    closed = _payload_ground_force(apz, inv_m_p)
+    assert np.float64(closed).tobytes() == np.float64(Np).tobytes()
