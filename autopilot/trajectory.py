@@ -26,19 +26,22 @@ HELIX_CLIMB_M_S = 0.1
 
 
 @njit(cache=True)
-def _helix(phase, out_pos, out_vel, out_acc):
+def _helix(phase, out):
+    """The helix at ``phase`` (s): position, velocity and acceleration into ``out[0:9]``
+    (the reference's R_POS, R_VEL, R_ACC; no temporary arrays: this runs every control
+    step)."""
     w = HELIX_OMEGA_RAD_S
     c = math.cos(w * phase)
     s = math.sin(w * phase)
-    out_pos[0] = HELIX_RADIUS_M * c
-    out_pos[1] = -HELIX_RADIUS_M * s + 2.0
-    out_pos[2] = HELIX_CLIMB_M_S * phase
-    out_vel[0] = -HELIX_RADIUS_M * w * s
-    out_vel[1] = -HELIX_RADIUS_M * w * c
-    out_vel[2] = HELIX_CLIMB_M_S
-    out_acc[0] = -HELIX_RADIUS_M * w * w * c
-    out_acc[1] = HELIX_RADIUS_M * w * w * s
-    out_acc[2] = 0.0
+    out[0] = HELIX_RADIUS_M * c
+    out[1] = -HELIX_RADIUS_M * s + 2.0
+    out[2] = HELIX_CLIMB_M_S * phase
+    out[3] = -HELIX_RADIUS_M * w * s
+    out[4] = -HELIX_RADIUS_M * w * c
+    out[5] = HELIX_CLIMB_M_S
+    out[6] = -HELIX_RADIUS_M * w * w * c
+    out[7] = HELIX_RADIUS_M * w * w * s
+    out[8] = 0.0
 
 
 @njit(cache=True)
@@ -58,15 +61,8 @@ def paper_reference(t_s, onset_s, takeoff_start_s, out):
         out[5] = z_end * (30 * tau ** 2 - 60 * tau ** 3 + 30 * tau ** 4) / T
         out[8] = z_end * (60 * tau - 180 * tau ** 2 + 120 * tau ** 3) / (T * T)
         return
-    pos = np.empty(3)
-    vel = np.empty(3)
-    acc = np.empty(3)
     if onset_s <= 0.0:
-        _helix(t_s, pos, vel, acc)
-        for i in range(3):
-            out[i] = pos[i]
-            out[3 + i] = vel[i]
-            out[6 + i] = acc[i]
+        _helix(t_s, out)
         return
     tau = (t_s - HELIX_START_S) / onset_s
     if tau >= 1.0:
@@ -77,11 +73,11 @@ def paper_reference(t_s, onset_s, takeoff_start_s, out):
         phase = HELIX_START_S + onset_s * (2.5 * tau ** 4 - 3.0 * tau ** 5 + tau ** 6)
         rate = 10 * tau ** 3 - 15 * tau ** 4 + 6 * tau ** 5
         drate = (30 * tau ** 2 - 60 * tau ** 3 + 30 * tau ** 4) / onset_s
-    _helix(phase, pos, vel, acc)
+    _helix(phase, out)
     for i in range(3):
-        out[i] = pos[i]
-        out[3 + i] = vel[i] * rate
-        out[6 + i] = acc[i] * rate * rate + vel[i] * drate
+        vel = out[3 + i]
+        out[3 + i] = vel * rate
+        out[6 + i] = out[6 + i] * rate * rate + vel * drate
 
 
 @njit(cache=True)
