@@ -407,7 +407,7 @@ class Simulator:
             snoise[:sblk] = self._snoise
             for i in range(1, 1 + ns_new):
                 self._rng_sens.standard_normal(out=snoise[i * sblk:(i + 1) * sblk])
-        self._compiled_run = (rest, n_new, noise, ns_new, snoise, buffers is not None)
+        self._compiled_run = (rest, n_new, noise, ns_new, snoise)
         arrays = SimArrays(self.X, self.P, self.W, self.TD, noise, self.MB, self._scratch,
                            self.aux, self.S, self.SS, snoise, self.sensor_array)
         return arrays, self._snoise_idx
@@ -417,9 +417,10 @@ class Simulator:
         have left them after the compiled run begun by :meth:`begin_compiled_run`, which used
         ``physics_steps_used`` physics noise rows and ended at sensor-noise row
         ``sensor_noise_idx`` (of its ``snoise``)."""
-        rest, n_new, noise, ns_new, snoise, borrowed = self._compiled_run
+        rest, n_new, noise, ns_new, snoise = self._compiled_run
         self._compiled_run = None
-        keep = np.copy if borrowed else (lambda a: a)
+        # the block the streams continue in is copied out of the run's arrays: they may be a
+        # caller's buffers, and a view would keep all of them alive
         if physics_steps_used < rest or n_new == 0:
             self._noise_idx += physics_steps_used
         else:
@@ -427,12 +428,12 @@ class Simulator:
             # a run that used every row leaves the last block at its end (the next step draws)
             blk_i = min((physics_steps_used - rest) // NOISE_BLOCK + 1, n_new)
             a = rest + (blk_i - 1) * NOISE_BLOCK
-            self._noise = keep(noise[a:a + NOISE_BLOCK])
+            self._noise = noise[a:a + NOISE_BLOCK].copy()
             self._noise_idx = physics_steps_used - a
         sblk = self._snoise.shape[0]
         k = min(sensor_noise_idx // sblk, ns_new)
         if k > 0:
-            self._snoise = keep(snoise[k * sblk:(k + 1) * sblk])
+            self._snoise = snoise[k * sblk:(k + 1) * sblk].copy()
         self._snoise_idx = sensor_noise_idx - sblk * k
 
     def read_sensor_array(self) -> np.ndarray:
