@@ -136,10 +136,13 @@ def wind_at(t_s, W, TD, noise_row, out_wind, out_mean, turb):
 
 
 @njit(cache=True)
-def _solve_lcp(A, c, cand, lam):
+def _solve_lcp(A, c, cand, lam, idx, sol):
     """Solve the linear complementarity problem w = A lam + c >= 0, lam >= 0, lam.w = 0 over
     the candidate constraints ``cand`` (bool[3]) by enumeration of the active sets (at most 8).
-    A is 3x3 symmetric positive semi-definite. Writes ``lam``; returns True on success."""
+    A is 3x3 symmetric positive semi-definite. Writes ``lam``; returns True on success.
+    ``idx`` (int64[3]) and ``sol`` (float64[3]) are work arrays of the caller (an allocation
+    per active set tried cost more than the solve: the payload rests on the ground for the
+    first seconds of every flight)."""
     best_set = -1
     for mask in range(8):
         ok = True
@@ -148,13 +151,13 @@ def _solve_lcp(A, c, cand, lam):
                 ok = False
         if not ok:
             continue
-        idx = np.empty(3, np.int64)
         k = 0
         for i in range(3):
             if (mask >> i) & 1:
                 idx[k] = i
                 k += 1
-        sol = np.zeros(3)
+        for i in range(3):
+            sol[i] = 0.0
         if k == 1:
             a = A[idx[0], idx[0]]
             if a <= 1e-300:
@@ -234,6 +237,18 @@ def _friction(ahx, ahy, v0x, v0y, n_acc, mu_s, mu_k):
 
 
 @njit(cache=True)
+def _payload_ground_force(apz, inv_m_p):
+    """The ground's normal force on the payload alone in contact under a slack rope (every
+    take-off): the contact LCP with its one candidate in closed form, bit for bit what
+    :func:`_contact_forces` returns for it (no force when the payload is not pressed into the
+    ground, w = apz >= 0 within the solver's tolerance; else the force that holds it,
+    Np / m = -apz), at half the cost of a physics step spent in the solver."""
+    if apz < -1e-9 and inv_m_p > 1e-300:
+        return max(-apz / inv_m_p, 0.0)
+    return 0.0
+
+
+@njit(cache=True)
 def _contact_forces(inv_m_p, inv_m_q, nx, ny, nz, apx, apy, apz, aqx, aqy, aqz, dd2, L,
                     rope_on, cont_p, cont_q, v0q_rest, v0p_rest, mu_s):
     """Rope tension and ground normal forces (F, Np, Nq) as a 3x3 LCP (a rope only pulls, the
@@ -241,10 +256,15 @@ def _contact_forces(inv_m_p, inv_m_q, nx, ny, nz, apx, apy, apz, aqx, aqy, aqz, 
     and its load under the first solution within mu_s N) does not follow the rope sideways:
     then the LCP is solved again with its horizontal acceleration held at zero by friction
     (only its vertical motion answers the rope)."""
-    A = np.zeros((3, 3))
-    c = np.zeros(3)
+    # one float work array (A, c, lam, the solver's sol) and one of indices: three allocations
+    # per call instead of four plus two per active set tried
+    work = np.zeros(18)
+    A = work[0:9].reshape((3, 3))
+    c = work[9:12]
+    lam = work[12:15]
+    sol = work[15:18]
+    idx = np.empty(3, np.int64)
     cand = np.zeros(3, np.bool_)
-    lam = np.zeros(3)
     cand[0] = rope_on
     cand[1] = cont_p
     cand[2] = cont_q
@@ -266,7 +286,7 @@ def _contact_forces(inv_m_p, inv_m_q, nx, ny, nz, apx, apy, apz, aqx, aqy, aqz, 
         A[0, 0] = kp + kq
         c[0] = (-(nx * (hp * apx - hq * aqx) + ny * (hp * apy - hq * aqy) + nz * (apz - aqz))
                 - dd2 / L)
-        _solve_lcp(A, c, cand, lam)
+        _solve_lcp(A, c, cand, lam, idx, sol)
         if attempt == 1 or not rope_on:
             break
         F = lam[0]
@@ -388,6 +408,8 @@ def rhs_step(X, P, u, wind, taut, dX, aux, store, v0qx, v0qy, v0px, v0py):
         F = (dd2 / L + nx * (apx - aqx) + ny * (apy - aqy) + nz * (apz - aqz)) / k_r
         if F < 0.0:
             F = 0.0
+    elif cont_p and not rope_on and not cont_q:
+        Np = _payload_ground_force(apz, inv_m_p)
     elif rope_on or cont_p or cont_q:
         F, Np, Nq = _contact_forces(inv_m_p, inv_m_q, nx, ny, nz, apx, apy, apz, aqx, aqy, aqz,
                                     dd2, L, rope_on, cont_p, cont_q,
