@@ -2,9 +2,18 @@
 (its dependencies from the package index, as CI installs them), copy the example tests of
 ``examples/`` into an empty folder outside the checkout and run pytest there. The harness,
 the pytest plugin (``pytest11`` entry point) and the shipped simulator configuration must all
-come from the installed package."""
+come from the installed package.
+
+The fresh environment is made in the same folder on every run (emptied before and removed
+after): numba files its cache of a kernel under the folder of the kernel's source file, so
+only a stable folder lets a later run load the installed package's kernels instead of
+compiling them all again (about a minute on 2 cores); the cache directory itself is the one
+of :mod:`qball_common.jit_cache`, named by the kernel sources, so an edit of a kernel still
+compiles afresh. A lock file keeps two runs on one machine out of each other's way."""
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import os
 import shutil
 import subprocess
@@ -21,6 +30,9 @@ SOURCES = ("pyproject.toml", "sitl", "autopilot", "gcs_tools", "qball_common", "
 #: wall seconds for pip (downloads on a cold cache) and for the example flights: hang bounds
 PIP_TIMEOUT_S = 1200
 RUN_TIMEOUT_S = 900
+#: the fresh environment's folder, the same on every run (see the module docstring)
+ENV_HOME = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "qball-sitl"
+ENV_DIR = ENV_HOME / "wheel-test-venv"
 
 
 def _run(argv, cwd, timeout_s, env=None) -> subprocess.CompletedProcess:
@@ -31,8 +43,28 @@ def _run(argv, cwd, timeout_s, env=None) -> subprocess.CompletedProcess:
     return out
 
 
+@contextlib.contextmanager
+def _fresh_env_dir(env_dir: Path = ENV_DIR):
+    """``env_dir`` empty and this process's alone while the ``with`` body runs; removed
+    afterwards (the kernels compiled from it stay in the kernel cache)."""
+    env_dir.parent.mkdir(parents=True, exist_ok=True)
+    with open(env_dir.with_name(env_dir.name + ".lock"), "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)  # another run's test: wait until it is done
+        shutil.rmtree(env_dir, ignore_errors=True)  # what a killed run may have left
+        try:
+            yield env_dir
+        finally:
+            shutil.rmtree(env_dir, ignore_errors=True)
+
+
+@pytest.fixture
+def env_dir():
+    with _fresh_env_dir() as path:
+        yield path
+
+
 @pytest.mark.slow
-def test_examples_pass_from_an_installed_wheel(tmp_path):
+def test_examples_pass_from_an_installed_wheel(tmp_path, env_dir):
     src = tmp_path / "src"
     src.mkdir()
     ignore = shutil.ignore_patterns("__pycache__", "*.pyc", "*.egg-info")
@@ -47,7 +79,6 @@ def test_examples_pass_from_an_installed_wheel(tmp_path):
          tmp_path, PIP_TIMEOUT_S)
     (wheel,) = wheels.glob("qball_sitl-*.whl")
 
-    env_dir = tmp_path / "venv"
     venv.EnvBuilder(with_pip=True).create(env_dir)
     py = env_dir / "bin" / "python"
     # --no-compile: no .pyc of the dependencies now (they are compiled as they are imported)
