@@ -10,11 +10,21 @@ import numpy as np
 import pytest
 from hypothesis import settings
 
+from qball_flights.precompile import precompile
 from sitl import layout as ly
 from sitl.params import SimConfig
 from sitl.simulation import Simulator
 
 LAB_HEIGHT_M = 5.0
+
+
+def pytest_sessionstart(session):
+    """On an empty or stale kernel cache, compile the simulator's and the flight stack's kernels
+    once, in parallel, before the first test (and, with ``-n``, before the workers start):
+    otherwise the first stack of every worker compiles the same kernels side by side. Nothing
+    to do on a warm cache."""
+    if not hasattr(session.config, "workerinput"):  # the main pytest process, not a worker
+        precompile()
 
 
 @pytest.fixture
