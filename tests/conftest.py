@@ -27,6 +27,30 @@ def pytest_sessionstart(session):
         precompile()
 
 
+def _shares_a_module_fixture(item) -> bool:
+    """Whether the test uses a module- or class-scoped fixture of the project's tests (what
+    is built once for the tests of a module: a running vehicle, a campaign's flights, every
+    bad-input case run once), not one of pytest's or a plugin's (those have no base id)."""
+    info = getattr(item, "_fixtureinfo", None)
+    if info is None:
+        return False
+    for name in item.fixturenames:
+        for fixturedef in info.name2fixturedefs.get(name, ()):
+            if fixturedef.baseid and fixturedef.scope in ("module", "class"):
+                return True
+    return False
+
+
+def pytest_collection_modifyitems(config, items):
+    """With ``-n`` (pytest-xdist, ``--dist loadgroup``): the tests of a module that share a
+    module- or class-scoped fixture run on one worker, so the fixture is built once, as in a
+    run without ``-n``, instead of once on each worker; every other test goes to whichever
+    worker is free. A test already in an ``xdist_group`` keeps its group."""
+    for item in items:
+        if item.get_closest_marker("xdist_group") is None and _shares_a_module_fixture(item):
+            item.add_marker(pytest.mark.xdist_group(item.nodeid.split("::", 1)[0]))
+
+
 @pytest.fixture
 def lab_config() -> SimConfig:
     """Ground off, air density 0 (no drag), no wind, vehicle at 5 m, payload hanging."""
