@@ -7,7 +7,7 @@ come from the installed package.
 The fresh environment is made in the same folder on every run (emptied before and removed
 after): numba files its cache of a kernel under the folder of the kernel's source file, so
 only a stable folder lets a later run load the installed package's kernels instead of
-compiling them all again (about a minute on 2 cores); the cache directory itself is the one
+compiling them all again (tens of seconds on 2 cores); the cache directory itself is the one
 of :mod:`qball_common.jit_cache`, named by the kernel sources, so an edit of a kernel still
 compiles afresh. A lock file keeps two runs on one machine out of each other's way."""
 from __future__ import annotations
