@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 from hypothesis import settings
 
+from qball_common import jit_cache
 from qball_flights.precompile import precompile
 from sitl import layout as ly
 from sitl.params import SimConfig
@@ -24,7 +25,8 @@ def pytest_sessionstart(session):
     otherwise the first stack of every worker compiles the same kernels side by side. Nothing
     to do on a warm cache."""
     if not hasattr(session.config, "workerinput"):  # the main pytest process, not a worker
-        precompile()
+        if jit_cache.announce(("sitl", "autopilot"), "tests"):  # one line on stderr, if any
+            precompile()
 
 
 def _shares_a_module_fixture(item) -> bool:
