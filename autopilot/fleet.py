@@ -231,10 +231,9 @@ def options_for(args, k: int) -> AutopilotOptions:
 
 
 def main(argv: list[str] | None = None) -> int:
-    try:
-        args = build_parser().parse_args(argv)
-    except SystemExit as exc:  # --help (0) or a usage error (2)
-        return exc.code if isinstance(exc.code, int) else 2
+    args = ca.parse_or_code(build_parser(), argv)
+    if isinstance(args, int):  # --help (0) or a usage error (2)
+        return args
     n = args.count
     for name in ("sitl_ports", "gcs_ports"):
         ports = getattr(args, name)

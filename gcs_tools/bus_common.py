@@ -435,10 +435,9 @@ def _build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     parser = _build_parser()
-    try:
-        args = parser.parse_args(argv)
-    except SystemExit as exc:
-        return exc.code if isinstance(exc.code, int) else 2
+    args = ca.parse_or_code(parser, argv)
+    if isinstance(args, int):  # --help (0) or a usage error (2)
+        return args
     if args.command is None:
         parser.print_usage(sys.stderr)
         return 2

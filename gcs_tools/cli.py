@@ -913,10 +913,9 @@ def main(argv: list[str] | None = None) -> int:
         _err(f"{argv[0]} is a command of its own now: run '{command}' instead")
         return 2
     parser = build_parser()
-    try:
-        args = parser.parse_args(argv)
-    except SystemExit as exc:  # --help (0) or a usage error (2)
-        return exc.code if isinstance(exc.code, int) else 2
+    args = ca.parse_or_code(parser, argv)
+    if isinstance(args, int):  # --help (0) or a usage error (2)
+        return args
     if args.command is None:
         _err(f"a command is required ({', '.join(_COMMANDS)}; see --help)")
         return 2

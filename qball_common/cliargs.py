@@ -15,17 +15,19 @@ id ``1 + I``; system ids are 1..255 and 255 is the ground station's, so ``I`` is
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
 import math
 import socket
-from typing import Callable
+import sys
+from typing import Callable, Iterator
 
 __all__ = [
     "MAX_INSTANCE", "LOG_LEVELS", "MAX_RATE_HZ", "OneLineParser",
     "port", "listen_port", "instance", "finite_float", "positive_float", "nonneg_float",
     "positive_int", "nonneg_int", "int_in", "float_in", "seed", "rate_hz", "log_level",
     "probability", "speed_factor", "host_port", "listen_host_port", "float_list",
-    "local_address", "zenoh_endpoint", "controller",
+    "local_address", "zenoh_endpoint", "controller", "parse_or_code", "stderr_logging",
 ]
 
 #: the highest instance: system id 1 + I must stay below the ground station's 255
@@ -44,6 +46,38 @@ class OneLineParser(argparse.ArgumentParser):
 
     def error(self, message: str):  # type: ignore[override]
         self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
+
+
+def parse_or_code(parser: argparse.ArgumentParser,
+                  argv: list[str] | None) -> argparse.Namespace | int:
+    """The parsed arguments, or the exit code argparse chose (0 after --help, 2 for a usage
+    error, its one line already printed): a ``main(argv)`` returns that code instead of
+    raising SystemExit, so that it can be called from Python as well as from the shell."""
+    try:
+        return parser.parse_args(argv)
+    except SystemExit as exc:
+        return exc.code if isinstance(exc.code, int) else 2
+
+
+@contextlib.contextmanager
+def stderr_logging(level: str, fmt: str,
+                   log_filter: logging.Filter | None = None) -> Iterator[logging.Handler]:
+    """Log records of ``level`` and above to stderr in ``fmt`` (through ``log_filter``, which
+    may add fields such as the sim time) while the block runs; the root logger's handlers and
+    level are as before afterwards (a ``main()`` called twice in one process logs once)."""
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(logging.Formatter(fmt))
+    if log_filter is not None:
+        handler.addFilter(log_filter)
+    root = logging.getLogger()
+    old_level = root.level
+    root.setLevel(level)
+    root.addHandler(handler)
+    try:
+        yield handler
+    finally:
+        root.removeHandler(handler)
+        root.setLevel(old_level)
 
 
 def _fail(what: str, text: str):

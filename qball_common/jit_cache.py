@@ -5,7 +5,8 @@ another file changes, and kernels call across packages: the in-process flight lo
 (``qball_flights.inprocess``) compiles the simulator's physics and the autopilot's control
 into one function. So every kernel of the project is cached in one directory named by a hash of
 all the kernel sources (the modules of ``sitl``, ``autopilot`` and ``qball_flights`` that
-mention numba): an edit of any of them selects a fresh directory for all. ``configure`` must
+mention numba) and of the folder they are in: an edit of any of them, or the same sources in
+another checkout, selects a fresh directory for all. ``configure`` must
 run before any kernel module is imported (the ``sitl`` and ``autopilot`` package ``__init__``
 call it; the second call does nothing). ``NUMBA_CACHE_DIR`` set by the user wins.
 
@@ -41,6 +42,10 @@ _configured: Path | None = None
 def cache_dir(root: Path = _ROOT) -> Path:
     """The cache directory for the kernel sources under ``root`` as they are now."""
     digest = hashlib.sha256()
+    # numba files a kernel under a name derived from its source file's absolute folder, so a
+    # second checkout of the same sources elsewhere compiles its own: the key names the
+    # checkout too, or that checkout would find the ready markers and compile without notice
+    digest.update(str(root.resolve()).encode())
     for package in KERNEL_PACKAGES:
         here = root / package
         for src in sorted(here.rglob("*.py")):

@@ -990,10 +990,9 @@ def run_readme(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int
 
 def main(argv: list[str] | None = None) -> int:
     parser = _build_parser()
-    try:
-        args = parser.parse_args(argv)
-    except SystemExit as exc:  # bad usage (2) or --help (0)
-        return exc.code if isinstance(exc.code, int) else 2
+    args = ca.parse_or_code(parser, argv)
+    if isinstance(args, int):  # --help (0) or a usage error (2)
+        return args
     if args.command is None:
         print("qball-experiment: error: a command is required (paper or readme; see --help)",
               file=sys.stderr)

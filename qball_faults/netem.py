@@ -529,10 +529,9 @@ def _describe(imp: Impairment) -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    try:
-        args = build_parser().parse_args(argv)
-    except SystemExit as exc:  # --help (0) or a usage error (2)
-        return exc.code if isinstance(exc.code, int) else 2
+    args = ca.parse_or_code(build_parser(), argv)
+    if isinstance(args, int):  # --help (0) or a usage error (2)
+        return args
     logging.basicConfig(level=args.log_level, format="%(name)s: %(message)s")
     try:
         up, down = _impairment(args, "up"), _impairment(args, "down")

@@ -322,10 +322,9 @@ def _describe(v: Vehicle) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    try:
-        args = build_parser().parse_args(argv)
-    except SystemExit as exc:  # --help (0) or a usage error (2)
-        return exc.code if isinstance(exc.code, int) else 2
+    args = ca.parse_or_code(build_parser(), argv)
+    if isinstance(args, int):  # --help (0) or a usage error (2)
+        return args
     problem = _check_inputs(args)
     if problem is not None:
         _err(problem)

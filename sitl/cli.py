@@ -136,25 +136,14 @@ def _error(msg: str) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    try:
-        args = build_parser().parse_args(argv)
-    except SystemExit as exc:  # --help (0) or a usage error (2)
-        return exc.code if isinstance(exc.code, int) else 2
-
+    args = ca.parse_or_code(build_parser(), argv)
+    if isinstance(args, int):  # --help (0) or a usage error (2)
+        return args
     holder: dict = {"sim": None}
-    handler = logging.StreamHandler(sys.stderr)
-    handler.setFormatter(logging.Formatter(
-        "%(asctime)s t=%(sim_t).3fs %(levelname)s %(name)s: %(message)s"))
-    handler.addFilter(_SimTimeFilter(holder))
-    root = logging.getLogger()
-    old_level = root.level
-    root.setLevel(args.log_level)
-    root.addHandler(handler)
-    try:
+    with ca.stderr_logging(args.log_level,
+                           "%(asctime)s t=%(sim_t).3fs %(levelname)s %(name)s: %(message)s",
+                           _SimTimeFilter(holder)):
         return _run(args, holder)
-    finally:
-        root.removeHandler(handler)
-        root.setLevel(old_level)
 
 
 def _run(args, holder: dict) -> int:

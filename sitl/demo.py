@@ -287,10 +287,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--wind-m-s", type=ca.float_in(0.0, 10.0), default=0.0, metavar="M_S",
                         help="mean wind with turbulence under the gust in (3), m/s, 0..10 "
                              "(default 0)")
-    try:
-        args = parser.parse_args(argv)
-    except SystemExit as exc:  # --help (0) or a usage error (2)
-        return exc.code if isinstance(exc.code, int) else 2
+    args = ca.parse_or_code(parser, argv)
+    if isinstance(args, int):  # --help (0) or a usage error (2)
+        return args
     if args.out.exists() and not args.out.is_dir():
         print(f"qball-demo: error: --out {args.out} exists and is not a directory",
               file=sys.stderr)

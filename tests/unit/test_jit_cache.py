@@ -40,6 +40,15 @@ def test_any_kernel_source_of_any_package_selects_a_fresh_cache(tmp_path):
         seen.add(d)
 
 
+def test_the_same_sources_in_another_checkout_get_their_own_cache(tmp_path):
+    """numba names a cached kernel after its source file's absolute folder: a second checkout
+    sharing the first's directory would find its ready markers and compile without notice."""
+    _tree(tmp_path / "a")
+    _tree(tmp_path / "b")
+    assert cache_dir(tmp_path / "a") != cache_dir(tmp_path / "b")
+    assert cache_dir(tmp_path / "a") == cache_dir(tmp_path / "a" / ".." / "a")
+
+
 def test_the_project_s_kernel_modules_are_in_the_key():
     root = Path(__file__).resolve().parents[2]
     for module in ("sitl/dynamics.py", "autopilot/control/laws.py", "qball_flights/inprocess.py"):
