@@ -43,7 +43,7 @@ from numba import njit
 
 from .layout import (
     C_CF, C_DHAT, C_DOB, C_GAMMA, C_GAMMA_ATT, C_HO, C_HO_HOLD, C_HO_PREV, C_INIT, C_LP, C_SAT,
-    C_THAT, C_W, D_DHAT, D_ERR,
+    C_SWG_FADE, C_THAT, C_W, D_DHAT, D_ERR,
     D_EUL_D, D_PAY, D_SAT, D_SWING_ACC, D_TAU, D_THRUST, D_WNORM, E_ACC, E_ALPHA, E_ALPHA_D, E_BETA,
     E_BETA_D, E_EUL, E_OMEGA, E_PAY_L, E_PAY_M, E_POS, E_TAUT, E_VEL, N_NODES, R_ACC, R_POS,
     R_VEL, R_YAW,
@@ -70,6 +70,11 @@ G_SWG_CP = GI["SWG_C_POS"]
 G_SWG_CV = GI["SWG_C_VEL"]
 G_SWG_TAU = GI["SWG_WASHOUT"]
 G_SWG_LIM = GI["SWG_ANG_LIM"]
+G_FADE_ANG = GI["SWG_FADE_ANG"]
+G_FADE_SAT = GI["SWG_FADE_SAT"]
+G_FADE_TAU = GI["SWG_FADE_TAU"]
+G_FADE_OUT = GI["SWG_FADE_OUT"]
+G_FADE_IN = GI["SWG_FADE_IN"]
 G_ATT_K1 = GI["ATT_K1"]
 G_ATT_K2 = GI["ATT_K2"]
 G_ATT_MU = GI["ATT_MU"]
@@ -189,6 +194,42 @@ def vertical_disturbance_observer(C, G, az_m_s2, hold, dt):
         d = _clamp(d, -G[G_Z_DOB_MAX], G[G_Z_DOB_MAX])
         C[C_DOB + 1] = d
     return d
+
+
+@njit(cache=True)
+def swing_fade(C, G, swing_rad, taut, saturated, dt):
+    """The factor (0..1) the swing feedback is applied with, and its update.
+
+    The swing gains c_pos, c_vel are a pole placement of the small-angle linearisation
+    around the hanging payload with the cascade unsaturated (MODEL.md section 3.3). Far from
+    that (a payload lifted from a rope length to the side swings up from about 70 deg; a
+    feedback that drives the tilt and acceleration limits turns into a bang-bang one) the
+    feedback keeps a saturating limit cycle alive instead of damping the swing. So it fades
+    out (linearly over SWG_FADE_OUT) while the rope is taut and ``swing_rad`` (the swing from
+    its quasi-static angle, rad) exceeds SWG_FADE_ANG, or while the share of steps with a limit
+    active (``saturated``: the previous step's flag, low-passed over SWG_FADE_TAU) exceeds
+    SWG_FADE_SAT, and fades back in (linearly over SWG_FADE_IN) once both are below half of
+    their threshold (hysteresis); between the two it holds. Nominal flights never reach
+    either threshold, so there the factor stays exactly 1."""
+    if C[C_INIT] < 0.5:
+        C[C_SWG_FADE + 0] = 1.0
+        C[C_SWG_FADE + 1] = 0.0
+    share = C[C_SWG_FADE + 1]
+    share += ((1.0 if saturated else 0.0) - share) * (1.0 - math.exp(-dt / G[G_FADE_TAU]))
+    C[C_SWG_FADE + 1] = share
+    ang_lim = G[G_FADE_ANG]
+    sat_lim = G[G_FADE_SAT]
+    f = C[C_SWG_FADE + 0]
+    out = ((ang_lim > 0.0 and taut and swing_rad > ang_lim)
+           or (sat_lim > 0.0 and share > sat_lim))
+    back = ((ang_lim <= 0.0 or swing_rad < 0.5 * ang_lim)
+            and (sat_lim <= 0.0 or share < 0.5 * sat_lim))
+    if out:
+        f = max(f - dt / G[G_FADE_OUT], 0.0)
+    elif back and f < 1.0:
+        f = min(f + dt / G[G_FADE_IN], 1.0)
+    C[C_SWG_FADE + 0] = f
+    return f
 
 
 @njit(cache=True)
@@ -523,6 +564,7 @@ def cascade_step(C, G, E, R, dt, u_out, D, armed):
     lim = G[G_SWG_LIM]
     ea = _clamp(alpha - alpha_ff, -lim, lim)
     eb = _clamp(beta - beta_ff, -lim, lim)
+    fade = swing_fade(C, G, max(abs(alpha - alpha_ff), abs(beta - beta_ff)), taut, frozen, dt)
     if C[C_INIT] < 0.5:
         C[C_LP + 0] = ea
         C[C_LP + 1] = eb
@@ -534,6 +576,9 @@ def cascade_step(C, G, E, R, dt, u_out, D, armed):
     if G[G_SWG_EN] > 0.5 and taut:
         sw_x = G[G_SWG_CP] * (eb - C[C_LP + 1]) + G[G_SWG_CV] * E[E_BETA_D]
         sw_y = G[G_SWG_CP] * (ea - C[C_LP + 0]) + G[G_SWG_CV] * E[E_ALPHA_D]
+        if fade < 1.0:
+            sw_x *= fade
+            sw_y *= fade
     a_cmd[0] += sw_x
     a_cmd[1] += sw_y
     D[D_SWING_ACC + 0] = sw_x

@@ -68,6 +68,8 @@ CSTATE = Layout("C", "C_", "N_CSTATE", "Controller state", (
     Field("HO", 12, "m, m/s, m/s^2", "world ENU", "reference hand-off: offset (value, rate, "
           "acceleration) of the tracked reference, 2 shaper halves x (x, y)"),
     Field("HO_HOLD", 1, "s", "", "reference hand-off: time until the second shaper half starts"),
+    Field("SWG_FADE", 2, "", "", "swing fade: factor of the swing feedback (1 on, 0 faded out), "
+          "low-passed share of steps with a limit active"),
 ))
 CSTATE.export(globals())
 

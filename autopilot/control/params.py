@@ -56,6 +56,11 @@ CONTROL_PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("SWG_C_VEL", 1.47, -50.0, 50.0, "m/s^2/(rad/s)", "swing rate feedback"),
     ParamSpec("SWG_WASHOUT", 2.0, 0.05, 100.0, "s", "washout time constant of the swing angle term"),
     ParamSpec("SWG_ANG_LIM", 0.5, 0.01, 1.5, "rad", "swing angle used by the feedback is clipped to this"),
+    ParamSpec("SWG_FADE_ANG", 0.4, 0.0, 1.5, "rad", "swing fade: the swing feedback fades out while the swing from its quasi-static angle exceeds this (beyond the small angles its pole placement assumes) and back in once it is below half of it (0: never on the angle)"),
+    ParamSpec("SWG_FADE_SAT", 0.3, 0.0, 1.0, "", "swing fade: the feedback also fades out while the share of control steps with a limit active (low-passed over SWG_FADE_TAU) exceeds this, back in below half of it (0: never on saturation)"),
+    ParamSpec("SWG_FADE_TAU", 0.5, 0.01, 100.0, "s", "swing fade: time constant of the saturated share"),
+    ParamSpec("SWG_FADE_OUT", 0.1, 0.001, 100.0, "s", "swing fade: time the feedback takes to fade out completely"),
+    ParamSpec("SWG_FADE_IN", 1.0, 0.001, 100.0, "s", "swing fade: time the feedback takes to fade back in completely"),
     # attitude loop, integral backstepping on Euler angles with exact rigid-body inversion
     ParamSpec("ATT_K1", 6.0, 0.1, 50.0, "1/s", "roll/pitch backstepping gain k1"),
     ParamSpec("ATT_K2", 10.0, 0.1, 80.0, "1/s", "roll/pitch backstepping gain k2"),

@@ -251,6 +251,51 @@ def test_swing_angle_feedback_washes_out():
     assert abs(c.D[cl.D_SWING_ACC + 0]) < 0.01 * first
 
 
+def test_swing_feedback_fades_out_beyond_the_small_angle_range_and_back_in_once_small():
+    """Given hover with the payload hanging (the swing fade factor C_SWG_FADE at 1),
+    when the payload swings to beta' = 0.5 rad/s at beta = 0.5 rad (beyond SWG_FADE_ANG = 0.4
+    rad: a payload lifted from the side), then to beta = 0.1 rad (below half of it),
+    then the feedback fades out linearly to exactly 0 within SWG_FADE_OUT (0.1 s), and back in
+    over SWG_FADE_IN (1 s; once the saturated share the large swing left has decayed) to
+    exactly the unfaded feedback (MODEL.md section 3.3)."""
+    c = Cascade.at_hover()
+    assert c.C[cl.C_SWG_FADE] == 1.0
+    c.E[cl.E_BETA] = 0.5
+    c.E[cl.E_BETA_D] = 0.5
+    c.step(1)
+    assert 0.9 < c.C[cl.C_SWG_FADE] < 1.0 and c.D[cl.D_SWING_ACC + 0] > 0.0
+    c.step(int(0.1 / DT_S))
+    assert c.C[cl.C_SWG_FADE] == 0.0 and c.D[cl.D_SWING_ACC + 0] == 0.0
+    c.E[cl.E_BETA] = 0.1
+    c.E[cl.E_BETA_D] = 0.0
+    c.step(int(0.5 / DT_S))
+    assert 0.2 < c.C[cl.C_SWG_FADE] < 0.6
+    c.step(int(1.0 / DT_S))
+    assert c.C[cl.C_SWG_FADE] == 1.0
+    same = Cascade.at_hover(SWG_FADE_ANG=0.0, SWG_FADE_SAT=0.0)
+    same.E[:] = c.E
+    same.C[:] = c.C
+    c.step(1)
+    same.step(1)
+    assert c.D[cl.D_SWING_ACC + 0] == same.D[cl.D_SWING_ACC + 0] != 0.0
+
+
+def test_swing_feedback_fades_out_while_the_limits_stay_active():
+    """Given hover with a small swing (beta = 0.1 rad, inside the small-angle range),
+    when the tilt limit is held active (a 3 m position error: the acceleration command
+    saturates every step),
+    then once the low-passed share of saturated steps exceeds SWG_FADE_SAT the swing feedback
+    fades out to 0, and with the fade off (SWG_FADE_SAT = SWG_FADE_ANG = 0) it stays on."""
+    for overrides, faded in (({}, True), ({"SWG_FADE_SAT": 0.0, "SWG_FADE_ANG": 0.0}, False)):
+        c = Cascade.at_hover(**overrides)
+        c.E[cl.E_BETA] = 0.1
+        c.R[cl.R_POS] = 3.0
+        c.step(int(1.0 / DT_S))
+        assert c.D[cl.D_SAT] == 1.0
+        assert (c.C[cl.C_SWG_FADE] == 0.0) == faded
+        assert (c.D[cl.D_SWING_ACC + 0] == 0.0) == faded
+
+
 # --- analytic checks of the position law ---------------------------------------------------
 
 

@@ -66,8 +66,9 @@ def test_the_known_sizes():
     assert (sl.N_SPARAM, sl.N_SSTATE, sl.N_SNOISE, sl.N_FF, sl.N_FI) == (14, 7, 19, 42, 24)
     assert (al.N_INPUT, al.HIST_W, al.N_ESTATE, al.N_QGAIN, al.N_K, al.N_F) == (
         26, 10, 36 + 64 * 10, 7, 31, 7)  # ES_ROPE, ES_PID_*: payload identification
-    assert (cl.N_EST, cl.N_REF, cl.N_DIAG, cl.N_CSTATE) == (23, 10, 27, 97)  # E_ACC, C_DOB: z observer;
-    # E_ROPE, E_PAY_*, D_PAY: payload identification; C_HO*: reference hand-off
+    assert (cl.N_EST, cl.N_REF, cl.N_DIAG, cl.N_CSTATE) == (23, 10, 27, 99)  # E_ACC, C_DOB: z observer;
+    # E_ROPE, E_PAY_*, D_PAY: payload identification; C_HO*: reference hand-off; C_SWG_FADE:
+    # swing fade
 
 
 def test_sensor_input_mirrors_the_sensor_frame():

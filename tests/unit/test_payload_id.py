@@ -233,11 +233,12 @@ def test_an_autopilot_restarted_in_the_air_identifies_the_hanging_payload_and_ho
         assert np.abs(z[last] - 1.0).max() < 0.05 and np.abs(vz[last]).max() < 0.05, gains
 
 
-def side_lift_off_flight(controller: str, gains: dict, side_m: float, duration_s: float = 30.0):
+def side_lift_off_flight(controller: str, gains: dict, side_m: float, duration_s: float = 30.0,
+                         record_fade: bool = False):
     """Arm and take off to 1 m (commander NAV_TAKEOFF, no wind, the estimator in the loop) with
     the payload resting ``side_m`` east of the vehicle (where a landing with the payload swinging
     can leave it; 0.4 m rope). Returns per control step: sim time, true position (ENU) and the
-    estimated roll and pitch."""
+    estimated roll and pitch (``record_fade``: and the swing fade factor C_SWG_FADE)."""
     from autopilot.commander import Commander, CommanderParams
     from autopilot.external_core import controller_gains, make_flight_core
 
@@ -258,33 +259,50 @@ def side_lift_off_flight(controller: str, gains: dict, side_m: float, duration_s
         R = com.update(t, core.dt_s, core.E, est_ok)
         est_ok = core.step(S, R, com.armed)
         S = sim.step_and_read(core.u if com.armed else np.zeros(4), n_sub).copy()
-        rows.append((t, *sim.X[sl.X_POS:sl.X_POS + 3], core.E[cl.E_EUL], core.E[cl.E_EUL + 1]))
+        rows.append((t, *sim.X[sl.X_POS:sl.X_POS + 3], core.E[cl.E_EUL], core.E[cl.E_EUL + 1])
+                    + ((core.C[cl.C_SWG_FADE],) if record_fade else ()))
     return np.array(rows)
 
 
-SIDE_LIFT_OFF_LIMIT_CYCLE = ("Rbf's swing feedback falls into a saturating limit cycle (tilt "
-                             "+-30 deg) after lifting a payload from about a rope length to the "
-                             "side, with or without the identification (the kill trials' "
-                             "occasional missing hover; autopilot/control/laws.py)")
+def _side_lift_off_params():
+    for controller in ("bks", "adp", "rbf"):
+        for side_m in (0.2, 0.3, 0.38) if controller == "rbf" else (0.38,):
+            for pay_est in (0, 1):
+                yield pytest.param(controller, side_m, pay_est,
+                                   id=f"{controller}-{side_m} m-PAY_EST {pay_est}")
 
 
-@pytest.mark.parametrize("controller", [
-    "bks", pytest.param("rbf", marks=pytest.mark.xfail(reason=SIDE_LIFT_OFF_LIMIT_CYCLE,
-                                                       strict=True))])
-@pytest.mark.parametrize("pay_est", [0, 1])
-def test_a_lift_off_with_the_payload_a_rope_length_to_the_side_settles(controller, pay_est):
-    """Given the payload resting 0.38 m to the side of the vehicle (0.4 m rope), the
+@pytest.mark.parametrize("controller, side_m, pay_est", list(_side_lift_off_params()))
+def test_a_lift_off_with_the_payload_a_rope_length_to_the_side_settles(controller, side_m,
+                                                                        pay_est):
+    """Given the payload resting 0.2-0.38 m to the side of the vehicle (0.4 m rope), the
     identification on or off,
-    when the vehicle takes off to 1 m (the payload swings up from about 70 deg),
+    when the vehicle takes off to 1 m (the payload swings up from 30-70 deg),
     then over the last 10 s of 30 s it hovers: tilt below 5 deg and within 0.05 m of where it
-    took off horizontally. (Rbf does not yet: a known limit cycle of the swing feedback that
-    the identification has no part in, see docs/PAYLOAD_ID.md.)"""
-    a = side_lift_off_flight(controller, {"PAY_EST": pay_est}, 0.38)
+    took off horizontally. (Rbf fell into a saturating limit cycle of the swing feedback here,
+    tilt +-30 deg, until the swing fade: MODEL.md section 3.3, docs/PAYLOAD_ID.md.)"""
+    a = side_lift_off_flight(controller, {"PAY_EST": pay_est}, side_m)
     last = a[:, 0] >= a[-1, 0] - 10.0
     tilt_deg = np.degrees(np.abs(a[last, 4:6]).max())
     off_m = np.hypot(a[last, 1] - a[0, 1], a[last, 2] - a[0, 2]).max()
     assert tilt_deg < 5.0 and off_m < 0.05, (tilt_deg, off_m)
     assert np.abs(a[last, 3] - 1.0).max() < 0.05
+
+
+def test_the_swing_fade_engages_in_a_side_lift_off_and_releases_once_the_swing_is_small():
+    """Given Rbf lifting the payload from 0.38 m to the side (0.4 m rope),
+    when the rope comes taut with the payload swinging up from the side,
+    then the swing fade factor (C_SWG_FADE) falls to 0 (beyond SWG_FADE_ANG) and is back at
+    exactly 1 within 5 s, and stays there for the rest of the flight."""
+    fade = side_lift_off_flight("rbf", {}, 0.38, record_fade=True)
+    t, f = fade[:, 0], fade[:, -1]
+    armed = np.argmax(f == 1.0)  # (the controller state is zero while disarmed)
+    t, f = t[armed:], f[armed:]
+    assert t[0] < 1.0 and np.all(f[t < 1.0] == 1.0)
+    assert f.min() == 0.0
+    t_low = t[np.argmax(f == 0.0)]
+    back = t > t_low + 5.0
+    assert np.all(f[back] == 1.0)
 
 
 @pytest.mark.parametrize("rope, shown", [(0.0, "swing deg         on ground"),
