@@ -22,7 +22,8 @@ cascade expected, low-passed, is subtracted from a_z (POS_Z_DOB_*; off for bks).
 
 Swing (MODEL.md section 3): a_x += c_pos HP(beta - beta_ff) + c_vel beta',
 a_y += c_pos HP(alpha - alpha_ff) + c_vel alpha', HP = washout, (alpha_ff, beta_ff) the
-quasi-static swing of the reference acceleration.
+quasi-static swing of the reference acceleration; both terms times a fade factor that leaves
+them out beyond the small-angle range or while the limits stay active (:func:`swing_fade`).
 
 Thrust vector, exact payload inverse (no alpha'', beta''):
 U = M (a + g e_z) + m [n.(a + g e_z) - L |n'|^2] n while the rope is taut, with m and L the
