@@ -114,6 +114,24 @@ def _t(conn: Connection) -> float:
     return st if st is not None else time.monotonic()
 
 
+class _Elapsed:
+    """Sim seconds since it was made. The wall clock stands in until the vehicle tells its sim
+    time, and the first sim time heard restarts the count: the two clocks cannot be
+    subtracted from each other (a start on the monotonic clock, thousands of seconds, against
+    sim times of tens of seconds never times out)."""
+
+    def __init__(self, conn: Connection):
+        self.conn = conn
+        self.told = conn.state.sim_time_s is not None
+        self.t0 = _t(conn)
+
+    def __call__(self) -> float:
+        st = self.conn.state.sim_time_s
+        if not self.told and st is not None:
+            self.told, self.t0 = True, st
+        return _t(self.conn) - self.t0
+
+
 def _fmt_t(conn: Connection) -> str:
     st = conn.state.sim_time_s
     return f"t = {st:.2f} s" if st is not None else "t = ?"
@@ -124,7 +142,7 @@ def wait_until(conn: Connection, cond: Callable[[], object], sim_timeout_s: floa
     """Process messages until ``cond()`` is truthy (returns its value). LinkTimeout after
     ``sim_timeout_s`` of sim time, when the vehicle goes silent or the simulation freezes."""
     opts = opts or FlyOptions()
-    t_start = _t(conn)
+    elapsed = _Elapsed(conn)
     while True:
         value = cond()
         if value:
@@ -134,7 +152,7 @@ def wait_until(conn: Connection, cond: Callable[[], object], sim_timeout_s: floa
         st = conn.state
         if on_tick is not None:
             on_tick()
-        if _t(conn) - t_start > sim_timeout_s:
+        if elapsed() > sim_timeout_s:
             raise LinkTimeout(f"timed out after {sim_timeout_s:g} s of sim time waiting for "
                               f"{what} (mode {st.mode}, {'armed' if st.armed else 'disarmed'},"
                               f" {_fmt_t(conn)})")
@@ -151,9 +169,9 @@ def wait_until(conn: Connection, cond: Callable[[], object], sim_timeout_s: floa
 def wait_sim(conn: Connection, dt_s: float, opts: FlyOptions | None = None) -> None:
     """Let ``dt_s`` of sim time pass (at most about 10 dt of wall time when sim time is not
     known)."""
-    t0 = _t(conn)
+    elapsed = _Elapsed(conn)
     wall_end = time.monotonic() + max(0.05, 10 * dt_s)
-    wait_until(conn, lambda: _t(conn) - t0 >= dt_s or (conn.state.sim_time_s is None
+    wait_until(conn, lambda: elapsed() >= dt_s or (conn.state.sim_time_s is None
                                                       and time.monotonic() > wall_end),
                dt_s + 5.0, f"{dt_s:g} s to pass", opts)
 
@@ -167,7 +185,7 @@ def _refusal(conn: Connection, st0: int, result: int) -> str:
 def arm(conn: Connection, opts: FlyOptions, console: Console) -> float:
     """Arm, retrying while the vehicle's preflight checks refuse (e.g. no position estimate
     yet); returns the sim time of arming."""
-    t_start = _t(conn)
+    elapsed = _Elapsed(conn)
     said: set[str] = set()
     while True:
         st0 = conn.state.statustext_count
@@ -187,7 +205,7 @@ def arm(conn: Connection, opts: FlyOptions, console: Console) -> float:
         if not opts.retry_arm or result not in (mavlink.MAV_RESULT_DENIED,
                                                 mavlink.MAV_RESULT_TEMPORARILY_REJECTED):
             raise CommandRejected(f"the vehicle refused to arm: {why}", result)
-        if _t(conn) - t_start > opts.arm_timeout_s:
+        if elapsed() > opts.arm_timeout_s:
             raise CommandRejected(f"the vehicle still refused to arm after "
                                   f"{opts.arm_timeout_s:g} s of sim time: {why}", result)
         wait_sim(conn, 0.1, opts)
