@@ -238,45 +238,60 @@ class Autopilot:
                         self.gcs.poll(wall)
                     got = self.hil.sock in r and self.hil.poll()
                 if got:
-                    self._last_link_wall = wall
-                    if self._hil_lost:
-                        log.info("t=%.3f s: HIL link restored", self.hil.S[I_T])
-                        self.commander.say(5, "simulator link restored")
-                        self._hil_lost = False
-                    self._last_frame_wall = wall
-                    self.control_step()
-                    self.gcs.update(self.last_t_s, wall)
-                    continue
-                hbs = self.hil.stats["heartbeats"]
-                if hbs != self._hil_heartbeats:  # the SITL holds its clock: alive, no frames
-                    self._hil_heartbeats = hbs
-                    self._last_link_wall = wall
-                    if self._hil_lost:
-                        log.info("t=%.3f s: HIL link restored (simulator clock held)",
-                                 self.hil.S[I_T])
-                        self.commander.say(5, "simulator link restored")
-                        self._hil_lost = False
-                if (wall - self._last_link_wall > hil_timeout and not self._hil_lost
-                        and self.hil.stats["frames"] > 0):
-                    self._hil_lost = True
-                    log.warning("t=%.3f s: HIL link lost (no sensor frame for %.1f s)",
-                                self.last_t_s, hil_timeout)
-                    self.commander.say(3, "simulator link lost")
-                if wall - self._last_hb_wall > HIL_HEARTBEAT_WALL_S and \
-                        wall - self._last_frame_wall > 0.1:
-                    self.hil.send_heartbeat()
-                    self._last_hb_wall = wall
-                self.gcs.update(max(self.last_t_s, 0.0), wall)
+                    self.on_frame(wall)
+                else:
+                    self.on_idle(wall, hil_timeout)
         finally:
-            log.info("stopped after %d control steps (t = %.3f s); GCS link %s; HIL link %s",
-                     self.steps, self.last_t_s,
-                     " ".join(f"{k}={v}" for k, v in self.gcs.stats.items()),
-                     " ".join(f"{k}={v}" for k, v in self.hil.stats.items()))
-            if self.gcs.signing_counters is not None:
-                log.info("GCS link signing: %s", " ".join(
-                    f"{k}={v}" for k, v in self.gcs.signing_counters.as_dict().items()))
-            self.gcs.close()
-            if self.bus is not None:
-                self.bus.close()
-            self.hil.close()
+            self.finish()
         return 0
+
+    # --- the loop's parts (also driven by autopilot.fleet for many vehicles in one loop) ---
+    def on_frame(self, wall: float) -> None:
+        """A complete sensor frame arrived at wall time ``wall``: step and answer it, then
+        send the telemetry due."""
+        self._last_link_wall = wall
+        if self._hil_lost:
+            log.info("t=%.3f s: HIL link restored", self.hil.S[I_T])
+            self.commander.say(5, "simulator link restored")
+            self._hil_lost = False
+        self._last_frame_wall = wall
+        self.control_step()
+        self.gcs.update(self.last_t_s, wall)
+
+    def on_idle(self, wall: float, hil_timeout: float) -> None:
+        """No frame now: a simulator holding its clock (heartbeats) is alive, a silent one is
+        reported lost after ``hil_timeout`` wall seconds and sent HEARTBEATs, and the
+        telemetry due is sent."""
+        hbs = self.hil.stats["heartbeats"]
+        if hbs != self._hil_heartbeats:  # the SITL holds its clock: alive, no frames
+            self._hil_heartbeats = hbs
+            self._last_link_wall = wall
+            if self._hil_lost:
+                log.info("t=%.3f s: HIL link restored (simulator clock held)", self.hil.S[I_T])
+                self.commander.say(5, "simulator link restored")
+                self._hil_lost = False
+        if (wall - self._last_link_wall > hil_timeout and not self._hil_lost
+                and self.hil.stats["frames"] > 0):
+            self._hil_lost = True
+            log.warning("t=%.3f s: HIL link lost (no sensor frame for %.1f s)",
+                        self.last_t_s, hil_timeout)
+            self.commander.say(3, "simulator link lost")
+        if wall - self._last_hb_wall > HIL_HEARTBEAT_WALL_S and \
+                wall - self._last_frame_wall > 0.1:
+            self.hil.send_heartbeat()
+            self._last_hb_wall = wall
+        self.gcs.update(max(self.last_t_s, 0.0), wall)
+
+    def finish(self) -> None:
+        """Log the link counters and close the links (the end of :meth:`run`)."""
+        log.info("stopped after %d control steps (t = %.3f s); GCS link %s; HIL link %s",
+                 self.steps, self.last_t_s,
+                 " ".join(f"{k}={v}" for k, v in self.gcs.stats.items()),
+                 " ".join(f"{k}={v}" for k, v in self.hil.stats.items()))
+        if self.gcs.signing_counters is not None:
+            log.info("GCS link signing: %s", " ".join(
+                f"{k}={v}" for k, v in self.gcs.signing_counters.as_dict().items()))
+        self.gcs.close()
+        if self.bus is not None:
+            self.bus.close()
+        self.hil.close()

@@ -28,9 +28,9 @@ import numpy as np
 
 from qball_common import cliargs as ca
 
-from .app import HIL_HEARTBEAT_WALL_S, Autopilot, AutopilotOptions, hil_timeout_for
+from .app import Autopilot, AutopilotOptions, hil_timeout_for
 from .core import FlightCore
-from .estimator import I_MOC_QUAT, I_T
+from .estimator import I_MOC_QUAT
 from .trajectory import paper_reference
 
 __all__ = ["AutopilotFleet", "main"]
@@ -89,73 +89,26 @@ class AutopilotFleet:
                     self.current = ap
                     if not is_hil:
                         ap.gcs.poll(wall)
-                        self._idle(ap, wall, timeouts[id(ap)])
+                        ap.on_idle(wall, timeouts[id(ap)])
                     elif ap.hil.poll():
-                        self._frame(ap, wall)
+                        ap.on_frame(wall)
                     else:
-                        self._idle(ap, wall, timeouts[id(ap)])
+                        ap.on_idle(wall, timeouts[id(ap)])
                 if wall >= next_sweep:
                     next_sweep = wall + _SWEEP_S
                     for ap in aps:
                         if wall - ap._last_frame_wall < _SWEEP_S:
                             continue  # streaming: Autopilot.run's wait would not time out
                         self.current = ap
-                        self._idle(ap, wall, timeouts[id(ap)])
+                        ap.on_idle(wall, timeouts[id(ap)])
         finally:
             sel.close()
             for ap in aps:
                 self.current = ap
-                self._finish(ap)
+                ap.finish()
             self.current = None
         return 0
 
-    @staticmethod
-    def _frame(ap: Autopilot, wall: float) -> None:
-        """A complete frame: Autopilot.run's frame branch."""
-        ap._last_link_wall = wall
-        if ap._hil_lost:
-            _alog.info("t=%.3f s: HIL link restored", ap.hil.S[I_T])
-            ap.commander.say(5, "simulator link restored")
-            ap._hil_lost = False
-        ap._last_frame_wall = wall
-        ap.control_step()
-        ap.gcs.update(ap.last_t_s, wall)
-
-    @staticmethod
-    def _idle(ap: Autopilot, wall: float, hil_timeout: float) -> None:
-        """No frame for ``ap`` now: Autopilot.run's other branch (clock-held heartbeats, link
-        lost, HEARTBEAT to a silent simulator, telemetry due)."""
-        hbs = ap.hil.stats["heartbeats"]
-        if hbs != ap._hil_heartbeats:  # the SITL holds its clock: alive, no frames
-            ap._hil_heartbeats = hbs
-            ap._last_link_wall = wall
-            if ap._hil_lost:
-                _alog.info("t=%.3f s: HIL link restored (simulator clock held)", ap.hil.S[I_T])
-                ap.commander.say(5, "simulator link restored")
-                ap._hil_lost = False
-        if (wall - ap._last_link_wall > hil_timeout and not ap._hil_lost
-                and ap.hil.stats["frames"] > 0):
-            ap._hil_lost = True
-            _alog.warning("t=%.3f s: HIL link lost (no sensor frame for %.1f s)", ap.last_t_s,
-                          hil_timeout)
-            ap.commander.say(3, "simulator link lost")
-        if wall - ap._last_hb_wall > HIL_HEARTBEAT_WALL_S and wall - ap._last_frame_wall > 0.1:
-            ap.hil.send_heartbeat()
-            ap._last_hb_wall = wall
-        ap.gcs.update(max(ap.last_t_s, 0.0), wall)
-
-    @staticmethod
-    def _finish(ap: Autopilot) -> None:
-        _alog.info("stopped after %d control steps (t = %.3f s); GCS link %s; HIL link %s",
-                   ap.steps, ap.last_t_s, " ".join(f"{k}={v}" for k, v in ap.gcs.stats.items()),
-                   " ".join(f"{k}={v}" for k, v in ap.hil.stats.items()))
-        if ap.gcs.signing_counters is not None:
-            _alog.info("GCS link signing: %s", " ".join(
-                f"{k}={v}" for k, v in ap.gcs.signing_counters.as_dict().items()))
-        ap.gcs.close()
-        if ap.bus is not None:
-            ap.bus.close()
-        ap.hil.close()
 
 
 # --- command line ----------------------------------------------------------------------------

@@ -74,29 +74,12 @@ def _take_instances(n: int) -> list[int]:
 
 
 @dataclass
-class SitlFleet:
+class SitlFleet(h._Running):
     """The running fleet: :attr:`vehicles` in vehicle order (made by :func:`start_fleet`)."""
     vehicles: list[h.SitlStack]
     log_dir: Path
     _res: _FleetResources
-
-    @property
-    def running(self) -> bool:
-        return not self._res.stopped
-
-    def stop(self) -> None:
-        """Stop both processes (logs complete, files kept); idempotent."""
-        self._res.stop()
-
-    def close(self) -> None:
-        """Stop, and remove the temporary log directory if the fleet made one."""
-        self._res.close()
-
-    def __enter__(self) -> "SitlFleet":
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
+    # running, stop(), close() and ``with`` come from harness._Running
 
 
 def start_fleet(count: int, **options) -> SitlFleet:

@@ -269,8 +269,31 @@ class TruthStream:
 
 
 # ------------------------------------------------------------------------------- the stack
+class _Running:
+    """Stopping and closing what ``self._res`` (a :class:`_Resources`) holds, and ``with``."""
+    _res: "_Resources"
+
+    @property
+    def running(self) -> bool:
+        return not self._res.stopped
+
+    def stop(self) -> None:
+        """Stop the processes (logs complete, files kept); idempotent."""
+        self._res.stop()
+
+    def close(self) -> None:
+        """Stop, and remove the temporary log directory if the start made one."""
+        self._res.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
 @dataclass
-class SitlStack:
+class SitlStack(_Running):
     """One running simulator + autopilot pair (see the module doc). Made by
     :func:`start_stack`."""
     options: StackOptions
@@ -516,24 +539,7 @@ class SitlStack:
         return wait_for(self, lambda: (st.sim_time_s or 0.0) >= t_s, max(0.0, t_s - now) + 1.0,
                         f"sim time {t_s:g} s")
 
-    # --- stopping -------------------------------------------------------------------------------
-    @property
-    def running(self) -> bool:
-        return not self._res.stopped
-
-    def stop(self) -> None:
-        """Stop the processes (logs complete, files kept); idempotent."""
-        self._res.stop()
-
-    def close(self) -> None:
-        """Stop, and remove the temporary log directory if the stack made one."""
-        self._res.close()
-
-    def __enter__(self) -> "SitlStack":
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
+    # stopping: running, stop(), close() and ``with`` come from _Running
 
 
 # ------------------------------------------------------------------------------- starting
