@@ -3,10 +3,14 @@
 numba invalidates a cached kernel when its own file changes, but not when a kernel it calls in
 another file changes, and kernels call across packages: the in-process flight loop
 (``qball_flights.inprocess``) compiles the simulator's physics and the autopilot's control
-into one function. So every kernel of the project is cached in one directory named by a hash of
-all the kernel sources (the modules of ``sitl``, ``autopilot`` and ``qball_flights`` that
-mention numba) and of the folder they are in: an edit of any of them, or the same sources in
-another checkout, selects a fresh directory for all. ``configure`` must
+into one function; and a kernel compiles in the module-level constants of the modules it
+imports (layouts, gain indices) without numba noticing an edit of those. So every kernel of the
+project is cached in one directory named by a hash of all the kernel sources and of the folder
+they are in: the modules of ``sitl``, ``autopilot`` and ``qball_flights`` that import numba,
+every project module they import (at any depth, also inside functions), and
+:data:`KERNEL_INPUTS`. An edit of any of them, or the same sources in another checkout, selects
+a fresh directory for all; an edit of a module no kernel reads (a launcher, a CLI, a test) keeps
+the cache. ``configure`` must
 run before any kernel module is imported (the ``sitl`` and ``autopilot`` package ``__init__``
 call it; the second call does nothing). ``NUMBA_CACHE_DIR`` set by the user wins.
 
@@ -20,11 +24,12 @@ from __future__ import annotations
 
 import hashlib
 import os
+import re
 import sys
 from pathlib import Path
 
 __all__ = ["configure", "cache_dir", "current_dir", "is_ready", "mark_ready", "announce",
-           "KERNEL_PACKAGES", "KERNEL_GROUPS"]
+           "kernel_sources", "KERNEL_PACKAGES", "KERNEL_GROUPS"]
 
 #: the packages whose numba modules make up the key
 KERNEL_PACKAGES = ("sitl", "autopilot", "qball_flights")
@@ -35,8 +40,74 @@ KERNEL_INPUTS = ("qball_common/truth_layout.py", "qball_common/layouts.py",
 #: the compile time of a first run on an idle core of a 2-core machine, s (for the notice)
 KERNEL_GROUPS = {"sitl": ("the simulator's kernels", 15),
                  "autopilot": ("the flight stack's kernels", 8)}
+#: the project's packages a kernel module may import from (their modules join the key)
+PROJECT_PACKAGES = ("sitl", "autopilot", "qball_flights", "qball_common")
 _ROOT = Path(__file__).resolve().parents[1]
+_IMPORTS_NUMBA = re.compile(rb"^[ \t]*(?:import numba\b|from numba\b)", re.M)
+_FROM = re.compile(rb"^[ \t]*from[ \t]+([.\w]+)[ \t]+import[ \t]+(\([^)]*\)|[^\n#]*)", re.M)
+_IMPORT = re.compile(rb"^[ \t]*import[ \t]+([\w.]+(?:[ \t]*(?:as[ \t]+\w+)?[ \t]*,[ \t]*[\w.]+)*)",
+                     re.M)
 _configured: Path | None = None
+
+
+def _module_file(root: Path, dotted: str) -> Path | None:
+    """The source file of project module ``dotted`` under ``root`` (None: not ours)."""
+    parts = dotted.split(".")
+    if not parts or parts[0] not in PROJECT_PACKAGES:
+        return None
+    base = root.joinpath(*parts)
+    for candidate in (base.with_suffix(".py"), base / "__init__.py"):
+        if candidate.is_file():
+            return candidate
+    return None
+
+
+def _imports(root: Path, src: Path, text: bytes) -> set[Path]:
+    """The project modules ``src`` imports (module level or in a function; ``from X import
+    name`` also counts ``X.name`` when that is a module)."""
+    package = src.relative_to(root).with_suffix("").parts[:-1]
+    if src.name == "__init__.py":
+        package = src.relative_to(root).parts[:-1]
+    out: set[Path] = set()
+    for m in _FROM.finditer(text):
+        mod = m.group(1).decode()
+        if mod.startswith("."):
+            level = len(mod) - len(mod.lstrip("."))
+            if level - 1 > len(package):
+                continue
+            base = list(package[:len(package) - (level - 1)])
+            mod = ".".join(base + ([mod.lstrip(".")] if mod.lstrip(".") else []))
+        names = m.group(2).decode().strip("() \t\n").replace("\n", " ")
+        for target in [mod] + [f"{mod}.{n.split()[0]}" for n in names.split(",") if n.strip()]:
+            f = _module_file(root, target)
+            if f is not None:
+                out.add(f)
+    for m in _IMPORT.finditer(text):
+        for item in m.group(1).decode().split(","):
+            f = _module_file(root, item.split()[0]) if item.strip() else None
+            if f is not None:
+                out.add(f)
+    return out
+
+
+def kernel_sources(root: Path = _ROOT) -> list[Path]:
+    """Every source file in the key under ``root``, sorted: the modules of
+    :data:`KERNEL_PACKAGES` that import numba, the project modules they import (transitively)
+    and :data:`KERNEL_INPUTS`."""
+    todo = []
+    for package in KERNEL_PACKAGES:
+        for src in sorted((root / package).rglob("*.py")):
+            if _IMPORTS_NUMBA.search(src.read_bytes()):
+                todo.append(src)
+    todo += [root / rel for rel in KERNEL_INPUTS]
+    seen: set[Path] = set()
+    while todo:
+        src = todo.pop()
+        if src in seen:
+            continue
+        seen.add(src)
+        todo.extend(_imports(root, src, src.read_bytes()) - seen)
+    return sorted(seen)
 
 
 def cache_dir(root: Path = _ROOT) -> Path:
@@ -46,17 +117,9 @@ def cache_dir(root: Path = _ROOT) -> Path:
     # second checkout of the same sources elsewhere compiles its own: the key names the
     # checkout too, or that checkout would find the ready markers and compile without notice
     digest.update(str(root.resolve()).encode())
-    for package in KERNEL_PACKAGES:
-        here = root / package
-        for src in sorted(here.rglob("*.py")):
-            text = src.read_bytes()
-            if b"numba" not in text:
-                continue
-            digest.update(src.relative_to(root).as_posix().encode())
-            digest.update(text)
-    for rel in KERNEL_INPUTS:
-        digest.update(rel.encode())
-        digest.update((root / rel).read_bytes())
+    for src in kernel_sources(root):
+        digest.update(src.relative_to(root).as_posix().encode())
+        digest.update(src.read_bytes())
     base = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "qball-sitl"
     return base / f"kernels-{digest.hexdigest()[:16]}"
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from qball_common.jit_cache import KERNEL_INPUTS, KERNEL_PACKAGES, cache_dir
+from qball_common.jit_cache import KERNEL_INPUTS, KERNEL_PACKAGES, cache_dir, kernel_sources
 
 
 def _tree(root: Path) -> None:
@@ -38,6 +38,49 @@ def test_any_kernel_source_of_any_package_selects_a_fresh_cache(tmp_path):
         d = cache_dir(tmp_path)
         assert d not in seen, rel
         seen.add(d)
+
+
+def test_what_a_kernel_module_imports_is_in_the_key_and_a_mere_mention_is_not(tmp_path):
+    """A kernel compiles in the constants of the modules it imports (a gain index, a layout),
+    at any depth and whatever the import's form; a launcher that only names numba in a
+    comment is no kernel input, and editing it keeps the cache."""
+    _tree(tmp_path)
+    (tmp_path / "qball_common").mkdir(exist_ok=True)
+    (tmp_path / "sitl" / "__init__.py").write_text("", encoding="utf-8")
+    (tmp_path / "sitl" / "gains.py").write_text("from qball_common import deep\nK = 1\n",
+                                                encoding="utf-8")
+    (tmp_path / "qball_common" / "deep.py").write_text("D = 1\n", encoding="utf-8")
+    (tmp_path / "sitl" / "shape.py").write_text("S = 1\n", encoding="utf-8")
+    (tmp_path / "autopilot" / "late.py").write_text("L = 1\n", encoding="utf-8")
+    (tmp_path / "sitl" / "kernels.py").write_text(
+        "from numba import njit\nfrom .gains import (\n    K,\n)\nimport sitl.shape as sh\n"
+        "def f():\n    from autopilot.late import L\n    return L\n", encoding="utf-8")
+    (tmp_path / "qball_flights" / "launcher.py").write_text(
+        "# starts the processes; the first start compiles the numba kernels\n",
+        encoding="utf-8")
+    keyed = {p.relative_to(tmp_path).as_posix() for p in kernel_sources(tmp_path)}
+    assert {"sitl/gains.py", "qball_common/deep.py", "sitl/shape.py",
+            "autopilot/late.py"} <= keyed
+    assert "qball_flights/launcher.py" not in keyed and "sitl/plain.py" not in keyed
+    seen = {cache_dir(tmp_path)}
+    for rel in ("sitl/gains.py", "qball_common/deep.py", "sitl/shape.py", "autopilot/late.py"):
+        src = tmp_path / rel
+        src.write_text(src.read_text(encoding="utf-8") + "X = 2  # edited\n", encoding="utf-8")
+        d = cache_dir(tmp_path)
+        assert d not in seen, rel
+        seen.add(d)
+    (tmp_path / "qball_flights" / "launcher.py").write_text("# numba, edited\n",
+                                                            encoding="utf-8")
+    assert cache_dir(tmp_path) in seen
+
+
+def test_the_project_s_gain_indices_and_layouts_are_in_the_key_and_its_launchers_not():
+    root = Path(__file__).resolve().parents[2]
+    keyed = {p.relative_to(root).as_posix() for p in kernel_sources(root)}
+    assert {"autopilot/control/params.py", "autopilot/control/layout.py", "sitl/layout.py",
+            "sitl/dynamics.py", "qball_flights/inprocess.py"} <= keyed
+    assert not {"qball_flights/stack.py", "qball_flights/harness.py",
+                "qball_flights/paper_flight.py"} & keyed
 
 
 def test_the_same_sources_in_another_checkout_get_their_own_cache(tmp_path):
