@@ -20,16 +20,18 @@ experiment at real time); then SIGTERM. Per run it prints:
   on a busy machine, below what real time needs, the real-time factor and the latency then
   show the machine's load rather than the stack's cost).
 
-Modes: ``shared`` (one simulator process serving every vehicle, one autopilot process running
-every flight stack: :mod:`sitl.fleet`, :mod:`autopilot.fleet`) for N = 1, 8, 32, 64 and
+Modes: ``shared`` (per group of vehicles one simulator process serving them and one autopilot
+process running their flight stacks: :mod:`sitl.fleet`, :mod:`autopilot.fleet`; ``--groups
+G,G,..`` the groupings to run, default ``auto`` = qball-stack's own choice, one group per 16
+vehicles at most one per core) for N = 1, 8, 32, 64 and
 ``pairs`` (one ``qball-sitl`` + ``qball-autopilot`` per vehicle, the default of qball-stack) as
 the anchor for N = 1, 8 (and 32 with ``--pairs 1,8,32`` when the memory allows: about 0.37 GB
 per vehicle). Runs of one N follow each other directly (pairs, then shared), so that the
 machine's load drifts as little as possible between the two modes. ``--repeat R`` runs each
 configuration R times and prints the median and the range of every figure.
 
-    python benchmarks/bench_fleet.py [--shared 1,8,32,64] [--pairs 1,8] [--window-s 20]
-                                     [--repeat 1] [--workdir DIR]
+    python benchmarks/bench_fleet.py [--shared 1,8,32,64] [--pairs 1,8] [--groups auto]
+                                     [--window-s 20] [--repeat 1] [--workdir DIR]
 """
 from __future__ import annotations
 
@@ -112,11 +114,14 @@ _LAT = re.compile(r"sitl\.bridge(?:\[\d+\])?: HIL latency .*? p50=(>?\d+)us .*?p
 _RT = re.compile(r"sitl\.bridge(?:\[\d+\])?: HIL stream: .*\(x([0-9.]+) real time\)")
 
 
-def run_one(mode: str, n: int, window_s: float, workdir: Path) -> dict:
-    log_path = workdir / f"stack-{mode}-{n}.log"
+def run_one(mode: str, n: int, window_s: float, workdir: Path, groups: str = "auto") -> dict:
+    tag = f"-g{groups}" if mode == "shared" else ""
+    log_path = workdir / f"stack-{mode}{tag}-{n}.log"
     argv = [sys.executable, "-m", "qball_flights.stack", "--count", str(n), "--processes", mode,
             "--free-ports", "--speed", "1", "--experiment", "paper",
             "--startup-timeout", str(STARTUP_S)]
+    if mode == "shared":
+        argv += ["--groups", groups]
     load0 = os.getloadavg()[0]
     with open(log_path, "w") as out:
         proc = subprocess.Popen(argv, cwd=REPO, stdout=out, stderr=subprocess.STDOUT,
@@ -152,11 +157,16 @@ def run_one(mode: str, n: int, window_s: float, workdir: Path) -> dict:
     rt = statistics.median(rts)
     sim_s = wall * rt
     cpu: dict[str, float] = {}
+    busiest = 0.0  # the CPU seconds of the busiest single process over the window
+    n_procs: dict[str, int] = {}
     for pid, (kind, c1, _) in s1.items():
         c0 = s0.get(pid, (kind, c1, 0.0))[1] if pid in s0 else 0.0
         cpu[kind] = cpu.get(kind, 0.0) + (c1 - c0)
+        n_procs[kind] = n_procs.get(kind, 0) + 1
+        busiest = max(busiest, c1 - c0)
     rss = sum(r for _, _, r in s1.values())
-    return {"mode": mode, "n": n, "rt_median": rt, "rt_min": min(rts),
+    return {"mode": mode, "groups": groups if mode == "shared" else "", "procs": n_procs,
+            "busiest_core": busiest / wall, "n": n, "rt_median": rt, "rt_min": min(rts),
             "p50_us": statistics.median(p50), "p99_us": statistics.median(p99),
             "p99_worst_us": max(p99), "cpu_per_sim_s": {k: v / sim_s for k, v in cpu.items()},
             "cpu_total_per_sim_s": sum(cpu.values()) / sim_s, "rss_mb": rss,
@@ -176,7 +186,10 @@ def _fmt(vals: list[float], spec: str) -> str:
 def report(runs: list[dict]) -> None:
     r0 = runs[0]
     kinds = sorted({k for r in runs for k in r["cpu_per_sim_s"]})
-    print(f"\n{r0['mode']} N={r0['n']} ({len(runs)} run(s), {r0['wall_s']:.0f} s window each)")
+    procs = ", ".join(f"{v} {k}" for k, v in sorted(r0["procs"].items()))
+    grouping = f" --groups {r0['groups']}" if r0["groups"] else ""
+    print(f"\n{r0['mode']}{grouping} N={r0['n']} ({len(runs)} run(s), {r0['wall_s']:.0f} s window "
+          f"each; processes: {procs})")
     print(f"  real time factor   median x{_fmt([r['rt_median'] for r in runs], '.3f')}, "
           f"lowest vehicle x{_fmt([r['rt_min'] for r in runs], '.3f')}")
     print(f"  HIL reply latency  p50 {_fmt([r['p50_us'] for r in runs], '.0f')} us, "
@@ -191,7 +204,8 @@ def report(runs: list[dict]) -> None:
     print(f"  total RSS          {_fmt([r['rss_mb'] for r in runs], '.0f')} MB "
           f"({_fmt([r['rss_mb'] / r0['n'] for r in runs], '.1f')} MB per vehicle)")
     print(f"  cores the stack got {_fmt([r['cores_used'] for r in runs], '.2f')} (CPU s per wall s "
-          f"over the window)")
+          f"over the window), the busiest process "
+          f"{_fmt([r['busiest_core'] for r in runs], '.2f')}")
     loads = ", ".join(f"{a:.2f} -> {b:.2f}" for a, b in (r["load"] for r in runs))
     print(f"  machine            load (1 min) {loads} on {os.cpu_count()} cores")
 
@@ -200,6 +214,8 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--shared", type=_ints, default=[1, 8, 32, 64], metavar="N,N,..")
     ap.add_argument("--pairs", type=_ints, default=[1, 8], metavar="N,N,..")
+    ap.add_argument("--groups", default="auto", metavar="G,G,..",
+                    help="the --groups of every shared run (default auto), e.g. 1,2")
     ap.add_argument("--window-s", type=float, default=20.0)
     ap.add_argument("--repeat", type=int, default=1)
     ap.add_argument("--workdir", default=None)
@@ -213,9 +229,11 @@ def main(argv: list[str] | None = None) -> int:
         for mode in ("pairs", "shared"):
             if n not in (args.pairs if mode == "pairs" else args.shared):
                 continue
-            runs = [run_one(mode, n, args.window_s, workdir) for _ in range(args.repeat)]
-            report(runs)
-            sys.stdout.flush()
+            for groups in (args.groups.split(",") if mode == "shared" else [""]):
+                runs = [run_one(mode, n, args.window_s, workdir, groups.strip())
+                        for _ in range(args.repeat)]
+                report(runs)
+                sys.stdout.flush()
     return 0
 
 

@@ -1,4 +1,4 @@
-"""Several vehicles for a user's own test, in two shared processes: :func:`start_fleet`.
+"""Several vehicles for a user's own test, in shared processes: :func:`start_fleet`.
 
 ::
 
@@ -10,15 +10,18 @@
         v2.gcs.takeoff(1.0)
         v2.wait_altitude(1.0, tol_m=0.1, timeout_s=30)
 
-:func:`start_fleet` starts one ``qball-sitl-fleet`` (:mod:`sitl.fleet`) serving every
-vehicle's simulator and one ``qball-autopilot-fleet`` (:mod:`autopilot.fleet`) running every
-vehicle's flight stack, on free loopback ports, connects a ground station to every vehicle
+:func:`start_fleet` starts, per group of vehicles (``groups``, see
+:mod:`qball_flights.fleet_groups`; one group up to 16 vehicles), one ``qball-sitl-fleet``
+(:mod:`sitl.fleet`) serving the group's simulators and one ``qball-autopilot-fleet``
+(:mod:`autopilot.fleet`) running its flight stacks, on free loopback ports, connects a ground station to every vehicle
 and to every simulator's sim-control endpoint, and returns once every vehicle's HEARTBEAT has
 come and its sim time advances. Each of :attr:`SitlFleet.vehicles` is a
 :class:`qball_flights.harness.SitlStack` with everything a lone stack offers (its own ``gcs``,
 wind and gusts, clock hold, waits, truth log and tlog under ``log_dir/vehicle<sysid>/``, the
 MAVSDK and MAVProxy addresses), with one difference: the processes are shared, so stopping one
-vehicle (``stop``, ``close``, ``flight_report``) stops the whole fleet. Vehicle k has the
+vehicle (``stop``, ``close``, ``flight_report``) stops the whole fleet. The logs of the shared
+processes are ``log_dir/sitl-fleet.log`` and ``log_dir/autopilot-fleet.log`` (with several
+groups: ``sitl-fleet-<j>.log``, ``autopilot-fleet-<j>.log`` for group j). Vehicle k has the
 instance I + k of a block of free instances (system id 1 + I + k) and the seed ``seed + k``,
 exactly the vehicle ``start_stack(seed=seed + k)`` would fly alone.
 """
@@ -36,6 +39,7 @@ from gcs_tools import mavclient as mc
 from qball_common.net import free_udp_ports
 from qball_common.signing import SigningConfig
 
+from . import fleet_groups
 from . import harness as h
 from .gcs_client import GcsClient
 from .processes import Child
@@ -82,14 +86,16 @@ class SitlFleet(h._Running):
     # running, stop(), close() and ``with`` come from harness._Running
 
 
-def start_fleet(count: int, **options) -> SitlFleet:
-    """Start ``count`` vehicles in two shared processes with the
+def start_fleet(count: int, groups: int | str = "auto", **options) -> SitlFleet:
+    """Start ``count`` vehicles in shared processes (``groups`` groups of consecutive vehicles,
+    two processes each; ``auto``: :func:`qball_flights.fleet_groups.auto_groups`) with the
     :class:`qball_flights.harness.StackOptions` given as keywords (``controller``, ``config``,
     ``seed`` of the first vehicle, ``speed``, ``signing_key``, ``hold_at_s``, ``log_dir``,
     ...; not ``zenoh``) and return the fleet once every vehicle is up. StackError when one does
     not come up (nothing is left running then)."""
     if not (isinstance(count, int) and 1 <= count <= 254):
         raise ValueError(f"count must be an integer in 1..254, got {count!r}")
+    split = fleet_groups.split(count, groups)  # ValueError for a bad ``groups``
     opts = h.StackOptions(**options)
     if opts.zenoh:
         raise ValueError("start_fleet does not start a zenoh router; use start_stack for the "
@@ -128,44 +134,30 @@ def start_fleet(count: int, **options) -> SitlFleet:
             return ",".join(f"127.0.0.1:{getattr(p, attr)}" for p in ports)
 
         py = sys.executable
-        common = ["--count", str(count), "--instance", str(first), "--speed", speed_text,
-                  "--log-level", opts.log_level]
-        sitl = [py, "-m", "sitl.fleet", *common, "--hil-ports", plist("hil"), "--sim-ports",
-                plist("sim_control"), "--seed", str(opts.seed), "--truth-log",
-                str(log_dir / "vehicle{sysid}" / "truth.bin")]
-        if config is not None:
-            sitl += ["--config", str(config)]
-        if opts.hold_at_s is not None:
-            sitl += ["--hold-at", f"{opts.hold_at_s:g}"]
-        if opts.hold_on_disarm or (opts.hold_on_disarm is None and opts.hold_at_s is not None):
-            sitl.append("--hold-on-disarm")
-        ap = [py, "-m", "autopilot.fleet", *common, "--controller", opts.controller,
-              "--sitl-ports", plist("hil"), "--gcs-ports", plist("gcs_link"),
-              "--outs", olist("gcs"), "--outs", olist("mavsdk"), "--outs", olist("mavproxy"),
-              "--tlog", str(log_dir / "vehicle{sysid}" / "flight.tlog"),
-              "--identity", opts.identity]
-        if opts.params is not None:
-            ap += ["--params", str(opts.params)]
-        if signing is not None:
-            sitl += ["--signing-key", str(opts.signing_key)]
-            ap += ["--signing-key", str(opts.signing_key)]
         env = dict(os.environ, PYTHONUNBUFFERED="1")
-        sitl_child = Child("qball-sitl-fleet", sitl, log_dir / "sitl-fleet.log")
-        ap_child = Child("qball-autopilot-fleet", ap, log_dir / "autopilot-fleet.log")
-        res.children += [sitl_child, ap_child]
-        sitl_child.start(env)  # the simulators first: their clocks stand until an autopilot talks
+        group_of = []  # vehicle k -> the two processes of its group
         sims = []
-        for i, p in zip(instances, ports):
-            sim = mc.Connection(mc.Endpoint("udpout", "127.0.0.1", p.sim_control),
-                                signing=signing,
-                                name=f"simulator of system {1 + i} (sim-control endpoint)")
-            res.connections.append(sim)
-            sims.append(sim)
-            h._wait_heartbeat(sim, [sitl_child], opts.startup_timeout_s)
-        ap_child.start(env)
+        for j, (k0, n) in enumerate(split):
+            tag = "" if len(split) == 1 else f"-{j}"
+            sitl, ap = _group_argv(py, opts, config, speed_text, signing, log_dir,
+                                   instances[k0:k0 + n], ports[k0:k0 + n], opts.seed + k0)
+            sitl_child = Child(f"qball-sitl-fleet{tag}", sitl, log_dir / f"sitl-fleet{tag}.log")
+            ap_child = Child(f"qball-autopilot-fleet{tag}", ap,
+                             log_dir / f"autopilot-fleet{tag}.log")
+            res.children += [sitl_child, ap_child]
+            # the simulators first: their clocks stand until an autopilot talks
+            sitl_child.start(env)
+            for i, p in zip(instances[k0:k0 + n], ports[k0:k0 + n]):
+                sim = mc.Connection(mc.Endpoint("udpout", "127.0.0.1", p.sim_control),
+                                    signing=signing,
+                                    name=f"simulator of system {1 + i} (sim-control endpoint)")
+                res.connections.append(sim)
+                sims.append(sim)
+                h._wait_heartbeat(sim, [sitl_child], opts.startup_timeout_s)
+            ap_child.start(env)
+            group_of += [[sitl_child, ap_child]] * n
         vehicles = []
-        for i, p, conn, sim in zip(instances, ports, conns, sims):
-            kids = [sitl_child, ap_child]
+        for i, p, conn, sim, kids in zip(instances, ports, conns, sims, group_of):
             h._wait_heartbeat(conn, kids, opts.startup_timeout_s)
             h._wait_sim_time(conn, sim, kids, opts.startup_timeout_s)
             gcs = GcsClient(conn)
@@ -183,3 +175,40 @@ def start_fleet(count: int, **options) -> SitlFleet:
         raise
     weakref.finalize(fleet, res.close)  # at garbage collection, and at interpreter exit
     return fleet
+
+
+def _group_argv(py: str, opts: h.StackOptions, config, speed_text: str, signing, log_dir: Path,
+                instances: list[int], ports: list[h.Ports],
+                seed: int) -> tuple[list[str], list[str]]:
+    """The command lines of one group's two shared processes (consecutive ``instances``; the
+    first of them flies ``seed``, the next ones seed + 1, ...)."""
+
+    def plist(attr: str) -> str:
+        return ",".join(str(getattr(p, attr)) for p in ports)
+
+    def olist(attr: str) -> str:
+        return ",".join(f"127.0.0.1:{getattr(p, attr)}" for p in ports)
+
+    first = instances[0]
+    common = ["--count", str(len(instances)), "--instance", str(first), "--speed", speed_text,
+              "--log-level", opts.log_level]
+    sitl = [py, "-m", "sitl.fleet", *common, "--hil-ports", plist("hil"), "--sim-ports",
+            plist("sim_control"), "--seed", str(seed), "--truth-log",
+            str(log_dir / "vehicle{sysid}" / "truth.bin")]
+    if config is not None:
+        sitl += ["--config", str(config)]
+    if opts.hold_at_s is not None:
+        sitl += ["--hold-at", f"{opts.hold_at_s:g}"]
+    if opts.hold_on_disarm or (opts.hold_on_disarm is None and opts.hold_at_s is not None):
+        sitl.append("--hold-on-disarm")
+    ap = [py, "-m", "autopilot.fleet", *common, "--controller", opts.controller,
+          "--sitl-ports", plist("hil"), "--gcs-ports", plist("gcs_link"),
+          "--outs", olist("gcs"), "--outs", olist("mavsdk"), "--outs", olist("mavproxy"),
+          "--tlog", str(log_dir / "vehicle{sysid}" / "flight.tlog"),
+          "--identity", opts.identity]
+    if opts.params is not None:
+        ap += ["--params", str(opts.params)]
+    if signing is not None:
+        sitl += ["--signing-key", str(opts.signing_key)]
+        ap += ["--signing-key", str(opts.signing_key)]
+    return sitl, ap

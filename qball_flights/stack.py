@@ -16,14 +16,17 @@ Ctrl-C or SIGTERM stops all of them (exit 0).
 
 ``--processes pairs`` (the default) runs one ``qball-sitl`` and one ``qball-autopilot`` per
 vehicle. ``--processes shared`` runs the same vehicles, on the same ports and with the same
-seeds, in two processes whatever their number: one ``qball-sitl-fleet`` (:mod:`sitl.fleet`)
-serving every simulator and one ``qball-autopilot-fleet`` (:mod:`autopilot.fleet`) running every
-flight stack, each in one event loop; the interpreter, numpy and the compiled kernels are then
-loaded twice instead of 2N times. Each vehicle is still its own MAVLink system on its own ports.
-With ``--restart`` a shared process that dies is restarted with all its vehicles.
+seeds, in shared processes: the vehicles are split into ``--groups`` groups of consecutive
+vehicles (:mod:`qball_flights.fleet_groups`; ``auto``: one per 16 vehicles, at most one per
+core), and each group is one ``qball-sitl-fleet`` (:mod:`sitl.fleet`) serving its simulators and
+one ``qball-autopilot-fleet`` (:mod:`autopilot.fleet`) running its flight stacks, each in one
+event loop; the interpreter, numpy and the compiled kernels are then loaded twice per group
+instead of 2N times. Each vehicle is still its own MAVLink system on its own ports, whatever the
+grouping. With ``--restart`` a shared process that dies is restarted with all its vehicles.
 """
 from __future__ import annotations
 
+import argparse
 import math
 import select
 import signal
@@ -38,6 +41,7 @@ from qball_common import jit_cache
 from qball_common import ports as P
 from qball_common.controllers import CONTROLLERS, DEFAULT_CONTROLLER
 from qball_common.proctree import ChildProcess
+from qball_flights import fleet_groups
 from qball_flights.precompile import precompile
 
 PROG = "qball-stack"
@@ -74,6 +78,13 @@ def _count(text: str) -> int:
     return ca.int_in(1, 100, "a number of vehicles in 1..100")(text)
 
 
+def _groups(text: str) -> int | str:
+    try:
+        return fleet_groups.parse_groups(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
 def build_parser():
     p = ca.OneLineParser(
         prog=PROG, description="Run qball-sitl + qball-autopilot pairs together; report them "
@@ -93,6 +104,10 @@ def build_parser():
                         "one simulator process serving every vehicle and one autopilot process "
                         "running every flight stack (same ports, ids and seeds; far less memory "
                         "and CPU per vehicle)")
+    p.add_argument("--groups", type=_groups, default=None, metavar="K|auto",
+                   help="with --processes shared: split the vehicles into K groups, each one "
+                        "simulator process and one autopilot process (default auto: one group "
+                        "per 16 vehicles, at most one per core)")
     p.add_argument("--speed", type=ca.speed_factor, default=1.0, metavar="X|max",
                    help="sim speed: a factor of real time or 'max' (default 1)")
     p.add_argument("--config", default=None, metavar="FILE.toml",
@@ -181,8 +196,20 @@ def children_for(args, v: Vehicle) -> list[ChildProcess]:
 
 
 def shared_children_for(args, vehicles: list[Vehicle]) -> list[ChildProcess]:
-    """The two processes of ``--processes shared``: every vehicle's simulator in one, every
-    vehicle's flight stack in the other, with the arguments :func:`children_for` gives a pair."""
+    """The processes of ``--processes shared``: per group of vehicles (``--groups``), one
+    simulator process serving its vehicles and one autopilot process running their flight
+    stacks, with the arguments :func:`children_for` gives a pair."""
+    groups = fleet_groups.split(len(vehicles), args.groups or "auto")
+    kids: list[ChildProcess] = []
+    for j, (first, n) in enumerate(groups):
+        tag = "" if len(groups) == 1 else f"[{j}]"
+        sitl, ap = _group_argv(args, vehicles[first:first + n])
+        kids += [_child(f"sitl-fleet{tag}", sitl), _child(f"autopilot-fleet{tag}", ap)]
+    return kids
+
+
+def _group_argv(args, vehicles: list[Vehicle]) -> tuple[list[str], list[str]]:
+    """The command lines of one group's two shared processes (its vehicles consecutive)."""
     py = sys.executable
     speed = _speed_text(args.speed)
 
@@ -193,12 +220,13 @@ def shared_children_for(args, vehicles: list[Vehicle]) -> list[ChildProcess]:
         return ",".join(f"127.0.0.1:{getattr(v, attr)}" for v in vehicles)
 
     n = str(len(vehicles))
-    sitl = [py, "-m", "sitl.fleet", "--count", n, "--instance", str(args.instance),
+    first = str(vehicles[0].instance)
+    sitl = [py, "-m", "sitl.fleet", "--count", n, "--instance", first,
             "--hil-ports", ports("hil_port"), "--sim-ports", ports("sim_port"), "--speed", speed,
-            "--seed", str(args.seed + args.instance), "--log-level", args.log_level]
+            "--seed", str(args.seed + vehicles[0].instance), "--log-level", args.log_level]
     if args.config:
         sitl += ["--config", args.config]
-    ap = [py, "-m", "autopilot.fleet", "--count", n, "--instance", str(args.instance),
+    ap = [py, "-m", "autopilot.fleet", "--count", n, "--instance", first,
           "--sitl-ports", ports("hil_port"), "--gcs-ports", ports("gcs_link_port"),
           "--controller", args.controller, "--speed", speed, "--log-level", args.log_level,
           "--outs", outs("gcs_out_port"), "--outs", outs("watch_port")]
@@ -206,8 +234,9 @@ def shared_children_for(args, vehicles: list[Vehicle]) -> list[ChildProcess]:
         ap += ["--experiment", args.experiment]
     if args.tlog_dir:
         ap += ["--tlog", str(Path(args.tlog_dir) / "vehicle{sysid}.tlog")]
-    for host, port in args.out or ():
-        ap += ["--out", f"{host}:{port + args.instance}"]  # vehicle k: port + instance + k
+    if args.out:  # vehicle k of the stack: port + instance + k, listed per vehicle
+        for host, port in args.out:
+            ap += ["--outs", ",".join(f"{host}:{port + v.instance}" for v in vehicles)]
     if args.zenoh:
         sitl += ["--zenoh", args.zenoh]
         ap += ["--zenoh", args.zenoh]
@@ -217,7 +246,7 @@ def shared_children_for(args, vehicles: list[Vehicle]) -> list[ChildProcess]:
     if args.signing_key:
         sitl += ["--signing-key", args.signing_key]
         ap += ["--signing-key", args.signing_key]
-    return [_child("sitl-fleet", sitl), _child("autopilot-fleet", ap)]
+    return sitl, ap
 
 
 class Watcher:
@@ -292,6 +321,13 @@ def _check_inputs(args) -> str | None:
     if last > ca.MAX_INSTANCE:
         return (f"--instance {args.instance} with --count {args.count} needs instances up to "
                 f"{last}; the highest is {ca.MAX_INSTANCE}")
+    if args.groups is not None:
+        if args.processes != "shared":
+            return "--groups applies to --processes shared only"
+        try:
+            fleet_groups.split(args.count, args.groups)
+        except ValueError as exc:
+            return f"--groups: {exc}"
     for host, port in args.out or ():
         if port + last > 65535:
             return f"--out {host}:{port} + instance {last} is beyond port 65535"

@@ -269,22 +269,30 @@ def _children_of(pid: int) -> list[int]:
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc for child pids")
-def test_qball_stack_shared_processes_runs_two_processes_for_three_vehicles(tmp_path):
-    """Given ``qball-stack --count 3 --processes shared --free-ports --speed max``
-    Then it starts two children (sitl.fleet and autopilot.fleet), reports the three vehicles
-    up, and each vehicle's telemetry port hears HEARTBEATs of its own system id only;
+@pytest.mark.parametrize("groups", [None, 2])
+def test_qball_stack_shared_processes_runs_two_processes_per_group(tmp_path, groups):
+    """Given ``qball-stack --count 3 --processes shared --free-ports --speed max`` (one group
+    by default for 3 vehicles; ``--groups 2``: vehicles 1-2 and 3)
+    Then it starts two children per group (sitl.fleet and autopilot.fleet, serving 2 + 1
+    vehicles with --groups 2), reports the three vehicles up, and each vehicle's telemetry port
+    hears HEARTBEATs of its own system id only;
     When it gets SIGTERM
-    Then it exits 0 and both children are gone."""
+    Then it exits 0 and all children are gone."""
     procs = Procs(tmp_path)
     try:
         stack = procs.start("qball-stack", [
             sys.executable, "-m", "qball_flights.stack", "--count", str(N), "--processes",
-            "shared", "--free-ports", "--speed", "max", "--log-level", "WARNING"])
+            "shared", "--free-ports", "--speed", "max", "--log-level", "WARNING",
+            *(["--groups", str(groups)] if groups else [])])
         stack.wait_log(r"3 vehicle\(s\) up", STARTUP_S)
         kids = _children_of(stack.pid)
-        cmdlines = sorted(Path("/proc", str(k), "cmdline").read_bytes().split(b"\0")[2]
-                          for k in kids)
-        assert cmdlines == [b"autopilot.fleet", b"sitl.fleet"], cmdlines
+        argvs = [Path("/proc", str(k), "cmdline").read_bytes().split(b"\0") for k in kids]
+        served = sorted((a[2], a[a.index(b"--count") + 1]) for a in argvs)
+        if groups is None:
+            assert served == [(b"autopilot.fleet", b"3"), (b"sitl.fleet", b"3")], served
+        else:
+            assert served == [(b"autopilot.fleet", b"1"), (b"autopilot.fleet", b"2"),
+                              (b"sitl.fleet", b"1"), (b"sitl.fleet", b"2")], served
         ports = {int(m.group(1)): int(m.group(2)) for m in re.finditer(
             r"system (\d+): telemetry to udp 127\.0\.0\.1:(\d+)", stack.text())}
         assert sorted(ports) == [1, 2, 3]
@@ -365,3 +373,69 @@ def test_each_vehicle_of_a_fleet_has_its_own_clock_hold(tmp_path):
         assert b.sim_param_get("SIM_HOLD") == 1.0
         b.gcs.pump()
         assert (b.gcs.state.sim_time_s or 0.0) <= 1.0 + 1e-6
+
+
+def _held_truth(tmp: Path, groups) -> list[bytes]:
+    """Three vehicles of the harness fleet in strong wind: held at t = 0.5 s, armed while held
+    (so the flight clock, and with it the wind of each vehicle's seed, starts at exactly 0.5
+    s), run on to a second hold at 1.5 s: every vehicle's truth log."""
+    from qball_flights.fleet_harness import start_fleet
+
+    with start_fleet(3, groups=groups, config="paper_strong", speed="max", seed=4,
+                     hold_at_s=0.5, log_dir=tmp, startup_timeout_s=STARTUP_S) as fleet:
+        assert [v.options.seed for v in fleet.vehicles] == [4, 5, 6]
+        for v in fleet.vehicles:
+            v.wait_held()
+            v.gcs.arm()
+            v.sim_param_set("SIM_HOLD_AT", 1.5)
+            v.release_hold()
+        for v in fleet.vehicles:
+            v.wait_sim_time(1.0)
+            v.wait_held()
+        fleet.stop()
+        return [v.truth_log_path.read_bytes() for v in fleet.vehicles]
+
+
+def test_a_fleet_in_two_groups_runs_four_processes_and_flies_the_vehicles_of_one_group(
+        tmp_path):
+    """Given ``start_fleet(3, groups=2)``: vehicles 1-2 in one simulator + autopilot process
+    pair, vehicle 3 in a second pair (four processes, four logs)
+    When vehicle 3 (the second group's) arms and takes off to 1 m
+    Then it reaches 1 m while vehicles 1 and 2 stay disarmed on the ground."""
+    from qball_flights.fleet_harness import start_fleet
+
+    with start_fleet(3, groups=2, speed="max", log_dir=tmp_path,
+                     startup_timeout_s=STARTUP_S) as fleet:
+        logs = sorted(p.name for p in tmp_path.glob("*-fleet*.log"))
+        assert logs == ["autopilot-fleet-0.log", "autopilot-fleet-1.log", "sitl-fleet-0.log",
+                        "sitl-fleet-1.log"]
+        a, b, c = fleet.vehicles
+        assert (b.sysid, c.sysid) == (a.sysid + 1, a.sysid + 2)
+        c.gcs.arm()
+        c.gcs.takeoff(1.0)
+        c.wait_altitude(1.0, tol_m=0.15, timeout_s=30)
+        for v in (a, b):
+            v.gcs.pump()
+            assert not v.gcs.state.base_mode & ARMED
+        fleet.stop()
+        tc = c.read_truth()
+        ta, tb = a.read_truth(), b.read_truth()
+        alone = f"1 vehicles in one loop (systems {c.sysid}..{c.sysid})"
+    assert float(tc.pos_enu_m[:, 2].max()) > 0.85
+    assert max(float(abs(t.pos_enu_m[:, 2]).max()) for t in (ta, tb)) < 0.05
+    text = (tmp_path / "sitl-fleet-1.log").read_text()
+    assert alone in text, text[-2000:]
+
+
+def test_a_vehicles_truth_log_does_not_depend_on_the_grouping(tmp_path):
+    """Given the same three vehicles (seeds 4, 5, 6, strong wind) held at t = 0.5 s
+    When they run in one group, and in two groups (1-2 | 3)
+    Then each vehicle's truth log is byte-identical between the two, and the three differ
+    from each other (each its own seed's wind)."""
+    (tmp_path / "one").mkdir()
+    (tmp_path / "two").mkdir()
+    one = _held_truth(tmp_path / "one", 1)
+    two = _held_truth(tmp_path / "two", 2)
+    assert all(len(t) > 100 * 50 for t in one)
+    assert one == two
+    assert len(set(one)) == 3
