@@ -292,12 +292,12 @@ class Commands:
         if not math.isfinite(us) or us < -1.0:
             return RESULT_DENIED, "message interval: param2 must be -1, 0 or an interval in us"
         if us == 0.0:
-            stream.interval_s = DEFAULT_INTERVALS_S[msg_id]
+            interval_s = DEFAULT_INTERVALS_S[msg_id]
         elif us == -1.0:
-            stream.interval_s = -1.0
+            interval_s = -1.0
         else:
-            stream.interval_s = us * 1e-6
-        stream.next_s = self.link.t_s  # send at the next update
+            interval_s = us * 1e-6
+        self.link.telemetry.set_interval(msg_id, interval_s)  # sent at the next update
         return RESULT_ACCEPTED, ""
 
     def _cmd_get_message_interval(self, p, m, is_int) -> tuple[int, str]:

@@ -77,6 +77,10 @@ class ParameterProtocol:
 
     def stream(self, wall_now_s: float) -> None:
         """Send the next parameters of a requested list, paced at PARAM_RATE_HZ wall time."""
+        if not self._queue:
+            # nothing to send: the tokens are brought up to date when a list is queued (the
+            # bucket fills linearly up to its cap, so one late step gives what many would)
+            return
         if self._wall is not None:
             dt = max(0.0, wall_now_s - self._wall)
             self._tokens = min(float(PARAM_BURST), self._tokens + dt * PARAM_RATE_HZ)

@@ -197,6 +197,9 @@ class Telemetry:
         self._t_s = 0.0
         self._t_last_update = -math.inf
         self._hb_next_t = -math.inf
+        #: nothing on the sim-time grid is due before this (the earliest HEARTBEAT or stream
+        #: sample, less the grid tolerance): a frame between two samples costs one comparison
+        self._quiet_until_s = -math.inf
         self._hb_next_wall = -math.inf
         self._hb_state = None  # (armed, mode, failsafe) of the last HEARTBEAT sent
         self._t_moved_wall = -math.inf  # wall time at which sim time last advanced
@@ -228,15 +231,21 @@ class Telemetry:
             for s in self.streams.values():
                 s.next_s = -math.inf
             self._hb_next_t = -math.inf
+            self._quiet_until_s = -math.inf
         if t_s > self._t_last_update:
             self._t_moved_wall = wall_now_s  # sim time is advancing
         self._t_last_update = t_s
         self._t_s = t_s
+        c = self.link.commander
+        hb_state = (c.armed, c.mode, c.failsafe)
+        home = c.home_enu_m
+        home = (float(home[0]), float(home[1]), float(home[2]))
+        if (t_s < self._quiet_until_s and hb_state == self._hb_state
+                and home == self._home_sent and wall_now_s < self._hb_next_wall - 1e-9):
+            return []  # between two samples, nothing changed: what the full pass would say
         due: list = []
         # HEARTBEAT: at 1 Hz of sim time, at once when arming, mode or status change, and on
         # the wall clock (1 Hz) only while sim time stands still
-        c = self.link.commander
-        hb_state = (c.armed, c.mode, c.failsafe)
         if t_s >= self._hb_next_t - 1e-9 or hb_state != self._hb_state:
             due += self.msg_heartbeat()
             if t_s >= self._hb_next_t - 1e-9:
@@ -247,17 +256,28 @@ class Telemetry:
               and wall_now_s - self._t_moved_wall >= 1.0):  # sim time stands still
             due += self.msg_heartbeat()
             self._hb_next_wall = wall_now_s + 1.0
+        quiet = self._hb_next_t
         for s in self.streams.values():
-            if s.interval_s > 0.0 and t_s >= s.next_s - 1e-9:
-                due += self._build(self.builders[s.msg_id])
-                s.next_s = next_on_grid(t_s, s.interval_s)  # no burst after a jump
-        home = c.home_enu_m
-        home = (float(home[0]), float(home[1]), float(home[2]))
+            if s.interval_s > 0.0:
+                if t_s >= s.next_s - 1e-9:
+                    due += self._build(self.builders[s.msg_id])
+                    s.next_s = next_on_grid(t_s, s.interval_s)  # no burst after a jump
+                if s.next_s < quiet:
+                    quiet = s.next_s
+        self._quiet_until_s = quiet - 1e-9
         if home != self._home_sent:
             if self._home_sent is not None:
                 due += self.msg_home_position()
             self._home_sent = home
         return due
+
+    def set_interval(self, msg_id: int, interval_s: float) -> None:
+        """A stream's new interval in sim seconds (-1: off), its next sample at the next
+        update (SET_MESSAGE_INTERVAL)."""
+        stream = self.streams[msg_id]
+        stream.interval_s = interval_s
+        stream.next_s = self.link.t_s
+        self._quiet_until_s = -math.inf
 
     def _build(self, builder) -> list:
         """A telemetry builder's messages; none when the state it reports cannot be encoded

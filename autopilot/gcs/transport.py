@@ -26,6 +26,7 @@ reads.
 from __future__ import annotations
 
 import logging
+import math
 import socket
 import struct
 import time
@@ -42,6 +43,7 @@ __all__ = ["Transport", "PEER_TIMEOUT_S", "MAX_PEERS", "MAX_DATAGRAMS_PER_POLL",
 log = logging.getLogger(__name__)
 
 PEER_TIMEOUT_S = 30.0  # wall s: forget a peer (not an output) that stayed silent this long
+PEER_CHECK_S = 0.5  # wall s between two looks for silent peers
 MAX_PEERS = 16
 MAX_DATAGRAMS_PER_POLL = 4096
 MAX_DATAGRAM_BYTES = 1400  # messages sent together share datagrams up to this size (< MTU)
@@ -87,6 +89,7 @@ class Transport:
         self._rx = self._new_parser()
         self._tlog = open(tlog_path, "wb") if tlog_path is not None else None
         self._peers: dict[tuple[str, int], float] = {}
+        self._next_peer_check_wall = -math.inf  # wall time of the next look for silent peers
         self._dests: list[tuple[str, int]] = list(dict.fromkeys(self.outputs))
 
     # ------------------------------------------------------------------------ public
@@ -117,7 +120,11 @@ class Transport:
             self._on_datagram(data, addr[:2], wall_now_s)
 
     def expire_peers(self, wall_now_s: float) -> None:
-        """Forget the peers silent for more than PEER_TIMEOUT_S wall seconds."""
+        """Forget the peers silent for more than PEER_TIMEOUT_S wall seconds (looked at every
+        PEER_CHECK_S of wall time: a peer goes at most that much later)."""
+        if wall_now_s < self._next_peer_check_wall:
+            return
+        self._next_peer_check_wall = wall_now_s + PEER_CHECK_S
         stale = [a for a, w in self._peers.items() if wall_now_s - w > PEER_TIMEOUT_S]
         if stale:
             for a in stale:
