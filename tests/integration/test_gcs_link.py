@@ -975,3 +975,43 @@ def test_unknown_message_ids_are_dropped_and_make_no_peer(bench):
         assert got  # the configured output still gets its telemetry
     finally:
         stranger.close()
+
+
+def test_the_quiet_frames_between_samples_send_exactly_what_a_full_pass_sends():
+    """Given two identical links stepped together, the second one forced through the full
+    telemetry pass on every frame (its "nothing due before" mark cleared)
+    When 10 s of sim time pass with a new stream interval, a home change, a mode change, 2 s
+    of frozen sim time (wall-clock heartbeats) and a reset of sim time to 0 on the way
+    Then both send the same messages on the same frames."""
+    a, b = Bench(), Bench()
+    try:
+        t_s = wall_s = 0.0
+        sent: list[list[list[str]]] = [[], []]
+        for k in range(2500):
+            frozen = 1200 <= k < 1700
+            if not frozen:
+                t_s += DT_S
+            if k == 1800:
+                t_s = DT_S  # the simulator restarted
+            wall_s += DT_S
+            for bench, out in zip((a, b), sent):
+                if k == 500:
+                    bench.link.telemetry.set_interval(mavlink.MAVLINK_MSG_ID_ATTITUDE, 0.013)
+                if k == 800:
+                    bench.commander.home_enu_m = np.array([1.0, 2.0, 0.0])
+                if k == 1000:
+                    bench.commander.mode = Mode.HOLD
+                if bench is b:
+                    bench.link.telemetry._quiet_until_s = -math.inf
+                bench.link.update(t_s, 100.0 + wall_s)
+                out.append([m.get_type() for m in bench.client.drain()])
+        assert sent[0] == sent[1]
+        names = [n for step in sent[0] for n in step]
+        assert names.count("HOME_POSITION") == 1  # the change, and it was seen
+        assert sum(1 for step in sent[0][1200:1700] if "HEARTBEAT" in step) >= 1  # frozen
+        att = [k for k, step in enumerate(sent[0]) if "ATTITUDE" in step]
+        assert any(b2 - b1 in (3, 4) for b1, b2 in zip(att, att[1:]))  # 13 ms interval
+        assert len(names) > 1000  # the streams ran
+    finally:
+        a.close()
+        b.close()
