@@ -192,23 +192,12 @@ def _group_argv(py: str, opts: h.StackOptions, config, speed_text: str, signing,
     first = instances[0]
     common = ["--count", str(len(instances)), "--instance", str(first), "--speed", speed_text,
               "--log-level", opts.log_level]
+    sitl_opts, ap_opts = h._option_argv(opts, config, signing)
     sitl = [py, "-m", "sitl.fleet", *common, "--hil-ports", plist("hil"), "--sim-ports",
             plist("sim_control"), "--seed", str(seed), "--truth-log",
-            str(log_dir / "vehicle{sysid}" / "truth.bin")]
-    if config is not None:
-        sitl += ["--config", str(config)]
-    if opts.hold_at_s is not None:
-        sitl += ["--hold-at", f"{opts.hold_at_s:g}"]
-    if opts.hold_on_disarm or (opts.hold_on_disarm is None and opts.hold_at_s is not None):
-        sitl.append("--hold-on-disarm")
-    ap = [py, "-m", "autopilot.fleet", *common, "--controller", opts.controller,
-          "--sitl-ports", plist("hil"), "--gcs-ports", plist("gcs_link"),
-          "--outs", olist("gcs"), "--outs", olist("mavsdk"), "--outs", olist("mavproxy"),
-          "--tlog", str(log_dir / "vehicle{sysid}" / "flight.tlog"),
-          "--identity", opts.identity]
-    if opts.params is not None:
-        ap += ["--params", str(opts.params)]
-    if signing is not None:
-        sitl += ["--signing-key", str(opts.signing_key)]
-        ap += ["--signing-key", str(opts.signing_key)]
+            str(log_dir / "vehicle{sysid}" / "truth.bin"), *sitl_opts]
+    ap = [py, "-m", "autopilot.fleet", *common, "--sitl-ports", plist("hil"), "--gcs-ports",
+          plist("gcs_link"), "--outs", olist("gcs"), "--outs", olist("mavsdk"), "--outs",
+          olist("mavproxy"), "--tlog", str(log_dir / "vehicle{sysid}" / "flight.tlog"),
+          *ap_opts]
     return sitl, ap

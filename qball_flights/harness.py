@@ -600,6 +600,26 @@ def _wait_sim_time(conn: mc.Connection, sim: mc.Connection, children: Sequence[C
         sim.drain(0.0)
 
 
+def _option_argv(opts: StackOptions, config: Path | None,
+                signing: SigningConfig | None) -> tuple[list[str], list[str]]:
+    """The simulator's and the autopilot's command-line arguments that follow from the
+    options, the same for a lone stack and for every process of a fleet."""
+    sitl: list[str] = []
+    ap = ["--controller", opts.controller, "--identity", opts.identity]
+    if config is not None:
+        sitl += ["--config", str(config)]
+    if opts.hold_at_s is not None:
+        sitl += ["--hold-at", f"{opts.hold_at_s:g}"]
+    if opts.hold_on_disarm or (opts.hold_on_disarm is None and opts.hold_at_s is not None):
+        sitl.append("--hold-on-disarm")
+    if opts.params is not None:
+        ap += ["--params", str(opts.params)]
+    if signing is not None:
+        sitl += ["--signing-key", str(opts.signing_key)]
+        ap += ["--signing-key", str(opts.signing_key)]
+    return sitl, ap
+
+
 def start_stack(**options) -> SitlStack:
     """Start a stack with the :class:`StackOptions` given as keywords (``controller``,
     ``config``, ``seed``, ``speed``, ``signing_key``, ``zenoh``, ``hold_at_s``, ``log_dir``,
@@ -630,25 +650,14 @@ def start_stack(**options) -> SitlStack:
         ports = Ports(hil, sim_port, link, gcs_port, mavsdk_port, mavproxy_port, zenoh_port)
         py = sys.executable
         common = ["--instance", str(i), "--speed", speed_text, "--log-level", opts.log_level]
+        sitl_opts, ap_opts = _option_argv(opts, config, signing)
         sitl = [py, "-m", "sitl.cli", *common, "--hil-port", str(hil), "--sim-port",
                 str(sim_port), "--seed", str(opts.seed), "--truth-log",
-                str(log_dir / "truth.bin")]
-        if config is not None:
-            sitl += ["--config", str(config)]
-        if opts.hold_at_s is not None:
-            sitl += ["--hold-at", f"{opts.hold_at_s:g}"]
-        if opts.hold_on_disarm or (opts.hold_on_disarm is None and opts.hold_at_s is not None):
-            sitl.append("--hold-on-disarm")
-        ap = [py, "-m", "autopilot.cli", *common, "--controller", opts.controller,
-              "--sitl", f"127.0.0.1:{hil}", "--gcs-port", str(link),
-              "--out", f"127.0.0.1:{gcs_port}", "--out", f"127.0.0.1:{mavsdk_port}",
+                str(log_dir / "truth.bin"), *sitl_opts]
+        ap = [py, "-m", "autopilot.cli", *common, "--sitl", f"127.0.0.1:{hil}", "--gcs-port",
+              str(link), "--out", f"127.0.0.1:{gcs_port}", "--out", f"127.0.0.1:{mavsdk_port}",
               "--out", f"127.0.0.1:{mavproxy_port}", "--tlog", str(log_dir / "flight.tlog"),
-              "--identity", opts.identity]
-        if opts.params is not None:
-            ap += ["--params", str(opts.params)]
-        if signing is not None:
-            sitl += ["--signing-key", str(opts.signing_key)]
-            ap += ["--signing-key", str(opts.signing_key)]
+              *ap_opts]
         env = dict(os.environ, PYTHONUNBUFFERED="1")
         if opts.zenoh:
             ep = f"tcp/127.0.0.1:{zenoh_port}"
