@@ -155,13 +155,15 @@ class Autopilot:
             c.take_over_in_flight(self.core.E)
 
     def control_step(self) -> None:
-        S = self.hil.S
-        if self.hil.frame_time_usec == self._answered_usec:
+        hil = self.hil
+        S = hil.S
+        ft = hil.frame_time_usec
+        if ft == self._answered_usec:
             # the SITL re-sent a frame whose answer was lost: answer again, do not step twice
-            self.hil.send_actuators(self.core.u, self.commander.armed)
+            hil.send_actuators(self.core.u, self.commander.armed)
             self.resent_answers += 1
             return
-        self._answered_usec = self.hil.frame_time_usec
+        self._answered_usec = ft
         t = float(S[I_T])
         if t < self.last_t_s - 1e-6:
             log.warning("t=%.3f s: sim time went back (SITL restarted): resetting the flight core", t)
@@ -175,20 +177,21 @@ class Autopilot:
             self.est_ok = False
         if self.opts.experiment and not self._started_experiment:
             self._start_experiment()
-        R = self.commander.update(t, self.core.dt_s, self.core.E, self.est_ok)
-        self.est_ok = self.core.step(S, R, self.commander.armed)
-        if not self.core.outputs_finite():  # never send or keep a NaN: reset, failsafe
+        core, commander = self.core, self.commander
+        R = commander.update(t, core.dt_s, core.E, self.est_ok)
+        self.est_ok = core.step(S, R, commander.armed)
+        if not core.outputs_finite():  # never send or keep a NaN: reset, failsafe
             self.numerical_faults += 1
             log.error("t=%.3f s: non-finite motor command or estimate: flight core reset", t)
-            self.core.reset()
-            self.core.E[:] = 0.0
+            core.reset()
+            core.E[:] = 0.0
             self.est_ok = False
-            self.commander.numerical_fault()
+            commander.numerical_fault()
         # the bus sees the state of this step as before, published after the answer went out
-        armed, mode = self.commander.armed, self.commander.mode
+        armed, mode = commander.armed, commander.mode
         if not self.opts.experiment:
             self._maybe_air_restart()
-        self.hil.send_actuators(self.core.u, self.commander.armed)
+        hil.send_actuators(core.u, commander.armed)
         if self.bus is not None:
             self.bus.publish_step(t, self.core, armed=armed, est_ok=self.est_ok)
             self.bus.publish_status(t, mode=mode.name, armed=armed,
@@ -219,26 +222,30 @@ class Autopilot:
                        else hil_timeout_for(self.opts.speed_factor))
         # lockstep: the next frame is awaited on the HIL socket alone (one blocking recv), and
         # on both sockets (select) at least every GCS_POLL_EVERY_S and whenever none came
-        self.hil.set_wait_timeout(HIL_WAIT_SLICE_S)
+        hil, gcs = self.hil, self.gcs
+        hil.set_wait_timeout(HIL_WAIT_SLICE_S)
         next_select = 0.0
+        monotonic = time.monotonic
+        stopped = stop.is_set
+        on_frame = self.on_frame
         try:
-            while not stop.is_set():
+            while not stopped():
                 if max_steps is not None and self.steps >= max_steps:
                     break
-                wall = time.monotonic()
+                wall = monotonic()
                 if (wall < next_select and wall - self._last_frame_wall < 0.1
-                        and self.hil.wait()):  # frames stream: the fast path
+                        and hil.wait()):  # frames stream: the fast path
                     got = True
-                    wall = time.monotonic()
+                    wall = monotonic()
                 else:
                     next_select = wall + GCS_POLL_EVERY_S
                     r, _, _ = select.select(socks, [], [], 0.02)
-                    wall = time.monotonic()
-                    if self.gcs.sock in r:
-                        self.gcs.poll(wall)
-                    got = self.hil.sock in r and self.hil.poll()
+                    wall = monotonic()
+                    if gcs.sock in r:
+                        gcs.poll(wall)
+                    got = hil.sock in r and hil.poll()
                 if got:
-                    self.on_frame(wall)
+                    on_frame(wall)
                 else:
                     self.on_idle(wall, hil_timeout)
         finally:

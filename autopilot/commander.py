@@ -139,6 +139,9 @@ class Shaper:
         self.vel = vel_new
 
 
+#: the landed state of an armed vehicle off the ground, by mode (IN_AIR for the others)
+_AIRBORNE_STATE = {Mode.TAKEOFF: LandedState.TAKEOFF, Mode.LAND: LandedState.LANDING}
+
 #: Offboard setpoints beyond these magnitudes are refused whatever the fence says (a finite
 #: 1e30 is not a setpoint but a bug or an attack).
 OFFBOARD_MAX_VEL_M_S = 20.0
@@ -478,8 +481,7 @@ class Commander:
         else:
             self._landed_since = None
             if self.armed:
-                self.landed = {Mode.TAKEOFF: LandedState.TAKEOFF,
-                               Mode.LAND: LandedState.LANDING}.get(self.mode, LandedState.IN_AIR)
+                self.landed = _AIRBORNE_STATE.get(self.mode, LandedState.IN_AIR)
         if self.armed and self.mode == Mode.LAND and on_ground:
             self.landed = LandedState.ON_GROUND
 

@@ -85,6 +85,8 @@ __all__ = ["SitlBridge", "BridgeConfig"]
 log = logging.getLogger(__name__)
 _ARMED = mavlink.MAV_MODE_FLAG_SAFETY_ARMED
 _DONTWAIT = socket.MSG_DONTWAIT
+_monotonic = time.monotonic
+_isfinite = math.isfinite
 #: the kernel timeout of the blocking wait for an answer on the HIL socket alone (wall clock):
 #: at most this late are the re-send and link-lost checks of a frame whose answer is late
 WAIT_SLICE_S = 0.002
@@ -295,6 +297,9 @@ class SitlBridge:
         stream_wall0 = None  # wall clock and sim time of the first frame sent
         stream_sim0 = 0.0
         steps0 = 0
+        perf_counter = time.perf_counter
+        latency_add = self.latency.add
+        answer_s = None  # the wall time the last frame took to be answered, not booked yet
         try:
             while not self._stop:
                 if self._peer is None:
@@ -317,20 +322,26 @@ class SitlBridge:
                         now = time.monotonic()
                     if self._stop:
                         break
-                sent = time.perf_counter()
+                sent = perf_counter()
                 if stream_wall0 is None:
                     stream_wall0, stream_sim0, steps0 = sent, self.sim.t_s, self._steps
                 self._send_frame()
-                if self._truth_pending:  # while the autopilot computes its answer
+                # the bookkeeping of the last step, while the autopilot computes its answer
+                if answer_s is not None:
+                    latency_add(answer_s)
+                    answer_s = None
+                if self._truth_pending:
                     self._write_truth()
                 if not self._await_answer():
                     break
-                self.latency.add(time.perf_counter() - sent)
+                answer_s = perf_counter() - sent
                 self._step()
         except SimulationError as exc:
             log.error("simulation stopped: %s", exc)
             code = 1
-        stream_end = time.perf_counter()
+        stream_end = perf_counter()
+        if answer_s is not None:
+            latency_add(answer_s)
         if self._truth_pending:
             self._write_truth()
         log.info("stopped after %d HIL steps (t = %.3f s); HIL link %s; sim-control %s",
@@ -385,9 +396,7 @@ class SitlBridge:
         echo. At least every :data:`SERVICE_EVERY_S` of wall time, and whenever that one
         datagram is not the answer (late, stale, from another sender), the wait goes on on both
         sockets (:meth:`_poll`), serving the sim-control endpoint as before."""
-        now = time.monotonic()
-        next_resend = now + self._resend_s
-        waited_warn = now + self.cfg.link_lost_timeout_s
+        start = now = _monotonic()
         if now < self._next_service:
             try:
                 data, addr = self._hil.recvfrom(65535)
@@ -398,9 +407,11 @@ class SitlBridge:
                     if self.bus is not None:
                         self.bus.apply_pending(self.sim, self.clock)
                     return True
-            now = time.monotonic()
+            now = _monotonic()
         else:
             self._next_service = now + SERVICE_EVERY_S
+        next_resend = start + self._resend_s
+        waited_warn = start + self.cfg.link_lost_timeout_s
         while not self._stop:
             timeout = next_resend - now
             if timeout > 0.05:
@@ -491,15 +502,19 @@ class SitlBridge:
                 p += bytes(_ACT_SIZE - n)
             v = _ACT_UNPACK(p[:_ACT_SIZE])
             c.messages += 1
-            return self._on_peer_packet() or self._on_actuators(v[0], v[2:6], v[18], v[1])
+            self._peer_rx_wall = _monotonic()  # _on_peer_packet, inline
+            if self._lost:
+                self._on_peer_packet()
+            return self._on_actuators(v[0], v[2:6], v[18], v[1])
         answered = False
         for msg in decode_datagram(self._mav_hil, data, c):
             answered = self._on_hil_message(msg, addr) or answered
         return answered
 
     def _on_peer_packet(self) -> bool:
-        """Bookkeeping for any valid packet from the autopilot. Always False."""
-        self._peer_rx_wall = time.monotonic()
+        """Bookkeeping for any valid packet from the autopilot. Always False. (The fast path
+        of :meth:`_on_hil` does it inline and calls this only when the link was lost.)"""
+        self._peer_rx_wall = _monotonic()
         if self._lost:
             self._lost = False
             self._resend_now = True
@@ -553,8 +568,7 @@ class SitlBridge:
             self.clock.set_armed(armed, self.sim.t_s)  # the frame's time
         if armed:
             c0, c1, c2, c3 = controls
-            if not (math.isfinite(c0) and math.isfinite(c1) and math.isfinite(c2)
-                    and math.isfinite(c3)):
+            if not (_isfinite(c0) and _isfinite(c1) and _isfinite(c2) and _isfinite(c3)):
                 self.hil_counters.bad_controls += 1
                 if "nonfinite" not in self._warned:
                     self._warned.add("nonfinite")

@@ -32,6 +32,8 @@ log = logging.getLogger(__name__)
 
 NOISE_BLOCK = 8192
 MIN_ADVECTION_SPEED_M_S = 0.5
+#: the dtype of the command array the compiled step takes as it is (numpy keeps one instance)
+_F64 = np.dtype(np.float64)
 
 
 #: The simulator's kernel arrays as one group, for compiled loops outside the simulator (e.g.
@@ -323,8 +325,8 @@ class Simulator:
         """Hold the motor commands ``u`` (4 normalised PWM values, clipped to [0, 1] by the
         motors) for ``n_steps`` physics steps. Raises :class:`SimulationError` on a
         non-finite state or command (the state is left as it was before the bad step)."""
-        if (type(u) is not np.ndarray or u.dtype != np.float64 or u.shape != (4,)
-                or not u.flags.c_contiguous):
+        if (type(u) is not np.ndarray or u.dtype is not _F64 or u.shape != (4,)
+                or u.strides != (8,)):  # (a float64 array of 4 is contiguous iff so strided)
             u = np.ascontiguousarray(u, dtype=np.float64)
             if u.shape != (4,):
                 raise ValueError(f"step: u must have 4 entries, got shape {u.shape}")
@@ -348,8 +350,8 @@ class Simulator:
         """Fast path of :meth:`step` followed by :meth:`read_sensor_array` in one kernel call
         (``u``: 4 commands; a float64 array of 4 is passed through without a copy). Returns the
         sensor array (a view, overwritten by the next read)."""
-        if (type(u) is not np.ndarray or u.dtype != np.float64 or u.shape != (4,)
-                or not u.flags.c_contiguous):
+        if (type(u) is not np.ndarray or u.dtype is not _F64 or u.shape != (4,)
+                or u.strides != (8,)):  # (a float64 array of 4 is contiguous iff so strided)
             # anything else (a list, float32, a strided view, a wrong shape) would make numba
             # compile a new specialisation of the kernel, or silently read 4 of a longer array
             u = np.ascontiguousarray(u, dtype=np.float64)
