@@ -267,14 +267,14 @@ def _status_kb(pid: int, field: str) -> int | None:
 _TICK_S = 1.0 / os.sysconf("SC_CLK_TCK")
 
 
-def _cpu_s(pid: int) -> float | None:
-    """User + system CPU time of ``pid`` so far, s (/proc/<pid>/stat), None if gone."""
+def _cpu_s(pid: int) -> tuple[float, float] | None:
+    """(user, system) CPU time of ``pid`` so far, s (/proc/<pid>/stat), None if gone."""
     try:
         with open(f"/proc/{pid}/stat") as fh:
             fields = fh.read().rsplit(")", 1)[1].split()
     except OSError:
         return None
-    return (int(fields[11]) + int(fields[12])) * _TICK_S  # utime, stime (fields 14, 15)
+    return int(fields[11]) * _TICK_S, int(fields[12]) * _TICK_S  # utime, stime (fields 14, 15)
 
 
 def _reap(child: ChildProcess) -> int:
@@ -327,7 +327,7 @@ class Flight:
                 pid, status, usage = os.wait4(sitl.pid, os.WNOHANG)
                 if pid:
                     sitl.proc.returncode = os.waitstatus_to_exitcode(status)
-                    sitl_cpu = usage.ru_utime + usage.ru_stime
+                    sitl_cpu = (usage.ru_utime, usage.ru_stime)
                     break
                 now = time.monotonic()
                 if now > limit:
@@ -347,8 +347,12 @@ class Flight:
             ap_cpu = _cpu_s(ap.pid)
             # CPU seconds of each process from the first frame to the end (the SITL's
             # includes its last < 50 ms and its exit; both exclude start-up)
-            self.cpu_s = (None if cpu0 is None or None in cpu0 or ap_cpu is None else
-                          (sitl_cpu - cpu0[0], ap_cpu - cpu0[1]))
+            # (and the system part of it: the sockets, the scheduler)
+            if cpu0 is None or None in cpu0 or ap_cpu is None:
+                self.cpu_s = self.sys_s = None
+            else:
+                self.cpu_s = (sum(sitl_cpu) - sum(cpu0[0]), sum(ap_cpu) - sum(cpu0[1]))
+                self.sys_s = (sitl_cpu[1] - cpu0[0][1], ap_cpu[1] - cpu0[1][1])
             if self.ap_alive:
                 ap.signal(signal.SIGTERM)
             self.ap_code = _reap(ap) if ap.proc.returncode is None else ap.proc.returncode
@@ -392,9 +396,16 @@ class Flight:
             return None
         return self.cpu_s[0] / self.steps * 1e6, self.cpu_s[1] / self.steps * 1e6
 
+    def sys_us_per_step(self) -> tuple[float, float] | None:
+        """The system (kernel) part of :meth:`cpu_us_per_step`."""
+        if self.sys_s is None:
+            return None
+        return self.sys_s[0] / self.steps * 1e6, self.sys_s[1] / self.steps * 1e6
+
     def cpu_text(self) -> str:
-        c = self.cpu_us_per_step()
-        return "-" if c is None else f"sitl {c[0]:.0f} us + autopilot {c[1]:.0f} us"
+        c, k = self.cpu_us_per_step(), self.sys_us_per_step()
+        return ("-" if c is None else f"sitl {c[0]:.0f} us (system {k[0]:.0f}) + autopilot "
+                                      f"{c[1]:.0f} us (system {k[1]:.0f})")
 
     @property
     def steps_per_s(self) -> float:
@@ -504,10 +515,15 @@ def main(argv: list[str] | None = None) -> int:
             print(f"    determinism: truth log vs in-process fly_paper('rbf', 'strong', 0): max "
                   f"|position difference| {dpos:.3g} m ({'ok' if dpos < 1e-5 else 'FAIL'} < 1e-5)")
             cpus = [f.cpu_us_per_step() for f in fls if f.cpu_us_per_step() is not None]
+            syss = [f.sys_us_per_step() for f in fls if f.sys_us_per_step() is not None]
             if cpus:
                 print(f"    CPU time per HIL step (medians; the load-independent figure): "
-                      f"qball-sitl {med(c[0] for c in cpus):.0f} us, qball-autopilot "
-                      f"{med(c[1] for c in cpus):.0f} us")
+                      f"qball-sitl {med(c[0] for c in cpus):.0f} us (system "
+                      f"{med(c[0] for c in syss):.0f}), qball-autopilot "
+                      f"{med(c[1] for c in cpus):.0f} us (system {med(c[1] for c in syss):.0f}); "
+                      f"both together {med(c[0] + c[1] for c in cpus):.0f} us against "
+                      f"{1e6 / sps:.0f} us of wall time per step (a ping-pong: each waits "
+                      f"while the other computes)")
             print(f"    peak RSS (max over repeats): qball-sitl "
                   f"{_mb(max(f.sitl_peak_kb or 0 for f in fls))}, qball-autopilot "
                   f"{_mb(max(f.ap_peak_kb or 0 for f in fls))}")
