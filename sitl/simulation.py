@@ -325,8 +325,8 @@ class Simulator:
         """Hold the motor commands ``u`` (4 normalised PWM values, clipped to [0, 1] by the
         motors) for ``n_steps`` physics steps. Raises :class:`SimulationError` on a
         non-finite state or command (the state is left as it was before the bad step)."""
-        if (type(u) is not np.ndarray or u.dtype is not _F64 or u.shape != (4,)
-                or u.strides != (8,)):  # (a float64 array of 4 is contiguous iff so strided)
+        if (type(u) is not np.ndarray or u.dtype != np.float64 or u.shape != (4,)
+                or not u.flags.c_contiguous):
             u = np.ascontiguousarray(u, dtype=np.float64)
             if u.shape != (4,):
                 raise ValueError(f"step: u must have 4 entries, got shape {u.shape}")

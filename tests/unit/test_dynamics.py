@@ -502,3 +502,37 @@ def test_gust_pushes_vehicle_downwind(make_sim):
     assert tr.pos_enu_m[1] > 0.0
     assert tr.payload_vel_enu_m_s[1] > 0.0
     assert -0.05 < tr.alpha_rad < -0.002
+
+
+def test_step_and_read_takes_any_4_commands_as_a_float64_array(make_sim):
+    """Given identical simulators hovering with the payload hanging,
+    when one steps with a plain float64 array of the command and the others with the same
+    command as a list, a strided view and a non-native byte order (each converted to a
+    contiguous float64 array of 4 before the kernel), and one more with float32 commands,
+    then every sensor array and state equals that of the plain run bit for bit (the float32 one
+    that of its commands rounded to float32 and passed as float64); commands of 3 or 5 entries
+    or of shape (1, 4) are refused with ValueError and leave the state as it was."""
+    def sim_at_hover():
+        sim = make_sim(initial={"position_enu_m": [0.0, 0.0, 1.0], "payload": "hanging"})
+        return sim, hold_thrust(sim, hover_command(sim.cfg)) + np.array([0.01, -0.01, 0.02, 0.0])
+
+    ref, u = sim_at_hover()
+    same = [u.tolist(), np.repeat(u, 2)[::2], u.astype(">f8")]
+    sims = [sim_at_hover()[0] for _ in same]
+    f32, _ = sim_at_hover()
+    ref32, _ = sim_at_hover()
+    u32 = u.astype(np.float32)
+    for _ in range(50):
+        s_ref = ref.step_and_read(u, 4).copy()
+        for sim, x in zip(sims, same, strict=True):
+            assert np.array_equal(sim.step_and_read(x, 4), s_ref)
+        assert np.array_equal(f32.step_and_read(u32, 4),
+                              ref32.step_and_read(u32.astype(np.float64), 4))
+    for sim in sims:
+        assert np.array_equal(sim.X, ref.X)
+    assert np.array_equal(f32.X, ref32.X)
+    X = ref.X.copy()
+    for bad in (u[:3], np.append(u, 0.5), u.reshape(1, 4)):
+        with pytest.raises(ValueError):
+            ref.step_and_read(bad, 4)
+        assert np.array_equal(ref.X, X)
