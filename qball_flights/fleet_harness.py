@@ -36,7 +36,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from gcs_tools import mavclient as mc
-from qball_common.net import free_udp_ports
+from qball_common.net import free_udp_ports, wait_udp_bound
 from qball_common.signing import SigningConfig
 
 from . import fleet_groups
@@ -137,6 +137,9 @@ def start_fleet(count: int, groups: int | str = "auto", **options) -> SitlFleet:
         env = dict(os.environ, PYTHONUNBUFFERED="1")
         group_of = []  # vehicle k -> the two processes of its group
         sims = []
+        aps = []
+        # every group's simulators first, serving, before any autopilot: an autopilot's own
+        # sockets take ephemeral ports, which may be free ports planned for a simulator
         for j, (k0, n) in enumerate(split):
             tag = "" if len(split) == 1 else f"-{j}"
             sitl, ap = _group_argv(py, opts, config, speed_text, signing, log_dir,
@@ -145,17 +148,28 @@ def start_fleet(count: int, groups: int | str = "auto", **options) -> SitlFleet:
             ap_child = Child(f"qball-autopilot-fleet{tag}", ap,
                              log_dir / f"autopilot-fleet{tag}.log")
             res.children += [sitl_child, ap_child]
-            # the simulators first: their clocks stand until an autopilot talks
-            sitl_child.start(env)
-            for i, p in zip(instances[k0:k0 + n], ports[k0:k0 + n]):
-                sim = mc.Connection(mc.Endpoint("udpout", "127.0.0.1", p.sim_control),
-                                    signing=signing,
-                                    name=f"simulator of system {1 + i} (sim-control endpoint)")
-                res.connections.append(sim)
-                sims.append(sim)
-                h._wait_heartbeat(sim, [sitl_child], opts.startup_timeout_s)
-            ap_child.start(env)
+            aps.append(ap_child)
+            sitl_child.start(env)  # its clocks stand until an autopilot talks
             group_of += [[sitl_child, ap_child]] * n
+        sitl_children = [kids[0] for kids in group_of]
+        missing = wait_udp_bound([q for p in ports for q in (p.hil, p.sim_control)],
+                                 lambda: all(k.alive() for k in sitl_children),
+                                 opts.startup_timeout_s)
+        if missing is not None:
+            dead = [k for k in sitl_children if not k.alive()]
+            raise h.StackError(f"{dead[0].name} exited before its vehicles came up (see "
+                               f"{dead[0].log_path})" if dead else
+                               f"the simulators did not bind ports {missing} within "
+                               f"{opts.startup_timeout_s:g} s")
+        for i, p, kids in zip(instances, ports, group_of):
+            sim = mc.Connection(mc.Endpoint("udpout", "127.0.0.1", p.sim_control),
+                                signing=signing,
+                                name=f"simulator of system {1 + i} (sim-control endpoint)")
+            res.connections.append(sim)
+            sims.append(sim)
+            h._wait_heartbeat(sim, kids[:1], opts.startup_timeout_s)
+        for ap_child in aps:
+            ap_child.start(env)
         vehicles = []
         for i, p, conn, sim, kids in zip(instances, ports, conns, sims, group_of):
             h._wait_heartbeat(conn, kids, opts.startup_timeout_s)

@@ -40,6 +40,7 @@ from qball_common import cliargs as ca
 from qball_common import jit_cache
 from qball_common import ports as P
 from qball_common.controllers import CONTROLLERS, DEFAULT_CONTROLLER
+from qball_common.net import wait_udp_bound
 from qball_common.proctree import ChildProcess
 from qball_flights import fleet_groups
 from qball_flights.precompile import precompile
@@ -393,8 +394,21 @@ def main(argv: list[str] | None = None) -> int:
         # kernels at once (and printing its own notice)
         if jit_cache.announce(("sitl", "autopilot"), PROG, stream=sys.stderr):
             precompile()
-        for k in kids:
+        # the simulators first, and the autopilots only once every simulator port is bound:
+        # an autopilot's own sockets take ephemeral ports, which may be the free ports
+        # planned for a simulator that has not bound them yet
+        sims = [k for k in kids if k.name.startswith("sitl")]
+        first = [k for k in kids if k in sims or k.name == "router"]
+        for k in first:
             k.start()
+        problem = _wait_bound(sims, [p for v in vehicles for p in (v.hil_port, v.sim_port)],
+                              args.startup_timeout, lambda: stopping)
+        if problem is not None:
+            _err(problem)
+            return 1
+        for k in kids:
+            if k not in first:
+                k.start()
         code = _supervise(args, kids, vehicles, watcher, lambda: stopping)
     finally:
         _stop_all(kids)
@@ -402,6 +416,22 @@ def main(argv: list[str] | None = None) -> int:
         for sig, h in previous.items():
             signal.signal(sig, h)
     return code
+
+
+def _wait_bound(sims: list[ChildProcess], ports: list[int], timeout_s: float,
+                stopping) -> str | None:
+    """Wait until the simulators bound every port in ``ports``; None when they did (or the
+    system cannot tell, or we are stopping), else what went wrong."""
+    missing = wait_udp_bound(ports, lambda: not stopping() and all(k.alive() for k in sims),
+                             timeout_s)
+    if missing is None or stopping():
+        return None
+    for k in sims:
+        if not k.alive():
+            return (f"{k.name} exited with code {k.returncode} before its vehicles came up: "
+                    f"{_last_line(k)}")
+    return (f"the simulators did not bind their ports within {timeout_s:g} s (missing: "
+            f"{', '.join(map(str, missing))})")
 
 
 def _supervise(args, kids: list[ChildProcess], vehicles: list[Vehicle], watcher: Watcher,

@@ -1,0 +1,52 @@
+"""Which UDP ports are bound (qball_common.net.udp_ports_bound / wait_udp_bound): the
+launchers start an autopilot only once its simulator bound the free ports planned for it."""
+from __future__ import annotations
+
+import socket
+import sys
+import threading
+
+import pytest
+
+from qball_common.net import free_udp_ports, udp_ports_bound, wait_udp_bound
+
+pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"),
+                                reason="reads /proc/net/udp")
+
+
+def test_a_bound_socket_is_seen_and_a_closed_one_is_not():
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    try:
+        assert port in udp_ports_bound()
+    finally:
+        s.close()
+    assert port not in udp_ports_bound()
+
+
+def test_wait_returns_once_a_late_process_binds_the_ports():
+    ports = free_udp_ports(2)
+    socks = []
+
+    def bind_late():
+        for p in ports:
+            s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            s.bind(("127.0.0.1", p))
+            socks.append(s)
+
+    t = threading.Timer(0.2, bind_late)
+    t.start()
+    try:
+        assert wait_udp_bound(ports, lambda: True, 10.0) is None
+        assert len(socks) == 2
+    finally:
+        t.join()
+        for s in socks:
+            s.close()
+
+
+def test_wait_names_the_ports_nobody_bound_when_the_server_died_or_time_ran_out():
+    ports = free_udp_ports(2)
+    assert wait_udp_bound(ports, lambda: False, 10.0) == sorted(ports)  # the server is gone
+    assert wait_udp_bound(ports, lambda: True, 0.05) == sorted(ports)  # not within 50 ms
