@@ -467,6 +467,12 @@ def _supervise(args, kids: list[ChildProcess], vehicles: list[Vehicle], watcher:
                 print(f"{PROG}: {len(vehicles)} vehicle(s) up after "
                       f"{time.monotonic() - t0:.1f} s (heartbeats and advancing sim time "
                       f"heard); Ctrl-C stops", file=sys.stderr, flush=True)
+                if args.processes == "shared":
+                    groups = fleet_groups.split(len(vehicles), args.groups or "auto")
+                    spans = " | ".join(f"systems {vehicles[a].sysid}..{vehicles[a + n - 1].sysid}"
+                                       for a, n in groups)
+                    print(f"{PROG}: shared processes: {len(groups)} group(s) of a simulator and "
+                          f"an autopilot process ({spans})", file=sys.stderr, flush=True)
                 for v in vehicles:
                     print(f"{PROG}:   {_describe(v)}", file=sys.stderr, flush=True)
             elif now - t0 > args.startup_timeout:

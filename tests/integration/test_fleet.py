@@ -285,6 +285,8 @@ def test_qball_stack_shared_processes_runs_two_processes_per_group(tmp_path, gro
             "shared", "--free-ports", "--speed", "max", "--log-level", "WARNING",
             *(["--groups", str(groups)] if groups else [])])
         stack.wait_log(r"3 vehicle\(s\) up", STARTUP_S)
+        spans = "systems 1..3" if groups is None else "systems 1..2 | systems 3..3"
+        stack.wait_log(re.escape(f"({spans})"), 10.0)
         kids = _children_of(stack.pid)
         argvs = [Path("/proc", str(k), "cmdline").read_bytes().split(b"\0") for k in kids]
         served = sorted((a[2], a[a.index(b"--count") + 1]) for a in argvs)
