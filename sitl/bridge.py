@@ -289,7 +289,6 @@ class SitlBridge:
                  "max" if math.isinf(self.cfg.speed) else f"{self.cfg.speed:g}")
         self.frame_builder.build(self.sim.read_sensor_array().tolist(), self.control.mocap_drop)
         speed = self.cfg.speed
-        clock = self.clock
         paced = not math.isinf(speed)
         wall0 = sim0 = 0.0
         anchored = False
@@ -306,8 +305,7 @@ class SitlBridge:
                     self._poll(0.05)
                     anchored = False
                     continue
-                if clock.held or (clock.hold_at_s is not None
-                                  and clock.hold_due(self.sim.t_s)):
+                if self.hold_due():
                     self._serve_held()  # until released or stopped; sim time stands still
                     anchored = False
                     continue
@@ -344,6 +342,37 @@ class SitlBridge:
             latency_add(answer_s)
         if self._truth_pending:
             self._write_truth()
+        self.log_summary(stream_wall0, stream_sim0, steps0, stream_end)
+        return code
+
+    # --- the parts of a loop (also driven by sitl.fleet for many vehicles in one loop) ------
+    def hold_due(self) -> bool:
+        """The clock is held, or its hold time has come: the next frame waits."""
+        clock = self.clock
+        return clock.held or (clock.hold_at_s is not None and clock.hold_due(self.sim.t_s))
+
+    def check_link(self, now: float, waited_warn: float) -> float:
+        """While a frame waits for its answer at wall time ``now``: report the link lost (no
+        packet for ``link_lost_timeout_s``) or, at ``waited_warn``, an autopilot that talks but
+        does not answer. Returns the next ``waited_warn`` (inf once reported)."""
+        lost_s = self.cfg.link_lost_timeout_s
+        if not self._lost and now - self._peer_rx_wall >= lost_s:
+            self._lost = True
+            log.warning("HIL link lost: no packet from the autopilot at %s:%d for %.1f s; "
+                        "sim time frozen at %.3f s, waiting", *self._peer,
+                        now - self._peer_rx_wall, self.frame_builder.t_us * 1e-6)
+        elif not self._lost and now >= waited_warn:
+            waited_warn = math.inf
+            log.warning("the autopilot at %s:%d talks but has not answered HIL_SENSOR "
+                        "time_usec=%d for %.1f s (is it in lockstep and echoing time_usec?)",
+                        *self._peer, self.frame_builder.t_us, lost_s)
+        return waited_warn
+
+    def log_summary(self, stream_wall0: float | None, stream_sim0: float, steps0: int,
+                    stream_end: float) -> None:
+        """The end of a run in the log: steps, link counters, latency and the stream's
+        real-time factor since the first frame (sent at ``stream_wall0``, sim time
+        ``stream_sim0``, after ``steps0`` steps; None: no frame was sent)."""
         log.info("stopped after %d HIL steps (t = %.3f s); HIL link %s; sim-control %s",
                  self._steps, self.sim.t_s, _fmt_counters(self.hil_counters),
                  _fmt_counters(self.sim_counters))
@@ -358,7 +387,6 @@ class SitlBridge:
             log.info("HIL stream: %d steps, %.3f s of sim time in %.3f s of wall time since "
                      "the first frame (x%.2f real time)", self._steps - steps0, sim_s, wall,
                      sim_s / wall if wall > 0 else math.inf)
-        return code
 
     def _serve_held(self) -> None:
         """While the clock is held: serve both endpoints, and tell the autopilot every 0.1 s
@@ -425,16 +453,7 @@ class SitlBridge:
                 self._resend_now = False
                 next_resend = now  # restored / new autopilot: send the frame at once
                 waited_warn = now + self.cfg.link_lost_timeout_s
-            if not self._lost and now - self._peer_rx_wall >= self.cfg.link_lost_timeout_s:
-                self._lost = True
-                log.warning("HIL link lost: no packet from the autopilot at %s:%d for %.1f s; "
-                            "sim time frozen at %.3f s, waiting", *self._peer,
-                            now - self._peer_rx_wall, self.frame_builder.t_us * 1e-6)
-            elif not self._lost and now >= waited_warn:
-                waited_warn = math.inf
-                log.warning("the autopilot at %s:%d talks but has not answered HIL_SENSOR "
-                            "time_usec=%d for %.1f s (is it in lockstep and echoing time_usec?)",
-                            *self._peer, self.frame_builder.t_us, self.cfg.link_lost_timeout_s)
+            waited_warn = self.check_link(now, waited_warn)
             if now >= next_resend:
                 self._send_frame()
                 self.hil_counters.resends += 1

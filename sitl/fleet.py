@@ -227,8 +227,7 @@ class SitlFleet:
             v.anchored = False
             self._at(v, math.inf)
             return False
-        clock = b.clock
-        if clock.held or (clock.hold_at_s is not None and clock.hold_due(b.sim.t_s)):
+        if b.hold_due():
             _blog.info("t=%.3f s: clock held; set SIM_HOLD 0 to release",
                        b.frame_builder.t_us * 1e-6)
             v.state = _HELD
@@ -304,16 +303,7 @@ class SitlFleet:
             b._resend_now = False
             v.next_resend = now  # restored / new autopilot: send the frame at once
             v.waited_warn = now + lost_s
-        if not b._lost and now - b._peer_rx_wall >= lost_s:
-            b._lost = True
-            _blog.warning("HIL link lost: no packet from the autopilot at %s:%d for %.1f s; "
-                          "sim time frozen at %.3f s, waiting", *b._peer, now - b._peer_rx_wall,
-                          b.frame_builder.t_us * 1e-6)
-        elif not b._lost and now >= v.waited_warn:
-            v.waited_warn = math.inf
-            _blog.warning("the autopilot at %s:%d talks but has not answered HIL_SENSOR "
-                          "time_usec=%d for %.1f s (is it in lockstep and echoing time_usec?)",
-                          *b._peer, b.frame_builder.t_us, lost_s)
+        v.waited_warn = b.check_link(now, v.waited_warn)
         if now >= v.next_resend:
             b._send_frame()
             b.hil_counters.resends += 1
@@ -356,20 +346,7 @@ class SitlFleet:
         b = v.bridge
         if b._truth_pending:
             b._write_truth()
-        _blog.info("stopped after %d HIL steps (t = %.3f s); HIL link %s; sim-control %s",
-                   b._steps, b.sim.t_s, " ".join(f"{k}={x}" for k, x in b.counters["hil"].items()),
-                   " ".join(f"{k}={x}" for k, x in b.counters["sim"].items()))
-        if b.signing_counters is not None:
-            _blog.info("sim-control signing: %s", " ".join(
-                f"{k}={x}" for k, x in b.signing_counters.as_dict().items()))
-        _blog.info("HIL latency (wall time from sending a frame to its answer): %s",
-                   b.latency.describe())
-        if v.stream_wall0 is not None:
-            wall = v.stream_end - v.stream_wall0
-            sim_s = b.sim.t_s - v.stream_sim0
-            _blog.info("HIL stream: %d steps, %.3f s of sim time in %.3f s of wall time since "
-                       "the first frame (x%.2f real time)", b._steps - v.steps0, sim_s, wall,
-                       sim_s / wall if wall > 0 else math.inf)
+        b.log_summary(v.stream_wall0, v.stream_sim0, v.steps0, v.stream_end)
 
 
 # --- command line ----------------------------------------------------------------------------
