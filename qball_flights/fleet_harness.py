@@ -36,7 +36,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from gcs_tools import mavclient as mc
-from qball_common.net import free_udp_ports, wait_udp_bound
+from qball_common.net import free_udp_ports
 from qball_common.signing import SigningConfig
 
 from . import fleet_groups
@@ -151,16 +151,8 @@ def start_fleet(count: int, groups: int | str = "auto", **options) -> SitlFleet:
             aps.append(ap_child)
             sitl_child.start(env)  # its clocks stand until an autopilot talks
             group_of += [[sitl_child, ap_child]] * n
-        sitl_children = [kids[0] for kids in group_of]
-        missing = wait_udp_bound([q for p in ports for q in (p.hil, p.sim_control)],
-                                 lambda: all(k.alive() for k in sitl_children),
-                                 opts.startup_timeout_s)
-        if missing is not None:
-            dead = [k for k in sitl_children if not k.alive()]
-            raise h.StackError(f"{dead[0].name} exited before its vehicles came up (see "
-                               f"{dead[0].log_path})" if dead else
-                               f"the simulators did not bind ports {missing} within "
-                               f"{opts.startup_timeout_s:g} s")
+        h._wait_bound(list({id(k[0]): k[0] for k in group_of}.values()),
+                      [q for p in ports for q in (p.hil, p.sim_control)], opts.startup_timeout_s)
         for i, p, kids in zip(instances, ports, group_of):
             sim = mc.Connection(mc.Endpoint("udpout", "127.0.0.1", p.sim_control),
                                 signing=signing,

@@ -72,7 +72,7 @@ from gcs_tools import mavclient as mc
 from gcs_tools.fly import mode_from_name
 from gcs_tools.wind import When, gust as _gust, set_wind as _set_wind
 from qball_common.controllers import check_controller_spec
-from qball_common.net import free_tcp_port, free_udp_ports
+from qball_common.net import free_tcp_port, free_udp_ports, wait_udp_bound
 from qball_common.signing import SigningConfig
 
 from .gcs_client import GcsClient
@@ -671,8 +671,11 @@ def start_stack(**options) -> SitlStack:
         sitl_child = Child("qball-sitl", sitl, log_dir / "sitl.log")
         ap_child = Child("qball-autopilot", ap, log_dir / "autopilot.log")
         res.children += [sitl_child, ap_child]
-        # the simulator first: its clock stands at 0 until an autopilot connects
+        # the simulator first: its clock stands at 0 until an autopilot connects; nothing
+        # else takes a port (every socket made after this takes an ephemeral one) until the
+        # simulator holds the free ones planned for it
         sitl_child.start(env)
+        _wait_bound([sitl_child], [hil, sim_port], opts.startup_timeout_s)
         sim = mc.Connection(mc.Endpoint("udpout", "127.0.0.1", sim_port), signing=signing,
                             name="simulator (qball-sitl sim-control endpoint)")
         res.connections.append(sim)
@@ -696,6 +699,19 @@ def start_stack(**options) -> SitlStack:
         raise
     weakref.finalize(stack, res.close)  # at garbage collection, and at interpreter exit
     return stack
+
+
+def _wait_bound(sims: list[Child], ports: list[int], timeout_s: float) -> None:
+    """Wait until the simulator processes ``sims`` bound ``ports`` (the free ports planned for
+    them); StackError when one exits first or they are not bound within ``timeout_s``."""
+    missing = wait_udp_bound(ports, lambda: all(k.alive() for k in sims), timeout_s)
+    if missing is None:
+        return
+    for k in sims:
+        if not k.alive():
+            raise StackError(f"{k.name} exited with code {k.proc.returncode} at start-up: "
+                             f"{k.tail()}")
+    raise StackError(f"the simulator did not bind its ports {missing} within {timeout_s:g} s")
 
 
 def _wait_tcp(port: int, child: Child, timeout_s: float) -> None:

@@ -46,7 +46,7 @@ from qball_common.mavwire import mavlink  # the MAVLink 2 dialect, set up once
 from qball_common import cliargs as ca
 from qball_common import jit_cache
 from qball_common.controllers import DEFAULT_CONTROLLER
-from qball_common.net import free_udp_ports
+from qball_common.net import free_udp_ports, wait_udp_bound
 from qball_common.ports import ports_for_instance
 from qball_common.proctree import ChildProcess as Child
 from qball_common.wind import setting_help
@@ -237,6 +237,9 @@ def run_paper_flight(opts: PaperFlightOptions, out=None, err=None) -> int:
         # is set up before any sim time passes
         sitl_child, ap_child = children
         sitl_child.start()
+        # no socket of ours (each takes an ephemeral port) before the simulator holds the free
+        # ports planned for it; a simulator that dies is reported by the wait below
+        wait_udp_bound([hil_port, sim_port], sitl_child.alive, opts.startup_timeout_s)
         sim = Connection(Endpoint("udpout", "127.0.0.1", sim_port),
                          name="simulator (qball-sitl sim-control endpoint)")
         _wait_remote(sim, [sitl_child], opts.startup_timeout_s)
