@@ -1,5 +1,6 @@
 """MAVSDK-Python and MAVProxy on one vehicle of a fleet in the shared processes
-(:func:`qball_flights.fleet_harness.start_fleet`): each finds that vehicle, with its own system
+(:func:`qball_flights.fleet_harness.start_fleet`, two groups: vehicles 1-2 in one simulator +
+autopilot process pair, vehicle 3 in the second): each finds that vehicle, with its own system
 id, on its own address, as it finds a lone one. Bounded in wall time; MAVSDK's test is skipped
 without MAVSDK-Python, MAVProxy's (``mavproxy_factory``) without MAVProxy."""
 from __future__ import annotations
@@ -18,7 +19,7 @@ _FIXTURES = (mavproxy_factory, warm_kernels)  # defined in the package, found by
 
 @pytest.fixture
 def fleet3(tmp_path, warm_kernels):
-    with start_fleet(3, speed=1, log_dir=tmp_path / "fleet") as fleet:
+    with start_fleet(3, groups=2, speed=1, log_dir=tmp_path / "fleet") as fleet:
         yield fleet
 
 
@@ -30,7 +31,7 @@ def test_mavproxy_reads_the_parameters_of_the_second_vehicle_of_a_fleet(fleet3, 
     assert int(m.group(1)) > 50
 
 
-def test_mavsdk_finds_the_third_vehicle_of_a_fleet_on_its_address(fleet3):
+def test_mavsdk_finds_the_third_vehicle_of_a_fleet_in_its_second_group_on_its_address(fleet3):
     pytest.importorskip("mavsdk", reason="MAVSDK-Python is not installed (pip install "
                                          "'mavsdk>=4.1')")
     from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
