@@ -166,6 +166,18 @@ def plan_vehicles(args, watch_ports: list[int]) -> list[Vehicle]:
     return out
 
 
+def _both_argv(args) -> list[str]:
+    """The arguments every simulator and every autopilot of the stack gets alike."""
+    out = []
+    if args.zenoh:
+        out += ["--zenoh", args.zenoh]
+    if args.realtime:
+        out.append("--realtime")
+    if args.signing_key:
+        out += ["--signing-key", args.signing_key]
+    return out
+
+
 def children_for(args, v: Vehicle) -> list[ChildProcess]:
     py = sys.executable
     speed = _speed_text(args.speed)
@@ -184,15 +196,9 @@ def children_for(args, v: Vehicle) -> list[ChildProcess]:
         ap += ["--tlog", str(Path(args.tlog_dir) / f"vehicle{v.sysid}.tlog")]
     for host, port in args.out or ():
         ap += ["--out", f"{host}:{port + v.instance}"]
-    if args.zenoh:
-        sitl += ["--zenoh", args.zenoh]
-        ap += ["--zenoh", args.zenoh]
-    if args.realtime:
-        sitl.append("--realtime")
-        ap.append("--realtime")
-    if args.signing_key:
-        sitl += ["--signing-key", args.signing_key]
-        ap += ["--signing-key", args.signing_key]
+    both = _both_argv(args)
+    sitl += both
+    ap += both
     return [_child(f"sitl[{v.instance}]", sitl), _child(f"autopilot[{v.instance}]", ap)]
 
 
@@ -238,15 +244,9 @@ def _group_argv(args, vehicles: list[Vehicle]) -> tuple[list[str], list[str]]:
     if args.out:  # vehicle k of the stack: port + instance + k, listed per vehicle
         for host, port in args.out:
             ap += ["--outs", ",".join(f"{host}:{port + v.instance}" for v in vehicles)]
-    if args.zenoh:
-        sitl += ["--zenoh", args.zenoh]
-        ap += ["--zenoh", args.zenoh]
-    if args.realtime:
-        sitl.append("--realtime")
-        ap.append("--realtime")
-    if args.signing_key:
-        sitl += ["--signing-key", args.signing_key]
-        ap += ["--signing-key", args.signing_key]
+    both = _both_argv(args)
+    sitl += both
+    ap += both
     return sitl, ap
 
 
