@@ -299,7 +299,8 @@ def test_absent_router_costs_the_flight_nothing():
     speed goals: the constructors and close() take milliseconds (bounded by 5 s, for the
     scheduling of a loaded machine: one that waited for the absent router would retry every
     0.1 s forever); the flight with the bus is compared with the flight without it, run after
-    run interleaved, the least disturbed of each (the overhead goal is bench_campaign.py's)."""
+    run interleaved, by the median ratio of the pairs (the overhead goal is
+    bench_campaign.py's)."""
     ep = f"tcp/127.0.0.1:{free_tcp_port()}"  # nobody listens here
     _lockstep_wall_s(*_fresh(), 200)  # warm the kernels
     t0 = time.perf_counter()
@@ -308,10 +309,14 @@ def test_absent_router_costs_the_flight_nothing():
     assert time.perf_counter() - t0 < HANG_S
     try:
         base, with_bus = [], []
-        for _ in range(5):  # interleaved; the minimum is the least disturbed run
+        for _ in range(5):  # interleaved pairs
             base.append(_lockstep_wall_s(*_fresh(), 3000))
             with_bus.append(_lockstep_wall_s(*_fresh(), 3000, bus))
-        assert min(with_bus) < 1.3 * min(base), (base, with_bus)
+        # each pair ran back to back; the median of their ratios is robust to one run that
+        # the machine sped up or slowed down (a lone lucky run once made the minimum 0.65 of
+        # the others)
+        ratios = sorted(b / a for a, b in zip(base, with_bus))
+        assert ratios[len(ratios) // 2] < 1.3, (base, with_bus)
         assert not bus.connected and not ap.connected
         assert bus.stats.truth_samples > 0 and bus.stats.truth_published == 0
     finally:
