@@ -250,10 +250,12 @@ def reference_handoff(C, G, R, omega_p, dt, r_t):
     half 2 waits it keeps the absorbed velocity and acceleration (the tracked reference
     continues the vehicle's motion). REF_HO_WN = 0: off (r_t = the reference)."""
     wn = G[G_HO_WN]
-    if C[C_INIT] < 0.5:
+    first = C[C_INIT] < 0.5
+    if first or wn <= 0.0:  # at the start, and while off: no offset
         for i in range(12):
             C[C_HO + i] = 0.0
         C[C_HO_HOLD] = 0.0
+    if first:
         for ax in range(2):
             C[C_HO_PREV + ax] = R[R_VEL + ax]
             C[C_HO_PREV + 2 + ax] = R[R_ACC + ax]
@@ -283,10 +285,6 @@ def reference_handoff(C, G, R, omega_p, dt, r_t):
                 C[b] += C[b + 1] * dt
         if C[C_HO_HOLD] > 0.0:
             C[C_HO_HOLD] = max(C[C_HO_HOLD] - dt, 0.0)
-    else:
-        for i in range(12):
-            C[C_HO + i] = 0.0
-        C[C_HO_HOLD] = 0.0
     for ax in range(2):
         C[C_HO_PREV + ax] = R[R_VEL + ax]
         C[C_HO_PREV + 2 + ax] = R[R_ACC + ax]
