@@ -1,22 +1,28 @@
 """Compile (or load from the cache) every kernel the autopilot process runs, before it flies.
 
-The HIL codec (:mod:`autopilot.hilframe`, compiled on import: explicit signatures), the flight
-core (estimator, control cascade, mixer) and the reference trajectory, on scratch state as
-:meth:`autopilot.app.Autopilot.run` warms them. ``qball-autopilot`` calls :func:`compile_all`
-on a first run; a first run of the main job runs it beside the simulator's
-(:mod:`qball_flights.precompile`).
+Two independent parts, so that a first run can compile them in two processes at once: the HIL
+codec (:func:`codec`: :mod:`autopilot.hilframe`, compiled on import, explicit signatures) and
+the flight core (:func:`core`: estimator, control cascade, mixer, and the reference
+trajectory, on scratch state as :meth:`autopilot.app.Autopilot.run` warms them).
+``qball-autopilot`` calls :func:`compile_all` on a first run; a first run of the main job runs
+the parts beside the simulator's (:mod:`qball_flights.precompile`).
 """
 from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["compile_all"]
+__all__ = ["codec", "core", "compile_all"]
 
 
-def compile_all() -> None:
+def codec() -> None:
+    """The HIL codec (compiled on import: explicit signatures)."""
     from . import hilframe
 
-    assert hilframe.decode_frames.signatures  # compiled on import (explicit signatures)
+    assert hilframe.decode_frames.signatures and hilframe.encode_actuators.signatures
+
+
+def core() -> None:
+    """The flight core and the reference trajectory, by one step on scratch state."""
     from .control import layout as cl
     from .core import FlightCore
     from .estimator import I_MOC_QUAT, N_INPUT
@@ -27,3 +33,8 @@ def compile_all() -> None:
     reference = np.zeros(cl.N_REF)
     FlightCore().step(scratch, reference, False)
     paper_reference(0.0, 0.0, 0.0, reference)
+
+
+def compile_all() -> None:
+    codec()
+    core()

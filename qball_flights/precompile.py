@@ -3,13 +3,14 @@
     python -m qball_flights.precompile [--jobs N]
 
 The JIT compiles the kernels of one process one after another, and a first start of
-``qball-sitl`` and ``qball-autopilot`` compiles them on first use. This compiles the three
-independent parts (the physics, the HIL frame encoder, the flight stack) in separate worker
-processes (fresh interpreters) into the shared cache directory (:mod:`qball_common.jit_cache`),
-then marks both groups ready, so that the processes started afterwards load them in about a
-second. The main
-job (``qball-paper-flight``) runs it when the cache is empty or stale; on a warm cache it does
-nothing.
+``qball-sitl`` and ``qball-autopilot`` compiles them on first use. This splits the compile into
+four independent parts (:data:`PARTS`: the physics, the HIL frame encoder, the flight core, the
+autopilot's HIL codec), shares them out over one worker process per core (fresh interpreters,
+each compiling its parts one after the other; :func:`schedule`), all into the shared cache
+directory (:mod:`qball_common.jit_cache`), then marks both groups ready, so that the processes
+started afterwards load them in about a second. The main job (``qball-paper-flight``),
+``qball-stack`` and the test session run it when the cache is empty or stale; on a warm cache
+it does nothing.
 """
 from __future__ import annotations
 
@@ -21,10 +22,35 @@ from concurrent.futures import ThreadPoolExecutor
 
 from qball_common import jit_cache
 
-__all__ = ["PARTS", "precompile", "main"]
+__all__ = ["PARTS", "schedule", "precompile", "main"]
 
-#: the independent parts of the compile and the kernel group each belongs to, largest first
-PARTS = (("sitl-physics", "sitl"), ("autopilot", "autopilot"), ("sitl-frame", "sitl"))
+#: the independent parts of the compile: name, the kernel group it belongs to, and what it
+#: costs, s: the wall time of ``python -m qball_flights.precompile --part NAME`` on an empty
+#: cache and an idle core of a 2-core machine (interpreter start included); only their ratios
+#: matter (:func:`schedule`)
+PARTS = (("sitl-physics", "sitl", 13.6), ("autopilot-core", "autopilot", 12.2),
+         ("sitl-frame", "sitl", 6.9), ("autopilot-codec", "autopilot", 5.3))
+_COST = {name: cost for name, _, cost in PARTS}
+
+
+def schedule(parts, jobs: int) -> list[list[str]]:
+    """Share ``parts`` (names of :data:`PARTS`) out over at most ``jobs`` workers: the largest
+    first, each to the worker with the least work so far (the longest-processing-time rule; with
+    two workers and these four parts, physics + codec beside core + frame). Returns each
+    worker's parts, in the order it compiles them; no empty worker."""
+    if jobs < 1:
+        raise ValueError(f"jobs must be at least 1, not {jobs}")
+    unknown = [p for p in parts if p not in _COST]
+    if unknown:
+        raise ValueError(f"unknown part(s) {', '.join(map(repr, unknown))}; "
+                         f"known: {', '.join(_COST)}")
+    workers: list[list[str]] = [[] for _ in range(min(jobs, len(parts)))]
+    load = [0.0] * len(workers)
+    for part in sorted(parts, key=lambda p: -_COST[p]):
+        k = load.index(min(load))
+        workers[k].append(part)
+        load[k] += _COST[part]
+    return workers
 
 
 def _compile_part(part: str) -> str:
@@ -35,36 +61,41 @@ def _compile_part(part: str) -> str:
     elif part == "sitl-frame":
         from sitl import warmup
         warmup.frame()
-    elif part == "autopilot":
+    elif part == "autopilot-core":
         from autopilot import warmup as ap_warmup
-        ap_warmup.compile_all()
+        ap_warmup.core()
+    elif part == "autopilot-codec":
+        from autopilot import warmup as ap_warmup
+        ap_warmup.codec()
     else:
         raise ValueError(f"unknown part {part!r}")
     return part
 
 
-def _run_part(part: str) -> str:
-    """One part in a fresh interpreter that imports only what that part compiles (not the
+def _run_worker(parts: list[str]) -> list[str]:
+    """One worker: its parts in a fresh interpreter that imports only what they compile (not the
     caller's modules: a forked or spawned worker would import the main job's again)."""
-    r = subprocess.run([sys.executable, "-m", "qball_flights.precompile", "--part", part],
-                       stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    argv = [sys.executable, "-m", "qball_flights.precompile"]
+    for part in parts:
+        argv += ["--part", part]
+    r = subprocess.run(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     if r.returncode != 0:
-        raise RuntimeError(f"compiling {part} failed (exit code {r.returncode}): "
+        raise RuntimeError(f"compiling {', '.join(parts)} failed (exit code {r.returncode}): "
                            f"{r.stdout.decode(errors='replace')[-2000:]}")
-    return part
+    return parts
 
 
 def precompile(groups=("sitl", "autopilot"), jobs: int | None = None) -> list[str]:
-    """Compile the parts of ``groups`` not marked ready, ``jobs`` worker processes at a time
-    (default: one per core, at most one per part), and mark the groups ready. Returns the parts
-    compiled (empty on a warm cache)."""
+    """Compile the parts of ``groups`` not marked ready in ``jobs`` worker processes at once
+    (default: one per core), and mark the groups ready. Returns the parts compiled (empty on a
+    warm cache)."""
     todo_groups = [g for g in groups if not jit_cache.is_ready(g)]
-    parts = [p for p, g in PARTS if g in todo_groups]
+    parts = [p for p, g, _ in PARTS if g in todo_groups]
     if not parts:
         return []
-    jobs = max(1, min(len(parts), jobs or os.cpu_count() or 1))
-    with ThreadPoolExecutor(max_workers=jobs) as pool:
-        done = list(pool.map(_run_part, parts))
+    workers = schedule(parts, jobs or os.cpu_count() or 1)
+    with ThreadPoolExecutor(max_workers=len(workers)) as pool:
+        done = [p for ps in pool.map(_run_worker, workers) for p in ps]
     for g in todo_groups:
         jit_cache.mark_ready(g)
     return done
@@ -77,11 +108,14 @@ def main(argv: list[str] | None = None) -> int:
                     "in parallel worker processes (a first run; nothing to do on a warm cache).")
     p.add_argument("--jobs", type=int, default=None, metavar="N",
                    help="worker processes (default: one per core)")
-    p.add_argument("--part", choices=[name for name, _ in PARTS], default=None,
-                   help=argparse.SUPPRESS)  # one worker's part (what precompile runs)
+    p.add_argument("--part", choices=list(_COST), action="append", default=None,
+                   help=argparse.SUPPRESS)  # one worker's parts (what precompile runs)
     args = p.parse_args(argv)
+    if args.jobs is not None and args.jobs < 1:
+        p.error(f"--jobs must be at least 1, not {args.jobs}")
     if args.part is not None:
-        _compile_part(args.part)
+        for part in args.part:
+            _compile_part(part)
         return 0
     if not jit_cache.announce(("sitl", "autopilot"), "precompile"):
         print(f"precompile: the kernels are compiled (in {jit_cache.current_dir()})",

@@ -1,0 +1,88 @@
+"""The first-run compile (:mod:`qball_flights.precompile`): how the parts are shared out over
+the workers, and a worker that compiles two parts in one interpreter into an empty cache."""
+from __future__ import annotations
+
+import itertools
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from qball_flights import precompile as pc
+
+ROOT = Path(__file__).resolve().parents[2]
+NAMES = [name for name, _, _ in pc.PARTS]
+COST = {name: cost for name, _, cost in pc.PARTS}
+
+
+def _loads(workers):
+    return [sum(COST[p] for p in w) for w in workers]
+
+
+def test_two_workers_pair_the_largest_part_with_the_smallest():
+    # physics is the largest part: alone it would hold one core while the other three share
+    # the second; the rule pairs it with the codec and the flight core with the frame encoder
+    assert pc.schedule(NAMES, 2) == [["sitl-physics", "autopilot-codec"],
+                                     ["autopilot-core", "sitl-frame"]]
+
+
+@pytest.mark.parametrize("jobs", [1, 2, 3, 4, 7])
+def test_every_part_once_and_no_empty_worker(jobs):
+    workers = pc.schedule(NAMES, jobs)
+    assert len(workers) == min(jobs, len(NAMES))
+    assert all(workers)
+    assert sorted(p for w in workers for p in w) == sorted(NAMES)
+    for w in workers:  # each worker compiles its largest part first
+        assert [COST[p] for p in w] == sorted((COST[p] for p in w), reverse=True)
+
+
+@pytest.mark.parametrize("jobs", [2, 3])
+def test_the_longest_worker_is_within_the_rule_bound_of_the_best_split(jobs):
+    # the best split over all assignments, by brute force (4 parts: at most 3**4 of them)
+    best = min(max(_loads([[p for p, k in zip(NAMES, assign) if k == j]
+                           for j in range(jobs)]))
+               for assign in itertools.product(range(jobs), repeat=len(NAMES)))
+    got = max(_loads(pc.schedule(NAMES, jobs)))
+    assert got <= best * (4 / 3 - 1 / (3 * jobs)) + 1e-9  # Graham's bound for the rule
+    if jobs == 2:
+        assert got == pytest.approx(best)  # and for these four parts it is the best split
+
+
+def test_a_subset_of_the_parts():
+    assert pc.schedule(["sitl-frame", "sitl-physics"], 2) == [["sitl-physics"], ["sitl-frame"]]
+    assert pc.schedule(["autopilot-codec"], 2) == [["autopilot-codec"]]
+
+
+def test_bad_arguments_are_rejected():
+    with pytest.raises(ValueError, match="at least 1"):
+        pc.schedule(NAMES, 0)
+    with pytest.raises(ValueError, match="unknown part.*'sitl-everything'"):
+        pc.schedule(["sitl-physics", "sitl-everything"], 2)
+
+
+def _run(args, env=None):
+    return subprocess.run([sys.executable, "-m", "qball_flights.precompile", *args],
+                          cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+
+
+def test_cli_rejects_bad_jobs_and_parts():
+    r = _run(["--jobs", "0"])
+    assert r.returncode == 2 and "--jobs must be at least 1, not 0" in r.stderr
+    r = _run(["--part", "sitl-everything"])
+    assert r.returncode == 2 and "invalid choice: 'sitl-everything'" in r.stderr
+
+
+def test_one_worker_compiles_two_parts_into_an_empty_cache(tmp_path):
+    # the two smallest parts (the HIL codecs of both sides), in one interpreter, as a worker of
+    # precompile() runs them: both packages' kernels land in the one cache directory
+    env = dict(os.environ, XDG_CACHE_HOME=str(tmp_path), PYTHONPATH=str(ROOT))
+    env.pop("NUMBA_CACHE_DIR", None)
+    r = _run(["--part", "sitl-frame", "--part", "autopilot-codec"], env)
+    assert r.returncode == 0, r.stdout + r.stderr
+    index = {p.name.split("-")[0] for p in tmp_path.rglob("*.nbi")}
+    assert {"hilframe.encode_frame", "hilframe.decode_frames",
+            "hilframe.encode_actuators"} <= index
+    # nothing of the parts not asked for
+    assert not any(name.startswith(("dynamics.", "laws.")) for name in index)
