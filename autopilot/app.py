@@ -154,6 +154,11 @@ class Autopilot:
         if self.opts.air_restart and not c.armed and self.core.E[2] > 0.15:
             c.take_over_in_flight(self.core.E)
 
+    @property
+    def last_frame_wall(self) -> float:
+        """Wall time (monotonic) of the last sensor frame from the SITL."""
+        return self._last_frame_wall
+
     def control_step(self) -> None:
         hil = self.hil
         S = hil.S

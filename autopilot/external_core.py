@@ -50,6 +50,7 @@ class ExternalFlightCore(FlightCore):
         self.controller = controller
         self._est = Estimate(self.E)
         self._ref = Reference(self.R)
+        self._ref_array = self.R  # the array self._ref views
         self._needs_reset = True
         # load the attitude kernel now (compiled or from its cache), not on the first armed
         # step, where it would hold up the lockstep
@@ -82,8 +83,8 @@ class ExternalFlightCore(FlightCore):
         if self._needs_reset:
             self.controller.reset(self.params())
             self._needs_reset = False
-        if reference is not self._ref._r:
-            self._ref = Reference(reference)
+        if reference is not self._ref_array:
+            self._ref, self._ref_array = Reference(reference), reference
         cmd = self.controller.step(float(sensors[I_T]), self._est, self._ref, self.dt_s)
         D = self.D
         for i in range(3):

@@ -97,7 +97,7 @@ class AutopilotFleet:
                 if wall >= next_sweep:
                     next_sweep = wall + _SWEEP_S
                     for ap in aps:
-                        if wall - ap._last_frame_wall < _SWEEP_S:
+                        if wall - ap.last_frame_wall < _SWEEP_S:
                             continue  # streaming: Autopilot.run's wait would not time out
                         self.current = ap
                         ap.on_idle(wall, timeouts[id(ap)])

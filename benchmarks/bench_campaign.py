@@ -419,8 +419,8 @@ LOCKSTEP_SITL = textwrap.dedent("""
     t_first = []
 
     class Bridge(SitlBridge):          # the attach point proposed for sitl/bridge.py
-        def _step(self):
-            super()._step()
+        def step(self):
+            super().step()
             if bus is not None:
                 bus.after_step(self.sim)
             if not t_first:

@@ -99,8 +99,8 @@ def geodetic_to_enu(lat_deg: float, lon_deg: float, alt_m: float,
 class LocalGeodetic:
     """(east, north, up) m about a fixed origin -> (lat_deg, lon_deg, alt_m), fast (module doc).
 
-    Built from a :class:`GeoOrigin` or from ``(lat_deg, lon_deg, alt_m)``. The attributes are
-    read by the SITL's compiled frame encoder (``sitl.hilframe``)."""
+    Built from a :class:`GeoOrigin` or from ``(lat_deg, lon_deg, alt_m)``. The SITL's compiled
+    frame encoder (``sitl.hilframe``) reads :meth:`kernel_constants`."""
 
     __slots__ = ("origin", "_x0", "_y0", "_z0", "_r", "_a", "_b", "_e2ab")
 
@@ -126,6 +126,14 @@ class LocalGeodetic:
         self._a = float(ell.semimajor_axis)
         self._b = float(ell.semiminor_axis)
         self._e2ab = self._a * self._a - self._b * self._b  # E^2
+
+    def kernel_constants(self) -> tuple[tuple[float, float, float], tuple[float, ...], float,
+                                        float, float]:
+        """What a compiled encoder needs to do :meth:`enu_to_geodetic` itself: the origin in
+        ECEF (x0, y0, z0) m, the ENU -> ECEF rotation (9 floats, row-major: the columns are
+        the east, north and up unit vectors), the WGS-84 semi-axes a and b, m, and
+        E^2 = a^2 - b^2, m^2."""
+        return (self._x0, self._y0, self._z0), self._r, self._a, self._b, self._e2ab
 
     def enu_to_geodetic(self, east_m: float, north_m: float, up_m: float
                         ) -> tuple[float, float, float]:

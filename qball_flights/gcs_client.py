@@ -210,7 +210,7 @@ class GcsClient:
         with self.lock:
             self.conn.drain(0.0)
 
-    def _background(self) -> None:
+    def background_step(self) -> None:
         """What the background thread does between calls: queue, HEARTBEAT when due."""
         self.buffered.buffer()
         now = time.monotonic()

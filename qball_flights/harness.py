@@ -474,7 +474,8 @@ class SitlStack(_Running):
                 return f"{c.name} exited with code {c.proc.returncode}: {c.tail(3)}"
         return None
 
-    def _sim_poll(self) -> None:
+    def poll_sim(self) -> None:
+        """Read what the simulator's sim-control endpoint sent, without waiting."""
         self.sim.drain(0.0)
 
     # --- waits (sim-time timeouts; NotAchieved) -------------------------------------------------
@@ -550,7 +551,7 @@ def _pump(gcs: GcsClient, sim: mc.Connection, stop: threading.Event) -> None:
         try:
             if gcs.lock.acquire(timeout=0.2):
                 try:
-                    gcs._background()
+                    gcs.background_step()
                     sim.drain(0.0)
                 finally:
                     gcs.lock.release()

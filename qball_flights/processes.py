@@ -62,6 +62,12 @@ class Child:
             env=env, start_new_session=True,
             preexec_fn=_die_with_parent if main_thread and _PRCTL is not None else None)
 
+    def close_log(self) -> None:
+        """Close the child's log file (after it exited)."""
+        if self._log is not None:
+            self._log.close()
+            self._log = None
+
     def alive(self) -> bool:
         return self.proc is not None and self.proc.poll() is None
 
@@ -114,6 +120,4 @@ def stop_children(children: Sequence[Child], timeout_s: float) -> None:
             for pid in trees.get(c.name, []):
                 with contextlib.suppress(OSError):
                     os.kill(pid, signal.SIGKILL)
-        if c._log is not None:
-            c._log.close()
-            c._log = None
+        c.close_log()

@@ -147,7 +147,7 @@ def wait_for(stack, cond: Callable[[], bool], timeout_s: float, expected: str, *
             wall0 = time.monotonic()
             for _ in range(100_000_000):  # bounded by the wall guard below
                 conn.drain(0.0)
-                stack._sim_poll()
+                stack.poll_sim()
                 if outcome:
                     break
                 now = time.monotonic()

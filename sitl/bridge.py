@@ -262,8 +262,7 @@ class SitlBridge:
 
     def close(self) -> None:
         if self._truth_log is not None:
-            if self._truth_pending:
-                self._write_truth()
+            self.flush_truth()
             self._truth_log.close()
             self._truth_log = None
         self._hil.close()
@@ -276,9 +275,7 @@ class SitlBridge:
     # --- main loop ---------------------------------------------------------------------------
     def run(self) -> int:
         """Serve until :meth:`stop`. Returns 0, or 1 when the simulation failed."""
-        # compile (or load from the cache) the step kernel on a scratch copy now, so that the
-        # first lockstep answer is not held up by the JIT
-        Simulator(self.sim.cfg).step_and_read(np.zeros(4), self._n_physics)
+        self.warm_up()
         # the start-up objects (imports, compiled kernels) live as long as the process: keep the
         # collector from scanning them again while serving (a full pass takes tens of ms)
         gc.freeze()
@@ -323,25 +320,23 @@ class SitlBridge:
                 sent = perf_counter()
                 if stream_wall0 is None:
                     stream_wall0, stream_sim0, steps0 = sent, self.sim.t_s, self._steps
-                self._send_frame()
+                self.send_frame()
                 # the bookkeeping of the last step, while the autopilot computes its answer
                 if answer_s is not None:
                     latency_add(answer_s)
                     answer_s = None
-                if self._truth_pending:
-                    self._write_truth()
+                self.flush_truth()
                 if not self._await_answer():
                     break
                 answer_s = perf_counter() - sent
-                self._step()
+                self.step()
         except SimulationError as exc:
             log.error("simulation stopped: %s", exc)
             code = 1
         stream_end = perf_counter()
         if answer_s is not None:
             latency_add(answer_s)
-        if self._truth_pending:
-            self._write_truth()
+        self.flush_truth()
         self.log_summary(stream_wall0, stream_sim0, steps0, stream_end)
         return code
 
@@ -388,26 +383,88 @@ class SitlBridge:
                      "the first frame (x%.2f real time)", self._steps - steps0, sim_s, wall,
                      sim_s / wall if wall > 0 else math.inf)
 
+    @property
+    def peer(self) -> tuple[str, int] | None:
+        """The autopilot's address (None until its first HEARTBEAT)."""
+        return self._peer
+
+    @property
+    def stopping(self) -> bool:
+        """:meth:`stop` was called, or ``--stop-at`` was reached: serve no further step."""
+        return self._stop
+
+    @property
+    def sockets(self) -> tuple[socket.socket, socket.socket]:
+        """The HIL socket and the sim-control socket (to wait on them in another loop; the HIL
+        socket blocks with a kernel timeout, so read it with MSG_DONTWAIT there)."""
+        return self._hil, self._ctl
+
+    @property
+    def resend_timeout_s(self) -> float:
+        """Wall time a frame waits for its answer before it is sent again."""
+        return self._resend_s
+
+    @property
+    def resend_interval_s(self) -> float:
+        """The wait before the next resend: :attr:`resend_timeout_s`, or ``lost_resend_s``
+        while the link is lost."""
+        return self.cfg.lost_resend_s if self._lost else self._resend_s
+
+    def warm_up(self) -> None:
+        """Compile (or load from the cache) the step kernel on a scratch copy of the
+        simulator, so that the first lockstep answer is not held up by the JIT."""
+        Simulator(self.sim.cfg).step_and_read(np.zeros(4), self._n_physics)
+
+    def held_heartbeat(self) -> bytes:
+        """The HEARTBEAT (MAV_STATE_STANDBY) that tells the autopilot, while the clock is
+        held, that the simulator is alive."""
+        return heartbeat_msg(mavlink.MAV_STATE_STANDBY).pack(self._mav_hil)
+
+    def send_to_peer(self, data: bytes) -> None:
+        """Send ``data`` to the autopilot, if there is one (never blocks; errors counted)."""
+        if self._peer is None:
+            return
+        try:
+            self._hil.sendto(data, _DONTWAIT, self._peer)
+        except OSError:
+            self.hil_counters.tx_errors += 1
+
+    def take_resend_now(self) -> bool:
+        """Whether the frame must go out at once (a restored link, a new autopilot); clears
+        the request."""
+        now = self._resend_now
+        self._resend_now = False
+        return now
+
+    def excuse_silence(self, now: float) -> None:
+        """The autopilot had nothing to answer until wall time ``now`` (the clock was held):
+        its silence until then does not count towards a lost link."""
+        self._peer_rx_wall = max(self._peer_rx_wall, now)
+
+    def flush_truth(self) -> None:
+        """Write the truth row of the last step, if it is not written yet (run() does it
+        while the autopilot computes its next answer)."""
+        if self._truth_pending:
+            self._write_truth()
+
     def _serve_held(self) -> None:
         """While the clock is held: serve both endpoints, and tell the autopilot every 0.1 s
         that the link is alive (HEARTBEAT, MAV_STATE_STANDBY) so that it does not report the
         simulator lost."""
         log.info("t=%.3f s: clock held; set SIM_HOLD 0 to release", self.frame_builder.t_us * 1e-6)
-        hb = heartbeat_msg(mavlink.MAV_STATE_STANDBY).pack(self._mav_hil)
+        hb = self.held_heartbeat()
         next_hb = 0.0
         while self.clock.held and not self._stop:
             now = time.monotonic()
             if now >= next_hb and self._peer is not None:
                 next_hb = now + 0.1
-                try:
-                    self._hil.sendto(hb, _DONTWAIT, self._peer)
-                except OSError:
-                    self.hil_counters.tx_errors += 1
+                self.send_to_peer(hb)
             self._poll(0.05)
-        # the autopilot had nothing to answer while held: its silence does not count as lost
-        self._peer_rx_wall = max(self._peer_rx_wall, time.monotonic())
+        self.excuse_silence(time.monotonic())
 
-    def _send_frame(self) -> None:
+    def send_frame(self) -> None:
+        """Send the current frame to the autopilot (again, on a resend) and make it the one
+        awaited."""
         try:
             self._hil.sendto(self.frame_builder.frame, _DONTWAIT, self._peer)
         except OSError:
@@ -431,7 +488,7 @@ class SitlBridge:
             except OSError:  # the kernel timeout (EAGAIN), or an ICMP error
                 pass
             else:
-                if self._on_hil(data, addr):
+                if self.on_hil_datagram(data, addr):
                     if self.bus is not None:
                         self.bus.apply_pending(self.sim, self.clock)
                     return True
@@ -449,15 +506,14 @@ class SitlBridge:
             if self._poll(timeout):
                 return True
             now = time.monotonic()
-            if self._resend_now:
-                self._resend_now = False
+            if self.take_resend_now():
                 next_resend = now  # restored / new autopilot: send the frame at once
                 waited_warn = now + self.cfg.link_lost_timeout_s
             waited_warn = self.check_link(now, waited_warn)
             if now >= next_resend:
-                self._send_frame()
+                self.send_frame()
                 self.hil_counters.resends += 1
-                next_resend = now + (self.cfg.lost_resend_s if self._lost else self._resend_s)
+                next_resend = now + self.resend_interval_s
         return False
 
     def _poll(self, timeout: float) -> bool:
@@ -476,7 +532,7 @@ class SitlBridge:
             except OSError:  # e.g. ICMP port unreachable reported on some platforms
                 continue
             if sock is self._hil:
-                answered = self._on_hil(data, addr) or answered
+                answered = self.on_hil_datagram(data, addr) or answered
             else:
                 self.sim_link.on_datagram(data, addr)
         self.sim_link.service(time.monotonic())
@@ -484,7 +540,9 @@ class SitlBridge:
             self.bus.apply_pending(self.sim, self.clock)  # also while sim time is frozen
         return answered
 
-    def _step(self) -> None:
+    def step(self) -> None:
+        """One HIL step with the answered command: the physics, the truth row marked for
+        writing (:meth:`flush_truth`), the next frame built."""
         sim = self.sim
         s = sim.step_and_read(self._u, self._n_physics)
         self._steps += 1
@@ -505,7 +563,7 @@ class SitlBridge:
         self._truth_log.write(self.sim.X, self.sim.aux, self._u)
 
     # --- HIL link input ----------------------------------------------------------------------
-    def _on_hil(self, data: bytes, addr) -> bool:
+    def on_hil_datagram(self, data: bytes, addr) -> bool:
         c = self.hil_counters
         c.datagrams += 1
         # fast path: one unsigned MAVLink 2 HIL_ACTUATOR_CONTROLS from the autopilot
@@ -532,7 +590,7 @@ class SitlBridge:
 
     def _on_peer_packet(self) -> bool:
         """Bookkeeping for any valid packet from the autopilot. Always False. (The fast path
-        of :meth:`_on_hil` does it inline and calls this only when the link was lost.)"""
+        of :meth:`on_hil_datagram` does it inline and calls this only when the link was lost.)"""
         self._peer_rx_wall = _monotonic()
         if self._lost:
             self._lost = False

@@ -15,8 +15,9 @@ are the ones it would have alone: nothing of one vehicle reaches another.
 Paced vehicles (``--speed`` X) send their frames spread evenly over the HIL period rather than
 all at the same instant, so that one answer does not queue behind every other vehicle's step.
 
-The loop drives each bridge through the same methods as :meth:`SitlBridge.run` (send the
-frame, decode a datagram, step, write the truth row) and keeps, per vehicle, the state that
+The loop drives each bridge through the same public methods as :meth:`SitlBridge.run` (the
+"parts of a loop" of :class:`sitl.bridge.SitlBridge`: send the frame, decode a datagram, step,
+write the truth row, check the link) and keeps, per vehicle, the state that
 ``run`` keeps on its stack: the pacing anchor, the outstanding frame's send time, the re-send
 and link-lost deadlines, the held clock. ``run``'s blocking waits become deadlines in one
 timer heap. Exit codes as ``qball-sitl``: 0 after SIGINT/SIGTERM (or when every vehicle
@@ -35,13 +36,9 @@ import sys
 import threading
 import time
 
-import numpy as np
-
 from qball_common import cliargs as ca
 
 from .bridge import BridgeConfig, SitlBridge
-from .mavwire import mavlink
-from .simcontrol_link import heartbeat_msg
 from .simulation import SimulationError, Simulator
 
 __all__ = ["SitlFleet", "main"]
@@ -125,21 +122,21 @@ class SitlFleet:
         """Serve until :meth:`stop` or until every vehicle stopped. Returns 0, or 1 when a
         simulation failed."""
         first = self.bridges[0]
-        # compile (or load) the step kernel on a scratch copy now, as SitlBridge.run does
-        Simulator(first.sim.cfg).step_and_read(np.zeros(4), first._n_physics)
+        first.warm_up()  # as SitlBridge.run does
         gc.freeze()
         self._sel = sel = selectors.DefaultSelector()
         for v in self._v:
             b = v.bridge
             self.current = b
-            sel.register(b._hil, selectors.EVENT_READ, (v, True))
-            sel.register(b._ctl, selectors.EVENT_READ, (v, False))
+            hil_sock, ctl_sock = b.sockets
+            sel.register(hil_sock, selectors.EVENT_READ, (v, True))
+            sel.register(ctl_sock, selectors.EVENT_READ, (v, False))
             _blog.info("HIL link on %s:%d (waiting for the autopilot's HEARTBEAT), sim-control "
                        "on %s:%d (system %d); %g Hz HIL, speed %s", *b.hil_address,
                        *b.sim_address, b.cfg.sysid, b.cfg.hil_rate_hz,
                        "max" if math.isinf(b.cfg.speed) else f"{b.cfg.speed:g}")
             b.frame_builder.build(b.sim.read_sensor_array().tolist(), b.control.mocap_drop)
-            v.hb = heartbeat_msg(mavlink.MAV_STATE_STANDBY).pack(b._mav_hil)
+            v.hb = b.held_heartbeat()
         self.current = None
         log.info("%d vehicles in one loop (systems %d..%d)", len(self._v),
                  self.bridges[0].cfg.sysid, self.bridges[-1].cfg.sysid)
@@ -169,7 +166,7 @@ class SitlFleet:
                     except OSError:  # e.g. ICMP port unreachable reported on some platforms
                         continue
                     if is_hil:
-                        if b._on_hil(data, addr):
+                        if b.on_hil_datagram(data, addr):
                             if v.state == _AWAIT:
                                 b.latency.add(time.perf_counter() - v.sent)
                                 if self._stepped(v):
@@ -220,9 +217,9 @@ class SitlFleet:
         or send the next frame -- what the top of SitlBridge.run's loop does. True when the
         vehicle is done."""
         b = v.bridge
-        if b._stop:
+        if b.stopping:
             return self._done(v)
-        if b._peer is None:
+        if b.peer is None:
             v.state = _WAIT_PEER
             v.anchored = False
             self._at(v, math.inf)
@@ -252,12 +249,11 @@ class SitlFleet:
         b = v.bridge
         v.sent = time.perf_counter()
         if v.stream_wall0 is None:
-            v.stream_wall0, v.stream_sim0, v.steps0 = v.sent, b.sim.t_s, b._steps
-        b._send_frame()
-        if b._truth_pending:  # while the autopilot computes its answer
-            b._write_truth()
+            v.stream_wall0, v.stream_sim0, v.steps0 = v.sent, b.sim.t_s, b.steps
+        b.send_frame()
+        b.flush_truth()  # while the autopilot computes its answer
         v.state = _AWAIT
-        v.next_resend = now + b._resend_s
+        v.next_resend = now + b.resend_timeout_s
         v.waited_warn = now + b.cfg.link_lost_timeout_s
         self._at(v, min(v.next_resend, now + _SWEEP_S))
 
@@ -265,7 +261,7 @@ class SitlFleet:
         """The outstanding frame of ``v`` was answered: step it and go on. True when done."""
         b = v.bridge
         try:
-            b._step()
+            b.step()
         except SimulationError as exc:
             _blog.error("simulation stopped: %s", exc)
             v.code = 1
@@ -275,20 +271,20 @@ class SitlFleet:
     def _after_input(self, v: _Vehicle, now: float) -> bool:
         """A datagram for ``v`` that answered nothing: what run()'s waits do after a poll."""
         if v.state == _WAIT_PEER:
-            if v.bridge._peer is not None:
+            if v.bridge.peer is not None:
                 return self._advance(v, now)
         elif v.state == _AWAIT:
-            if v.bridge._resend_now:
-                return self._on_timer(v, now)
+            if v.bridge.take_resend_now():
+                return self._resend_at_once(v, now)
         elif v.state == _HELD:
             return self._held_check(v, now)
-        elif v.bridge._stop:
+        elif v.bridge.stopping:
             return self._done(v)
         return False
 
     def _on_timer(self, v: _Vehicle, now: float) -> bool:
         if v.state == _DUE:
-            if v.bridge._stop:
+            if v.bridge.stopping:
                 return self._done(v)
             self._send(v, now)
             return False
@@ -298,16 +294,25 @@ class SitlFleet:
             return False
         # SitlBridge._await_answer's timeouts
         b = v.bridge
-        lost_s = b.cfg.link_lost_timeout_s
-        if b._resend_now:
-            b._resend_now = False
-            v.next_resend = now  # restored / new autopilot: send the frame at once
-            v.waited_warn = now + lost_s
+        if b.take_resend_now():
+            return self._resend_at_once(v, now)
+        return self._check_answer(v, now)
+
+    def _resend_at_once(self, v: _Vehicle, now: float) -> bool:
+        """A restored link or a new autopilot (the resend request taken): send the frame at
+        once."""
+        v.next_resend = now
+        v.waited_warn = now + v.bridge.cfg.link_lost_timeout_s
+        return self._check_answer(v, now)
+
+    def _check_answer(self, v: _Vehicle, now: float) -> bool:
+        """The outstanding frame of ``v`` still waits: report the link, resend when due."""
+        b = v.bridge
         v.waited_warn = b.check_link(now, v.waited_warn)
         if now >= v.next_resend:
-            b._send_frame()
+            b.send_frame()
             b.hil_counters.resends += 1
-            v.next_resend = now + (b.cfg.lost_resend_s if b._lost else b._resend_s)
+            v.next_resend = now + b.resend_interval_s
         self._at(v, min(v.next_resend, now + _SWEEP_S))
         return False
 
@@ -315,20 +320,16 @@ class SitlFleet:
         """While the clock of ``v`` is held: a HEARTBEAT to its autopilot every 0.1 s (as
         SitlBridge._serve_held); once released, go on stepping."""
         b = v.bridge
-        if b._stop:
+        if b.stopping:
             return self._done(v)
         if not b.clock.held:
-            # the autopilot had nothing to answer while held: its silence does not count as lost
-            b._peer_rx_wall = max(b._peer_rx_wall, now)
+            b.excuse_silence(now)
             v.state = _DUE
             return self._advance(v, now)
-        if now >= v.next_hb and b._peer is not None:
+        if now >= v.next_hb and b.peer is not None:
             v.next_hb = now + 0.1
-            try:
-                b._hil.sendto(v.hb, b._peer)
-            except OSError:
-                b.hil_counters.tx_errors += 1
-        self._at(v, v.next_hb if b._peer is not None else now + _SWEEP_S)
+            b.send_to_peer(v.hb)
+        self._at(v, v.next_hb if b.peer is not None else now + _SWEEP_S)
         return False
 
     def _done(self, v: _Vehicle) -> bool:
@@ -337,15 +338,14 @@ class SitlFleet:
         v.state = _DONE
         v.stream_end = time.perf_counter()
         self._at(v, math.inf)
-        for sock in (v.bridge._hil, v.bridge._ctl):  # nothing more is read for it
+        for sock in v.bridge.sockets:  # nothing more is read for it
             self._sel.unregister(sock)
         return True
 
     def _finish(self, v: _Vehicle) -> None:
         """What SitlBridge.run logs at its end, for one vehicle."""
         b = v.bridge
-        if b._truth_pending:
-            b._write_truth()
+        b.flush_truth()
         b.log_summary(v.stream_wall0, v.stream_sim0, v.steps0, v.stream_end)
 
 

@@ -75,9 +75,9 @@ def frame_tables(*, sysid: int, compid: int, state_every: int, geo, ias_scale: f
     :class:`qball_common.geodesy.LocalGeodetic`; ``msg_ids`` and ``crc_extras`` in frame order
     (HIL_STATE_QUATERNION, ATT_POS_MOCAP, DEBUG_VECT, HIL_SENSOR)."""
     F = np.zeros(N_FF)
-    F[FF_X0:FF_X0 + 3] = (geo._x0, geo._y0, geo._z0)
-    F[FF_R:FF_R + 9] = geo._r
-    a, b, e2 = geo._a, geo._b, geo._e2ab
+    x0, r, a, b, e2 = geo.kernel_constants()
+    F[FF_X0:FF_X0 + 3] = x0
+    F[FF_R:FF_R + 9] = r
     F[FF_A], F[FF_B], F[FF_E2] = a, b, e2
     F[FF_E] = math.sqrt(e2)
     F[FF_A2], F[FF_B2] = a ** 2, b ** 2

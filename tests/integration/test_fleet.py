@@ -82,7 +82,7 @@ class Fleet:
             try:
                 if g.lock.acquire(timeout=0.2):
                     try:
-                        g._background()
+                        g.background_step()
                     finally:
                         g.lock.release()
             except (OSError, ValueError):

@@ -88,23 +88,23 @@ def test_fast_actuator_decode_matches_pymavlink():
             buf = mavlink.MAVLink_hil_actuator_controls_message(
                 12000, controls + [0.0] * 12, mode, 1).pack(mav)
             bridge._outstanding_us = 12000
-            assert bridge._on_hil(buf, peer) is True
+            assert bridge.on_hil_datagram(buf, peer) is True
             want = np.float32(controls) if mode & ARMED else np.zeros(4)
             np.testing.assert_array_equal(bridge._u, want)
             # the same message again: stale, ignored
-            assert bridge._on_hil(buf, peer) is False
+            assert bridge.on_hil_datagram(buf, peer) is False
         assert bridge.hil_counters.stale == 4
         # Given a corrupted CRC, Then it is counted and does not answer the frame
         bad = bytearray(buf)
         bad[-1] ^= 0xFF
         bridge._outstanding_us = 12000
-        assert bridge._on_hil(bytes(bad), peer) is False
+        assert bridge.on_hil_datagram(bytes(bad), peer) is False
         assert bridge.hil_counters.bad_crc == 1
         # MAVLink 1 framing goes through pymavlink and answers too
         mav1 = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
         buf1 = mavlink.MAVLink_hil_actuator_controls_message(
             12000, [0.3] * 16, ARMED, 1).pack(mav1, force_mavlink1=True)
-        assert bridge._on_hil(buf1, peer) is True
+        assert bridge.on_hil_datagram(buf1, peer) is True
         np.testing.assert_array_equal(bridge._u, np.float32([0.3] * 4))
     finally:
         bridge.close()

@@ -274,7 +274,7 @@ def test_the_sitl_frame_datagram_decodes_to_the_simulators_sensors():
         bridge._u[:] = 0.6
         mocap_frames = 0
         for _ in range(60):
-            bridge._step()
+            bridge.step()
             frame = bridge.frame_builder.frame
             assert fast._on_datagram(frame) is True
             assert ref._on_datagram(frame) is True

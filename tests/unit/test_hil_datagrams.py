@@ -117,7 +117,7 @@ def linked():
 
 def _send_frame_and_read(bridge, ap) -> int:
     """The bridge sends its current frame; the autopilot receives it. Its time_usec."""
-    bridge._send_frame()
+    bridge.send_frame()
     data = ap.recv(65535)
     assert data == bridge.frame_builder.frame
     return bridge.frame_builder.t_us
@@ -143,7 +143,7 @@ def test_an_answer_among_other_frames_of_its_datagram_steps_once(linked, path):
         assert after[1] - before[1] == (1 if k == 1 else 0)
         assert after[2] - before[2] == (1 if k == 2 else 0)
         assert after[3] - before[3] == 1  # the duplicate: stale, it does not step again
-        bridge._step()
+        bridge.step()
         steps.append(bridge.steps)
     assert steps == [1, 2, 3]
     assert bridge.frame_builder.t_us == 3 * 4000

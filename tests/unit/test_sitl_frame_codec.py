@@ -359,8 +359,8 @@ def test_a_flight_sends_the_same_frames_with_either_encoder(make_bridge):
         for k in range(1500):
             u = 0.62 if k < 700 else 0.5
             fast._u[:] = ref._u[:] = u
-            fast._step()
-            ref._step()
+            fast.step()
+            ref.step()
             assert fast.frame_builder.frame == ref.frame_builder.frame, k
             assert fast.frame_builder.t_us == ref.frame_builder.t_us
             mocap += len(fast.frame_builder.frame) > 200
@@ -370,7 +370,7 @@ def test_a_flight_sends_the_same_frames_with_either_encoder(make_bridge):
 
 def test_unpackable_values_take_the_python_path(make_bridge):
     b = make_bridge()
-    b._step()
+    b.step()
     s = b.sim.sensor_array
     base = s.copy()
     for idx, value, error in ((ly.S_TEMP, math.nan, None), (ly.S_ACC, math.inf, None),
