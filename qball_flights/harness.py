@@ -514,10 +514,16 @@ class SitlStack(_Running):
                         f"altitude {alt_m:g} m within {tol_m:g} m")
 
     def wait_mission_item_reached(self, seq: int, timeout_s: float = 60.0) -> float:
-        """Until MISSION_ITEM_REACHED ``seq`` has arrived (during this stack's life)."""
+        """Until MISSION_ITEM_REACHED ``seq`` has arrived (during this stack's life); returns
+        the sim time it arrived at (the last time, if it arrived more than once)."""
         st = self.gcs.state
+
+        def arrived_at():
+            k = len(st.reached) - 1 - st.reached[::-1].index(seq)
+            return st.reached_t_s[k]
+
         return wait_for(self, lambda: seq in st.reached, timeout_s,
-                        f"mission item {seq} reached")
+                        f"mission item {seq} reached", held_since=arrived_at)
 
     def wait_landed(self, timeout_s: float = 60.0) -> float:
         """Until EXTENDED_SYS_STATE says ON_GROUND."""

@@ -111,11 +111,16 @@ class NotAchieved(AssertionError):
 
 
 def wait_for(stack, cond: Callable[[], bool], timeout_s: float, expected: str, *,
-             fresh: Callable[[], bool] | None = None) -> float:
+             fresh: Callable[[], bool] | None = None,
+             held_since: Callable[[], float | None] | None = None) -> float:
     """Watch the vehicle of ``stack`` (a :class:`qball_flights.harness.SitlStack`) until
-    ``cond()`` holds after a message; returns the sim time it held at. ``timeout_s`` is sim
+    ``cond()`` holds after a message; returns the sim time it held at: the vehicle's sim time
+    at that message (the messages queued behind it do not move it on). ``timeout_s`` is sim
     seconds from the vehicle's sim time now; ``fresh`` (optional) must also hold, e.g. "a
-    sample arrived since the wait began". NotAchieved otherwise (see the module doc)."""
+    sample arrived since the wait began". When ``cond()`` holds already as the wait begins,
+    the sim time returned is ``held_since()`` (optional: e.g. when the awaited message
+    arrived) or else the vehicle's sim time now. NotAchieved otherwise (see the module
+    doc)."""
     if not (timeout_s >= 0.0 and math.isfinite(timeout_s)):
         raise ValueError(f"timeout_s must be a finite number of sim seconds >= 0, got "
                          f"{timeout_s!r}")
@@ -126,6 +131,7 @@ def wait_for(stack, cond: Callable[[], bool], timeout_s: float, expected: str, *
     wall_limit_s = WALL_BASE_S + WALL_PER_SIM_S * timeout_s / min(1.0, factor)
     outcome: list[str] = []  # "ok" or the reason it failed, set by the listener
     t_start = [st.sim_time_s]
+    t_held = [math.nan]  # the sim time at the message after which cond() held
 
     def check(m) -> None:
         if outcome:
@@ -134,6 +140,8 @@ def wait_for(stack, cond: Callable[[], bool], timeout_s: float, expected: str, *
         if t_start[0] is None:
             t_start[0] = t
         if cond() and (fresh is None or fresh()):
+            # the drain goes on with the messages queued behind this one: keep the time now
+            t_held[0] = t if t is not None else math.nan
             outcome.append("ok")
         elif t is not None and t_start[0] is not None and t - t_start[0] > timeout_s:
             outcome.append(f"not within {timeout_s:g} s of sim time, from t = "
@@ -141,7 +149,10 @@ def wait_for(stack, cond: Callable[[], bool], timeout_s: float, expected: str, *
 
     with gcs.lock:
         if cond() and (fresh is None or fresh()):
-            return st.sim_time_s if st.sim_time_s is not None else math.nan
+            t = held_since() if held_since is not None else None
+            if t is None:
+                t = st.sim_time_s
+            return t if t is not None else math.nan
         conn.listeners.append(check)
         try:
             wall0 = time.monotonic()
@@ -170,6 +181,6 @@ def wait_for(stack, cond: Callable[[], bool], timeout_s: float, expected: str, *
         finally:
             conn.listeners.remove(check)
         if outcome[0] == "ok":
-            return st.sim_time_s if st.sim_time_s is not None else math.nan
+            return t_held[0]
         raise NotAchieved(expected, outcome[0], stack.seen(), stack.recent_statustexts(
             _STATUSTEXTS_SHOWN))
