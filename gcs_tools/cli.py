@@ -104,7 +104,7 @@ _OPERATOR = (
      "until the vehicle reports armed"),
     ("disarm", "disarm the motors (on the ground; --force also in the air)",
      "until the vehicle reports disarmed"),
-    ("takeoff", "take off to ALT m above home (arm it first)",
+    ("takeoff", "take off to ALT m above home (disarmed: when armed)",
      "until the vehicle is at the altitude"),
     ("land", "land where it is (it disarms after touchdown)", "until touchdown and disarm"),
     ("rtl", "return to launch: climb, fly home, land",

@@ -377,6 +377,11 @@ def fly(conn: Connection, mission: Mission | None, opts: FlyOptions, console: Co
     wind), ``on_started()`` right after the vehicle accepted the mission start (e.g. to release
     a held simulator clock), ``on_tick()`` on every loop while the mission flies."""
     st = conn.state
+    # refused before anything is sent: the vehicle keeps the mission it has
+    if st.armed:
+        raise GcsError(f"the vehicle is already armed ({st.mode}, {st.landed.lower()}): "
+                       f"'qball-gcs land' lands it (then it disarms), 'qball-gcs disarm' "
+                       f"disarms it on the ground; then fly again")
     if mission is not None:
         t0 = time.monotonic()
         upload_mission(conn, mission.items, patience_s=MISSION_PATIENCE_S)
@@ -391,10 +396,6 @@ def fly(conn: Connection, mission: Mission | None, opts: FlyOptions, console: Co
     if not items:
         raise GcsError("the mission is empty: nothing to fly")
     result = FlightResult(n_items=len(items))
-    if st.armed:
-        raise GcsError(f"the vehicle is already armed ({st.mode}, {st.landed.lower()}): "
-                       f"'qball-gcs land' lands it (then it disarms), 'qball-gcs disarm' "
-                       f"disarms it on the ground; then fly again")
     result.arm_time_s = arm(conn, opts, console)
     if on_armed is not None:
         on_armed(result.arm_time_s)

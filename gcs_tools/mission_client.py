@@ -183,7 +183,7 @@ def upload_mission(conn: Connection, items: Sequence[MissionItem], *,
             tries += 1
             if tries > retries and (patience_s is None
                                     or time.monotonic() - progress_wall >= patience_s):
-                waiting = ("the final MISSION_ACK" if len(sent) == n and n
+                waiting = ("final MISSION_ACK" if len(sent) == n and n
                            else "MISSION_ACK" if n == 0 else
                            f"MISSION_REQUEST_INT {min(set(range(n)) - sent, default=0)}")
                 raise LinkTimeout(f"mission upload to system {conn.target_system}: no "

@@ -790,6 +790,17 @@ def test_fly_takes_off_first_when_the_mission_has_no_takeoff_and_lands_after(tmp
         assert not v.armed
 
 
+def test_fly_on_an_armed_vehicle_refuses_before_sending_its_mission(gcs_port):
+    with FakeVehicle(gcs_port, deny_arm=0) as v:
+        v.armed = True  # e.g. armed by another ground station, on the ground
+        r = run_cli("fly", MISSIONS / "square.plan", "--connect", v.link)
+        assert r.returncode == 1
+        assert "the vehicle is already armed" in error_line(r)
+        assert "uploaded" not in r.stdout
+        assert v.counts_received == 0 and v.items == []  # its mission was left alone
+        assert v.armed
+
+
 def test_fly_reports_an_interrupted_mission_and_a_timeout(gcs_port):
     with FakeVehicle(gcs_port, deny_arm=0, interrupt_at=2) as v:
         r = run_cli("fly", MISSIONS / "square.plan", "--connect", v.link)
