@@ -206,9 +206,9 @@ class Autopilot:
 
     def run(self, stop: threading.Event | None = None, max_steps: int | None = None) -> int:
         stop = stop or threading.Event()
-        log.info("autopilot %d: HIL client on %s:%d to %s:%d, GCS link on %s", self.opts.instance,
-                 *self.hil.sock.getsockname()[:2], self.hil.sitl_addr[0], self.hil.sitl_addr[1],
-                 self.gcs.local_address)
+        log.info("autopilot %d: HIL client on %s:%d to %s:%d, GCS link on %s; controller %s",
+                 self.opts.instance, *self.hil.sock.getsockname()[:2], self.hil.sitl_addr[0],
+                 self.hil.sitl_addr[1], self.gcs.local_address, self.opts.controller)
         # load the compiled control and trajectory kernels (from their on-disk cache, ~0.4 s)
         # before the SITL starts streaming, on scratch state: on the first frame they would
         # hold up the lockstep and the SITL would re-send that frame every resend timeout

@@ -39,7 +39,7 @@ from pathlib import Path
 from qball_common import cliargs as ca
 from qball_common import jit_cache
 from qball_common import ports as P
-from qball_common.controllers import CONTROLLERS, DEFAULT_CONTROLLER
+from qball_common.controllers import DEFAULT_CONTROLLER
 from qball_common.net import wait_udp_bound
 from qball_common.proctree import ChildProcess
 from qball_flights import fleet_groups
@@ -113,8 +113,11 @@ def build_parser():
                    help="sim speed: a factor of real time or 'max' (default 1)")
     p.add_argument("--config", default=None, metavar="FILE.toml",
                    help="simulator TOML config for every instance")
-    p.add_argument("--controller", choices=CONTROLLERS, default=DEFAULT_CONTROLLER,
-                   help="flight controller of every autopilot (default rbf: RBF-IBKS)")
+    p.add_argument("--controller", type=ca.controller, default=DEFAULT_CONTROLLER,
+                   metavar="NAME|MODULE:NAME",
+                   help="flight controller of every autopilot: bks, adp, rbf (RBF-IBKS, the "
+                        "default) or one of your own, module:Name or path/to/file.py:Name "
+                        "(the interface: autopilot.control.external)")
     p.add_argument("--experiment", choices=("paper", "paper-smooth"), default=None,
                    help="every autopilot arms at t = 0 and flies the paper's scenario")
     p.add_argument("--seed", type=ca.seed, default=0, metavar="N",

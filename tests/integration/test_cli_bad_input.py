@@ -134,6 +134,7 @@ CASES: list[tuple[str, tuple[str, ...], str]] = [
     ("qball-experiment", ("paper", "--out", "{a_file}"), "--out"),
     # --- qball-stack
     ("qball-stack", ("--count", "0"), "--count"),
+    ("qball-stack", ("--controller", "pid"), "--controller"),
     ("qball-stack", ("--count", "1000"), "--count"),
     ("qball-stack", ("--instance", "70000"), "--instance"),
     ("qball-stack", ("--instance", "250", "--count", "5"), "--instance"),

@@ -778,3 +778,27 @@ def test_qball_stack_two_vehicles_distinct_ids_and_sigterm_stops_all(stack_proce
     finally:
         for s in listeners:
             s.close()
+
+
+def test_qball_stack_flies_a_controller_of_ones_own(stack_process):
+    """``qball-stack --controller path/to/file.py:Name`` hands the user's controller to every
+    autopilot (as qball-autopilot, the main job and the experiments take it): the vehicle
+    comes up, flies the paper mission with it until ``--duration``, and the stack exits 0; a
+    controller that does not import stops the stack with exit code 1, naming it."""
+    spec = f"{REPO / 'examples' / 'controllers' / 'pd_hover.py'}:PD"
+    run, _holder = stack_process
+    proc = run("--free-ports", "--count", "1", "--speed", "max", "--experiment", "paper",
+               "--controller", spec, "--duration", "6", "--log-level", "INFO")
+    proc.wait(STARTUP_S + 30.0)
+    text = proc.text()
+    assert proc.proc.returncode == 0, text[-3000:]
+    assert "1 vehicle(s) up" in text
+    assert f"controller {spec}" in text  # the autopilot's own start-up line
+    steps = re.search(r"autopilot\.app INFO: stopped after (\d+) control steps", text)
+    assert steps and int(steps.group(1)) > 1000, text[-3000:]  # it flew, not just started
+
+    bad = run("--free-ports", "--count", "1", "--speed", "max", "--experiment", "paper",
+              "--controller", "no_such_module_q:Ctl", "--duration", "6")
+    bad.wait(STARTUP_S + 30.0)
+    assert bad.proc.returncode == 1
+    assert "no_such_module_q" in bad.text()
