@@ -134,7 +134,7 @@ class _Elapsed:
 
 def _fmt_t(conn: Connection) -> str:
     st = conn.state.sim_time_s
-    return f"t = {st:.2f} s" if st is not None else "t = ?"
+    return f"sim t = {st:.2f} s" if st is not None else "sim t = ?"
 
 
 def wait_until(conn: Connection, cond: Callable[[], object], sim_timeout_s: float, what: str,

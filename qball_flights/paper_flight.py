@@ -51,6 +51,7 @@ from qball_common.ports import ports_for_instance
 from qball_common.proctree import ChildProcess as Child
 from qball_common.wind import setting_help
 from qball_flights.precompile import precompile
+from sitl.params import ConfigError, load_config
 
 from gcs_tools.errors import print_error, run_command
 from gcs_tools.fly import Console, FlyOptions, fly
@@ -121,9 +122,15 @@ def _default_mission(path: Path | None):
 
 
 def _sim_config(opts: PaperFlightOptions) -> Path | None:
+    """The simulator's config file, checked here as qball-sitl would check it: an invalid one
+    stops the main job before anything starts or is written (exit code 2)."""
     if opts.sim_config is not None:
         if not opts.sim_config.is_file():
             raise InputError(f"--sim-config {opts.sim_config}: no such file")
+        try:
+            load_config(opts.sim_config)
+        except ConfigError as exc:
+            raise InputError(f"--sim-config {exc}") from None
         return opts.sim_config
     name = WIND_CONFIGS[opts.wind]
     if name is None:
@@ -222,6 +229,7 @@ def run_paper_flight(opts: PaperFlightOptions, out=None, err=None) -> int:
                 Child("qball-autopilot", ap_argv, out_dir / "autopilot.log")]
     sim = None
     t_arm: list[float] = []
+    wall_armed: list[float] = []  # wall clock (monotonic) at the arming
     events: list[tuple[float, str]] = []
     previous = signal.signal(signal.SIGTERM, _raise_interrupt) \
         if _main_thread() else None
@@ -269,6 +277,7 @@ def run_paper_flight(opts: PaperFlightOptions, out=None, err=None) -> int:
                      f"starting the mission")
 
         def on_armed(t_s: float) -> None:
+            wall_armed.append(time.monotonic())
             t_arm.append(HOLD_AT_S)  # the vehicle arms on the frame of the held sim time
             console.line(f"flight time t = 0 at sim t = {HOLD_AT_S:.3f} s"
                          + (f"; wind from t = {opts.wind_onset_s:g} s"
@@ -281,6 +290,7 @@ def run_paper_flight(opts: PaperFlightOptions, out=None, err=None) -> int:
 
         result = fly(vehicle, mission, FlyOptions(retry_arm=False), console, on_armed=on_armed,
                      on_started=on_started)
+        wall_disarmed = time.monotonic()
         sim_end = vehicle.state.sim_time_s
     finally:
         for c in reversed(children):
@@ -292,7 +302,10 @@ def run_paper_flight(opts: PaperFlightOptions, out=None, err=None) -> int:
             sim.close()
         if previous is not None:
             signal.signal(signal.SIGTERM, previous)
-    flight_wall_s = time.monotonic() - wall0
+    # the wall time of the flight itself, arming to disarm; the start before it (a first run:
+    # the kernels' compile) is start_wall_s
+    flight_wall_s = wall_disarmed - wall_armed[0]
+    start_wall_s = wall_armed[0] - wall0
 
     data = load_flight(tlog, truth, t0=t_arm[0], t0_label="arming")
     flight = {
@@ -322,12 +335,14 @@ def run_paper_flight(opts: PaperFlightOptions, out=None, err=None) -> int:
     # how this run went on this machine: not part of the flight, so not in the table
     (out_dir / "run.json").write_text(json.dumps({
         "speed": opts.speed, "flight_wall_s": round(flight_wall_s, 2),
-        "sim_end_s": sim_end}, indent=2) + "\n", encoding="utf-8")
+        "start_wall_s": round(start_wall_s, 2), "sim_end_s": sim_end}, indent=2) + "\n",
+        encoding="utf-8")
     print(markdown_table(report), file=out, flush=True)
     total_wall_s = time.monotonic() - wall0
     console.line(f"paper-flight: flew {sim_end - t_arm[0]:.1f} s of flight time in "
-                 f"{flight_wall_s:.1f} s wall; {len(written)} files and the logs in {out_dir} "
-                 f"({total_wall_s:.1f} s in all)")
+                 f"{flight_wall_s:.1f} s wall (arming to disarm); {len(written)} files and the "
+                 f"logs in {out_dir} ({total_wall_s:.1f} s in all, {start_wall_s:.1f} s of it "
+                 f"before the arming)")
     return 0
 
 

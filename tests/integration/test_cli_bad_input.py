@@ -171,6 +171,7 @@ CASES: list[tuple[str, tuple[str, ...], str]] = [
     ("qball-netem", ("--target", "127.0.0.1:9", "--log-level", "x"), "--log-level"),
     # --- qball-paper-flight (the main job)
     ("qball-paper-flight", ("--controller", "pid"), "--controller"),
+    ("qball-paper-flight", ("--sim-config", "{bad.toml}"), "sim.physics_rate_hz"),
     ("qball-paper-flight", ("--instance", "70000"), "--instance"),
     ("qball-paper-flight", ("--gust-at", "soon"), "--gust-at"),
     ("qball-paper-flight", ("--wind", "gale"), "--wind"),

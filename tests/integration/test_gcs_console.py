@@ -98,21 +98,21 @@ def test_operator_commands_fly_the_vehicle_up_and_down(procs, tmp_path, ground_s
         assert "DENIED" in r.stderr and "preflight" in r.stderr, r.stderr
         time.sleep(0.5)
     assert r.returncode == 0, r.stderr
-    assert "arm: ACCEPTED" in r.stdout and "armed at t = " in r.stdout, r.stdout
+    assert "arm: ACCEPTED" in r.stdout and "armed at sim t = " in r.stdout, r.stdout
 
     r = run_cli("takeoff", "1.5", *link, timeout=120)
     assert r.returncode == 0, r.stdout + r.stderr
     assert "takeoff to 1.5 m: ACCEPTED" in r.stdout
-    assert "1.5 m above home at t = " in r.stdout, r.stdout
+    assert "1.5 m above home at sim t = " in r.stdout, r.stdout
     st = _state(stack)
     assert st.armed and st.relative_alt_m == pytest.approx(1.5, abs=0.15), st
 
     r = run_cli("hold", *link)
-    assert r.returncode == 0 and "mode AUTO.LOITER at t = " in r.stdout, r.stdout + r.stderr
+    assert r.returncode == 0 and "mode AUTO.LOITER at sim t = " in r.stdout, r.stdout + r.stderr
     r = run_cli("mode", "posctl", *link)
-    assert r.returncode == 0 and "mode POSCTL at t = " in r.stdout, r.stdout + r.stderr
+    assert r.returncode == 0 and "mode POSCTL at sim t = " in r.stdout, r.stdout + r.stderr
     r = run_cli("mode", "HOLD", *link)
-    assert r.returncode == 0 and "mode AUTO.LOITER at t = " in r.stdout, r.stdout + r.stderr
+    assert r.returncode == 0 and "mode AUTO.LOITER at sim t = " in r.stdout, r.stdout + r.stderr
     r = run_cli("mode", "OFFBOARD", *link)
     assert r.returncode == 1 and "DENIED" in r.stderr and "setpoint" in r.stderr, r.stderr
 
@@ -124,7 +124,7 @@ def test_operator_commands_fly_the_vehicle_up_and_down(procs, tmp_path, ground_s
 
     r = run_cli("land", *link, timeout=150)
     assert r.returncode == 0, r.stdout + r.stderr
-    assert "land: ACCEPTED" in r.stdout and "touchdown and disarm at t = " in r.stdout
+    assert "land: ACCEPTED" in r.stdout and "touchdown and disarm at sim t = " in r.stdout
     st = _state(stack)
     assert not st.armed and st.landed == "ON_GROUND", st
 
