@@ -191,6 +191,7 @@ class Telemetry:
     def __init__(self, link):
         self.link = link
         self._tx = link.transport.tx
+        self._version_fields: tuple | None = None  # AUTOPILOT_VERSION, built once
         self._fast = _TelemetryEncoders(link.sysid, link.compid)
         self._geo = _LocalGeodetic(*link.origin)
         self._geo_cache: tuple[tuple[float, float, float], tuple[int, int, int]] | None = None
@@ -434,17 +435,21 @@ class Telemetry:
         """AUTOPILOT_VERSION. flight_sw_version: our package version (generic identity) or
         :data:`PX4_COMPAT_VERSION` (px4 identity: QGC's PX4 support checks it), release type DEV
         (not an official PX4 build); flight_custom_version: our version as PX4 stores its own
-        there (bytes 2, 1, 0 = major, minor, patch, which QGC shows)."""
-        try:
-            parts = [int(p) for p in metadata.version("qball-sitl").split(".")[:3]]
-        except (metadata.PackageNotFoundError, ValueError):
-            parts = [0, 0, 0]
-        parts += [0] * (3 - len(parts))
-        parts = [min(255, max(0, v)) for v in parts]
-        major, minor, patch = PX4_COMPAT_VERSION if self.link.px4 else parts
-        sw = (major << 24) | (minor << 16) | (patch << 8) | mavlink.FIRMWARE_VERSION_TYPE_DEV
-        custom = [parts[2], parts[1], parts[0], 0, 0, 0, 0, 0]
-        uid = int.from_bytes(hashlib.blake2b(f"qball-sitl/{self.link.sysid}".encode(),
-                                             digest_size=8).digest(), "little")
-        return [self._tx.autopilot_version_encode(CAPABILITIES, sw, 0, 0, 0, custom, [0] * 8,
-                                                  [0] * 8, 0, 0, uid)]
+        there (bytes 2, 1, 0 = major, minor, patch, which QGC shows). Its fields are worked out
+        once (reading the package metadata takes about a millisecond: a burst of requests
+        must not hold up the control loop)."""
+        if self._version_fields is None:
+            try:
+                parts = [int(p) for p in metadata.version("qball-sitl").split(".")[:3]]
+            except (metadata.PackageNotFoundError, ValueError):
+                parts = [0, 0, 0]
+            parts += [0] * (3 - len(parts))
+            parts = [min(255, max(0, v)) for v in parts]
+            major, minor, patch = PX4_COMPAT_VERSION if self.link.px4 else parts
+            sw = (major << 24) | (minor << 16) | (patch << 8) | mavlink.FIRMWARE_VERSION_TYPE_DEV
+            custom = [parts[2], parts[1], parts[0], 0, 0, 0, 0, 0]
+            uid = int.from_bytes(hashlib.blake2b(f"qball-sitl/{self.link.sysid}".encode(),
+                                                 digest_size=8).digest(), "little")
+            self._version_fields = (CAPABILITIES, sw, 0, 0, 0, custom, [0] * 8, [0] * 8, 0, 0,
+                                    uid)
+        return [self._tx.autopilot_version_encode(*self._version_fields)]
