@@ -121,6 +121,7 @@ class Commands:
             mavlink.MAV_CMD_NAV_LAND: lambda p, m, i: c.request_land(),
             mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH: lambda p, m, i: c.request_rtl(),
             mavlink.MAV_CMD_MISSION_START: lambda p, m, i: c.request_mode(Mode.MISSION),
+            mavlink.MAV_CMD_DO_SET_MISSION_CURRENT: self._cmd_set_mission_current,
             mavlink.MAV_CMD_DO_SET_MODE: self._cmd_set_mode,
             mavlink.MAV_CMD_DO_CHANGE_SPEED: self._cmd_change_speed,
             mavlink.MAV_CMD_GET_HOME_POSITION: self._cmd_get_home,
@@ -228,6 +229,23 @@ class Commands:
         params = self.link.params
         ok, msg = params.reset(name) if p[1] == -2.0 else params.set(name, p[1])
         return (RESULT_ACCEPTED, msg) if ok else (RESULT_DENIED, f"change speed: {msg}")
+
+    def _cmd_set_mission_current(self, p, m, is_int) -> tuple[int, str]:
+        """MAV_CMD_DO_SET_MISSION_CURRENT: param1 the item to fly next (-1: the current one),
+        param2 1 = reset the mission (not supported: DENIED); FAILED when the item is not in
+        the mission, as the command's definition asks."""
+        if not _finite(p, 0):
+            return RESULT_DENIED, "set mission current: param1 (item) must be finite"
+        if len(p) > 1 and math.isfinite(p[1]) and p[1] != 0.0:
+            return RESULT_DENIED, "set mission current: mission reset (param2) not supported"
+        seq = p[0]
+        if seq == -1.0:
+            return RESULT_ACCEPTED, "mission current unchanged"
+        if seq < 0 or seq != int(seq):
+            return RESULT_DENIED, f"set mission current: item {seq:g} is not a whole number >= 0"
+        ok, reason = self.link.missions.set_current(int(seq))
+        return (RESULT_ACCEPTED, f"mission current {int(seq)}") if ok else (RESULT_FAILED,
+                                                                            reason)
 
     def _cmd_request_message(self, p, m, is_int) -> tuple[int, str]:
         msg_id = _msg_id(p[0])

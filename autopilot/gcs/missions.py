@@ -330,12 +330,20 @@ class MissionServer:
         log.info("mission cleared")
 
     def _on_set_current(self, m) -> None:
-        if not self.executor.set_current(int(m.seq)):
-            reason = f"set current: item {m.seq} is not in the mission of {len(self.store)}"
-            log.warning("mission: %s", reason)
+        ok, reason = self.set_current(int(m.seq))
+        if not ok:
             self._say(mavlink.MAV_SEVERITY_WARNING, reason)
+
+    def set_current(self, seq: int) -> tuple[bool, str]:
+        """Continue at item ``seq`` (MISSION_SET_CURRENT, MAV_CMD_DO_SET_MISSION_CURRENT) and
+        send MISSION_CURRENT; (False, the reason) when ``seq`` is not in the mission."""
+        ok = self.executor.set_current(seq)
+        reason = "" if ok else f"set current: item {seq} is not in the mission of {len(self.store)}"
+        if not ok:
+            log.warning("mission: %s", reason)
         self._send(self.mission_current_msg())
         self._last_current = (self.executor.current_seq, self.store.version)
+        return ok, reason
 
     def mission_current_msg(self):
         """MISSION_CURRENT now (the link streams it at 1 Hz)."""

@@ -505,6 +505,28 @@ def test_set_current_answers_with_mission_current_at_once(bench):
     assert bench.executor.current_seq == 3
 
 
+def test_do_set_mission_current_command(bench):
+    """MAV_CMD_DO_SET_MISSION_CURRENT (224), the command that replaces MISSION_SET_CURRENT:
+    ACCEPTED and MISSION_CURRENT for an item of the mission; FAILED for one that is not (as
+    the command's definition asks), with the reason in a STATUSTEXT; -1 keeps the current
+    item; a mission reset (param2 = 1), a fraction or NaN is DENIED; nothing changes on a
+    refusal."""
+    mission = load_mission(MISSIONS / "square.plan")
+    assert upload(bench, mission.items).ack.type == M.MAV_MISSION_ACCEPTED
+    cmd = M.MAV_CMD_DO_SET_MISSION_CURRENT
+    assert bench.command(cmd, 2) == RESULT_ACCEPTED
+    assert bench.executor.current_seq == 2
+    bench.send(bench.client.mav.command_long_encode(1, 1, cmd, 0, 99, 0, 0, 0, 0, 0, 0))
+    got = bench.wait_for(lambda m: m.get_type() == "COMMAND_ACK" and m.command == cmd)
+    got += bench.step(3)
+    assert of_type(got, "COMMAND_ACK")[-1].result == M.MAV_RESULT_FAILED
+    assert any("item 99 is not in the mission" in m.text for m in of_type(got, "STATUSTEXT"))
+    assert bench.command(cmd, -1) == RESULT_ACCEPTED
+    for params in ((1, 1), (1.5,), (math.nan,), (-3,)):
+        assert bench.command(cmd, *params) == M.MAV_RESULT_DENIED, params
+    assert bench.executor.current_seq == 2
+
+
 # ----------------------------------------------------------------------- flights
 def _arm_and_start(b: Bench) -> None:
     assert b.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1) == RESULT_ACCEPTED
