@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import Iterator, Sequence
 
 from qball_common.controllers import CONTROLLERS, check_controller_spec, is_external
+from qball_common.frames import direction_to_deg_from_compass_from
 
 __all__ = ["BUILTIN_GRIDS", "CONTROLLERS", "ESTIMATORS", "GUST_FIELDS", "WINDS", "cell_label",
            "cell_of", "expand", "flight_id", "Grid", "grid_from_dict", "GridError", "is_plain",
@@ -112,12 +113,19 @@ def _gust(name: str, g) -> dict | None:
         raise GridError(f"gusts.{name} must be a table of {', '.join(GUST_FIELDS)}")
     out = {"start_s": 20.0, "peak_m_s": 3.0, "direction_to_deg": 90.0, "rise_s": 0.5,
            "hold_s": 1.0}
+    if "direction_from_deg" in g and "direction_to_deg" in g:
+        raise GridError(f"gusts.{name}: give direction_from_deg (compass, where the wind comes "
+                        f"from) or direction_to_deg, not both")
     for k, v in g.items():
-        if k not in GUST_FIELDS:
-            raise GridError(f"gusts.{name}.{k}: unknown (known: {', '.join(GUST_FIELDS)})")
+        if k not in GUST_FIELDS and k != "direction_from_deg":
+            raise GridError(f"gusts.{name}.{k}: unknown (known: {', '.join(GUST_FIELDS)}, "
+                            f"direction_from_deg)")
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
             raise GridError(f"gusts.{name}.{k} must be a finite number, got {v!r}")
-        out[k] = float(v)
+        if k == "direction_from_deg":  # the users' convention (README "Conventions")
+            out["direction_to_deg"] = direction_to_deg_from_compass_from(float(v))
+        else:
+            out[k] = float(v)
     return out
 
 

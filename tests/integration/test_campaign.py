@@ -64,12 +64,23 @@ def test_grid_expands_every_combination_seed_major():
     ({"winds": ["weak"]}, "unknown grid key 'winds'"),
     ({"sweep": {"foo": [1]}}, "sweep key 'foo'"),
     ({"gusts": {"g": {"peak": 3}}}, "gusts.g.peak: unknown"),
+    ({"gusts": {"g": {"direction_from_deg": 0, "direction_to_deg": 90}}}, "not both"),
     ({"seeds": 0}, "seeds must be"),
     ({"swing_compare": "yes"}, "swing_compare must be true or false"),
 ])
 def test_bad_grids_are_named(grid, match):
     with pytest.raises(GridError, match=match):
         grid_from_dict(grid)
+
+
+def test_a_gust_direction_in_the_users_convention():
+    """A gust's direction is given as the compass direction the wind comes from (the users'
+    convention, README "Conventions") or as direction_to_deg: the same gust either way."""
+    g_from = grid_from_dict({"gusts": {"side": {"peak_m_s": 3.0, "direction_from_deg": 180}}})
+    g_to = grid_from_dict({"gusts": {"side": {"peak_m_s": 3.0, "direction_to_deg": 90}}})
+    assert g_from == g_to
+    g_north = grid_from_dict({"gusts": {"n": {"direction_from_deg": 0}}})
+    assert g_north.to_dict()["gusts"]["n"]["direction_to_deg"] == -90.0  # toward the south
 
 
 def test_grid_file_loads(tmp_path):
