@@ -108,7 +108,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--wind", default=None, metavar="LIST", help="e.g. weak,strong")
     r.add_argument("--gust", type=_parse_gust, action="append", default=None, metavar="SPEC",
                    help="gust setting, repeatable: 'none' or "
-                        "'NAME:peak_m_s=3,direction_to_deg=90,start_s=20,rise_s=0.5,hold_s=1'")
+                        "'NAME:peak_m_s=3,direction_from_deg=180,start_s=20,rise_s=0.5,hold_s=1' "
+                        "(direction_from_deg: compass, where it comes from; or direction_to_deg)")
     r.add_argument("--sweep", type=_parse_kv, action="append", default=None, metavar="KEY=V,...",
                    help="parameter sweep, repeatable: gain.NAME=..., sim.SECTION.FIELD=..., "
                         "swing_control=true,false")
