@@ -58,6 +58,8 @@ class LatencyRecord:
 
     def describe(self) -> str:
         d = self.summary()
+        if not d["n"]:
+            return "n=0 (no frame was answered)"
         parts = [f"n={d['n']}"] + [
             f"{k}={v * 1e6:.0f}us" if math.isfinite(v) or math.isnan(v) else f"{k}=>{self._bins}us"
             for k, v in d.items() if k != "n"]

@@ -429,6 +429,7 @@ def test_latency_record_percentiles():
     from sitl.linkstats import LatencyRecord
     r = LatencyRecord(max_s=0.01)
     assert math.isnan(r.percentile(50))
+    assert r.describe() == "n=0 (no frame was answered)"  # not "mean=nanus"
     for us in range(1, 1001):  # 1 .. 1000 us
         r.add(us * 1e-6 - 1e-7)
     r.add(0.5)  # above the histogram
