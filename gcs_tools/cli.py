@@ -10,8 +10,9 @@
 Endpoints default to instance ``--instance I`` on loopback: the vehicle's telemetry is received
 on ``udpin:127.0.0.1:14550+I`` (where qball-autopilot sends it, as QGC and MAVProxy listen),
 the simulator's sim-control endpoint is ``udpout:127.0.0.1:14560+I``. Exit codes: 0 success,
-1 the operation failed (no answer, a refusal, an invalid mission), 2 bad usage or an input
-file that cannot be read, 130 interrupted.
+1 the operation failed (no answer, a refusal; ``mission validate``: problems found), 2 bad
+usage or an input that cannot be used (a file that cannot be read, a mission that ``upload`` or
+``fly`` will not send, options ``mission spiral`` will not write), 130 interrupted.
 """
 from __future__ import annotations
 
@@ -427,8 +428,9 @@ def build_parser() -> argparse.ArgumentParser:
         "MAVLink mission protocol, flying missions, wind and gusts in the simulator, a live "
         "monitor and flight reports (the paper's scenario end to end: qball-paper-flight)."),
         epilog="Run 'qball-gcs COMMAND --help' for the options of a command. Exit codes: 0 "
-               "ok, 1 failed (timeout, refusal, invalid mission), 2 bad usage or unreadable "
-               "input file, 130 interrupted.")
+               "ok, 1 failed (timeout, refusal; 'mission validate': problems found), 2 bad "
+               "usage or an input that cannot be used (an unreadable file, a mission that "
+               "upload or fly will not send), 130 interrupted.")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
 
     link, simlink, quiet = _link_parents()
