@@ -40,6 +40,13 @@ class CampaignDB:
         if lock:
             self._take_lock()
         self.con = sqlite3.connect(str(self.path), timeout=30.0, isolation_level=None)
+        try:
+            self._open()
+        except sqlite3.DatabaseError as exc:  # e.g. a file that is not a campaign database
+            self.close()
+            raise RuntimeError(f"{self.path}: {exc}") from None
+
+    def _open(self) -> None:
         self.con.execute("PRAGMA journal_mode=WAL")
         self.con.execute("PRAGMA synchronous=NORMAL")
         row = None

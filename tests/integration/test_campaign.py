@@ -108,6 +108,16 @@ def test_grid_validation_names_the_bad_parameter():
                                   "sweep": {"sim.payload.mass_kg": [0.3]}}))
 
 
+def test_a_file_that_is_not_a_campaign_database_is_named(tmp_path, capsys):
+    not_db = tmp_path / "notes.txt"
+    not_db.write_text("these are notes, not a database\n" * 100)
+    for what in ("report", "status"):
+        assert main([what, "--db", str(not_db)]) == 1
+        err = capsys.readouterr().err
+        assert f"{not_db}: file is not a database" in err and "Traceback" not in err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["notes.txt"]  # nothing left beside
+
+
 def test_cli_bad_usage_exits_2(tmp_path, capsys):
     db = str(tmp_path / "x.sqlite")
     assert main(["run", "--grid", "no-such-grid", "--db", db]) == 2
