@@ -11,7 +11,8 @@ bytewise agree for REAL32). The store still types and checks integer parameters.
 read as C-cast; an integer ``param_type`` whose float is not a whole number (a bytewise
 integer, e.g. from MAVSDK ``set_param_int``) is reinterpreted bytewise. Received floats are
 taken as the shortest decimal of their float32 (0.85f -> 0.85). Every PARAM_SET of a known name
-is answered by PARAM_VALUE (the old value when refused, with a STATUSTEXT); an unknown name by
+is answered by PARAM_VALUE (the old value when refused, then with PARAM_ERROR
+VALUE_OUT_OF_RANGE before it and a STATUSTEXT giving the reason); an unknown name by
 PARAM_ERROR (DOES_NOT_EXIST). PARAM_REQUEST_LIST streams ``PARAM_RATE_HZ`` parameters per wall
 second (the list is paced in wall time: a person or a client program waits for it); changes
 made elsewhere (e.g. DO_CHANGE_SPEED) are announced with PARAM_VALUE.
@@ -128,6 +129,10 @@ class ParameterProtocol:
             ok, msg = self.params.set(name, value)
         finally:
             self._in_param_set = False
+        if not ok:  # the parameter protocol's answer to a refused set, before the legacy one
+            self._send(self._tx.param_error_encode(
+                m.get_srcSystem(), m.get_srcComponent(), name.encode("ascii", "replace")[:16],
+                self.params.index(name), mavlink.MAV_PARAM_ERROR_VALUE_OUT_OF_RANGE))
         self._send(self._param_value(self.params.index(name)))  # new value, or the old one
         if ok:
             log.info("t=%.3f param %s", self.link.t_s, msg)

@@ -413,6 +413,7 @@ def echoed(got, name: str) -> list[float]:
 def test_param_set_valid_values_are_applied_and_echoed(bench):
     got = param_set(bench, "POS_XY_K1", 2.5)
     assert echoed(got, "POS_XY_K1") == [2.5]
+    assert not of_type(got, "PARAM_ERROR")
     assert bench.core.gains.get("POS_XY_K1") == 2.5
     # the float32 on the wire is read as its shortest decimal: 0.85f -> 0.85 exactly
     param_set(bench, "POS_XY_MU", 0.85)
@@ -447,6 +448,12 @@ def test_param_set_invalid_values_echo_the_old_value(bench, name, bad):
     assert echoed(got, name) == [f32(old)]
     assert bench.params.get(name) == old
     assert any(name in t for t in texts(got))  # the reason, as STATUSTEXT
+    # and the parameter protocol's own answer, before the legacy echo
+    (err,) = of_type(got, "PARAM_ERROR")
+    assert (err.param_id, err.param_index, err.error) == (
+        name, bench.params.index(name), mavlink.MAV_PARAM_ERROR_VALUE_OUT_OF_RANGE)
+    kinds = [m.get_type() for m in got if m.get_type() in ("PARAM_ERROR", "PARAM_VALUE")]
+    assert kinds == ["PARAM_ERROR", "PARAM_VALUE"]
 
 
 def test_param_set_of_an_unknown_name_gets_param_error_and_reads_work(bench):

@@ -30,7 +30,7 @@ try:
     from mavsdk.asyncio.plugins.action import ActionAsync
     from mavsdk.asyncio.plugins.mission_raw import MissionRawAsync
     from mavsdk.asyncio.plugins.offboard import OffboardAsync, OffboardError, PositionNedYaw
-    from mavsdk.asyncio.plugins.param import ParamAsync
+    from mavsdk.asyncio.plugins.param import ParamAsync, ParamError
     from mavsdk.asyncio.plugins.telemetry import FlightMode, TelemetryAsync
     from mavsdk.autopilot import Autopilot
     from mavsdk.vehicle import Vehicle
@@ -137,6 +137,11 @@ def test_mavsdk_discovers_the_vehicle_and_reads_telemetry_and_parameters(stack_f
             assert await call(c.param.get_param_float("CTL_VARIANT")) == 2.0
             # and a set is confirmed by the echo and reads back
             await call(c.param.set_param_float("POS_XY_K1", 1.31))
+            assert await call(c.param.get_param_float("POS_XY_K1")) == float32(1.31)
+            # and a value out of range is refused at once (PARAM_ERROR), nothing changed
+            # (without PARAM_ERROR, MAVSDK retries and reports TIMEOUT)
+            with pytest.raises(ParamError, match="VALUE_OUT_OF_RANGE"):
+                await call(c.param.set_param_float("POS_XY_K1", 1e6))
             assert await call(c.param.get_param_float("POS_XY_K1")) == float32(1.31)
             every = await call(c.param.get_all_params(), 20.0)
             assert len(every.float_params) == len(defaults) and not every.int_params
