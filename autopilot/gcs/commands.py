@@ -326,7 +326,9 @@ class Commands:
         elif msg_id is not None and msg_id in streams:
             iv = streams[msg_id].interval_s
             us = int(round(iv * 1e6)) if iv > 0 else -1
+        elif msg_id is not None and msg_id <= 0xFFFFFF:
+            us = 0  # the message's definition: 0 = not available (this vehicle never streams it)
         else:
-            return RESULT_DENIED, f"message interval: {p[0]:g} is not a telemetry stream"
+            return RESULT_DENIED, f"message interval: {p[0]:g} is not a message id"
         self._followups = [self._tx.message_interval_encode(msg_id, us)]
         return RESULT_ACCEPTED, ""

@@ -353,6 +353,13 @@ def test_set_message_interval_changes_disables_and_restores_a_rate(bench):
     result, got = bench.command(mavlink.MAV_CMD_GET_MESSAGE_INTERVAL, att)
     assert result == RESULT_ACCEPTED
     assert of_type(got, "MESSAGE_INTERVAL")[0].interval_us == 100_000
+    # a message the vehicle never streams: 0, "not available"; no message id at all: DENIED
+    bat = mavlink.MAVLINK_MSG_ID_BATTERY_STATUS
+    result, got = bench.command(mavlink.MAV_CMD_GET_MESSAGE_INTERVAL, bat)
+    assert result == RESULT_ACCEPTED
+    assert [(m.message_id, m.interval_us) for m in of_type(got, "MESSAGE_INTERVAL")] == [(bat, 0)]
+    for bad in (-5, 1.5, math.nan, 2 ** 25):
+        assert bench.command(mavlink.MAV_CMD_GET_MESSAGE_INTERVAL, bad)[0] == RESULT_DENIED
     # When disabled (-1): none; when 0: the default 50 Hz again
     assert bench.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, att, -1)[0] == RESULT_ACCEPTED
     assert not of_type(bench.step(250), "ATTITUDE")
