@@ -477,8 +477,9 @@ def markdown_table(report: dict) -> str:
     checked = bool(report.get("truth"))
     add("Only while the rope carries the payload (taut, payload off the ground); \"not loaded\" "
         "is the share of the window left out" + ("." if checked else
-                                                 ": without a truth log the controller's swing "
-                                                 "cannot be checked for that (nothing left out)."))
+                                                 ": without a truth log the autopilot's own rope "
+                                                 "state (its ROPE telemetry) decides, and where "
+                                                 "the tlog has none nothing is left out."))
     add("")
     add("| source | window | max | RMS | not loaded |")
     add("|---|---|---|---|---|")
