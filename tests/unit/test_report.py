@@ -199,8 +199,8 @@ def test_swing_while_the_payload_rests_on_the_ground_is_left_out(tmp_path, logs)
     When reported
     Then the truth swing over [5, 35] s is 0 deg, not 90, the share left out is that of
     [27.5, 35] s, the controller's swing estimate (0.1 rad throughout) is left out at the same
-    samples, and the flight passes its verdict. Without a truth log the controller's swing
-    cannot be checked, and the table says so."""
+    samples, and the flight passes its verdict. Without a truth log (and, in this tlog, no ROPE
+    telemetry) nothing of the controller's swing is left out, and the table says why."""
     truth = tmp_path / "grounded.bin"
     write_truth(truth, grounded_from_s=30.0)
     data = load_flight(logs[0], truth)
@@ -218,7 +218,8 @@ def test_swing_while_the_payload_rests_on_the_ground_is_left_out(tmp_path, logs)
     md = markdown_table(rep)
     assert "| truth vs reference | [5, 35] s | 0.00 | 0.00 | 25.0 % |" in md
     alone = markdown_table(build_report(load_flight(logs[0]), [(5.0, 35.0)]))
-    assert "without a truth log the controller's swing cannot be checked" in alone
+    assert "without a truth log the autopilot's own rope state (its ROPE telemetry) decides, " \
+        "and where the tlog has none nothing is left out" in alone
 
 
 def test_without_a_truth_log_the_autopilots_rope_state_leaves_out_the_unloaded_swing(tmp_path):
