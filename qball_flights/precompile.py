@@ -15,6 +15,7 @@ it does nothing.
 from __future__ import annotations
 
 import argparse
+import importlib
 import os
 import subprocess
 import sys
@@ -24,19 +25,20 @@ from qball_common import jit_cache
 
 __all__ = ["PARTS", "schedule", "precompile", "main"]
 
-#: the independent parts of the compile: name, the kernel group it belongs to, and what it
+#: the independent parts of the compile: name (``PACKAGE-NAME``: ``PACKAGE.warmup.NAME()``
+#: compiles it), the kernel group it belongs to, and what it
 #: costs, s: the wall time of ``python -m qball_flights.precompile --part NAME`` on an empty
 #: cache and an idle core of a 2-core machine (interpreter start included); only their ratios
 #: matter (:func:`schedule`)
-PARTS = (("sitl-physics", "sitl", 13.6), ("autopilot-core", "autopilot", 12.2),
-         ("sitl-frame", "sitl", 6.9), ("autopilot-codec", "autopilot", 5.3))
+PARTS = (("sitl-physics", "sitl", 18.4), ("autopilot-core", "autopilot", 12.1),
+         ("sitl-frame", "sitl", 5.2), ("autopilot-codec", "autopilot", 4.5))
 _COST = {name: cost for name, _, cost in PARTS}
 
 
 def schedule(parts, jobs: int) -> list[list[str]]:
     """Share ``parts`` (names of :data:`PARTS`) out over at most ``jobs`` workers: the largest
     first, each to the worker with the least work so far (the longest-processing-time rule; with
-    two workers and these four parts, physics + codec beside core + frame). Returns each
+    two workers and these four parts, physics alone beside core + frame + codec). Returns each
     worker's parts, in the order it compiles them; no empty worker."""
     if jobs < 1:
         raise ValueError(f"jobs must be at least 1, not {jobs}")
@@ -54,21 +56,12 @@ def schedule(parts, jobs: int) -> list[list[str]]:
 
 
 def _compile_part(part: str) -> str:
-    """In a worker process: compile one part into the cache (its package configures it)."""
-    if part == "sitl-physics":
-        from sitl import warmup
-        warmup.physics()
-    elif part == "sitl-frame":
-        from sitl import warmup
-        warmup.frame()
-    elif part == "autopilot-core":
-        from autopilot import warmup as ap_warmup
-        ap_warmup.core()
-    elif part == "autopilot-codec":
-        from autopilot import warmup as ap_warmup
-        ap_warmup.codec()
-    else:
+    """In a worker process: compile one part into the cache (its package configures it). A
+    part ``PACKAGE-NAME`` is ``PACKAGE.warmup.NAME()``."""
+    if part not in _COST:
         raise ValueError(f"unknown part {part!r}")
+    package, name = part.split("-", 1)
+    getattr(importlib.import_module(f"{package}.warmup"), name)()
     return part
 
 

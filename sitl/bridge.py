@@ -93,6 +93,9 @@ WAIT_SLICE_S = 0.002
 #: during a fast lockstep the sim-control endpoint (and the sim-control HEARTBEAT) is served
 #: at least this often (wall clock), by a step that waits on both sockets as all steps did
 SERVICE_EVERY_S = 0.005
+#: while the clock is held, the autopilot is sent a HEARTBEAT this often (wall clock), so that
+#: it does not report the simulator lost
+HELD_HEARTBEAT_S = 0.1
 
 
 # --- the bridge --------------------------------------------------------------------------------
@@ -448,16 +451,16 @@ class SitlBridge:
             self._write_truth()
 
     def _serve_held(self) -> None:
-        """While the clock is held: serve both endpoints, and tell the autopilot every 0.1 s
-        that the link is alive (HEARTBEAT, MAV_STATE_STANDBY) so that it does not report the
-        simulator lost."""
+        """While the clock is held: serve both endpoints, and tell the autopilot every
+        :data:`HELD_HEARTBEAT_S` that the link is alive (HEARTBEAT, MAV_STATE_STANDBY) so that
+        it does not report the simulator lost."""
         log.info("t=%.3f s: clock held; set SIM_HOLD 0 to release", self.frame_builder.t_us * 1e-6)
         hb = self.held_heartbeat()
         next_hb = 0.0
         while self.clock.held and not self._stop:
             now = time.monotonic()
             if now >= next_hb and self._peer is not None:
-                next_hb = now + 0.1
+                next_hb = now + HELD_HEARTBEAT_S
                 self.send_to_peer(hb)
             self._poll(0.05)
         self.excuse_silence(time.monotonic())

@@ -38,7 +38,7 @@ import time
 
 from qball_common import cliargs as ca
 
-from .bridge import BridgeConfig, SitlBridge
+from .bridge import HELD_HEARTBEAT_S, BridgeConfig, SitlBridge
 from .simulation import SimulationError, Simulator
 
 __all__ = ["SitlFleet", "main"]
@@ -317,7 +317,7 @@ class SitlFleet:
         return False
 
     def _held_check(self, v: _Vehicle, now: float) -> bool:
-        """While the clock of ``v`` is held: a HEARTBEAT to its autopilot every 0.1 s (as
+        """While the clock of ``v`` is held: a HEARTBEAT to its autopilot every HELD_HEARTBEAT_S (as
         SitlBridge._serve_held); once released, go on stepping."""
         b = v.bridge
         if b.stopping:
@@ -327,7 +327,7 @@ class SitlFleet:
             v.state = _DUE
             return self._advance(v, now)
         if now >= v.next_hb and b.peer is not None:
-            v.next_hb = now + 0.1
+            v.next_hb = now + HELD_HEARTBEAT_S
             b.send_to_peer(v.hb)
         self._at(v, v.next_hb if b.peer is not None else now + _SWEEP_S)
         return False

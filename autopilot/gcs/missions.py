@@ -338,8 +338,9 @@ class MissionServer:
         """Continue at item ``seq`` (MISSION_SET_CURRENT, MAV_CMD_DO_SET_MISSION_CURRENT) and
         send MISSION_CURRENT; (False, the reason) when ``seq`` is not in the mission."""
         ok = self.executor.set_current(seq)
-        reason = "" if ok else f"set current: item {seq} is not in the mission of {len(self.store)}"
+        reason = ""
         if not ok:
+            reason = f"set current: item {seq} is not in the mission of {len(self.store)}"
             log.warning("mission: %s", reason)
         self._send(self.mission_current_msg())
         self._last_current = (self.executor.current_seq, self.store.version)

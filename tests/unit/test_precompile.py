@@ -21,11 +21,11 @@ def _loads(workers):
     return [sum(COST[p] for p in w) for w in workers]
 
 
-def test_two_workers_pair_the_largest_part_with_the_smallest():
-    # physics is the largest part: alone it would hold one core while the other three share
-    # the second; the rule pairs it with the codec and the flight core with the frame encoder
-    assert pc.schedule(NAMES, 2) == [["sitl-physics", "autopilot-codec"],
-                                     ["autopilot-core", "sitl-frame"]]
+def test_two_workers_give_the_largest_part_a_core_of_its_own():
+    # physics takes as long as the other three together: it gets one core, they share the
+    # second, each worker's largest part first
+    assert pc.schedule(NAMES, 2) == [["sitl-physics"],
+                                     ["autopilot-core", "sitl-frame", "autopilot-codec"]]
 
 
 @pytest.mark.parametrize("jobs", [1, 2, 3, 4, 7])
