@@ -236,7 +236,7 @@ class Commands:
         the mission, as the command's definition asks."""
         if not _finite(p, 0):
             return RESULT_DENIED, "set mission current: param1 (item) must be finite"
-        if len(p) > 1 and math.isfinite(p[1]) and p[1] != 0.0:
+        if math.isfinite(p[1]) and p[1] != 0.0:
             return RESULT_DENIED, "set mission current: mission reset (param2) not supported"
         seq = p[0]
         if seq == -1.0:
