@@ -379,6 +379,8 @@ class Commander:
             self.target = self._pos.copy()
         if self.mode != mode:
             self.say(6, f"mode {mode.name}")
+            if self.mode == Mode.LAND:
+                self._end_mission_landing()
         self.mode = mode
         # continue the shaper from the current reference so modes switch smoothly
         self.shaper.reset(self.R[cl.R_POS:cl.R_POS + 3] if self.armed else self._pos,
@@ -391,7 +393,15 @@ class Commander:
         self.yaw_sp_rad = float(self.R[cl.R_YAW])
         self._enter(done if isinstance(done, Mode) else Mode.HOLD, keep_target=True)
 
+    def _end_mission_landing(self) -> None:
+        """The landing of a mission's NAV_LAND ended without a touchdown: that item is not
+        reached (MISSION resumes at it)."""
+        ex = self.mission_executor
+        if ex is not None and ex.landing:
+            ex.landing_ended()
+
     def _disarm(self, why: str) -> None:
+        self._end_mission_landing()  # a no-op after the touchdown, which reached the item
         self.armed = False
         self.trajectory = None
         self.mode = Mode.POSITION
@@ -459,6 +469,9 @@ class Commander:
         if self.mode == Mode.LAND:
             # descend at the landing speed below the current reference, until touchdown
             self.target = np.array([self.target[0], self.target[1], self.shaper.pos[2] - 1.0])
+            ex = self.mission_executor
+            if self.landed == LandedState.ON_GROUND and ex is not None and ex.landing:
+                ex.touched_down()  # the mission's NAV_LAND is reached at touchdown (PX4)
             if self.landed == LandedState.ON_GROUND and self._landed_since is not None \
                     and t_s - self._landed_since > p.landed_disarm_s:
                 self._disarm("landed: disarmed")

@@ -348,7 +348,7 @@ def follow_mission(conn: Connection, items: Sequence[MissionItem], timeout_s: fl
 def land_and_disarm(conn: Connection, opts: FlyOptions, console: Console,
                     result: FlightResult, mission_lands: bool = False) -> None:
     """Land (unless the vehicle is landing or on the ground already, or ``mission_lands``:
-    its last item, a NAV_LAND, was reached) and wait for the disarm."""
+    its last item, a NAV_LAND, is being landed or was reached) and wait for the disarm."""
     st = conn.state
     if mission_lands and st.armed:
         console.line(f"landing (the mission's NAV_LAND) at {_fmt_t(conn)}")
@@ -415,8 +415,9 @@ def fly(conn: Connection, mission: Mission | None, opts: FlyOptions, console: Co
     if timeout is None:
         timeout = 2.0 * estimate_duration_s(mission) + 60.0
     follow_mission(conn, items, timeout, opts, console, result, on_tick, reached_before)
+    # the vehicle lands the mission's NAV_LAND itself (it is reached at touchdown)
     mission_lands = (items[-1].command == mavlink.MAV_CMD_NAV_LAND
-                     and len(items) - 1 in result.reached)
+                     and (len(items) - 1 in result.reached or st.mode in _LANDING_MODES))
     land_and_disarm(conn, opts, console, result, mission_lands)
     # the vehicle's reports as they stand at the end, when all it sent before the disarm has
     # arrived: the same account of the flight however its messages were batched on the way

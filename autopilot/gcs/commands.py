@@ -5,7 +5,8 @@ Every command gets a COMMAND_ACK, UNSUPPORTED when unknown, and DENIED/FAILED re
 out as STATUSTEXT: COMPONENT_ARM_DISARM (400; param2 21196 forces), NAV_TAKEOFF (22;
 COMMAND_LONG param7 = metres above home, NaN or 0 = the default MIS_TAKEOFF_ALT; COMMAND_INT z
 in its frame: GLOBAL[_INT] AMSL, GLOBAL_RELATIVE_ALT[_INT] above home, LOCAL_ENU / LOCAL_NED
-about the origin), NAV_LAND (21), NAV_RETURN_TO_LAUNCH (20), MISSION_START (300), DO_SET_MODE
+about the origin), NAV_LAND (21), NAV_RETURN_TO_LAUNCH (20), MISSION_START (300; its
+first_item / last_item: ``_cmd_mission_start``), DO_SET_MODE
 (176), DO_CHANGE_SPEED (178), GET_HOME_POSITION (410), GET_MESSAGE_INTERVAL (510),
 SET_MESSAGE_INTERVAL (511), REQUEST_MESSAGE (512), REQUEST_PROTOCOL_VERSION (519),
 REQUEST_AUTOPILOT_CAPABILITIES (520), DO_REPOSITION (192: fly to the position and HOLD there,
@@ -120,7 +121,7 @@ class Commands:
             mavlink.MAV_CMD_NAV_TAKEOFF: self._cmd_takeoff,
             mavlink.MAV_CMD_NAV_LAND: lambda p, m, i: c.request_land(),
             mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH: lambda p, m, i: c.request_rtl(),
-            mavlink.MAV_CMD_MISSION_START: lambda p, m, i: c.request_mode(Mode.MISSION),
+            mavlink.MAV_CMD_MISSION_START: self._cmd_mission_start,
             mavlink.MAV_CMD_DO_SET_MISSION_CURRENT: self._cmd_set_mission_current,
             mavlink.MAV_CMD_DO_SET_MODE: self._cmd_set_mode,
             mavlink.MAV_CMD_DO_CHANGE_SPEED: self._cmd_change_speed,
@@ -246,6 +247,29 @@ class Commands:
         ok, reason = self.link.missions.set_current(int(seq))
         return (RESULT_ACCEPTED, f"mission current {int(seq)}") if ok else (RESULT_FAILED,
                                                                             reason)
+
+    def _cmd_mission_start(self, p, m, is_int) -> tuple[int, str]:
+        """MAV_CMD_MISSION_START: MISSION mode. param1 first_item: 0, -1 or NaN start (or resume
+        at the first item not reached, as ArduPilot does: what clients send by default); an
+        item > 0 starts there (as MISSION_SET_CURRENT, then MISSION; PX4 does so for any
+        item). param2 last_item: 0, -1, NaN or the mission's last item; the mission always
+        runs to its end, so another last item is DENIED rather than silently ignored."""
+        n = len(self.link.missions.store)
+        first, last = p[0], p[1]
+        if not n:
+            return self.link.commander.request_mode(Mode.MISSION)  # DENIED: no mission
+        for name, v in (("first_item", first), ("last_item", last)):
+            if math.isfinite(v) and (v < -1 or v != int(v) or v >= n):
+                return RESULT_DENIED, (f"mission start: {name} {v:g} is not an item of the "
+                                       f"mission of {n} (0..{n - 1}, or -1)")
+        if math.isfinite(last) and last not in (0.0, -1.0, float(n - 1)):
+            return RESULT_DENIED, (f"mission start: last_item {last:g}: a mission runs to its "
+                                   f"last item ({n - 1}); ending early is not supported")
+        result, reason = self.link.commander.request_mode(Mode.MISSION)
+        if result == RESULT_ACCEPTED and math.isfinite(first) and first > 0:
+            ok, why = self.link.missions.set_current(int(first))
+            reason = f"mission started at item {int(first)}" if ok else why
+        return result, reason
 
     def _cmd_request_message(self, p, m, is_int) -> tuple[int, str]:
         msg_id = _msg_id(p[0])

@@ -351,9 +351,11 @@ class MissionServer:
         ex = self.executor
         n = len(self.store)
         state = ex.mission_state
-        if state == mavlink.MISSION_STATE_ACTIVE and not self._in_mission_mode():
+        # landing the mission's NAV_LAND (AUTO.LAND) is flying the mission, as in PX4
+        in_mission = self._in_mission_mode() or ex.landing
+        if state == mavlink.MISSION_STATE_ACTIVE and not in_mission:
             state = mavlink.MISSION_STATE_PAUSED
-        mode = 1 if self._in_mission_mode() else 2
+        mode = 1 if in_mission else 2
         return self._mav.mission_current_encode(ex.current_seq if n else 0,
                                                 n if n else _UINT16_MAX, state, mode)
 

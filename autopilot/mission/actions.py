@@ -253,7 +253,8 @@ class _Handover(_Action):
         self.result = result  # Mode.LAND / Mode.RTL / True
         self.after = after
         self.state = state
-        self.reached = [seq] if result in (Mode.LAND, Mode.RTL) else []
+        # a NAV_LAND is reached at touchdown (the executor's ``touched_down``), as in PX4
+        self.reached = [seq] if result == Mode.RTL else []
 
     def fill(self, tau: float, R: np.ndarray) -> list[int]:
         R[cl.R_POS:cl.R_POS + 3] = self.end_pos

@@ -31,8 +31,11 @@ junction is continuous in position, velocity and acceleration):
   e.g. of where the vehicle is, is reached there (no separate point).
 * Holds and loiters keep the position (reference at rest) for their time.
 * NAV_LAND: the run ends above the landing point (at the altitude reached), then LAND is handed
-  to the commander (descent, touchdown detection, disarm). NAV_RETURN_TO_LAUNCH: RTL is handed
-  over. Items after either are not flown.
+  to the commander (descent, touchdown detection, disarm). The item is reached at the
+  touchdown, as in PX4 (:meth:`MissionExecutor.touched_down`); until then MISSION_CURRENT says
+  ACTIVE at the land item, and a landing left before it (another mode, a disarm in the air)
+  leaves the mission paused at the land item. NAV_RETURN_TO_LAUNCH: RTL is handed over (the
+  item is reached at the hand-over). Items after either are not flown.
 * Waypoint yaw (param4, heading in degrees, NaN: keep) is reached at the waypoint, blended
   smoothly along the leg before it; a takeoff's yaw during its climb.
 * ArduPilot's home row as item 0 (:func:`autopilot.mission.items.is_home_item`) is not flown.
@@ -49,8 +52,8 @@ the first item not yet reached (from the start once the mission was completed).
 
 MISSION_ITEM_REACHED: every navigation item is reported when the reference arrives at it
 along the trajectory (waypoints of a run when the reference passes their point of the curve,
-a takeoff at the end of its climb, a LAND / RTL at the hand-over); :meth:`pop_reached` hands
-them to the mission server.
+a takeoff at the end of its climb, a LAND at its touchdown, an RTL at the hand-over);
+:meth:`pop_reached` hands them to the mission server.
 """
 from __future__ import annotations
 
@@ -62,6 +65,7 @@ import numpy as np
 
 from qball_common.geodesy import DEFAULT_ORIGIN
 
+from ..commander import Mode
 from ..control import layout as cl
 from .actions import (STATE_ACTIVE, STATE_COMPLETE, STATE_NO_MISSION, STATE_NOT_STARTED,
                       STATE_PAUSED, _Action, _BrakeAction, _Cursor, _Handover, _Item)
@@ -114,6 +118,9 @@ class MissionExecutor(MissionPlanner):
         self._rest_pos = np.zeros(3)
         self._rest_yaw = 0.0
         self._last_R: np.ndarray | None = None  # the reference written by the last call
+        # a NAV_LAND handed to the commander, not touched down yet: (seq, store version,
+        # the cursor after it); meanwhile the executor is paused at the land item
+        self._landing: tuple[int, int, _Cursor] | None = None
         self.last_plan_info: dict = {}  # the last run planned: points, length, duration, speeds
 
     # ------------------------------------------------------------------ public state
@@ -127,7 +134,32 @@ class MissionExecutor(MissionPlanner):
             return STATE_NO_MISSION
         if self.store.version != self._version and self._state != STATE_ACTIVE:
             return STATE_NOT_STARTED
+        if self.landing:
+            return STATE_ACTIVE  # the mission's NAV_LAND, flown by the commander
         return self._state
+
+    @property
+    def landing(self) -> bool:
+        """True while the commander lands the mission's NAV_LAND (handed over, no touchdown
+        yet, the same mission stored)."""
+        return self._landing is not None and self._landing[1] == self.store.version
+
+    def touched_down(self) -> None:
+        """The commander's landing of the mission's NAV_LAND touched down: the item is reached
+        (MISSION_ITEM_REACHED, as PX4 reports it) and the mission complete. Nothing when no
+        such landing is on."""
+        if self.landing:
+            seq, _, after = self._landing
+            self._reached.append(seq)
+            self._cursor = after
+            self._state = STATE_COMPLETE
+            log.info("mission: NAV_LAND (item %d) touched down, mission complete", seq)
+        self._landing = None
+
+    def landing_ended(self) -> None:
+        """The commander left that landing without a touchdown (another mode, a disarm in
+        the air): the land item is not reached, and MISSION resumes at it."""
+        self._landing = None
 
     @property
     def current_seq(self) -> int:
@@ -166,6 +198,7 @@ class MissionExecutor(MissionPlanner):
         (and nothing changes) when there is no such item. Jump counters are kept."""
         if not 0 <= seq < len(self.store):
             return False
+        self._landing = None  # a landing under way is the commander's now, not an item
         if self.store.version != self._version:  # a new mission not started yet
             self._version = self.store.version
             self._items_cache = None
@@ -223,6 +256,11 @@ class MissionExecutor(MissionPlanner):
                 self._active = None
                 self._actions.clear()
                 self._state = act.state
+                if act.result == Mode.LAND:  # paused at the land item until touchdown
+                    self._landing = (act.seq, self._version, act.after.copy())
+                    self._cursor = act.after.copy()
+                    self._cursor.seq = act.seq
+                    self._state = STATE_PAUSED
                 act.fill(0.0, R)
                 return act.result
             tau = t_s - act.t0_s
@@ -241,6 +279,7 @@ class MissionExecutor(MissionPlanner):
     def _begin(self, t_s: float, R: np.ndarray) -> None:
         """Start or resume from the reference state in R."""
         self._pending_start = False
+        self._landing = None
         new_version = self.store.version != self._version
         if new_version or self._state == STATE_COMPLETE:
             self._cursor = _Cursor()  # from item 0, jump counters reset

@@ -527,6 +527,41 @@ def test_do_set_mission_current_command(bench):
     assert bench.executor.current_seq == 2
 
 
+def test_mission_start_first_item_and_last_item(flying_bench):
+    """MAV_CMD_MISSION_START: first_item > 0 starts there; 0 / -1 / NaN start from the start
+    (or resume); last_item must be 0, -1, NaN or the last item (a mission runs to its end):
+    anything else, a fraction or an item beyond the mission is DENIED with the reason, and the
+    vehicle stays as it was."""
+    b = flying_bench
+    mission = load_mission(MISSIONS / "square.plan")
+    n = len(mission.items)
+    assert upload(b, mission.items).ack.type == M.MAV_MISSION_ACCEPTED
+    assert b.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1) == RESULT_ACCEPTED
+    cmd = M.MAV_CMD_MISSION_START
+    for params, why in (((n, 0), f"first_item {n} is not an item"),
+                        ((1.5, 0), "first_item 1.5 is not an item"),
+                        ((-3, 0), "first_item -3 is not an item"),
+                        ((0, n - 3), f"last_item {n - 3}: a mission runs to its last item"),
+                        ((0, n + 4), f"last_item {n + 4} is not an item")):
+        b.send(b.client.mav.command_long_encode(1, 1, cmd, 0, *params, 0, 0, 0, 0, 0))
+        got = b.wait_for(lambda m: m.get_type() == "COMMAND_ACK" and m.command == cmd)
+        got += b.step(3)
+        assert of_type(got, "COMMAND_ACK")[-1].result == M.MAV_RESULT_DENIED, params
+        said = "".join(m.text for m in of_type(got, "STATUSTEXT"))  # MAVLink 2 chunks
+        assert why in said, (params, why, said)
+        assert b.commander.mode != Mode.MISSION
+    # When it is started at item 3 (the square's corner (2, 2)) to the last item
+    n0 = len(b.received)
+    assert b.command(cmd, 3, n - 1) == RESULT_ACCEPTED
+    assert b.commander.mode == Mode.MISSION
+    _fly_until(b, lambda x: x.commander.mode == Mode.LAND, 90.0)
+    # Then the items before 3 were not flown: the first reached is 3, then the rest in order
+    reached = [m.seq for m in of_type(b.received[n0:], "MISSION_ITEM_REACHED")]
+    assert reached == list(range(3, n - 1))
+    last_ref_xy = np.array(b.refs)[-1, 1 + cl.R_POS:3 + cl.R_POS]
+    assert np.linalg.norm(last_ref_xy) < 0.01  # landing at the last item's point (home)
+
+
 # ----------------------------------------------------------------------- flights
 def _arm_and_start(b: Bench) -> None:
     assert b.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1) == RESULT_ACCEPTED
@@ -610,13 +645,17 @@ def test_an_upload_during_a_flight_is_atomic(flying_bench):
     assert versions == {old_version}
     assert b.executor.store.version == old_version + 1
     # and then the vehicle brakes smoothly and flies the new mission from item 0 (its takeoff
-    # is already done in the air, the loiter holds 10 s at its point, LAND is handed over)
+    # is already done in the air, the loiter holds 10 s at its point, LAND is handed over):
+    # the land item is reached at the touchdown, before the disarm
     _fly_until(b, lambda x: x.commander.mode == Mode.LAND, 60.0)
+    assert [m.seq for m in of_type(b.received[ack_at:], "MISSION_ITEM_REACHED")] == [0, 1]
+    refs = np.array(b.refs)  # the mission's references, to the hand-over
+    hover_point = b.E[cl.E_POS:cl.E_POS + 2].copy()
+    _fly_until(b, lambda x: not x.commander.armed, 30.0)
     after = b.received[ack_at:]
     assert [m.seq for m in of_type(after, "MISSION_ITEM_REACHED")] == [0, 1, 2]
-    refs = np.array(b.refs)
     V, A = refs[:, 1 + cl.R_VEL:4 + cl.R_VEL], refs[:, 1 + cl.R_ACC:4 + cl.R_ACC]
     assert np.max(np.abs(np.diff(V, axis=0))) < 1.6 * DT_S  # no jump in velocity
     assert np.max(np.abs(np.diff(A, axis=0))) < 0.05  # nor in acceleration
-    assert b.E[cl.E_POS:cl.E_POS + 2] == pytest.approx([0.0, 0.0], abs=0.01)  # hover point
+    assert hover_point == pytest.approx([0.0, 0.0], abs=0.01)  # hover point
     assert n0 < ack_at

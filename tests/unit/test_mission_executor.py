@@ -72,9 +72,12 @@ def do_item(command: int, params) -> StoredItem:
 
 
 class Flight:
-    """An executor stepped from rest at ``start`` until it hands over (bounded)."""
+    """An executor stepped from rest at ``start`` until it hands over (bounded). A LAND
+    hand-over touches down at once (``touch_down``), as if the commander had landed there."""
 
-    def __init__(self, items, start=(0.0, 0.0, 0.0), params: CommanderParams | None = None):
+    def __init__(self, items, start=(0.0, 0.0, 0.0), params: CommanderParams | None = None,
+                 touch_down: bool = True):
+        self.touch_down = touch_down
         self.store = MissionStore(items)
         self.ex = MissionExecutor(ORIGIN, params or CommanderParams(), self.store)
         self.R = np.zeros(cl.N_REF)
@@ -87,6 +90,8 @@ class Flight:
 
     def step(self):
         self.result = self.ex.reference(self.t_s, self.R)
+        if self.result == Mode.LAND and self.touch_down:
+            self.ex.touched_down()
         self.rows.append(np.r_[self.t_s, self.R])
         self.reached += [(self.t_s, s) for s in self.ex.pop_reached()]
         self.t_s += DT_S
@@ -269,7 +274,7 @@ def test_braking_continues_speed_and_acceleration_then_stops_early():
 # ------------------------------------------------------------------- the items
 def test_takeoff_loiter_land_hovers_in_place_for_the_loiter_time():
     mission = load_mission(MISSIONS / "hover_test.plan")
-    f = Flight([over_the_wire(it, k) for k, it in enumerate(mission.items)])
+    f = Flight([over_the_wire(it, k) for k, it in enumerate(mission.items)], touch_down=False)
     assert f.run(60.0) == Mode.LAND
     T, P = f.T, f.pos()
     t_takeoff = next(t for t, s in f.reached if s == 0)
@@ -280,7 +285,13 @@ def test_takeoff_loiter_land_hovers_in_place_for_the_loiter_time():
     hold = (T[:, 0] >= t_loiter) & (T[:, 0] <= T[-1, 0])
     assert np.ptp(P[hold], axis=0).max() < 1e-9
     assert T[-1, 0] - t_loiter == pytest.approx(10.0, abs=2 * DT_S)
-    assert [s for _, s in f.reached] == [0, 1, 2]
+    # and the NAV_LAND (item 2) is not reached at the hand-over but at the touchdown
+    assert [s for _, s in f.reached] == [0, 1]
+    assert f.ex.landing and f.ex.mission_state == mavlink.MISSION_STATE_ACTIVE
+    assert f.ex.current_seq == 2
+    f.ex.touched_down()
+    assert f.ex.pop_reached() == [2] and not f.ex.landing
+    assert f.ex.mission_state == mavlink.MISSION_STATE_COMPLETE
 
 
 def test_square_flies_straight_legs_stopping_at_each_corner():
@@ -501,7 +512,8 @@ def test_commander_flies_the_mission_and_takes_over_landing_where_it_ended():
             break
     assert c.mode == Mode.LAND
     assert c.target[:2] == pytest.approx([0.0, 0.0], abs=0.01)  # lands at the landing point
-    assert ex.mission_state == 5 and ex.current_seq == 6
+    # the land item is being flown (ACTIVE) until the touchdown, then the mission is COMPLETE
+    assert ex.mission_state == 3 and ex.current_seq == 6
     # and the landing continues smoothly from the mission's last reference
     z0 = E[cl.E_POS + 2]
     for _ in range(int(20.0 / DT_S)):
@@ -515,6 +527,7 @@ def test_commander_flies_the_mission_and_takes_over_landing_where_it_ended():
         if not c.armed:
             break
     assert z0 == pytest.approx(1.0, abs=0.01) and not c.armed  # landed and disarmed
+    assert ex.mission_state == 5 and ex.current_seq == 6
 
 
 def test_an_ardupilot_home_row_as_item_0_is_not_flown():
@@ -576,3 +589,82 @@ def test_mission_requested_again_while_flying_it_goes_on_and_after_hold_it_resum
     P = np.array(rows)[:, cl.R_POS:cl.R_POS + 3]
     assert P[-1] == pytest.approx([4.0, 4.0, 1.0], abs=1e-6)
     assert np.max(np.abs(np.diff(P, axis=0))) < 1.1 * DT_S
+
+
+# ------------------------------------------------------- NAV_LAND through the commander
+class _CommanderFlight:
+    """A commander with its executor, its estimate following the reference exactly (the
+    estimate's height clipped at the ground), stepped at DT_S; records MISSION_ITEM_REACHED
+    with the sim time and the commander's mode and armed state at that step."""
+
+    def __init__(self, items):
+        self.c = Commander()
+        self.ex = self.c.mission_executor = MissionExecutor(ORIGIN, self.c, MissionStore(items))
+        self.E = np.zeros(cl.N_EST)
+        self.t = 0.0
+        self.reached: list[tuple[float, int, Mode, bool]] = []
+        self.c.update(0.0, DT_S, self.E, True)
+        assert self.c.request_arm(True)[0] == 0
+
+    def fly(self, seconds: float, until=None) -> None:
+        for _ in range(int(round(seconds / DT_S))):
+            self.t += DT_S
+            R = self.c.update(self.t, DT_S, self.E, True)
+            if self.c.armed:
+                self.E[cl.E_POS:cl.E_POS + 3] = R[cl.R_POS:cl.R_POS + 3]
+                self.E[cl.E_VEL:cl.E_VEL + 3] = R[cl.R_VEL:cl.R_VEL + 3]
+                if self.E[cl.E_POS + 2] <= 0.0:  # on the ground
+                    self.E[cl.E_POS + 2] = 0.0
+                    self.E[cl.E_VEL:cl.E_VEL + 3] = 0.0
+            self.reached += [(self.t, s, self.c.mode, self.c.armed)
+                             for s in self.ex.pop_reached()]
+            if until is not None and until(self):
+                return
+
+
+def _hover_test_items():
+    mission = load_mission(MISSIONS / "hover_test.plan")
+    return [over_the_wire(it, k) for k, it in enumerate(mission.items)]
+
+
+def test_nav_land_is_reached_at_touchdown_then_the_vehicle_disarms():
+    # Given the hover test (takeoff to 1 m, loiter 10 s, NAV_LAND) flown through the commander
+    f = _CommanderFlight(_hover_test_items())
+    assert f.c.request_mode(Mode.MISSION)[0] == 0
+    f.fly(60.0, until=lambda f: f.c.mode == Mode.LAND)
+    t_handover = f.t
+    # When the mission hands the landing over, the land item is still to come: ACTIVE at it
+    assert f.c.mode == Mode.LAND and [s for _, s, _, _ in f.reached] == [0, 1]
+    assert f.ex.mission_state == mavlink.MISSION_STATE_ACTIVE and f.ex.current_seq == 2
+    f.fly(30.0, until=lambda f: not f.c.armed)
+    # Then it is reached when the vehicle touches down (on the ground, still armed, in LAND),
+    # about 1 m / the landing speed after the hand-over, and the mission is complete
+    t_land, seq, mode, armed = f.reached[-1]
+    assert seq == 2 and mode == Mode.LAND and armed
+    assert f.E[cl.E_POS + 2] == 0.0
+    assert t_land - t_handover > 0.8 / f.c.params.land_speed_m_s
+    assert not f.c.armed  # and it disarmed after that, on the ground
+    assert f.ex.mission_state == mavlink.MISSION_STATE_COMPLETE and not f.ex.landing
+    assert [s for _, s, _, _ in f.reached] == [0, 1, 2]
+
+
+def test_a_mission_landing_left_before_touchdown_resumes_at_the_land_item():
+    f = _CommanderFlight(_hover_test_items())
+    assert f.c.request_mode(Mode.MISSION)[0] == 0
+    f.fly(60.0, until=lambda f: f.c.mode == Mode.LAND)
+    f.fly(0.5)
+    z_left = f.E[cl.E_POS + 2]
+    assert 0.3 < z_left < 1.0  # descending
+    # When the operator takes over (HOLD) before the touchdown
+    assert f.c.request_mode(Mode.HOLD)[0] == 0
+    f.fly(2.0)
+    # Then the land item is not reached and the mission is paused at it
+    assert [s for _, s, _, _ in f.reached] == [0, 1]
+    assert not f.ex.landing
+    assert f.ex.mission_state == mavlink.MISSION_STATE_PAUSED and f.ex.current_seq == 2
+    # and MISSION again lands there and reaches it at the touchdown
+    assert f.c.request_mode(Mode.MISSION)[0] == 0
+    f.fly(30.0, until=lambda f: not f.c.armed)
+    assert [s for _, s, _, _ in f.reached] == [0, 1, 2]
+    assert f.reached[-1][2] == Mode.LAND and f.reached[-1][3]
+    assert f.ex.mission_state == mavlink.MISSION_STATE_COMPLETE
