@@ -846,6 +846,8 @@ def cmd_report(args) -> int:
     windows = args.windows or list(DEFAULT_WINDOWS)
     data = load_flight(args.tlog, args.truth, t0=args.t0)
     report = build_report(data, windows, controller=args.controller, wind=args.wind)
+    for w in report["warnings"]:
+        print(f"{PROG}: warning: {w}", file=sys.stderr)
     print(markdown_table(report))
     if args.out is not None:
         if args.out.exists() and not args.out.is_dir():

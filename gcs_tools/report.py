@@ -15,8 +15,9 @@ Tracking error (world frame ENU, m; README "Conventions"), from two sources:
 
 Time: ``time_boot_ms`` of qball-autopilot's telemetry is sim time, the same clock as the truth
 log. The report's time is the *flight time* t = sim time - t0, by default t0 = the arming (the
-COMMAND_ACK that accepted the arm request, or the first armed HEARTBEAT): the paper's t = 0,
-when the take-off begins. Only samples while armed count.
+COMMAND_ACK that accepted the arm request, dated by the SYSTEM_TIME qball-autopilot sends right
+after it, else by the last timestamped message before it; or the first armed HEARTBEAT): the
+paper's t = 0, when the take-off begins. Only samples while armed count.
 
 Per window [a, b] (flight time, s), computed by :func:`gcs_tools.verdict.window_metrics` like
 the in-process flights' metrics (same names, e.g. ``mean_abs_err_x_5_35_m``): mean |error|, RMS
@@ -28,6 +29,14 @@ the window left out is ``swing_excluded_fraction_K``): a payload resting on the 
 landing has no swing, not 90 deg. Without a truth log the autopilot's own rope state (the
 ROPE telemetry: on ground / taut / slack) decides for the controller's swing; without either it
 cannot be checked for that and the report says so.
+
+A truth log of another flight is told apart: the report compares the truth with the tlog's
+position estimate (LOCAL_POSITION_NED) at the estimate's times while armed. Of one flight they
+agree to a fraction of a millimetre (the paper flight: median 0.26 mm); two seeds of the same
+mission differ by centimetres (25 mm). Above ``TRUTH_MATCH_MEDIAN_M`` (10 mm) the report
+carries a warning (``warnings`` in the JSON, first in the table, and on stderr) instead of
+failing, since a flight can have a larger estimate error (noisier motion capture, dead
+reckoning).
 
 The verdict (:func:`gcs_tools.verdict.flight_verdict`, the same rule as qball-experiment's) is
 judged on the truth (else the controller's) error over its window, the SAT telemetry (fraction
@@ -60,6 +69,9 @@ __all__ = ["DEFAULT_WINDOWS", "TlogSeries", "FlightData", "parse_windows", "read
 
 DEFAULT_WINDOWS: tuple[tuple[float, float], ...] = DEFAULT_WINDOWS_S
 AXES = ("x", "y", "z")
+#: median distance between the truth and the tlog's position estimate above which the truth
+#: log is reported as probably not of this flight (module doc)
+TRUTH_MATCH_MEDIAN_M = 0.01
 SOURCES = {"truth": "truth vs reference", "controller": "controller ERR_* (estimate)"}
 _ERR_NAMES = ("ERR_X", "ERR_Y", "ERR_Z")
 
@@ -140,6 +152,7 @@ def read_series(path: str | Path) -> TlogSeries:
     armed_intervals: list[tuple[float, float]] = []
     pending_arm = False
     ack_t = None
+    ack_dated = False
     arm_acks: list[float] = []
     modes: list[tuple[float, str]] = []
     reached: list[tuple[float, int]] = []
@@ -166,6 +179,10 @@ def read_series(path: str | Path) -> TlogSeries:
         if t_ms is not None:
             t_last = t_ms / 1000.0
         t = t_last if t_last is not None else 0.0
+        dating, ack_dated = ack_dated, False
+        if dating and mid == mavlink.MAVLINK_MSG_ID_SYSTEM_TIME and ack_t is not None:
+            # the SYSTEM_TIME right after the arm's ACK: the sim time of the arming itself
+            ack_t = arm_acks[-1] = t
         if mid == mavlink.MAVLINK_MSG_ID_NAMED_VALUE_FLOAT:
             key = m.name if isinstance(m.name, str) else m.name.decode("ascii", "replace")
             key = key.split("\x00", 1)[0]
@@ -196,6 +213,7 @@ def read_series(path: str | Path) -> TlogSeries:
                 if armed_since is None:
                     arm_acks.append(t)
                     ack_t = t
+                    ack_dated = True  # a SYSTEM_TIME may follow with the exact time
                 pending_arm = False
         elif mid == mavlink.MAVLINK_MSG_ID_MISSION_ITEM_REACHED:
             reached.append((t, int(m.seq)))
@@ -240,6 +258,8 @@ class FlightData:
     truth_wind_m_s: np.ndarray | None = None
     truth_euler_rad: np.ndarray | None = None
     dhat: dict[str, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
+    truth_vs_estimate_median_m: float | None = None  # module doc: a truth log of this flight?
+    warnings: list[str] = field(default_factory=list)
 
 
 def load_flight(tlog_path: str | Path, truth_path: str | Path | None = None, *,
@@ -339,6 +359,24 @@ def _add_truth(data: FlightData, truth_path: str | Path, dt_s: float) -> None:
     data.ctrl_swing_loaded = covered & loaded[np.clip(k, 0, len(loaded) - 1)]
     data.truth_wind_m_s = lg.wind_enu_m_s[inside]
     data.truth_euler_rad = lg.euler_rpy_rad[inside]
+    _check_truth_matches(data, lg, truth_path)
+
+
+def _check_truth_matches(data: FlightData, lg, truth_path) -> None:
+    """Compare the truth with the tlog's position estimate (module doc)."""
+    tl = data.tlog
+    t = tl.pos_t_s
+    m = tl.armed_mask(t) & (t >= lg.t_s[0]) & (t <= lg.t_s[-1])
+    if not np.any(m):
+        return
+    truth = np.stack([np.interp(t[m], lg.t_s, lg.pos_enu_m[:, i]) for i in range(3)], axis=1)
+    med = float(np.median(np.linalg.norm(tl.pos_enu_m[m] - truth, axis=1)))
+    data.truth_vs_estimate_median_m = med
+    if med > TRUTH_MATCH_MEDIAN_M:
+        data.warnings.append(
+            f"the truth log {truth_path} does not follow this tlog's position estimate "
+            f"(median {med * 1e3:.1f} mm apart over {int(m.sum())} samples while armed; one "
+            f"flight's agree to ~0.3 mm): logs of different flights?")
 
 
 # ---------------------------------------------------------------------------------- metrics
@@ -413,6 +451,8 @@ def build_report(data: FlightData, windows: Sequence[tuple[float, float]], *,
                               for a, b in tl.armed_intervals],
         "items_reached": [{"t_s": t - data.t0_sim_s, "seq": s} for t, s in tl.reached],
         "controller": controller, "wind": wind,
+        "truth_vs_estimate_median_m": data.truth_vs_estimate_median_m,
+        "warnings": list(data.warnings),
     }
     if flight:
         report["flight"] = flight
@@ -444,6 +484,9 @@ def markdown_table(report: dict) -> str:
     truth = f", truth log {report['truth']}" if report.get("truth") else ""
     add(f"Telemetry log {report['tlog']} (system {report['system']}){truth}. Flight time "
         f"t = sim time - {report['t0_sim_s']:.3f} s (t = 0 at {report['t0_source']}).")
+    for w in report.get("warnings") or ():
+        add("")
+        add(f"**Warning:** {w}")
     flight = report.get("flight") or {}
     if flight.get("description"):
         add(flight["description"])

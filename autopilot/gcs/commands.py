@@ -165,7 +165,10 @@ class Commands:
     def _cmd_arm(self, p, m, is_int) -> tuple[int, str]:
         if not _finite(p, 0) or p[0] not in (0.0, 1.0):
             return RESULT_DENIED, "arm/disarm: param1 must be 1 (arm) or 0 (disarm)"
-        return self.link.commander.request_arm(p[0] == 1.0, force=p[1] == FORCE_MAGIC)
+        result, reason = self.link.commander.request_arm(p[0] == 1.0, force=p[1] == FORCE_MAGIC)
+        if result == RESULT_ACCEPTED and p[0] == 1.0:
+            self._followups = self.link.telemetry.msg_system_time()  # dates the arming
+        return result, reason
 
     def _cmd_takeoff(self, p, m, is_int) -> tuple[int, str]:
         z = p[6]

@@ -224,6 +224,7 @@ class Telemetry:
             HOME_POSITION: self.msg_home_position,
             AUTOPILOT_VERSION: self.msg_autopilot_version,
             PROTOCOL_VERSION: self.msg_protocol_version,
+            mavlink.MAVLINK_MSG_ID_SYSTEM_TIME: self.msg_system_time,
         }
 
     def due(self, t_s: float, wall_now_s: float) -> list:
@@ -423,6 +424,12 @@ class Telemetry:
         """PROTOCOL_VERSION: MAVLink 2 only (QGC falls back to MAVLink 1 without it)."""
         return [_Packed(self._fast.protocol_version, (MAVLINK_VERSION, MAVLINK_VERSION,
                                                       MAVLINK_VERSION, *([0] * 16)))]
+
+    def msg_system_time(self) -> list:
+        """SYSTEM_TIME: time_boot_ms is sim time (the clock of every timestamped message);
+        time_unix_usec 0 (a simulation has no wall-clock date). Also sent right after the
+        COMMAND_ACK of an accepted arm, which dates the arming in a tlog."""
+        return [self._tx.system_time_encode(0, self._time_boot_ms())]
 
     def msg_home_position(self) -> list:
         home = self.link.commander.home_enu_m

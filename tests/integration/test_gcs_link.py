@@ -548,6 +548,27 @@ def test_every_command_gets_the_expected_ack(generic_bench):
     assert bench.link.stats["rx_bad"] == 0
 
 
+def test_an_accepted_arm_is_dated_by_a_system_time_right_after_its_ack(bench):
+    bench.step(25)  # sim time 0.1 s
+    t_sent_s = bench.t_s
+    result, got = bench.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
+    assert result == RESULT_ACCEPTED
+    k = next(i for i, m in enumerate(got) if is_ack(m, mavlink.MAV_CMD_COMPONENT_ARM_DISARM))
+    after = [m for m in got[k + 1:] if m.get_srcSystem() == 1]
+    # the vehicle's next message is SYSTEM_TIME: sim time in ms, no wall-clock date
+    assert after and after[0].get_type() == "SYSTEM_TIME"
+    assert after[0].time_unix_usec == 0
+    # of the control step that accepted it: between the sending and the ACK's arrival
+    assert round(1000 * t_sent_s) <= after[0].time_boot_ms <= round(1000 * bench.t_s)
+    # a refused arm (already armed: accepted again, no new date) and a disarm send none
+    result, got = bench.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0.0)
+    assert result == RESULT_ACCEPTED
+    assert "SYSTEM_TIME" not in [m.get_type() for m in got]
+    # and SYSTEM_TIME can be asked for (REQUEST_MESSAGE 2)
+    result, got = bench.command(mavlink.MAV_CMD_REQUEST_MESSAGE, 2)
+    assert result == RESULT_ACCEPTED and "SYSTEM_TIME" in [m.get_type() for m in got]
+
+
 def test_command_int_takeoff_in_a_relative_altitude_frame(bench):
     assert bench.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)[0] == RESULT_ACCEPTED
     result, _ = bench.command(mavlink.MAV_CMD_NAV_TAKEOFF, NAN, 0, 0, NAN, 0, 0, 2.5,

@@ -52,10 +52,12 @@ def _frame(mav, msg) -> bytes:
 
 
 def write_tlog(path: Path, *, with_err: bool = True, t_end_s: float = T_END_S,
-               sat_from_s: float = math.inf, rope_on_ground_from_s: float | None = None) -> None:
+               sat_from_s: float = math.inf, rope_on_ground_from_s: float | None = None,
+               arm_system_time_ms: int | None = None) -> None:
     """A 50 Hz tlog of the flight. ``rope_on_ground_from_s``: the autopilot also sends its
     rope state ROPE (1 taut, then 0 on the ground from that sim time, when its swing estimate
-    reads 90 deg)."""
+    reads 90 deg). ``arm_system_time_ms``: a SYSTEM_TIME with that time follows the arm's
+    COMMAND_ACK (as qball-autopilot sends it)."""
     veh = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
     gcs = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
     out = bytearray()
@@ -97,6 +99,8 @@ def write_tlog(path: Path, *, with_err: bool = True, t_end_s: float = T_END_S,
                                              1, 0, 0, 0, 0, 0, 0))
             rec(veh, veh.command_ack_encode(mavlink.MAV_CMD_COMPONENT_ARM_DISARM,
                                             mavlink.MAV_RESULT_ACCEPTED, 0, 0, 255, 190))
+            if arm_system_time_ms is not None:
+                rec(veh, veh.system_time_encode(0, arm_system_time_ms))
         if ms == 10000:
             rec(veh, veh.mission_item_reached_encode(3))
             rec(veh, veh.statustext_encode(6, b"mission item 3 reached"))
@@ -352,3 +356,38 @@ def test_cli_report_prints_the_table_and_exits_with_the_right_codes(tmp_path, lo
     assert code == 2 and "--paper-figures needs" in err
     code, _, err = cli("report", logs[0], "--windows", "nonsense")
     assert code == 2 and "START:END" in err
+
+
+def test_the_system_time_after_the_arm_ack_dates_the_arming(tmp_path):
+    # Given the arm's ACK logged after the last 50 Hz sample (t = 2.5 s) but followed by the
+    # SYSTEM_TIME of the control step that accepted it (2.516 s)
+    write_tlog(tmp_path / "a.tlog", arm_system_time_ms=2516)
+    s = read_series(tmp_path / "a.tlog")
+    # Then the arming is at that time (without it: the sample before, 2.5 s)
+    assert s.armed_intervals[0][0] == 2.516 and s.arm_ack_times_s == [2.516]
+    assert load_flight(tmp_path / "a.tlog").t0_sim_s == 2.516
+    # and a SYSTEM_TIME elsewhere dates nothing
+    assert read_series(tmp_path / "a.tlog").armed_intervals[0][1] == T_DISARM_HB_S
+
+
+def test_a_truth_log_of_another_flight_is_reported(logs):
+    from gcs_tools import report as rp
+    from qball_common.truthlog import read_truth_log
+    data = load_flight(*logs)
+    lg = read_truth_log(logs[1])
+    # Given a truth that follows the tlog's position estimate to 0.2 mm (one flight's)
+    lg.pos_enu_m[:] = np.array([est_pos_enu(t) for t in lg.t_s]) + [0.0002, 0.0, 0.0]
+    data.warnings.clear()
+    rp._check_truth_matches(data, lg, logs[1])
+    assert data.warnings == []
+    assert data.truth_vs_estimate_median_m == pytest.approx(0.0002, abs=1e-5)
+    # Given one 25 mm off it (the same mission flown with another seed)
+    lg.pos_enu_m[:] += [0.0, 0.025, 0.0]
+    rp._check_truth_matches(data, lg, logs[1])
+    # Then the report warns that the logs are probably of different flights, with the distance
+    assert data.truth_vs_estimate_median_m == pytest.approx(0.025, abs=1e-3)
+    assert len(data.warnings) == 1 and "different flights" in data.warnings[0]
+    assert "median 25.0 mm apart" in data.warnings[0]
+    rep = build_report(data, [(5.0, 35.0)])
+    assert rep["warnings"] == data.warnings
+    assert "**Warning:** the truth log" in rp.markdown_table(rep)
