@@ -31,6 +31,12 @@ home's altitude up to ``fence_alt_m`` (``GF_MAX_VER_DIST``) above it. A refused 
 not remembered either, so a stream of refused setpoints does not keep OFFBOARD selectable, and a
 vehicle already in OFFBOARD falls back to HOLD after one second without a valid one.
 
+The same geofence bounds what the vehicle is told to fly otherwise: a reposition, a takeoff
+altitude, and the stored mission, checked when MISSION is selected and when the vehicle arms
+in MISSION (:meth:`Commander.mission_fence_violation`: every item the mission flies, a
+NAV_TAKEOFF by its height, a NAV_LAND by its horizontal position), as PX4's mission
+feasibility check does. A mission outside it is refused with the item and the limit.
+
 Setpoints for HOLD/TAKEOFF/RTL/LAND/OFFBOARD targets go through a third-order shaper (triple
 pole, velocity limits) so the backstepping feed-forward (velocity, acceleration) is smooth; an
 experiment trajectory (e.g. the paper's helix) or a mission trajectory is passed through as is.
@@ -105,8 +111,8 @@ class CommanderParams:
     # 3 = land, as PX4 and ArduPilot do by default; it fires only after a ground station was
     # heard and then went silent (a vehicle that never had one cannot lose it)
     gcs_loss_action: int = 3  # 0 none, 1 hold, 2 RTL, 3 land
-    fence_radius_m: float = 6.0  # offboard setpoints: horizontal distance from home
-    fence_alt_m: float = 6.0  # offboard setpoints: height above home
+    fence_radius_m: float = 6.0  # geofence: horizontal distance from home
+    fence_alt_m: float = 6.0  # geofence: height above home
     sensor_loss_timeout_s: float = 0.5
     sensor_loss_cut_s: float = 5.0
     landed_disarm_s: float = 1.0
@@ -141,6 +147,8 @@ class Shaper:
 
 #: the landed state of an armed vehicle off the ground, by mode (IN_AIR for the others)
 _AIRBORNE_STATE = {Mode.TAKEOFF: LandedState.TAKEOFF, Mode.LAND: LandedState.LANDING}
+
+_NAV_TAKEOFF, _NAV_LAND = 22, 21  # MAV_CMD values (fixed by MAVLink)
 
 #: Offboard setpoints beyond these magnitudes are refused whatever the fence says (a finite
 #: 1e30 is not a setpoint but a bug or an attack).
@@ -210,6 +218,10 @@ class Commander:
                 ok, why = self.preflight_ok()
                 if not ok:
                     return RESULT_DENIED, why
+            if self.mode == Mode.MISSION:  # arming starts the mission: it must be inside
+                why = self.mission_fence_violation(self._home_if_armed_now())
+                if why:
+                    return RESULT_DENIED, why
             self.armed = True
             self.home_enu_m = self._pos.copy()
             self.home_enu_m[2] = 0.0 if self.landed == LandedState.ON_GROUND else self._pos[2]
@@ -232,6 +244,10 @@ class Commander:
         if mode == Mode.MISSION:
             if self.mission_executor is None or not self.mission_executor.has_mission():
                 return RESULT_DENIED, "no mission uploaded"
+            why = self.mission_fence_violation(
+                self.home_enu_m if self.armed else self._home_if_armed_now())
+            if why:
+                return RESULT_DENIED, why
             self.mission_executor.start(self._t_s, self._pos)
         if mode == Mode.OFFBOARD and self.trajectory is None:
             if self._t_s - self._offboard_last_s > 1.0 or self._offboard_sp is None:
@@ -257,6 +273,9 @@ class Commander:
             alt_m = self.params.takeoff_alt_m
         if alt_m > 50.0:
             return RESULT_DENIED, "takeoff altitude above 50 m"
+        if alt_m > self.params.fence_alt_m:
+            return RESULT_DENIED, (f"takeoff {alt_m:.3g} m > GF_MAX_VER_DIST "
+                                   f"{self.params.fence_alt_m:g} m")
         if not self.armed:
             if not allow_disarmed:
                 return RESULT_DENIED, "takeoff: not armed"
@@ -281,15 +300,45 @@ class Commander:
         self._enter(Mode.RTL)
         return RESULT_ACCEPTED, "returning to launch"
 
-    def fence_violation(self, pos_enu_m) -> str:
-        """Why ``pos_enu_m`` is outside the geofence about home ("" when inside or on it);
-        short, so that a STATUSTEXT with a prefix stays one message (50 characters)."""
+    def _home_if_armed_now(self) -> np.ndarray:
+        """The home an arm now would set (:meth:`request_arm`)."""
+        home = self._pos.copy()
+        if self.landed == LandedState.ON_GROUND:
+            home[2] = 0.0
+        return home
+
+    def mission_fence_violation(self, home_enu_m=None) -> str:
+        """Why the stored mission leaves the geofence about ``home_enu_m`` (default: home):
+        its first item outside, "" when every item is inside (module doc). A NAV_TAKEOFF climbs
+        where the vehicle is (its height is checked), a NAV_LAND descends to the ground (its
+        horizontal position); ArduPilot's home row is not flown."""
+        ex = self.mission_executor
+        if ex is None:
+            return ""
+        home = self.home_enu_m if home_enu_m is None else np.asarray(home_enu_m, dtype=float)
+        for seq, command, pos in ex.flown_positions():
+            pos = np.array(pos, dtype=float)
+            if command == _NAV_TAKEOFF:
+                pos[0:2] = home[0:2]
+            # MISSION_ITEM_INT rounds a ground-level item to about 1 cm below home
+            if command == _NAV_LAND or pos[2] < home[2]:
+                pos[2] = home[2]
+            why = self.fence_violation(pos, home)
+            if why:
+                return f"mission item {seq}: {why}"
+        return ""
+
+    def fence_violation(self, pos_enu_m, home_enu_m=None) -> str:
+        """Why ``pos_enu_m`` is outside the geofence about home (or ``home_enu_m``; "" when
+        inside or on it); short, so that a STATUSTEXT with a prefix stays one message (50
+        characters)."""
         p = self.params
         pos = np.asarray(pos_enu_m, dtype=float)
+        home = self.home_enu_m if home_enu_m is None else home_enu_m
         if not np.all(np.isfinite(pos)):
             return "position not finite"
-        dist = math.hypot(pos[0] - self.home_enu_m[0], pos[1] - self.home_enu_m[1])
-        height = float(pos[2] - self.home_enu_m[2])
+        dist = math.hypot(pos[0] - home[0], pos[1] - home[1])
+        height = float(pos[2] - home[2])
         if dist > p.fence_radius_m:
             return f"{dist:.3g} m > GF_MAX_HOR_DIST {p.fence_radius_m:g} m"
         if height > p.fence_alt_m:

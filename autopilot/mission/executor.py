@@ -177,6 +177,12 @@ class MissionExecutor(MissionPlanner):
             seq = self._cursor.seq
         return min(max(seq, 0), n - 1)
 
+    def flown_positions(self) -> list[tuple[int, int, np.ndarray]]:
+        """(seq, MAV_CMD, position ENU m) of every positional item of the stored mission that
+        is flown (ArduPilot's home row is not), in order: what the geofence checks."""
+        return [(it.seq, it.command, it.pos) for it in self._items()
+                if it.pos is not None and not it.home]
+
     def pop_reached(self) -> list[int]:
         """The seqs reached since the last call (MISSION_ITEM_REACHED), oldest first."""
         out = list(self._reached)

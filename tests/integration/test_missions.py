@@ -562,6 +562,64 @@ def test_mission_start_first_item_and_last_item(flying_bench):
     assert np.linalg.norm(last_ref_xy) < 0.01  # landing at the last item's point (home)
 
 
+def _enu_mission(*points_enu_m) -> list[MissionItem]:
+    """NAV_TAKEOFF to 1 m, NAV_WAYPOINTs at the ENU points about the origin, NAV_LAND home."""
+    import pymap3d
+
+    def glob(command, e, n, u, params=(0.0, 0.0, 0.0, NAN)):
+        lat, lon, _ = pymap3d.enu2geodetic(e, n, 0.0, *ORIGIN, deg=True)
+        return MissionItem(command, REL, *params, float(lat), float(lon), float(u))
+    return ([glob(M.MAV_CMD_NAV_TAKEOFF, 0.0, 0.0, 1.0)]
+            + [glob(M.MAV_CMD_NAV_WAYPOINT, *p) for p in points_enu_m]
+            + [glob(M.MAV_CMD_NAV_LAND, 0.0, 0.0, 0.0)])
+
+
+def _said(got) -> str:
+    return "".join(m.text for m in of_type(got, "STATUSTEXT"))
+
+
+def test_a_mission_outside_the_geofence_is_refused_at_its_start_and_at_the_arm(bench):
+    """The geofence (GF_MAX_HOR_DIST, GF_MAX_VER_DIST about home) bounds missions as PX4's
+    feasibility check does: MISSION is refused, with the item and the limit, while an item
+    of the stored mission is outside; a larger fence lets it fly; and a vehicle waiting in
+    MISSION refuses to arm (the arm would start the mission) once the fence excludes it."""
+    b = bench
+    far = _enu_mission((2.0, 0.0, 1.0), (8.0, 0.0, 1.0))  # item 2: 8 m from home
+    assert upload(b, far).ack.type == M.MAV_MISSION_ACCEPTED  # stored: the fence can change
+    b.send(b.client.mav.command_long_encode(1, 1, M.MAV_CMD_MISSION_START, 0, *[0.0] * 7))
+    got = b.wait_for(lambda m: m.get_type() == "COMMAND_ACK") + b.step(3)
+    assert of_type(got, "COMMAND_ACK")[-1].result == M.MAV_RESULT_DENIED
+    assert "mission item 2: 8 m > GF_MAX_HOR_DIST 6 m" in _said(got)
+    assert b.commander.mode != Mode.MISSION
+    # too high: item 1 at 7 m above home
+    assert upload(b, _enu_mission((1.0, 0.0, 7.0))).ack.type == M.MAV_MISSION_ACCEPTED
+    b.send(b.client.mav.command_long_encode(1, 1, M.MAV_CMD_MISSION_START, 0, *[0.0] * 7))
+    got = b.wait_for(lambda m: m.get_type() == "COMMAND_ACK") + b.step(3)
+    assert of_type(got, "COMMAND_ACK")[-1].result == M.MAV_RESULT_DENIED
+    assert "mission item 1: 7 m up > GF_MAX_VER_DIST 6 m" in _said(got)
+    # a fence of 10 m lets the far mission start (disarmed on the ground: it waits in MISSION)
+    assert upload(b, far).ack.type == M.MAV_MISSION_ACCEPTED
+    b.params.set("GF_MAX_HOR_DIST", 10.0)
+    assert b.command(M.MAV_CMD_MISSION_START) == RESULT_ACCEPTED
+    assert b.commander.mode == Mode.MISSION
+    # and when the fence shrinks again before the arm, the arm is refused with the reason
+    b.params.set("GF_MAX_HOR_DIST", 5.0)
+    b.send(b.client.mav.command_long_encode(1, 1, M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1.0,
+                                            *[0.0] * 6))
+    got = b.wait_for(lambda m: m.get_type() == "COMMAND_ACK") + b.step(3)
+    assert of_type(got, "COMMAND_ACK")[-1].result == M.MAV_RESULT_DENIED
+    assert "mission item 2: 8 m > GF_MAX_HOR_DIST 5 m" in _said(got)
+    assert not b.commander.armed
+    # a takeoff above the fence is refused too
+    b.params.set("GF_MAX_VER_DIST", 2.0)
+    assert b.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 0.0) == RESULT_ACCEPTED  # (disarmed)
+    b.send(b.client.mav.command_long_encode(1, 1, M.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, NAN,
+                                            NAN, NAN, 3.0))
+    got = b.wait_for(lambda m: m.get_type() == "COMMAND_ACK") + b.step(3)
+    assert of_type(got, "COMMAND_ACK")[-1].result == M.MAV_RESULT_DENIED
+    assert "takeoff 3 m > GF_MAX_VER_DIST 2 m" in _said(got)
+
+
 # ----------------------------------------------------------------------- flights
 def _arm_and_start(b: Bench) -> None:
     assert b.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1) == RESULT_ACCEPTED
