@@ -49,6 +49,7 @@ from collections import deque
 from dataclasses import dataclass, field
 from typing import Callable, Sequence
 
+from qball_common.mavparam import decode_int
 from qball_common.mavwire import mavlink  # the MAVLink 2 dialect, set up once
 
 from gcs_tools.errors import GcsError, InputError  # noqa: F401 (raised by every client here)
@@ -628,6 +629,13 @@ def _param_value_for(conn: Connection, name: str) -> Callable[[object], bool]:
     return pred
 
 
+def param_number(m) -> float:
+    """A PARAM_VALUE's number: REAL32 as sent, an integer type read C-cast or bytewise (a PX4
+    autopilot's way; :mod:`qball_common.mavparam`)."""
+    as_int = decode_int(float(m.param_value), m.param_type)
+    return float(m.param_value) if as_int is None else as_int
+
+
 def _close(a: float, b: float) -> bool:
     """Equal up to float32 rounding of a value converted on the way (e.g. deg -> rad)."""
     return a == b or abs(a - b) <= 1e-5 * max(1.0, abs(b)) or (math.isnan(a) and math.isnan(b))
@@ -648,7 +656,7 @@ def param_set(conn: Connection, name: str, value: float, *, timeout_s: float = 1
         m = conn.wait(_param_value_for(conn, name), timeout_s)
         if m is None:
             continue
-        got = float(m.param_value)
+        got = param_number(m)
         if not same(got, want):
             raise ParamRejected(f"{conn.name} refused {name} = {value:g}: it kept {got:g}",
                                 got)
@@ -665,7 +673,7 @@ def param_read(conn: Connection, name: str, *, timeout_s: float = 1.0,
                                                      name.encode("ascii"), -1))
         m = conn.wait(_param_value_for(conn, name), timeout_s)
         if m is not None:
-            return float(m.param_value)
+            return param_number(m)
     raise LinkTimeout(f"no PARAM_VALUE for {name} from {conn.endpoint} after {retries + 1} "
                       f"tries of {timeout_s:g} s{conn.signing_hint()}")
 
@@ -691,7 +699,7 @@ def param_list(conn: Connection, *, timeout_s: float = 2.0) -> dict[str, float]:
                         conn.target_system, conn.target_component, b"", idx))
             continue
         count = m.param_count
-        values[m.param_index] = (_text(m.param_id), float(m.param_value))
+        values[m.param_index] = (_text(m.param_id), param_number(m))
         if count is not None and len(values) >= count:
             break
     if count is None:

@@ -2,29 +2,37 @@
 PARAM_ERROR) over the :class:`~autopilot.params.ParamStore`. No sockets: replies go out through
 the link.
 
-``param_count`` = ``len(params)``, ``param_index`` = table position. Encoding:
-PARAM_ENCODE_C_CAST (value converted to float). Every parameter, integer ones included, is sent
-as MAV_PARAM_TYPE_REAL32 holding the value: QGC and MAVSDK read integer types of a
-non-ArduPilot autopilot bytewise and MAVProxy reads them C-cast, so any INT32 on the wire would
-be wrong in one of them, while a REAL32 means the same number to all three (and C-cast and
-bytewise agree for REAL32). The store still types and checks integer parameters. A PARAM_SET is
-read as C-cast; an integer ``param_type`` whose float is not a whole number (a bytewise
-integer, e.g. from MAVSDK ``set_param_int``) is reinterpreted bytewise. Received floats are
-taken as the shortest decimal of their float32 (0.85f -> 0.85). Every PARAM_SET of a known name
-is answered by PARAM_VALUE (the old value when refused, then with PARAM_ERROR
-VALUE_OUT_OF_RANGE before it and a STATUSTEXT giving the reason); an unknown name by
-PARAM_ERROR (DOES_NOT_EXIST). PARAM_REQUEST_LIST streams ``PARAM_RATE_HZ`` parameters per wall
-second (the list is paced in wall time: a person or a client program waits for it); changes
-made elsewhere (e.g. DO_CHANGE_SPEED) are announced with PARAM_VALUE.
+``param_count`` = ``len(params)``, ``param_index`` = table position. Encoding
+(:mod:`qball_common.mavparam`), by the link's identity:
+
+* **px4** (the default): as PX4, integer parameters are MAV_PARAM_TYPE_INT32, bytewise
+  (AUTOPILOT_VERSION says PARAM_ENCODE_BYTEWISE), the others REAL32. QGC, MAVSDK
+  (``get_param_int`` / ``set_param_int``) and MAVProxy all read a PX4 autopilot's integers
+  bytewise.
+* **generic**: every parameter, integer ones included, is MAV_PARAM_TYPE_REAL32 holding the
+  value (PARAM_ENCODE_C_CAST): QGC and MAVSDK read integer types of a non-ArduPilot autopilot
+  bytewise but MAVProxy reads them C-cast, so an INT32 would be wrong in one of them, while a
+  REAL32 means the same number to all three. The store still types and checks integer
+  parameters.
+
+A PARAM_SET is read either way: an integer ``param_type`` whose float is a whole number is
+C-cast, one whose float is not (a bytewise integer, e.g. from MAVSDK ``set_param_int``) is read
+bytewise. Received floats are taken as the shortest decimal of their float32 (0.85f -> 0.85).
+Every PARAM_SET of a known name is answered by PARAM_VALUE (the old value when refused, then
+with PARAM_ERROR VALUE_OUT_OF_RANGE before it and a STATUSTEXT giving the reason); an unknown
+name by PARAM_ERROR (DOES_NOT_EXIST). PARAM_REQUEST_LIST streams ``PARAM_RATE_HZ`` parameters
+per wall second (the list is paced in wall time: a person or a client program waits for it);
+changes made elsewhere (e.g. DO_CHANGE_SPEED) are announced with PARAM_VALUE.
 """
 from __future__ import annotations
 
 import logging
 import math
-import struct
 from collections import deque
 
 import numpy as np
+
+from qball_common.mavparam import decode_int, encode_int_bytewise
 
 from .wire import SEV_WARNING, mavlink
 
@@ -35,21 +43,13 @@ log = logging.getLogger(__name__)
 PARAM_RATE_HZ = 1000.0  # parameter list pacing, wall clock
 PARAM_BURST = 20
 
-_INT_PARAM_TYPES = {
-    mavlink.MAV_PARAM_TYPE_UINT8: "<B", mavlink.MAV_PARAM_TYPE_INT8: "<b",
-    mavlink.MAV_PARAM_TYPE_UINT16: "<H", mavlink.MAV_PARAM_TYPE_INT16: "<h",
-    mavlink.MAV_PARAM_TYPE_UINT32: "<I", mavlink.MAV_PARAM_TYPE_INT32: "<i",
-}
-
-
 def decode_param_value(value: float, param_type: int) -> float:
-    """PARAM_SET value -> number: C-cast, or bytewise for an integer type whose float is not a
-    whole number; floats are taken as the shortest decimal of their float32."""
-    fmt = _INT_PARAM_TYPES.get(param_type)
-    if fmt is not None and not (math.isfinite(value) and value == int(value)):
-        raw = struct.pack("<f", value)
-        size = struct.calcsize(fmt)
-        return float(struct.unpack(fmt, raw[:size])[0])
+    """PARAM_SET value -> number: an integer type C-cast or bytewise
+    (:func:`qball_common.mavparam.decode_int`); floats are taken as the shortest decimal of
+    their float32."""
+    as_int = decode_int(value, param_type)
+    if as_int is not None:
+        return as_int
     if math.isfinite(value):
         return float(str(np.float32(value)))
     return value
@@ -64,6 +64,7 @@ class ParameterProtocol:
         self.params = link.params
         self._tx = link.transport.tx
         self._send = link.transport.send
+        self._bytewise = bool(link.px4)  # integer parameters as INT32, bytewise (module doc)
         self._queue: deque[int] = deque()
         self._tokens = float(PARAM_BURST)
         self._wall = None
@@ -92,7 +93,12 @@ class ParameterProtocol:
 
     def _param_value(self, index: int):
         name = self.params.name_at(index)
-        return self._tx.param_value_encode(name.encode("ascii"), float(self.params.get(name)),
+        value = float(self.params.get(name))
+        if self._bytewise and self.params.spec(name).integer:
+            return self._tx.param_value_encode(name.encode("ascii"), encode_int_bytewise(value),
+                                               mavlink.MAV_PARAM_TYPE_INT32, len(self.params),
+                                               index)
+        return self._tx.param_value_encode(name.encode("ascii"), value,
                                            mavlink.MAV_PARAM_TYPE_REAL32, len(self.params), index)
 
     def _on_param_request_list(self, m) -> None:

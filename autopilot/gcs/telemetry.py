@@ -59,15 +59,20 @@ from ..control import layout as cl
 from ..hil import Mav2Encoder
 from .wire import UINT16_MAX, cdeg, frd3, mavlink, ned3, yaw_ned_from_enu
 
-__all__ = ["Telemetry", "CAPABILITIES", "PX4_COMPAT_VERSION", "DEFAULT_INTERVALS_S",
+__all__ = ["Telemetry", "CAPABILITIES", "CAPABILITIES_PX4", "PX4_COMPAT_VERSION", "DEFAULT_INTERVALS_S",
            "NAMED_VALUES", "next_on_grid"]
 
+#: the capabilities of the generic identity; the px4 identity has PARAM_ENCODE_BYTEWISE
+#: instead of PARAM_ENCODE_C_CAST (its integer parameters are INT32 bytewise, as PX4's:
+#: :mod:`autopilot.gcs.parameters`)
 CAPABILITIES = (mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_INT
                 | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
                 | mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2
                 | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST
                 | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
                 | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_GLOBAL_INT)
+CAPABILITIES_PX4 = (CAPABILITIES & ~mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST
+                    | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE)
 #: the PX4 release whose MAVLink interface this link follows, reported as flight_sw_version under
 #: the px4 identity (QGC warns below PX4 1.4.1); our own version goes in flight_custom_version
 PX4_COMPAT_VERSION = (1, 15, 0)
@@ -457,6 +462,6 @@ class Telemetry:
             custom = [parts[2], parts[1], parts[0], 0, 0, 0, 0, 0]
             uid = int.from_bytes(hashlib.blake2b(f"qball-sitl/{self.link.sysid}".encode(),
                                                  digest_size=8).digest(), "little")
-            self._version_fields = (CAPABILITIES, sw, 0, 0, 0, custom, [0] * 8, [0] * 8, 0, 0,
-                                    uid)
+            caps = CAPABILITIES_PX4 if self.link.px4 else CAPABILITIES
+            self._version_fields = (caps, sw, 0, 0, 0, custom, [0] * 8, [0] * 8, 0, 0, uid)
         return [self._tx.autopilot_version_encode(*self._version_fields)]

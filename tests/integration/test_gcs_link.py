@@ -26,7 +26,8 @@ from autopilot.estimator import Q_G, Q_L
 from autopilot.gcs.commands import mode_from_do_set_mode, mode_from_set_mode
 from autopilot.gcs.link import GcsLink
 from autopilot.gcs.parameters import decode_param_value
-from autopilot.gcs.telemetry import CAPABILITIES
+from gcs_tools.mavclient import param_number
+from autopilot.gcs.telemetry import CAPABILITIES, CAPABILITIES_PX4
 from qball_common.frames import quat_from_euler as _quat_from_euler
 from qball_common.frames import euler_enu_flu_to_ned_frd
 from autopilot.params import MAV_PARAM_TYPE_INT32, MAV_PARAM_TYPE_REAL32, ParamStore
@@ -233,12 +234,21 @@ def test_autopilot_version_on_request_message_and_on_capabilities_request(bench)
     for bit in (mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_INT,
                 mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT,
                 mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2,
-                mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST,
+                mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE,  # the px4 identity's
                 mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED):
         assert v.capabilities & bit
-    assert not v.capabilities & mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
-    assert v.capabilities == CAPABILITIES
+    assert not v.capabilities & mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST
+    assert v.capabilities == CAPABILITIES_PX4
     assert v.uid != 0
+    generic = Bench(identity="generic")
+    try:
+        r, got = generic.command(mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES, 1)
+        (g,) = of_type(got, "AUTOPILOT_VERSION")
+        assert g.capabilities == CAPABILITIES  # C-cast: every parameter REAL32
+        assert g.capabilities & mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST
+        assert not g.capabilities & mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
+    finally:
+        generic.close()
 
     result, got = bench.command(mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES, 1)
     assert result == RESULT_ACCEPTED
@@ -385,7 +395,16 @@ def test_statustext_carries_every_commander_message_and_chunks_long_ones(bench):
 
 
 # ----------------------------------------------------------------------- parameters
-def test_parameter_list_download_is_complete_with_unique_indices(bench):
+@pytest.mark.parametrize("identity", ["px4", "generic"])
+def test_parameter_list_download_is_complete_with_unique_indices(identity):
+    bench = Bench(identity=identity)
+    try:
+        _parameter_list_download(bench, identity)
+    finally:
+        bench.close()
+
+
+def _parameter_list_download(bench, identity: str) -> None:
     bench.send(bench.client.mav.param_request_list_encode(1, 1))
     values = {}
     deadline = time.monotonic() + REAL_WALL_LIMIT_S
@@ -400,10 +419,19 @@ def test_parameter_list_download_is_complete_with_unique_indices(bench):
     assert all(m.param_count == count for m in values.values())
     assert [values[i].param_id for i in range(count)] == list(bench.params.names)
     assert len({m.param_id for m in values.values()}) == count
+    integers = {n for n in bench.params.names if bench.params.spec(n).integer}
+    assert {"CTL_VARIANT", "NAV_GCS_ACT"} <= integers
     for i, m in values.items():
-        assert m.param_type == mavlink.MAV_PARAM_TYPE_REAL32  # every value C-cast, see autopilot.gcs.parameters
-        assert m.param_value == f32(bench.params.get(m.param_id))
-    assert values[bench.params.index("CTL_VARIANT")].param_value == 2.0
+        value = bench.params.get(m.param_id)
+        if identity == "px4" and m.param_id in integers:
+            # as PX4: INT32, the integer's bytes in the float field (autopilot.gcs.parameters)
+            assert m.param_type == mavlink.MAV_PARAM_TYPE_INT32
+            assert struct.unpack("<i", struct.pack("<f", m.param_value))[0] == value
+        else:  # REAL32 holding the value: every parameter under the generic identity
+            assert m.param_type == mavlink.MAV_PARAM_TYPE_REAL32
+            assert m.param_value == f32(value)
+    v = values[bench.params.index("CTL_VARIANT")]
+    assert param_number(v) == 2.0  # either way, as the ground tools read it
 
 
 def param_set(bench, name: str, value: float, ptype: int = mavlink.MAV_PARAM_TYPE_REAL32):
@@ -414,7 +442,8 @@ def param_set(bench, name: str, value: float, ptype: int = mavlink.MAV_PARAM_TYP
 
 
 def echoed(got, name: str) -> list[float]:
-    return [m.param_value for m in of_type(got, "PARAM_VALUE") if m.param_id == name]
+    """The values of the PARAM_VALUE echoes of ``name`` (integers read C-cast or bytewise)."""
+    return [param_number(m) for m in of_type(got, "PARAM_VALUE") if m.param_id == name]
 
 
 def test_param_set_valid_values_are_applied_and_echoed(bench):
@@ -443,6 +472,7 @@ def test_param_set_valid_values_are_applied_and_echoed(bench):
     got = param_set(bench, "NAV_GCS_ACT", struct.unpack("<f", struct.pack("<i", 2))[0],
                     mavlink.MAV_PARAM_TYPE_INT32)
     assert echoed(got, "NAV_GCS_ACT") == [2.0]
+    assert of_type(got, "PARAM_VALUE")[-1].param_type == mavlink.MAV_PARAM_TYPE_INT32  # (px4)
     assert bench.commander.params.gcs_loss_action == 2
 
 

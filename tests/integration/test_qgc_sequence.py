@@ -33,6 +33,8 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as M
 from pymavlink.generator.mavcrc import x25crc
 
+from autopilot.params import ParamStore
+
 from test_stack import (  # noqa: F401  (start, stack, ground_station: fixtures used here)
     ACCEPTED, ARMED, GCS_COMPID, GCS_SYSID, STARTUP_S, GroundStation, ground_station,
     px4_mode, stack, start)
@@ -92,14 +94,14 @@ def test_qgc_connection_sequence_fly_view_and_guided_actions(stack, ground_stati
     assert result == ACCEPTED
     for bit in (M.MAV_PROTOCOL_CAPABILITY_MISSION_INT, M.MAV_PROTOCOL_CAPABILITY_COMMAND_INT,
                 M.MAV_PROTOCOL_CAPABILITY_MAVLINK2,
-                M.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST,
+                M.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE,  # integers as PX4 sends them
                 M.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED,
                 M.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_GLOBAL_INT):
         assert v.capabilities & bit, bit
     for bit in (M.MAV_PROTOCOL_CAPABILITY_FTP,  # no file system: QGC uses the param protocol
                 M.MAV_PROTOCOL_CAPABILITY_MISSION_FENCE,  # QGC skips the geofence download
                 M.MAV_PROTOCOL_CAPABILITY_MISSION_RALLY,  # and the rally point download
-                M.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE):
+                M.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST):  # (one encoding, not both)
         assert not v.capabilities & bit, bit
     sw = v.flight_sw_version
     assert ((sw >> 24) & 0xFF, (sw >> 16) & 0xFF, (sw >> 8) & 0xFF) >= (1, 4, 1)
@@ -124,15 +126,23 @@ def test_qgc_connection_sequence_fly_view_and_guided_actions(stack, ground_stati
     assert (opcode, req_op) == (M.MAV_FTP_OPCODE_NAK, M.MAV_FTP_OPCODE_OPENFILERO)
     assert bytes(ftp.payload)[12] == M.MAV_FTP_ERR_FILENOTFOUND
 
-    # 2e. the parameter list: complete, unique indices, REAL32 values QGC reads as floats
+    # 2e. the parameter list: complete, unique indices; the integer parameters INT32 with their
+    # bytes in the float field (as PX4 sends them, which QGC's PX4 support reads), the others
+    # REAL32
     gcs.send(M.MAVLink_param_request_list_message(1, 1))
     params: dict[str, tuple[int, float]] = {}
     count = None
+    integers = {n for n in ParamStore().names if ParamStore().spec(n).integer}
     for m in gcs.messages(30.0):
         if m.get_type() == "PARAM_VALUE":
-            assert m.param_type == M.MAV_PARAM_TYPE_REAL32
+            if m.param_id in integers:
+                assert m.param_type == M.MAV_PARAM_TYPE_INT32, m.param_id
+                value = float(struct.unpack("<i", struct.pack("<f", m.param_value))[0])
+            else:
+                assert m.param_type == M.MAV_PARAM_TYPE_REAL32, m.param_id
+                value = m.param_value
             count = m.param_count
-            params[m.param_id] = (m.param_index, m.param_value)
+            params[m.param_id] = (m.param_index, value)
             if len(params) == count:
                 break
     assert count is not None and len(params) == count

@@ -6,7 +6,8 @@ Under the default identity (``--identity px4``, MAV_AUTOPILOT_PX4) MAVProxy (pym
 ``mode NAME`` sends DO_SET_MODE with PX4's (main, sub) numbers. Under ``--identity generic``
 it treats the vehicle as any MAV_AUTOPILOT_GENERIC quadrotor: ArduCopter mode numbers for
 ``mode N`` (DO_SET_MODE with param3 = 0), and it prints the custom_mode as a number
-(``Mode(196608)``). Either way: C-cast parameters, MISSION_ITEM_INT, and it tries MAVLink FTP
+(``Mode(196608)``). Integer parameters: bytewise INT32 for PX4 (MAVProxy decodes them as
+PX4's), REAL32 for generic. Either way: MISSION_ITEM_INT, and it tries MAVLink FTP
 for the parameter list first. Commands are typed only after the parameter list has arrived
 (``--cmd`` would run before the first heartbeat). ``wp load`` sends every row of a QGC WPL
 file, the home row included as seq 0 (the ArduPilot convention).
@@ -27,6 +28,8 @@ if mavproxy_command() is None:
 
 from autopilot.commander import Mode  # noqa: E402
 from autopilot.params import ParamStore  # noqa: E402
+from gcs_tools.mavclient import param_number  # noqa: E402
+from qball_common.mavwire import mavlink as M  # noqa: E402
 
 pytestmark = pytest.mark.interop
 
@@ -106,9 +109,17 @@ def test_mavproxy_sees_the_vehicle_and_gets_the_parameters_without_waiting_on_ft
     assert t_params - t_seen < PARAMS_AFTER_HEARTBEAT_S, \
         f"parameter list took {t_params - t_seen:.1f} s after the heartbeat\n{mp.tail()}"
 
-    # When reading an integer parameter, it is a plain number (REAL32 on the wire)
+    # When reading an integer parameter, it is a plain number (INT32 bytewise under the px4
+    # identity, which MAVProxy reads as PX4's; REAL32 under the generic one)
     m = mp.command("param show CTL_VARIANT", rf"CTL_VARIANT\s+{FLOAT}")
     assert float(m.group(1)) == 2.0  # rbf
+    # and setting one takes (MAVProxy sends the type it saw), read back from the vehicle
+    # (the watch line is the echo's arrival; MAVProxy 1.8 prints a bytewise integer's raw
+    # float there, 0.000000, while 'param fetch' decodes it)
+    mp.send("param watch NAV_GCS_ACT")
+    mp.command("param set NAV_GCS_ACT 1", rf"> NAV_GCS_ACT={FLOAT}")
+    m = mp.command("param fetch NAV_GCS_ACT", rf"NAV_GCS_ACT = {FLOAT}")
+    assert float(m.group(1)) == 1.0
 
     # When setting a float parameter, the PARAM_VALUE echo arrives with the new value
     mp.send("param watch POS_XY_K1")
@@ -127,6 +138,12 @@ def test_mavproxy_sees_the_vehicle_and_gets_the_parameters_without_waiting_on_ft
     # every FTP request was answered, and PARAM_REQUEST_LIST followed within seconds
     stack.autopilot.stop()  # flushes the tlog
     msgs = read_tlog(stack.tlog_path)
+    # the vehicle's own last word on NAV_GCS_ACT: 1, in the identity's encoding
+    (pv,) = [m for t, m in msgs if m.get_type() == "PARAM_VALUE"
+             and m.param_id == "NAV_GCS_ACT"][-1:]
+    assert param_number(pv) == 1.0
+    assert pv.param_type == (M.MAV_PARAM_TYPE_INT32 if identity == "px4"
+                             else M.MAV_PARAM_TYPE_REAL32)
     ftp_in = [t for t, m in msgs if m.get_type() == "FILE_TRANSFER_PROTOCOL"
               and m.get_srcSystem() != SYSID]
     ftp_out = [t for t, m in msgs if m.get_type() == "FILE_TRANSFER_PROTOCOL"

@@ -130,11 +130,22 @@ def test_mavsdk_discovers_the_vehicle_and_reads_telemetry_and_parameters(stack_f
                                "flight mode POSCTL") == FlightMode.POSCTL
             assert await call(c.telemetry.in_air()) is False
 
-            # and the parameters read as floats (every one is REAL32 on the wire)
+            # and the parameters read with their types: under the px4 identity the integer
+            # ones are INT32 (bytewise, as PX4's), under the generic one every one is REAL32
             defaults = ParamStore()
+            integers = [n for n in defaults.names if defaults.spec(n).integer]
             k1 = await call(c.param.get_param_float("POS_XY_K1"))
             assert k1 == float32(defaults.get("POS_XY_K1"))
-            assert await call(c.param.get_param_float("CTL_VARIANT")) == 2.0
+            if identity == "px4":
+                assert await call(c.param.get_param_int("CTL_VARIANT")) == 2
+                await call(c.param.set_param_int("NAV_GCS_ACT", 1))
+                assert await call(c.param.get_param_int("NAV_GCS_ACT")) == 1
+                with pytest.raises(ParamError, match="VALUE_OUT_OF_RANGE"):
+                    await call(c.param.set_param_int("NAV_GCS_ACT", 7))
+                assert await call(c.param.get_param_int("NAV_GCS_ACT")) == 1
+                await call(c.param.set_param_int("NAV_GCS_ACT", 3))
+            else:
+                assert await call(c.param.get_param_float("CTL_VARIANT")) == 2.0
             # and a set is confirmed by the echo and reads back
             await call(c.param.set_param_float("POS_XY_K1", 1.31))
             assert await call(c.param.get_param_float("POS_XY_K1")) == float32(1.31)
@@ -144,7 +155,12 @@ def test_mavsdk_discovers_the_vehicle_and_reads_telemetry_and_parameters(stack_f
                 await call(c.param.set_param_float("POS_XY_K1", 1e6))
             assert await call(c.param.get_param_float("POS_XY_K1")) == float32(1.31)
             every = await call(c.param.get_all_params(), 20.0)
-            assert len(every.float_params) == len(defaults) and not every.int_params
+            if identity == "px4":
+                assert sorted(p.name for p in every.int_params) == sorted(integers)
+                assert {p.name: p.value for p in every.int_params}["CTL_VARIANT"] == 2
+                assert len(every.float_params) == len(defaults) - len(integers)
+            else:
+                assert len(every.float_params) == len(defaults) and not every.int_params
 
     run(scenario())
 
