@@ -14,11 +14,18 @@ mode          PX4 (main, sub)      behaviour
 POSITION      POSCTL (3, 0)        hold the position where the mode was entered
 HOLD          AUTO.LOITER (4, 3)   same (PX4's "Hold")
 TAKEOFF       AUTO.TAKEOFF (4, 2)  climb to the takeoff altitude above home, then HOLD
-MISSION       AUTO.MISSION (4, 4)  fly the uploaded mission (mission executor)
-RTL           AUTO.RTL (4, 5)      climb to the return altitude, fly home, LAND
-LAND          AUTO.LAND (4, 6)     descend, detect touchdown, disarm
+MISSION       AUTO.MISSION (4, 4)  fly the uploaded mission (mission executor); its NAV_LAND
+                                   is landed in MISSION, as in PX4
+RTL           AUTO.RTL (4, 5)      climb to the return altitude, fly home, land there (in RTL)
+LAND          AUTO.LAND (4, 6)     descend where the vehicle is, detect touchdown, disarm
 OFFBOARD      OFFBOARD (6, 0)      follow SET_POSITION_TARGET_LOCAL_NED / an experiment
 ============  ===================  ==========================================================
+
+A landing is the same descent in all three (:attr:`Commander.landing`): at ``land_speed_m_s``
+straight down from where it began (LAND: the position when the mode was entered; a mission's
+NAV_LAND: above its point; RTL: above home), touchdown, then the disarm after
+``landed_disarm_s`` (COM_DISARM_LAND). As in PX4, a mission's landing and an RTL's stay in
+their mode to the disarm: a client that waits for the mode to change sees it change at the end.
 
 Offboard setpoints (:meth:`Commander.offboard_setpoint`) follow PX4's rule: a stream of valid
 setpoints is what makes OFFBOARD selectable (the mode is refused unless one arrived in the last
@@ -192,7 +199,13 @@ class Commander:
         self._offboard_last_s = -1e9
         self._offboard_sp: tuple[np.ndarray | None, float | None] | None = None
         self._takeoff_alt_m: float | None = None  # TAKEOFF selected while disarmed
+        self._final_descent = False  # MISSION / RTL landing (module doc)
         self.gcs_lost = False
+
+    @property
+    def landing(self) -> bool:
+        """Descending to land: LAND, or the final descent of a mission's NAV_LAND or an RTL."""
+        return self.mode == Mode.LAND or self._final_descent
 
     # ----------------------------------------------------------------- requests (GCS link)
     def say(self, severity: int, text: str) -> None:
@@ -424,23 +437,34 @@ class Commander:
             self.trajectory = None
         if mode != Mode.TAKEOFF:
             self._takeoff_alt_m = None
-        if not keep_target and mode in (Mode.POSITION, Mode.HOLD):
-            self.target = self._pos.copy()
+        if not keep_target and mode in (Mode.POSITION, Mode.HOLD, Mode.LAND):
+            self.target = self._pos.copy()  # LAND: straight down from here, as PX4
+        if self._final_descent:
+            self._final_descent = False
+            self._end_mission_landing()
         if self.mode != mode:
             self.say(6, f"mode {mode.name}")
-            if self.mode == Mode.LAND:
-                self._end_mission_landing()
         self.mode = mode
         # continue the shaper from the current reference so modes switch smoothly
         self.shaper.reset(self.R[cl.R_POS:cl.R_POS + 3] if self.armed else self._pos,
                           self.R[cl.R_VEL:cl.R_VEL + 3] if self.armed else (0, 0, 0))
 
     def _mission_handover(self, done) -> None:
-        """The mission executor ended (``True``: HOLD) or hands over (``Mode.LAND`` /
-        ``Mode.RTL``): continue from its last reference, where it came to rest."""
+        """The mission executor ended (``True``: HOLD) or hands over (``Mode.LAND``: its
+        NAV_LAND, landed in MISSION; ``Mode.RTL``): continue from its last reference, where it
+        came to rest."""
         self.target = self.R[cl.R_POS:cl.R_POS + 3].copy()
         self.yaw_sp_rad = float(self.R[cl.R_YAW])
+        if done == Mode.LAND:
+            self._begin_final_descent()
+            return
         self._enter(done if isinstance(done, Mode) else Mode.HOLD, keep_target=True)
+
+    def _begin_final_descent(self) -> None:
+        """Land in the current mode (MISSION's NAV_LAND, RTL over home) from ``target``."""
+        self._final_descent = True
+        self.say(6, "landing")
+        self.shaper.reset(self.R[cl.R_POS:cl.R_POS + 3], self.R[cl.R_VEL:cl.R_VEL + 3])
 
     def _end_mission_landing(self) -> None:
         """The landing of a mission's NAV_LAND ended without a touchdown: that item is not
@@ -451,6 +475,7 @@ class Commander:
 
     def _disarm(self, why: str) -> None:
         self._end_mission_landing()  # a no-op after the touchdown, which reached the item
+        self._final_descent = False
         self.armed = False
         self.trajectory = None
         self.mode = Mode.POSITION
@@ -493,7 +518,8 @@ class Commander:
         if mode == Mode.OFFBOARD and self.trajectory is not None:
             self.trajectory(t_s - self.trajectory_t0_s, self.R)
             return self.R
-        if mode == Mode.MISSION and self.mission_executor is not None:
+        if mode == Mode.MISSION and self.mission_executor is not None \
+                and not self._final_descent:
             done = self.mission_executor.reference(t_s, self.R)
             if done:  # True: the mission ended; Mode.LAND / Mode.RTL: hand-over
                 self._mission_handover(done)
@@ -504,18 +530,19 @@ class Commander:
         if mode == Mode.TAKEOFF and abs(self._pos[2] - self.target[2]) < 0.05 \
                 and abs(self.shaper.pos[2] - self.target[2]) < 0.01:
             self._enter(Mode.HOLD, keep_target=True)
-        if mode == Mode.RTL:
+        if mode == Mode.RTL and not self._final_descent:
             rtl_z = max(self.home_enu_m[2] + p.rtl_alt_m, self.shaper.pos[2])
             at_home = math.hypot(*(self.shaper.pos[0:2] - self.home_enu_m[0:2])) < 0.05
             if at_home:
                 self.target = np.array([self.home_enu_m[0], self.home_enu_m[1], rtl_z])
                 if math.hypot(*(self._pos[0:2] - self.home_enu_m[0:2])) < 0.1:
-                    self._enter(Mode.LAND)
+                    self._final_descent = True  # land over home, still in RTL (PX4)
+                    self.say(6, "landing")
             elif abs(self.shaper.pos[2] - rtl_z) > 0.05:
                 self.target = np.array([self.shaper.pos[0], self.shaper.pos[1], rtl_z])
             else:
                 self.target = np.array([self.home_enu_m[0], self.home_enu_m[1], rtl_z])
-        if self.mode == Mode.LAND:
+        if self.landing:
             # descend at the landing speed below the current reference, until touchdown
             self.target = np.array([self.target[0], self.target[1], self.shaper.pos[2] - 1.0])
             ex = self.mission_executor
@@ -525,7 +552,7 @@ class Commander:
                     and t_s - self._landed_since > p.landed_disarm_s:
                 self._disarm("landed: disarmed")
                 return self.R
-        vz = p.land_speed_m_s if self.mode == Mode.LAND else p.climb_speed_m_s
+        vz = p.land_speed_m_s if self.landing else p.climb_speed_m_s
         self.shaper.step(self.target, dt_s, p.shaper_bandwidth_rad_s, p.xy_speed_m_s, vz)
         self.R[cl.R_POS:cl.R_POS + 3] = self.shaper.pos
         self.R[cl.R_VEL:cl.R_VEL + 3] = self.shaper.vel
@@ -538,13 +565,14 @@ class Commander:
         if on_ground:
             if self._landed_since is None:
                 self._landed_since = t_s
-            if self.mode == Mode.LAND or not self.armed or self.landed == LandedState.ON_GROUND:
+            if self.landing or not self.armed or self.landed == LandedState.ON_GROUND:
                 self.landed = LandedState.ON_GROUND
         else:
             self._landed_since = None
             if self.armed:
-                self.landed = _AIRBORNE_STATE.get(self.mode, LandedState.IN_AIR)
-        if self.armed and self.mode == Mode.LAND and on_ground:
+                self.landed = (LandedState.LANDING if self.landing
+                               else _AIRBORNE_STATE.get(self.mode, LandedState.IN_AIR))
+        if self.armed and self.landing and on_ground:
             self.landed = LandedState.ON_GROUND
 
     def _update_failsafes(self, t_s: float) -> None:

@@ -28,7 +28,7 @@ from qball_common import cliargs as ca
 from qball_common import mission_limits
 from qball_common import ports as P
 from qball_common.controllers import CONTROLLERS
-from qball_common.wind import setting_help
+from qball_common.wind import GUST_SETTINGS, WIND_SETTINGS, check_setting, setting_help
 
 from gcs_tools.errors import print_error, run_command
 
@@ -48,6 +48,25 @@ _Parser = ca.OneLineParser  # one-line errors (exit code 2) naming the command
 # the shared argument types (one module for every console script): qball_common.cliargs
 _finite = ca.finite_float
 _nonneg = ca.nonneg_float
+
+
+def _setting(kind: str, name: str):
+    """The argparse type of a wind or gust setting: a finite number in its range (the table of
+    :mod:`qball_common.wind`, which the simulator's SIM_* parameters also use), checked while
+    parsing (exit 2) instead of refused later by the simulator."""
+    st = (WIND_SETTINGS if kind == "wind" else GUST_SETTINGS)[name]
+
+    def parse(text: str) -> float:
+        v = _finite(text)
+        try:
+            return check_setting(kind, name, v)
+        except ValueError:
+            unit = f" {st.unit}" if st.unit else ""
+            raise argparse.ArgumentTypeError(
+                f"expected the {st.doc} in {'(' if st.lo_open else '['}{st.lo:g}, {st.hi:g}]"
+                f"{unit}, got {text!r}") from None
+    parse.__name__ = "number"
+    return parse
 _positive = ca.positive_float
 _positive_int = ca.positive_int
 _floats = ca.float_list
@@ -321,13 +340,15 @@ def _wind_parsers(sub, simlink, quiet) -> None:
     p = wsub.add_parser("set", parents=[simlink, quiet], help="set the mean wind",
                         description="Set the mean wind; each value is confirmed by the "
                                     "simulator's PARAM_VALUE echo (exit 1 when it refuses).")
-    p.add_argument("--speed", type=_nonneg, default=None, metavar="M_S",
-                   help=setting_help("wind", "mean_speed_m_s", "SIM_WIND_SPD"))
+    p.add_argument("--speed", type=_setting("wind", "mean_speed_m_s"), default=None,
+                   metavar="M_S", help=setting_help("wind", "mean_speed_m_s", "SIM_WIND_SPD"))
     p.add_argument("--dir", type=_finite, default=None, metavar="DEG",
                    help=setting_help("wind", "direction_from_deg", "SIM_WIND_DIR"))
-    p.add_argument("--turbulence", type=_nonneg, default=None, metavar="X",
+    p.add_argument("--turbulence", type=_setting("wind", "turbulence_scale"), default=None,
+                   metavar="X",
                    help=setting_help("wind", "turbulence_scale", "SIM_WIND_TURB; 0 = none"))
-    p.add_argument("--onset", "--t0", dest="t0", type=_nonneg, default=None, metavar="T",
+    p.add_argument("--onset", "--t0", dest="t0", type=_setting("wind", "onset_s"), default=None,
+                   metavar="T",
                    help=setting_help("wind", "onset_s", "SIM_WIND_T0; set while the vehicle "
                                      "flies, it counts from that flight's arming"))
 
@@ -336,7 +357,7 @@ def _wind_parsers(sub, simlink, quiet) -> None:
                                     "time (--at T: T s after arming; given before the arming "
                                     "it waits for it) or some sim seconds from now (--at +S). "
                                     "The simulator places it on its own clock.")
-    p.add_argument("--peak", type=_nonneg, required=True, metavar="M_S",
+    p.add_argument("--peak", type=_setting("gust", "peak_m_s"), required=True, metavar="M_S",
                    help=setting_help("gust", "peak_m_s"))
     p.add_argument("--dir", type=_finite, required=True, metavar="DEG",
                    help=setting_help("gust", "direction_from_deg"))

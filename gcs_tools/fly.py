@@ -42,6 +42,7 @@ __all__ = ["FlyOptions", "FlightResult", "Console", "wait_until", "wait_sim", "a
 _ARM = mavlink.MAV_CMD_COMPONENT_ARM_DISARM
 _AUTO_MISSION = "AUTO.MISSION"
 _LANDING_MODES = ("AUTO.LAND", "AUTO.RTL")
+_HOLD = "AUTO.LOITER"
 _DEFAULT_SPEED_M_S = 0.5  # for the duration estimate when the mission sets no speed
 
 
@@ -293,6 +294,7 @@ def follow_mission(conn: Connection, items: Sequence[MissionItem], timeout_s: fl
     if reached_before is None:
         reached_before = len(st.reached)
     seen_auto = [False]
+    paused = [False]  # another ground station selected HOLD: wait for MISSION again
     announced: set[int] = set()
     console.start_bar(n, "mission")
 
@@ -320,11 +322,27 @@ def follow_mission(conn: Connection, items: Sequence[MissionItem], timeout_s: fl
         if seen_auto[0] and st.mission_state == mavlink.MISSION_STATE_COMPLETE:
             return "MISSION_STATE_COMPLETE"
         at_last = st.mission_seq is not None and st.mission_seq >= n - 1
+        if seen_auto[0] and st.mode == _AUTO_MISSION and paused[0]:
+            paused[0] = False
+            console.line(f"mission resumed at {_fmt_t(conn)} at item "
+                         f"{(st.mission_seq or 0) + 1}/{n}")
         if seen_auto[0] and st.mode != _AUTO_MISSION:
             if at_last or st.mode in _LANDING_MODES:
                 return f"switched to {st.mode} at the last item"
+            if st.mode == _HOLD and st.armed:  # a pause (QGC's "Pause", another GCS's HOLD)
+                if not paused[0]:
+                    paused[0] = True
+                    console.line(f"mission paused (AUTO.LOITER) at {_fmt_t(conn)} at item "
+                                 f"{(st.mission_seq or 0) + 1}/{n}, by another ground station: "
+                                 f"waiting for AUTO.MISSION again (Ctrl-C lands it, or holds with --on-interrupt hold)")
+                return ""
             raise GcsError(f"mission interrupted: the vehicle switched to {st.mode} at item "
-                           f"{(st.mission_seq or 0) + 1}/{n} ({_fmt_t(conn)})")
+                           f"{(st.mission_seq or 0) + 1}/{n} ({_fmt_t(conn)}) and is "
+                           f"{'in the air' if st.landed != 'ON_GROUND' else 'on the ground'}"
+                           f", {'armed' if st.armed else 'disarmed'}: 'qball-gcs land' lands "
+                           f"it; with no ground station left it takes the GCS-loss action "
+                           f"(NAV_GCS_ACT, land by default) COM_GCS_TIMEOUT s after this "
+                           f"command exits")
         if not st.armed and st.heartbeats:
             if at_last:
                 return "disarmed after the last item"

@@ -292,6 +292,13 @@ def load_flight(tlog_path: str | Path, truth_path: str | Path | None = None, *,
     data = FlightData(tlog=tl, t0_sim_s=t0_sim, t0_source=src, ref_t_s=ref_t - t0_sim,
                       ref_enu_m=ref, ctrl_t_s=ref_t - t0_sim, ctrl_err_m=err[keep],
                       ctrl_swing_t_s=np.empty(0), ctrl_swing_ab_rad=np.empty((0, 2)))
+    if t0 == "arm" and len(tl.armed_intervals) > 1:
+        starts = ", ".join(f"{a:.3f}" for a, _ in tl.armed_intervals[:6])
+        more = ", ..." if len(tl.armed_intervals) > 6 else ""
+        data.warnings.append(
+            f"the tlog holds {len(tl.armed_intervals)} armed flights (armed at sim t = "
+            f"{starts}{more} s): t = 0 is the first arming, and the metrics count every "
+            f"armed sample; --t0 SIM_T and --windows pick one flight")
     ta, va = tl.value("SWG_ALPHA")
     tb, vb = tl.value("SWG_BETA")
     if len(ta) and len(tb):

@@ -262,10 +262,10 @@ class Commands:
         if not n:
             return self.link.commander.request_mode(Mode.MISSION)  # DENIED: no mission
         for name, v in (("first_item", first), ("last_item", last)):
-            if math.isfinite(v) and (v < -1 or v != int(v) or v >= n):
+            if not math.isnan(v) and (math.isinf(v) or v < -1 or v != int(v) or v >= n):
                 return RESULT_DENIED, (f"mission start: {name} {v:g} is not an item of the "
                                        f"mission of {n} (0..{n - 1}, or -1)")
-        if math.isfinite(last) and last not in (0.0, -1.0, float(n - 1)):
+        if not math.isnan(last) and last not in (0.0, -1.0, float(n - 1)):
             return RESULT_DENIED, (f"mission start: last_item {last:g}: a mission runs to its "
                                    f"last item ({n - 1}); ending early is not supported")
         result, reason = self.link.commander.request_mode(Mode.MISSION)

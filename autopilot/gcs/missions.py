@@ -351,8 +351,7 @@ class MissionServer:
         ex = self.executor
         n = len(self.store)
         state = ex.mission_state
-        # landing the mission's NAV_LAND (AUTO.LAND) is flying the mission, as in PX4
-        in_mission = self._in_mission_mode() or ex.landing
+        in_mission = self._in_mission_mode()  # (a mission's NAV_LAND is landed in MISSION)
         if state == mavlink.MISSION_STATE_ACTIVE and not in_mission:
             state = mavlink.MISSION_STATE_PAUSED
         mode = 1 if in_mission else 2

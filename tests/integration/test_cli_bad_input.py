@@ -219,6 +219,9 @@ CASES: list[tuple[str, tuple[str, ...], str]] = [
     ("qball-gcs", ("wind",), "action is required"),
     ("qball-gcs", ("wind", "set"), "at least one of"),
     ("qball-gcs", ("wind", "set", "--speed", "-3"), "--speed"),
+    ("qball-gcs", ("wind", "set", "--speed", "50"), "[0, 40] m/s"),
+    ("qball-gcs", ("wind", "set", "--turbulence", "11"), "--turbulence"),
+    ("qball-gcs", ("wind", "gust", "--peak", "41", "--dir", "0"), "--peak"),
     ("qball-gcs", ("wind", "gust", "--peak", "3"), "--dir"),
     ("qball-gcs", ("wind", "show", "--instance", "70000"), "--instance"),
     # monitor, report, signing; paper-flight moved to qball-paper-flight

@@ -248,13 +248,16 @@ class FakeVehicle:
     MISSION_START / DO_SET_MODE AUTO.MISSION, SET_MESSAGE_INTERVAL, else UNSUPPORTED.
     Flight: sim time runs at ``rate`` x wall time; in AUTO.MISSION one item is reached every
     ``item_s`` sim seconds (MISSION_ITEM_REACHED + MISSION_CURRENT); after a last NAV_LAND it
-    disarms, otherwise it holds. ``interrupt_at``: switch to POSCTL when that item starts.
+    disarms, otherwise it holds. ``interrupt_at``: switch to POSCTL when that item starts;
+    ``pause_at``: hold (AUTO.LOITER, as another ground station's "Pause") for 2 sim seconds
+    when that item starts, then fly the mission on.
     Telemetry goes to 127.0.0.1:``gcs_port`` and to every peer that talked to it.
     """
 
     def __init__(self, gcs_port: int, *, sysid: int = 1, max_items: int = 100,
                  faults: tuple[str, ...] = (), deny_arm: int = 1, item_s: float = 0.5,
-                 rate: float = 10.0, interrupt_at: int | None = None):
+                 rate: float = 10.0, interrupt_at: int | None = None,
+                 pause_at: int | None = None):
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind(("127.0.0.1", 0))
         self.sock.setblocking(False)
@@ -265,6 +268,7 @@ class FakeVehicle:
         self.sysid = sysid
         self.max_items, self.faults, self.deny_arm = max_items, set(faults), deny_arm
         self.item_s, self.rate, self.interrupt_at = item_s, rate, interrupt_at
+        self.pause_at, self._resume_t = pause_at, None
         self.items: list = []  # the stored mission (MISSION_ITEM_INT messages)
         self.counts_received = 0
         self.items_received: list[int] = []
@@ -367,6 +371,10 @@ class FakeVehicle:
             self.alt, self.mode = self._takeoff_alt, "AUTO.LOITER"
         if self.mode == "AUTO.LAND" and self.t >= self._event_t:
             self.alt, self.armed, self.mode = 0.0, False, "POSCTL"
+        if self._resume_t is not None and self.t >= self._resume_t:
+            self._resume_t, self.mode = None, "AUTO.MISSION"
+            self._event_t = self.t + self.item_s
+            self._mission_current()
         if self.mode != "AUTO.MISSION" or self.t < self._event_t:
             return
         self.send(self.mav.mission_item_reached_encode(self.current))
@@ -382,6 +390,8 @@ class FakeVehicle:
         self._event_t = self.t + self.item_s
         if self.interrupt_at is not None and self.current == self.interrupt_at:
             self.mode = "POSCTL"
+        if self.pause_at is not None and self.current == self.pause_at:
+            self.pause_at, self.mode, self._resume_t = None, "AUTO.LOITER", self.t + 2.0
         self._mission_current()
 
     # --- messages -----------------------------------------------------------------------
@@ -801,12 +811,29 @@ def test_fly_on_an_armed_vehicle_refuses_before_sending_its_mission(gcs_port):
         assert v.armed
 
 
+def test_fly_waits_through_a_pause_by_another_ground_station(gcs_port):
+    # Given a vehicle that another ground station pauses (HOLD) at item 3 for 2 s of sim time
+    with FakeVehicle(gcs_port, deny_arm=0, pause_at=2) as v:
+        r = run_cli("fly", MISSIONS / "square.plan", "--connect", v.link)
+        # Then fly says so, waits, and follows the mission to its end after the resume
+        assert r.returncode == 0, r.stdout + r.stderr
+        assert "mission paused (AUTO.LOITER) at sim t = " in r.stdout
+        assert "at item 3/7, by another ground station" in r.stdout
+        assert "mission resumed at sim t = " in r.stdout
+        assert r.stdout.index("mission paused") < r.stdout.index("mission resumed") \
+            < r.stdout.index("mission complete")
+        assert "item 7/7 NAV_LAND reached" in r.stdout
+
+
 def test_fly_reports_an_interrupted_mission_and_a_timeout(gcs_port):
     with FakeVehicle(gcs_port, deny_arm=0, interrupt_at=2) as v:
         r = run_cli("fly", MISSIONS / "square.plan", "--connect", v.link)
         assert r.returncode == 1
         assert "mission interrupted: the vehicle switched to POSCTL at item 3/7" in \
             error_line(r)
+        # and the error says where the vehicle is and what comes next
+        assert "in the air, armed: 'qball-gcs land' lands it" in error_line(r)
+        assert "GCS-loss action" in error_line(r)
     with FakeVehicle(gcs_port, deny_arm=0, item_s=100.0) as v:
         r = run_cli("fly", MISSIONS / "square.plan", "--connect", v.link,
                     "--mission-timeout", "5")
@@ -952,8 +979,10 @@ def test_wind_gust_is_acknowledged_and_blows(sitl):
     assert r.returncode == 0
     speeds = ap.fly(250)
     assert max(speeds[:100]) < 0.05 and max(speeds[125:]) == pytest.approx(2.0, abs=0.1)
+    # a peak beyond the simulator's range is refused while parsing, before anything is sent
     r = run_cli("wind", "gust", "--peak", "50", "--dir", "0", "--sim", sim)
-    assert r.returncode == 1 and "DENIED" in error_line(r)
+    assert r.returncode == 2 and "[0, 40] m/s, got '50'" in r.stderr, r.stderr
+    assert max(ap.fly(250)) < 0.05
 
 
 def test_a_gust_at_a_flight_time_waits_for_the_arming(sitl):

@@ -542,7 +542,9 @@ def test_mission_start_first_item_and_last_item(flying_bench):
                         ((1.5, 0), "first_item 1.5 is not an item"),
                         ((-3, 0), "first_item -3 is not an item"),
                         ((0, n - 3), f"last_item {n - 3}: a mission runs to its last item"),
-                        ((0, n + 4), f"last_item {n + 4} is not an item")):
+                        ((0, n + 4), f"last_item {n + 4} is not an item"),
+                        ((0, math.inf), "last_item inf is not an item"),
+                        ((math.inf, 0), "first_item inf is not an item")):
         b.send(b.client.mav.command_long_encode(1, 1, cmd, 0, *params, 0, 0, 0, 0, 0))
         got = b.wait_for(lambda m: m.get_type() == "COMMAND_ACK" and m.command == cmd)
         got += b.step(3)
@@ -554,7 +556,7 @@ def test_mission_start_first_item_and_last_item(flying_bench):
     n0 = len(b.received)
     assert b.command(cmd, 3, n - 1) == RESULT_ACCEPTED
     assert b.commander.mode == Mode.MISSION
-    _fly_until(b, lambda x: x.commander.mode == Mode.LAND, 90.0)
+    _fly_until(b, lambda x: x.commander.landing, 90.0)
     # Then the items before 3 were not flown: the first reached is 3, then the rest in order
     reached = [m.seq for m in of_type(b.received[n0:], "MISSION_ITEM_REACHED")]
     assert reached == list(range(3, n - 1))
@@ -705,7 +707,7 @@ def test_an_upload_during_a_flight_is_atomic(flying_bench):
     # and then the vehicle brakes smoothly and flies the new mission from item 0 (its takeoff
     # is already done in the air, the loiter holds 10 s at its point, LAND is handed over):
     # the land item is reached at the touchdown, before the disarm
-    _fly_until(b, lambda x: x.commander.mode == Mode.LAND, 60.0)
+    _fly_until(b, lambda x: x.commander.landing, 60.0)
     assert [m.seq for m in of_type(b.received[ack_at:], "MISSION_ITEM_REACHED")] == [0, 1]
     refs = np.array(b.refs)  # the mission's references, to the hand-over
     hover_point = b.E[cl.E_POS:cl.E_POS + 2].copy()

@@ -508,9 +508,9 @@ def test_commander_flies_the_mission_and_takes_over_landing_where_it_ended():
         R = c.update(t, DT_S, E, True)
         E[cl.E_POS:cl.E_POS + 3] = R[cl.R_POS:cl.R_POS + 3]
         E[cl.E_VEL:cl.E_VEL + 3] = R[cl.R_VEL:cl.R_VEL + 3]
-        if c.mode == Mode.LAND:
+        if c.landing:
             break
-    assert c.mode == Mode.LAND
+    assert c.landing and c.mode == Mode.MISSION  # the NAV_LAND is landed in MISSION (PX4)
     assert c.target[:2] == pytest.approx([0.0, 0.0], abs=0.01)  # lands at the landing point
     # the land item is being flown (ACTIVE) until the touchdown, then the mission is COMPLETE
     assert ex.mission_state == 3 and ex.current_seq == 6
@@ -631,16 +631,17 @@ def test_nav_land_is_reached_at_touchdown_then_the_vehicle_disarms():
     # Given the hover test (takeoff to 1 m, loiter 10 s, NAV_LAND) flown through the commander
     f = _CommanderFlight(_hover_test_items())
     assert f.c.request_mode(Mode.MISSION)[0] == 0
-    f.fly(60.0, until=lambda f: f.c.mode == Mode.LAND)
+    f.fly(60.0, until=lambda f: f.c.landing)
     t_handover = f.t
-    # When the mission hands the landing over, the land item is still to come: ACTIVE at it
-    assert f.c.mode == Mode.LAND and [s for _, s, _, _ in f.reached] == [0, 1]
+    # When the mission's landing begins (still in MISSION, as PX4), the land item is still to
+    # come: ACTIVE at it
+    assert f.c.mode == Mode.MISSION and [s for _, s, _, _ in f.reached] == [0, 1]
     assert f.ex.mission_state == mavlink.MISSION_STATE_ACTIVE and f.ex.current_seq == 2
     f.fly(30.0, until=lambda f: not f.c.armed)
-    # Then it is reached when the vehicle touches down (on the ground, still armed, in LAND),
+    # Then it is reached when the vehicle touches down (on the ground, still armed, in MISSION),
     # about 1 m / the landing speed after the hand-over, and the mission is complete
     t_land, seq, mode, armed = f.reached[-1]
-    assert seq == 2 and mode == Mode.LAND and armed
+    assert seq == 2 and mode == Mode.MISSION and armed
     assert f.E[cl.E_POS + 2] == 0.0
     assert t_land - t_handover > 0.8 / f.c.params.land_speed_m_s
     assert not f.c.armed  # and it disarmed after that, on the ground
@@ -651,7 +652,7 @@ def test_nav_land_is_reached_at_touchdown_then_the_vehicle_disarms():
 def test_a_mission_landing_left_before_touchdown_resumes_at_the_land_item():
     f = _CommanderFlight(_hover_test_items())
     assert f.c.request_mode(Mode.MISSION)[0] == 0
-    f.fly(60.0, until=lambda f: f.c.mode == Mode.LAND)
+    f.fly(60.0, until=lambda f: f.c.landing)
     f.fly(0.5)
     z_left = f.E[cl.E_POS + 2]
     assert 0.3 < z_left < 1.0  # descending
@@ -666,5 +667,5 @@ def test_a_mission_landing_left_before_touchdown_resumes_at_the_land_item():
     assert f.c.request_mode(Mode.MISSION)[0] == 0
     f.fly(30.0, until=lambda f: not f.c.armed)
     assert [s for _, s, _, _ in f.reached] == [0, 1, 2]
-    assert f.reached[-1][2] == Mode.LAND and f.reached[-1][3]
+    assert f.reached[-1][2] == Mode.MISSION and f.reached[-1][3]
     assert f.ex.mission_state == mavlink.MISSION_STATE_COMPLETE

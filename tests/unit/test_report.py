@@ -53,11 +53,12 @@ def _frame(mav, msg) -> bytes:
 
 def write_tlog(path: Path, *, with_err: bool = True, t_end_s: float = T_END_S,
                sat_from_s: float = math.inf, rope_on_ground_from_s: float | None = None,
-               arm_system_time_ms: int | None = None) -> None:
+               arm_system_time_ms: int | None = None, rearm_at_s: float | None = None) -> None:
     """A 50 Hz tlog of the flight. ``rope_on_ground_from_s``: the autopilot also sends its
     rope state ROPE (1 taut, then 0 on the ground from that sim time, when its swing estimate
     reads 90 deg). ``arm_system_time_ms``: a SYSTEM_TIME with that time follows the arm's
-    COMMAND_ACK (as qball-autopilot sends it)."""
+    COMMAND_ACK (as qball-autopilot sends it). ``rearm_at_s``: armed again from that sim time
+    (a second flight in the same log)."""
     veh = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
     gcs = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
     out = bytearray()
@@ -74,7 +75,7 @@ def write_tlog(path: Path, *, with_err: bool = True, t_end_s: float = T_END_S,
         e, n, u = est_pos_enu(t)
         rec(veh, veh.local_position_ned_encode(ms, n, e, -u, 0.05, 0.1, 0.0))
         if ms % 1000 == 0:  # untimed messages are dated by the last timed one before them
-            armed = 3.0 <= t < T_DISARM_HB_S
+            armed = 3.0 <= t < T_DISARM_HB_S or (rearm_at_s is not None and t >= rearm_at_s)
             base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (
                 mavlink.MAV_MODE_FLAG_SAFETY_ARMED if armed else 0)
             rec(veh, veh.heartbeat_encode(mavlink.MAV_TYPE_QUADROTOR,
@@ -391,3 +392,16 @@ def test_a_truth_log_of_another_flight_is_reported(logs):
     rep = build_report(data, [(5.0, 35.0)])
     assert rep["warnings"] == data.warnings
     assert "**Warning:** the truth log" in rp.markdown_table(rep)
+
+
+def test_a_tlog_of_several_flights_is_reported_with_a_warning(tmp_path):
+    write_tlog(tmp_path / "two.tlog", rearm_at_s=T_DISARM_HB_S + 2.0)
+    data = load_flight(tmp_path / "two.tlog")
+    assert len(data.tlog.armed_intervals) == 2
+    assert data.t0_sim_s == T_ARM_S  # the first arming
+    (w,) = data.warnings
+    assert w.startswith("the tlog holds 2 armed flights (armed at sim t = 2.500, ")
+    assert "--t0 SIM_T and --windows pick one flight" in w
+    # one flight: no warning
+    write_tlog(tmp_path / "one.tlog")
+    assert load_flight(tmp_path / "one.tlog").warnings == []

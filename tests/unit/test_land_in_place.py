@@ -1,0 +1,124 @@
+"""LAND descends where the vehicle is, whatever mode it came from (PX4's Land): a LAND command
+in a mission, a GCS-loss LAND after a reposition and a LAND from OFFBOARD all touch down below
+the point where the landing began, never at an earlier target. A mission's NAV_LAND and an
+RTL land in their own mode (AUTO.MISSION, AUTO.RTL), as PX4 does.
+
+The commander is stepped at 250 Hz with an estimate that follows its reference exactly (the
+height clipped at the ground), so the touchdown point is the reference's.
+"""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from autopilot.commander import Commander, Mode
+from autopilot.control import layout as cl
+from autopilot.mission.executor import MissionExecutor
+from autopilot.mission.items import MissionStore, StoredItem
+from gcs_tools.missionfile import load_mission
+from qball_common.geodesy import DEFAULT_ORIGIN
+
+DT_S = 0.004
+MISSIONS = Path(__file__).resolve().parents[2] / "missions"
+ORIGIN = DEFAULT_ORIGIN.as_tuple()
+
+
+class Flight:
+    def __init__(self, items=()):
+        self.c = Commander()
+        self.c.mission_executor = MissionExecutor(ORIGIN, self.c, MissionStore(list(items)))
+        self.E = np.zeros(cl.N_EST)
+        self.t = 0.0
+        self.c.update(0.0, DT_S, self.E, True)
+        assert self.c.request_arm(True)[0] == 0
+        self.modes: set[Mode] = set()
+        self.touchdown_xy: np.ndarray | None = None
+
+    def fly(self, seconds: float, until=None) -> None:
+        for _ in range(int(round(seconds / DT_S))):
+            self.t += DT_S
+            R = self.c.update(self.t, DT_S, self.E, True)
+            self.modes.add(self.c.mode)
+            if self.c.armed:
+                self.E[cl.E_POS:cl.E_POS + 3] = R[cl.R_POS:cl.R_POS + 3]
+                self.E[cl.E_VEL:cl.E_VEL + 3] = R[cl.R_VEL:cl.R_VEL + 3]
+                if self.E[cl.E_POS + 2] <= 0.0:
+                    self.E[cl.E_POS + 2] = 0.0
+                    self.E[cl.E_VEL:cl.E_VEL + 3] = 0.0
+                    if self.touchdown_xy is None and self.c.landing:
+                        self.touchdown_xy = self.E[cl.E_POS:cl.E_POS + 2].copy()
+            if until is not None and until(self):
+                return
+
+    @property
+    def xy(self) -> np.ndarray:
+        return self.E[cl.E_POS:cl.E_POS + 2].copy()
+
+
+def _square():
+    mission = load_mission(MISSIONS / "square.plan")
+    return [StoredItem.from_msg(_wire(it, k)) for k, it in enumerate(mission.items)]
+
+
+def _wire(it, seq):
+    from pymavlink.dialects.v20 import common as M
+    return M.MAVLink_mission_item_int_message(
+        1, 1, seq, it.frame, it.command, 0, int(it.autocontinue), it.param1, it.param2,
+        it.param3, it.param4, int(round(it.lat_deg * 1e7)), int(round(it.lon_deg * 1e7)),
+        it.alt_m, M.MAV_MISSION_TYPE_MISSION)
+
+
+def test_land_during_a_mission_lands_where_the_vehicle_is():
+    # Given the 2 m square, flown until it is on its second leg, 2 m from home
+    f = Flight(_square())
+    assert f.c.request_mode(Mode.MISSION)[0] == 0
+    f.fly(60.0, until=lambda f: f.c.mission_executor.current_seq == 4
+          and np.linalg.norm(f.xy) > 2.2)
+    start = f.xy
+    # When LAND is commanded there
+    assert f.c.request_land()[0] == 0
+    f.fly(30.0, until=lambda f: not f.c.armed)
+    # Then it touches down below where the landing began (braking from cruise, < 0.3 m),
+    # not at home or any earlier target (>= 2 m away)
+    assert not f.c.armed and f.touchdown_xy is not None
+    assert np.linalg.norm(f.touchdown_xy - start) < 0.3
+    assert np.linalg.norm(f.touchdown_xy) > 2.0
+
+
+def test_a_gcs_loss_land_during_a_mission_lands_in_place():
+    # Given a vehicle that held at 1 m over home (its last target) and then flew the square
+    f = Flight(_square())
+    assert f.c.request_takeoff(1.0)[0] == 0
+    f.fly(8.0)
+    assert f.c.request_mode(Mode.HOLD)[0] == 0
+    f.fly(1.0)
+    assert f.c.request_mode(Mode.MISSION)[0] == 0
+    f.fly(60.0, until=lambda f: f.c.mission_executor.current_seq == 4
+          and f.xy[0] < 1.2)  # halfway along the leg (2, 2) -> (0, 2)
+    start = f.xy
+    # When the ground station is lost there (NAV_GCS_ACT 3: land)
+    f.c.gcs_lost = True
+    f.fly(30.0, until=lambda f: not f.c.armed)
+    # Then it lands below where it was, not back over home where it held
+    assert f.touchdown_xy is not None and np.linalg.norm(f.touchdown_xy - start) < 0.3
+    assert np.linalg.norm(f.touchdown_xy) > 2.0
+
+
+def test_a_missions_nav_land_and_an_rtl_land_in_their_own_mode():
+    f = Flight(_square())
+    assert f.c.request_mode(Mode.MISSION)[0] == 0
+    f.fly(90.0, until=lambda f: not f.c.armed)
+    assert Mode.LAND not in f.modes and f.touchdown_xy == pytest.approx([0.0, 0.0], abs=0.01)
+    g = Flight()
+    assert g.c.request_takeoff(1.5)[0] == 0
+    g.fly(8.0)
+    g.c.target = np.array([2.0, 0.0, 1.5])  # (moved 2 m east)
+    g.fly(6.0)
+    assert g.c.request_rtl()[0] == 0
+    g.fly(60.0, until=lambda f: not f.c.armed)
+    assert not g.c.armed and Mode.LAND not in g.modes
+    assert g.touchdown_xy == pytest.approx([0.0, 0.0], abs=0.1)
+    assert math.isfinite(g.t)
