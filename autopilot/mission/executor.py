@@ -30,11 +30,11 @@ junction is continuous in position, velocity and acceleration):
 * A waypoint within its acceptance radius (at most ``MERGE_TOL_M``) of the point before it,
   e.g. of where the vehicle is, is reached there (no separate point).
 * Holds and loiters keep the position (reference at rest) for their time.
-* NAV_LAND: the run ends above the landing point (at the altitude reached), then LAND is handed
-  to the commander (descent, touchdown detection, disarm). The item is reached at the
-  touchdown, as in PX4 (:meth:`MissionExecutor.touched_down`); until then MISSION_CURRENT says
-  ACTIVE at the land item, and a landing left before it (another mode, a disarm in the air)
-  leaves the mission paused at the land item. NAV_RETURN_TO_LAUNCH: RTL is handed over (the
+* NAV_LAND: the run ends above the landing point (at the altitude reached), then the landing
+  is handed to the commander (descent, touchdown detection, disarm), which lands it in MISSION
+  as PX4 does. The item is reached at the touchdown (:meth:`MissionExecutor.touched_down`);
+  until then MISSION_CURRENT says ACTIVE at the land item, and a landing left before it
+  (another mode, a disarm in the air) leaves the mission paused at the land item. NAV_RETURN_TO_LAUNCH: RTL is handed over (the
   item is reached at the hand-over). Items after either are not flown.
 * Waypoint yaw (param4, heading in degrees, NaN: keep) is reached at the waypoint, blended
   smoothly along the leg before it; a takeoff's yaw during its climb.
