@@ -28,7 +28,7 @@ from qball_common import cliargs as ca
 from qball_common import mission_limits
 from qball_common import ports as P
 from qball_common.controllers import CONTROLLERS
-from qball_common.wind import GUST_SETTINGS, WIND_SETTINGS, check_setting, setting_help
+from qball_common.wind import GUST_SETTINGS, WIND_SETTINGS, setting_help
 
 from gcs_tools.errors import print_error, run_command
 
@@ -55,18 +55,10 @@ def _setting(kind: str, name: str):
     :mod:`qball_common.wind`, which the simulator's SIM_* parameters also use), checked while
     parsing (exit 2) instead of refused later by the simulator."""
     st = (WIND_SETTINGS if kind == "wind" else GUST_SETTINGS)[name]
-
-    def parse(text: str) -> float:
-        v = _finite(text)
-        try:
-            return check_setting(kind, name, v)
-        except ValueError:
-            unit = f" {st.unit}" if st.unit else ""
-            raise argparse.ArgumentTypeError(
-                f"expected the {st.doc} in {'(' if st.lo_open else '['}{st.lo:g}, {st.hi:g}]"
-                f"{unit}, got {text!r}") from None
-    parse.__name__ = "number"
-    return parse
+    unit = f" {st.unit}" if st.unit else ""
+    return ca.float_in(st.lo, st.hi, lo_open=st.lo_open,
+                       what=f"a number in {'(' if st.lo_open else '['}{st.lo:g}, {st.hi:g}]"
+                            f"{unit} ({st.doc.split(',')[0]})")
 _positive = ca.positive_float
 _positive_int = ca.positive_int
 _floats = ca.float_list

@@ -959,9 +959,16 @@ def test_wind_set_is_confirmed_and_the_simulator_then_blows_it(sitl):
     r = run_cli("wind", "show", "--sim", sim)
     assert r.returncode == 0 and ["SIM_WIND_SPD", "5"] in [ln.split() for ln in
                                                             r.stdout.splitlines()]
-    # a value the simulator refuses: exit 1, the echo shows the value it kept
+    # a value beyond the setting's range is refused while parsing (exit 2), nothing sent
     r = run_cli("wind", "set", "--speed", "55", "--sim", sim)
-    assert r.returncode == 1 and "refused SIM_WIND_SPD = 55: it kept 5" in error_line(r)
+    assert r.returncode == 2 and "[0, 40] m/s (mean wind speed), got '55'" in r.stderr
+    # a value the simulator refuses (SIM_WIND_T0 beyond its 1e6 s): exit 1, the echo shows
+    # the value it kept
+    r = run_cli("wind", "set", "--onset", "2e6", "--sim", sim)
+    assert r.returncode == 1 and "refused SIM_WIND_T0 = 2e+06: it kept" in error_line(r), \
+        error_line(r)
+    r = run_cli("wind", "show", "--sim", sim)
+    assert ["SIM_WIND_SPD", "5"] in [ln.split() for ln in r.stdout.splitlines()]
 
 
 def test_wind_gust_is_acknowledged_and_blows(sitl):
@@ -981,7 +988,7 @@ def test_wind_gust_is_acknowledged_and_blows(sitl):
     assert max(speeds[:100]) < 0.05 and max(speeds[125:]) == pytest.approx(2.0, abs=0.1)
     # a peak beyond the simulator's range is refused while parsing, before anything is sent
     r = run_cli("wind", "gust", "--peak", "50", "--dir", "0", "--sim", sim)
-    assert r.returncode == 2 and "[0, 40] m/s, got '50'" in r.stderr, r.stderr
+    assert r.returncode == 2 and "[0, 40] m/s (peak speed of the gust), got '50'" in r.stderr, r.stderr
     assert max(ap.fly(250)) < 0.05
 
 
