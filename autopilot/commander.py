@@ -254,6 +254,8 @@ class Commander:
         return RESULT_ACCEPTED, "disarmed"
 
     def request_mode(self, mode: Mode) -> tuple[int, str]:
+        if mode == self.mode and self._final_descent:  # selected again while it lands: as is
+            return RESULT_ACCEPTED, f"mode {mode.name} (landing)"
         if mode == Mode.MISSION:
             if self.mission_executor is None or not self.mission_executor.has_mission():
                 return RESULT_DENIED, "no mission uploaded"
@@ -320,16 +322,17 @@ class Commander:
             home[2] = 0.0
         return home
 
-    def mission_fence_violation(self, home_enu_m=None) -> str:
-        """Why the stored mission leaves the geofence about ``home_enu_m`` (default: home):
-        its first item outside, "" when every item is inside (module doc). A NAV_TAKEOFF climbs
-        where the vehicle is (its height is checked), a NAV_LAND descends to the ground (its
-        horizontal position); ArduPilot's home row is not flown."""
+    def mission_fence_violation(self, home_enu_m=None, items=None) -> str:
+        """Why the stored mission (or ``items``, a mission about to replace it) leaves the
+        geofence about ``home_enu_m`` (default: home): its first item outside, "" when every
+        item is inside (module doc). A NAV_TAKEOFF climbs where the vehicle is (its height is
+        checked), a NAV_LAND descends to the ground (its horizontal position); ArduPilot's home
+        row is not flown."""
         ex = self.mission_executor
         if ex is None:
             return ""
         home = self.home_enu_m if home_enu_m is None else np.asarray(home_enu_m, dtype=float)
-        for seq, command, pos in ex.flown_positions():
+        for seq, command, pos in ex.flown_positions(items):
             pos = np.array(pos, dtype=float)
             if command == _NAV_TAKEOFF:
                 pos[0:2] = home[0:2]

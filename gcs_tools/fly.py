@@ -327,7 +327,12 @@ def follow_mission(conn: Connection, items: Sequence[MissionItem], timeout_s: fl
             console.line(f"mission resumed at {_fmt_t(conn)} at item "
                          f"{(st.mission_seq or 0) + 1}/{n}")
         if seen_auto[0] and st.mode != _AUTO_MISSION:
-            if at_last or st.mode in _LANDING_MODES:
+            seq = st.mission_seq
+            own_rtl = (st.mode == "AUTO.RTL" and seq is not None and 0 <= seq < n
+                       and items[seq].command == mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH)
+            if own_rtl:  # the mission's NAV_RETURN_TO_LAUNCH hands over to RTL
+                return f"switched to {st.mode} at the mission's RTL (item {seq + 1}/{n})"
+            if at_last and st.mode not in _LANDING_MODES:
                 return f"switched to {st.mode} at the last item"
             if st.mode == _HOLD and st.armed:  # a pause (QGC's "Pause", another GCS's HOLD)
                 if not paused[0]:
@@ -336,8 +341,14 @@ def follow_mission(conn: Connection, items: Sequence[MissionItem], timeout_s: fl
                                  f"{(st.mission_seq or 0) + 1}/{n}, by another ground station: "
                                  f"waiting for AUTO.MISSION again (Ctrl-C lands it, or holds with --on-interrupt hold)")
                 return ""
-            raise GcsError(f"mission interrupted: the vehicle switched to {st.mode} at item "
-                           f"{(st.mission_seq or 0) + 1}/{n} ({_fmt_t(conn)}) and is "
+            where = (f"mission interrupted: the vehicle switched to {st.mode} at item "
+                     f"{(st.mission_seq or 0) + 1}/{n} ({_fmt_t(conn)})")
+            if st.mode == "AUTO.LAND":
+                raise GcsError(f"{where} and is landing there; it disarms after touchdown "
+                               f"('qball-gcs disarm' if it stays armed on the ground)")
+            if st.mode == "AUTO.RTL":
+                raise GcsError(f"{where} and is returning home, where it lands and disarms")
+            raise GcsError(f"{where} and is "
                            f"{'in the air' if st.landed != 'ON_GROUND' else 'on the ground'}"
                            f", {'armed' if st.armed else 'disarmed'}: 'qball-gcs land' lands "
                            f"it; with no ground station left it takes the GCS-loss action "

@@ -44,6 +44,11 @@ uploads/downloads are answered with MISSION_ACK ``MAV_MISSION_UNSUPPORTED``):
   "int" or "float32"), so a download with the message kind of the upload returns the same
   bytes (int32 degE7 stay int32, float32 params stay float32, NaN stays NaN). Across kinds
   the values are converted (degE7 <-> float32 degrees).
+* The geofence: a mission uploaded while the vehicle is armed in MISSION (it would fly it at
+  once) is checked against GF_MAX_HOR_DIST / GF_MAX_VER_DIST on arrival and refused
+  (INVALID_PARAM5_X / INVALID_PARAM7, the item and the limit in the STATUSTEXT; the mission
+  flown is kept); any other upload is stored and checked when MISSION starts
+  (:meth:`~autopilot.commander.Commander.mission_fence_violation`).
 * MISSION_CLEAR_ALL (MISSION or ALL) -> MISSION_ACK ACCEPTED. MISSION_SET_CURRENT -> the
   executor continues at that item (braking first when flying) and MISSION_CURRENT is sent at
   once; an out-of-range ``seq`` changes nothing and is reported by STATUSTEXT (and the unchanged
@@ -251,6 +256,17 @@ class MissionServer:
             self._refuse(partner, result, f"mission rejected: {reason}",
                          mavlink.MAV_MISSION_TYPE_MISSION)
             return
+        why = self._fence_of_flown_upload(up.items)
+        if why:  # the vehicle would fly it at once: the geofence is checked now
+            # the item's x (horizontal) or z is out of range, as for the mission limits
+            result = (mavlink.MAV_MISSION_INVALID_PARAM5_X if "HOR_DIST" in why
+                      else mavlink.MAV_MISSION_INVALID_PARAM7)
+            self._done = (partner, up.count, result)
+            self.stats["uploads_rejected"] += 1
+            self._refuse(partner, result,
+                         f"mission rejected: flying MISSION, {why} (mission kept)",
+                         mavlink.MAV_MISSION_TYPE_MISSION)
+            return
         self.store.replace(up.items)  # atomic: the executor sees the whole new mission
         self.stats["uploads_accepted"] += 1
         self._ack(partner, mavlink.MAV_MISSION_ACCEPTED)
@@ -357,6 +373,15 @@ class MissionServer:
         mode = 1 if in_mission else 2
         return self._mav.mission_current_encode(ex.current_seq if n else 0,
                                                 n if n else _UINT16_MAX, state, mode)
+
+    def _fence_of_flown_upload(self, items) -> str:
+        """Why ``items`` leave the geofence when the vehicle, armed in MISSION, would fly them
+        at once ("" otherwise: a stored mission is checked when it starts)."""
+        c = self.commander
+        if not (getattr(c, "armed", False) and self._in_mission_mode()
+                and hasattr(c, "mission_fence_violation")):
+            return ""
+        return c.mission_fence_violation(items=items)
 
     def _in_mission_mode(self) -> bool:
         mode = getattr(self.commander, "mode", None)

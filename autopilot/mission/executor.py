@@ -70,7 +70,7 @@ from ..control import layout as cl
 from .actions import (STATE_ACTIVE, STATE_COMPLETE, STATE_NO_MISSION, STATE_NOT_STARTED,
                       STATE_PAUSED, _Action, _BrakeAction, _Cursor, _Handover, _Item)
 from .curve import RESIDUAL_FRACTION
-from .items import MissionStore
+from .items import MissionStore, is_home_item, positions_enu_m
 from .planner import MissionPlanner
 from .timing import ACC_MAX_M_S2, JERK_MAX_M_S3
 
@@ -177,11 +177,16 @@ class MissionExecutor(MissionPlanner):
             seq = self._cursor.seq
         return min(max(seq, 0), n - 1)
 
-    def flown_positions(self) -> list[tuple[int, int, np.ndarray]]:
-        """(seq, MAV_CMD, position ENU m) of every positional item of the stored mission that
-        is flown (ArduPilot's home row is not), in order: what the geofence checks."""
-        return [(it.seq, it.command, it.pos) for it in self._items()
-                if it.pos is not None and not it.home]
+    def flown_positions(self, items=None) -> list[tuple[int, int, np.ndarray]]:
+        """(seq, MAV_CMD, position ENU m) of every positional item of the stored mission (or of
+        ``items``, StoredItems of a mission not stored yet) that is flown (ArduPilot's home row
+        is not), in order: what the geofence checks."""
+        if items is None:
+            return [(it.seq, it.command, it.pos) for it in self._items()
+                    if it.pos is not None and not it.home]
+        pos = positions_enu_m(items, self.origin)
+        return [(k, it.command, pos[k]) for k, it in enumerate(items)
+                if it.is_positional and not is_home_item(it, k, self.origin[2])]
 
     def pop_reached(self) -> list[int]:
         """The seqs reached since the last call (MISSION_ITEM_REACHED), oldest first."""

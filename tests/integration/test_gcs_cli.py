@@ -248,7 +248,8 @@ class FakeVehicle:
     MISSION_START / DO_SET_MODE AUTO.MISSION, SET_MESSAGE_INTERVAL, else UNSUPPORTED.
     Flight: sim time runs at ``rate`` x wall time; in AUTO.MISSION one item is reached every
     ``item_s`` sim seconds (MISSION_ITEM_REACHED + MISSION_CURRENT); after a last NAV_LAND it
-    disarms, otherwise it holds. ``interrupt_at``: switch to POSCTL when that item starts;
+    disarms, otherwise it holds. ``interrupt_at``: switch to ``interrupt_mode`` (POSCTL) when
+    that item starts;
     ``pause_at``: hold (AUTO.LOITER, as another ground station's "Pause") for 2 sim seconds
     when that item starts, then fly the mission on.
     Telemetry goes to 127.0.0.1:``gcs_port`` and to every peer that talked to it.
@@ -257,7 +258,7 @@ class FakeVehicle:
     def __init__(self, gcs_port: int, *, sysid: int = 1, max_items: int = 100,
                  faults: tuple[str, ...] = (), deny_arm: int = 1, item_s: float = 0.5,
                  rate: float = 10.0, interrupt_at: int | None = None,
-                 pause_at: int | None = None):
+                 interrupt_mode: str = "POSCTL", pause_at: int | None = None):
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind(("127.0.0.1", 0))
         self.sock.setblocking(False)
@@ -269,6 +270,7 @@ class FakeVehicle:
         self.max_items, self.faults, self.deny_arm = max_items, set(faults), deny_arm
         self.item_s, self.rate, self.interrupt_at = item_s, rate, interrupt_at
         self.pause_at, self._resume_t = pause_at, None
+        self.interrupt_mode = interrupt_mode
         self.items: list = []  # the stored mission (MISSION_ITEM_INT messages)
         self.counts_received = 0
         self.items_received: list[int] = []
@@ -389,7 +391,7 @@ class FakeVehicle:
         self.alt = max(self.alt, 1.0)
         self._event_t = self.t + self.item_s
         if self.interrupt_at is not None and self.current == self.interrupt_at:
-            self.mode = "POSCTL"
+            self.mode = self.interrupt_mode
         if self.pause_at is not None and self.current == self.pause_at:
             self.pause_at, self.mode, self._resume_t = None, "AUTO.LOITER", self.t + 2.0
         self._mission_current()
@@ -834,6 +836,15 @@ def test_fly_reports_an_interrupted_mission_and_a_timeout(gcs_port):
         # and the error says where the vehicle is and what comes next
         assert "in the air, armed: 'qball-gcs land' lands it" in error_line(r)
         assert "GCS-loss action" in error_line(r)
+    # another ground station's LAND in the middle of the mission is an interruption too, not
+    # the mission's end
+    with FakeVehicle(gcs_port, deny_arm=0, interrupt_at=2, interrupt_mode="AUTO.LAND") as v:
+        r = run_cli("fly", MISSIONS / "square.plan", "--connect", v.link)
+        assert r.returncode == 1, r.stdout + r.stderr
+        assert "mission interrupted: the vehicle switched to AUTO.LAND at item 3/7" in \
+            error_line(r)
+        assert "is landing there; it disarms after touchdown" in error_line(r)
+        assert "mission complete" not in r.stdout
     with FakeVehicle(gcs_port, deny_arm=0, item_s=100.0) as v:
         r = run_cli("fly", MISSIONS / "square.plan", "--connect", v.link,
                     "--mission-timeout", "5")

@@ -622,6 +622,32 @@ def test_a_mission_outside_the_geofence_is_refused_at_its_start_and_at_the_arm(b
     assert "takeoff 3 m > GF_MAX_VER_DIST 2 m" in _said(got)
 
 
+def test_a_mission_uploaded_in_flight_outside_the_geofence_is_refused_and_the_old_flown(
+        flying_bench):
+    # Given the vehicle flying a mission inside the fence
+    b = flying_bench
+    near = _enu_mission((1.0, 0.0, 1.0), (1.0, 1.0, 1.0))
+    assert upload(b, near).ack.type == M.MAV_MISSION_ACCEPTED
+    _arm_and_start(b)
+    b.step(500)
+    version = b.executor.store.version
+    # When a mission with an item 8 m away arrives
+    up = upload(b, _enu_mission((2.0, 0.0, 1.0), (8.0, 0.0, 1.0)))
+    # Then it is refused with the item and the limit, and the flown mission is kept
+    assert up.ack.type == M.MAV_MISSION_INVALID_PARAM5_X
+    assert "mission item 2: 8 m > GF_MAX_HOR_DIST 6 m" in "".join(up.texts), up.texts
+    assert b.executor.store.version == version and b.commander.mode == Mode.MISSION
+    # and one too high likewise (INVALID_PARAM7)
+    up = upload(b, _enu_mission((1.0, 0.0, 7.5)))
+    assert up.ack.type == M.MAV_MISSION_INVALID_PARAM7
+    assert b.executor.store.version == version
+    # while one inside the fence replaces it in flight, as before
+    assert upload(b, _enu_mission((0.5, 0.5, 1.0))).ack.type == M.MAV_MISSION_ACCEPTED
+    assert b.executor.store.version == version + 1
+    _fly_until(b, lambda x: not x.commander.armed, 60.0)
+    assert np.abs(np.array(b.refs)[:, 1 + cl.R_POS:3 + cl.R_POS]).max() < 1.2
+
+
 # ----------------------------------------------------------------------- flights
 def _arm_and_start(b: Bench) -> None:
     assert b.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1) == RESULT_ACCEPTED

@@ -122,3 +122,24 @@ def test_a_missions_nav_land_and_an_rtl_land_in_their_own_mode():
     assert not g.c.armed and Mode.LAND not in g.modes
     assert g.touchdown_xy == pytest.approx([0.0, 0.0], abs=0.1)
     assert math.isfinite(g.t)
+
+
+def test_selecting_the_mode_again_during_its_landing_changes_nothing():
+    # Given the square's NAV_LAND being landed (in MISSION), and an RTL landing over home
+    for select_again in (Mode.MISSION, Mode.RTL):
+        f = Flight(_square())
+        if select_again == Mode.MISSION:
+            assert f.c.request_mode(Mode.MISSION)[0] == 0
+        else:
+            assert f.c.request_takeoff(1.0)[0] == 0
+            f.fly(8.0)
+            assert f.c.request_rtl()[0] == 0
+        f.fly(60.0, until=lambda f: f.c.landing and f.E[cl.E_POS + 2] < 0.7)
+        z0, n_said = f.E[cl.E_POS + 2], len(f.c.messages)
+        # When the same mode is selected again (MAVSDK's start_mission, a second RTL)
+        assert f.c.request_mode(select_again)[0] == 0
+        f.fly(1.0)
+        # Then the descent goes on at the landing speed, nothing said, no new landing
+        assert f.c.landing and f.c.mode == select_again
+        assert z0 - f.E[cl.E_POS + 2] == pytest.approx(f.c.params.land_speed_m_s, abs=0.02)
+        assert len(f.c.messages) == n_said
