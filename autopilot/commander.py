@@ -263,7 +263,11 @@ class Commander:
                 self.home_enu_m if self.armed else self._home_if_armed_now())
             if why:
                 return RESULT_DENIED, why
-            self.mission_executor.start(self._t_s, self._pos)
+            on_ground = self.landed == LandedState.ON_GROUND
+            self.mission_executor.start(
+                self._t_s, self._pos,
+                climb_first_z_m=(self._home_if_armed_now()[2] + self.params.takeoff_alt_m
+                                 if on_ground else None))
         if mode == Mode.OFFBOARD and self.trajectory is None:
             if self._t_s - self._offboard_last_s > 1.0 or self._offboard_sp is None:
                 return RESULT_DENIED, "offboard: no setpoint stream (stream setpoints first)"

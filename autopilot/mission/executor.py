@@ -13,7 +13,9 @@ junction is continuous in position, velocity and acceleration):
 
 * NAV_TAKEOFF: a vertical climb at the current horizontal position to the item's altitude
   above home at the climb speed (MPC_Z_VEL_MAX_UP or a DO_CHANGE_SPEED climb speed); nothing
-  when already that high. The item's lat/lon are not used.
+  when already that high. The item's lat/lon are not used. A mission started (or resumed) on
+  the ground at an item that is not a NAV_TAKEOFF climbs so to MIS_TAKEOFF_ALT first, as PX4
+  does, rather than lifting off along a slant that drags the payload.
 * A *run*: consecutive NAV_WAYPOINT / NAV_SPLINE_WAYPOINT items without a hold (and the
   DO_CHANGE_SPEED and DO_JUMP items between them, jumps unrolled with their repeat counts) is
   one curve through the point where the vehicle is at rest and the waypoints, flown at the
@@ -121,6 +123,10 @@ class MissionExecutor(MissionPlanner):
         # a NAV_LAND handed to the commander, not touched down yet: (seq, store version,
         # the cursor after it); meanwhile the executor is paused at the land item
         self._landing: tuple[int, int, _Cursor] | None = None
+        # started on the ground: climb vertically to this height (ENU z) first unless the
+        # mission starts with its NAV_TAKEOFF (planner._plan_climb_first)
+        self._climb_first_z_m: float | None = None
+        self._start_climb_z_m: float | None = None
         self.last_plan_info: dict = {}  # the last run planned: points, length, duration, speeds
 
     # ------------------------------------------------------------------ public state
@@ -195,12 +201,16 @@ class MissionExecutor(MissionPlanner):
         return out
 
     # --------------------------------------------------------------------- requests
-    def start(self, t_s: float, pos_enu_m=None) -> None:
+    def start(self, t_s: float, pos_enu_m=None, climb_first_z_m: float | None = None) -> None:
         """MISSION mode entered: the reference continues from the commander's reference at
         the next :meth:`reference` (resuming at the first item not reached; from item 0 for a
         new or a completed mission). A start while the mission is being flown (nothing else
-        wrote the reference since the last :meth:`reference`) changes nothing."""
+        wrote the reference since the last :meth:`reference`) changes nothing.
+        ``climb_first_z_m``: the vehicle is on the ground; unless the mission continues with
+        its NAV_TAKEOFF it climbs vertically to this height (ENU z) first, as PX4 takes off
+        to MIS_TAKEOFF_ALT before a mission started on the ground."""
         self._pending_start = True
+        self._start_climb_z_m = climb_first_z_m
         if pos_enu_m is not None:
             self._rest_pos = np.asarray(pos_enu_m, dtype=float).copy()
 
@@ -291,6 +301,7 @@ class MissionExecutor(MissionPlanner):
         """Start or resume from the reference state in R."""
         self._pending_start = False
         self._landing = None
+        self._climb_first_z_m, self._start_climb_z_m = self._start_climb_z_m, None
         new_version = self.store.version != self._version
         if new_version or self._state == STATE_COMPLETE:
             self._cursor = _Cursor()  # from item 0, jump counters reset

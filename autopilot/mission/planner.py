@@ -59,6 +59,9 @@ class MissionPlanner:
         n = len(items)
         cur = self._cursor.copy()
         xy_default, z_default = self._speeds()
+        climb_to, self._climb_first_z_m = self._climb_first_z_m, None
+        if climb_to is not None and self._plan_climb_first(items, cur, climb_to, z_default):
+            return
         speed_start = cur.speed_m_s if cur.speed_m_s is not None else xy_default
         p0, yaw0 = self._rest_pos.copy(), self._rest_yaw
         pts = [p0]
@@ -173,6 +176,27 @@ class MissionPlanner:
             self._actions.append(_Handover(end_pos, end_yaw, max(n - 1, 0), True, after,
                                            STATE_COMPLETE))
         # "next": planned again when this run is complete
+
+    def _plan_climb_first(self, items: list[_Item], cur: _Cursor, z_target: float,
+                          z_default: float) -> bool:
+        """A mission started on the ground at an item that is not a NAV_TAKEOFF climbs
+        vertically to ``z_target`` first (PX4 takes off to MIS_TAKEOFF_ALT so), instead of
+        lifting off along a slant that drags the payload. True when a climb was planned."""
+        seq = cur.seq
+        while seq < len(items) and (items[seq].home or items[seq].command == _CHANGE_SPEED):
+            seq += 1
+        p0 = self._rest_pos.copy()
+        if seq >= len(items) or items[seq].command == _TAKEOFF \
+                or p0[2] >= z_target - TAKEOFF_TOL_M:
+            return False
+        line = _Line(p0, (p0[0], p0[1], z_target))
+        climb = cur.climb_m_s if cur.climb_m_s is not None else z_default
+        prof = SpeedProfile.rest_to_rest(line.length_m, [(0.0, climb)], self.acc_max_m_s2,
+                                         self.jerk_max_m_s3)
+        self._actions.append(_PathAction(line, prof, [], [], self._rest_yaw, cur, cur.seq))
+        self.last_plan_info = {"takeoff_m": line.length_m, "duration_s": prof.duration_s,
+                               "implicit": True}
+        return True
 
     def _plan_takeoff(self, it: _Item, cur: _Cursor, p0, yaw0: float, z_default: float,
                       marks) -> None:

@@ -143,3 +143,26 @@ def test_selecting_the_mode_again_during_its_landing_changes_nothing():
         assert f.c.landing and f.c.mode == select_again
         assert z0 - f.E[cl.E_POS + 2] == pytest.approx(f.c.params.land_speed_m_s, abs=0.02)
         assert len(f.c.messages) == n_said
+
+
+def test_a_mission_started_on_the_ground_without_a_takeoff_climbs_vertically_first():
+    # Given the square started on the ground at its first waypoint (item 2: (2, 0) at 1 m),
+    # skipping its NAV_TAKEOFF (MISSION_START first_item 2, as PX4 allows)
+    f = Flight(_square())
+    assert f.c.mission_executor.set_current(2)
+    assert f.c.request_mode(Mode.MISSION)[0] == 0
+    # When it flies, Then it climbs straight up to MIS_TAKEOFF_ALT (1 m) before it moves
+    # sideways (a slanted lift-off drags the payload over the ground)
+    track = []
+    for _ in range(2500):
+        f.fly(DT_S)
+        track.append(f.E[cl.E_POS:cl.E_POS + 3].copy())
+        if f.xy[0] > 1.0:
+            break
+    track = np.array(track)
+    below = track[:, 2] < f.c.params.takeoff_alt_m - 0.02
+    assert below.sum() > 100
+    assert np.abs(track[below, 0:2]).max() < 1e-6
+    # and then flies the mission from item 2 on, the takeoff item never reported
+    f.fly(60.0, until=lambda f: not f.c.armed)
+    assert not f.c.armed and f.touchdown_xy == pytest.approx([0.0, 0.0], abs=0.01)
