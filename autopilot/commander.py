@@ -17,13 +17,14 @@ TAKEOFF       AUTO.TAKEOFF (4, 2)  climb to the takeoff altitude above home, the
 MISSION       AUTO.MISSION (4, 4)  fly the uploaded mission (mission executor); its NAV_LAND
                                    is landed in MISSION, as in PX4
 RTL           AUTO.RTL (4, 5)      climb to the return altitude, fly home, land there (in RTL)
-LAND          AUTO.LAND (4, 6)     descend where the vehicle is, detect touchdown, disarm
+LAND          AUTO.LAND (4, 6)     brake, descend at the stop point, detect touchdown, disarm
 OFFBOARD      OFFBOARD (6, 0)      follow SET_POSITION_TARGET_LOCAL_NED / an experiment
 ============  ===================  ==========================================================
 
 A landing is the same descent in all three (:attr:`Commander.landing`): at ``land_speed_m_s``
-straight down from where it began (LAND: the position when the mode was entered; a mission's
-NAV_LAND: above its point; RTL: above home), touchdown, then the disarm after
+straight down from where it began (LAND: the stop point of the motion when the mode was
+entered, as PX4's, 2 v / ``shaper_bandwidth_rad_s`` ahead, never back to an earlier target; a
+mission's NAV_LAND: above its point; RTL: above home), touchdown, then the disarm after
 ``landed_disarm_s`` (COM_DISARM_LAND). As in PX4, a mission's landing and an RTL's stay in
 their mode to the disarm: a client that waits for the mode to change sees it change at the end.
 
@@ -445,7 +446,14 @@ class Commander:
         if mode != Mode.TAKEOFF:
             self._takeoff_alt_m = None
         if not keep_target and mode in (Mode.POSITION, Mode.HOLD, Mode.LAND):
-            self.target = self._pos.copy()  # LAND: straight down from here, as PX4
+            self.target = self._pos.copy()
+            if mode == Mode.LAND and self.armed:
+                # as PX4, land at the stop point: where braking from the reference's velocity
+                # ends. The shaper, restarted below from (R pos, R vel) with no acceleration,
+                # reaches R pos + 2 v / w without overshoot or coming back
+                w = self.params.shaper_bandwidth_rad_s
+                self.target[0:2] = (self.R[cl.R_POS:cl.R_POS + 2]
+                                    + 2.0 * self.R[cl.R_VEL:cl.R_VEL + 2] / w)
         if self._final_descent:
             self._final_descent = False
             self._end_mission_landing()

@@ -1,6 +1,6 @@
-"""LAND descends where the vehicle is, whatever mode it came from (PX4's Land): a LAND command
-in a mission, a GCS-loss LAND after a reposition and a LAND from OFFBOARD all touch down below
-the point where the landing began, never at an earlier target. A mission's NAV_LAND and an
+"""LAND lands where the vehicle is, whatever mode it came from (PX4's Land): at the stop
+point of its motion (braking from the reference's velocity v, 2 v / w ahead with the shaper's
+bandwidth w, without coming back), never at an earlier target. A mission's NAV_LAND and an
 RTL land in their own mode (AUTO.MISSION, AUTO.RTL), as PX4 does.
 
 The commander is stepped at 250 Hz with an estimate that follows its reference exactly (the
@@ -57,6 +57,24 @@ class Flight:
     def xy(self) -> np.ndarray:
         return self.E[cl.E_POS:cl.E_POS + 2].copy()
 
+    def stop_point(self) -> tuple[np.ndarray, np.ndarray]:
+        """(the stop point of the reference's motion now, the unit direction of that motion)."""
+        R = self.c.R
+        v = R[cl.R_VEL:cl.R_VEL + 2].copy()
+        stop = R[cl.R_POS:cl.R_POS + 2] + 2.0 * v / self.c.params.shaper_bandwidth_rad_s
+        return stop, v / max(np.linalg.norm(v), 1e-9)
+
+    def land_and_track(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Fly to the disarm; (stop point at the start, direction, along-track positions)."""
+        stop, u = self.stop_point()
+        along = []
+        for _ in range(int(30.0 / DT_S)):
+            self.fly(DT_S)
+            along.append(float(self.xy @ u))
+            if not self.c.armed:
+                break
+        return stop, u, np.array(along)
+
 
 def _square():
     mission = load_mission(MISSIONS / "square.plan")
@@ -72,19 +90,21 @@ def _wire(it, seq):
 
 
 def test_land_during_a_mission_lands_where_the_vehicle_is():
-    # Given the 2 m square, flown until it is on its second leg, 2 m from home
+    # Given the 2 m square, flown until it is on its third leg, 2.5 m from home
     f = Flight(_square())
     assert f.c.request_mode(Mode.MISSION)[0] == 0
     f.fly(60.0, until=lambda f: f.c.mission_executor.current_seq == 4
-          and np.linalg.norm(f.xy) > 2.2)
-    start = f.xy
+          and f.xy[0] < 1.5)  # on the leg (2, 2) -> (0, 2)
+    speed = np.linalg.norm(f.c.R[cl.R_VEL:cl.R_VEL + 2])
+    assert speed > 0.3  # cruising
     # When LAND is commanded there
     assert f.c.request_land()[0] == 0
-    f.fly(30.0, until=lambda f: not f.c.armed)
-    # Then it touches down below where the landing began (braking from cruise, < 0.3 m),
-    # not at home or any earlier target (>= 2 m away)
+    stop, u, along = f.land_and_track()
+    # Then it brakes to the stop point without coming back, and touches down there, not at
+    # home or any earlier target (>= 2 m away)
     assert not f.c.armed and f.touchdown_xy is not None
-    assert np.linalg.norm(f.touchdown_xy - start) < 0.3
+    assert np.linalg.norm(f.touchdown_xy - stop) < 0.01
+    assert np.all(np.diff(along) > -1e-6) and along.max() <= float(stop @ u) + 0.01
     assert np.linalg.norm(f.touchdown_xy) > 2.0
 
 
@@ -98,12 +118,13 @@ def test_a_gcs_loss_land_during_a_mission_lands_in_place():
     assert f.c.request_mode(Mode.MISSION)[0] == 0
     f.fly(60.0, until=lambda f: f.c.mission_executor.current_seq == 4
           and f.xy[0] < 1.2)  # halfway along the leg (2, 2) -> (0, 2)
-    start = f.xy
     # When the ground station is lost there (NAV_GCS_ACT 3: land)
     f.c.gcs_lost = True
-    f.fly(30.0, until=lambda f: not f.c.armed)
-    # Then it lands below where it was, not back over home where it held
-    assert f.touchdown_xy is not None and np.linalg.norm(f.touchdown_xy - start) < 0.3
+    f.fly(DT_S)  # the failsafe's LAND begins at this step
+    stop, u, along = f.land_and_track()
+    # Then it lands at the stop point of its motion, not back over home where it held
+    assert f.touchdown_xy is not None and np.linalg.norm(f.touchdown_xy - stop) < 0.02
+    assert np.all(np.diff(along) > -1e-6)
     assert np.linalg.norm(f.touchdown_xy) > 2.0
 
 
