@@ -120,6 +120,10 @@ def build_parser():
                         "(the interface: autopilot.control.external)")
     p.add_argument("--experiment", choices=("paper", "paper-smooth"), default=None,
                    help="every autopilot arms at t = 0 and flies the paper's scenario")
+    p.add_argument("--identity", choices=("px4", "generic"), default="px4",
+                   help="what every autopilot says it is (as qball-autopilot --identity): px4 "
+                        "(default; PX4 modes, parameters and version for QGC / MAVSDK / "
+                        "MAVProxy) or generic (MAV_AUTOPILOT_GENERIC, REAL32 parameters)")
     p.add_argument("--seed", type=ca.seed, default=0, metavar="N",
                    help="base seed (instance i uses seed + i; default 0)")
     p.add_argument("--tlog-dir", default=None, metavar="DIR",
@@ -192,7 +196,8 @@ def children_for(args, v: Vehicle) -> list[ChildProcess]:
     ap = [py, "-m", "autopilot.cli", "--instance", str(v.instance),
           "--sitl", f"127.0.0.1:{v.hil_port}", "--gcs-port", str(v.gcs_link_port),
           "--controller", args.controller, "--speed", speed, "--log-level", args.log_level,
-          "--out", f"127.0.0.1:{v.gcs_out_port}", "--out", f"127.0.0.1:{v.watch_port}"]
+          "--out", f"127.0.0.1:{v.gcs_out_port}", "--out", f"127.0.0.1:{v.watch_port}",
+          "--identity", args.identity]
     if args.experiment:
         ap += ["--experiment", args.experiment]
     if args.tlog_dir:
@@ -239,7 +244,8 @@ def _group_argv(args, vehicles: list[Vehicle]) -> tuple[list[str], list[str]]:
     ap = [py, "-m", "autopilot.fleet", "--count", n, "--instance", first,
           "--sitl-ports", ports("hil_port"), "--gcs-ports", ports("gcs_link_port"),
           "--controller", args.controller, "--speed", speed, "--log-level", args.log_level,
-          "--outs", outs("gcs_out_port"), "--outs", outs("watch_port")]
+          "--outs", outs("gcs_out_port"), "--outs", outs("watch_port"),
+          "--identity", args.identity]
     if args.experiment:
         ap += ["--experiment", args.experiment]
     if args.tlog_dir:

@@ -272,7 +272,8 @@ def _children_of(pid: int) -> list[int]:
 @pytest.mark.parametrize("groups", [None, 2])
 def test_qball_stack_shared_processes_runs_two_processes_per_group(tmp_path, groups):
     """Given ``qball-stack --count 3 --processes shared --free-ports --speed max`` (one group
-    by default for 3 vehicles; ``--groups 2``: vehicles 1-2 and 3)
+    by default for 3 vehicles; ``--groups 2``: vehicles 1-2 and 3, with ``--identity
+    generic``)
     Then it starts two children per group (sitl.fleet and autopilot.fleet, serving 2 + 1
     vehicles with --groups 2), reports the three vehicles up, and each vehicle's telemetry port
     hears HEARTBEATs of its own system id only;
@@ -283,7 +284,7 @@ def test_qball_stack_shared_processes_runs_two_processes_per_group(tmp_path, gro
         stack = procs.start("qball-stack", [
             sys.executable, "-m", "qball_flights.stack", "--count", str(N), "--processes",
             "shared", "--free-ports", "--speed", "max", "--log-level", "WARNING",
-            *(["--groups", str(groups)] if groups else [])])
+            *(["--groups", str(groups), "--identity", "generic"] if groups else [])])
         stack.wait_log(r"3 vehicle\(s\) up", STARTUP_S)
         spans = "systems 1..3" if groups is None else "systems 1..2 | systems 3..3"
         stack.wait_log(re.escape(f"({spans})"), 10.0)
@@ -306,6 +307,7 @@ def test_qball_stack_shared_processes_runs_two_processes_per_group(tmp_path, gro
                 s.bind(("127.0.0.1", port))
                 s.settimeout(0.1)
             heard = {}
+            autopilots: set[int] = set()
             for sysid, s in socks.items():
                 mav = mavlink.MAVLink(None)
                 mav.robust_parsing = True
@@ -322,12 +324,16 @@ def test_qball_stack_shared_processes_runs_two_processes_per_group(tmp_path, gro
                     for m in mav.parse_buffer(data) or []:
                         if m.get_type() == "HEARTBEAT":
                             seen.add(m.get_srcSystem())
+                            autopilots.add(m.autopilot)
                             n_hb += 1
                 heard[sysid] = seen
         finally:
             for s in socks.values():
                 s.close()
         assert heard == {1: {1}, 2: {2}, 3: {3}}, heard
+        # and every vehicle says the identity asked for (--identity; px4 by default)
+        assert autopilots == {mavlink.MAV_AUTOPILOT_GENERIC if groups
+                              else mavlink.MAV_AUTOPILOT_PX4}, autopilots
         stack.signal(signal.SIGTERM)
         assert stack.wait(30.0) == 0
         _wait(lambda: not any(Path("/proc", str(k)).exists() for k in kids), 10.0,
