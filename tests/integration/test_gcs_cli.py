@@ -250,8 +250,8 @@ class FakeVehicle:
     ``item_s`` sim seconds (MISSION_ITEM_REACHED + MISSION_CURRENT); after a last NAV_LAND it
     disarms, otherwise it holds. ``interrupt_at``: switch to ``interrupt_mode`` (POSCTL) when
     that item starts;
-    ``pause_at``: hold (AUTO.LOITER, as another ground station's "Pause") for 2 sim seconds
-    when that item starts, then fly the mission on.
+    ``pause_at``: hold (AUTO.LOITER, as another ground station's "Pause") for 10 sim seconds
+    (1 s of wall time) when that item starts, then fly the mission on.
     Telemetry goes to 127.0.0.1:``gcs_port`` and to every peer that talked to it.
     """
 
@@ -392,8 +392,10 @@ class FakeVehicle:
         self._event_t = self.t + self.item_s
         if self.interrupt_at is not None and self.current == self.interrupt_at:
             self.mode = self.interrupt_mode
+            if self.mode == "AUTO.LAND":  # a landing that lasts (30 sim s, 3 s of wall time)
+                self._event_t = self.t + 30.0
         if self.pause_at is not None and self.current == self.pause_at:
-            self.pause_at, self.mode, self._resume_t = None, "AUTO.LOITER", self.t + 2.0
+            self.pause_at, self.mode, self._resume_t = None, "AUTO.LOITER", self.t + 10.0
         self._mission_current()
 
     # --- messages -----------------------------------------------------------------------
@@ -814,7 +816,7 @@ def test_fly_on_an_armed_vehicle_refuses_before_sending_its_mission(gcs_port):
 
 
 def test_fly_waits_through_a_pause_by_another_ground_station(gcs_port):
-    # Given a vehicle that another ground station pauses (HOLD) at item 3 for 2 s of sim time
+    # Given a vehicle that another ground station pauses (HOLD) at item 3 for 10 s of sim time
     with FakeVehicle(gcs_port, deny_arm=0, pause_at=2) as v:
         r = run_cli("fly", MISSIONS / "square.plan", "--connect", v.link)
         # Then fly says so, waits, and follows the mission to its end after the resume
