@@ -380,8 +380,9 @@ def land_and_disarm(conn: Connection, opts: FlyOptions, console: Console,
     its last item, a NAV_LAND, is being landed or was reached) and wait for the disarm."""
     st = conn.state
     if mission_lands and st.armed:
-        console.line(f"the mission's NAV_LAND: on the ground at {_fmt_t(conn)}, waiting for "
-                     f"the disarm" if st.landed == "ON_GROUND" else
+        touched = result.n_items - 1 in result.reached  # reached at the touchdown
+        console.line(f"the mission's NAV_LAND touched down at {_fmt_t(conn)}; waiting for the "
+                     f"disarm" if touched else
                      f"landing (the mission's NAV_LAND) at {_fmt_t(conn)}")
     elif st.armed and opts.land and st.mode not in _LANDING_MODES \
             and st.landed != "ON_GROUND":
