@@ -154,7 +154,8 @@ class Shaper:
 
 
 #: the landed state of an armed vehicle off the ground, by mode (IN_AIR for the others)
-_AIRBORNE_STATE = {Mode.TAKEOFF: LandedState.TAKEOFF, Mode.LAND: LandedState.LANDING}
+#: (LANDING: :attr:`Commander.landing`, which also covers MISSION's and RTL's landings)
+_AIRBORNE_STATE = {Mode.TAKEOFF: LandedState.TAKEOFF}
 
 _NAV_TAKEOFF, _NAV_LAND = 22, 21  # MAV_CMD values (fixed by MAVLink)
 
@@ -237,8 +238,7 @@ class Commander:
                 if why:
                     return RESULT_DENIED, why
             self.armed = True
-            self.home_enu_m = self._pos.copy()
-            self.home_enu_m[2] = 0.0 if self.landed == LandedState.ON_GROUND else self._pos[2]
+            self.home_enu_m = self._home_if_armed_now()
             self._hold_here()
             if self.mode == Mode.TAKEOFF and self._takeoff_alt_m is not None:
                 # NAV_TAKEOFF came before the arm (PX4 and QGC do it in this order): climb now
@@ -260,15 +260,14 @@ class Commander:
         if mode == Mode.MISSION:
             if self.mission_executor is None or not self.mission_executor.has_mission():
                 return RESULT_DENIED, "no mission uploaded"
-            why = self.mission_fence_violation(
-                self.home_enu_m if self.armed else self._home_if_armed_now())
+            home = self.home_enu_m if self.armed else self._home_if_armed_now()
+            why = self.mission_fence_violation(home)
             if why:
                 return RESULT_DENIED, why
             on_ground = self.landed == LandedState.ON_GROUND
             self.mission_executor.start(
                 self._t_s, self._pos,
-                climb_first_z_m=(self._home_if_armed_now()[2] + self.params.takeoff_alt_m
-                                 if on_ground else None))
+                climb_first_z_m=home[2] + self.params.takeoff_alt_m if on_ground else None)
         if mode == Mode.OFFBOARD and self.trajectory is None:
             if self._t_s - self._offboard_last_s > 1.0 or self._offboard_sp is None:
                 return RESULT_DENIED, "offboard: no setpoint stream (stream setpoints first)"
@@ -476,7 +475,8 @@ class Commander:
         self._enter(done if isinstance(done, Mode) else Mode.HOLD, keep_target=True)
 
     def _begin_final_descent(self) -> None:
-        """Land in the current mode (MISSION's NAV_LAND, RTL over home) from ``target``."""
+        """Land the mission's NAV_LAND in MISSION from ``target`` (the shaper, idle while the
+        mission wrote the reference, restarts from it; RTL's own landing continues its shaper)."""
         self._final_descent = True
         self.say(6, "landing")
         self.shaper.reset(self.R[cl.R_POS:cl.R_POS + 3], self.R[cl.R_VEL:cl.R_VEL + 3])
