@@ -26,6 +26,7 @@ import numpy as np
 from qball_common.controllers import DEFAULT_CONTROLLER
 from qball_common.geodesy import DEFAULT_ORIGIN
 from qball_common.ports import LOOPBACK, ports_for_instance
+from qball_common.spinwait import SpinBudget, spin_budget_s
 
 from .commander import Commander, CommanderParams, Mode
 from .core import FlightCore
@@ -73,6 +74,9 @@ class AutopilotOptions:
     signing_key_file: str | None = None  # MAVLink 2 signing of the GCS link (qball_common.signing)
     hil_timeout_s: float | None = None  # None: hil_timeout_for(speed_factor)
     identity: str = "px4"  # HEARTBEAT autopilot type: "px4" or "generic" (gcs.link.IDENTITIES)
+    #: busy-poll for the next frame before blocking (wall clock; qball_common.spinwait); None:
+    #: DEFAULT_SPIN_US when unpaced (speed_factor inf), 0 (off) when paced
+    spin_wait_s: float | None = None
 
     @property
     def sysid(self) -> int:
@@ -98,8 +102,10 @@ class Autopilot:
         self.params = ParamStore(self.core, self.commander)
         if opts.params_file:
             self.params.load(opts.params_file)
+        spin = SpinBudget(spin_budget_s(opts.spin_wait_s, opts.speed_factor))  # ValueError first
         self.hil = HilClient((opts.sitl_host, opts.sitl_port or ports.hil), sysid=opts.sysid,
                              bind=(opts.bind_host, 0))
+        self.hil.spin = spin
         signing = None
         if opts.signing_key_file is not None:
             from qball_common.signing import SigningConfig, key_file_is_private
@@ -300,6 +306,8 @@ class Autopilot:
                  self.steps, self.last_t_s,
                  " ".join(f"{k}={v}" for k, v in self.gcs.stats.items()),
                  " ".join(f"{k}={v}" for k, v in self.hil.stats.items()))
+        if self.hil.spin.budget_s > 0.0:
+            log.info("HIL wait spin: %s", self.hil.spin.describe())
         if self.gcs.signing_counters is not None:
             log.info("GCS link signing: %s", " ".join(
                 f"{k}={v}" for k, v in self.gcs.signing_counters.as_dict().items()))

@@ -11,6 +11,7 @@ import threading
 from qball_common import cliargs as ca
 from qball_common import ports as P
 from qball_common.controllers import DEFAULT_CONTROLLER
+from qball_common.spinwait import DEFAULT_SPIN_US
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -60,6 +61,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--hil-timeout", type=ca.positive_float, default=None, metavar="S",
                    help="report the simulator link lost after this much wall time without a "
                         "sensor frame (default 0.5 / speed, at least 0.2)")
+    p.add_argument("--spin-us", type=ca.nonneg_float, default=None, metavar="US",
+                   help="busy-poll the HIL socket for up to US microseconds of wall time before "
+                        "blocking for the next sensor frame (faster lockstep, costs a core while "
+                        "it spins; backs off by itself on a busy machine). Default: "
+                        f"{DEFAULT_SPIN_US:g} with --speed max, 0 (off) otherwise")
     p.add_argument("--realtime", action="store_true",
                    help="ask for real-time scheduling (SCHED_FIFO, else nice -10; needs the "
                         "privilege, says so otherwise): steadier lockstep on a busy machine")
@@ -94,7 +100,7 @@ def main(argv: list[str] | None = None) -> int:
         controller=args.controller, hil_rate_hz=args.hil_rate, speed_factor=args.speed,
         experiment=args.experiment, params_file=args.params, tlog_path=args.tlog,
         zenoh=args.zenoh, signing_key_file=args.signing_key, hil_timeout_s=args.hil_timeout,
-        identity=args.identity)
+        identity=args.identity, spin_wait_s=None if args.spin_us is None else args.spin_us * 1e-6)
     try:
         ap = Autopilot(opts)
     except OSError as exc:

@@ -59,11 +59,13 @@ import logging
 import math
 import socket
 import struct
+import time
 
 import numpy as np
 
 from qball_common.frames import ned_to_enu, quat_ned_frd_to_enu_flu
 from qball_common.mavwire import mavlink, x25crc
+from qball_common.spinwait import SpinBudget
 
 from .estimator import (
     I_ACC, I_ALPHA, I_BARO_ALT, I_BETA, I_GYRO, I_MAG, I_MOC_POS, I_MOC_QUAT, I_MOC_T,
@@ -75,6 +77,7 @@ log = logging.getLogger(__name__)
 
 MAX_DATAGRAM = 65535
 _DONTWAIT = socket.MSG_DONTWAIT
+_perf_counter = time.perf_counter
 
 # the decoder writes contiguous blocks of the input array: the layout it relies on
 assert (I_ACC, I_GYRO, I_MAG, I_PRESS, I_TEMP, I_BARO_ALT) == tuple(
@@ -187,6 +190,7 @@ class HilClient:
             pass
         self.sock.setblocking(False)
         self.wait_timeout_s = 0.0  # the kernel timeout of wait(); 0: wait() is poll()
+        self.spin = SpinBudget(0.0)  # wait()'s busy-poll before it blocks (off by default)
         self.mav = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=compid)
         self.mav.robust_parsing = True
         # the compiled codec's tables: constants and the link state (the properties below)
@@ -363,9 +367,27 @@ class HilClient:
 
     def wait(self) -> bool:
         """Block up to :attr:`wait_timeout_s` for the next datagram, then as :meth:`poll`:
-        True if a new HIL_SENSOR completed a frame (False after the timeout)."""
+        True if a new HIL_SENSOR completed a frame (False after the timeout). When
+        :attr:`spin` says so, the socket is first polled for up to its budget
+        (:mod:`qball_common.spinwait`)."""
+        recv = self.sock.recv
+        spin = self.spin
+        if spin.take():
+            end = _perf_counter() + spin.budget_s
+            while True:
+                try:
+                    data = recv(MAX_DATAGRAM, _DONTWAIT)
+                except BlockingIOError:
+                    if _perf_counter() < end:
+                        continue
+                    spin.miss()
+                    break
+                except OSError:  # ICMP port unreachable
+                    return False
+                spin.hit()
+                return self._take(data) or self.poll()
         try:
-            data = self.sock.recv(MAX_DATAGRAM)  # non-blocking unless set_wait_timeout
+            data = recv(MAX_DATAGRAM)  # non-blocking unless set_wait_timeout
         except OSError:  # the timeout (EAGAIN), or ICMP port unreachable
             return False
         return self._take(data) or self.poll()

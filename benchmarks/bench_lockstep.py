@@ -176,19 +176,33 @@ def hil_datagram_sizes() -> tuple[list[int], int]:
     return [with_mocap if i in (0, 2) else plain for i in range(5)], len(act.pack(mav))
 
 
-def _udp_echo_child(port: int, answer_bytes: int) -> int:
+def _recv_spinning(recv, buf, deadline_s: float):
+    """``recv(buf, 0, MSG_DONTWAIT)`` until a datagram comes (its size, or its (size, address)),
+    polling without blocking; socket.timeout after ``deadline_s`` of wall time."""
+    dontwait = socket.MSG_DONTWAIT
+    end = time.perf_counter() + deadline_s
+    while True:
+        try:
+            return recv(buf, 0, dontwait)
+        except BlockingIOError:
+            if time.perf_counter() > end:
+                raise socket.timeout("no datagram") from None
+
+
+def _udp_echo_child(port: int, answer_bytes: int, spin: bool) -> int:
     """The echo partner (``--udp-echo``): answer every datagram with ``answer_bytes`` bytes,
-    until a datagram of 1 byte (or 10 s of silence)."""
+    until a datagram of 1 byte (or 10 s of silence); ``spin``: poll without blocking."""
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sock.bind(("127.0.0.1", port))
-    sock.settimeout(10.0)
+    # spinning: non-blocking (a socket with a timeout would wait in poll() before each recv)
+    sock.setblocking(False) if spin else sock.settimeout(10.0)
     buf = bytearray(65535)
     answer = bytes(answer_bytes)
     recv_into, sendto = sock.recvfrom_into, sock.sendto
     print("ready", flush=True)
     try:
         while True:
-            n, addr = recv_into(buf)
+            n, addr = _recv_spinning(recv_into, buf, 10.0) if spin else recv_into(buf)
             if n == 1:
                 return 0
             sendto(answer, addr)
@@ -198,14 +212,16 @@ def _udp_echo_child(port: int, answer_bytes: int) -> int:
         sock.close()
 
 
-def bench_udp_echo(n: int, workdir: Path) -> float:
+def bench_udp_echo(n: int, workdir: Path, spin: bool = False) -> float:
     """Round trips/s of a bare two-process UDP echo with the HIL step's datagram sizes (see
-    the module doc)."""
+    the module doc); ``spin``: both ends poll their socket without blocking (the spinning
+    echo, the floor of a lockstep that spins as ``--spin-us`` does)."""
     sizes, answer_bytes = hil_datagram_sizes()
     port = free_udp_ports(1)[0]
-    log_path = workdir / "udp_echo.log"
+    log_path = workdir / f"udp_echo{'_spin' if spin else ''}.log"
     child = ChildProcess("udp-echo", [sys.executable, str(Path(__file__).resolve()),
-                                      "--udp-echo", str(port), str(answer_bytes)], log_path)
+                                      "--udp-echo", str(port), str(answer_bytes),
+                                      str(int(spin))], log_path)
     child.start()
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     try:
@@ -215,18 +231,22 @@ def bench_udp_echo(n: int, workdir: Path) -> float:
                 raise RuntimeError(f"the UDP echo partner did not start; see {log_path}")
             time.sleep(0.01)
         sock.bind(("127.0.0.1", 0))
-        sock.settimeout(2.0)
+        sock.setblocking(False) if spin else sock.settimeout(2.0)
         sock.connect(("127.0.0.1", port))
         out = [bytes(k) for k in sizes]
         buf = bytearray(65535)
         send, recv_into = sock.send, sock.recv_into
+
+        def recv():
+            return _recv_spinning(recv_into, buf, 2.0) if spin else recv_into(buf)
+
         for i in range(min(n, 200)):  # warm up both ends
             send(out[i % 5])
-            recv_into(buf)
+            recv()
         t0 = time.perf_counter()
         for i in range(n):
             send(out[i % 5])
-            if recv_into(buf) != answer_bytes:
+            if recv() != answer_bytes:
                 raise RuntimeError("UDP echo answer of the wrong size")
         dt = time.perf_counter() - t0
         send(b"\x00")
@@ -288,8 +308,9 @@ class Flight:
     """One paper flight through qball-sitl and qball-autopilot (see the module doc)."""
 
     def __init__(self, repo: Path, speed: str, stop_at_s: float, workdir: Path, tag: str,
-                 sample_every_s: float = 0.0):
+                 sample_every_s: float = 0.0, extra: tuple[str, ...] = ()):
         self.repo, self.speed, self.stop_at_s = repo, speed, stop_at_s
+        self.extra = list(extra)  # given to both processes
         self.truth = workdir / f"{tag}.truth"
         self.sitl_log = workdir / f"{tag}.sitl.log"
         self.ap_log = workdir / f"{tag}.autopilot.log"
@@ -305,11 +326,11 @@ class Flight:
         sitl_cmd = [py, "-m", "sitl.cli", "--config", str(config), "--speed", self.speed,
                     "--stop-at", f"{self.stop_at_s:g}",
                     "--truth-log", str(self.truth), "--hil-port", str(hil), "--sim-port", str(sim),
-                    "--log-level", "INFO", *EXTRA_ARGS]
+                    "--log-level", "INFO", *EXTRA_ARGS, *self.extra]
         ap_cmd = [py, "-m", "autopilot.cli", "--experiment", "paper", "--controller", "rbf",
                   "--sitl", f"127.0.0.1:{hil}", "--gcs-port", str(gcs), "--out",
                   f"127.0.0.1:{out}", "--speed", self.speed, "--log-level", "WARNING",
-                  *EXTRA_ARGS]
+                  *EXTRA_ARGS, *self.extra]
         # each with its output in its log, in this process's group (reaped here: os.wait4
         # gives the SITL's CPU time)
         sitl = ChildProcess("sitl", sitl_cmd, self.sitl_log, cwd=self.repo, new_session=False)
@@ -440,7 +461,7 @@ def _lat(d: dict, key: str) -> str:
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if argv[:1] == ["--udp-echo"]:  # the echo partner of bench_udp_echo, a child
-        return _udp_echo_child(int(argv[1]), int(argv[2]))
+        return _udp_echo_child(int(argv[1]), int(argv[2]), argv[3:4] == ["1"])
     ap = ca.OneLineParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--repeat", type=ca.nonneg_int, default=3,
                     help="repeats of (a) and (b) (default 3; 0 skips them)")
@@ -455,6 +476,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--workdir", type=Path, default=None,
                     help="keep the processes' logs and truth logs here (default: a temporary "
                          "directory, removed)")
+    ap.add_argument("--no-spin-off", dest="spin_off", action="store_false",
+                    help="do not also fly each repeat with --spin-us 0 (e.g. for a revision "
+                         "without that option)")
     ap.add_argument("--realtime", action="store_true",
                     help="run both processes with --realtime (SCHED_FIFO when permitted)")
     ap.add_argument("--repo", type=Path, default=REPO,
@@ -471,22 +495,37 @@ def main(argv: list[str] | None = None) -> int:
         if args.repeat > 0:
             rows = []
             echoes = [bench_udp_echo(args.echoes, work)]
+            spin_echoes = []
             for r in range(args.repeat):
                 pp1 = bench_pingpong(args.pings, full_frame=False)
                 ppf = bench_pingpong(args.pings, full_frame=True)
                 fl = Flight(repo, "max", PAPER_S, work, f"max{r}").run()
                 echoes.append(bench_udp_echo(args.echoes, work))
                 echo = 0.5 * (echoes[-2] + echoes[-1])  # the two echoes around this flight
-                rows.append((pp1, ppf, fl, echo))
+                fl0 = echo0 = None
+                if args.spin_off:
+                    fl0 = Flight(repo, "max", PAPER_S, work, f"max{r}_nospin",
+                                 extra=("--spin-us", "0")).run()
+                    echoes.append(bench_udp_echo(args.echoes, work))
+                    echo0 = 0.5 * (echoes[-2] + echoes[-1])
+                spin_echoes.append(bench_udp_echo(args.echoes, work, spin=True))
+                rows.append((pp1, ppf, fl, echo, fl0, echo0, spin_echoes[-1]))
+                off = ("" if fl0 is None else
+                       f"; with --spin-us 0: {fl0.steps_per_s:,.0f} steps/s, "
+                       f"{fl0.steps_per_s / echo0:.2f} of the bare UDP echo, CPU per step "
+                       f"{fl0.cpu_text()}")
                 print(f"  repeat {r + 1} (load {_load()}): bare UDP echo {echo:,.0f} round trips/s "
-                      f"(mean of {echoes[-2]:,.0f} before, {echoes[-1]:,.0f} after); ping-pong "
+                      f"(mean of {echoes[-2 - (fl0 is not None)]:,.0f} before, "
+                      f"{echoes[-1 - (fl0 is not None)]:,.0f} after), spinning UDP echo "
+                      f"{spin_echoes[-1]:,.0f}; ping-pong "
                       f"{pp1:,.0f} (1 msg) / {ppf:,.0f} (frame) round trips/s; lockstep "
                       f"{fl.steps_per_s:,.0f} steps/s = {fl.wall_s:.3f} s wall "
                       f"(x{fl.sim_s / fl.wall_s:.1f}), {fl.steps_per_s / echo:.2f} of the bare "
-                      f"UDP echo, {fl.steps_per_s / ppf:.2f} of frame, "
+                      f"UDP echo, {fl.steps_per_s / spin_echoes[-1]:.2f} of the spinning one, "
+                      f"{fl.steps_per_s / ppf:.2f} of frame, "
                       f"{fl.steps_per_s / pp1:.2f} of 1 msg; resends {fl.resends}; CPU per step "
                       f"{fl.cpu_text()}; peak RSS sitl {_mb(fl.sitl_peak_kb)}, autopilot "
-                      f"{_mb(fl.ap_peak_kb)}")
+                      f"{_mb(fl.ap_peak_kb)}{off}")
             med = statistics.median
             pp1 = med(x[0] for x in rows)
             ppf = med(x[1] for x in rows)
@@ -496,10 +535,13 @@ def main(argv: list[str] | None = None) -> int:
             ratio_f = med(x[2].steps_per_s / x[1] for x in rows)
             ratio_1 = med(x[2].steps_per_s / x[0] for x in rows)
             ratios_e = [x[2].steps_per_s / x[3] for x in rows]
+            ratios_s = [x[2].steps_per_s / x[6] for x in rows]
             print(f"(a) bare two-process UDP echo with the HIL step's datagram sizes "
                   f"({'/'.join(str(k) for k in hil_datagram_sizes()[0])} bytes out, "
                   f"{hil_datagram_sizes()[1]} back): {med(echoes):,.0f} round trips/s "
-                  f"(median of {len(echoes)}, {min(echoes):,.0f} to {max(echoes):,.0f})")
+                  f"(median of {len(echoes)}, {min(echoes):,.0f} to {max(echoes):,.0f}); "
+                  f"spinning (both ends poll without blocking): {med(spin_echoes):,.0f} "
+                  f"({min(spin_echoes):,.0f} to {max(spin_echoes):,.0f})")
             print(f"    pymavlink UDP ping-pong, raw socket + MAVLink object: {ppf:,.0f} round "
                   f"trips/s with the HIL frame's messages and sizes, {pp1:,.0f} with one "
                   f"HIL_SENSOR (medians of {args.repeat})")
@@ -510,7 +552,17 @@ def main(argv: list[str] | None = None) -> int:
                   f"({ratio_1:.2f} of the 1-msg one) (medians of the per-repeat values)")
             print(f"    lockstep = {med(ratios_e):.2f} x of the bare UDP echo (median of "
                   f"{len(ratios_e)} repeats, {min(ratios_e):.2f} to {max(ratios_e):.2f}; load "
-                  f"at the end {_load()})")
+                  f"at the end {_load()}); {med(ratios_s):.2f} x of the spinning UDP echo "
+                  f"({min(ratios_s):.2f} to {max(ratios_s):.2f})")
+            offs = [x for x in rows if x[4] is not None]
+            if offs:
+                r0 = [x[4].steps_per_s / x[5] for x in offs]
+                gain = [x[2].steps_per_s / x[4].steps_per_s for x in offs]
+                print(f"    with --spin-us 0 (both processes block in recv, no busy-poll): "
+                      f"{med(x[4].steps_per_s for x in offs):,.0f} HIL steps/s, "
+                      f"{med(r0):.2f} x of the bare UDP echo ({min(r0):.2f} to {max(r0):.2f}); "
+                      f"the spin makes the lockstep {med(gain):.2f} x faster ({min(gain):.2f} "
+                      f"to {max(gain):.2f})")
             dpos = fls[0].check_truth()
             print(f"    determinism: truth log vs in-process fly_paper('rbf', 'strong', 0): max "
                   f"|position difference| {dpos:.3g} m ({'ok' if dpos < 1e-5 else 'FAIL'} < 1e-5)")

@@ -144,6 +144,11 @@ def build_parser():
     p.add_argument("--signing-key", default=None, metavar="FILE",
                    help="MAVLink 2 signing key for every autopilot's GCS link and every "
                         "simulator's sim-control endpoint (qball-gcs signing keygen FILE)")
+    p.add_argument("--spin-us", type=ca.nonneg_float, default=None, metavar="US",
+                   help="with --processes pairs: each simulator and autopilot busy-polls for "
+                        "the other's answer up to US microseconds before blocking (as their "
+                        "--spin-us). Default: their own (on at --speed max) for one vehicle, 0 "
+                        "(off) for more, whose pairs share the cores")
     p.add_argument("--realtime", action="store_true",
                    help="pass --realtime to every simulator and autopilot")
     p.add_argument("--log-level", type=ca.log_level, default="INFO", metavar="LEVEL",
@@ -205,6 +210,9 @@ def children_for(args, v: Vehicle) -> list[ChildProcess]:
     for host, port in args.out or ():
         ap += ["--out", f"{host}:{port + v.instance}"]
     both = _both_argv(args)
+    spin = args.spin_us if args.spin_us is not None else (None if args.count == 1 else 0.0)
+    if spin is not None:
+        both += ["--spin-us", f"{spin:g}"]
     sitl += both
     ap += both
     return [_child(f"sitl[{v.instance}]", sitl), _child(f"autopilot[{v.instance}]", ap)]
@@ -338,6 +346,8 @@ def _check_inputs(args) -> str | None:
             fleet_groups.split(args.count, args.groups)
         except ValueError as exc:
             return f"--groups: {exc}"
+    if args.spin_us is not None and args.processes == "shared":
+        return "--spin-us applies to --processes pairs only (the shared processes never spin)"
     for host, port in args.out or ():
         if port + last > 65535:
             return f"--out {host}:{port} + instance {last} is beyond port 65535"

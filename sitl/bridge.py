@@ -72,6 +72,7 @@ from qball_common import geodesy
 from qball_common.ports import HIL_BASE_PORT, SIM_BASE_PORT
 from qball_common.truthlog import DEFAULT_MAX_MB, TruthLogWriter
 from qball_common.signing import SigningConfig
+from qball_common.spinwait import SpinBudget, spin_budget_s
 from .linkstats import LatencyRecord, LinkCounters, fmt_counters as _fmt_counters
 from .hilframe_builder import HilFrameBuilder
 from .mavwire import (SIM_COMPONENT_ID, _ACT_EXTRA, _ACT_ID, _ACT_SIZE, _ACT_UNPACK, _x25crc,
@@ -86,6 +87,7 @@ log = logging.getLogger(__name__)
 _ARMED = mavlink.MAV_MODE_FLAG_SAFETY_ARMED
 _DONTWAIT = socket.MSG_DONTWAIT
 _monotonic = time.monotonic
+_perf_counter = time.perf_counter
 _isfinite = math.isfinite
 #: the kernel timeout of the blocking wait for an answer on the HIL socket alone (wall clock):
 #: at most this late are the re-send and link-lost checks of a frame whose answer is late
@@ -120,6 +122,9 @@ class BridgeConfig:
     hold_at_s: float | None = None  # hold the clock when sim time reaches this (SIM_HOLD_AT)
     hold_on_disarm: bool = False  # hold the clock when the vehicle disarms (SIM_HOLD_DISARM)
     signing: SigningConfig | None = None  # MAVLink 2 signing of the sim-control endpoint
+    #: busy-poll for the answer before blocking (wall clock; qball_common.spinwait); None:
+    #: DEFAULT_SPIN_US when unpaced (speed inf), 0 (off) when paced
+    spin_wait_s: float | None = None
 
     @property
     def sysid(self) -> int:
@@ -162,6 +167,9 @@ class BridgeConfig:
         for name, port in (("hil_port", self.hil_port), ("sim_port", self.sim_port)):
             if port is not None and not 0 <= port <= 65535:
                 raise ValueError(f"{name} must be in [0, 65535], got {port}")
+        v = self.spin_wait_s
+        if v is not None and not (math.isfinite(v) and v >= 0):
+            raise ValueError(f"spin_wait_s must be a finite number >= 0, got {v}")
 
 
 class SitlBridge:
@@ -211,6 +219,7 @@ class SitlBridge:
         self._hil.setsockopt(socket.SOL_SOCKET, socket.SO_RCVTIMEO, struct.pack(
             "@ll", int(slice_s), max(1, int(round((slice_s % 1.0) * 1e6)))))
         self._next_service = 0.0  # wall clock: the next step that also serves sim-control
+        self.spin = SpinBudget(spin_budget_s(cfg.spin_wait_s, cfg.speed))
         self.sim_link = SimControlLink(self._ctl, self.control, sysid, self.sim_counters,
                                        cfg.signing)
         #: the sim-control endpoint's signing counters by cause (None without signing)
@@ -379,6 +388,8 @@ class SitlBridge:
                 f"{k}={v}" for k, v in self.signing_counters.as_dict().items()))
         log.info("HIL latency (wall time from sending a frame to its answer): %s",
                  self.latency.describe())
+        if self.spin.budget_s > 0.0:
+            log.info("HIL answer spin: %s", self.spin.describe())
         if stream_wall0 is not None:
             wall = stream_end - stream_wall0
             sim_s = self.sim.t_s - stream_sim0
@@ -486,15 +497,20 @@ class SitlBridge:
         sockets (:meth:`_poll`), serving the sim-control endpoint as before."""
         start = now = _monotonic()
         if now < self._next_service:
-            try:
-                data, addr = self._hil.recvfrom(65535)
-            except OSError:  # the kernel timeout (EAGAIN), or an ICMP error
-                pass
+            if self.spin.take() and self._spin_for_answer():
+                answered = True
             else:
-                if self.on_hil_datagram(data, addr):
-                    if self.bus is not None:
-                        self.bus.apply_pending(self.sim, self.clock)
-                    return True
+                answered = False
+                try:
+                    data, addr = self._hil.recvfrom(65535)
+                except OSError:  # the kernel timeout (EAGAIN), or an ICMP error
+                    pass
+                else:
+                    answered = self.on_hil_datagram(data, addr)
+            if answered:
+                if self.bus is not None:
+                    self.bus.apply_pending(self.sim, self.clock)
+                return True
             now = _monotonic()
         else:
             self._next_service = now + SERVICE_EVERY_S
@@ -518,6 +534,26 @@ class SitlBridge:
                 self.hil_counters.resends += 1
                 next_resend = now + self.resend_interval_s
         return False
+
+    def _spin_for_answer(self) -> bool:
+        """Poll the HIL socket for the answer for up to :attr:`spin`'s budget of wall time
+        (each datagram handled as a blocking wait would). True when it came."""
+        spin = self.spin
+        recvfrom = self._hil.recvfrom
+        end = _perf_counter() + spin.budget_s
+        while True:
+            try:
+                data, addr = recvfrom(65535, _DONTWAIT)
+            except BlockingIOError:
+                if _perf_counter() < end:
+                    continue
+                spin.miss()
+                return False
+            except OSError:  # an ICMP error: wait as without spinning
+                return False
+            if self.on_hil_datagram(data, addr):
+                spin.hit()
+                return True
 
     def _poll(self, timeout: float) -> bool:
         """One wait on both sockets; handles what arrived. True when the outstanding frame was

@@ -19,6 +19,7 @@ import threading
 
 from qball_common import cliargs as ca
 from qball_common import ports as P
+from qball_common.spinwait import DEFAULT_SPIN_US
 
 from .params import ConfigError, load_config
 
@@ -72,6 +73,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--origin", type=_origin, default=None, metavar="LAT,LON[,ALT]",
                    help="geodetic position of the world origin for HIL_STATE_QUATERNION "
                         "(default 47.397742,8.545594 and environment.ground_altitude_amsl_m)")
+    p.add_argument("--spin-us", type=_nonneg, default=None, metavar="US",
+                   help="busy-poll the HIL socket for up to US microseconds of wall time before "
+                        "blocking for the autopilot's answer (faster lockstep, costs a core while "
+                        "it spins; backs off by itself on a busy machine). Default: "
+                        f"{DEFAULT_SPIN_US:g} with --speed max, 0 (off) otherwise")
     p.add_argument("--resend-ms", type=_positive, default=None, metavar="MS",
                    help="re-send the current frame after this much wall time without an "
                         "answer (default 20, at least 5 HIL periods; a value given is used as "
@@ -195,7 +201,8 @@ def _run(args, holder: dict) -> int:
                             truth_log_path=args.truth_log, stop_at_s=args.stop_at,
                             hold_at_s=args.hold_at, hold_on_disarm=args.hold_on_disarm,
                             truth_log_max_bytes=math.ceil(args.truth_log_max_mb * 1e6),
-                            signing=signing)
+                            signing=signing,
+                            spin_wait_s=None if args.spin_us is None else args.spin_us * 1e-6)
         bcfg.validate(cfg.sim.physics_rate_hz)
         sim = Simulator(cfg)
     except (ConfigError, ValueError) as exc:

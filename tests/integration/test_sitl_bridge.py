@@ -634,6 +634,36 @@ def test_state_rate_option_sends_truth_less_often(start_sitl, autopilots):
     assert sum(f.state is not None for f in fl) == 10
 
 
+@pytest.mark.parametrize("args, budget_us", [
+    (("--speed", "max"), 200),  # the default of an unpaced lockstep
+    (("--speed", "max", "--spin-us", "350"), 350),
+    (("--speed", "max", "--spin-us", "0"), None),  # off
+    (("--speed", "20"), None),  # paced: off by default
+])
+def test_the_answer_spin_is_on_unpaced_and_counts_its_waits(start_sitl, autopilots, args,
+                                                             budget_us):
+    """The SITL's busy-poll for the answer (qball_common.spinwait): every step is still
+    exactly one answered frame, and the exit log says how many spun waits got their answer
+    within the budget (how many do depends on the machine's load; their sum does not)."""
+    sitl = start_sitl(*args)
+    ap = autopilots(sitl.hil_port)
+    ap.connect()
+    ap.fly(100)  # asserts 4000 us per answer: no step lost or doubled
+    assert sitl.stop() == 0
+    assert "stopped after 100 HIL steps" in sitl.log
+    lines = [ln for ln in sitl.lines if "HIL answer spin:" in ln]
+    if budget_us is None:
+        assert lines == []
+        return
+    m = re.search(r"HIL answer spin: (\d+) us budget, (\d+) of (\d+) spun waits answered "
+                  r"within it", lines[0])
+    assert m, lines
+    assert int(m.group(1)) == budget_us
+    hits, spun = int(m.group(2)), int(m.group(3))
+    assert 0 <= hits <= spun <= 100
+    assert spun >= 1  # the first wait always spins
+
+
 def test_speed_1_is_paced_to_the_wall_clock(start_sitl, autopilots):
     """Paced: 1 s of sim time takes at least 1 s of wall time, less the 0.2 s the pacer may
     catch up after falling behind (and 50 ms of slack). Only this lower bound is machine
