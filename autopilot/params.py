@@ -30,13 +30,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Iterator
 
+from qball_common.paramfile import read_param_file, write_param_file
+
 from .commander import CommanderParams
 from .control.params import CONTROL_PARAMS, Gains, ParamSpec
-
-try:  # Python >= 3.11
-    import tomllib
-except ModuleNotFoundError:  # pragma: no cover - Python 3.10
-    import tomli as tomllib
 
 __all__ = [
     "MAV_PARAM_TYPE_INT32", "MAV_PARAM_TYPE_REAL32", "COMMANDER_PARAMS", "LINK_PARAMS",
@@ -248,7 +245,7 @@ class ParamStore:
         """Apply a parameter file (TOML or plain ``NAME value``); returns the names set.
         Raises ValueError naming the file, line and parameter; nothing is applied then."""
         path = Path(path)
-        pairs = _read_toml(path) if path.suffix.lower() == ".toml" else _read_plain(path)
+        pairs = read_param_file(path)
         checked = []
         for where, name, value in pairs:
             ok, msg, v = self.check(name, value)
@@ -262,59 +259,10 @@ class ParamStore:
 
     def save(self, path: str | Path) -> None:
         """Write every parameter: TOML for ``.toml`` files, plain ``NAME value`` otherwise."""
-        path = Path(path)
-        toml = path.suffix.lower() == ".toml"
-        lines = ["# qball autopilot parameters (MAVLink names, SI units)"]
-        for e in self._entries:
-            value = _format(self.get(e.spec.name), e.spec.integer)
-            unit = f"  # {e.spec.unit}" if e.spec.unit else ""
-            lines.append(f"{e.spec.name} = {value}{unit}" if toml
-                         else f"{e.spec.name:<16} {value}")
-        path.write_text("\n".join(lines) + "\n", encoding="utf-8")
+        write_param_file(path, [(e.spec.name, _format(self.get(e.spec.name), e.spec.integer),
+                                 e.spec.unit) for e in self._entries],
+                         "qball autopilot parameters (MAVLink names, SI units)")
 
 
 def _format(v: float, integer: bool) -> str:
     return str(int(v)) if integer else repr(float(v))
-
-
-def _read_toml(path: Path) -> list[tuple[str, str, object]]:
-    try:
-        with path.open("rb") as fh:
-            data = tomllib.load(fh)
-    except OSError as exc:
-        raise ValueError(f"cannot read parameter file {path}: {exc}") from exc
-    except tomllib.TOMLDecodeError as exc:
-        raise ValueError(f"{path}: invalid TOML: {exc}") from exc
-    table = data["params"] if isinstance(data.get("params"), dict) else data
-    out = []
-    for name, value in table.items():
-        if isinstance(value, dict):
-            raise ValueError(f"{path}: {name}: expected a number, got a table")
-        if isinstance(value, bool):
-            value = str(value).lower()  # refused by check(): booleans are not numbers here
-        out.append((str(path), name, value))
-    return out
-
-
-def _read_plain(path: Path) -> list[tuple[str, str, object]]:
-    try:
-        text = path.read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ValueError(f"cannot read parameter file {path}: {exc}") from exc
-    out = []
-    for lineno, raw in enumerate(text.splitlines(), start=1):
-        line = raw.split("#", 1)[0].strip()
-        if not line:
-            continue
-        fields = line.replace(",", " ").split()
-        if len(fields) == 5 and fields[0].isdigit() and fields[1].isdigit():
-            fields = fields[2:4]  # QGC: sysid compid NAME value type
-        if len(fields) != 2:
-            raise ValueError(f"{path}:{lineno}: expected 'NAME value', got {raw.strip()!r}")
-        name, text_value = fields
-        try:
-            value: object = float(text_value)
-        except ValueError:
-            value = text_value  # check() names the parameter and the bad value
-        out.append((f"{path}:{lineno}", name, value))
-    return out

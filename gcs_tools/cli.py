@@ -183,6 +183,47 @@ def _link_parents() -> tuple[argparse.ArgumentParser, argparse.ArgumentParser,
     return link, simlink, quiet
 
 
+def _param_parsers(sub, link, quiet) -> None:
+    """``param list|get|set|save|load`` (gcs_tools.params)."""
+    pp = sub.add_parser("param", help="the vehicle's parameters",
+                        description="The vehicle's parameters over the MAVLink parameter "
+                                    "protocol (as MAVProxy's 'param' commands). Names as the "
+                                    "vehicle lists them (README 'Parameters').")
+    psub = pp.add_subparsers(dest="param_command", metavar="ACTION", parser_class=_Parser)
+    list_timeout = _Parser(add_help=False)
+    list_timeout.add_argument("--list-timeout", type=_positive, default=5.0, metavar="S",
+                              help="wall seconds for the whole parameter list (default 5)")
+    p = psub.add_parser("list", parents=[link, list_timeout],
+                        help="print every parameter (or those matching GLOB)",
+                        description="Print NAME value lines in the vehicle's order; GLOBs "
+                                    "(shell patterns, any case, e.g. 'MPC_*') select some. "
+                                    "Exit 1 when a GLOB matches none.")
+    p.add_argument("patterns", nargs="*", metavar="GLOB")
+    p = psub.add_parser("get", parents=[link], help="print some parameters",
+                        description="Print NAME value of each NAME (exit 1 for a name the "
+                                    "vehicle does not have).")
+    p.add_argument("names", nargs="+", metavar="NAME")
+    p = psub.add_parser("set", parents=[link, quiet], help="set parameters",
+                        description="Set each NAME to VALUE, confirmed by the vehicle's "
+                                    "PARAM_VALUE echo. A value the vehicle refuses is named "
+                                    "with its reason and the value it kept (exit 1).")
+    p.add_argument("pairs", nargs="+", metavar="NAME VALUE")
+    p = psub.add_parser("save", parents=[link, quiet, list_timeout],
+                        help="write every parameter to a file",
+                        description="Write every parameter to FILE: TOML for .toml, 'NAME "
+                                    "value' lines otherwise (what qball-autopilot --params and "
+                                    "'param load' read).")
+    p.add_argument("file", type=Path, metavar="FILE")
+    p = psub.add_parser("load", parents=[link, quiet, list_timeout],
+                        help="set the parameters of a file",
+                        description="Set the parameters of FILE (TOML, 'NAME value' lines, "
+                                    "MAVProxy .parm or QGC .params). The file and its names "
+                                    "are checked against the vehicle before anything is sent "
+                                    "(exit 2, nothing set); values the vehicle refuses are "
+                                    "listed (exit 1), the others are set.")
+    p.add_argument("file", type=Path, metavar="FILE")
+
+
 def _mission_spiral_parser(msub) -> None:
     """``mission spiral``: the helix generator's options (defaults: the paper's helix)."""
     from gcs_tools.spiral import PAPER_SPEED_M_S
@@ -450,6 +491,7 @@ def build_parser() -> argparse.ArgumentParser:
     _mission_parsers(sub, link, quiet)
     _fly_parser(sub, link, quiet)
     _operator_parsers(sub, link, quiet)
+    _param_parsers(sub, link, quiet)
     _wind_parsers(sub, simlink, quiet)
     _monitor_parser(sub, link)
     _report_parser(sub)
@@ -914,8 +956,13 @@ def cmd_operator(args) -> int:
     return 0
 
 
+def cmd_param(args) -> int:
+    from gcs_tools.params import cmd_param as run
+    return run(args, lambda: _vehicle(args), lambda text: _say(args, text))
+
+
 _COMMANDS = {"mission": cmd_mission, "fly": cmd_fly, "wind": cmd_wind, "signing": cmd_signing,
-             "monitor": cmd_monitor, "report": cmd_report}
+             "monitor": cmd_monitor, "report": cmd_report, "param": cmd_param}
 _COMMANDS.update({name: cmd_operator for name, *_ in _OPERATOR})
 
 
@@ -937,10 +984,11 @@ def main(argv: list[str] | None = None) -> int:
         _err(f"a command is required ({', '.join(_COMMANDS)}; see --help)")
         return 2
     for attr, group in (("mission_command", "mission"), ("wind_command", "wind"),
-                        ("signing_command", "signing")):
+                        ("signing_command", "signing"), ("param_command", "param")):
         if args.command == group and getattr(args, attr, None) is None:
             choices = {"mission": "spiral, show, validate, upload, download, clear, set-current",
-                       "wind": "set, gust, show", "signing": "keygen, show"}[group]
+                       "wind": "set, gust, show", "signing": "keygen, show",
+                       "param": "list, get, set, save, load"}[group]
             _err(f"{group}: an action is required ({choices})")
             return 2
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")

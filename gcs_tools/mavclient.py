@@ -60,7 +60,8 @@ __all__ = [
     "GcsError", "InputError", "LinkTimeout", "CommandRejected", "ParamRejected",
     "Endpoint", "parse_endpoint", "vehicle_endpoint", "sim_endpoint",
     "Connection", "VehicleState", "StatustextAssembler", "px4_mode_name", "result_name",
-    "command_long", "param_set", "param_read", "param_list",
+    "command_long", "param_set", "param_read", "param_read_message", "param_list",
+    "param_table", "NoSuchParam", "same_param_value",
     "request_interval", "GCS_SYSID", "GCS_COMPID",
 ]
 
@@ -629,6 +630,27 @@ def _param_value_for(conn: Connection, name: str) -> Callable[[object], bool]:
     return pred
 
 
+def _param_answer_for(conn: Connection, name: str) -> Callable[[object], bool]:
+    """The PARAM_VALUE of ``name``, or a PARAM_ERROR about it (the parameter protocol's
+    refusal: an unknown name, a value out of range)."""
+    value = _param_value_for(conn, name)
+
+    def pred(m) -> bool:
+        if m.get_msgId() == mavlink.MAVLINK_MSG_ID_PARAM_ERROR:
+            return conn.from_target(m) and _text(m.param_id) == name
+        return value(m)
+    return pred
+
+
+def _param_error_name(code: int) -> str:
+    entry = mavlink.enums["MAV_PARAM_ERROR"].get(code)
+    return entry.name.replace("MAV_PARAM_ERROR_", "") if entry is not None else str(code)
+
+
+class NoSuchParam(GcsError):
+    """The vehicle has no parameter of that name (PARAM_ERROR DOES_NOT_EXIST)."""
+
+
 def param_number(m) -> float:
     """A PARAM_VALUE's number: REAL32 as sent, an integer type read C-cast or bytewise (a PX4
     autopilot's way; :mod:`qball_common.mavparam`)."""
@@ -636,53 +658,90 @@ def param_number(m) -> float:
     return float(m.param_value) if as_int is None else as_int
 
 
-def _close(a: float, b: float) -> bool:
+def same_param_value(a: float, b: float) -> bool:
     """Equal up to float32 rounding of a value converted on the way (e.g. deg -> rad)."""
     return a == b or abs(a - b) <= 1e-5 * max(1.0, abs(b)) or (math.isnan(a) and math.isnan(b))
+
+
+_close = same_param_value
 
 
 def param_set(conn: Connection, name: str, value: float, *, timeout_s: float = 1.0,
               retries: int = 3, same: Callable[[float, float], bool] = _close) -> float:
     """PARAM_SET (REAL32) and wait for the PARAM_VALUE echo; returns the echoed value.
     ParamRejected when the echo is not the value sent (``same(echo, sent)`` false: the remote
-    kept its old value)."""
+    kept its old value; the message gives the vehicle's reason when it sent one), NoSuchParam
+    when the vehicle answers PARAM_ERROR DOES_NOT_EXIST."""
     if len(name) > 16:
         raise GcsError(f"parameter name {name!r} is longer than 16 characters")
     want = struct.unpack("<f", struct.pack("<f", float(value)))[0]
+    texts0 = conn.state.statustext_count
     for _ in range(retries + 1):
         conn.send(conn.mav.param_set_encode(conn.target_system, conn.target_component,
                                             name.encode("ascii"), float(value),
                                             mavlink.MAV_PARAM_TYPE_REAL32))
-        m = conn.wait(_param_value_for(conn, name), timeout_s)
+        error = None
+        deadline = time.monotonic() + timeout_s
+        m = None
+        while m is None and time.monotonic() < deadline:
+            m = conn.wait(_param_answer_for(conn, name), max(1e-3, deadline - time.monotonic()))
+            if m is not None and m.get_msgId() == mavlink.MAVLINK_MSG_ID_PARAM_ERROR:
+                if m.error == mavlink.MAV_PARAM_ERROR_DOES_NOT_EXIST:
+                    raise NoSuchParam(f"{conn.name} has no parameter {name}")
+                error = _param_error_name(m.error)  # the echo of the kept value follows
+                m = None
         if m is None:
             continue
         got = param_number(m)
         if not same(got, want):
-            raise ParamRejected(f"{conn.name} refused {name} = {value:g}: it kept {got:g}",
-                                got)
+            conn.drain(0.05)  # the vehicle's STATUSTEXT with the reason comes with the echo
+            reasons = [t for t in conn.statustexts_since(texts0) if name in t]
+            why = f" ({error}: {reasons[-1]})" if error and reasons else (
+                f" ({error})" if error else (f" ({reasons[-1]})" if reasons else ""))
+            raise ParamRejected(f"{conn.name} refused {name} = {value:g}{why}: it kept "
+                                f"{got:g}", got)
         return got
     raise LinkTimeout(f"no PARAM_VALUE echo for {name} from {conn.endpoint} after "
                       f"{retries + 1} tries of {timeout_s:g} s{conn.signing_hint()}")
 
 
-def param_read(conn: Connection, name: str, *, timeout_s: float = 1.0,
-               retries: int = 3) -> float:
-    """PARAM_REQUEST_READ by name; returns the value."""
+def param_read_message(conn: Connection, name: str, *, timeout_s: float = 1.0,
+                       retries: int = 3):
+    """PARAM_REQUEST_READ by name; returns the PARAM_VALUE (NoSuchParam on PARAM_ERROR
+    DOES_NOT_EXIST, LinkTimeout without an answer)."""
+    if len(name) > 16:
+        raise GcsError(f"parameter name {name!r} is longer than 16 characters")
     for _ in range(retries + 1):
         conn.send(conn.mav.param_request_read_encode(conn.target_system, conn.target_component,
                                                      name.encode("ascii"), -1))
-        m = conn.wait(_param_value_for(conn, name), timeout_s)
-        if m is not None:
-            return param_number(m)
+        m = conn.wait(_param_answer_for(conn, name), timeout_s)
+        if m is None:
+            continue
+        if m.get_msgId() == mavlink.MAVLINK_MSG_ID_PARAM_ERROR:
+            raise NoSuchParam(f"{conn.name} has no parameter {name} "
+                              f"({_param_error_name(m.error)})")
+        return m
     raise LinkTimeout(f"no PARAM_VALUE for {name} from {conn.endpoint} after {retries + 1} "
                       f"tries of {timeout_s:g} s{conn.signing_hint()}")
+
+
+def param_read(conn: Connection, name: str, *, timeout_s: float = 1.0,
+               retries: int = 3) -> float:
+    """PARAM_REQUEST_READ by name; returns the value (:func:`param_read_message`)."""
+    return param_number(param_read_message(conn, name, timeout_s=timeout_s, retries=retries))
 
 
 def param_list(conn: Connection, *, timeout_s: float = 2.0) -> dict[str, float]:
     """PARAM_REQUEST_LIST; returns name -> value once param_count values arrived (missing
     indices are requested one by one)."""
+    return {name: v for name, v, _ in param_table(conn, timeout_s=timeout_s)}
+
+
+def param_table(conn: Connection, *, timeout_s: float = 2.0) -> list[tuple[str, float, int]]:
+    """PARAM_REQUEST_LIST; returns (name, value, MAV_PARAM_TYPE) in the vehicle's index order
+    once param_count values arrived (missing indices are requested one by one)."""
     conn.send(conn.mav.param_request_list_encode(conn.target_system, conn.target_component))
-    values: dict[int, tuple[str, float]] = {}
+    values: dict[int, tuple[str, float, int]] = {}
     count = None
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
@@ -699,10 +758,13 @@ def param_list(conn: Connection, *, timeout_s: float = 2.0) -> dict[str, float]:
                         conn.target_system, conn.target_component, b"", idx))
             continue
         count = m.param_count
-        values[m.param_index] = (_text(m.param_id), param_number(m))
+        values[m.param_index] = (_text(m.param_id), param_number(m), int(m.param_type))
         if count is not None and len(values) >= count:
             break
     if count is None:
         raise LinkTimeout(f"no PARAM_VALUE from {conn.endpoint} within {timeout_s:g} s"
                           f"{conn.signing_hint()}")
-    return {name: v for _, (name, v) in sorted(values.items())}
+    if len(values) < count:
+        raise LinkTimeout(f"{len(values)} of {count} parameters from {conn.endpoint} within "
+                          f"{timeout_s:g} s")
+    return [values[i] for i in sorted(values)]

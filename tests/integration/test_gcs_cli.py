@@ -1107,6 +1107,80 @@ def test_missions_and_fly_on_the_real_autopilot(procs, tmp_path):
     assert "mission complete" in r.stdout and "disarmed at" in r.stdout
 
 
+def _param_lines(stdout: str) -> dict[str, str]:
+    out = {}
+    for line in stdout.splitlines():
+        name, value = line.split()
+        out[name] = value
+    return out
+
+
+def test_param_list_get_set_save_load_on_the_real_autopilot(procs, tmp_path):
+    """qball-gcs param against qball-autopilot (PX4 identity: integers INT32 bytewise): what
+    it prints, what the vehicle takes and refuses, files in and out."""
+    stack = Stack(procs, tmp_path, speed="1", truth=False, tlog=False)
+    wait_stack_up(stack)
+    link = ("--connect", stack.vehicle)
+    r = run_cli("param", "list", *link)
+    assert r.returncode == 0, r.stderr
+    table = _param_lines(r.stdout)
+    assert len(table) >= 70
+    assert table["SWG_ENABLE"] == "1" and table["CTL_VARIANT"] == "2"  # integers, as numbers
+    assert table["MPC_XY_VEL_MAX"] == "1" and table["VEH_MASS"] == "1.8"
+    # a selection: shell patterns in any case; one that matches nothing fails after the rest
+    r = run_cli("param", "list", "mpc_*", *link)
+    assert r.returncode == 0 and set(_param_lines(r.stdout)) == {
+        k for k in table if k.startswith("MPC_")}
+    r = run_cli("param", "list", "MPC_XY*", "NO_SUCH*", *link)
+    assert r.returncode == 1 and "NO_SUCH*" in error_line(r)
+    assert set(_param_lines(r.stdout)) == {"MPC_XY_VEL_MAX"}
+    # get and set, the vehicle's echo confirming each value
+    r = run_cli("param", "set", "MPC_XY_VEL_MAX", "1.25", "SWG_ENABLE", "0", *link)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.split("\n")[:2] == ["MPC_XY_VEL_MAX = 1.25", "SWG_ENABLE = 0"]
+    r = run_cli("param", "get", "MPC_XY_VEL_MAX", "SWG_ENABLE", *link)
+    assert _param_lines(r.stdout) == {"MPC_XY_VEL_MAX": "1.25", "SWG_ENABLE": "0"}
+    # refusals: the vehicle's reason and the value it kept; unknown names; bad input (exit 2)
+    r = run_cli("param", "set", "MPC_XY_VEL_MAX", "1e6", *link)
+    assert r.returncode == 1
+    assert "VALUE_OUT_OF_RANGE" in r.stdout and "[0.05, 10]" in r.stdout
+    assert "kept 1.25" in r.stdout and "none set" in error_line(r)
+    r = run_cli("param", "set", "SWG_ENABLE", "0.5", *link)
+    assert r.returncode == 1 and "integer" in r.stdout
+    r = run_cli("param", "get", "NO_SUCH_PARAM", *link)
+    assert r.returncode == 1 and "no parameter NO_SUCH_PARAM" in error_line(r)
+    for bad in (("MPC_XY_VEL_MAX",), ("MPC_XY_VEL_MAX", "fast"), ("MPC_XY_VEL_MAX", "inf")):
+        r = run_cli("param", "set", *bad, *link)
+        assert r.returncode == 2 and "param set" in error_line(r), bad
+    # save, change, load back: only what differs is sent
+    saved = tmp_path / "vehicle.params.toml"
+    r = run_cli("param", "save", saved, *link)
+    assert r.returncode == 0 and saved.exists()
+    from qball_common.paramfile import read_param_file
+    assert {name for _, name, _ in read_param_file(saved)} == set(table)
+    r = run_cli("param", "set", "MPC_XY_VEL_MAX", "2", "SWG_ENABLE", "1", *link)
+    assert r.returncode == 0
+    r = run_cli("param", "load", saved, *link)
+    assert r.returncode == 0, r.stderr
+    assert "MPC_XY_VEL_MAX: 2 -> 1.25" in r.stdout and "SWG_ENABLE: 1 -> 0" in r.stdout
+    assert f"{len(table)} parameters, 2 changed, {len(table) - 2} already so" in r.stdout
+    r = run_cli("param", "get", "MPC_XY_VEL_MAX", "SWG_ENABLE", *link)
+    assert _param_lines(r.stdout) == {"MPC_XY_VEL_MAX": "1.25", "SWG_ENABLE": "0"}
+    # a file with a name the vehicle lacks changes nothing (exit 2); refused values are listed
+    typo = tmp_path / "typo.parm"
+    typo.write_text("MPC_XY_VEL_MAX 3\nMPC_XY_VEL_MAXX 3\n")
+    r = run_cli("param", "load", typo, *link)
+    assert r.returncode == 2 and "typo.parm:2: MPC_XY_VEL_MAXX" in error_line(r)
+    assert "nothing was set" in error_line(r)
+    mixed = tmp_path / "mixed.parm"
+    mixed.write_text("# MAVProxy style\nMPC_XY_VEL_MAX 3\nMPC_Z_VEL_MAX_UP 99\n")
+    r = run_cli("param", "load", mixed, *link)
+    assert r.returncode == 1 and "MPC_Z_VEL_MAX_UP" in r.stdout and "the other 1 set" in \
+        error_line(r)
+    r = run_cli("param", "get", "MPC_XY_VEL_MAX", "MPC_Z_VEL_MAX_UP", *link)
+    assert _param_lines(r.stdout) == {"MPC_XY_VEL_MAX": "3", "MPC_Z_VEL_MAX_UP": "0.5"}
+
+
 def _readme_sitl_figures() -> dict[str, float]:
     """The figures the README states for the main job (its "Results" section)."""
     import re
