@@ -45,6 +45,11 @@ def hil_timeout_for(speed: float) -> float:
     time, shorter when faster (at most 1 s of sim time up to 5x), never below 0.2 s."""
     return max(0.2, HIL_LOST_WALL_S / speed)
 HIL_HEARTBEAT_WALL_S = 0.5
+#: while the simulator holds its clock (HEARTBEATs, no frames: sim time stands still) its link
+#: is reported lost only after this much wall time without a HEARTBEAT, or the normal timeout
+#: if longer: it keeps the link alive with a HEARTBEAT every 0.1 s, and a busy machine can delay
+#: one past the 0.2 s an unpaced link allows (sim time does not move, so nothing is late)
+HIL_HELD_LOST_WALL_S = 1.0
 #: the kernel timeout of the lockstep wait for a frame on the HIL socket alone (wall clock;
 #: the wait on both sockets had this timeout too)
 HIL_WAIT_SLICE_S = 0.02
@@ -129,6 +134,7 @@ class Autopilot:
         self._last_frame_wall = time.monotonic()
         self._last_link_wall = self._last_frame_wall  # a frame or a HEARTBEAT from the SITL
         self._hil_heartbeats = 0
+        self._sim_held = False  # HEARTBEATs came after the last frame: the clock is held
         self._last_hb_wall = 0.0
         self._answered_usec: int | None = None
         self.bus = None
@@ -273,6 +279,7 @@ class Autopilot:
             self.commander.say(5, "simulator link restored")
             self._hil_lost = False
         self._last_frame_wall = wall
+        self._sim_held = False
         self.control_step()
         self.gcs.update(self.last_t_s, wall)
 
@@ -284,15 +291,19 @@ class Autopilot:
         if hbs != self._hil_heartbeats:  # the SITL holds its clock: alive, no frames
             self._hil_heartbeats = hbs
             self._last_link_wall = wall
+            self._sim_held = True
             if self._hil_lost:
                 log.info("t=%.3f s: HIL link restored (simulator clock held)", self.hil.S[I_T])
                 self.commander.say(5, "simulator link restored")
                 self._hil_lost = False
+        if self._sim_held:
+            hil_timeout = max(hil_timeout, HIL_HELD_LOST_WALL_S)
         if (wall - self._last_link_wall > hil_timeout and not self._hil_lost
                 and self.hil.stats["frames"] > 0):
             self._hil_lost = True
-            log.warning("t=%.3f s: HIL link lost (no sensor frame for %.1f s)",
-                        self.last_t_s, hil_timeout)
+            log.warning("t=%.3f s: HIL link lost (no %s for %.1f s)", self.last_t_s,
+                        "HEARTBEAT of the held simulator" if self._sim_held else "sensor frame",
+                        hil_timeout)
             self.commander.say(3, "simulator link lost")
         if wall - self._last_hb_wall > HIL_HEARTBEAT_WALL_S and \
                 wall - self._last_frame_wall > 0.1:
