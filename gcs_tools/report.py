@@ -415,19 +415,34 @@ def _source_metrics(data: FlightData, source: str,
                           data.ctrl_swing_loaded)
 
 
+#: how far inside the verdict window a flight's first or last sample may lie and the window
+#: still count as covered, s (telemetry comes every 20 ms, truth every 4 ms)
+VERDICT_COVER_SLACK_S = 0.1
+
+
 def report_verdict(data: FlightData, limits: FlightLimits = FlightLimits()) -> dict:
     """The flight's verdict (:func:`gcs_tools.verdict.flight_verdict`) from the truth (else
     the controller's) error and swing over ``limits.window_s``, whatever windows the table
-    shows, and the saturated fraction of the SAT telemetry while armed. A log with no sample
-    in that window (another scenario, a short test) is not judged: ``failed`` is None."""
+    shows, and the saturated fraction of the SAT telemetry while armed. A log whose samples do
+    not cover that window (another scenario, a short test: no sample in it, or the first or
+    last more than :data:`VERDICT_COVER_SLACK_S` inside it) is not judged: ``failed`` is None,
+    and the reason says what the flight covers."""
     source = "truth" if data.truth_t_s is not None else "controller"
     metrics = _source_metrics(data, source, [limits.window_s])
     common = {"source": source, "swing_load_checked": data.truth_t_s is not None,
               "limits": limits.as_dict()}
-    if metrics[f"n_samples_{window_key(limits.window_s)}"] == 0:
-        return {"failed": None, "saturated_fraction": None,
-                "reasons": [f"not judged: no sample in {window_label(limits.window_s)}"],
-                **common}
+    lo, hi = limits.window_s
+    t = data.truth_t_s if source == "truth" else data.ctrl_t_s
+    inside = t[(t >= lo) & (t <= hi)] if t is not None else np.zeros(0)
+    why = None
+    if metrics[f"n_samples_{window_key(limits.window_s)}"] == 0 or not len(inside):
+        why = f"not judged: no sample in {window_label(limits.window_s)}"
+    elif inside[0] > lo + VERDICT_COVER_SLACK_S or inside[-1] < hi - VERDICT_COVER_SLACK_S:
+        why = (f"not judged: the flight's samples cover [{inside[0]:.2f}, {inside[-1]:.2f}] s "
+               f"of the verdict window {window_label(limits.window_s)}; a verdict needs all "
+               f"of it")
+    if why is not None:
+        return {"failed": None, "saturated_fraction": None, "reasons": [why], **common}
     err = data.truth_err_m if source == "truth" else data.ctrl_err_m
     metrics["diverged"] = not bool(np.all(np.isfinite(err)))
     if "SAT" in data.dhat and len(data.dhat["SAT"][1]):

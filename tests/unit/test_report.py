@@ -271,6 +271,13 @@ def test_the_report_judges_the_flight_like_the_experiments(tmp_path, logs):
     assert early["verdict"]["failed"] is None
     assert early["verdict"]["reasons"] == ["not judged: no sample in [5, 35] s"]
     assert "**not judged: no sample in [5, 35] s**" in markdown_table(early)
+    # nor is one that covers only part of it (a short test flight): the reason says how much
+    short = build_report(load_flight(logs[0], t0=T_ARM_S + 15.0), [(0.0, 20.0)])
+    assert short["verdict"]["failed"] is None
+    (why,) = short["verdict"]["reasons"]
+    assert why.startswith("not judged: the flight's samples cover [5.00, 20.") and \
+        why.endswith("s of the verdict window [5, 35] s; a verdict needs all of it")
+    assert f"**{why}**" in markdown_table(short)
 
 
 def test_time_zero_can_be_sim_time_or_given(logs):
