@@ -11,7 +11,7 @@ Run with ``pytest`` once the package is installed: the ``qball_stack`` fixture c
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
-from gcs_tools.mission_client import MissionRejected
+from gcs_tools.mission_client import MissionRejected, same_on_wire
 from gcs_tools.missionfile import item_at_enu_m
 from qball_common.geodesy import DEFAULT_ORIGIN
 from gcs_tools.spiral import hover_mission
@@ -41,4 +41,4 @@ def test_items_beyond_the_mission_limits_are_rejected_and_the_old_mission_stays(
         qball_stack.gcs.upload_mission(high)
     assert rejected.value.result_name == "MAV_MISSION_INVALID_PARAM7"
 
-    assert qball_stack.gcs.download_mission() == good.items  # the accepted one is kept
+    assert same_on_wire(qball_stack.gcs.download_mission(), good.items)  # the accepted one is kept

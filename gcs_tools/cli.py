@@ -875,6 +875,12 @@ def cmd_monitor(args) -> int:
     with Connection(ep, want_sysid=args.sysid, signing=signing) as conn:
         sim = None
         if not args.no_sim:
+            if args.connect is not None and args.sim is None:
+                # a vehicle on ports of its own: the default simulator endpoint is a guess
+                print(f"{PROG} monitor: note: the wind comes from the simulator at "
+                      f"{sim_endpoint(args.instance)} (the default of instance "
+                      f"{args.instance}); give --sim for this vehicle's (qball-stack prints "
+                      f"it) or --no-sim", file=sys.stderr, flush=True)
             sim = Connection(args.sim or sim_endpoint(args.instance),
                              name="simulator (qball-sitl sim-control endpoint)",
                              signing=signing)

@@ -35,7 +35,7 @@ __all__ = [
     "MissionRejected", "mission_result_name", "upload_mission", "download_mission",
     "clear_mission", "set_current", "item_to_message", "item_from_message", "check_item",
     "check_items", "MAX_SEQ", "MISSION_COUNT_TIMEOUT_S", "MISSION_ITEM_TIMEOUT_S",
-    "MISSION_RETRIES", "MISSION_PATIENCE_S",
+    "MISSION_RETRIES", "MISSION_PATIENCE_S", "as_sent", "same_on_wire",
 ]
 
 #: Mission protocol timeouts and retries (QGC / MAVSDK values).
@@ -135,6 +135,23 @@ def item_from_message(m) -> MissionItem:
     return MissionItem(int(m.command), int(m.frame), float(m.param1), float(m.param2),
                        float(m.param3), float(m.param4), lat, lon, float(m.z),
                        bool(m.autocontinue))
+
+
+def as_sent(item: MissionItem) -> MissionItem:
+    """``item`` as a vehicle stores it after an upload: through MISSION_ITEM_INT's wire types
+    (params and altitude float32, a global frame's lat/lon in degE7), so that a downloaded
+    mission can be compared with the one uploaded (:func:`same_on_wire`)."""
+    check_item(item, 0)
+    mav = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
+    m = mav.decode(bytearray(item_to_message(mav, item, 0, 1, 1).pack(mav)))
+    return item_from_message(m)
+
+
+def same_on_wire(a: Sequence[MissionItem], b: Sequence[MissionItem]) -> bool:
+    """Whether two missions are the same mission on the wire (:func:`as_sent`): e.g. a
+    download and the upload it came from. ``==`` compares the float64 values exactly, and a
+    position off home never survives the float32 / degE7 round trip bit for bit."""
+    return len(a) == len(b) and all(as_sent(x) == as_sent(y) for x, y in zip(a, b))
 
 
 _ID = mavlink

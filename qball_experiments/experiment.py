@@ -428,8 +428,11 @@ def markdown_table(summary: dict) -> str:
     add("# Paper reproduction: Bks / Adp / RBF-IBKS on the helix in wind")
     add("")
     if run:
+        ramp_s = run.get("onset_s", 0.0)
+        start = ("an abrupt helix start at 5 s" if not ramp_s else
+                 f"the helix from 5 s, its speed ramped up over {ramp_s:g} s")
         add(f"Seeds per (controller, wind): {run.get('seeds', '?')}; reference: "
-            f"{run.get('onset', '?')} (helix onset {run.get('onset_s', 0.0):g} s); "
+            f"{run.get('onset', '?')} ({start}); "
             f"estimator: {run.get('estimator', '?')}; {run.get('flights', '?')} flights.")
     add("Mean |error| = mean over the samples of |r_d - r| per axis in the window, as "
         "mean ± std over seeds (m); swing = total rope angle from the vertical. "

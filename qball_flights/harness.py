@@ -71,6 +71,8 @@ from pymavlink.dialects.v20 import common as mavlink
 from gcs_tools import mavclient as mc
 from gcs_tools.fly import mode_from_name
 from gcs_tools.wind import When, gust as _gust, set_wind as _set_wind
+from qball_common import jit_cache
+from qball_common.cliargs import LOG_LEVELS
 from qball_common.controllers import check_controller_spec
 from qball_common.net import free_tcp_port, free_udp_ports, wait_udp_bound
 from qball_common.signing import SigningConfig
@@ -161,6 +163,11 @@ class StackOptions:
         if self.hold_at_s is not None and not (math.isfinite(self.hold_at_s)
                                                and self.hold_at_s >= 0.0):
             raise ValueError(f"hold_at_s must be a sim time >= 0 s, got {self.hold_at_s!r}")
+        if not isinstance(self.log_level, str) or self.log_level.upper() not in LOG_LEVELS:
+            raise ValueError(f"log_level must be one of {', '.join(LOG_LEVELS)}, got "
+                             f"{self.log_level!r}")
+        if self.params is not None and not Path(self.params).is_file():
+            raise ValueError(f"params: no such parameter file {self.params}")
 
 
 @dataclass(frozen=True)
@@ -675,6 +682,11 @@ def start_stack(**options) -> SitlStack:
             _wait_tcp(zenoh_port, router, opts.startup_timeout_s)
             sitl += ["--zenoh", ep]
             ap += ["--zenoh", ep]
+        # a first run compiles both processes' kernels, in parallel, and says so (as
+        # qball-stack and the main job do)
+        if jit_cache.announce(("sitl", "autopilot"), "qball_flights.harness"):
+            from .precompile import precompile
+            precompile()
         sitl_child = Child("qball-sitl", sitl, log_dir / "sitl.log")
         ap_child = Child("qball-autopilot", ap, log_dir / "autopilot.log")
         res.children += [sitl_child, ap_child]

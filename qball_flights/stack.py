@@ -135,7 +135,9 @@ def build_parser():
     p.add_argument("--restart", action="store_true",
                    help="restart a child that dies (at most 10 times each)")
     p.add_argument("--duration", type=ca.positive_float, default=None, metavar="S",
-                   help="stop everything after this many wall-clock seconds")
+                   help="stop everything this many wall-clock seconds after every vehicle is "
+                        "up (a first run compiles the kernels before; --startup-timeout "
+                        "bounds that)")
     p.add_argument("--startup-timeout", type=ca.positive_float, default=120.0, metavar="S",
                    help="wall seconds for every vehicle to come up (default 120: a first "
                         "start compiles the numba kernels)")
@@ -373,8 +375,9 @@ def _check_inputs(args) -> str | None:
 
 def _describe(v: Vehicle) -> str:
     return (f"system {v.sysid}: telemetry to udp 127.0.0.1:{v.gcs_out_port} (qball-gcs "
-            f"--connect udpin:127.0.0.1:{v.gcs_out_port}), GCS link udpout:127.0.0.1:"
-            f"{v.gcs_link_port}, sim-control udpout:127.0.0.1:{v.sim_port}, HIL {v.hil_port}")
+            f"monitor --connect udpin:127.0.0.1:{v.gcs_out_port} --sim udpout:127.0.0.1:"
+            f"{v.sim_port}), GCS link udpout:127.0.0.1:{v.gcs_link_port}, sim-control "
+            f"udpout:127.0.0.1:{v.sim_port}, HIL {v.hil_port}")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -458,12 +461,13 @@ def _supervise(args, kids: list[ChildProcess], vehicles: list[Vehicle], watcher:
     """Wait for every vehicle to come up, then watch the children until told to stop."""
     restarts = {id(k): 0 for k in kids}
     t0 = time.monotonic()
+    t_up = None  # when every vehicle was up (--duration counts from there)
     reported = False
     for _ in range(10_000_000):  # bounded: at 0.05 s a round, far beyond any duration
         if stopping():
             return 0
         now = time.monotonic()
-        if args.duration is not None and now - t0 > args.duration:
+        if args.duration is not None and t_up is not None and now - t_up > args.duration:
             return 0
         watcher.poll(0.05 if not reported else 0.0)
         for k in kids:
@@ -483,6 +487,7 @@ def _supervise(args, kids: list[ChildProcess], vehicles: list[Vehicle], watcher:
         if not reported:
             if all(watcher.up):
                 reported = True
+                t_up = now
                 print(f"{PROG}: {len(vehicles)} vehicle(s) up after "
                       f"{time.monotonic() - t0:.1f} s (heartbeats and advancing sim time "
                       f"heard); Ctrl-C stops", file=sys.stderr, flush=True)

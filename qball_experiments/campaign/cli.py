@@ -21,7 +21,7 @@ from qball_experiments.campaign.grid import (Grid, GridError, _canonical, grid_f
 from qball_experiments.campaign.report import write_report
 from qball_experiments.campaign.run import (BusStatus, DEFAULT_FLIGHT_TIMEOUT_S, RunStats,
                                             open_client, run_campaign)
-from qball_experiments.campaign.store import CampaignDB, PROG
+from qball_experiments.campaign.store import PROG, CampaignDB, NotACampaignDB
 
 log = logging.getLogger(__name__)
 
@@ -200,12 +200,15 @@ def cmd_run(args) -> int:
         print(f"{PROG} run: error: --scheduler-file {args.scheduler_file}: no such file",
               file=sys.stderr)
         return 2
-    args.out.mkdir(parents=True, exist_ok=True)
     try:
         db = CampaignDB(args.db)
+    except NotACampaignDB as exc:
+        print(f"{PROG} run: error: argument --db: {exc}", file=sys.stderr)
+        return 2
     except (RuntimeError, sqlite3.Error) as exc:
         print(f"{PROG} run: error: {exc}", file=sys.stderr)
         return 1
+    args.out.mkdir(parents=True, exist_ok=True)
     stop = threading.Event()
     previous = {}
     client = cluster = bus = None
@@ -273,14 +276,20 @@ def cmd_run(args) -> int:
 
 
 def _open_existing(args, what: str) -> CampaignDB | int:
-    """The campaign database of ``--db``, or the exit code: 2 when there is none (a bad
-    argument), 1 when it cannot be read."""
+    """The campaign database of ``--db``, or the exit code: 2 when there is none or the file is
+    not a campaign database (a bad argument), 1 when it cannot be read."""
     if not args.db.is_file():
         print(f"{PROG} {what}: error: argument --db: no database {args.db}", file=sys.stderr)
         return 2
     try:
         return CampaignDB(args.db, lock=False)
-    except (RuntimeError, sqlite3.Error) as exc:
+    except NotACampaignDB as exc:
+        print(f"{PROG} {what}: error: argument --db: {exc}", file=sys.stderr)
+        return 2
+    except RuntimeError as exc:  # e.g. a database of an older version
+        print(f"{PROG} {what}: error: {exc}", file=sys.stderr)
+        return 1
+    except sqlite3.Error as exc:
         print(f"{PROG} {what}: error: {exc}", file=sys.stderr)
         return 1
 
@@ -308,7 +317,10 @@ def cmd_report(args) -> int:
         return db
     try:
         names = db.campaigns()
-        name = args.name or (names[-1] if names else None)
+        if not names:
+            print(f"{PROG} report: error: no campaign in {args.db} yet", file=sys.stderr)
+            return 1
+        name = args.name or names[-1]
         if name not in names:
             print(f"{PROG} report: error: no campaign {name!r} in {args.db} (have: "
                   f"{', '.join(names) or 'none'})", file=sys.stderr)

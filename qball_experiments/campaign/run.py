@@ -86,8 +86,10 @@ class BusStatus:
 
 def open_client(scheduler: str | None, scheduler_file: Path | None, workers: int):
     """A Dask client: of the cluster at ``scheduler`` / in ``scheduler_file``, or of a new
-    LocalCluster of ``workers`` single-threaded workers (no dashboard: no port to collide
-    with). Returns (client, cluster or None, description).
+    LocalCluster of ``workers`` single-threaded workers. Returns (client, cluster or None,
+    description). Dask's scheduler and workers serve HTTP (the dashboard, health checks)
+    whatever one asks; here on loopback ports the system chooses, so they collide with
+    nothing and listen on no other interface.
 
     The local workers run in this process (``processes=False``): every flight already runs in
     a child process of its worker thread (:class:`FlightProcess`), so worker processes would
@@ -107,7 +109,8 @@ def open_client(scheduler: str | None, scheduler_file: Path | None, workers: int
     # default of 1000 that is ~10 MB that fills up over the first 10,000 flights.
     dask.config.set({"distributed.admin.low-level-log-length": 50})
     cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=False,
-                           dashboard_address=None, silence_logs=logging.ERROR)
+                           dashboard_address="127.0.0.1:0",
+                           worker_dashboard_address="127.0.0.1:0", silence_logs=logging.ERROR)
     return Client(cluster), cluster, f"local cluster, {workers} worker(s)"
 
 

@@ -25,6 +25,10 @@ FLIGHT_STATUSES = ("ok", "diverged", "error", "timeout")
 FINAL_STATUSES = ("ok", "diverged")
 
 
+class NotACampaignDB(RuntimeError):
+    """The file is not a campaign database (not SQLite, or SQLite of something else)."""
+
+
 class CampaignDB:
     """The campaign's SQLite store (one ``run`` per file at a time: a lock file enforces it).
 
@@ -44,9 +48,16 @@ class CampaignDB:
             self._open()
         except sqlite3.DatabaseError as exc:  # e.g. a file that is not a campaign database
             self.close()
-            raise RuntimeError(f"{self.path}: {exc}") from None
+            raise NotACampaignDB(f"{self.path}: {exc}") from None
 
     def _open(self) -> None:
+        # an SQLite file of something else is not written to (no tables added, no WAL)
+        tables = {r[0] for r in self.con.execute(
+            "SELECT name FROM sqlite_master WHERE type='table'")}
+        if tables and "meta" not in tables:
+            self.close()
+            raise NotACampaignDB(f"{self.path}: an SQLite database, but not a campaign's (its "
+                               f"tables: {', '.join(sorted(tables)[:5])}); use another --db")
         self.con.execute("PRAGMA journal_mode=WAL")
         self.con.execute("PRAGMA synchronous=NORMAL")
         row = None

@@ -112,10 +112,40 @@ def test_a_file_that_is_not_a_campaign_database_is_named(tmp_path, capsys):
     not_db = tmp_path / "notes.txt"
     not_db.write_text("these are notes, not a database\n" * 100)
     for what in ("report", "status"):
-        assert main([what, "--db", str(not_db)]) == 1
+        assert main([what, "--db", str(not_db)]) == 2
         err = capsys.readouterr().err
         assert f"{not_db}: file is not a database" in err and "Traceback" not in err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["notes.txt"]  # nothing left beside
+
+
+def test_an_sqlite_file_of_something_else_is_refused_and_left_as_it_was(tmp_path, capsys):
+    import sqlite3
+    other = tmp_path / "other.sqlite"
+    con = sqlite3.connect(other)
+    con.execute("CREATE TABLE notes(id INTEGER, text TEXT)")
+    con.execute("INSERT INTO notes VALUES (1, 'mine')")
+    con.commit()
+    con.close()
+    before = other.read_bytes()
+    for argv in (["status", "--db", str(other)], ["report", "--db", str(other)],
+                 ["run", "--grid", "paper", "--seeds", "1", "--db", str(other)]):
+        assert main(argv) == 2, argv
+        err = capsys.readouterr().err
+        assert "not a campaign's (its tables: notes)" in err and "Traceback" not in err
+    assert other.read_bytes() == before  # no table added, no journal mode changed
+    assert sorted(p.name for p in tmp_path.iterdir() if not p.name.endswith(".lock")) == [
+        "other.sqlite"]
+
+
+def test_report_of_a_database_without_a_campaign_says_so(tmp_path, capsys):
+    from qball_experiments.campaign.store import CampaignDB
+    empty = tmp_path / "empty.sqlite"
+    CampaignDB(empty).close()
+    assert main(["status", "--db", str(empty)]) == 0
+    assert "no campaign in the database" in capsys.readouterr().out
+    assert main(["report", "--db", str(empty)]) == 1
+    err = capsys.readouterr().err
+    assert f"no campaign in {empty} yet" in err and "None" not in err
 
 
 def test_cli_bad_usage_exits_2(tmp_path, capsys):
@@ -472,3 +502,44 @@ def test_campaign_compares_a_controller_of_ones_own_with_rbf(procs, tmp_path):
         assert means["rbf"] < means[PD_SPEC], (ax, means)
     table = (out / "paper" / "table.md").read_text()
     assert f"| strong | {PD_SPEC} |" in table and "| strong | Rbf |" in table
+
+
+def _listening_tcp_of_this_process() -> list[tuple[str, int]]:
+    """(address, port) of every TCP socket this process listens on (/proc, Linux)."""
+    import os
+    inodes = set()
+    for fd in os.listdir("/proc/self/fd"):
+        try:
+            target = os.readlink(f"/proc/self/fd/{fd}")
+        except OSError:
+            continue
+        if target.startswith("socket:["):
+            inodes.add(target[8:-1])
+    out = []
+    for table, width in (("/proc/net/tcp", 8), ("/proc/net/tcp6", 32)):
+        try:
+            lines = open(table).read().splitlines()[1:]
+        except OSError:
+            continue
+        for line in lines:
+            f = line.split()
+            if f[3] != "0A" or f[9] not in inodes:  # 0A: LISTEN
+                continue
+            addr, port = f[1].split(":")
+            out.append((addr, int(port, 16)))
+    return out
+
+
+@pytest.mark.skipif(not Path("/proc/net/tcp").exists(), reason="needs Linux /proc")
+def test_the_local_cluster_listens_on_loopback_only_and_not_on_8787():
+    from qball_experiments.campaign.run import open_client
+    client, cluster, _ = open_client(None, None, 2)
+    try:
+        listening = _listening_tcp_of_this_process()
+    finally:
+        client.close()
+        cluster.close()
+    assert listening, "Dask's HTTP servers listen somewhere"
+    loopback = {"0100007F", "00000000000000000000000001000000"}  # 127.0.0.1, ::1
+    assert all(addr in loopback for addr, _ in listening), listening
+    assert 8787 not in {port for _, port in listening}

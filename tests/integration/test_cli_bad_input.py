@@ -57,6 +57,7 @@ def files(tmp_path_factory) -> dict[str, str]:
     put("broken.toml", "[sim\n")
     put("bad.key", "two lines\nare no passphrase\n")
     put("bad.params", "NO_SUCH_PARAM 1\n")
+    put("word.params", "MPC_XY_VEL_MAX fast\n")
     put("a_file", "x")
     out["missing"] = str(d / "missing.plan")
     out["dir"] = str(d)
@@ -230,6 +231,14 @@ CASES: list[tuple[str, tuple[str, ...], str]] = [
     ("qball-gcs", ("wind", "gust", "--peak", "41", "--dir", "0"), "--peak"),
     ("qball-gcs", ("wind", "gust", "--peak", "3"), "--dir"),
     ("qball-gcs", ("wind", "show", "--instance", "70000"), "--instance"),
+    ("qball-gcs", ("param", "list", "--list-timeout", "0"), "--list-timeout"),
+    ("qball-gcs", ("param", "get"), "NAME"),
+    ("qball-gcs", ("param", "set", "MPC_XY_VEL_MAX"), "NAME VALUE pairs"),
+    ("qball-gcs", ("param", "set", "MPC_XY_VEL_MAX", "nan"), "finite number"),
+    ("qball-gcs", ("param", "set", "A_NAME_LONGER_THAN_16", "1"), "1 to 16 characters"),
+    ("qball-gcs", ("param", "save", "{dir}"), "is a directory"),
+    ("qball-gcs", ("param", "load", "{missing}"), "missing.plan"),
+    ("qball-gcs", ("param", "load", "{word.params}"), "word.params:1: MPC_XY_VEL_MAX: expected a number"),
     # monitor, report, signing; paper-flight moved to qball-paper-flight
     ("qball-gcs", ("monitor", "--rate", "0"), "--rate"),
     ("qball-gcs", ("report", "{missing}"), "missing.plan"),

@@ -568,6 +568,11 @@ def test_unreachable_endpoints_fail_with_exit_1_within_the_timeout():
         line = error_line(r)
         # udpin waits for a HEARTBEAT (the 1 s given); udpout hears "refused" from the OS
         assert "no HEARTBEAT" in line and ("within 1 s" in line or "connection refused" in line)
+    # a vehicle on ports of its own without --sim: the monitor says whose wind it would show
+    r = run_cli("monitor", "--once", "--connect", f"udpout:127.0.0.1:{port}", "--timeout", "1")
+    assert r.returncode == 1
+    assert "note: the wind comes from the simulator at udpout:127.0.0.1:14560 (the default " \
+        "of instance 0); give --sim" in r.stderr
     # a sim endpoint where nothing listens: the OS says so (at once: no timeout was waited for)
     r = run_cli("wind", "set", "--speed", "3", "--sim", f"udpout:127.0.0.1:{port}")
     assert r.returncode == 1

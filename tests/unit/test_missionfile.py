@@ -560,3 +560,18 @@ def test_item_helpers_convert_relative_and_amsl_frames():
         assert max(abs(a - b) for a, b in zip(back, (0.0, 3.0, 2.0))) < 1e-8
     with pytest.raises(ValueError, match="frame must be one of"):
         item_at_enu_m(WAYPOINT, (0.0, 0.0, 1.0), HOME, frame=MISSION_FRAME)
+
+
+def test_a_downloaded_mission_matches_its_upload_on_the_wire_not_bit_for_bit():
+    """Items off home do not survive MISSION_ITEM_INT's float32 / degE7 round trip exactly:
+    same_on_wire compares what the wire carries, and still tells different missions apart."""
+    from gcs_tools.mission_client import as_sent, same_on_wire
+    from gcs_tools.spiral import square_mission
+    m = square_mission(side_m=1.0, alt_m=1.0)
+    down = [as_sent(it) for it in m.items]  # what a vehicle sends back
+    assert down != m.items  # bit for bit they differ (float32 param2, degE7 lon)
+    assert same_on_wire(down, m.items) and same_on_wire(m.items, down)
+    moved = list(down)
+    moved[2] = as_sent(type(down[2])(**{**down[2].__dict__, "lat_deg": down[2].lat_deg + 1e-6}))
+    assert not same_on_wire(moved, m.items)
+    assert not same_on_wire(down[:-1], m.items)

@@ -13,10 +13,15 @@ from qball_flights.waits import NotAchieved, Seen, swing_deg
 @pytest.mark.parametrize("bad", [dict(controller="pid"), dict(identity="ardupilot"),
                                  dict(seed=-1), dict(seed=1.5), dict(speed=0),
                                  dict(speed="fast"), dict(hold_at_s=-1.0),
-                                 dict(hold_at_s=math.nan)])
+                                 dict(hold_at_s=math.nan), dict(log_level="LOUD"),
+                                 dict(log_level=3), dict(params="/no/such/file.params")])
 def test_options_refused_before_anything_starts(bad):
     with pytest.raises(ValueError):
         StackOptions(**bad)
+
+
+def test_log_levels_in_any_case_are_taken():
+    assert StackOptions(log_level="warning").log_level == "warning"
 
 
 def test_speed_text_and_factor():
