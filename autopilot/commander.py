@@ -199,7 +199,10 @@ class Commander:
         self._vel = np.zeros(3)
         self._eul = np.zeros(3)
         self._offboard_last_s = -1e9
-        self._offboard_sp: tuple[np.ndarray | None, float | None] | None = None
+        #: the last checked setpoint (position, velocity: ENU with NaN for an axis it leaves,
+        #: or None; yaw), applied when OFFBOARD is selected
+        self._offboard_sp: tuple | None = None
+        self._offboard_vel: np.ndarray | None = None  # OFFBOARD's velocity axes (NaN: others)
         self._takeoff_alt_m: float | None = None  # TAKEOFF selected while disarmed
         self._final_descent = False  # MISSION / RTL landing (module doc)
         self.gcs_lost = False
@@ -272,11 +275,7 @@ class Commander:
             if self._t_s - self._offboard_last_s > 1.0 or self._offboard_sp is None:
                 return RESULT_DENIED, "offboard: no setpoint stream (stream setpoints first)"
             self._enter(Mode.OFFBOARD)
-            pos, yaw = self._offboard_sp
-            if pos is not None:
-                self.target = pos.copy()
-            if yaw is not None:
-                self.yaw_sp_rad = yaw
+            self._apply_offboard(*self._offboard_sp)
             return RESULT_ACCEPTED, "mode OFFBOARD"
         if mode == Mode.TAKEOFF:
             return self.request_takeoff(self.params.takeoff_alt_m, allow_disarmed=True)
@@ -369,38 +368,78 @@ class Commander:
 
     def offboard_setpoint(self, pos_enu_m=None, vel_enu_m_s=None, acc_enu_m_s2=None,
                           yaw_rad: float | None = None) -> tuple[str, str]:
-        """A SET_POSITION_TARGET_* setpoint, already in ENU (None: a field the sender does not
-        use; ``pos_enu_m`` None keeps the current target). Returns ``(SP_*, reason)``: applied
-        in OFFBOARD, held (remembered, nothing moves) in every other mode, refused with the
-        reason when a value is not finite, beyond ``OFFBOARD_MAX_*`` or outside the fence."""
-        checks = ((pos_enu_m, "position", math.inf),
-                  (vel_enu_m_s, "velocity", OFFBOARD_MAX_VEL_M_S),
-                  (acc_enu_m_s2, "acceleration", OFFBOARD_MAX_ACC_M_S2))
-        for vec, what, limit in checks:
+        """A SET_POSITION_TARGET_* setpoint, already in ENU, per axis as PX4 takes it: an axis
+        with a position (finite) flies to it; an axis without one (NaN) and with a velocity
+        flies at that velocity; an axis with neither holds its target. None: the sender uses
+        no such field at all. Acceleration is checked but not used as feed-forward (the
+        setpoint shaper makes its own); an acceleration-only setpoint, or one that uses no
+        field, is refused. Returns ``(SP_*, reason)``: applied in OFFBOARD, held (remembered,
+        nothing moves) in every other mode, refused with the reason when a value is beyond
+        ``OFFBOARD_MAX_*`` or a position outside the fence. (Whether a used field is finite
+        is the sender's check: :mod:`autopilot.gcs.offboard`.)"""
+        pos = None if pos_enu_m is None else np.asarray(pos_enu_m, dtype=float).copy()
+        vel = None if vel_enu_m_s is None else np.asarray(vel_enu_m_s, dtype=float).copy()
+        acc = None if acc_enu_m_s2 is None else np.asarray(acc_enu_m_s2, dtype=float)
+        for vec, what, limit in ((vel, "velocity", OFFBOARD_MAX_VEL_M_S),
+                                 (acc, "acceleration", OFFBOARD_MAX_ACC_M_S2)):
             if vec is None:
                 continue
-            v = np.asarray(vec, dtype=float)
-            if not np.all(np.isfinite(v)):
+            used = vec[np.isfinite(vec)]
+            if len(used) < np.count_nonzero(~np.isnan(vec)):
                 return SP_REFUSED, f"offboard refused: {what} not finite"
-            if float(np.max(np.abs(v))) > limit:
+            if len(used) and float(np.max(np.abs(used))) > limit:
                 return SP_REFUSED, f"offboard refused: {what} beyond {limit:g}"
+        if pos is not None and np.any(np.isinf(pos)):
+            return SP_REFUSED, "offboard refused: position not finite"
         if yaw_rad is not None and not (math.isfinite(yaw_rad)
                                         and abs(yaw_rad) <= OFFBOARD_MAX_YAW_RAD):
             return SP_REFUSED, "offboard refused: yaw not finite or beyond 4 pi"
-        pos = None if pos_enu_m is None else np.asarray(pos_enu_m, dtype=float).copy()
-        if pos is not None:
-            why = self.fence_violation(pos)
+        pos_axes = np.zeros(3, bool) if pos is None else np.isfinite(pos)
+        vel_axes = (np.zeros(3, bool) if vel is None else np.isfinite(vel)) & ~pos_axes
+        if not pos_axes.any() and not vel_axes.any() and yaw_rad is None:
+            return SP_REFUSED, ("offboard refused: acceleration only" if acc is not None and
+                                np.isfinite(acc).any() else "offboard refused: no field used")
+        if pos_axes.any():
+            full = np.where(pos_axes, pos, self.target)  # the fence sees the whole target
+            why = self.fence_violation(full)
             if why:
                 return SP_REFUSED, f"offboard refused: {why}"
+            pos = np.where(pos_axes, pos, np.nan)
+        else:
+            pos = None
+        vel = np.where(vel_axes, vel, np.nan) if vel_axes.any() else None
         self._offboard_last_s = self._t_s
-        self._offboard_sp = (pos, yaw_rad)
+        self._offboard_sp = (pos, vel, yaw_rad)
         if self.mode != Mode.OFFBOARD or self.trajectory is not None:
             return SP_HELD, ""
+        self._apply_offboard(pos, vel, yaw_rad)
+        return SP_APPLIED, ""
+
+    def _apply_offboard(self, pos, vel, yaw_rad) -> None:
+        """Make a checked offboard setpoint (NaN: an axis it leaves) the target."""
         if pos is not None:
-            self.target = pos
+            self.target = np.where(np.isfinite(pos), pos, self.target)
+        self._offboard_vel = vel
         if yaw_rad is not None:
             self.yaw_sp_rad = yaw_rad
-        return SP_APPLIED, ""
+
+    def _offboard_velocity_target(self) -> None:
+        """OFFBOARD axes under velocity control: the target leads the shaper by what makes it
+        move at the setpoint velocity (3 v / w: its jerk is then 3 w^2 (v_sp - v) - 3 w a, a
+        well-damped velocity loop; at v_sp = 0 it brakes to a stop), kept inside the geofence
+        and above home (a velocity cannot fly the vehicle out of the fence or into the
+        ground: it stops at the boundary)."""
+        v = self._offboard_vel
+        w = self.params.shaper_bandwidth_rad_s
+        lead = np.where(np.isfinite(v), self.shaper.pos + 3.0 * np.nan_to_num(v) / w,
+                        self.target)
+        p, home = self.params, self.home_enu_m
+        d = lead[0:2] - home[0:2]
+        r = math.hypot(d[0], d[1])
+        if r > p.fence_radius_m:
+            lead[0:2] = home[0:2] + d * (p.fence_radius_m / r)
+        lead[2] = min(max(lead[2], home[2]), home[2] + p.fence_alt_m)
+        self.target = lead
 
     def request_reposition(self, pos_enu_m) -> tuple[int, str]:
         """Fly to ``pos_enu_m`` and hold there (HOLD; MAVLink DO_REPOSITION). The caller checks
@@ -442,6 +481,7 @@ class Commander:
     def _enter(self, mode: Mode, keep_target: bool = False) -> None:
         if mode != Mode.OFFBOARD:
             self.trajectory = None
+            self._offboard_vel = None
         if mode != Mode.TAKEOFF:
             self._takeoff_alt_m = None
         if not keep_target and mode in (Mode.POSITION, Mode.HOLD, Mode.LAND):
@@ -567,6 +607,8 @@ class Commander:
                     and t_s - self._landed_since > p.landed_disarm_s:
                 self._disarm("landed: disarmed")
                 return self.R
+        if self._offboard_vel is not None and mode == Mode.OFFBOARD:
+            self._offboard_velocity_target()
         vz = p.land_speed_m_s if self.landing else p.climb_speed_m_s
         self.shaper.step(self.target, dt_s, p.shaper_bandwidth_rad_s, p.xy_speed_m_s, vz)
         self.R[cl.R_POS:cl.R_POS + 3] = self.shaper.pos

@@ -4,7 +4,11 @@ world conversion they share with DO_REPOSITION. No sockets: refusals go out thro
 
 The commander obeys them only in OFFBOARD and only inside its geofence
 (:meth:`autopilot.commander.Commander.offboard_setpoint`); in other modes they only keep the
-stream alive for a switch to OFFBOARD. They must name our system exactly. Counted in the link's
+stream alive for a switch to OFFBOARD. The type_mask is read per axis, as PX4 reads it: an
+axis whose position is used flies to it, one whose position is ignored and velocity used flies
+at that velocity (inside the fence, above home), one with neither holds; acceleration fields
+are checked but not used (acceleration alone is refused), and a setpoint that uses no field
+at all (yaw included) is refused. They must name our system exactly. Counted in the link's
 ``stats``: ``sp_applied``, ``sp_held`` (another mode), ``sp_refused`` (non-finite, absurd,
 outside the fence, another frame; also counted in ``rx_rejected``). A refusal goes out as a
 STATUSTEXT of at most 50 characters, at most one per ``SP_TEXT_INTERVAL_S`` wall second (the
@@ -27,11 +31,29 @@ log = logging.getLogger(__name__)
 
 SP_TEXT_INTERVAL_S = 1.0  # wall s: at most one STATUSTEXT per this about refused setpoints
 
-# SET_POSITION_TARGET_LOCAL_NED type_mask bits
-_IGNORE_POS = 0x7
-_IGNORE_VEL = 0x38
-_IGNORE_ACC = 0x1C0
+# SET_POSITION_TARGET_* type_mask bits (POSITION_TARGET_TYPEMASK): a set bit ignores the
+# field; per axis, in the message's (NED) order x/north, y/east, z/down
+_IGNORE_POS = (0x1, 0x2, 0x4)
+_IGNORE_VEL = (0x8, 0x10, 0x20)
+_IGNORE_ACC = (0x40, 0x80, 0x100)
 _IGNORE_YAW = 0x400
+
+
+def _ned_axes_to_enu(used: tuple[bool, bool, bool]) -> np.ndarray:
+    """Which ENU axes (east, north, up) the NED axes (north, east, down) flags name."""
+    return np.array([used[1], used[0], used[2]])
+
+
+def _masked(values_ned, ignore_bits, mask: int, what: str):
+    """The ENU vector of the fields the mask uses (NaN for the others; None when it uses
+    none), or a refusal reason (str) when a used field is not finite."""
+    used = tuple(not mask & b for b in ignore_bits)
+    if not any(used):
+        return None
+    if not all(math.isfinite(v) for v, u in zip(values_ned, used) if u):
+        return f"offboard refused: {what} not finite"
+    enu = np.array(enu3(tuple(v if u else 0.0 for v, u in zip(values_ned, used))))
+    return np.where(_ned_axes_to_enu(used), enu, np.nan)
 
 
 def global_to_enu(lat_deg: float, lon_deg: float, alt_m: float, frame: int,
@@ -77,9 +99,8 @@ class Offboard:
             return
         is_global = m.get_type() == "SET_POSITION_TARGET_GLOBAL_INT"
         mask = m.type_mask
-        use_pos, use_vel = not mask & _IGNORE_POS, not mask & _IGNORE_VEL
-        use_acc, use_yaw = not mask & _IGNORE_ACC, not mask & _IGNORE_YAW
-        pos = vel = acc = yaw = None
+        use_yaw = not mask & _IGNORE_YAW
+        yaw = None
         frame = m.coordinate_frame
         if is_global:
             ok_frame = frame in (mavlink.MAV_FRAME_GLOBAL_INT,
@@ -89,20 +110,27 @@ class Offboard:
         if not ok_frame:
             self._refuse_setpoint(f"offboard refused: frame {frame} unsupported")
             return
-        if use_pos:
-            if is_global:
-                q = global_to_enu(m.lat_int * 1e-7, m.lon_int * 1e-7, float(m.alt), frame,
-                                  link.origin, float(link.commander.home_enu_m[2]))
+        if is_global:
+            used = tuple(not mask & b for b in _IGNORE_POS)
+            pos = None
+            if any(used):
+                lat = m.lat_int * 1e-7 if used[0] else link.origin[0]
+                lon = m.lon_int * 1e-7 if used[1] else link.origin[1]
+                alt = float(m.alt) if used[2] else 0.0
+                q = global_to_enu(lat, lon, alt, frame, link.origin,
+                                  float(link.commander.home_enu_m[2]))
                 if q is None:
                     self._refuse_setpoint("offboard refused: not a position on Earth")
                     return
-                pos = np.array(q)
-            else:
-                pos = np.array(enu3((m.x, m.y, m.z)))
-        if use_vel:
-            vel = np.array(enu3((m.vx, m.vy, m.vz)))
-        if use_acc:
-            acc = np.array(enu3((m.afx, m.afy, m.afz)))
+                pos = np.where(_ned_axes_to_enu(used), np.array(q), np.nan)
+        else:
+            pos = _masked((m.x, m.y, m.z), _IGNORE_POS, mask, "position")
+        vel = _masked((m.vx, m.vy, m.vz), _IGNORE_VEL, mask, "velocity")
+        acc = _masked((m.afx, m.afy, m.afz), _IGNORE_ACC, mask, "acceleration")
+        for part in (pos, vel, acc):
+            if isinstance(part, str):
+                self._refuse_setpoint(part)
+                return
         if use_yaw:
             yaw = float(m.yaw)
             if math.isfinite(yaw) and abs(yaw) <= OFFBOARD_MAX_YAW_RAD:  # else: refused

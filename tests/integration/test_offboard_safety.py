@@ -121,13 +121,92 @@ def test_offboard_needs_a_stream_first_then_obeys_it(air):
     air.stream(local_sp(air, -1.0, 0.5, -2.0), n=3)
     assert air.commander.target == pytest.approx([0.5, -1.0, 2.0])
     assert air.link.stats["sp_applied"] == 3
-    # a velocity-only setpoint keeps the target (and keeps the stream alive)
-    air.stream(local_sp(air, NAN, NAN, NAN, mask=VEL_ONLY, vel=(0.2, 0.0, 0.0)), n=2)
-    assert air.commander.target == pytest.approx([0.5, -1.0, 2.0])
     # When the stream stops for more than 1 s of sim time, Then HOLD
     air.step(260)
     assert air.commander.mode == Mode.HOLD
     assert any("offboard setpoints lost" in t for t in texts(air.received))
+
+
+def _ref(air) -> tuple[np.ndarray, np.ndarray]:
+    """The commander's reference: position and velocity, ENU."""
+    R = air.commander.R
+    return R[cl.R_POS:cl.R_POS + 3].copy(), R[cl.R_VEL:cl.R_VEL + 3].copy()
+
+
+def test_velocity_setpoints_fly_at_that_velocity_and_stop_when_it_is_zero(air):
+    """PX4's velocity control in OFFBOARD (type_mask: position ignored, velocity used): the
+    reference moves at the setpoint velocity, axis by axis, and brakes to a stop at zero."""
+    air.stream(local_sp(air, 0.0, 0.0, -1.0), n=2)
+    assert air.commander.request_mode(Mode.OFFBOARD)[0] == RESULT_ACCEPTED
+    air.stream(local_sp(air, 0.0, 0.0, -1.0), n=50)  # settled at 1 m
+    p0, _ = _ref(air)
+    # 0.5 m/s north (NED vx), 0.2 m/s up (NED vz = -0.2), for 3 s of sim time (50 Hz stream)
+    air.stream(local_sp(air, NAN, NAN, NAN, mask=VEL_ONLY, vel=(0.5, 0.0, -0.2)), n=150)
+    p1, v1 = _ref(air)
+    assert v1 == pytest.approx([0.0, 0.5, 0.2], abs=0.01)  # ENU: north = y, up = z
+    assert p1[1] - p0[1] == pytest.approx(0.5 * 3.0, abs=0.35)  # less the time to speed up
+    assert p1[2] - p0[2] == pytest.approx(0.2 * 3.0, abs=0.15)
+    assert abs(p1[0] - p0[0]) < 1e-6
+    assert air.link.stats["sp_applied"] >= 150
+    # velocity zero: it brakes to a stop (no return to an old target)
+    air.stream(local_sp(air, NAN, NAN, NAN, mask=VEL_ONLY, vel=(0.0, 0.0, 0.0)), n=100)
+    p2, v2 = _ref(air)
+    assert np.abs(v2).max() < 0.01
+    assert 0.0 < p2[1] - p1[1] < 0.5  # the braking distance, forward
+    # a position again takes over
+    air.stream(local_sp(air, 0.0, 0.0, -1.0), n=400)
+    p3, _ = _ref(air)
+    assert p3 == pytest.approx([0.0, 0.0, 1.0], abs=0.02)
+
+
+def test_type_mask_is_read_per_axis(air):
+    """Altitude alone (x and y ignored) changes the altitude and holds the horizontal target;
+    a velocity on one axis with positions on the others mixes both."""
+    air.stream(local_sp(air, 1.0, 2.0, -1.0), n=2)
+    assert air.commander.request_mode(Mode.OFFBOARD)[0] == RESULT_ACCEPTED
+    air.stream(local_sp(air, 1.0, 2.0, -1.0), n=100)
+    z_only = 0b1101_1111_1011  # x, y ignored; z used; velocity, acceleration, yaw ignored
+    air.stream(local_sp(air, 0.0, 0.0, -2.0, mask=z_only), n=5)
+    assert air.commander.target == pytest.approx([2.0, 1.0, 2.0])  # ENU: east 2, north 1
+    # north by velocity, east and down by position
+    mixed = 0b1101_1111_0001  # x (north) position ignored, y and z used; vx used, vy, vz not
+    air.stream(local_sp(air, NAN, 2.0, -2.0, mask=mixed, vel=(0.4, 0.0, 0.0)), n=100)
+    p, v = _ref(air)
+    assert v[1] == pytest.approx(0.4, abs=0.02)  # north at 0.4 m/s
+    assert air.commander.target[0] == pytest.approx(2.0) and air.commander.target[2] == \
+        pytest.approx(2.0)
+
+
+def test_a_velocity_stops_at_the_fence_and_above_home(air):
+    air.stream(local_sp(air, 0.0, 0.0, -1.0), n=2)
+    assert air.commander.request_mode(Mode.OFFBOARD)[0] == RESULT_ACCEPTED
+    # 2 m/s east for 10 s would be 20 m: the target stops at GF_MAX_HOR_DIST (6 m)
+    air.stream(local_sp(air, NAN, NAN, NAN, mask=VEL_ONLY, vel=(0.0, 2.0, 0.0)), n=500)
+    assert math.hypot(*air.commander.target[0:2]) <= 6.0 + 1e-9
+    assert _ref(air)[0][0] == pytest.approx(6.0, abs=0.05)
+    # down at 1 m/s: the target stops at home's height
+    air.stream(local_sp(air, NAN, NAN, NAN, mask=VEL_ONLY, vel=(0.0, 0.0, 1.0)), n=250)
+    assert air.commander.target[2] >= 0.0
+    assert _ref(air)[0][2] == pytest.approx(0.0, abs=0.02)
+
+
+@pytest.mark.parametrize("mask, why", [
+    (0b1100_0011_1111, "acceleration only"),  # position, velocity, yaw ignored: accel. only
+    (0xFFFF, "no field used"),
+])
+def test_setpoints_that_steer_nothing_are_refused(air, mask, why):
+    air.stream(local_sp(air, 0.0, 0.0, -1.0), n=2)
+    assert air.commander.request_mode(Mode.OFFBOARD)[0] == RESULT_ACCEPTED
+    refused0 = air.link.stats["sp_refused"]
+    air.send(local_sp(air, 0.0, 0.0, -1.0, mask=mask))
+    got = air.step(2)
+    assert air.link.stats["sp_refused"] == refused0 + 1
+    assert any(why in t for t in texts(got)), texts(got)
+    # and they do not keep OFFBOARD alive: without valid setpoints it falls back to HOLD
+    for _ in range(70):
+        air.send(local_sp(air, 0.0, 0.0, -1.0, mask=mask))
+        air.step(5)
+    assert air.commander.mode == Mode.HOLD
 
 
 @pytest.mark.parametrize("north, east, down, vel, yaw, why", [
@@ -324,4 +403,41 @@ def test_processes_a_stray_stream_moves_neither_a_hold_nor_a_landing_but_offboar
     down = _pos_ned(gcs)
     assert np.linalg.norm(down[0:2] - land_start[0:2]) < 0.2, (land_start, down)
     assert down[2] > -0.05  # on the ground
+    assert "Traceback" not in stack.autopilot.text() + stack.sitl.text()
+
+
+def test_processes_offboard_velocity_setpoints_fly_the_vehicle(stack, ground_station):
+    """Given the real stack hovering at 1 m in OFFBOARD (--speed 2)
+    When 0.5 m/s north streams for 4 s of sim time (position ignored: MAVSDK's
+    set_velocity_ned), Then the vehicle moves north at about that speed, holding its
+    altitude; When the velocity is zero, Then it stops."""
+    stack.start_sitl("--speed", "2")
+    stack.start_autopilot()
+    gcs = ground_station(stack)
+    gcs.wait_sim_running()
+    take_off(gcs, 1.0, timeout=40.0)
+    start = _pos_ned(gcs)
+    hold = M.MAVLink_set_position_target_local_ned_message(
+        0, 1, 1, M.MAV_FRAME_LOCAL_NED, POS_YAW, start[0], start[1], -1.0,
+        0, 0, 0, 0, 0, 0, 0.0, 0)
+    _stream_for(gcs, hold, 0.5, 20.0)
+    gcs.send(M.MAVLink_command_long_message(1, 1, M.MAV_CMD_DO_SET_MODE, 0,
+                                            M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 6, 0, 0, 0,
+                                            0, 0))
+    _stream_for(gcs, hold, 1.0, 20.0)
+    p0 = _pos_ned(gcs)
+    fly = M.MAVLink_set_position_target_local_ned_message(
+        0, 1, 1, M.MAV_FRAME_LOCAL_NED, VEL_ONLY, 0, 0, 0, 0.5, 0.0, 0.0, 0, 0, 0, 0.0, 0)
+    _stream_for(gcs, fly, 4.0, 40.0)
+    p1 = _pos_ned(gcs)
+    v1 = gcs.wait_type("LOCAL_POSITION_NED", 5.0)
+    assert 1.2 < p1[0] - p0[0] < 2.2, (p0, p1)  # 0.5 m/s for 4 s, less speeding up
+    assert abs(p1[1] - p0[1]) < 0.15 and abs(p1[2] - p0[2]) < 0.1, (p0, p1)
+    assert v1.vx == pytest.approx(0.5, abs=0.15)
+    stop = M.MAVLink_set_position_target_local_ned_message(
+        0, 1, 1, M.MAV_FRAME_LOCAL_NED, VEL_ONLY, 0, 0, 0, 0.0, 0.0, 0.0, 0, 0, 0, 0.0, 0)
+    _stream_for(gcs, stop, 3.0, 30.0)
+    p2 = _pos_ned(gcs)
+    v2 = gcs.wait_type("LOCAL_POSITION_NED", 5.0)
+    assert abs(v2.vx) < 0.1 and 0.0 < p2[0] - p1[0] < 0.8, (p1, p2)
     assert "Traceback" not in stack.autopilot.text() + stack.sitl.text()
