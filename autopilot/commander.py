@@ -124,6 +124,10 @@ class CommanderParams:
     sensor_loss_timeout_s: float = 0.5
     sensor_loss_cut_s: float = 5.0
     landed_disarm_s: float = 1.0
+    # PX4's COM_DISARM_PRFLT (10 s there): armed on the ground without taking off for this
+    # long disarms; 0 = never. Off by default: a --speed max lockstep runs 10 s of sim time
+    # in a fraction of the wall second one ground-station command takes
+    preflight_disarm_s: float = 0.0
 
 
 class Shaper:
@@ -206,6 +210,9 @@ class Commander:
         self._takeoff_alt_m: float | None = None  # TAKEOFF selected while disarmed
         self._final_descent = False  # MISSION / RTL landing (module doc)
         self.gcs_lost = False
+        self._was_armed = False  # armed at the last update (an arming is seen there)
+        self._armed_at_s = 0.0
+        self._airborne_since_arm = False  # off the ground since the arming
 
     @property
     def landing(self) -> bool:
@@ -563,6 +570,7 @@ class Commander:
         p = self.params
         self._update_landed(t_s, dt_s)
         self._update_failsafes(t_s)
+        self._update_auto_disarm(t_s)
         if not self.armed:
             self.R[:] = 0.0
             self.R[cl.R_POS:cl.R_POS + 3] = self._pos
@@ -631,6 +639,38 @@ class Commander:
                                else _AIRBORNE_STATE.get(self.mode, LandedState.IN_AIR))
         if self.armed and self.landing and on_ground:
             self.landed = LandedState.ON_GROUND
+
+    #: off the ground: this high above home since the arming (m)
+    AIRBORNE_HEIGHT_M = 0.1
+    #: a reference this close to home's height means the vehicle is sent to the ground (m)
+    GROUNDED_REFERENCE_M = 0.05
+
+    def _update_auto_disarm(self, t_s: float) -> None:
+        """PX4's auto-disarm outside a landing: on the ground after a flight with the
+        reference at the ground (an offboard setpoint, a reposition or a waypoint at 0 m)
+        for ``landed_disarm_s``; or never off the ground since the arming for
+        ``preflight_disarm_s`` (COM_DISARM_PRFLT; 0 = never)."""
+        if self.armed and not self._was_armed:
+            self._armed_at_s = t_s
+            self._airborne_since_arm = False
+        self._was_armed = self.armed
+        if not self.armed or self.landing:  # a landing disarms itself (update)
+            return
+        p = self.params
+        height = float(self._pos[2] - self.home_enu_m[2])
+        if height > self.AIRBORNE_HEIGHT_M:
+            self._airborne_since_arm = True
+        on_ground = self._landed_since is not None  # (_update_landed: low and still)
+        if self._airborne_since_arm:
+            ref_h = float(self.R[cl.R_POS + 2] - self.home_enu_m[2])
+            if (on_ground and ref_h < self.GROUNDED_REFERENCE_M
+                    and t_s - self._landed_since > p.landed_disarm_s):
+                self.landed = LandedState.ON_GROUND
+                self._disarm("landed: disarmed (on the ground, sent to the ground)")
+        elif (p.preflight_disarm_s > 0.0 and on_ground
+              and t_s - self._armed_at_s > p.preflight_disarm_s):
+            self._disarm(f"disarmed: no takeoff within {p.preflight_disarm_s:g} s of arming "
+                         f"(COM_DISARM_PRFLT)")
 
     def _update_failsafes(self, t_s: float) -> None:
         p = self.params

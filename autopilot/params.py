@@ -86,8 +86,11 @@ COMMANDER_PARAMS: tuple[tuple[ParamSpec, str], ...] = (
                "position estimate loss: motors cut after this"),
      "sensor_loss_cut_s"),
     (ParamSpec("COM_DISARM_LAND", _CP.landed_disarm_s, 0.1, 30.0, "s",
-               "LAND: disarm this long after touchdown"),
+               "disarm this long after touchdown (a landing, or sent to the ground)"),
      "landed_disarm_s"),
+    (ParamSpec("COM_DISARM_PRFLT", _CP.preflight_disarm_s, 0.0, 300.0, "s",
+               "disarm when armed this long without taking off; 0 = never (PX4: 10)"),
+     "preflight_disarm_s"),
 )
 
 #: Parameters held by the store itself (the GCS link reads them).

@@ -1,0 +1,84 @@
+"""PX4's auto-disarm outside a landing (commander logic on the sim clock, 250 Hz): a vehicle
+sent to the ground after a flight disarms COM_DISARM_LAND after touchdown, whatever the mode;
+one that never took off disarms after COM_DISARM_PRFLT when that is set (0, the default here,
+never); neither happens while the reference is above the ground or in a takeoff."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from autopilot.commander import RESULT_ACCEPTED, Commander, Mode
+from autopilot.control import layout as cl
+
+DT_S = 0.004
+
+
+def _run(c: Commander, E: np.ndarray, t0: float, seconds: float, follow: bool = False) -> float:
+    """Step ``seconds`` of sim time; ``follow``: the estimate follows the reference (a
+    vehicle that flies it exactly, at rest once there)."""
+    t = t0
+    for _ in range(int(round(seconds / DT_S))):
+        t += DT_S
+        c.update(t, DT_S, E, True)
+        if follow:
+            E[cl.E_POS:cl.E_POS + 3] = c.R[cl.R_POS:cl.R_POS + 3]
+            E[cl.E_VEL:cl.E_VEL + 3] = c.R[cl.R_VEL:cl.R_VEL + 3]
+    return t
+
+
+def _flying(alt_m: float = 1.0) -> tuple[Commander, np.ndarray, float]:
+    c = Commander()
+    E = np.zeros(cl.N_EST)
+    c.update(0.0, DT_S, E, True)
+    assert c.request_arm(True)[0] == RESULT_ACCEPTED
+    assert c.request_takeoff(alt_m)[0] == RESULT_ACCEPTED
+    t = _run(c, E, 0.0, 8.0, follow=True)
+    assert c.armed and c.mode == Mode.HOLD and E[cl.E_POS + 2] == pytest.approx(alt_m, abs=0.02)
+    return c, E, t
+
+
+def test_a_vehicle_sent_to_the_ground_in_hold_disarms_after_touchdown():
+    c, E, t = _flying()
+    c.request_reposition(np.array([0.0, 0.0, 0.0]))  # DO_REPOSITION to 0 m above home
+    t = _run(c, E, t, 6.0, follow=True)  # down at the climb speed, then COM_DISARM_LAND
+    assert not c.armed
+    assert any("landed: disarmed" in text for _, text in c.messages)
+
+
+def test_a_vehicle_held_low_or_touching_down_briefly_stays_armed():
+    c, E, t = _flying()
+    c.request_reposition(np.array([0.0, 0.0, 0.2]))  # 20 cm up: flying, not landed
+    t = _run(c, E, t, 6.0, follow=True)
+    assert c.armed and c.mode == Mode.HOLD
+    # a touch of the ground (a gust) while the reference stays up: still armed
+    E[cl.E_POS + 2] = 0.0
+    E[cl.E_VEL:cl.E_VEL + 3] = 0.0
+    t = _run(c, E, t, 3.0)
+    assert c.armed
+
+
+@pytest.mark.parametrize("prflt_s, armed_after", [(0.0, True), (10.0, False)])
+def test_preflight_disarm_follows_com_disarm_prflt(prflt_s, armed_after):
+    c = Commander()
+    c.params.preflight_disarm_s = prflt_s
+    E = np.zeros(cl.N_EST)
+    c.update(0.0, DT_S, E, True)
+    assert c.request_arm(True)[0] == RESULT_ACCEPTED
+    t = _run(c, E, 0.0, 9.0)
+    assert c.armed  # not before the time
+    _run(c, E, t, 2.0)
+    assert c.armed is armed_after
+    if not armed_after:
+        assert any("COM_DISARM_PRFLT" in text for _, text in c.messages)
+
+
+def test_a_takeoff_within_the_preflight_time_is_not_disarmed():
+    c = Commander()
+    c.params.preflight_disarm_s = 2.0
+    E = np.zeros(cl.N_EST)
+    c.update(0.0, DT_S, E, True)
+    assert c.request_arm(True)[0] == RESULT_ACCEPTED
+    t = _run(c, E, 0.0, 1.5)
+    assert c.request_takeoff(1.0)[0] == RESULT_ACCEPTED
+    _run(c, E, t, 8.0, follow=True)
+    assert c.armed and E[cl.E_POS + 2] == pytest.approx(1.0, abs=0.02)
