@@ -369,7 +369,8 @@ class MissionServer:
         state = ex.mission_state
         in_mission = self._in_mission_mode()  # (a mission's NAV_LAND is landed in MISSION)
         if state == mavlink.MISSION_STATE_ACTIVE and not in_mission:
-            state = mavlink.MISSION_STATE_PAUSED
+            state = (mavlink.MISSION_STATE_NOT_STARTED if ex.new_mission_pending
+                     else mavlink.MISSION_STATE_PAUSED)
         mode = 1 if in_mission else 2
         return self._mav.mission_current_encode(ex.current_seq if n else 0,
                                                 n if n else _UINT16_MAX, state, mode)

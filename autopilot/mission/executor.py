@@ -114,7 +114,8 @@ class MissionExecutor(MissionPlanner):
         self._actions: deque[_Action] = deque()
         self._active: _Action | None = None
         self._pending_start = False
-        self._pending_goto: int | None = None
+        self._pending_goto: int | None = None  # read through _goto (its version's only)
+        self._pending_goto_version = -1  # the store version the goto was asked for
         self._last_t: float | None = None
         self._t_next = 0.0
         self._rest_pos = np.zeros(3)
@@ -168,13 +169,26 @@ class MissionExecutor(MissionPlanner):
         self._landing = None
 
     @property
+    def _goto(self) -> int | None:
+        """The MISSION_SET_CURRENT waiting for the next reference, if it was asked for the
+        mission stored now (an upload after it makes it void: a new mission starts at 0)."""
+        if self._pending_goto is not None and self._pending_goto_version != self.store.version:
+            self._pending_goto = None
+        return self._pending_goto
+
+    @property
+    def new_mission_pending(self) -> bool:
+        """A mission was stored (or cleared) since the one last started: it is not started."""
+        return self.store.version != self._version
+
+    @property
     def current_seq(self) -> int:
         """The item flown toward / executed (MISSION_CURRENT.seq)."""
         n = len(self.store)
         if n == 0:
             return 0
-        if self._pending_goto is not None:
-            return self._pending_goto
+        if self._goto is not None:
+            return self._goto
         if self.store.version != self._version:
             return 0
         if self._active is not None and self._last_t is not None:
@@ -229,6 +243,7 @@ class MissionExecutor(MissionPlanner):
             self._state = STATE_NOT_STARTED
         if self._state == STATE_ACTIVE:
             self._pending_goto = seq  # applied at the next reference
+            self._pending_goto_version = self.store.version
             return True
         self._cursor.seq = seq
         self._active = None
@@ -253,15 +268,15 @@ class MissionExecutor(MissionPlanner):
             flying = (self._state == STATE_ACTIVE and self._last_R is not None
                       and self._last_t is not None and 0.0 <= t_s - self._last_t <= 0.1
                       and np.array_equal(R, self._last_R)
-                      and self.store.version == self._version and self._pending_goto is None)
+                      and self.store.version == self._version and self._goto is None)
             if flying:  # MISSION requested again while it is being flown: go on
                 self._pending_start = False
             else:
                 self._begin(t_s, R)
         if self.store.version != self._version:
             self._redirect(t_s, None)
-        elif self._pending_goto is not None:
-            self._redirect(t_s, self._pending_goto)
+        elif self._goto is not None:
+            self._redirect(t_s, self._goto)
         self._last_t = t_s
         for _ in range(_MAX_ACTIONS_PER_STEP):
             if self._active is None:
@@ -307,9 +322,9 @@ class MissionExecutor(MissionPlanner):
             self._cursor = _Cursor()  # from item 0, jump counters reset
         elif self._active is not None:
             self._cursor = self._active.resume(t_s - self._active.t0_s).copy()
-        if self._pending_goto is not None:
-            self._cursor.seq = self._pending_goto
-            self._pending_goto = None
+        if self._goto is not None:
+            self._cursor.seq = self._goto
+        self._pending_goto = None
         self._version = self.store.version
         self._items_cache = None
         self._actions.clear()

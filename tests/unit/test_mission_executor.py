@@ -466,6 +466,31 @@ def test_set_current_in_flight_skips_to_that_item():
     assert f.pos()[-1] == pytest.approx([0.0, 5.0, 1.0], abs=1e-6)
 
 
+def test_a_set_current_before_a_new_upload_does_not_carry_over_into_it():
+    """Given a mission left mid-way (the commander in another mode) and MISSION_SET_CURRENT 2
+    sent for it, When another mission is uploaded and started, Then it starts at item 0 (as
+    PX4: a new mission starts at its beginning), and until it starts it is not started."""
+    items = [enu_item(C.MAV_CMD_NAV_WAYPOINT, (2.0, 0.0, 1.0)),
+             enu_item(C.MAV_CMD_NAV_WAYPOINT, (2.0, 2.0, 1.0)),
+             enu_item(C.MAV_CMD_NAV_WAYPOINT, (0.0, 2.0, 1.0)),
+             enu_item(C.MAV_CMD_NAV_WAYPOINT, (0.0, 0.0, 1.0))]
+    f = Flight(items, start=(0.0, 0.0, 1.0))
+    f.run(until=lambda fl: fl.t_s > 2.0)  # left MISSION here: nothing steps the executor
+    assert f.ex.set_current(2) and f.ex.current_seq == 2
+    new = [enu_item(C.MAV_CMD_NAV_WAYPOINT, (1.0, 0.0, 1.0)),
+           enu_item(C.MAV_CMD_NAV_WAYPOINT, (1.0, 1.0, 1.0)),
+           enu_item(C.MAV_CMD_NAV_WAYPOINT, (0.0, 1.0, 1.0))]
+    f.store.replace(new)
+    assert f.ex.current_seq == 0 and f.ex.new_mission_pending
+    f.reached.clear()
+    here = f.R[cl.R_POS:cl.R_POS + 3].copy()
+    f.R[cl.R_VEL:cl.R_ACC + 3] = 0.0
+    f.t_s += 5.0
+    f.ex.start(f.t_s, here)
+    assert f.run(60.0) is True
+    assert [s for _, s in f.reached] == [0, 1, 2]
+
+
 def test_resume_after_leaving_mission_mode_continues_at_the_next_item():
     items = [enu_item(C.MAV_CMD_NAV_WAYPOINT, (2.0, 0.0, 1.0)),
              enu_item(C.MAV_CMD_NAV_WAYPOINT, (2.0, 2.0, 1.0), (1.0, 0.0, 0.0, math.nan)),
