@@ -71,31 +71,15 @@ logger = logging.getLogger(__name__)
 
 PathLike = Union[str, "os.PathLike[str]"]
 
-#: Commands that carry a position in param5..7 (lat, lon, alt).
-POSITIONAL_COMMANDS = frozenset({
-    mavlink.MAV_CMD_NAV_WAYPOINT,
-    mavlink.MAV_CMD_NAV_LOITER_TIME,
-    mavlink.MAV_CMD_NAV_LAND,
-    mavlink.MAV_CMD_NAV_TAKEOFF,
-    mavlink.MAV_CMD_NAV_SPLINE_WAYPOINT,
-})
-#: Commands without a position (lat, lon, alt are 0).
-NON_POSITIONAL_COMMANDS = frozenset({
-    mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH,
-    mavlink.MAV_CMD_DO_JUMP,
-    mavlink.MAV_CMD_DO_CHANGE_SPEED,
-})
-SUPPORTED_COMMANDS = POSITIONAL_COMMANDS | NON_POSITIONAL_COMMANDS
-
-RELATIVE_ALT_FRAMES = frozenset({
-    mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT,
-    mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
-})
-AMSL_FRAMES = frozenset({mavlink.MAV_FRAME_GLOBAL, mavlink.MAV_FRAME_GLOBAL_INT})
+# the commands and frames: one table for the vehicle and the ground station
+POSITIONAL_COMMANDS = limits.POSITIONAL_COMMANDS
+NON_POSITIONAL_COMMANDS = limits.NON_POSITIONAL_COMMANDS
+SUPPORTED_COMMANDS = limits.SUPPORTED_COMMANDS
+RELATIVE_ALT_FRAMES = limits.RELATIVE_ALT_FRAMES
+AMSL_FRAMES = limits.AMSL_FRAMES
 #: Frames accepted for positional commands.
-SUPPORTED_FRAMES = RELATIVE_ALT_FRAMES | AMSL_FRAMES
-#: Non-positional commands may also use MAV_FRAME_MISSION (2): QGC writes it for them.
-NON_POSITIONAL_FRAMES = SUPPORTED_FRAMES | {mavlink.MAV_FRAME_MISSION}
+SUPPORTED_FRAMES = limits.GLOBAL_FRAMES
+NON_POSITIONAL_FRAMES = limits.NON_POSITIONAL_FRAMES
 
 WPL_HEADER = "QGC WPL 110"
 _WPL_COLUMNS = (

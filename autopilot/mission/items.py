@@ -44,25 +44,17 @@ CLIMB_SPEED_MAX_M_S = limits.CLIMB_SPEED_MAX_M_S  # DO_CHANGE_SPEED climb / desc
 
 C = mavlink  # short alias for the enum constants below
 
-#: Commands that carry a position in x, y, z (lat, lon, alt).
-POSITIONAL_COMMANDS = frozenset({
-    C.MAV_CMD_NAV_WAYPOINT, C.MAV_CMD_NAV_SPLINE_WAYPOINT, C.MAV_CMD_NAV_LOITER_TIME,
-    C.MAV_CMD_NAV_LAND, C.MAV_CMD_NAV_TAKEOFF,
-})
-#: Commands without a position (x, y, z unused).
-NON_POSITIONAL_COMMANDS = frozenset({
-    C.MAV_CMD_NAV_RETURN_TO_LAUNCH, C.MAV_CMD_DO_CHANGE_SPEED, C.MAV_CMD_DO_JUMP,
-})
-SUPPORTED_COMMANDS = POSITIONAL_COMMANDS | NON_POSITIONAL_COMMANDS
+# the commands and frames: one table for the vehicle and the ground station
+POSITIONAL_COMMANDS = limits.POSITIONAL_COMMANDS
+NON_POSITIONAL_COMMANDS = limits.NON_POSITIONAL_COMMANDS
+IGNORED_COMMANDS = limits.IGNORED_COMMANDS
+SUPPORTED_COMMANDS = limits.SUPPORTED_COMMANDS
 #: Navigation items: MISSION_ITEM_REACHED is sent for these.
-NAV_COMMANDS = POSITIONAL_COMMANDS | {C.MAV_CMD_NAV_RETURN_TO_LAUNCH}
-
-RELATIVE_ALT_FRAMES = frozenset({C.MAV_FRAME_GLOBAL_RELATIVE_ALT,
-                                 C.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT})
-AMSL_FRAMES = frozenset({C.MAV_FRAME_GLOBAL, C.MAV_FRAME_GLOBAL_INT})
-GLOBAL_FRAMES = RELATIVE_ALT_FRAMES | AMSL_FRAMES
-#: Non-positional commands may also use MAV_FRAME_MISSION (QGC writes it for them).
-_NON_POSITIONAL_FRAMES = GLOBAL_FRAMES | {C.MAV_FRAME_MISSION}
+NAV_COMMANDS = POSITIONAL_COMMANDS | {C.MAV_CMD_NAV_RETURN_TO_LAUNCH, C.MAV_CMD_NAV_DELAY}
+RELATIVE_ALT_FRAMES = limits.RELATIVE_ALT_FRAMES
+AMSL_FRAMES = limits.AMSL_FRAMES
+GLOBAL_FRAMES = limits.GLOBAL_FRAMES
+_NON_POSITIONAL_FRAMES = limits.NON_POSITIONAL_FRAMES
 
 _INVALID_PARAM = (C.MAV_MISSION_INVALID_PARAM1, C.MAV_MISSION_INVALID_PARAM2,
                   C.MAV_MISSION_INVALID_PARAM3, C.MAV_MISSION_INVALID_PARAM4,
@@ -295,6 +287,10 @@ def validate_item(item: StoredItem, seq: int, count: int,
     elif cmd == C.MAV_CMD_NAV_LOITER_TIME:
         if not p[0] >= 0.0:  # NaN too: the loiter time is required
             return bad(1, f"loiter time {p[0]:g} s must be >= 0")
+    elif cmd == C.MAV_CMD_NAV_DELAY:
+        if not p[0] >= 0.0:  # -1 (a time of day in param2-4) and NaN
+            return bad(1, f"delay {p[0]:g} s must be >= 0 (a time of day, -1, is not "
+                          f"supported)")
     elif cmd == C.MAV_CMD_DO_CHANGE_SPEED:
         if p[0] not in (0.0, 1.0, 2.0, 3.0):
             return bad(1, f"speed type {p[0]:g} must be 0 (air), 1 (ground), 2 (climb) or "

@@ -13,7 +13,7 @@ import math
 import numpy as np
 
 from ..commander import Mode
-from .actions import (_CHANGE_SPEED, _JUMP, _LAND, _LOITER_TIME, _RTL, _SPLINE_WAYPOINT,
+from .actions import (_CHANGE_SPEED, _DELAY, _JUMP, _LAND, _LOITER_TIME, _RTL, _SPLINE_WAYPOINT,
                       _TAKEOFF, _WAYPOINT, STATE_COMPLETE, STATE_PAUSED, _corner, _Cursor,
                       _Handover, _HoldAction, _Item, _PathAction, _TurnAction, _wrap)
 from .curve import PathCurve, _Line, fit_curve
@@ -145,7 +145,12 @@ class MissionPlanner:
                 end = ("rtl", it.seq)
                 cur.seq += 1
                 break
-            cur.seq += 1  # not flyable (validation keeps these out): skip
+            if c == _DELAY:  # hold where the run ends for param1 s (reached as it begins)
+                marks.append((len(pts) - 1, cur.seq, cur.copy()))
+                cur.seq += 1
+                end = ("hold", it.seq, max(it.p1, 0.0))
+                break
+            cur.seq += 1  # nothing to fly (the camera and gimbal items): skip
         after = cur
         end_pos, end_yaw = p0, yaw0
         if len(pts) > 1:

@@ -694,3 +694,34 @@ def test_a_mission_landing_left_before_touchdown_resumes_at_the_land_item():
     assert [s for _, s, _, _ in f.reached] == [0, 1, 2]
     assert f.reached[-1][2] == Mode.MISSION and f.reached[-1][3]
     assert f.ex.mission_state == mavlink.MISSION_STATE_COMPLETE
+
+
+def test_nav_delay_holds_where_the_vehicle_is_then_goes_on():
+    """MAVSDK's loiter_time_s: a NAV_DELAY after a waypoint holds there for param1 s (reached
+    as it begins), then the mission continues."""
+    items = [enu_item(C.MAV_CMD_NAV_WAYPOINT, (2.0, 0.0, 1.0)),
+             do_item(C.MAV_CMD_NAV_DELAY, (3.0, -1.0, -1.0, -1.0)),
+             enu_item(C.MAV_CMD_NAV_WAYPOINT, (2.0, 2.0, 1.0))]
+    f = Flight(items, start=(0.0, 0.0, 1.0))
+    assert f.run(60.0) is True
+    times = dict((s, t) for t, s in f.reached)
+    assert sorted(times) == [0, 1, 2]
+    t, P = f.T[:, 0], f.pos()
+    still = (t >= times[1]) & (t <= times[1] + 3.0 - 1e-9)
+    assert np.abs(P[still] - [2.0, 0.0, 1.0]).max() < 1e-6  # held there for 3 s
+    left = t[(t > times[1]) & (np.linalg.norm(P - [2.0, 0.0, 1.0], axis=1) > 1e-3)]
+    assert left[0] >= times[1] + 3.0 - 1e-9  # and only then went on
+    assert P[-1] == pytest.approx([2.0, 2.0, 1.0], abs=1e-6)
+
+
+def test_camera_and_gimbal_items_are_skipped_in_flight():
+    """PX4 skips what it has no hardware for: a QBall2 carries no camera or gimbal."""
+    cam = [do_item(C.MAV_CMD_DO_MOUNT_CONTROL, (-30.0, 0.0, 0.0, 0.0)),
+           do_item(C.MAV_CMD_IMAGE_START_CAPTURE, (0.0, 0.0, 1.0, 0.0))]
+    items = [enu_item(C.MAV_CMD_NAV_WAYPOINT, (2.0, 0.0, 1.0)), *cam,
+             enu_item(C.MAV_CMD_NAV_WAYPOINT, (2.0, 2.0, 1.0))]
+    plain = Flight([items[0], items[3]], start=(0.0, 0.0, 1.0))
+    f = Flight(items, start=(0.0, 0.0, 1.0))
+    assert f.run(60.0) is True and plain.run(60.0) is True
+    assert [s for _, s in f.reached] == [0, 3]  # only the navigation items are reached
+    assert np.array_equal(f.pos(), plain.pos())  # the same flight as without them

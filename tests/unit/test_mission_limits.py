@@ -60,6 +60,28 @@ def test_ground_and_vehicle_agree_at_the_limits(east_m, north_m, up_m, ok):
     assert ground_ok == vehicle_ok == ok
 
 
+def test_ground_and_vehicle_take_the_same_commands():
+    assert vehicle.SUPPORTED_COMMANDS == limits.SUPPORTED_COMMANDS
+    from gcs_tools import missionfile
+    assert missionfile.SUPPORTED_COMMANDS == limits.SUPPORTED_COMMANDS
+
+
+@pytest.mark.parametrize(("command", "params", "ok"), [
+    (mavlink.MAV_CMD_NAV_DELAY, (2.0, -1.0, -1.0, -1.0), True),  # MAVSDK's loiter_time_s
+    (mavlink.MAV_CMD_NAV_DELAY, (-1.0, 12.0, 0.0, 0.0), False),  # a time of day
+    (mavlink.MAV_CMD_DO_MOUNT_CONTROL, (-30.0, 0.0, 0.0, 0.0), True),  # stored, skipped
+    (mavlink.MAV_CMD_IMAGE_START_CAPTURE, (0.0, 0.0, 1.0, 0.0), True),
+    (mavlink.MAV_CMD_DO_SET_ROI_LOCATION, (0.0, 0.0, 0.0, 0.0), False),  # not supported
+])
+def test_non_navigation_items_the_vehicle_takes_or_refuses(command, params, ok):
+    item = MissionItem(command, mavlink.MAV_FRAME_MISSION, *params, 0.0, 0.0, 0.0)
+    before = waypoint_at(1.0, 0.0, 1.0)
+    ground_ok = validate_mission(Mission([before, item], HOME)) == []
+    result = vehicle_verdict(item, seq=1, count=2)
+    assert (result == mavlink.MAV_MISSION_ACCEPTED) == ok
+    assert ground_ok == ok or command == mavlink.MAV_CMD_NAV_DELAY  # params: the vehicle's
+
+
 def test_item_count_limit_is_the_same():
     item = waypoint_at(1.0, 1.0, 2.0)
     assert validate_mission(Mission([item] * limits.MAX_ITEMS, HOME)) == []
