@@ -3,8 +3,10 @@ the :class:`~autopilot.mission.items.MissionStore` of the commander's mission ex
 (:mod:`autopilot.mission.executor`). The item model and its validation are
 :mod:`autopilot.mission.items`. No sockets: messages go out through ``send``.
 
-Protocol (MAVLink mission protocol, ``mission_type`` MISSION only; FENCE, RALLY and ALL
-uploads/downloads are answered with MISSION_ACK ``MAV_MISSION_UNSUPPORTED``):
+Protocol (MAVLink mission protocol, ``mission_type`` MISSION only; a FENCE or RALLY download
+gets MISSION_COUNT 0, as from PX4 without a geofence or rally points stored; FENCE, RALLY and
+ALL uploads, and other requests of those types, are answered with MISSION_ACK
+``MAV_MISSION_UNSUPPORTED``):
 
 * Upload: MISSION_COUNT -> MISSION_REQUEST_INT for every item in order (also when the client
   sends legacy MISSION_ITEM: MAVSDK times out on legacy MISSION_REQUEST) -> MISSION_ACK
@@ -313,6 +315,13 @@ class MissionServer:
 
     # ------------------------------------------------------------------------ download
     def _on_request_list(self, m) -> None:
+        mt = getattr(m, "mission_type", mavlink.MAV_MISSION_TYPE_MISSION)
+        if mt in (mavlink.MAV_MISSION_TYPE_FENCE, mavlink.MAV_MISSION_TYPE_RALLY):
+            # as PX4 with no geofence or rally points stored: an empty list, so that a
+            # download (MAVSDK's download_geofence / download_rallypoints) ends at once
+            p = self._partner(m)
+            self._send(self._mav.mission_count_encode(p[0], p[1], 0, mt))
+            return
         if self._unsupported_type(m):
             return
         p = self._partner(m)
