@@ -168,6 +168,7 @@ _NAV_TAKEOFF, _NAV_LAND = 22, 21  # MAV_CMD values (fixed by MAVLink)
 OFFBOARD_MAX_VEL_M_S = 20.0
 OFFBOARD_MAX_ACC_M_S2 = 50.0
 OFFBOARD_MAX_YAW_RAD = 4.0 * math.pi
+OFFBOARD_MAX_YAW_RATE = 4.0 * math.pi  # rad/s
 
 #: :meth:`Commander.offboard_setpoint` outcomes
 SP_APPLIED = "applied"  # in OFFBOARD: the new target
@@ -207,12 +208,23 @@ class Commander:
         #: or None; yaw), applied when OFFBOARD is selected
         self._offboard_sp: tuple | None = None
         self._offboard_vel: np.ndarray | None = None  # OFFBOARD's velocity axes (NaN: others)
+        self._offboard_yaw_rate: float | None = None  # OFFBOARD's yaw rate, rad/s ENU
         self._takeoff_alt_m: float | None = None  # TAKEOFF selected while disarmed
         self._final_descent = False  # MISSION / RTL landing (module doc)
         self.gcs_lost = False
         self._was_armed = False  # armed at the last update (an arming is seen there)
         self._armed_at_s = 0.0
         self._airborne_since_arm = False  # off the ground since the arming
+
+    @property
+    def position_enu_m(self) -> np.ndarray:
+        """The estimated position at the last update (a copy)."""
+        return self._pos.copy()
+
+    @property
+    def heading_enu_rad(self) -> float:
+        """The estimated yaw at the last update (ENU: from east, counter-clockwise)."""
+        return float(self._eul[2])
 
     @property
     def landing(self) -> bool:
@@ -374,7 +386,8 @@ class Commander:
         return ""
 
     def offboard_setpoint(self, pos_enu_m=None, vel_enu_m_s=None, acc_enu_m_s2=None,
-                          yaw_rad: float | None = None) -> tuple[str, str]:
+                          yaw_rad: float | None = None,
+                          yaw_rate_rad_s: float | None = None) -> tuple[str, str]:
         """A SET_POSITION_TARGET_* setpoint, already in ENU, per axis as PX4 takes it: an axis
         with a position (finite) flies to it; an axis without one (NaN) and with a velocity
         flies at that velocity; an axis with neither holds its target. None: the sender uses
@@ -401,9 +414,15 @@ class Commander:
         if yaw_rad is not None and not (math.isfinite(yaw_rad)
                                         and abs(yaw_rad) <= OFFBOARD_MAX_YAW_RAD):
             return SP_REFUSED, "offboard refused: yaw not finite or beyond 4 pi"
+        if yaw_rate_rad_s is not None and not (math.isfinite(yaw_rate_rad_s)
+                                               and abs(yaw_rate_rad_s) <= OFFBOARD_MAX_YAW_RATE):
+            return SP_REFUSED, "offboard refused: yaw rate not finite or beyond 4 pi/s"
+        if yaw_rad is not None:
+            yaw_rate_rad_s = None  # an angle wins over a rate (PX4)
         pos_axes = np.zeros(3, bool) if pos is None else np.isfinite(pos)
         vel_axes = (np.zeros(3, bool) if vel is None else np.isfinite(vel)) & ~pos_axes
-        if not pos_axes.any() and not vel_axes.any() and yaw_rad is None:
+        if (not pos_axes.any() and not vel_axes.any() and yaw_rad is None
+                and yaw_rate_rad_s is None):
             return SP_REFUSED, ("offboard refused: acceleration only" if acc is not None and
                                 np.isfinite(acc).any() else "offboard refused: no field used")
         if pos_axes.any():
@@ -416,17 +435,18 @@ class Commander:
             pos = None
         vel = np.where(vel_axes, vel, np.nan) if vel_axes.any() else None
         self._offboard_last_s = self._t_s
-        self._offboard_sp = (pos, vel, yaw_rad)
+        self._offboard_sp = (pos, vel, yaw_rad, yaw_rate_rad_s)
         if self.mode != Mode.OFFBOARD or self.trajectory is not None:
             return SP_HELD, ""
-        self._apply_offboard(pos, vel, yaw_rad)
+        self._apply_offboard(pos, vel, yaw_rad, yaw_rate_rad_s)
         return SP_APPLIED, ""
 
-    def _apply_offboard(self, pos, vel, yaw_rad) -> None:
+    def _apply_offboard(self, pos, vel, yaw_rad, yaw_rate_rad_s=None) -> None:
         """Make a checked offboard setpoint (NaN: an axis it leaves) the target."""
         if pos is not None:
             self.target = np.where(np.isfinite(pos), pos, self.target)
         self._offboard_vel = vel
+        self._offboard_yaw_rate = yaw_rate_rad_s
         if yaw_rad is not None:
             self.yaw_sp_rad = yaw_rad
 
@@ -489,6 +509,7 @@ class Commander:
         if mode != Mode.OFFBOARD:
             self.trajectory = None
             self._offboard_vel = None
+            self._offboard_yaw_rate = None
         if mode != Mode.TAKEOFF:
             self._takeoff_alt_m = None
         if not keep_target and mode in (Mode.POSITION, Mode.HOLD, Mode.LAND):
@@ -615,8 +636,12 @@ class Commander:
                     and t_s - self._landed_since > p.landed_disarm_s:
                 self._disarm("landed: disarmed")
                 return self.R
-        if self._offboard_vel is not None and mode == Mode.OFFBOARD:
-            self._offboard_velocity_target()
+        if mode == Mode.OFFBOARD:
+            if self._offboard_vel is not None:
+                self._offboard_velocity_target()
+            if self._offboard_yaw_rate is not None:
+                y = self.yaw_sp_rad + self._offboard_yaw_rate * dt_s
+                self.yaw_sp_rad = math.atan2(math.sin(y), math.cos(y))
         vz = p.land_speed_m_s if self.landing else p.climb_speed_m_s
         self.shaper.step(self.target, dt_s, p.shaper_bandwidth_rad_s, p.xy_speed_m_s, vz)
         self.R[cl.R_POS:cl.R_POS + 3] = self.shaper.pos

@@ -1,4 +1,5 @@
-"""The GCS link's offboard setpoints: SET_POSITION_TARGET_LOCAL_NED (frame LOCAL_NED) and
+"""The GCS link's offboard setpoints: SET_POSITION_TARGET_LOCAL_NED (frames LOCAL_NED,
+LOCAL_OFFSET_NED, BODY_NED, BODY_OFFSET_NED: :data:`_LOCAL_FRAMES`) and
 SET_POSITION_TARGET_GLOBAL_INT (frames GLOBAL_INT, GLOBAL_RELATIVE_ALT_INT), and the global ->
 world conversion they share with DO_REPOSITION. No sockets: refusals go out through the link.
 
@@ -6,7 +7,8 @@ The commander obeys them only in OFFBOARD and only inside its geofence
 (:meth:`autopilot.commander.Commander.offboard_setpoint`); in other modes they only keep the
 stream alive for a switch to OFFBOARD. The type_mask is read per axis, as PX4 reads it: an
 axis whose position is used flies to it, one whose position is ignored and velocity used flies
-at that velocity (inside the fence, above home), one with neither holds; acceleration fields
+at that velocity (inside the fence, above home), one with neither holds; a yaw rate (yaw
+ignored, yaw rate used) turns the heading setpoint; acceleration fields
 are checked but not used (acceleration alone is refused), and a setpoint that uses no field
 at all (yaw included) is refused. They must name our system exactly. Counted in the link's
 ``stats``: ``sp_applied``, ``sp_held`` (another mode), ``sp_refused`` (non-finite, absurd,
@@ -37,6 +39,14 @@ _IGNORE_POS = (0x1, 0x2, 0x4)
 _IGNORE_VEL = (0x8, 0x10, 0x20)
 _IGNORE_ACC = (0x40, 0x80, 0x100)
 _IGNORE_YAW = 0x400
+_IGNORE_YAW_RATE = 0x800
+#: SET_POSITION_TARGET_LOCAL_NED frames: positions absolute (LOCAL_NED) or offsets from where
+#: the vehicle is (the others); vectors in NED axes, or in the body's heading-rotated axes
+#: (forward, right, down: the BODY frames), as PX4 reads them
+_LOCAL_FRAMES = {mavlink.MAV_FRAME_LOCAL_NED: (False, False),
+                 mavlink.MAV_FRAME_LOCAL_OFFSET_NED: (True, False),
+                 mavlink.MAV_FRAME_BODY_NED: (True, True),
+                 mavlink.MAV_FRAME_BODY_OFFSET_NED: (True, True)}
 
 
 def _ned_axes_to_enu(used: tuple[bool, bool, bool]) -> np.ndarray:
@@ -80,6 +90,20 @@ def global_to_enu(lat_deg: float, lon_deg: float, alt_m: float, frame: int,
     return out if all(math.isfinite(v) for v in out) else None
 
 
+def _body_to_world(v: np.ndarray, yaw_enu_rad: float, what: str):
+    """A vector of a BODY frame as :func:`_masked` gives it (east = right, north = forward,
+    up = -down) -> world ENU for a vehicle at ``yaw_enu_rad``; a refusal reason (str) when only
+    one of its horizontal components is used (the world axes would mix a used and an unused
+    one)."""
+    right, fwd = v[0], v[1]
+    if math.isnan(right) != math.isnan(fwd):
+        return f"offboard refused: {what}: body x, y both or neither"
+    if math.isnan(right):
+        return v
+    c, s = math.cos(yaw_enu_rad), math.sin(yaw_enu_rad)
+    return np.array([fwd * c + right * s, fwd * s - right * c, v[2]])
+
+
 class Offboard:
     """The offboard setpoints of one link (see the module doc)."""
 
@@ -102,11 +126,13 @@ class Offboard:
         use_yaw = not mask & _IGNORE_YAW
         yaw = None
         frame = m.coordinate_frame
+        offset = body = False
         if is_global:
             ok_frame = frame in (mavlink.MAV_FRAME_GLOBAL_INT,
                                  mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT)
         else:
-            ok_frame = frame == mavlink.MAV_FRAME_LOCAL_NED
+            ok_frame = frame in _LOCAL_FRAMES
+            offset, body = _LOCAL_FRAMES.get(frame, (False, False))
         if not ok_frame:
             self._refuse_setpoint(f"offboard refused: frame {frame} unsupported")
             return
@@ -127,6 +153,18 @@ class Offboard:
             pos = _masked((m.x, m.y, m.z), _IGNORE_POS, mask, "position")
         vel = _masked((m.vx, m.vy, m.vz), _IGNORE_VEL, mask, "velocity")
         acc = _masked((m.afx, m.afy, m.afz), _IGNORE_ACC, mask, "acceleration")
+        if body:  # forward, right, down -> the world's axes, by the vehicle's heading
+            yaw_enu = link.commander.heading_enu_rad
+            parts = []
+            for part, what in ((pos, "position"), (vel, "velocity"), (acc, "acceleration")):
+                parts.append(_body_to_world(part, yaw_enu, what)
+                             if isinstance(part, np.ndarray) else part)
+            pos, vel, acc = parts
+        if offset and isinstance(pos, np.ndarray):  # from where the vehicle is
+            pos = np.where(np.isfinite(pos), pos + link.commander.position_enu_m, np.nan)
+        yaw_rate = None
+        if not mask & _IGNORE_YAW_RATE and not use_yaw:
+            yaw_rate = -float(m.yaw_rate)  # NED (clockwise) -> ENU (counter-clockwise)
         for part in (pos, vel, acc):
             if isinstance(part, str):
                 self._refuse_setpoint(part)
@@ -135,7 +173,7 @@ class Offboard:
             yaw = float(m.yaw)
             if math.isfinite(yaw) and abs(yaw) <= OFFBOARD_MAX_YAW_RAD:  # else: refused
                 yaw = yaw_ned_from_enu(yaw)  # NED heading -> ENU yaw
-        status, reason = link.commander.offboard_setpoint(pos, vel, acc, yaw)
+        status, reason = link.commander.offboard_setpoint(pos, vel, acc, yaw, yaw_rate)
         if status == SP_APPLIED:
             link.stats["sp_applied"] += 1
         elif status == SP_HELD:

@@ -291,14 +291,50 @@ def test_setpoints_in_other_frames_or_for_other_systems_are_not_obeyed(air):
     air.stream(local_sp(air, 1.0, 1.0, -1.0), n=2)
     assert air.commander.request_mode(Mode.OFFBOARD)[0] == RESULT_ACCEPTED
     good = air.commander.target.copy()
-    body = air.client.mav.set_position_target_local_ned_encode(
-        0, 1, 1, M.MAV_FRAME_BODY_NED, POS_YAW, 2.0, 0.0, -1.0, 0, 0, 0, 0, 0, 0, 0.0, 0)
-    air.send(body)
+    other = air.client.mav.set_position_target_local_ned_encode(
+        0, 1, 1, M.MAV_FRAME_LOCAL_ENU, POS_YAW, 2.0, 0.0, -1.0, 0, 0, 0, 0, 0, 0, 0.0, 0)
+    air.send(other)
     air.send(local_sp(air, 2.0, 2.0, -1.0, target=2))
     got = air.step(2)
     assert air.commander.target == pytest.approx(good)
     assert air.link.stats["sp_refused"] == 1 and air.link.stats["rx_ignored"] >= 1
     assert any("frame" in t for t in texts(got))
+
+
+def _sp(air, frame, mask, pos=(0.0, 0.0, 0.0), vel=(0.0, 0.0, 0.0), yaw=0.0, yaw_rate=0.0):
+    return air.client.mav.set_position_target_local_ned_encode(
+        0, 1, 1, frame, mask, *pos, *vel, 0, 0, 0, yaw, yaw_rate)
+
+
+VEL_YAW_RATE = 0b0101_1100_0111  # velocity and yaw rate used (MAVSDK's set_velocity_body)
+
+
+def test_body_and_offset_frames_as_px4_reads_them(air):
+    """BODY_NED velocities are forward / right / down of the vehicle's heading (MAVSDK's
+    set_velocity_body, with its yaw rate); LOCAL_OFFSET_NED and BODY_OFFSET_NED positions are
+    offsets from where the vehicle is."""
+    air.stream(local_sp(air, 0.0, 0.0, -1.0), n=2)
+    assert air.commander.request_mode(Mode.OFFBOARD)[0] == RESULT_ACCEPTED
+    air.E[cl.E_EUL + 2] = 0.0  # facing east (ENU yaw 0): forward = east, right = south
+    air.stream(_sp(air, M.MAV_FRAME_BODY_NED, VEL_ONLY, vel=(0.4, 0.2, 0.0)), n=100)
+    _, v = _ref(air)
+    assert v == pytest.approx([0.4, -0.2, 0.0], abs=0.02)  # ENU: 0.4 east, 0.2 south
+    air.E[cl.E_EUL + 2] = math.pi / 2  # facing north: forward = north, right = east
+    air.stream(_sp(air, M.MAV_FRAME_BODY_NED, VEL_ONLY, vel=(0.4, 0.0, 0.0)), n=100)
+    _, v = _ref(air)
+    assert v == pytest.approx([0.0, 0.4, 0.0], abs=0.02)
+    # a yaw rate (NED: clockwise positive) turns the yaw setpoint at that rate
+    yaw0 = air.commander.yaw_sp_rad
+    air.stream(_sp(air, M.MAV_FRAME_BODY_NED, VEL_YAW_RATE, yaw_rate=0.5), n=50)  # 1 s
+    turned = math.remainder(air.commander.yaw_sp_rad - yaw0, 2 * math.pi)
+    assert turned == pytest.approx(-0.5, abs=0.03)  # ENU: counter-clockwise positive
+    # offsets from where the vehicle is (the estimate: at the origin, 1 m up)
+    air.E[cl.E_POS:cl.E_POS + 3] = (1.0, 2.0, 1.0)
+    air.step(1)
+    air.stream(_sp(air, M.MAV_FRAME_LOCAL_OFFSET_NED, POS_YAW, pos=(0.5, 0.0, -0.5)), n=2)
+    assert air.commander.target == pytest.approx([1.0, 2.5, 1.5])  # 0.5 north, 0.5 up
+    air.stream(_sp(air, M.MAV_FRAME_BODY_OFFSET_NED, POS_YAW, pos=(1.0, 0.0, 0.0)), n=2)
+    assert air.commander.target == pytest.approx([1.0, 3.0, 1.0])  # 1 m forward = north
 
 
 def test_global_setpoints_are_converted_and_fenced(air):
