@@ -29,7 +29,8 @@ try:
     from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
     from mavsdk.asyncio.plugins.action import ActionAsync
     from mavsdk.asyncio.plugins.mission_raw import MissionRawAsync
-    from mavsdk.asyncio.plugins.offboard import OffboardAsync, OffboardError, PositionNedYaw
+    from mavsdk.asyncio.plugins.offboard import (OffboardAsync, OffboardError, PositionNedYaw,
+                                                 VelocityBodyYawspeed, VelocityNedYaw)
     from mavsdk.asyncio.plugins.param import ParamAsync, ParamError
     from mavsdk.asyncio.plugins.telemetry import FlightMode, TelemetryAsync
     from mavsdk.autopilot import Autopilot
@@ -250,6 +251,52 @@ def test_mavsdk_offboard_needs_a_setpoint_first_then_flies_to_it_and_the_fence_h
     run(scenario(), 120.0)
     assert "offboard refused" in stack.autopilot.log() and "GF_MAX_HOR_DIST" in \
         stack.autopilot.log()
+
+
+def test_mavsdk_offboard_velocity_ned_and_body_fly_the_vehicle(stack_factory):
+    """``set_velocity_ned`` flies north at the velocity and stops at zero; ``set_velocity_body``
+    flies along the vehicle's heading (here north: yaw 0 deg of the NED setpoint before)."""
+    stack = stack_factory()
+
+    async def scenario():
+        async with Client(stack.client_port) as c:
+            offboard = OffboardAsync(c.system)
+            await c.estimate_ready()
+            await call(c.action.set_takeoff_altitude(1.0))
+            await call(c.action.arm())
+            await call(c.action.takeoff())
+            await until(c.telemetry.flight_mode, lambda m: m == FlightMode.HOLD, 30.0, "HOLD")
+            await call(offboard.set_velocity_ned(VelocityNedYaw(0.0, 0.0, 0.0, 0.0)))
+            await call(offboard.start())
+            await until(c.telemetry.flight_mode, lambda m: m == FlightMode.OFFBOARD, 5.0,
+                        "OFFBOARD")
+            await until(c.telemetry.attitude_euler, lambda e: abs(e.yaw_deg) < 3.0, 20.0,
+                        "facing north")
+            p0 = (await call(c.telemetry.position_velocity_ned())).position
+            await call(offboard.set_velocity_ned(VelocityNedYaw(0.5, 0.0, 0.0, 0.0)))
+            await until(c.telemetry.position_velocity_ned,
+                        lambda pv: pv.position.north_m - p0.north_m > 1.0, 30.0,
+                        "1 m north by velocity")
+            pv = await call(c.telemetry.position_velocity_ned())
+            assert pv.velocity.north_m_s == pytest.approx(0.5, abs=0.15)
+            assert abs(pv.position.down_m - p0.down_m) < 0.15  # the altitude held
+            await call(offboard.set_velocity_ned(VelocityNedYaw(0.0, 0.0, 0.0, 0.0)))
+            await until(c.telemetry.position_velocity_ned,
+                        lambda pv: abs(pv.velocity.north_m_s) < 0.05, 20.0, "stopped")
+            p1 = (await call(c.telemetry.position_velocity_ned())).position
+            # forward (= north) at 0.4 m/s in the body frame
+            await call(offboard.set_velocity_body(VelocityBodyYawspeed(0.4, 0.0, 0.0, 0.0)))
+            await until(c.telemetry.position_velocity_ned,
+                        lambda pv: pv.position.north_m - p1.north_m > 0.8, 30.0,
+                        "0.8 m forward")
+            pv = await call(c.telemetry.position_velocity_ned())
+            assert abs(pv.position.east_m - p1.east_m) < 0.2, (p1, pv.position)
+            await call(offboard.stop())
+            await call(c.action.land())
+            await until(c.telemetry.armed, lambda a: a is False, 40.0, "disarmed")
+
+    run(scenario(), 150.0)
+    assert "offboard refused" not in stack.autopilot.log()
 
 
 def test_mavsdk_health_says_ready_to_fly_when_arming_would_succeed(stack_factory):
