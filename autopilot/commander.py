@@ -247,7 +247,19 @@ class Commander:
             return False, "preflight: not on the ground"
         return True, "ready to arm"
 
+    def terminate(self) -> tuple[int, str]:
+        """MAV_CMD_DO_FLIGHTTERMINATION: motors off at once, in the air too (the vehicle
+        falls), latched as in PX4: no arming, forced or not, until the autopilot restarts."""
+        self.failsafe = "flight terminated"
+        if self.armed:
+            self._disarm("flight termination: motors cut")
+        else:
+            self.say(2, "flight termination: arming locked until restart")
+        return RESULT_ACCEPTED, "flight terminated"
+
     def request_arm(self, arm: bool, force: bool = False) -> tuple[int, str]:
+        if arm and self.failsafe == "flight terminated":
+            return RESULT_DENIED, "flight terminated: restart the autopilot to arm"
         if arm:
             if self.armed:
                 return RESULT_ACCEPTED, "already armed"

@@ -9,7 +9,8 @@ about the origin), NAV_LAND (21), NAV_RETURN_TO_LAUNCH (20), MISSION_START (300;
 first_item / last_item: ``_cmd_mission_start``), DO_SET_MODE
 (176), DO_CHANGE_SPEED (178), GET_HOME_POSITION (410), GET_MESSAGE_INTERVAL (510),
 SET_MESSAGE_INTERVAL (511), REQUEST_MESSAGE (512), REQUEST_PROTOCOL_VERSION (519),
-REQUEST_AUTOPILOT_CAPABILITIES (520), DO_REPOSITION (192: fly to the position and HOLD there,
+REQUEST_AUTOPILOT_CAPABILITIES (520), DO_FLIGHTTERMINATION (185: motors off, latched until
+a restart, as PX4), DO_REPOSITION (192: fly to the position and HOLD there,
 NaN keeps a coordinate: QGC's PX4 "Pause", "Go to location", "Change altitude"; inside the
 geofence only). NaN or inf in a required parameter: DENIED. REQUEST_MESSAGE of a message this
 link does not send (e.g. COMPONENT_INFORMATION, COMPONENT_METADATA, AVAILABLE_MODES) is DENIED
@@ -132,6 +133,7 @@ class Commands:
             mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: self._cmd_capabilities,
             mavlink.MAV_CMD_REQUEST_PROTOCOL_VERSION: self._cmd_protocol_version,
             mavlink.MAV_CMD_DO_REPOSITION: self._cmd_reposition,
+            mavlink.MAV_CMD_DO_FLIGHTTERMINATION: self._cmd_terminate,
         }
         self._followups: list = []  # messages to send right after the COMMAND_ACK
 
@@ -169,6 +171,15 @@ class Commands:
         if result == RESULT_ACCEPTED and p[0] == 1.0:
             self._followups = self.link.telemetry.msg_system_time()  # dates the arming
         return result, reason
+
+    def _cmd_terminate(self, p, m, is_int) -> tuple[int, str]:
+        """DO_FLIGHTTERMINATION (185): param1 > 0.5 terminates (motors off, latched until
+        the autopilot restarts: Commander.terminate); anything else changes nothing."""
+        if not _finite(p, 0):
+            return RESULT_DENIED, "flight termination: param1 must be finite"
+        if p[0] <= 0.5:
+            return RESULT_ACCEPTED, "flight termination: not requested"
+        return self.link.commander.terminate()
 
     def _cmd_takeoff(self, p, m, is_int) -> tuple[int, str]:
         z = p[6]

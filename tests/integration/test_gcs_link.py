@@ -578,6 +578,23 @@ def test_every_command_gets_the_expected_ack(generic_bench):
     assert bench.link.stats["rx_bad"] == 0
 
 
+def test_flight_termination_cuts_the_motors_and_locks_arming_until_a_restart(bench):
+    """DO_FLIGHTTERMINATION (MAVSDK's terminate()): as PX4, motors off at once, in the air
+    too, and no arming afterwards, forced or not; param1 <= 0.5 changes nothing."""
+    cmd = mavlink
+    assert bench.command(cmd.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)[0] == RESULT_ACCEPTED
+    assert bench.command(cmd.MAV_CMD_DO_FLIGHTTERMINATION, 0.0)[0] == RESULT_ACCEPTED
+    assert bench.commander.armed
+    assert bench.command(cmd.MAV_CMD_DO_FLIGHTTERMINATION, NAN)[0] == RESULT_DENIED
+    result, got = bench.command(cmd.MAV_CMD_DO_FLIGHTTERMINATION, 1.0)
+    assert result == RESULT_ACCEPTED and not bench.commander.armed
+    assert any("flight termination" in t for t in texts(got + bench.step(2)))
+    for force in (0.0, 21196.0):
+        result, got = bench.command(cmd.MAV_CMD_COMPONENT_ARM_DISARM, 1.0, force)
+        assert result == RESULT_DENIED and not bench.commander.armed
+        assert any("restart the autopilot" in t for t in texts(got))
+
+
 def test_an_accepted_arm_is_dated_by_a_system_time_right_after_its_ack(bench):
     bench.step(25)  # sim time 0.1 s
     t_sent_s = bench.t_s
