@@ -100,6 +100,15 @@ class Client:
                     "health.is_local_position_ok")
 
 
+    async def hold_at_1_m(self) -> None:
+        """Arm, take off to 1 m (MAVSDK's takeoff altitude) and wait for HOLD."""
+        await self.estimate_ready()
+        await call(self.action.set_takeoff_altitude(1.0))
+        await call(self.action.arm())
+        await call(self.action.takeoff())
+        await until(self.telemetry.flight_mode, lambda m: m == FlightMode.HOLD, 30.0, "HOLD")
+
+
 def run(coro, timeout_s: float = 60.0):
     """Run one test's coroutine in a fresh event loop, bounded in wall time."""
     return asyncio.run(asyncio.wait_for(coro, timeout_s))
@@ -222,11 +231,7 @@ def test_mavsdk_offboard_needs_a_setpoint_first_then_flies_to_it_and_the_fence_h
     async def scenario():
         async with Client(stack.client_port) as c:
             offboard = OffboardAsync(c.system)
-            await c.estimate_ready()
-            await call(c.action.set_takeoff_altitude(1.0))
-            await call(c.action.arm())
-            await call(c.action.takeoff())
-            await until(c.telemetry.flight_mode, lambda m: m == FlightMode.HOLD, 30.0, "HOLD")
+            await c.hold_at_1_m()
             # MAVSDK itself refuses start() before a setpoint was set
             with pytest.raises(OffboardError):
                 await call(offboard.start())
@@ -261,11 +266,7 @@ def test_mavsdk_offboard_velocity_ned_and_body_fly_the_vehicle(stack_factory):
     async def scenario():
         async with Client(stack.client_port) as c:
             offboard = OffboardAsync(c.system)
-            await c.estimate_ready()
-            await call(c.action.set_takeoff_altitude(1.0))
-            await call(c.action.arm())
-            await call(c.action.takeoff())
-            await until(c.telemetry.flight_mode, lambda m: m == FlightMode.HOLD, 30.0, "HOLD")
+            await c.hold_at_1_m()
             await call(offboard.set_velocity_ned(VelocityNedYaw(0.0, 0.0, 0.0, 0.0)))
             await call(offboard.start())
             await until(c.telemetry.flight_mode, lambda m: m == FlightMode.OFFBOARD, 5.0,

@@ -97,6 +97,14 @@ class Flight:
         self.t_s += DT_S
         return self.result
 
+    def come_back(self, after_s: float = 5.0) -> None:
+        """The commander left MISSION mode (HOLD where the reference is, at rest) and selects
+        it again ``after_s`` later."""
+        here = self.R[cl.R_POS:cl.R_POS + 3].copy()
+        self.R[cl.R_VEL:cl.R_ACC + 3] = 0.0
+        self.t_s += after_s
+        self.ex.start(self.t_s, here)
+
     def run(self, max_s: float = 120.0, until=None):
         for _ in range(int(max_s / DT_S)):
             if self.step() is not False:
@@ -483,10 +491,7 @@ def test_a_set_current_before_a_new_upload_does_not_carry_over_into_it():
     f.store.replace(new)
     assert f.ex.current_seq == 0 and f.ex.new_mission_pending
     f.reached.clear()
-    here = f.R[cl.R_POS:cl.R_POS + 3].copy()
-    f.R[cl.R_VEL:cl.R_ACC + 3] = 0.0
-    f.t_s += 5.0
-    f.ex.start(f.t_s, here)
+    f.come_back()
     assert f.run(60.0) is True
     assert [s for _, s in f.reached] == [0, 1, 2]
 
@@ -497,11 +502,7 @@ def test_resume_after_leaving_mission_mode_continues_at_the_next_item():
              enu_item(C.MAV_CMD_NAV_WAYPOINT, (0.0, 2.0, 1.0))]
     f = Flight(items, start=(0.0, 0.0, 1.0))
     f.run(until=lambda fl: any(s == 0 for _, s in fl.reached))
-    # the commander left MISSION mode (HOLD where the reference is, at rest), and came back
-    here = f.R[cl.R_POS:cl.R_POS + 3].copy()
-    f.R[cl.R_VEL:cl.R_ACC + 3] = 0.0
-    f.t_s += 5.0
-    f.ex.start(f.t_s, here)
+    f.come_back()  # the commander left MISSION mode and came back
     assert f.run(60.0) is True
     assert [s for _, s in f.reached] == [0, 1, 2]
 
