@@ -100,6 +100,9 @@ def start_fleet(count: int, groups: int | str = "auto", **options) -> SitlFleet:
     if opts.zenoh:
         raise ValueError("start_fleet does not start a zenoh router; use start_stack for the "
                          "bus, or qball-stack --processes shared --zenoh")
+    if opts.spin_us is not None:
+        raise ValueError("spin_us applies to start_stack (a pair of processes); a fleet's "
+                         "shared processes never spin")
     config = h._config_path(opts.config)
     speed_text, _ = h._speed(opts.speed)
     signing = SigningConfig.from_file(opts.signing_key) if opts.signing_key else None

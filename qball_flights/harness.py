@@ -152,6 +152,9 @@ class StackOptions:
     params: str | os.PathLike | None = None  # autopilot parameter file applied at start
     startup_timeout_s: float = STARTUP_TIMEOUT_S  # wall seconds
     log_level: str = "INFO"
+    #: both processes' busy-poll for the other's datagram, microseconds (their --spin-us);
+    #: None: theirs (200 at speed "max", off when paced); 0: off. A lone stack only
+    spin_us: float | None = None
 
     def __post_init__(self):
         check_controller_spec(self.controller)
@@ -166,6 +169,11 @@ class StackOptions:
         if not isinstance(self.log_level, str) or self.log_level.upper() not in LOG_LEVELS:
             raise ValueError(f"log_level must be one of {', '.join(LOG_LEVELS)}, got "
                              f"{self.log_level!r}")
+        if self.spin_us is not None and (isinstance(self.spin_us, bool) or not (
+                isinstance(self.spin_us, (int, float)) and math.isfinite(self.spin_us)
+                and self.spin_us >= 0)):
+            raise ValueError(f"spin_us must be a number of microseconds >= 0, got "
+                             f"{self.spin_us!r}")
         if self.params is not None and not Path(self.params).is_file():
             raise ValueError(f"params: no such parameter file {self.params}")
 
@@ -664,6 +672,8 @@ def start_stack(**options) -> SitlStack:
         ports = Ports(hil, sim_port, link, gcs_port, mavsdk_port, mavproxy_port, zenoh_port)
         py = sys.executable
         common = ["--instance", str(i), "--speed", speed_text, "--log-level", opts.log_level]
+        if opts.spin_us is not None:
+            common += ["--spin-us", f"{opts.spin_us:g}"]
         sitl_opts, ap_opts = _option_argv(opts, config, signing)
         sitl = [py, "-m", "sitl.cli", *common, "--hil-port", str(hil), "--sim-port",
                 str(sim_port), "--seed", str(opts.seed), "--truth-log",

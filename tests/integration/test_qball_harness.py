@@ -37,9 +37,9 @@ def _wait_gone(pids, timeout_s: float = 30.0) -> list[int]:
     return left
 
 
-def _fly_held(speed, log_dir) -> dict:
+def _fly_held(speed, log_dir, **options) -> dict:
     """A short hover mission with a gust, started while the clock is held at t = 2 s."""
-    with start_stack(seed=4, speed=speed, hold_at_s=2.0, log_dir=log_dir) as stack:
+    with start_stack(seed=4, speed=speed, hold_at_s=2.0, log_dir=log_dir, **options) as stack:
         stack.wait_held()  # the world is changed while the clock stands: same sim time
         stack.set_wind(speed_m_s=2.0, dir_from_deg=90.0, t0_s=1.0)
         stack.gust(peak_m_s=2.0, dir_from_deg=180.0, rise_s=0.3, hold_s=0.5, at_s=2.5)
@@ -56,11 +56,17 @@ def _fly_held(speed, log_dir) -> dict:
 
 
 def test_same_seed_same_flight_at_max_and_finite_speed(tmp_path):
+    """The same flight, byte for byte, unpaced with the processes busy-polling for each other
+    (the default at speed "max"), unpaced without it (spin_us=0) and paced at x5."""
     a = _fly_held("max", tmp_path / "max")
     b = _fly_held(5, tmp_path / "x5")
+    c = _fly_held("max", tmp_path / "max_blocking", spin_us=0)
+    assert "HIL answer spin: 200 us budget" in (tmp_path / "max" / "sitl.log").read_text()
+    for quiet in ("x5", "max_blocking"):
+        assert "HIL answer spin" not in (tmp_path / quiet / "sitl.log").read_text()
     assert a["flight"].pos_enu_m[:, 2].max() > 0.5  # it flew
     assert len(a["truth"]) > 100_000
-    assert a["truth"] == b["truth"]  # byte for byte: every state of every step
+    assert a["truth"] == b["truth"] == c["truth"]  # byte for byte: every state of every step
     # a wait returns the sim time of the telemetry before the message it waited for: which
     # sample that is may differ by one period of the 50 Hz streams (20 ms)
     assert a["t_takeoff"] == pytest.approx(b["t_takeoff"], abs=0.021)

@@ -14,7 +14,9 @@ from qball_flights.waits import NotAchieved, Seen, swing_deg
                                  dict(seed=-1), dict(seed=1.5), dict(speed=0),
                                  dict(speed="fast"), dict(hold_at_s=-1.0),
                                  dict(hold_at_s=math.nan), dict(log_level="LOUD"),
-                                 dict(log_level=3), dict(params="/no/such/file.params")])
+                                 dict(log_level=3), dict(params="/no/such/file.params"),
+                                 dict(spin_us=-1.0), dict(spin_us=math.inf),
+                                 dict(spin_us="fast"), dict(spin_us=True)])
 def test_options_refused_before_anything_starts(bad):
     with pytest.raises(ValueError):
         StackOptions(**bad)
