@@ -473,10 +473,19 @@ class Commander:
         lead = np.where(np.isfinite(v), self.shaper.pos + 3.0 * np.nan_to_num(v) / w,
                         self.target)
         p, home = self.params, self.home_enu_m
+        R = p.fence_radius_m
         d = lead[0:2] - home[0:2]
-        r = math.hypot(d[0], d[1])
-        if r > p.fence_radius_m:
-            lead[0:2] = home[0:2] + d * (p.fence_radius_m / r)
+        if math.hypot(d[0], d[1]) > R:
+            # stop where the line from the reference toward the lead meets the fence (a
+            # radial clamp would slide the target round the circle)
+            a = self.shaper.pos[0:2] - home[0:2]
+            step = d - a
+            aa, ab, bb = a @ a, a @ step, step @ step
+            if aa >= R * R or bb <= 0.0:  # (at or beyond the fence already: radially)
+                lead[0:2] = home[0:2] + d * (R / math.hypot(d[0], d[1]))
+            else:
+                k = (-ab + math.sqrt(ab * ab - bb * (aa - R * R))) / bb  # in (0, 1)
+                lead[0:2] = home[0:2] + a + k * step
         lead[2] = min(max(lead[2], home[2]), home[2] + p.fence_alt_m)
         self.target = lead
 
@@ -681,6 +690,8 @@ class Commander:
     AIRBORNE_HEIGHT_M = 0.1
     #: a reference this close to home's height means the vehicle is sent to the ground (m)
     GROUNDED_REFERENCE_M = 0.05
+    #: ... and it is at rest there when it and its reference move slower than this (m/s)
+    GROUNDED_SPEED_M_S = 0.1
 
     def _update_auto_disarm(self, t_s: float) -> None:
         """PX4's auto-disarm outside a landing: on the ground after a flight with the
@@ -700,7 +711,14 @@ class Commander:
         on_ground = self._landed_since is not None  # (_update_landed: low and still)
         if self._airborne_since_arm:
             ref_h = float(self.R[cl.R_POS + 2] - self.home_enu_m[2])
-            if (on_ground and ref_h < self.GROUNDED_REFERENCE_M
+            # at rest: not moving over the ground, nor sent anywhere (a mission leg skimming a
+            # 0 m waypoint is not a landing)
+            still = (math.hypot(self._vel[0], self._vel[1]) < self.GROUNDED_SPEED_M_S
+                     and math.hypot(self.R[cl.R_VEL], self.R[cl.R_VEL + 1])
+                     < self.GROUNDED_SPEED_M_S)
+            if not still:
+                self._landed_since = None  # the time on the ground counts from rest
+            elif (on_ground and ref_h < self.GROUNDED_REFERENCE_M
                     and t_s - self._landed_since > p.landed_disarm_s):
                 self.landed = LandedState.ON_GROUND
                 self._disarm("landed: disarmed (on the ground, sent to the ground)")

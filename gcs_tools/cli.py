@@ -680,10 +680,15 @@ def cmd_mission(args) -> int:
                 bar.close()
             home = _vehicle_home(conn)
         from qball_common.geodesy import DEFAULT_ORIGIN
-        from gcs_tools.missionfile import Mission, save_mission
+        from gcs_tools.missionfile import Mission, MissionFileError, save_mission
+        from gcs_tools.mavclient import GcsError
         mission = Mission(items=items, home=home or DEFAULT_ORIGIN)
         if args.output is not None:
-            save_mission(mission, args.output)
+            try:
+                save_mission(mission, args.output)
+            except MissionFileError as exc:  # a vehicle's item no file format can hold
+                raise GcsError(f"downloaded {len(items)} items but cannot write "
+                               f"{args.output}: {exc}") from None
             _say(args, f"downloaded {len(items)} items from system {conn.target_system} to "
                        f"{args.output}")
         else:

@@ -350,7 +350,11 @@ def read_waypoints(path: PathLike) -> Mission:
 
 
 def _check_finite_coordinates(mission: Mission, name: str) -> None:
+    """A positional item's coordinates must be finite to be written (a command without a
+    position writes its unused NaN coordinates as 0, as QGC does: :func:`_file_params7`)."""
     for i, item in enumerate(mission.items):
+        if not item.is_positional:
+            continue
         for field_name in ("lat_deg", "lon_deg", "alt_m"):
             value = getattr(item, field_name)
             if not math.isfinite(value):
@@ -361,6 +365,8 @@ def _check_finite_coordinates(mission: Mission, name: str) -> None:
 
 def _file_params7(item: MissionItem) -> list[float]:
     params = list(item.params7)
+    if not item.is_positional:  # unused coordinates (MAVSDK sends NaN): 0 in the file
+        params[4:7] = [v if math.isfinite(v) else 0.0 for v in params[4:7]]
     if item.command == mavlink.MAV_CMD_DO_JUMP:
         params[0] += 1.0  # index into Mission.items -> file sequence (home = 0)
     return params

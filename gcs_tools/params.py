@@ -3,9 +3,10 @@
 * ``list [GLOB ...]``: PARAM_REQUEST_LIST, every parameter (or those whose name matches one of
   the shell-style patterns, case-insensitive) as ``NAME value`` lines in the vehicle's order;
 * ``get NAME ...``: PARAM_REQUEST_READ of each;
-* ``set NAME VALUE [NAME VALUE ...]``: PARAM_SET of each, confirmed by its PARAM_VALUE echo; a
-  refusal (PARAM_ERROR, the echo of the kept value, the vehicle's STATUSTEXT reason) is an
-  error naming the parameter;
+* ``set NAME VALUE [NAME VALUE ...]``: every name read first (one the vehicle lacks: nothing
+  is set), then PARAM_SET of each, confirmed by its PARAM_VALUE echo; a refusal (PARAM_ERROR,
+  the echo of the kept value, the vehicle's STATUSTEXT reason) is an error naming the
+  parameter;
 * ``save FILE``: every parameter into a file ``qball-autopilot --params`` and ``param load``
   read (:mod:`qball_common.paramfile`: TOML for ``.toml``, ``NAME value`` lines otherwise);
 * ``load FILE``: the file's parameters set one by one. The file is read and every name is
@@ -134,6 +135,11 @@ def cmd_param(args, open_vehicle: Callable[[], Connection], say: Callable[[str],
             pairs = [(name, float(value)) for _, name, value in entries
                      if not same_param_value(current[name], _f32(float(value)))]
             kept = len(entries) - len(pairs)
+        else:  # set: every name must exist before any value is sent (nothing set otherwise)
+            current = {}
+            for name, _ in pairs:
+                if name not in current:
+                    current[name] = param_number(param_read_message(conn, name))
         refused = []
         for name, value in pairs:
             try:

@@ -7,8 +7,8 @@ write them.
   lines ``sysid compid NAME value type`` are read too.
 
 :func:`read_param_file` only reads: the values are checked by whoever applies them (the
-autopilot's parameter store, or the vehicle a ground station sends them to). Errors are
-ValueError naming the file and the line.
+autopilot's parameter store, or the vehicle a ground station sends them to); a name given
+twice is an error. Errors are ValueError naming the file and the line.
 """
 from __future__ import annotations
 
@@ -27,7 +27,13 @@ def read_param_file(path: str | Path) -> list[tuple[str, str, object]]:
     ``FILE`` (TOML) or ``FILE:LINE``; a value is a float, or the text it was when it is not a
     number (for the checker to name)."""
     path = Path(path)
-    return _read_toml(path) if path.suffix.lower() == ".toml" else _read_plain(path)
+    entries = _read_toml(path) if path.suffix.lower() == ".toml" else _read_plain(path)
+    seen: dict[str, str] = {}
+    for where, name, _ in entries:  # (TOML refuses a repeated key itself)
+        if name in seen:
+            raise ValueError(f"{where}: {name} is given twice (first at {seen[name]})")
+        seen[name] = where
+    return entries
 
 
 def write_param_file(path: str | Path, rows: list[tuple[str, str, str]], title: str) -> None:

@@ -1154,6 +1154,9 @@ def test_param_list_get_set_save_load_on_the_real_autopilot(procs, tmp_path):
     assert r.returncode == 1 and "integer" in r.stdout
     r = run_cli("param", "get", "NO_SUCH_PARAM", *link)
     assert r.returncode == 1 and "no parameter NO_SUCH_PARAM" in error_line(r)
+    r = run_cli("param", "set", "MPC_XY_VEL_MAX", "2.5", "NO_SUCH_PARAM", "1", *link)
+    assert r.returncode == 1 and "no parameter NO_SUCH_PARAM" in error_line(r)
+    assert "MPC_XY_VEL_MAX" not in r.stdout  # nothing was set: the names are read first
     for bad in (("MPC_XY_VEL_MAX",), ("MPC_XY_VEL_MAX", "fast"), ("MPC_XY_VEL_MAX", "inf")):
         r = run_cli("param", "set", *bad, *link)
         assert r.returncode == 2 and "param set" in error_line(r), bad
@@ -1172,6 +1175,10 @@ def test_param_list_get_set_save_load_on_the_real_autopilot(procs, tmp_path):
     r = run_cli("param", "get", "MPC_XY_VEL_MAX", "SWG_ENABLE", *link)
     assert _param_lines(r.stdout) == {"MPC_XY_VEL_MAX": "1.25", "SWG_ENABLE": "0"}
     # a file with a name the vehicle lacks changes nothing (exit 2); refused values are listed
+    twice = tmp_path / "twice.parm"
+    twice.write_text("MPC_XY_VEL_MAX 1.1\nMPC_XY_VEL_MAX 1.2\n")
+    r = run_cli("param", "load", twice, *link)
+    assert r.returncode == 2 and "twice.parm:2: MPC_XY_VEL_MAX is given twice" in error_line(r)
     typo = tmp_path / "typo.parm"
     typo.write_text("MPC_XY_VEL_MAX 3\nMPC_XY_VEL_MAXX 3\n")
     r = run_cli("param", "load", typo, *link)

@@ -184,6 +184,14 @@ def test_a_velocity_stops_at_the_fence_and_above_home(air):
     air.stream(local_sp(air, NAN, NAN, NAN, mask=VEL_ONLY, vel=(0.0, 2.0, 0.0)), n=500)
     assert math.hypot(*air.commander.target[0:2]) <= 6.0 + 1e-9
     assert _ref(air)[0][0] == pytest.approx(6.0, abs=0.05)
+    # along the fence: a velocity across it (north, from 6 m east) stops where its own line
+    # meets the fence, not sliding round the circle
+    air.stream(local_sp(air, 0.0, 5.5, -1.0), n=400)
+    assert _ref(air)[0][0:2] == pytest.approx([5.5, 0.0], abs=0.02)
+    air.stream(local_sp(air, NAN, NAN, NAN, mask=VEL_ONLY, vel=(1.0, 0.0, 0.0)), n=500)
+    p, _ = _ref(air)
+    assert p[0] == pytest.approx(5.5, abs=0.05)  # east unchanged
+    assert p[1] == pytest.approx(math.sqrt(36.0 - 5.5 ** 2), abs=0.05)  # north to the fence
     # down at 1 m/s: the target stops at home's height
     air.stream(local_sp(air, NAN, NAN, NAN, mask=VEL_ONLY, vel=(0.0, 0.0, 1.0)), n=250)
     assert air.commander.target[2] >= 0.0

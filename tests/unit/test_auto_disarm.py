@@ -82,3 +82,21 @@ def test_a_takeoff_within_the_preflight_time_is_not_disarmed():
     assert c.request_takeoff(1.0)[0] == RESULT_ACCEPTED
     _run(c, E, t, 8.0, follow=True)
     assert c.armed and E[cl.E_POS + 2] == pytest.approx(1.0, abs=0.02)
+
+
+def test_skimming_the_ground_along_a_leg_is_not_a_landing():
+    """A mission leg through 0 m waypoints: on the ground by height, but moving (and sent
+    onward): no disarm; at rest there it disarms."""
+    c, E, t = _flying()
+    c.request_reposition(np.array([0.0, 0.0, 0.0]))
+    t = _run(c, E, t, 2.5, follow=True)  # down to the ground, about 1.5 s there
+    E[cl.E_VEL] = 0.5  # but moving east at 0.5 m/s (the estimate; the reference too)
+    c.R[cl.R_VEL] = 0.5
+    for _ in range(500):  # 2 s
+        t += DT_S
+        c.update(t, DT_S, E, True)
+        c.R[cl.R_VEL] = 0.5
+    assert c.armed
+    E[cl.E_VEL] = 0.0
+    _run(c, E, t, 2.0, follow=True)
+    assert not c.armed

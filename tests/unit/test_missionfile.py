@@ -575,3 +575,24 @@ def test_a_downloaded_mission_matches_its_upload_on_the_wire_not_bit_for_bit():
     moved[2] = as_sent(type(down[2])(**{**down[2].__dict__, "lat_deg": down[2].lat_deg + 1e-6}))
     assert not same_on_wire(moved, m.items)
     assert not same_on_wire(down[:-1], m.items)
+
+
+@pytest.mark.parametrize("suffix", [".waypoints", ".plan"])
+def test_items_without_a_position_write_their_nan_coordinates_as_0(tmp_path, suffix):
+    """MAVSDK sends NaN in x, y, z of its DO_ items; a file holds 0 there, as QGC writes."""
+    from gcs_tools.missionfile import Mission, MissionItem, load_mission, save_mission
+    from qball_common.geodesy import DEFAULT_ORIGIN
+    nan = float("nan")
+    items = [MissionItem(WAYPOINT, REL_INT, 0.0, 0.1, 0.0, nan, 47.3977, 8.5456, 1.0),
+             MissionItem(SPEED, MISSION_FRAME, 1.0, 0.5, -1.0, 0.0, nan, nan, nan),
+             MissionItem(mavlink.MAV_CMD_IMAGE_START_CAPTURE, MISSION_FRAME, 0.0, 0.0, 1.0,
+                         0.0, nan, nan, nan)]
+    path = tmp_path / f"m{suffix}"
+    save_mission(Mission(items, DEFAULT_ORIGIN), path)
+    back = load_mission(path).items
+    assert [(it.lat_deg, it.lon_deg, it.alt_m) for it in back[1:]] == [(0.0, 0.0, 0.0)] * 2
+    assert back[1].params7[:4] == items[1].params7[:4]
+    # a waypoint without a position still cannot be written
+    bad = [MissionItem(WAYPOINT, REL_INT, 0.0, 0.1, 0.0, nan, nan, 8.5456, 1.0)]
+    with pytest.raises(Exception, match="non-finite coordinate"):
+        save_mission(Mission(bad, DEFAULT_ORIGIN), path)
