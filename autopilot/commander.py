@@ -289,6 +289,8 @@ class Commander:
         return RESULT_ACCEPTED, "disarmed"
 
     def request_mode(self, mode: Mode) -> tuple[int, str]:
+        if self.failsafe == "flight terminated" and mode != Mode.POSITION:
+            return RESULT_DENIED, "flight terminated: restart the autopilot"
         if mode == self.mode and self._final_descent:  # selected again while it lands: as is
             return RESULT_ACCEPTED, f"mode {mode.name} (landing)"
         if mode == Mode.MISSION:
@@ -318,6 +320,8 @@ class Commander:
         """Climb to ``alt_m`` above home (None: ``takeoff_alt_m``). ``allow_disarmed``: on the
         ground and disarmed, select TAKEOFF and climb at the arm (PX4's order, which QGC uses:
         NAV_TAKEOFF, then arm); otherwise a disarmed vehicle refuses."""
+        if self.failsafe == "flight terminated":
+            return RESULT_DENIED, "flight terminated: restart the autopilot"
         if alt_m is None or not math.isfinite(alt_m) or alt_m <= 0.0:
             alt_m = self.params.takeoff_alt_m
         if alt_m > 50.0:

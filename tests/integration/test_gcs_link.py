@@ -593,6 +593,12 @@ def test_flight_termination_cuts_the_motors_and_locks_arming_until_a_restart(ben
         result, got = bench.command(cmd.MAV_CMD_COMPONENT_ARM_DISARM, 1.0, force)
         assert result == RESULT_DENIED and not bench.commander.armed
         assert any("restart the autopilot" in t for t in texts(got))
+    # nor does a takeoff or a mode other than POSCTL get accepted on it
+    assert bench.command(cmd.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, NAN, NAN, NAN, 1.0)[0] == \
+        RESULT_DENIED
+    assert bench.command(cmd.MAV_CMD_DO_SET_MODE, cmd.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 4,
+                         6)[0] == RESULT_DENIED  # AUTO.LAND
+    assert bench.commander.mode == Mode.POSITION
 
 
 def test_an_accepted_arm_is_dated_by_a_system_time_right_after_its_ack(bench):
