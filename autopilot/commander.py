@@ -714,6 +714,8 @@ class Commander:
             self._airborne_since_arm = True
         on_ground = self._landed_since is not None  # (_update_landed: low and still)
         if self._airborne_since_arm:
+            if not on_ground:  # (the common case in flight: nothing more to look at)
+                return
             ref_h = float(self.R[cl.R_POS + 2] - self.home_enu_m[2])
             # at rest: not moving over the ground, nor sent anywhere (a mission leg skimming a
             # 0 m waypoint is not a landing)
@@ -722,7 +724,7 @@ class Commander:
                      < self.GROUNDED_SPEED_M_S)
             if not still:
                 self._landed_since = None  # the time on the ground counts from rest
-            elif (on_ground and ref_h < self.GROUNDED_REFERENCE_M
+            elif (ref_h < self.GROUNDED_REFERENCE_M
                     and t_s - self._landed_since > p.landed_disarm_s):
                 self.landed = LandedState.ON_GROUND
                 self._disarm("landed: disarmed (on the ground, sent to the ground)")

@@ -663,11 +663,9 @@ def same_param_value(a: float, b: float) -> bool:
     return a == b or abs(a - b) <= 1e-5 * max(1.0, abs(b)) or (math.isnan(a) and math.isnan(b))
 
 
-_close = same_param_value
-
 
 def param_set(conn: Connection, name: str, value: float, *, timeout_s: float = 1.0,
-              retries: int = 3, same: Callable[[float, float], bool] = _close) -> float:
+              retries: int = 3, same: Callable[[float, float], bool] = same_param_value) -> float:
     """PARAM_SET (REAL32) and wait for the PARAM_VALUE echo; returns the echoed value.
     ParamRejected when the echo is not the value sent (``same(echo, sent)`` false: the remote
     kept its old value; the message gives the vehicle's reason when it sent one), NoSuchParam

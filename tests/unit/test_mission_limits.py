@@ -79,7 +79,8 @@ def test_non_navigation_items_the_vehicle_takes_or_refuses(command, params, ok):
     ground_ok = validate_mission(Mission([before, item], HOME)) == []
     result = vehicle_verdict(item, seq=1, count=2)
     assert (result == mavlink.MAV_MISSION_ACCEPTED) == ok
-    assert ground_ok == ok or command == mavlink.MAV_CMD_NAV_DELAY  # params: the vehicle's
+    # the ground checks the commands; a NAV_DELAY's parameters are the vehicle's to judge
+    assert ground_ok == (ok or command == mavlink.MAV_CMD_NAV_DELAY)
 
 
 def test_item_count_limit_is_the_same():
