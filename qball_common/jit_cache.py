@@ -12,7 +12,8 @@ every project module they import (at any depth, also inside functions), and
 a fresh directory for all; an edit of a module no kernel reads (a launcher, a CLI, a test) keeps
 the cache. ``configure`` must
 run before any kernel module is imported (the ``sitl`` and ``autopilot`` package ``__init__``
-call it; the second call does nothing). ``NUMBA_CACHE_DIR`` set by the user wins.
+call it; the second call does nothing). ``NUMBA_CACHE_DIR`` set by the user wins. It also
+installs :mod:`qball_common.jit_typing` (a compile that types each operation once).
 
 A first run compiles for tens of seconds, so the wait is announced: each group of kernels
 (``sitl``: the simulator's, ``autopilot``: the flight stack's) leaves a marker file in the
@@ -27,6 +28,8 @@ import os
 import re
 import sys
 from pathlib import Path
+
+from qball_common import jit_typing
 
 __all__ = ["configure", "cache_dir", "current_dir", "is_ready", "mark_ready", "announce",
            "kernel_sources", "KERNEL_PACKAGES", "KERNEL_GROUPS"]
@@ -126,6 +129,7 @@ def cache_dir(root: Path = _ROOT) -> Path:
 
 def configure() -> None:
     global _configured
+    jit_typing.install()    # a faster compile, the same code (its module says how)
     if _configured is not None or os.environ.get("NUMBA_CACHE_DIR"):
         return
     import numba
