@@ -156,6 +156,8 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     trees = [(t.split("=", 1)[0], Path(t.split("=", 1)[1]).resolve()) for t in args.tree] \
         if args.tree else [("this", REPO)]
+    if args.workdir is not None:
+        args.workdir.mkdir(parents=True, exist_ok=True)
     work = Path(tempfile.mkdtemp(prefix="bench-compile-", dir=args.workdir))
     load0 = os.getloadavg()
     print(f"load before: {load0[0]:.2f} {load0[1]:.2f} {load0[2]:.2f} on {os.cpu_count()} cores",
