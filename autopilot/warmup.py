@@ -31,7 +31,9 @@ def core() -> None:
     scratch = np.zeros(N_INPUT)
     scratch[I_MOC_QUAT] = 1.0  # a valid (level) motion-capture attitude at t = 0
     reference = np.zeros(cl.N_REF)
-    FlightCore().step(scratch, reference, False)
+    core = FlightCore()
+    core.step(scratch, reference, False)
+    core.outputs_finite()       # the numerical-fault check after every step
     paper_reference(0.0, 0.0, 0.0, reference)
 
 

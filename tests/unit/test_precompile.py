@@ -86,3 +86,33 @@ def test_one_worker_compiles_two_parts_into_an_empty_cache(tmp_path):
             "hilframe.encode_actuators"} <= index
     # nothing of the parts not asked for
     assert not any(name.startswith(("dynamics.", "laws.")) for name in index)
+
+
+_FLY_STEPS = r"""
+import numpy as np
+from autopilot.control import layout as cl
+from autopilot.core import FlightCore
+from autopilot.estimator import I_MOC_QUAT, N_INPUT
+sensors = np.zeros(N_INPUT)
+sensors[I_MOC_QUAT] = 1.0
+core = FlightCore()
+for armed in (False, True, True):
+    core.step(sensors, np.zeros(cl.N_REF), armed)
+    assert core.outputs_finite()
+"""
+
+
+def test_the_flight_core_part_leaves_nothing_to_compile_in_flight(tmp_path):
+    # what qball-autopilot runs every control step after a first run's precompile finds every
+    # kernel in the cache: a compile in flight stalls the first steps (the numerical-fault
+    # check was compiled on the first step)
+    env = dict(os.environ, XDG_CACHE_HOME=str(tmp_path), PYTHONPATH=str(ROOT))
+    env.pop("NUMBA_CACHE_DIR", None)
+    r = _run(["--part", "autopilot-core"], env)
+    assert r.returncode == 0, r.stdout + r.stderr
+    compiled = sorted(p.name for p in tmp_path.rglob("*.nbi"))
+    assert any(name.startswith("core._core_step") for name in compiled)
+    r = subprocess.run([sys.executable, "-c", _FLY_STEPS], cwd=ROOT, env=env,
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert sorted(p.name for p in tmp_path.rglob("*.nbi")) == compiled
