@@ -40,9 +40,10 @@ KERNEL_PACKAGES = ("sitl", "autopilot", "qball_flights")
 KERNEL_INPUTS = ("qball_common/truth_layout.py", "qball_common/layouts.py",
                  "qball_common/mavwire.py", "qball_common/sensor_frame.py")
 #: the groups of kernels that are compiled (and marked ready) together, with what they are and
-#: the compile time of a first run on an idle core of a 2-core machine, s (for the notice)
-KERNEL_GROUPS = {"sitl": ("the simulator's kernels", 15),
-                 "autopilot": ("the flight stack's kernels", 8)}
+#: the compile time of a first run on an idle core of a 2-core machine, s (for the notice: the
+#: process started alone on an empty cache until it serves, benchmarks/bench_compile.py)
+KERNEL_GROUPS = {"sitl": ("the simulator's kernels", 16),
+                 "autopilot": ("the flight stack's kernels", 13)}
 #: the project's packages a kernel module may import from (their modules join the key)
 PROJECT_PACKAGES = ("sitl", "autopilot", "qball_flights", "qball_common")
 _ROOT = Path(__file__).resolve().parents[1]
@@ -172,7 +173,9 @@ def announce(groups, prog: str, stream=None, where: Path | None = None) -> list[
     todo = [g for g in groups if not is_ready(g, where)]
     if todo:
         what = " and ".join(KERNEL_GROUPS[g][0] for g in todo)
-        about_s = sum(KERNEL_GROUPS[g][1] for g in todo)
+        # several groups compile side by side, one worker per core (qball_flights.precompile)
+        times = [KERNEL_GROUPS[g][1] for g in todo]
+        about_s = round(max(max(times), sum(times) / max(1, min(len(times), os.cpu_count() or 1))))
         home = where if where is not None else current_dir()
         print(f"{prog}: compiling {what} (first run, about {about_s} s; cached afterwards in "
               f"{_home_relative(home)})", file=stream or sys.stderr, flush=True)

@@ -23,23 +23,27 @@ from concurrent.futures import ThreadPoolExecutor
 
 from qball_common import jit_cache
 
-__all__ = ["PARTS", "schedule", "precompile", "main"]
+__all__ = ["PARTS", "WORKER_START_S", "schedule", "precompile", "main"]
 
 #: the independent parts of the compile: name (``PACKAGE-NAME``: ``PACKAGE.warmup.NAME()``
-#: compiles it), the kernel group it belongs to, and what it
-#: costs, s: the wall time of ``python -m qball_flights.precompile --part NAME`` on an empty
-#: cache and an idle core of a 2-core machine (interpreter start included); only their ratios
-#: matter (:func:`schedule`)
-PARTS = (("sitl-physics", "sitl", 18.4), ("autopilot-core", "autopilot", 12.1),
-         ("sitl-frame", "sitl", 5.2), ("autopilot-codec", "autopilot", 4.5))
+#: compiles it), the kernel group it belongs to, and what it costs, s: the wall time of
+#: ``python -m qball_flights.precompile --part NAME`` on an empty cache and an idle core of a
+#: 2-core machine less :data:`WORKER_START_S` (medians of 2, with :mod:`qball_common.jit_typing`);
+#: only their ratios matter (:func:`schedule`)
+PARTS = (("sitl-physics", "sitl", 10.3), ("autopilot-core", "autopilot", 7.8),
+         ("sitl-frame", "sitl", 3.8), ("autopilot-codec", "autopilot", 3.5))
+#: what a worker pays once before its first part, s: the interpreter, numba's import and its
+#: first compile's set-up (the same machine)
+WORKER_START_S = 1.2
 _COST = {name: cost for name, _, cost in PARTS}
 
 
 def schedule(parts, jobs: int) -> list[list[str]]:
     """Share ``parts`` (names of :data:`PARTS`) out over at most ``jobs`` workers: the largest
-    first, each to the worker with the least work so far (the longest-processing-time rule; with
-    two workers and these four parts, physics alone beside core + frame + codec). Returns each
-    worker's parts, in the order it compiles them; no empty worker."""
+    first, each to the worker with the least work so far (the longest-processing-time rule; a
+    worker's work is :data:`WORKER_START_S` plus its parts; with two workers and these four
+    parts, physics + codec beside core + frame). Returns each worker's parts, in the order it
+    compiles them; no empty worker."""
     if jobs < 1:
         raise ValueError(f"jobs must be at least 1, not {jobs}")
     unknown = [p for p in parts if p not in _COST]
@@ -47,7 +51,7 @@ def schedule(parts, jobs: int) -> list[list[str]]:
         raise ValueError(f"unknown part(s) {', '.join(map(repr, unknown))}; "
                          f"known: {', '.join(_COST)}")
     workers: list[list[str]] = [[] for _ in range(min(jobs, len(parts)))]
-    load = [0.0] * len(workers)
+    load = [WORKER_START_S] * len(workers)
     for part in sorted(parts, key=lambda p: -_COST[p]):
         k = load.index(min(load))
         workers[k].append(part)

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import pytest
+
 from qball_common.jit_cache import KERNEL_INPUTS, KERNEL_PACKAGES, cache_dir, kernel_sources
 
 
@@ -160,3 +162,22 @@ def test_a_first_run_is_announced_once_and_a_warm_cache_is_silent(tmp_path, monk
     assert err.getvalue() == ""  # warm: silent
     fresh = tmp_path / "kernels-after-an-edit"  # a stale cache is a fresh directory
     assert jit_cache.announce(("sitl",), "prog", stream=err, where=fresh) == ["sitl"]
+
+
+@pytest.mark.parametrize("cores, about_s", [(1, 29), (2, 16), (8, 16)])
+def test_the_notice_estimates_groups_compiled_side_by_side(tmp_path, monkeypatch, cores, about_s):
+    # one worker per core (qball_flights.precompile): the larger group bounds the wait, or the
+    # two groups' sum shared over the cores when that is longer
+    import io
+
+    from qball_common import jit_cache
+
+    monkeypatch.setattr(jit_cache.os, "cpu_count", lambda: cores)
+    err = io.StringIO()
+    jit_cache.announce(("sitl", "autopilot"), "prog", stream=err, where=tmp_path)
+    sitl_s, autopilot_s = (jit_cache.KERNEL_GROUPS[g][1] for g in ("sitl", "autopilot"))
+    assert about_s == round(max(sitl_s, autopilot_s, (sitl_s + autopilot_s) / min(2, cores)))
+    assert f"(first run, about {about_s} s;" in err.getvalue()
+    err = io.StringIO()
+    jit_cache.announce(("autopilot",), "prog", stream=err, where=tmp_path)
+    assert f"about {autopilot_s} s;" in err.getvalue()

@@ -18,14 +18,14 @@ COST = {name: cost for name, _, cost in pc.PARTS}
 
 
 def _loads(workers):
-    return [sum(COST[p] for p in w) for w in workers]
+    return [pc.WORKER_START_S + sum(COST[p] for p in w) for w in workers]
 
 
-def test_two_workers_give_the_largest_part_a_core_of_its_own():
-    # physics takes as long as the other three together: it gets one core, they share the
-    # second, each worker's largest part first
-    assert pc.schedule(NAMES, 2) == [["sitl-physics"],
-                                     ["autopilot-core", "sitl-frame", "autopilot-codec"]]
+def test_two_workers_pair_the_largest_part_with_the_smallest():
+    # physics and the flight core are the two largest: one core each, then the frame encoder
+    # to the core's worker and the codec to the physics', each worker's largest part first
+    assert pc.schedule(NAMES, 2) == [["sitl-physics", "autopilot-codec"],
+                                     ["autopilot-core", "sitl-frame"]]
 
 
 @pytest.mark.parametrize("jobs", [1, 2, 3, 4, 7])
