@@ -143,6 +143,7 @@ class Autopilot:
             self.bus = AutopilotBus(opts.sysid, AutopilotBusSettings(connect=(opts.zenoh,)))
         self.resent_answers = 0
         self.numerical_faults = 0
+        self.controller_faults = 0
 
     # ------------------------------------------------------------------------------------------
     def _start_experiment(self) -> None:
@@ -197,11 +198,19 @@ class Autopilot:
         core, commander = self.core, self.commander
         R = commander.update(t, core.dt_s, core.E, self.est_ok)
         self.est_ok = core.step(S, R, commander.armed)
+        fault = core.take_controller_fault()
+        if fault is not None:  # the user's controller failed: the built-in flies, failsafe
+            self.controller_faults += 1
+            log.error("t=%.3f s: %s: the built-in controller flies in its place", t, fault)
+            commander.controller_fault(fault)
         if not core.outputs_finite():  # never send or keep a NaN: reset, failsafe
             self.numerical_faults += 1
             log.error("t=%.3f s: non-finite motor command or estimate: flight core reset", t)
             core.reset()
-            core.E[:] = 0.0
+            # the estimate until the estimator has started again: where the vehicle was last
+            # seen (not zeros: the landing would read them as "on the ground" and disarm in
+            # the air)
+            core.forget_estimate(commander.last_pose())
             self.est_ok = False
             commander.numerical_fault()
         # the bus sees the state of this step as before, published after the answer went out

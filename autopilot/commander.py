@@ -587,8 +587,8 @@ class Commander:
         self.armed = False
         self.trajectory = None
         self.mode = Mode.POSITION
-        if self.failsafe == "numerical fault":  # nothing left to protect: may arm again
-            self.failsafe = ""
+        if self.failsafe in ("numerical fault", "controller fault"):  # nothing left to
+            self.failsafe = ""                                             # protect: may arm
         self.say(6, why)
 
     def numerical_fault(self) -> None:
@@ -599,12 +599,30 @@ class Commander:
             self.failsafe = "numerical fault"
             self.say(2, "failsafe: non-finite estimate or motor command, controller reset, "
                         "landing")
+        self._land_now()
+
+    def controller_fault(self, why: str) -> None:
+        """The user's controller failed (``why``: it raised, or returned no valid command) and
+        the built-in cascade flies in its place: failsafe "controller fault", landing (disarm
+        when already on the ground). It ends with the disarm; the next arming gives the
+        user's controller a fresh start (its ``reset``)."""
+        if self.failsafe != "controller fault":
+            self.failsafe = "controller fault"
+            self.say(2, f"failsafe: {why}; the built-in controller flies, landing")
+        self._land_now()
+
+    def _land_now(self) -> None:
         if not self.armed:
             return
         if self.landed == LandedState.ON_GROUND:
             self._disarm("failsafe: disarmed on the ground")
         elif self.mode != Mode.LAND:
             self._enter(Mode.LAND)
+
+    def last_pose(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Position, velocity (ENU, m, m/s) and Euler angles (rad) of the estimate the last
+        :meth:`update` read (copies)."""
+        return self._pos.copy(), self._vel.copy(), self._eul.copy()
 
     def update(self, t_s: float, dt_s: float, E: np.ndarray, estimate_ok: bool) -> np.ndarray:
         """Advance the mode logic; returns the reference R (valid while armed)."""

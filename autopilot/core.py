@@ -106,6 +106,23 @@ class FlightCore:
         return _core_step(self.ES, self.Q, sensors, self.C, self.gains.array, self.E, self.D,
                           reference, self.u, self.dt_s, armed, self.use_estimator)
 
+    def forget_estimate(self, pose: tuple[np.ndarray, np.ndarray, np.ndarray]) -> None:
+        """After :meth:`reset` on a numerical fault: the estimate until the estimator has
+        started again is ``pose`` (position, velocity, Euler angles: where the vehicle was last
+        seen, :meth:`autopilot.commander.Commander.last_pose`), everything else zero."""
+        pos, vel, eul = pose
+        E = self.E
+        E[:] = 0.0
+        E[cl.E_POS:cl.E_POS + 3] = pos
+        E[cl.E_VEL:cl.E_VEL + 3] = vel
+        E[cl.E_EUL:cl.E_EUL + 3] = eul
+
+    def take_controller_fault(self) -> str | None:
+        """What made the controller fail since the last call (once), or None. The compiled
+        cascade never does; a controller of the user's own can
+        (:class:`autopilot.external_core.ExternalFlightCore`)."""
+        return None
+
     def outputs_finite(self) -> bool:
         """False when the last step produced a NaN/inf motor command or estimate (then the
         caller resets the core and enters the numerical-fault failsafe)."""

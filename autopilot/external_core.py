@@ -9,6 +9,9 @@ chosen: a built-in name gives the compiled :class:`FlightCore`, ``module:Name`` 
 """
 from __future__ import annotations
 
+import logging
+import math
+
 import numpy as np
 
 from qball_common.controllers import DEFAULT_CONTROLLER
@@ -18,8 +21,10 @@ from .control.attitude import attitude_step
 from .control.external import (Controller, Estimate, MotorCommands, Reference, ThrustAttitude,
                                is_external, load_controller)
 from .control.params import CONTROL_PARAMS, Gains, variant_gains
-from .core import FlightCore
+from .core import FlightCore, _core_step
 from .estimator import I_T, estimator_step
+
+log = logging.getLogger(__name__)
 
 
 def controller_gains(controller: str, **overrides: float) -> Gains:
@@ -42,7 +47,15 @@ def make_flight_core(controller: str, gains: Gains, control_rate_hz: float = 250
 
 
 class ExternalFlightCore(FlightCore):
-    """Estimator -> the user's controller (Python) -> [built-in attitude loop] -> ``u``."""
+    """Estimator -> the user's controller (Python) -> [built-in attitude loop] -> ``u``.
+
+    A controller that fails — ``reset`` or ``step`` raises, or ``step`` returns something
+    other than a :class:`MotorCommands` / :class:`ThrustAttitude` of finite numbers — never
+    reaches the motors: from that step on the compiled cascade of the paper's controller flies
+    on the same arrays (its gains are the flight's, :func:`controller_gains`), until the next
+    disarm; :meth:`take_controller_fault` says once what happened (the autopilot enters the
+    "controller fault" failsafe and lands, an in-process flight is a failed flight) and the
+    reason stays in :attr:`fault`."""
 
     def __init__(self, controller: Controller, gains: Gains | None = None,
                  control_rate_hz: float = 250.0, use_estimator: bool = True):
@@ -52,6 +65,9 @@ class ExternalFlightCore(FlightCore):
         self._ref = Reference(self.R)
         self._ref_array = self.R  # the array self._ref views
         self._needs_reset = True
+        #: why the user's controller failed (the built-in flies until the next disarm), or None
+        self.fault: str | None = None
+        self._fault_untold = False
         # load the attitude kernel now (compiled or from its cache), not on the first armed
         # step, where it would hold up the lockstep
         attitude_step(np.zeros(cl.N_CSTATE), self.gains.array, np.zeros(cl.N_EST), 0.0, 0.0,
@@ -65,8 +81,19 @@ class ExternalFlightCore(FlightCore):
         super().reset()
         self._needs_reset = True
 
+    def take_controller_fault(self) -> str | None:
+        if self._fault_untold:
+            self._fault_untold = False
+            return self.fault
+        return None
+
     def step(self, sensors: np.ndarray, reference: np.ndarray, armed: bool) -> bool:
         """One control step, as :meth:`FlightCore.step`; result in ``self.u``."""
+        if self.fault is not None:
+            if armed:  # the built-in flies until the disarm
+                return FlightCore.step(self, sensors, reference, armed)
+            self.fault = None  # disarmed: the next arming is the user's controller's again
+            self._needs_reset = True
         ok = True
         if self.use_estimator:
             ok = estimator_step(self.ES, self.Q, sensors, self.dt_s, self.E)
@@ -80,30 +107,72 @@ class ExternalFlightCore(FlightCore):
             u[:] = 0.0
             self._needs_reset = True
             return True
-        if self._needs_reset:
-            self.controller.reset(self.params())
-            self._needs_reset = False
-        if reference is not self._ref_array:
-            self._ref, self._ref_array = Reference(reference), reference
-        cmd = self.controller.step(float(sensors[I_T]), self._est, self._ref, self.dt_s)
-        D = self.D
+        why = self._control(float(sensors[I_T]), reference)
+        if why is not None:
+            self._fail(why)
+            # this step's estimate is made: the built-in controls from it
+            return _core_step(self.ES, self.Q, sensors, self.C, self.gains.array, self.E,
+                              self.D, reference, u, self.dt_s, armed, False)
+        return True
+
+    def _control(self, t_s: float, reference: np.ndarray) -> str | None:
+        """The user's controller's step into ``self.u``; None, or why it failed."""
+        name = getattr(self.controller, "name", "?")
+        try:
+            if self._needs_reset:
+                self.controller.reset(self.params())
+                self._needs_reset = False
+            if reference is not self._ref_array:
+                self._ref, self._ref_array = Reference(reference), reference
+            cmd = self.controller.step(t_s, self._est, self._ref, self.dt_s)
+        except Exception as exc:  # a user's bug must not take the vehicle down with it
+            where = "reset()" if self._needs_reset else "step()"
+            log.error("controller %r raised in %s at t = %.3f s", name, where, t_s,
+                      exc_info=True)
+            return f"controller {name!r}: {where} raised {type(exc).__name__}: {exc}"
+        values = _command_values(cmd)
+        if isinstance(values, str):
+            return f"controller {name!r}: step() returned {values}"
+        D, u, E = self.D, self.u, self.E
         for i in range(3):
-            D[cl.D_ERR + i] = reference[cl.R_POS + i] - self.E[cl.E_POS + i]
+            D[cl.D_ERR + i] = reference[cl.R_POS + i] - E[cl.E_POS + i]
         if isinstance(cmd, ThrustAttitude):
-            attitude_step(self.C, self.gains.array, self.E, float(cmd.thrust_n),
-                          float(cmd.roll_rad), float(cmd.pitch_rad), float(cmd.yaw_rad),
-                          self.dt_s, u, D)
-        elif isinstance(cmd, MotorCommands):
+            thrust_n, roll, pitch, yaw = values
+            attitude_step(self.C, self.gains.array, E, thrust_n, roll, pitch, yaw, self.dt_s,
+                          u, D)
+        else:
             sat = False
-            for i, v in enumerate((cmd.u1, cmd.u2, cmd.u3, cmd.u4)):
-                v = float(v)
+            for i, v in enumerate(values):
                 if v < 0.0 or v > 1.0:
                     sat = True
                     v = min(1.0, max(0.0, v))
-                u[i] = v  # NaN stays NaN: the caller's numerical-fault failsafe sees it
+                u[i] = v
             D[cl.D_SAT] = 1.0 if sat else 0.0
             D[cl.D_THRUST] = self.gains.get("MOT_MT") * float(u.sum())
-        else:
-            raise TypeError(f"controller {self.controller.name!r}: step() returned "
-                            f"{type(cmd).__name__}, not MotorCommands or ThrustAttitude")
-        return True
+        return None
+
+    def _fail(self, why: str) -> None:
+        self.fault = why
+        self._fault_untold = True
+        self.C[:] = 0.0  # the built-in starts from rest (as after an air restart)
+
+
+def _command_values(cmd) -> tuple[float, ...] | str:
+    """The numbers of a command (thrust, roll, pitch, yaw / u1..u4), or what is wrong with it."""
+    if isinstance(cmd, ThrustAttitude):
+        fields = ("thrust_n", "roll_rad", "pitch_rad", "yaw_rad")
+    elif isinstance(cmd, MotorCommands):
+        fields = ("u1", "u2", "u3", "u4")
+    else:
+        return f"{type(cmd).__name__}, not MotorCommands or ThrustAttitude"
+    out = []
+    for f in fields:
+        v = getattr(cmd, f)
+        try:
+            x = float(v)
+        except (TypeError, ValueError):
+            return f"{type(cmd).__name__}.{f} = {v!r}: not a number"
+        if not math.isfinite(x):
+            return f"{type(cmd).__name__}.{f} = {x!r}: not a finite number"
+        out.append(x)
+    return tuple(out)

@@ -31,7 +31,7 @@ from pathlib import Path
 
 from qball_common import jit_typing
 
-__all__ = ["configure", "cache_dir", "current_dir", "is_ready", "mark_ready", "announce",
+__all__ = ["configure", "cache_dir", "source_digest", "current_dir", "is_ready", "mark_ready", "announce",
            "kernel_sources", "KERNEL_PACKAGES", "KERNEL_GROUPS"]
 
 #: the packages whose numba modules make up the key
@@ -112,6 +112,17 @@ def kernel_sources(root: Path = _ROOT) -> list[Path]:
         seen.add(src)
         todo.extend(_imports(root, src, src.read_bytes()) - seen)
     return sorted(seen)
+
+
+def source_digest(root: Path = _ROOT) -> str:
+    """SHA-256 (hex) of the kernel sources under ``root`` (:func:`kernel_sources`: paths
+    relative to ``root`` and contents), not of where they are: what a flight's built-in code
+    is, for identities that outlive a checkout (a campaign's flights)."""
+    digest = hashlib.sha256()
+    for src in kernel_sources(root):
+        digest.update(src.relative_to(root).as_posix().encode())
+        digest.update(src.read_bytes())
+    return digest.hexdigest()
 
 
 def cache_dir(root: Path = _ROOT) -> Path:

@@ -192,11 +192,16 @@ def fly_paper(controller: str = DEFAULT_CONTROLLER, wind: str = "strong", seed: 
         flight.metrics = flight_metrics(log, ref, flight.diag, aero=payload_aero(cfg))
         return flight
 
+    fault: list[str] = []
+
     def ctrl(t_s: float, sens: np.ndarray) -> np.ndarray:
         paper_reference(t_s, onset_s, 0.0, R)
         if use_truth:
             truth_estimate(sim.X, core.E, L_true, sim.aux)
         core.step(sens, R, True)
+        why = core.take_controller_fault()
+        if why is not None and not fault:  # the built-in flies on; the flight has failed
+            fault.append(f"t = {t_s:.4f} s: {why}")
         k = step[0]
         if k < n:
             diag[k] = core.D
@@ -204,6 +209,8 @@ def fly_paper(controller: str = DEFAULT_CONTROLLER, wind: str = "strong", seed: 
         return core.u
 
     log = run_closed_loop(sim, ctrl, duration_s, control_rate_hz)
+    if fault and log.error is None:
+        log.error = fault[0]
     # the reference at the instant of each logged state
     ref = paper_reference_array(log.t_s, onset_s)
     flight = PaperFlight(controller, wind, seed, log, ref, diag[:len(log.t_s)])

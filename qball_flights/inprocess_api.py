@@ -5,14 +5,15 @@ reference flight) import neither the simulator nor the autopilot: what they need
 through here (the controller variants and their gains, the simulator's config error, the paper
 flight and its reference trajectory, its metrics and the time series of the paper's figures,
 and the loader of a controller of the user's own, ``module:Name``, which raises ValueError
-with a one-line reason when it cannot be imported or does not implement the interface).
+with a one-line reason when it cannot be imported or does not implement the interface, and
+its module file's source, for a campaign's flight identity).
 """
 from __future__ import annotations
 
 import numpy as np
 
 from autopilot.control import layout as cl
-from autopilot.control.external import load_controller
+from autopilot.control.external import controller_source, load_controller
 from autopilot.control.params import variant_gains
 from autopilot.external_core import controller_gains
 from autopilot.trajectory import paper_reference_array
@@ -21,7 +22,8 @@ from qball_common.controllers import CONTROLLERS
 from qball_flights.inprocess import PaperFlight, flight_metrics, fly_paper, paper_config
 from sitl.params import ConfigError
 
-__all__ = ["CONTROLLERS", "ConfigError", "PaperFlight", "controller_gains", "flight_metrics",
+__all__ = ["CONTROLLERS", "ConfigError", "PaperFlight", "controller_gains", "controller_source",
+           "flight_metrics",
            "fly_paper", "load_controller", "paper_config", "paper_reference_array", "plot_arrays", "variant_gains"]
 
 #: Controller variants, in the paper's table order ("bks", "adp", "rbf").

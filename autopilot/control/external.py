@@ -44,7 +44,7 @@ from qball_common.controllers import check_controller_spec, is_external  # noqa:
 from . import layout as cl
 
 __all__ = ["Command", "Controller", "Estimate", "MotorCommands", "Reference", "ThrustAttitude",
-           "is_external", "load_controller"]
+           "controller_source", "is_external", "load_controller"]
 
 
 class Estimate:
@@ -210,6 +210,32 @@ def _import(module: str):
             raise
         sys.path.insert(0, os.getcwd())
         return importlib.import_module(module)
+
+
+def controller_source(spec: str) -> bytes | None:
+    """The source of the module file of the controller ``spec`` names (``module:Name``: the
+    file the import would load, found without importing it; ``path/to/file.py:Name``: that
+    file), or None when there is none to read (the flight then fails to load it)."""
+    module = spec.rpartition(":")[0]
+    if module.endswith(".py") or os.sep in module or "/" in module:
+        path = os.path.abspath(module)
+    else:
+        try:
+            found = importlib.util.find_spec(module)
+            if found is None and os.getcwd() not in sys.path:  # as _import: the working dir
+                sys.path.insert(0, os.getcwd())
+                try:
+                    found = importlib.util.find_spec(module)
+                finally:
+                    sys.path.remove(os.getcwd())
+        except (ImportError, ValueError):
+            return None
+        path = getattr(found, "origin", None)
+    try:
+        with open(path, "rb") as f:
+            return f.read()
+    except (OSError, TypeError):
+        return None
 
 
 def load_controller(spec: str) -> Controller:

@@ -17,7 +17,7 @@ are Dask's; this module owns the grid, the flight identity, the store and the re
 Guarantees (each has an integration test):
 
 * **Stored once.** A flight's id is (controller, wind, seed, hash of everything else that
-  defines it) (:func:`.grid.flight_id`). Results are stored under it, so a flight that Dask re-runs
+  defines it, the code it flies included: :func:`.grid.controller_code`) (:func:`.grid.flight_id`). Results are stored under it, so a flight that Dask re-runs
   after a lost worker, or that another campaign in the same file already flew, is stored once.
 * **Resumable.** ``run`` on an existing database flies only the flights without a result
   (failed flights are flown again; ok and diverged ones never).

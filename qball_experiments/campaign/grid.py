@@ -271,6 +271,7 @@ def expand(grid: Grid) -> Iterator[dict]:
     variants = [(c, grid.swing_control) for c in grid.controllers]
     if grid.swing_compare and "rbf" in grid.controllers:
         variants.append(("rbf", False))
+    codes = {c: controller_code(c) for c, _ in variants}
     for c, swing in variants:
         for w in grid.wind:
             for gname, gust in grid.gusts:
@@ -278,7 +279,7 @@ def expand(grid: Grid) -> Iterator[dict]:
                     spec = {"controller": c, "wind": w, "gust_name": gname, "gust": gust,
                             "swing_control": swing, "onset_s": grid.onset_s,
                             "estimator": grid.estimator, "duration_s": grid.duration_s,
-                            "gains": {}, "sim": {}}
+                            "gains": {}, "sim": {}, "code": codes[c]}
                     for k, v in zip(keys, combo, strict=True):
                         _apply_sweep(spec, k, v)
                     cells.append(spec)
@@ -287,10 +288,25 @@ def expand(grid: Grid) -> Iterator[dict]:
             yield {**cell, "seed": seed}
 
 
+def controller_code(controller: str) -> str:
+    """What the code of a flight with ``controller`` is, for its identity: the SHA-256 (12 hex)
+    of the project's kernel sources (the built-ins, and the estimator and attitude loop every
+    controller flies with), and for a controller of the user's own also of its module file
+    (an edit of either is another flight: its result is not reused)."""
+    from qball_common.jit_cache import source_digest
+    from qball_flights.inprocess_api import controller_source
+
+    h = hashlib.sha256(source_digest().encode())
+    if is_external(controller):
+        h.update(controller_source(controller) or b"(no module file)")
+    return h.hexdigest()[:12]
+
+
 def flight_id(spec: dict) -> str:
     """Identity of a flight: ``CONTROLLER-WIND-sSEED-HASH``, the hash over everything else
-    that defines the flight (gust, sweep values, swing control, onset, estimator, duration;
-    not its labels), so two campaigns that contain the same flight share its result."""
+    that defines the flight (gust, sweep values, swing control, onset, estimator, duration,
+    the code it flies, :func:`controller_code`; not its labels), so two campaigns that contain
+    the same flight share its result."""
     rest = {k: v for k, v in spec.items()
             if k not in ("gust_name", "controller", "wind", "seed")}
     h = hashlib.sha256(_canonical(rest).encode()).hexdigest()[:12]

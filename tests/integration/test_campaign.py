@@ -59,6 +59,37 @@ def test_grid_expands_every_combination_seed_major():
     assert {cell_label(x) for x in expand(sc)} == {"bks/weak", "rbf/weak", "rbf/weak/noswing"}
 
 
+def test_a_controllers_code_is_part_of_its_flights_identity(tmp_path, monkeypatch):
+    # a researcher tunes a gain in the controller's file and runs the campaign again: the
+    # flights are new ones (their old results are not reused), and so after an edit of the
+    # project's kernels for the built-ins
+    import qball_common.jit_cache as jc
+
+    ctl = tmp_path / "tuned.py"
+    ctl.write_text("GAIN = 1.0\n", encoding="utf-8")
+    grid = {"controllers": [f"{ctl}:Tuned", "rbf"], "wind": ["strong"], "seeds": 1}
+
+    def ids():
+        return [flight_id(s) for s in expand(grid_from_dict(grid))]
+
+    first = ids()
+    assert ids() == first                      # the same code: the same flights
+    ctl.write_text("GAIN = 0.5\n", encoding="utf-8")
+    second = ids()
+    assert second[0] != first[0] and second[1] == first[1]
+    monkeypatch.setattr(jc, "source_digest", lambda root=None: "an edited kernel")
+    third = ids()
+    assert third[0] != second[0] and third[1] != second[1]
+    # a module by name: its file, found without importing it
+    (tmp_path / "tuned_mod.py").write_text("GAIN = 2.0\n", encoding="utf-8")
+    monkeypatch.chdir(tmp_path)
+    from autopilot.control.external import controller_source
+
+    assert controller_source("tuned_mod:Tuned") == b"GAIN = 2.0\n"
+    assert controller_source(f"{ctl}:Tuned") == b"GAIN = 0.5\n"
+    assert controller_source("no_such_module_here:Tuned") is None
+
+
 @pytest.mark.parametrize("grid, match", [
     ({"controllers": ["pid"]}, "unknown 'pid'"),
     ({"winds": ["weak"]}, "unknown grid key 'winds'"),

@@ -12,7 +12,11 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
+
 from gcs_tools.spiral import spiral_mission
+from qball_common import truth_layout as sl
+from qball_common.truthlog import read_truth_log
 from qball_flights.harness import start_stack
 
 REPO = Path(__file__).resolve().parents[2]
@@ -42,3 +46,54 @@ def test_the_pd_example_flies_the_paper_mission_through_the_processes(tmp_path):
     assert truth["mean_abs_err_z_5_35_m"] < 0.04
     log = (tmp_path / "autopilot.log").read_text()
     assert "Traceback" not in log
+
+
+_FAILS_IN_FLIGHT = '''
+from autopilot.control.external import MotorCommands, ThrustAttitude
+
+
+class FailsInFlight:
+    """Hovers until t = 6 s, then commands a NaN motor value (a user's bug)."""
+
+    name = "fails-in-flight"
+
+    def reset(self, params):
+        self.kp, self.mt = 4.0, params["MOT_MT"]
+
+    def step(self, t_s, est, ref, dt_s):
+        if t_s >= 6.0:
+            return MotorCommands(float("nan"), 0.5, 0.5, 0.5)
+        ez = ref.pos_enu_m[2] - est.pos_enu_m[2]
+        thrust = 2.0 * self.mt + self.kp * ez - 2.0 * est.vel_enu_m_s[2]
+        return ThrustAttitude(thrust, 0.0, 0.0, 0.0)
+'''
+
+
+def test_a_controller_that_fails_in_flight_is_replaced_and_the_vehicle_lands(tmp_path):
+    # the user's controller commands NaN in the climb, more than 1 m up: the motors never see it, the built-in
+    # controller flies on and lands the vehicle (before: the failsafe disarmed it in the air)
+    ctl = tmp_path / "fails.py"
+    ctl.write_text(_FAILS_IN_FLIGHT, encoding="utf-8")
+    with start_stack(controller=f"{ctl}:FailsInFlight", config="paper_weak", seed=0,
+                     log_dir=tmp_path / "logs") as stack:
+        stack.gcs.arm()
+        stack.gcs.takeoff(2.0)
+        stack.wait_sim_time(6.2)
+        stack.wait_mode("LAND", timeout_s=1.0)
+        texts = stack.recent_statustexts(16)
+        assert any("failsafe: controller 'fails-in-flight': step() returned MotorCommands.u1 = "
+                   "nan: not a finite number; the built-in controller flies" in t
+                   for t in texts), texts
+        assert stack.gcs.state.armed
+        stack.wait_landed(timeout_s=30.0)
+        stack.wait_disarmed(timeout_s=10.0)
+        truth_path = stack.truth_log_path
+    truth = read_truth_log(truth_path)
+    after = truth.t_s >= 6.0
+    assert after.sum() > 100
+    assert truth.state[after][0, sl.X_POS + 2] > 1.0  # it failed well off the ground
+    vel = truth.state[after][:, sl.X_VEL:sl.X_VEL + 3]
+    assert np.isfinite(vel).all()
+    assert vel[:, 2].min() > -1.5  # landed, not fallen (a free fall from 2 m reaches -6 m/s)
+    log = (tmp_path / "logs" / "autopilot.log").read_text()
+    assert "the built-in controller flies in its place" in log

@@ -145,6 +145,40 @@ def test_a_non_finite_core_output_resets_it_and_enters_the_failsafe():
         sitl.close()
 
 
+def test_a_numerical_fault_in_the_air_lands_from_where_the_vehicle_was():
+    # the reset estimate must not read as "on the ground": the landing disarmed at once, in
+    # the air, and the vehicle fell (found by review, with a controller's NaN motor command)
+    from autopilot.control import layout as cl
+
+    sitl = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sitl.bind(("127.0.0.1", 0))
+    sitl.settimeout(5.0)
+    ap = Autopilot(AutopilotOptions(sitl_port=sitl.getsockname()[1], gcs_port=0,
+                                    gcs_outputs=[("127.0.0.1", 9)]))
+    try:
+        c = ap.commander
+        E = np.zeros(cl.N_EST)
+        E[cl.E_POS:cl.E_POS + 3] = (0.5, -0.2, 3.0)  # hovering 3 m up
+        c.update(0.0, 0.004, E, True)
+        c.take_over_in_flight(E)
+        assert c.armed and c.landed != LandedState.ON_GROUND
+        ap.core.E[:] = E
+        ap.core.ES[:] = np.nan  # the estimator's state corrupted
+        for k in range(1, 11):  # the fault, then frames without a motion-capture sample
+            ap.hil.frame_time_usec, ap.hil.S[I_T] = 4000 * k, 0.004 * k
+            ap.control_step()
+            sitl.recv(1000)
+        assert ap.numerical_faults == 1
+        assert c.failsafe == "numerical fault" and c.mode == Mode.LAND
+        assert c.armed and c.landed != LandedState.ON_GROUND
+        assert list(c.last_pose()[0]) == [0.5, -0.2, 3.0]
+        assert not any("disarmed" in text for _, text in c.messages)
+    finally:
+        ap.gcs.close()
+        ap.hil.close()
+        sitl.close()
+
+
 @pytest.mark.parametrize("bad_index", [math.nan, math.inf, -3.0, 1e18])
 def test_a_corrupted_history_index_never_indexes_out_of_bounds(bad_index):
     """The estimator's delay-history row comes from a float of its state; from a corrupted

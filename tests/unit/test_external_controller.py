@@ -133,8 +133,103 @@ def test_a_level_hover_command_gives_equal_motors_and_a_wrong_type_is_named():
         def step(self, t_s, est, ref, dt_s):
             return (0.5, 0.5, 0.5, 0.5)
 
-    with pytest.raises(TypeError, match="returned tuple, not MotorCommands or ThrustAttitude"):
-        _truth_core(Wrong()).step(np.zeros(N_INPUT), np.zeros(cl.N_REF), armed=True)
+    wrong = _truth_core(Wrong())
+    wrong.step(np.zeros(N_INPUT), np.zeros(cl.N_REF), armed=True)
+    assert wrong.take_controller_fault() == ("controller 'hover': step() returned tuple, not "
+                                             "MotorCommands or ThrustAttitude")
+
+
+class _FailsAt:
+    """Hovers (thrust + level attitude) until step ``k``, then fails as ``how`` says."""
+
+    name = "fails"
+
+    def __init__(self, how, k=3):
+        self.how, self.k, self.n, self.resets = how, k, 0, 0
+
+    def reset(self, params):
+        self.resets += 1
+        self.t = params["MOT_MT"] * 2.0
+
+    def step(self, t_s, est, ref, dt_s):
+        self.n += 1
+        if self.n < self.k:
+            return ThrustAttitude(self.t, 0.0, 0.0, 0.0)
+        return self.how(self)
+
+
+def _raise(c):
+    raise ZeroDivisionError("a bug in the user's code")
+
+
+@pytest.mark.parametrize("how, why", [
+    (_raise, "step() raised ZeroDivisionError: a bug in the user's code"),
+    (lambda c: ThrustAttitude(float("nan"), 0.0, 0.0, 0.0),
+     "ThrustAttitude.thrust_n = nan: not a finite number"),
+    (lambda c: ThrustAttitude(c.t, float("inf"), 0.0, 0.0),
+     "ThrustAttitude.roll_rad = inf: not a finite number"),
+    (lambda c: MotorCommands(0.5, 0.5, float("inf"), 0.5),
+     "MotorCommands.u3 = inf: not a finite number"),
+    (lambda c: MotorCommands(0.5, 0.5, float("nan"), 0.5),
+     "MotorCommands.u3 = nan: not a finite number"),
+    (lambda c: ThrustAttitude(np.array([c.t, c.t]), 0.0, 0.0, 0.0),
+     "ThrustAttitude.thrust_n = array("),
+    (lambda c: None, "step() returned NoneType, not MotorCommands or ThrustAttitude"),
+])
+def test_a_failing_controller_never_reaches_the_motors_the_built_in_flies(how, why):
+    # a user's controller that raises or returns no finite command: the compiled cascade of
+    # the paper's controller flies from that step on (finite motors, not cut), the fault is
+    # told once, and the next arming after a disarm is the user's controller's again
+    ctrl = _FailsAt(how)
+    core = _truth_core(ctrl)
+    S, R = np.zeros(N_INPUT), np.zeros(cl.N_REF)
+    core.E[cl.E_POS + 2] = 2.0
+    R[cl.R_POS + 2] = 2.0
+    for _ in range(2):
+        core.step(S, R, armed=True)
+        assert core.take_controller_fault() is None
+    hover_u = core.u.copy()
+    core.step(S, R, armed=True)
+    fault = core.take_controller_fault()
+    assert fault is not None and fault.startswith("controller 'fails': ") and why in fault
+    assert core.take_controller_fault() is None and core.fault == fault
+    assert np.isfinite(core.u).all() and core.u.min() > 0.2  # flown, not cut
+    assert np.allclose(core.u, hover_u, atol=0.1)   # the built-in holds it level
+    n = ctrl.n
+    for _ in range(3):
+        core.step(S, R, armed=True)
+        assert np.isfinite(core.u).all() and core.take_controller_fault() is None
+    assert ctrl.n == n  # the user's controller is not asked again in this flight
+    core.step(S, R, armed=False)
+    assert core.fault is None and list(core.u) == [0.0] * 4
+    ctrl.n = 0
+    core.step(S, R, armed=True)
+    assert ctrl.n == 1 and ctrl.resets == 2 and core.take_controller_fault() is None
+
+
+def test_a_controller_whose_reset_raises_is_a_fault_too():
+    class BadReset(_FailsAt):
+        def reset(self, params):
+            raise KeyError("MY_KP")
+
+    core = _truth_core(BadReset(_raise))
+    core.step(np.zeros(N_INPUT), np.zeros(cl.N_REF), armed=True)
+    assert "reset() raised KeyError: 'MY_KP'" in core.take_controller_fault()
+    assert np.isfinite(core.u).all()
+
+
+def test_an_in_process_flight_of_a_failing_controller_is_a_failed_flight():
+    ctrl = "tests.unit.test_external_controller:_FailsLate"
+    flight = fly_paper(ctrl, "weak", 0, duration_s=4.0)
+    assert flight.log.error is not None and "step() raised ZeroDivisionError" in flight.log.error
+    assert flight.log.error.startswith("t = 2.0")
+    assert flight.metrics["diverged"] is True
+    assert np.isfinite(flight.log.state).all()   # the built-in flew it on
+
+
+class _FailsLate(_FailsAt):
+    def __init__(self):
+        super().__init__(_raise, k=int(2.0 * 250) + 1)
 
 
 def test_the_pd_example_flies_the_paper_and_rbf_beats_it_in_x_and_y():
