@@ -57,6 +57,8 @@ __all__ = ["Commands", "mode_from_do_set_mode", "mode_from_set_mode", "FORCE_MAG
 log = logging.getLogger(__name__)
 
 FORCE_MAGIC = 21196  # COMPONENT_ARM_DISARM param2: force
+#: the longest message interval (us): MESSAGE_INTERVAL.interval_us is an int32
+INTERVAL_US_MAX = 2**31 - 1
 
 
 def mode_from_do_set_mode(params: Sequence[float], px4_only: bool = False
@@ -347,6 +349,9 @@ class Commands:
         us = p[1]
         if not math.isfinite(us) or us < -1.0:
             return RESULT_DENIED, "message interval: param2 must be -1, 0 or an interval in us"
+        if us > INTERVAL_US_MAX:  # MESSAGE_INTERVAL's int32 could not report it
+            return RESULT_DENIED, (f"message interval: {us:.0f} us is longer than "
+                                   f"{INTERVAL_US_MAX} us")
         if us == 0.0:
             interval_s = DEFAULT_INTERVALS_S[msg_id]
         elif us == -1.0:
@@ -363,7 +368,7 @@ class Commands:
             us = 1_000_000
         elif msg_id is not None and msg_id in streams:
             iv = streams[msg_id].interval_s
-            us = int(round(iv * 1e6)) if iv > 0 else -1
+            us = min(int(round(iv * 1e6)), INTERVAL_US_MAX) if iv > 0 else -1
         elif msg_id is not None and msg_id <= 0xFFFFFF:
             us = 0  # the message's definition: 0 = not available (this vehicle never streams it)
         else:

@@ -6,8 +6,10 @@ Clocks. Telemetry intervals are sim time (``update(t_s, ...)``): at any speed fa
 ATTITUDE is 50 messages per simulated second. The HEARTBEAT is also sent when a wall second has
 passed while sim time stands still (a frozen simulation still shows a live vehicle).
 
-Telemetry (default intervals; SET_MESSAGE_INTERVAL (511) changes them: interval µs > 0, 0 back
-to the default, -1 off; REQUEST_MESSAGE (512) sends one now):
+Telemetry (default intervals; SET_MESSAGE_INTERVAL (511) changes them: interval µs > 0 (at
+most 2^31 - 1, what MESSAGE_INTERVAL can report), 0 back to the default, -1 off; a stream is
+sampled once per control step, so it is never faster than the control rate (250 Hz) whatever
+the interval asked for; REQUEST_MESSAGE (512) sends one now):
 
 ====================  ========  ==========================================================
 message               default   content
@@ -26,7 +28,7 @@ MISSION_CURRENT       1 Hz      current item, total, state (also at once on a ch
 NAMED_VALUE_FLOAT     10 Hz     SWG_ALPHA, SWG_BETA (rad), ERR_X/Y/Z (m), DHAT_X/Y/Z (m/s^2),
                                 WNORM_X, SAT, ROPE (0 on ground, 1 taut, 2 slack): controller internals on the controller's own
                                 axes (x east, y north, z up, as in ``core.D``)
-HOME_POSITION         off       on request and whenever the home changes
+HOME_POSITION         0.5 Hz    as PX4; also on request and at once whenever the home changes
 AUTOPILOT_VERSION     off       on request; PROTOCOL_VERSION (300, MAVLink 2) on request
 STATUSTEXT            -         every commander message, every command refusal (chunked > 50)
 ====================  ========  ==========================================================
@@ -107,7 +109,7 @@ DEFAULT_INTERVALS_S: dict[int, float] = {
     mavlink.MAVLINK_MSG_ID_MISSION_CURRENT: 1.0,
     NAMED_VALUE_FLOAT: 1.0 / 10.0,
     VFR_HUD: 1.0 / 4.0,
-    HOME_POSITION: -1.0,
+    HOME_POSITION: 2.0,     # as PX4 (0.5 Hz), and at once when the home changes
 }
 
 #: NAMED_VALUE_FLOAT names and where they come from: ("E" estimate | "D" diagnostics, index)

@@ -276,7 +276,8 @@ def test_telemetry_rates_over_sim_time(bench):
     # Then every stream ran at its default rate (within one message)
     expected_hz = {"HEARTBEAT": 1, "SYS_STATUS": 1, "ATTITUDE": 50, "ATTITUDE_QUATERNION": 50,
                    "LOCAL_POSITION_NED": 30, "GLOBAL_POSITION_INT": 10, "GPS_RAW_INT": 5,
-                   "EXTENDED_SYS_STATE": 2, "SERVO_OUTPUT_RAW": 10, "MISSION_CURRENT": 1}
+                   "EXTENDED_SYS_STATE": 2, "SERVO_OUTPUT_RAW": 10, "MISSION_CURRENT": 1,
+                   "HOME_POSITION": 0.5, "VFR_HUD": 4}
     for name, hz in expected_hz.items():
         assert abs(counts.get(name, 0) - hz * duration_s) <= 1, (name, counts.get(name))
     names: dict[str, int] = {}
@@ -285,7 +286,6 @@ def test_telemetry_rates_over_sim_time(bench):
     assert set(names) == {"SWG_ALPHA", "SWG_BETA", "ERR_X", "ERR_Y", "ERR_Z", "DHAT_X",
                           "DHAT_Y", "DHAT_Z", "WNORM_X", "SAT", "ROPE"}
     assert all(abs(c - 10 * duration_s) <= 1 for c in names.values()), names
-    assert "HOME_POSITION" not in counts  # only on request / change
     assert bench.link.stats["tx_errors"] == 0
 
 
@@ -375,10 +375,24 @@ def test_set_message_interval_changes_disables_and_restores_a_rate(bench):
     assert not of_type(bench.step(250), "ATTITUDE")
     assert bench.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, att, 0)[0] == RESULT_ACCEPTED
     assert abs(len(of_type(bench.step(500), "ATTITUDE")) - 100) <= 1
-    # HOME_POSITION, off by default, can be streamed
+    # HOME_POSITION, at 0.5 Hz by default (as PX4), can be streamed faster
+    assert [(m.message_id, m.interval_us) for m in of_type(bench.command(
+        mavlink.MAV_CMD_GET_MESSAGE_INTERVAL, mavlink.MAVLINK_MSG_ID_HOME_POSITION)[1],
+        "MESSAGE_INTERVAL")] == [(mavlink.MAVLINK_MSG_ID_HOME_POSITION, 2_000_000)]
     assert bench.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL,
                          mavlink.MAVLINK_MSG_ID_HOME_POSITION, 500_000)[0] == RESULT_ACCEPTED
     assert abs(len(of_type(bench.step(500), "HOME_POSITION")) - 4) <= 1
+    # an interval MESSAGE_INTERVAL cannot report (int32 us) is refused, the stream unchanged
+    for too_long in (2.0 ** 31, 3e9, 1e12):
+        result, got = bench.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, att, too_long)
+        assert result == RESULT_DENIED
+    assert abs(len(of_type(bench.step(250), "ATTITUDE")) - 50) <= 1
+    assert bench.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, att, 2_000_000_000)[0] == \
+        RESULT_ACCEPTED  # a long but reportable one: GET answers with it
+    (mi,) = of_type(bench.command(mavlink.MAV_CMD_GET_MESSAGE_INTERVAL, att)[1],
+                    "MESSAGE_INTERVAL")
+    assert mi.interval_us == 2_000_000_000
+    assert bench.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, att, 0)[0] == RESULT_ACCEPTED
 
 
 def test_statustext_carries_every_commander_message_and_chunks_long_ones(bench):
@@ -913,7 +927,10 @@ def test_home_position_is_sent_when_the_home_changes(bench):
     (home,) = of_type(got, "HOME_POSITION")
     assert (home.x, home.y, home.z) == pytest.approx((0.0, 1.0, 0.0))  # NED: 1 m east
     assert home.longitude > ORIGIN[1] * 1e7
-    assert not of_type(bench.step(300), "HOME_POSITION")  # unchanged: not repeated
+    # unchanged: not repeated (beside the 0.5 Hz stream, off here)
+    assert bench.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL,
+                         mavlink.MAVLINK_MSG_ID_HOME_POSITION, -1)[0] == RESULT_ACCEPTED
+    assert not of_type(bench.step(300), "HOME_POSITION")
 
 
 def test_whoever_talks_to_the_link_gets_its_messages_too(bench):
@@ -1095,7 +1112,8 @@ def test_the_quiet_frames_between_samples_send_exactly_what_a_full_pass_sends():
                 out.append([m.get_type() for m in bench.client.drain()])
         assert sent[0] == sent[1]
         names = [n for step in sent[0] for n in step]
-        assert names.count("HOME_POSITION") == 1  # the change, and it was seen
+        # the 0.5 Hz stream (five over the run) and the change, which was seen (one)
+        assert names.count("HOME_POSITION") == 6
         assert sum(1 for step in sent[0][1200:1700] if "HEARTBEAT" in step) >= 1  # frozen
         att = [k for k, step in enumerate(sent[0]) if "ATTITUDE" in step]
         assert any(b2 - b1 in (3, 4) for b1, b2 in zip(att, att[1:]))  # 13 ms interval
