@@ -234,6 +234,12 @@ class MissionExecutor(MissionPlanner):
         if not 0 <= seq < len(self.store):
             return False
         self._landing = None  # a landing under way is the commander's now, not an item
+        if self._state == STATE_ACTIVE:
+            # applied at the next reference, also to a mission uploaded while this one flies
+            # (it is flown from seq: the mission stays active, not "not started")
+            self._pending_goto = seq
+            self._pending_goto_version = self.store.version
+            return True
         if self.store.version != self._version:  # a new mission not started yet
             self._version = self.store.version
             self._items_cache = None
@@ -241,10 +247,6 @@ class MissionExecutor(MissionPlanner):
             self._active = None
             self._actions.clear()
             self._state = STATE_NOT_STARTED
-        if self._state == STATE_ACTIVE:
-            self._pending_goto = seq  # applied at the next reference
-            self._pending_goto_version = self.store.version
-            return True
         self._cursor.seq = seq
         self._active = None
         self._actions.clear()
@@ -274,7 +276,7 @@ class MissionExecutor(MissionPlanner):
             else:
                 self._begin(t_s, R)
         if self.store.version != self._version:
-            self._redirect(t_s, None)
+            self._redirect(t_s, self._goto)  # the new mission: from item 0, or the set one
         elif self._goto is not None:
             self._redirect(t_s, self._goto)
         self._last_t = t_s
@@ -346,14 +348,16 @@ class MissionExecutor(MissionPlanner):
                  "started" if self._cursor.seq == 0 else "resumed", self._cursor.seq)
 
     def _redirect(self, t_s: float, goto: int | None) -> None:
-        """A new mission (``goto`` None: item 0) or MISSION_SET_CURRENT: brake smoothly where
-        the reference is, then continue there."""
+        """A new mission (from item ``goto``, None: 0) or MISSION_SET_CURRENT (``goto``): brake
+        smoothly where the reference is, then continue there."""
         act = self._active
-        if goto is None:
+        if self.store.version != self._version:  # a new mission: a fresh cursor
             self._version = self.store.version
             self._items_cache = None
             cursor = _Cursor()
-            log.info("t=%.3f mission replaced in flight: braking, then item 0", t_s)
+            cursor.seq = goto if goto is not None else 0
+            self._pending_goto = None
+            log.info("t=%.3f mission replaced in flight: braking, then item %d", t_s, cursor.seq)
         else:
             base = act.resume(t_s - act.t0_s) if act is not None else self._cursor
             cursor = base.copy()

@@ -18,6 +18,7 @@ from scipy.optimize import minimize_scalar
 from scipy.spatial import cKDTree
 
 from autopilot.commander import Commander, CommanderParams, Mode
+from autopilot.mission.actions import STATE_ACTIVE
 from autopilot.control import layout as cl
 from autopilot.mission.curve import fit_curve
 from autopilot.mission.executor import LAT_ACC_MAX_M_S2, MissionExecutor
@@ -472,6 +473,27 @@ def test_set_current_in_flight_skips_to_that_item():
     _assert_smooth(f)
     assert [s for _, s in f.reached] == [2]
     assert f.pos()[-1] == pytest.approx([0.0, 5.0, 1.0], abs=1e-6)
+
+
+def test_set_current_for_a_mission_uploaded_in_flight_flies_it_from_there_and_it_is_active():
+    """Given a mission being flown, When another is uploaded and MISSION_SET_CURRENT 1 is sent
+    for it (what a GCS does to skip its first item), Then the new mission is flown from item
+    1, smoothly, and MISSION_CURRENT says ACTIVE throughout (it said NOT_STARTED while the
+    vehicle flew it: found by review)."""
+    f = Flight([enu_item(C.MAV_CMD_NAV_WAYPOINT, (5.0, 0.0, 1.0))], start=(0.0, 0.0, 1.0))
+    f.run(until=lambda fl: fl.t_s > 3.0)
+    f.store.replace([enu_item(C.MAV_CMD_NAV_WAYPOINT, (9.0, 9.0, 1.0)),
+                     enu_item(C.MAV_CMD_NAV_WAYPOINT, (2.0, 2.0, 1.0)),
+                     enu_item(C.MAV_CMD_NAV_WAYPOINT, (0.0, 2.0, 1.0))])
+    assert f.ex.set_current(1) and f.ex.current_seq == 1
+    assert f.ex.mission_state == STATE_ACTIVE
+    states = []
+    assert f.run(60.0, until=lambda fl: states.append(fl.ex.mission_state) or False) is True
+    _assert_smooth(f)
+    assert set(states[:-1]) == {STATE_ACTIVE}
+    assert [s for _, s in f.reached][-2:] == [1, 2]
+    assert f.pos()[:, 0].max() < 5.0  # braked, never went to the skipped item 0
+    assert f.pos()[-1] == pytest.approx([0.0, 2.0, 1.0], abs=1e-6)
 
 
 def test_a_set_current_before_a_new_upload_does_not_carry_over_into_it():
