@@ -18,8 +18,11 @@ the link.
 A PARAM_SET is read either way: an integer ``param_type`` whose float is a whole number is
 C-cast, one whose float is not (a bytewise integer, e.g. from MAVSDK ``set_param_int``) is read
 bytewise. Received floats are taken as the shortest decimal of their float32 (0.85f -> 0.85).
-Every PARAM_SET of a known name is answered by PARAM_VALUE (the old value when refused, then
-with PARAM_ERROR VALUE_OUT_OF_RANGE before it and a STATUSTEXT giving the reason); an unknown
+A PARAM_SET whose ``param_type`` does not match the parameter's (a real parameter takes
+REAL32 only: an INT32 or REAL64 there would be read as another number) is not taken, as PX4
+does not take it. Every PARAM_SET of a known name is answered by PARAM_VALUE (the old value
+when refused, then with a STATUSTEXT giving the reason, and PARAM_ERROR VALUE_OUT_OF_RANGE
+before it for a value out of range); an unknown
 name by PARAM_ERROR (DOES_NOT_EXIST). PARAM_REQUEST_LIST streams ``PARAM_RATE_HZ`` parameters
 per wall second (the list is paced in wall time: a person or a client program waits for it);
 changes made elsewhere (e.g. DO_CHANGE_SPEED) are announced with PARAM_VALUE.
@@ -129,6 +132,12 @@ class ParameterProtocol:
                 -1, mavlink.MAV_PARAM_ERROR_DOES_NOT_EXIST))
             self.link.statustext(SEV_WARNING, f"unknown parameter {name}")
             return
+        why = self._wrong_type(name, m.param_type)
+        if why:  # as PX4: not set (its value would be read wrongly); the old value again
+            self._send(self._param_value(self.params.index(name)))
+            log.warning("t=%.3f param refused: %s", self.link.t_s, why)
+            self.link.statustext(SEV_WARNING, why)
+            return
         value = decode_param_value(float(m.param_value), m.param_type)
         self._in_param_set = True
         try:
@@ -145,6 +154,19 @@ class ParameterProtocol:
         else:
             log.warning("t=%.3f param refused: %s", self.link.t_s, msg)
             self.link.statustext(SEV_WARNING, msg)
+
+    def _wrong_type(self, name: str, param_type: int) -> str:
+        """Why a PARAM_SET of ``name`` with ``param_type`` is not taken ("" if it is): a real
+        parameter takes REAL32 only; an integer one any integer type or REAL32 (a whole
+        number, C-cast or bytewise, module doc)."""
+        integer = self.params.spec(name).integer
+        if param_type == mavlink.MAV_PARAM_TYPE_REAL32:
+            return ""
+        if integer and mavlink.MAV_PARAM_TYPE_UINT8 <= param_type <= mavlink.MAV_PARAM_TYPE_INT64:
+            return ""
+        kind = "INT32 (or REAL32)" if integer else "REAL32"
+        return (f"param {name}: param_type {param_type} does not match its type {kind}: "
+                f"not set")
 
     def _on_param_changed(self, name: str, value: float) -> None:
         if not self._in_param_set:  # changed by a command, a file, the application

@@ -507,6 +507,23 @@ def test_param_set_invalid_values_echo_the_old_value(bench, name, bad):
     assert kinds == ["PARAM_ERROR", "PARAM_VALUE"]
 
 
+@pytest.mark.parametrize("name, value, param_type", [
+    ("MPC_XY_VEL_MAX", struct.unpack("<f", struct.pack("<i", 3))[0], mavlink.MAV_PARAM_TYPE_INT32),
+    ("MPC_XY_VEL_MAX", 1.5, mavlink.MAV_PARAM_TYPE_REAL64),
+    ("MPC_XY_VEL_MAX", 1.5, mavlink.MAV_PARAM_TYPE_UINT8),
+    ("MPC_XY_VEL_MAX", 1.5, 99),
+    ("CTL_VARIANT", 1.0, 99),
+    ("CTL_VARIANT", 1.0, mavlink.MAV_PARAM_TYPE_REAL64),
+])
+def test_param_set_of_the_wrong_type_is_not_taken(bench, name, value, param_type):
+    # as PX4: a real parameter set as an integer (its bytes would be another number) or with
+    # an unknown type is not set; the old value is echoed with the reason (found by review)
+    old = bench.params.get(name)
+    got = param_set(bench, name, value, param_type)
+    assert echoed(got, name) == [f32(old)] and bench.params.get(name) == old
+    assert any(f"param {name}: param_type {param_type} does not match" in t for t in texts(got))
+
+
 def test_param_set_of_an_unknown_name_gets_param_error_and_reads_work(bench):
     got = param_set(bench, "NO_SUCH_PARAM", 1.0)
     (err,) = of_type(got, "PARAM_ERROR")
