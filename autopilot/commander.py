@@ -210,6 +210,9 @@ class Commander:
         self._offboard_vel: np.ndarray | None = None  # OFFBOARD's velocity axes (NaN: others)
         self._offboard_yaw_rate: float | None = None  # OFFBOARD's yaw rate, rad/s ENU
         self._takeoff_alt_m: float | None = None  # TAKEOFF selected while disarmed
+        #: DO_CHANGE_SPEED's speeds (m/s) until the disarm, by kind ("xy", "up", "land"):
+        #: the flight's, not the parameters' (:meth:`change_speed`, :meth:`speed_limits`)
+        self.speed_cmd: dict[str, float] = {}
         self._final_descent = False  # MISSION / RTL landing (module doc)
         self.gcs_lost = False
         self._was_armed = False  # armed at the last update (an arming is seen there)
@@ -587,6 +590,7 @@ class Commander:
         self.armed = False
         self.trajectory = None
         self.mode = Mode.POSITION
+        self.speed_cmd.clear()  # DO_CHANGE_SPEED lasts one flight
         if self.failsafe in ("numerical fault", "controller fault"):  # nothing left to
             self.failsafe = ""                                             # protect: may arm
         self.say(6, why)
@@ -618,6 +622,32 @@ class Commander:
             self._disarm("failsafe: disarmed on the ground")
         elif self.mode != Mode.LAND:
             self._enter(Mode.LAND)
+
+    #: DO_CHANGE_SPEED's kinds -> the parameter that is their limit (and default)
+    SPEED_LIMIT_PARAMS = {"xy": "xy_speed_m_s", "up": "climb_speed_m_s",
+                          "land": "land_speed_m_s"}
+
+    def change_speed(self, kind: str, speed_m_s: float | None) -> float:
+        """DO_CHANGE_SPEED: fly at ``speed_m_s`` (``kind``: "xy" ground, "up" climb, "land"
+        descent) until the disarm, as PX4 changes its cruise speed, not the parameter; None
+        goes back to the parameter. A speed above the parameter (the limit) is the limit.
+        Returns the speed now in force."""
+        limit = float(getattr(self.params, self.SPEED_LIMIT_PARAMS[kind]))
+        if speed_m_s is None:
+            self.speed_cmd.pop(kind, None)
+            return limit
+        self.speed_cmd[kind] = float(speed_m_s)
+        return min(float(speed_m_s), limit)
+
+    def speed_limits(self) -> tuple[float, float, float]:
+        """(ground, climb, descent) speed now (m/s): DO_CHANGE_SPEED's, at most the
+        parameter's (MPC_XY_VEL_MAX, MPC_Z_VEL_MAX_UP, MPC_LAND_SPEED)."""
+        p, cmd = self.params, self.speed_cmd
+        out = []
+        for kind, attr in self.SPEED_LIMIT_PARAMS.items():
+            limit = float(getattr(p, attr))
+            out.append(min(cmd[kind], limit) if kind in cmd else limit)
+        return out[0], out[1], out[2]
 
     def last_pose(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Position, velocity (ENU, m, m/s) and Euler angles (rad) of the estimate the last
@@ -685,8 +715,10 @@ class Commander:
             if self._offboard_yaw_rate is not None:
                 y = self.yaw_sp_rad + self._offboard_yaw_rate * dt_s
                 self.yaw_sp_rad = math.atan2(math.sin(y), math.cos(y))
-        vz = p.land_speed_m_s if self.landing else p.climb_speed_m_s
-        self.shaper.step(self.target, dt_s, p.shaper_bandwidth_rad_s, p.xy_speed_m_s, vz)
+        xy_speed, up_speed, land_speed = (self.speed_limits() if self.speed_cmd else
+                                          (p.xy_speed_m_s, p.climb_speed_m_s, p.land_speed_m_s))
+        vz = land_speed if self.landing else up_speed
+        self.shaper.step(self.target, dt_s, p.shaper_bandwidth_rad_s, xy_speed, vz)
         self.R[cl.R_POS:cl.R_POS + 3] = self.shaper.pos
         self.R[cl.R_VEL:cl.R_VEL + 3] = self.shaper.vel
         self.R[cl.R_ACC:cl.R_ACC + 3] = self.shaper.acc

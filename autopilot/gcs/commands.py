@@ -57,6 +57,8 @@ __all__ = ["Commands", "mode_from_do_set_mode", "mode_from_set_mode", "FORCE_MAG
 log = logging.getLogger(__name__)
 
 FORCE_MAGIC = 21196  # COMPONENT_ARM_DISARM param2: force
+#: DO_CHANGE_SPEED's kinds -> the parameter that limits them (and is their default)
+_SPEED_PARAM = {"xy": "MPC_XY_VEL_MAX", "up": "MPC_Z_VEL_MAX_UP", "land": "MPC_LAND_SPEED"}
 #: the longest message interval (us): MESSAGE_INTERVAL.interval_us is an int32
 INTERVAL_US_MAX = 2**31 - 1
 
@@ -237,15 +239,22 @@ class Commands:
     def _cmd_change_speed(self, p, m, is_int) -> tuple[int, str]:
         if not _finite(p, 0, 1):
             return RESULT_DENIED, "change speed: param1 (type) and param2 (speed) must be finite"
-        name = {0.0: "MPC_XY_VEL_MAX", 1.0: "MPC_XY_VEL_MAX", 2.0: "MPC_Z_VEL_MAX_UP",
-                3.0: "MPC_LAND_SPEED"}.get(p[0])
-        if name is None:
+        kind = {0.0: "xy", 1.0: "xy", 2.0: "up", 3.0: "land"}.get(p[0])
+        if kind is None:
             return RESULT_DENIED, f"change speed: speed type {p[0]:g} unsupported"
         if p[1] == -1.0:
             return RESULT_ACCEPTED, "speed unchanged"
-        params = self.link.params
-        ok, msg = params.reset(name) if p[1] == -2.0 else params.set(name, p[1])
-        return (RESULT_ACCEPTED, msg) if ok else (RESULT_DENIED, f"change speed: {msg}")
+        if p[1] != -2.0 and p[1] <= 0.0:
+            return RESULT_DENIED, (f"change speed: {p[1]:g} m/s must be > 0 (-1: unchanged, "
+                                   f"-2: the default)")
+        c = self.link.commander
+        now = c.change_speed(kind, None if p[1] == -2.0 else float(p[1]))
+        name = _SPEED_PARAM[kind]
+        if p[1] != -2.0 and p[1] > now:  # as PX4: at most the limit (and said so)
+            why = f"change speed: {p[1]:g} m/s above {name}: {now:g} m/s"
+            self.link.statustext(SEV_WARNING, why)
+            return RESULT_ACCEPTED, why
+        return RESULT_ACCEPTED, f"speed {now:g} m/s (until the disarm)"
 
     def _cmd_set_mission_current(self, p, m, is_int) -> tuple[int, str]:
         """MAV_CMD_DO_SET_MISSION_CURRENT: param1 the item to fly next (-1: the current one),

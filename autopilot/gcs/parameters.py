@@ -25,7 +25,7 @@ when refused, then with a STATUSTEXT giving the reason, and PARAM_ERROR VALUE_OU
 before it for a value out of range); an unknown
 name by PARAM_ERROR (DOES_NOT_EXIST). PARAM_REQUEST_LIST streams ``PARAM_RATE_HZ`` parameters
 per wall second (the list is paced in wall time: a person or a client program waits for it);
-changes made elsewhere (e.g. DO_CHANGE_SPEED) are announced with PARAM_VALUE.
+changes made elsewhere (a parameter file, the application) are announced with PARAM_VALUE.
 """
 from __future__ import annotations
 

@@ -34,8 +34,13 @@ class MissionPlanner:
     """The planning methods of the mission executor (see the module doc)."""
 
     def _speeds(self) -> tuple[float, float]:
-        """(MPC_XY_VEL_MAX, MPC_Z_VEL_MAX_UP) now."""
+        """(ground, climb) speed now: MPC_XY_VEL_MAX, MPC_Z_VEL_MAX_UP, or a DO_CHANGE_SPEED
+        command's below them (:meth:`autopilot.commander.Commander.speed_limits`)."""
         p = self._params
+        limits = getattr(p, "speed_limits", None)
+        if limits is not None:
+            xy, up, _ = limits()
+            return float(xy), float(up)
         p = getattr(p, "params", p)
         return float(getattr(p, "xy_speed_m_s", 1.0)), float(getattr(p, "climb_speed_m_s", 0.5))
 

@@ -577,7 +577,8 @@ def test_every_command_gets_the_expected_ack(generic_bench):
         ("speed -5", cmd.MAV_CMD_DO_CHANGE_SPEED, (1, -5.0, -1), RESULT_DENIED),
         ("speed NaN", cmd.MAV_CMD_DO_CHANGE_SPEED, (1, NAN, -1), RESULT_DENIED),
         ("speed type 7", cmd.MAV_CMD_DO_CHANGE_SPEED, (7, 1.0, -1), RESULT_DENIED),
-        ("speed too fast", cmd.MAV_CMD_DO_CHANGE_SPEED, (1, 1000.0, -1), RESULT_DENIED),
+        ("speed too fast", cmd.MAV_CMD_DO_CHANGE_SPEED, (1, 1000.0, -1), RESULT_ACCEPTED),
+        ("speed 0", cmd.MAV_CMD_DO_CHANGE_SPEED, (1, 0.0, -1), RESULT_DENIED),
         ("request version", cmd.MAV_CMD_REQUEST_MESSAGE, (148,), RESULT_ACCEPTED),
         ("request home", cmd.MAV_CMD_REQUEST_MESSAGE, (242,), RESULT_ACCEPTED),
         ("request unknown msg", cmd.MAV_CMD_REQUEST_MESSAGE, (60000,), RESULT_DENIED),
@@ -600,12 +601,19 @@ def test_every_command_gets_the_expected_ack(generic_bench):
         if what == "takeoff default":
             assert bench.commander.mode == Mode.TAKEOFF
             assert bench.commander.target[2] == pytest.approx(bench.params.get("MIS_TAKEOFF_ALT"))
-        if what == "speed 2 m/s":
-            assert bench.commander.params.xy_speed_m_s == 2.0
-            assert echoed(got, "MPC_XY_VEL_MAX") == [2.0]  # announced as PARAM_VALUE
+        if what == "speed 2 m/s":  # the flight's speed; the parameter (the limit) unchanged
+            assert bench.commander.speed_limits()[0] == min(2.0, bench.params.get(
+                "MPC_XY_VEL_MAX"))
+            assert bench.params.get("MPC_XY_VEL_MAX") == bench.params.spec(
+                "MPC_XY_VEL_MAX").default
+            assert not echoed(got, "MPC_XY_VEL_MAX")
+        if what == "speed too fast":  # as PX4: at most the limit, and said so
+            assert bench.commander.speed_limits()[0] == bench.params.get("MPC_XY_VEL_MAX")
+            assert any("above MPC_XY_VEL_MAX" in t for t in texts(got))
         if what == "request home":
             assert of_type(got, "HOME_POSITION")
     assert not bench.commander.armed
+    assert bench.commander.speed_cmd == {}  # DO_CHANGE_SPEED lasts one flight
     assert bench.link.stats["rx_bad"] == 0
 
 

@@ -69,3 +69,26 @@ def test_estimate_loss_on_the_ground_disarms():
     assert c.armed and c.landed == LandedState.ON_GROUND
     _run(c, E, 0.0, c.params.sensor_loss_timeout_s + 0.1, False)
     assert not c.armed and c.failsafe == "sensor loss"
+
+
+def test_do_change_speed_is_the_flights_speed_not_the_parameter():
+    # as PX4's cruise speed: the reference moves at the commanded speed, at most the
+    # parameter; the parameter is untouched, and the next flight flies at it again
+    c, E = _hovering()
+    limit = c.params.xy_speed_m_s
+    assert c.change_speed("xy", 0.4) == 0.4 and c.params.xy_speed_m_s == limit
+    assert c.request_reposition((6.0, 0.0, 1.0))[0] == 0  # MAV_RESULT_ACCEPTED
+    speeds = []
+    t = 0.0
+    for _ in range(int(4.0 / DT_S)):
+        t += DT_S
+        R = c.update(t, DT_S, E, True)
+        speeds.append(float(np.hypot(R[cl.R_VEL], R[cl.R_VEL + 1])))
+    assert 0.39 < max(speeds) <= 0.4 + 1e-9
+    assert c.change_speed("xy", 50.0) == limit  # above the limit: the limit
+    assert c.speed_limits()[0] == limit
+    assert c.change_speed("xy", None) == limit and c.speed_cmd == {}
+    c.change_speed("land", 0.1)
+    c._disarm("test")
+    assert c.speed_cmd == {} and c.speed_limits() == (limit, c.params.climb_speed_m_s,
+                                                      c.params.land_speed_m_s)
