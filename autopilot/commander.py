@@ -496,13 +496,19 @@ class Commander:
         lead[2] = min(max(lead[2], home[2]), home[2] + p.fence_alt_m)
         self.target = lead
 
-    def request_reposition(self, pos_enu_m) -> tuple[int, str]:
-        """Fly to ``pos_enu_m`` and hold there (HOLD; MAVLink DO_REPOSITION). The caller checks
-        the fence."""
+    def request_reposition(self, pos_enu_m, yaw_enu_rad: float | None = None,
+                           speed_m_s: float | None = None) -> tuple[int, str]:
+        """Fly to ``pos_enu_m`` and hold there (HOLD; MAVLink DO_REPOSITION), turning to
+        ``yaw_enu_rad`` (None: keep the heading) at ground speed ``speed_m_s`` (None: as now;
+        :meth:`change_speed`). The caller checks the fence."""
         if not self.armed or self.landed == LandedState.ON_GROUND:
             return RESULT_DENIED, "reposition: not flying"
         self.target = np.asarray(pos_enu_m, dtype=float).copy()
         self._enter(Mode.HOLD, keep_target=True)
+        if yaw_enu_rad is not None:
+            self.yaw_sp_rad = math.atan2(math.sin(yaw_enu_rad), math.cos(yaw_enu_rad))
+        if speed_m_s is not None:
+            self.change_speed("xy", speed_m_s)
         return RESULT_ACCEPTED, "holding at the new position"
 
     def take_over_in_flight(self, E: np.ndarray) -> None:

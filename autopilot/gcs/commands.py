@@ -50,7 +50,7 @@ from ..commander import (RESULT_ACCEPTED, RESULT_DENIED, RESULT_FAILED, RESULT_U
 from ..control import layout as cl
 from .offboard import global_to_enu
 from .telemetry import DEFAULT_INTERVALS_S, HEARTBEAT
-from .wire import SEV_WARNING, mavlink
+from .wire import SEV_WARNING, mavlink, yaw_ned_from_enu
 
 __all__ = ["Commands", "mode_from_do_set_mode", "mode_from_set_mode", "FORCE_MAGIC"]
 
@@ -315,10 +315,16 @@ class Commands:
     def _cmd_reposition(self, p, m, is_int) -> tuple[int, str]:
         """DO_REPOSITION (QGC's PX4 "Pause", "Go to location", "Change altitude"): fly to the
         position and hold there (HOLD); NaN latitude/longitude/altitude (COMMAND_INT: x, y =
-        INT32_MAX or 0) keep the current one. Inside the geofence only."""
+        INT32_MAX or 0) keep the current one. param1 the ground speed (m/s, as DO_CHANGE_SPEED;
+        -1, 0 or NaN: as now), param4 the yaw (deg from north, clockwise; NaN: keep the
+        heading). Inside the geofence only."""
         c, origin = self.link.commander, self.link.origin
         if not c.armed or c.landed == LandedState.ON_GROUND:
             return RESULT_DENIED, "reposition: not flying"
+        speed = p[0] if math.isfinite(p[0]) and p[0] > 0.0 else None
+        if math.isinf(p[3]):
+            return RESULT_DENIED, "reposition: yaw (param4) must be finite or NaN"
+        yaw_enu = (yaw_ned_from_enu(math.radians(p[3])) if math.isfinite(p[3]) else None)
         if is_int:
             lat = p[4] * 1e-7 if p[4] not in (0.0, float(0x7FFFFFFF)) else math.nan
             lon = p[5] * 1e-7 if p[5] not in (0.0, float(0x7FFFFFFF)) else math.nan
@@ -344,7 +350,7 @@ class Commands:
         why = c.fence_violation(pos)
         if why:
             return RESULT_DENIED, f"reposition refused: {why}"
-        return c.request_reposition(pos)
+        return c.request_reposition(pos, yaw_enu, speed)
 
     def _cmd_get_home(self, p, m, is_int) -> tuple[int, str]:
         self._followups = self.link.telemetry.msg_home_position()
