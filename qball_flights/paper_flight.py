@@ -437,6 +437,11 @@ def main(argv: list[str] | None = None) -> int:
     if isinstance(args, int):  # --help (0) or a usage error (2)
         return args
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    from autopilot.control.external import load_problem
+    why = load_problem(args.controller)  # refused at once, not through qball-autopilot's exit
+    if why is not None:
+        print_error(PROG, why)
+        return 2
     opts = PaperFlightOptions(
         out_dir=args.out, controller=args.controller, wind=args.wind,
         wind_onset_s=args.wind_onset, gust_at_s=args.gust_at, gust_peak_m_s=args.gust_peak,

@@ -44,7 +44,7 @@ from qball_common.controllers import check_controller_spec, is_external  # noqa:
 from . import layout as cl
 
 __all__ = ["Command", "Controller", "Estimate", "MotorCommands", "Reference", "ThrustAttitude",
-           "controller_source", "is_external", "load_controller"]
+           "controller_source", "is_external", "load_controller", "load_problem"]
 
 
 class Estimate:
@@ -238,6 +238,19 @@ def controller_source(spec: str) -> bytes | None:
         return None
 
 
+def load_problem(spec: str) -> str | None:
+    """Why ``spec`` cannot fly (one line), or None: a built-in name, or a controller of the
+    user's own that loads (:func:`load_controller`). For launchers, to refuse it at once
+    (exit code 2) rather than through a child process that exits."""
+    if not is_external(spec):
+        return None
+    try:
+        load_controller(spec)
+    except ValueError as exc:
+        return str(exc)
+    return None
+
+
 def load_controller(spec: str) -> Controller:
     """Import ``module:Name`` (or ``path/to/file.py:Name``), call ``Name()`` and check the
     result implements :class:`Controller`. ValueError with a one-line reason otherwise."""
@@ -249,7 +262,7 @@ def load_controller(spec: str) -> Controller:
         mod = _import(module)
     except ValueError:
         raise
-    except Exception as exc:  # noqa: BLE001 - any failure of the user's module is one line
+    except (Exception, SystemExit) as exc:  # noqa: BLE001 - any failure of the user's module
         raise ValueError(f"controller {spec!r}: cannot import {module!r}: "
                          f"{type(exc).__name__}: {_first_line(exc)}") from None
     factory = getattr(mod, attr, None)
@@ -259,7 +272,7 @@ def load_controller(spec: str) -> Controller:
         raise ValueError(f"controller {spec!r}: {attr!r} is not a class or a factory")
     try:
         ctrl = factory()
-    except Exception as exc:  # noqa: BLE001
+    except (Exception, SystemExit) as exc:  # noqa: BLE001
         raise ValueError(f"controller {spec!r}: {attr}() failed: {type(exc).__name__}: "
                          f"{_first_line(exc)}") from None
     missing = [m for m in ("reset", "step") if not callable(getattr(ctrl, m, None))]

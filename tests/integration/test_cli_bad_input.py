@@ -140,6 +140,8 @@ CASES: list[tuple[str, tuple[str, ...], str]] = [
     # --- qball-stack
     ("qball-stack", ("--count", "0"), "--count"),
     ("qball-stack", ("--controller", "pid"), "--controller"),
+    ("qball-stack", ("--controller", "no_such_module_here:Ctl"), "cannot import 'no_such_module_here'"),
+    ("qball-stack", ("--controller", "no/such/dir/ctl.py:Ctl"), "no controller module file"),
     ("qball-stack", ("--count", "1000"), "--count"),
     ("qball-stack", ("--instance", "70000"), "--instance"),
     ("qball-stack", ("--instance", "250", "--count", "5"), "--instance"),
@@ -177,6 +179,8 @@ CASES: list[tuple[str, tuple[str, ...], str]] = [
     ("qball-netem", ("--target", "127.0.0.1:9", "--seed", "-1"), "--seed"),
     ("qball-netem", ("--target", "127.0.0.1:9", "--log-level", "x"), "--log-level"),
     # --- qball-paper-flight (the main job)
+    ("qball-paper-flight", ("--controller", "no_such_module_here:Ctl"),
+     "cannot import 'no_such_module_here'"),
     ("qball-paper-flight", ("--controller", "pid"), "--controller"),
     ("qball-paper-flight", ("--sim-config", "{bad.toml}"), "sim.physics_rate_hz"),
     ("qball-paper-flight", ("--instance", "70000"), "--instance"),
