@@ -32,7 +32,7 @@ from gcs_tools.verdict import (DEFAULT_WINDOWS_S, FlightLimits, PayloadAero,  # 
 from sitl import layout as sl
 from sitl.params import SimConfig
 from sitl.runner import run_closed_loop
-from qball_common.controllers import DEFAULT_CONTROLLER
+from qball_common.controllers import DEFAULT_CONTROLLER, check_controller_spec
 from qball_common.flightlog import FlightLog
 from qball_common.paper import PAPER_DURATION_S, WIND_LEVELS_M_S, WIND_ONSET_S
 from sitl.dynamics import advance_and_sense
@@ -171,6 +171,7 @@ def fly_paper(controller: str = DEFAULT_CONTROLLER, wind: str = "strong", seed: 
     (:mod:`autopilot.control.external`), which always flies the Python loop."""
     if estimator not in ("observer", "truth"):
         raise ValueError(f"estimator must be 'observer' or 'truth', got {estimator!r}")
+    check_controller_spec(controller)  # a built-in name or module:Name, said so
     cfg = paper_config(wind, seed, **(sim_overrides or {}))
     sim = Simulator(cfg)
     gains = controller_gains(controller, SWG_ENABLE=1 if swing_control else 0,

@@ -249,3 +249,8 @@ def test_the_pd_example_flies_the_paper_and_rbf_beats_it_in_x_and_y():
     # same seed, same flight: the Python path of a controller of one's own is deterministic
     again = fly_paper(PD_SPEC, "strong", 0, duration_s=8.0)
     assert np.array_equal(again.log.state, pd.log.state[:len(again.log.state)])
+
+
+def test_a_misspelt_controller_name_names_both_forms():
+    with pytest.raises(ValueError, match=r"bks, adp, rbf or module:Name .*got 'rbff'"):
+        fly_paper("rbff", "weak", 0, duration_s=1.0)
