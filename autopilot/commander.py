@@ -270,6 +270,9 @@ class Commander:
                 ok, why = self.preflight_ok()
                 if not ok:
                     return RESULT_DENIED, why
+            if self.mode in (Mode.RTL, Mode.LAND):  # as PX4: these modes cannot be armed in
+                return RESULT_DENIED, (f"arming denied: mode {self.mode.name} is not armable "
+                                       f"(select HOLD, POSCTL, TAKEOFF or MISSION)")
             if self.mode == Mode.MISSION:  # arming starts the mission: it must be inside
                 why = self.mission_fence_violation(self._home_if_armed_now())
                 if why:

@@ -92,3 +92,18 @@ def test_do_change_speed_is_the_flights_speed_not_the_parameter():
     c._disarm("test")
     assert c.speed_cmd == {} and c.speed_limits() == (limit, c.params.climb_speed_m_s,
                                                       c.params.land_speed_m_s)
+
+
+def test_rtl_and_land_are_selectable_on_the_ground_but_not_armable():
+    # as PX4 (MAVSDK's return_to_launch() sends DO_SET_MODE RTL): the mode is taken, the arm
+    # in it is refused with what to select (it armed, said "landing" and disarmed at once)
+    c = Commander()
+    E = np.zeros(cl.N_EST)
+    c.update(0.0, DT_S, E, True)
+    for mode in (Mode.RTL, Mode.LAND):
+        assert c.request_mode(mode)[0] == 0 and c.mode == mode
+        result, why = c.request_arm(True)
+        assert result != 0 and not c.armed
+        assert f"mode {mode.name} is not armable" in why
+    assert c.request_mode(Mode.HOLD)[0] == 0
+    assert c.request_arm(True)[0] == 0 and c.armed
