@@ -117,10 +117,10 @@ class ParameterProtocol:
             self._send(self._param_value(m.param_index))
             return
         name = m.param_id
-        if name not in self.params:
+        if m.param_index != -1 or name not in self.params:  # (-1: by name; below -1: none)
             self._send(self._tx.param_error_encode(
                 m.get_srcSystem(), m.get_srcComponent(), name.encode("ascii", "replace")[:16],
-                -1, mavlink.MAV_PARAM_ERROR_DOES_NOT_EXIST))
+                m.param_index, mavlink.MAV_PARAM_ERROR_DOES_NOT_EXIST))
             return
         self._send(self._param_value(self.params.index(name)))
 

@@ -538,6 +538,12 @@ def test_param_set_of_an_unknown_name_gets_param_error_and_reads_work(bench):
     bench.send(bench.client.mav.param_request_read_encode(1, 1, b"", 0))
     got = bench.wait_for(lambda m: m.get_type() == "PARAM_VALUE")
     assert of_type(got, "PARAM_VALUE")[0].param_id == bench.params.names[0]
+    # an index below -1 is no parameter (-1 means "by name"): the error echoes it
+    bench.send(bench.client.mav.param_request_read_encode(1, 1, b"MPC_LAND_SPEED", -2))
+    got = bench.wait_for(lambda m: m.get_type() in ("PARAM_VALUE", "PARAM_ERROR"))
+    (err,) = of_type(got, "PARAM_ERROR")
+    assert err.param_index == -2 and err.error == mavlink.MAV_PARAM_ERROR_DOES_NOT_EXIST
+    assert not of_type(got, "PARAM_VALUE")
 
 
 def test_int_param_decoding_rule():
