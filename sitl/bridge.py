@@ -95,6 +95,10 @@ WAIT_SLICE_S = 0.002
 #: during a fast lockstep the sim-control endpoint (and the sim-control HEARTBEAT) is served
 #: at least this often (wall clock), by a step that waits on both sockets as all steps did
 SERVICE_EVERY_S = 0.005
+#: a paced run is checked over windows of this much wall time (s), and said to be behind the
+#: wall clock when it ran slower than BEHIND_FRACTION of its speed over one
+BEHIND_WINDOW_S = 5.0
+BEHIND_FRACTION = 0.9
 #: while the clock is held, the autopilot is sent a HEARTBEAT this often (wall clock), so that
 #: it does not report the simulator lost
 HELD_HEARTBEAT_S = 0.1
@@ -308,6 +312,7 @@ class SitlBridge:
         perf_counter = time.perf_counter
         latency_add = self.latency.add
         answer_s = None  # the wall time the last frame took to be answered, not booked yet
+        behind = None  # paced: (wall, sim time) where the current speed window began
         try:
             while not self._stop:
                 if self._peer is None:
@@ -321,6 +326,16 @@ class SitlBridge:
                 if paced:
                     t = self.frame_builder.t_us * 1e-6
                     now = time.monotonic()
+                    if not anchored:
+                        behind = None  # (a hold, no autopilot: the speed is measured anew)
+                    lat = self.latency
+                    if behind is None:
+                        behind = (now, t, lat.sum_s, lat.n)
+                    elif now - behind[0] >= BEHIND_WINDOW_S:
+                        n = lat.n - behind[3]
+                        self._warn_if_behind(speed, (t - behind[1]) / (now - behind[0]),
+                                             (lat.sum_s - behind[2]) / n if n else math.nan)
+                        behind = (now, t, lat.sum_s, lat.n)
                     if not anchored or now - (wall0 + (t - sim0) / speed) > 0.2:
                         wall0, sim0, anchored = now, t, True  # start, or fell behind: re-anchor
                     target = wall0 + (t - sim0) / speed
@@ -374,6 +389,21 @@ class SitlBridge:
                         "time_usec=%d for %.1f s (is it in lockstep and echoing time_usec?)",
                         *self._peer, self.frame_builder.t_us, lost_s)
         return waited_warn
+
+    def _warn_if_behind(self, speed: float, achieved: float, answer_s: float) -> bool:
+        """A paced run that keeps slower than asked (the autopilot or this machine cannot
+        answer each frame within its share of the wall clock) says so, once per
+        :data:`BEHIND_WINDOW_S` of wall time it lasts (``achieved``: its speed over the
+        window, ``answer_s``: the mean wall time a frame took to be answered). Returns
+        whether it warned."""
+        if not achieved < BEHIND_FRACTION * speed:
+            return False
+        log.warning("t=%.1f s: behind the wall clock: x%.3g real time over the last %g s of "
+                    "wall time, not the x%g asked (a frame took %.1f ms to be answered on "
+                    "average, its share is %.1f ms)", self.frame_builder.t_us * 1e-6, achieved,
+                    BEHIND_WINDOW_S, speed, answer_s * 1e3,
+                    1e3 / (self.cfg.hil_rate_hz * speed))
+        return True
 
     def log_summary(self, stream_wall0: float | None, stream_sim0: float, steps0: int,
                     stream_end: float) -> None:

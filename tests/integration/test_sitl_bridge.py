@@ -679,6 +679,32 @@ def test_speed_1_is_paced_to_the_wall_clock(start_sitl, autopilots):
     assert wall > 1.0 - 0.2 - 0.05, wall
 
 
+def test_a_paced_run_that_falls_behind_the_wall_clock_says_so(start_sitl, autopilots):
+    """Given --speed 20 (a 0.2 ms share of wall time per frame) and an autopilot that takes
+    over 2 ms per answer, Then the simulator warns, naming the speed reached and asked (a slow
+    controller slowed a paced flight without a word: found by review); a run that keeps pace
+    (the test above) does not."""
+    from sitl.bridge import BEHIND_WINDOW_S
+
+    sitl = start_sitl("--speed", "20")
+    ap = autopilots(sitl.hil_port)
+    ap.connect()
+    end = time.monotonic() + BEHIND_WINDOW_S + 1.5
+    steps = 0
+    while time.monotonic() < end and steps < 5000:
+        ap.fly(1)
+        time.sleep(0.002)
+        steps += 1
+    assert sitl.stop() == 0
+    warned = [ln for ln in sitl.lines if "behind the wall clock" in ln]
+    assert warned, sitl.log[-2000:]
+    m = re.search(r"behind the wall clock: x([0-9.e+-]+) real time .* not the x20 asked "
+                  r"\(a frame took ([0-9.]+) ms to be answered on average, its share is "
+                  r"0.2 ms\)", warned[0])
+    assert m, warned[0]
+    assert float(m.group(1)) < 18.0 and float(m.group(2)) > 0.0
+
+
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
 def test_signal_stops_the_sitl_with_exit_code_0(start_sitl, autopilots, sig):
     sitl = start_sitl("--speed", "1")
