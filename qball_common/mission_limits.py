@@ -45,7 +45,7 @@ __all__ = ["MAX_ITEMS", "ALT_MIN_M", "ALT_MAX_M", "MAX_DISTANCE_M", "SPEED_MAX_M
 #: Commands that carry a position in x, y, z (lat, lon, alt).
 POSITIONAL_COMMANDS = frozenset({
     _M.MAV_CMD_NAV_WAYPOINT, _M.MAV_CMD_NAV_SPLINE_WAYPOINT, _M.MAV_CMD_NAV_LOITER_TIME,
-    _M.MAV_CMD_NAV_LAND, _M.MAV_CMD_NAV_TAKEOFF,
+    _M.MAV_CMD_NAV_LOITER_UNLIM, _M.MAV_CMD_NAV_LAND, _M.MAV_CMD_NAV_TAKEOFF,
 })
 #: Commands without a position (x, y, z unused). NAV_DELAY holds where the vehicle is for
 #: param1 seconds (MAVSDK's ``loiter_time_s``).

@@ -21,6 +21,7 @@ SPACING_RATIO_MAX = 4.0  # ... and one whose legs differ in length more than thi
 # MAV_CMD and MISSION_STATE values (the numbers are fixed by MAVLink)
 _WAYPOINT, _SPLINE_WAYPOINT, _LOITER_TIME, _LAND, _TAKEOFF, _RTL = 16, 82, 19, 21, 22, 20
 _DELAY = 93  # MAV_CMD_NAV_DELAY
+_LOITER_UNLIM = 17  # MAV_CMD_NAV_LOITER_UNLIM: hold at its position until told otherwise
 _CHANGE_SPEED, _JUMP = 178, 177
 STATE_NO_MISSION, STATE_NOT_STARTED, STATE_ACTIVE, STATE_PAUSED, STATE_COMPLETE = 1, 2, 3, 4, 5
 

@@ -21,7 +21,8 @@ junction is continuous in position, velocity and acceleration):
   one curve through the point where the vehicle is at rest and the waypoints, flown at the
   commanded speed (DO_CHANGE_SPEED ground/air speed, default MPC_XY_VEL_MAX) along the curve.
   A run ends at a waypoint with a hold (param1 > 0 s), a NAV_LOITER_TIME (its position, then
-  param1 s), a waypoint with autocontinue 0 (the mission then pauses: HOLD until MISSION is
+  param1 s), a NAV_LOITER_UNLIM (its position, held until a MISSION_SET_CURRENT, another mode
+  or a new mission moves the vehicle on; param4 its yaw), a waypoint with autocontinue 0 (the mission then pauses: HOLD until MISSION is
   started again), the point above a NAV_LAND, before a NAV_TAKEOFF or NAV_RETURN_TO_LAUNCH, at
   the end of the mission, after ``MAX_RUN_POINTS`` points, and at a *corner*: a waypoint where
   the path turns by more than ``SHARP_TURN_DEG`` (60 deg) or whose legs differ in length by

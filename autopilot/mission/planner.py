@@ -13,8 +13,8 @@ import math
 import numpy as np
 
 from ..commander import Mode
-from .actions import (_CHANGE_SPEED, _DELAY, _JUMP, _LAND, _LOITER_TIME, _RTL, _SPLINE_WAYPOINT,
-                      _TAKEOFF, _WAYPOINT, STATE_COMPLETE, STATE_PAUSED, _corner, _Cursor,
+from .actions import (_CHANGE_SPEED, _DELAY, _JUMP, _LAND, _LOITER_TIME, _LOITER_UNLIM, _RTL,
+                      _SPLINE_WAYPOINT, _TAKEOFF, _WAYPOINT, STATE_COMPLETE, STATE_PAUSED, _corner, _Cursor,
                       _Handover, _HoldAction, _Item, _PathAction, _TurnAction, _wrap)
 from .curve import PathCurve, _Line, fit_curve
 from .items import is_home_item, position_sigmas_m, positions_enu_m
@@ -108,7 +108,7 @@ class MissionPlanner:
                     break
                 self._plan_takeoff(it, cur, p0, yaw0, z_default, marks)
                 return
-            if c in (_WAYPOINT, _SPLINE_WAYPOINT, _LOITER_TIME):
+            if c in (_WAYPOINT, _SPLINE_WAYPOINT, _LOITER_TIME, _LOITER_UNLIM):
                 resume = cur.copy()
                 accept = it.p2 if c == _WAYPOINT and it.p2 > 0.0 else MERGE_TOL_M
                 if np.linalg.norm(it.pos - pts[-1]) <= min(accept, MERGE_TOL_M):
@@ -124,8 +124,10 @@ class MissionPlanner:
                 if math.isfinite(it.p4) and c != _LOITER_TIME:
                     yaw_targets.append((idx, math.pi / 2.0 - math.radians(it.p4)))
                 hold = it.p1 if math.isfinite(it.p1) else 0.0
+                if c == _LOITER_UNLIM:  # until a MISSION_SET_CURRENT, another mode, a new
+                    hold = math.inf     # mission (PX4's unlimited loiter)
                 cur.seq += 1
-                if c == _LOITER_TIME or hold > 0.0:
+                if c in (_LOITER_TIME, _LOITER_UNLIM) or hold > 0.0:
                     end = ("hold", it.seq, max(hold, 0.0))
                     break
                 if not it.autocontinue:

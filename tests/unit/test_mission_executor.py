@@ -737,6 +737,26 @@ def test_nav_delay_holds_where_the_vehicle_is_then_goes_on():
     assert P[-1] == pytest.approx([2.0, 2.0, 1.0], abs=1e-6)
 
 
+def test_loiter_unlimited_holds_at_its_position_until_set_current_moves_it_on():
+    """NAV_LOITER_UNLIM (QGC's "Loiter", PX4's unlimited loiter): reached on arrival, then
+    held there, the mission active at that item, for as long as nothing else is asked; a
+    MISSION_SET_CURRENT to the next item flies on (it was refused as unsupported)."""
+    items = [enu_item(C.MAV_CMD_NAV_WAYPOINT, (1.0, 0.0, 1.0)),
+             enu_item(C.MAV_CMD_NAV_LOITER_UNLIM, (1.0, 1.0, 1.0), (0.0, 0.0, 0.0, 90.0)),
+             enu_item(C.MAV_CMD_NAV_WAYPOINT, (0.0, 1.0, 1.0))]
+    f = Flight(items, start=(0.0, 0.0, 1.0))
+    assert f.run(120.0) is False  # still loitering after 120 s of sim time
+    assert [s for _, s in f.reached] == [0, 1]
+    assert f.ex.current_seq == 1 and f.ex.mission_state == STATE_ACTIVE
+    assert f.pos()[-1] == pytest.approx([1.0, 1.0, 1.0], abs=1e-6)
+    assert np.allclose(f.vel()[-500:], 0.0)
+    assert f.T[-1, 1 + cl.R_YAW] == pytest.approx(0.0, abs=1e-6)  # param4 90 deg: east
+    assert f.ex.set_current(2)
+    assert f.run(60.0) is True
+    assert [s for _, s in f.reached] == [0, 1, 2]
+    assert f.pos()[-1] == pytest.approx([0.0, 1.0, 1.0], abs=1e-6)
+
+
 def test_camera_and_gimbal_items_are_skipped_in_flight():
     """PX4 skips what it has no hardware for: a QBall2 carries no camera or gimbal."""
     cam = [do_item(C.MAV_CMD_DO_MOUNT_CONTROL, (-30.0, 0.0, 0.0, 0.0)),
