@@ -51,7 +51,8 @@ ALL uploads, and other requests of those types, are answered with MISSION_ACK
   (INVALID_PARAM5_X / INVALID_PARAM7, the item and the limit in the STATUSTEXT; the mission
   flown is kept); any other upload is stored and checked when MISSION starts
   (:meth:`~autopilot.commander.Commander.mission_fence_violation`).
-* MISSION_CLEAR_ALL (MISSION or ALL) -> MISSION_ACK ACCEPTED. MISSION_SET_CURRENT -> the
+* MISSION_CLEAR_ALL (MISSION or ALL) -> MISSION_ACK ACCEPTED (DENIED while another
+  client's upload is in progress; the client's own upload is given up). MISSION_SET_CURRENT -> the
   executor continues at that item (braking first when flying) and MISSION_CURRENT is sent at
   once; an out-of-range ``seq`` changes nothing and is reported by STATUSTEXT (and the unchanged
   MISSION_CURRENT).
@@ -350,6 +351,13 @@ class MissionServer:
             self._refuse(p, mavlink.MAV_MISSION_UNSUPPORTED,
                          f"mission type {mt} not supported (missions only)", mt)
             return
+        up = self._upload
+        if up is not None and up.partner != p:  # as PX4: not while another transfer runs
+            self._refuse(p, mavlink.MAV_MISSION_DENIED,
+                         "mission clear refused: another ground station's upload is in "
+                         "progress", mt)
+            return
+        self._upload = None  # (its own upload, if any: given up)
         self.store.clear()
         self._ack(p, mavlink.MAV_MISSION_ACCEPTED, mt)
         log.info("mission cleared")

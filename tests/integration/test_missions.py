@@ -419,6 +419,17 @@ def test_a_second_client_is_denied_while_an_upload_runs(bench):
     # (the link sends to every peer: both clients see the one answer)
     assert {m.type for m in got if m.get_type() == "MISSION_ACK"} == {M.MAV_MISSION_DENIED}
     assert bench.link.missions.uploading  # the first upload goes on
+    # nor may it clear the mission meanwhile (as PX4); the uploading client itself may
+    stored = list(bench.link.missions.store.items)
+    bench.send(other.mav.mission_clear_all_encode(1, 1, 0), other)
+    got = bench.wait_for(lambda m: m.get_type() == "MISSION_ACK" and m.target_system == 254,
+                         client=other)
+    assert [m.type for m in got if m.get_type() == "MISSION_ACK"][-1] == M.MAV_MISSION_DENIED
+    assert bench.link.missions.uploading and list(bench.link.missions.store.items) == stored
+    bench.send(bench.client.mav.mission_clear_all_encode(1, 1, 0))
+    got = bench.wait_for(lambda m: m.get_type() == "MISSION_ACK" and m.target_system == 255)
+    assert [m.type for m in got if m.get_type() == "MISSION_ACK"][-1] == M.MAV_MISSION_ACCEPTED
+    assert not bench.link.missions.uploading
 
 
 # ------------------------------------------------------------------- lossy links
