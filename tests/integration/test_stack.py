@@ -800,5 +800,8 @@ def test_qball_stack_flies_a_controller_of_ones_own(stack_process):
     bad = run("--free-ports", "--count", "1", "--speed", "max", "--experiment", "paper",
               "--controller", "no_such_module_q:Ctl", "--duration", "6")
     bad.wait(STARTUP_S + 30.0)
-    assert bad.proc.returncode == 1
-    assert "no_such_module_q" in bad.text()
+    assert bad.proc.returncode == 2  # refused before any child starts, in one line
+    lines = [ln for ln in bad.text().splitlines() if ln.strip()]
+    assert lines == ["qball-stack: error: controller 'no_such_module_q:Ctl': cannot import "
+                     "'no_such_module_q': ModuleNotFoundError: No module named "
+                     "'no_such_module_q'"], lines
