@@ -129,6 +129,14 @@ def test_operator_commands_fly_the_vehicle_up_and_down(procs, tmp_path, ground_s
     assert not st.armed and st.landed == "ON_GROUND", st
 
 
+def _sigint_as_at_a_terminal() -> None:
+    """In the child: SIGINT delivered and handled as in a terminal, whatever this test
+    process inherited or another test of the session left (an ignored SIGINT is inherited
+    across exec, and the suite once saw a Ctrl-C that never arrived)."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
+
+
 def test_ctrl_c_during_fly_lands_the_vehicle_and_says_what_next(procs, tmp_path,
                                                                 ground_station):
     """Given the real stack and ``qball-gcs fly`` flying the square mission
@@ -142,7 +150,8 @@ def test_ctrl_c_during_fly_lands_the_vehicle_and_says_what_next(procs, tmp_path,
                              str(MISSIONS / "square.plan"), "--connect", stack.vehicle_link],
                             cwd=REPO, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True,
-                            env=dict(os.environ, PYTHONUNBUFFERED="1"))
+                            env=dict(os.environ, PYTHONUNBUFFERED="1"),
+                            preexec_fn=_sigint_as_at_a_terminal)
     try:
         lines = []
         deadline = time.monotonic() + 120.0
