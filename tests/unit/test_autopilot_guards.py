@@ -111,72 +111,71 @@ def test_only_the_simulator_address_is_heard():
         intruder.close()
 
 
-def test_a_non_finite_core_output_resets_it_and_enters_the_failsafe():
+@pytest.fixture
+def autopilot_and_sitl():
+    """An Autopilot (no processes) whose HIL peer is a plain socket on loopback, and that
+    socket; both closed afterwards."""
     sitl = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sitl.bind(("127.0.0.1", 0))
     sitl.settimeout(5.0)
     ap = Autopilot(AutopilotOptions(sitl_port=sitl.getsockname()[1], gcs_port=0,
                                     gcs_outputs=[("127.0.0.1", 9)]))
     try:
-        c = ap.commander
-        # Given a vehicle in flight (armed, HOLD, in the air) ...
-        c.armed, c.mode, c.landed = True, Mode.HOLD, LandedState.IN_AIR
-        ap.hil.frame_time_usec, ap.hil.S[I_T] = 4000, 0.004
-        # ... whose estimator state got corrupted
-        ap.core.ES[:] = np.nan
-        ap.control_step()
-        # Then nothing non-finite is kept or sent, and the failsafe lands
-        assert ap.numerical_faults == 1
-        assert np.isfinite(ap.core.u).all() and np.isfinite(ap.core.E).all()
-        assert np.isfinite(ap.core.ES).all() and np.isfinite(ap.core.C).all()
-        assert c.failsafe == "numerical fault" and c.mode == Mode.LAND
-        assert any("non-finite" in text for _, text in c.messages)
-        data = sitl.recv(1000)
-        m = mavlink.MAVLink(None, 1, 1).parse_buffer(data)[0]
-        assert m.get_type() == "HIL_ACTUATOR_CONTROLS" and m.time_usec == 4000
-        assert all(math.isfinite(x) for x in m.controls)
-        # a failsafe that cannot be armed through; it ends with the disarm
-        assert not c.preflight_ok()[0]
-        c._disarm("test")
-        assert c.failsafe == ""
+        yield ap, sitl
     finally:
         ap.gcs.close()
         ap.hil.close()
         sitl.close()
 
 
-def test_a_numerical_fault_in_the_air_lands_from_where_the_vehicle_was():
+def test_a_non_finite_core_output_resets_it_and_enters_the_failsafe(autopilot_and_sitl):
+    ap, sitl = autopilot_and_sitl
+    c = ap.commander
+    # Given a vehicle in flight (armed, HOLD, in the air) ...
+    c.armed, c.mode, c.landed = True, Mode.HOLD, LandedState.IN_AIR
+    ap.hil.frame_time_usec, ap.hil.S[I_T] = 4000, 0.004
+    # ... whose estimator state got corrupted
+    ap.core.ES[:] = np.nan
+    ap.control_step()
+    # Then nothing non-finite is kept or sent, and the failsafe lands
+    assert ap.numerical_faults == 1
+    assert np.isfinite(ap.core.u).all() and np.isfinite(ap.core.E).all()
+    assert np.isfinite(ap.core.ES).all() and np.isfinite(ap.core.C).all()
+    assert c.failsafe == "numerical fault" and c.mode == Mode.LAND
+    assert any("non-finite" in text for _, text in c.messages)
+    data = sitl.recv(1000)
+    m = mavlink.MAVLink(None, 1, 1).parse_buffer(data)[0]
+    assert m.get_type() == "HIL_ACTUATOR_CONTROLS" and m.time_usec == 4000
+    assert all(math.isfinite(x) for x in m.controls)
+    # a failsafe that cannot be armed through; it ends with the disarm
+    assert not c.preflight_ok()[0]
+    c._disarm("test")
+    assert c.failsafe == ""
+
+
+def test_a_numerical_fault_in_the_air_lands_from_where_the_vehicle_was(autopilot_and_sitl):
     # the reset estimate must not read as "on the ground": the landing disarmed at once, in
     # the air, and the vehicle fell (found by review, with a controller's NaN motor command)
     from autopilot.control import layout as cl
 
-    sitl = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    sitl.bind(("127.0.0.1", 0))
-    sitl.settimeout(5.0)
-    ap = Autopilot(AutopilotOptions(sitl_port=sitl.getsockname()[1], gcs_port=0,
-                                    gcs_outputs=[("127.0.0.1", 9)]))
-    try:
-        c = ap.commander
-        E = np.zeros(cl.N_EST)
-        E[cl.E_POS:cl.E_POS + 3] = (0.5, -0.2, 3.0)  # hovering 3 m up
-        c.update(0.0, 0.004, E, True)
-        c.take_over_in_flight(E)
-        assert c.armed and c.landed != LandedState.ON_GROUND
-        ap.core.E[:] = E
-        ap.core.ES[:] = np.nan  # the estimator's state corrupted
-        for k in range(1, 11):  # the fault, then frames without a motion-capture sample
-            ap.hil.frame_time_usec, ap.hil.S[I_T] = 4000 * k, 0.004 * k
-            ap.control_step()
-            sitl.recv(1000)
-        assert ap.numerical_faults == 1
-        assert c.failsafe == "numerical fault" and c.mode == Mode.LAND
-        assert c.armed and c.landed != LandedState.ON_GROUND
-        assert list(c.last_pose()[0]) == [0.5, -0.2, 3.0]
-        assert not any("disarmed" in text for _, text in c.messages)
-    finally:
-        ap.gcs.close()
-        ap.hil.close()
-        sitl.close()
+    ap, sitl = autopilot_and_sitl
+    c = ap.commander
+    E = np.zeros(cl.N_EST)
+    E[cl.E_POS:cl.E_POS + 3] = (0.5, -0.2, 3.0)  # hovering 3 m up
+    c.update(0.0, 0.004, E, True)
+    c.take_over_in_flight(E)
+    assert c.armed and c.landed != LandedState.ON_GROUND
+    ap.core.E[:] = E
+    ap.core.ES[:] = np.nan  # the estimator's state corrupted
+    for k in range(1, 11):  # the fault, then frames without a motion-capture sample
+        ap.hil.frame_time_usec, ap.hil.S[I_T] = 4000 * k, 0.004 * k
+        ap.control_step()
+        sitl.recv(1000)
+    assert ap.numerical_faults == 1
+    assert c.failsafe == "numerical fault" and c.mode == Mode.LAND
+    assert c.armed and c.landed != LandedState.ON_GROUND
+    assert list(c.last_pose()[0]) == [0.5, -0.2, 3.0]
+    assert not any("disarmed" in text for _, text in c.messages)
 
 
 @pytest.mark.parametrize("bad_index", [math.nan, math.inf, -3.0, 1e18])
