@@ -117,7 +117,6 @@ class ExternalFlightCore(FlightCore):
 
     def _control(self, t_s: float, reference: np.ndarray) -> str | None:
         """The user's controller's step into ``self.u``; None, or why it failed."""
-        name = getattr(self.controller, "name", "?")
         try:
             if self._needs_reset:
                 self.controller.reset(self.params())
@@ -126,13 +125,15 @@ class ExternalFlightCore(FlightCore):
                 self._ref, self._ref_array = Reference(reference), reference
             cmd = self.controller.step(t_s, self._est, self._ref, self.dt_s)
         except Exception as exc:  # a user's bug must not take the vehicle down with it
+            name = getattr(self.controller, "name", "?")
             where = "reset()" if self._needs_reset else "step()"
             log.error("controller %r raised in %s at t = %.3f s", name, where, t_s,
                       exc_info=True)
             return f"controller {name!r}: {where} raised {type(exc).__name__}: {exc}"
         values = _command_values(cmd)
         if isinstance(values, str):
-            return f"controller {name!r}: step() returned {values}"
+            return (f"controller {getattr(self.controller, 'name', '?')!r}: step() returned "
+                    f"{values}")
         D, u, E = self.D, self.u, self.E
         for i in range(3):
             D[cl.D_ERR + i] = reference[cl.R_POS + i] - E[cl.E_POS + i]

@@ -390,20 +390,18 @@ class SitlBridge:
                         *self._peer, self.frame_builder.t_us, lost_s)
         return waited_warn
 
-    def _warn_if_behind(self, speed: float, achieved: float, answer_s: float) -> bool:
+    def _warn_if_behind(self, speed: float, achieved: float, answer_s: float) -> None:
         """A paced run that keeps slower than asked (the autopilot or this machine cannot
         answer each frame within its share of the wall clock) says so, once per
         :data:`BEHIND_WINDOW_S` of wall time it lasts (``achieved``: its speed over the
-        window, ``answer_s``: the mean wall time a frame took to be answered). Returns
-        whether it warned."""
+        window, ``answer_s``: the mean wall time a frame took to be answered)."""
         if not achieved < BEHIND_FRACTION * speed:
-            return False
+            return
         log.warning("t=%.1f s: behind the wall clock: x%.3g real time over the last %g s of "
                     "wall time, not the x%g asked (a frame took %.1f ms to be answered on "
                     "average, its share is %.1f ms)", self.frame_builder.t_us * 1e-6, achieved,
                     BEHIND_WINDOW_S, speed, answer_s * 1e3,
                     1e3 / (self.cfg.hil_rate_hz * speed))
-        return True
 
     def log_summary(self, stream_wall0: float | None, stream_sim0: float, steps0: int,
                     stream_end: float) -> None:

@@ -46,7 +46,8 @@ from typing import Sequence
 import numpy as np
 
 from ..commander import (RESULT_ACCEPTED, RESULT_DENIED, RESULT_FAILED, RESULT_UNSUPPORTED,
-                         LandedState, Mode)
+                         Commander, LandedState, Mode)
+from ..params import COMMANDER_PARAMS
 from ..control import layout as cl
 from .offboard import global_to_enu
 from .telemetry import DEFAULT_INTERVALS_S, HEARTBEAT
@@ -57,8 +58,10 @@ __all__ = ["Commands", "mode_from_do_set_mode", "mode_from_set_mode", "FORCE_MAG
 log = logging.getLogger(__name__)
 
 FORCE_MAGIC = 21196  # COMPONENT_ARM_DISARM param2: force
-#: DO_CHANGE_SPEED's kinds -> the parameter that limits them (and is their default)
-_SPEED_PARAM = {"xy": "MPC_XY_VEL_MAX", "up": "MPC_Z_VEL_MAX_UP", "land": "MPC_LAND_SPEED"}
+#: DO_CHANGE_SPEED's kinds -> the name of the parameter that limits them (the commander's
+#: table of their fields, named as in the parameter table)
+_SPEED_PARAM = {kind: next(spec.name for spec, f in COMMANDER_PARAMS if f == field)
+                for kind, field in Commander.SPEED_LIMIT_PARAMS.items()}
 #: the longest message interval (us): MESSAGE_INTERVAL.interval_us is an int32
 INTERVAL_US_MAX = 2**31 - 1
 
