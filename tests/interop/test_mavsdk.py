@@ -278,8 +278,13 @@ def test_mavsdk_offboard_velocity_ned_and_body_fly_the_vehicle(stack_factory):
             await until(c.telemetry.position_velocity_ned,
                         lambda pv: pv.position.north_m - p0.north_m > 1.0, 30.0,
                         "1 m north by velocity")
-            pv = await call(c.telemetry.position_velocity_ned())
-            assert pv.velocity.north_m_s == pytest.approx(0.5, abs=0.15)
+            # it settles at the commanded velocity (the step's transient overshoots it: the
+            # shaper limits the reference, not the flown speed; a sample right at 1 m caught
+            # 0.67 m/s once)
+            pv = await until(c.telemetry.position_velocity_ned,
+                             lambda pv: abs(pv.velocity.north_m_s - 0.5) < 0.1, 10.0,
+                             "flying north at 0.5 m/s")
+            assert abs(pv.velocity.east_m_s) < 0.1
             assert abs(pv.position.down_m - p0.down_m) < 0.15  # the altitude held
             await call(offboard.set_velocity_ned(VelocityNedYaw(0.0, 0.0, 0.0, 0.0)))
             await until(c.telemetry.position_velocity_ned,
