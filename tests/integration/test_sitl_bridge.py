@@ -598,7 +598,9 @@ def test_link_lost_restored_and_a_new_autopilot_continues_the_flight(start_sitl,
     ap2 = autopilots(sitl.hil_port)
     f2 = ap2.connect(timeout=5.0)
     # Then it takes over only once the old one is reported lost (a HEARTBEAT from anyone must
-    # not hijack a live link), and receives the same flight where it stopped
+    # not hijack a live link), and receives the same flight where it stopped. (The frame can
+    # reach ap2 before the SITL's log line reaches this process: wait for the line.)
+    sitl.wait_log("HIL link restored: new autopilot", 2.0)
     assert sitl.log.count("HIL link lost") == 2
     assert sitl.log.index("HIL link restored: new autopilot") > sitl.log.rindex("HIL link lost")
     assert f2.time_usec == t
@@ -620,9 +622,9 @@ def test_a_heartbeat_from_elsewhere_does_not_take_over_a_live_link(start_sitl, a
         intruder.heartbeat()
         ap.fly(1)
     ap.fly(20)
+    sitl.wait_log("ignoring a second autopilot", 2.0)  # (its line may still be on its way)
+    assert sitl.stop() == 0  # (after which all its output is read)
     assert "new autopilot" not in sitl.log and "HIL link lost" not in sitl.log
-    assert "ignoring a second autopilot" in sitl.log
-    assert sitl.stop() == 0
 
 
 def test_state_rate_option_sends_truth_less_often(start_sitl, autopilots):
