@@ -74,7 +74,7 @@ def test_the_clock_holds_when_the_vehicle_disarms_after_a_flight(start_sitl, aut
     # that step is held back
     hbs, sensors, _ = _heartbeats_without_frames(ap, 0.8)
     assert sensors == 0 and hbs >= 2  # (8 expected in 0.8 s; room for a loaded machine)
-    assert "clock held (hold on disarm)" in sitl.log
+    sitl.wait_log("clock held \\(hold on disarm\\)", 2.0)
     g = gcs(sitl.sim_port)
     assert g.param_set("SIM_HOLD_DISARM", 0.0).param_value == 0.0
     assert g.param_set("SIM_HOLD", 0.0).param_value == 0.0
