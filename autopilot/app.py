@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from qball_common import jit_inner
 from qball_common.controllers import DEFAULT_CONTROLLER
 from qball_common.geodesy import DEFAULT_ORIGIN
 from qball_common.ports import LOOPBACK, ports_for_instance
@@ -328,6 +329,9 @@ class Autopilot:
                  " ".join(f"{k}={v}" for k, v in self.hil.stats.items()))
         if self.hil.spin.budget_s > 0.0:
             log.info("HIL wait spin: %s", self.hil.spin.describe())
+        helpers = jit_inner.describe_python_calls()
+        if helpers is not None:
+            log.info("%s", helpers)
         if self.gcs.signing_counters is not None:
             log.info("GCS link signing: %s", " ".join(
                 f"{k}={v}" for k, v in self.gcs.signing_counters.as_dict().items()))

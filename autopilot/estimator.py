@@ -32,6 +32,8 @@ import math
 import numpy as np
 from numba import njit
 
+from qball_common.jit_inner import inner_njit
+
 from .control.layout import (
     E_ACC, E_ALPHA, E_ALPHA_D, E_BETA, E_BETA_D, E_EUL, E_OMEGA, E_PAY_L, E_PAY_M, E_POS, E_ROPE,
     E_TAUT, E_VEL,
@@ -58,7 +60,7 @@ ROPE_TAUT = 1.0
 ROPE_SLACK = 2.0
 
 
-@njit(cache=True)
+@inner_njit(cache=True)
 def _quat_mul(aw, ax, ay, az, bw, bx, by, bz):
     return (aw * bw - ax * bx - ay * by - az * bz,
             aw * bx + ax * bw + ay * bz - az * by,
@@ -66,7 +68,7 @@ def _quat_mul(aw, ax, ay, az, bw, bx, by, bz):
             aw * bz + ax * by - ay * bx + az * bw)
 
 
-@njit(cache=True)
+@inner_njit(cache=True)
 def _rot(qw, qx, qy, qz, vx, vy, vz):
     """R(q) v, q body->world."""
     r00 = 1.0 - 2.0 * (qy * qy + qz * qz)
@@ -82,7 +84,7 @@ def _rot(qw, qx, qy, qz, vx, vy, vz):
             r20 * vx + r21 * vy + r22 * vz)
 
 
-@njit(cache=True)
+@inner_njit(cache=True)
 def _hist_interp(ES, t, out):
     """Estimate at time ``t`` interpolated between the two history rows that bracket it
     (nearest end row outside the stored span). ``out`` (HIST_W - H_POS): the row from H_POS
@@ -131,7 +133,7 @@ def _hist_interp(ES, t, out):
     return True
 
 
-@njit(cache=True)
+@inner_njit(cache=True)
 def _hist_store(ES, row, t, qw, qx, qy, qz):
     base = ES_HIST + HIST_W * row
     ES[base + H_T] = t

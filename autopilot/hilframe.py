@@ -34,6 +34,7 @@ import math
 import numpy as np
 from numba import njit, types
 
+from qball_common.jit_inner import inner_njit
 from qball_common.mavwire import x25_accumulate_jit as _crc_byte  # the checksum, compiled
 
 from .layout import (
@@ -100,7 +101,7 @@ def unpack_result(r: int) -> tuple[int, int, int, int, bool]:
             (r >> (_OFF_BITS + 2 * _CNT_BITS)) & _CNT_MASK, bool(r & DR_TRUTH))
 
 
-@njit(cache=True)
+@inner_njit(cache=True)
 def _result(i, frames, nonfinite, stale, truth):
     return (i | (frames << _OFF_BITS) | (nonfinite << (_OFF_BITS + _CNT_BITS))
             | (stale << (_OFF_BITS + 2 * _CNT_BITS)) | truth)
@@ -294,7 +295,7 @@ def decode_frames(data, S, K, F):
     return _result(i, frames, nonfinite, stale, truth)
 
 
-@njit(cache=True)
+@inner_njit(cache=True)
 def _f32_ok(v):
     """float32(v) packs as struct does and is finite (else the Python encoder decides)."""
     return math.isfinite(v) and np.isfinite(np.float32(v))

@@ -43,6 +43,8 @@ import math
 
 from numba import njit
 
+from qball_common.jit_inner import inner_njit
+
 from .control.layout import C_SAT, C_THAT, E_ACC, E_EUL, E_PAY_L, E_PAY_M, E_TAUT
 from .control.params import GI
 from .layout import (ES_PID_L, ES_PID_LSUM, ES_PID_M, ES_PID_MSUM, ES_PID_TAUT_T, I_MOC_POS, I_MOC_T,
@@ -64,7 +66,7 @@ SETTLE_S = 1.0
 MASS_MAX_KG = 5.0
 
 
-@njit(cache=True)
+@inner_njit(cache=True)
 def payload_id_step(ES, G, S, E, C, dt, armed):
     """Update the rope-length and mass fits and write the payload in use to ``E_PAY_M`` /
     ``E_PAY_L`` and ``ES_PID_M`` / ``ES_PID_L``. ``C`` is the cascade state of the previous

@@ -19,13 +19,15 @@ import math
 import numpy as np
 from numba import njit
 
+from qball_common.jit_inner import inner_njit
+
 HELIX_START_S = 5.0
 HELIX_OMEGA_RAD_S = math.pi / 10.0
 HELIX_RADIUS_M = 2.0
 HELIX_CLIMB_M_S = 0.1
 
 
-@njit(cache=True)
+@inner_njit(cache=True)
 def _helix(phase, out):
     """The helix at ``phase`` (s): position, velocity and acceleration into ``out[0:9]``
     (the reference's R_POS, R_VEL, R_ACC; no temporary arrays: this runs every control

@@ -38,7 +38,8 @@ __all__ = ["configure", "cache_dir", "source_digest", "current_dir", "is_ready",
 KERNEL_PACKAGES = ("sitl", "autopilot", "qball_flights")
 #: shared modules the kernels read at compile time (layouts), also part of the key
 KERNEL_INPUTS = ("qball_common/truth_layout.py", "qball_common/layouts.py",
-                 "qball_common/mavwire.py", "qball_common/sensor_frame.py")
+                 "qball_common/mavwire.py", "qball_common/sensor_frame.py",
+                 "qball_common/jit_inner.py")
 #: the groups of kernels that are compiled (and marked ready) together, with what they are and
 #: the compile time of a first run on an idle core of a 2-core machine, s (for the notice: the
 #: process started alone on an empty cache until it serves, benchmarks/bench_compile.py)

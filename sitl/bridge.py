@@ -68,7 +68,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from qball_common import geodesy
+from qball_common import geodesy, jit_inner
 from qball_common.ports import HIL_BASE_PORT, SIM_BASE_PORT
 from qball_common.truthlog import DEFAULT_MAX_MB, TruthLogWriter
 from qball_common.signing import SigningConfig
@@ -418,6 +418,9 @@ class SitlBridge:
                  self.latency.describe())
         if self.spin.budget_s > 0.0:
             log.info("HIL answer spin: %s", self.spin.describe())
+        helpers = jit_inner.describe_python_calls()
+        if helpers is not None:
+            log.info("%s", helpers)
         if stream_wall0 is not None:
             wall = stream_end - stream_wall0
             sim_s = self.sim.t_s - stream_sim0

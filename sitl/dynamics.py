@@ -49,6 +49,8 @@ import math
 import numpy as np
 from numba import boolean, float64, int64, njit, void
 
+from qball_common.jit_inner import inner_njit
+
 from .layout import (
     MB_POS, MB_PPOS, MB_QUAT, MB_T, NZ_MOCAP, NZ_TURB, P_MOCAP_ATT_N, P_MOCAP_EVERY, P_MOCAP_POS_N,
     P_PAY_POS_N,
@@ -78,7 +80,7 @@ _RHS_STEP_SIG = void(_F8, _F8, _F8, _F8, boolean, _F8, _F8, boolean, float64, fl
 _STOP_SIG = boolean(_F8, int64, float64, float64)
 
 
-@njit(cache=True)
+@inner_njit(cache=True)
 def wind_at(t_s, W, TD, noise_row, out_wind, out_mean, turb):
     """Advance the turbulence filter by one physics step and write the total wind (world ENU,
     m/s) into ``out_wind`` and the mean wind into ``out_mean``; ``turb`` (3,) is scratch."""
@@ -135,7 +137,7 @@ def wind_at(t_s, W, TD, noise_row, out_wind, out_mean, turb):
     out_mean[2] = 0.0
 
 
-@njit(cache=True)
+@inner_njit(cache=True)
 def _solve_lcp(A, c, cand, lam, idx, sol):
     """Solve the linear complementarity problem w = A lam + c >= 0, lam >= 0, lam.w = 0 over
     the candidate constraints ``cand`` (bool[3]) by enumeration of the active sets (at most 8).
@@ -216,7 +218,7 @@ def _solve_lcp(A, c, cand, lam, idx, sol):
     return True
 
 
-@njit(cache=True)
+@inner_njit(cache=True)
 def _friction(ahx, ahy, v0x, v0y, n_acc, mu_s, mu_k):
     """Horizontal acceleration (ahx, ahy) of a body in contact with friction added. ``ahx,
     ahy``: its horizontal acceleration without friction; ``v0x, v0y``: its horizontal velocity
@@ -236,7 +238,7 @@ def _friction(ahx, ahy, v0x, v0y, n_acc, mu_s, mu_k):
     return ahx - f * (v0x / v0), ahy - f * (v0y / v0)
 
 
-@njit(cache=True)
+@inner_njit(cache=True)
 def _payload_ground_force(apz, inv_m_p):
     """The ground's normal force on the payload alone in contact under a slack rope (every
     take-off): the contact LCP with its one candidate in closed form, bit for bit what
@@ -248,7 +250,7 @@ def _payload_ground_force(apz, inv_m_p):
     return 0.0
 
 
-@njit(cache=True)
+@inner_njit(cache=True)
 def _contact_forces(inv_m_p, inv_m_q, nx, ny, nz, apx, apy, apz, aqx, aqy, aqz, dd2, L,
                     rope_on, cont_p, cont_q, v0q_rest, v0p_rest, mu_s):
     """Rope tension and ground normal forces (F, Np, Nq) as a 3x3 LCP (a rope only pulls, the
@@ -314,7 +316,7 @@ def rhs(X, P, u, wind, taut, dX, aux, store):
              X[X_PVEL + 1])
 
 
-@njit(_RHS_STEP_SIG, cache=True)
+@inner_njit(_RHS_STEP_SIG, cache=True)
 def rhs_step(X, P, u, wind, taut, dX, aux, store, v0qx, v0qy, v0px, v0py):
     """:func:`rhs` at the RK4 stage state ``X`` of a step that started with the horizontal
     velocities (v0qx, v0qy) of the vehicle and (v0px, v0py) of the payload: whether a body in
@@ -523,7 +525,7 @@ def rope_is_taut(X, P):
     return vr * P[P_DT] >= -ROPE_TOL_M
 
 
-@njit(_STOP_SIG, cache=True)
+@inner_njit(_STOP_SIG, cache=True)
 def _stop_if_reversed(X, i, v0x, v0y):
     """A body sliding on the ground whose horizontal velocity (X[i], X[i + 1]) turned against
     its velocity at the start of the step (v0x, v0y) has stopped within the step: it sticks
@@ -537,7 +539,7 @@ def _stop_if_reversed(X, i, v0x, v0y):
     return False
 
 
-@njit(cache=True)
+@inner_njit(cache=True)
 def _rope_events_stuck(X, P, inv_mq, inv_mp, stuck_q, stuck_p, dist, nx, ny, nz):
     """The rope length projection and jerk of :func:`_events` when a body is stuck on the
     ground: it moves only vertically (ground and friction take the horizontal part), so its
@@ -583,7 +585,7 @@ def _rope_events_stuck(X, P, inv_mq, inv_mp, stuck_q, stuck_p, dist, nx, ny, nz)
         X[X_PVEL + 2] -= inv_mp * j * nz
 
 
-@njit(cache=True)
+@inner_njit(cache=True)
 def _events(X, P, v0qx, v0qy, v0px, v0py):
     """End-of-step events (v0..: the horizontal velocities at the start of the step, as in
     :func:`rhs_step`): quaternion normalisation, friction stops, rope length and jerk,
@@ -657,7 +659,7 @@ def _events(X, P, v0qx, v0qy, v0px, v0py):
             X[X_PVEL + i] = X[X_VEL + i]
 
 
-@njit(cache=True)
+@inner_njit(cache=True)
 def _mocap_sample(X, P, MB, noise_row, t):
     """Record a motion-capture sample of the current truth (with its noise) in the ring."""
     every = P[P_MOCAP_EVERY]

@@ -34,6 +34,7 @@ import math
 import numpy as np
 from numba import boolean, float32, float64, int64, njit, uint8
 
+from qball_common.jit_inner import inner_njit
 from qball_common.mavwire import x25_accumulate_jit as _crc_byte  # the checksum, compiled
 
 from .layout import (
@@ -103,7 +104,7 @@ def frame_tables(*, sysid: int, compid: int, state_every: int, geo, ias_scale: f
 
 # --- CPython's math.hypot -----------------------------------------------------------------------
 
-@njit(cache=True)
+@inner_njit(cache=True)
 def _two_prod(a, b):
     """a * b = p + e exactly (Dekker's product with Veltkamp's split; no overflow here)."""
     p = a * b
@@ -117,7 +118,7 @@ def _two_prod(a, b):
     return p, e
 
 
-@njit(cache=True)
+@inner_njit(cache=True)
 def _norm2(x, y, mx):
     """CPython's ``vector_norm`` for two finite non-negative numbers, ``mx`` their maximum
     (> 0, normal): the correctly rounded sqrt(x^2 + y^2) of ``math.hypot``."""
@@ -204,7 +205,7 @@ def enu_to_geodetic(F, east_m, north_m, up_m):
 
 # --- MAVLink 2 framing --------------------------------------------------------------------------
 
-@njit(_EMIT_SIG, cache=True)
+@inner_njit(_EMIT_SIG, cache=True)
 def _emit(buf, o, pay, plen, seq, I, k):
     """Frame the payload ``pay[:plen]`` as message ``k`` (frame order) at ``buf[o:]``: MAVLink 2
     header, the payload with its trailing zeros trimmed (one byte kept), checksum. Returns the
@@ -246,7 +247,7 @@ def _f32(f4, i, v):
     return True
 
 
-@njit(cache=True)
+@inner_njit(cache=True)
 def _round_i(v, lo, hi):
     """Python's round(v) (half to even) when it is an integer in [lo, hi]; else the flag."""
     if not np.isfinite(v):
@@ -257,7 +258,7 @@ def _round_i(v, lo, hi):
     return np.int64(r), True
 
 
-@njit(cache=True)
+@inner_njit(cache=True)
 def _sat_i16(v):
     """round(v) saturated to +-32767 (the bridge's int16 fields); flag False for NaN/inf."""
     if not np.isfinite(v):

@@ -20,6 +20,8 @@ import math
 
 from numba import njit
 
+from qball_common.jit_inner import inner_njit
+
 from .layout import (
     MB_PPOS, MB_POS, MB_QUAT, MB_T, S_ACC, S_ALPHA, S_BARO_ALT, S_BETA, S_GYRO, S_MAG,
     S_MOC_POS, S_MOC_QUAT, S_MOC_T, S_PAY_POS, S_PRESS, S_T, S_TEMP, SP_ACC_N, SP_ACC_RW,
@@ -32,7 +34,7 @@ ISA_LAPSE = 2.25577e-5  # 1/m
 ISA_EXP = 5.25588
 
 
-@njit(cache=True)
+@inner_njit(cache=True)
 def rotation_from_quat(qw, qx, qy, qz):
     """Entries of R_world_from_body (row-major) of a unit quaternion [w, x, y, z]."""
     return (1.0 - 2.0 * (qy * qy + qz * qz), 2.0 * (qx * qy - qw * qz), 2.0 * (qx * qz + qw * qy),
@@ -40,12 +42,12 @@ def rotation_from_quat(qw, qx, qy, qz):
             2.0 * (qx * qz - qw * qy), 2.0 * (qy * qz + qw * qx), 1.0 - 2.0 * (qx * qx + qy * qy))
 
 
-@njit(cache=True)
+@inner_njit(cache=True)
 def isa_pressure_hpa(p0_hpa, alt_amsl_m):
     return p0_hpa * (1.0 - ISA_LAPSE * alt_amsl_m) ** ISA_EXP
 
 
-@njit(cache=True)
+@inner_njit(cache=True)
 def isa_altitude_m(p0_hpa, p_hpa):
     return (1.0 - (p_hpa / p0_hpa) ** (1.0 / ISA_EXP)) / ISA_LAPSE
 

@@ -82,6 +82,8 @@ import numpy as np
 import scipy.linalg
 from numba import njit
 
+from qball_common.jit_inner import inner_njit
+
 __all__ = [
     "DrydenScales",
     "DrydenDiscrete",
@@ -321,7 +323,7 @@ def dryden_discrete(scales: DrydenScales, airspeed_m_s: float, dt_s: float) -> D
                           airspeed_m_s=airspeed_m_s, dt_s=dt_s)
 
 
-@njit(cache=True, fastmath=False)
+@inner_njit(cache=True, fastmath=False)
 def dryden_advance(x, phi, chol_q, c, noise, out_uvw):
     """One filter step, in place and without allocation (runs every physics step).
 
@@ -344,7 +346,7 @@ def dryden_advance(x, phi, chol_q, c, noise, out_uvw):
         out_uvw[r] = acc
 
 
-@njit(cache=True, fastmath=False)
+@inner_njit(cache=True, fastmath=False)
 def gust_1cos(t_s, start_s, rise_s, hold_s, peak_m_s):
     """1-cos discrete gust speed at sim time ``t_s`` (m/s).
 

@@ -106,7 +106,7 @@ def test_every_package_that_compiles_kernels_is_in_the_key():
     compiled kernel after an edit of its source."""
     import ast
 
-    compilers = {"njit", "jit", "vectorize", "guvectorize"}
+    compilers = {"njit", "jit", "vectorize", "guvectorize", "inner_njit"}
     root = Path(__file__).resolve().parents[2]
     holders = set()
     for init in root.glob("*/__init__.py"):

@@ -1,0 +1,110 @@
+"""qball_common.jit_inner: kernel helpers compiled without the entry points Python needs."""
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from numba import float64, njit
+
+from qball_common import jit_inner
+from qball_common.jit_inner import InnerDispatcher, inner_njit
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+@inner_njit
+def _scaled_sum(a, k):
+    s = 0.0
+    for i in range(a.shape[0]):
+        s += k * a[i]
+    return s
+
+
+@njit
+def _kernel(a):
+    return _scaled_sum(a, 2.0) + 1.0
+
+
+@inner_njit(float64(float64, float64))
+def _eager(x, y):
+    return x * y - 1.0
+
+
+def test_a_kernel_calls_a_helper_and_the_helper_has_no_python_entry_point():
+    a = np.arange(5.0)
+    assert _kernel(a) == 21.0
+    assert isinstance(_scaled_sum, InnerDispatcher)
+    (sig,) = _scaled_sum.signatures
+    cres = _scaled_sum.overloads[sig]
+    ir = cres.library.get_llvm_str()
+    # its native function is there, the CPython and C wrappers are not
+    assert cres.fndesc.llvm_func_name in ir
+    assert cres.fndesc.llvm_cpython_wrapper_name not in ir
+    assert cres.fndesc.llvm_cfunc_wrapper_name not in ir
+    # the caller is an ordinary kernel: it has its wrapper
+    kres = _kernel.overloads[_kernel.signatures[0]]
+    assert kres.fndesc.llvm_cpython_wrapper_name in kres.library.get_llvm_str()
+
+
+def test_a_call_from_python_runs_the_twin_and_is_counted():
+    a = np.arange(4.0)
+    before = jit_inner.python_calls["_scaled_sum"]
+    assert _scaled_sum(a, 3.0) == 18.0
+    assert _scaled_sum(a, k=0.5) == 3.0
+    assert jit_inner.python_calls["_scaled_sum"] == before + 2
+    assert "_scaled_sum x" in jit_inner.describe_python_calls()
+    # an eagerly compiled helper (a signature given): the same from a kernel and from Python
+    assert _eager(3.0, 2.0) == 5.0
+    assert _eager.signatures == [(float64, float64)]
+
+
+def test_options_it_sets_itself_are_refused():
+    with pytest.raises(TypeError, match="no_cpython_wrapper"):
+        inner_njit(no_cpython_wrapper=False)
+    with pytest.raises(TypeError, match="already jitted"):
+        inner_njit()(_kernel)
+
+
+_HOT_PATHS = r"""
+import numpy as np
+from qball_common import jit_inner
+from autopilot.control import layout as cl
+from autopilot.core import FlightCore
+from autopilot.estimator import I_MOC_QUAT, N_INPUT
+from sitl.params import SimConfig
+from sitl.simulation import Simulator
+from autopilot import warmup as ap_warmup
+from sitl import warmup as sitl_warmup
+
+sitl_warmup.compile_all()
+ap_warmup.core()
+ap_warmup.codec()
+sim = Simulator(SimConfig())
+u = np.full(4, 0.5)
+for _ in range(3):
+    sim.step_and_read(u, 4)
+sim.step(u, 4)
+sim.read_sensor_array()
+sim.reset()
+sensors = np.zeros(N_INPUT)
+sensors[I_MOC_QUAT] = 1.0
+core = FlightCore()
+for armed in (False, True, True):
+    core.step(sensors, np.zeros(cl.N_REF), armed)
+print("CALLS", jit_inner.describe_python_calls())
+"""
+
+
+def test_the_processes_hot_paths_call_no_helper_from_python():
+    # the warm-ups of both processes, the simulator's steps and the flight core's steps: a helper
+    # called from Python there would compile once more, uncached, on every start (on the test
+    # session's cache, which its start compiled)
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    r = subprocess.run([sys.executable, "-c", _HOT_PATHS], cwd=ROOT, env=env,
+                       capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "CALLS None" in r.stdout, r.stdout
