@@ -1,29 +1,91 @@
-"""Loopback port helpers for the orchestration (stack, paper flight, tests, benchmarks)."""
+"""Loopback port helpers for the orchestration (stack, paper flight, tests, benchmarks).
+
+A free port is picked below the system's ephemeral range (the ports the kernel hands out to
+every socket bound to port 0 or connected without a bind: each client socket of every other
+program). A probe that binds port 0 and releases it returns a port of that range, which any
+program may be given again before our process binds it; on a machine running many flights or
+tests side by side that happened (an autopilot's GCS port taken between the probe and its
+start). Below the range only another explicit choice can take it: the ports are drawn at random
+(from the operating system's randomness, not a seeded stream: two processes must not draw the
+same sequence) and each is checked by binding it.
+"""
 from __future__ import annotations
 
+import errno
+import random
 import socket
 
+#: the range free ports are drawn from, [low, high): above the project's fixed port bases
+#: (HIL 4560, GCS 14550, sim-control 14560, GCS link 18570, plus an instance number) and below
+#: Linux's default ephemeral range (32768-60999); lowered to end below a lower ephemeral range
+PICK_RANGE = (20000, 32768)
+#: attempts to find free ports before giving up
+_PICK_ATTEMPTS = 2000
+_rng = random.SystemRandom()
 
-def free_udp_ports(n: int, host: str = "127.0.0.1") -> list[int]:
-    """``n`` distinct UDP ports that are free on ``host`` now (bound together, then released:
-    another program may still take one before it is used, as with any free-port probe)."""
-    socks = []
+
+def _ephemeral_low() -> int | None:
+    """The first port of the system's ephemeral range (None: the system does not tell)."""
     try:
-        for _ in range(n):
-            s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-            s.bind((host, 0))
-            socks.append(s)
+        with open("/proc/sys/net/ipv4/ip_local_port_range", encoding="ascii") as fh:
+            return int(fh.read().split()[0])
+    except (OSError, ValueError, IndexError):
+        return None
+
+
+def _pick_range() -> tuple[int, int] | None:
+    """[low, high) to draw from, or None when the ephemeral range leaves too little room
+    below it (then the kernel's choice, port 0, is all there is)."""
+    low, high = PICK_RANGE
+    eph = _ephemeral_low()
+    if eph is not None:
+        high = min(high, eph)
+    return (low, high) if high - low >= 1000 else None
+
+
+def _free_ports(n: int, kind: int, host: str) -> list[int]:
+    socks: list[socket.socket] = []
+    try:
+        span = _pick_range()
+        if span is None:
+            for _ in range(n):
+                s = socket.socket(socket.AF_INET, kind)
+                s.bind((host, 0))
+                socks.append(s)
+        else:
+            for _ in range(_PICK_ATTEMPTS):
+                if len(socks) == n:
+                    break
+                port = _rng.randrange(*span)
+                s = socket.socket(socket.AF_INET, kind)
+                try:
+                    s.bind((host, port))
+                except OSError as e:
+                    s.close()
+                    if e.errno not in (errno.EADDRINUSE, errno.EACCES):
+                        raise
+                    continue
+                socks.append(s)  # (held until all n are found: distinct ports)
+            else:
+                if len(socks) < n:
+                    raise OSError(errno.EADDRINUSE, f"no {n} free ports in {span[0]}-"
+                                                    f"{span[1] - 1} after {_PICK_ATTEMPTS} tries")
         return [s.getsockname()[1] for s in socks]
     finally:
         for s in socks:
             s.close()
 
 
+def free_udp_ports(n: int, host: str = "127.0.0.1") -> list[int]:
+    """``n`` distinct UDP ports that are free on ``host`` now, below the ephemeral range (bound
+    together, then released: only another program choosing the same port explicitly can take
+    one before it is used; see the module's notes)."""
+    return _free_ports(n, socket.SOCK_DGRAM, host)
+
+
 def free_tcp_port(host: str = "127.0.0.1") -> int:
-    """A TCP port that is free on ``host`` now."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind((host, 0))
-        return s.getsockname()[1]
+    """A TCP port that is free on ``host`` now, below the ephemeral range."""
+    return _free_ports(1, socket.SOCK_STREAM, host)[0]
 
 
 def udp_ports_bound() -> set[int] | None:

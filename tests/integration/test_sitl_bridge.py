@@ -27,6 +27,7 @@ import numpy as np
 import pytest
 
 from qball_common.mavwire import mavlink
+from qball_common.net import free_udp_ports
 from qball_common.proctree import ChildProcess
 
 REPO = Path(__file__).resolve().parents[2]
@@ -115,9 +116,9 @@ def test_fast_actuator_decode_matches_pymavlink():
 # ================================================================================================
 
 def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    """A free port below the ephemeral range (qball_common.net: no client socket of another
+    test can be given it before the SITL binds it)."""
+    return free_udp_ports(1)[0]
 
 
 class SitlProcess:
@@ -489,22 +490,27 @@ def test_no_answer_means_resend_and_no_advance_and_duplicates_do_not_double_step
     ap.connect()
     ap.fly(10)
     t = ap.current.time_usec
-    # When the autopilot stops answering for 150 ms
-    waiting = ap.frames_without_answer(0.15)
-    # Then the SITL re-sends the same frame (same time_usec) and does not advance
-    assert len(waiting) >= 3
+    # When the autopilot stops answering, Then the SITL re-sends the same frame (same
+    # time_usec, every 20 ms) and does not advance (three re-sends, each waited for: the
+    # SITL may be descheduled on a loaded machine)
+    waiting = [ap.next_frame(timeout=2.0) for _ in range(3)]
+    assert None not in waiting, "the SITL stopped re-sending"
     assert {f.time_usec for f in waiting} == {t}
-    # When an answer arrives twice (a duplicate), Then it steps exactly once
+    # When an answer arrives twice (a duplicate), Then it steps exactly once (re-sends of the
+    # frame answered may still be on their way: they are not steps)
     buf = ap.answer(t)
     ap.send_raw(buf)
-    after = ap.frames_without_answer(0.1)
-    assert after, "no frame after the answer"
-    assert {f.time_usec for f in after} == {t + HIL_STEP_US}
+    nxt = ap.next_frame(timeout=2.0, after_us=t)
+    assert nxt is not None, "no frame after the answer"
+    after = [nxt] + ap.frames_without_answer(0.1)
+    assert {f.time_usec for f in after} - {t} == {t + HIL_STEP_US}
     # When a stale answer (an old time_usec) arrives, Then it does not step either
     ap.answer(t)
     ap.answer(t - HIL_STEP_US)
-    assert {f.time_usec for f in ap.frames_without_answer(0.1)} == {t + HIL_STEP_US}
-    ap.current = after[-1]
+    resent = ap.next_frame(timeout=2.0)
+    assert resent is not None, "the SITL stopped re-sending"
+    assert {f.time_usec for f in [resent] + ap.frames_without_answer(0.1)} == {t + HIL_STEP_US}
+    ap.current = resent
     ap.fly(5)
     code = sitl.stop()
     assert code == 0
@@ -560,7 +566,9 @@ def test_garbage_is_counted_and_dropped_and_the_link_keeps_working(start_sitl, a
     for g in garbage:
         ap.send_raw(g)
     # Then a wrong-CRC answer does not step; only re-sends of the same frame arrive
-    assert {f.time_usec for f in ap.frames_without_answer(0.08)} == {t}
+    first = ap.next_frame(timeout=2.0)
+    assert first is not None, "the SITL stopped re-sending"
+    assert {f.time_usec for f in [first] + ap.frames_without_answer(0.08)} == {t}
     ap.fly(20)
     g = gcs(sitl.sim_port)
     for b in garbage:

@@ -50,3 +50,57 @@ def test_wait_names_the_ports_nobody_bound_when_the_server_died_or_time_ran_out(
     ports = free_udp_ports(2)
     assert wait_udp_bound(ports, lambda: False, 10.0) == sorted(ports)  # the server is gone
     assert wait_udp_bound(ports, lambda: True, 0.05) == sorted(ports)  # not within 50 ms
+
+
+def test_free_ports_are_distinct_free_and_below_the_ephemeral_range():
+    from qball_common import net
+
+    low, high = net._pick_range()
+    eph = net._ephemeral_low()
+    assert eph is None or high <= eph
+    for _ in range(20):
+        ports = free_udp_ports(6)
+        assert len(set(ports)) == 6 and all(low <= p < high for p in ports), ports
+        socks = []
+        try:
+            for p in ports:  # each free now: it binds
+                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                s.bind(("127.0.0.1", p))
+                socks.append(s)
+        finally:
+            for s in socks:
+                s.close()
+    t = net.free_tcp_port()
+    assert low <= t < high
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", t))
+
+
+def test_a_taken_port_is_not_returned(monkeypatch):
+    from qball_common import net
+
+    # a range of two ports below the ephemeral range (no other program is given them), the
+    # first taken here: only the second is ever returned, and two are not to be had
+    for _ in range(100):
+        busy = free_udp_ports(1)[0]
+        taken = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        other = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            taken.bind(("127.0.0.1", busy))
+            other.bind(("127.0.0.1", busy + 1))
+            break
+        except OSError:
+            taken.close()
+        finally:
+            other.close()
+    else:
+        pytest.fail("no two adjacent free ports")
+    try:
+        monkeypatch.setattr(net, "_pick_range", lambda: (busy, busy + 2))
+        for _ in range(10):
+            assert free_udp_ports(1) == [busy + 1]
+        monkeypatch.setattr(net, "_PICK_ATTEMPTS", 50)
+        with pytest.raises(OSError, match="no 2 free ports"):
+            free_udp_ports(2)
+    finally:
+        taken.close()
