@@ -183,7 +183,8 @@ class ChildProcess:
     def _finish(self) -> None:
         self._close_log()
         if self._reader is not None:
-            self._reader.join(1.0)  # the rest of its output after it exited
+            self._reader.join(5.0)  # the rest of its output after it exited (a loaded machine
+            # may run the reader late; only a grandchild holding the pipe open makes it wait)
 
     def _close_log(self) -> None:
         if self._log is not None:

@@ -427,9 +427,11 @@ def test_autopilot_internals_and_monitor_show_two_vehicles(procs, router):
             assert sb.wait_connected(20.0) and ab.wait_connected(20.0)
         mon = procs.start("monitor", [sys.executable, "-m", "gcs_tools.bus_common", "monitor",
                                       "--connect", router, "--once", "--duration", "4"])
-        deadline = time.monotonic() + 3.0
+        # publish until the monitor has listened its 4 s and exited (its start may be slow on a
+        # loaded machine: a status published before it subscribed is not seen)
+        deadline = time.monotonic() + 60.0
         last_D = {}
-        while time.monotonic() < deadline:  # about 8x real time, both vehicles
+        while mon.poll() is None and time.monotonic() < deadline:  # about 8x real time
             for sim, core, sb, ab in fleet:
                 R = core.R
                 for _ in range(20):

@@ -47,11 +47,14 @@ def test_mocap_loss_lands_the_vehicle_and_its_return_ends_the_failsafe(stack, gr
 
     # When the motion-capture system loses the vehicle
     assert _set_sim_param(stack.sim_port, "SIM_MOCAP_DROP", 1.0) == 1.0
-    t_drop = gcs.t_s
+    # (the sim time of the drop from the SITL's own log line, stamped with its sim time; the
+    # GCS's clock is that of the last telemetry it read, which may be older)
+    t_drop = float(sitl.wait_log(r"t=([0-9.]+)s INFO \S+: sim-control: SIM_MOCAP_DROP = 1 ",
+                                 5.0).group(1))
     # Then the autopilot reports it and lands (AUTO.LAND) ...
-    gcs.wait(lambda m: m.get_type() == "STATUSTEXT" and "motion capture lost" in m.text, 10.0,
-             "the failsafe's STATUSTEXT")
-    t_fs = gcs.t_s
+    text = gcs.wait(lambda m: m.get_type() == "STATUSTEXT" and "motion capture lost" in m.text,
+                    10.0, "the failsafe's STATUSTEXT")
+    t_fs = text.sim_t  # (the sim time of the telemetry just before it, not of the whole batch)
     gcs.wait_type("HEARTBEAT", 5.0, lambda m: px4_mode(m.custom_mode) == "AUTO.LAND")
     # ... 0.5 s (the estimate is invalid 0.5 s after the last sample) + COM_POS_LOSS_T (0.5 s)
     # of sim time after the drop, give or take a telemetry period

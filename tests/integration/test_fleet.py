@@ -296,6 +296,7 @@ def test_qball_stack_shared_processes_runs_two_processes_per_group(tmp_path, gro
         else:
             assert served == [(b"autopilot.fleet", b"1"), (b"autopilot.fleet", b"2"),
                               (b"sitl.fleet", b"1"), (b"sitl.fleet", b"2")], served
+        stack.wait_log(r"system 3: telemetry to udp", 10.0)  # (printed after the spans line)
         ports = {int(m.group(1)): int(m.group(2)) for m in re.finditer(
             r"system (\d+): telemetry to udp 127\.0\.0\.1:(\d+)", stack.text())}
         assert sorted(ports) == [1, 2, 3]

@@ -11,8 +11,9 @@ from test_sitl_bridge import (  # noqa: F401  (fixtures used here)
     HIL_STEP_US, STARTUP_S, autopilots, gcs, start_sitl)
 
 
-def _heartbeats_without_frames(ap, wall_s: float) -> tuple[int, int, set]:
-    """(HEARTBEATs, HIL_SENSORs, system_status values) that arrive in ``wall_s``."""
+def _heartbeats_without_frames(ap, wall_s: float, after_us: int) -> tuple[int, int, set]:
+    """(HEARTBEATs, HIL_SENSORs of a step after ``after_us``, system_status values) that arrive
+    in ``wall_s`` (a re-send of the frame just answered, already on its way, is not a step)."""
     import time
     hbs = sensors = 0
     states = set()
@@ -27,7 +28,7 @@ def _heartbeats_without_frames(ap, wall_s: float) -> tuple[int, int, set]:
         if m.get_type() == "HEARTBEAT":
             hbs += 1
             states.add(m.system_status)
-        elif m.get_type() == "HIL_SENSOR":
+        elif m.get_type() == "HIL_SENSOR" and m.time_usec > after_us:
             sensors += 1
 
 
@@ -41,7 +42,7 @@ def test_the_clock_holds_at_the_given_sim_time_until_released(start_sitl, autopi
     assert frames[-1].time_usec == 96_000
     ap.answer(frames[-1].time_usec, armed=False)
     # Then no frame comes while the clock is held; the HIL link gets HEARTBEATs (STANDBY)
-    hbs, sensors, states = _heartbeats_without_frames(ap, 1.0)
+    hbs, sensors, states = _heartbeats_without_frames(ap, 1.0, frames[-1].time_usec)
     assert sensors == 0
     # (10 expected at one per 0.1 s; 2 leaves room for a loaded machine)
     assert hbs >= 2 and states == {mavlink.MAV_STATE_STANDBY}
@@ -59,7 +60,10 @@ def test_the_clock_holds_at_the_given_sim_time_until_released(start_sitl, autopi
     nxt = ap.next_frame(timeout=5.0, after_us=96_000)
     assert nxt is not None and nxt.time_usec == 96_000 + HIL_STEP_US
     sitl.wait_log("clock released", 5.0)
-    assert "clock held (hold at 0.100 s)" in sitl.log and "HIL link lost" not in sitl.log
+    # (up to the release: the frame after it is not answered here, so the link is lost later)
+    log = sitl.log
+    held = log[:log.index("clock released")]
+    assert "clock held (hold at 0.100 s)" in held and "HIL link lost" not in held
 
 
 def test_the_clock_holds_when_the_vehicle_disarms_after_a_flight(start_sitl, autopilots, gcs):
@@ -72,7 +76,7 @@ def test_the_clock_holds_when_the_vehicle_disarms_after_a_flight(start_sitl, aut
     ap.answer(t, armed=False)  # the disarm
     # the step with the disarm answer is taken, then the clock stands still: the frame of
     # that step is held back
-    hbs, sensors, _ = _heartbeats_without_frames(ap, 0.8)
+    hbs, sensors, _ = _heartbeats_without_frames(ap, 0.8, t)
     assert sensors == 0 and hbs >= 2  # (8 expected in 0.8 s; room for a loaded machine)
     sitl.wait_log("clock held \\(hold on disarm\\)", 2.0)
     g = gcs(sitl.sim_port)
@@ -99,7 +103,7 @@ def test_a_gust_at_a_flight_time_is_counted_from_the_arming_seen_in_the_answers(
     assert max(v for dt, v in speed.items() if dt < 200_000) == 0.0
     assert max(v for dt, v in speed.items() if 260_000 <= dt <= 390_000) == \
         pytest.approx(3.0, abs=0.1)
-    assert "flight time" in sitl.log or "at t =" in sitl.log
+    sitl.wait_log("flight time|at t =", 2.0)  # (the SITL's line may still be on its way)
     # a bad time reference is DENIED
     ack = g.command(mavlink.MAV_CMD_USER_1, 3.0, 90.0, 0.05, 0.5, 0.2, 2.0)
     assert ack is not None and ack.result == mavlink.MAV_RESULT_DENIED

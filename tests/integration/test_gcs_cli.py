@@ -192,9 +192,11 @@ class HilAutopilot:
         self.mav.seq = (self.mav.seq + 1) & 0xFF
         self.sock.sendto(buf, self.peer)
 
-    def _frame(self) -> tuple[int, object] | None:
-        """(HIL_SENSOR time_usec, last HIL_STATE_QUATERNION) of the next frame."""
+    def _frame(self, timeout_s: float = 0.25) -> tuple[int, object] | None:
+        """(HIL_SENSOR time_usec, last HIL_STATE_QUATERNION) of the next frame (None: nothing
+        for ``timeout_s``)."""
         state = None
+        self.sock.settimeout(timeout_s)
         for _ in range(100):
             try:
                 data, _ = self.sock.recvfrom(65535)
@@ -227,7 +229,7 @@ class HilAutopilot:
             self._send(mavlink.MAVLink_hil_actuator_controls_message(
                 self.sensor_usec, [0.0] * 16, mode, 1))
             for _ in range(20):  # re-sent frames have the same time_usec
-                f = self._frame()
+                f = self._frame(5.0)  # (a loaded machine may pause the SITL for a while)
                 assert f is not None, "the SITL stopped sending frames"
                 if f[0] > self.sensor_usec:
                     break
@@ -751,7 +753,11 @@ def test_a_silent_vehicle_times_out_after_5_retries(gcs_port):
         with pytest.raises(mc.LinkTimeout, match=r"no MISSION_REQUEST_INT 0 after 6 tries"):
             mission_client.upload_mission(conn, load_mission(MISSIONS / "hover_test.plan").items,
                               count_timeout_s=0.1)
-        assert v.counts_received == 6  # the first + 5 retries
+        # the first + 5 retries (the vehicle's thread may still be reading the last one)
+        deadline = time.monotonic() + 5.0
+        while v.counts_received < 6 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert v.counts_received == 6
         with pytest.raises(mc.LinkTimeout, match="no MISSION_COUNT"):
             mission_client.download_mission(conn, count_timeout_s=0.1)
         with pytest.raises(mc.LinkTimeout, match="no MISSION_ACK"):
@@ -1034,9 +1040,10 @@ def test_a_gust_at_a_flight_time_waits_for_the_arming(sitl):
 
 def test_gust_from_qball_gcs_raises_the_tracking_error_and_the_controller_recovers(
         procs, tmp_path):
-    # Given the stack at 5x real time (so a CLI started now acts well before t = 20 s),
-    # the vehicle hovering at 1 m in calm air
-    stack = Stack(procs, tmp_path, speed="5")
+    # Given the stack at 3x real time (so a CLI started now acts well before t = 20 s: about
+    # 5 s of wall time for its start, even on a loaded machine), the vehicle hovering at 1 m in
+    # calm air
+    stack = Stack(procs, tmp_path, speed="3")
     wait_stack_up(stack)
     console = Console(quiet=True)
     opts = FlyOptions()

@@ -219,6 +219,9 @@ def test_replies_go_back_to_the_client_with_their_own_impairment(proxies):
     try:
         p = proxies(target.getsockname(), down=Impairment(loss=0.5), seed=5)
         early = send_numbered(client, p.listen_address, n, sink=client)
+        # (every echo through the proxy first: a loaded machine may pause its threads longer
+        # than the receiver's quiet time)
+        wait_until(lambda: p.counters["down"]["in"] == n, 10.0, "the echoes through the proxy")
         got = receive_numbers(client, got=early)
     finally:
         stop.set()
@@ -400,6 +403,10 @@ def test_the_command_line_forwards_and_prints_the_counters_its_seed_predicts(pro
     Then it exits 0 and prints per-direction counters whose drops and duplicates are exactly
     what seed 7's decisions say, and the target received that many."""
     n = 300
+    decider = Decider(Impairment(loss=0.3, dup=0.05), 7, "up")
+    d = [decider.next() for _ in range(n)]
+    dropped = sum(x.drop for x in d)
+    duplicated = sum(1 for x in d if not x.drop and x.copies == 2)
     listen, = free_udp_ports(1)
     target = udp_socket()
     client = udp_socket()
@@ -410,17 +417,14 @@ def test_the_command_line_forwards_and_prints_the_counters_its_seed_predicts(pro
             "--dup", "0.05", "--seed", "7"])
         p.wait_log(r"listening on 127\.0\.0\.1:\d+", 20.0)
         early = send_numbered(client, ("127.0.0.1", listen), n, sink=target)
-        got = receive_numbers(target, quiet_s=0.5, got=early)
+        # every datagram the seed forwards, before the signal (a paused forwarder is waited for)
+        got = receive_numbers(target, quiet_s=10.0, max_n=n - dropped + duplicated, got=early)
         p.proc.send_signal(sig)
         assert p.wait(10.0) == 0
     finally:
         target.close()
         client.close()
     out = p.text()
-    decider = Decider(Impairment(loss=0.3, dup=0.05), 7, "up")
-    d = [decider.next() for _ in range(n)]
-    dropped = sum(x.drop for x in d)
-    duplicated = sum(1 for x in d if not x.drop and x.copies == 2)
     m = re.search(r"up +\(client -> target\): in (\d+) forwarded (\d+) dropped (\d+) "
                   r"duplicated (\d+)", out)
     assert m, out
@@ -860,7 +864,9 @@ def test_a_repeated_frame_is_answered_again_without_stepping_twice(fake_sitl_aut
     t_us = 4000 * 51
     first = sitl.step(t_us)
     sitl.send(sitl.frame(t_us))
-    again = [a for a in sitl.answers(0.5) if a.time_usec == t_us]
+    # (its answer waited for as long as a loaded machine may need, then 0.2 s for a second)
+    got = sitl.answers(5.0, until_usec=t_us)
+    again = [a for a in got + sitl.answers(0.2) if a.time_usec == t_us]
     assert len(again) == 1
     assert list(again[0].controls[:4]) == list(first.controls[:4])
     assert any(v != 0.0 for v in first.controls[:4]), "the controller must be running"

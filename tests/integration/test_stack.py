@@ -386,7 +386,11 @@ def test_heartbeat_and_telemetry_rates_in_sim_time(stack, ground_station, speed)
 
     stamps: dict[str, list[float]] = {k: [] for k in TELEMETRY_HZ}
     t_start, wall0 = gcs.t_s, time.monotonic()
+    t_end = t_start
     for m in gcs.run_for_sim(window_s, wall_timeout=3.0 + 20.0):
+        # (the window ends at the last message counted: the GCS's clock is that of the newest
+        # message of the batch it read, whose rest is not yielded)
+        t_end = m.sim_t if m.sim_t is not None else t_end
         kind = m.get_type()
         if kind == "HEARTBEAT":
             assert m.type == mavlink.MAV_TYPE_QUADROTOR
@@ -397,7 +401,7 @@ def test_heartbeat_and_telemetry_rates_in_sim_time(stack, ground_station, speed)
             else:
                 stamps[kind].append(m.time_boot_ms * 1e-3 if hasattr(m, "time_boot_ms")
                                     else m.sim_t)
-    t_end, wall = gcs.t_s, time.monotonic() - wall0
+    wall = time.monotonic() - wall0
     span = t_end - t_start
     factor = span / wall
     print(f"--speed {speed:g}: {span:.2f} s of sim time in {wall:.2f} s wall "

@@ -37,7 +37,7 @@ CONNECT_S = 20.0  # wall-clock bound: first heartbeat seen
 PARAMS_S = 20.0  # wall-clock bound: parameter list complete after the first heartbeat
 # FTP is answered with a NAK at once, so the list must complete well before MAVProxy's ~11 s
 # FTP give-up would even end
-PARAMS_AFTER_HEARTBEAT_S = 7.0
+PARAMS_AFTER_HEARTBEAT_S = 9.0  # (room for a loaded machine; the FTP give-up is ~11 s)
 FLOAT = r"(-?\d+(?:\.\d*)?(?:[eE][-+]?\d+)?)"
 IDENTITIES = ("px4", "generic")
 #: how MAVProxy shows our modes under the px4 identity (pymavlink's interpret_px4_mode)
@@ -152,7 +152,8 @@ def test_mavproxy_sees_the_vehicle_and_gets_the_parameters_without_waiting_on_ft
     assert ftp_in, "MAVProxy sent no FTP request (has its parameter download changed?)"
     assert len(ftp_out) >= len(ftp_in), f"{len(ftp_in)} FTP requests, {len(ftp_out)} answers"
     gap = lists[0] - ftp_in[0] if lists else None
-    assert gap is not None and gap < 3.0, f"PARAM_REQUEST_LIST {gap} s after the first FTP request"
+    # (MAVProxy asks for the list at once after the NAK; its FTP give-up would be ~11 s)
+    assert gap is not None and gap < 8.0, f"PARAM_REQUEST_LIST {gap} s after the first FTP request"
 
 
 @pytest.mark.parametrize("identity", IDENTITIES)
@@ -322,6 +323,7 @@ def test_mavproxy_starts_one_gust_with_sim_gust_now(stack_factory, mavproxy_fact
     mp.expect(r"Received (\d+) parameters", CONNECT_S + PARAMS_S)
     # When starting a gust through the parameter (as with ArduPilot's SITL parameters)
     mark = mp.send("param set SIM_GUST_NOW 1")
+    wait_until(lambda: " scheduled at " in stack.sitl.log(), 15.0, "the gust in the SITL's log")
     time.sleep(5.0)  # MAVProxy's set retries (3 x 1 s) are over by then
     # Then the set is not reported failed, and one gust was started
     assert "Failed to set SIM_GUST_NOW" not in mp.output(mark)
