@@ -642,11 +642,29 @@ def _option_argv(opts: StackOptions, config: Path | None,
     return sitl, ap
 
 
+#: start-ups tried when a port chosen free was taken by another program before the process
+#: meant for it bound it (each try on newly chosen ports)
+PORT_TAKEN_TRIES = 3
+
+
 def start_stack(**options) -> SitlStack:
     """Start a stack with the :class:`StackOptions` given as keywords (``controller``,
     ``config``, ``seed``, ``speed``, ``signing_key``, ``zenoh``, ``hold_at_s``, ``log_dir``,
     ...) and return it once the vehicle is up; use it as a context manager. StackError when
-    it does not come up (nothing is left running then)."""
+    it does not come up (nothing is left running then). A child that exits at start-up because
+    its free port was taken in the meantime (another program chose the same one) is started
+    again on other ports, up to :data:`PORT_TAKEN_TRIES` times in all."""
+    for attempt in range(1, PORT_TAKEN_TRIES + 1):
+        try:
+            return _start_stack_once(**options)
+        except StackError as exc:
+            if "the port is in use" not in str(exc) or attempt == PORT_TAKEN_TRIES:
+                raise
+    raise AssertionError("unreachable")  # pragma: no cover
+
+
+def _start_stack_once(**options) -> SitlStack:
+    """One start-up of :func:`start_stack` on newly chosen free ports."""
     opts = StackOptions(**options)
     config = _config_path(opts.config)
     speed_text, _ = _speed(opts.speed)

@@ -137,3 +137,35 @@ def test_signed_links_and_the_zenoh_truth_stream(tmp_path):
     k = int(round(last["t_s"] / 0.004)) - 1  # truth-log rows are HIL steps of 4 ms from 4 ms
     assert abs(flight.t_s[k] - last["t_s"]) < 1e-9
     assert max(abs(a - b) for a, b in zip(flight.pos_enu_m[k], last["pos_enu_m"])) < 1e-6
+
+
+def test_a_free_port_taken_before_its_process_bound_it_is_chosen_again(tmp_path, monkeypatch):
+    """Given another program that takes the autopilot's chosen GCS-link port between the
+    choice and the autopilot's start (here: it is bound before the stack starts), Then the
+    autopilot's start-up error ("the port is in use") makes the stack start again on newly
+    chosen ports, and it comes up and flies."""
+    import socket
+
+    from qball_common import net
+    from qball_flights import harness
+
+    taken = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    taken.bind(("127.0.0.1", 0))
+    busy = taken.getsockname()[1]
+    chosen = []
+
+    def pick(n, host="127.0.0.1"):
+        ports = net.free_udp_ports(n, host)
+        if not chosen:
+            ports[2] = busy  # hil, sim-control, the GCS link, ...: the first try's GCS link
+        chosen.append(list(ports))
+        return ports
+
+    monkeypatch.setattr(harness, "free_udp_ports", pick)
+    try:
+        with start_stack(speed="max", log_dir=tmp_path) as stack:
+            assert len(chosen) == 2
+            assert stack.ports.gcs_link == chosen[1][2] != busy
+            assert stack.gcs.param_get("MPC_XY_VEL_MAX") > 0.0  # the new link answers
+    finally:
+        taken.close()
