@@ -22,6 +22,7 @@ other's entry, and a helper loaded for a Python call would have no entry point t
 """
 from __future__ import annotations
 
+import inspect
 import threading
 from collections import Counter
 
@@ -61,7 +62,7 @@ class InnerDispatcher(CPUDispatcher):
 def inner_njit(*sigs, cache: bool = False, **options):
     """``@inner_njit(cache=True)`` or ``@inner_njit(SIG, cache=True)``: ``numba.njit`` for a
     helper that only kernels call (the same options; see the module's notes)."""
-    if len(sigs) == 1 and callable(sigs[0]) and not options and not cache:
+    if len(sigs) == 1 and inspect.isfunction(sigs[0]) and not options and not cache:
         return inner_njit()(sigs[0])  # bare @inner_njit
     if any(key in options for key in NO_ENTRY_POINTS):
         raise TypeError("inner_njit sets no_cpython_wrapper and no_cfunc_wrapper itself")
