@@ -92,7 +92,14 @@ def start_fleet(count: int, groups: int | str = "auto", **options) -> SitlFleet:
     :class:`qball_flights.harness.StackOptions` given as keywords (``controller``, ``config``,
     ``seed`` of the first vehicle, ``speed``, ``signing_key``, ``hold_at_s``, ``log_dir``,
     ...; not ``zenoh``) and return the fleet once every vehicle is up. StackError when one does
-    not come up (nothing is left running then)."""
+    not come up (nothing is left running then). A process that exits at start-up because a
+    chosen free port was taken in the meantime is started again on other ports, as
+    :func:`qball_flights.harness.start_stack` does."""
+    return h._retrying_taken_ports(_start_fleet_once, count, groups, **options)
+
+
+def _start_fleet_once(count: int, groups: int | str, **options) -> SitlFleet:
+    """One start-up of :func:`start_fleet` on newly chosen free ports."""
     if not (isinstance(count, int) and 1 <= count <= 254):
         raise ValueError(f"count must be an integer in 1..254, got {count!r}")
     split = fleet_groups.split(count, groups)  # ValueError for a bad ``groups``

@@ -645,6 +645,20 @@ def _option_argv(opts: StackOptions, config: Path | None,
 #: start-ups tried when a port chosen free was taken by another program before the process
 #: meant for it bound it (each try on newly chosen ports)
 PORT_TAKEN_TRIES = 3
+#: what a child says at start-up when its port is taken (qball-autopilot; the fleet processes)
+_PORT_TAKEN = ("the port is in use", "Address already in use")
+
+
+def _retrying_taken_ports(start_once, *args, **options):
+    """``start_once(*args, **options)``, started again when it raised a StackError because a
+    child's chosen free port was taken in the meantime (:data:`PORT_TAKEN_TRIES` in all)."""
+    for attempt in range(1, PORT_TAKEN_TRIES + 1):
+        try:
+            return start_once(*args, **options)
+        except StackError as exc:
+            if attempt == PORT_TAKEN_TRIES or not any(t in str(exc) for t in _PORT_TAKEN):
+                raise
+    raise AssertionError("unreachable")  # pragma: no cover
 
 
 def start_stack(**options) -> SitlStack:
@@ -654,13 +668,7 @@ def start_stack(**options) -> SitlStack:
     it does not come up (nothing is left running then). A child that exits at start-up because
     its free port was taken in the meantime (another program chose the same one) is started
     again on other ports, up to :data:`PORT_TAKEN_TRIES` times in all."""
-    for attempt in range(1, PORT_TAKEN_TRIES + 1):
-        try:
-            return _start_stack_once(**options)
-        except StackError as exc:
-            if "the port is in use" not in str(exc) or attempt == PORT_TAKEN_TRIES:
-                raise
-    raise AssertionError("unreachable")  # pragma: no cover
+    return _retrying_taken_ports(_start_stack_once, **options)
 
 
 def _start_stack_once(**options) -> SitlStack:
