@@ -144,3 +144,26 @@ def start_router(procs: PopenProcs) -> str:
                            "--log-level", "WARNING"])
     wait_tcp(port, 20.0)
     return ep
+
+
+class TakenLinkPorts:
+    """A stand-in for ``free_udp_ports`` in a harness module (monkeypatched there): the first
+    choice's third port (a stack's GCS link: hil, sim-control, link, ...) is one another socket
+    holds (:attr:`busy`), as if another program took it between the choice and the process
+    meant for it; every choice is kept in :attr:`chosen`. Close it at the end."""
+
+    def __init__(self):
+        self._taken = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self._taken.bind(("127.0.0.1", 0))
+        self.busy = self._taken.getsockname()[1]
+        self.chosen: list[list[int]] = []
+
+    def __call__(self, n: int, host: str = "127.0.0.1") -> list[int]:
+        ports = free_udp_ports(n, host)
+        if not self.chosen:
+            ports[2] = self.busy
+        self.chosen.append(list(ports))
+        return ports
+
+    def close(self) -> None:
+        self._taken.close()

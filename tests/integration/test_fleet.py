@@ -23,7 +23,7 @@ from gcs_tools.spiral import hover_mission
 from qball_common.mavwire import mavlink
 from qball_common.net import free_udp_ports
 from qball_flights.gcs_client import GcsClient
-from net_harness import Procs
+from net_harness import Procs, TakenLinkPorts
 
 REPO = Path(__file__).resolve().parents[2]
 STARTUP_S = 120.0  # wall: a first start compiles the numba kernels; the machine may be busy
@@ -348,32 +348,20 @@ def test_the_harness_fleet_starts_again_when_a_chosen_port_was_taken(tmp_path, m
     ``start_fleet(2)`` (taken between the choice and the fleet autopilot's start), Then the
     fleet autopilot's start-up error makes the fleet start again on newly chosen ports, and
     both vehicles come up on them."""
-    from qball_common import net
     from qball_flights import fleet_harness
     from qball_flights.fleet_harness import start_fleet
 
-    taken = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    taken.bind(("127.0.0.1", 0))
-    busy = taken.getsockname()[1]
-    chosen = []
-
-    def pick(n, host="127.0.0.1"):
-        ports = net.free_udp_ports(n, host)
-        if not chosen:
-            ports[2] = busy  # hil, sim-control, the GCS link, ...: vehicle 1's, first try
-        chosen.append(list(ports))
-        return ports
-
+    pick = TakenLinkPorts()
     monkeypatch.setattr(fleet_harness, "free_udp_ports", pick)
     try:
         with start_fleet(2, speed="max", log_dir=tmp_path, startup_timeout_s=STARTUP_S) as fleet:
-            assert len(chosen) == 4  # two vehicles, twice
+            assert len(pick.chosen) == 4  # two vehicles, twice
             links = [v.ports.gcs_link for v in fleet.vehicles]
-            assert links == [chosen[2][2], chosen[3][2]] and busy not in links
+            assert links == [pick.chosen[2][2], pick.chosen[3][2]] and pick.busy not in links
             for v in fleet.vehicles:
                 assert v.gcs.param_get("MPC_XY_VEL_MAX") > 0.0  # each link answers
     finally:
-        taken.close()
+        pick.close()
 
 
 def test_the_harness_fleet_flies_one_vehicle_and_leaves_the_other_on_the_ground(tmp_path):

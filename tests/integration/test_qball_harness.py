@@ -16,6 +16,7 @@ import pytest
 
 from gcs_tools.spiral import hover_mission
 from qball_flights.harness import start_stack
+from net_harness import TakenLinkPorts
 
 
 def _gone(pid: int) -> bool:
@@ -144,28 +145,14 @@ def test_a_free_port_taken_before_its_process_bound_it_is_chosen_again(tmp_path,
     choice and the autopilot's start (here: it is bound before the stack starts), Then the
     autopilot's start-up error ("the port is in use") makes the stack start again on newly
     chosen ports, and it comes up and flies."""
-    import socket
-
-    from qball_common import net
     from qball_flights import harness
 
-    taken = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    taken.bind(("127.0.0.1", 0))
-    busy = taken.getsockname()[1]
-    chosen = []
-
-    def pick(n, host="127.0.0.1"):
-        ports = net.free_udp_ports(n, host)
-        if not chosen:
-            ports[2] = busy  # hil, sim-control, the GCS link, ...: the first try's GCS link
-        chosen.append(list(ports))
-        return ports
-
+    pick = TakenLinkPorts()
     monkeypatch.setattr(harness, "free_udp_ports", pick)
     try:
         with start_stack(speed="max", log_dir=tmp_path) as stack:
-            assert len(chosen) == 2
-            assert stack.ports.gcs_link == chosen[1][2] != busy
+            assert len(pick.chosen) == 2
+            assert stack.ports.gcs_link == pick.chosen[1][2] != pick.busy
             assert stack.gcs.param_get("MPC_XY_VEL_MAX") > 0.0  # the new link answers
     finally:
-        taken.close()
+        pick.close()
