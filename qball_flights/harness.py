@@ -685,6 +685,12 @@ def _start_stack_once(**options) -> SitlStack:
         else:
             log_dir = Path(opts.log_dir)
             log_dir.mkdir(parents=True, exist_ok=True)
+        # a first run compiles both processes' kernels, in parallel, and says so (as
+        # qball-stack and the main job do); before the free ports are chosen, so that they are
+        # not left unbound for the compile's tens of seconds
+        if jit_cache.announce(("sitl", "autopilot"), "qball_flights.harness"):
+            from .precompile import precompile
+            precompile()
         res.instance = i = _take_instance()
         # our listening port first (bound here, so it cannot be taken between probe and use)
         vehicle = mc.Connection(mc.Endpoint("udpin", "127.0.0.1", 0), want_sysid=1 + i,
@@ -718,11 +724,6 @@ def _start_stack_once(**options) -> SitlStack:
             _wait_tcp(zenoh_port, router, opts.startup_timeout_s)
             sitl += ["--zenoh", ep]
             ap += ["--zenoh", ep]
-        # a first run compiles both processes' kernels, in parallel, and says so (as
-        # qball-stack and the main job do)
-        if jit_cache.announce(("sitl", "autopilot"), "qball_flights.harness"):
-            from .precompile import precompile
-            precompile()
         sitl_child = Child("qball-sitl", sitl, log_dir / "sitl.log")
         ap_child = Child("qball-autopilot", ap, log_dir / "autopilot.log")
         res.children += [sitl_child, ap_child]
