@@ -53,23 +53,21 @@ def _free_ports(n: int, kind: int, host: str) -> list[int]:
                 s.bind((host, 0))
                 socks.append(s)
         else:
-            for _ in range(_PICK_ATTEMPTS):
-                if len(socks) == n:
-                    break
-                port = _rng.randrange(*span)
+            tries = 0
+            while len(socks) < n:
+                if tries == _PICK_ATTEMPTS:
+                    raise OSError(errno.EADDRINUSE, f"no {n} free ports in {span[0]}-"
+                                                    f"{span[1] - 1} after {_PICK_ATTEMPTS} tries")
+                tries += 1
                 s = socket.socket(socket.AF_INET, kind)
                 try:
-                    s.bind((host, port))
+                    s.bind((host, _rng.randrange(*span)))
                 except OSError as e:
                     s.close()
                     if e.errno not in (errno.EADDRINUSE, errno.EACCES):
                         raise
                     continue
                 socks.append(s)  # (held until all n are found: distinct ports)
-            else:
-                if len(socks) < n:
-                    raise OSError(errno.EADDRINUSE, f"no {n} free ports in {span[0]}-"
-                                                    f"{span[1] - 1} after {_PICK_ATTEMPTS} tries")
         return [s.getsockname()[1] for s in socks]
     finally:
         for s in socks:

@@ -652,13 +652,13 @@ _PORT_TAKEN = ("the port is in use", "Address already in use")
 def _retrying_taken_ports(start_once, *args, **options):
     """``start_once(*args, **options)``, started again when it raised a StackError because a
     child's chosen free port was taken in the meantime (:data:`PORT_TAKEN_TRIES` in all)."""
-    for attempt in range(1, PORT_TAKEN_TRIES + 1):
+    for _ in range(PORT_TAKEN_TRIES - 1):
         try:
             return start_once(*args, **options)
         except StackError as exc:
-            if attempt == PORT_TAKEN_TRIES or not any(t in str(exc) for t in _PORT_TAKEN):
+            if not any(t in str(exc) for t in _PORT_TAKEN):
                 raise
-    raise AssertionError("unreachable")  # pragma: no cover
+    return start_once(*args, **options)  # the last try: whatever it raises
 
 
 def start_stack(**options) -> SitlStack:

@@ -328,6 +328,13 @@ def test_paper_flight_through_the_processes_matches_the_in_process_flight(stack,
     assert code == 0, sitl.text()[-2000:]
     sitl.wait_log(r"reached --stop-at", 1.0)
     assert stack.autopilot.alive(), "the autopilot must outlive its simulator"
+    stack.autopilot.signal(signal.SIGTERM)
+    assert stack.autopilot.wait(10.0) == 0
+    # neither process ran a kernel helper from Python in the whole flight (each such helper
+    # is compiled again, uncached, at every start: qball_common.jit_inner; logged at exit)
+    for proc in (sitl, stack.autopilot):
+        assert "stopped after" in proc.text(), proc.text()[-2000:]
+        assert "kernel helpers called from Python" not in proc.text(), proc.text()[-2000:]
 
     wire = read_truth_log(truth)
     ref = fly_paper("rbf", "strong", 0)
