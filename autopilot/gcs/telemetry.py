@@ -146,6 +146,12 @@ def next_on_grid(t_s: float, interval_s: float) -> float:
     return (math.floor(t_s / interval_s + 1e-6) + 1.0) * interval_s
 
 
+def first_on_grid(t_s: float, interval_s: float) -> float:
+    """The first multiple of ``interval_s`` at or after sim time ``t_s`` (``t_s`` itself when
+    it is one, to rounding): where a stream asked for at ``t_s`` takes its first sample."""
+    return math.ceil(t_s / interval_s - 1e-6) * interval_s
+
+
 class _Stream:
     __slots__ = ("msg_id", "interval_s", "next_s")
 
@@ -281,11 +287,13 @@ class Telemetry:
         return due
 
     def set_interval(self, msg_id: int, interval_s: float) -> None:
-        """A stream's new interval in sim seconds (-1: off), its next sample at the next
-        update (SET_MESSAGE_INTERVAL)."""
+        """A stream's new interval in sim seconds (-1: off), its next sample on its grid at or
+        after now (SET_MESSAGE_INTERVAL): the samples of a flight do not depend on when a
+        ground station asked, which the wall clock decides."""
         stream = self.streams[msg_id]
         stream.interval_s = interval_s
-        stream.next_s = self.link.t_s
+        if interval_s > 0.0:
+            stream.next_s = first_on_grid(self.link.t_s, interval_s)
         self._quiet_until_s = -math.inf
 
     def _build(self, builder) -> list:

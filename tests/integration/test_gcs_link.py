@@ -395,6 +395,22 @@ def test_set_message_interval_changes_disables_and_restores_a_rate(bench):
     assert bench.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, att, 0)[0] == RESULT_ACCEPTED
 
 
+def test_a_stream_asked_for_between_two_samples_keeps_to_its_grid_of_sim_time(bench):
+    """Asked for at any sim time (the wall clock decides when a ground station's request
+    arrives), a stream is sampled on the multiples of its interval only: the same samples at
+    any speed. (It was sampled first at the request's time, off the grid.)"""
+    att = mavlink.MAVLINK_MSG_ID_ATTITUDE
+    for offset_steps in (1, 3, 25):  # 4, 12 and 100 ms: off and on the 100 ms grid
+        bench.step(offset_steps)
+        result, got = bench.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, att, 100_000)
+        assert result == RESULT_ACCEPTED
+        got += bench.step(250)
+        stamps = [m.time_boot_ms for m in of_type(got, "ATTITUDE")]
+        assert len(stamps) >= 9
+        assert all(ms % 100 == 0 for ms in stamps), stamps
+    assert bench.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, att, 0)[0] == RESULT_ACCEPTED
+
+
 def test_statustext_carries_every_commander_message_and_chunks_long_ones(bench):
     long_text = "payload swing above the limit: " + "x" * 90
     bench.commander.say(mavlink.MAV_SEVERITY_WARNING, "short one")
