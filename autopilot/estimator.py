@@ -60,7 +60,7 @@ ROPE_TAUT = 1.0
 ROPE_SLACK = 2.0
 
 
-@inner_njit(cache=True)
+@inner_njit
 def _quat_mul(aw, ax, ay, az, bw, bx, by, bz):
     return (aw * bw - ax * bx - ay * by - az * bz,
             aw * bx + ax * bw + ay * bz - az * by,
@@ -68,7 +68,7 @@ def _quat_mul(aw, ax, ay, az, bw, bx, by, bz):
             aw * bz + ax * by - ay * bx + az * bw)
 
 
-@inner_njit(cache=True)
+@inner_njit
 def _rot(qw, qx, qy, qz, vx, vy, vz):
     """R(q) v, q body->world."""
     r00 = 1.0 - 2.0 * (qy * qy + qz * qz)
@@ -84,7 +84,7 @@ def _rot(qw, qx, qy, qz, vx, vy, vz):
             r20 * vx + r21 * vy + r22 * vz)
 
 
-@inner_njit(cache=True)
+@inner_njit
 def _hist_interp(ES, t, out):
     """Estimate at time ``t`` interpolated between the two history rows that bracket it
     (nearest end row outside the stored span). ``out`` (HIST_W - H_POS): the row from H_POS
@@ -133,7 +133,7 @@ def _hist_interp(ES, t, out):
     return True
 
 
-@inner_njit(cache=True)
+@inner_njit
 def _hist_store(ES, row, t, qw, qx, qy, qz):
     base = ES_HIST + HIST_W * row
     ES[base + H_T] = t
@@ -147,7 +147,7 @@ def _hist_store(ES, row, t, qw, qx, qy, qz):
     ES[base + H_BETA] = ES[ES_SW + 1]
 
 
-@njit(cache=True)
+@njit(cache=True, no_cfunc_wrapper=True)
 def estimator_step(ES, Q, S, dt, E_out):
     """Advance the estimate by ``dt`` with the sensor frame ``S``; write the controller's
     estimate vector ``E_out`` (layout E_* of autopilot.control.layout). Returns True while

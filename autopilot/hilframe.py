@@ -36,6 +36,7 @@ from numba import njit, types
 
 from qball_common.jit_inner import inner_njit
 from qball_common.mavwire import x25_accumulate_jit as _crc_byte  # the checksum, compiled
+from qball_common.wirebytes import get_i64_le as _get_i64_le, put_le as _put_le
 
 from .layout import (
     F_ACC_L1, F_GYRO_L1, F_MOCAP_POS, F_PAY, F_POS2, I_ACC, I_ALPHA, I_BARO_ALT, I_BETA, I_GYRO,
@@ -101,7 +102,7 @@ def unpack_result(r: int) -> tuple[int, int, int, int, bool]:
             (r >> (_OFF_BITS + 2 * _CNT_BITS)) & _CNT_MASK, bool(r & DR_TRUTH))
 
 
-@inner_njit(cache=True)
+@inner_njit
 def _result(i, frames, nonfinite, stale, truth):
     return (i | (frames << _OFF_BITS) | (nonfinite << (_OFF_BITS + _CNT_BITS))
             | (stale << (_OFF_BITS + 2 * _CNT_BITS)) | truth)
@@ -111,7 +112,7 @@ _DECODE_SIG = types.int64(types.Bytes(types.uint8, 1, "C", readonly=True),
                           types.float64[::1], types.int64[::1], types.float64[::1])
 
 
-@njit(_DECODE_SIG, cache=True)
+@njit(_DECODE_SIG, cache=True, no_cfunc_wrapper=True)
 def decode_frames(data, S, K, F):
     """Apply the frames of ``data`` from its start to ``S`` and the link state in ``K``, ``F``
     until the first one that is not taken here; returns that offset (``len(data)`` when all
@@ -123,8 +124,7 @@ def decode_frames(data, S, K, F):
             or K[K_HAVE_FT] > 1 or K[K_MOCAP_PY] != 0):
         return 0
     pay = np.zeros(64, dtype=np.uint8)
-    f4 = pay.view(np.float32)
-    q8 = pay.view(np.int64)
+    f4 = pay.view(np.float32)  # the float32 fields; time_usec is read byte by byte (get_i64_le)
     id_sensor = K[K_ID]
     id_mocap = K[K_ID + 1]
     id_debug = K[K_ID + 2]
@@ -165,7 +165,7 @@ def decode_frames(data, S, K, F):
             pay[j] = data[i + 10 + j]
         for j in range(m, need):
             pay[j] = 0
-        t = q8[0]
+        t = _get_i64_le(pay, 0)
         if t < 0:  # beyond int64 (time_usec is unsigned): Python's integers take it
             break
         have = K[K_HAVE_FT]
@@ -295,7 +295,7 @@ def decode_frames(data, S, K, F):
     return _result(i, frames, nonfinite, stale, truth)
 
 
-@inner_njit(cache=True)
+@inner_njit
 def _f32_ok(v):
     """float32(v) packs as struct does and is finite (else the Python encoder decides)."""
     return math.isfinite(v) and np.isfinite(np.float32(v))
@@ -304,7 +304,7 @@ def _f32_ok(v):
 _ENCODE_SIG = types.int64(types.uint8[::1], types.float64[:], types.int64[::1])
 
 
-@njit(_ENCODE_SIG, cache=True)
+@njit(_ENCODE_SIG, cache=True, no_cfunc_wrapper=True)
 def encode_actuators(buf, u, K):
     """The HIL_ACTUATOR_CONTROLS answering the current frame (time_usec = K_FT, 0 without a
     frame; flags = 1, lockstep) with sequence number K_SEQ and mode K_MODE: controls[0..3] =
@@ -319,10 +319,9 @@ def encode_actuators(buf, u, K):
             or buf.shape[0] < ACT_BYTES):
         return -1
     pay = np.zeros(88, dtype=np.uint8)
-    f4 = pay.view(np.float32)
-    q8 = pay.view(np.int64)
-    q8[0] = t
-    q8[1] = 1
+    f4 = pay.view(np.float32)  # the float32 fields; the integers go in byte by byte (put_le)
+    _put_le(pay, 0, t, 8)
+    _put_le(pay, 8, 1, 8)
     if mode != 0:
         if u.shape[0] < 4:
             return -1

@@ -66,7 +66,7 @@ SETTLE_S = 1.0
 MASS_MAX_KG = 5.0
 
 
-@inner_njit(cache=True)
+@inner_njit
 def payload_id_step(ES, G, S, E, C, dt, armed):
     """Update the rope-length and mass fits and write the payload in use to ``E_PAY_M`` /
     ``E_PAY_L`` and ``ES_PID_M`` / ``ES_PID_L``. ``C`` is the cascade state of the previous

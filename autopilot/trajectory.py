@@ -27,7 +27,7 @@ HELIX_RADIUS_M = 2.0
 HELIX_CLIMB_M_S = 0.1
 
 
-@inner_njit(cache=True)
+@inner_njit
 def _helix(phase, out):
     """The helix at ``phase`` (s): position, velocity and acceleration into ``out[0:9]``
     (the reference's R_POS, R_VEL, R_ACC; no temporary arrays: this runs every control
@@ -46,7 +46,7 @@ def _helix(phase, out):
     out[8] = 0.0
 
 
-@njit(cache=True)
+@njit(cache=True, no_cfunc_wrapper=True)
 def paper_reference(t_s, onset_s, takeoff_start_s, out):
     """Write the paper's reference at ``t_s`` into ``out`` (layout R_* of
     autopilot.control.layout: pos, vel, acc, yaw)."""
@@ -82,7 +82,7 @@ def paper_reference(t_s, onset_s, takeoff_start_s, out):
         out[6 + i] = out[6 + i] * rate * rate + vel * drate
 
 
-@njit(cache=True)
+@njit(cache=True, no_cfunc_wrapper=True)
 def _reference_rows(t_s, onset_s, takeoff_start_s, out):
     for k in range(t_s.shape[0]):
         paper_reference(t_s[k], onset_s, takeoff_start_s, out[k])

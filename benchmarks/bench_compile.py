@@ -19,7 +19,7 @@ and after, the ratio of each tree to the first one by median, and with ``--basel
 ``--json`` of an earlier run) the ratio to that file's first tree.
 
     python benchmarks/bench_compile.py [--repeat 3] [--tree before=DIR --tree after=.]
-                                       [--json OUT.json] [--baseline BEFORE.json]
+                                       [--main-only] [--json OUT.json] [--baseline BEFORE.json]
 """
 from __future__ import annotations
 
@@ -124,9 +124,9 @@ def time_main_job(tree: Path, cache: Path, out: Path) -> tuple[float, str]:
     return wall, hashlib.sha256((out / "truth.bin").read_bytes()).hexdigest()
 
 
-def one_round(tree: Path, work: Path) -> dict:
+def one_round(tree: Path, work: Path, main_only: bool = False) -> dict:
     fig: dict = {}
-    for name, fn in (("sitl", time_sitl), ("autopilot", time_autopilot)):
+    for name, fn in () if main_only else (("sitl", time_sitl), ("autopilot", time_autopilot)):
         cache = Path(tempfile.mkdtemp(prefix="cache-", dir=work))
         fig[f"{name} empty"] = fn(tree, cache, work / f"{name}-empty.log")
         fig[f"{name} warm"] = fn(tree, cache, work / f"{name}-warm.log")
@@ -153,7 +153,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--baseline", type=Path, default=None,
                    help="a --json of an earlier run: print the ratio to its first tree")
     p.add_argument("--workdir", type=Path, default=None)
+    p.add_argument("--main-only", action="store_true",
+                   help="only the main job's figures (not the two processes alone)")
     args = p.parse_args(argv)
+    figures = FIGURES[4:] if args.main_only else FIGURES
     trees = [(t.split("=", 1)[0], Path(t.split("=", 1)[1]).resolve()) for t in args.tree] \
         if args.tree else [("this", REPO)]
     if args.workdir is not None:
@@ -162,22 +165,22 @@ def main(argv: list[str] | None = None) -> int:
     load0 = os.getloadavg()
     print(f"load before: {load0[0]:.2f} {load0[1]:.2f} {load0[2]:.2f} on {os.cpu_count()} cores",
           flush=True)
-    results: dict = {name: {f: [] for f in FIGURES} | {"sha256": []} for name, _ in trees}
+    results: dict = {name: {f: [] for f in figures} | {"sha256": []} for name, _ in trees}
     for r in range(args.repeat):
         for name, tree in trees:  # interleaved: each round measures every tree
             d = work / f"{name}-{r}"
             d.mkdir()
-            fig = one_round(tree, d)
-            for f in FIGURES:
+            fig = one_round(tree, d, args.main_only)
+            for f in figures:
                 results[name][f].append(fig[f])
             results[name]["sha256"] = sorted(set(results[name]["sha256"]) | set(fig["sha256"]))
-            print(f"round {r + 1} {name}: " + ", ".join(f"{f} {fig[f]:.1f} s" for f in FIGURES)
+            print(f"round {r + 1} {name}: " + ", ".join(f"{f} {fig[f]:.1f} s" for f in figures)
                   + f"; load {os.getloadavg()[0]:.2f}", flush=True)
     load1 = os.getloadavg()
     print(f"load after: {load1[0]:.2f} {load1[1]:.2f} {load1[2]:.2f}")
     for name, _ in trees:
         print(f"\n{name}:")
-        for f in FIGURES:
+        for f in figures:
             print(f"  {f:16s} {_summary(results[name][f])}")
         res = results[name]
         compile_s = [e - w for e, w in zip(res["main job empty"], res["main job warm"])]
@@ -194,7 +197,7 @@ def main(argv: list[str] | None = None) -> int:
             if results[name] is ref:
                 continue
             print(f"\n{name} / {ref_name} (ratio of medians):")
-            for f in FIGURES + ("main job compile",):
+            for f in figures + ("main job compile",):
                 a, b = statistics.median(results[name][f]), statistics.median(ref[f])
                 print(f"  {f:16s} {a / b:5.2f}")
     if args.json is not None:

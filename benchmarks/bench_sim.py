@@ -74,13 +74,10 @@ def kernel_only_s(duration_s: float = 35.0) -> tuple[float, float]:
 
 
 def _kernel_dispatchers():
-    from sitl import dynamics, sensors, turbulence
+    from sitl import dynamics, sensors
 
-    groups = (
-        (dynamics, ("advance", "advance_and_sense", "rhs", "rope_is_taut", "wind_at",
-                    "_solve_lcp", "_events", "_mocap_sample")),
-        (sensors, ("read_sensors", "swing_angles", "isa_pressure_hpa", "isa_altitude_m")),
-        (turbulence, ("dryden_advance", "gust_1cos")))
+    # the cached kernels the steps run (their helpers are not cached: qball_common.jit_inner)
+    groups = ((dynamics, ("advance_and_sense", "rope_is_taut")), (sensors, ("read_sensors",)))
     return {name: getattr(mod, name) for mod, names in groups for name in names}
 
 

@@ -39,12 +39,12 @@ KERNEL_PACKAGES = ("sitl", "autopilot", "qball_flights")
 #: shared modules the kernels read at compile time (layouts), also part of the key
 KERNEL_INPUTS = ("qball_common/truth_layout.py", "qball_common/layouts.py",
                  "qball_common/mavwire.py", "qball_common/sensor_frame.py",
-                 "qball_common/jit_inner.py")
+                 "qball_common/jit_inner.py", "qball_common/wirebytes.py")
 #: the groups of kernels that are compiled (and marked ready) together, with what they are and
 #: the compile time of a first run on an idle core of a 2-core machine, s (for the notice: the
 #: process started alone on an empty cache until it serves, benchmarks/bench_compile.py)
-KERNEL_GROUPS = {"sitl": ("the simulator's kernels", 16),
-                 "autopilot": ("the flight stack's kernels", 13)}
+KERNEL_GROUPS = {"sitl": ("the simulator's kernels", 10),
+                 "autopilot": ("the flight stack's kernels", 10)}
 #: the project's packages a kernel module may import from (their modules join the key)
 PROJECT_PACKAGES = ("sitl", "autopilot", "qball_flights", "qball_common")
 _ROOT = Path(__file__).resolve().parents[1]

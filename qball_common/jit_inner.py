@@ -19,6 +19,18 @@ that a process's hot path calls no helper from Python (each twin is a compile on
 The twin is not cached because numba's cache index keys an overload by its signature only, not
 by these options: a cached twin and a cached helper of the same function would overwrite each
 other's entry, and a helper loaded for a Python call would have no entry point to call.
+
+**No machine code of its own.** numba finalizes every compiled function's code library on its
+own: it links in the IR of the functions it calls, optimises the whole module, and has LLVM
+generate its machine code (and keeps that object code for the cache). A kernel that calls a
+helper links the helper's optimised IR into its own module, which is optimised and
+code-generated again, so the helper's own machine code is never run: nothing calls it (it has
+no entry point), and a kernel runs its linked copy. A helper's library
+(:class:`KernelOnlyLibrary`) is therefore finalized without machine code: it is linked and
+optimised as numba does, then handed to its callers as IR. Its IR is what it was before, so
+its callers' code is the same. Without object code there is nothing to cache, so helpers are
+not cached: a kernel loaded from the cache carries its helpers' code in its own, and a helper
+is compiled (typed, lowered, optimised: no machine code) only when a kernel that calls it is.
 """
 from __future__ import annotations
 
@@ -27,10 +39,13 @@ import threading
 from collections import Counter
 
 from numba import config, njit
-from numba.core import extending, typeinfer
+from numba.core import compiler, extending, typeinfer
+from numba.core.codegen import JITCodeLibrary
+from numba.core.compiler_lock import global_compiler_lock
 from numba.core.registry import CPUDispatcher
 
-__all__ = ["inner_njit", "InnerDispatcher", "python_calls", "describe_python_calls"]
+__all__ = ["inner_njit", "InnerDispatcher", "KernelOnlyLibrary", "python_calls",
+           "describe_python_calls"]
 
 #: options of a helper beside its own: no CPython and no C entry point
 NO_ENTRY_POINTS = {"no_cpython_wrapper": True, "no_cfunc_wrapper": True}
@@ -39,11 +54,82 @@ python_calls: Counter[str] = Counter()
 _twin_lock = threading.Lock()
 
 
+class _NoEnvironment:
+    """The codegen of a :class:`KernelOnlyLibrary` as its own lowering sees it: the same, but
+    the execution environment of a function that is not in the JIT engine is not set (numba
+    sets it through the engine's symbol of it; a kernel that runs the helper's code has its
+    own copy, as when that kernel is loaded from the cache)."""
+
+    __slots__ = ("_codegen",)
+
+    def __init__(self, codegen):
+        self._codegen = codegen
+
+    def set_env(self, env_name, env) -> None:
+        pass
+
+    def __getattr__(self, name):
+        return getattr(self._codegen, name)
+
+
+class KernelOnlyLibrary(JITCodeLibrary):
+    """The code library of an :func:`inner_njit` helper: finalized as numba does (the callees'
+    IR linked in, the module optimised and verified) but not added to the JIT engine, so LLVM
+    generates no machine code for it; its callers link its IR (see the module's notes)."""
+
+    def _finalize_final_module(self):
+        self._finalize_dynamic_globals()
+        self._verify_declare_only_symbols()
+        self._finalized = True
+
+    def get_pointer_to_function(self, name):
+        self._ensure_finalized()
+        return 0  # nothing of it is in the engine: it has no entry point to point at
+
+    @property
+    def codegen(self):
+        return _NoEnvironment(self._codegen)
+
+
+class KernelOnlyCompiler(compiler.Compiler):
+    """numba's compiler pipeline, with a :class:`KernelOnlyLibrary` for the function (unless the
+    caller gave it a library: a function compiled into another's library is the caller's)."""
+
+    def compile_extra(self, func):
+        if self.state.library is None:
+            codegen = self.state.targetctx.codegen()
+            self.state.library = KernelOnlyLibrary(codegen, func.__qualname__)
+            self.state.library.enable_object_caching()
+        return super().compile_extra(func)
+
+
 class InnerDispatcher(CPUDispatcher):
     """The dispatcher of an :func:`inner_njit` helper: kernels type and call it as any numba
     function; a call from Python goes to its twin (see the module's notes)."""
 
     _qball_twin = None
+    #: the signatures given to :func:`inner_njit`, compiled when a kernel first types a call of
+    #: the helper (not at import: a helper is not cached, and its callers may all be)
+    _qball_sigs = ()
+
+    def __init__(self, *args, declared_sigs=(), **kwargs):
+        super().__init__(*args, **kwargs)
+        self._qball_sigs = tuple(declared_sigs)
+
+    def compile_declared(self) -> None:
+        """Compile the signatures given to :func:`inner_njit` now, and no other afterwards
+        (what the first kernel that calls the helper does; nothing without signatures)."""
+        sigs = self._qball_sigs
+        if sigs:
+            with global_compiler_lock, typeinfer.register_dispatcher(self):
+                for sig in sigs:
+                    self.compile(sig)
+                self._qball_sigs = ()
+                self.disable_compile()
+
+    def get_call_template(self, args, kws):
+        self.compile_declared()
+        return super().get_call_template(args, kws)
 
     def __call__(self, *args, **kwargs):
         twin = self._qball_twin
@@ -59,13 +145,17 @@ class InnerDispatcher(CPUDispatcher):
         return twin(*args, **kwargs)
 
 
-def inner_njit(*sigs, cache: bool = False, **options):
-    """``@inner_njit(cache=True)`` or ``@inner_njit(SIG, cache=True)``: ``numba.njit`` for a
-    helper that only kernels call (the same options; see the module's notes)."""
-    if len(sigs) == 1 and inspect.isfunction(sigs[0]) and not options and not cache:
+def inner_njit(*sigs, **options):
+    """``@inner_njit`` or ``@inner_njit(SIG)``: ``numba.njit`` for a helper that only kernels
+    call (the same options but ``cache``: a helper is not cached, its callers' code carries it;
+    see the module's notes)."""
+    if len(sigs) == 1 and inspect.isfunction(sigs[0]) and not options:
         return inner_njit()(sigs[0])  # bare @inner_njit
     if any(key in options for key in NO_ENTRY_POINTS):
         raise TypeError("inner_njit sets no_cpython_wrapper and no_cfunc_wrapper itself")
+    if "cache" in options:
+        raise TypeError("inner_njit helpers are not cached (their callers' cached code carries "
+                        "them): no cache option")
 
     def wrap(func):
         if config.DISABLE_JIT:
@@ -73,15 +163,10 @@ def inner_njit(*sigs, cache: bool = False, **options):
         if extending.is_jitted(func):
             raise TypeError(f"inner_njit on an already jitted function {func}")
         targetoptions = {"nopython": True, "boundscheck": None, **options, **NO_ENTRY_POINTS}
-        disp = InnerDispatcher(py_func=func, locals={}, targetoptions=targetoptions)
-        if cache:
-            disp.enable_caching()
-        if sigs:
-            with typeinfer.register_dispatcher(disp):
-                for sig in sigs:
-                    disp.compile(sig)
-                disp.disable_compile()
-        return disp
+        # with signatures: one compile each for these only (a literal argument makes no new
+        # specialisation), done when a kernel first calls the helper
+        return InnerDispatcher(py_func=func, locals={}, targetoptions=targetoptions,
+                               pipeline_class=KernelOnlyCompiler, declared_sigs=sigs)
 
     return wrap
 

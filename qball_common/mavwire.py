@@ -79,7 +79,11 @@ def __getattr__(name: str):
     global _jit
     if name == "x25_accumulate_jit":
         if _jit is None:
-            from numba import njit
-            _jit = njit(cache=True)(x25_accumulate)
+            from numba import int64
+
+            from .jit_inner import inner_njit
+
+            # one signature: a literal first byte (X25_INIT) would make a second specialisation
+            _jit = inner_njit(int64(int64, int64))(x25_accumulate)
         return _jit
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

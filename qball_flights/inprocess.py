@@ -53,7 +53,7 @@ class PaperFlight:
     metrics: dict = field(default_factory=dict)
 
 
-@njit(cache=True)
+@njit(cache=True, no_cfunc_wrapper=True)
 def truth_estimate(X, E, rope_length_m, aux):
     """Controller estimate vector from the simulator's true state and its auxiliary record
     (the vehicle's acceleration; experiments only)."""
@@ -94,7 +94,7 @@ FlightLogArrays = namedtuple("FlightLogArrays", "t_s state aux u diag")
 FlightRun = namedtuple("FlightRun", "n_ctrl n_sub dt_ctrl_s onset_s use_truth rope_m snoise_idx")
 
 
-@njit(cache=True)
+@njit(cache=True, no_cfunc_wrapper=True)
 def _fly_kernel(sim, core, logs, run):
     """The paper flight as one compiled loop: exactly the steps of ``run_closed_loop`` with
     the flight core as controller (same kernels, same noise streams, same order), without

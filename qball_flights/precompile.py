@@ -28,10 +28,10 @@ __all__ = ["PARTS", "WORKER_START_S", "schedule", "precompile", "main"]
 #: the independent parts of the compile: name (``PACKAGE-NAME``: ``PACKAGE.warmup.NAME()``
 #: compiles it), the kernel group it belongs to, and what it costs, s: the wall time of
 #: ``python -m qball_flights.precompile --part NAME`` on an empty cache and an idle core of a
-#: 2-core machine less :data:`WORKER_START_S` (medians of 2, with :mod:`qball_common.jit_typing`
+#: 2-core machine less :data:`WORKER_START_S` (medians of 3, with :mod:`qball_common.jit_typing`
 #: and the helpers of :mod:`qball_common.jit_inner`); only their ratios matter (:func:`schedule`)
-PARTS = (("sitl-physics", "sitl", 10.5), ("autopilot-core", "autopilot", 7.7),
-         ("sitl-frame", "sitl", 3.1), ("autopilot-codec", "autopilot", 2.9))
+PARTS = (("sitl-physics", "sitl", 6.6), ("autopilot-core", "autopilot", 6.3),
+         ("sitl-frame", "sitl", 2.6), ("autopilot-codec", "autopilot", 1.8))
 #: what a worker pays once before its first part, s: the interpreter, numba's import and its
 #: first compile's set-up (the same machine)
 WORKER_START_S = 1.2

@@ -68,6 +68,9 @@ from .sensors import read_sensors, rotation_from_quat
 from .turbulence import dryden_advance, gust_1cos
 
 SCRATCH_ROWS = 7
+#: the row of :func:`advance`'s work array that holds the wind, the mean wind and the turbulence
+#: at the vehicle (columns 0-2, 3-5, 6-8) of the last step
+SCRATCH_WIND = 6
 GROUND_TOL_M = 1e-9  # a body at z <= this is in contact with the ground
 ROPE_TOL_M = 1e-9  # a rope within this of its length counts as taut
 
@@ -80,7 +83,7 @@ _RHS_STEP_SIG = void(_F8, _F8, _F8, _F8, boolean, _F8, _F8, boolean, float64, fl
 _STOP_SIG = boolean(_F8, int64, float64, float64)
 
 
-@inner_njit(cache=True)
+@inner_njit
 def wind_at(t_s, W, TD, noise_row, out_wind, out_mean, turb):
     """Advance the turbulence filter by one physics step and write the total wind (world ENU,
     m/s) into ``out_wind`` and the mean wind into ``out_mean``; ``turb`` (3,) is scratch."""
@@ -137,72 +140,73 @@ def wind_at(t_s, W, TD, noise_row, out_wind, out_mean, turb):
     out_mean[2] = 0.0
 
 
-@inner_njit(cache=True)
-def _solve_lcp(A, c, cand, lam, idx, sol):
+@inner_njit
+def _solve_lcp(A, c, cand, lam, sol):
     """Solve the linear complementarity problem w = A lam + c >= 0, lam >= 0, lam.w = 0 over
-    the candidate constraints ``cand`` (bool[3]) by enumeration of the active sets (at most 8).
-    A is 3x3 symmetric positive semi-definite. Writes ``lam``; returns True on success.
-    ``idx`` (int64[3]) and ``sol`` (float64[3]) are work arrays of the caller (an allocation
-    per active set tried cost more than the solve: the payload rests on the ground for the
-    first seconds of every flight)."""
+    the candidate constraints ``cand`` (bit i set: constraint i may be active) by enumeration
+    of the active sets (at most 8). ``A`` is 3x3 symmetric positive semi-definite, flat in row
+    order (A[i, j] = A[3 i + j]). Writes ``lam``; returns True on success. ``sol``
+    (float64[3]) is a work array of the caller (an allocation per active set tried cost more
+    than the solve: the payload rests on the ground for the first seconds of every flight;
+    scalars and flat arrays instead of small 2-D and index arrays: each kind of array numba
+    allocates is one more compile on a first run)."""
     best_set = -1
     for mask in range(8):
-        ok = True
-        for i in range(3):
-            if (mask >> i) & 1 and not cand[i]:
-                ok = False
-        if not ok:
+        if mask & ~cand:
             continue
         k = 0
+        i0 = 0
+        i1 = 0
         for i in range(3):
             if (mask >> i) & 1:
-                idx[k] = i
+                if k == 0:
+                    i0 = i
+                elif k == 1:
+                    i1 = i
                 k += 1
         for i in range(3):
             sol[i] = 0.0
         if k == 1:
-            a = A[idx[0], idx[0]]
+            a = A[4 * i0]
             if a <= 1e-300:
                 continue
-            sol[idx[0]] = -c[idx[0]] / a
+            sol[i0] = -c[i0] / a
         elif k == 2:
-            i0 = idx[0]
-            i1 = idx[1]
-            a00 = A[i0, i0]
-            a01 = A[i0, i1]
-            a11 = A[i1, i1]
+            a00 = A[4 * i0]
+            a01 = A[3 * i0 + i1]
+            a11 = A[4 * i1]
             det = a00 * a11 - a01 * a01
             if abs(det) <= 1e-12 * (a00 * a11 + 1e-300):
                 continue
             sol[i0] = (-c[i0] * a11 + c[i1] * a01) / det
             sol[i1] = (-c[i1] * a00 + c[i0] * a01) / det
         elif k == 3:
-            det = (A[0, 0] * (A[1, 1] * A[2, 2] - A[1, 2] * A[2, 1])
-                   - A[0, 1] * (A[1, 0] * A[2, 2] - A[1, 2] * A[2, 0])
-                   + A[0, 2] * (A[1, 0] * A[2, 1] - A[1, 1] * A[2, 0]))
-            scale = A[0, 0] * A[1, 1] * A[2, 2] + 1e-300
+            det = (A[0] * (A[4] * A[8] - A[5] * A[7])
+                   - A[1] * (A[3] * A[8] - A[5] * A[6])
+                   + A[2] * (A[3] * A[7] - A[4] * A[6]))
+            scale = A[0] * A[4] * A[8] + 1e-300
             if abs(det) <= 1e-12 * scale:
                 continue
-            inv = np.empty((3, 3))
-            inv[0, 0] = (A[1, 1] * A[2, 2] - A[1, 2] * A[2, 1]) / det
-            inv[0, 1] = (A[0, 2] * A[2, 1] - A[0, 1] * A[2, 2]) / det
-            inv[0, 2] = (A[0, 1] * A[1, 2] - A[0, 2] * A[1, 1]) / det
-            inv[1, 0] = (A[1, 2] * A[2, 0] - A[1, 0] * A[2, 2]) / det
-            inv[1, 1] = (A[0, 0] * A[2, 2] - A[0, 2] * A[2, 0]) / det
-            inv[1, 2] = (A[0, 2] * A[1, 0] - A[0, 0] * A[1, 2]) / det
-            inv[2, 0] = (A[1, 0] * A[2, 1] - A[1, 1] * A[2, 0]) / det
-            inv[2, 1] = (A[0, 1] * A[2, 0] - A[0, 0] * A[2, 1]) / det
-            inv[2, 2] = (A[0, 0] * A[1, 1] - A[0, 1] * A[1, 0]) / det
-            for i in range(3):
-                sol[i] = -(inv[i, 0] * c[0] + inv[i, 1] * c[1] + inv[i, 2] * c[2])
+            inv00 = (A[4] * A[8] - A[5] * A[7]) / det
+            inv01 = (A[2] * A[7] - A[1] * A[8]) / det
+            inv02 = (A[1] * A[5] - A[2] * A[4]) / det
+            inv10 = (A[5] * A[6] - A[3] * A[8]) / det
+            inv11 = (A[0] * A[8] - A[2] * A[6]) / det
+            inv12 = (A[2] * A[3] - A[0] * A[5]) / det
+            inv20 = (A[3] * A[7] - A[4] * A[6]) / det
+            inv21 = (A[1] * A[6] - A[0] * A[7]) / det
+            inv22 = (A[0] * A[4] - A[1] * A[3]) / det
+            sol[0] = -(inv00 * c[0] + inv01 * c[1] + inv02 * c[2])
+            sol[1] = -(inv10 * c[0] + inv11 * c[1] + inv12 * c[2])
+            sol[2] = -(inv20 * c[0] + inv21 * c[1] + inv22 * c[2])
         valid = True
         for i in range(3):
             active = (mask >> i) & 1
             if active:
                 if sol[i] < -1e-12:
                     valid = False
-            elif cand[i]:
-                w = c[i] + A[i, 0] * sol[0] + A[i, 1] * sol[1] + A[i, 2] * sol[2]
+            elif (cand >> i) & 1:
+                w = c[i] + A[3 * i] * sol[0] + A[3 * i + 1] * sol[1] + A[3 * i + 2] * sol[2]
                 if w < -1e-9:
                     valid = False
         if valid:
@@ -218,7 +222,7 @@ def _solve_lcp(A, c, cand, lam, idx, sol):
     return True
 
 
-@inner_njit(cache=True)
+@inner_njit
 def _friction(ahx, ahy, v0x, v0y, n_acc, mu_s, mu_k):
     """Horizontal acceleration (ahx, ahy) of a body in contact with friction added. ``ahx,
     ahy``: its horizontal acceleration without friction; ``v0x, v0y``: its horizontal velocity
@@ -238,7 +242,7 @@ def _friction(ahx, ahy, v0x, v0y, n_acc, mu_s, mu_k):
     return ahx - f * (v0x / v0), ahy - f * (v0y / v0)
 
 
-@inner_njit(cache=True)
+@inner_njit
 def _payload_ground_force(apz, inv_m_p):
     """The ground's normal force on the payload alone in contact under a slack rope (every
     take-off): the contact LCP with its one candidate in closed form, bit for bit what
@@ -250,7 +254,7 @@ def _payload_ground_force(apz, inv_m_p):
     return 0.0
 
 
-@inner_njit(cache=True)
+@inner_njit
 def _contact_forces(inv_m_p, inv_m_q, nx, ny, nz, apx, apy, apz, aqx, aqy, aqz, dd2, L,
                     rope_on, cont_p, cont_q, v0q_rest, v0p_rest, mu_s):
     """Rope tension and ground normal forces (F, Np, Nq) as a 3x3 LCP (a rope only pulls, the
@@ -258,24 +262,20 @@ def _contact_forces(inv_m_p, inv_m_q, nx, ny, nz, apx, apy, apz, aqx, aqy, aqz, 
     and its load under the first solution within mu_s N) does not follow the rope sideways:
     then the LCP is solved again with its horizontal acceleration held at zero by friction
     (only its vertical motion answers the rope)."""
-    # one float work array (A, c, lam, the solver's sol) and one of indices: three allocations
-    # per call instead of four plus two per active set tried
+    # one float work array (A flat in row order, c, lam, the solver's sol): one allocation per
+    # call instead of four plus two per active set tried
     work = np.zeros(18)
-    A = work[0:9].reshape((3, 3))
+    A = work[0:9]
     c = work[9:12]
     lam = work[12:15]
     sol = work[15:18]
-    idx = np.empty(3, np.int64)
-    cand = np.zeros(3, np.bool_)
-    cand[0] = rope_on
-    cand[1] = cont_p
-    cand[2] = cont_q
-    A[0, 1] = -nz * inv_m_p
-    A[0, 2] = nz * inv_m_q
-    A[1, 0] = A[0, 1]
-    A[1, 1] = inv_m_p
-    A[2, 0] = A[0, 2]
-    A[2, 2] = inv_m_q
+    cand = (1 if rope_on else 0) | (2 if cont_p else 0) | (4 if cont_q else 0)
+    A[1] = -nz * inv_m_p
+    A[2] = nz * inv_m_q
+    A[3] = A[1]
+    A[4] = inv_m_p
+    A[6] = A[2]
+    A[8] = inv_m_q
     c[1] = apz
     c[2] = aqz
     blk_p = False
@@ -285,10 +285,10 @@ def _contact_forces(inv_m_p, inv_m_q, nx, ny, nz, apx, apy, apz, aqx, aqy, aqz, 
         kq = inv_m_q * nz * nz if blk_q else inv_m_q
         hp = 0.0 if blk_p else 1.0
         hq = 0.0 if blk_q else 1.0
-        A[0, 0] = kp + kq
+        A[0] = kp + kq
         c[0] = (-(nx * (hp * apx - hq * aqx) + ny * (hp * apy - hq * aqy) + nz * (apz - aqz))
                 - dd2 / L)
-        _solve_lcp(A, c, cand, lam, idx, sol)
+        _solve_lcp(A, c, cand, lam, sol)
         if attempt == 1 or not rope_on:
             break
         F = lam[0]
@@ -307,7 +307,7 @@ def _contact_forces(inv_m_p, inv_m_q, nx, ny, nz, apx, apy, apz, aqx, aqy, aqz, 
     return lam[0], lam[1], lam[2]
 
 
-@njit(cache=True)
+@njit(cache=True, no_cfunc_wrapper=True)
 def rhs(X, P, u, wind, taut, dX, aux, store):
     """Time derivative of the dynamic state X[0:N_DYN] into dX. ``taut``: the rope was taut at the
     start of the step. With ``store`` the tension, acceleration, contacts and normal force are
@@ -316,7 +316,7 @@ def rhs(X, P, u, wind, taut, dX, aux, store):
              X[X_PVEL + 1])
 
 
-@inner_njit(_RHS_STEP_SIG, cache=True)
+@inner_njit(_RHS_STEP_SIG)
 def rhs_step(X, P, u, wind, taut, dX, aux, store, v0qx, v0qy, v0px, v0py):
     """:func:`rhs` at the RK4 stage state ``X`` of a step that started with the horizontal
     velocities (v0qx, v0qy) of the vehicle and (v0px, v0py) of the payload: whether a body in
@@ -507,7 +507,7 @@ def rhs_step(X, P, u, wind, taut, dX, aux, store, v0qx, v0qy, v0px, v0py):
         aux[A_NORMAL] = Nq
 
 
-@njit(cache=True)
+@njit(cache=True, no_cfunc_wrapper=True)
 def rope_is_taut(X, P):
     """The rope is taut when it is at full length and not shortening by more than ROPE_TOL_M
     per step (a rope at full length whose ends approach each other is going slack: it cannot
@@ -525,7 +525,7 @@ def rope_is_taut(X, P):
     return vr * P[P_DT] >= -ROPE_TOL_M
 
 
-@inner_njit(_STOP_SIG, cache=True)
+@inner_njit(_STOP_SIG)
 def _stop_if_reversed(X, i, v0x, v0y):
     """A body sliding on the ground whose horizontal velocity (X[i], X[i + 1]) turned against
     its velocity at the start of the step (v0x, v0y) has stopped within the step: it sticks
@@ -539,7 +539,7 @@ def _stop_if_reversed(X, i, v0x, v0y):
     return False
 
 
-@inner_njit(cache=True)
+@inner_njit
 def _rope_events_stuck(X, P, inv_mq, inv_mp, stuck_q, stuck_p, dist, nx, ny, nz):
     """The rope length projection and jerk of :func:`_events` when a body is stuck on the
     ground: it moves only vertically (ground and friction take the horizontal part), so its
@@ -585,7 +585,7 @@ def _rope_events_stuck(X, P, inv_mq, inv_mp, stuck_q, stuck_p, dist, nx, ny, nz)
         X[X_PVEL + 2] -= inv_mp * j * nz
 
 
-@inner_njit(cache=True)
+@inner_njit
 def _events(X, P, v0qx, v0qy, v0px, v0py):
     """End-of-step events (v0..: the horizontal velocities at the start of the step, as in
     :func:`rhs_step`): quaternion normalisation, friction stops, rope length and jerk,
@@ -659,7 +659,7 @@ def _events(X, P, v0qx, v0qy, v0px, v0py):
             X[X_PVEL + i] = X[X_VEL + i]
 
 
-@inner_njit(cache=True)
+@inner_njit
 def _mocap_sample(X, P, MB, noise_row, t):
     """Record a motion-capture sample of the current truth (with its noise) in the ring."""
     every = P[P_MOCAP_EVERY]
@@ -690,13 +690,15 @@ def _mocap_sample(X, P, MB, noise_row, t):
     MB[row, MB_QUAT + 3] = oz / nq
 
 
-@njit(cache=True)
+@inner_njit
 def advance(X, P, W, TD, noise, noise_idx, u, n_steps, aux, MB, scratch):
     """Advance the state by ``n_steps`` physics steps of ``P[P_DT]`` with the motor commands
     ``u`` (4,) held. Consumes one row of ``noise`` (standard normals, shape (N, N_NOISE)) per
     step starting at ``noise_idx``; records motion-capture samples into the ring ``MB`` every
-    ``P[P_MOCAP_EVERY]`` steps. ``scratch`` is a (SCRATCH_ROWS, N_DYN) work array.
-    Returns (new noise index, status)."""
+    ``P[P_MOCAP_EVERY]`` steps. ``scratch`` is a (SCRATCH_ROWS, N_DYN) work array; its row
+    ``SCRATCH_WIND`` holds the wind, the mean wind and the turbulence of the last step (with
+    ``n_steps`` 0 the sample-instant outputs are computed at the present state with the wind
+    found there). Returns (new noise index, status)."""
     dt = P[P_DT]
     for i in range(4):
         if not math.isfinite(u[i]):
@@ -707,9 +709,9 @@ def advance(X, P, W, TD, noise, noise_idx, u, n_steps, aux, MB, scratch):
     k4 = scratch[3]
     xt = scratch[4]
     x_prev = scratch[5]
-    wind = scratch[6, 0:3]
-    mean = scratch[6, 3:6]
-    turb = scratch[6, 6:9]
+    wind = scratch[SCRATCH_WIND, 0:3]
+    mean = scratch[SCRATCH_WIND, 3:6]
+    turb = scratch[SCRATCH_WIND, 6:9]
     for _ in range(n_steps):
         t = X[X_STEP] * dt
         nrow = noise[noise_idx]
@@ -755,13 +757,14 @@ def advance(X, P, W, TD, noise, noise_idx, u, n_steps, aux, MB, scratch):
     return noise_idx, STATUS_OK
 
 
-@njit(cache=True)
+@njit(cache=True, no_cfunc_wrapper=True)
 def advance_and_sense(X, P, W, TD, noise, noise_idx, u, n_steps, aux, MB, scratch,
                       S, SS, snoise, snoise_idx, sens_out):
     """:func:`advance`, then a sensor read into ``sens_out`` (one call from Python instead of
-    two: the in-process runner and the HIL bridge use it every HIL step).
-    Returns (noise index, sensor noise index, status)."""
+    two: the in-process runner and the HIL bridge use it every HIL step); an empty
+    ``sens_out`` reads no sensor (the simulator's plain steps: one kernel for both, so a first
+    run compiles the physics once). Returns (noise index, sensor noise index, status)."""
     noise_idx, status = advance(X, P, W, TD, noise, noise_idx, u, n_steps, aux, MB, scratch)
-    if status == STATUS_OK:
+    if status == STATUS_OK and sens_out.shape[0] > 0:
         snoise_idx = read_sensors(X, P, S, SS, aux, MB, snoise, snoise_idx, sens_out)
     return noise_idx, snoise_idx, status

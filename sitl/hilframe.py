@@ -36,6 +36,7 @@ from numba import boolean, float32, float64, int64, njit, uint8
 
 from qball_common.jit_inner import inner_njit
 from qball_common.mavwire import x25_accumulate_jit as _crc_byte  # the checksum, compiled
+from qball_common.wirebytes import put_le as _put_le  # the integer fields, little-endian
 
 from .layout import (
     FF_A, FF_A2, FF_B, FF_B2, FF_COV, FF_E, FF_E2, FF_IAS, FF_LAST_MOCAP_T, FF_MG, FF_R, FF_X0,
@@ -104,7 +105,7 @@ def frame_tables(*, sysid: int, compid: int, state_every: int, geo, ias_scale: f
 
 # --- CPython's math.hypot -----------------------------------------------------------------------
 
-@inner_njit(cache=True)
+@inner_njit
 def _two_prod(a, b):
     """a * b = p + e exactly (Dekker's product with Veltkamp's split; no overflow here)."""
     p = a * b
@@ -118,7 +119,7 @@ def _two_prod(a, b):
     return p, e
 
 
-@inner_njit(cache=True)
+@inner_njit
 def _norm2(x, y, mx):
     """CPython's ``vector_norm`` for two finite non-negative numbers, ``mx`` their maximum
     (> 0, normal): the correctly rounded sqrt(x^2 + y^2) of ``math.hypot``."""
@@ -150,7 +151,7 @@ def _norm2(x, y, mx):
     return h / scale
 
 
-@njit(cache=True)
+@njit(cache=True, no_cfunc_wrapper=True)
 def hypot(x, y):
     """``math.hypot(x, y)`` of CPython >= 3.10 (correctly rounded; libm's may differ by an
     ulp), for use inside kernels that must reproduce Python arithmetic exactly."""
@@ -172,7 +173,7 @@ def hypot(x, y):
     return _norm2(x, y, mx)
 
 
-@njit(cache=True)
+@njit(cache=True, no_cfunc_wrapper=True)
 def enu_to_geodetic(F, east_m, north_m, up_m):
     """:meth:`qball_common.geodesy.LocalGeodetic.enu_to_geodetic`, operation for operation:
     (east, north, up) m -> (lat_deg, lon_deg, alt_m)."""
@@ -205,7 +206,7 @@ def enu_to_geodetic(F, east_m, north_m, up_m):
 
 # --- MAVLink 2 framing --------------------------------------------------------------------------
 
-@inner_njit(_EMIT_SIG, cache=True)
+@inner_njit(_EMIT_SIG)
 def _emit(buf, o, pay, plen, seq, I, k):
     """Frame the payload ``pay[:plen]`` as message ``k`` (frame order) at ``buf[o:]``: MAVLink 2
     header, the payload with its trailing zeros trimmed (one byte kept), checksum. Returns the
@@ -235,7 +236,7 @@ def _emit(buf, o, pay, plen, seq, I, k):
     return o + 12 + n
 
 
-@njit(_F32_SIG, cache=True)
+@njit(_F32_SIG, cache=True, no_cfunc_wrapper=True)
 def _f32(f4, i, v):
     """Store float32(v) at f4[i]; False when Python would fail or pack a non-finite value."""
     if not math.isfinite(v):
@@ -247,7 +248,7 @@ def _f32(f4, i, v):
     return True
 
 
-@inner_njit(cache=True)
+@inner_njit
 def _round_i(v, lo, hi):
     """Python's round(v) (half to even) when it is an integer in [lo, hi]; else the flag."""
     if not np.isfinite(v):
@@ -258,7 +259,7 @@ def _round_i(v, lo, hi):
     return np.int64(r), True
 
 
-@inner_njit(cache=True)
+@inner_njit
 def _sat_i16(v):
     """round(v) saturated to +-32767 (the bridge's int16 fields); flag False for NaN/inf."""
     if not np.isfinite(v):
@@ -271,18 +272,13 @@ def _sat_i16(v):
     return np.int64(r), True
 
 
-@njit(cache=True)
+@njit(cache=True, no_cfunc_wrapper=True)
 def encode_frame(X, aux, s, F, I, buf):
     """Write the frame of the sensor array ``s`` (and the truth ``X``, ``aux``) into ``buf``.
     Returns (length in bytes, HIL_SENSOR time_usec); (-1, 0) when a value cannot be packed
     (nothing written to the tables: the caller falls back to the Python encoder)."""
     pay = np.empty(128, dtype=np.uint8)
-    f4 = pay.view(np.float32)
-    i4 = pay.view(np.int32)
-    u4 = pay.view(np.uint32)
-    i2 = pay.view(np.int16)
-    u2 = pay.view(np.uint16)
-    q8 = pay.view(np.int64)
+    f4 = pay.view(np.float32)  # the float32 fields; the integers go in byte by byte (put_le)
     ok = True
     seq = I[FI_SEQ]
     countdown = I[FI_COUNTDOWN] - 1
@@ -299,7 +295,7 @@ def encode_frame(X, aux, s, F, I, buf):
         qx = X[X_QUAT + 1]
         qy = X[X_QUAT + 2]
         qz = X[X_QUAT + 3]
-        q8[0] = t_us
+        _put_le(pay, 0, t_us, 8)
         ok &= _f32(f4, 2, (qw + qz) * _SQRT_HALF)
         ok &= _f32(f4, 3, (qx + qy) * _SQRT_HALF)
         ok &= _f32(f4, 4, (qx - qy) * _SQRT_HALF)
@@ -310,13 +306,13 @@ def encode_frame(X, aux, s, F, I, buf):
         lat, lon, alt = enu_to_geodetic(F, X[X_POS], X[X_POS + 1], X[X_POS + 2])
         v, good = _round_i(lat * 1e7, -2147483648.0, 2147483647.0)
         ok &= good
-        i4[9] = v
+        _put_le(pay, 36, v, 4)
         v, good = _round_i(lon * 1e7, -2147483648.0, 2147483647.0)
         ok &= good
-        i4[10] = v
+        _put_le(pay, 40, v, 4)
         v, good = _round_i(alt * 1000.0, -2147483648.0, 2147483647.0)
         ok &= good
-        i4[11] = v
+        _put_le(pay, 44, v, 4)
         ax = X[X_VEL] - aux[A_WIND]
         ay = X[X_VEL + 1] - aux[A_WIND + 1]
         az = X[X_VEL + 2] - aux[A_WIND + 2]
@@ -335,35 +331,35 @@ def encode_frame(X, aux, s, F, I, buf):
         k = F[FF_MG]
         v, good = _sat_i16(X[X_VEL + 1] * 100.0)
         ok &= good
-        i2[24] = v
+        _put_le(pay, 48, v, 2)
         v, good = _sat_i16(X[X_VEL] * 100.0)
         ok &= good
-        i2[25] = v
+        _put_le(pay, 50, v, 2)
         v, good = _sat_i16(-X[X_VEL + 2] * 100.0)
         ok &= good
-        i2[26] = v
+        _put_le(pay, 52, v, 2)
         ias = tas * F[FF_IAS]
         if ias < 65535.0:
             v, good = _round_i(ias, 0.0, 65535.0)
             ok &= good
-            u2[27] = v
+            _put_le(pay, 54, v, 2)
         else:
-            u2[27] = 65535
+            _put_le(pay, 54, 65535, 2)
         if tas < 65535.0:
             v, good = _round_i(tas, 0.0, 65535.0)
             ok &= good
-            u2[28] = v
+            _put_le(pay, 56, v, 2)
         else:
-            u2[28] = 65535
+            _put_le(pay, 56, 65535, 2)
         v, good = _sat_i16(r0 * k)
         ok &= good
-        i2[29] = v
+        _put_le(pay, 58, v, 2)
         v, good = _sat_i16(-r1 * k)
         ok &= good
-        i2[30] = v
+        _put_le(pay, 60, v, 2)
         v, good = _sat_i16(-r2 * k)
         ok &= good
-        i2[31] = v
+        _put_le(pay, 62, v, 2)
         if not ok:
             return -1, 0
         o = _emit(buf, o, pay, _LEN_STATE, seq, I, 0)
@@ -375,7 +371,7 @@ def encode_frame(X, aux, s, F, I, buf):
         last_mt = mt
         m_us, good = _round_i(mt * 1e6, 0.0, 9.2e18)
         ok &= good
-        q8[0] = m_us
+        _put_le(pay, 0, m_us, 8)
         mw = s[S_MOC_QUAT]
         mx = s[S_MOC_QUAT + 1]
         my = s[S_MOC_QUAT + 2]
@@ -393,7 +389,7 @@ def encode_frame(X, aux, s, F, I, buf):
             return -1, 0
         o = _emit(buf, o, pay, _LEN_MOCAP, seq, I, 1)
         seq = (seq + 1) & 0xFF
-        q8[0] = m_us
+        _put_le(pay, 0, m_us, 8)
         ok &= _f32(f4, 2, s[S_PAY_POS + 1] - s[S_MOC_POS + 1])
         ok &= _f32(f4, 3, s[S_PAY_POS] - s[S_MOC_POS])
         ok &= _f32(f4, 4, -(s[S_PAY_POS + 2] - s[S_MOC_POS + 2]))
@@ -405,7 +401,7 @@ def encode_frame(X, aux, s, F, I, buf):
         seq = (seq + 1) & 0xFF
 
     # --- HIL_SENSOR ---
-    q8[0] = t_us
+    _put_le(pay, 0, t_us, 8)
     ok &= _f32(f4, 2, s[S_ACC])
     ok &= _f32(f4, 3, -s[S_ACC + 1])
     ok &= _f32(f4, 4, -s[S_ACC + 2])
@@ -419,7 +415,7 @@ def encode_frame(X, aux, s, F, I, buf):
     f4[12] = 0.0  # diff_pressure
     ok &= _f32(f4, 13, s[S_BARO_ALT])
     ok &= _f32(f4, 14, s[S_TEMP])
-    u4[15] = I[FI_FIELDS]
+    _put_le(pay, 60, I[FI_FIELDS], 4)
     pay[64] = 0  # id
     if not ok:
         return -1, 0

@@ -34,7 +34,7 @@ ISA_LAPSE = 2.25577e-5  # 1/m
 ISA_EXP = 5.25588
 
 
-@inner_njit(cache=True)
+@inner_njit
 def rotation_from_quat(qw, qx, qy, qz):
     """Entries of R_world_from_body (row-major) of a unit quaternion [w, x, y, z]."""
     return (1.0 - 2.0 * (qy * qy + qz * qz), 2.0 * (qx * qy - qw * qz), 2.0 * (qx * qz + qw * qy),
@@ -42,17 +42,17 @@ def rotation_from_quat(qw, qx, qy, qz):
             2.0 * (qx * qz - qw * qy), 2.0 * (qy * qz + qw * qx), 1.0 - 2.0 * (qx * qx + qy * qy))
 
 
-@inner_njit(cache=True)
+@inner_njit
 def isa_pressure_hpa(p0_hpa, alt_amsl_m):
     return p0_hpa * (1.0 - ISA_LAPSE * alt_amsl_m) ** ISA_EXP
 
 
-@inner_njit(cache=True)
+@inner_njit
 def isa_altitude_m(p0_hpa, p_hpa):
     return (1.0 - (p_hpa / p0_hpa) ** (1.0 / ISA_EXP)) / ISA_LAPSE
 
 
-@njit(cache=True)
+@njit(cache=True, no_cfunc_wrapper=True)
 def swing_angles(dx, dy, dz):
     """(alpha, beta) of the rope direction d = payload - vehicle (MODEL.md section 1:
     n = (sin b, sin a cos b, -cos a cos b))."""
@@ -67,7 +67,7 @@ def swing_angles(dx, dy, dz):
     return math.atan2(dy, -dz), math.asin(sb)
 
 
-@njit(cache=True)
+@njit(cache=True, no_cfunc_wrapper=True)
 def swing_rates(dx, dy, dz, vx, vy, vz):
     """(alpha', beta') from the rope vector d = payload - vehicle and its rate d'."""
     r2 = dy * dy + dz * dz
@@ -82,7 +82,7 @@ def swing_rates(dx, dy, dz, vx, vy, vz):
     return alpha_rate, beta_rate
 
 
-@njit(cache=True)
+@njit(cache=True, no_cfunc_wrapper=True)
 def read_sensors(X, P, S, SS, aux, MB, noise, noise_idx, out):
     """Fill the sensor frame ``out`` for the current state. Consumes one row of ``noise``
     (N_SNOISE standard normals). Returns the new noise index."""

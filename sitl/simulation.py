@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import layout as ly
-from .dynamics import SCRATCH_ROWS, advance, advance_and_sense, rhs, rope_is_taut
+from .dynamics import SCRATCH_ROWS, SCRATCH_WIND, advance_and_sense, rope_is_taut
 from .params import ConfigError, GustParams, SimConfig, build_section, load_config
 from .sensors import read_sensors, swing_angles, swing_rates
 from .turbulence import dryden_discrete, mil_8785c_low_altitude
@@ -31,6 +31,8 @@ from qball_common.wind import (DIRECTION_LIMIT_DEG, MEAN_SPEED_MAX_M_S, ONSET_MA
 log = logging.getLogger(__name__)
 
 NOISE_BLOCK = 8192
+#: the sensor output of a step that reads no sensor (see :func:`sitl.dynamics.advance_and_sense`)
+_NO_READ = np.empty(0)
 MIN_ADVECTION_SPEED_M_S = 0.5
 #: the dtype of the command array the compiled step takes as it is (numpy keeps one instance)
 _F64 = np.dtype(np.float64)
@@ -307,10 +309,18 @@ class Simulator:
         self.W[ly.W_N_GUSTS] = self._n_gusts
 
     def _refresh_aux(self) -> None:
-        u = np.zeros(4)
-        k = np.empty(ly.N_DYN)
-        rhs(self.X, self.P, u, self.aux[ly.A_WIND:ly.A_WIND + 3].copy(), rope_is_taut(self.X, self.P),
-            k, self.aux, True)
+        """The sample-instant outputs (tension, acceleration, contacts) at the present state,
+        motors off, in the wind ``aux`` holds: no physics step (the state derivative of
+        :func:`sitl.dynamics.rhs`, through the step kernel, so that a first run compiles the
+        physics once)."""
+        row = self._scratch[SCRATCH_WIND]
+        row[0:3] = self.aux[ly.A_WIND:ly.A_WIND + 3]
+        row[3:6] = self.aux[ly.A_MEAN_WIND:ly.A_MEAN_WIND + 3]
+        _, _, status = advance_and_sense(
+            self.X, self.P, self.W, self.TD, self._noise, self._noise_idx, np.zeros(4), 0,
+            self.aux, self.MB, self._scratch, self.S, self.SS, self._snoise, self._snoise_idx,
+            _NO_READ)
+        assert status == ly.STATUS_OK  # no step, finite zero commands
 
     # --- stepping ------------------------------------------------------------------------------
     @property
@@ -337,9 +347,10 @@ class Simulator:
                 self._noise_idx = 0
                 room = NOISE_BLOCK
             n = n_steps if n_steps <= room else room
-            self._noise_idx, status = advance(self.X, self.P, self.W, self.TD, self._noise,
-                                              self._noise_idx, u, n, self.aux, self.MB,
-                                              self._scratch)
+            self._noise_idx, _, status = advance_and_sense(
+                self.X, self.P, self.W, self.TD, self._noise, self._noise_idx, u, n, self.aux,
+                self.MB, self._scratch, self.S, self.SS, self._snoise, self._snoise_idx,
+                _NO_READ)
             if status != ly.STATUS_OK:
                 raise SimulationError(
                     f"t = {self.t_s:.4f} s: {ly.STATUS_TEXT[status]}; state "

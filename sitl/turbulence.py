@@ -323,7 +323,7 @@ def dryden_discrete(scales: DrydenScales, airspeed_m_s: float, dt_s: float) -> D
                           airspeed_m_s=airspeed_m_s, dt_s=dt_s)
 
 
-@inner_njit(cache=True, fastmath=False)
+@inner_njit(fastmath=False)
 def dryden_advance(x, phi, chol_q, c, noise, out_uvw):
     """One filter step, in place and without allocation (runs every physics step).
 
@@ -346,7 +346,7 @@ def dryden_advance(x, phi, chol_q, c, noise, out_uvw):
         out_uvw[r] = acc
 
 
-@inner_njit(cache=True, fastmath=False)
+@inner_njit(fastmath=False)
 def gust_1cos(t_s, start_s, rise_s, hold_s, peak_m_s):
     """1-cos discrete gust speed at sim time ``t_s`` (m/s).
 
@@ -385,7 +385,7 @@ def validate_gust_1cos(start_s: float, rise_s: float, hold_s: float, peak_m_s: f
     _require_finite(where, "peak_m_s", peak_m_s)
 
 
-@njit(cache=True, fastmath=False)
+@njit(cache=True, no_cfunc_wrapper=True, fastmath=False)
 def _generate_kernel(x, phi, chol_q, c, noise, out, row0):
     for k in range(noise.shape[0]):
         dryden_advance(x, phi, chol_q, c, noise[k], out[row0 + k])

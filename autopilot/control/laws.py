@@ -118,7 +118,7 @@ VARIANT_ADP = 1
 VARIANT_RBF = 2
 
 
-@inner_njit(cache=True)
+@inner_njit
 def rbf_features(x1, x2, center, width, h):
     """Gaussian features on a 3x3 grid of centres {-c, 0, c}^2 over the inputs (x1, x2)."""
     inv = 1.0 / (2.0 * width * width)
@@ -131,7 +131,7 @@ def rbf_features(x1, x2, center, width, h):
             k += 1
 
 
-@inner_njit(cache=True)
+@inner_njit
 def disturbance_estimate(C, G, ch, x1, x2, e2, lam_adp, dmax, lam_rbf, frozen, dt, h):
     """Disturbance estimate of channel ``ch`` (0..5) for the current variant, and its update.
     ``x1, x2``: network inputs; ``e2``: the backstepping velocity error that drives the
@@ -169,7 +169,7 @@ def disturbance_estimate(C, G, ch, x1, x2, e2, lam_adp, dmax, lam_rbf, frozen, d
     return 0.0
 
 
-@inner_njit(cache=True)
+@inner_njit
 def vertical_disturbance_observer(C, G, az_m_s2, hold, dt):
     """The z disturbance observer's estimate (m/s^2) and its update.
 
@@ -199,7 +199,7 @@ def vertical_disturbance_observer(C, G, az_m_s2, hold, dt):
     return d
 
 
-@inner_njit(cache=True)
+@inner_njit
 def swing_fade(C, G, swing_rad, taut, saturated, dt):
     """The factor (0..1) the swing feedback is applied with, and its update.
 
@@ -235,7 +235,7 @@ def swing_fade(C, G, swing_rad, taut, saturated, dt):
     return f
 
 
-@inner_njit(cache=True)
+@inner_njit
 def reference_handoff(C, G, R, omega_p, dt, r_t):
     """The horizontal reference the position loop tracks (``r_t``: pos, vel, acc of x and y,
     6 entries), and the hand-off's update.
@@ -295,7 +295,7 @@ def reference_handoff(C, G, R, omega_p, dt, r_t):
                                + C[C_HO + 6 + 3 * ax + k])
 
 
-@inner_njit(cache=True)
+@inner_njit
 def _clamp(x, lo, hi):
     if x < lo:
         return lo
@@ -304,7 +304,7 @@ def _clamp(x, lo, hi):
     return x
 
 
-@inner_njit(cache=True)
+@inner_njit
 def mixer(G, thrust_n, tx, ty, tz, t_out):
     """Per-rotor thrusts from collective thrust and body torques (eq. 21 inverted), kept in
     [0, Mt] with attitude priority: yaw is given up first, then the collective is shifted,
@@ -355,7 +355,7 @@ def mixer(G, thrust_n, tx, ty, tz, t_out):
     return sat
 
 
-@inner_njit(cache=True)
+@inner_njit
 def attitude_to_motors(C, G, E, phi_cmd, theta_cmd, psi_d, thrust, frozen, dt, h, u_out, D):
     """The attitude half of the cascade: the slew-limited command filter toward the roll/pitch
     setpoint (``phi_cmd``, ``theta_cmd``, rad) and yaw ``psi_d`` (rad), integral backstepping on
@@ -484,7 +484,7 @@ def attitude_to_motors(C, G, E, phi_cmd, theta_cmd, psi_d, thrust, frozen, dt, h
     return sat, tx, ty, tz
 
 
-@inner_njit(cache=True)
+@inner_njit
 def cascade_step(C, G, E, R, dt, u_out, D, armed):
     """One control step. Writes the motor commands ``u_out`` (4, in [0, 1]) and the
     diagnostics ``D``. ``armed`` False: outputs zero and resets every integrator/estimate."""

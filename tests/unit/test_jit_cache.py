@@ -164,7 +164,7 @@ def test_a_first_run_is_announced_once_and_a_warm_cache_is_silent(tmp_path, monk
     assert jit_cache.announce(("sitl",), "prog", stream=err, where=fresh) == ["sitl"]
 
 
-@pytest.mark.parametrize("cores, about_s", [(1, 29), (2, 16), (8, 16)])
+@pytest.mark.parametrize("cores, about_s", [(1, 20), (2, 10), (8, 10)])
 def test_the_notice_estimates_groups_compiled_side_by_side(tmp_path, monkeypatch, cores, about_s):
     # one worker per core (qball_flights.precompile): the larger group bounds the wait, or the
     # two groups' sum shared over the cores when that is longer

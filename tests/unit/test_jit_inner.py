@@ -30,8 +30,14 @@ def _kernel(a):
 
 
 @inner_njit(float64(float64, float64))
-def _eager(x, y):
+def _declared(x, y):
     return x * y - 1.0
+
+
+@njit
+def _calls_declared(x):
+    # a literal argument: converted to the declared float64, not a new specialisation
+    return _declared(x, 2) + _declared(1.0, x)
 
 
 def test_a_kernel_calls_a_helper_and_the_helper_has_no_python_entry_point():
@@ -57,9 +63,33 @@ def test_a_call_from_python_runs_the_twin_and_is_counted():
     assert _scaled_sum(a, k=0.5) == 3.0
     assert jit_inner.python_calls["_scaled_sum"] == before + 2
     assert "_scaled_sum x" in jit_inner.describe_python_calls()
-    # an eagerly compiled helper (a signature given): the same from a kernel and from Python
-    assert _eager(3.0, 2.0) == 5.0
-    assert _eager.signatures == [(float64, float64)]
+    # a helper with a signature given: the same from Python (its twin) and from a kernel
+    assert _declared(3.0, 2.0) == 5.0
+
+
+def test_a_declared_signature_is_compiled_when_a_kernel_first_calls_it_and_only_it():
+    # not at import: a helper is not cached, so compiling at import would cost every start
+    fresh = inner_njit(float64(float64, float64))(lambda x, y: x * y - 1.0)
+    assert fresh.signatures == []
+    assert _calls_declared(3.0) == 5.0 + 2.0
+    assert _declared.signatures == [(float64, float64)]
+
+
+def test_a_helper_has_no_machine_code_and_no_cache_its_callers_carry_it():
+    a = np.arange(3.0)
+    assert _kernel(a) == 7.0
+    lib = _scaled_sum.overloads[_scaled_sum.signatures[0]].library
+    assert isinstance(lib, jit_inner.KernelOnlyLibrary)
+    # nothing of the helper is in the JIT engine: it was never code-generated on its own
+    name = _scaled_sum.overloads[_scaled_sum.signatures[0]].fndesc.llvm_func_name
+    assert not lib._codegen._engine.is_symbol_defined(name)
+    assert lib.get_pointer_to_function(name) == 0
+    # ... while the kernel that calls it has its own copy linked in
+    kres = _kernel.overloads[_kernel.signatures[0]]
+    assert name in kres.library.get_llvm_str()
+    assert _scaled_sum._cache.__class__.__name__ == "NullCache"
+    with pytest.raises(TypeError, match="not cached"):
+        inner_njit(cache=True)
 
 
 def test_options_it_sets_itself_are_refused():

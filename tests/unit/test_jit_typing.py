@@ -24,6 +24,7 @@ import sitl.dynamics as d
 import autopilot.hilframe as h
 from qball_common import jit_typing
 out = {"installed": jit_typing.installed()}
+d.rhs_step.compile_declared()  # a helper: compiled when a kernel first calls it
 for name, disp in (("rhs_step", d.rhs_step), ("decode_frames", h.decode_frames)):
     ir = disp.inspect_llvm()
     out[name] = [ir[sig] for sig in sorted(ir, key=str)]
