@@ -226,19 +226,24 @@ class Autopilot:
         self.last_t_s = t
         self.steps += 1
 
+    def warm_up(self) -> None:
+        """Load every compiled kernel a control step runs (from the on-disk cache, ~0.4 s) on
+        scratch state, before the SITL starts streaming: on the first frame (or the first
+        step that needs one) they would hold up the lockstep, and the SITL would re-send that
+        frame every resend timeout."""
+        scratch = np.zeros_like(self.hil.S)
+        scratch[I_MOC_QUAT] = 1.0  # a valid (level) motion-capture attitude at t = 0
+        warm = FlightCore(self.core.gains, self.opts.hil_rate_hz)
+        warm.step(scratch, np.zeros_like(self.commander.R), False)
+        warm.outputs_finite()  # the numerical-fault check after every step (all_finite)
+        paper_reference(0.0, 0.0, 0.0, np.zeros_like(self.commander.R))
+
     def run(self, stop: threading.Event | None = None, max_steps: int | None = None) -> int:
         stop = stop or threading.Event()
         log.info("autopilot %d: HIL client on %s:%d to %s:%d, GCS link on %s; controller %s",
                  self.opts.instance, *self.hil.sock.getsockname()[:2], self.hil.sitl_addr[0],
                  self.hil.sitl_addr[1], self.gcs.local_address, self.opts.controller)
-        # load the compiled control and trajectory kernels (from their on-disk cache, ~0.4 s)
-        # before the SITL starts streaming, on scratch state: on the first frame they would
-        # hold up the lockstep and the SITL would re-send that frame every resend timeout
-        scratch = np.zeros_like(self.hil.S)
-        scratch[I_MOC_QUAT] = 1.0  # a valid (level) motion-capture attitude at t = 0
-        FlightCore(self.core.gains, self.opts.hil_rate_hz).step(
-            scratch, np.zeros_like(self.commander.R), False)
-        paper_reference(0.0, 0.0, 0.0, np.zeros_like(self.commander.R))
+        self.warm_up()
         # the objects of start-up (imports, compiled kernels) live as long as the process: keep
         # the collector from scanning them again and again while flying (a full pass over them
         # takes tens of ms)

@@ -24,14 +24,9 @@ import sys
 import threading
 import time
 
-import numpy as np
-
 from qball_common import cliargs as ca
 
 from .app import Autopilot, AutopilotOptions, hil_timeout_for
-from .core import FlightCore
-from .estimator import I_MOC_QUAT
-from .trajectory import paper_reference
 
 __all__ = ["AutopilotFleet", "main"]
 
@@ -55,12 +50,7 @@ class AutopilotFleet:
         stop = stop or threading.Event()
         aps = self.autopilots
         # load the compiled kernels on scratch state before any frame, as Autopilot.run does
-        first = aps[0]
-        scratch = np.zeros_like(first.hil.S)
-        scratch[I_MOC_QUAT] = 1.0
-        FlightCore(first.core.gains, first.opts.hil_rate_hz).step(
-            scratch, np.zeros_like(first.commander.R), False)
-        paper_reference(0.0, 0.0, 0.0, np.zeros_like(first.commander.R))
+        aps[0].warm_up()
         gc.freeze()
         sel = selectors.DefaultSelector()
         timeouts = {}

@@ -27,8 +27,9 @@ helper links the helper's optimised IR into its own module, which is optimised a
 code-generated again, so the helper's own machine code is never run: nothing calls it (it has
 no entry point), and a kernel runs its linked copy. A helper's library
 (:class:`KernelOnlyLibrary`) is therefore finalized without machine code: it is linked and
-optimised as numba does, then handed to its callers as IR. Its IR is what it was before, so
-its callers' code is the same. Without object code there is nothing to cache, so helpers are
+optimised as numba does, then handed to its callers as IR (only its execution environments,
+one pointer each, go into the JIT engine, where numba sets them). Its IR is what it was before,
+so its callers' code is the same. Without object code there is nothing to cache, so helpers are
 not cached: a kernel loaded from the cache carries its helpers' code in its own, and a helper
 is compiled (typed, lowered, optimised: no machine code) only when a kernel that calls it is.
 """
@@ -38,57 +39,58 @@ import inspect
 import threading
 from collections import Counter
 
+import llvmlite.binding as ll
+from llvmlite import ir as llvmir
 from numba import config, njit
-from numba.core import compiler, extending, typeinfer
-from numba.core.codegen import JITCodeLibrary
+from numba.core import cgutils, compiler, extending, typeinfer
+from numba.core.codegen import JITCodeLibrary, RuntimeLinker
 from numba.core.compiler_lock import global_compiler_lock
 from numba.core.registry import CPUDispatcher
 
-__all__ = ["inner_njit", "InnerDispatcher", "KernelOnlyLibrary", "python_calls",
-           "describe_python_calls"]
+__all__ = ["inner_njit", "InnerDispatcher", "KernelOnlyLibrary", "KernelOnlyCompiler",
+           "python_calls", "describe_python_calls"]
 
 #: options of a helper beside its own: no CPython and no C entry point
 NO_ENTRY_POINTS = {"no_cpython_wrapper": True, "no_cfunc_wrapper": True}
 #: calls from Python of each helper in this process, by qualified name (each went to its twin)
 python_calls: Counter[str] = Counter()
 _twin_lock = threading.Lock()
-
-
-class _NoEnvironment:
-    """The codegen of a :class:`KernelOnlyLibrary` as its own lowering sees it: the same, but
-    the execution environment of a function that is not in the JIT engine is not set (numba
-    sets it through the engine's symbol of it; a kernel that runs the helper's code has its
-    own copy, as when that kernel is loaded from the cache)."""
-
-    __slots__ = ("_codegen",)
-
-    def __init__(self, codegen):
-        self._codegen = codegen
-
-    def set_env(self, env_name, env) -> None:
-        pass
-
-    def __getattr__(self, name):
-        return getattr(self._codegen, name)
+#: the name prefix of numba's execution-environment globals (``NumbaEnv`` mangled)
+_ENV_PREFIX = "_ZN08NumbaEnv"
 
 
 class KernelOnlyLibrary(JITCodeLibrary):
     """The code library of an :func:`inner_njit` helper: finalized as numba does (the callees'
-    IR linked in, the module optimised and verified) but not added to the JIT engine, so LLVM
-    generates no machine code for it; its callers link its IR (see the module's notes)."""
+    IR linked in, the module optimised and verified), but only its execution environments go
+    into the JIT engine, so LLVM generates no machine code for its functions; its callers link
+    its IR (see the module's notes).
+
+    The environments: a function that uses the Python API (``print``, an object-mode block)
+    reads its environment pointer, which numba sets through the engine's symbol of it, and a
+    kernel's linked copy of the helper resolves to that symbol. So each helper's environment
+    globals (a pointer each) are defined in the engine by a module of their own. A helper whose
+    module still has unresolved symbols (mutual recursion, which numba resolves through the
+    engine) is finalized as numba does, machine code and all."""
 
     def _finalize_final_module(self):
+        module = self._final_module
+        if any(gv.name.startswith(RuntimeLinker.PREFIX) for gv in module.global_variables):
+            return super()._finalize_final_module()
         self._finalize_dynamic_globals()
         self._verify_declare_only_symbols()
+        engine = self._codegen._engine
+        envs = [gv.name for gv in module.global_variables
+                if gv.name.startswith(_ENV_PREFIX) and not gv.is_declaration
+                and not engine.is_symbol_defined(gv.name)]
+        if envs:
+            env_module = self._codegen._create_empty_module(f"{self.name}.environments")
+            for name in envs:
+                gv = llvmir.GlobalVariable(env_module, cgutils.voidptr_t, name=name)
+                gv.linkage = "common"
+                gv.initializer = cgutils.get_null_value(gv.type.pointee)
+            self._codegen._add_module(ll.parse_assembly(str(env_module)))
+            engine.finalize_object()
         self._finalized = True
-
-    def get_pointer_to_function(self, name):
-        self._ensure_finalized()
-        return 0  # nothing of it is in the engine: it has no entry point to point at
-
-    @property
-    def codegen(self):
-        return _NoEnvironment(self._codegen)
 
 
 class KernelOnlyCompiler(compiler.Compiler):
@@ -119,13 +121,14 @@ class InnerDispatcher(CPUDispatcher):
     def compile_declared(self) -> None:
         """Compile the signatures given to :func:`inner_njit` now, and no other afterwards
         (what the first kernel that calls the helper does; nothing without signatures)."""
-        sigs = self._qball_sigs
-        if sigs:
+        if self._qball_sigs:
             with global_compiler_lock, typeinfer.register_dispatcher(self):
+                sigs = self._qball_sigs  # (again under the lock: another thread may have)
                 for sig in sigs:
                     self.compile(sig)
-                self._qball_sigs = ()
-                self.disable_compile()
+                if sigs:
+                    self._qball_sigs = ()
+                    self.disable_compile()
 
     def get_call_template(self, args, kws):
         self.compile_declared()

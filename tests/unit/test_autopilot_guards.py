@@ -195,3 +195,50 @@ def test_a_corrupted_history_index_never_indexes_out_of_bounds(bad_index):
     estimator_step(ES[:N_ESTATE], DEFAULT_GAINS.copy(), S, 0.004, np.zeros(cl.N_EST))
     assert ES[ES_HIDX] == 1.0 % HIST_ROWS  # row 0 was used, the next is row 1
     assert not ES[N_ESTATE:].any()  # nothing written past the state
+
+
+_WARM_THEN_FLY = r"""
+import socket, gc
+import numpy as np
+from numba.core.dispatcher import Dispatcher
+from autopilot.app import Autopilot, AutopilotOptions
+from autopilot.commander import LandedState, Mode
+from autopilot.estimator import I_MOC_QUAT, I_MOC_T, I_T
+
+def loads():
+    # kernels loaded from the cache or compiled so far, over every dispatcher of the process
+    return sum(len(d.overloads) for d in gc.get_objects() if isinstance(d, Dispatcher))
+
+sitl = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+sitl.bind(("127.0.0.1", 0))
+ap = Autopilot(AutopilotOptions(sitl_port=sitl.getsockname()[1], gcs_port=0,
+                                gcs_outputs=[("127.0.0.1", 9)], experiment="paper"))
+ap.warm_up()
+before = loads()
+c = ap.commander
+c.armed, c.mode, c.landed = True, Mode.HOLD, LandedState.IN_AIR
+for k in range(1, 60):
+    ap.hil.frame_time_usec, ap.hil.S[I_T] = 4000 * k, 0.004 * k
+    ap.hil.S[I_MOC_QUAT] = 1.0
+    ap.hil.S[I_MOC_T] = 0.004 * k
+    ap.control_step()
+print("NEW", loads() - before)
+ap.gcs.close(); ap.hil.close(); sitl.close()
+"""
+
+
+def test_after_the_warm_up_a_control_step_loads_no_kernel():
+    """Every kernel of a control step (the flight core, the fault check, the experiment's
+    reference) is loaded by the warm-up, before the SITL streams: one loaded on the first
+    frame held the lockstep up for tens of milliseconds (the fault check, found by a profile).
+    In a fresh process, so that no other test has loaded them."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[2]
+    r = subprocess.run([sys.executable, "-c", _WARM_THEN_FLY], cwd=root, capture_output=True,
+                       text=True, timeout=300, env=dict(os.environ, PYTHONPATH=str(root)))
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "NEW 0" in r.stdout, r.stdout + r.stderr[-2000:]

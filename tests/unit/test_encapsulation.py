@@ -26,6 +26,13 @@ ALLOWED = {
         "of pymavlink's names)",
     ("qball_common/signing.py", "m._qb_verified"):
         "the project's own attribute on a pymavlink message (prefixed as above)",
+    ("qball_common/jit_inner.py", "self._codegen._engine"):
+        "a numba code library (a subclass of numba's own) finalizing itself through its "
+        "codegen's JIT engine, as numba's libraries do",
+    ("qball_common/jit_inner.py", "self._codegen._create_empty_module"):
+        "the same: the module of a helper's execution environments, made as numba makes one",
+    ("qball_common/jit_inner.py", "self._codegen._add_module"):
+        "the same: that module added to the JIT engine as numba adds a library's",
 }
 
 

@@ -138,3 +138,91 @@ def test_the_processes_hot_paths_call_no_helper_from_python():
                        capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stdout + r.stderr
     assert "CALLS None" in r.stdout, r.stdout
+
+
+_MODULE = r"""
+from numba import njit
+from qball_common.jit_inner import inner_njit
+
+
+@inner_njit
+def h_print(x):
+    print("printed", x)  # the Python API: reads the helper's execution environment
+    return x + 1.0
+
+
+@njit(cache=True)
+def k_print(x):
+    return h_print(x)
+
+
+@inner_njit
+def is_even(n):
+    if n == 0:
+        return 1
+    return is_odd(n - 1)
+
+
+@inner_njit
+def is_odd(n):
+    if n == 0:
+        return 0
+    return is_even(n - 1)
+
+
+@njit  # (not cached: numba itself cannot load mutually recursive code from its cache)
+def k_parity(n):
+    return is_even(n) * 10 + is_odd(n)
+"""
+
+
+@pytest.mark.parametrize("run", ["empty cache", "warm cache"])
+def test_helpers_that_need_their_environment_or_recurse_mutually_run_compiled_and_cached(
+        tmp_path_factory, run):
+    """A helper that uses the Python API (print) needs its execution environment, which numba
+    sets through the JIT engine: through a cached kernel, in a fresh process, on an empty cache
+    and then on the cache it left. Helpers that call each other are resolved through the
+    engine too (found by review: 'missing Environment' and 'unresolved symbol', both on a
+    first run only)."""
+    base = tmp_path_factory.getbasetemp() / "jit_inner_env"
+    base.mkdir(exist_ok=True)
+    (base / "helpers_env_mod.py").write_text(_MODULE)
+    env = dict(os.environ, PYTHONPATH=f"{base}{os.pathsep}{ROOT}",
+               NUMBA_CACHE_DIR=str(base / "cache"))
+    code = ("import helpers_env_mod as m; print(m.k_print(1.5)); print(m.k_parity(5), "
+            "m.k_parity(6)); print('compiled', sum(m.k_print.stats.cache_misses.values()))")
+    r = subprocess.run([sys.executable, "-c", code], cwd=base, env=env, capture_output=True,
+                       text=True, timeout=300)
+    assert r.returncode == 0, r.stdout + r.stderr
+    lines = r.stdout.splitlines()
+    assert lines[:3] == ["printed 1.5", "2.5", "1 10"], r.stdout
+    assert lines[3] == ("compiled 1" if run == "empty cache" else "compiled 0"), r.stdout
+
+
+def test_declared_signatures_compiled_from_two_threads_at_once():
+    """A thread that asks for the declared signatures while another compiles a kernel that
+    calls the helper (holding numba's compiler lock) waits for it and finds them compiled
+    (found by review: it raised 'compilation disabled')."""
+    import threading
+    import time
+
+    from numba.core.compiler_lock import global_compiler_lock
+
+    helper = inner_njit(float64(float64))(lambda x: x + 1.0)
+    kernel = njit(lambda x: helper(x))
+    errors = []
+
+    def other():
+        try:
+            helper.compile_declared()
+        except Exception as exc:  # noqa: BLE001 - the test reports whatever it was
+            errors.append(repr(exc))
+
+    with global_compiler_lock:  # this thread is in a compile, as a kernel being typed is
+        t = threading.Thread(target=other)
+        t.start()
+        time.sleep(0.3)  # the other thread is now waiting for the lock
+        assert kernel(1.0) == 2.0
+    t.join(timeout=60)
+    assert not t.is_alive() and errors == []
+    assert helper.signatures == [(float64,)]
