@@ -42,8 +42,8 @@ from gcs_tools.mavclient import Connection, Endpoint, LinkTimeout  # noqa: E402
 from qball_common.net import free_udp_ports  # noqa: E402
 
 TIMEOUT_S = 300.0  # wall: a generous bound for a first compile on a loaded machine
-FIGURES = ("sitl empty", "sitl warm", "autopilot empty", "autopilot warm", "main job empty",
-           "main job warm")
+MAIN_JOB_FIGURES = ("main job empty", "main job warm")
+FIGURES = ("sitl empty", "sitl warm", "autopilot empty", "autopilot warm") + MAIN_JOB_FIGURES
 
 
 def _env(tree: Path, cache: Path) -> dict:
@@ -156,7 +156,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--main-only", action="store_true",
                    help="only the main job's figures (not the two processes alone)")
     args = p.parse_args(argv)
-    figures = FIGURES[4:] if args.main_only else FIGURES
+    figures = MAIN_JOB_FIGURES if args.main_only else FIGURES
     trees = [(t.split("=", 1)[0], Path(t.split("=", 1)[1]).resolve()) for t in args.tree] \
         if args.tree else [("this", REPO)]
     if args.workdir is not None:
