@@ -74,6 +74,20 @@ def _free_ports(n: int, kind: int, host: str) -> list[int]:
             s.close()
 
 
+#: start-ups tried when a port chosen free was taken by another program before the process
+#: meant for it bound it (each try on newly chosen ports): the harnesses, ``qball-stack
+#: --free-ports`` and ``qball-paper-flight --free-ports``
+PORT_TAKEN_TRIES = 3
+#: what qball-sitl ("cannot bind ...: Address already in use") and qball-autopilot ("the port
+#: is in use") print when a port they must bind is held by another socket
+_PORT_TAKEN_TEXTS = ("the port is in use", "Address already in use")
+
+
+def says_port_taken(text: str) -> bool:
+    """Whether a process's start-up error ``text`` says that a port it must bind is in use."""
+    return any(t in text for t in _PORT_TAKEN_TEXTS)
+
+
 def free_udp_ports(n: int, host: str = "127.0.0.1") -> list[int]:
     """``n`` distinct UDP ports that are free on ``host`` now, below the ephemeral range (bound
     together, then released: only another program choosing the same port explicitly can take

@@ -74,7 +74,8 @@ from gcs_tools.wind import When, gust as _gust, set_wind as _set_wind
 from qball_common import jit_cache
 from qball_common.cliargs import LOG_LEVELS
 from qball_common.controllers import check_controller_spec
-from qball_common.net import free_tcp_port, free_udp_ports, wait_udp_bound
+from qball_common.net import (PORT_TAKEN_TRIES, free_tcp_port, free_udp_ports, says_port_taken,
+                              wait_udp_bound)
 from qball_common.signing import SigningConfig
 
 from .gcs_client import GcsClient
@@ -642,13 +643,6 @@ def _option_argv(opts: StackOptions, config: Path | None,
     return sitl, ap
 
 
-#: start-ups tried when a port chosen free was taken by another program before the process
-#: meant for it bound it (each try on newly chosen ports)
-PORT_TAKEN_TRIES = 3
-#: what a child says at start-up when its port is taken (qball-autopilot; the fleet processes)
-_PORT_TAKEN = ("the port is in use", "Address already in use")
-
-
 def _retrying_taken_ports(start_once, *args, **options):
     """``start_once(*args, **options)``, started again when it raised a StackError because a
     child's chosen free port was taken in the meantime (:data:`PORT_TAKEN_TRIES` in all)."""
@@ -656,7 +650,7 @@ def _retrying_taken_ports(start_once, *args, **options):
         try:
             return start_once(*args, **options)
         except StackError as exc:
-            if not any(t in str(exc) for t in _PORT_TAKEN):
+            if not says_port_taken(str(exc)):
                 raise
     return start_once(*args, **options)  # the last try: whatever it raises
 

@@ -5,7 +5,9 @@
 1. Starts ``qball-sitl`` (the paper's wind configuration, a truth log) and
    ``qball-autopilot`` (the chosen controller, a tlog) as child processes, on the default
    ports of instance ``i`` (HIL 4560+i, sim-control 14560+i, GCS 14550+i / 18570+i) or, with
-   ``--free-ports``, on free ports chosen here.
+   ``--free-ports``, on free ports chosen here (after a first run's compile; when another
+   program takes one before the process meant for it binds it, both are started again on
+   newly chosen ports, :data:`qball_common.net.PORT_TAKEN_TRIES` times in all).
 2. Connects like QGC (listens where the autopilot sends its telemetry), asks for 50 Hz
    NAMED_VALUE_FLOAT and LOCAL_POSITION_NED (a finer reference for the report), uploads the
    paper's spiral mission (``missions/paper_spiral.plan``), arms and flies it
@@ -46,7 +48,7 @@ from qball_common.mavwire import mavlink  # the MAVLink 2 dialect, set up once
 from qball_common import cliargs as ca
 from qball_common import jit_cache
 from qball_common.controllers import DEFAULT_CONTROLLER
-from qball_common.net import free_udp_ports, wait_udp_bound
+from qball_common.net import PORT_TAKEN_TRIES, free_udp_ports, says_port_taken, wait_udp_bound
 from qball_common.ports import ports_for_instance
 from qball_common.proctree import ChildProcess as Child
 from qball_common.wind import setting_help
@@ -141,15 +143,18 @@ def _sim_config(opts: PaperFlightOptions) -> Path | None:
     return path
 
 
-def _wait_remote(conn: Connection, children: list[Child], timeout_s: float) -> None:
-    """Wait for the HEARTBEAT of a starting child (which may first compile its kernels)."""
+def _wait_remote(conn: Connection, children: list[Child], timeout_s: float,
+                 free_ports: bool = False) -> None:
+    """Wait for the HEARTBEAT of a starting child (which may first compile its kernels); a
+    child that exits because its port is in use is told to try ``--free-ports`` unless it
+    runs on free ports already."""
     deadline = time.monotonic() + timeout_s
     while True:
         for c in children:
             if not c.alive():
                 tail = c.tail()
                 hint = (" (ports in use? try --free-ports)"
-                        if "cannot bind" in tail or "in use" in tail else "")
+                        if not free_ports and says_port_taken(tail) else "")
                 raise GcsError(f"{c.name} exited with code {c.proc.returncode} at start-up: "
                                f"{tail}{hint}")
         conn.refused = False
@@ -178,6 +183,68 @@ def _wait_held(sim: Connection, vehicle: Connection, children: list[Child],
         vehicle.drain(0.1)
 
 
+def _children(opts: PaperFlightOptions, sim_config: Path | None, hil_port: int, sim_port: int,
+              link_port: int, gcs_port: int, tlog: Path, truth: Path,
+              out_dir: Path) -> list[Child]:
+    """The simulator and the autopilot of the flight, on these ports (not started)."""
+    py = sys.executable
+    i = opts.instance
+    sitl_argv = [py, "-m", "sitl.cli", "--instance", str(i), "--speed", opts.speed,
+                 "--hil-port", str(hil_port), "--sim-port", str(sim_port),
+                 "--seed", str(opts.seed), "--truth-log", str(truth),
+                 "--hold-at", f"{HOLD_AT_S:g}", "--hold-on-disarm"]
+    if sim_config is not None:
+        sitl_argv += ["--config", str(sim_config)]
+    ap_argv = [py, "-m", "autopilot.cli", "--instance", str(i), "--controller", opts.controller,
+               "--speed", opts.speed, "--sitl", f"127.0.0.1:{hil_port}",
+               "--gcs-port", str(link_port), "--out", f"127.0.0.1:{gcs_port}",
+               "--tlog", str(tlog)]
+    return [Child("qball-sitl", sitl_argv, out_dir / "sitl.log"),
+            Child("qball-autopilot", ap_argv, out_dir / "autopilot.log")]
+
+
+def _start_children(opts: PaperFlightOptions, children: list[Child], vehicle: Connection,
+                    hil_port: int, sim_port: int, link_port: int):
+    """Start the simulator, place the world's changes on its clock, start the autopilot and
+    wait for its HEARTBEAT. Returns (the sim-control connection, where the gust comes from
+    (deg), the events for the report); GcsError when a child does not come up (the
+    connection made here is closed then)."""
+    # our autopilot's GCS link only: another vehicle sending to the same port is ignored
+    vehicle.expect_from = ("127.0.0.1", link_port)
+    events: list[tuple[float, str]] = []
+    # the simulator first: its clock stands at 0 until an autopilot connects, so the wind
+    # is set up before any sim time passes
+    sitl_child, ap_child = children
+    sitl_child.start()
+    # no socket of ours (each takes an ephemeral port) before the simulator holds the free
+    # ports planned for it; a simulator that dies is reported by the wait below
+    wait_udp_bound([hil_port, sim_port], sitl_child.alive, opts.startup_timeout_s)
+    sim = Connection(Endpoint("udpout", "127.0.0.1", sim_port),
+                     name="simulator (qball-sitl sim-control endpoint)")
+    try:
+        _wait_remote(sim, [sitl_child], opts.startup_timeout_s, opts.free_ports)
+        dir_from = opts.gust_dir_from_deg
+        if dir_from is None:
+            dir_from = param_read(sim, "SIM_WIND_DIR")
+        # the world's changes, placed on the simulator's clock in flight time before anything
+        # flies: calm until the arming, the mean wind from t = wind onset, the gust
+        if opts.wind == "none":
+            set_wind(sim, speed_m_s=0.0)
+        else:
+            set_wind(sim, t0_s=opts.wind_onset_s)
+            events.append((opts.wind_onset_s, "wind on"))
+        if opts.gust_at_s is not None:
+            gust(sim, peak_m_s=opts.gust_peak_m_s, dir_from_deg=dir_from,
+                 rise_s=opts.gust_rise_s, hold_s=opts.gust_hold_s, when=When(opts.gust_at_s))
+            events.append((opts.gust_at_s, f"gust {opts.gust_peak_m_s:g} m/s"))
+        ap_child.start()
+        _wait_remote(vehicle, children, opts.startup_timeout_s, opts.free_ports)
+    except BaseException:
+        sim.close()
+        raise
+    return sim, dir_from, events
+
+
 def run_paper_flight(opts: PaperFlightOptions, out=None, err=None) -> int:
     """Fly the scenario and write the results; returns the exit code (see the module doc).
     GcsError subclasses propagate to the caller after the processes are stopped."""
@@ -198,7 +265,6 @@ def run_paper_flight(opts: PaperFlightOptions, out=None, err=None) -> int:
             stale.unlink()
     console = Console(out=err, quiet=opts.quiet)
     i = opts.instance
-    py = sys.executable
 
     # the ground station's port first: a clash is reported before anything starts
     if opts.free_ports:
@@ -206,67 +272,47 @@ def run_paper_flight(opts: PaperFlightOptions, out=None, err=None) -> int:
                              ignore_ids=_NOT_DECODED, name="autopilot (qball-autopilot)")
         gcs_port = vehicle.sock.getsockname()[1]
         vehicle.endpoint = Endpoint("udpin", "127.0.0.1", gcs_port)
-        hil_port, sim_port, link_port = free_udp_ports(3)
     else:
-        ports = ports_for_instance(i)
-        gcs_port = ports.gcs_out
+        gcs_port = ports_for_instance(i).gcs_out
         vehicle = Connection(Endpoint("udpin", "127.0.0.1", gcs_port), want_sysid=1 + i,
                              ignore_ids=_NOT_DECODED, name="autopilot (qball-autopilot)")
-        hil_port, sim_port, link_port = ports.hil, ports.sim, ports.gcs_link
-    # our autopilot's GCS link only: another vehicle sending to the same port is ignored
-    vehicle.expect_from = ("127.0.0.1", link_port)
-    sitl_argv = [py, "-m", "sitl.cli", "--instance", str(i), "--speed", opts.speed,
-                 "--hil-port", str(hil_port), "--sim-port", str(sim_port),
-                 "--seed", str(opts.seed), "--truth-log", str(truth),
-                 "--hold-at", f"{HOLD_AT_S:g}", "--hold-on-disarm"]
-    if sim_config is not None:
-        sitl_argv += ["--config", str(sim_config)]
-    ap_argv = [py, "-m", "autopilot.cli", "--instance", str(i), "--controller", opts.controller,
-               "--speed", opts.speed, "--sitl", f"127.0.0.1:{hil_port}",
-               "--gcs-port", str(link_port), "--out", f"127.0.0.1:{gcs_port}",
-               "--tlog", str(tlog)]
-    children = [Child("qball-sitl", sitl_argv, out_dir / "sitl.log"),
-                Child("qball-autopilot", ap_argv, out_dir / "autopilot.log")]
+    children: list[Child] = []
     sim = None
     t_arm: list[float] = []
     wall_armed: list[float] = []  # wall clock (monotonic) at the arming
-    events: list[tuple[float, str]] = []
     previous = signal.signal(signal.SIGTERM, _raise_interrupt) \
         if _main_thread() else None
     try:
-        console.line(f"paper-flight: {opts.controller} controller, {opts.wind} wind, mission "
-                     f"{mission_name}, speed {opts.speed}; vehicle on udpin:127.0.0.1:"
-                     f"{gcs_port}, sim-control udpout:127.0.0.1:{sim_port}")
         # a first run (empty or stale kernel cache) compiles both processes' kernels here, in
-        # parallel worker processes, and says so; the processes then load them from the cache
+        # parallel worker processes, and says so; the processes then load them from the cache.
+        # Before the free ports are chosen: they are not left unbound for the compile's time
         if jit_cache.announce(("sitl", "autopilot"), PROG, stream=err):
             precompile()
-        # the simulator first: its clock stands at 0 until an autopilot connects, so the wind
-        # is set up before any sim time passes
-        sitl_child, ap_child = children
-        sitl_child.start()
-        # no socket of ours (each takes an ephemeral port) before the simulator holds the free
-        # ports planned for it; a simulator that dies is reported by the wait below
-        wait_udp_bound([hil_port, sim_port], sitl_child.alive, opts.startup_timeout_s)
-        sim = Connection(Endpoint("udpout", "127.0.0.1", sim_port),
-                         name="simulator (qball-sitl sim-control endpoint)")
-        _wait_remote(sim, [sitl_child], opts.startup_timeout_s)
-        dir_from = opts.gust_dir_from_deg
-        if dir_from is None:
-            dir_from = param_read(sim, "SIM_WIND_DIR")
-        # the world's changes, placed on the simulator's clock in flight time before anything
-        # flies: calm until the arming, the mean wind from t = wind onset, the gust
-        if opts.wind == "none":
-            set_wind(sim, speed_m_s=0.0)
-        else:
-            set_wind(sim, t0_s=opts.wind_onset_s)
-            events.append((opts.wind_onset_s, "wind on"))
-        if opts.gust_at_s is not None:
-            gust(sim, peak_m_s=opts.gust_peak_m_s, dir_from_deg=dir_from,
-                 rise_s=opts.gust_rise_s, hold_s=opts.gust_hold_s, when=When(opts.gust_at_s))
-            events.append((opts.gust_at_s, f"gust {opts.gust_peak_m_s:g} m/s"))
-        ap_child.start()
-        _wait_remote(vehicle, children, opts.startup_timeout_s)
+        for attempt in range(1, PORT_TAKEN_TRIES + 1):
+            if opts.free_ports:
+                hil_port, sim_port, link_port = free_udp_ports(3)
+            else:
+                ports = ports_for_instance(i)
+                hil_port, sim_port, link_port = ports.hil, ports.sim, ports.gcs_link
+            children[:] = _children(opts, sim_config, hil_port, sim_port, link_port, gcs_port,
+                                    tlog, truth, out_dir)
+            console.line(f"paper-flight: {opts.controller} controller, {opts.wind} wind, "
+                         f"mission {mission_name}, speed {opts.speed}; vehicle on udpin:"
+                         f"127.0.0.1:{gcs_port}, sim-control udpout:127.0.0.1:{sim_port}")
+            try:
+                sim, dir_from, events = _start_children(opts, children, vehicle, hil_port,
+                                                        sim_port, link_port)
+                break
+            except GcsError as exc:
+                # a port chosen free taken by another program before our process bound it
+                if not (opts.free_ports and attempt < PORT_TAKEN_TRIES
+                        and says_port_taken(str(exc))):
+                    raise
+                console.line(f"note: {exc}; starting again on other free ports")
+                for c in reversed(children):
+                    c.stop()
+                for stale in (tlog, truth):
+                    stale.unlink(missing_ok=True)
         for msg_id, hz in _TELEMETRY_HZ.items():
             r = request_interval(vehicle, msg_id, hz)
             if r != mavlink.MAV_RESULT_ACCEPTED:
@@ -412,7 +458,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--speed", type=_speed_factor, default="max", metavar="max|X",
                    help="simulation speed: 'max' (unpaced, default) or a factor of real time")
     p.add_argument("--free-ports", action="store_true",
-                   help="run on free loopback ports instead of instance I's default ports")
+                   help="run on free loopback ports instead of instance I's default ports "
+                        "(chosen again, up to 3 times, when another program takes one first)")
     p.add_argument("--instance", type=ca.instance, default=0, metavar="I",
                    help="instance (ports + I, system id 1 + I; default 0)")
     p.add_argument("--mission", type=Path, default=None, metavar="FILE",

@@ -4,7 +4,10 @@ Vehicle k (k = 0 .. count-1) is instance i = ``--instance`` + k: SITL HIL port 4
 sim-control port 14560+i, autopilot GCS output 14550+i, GCS link port 18570+i, MAVLink system
 id 1+i. With ``--free-ports`` every one of those ports is a free loopback port chosen here
 instead (printed; the system id stays 1+i), so a stack can run beside another one or beside
-anything holding the default ports.
+anything holding the default ports. When another program takes one of them before the process
+meant for it binds it, that process exits at start-up; the stack says so, stops the others and
+starts them all again on newly chosen ports (:data:`qball_common.net.PORT_TAKEN_TRIES` times
+in all).
 
 "Up" means heard: every autopilot also sends its telemetry to a private port of qball-stack,
 and the stack reports the vehicles up only once each has sent a HEARTBEAT and telemetry
@@ -40,7 +43,7 @@ from qball_common import cliargs as ca
 from qball_common import jit_cache
 from qball_common import ports as P
 from qball_common.controllers import DEFAULT_CONTROLLER
-from qball_common.net import wait_udp_bound
+from qball_common.net import PORT_TAKEN_TRIES, free_udp_ports, says_port_taken, wait_udp_bound
 from qball_common.proctree import ChildProcess
 from qball_flights import fleet_groups
 from qball_flights.precompile import precompile
@@ -99,7 +102,8 @@ def build_parser():
                         "system id 1+I+k; default 0)")
     p.add_argument("--free-ports", action="store_true",
                    help="run every vehicle on free loopback ports chosen here (printed) "
-                        "instead of the default ports of its instance")
+                        "instead of the default ports of its instance (chosen again, up to 3 "
+                        "times, when another program takes one first)")
     p.add_argument("--processes", choices=("pairs", "shared"), default="pairs",
                    help="pairs: one qball-sitl + qball-autopilot per vehicle (default); shared: "
                         "one simulator process serving every vehicle and one autopilot process "
@@ -168,7 +172,6 @@ def plan_vehicles(args, watch_ports: list[int]) -> list[Vehicle]:
     out = []
     free = None
     if args.free_ports:
-        from qball_common.net import free_udp_ports
         free = iter(free_udp_ports(4 * args.count))
     for k in range(args.count):
         i = args.instance + k
@@ -392,11 +395,44 @@ def main(argv: list[str] | None = None) -> int:
     if problem is not None:
         _err(problem)
         return 2
+    stopping = False
+
+    def _stop(signum, frame):
+        nonlocal stopping
+        stopping = True
+
+    previous = {sig: signal.signal(sig, _stop) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        # one parallel compile on an empty cache, instead of every pair compiling the same
+        # kernels at once (and printing its own notice); before the free ports are chosen, so
+        # that they are not left unbound for the compile's time
+        if jit_cache.announce(("sitl", "autopilot"), PROG, stream=sys.stderr):
+            precompile()
+        for attempt in range(1, PORT_TAKEN_TRIES + 1):
+            code, problem = _run_stack(args, lambda: stopping)
+            if problem is None:
+                return code
+            # a port chosen free taken by another program before our process bound it
+            if args.free_ports and attempt < PORT_TAKEN_TRIES and says_port_taken(problem) \
+                    and not stopping:
+                print(f"{PROG}: note: {problem}; starting again on other free ports",
+                      file=sys.stderr, flush=True)
+                continue
+            _err(problem)
+            return code
+        return 1  # not reached: the last attempt returns
+    finally:
+        for sig, h in previous.items():
+            signal.signal(sig, h)
+
+
+def _run_stack(args, stopping) -> tuple[int, str | None]:
+    """Plan the vehicles' ports, start every child, watch them until told to stop, and stop
+    them all. Returns (exit code, what went wrong, not printed yet; None when nothing did)."""
     try:
         watcher = Watcher(args.count)
     except OSError as exc:
-        _err(f"cannot open a loopback port to watch the vehicles: {exc.strerror or exc}")
-        return 1
+        return 1, f"cannot open a loopback port to watch the vehicles: {exc.strerror or exc}"
     vehicles = plan_vehicles(args, watcher.ports)
     kids: list[ChildProcess] = []
     if args.zenoh:
@@ -407,19 +443,7 @@ def main(argv: list[str] | None = None) -> int:
     else:
         for v in vehicles:
             kids += children_for(args, v)
-    stopping = False
-
-    def _stop(signum, frame):
-        nonlocal stopping
-        stopping = True
-
-    previous = {sig: signal.signal(sig, _stop) for sig in (signal.SIGINT, signal.SIGTERM)}
-    code = 0
     try:
-        # one parallel compile on an empty cache, instead of every pair compiling the same
-        # kernels at once (and printing its own notice)
-        if jit_cache.announce(("sitl", "autopilot"), PROG, stream=sys.stderr):
-            precompile()
         # the simulators first, and the autopilots only once every simulator port is bound:
         # an autopilot's own sockets take ephemeral ports, which may be the free ports
         # planned for a simulator that has not bound them yet
@@ -428,20 +452,16 @@ def main(argv: list[str] | None = None) -> int:
         for k in first:
             k.start()
         problem = _wait_bound(sims, [p for v in vehicles for p in (v.hil_port, v.sim_port)],
-                              args.startup_timeout, lambda: stopping)
+                              args.startup_timeout, stopping)
         if problem is not None:
-            _err(problem)
-            return 1
+            return 1, problem
         for k in kids:
             if k not in first:
                 k.start()
-        code = _supervise(args, kids, vehicles, watcher, lambda: stopping)
+        return _supervise(args, kids, vehicles, watcher, stopping)
     finally:
         _stop_all(kids)
         watcher.close()
-        for sig, h in previous.items():
-            signal.signal(sig, h)
-    return code
 
 
 def _wait_bound(sims: list[ChildProcess], ports: list[int], timeout_s: float,
@@ -461,18 +481,19 @@ def _wait_bound(sims: list[ChildProcess], ports: list[int], timeout_s: float,
 
 
 def _supervise(args, kids: list[ChildProcess], vehicles: list[Vehicle], watcher: Watcher,
-               stopping) -> int:
-    """Wait for every vehicle to come up, then watch the children until told to stop."""
+               stopping) -> tuple[int, str | None]:
+    """Wait for every vehicle to come up, then watch the children until told to stop. Returns
+    (exit code, what went wrong: None when nothing did)."""
     restarts = {id(k): 0 for k in kids}
     t0 = time.monotonic()
     t_up = None  # when every vehicle was up (--duration counts from there)
     reported = False
     for _ in range(10_000_000):  # bounded: at 0.05 s a round, far beyond any duration
         if stopping():
-            return 0
+            return 0, None
         now = time.monotonic()
         if args.duration is not None and t_up is not None and now - t_up > args.duration:
-            return 0
+            return 0, None
         watcher.poll(0.05 if not reported else 0.0)
         for k in kids:
             if k.alive():
@@ -486,8 +507,7 @@ def _supervise(args, kids: list[ChildProcess], vehicles: list[Vehicle], watcher:
                 k.start()
                 continue
             when = "" if reported else " before its vehicle came up"
-            _err(f"{k.name} exited with code {rc}{when}: {line}")
-            return 1
+            return 1, f"{k.name} exited with code {rc}{when}: {line}"
         if not reported:
             if all(watcher.up):
                 reported = True
@@ -506,12 +526,11 @@ def _supervise(args, kids: list[ChildProcess], vehicles: list[Vehicle], watcher:
             elif now - t0 > args.startup_timeout:
                 missing = [f"system {v.sysid}" for v, up in zip(vehicles, watcher.up)
                            if not up]
-                _err(f"{', '.join(missing)} not up within {args.startup_timeout:g} s (no "
-                     f"HEARTBEAT with advancing sim time); stopping")
-                return 1
+                return 1, (f"{', '.join(missing)} not up within {args.startup_timeout:g} s "
+                           f"(no HEARTBEAT with advancing sim time); stopping")
         else:
             time.sleep(0.1)
-    return 0
+    return 0, None
 
 
 def _stop_all(kids: list[ChildProcess]) -> None:

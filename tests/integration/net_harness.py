@@ -148,11 +148,12 @@ def start_router(procs: PopenProcs) -> str:
 
 class TakenLinkPorts:
     """A stand-in for ``free_udp_ports`` in a harness module (monkeypatched there): the first
-    choice's third port (a stack's GCS link: hil, sim-control, link, ...) is one another socket
-    holds (:attr:`busy`), as if another program took it between the choice and the process
-    meant for it; every choice is kept in :attr:`chosen`. Close it at the end."""
+    choice's port ``index`` (default 2: a stack's GCS link, after hil and sim-control) is one
+    another socket holds (:attr:`busy`), as if another program took it between the choice and
+    the process meant for it; every choice is kept in :attr:`chosen`. Close it at the end."""
 
-    def __init__(self):
+    def __init__(self, index: int = 2):
+        self.index = index
         self._taken = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self._taken.bind(("127.0.0.1", 0))
         self.busy = self._taken.getsockname()[1]
@@ -161,7 +162,7 @@ class TakenLinkPorts:
     def __call__(self, n: int, host: str = "127.0.0.1") -> list[int]:
         ports = free_udp_ports(n, host)
         if not self.chosen:
-            ports[2] = self.busy
+            ports[self.index] = self.busy
         self.chosen.append(list(ports))
         return ports
 

@@ -1266,3 +1266,37 @@ def test_paper_flight_is_reproducible_and_equals_its_in_process_twin(tmp_path):
     # and these are the figures the README gives (to its 4 decimals)
     for ax, value in _readme_sitl_figures().items():
         assert round(truth[f"mean_abs_err_{ax}_5_35_m"], 4) == value, ax
+
+
+@pytest.mark.parametrize("index, taker", [(0, "qball-sitl"), (2, "qball-autopilot")],
+                         ids=["hil-port", "gcs-link-port"])
+def test_paper_flight_starts_again_when_a_chosen_free_port_was_taken(tmp_path, monkeypatch,
+                                                                      index, taker):
+    """Given ``qball-paper-flight --free-ports`` whose first choice of ports has one that another
+    program holds (the simulator's HIL port, or the autopilot's GCS link: as if it was taken
+    between the choice and the process meant for it), Then the process that cannot bind it
+    exits, the main job says so and starts both again on newly chosen ports, and the flight is
+    flown and reported (exit code 0) on the second choice."""
+    import io
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from net_harness import TakenLinkPorts
+    from qball_flights import paper_flight as pf
+
+    pick = TakenLinkPorts(index)
+    monkeypatch.setattr(pf, "free_udp_ports", pick)
+    out, err = io.StringIO(), io.StringIO()
+    opts = pf.PaperFlightOptions(out_dir=tmp_path, free_ports=True, wind="none", gust_at_s=None,
+                                 mission=MISSIONS / "hover_test.plan", plots=False)
+    try:
+        code = pf.run_paper_flight(opts, out=out, err=err)
+    finally:
+        pick.close()
+    log = err.getvalue()
+    assert code == 0, log
+    assert len(pick.chosen) == 2 and pick.busy not in pick.chosen[1], pick.chosen
+    notes = [ln for ln in log.splitlines() if "starting again on other free ports" in ln]
+    assert len(notes) == 1 and taker in notes[0], log
+    rep = json.loads((tmp_path / "table.json").read_text())
+    assert rep["flight"]["items_reached"] == rep["flight"]["nav_items"] > 0
+    assert not rep["verdict"]["failed"], rep["verdict"]["reasons"]

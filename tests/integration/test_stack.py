@@ -13,6 +13,7 @@ Frames are those of README "Conventions": the wire is NED (z down), so 1 m up is
 """
 from __future__ import annotations
 
+import json
 import math
 import os
 import re
@@ -816,3 +817,47 @@ def test_qball_stack_flies_a_controller_of_ones_own(stack_process):
     assert lines == ["qball-stack: error: controller 'no_such_module_q:Ctl': cannot import "
                      "'no_such_module_q': ModuleNotFoundError: No module named "
                      "'no_such_module_q'"], lines
+
+
+_TAKEN_PORT_STACK = """
+import json, sys
+sys.path.insert(0, sys.argv[1])
+from net_harness import TakenLinkPorts
+from qball_flights import stack
+pick = TakenLinkPorts(int(sys.argv[2]))
+stack.free_udp_ports = pick  # the stack's choice of free ports, its first choice with a taken one
+code = stack.main(sys.argv[3:])
+print("CHOSEN " + json.dumps({"busy": pick.busy, "chosen": pick.chosen}), flush=True)
+sys.exit(code)
+"""
+
+
+@pytest.mark.parametrize("index, processes, taker", [
+    (0, "pairs", "sitl[0]"), (3, "pairs", "autopilot[0]"), (7, "shared", "autopilot")],
+    ids=["pairs-hil-port", "pairs-gcs-link-port", "shared-gcs-link-port"])
+def test_qball_stack_starts_again_when_a_chosen_free_port_was_taken(stack_process, tmp_path,
+                                                                     index, processes, taker):
+    """Given ``qball-stack --free-ports --count 2`` whose first choice of ports has one that
+    another program holds (as if taken between the choice and the process meant for it: the
+    first simulator's HIL port, the first autopilot's GCS link, the second vehicle's GCS link
+    in the shared processes), Then the process that cannot bind it exits, the stack says so,
+    stops the others and starts them all again on newly chosen ports; both vehicles come up on
+    those, and it exits 0 after ``--duration``."""
+    run, holder = stack_process
+    proc = Proc("qball-stack", [sys.executable, "-c", _TAKEN_PORT_STACK,
+                                str(Path(__file__).parent), str(index), "--free-ports",
+                                "--count", "2", "--processes", processes, "--speed", "max",
+                                "--duration", "1", "--log-level", "WARNING"],
+                tmp_path / "qball-stack-taken.log")
+    holder["proc"] = proc
+    proc.wait(STARTUP_S + 30.0)
+    text = proc.text()
+    assert proc.proc.returncode == 0, text[-3000:]
+    notes = [ln for ln in text.splitlines() if "starting again on other free ports" in ln]
+    assert len(notes) == 1 and taker in notes[0], text[-3000:]
+    assert "2 vehicle(s) up" in text and "qball-stack: error:" not in text, text[-3000:]
+    got = json.loads(text[text.rindex("CHOSEN ") + 7:].splitlines()[0])
+    assert len(got["chosen"]) == 2 and got["chosen"][0][index] == got["busy"]
+    assert got["busy"] not in got["chosen"][1]
+    for v in range(2):  # the vehicles came up on the second choice's ports
+        assert f"HIL {got['chosen'][1][4 * v]}" in text
