@@ -261,6 +261,10 @@ class Commander:
         return RESULT_ACCEPTED, "flight terminated"
 
     def request_arm(self, arm: bool, force: bool = False) -> tuple[int, str]:
+        """Arm or disarm (``force``: 21196, no checks). A refusal that may pass later (the
+        preflight checks, the mode, the mission's fence, a disarm in flight) is
+        TEMPORARILY_REJECTED, as PX4 answers it; after a flight termination, DENIED (only a
+        restart lifts it)."""
         if arm and self.failsafe == "flight terminated":
             return RESULT_DENIED, "flight terminated: restart the autopilot to arm"
         if arm:
@@ -269,14 +273,15 @@ class Commander:
             if not force:
                 ok, why = self.preflight_ok()
                 if not ok:
-                    return RESULT_DENIED, why
+                    return RESULT_TEMPORARILY_REJECTED, why
             if self.mode in (Mode.RTL, Mode.LAND):  # as PX4: these modes cannot be armed in
-                return RESULT_DENIED, (f"arming denied: mode {self.mode.name} is not armable "
-                                       f"(select HOLD, POSCTL, TAKEOFF or MISSION)")
+                return RESULT_TEMPORARILY_REJECTED, (
+                    f"arming denied: mode {self.mode.name} is not armable (select HOLD, "
+                    f"POSCTL, TAKEOFF or MISSION)")
             if self.mode == Mode.MISSION:  # arming starts the mission: it must be inside
                 why = self.mission_fence_violation(self._home_if_armed_now())
                 if why:
-                    return RESULT_DENIED, why
+                    return RESULT_TEMPORARILY_REJECTED, why
             self.armed = True
             self.home_enu_m = self._home_if_armed_now()
             self._hold_here()
@@ -290,7 +295,7 @@ class Commander:
         if not self.armed:
             return RESULT_ACCEPTED, "already disarmed"
         if not force and self.landed not in (LandedState.ON_GROUND,):
-            return RESULT_DENIED, "disarm refused in flight (force with 21196)"
+            return RESULT_TEMPORARILY_REJECTED, "disarm refused in flight (force with 21196)"
         self._disarm("disarmed")
         return RESULT_ACCEPTED, "disarmed"
 

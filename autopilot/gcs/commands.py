@@ -230,9 +230,7 @@ class Commands:
         return self._request_mode(*mode_from_do_set_mode(p, px4_only=self.link.px4))
 
     def _on_set_mode(self, m) -> None:
-        if m.target_system != self.link.sysid:
-            self.link.stats["rx_ignored"] += 1
-            return
+        # (the link dispatches only what is for our system or broadcast, target_system 0)
         result, reason = self._request_mode(*mode_from_set_mode(m.base_mode, m.custom_mode,
                                                                 px4_only=self.link.px4))
         self._ack(mavlink.MAVLINK_MSG_ID_SET_MODE, result, m)

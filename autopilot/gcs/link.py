@@ -256,5 +256,6 @@ class GcsLink:
             self.statustext(SEV_WARNING, f"GCS heartbeat lost for {timeout:g} s")
 
     def _on_timesync(self, m) -> None:
-        if m.tc1 == 0:  # a request: answer with our (sim) clock in ns
-            self._send(self._tx.timesync_encode(int(self.t_s * 1e9), m.ts1))
+        if m.tc1 == 0:  # a request: answer with our (sim) clock in ns, never 0 (at sim t = 0
+            # a tc1 of 0 would make the answer a request)
+            self._send(self._tx.timesync_encode(max(1, int(self.t_s * 1e9)), m.ts1))

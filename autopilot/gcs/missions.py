@@ -29,13 +29,16 @@ ALL uploads, and other requests of those types, are answered with MISSION_ACK
   the first invalid one ends the transfer with the exact MAV_MISSION_RESULT (and a STATUSTEXT
   saying why); a few checks that need the whole mission (a DO_JUMP loop without any
   navigation item) run after the last item (:func:`~autopilot.mission.items.validate_mission`).
-  An item whose ``seq`` is ahead of the one requested ends the transfer with
-  ``MAV_MISSION_INVALID_SEQUENCE``.
+  An item whose ``seq`` is ahead of the one requested is dropped and the requested one asked
+  for again (out-of-sequence items are recoverable, not errors); an item of another
+  ``mission_type`` is refused with ``MAV_MISSION_UNSUPPORTED``. Every error MISSION_ACK the
+  vehicle sends to the uploading client ends its upload (both ends are then idle).
 * Atomic replacement: the items of a transfer are kept aside; the stored mission (and so a
   mission being flown) changes only when the whole upload is accepted. Then the executor
   brakes smoothly and flies the new mission from item 0.
 * Download: MISSION_REQUEST_LIST -> MISSION_COUNT; MISSION_REQUEST_INT -> MISSION_ITEM_INT,
-  legacy MISSION_REQUEST -> MISSION_ITEM, for any ``seq`` < count in any order (the client
+  legacy MISSION_REQUEST -> MISSION_ITEM (``current`` 1 on the item flown toward now, the
+  executor's MISSION_CURRENT ``seq``), for any ``seq`` < count in any order (the client
   drives; its final MISSION_ACK needs no answer, and an ACCEPTED one never cancels an upload
   -- only a MISSION_ACK with an error result from the uploading client does); ``seq`` >=
   count -> MISSION_ACK ``MAV_MISSION_INVALID_SEQUENCE``.
@@ -44,7 +47,8 @@ ALL uploads, and other requests of those types, are answered with MISSION_ACK
   (:func:`~autopilot.mission.items.is_home_item`).
 * Items are stored as received (:class:`~autopilot.mission.items.StoredItem`, ``encoding``
   "int" or "float32"), so a download with the message kind of the upload returns the same
-  bytes (int32 degE7 stay int32, float32 params stay float32, NaN stays NaN). Across kinds
+  bytes but ``current`` (int32 degE7 stay int32, float32 params stay float32, NaN stays NaN).
+  Across kinds
   the values are converted (degE7 <-> float32 degrees).
 * The geofence: a mission uploaded while the vehicle is armed in MISSION (it would fly it at
   once) is checked against GF_MAX_HOR_DIST / GF_MAX_VER_DIST on arrival and refused
@@ -131,7 +135,8 @@ class MissionServer:
         # count, result), to answer a repeat of its last item with the same MISSION_ACK
         self._last_current: tuple[int, int] | None = None
         self.stats = dict.fromkeys(("uploads_accepted", "uploads_rejected", "uploads_cancelled",
-                                    "rerequests", "items_sent", "duplicates"), 0)
+                                    "rerequests", "items_sent", "duplicates",
+                                    "out_of_sequence"), 0)
         self.handlers: dict[str, Callable] = {
             "MISSION_COUNT": self._on_count,
             "MISSION_ITEM_INT": self._on_item,
@@ -158,6 +163,12 @@ class MissionServer:
         self._send(self._mav.mission_ack_encode(partner[0], partner[1], result, mission_type))
 
     def _refuse(self, partner, result: int, reason: str, mission_type: int) -> None:
+        """An error MISSION_ACK to ``partner`` (and a STATUSTEXT): it ends the partner's upload,
+        if one runs (an error resets both ends of a transfer to idle)."""
+        up = self._upload
+        if up is not None and up.partner == partner:
+            self._upload = None
+            self.stats["uploads_rejected"] += 1
         log.warning("mission: %s (%s)", reason, result_name(result))
         self._ack(partner, result, mission_type)
         self._say(mavlink.MAV_SEVERITY_WARNING, reason)
@@ -229,11 +240,14 @@ class MissionServer:
             self._request(up)
             return
         if m.seq > up.next_seq:
-            self._upload = None
-            self.stats["uploads_rejected"] += 1
-            self._refuse(partner, mavlink.MAV_MISSION_INVALID_SEQUENCE,
-                         f"mission upload: item {m.seq} received, {up.next_seq} expected",
-                         mavlink.MAV_MISSION_TYPE_MISSION)
+            # ahead of the request (reordered datagrams, or a client that sends unasked):
+            # dropped and the expected item asked for again, not an error (the protocol's
+            # "out-of-sequence messages are recoverable"); no progress, so a client that only
+            # sends such items is cancelled by the upload's timeout
+            self.stats["out_of_sequence"] += 1
+            log.debug("mission upload: item %d received, %d expected: dropped", m.seq,
+                      up.next_seq)
+            self._request(up)
             return
         item = StoredItem.from_msg(m)
         result, reason = validate_item(item, m.seq, up.count, self.origin[2],
@@ -341,7 +355,9 @@ class MissionServer:
             return
         as_int = m.get_type() == "MISSION_REQUEST_INT"
         self.stats["items_sent"] += 1
-        self._send(items[m.seq].encode(self._mav, m.seq, p[0], p[1], as_int))
+        # ``current``: whether it is the item flown toward now (not the uploaded flag)
+        self._send(items[m.seq].encode(self._mav, m.seq, p[0], p[1], as_int,
+                                       current=int(m.seq == self.executor.current_seq)))
 
     # ------------------------------------------------------------------- clear / current
     def _on_clear_all(self, m) -> None:

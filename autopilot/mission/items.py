@@ -166,11 +166,13 @@ class StoredItem:
         return float(self.x), float(self.y)
 
     def encode(self, mav: mavlink.MAVLink, seq: int, target_system: int,
-               target_component: int, as_int: bool = True):
-        """MISSION_ITEM_INT (``as_int``) or legacy MISSION_ITEM for download."""
+               target_component: int, as_int: bool = True, current: int | None = None):
+        """MISSION_ITEM_INT (``as_int``) or legacy MISSION_ITEM for download; ``current``: the
+        field's value (default: as uploaded)."""
         x, y = self._wire_xy(as_int)
         fn = mav.mission_item_int_encode if as_int else mav.mission_item_encode
-        return fn(target_system, target_component, seq, self.frame, self.command, self.current,
+        cur = self.current if current is None else current
+        return fn(target_system, target_component, seq, self.frame, self.command, cur,
                   self.autocontinue, self.param1, self.param2, self.param3, self.param4, x, y,
                   self.z, mavlink.MAV_MISSION_TYPE_MISSION)
 

@@ -95,7 +95,7 @@ def test_operator_commands_fly_the_vehicle_up_and_down(procs, tmp_path, ground_s
         r = run_cli("arm", *link)
         if r.returncode == 0:
             break
-        assert "DENIED" in r.stderr and "preflight" in r.stderr, r.stderr
+        assert "TEMPORARILY_REJECTED" in r.stderr and "preflight" in r.stderr, r.stderr
         time.sleep(0.5)
     assert r.returncode == 0, r.stderr
     assert "arm: ACCEPTED" in r.stdout and "armed at sim t = " in r.stdout, r.stdout
@@ -117,7 +117,7 @@ def test_operator_commands_fly_the_vehicle_up_and_down(procs, tmp_path, ground_s
     assert r.returncode == 1 and "DENIED" in r.stderr and "setpoint" in r.stderr, r.stderr
 
     r = run_cli("disarm", *link)  # in the air without --force: refused, with the reason
-    assert r.returncode == 1 and "DENIED" in r.stderr and "in flight" in r.stderr, r.stderr
+    assert r.returncode == 1 and "TEMPORARILY_REJECTED" in r.stderr and "in flight" in r.stderr, r.stderr
 
     r = run_cli("fly", MISSIONS / "hover_test.plan", *link)  # armed: the hint names land
     assert r.returncode == 1 and "qball-gcs land" in r.stderr, r.stderr

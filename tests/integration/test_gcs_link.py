@@ -18,7 +18,8 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
-from autopilot.commander import (RESULT_ACCEPTED, RESULT_DENIED, RESULT_UNSUPPORTED, Commander,
+from autopilot.commander import (RESULT_ACCEPTED, RESULT_DENIED, RESULT_TEMPORARILY_REJECTED,
+                                 RESULT_UNSUPPORTED, Commander,
                                  CommanderParams, LandedState, Mode)
 from autopilot.control import layout as cl
 from autopilot.core import FlightCore
@@ -235,7 +236,8 @@ def test_autopilot_version_on_request_message_and_on_capabilities_request(bench)
                 mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT,
                 mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2,
                 mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE,  # the px4 identity's
-                mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED):
+                mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED,
+                mavlink.MAV_PROTOCOL_CAPABILITY_FLIGHT_TERMINATION):  # DO_FLIGHTTERMINATION
         assert v.capabilities & bit
     assert not v.capabilities & mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST
     assert v.capabilities == CAPABILITIES_PX4
@@ -703,7 +705,8 @@ def test_arming_is_denied_without_an_estimate_and_accepted_with_one(bench):
     bench.estimate_ok = False
     bench.step()
     result, got = bench.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
-    assert result == RESULT_DENIED
+    # refused for now (it may pass later: TEMPORARILY_REJECTED, as PX4 answers a failed check)
+    assert result == RESULT_TEMPORARILY_REJECTED
     assert any("estimate" in t for t in texts(got))
     assert not bench.commander.armed
     # When the estimate is valid
@@ -798,9 +801,34 @@ def test_do_set_mode_both_encodings_reach_the_right_mode(generic_bench):
     bench.send(bench.client.mav.set_mode_encode(1, cm, 9))  # ArduCopter LAND
     bench.wait_for(lambda m: is_ack(m, mavlink.MAVLINK_MSG_ID_SET_MODE))
     assert bench.commander.mode == Mode.LAND
+    # addressed to another system: ignored; broadcast (target_system 0): obeyed, as any message
+    bench.send(bench.client.mav.set_mode_encode(2, cm, Mode.HOLD.custom_mode))
+    assert not any(is_ack(m, mavlink.MAVLINK_MSG_ID_SET_MODE) for m in bench.step(50))
+    assert bench.commander.mode != Mode.HOLD
+    bench.send(bench.client.mav.set_mode_encode(0, cm, Mode.HOLD.custom_mode))
+    got = bench.wait_for(lambda m: is_ack(m, mavlink.MAVLINK_MSG_ID_SET_MODE))
+    assert of_type(got, "COMMAND_ACK")[0].result == RESULT_ACCEPTED
+    assert bench.commander.mode == Mode.HOLD
 
 
 # -------------------------------------------------------------- other protocols
+def test_timesync_is_answered_with_a_nonzero_clock_and_answers_are_not_answered():
+    """TIMESYNC: a request (tc1 0) is answered with ts1 echoed and the vehicle's clock in tc1,
+    which is never 0, also at sim time 0 (an answer with tc1 0 would be a request); a message
+    that is an answer (tc1 not 0) gets no reply."""
+    bench = Bench()
+    try:
+        assert bench.link.t_s == 0.0
+        bench.send(bench.client.mav.timesync_encode(0, 123456789))
+        got = of_type(bench.wait_for(lambda m: m.get_type() == "TIMESYNC"), "TIMESYNC")
+        assert [(m.ts1, m.tc1 > 0) for m in got] == [(123456789, True)]
+        assert got[0].tc1 < 1e9 * (bench.link.t_s + 1.0)  # sim ns, not wall
+        bench.send(bench.client.mav.timesync_encode(5, 987654321))
+        assert not of_type(bench.step(100), "TIMESYNC")
+    finally:
+        bench.close()
+
+
 def ftp_request(seq: int, opcode: int, data: bytes = b"", session: int = 0) -> list[int]:
     header = struct.pack("<HBBBBBBI", seq, session, opcode, len(data), 0, 0, 0, 0)
     payload = header + data

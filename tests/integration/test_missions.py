@@ -211,13 +211,14 @@ def download(bench: Bench, legacy: bool = False, client: Client | None = None) -
     return items
 
 
-def content(m) -> tuple:
-    """An item message's content as bytes: every field but the target ids, floats as their
-    float32 bit patterns (NaN included)."""
+def content(m, current: bool = True) -> tuple:
+    """An item message's content as bytes: every field but the target ids (and ``current``
+    unless asked for), floats as their float32 bit patterns (NaN included)."""
     def f32(v):
         return struct.pack("<f", v)
     xy = (f32(m.x), f32(m.y)) if m.get_type() == "MISSION_ITEM" else (m.x, m.y)
-    return (m.get_type(), m.seq, m.frame, m.command, m.current, m.autocontinue,
+    return (m.get_type(), m.seq, m.frame, m.command, *((m.current,) if current else ()),
+            m.autocontinue,
             *(f32(v) for v in (m.param1, m.param2, m.param3, m.param4)), *xy, f32(m.z),
             m.mission_type)
 
@@ -241,10 +242,12 @@ def test_every_shipped_mission_round_trips_item_by_item(bench, name, legacy):
     # Then every item was asked for with MISSION_REQUEST_INT (also for legacy items), in order
     assert up.ack.type == M.MAV_MISSION_ACCEPTED, up.texts
     assert up.requests == [("MISSION_REQUEST_INT", k) for k in range(len(mission.items))]
-    # and a download with the same message kind returns exactly what was sent
+    # and a download with the same message kind returns exactly what was sent, but for
+    # ``current``: set on the item flown toward (MISSION_CURRENT, item 0 before the start)
     down = download(bench, legacy=legacy)
-    assert [content(m) for m in down] == [content(m) for m in sent_messages(mission.items,
-                                                                            legacy)]
+    assert [content(m, current=False) for m in down] == \
+        [content(m, current=False) for m in sent_messages(mission.items, legacy)]
+    assert [m.current for m in down] == [1] + [0] * (len(mission.items) - 1)
     # and the vehicle has it, ready to fly
     assert len(bench.executor.store) == len(mission.items)
     assert bench.executor.mission_state == M.MISSION_STATE_NOT_STARTED
@@ -375,15 +378,59 @@ def test_too_many_items_get_no_space_and_the_limit_itself_is_accepted(bench):
     assert not bench.link.missions.uploading
 
 
-def test_an_item_out_of_sequence_is_invalid_sequence(bench):
-    items = [lambda mav: raw_item(mav, 2, M.MAV_CMD_NAV_WAYPOINT, REL)] * 3  # always seq 2
-    up = upload(bench, items)
-    assert up.ack.type == M.MAV_MISSION_INVALID_SEQUENCE
-    assert up.requests == [("MISSION_REQUEST_INT", 0)]
-    # a download request beyond the mission is one too
+def test_an_item_ahead_of_the_request_is_dropped_and_the_request_repeated(bench):
+    """Given an upload whose client sends item 2 when item 0 is requested (reordered
+    datagrams, or items sent unasked), Then the vehicle drops it and asks for item 0 again
+    (out-of-sequence items are recoverable in the mission protocol, not errors), and the
+    upload completes with the items in order; a client that only ever sends an item ahead
+    makes no progress and is cancelled by the upload's timeout."""
+    good = [lambda mav, k=k: raw_item(mav, k, M.MAV_CMD_NAV_WAYPOINT, REL) for k in range(3)]
+    pushed = []
+
+    def item(k):
+        def make(mav):
+            if k == 0 and not pushed:  # the first request of item 0: item 2 comes instead
+                pushed.append(2)
+                return good[2](mav)
+            return good[k](mav)
+        return make
+
+    up = upload(bench, [item(k) for k in range(3)])
+    assert up.ack.type == M.MAV_MISSION_ACCEPTED, up.texts
+    assert up.requests == [("MISSION_REQUEST_INT", k) for k in (0, 0, 1, 2)]
+    assert bench.link.missions.stats["out_of_sequence"] == 1
+    assert len(bench.executor.store) == 3
+
+    always_ahead = [lambda mav: raw_item(mav, 2, M.MAV_CMD_NAV_WAYPOINT, REL)] * 3
+    up = upload(bench, always_ahead)
+    assert up.ack.type == M.MAV_MISSION_OPERATION_CANCELLED
+    assert {s for _, s in up.requests} == {0}
+    assert len(bench.executor.store) == 3  # the mission before is kept
+    # a download request beyond the mission is an error
     bench.send(bench.client.mav.mission_request_int_encode(1, 1, 5, 0))
     got = bench.wait_for(lambda m: m.get_type() == "MISSION_ACK")
     assert of_type(got, "MISSION_ACK")[0].type == M.MAV_MISSION_INVALID_SEQUENCE
+
+
+def test_an_item_of_another_mission_type_ends_the_upload(bench):
+    """Given an upload of a MISSION, When the client sends an item with mission_type FENCE,
+    Then the vehicle answers MISSION_ACK UNSUPPORTED (FENCE) and the upload is over: no more
+    requests for it, and the stored mission is unchanged (an error resets both ends)."""
+    mav = bench.client.mav
+    bench.send(mav.mission_count_encode(1, 1, 2, 0))
+    bench.wait_for(lambda m: m.get_type() == "MISSION_REQUEST_INT")
+    fence_item = mav.mission_item_int_encode(1, 1, 0, REL, M.MAV_CMD_NAV_WAYPOINT, 0, 1, 0, 0,
+                                             0, NAN, int(ORIGIN[0] * 1e7),
+                                             int(ORIGIN[1] * 1e7), 1.0,
+                                             M.MAV_MISSION_TYPE_FENCE)
+    bench.send(fence_item)
+    got = bench.wait_for(lambda m: m.get_type() == "MISSION_ACK")
+    ack = of_type(got, "MISSION_ACK")[0]
+    assert (ack.type, ack.mission_type) == (M.MAV_MISSION_UNSUPPORTED, M.MAV_MISSION_TYPE_FENCE)
+    assert not bench.link.missions.uploading
+    later = bench.step(int(3 * ITEM_TIMEOUT_S / DT_S))
+    assert not of_type(later, "MISSION_REQUEST_INT") and not of_type(later, "MISSION_ACK")
+    assert len(bench.executor.store) == 0
 
 
 @pytest.mark.parametrize("mission_type", [M.MAV_MISSION_TYPE_FENCE, M.MAV_MISSION_TYPE_RALLY])
@@ -444,8 +491,8 @@ def test_a_lossy_client_completes_thanks_to_re_requests(bench):
     assert [s for _, s in up.requests] == sorted(list(range(len(mission.items))) + lost)
     assert bench.link.missions.stats["rerequests"] == len(lost)
     assert bench.wall_s - wall0 >= len(lost) * ITEM_TIMEOUT_S
-    assert [content(m) for m in download(bench)] == [
-        content(m) for m in sent_messages(mission.items, False)]
+    assert [content(m, current=False) for m in download(bench)] == [
+        content(m, current=False) for m in sent_messages(mission.items, False)]
 
 
 def test_a_repeated_item_is_answered_with_the_next_request_again(bench):
@@ -462,8 +509,8 @@ def test_a_repeated_item_is_answered_with_the_next_request_again(bench):
     up = upload(bench, [twice(k) for k in range(len(mission.items))])
     assert up.ack.type == M.MAV_MISSION_ACCEPTED
     assert bench.link.missions.stats["duplicates"] >= len(mission.items) - 1
-    assert [content(m) for m in download(bench)] == [
-        content(m) for m in sent_messages(mission.items, False)]
+    assert [content(m, current=False) for m in download(bench)] == [
+        content(m, current=False) for m in sent_messages(mission.items, False)]
 
 
 def test_a_lost_final_ack_is_sent_again_when_the_last_item_comes_again(bench):

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from autopilot.commander import Commander, LandedState, Mode
+from autopilot.commander import RESULT_TEMPORARILY_REJECTED, Commander, LandedState, Mode
 from autopilot.control import layout as cl
 
 DT_S = 0.004
@@ -103,7 +103,20 @@ def test_rtl_and_land_are_selectable_on_the_ground_but_not_armable():
     for mode in (Mode.RTL, Mode.LAND):
         assert c.request_mode(mode)[0] == 0 and c.mode == mode
         result, why = c.request_arm(True)
-        assert result != 0 and not c.armed
+        assert result == RESULT_TEMPORARILY_REJECTED and not c.armed
         assert f"mode {mode.name} is not armable" in why
     assert c.request_mode(Mode.HOLD)[0] == 0
     assert c.request_arm(True)[0] == 0 and c.armed
+
+
+def test_a_disarm_in_flight_is_refused_for_now_and_forced_with_21196():
+    """A disarm while the vehicle is not on the ground is TEMPORARILY_REJECTED (it will pass
+    once landed, as PX4 answers it), with the way to force it; forced, it disarms."""
+    c = Commander()
+    E = np.zeros(cl.N_EST)
+    c.update(0.0, DT_S, E, True)
+    assert c.request_arm(True)[0] == 0 and c.armed
+    c.landed = LandedState.IN_AIR
+    result, why = c.request_arm(False)
+    assert result == RESULT_TEMPORARILY_REJECTED and c.armed and "21196" in why
+    assert c.request_arm(False, force=True)[0] == 0 and not c.armed
