@@ -15,6 +15,7 @@ from .control import layout as cl
 from .control.laws import cascade_step
 from .control.params import Gains
 from .estimator import DEFAULT_GAINS, N_ESTATE, N_QGAIN, Q_G, Q_L, estimator_step
+from .layout import ES_INIT
 from .payload_id import payload_id_step
 
 
@@ -30,8 +31,8 @@ CoreArrays = namedtuple("CoreArrays", "ES Q C G E D R u")
 def core_step(core, S, dt, armed, use_estimator):
     """Estimate from the sensor input ``S`` (unless ``use_estimator`` is False: ``core.E`` is
     given, e.g. truth) and control toward ``core.R``; ``core`` is a :data:`CoreArrays`.
-    Returns False while the estimate is not valid (no mocap yet / lost): motors are then
-    commanded to zero by the caller's failsafe logic."""
+    Returns False while the estimate is not valid (no mocap yet / lost): see
+    :func:`_core_step` for what the motors do then."""
     return _core_step(core.ES, core.Q, S, core.C, core.G, core.E, core.D, core.R, core.u, dt,
                       armed, use_estimator)
 
@@ -40,13 +41,21 @@ def core_step(core, S, dt, armed, use_estimator):
 def _core_step(ES, Q, S, C, G, E, D, R, u, dt, armed, use_estimator):
     """The body of :func:`core_step` on separate arrays, for its two callers, which pass every
     array by its name: :func:`core_step` and :meth:`FlightCore.step` (numba's dispatcher types
-    a namedtuple argument from Python in Python, microseconds per call; separate arrays in C)."""
+    a namedtuple argument from Python in Python, microseconds per call; separate arrays in C).
+
+    Without a valid estimate: before the first motion-capture sample, or disarmed, the motors
+    are off. An estimate lost in flight (no sample for 0.5 s) is dead-reckoned by the
+    estimator on the IMU, and the cascade flies on it: the commander's motion-capture-loss
+    failsafe lands on it, and cuts the motors after COM_POS_CUT_T (a disarm)."""
     ok = True
     if use_estimator:
         ok = estimator_step(ES, Q, S, dt, E)
     if not ok:
-        for i in range(4):
-            u[i] = 0.0
+        if not armed or ES[ES_INIT] < 0.5:
+            for i in range(4):
+                u[i] = 0.0
+        else:  # lost in flight: dead reckoning (no payload identification without the marker)
+            cascade_step(C, G, E, R, dt, u, D, armed)
         return False
     # the payload the cascade uses: identified in flight or the parameters (PAY_EST)
     payload_id_step(ES, G, S, E, C, dt, armed)

@@ -22,7 +22,8 @@ from .control.external import (Controller, Estimate, MotorCommands, Reference, T
                                is_external, load_controller)
 from .control.params import CONTROL_PARAMS, Gains, variant_gains
 from .core import FlightCore, _core_step
-from .estimator import I_T, estimator_step
+from .control.laws import cascade_step
+from .estimator import ES_INIT, I_T, estimator_step
 
 log = logging.getLogger(__name__)
 
@@ -99,7 +100,14 @@ class ExternalFlightCore(FlightCore):
             ok = estimator_step(self.ES, self.Q, sensors, self.dt_s, self.E)
         u = self.u
         if not ok:
-            u[:] = 0.0
+            # no estimate yet or disarmed: motors off; lost in flight: the built-in cascade
+            # flies the failsafe's landing on the dead-reckoned estimate (as without a
+            # controller of one's own)
+            if armed and self.ES[ES_INIT] >= 0.5:
+                cascade_step(self.C, self.gains.array, self.E, reference, self.dt_s, u, self.D,
+                             armed)
+            else:
+                u[:] = 0.0
             return False
         if not armed:
             self.C[:] = 0.0

@@ -13,6 +13,8 @@ from __future__ import annotations
 import socket
 import time
 
+from qball_common.truthlog import read_truth_log
+from qball_common import truth_layout as sl
 from test_stack import (  # noqa: F401  (start, stack, ground_station: fixtures used here)
     ARMED, GroundStation, ground_station, mavlink, px4_mode, stack, start, take_off)
 
@@ -38,8 +40,10 @@ def _set_sim_param(port: int, name: str, value: float, timeout_s: float = 5.0) -
     raise AssertionError(f"no PARAM_VALUE echo for {name} from the sim-control endpoint")
 
 
-def test_mocap_loss_lands_the_vehicle_and_its_return_ends_the_failsafe(stack, ground_station):
-    sitl = stack.start_sitl("--speed", "4")
+def test_mocap_loss_lands_the_vehicle_and_its_return_ends_the_failsafe(stack, ground_station,
+                                                                         tmp_path):
+    truth = tmp_path / "mocap_loss.truth"
+    sitl = stack.start_sitl("--speed", "4", "--truth-log", str(truth))
     ap = stack.start_autopilot()
     gcs: GroundStation = ground_station(stack)
     gcs.wait_sim_running()
@@ -62,6 +66,18 @@ def test_mocap_loss_lands_the_vehicle_and_its_return_ends_the_failsafe(stack, gr
     # and the vehicle ends disarmed on the ground
     gcs.wait_type("HEARTBEAT", 30.0, lambda m: not m.base_mode & ARMED)
     assert any("disarmed" in t or "motors cut" in t for t in gcs.texts), gcs.texts[-8:]
+    # flown down on dead reckoning, not dropped: the motors run after the estimate is lost
+    # (0.5 s after the drop), and the vehicle comes down at a landing's speed (AUTO.LAND
+    # descends at 0.3 m/s; a fall from 1 m hits the ground at 4.4 m/s), from the truth log
+    log = read_truth_log(truth)
+    t = log.t_s
+    after = (t > t_drop + 0.6) & (t < t_drop + 3.0)
+    assert after.any() and log.u[after].min(axis=1).max() > 0.3, "motors off after the loss"
+    down = t > t_drop
+    vz = log.state[down, sl.X_VEL + 2]
+    print(f"after the drop: fastest descent {-vz.min():.2f} m/s, z from "
+          f"{log.pos_enu_m[down, 2].max():.2f} m")
+    assert vz.min() > -1.0, f"descent at {-vz.min():.2f} m/s after the loss: it fell"
 
     # When the samples come back, Then the failsafe ends and the vehicle can fly again
     assert _set_sim_param(stack.sim_port, "SIM_MOCAP_DROP", 0.0) == 0.0
