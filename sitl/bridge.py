@@ -75,6 +75,7 @@ from qball_common.signing import SigningConfig
 from qball_common.spinwait import SpinBudget, spin_budget_s
 from .linkstats import LatencyRecord, LinkCounters, fmt_counters as _fmt_counters
 from .hilframe_builder import HilFrameBuilder
+from .layout import A_CONTACT
 from .mavwire import (SIM_COMPONENT_ID, _ACT_EXTRA, _ACT_ID, _ACT_SIZE, _ACT_UNPACK, _x25crc,
                       decode_datagram, mavlink)
 from .simcontrol import SimControl
@@ -243,6 +244,10 @@ class SitlBridge:
         self._truth_pending = False  # a truth row of the last step not written yet
         self.latency = LatencyRecord()
         self._lockstep_flag_warned = False
+        # a new autopilot took over the HIL link of an armed flight and has not answered armed
+        # yet: its first answers (disarmed, until it has seen the vehicle and decided to take
+        # over in flight) are no disarm while the vehicle is off the ground
+        self._takeover_undecided = False
 
     # --- sockets ---------------------------------------------------------------------------
     @staticmethod
@@ -703,6 +708,7 @@ class SitlBridge:
         else:
             log.info("HIL link restored: new autopilot (system %d) at %s:%d continues the "
                      "flight at t = %.3f s", msg.get_srcSystem(), *addr, self.frame_builder.t_us * 1e-6)
+            self._takeover_undecided = self.clock.armed
         return False
 
     def _on_actuators(self, time_usec: int, controls, mode: int, flags: int) -> bool:
@@ -711,8 +717,15 @@ class SitlBridge:
             return False
         u = self._u
         armed = bool(mode & _ARMED)
-        if armed is not self.clock.armed:  # the flight clock starts (or ends) here
+        if armed:
+            self._takeover_undecided = False
+        if armed is not self.clock.armed and not (
+                self._takeover_undecided and self.sim.aux[A_CONTACT] < 0.5):
+            # the flight clock starts (or ends) here; not at a new autopilot's first answers
+            # over an airborne vehicle (it answers disarmed until it has decided to take over:
+            # the flight goes on, or the vehicle comes down and its disarm counts there)
             self.clock.set_armed(armed, self.sim.t_s)  # the frame's time
+            self._takeover_undecided = False
         if armed:
             c0, c1, c2, c3 = controls
             if not (_isfinite(c0) and _isfinite(c1) and _isfinite(c2) and _isfinite(c3)):

@@ -617,6 +617,53 @@ def test_link_lost_restored_and_a_new_autopilot_continues_the_flight(start_sitl,
     assert sitl.stop() == 0
 
 
+def test_a_new_autopilot_deciding_over_an_airborne_vehicle_does_not_end_the_flight(
+        start_sitl, autopilots):
+    """Given a flight in the air (``--hold-on-disarm``) whose autopilot goes silent, When a new
+    autopilot takes over the HIL link and answers its first frames disarmed (it has not seen
+    the vehicle yet: a restarted qball-autopilot answers so until it decides to take over in
+    flight), Then the flight clock goes on: no disarm, no hold, no second arming; and when a
+    new autopilot stays disarmed, the vehicle comes down and its disarm counts at the ground
+    (the clock holds there, not in mid-air)."""
+    sitl = start_sitl("--speed", "max", "--link-timeout", "0.3", "--hold-on-disarm")
+    ap = autopilots(sitl.hil_port)
+    f0 = ap.connect()
+    ground_mm = f0.state.alt
+    ap.fly(300, u=(0.7,) * 4)  # climb
+    ap.fly(50, u=(0.56,) * 4)
+    assert (ap.current.state.alt - ground_mm) * 1e-3 > 0.5
+    ap.frames_without_answer(0.6)
+    sitl.wait_log("HIL link lost", 2.0)
+    ap2 = autopilots(sitl.hil_port)
+    ap2.connect(timeout=5.0)
+    sitl.wait_log("HIL link restored: new autopilot", 2.0)
+    ap2.fly(3, armed=False)  # undecided
+    ap2.fly(50, u=(0.6,) * 4)  # it took over in flight
+    assert "disarmed after" not in sitl.log and "clock held" not in sitl.log, sitl.log[-2000:]
+    assert sitl.log.count("armed (flight time 0)") == 1
+
+    ap2.frames_without_answer(0.6)
+    deadline = time.monotonic() + 2.0
+    while sitl.log.count("HIL link lost") < 2 and time.monotonic() < deadline:
+        time.sleep(0.02)
+    ap3 = autopilots(sitl.hil_port)
+    ap3.connect(timeout=5.0)
+    alts = []
+    for _ in range(2000):  # disarmed answers until the clock holds (the vehicle falls)
+        t = ap3.current.time_usec
+        ap3.answer(t, armed=False)
+        f = ap3.next_frame(timeout=1.0, after_us=t)
+        if f is None:
+            break
+        ap3.current = f
+        alts.append((f.state.alt - ground_mm) * 1e-3)
+    sitl.wait_log("clock held", 2.0)
+    print(f"fell from {alts[0]:.2f} m in {len(alts)} steps; last {alts[-1]:.3f} m")
+    assert alts[0] > 0.3 and len(alts) > 25 and alts[-1] < 0.05
+    assert sitl.log.count("disarmed after") == 1
+    assert sitl.stop() == 0
+
+
 def test_a_heartbeat_from_elsewhere_does_not_take_over_a_live_link(start_sitl, autopilots):
     sitl = start_sitl("--speed", "max", "--link-timeout", "0.5")
     ap = autopilots(sitl.hil_port)
