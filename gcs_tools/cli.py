@@ -20,6 +20,7 @@ import argparse
 import logging
 import math
 import os
+import signal
 import sys
 import time
 from pathlib import Path
@@ -800,11 +801,30 @@ def cmd_fly(args) -> int:
         console = Console(quiet=args.quiet)
         console.line(f"connected to system {st.sysid} on {conn.endpoint}: mode {st.mode}, "
                      f"{'armed' if st.armed else 'disarmed'}")
+        # SIGTERM (a CI job's timeout, a service manager) is an interrupt too: the vehicle is
+        # made safe, not left flying the mission without its ground station
+        previous = _sigterm_interrupts()
         try:
             fly(conn, mission, opts, console)
         except KeyboardInterrupt:
             return _fly_interrupted(conn, console, hold=args.on_interrupt == "hold")
+        finally:
+            if previous is not None:
+                signal.signal(signal.SIGTERM, previous)
     return 0
+
+
+def _sigterm_interrupts():
+    """SIGTERM raises KeyboardInterrupt from now on (main thread only); the old handler, or
+    None when it could not be set."""
+    import threading
+
+    def _raise(signum, frame):
+        raise KeyboardInterrupt()
+
+    if threading.current_thread() is not threading.main_thread():
+        return None
+    return signal.signal(signal.SIGTERM, _raise)
 
 
 def _fly_interrupted(conn, console, *, hold: bool) -> int:

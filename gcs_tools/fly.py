@@ -178,8 +178,10 @@ def wait_sim(conn: Connection, dt_s: float, opts: FlyOptions | None = None) -> N
 
 
 def _refusal(conn: Connection, st0: int, result: int) -> str:
+    """The refusal's result and the vehicle's reason: the last warning (or worse) STATUSTEXT
+    since ``st0`` (an informational one, e.g. "armed" arriving late, is not a reason)."""
     conn.drain(0.05)
-    texts = conn.statustexts_since(st0)
+    texts = conn.statustexts_since(st0, max_severity=mavlink.MAV_SEVERITY_WARNING)
     return result_name(result) + (f": {texts[-1]}" if texts else "")
 
 
@@ -414,6 +416,8 @@ def fly(conn: Connection, mission: Mission | None, opts: FlyOptions, console: Co
         raise GcsError(f"the vehicle is already armed ({st.mode}, {st.landed.lower()}): "
                        f"'qball-gcs land' lands it (then it disarms), 'qball-gcs disarm' "
                        f"disarms it on the ground; then fly again")
+    if mission is not None and not mission.items:
+        raise GcsError("the mission is empty: nothing to fly (the vehicle keeps its mission)")
     if mission is not None:
         t0 = time.monotonic()
         upload_mission(conn, mission.items, patience_s=MISSION_PATIENCE_S)
@@ -429,16 +433,27 @@ def fly(conn: Connection, mission: Mission | None, opts: FlyOptions, console: Co
         raise GcsError("the mission is empty: nothing to fly")
     result = FlightResult(n_items=len(items))
     result.arm_time_s = arm(conn, opts, console)
-    if on_armed is not None:
-        on_armed(result.arm_time_s)
-    if not has_takeoff(items):
-        first = _first_positional(items)
-        alt = opts.takeoff_alt_m
-        if alt is None:
-            alt = first.alt_m if first is not None and first.frame in (3, 6) else 1.0
-        takeoff(conn, max(alt, 0.2), opts, console)
-    reached_before = len(st.reached)
-    how = start_mission(conn, len(items), opts, console)
+    try:
+        if on_armed is not None:
+            on_armed(result.arm_time_s)
+        if not has_takeoff(items):
+            first = _first_positional(items)
+            alt = opts.takeoff_alt_m
+            if alt is None:
+                alt = first.alt_m if first is not None and first.frame in (3, 6) else 1.0
+            takeoff(conn, max(alt, 0.2), opts, console)
+        reached_before = len(st.reached)
+        how = start_mission(conn, len(items), opts, console)
+    except GcsError as exc:
+        # armed, but the flight cannot go on: not left armed on the ground (or hovering)
+        console.close_bar()
+        try:
+            outcome = make_safe(conn, console)
+        except GcsError as again:
+            outcome = (f"could not make the vehicle safe ({again}): 'qball-gcs land' or "
+                       f"'qball-gcs disarm'")
+        exc.args = (f"{exc}; {outcome}",) + exc.args[1:]
+        raise
     result.start_time_s = st.sim_time_s
     if on_started is not None:
         on_started()

@@ -559,13 +559,16 @@ class Connection:
             st.sensors_health = m.onboard_control_sensors_health
 
     # --- convenience ------------------------------------------------------------------------
-    def statustexts_since(self, count: int) -> list[str]:
-        """Texts received after the ``count``-th STATUSTEXT (as counted by the state)."""
+    def statustexts_since(self, count: int, max_severity: int | None = None) -> list[str]:
+        """Texts received after the ``count``-th STATUSTEXT (as counted by the state); with
+        ``max_severity`` only those at least that severe (MAV_SEVERITY: 4 = WARNING and
+        worse, what a refusal says)."""
         st = self.state
         new = st.statustext_count - count
         if new <= 0:
             return []
-        return [text for _, _, text in list(st.statustext)[-min(new, len(st.statustext)):]]
+        return [text for _, sev, text in list(st.statustext)[-min(new, len(st.statustext)):]
+                if max_severity is None or sev <= max_severity]
 
 
 def _fresh_parser(old):

@@ -26,6 +26,7 @@ from qball_common.net import free_udp_ports  # noqa: E402
 import json
 import math
 import os
+import signal
 import socket
 import subprocess
 import sys
@@ -1119,6 +1120,84 @@ def test_missions_and_fly_on_the_real_autopilot(procs, tmp_path):
     r = run_cli("fly", MISSIONS / "hover_test.plan", *link, timeout=120)
     assert r.returncode == 0, r.stdout + r.stderr
     assert "mission complete" in r.stdout and "disarmed at" in r.stdout
+
+
+def _monitor_once(stack: Stack) -> str:
+    r = run_cli("monitor", "--once", "--connect", stack.vehicle, "--no-sim")
+    assert r.returncode == 0, r.stderr
+    return r.stdout
+
+
+def _wait_monitor(stack: Stack, pred, wall_s: float, what: str) -> str:
+    deadline = time.monotonic() + wall_s
+    for _ in range(100):  # bounded by the deadline too
+        out = _monitor_once(stack)
+        if pred(out) or time.monotonic() > deadline:
+            break
+    assert pred(out), f"{what}: monitor says\n{out}"
+    return out
+
+
+def test_fly_refusals_keep_the_mission_and_leave_the_vehicle_disarmed(procs, tmp_path):
+    """Given the real stack with a mission stored, When ``qball-gcs fly`` gets an empty mission
+    file (only ArduPilot's home row), Then it refuses before sending anything: the vehicle keeps
+    its mission. When the mission lies outside the geofence (a 5 m spiral: 6.04 m > the 6 m of
+    GF_MAX_HOR_DIST), Then the vehicle arms, refuses the start with that reason, and fly does
+    not leave it armed on the ground: exit 1, the reason (not the arming's own "armed"
+    message) and the disarm in the one error line, and the vehicle disarmed."""
+    stack = Stack(procs, tmp_path, truth=False)
+    wait_stack_up(stack)
+    link = ("--connect", stack.vehicle)
+    assert run_cli("mission", "upload", MISSIONS / "square.plan", *link).returncode == 0
+    n = len(load_mission(MISSIONS / "square.plan").items)
+    home_only = tmp_path / "home_only.waypoints"
+    home_only.write_text("QGC WPL 110\n0\t1\t0\t16\t0\t0\t0\t0\t47.397742\t8.545594\t488.0\t1\n")
+    r = run_cli("fly", home_only, *link)
+    assert r.returncode == 1 and "empty" in error_line(r), r.stdout + r.stderr
+    assert "uploaded" not in r.stdout
+    r = run_cli("mission", "download", *link)
+    assert r.returncode == 0 and f"{n} items" in r.stdout, r.stdout
+
+    far = tmp_path / "far.plan"
+    assert run_cli("mission", "spiral", "--radius", "5", "-o", far).returncode == 0
+    r = run_cli("fly", far, *link, timeout=120)
+    line = error_line(r)
+    assert r.returncode == 1 and "armed at" in r.stdout, r.stdout + r.stderr
+    assert "GF_MAX_HOR_DIST" in line and "DENIED: armed" not in line, line
+    assert "disarming" in line, line
+    _wait_monitor(stack, lambda out: "ARMED" not in out, 20.0, "the disarm after the refusal")
+
+
+def test_fly_terminated_by_sigterm_makes_the_vehicle_safe(procs, tmp_path):
+    """Given ``qball-gcs fly`` flying a mission in the air (the stack at --speed 2), When it gets SIGTERM
+    (a CI job's timeout), Then it makes the vehicle safe as on Ctrl-C: it commands the landing,
+    says so and exits 130; the vehicle lands (AUTO.LAND)."""
+    stack = Stack(procs, tmp_path, speed="2", truth=False)
+    wait_stack_up(stack)
+    cmd = [sys.executable, "-m", "gcs_tools.cli", "fly", str(MISSIONS / "hover_test.plan"),
+           "--connect", stack.vehicle]
+    p = subprocess.Popen(cmd, cwd=REPO, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True,
+                         env=dict(os.environ, PYTHONUNBUFFERED="1"))
+    try:
+        deadline = time.monotonic() + STARTUP_S
+        seen = ""
+        while "NAV_TAKEOFF reached" not in seen and time.monotonic() < deadline:
+            line = p.stdout.readline()  # (the take-off reached: in the air)
+            if not line:
+                break
+            seen += line
+        assert "NAV_TAKEOFF reached" in seen, seen
+        p.send_signal(signal.SIGTERM)
+        out, err = p.communicate(timeout=60)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait(10)
+    assert p.returncode == 130, seen + out + err
+    assert "making the vehicle safe" in err and "landing" in err, err
+    assert "Traceback" not in err
+    _wait_monitor(stack, lambda o: "AUTO.LAND" in o or "ARMED" not in o, 20.0, "the landing")
 
 
 def _param_lines(stdout: str) -> dict[str, str]:
