@@ -857,7 +857,7 @@ def cmd_wind(args) -> int:
     action = args.wind_command
     if action == "set":
         if all(v is None for v in (args.speed, args.dir, args.turbulence, args.t0)):
-            raise _Usage("wind set: give at least one of --speed, --dir, --turbulence, --t0")
+            raise _Usage("wind set: give at least one of --speed, --dir, --turbulence, --onset")
         with _sim(args) as sim:
             echoed = w.set_wind(sim, speed_m_s=args.speed, dir_from_deg=args.dir,
                                 turbulence=args.turbulence, t0_s=args.t0)

@@ -380,10 +380,13 @@ def _check_inputs(args) -> str | None:
     return None
 
 
-def _describe(v: Vehicle) -> str:
+def _describe(v: Vehicle, signing_key: str | None = None) -> str:
+    """One vehicle's ports and the monitor command that watches it (with the stack's signing
+    key, when it has one: without it the signed links do not answer)."""
+    key = f" --signing-key {signing_key}" if signing_key else ""
     return (f"system {v.sysid}: telemetry to udp 127.0.0.1:{v.gcs_out_port} (qball-gcs "
             f"monitor --connect udpin:127.0.0.1:{v.gcs_out_port} --sim udpout:127.0.0.1:"
-            f"{v.sim_port}), GCS link udpout:127.0.0.1:{v.gcs_link_port}, sim-control "
+            f"{v.sim_port}{key}), GCS link udpout:127.0.0.1:{v.gcs_link_port}, sim-control "
             f"udpout:127.0.0.1:{v.sim_port}, HIL {v.hil_port}")
 
 
@@ -522,7 +525,8 @@ def _supervise(args, kids: list[ChildProcess], vehicles: list[Vehicle], watcher:
                     print(f"{PROG}: shared processes: {len(groups)} group(s) of a simulator and "
                           f"an autopilot process ({spans})", file=sys.stderr, flush=True)
                 for v in vehicles:
-                    print(f"{PROG}:   {_describe(v)}", file=sys.stderr, flush=True)
+                    print(f"{PROG}:   {_describe(v, args.signing_key)}", file=sys.stderr,
+                          flush=True)
             elif now - t0 > args.startup_timeout:
                 missing = [f"system {v.sysid}" for v, up in zip(vehicles, watcher.up)
                            if not up]

@@ -218,6 +218,8 @@ def _run(args, holder: dict) -> int:
             bus = SimBus(bcfg.sysid, SimBusSettings(connect=(args.zenoh,)))
         bridge = SitlBridge(sim, bcfg, bus=bus)
     except OSError as exc:
+        if exc.filename is not None and args.truth_log is not None:  # the truth log's file
+            return _error(f"--truth-log {exc.filename}: {exc.strerror or exc}")
         log.error("%s", exc.strerror or exc)
         return 1
 

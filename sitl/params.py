@@ -207,7 +207,9 @@ def _fields_and_hints(cls) -> tuple[dict, dict]:
 
 def _build(cls, data: Any, prefix: str):
     if not isinstance(data, dict):
-        raise ConfigError(f"{prefix or 'config'} must be a table, got {data!r}")
+        where = prefix.rstrip(".")
+        raise ConfigError(f"{where} must be a table ([{where}]), got {data!r}" if where else
+                          f"config must be a table, got {data!r}")
     known, hints = _fields_and_hints(cls)
     for key in data:
         if key not in known:

@@ -55,6 +55,7 @@ def files(tmp_path_factory) -> dict[str, str]:
     put("garbage.tlog", b"\x00\x01garbage" * 100)
     put("bad.toml", "[sim]\nphysics_rate_hz = 'x'\n")
     put("broken.toml", "[sim\n")
+    put("not_a_table.toml", "payload = 3\n")
     put("bad.key", "two lines\nare no passphrase\n")
     put("bad.params", "NO_SUCH_PARAM 1\n")
     put("word.params", "MPC_XY_VEL_MAX fast\n")
@@ -107,7 +108,10 @@ CASES: list[tuple[str, tuple[str, ...], str]] = [
     ("qball-sitl", ("--config", "{missing}"), "missing.plan"),
     ("qball-sitl", ("--config", "{bad.toml}"), "physics_rate_hz"),
     ("qball-sitl", ("--config", "{broken.toml}"), "broken.toml"),
+    ("qball-sitl", ("--config", "{not_a_table.toml}"), "payload must be a table ([payload])"),
     ("qball-sitl", ("--signing-key", "{bad.key}"), "bad.key"),
+    ("qball-sitl", ("--hil-port", "0", "--sim-port", "0", "--truth-log",
+                    "/nonexistent-qball-dir/t.bin"), "--truth-log /nonexistent-qball-dir/t.bin"),
     # --- qball-sitl-fleet
     ("qball-sitl-fleet", ("--count", "0"), "--count"),
     ("qball-sitl-fleet", ("--count", "3", "--hil-ports", "4560,4561"), "--hil-ports"),
