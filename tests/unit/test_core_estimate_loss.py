@@ -2,8 +2,8 @@
 
 Before the first motion-capture sample, or disarmed, the motors are off. An estimate lost in
 flight (no sample for 0.5 s) is dead-reckoned on the IMU and the cascade flies on it, so the
-commander's motion-capture-loss failsafe can land (README "Failsafes"); the core still says
-the estimate is not valid.
+commander's motion-capture-loss failsafe can land (README "Reliability: lossy links, hostile
+input, crashes", its "Failsafes"); the core still says the estimate is not valid.
 """
 from __future__ import annotations
 
