@@ -22,6 +22,7 @@ from dataclasses import dataclass
 
 from qball_common.mavwire import mavlink  # the MAVLink 2 dialect, set up once
 
+from qball_common.ports import SIM_BASE_PORT
 from qball_common.wind import GUST_PEAK_MAX_M_S
 
 from gcs_tools.mavclient import (CommandRejected, Connection, Endpoint, GcsError, command_long,
@@ -81,7 +82,14 @@ def open_sim(endpoint: Endpoint, *, timeout_s: float = 3.0, signing=None) -> Con
     conn = Connection(endpoint, name="simulator (qball-sitl sim-control endpoint)",
                       signing=signing)
     try:
-        conn.connect(timeout_s)
+        st = conn.connect(timeout_s)
+        # a simulator's sim-control endpoint is component MAV_COMP_ID_USER1 (25); an autopilot
+        # (component 1) would answer its own parameters as if they were the wind
+        if st.compid != mavlink.MAV_COMP_ID_USER1:
+            raise GcsError(f"{endpoint} is not a qball-sitl sim-control endpoint: its HEARTBEAT "
+                           f"comes from system {st.sysid} component {st.compid} (a vehicle?), "
+                           f"a simulator's from component {mavlink.MAV_COMP_ID_USER1}; the "
+                           f"sim-control port of instance i is {SIM_BASE_PORT}+i")
     except GcsError:
         conn.close()
         raise

@@ -1168,6 +1168,21 @@ def test_fly_refusals_keep_the_mission_and_leave_the_vehicle_disarmed(procs, tmp
     _wait_monitor(stack, lambda out: "ARMED" not in out, 20.0, "the disarm after the refusal")
 
 
+def test_wind_on_an_autopilot_endpoint_is_refused_naming_what_answered(procs, tmp_path):
+    """``qball-gcs wind show/gust --sim`` pointed at an autopilot's GCS link (not a simulator's
+    sim-control endpoint) stops with exit 1 saying what answered, instead of showing the
+    autopilot's parameters as the wind or a misleading refusal."""
+    stack = Stack(procs, tmp_path, truth=False)
+    wait_stack_up(stack)
+    for args in (("wind", "show"), ("wind", "gust", "--peak", "2", "--dir", "90")):
+        r = run_cli(*args, "--sim", stack.vehicle_link)
+        line = error_line(r)
+        assert r.returncode == 1 and "is not a qball-sitl sim-control endpoint" in line, line
+        assert "component 1" in line, line
+    r = run_cli("wind", "show", "--sim", stack.sim_endpoint)
+    assert r.returncode == 0, r.stderr
+
+
 def test_fly_terminated_by_sigterm_makes_the_vehicle_safe(procs, tmp_path):
     """Given ``qball-gcs fly`` flying a mission in the air (the stack at --speed 2), When it gets SIGTERM
     (a CI job's timeout), Then it makes the vehicle safe as on Ctrl-C: it commands the landing,
