@@ -304,6 +304,9 @@ class Commander:
             return RESULT_DENIED, "flight terminated: restart the autopilot"
         if mode == self.mode and self._final_descent:  # selected again while it lands: as is
             return RESULT_ACCEPTED, f"mode {mode.name} (landing)"
+        if mode in (Mode.MISSION, Mode.OFFBOARD, Mode.TAKEOFF) and not self.estimate_ok:
+            # as PX4: no flight that needs a position without one (the loss failsafe lands)
+            return RESULT_TEMPORARILY_REJECTED, f"mode {mode.name}: no position estimate"
         if mode == Mode.MISSION:
             if self.mission_executor is None or not self.mission_executor.has_mission():
                 return RESULT_DENIED, "no mission uploaded"
@@ -340,6 +343,8 @@ class Commander:
         if alt_m > self.params.fence_alt_m:
             return RESULT_DENIED, (f"takeoff {alt_m:.3g} m > GF_MAX_VER_DIST "
                                    f"{self.params.fence_alt_m:g} m")
+        if not self.estimate_ok:  # it would climb on dead reckoning
+            return RESULT_TEMPORARILY_REJECTED, "takeoff: no position estimate"
         if not self.armed:
             if not allow_disarmed:
                 return RESULT_DENIED, "takeoff: not armed"

@@ -108,6 +108,7 @@ class ExternalFlightCore(FlightCore):
                              armed)
             else:
                 u[:] = 0.0
+            self._needs_reset = True  # the user's controller starts afresh when it flies again
             return False
         if not armed:
             self.C[:] = 0.0

@@ -444,15 +444,18 @@ def fly(conn: Connection, mission: Mission | None, opts: FlyOptions, console: Co
             takeoff(conn, max(alt, 0.2), opts, console)
         reached_before = len(st.reached)
         how = start_mission(conn, len(items), opts, console)
-    except GcsError as exc:
+    except Exception as exc:  # (Ctrl-C: the caller makes it safe)
         # armed, but the flight cannot go on: not left armed on the ground (or hovering)
         console.close_bar()
         try:
             outcome = make_safe(conn, console)
-        except GcsError as again:
+        except Exception as again:  # noqa: BLE001 - the first error is the one to report
             outcome = (f"could not make the vehicle safe ({again}): 'qball-gcs land' or "
                        f"'qball-gcs disarm'")
-        exc.args = (f"{exc}; {outcome}",) + exc.args[1:]
+        if isinstance(exc, GcsError):
+            exc.args = (f"{exc}; {outcome}",) + exc.args[1:]
+        else:
+            console.line(outcome)
         raise
     result.start_time_s = st.sim_time_s
     if on_started is not None:

@@ -412,12 +412,13 @@ def main(argv: list[str] | None = None) -> int:
         if jit_cache.announce(("sitl", "autopilot"), PROG, stream=sys.stderr):
             precompile()
         for attempt in range(1, PORT_TAKEN_TRIES + 1):
-            code, problem = _run_stack(args, lambda: stopping)
+            code, problem, at_start = _run_stack(args, lambda: stopping)
             if problem is None:
                 return code
-            # a port chosen free taken by another program before our process bound it
-            if args.free_ports and attempt < PORT_TAKEN_TRIES and says_port_taken(problem) \
-                    and not stopping:
+            # a port chosen free taken by another program before our process bound it (at
+            # start-up only: once the vehicles are up their ports are known to the user)
+            if args.free_ports and attempt < PORT_TAKEN_TRIES and at_start \
+                    and says_port_taken(problem) and not stopping:
                 print(f"{PROG}: note: {problem}; starting again on other free ports",
                       file=sys.stderr, flush=True)
                 continue
@@ -429,13 +430,15 @@ def main(argv: list[str] | None = None) -> int:
             signal.signal(sig, h)
 
 
-def _run_stack(args, stopping) -> tuple[int, str | None]:
+def _run_stack(args, stopping) -> tuple[int, str | None, bool]:
     """Plan the vehicles' ports, start every child, watch them until told to stop, and stop
-    them all. Returns (exit code, what went wrong, not printed yet; None when nothing did)."""
+    them all. Returns (exit code, what went wrong, not printed yet: None when nothing did,
+    whether a simulator or an autopilot failed at start-up, before the vehicles were up)."""
     try:
         watcher = Watcher(args.count)
     except OSError as exc:
-        return 1, f"cannot open a loopback port to watch the vehicles: {exc.strerror or exc}"
+        return 1, (f"cannot open a loopback port to watch the vehicles: "
+                   f"{exc.strerror or exc}"), False
     vehicles = plan_vehicles(args, watcher.ports)
     kids: list[ChildProcess] = []
     if args.zenoh:
@@ -457,7 +460,7 @@ def _run_stack(args, stopping) -> tuple[int, str | None]:
         problem = _wait_bound(sims, [p for v in vehicles for p in (v.hil_port, v.sim_port)],
                               args.startup_timeout, stopping)
         if problem is not None:
-            return 1, problem
+            return 1, problem, True
         for k in kids:
             if k not in first:
                 k.start()
@@ -484,19 +487,20 @@ def _wait_bound(sims: list[ChildProcess], ports: list[int], timeout_s: float,
 
 
 def _supervise(args, kids: list[ChildProcess], vehicles: list[Vehicle], watcher: Watcher,
-               stopping) -> tuple[int, str | None]:
+               stopping) -> tuple[int, str | None, bool]:
     """Wait for every vehicle to come up, then watch the children until told to stop. Returns
-    (exit code, what went wrong: None when nothing did)."""
+    (exit code, what went wrong: None when nothing did, whether a simulator or an autopilot
+    exited before the vehicles were up)."""
     restarts = {id(k): 0 for k in kids}
     t0 = time.monotonic()
     t_up = None  # when every vehicle was up (--duration counts from there)
     reported = False
     for _ in range(10_000_000):  # bounded: at 0.05 s a round, far beyond any duration
         if stopping():
-            return 0, None
+            return 0, None, False
         now = time.monotonic()
         if args.duration is not None and t_up is not None and now - t_up > args.duration:
-            return 0, None
+            return 0, None, False
         watcher.poll(0.05 if not reported else 0.0)
         for k in kids:
             if k.alive():
@@ -510,7 +514,8 @@ def _supervise(args, kids: list[ChildProcess], vehicles: list[Vehicle], watcher:
                 k.start()
                 continue
             when = "" if reported else " before its vehicle came up"
-            return 1, f"{k.name} exited with code {rc}{when}: {line}"
+            return (1, f"{k.name} exited with code {rc}{when}: {line}",
+                    not reported and not k.name.startswith("router"))
         if not reported:
             if all(watcher.up):
                 reported = True
@@ -531,10 +536,10 @@ def _supervise(args, kids: list[ChildProcess], vehicles: list[Vehicle], watcher:
                 missing = [f"system {v.sysid}" for v, up in zip(vehicles, watcher.up)
                            if not up]
                 return 1, (f"{', '.join(missing)} not up within {args.startup_timeout:g} s "
-                           f"(no HEARTBEAT with advancing sim time); stopping")
+                           f"(no HEARTBEAT with advancing sim time); stopping"), False
         else:
             time.sleep(0.1)
-    return 0, None
+    return 0, None, False
 
 
 def _stop_all(kids: list[ChildProcess]) -> None:

@@ -79,8 +79,8 @@ from typing import Callable
 from qball_common.mavwire import mavlink
 
 from ..mission.executor import attach_executor
-from ..mission.items import (MAX_ITEMS, MissionStore, StoredItem, result_name, validate_item,
-                             validate_mission)
+from ..mission.items import (MAX_ITEMS, MissionStore, StoredItem, is_home_item, result_name,
+                             validate_item, validate_mission)
 
 __all__ = ["MissionServer", "MAX_ITEMS", "ITEM_TIMEOUT_S", "MAX_RETRIES"]
 
@@ -355,9 +355,12 @@ class MissionServer:
             return
         as_int = m.get_type() == "MISSION_REQUEST_INT"
         self.stats["items_sent"] += 1
-        # ``current``: whether it is the item flown toward now (not the uploaded flag)
-        self._send(items[m.seq].encode(self._mav, m.seq, p[0], p[1], as_int,
-                                       current=int(m.seq == self.executor.current_seq)))
+        # ``current``: whether it is the item flown toward now (not the uploaded flag), but
+        # ArduPilot's home row keeps its own (current 1 is how an upload marks it as home)
+        item = items[m.seq]
+        current = (item.current if m.seq == 0 and is_home_item(item, 0, self.origin[2])
+                   else int(m.seq == self.executor.current_seq))
+        self._send(item.encode(self._mav, m.seq, p[0], p[1], as_int, current=current))
 
     # ------------------------------------------------------------------- clear / current
     def _on_clear_all(self, m) -> None:

@@ -26,6 +26,7 @@ from autopilot.control import layout as cl
 from autopilot.core import FlightCore
 from autopilot.gcs.link import GcsLink
 from autopilot.gcs.missions import ITEM_TIMEOUT_S, MAX_ITEMS, MAX_RETRIES
+from autopilot.mission.items import is_home_item
 from autopilot.params import ParamStore
 from gcs_tools.missionfile import MissionItem, load_mission
 from test_gcs_link import Client
@@ -289,6 +290,20 @@ def test_a_waypoints_file_sent_with_its_home_row_round_trips_and_skips_home(benc
     assert [(m.command, m.x, m.y) for m in down[1:]] == [
         (it.command, int(round(it.lat_deg * 1e7)) if it.is_positional else 0,
          int(round(it.lon_deg * 1e7)) if it.is_positional else 0) for it in mission.items]
+    # and when another item is current (the mission goes on there), a download marks that one
+    # but keeps the home row's current 1: uploaded again as downloaded (MAVProxy 'wp list',
+    # 'wp save', 'wp load'), item 0 is still home, not a waypoint at the ground
+    bench.send(bench.client.mav.mission_set_current_encode(1, 1, 3))
+    bench.wait_for(lambda m: m.get_type() == "MISSION_CURRENT" and m.seq == 3)
+    down = download(bench)
+    assert [m.current for m in down] == [1, 0, 0, 1] + [0] * (len(down) - 4)
+    def as_sent(m):  # the downloaded item, addressed to the vehicle again
+        return lambda mav: mav.mission_item_int_encode(
+            1, 1, m.seq, m.frame, m.command, m.current, m.autocontinue, m.param1, m.param2,
+            m.param3, m.param4, m.x, m.y, m.z, m.mission_type)
+    again = upload(bench, [as_sent(m) for m in down])
+    assert again.ack.type == M.MAV_MISSION_ACCEPTED, again.texts
+    assert is_home_item(bench.executor.store.items[0], 0, ORIGIN[2])
 
 
 # ------------------------------------------------------------------- rejections
@@ -674,7 +689,8 @@ def test_a_mission_outside_the_geofence_is_refused_at_its_start_and_at_the_arm(b
     b.send(b.client.mav.command_long_encode(1, 1, M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1.0,
                                             *[0.0] * 6))
     got = b.wait_for(lambda m: m.get_type() == "COMMAND_ACK") + b.step(3)
-    assert of_type(got, "COMMAND_ACK")[-1].result == M.MAV_RESULT_DENIED
+    # (refused for now: TEMPORARILY_REJECTED, as PX4 answers a refused arm)
+    assert of_type(got, "COMMAND_ACK")[-1].result == M.MAV_RESULT_TEMPORARILY_REJECTED
     assert "mission item 2: 8 m > GF_MAX_HOR_DIST 5 m" in _said(got)
     assert not b.commander.armed
     # a takeoff above the fence is refused too

@@ -120,3 +120,23 @@ def test_a_disarm_in_flight_is_refused_for_now_and_forced_with_21196():
     result, why = c.request_arm(False)
     assert result == RESULT_TEMPORARILY_REJECTED and c.armed and "21196" in why
     assert c.request_arm(False, force=True)[0] == 0 and not c.armed
+
+
+def test_no_takeoff_mission_or_offboard_without_a_position_estimate():
+    """Armed on the ground and the estimate lost: a take-off, MISSION, OFFBOARD or TAKEOFF is
+    refused for now (it would climb on dead reckoning; as PX4), LAND is not."""
+    c = Commander()
+    E = np.zeros(cl.N_EST)
+    c.update(0.0, DT_S, E, True)
+    assert c.request_arm(True)[0] == 0 and c.armed
+    c.update(DT_S, DT_S, E, False)
+    result, why = c.request_takeoff(1.0)
+    assert result == RESULT_TEMPORARILY_REJECTED and "no position estimate" in why
+    for mode in (Mode.MISSION, Mode.OFFBOARD, Mode.TAKEOFF):
+        result, why = c.request_mode(mode)
+        assert result == RESULT_TEMPORARILY_REJECTED and "no position estimate" in why, mode
+        assert c.mode != mode
+    assert c.request_mode(Mode.LAND)[0] == 0
+    c.update(2 * DT_S, DT_S, E, True)  # back: the take-off is taken again
+    assert c.request_mode(Mode.POSITION)[0] == 0
+    assert c.request_takeoff(1.0)[0] == 0
