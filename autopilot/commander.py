@@ -526,7 +526,9 @@ class Commander:
 
     def take_over_in_flight(self, E: np.ndarray) -> None:
         """A (re)started autopilot that finds the vehicle flying: arm and hold where it is
-        (the commander's view of the state is refreshed from ``E`` first)."""
+        (the commander's view of the state is refreshed from ``E`` first: a valid estimate,
+        the caller's condition for the take-over)."""
+        self.estimate_ok = True
         self._pos[:] = E[cl.E_POS:cl.E_POS + 3]
         self._vel[:] = E[cl.E_VEL:cl.E_VEL + 3]
         self.armed = True
