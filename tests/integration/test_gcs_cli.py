@@ -26,7 +26,6 @@ from qball_common.net import free_udp_ports  # noqa: E402
 import json
 import math
 import os
-import signal
 import socket
 import subprocess
 import sys
@@ -1181,38 +1180,6 @@ def test_wind_on_an_autopilot_endpoint_is_refused_naming_what_answered(procs, tm
         assert "component 1" in line, line
     r = run_cli("wind", "show", "--sim", stack.sim_endpoint)
     assert r.returncode == 0, r.stderr
-
-
-def test_fly_terminated_by_sigterm_makes_the_vehicle_safe(procs, tmp_path):
-    """Given ``qball-gcs fly`` flying a mission in the air (the stack at --speed 2), When it gets SIGTERM
-    (a CI job's timeout), Then it makes the vehicle safe as on Ctrl-C: it commands the landing,
-    says so and exits 130; the vehicle lands (AUTO.LAND)."""
-    stack = Stack(procs, tmp_path, speed="2", truth=False)
-    wait_stack_up(stack)
-    cmd = [sys.executable, "-m", "gcs_tools.cli", "fly", str(MISSIONS / "hover_test.plan"),
-           "--connect", stack.vehicle]
-    p = subprocess.Popen(cmd, cwd=REPO, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
-                         stderr=subprocess.PIPE, text=True,
-                         env=dict(os.environ, PYTHONUNBUFFERED="1"))
-    try:
-        deadline = time.monotonic() + STARTUP_S
-        seen = ""
-        while "NAV_TAKEOFF reached" not in seen and time.monotonic() < deadline:
-            line = p.stdout.readline()  # (the take-off reached: in the air)
-            if not line:
-                break
-            seen += line
-        assert "NAV_TAKEOFF reached" in seen, seen
-        p.send_signal(signal.SIGTERM)
-        out, err = p.communicate(timeout=60)
-    finally:
-        if p.poll() is None:
-            p.kill()
-            p.wait(10)
-    assert p.returncode == 130, seen + out + err
-    assert "making the vehicle safe" in err and "landing" in err, err
-    assert "Traceback" not in err
-    _wait_monitor(stack, lambda o: "AUTO.LAND" in o or "ARMED" not in o, 20.0, "the landing")
 
 
 def _param_lines(stdout: str) -> dict[str, str]:

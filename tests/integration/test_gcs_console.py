@@ -129,18 +129,20 @@ def test_operator_commands_fly_the_vehicle_up_and_down(procs, tmp_path, ground_s
     assert not st.armed and st.landed == "ON_GROUND", st
 
 
-def _sigint_as_at_a_terminal() -> None:
-    """In the child: SIGINT delivered and handled as in a terminal, whatever this test
-    process inherited or another test of the session left (an ignored SIGINT is inherited
-    across exec, and the suite once saw a Ctrl-C that never arrived)."""
-    signal.signal(signal.SIGINT, signal.SIG_DFL)
-    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
+def _signals_as_at_a_terminal() -> None:
+    """In the child: SIGINT and SIGTERM delivered and handled as in a terminal, whatever this
+    test process inherited or another test of the session left (an ignored SIGINT is
+    inherited across exec, and the suite once saw a Ctrl-C that never arrived)."""
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, signal.SIG_DFL)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT, signal.SIGTERM})
 
 
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["ctrl-c", "sigterm"])
 def test_ctrl_c_during_fly_lands_the_vehicle_and_says_what_next(procs, tmp_path,
-                                                                ground_station):
+                                                                ground_station, sig):
     """Given the real stack and ``qball-gcs fly`` flying the square mission
-    When it gets SIGINT once the mission runs
+    When it gets SIGINT (Ctrl-C), or SIGTERM (a CI job's timeout), once the mission runs
     Then it commands LAND, prints that the vehicle is landing and the next step, exits 130,
     and the vehicle lands and disarms by itself."""
     stack = Stack(procs, tmp_path, truth=False, tlog=False, speed="1")
@@ -151,7 +153,7 @@ def test_ctrl_c_during_fly_lands_the_vehicle_and_says_what_next(procs, tmp_path,
                             cwd=REPO, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True,
                             env=dict(os.environ, PYTHONUNBUFFERED="1"),
-                            preexec_fn=_sigint_as_at_a_terminal)
+                            preexec_fn=_signals_as_at_a_terminal)
     try:
         lines = []
         deadline = time.monotonic() + 120.0
@@ -164,7 +166,7 @@ def test_ctrl_c_during_fly_lands_the_vehicle_and_says_what_next(procs, tmp_path,
                 break
         assert any("mission started" in ln for ln in lines), "".join(lines)
         time.sleep(3.0)  # a few seconds into the mission, at real-time speed
-        proc.send_signal(signal.SIGINT)
+        proc.send_signal(sig)
         out, err = proc.communicate(timeout=60)
     finally:
         if proc.poll() is None:
