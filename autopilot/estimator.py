@@ -55,6 +55,9 @@ DEFAULT_GAINS = np.array([12.0, 5.0, 0.2, 12.0, 0.4, 9.81, 0.03])
 #: a payload marker off the ground nearer to the vehicle than this share of the rope length
 #: hangs on a slack rope
 SLACK_FRACTION = 0.5
+#: the estimate is valid while the newest motion-capture sample is younger than this (sim s),
+#: and the estimator (re)starts only from such a sample
+MOCAP_VALID_S = 0.5
 ROPE_ON_GROUND = 0.0
 ROPE_TAUT = 1.0
 ROPE_SLACK = 2.0
@@ -151,10 +154,12 @@ def _hist_store(ES, row, t, qw, qx, qy, qz):
 def estimator_step(ES, Q, S, dt, E_out):
     """Advance the estimate by ``dt`` with the sensor frame ``S``; write the controller's
     estimate vector ``E_out`` (layout E_* of autopilot.control.layout). Returns True while
-    the estimate is valid (mocap received within the last 0.5 s)."""
+    the estimate is valid (mocap received within the last :data:`MOCAP_VALID_S`). It starts
+    (and starts again after a reset) only from a sample that recent: a stale one would make an
+    estimate valid that is not (during a motion-capture loss, after a numerical fault)."""
     g = Q[Q_G]
     if ES[ES_INIT] < 0.5:
-        if S[I_MOC_T] < 0.0:
+        if S[I_MOC_T] < 0.0 or S[I_T] - S[I_MOC_T] >= MOCAP_VALID_S:
             return False
         for i in range(3):
             ES[ES_POS + i] = S[I_MOC_POS + i]
@@ -368,7 +373,7 @@ def estimator_step(ES, Q, S, dt, E_out):
     E_out[E_ACC + 0] = ax
     E_out[E_ACC + 1] = ay
     E_out[E_ACC + 2] = az
-    return S[I_T] - ES[ES_LAST_MOC_WALL] < 0.5
+    return S[I_T] - ES[ES_LAST_MOC_WALL] < MOCAP_VALID_S
 
 
 def new_estimator_state() -> np.ndarray:

@@ -64,3 +64,14 @@ def test_a_lost_estimate_in_flight_is_flown_on_dead_reckoning_and_never_before_t
     # disarmed, the motors are off
     assert not core.step(_frame(t + DT_S, last), R, False)
     assert np.all(core.u == 0.0)
+
+
+def test_the_estimator_starts_again_only_from_a_recent_sample():
+    """After a reset (a numerical fault) during a motion-capture loss the newest sample is
+    stale: the estimator does not start from it (it would call the estimate valid for 0.5 s
+    more and postpone the loss failsafe's motor cut); a fresh sample starts it."""
+    core = make_flight_core("rbf", Gains(), 250.0)
+    R = _hover_reference()
+    assert core.step(_frame(10.0, 9.4), R, True) is False  # 0.6 s old
+    assert np.all(core.u == 0.0)
+    assert core.step(_frame(10.004, 9.999), R, True) is True
