@@ -717,14 +717,14 @@ class SitlBridge:
             return False
         u = self._u
         armed = bool(mode & _ARMED)
-        if armed:
-            self._takeover_undecided = False
-        if armed is not self.clock.armed and not (
-                self._takeover_undecided and self.sim.aux[A_CONTACT] < 0.5):
+        if armed is not self.clock.armed:
             # the flight clock starts (or ends) here; not at a new autopilot's first answers
             # over an airborne vehicle (it answers disarmed until it has decided to take over:
             # the flight goes on, or the vehicle comes down and its disarm counts there)
-            self.clock.set_armed(armed, self.sim.t_s)  # the frame's time
+            if armed or not self._takeover_undecided or self.sim.aux[A_CONTACT] >= 0.5:
+                self.clock.set_armed(armed, self.sim.t_s)  # the frame's time
+                self._takeover_undecided = False
+        elif self._takeover_undecided:  # answered armed, as the flight: it took over
             self._takeover_undecided = False
         if armed:
             c0, c1, c2, c3 = controls
