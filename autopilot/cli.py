@@ -134,7 +134,7 @@ def _why(exc: BaseException) -> str:
     if isinstance(exc, OSError):
         where = exc.filename or ""
         return f"{where}: {exc.strerror or exc}" if where else f"{exc.strerror or exc}"
-    if isinstance(exc, KeyError):
+    if isinstance(exc, KeyError) and type(exc).__str__ is KeyError.__str__:
         return f"unknown name {exc.args[0]!r}" if exc.args else "unknown name"
     return str(exc).splitlines()[0] if str(exc) else type(exc).__name__
 

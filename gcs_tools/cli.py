@@ -32,6 +32,7 @@ from qball_common.controllers import CONTROLLERS
 from qball_common.wind import GUST_SETTINGS, WIND_SETTINGS, setting_help
 
 from gcs_tools.errors import print_error, run_command
+from gcs_tools.wording import counted
 
 PROG = "qball-gcs"
 
@@ -688,12 +689,12 @@ def cmd_mission(args) -> int:
             try:
                 save_mission(mission, args.output)
             except MissionFileError as exc:  # a vehicle's item no file format can hold
-                raise GcsError(f"downloaded {len(items)} items but cannot write "
+                raise GcsError(f"downloaded {counted(len(items), 'item')} but cannot write "
                                f"{args.output}: {exc}") from None
-            _say(args, f"downloaded {len(items)} items from system {conn.target_system} to "
+            _say(args, f"downloaded {counted(len(items), 'item')} from system {conn.target_system} to "
                        f"{args.output}")
         else:
-            print(f"system {conn.target_system}: {len(items)} items")
+            print(f"system {conn.target_system}: {counted(len(items), 'item')}")
             print(_format_items(mission))
         return 0
     if action == "clear":
@@ -940,7 +941,7 @@ def cmd_report(args) -> int:
             raise InputError(f"--out {args.out} exists and is not a directory")
         written = write_outputs(report, data, args.out, plots=args.plots,
                                 paper_figures=args.paper_figures)
-        print(f"wrote {len(written)} files to {args.out}", file=sys.stderr)
+        print(f"wrote {counted(len(written), 'file')} to {args.out}", file=sys.stderr)
     return 0
 
 

@@ -32,6 +32,7 @@ from gcs_tools.mavclient import (CommandRejected, Connection, GcsError, LinkTime
                                  command_long, result_name)
 from gcs_tools.mission_client import MISSION_PATIENCE_S, download_mission, upload_mission
 from gcs_tools.missionfile import (Mission, MissionItem, command_name, item_position_enu_m)
+from gcs_tools.wording import counted
 
 __all__ = ["FlyOptions", "FlightResult", "Console", "wait_until", "wait_sim", "arm",
            "takeoff", "start_mission", "follow_mission", "land_and_disarm", "fly",
@@ -425,7 +426,7 @@ def fly(conn: Connection, mission: Mission | None, opts: FlyOptions, console: Co
         items = list(mission.items)
     else:
         items = download_mission(conn, patience_s=MISSION_PATIENCE_S)
-        console.line(f"flying the vehicle's mission of {len(items)} items")
+        console.line(f"flying the vehicle's mission of {counted(len(items), 'item')}")
         first = _first_positional(items)  # stands in for home in the duration estimate
         mission = Mission(items=items, home=GeoOrigin(first.lat_deg, first.lon_deg, 0.0)
                           if first is not None else GeoOrigin(0.0, 0.0, 0.0))

@@ -55,6 +55,7 @@ from qball_common.mavwire import mavlink  # the MAVLink 2 dialect, set up once
 from gcs_tools.errors import GcsError, InputError  # noqa: F401 (raised by every client here)
 from qball_common.ports import GCS_LINK_BASE_PORT, GCS_OUT_BASE_PORT, SIM_BASE_PORT
 from qball_common.signing import SigningConfig, enable_signing
+from gcs_tools.wording import counted
 
 __all__ = [
     "GcsError", "InputError", "LinkTimeout", "CommandRejected", "ParamRejected",
@@ -263,6 +264,7 @@ class Connection:
         self.ignore_ids = ignore_ids  # message ids dropped undecoded (cheap: header peek)
         self.ignored = 0
         self.want_sysid = want_sysid
+        self.other_sysids: set[int] = set()  # vehicles heard that are not want_sysid
         self.name = name
         self.state = VehicleState()
         self.mav = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=compid)
@@ -484,6 +486,12 @@ class Connection:
         return ""
 
     def _no_heartbeat_message(self, timeout_s: float) -> str:
+        if self.other_sysids:  # the link works: another system answers there
+            others = sorted(self.other_sysids)
+            return (f"no HEARTBEAT from system {self.want_sysid} at {self.endpoint} within "
+                    f"{timeout_s:g} s, but {'system' if len(others) == 1 else 'systems'} "
+                    f"{', '.join(map(str, others))} sent one there: pass --sysid "
+                    f"{others[0]}, or leave --sysid out to take the first vehicle")
         return self._no_heartbeat_reason(timeout_s) + self.signing_hint()
 
     def _no_heartbeat_reason(self, timeout_s: float) -> str:
@@ -504,9 +512,12 @@ class Connection:
         mid = m.get_msgId()
         src = m.get_srcSystem()
         if st.sysid is None:
-            if (mid == mavlink.MAVLINK_MSG_ID_HEARTBEAT and m.type != mavlink.MAV_TYPE_GCS
-                    and (self.want_sysid is None or src == self.want_sysid)):
-                st.sysid, st.compid = src, m.get_srcComponent()
+            if mid == mavlink.MAVLINK_MSG_ID_HEARTBEAT and m.type != mavlink.MAV_TYPE_GCS:
+                if self.want_sysid is None or src == self.want_sysid:
+                    st.sysid, st.compid = src, m.get_srcComponent()
+                else:
+                    self.other_sysids.add(src)
+                    return
             else:
                 return
         if src != st.sysid:
@@ -766,6 +777,6 @@ def param_table(conn: Connection, *, timeout_s: float = 2.0) -> list[tuple[str, 
         raise LinkTimeout(f"no PARAM_VALUE from {conn.endpoint} within {timeout_s:g} s"
                           f"{conn.signing_hint()}")
     if len(values) < count:
-        raise LinkTimeout(f"{len(values)} of {count} parameters from {conn.endpoint} within "
+        raise LinkTimeout(f"{len(values)} of {counted(count, 'parameter')} from {conn.endpoint} within "
                           f"{timeout_s:g} s")
     return [values[i] for i in sorted(values)]

@@ -29,6 +29,7 @@ from gcs_tools.errors import GcsError, InputError
 from gcs_tools.mavclient import (CommandRejected, Connection, LinkTimeout, command_long,
                                  result_name)
 from gcs_tools.missionfile import MissionItem
+from gcs_tools.wording import counted
 from qball_common.mavwire import mavlink
 
 __all__ = [
@@ -103,7 +104,7 @@ def check_item(item: MissionItem, seq: int) -> None:
 def check_items(items: Sequence[MissionItem]) -> None:
     """:func:`check_item` for every item, and at most MAX_SEQ items (uint16 count)."""
     if len(items) > MAX_SEQ:
-        raise InputError(f"mission of {len(items)} items cannot be sent: MISSION_COUNT "
+        raise InputError(f"mission of {counted(len(items), 'item')} cannot be sent: MISSION_COUNT "
                          f"holds at most {MAX_SEQ}")
     for seq, item in enumerate(items):
         check_item(item, seq)
@@ -218,7 +219,7 @@ def upload_mission(conn: Connection, items: Sequence[MissionItem], *,
                 continue  # before any request: the late ACK of an earlier upload
             if len(sent) < n:
                 raise MissionRejected(f"the vehicle acknowledged the mission after only "
-                                      f"{len(sent)} of {n} items", _ID.MAV_MISSION_ERROR)
+                                      f"{len(sent)} of {counted(n, 'item')}", _ID.MAV_MISSION_ERROR)
             return resends
         seq = m.seq
         if seq > highest + 1:

@@ -29,6 +29,7 @@ from qball_common.paramfile import read_param_file, write_param_file
 
 from gcs_tools.mavclient import (Connection, GcsError, InputError, ParamRejected, param_number,
                                  param_read_message, param_set, param_table, same_param_value)
+from gcs_tools.wording import counted
 
 __all__ = ["format_value", "cmd_param"]
 
@@ -121,7 +122,7 @@ def cmd_param(args, open_vehicle: Callable[[], Connection], say: Callable[[str],
             table = param_table(conn, timeout_s=args.list_timeout)
             write_param_file(out, [(name, format_value(v, t), "") for name, v, t in table],
                              f"parameters of system {conn.target_system} (qball-gcs param save)")
-            say(f"saved {len(table)} parameters of system {conn.target_system} to {out}")
+            say(f"saved {counted(len(table), 'parameter')} of system {conn.target_system} to {out}")
             return 0
         if action == "load":
             current = {name: v for name, v, _ in param_table(conn, timeout_s=args.list_timeout)}
@@ -156,7 +157,7 @@ def cmd_param(args, open_vehicle: Callable[[], Connection], say: Callable[[str],
             raise GcsError(f"{len(refused)} of {len(pairs)} parameter(s) refused; "
                            + (f"the other {done} set" if done else "none set"))
         if action == "load":
-            say(f"{args.file}: {len(entries)} parameters, {len(pairs)} changed, {kept} "
+            say(f"{args.file}: {counted(len(entries), 'parameter')}, {len(pairs)} changed, {kept} "
                 f"already so")
         return 0
 

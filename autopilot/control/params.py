@@ -13,6 +13,7 @@ motor-lag pre-compensation to 60 rad/s; tilt limit 30 deg.
 """
 from __future__ import annotations
 
+import difflib
 import math
 from dataclasses import dataclass
 
@@ -113,6 +114,20 @@ N_GAINS = GAINS.size
 SPECS: dict[str, ParamSpec] = {p.name: p for p in CONTROL_PARAMS}
 
 
+class UnknownParameter(KeyError):
+    """A controller parameter name that is not in :data:`CONTROL_PARAMS` (a KeyError, as a
+    mapping lookup would raise; its message is one readable line, with the closest names)."""
+
+    def __init__(self, name: str):
+        super().__init__(name)
+        self.name = name
+
+    def __str__(self) -> str:
+        close = difflib.get_close_matches(str(self.name).upper(), SPECS, n=3, cutoff=0.6)
+        hint = f" (did you mean {', '.join(close)}?)" if close else ""
+        return f"unknown controller parameter {self.name!r}{hint}"
+
+
 class Gains:
     """The controller parameter values, validated, with a packed float64 array ``.array``."""
 
@@ -124,7 +139,7 @@ class Gains:
     def set(self, name: str, value: float) -> None:
         spec = SPECS.get(name)
         if spec is None:
-            raise KeyError(f"unknown controller parameter {name!r}")
+            raise UnknownParameter(name)
         v = float(value)
         if not math.isfinite(v):
             raise ValueError(f"{name} must be finite, got {value!r}")

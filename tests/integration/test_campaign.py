@@ -133,6 +133,12 @@ def test_grid_file_loads(tmp_path):
 def test_grid_validation_names_the_bad_parameter():
     with pytest.raises(GridError, match="NOT_A_GAIN"):
         validate_grid(grid_from_dict({"sweep": {"gain.NOT_A_GAIN": [1.0]}}))
+    # one readable line (not a KeyError's quoted repr), with the names the user may have meant
+    with pytest.raises(GridError) as typo:
+        validate_grid(grid_from_dict({"sweep": {"gain.RBF_LAMDA": [1.0]}}))
+    assert str(typo.value).endswith(
+        "unknown controller parameter 'RBF_LAMDA' (did you mean RBF_LAMBDA, RBF_LAMBDA_ATT, "
+        "RBF_W_MAX?)"), str(typo.value)
     with pytest.raises(GridError, match="payload.mass_kg"):
         validate_grid(grid_from_dict({"sweep": {"sim.payload.mass_kg": [-1.0]}}))
     validate_grid(grid_from_dict({"gusts": {"g": {"peak_m_s": 3.0}},
