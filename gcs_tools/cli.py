@@ -325,7 +325,10 @@ def _mission_parsers(sub, link, quiet) -> None:
 
     p = msub.add_parser("set-current", parents=[link, quiet], help="make an item current",
                         description="DO_SET_MISSION_CURRENT (or MISSION_SET_CURRENT); SEQ is "
-                                    "the item index (0 = the first item; home is not an item).",
+                                    "the item's MAVLink seq, as the seq column of 'mission "
+                                    "show' lists it: 0 = the first item (home is not an item). "
+                                    "'qball-gcs fly' and 'monitor' count items from 1: their "
+                                    "'item K/N' is seq K-1.",
                         epilog=_EPILOG_LINK)
     p.add_argument("seq", type=ca.int_in(0, mission_limits.MAX_ITEMS - 1), metavar="SEQ",
                    help="index of the item to fly next")
