@@ -986,7 +986,7 @@ def cmd_operator(args) -> int:
             st = conn.state
             print(f"{PROG}: interrupted while waiting; the vehicle goes on as commanded "
                   f"(mode {st.mode}, {'armed' if st.armed else 'disarmed'}, "
-                  f"{st.landed.lower()})", file=sys.stderr)
+                  f"{st.landed_words})", file=sys.stderr)
             return 130
     return 0
 

@@ -414,7 +414,8 @@ def fly(conn: Connection, mission: Mission | None, opts: FlyOptions, console: Co
     st = conn.state
     # refused before anything is sent: the vehicle keeps the mission it has
     if st.armed:
-        raise GcsError(f"the vehicle is already armed ({st.mode}, {st.landed.lower()}): "
+        conn.await_landed_state()
+        raise GcsError(f"the vehicle is already armed ({st.mode}, {st.landed_words}): "
                        f"'qball-gcs land' lands it (then it disarms), 'qball-gcs disarm' "
                        f"disarms it on the ground; then fly again")
     if mission is not None and not mission.items:
@@ -573,8 +574,9 @@ def operator_command(conn: Connection, action: str, console: Console, *,
         return
     wait_until(conn, cond, OPERATOR_WAIT_S[action] if timeout_s is None else timeout_s, target,
                opts)
+    conn.await_landed_state()
     console.line(f"{target} at {_fmt_t(conn)} (mode {st.mode}, "
-                 f"{'armed' if st.armed else 'disarmed'}, {st.landed.lower()})")
+                 f"{'armed' if st.armed else 'disarmed'}, {st.landed_words})")
 
 
 def make_safe(conn: Connection, console: Console, *, hold: bool = False) -> str:
@@ -583,6 +585,7 @@ def make_safe(conn: Connection, console: Console, *, hold: bool = False) -> str:
     on the ground it disarms; disarmed it is left alone."""
     st = conn.state
     conn.drain(0.1)  # the latest HEARTBEAT / EXTENDED_SYS_STATE
+    conn.await_landed_state()  # not yet reported (just connected): counts as airborne
     airborne = st.landed != "ON_GROUND" or st.relative_alt_m > 0.1
     if not st.armed:
         return "the vehicle is disarmed; nothing to do"

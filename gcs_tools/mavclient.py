@@ -76,6 +76,8 @@ _PX4_MAIN = {1: "MANUAL", 2: "ALTCTL", 3: "POSCTL", 4: "AUTO", 5: "ACRO", 6: "OF
 _PX4_AUTO_SUB = {1: "READY", 2: "TAKEOFF", 3: "LOITER", 4: "MISSION", 5: "RTL", 6: "LAND",
                  8: "FOLLOW_TARGET", 9: "PRECLAND"}
 _LANDED = {0: "UNDEFINED", 1: "ON_GROUND", 2: "IN_AIR", 3: "TAKEOFF", 4: "LANDING"}
+_LANDED_WORDS = {0: "landed state undefined", 1: "on the ground", 2: "in the air",
+                 3: "taking off", 4: "landing"}
 _SEVERITY = {0: "EMERGENCY", 1: "ALERT", 2: "CRITICAL", 3: "ERROR", 4: "WARNING",
              5: "NOTICE", 6: "INFO", 7: "DEBUG"}
 
@@ -175,6 +177,7 @@ class VehicleState:
     sim_time_s: float | None = None  # from time_boot_ms (qball-autopilot: sim time)
     sim_time_wall_s: float | None = None  # wall time when sim_time_s last advanced
     landed_state: int = 0
+    landed_state_seen: bool = False  # an EXTENDED_SYS_STATE has come (landed_state is its)
     pos_enu_m: tuple[float, float, float] = (math.nan,) * 3
     vel_enu_m_s: tuple[float, float, float] = (math.nan,) * 3
     rpy_ned_rad: tuple[float, float, float] = (math.nan,) * 3
@@ -206,6 +209,14 @@ class VehicleState:
     @property
     def landed(self) -> str:
         return landed_name(self.landed_state)
+
+    @property
+    def landed_words(self) -> str:
+        """The landed state for a sentence ("on the ground", "in the air", ...; "landed
+        state not reported yet" before the first EXTENDED_SYS_STATE)."""
+        if not self.landed_state_seen:
+            return "landed state not reported yet"
+        return _LANDED_WORDS.get(self.landed_state, f"landed state {self.landed_state}")
 
 
 # ------------------------------------------------------------------------------- statustext
@@ -439,6 +450,20 @@ class Connection:
             if self.recv(max(0.0, deadline - time.monotonic())) is None:
                 return
 
+    def await_landed_state(self, timeout_s: float = 1.0) -> bool:
+        """Read messages until the vehicle has reported its landed state (EXTENDED_SYS_STATE,
+        2 Hz of sim time from qball-autopilot), at most ``timeout_s`` of wall time (a frozen
+        simulation sends none); True if it has. Discards the queue, as :meth:`drain`."""
+        deadline = time.monotonic() + timeout_s
+        while not self.state.landed_state_seen:
+            left = deadline - time.monotonic()
+            if left <= 0.0:
+                return False
+            self._queue.clear()
+            self.recv(min(0.05, left))
+        self._queue.clear()
+        return True
+
     def from_target(self, m) -> bool:
         return self.state.sysid is not None and m.get_srcSystem() == self.state.sysid
 
@@ -547,6 +572,7 @@ class Connection:
             st.relative_alt_m = m.relative_alt / 1000.0
         elif mid == mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE:
             st.landed_state = m.landed_state
+            st.landed_state_seen = True
         elif mid == mavlink.MAVLINK_MSG_ID_NAMED_VALUE_FLOAT:
             st.named[_text(m.name)] = float(m.value)
         elif mid == mavlink.MAVLINK_MSG_ID_MISSION_CURRENT:

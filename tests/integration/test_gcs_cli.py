@@ -254,13 +254,16 @@ class FakeVehicle:
     that item starts;
     ``pause_at``: hold (AUTO.LOITER, as another ground station's "Pause") for 10 sim seconds
     (1 s of wall time) when that item starts, then fly the mission on.
-    Telemetry goes to 127.0.0.1:``gcs_port`` and to every peer that talked to it.
+    Telemetry goes to 127.0.0.1:``gcs_port`` and to every peer that talked to it; the landed
+    state (EXTENDED_SYS_STATE) from ``landed_from_s`` of sim time on (a real vehicle sends it
+    at its own rate, not with its first HEARTBEAT).
     """
 
     def __init__(self, gcs_port: int, *, sysid: int = 1, max_items: int = 100,
                  faults: tuple[str, ...] = (), deny_arm: int = 1, item_s: float = 0.5,
                  rate: float = 10.0, interrupt_at: int | None = None,
-                 interrupt_mode: str = "POSCTL", pause_at: int | None = None):
+                 interrupt_mode: str = "POSCTL", pause_at: int | None = None,
+                 landed_from_s: float = 0.0):
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind(("127.0.0.1", 0))
         self.sock.setblocking(False)
@@ -273,6 +276,7 @@ class FakeVehicle:
         self.item_s, self.rate, self.interrupt_at = item_s, rate, interrupt_at
         self.pause_at, self._resume_t = pause_at, None
         self.interrupt_mode = interrupt_mode
+        self.landed_from_s = landed_from_s
         self.items: list = []  # the stored mission (MISSION_ITEM_INT messages)
         self.counts_received = 0
         self.items_received: list[int] = []
@@ -348,7 +352,8 @@ class FakeVehicle:
             self.send(self.mav.global_position_int_encode(ms, 0, 0, 0, int(self.alt * 1000),
                                                           0, 0, 0, 0))
             landed = 2 if self.armed and self.alt > 0 else 1
-            self.send(self.mav.extended_sys_state_encode(0, landed))
+            if self.t >= self.landed_from_s:
+                self.send(self.mav.extended_sys_state_encode(0, landed))
             for name, value in (("ERR_X", 0.012), ("ERR_Y", -0.034), ("ERR_Z", 0.001),
                                 ("SWG_ALPHA", 0.05), ("SWG_BETA", 0.0), ("DHAT_X", 0.25),
                                 ("DHAT_Y", -0.5), ("DHAT_Z", 0.0), ("WNORM_X", 1.5),
@@ -818,11 +823,13 @@ def test_fly_takes_off_first_when_the_mission_has_no_takeoff_and_lands_after(tmp
 
 
 def test_fly_on_an_armed_vehicle_refuses_before_sending_its_mission(gcs_port):
-    with FakeVehicle(gcs_port, deny_arm=0) as v:
+    # its landed state comes 2 sim seconds (0.2 s of wall time) after its first HEARTBEAT:
+    # the refusal still says where the vehicle is
+    with FakeVehicle(gcs_port, deny_arm=0, landed_from_s=2.0) as v:
         v.armed = True  # e.g. armed by another ground station, on the ground
         r = run_cli("fly", MISSIONS / "square.plan", "--connect", v.link)
         assert r.returncode == 1
-        assert "the vehicle is already armed" in error_line(r)
+        assert "the vehicle is already armed (POSCTL, on the ground)" in error_line(r)
         assert "uploaded" not in r.stdout
         assert v.counts_received == 0 and v.items == []  # its mission was left alone
         assert v.armed

@@ -50,3 +50,27 @@ def test_the_wanted_system_is_taken_among_others():
     finally:
         vehicle.close()
         conn.close()
+
+
+def test_the_landed_state_is_awaited_and_said_in_words():
+    conn = Connection(Endpoint("udpin", "127.0.0.1", 0), heartbeat_period_s=None)
+    vehicle = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    try:
+        to = conn.sock.getsockname()
+        vehicle.sendto(_heartbeat().pack(mav), to)
+        st = conn.connect(5.0)
+        # no EXTENDED_SYS_STATE yet (e.g. a frozen simulation): the wait is bounded
+        assert conn.await_landed_state(0.2) is False
+        assert st.landed_words == "landed state not reported yet"
+        vehicle.sendto(mavlink.MAVLink_extended_sys_state_message(
+            0, mavlink.MAV_LANDED_STATE_ON_GROUND).pack(mav), to)
+        assert conn.await_landed_state(5.0) is True
+        assert st.landed_words == "on the ground" and st.landed == "ON_GROUND"
+        vehicle.sendto(mavlink.MAVLink_extended_sys_state_message(
+            0, mavlink.MAV_LANDED_STATE_UNDEFINED).pack(mav), to)
+        conn.drain(0.2)
+        assert st.landed_words == "landed state undefined"  # what the vehicle said
+    finally:
+        vehicle.close()
+        conn.close()
