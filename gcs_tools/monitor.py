@@ -37,9 +37,14 @@ class WindView:
     values: dict[str, float] = field(default_factory=dict)
     last_reply_wall_s: float | None = None
     asked_wall_s: float | None = None
+    #: the system id of the simulator's HEARTBEAT (qball-sitl instance i is system 1+i, as
+    #: its autopilot): another vehicle's simulator gives itself away by it
+    sim_sysid: int | None = None
 
     def on_message(self, m) -> None:
-        if m.get_msgId() == mavlink.MAVLINK_MSG_ID_PARAM_VALUE:
+        if m.get_msgId() == mavlink.MAVLINK_MSG_ID_HEARTBEAT:
+            self.sim_sysid = m.get_srcSystem()
+        elif m.get_msgId() == mavlink.MAVLINK_MSG_ID_PARAM_VALUE:
             name = m.param_id if isinstance(m.param_id, str) else m.param_id.decode()
             name = name.split("\x00", 1)[0]
             if name in WIND_PARAMS.values():
@@ -52,12 +57,17 @@ class WindView:
             return None
         return WindSetting(**{k: self.values[n] for k, n in WIND_PARAMS.items()})
 
-    def line(self, now: float) -> str:
+    def line(self, now: float, vehicle_sysid: int | None = None) -> str:
         s = self.setting
         if s is None or self.last_reply_wall_s is None or now - self.last_reply_wall_s > 5.0:
             if not self.endpoint:
                 return "not read (--no-sim)"
             return f"no answer from the sim endpoint {self.endpoint}"
+        if (vehicle_sysid is not None and self.sim_sysid is not None
+                and self.sim_sysid != vehicle_sysid):
+            return (f"{s.describe()} -- NOT this vehicle's: the simulator at {self.endpoint} "
+                    f"is system {self.sim_sysid}'s, this vehicle is system {vehicle_sysid} "
+                    f"(give --sim for its own)")
         return s.describe()
 
 
@@ -218,18 +228,18 @@ def monitor(conn: Connection, sim: Connection | None, *, once: bool = False,
                 missing.append(f"the wind (SIM_WIND_* from {sim.endpoint})")
             if not missing:
                 print(render(conn.state, source=str(conn.endpoint),
-                             wind_line=view.line(now), now_wall_s=now), file=out, flush=True)
+                             wind_line=view.line(now, conn.state.sysid), now_wall_s=now), file=out, flush=True)
                 return 0
             if now - t_start > timeout_s:
                 # say what is there, then what never came
-                print(render(conn.state, source=str(conn.endpoint), wind_line=view.line(now),
+                print(render(conn.state, source=str(conn.endpoint), wind_line=view.line(now, conn.state.sysid),
                              now_wall_s=now), file=out, flush=True)
                 raise GcsError(f"incomplete snapshot of {conn.endpoint}: still missing after "
                                f"{timeout_s:g} s: {'; '.join(missing)}")
             continue
         if now >= next_draw:
             next_draw = now + period
-            screen = render(conn.state, source=str(conn.endpoint), wind_line=view.line(now),
+            screen = render(conn.state, source=str(conn.endpoint), wind_line=view.line(now, conn.state.sysid),
                             now_wall_s=now)
             if tty:
                 out.write(_CLEAR + screen + "\n")

@@ -972,6 +972,20 @@ def sitl(procs):
         ap.close()
 
 
+def test_monitor_says_when_the_simulator_it_reads_is_another_vehicles(sitl, gcs_port):
+    _, sim = sitl  # qball-sitl instance 0: system 1
+    for sysid, other in ((2, True), (1, False)):
+        with FakeVehicle(gcs_port, deny_arm=0, sysid=sysid) as v:
+            r = run_cli("monitor", "--once", "--connect", v.link, "--sim", sim,
+                        "--timeout", "20")
+            assert r.returncode == 0, r.stderr
+            wind = [ln for ln in r.stdout.splitlines() if ln.startswith("wind (sim)")]
+            assert len(wind) == 1 and "no answer" not in wind[0], r.stdout
+            note = (f"NOT this vehicle's: the simulator at {sim} is system 1's, this vehicle "
+                    f"is system 2 (give --sim for its own)")
+            assert (note in wind[0]) == other, wind[0]
+
+
 def test_wind_set_is_confirmed_and_the_simulator_then_blows_it(sitl):
     ap, sim = sitl
     assert max(ap.fly(25)) < 0.01  # calm
