@@ -48,6 +48,15 @@ feasibility check does. A mission outside it is refused with the item and the li
 Setpoints for HOLD/TAKEOFF/RTL/LAND/OFFBOARD targets go through a third-order shaper (triple
 pole, velocity limits) so the backstepping feed-forward (velocity, acceleration) is smooth; an
 experiment trajectory (e.g. the paper's helix) or a mission trajectory is passed through as is.
+
+Attitude failure (PX4's failure detector, ``FD_FAIL_R`` / ``FD_FAIL_P``): armed, a roll beyond
+``fail_roll_deg`` or a pitch beyond ``fail_pitch_deg`` (60 deg, twice the controllers' tilt
+limit) held for ``fail_roll_trigger_s`` / ``fail_pitch_trigger_s`` (0.3 s) of sim time means the
+vehicle is out of control (tipped over on the ground, tumbling in the air: a broken controller
+of one's own, a motor that is too slow): the motors are cut at once, in the air too, rather
+than drive a tumbling vehicle on (PX4 cuts them in its take-off lockdown, or terminates the
+flight when that is enabled). 0 turns a check off. Arming is refused again by the tilt check
+of the preflight (``COM_ARM_TILT``) until the vehicle is level.
 """
 from __future__ import annotations
 
@@ -128,6 +137,12 @@ class CommanderParams:
     # long disarms; 0 = never. Off by default: a --speed max lockstep runs 10 s of sim time
     # in a fraction of the wall second one ground-station command takes
     preflight_disarm_s: float = 0.0
+    # PX4's failure detector (FD_FAIL_R / FD_FAIL_P, FD_FAIL_R_TTRI / FD_FAIL_P_TTRI): a roll
+    # / pitch beyond these for that long cuts the motors (module doc); 0 deg = no check
+    fail_roll_deg: float = 60.0
+    fail_pitch_deg: float = 60.0
+    fail_roll_trigger_s: float = 0.3
+    fail_pitch_trigger_s: float = 0.3
 
 
 class Shaper:
@@ -218,6 +233,9 @@ class Commander:
         self._was_armed = False  # armed at the last update (an arming is seen there)
         self._armed_at_s = 0.0
         self._airborne_since_arm = False  # off the ground since the arming
+        #: since when the roll / pitch has been beyond its failure limit (None: within it)
+        self._roll_fail_since: float | None = None
+        self._pitch_fail_since: float | None = None
 
     @property
     def position_enu_m(self) -> np.ndarray:
@@ -804,8 +822,42 @@ class Commander:
             self._disarm(f"disarmed: no takeoff within {p.preflight_disarm_s:g} s of arming "
                          f"(COM_DISARM_PRFLT)")
 
+    def _update_attitude_failure(self, t_s: float) -> None:
+        """Cut the motors of an armed vehicle whose roll or pitch has been beyond its failure
+        limit for the trigger time (module doc)."""
+        if not self.armed:
+            self._roll_fail_since = self._pitch_fail_since = None
+            return
+        p = self.params
+        roll_deg = math.degrees(abs(float(self._eul[0])))
+        pitch_deg = math.degrees(abs(float(self._eul[1])))
+        roll_beyond = 0.0 < p.fail_roll_deg < roll_deg
+        pitch_beyond = 0.0 < p.fail_pitch_deg < pitch_deg
+        if not roll_beyond:
+            self._roll_fail_since = None
+        elif self._roll_fail_since is None:
+            self._roll_fail_since = t_s
+        if not pitch_beyond:
+            self._pitch_fail_since = None
+        elif self._pitch_fail_since is None:
+            self._pitch_fail_since = t_s
+        why = ""
+        if (self._roll_fail_since is not None
+                and t_s - self._roll_fail_since >= p.fail_roll_trigger_s):
+            why = (f"roll {roll_deg:.0f} deg beyond FD_FAIL_R {p.fail_roll_deg:g} deg for "
+                   f"{p.fail_roll_trigger_s:g} s")
+        elif (self._pitch_fail_since is not None
+                and t_s - self._pitch_fail_since >= p.fail_pitch_trigger_s):
+            why = (f"pitch {pitch_deg:.0f} deg beyond FD_FAIL_P {p.fail_pitch_deg:g} deg for "
+                   f"{p.fail_pitch_trigger_s:g} s")
+        if why:
+            self.say(2, f"failsafe: attitude failure ({why}): motors cut")
+            self._disarm("attitude failure: disarmed")
+            self._roll_fail_since = self._pitch_fail_since = None
+
     def _update_failsafes(self, t_s: float) -> None:
         p = self.params
+        self._update_attitude_failure(t_s)
         if not self.estimate_ok:
             if self._est_lost_since is None:
                 self._est_lost_since = t_s

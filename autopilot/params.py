@@ -91,6 +91,20 @@ COMMANDER_PARAMS: tuple[tuple[ParamSpec, str], ...] = (
     (ParamSpec("COM_DISARM_PRFLT", _CP.preflight_disarm_s, 0.0, 300.0, "s",
                "disarm when armed this long without taking off; 0 = never (PX4: 10)"),
      "preflight_disarm_s"),
+    (ParamSpec("FD_FAIL_R", _CP.fail_roll_deg, 0, 180, "deg",
+               "attitude failure: roll beyond this for FD_FAIL_R_TTRI cuts the motors; 0 = off",
+               True),
+     "fail_roll_deg"),
+    (ParamSpec("FD_FAIL_P", _CP.fail_pitch_deg, 0, 180, "deg",
+               "attitude failure: pitch beyond this for FD_FAIL_P_TTRI cuts the motors; 0 = off",
+               True),
+     "fail_pitch_deg"),
+    (ParamSpec("FD_FAIL_R_TTRI", _CP.fail_roll_trigger_s, 0.02, 5.0, "s",
+               "attitude failure: how long the roll must stay beyond FD_FAIL_R"),
+     "fail_roll_trigger_s"),
+    (ParamSpec("FD_FAIL_P_TTRI", _CP.fail_pitch_trigger_s, 0.02, 5.0, "s",
+               "attitude failure: how long the pitch must stay beyond FD_FAIL_P"),
+     "fail_pitch_trigger_s"),
 )
 
 #: Parameters held by the store itself (the GCS link reads them).

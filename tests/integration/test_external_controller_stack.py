@@ -97,3 +97,45 @@ def test_a_controller_that_fails_in_flight_is_replaced_and_the_vehicle_lands(tmp
     assert vel[:, 2].min() > -1.5  # landed, not fallen (a free fall from 2 m reaches -6 m/s)
     log = (tmp_path / "logs" / "autopilot.log").read_text()
     assert "the built-in controller flies in its place" in log
+
+
+_TIPS_OVER = '''
+from autopilot.control.external import MotorCommands
+
+
+class TipsOver:
+    """Three motors full, one reversed (clipped to 0): a user's sign bug that rolls the
+    vehicle over as it lifts."""
+
+    name = "tips-over"
+
+    def reset(self, params):
+        pass
+
+    def step(self, t_s, est, ref, dt_s):
+        return MotorCommands(1.5, 1.5, -0.2, 1.5)
+'''
+
+
+def test_a_controller_that_tips_the_vehicle_over_has_its_motors_cut(tmp_path):
+    # commands within the interface (clipped to [0, 1]) but a vehicle out of control: the
+    # attitude-failure check (FD_FAIL_R / FD_FAIL_P) cuts the motors (before: it tumbled on,
+    # armed, for as long as one waited)
+    ctl = tmp_path / "tips.py"
+    ctl.write_text(_TIPS_OVER, encoding="utf-8")
+    with start_stack(controller=f"{ctl}:TipsOver", config="paper_weak", seed=0,
+                     log_dir=tmp_path / "logs") as stack:
+        stack.gcs.arm()
+        t_arm = stack.gcs.state.sim_time_s
+        stack.gcs.takeoff(1.0)
+        t_disarm = stack.wait_disarmed(timeout_s=10.0)
+        texts = stack.recent_statustexts(16)
+        assert any("CRITICAL: failsafe: attitude failure (roll " in t
+                   and t.endswith("motors cut") for t in texts), texts
+        stack.wait_sim_time(t_disarm + 1.0)
+        truth_path = stack.truth_log_path
+    assert t_disarm - t_arm < 5.0
+    truth = read_truth_log(truth_path)
+    late = truth.t_s > t_disarm + 0.5
+    assert late.sum() > 100
+    assert np.all(truth.u[late] == 0.0)  # the motors stay off

@@ -140,3 +140,47 @@ def test_no_takeoff_mission_or_offboard_without_a_position_estimate():
     c.update(2 * DT_S, DT_S, E, True)  # back: the take-off is taken again
     assert c.request_mode(Mode.POSITION)[0] == 0
     assert c.request_takeoff(1.0)[0] == 0
+
+
+def _tilted(E: np.ndarray, roll_deg: float = 0.0, pitch_deg: float = 0.0) -> np.ndarray:
+    T = E.copy()
+    T[cl.E_EUL] = np.radians(roll_deg)
+    T[cl.E_EUL + 1] = np.radians(pitch_deg)
+    return T
+
+
+def test_attitude_failure_cuts_the_motors_after_its_trigger_time():
+    # PX4's failure detector: a roll or pitch beyond FD_FAIL_R / FD_FAIL_P (60 deg) held for
+    # FD_FAIL_*_TTRI (0.3 s) cuts the motors, in the air too
+    for roll, pitch, name in ((75.0, 0.0, "roll"), (0.0, -70.0, "pitch"),
+                              (-170.0, 10.0, "roll")):  # upside down: roll near 180 deg
+        c, E = _hovering()
+        t = _run(c, E, 0.0, 0.5, True)
+        trigger = c.params.fail_roll_trigger_s if name == "roll" else \
+            c.params.fail_pitch_trigger_s
+        t = _run(c, _tilted(E, roll, pitch), t, trigger - 0.02, True)
+        assert c.armed, "cut before the trigger time"
+        _run(c, _tilted(E, roll, pitch), t, 0.04, True)
+        assert not c.armed
+        texts = [text for sev, text in c.messages if sev == 2]
+        limit = "FD_FAIL_R 60 deg" if name == "roll" else "FD_FAIL_P 60 deg"
+        assert any(text.startswith(f"failsafe: attitude failure ({name} ") and limit in text
+                   and text.endswith("motors cut") for text in texts), texts
+        # the arming is refused until the vehicle is level again
+        result, why = c.request_arm(True)
+        assert result != 0 and "not level" in why, why
+
+
+def test_attitude_within_its_limit_or_not_for_long_keeps_flying():
+    c, E = _hovering()
+    t = _run(c, E, 0.0, 0.5, True)
+    t = _run(c, _tilted(E, 55.0, -55.0), t, 2.0, True)  # steep but within 60 deg
+    # beyond the limit, but each time for less than the trigger time
+    for _ in range(5):
+        t = _run(c, _tilted(E, 80.0), t, c.params.fail_roll_trigger_s - 0.05, True)
+        t = _run(c, E, t, 0.1, True)
+    assert c.armed and c.failsafe == ""
+    # 0 turns the check off
+    c.params.fail_roll_deg = 0.0
+    _run(c, _tilted(E, 120.0), t, 2.0, True)
+    assert c.armed
