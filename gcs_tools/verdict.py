@@ -33,13 +33,17 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
-__all__ = ["DEFAULT_WINDOWS_S", "FlightLimits", "PayloadAero", "Verdict", "flight_verdict",
+__all__ = ["CONTROLLER_FAULT", "DEFAULT_WINDOWS_S", "FlightLimits", "PayloadAero", "Verdict", "flight_verdict",
            "quasi_static_rope_dir", "rope_loaded", "swing_decomposition_deg", "window_key",
            "window_label", "window_metrics"]
 
 #: The paper's windows: the whole helix (abrupt start at 5 s included) and wind on.
 DEFAULT_WINDOWS_S: tuple[tuple[float, float], ...] = ((5.0, 35.0), (15.0, 35.0))
 AXES = ("x", "y", "z")
+#: How an in-process flight's error begins when a controller of the user's own failed (it
+#: raised, or returned no valid command; the built-in flew on): such a flight counts as
+#: stopped early (``diverged``), and its verdict says "controller fault", not "diverged"
+CONTROLLER_FAULT = "controller fault"
 
 
 def window_key(window: tuple[float, float]) -> str:
@@ -220,7 +224,8 @@ def flight_verdict(metrics: Mapping, limits: FlightLimits = FlightLimits()) -> V
     """Judge one flight from its metrics (a :func:`window_metrics` / ``flight_metrics`` dict
     or an experiment result row: the same names).
 
-    Failed when: ``diverged`` is true (non-finite state; the row's ``error`` text is quoted),
+    Failed when: ``diverged`` is true (non-finite state, or a controller fault: the row's
+    ``error`` text is quoted, an error that begins with :data:`CONTROLLER_FAULT` as is),
     the window has no error samples, a mean |error| is not finite or above its limit, the
     saturated fraction is above its limit, or the max swing (loaded rope only) is above its
     limit. Saturation and swing are judged only when present (a telemetry log without the
@@ -229,8 +234,11 @@ def flight_verdict(metrics: Mapping, limits: FlightLimits = FlightLimits()) -> V
     reasons: list[str] = []
     if metrics.get("diverged"):
         err = metrics.get("error")
-        reasons.append("diverged" + (f" ({err})" if isinstance(err, str) and err else
-                                     " (non-finite state)"))
+        if isinstance(err, str) and err.startswith(CONTROLLER_FAULT):
+            reasons.append(err)
+        else:
+            reasons.append("diverged" + (f" ({err})" if isinstance(err, str) and err else
+                                         " (non-finite state)"))
     w = limits.window_s
     k = window_key(w)
     label = window_label(w)

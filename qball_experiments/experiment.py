@@ -926,10 +926,12 @@ def run_paper(args: argparse.Namespace) -> int:
         if not figures:
             print("note: no figures written (matplotlib missing?)", file=sys.stderr)
         written += figures
-    print(f"{len(rows)} flights in {flight_wall_s:.1f} s with {jobs} job(s); wrote "
-          f"{len(written)} files to {out_dir}", file=sys.stderr)
+    from gcs_tools.wording import counted
+    print(f"{counted(len(rows), 'flight')} in {flight_wall_s:.1f} s with "
+          f"{counted(jobs, 'job')}; wrote {counted(len(written), 'file')} to {out_dir}",
+          file=sys.stderr)
     if summary["failed_flights"]:
-        print(f"{len(summary['failed_flights'])} flight(s) failed: "
+        print(f"{counted(len(summary['failed_flights']), 'flight')} failed: "
               + " | ".join(summary["failed_flights"]), file=sys.stderr)
         return 1
     return 0

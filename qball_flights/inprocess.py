@@ -26,7 +26,8 @@ from autopilot.core import FlightCore, core_step
 from autopilot.external_core import controller_gains, is_external, make_flight_core
 from autopilot.estimator import N_INPUT
 from autopilot.trajectory import paper_reference, paper_reference_array
-from gcs_tools.verdict import (DEFAULT_WINDOWS_S, FlightLimits, PayloadAero,  # noqa: F401
+from gcs_tools.verdict import (CONTROLLER_FAULT, DEFAULT_WINDOWS_S, FlightLimits,  # noqa: F401
+                               PayloadAero,
                                Verdict, flight_verdict, quasi_static_rope_dir, rope_loaded,
                                swing_decomposition_deg, window_metrics)
 from sitl import layout as sl
@@ -202,7 +203,7 @@ def fly_paper(controller: str = DEFAULT_CONTROLLER, wind: str = "strong", seed: 
         core.step(sens, R, True)
         why = core.take_controller_fault()
         if why is not None and not fault:  # the built-in flies on; the flight has failed
-            fault.append(f"t = {t_s:.4f} s: {why}")
+            fault.append(f"{CONTROLLER_FAULT} at t = {t_s:.4f} s: {why}")
         k = step[0]
         if k < n:
             diag[k] = core.D

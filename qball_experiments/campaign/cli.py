@@ -95,9 +95,10 @@ def build_parser() -> argparse.ArgumentParser:
                        "in --db on a Dask cluster (a local one with one worker per core by "
                        "default), store every result, then write table.md, results.csv, "
                        "summary.json, plots and paper/ to --out. Re-running the same command "
-                       "resumes: finished flights are skipped, failed ones flown again. Exit "
-                       "code 0 when every flight finished, 1 when some failed or the run was "
-                       "stopped, 2 for a bad command line or grid.")
+                       "resumes: finished flights are skipped, those that did not finish (an "
+                       "error, a timeout) flown again. Exit code 0 when every flight finished "
+                       "and passed the flight verdict, 1 when some failed it, did not finish, "
+                       "or the run was stopped, 2 for a bad command line or grid.")
     r.add_argument("--grid", default="paper",
                    help="'paper' (Bks/Adp/Rbf x weak/strong, the paper's comparison) or a "
                         "TOML/JSON grid file (see the README) (default: %(default)s)")
@@ -246,21 +247,30 @@ def cmd_run(args) -> int:
                         "finished" if finished else "stopped", force=True)
         run_info = {k: getattr(stats, k) for k in RunStats.__dataclass_fields__}
         run_info["command_wall_s"] = round(time.monotonic() - t0, 3)
-        table, _ = write_report(db, name, args.out, plots=args.plots, run_info=run_info)
+        table, summary = write_report(db, name, args.out, plots=args.plots,
+                                      run_info=run_info)
         if not args.quiet:
             print(table)
         fpm = stats.flights_per_min_end_to_end
+        n_bad = summary["verdict"]["failed"]
         print(f"campaign {name}: {counts['done']}/{counts['total']} done "
-              f"({stats.flights_new} flown now, {stats.flights_resumed} resumed, "
-              f"{counts['failed']} failed) in {stats.wall_s:.1f} s"
+              f"({stats.flights_new} flown now, {stats.flights_resumed} resumed; "
+              f"{n_bad} failed the flight verdict, {counts['failed']} did not finish) in "
+              f"{stats.wall_s:.1f} s"
               + (f", {fpm:.0f} flights/min" if fpm else "") + f"; wrote {args.out}",
               file=sys.stderr)
+        code = 0
+        if n_bad:
+            first = summary["verdict"]["flights"][0]
+            print(f"{PROG} run: {n_bad} of {counts['done']} finished flights failed the flight "
+                  f"verdict (table.md lists them), e.g. {first}", file=sys.stderr)
+            code = 1
         if not finished:
-            print(f"{PROG} run: incomplete ({counts['done']}/{counts['total']}, "
-                  f"{counts['failed']} failed); re-run the same command to fly the rest",
+            print(f"{PROG} run: incomplete ({counts['done']}/{counts['total']} done, "
+                  f"{counts['failed']} did not finish); re-run the same command to fly the rest",
                   file=sys.stderr)
-            return 1
-        return 0
+            code = 1
+        return code
     finally:
         if client is not None:
             with contextlib.suppress(Exception):
@@ -305,7 +315,8 @@ def cmd_status(args) -> int:
         for name in names:
             c = db.counts(db.grid(name))
             print(f"{name}: {c['done']}/{c['total']} done ({c['ok']} ok, {c['diverged']} "
-                  f"diverged), {c['failed']} failed, {c['missing']} not flown yet")
+                  f"stopped early), {c['failed']} did not finish (flown again by the next "
+                  f"run), {c['missing']} not flown yet; 'qball-campaign report' judges them")
     finally:
         db.close()
     return 0

@@ -69,11 +69,15 @@ def write_paper_outputs(rows: list[dict], logs: dict[str, dict], grid: Grid, out
 def write_report(db: CampaignDB, name: str, out_dir: Path, *, plots: bool = True,
                  run_info: dict | None = None) -> tuple[str, dict]:
     """From the database: ``results.csv`` (every flight of the campaign: id, status, error,
-    worker, metrics), ``table.md`` and ``summary.json`` (counts, failures, the cell table of
-    every grid cell), ``campaign_*.png``; and in ``paper/`` the experiment's table, CSV,
+    the flight verdict (``failed``, ``failure``: :func:`gcs_tools.verdict.flight_verdict`, as
+    ``qball-experiment``'s CSV), worker, metrics), ``table.md`` and ``summary.json`` (counts,
+    the flights that failed the verdict (``verdict``) and those that did not finish
+    (``failures``), the cell table of every grid cell), ``campaign_*.png``; and in ``paper/`` the experiment's table, CSV,
     summary and figures of the plain-scenario flights (:func:`write_paper_outputs`). Returns
     (table markdown, summary)."""
     from gcs_tools.figures import group_key, write_cell_figures
+    from gcs_tools.verdict import flight_verdict
+    from gcs_tools.wording import counted
     from qball_common.jsonable import write_json
     from qball_experiments.experiment import FlightSpec, flight_row
 
@@ -85,8 +89,9 @@ def write_report(db: CampaignDB, name: str, out_dir: Path, *, plots: bool = True
     plain_rows: list[dict] = []
     logs: dict[str, dict] = {}
     failures: list[str] = []
+    verdict_failures: list[str] = []  # finished flights that failed the flight verdict
     cols = ["flight_id", "cell", "controller", "wind", "gust", "seed", "status", "error",
-            "worker", "wall_s"]
+            "failed", "failure", "worker", "wall_s"]
     with open(out_dir / "results.csv", "w", encoding="utf-8", newline="") as f:
         w = csv.writer(f, lineterminator="\n")
         header_written = False
@@ -104,9 +109,17 @@ def write_report(db: CampaignDB, name: str, out_dir: Path, *, plots: bool = True
             label = cell_label(spec)
             c = cells.setdefault(label, {"spec": cell_of(spec), "n_flights": 0,
                                          **{f"n_{s}": 0 for s in FLIGHT_STATUSES},
+                                         "n_failed_verdict": 0,
                                          "_vals": {m: [] for m, _, _ in TABLE_METRICS}})
             c["n_flights"] += 1
             c[f"n_{status}"] = c.get(f"n_{status}", 0) + 1
+            failed, failure = "", ""
+            if status in FINAL_STATUSES:  # the one failed-flight rule (README "Flight verdicts")
+                verdict = flight_verdict({**metrics, "error": error})
+                failed, failure = verdict.failed, "; ".join(verdict.reasons)
+                if verdict.failed:
+                    c["n_failed_verdict"] += 1
+                    verdict_failures.append(f"{fid} ({label}, seed {spec['seed']}): {failure}")
             if status == "ok":
                 for m in c["_vals"]:
                     v = metrics.get(m)
@@ -117,8 +130,8 @@ def write_report(db: CampaignDB, name: str, out_dir: Path, *, plots: bool = True
                                 f"{status}: {error}")
             if header_written:
                 w.writerow([fid, label, spec["controller"], spec["wind"],
-                            spec.get("gust_name", "none"), spec["seed"], status, error, worker,
-                            "" if wall is None else f"{wall:.4f}"]
+                            spec.get("gust_name", "none"), spec["seed"], status, error, failed,
+                            failure, worker, "" if wall is None else f"{wall:.4f}"]
                            + [metrics.get(m, "") for m in metric_names])
             if is_plain(spec, grid) and status in FINAL_STATUSES:
                 fs = FlightSpec(spec["controller"], spec["wind"], spec["seed"],
@@ -134,30 +147,39 @@ def write_report(db: CampaignDB, name: str, out_dir: Path, *, plots: bool = True
     for c in cells.values():
         c["metrics"] = _cell_stats(c.pop("_vals"))
 
+    n_failed = len(verdict_failures)
     lines = [f"# Campaign {name}", ""]
-    lines.append(f"{counts['done']} of {counts['total']} flights finished ({counts['ok']} ok, "
-                 f"{counts['diverged']} diverged), {counts['failed']} failed "
-                 f"({counts['error']} errors, {counts['timeout']} timeouts), "
-                 f"{counts['missing']} not flown yet; {len(cells)} cell(s). Cells: mean ± "
-                 f"sample std [95 % CI of the mean, Student t] over the seeds that finished "
-                 f"without diverging.")
+    lines.append(f"{counts['done']} of {counts['total']} flights finished: "
+                 f"{counts['done'] - n_failed} passed the flight verdict, {n_failed} failed it "
+                 f"({counts['diverged']} of them stopped early: diverged or a controller "
+                 f"fault); {counts['failed']} did not finish ({counted(counts['error'], 'error')}"
+                 f", {counted(counts['timeout'], 'timeout')}: flown again by the next run), "
+                 f"{counts['missing']} not flown yet; {counted(len(cells), 'cell')}. Cells: "
+                 f"mean ± sample std [95 % CI of the mean, Student t] over the seeds that "
+                 f"finished without stopping early.")
     lines.append("")
-    lines.append("| cell | flights | diverged | failed | "
+    lines.append("| cell | flights | failed the verdict | stopped early | did not finish | "
                  + " | ".join(lbl for _, lbl, _ in TABLE_METRICS) + " |")
-    lines.append("|---|---|---|---|" + "---|" * len(TABLE_METRICS))
+    lines.append("|---|---|---|---|---|" + "---|" * len(TABLE_METRICS))
     for label, c in cells.items():
-        lines.append(f"| {label} | {c['n_flights']} | {c['n_diverged']} | "
-                     f"{c['n_error'] + c['n_timeout']} | "
+        lines.append(f"| {label} | {c['n_flights']} | {c['n_failed_verdict']} | "
+                     f"{c['n_diverged']} | {c['n_error'] + c['n_timeout']} | "
                      + " | ".join(_fmt_stat(c["metrics"].get(m), d) for m, _, d in TABLE_METRICS)
                      + " |")
     lines.append("")
+    if verdict_failures:
+        lines.append("## Flights that failed the flight verdict")
+        lines.append("")
+        lines += [f"- {x}" for x in verdict_failures]
+        lines.append("")
     if failures:
-        lines.append("## Failed flights (flown again by the next run)")
+        lines.append("## Flights that did not finish (flown again by the next run)")
         lines.append("")
         lines += [f"- {x}" for x in failures]
         lines.append("")
     summary: dict = {"campaign": name, "grid": grid.to_dict(), "counts": counts,
-                     "cells": cells, "failures": failures}
+                     "cells": cells, "failures": failures,
+                     "verdict": {"failed": n_failed, "flights": verdict_failures}}
     if plain_rows:
         ptable, psummary, figures = write_paper_outputs(plain_rows, logs, grid,
                                                         out_dir / "paper", plots=plots)

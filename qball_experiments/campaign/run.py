@@ -17,6 +17,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator
 
+from gcs_tools.wording import counted
 from qball_experiments.campaign.grid import Grid, is_plain
 from qball_experiments.campaign.store import CampaignDB, FINAL_STATUSES, PROG
 from qball_experiments.campaign.worker import fly_batch
@@ -111,7 +112,7 @@ def open_client(scheduler: str | None, scheduler_file: Path | None, workers: int
     cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=False,
                            dashboard_address="127.0.0.1:0",
                            worker_dashboard_address="127.0.0.1:0", silence_logs=logging.ERROR)
-    return Client(cluster), cluster, f"local cluster, {workers} worker(s)"
+    return Client(cluster), cluster, f"local cluster, {counted(workers, 'worker')}"
 
 
 def _keep_log(spec: dict, grid: Grid) -> bool:

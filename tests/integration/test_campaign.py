@@ -9,6 +9,8 @@ worker's flight process is waited for.
 """
 from __future__ import annotations
 
+import csv
+
 import json
 import os
 import signal
@@ -539,6 +541,57 @@ def test_campaign_compares_a_controller_of_ones_own_with_rbf(procs, tmp_path):
         assert means["rbf"] < means[PD_SPEC], (ax, means)
     table = (out / "paper" / "table.md").read_text()
     assert f"| strong | {PD_SPEC} |" in table and "| strong | Rbf |" in table
+
+
+_RAISES_AT_6S = '''
+from autopilot.control.external import ThrustAttitude
+
+
+class RaisesAt6s:
+    """Holds altitude (thrust only) until t = 6 s, then raises: a user's bug in flight."""
+
+    name = "raises-at-6s"
+
+    def reset(self, params):
+        self.mt = params["MOT_MT"]
+
+    def step(self, t_s, est, ref, dt_s):
+        if t_s >= 6.0:
+            raise RuntimeError("boom")
+        ez = ref.pos_enu_m[2] - est.pos_enu_m[2]
+        return ThrustAttitude(2.0 * self.mt + 4.0 * ez - 2.0 * est.vel_enu_m_s[2], 0.0, 0.0, 0.0)
+'''
+
+
+def test_a_flight_that_fails_the_verdict_is_listed_with_its_reason_and_run_exits_1(procs,
+                                                                                   tmp_path):
+    """Given a campaign of a controller of one's own that raises in flight (the built-in flies
+    on, so the flight finishes) next to Rbf, then the report counts it as failing the flight
+    verdict, names the controller fault (not "diverged") in table.md, summary.json and
+    results.csv, and ``run`` exits 1 (before, it said "0 failed" and exited 0)."""
+    ctl = tmp_path / "raises.py"
+    ctl.write_text(_RAISES_AT_6S, encoding="utf-8")
+    spec = f"{ctl}:RaisesAt6s"
+    db, out = tmp_path / "c.sqlite", tmp_path / "out"
+    run = run_campaign(procs, "verdict", db, out, "--workers", "1", "--controllers",
+                       f"rbf,{spec}", "--wind", "weak", "--seeds", "1", "--name", "verdict")
+    assert run.wait(timeout=CAMPAIGN_S) == 1, procs.log(run)
+    log = procs.log(run)
+    assert "1 of 2 finished flights failed the flight verdict" in log, log
+    why = "controller fault at t = 6.0000 s: controller 'raises-at-6s': step() raised " \
+          "RuntimeError: boom"
+    table = (out / "table.md").read_text()
+    assert "2 of 2 flights finished: 1 passed the flight verdict, 1 failed it" in table
+    assert "## Flights that failed the flight verdict" in table and why in table
+    assert "diverged (" not in table
+    s = summary(out)
+    assert s["verdict"]["failed"] == 1 and why in s["verdict"]["flights"][0]
+    assert s["cells"][f"{spec}/weak"]["n_failed_verdict"] == 1
+    assert s["cells"]["rbf/weak"]["n_failed_verdict"] == 0
+    with open(out / "results.csv", encoding="utf-8") as f:
+        rows = {r["controller"]: r for r in csv.DictReader(f)}
+    assert rows[spec]["failed"] == "True" and rows[spec]["failure"] == why
+    assert rows["rbf"]["failed"] == "False" and rows["rbf"]["failure"] == ""
 
 
 def _listening_tcp_of_this_process() -> list[tuple[str, int]]:

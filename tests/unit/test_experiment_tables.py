@@ -325,7 +325,7 @@ def test_a_failed_flight_that_did_not_diverge_exits_1(tmp_path, monkeypatch, cap
     out = tmp_path / "out"
     assert main(["paper", "--seeds", "5", "--out", str(out), "--no-plots", "--quiet"]) == 1
     err = capsys.readouterr().err
-    assert "1 flight(s) failed: rbf/strong seed 4: saturated 30.0 % of the steps > 5 %" in err
+    assert "1 flight failed: rbf/strong seed 4: saturated 30.0 % of the steps > 5 %" in err
     monkeypatch.setattr(experiment, "run_flights",
                         lambda specs, jobs, progress: (campaign_rows(), {}))
     assert main(["paper", "--seeds", "4", "--out", str(out), "--no-plots", "--quiet"]) == 0
