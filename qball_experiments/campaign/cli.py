@@ -197,6 +197,15 @@ def cmd_run(args) -> int:
         print(f"{PROG} run: error: --out {args.out} exists and is not a directory",
               file=sys.stderr)
         return 2
+    db_path = Path(args.db)
+    if db_path.is_dir():
+        print(f"{PROG} run: error: argument --db: {db_path} is a directory (give a file, e.g. "
+              f"{db_path / 'campaign.sqlite'})", file=sys.stderr)
+        return 2
+    if not db_path.parent.is_dir():
+        print(f"{PROG} run: error: argument --db: no such directory {db_path.parent}",
+              file=sys.stderr)
+        return 2
     if args.scheduler_file is not None and not args.scheduler_file.is_file():
         print(f"{PROG} run: error: --scheduler-file {args.scheduler_file}: no such file",
               file=sys.stderr)

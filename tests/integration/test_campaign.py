@@ -198,6 +198,14 @@ def test_cli_bad_usage_exits_2(tmp_path, capsys):
     assert main([]) == 2
     err = capsys.readouterr().err
     assert "Traceback" not in err and "tcp://HOST:8786" in err
+    # a database in a directory that is not there, or a directory: named, nothing created
+    missing = tmp_path / "no" / "such"
+    assert main(["run", "--db", str(missing / "c.sqlite"), "--out", str(tmp_path / "o")]) == 2
+    assert main(["run", "--db", str(tmp_path), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert f"argument --db: no such directory {missing}" in err, err
+    assert f"argument --db: {tmp_path} is a directory" in err, err
+    assert not (tmp_path / "no").exists() and not (tmp_path / "o").exists()
 
 
 def test_database_stores_each_flight_once(tmp_path):
