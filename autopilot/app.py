@@ -328,10 +328,15 @@ class Autopilot:
 
     def finish(self) -> None:
         """Log the link counters and close the links (the end of :meth:`run`)."""
-        log.info("stopped after %d control steps (t = %.3f s); GCS link %s; HIL link %s",
-                 self.steps, self.last_t_s,
-                 " ".join(f"{k}={v}" for k, v in self.gcs.stats.items()),
+        links = (" ".join(f"{k}={v}" for k, v in self.gcs.stats.items()),
                  " ".join(f"{k}={v}" for k, v in self.hil.stats.items()))
+        if self.steps:
+            log.info("stopped after %d control steps (t = %.3f s); GCS link %s; HIL link %s",
+                     self.steps, self.last_t_s, *links)
+        else:  # no sim time to tell: the simulator never sent a frame, or none was stepped
+            log.info("stopped before the first control step (%s); GCS link %s; HIL link %s",
+                     "no simulator connected" if self.hil.stats["frames"] == 0
+                     else "HIL frames received, none stepped", *links)
         if self.hil.spin.budget_s > 0.0:
             log.info("HIL wait spin: %s", self.hil.spin.describe())
         helpers = jit_inner.describe_python_calls()

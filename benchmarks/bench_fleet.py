@@ -128,7 +128,7 @@ def run_one(mode: str, n: int, window_s: float, workdir: Path, groups: str = "au
                                 env=dict(os.environ, PYTHONUNBUFFERED="1"))
     try:
         deadline = time.monotonic() + STARTUP_S + 30.0
-        while "vehicle(s) up" not in log_path.read_text(errors="replace"):
+        while not re.search(r"\b\d+ vehicles? up\b", log_path.read_text(errors="replace")):
             if proc.poll() is not None or time.monotonic() > deadline:
                 raise RuntimeError(f"{mode} N={n}: not up:\n"
                                    f"{log_path.read_text(errors='replace')[-3000:]}")

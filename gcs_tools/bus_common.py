@@ -46,6 +46,8 @@ from qball_common.bus_schema import (SCHEMA_ACK, SCHEMA_CMD_GUST, SCHEMA_CMD_WIN
 from qball_common.frames import direction_to_deg_from_compass_from
 from qball_common.wind import setting_help
 
+from qball_common.wording import counted
+
 log = logging.getLogger(__name__)
 
 __all__ = ["DEFAULT_ENDPOINT", "BusClient", "Monitor", "add_monitor_arguments", "decode_sample",
@@ -320,8 +322,10 @@ class Monitor:
             if not vs:
                 lines.append("(no vehicle on the bus yet)")
             for name, c in sorted(camps.items()):
+                workers = c.get("workers")
+                n_workers = counted(workers, "worker") if isinstance(workers, int) else "? workers"
                 lines.append(f"campaign {name}: {c.get('done', '?')}/{c.get('total', '?')} done, "
-                             f"{c.get('failed', 0)} failed, {c.get('workers', '?')} worker(s), "
+                             f"{c.get('failed', 0)} did not finish, {n_workers}, "
                              f"{_num(c.get('flights_per_min'), 1, 0).strip()} flights/min, "
                              f"{c.get('state', '?')}")
             return "\n".join(lines)

@@ -32,7 +32,7 @@ from qball_common.controllers import CONTROLLERS
 from qball_common.wind import GUST_SETTINGS, WIND_SETTINGS, setting_help
 
 from gcs_tools.errors import print_error, run_command
-from gcs_tools.wording import counted
+from qball_common.wording import counted
 
 PROG = "qball-gcs"
 
@@ -202,13 +202,16 @@ def _param_parsers(sub, link, quiet) -> None:
                                     "Exit 1 when a GLOB matches none.")
     p.add_argument("patterns", nargs="*", metavar="GLOB")
     p = psub.add_parser("get", parents=[link], help="print some parameters",
-                        description="Print NAME value of each NAME (exit 1 for a name the "
-                                    "vehicle does not have).")
+                        description="Print NAME value of each NAME. A name the vehicle does "
+                                    "not have is bad input (exit 2); names are case-sensitive "
+                                    "(the error suggests the vehicle's spelling).")
     p.add_argument("names", nargs="+", metavar="NAME")
     p = psub.add_parser("set", parents=[link, quiet], help="set parameters",
                         description="Set each NAME to VALUE, confirmed by the vehicle's "
-                                    "PARAM_VALUE echo. A value the vehicle refuses is named "
-                                    "with its reason and the value it kept (exit 1).")
+                                    "PARAM_VALUE echo. Every NAME is read first: one the "
+                                    "vehicle does not have sets nothing (exit 2). A value the "
+                                    "vehicle refuses is named with its reason and the value it "
+                                    "kept (exit 1).")
     p.add_argument("pairs", nargs="+", metavar="NAME VALUE")
     p = psub.add_parser("save", parents=[link, quiet, list_timeout],
                         help="write every parameter to a file",
@@ -314,7 +317,9 @@ def _mission_parsers(sub, link, quiet) -> None:
     p = msub.add_parser("download", parents=[link, quiet], help="download the mission",
                         description="Download the vehicle's mission; print it, or write it "
                                     "with -o (home = the vehicle's HOME_POSITION when it "
-                                    "answers, else the default origin).",
+                                    "answers, else the default origin). An -o that cannot be "
+                                    "written (a directory, a missing directory, an unknown "
+                                    "extension) is refused before connecting (exit 2).",
                         epilog=_EPILOG_LINK)
     p.add_argument("-o", "--output", type=Path, default=None, metavar="FILE",
                    help="write to FILE (.plan or .waypoints) instead of printing")
@@ -370,6 +375,7 @@ def _fly_parser(sub, link, quiet) -> None:
 
 def _wind_parsers(sub, simlink, quiet) -> None:
     """``wind set|gust|show``."""
+    from gcs_tools.wind import GUST_TIME_MAX_S
     pw = sub.add_parser("wind", help="wind and gusts in the simulator",
                         description="The simulator's wind through its sim-control endpoint "
                                     "(SIM_WIND_* parameters, MAV_CMD_USER_1 gusts), as "
@@ -406,9 +412,10 @@ def _wind_parsers(sub, simlink, quiet) -> None:
     when = p.add_mutually_exclusive_group()
     when.add_argument("--at", type=_when, default=None, metavar="T|+S",
                       help="T: flight time of the gust (s since arming); +S: S sim seconds "
-                           "from now (default: now)")
-    when.add_argument("--delay", type=_nonneg, default=None, metavar="S",
-                      help="the same as --at +S")
+                           f"from now; at most {GUST_TIME_MAX_S:g} s, the simulator's "
+                           "bound on times (default: now)")
+    when.add_argument("--delay", type=ca.float_in(0.0, GUST_TIME_MAX_S), default=None,
+                      metavar="S", help="the same as --at +S")
 
     p = wsub.add_parser("show", parents=[simlink], help="print the SIM_* parameters",
                         description="Print every SIM_* parameter of the sim-control endpoint.")
@@ -528,6 +535,25 @@ def _load(path: Path):
             from None
 
 
+#: the extensions of the mission files gcs_tools.missionfile.save_mission writes
+_MISSION_SUFFIXES = (".plan", ".waypoints", ".txt")
+
+
+def _check_output(path: Path, mission: bool = False) -> None:
+    """InputError (bad input, exit 2) unless ``path`` can be written as a file: not a
+    directory, in a directory that exists; ``mission``: and with a mission file's extension.
+    Checked before connecting or computing anything, as 'param save' does."""
+    from gcs_tools.mavclient import InputError
+    if path.is_dir():
+        raise InputError(f"{path}: is a directory")
+    if not path.parent.is_dir():
+        raise InputError(f"{path.parent}: no such directory")
+    if mission and path.suffix.lower() not in _MISSION_SUFFIXES:
+        raise InputError(f"{path}: unknown mission file extension "
+                         f"{path.suffix or '(none)'!r}; use .waypoints (or .txt) for QGC WPL "
+                         f"110 or .plan for QGroundControl")
+
+
 def _signing(args):
     """The SigningConfig of ``--signing-key`` (None without it); InputError when unusable."""
     path = getattr(args, "signing_key", None)
@@ -586,7 +612,7 @@ class _TransferProgress:
 def _mission_summary(mission) -> str:
     from gcs_tools.fly import estimate_duration_s
     length = _path_length_m(mission)
-    return (f"{len(mission.items)} items, path {length:.2f} m, about "
+    return (f"{counted(len(mission.items), 'item')}, path {length:.2f} m, about "
             f"{estimate_duration_s(mission):.0f} s of flight")
 
 
@@ -647,7 +673,7 @@ def cmd_mission(args) -> int:
         problems = validate_mission(mission, max_items=args.max_items, alt_max_m=args.alt_max,
                                     max_distance_m=args.max_distance)
         if problems:
-            print(f"{args.file}: {len(problems)} problem(s):", file=sys.stderr)
+            print(f"{args.file}: {counted(len(problems), 'problem')}:", file=sys.stderr)
             for p in problems:
                 print(f"  {p}", file=sys.stderr)
             return 1
@@ -670,11 +696,13 @@ def cmd_mission(args) -> int:
                                             patience_s=mission_client.MISSION_PATIENCE_S)
             finally:
                 bar.close()
-            _say(args, f"uploaded {len(mission.items)} items to system {conn.target_system} "
-                       f"in {time.monotonic() - t0:.2f} s"
+            _say(args, f"uploaded {counted(len(mission.items), 'item')} to system "
+                       f"{conn.target_system} in {time.monotonic() - t0:.2f} s"
                        + (f" ({resends} re-sent)" if resends else ""))
         return 0
     if action == "download":
+        if args.output is not None:
+            _check_output(args.output, mission=True)  # before anything is downloaded
         conn = _vehicle(args)
         with conn:
             bar = _TransferProgress("download", args.quiet)
@@ -751,6 +779,7 @@ def _mission_spiral(args) -> int:
     from gcs_tools.missionfile import MissionFileError, save_mission, validate_mission
     from gcs_tools.spiral import spiral_mission
 
+    _check_output(args.output, mission=True)
     origin = DEFAULT_ORIGIN
     if args.origin is not None:
         alt = args.origin[2] if len(args.origin) == 3 else DEFAULT_ORIGIN.alt_m
@@ -780,7 +809,8 @@ def _mission_spiral(args) -> int:
     for p in problems:
         print(f"{PROG}: warning: {p}", file=sys.stderr)
     print(f"wrote {args.output}: {_mission_summary(mission)} at {args.speed:.4f} m/s"
-          + (f" ({len(problems)} problem(s): the vehicle will reject it)" if problems else ""))
+          + (f" ({counted(len(problems), 'problem')}: the vehicle will reject it)"
+             if problems else ""))
     return 0
 
 
@@ -866,7 +896,9 @@ def cmd_wind(args) -> int:
             echoed = w.set_wind(sim, speed_m_s=args.speed, dir_from_deg=args.dir,
                                 turbulence=args.turbulence, t0_s=args.t0)
             for name, value in echoed.items():
-                _say(args, f"{name} = {value:g} (confirmed by the simulator)")
+                note = w.direction_note(args.dir) if name == "SIM_WIND_DIR" else ""
+                _say(args, f"{name} = {value:g} ({note + '; ' if note else ''}confirmed by the "
+                           f"simulator)")
         return 0
     if action == "gust":
         when = args.at
@@ -876,8 +908,10 @@ def cmd_wind(args) -> int:
             w.gust(sim, peak_m_s=args.peak, dir_from_deg=args.dir, rise_s=args.rise,
                    hold_s=args.hold, when=when)
         said = "now" if when.from_now and when.t_s == 0 else when.describe()
-        _say(args, f"gust {args.peak:g} m/s from {args.dir:g} deg {said} (rise "
-                   f"{args.rise:g} s, hold {args.hold:g} s) accepted by the simulator")
+        note = w.direction_note(args.dir)
+        _say(args, f"gust {args.peak:g} m/s from {args.dir % 360.0:g} deg {said} ("
+                   f"{note + '; ' if note else ''}rise {args.rise:g} s, hold {args.hold:g} s) "
+                   f"accepted by the simulator")
         return 0
     if action == "show":
         with _sim(args) as sim:

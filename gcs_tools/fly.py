@@ -32,7 +32,7 @@ from gcs_tools.mavclient import (CommandRejected, Connection, GcsError, LinkTime
                                  command_long, result_name)
 from gcs_tools.mission_client import MISSION_PATIENCE_S, download_mission, upload_mission
 from gcs_tools.missionfile import (Mission, MissionItem, command_name, item_position_enu_m)
-from gcs_tools.wording import counted
+from qball_common.wording import counted
 
 __all__ = ["FlyOptions", "FlightResult", "Console", "wait_until", "wait_sim", "arm",
            "takeoff", "start_mission", "follow_mission", "land_and_disarm", "fly",

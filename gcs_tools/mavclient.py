@@ -55,7 +55,7 @@ from qball_common.mavwire import mavlink  # the MAVLink 2 dialect, set up once
 from gcs_tools.errors import GcsError, InputError  # noqa: F401 (raised by every client here)
 from qball_common.ports import GCS_LINK_BASE_PORT, GCS_OUT_BASE_PORT, SIM_BASE_PORT
 from qball_common.signing import SigningConfig, enable_signing
-from gcs_tools.wording import counted
+from qball_common.wording import counted
 
 __all__ = [
     "GcsError", "InputError", "LinkTimeout", "CommandRejected", "ParamRejected",

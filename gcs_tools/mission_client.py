@@ -29,7 +29,7 @@ from gcs_tools.errors import GcsError, InputError
 from gcs_tools.mavclient import (CommandRejected, Connection, LinkTimeout, command_long,
                                  result_name)
 from gcs_tools.missionfile import MissionItem
-from gcs_tools.wording import counted
+from qball_common.wording import counted
 from qball_common.mavwire import mavlink
 
 __all__ = [

@@ -13,11 +13,17 @@
   checked against the vehicle's list before anything is sent, so a typo changes nothing; the
   values are the vehicle's to refuse, each refusal is listed and the command exits 1.
 
+A name the vehicle lacks, given on the command line (``get``, ``set``) or in the file
+(``load``), is bad input (exit code 2, nothing set). Parameter ids are case-sensitive, so a
+name is never changed, but the error suggests the vehicle's own spelling: the name in upper
+case when the vehicle has it, else (``load``, which has the vehicle's list) its closest name.
+
 Integer parameters (MAV_PARAM_TYPE_INT32 and the other integer types) are printed as integers,
 REAL32 ones with the 7 significant digits a float32 holds.
 """
 from __future__ import annotations
 
+import difflib
 import fnmatch
 import math
 import struct
@@ -27,9 +33,10 @@ from typing import Callable
 from qball_common.mavparam import INT_FORMATS
 from qball_common.paramfile import read_param_file, write_param_file
 
-from gcs_tools.mavclient import (Connection, GcsError, InputError, ParamRejected, param_number,
-                                 param_read_message, param_set, param_table, same_param_value)
-from gcs_tools.wording import counted
+from gcs_tools.mavclient import (Connection, GcsError, InputError, LinkTimeout, NoSuchParam,
+                                 ParamRejected, param_number, param_read_message, param_set,
+                                 param_table, same_param_value)
+from qball_common.wording import counted
 
 __all__ = ["format_value", "cmd_param"]
 
@@ -59,16 +66,21 @@ def _print_rows(rows) -> None:
         print(f"{name:<{width}}  {format_value(value, ptype)}", flush=True)
 
 
+def _check_name(action: str, name: str) -> None:
+    """InputError unless ``name`` can be a MAVLink parameter id (1 to 16 ASCII characters)."""
+    if not name or len(name) > 16 or not name.isascii():
+        raise InputError(f"param {action}: {name!r} is not a parameter name (1 to 16 "
+                         f"characters, ASCII)")
+
+
 def _set_pairs(args) -> list[tuple[str, float]]:
     words = args.pairs
     if len(words) % 2:
-        raise InputError(f"param set: expected NAME VALUE pairs, got {len(words)} word(s): "
-                         f"{' '.join(words)}")
+        raise InputError(f"param set: expected NAME VALUE pairs, got "
+                         f"{counted(len(words), 'word')}: {' '.join(words)}")
     out = []
     for name, text in zip(words[0::2], words[1::2]):
-        if len(name) > 16 or not name:
-            raise InputError(f"param set: {name!r} is not a parameter name (1 to 16 "
-                             f"characters)")
+        _check_name("set", name)
         try:
             value = float(text)
         except ValueError:
@@ -79,12 +91,49 @@ def _set_pairs(args) -> list[tuple[str, float]]:
     return out
 
 
+def _spelling_hint(name: str, names=None, conn: Connection | None = None) -> str:
+    """``"did you mean NAME?"`` for a ``name`` the vehicle lacks, or "". The same name in
+    upper case comes first: looked up in ``names`` (the vehicle's list) when given, else read
+    from the vehicle through ``conn`` (one PARAM_REQUEST_READ, not the whole list); with the
+    list at hand, its closest name otherwise (if one is close)."""
+    upper = name.upper()
+    if upper != name:
+        if names is not None:
+            if upper in names:
+                return f"did you mean {upper}?"
+        elif conn is not None:
+            try:
+                param_read_message(conn, upper, retries=1)
+                return f"did you mean {upper}?"
+            except (NoSuchParam, LinkTimeout):
+                pass
+    if names is None:
+        return ""
+    close = difflib.get_close_matches(upper, list(names), n=1, cutoff=0.75)
+    return f"did you mean {close[0]}?" if close else ""
+
+
+def _read_known(conn: Connection, action: str, name: str):
+    """The PARAM_VALUE of ``name``; InputError (bad input, exit 2) with a spelling hint when
+    the vehicle has no such parameter."""
+    try:
+        return param_read_message(conn, name)
+    except NoSuchParam as exc:
+        hint = _spelling_hint(name, conn=conn)
+        raise InputError(f"param {action}: {exc}"
+                         + (", nothing was set" if action == "set" else "")
+                         + (f": {hint}" if hint else "")) from None
+
+
 def cmd_param(args, open_vehicle: Callable[[], Connection], say: Callable[[str], None]) -> int:
     """Run ``qball-gcs param ACTION`` (module doc); ``open_vehicle()`` connects to the
     vehicle, ``say`` prints unless --quiet."""
     action = args.param_command
     if action == "set":
         pairs = _set_pairs(args)  # bad input fails here, before connecting
+    elif action == "get":
+        for name in args.names:
+            _check_name("get", name)
     elif action == "load":
         try:
             entries = read_param_file(args.file)
@@ -114,7 +163,7 @@ def cmd_param(args, open_vehicle: Callable[[], Connection], say: Callable[[str],
             return 0
         if action == "get":
             for name in args.names:
-                m = param_read_message(conn, name)
+                m = _read_known(conn, "get", name)
                 print(f"{name}  {format_value(param_number(m), int(m.param_type))}",
                       flush=True)
             return 0
@@ -126,7 +175,11 @@ def cmd_param(args, open_vehicle: Callable[[], Connection], say: Callable[[str],
             return 0
         if action == "load":
             current = {name: v for name, v, _ in param_table(conn, timeout_s=args.list_timeout)}
-            unknown = [f"{where}: {name}" for where, name, _ in entries if name not in current]
+            unknown = []
+            for where, name, _ in entries:
+                if name not in current:
+                    hint = _spelling_hint(name, current)
+                    unknown.append(f"{where}: {name}" + (f" ({hint})" if hint else ""))
             if unknown:
                 raise InputError(f"{args.file}: no such parameter on system "
                                  f"{conn.target_system}: {'; '.join(unknown[:5])}"
@@ -140,7 +193,7 @@ def cmd_param(args, open_vehicle: Callable[[], Connection], say: Callable[[str],
             current = {}
             for name, _ in pairs:
                 if name not in current:
-                    current[name] = param_number(param_read_message(conn, name))
+                    current[name] = param_number(_read_known(conn, "set", name))
         refused = []
         for name, value in pairs:
             try:
@@ -154,7 +207,7 @@ def cmd_param(args, open_vehicle: Callable[[], Connection], say: Callable[[str],
             for text in refused:
                 print(f"refused: {text}", flush=True)
             done = len(pairs) - len(refused)
-            raise GcsError(f"{len(refused)} of {len(pairs)} parameter(s) refused; "
+            raise GcsError(f"{len(refused)} of {counted(len(pairs), 'parameter')} refused; "
                            + (f"the other {done} set" if done else "none set"))
         if action == "load":
             say(f"{args.file}: {counted(len(entries), 'parameter')}, {len(pairs)} changed, {kept} "

@@ -12,8 +12,10 @@ since arming), confirmed by COMMAND_ACK ACCEPTED (DENIED for invalid values, or 
 the current flight has passed).
 
 Every time a user gives is one of two kinds (:func:`parse_when`): ``T`` is flight time since
-arming (a gust given before the arming waits for it), ``+S`` is S sim seconds from now. The
-simulator places both on its own clock, so nothing depends on when the command arrives.
+arming (a gust given before the arming waits for it), ``+S`` is S sim seconds from now, both
+at most :data:`GUST_TIME_MAX_S`. The simulator places both on its own clock, so nothing
+depends on when the command arrives. A compass direction outside [0, 360) is sent wrapped
+into it, and :func:`direction_note` says so.
 """
 from __future__ import annotations
 
@@ -28,14 +30,22 @@ from qball_common.wind import GUST_PEAK_MAX_M_S
 from gcs_tools.mavclient import (CommandRejected, Connection, Endpoint, GcsError, command_long,
                                  param_list, param_read, param_set, result_name)
 
-__all__ = ["WIND_PARAMS", "GUST_COMMAND", "WindSetting", "When", "parse_when", "open_sim",
-           "set_wind", "read_wind", "gust", "sim_params"]
+__all__ = ["WIND_PARAMS", "GUST_COMMAND", "GUST_TIME_MAX_S", "WindSetting", "When",
+           "parse_when", "direction_note", "open_sim", "set_wind", "read_wind", "gust",
+           "sim_params"]
 
 #: SIM_* parameter per keyword of :func:`set_wind`.
 WIND_PARAMS = {"speed_m_s": "SIM_WIND_SPD", "dir_from_deg": "SIM_WIND_DIR",
                "turbulence": "SIM_WIND_TURB", "t0_s": "SIM_WIND_T0"}
 GUST_COMMAND = mavlink.MAV_CMD_USER_1
 _GUST_FROM_NOW, _GUST_FLIGHT_TIME = 0.0, 1.0  # param6 of the gust command
+#: the latest time of a gust, s (flight time, or sim seconds from now): the bound the
+#: simulator's sim-control endpoint puts on the times it takes (SIM_WIND_T0, SIM_HOLD_AT:
+#: [0, 1e6] s in sitl.simparams). The time travels as a float32 (param5), 1/16 s apart here
+GUST_TIME_MAX_S = 1.0e6
+#: the compass points of the multiples of 45 deg, from 0 (north)
+_COMPASS_POINTS = ("north", "north-east", "east", "south-east", "south", "south-west", "west",
+                   "north-west")
 
 
 @dataclass(frozen=True)
@@ -58,9 +68,22 @@ def parse_when(text: str) -> When:
     except ValueError:
         raise ValueError(f"expected T (flight time since arming, s) or +S (seconds from now), "
                          f"got {text!r}") from None
-    if not (math.isfinite(v) and v >= 0.0):
-        raise ValueError(f"expected a time >= 0 s (T, or +S from now), got {text!r}")
+    if not (math.isfinite(v) and 0.0 <= v <= GUST_TIME_MAX_S):
+        raise ValueError(f"expected a time in [0, {GUST_TIME_MAX_S:g}] s (T, or +S from now), "
+                         f"got {text!r}")
     return When(v, from_now)
+
+
+def direction_note(dir_from_deg: float) -> str:
+    """What a compass direction outside [0, 360) is sent as, e.g. "720 deg is 0 deg, from the
+    north"; "" for one inside."""
+    if 0.0 <= dir_from_deg < 360.0:
+        return ""
+    wrapped = dir_from_deg % 360.0
+    note = f"{dir_from_deg:.10g} deg is {wrapped:.10g} deg"
+    if wrapped % 45.0 == 0.0:
+        note += f", from the {_COMPASS_POINTS[int(wrapped // 45.0)]}"
+    return note
 
 
 @dataclass(frozen=True)

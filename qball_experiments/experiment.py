@@ -926,7 +926,7 @@ def run_paper(args: argparse.Namespace) -> int:
         if not figures:
             print("note: no figures written (matplotlib missing?)", file=sys.stderr)
         written += figures
-    from gcs_tools.wording import counted
+    from qball_common.wording import counted
     print(f"{counted(len(rows), 'flight')} in {flight_wall_s:.1f} s with "
           f"{counted(jobs, 'job')}; wrote {counted(len(written), 'file')} to {out_dir}",
           file=sys.stderr)

@@ -16,6 +16,8 @@ from __future__ import annotations
 import math
 import os
 
+from qball_common.wording import counted
+
 __all__ = ["VEHICLES_PER_GROUP", "auto_groups", "parse_groups", "split"]
 
 #: vehicles per group under ``auto``: about what one simulator + autopilot process pair serves
@@ -53,7 +55,8 @@ def split(count: int, groups: int | str = "auto") -> list[tuple[int, int]]:
     if isinstance(g, bool) or not isinstance(g, int) or g < 1:
         raise ValueError(f"groups must be 'auto' or an integer >= 1, got {groups!r}")
     if g > count:
-        raise ValueError(f"{g} groups for {count} vehicle(s): every group needs a vehicle")
+        raise ValueError(f"{g} groups for {counted(count, 'vehicle')}: every group needs a "
+                         f"vehicle")
     base, extra = divmod(count, g)
     out, first = [], 0
     for j in range(g):

@@ -45,6 +45,7 @@ from qball_common import ports as P
 from qball_common.controllers import DEFAULT_CONTROLLER
 from qball_common.net import PORT_TAKEN_TRIES, free_udp_ports, says_port_taken, wait_udp_bound
 from qball_common.proctree import ChildProcess
+from qball_common.wording import counted
 from qball_flights import fleet_groups
 from qball_flights.precompile import precompile
 
@@ -520,15 +521,16 @@ def _supervise(args, kids: list[ChildProcess], vehicles: list[Vehicle], watcher:
             if all(watcher.up):
                 reported = True
                 t_up = now
-                print(f"{PROG}: {len(vehicles)} vehicle(s) up after "
+                print(f"{PROG}: {counted(len(vehicles), 'vehicle')} up after "
                       f"{time.monotonic() - t0:.1f} s (heartbeats and advancing sim time "
                       f"heard); Ctrl-C stops", file=sys.stderr, flush=True)
                 if args.processes == "shared":
                     groups = fleet_groups.split(len(vehicles), args.groups or "auto")
                     spans = " | ".join(f"systems {vehicles[a].sysid}..{vehicles[a + n - 1].sysid}"
                                        for a, n in groups)
-                    print(f"{PROG}: shared processes: {len(groups)} group(s) of a simulator and "
-                          f"an autopilot process ({spans})", file=sys.stderr, flush=True)
+                    print(f"{PROG}: shared processes: {counted(len(groups), 'group')} of a "
+                          f"simulator and an autopilot process ({spans})", file=sys.stderr,
+                          flush=True)
                 for v in vehicles:
                     print(f"{PROG}:   {_describe(v, args.signing_key)}", file=sys.stderr,
                           flush=True)

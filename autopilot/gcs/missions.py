@@ -77,6 +77,7 @@ import logging
 from typing import Callable
 
 from qball_common.mavwire import mavlink
+from qball_common.wording import counted
 
 from ..mission.executor import attach_executor
 from ..mission.items import (MAX_ITEMS, MissionStore, StoredItem, is_home_item, result_name,
@@ -207,7 +208,8 @@ class MissionServer:
         if m.count > self.max_items:
             self.stats["uploads_rejected"] += 1
             self._refuse(partner, mavlink.MAV_MISSION_NO_SPACE,
-                         f"mission of {m.count} items refused: at most {self.max_items}",
+                         f"mission of {counted(m.count, 'item')} refused: at most "
+                         f"{self.max_items}",
                          mavlink.MAV_MISSION_TYPE_MISSION)
             return
         if m.count == 0:
@@ -287,7 +289,7 @@ class MissionServer:
         self.store.replace(up.items)  # atomic: the executor sees the whole new mission
         self.stats["uploads_accepted"] += 1
         self._ack(partner, mavlink.MAV_MISSION_ACCEPTED)
-        log.info("mission of %d items accepted", len(up.items))
+        log.info("mission of %s accepted", counted(len(up.items), "item"))
 
     def _on_ack(self, m) -> None:
         up = self._upload
@@ -314,8 +316,9 @@ class MissionServer:
                 self.stats["uploads_cancelled"] += 1
                 self._refuse(up.partner, mavlink.MAV_MISSION_OPERATION_CANCELLED,
                              f"mission upload cancelled: item {up.next_seq} not received "
-                             f"in {wall_now_s - up.progress_wall:.1f} s ({up.retries} "
-                             f"re-requests)", mavlink.MAV_MISSION_TYPE_MISSION)
+                             f"in {wall_now_s - up.progress_wall:.1f} s "
+                             f"({counted(up.retries, 're-request')})",
+                             mavlink.MAV_MISSION_TYPE_MISSION)
             else:
                 up.retries += 1
                 self.stats["rerequests"] += 1
@@ -351,7 +354,7 @@ class MissionServer:
         if m.seq >= len(items):
             self._refuse(p, mavlink.MAV_MISSION_INVALID_SEQUENCE,
                          f"mission download: item {m.seq} requested, the mission has "
-                         f"{len(items)}", mavlink.MAV_MISSION_TYPE_MISSION)
+                         f"{counted(len(items), 'item')}", mavlink.MAV_MISSION_TYPE_MISSION)
             return
         as_int = m.get_type() == "MISSION_REQUEST_INT"
         self.stats["items_sent"] += 1
@@ -392,7 +395,8 @@ class MissionServer:
         ok = self.executor.set_current(seq)
         reason = ""
         if not ok:
-            reason = f"set current: item {seq} is not in the mission of {len(self.store)}"
+            reason = (f"set current: item {seq} is not in the mission of "
+                      f"{counted(len(self.store), 'item')}")
             log.warning("mission: %s", reason)
         self._send(self.mission_current_msg())
         self._last_current = (self.executor.current_seq, self.store.version)

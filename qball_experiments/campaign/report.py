@@ -77,7 +77,7 @@ def write_report(db: CampaignDB, name: str, out_dir: Path, *, plots: bool = True
     (table markdown, summary)."""
     from gcs_tools.figures import group_key, write_cell_figures
     from gcs_tools.verdict import flight_verdict
-    from gcs_tools.wording import counted
+    from qball_common.wording import counted
     from qball_common.jsonable import write_json
     from qball_experiments.experiment import FlightSpec, flight_row
 

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator
 
-from gcs_tools.wording import counted
+from qball_common.wording import counted
 from qball_experiments.campaign.grid import Grid, is_plain
 from qball_experiments.campaign.store import CampaignDB, FINAL_STATUSES, PROG
 from qball_experiments.campaign.worker import fly_batch

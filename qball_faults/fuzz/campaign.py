@@ -489,10 +489,11 @@ def _collect_logs(res: CampaignResult, children) -> None:
             m = re.search(r"\bmax=(\d+)us", res.hil_latency)
             res.hil_latency_max_s = int(m.group(1)) * 1e-6 if m else math.nan
         else:
-            m = re.search(r"stopped after (\d+) control steps \(t = [-\d.]+ s\); GCS link "
-                          r"(.*?); HIL link (.*)$", text, re.M)
+            m = re.search(r"stopped (?:after (\d+) control steps \(t = [-\d.]+ s\)|before the "
+                          r"first control step \([^)]*\)); GCS link (.*?); HIL link (.*)$",
+                          text, re.M)
             if m:
-                res.autopilot_steps = int(m.group(1))
+                res.autopilot_steps = int(m.group(1)) if m.group(1) is not None else 0
                 res.autopilot_counters = {"gcs": _kv(m.group(2)), "hil": _kv(m.group(3))}
             m = re.search(r"GCS link signing: (.*)$", text, re.M)
             res.autopilot_signing = _kv(m.group(1)) if m else None

@@ -61,6 +61,7 @@ def files(tmp_path_factory) -> dict[str, str]:
     put("word.params", "MPC_XY_VEL_MAX fast\n")
     put("a_file", "x")
     out["missing"] = str(d / "missing.plan")
+    out["in_missing_dir"] = str(d / "no_such_dir" / "back.plan")
     out["dir"] = str(d)
     return out
 
@@ -211,6 +212,13 @@ CASES: list[tuple[str, tuple[str, ...], str]] = [
     ("qball-gcs", ("mission", "upload", "x.plan", "--instance", "70000"), "--instance"),
     ("qball-gcs", ("mission", "download", "--connect", "tcp:1.2.3.4:5"), "--connect"),
     ("qball-gcs", ("mission", "download", "--sysid", "256"), "--sysid"),
+    # an output file that cannot be written: refused before anything is downloaded
+    ("qball-gcs", ("mission", "download", "-o", "{dir}", *LINK), "bad_inputs"),
+    ("qball-gcs", ("mission", "download", "-o", "{in_missing_dir}", *LINK),
+     "no_such_dir: no such directory"),
+    ("qball-gcs", ("mission", "download", "-o", "back.kml", *LINK),
+     "unknown mission file extension '.kml'"),
+    ("qball-gcs", ("mission", "spiral", "-o", "{dir}"), "is a directory"),
     ("qball-gcs", ("mission", "clear", "--timeout", "0"), "--timeout"),
     ("qball-gcs", ("mission", "clear", "--signing-key", "{bad.key}", *LINK), "bad.key"),
     ("qball-gcs", ("mission", "set-current", "-1"), "SEQ"),
@@ -238,10 +246,19 @@ CASES: list[tuple[str, tuple[str, ...], str]] = [
     ("qball-gcs", ("wind", "set", "--turbulence", "11"), "--turbulence"),
     ("qball-gcs", ("wind", "gust", "--peak", "41", "--dir", "0"), "--peak"),
     ("qball-gcs", ("wind", "gust", "--peak", "3"), "--dir"),
+    ("qball-gcs", ("wind", "gust", "--peak", "3", "--dir", "0", "--at", "1e12",
+                   "--sim-timeout", "0.5"), "--at"),
+    ("qball-gcs", ("wind", "gust", "--peak", "3", "--dir", "0", "--at", "+2e6",
+                   "--sim-timeout", "0.5"), "[0, 1e+06] s"),
+    ("qball-gcs", ("wind", "gust", "--peak", "3", "--dir", "0", "--delay", "2e6",
+                   "--sim-timeout", "0.5"), "--delay"),
     ("qball-gcs", ("wind", "show", "--instance", "70000"), "--instance"),
     ("qball-gcs", ("param", "list", "--list-timeout", "0"), "--list-timeout"),
     ("qball-gcs", ("param", "get"), "NAME"),
-    ("qball-gcs", ("param", "set", "MPC_XY_VEL_MAX"), "NAME VALUE pairs"),
+    ("qball-gcs", ("param", "get", "A_NAME_LONGER_THAN_16", *LINK), "1 to 16 characters"),
+    ("qball-gcs", ("param", "get", "MPC_\u00c4", *LINK), "1 to 16 characters, ASCII"),
+    ("qball-gcs", ("param", "set", "MPC_XY_VEL_MAX"),
+     "expected NAME VALUE pairs, got 1 word: MPC_XY_VEL_MAX"),
     ("qball-gcs", ("param", "set", "MPC_XY_VEL_MAX", "nan"), "finite number"),
     ("qball-gcs", ("param", "set", "A_NAME_LONGER_THAN_16", "1"), "1 to 16 characters"),
     ("qball-gcs", ("param", "save", "{dir}"), "is a directory"),

@@ -285,7 +285,7 @@ def test_qball_stack_shared_processes_runs_two_processes_per_group(tmp_path, gro
             sys.executable, "-m", "qball_flights.stack", "--count", str(N), "--processes",
             "shared", "--free-ports", "--speed", "max", "--log-level", "WARNING",
             *(["--groups", str(groups), "--identity", "generic"] if groups else [])])
-        stack.wait_log(r"3 vehicle\(s\) up", STARTUP_S)
+        stack.wait_log(r"3 vehicles up", STARTUP_S)
         spans = "systems 1..3" if groups is None else "systems 1..2 | systems 3..3"
         stack.wait_log(re.escape(f"({spans})"), 10.0)
         kids = _children_of(stack.pid)

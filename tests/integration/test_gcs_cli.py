@@ -239,6 +239,10 @@ class HilAutopilot:
 
 
 # ------------------------------------------------------------------------------- fake vehicle
+#: the fake vehicle's parameters: name -> (value, lowest, highest)
+FAKE_PARAMS = {"MPC_XY_VEL_MAX": (1.0, 0.05, 10.0), "MPC_Z_VEL_MAX_UP": (0.5, 0.05, 5.0)}
+
+
 class FakeVehicle:
     """A MAVLink vehicle in a thread, written from the spec (not from the client).
 
@@ -248,6 +252,9 @@ class FakeVehicle:
     "ignore_first_item3", "ignore_first_request1" (download), "silent_missions" (never answer).
     Commands: arm (DENIED with a STATUSTEXT the first ``deny_arm`` times), takeoff, land,
     MISSION_START / DO_SET_MODE AUTO.MISSION, SET_MESSAGE_INTERVAL, else UNSUPPORTED.
+    Parameters (:data:`FAKE_PARAMS`, REAL32, case-sensitive ids): listed, read by name and set
+    (each set recorded in ``param_sets``), PARAM_ERROR DOES_NOT_EXIST for a name it lacks, and
+    VALUE_OUT_OF_RANGE with the echo of the kept value for one outside its range.
     Flight: sim time runs at ``rate`` x wall time; in AUTO.MISSION one item is reached every
     ``item_s`` sim seconds (MISSION_ITEM_REACHED + MISSION_CURRENT); after a last NAV_LAND it
     disarms, otherwise it holds. ``interrupt_at``: switch to ``interrupt_mode`` (POSCTL) when
@@ -279,6 +286,9 @@ class FakeVehicle:
         self.landed_from_s = landed_from_s
         self.items: list = []  # the stored mission (MISSION_ITEM_INT messages)
         self.counts_received = 0
+        self.list_requests = 0  # MISSION_REQUEST_LIST received: downloads begun
+        self.params = {name: v for name, (v, _, _) in FAKE_PARAMS.items()}
+        self.param_sets: list[tuple[str, float]] = []  # PARAM_SETs taken, in order
         self.items_received: list[int] = []
         self.commands: list[int] = []
         self.t = 0.0
@@ -457,6 +467,7 @@ class FakeVehicle:
                 self.send(self.mav.mission_request_int_encode(m.get_srcSystem(),
                                                               m.get_srcComponent(), m.seq + 1))
         elif kind == "MISSION_REQUEST_LIST":
+            self.list_requests += 1
             self.send(self.mav.mission_count_encode(m.get_srcSystem(), m.get_srcComponent(),
                                                     len(self.items)))
         elif kind == "MISSION_REQUEST_INT":
@@ -471,11 +482,38 @@ class FakeVehicle:
         elif kind == "MISSION_CLEAR_ALL":
             self.items, self.current = [], 0
             self._ack(m, mavlink.MAV_MISSION_ACCEPTED)
+        elif kind in ("PARAM_REQUEST_READ", "PARAM_SET"):
+            self._param(m)
+        elif kind == "PARAM_REQUEST_LIST":
+            for index, (name, value) in enumerate(self.params.items()):
+                self.send(self.mav.param_value_encode(name.encode(), value,
+                                                      mavlink.MAV_PARAM_TYPE_REAL32,
+                                                      len(self.params), index))
         elif kind == "COMMAND_LONG":
             self.commands.append(m.command)
             result = self._command(m)
             self.send(self.mav.command_ack_encode(m.command, result, 0, 0, m.get_srcSystem(),
                                                   m.get_srcComponent()))
+
+    def _param(self, m) -> None:
+        name = m.param_id
+        to = (m.get_srcSystem(), m.get_srcComponent())
+        if name not in self.params:
+            self.send(self.mav.param_error_encode(*to, name.encode(), -1,
+                                                  mavlink.MAV_PARAM_ERROR_DOES_NOT_EXIST))
+            return
+        if m.get_type() == "PARAM_SET":
+            _, lo, hi = FAKE_PARAMS[name]
+            if lo <= m.param_value <= hi:
+                self.params[name] = m.param_value
+                self.param_sets.append((name, m.param_value))
+            else:
+                self.send(self.mav.param_error_encode(
+                    *to, name.encode(), -1, mavlink.MAV_PARAM_ERROR_VALUE_OUT_OF_RANGE))
+        index = list(self.params).index(name)
+        self.send(self.mav.param_value_encode(name.encode(), self.params[name],
+                                              mavlink.MAV_PARAM_TYPE_REAL32, len(self.params),
+                                              index))
 
     def _command(self, m) -> int:
         c = m.command
@@ -679,8 +717,13 @@ def test_validate_lists_the_problems_and_exits_1(tmp_path):
     path.write_text("\n".join(src) + "\n")
     r = run_cli("mission", "validate", path)
     assert r.returncode == 1
-    assert "2 problem(s)" in r.stderr
+    assert f"{path}: 2 problems:" in r.stderr
     assert "command 183 is not supported" in r.stderr and "outside [0, 50] m" in r.stderr
+    one = tmp_path / "one.waypoints"  # the loiter back at its altitude: one problem
+    one.write_text("\n".join(src[:3] + (MISSIONS / "hover_test.waypoints").read_text()
+                             .splitlines()[3:]) + "\n")
+    r = run_cli("mission", "validate", one)
+    assert r.returncode == 1 and f"{one}: 1 problem:" in r.stderr, r.stderr
     # upload refuses it before talking to anything (exit 2: the input is unusable)
     r = run_cli("mission", "upload", path, "--connect", "udpin:127.0.0.1:9", "--timeout", "1")
     assert r.returncode == 2 and "--force" in error_line(r)
@@ -726,6 +769,83 @@ def test_upload_download_clear_set_current_round_trip(tmp_path, gcs_port):
         assert r.returncode == 0 and v.items == []
         r = run_cli("mission", "download", *link)
         assert r.returncode == 0 and "0 items" in r.stdout
+
+
+def test_download_checks_its_output_file_before_connecting(tmp_path, gcs_port):
+    """Given ``mission download -o`` a directory, a file in a missing directory or a file with
+    no mission extension, Then it exits 2 with one line naming it (as ``param save``) and
+    nothing is downloaded: the vehicle gets no MISSION_REQUEST_LIST."""
+    with FakeVehicle(gcs_port) as v:
+        link = ("--connect", f"udpin:127.0.0.1:{gcs_port}")
+        for out, said in ((tmp_path, f"{tmp_path}: is a directory"),
+                          (tmp_path / "no_such" / "back.plan",
+                           f"{tmp_path / 'no_such'}: no such directory"),
+                          (tmp_path / "back.kml",
+                           f"{tmp_path / 'back.kml'}: unknown mission file extension '.kml'")):
+            r = run_cli("mission", "download", "-o", out, *link)
+            lines = r.stderr.splitlines()
+            assert r.returncode == 2 and len(lines) == 1, r.stderr
+            assert lines[0].startswith(f"qball-gcs: error: {said}"), lines
+        assert v.list_requests == 0
+        r = run_cli("mission", "download", "-o", tmp_path / "back.plan", *link)
+        assert r.returncode == 0 and v.list_requests == 1, r.stderr
+
+
+def test_param_names_the_vehicle_lacks_are_bad_input_and_get_a_spelling_hint(gcs_port):
+    """Given a vehicle with MPC_XY_VEL_MAX and MPC_Z_VEL_MAX_UP (ids are case-sensitive)
+    When ``param get`` or ``param set`` names a parameter it lacks
+    Then the command exits 2 with one error line, never changes the name, and suggests the
+    vehicle's spelling when only the case differs; ``set`` reads every name first, so nothing
+    is set when one of several is unknown."""
+    with FakeVehicle(gcs_port) as v:
+        link = ("--connect", f"udpin:127.0.0.1:{gcs_port}")
+        r = run_cli("param", "get", "mpc_xy_vel_max", *link)
+        assert r.returncode == 2 and r.stdout == "", r.stdout + r.stderr
+        assert r.stderr.splitlines() == [
+            "qball-gcs: error: param get: vehicle has no parameter mpc_xy_vel_max "
+            "(DOES_NOT_EXIST): did you mean MPC_XY_VEL_MAX?"], r.stderr
+        r = run_cli("param", "set", "MPC_XY_VEL_MAX", "2", "NOPE", "3", *link)
+        assert r.returncode == 2 and r.stdout == "", r.stdout + r.stderr
+        assert r.stderr.splitlines() == [
+            "qball-gcs: error: param set: vehicle has no parameter NOPE (DOES_NOT_EXIST), "
+            "nothing was set"], r.stderr
+        r = run_cli("param", "set", "MPC_XY_VEL_MAX", "2", "mpc_z_vel_max_up", "3", *link)
+        assert r.returncode == 2 and r.stdout == "", r.stdout + r.stderr
+        assert r.stderr.count("\n") == 1 and error_line(r).endswith(
+            "nothing was set: did you mean MPC_Z_VEL_MAX_UP?"), r.stderr
+        assert v.param_sets == [] and v.params["MPC_XY_VEL_MAX"] == 1.0
+        r = run_cli("param", "get", "MPC_XY_VEL_MAX", *link)
+        assert r.returncode == 0 and r.stdout.split() == ["MPC_XY_VEL_MAX", "1"], r.stderr
+
+
+def test_param_load_suggests_the_vehicles_names_for_a_file_name_it_lacks(tmp_path, gcs_port):
+    """Given a parameter file with a name the vehicle lacks (a typo, a name in lower case),
+    Then ``param load`` sets nothing (exit 2) and, with the vehicle's list at hand, suggests
+    the closest of its names for each."""
+    typo = tmp_path / "typo.parm"
+    typo.write_text("MPC_XY_VEL_MAX 3\nMPC_XY_VEL_MAXX 3\nmpc_z_vel_max_up 1\nCOMPLETELY_ELSE 1\n")
+    with FakeVehicle(gcs_port) as v:
+        r = run_cli("param", "load", typo, "--connect", f"udpin:127.0.0.1:{gcs_port}")
+        assert r.returncode == 2 and r.stderr.count("\n") == 1, r.stderr
+        assert error_line(r) == (
+            f"qball-gcs: error: {typo}: no such parameter on system 1: {typo}:2: MPC_XY_VEL_MAXX "
+            f"(did you mean MPC_XY_VEL_MAX?); {typo}:3: mpc_z_vel_max_up (did you mean "
+            f"MPC_Z_VEL_MAX_UP?); {typo}:4: COMPLETELY_ELSE (nothing was set)")
+        assert v.param_sets == []
+
+
+def test_param_refusals_are_counted_in_words(gcs_port):
+    """Given values the vehicle refuses (out of range), Then ``param set`` exits 1 and its
+    error line counts them in words: "1 of 1 parameter refused", "1 of 2 parameters"."""
+    with FakeVehicle(gcs_port) as v:
+        link = ("--connect", f"udpin:127.0.0.1:{gcs_port}")
+        r = run_cli("param", "set", "MPC_XY_VEL_MAX", "99", *link)
+        assert r.returncode == 1 and "VALUE_OUT_OF_RANGE" in r.stdout, r.stdout + r.stderr
+        assert error_line(r) == "qball-gcs: error: 1 of 1 parameter refused; none set"
+        r = run_cli("param", "set", "MPC_XY_VEL_MAX", "2", "MPC_Z_VEL_MAX_UP", "9", *link)
+        assert r.returncode == 1 and error_line(r) == \
+            "qball-gcs: error: 1 of 2 parameters refused; the other 1 set", r.stderr
+        assert v.param_sets == [("MPC_XY_VEL_MAX", 2.0)]
 
 
 def test_lost_messages_are_retried_with_the_standard_timeouts(gcs_port):
@@ -1016,6 +1136,15 @@ def test_wind_set_is_confirmed_and_the_simulator_then_blows_it(sitl):
         error_line(r)
     r = run_cli("wind", "show", "--sim", sim)
     assert ["SIM_WIND_SPD", "5"] in [ln.split() for ln in r.stdout.splitlines()]
+    # a direction outside [0, 360) is sent wrapped into it, and the line says so
+    r = run_cli("wind", "set", "--dir", "720", "--sim", sim)
+    assert r.returncode == 0 and r.stdout.splitlines() == [
+        "SIM_WIND_DIR = 0 (720 deg is 0 deg, from the north; confirmed by the simulator)"], \
+        r.stdout + r.stderr
+    r = run_cli("wind", "set", "--dir", "-90", "--sim", sim)
+    assert r.returncode == 0 and r.stdout.splitlines() == [
+        "SIM_WIND_DIR = 270 (-90 deg is 270 deg, from the west; confirmed by the simulator)"], \
+        r.stdout + r.stderr
 
 
 def test_wind_gust_is_acknowledged_and_blows(sitl):
@@ -1037,6 +1166,30 @@ def test_wind_gust_is_acknowledged_and_blows(sitl):
     r = run_cli("wind", "gust", "--peak", "50", "--dir", "0", "--sim", sim)
     assert r.returncode == 2 and "[0, 40] m/s (peak speed of the gust), got '50'" in r.stderr, r.stderr
     assert max(ap.fly(250)) < 0.05
+    # a direction outside [0, 360) is sent wrapped, and said so (a calm gust: nothing blows)
+    r = run_cli("wind", "gust", "--peak", "0", "--dir", "450", "--sim", sim)
+    assert r.returncode == 0 and r.stdout.splitlines() == [
+        "gust 0 m/s from 90 deg now (450 deg is 90 deg, from the east; rise 0.5 s, hold 1 s) "
+        "accepted by the simulator"], r.stdout + r.stderr
+
+
+def test_the_gust_time_is_bounded_as_the_simulator_bounds_its_times():
+    """``wind gust --at`` / ``--delay`` take at most the latest time the simulator's
+    sim-control endpoint takes (SIM_WIND_T0, SIM_HOLD_AT); a direction is wrapped into
+    [0, 360) and a wrapped one named."""
+    from sitl.simparams import SIM_PARAMS
+
+    from gcs_tools.wind import GUST_TIME_MAX_S, direction_note, parse_when
+    bounds = {p.name: p.max for p in SIM_PARAMS}
+    assert GUST_TIME_MAX_S == bounds["SIM_WIND_T0"] == bounds["SIM_HOLD_AT"]
+    assert parse_when(f"{GUST_TIME_MAX_S:g}").t_s == GUST_TIME_MAX_S
+    assert parse_when(f"+{GUST_TIME_MAX_S:g}").from_now
+    for text in ("1e12", "+1e12", "1000000.5", "-1", "nan"):
+        with pytest.raises(ValueError):
+            parse_when(text)
+    assert [direction_note(d) for d in (0, 359.5, 360, 765, -90, 400)] == [
+        "", "", "360 deg is 0 deg, from the north", "765 deg is 45 deg, from the north-east",
+        "-90 deg is 270 deg, from the west", "400 deg is 40 deg"]
 
 
 def test_a_gust_at_a_flight_time_waits_for_the_arming(sitl):
@@ -1240,13 +1393,20 @@ def test_param_list_get_set_save_load_on_the_real_autopilot(procs, tmp_path):
     r = run_cli("param", "set", "MPC_XY_VEL_MAX", "1e6", *link)
     assert r.returncode == 1
     assert "VALUE_OUT_OF_RANGE" in r.stdout and "[0.05, 10]" in r.stdout
-    assert "kept 1.25" in r.stdout and "none set" in error_line(r)
+    assert "kept 1.25" in r.stdout and "1 of 1 parameter refused; none set" in error_line(r)
     r = run_cli("param", "set", "SWG_ENABLE", "0.5", *link)
     assert r.returncode == 1 and "integer" in r.stdout
+    # a name the vehicle lacks is bad input (exit 2): ids are case-sensitive, never changed,
+    # but the vehicle's spelling is suggested
     r = run_cli("param", "get", "NO_SUCH_PARAM", *link)
-    assert r.returncode == 1 and "no parameter NO_SUCH_PARAM" in error_line(r)
+    assert r.returncode == 2 and "no parameter NO_SUCH_PARAM" in error_line(r)
+    assert "did you mean" not in error_line(r)
+    r = run_cli("param", "get", "mpc_xy_vel_max", *link)
+    assert r.returncode == 2 and r.stdout == "" and error_line(r).endswith(
+        "no parameter mpc_xy_vel_max (DOES_NOT_EXIST): did you mean MPC_XY_VEL_MAX?")
     r = run_cli("param", "set", "MPC_XY_VEL_MAX", "2.5", "NO_SUCH_PARAM", "1", *link)
-    assert r.returncode == 1 and "no parameter NO_SUCH_PARAM" in error_line(r)
+    assert r.returncode == 2 and "no parameter NO_SUCH_PARAM" in error_line(r)
+    assert "nothing was set" in error_line(r)
     assert "MPC_XY_VEL_MAX" not in r.stdout  # nothing was set: the names are read first
     for bad in (("MPC_XY_VEL_MAX",), ("MPC_XY_VEL_MAX", "fast"), ("MPC_XY_VEL_MAX", "inf")):
         r = run_cli("param", "set", *bad, *link)
@@ -1273,7 +1433,8 @@ def test_param_list_get_set_save_load_on_the_real_autopilot(procs, tmp_path):
     typo = tmp_path / "typo.parm"
     typo.write_text("MPC_XY_VEL_MAX 3\nMPC_XY_VEL_MAXX 3\n")
     r = run_cli("param", "load", typo, *link)
-    assert r.returncode == 2 and "typo.parm:2: MPC_XY_VEL_MAXX" in error_line(r)
+    assert r.returncode == 2 and "typo.parm:2: MPC_XY_VEL_MAXX (did you mean MPC_XY_VEL_MAX?)" \
+        in error_line(r)
     assert "nothing was set" in error_line(r)
     mixed = tmp_path / "mixed.parm"
     mixed.write_text("# MAVProxy style\nMPC_XY_VEL_MAX 3\nMPC_Z_VEL_MAX_UP 99\n")

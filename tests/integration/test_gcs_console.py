@@ -10,6 +10,7 @@ every process is stopped by the ``procs`` fixture (of the gcs CLI tests).
 from __future__ import annotations
 
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -190,7 +191,7 @@ def test_ctrl_c_during_fly_lands_the_vehicle_and_says_what_next(procs, tmp_path,
 def test_qball_stack_free_ports_reports_up_after_heartbeats_and_fails_with_the_last_line(
         tmp_path):
     """Given ``qball-stack --free-ports --speed max``
-    Then it prints "1 vehicle(s) up" with the ports, and qball-gcs talks to the vehicle there;
+    Then it prints "1 vehicle up" with the ports, and qball-gcs talks to the vehicle there;
     Given a stack on an instance whose GCS link port is taken
     Then it exits 1 naming the child and its last log line, without claiming a vehicle up."""
     log = tmp_path / "stack.log"
@@ -203,10 +204,10 @@ def test_qball_stack_free_ports_reports_up_after_heartbeats_and_fails_with_the_l
             text = ""
             while time.monotonic() < deadline and proc.poll() is None:
                 text = log.read_text()
-                if "vehicle(s) up" in text and "GCS link udpout:" in text:
+                if "vehicle up" in text and "GCS link udpout:" in text:
                     break
                 time.sleep(0.2)
-            assert "1 vehicle(s) up" in text, text
+            assert "1 vehicle up" in text, text
             link = text.split("GCS link ")[1].split(",")[0]
             r = run_cli("mode", "HOLD", "--connect", link)
             assert r.returncode == 0 and "mode AUTO.LOITER" in r.stdout, r.stdout + r.stderr
@@ -232,7 +233,7 @@ def test_qball_stack_free_ports_reports_up_after_heartbeats_and_fails_with_the_l
     finally:
         busy.close()
     assert r.returncode == 1, r.stderr
-    assert "vehicle(s) up" not in r.stderr
+    assert re.search(r"\b\d+ vehicles? up\b", r.stderr) is None, r.stderr
     last = [ln for ln in r.stderr.splitlines() if "qball-stack: error:" in ln]
     assert len(last) == 1 and f"autopilot[{inst}] exited with code 1" in last[0], r.stderr
     assert f"127.0.0.1:{18570 + inst}" in last[0] and "in use" in last[0], last[0]

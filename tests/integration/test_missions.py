@@ -585,6 +585,33 @@ def test_set_current_answers_with_mission_current_at_once(bench):
     assert bench.executor.current_seq == 3
 
 
+def test_the_refusals_count_the_mission_items_in_words(bench):
+    """Given an empty mission, then a mission of one item, When a ground station asks for an
+    item beyond it (set current, a download request) or stops answering an upload, Then the
+    operator's STATUSTEXT counts the items in words: "of 0 items", "has 1 item", "(1
+    re-request)", never a bare number or "1 items"."""
+    mav = bench.client.mav
+
+    def said_after(msg, steps: int = 3) -> str:
+        bench.send(msg)
+        return _said(bench.step(steps))
+
+    assert said_after(mav.mission_set_current_encode(1, 1, 99)) == \
+        "set current: item 99 is not in the mission of 0 items"
+    assert said_after(mav.mission_request_int_encode(1, 1, 0, 0)) == \
+        "mission download: item 0 requested, the mission has 0 items"
+    one = [MissionItem(M.MAV_CMD_NAV_WAYPOINT, REL, 0.0, 0.0, 0.0, NAN, *ORIGIN[:2], 1.0)]
+    assert upload(bench, one).ack.type == M.MAV_MISSION_ACCEPTED
+    assert said_after(mav.mission_set_current_encode(1, 1, 99)) == \
+        "set current: item 99 is not in the mission of 1 item"
+    assert said_after(mav.mission_request_int_encode(1, 1, 3, 0)) == \
+        "mission download: item 3 requested, the mission has 1 item"
+    bench.link.missions.retries = 1  # one re-request, then the upload is given up
+    up = upload(bench, one * 2, drop=lambda seq, n: seq == 1)
+    assert up.ack.type == M.MAV_MISSION_OPERATION_CANCELLED
+    assert "".join(up.texts).endswith("(1 re-request)"), up.texts
+
+
 def test_do_set_mission_current_command(bench):
     """MAV_CMD_DO_SET_MISSION_CURRENT (224), the command that replaces MISSION_SET_CURRENT:
     ACCEPTED and MISSION_CURRENT for an item of the mission; FAILED for one that is not (as

@@ -605,6 +605,20 @@ def test_killed_autopilot_freezes_the_sim_and_a_restarted_one_holds_the_vehicle(
 
 
 @pytest.mark.slow
+def test_an_autopilot_that_never_had_a_simulator_says_so_at_exit(stack):
+    """Given qball-autopilot started without a simulator on its HIL link, When it is stopped
+    (SIGTERM) Then its exit log says it stopped before the first control step, with no
+    simulator connected, instead of a count of 0 steps at a sim time of -1 s."""
+    ap = stack.start_autopilot("--log-level", "INFO")
+    ap.wait_log(r"HIL client on", STARTUP_S)
+    ap.signal(signal.SIGTERM)
+    assert ap.wait(STOP_WAIT_S) == 0, ap.text()[-2000:]
+    line = ap.wait_log(r"stopped \w+ .*", 1.0).group(0)
+    assert line.startswith("stopped before the first control step (no simulator connected); "
+                           "GCS link "), line
+    assert "control steps" not in ap.text(), ap.text()[-2000:]
+
+
 def test_killed_sitl_is_reported_and_a_restarted_one_is_flown_again(stack, ground_station):
     """Given a hover at 1 m (--speed 4)
     When the SITL is SIGKILLed
@@ -804,7 +818,7 @@ def test_qball_stack_flies_a_controller_of_ones_own(stack_process):
     proc.wait(STARTUP_S + 30.0)
     text = proc.text()
     assert proc.proc.returncode == 0, text[-3000:]
-    assert "1 vehicle(s) up" in text
+    assert "qball-stack: 1 vehicle up after" in text
     assert f"controller {spec}" in text  # the autopilot's own start-up line
     steps = re.search(r"autopilot\.app INFO: stopped after (\d+) control steps", text)
     assert steps and int(steps.group(1)) > 1000, text[-3000:]  # it flew, not just started
@@ -855,7 +869,8 @@ def test_qball_stack_starts_again_when_a_chosen_free_port_was_taken(stack_proces
     assert proc.proc.returncode == 0, text[-3000:]
     notes = [ln for ln in text.splitlines() if "starting again on other free ports" in ln]
     assert len(notes) == 1 and taker in notes[0], text[-3000:]
-    assert "2 vehicle(s) up" in text and "qball-stack: error:" not in text, text[-3000:]
+    assert "qball-stack: 2 vehicles up after" in text and "qball-stack: error:" not in text, \
+        text[-3000:]
     got = json.loads(text[text.rindex("CHOSEN ") + 7:].splitlines()[0])
     assert len(got["chosen"]) == 2 and got["chosen"][0][index] == got["busy"]
     assert got["busy"] not in got["chosen"][1]

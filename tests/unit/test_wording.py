@@ -1,5 +1,5 @@
 """The ground station counts in its messages with the right number of the noun."""
-from gcs_tools.wording import counted
+from qball_common.wording import counted
 
 
 def test_counted_singular_and_plural():

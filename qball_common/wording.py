@@ -1,4 +1,4 @@
-"""How the ground station counts things in its messages: ``counted(1, "item")`` is
+"""How the messages of every process count things: ``counted(1, "item")`` is
 "1 item", ``counted(3, "item")`` "3 items" (no "1 items" in anything an operator reads)."""
 from __future__ import annotations
 
