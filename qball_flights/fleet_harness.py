@@ -50,17 +50,19 @@ __all__ = ["SitlFleet", "start_fleet"]
 class _FleetResources(h._Resources):
     """A fleet's resources: one pump thread per vehicle, a block of instances."""
 
+    kind = "fleet"
+
     def __init__(self):
         super().__init__()
         self.pumps: list[threading.Thread] = []
         self.instances: list[int] = []
 
-    def stop(self) -> None:
+    def stop(self, by: str = "stop()") -> None:
         self.pump_stop.set()
         for t in self.pumps:
             if t is not threading.current_thread():
                 t.join(5.0)
-        super().stop()
+        super().stop(by)
         for i in self.instances:
             h._give_instance(i)
         self.instances = []
@@ -110,6 +112,7 @@ def _start_fleet_once(count: int, groups: int | str, **options) -> SitlFleet:
     if opts.spin_us is not None:
         raise ValueError("spin_us applies to start_stack (a pair of processes); a fleet's "
                          "shared processes never spin")
+    h._check_controller_loads(opts.controller)  # before anything starts
     config = h._config_path(opts.config)
     speed_text, _ = h._speed(opts.speed)
     signing = SigningConfig.from_file(opts.signing_key) if opts.signing_key else None
@@ -189,7 +192,8 @@ def _start_fleet_once(count: int, groups: int | str, **options) -> SitlFleet:
     except BaseException:
         res.close()
         raise
-    weakref.finalize(fleet, res.close)  # at garbage collection, and at interpreter exit
+    # at garbage collection, and at interpreter exit
+    weakref.finalize(fleet, res.close, "garbage collection or the interpreter's exit")
     return fleet
 
 

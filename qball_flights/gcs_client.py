@@ -4,6 +4,7 @@ its socket so that the waits read every message in order (:class:`GcsClient`).""
 from __future__ import annotations
 
 import math
+import numbers
 import os
 import threading
 import time
@@ -151,7 +152,13 @@ class GcsClient:
                       math.nan, math.nan, math.nan, math.nan), f"mode {canonical}")
 
     def takeoff(self, alt_m: float) -> None:
-        """NAV_TAKEOFF to ``alt_m`` above home (armed: climbs now; disarmed: at the arm)."""
+        """NAV_TAKEOFF to ``alt_m`` above home (armed: climbs now; disarmed: at the arm).
+        ValueError for an altitude that is not a finite number above 0 (nothing is sent: the
+        vehicle would take a NaN for its default altitude)."""
+        if isinstance(alt_m, bool) or not isinstance(alt_m, numbers.Real) \
+                or not (math.isfinite(alt_m) and alt_m > 0.0):
+            raise ValueError(f"takeoff: the altitude must be a finite number of metres above "
+                             f"0, got {alt_m!r}")
         self.command(mavlink.MAV_CMD_NAV_TAKEOFF,
                      (0, 0, 0, math.nan, math.nan, math.nan, float(alt_m)),
                      f"takeoff to {alt_m:g} m")
@@ -175,10 +182,15 @@ class GcsClient:
                        ) -> None:
         """Upload a :class:`gcs_tools.missionfile.Mission`, a list of items or a mission
         file (.plan / .waypoints). MissionRejected (``.result``, ``.result_name``: the
-        vehicle's MAV_MISSION_RESULT) when the vehicle refuses it."""
+        vehicle's MAV_MISSION_RESULT) when the vehicle refuses it. An empty mission is a
+        ValueError, nothing sent (a count of 0 would clear the vehicle's mission:
+        :meth:`clear_mission` says so)."""
         if isinstance(mission, (str, os.PathLike)):
             mission = load_mission(mission)
         items = mission.items if isinstance(mission, Mission) else list(mission)
+        if not items:
+            raise ValueError("upload_mission: the mission is empty, nothing was sent (the "
+                             "vehicle keeps its mission; clear_mission() removes it)")
         with self.lock:
             mission_client.upload_mission(self.conn, items, patience_s=mission_client.MISSION_PATIENCE_S)
             self.state.mission_total = len(items)

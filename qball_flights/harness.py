@@ -52,6 +52,7 @@ arrived (also the wind before the arming: the air is calm, but the setting is no
 from __future__ import annotations
 
 import contextlib
+import difflib
 import math
 import os
 import re
@@ -70,6 +71,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from gcs_tools import mavclient as mc
 from gcs_tools.fly import mode_from_name
+from gcs_tools.mavclient import NoSuchParam, ParamRejected
 from gcs_tools.wind import When, gust as _gust, set_wind as _set_wind
 from qball_common import jit_cache
 from qball_common.cliargs import LOG_LEVELS
@@ -94,8 +96,9 @@ _CONFIG_NAMES = ("paper_strong", "paper_weak")
 
 
 class StackError(RuntimeError):
-    """The stack could not be started (a process exited, a port was taken, no HEARTBEAT):
-    the message names the process and its last log lines."""
+    """The stack could not be started (a process exited, a port was taken, no HEARTBEAT, a
+    controller that does not load): the message names the process and its last log lines, or
+    the reason; or it is used after it stopped (the message says what stopped it)."""
 
 
 def shipped_config(name: str) -> Path:
@@ -208,9 +211,30 @@ def _give_instance(i: int) -> None:
         _live_instances.discard(i)
 
 
+class _StoppedSocket:
+    """What the connections of a stopped stack hold in place of their closed sockets: any use
+    (a command, a wait, a read) raises StackError saying that the stack is stopped and by
+    what, where a closed socket fails deep in the client ("file descriptor cannot be a
+    negative integer")."""
+
+    def __init__(self, message: str):
+        self.message = message
+
+    def close(self) -> None:
+        pass  # closed already
+
+    def __getattr__(self, name: str):
+        if name.startswith("__"):
+            raise AttributeError(name)
+        raise StackError(self.message)
+
+
 class _Resources:
     """Everything a stack holds that must be released: what ``weakref.finalize`` closes when
     the stack itself is gone (it must not refer to the stack)."""
+
+    #: what a StackError calls the user's object once it is stopped
+    kind = "stack"
 
     def __init__(self):
         self.children: list[Child] = []
@@ -221,14 +245,27 @@ class _Resources:
         self.instance: int | None = None
         self.temp_dir: Path | None = None
         self.stopped = False
+        self.stopped_by: str | None = None  # what stopped it: "flight_report()", "close()", ...
         self.closed = False
         self.lock = threading.Lock()
 
-    def stop(self) -> None:
+    def stopped_message(self) -> str:
+        """The one line of the StackError a use after the stop raises."""
+        return (f"the {self.kind} is stopped (by {self.stopped_by}): its processes have "
+                f"exited; start a new {self.kind} to fly again")
+
+    def check_running(self) -> None:
+        """StackError when stopped (:meth:`stopped_message`)."""
+        if self.stopped:
+            raise StackError(self.stopped_message())
+
+    def stop(self, by: str = "stop()") -> None:
+        """Stop everything; ``by``: what stopped it, for the error of a later use."""
         with self.lock:
             if self.stopped:
                 return
             self.stopped = True
+            self.stopped_by = by
         self.pump_stop.set()
         if self.pump is not None and self.pump is not threading.current_thread():
             self.pump.join(5.0)
@@ -240,12 +277,13 @@ class _Resources:
         for c in self.connections:
             with contextlib.suppress(OSError):
                 c.close()
+            c.sock = _StoppedSocket(self.stopped_message())
         if self.instance is not None:
             _give_instance(self.instance)
             self.instance = None
 
-    def close(self) -> None:
-        self.stop()
+    def close(self, by: str = "close()") -> None:
+        self.stop(by)
         self.closed = True
         if self.temp_dir is not None:
             shutil.rmtree(self.temp_dir, ignore_errors=True)
@@ -293,19 +331,24 @@ class _Running:
     def running(self) -> bool:
         return not self._res.stopped
 
+    def _stopper(self, call: str) -> str:
+        """How a later StackError names what stopped it: ``call`` ("stop()", ...)."""
+        return call
+
     def stop(self) -> None:
-        """Stop the processes (logs complete, files kept); idempotent."""
-        self._res.stop()
+        """Stop the processes (logs complete, files kept); idempotent. Using the stack after
+        it raises StackError."""
+        self._res.stop(self._stopper("stop()"))
 
     def close(self) -> None:
         """Stop, and remove the temporary log directory if the start made one."""
-        self._res.close()
+        self._res.close(self._stopper("close()"))
 
     def __enter__(self):
         return self
 
     def __exit__(self, *exc) -> None:
-        self.close()
+        self._res.close(self._stopper("the end of its with block"))
 
 
 @dataclass
@@ -326,6 +369,10 @@ class SitlStack(_Running):
     @property
     def sysid(self) -> int:
         return 1 + self.instance
+
+    def _stopper(self, call: str) -> str:
+        """``call``, and in a fleet (shared processes) the vehicle it was called on."""
+        return call if self._res.kind == "stack" else f"{call} of system {self.sysid}"
 
     @property
     def speed_factor(self) -> float:
@@ -401,7 +448,7 @@ class SitlStack(_Running):
         logs are complete then). ``t0_sim_s``: the sim time of flight time 0 ("arm": the
         arming the tlog shows)."""
         from gcs_tools.report import build_report, load_flight
-        self.stop()
+        self._res.stop(self._stopper("flight_report()"))
         data = load_flight(self.tlog_path, self.truth_log_path, t0=t0_sim_s)
         return build_report(data, list(windows), controller=self.options.controller)
 
@@ -409,8 +456,10 @@ class SitlStack(_Running):
     def set_wind(self, *, speed_m_s: float | None = None, dir_from_deg: float | None = None,
                  turbulence: float | None = None, t0_s: float | None = None) -> dict:
         """The mean wind (SIM_WIND_*): speed, compass direction it comes from, turbulence
-        scale, onset in flight time; returns what the simulator echoed."""
-        with self.gcs.lock:
+        scale, onset in flight time; returns what the simulator echoed. ParamRejected (with
+        the parameter's range) when the simulator kept its old value."""
+        self._res.check_running()
+        with self.gcs.lock, _with_range():
             return _set_wind(self.sim, speed_m_s=speed_m_s, dir_from_deg=dir_from_deg,
                              turbulence=turbulence, t0_s=t0_s)
 
@@ -421,16 +470,26 @@ class SitlStack(_Running):
         if at_s is not None and in_s is not None:
             raise ValueError("give at_s (flight time) or in_s (from now), not both")
         when = When(at_s) if at_s is not None else When(in_s or 0.0, from_now=True)
+        self._res.check_running()
         with self.gcs.lock:
             _gust(self.sim, peak_m_s=peak_m_s, dir_from_deg=dir_from_deg, rise_s=rise_s,
                   hold_s=hold_s, when=when)
 
     def sim_param_get(self, name: str) -> float:
+        """The value of the simulator's parameter ``name`` (``SIM_*``, ARCHITECTURE
+        "Sim-control"); NoSuchParam for a name the simulator does not have."""
+        self._res.check_running()
+        _check_sim_param(name)
         with self.gcs.lock:
             return mc.param_read(self.sim, name)
 
     def sim_param_set(self, name: str, value: float) -> float:
-        with self.gcs.lock:
+        """Set the simulator's parameter ``name``; returns the value it echoed. NoSuchParam
+        for a name it does not have (at once: the simulator does not answer those),
+        ParamRejected (with the parameter's range) when it kept its old value."""
+        self._res.check_running()
+        _check_sim_param(name)
+        with self.gcs.lock, _with_range():
             return mc.param_set(self.sim, name, value)
 
     @property
@@ -440,14 +499,18 @@ class SitlStack(_Running):
             self.sim.state.system_status == mavlink.MAV_STATE_STANDBY
 
     def wait_held(self, timeout_wall_s: float = 120.0) -> None:
-        """Wait until the simulator holds its clock (``hold_at_s`` reached, SIM_HOLD reads 1);
+        """Wait until the simulator holds its clock (``hold_at_s`` reached, or the disarm with
+        ``hold_on_disarm``: SIM_HOLD reads 1); :attr:`clock_held` is True from then on.
         StackError when a process exits or it does not within ``timeout_wall_s``."""
+        __tracebackhide__ = True  # pytest shows the test's line and the message
+        self._res.check_running()
         deadline = time.monotonic() + timeout_wall_s
         while True:
             dead = self.dead_process()
             if dead:
                 raise StackError(dead)
             if self.sim_param_get("SIM_HOLD") == 1.0:
+                self._set_clock_held(True)
                 return
             if time.monotonic() > deadline:
                 raise StackError(f"the simulator did not hold its clock within "
@@ -456,12 +519,23 @@ class SitlStack(_Running):
             time.sleep(0.05)
 
     def release_hold(self) -> None:
-        """Let the held clock run (SIM_HOLD = 0)."""
+        """Let the held clock run (SIM_HOLD = 0); :attr:`clock_held` is False from the echo
+        on. It may come from another thread while a wait runs (the wait lets it through)."""
         self.sim_param_set("SIM_HOLD", 0.0)
+        self._set_clock_held(False)
 
     def hold(self) -> None:
         """Hold the clock now (SIM_HOLD = 1)."""
         self.sim_param_set("SIM_HOLD", 1.0)
+        self._set_clock_held(True)
+
+    def _set_clock_held(self, held: bool) -> None:
+        """What the simulator's echo of SIM_HOLD said, before its next HEARTBEAT (1 Hz of wall
+        time) says so: a wait right after a release must not take the clock for held, nor
+        one right after :meth:`wait_held` for running."""
+        st = self.sim.state
+        st.heartbeats = max(st.heartbeats, 1)
+        st.system_status = mavlink.MAV_STATE_STANDBY if held else mavlink.MAV_STATE_ACTIVE
 
     # --- what is seen ---------------------------------------------------------------------------
     @property
@@ -498,15 +572,21 @@ class SitlStack(_Running):
     def wait_mode(self, name: str, timeout_s: float = 10.0) -> float:
         """Until the HEARTBEAT shows mode ``name`` (POSCTL, HOLD, TAKEOFF, MISSION, RTL,
         LAND, OFFBOARD or the AUTO.* names); returns the sim time."""
+        __tracebackhide__ = True  # pytest shows the test's line and the message
+        self._res.check_running()
         canonical = mode_from_name(name)
         st = self.gcs.state
         return wait_for(self, lambda: st.mode == canonical, timeout_s, f"mode {canonical}")
 
     def wait_armed(self, timeout_s: float = 10.0) -> float:
+        __tracebackhide__ = True
+        self._res.check_running()
         st = self.gcs.state
         return wait_for(self, lambda: st.armed, timeout_s, "armed")
 
     def wait_disarmed(self, timeout_s: float = 60.0) -> float:
+        __tracebackhide__ = True
+        self._res.check_running()
         st = self.gcs.state
         return wait_for(self, lambda: not st.armed, timeout_s, "disarmed")
 
@@ -514,6 +594,8 @@ class SitlStack(_Running):
                       timeout_s: float = 30.0) -> float:
         """Until the estimated position (LOCAL_POSITION_NED, as ENU) is within ``tol_m``
         of ``enu_m`` (3-D distance)."""
+        __tracebackhide__ = True
+        self._res.check_running()
         target = tuple(float(v) for v in enu_m)
         if len(target) != 3:
             raise ValueError(f"enu_m needs 3 values (east, north, up), got {enu_m!r}")
@@ -525,6 +607,8 @@ class SitlStack(_Running):
     def wait_altitude(self, alt_m: float, tol_m: float = 0.1, timeout_s: float = 30.0) -> float:
         """Until the height above home (the ENU up of the local position) is within
         ``tol_m`` of ``alt_m``."""
+        __tracebackhide__ = True
+        self._res.check_running()
         st = self.gcs.state
         return wait_for(self, lambda: abs(st.pos_enu_m[2] - alt_m) <= tol_m, timeout_s,
                         f"altitude {alt_m:g} m within {tol_m:g} m")
@@ -532,6 +616,8 @@ class SitlStack(_Running):
     def wait_mission_item_reached(self, seq: int, timeout_s: float = 60.0) -> float:
         """Until MISSION_ITEM_REACHED ``seq`` has arrived (during this stack's life); returns
         the sim time it arrived at (the last time, if it arrived more than once)."""
+        __tracebackhide__ = True
+        self._res.check_running()
         st = self.gcs.state
 
         def arrived_at():
@@ -543,6 +629,8 @@ class SitlStack(_Running):
 
     def wait_landed(self, timeout_s: float = 60.0) -> float:
         """Until EXTENDED_SYS_STATE says ON_GROUND."""
+        __tracebackhide__ = True
+        self._res.check_running()
         st = self.gcs.state
         return wait_for(self, lambda: st.landed_state == mavlink.MAV_LANDED_STATE_ON_GROUND,
                         timeout_s, "landed (ON_GROUND)")
@@ -550,6 +638,8 @@ class SitlStack(_Running):
     def wait_swing_below(self, deg: float, timeout_s: float = 30.0) -> float:
         """Until the controller's swing estimate (total rope angle, SWG_ALPHA / SWG_BETA)
         is below ``deg``, on a sample that arrived after the wait began."""
+        __tracebackhide__ = True
+        self._res.check_running()
         sw = self.gcs.swing
         n0 = sw.samples
         return wait_for(self, lambda: sw.deg < deg, timeout_s, f"swing below {deg:g} deg",
@@ -557,6 +647,8 @@ class SitlStack(_Running):
 
     def wait_sim_time(self, t_s: float) -> float:
         """Until the vehicle's sim time reaches ``t_s`` (s since the simulator started)."""
+        __tracebackhide__ = True
+        self._res.check_running()
         st = self.gcs.state
         now = st.sim_time_s or 0.0
         return wait_for(self, lambda: (st.sim_time_s or 0.0) >= t_s, max(0.0, t_s - now) + 1.0,
@@ -577,7 +669,7 @@ def _pump(gcs: GcsClient, sim: mc.Connection, stop: threading.Event) -> None:
                     sim.drain(0.0)
                 finally:
                     gcs.lock.release()
-        except (OSError, ValueError):  # a socket closed under us: the stack is stopping
+        except (OSError, ValueError, StackError):  # the stack is stopping: sockets closed
             return
 
 
@@ -655,6 +747,51 @@ def _retrying_taken_ports(start_once, *args, **options):
     return start_once(*args, **options)  # the last try: whatever it raises
 
 
+def _check_controller_loads(controller: str) -> None:
+    """StackError with the reason (one line) when ``controller`` is a controller of the user's
+    own that does not load: the check of qball-stack and qball-paper-flight
+    (:func:`autopilot.control.external.load_problem`: it imports ``module:Name`` and calls
+    ``Name()`` here), made before anything starts rather than found through
+    qball-autopilot's exit at start-up."""
+    from autopilot.control.external import load_problem
+    why = load_problem(controller)
+    if why is not None:
+        raise StackError(why)
+
+
+def _check_sim_param(name: str) -> None:
+    """NoSuchParam when the simulator has no parameter ``name`` (its table,
+    :data:`sitl.simparams.SIM_PARAMS`: the simulator the harness starts is this package's):
+    the simulator does not answer an unknown name, so a read or a set of one would only time
+    out."""
+    from sitl.simparams import PARAM_INDEX  # (the sitl package loads numba: not at import)
+    if name in PARAM_INDEX:
+        return
+    # every name begins with SIM_: a match must share more than that
+    close = difflib.get_close_matches(str(name).upper(), PARAM_INDEX, n=3, cutoff=0.75)
+    hint = (f"did you mean {', '.join(close)}?" if close
+            else f"its parameters: {', '.join(PARAM_INDEX)}")
+    raise NoSuchParam(f"the simulator has no parameter {name} ({hint})")
+
+
+@contextlib.contextmanager
+def _with_range():
+    """A ParamRejected from the simulator, raised again with the parameter's range and unit
+    (:data:`sitl.simparams.SIM_PARAMS`) added to its message ("... refused NAME = VALUE...":
+    the name is read from there, the exception does not carry it)."""
+    try:
+        yield
+    except ParamRejected as exc:
+        from sitl.simparams import SIM_PARAMS
+        text = str(exc)
+        for p in SIM_PARAMS:
+            if f" {p.name} = " in text:
+                unit = f" {p.unit}" if p.unit else ""
+                raise ParamRejected(f"{text} ({p.name} takes {p.min:g} to {p.max:g}{unit})",
+                                    exc.value) from None
+        raise
+
+
 def start_stack(**options) -> SitlStack:
     """Start a stack with the :class:`StackOptions` given as keywords (``controller``,
     ``config``, ``seed``, ``speed``, ``signing_key``, ``zenoh``, ``hold_at_s``, ``log_dir``,
@@ -668,6 +805,7 @@ def start_stack(**options) -> SitlStack:
 def _start_stack_once(**options) -> SitlStack:
     """One start-up of :func:`start_stack` on newly chosen free ports."""
     opts = StackOptions(**options)
+    _check_controller_loads(opts.controller)  # before anything starts
     config = _config_path(opts.config)
     speed_text, _ = _speed(opts.speed)
     signing = SigningConfig.from_file(opts.signing_key) if opts.signing_key else None
@@ -747,7 +885,8 @@ def _start_stack_once(**options) -> SitlStack:
     except BaseException:
         res.close()
         raise
-    weakref.finalize(stack, res.close)  # at garbage collection, and at interpreter exit
+    # at garbage collection, and at interpreter exit
+    weakref.finalize(stack, res.close, "garbage collection or the interpreter's exit")
     return stack
 
 

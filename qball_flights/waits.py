@@ -6,8 +6,11 @@ which its condition holds. Its timeout is in *sim* seconds, counted on the vehic
 (``time_boot_ms`` of qball-autopilot's telemetry is sim time): the same wait gives the same
 answer at ``--speed max`` and at ``--speed 1``, on a quiet machine and on a loaded one.
 Wall-clock time guards only against what sim time cannot show: a process that died (at once),
-a simulation that stopped advancing, or a clock held by the simulator (``--hold-at``) that
-nobody releases (after a generous wall-clock limit).
+a simulation that stopped advancing (:data:`STALL_WALL_S`), a clock held by the simulator
+(``--hold-at``) that nobody releases (:data:`HELD_GRACE_WALL_S` after the wait saw it held
+without the sim time advancing), and, last, a generous wall-clock limit on the whole wait.
+While it waits between reads, a wait leaves the ground station's lock free, so another
+thread's command or :meth:`~qball_flights.harness.SitlStack.release_hold` goes through.
 
 A wait that is not achieved raises :class:`NotAchieved`, an ``AssertionError`` (pytest shows it
 as a test failure, not as an error), whose message says what was expected, what was last seen
@@ -29,9 +32,15 @@ __all__ = ["NotAchieved", "Seen", "SwingTracker", "wait_for", "swing_deg"]
 #: wall seconds without a new sim time (clock not held) before a wait calls the simulation
 #: stopped: far beyond any pause of a loaded machine, well short of a hung test run
 STALL_WALL_S = 60.0
+#: wall seconds a wait lets the simulator hold its clock without the sim time advancing (from
+#: when the wait first saw it held, or from the last new sim time if later) before it fails:
+#: a release (SIM_HOLD = 0) lets the clock run from the simulator's next frame on, so 5 s
+#: leaves room for a loaded machine and for a release another thread makes during the wait;
+#: a test that forgot the release fails after 5 s, not after minutes
+HELD_GRACE_WALL_S = 5.0
 #: a wait gives up after this many wall seconds plus WALL_PER_SIM_S per sim second of its
-#: timeout (divided by the speed factor when it is below 1): a guard against a dead or held
-#: stack, never the reason a working wait fails on a slow machine
+#: timeout (divided by the speed factor when it is below 1): a last guard against a stack
+#: that cannot answer, never the reason a working wait fails on a slow machine
 WALL_BASE_S = 120.0
 WALL_PER_SIM_S = 20.0
 _STATUSTEXTS_SHOWN = 8
@@ -120,7 +129,10 @@ def wait_for(stack, cond: Callable[[], bool], timeout_s: float, expected: str, *
     sample arrived since the wait began". When ``cond()`` holds already as the wait begins,
     the sim time returned is ``held_since()`` (optional: e.g. when the awaited message
     arrived) or else the vehicle's sim time now. NotAchieved otherwise (see the module
-    doc)."""
+    doc). The ground station's lock is held while the wait reads and decides, and free while
+    it waits for the next datagram (another thread's command goes through then; the wait sees
+    the messages that command reads, as it sees its own)."""
+    __tracebackhide__ = True  # pytest shows the test's line and the message, not this frame
     if not (timeout_s >= 0.0 and math.isfinite(timeout_s)):
         raise ValueError(f"timeout_s must be a finite number of sim seconds >= 0, got "
                          f"{timeout_s!r}")
@@ -154,9 +166,11 @@ def wait_for(stack, cond: Callable[[], bool], timeout_s: float, expected: str, *
                 t = st.sim_time_s
             return t if t is not None else math.nan
         conn.listeners.append(check)
-        try:
-            wall0 = time.monotonic()
-            for _ in range(100_000_000):  # bounded by the wall guard below
+    try:
+        wall0 = time.monotonic()
+        held_seen_wall = None  # when this wait saw the clock held (None: it runs)
+        for _ in range(100_000_000):  # bounded by the wall guard below
+            with gcs.lock:
                 conn.drain(0.0)
                 stack.poll_sim()
                 if outcome:
@@ -167,20 +181,35 @@ def wait_for(stack, cond: Callable[[], bool], timeout_s: float, expected: str, *
                     outcome.append(dead)
                     break
                 held = stack.clock_held
-                if (not held and st.sim_time_wall_s is not None
-                        and now - st.sim_time_wall_s > STALL_WALL_S):
-                    outcome.append(f"the simulation stopped advancing: no new sim time for "
-                                   f"{STALL_WALL_S:g} s of wall time")
-                    break
+                if held:
+                    if held_seen_wall is None:
+                        held_seen_wall = now
+                    since = max(held_seen_wall, st.sim_time_wall_s or held_seen_wall)
+                    if now - since > HELD_GRACE_WALL_S:
+                        t = "?" if st.sim_time_s is None else f"{st.sim_time_s:.2f}"
+                        outcome.append(f"the simulator holds its clock at t = {t} s: no new "
+                                       f"sim time for {HELD_GRACE_WALL_S:g} s of wall time; "
+                                       f"release it with stack.release_hold()")
+                        break
+                else:
+                    held_seen_wall = None
+                    if (st.sim_time_wall_s is not None
+                            and now - st.sim_time_wall_s > STALL_WALL_S):
+                        outcome.append(f"the simulation stopped advancing: no new sim time "
+                                       f"for {STALL_WALL_S:g} s of wall time")
+                        break
                 if now - wall0 > wall_limit_s:
                     outcome.append(f"still not after {wall_limit_s:g} s of wall time"
                                    + ("; the simulator holds its clock: release it with "
                                       "stack.release_hold()" if held else ""))
                     break
-                select.select([conn.sock], [], [], 0.05)
-        finally:
+            # the lock is free while we wait: another thread's release_hold() goes through
+            select.select([conn.sock], [], [], 0.05)
+    finally:
+        with gcs.lock:
             conn.listeners.remove(check)
-        if outcome[0] == "ok":
-            return t_held[0]
-        raise NotAchieved(expected, outcome[0], stack.seen(), stack.recent_statustexts(
-            _STATUSTEXTS_SHOWN))
+    if outcome[0] == "ok":
+        return t_held[0]
+    with gcs.lock:
+        seen, texts = stack.seen(), stack.recent_statustexts(_STATUSTEXTS_SHOWN)
+    raise NotAchieved(expected, outcome[0], seen, texts)

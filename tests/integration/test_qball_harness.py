@@ -10,12 +10,16 @@ import signal
 import subprocess
 import sys
 import textwrap
+import threading
 import time
 
 import pytest
 
+from gcs_tools.mavclient import NoSuchParam, ParamRejected
 from gcs_tools.spiral import hover_mission
-from qball_flights.harness import start_stack
+from qball_flights import waits
+from qball_flights.harness import StackError, start_stack
+from qball_flights.waits import NotAchieved
 from net_harness import TakenLinkPorts
 
 
@@ -156,3 +160,58 @@ def test_a_free_port_taken_before_its_process_bound_it_is_chosen_again(tmp_path,
             assert stack.gcs.param_get("MPC_XY_VEL_MAX") > 0.0  # the new link answers
     finally:
         pick.close()
+
+
+def test_a_held_clock_fails_a_wait_after_the_grace_and_a_release_from_another_thread_passes(
+        tmp_path):
+    """Given the clock held at t = 2 s and the vehicle armed with a take-off, When nobody
+    releases the clock, Then the wait fails after HELD_GRACE_WALL_S of wall time (not after
+    its wall guard, 120 s + 20 s per sim second), saying so; When another thread releases it
+    during the wait, Then the wait passes; after the landing the clock holds again, which
+    stack.wait_held() waits for (docs/TESTING.md "Determinism")."""
+    with start_stack(hold_at_s=2.0, log_dir=tmp_path) as stack:
+        stack.wait_held()
+        stack.gcs.arm(retry_s=0.0)
+        stack.gcs.takeoff(1.0)
+        wall0 = time.monotonic()
+        with pytest.raises(NotAchieved, match=r"altitude 1 m within 0\.1 m \(the simulator "
+                                              r"holds its clock at t = 2\.0\d s: no new sim time "
+                                              r"for 5 s of wall time; release it with "
+                                              r"stack\.release_hold\(\)\)"):
+            stack.wait_altitude(1.0, timeout_s=10)
+        waited_s = time.monotonic() - wall0
+        assert waited_s >= waits.HELD_GRACE_WALL_S  # not before the grace
+        assert waited_s < waits.WALL_BASE_S  # a hang bound: the wall guard did not end it
+        releaser = threading.Timer(0.5, stack.release_hold)  # within the grace of the wait
+        releaser.start()
+        try:
+            t_up = stack.wait_altitude(1.0, tol_m=0.15, timeout_s=20)
+        finally:
+            releaser.join(30.0)
+        assert t_up > 2.0
+        stack.gcs.land()
+        stack.wait_disarmed(timeout_s=30)
+        stack.wait_held()  # the hold at the disarm
+        assert stack.clock_held
+
+
+def test_the_simulator_refuses_clearly_and_a_stopped_stack_says_what_stopped_it(tmp_path):
+    """An unknown SIM_* parameter is refused at once, a refused wind names its range; after
+    flight_report() (which stops the stack) every use of the stack says it is stopped, and
+    by flight_report()."""
+    with start_stack(log_dir=tmp_path) as stack:
+        with pytest.raises(NoSuchParam, match="the simulator has no parameter SIM_NOPE"):
+            stack.sim_param_set("SIM_NOPE", 1.0)  # not LinkTimeout after 4 tries of 1 s
+        with pytest.raises(ParamRejected, match=r"refused SIM_WIND_SPD = 1000.*: it kept 0 "
+                                                r"\(SIM_WIND_SPD takes 0 to 40 m/s\)$"):
+            stack.set_wind(speed_m_s=1000.0)
+        stack.gcs.arm()
+        stack.gcs.takeoff(0.5)
+        stack.wait_altitude(0.5, tol_m=0.15, timeout_s=20)
+        report = stack.flight_report(windows=[(0.0, 1.0)])
+        assert report
+        stopped = r"^the stack is stopped \(by flight_report\(\)\)"
+        with pytest.raises(StackError, match=stopped):
+            stack.wait_sim_time(100)
+        with pytest.raises(StackError, match=stopped):
+            stack.gcs.arm()

@@ -88,3 +88,28 @@ def test_fixtures_keep_the_logs_of_failed_tests_only(pytester, tmp_path, monkeyp
     pids = [p for line in pids_file.read_text().splitlines() for p in json.loads(line)]
     assert len(pids) == 6
     assert _all_gone(pids)
+
+
+FAILING_WAIT = textwrap.dedent('''
+    def test_a_wait_that_fails(qball_stack):
+        qball_stack.wait_altitude(5.0, timeout_s=0.5)  # on the ground: NotAchieved
+''')
+
+
+def test_a_failed_wait_shows_the_users_line_and_the_message_not_the_harness(pytester,
+                                                                             monkeypatch):
+    """With pytest's default traceback, a NotAchieved points at the user's line: the frames
+    of qball_flights (the wait method, wait_for) are hidden (``__tracebackhide__``)."""
+    monkeypatch.setenv("XDG_CACHE_HOME", _CACHE_HOME)
+    pytester.makepyfile(test_user_wait=FAILING_WAIT)
+    result = pytester.runpytest_subprocess("-p", "no:cacheprovider", timeout=600)
+    out = result.stdout.str()
+    result.assert_outcomes(failed=1)
+    assert ">       qball_stack.wait_altitude(5.0, timeout_s=0.5)" in out
+    assert "NotAchieved: not achieved: altitude 5 m within 0.1 m (not within 0.5 s" in out
+    # the traceback ends at the user's line, and shows no frame of the harness's code
+    end = "test_user_wait.py:2: NotAchieved"
+    assert end in out, out
+    traceback = out[out.index("def test_a_wait_that_fails"):out.index(end)]
+    for frame_of_ours in ("qball_flights/", "waits.py", "harness.py", "wait_for("):
+        assert frame_of_ours not in traceback, traceback

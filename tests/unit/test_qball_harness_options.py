@@ -67,3 +67,123 @@ def test_test_ids_become_one_folder_name():
     assert safe_name("examples/test_x.py::test_a[seed=1-adp]") == \
         "examples_test_x.py_test_a_seed_1-adp"
     assert "/" not in safe_name("../../etc") and safe_name("::") == "test"
+
+
+# --------------------------------------------------------------------- a stack without processes
+def _stack_without_processes(tmp_path):
+    """A SitlStack whose links are real loopback connections that no process answers (what
+    the harness refuses before it sends anything needs no vehicle)."""
+    from gcs_tools import mavclient as mc
+    from qball_flights.harness import GcsClient, Ports, SitlStack, _Resources
+
+    res = _Resources()
+    vehicle = mc.Connection(mc.Endpoint("udpin", "127.0.0.1", 0), heartbeat_period_s=None)
+    sim = mc.Connection(mc.Endpoint("udpout", "127.0.0.1", vehicle.sock.getsockname()[1]),
+                        heartbeat_period_s=None)
+    res.connections += [vehicle, sim]
+    return SitlStack(options=StackOptions(), instance=0, ports=Ports(0, 0, 0, 0, 0, 0),
+                     log_dir=tmp_path, gcs=GcsClient(vehicle), sim=sim, _res=res)
+
+
+def test_a_stopped_stack_says_it_is_stopped_and_by_what(tmp_path):
+    """Given a stack stopped by stop(), Then its waits, its ground-station client, its
+    simulator calls and the raw connections raise StackError naming the stop, not the
+    ValueError of a closed socket's file descriptor (-1)."""
+    from gcs_tools import mavclient as mc
+    from qball_flights.harness import StackError
+
+    stack = _stack_without_processes(tmp_path)
+    stack.stop()
+    stopped = r"^the stack is stopped \(by stop\(\)\): its processes have exited; start a new"
+    for use in (lambda: stack.wait_sim_time(100.0), lambda: stack.wait_disarmed(),
+                stack.gcs.arm, lambda: stack.gcs.takeoff(1.0), lambda: stack.gcs.pump(),
+                lambda: stack.gcs.conn.recv(0.1), lambda: stack.sim_param_get("SIM_HOLD"),
+                stack.release_hold, lambda: stack.set_wind(speed_m_s=1.0),
+                lambda: stack.gust(peak_m_s=1.0, dir_from_deg=0.0),
+                lambda: mc.param_read(stack.sim, "SIM_HOLD")):
+        with pytest.raises(StackError, match=stopped):
+            use()
+    stack.close()  # closing a stopped stack is fine, and keeps what stopped it
+    with pytest.raises(StackError, match=r"by stop\(\)"):
+        stack.wait_armed()
+
+
+def test_a_stack_left_by_its_with_block_says_so(tmp_path):
+    from qball_flights.harness import StackError
+
+    with _stack_without_processes(tmp_path) as stack:
+        pass
+    with pytest.raises(StackError, match=r"stopped \(by the end of its with block\)"):
+        stack.gcs.disarm()
+
+
+def test_an_unknown_simulator_parameter_is_refused_at_once(tmp_path):
+    """The simulator does not answer a name it does not have (a read or a set of one would
+    time out after 4 tries of 1 s): the harness refuses it before sending, with the close
+    names, or all of them."""
+    from gcs_tools.mavclient import NoSuchParam
+
+    stack = _stack_without_processes(tmp_path)
+    try:
+        with pytest.raises(NoSuchParam, match=r"^the simulator has no parameter SIM_NOPE "
+                                              r"\(its parameters: SIM_WIND_SPD, .*SIM_HOLD, "):
+            stack.sim_param_set("SIM_NOPE", 1.0)
+        with pytest.raises(NoSuchParam, match=r"no parameter SIM_HOLDD \(did you mean "
+                                              r"SIM_HOLD, "):
+            stack.sim_param_get("SIM_HOLDD")
+    finally:
+        stack.close()
+
+
+@pytest.mark.parametrize("controller, why", [
+    ("nosuchmod:Nope", r"^controller 'nosuchmod:Nope': cannot import 'nosuchmod': "
+                       r"ModuleNotFoundError"),
+    ("no/such/file.py:Ctrl", r"^no controller module file 'no/such/file.py'$")])
+def test_a_controller_that_does_not_load_is_refused_before_anything_starts(controller, why,
+                                                                           monkeypatch):
+    """The check of qball-stack (autopilot.control.external.load_problem), before a port is
+    chosen or a process started: not qball-autopilot's exit code 2 at start-up."""
+    from qball_flights import fleet_harness, harness
+    from qball_flights.harness import StackError
+
+    def no_process(*args, **kwargs):
+        raise AssertionError("a process was started")
+
+    monkeypatch.setattr(harness, "Child", no_process)
+    monkeypatch.setattr(fleet_harness, "Child", no_process)
+    monkeypatch.setattr(harness, "free_udp_ports", no_process)
+    monkeypatch.setattr(fleet_harness, "free_udp_ports", no_process)
+    for start in (harness.start_stack, lambda **o: fleet_harness.start_fleet(2, **o)):
+        with pytest.raises(StackError, match=why):
+            start(controller=controller)
+
+
+def test_an_empty_mission_and_a_takeoff_to_no_altitude_are_refused_before_sending(tmp_path):
+    """An empty upload would clear the vehicle's mission (MISSION_COUNT 0) and a NaN takeoff
+    altitude would be the vehicle's default: the harness refuses both, sending nothing (as
+    qball-gcs does)."""
+    import numpy as np
+
+    from gcs_tools.spiral import hover_mission
+
+    stack = _stack_without_processes(tmp_path)
+    try:
+        sent = []
+        stack.gcs.conn.send = lambda *a, **k: sent.append(a)  # nothing may reach the wire
+        with pytest.raises(ValueError, match=r"^upload_mission: the mission is empty, nothing "
+                                             r"was sent .*clear_mission\(\) removes it"):
+            stack.gcs.upload_mission([])
+        empty = hover_mission()
+        empty.items.clear()
+        with pytest.raises(ValueError, match="the mission is empty"):
+            stack.gcs.upload_mission(empty)
+        for bad in (float("nan"), float("inf"), 0.0, -1.0, True, "2", None):
+            with pytest.raises(ValueError, match=r"^takeoff: the altitude must be a finite "
+                                                 r"number of metres above 0"):
+                stack.gcs.takeoff(bad)
+        assert sent == []
+        # numpy numbers are numbers (the refusal is of the value, not of its type)
+        with pytest.raises(ValueError, match="above 0"):
+            stack.gcs.takeoff(np.float32(-2.0))
+    finally:
+        stack.close()

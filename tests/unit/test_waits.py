@@ -12,7 +12,7 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
 from gcs_tools.mavclient import Connection, Endpoint
-from qball_flights.harness import SitlStack
+from qball_flights.harness import SitlStack, _Resources
 from qball_flights.waits import Seen, wait_for
 
 
@@ -34,6 +34,7 @@ class _Stack:
 
     def __init__(self, conn: Connection):
         self.gcs = _Gcs(conn)
+        self._res = _Resources()  # running: the stack's waits check that it is
 
     def poll_sim(self) -> None:
         pass
@@ -121,3 +122,84 @@ def test_an_item_reached_twice_gives_its_last_arrival(link):
     assert st.reached == [0, 1, 0]
     assert stack.wait_mission_item_reached(0, timeout_s=1.0) == pytest.approx(3.000)
     assert stack.wait_mission_item_reached(1, timeout_s=1.0) == pytest.approx(1.500)
+
+
+def _await_wait_begun(conn: Connection, timeout_s: float = 30.0) -> None:
+    """Until the wait of the main thread has put its listener on ``conn`` (a hang bound)."""
+    deadline = time.monotonic() + timeout_s
+    while not conn.listeners and time.monotonic() < deadline:
+        time.sleep(0.01)
+
+
+def test_a_held_clock_nobody_releases_fails_the_wait_after_the_grace(link, monkeypatch):
+    """Given the simulator holds its clock and nobody releases it, Then a wait fails once no
+    new sim time came for HELD_GRACE_WALL_S of wall time (here 0.3 s; the wall guard, 20 s
+    here, 10 + 20 s per sim second of the timeout, is not what ends it), with the fix."""
+    from qball_flights import waits
+
+    monkeypatch.setattr(waits, "HELD_GRACE_WALL_S", 0.3, raising=False)
+    monkeypatch.setattr(waits, "WALL_BASE_S", 10.0)
+    conn, send = link
+    stack = _Stack(conn)
+    stack.clock_held = True
+    send(_attitude(1000))
+    wall0 = time.monotonic()
+    with pytest.raises(waits.NotAchieved, match=r"the simulator holds its clock at t = 1\.00 s: "
+                       r"no new sim time for 0\.3 s of wall time; release it with "
+                       r"stack\.release_hold\(\)"):
+        wait_for(stack, lambda: False, 0.5, "never")
+    assert time.monotonic() - wall0 >= 0.3  # not before the grace
+
+
+def test_a_release_from_another_thread_during_the_wait_lets_it_pass(link, monkeypatch):
+    """Given the clock is held as a wait begins, When another thread takes the ground
+    station's lock (as SitlStack.release_hold does) during the wait and the clock runs again,
+    Then the wait passes: it does not keep the lock while it waits for datagrams. (With the
+    lock kept, the release would come only after the wait failed, at its wall guard.)"""
+    from qball_flights import waits
+
+    monkeypatch.setattr(waits, "HELD_GRACE_WALL_S", 20.0, raising=False)  # beyond any delay
+    monkeypatch.setattr(waits, "WALL_BASE_S", 5.0)
+    conn, send = link
+    stack = _Stack(conn)
+    stack.clock_held = True
+    st = conn.state
+    send(_attitude(1000))
+
+    def release():
+        _await_wait_begun(conn)
+        with stack.gcs.lock:
+            stack.clock_held = False
+            send(_attitude(1020), mavlink.MAVLink_mission_item_reached_message(0),
+                 _attitude(1040))
+
+    releaser = threading.Thread(target=release, daemon=True)
+    releaser.start()
+    try:
+        assert wait_for(stack, lambda: 0 in st.reached, 0.5, "item 0") == pytest.approx(1.020)
+    finally:
+        releaser.join(30.0)
+
+
+def test_a_clock_that_is_not_held_is_not_failed_by_the_grace(link, monkeypatch):
+    """A clock that stands still without being held (a slow or loaded machine) keeps the
+    stall guard of 60 s: the wait passes when the message comes after the grace."""
+    from qball_flights import waits
+
+    monkeypatch.setattr(waits, "HELD_GRACE_WALL_S", 0.1, raising=False)
+    conn, send = link
+    stack = _Stack(conn)
+    st = conn.state
+    send(_attitude(1000))
+
+    def late():
+        _await_wait_begun(conn)
+        time.sleep(0.5)  # five graces of no new sim time
+        send(mavlink.MAVLink_mission_item_reached_message(0), _attitude(1020))
+
+    sender = threading.Thread(target=late, daemon=True)
+    sender.start()
+    try:
+        assert wait_for(stack, lambda: 0 in st.reached, 0.5, "item 0") == pytest.approx(1.000)
+    finally:
+        sender.join(30.0)
