@@ -13,6 +13,9 @@ from __future__ import annotations
 import socket
 import time
 
+import numpy as np
+import pytest
+
 from qball_common.truthlog import read_truth_log
 from qball_common import truth_layout as sl
 from test_stack import (  # noqa: F401  (start, stack, ground_station: fixtures used here)
@@ -78,6 +81,13 @@ def test_mocap_loss_lands_the_vehicle_and_its_return_ends_the_failsafe(stack, gr
     print(f"after the drop: fastest descent {-vz.min():.2f} m/s, z from "
           f"{log.pos_enu_m[down, 2].max():.2f} m")
     assert vz.min() > -1.0, f"descent at {-vz.min():.2f} m/s after the loss: it fell"
+    # the landing's own descent (README "Failsafes": 0.3 m/s, MPC_LAND_SPEED): from 1 s after
+    # the failsafe to 0.15 m above the ground, the median vertical speed of the truth
+    landing = (t > t_fs + 1.0) & (log.pos_enu_m[:, 2] > 0.15)
+    vz_landing = float(np.median(log.state[landing, sl.X_VEL + 2]))
+    print(f"landing on dead reckoning: median descent {-vz_landing:.3f} m/s over "
+          f"{landing.sum() / 250:.1f} s")
+    assert landing.sum() > 250 and -vz_landing == pytest.approx(0.3, abs=0.05)
 
     # When the samples come back, Then the failsafe ends and the vehicle can fly again
     assert _set_sim_param(stack.sim_port, "SIM_MOCAP_DROP", 0.0) == 0.0

@@ -215,6 +215,6 @@ def test_fuzz_every_endpoint_during_the_paper_flight(tmp_path, set_cache, signed
         a, b = res.ref_metrics[k], res.metrics[k]
         assert abs(b - a) <= 0.10 * a, f"{k}: fuzzed {b}, reference {a}"
     assert res.metrics["diverged"] is False
-    assert res.max_pos_diff_m < 1e-5, f"the fuzz changed the flight: {res.max_pos_diff_m} m"
+    assert res.max_pos_diff_m < 1e-6, f"the fuzz changed the flight: {res.max_pos_diff_m} m"
     assert res.worst_metric_rel <= 1e-6
     assert not math.isnan(res.max_pos_diff_m)

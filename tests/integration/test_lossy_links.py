@@ -746,7 +746,7 @@ def test_the_lockstep_paper_flight_through_10_percent_hil_loss_is_the_loss_free_
     assert np.all(np.diff(wire_log.t_s) > 0)
     dpos = float(np.max(np.abs(wire_log.pos_enu_m - ref.log.pos_enu_m)))
     print(f"max |position difference| lossy wire vs in-process: {dpos:.3g} m")
-    assert dpos < 1e-5
+    assert dpos < 1e-6
 
     m_wire = flight_metrics(wire_log, paper_reference_array(wire_log.t_s, 0.0))
     print("axis  lossy HIL   in-process (no loss)   bound")

@@ -343,7 +343,7 @@ def test_paper_flight_through_the_processes_matches_the_in_process_flight(stack,
     np.testing.assert_array_equal(wire.t_s, ref.log.t_s)
     dpos = float(np.max(np.abs(wire.pos_enu_m - ref.log.pos_enu_m)))
     print(f"max |position difference| wire vs in-process: {dpos:.3g} m")
-    assert dpos < 1e-5
+    assert dpos < 1e-6
     assert np.all(wire.payload_pos_enu_m[:, 2] >= 0.0)
 
     m_wire = flight_metrics(wire, paper_reference_array(wire.t_s, 0.0))

@@ -10,7 +10,7 @@ import pytest
 from qball_common.bus import ThreadedPublisher
 from qball_common.net import free_tcp_port
 
-pytest.importorskip("zenoh")
+import zenoh  # noqa: E402,F401  (a core dependency: never skipped)
 
 
 @dataclass(frozen=True)

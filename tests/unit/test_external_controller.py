@@ -249,6 +249,12 @@ def test_the_pd_example_flies_the_paper_and_rbf_beats_it_in_x_and_y():
     assert m["mean_abs_err_z_5_35_m"] < 0.03 and m["swing_max_5_35_deg"] < 25.0
     for ax in "xy":
         assert r[f"mean_abs_err_{ax}_5_35_m"] < 0.5 * m[f"mean_abs_err_{ax}_5_35_m"], ax
+    # the README's figures ("Bring your own controller"), to their last digit
+    for metrics, figures in ((m, (0.134, 0.092, 0.016)), (r, (0.028, 0.019, 0.0007))):
+        for ax, fig in zip("xyz", figures):
+            digits = len(f"{fig}".split(".")[1])
+            assert metrics[f"mean_abs_err_{ax}_5_35_m"] == pytest.approx(
+                fig, abs=0.5 * 10 ** -digits), (ax, metrics[f"mean_abs_err_{ax}_5_35_m"], fig)
     # same seed, same flight: the Python path of a controller of one's own is deterministic
     again = fly_paper(PD_SPEC, "strong", 0, duration_s=8.0)
     assert np.array_equal(again.log.state, pd.log.state[:len(again.log.state)])
