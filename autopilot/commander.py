@@ -51,10 +51,11 @@ experiment trajectory (e.g. the paper's helix) or a mission trajectory is passed
 
 Attitude failure (PX4's failure detector, ``FD_FAIL_R`` / ``FD_FAIL_P``): armed, a roll beyond
 ``fail_roll_deg`` or a pitch beyond ``fail_pitch_deg`` (60 deg, twice the controllers' tilt
-limit) held for ``fail_roll_trigger_s`` / ``fail_pitch_trigger_s`` (0.3 s) of sim time means the
-vehicle is out of control (tipped over on the ground, tumbling in the air: a broken controller
-of one's own, a motor that is too slow): the motors are cut at once, in the air too, rather
-than drive a tumbling vehicle on (PX4 cuts them in its take-off lockdown, or terminates the
+limit) for ``fail_roll_trigger_s`` / ``fail_pitch_trigger_s`` (0.3 s) of sim time, summed until
+the attitude has been back within the limits that long (a fast tumble passes them again and
+again), means the vehicle is out of control (tipped over on the ground, tumbling in the air:
+a broken controller of one's own, a motor that is too slow): the motors are cut at once, in
+the air too, rather than drive a tumbling vehicle on (PX4 cuts them in its take-off lockdown, or terminates the
 flight when that is enabled). 0 turns a check off. Arming is refused again by the tilt check
 of the preflight (``COM_ARM_TILT``) until the vehicle is level.
 """
@@ -233,9 +234,13 @@ class Commander:
         self._was_armed = False  # armed at the last update (an arming is seen there)
         self._armed_at_s = 0.0
         self._airborne_since_arm = False  # off the ground since the arming
-        #: since when the roll / pitch has been beyond its failure limit (None: within it)
-        self._roll_fail_since: float | None = None
-        self._pitch_fail_since: float | None = None
+        #: the attitude-failure check's episode (:meth:`_update_attitude_failure`): the time
+        #: beyond a limit in it, s; the sim time of its last step beyond; which limits were
+        #: passed in it ("R", "P"); None: no episode open
+        self._att_beyond_s = 0.0
+        self._att_last_beyond_s: float | None = None
+        self._att_axes: set[str] = set()
+        self._att_last_t_s: float | None = None
 
     @property
     def position_enu_m(self) -> np.ndarray:
@@ -823,37 +828,54 @@ class Commander:
                          f"(COM_DISARM_PRFLT)")
 
     def _update_attitude_failure(self, t_s: float) -> None:
-        """Cut the motors of an armed vehicle whose roll or pitch has been beyond its failure
-        limit for the trigger time (module doc)."""
+        """Cut the motors of an armed vehicle that has been beyond an attitude limit
+        (``fail_roll_deg``, ``fail_pitch_deg``) for the trigger time (module doc).
+
+        The time beyond either limit is summed over an episode that ends only once the
+        attitude has stayed within both for the trigger time: a tumbling vehicle, whose
+        angles pass the limits again and again (Euler angles share one flip between roll and
+        pitch), is caught as a held tilt is. The trigger time is that of the limits passed
+        in the episode (``fail_roll_trigger_s`` / ``fail_pitch_trigger_s``; the shorter when
+        both)."""
+        last_t, self._att_last_t_s = self._att_last_t_s, t_s
         if not self.armed:
-            self._roll_fail_since = self._pitch_fail_since = None
+            self._end_attitude_episode()
             return
         p = self.params
         roll_deg = math.degrees(abs(float(self._eul[0])))
         pitch_deg = math.degrees(abs(float(self._eul[1])))
-        roll_beyond = 0.0 < p.fail_roll_deg < roll_deg
-        pitch_beyond = 0.0 < p.fail_pitch_deg < pitch_deg
-        if not roll_beyond:
-            self._roll_fail_since = None
-        elif self._roll_fail_since is None:
-            self._roll_fail_since = t_s
-        if not pitch_beyond:
-            self._pitch_fail_since = None
-        elif self._pitch_fail_since is None:
-            self._pitch_fail_since = t_s
-        why = ""
-        if (self._roll_fail_since is not None
-                and t_s - self._roll_fail_since >= p.fail_roll_trigger_s):
-            why = (f"roll {roll_deg:.0f} deg beyond FD_FAIL_R {p.fail_roll_deg:g} deg for "
-                   f"{p.fail_roll_trigger_s:g} s")
-        elif (self._pitch_fail_since is not None
-                and t_s - self._pitch_fail_since >= p.fail_pitch_trigger_s):
-            why = (f"pitch {pitch_deg:.0f} deg beyond FD_FAIL_P {p.fail_pitch_deg:g} deg for "
-                   f"{p.fail_pitch_trigger_s:g} s")
-        if why:
-            self.say(2, f"failsafe: attitude failure ({why}): motors cut")
+        axes = set()
+        if 0.0 < p.fail_roll_deg < roll_deg:
+            axes.add("R")
+        if 0.0 < p.fail_pitch_deg < pitch_deg:
+            axes.add("P")
+        open_ = self._att_last_beyond_s is not None
+        if axes:
+            if open_ and last_t is not None:
+                self._att_beyond_s += t_s - last_t
+            self._att_axes |= axes
+            self._att_last_beyond_s = t_s
+        if not self._att_axes:
+            return
+        trigger_s = min(p.fail_roll_trigger_s if a == "R" else p.fail_pitch_trigger_s
+                        for a in self._att_axes)
+        if not axes:
+            if t_s - self._att_last_beyond_s >= trigger_s:
+                self._end_attitude_episode()  # within the limits long enough: recovered
+            return
+        if self._att_beyond_s + 1e-9 >= trigger_s:
+            limits = " / ".join(f"FD_FAIL_{a} {p.fail_roll_deg if a == 'R' else p.fail_pitch_deg:g}"
+                                for a in ("R", "P") if a in self._att_axes)
+            self.say(2, f"failsafe: attitude failure (roll {roll_deg:.0f} deg, pitch "
+                        f"{pitch_deg:.0f} deg: beyond {limits} deg for "
+                        f"{self._att_beyond_s:.2f} s): motors cut")
             self._disarm("attitude failure: disarmed")
-            self._roll_fail_since = self._pitch_fail_since = None
+            self._end_attitude_episode()
+
+    def _end_attitude_episode(self) -> None:
+        self._att_beyond_s = 0.0
+        self._att_last_beyond_s = None
+        self._att_axes = set()
 
     def _update_failsafes(self, t_s: float) -> None:
         p = self.params

@@ -412,8 +412,8 @@ def _wind_parsers(sub, simlink, quiet) -> None:
     when = p.add_mutually_exclusive_group()
     when.add_argument("--at", type=_when, default=None, metavar="T|+S",
                       help="T: flight time of the gust (s since arming); +S: S sim seconds "
-                           f"from now; at most {GUST_TIME_MAX_S:g} s, the simulator's "
-                           "bound on times (default: now)")
+                           f"from now; at most {GUST_TIME_MAX_S:g} s, as the simulator "
+                           "takes (default: now)")
     when.add_argument("--delay", type=ca.float_in(0.0, GUST_TIME_MAX_S), default=None,
                       metavar="S", help="the same as --at +S")
 
@@ -535,10 +535,6 @@ def _load(path: Path):
             from None
 
 
-#: the extensions of the mission files gcs_tools.missionfile.save_mission writes
-_MISSION_SUFFIXES = (".plan", ".waypoints", ".txt")
-
-
 def _check_output(path: Path, mission: bool = False) -> None:
     """InputError (bad input, exit 2) unless ``path`` can be written as a file: not a
     directory, in a directory that exists; ``mission``: and with a mission file's extension.
@@ -548,10 +544,12 @@ def _check_output(path: Path, mission: bool = False) -> None:
         raise InputError(f"{path}: is a directory")
     if not path.parent.is_dir():
         raise InputError(f"{path.parent}: no such directory")
-    if mission and path.suffix.lower() not in _MISSION_SUFFIXES:
-        raise InputError(f"{path}: unknown mission file extension "
-                         f"{path.suffix or '(none)'!r}; use .waypoints (or .txt) for QGC WPL "
-                         f"110 or .plan for QGroundControl")
+    if mission:
+        from gcs_tools.missionfile import MissionFileError, mission_file_suffix
+        try:
+            mission_file_suffix(path)
+        except MissionFileError as exc:
+            raise InputError(str(exc)) from None
 
 
 def _signing(args):

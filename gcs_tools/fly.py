@@ -585,10 +585,10 @@ def make_safe(conn: Connection, console: Console, *, hold: bool = False) -> str:
     on the ground it disarms; disarmed it is left alone."""
     st = conn.state
     conn.drain(0.1)  # the latest HEARTBEAT / EXTENDED_SYS_STATE
-    conn.await_landed_state()  # not yet reported (just connected): counts as airborne
-    airborne = st.landed != "ON_GROUND" or st.relative_alt_m > 0.1
     if not st.armed:
         return "the vehicle is disarmed; nothing to do"
+    conn.await_landed_state()  # not yet reported (just connected): counts as airborne
+    airborne = st.landed != "ON_GROUND" or st.relative_alt_m > 0.1
     if not airborne:
         _send(conn, _ARM, (0.0,), "disarm", console)
         return "the vehicle was armed on the ground and is now disarming"

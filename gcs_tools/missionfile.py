@@ -42,6 +42,7 @@ from qball_common.geodesy import GeoOrigin, enu_to_geodetic, geodetic_to_enu
 from qball_common import mission_limits as limits
 
 __all__ = [
+    "mission_file_suffix",
     "MissionItem",
     "Mission",
     "MissionFileError",
@@ -614,6 +615,13 @@ def write_plan(mission: Mission, path: PathLike) -> None:
 
 _READERS = {".waypoints": read_waypoints, ".txt": read_waypoints, ".plan": read_plan}
 _WRITERS = {".waypoints": write_waypoints, ".txt": write_waypoints, ".plan": write_plan}
+
+
+def mission_file_suffix(path: PathLike) -> str:
+    """The mission-file extension of ``path`` (.waypoints, .txt, .plan), lower case;
+    MissionFileError naming the file for any other (checked before anything is read or
+    written)."""
+    return _suffix(path)
 
 
 def _suffix(path: PathLike) -> str:

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 from qball_common.mavwire import mavlink  # the MAVLink 2 dialect, set up once
 
 from qball_common.ports import SIM_BASE_PORT
-from qball_common.wind import GUST_PEAK_MAX_M_S
+from qball_common.wind import GUST_PEAK_MAX_M_S, GUST_TIME_MAX_S
 
 from gcs_tools.mavclient import (CommandRejected, Connection, Endpoint, GcsError, command_long,
                                  param_list, param_read, param_set, result_name)
@@ -39,10 +39,6 @@ WIND_PARAMS = {"speed_m_s": "SIM_WIND_SPD", "dir_from_deg": "SIM_WIND_DIR",
                "turbulence": "SIM_WIND_TURB", "t0_s": "SIM_WIND_T0"}
 GUST_COMMAND = mavlink.MAV_CMD_USER_1
 _GUST_FROM_NOW, _GUST_FLIGHT_TIME = 0.0, 1.0  # param6 of the gust command
-#: the latest time of a gust, s (flight time, or sim seconds from now): the bound the
-#: simulator's sim-control endpoint puts on the times it takes (SIM_WIND_T0, SIM_HOLD_AT:
-#: [0, 1e6] s in sitl.simparams). The time travels as a float32 (param5), 1/16 s apart here
-GUST_TIME_MAX_S = 1.0e6
 #: the compass points of the multiples of 45 deg, from 0 (north)
 _COMPASS_POINTS = ("north", "north-east", "east", "south-east", "south", "south-west", "west",
                    "north-west")
@@ -80,6 +76,8 @@ def direction_note(dir_from_deg: float) -> str:
     if 0.0 <= dir_from_deg < 360.0:
         return ""
     wrapped = dir_from_deg % 360.0
+    if wrapped >= 360.0:  # a tiny negative direction: -1e-20 % 360 is 360.0 in floats
+        wrapped = 0.0
     note = f"{dir_from_deg:.10g} deg is {wrapped:.10g} deg"
     if wrapped % 45.0 == 0.0:
         note += f", from the {_COMPASS_POINTS[int(wrapped // 45.0)]}"

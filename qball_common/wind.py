@@ -47,6 +47,10 @@ __all__ = ["MEAN_SPEED_MAX_M_S", "GUST_PEAK_MAX_M_S", "DIRECTION_LIMIT_DEG",
 MEAN_SPEED_MAX_M_S = 40.0
 #: the largest gust peak any input accepts, m/s
 GUST_PEAK_MAX_M_S = 40.0
+#: the latest time of a gust, s (flight time since arming, or sim seconds from now), as the
+#: sim-control times SIM_WIND_T0 and SIM_HOLD_AT (at most 1e6 s); it travels as a float32
+#: (the gust command's param5), 1/16 s apart at this magnitude
+GUST_TIME_MAX_S = 1.0e6
 #: directions (either convention) are accepted in [-DIRECTION_LIMIT_DEG, DIRECTION_LIMIT_DEG]
 DIRECTION_LIMIT_DEG = 360.0
 TURBULENCE_SCALE_MAX = 10.0

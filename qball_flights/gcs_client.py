@@ -54,6 +54,11 @@ class _BufferedSocket:
                     self.dropped += 1
                 self._queue.append(item)
 
+    @property
+    def pending(self) -> bool:
+        """Datagrams wait in the queue (a select on the socket would not see them)."""
+        return bool(self._queue)
+
     def recvfrom(self, n: int):
         with self._lock:
             if self._queue:

@@ -509,9 +509,10 @@ class SitlStack(_Running):
             dead = self.dead_process()
             if dead:
                 raise StackError(dead)
-            if self.sim_param_get("SIM_HOLD") == 1.0:
-                self._set_clock_held(True)
-                return
+            with self.gcs.lock:
+                if self.sim_param_get("SIM_HOLD") == 1.0:
+                    self._set_clock_held(True)
+                    return
             if time.monotonic() > deadline:
                 raise StackError(f"the simulator did not hold its clock within "
                                  f"{timeout_wall_s:g} s (hold_at_s={self.options.hold_at_s})")
@@ -521,13 +522,15 @@ class SitlStack(_Running):
     def release_hold(self) -> None:
         """Let the held clock run (SIM_HOLD = 0); :attr:`clock_held` is False from the echo
         on. It may come from another thread while a wait runs (the wait lets it through)."""
-        self.sim_param_set("SIM_HOLD", 0.0)
-        self._set_clock_held(False)
+        with self.gcs.lock:  # (a wait in another thread reads the flag under this lock)
+            self.sim_param_set("SIM_HOLD", 0.0)
+            self._set_clock_held(False)
 
     def hold(self) -> None:
         """Hold the clock now (SIM_HOLD = 1)."""
-        self.sim_param_set("SIM_HOLD", 1.0)
-        self._set_clock_held(True)
+        with self.gcs.lock:
+            self.sim_param_set("SIM_HOLD", 1.0)
+            self._set_clock_held(True)
 
     def _set_clock_held(self, held: bool) -> None:
         """What the simulator's echo of SIM_HOLD said, before its next HEARTBEAT (1 Hz of wall

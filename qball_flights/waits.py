@@ -204,7 +204,9 @@ def wait_for(stack, cond: Callable[[], bool], timeout_s: float, expected: str, *
                                       "stack.release_hold()" if held else ""))
                     break
             # the lock is free while we wait: another thread's release_hold() goes through
-            select.select([conn.sock], [], [], 0.05)
+            # (and the harness's pump may queue datagrams: then read them at once)
+            if not getattr(conn.sock, "pending", False):
+                select.select([conn.sock], [], [], 0.05)
     finally:
         with gcs.lock:
             conn.listeners.remove(check)

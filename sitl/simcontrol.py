@@ -9,7 +9,7 @@ from __future__ import annotations
 import math
 
 from qball_common import frames
-from qball_common.wind import GUST_PEAK_MAX_M_S
+from qball_common.wind import GUST_PEAK_MAX_M_S, GUST_TIME_MAX_S
 from .flightclock import FlightClock
 from .params import GustParams
 from .simparams import PARAM_INDEX, SIM_PARAMS
@@ -120,8 +120,10 @@ class SimControl:
                         ("hold", hold_s), ("time", at_s)):
             if not math.isfinite(v):
                 raise ValueError(f"gust {name} must be finite, got {v!r}")
-        if peak_m_s < 0 or rise_s <= 0 or hold_s < 0 or at_s < 0 or peak_m_s > GUST_PEAK_MAX_M_S:
-            raise ValueError(f"gust needs 0 <= peak <= {GUST_PEAK_MAX_M_S:g} m/s, rise > 0, hold >= 0, time >= 0; "
+        if (peak_m_s < 0 or rise_s <= 0 or hold_s < 0 or not 0 <= at_s <= GUST_TIME_MAX_S
+                or peak_m_s > GUST_PEAK_MAX_M_S):
+            raise ValueError(f"gust needs 0 <= peak <= {GUST_PEAK_MAX_M_S:g} m/s, rise > 0, hold >= 0, "
+                             f"0 <= time <= {GUST_TIME_MAX_S:g} s; "
                              f"got {peak_m_s}, {rise_s}, {hold_s}, {at_s}")
         if not -360.0 <= compass_from_deg <= 360.0:
             raise ValueError(f"gust direction must be in [-360, 360] deg, got {compass_from_deg}")

@@ -213,7 +213,7 @@ CASES: list[tuple[str, tuple[str, ...], str]] = [
     ("qball-gcs", ("mission", "download", "--connect", "tcp:1.2.3.4:5"), "--connect"),
     ("qball-gcs", ("mission", "download", "--sysid", "256"), "--sysid"),
     # an output file that cannot be written: refused before anything is downloaded
-    ("qball-gcs", ("mission", "download", "-o", "{dir}", *LINK), "bad_inputs"),
+    ("qball-gcs", ("mission", "download", "-o", "{dir}", *LINK), "is a directory"),
     ("qball-gcs", ("mission", "download", "-o", "{in_missing_dir}", *LINK),
      "no_such_dir: no such directory"),
     ("qball-gcs", ("mission", "download", "-o", "back.kml", *LINK),

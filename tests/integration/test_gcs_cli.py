@@ -1190,6 +1190,8 @@ def test_the_gust_time_is_bounded_as_the_simulator_bounds_its_times():
     assert [direction_note(d) for d in (0, 359.5, 360, 765, -90, 400)] == [
         "", "", "360 deg is 0 deg, from the north", "765 deg is 45 deg, from the north-east",
         "-90 deg is 270 deg, from the west", "400 deg is 40 deg"]
+    # a tiny negative direction wraps to 0 (in floats -1e-20 % 360 is 360.0)
+    assert direction_note(-1e-20) == "-1e-20 deg is 0 deg, from the north"
 
 
 def test_a_gust_at_a_flight_time_waits_for_the_arming(sitl):

@@ -7,6 +7,8 @@ clock, stepped here at 250 Hz with an estimate ``E`` of a vehicle hovering at 1 
 """
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 
 from autopilot.commander import RESULT_TEMPORARILY_REJECTED, Commander, LandedState, Mode
@@ -164,8 +166,8 @@ def test_attitude_failure_cuts_the_motors_after_its_trigger_time():
         assert not c.armed
         texts = [text for sev, text in c.messages if sev == 2]
         limit = "FD_FAIL_R 60 deg" if name == "roll" else "FD_FAIL_P 60 deg"
-        assert any(text.startswith(f"failsafe: attitude failure ({name} ") and limit in text
-                   and text.endswith("motors cut") for text in texts), texts
+        assert any(text.startswith("failsafe: attitude failure (roll ") and f"beyond {limit}"
+                   in text and text.endswith("motors cut") for text in texts), texts
         # the arming is refused until the vehicle is level again
         result, why = c.request_arm(True)
         assert result != 0 and "not level" in why, why
@@ -175,12 +177,47 @@ def test_attitude_within_its_limit_or_not_for_long_keeps_flying():
     c, E = _hovering()
     t = _run(c, E, 0.0, 0.5, True)
     t = _run(c, _tilted(E, 55.0, -55.0), t, 2.0, True)  # steep but within 60 deg
-    # beyond the limit, but each time for less than the trigger time
+    # beyond the limit, each time for less than the trigger time and then back within it for
+    # longer than that (a recovered excursion ends the episode)
     for _ in range(5):
         t = _run(c, _tilted(E, 80.0), t, c.params.fail_roll_trigger_s - 0.05, True)
-        t = _run(c, E, t, 0.1, True)
+        t = _run(c, E, t, c.params.fail_roll_trigger_s + 0.05, True)
     assert c.armed and c.failsafe == ""
     # 0 turns the check off
     c.params.fail_roll_deg = 0.0
     _run(c, _tilted(E, 120.0), t, 2.0, True)
     assert c.armed
+
+
+def _tumbling(E: np.ndarray, axis: str, angle_deg: float) -> np.ndarray:
+    """E of a vehicle turned by ``angle_deg`` about its body ``axis`` ("x" roll, "y" pitch),
+    as the estimator gives it: Z-Y-X Euler angles (roll in [-180, 180], pitch in [-90, 90])."""
+    from scipy.spatial.transform import Rotation
+
+    with warnings.catch_warnings():  # (at exactly +-90 deg of pitch: "gimbal lock")
+        warnings.simplefilter("ignore", UserWarning)
+        yaw, pitch, roll = Rotation.from_euler(axis, angle_deg, degrees=True).as_euler("ZYX")
+    T = E.copy()
+    T[cl.E_EUL:cl.E_EUL + 3] = (roll, pitch, yaw)
+    return T
+
+
+def test_a_vehicle_tumbling_at_any_rate_has_its_motors_cut():
+    # a fast tumble passes the limits again and again, each time for less than the trigger
+    # time, and one pitch flip reads partly as roll (180 deg upside down) and partly as pitch:
+    # the time beyond is summed over the tumble, so every rate is caught within about
+    # 1.5 x the trigger time (before: rolls above ~800 deg/s and pitches above ~600 deg/s
+    # were never caught)
+    for axis in ("x", "y"):
+        for rate_deg_s in (360.0, 720.0, 900.0, 1200.0, 2000.0, 5000.0):
+            c, E = _hovering()
+            t = _run(c, E, 0.0, 0.5, True)
+            t_start, angle = t, 0.0
+            while c.armed and t - t_start < 2.0:
+                t += DT_S
+                angle += rate_deg_s * DT_S
+                c.update(t, DT_S, _tumbling(E, axis, angle), True)
+            assert not c.armed, (axis, rate_deg_s)
+            assert t - t_start <= 1.5 * c.params.fail_roll_trigger_s + 0.3, \
+                (axis, rate_deg_s, t - t_start)
+            assert any("failsafe: attitude failure (roll " in text for _, text in c.messages)

@@ -112,3 +112,14 @@ def test_the_clock_holds_at_a_sim_time_and_on_disarm_and_is_released_by_paramete
         ok, why = ctl.set(name, value)
         assert not ok and name in why
     assert clock.held
+
+
+def test_a_gust_later_than_the_latest_time_is_refused():
+    # the bound the ground station checks too (qball-gcs wind gust --at, GUST_TIME_MAX_S)
+    from qball_common.wind import GUST_TIME_MAX_S
+
+    ctl = SimControl(_sim())
+    for reference in (GUST_FROM_NOW, GUST_FLIGHT_TIME):
+        with pytest.raises(ValueError, match=r"0 <= time <= 1e\+06 s"):
+            ctl.gust(3.0, 90.0, 0.5, 1.0, GUST_TIME_MAX_S * 1.000001, reference)
+        ctl.gust(3.0, 90.0, 0.5, 1.0, GUST_TIME_MAX_S, reference)  # the latest is taken
