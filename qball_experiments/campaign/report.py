@@ -92,58 +92,57 @@ def write_report(db: CampaignDB, name: str, out_dir: Path, *, plots: bool = True
     verdict_failures: list[str] = []  # finished flights that failed the flight verdict
     cols = ["flight_id", "cell", "controller", "wind", "gust", "seed", "status", "error",
             "failed", "failure", "worker", "wall_s"]
+    csv_rows: list[tuple[list, dict]] = []  # (the row's first columns, its metrics)
+    for spec in expand(grid):
+        fid = flight_id(spec)
+        res = db.result(fid)
+        if res is None:
+            continue
+        status, error, metrics, worker, wall = res
+        if metric_names is None and status in FINAL_STATUSES:
+            metric_names = [m for m in metrics if m != "diverged"]
+        label = cell_label(spec)
+        c = cells.setdefault(label, {"spec": cell_of(spec), "n_flights": 0,
+                                     **{f"n_{s}": 0 for s in FLIGHT_STATUSES},
+                                     "n_failed_verdict": 0,
+                                     "_vals": {m: [] for m, _, _ in TABLE_METRICS}})
+        c["n_flights"] += 1
+        c[f"n_{status}"] = c.get(f"n_{status}", 0) + 1
+        failed, failure = "", ""
+        if status in FINAL_STATUSES:  # the one failed-flight rule (README "Flight verdicts")
+            verdict = flight_verdict({**metrics, "error": error})
+            failed, failure = verdict.failed, "; ".join(verdict.reasons)
+            if verdict.failed:
+                c["n_failed_verdict"] += 1
+                verdict_failures.append(f"{fid} ({label}, seed {spec['seed']}): {failure}")
+        if status == "ok":
+            for m in c["_vals"]:
+                v = metrics.get(m)
+                if isinstance(v, (int, float)) and not isinstance(v, bool):
+                    c["_vals"][m].append(float(v))
+        if status not in FINAL_STATUSES:
+            failures.append(f"{fid} ({label}, seed {spec['seed']}) on {worker or '?'}: "
+                            f"{status}: {error}")
+        csv_rows.append(([fid, label, spec["controller"], spec["wind"],
+                          spec.get("gust_name", "none"), spec["seed"], status, error,
+                          failed, failure, worker, "" if wall is None else f"{wall:.4f}"],
+                         metrics))
+        if is_plain(spec, grid) and status in FINAL_STATUSES:
+            fs = FlightSpec(spec["controller"], spec["wind"], spec["seed"],
+                            spec["swing_control"], spec["onset_s"], spec["estimator"])
+            plain_rows.append(flight_row(fs, metrics, error or ""))
+            if spec["seed"] == 0:
+                arrays = db.arrays(fid)
+                if arrays is not None:
+                    logs[group_key(spec["controller"], spec["wind"],
+                                   spec["swing_control"])] = arrays
+    # a row of a flight that did not finish (no metrics) is written too, also before the first
+    # finished flight: the metric columns are those of the finished flights
     with open(out_dir / "results.csv", "w", encoding="utf-8", newline="") as f:
         w = csv.writer(f, lineterminator="\n")
-        header_written = False
-        for spec in expand(grid):
-            fid = flight_id(spec)
-            res = db.result(fid)
-            if res is None:
-                continue
-            status, error, metrics, worker, wall = res
-            if metric_names is None and status in FINAL_STATUSES:
-                metric_names = [m for m in metrics if m != "diverged"]
-            if not header_written and metric_names is not None:
-                w.writerow(cols + metric_names)
-                header_written = True
-            label = cell_label(spec)
-            c = cells.setdefault(label, {"spec": cell_of(spec), "n_flights": 0,
-                                         **{f"n_{s}": 0 for s in FLIGHT_STATUSES},
-                                         "n_failed_verdict": 0,
-                                         "_vals": {m: [] for m, _, _ in TABLE_METRICS}})
-            c["n_flights"] += 1
-            c[f"n_{status}"] = c.get(f"n_{status}", 0) + 1
-            failed, failure = "", ""
-            if status in FINAL_STATUSES:  # the one failed-flight rule (README "Flight verdicts")
-                verdict = flight_verdict({**metrics, "error": error})
-                failed, failure = verdict.failed, "; ".join(verdict.reasons)
-                if verdict.failed:
-                    c["n_failed_verdict"] += 1
-                    verdict_failures.append(f"{fid} ({label}, seed {spec['seed']}): {failure}")
-            if status == "ok":
-                for m in c["_vals"]:
-                    v = metrics.get(m)
-                    if isinstance(v, (int, float)) and not isinstance(v, bool):
-                        c["_vals"][m].append(float(v))
-            if status not in FINAL_STATUSES:
-                failures.append(f"{fid} ({label}, seed {spec['seed']}) on {worker or '?'}: "
-                                f"{status}: {error}")
-            if header_written:
-                w.writerow([fid, label, spec["controller"], spec["wind"],
-                            spec.get("gust_name", "none"), spec["seed"], status, error, failed,
-                            failure, worker, "" if wall is None else f"{wall:.4f}"]
-                           + [metrics.get(m, "") for m in metric_names])
-            if is_plain(spec, grid) and status in FINAL_STATUSES:
-                fs = FlightSpec(spec["controller"], spec["wind"], spec["seed"],
-                                spec["swing_control"], spec["onset_s"], spec["estimator"])
-                plain_rows.append(flight_row(fs, metrics, error or ""))
-                if spec["seed"] == 0:
-                    arrays = db.arrays(fid)
-                    if arrays is not None:
-                        logs[group_key(spec["controller"], spec["wind"],
-                                       spec["swing_control"])] = arrays
-        if not header_written:
-            w.writerow(cols)
+        w.writerow(cols + (metric_names or []))
+        for first, metrics in csv_rows:
+            w.writerow(first + [metrics.get(m, "") for m in (metric_names or [])])
     for c in cells.values():
         c["metrics"] = _cell_stats(c.pop("_vals"))
 

@@ -208,6 +208,32 @@ def test_cli_bad_usage_exits_2(tmp_path, capsys):
     assert not (tmp_path / "no").exists() and not (tmp_path / "o").exists()
 
 
+def test_every_stored_flight_has_its_row_in_results_csv(tmp_path):
+    """Given a campaign whose first flight (in the grid's order) did not finish and whose
+    second did, then results.csv has a row for each, the unfinished one with empty metrics
+    (before, a row ahead of the first finished flight was left out)."""
+    from qball_experiments.campaign.report import write_report
+
+    grid = grid_from_dict({"controllers": ["rbf"], "wind": ["weak"], "seeds": 2})
+    first, second = (flight_id(s) for s in expand(grid))
+    db = CampaignDB(tmp_path / "c.sqlite")
+    try:
+        db.register("two", grid)
+        db.record([{"id": first, "status": "timeout", "error": "FlightTimeout: 4 s",
+                    "metrics": {}, "worker": "w1", "wall_s": 4.0},
+                   {"id": second, "status": "ok", "error": "",
+                    "metrics": {"diverged": False, "mean_abs_err_x_5_35_m": 0.02},
+                    "worker": "w1", "wall_s": 0.2}])
+        write_report(db, "two", tmp_path / "out", plots=False)
+    finally:
+        db.close()
+    with open(tmp_path / "out" / "results.csv", encoding="utf-8") as f:
+        rows = list(csv.DictReader(f))
+    assert [(r["flight_id"], r["status"]) for r in rows] == [(first, "timeout"),
+                                                            (second, "ok")]
+    assert rows[0]["mean_abs_err_x_5_35_m"] == "" and rows[1]["mean_abs_err_x_5_35_m"] == "0.02"
+
+
 def test_database_stores_each_flight_once(tmp_path):
     """A final result is never replaced (a second copy counts as a duplicate); a failure row
     is replaced by the flight's result when a later run flies it."""

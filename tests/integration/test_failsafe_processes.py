@@ -81,7 +81,7 @@ def test_mocap_loss_lands_the_vehicle_and_its_return_ends_the_failsafe(stack, gr
     print(f"after the drop: fastest descent {-vz.min():.2f} m/s, z from "
           f"{log.pos_enu_m[down, 2].max():.2f} m")
     assert vz.min() > -1.0, f"descent at {-vz.min():.2f} m/s after the loss: it fell"
-    # the landing's own descent (README "Failsafes": 0.3 m/s, MPC_LAND_SPEED): from 1 s after
+    # the landing's own descent (README "Reliability", its Failsafes: 0.3 m/s, MPC_LAND_SPEED): from 1 s after
     # the failsafe to 0.15 m above the ground, the median vertical speed of the truth
     landing = (t > t_fs + 1.0) & (log.pos_enu_m[:, 2] > 0.15)
     vz_landing = float(np.median(log.state[landing, sl.X_VEL + 2]))
