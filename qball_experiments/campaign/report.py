@@ -11,6 +11,8 @@ from qball_experiments.campaign.store import CampaignDB, FINAL_STATUSES, FLIGHT_
 
 __all__ = ["TABLE_METRICS", "write_paper_outputs", "write_report"]
 
+#: the end of the windows of the cell table's metrics (the paper's [5, 35] s), s
+WINDOW_END_S = 35.0
 #: Metrics of the cell table (and plots), from :func:`qball_flights.inprocess.flight_metrics`.
 TABLE_METRICS = (("mean_abs_err_x_5_35_m", "mean abs err x [5,35] s, m", 4),
                  ("mean_abs_err_y_5_35_m", "mean abs err y [5,35] s, m", 4),
@@ -93,12 +95,15 @@ def write_report(db: CampaignDB, name: str, out_dir: Path, *, plots: bool = True
     cols = ["flight_id", "cell", "controller", "wind", "gust", "seed", "status", "error",
             "failed", "failure", "worker", "wall_s"]
     csv_rows: list[tuple[list, dict]] = []  # (the row's first columns, its metrics)
+    short_s: set[float] = set()  # durations of flights that end before the windows do
     for spec in expand(grid):
         fid = flight_id(spec)
         res = db.result(fid)
         if res is None:
             continue
         status, error, metrics, worker, wall = res
+        if float(spec.get("duration_s", WINDOW_END_S)) < WINDOW_END_S:
+            short_s.add(float(spec["duration_s"]))
         if metric_names is None and status in FINAL_STATUSES:
             metric_names = [m for m in metrics if m != "diverged"]
         label = cell_label(spec)
@@ -156,6 +161,12 @@ def write_report(db: CampaignDB, name: str, out_dir: Path, *, plots: bool = True
                  f"{counts['missing']} not flown yet; {counted(len(cells), 'cell')}. Cells: "
                  f"mean ± sample std [95 % CI of the mean, Student t] over the seeds that "
                  f"finished without stopping early.")
+    if short_s:
+        d = max(short_s)
+        lines.append("")
+        lines.append(f"Note: flights of {', '.join(f'{x:g}' for x in sorted(short_s))} s end "
+                     f"before {WINDOW_END_S:g} s: their [5, {WINDOW_END_S:g}] s figures (and "
+                     f"the verdict) cover [5, {d:g}] s at most.")
     lines.append("")
     lines.append("| cell | flights | failed the verdict | stopped early | did not finish | "
                  + " | ".join(lbl for _, lbl, _ in TABLE_METRICS) + " |")

@@ -232,6 +232,25 @@ def test_every_stored_flight_has_its_row_in_results_csv(tmp_path):
     assert [(r["flight_id"], r["status"]) for r in rows] == [(first, "timeout"),
                                                             (second, "ok")]
     assert rows[0]["mean_abs_err_x_5_35_m"] == "" and rows[1]["mean_abs_err_x_5_35_m"] == "0.02"
+    assert "Note:" not in (tmp_path / "out" / "table.md").read_text()  # 35 s flights
+
+
+def test_a_campaign_of_short_flights_says_what_its_windows_cover(tmp_path):
+    from qball_experiments.campaign.report import write_report
+
+    grid = grid_from_dict({"controllers": ["rbf"], "wind": ["weak"], "seeds": 1,
+                           "duration_s": 12.0})
+    (spec,) = expand(grid)
+    db = CampaignDB(tmp_path / "c.sqlite")
+    try:
+        db.register("short", grid)
+        db.record([{"id": flight_id(spec), "status": "ok", "error": "",
+                    "metrics": {"diverged": False}, "worker": "w1", "wall_s": 0.1}])
+        table, _ = write_report(db, "short", tmp_path / "out", plots=False)
+    finally:
+        db.close()
+    assert ("Note: flights of 12 s end before 35 s: their [5, 35] s figures (and the verdict) "
+            "cover [5, 12] s at most.") in table
 
 
 def test_database_stores_each_flight_once(tmp_path):
