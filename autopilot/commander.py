@@ -56,7 +56,8 @@ the attitude has been back within the limits that long (a fast tumble passes the
 again), means the vehicle is out of control (tipped over on the ground, tumbling in the air:
 a broken controller of one's own, a motor that is too slow): the motors are cut at once, in
 the air too, rather than drive a tumbling vehicle on (PX4 cuts them in its take-off lockdown, or terminates the
-flight when that is enabled). 0 turns a check off. Arming is refused again by the tilt check
+flight when that is enabled). The limits are 60 to 180 deg, as PX4's (never within twice the
+controllers' tilt limit); 180 turns a check off. Arming is refused again by the tilt check
 of the preflight (``COM_ARM_TILT``) until the vehicle is level.
 """
 from __future__ import annotations
@@ -139,7 +140,8 @@ class CommanderParams:
     # in a fraction of the wall second one ground-station command takes
     preflight_disarm_s: float = 0.0
     # PX4's failure detector (FD_FAIL_R / FD_FAIL_P, FD_FAIL_R_TTRI / FD_FAIL_P_TTRI): a roll
-    # / pitch beyond these for that long cuts the motors (module doc); 0 deg = no check
+    # / pitch beyond these for that long cuts the motors (module doc); 60 to 180 deg as PX4's
+    # (twice the controllers' tilt limit at least); 180 deg = no check (never passed)
     fail_roll_deg: float = 60.0
     fail_pitch_deg: float = 60.0
     fail_roll_trigger_s: float = 0.3
@@ -231,6 +233,7 @@ class Commander:
         self.speed_cmd: dict[str, float] = {}
         self._final_descent = False  # MISSION / RTL landing (module doc)
         self.gcs_lost = False
+        self._gcs_loss_acted = False  # the GCS-loss failsafe's action was taken (in the air)
         self._was_armed = False  # armed at the last update (an arming is seen there)
         self._armed_at_s = 0.0
         self._airborne_since_arm = False  # off the ground since the arming
@@ -267,6 +270,10 @@ class Commander:
             return False, "preflight: no position estimate (motion capture)"
         if self.failsafe:
             return False, f"preflight: failsafe active ({self.failsafe})"
+        if self.gcs_lost and self.params.gcs_loss_action:  # as PX4 with NAV_DLL_ACT set
+            return False, ("preflight: no ground station (its HEARTBEAT stopped for "
+                           "COM_GCS_TIMEOUT; NAV_GCS_ACT would act in flight): a ground "
+                           "station's HEARTBEAT ends it")
         if max(abs(self._eul[0]), abs(self._eul[1])) > self.params.max_tilt_arm_rad:
             return False, "preflight: vehicle not level"
         if self.landed != LandedState.ON_GROUND:
@@ -635,6 +642,7 @@ class Commander:
         self.trajectory = None
         self.mode = Mode.POSITION
         self.speed_cmd.clear()  # DO_CHANGE_SPEED lasts one flight
+        self._gcs_loss_acted = False  # a next flight without a ground station meets it again
         if self.failsafe in ("numerical fault", "controller fault"):  # nothing left to
             self.failsafe = ""                                             # protect: may arm
         self.say(6, why)
@@ -898,11 +906,18 @@ class Commander:
                 self.say(5, "motion capture restored")
                 self.failsafe = ""
             self._est_lost_since = None
-        if self.gcs_lost and self.armed and self.failsafe != "gcs loss" and p.gcs_loss_action:
-            self.failsafe = "gcs loss"
+        if self.gcs_lost and self.armed and p.gcs_loss_action:
             action = {1: Mode.HOLD, 2: Mode.RTL, 3: Mode.LAND}.get(p.gcs_loss_action)
-            self.say(2, f"failsafe: GCS lost, {action.name if action else 'no action'}")
-            if action is not None and self.landed != LandedState.ON_GROUND:
+            on_ground = self.landed == LandedState.ON_GROUND
+            if self.failsafe != "gcs loss":
+                self.failsafe = "gcs loss"
+                self._gcs_loss_acted = False
+                self.say(2, f"failsafe: GCS lost, {action.name if action else 'no action'}"
+                            + (" (on the ground: when it lifts off)" if on_ground else ""))
+            # the action is for a vehicle off the ground: one armed on the ground while the
+            # ground station is lost meets it as it lifts (before, it was never taken then)
+            if action is not None and not on_ground and not self._gcs_loss_acted:
+                self._gcs_loss_acted = True
                 self._enter(action)
         if not self.gcs_lost and self.failsafe == "gcs loss":
             self.failsafe = ""

@@ -183,8 +183,8 @@ def test_attitude_within_its_limit_or_not_for_long_keeps_flying():
         t = _run(c, _tilted(E, 80.0), t, c.params.fail_roll_trigger_s - 0.05, True)
         t = _run(c, E, t, c.params.fail_roll_trigger_s + 0.05, True)
     assert c.armed and c.failsafe == ""
-    # 0 turns the check off
-    c.params.fail_roll_deg = 0.0
+    # 180 deg turns the check off (a roll is never beyond it)
+    c.params.fail_roll_deg = 180.0
     _run(c, _tilted(E, 120.0), t, 2.0, True)
     assert c.armed
 
@@ -221,3 +221,38 @@ def test_a_vehicle_tumbling_at_any_rate_has_its_motors_cut():
             assert t - t_start <= 1.5 * c.params.fail_roll_trigger_s + 0.3, \
                 (axis, rate_deg_s, t - t_start)
             assert any("failsafe: attitude failure (roll " in text for _, text in c.messages)
+
+
+def test_a_vehicle_armed_while_its_ground_station_is_lost_lands_once_it_lifts():
+    # before: the GCS-loss failsafe was taken at the arming on the ground (no action there)
+    # and then never acted: the vehicle took off and flew on with no ground station
+    c = Commander()
+    E = np.zeros(cl.N_EST)
+    c.update(0.0, DT_S, E, True)
+    c.gcs_lost = True  # a ground station was heard, then went silent
+    # as PX4 with its data-link action set: no arming without a ground station ...
+    result, why = c.request_arm(True)
+    assert result != 0 and why.startswith("preflight: no ground station"), why
+    # ... unless forced (21196, no checks): then the failsafe waits for the lift-off
+    assert c.request_arm(True, force=True)[0] == 0
+    t = _run(c, E, 0.0, 0.5, True)
+    # on the ground the failsafe is in force (it shows in the heartbeat) and says when it acts
+    assert c.armed and c.failsafe == "gcs loss" and c.landed == LandedState.ON_GROUND
+    assert c.mode != Mode.LAND
+    assert any(text == "failsafe: GCS lost, LAND (on the ground: when it lifts off)"
+               for _, text in c.messages), c.messages
+    assert c.request_takeoff(1.5)[0] == 0
+    lifted = E.copy()
+    lifted[cl.E_POS + 2] = 0.3
+    lifted[cl.E_VEL + 2] = 0.5
+    _run(c, lifted, t, 0.1, True)
+    assert c.failsafe == "gcs loss" and c.mode == Mode.LAND  # NAV_GCS_ACT 3, the default
+    # and so does the next flight, armed again with the ground station still lost
+    t = _run(c, E, t + 0.1, 2.0, True)  # touchdown, disarm
+    assert not c.armed
+    assert c.request_arm(True)[0] != 0  # the failsafe is in force: refused
+    assert c.request_arm(True, force=True)[0] == 0 and c.request_takeoff(1.5)[0] == 0
+    t = _run(c, E, t, 0.2, True)
+    assert c.mode != Mode.LAND
+    _run(c, lifted, t, 0.1, True)
+    assert c.armed and c.mode == Mode.LAND

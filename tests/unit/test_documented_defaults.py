@@ -38,6 +38,13 @@ def test_failsafe_parameter_defaults():
                         ("FD_FAIL_R_TTRI", 0.3), ("FD_FAIL_P_TTRI", 0.3),
                         ("MPC_LAND_SPEED", 0.3)):
         assert store.get(name) == pytest.approx(value), name
+    # the attitude limits are PX4's range, 60 to 180 deg: never a limit a normal flight passes
+    for name in ("FD_FAIL_R", "FD_FAIL_P"):
+        for value, taken in ((10, False), (59, False), (60, True), (180, True), (181, False),
+                             (0, False)):
+            ok, why = store.set(name, value)
+            assert ok == taken, (name, value, why)
+        store.set(name, 60)
 
 
 def _offboard_commander() -> Commander:
