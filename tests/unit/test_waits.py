@@ -137,7 +137,7 @@ def test_a_held_clock_nobody_releases_fails_the_wait_after_the_grace(link, monke
     here, 10 + 20 s per sim second of the timeout, is not what ends it), with the fix."""
     from qball_flights import waits
 
-    monkeypatch.setattr(waits, "HELD_GRACE_WALL_S", 0.3, raising=False)
+    monkeypatch.setattr(waits, "HELD_GRACE_WALL_S", 0.3)
     monkeypatch.setattr(waits, "WALL_BASE_S", 10.0)
     conn, send = link
     stack = _Stack(conn)
@@ -158,7 +158,7 @@ def test_a_release_from_another_thread_during_the_wait_lets_it_pass(link, monkey
     lock kept, the release would come only after the wait failed, at its wall guard.)"""
     from qball_flights import waits
 
-    monkeypatch.setattr(waits, "HELD_GRACE_WALL_S", 20.0, raising=False)  # beyond any delay
+    monkeypatch.setattr(waits, "HELD_GRACE_WALL_S", 20.0)  # beyond any delay
     monkeypatch.setattr(waits, "WALL_BASE_S", 5.0)
     conn, send = link
     stack = _Stack(conn)
@@ -186,7 +186,7 @@ def test_a_clock_that_is_not_held_is_not_failed_by_the_grace(link, monkeypatch):
     stall guard of 60 s: the wait passes when the message comes after the grace."""
     from qball_flights import waits
 
-    monkeypatch.setattr(waits, "HELD_GRACE_WALL_S", 0.1, raising=False)
+    monkeypatch.setattr(waits, "HELD_GRACE_WALL_S", 0.1)
     conn, send = link
     stack = _Stack(conn)
     st = conn.state
