@@ -152,7 +152,13 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("status", help="progress of the campaigns in a database")
     s.add_argument("--db", type=Path, default=Path("campaign.sqlite"))
 
-    rp = sub.add_parser("report", help="write the table, CSV, JSON and plots from a database")
+    rp = sub.add_parser("report", help="write the table, CSV, JSON and plots from a database",
+                        description="Write table.md, results.csv, summary.json, plots and "
+                        "paper/ of a campaign in --db to --out. Exit code 0 when every flight "
+                        "of the campaign finished and passed the flight verdict, 1 when some "
+                        "failed it or are not done (not flown yet, or did not finish), or the "
+                        "database holds no such campaign, 2 for a bad command line or a file "
+                        "that is not a campaign database.")
     rp.add_argument("--db", type=Path, default=Path("campaign.sqlite"))
     rp.add_argument("--name", default=None, help="campaign (default: the latest)")
     rp.add_argument("--out", type=Path, default=Path("results") / "campaign")
@@ -180,6 +186,24 @@ def grid_from_args(args) -> Grid:
     if args.duration is not None:
         d["duration_s"] = args.duration
     return grid_from_dict(d)
+
+
+def _judged(what: str, summary: dict, counts: dict, rest: str) -> int:
+    """The exit code of a written report, and a line on stderr for each reason it is not 0: 1
+    when a finished flight failed the flight verdict or a flight is not done (not flown yet, or
+    did not finish), else 0. ``rest`` says how to fly the flights not done."""
+    code = 0
+    n_bad = summary["verdict"]["failed"]
+    if n_bad:
+        first = summary["verdict"]["flights"][0]
+        print(f"{PROG} {what}: {n_bad} of {counts['done']} finished flights failed the flight "
+              f"verdict (table.md lists them), e.g. {first}", file=sys.stderr)
+        code = 1
+    if counts["done"] < counts["total"]:
+        print(f"{PROG} {what}: incomplete ({counts['done']}/{counts['total']} done, "
+              f"{counts['failed']} did not finish); {rest}", file=sys.stderr)
+        code = 1
+    return code
 
 
 def cmd_run(args) -> int:
@@ -268,18 +292,7 @@ def cmd_run(args) -> int:
               f"{stats.wall_s:.1f} s"
               + (f", {fpm:.0f} flights/min" if fpm else "") + f"; wrote {args.out}",
               file=sys.stderr)
-        code = 0
-        if n_bad:
-            first = summary["verdict"]["flights"][0]
-            print(f"{PROG} run: {n_bad} of {counts['done']} finished flights failed the flight "
-                  f"verdict (table.md lists them), e.g. {first}", file=sys.stderr)
-            code = 1
-        if not finished:
-            print(f"{PROG} run: incomplete ({counts['done']}/{counts['total']} done, "
-                  f"{counts['failed']} did not finish); re-run the same command to fly the rest",
-                  file=sys.stderr)
-            code = 1
-        return code
+        return _judged("run", summary, counts, "re-run the same command to fly the rest")
     finally:
         if client is not None:
             with contextlib.suppress(Exception):
@@ -345,11 +358,12 @@ def cmd_report(args) -> int:
             print(f"{PROG} report: error: no campaign {name!r} in {args.db} (have: "
                   f"{', '.join(names) or 'none'})", file=sys.stderr)
             return 1
-        table, _ = write_report(db, name, args.out, plots=args.plots)
+        table, summary = write_report(db, name, args.out, plots=args.plots)
         print(table)
+        return _judged("report", summary, db.counts(db.grid(name)),
+                       "'qball-campaign run' with the campaign's command flies the rest")
     finally:
         db.close()
-    return 0
 
 
 def main(argv: list[str] | None = None) -> int:

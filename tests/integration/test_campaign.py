@@ -235,6 +235,44 @@ def test_every_stored_flight_has_its_row_in_results_csv(tmp_path):
     assert "Note:" not in (tmp_path / "out" / "table.md").read_text()  # 35 s flights
 
 
+def test_the_report_of_an_incomplete_campaign_exits_1_and_says_so(tmp_path, capsys):
+    """Given a campaign with a flight that did not finish and one not flown yet, then
+    ``report`` writes the report and exits 1 naming what is missing; once every flight is
+    stored and passed, it exits 0."""
+    from qball_experiments.campaign.worker import fly_job
+
+    grid = grid_from_dict({"controllers": ["rbf"], "wind": ["weak"], "seeds": 3})
+    specs = list(expand(grid))
+    ids = [flight_id(s) for s in specs]
+
+    def flown(k):
+        r = fly_job(specs[k])
+        assert r["status"] == "ok", r["error"]
+        return {"id": ids[k], "status": "ok", "error": "", "metrics": r["metrics"],
+                "worker": "w1", "wall_s": r["wall_s"]}
+
+    db = CampaignDB(tmp_path / "c.sqlite")
+    try:
+        db.register("three", grid)
+        db.record([{"id": ids[0], "status": "timeout", "error": "FlightTimeout: 4 s",
+                    "metrics": {}, "worker": "w1", "wall_s": 4.0}, flown(1)])
+    finally:
+        db.close()
+    argv = ["report", "--db", str(tmp_path / "c.sqlite"), "--out", str(tmp_path / "out"),
+            "--no-plots"]
+    assert main(argv) == 1
+    err = capsys.readouterr().err
+    assert "report: incomplete (1/3 done, 1 did not finish)" in err, err
+    assert (tmp_path / "out" / "results.csv").is_file()  # written all the same
+    db = CampaignDB(tmp_path / "c.sqlite")
+    try:
+        db.record([flown(0), flown(2)])
+    finally:
+        db.close()
+    assert main(argv) == 0
+    assert "incomplete" not in capsys.readouterr().err
+
+
 def test_a_campaign_of_short_flights_says_what_its_windows_cover(tmp_path):
     from qball_experiments.campaign.report import write_report
 
@@ -617,7 +655,8 @@ class RaisesAt6s:
 
 
 def test_a_flight_that_fails_the_verdict_is_listed_with_its_reason_and_run_exits_1(procs,
-                                                                                   tmp_path):
+                                                                                   tmp_path,
+                                                                                   capsys):
     """Given a campaign of a controller of one's own that raises in flight (the built-in flies
     on, so the flight finishes) next to Rbf, then the report counts it as failing the flight
     verdict, names the controller fault (not "diverged") in table.md, summary.json and
@@ -645,6 +684,9 @@ def test_a_flight_that_fails_the_verdict_is_listed_with_its_reason_and_run_exits
         rows = {r["controller"]: r for r in csv.DictReader(f)}
     assert rows[spec]["failed"] == "True" and rows[spec]["failure"] == why
     assert rows["rbf"]["failed"] == "False" and rows["rbf"]["failure"] == ""
+    # the report of the database judges the same way (before, it exited 0 whatever it held)
+    assert main(["report", "--db", str(db), "--out", str(tmp_path / "rep"), "--no-plots"]) == 1
+    assert "report: 1 of 2 finished flights failed the flight verdict" in capsys.readouterr().err
 
 
 def _listening_tcp_of_this_process() -> list[tuple[str, int]]:
