@@ -5,21 +5,33 @@
 The JIT compiles the kernels of one process one after another, and a first start of
 ``qball-sitl`` and ``qball-autopilot`` compiles them on first use. This splits the compile into
 four independent parts (:data:`PARTS`: the physics, the HIL frame encoder, the flight core, the
-autopilot's HIL codec), shares them out over one worker process per core (fresh interpreters,
-each compiling its parts one after the other; :func:`schedule`), all into the shared cache
-directory (:mod:`qball_common.jit_cache`), then marks both groups ready, so that the processes
-started afterwards load them in about a second. The main job (``qball-paper-flight``),
+autopilot's HIL codec), shares them out over one worker process per core (each compiling its
+parts one after the other; :func:`schedule`), all into the shared cache directory
+(:mod:`qball_common.jit_cache`), then marks both groups ready, so that the processes started
+afterwards load them in about a second. The main job (``qball-paper-flight``),
 ``qball-stack`` and the test session run it when the cache is empty or stale; on a warm cache
 it does nothing.
+
+A worker is forked from the calling process when that is safe (POSIX, no other Python thread,
+no zenoh session: a fork copies only the calling thread, so a lock another thread held would
+stay held in the child): it starts with numba imported and the cache configured, where a
+fresh interpreter pays the interpreter's and numba's start first. Otherwise (or with
+``QBALL_PRECOMPILE_FORK=0``) each worker is a fresh interpreter,
+``python -m qball_flights.precompile --part NAME ...``. Either way a worker compiles its parts
+into the cache and exits; the kernels are the same.
 """
 from __future__ import annotations
 
 import argparse
+import gc
 import importlib
 import os
+import signal
 import subprocess
 import sys
-from concurrent.futures import ThreadPoolExecutor
+import tempfile
+import threading
+import traceback
 
 from qball_common import jit_cache
 
@@ -69,17 +81,89 @@ def _compile_part(part: str) -> str:
     return part
 
 
-def _run_worker(parts: list[str]) -> list[str]:
-    """One worker: its parts in a fresh interpreter that imports only what they compile (not the
-    caller's modules: a forked or spawned worker would import the main job's again)."""
-    argv = [sys.executable, "-m", "qball_flights.precompile"]
-    for part in parts:
-        argv += ["--part", part]
-    r = subprocess.run(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
-    if r.returncode != 0:
-        raise RuntimeError(f"compiling {', '.join(parts)} failed (exit code {r.returncode}): "
-                           f"{r.stdout.decode(errors='replace')[-2000:]}")
-    return parts
+def _fork_ok() -> bool:
+    """Whether a worker may be forked from this process (module doc)."""
+    return (hasattr(os, "fork") and os.environ.get("QBALL_PRECOMPILE_FORK", "1") != "0"
+            and threading.active_count() == 1 and "zenoh" not in sys.modules)
+
+
+class _Worker:
+    """One worker process compiling ``parts`` one after the other (module doc): forked from
+    this process (``fork``) or a fresh interpreter. Its output goes to a temporary file, shown
+    when it fails."""
+
+    def __init__(self, parts: list[str], fork: bool):
+        self.parts = parts
+        self._out = tempfile.TemporaryFile()
+        self._proc = None
+        self._pid = None
+        self._code = None
+        if not fork:
+            argv = [sys.executable, "-m", "qball_flights.precompile"]
+            for part in parts:
+                argv += ["--part", part]
+            self._proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=self._out,
+                                          stderr=subprocess.STDOUT)
+            return
+        for stream in (sys.stdout, sys.stderr):  # nothing buffered goes out twice
+            if stream is not None:
+                stream.flush()
+        # the caller's objects out of the collector's reach in the worker: a collection there
+        # would write to every one of them and so copy the caller's memory page by page
+        gc.freeze()
+        pid = -1
+        try:
+            pid = os.fork()
+        finally:
+            if pid != 0:
+                gc.unfreeze()
+        if pid == 0:  # the worker: compile, then exit without the caller's exit handlers
+            code = 1
+            try:
+                signal.signal(signal.SIGINT, signal.SIG_DFL)
+                signal.signal(signal.SIGTERM, signal.SIG_DFL)
+                os.dup2(self._out.fileno(), 1)
+                os.dup2(self._out.fileno(), 2)
+                for part in parts:
+                    _compile_part(part)
+                code = 0
+            except BaseException:  # noqa: BLE001 - reported by the exit code and the output
+                traceback.print_exc()
+            finally:
+                try:
+                    for stream in (sys.stdout, sys.stderr):
+                        if stream is not None:
+                            stream.flush()
+                finally:
+                    os._exit(code)
+        self._pid = pid
+
+    def wait(self) -> None:
+        """Until the worker exits; RuntimeError with its output when it failed."""
+        if self._proc is not None:
+            self._code = self._proc.wait()
+        else:
+            self._code = os.waitstatus_to_exitcode(os.waitpid(self._pid, 0)[1])
+        if self._code != 0:
+            self._out.seek(0)
+            text = self._out.read().decode(errors="replace")
+            raise RuntimeError(f"compiling {', '.join(self.parts)} failed (exit code "
+                               f"{self._code}): {text[-2000:]}")
+
+    def stop(self) -> None:
+        """Kill the worker if it still runs (the caller was interrupted or another failed)."""
+        if self._code is None:
+            if self._proc is not None:
+                self._proc.kill()
+                self._proc.wait()
+            else:
+                try:
+                    os.kill(self._pid, signal.SIGKILL)
+                except ProcessLookupError:
+                    pass
+                os.waitpid(self._pid, 0)
+            self._code = -signal.SIGKILL
+        self._out.close()
 
 
 def precompile(groups=("sitl", "autopilot"), jobs: int | None = None) -> list[str]:
@@ -90,12 +174,19 @@ def precompile(groups=("sitl", "autopilot"), jobs: int | None = None) -> list[st
     parts = [p for p, g, _ in PARTS if g in todo_groups]
     if not parts:
         return []
-    workers = schedule(parts, jobs or os.cpu_count() or 1)
-    with ThreadPoolExecutor(max_workers=len(workers)) as pool:
-        done = [p for ps in pool.map(_run_worker, workers) for p in ps]
+    fork = _fork_ok()
+    workers: list[_Worker] = []
+    try:
+        for share in schedule(parts, jobs or os.cpu_count() or 1):
+            workers.append(_Worker(share, fork))
+        for w in workers:
+            w.wait()
+    finally:
+        for w in workers:
+            w.stop()
     for g in todo_groups:
         jit_cache.mark_ready(g)
-    return done
+    return [p for w in workers for p in w.parts]
 
 
 def main(argv: list[str] | None = None) -> int:

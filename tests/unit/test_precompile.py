@@ -116,3 +116,89 @@ def test_the_flight_core_part_leaves_nothing_to_compile_in_flight(tmp_path):
                        capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stdout + r.stderr
     assert sorted(p.name for p in tmp_path.rglob("*.nbi")) == compiled
+
+
+def _python(code: str, env=None):
+    return subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=env, capture_output=True,
+                          text=True, timeout=300)
+
+
+def _empty_cache_env(tmp_path):
+    env = dict(os.environ, XDG_CACHE_HOME=str(tmp_path), PYTHONPATH=str(ROOT))
+    env.pop("NUMBA_CACHE_DIR", None)
+    env.pop("QBALL_PRECOMPILE_FORK", None)
+    return env
+
+
+def test_a_forked_worker_compiles_its_parts_into_the_cache(tmp_path):
+    # as the main job starts its workers: from a process that imported numba and the simulator
+    # package, with no other thread, forked (not a fresh interpreter)
+    r = _python("import qball_flights.paper_flight\n"
+                "from qball_flights import precompile as pc\n"
+                "import os\n"
+                "assert pc._fork_ok()\n"
+                "fork, forks = os.fork, []\n"
+                "def counted():\n"
+                "    pid = fork()\n"
+                "    forks.append(pid)\n"
+                "    return pid\n"
+                "os.fork = counted\n"
+                "w = pc._Worker(['sitl-frame', 'autopilot-codec'], fork=True)\n"
+                "w.wait()\n"
+                "w.stop()\n"
+                "print('forked', len(forks))\n", _empty_cache_env(tmp_path))
+    assert r.returncode == 0 and "forked 1" in r.stdout, r.stdout + r.stderr
+    index = {p.name.split("-")[0] for p in tmp_path.rglob("*.nbi")}
+    assert {"hilframe.encode_frame", "hilframe.decode_frames",
+            "hilframe.encode_actuators"} <= index
+    assert not any(name.startswith(("dynamics.", "laws.")) for name in index)
+
+
+def test_a_forked_worker_that_fails_says_why(tmp_path):
+    r = _python("from qball_flights import precompile as pc\n"
+                "w = pc._Worker(['sitl-everything'], fork=True)\n"
+                "try:\n"
+                "    w.wait()\n"
+                "except RuntimeError as exc:\n"
+                "    print('raised:', exc)\n"
+                "w.stop()\n", _empty_cache_env(tmp_path))
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "raised: compiling sitl-everything failed (exit code 1)" in r.stdout, r.stdout
+    assert "ValueError: unknown part 'sitl-everything'" in r.stdout, r.stdout
+
+
+def test_an_interrupted_precompile_leaves_no_worker_behind(tmp_path):
+    # stop() of a worker still compiling (the caller was interrupted, or another worker
+    # failed) kills and reaps it: no child process is left, forked or spawned
+    for fork in (True, False):
+        r = _python("import os, time\n"
+                    "import qball_flights.paper_flight\n"
+                    "from qball_flights import precompile as pc\n"
+                    f"w = pc._Worker(['sitl-physics'], fork={fork})\n"
+                    "time.sleep(0.5)\n"
+                    "w.stop()\n"
+                    "try:\n"
+                    "    os.waitpid(-1, os.WNOHANG)\n"
+                    "    print('a child is left')\n"
+                    "except ChildProcessError:\n"
+                    "    print('no child left')\n", _empty_cache_env(tmp_path / str(fork)))
+        assert r.returncode == 0 and "no child left" in r.stdout, r.stdout + r.stderr
+
+
+def test_no_fork_beside_another_thread_or_when_turned_off():
+    import threading
+
+    release = threading.Event()
+    t = threading.Thread(target=release.wait, daemon=True)
+    t.start()
+    try:
+        assert not pc._fork_ok()  # the other thread's locks would stay held in the child
+    finally:
+        release.set()
+        t.join(timeout=10)
+    r = _python("from qball_flights import precompile as pc; print(pc._fork_ok())",
+                dict(os.environ, PYTHONPATH=str(ROOT), QBALL_PRECOMPILE_FORK="0"))
+    assert r.stdout.strip() == "False", r.stdout + r.stderr
+    r = _python("from qball_flights import precompile as pc; print(pc._fork_ok())",
+                dict(os.environ, PYTHONPATH=str(ROOT), QBALL_PRECOMPILE_FORK="1"))
+    assert r.stdout.strip() == "True", r.stdout + r.stderr
