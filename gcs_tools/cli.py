@@ -28,6 +28,7 @@ from pathlib import Path
 from qball_common import cliargs as ca
 from qball_common import mission_limits
 from qball_common import ports as P
+from qball_common import shipped
 from qball_common.controllers import CONTROLLERS
 from qball_common.wind import GUST_SETTINGS, WIND_SETTINGS, setting_help
 
@@ -229,6 +230,11 @@ def _param_parsers(sub, link, quiet) -> None:
     p.add_argument("file", type=Path, metavar="FILE")
 
 
+#: what a mission argument takes
+_MISSION_FILE = ("a mission file (.plan, .waypoints), or the name of a shipped mission: "
+                 "paper_spiral, square, hover_test")
+
+
 def _mission_spiral_parser(msub) -> None:
     """``mission spiral``: the helix generator's options (defaults: the paper's helix)."""
     from gcs_tools.spiral import PAPER_SPEED_M_S
@@ -287,13 +293,13 @@ def _mission_parsers(sub, link, quiet) -> None:
                         description="Print the items of a mission file with their world "
                                     "positions (ENU m about home), the path length and an "
                                     "estimated flight time, and any validation problems.")
-    p.add_argument("file", type=Path, metavar="FILE")
+    p.add_argument("file", type=Path, metavar="FILE", help=_MISSION_FILE)
 
     p = msub.add_parser("validate", help="check a mission file (exit 1 listing problems)",
                         description="Check a mission file against what qball-autopilot "
                                     "supports. Exit 0 when valid, 1 listing the problems, 2 "
                                     "when the file cannot be read.")
-    p.add_argument("file", type=Path, metavar="FILE")
+    p.add_argument("file", type=Path, metavar="FILE", help=_MISSION_FILE)
     p.add_argument("--max-items", type=_positive_int, default=mission_limits.MAX_ITEMS,
                    metavar="N", help=f"most items allowed (default {mission_limits.MAX_ITEMS}, "
                                      f"the vehicle's limit)")
@@ -310,7 +316,7 @@ def _mission_parsers(sub, link, quiet) -> None:
                                     "1500 ms for the count and ACK, 250 ms per item, 5 "
                                     "retries). A rejection names the MAV_MISSION_RESULT.",
                         epilog=_EPILOG_LINK)
-    p.add_argument("file", type=Path, metavar="FILE")
+    p.add_argument("file", type=Path, metavar="FILE", help=_MISSION_FILE)
     p.add_argument("--force", action="store_true",
                    help="upload even when the local validation finds problems")
 
@@ -522,8 +528,14 @@ def _say(args, text: str) -> None:
 
 
 def _load(path: Path):
+    """The mission of file ``path``, or of the shipped mission of that name
+    (:mod:`qball_common.shipped`: ``paper_spiral``, ``square``, ...) when no file has it."""
     from gcs_tools.mavclient import InputError
     from gcs_tools.missionfile import MissionFileError, load_mission
+    try:
+        path = shipped.resolve(path, "missions")
+    except FileNotFoundError as exc:
+        raise InputError(str(exc)) from None
     try:
         return load_mission(path)
     except MissionFileError as exc:

@@ -58,7 +58,6 @@ import os
 import re
 import shutil
 import sys
-import sysconfig
 import tempfile
 import threading
 import time
@@ -73,7 +72,7 @@ from gcs_tools import mavclient as mc
 from gcs_tools.fly import mode_from_name
 from gcs_tools.mavclient import NoSuchParam, ParamRejected
 from gcs_tools.wind import When, gust as _gust, set_wind as _set_wind
-from qball_common import jit_cache
+from qball_common import jit_cache, shipped
 from qball_common.cliargs import LOG_LEVELS
 from qball_common.controllers import check_controller_spec
 from qball_common.net import (PORT_TAKEN_TRIES, free_tcp_port, free_udp_ports, says_port_taken,
@@ -91,8 +90,6 @@ __all__ = ["StackOptions", "SitlStack", "GcsClient", "TruthStream", "StackError"
 TERMINATE_TIMEOUT_S = 5.0
 #: wall seconds for the processes to come up (a first start compiles the numba kernels)
 STARTUP_TIMEOUT_S = 180.0
-_PROJECT_DATA = "qball-sitl"  # share/<this>/configs in an installed package
-_CONFIG_NAMES = ("paper_strong", "paper_weak")
 
 
 class StackError(RuntimeError):
@@ -104,17 +101,9 @@ class StackError(RuntimeError):
 def shipped_config(name: str) -> Path:
     """The path of a simulator configuration shipped with the project (``"paper_strong"``,
     ``"paper_weak"``): ``configs/`` of a checkout, or the copy an installed package puts under
-    ``<prefix>/share/qball-sitl/configs``. FileNotFoundError when neither has it."""
-    stem = name.removesuffix(".toml")
-    candidates = [Path(__file__).resolve().parents[1] / "configs" / f"{stem}.toml",
-                  Path(sysconfig.get_path("data")) / "share" / _PROJECT_DATA / "configs"
-                  / f"{stem}.toml"]
-    for p in candidates:
-        if p.is_file():
-            return p
-    raise FileNotFoundError(f"no shipped simulator configuration {name!r} (shipped: "
-                            f"{', '.join(_CONFIG_NAMES)}); looked in "
-                            f"{', '.join(str(c.parent) for c in candidates)}")
+    ``<prefix>/share/qball-sitl/configs`` (:mod:`qball_common.shipped`). FileNotFoundError when
+    none has it."""
+    return shipped.find("configs", name)
 
 
 def _config_path(config: str | os.PathLike | None) -> Path | None:

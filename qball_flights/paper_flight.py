@@ -46,7 +46,7 @@ from pathlib import Path
 from qball_common.mavwire import mavlink  # the MAVLink 2 dialect, set up once
 
 from qball_common import cliargs as ca
-from qball_common import jit_cache
+from qball_common import jit_cache, shipped
 from qball_common.controllers import DEFAULT_CONTROLLER
 from qball_common.net import PORT_TAKEN_TRIES, free_udp_ports, says_port_taken, wait_udp_bound
 from qball_common.ports import ports_for_instance
@@ -111,10 +111,14 @@ def _default_mission(path: Path | None):
     from gcs_tools.spiral import spiral_mission
 
     if path is None:
-        shipped = REPO_ROOT / "missions" / "paper_spiral.plan"
-        if not shipped.is_file():  # an installed package without the repository's files
+        try:
+            path = shipped.find("missions", "paper_spiral.plan")
+        except FileNotFoundError:  # a package installed without its data files
             return spiral_mission(), "the paper's spiral (generated)"
-        path = shipped
+    try:
+        path = shipped.resolve(path, "missions")
+    except FileNotFoundError as exc:
+        raise InputError(f"--mission {exc}") from None
     try:
         return load_mission(path), str(path)
     except MissionFileError as exc:
@@ -123,24 +127,45 @@ def _default_mission(path: Path | None):
         raise InputError(f"{path}: cannot read: {exc.strerror or exc}") from None
 
 
+def _wind_level(opts: PaperFlightOptions, sim_config: Path | None) -> str | None:
+    """The paper's wind level the flight flies: ``--wind``'s, or with ``--sim-config`` the
+    level whose shipped configuration that is (None for another file: its wind is its own)."""
+    if opts.sim_config is None:
+        return opts.wind
+    for level, name in WIND_CONFIGS.items():
+        if name is None:
+            continue
+        try:
+            if shipped.find("configs", name).samefile(sim_config):
+                return level
+        except (FileNotFoundError, OSError):
+            continue
+    return None
+
+
 def _sim_config(opts: PaperFlightOptions) -> Path | None:
     """The simulator's config file, checked here as qball-sitl would check it: an invalid one
     stops the main job before anything starts or is written (exit code 2)."""
     if opts.sim_config is not None:
-        if not opts.sim_config.is_file():
-            raise InputError(f"--sim-config {opts.sim_config}: no such file")
         try:
-            load_config(opts.sim_config)
+            path = shipped.resolve(opts.sim_config, "configs")
+        except FileNotFoundError as exc:
+            raise InputError(f"--sim-config {exc}") from None
+        if not path.is_file():
+            raise InputError(f"--sim-config {path}: no such file")
+        try:
+            load_config(path)
         except ConfigError as exc:
             raise InputError(f"--sim-config {exc}") from None
-        return opts.sim_config
+        return path
     name = WIND_CONFIGS[opts.wind]
     if name is None:
         return None
-    path = REPO_ROOT / "configs" / name
-    if not path.is_file():
-        raise InputError(f"the wind configuration {path} is missing; give --sim-config FILE")
-    return path
+    try:
+        return shipped.find("configs", name)
+    except FileNotFoundError as exc:
+        raise InputError(f"the {opts.wind} wind's configuration: {exc}; give --sim-config "
+                         f"FILE") from None
 
 
 def _wait_remote(conn: Connection, children: list[Child], timeout_s: float,
@@ -255,6 +280,7 @@ def run_paper_flight(opts: PaperFlightOptions, out=None, err=None) -> int:
         raise InputError(f"--wind must be one of {', '.join(WIND_CONFIGS)}, got {opts.wind!r}")
     mission, mission_name = _default_mission(opts.mission)
     sim_config = _sim_config(opts)
+    wind = _wind_level(opts, sim_config)
     out_dir = opts.out_dir
     if out_dir.exists() and not out_dir.is_dir():
         raise InputError(f"--out {out_dir} exists and is not a directory")
@@ -296,7 +322,8 @@ def run_paper_flight(opts: PaperFlightOptions, out=None, err=None) -> int:
                 hil_port, sim_port, link_port = ports.hil, ports.sim, ports.gcs_link
             children[:] = _children(opts, sim_config, hil_port, sim_port, link_port, gcs_port,
                                     tlog, truth, out_dir)
-            console.line(f"paper-flight: {opts.controller} controller, {opts.wind} wind, "
+            console.line(f"paper-flight: {opts.controller} controller, "
+                         + (f"{wind} wind" if wind else f"the wind of {sim_config.name}") + ", "
                          f"mission {mission_name}, speed {opts.speed}; vehicle on udpin:"
                          f"127.0.0.1:{gcs_port}, sim-control udpout:127.0.0.1:{sim_port}")
             try:
@@ -356,12 +383,13 @@ def run_paper_flight(opts: PaperFlightOptions, out=None, err=None) -> int:
     data = load_flight(tlog, truth, t0=t_arm[0], t0_label="arming")
     flight = {
         "description": (f"Paper scenario over MAVLink: {opts.controller} controller, "
-                        f"{opts.wind} wind from t = {opts.wind_onset_s:g} s"
+                        + (f"{wind} wind" if wind else f"the wind of {sim_config.name}")
+                        + f" from t = {opts.wind_onset_s:g} s"
                         + (f", gust {opts.gust_peak_m_s:g} m/s from {dir_from:.0f} deg "
                            f"(rise {opts.gust_rise_s:g} s, hold {opts.gust_hold_s:g} s) at "
                            f"t = {opts.gust_at_s:g} s" if opts.gust_at_s is not None else "")
                         + f"; mission {mission_name}."),
-        "controller": opts.controller, "wind": opts.wind, "mission": mission_name,
+        "controller": opts.controller, "wind": wind, "mission": mission_name,
         "seed": opts.seed, "hold_at_sim_s": HOLD_AT_S,
         "sim_config": str(sim_config) if sim_config else None,
         "arm_sim_s": t_arm[0], "mission_start_sim_s": result.start_time_s,
@@ -373,8 +401,7 @@ def run_paper_flight(opts: PaperFlightOptions, out=None, err=None) -> int:
         "complete": result.how_complete,
     }
     report = build_report(data, opts.windows, controller=opts.controller,
-                          wind=None if opts.wind == "none" else opts.wind, events=events,
-                          flight=flight)
+                          wind=None if wind == "none" else wind, events=events, flight=flight)
     # the logs beside the table, by name: the table of a flight is the same wherever it is
     report["tlog"], report["truth"] = tlog.name, truth.name
     written = write_outputs(report, data, out_dir, plots=opts.plots, paper_figures=True)
@@ -463,9 +490,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--instance", type=ca.instance, default=0, metavar="I",
                    help="instance (ports + I, system id 1 + I; default 0)")
     p.add_argument("--mission", type=Path, default=None, metavar="FILE",
-                   help="mission to fly (default missions/paper_spiral.plan)")
+                   help="mission to fly: a file, or the name of a shipped one such as "
+                        "square (default: the shipped paper_spiral.plan)")
     p.add_argument("--sim-config", type=Path, default=None, metavar="FILE.toml",
-                   help="simulator configuration (default configs/paper_<wind>.toml)")
+                   help="simulator configuration: a file, or the name of a shipped one "
+                        "(default: the shipped paper_<wind>.toml)")
     p.add_argument("--seed", type=ca.seed, default=0, metavar="N",
                    help="turbulence and noise seed (default 0): the same seed, the same flight")
     p.add_argument("--windows", type=_windows, default=None, metavar="A:B,...",

@@ -117,7 +117,8 @@ def build_parser():
     p.add_argument("--speed", type=ca.speed_factor, default=1.0, metavar="X|max",
                    help="sim speed: a factor of real time or 'max' (default 1)")
     p.add_argument("--config", default=None, metavar="FILE.toml",
-                   help="simulator TOML config for every instance")
+                   help="simulator TOML config for every instance, or the name of a "
+                        "shipped one: paper_strong, paper_weak")
     p.add_argument("--controller", type=ca.controller, default=DEFAULT_CONTROLLER,
                    metavar="NAME|MODULE:NAME",
                    help="flight controller of every autopilot: bks, adp, rbf (RBF-IBKS, the "

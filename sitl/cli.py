@@ -19,6 +19,7 @@ import threading
 
 from qball_common import cliargs as ca
 from qball_common import ports as P
+from qball_common import shipped
 from qball_common.spinwait import DEFAULT_SPIN_US
 
 from .params import ConfigError, load_config
@@ -46,8 +47,9 @@ def build_parser() -> argparse.ArgumentParser:
                "The SITL waits for the "
                "autopilot's HEARTBEAT on the HIL port before sending sensor data.")
     p.add_argument("--config", metavar="FILE.toml",
-                   help="simulator configuration (TOML; sections as in sitl.params). "
-                        "Default: the QBall2 of the paper at rest on the ground, payload under it")
+                   help="simulator configuration (TOML; sections as in sitl.params), or "
+                        "the name of a shipped one: paper_strong, paper_weak. Default: the "
+                        "QBall2 of the paper at rest on the ground, payload under it")
     p.add_argument("--instance", type=ca.instance, default=0, metavar="I",
                    help="vehicle instance: offsets both ports by I, system id 1+I (default 0)")
     p.add_argument("--speed", type=_speed, default=1.0, metavar="X|max",
@@ -159,6 +161,9 @@ def _run(args, holder: dict) -> int:
             cfg = cfg.replace(sim={"seed": args.seed})
     except ConfigError as exc:
         return _error(str(exc))
+    if args.config is not None:
+        log.info("simulator configuration %s",
+                 shipped.resolve(args.config, "configs").resolve())
     signing = None
     if args.signing_key is not None:
         from qball_common.signing import SigningConfig, SigningKeyError, key_file_is_private

@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, get_type_hints
 
+from qball_common import shipped
 from qball_common.wind import DIRECTION_LIMIT_DEG, GUST_PEAK_MAX_M_S, MEAN_SPEED_MAX_M_S
 
 if sys.version_info >= (3, 11):
@@ -330,11 +331,15 @@ def to_dict(cfg) -> dict:
 
 
 def load_config(path: str | Path | None) -> SimConfig:
-    """Load a TOML file (``None``: all defaults). Raises :class:`ConfigError` naming the file
-    and the field on any problem."""
+    """Load a TOML file (``None``: all defaults), or a shipped configuration by name
+    (``"paper_strong"``, :mod:`qball_common.shipped`) when no file has that name. Raises
+    :class:`ConfigError` naming the file and the field on any problem."""
     if path is None:
         return SimConfig()
-    p = Path(path)
+    try:
+        p = shipped.resolve(path, "configs")
+    except FileNotFoundError as exc:
+        raise ConfigError(f"cannot read {exc}") from None
     try:
         with p.open("rb") as fh:
             data = tomllib.load(fh)

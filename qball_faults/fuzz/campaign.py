@@ -16,6 +16,7 @@ from typing import Iterable
 
 import numpy as np
 
+from qball_common import shipped
 from qball_common.controllers import DEFAULT_CONTROLLER
 from qball_common.net import free_udp_ports
 from qball_common.proctree import ChildProcess
@@ -314,7 +315,7 @@ def run_campaign(opts: CampaignOptions, progress=None, cache: dict | None = None
         write_key_file(key)
         key_args = ["--signing-key", str(key)]
     sitl_argv = [opts.python, "-m", "sitl.cli", "--config",
-                 str(repo / "configs" / "paper_strong.toml"), "--speed", speed_arg,
+                 str(shipped.find("configs", "paper_strong")), "--speed", speed_arg,
                  "--stop-at", f"{opts.stop_at_s:g}", "--truth-log", str(truth),
                  "--seed", str(opts.flight_seed), "--hil-port", str(hil_port),
                  "--sim-port", str(sim_port), *key_args]

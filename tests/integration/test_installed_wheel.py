@@ -26,7 +26,7 @@ import pytest
 REPO = Path(__file__).resolve().parents[2]
 #: what a wheel is built from: the packaging files and everything they ship
 SOURCES = ("pyproject.toml", "sitl", "autopilot", "gcs_tools", "qball_common", "qball_flights",
-           "configs", "missions", "README.md")
+           "configs", "missions", "LICENSE", "README.md")
 #: wall seconds for pip (downloads on a cold cache) and for the example flights: hang bounds
 PIP_TIMEOUT_S = 1200
 RUN_TIMEOUT_S = 900
@@ -102,3 +102,17 @@ def test_examples_pass_from_an_installed_wheel(tmp_path, env_dir):
     n = len(list(user.glob("test_*.py")))
     assert f"{n} passed" in out.stdout, out.stdout[-3000:]
     assert not (tmp_path / "kept").exists() or not any((tmp_path / "kept").iterdir())
+
+    # the main job, its shipped configuration and mission found in the environment (before,
+    # it looked for configs/ beside the packages and stopped), and a shipped mission by name
+    bin_dir = env_dir / "bin"
+    out = _run([str(bin_dir / "qball-paper-flight"), "--free-ports", "--no-plots", "-q",
+                "--out", str(user / "main-job")], user, RUN_TIMEOUT_S, env)
+    shared = str((env_dir / "share" / "qball-sitl").resolve())
+    sitl_log = (user / "main-job" / "sitl.log").read_text()
+    assert f"simulator configuration {shared}/configs/paper_strong.toml" in sitl_log, sitl_log
+    table = (user / "main-job" / "table.md").read_text()
+    assert f"mission {shared}/missions/paper_spiral.plan" in table, table[:2000]
+    assert "## Verdict\n\n**ok**" in table, table
+    out = _run([str(bin_dir / "qball-gcs"), "mission", "validate", "square"], user, 120, env)
+    assert "square" in out.stdout and "valid" in out.stdout, out.stdout

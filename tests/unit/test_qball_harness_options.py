@@ -36,7 +36,7 @@ def test_speed_text_and_factor():
 def test_shipped_configs_are_found_by_name():
     for name in ("paper_strong", "paper_weak", "paper_strong.toml"):
         assert shipped_config(name).read_text().startswith("# The paper's")
-    with pytest.raises(FileNotFoundError, match="paper_strong, paper_weak"):
+    with pytest.raises(FileNotFoundError, match="paper_strong.toml, paper_weak.toml"):
         shipped_config("paper_calm")
 
 
