@@ -49,7 +49,7 @@ from collections import deque
 from dataclasses import dataclass, field
 from typing import Callable, Sequence
 
-from qball_common.mavparam import decode_int
+from qball_common.mavparam import INT_FORMATS, decode_int, encode_int
 from qball_common.mavwire import mavlink  # the MAVLink 2 dialect, set up once
 
 from gcs_tools.errors import GcsError, InputError  # noqa: F401 (raised by every client here)
@@ -193,6 +193,8 @@ class VehicleState:
     named: dict[str, float] = field(default_factory=dict)  # NAMED_VALUE_FLOAT
     statustext: deque = field(default_factory=lambda: deque(maxlen=50))  # (sim_t, sev, text)
     statustext_count: int = 0
+    autopilot: int | None = None  # HEARTBEAT's MAV_AUTOPILOT
+    param_types: dict[str, int] = field(default_factory=dict)  # PARAM_VALUE: name -> type
 
     @property
     def armed(self) -> bool:
@@ -562,7 +564,10 @@ class Connection:
             st.base_mode = m.base_mode
             st.custom_mode = m.custom_mode
             st.system_status = m.system_status
+            st.autopilot = m.autopilot
             st.last_heartbeat_wall_s = now
+        elif mid == mavlink.MAVLINK_MSG_ID_PARAM_VALUE:
+            st.param_types[_text(m.param_id)] = int(m.param_type)
         elif mid == mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
             st.pos_enu_m = (m.y, m.x, -m.z)
             st.vel_enu_m_s = (m.vy, m.vx, -m.vz)
@@ -706,18 +711,44 @@ def same_param_value(a: float, b: float) -> bool:
 
 def param_set(conn: Connection, name: str, value: float, *, timeout_s: float = 1.0,
               retries: int = 3, same: Callable[[float, float], bool] = same_param_value) -> float:
-    """PARAM_SET (REAL32) and wait for the PARAM_VALUE echo; returns the echoed value.
+    """PARAM_SET in the parameter's own type and wait for the PARAM_VALUE echo; returns the
+    echoed value. The type is the one the vehicle gave in a PARAM_VALUE of the parameter (read
+    first when none came yet); an integer type is sent bytewise to a PX4 autopilot (HEARTBEAT
+    MAV_AUTOPILOT_PX4) and C-cast to others (:mod:`qball_common.mavparam`), as QGC sends it.
     ParamRejected when the echo is not the value sent (``same(echo, sent)`` false: the remote
-    kept its old value; the message gives the vehicle's reason when it sent one), NoSuchParam
-    when the vehicle answers PARAM_ERROR DOES_NOT_EXIST."""
+    kept its old value; the message gives the vehicle's reason when it sent one) or, not sent,
+    when an integer parameter's ``value`` is no whole number its type holds; NoSuchParam when
+    the vehicle answers PARAM_ERROR DOES_NOT_EXIST."""
     if len(name) > 16:
         raise GcsError(f"parameter name {name!r} is longer than 16 characters")
+    current = None
+    ptype = conn.state.param_types.get(name)
+    if ptype is None:
+        current = param_read_message(conn, name, timeout_s=timeout_s, retries=retries)
+        ptype = int(current.param_type)
+    field_value = float(value)
+    if ptype in INT_FORMATS:
+        why = ""
+        if not (math.isfinite(value) and value == int(value)):
+            why = "a whole number"
+        else:
+            try:
+                field_value = encode_int(int(value), ptype,
+                                         bytewise=conn.state.autopilot
+                                         == mavlink.MAV_AUTOPILOT_PX4)
+            except ValueError:
+                why = "a number its type holds"
+        if why:  # not sent: no encoding of it means that number to the vehicle
+            if current is None:
+                current = param_read_message(conn, name, timeout_s=timeout_s, retries=retries)
+            kept = param_number(current)
+            raise ParamRejected(f"{name} = {value:g} not sent: an integer parameter (MAV_PARAM_"
+                                f"TYPE {ptype}) takes {why}; it kept {kept:g}", kept)
     want = struct.unpack("<f", struct.pack("<f", float(value)))[0]
     texts0 = conn.state.statustext_count
     for _ in range(retries + 1):
         conn.send(conn.mav.param_set_encode(conn.target_system, conn.target_component,
-                                            name.encode("ascii"), float(value),
-                                            mavlink.MAV_PARAM_TYPE_REAL32))
+                                            name.encode("ascii"), field_value, ptype))
         error = None
         deadline = time.monotonic() + timeout_s
         m = None

@@ -16,7 +16,7 @@ from __future__ import annotations
 import math
 import struct
 
-__all__ = ["INT_FORMATS", "decode_int", "encode_int_bytewise"]
+__all__ = ["INT_FORMATS", "decode_int", "encode_int", "encode_int_bytewise"]
 
 #: MAV_PARAM_TYPE of the integer types -> their little-endian struct format
 INT_FORMATS = {1: "<B", 2: "<b", 3: "<H", 4: "<h", 5: "<I", 6: "<i"}
@@ -37,3 +37,17 @@ def decode_int(value: float, param_type: int) -> float | None:
 def encode_int_bytewise(value: int) -> float:
     """The float field of an INT32 parameter ``value``, bytewise."""
     return struct.unpack("<f", struct.pack("<i", int(value)))[0]
+
+
+def encode_int(value: int, param_type: int, bytewise: bool) -> float:
+    """The float field of integer ``value`` of type ``param_type`` (an integer MAV_PARAM_TYPE),
+    bytewise (its bytes, the rest zero) or C-cast (the number). ValueError when the value does
+    not fit the type."""
+    fmt = INT_FORMATS[param_type]
+    try:
+        raw = struct.pack(fmt, int(value))
+    except struct.error:
+        raise ValueError(f"{value} does not fit a MAV_PARAM_TYPE {param_type} parameter") from None
+    if not bytewise:
+        return float(int(value))
+    return struct.unpack("<f", raw.ljust(4, b"\x00"))[0]

@@ -18,9 +18,11 @@ the link.
 A PARAM_SET is read either way: an integer ``param_type`` whose float is a whole number is
 C-cast, one whose float is not (a bytewise integer, e.g. from MAVSDK ``set_param_int``) is read
 bytewise. Received floats are taken as the shortest decimal of their float32 (0.85f -> 0.85).
-A PARAM_SET whose ``param_type`` does not match the parameter's (a real parameter takes
-REAL32 only: an INT32 or REAL64 there would be read as another number) is not taken, as PX4
-does not take it. Every PARAM_SET of a known name is answered by PARAM_VALUE (the old value
+A PARAM_SET whose ``param_type`` does not match the parameter's is not taken: under the px4
+identity, as PX4, an integer parameter takes INT32 only and a real one REAL32 only (a client
+that sends an integer as REAL32, e.g. MAVSDK ``set_param_float``, fails here as it would on
+PX4); under the generic identity a real parameter takes REAL32 only (an INT32 or REAL64 there
+would be read as another number) and an integer one any integer type or REAL32. Every PARAM_SET of a known name is answered by PARAM_VALUE (the old value
 when refused, then with a STATUSTEXT giving the reason, and PARAM_ERROR VALUE_OUT_OF_RANGE
 before it for a value out of range); an unknown
 name by PARAM_ERROR (DOES_NOT_EXIST). PARAM_REQUEST_LIST streams ``PARAM_RATE_HZ`` parameters
@@ -56,6 +58,14 @@ def decode_param_value(value: float, param_type: int) -> float:
     if math.isfinite(value):
         return float(str(np.float32(value)))
     return value
+
+
+def _type_name(param_type: int) -> str:
+    """MAV_PARAM_TYPE_INT8 -> "INT8"; a number that is no MAV_PARAM_TYPE as the number."""
+    entry = mavlink.enums["MAV_PARAM_TYPE"].get(param_type)
+    if entry is None or not entry.name.startswith("MAV_PARAM_TYPE_"):
+        return str(param_type)
+    return entry.name.removeprefix("MAV_PARAM_TYPE_")
 
 
 class ParameterProtocol:
@@ -157,16 +167,24 @@ class ParameterProtocol:
 
     def _wrong_type(self, name: str, param_type: int) -> str:
         """Why a PARAM_SET of ``name`` with ``param_type`` is not taken ("" if it is): a real
-        parameter takes REAL32 only; an integer one any integer type or REAL32 (a whole
+        parameter takes REAL32 only; an integer one INT32 only under the px4 identity (as PX4:
+        the type it announces), any integer type or REAL32 under the generic one (a whole
         number, C-cast or bytewise, module doc)."""
         integer = self.params.spec(name).integer
-        if param_type == mavlink.MAV_PARAM_TYPE_REAL32:
-            return ""
-        if integer and mavlink.MAV_PARAM_TYPE_UINT8 <= param_type <= mavlink.MAV_PARAM_TYPE_INT64:
-            return ""
-        kind = "INT32 (or REAL32)" if integer else "REAL32"
-        return (f"param {name}: param_type {param_type} does not match its type {kind}: "
-                f"not set")
+        if self._bytewise:
+            want = mavlink.MAV_PARAM_TYPE_INT32 if integer else mavlink.MAV_PARAM_TYPE_REAL32
+            if param_type == want:
+                return ""
+            kind = "INT32" if integer else "REAL32"
+        else:
+            if param_type == mavlink.MAV_PARAM_TYPE_REAL32:
+                return ""
+            if integer and (mavlink.MAV_PARAM_TYPE_UINT8 <= param_type
+                            <= mavlink.MAV_PARAM_TYPE_INT64):
+                return ""
+            kind = "INT32 (or REAL32)" if integer else "REAL32"
+        return (f"param {name}: param_type {_type_name(param_type)} does not match its type "
+                f"{kind}: not set")
 
     def _on_param_changed(self, name: str, value: float) -> None:
         if not self._in_param_set:  # changed by a command, a file, the application

@@ -466,7 +466,13 @@ def _parameter_list_download(bench, identity: str) -> None:
     assert param_number(v) == 2.0  # either way, as the ground tools read it
 
 
-def param_set(bench, name: str, value: float, ptype: int = mavlink.MAV_PARAM_TYPE_REAL32):
+def param_set(bench, name: str, value: float, ptype: int | None = None):
+    """PARAM_SET of ``name`` in ``ptype`` (default: the parameter's own, INT32 for an integer
+    one, its value C-cast)."""
+    if ptype is None:
+        ptype = (mavlink.MAV_PARAM_TYPE_INT32
+                 if name in bench.params and bench.params.spec(name).integer
+                 else mavlink.MAV_PARAM_TYPE_REAL32)
     bench.send(bench.client.mav.param_set_encode(1, 1, name.encode(), value, ptype))
     got = bench.wait_for(lambda m: m.get_type() in ("PARAM_VALUE", "PARAM_ERROR"))
     got += bench.step(2)
@@ -495,7 +501,8 @@ def test_param_set_valid_values_are_applied_and_echoed(bench):
     # the rope length reaches the estimator's model (sync_model)
     param_set(bench, "PAY_ROPE_LEN", 0.6)
     assert bench.core.Q[Q_L] == pytest.approx(0.6)
-    # integers: C-cast float from MAVProxy, bytewise int32 from MAVSDK's set_param_int
+    # integers: INT32 C-cast (MAVProxy to a generic autopilot), bytewise (PX4's way: MAVSDK's
+    # set_param_int, QGC, MAVProxy to PX4)
     param_set(bench, "CTL_VARIANT", 1.0)
     assert bench.core.gains.get("CTL_VARIANT") == 1.0
     bytewise_zero_or_one = struct.unpack("<f", struct.pack("<i", 0))[0]
@@ -525,21 +532,44 @@ def test_param_set_invalid_values_echo_the_old_value(bench, name, bad):
     assert kinds == ["PARAM_ERROR", "PARAM_VALUE"]
 
 
-@pytest.mark.parametrize("name, value, param_type", [
-    ("MPC_XY_VEL_MAX", struct.unpack("<f", struct.pack("<i", 3))[0], mavlink.MAV_PARAM_TYPE_INT32),
-    ("MPC_XY_VEL_MAX", 1.5, mavlink.MAV_PARAM_TYPE_REAL64),
-    ("MPC_XY_VEL_MAX", 1.5, mavlink.MAV_PARAM_TYPE_UINT8),
-    ("MPC_XY_VEL_MAX", 1.5, 99),
-    ("CTL_VARIANT", 1.0, 99),
-    ("CTL_VARIANT", 1.0, mavlink.MAV_PARAM_TYPE_REAL64),
+@pytest.mark.parametrize("name, value, param_type, type_name", [
+    ("MPC_XY_VEL_MAX", struct.unpack("<f", struct.pack("<i", 3))[0], mavlink.MAV_PARAM_TYPE_INT32,
+     "INT32"),
+    ("MPC_XY_VEL_MAX", 1.5, mavlink.MAV_PARAM_TYPE_REAL64, "REAL64"),
+    ("MPC_XY_VEL_MAX", 1.5, mavlink.MAV_PARAM_TYPE_UINT8, "UINT8"),
+    ("MPC_XY_VEL_MAX", 1.5, 99, "99"),
+    ("CTL_VARIANT", 1.0, 99, "99"),
+    ("CTL_VARIANT", 1.0, mavlink.MAV_PARAM_TYPE_REAL64, "REAL64"),
+    # an integer parameter as REAL32 or another integer type: as PX4, not taken (before, the
+    # px4 identity took them, and a GCS that worked here failed on PX4; found by review)
+    ("CTL_VARIANT", 1.0, mavlink.MAV_PARAM_TYPE_REAL32, "REAL32"),
+    ("NAV_GCS_ACT", 2.0, mavlink.MAV_PARAM_TYPE_INT8, "INT8"),
 ])
-def test_param_set_of_the_wrong_type_is_not_taken(bench, name, value, param_type):
-    # as PX4: a real parameter set as an integer (its bytes would be another number) or with
-    # an unknown type is not set; the old value is echoed with the reason (found by review)
+def test_param_set_of_the_wrong_type_is_not_taken(bench, name, value, param_type, type_name):
+    # as PX4: a real parameter set as an integer (its bytes would be another number), an
+    # integer one set in another type, or an unknown type is not set; the old value is echoed
+    # with the reason (found by review)
     old = bench.params.get(name)
     got = param_set(bench, name, value, param_type)
     assert echoed(got, name) == [f32(old)] and bench.params.get(name) == old
-    assert any(f"param {name}: param_type {param_type} does not match" in t for t in texts(got))
+    # (one STATUSTEXT in chunks of 50 characters)
+    assert f"param {name}: param_type {type_name} does not match" in "".join(texts(got))
+
+
+def test_the_generic_identity_takes_an_integer_parameter_in_any_integer_type_or_real32():
+    # as ArduPilot, which reads the value in the parameter's own type
+    bench = Bench(identity="generic")
+    try:
+        for value, ptype in ((1.0, mavlink.MAV_PARAM_TYPE_REAL32),
+                             (0.0, mavlink.MAV_PARAM_TYPE_INT8),
+                             (1.0, mavlink.MAV_PARAM_TYPE_INT32)):
+            got = param_set(bench, "CTL_VARIANT", value, ptype)
+            assert echoed(got, "CTL_VARIANT") == [value]
+            assert bench.core.gains.get("CTL_VARIANT") == value
+        got = param_set(bench, "POS_XY_K1", 2.5, mavlink.MAV_PARAM_TYPE_INT32)
+        assert echoed(got, "POS_XY_K1") != [2.5]  # a real one still takes REAL32 only
+    finally:
+        bench.close()
 
 
 def test_param_set_of_an_unknown_name_gets_param_error_and_reads_work(bench):

@@ -1,0 +1,33 @@
+"""Parameter values on the wire (:mod:`qball_common.mavparam`): integers bytewise (PX4's
+way) and C-cast (ArduPilot's), both ways, against their bytes."""
+from __future__ import annotations
+
+import struct
+
+import pytest
+
+from qball_common.mavparam import INT_FORMATS, decode_int, encode_int, encode_int_bytewise
+
+
+@pytest.mark.parametrize("ptype, value", [(6, 3), (6, -1), (6, 2**31 - 1), (2, -128), (1, 255),
+                                          (4, -300), (3, 65535), (5, 2**32 - 1), (6, 0)])
+def test_bytewise_is_the_integers_bytes_and_reads_back(ptype, value):
+    f = encode_int(value, ptype, bytewise=True)
+    raw = struct.pack("<f", f)
+    size = struct.calcsize(INT_FORMATS[ptype])
+    assert raw[:size] == struct.pack(INT_FORMATS[ptype], value) and raw[size:] == bytes(4 - size)
+    assert decode_int(f, ptype) == value
+    if ptype == 6:  # (bytes compared: -1 and 2**31 - 1 are NaN patterns)
+        assert struct.pack("<f", encode_int_bytewise(value)) == raw
+
+
+@pytest.mark.parametrize("ptype, value", [(6, 3), (2, -5), (1, 200)])
+def test_c_cast_is_the_number(ptype, value):
+    assert encode_int(value, ptype, bytewise=False) == float(value)
+    assert decode_int(float(value), ptype) == value
+
+
+@pytest.mark.parametrize("ptype, value", [(1, 256), (1, -1), (2, 128), (6, 2**31)])
+def test_a_value_the_type_cannot_hold_is_refused(ptype, value):
+    with pytest.raises(ValueError, match="does not fit"):
+        encode_int(value, ptype, bytewise=True)
