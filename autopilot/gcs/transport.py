@@ -6,7 +6,10 @@ Peers. Everything is sent to the configured ``outputs`` (QGC and MAVProxy listen
 and to every address that sent us a valid message in the last ``PEER_TIMEOUT_S`` wall seconds.
 
 Datagrams that do not parse (bad CRC, truncated, garbage) are counted (``stats["rx_bad"]``) and
-dropped; the valid messages in the same datagram are still handled.
+dropped; the valid messages in the same datagram are still handled, except one that a bad
+frame's length covers: a stray start byte (0xFD, 0xFE) is read as a frame of the length its
+next byte gives, and what that length covers is dropped with it, as the MAVLink C library's
+parser drops it.
 
 Framing: the messages of one send (everything due at one ``update``, a COMMAND_ACK and its
 follow-ups) go to each destination in as few UDP datagrams as fit ``MAX_DATAGRAM_BYTES``,
