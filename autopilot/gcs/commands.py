@@ -7,7 +7,9 @@ COMMAND_LONG param7 = metres above home, NaN or 0 = the default MIS_TAKEOFF_ALT;
 in its frame: GLOBAL[_INT] AMSL, GLOBAL_RELATIVE_ALT[_INT] above home, LOCAL_ENU / LOCAL_NED
 about the origin), NAV_LAND (21), NAV_RETURN_TO_LAUNCH (20), MISSION_START (300; its
 first_item / last_item: ``_cmd_mission_start``), DO_SET_MODE
-(176), DO_CHANGE_SPEED (178), GET_HOME_POSITION (410), GET_MESSAGE_INTERVAL (510),
+(176), DO_CHANGE_SPEED (178), GET_HOME_POSITION (410), GET_MESSAGE_INTERVAL (510: the
+interval the stream is sent at, never shorter than the control period, whatever
+SET_MESSAGE_INTERVAL asked for; -1 off, 0 a message this link never sends on its own),
 SET_MESSAGE_INTERVAL (511), REQUEST_MESSAGE (512), REQUEST_PROTOCOL_VERSION (519),
 REQUEST_AUTOPILOT_CAPABILITIES (520), DO_FLIGHTTERMINATION (185: motors off, latched until
 a restart, as PX4), DO_REPOSITION (192: fly to the position and HOLD there,
@@ -383,7 +385,9 @@ class Commands:
         if msg_id == HEARTBEAT:
             us = 1_000_000
         elif msg_id is not None and msg_id in streams:
-            iv = streams[msg_id].interval_s
+            # the interval it is sent at (the spec's "interval between two messages"): a
+            # request faster than the control rate is flown at the control rate
+            iv = self.link.telemetry.effective_interval_s(msg_id)
             us = min(int(round(iv * 1e6)), INTERVAL_US_MAX) if iv > 0 else -1
         elif msg_id is not None and msg_id <= 0xFFFFFF:
             us = 0  # the message's definition: 0 = not available (this vehicle never streams it)

@@ -32,7 +32,10 @@ ALL uploads, and other requests of those types, are answered with MISSION_ACK
   An item whose ``seq`` is ahead of the one requested is dropped and the requested one asked
   for again (out-of-sequence items are recoverable, not errors); an item of another
   ``mission_type`` is refused with ``MAV_MISSION_UNSUPPORTED``. Every error MISSION_ACK the
-  vehicle sends to the uploading client ends its upload (both ends are then idle).
+  vehicle sends to the uploading client ends its upload (both ends are then idle). Every
+  MISSION_ACK of a transfer carries the transfer's ``mission_type`` (the client matches it to
+  its upload by it), also the one refusing an item of another type in the client's MISSION
+  upload; an ACK outside a transfer carries the type of the message it answers.
 * Atomic replacement: the items of a transfer are kept aside; the stored mission (and so a
   mission being flown) changes only when the whole upload is accepted. Then the executor
   brakes smoothly and flies the new mission from item 0.
@@ -228,8 +231,12 @@ class MissionServer:
         if up is None or up.partner != partner or mt != mavlink.MAV_MISSION_TYPE_MISSION:
             done = self._done
             if mt != mavlink.MAV_MISSION_TYPE_MISSION:
+                # the ACK of the sender's upload, if it has one, carries that upload's type
+                # (MISSION), not the item's: the client matches it to its transfer by it
+                own = up is not None and up.partner == partner
                 self._refuse(partner, mavlink.MAV_MISSION_UNSUPPORTED,
-                             f"mission type {mt} not supported (missions only)", mt)
+                             f"mission type {mt} not supported (missions only)",
+                             mavlink.MAV_MISSION_TYPE_MISSION if own else mt)
             elif up is None and done is not None and done[0] == partner and \
                     m.seq == done[1] - 1:
                 self.stats["duplicates"] += 1

@@ -8,8 +8,11 @@ passed while sim time stands still (a frozen simulation still shows a live vehic
 
 Telemetry (default intervals; SET_MESSAGE_INTERVAL (511) changes them: interval µs > 0 (at
 most 2^31 - 1, what MESSAGE_INTERVAL can report), 0 back to the default, -1 off; a stream is
-sampled once per control step, so it is never faster than the control rate (250 Hz) whatever
-the interval asked for; REQUEST_MESSAGE (512) sends one now):
+sampled once per control step, so it is never faster than the control rate (250 Hz, 4000 µs
+apart, unless ``--hil-rate`` says otherwise) whatever the interval asked for: a shorter
+request is accepted (as PX4 accepts it) and flown at the control rate, and
+GET_MESSAGE_INTERVAL (510) reports the interval the stream is sent at
+(:meth:`Telemetry.effective_interval_s`); REQUEST_MESSAGE (512) sends one now):
 
 ====================  ========  ==========================================================
 message               default   content
@@ -286,6 +289,23 @@ class Telemetry:
                 due += self.msg_home_position()
             self._home_sent = home
         return due
+
+    @property
+    def control_period_s(self) -> float:
+        """The sim time between two updates of the link (its flight core's control period):
+        the shortest interval a stream can be sent at."""
+        return float(self.link.core.dt_s)
+
+    def effective_interval_s(self, msg_id: int) -> float:
+        """The interval stream ``msg_id`` is sent at, in sim seconds (-1: off): the one asked
+        for, but never shorter than :attr:`control_period_s` (a stream is sampled once per
+        control step). A longer interval that is not a multiple of the control period is
+        kept on average: each point of its grid is sampled at the first control step at or
+        after it."""
+        interval_s = self.streams[msg_id].interval_s
+        if interval_s <= 0.0:
+            return -1.0
+        return max(interval_s, self.control_period_s)
 
     def set_interval(self, msg_id: int, interval_s: float) -> None:
         """A stream's new interval in sim seconds (-1: off), its next sample on its grid at or

@@ -429,8 +429,9 @@ def test_an_item_ahead_of_the_request_is_dropped_and_the_request_repeated(bench)
 
 def test_an_item_of_another_mission_type_ends_the_upload(bench):
     """Given an upload of a MISSION, When the client sends an item with mission_type FENCE,
-    Then the vehicle answers MISSION_ACK UNSUPPORTED (FENCE) and the upload is over: no more
-    requests for it, and the stored mission is unchanged (an error resets both ends)."""
+    Then the vehicle answers MISSION_ACK UNSUPPORTED with mission_type MISSION (the upload's:
+    the client matches the ACK to its transfer) and the upload is over: no more requests for
+    it, and the stored mission is unchanged (an error resets both ends)."""
     mav = bench.client.mav
     bench.send(mav.mission_count_encode(1, 1, 2, 0))
     bench.wait_for(lambda m: m.get_type() == "MISSION_REQUEST_INT")
@@ -441,7 +442,8 @@ def test_an_item_of_another_mission_type_ends_the_upload(bench):
     bench.send(fence_item)
     got = bench.wait_for(lambda m: m.get_type() == "MISSION_ACK")
     ack = of_type(got, "MISSION_ACK")[0]
-    assert (ack.type, ack.mission_type) == (M.MAV_MISSION_UNSUPPORTED, M.MAV_MISSION_TYPE_FENCE)
+    assert (ack.type, ack.mission_type) == (M.MAV_MISSION_UNSUPPORTED,
+                                            M.MAV_MISSION_TYPE_MISSION)
     assert not bench.link.missions.uploading
     later = bench.step(int(3 * ITEM_TIMEOUT_S / DT_S))
     assert not of_type(later, "MISSION_REQUEST_INT") and not of_type(later, "MISSION_ACK")
