@@ -293,13 +293,13 @@ def _mission_parsers(sub, link, quiet) -> None:
                         description="Print the items of a mission file with their world "
                                     "positions (ENU m about home), the path length and an "
                                     "estimated flight time, and any validation problems.")
-    p.add_argument("file", type=Path, metavar="FILE", help=_MISSION_FILE)
+    p.add_argument("file", metavar="FILE", help=_MISSION_FILE)  # (str: "./x" stays a path)
 
     p = msub.add_parser("validate", help="check a mission file (exit 1 listing problems)",
                         description="Check a mission file against what qball-autopilot "
                                     "supports. Exit 0 when valid, 1 listing the problems, 2 "
                                     "when the file cannot be read.")
-    p.add_argument("file", type=Path, metavar="FILE", help=_MISSION_FILE)
+    p.add_argument("file", metavar="FILE", help=_MISSION_FILE)  # (str: "./x" stays a path)
     p.add_argument("--max-items", type=_positive_int, default=mission_limits.MAX_ITEMS,
                    metavar="N", help=f"most items allowed (default {mission_limits.MAX_ITEMS}, "
                                      f"the vehicle's limit)")
@@ -316,7 +316,7 @@ def _mission_parsers(sub, link, quiet) -> None:
                                     "1500 ms for the count and ACK, 250 ms per item, 5 "
                                     "retries). A rejection names the MAV_MISSION_RESULT.",
                         epilog=_EPILOG_LINK)
-    p.add_argument("file", type=Path, metavar="FILE", help=_MISSION_FILE)
+    p.add_argument("file", metavar="FILE", help=_MISSION_FILE)  # (str: "./x" stays a path)
     p.add_argument("--force", action="store_true",
                    help="upload even when the local validation finds problems")
 
@@ -357,7 +357,7 @@ def _fly_parser(sub, link, quiet) -> None:
                                    "disarm. Timeouts are in sim time (the vehicle's "
                                    "time_boot_ms).",
                        epilog=_EPILOG_LINK)
-    p.add_argument("mission", type=Path, nargs="?", default=None, metavar="MISSION",
+    p.add_argument("mission", nargs="?", default=None, metavar="MISSION",
                    help="mission file to upload first (.plan / .waypoints)")
     p.add_argument("--takeoff-alt", type=_positive, default=None, metavar="M",
                    help="take-off altitude when the mission has no NAV_TAKEOFF (default: "

@@ -736,8 +736,8 @@ def param_set(conn: Connection, name: str, value: float, *, timeout_s: float = 1
                 field_value = encode_int(int(value), ptype,
                                          bytewise=conn.state.autopilot
                                          == mavlink.MAV_AUTOPILOT_PX4)
-            except ValueError:
-                why = "a number its type holds"
+            except ValueError as exc:
+                why = f"a number it can carry ({exc})"
         if why:  # not sent: no encoding of it means that number to the vehicle
             if current is None:
                 current = param_read_message(conn, name, timeout_s=timeout_s, retries=retries)

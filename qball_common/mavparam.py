@@ -42,7 +42,8 @@ def encode_int_bytewise(value: int) -> float:
 def encode_int(value: int, param_type: int, bytewise: bool) -> float:
     """The float field of integer ``value`` of type ``param_type`` (an integer MAV_PARAM_TYPE),
     bytewise (its bytes, the rest zero) or C-cast (the number). ValueError when the value does
-    not fit the type."""
+    not fit the type, or bytewise when its bytes are a signalling NaN (which a float may turn
+    into another number)."""
     fmt = INT_FORMATS[param_type]
     try:
         raw = struct.pack(fmt, int(value))
@@ -50,4 +51,10 @@ def encode_int(value: int, param_type: int, bytewise: bool) -> float:
         raise ValueError(f"{value} does not fit a MAV_PARAM_TYPE {param_type} parameter") from None
     if not bytewise:
         return float(int(value))
+    bits = struct.unpack("<I", raw.ljust(4, b"\x00"))[0]
+    if bits & 0x7F800000 == 0x7F800000 and not bits & 0x00400000 and bits & 0x003FFFFF:
+        # a signalling NaN: a float (Python's, the C library's) may quiet it on the way, which
+        # sets a bit and so sends another integer
+        raise ValueError(f"{value} cannot travel bytewise in a float field (its bytes are a "
+                         f"signalling NaN)")
     return struct.unpack("<f", raw.ljust(4, b"\x00"))[0]

@@ -85,7 +85,7 @@ def resolve(path: str | os.PathLike, kind: str) -> Path:
     that name (module doc): FileNotFoundError when neither exists."""
     p = Path(path)
     text = os.fspath(path)
-    if p.exists() or os.sep in text or "/" in text or not text:
+    if p.is_file() or os.sep in text or "/" in text or not text:
         return p
     try:
         return find(kind, text)

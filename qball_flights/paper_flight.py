@@ -129,8 +129,9 @@ def _default_mission(path: Path | None):
 
 def _wind_level(opts: PaperFlightOptions, sim_config: Path | None) -> str | None:
     """The paper's wind level the flight flies: ``--wind``'s, or with ``--sim-config`` the
-    level whose shipped configuration that is (None for another file: its wind is its own)."""
-    if opts.sim_config is None:
+    level whose shipped configuration that is (None for another file: its wind is its own);
+    ``none`` whatever the file (the flight is calm: the simulator's mean wind is set to 0)."""
+    if opts.sim_config is None or opts.wind == "none":
         return opts.wind
     for level, name in WIND_CONFIGS.items():
         if name is None:
@@ -489,10 +490,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "(chosen again, up to 3 times, when another program takes one first)")
     p.add_argument("--instance", type=ca.instance, default=0, metavar="I",
                    help="instance (ports + I, system id 1 + I; default 0)")
-    p.add_argument("--mission", type=Path, default=None, metavar="FILE",
+    p.add_argument("--mission", default=None, metavar="FILE",
                    help="mission to fly: a file, or the name of a shipped one such as "
                         "square (default: the shipped paper_spiral.plan)")
-    p.add_argument("--sim-config", type=Path, default=None, metavar="FILE.toml",
+    p.add_argument("--sim-config", default=None, metavar="FILE.toml",
                    help="simulator configuration: a file, or the name of a shipped one "
                         "(default: the shipped paper_<wind>.toml)")
     p.add_argument("--seed", type=ca.seed, default=0, metavar="N",

@@ -12,7 +12,7 @@ afterwards load them in about a second. The main job (``qball-paper-flight``),
 ``qball-stack`` and the test session run it when the cache is empty or stale; on a warm cache
 it does nothing.
 
-A worker is forked from the calling process when that is safe (POSIX, no other Python thread,
+A worker is forked from the calling process when that is safe (Linux, no other Python thread,
 no zenoh session: a fork copies only the calling thread, so a lock another thread held would
 stay held in the child): it starts with numba imported and the cache configured, where a
 fresh interpreter pays the interpreter's and numba's start first. Otherwise (or with
@@ -83,7 +83,8 @@ def _compile_part(part: str) -> str:
 
 def _fork_ok() -> bool:
     """Whether a worker may be forked from this process (module doc)."""
-    return (hasattr(os, "fork") and os.environ.get("QBALL_PRECOMPILE_FORK", "1") != "0"
+    return (sys.platform.startswith("linux") and hasattr(os, "fork")
+            and os.environ.get("QBALL_PRECOMPILE_FORK", "1") != "0"
             and threading.active_count() == 1 and "zenoh" not in sys.modules)
 
 
@@ -124,6 +125,8 @@ class _Worker:
                 signal.signal(signal.SIGTERM, signal.SIG_DFL)
                 os.dup2(self._out.fileno(), 1)
                 os.dup2(self._out.fileno(), 2)
+                # (the caller's sys.stdout / sys.stderr need not be those descriptors)
+                sys.stdout = sys.stderr = open(2, "w", buffering=1, closefd=False)
                 for part in parts:
                     _compile_part(part)
                 code = 0

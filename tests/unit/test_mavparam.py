@@ -31,3 +31,19 @@ def test_c_cast_is_the_number(ptype, value):
 def test_a_value_the_type_cannot_hold_is_refused(ptype, value):
     with pytest.raises(ValueError, match="does not fit"):
         encode_int(value, ptype, bytewise=True)
+
+
+@pytest.mark.parametrize("value", [-5_000_000, -8_388_607, -4_194_305, 2_139_095_041,
+                                   2_143_289_343])
+def test_an_integer_whose_bytes_are_a_signalling_nan_is_not_sent_bytewise(value):
+    # a float may quiet the NaN on the way (-5000000 arrived as -805696; found by review)
+    with pytest.raises(ValueError, match="signalling NaN"):
+        encode_int(value, 6, bytewise=True)
+    assert encode_int(value, 6, bytewise=False) == float(value)  # C-cast carries it
+
+
+@pytest.mark.parametrize("value", [-8_388_608, -4_194_304, 2_139_095_040, 2_143_289_344, -1])
+def test_infinities_and_quiet_nans_travel_bytewise(value):
+    # the neighbours of those ranges: -inf, a quiet NaN, +inf, a quiet NaN, all ones
+    f = encode_int(value, 6, bytewise=True)
+    assert decode_int(f, 6) == value

@@ -155,7 +155,11 @@ def test_a_forked_worker_compiles_its_parts_into_the_cache(tmp_path):
 
 
 def test_a_forked_worker_that_fails_says_why(tmp_path):
-    r = _python("from qball_flights import precompile as pc\n"
+    # (the caller's sys.stderr is not descriptor 2 here, as in a redirect_stderr or a test's
+    # capture: the worker's traceback still reaches the message)
+    r = _python("import io, sys\n"
+                "from qball_flights import precompile as pc\n"
+                "sys.stderr = io.StringIO()\n"
                 "w = pc._Worker(['sitl-everything'], fork=True)\n"
                 "try:\n"
                 "    w.wait()\n"

@@ -46,6 +46,9 @@ def test_an_installed_package_finds_its_files_under_share(tmp_path, monkeypatch)
 def test_a_file_wins_over_a_shipped_name_and_a_path_is_never_looked_up(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     assert shipped.resolve("square", "missions") == REPO / "missions" / "square.plan"
+    (tmp_path / "paper_spiral").mkdir()  # a folder of that name hides nothing (the main
+    # job's --out paper_weak, run twice)
+    assert shipped.resolve("paper_spiral", "missions") == REPO / "missions" / "paper_spiral.plan"
     (tmp_path / "square").write_text("mine")  # a file of that name in the working directory
     assert shipped.resolve("square", "missions") == Path("square")
     # a path (with a folder) is the user's, even when it does not exist
@@ -69,6 +72,7 @@ def test_the_programs_take_a_shipped_name(tmp_path, monkeypatch):
     assert gcs_main(["mission", "validate", "square"]) == 0
     assert gcs_main(["mission", "validate", "paper_spiral.waypoints"]) == 0
     assert gcs_main(["mission", "validate", "triangle"]) == 2
+    assert gcs_main(["mission", "validate", "./square"]) == 2  # a path: the user's (missing)
 
 
 def test_the_main_job_names_the_wind_of_its_configuration(tmp_path, monkeypatch):
@@ -82,6 +86,7 @@ def test_the_main_job_names_the_wind_of_its_configuration(tmp_path, monkeypatch)
         return pf._wind_level(opts, pf._sim_config(opts))
 
     assert level() == "strong" and level(wind="weak") == "weak"
+    assert level(wind="none", sim_config=Path("paper_strong")) == "none"  # flown calm
     assert level(sim_config=Path("paper_weak")) == "weak"
     assert level(sim_config=REPO / "configs" / "paper_strong.toml", wind="weak") == "strong"
     mine = tmp_path / "mine.toml"
