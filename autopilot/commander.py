@@ -32,8 +32,8 @@ The landed state (:attr:`Commander.landed`, EXTENDED_SYS_STATE's MAV_LANDED_STAT
 as PX4 reports it, by what the vehicle is doing once off the ground: LANDING during a landing
 (:attr:`Commander.landing`), TAKEOFF during a climb to a takeoff setpoint
 (:attr:`Commander.taking_off`: TAKEOFF until the takeoff altitude is reached, and in MISSION
-the climb of its NAV_TAKEOFF until the item is reached, or the climb to MIS_TAKEOFF_ALT that a
-mission started on the ground flies before its first item until the reference is up there),
+the mission executor's takeoff climbs: its NAV_TAKEOFF until the item is reached, or the climb
+to MIS_TAKEOFF_ALT that a mission started on the ground flies before its first item),
 IN_AIR otherwise; ON_GROUND on the ground after a touchdown or while disarmed there, until the
 next lift-off.
 
@@ -185,10 +185,6 @@ class Shaper:
 
 
 _NAV_TAKEOFF, _NAV_LAND = 22, 21  # MAV_CMD values (fixed by MAVLink)
-_MISSION_STATE_ACTIVE = 3  # MISSION_STATE_ACTIVE (the executor's mission_state)
-#: the climb of a mission started on the ground ends when the reference is this close below
-#: MIS_TAKEOFF_ALT (m; the climb is a rest-to-rest profile that ends exactly there)
-_CLIMB_DONE_TOL_M = 1e-3
 
 #: Offboard setpoints beyond these magnitudes are refused whatever the fence says (a finite
 #: 1e30 is not a setpoint but a bug or an attack).
@@ -237,10 +233,6 @@ class Commander:
         self._offboard_vel: np.ndarray | None = None  # OFFBOARD's velocity axes (NaN: others)
         self._offboard_yaw_rate: float | None = None  # OFFBOARD's yaw rate, rad/s ENU
         self._takeoff_alt_m: float | None = None  # TAKEOFF selected while disarmed
-        #: the height (ENU z) of the climb to MIS_TAKEOFF_ALT that a mission started on the
-        #: ground flies first (the executor's climb_first_z_m), while that climb is on
-        #: (:meth:`_update_mission_climb`); None otherwise
-        self._mission_climb_z_m: float | None = None
         #: DO_CHANGE_SPEED's speeds (m/s) until the disarm, by kind ("xy", "up", "land"):
         #: the flight's, not the parameters' (:meth:`change_speed`, :meth:`speed_limits`)
         self.speed_cmd: dict[str, float] = {}
@@ -276,22 +268,14 @@ class Commander:
     @property
     def taking_off(self) -> bool:
         """Climbing to a takeoff setpoint (the landed state TAKEOFF once off the ground):
-        TAKEOFF, or in MISSION the climb of its NAV_TAKEOFF (the item flown toward, until it is
-        reached) or the climb to MIS_TAKEOFF_ALT before the first item of a mission started on
-        the ground (module doc)."""
+        TAKEOFF, or in MISSION a takeoff climb of the mission executor
+        (:attr:`autopilot.mission.executor.MissionExecutor.taking_off`; module doc)."""
         if self.mode == Mode.TAKEOFF:
             return True
         if self.mode != Mode.MISSION or self._final_descent:
             return False
-        return self._mission_climb_z_m is not None or self._mission_item_is_takeoff()
-
-    def _mission_item_is_takeoff(self) -> bool:
-        """The mission is being flown and the item it flies toward is a NAV_TAKEOFF."""
         ex = self.mission_executor
-        if ex is None or ex.mission_state != _MISSION_STATE_ACTIVE:
-            return False
-        items, seq = ex.store.items, ex.current_seq
-        return 0 <= seq < len(items) and items[seq].command == _NAV_TAKEOFF
+        return ex is not None and ex.taking_off
 
     # ----------------------------------------------------------------- requests (GCS link)
     def say(self, severity: int, text: str) -> None:
@@ -378,10 +362,9 @@ class Commander:
             if why:
                 return RESULT_DENIED, why
             on_ground = self.landed == LandedState.ON_GROUND
-            climb_z = home[2] + self.params.takeoff_alt_m if on_ground else None
-            self.mission_executor.start(self._t_s, self._pos, climb_first_z_m=climb_z)
-            if on_ground:  # (in the air: a climb under way, if any, goes on)
-                self._mission_climb_z_m = climb_z
+            self.mission_executor.start(
+                self._t_s, self._pos,
+                climb_first_z_m=home[2] + self.params.takeoff_alt_m if on_ground else None)
         if mode == Mode.OFFBOARD and self.trajectory is None:
             if self._t_s - self._offboard_last_s > 1.0 or self._offboard_sp is None:
                 return RESULT_DENIED, "offboard: no setpoint stream (stream setpoints first)"
@@ -625,8 +608,6 @@ class Commander:
             self._offboard_yaw_rate = None
         if mode != Mode.TAKEOFF:
             self._takeoff_alt_m = None
-        if mode != Mode.MISSION:
-            self._mission_climb_z_m = None
         if not keep_target and mode in (Mode.POSITION, Mode.HOLD, Mode.LAND):
             self.target = self._pos.copy()
             if mode == Mode.LAND and self.armed:
@@ -661,7 +642,6 @@ class Commander:
         """Land the mission's NAV_LAND in MISSION from ``target`` (the shaper, idle while the
         mission wrote the reference, restarts from it; RTL's own landing continues its shaper)."""
         self._final_descent = True
-        self._mission_climb_z_m = None
         self.say(6, "landing")
         self.shaper.reset(self.R[cl.R_POS:cl.R_POS + 3], self.R[cl.R_VEL:cl.R_VEL + 3])
 
@@ -675,7 +655,6 @@ class Commander:
     def _disarm(self, why: str) -> None:
         self._end_mission_landing()  # a no-op after the touchdown, which reached the item
         self._final_descent = False
-        self._mission_climb_z_m = None
         self.armed = False
         self.trajectory = None
         self.mode = Mode.POSITION
@@ -752,7 +731,6 @@ class Commander:
         self._vel[:] = E[cl.E_VEL:cl.E_VEL + 3]
         self._eul[:] = E[cl.E_EUL:cl.E_EUL + 3]
         p = self.params
-        self._update_mission_climb()
         self._update_landed(t_s, dt_s)
         self._update_failsafes(t_s)
         self._update_auto_disarm(t_s)
@@ -815,21 +793,6 @@ class Commander:
         self.R[cl.R_ACC:cl.R_ACC + 3] = self.shaper.acc
         self.R[cl.R_YAW] = self.yaw_sp_rad
         return self.R
-
-    def _update_mission_climb(self) -> None:
-        """End the climb to MIS_TAKEOFF_ALT of a mission started on the ground
-        (:attr:`taking_off`) when the reference (the executor's, of the last step) is up there,
-        or when it left that climb: it moves horizontally or descends (the climb is
-        vertical and rising; a new mission, MISSION_SET_CURRENT or a pause took over), or the
-        mission flies its own NAV_TAKEOFF (which then decides, and no climb was flown)."""
-        z = self._mission_climb_z_m
-        if z is None or not self.armed or self.mode != Mode.MISSION:
-            return  # (disarmed: the climb begins at the arm)
-        R = self.R
-        if (R[cl.R_POS + 2] >= z - _CLIMB_DONE_TOL_M or R[cl.R_VEL] != 0.0
-                or R[cl.R_VEL + 1] != 0.0 or R[cl.R_VEL + 2] < 0.0
-                or self._mission_item_is_takeoff()):
-            self._mission_climb_z_m = None
 
     def _update_landed(self, t_s: float, dt_s: float) -> None:
         on_ground = self._pos[2] < 0.03 and abs(self._vel[2]) < 0.15

@@ -78,6 +78,7 @@ class _Action:
     end_yaw: float
     after: _Cursor  # cursor once the action is complete
     redirected = False  # braking toward another item (new mission / set current)
+    takeoff = False  # a vertical climb to a takeoff altitude (the landed state TAKEOFF)
 
     def fill(self, tau: float, R: np.ndarray) -> list[int]:
         """Write the reference at tau into R; return the seqs reached up to tau."""
@@ -102,7 +103,8 @@ class _Action:
 class _PathAction(_Action):
     def __init__(self, path, profile: SpeedProfile, marks: list[tuple[float, int, _Cursor]],
                  yaw_legs: list[tuple[float, float, float, float]], yaw0: float,
-                 after: _Cursor, end_seq: int):
+                 after: _Cursor, end_seq: int, takeoff: bool = False):
+        self.takeoff = takeoff
         self.path = path
         self.profile = profile
         self.marks = sorted(marks, key=lambda m: m[0])

@@ -152,6 +152,14 @@ class MissionExecutor(MissionPlanner):
         yet, the same mission stored)."""
         return self._landing is not None and self._landing[1] == self.store.version
 
+    @property
+    def taking_off(self) -> bool:
+        """True while the mission flies a vertical climb to a takeoff altitude: its NAV_TAKEOFF
+        (until the item is reached) or the climb to MIS_TAKEOFF_ALT that a mission started on
+        the ground flies before its first item (the planner's takeoff actions)."""
+        return (self._state == STATE_ACTIVE and not self.landing and self._active is not None
+                and self._active.takeoff)
+
     def touched_down(self) -> None:
         """The commander's landing of the mission's NAV_LAND touched down: the item is reached
         (MISSION_ITEM_REACHED, as PX4 reports it) and the mission complete. Nothing when no

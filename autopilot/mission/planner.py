@@ -205,7 +205,8 @@ class MissionPlanner:
         climb = cur.climb_m_s if cur.climb_m_s is not None else z_default
         prof = SpeedProfile.rest_to_rest(line.length_m, [(0.0, climb)], self.acc_max_m_s2,
                                          self.jerk_max_m_s3)
-        self._actions.append(_PathAction(line, prof, [], [], self._rest_yaw, cur, cur.seq))
+        self._actions.append(_PathAction(line, prof, [], [], self._rest_yaw, cur, cur.seq,
+                                         takeoff=True))
         self.last_plan_info = {"takeoff_m": line.length_m, "duration_s": prof.duration_s,
                                "implicit": True}
         return True
@@ -233,7 +234,7 @@ class MissionPlanner:
         resume = cur.copy()
         resume.seq = it.seq
         self._actions.append(_PathAction(line, prof, [(line.length_m, it.seq, resume)], legs,
-                                         yaw0, cur, it.seq))
+                                         yaw0, cur, it.seq, takeoff=True))
         self.last_plan_info = {"takeoff_m": line.length_m, "duration_s": prof.duration_s}
 
     def _run_action(self, pts, sig, marks, zones, yaw_targets, yaw0: float,
