@@ -8,12 +8,24 @@ tests side by side that happened (an autopilot's GCS port taken between the prob
 start). Below the range only another explicit choice can take it: the ports are drawn at random
 (from the operating system's randomness, not a seeded stream: two processes must not draw the
 same sequence) and each is checked by binding it.
+
+A port handed out is also kept out of the picks of every process of this user on this machine
+for :data:`RECENT_S` (a small file in the temporary directory, under a lock): a port that was
+free at the pick may still be someone's, e.g. the simulator port of a test whose simulator has
+exited while its autopilot still sends there, which a simulator started on the same port by a
+test beside it would take for its own (seen once in CI). Only when the range has nothing else
+(after half the attempts) is a recent port handed out again.
 """
 from __future__ import annotations
 
 import errno
+import os
 import random
 import socket
+import tempfile
+import time
+from contextlib import contextmanager
+from pathlib import Path
 
 #: the range free ports are drawn from, [low, high): above the project's fixed port bases
 #: (HIL 4560, GCS 14550, sim-control 14560, GCS link 18570, plus an instance number) and below
@@ -22,6 +34,53 @@ PICK_RANGE = (20000, 32768)
 #: attempts to find free ports before giving up
 _PICK_ATTEMPTS = 2000
 _rng = random.SystemRandom()
+#: wall seconds a port handed out stays out of later picks on this machine (module doc)
+RECENT_S = 600.0
+_uid = os.getuid() if hasattr(os, "getuid") else os.environ.get("USERNAME", "user")
+_RECENT_FILE = Path(tempfile.gettempdir()) / f"qball-sitl-free-ports-{_uid}"
+
+
+@contextmanager
+def _recent_ports():
+    """The ports handed out in the last :data:`RECENT_S` s on this machine (a set to add the
+    new ones to), under an exclusive lock of the file that keeps them, written back after the
+    block. Without the file (no fcntl, no writable temporary directory) an empty set and
+    nothing kept: picks are then as free as before."""
+    try:
+        import fcntl
+        fh = open(_RECENT_FILE, "a+", encoding="ascii")
+    except (ImportError, OSError):
+        yield set()
+        return
+    with fh:
+        try:
+            fcntl.flock(fh, fcntl.LOCK_EX)
+            fh.seek(0)
+            now = time.time()
+            kept: dict[int, float] = {}
+            for line in fh.read().split("\n"):
+                parts = line.split()
+                try:
+                    port, t = int(parts[0]), float(parts[1])
+                except (IndexError, ValueError):
+                    continue
+                if now - RECENT_S < t <= now + 1.0:
+                    kept[port] = t
+        except OSError:
+            yield set()
+            return
+        ports = set(kept)
+        yield ports
+        try:
+            for port in ports - set(kept):
+                kept[port] = now
+            fh.seek(0)
+            fh.truncate()
+            # (ms, rounded down: a time written is never later than the pick)
+            fh.write("".join(f"{port} {int(t * 1000) / 1000:.3f}\n" for port, t in kept.items()))
+            fh.flush()
+        except OSError:
+            pass
 
 
 def _ephemeral_low() -> int | None:
@@ -53,21 +112,27 @@ def _free_ports(n: int, kind: int, host: str) -> list[int]:
                 s.bind((host, 0))
                 socks.append(s)
         else:
-            tries = 0
-            while len(socks) < n:
-                if tries == _PICK_ATTEMPTS:
-                    raise OSError(errno.EADDRINUSE, f"no {n} free ports in {span[0]}-"
-                                                    f"{span[1] - 1} after {_PICK_ATTEMPTS} tries")
-                tries += 1
-                s = socket.socket(socket.AF_INET, kind)
-                try:
-                    s.bind((host, _rng.randrange(*span)))
-                except OSError as e:
-                    s.close()
-                    if e.errno not in (errno.EADDRINUSE, errno.EACCES):
-                        raise
-                    continue
-                socks.append(s)  # (held until all n are found: distinct ports)
+            with _recent_ports() as recent:
+                tries = 0
+                while len(socks) < n:
+                    if tries == _PICK_ATTEMPTS:
+                        raise OSError(errno.EADDRINUSE,
+                                      f"no {n} free ports in {span[0]}-{span[1] - 1} after "
+                                      f"{_PICK_ATTEMPTS} tries")
+                    tries += 1
+                    port = _rng.randrange(*span)
+                    if port in recent and tries <= _PICK_ATTEMPTS // 2:
+                        continue  # handed out lately: maybe still someone's (module doc)
+                    s = socket.socket(socket.AF_INET, kind)
+                    try:
+                        s.bind((host, port))
+                    except OSError as e:
+                        s.close()
+                        if e.errno not in (errno.EADDRINUSE, errno.EACCES):
+                            raise
+                        continue
+                    socks.append(s)  # (held until all n are found: distinct ports)
+                recent.update(s.getsockname()[1] for s in socks)
         return [s.getsockname()[1] for s in socks]
     finally:
         for s in socks:

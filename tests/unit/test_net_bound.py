@@ -104,3 +104,40 @@ def test_a_taken_port_is_not_returned(monkeypatch):
             free_udp_ports(2)
     finally:
         taken.close()
+
+
+def test_a_port_handed_out_lately_is_not_handed_out_again_while_others_are_free(
+        monkeypatch, tmp_path):
+    # a simulator port whose simulator exited may still be someone's (an autopilot that
+    # still sends there): a later pick, in any process of this machine, takes another one
+    # (seen once in CI: a test's simulator got another test's autopilot)
+    from qball_common import net
+
+    monkeypatch.setattr(net, "_RECENT_FILE", tmp_path / "recent")
+    for _ in range(100):
+        low = free_udp_ports(1)[0]
+        socks = []
+        try:
+            for p in range(low, low + 3):
+                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                socks.append(s)
+                s.bind(("127.0.0.1", p))
+            break
+        except OSError:
+            continue
+        finally:
+            for s in socks:
+                s.close()
+    else:
+        pytest.fail("no three adjacent free ports")
+    monkeypatch.setattr(net, "_pick_range", lambda: (low, low + 3))
+    (tmp_path / "recent").unlink()  # (the search above handed out ``low``)
+    picks = [free_udp_ports(1)[0] for _ in range(3)]
+    assert sorted(picks) == [low, low + 1, low + 2]  # each once, though drawn at random
+    assert free_udp_ports(1)[0] in picks  # all recent: one of them again rather than none
+    kept = (tmp_path / "recent").read_text().split()
+    assert sorted(int(p) for p in kept[0::2]) == sorted(picks)
+    # older than RECENT_S: free to hand out again (the file is kept small)
+    monkeypatch.setattr(net, "RECENT_S", 0.0)
+    free_udp_ports(1)
+    assert len((tmp_path / "recent").read_text().split()) == 2
