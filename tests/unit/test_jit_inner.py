@@ -176,27 +176,26 @@ def k_parity(n):
 """
 
 
-@pytest.mark.parametrize("run", ["empty cache", "warm cache"])
 def test_helpers_that_need_their_environment_or_recurse_mutually_run_compiled_and_cached(
-        tmp_path_factory, run):
+        tmp_path):
     """A helper that uses the Python API (print) needs its execution environment, which numba
     sets through the JIT engine: through a cached kernel, in a fresh process, on an empty cache
     and then on the cache it left. Helpers that call each other are resolved through the
     engine too (found by review: 'missing Environment' and 'unresolved symbol', both on a
-    first run only)."""
-    base = tmp_path_factory.getbasetemp() / "jit_inner_env"
-    base.mkdir(exist_ok=True)
-    (base / "helpers_env_mod.py").write_text(_MODULE)
-    env = dict(os.environ, PYTHONPATH=f"{base}{os.pathsep}{ROOT}",
-               NUMBA_CACHE_DIR=str(base / "cache"))
+    first run only). Both runs are in one test: the second needs the first's cache, and test
+    workers do not share their temporary folders."""
+    (tmp_path / "helpers_env_mod.py").write_text(_MODULE)
+    env = dict(os.environ, PYTHONPATH=f"{tmp_path}{os.pathsep}{ROOT}",
+               NUMBA_CACHE_DIR=str(tmp_path / "cache"))
     code = ("import helpers_env_mod as m; print(m.k_print(1.5)); print(m.k_parity(5), "
             "m.k_parity(6)); print('compiled', sum(m.k_print.stats.cache_misses.values()))")
-    r = subprocess.run([sys.executable, "-c", code], cwd=base, env=env, capture_output=True,
-                       text=True, timeout=300)
-    assert r.returncode == 0, r.stdout + r.stderr
-    lines = r.stdout.splitlines()
-    assert lines[:3] == ["printed 1.5", "2.5", "1 10"], r.stdout
-    assert lines[3] == ("compiled 1" if run == "empty cache" else "compiled 0"), r.stdout
+    for run, compiled in (("empty cache", 1), ("warm cache", 0)):
+        r = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env=env,
+                           capture_output=True, text=True, timeout=300)
+        assert r.returncode == 0, run + ": " + r.stdout + r.stderr
+        lines = r.stdout.splitlines()
+        assert lines[:3] == ["printed 1.5", "2.5", "1 10"], run + ": " + r.stdout
+        assert lines[3] == f"compiled {compiled}", run + ": " + r.stdout
 
 
 def test_declared_signatures_compiled_from_two_threads_at_once():
