@@ -32,7 +32,9 @@ ALL uploads, and other requests of those types, are answered with MISSION_ACK
   An item whose ``seq`` is ahead of the one requested is dropped and the requested one asked
   for again (out-of-sequence items are recoverable, not errors); an item of another
   ``mission_type`` is refused with ``MAV_MISSION_UNSUPPORTED``. Every error MISSION_ACK the
-  vehicle sends to the uploading client ends its upload (both ends are then idle). Every
+  vehicle sends to the uploading client ends its upload (both ends are then idle), but the
+  refusal of a request of another type (a FENCE MISSION_COUNT, a RALLY MISSION_CLEAR_ALL),
+  which is another transfer: its ACK carries that type and the MISSION upload goes on. Every
   MISSION_ACK of a transfer carries the transfer's ``mission_type`` (the client matches it to
   its upload by it), also the one refusing an item of another type in the client's MISSION
   upload; an ACK outside a transfer carries the type of the message it answers.
@@ -166,11 +168,15 @@ class MissionServer:
              mission_type: int = mavlink.MAV_MISSION_TYPE_MISSION) -> None:
         self._send(self._mav.mission_ack_encode(partner[0], partner[1], result, mission_type))
 
-    def _refuse(self, partner, result: int, reason: str, mission_type: int) -> None:
+    def _refuse(self, partner, result: int, reason: str, mission_type: int,
+                ends_upload: bool = True) -> None:
         """An error MISSION_ACK to ``partner`` (and a STATUSTEXT): it ends the partner's upload,
-        if one runs (an error resets both ends of a transfer to idle)."""
+        if one runs (an error resets both ends of a transfer to idle), unless
+        ``ends_upload`` is False: the refusal of another transfer (a FENCE or RALLY request
+        while the partner uploads a MISSION), whose ACK the client matches to that transfer
+        by its type, so that its MISSION upload goes on."""
         up = self._upload
-        if up is not None and up.partner == partner:
+        if ends_upload and up is not None and up.partner == partner:
             self._upload = None
             self.stats["uploads_rejected"] += 1
         log.warning("mission: %s (%s)", reason, result_name(result))
@@ -186,7 +192,8 @@ class MissionServer:
         if mt == mavlink.MAV_MISSION_TYPE_MISSION:
             return False
         self._refuse(self._partner(m), mavlink.MAV_MISSION_UNSUPPORTED,
-                     f"mission type {mt} not supported (missions only)", mt)
+                     f"mission type {mt} not supported (missions only)", mt,
+                     ends_upload=False)
         return True
 
     def _request(self, up: _Upload) -> None:
@@ -378,7 +385,8 @@ class MissionServer:
         p = self._partner(m)
         if mt not in (mavlink.MAV_MISSION_TYPE_MISSION, mavlink.MAV_MISSION_TYPE_ALL):
             self._refuse(p, mavlink.MAV_MISSION_UNSUPPORTED,
-                         f"mission type {mt} not supported (missions only)", mt)
+                         f"mission type {mt} not supported (missions only)", mt,
+                         ends_upload=False)
             return
         up = self._upload
         if up is not None and up.partner != p:  # as PX4: not while another transfer runs

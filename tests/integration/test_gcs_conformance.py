@@ -145,6 +145,43 @@ def test_every_mission_ack_of_a_transfer_carries_the_transfers_mission_type(stac
     assert (ack.type, ack.mission_type) == (M.MAV_MISSION_UNSUPPORTED, FENCE), ack
 
 
+def test_a_fence_or_rally_request_during_a_mission_upload_is_refused_and_the_upload_goes_on(
+        stack, ground_station):
+    """Given an upload of a MISSION of 2 items whose item 0 is requested
+    When the same client sends a FENCE MISSION_COUNT and a RALLY MISSION_CLEAR_ALL (other
+    transfers, of types the vehicle does not store)
+    Then each is refused with MISSION_ACK MAV_MISSION_UNSUPPORTED of its own type, and the
+    MISSION upload goes on: its items are requested and it ends with ACCEPTED of type MISSION
+    (before, the FENCE refusal also ended the MISSION upload, whose client then waited for an
+    ACK of its own type that never came)."""
+    gcs = start_pair(stack, ground_station, "--speed", "2")
+    lat, lon = here(gcs)
+    wp = [item(k, M.MAV_CMD_NAV_WAYPOINT, (lat, lon + k * 1e-5, 1.0)) for k in range(2)]
+    gcs.send(M.MAVLink_mission_count_message(1, 1, 2, MISSION))
+    req = gcs.wait_type("MISSION_REQUEST_INT", 5.0)
+    assert (req.seq, req.mission_type) == (0, MISSION)
+    gcs.send(M.MAVLink_mission_count_message(1, 1, 3, FENCE))
+    ack = mission_ack(gcs)
+    assert (ack.type, ack.mission_type) == (M.MAV_MISSION_UNSUPPORTED, FENCE), ack
+    gcs.send(M.MAVLink_mission_clear_all_message(1, 1, M.MAV_MISSION_TYPE_RALLY))
+    ack = mission_ack(gcs)
+    assert (ack.type, ack.mission_type) == (M.MAV_MISSION_UNSUPPORTED,
+                                            M.MAV_MISSION_TYPE_RALLY), ack
+    final = None
+    for m in gcs.messages(10.0):
+        if m.get_type() == "MISSION_REQUEST_INT":
+            assert m.mission_type == MISSION
+            gcs.send(wp[m.seq])
+        elif m.get_type() == "MISSION_ACK" and m.target_system == GCS_SYSID:
+            final = m
+            break
+    assert final is not None, "the MISSION upload ended with no ACK"
+    assert (final.type, final.mission_type) == (M.MAV_MISSION_ACCEPTED, MISSION), final
+    gcs.send(M.MAVLink_mission_request_list_message(1, 1, MISSION))
+    count = gcs.wait_type("MISSION_COUNT", 5.0, lambda m: m.mission_type == MISSION)
+    assert count.count == 2
+
+
 # ================================================================================================
 # 2. GET_MESSAGE_INTERVAL reports the interval flown
 # ================================================================================================
