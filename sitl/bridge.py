@@ -735,6 +735,15 @@ class SitlBridge:
                     log.warning("dropping HIL_ACTUATOR_CONTROLS with non-finite controls %s",
                                 list(controls))
                 return False
+            if not (0.0 <= c0 <= 1.0 and 0.0 <= c1 <= 1.0 and 0.0 <= c2 <= 1.0
+                    and 0.0 <= c3 <= 1.0):
+                # applied clipped to [0, 1] (a motor saturates), counted and said once
+                self.hil_counters.clipped_controls += 1
+                if "clipped" not in self._warned:
+                    self._warned.add("clipped")
+                    log.warning("motor commands outside [0, 1] are applied clipped (first: %s "
+                                "at t = %.3f s); counted as clipped_controls",
+                                [float(c) for c in controls], time_usec * 1e-6)
             u[0] = c0
             u[1] = c1
             u[2] = c2

@@ -78,6 +78,7 @@ class LinkCounters:
     foreign: int = 0  # valid messages from an address that is not the autopilot (HIL link)
     stale: int = 0  # actuator answers that do not match the outstanding frame
     bad_controls: int = 0  # actuator answers with non-finite controls
+    clipped_controls: int = 0  # actuator answers with a motor command outside [0, 1] (clipped)
     unauthenticated: int = 0  # unsigned, badly signed or replayed messages (signing on)
     wrong_target: int = 0  # messages addressed to another system (sim-control)
     resends: int = 0  # frames sent again after a timeout

@@ -111,6 +111,38 @@ def test_fast_actuator_decode_matches_pymavlink():
         bridge.close()
 
 
+def test_motor_commands_outside_0_1_are_counted_and_said_once(caplog):
+    """Given an autopilot that sends motor commands outside [0, 1] (a mixer of its own)
+    Then each such answer is applied (clipped by the motor model) and counted as
+    ``clipped_controls``, one warning says so with the first values, and in-range answers
+    (the bounds included) are not counted."""
+    from sitl.bridge import BridgeConfig, SitlBridge
+    from sitl.simulation import Simulator
+    bridge = SitlBridge(Simulator(), BridgeConfig(hil_port=0, sim_port=0))
+    try:
+        mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+        peer = ("127.0.0.1", 5)
+        bridge._peer = peer
+        cases = (([0.0, 1.0, 0.5, 0.557], False), ([1.2, 0.5, 0.5, 0.5], True),
+                 ([0.5, 0.5, -0.1, 0.5], True), ([1.0] * 4, False), ([0.5, 0.5, 0.5, 1.5], True))
+        with caplog.at_level("WARNING", logger="sitl.bridge"):
+            for k, (controls, outside) in enumerate(cases):
+                t_us = 12000 + 4000 * k
+                buf = mavlink.MAVLink_hil_actuator_controls_message(
+                    t_us, controls + [0.0] * 12, ARMED, 1).pack(mav)
+                bridge._outstanding_us = t_us
+                before = bridge.hil_counters.clipped_controls
+                assert bridge.on_hil_datagram(buf, peer) is True
+                assert bridge.hil_counters.clipped_controls - before == int(outside), controls
+                np.testing.assert_array_equal(bridge._u, np.float32(controls))
+        assert bridge.hil_counters.clipped_controls == 3
+        said = [r.getMessage() for r in caplog.records if "outside [0, 1]" in r.getMessage()]
+        assert len(said) == 1 and "1.2" in said[0], said
+        assert bridge.counters["hil"]["clipped_controls"] == 3
+    finally:
+        bridge.close()
+
+
 # ================================================================================================
 # harness: the SITL subprocess, a test autopilot, a test GCS
 # ================================================================================================
