@@ -92,6 +92,18 @@ def here(gcs: GroundStation) -> tuple[float, float]:
 # 1. MISSION_ACK carries the transfer's mission_type
 # ================================================================================================
 
+def two_item_upload_started(stack, ground_station):
+    """A vehicle on the ground at home and the MISSION upload of two waypoints begun (its item
+    0 requested): (ground station, home lat, home lon, the two items)."""
+    gcs = start_pair(stack, ground_station, "--speed", "2")
+    lat, lon = here(gcs)
+    wp = [item(k, M.MAV_CMD_NAV_WAYPOINT, (lat, lon + k * 1e-5, 1.0)) for k in range(2)]
+    gcs.send(M.MAVLink_mission_count_message(1, 1, 2, MISSION))
+    req = gcs.wait_type("MISSION_REQUEST_INT", 5.0)
+    assert (req.seq, req.mission_type) == (0, MISSION)
+    return gcs, lat, lon, wp
+
+
 def test_every_mission_ack_of_a_transfer_carries_the_transfers_mission_type(stack,
                                                                             ground_station):
     """Given an upload of a MISSION (MISSION_COUNT count 2, mission_type 0) whose item 0 is
@@ -104,14 +116,8 @@ def test_every_mission_ack_of_a_transfer_carries_the_transfers_mission_type(stac
     its transfer: ACCEPTED, a rejected item, NO_SPACE, the repeat of a lost final ACK, a
     download's INVALID_SEQUENCE, a clear of MISSION and of ALL, and the refusal of a FENCE
     upload (FENCE: that transfer's own type)."""
-    gcs = start_pair(stack, ground_station, "--speed", "2")
-    lat, lon = here(gcs)
-    wp = [item(k, M.MAV_CMD_NAV_WAYPOINT, (lat, lon + k * 1e-5, 1.0)) for k in range(2)]
-
+    gcs, lat, lon, wp = two_item_upload_started(stack, ground_station)
     # the review's exchange
-    gcs.send(M.MAVLink_mission_count_message(1, 1, 2, MISSION))
-    req = gcs.wait_type("MISSION_REQUEST_INT", 5.0)
-    assert (req.seq, req.mission_type) == (0, MISSION)
     gcs.send(item(0, M.MAV_CMD_NAV_WAYPOINT, (lat, lon, 1.0), mission_type=FENCE))
     ack = mission_ack(gcs)
     assert (ack.type, ack.mission_type) == (M.MAV_MISSION_UNSUPPORTED, MISSION), ack
@@ -154,12 +160,7 @@ def test_a_fence_or_rally_request_during_a_mission_upload_is_refused_and_the_upl
     MISSION upload goes on: its items are requested and it ends with ACCEPTED of type MISSION
     (before, the FENCE refusal also ended the MISSION upload, whose client then waited for an
     ACK of its own type that never came)."""
-    gcs = start_pair(stack, ground_station, "--speed", "2")
-    lat, lon = here(gcs)
-    wp = [item(k, M.MAV_CMD_NAV_WAYPOINT, (lat, lon + k * 1e-5, 1.0)) for k in range(2)]
-    gcs.send(M.MAVLink_mission_count_message(1, 1, 2, MISSION))
-    req = gcs.wait_type("MISSION_REQUEST_INT", 5.0)
-    assert (req.seq, req.mission_type) == (0, MISSION)
+    gcs, lat, lon, wp = two_item_upload_started(stack, ground_station)
     gcs.send(M.MAVLink_mission_count_message(1, 1, 3, FENCE))
     ack = mission_ack(gcs)
     assert (ack.type, ack.mission_type) == (M.MAV_MISSION_UNSUPPORTED, FENCE), ack
