@@ -319,15 +319,18 @@ class Commands:
         """DO_REPOSITION (QGC's PX4 "Pause", "Go to location", "Change altitude"): fly to the
         position and hold there (HOLD); NaN latitude/longitude/altitude (COMMAND_INT: x, y =
         INT32_MAX or 0) keep the current one. param1 the ground speed (m/s, as DO_CHANGE_SPEED;
-        -1, 0 or NaN: as now), param4 the yaw (deg from north, clockwise; NaN: keep the
-        heading). Inside the geofence only."""
+        -1, 0 or NaN: as now), param4 the yaw from north, clockwise (NaN: keep the heading):
+        in radians under the px4 identity, as PX4's navigator reads it and as MAVSDK's
+        ``goto_location`` and QGC's PX4 plugin send it, in degrees under the generic identity
+        (the MAVLink spec's unit). Inside the geofence only."""
         c, origin = self.link.commander, self.link.origin
         if not c.armed or c.landed == LandedState.ON_GROUND:
             return RESULT_DENIED, "reposition: not flying"
         speed = p[0] if math.isfinite(p[0]) and p[0] > 0.0 else None
         if math.isinf(p[3]):
             return RESULT_DENIED, "reposition: yaw (param4) must be finite or NaN"
-        yaw_enu = (yaw_ned_from_enu(math.radians(p[3])) if math.isfinite(p[3]) else None)
+        yaw_ned_rad = p[3] if self.link.px4 else math.radians(p[3])
+        yaw_enu = yaw_ned_from_enu(yaw_ned_rad) if math.isfinite(p[3]) else None
         if is_int:
             lat = p[4] * 1e-7 if p[4] not in (0.0, float(0x7FFFFFFF)) else math.nan
             lon = p[5] * 1e-7 if p[5] not in (0.0, float(0x7FFFFFFF)) else math.nan

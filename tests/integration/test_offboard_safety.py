@@ -381,20 +381,34 @@ def test_reposition_holds_at_the_new_position_inside_the_fence_only(air):
     result, got = air.command(M.MAV_CMD_DO_REPOSITION, -1, 1, 0, NAN, ORIGIN[0] + 1e-3,
                               ORIGIN[1], ORIGIN[2] + 1.0)
     assert result == RESULT_DENIED and any("GF_MAX_HOR_DIST" in t for t in texts(got))
-    # the yaw (param4, deg from north, clockwise) and ground speed (param1) are flown: they
-    # were ignored (found by review); NaN keeps the heading, -1 the speed
+    # the yaw (param4, from north, clockwise; radians under the px4 identity, as PX4 and
+    # MAVSDK's goto_location) and ground speed (param1) are flown: they were ignored (found by
+    # review); NaN keeps the heading, -1 the speed
     yaw_before = air.commander.yaw_sp_rad
     result, _ = air.command(M.MAV_CMD_DO_REPOSITION, -1, 1, 0, NAN, NAN, NAN, ORIGIN[2] + 1.0)
     assert result == RESULT_ACCEPTED and air.commander.yaw_sp_rad == yaw_before
     assert air.commander.speed_cmd == {}
-    result, _ = air.command(M.MAV_CMD_DO_REPOSITION, 0.3, 1, 0, 45.0, NAN, NAN, ORIGIN[2] + 1.0)
+    result, _ = air.command(M.MAV_CMD_DO_REPOSITION, 0.3, 1, 0, math.radians(30.0), NAN, NAN,
+                            ORIGIN[2] + 1.0)
     assert result == RESULT_ACCEPTED
-    assert air.commander.yaw_sp_rad == pytest.approx(math.radians(45.0))  # ENU: north-east
+    assert air.commander.yaw_sp_rad == pytest.approx(math.radians(60.0))  # ENU: 60 deg from east
     assert air.commander.speed_limits()[0] == pytest.approx(0.3)
     air.step(2)
     assert air.commander.R[cl.R_YAW] != yaw_before
     result, _ = air.command(M.MAV_CMD_DO_REPOSITION, -1, 1, 0, math.inf, NAN, NAN, NAN)
     assert result == RESULT_DENIED
+
+
+def test_reposition_yaw_is_in_degrees_under_the_generic_identity():
+    """The MAVLink spec's unit for DO_REPOSITION's param4 (degrees) under the generic identity;
+    the px4 identity reads radians, as PX4 (above)."""
+    b = Airborne(identity="generic")
+    try:
+        result, _ = b.command(M.MAV_CMD_DO_REPOSITION, -1, 1, 0, 30.0, NAN, NAN, ORIGIN[2] + 1.0)
+        assert result == RESULT_ACCEPTED
+        assert b.commander.yaw_sp_rad == pytest.approx(math.radians(60.0))
+    finally:
+        b.close()
 
 
 # --------------------------------------------------------------------- the real processes
