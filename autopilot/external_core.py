@@ -133,7 +133,9 @@ class ExternalFlightCore(FlightCore):
             if reference is not self._ref_array:
                 self._ref, self._ref_array = Reference(reference), reference
             cmd = self.controller.step(t_s, self._est, self._ref, self.dt_s)
-        except Exception as exc:  # a user's bug must not take the vehicle down with it
+        except (Exception, SystemExit) as exc:  # a user's bug must not take the vehicle down
+            # (sys.exit() too: it would end the autopilot in flight; KeyboardInterrupt stays
+            # the operator's Ctrl-C)
             name = getattr(self.controller, "name", "?")
             where = "reset()" if self._needs_reset else "step()"
             log.error("controller %r raised in %s at t = %.3f s", name, where, t_s,
@@ -178,6 +180,8 @@ def _command_values(cmd) -> tuple[float, ...] | str:
     out = []
     for f in fields:
         v = getattr(cmd, f)
+        if isinstance(v, (str, bytes, bool, np.bool_)):  # float() would take "0.5" and True
+            return f"{type(cmd).__name__}.{f} = {v!r}: not a number"
         try:
             x = float(v)
         except (TypeError, ValueError):

@@ -159,8 +159,8 @@ class MotorCommands:
 
 @dataclass(frozen=True)
 class ThrustAttitude:
-    """Collective thrust (N, along body z, >= 0) and an attitude setpoint (rad, Z-Y-X Euler
-    angles of body FLU -> world ENU; roll and pitch clamped to ATT_TILT_MAX)."""
+    """Collective thrust (N, along body z; below 0 flown as 0) and an attitude setpoint (rad,
+    Z-Y-X Euler angles of body FLU -> world ENU; roll and pitch clamped to ATT_TILT_MAX)."""
     thrust_n: float
     roll_rad: float
     pitch_rad: float

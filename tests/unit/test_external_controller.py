@@ -4,6 +4,7 @@ flight core's arrays, the two command forms, and the example PD flying the paper
 in-process next to Rbf."""
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -175,6 +176,11 @@ def _raise(c):
     (lambda c: ThrustAttitude(np.array([c.t, c.t]), 0.0, 0.0, 0.0),
      "ThrustAttitude.thrust_n = array("),
     (lambda c: None, "step() returned NoneType, not MotorCommands or ThrustAttitude"),
+    # sys.exit() in a controller ended the autopilot in flight, armed (found by review)
+    (lambda c: sys.exit(3), "step() raised SystemExit: 3"),
+    # float() takes a string and a bool: not the finite numbers a command is made of
+    (lambda c: MotorCommands("0.5", 0.5, 0.5, 0.5), "MotorCommands.u1 = '0.5': not a number"),
+    (lambda c: MotorCommands(0.5, True, 0.5, 0.5), "MotorCommands.u2 = True: not a number"),
 ])
 def test_a_failing_controller_never_reaches_the_motors_the_built_in_flies(how, why):
     # a user's controller that raises or returns no finite command: the compiled cascade of
