@@ -400,9 +400,16 @@ class Commander:
             self._enter(Mode.TAKEOFF)
             self._takeoff_alt_m = alt_m
             return RESULT_ACCEPTED, f"takeoff to {alt_m:.2f} m at the arm"
-        self.target = np.array([self._pos[0], self._pos[1], self.home_enu_m[2] + alt_m])
+        z = self.home_enu_m[2] + alt_m
+        if self._pos[2] > z:
+            # as PX4's takeoff: never down to it; the climb is done where the vehicle is (the
+            # mode then ends in HOLD)
+            self.say(4, f"takeoff: already higher than {alt_m:.2f} m, holding "
+                        f"{self._pos[2] - self.home_enu_m[2]:.2f} m")
+            z = self._pos[2]
+        self.target = np.array([self._pos[0], self._pos[1], z])
         self._enter(Mode.TAKEOFF, keep_target=True)
-        return RESULT_ACCEPTED, f"takeoff to {alt_m:.2f} m"
+        return RESULT_ACCEPTED, f"takeoff to {z - self.home_enu_m[2]:.2f} m"
 
     def request_land(self) -> tuple[int, str]:
         if not self.armed:

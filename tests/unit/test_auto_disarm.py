@@ -100,3 +100,27 @@ def test_skimming_the_ground_along_a_leg_is_not_a_landing():
     E[cl.E_VEL] = 0.0
     _run(c, E, t, 2.0, follow=True)
     assert not c.armed
+
+
+@pytest.mark.parametrize("how", ["NAV_TAKEOFF", "TAKEOFF mode"])
+def test_a_takeoff_below_the_vehicle_holds_where_it_is_as_px4(how):
+    """Given a vehicle hovering at 2.5 m (HOLD)
+    When a takeoff to 1 m is asked (NAV_TAKEOFF param7 1 m, or the TAKEOFF mode with
+    MIS_TAKEOFF_ALT 1 m)
+    Then it is accepted and the vehicle stays at 2.5 m, the mode ending in HOLD at once, and a
+    warning says so (as PX4's "Already higher than takeoff altitude"); before, it descended
+    to 1 m, reporting the landed state TAKEOFF on the way down (found by review)."""
+    c, E, t = _flying(2.5)
+    if how == "NAV_TAKEOFF":
+        result, why = c.request_takeoff(1.0)
+    else:
+        assert c.params.takeoff_alt_m == pytest.approx(1.0)
+        result, why = c.request_mode(Mode.TAKEOFF)
+    assert result == RESULT_ACCEPTED and "2.50 m" in why, why
+    assert any("already higher than 1.00 m" in text for _, text in c.messages), c.messages
+    low = np.inf
+    for _ in range(5):
+        t = _run(c, E, t, 0.4, follow=True)
+        low = min(low, E[cl.E_POS + 2])
+    assert low == pytest.approx(2.5, abs=0.02)
+    assert c.mode == Mode.HOLD and not c.taking_off
