@@ -4,9 +4,9 @@ the :class:`~autopilot.mission.items.MissionStore` of the commander's mission ex
 :mod:`autopilot.mission.items`. No sockets: messages go out through ``send``.
 
 Protocol (MAVLink mission protocol, ``mission_type`` MISSION only; a FENCE or RALLY download
-gets MISSION_COUNT 0, as from PX4 without a geofence or rally points stored; FENCE, RALLY and
-ALL uploads, and other requests of those types, are answered with MISSION_ACK
-``MAV_MISSION_UNSUPPORTED``):
+gets MISSION_COUNT 0 and a clear of them MISSION_ACK ACCEPTED, as from PX4 without a geofence
+or rally points stored; FENCE, RALLY and ALL uploads, and other requests of those types, are
+answered with MISSION_ACK ``MAV_MISSION_UNSUPPORTED``):
 
 * Upload: MISSION_COUNT -> MISSION_REQUEST_INT for every item in order (also when the client
   sends legacy MISSION_ITEM: MAVSDK times out on legacy MISSION_REQUEST) -> MISSION_ACK
@@ -33,8 +33,9 @@ ALL uploads, and other requests of those types, are answered with MISSION_ACK
   for again (out-of-sequence items are recoverable, not errors); an item of another
   ``mission_type`` is refused with ``MAV_MISSION_UNSUPPORTED``. Every error MISSION_ACK the
   vehicle sends to the uploading client ends its upload (both ends are then idle), but the
-  refusal of a request of another type (a FENCE MISSION_COUNT, a RALLY MISSION_CLEAR_ALL),
-  which is another transfer: its ACK carries that type and the MISSION upload goes on. Every
+  refusal of a request of another type (a FENCE MISSION_COUNT), which is another transfer:
+  its ACK carries that type and the MISSION upload goes on (so does it after a FENCE or RALLY
+  clear). Every
   MISSION_ACK of a transfer carries the transfer's ``mission_type`` (the client matches it to
   its upload by it), also the one refusing an item of another type in the client's MISSION
   upload; an ACK outside a transfer carries the type of the message it answers.
@@ -383,6 +384,11 @@ class MissionServer:
     def _on_clear_all(self, m) -> None:
         mt = getattr(m, "mission_type", mavlink.MAV_MISSION_TYPE_MISSION)
         p = self._partner(m)
+        if mt in (mavlink.MAV_MISSION_TYPE_FENCE, mavlink.MAV_MISSION_TYPE_RALLY):
+            # none stored (a download lists none): cleared, as on PX4 (MAVSDK's clear_geofence
+            # before an upload); another transfer than a MISSION upload, which goes on
+            self._ack(p, mavlink.MAV_MISSION_ACCEPTED, mt)
+            return
         if mt not in (mavlink.MAV_MISSION_TYPE_MISSION, mavlink.MAV_MISSION_TYPE_ALL):
             self._refuse(p, mavlink.MAV_MISSION_UNSUPPORTED,
                          f"mission type {mt} not supported (missions only)", mt,

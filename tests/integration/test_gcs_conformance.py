@@ -156,8 +156,9 @@ def test_a_fence_or_rally_request_during_a_mission_upload_is_refused_and_the_upl
     """Given an upload of a MISSION of 2 items whose item 0 is requested
     When the same client sends a FENCE MISSION_COUNT and a RALLY MISSION_CLEAR_ALL (other
     transfers, of types the vehicle does not store)
-    Then each is refused with MISSION_ACK MAV_MISSION_UNSUPPORTED of its own type, and the
-    MISSION upload goes on: its items are requested and it ends with ACCEPTED of type MISSION
+    Then the upload is refused with MISSION_ACK MAV_MISSION_UNSUPPORTED and the clear accepted
+    (nothing stored), each with its own type, and the MISSION upload goes on: its items are
+    requested and it ends with ACCEPTED of type MISSION
     (before, the FENCE refusal also ended the MISSION upload, whose client then waited for an
     ACK of its own type that never came)."""
     gcs, lat, lon, wp = two_item_upload_started(stack, ground_station)
@@ -166,7 +167,7 @@ def test_a_fence_or_rally_request_during_a_mission_upload_is_refused_and_the_upl
     assert (ack.type, ack.mission_type) == (M.MAV_MISSION_UNSUPPORTED, FENCE), ack
     gcs.send(M.MAVLink_mission_clear_all_message(1, 1, M.MAV_MISSION_TYPE_RALLY))
     ack = mission_ack(gcs)
-    assert (ack.type, ack.mission_type) == (M.MAV_MISSION_UNSUPPORTED,
+    assert (ack.type, ack.mission_type) == (M.MAV_MISSION_ACCEPTED,
                                             M.MAV_MISSION_TYPE_RALLY), ack
     final = None
     for m in gcs.messages(10.0):

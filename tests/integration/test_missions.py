@@ -452,21 +452,25 @@ def test_an_item_of_another_mission_type_ends_the_upload(bench):
 
 @pytest.mark.parametrize("mission_type", [M.MAV_MISSION_TYPE_FENCE, M.MAV_MISSION_TYPE_RALLY])
 def test_fences_and_rally_points_are_unsupported(bench, mission_type):
-    """Uploads and clears are refused; a download gets an empty list at once (PX4 with none
-    stored), so MAVSDK's download_geofence does not time out."""
+    """Uploads are refused; a download gets an empty list at once and a clear is accepted (PX4
+    with none stored), so MAVSDK's download_geofence does not time out and its
+    clear_geofence succeeds (it raised, found by review)."""
     mav = bench.client.mav
     bench.send(mav.mission_request_list_encode(1, 1, mission_type))
     got = bench.wait_for(lambda m: m.get_type() == "MISSION_COUNT")
     count = of_type(got, "MISSION_COUNT")[-1]
     assert (count.count, count.mission_type) == (0, mission_type)
     assert not of_type(got, "MISSION_ACK")
-    for msg in (mav.mission_count_encode(1, 1, 3, mission_type),
-                mav.mission_request_int_encode(1, 1, 0, mission_type),
-                mav.mission_clear_all_encode(1, 1, mission_type)):
+    for msg, result in ((mav.mission_count_encode(1, 1, 3, mission_type),
+                         M.MAV_MISSION_UNSUPPORTED),
+                        (mav.mission_request_int_encode(1, 1, 0, mission_type),
+                         M.MAV_MISSION_UNSUPPORTED),
+                        (mav.mission_clear_all_encode(1, 1, mission_type),
+                         M.MAV_MISSION_ACCEPTED)):
         bench.send(msg)
         got = bench.wait_for(lambda m: m.get_type() == "MISSION_ACK")
         ack = of_type(got, "MISSION_ACK")[-1]
-        assert (ack.type, ack.mission_type) == (M.MAV_MISSION_UNSUPPORTED, mission_type)
+        assert (ack.type, ack.mission_type) == (result, mission_type)
         assert not of_type(got, "MISSION_REQUEST_INT")
 
 
