@@ -367,7 +367,7 @@ class Commander:
                 climb_first_z_m=home[2] + self.params.takeoff_alt_m if on_ground else None)
         if mode == Mode.OFFBOARD and self.trajectory is None:
             if self._t_s - self._offboard_last_s > 1.0 or self._offboard_sp is None:
-                return RESULT_DENIED, "offboard: no setpoint stream (stream setpoints first)"
+                return RESULT_DENIED, "offboard: no SET_POSITION_TARGET setpoint stream"
             self._enter(Mode.OFFBOARD)
             self._apply_offboard(*self._offboard_sp)
             return RESULT_ACCEPTED, "mode OFFBOARD"

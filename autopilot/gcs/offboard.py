@@ -10,7 +10,7 @@ axis whose position is used flies to it, one whose position is ignored and veloc
 at that velocity (inside the fence, above home), one with neither holds; a yaw rate (yaw
 ignored, yaw rate used) turns the heading setpoint; acceleration fields
 are checked but not used (acceleration alone is refused), and a setpoint that uses no field
-at all (yaw included) is refused. They must name our system exactly. Counted in the link's
+at all (yaw included) is refused. SET_ATTITUDE_TARGET (attitude or rate setpoints) is refused. They must name our system exactly. Counted in the link's
 ``stats``: ``sp_applied``, ``sp_held`` (another mode), ``sp_refused`` (non-finite, absurd,
 outside the fence, another frame; also counted in ``rx_rejected``). A refusal goes out as a
 STATUSTEXT of at most 50 characters, at most one per ``SP_TEXT_INTERVAL_S`` wall second (the
@@ -112,7 +112,17 @@ class Offboard:
         self._sp_text_wall = -math.inf  # last STATUSTEXT about a refused setpoint
         self._sp_refused_quiet = 0  # refusals since then that got no STATUSTEXT
         self.handlers = {"SET_POSITION_TARGET_LOCAL_NED": self._on_set_position_target,
-                         "SET_POSITION_TARGET_GLOBAL_INT": self._on_set_position_target}
+                         "SET_POSITION_TARGET_GLOBAL_INT": self._on_set_position_target,
+                         "SET_ATTITUDE_TARGET": self._on_set_attitude_target}
+
+    def _on_set_attitude_target(self, m) -> None:
+        """Attitude and rate setpoints are not flown (AUTOPILOT_VERSION does not claim
+        SET_ATTITUDE_TARGET): refused, said as for any refused setpoint, so that a client
+        streaming them learns why OFFBOARD is refused (it was silently ignored)."""
+        if m.target_system != self.link.sysid:
+            self.link.stats["rx_ignored"] += 1
+            return
+        self._refuse_setpoint("offboard refused: SET_ATTITUDE_TARGET unsupported")
 
     def _on_set_position_target(self, m) -> None:
         """The commander decides: obeyed in OFFBOARD, remembered in other modes, refused outside

@@ -108,7 +108,18 @@ def test_offboard_needs_a_stream_first_then_obeys_it(air):
     # OFFBOARD is refused without a stream (PX4's rule)
     result, got = air.command(M.MAV_CMD_DO_SET_MODE, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 6, 0)
     assert result == RESULT_DENIED
-    assert any("no setpoint stream" in t for t in texts(got))
+    assert any("no SET_POSITION_TARGET setpoint stream" in t for t in texts(got))
+    # attitude setpoints are not flown: each refused and said (they were silently ignored),
+    # and they are no stream for OFFBOARD
+    att = M.MAVLink_set_attitude_target_message(0, 1, 1, 0b0000_0111, [1.0, 0.0, 0.0, 0.0],
+                                                0.0, 0.0, 0.0, 0.5)
+    refused = air.link.stats["sp_refused"]
+    got = air.stream(att, n=3)
+    assert air.link.stats["sp_refused"] == refused + 3
+    assert any("SET_ATTITUDE_TARGET unsupported" in t for t in texts(got)), texts(got)
+    result, got = air.command(M.MAV_CMD_DO_SET_MODE, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 6, 0)
+    assert result == RESULT_DENIED
+    assert any("no SET_POSITION_TARGET setpoint stream" in t for t in texts(got)), texts(got)
     # Given a stream (held, nothing moves), When OFFBOARD is selected
     air.stream(local_sp(air, 2.0, 1.0, -1.5), n=3)
     assert air.commander.mode == Mode.HOLD
