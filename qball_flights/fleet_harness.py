@@ -27,7 +27,6 @@ exactly the vehicle ``start_stack(seed=seed + k)`` would fly alone.
 """
 from __future__ import annotations
 
-import os
 import sys
 import tempfile
 import threading
@@ -147,7 +146,7 @@ def _start_fleet_once(count: int, groups: int | str, **options) -> SitlFleet:
             return ",".join(f"127.0.0.1:{getattr(p, attr)}" for p in ports)
 
         py = sys.executable
-        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        env = h._child_env(opts.controller)
         group_of = []  # vehicle k -> the two processes of its group
         sims = []
         aps = []

@@ -751,6 +751,31 @@ def _check_controller_loads(controller: str) -> None:
         raise StackError(why)
 
 
+def _child_env(controller: str) -> dict[str, str]:
+    """The children's environment: this process's, unbuffered, and for a controller of the
+    user's own named ``module:Name`` the ``sys.path`` entry this process imported it from
+    first on ``PYTHONPATH``, so that qball-autopilot imports the same module (pytest puts a
+    test's folder on ``sys.path``, a child started from another folder would not find it)."""
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    from autopilot.control.external import is_external
+    if not is_external(controller):
+        return env
+    module = controller.rpartition(":")[0]
+    if module.endswith(".py") or os.sep in module or "/" in module:
+        return env  # a file: found by its path
+    top = sys.modules.get(module.partition(".")[0])
+    where = getattr(top, "__file__", None)
+    if where is None:
+        return env
+    entry = os.path.dirname(os.path.abspath(where))
+    if os.path.basename(where).startswith("__init__."):
+        entry = os.path.dirname(entry)  # a package: its parent folder
+    paths = [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p]
+    if entry not in paths:
+        env["PYTHONPATH"] = os.pathsep.join([entry, *paths])
+    return env
+
+
 def _check_sim_param(name: str) -> None:
     """NoSuchParam when the simulator has no parameter ``name`` (its table,
     :data:`sitl.simparams.SIM_PARAMS`: the simulator the harness starts is this package's):
@@ -838,7 +863,7 @@ def _start_stack_once(**options) -> SitlStack:
               str(link), "--out", f"127.0.0.1:{gcs_port}", "--out", f"127.0.0.1:{mavsdk_port}",
               "--out", f"127.0.0.1:{mavproxy_port}", "--tlog", str(log_dir / "flight.tlog"),
               *ap_opts]
-        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        env = _child_env(opts.controller)
         if opts.zenoh:
             ep = f"tcp/127.0.0.1:{zenoh_port}"
             router = Child("qball-router", [py, "-m", "gcs_tools.router", "--listen", ep,

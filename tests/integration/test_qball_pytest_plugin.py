@@ -113,3 +113,29 @@ def test_a_failed_wait_shows_the_users_line_and_the_message_not_the_harness(pyte
     traceback = out[out.index("def test_a_wait_that_fails"):out.index(end)]
     for frame_of_ours in ("qball_flights/", "waits.py", "harness.py", "wait_for("):
         assert frame_of_ours not in traceback, traceback
+
+
+OWN_CONTROLLER_TEST = textwrap.dedent('''
+    import pytest
+
+    @pytest.mark.qball_stack(controller="my_pd_ctrl:PD")
+    def test_my_controller_starts(qball_stack):
+        qball_stack.wait_sim_time(1.0)
+''')
+
+
+def test_a_controller_beside_the_users_test_reaches_the_autopilot_from_another_folder(
+        pytester, monkeypatch):
+    """Given a controller module beside the user's test (``proj/my_pd_ctrl.py``, named
+    ``my_pd_ctrl:PD``) and pytest run from the folder above (``pytest proj/test_own.py``),
+    When the stack starts, Then qball-autopilot imports the module the test process imported
+    (pytest put ``proj/`` on the test's ``sys.path`` only: the autopilot exited with
+    "cannot import 'my_pd_ctrl'", found by review)."""
+    monkeypatch.setenv("XDG_CACHE_HOME", _CACHE_HOME)
+    proj = pytester.mkdir("proj")
+    example = Path(__file__).resolve().parents[2] / "examples" / "controllers" / "pd_hover.py"
+    (proj / "my_pd_ctrl.py").write_text(example.read_text())
+    (proj / "test_own.py").write_text(OWN_CONTROLLER_TEST)
+    result = pytester.runpytest_subprocess("proj/test_own.py", "-p", "no:cacheprovider",
+                                           timeout=600)
+    result.assert_outcomes(passed=1)
