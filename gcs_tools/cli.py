@@ -30,7 +30,7 @@ from qball_common import mission_limits
 from qball_common import ports as P
 from qball_common import shipped
 from qball_common.controllers import CONTROLLERS
-from qball_common.wind import GUST_SETTINGS, WIND_SETTINGS, setting_help
+from qball_common.wind import setting_help
 
 from gcs_tools.errors import print_error, run_command
 from qball_common.wording import counted
@@ -53,15 +53,7 @@ _finite = ca.finite_float
 _nonneg = ca.nonneg_float
 
 
-def _setting(kind: str, name: str):
-    """The argparse type of a wind or gust setting: a finite number in its range (the table of
-    :mod:`qball_common.wind`, which the simulator's SIM_* parameters also use), checked while
-    parsing (exit 2) instead of refused later by the simulator."""
-    st = (WIND_SETTINGS if kind == "wind" else GUST_SETTINGS)[name]
-    unit = f" {st.unit}" if st.unit else ""
-    return ca.float_in(st.lo, st.hi, lo_open=st.lo_open,
-                       what=f"a number in {'(' if st.lo_open else '['}{st.lo:g}, {st.hi:g}]"
-                            f"{unit} ({st.doc.split(',')[0]})")
+_setting = ca.wind_setting
 _positive = ca.positive_float
 _positive_int = ca.positive_int
 _floats = ca.float_list

@@ -28,6 +28,7 @@ __all__ = [
     "positive_int", "nonneg_int", "int_in", "float_in", "seed", "rate_hz", "log_level",
     "probability", "speed_factor", "host_port", "listen_host_port", "float_list",
     "local_address", "zenoh_endpoint", "controller", "parse_or_code", "stderr_logging",
+    "wind_setting",
 ]
 
 #: the highest instance: system id 1 + I must stay below the ground station's 255
@@ -149,6 +150,18 @@ nonneg_float = float_in(0.0)
 probability = float_in(0.0, 1.0, what="a probability in [0, 1]")
 rate_hz = float_in(0.0, MAX_RATE_HZ, lo_open=True,
                    what=f"a rate in Hz, > 0 and <= {MAX_RATE_HZ:g}")
+
+
+def wind_setting(kind: str, name: str) -> Callable[[str], float]:
+    """The argparse type of a wind or gust setting (``kind`` "wind" or "gust"): a finite number
+    in its range (the table of :mod:`qball_common.wind`, which the simulator's SIM_* parameters
+    also use), checked while parsing (exit 2) instead of refused later by the simulator."""
+    from .wind import GUST_SETTINGS, WIND_SETTINGS
+    st = (WIND_SETTINGS if kind == "wind" else GUST_SETTINGS)[name]
+    unit = f" {st.unit}" if st.unit else ""
+    return float_in(st.lo, st.hi, lo_open=st.lo_open,
+                    what=f"a number in {'(' if st.lo_open else '['}{st.lo:g}, {st.hi:g}]"
+                         f"{unit} ({st.doc.split(',')[0]})")
 
 
 def speed_factor(text: str) -> float:

@@ -51,7 +51,7 @@ from qball_common.controllers import DEFAULT_CONTROLLER
 from qball_common.net import PORT_TAKEN_TRIES, free_udp_ports, says_port_taken, wait_udp_bound
 from qball_common.ports import ports_for_instance
 from qball_common.proctree import ChildProcess as Child
-from qball_common.wind import setting_help
+from qball_common.wind import GUST_TIME_MAX_S, setting_help
 from qball_flights.precompile import precompile
 from sitl.params import ConfigError, load_config
 
@@ -449,7 +449,8 @@ def _windows(text: str):
 def _gust_at(text: str):
     if text.strip().lower() in ("off", "none", "no"):
         return None
-    return ca.nonneg_float(text)
+    return ca.float_in(0.0, GUST_TIME_MAX_S,
+                       what=f"a flight time in [0, {GUST_TIME_MAX_S:g}] s or 'off'")(text)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -471,11 +472,11 @@ def build_parser() -> argparse.ArgumentParser:
                         "(a controller of your own, autopilot.control.external)")
     p.add_argument("--wind", choices=("none", "weak", "strong"), default="strong",
                    help="the paper's wind level (default strong: 6.7 m/s + turbulence)")
-    p.add_argument("--wind-onset", type=ca.nonneg_float, default=15.0, metavar="T",
+    p.add_argument("--wind-onset", type=ca.wind_setting("wind", "onset_s"), default=15.0, metavar="T",
                    help=setting_help("wind", "onset_s", "default 15"))
     p.add_argument("--gust-at", type=_gust_at, default=20.0, metavar="T|off",
                    help="flight time of the gust, s, or 'off' (default 20)")
-    p.add_argument("--gust-peak", type=ca.nonneg_float, default=3.0, metavar="M_S",
+    p.add_argument("--gust-peak", type=ca.wind_setting("gust", "peak_m_s"), default=3.0, metavar="M_S",
                    help=setting_help("gust", "peak_m_s", "default 3"))
     p.add_argument("--gust-dir", type=ca.finite_float, default=None, metavar="DEG",
                    help=setting_help("gust", "direction_from_deg", "default: the mean wind's"))

@@ -190,6 +190,11 @@ CASES: list[tuple[str, tuple[str, ...], str]] = [
     ("qball-paper-flight", ("--sim-config", "{bad.toml}"), "sim.physics_rate_hz"),
     ("qball-paper-flight", ("--instance", "70000"), "--instance"),
     ("qball-paper-flight", ("--gust-at", "soon"), "--gust-at"),
+    # beyond the wind table's limits: refused while parsing, not by the simulator later
+    # (they started both processes and exited 1, found by review)
+    ("qball-paper-flight", ("--gust-peak", "100"), "[0, 40] m/s"),
+    ("qball-paper-flight", ("--gust-at", "1e9"), "[0, 1e+06] s"),
+    ("qball-paper-flight", ("--wind-onset", "2e9"), "--wind-onset"),
     ("qball-paper-flight", ("--wind", "gale"), "--wind"),
     # --- qball-gcs: the command itself
     ("qball-gcs", (), "command is required"),
