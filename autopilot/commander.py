@@ -241,6 +241,9 @@ class Commander:
         self._gcs_loss_acted = False  # the GCS-loss failsafe's action was taken (in the air)
         self._was_armed = False  # armed at the last update (an arming is seen there)
         self._armed_at_s = 0.0
+        #: armings since the autopilot started (a take-over in flight counts):
+        #: FLIGHT_INFORMATION's flight_uuid
+        self.flights = 0
         self._airborne_since_arm = False  # off the ground since the arming
         #: the attitude-failure check's episode (:meth:`_update_attitude_failure`): the time
         #: beyond a limit in it, s; the sim time of its last step beyond; which limits were
@@ -330,6 +333,7 @@ class Commander:
                 if why:
                     return RESULT_TEMPORARILY_REJECTED, why
             self.armed = True
+            self.flights += 1
             self.home_enu_m = self._home_if_armed_now()
             self._hold_here()
             if self.mode == Mode.TAKEOFF and self._takeoff_alt_m is not None:
@@ -586,6 +590,7 @@ class Commander:
         self._pos[:] = E[cl.E_POS:cl.E_POS + 3]
         self._vel[:] = E[cl.E_VEL:cl.E_VEL + 3]
         self.armed = True
+        self.flights += 1
         self.home_enu_m = np.array([self._pos[0], self._pos[1], 0.0])
         self.landed = LandedState.IN_AIR
         self.R[:] = 0.0

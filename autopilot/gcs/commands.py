@@ -66,6 +66,13 @@ _SPEED_PARAM = {kind: next(spec.name for spec, f in COMMANDER_PARAMS if f == fie
                 for kind, field in Commander.SPEED_LIMIT_PARAMS.items()}
 #: the longest message interval (us): MESSAGE_INTERVAL.interval_us is an int32
 INTERVAL_US_MAX = 2**31 - 1
+#: commands whose refusal is not said in a STATUSTEXT (every other refusal is): what ground
+#: station libraries send on their own at connection (MAVSDK asks for the intervals of
+#: messages this vehicle does not send, QGC requests component metadata), as PX4 answers
+#: them with the COMMAND_ACK alone
+QUIET_REFUSALS = frozenset((mavlink.MAV_CMD_SET_MESSAGE_INTERVAL,
+                             mavlink.MAV_CMD_GET_MESSAGE_INTERVAL,
+                             mavlink.MAV_CMD_REQUEST_MESSAGE))
 
 
 def mode_from_do_set_mode(params: Sequence[float], px4_only: bool = False
@@ -165,7 +172,10 @@ class Commands:
                 result, reason = RESULT_FAILED, f"command {m.command} failed: {exc}"
         self._ack(m.command, result, m)
         if result not in (RESULT_ACCEPTED, RESULT_UNSUPPORTED):
-            self.link.statustext(SEV_WARNING, reason)
+            if m.command in QUIET_REFUSALS:  # a client library's probing: the ACK is the answer
+                log.info("command %d: %s", m.command, reason)
+            else:
+                self.link.statustext(SEV_WARNING, reason)
         followups, self._followups = self._followups, []
         self.link.transport.send_all(followups)
 

@@ -32,8 +32,14 @@ NAMED_VALUE_FLOAT     10 Hz     SWG_ALPHA, SWG_BETA (rad), ERR_X/Y/Z (m), DHAT_X
                                 WNORM_X, SAT, ROPE (0 on ground, 1 taut, 2 slack): controller internals on the controller's own
                                 axes (x east, y north, z up, as in ``core.D``)
 HOME_POSITION         0.5 Hz    as PX4; also on request and at once whenever the home changes
+ODOMETRY              off       (SET_MESSAGE_INTERVAL / REQUEST_MESSAGE, as PX4's normal mode)
+                                the estimate: LOCAL_NED position, attitude, body FRD velocity and
+                                rates, covariances unknown, estimator MOCAP, quality 100 (-1 lost)
+FLIGHT_INFORMATION    off       (as above; MAVSDK's Info asks for 1 Hz) flight_uuid = armings since
+                                start; UTC times 0 (unknown: no wall-clock date, as SYSTEM_TIME)
 AUTOPILOT_VERSION     off       on request; PROTOCOL_VERSION (300, MAVLink 2) on request
-STATUSTEXT            -         every commander message, every command refusal (chunked > 50)
+STATUSTEXT            -         every commander message, every command refusal but of message
+                                intervals and requests (chunked > 50)
 ====================  ========  ==========================================================
 
 The periodic messages (ATTITUDE, ATTITUDE_QUATERNION, LOCAL_POSITION_NED, GLOBAL_POSITION_INT,
@@ -90,6 +96,9 @@ HOME_POSITION = mavlink.MAVLINK_MSG_ID_HOME_POSITION
 NAMED_VALUE_FLOAT = mavlink.MAVLINK_MSG_ID_NAMED_VALUE_FLOAT
 VFR_HUD = mavlink.MAVLINK_MSG_ID_VFR_HUD
 PROTOCOL_VERSION = 300  # not in pymavlink's common dialect: framed by _ProtocolVersionSpec
+ODOMETRY = mavlink.MAVLINK_MSG_ID_ODOMETRY
+FLIGHT_INFORMATION = mavlink.MAVLINK_MSG_ID_FLIGHT_INFORMATION
+_UNKNOWN_COVARIANCE = [math.nan] + [0.0] * 20  # the first element NaN: unknown
 
 
 class _ProtocolVersionSpec:
@@ -114,6 +123,8 @@ DEFAULT_INTERVALS_S: dict[int, float] = {
     NAMED_VALUE_FLOAT: 1.0 / 10.0,
     VFR_HUD: 1.0 / 4.0,
     HOME_POSITION: 2.0,     # as PX4 (0.5 Hz), and at once when the home changes
+    ODOMETRY: -1.0,         # off, as in PX4's normal mode: on SET_MESSAGE_INTERVAL
+    FLIGHT_INFORMATION: -1.0,
 }
 
 #: NAMED_VALUE_FLOAT names and where they come from: ("E" estimate | "D" diagnostics, index)
@@ -242,6 +253,8 @@ class Telemetry:
             AUTOPILOT_VERSION: self.msg_autopilot_version,
             PROTOCOL_VERSION: self.msg_protocol_version,
             mavlink.MAVLINK_MSG_ID_SYSTEM_TIME: self.msg_system_time,
+            ODOMETRY: self._msg_odometry,
+            FLIGHT_INFORMATION: self._msg_flight_information,
         }
 
     def due(self, t_s: float, wall_now_s: float) -> list:
@@ -455,6 +468,31 @@ class Telemetry:
         alt_m = self.link.origin[2] + float(E[cl.E_POS + 2])
         return [self._tx.vfr_hud_encode(ground_m_s, ground_m_s, int(round(hdg_deg)) % 360,
                                         throttle, alt_m, float(vel[2]))]
+
+    def _msg_odometry(self) -> list:
+        """ODOMETRY as PX4 sends it: position in LOCAL_NED about the world origin, the
+        attitude quaternion, velocity and rates in the body FRD frame (the child frame)."""
+        E = self.link.core.E
+        (r, p, y), rates = self._attitude_ned()
+        x, yy, z = ned3(E[cl.E_POS:cl.E_POS + 3])
+        v = ned3(E[cl.E_VEL:cl.E_VEL + 3])
+        # body FRD <- NED: the transpose of the Z-Y-X rotation body -> NED
+        cr, sr, cp, sp, cy, sy = (math.cos(r), math.sin(r), math.cos(p), math.sin(p),
+                                  math.cos(y), math.sin(y))
+        vb = (cp * cy * v[0] + cp * sy * v[1] - sp * v[2],
+              (sr * sp * cy - cr * sy) * v[0] + (sr * sp * sy + cr * cy) * v[1] + sr * cp * v[2],
+              (cr * sp * cy + sr * sy) * v[0] + (cr * sp * sy - sr * cy) * v[1] + cr * cp * v[2])
+        quality = 100 if self.link.commander.estimate_ok else -1
+        return [self._tx.odometry_encode(
+            self._time_usec(), mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_BODY_FRD, x, yy, z,
+            list(quat_from_euler(r, p, y)), *vb, *rates, _UNKNOWN_COVARIANCE,
+            _UNKNOWN_COVARIANCE, 0, mavlink.MAV_ESTIMATOR_TYPE_MOCAP, quality)]
+
+    def _msg_flight_information(self) -> list:
+        """FLIGHT_INFORMATION: the boot time (sim), flight_uuid the armings since start; the
+        UTC times 0, unknown (a simulation has no wall-clock date; SYSTEM_TIME says 0 too)."""
+        return [self._tx.flight_information_encode(self._time_boot_ms(), 0, 0,
+                                                   self.link.commander.flights, 0)]
 
     def msg_protocol_version(self) -> list:
         """PROTOCOL_VERSION: MAVLink 2 only (QGC falls back to MAVLink 1 without it)."""

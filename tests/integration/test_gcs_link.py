@@ -24,6 +24,7 @@ from autopilot.commander import (RESULT_ACCEPTED, RESULT_DENIED, RESULT_TEMPORAR
 from autopilot.control import layout as cl
 from autopilot.core import FlightCore
 from autopilot.estimator import Q_G, Q_L
+from autopilot.gcs.commands import QUIET_REFUSALS
 from autopilot.gcs.commands import mode_from_do_set_mode, mode_from_set_mode
 from autopilot.gcs.link import GcsLink
 from autopilot.gcs.parameters import decode_param_value
@@ -397,6 +398,76 @@ def test_set_message_interval_changes_disables_and_restores_a_rate(bench):
     assert bench.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, att, 0)[0] == RESULT_ACCEPTED
 
 
+def _quat_matrix(w, x, y, z):
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+
+
+def test_odometry_and_flight_information_stream_on_request_as_px4(bench):
+    """ODOMETRY and FLIGHT_INFORMATION are off by default (PX4's normal mode), streamed on
+    SET_MESSAGE_INTERVAL (MAVSDK's Info asks FLIGHT_INFORMATION at 1 Hz: it was refused) and
+    sent on REQUEST_MESSAGE. ODOMETRY as PX4 fills it: LOCAL_NED position, the attitude
+    quaternion of ATTITUDE_QUATERNION, the velocity in the body FRD frame (the child frame),
+    FRD rates, unknown covariances; FLIGHT_INFORMATION's flight_uuid counts the armings."""
+    E = bench.core.E
+    E[cl.E_POS:cl.E_POS + 3] = (1.0, 2.0, 3.0)     # ENU
+    E[cl.E_VEL:cl.E_VEL + 3] = (0.5, -0.2, 0.1)
+    E[cl.E_EUL:cl.E_EUL + 3] = (0.1, -0.2, 0.7)    # roll, pitch, yaw of FLU in ENU
+    E[cl.E_OMEGA:cl.E_OMEGA + 3] = (0.01, 0.02, -0.03)
+    odo, fi = mavlink.MAVLINK_MSG_ID_ODOMETRY, mavlink.MAVLINK_MSG_ID_FLIGHT_INFORMATION
+    assert not of_type(bench.step(250), "ODOMETRY")  # off by default
+    (mi,) = of_type(bench.command(mavlink.MAV_CMD_GET_MESSAGE_INTERVAL, odo)[1],
+                    "MESSAGE_INTERVAL")
+    assert mi.interval_us == -1  # a stream of this vehicle, off
+    assert bench.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, odo, 100_000)[0] == \
+        RESULT_ACCEPTED
+    got = bench.step(250)
+    msgs = of_type(got, "ODOMETRY")
+    assert abs(len(msgs) - 10) <= 1
+    m = msgs[-1]
+    assert (m.frame_id, m.child_frame_id) == (mavlink.MAV_FRAME_LOCAL_NED,
+                                              mavlink.MAV_FRAME_BODY_FRD)
+    assert (m.x, m.y, m.z) == pytest.approx((2.0, 1.0, -3.0), abs=1e-6)  # north, east, down
+    aq = of_type(got, "ATTITUDE_QUATERNION")[-1]
+    assert m.q == pytest.approx([aq.q1, aq.q2, aq.q3, aq.q4], abs=1e-6)
+    R = _quat_matrix(*m.q)  # body FRD -> NED
+    v_ned = np.array([-0.2, 0.5, -0.1])
+    assert [m.vx, m.vy, m.vz] == pytest.approx(R.T @ v_ned, abs=1e-5)
+    assert (m.rollspeed, m.pitchspeed, m.yawspeed) == pytest.approx((0.01, -0.02, 0.03),
+                                                                    abs=1e-6)
+    assert math.isnan(m.pose_covariance[0]) and math.isnan(m.velocity_covariance[0])
+    assert (m.estimator_type, m.quality) == (mavlink.MAV_ESTIMATOR_TYPE_MOCAP, 100)
+    # FLIGHT_INFORMATION on request, then streamed; flight_uuid 0 before the first arming
+    result, got = bench.command(mavlink.MAV_CMD_REQUEST_MESSAGE, fi)
+    assert result == RESULT_ACCEPTED
+    (info,) = of_type(got, "FLIGHT_INFORMATION")
+    assert info.flight_uuid == 0 and info.time_boot_ms == pytest.approx(bench.t_s * 1e3, abs=20)
+    E[:] = 0.0
+    E[cl.E_POS + 2] = 0.0
+    assert bench.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, fi, 1_000_000)[0] == \
+        RESULT_ACCEPTED
+    assert bench.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)[0] == RESULT_ACCEPTED
+    got = bench.step(300)
+    assert [i.flight_uuid for i in of_type(got, "FLIGHT_INFORMATION")][-1:] == [1]
+
+
+def test_refused_message_interval_requests_are_not_said_but_other_refusals_are(bench):
+    """A refused SET_MESSAGE_INTERVAL / REQUEST_MESSAGE (a message this vehicle does not
+    send: MAVSDK and QGC ask for several at connection) is answered by its COMMAND_ACK alone,
+    as PX4; each was broadcast as a STATUSTEXT WARNING to every ground station. Other refusals
+    are still said."""
+    bat = mavlink.MAVLINK_MSG_ID_BATTERY_STATUS
+    for command, params in ((mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, (bat, 1_000_000)),
+                            (mavlink.MAV_CMD_REQUEST_MESSAGE, (bat,)),
+                            (mavlink.MAV_CMD_GET_MESSAGE_INTERVAL, (-5,))):
+        result, got = bench.command(command, *params)
+        assert result == RESULT_DENIED
+        assert not texts(got + bench.step(25)), texts(got)
+    result, got = bench.command(mavlink.MAV_CMD_NAV_LAND)
+    assert result == RESULT_DENIED and texts(got)  # "land: not armed"
+
+
 def test_a_stream_asked_for_between_two_samples_keeps_to_its_grid_of_sim_time(bench):
     """Asked for at any sim time (the wall clock decides when a ground station's request
     arrives), a stream is sampled on the multiples of its interval only: the same samples at
@@ -650,8 +721,10 @@ def test_every_command_gets_the_expected_ack(generic_bench):
     for what, command, params, expected in table:
         result, got = bench.command(command, *params)
         assert result == expected, what
-        if expected == RESULT_DENIED:
+        if expected == RESULT_DENIED and command not in QUIET_REFUSALS:
             assert texts(got), f"{what}: the reason goes out as STATUSTEXT"
+        elif expected == RESULT_DENIED:  # message intervals and requests: the ACK alone
+            assert not texts(got), f"{what}: a client's probing is not broadcast"
         if what == "takeoff default":
             assert bench.commander.mode == Mode.TAKEOFF
             assert bench.commander.target[2] == pytest.approx(bench.params.get("MIS_TAKEOFF_ALT"))
