@@ -300,14 +300,42 @@ class Commander:
             return False, "preflight: not on the ground"
         return True, "ready to arm"
 
+    def reboot(self) -> tuple[int, str]:
+        """MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN param1 1, disarmed only (as PX4): the flight
+        logic starts again as at the autopilot's start -- the flight-termination latch and
+        every failsafe cleared, mode POSCTL, home, offboard stream, takeoff and speed commands
+        forgotten -- but the parameters and the mission executor with its stored mission stay
+        (PX4 keeps both in storage across a reboot), and so do the flight count and the
+        messages not yet sent. The caller resets the flight core (estimator, controller)."""
+        if self.armed:
+            return RESULT_DENIED, "reboot refused: disarm first"
+        params, executor, messages, flights = (self.params, self.mission_executor,
+                                               self.messages, self.flights)
+        t_s = self._t_s
+        self.armed = False
+        self.mode = Mode.POSITION
+        self.landed = LandedState.ON_GROUND
+        self.home_enu_m = np.zeros(3)
+        self.yaw_sp_rad = 0.0
+        self.failsafe = ""
+        self.estimate_ok = False
+        self.__post_init__()
+        self.params, self.mission_executor, self.messages, self.flights = (params, executor,
+                                                                           messages, flights)
+        self._t_s = t_s
+        self.say(5, "autopilot restarted (reboot command): flight logic reset, parameters "
+                    "and mission kept")
+        return RESULT_ACCEPTED, "rebooted"
+
     def terminate(self) -> tuple[int, str]:
         """MAV_CMD_DO_FLIGHTTERMINATION: motors off at once, in the air too (the vehicle
-        falls), latched as in PX4: no arming, forced or not, until the autopilot restarts."""
+        falls), latched as in PX4: no arming, forced or not, until the autopilot restarts (or
+        reboots: :meth:`reboot`)."""
         self.failsafe = "flight terminated"
         if self.armed:
             self._disarm("flight termination: motors cut")
         else:
-            self.say(2, "flight termination: arming locked until restart")
+            self.say(2, "flight termination: arming locked until a restart or reboot")
         return RESULT_ACCEPTED, "flight terminated"
 
     def request_arm(self, arm: bool, force: bool = False) -> tuple[int, str]:
@@ -316,7 +344,7 @@ class Commander:
         TEMPORARILY_REJECTED, as PX4 answers it; after a flight termination, DENIED (only a
         restart lifts it)."""
         if arm and self.failsafe == "flight terminated":
-            return RESULT_DENIED, "flight terminated: restart the autopilot to arm"
+            return RESULT_DENIED, "flight terminated: restart or reboot the autopilot to arm"
         if arm:
             if self.armed:
                 return RESULT_ACCEPTED, "already armed"
@@ -352,7 +380,7 @@ class Commander:
 
     def request_mode(self, mode: Mode) -> tuple[int, str]:
         if self.failsafe == "flight terminated" and mode != Mode.POSITION:
-            return RESULT_DENIED, "flight terminated: restart the autopilot"
+            return RESULT_DENIED, "flight terminated: restart or reboot the autopilot"
         if mode == self.mode and self._final_descent:  # selected again while it lands: as is
             return RESULT_ACCEPTED, f"mode {mode.name} (landing)"
         if mode in (Mode.MISSION, Mode.OFFBOARD, Mode.TAKEOFF) and not self.estimate_ok:
@@ -386,7 +414,7 @@ class Commander:
         ground and disarmed, select TAKEOFF and climb at the arm (PX4's order, which QGC uses:
         NAV_TAKEOFF, then arm); otherwise a disarmed vehicle refuses."""
         if self.failsafe == "flight terminated":
-            return RESULT_DENIED, "flight terminated: restart the autopilot"
+            return RESULT_DENIED, "flight terminated: restart or reboot the autopilot"
         if alt_m is None or not math.isfinite(alt_m) or alt_m <= 0.0:
             alt_m = self.params.takeoff_alt_m
         if alt_m > 50.0:

@@ -12,7 +12,8 @@ interval the stream is sent at, never shorter than the control period, whatever
 SET_MESSAGE_INTERVAL asked for; -1 off, 0 a message this link never sends on its own),
 SET_MESSAGE_INTERVAL (511), REQUEST_MESSAGE (512), REQUEST_PROTOCOL_VERSION (519),
 REQUEST_AUTOPILOT_CAPABILITIES (520), DO_FLIGHTTERMINATION (185: motors off, latched until
-a restart, as PX4), DO_REPOSITION (192: fly to the position and HOLD there,
+a restart or a reboot, as PX4), PREFLIGHT_REBOOT_SHUTDOWN (246: the reboot of the flight logic
+in place, disarmed only), DO_REPOSITION (192: fly to the position and HOLD there,
 NaN keeps a coordinate: QGC's PX4 "Pause", "Go to location", "Change altitude"; inside the
 geofence only). NaN or inf in a required parameter: DENIED. REQUEST_MESSAGE of a message this
 link does not send (e.g. COMPONENT_INFORMATION, COMPONENT_METADATA, AVAILABLE_MODES) is DENIED
@@ -150,6 +151,7 @@ class Commands:
             mavlink.MAV_CMD_REQUEST_PROTOCOL_VERSION: self._cmd_protocol_version,
             mavlink.MAV_CMD_DO_REPOSITION: self._cmd_reposition,
             mavlink.MAV_CMD_DO_FLIGHTTERMINATION: self._cmd_terminate,
+            mavlink.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN: self._cmd_reboot,
         }
         self._followups: list = []  # messages to send right after the COMMAND_ACK
 
@@ -199,6 +201,25 @@ class Commands:
         if p[0] <= 0.5:
             return RESULT_ACCEPTED, "flight termination: not requested"
         return self.link.commander.terminate()
+
+    def _cmd_reboot(self, p, m, is_int) -> tuple[int, str]:
+        """PREFLIGHT_REBOOT_SHUTDOWN (246), as PX4 answers it: param1 0 does nothing
+        (ACCEPTED); 1 reboots the autopilot when disarmed (DENIED when armed): its flight logic
+        and flight core start again as at start (Commander.reboot: the flight-termination
+        latch lifted), parameters, mission and links kept; anything else (shutdown,
+        bootloader) DENIED. param2 (the onboard computer) is not ours to act on."""
+        if not _finite(p, 0):
+            return RESULT_DENIED, "reboot: param1 must be finite"
+        what = int(p[0])
+        if p[0] != what or what not in (0, 1):
+            return RESULT_DENIED, f"reboot: param1 {p[0]:g} unsupported (0 or 1, reboot)"
+        if what == 0:
+            return RESULT_ACCEPTED, "reboot: nothing asked of the autopilot"
+        result, reason = self.link.commander.reboot()
+        if result == RESULT_ACCEPTED:
+            self.link.core.reset()  # the estimator and the controller start afresh
+            log.warning("rebooted by a ground station (system %d)", m.get_srcSystem())
+        return result, reason
 
     def _cmd_takeoff(self, p, m, is_int) -> tuple[int, str]:
         z = p[6]

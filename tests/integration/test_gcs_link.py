@@ -758,13 +758,48 @@ def test_flight_termination_cuts_the_motors_and_locks_arming_until_a_restart(ben
     for force in (0.0, 21196.0):
         result, got = bench.command(cmd.MAV_CMD_COMPONENT_ARM_DISARM, 1.0, force)
         assert result == RESULT_DENIED and not bench.commander.armed
-        assert any("restart the autopilot" in t for t in texts(got))
+        assert any("restart or reboot the autopilot" in t for t in texts(got))
     # nor does a takeoff or a mode other than POSCTL get accepted on it
     assert bench.command(cmd.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, NAN, NAN, NAN, 1.0)[0] == \
         RESULT_DENIED
     assert bench.command(cmd.MAV_CMD_DO_SET_MODE, cmd.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 4,
                          6)[0] == RESULT_DENIED  # AUTO.LAND
     assert bench.commander.mode == Mode.POSITION
+
+
+def test_a_reboot_command_lifts_a_flight_termination_and_keeps_parameters_and_mission(bench):
+    """PREFLIGHT_REBOOT_SHUTDOWN (246; MAVSDK's reboot()) as PX4 answers it: param1 0 does
+    nothing, 1 reboots when disarmed and is DENIED when armed, other values DENIED. A reboot
+    starts the flight logic again: the flight termination's lock is lifted (before, only
+    killing the process did), the mode is POSCTL, and the parameters and the stored mission
+    are kept, as PX4 keeps them in storage."""
+    cmd = mavlink
+    reboot = cmd.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN
+    bench.params.set("MPC_XY_VEL_MAX", 1.5)
+    from autopilot.mission.items import StoredItem
+    item = StoredItem.from_msg(cmd.MAVLink_mission_item_int_message(
+        1, 1, 0, cmd.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, cmd.MAV_CMD_NAV_WAYPOINT, 0, 1, 0, 0, 0,
+        NAN, int(ORIGIN[0] * 1e7), int(ORIGIN[1] * 1e7), 1.0))
+    bench.link.missions.store.replace([item])
+    assert bench.command(cmd.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)[0] == RESULT_ACCEPTED
+    result, got = bench.command(reboot, 1.0)
+    assert result == RESULT_DENIED and bench.commander.armed
+    assert any("disarm first" in t for t in texts(got))
+    assert bench.command(cmd.MAV_CMD_DO_FLIGHTTERMINATION, 1.0)[0] == RESULT_ACCEPTED
+    assert bench.command(cmd.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)[0] == RESULT_DENIED
+    assert bench.command(reboot, 0.0)[0] == RESULT_ACCEPTED  # nothing: still locked
+    assert bench.command(cmd.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)[0] == RESULT_DENIED
+    for bad in (2.0, 3.0, 1.5, NAN):
+        assert bench.command(reboot, bad)[0] == RESULT_DENIED
+    result, got = bench.command(reboot, 1.0)
+    assert result == RESULT_ACCEPTED
+    assert any("autopilot restarted" in t for t in texts(got + bench.step(5)))
+    assert bench.commander.failsafe == "" and bench.commander.mode == Mode.POSITION
+    bench.step(50)  # the estimate again
+    assert bench.command(cmd.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)[0] == RESULT_ACCEPTED
+    assert bench.params.get("MPC_XY_VEL_MAX") == pytest.approx(1.5)
+    assert len(bench.link.missions.store) == 1
+    assert bench.commander.flights == 2  # FLIGHT_INFORMATION's flight_uuid goes on
 
 
 def test_an_accepted_arm_is_dated_by_a_system_time_right_after_its_ack(bench):
