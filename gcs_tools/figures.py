@@ -8,8 +8,9 @@ canvas; every writer returns the files it wrote, an empty list when matplotlib i
   flight through the processes and an in-process flight look alike;
 * :func:`write_cell_figures`: a campaign's cell means with their confidence intervals.
 
-The groups of the paper's figures are named by :func:`group_key`; the controllers' labels and
-colours are the paper's. Times are flight time (s), positions world ENU (m), angles radians in
+The groups of the paper's figures are named by :func:`group_key`; the built-in controllers'
+labels and colours are the paper's, a controller of the user's own (``module:Name``) is drawn
+next to them, labelled by its name (:func:`controller_label`), in a colour of its own. Times are flight time (s), positions world ENU (m), angles radians in
 the arrays and degrees on the axes.
 """
 from __future__ import annotations
@@ -26,17 +27,56 @@ from qball_common.paper import WIND_LEVELS_M_S, WIND_ONSET_S
 
 log = logging.getLogger(__name__)
 
-__all__ = ["CONTROLLER_LABELS", "PAPER_COLOURS", "group_key", "write_cell_figures",
-           "write_flight_figures", "write_paper_figures"]
+__all__ = ["CONTROLLER_LABELS", "PAPER_COLOURS", "controller_label", "group_key",
+           "paper_figures_problem", "write_cell_figures", "write_flight_figures",
+           "write_paper_figures"]
 
 #: The paper's controllers in its table order, with their labels and colours.
 PAPER_COLOURS = {"bks": "tab:pink", "adp": "tab:red", "rbf": "tab:blue"}
+#: Colours of the user's own controllers, in the order they appear (none of the paper's, nor
+#: the payload's green).
+_OWN_COLOURS = ("tab:orange", "tab:purple", "tab:brown", "tab:olive", "tab:cyan", "tab:gray")
 _FLIGHT_COLOURS = {"truth": "tab:blue", "controller": "tab:orange"}
 
 
 def group_key(controller: str, wind: str, swing_control: bool = True) -> str:
     """Name of a (controller, wind) group: ``"rbf/strong"``, ``"rbf-noswing/strong"``."""
     return f"{controller}{'' if swing_control else '-noswing'}/{wind}"
+
+
+def controller_label(controller: str) -> str:
+    """A controller's name on a figure: the paper's label of a built-in (``Rbf``), a controller
+    of the user's own by its name (``mypd:MyPD``; ``path/to/pd.py:PD`` as ``pd.py:PD``)."""
+    if controller in CONTROLLER_LABELS:
+        return CONTROLLER_LABELS[controller]
+    module, sep, name = controller.rpartition(":")
+    return f"{Path(module).name}{sep}{name}" if sep else controller
+
+
+def _controllers_in(logs: dict[str, dict], wind: str) -> list[str]:
+    """The controllers with swing control of ``wind``'s groups in ``logs``: the built-ins in
+    the paper's order, then the user's own in the order they came."""
+    own = []
+    for key in logs:
+        c, _, w = key.rpartition("/")  # a wind name has no "/"; a file path may
+        # "-noswing": a group without swing control (a user's module:Name, its Name an
+        # identifier, never ends so)
+        if w == wind and c not in CONTROLLER_LABELS and not c.endswith("-noswing") \
+                and c not in own:
+            own.append(c)
+    return [c for c in CONTROLLER_LABELS if group_key(c, wind) in logs] + own
+
+
+def paper_figures_problem(logs: dict[str, dict], winds: Sequence[str]) -> str | None:
+    """Why :func:`write_paper_figures` would write nothing (one phrase), or None."""
+    try:
+        import matplotlib  # noqa: F401
+    except ImportError:
+        return "matplotlib is not installed (pip install matplotlib)"
+    if not any(_controllers_in(logs, w) for w in winds):
+        return (f"no kept flight log of {', '.join(winds)} wind (the figures draw the seed-0 "
+                f"flights with swing control)")
+    return None
 
 
 class _Sheet:
@@ -206,8 +246,11 @@ def write_flight_figures(data, out_dir: Path, *,
 
 def write_paper_figures(logs: dict[str, dict], winds: Sequence[str],
                         out_dir: Path) -> list[Path]:
-    """The paper's Figs. 4-13 (one PNG per figure and wind level) from the kept seed-0 logs.
-    Returns the files written; an empty list (with a warning) when matplotlib is missing."""
+    """The paper's Figs. 4-13 (one PNG per figure and wind level) from the kept seed-0 logs:
+    every controller with swing control of the wind's groups (the built-ins and the user's
+    own, :func:`controller_label`); Figs. 12-13 only with an Rbf flight. Returns the files
+    written; an empty list (with a warning) when matplotlib is missing, or when no group of
+    ``winds`` is in ``logs`` (:func:`paper_figures_problem` says which)."""
     sheet = _Sheet.open(out_dir, dpi=110)
     if sheet is None:
         return []
@@ -217,10 +260,12 @@ def write_paper_figures(logs: dict[str, dict], winds: Sequence[str],
         ax.axvline(WIND_ONSET_S, color="0.5", lw=0.8, ls=":", label="wind on")
 
     for wind in winds:
-        flights = {c: logs[group_key(c, wind)] for c in CONTROLLER_LABELS
-                   if group_key(c, wind) in logs}
+        flights = {c: logs[group_key(c, wind)] for c in _controllers_in(logs, wind)}
         if not flights:
             continue
+        own = iter(_OWN_COLOURS * (1 + len(flights) // len(_OWN_COLOURS)))
+        colour = {c: PAPER_COLOURS.get(c) or next(own) for c in flights}
+        label = {c: controller_label(c) for c in flights}
         title_wind = f"{wind} wind ({WIND_LEVELS_M_S.get(wind, float('nan')):g} m/s mean)"
         any_log = next(iter(flights.values()))
         t_ref, ref = any_log["t_s"], any_log["ref_pos_enu_m"]
@@ -231,7 +276,7 @@ def write_paper_figures(logs: dict[str, dict], winds: Sequence[str],
         ax = fig.add_subplot(projection="3d")
         ax.plot(*ref.T, "k--", lw=1.2, label="reference")
         for c, lg in flights.items():
-            ax.plot(*lg["pos_enu_m"].T, color=PAPER_COLOURS[c], lw=1.0, label=CONTROLLER_LABELS[c])
+            ax.plot(*lg["pos_enu_m"].T, color=colour[c], lw=1.0, label=label[c])
         if rbf is not None:
             ax.plot(*rbf["payload_pos_enu_m"].T, color="tab:green", ls="--", lw=0.8,
                     label="payload (Rbf)")
@@ -254,8 +299,8 @@ def write_paper_figures(logs: dict[str, dict], winds: Sequence[str],
         ax = fig.add_subplot()
         ax.plot(ref[:, 0], ref[:, 1], "k--", lw=1.2, label="reference")
         for c, lg in flights.items():
-            ax.plot(lg["pos_enu_m"][:, 0], lg["pos_enu_m"][:, 1], color=PAPER_COLOURS[c], lw=1.0,
-                    label=CONTROLLER_LABELS[c])
+            ax.plot(lg["pos_enu_m"][:, 0], lg["pos_enu_m"][:, 1], color=colour[c], lw=1.0,
+                    label=label[c])
         if rbf is not None:
             ax.plot(rbf["payload_pos_enu_m"][:, 0], rbf["payload_pos_enu_m"][:, 1],
                     color="tab:green", ls="--", lw=0.8, label="payload (Rbf)")
@@ -273,8 +318,8 @@ def write_paper_figures(logs: dict[str, dict], winds: Sequence[str],
             ax = fig.add_subplot()
             ax.plot(t_ref, ref[:, i], "k--", lw=1.2, label="reference")
             for c, lg in flights.items():
-                ax.plot(lg["t_s"], lg["pos_enu_m"][:, i], color=PAPER_COLOURS[c], lw=1.0,
-                        label=CONTROLLER_LABELS[c])
+                ax.plot(lg["t_s"], lg["pos_enu_m"][:, i], color=colour[c], lw=1.0,
+                        label=label[c])
             wind_line(ax)
             ax.set_xlabel("time (s)")
             ax.set_ylabel(f"{ax_name} (m)")
@@ -287,7 +332,7 @@ def write_paper_figures(logs: dict[str, dict], winds: Sequence[str],
             ax = fig.add_subplot()
             for c, lg in flights.items():
                 ax.plot(lg["t_s"], lg["ref_pos_enu_m"][:, i] - lg["pos_enu_m"][:, i],
-                        color=PAPER_COLOURS[c], lw=1.0, label=CONTROLLER_LABELS[c])
+                        color=colour[c], lw=1.0, label=label[c])
             ax.axhline(0.0, color="k", lw=0.6)
             wind_line(ax)
             ax.set_xlabel("time (s)")

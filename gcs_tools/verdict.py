@@ -224,18 +224,23 @@ def flight_verdict(metrics: Mapping, limits: FlightLimits = FlightLimits()) -> V
     """Judge one flight from its metrics (a :func:`window_metrics` / ``flight_metrics`` dict
     or an experiment result row: the same names).
 
-    Failed when: ``diverged`` is true (non-finite state, or a controller fault: the row's
-    ``error`` text is quoted, an error that begins with :data:`CONTROLLER_FAULT` as is),
+    Failed when: ``diverged`` is true (a non-finite state, or the flight stopped early: the
+    row's ``error`` text is quoted), ``controller_fault`` is true (the user's controller
+    failed and the built-in flew on; or, in rows of older versions, ``diverged`` with an
+    ``error`` that begins with :data:`CONTROLLER_FAULT`: that error is the reason, as is),
     the window has no error samples, a mean |error| is not finite or above its limit, the
     saturated fraction is above its limit, or the max swing (loaded rope only) is above its
     limit. Saturation and swing are judged only when present (a telemetry log without the
     controller's diagnostics has no saturation; a window where the payload never hung has no
     swing)."""
     reasons: list[str] = []
-    if metrics.get("diverged"):
+    if metrics.get("diverged") or metrics.get("controller_fault"):
         err = metrics.get("error")
         if isinstance(err, str) and err.startswith(CONTROLLER_FAULT):
             reasons.append(err)
+        elif metrics.get("controller_fault") and not metrics.get("diverged"):
+            reasons.append(CONTROLLER_FAULT + (f" ({err})" if isinstance(err, str) and err
+                                               else ""))
         else:
             reasons.append("diverged" + (f" ({err})" if isinstance(err, str) and err else
                                          " (non-finite state)"))

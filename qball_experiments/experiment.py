@@ -18,11 +18,15 @@ Definitions (MODEL.md section 3): the error is r_d - r of the vehicle position, 
 is the mean over the control-rate samples of |error| per axis in the windows [5, 35] s (the
 whole helix, including the abrupt start at 5 s) and [15, 35] s (wind on); the swing is the
 total rope angle from the vertical, arccos(cos alpha cos beta), only while the rope carries the
-payload. Statistics skip diverged flights; their number is reported next to every group.
+payload. Statistics skip diverged flights (a non-finite state, or the simulator stopped the
+flight) and flights whose controller of the user's own failed (a controller fault: the built-in
+flew on, so their numbers are not the controller's); their numbers are reported next to every
+group.
 
 Every flight gets a verdict (:func:`gcs_tools.verdict.flight_verdict` with
-:class:`gcs_tools.verdict.FlightLimits`: diverged, mean |error| X/Y or Z, saturation or swing
-above its limit over [5, 35] s). The rows carry ``failed`` and ``failure`` (the reasons), every
+:class:`gcs_tools.verdict.FlightLimits`, through :func:`qball_flights.inprocess.flight_verdict`:
+diverged, a controller fault, mean |error| X/Y or Z, saturation or swing above its limit over
+[5, 35] s). The rows carry ``failed`` and ``failure`` (the reasons), every
 group its ``n_failed``, every table a "failed" column, and the summary the list of failed
 flights; ``qball-experiment paper`` exits with code 1 when a flight failed. Failed flights that
 did not diverge stay in the statistics (leaving them out would flatter the means).
@@ -47,14 +51,15 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
-from gcs_tools.figures import group_key, write_paper_figures
-from gcs_tools.verdict import FlightLimits, flight_verdict
+from gcs_tools.figures import group_key, paper_figures_problem, write_paper_figures
+from gcs_tools.verdict import CONTROLLER_FAULT, FlightLimits
 from qball_common import cliargs as ca
 from qball_common.jsonable import write_json
 from qball_common.paper import (PAPER_DURATION_S, PAPER_MEAN_ABS_ERR_M, PAPER_TABLES,
                                 WIND_LEVELS_M_S, WIND_ONSET_S)
 from qball_common.controllers import CONTROLLER_LABELS, CONTROLLERS  # noqa: F401 (re-exported)
 from qball_common.controllers import check_controller_spec, is_external
+from qball_flights.inprocess import flight_verdict  # a controller fault fails a flight too
 from qball_flights.inprocess_api import fly_paper, load_controller, plot_arrays
 
 log = logging.getLogger(__name__)
@@ -93,7 +98,7 @@ ONSETS_S = {"paper": 0.0, "smooth": SMOOTH_ONSET_S}
 
 #: Columns that identify a flight (the rest of a row are metrics).
 ID_COLUMNS = ("controller", "wind", "seed", "swing_control", "onset_s", "estimator",
-              "diverged", "error", "failed", "failure")
+              "diverged", "controller_fault", "error", "failed", "failure")
 
 _PAPER_ORDER = ("rbf", "adp", "bks")  # the paper's claim: Rbf < Adp < Bks
 #: The README's results block as a run renders it (:func:`results_block`).
@@ -145,9 +150,15 @@ def flight_row(spec: FlightSpec, metrics: dict, error: str) -> dict:
     their tables from the same rows)."""
     metrics = dict(metrics)
     diverged = bool(metrics.pop("diverged", False))
+    if "controller_fault" in metrics:
+        fault = bool(metrics.pop("controller_fault"))
+    else:  # metrics of an older version (a campaign's database): "diverged" held the fault too
+        fault = isinstance(error, str) and error.startswith(CONTROLLER_FAULT)
+        diverged = diverged and not fault
     row = {"controller": spec.controller, "wind": spec.wind, "seed": spec.seed,
            "swing_control": spec.swing_control, "onset_s": spec.onset_s,
-           "estimator": spec.estimator, "diverged": diverged, "error": error}
+           "estimator": spec.estimator, "diverged": diverged, "controller_fault": fault,
+           "error": error}
     row.update(metrics)
     verdict = flight_verdict(row)
     row["failed"] = verdict.failed
@@ -244,10 +255,12 @@ def _metric_names(rows: Sequence[dict]) -> list[str]:
 
 
 def _by_seed(rows: Sequence[dict], key: str, metric: str) -> dict[int, float]:
-    """metric per seed of one group, non-diverged flights with a finite value only."""
+    """metric per seed of one group, flights of the statistics (:func:`_counted_in_stats`)
+    with a finite value only."""
     out = {}
     for r in rows:
-        if group_key(r["controller"], r["wind"], r["swing_control"]) != key or r["diverged"]:
+        if group_key(r["controller"], r["wind"], r["swing_control"]) != key \
+                or not _counted_in_stats(r):
             continue
         v = r.get(metric)
         if isinstance(v, (int, float)) and math.isfinite(v):
@@ -255,8 +268,15 @@ def _by_seed(rows: Sequence[dict], key: str, metric: str) -> dict[int, float]:
     return out
 
 
+def _counted_in_stats(row: dict) -> bool:
+    """Whether a flight's numbers enter the statistics: neither diverged nor flown on by the
+    built-in after a controller fault (its numbers are not its controller's)."""
+    return not row["diverged"] and not row.get("controller_fault", False)
+
+
 def paired_fraction_le(rows: Sequence[dict], key_a: str, key_b: str, metric: str) -> dict:
-    """Fraction of the seeds flown by both groups (neither diverged) where a <= b."""
+    """Fraction of the seeds flown by both groups (neither diverged nor faulted) where
+    a <= b."""
     a = _by_seed(rows, key_a, metric)
     b = _by_seed(rows, key_b, metric)
     seeds = sorted(set(a) & set(b))
@@ -279,11 +299,12 @@ def summarise(rows: Sequence[dict], limits: FlightLimits = FlightLimits()) -> di
     (``mean_abs_err_x_5_35_m``, ``swing_rms_5_35_deg``, ``saturated_fraction`` ...).
 
     Returns ``{"groups", "comparisons", "swing_compare", "paper", "diverged_flights",
-    "failed_flights", "limits"}``:
+    "controller_fault_flights", "failed_flights", "limits"}``:
 
-    * ``groups[key]``: controller, wind, swing_control, n_flights, n_diverged, n_failed (the
-      verdict of every row, judged here with ``limits`` from its metrics, so rows from any
-      source count alike) and ``metrics[name]`` = :func:`stats` over the non-diverged seeds;
+    * ``groups[key]``: controller, wind, swing_control, n_flights, n_diverged,
+      n_controller_fault, n_failed (the verdict of every row, judged here with ``limits`` from
+      its metrics, so rows from any source count alike) and ``metrics[name]`` =
+      :func:`stats` over the seeds that neither diverged nor had a controller fault;
     * ``comparisons[wind][window][axis]``: the mean of each controller, the paper's value,
       whether Rbf < Adp < Bks holds (None unless all three flew), Bks/Adp and Adp/Rbf ratios of
       the means (and the paper's), and the paired-seed fractions Rbf <= Adp and Adp <= Bks;
@@ -303,11 +324,13 @@ def summarise(rows: Sequence[dict], limits: FlightLimits = FlightLimits()) -> di
         if verdict.failed:
             failed.append(f"{key} seed {r['seed']}: {'; '.join(verdict.reasons)}")
     for key, rs in members.items():
-        ok = [r for r in rs if not r["diverged"]]
+        ok = [r for r in rs if _counted_in_stats(r)]
         groups[key] = {
             "controller": rs[0]["controller"], "wind": rs[0]["wind"],
             "swing_control": bool(rs[0]["swing_control"]),
-            "n_flights": len(rs), "n_diverged": len(rs) - len(ok),
+            "n_flights": len(rs), "n_diverged": sum(bool(r["diverged"]) for r in rs),
+            "n_controller_fault": sum(bool(r.get("controller_fault")) and not r["diverged"]
+                                      for r in rs),
             "n_failed": n_failed[key],
             "metrics": {m: stats(r.get(m, math.nan) for r in ok) for m in metrics},
         }
@@ -371,15 +394,19 @@ def summarise(rows: Sequence[dict], limits: FlightLimits = FlightLimits()) -> di
                                "paired_off_over_on": stats(per_seed)}
             swing_compare[wind][win] = entry
 
-    diverged = [f"{group_key(r['controller'], r['wind'], r['swing_control'])} seed {r['seed']}"
-                + (f": {r['error']}" if r.get("error") else "")
-                for r in rows if r["diverged"]]
+    def named(r: dict) -> str:
+        return (f"{group_key(r['controller'], r['wind'], r['swing_control'])} seed {r['seed']}"
+                + (f": {r['error']}" if r.get("error") else ""))
+
+    diverged = [named(r) for r in rows if r["diverged"]]
+    faults = [named(r) for r in rows if r.get("controller_fault") and not r["diverged"]]
     return {
         "groups": groups,
         "comparisons": comparisons,
         "swing_compare": swing_compare,
         "paper": {"mean_abs_err_m": PAPER_MEAN_ABS_ERR_M, "tables": PAPER_TABLES},
         "diverged_flights": diverged,
+        "controller_fault_flights": faults,
         "failed_flights": failed,
         "limits": limits.as_dict(),
     }
@@ -439,8 +466,8 @@ def markdown_table(summary: dict) -> str:
         "Paper values: its Tables 2-4 (\"average error\", window not stated).")
     lim = summary.get("limits")
     if lim:
-        add(f"Failed flight: diverged, or over [{lim['window_s'][0]:g}, {lim['window_s'][1]:g}] "
-            f"s mean |error| X or Y > {lim['max_mean_abs_err_xy_m']:g} m, Z > "
+        add(f"Failed flight: diverged, a controller fault, or over [{lim['window_s'][0]:g}, "
+            f"{lim['window_s'][1]:g}] s mean |error| X or Y > {lim['max_mean_abs_err_xy_m']:g} m, Z > "
             f"{lim['max_mean_abs_err_z_m']:g} m, saturated > "
             f"{100 * lim['max_saturated_fraction']:g} % of the steps or swing > "
             f"{lim['max_swing_deg']:g} deg (swing only while the rope carries the payload).")
@@ -520,6 +547,13 @@ def markdown_table(summary: dict) -> str:
         add("## Diverged flights")
         add("")
         for d in summary["diverged_flights"]:
+            add(f"- {d}")
+        add("")
+    if summary.get("controller_fault_flights"):
+        add("## Flights whose controller failed (the built-in flew on; left out of the "
+            "statistics)")
+        add("")
+        for d in summary["controller_fault_flights"]:
             add(f"- {d}")
         add("")
     return "\n".join(lines)
@@ -706,8 +740,11 @@ def results_block(summary: dict) -> str:
     # failed flights and saturation
     n_failed = sum(g.get("n_failed", 0) for g in groups.values())
     n_div = sum(g["n_diverged"] for g in groups.values())
+    n_fault = sum(g.get("n_controller_fault", 0) for g in groups.values())
+    of_them = [f"{n_div} of them diverged"] if n_div else []
+    of_them += [f"{n_fault} of them with a controller fault"] if n_fault else []
     add(f"* Failed flights (README \"Flight verdicts\"): {n_failed} of {n_flights}"
-        f"{'' if not n_div else f', {n_div} of them diverged'}" + (":" if n_failed else "."))
+        + "".join(f", {x}" for x in of_them) + (":" if n_failed else "."))
     for d in summary.get("failed_flights", []):
         add(f"  * {d}")
     sat = [g["metrics"]["saturated_fraction"] for g in groups.values()
@@ -829,8 +866,8 @@ def _build_parser() -> argparse.ArgumentParser:
         description="Fly the paper's scenario (take-off, helix from 5 s, wind from 15 s, 35 s) "
                     "for every controller, wind level and seed; write results.csv, "
                     "summary.json, table.md and the figures to --out. Exit code 1 when a "
-                    "flight failed: diverged, or error, saturation or swing over its limit "
-                    "(README \"Flight verdicts\"; the outputs are still written).")
+                    "flight failed: diverged, a controller fault, or error, saturation or "
+                    "swing over its limit (README \"Flight verdicts\"; the outputs are still written).")
     p.add_argument("--seeds", type=ca.int_in(1, 10_000, "a number of seeds in 1..10000"),
                    default=20, metavar="N",
                    help="turbulence seeds 0 .. N-1 per (controller, wind) (default: %(default)s)")
@@ -924,7 +961,8 @@ def run_paper(args: argparse.Namespace) -> int:
     if args.plots:
         figures = write_paper_figures(logs, args.wind, out_dir)
         if not figures:
-            print("note: no figures written (matplotlib missing?)", file=sys.stderr)
+            why = paper_figures_problem(logs, args.wind) or "none of the figures applies"
+            print(f"note: no figures written: {why}", file=sys.stderr)
         written += figures
     from qball_common.wording import counted
     print(f"{counted(len(rows), 'flight')} in {flight_wall_s:.1f} s with "

@@ -8,7 +8,7 @@ rounding.
 :func:`fly_paper` flies the paper's scenario (take-off, helix, wind from t = 15 s) and returns
 the log and its metrics (mean |error| per axis over [5, 35] and [15, 35] s, swing statistics,
 saturation fraction); :func:`flight_verdict` (re-exported from :mod:`gcs_tools.verdict`) says
-whether such a flight failed.
+whether such a flight failed, a controller fault included.
 """
 from __future__ import annotations
 
@@ -244,6 +244,12 @@ def _fly_compiled(sim: Simulator, core: FlightCore, n: int, onset_s: float, use_
     return log, logs.diag[:k]
 
 
+def is_controller_fault(error) -> bool:
+    """Whether a flight's error says its controller of the user's own failed (raised, or gave
+    no valid command: the built-in flew on), not that the flight diverged."""
+    return isinstance(error, str) and error.startswith(CONTROLLER_FAULT)
+
+
 def payload_aero(cfg: SimConfig) -> PayloadAero:
     """The simulated payload and air, for the quasi-static rope direction of the metrics."""
     return PayloadAero(mass_kg=cfg.payload.mass_kg, drag_area_m2=cfg.payload.drag_area_m2,
@@ -261,9 +267,15 @@ def flight_metrics(log: FlightLog, ref: np.ndarray, diag: np.ndarray | None = No
     fraction of the window left out of the swing; the dynamic swing (the rope's angle from
     its quasi-static direction, ``aero``: the simulated payload, default the simulator's) and
     the quasi-static angle's RMS, the floor any controller could reach; the saturation fraction and the largest
-    RBF weight norm over the whole flight (with ``diag``); and whether the flight diverged
-    (stopped early or a non-finite state). Judge it with :func:`flight_verdict`."""
-    out: dict = {"diverged": log.error is not None or not np.all(np.isfinite(log.state))}
+    RBF weight norm over the whole flight (with ``diag``); whether the flight diverged
+    (``diverged``: the simulator stopped it early, or a non-finite state) and whether its
+    controller of the user's own failed (``controller_fault``: ``log.error`` says when and
+    why; the built-in flew on, so the flight neither diverged nor stopped). Judge it with
+    :func:`flight_verdict` (a controller fault fails it)."""
+    fault = is_controller_fault(log.error)
+    out: dict = {"diverged": (log.error is not None and not fault)
+                 or not bool(np.all(np.isfinite(log.state))),
+                 "controller_fault": fault}
     qs_dir = quasi_static_rope_dir(log.state[:, sl.X_PVEL:sl.X_PVEL + 3],
                                    log.aux[:, sl.A_WIND:sl.A_WIND + 3], ref[:, cl.R_ACC:cl.R_ACC + 3],
                                    PayloadAero() if aero is None else aero)

@@ -44,7 +44,8 @@ from qball_common.controllers import check_controller_spec, is_external  # noqa:
 from . import layout as cl
 
 __all__ = ["Command", "Controller", "Estimate", "MotorCommands", "Reference", "ThrustAttitude",
-           "controller_source", "is_external", "load_controller", "load_problem"]
+           "controller_file", "controller_source", "is_external", "load_controller",
+           "load_problem"]
 
 
 class Estimate:
@@ -212,29 +213,40 @@ def _import(module: str):
         return importlib.import_module(module)
 
 
-def controller_source(spec: str) -> bytes | None:
-    """The source of the module file of the controller ``spec`` names (``module:Name``: the
-    file the import would load, found without importing it; ``path/to/file.py:Name``: that
-    file), or None when there is none to read (the flight then fails to load it)."""
+def controller_file(spec: str) -> str | None:
+    """The absolute path of the module file of the controller ``spec`` names
+    (``path/to/file.py:Name``: that file; ``module:Name``: the file its import would load,
+    found without importing it, the working directory on the path as :func:`_import` puts
+    it), or None when there is none to be found from here."""
     module = spec.rpartition(":")[0]
     if module.endswith(".py") or os.sep in module or "/" in module:
-        path = os.path.abspath(module)
-    else:
-        try:
-            found = importlib.util.find_spec(module)
-            if found is None and os.getcwd() not in sys.path:  # as _import: the working dir
-                sys.path.insert(0, os.getcwd())
-                try:
-                    found = importlib.util.find_spec(module)
-                finally:
-                    sys.path.remove(os.getcwd())
-        except (ImportError, ValueError):
-            return None
-        path = getattr(found, "origin", None)
+        return os.path.abspath(module)
+    try:
+        found = importlib.util.find_spec(module)
+        if found is None and os.getcwd() not in sys.path:  # as _import: the working dir
+            sys.path.insert(0, os.getcwd())
+            try:
+                found = importlib.util.find_spec(module)
+            finally:
+                sys.path.remove(os.getcwd())
+    except (ImportError, ValueError):
+        return None
+    origin = getattr(found, "origin", None)
+    return os.path.abspath(origin) if isinstance(origin, str) and os.path.isfile(origin) \
+        else None
+
+
+def controller_source(spec: str) -> bytes | None:
+    """The source of the module file of the controller ``spec`` names
+    (:func:`controller_file`), or None when there is none to read (the flight then fails to
+    load it)."""
+    path = controller_file(spec)
+    if path is None:
+        return None
     try:
         with open(path, "rb") as f:
             return f.read()
-    except (OSError, TypeError):
+    except OSError:
         return None
 
 

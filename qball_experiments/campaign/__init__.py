@@ -19,8 +19,11 @@ Guarantees (each has an integration test):
 * **Stored once.** A flight's id is (controller, wind, seed, hash of everything else that
   defines it, the code it flies included: :func:`.grid.controller_code`) (:func:`.grid.flight_id`). Results are stored under it, so a flight that Dask re-runs
   after a lost worker, or that another campaign in the same file already flew, is stored once.
+  ``run`` stores with the campaign the code it flew (:func:`.grid.code_record`): ``status``
+  and ``report`` take its flights from there, whatever was edited since and wherever they run,
+  and say when the files differ from what was flown (:func:`.grid.code_changes`).
 * **Resumable.** ``run`` on an existing database flies only the flights without a result
-  (failed flights are flown again; ok and diverged ones never).
+  (failed flights are flown again; ok, diverged and fault ones never).
 * **Bounded flights.** Every flight runs in a child process of the Dask worker thread
   (:class:`.worker.FlightProcess`): a flight that exceeds ``--flight-timeout`` wall seconds is
   killed and recorded as a failure row (the flight's id, the reason, the worker); a flight that

@@ -16,9 +16,11 @@ import time
 from pathlib import Path
 
 from qball_common import cliargs as ca
-from qball_experiments.campaign.grid import (Grid, GridError, _canonical, grid_from_dict, load_grid,
+from qball_common.wording import counted
+from qball_experiments.campaign.grid import (MAX_DURATION_S, Grid, GridError, _canonical,
+                                             code_changes, grid_from_dict, load_grid,
                                              validate_grid)
-from qball_experiments.campaign.report import write_report
+from qball_experiments.campaign.report import stale_note, write_report
 from qball_experiments.campaign.run import (BusStatus, DEFAULT_FLIGHT_TIMEOUT_S, RunStats,
                                             open_client, run_campaign)
 from qball_experiments.campaign.store import PROG, CampaignDB, NotACampaignDB
@@ -33,8 +35,11 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
 
 
-_pos_int = ca.nonneg_int  # the shared argument types (qball_common.cliargs)
+_nonneg_int = ca.nonneg_int  # the shared argument types (qball_common.cliargs)
+_pos_int = ca.positive_int
 _pos_float = ca.positive_float
+_duration = ca.float_in(0.0, MAX_DURATION_S, lo_open=True,
+                        what=f"a flight length in sim s, > 0 and <= {MAX_DURATION_S:g}")
 
 
 def _scheduler(text: str) -> str:
@@ -46,6 +51,34 @@ def _scheduler(text: str) -> str:
         raise argparse.ArgumentTypeError(f"expected a Dask scheduler address like "
                                          f"tcp://HOST:8786, got {text!r}")
     return t
+
+
+def scheduler_file_problem(path: Path) -> str | None:
+    """What is wrong with a Dask scheduler file (one phrase), or None: it must be a JSON
+    object whose ``address`` is a scheduler address (``tcp://HOST:PORT``), as ``dask
+    scheduler --scheduler-file`` writes it."""
+    import json
+
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        return "no such file"
+    except (OSError, UnicodeDecodeError) as exc:
+        return f"cannot be read ({getattr(exc, 'strerror', None) or exc})"
+    try:
+        data = json.loads(text)
+    except ValueError as exc:
+        return f"not JSON ({exc})"
+    if not isinstance(data, dict):
+        return "not a scheduler file (expected a JSON object with the scheduler's \"address\")"
+    address = data.get("address")
+    if not isinstance(address, str):
+        return "not a scheduler file: it has no \"address\" of a scheduler"
+    try:
+        _scheduler(address)
+    except argparse.ArgumentTypeError as exc:
+        return f"its \"address\": {exc}"
+    return None
 
 
 def _parse_kv(text: str) -> tuple[str, list]:
@@ -103,8 +136,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="'paper' (Bks/Adp/Rbf x weak/strong, the paper's comparison) or a "
                         "TOML/JSON grid file (see the README) (default: %(default)s)")
     r.add_argument("--seeds", type=_pos_int, default=None,
-                   help="seeds per cell (overrides the grid)")
-    r.add_argument("--seed-start", type=_pos_int, default=None, help="first seed (default 0)")
+                   help="seeds per cell, >= 1 (overrides the grid)")
+    r.add_argument("--seed-start", type=_nonneg_int, default=None,
+                   help="first seed (default 0)")
     r.add_argument("--controllers", default=None, metavar="LIST", help="e.g. bks,adp,rbf")
     r.add_argument("--wind", default=None, metavar="LIST", help="e.g. weak,strong")
     r.add_argument("--gust", type=_parse_gust, action="append", default=None, metavar="SPEC",
@@ -113,12 +147,13 @@ def build_parser() -> argparse.ArgumentParser:
                         "(direction_from_deg: compass, where it comes from; or direction_to_deg)")
     r.add_argument("--sweep", type=_parse_kv, action="append", default=None, metavar="KEY=V,...",
                    help="parameter sweep, repeatable: gain.NAME=..., sim.SECTION.FIELD=..., "
-                        "swing_control=true,false")
+                        "swing_control=true,false (not sim.sim.seed: --seeds sets the seeds)")
     r.add_argument("--swing-compare", action="store_true", default=None,
                    help="also fly rbf without swing control in every wind (the paper's Fig. 13 "
                         "comparison, as qball-experiment paper does)")
-    r.add_argument("--duration", type=_pos_float, default=None, metavar="S",
-                   help="flight length, sim s (default 35, the paper's)")
+    r.add_argument("--duration", type=_duration, default=None, metavar="S",
+                   help=f"flight length, sim s, at most {MAX_DURATION_S:g} (default 35, the "
+                        f"paper's)")
     r.add_argument("--name", default=None, help="campaign name (default: from the grid hash)")
     r.add_argument("--db", type=Path, default=Path("campaign.sqlite"),
                    help="SQLite database (default: %(default)s)")
@@ -133,7 +168,7 @@ def build_parser() -> argparse.ArgumentParser:
     where.add_argument("--workers", type=ca.positive_int, default=None, metavar="K",
                        help=f"worker processes of the local cluster (default: the number of "
                             f"cores, {os.cpu_count() or 1})")
-    r.add_argument("--batch", type=_pos_int, default=0, metavar="N",
+    r.add_argument("--batch", type=_nonneg_int, default=0, metavar="N",
                    help="flights per Dask task (default 0: about 8 tasks per worker thread, "
                         "at most 16 flights each)")
     r.add_argument("--flight-timeout", type=_pos_float, default=DEFAULT_FLIGHT_TIMEOUT_S,
@@ -196,8 +231,8 @@ def _judged(what: str, summary: dict, counts: dict, rest: str) -> int:
     n_bad = summary["verdict"]["failed"]
     if n_bad:
         first = summary["verdict"]["flights"][0]
-        print(f"{PROG} {what}: {n_bad} of {counts['done']} finished flights failed the flight "
-              f"verdict (table.md lists them), e.g. {first}", file=sys.stderr)
+        print(f"{PROG} {what}: {n_bad} of {counted(counts['done'], 'finished flight')} failed "
+              f"the flight verdict (table.md lists them), e.g. {first}", file=sys.stderr)
         code = 1
     if counts["done"] < counts["total"]:
         print(f"{PROG} {what}: incomplete ({counts['done']}/{counts['total']} done, "
@@ -230,10 +265,12 @@ def cmd_run(args) -> int:
         print(f"{PROG} run: error: argument --db: no such directory {db_path.parent}",
               file=sys.stderr)
         return 2
-    if args.scheduler_file is not None and not args.scheduler_file.is_file():
-        print(f"{PROG} run: error: --scheduler-file {args.scheduler_file}: no such file",
-              file=sys.stderr)
-        return 2
+    if args.scheduler_file is not None:
+        problem = scheduler_file_problem(args.scheduler_file)
+        if problem is not None:
+            print(f"{PROG} run: error: --scheduler-file {args.scheduler_file}: {problem}",
+                  file=sys.stderr)
+            return 2
     try:
         db = CampaignDB(args.db)
     except NotACampaignDB as exc:
@@ -247,14 +284,20 @@ def cmd_run(args) -> int:
     previous = {}
     client = cluster = bus = None
     try:
+        before = db.code_record(name) if name in db.campaigns() else None
         try:
-            db.register(name, grid)
+            grid = db.register(name, grid)  # the code its flights fly now
         except GridError as exc:
             print(f"{PROG} run: error: {exc}", file=sys.stderr)
             return 2
+        changed = code_changes(before)
+        if changed:
+            print(f"{PROG} run: note: campaign {name}'s stored flights flew other code than the "
+                  f"current files ({'; '.join(changed)}): the flights of the changed code are "
+                  f"flown again", file=sys.stderr)
         counts = db.counts(grid)
-        print(f"campaign {name}: {counts['total']} flights ({counts['done']} already done) in "
-              f"{args.db}", file=sys.stderr)
+        print(f"campaign {name}: {counted(counts['total'], 'flight')} ({counts['done']} already "
+              f"done) in {args.db}", file=sys.stderr)
         if threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGINT, signal.SIGTERM):
                 previous[sig] = signal.signal(sig, lambda *_: stop.set())
@@ -335,10 +378,14 @@ def cmd_status(args) -> int:
         if not names:
             print("no campaign in the database")
         for name in names:
-            c = db.counts(db.grid(name))
+            c = db.counts(db.grid(name))  # the flights its last run flew, from the database
             print(f"{name}: {c['done']}/{c['total']} done ({c['ok']} ok, {c['diverged']} "
-                  f"stopped early), {c['failed']} did not finish (flown again by the next "
+                  f"diverged, {counted(c['fault'], 'controller fault')}), {c['failed']} did "
+                  f"not finish (flown again by the next "
                   f"run), {c['missing']} not flown yet; 'qball-campaign report' judges them")
+            changed = code_changes(db.code_record(name))
+            if changed:
+                print(f"{name}: note: {stale_note(changed)}")
     finally:
         db.close()
     return 0
@@ -360,6 +407,9 @@ def cmd_report(args) -> int:
             return 1
         table, summary = write_report(db, name, args.out, plots=args.plots)
         print(table)
+        if summary.get("code_changes"):
+            print(f"{PROG} report: note: campaign {name}: {stale_note(summary['code_changes'])}",
+                  file=sys.stderr)
         return _judged("report", summary, db.counts(db.grid(name)),
                        "'qball-campaign run' with the campaign's command flies the rest")
     finally:

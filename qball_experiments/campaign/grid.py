@@ -7,20 +7,27 @@ import hashlib
 import itertools
 import json
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterator, Sequence
 
 from qball_common.controllers import CONTROLLERS, check_controller_spec, is_external
 from qball_common.frames import direction_to_deg_from_compass_from
 
-__all__ = ["BUILTIN_GRIDS", "CONTROLLERS", "ESTIMATORS", "GUST_FIELDS", "WINDS", "cell_label",
-           "cell_of", "expand", "flight_id", "Grid", "grid_from_dict", "GridError", "is_plain",
-           "load_grid", "validate_grid"]
+__all__ = ["BUILTIN_GRIDS", "CONTROLLERS", "ESTIMATORS", "GUST_FIELDS", "MAX_DURATION_S", "WINDS",
+           "cell_label", "cell_of", "code_changes", "code_record", "controller_code",
+           "controller_file", "expand", "flight_id", "Grid", "grid_from_dict", "GridError",
+           "is_plain", "load_grid", "record_codes", "validate_grid"]
 
 WINDS = ("none", "weak", "strong")
 ESTIMATORS = ("observer", "truth")
 GUST_FIELDS = ("start_s", "peak_m_s", "direction_to_deg", "rise_s", "hold_s")
+#: Longest flight a campaign flies, sim s (``--duration``, a grid's ``duration_s``, a sweep of
+#: ``duration_s``): a flight keeps its whole log in memory, about 0.45 GB at 600 s (default
+#: 1 kHz physics; the paper's 35 s flight: 0.18 GB), and flies in about 15 s on one core.
+MAX_DURATION_S = 600.0
+#: The simulator's seed is each flight's seed (``seeds``, ``seed_start``): a sweep may not set it.
+SEED_SWEEP_KEY = "sim.sim.seed"
 
 
 @dataclass(frozen=True)
@@ -35,6 +42,10 @@ class Grid:
     ``duration_s``; every combination of the sweep values is one parameter set.
     ``swing_compare``: also fly rbf without swing control in every wind and gust setting (the
     extra flights of ``qball-experiment paper``'s Fig. 13 comparison).
+    ``codes``: the code each controller's flights fly (controller -> :func:`controller_code`)
+    as a ``run`` stored it (:func:`code_record`), or None: the current files'. Not part of
+    the grid (nor of :meth:`to_dict`, equality or the campaign's name): it only says which
+    flights of the grid a database's campaign holds.
     """
     controllers: tuple[str, ...] = CONTROLLERS
     wind: tuple[str, ...] = ("weak", "strong")
@@ -47,6 +58,13 @@ class Grid:
     estimator: str = "observer"
     duration_s: float = 35.0
     swing_compare: bool = False
+    codes: tuple[tuple[str, str], ...] | None = field(default=None, compare=False, repr=False)
+
+    def with_codes(self, codes: dict[str, str] | None) -> "Grid":
+        """This grid, its flights those of ``codes`` (controller -> code; None: the current
+        files')."""
+        return Grid(**{**self.__dict__,
+                       "codes": None if codes is None else tuple(sorted(codes.items()))})
 
     def to_dict(self) -> dict:
         return {"controllers": list(self.controllers), "wind": list(self.wind),
@@ -129,8 +147,21 @@ def _gust(name: str, g) -> dict | None:
     return out
 
 
+def _duration(what: str, v) -> float:
+    """A flight length, sim s: a number in (0, :data:`MAX_DURATION_S`]."""
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) \
+            or not 0 < v <= MAX_DURATION_S:
+        raise GridError(f"{what} must be a number > 0 and <= {MAX_DURATION_S:g} (sim s; a "
+                        f"flight keeps its log in memory), got {v!r}")
+    return float(v)
+
+
 def _sweep_key(key: str) -> str:
     parts = key.split(".")
+    if key == SEED_SWEEP_KEY:  # it would override every flight's seed: n identical "seeds"
+        raise GridError(f"sweep key {key!r} sets the simulator's seed, which is each flight's "
+                        f"seed: use --seeds N / --seed-start S (in a grid file: seeds, "
+                        f"seed_start) instead")
     if key in ("swing_control", "onset_s", "estimator", "duration_s"):
         return key
     if len(parts) == 2 and parts[0] == "gain" and parts[1]:
@@ -184,14 +215,14 @@ def grid_from_dict(d: dict) -> Grid:
             if not isinstance(d[k], bool):
                 raise GridError(f"{k} must be true or false")
             kw[k] = d[k]
-    for k in ("onset_s", "duration_s"):
-        if k in d:
-            v = d[k]
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) \
-                    or v < 0 or (k == "duration_s" and v <= 0):
-                raise GridError(f"{k} must be a number {'> 0' if k == 'duration_s' else '>= 0'}, "
-                                f"got {v!r}")
-            kw[k] = float(v)
+    if "onset_s" in d:
+        v = d["onset_s"]
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) \
+                or v < 0:
+            raise GridError(f"onset_s must be a number >= 0, got {v!r}")
+        kw["onset_s"] = float(v)
+    if "duration_s" in d:
+        kw["duration_s"] = _duration("duration_s", d["duration_s"])
     if "estimator" in d:
         kw["estimator"] = _names([d["estimator"]], ESTIMATORS, "estimator")[0]
     return Grid(**{**g.__dict__, **kw})
@@ -259,6 +290,8 @@ def _apply_sweep(spec: dict, key: str, value) -> None:
         spec[key] = value
     elif key == "estimator":
         spec[key] = _names([value], ESTIMATORS, "sweep estimator")[0]
+    elif key == "duration_s":
+        spec[key] = _duration("sweep duration_s", value)
     else:
         spec[key] = float(value)
 
@@ -271,7 +304,8 @@ def expand(grid: Grid) -> Iterator[dict]:
     variants = [(c, grid.swing_control) for c in grid.controllers]
     if grid.swing_compare and "rbf" in grid.controllers:
         variants.append(("rbf", False))
-    codes = {c: controller_code(c) for c, _ in variants}
+    stored = dict(grid.codes or ())
+    codes = {c: stored.get(c) or controller_code(c) for c, _ in variants}
     for c, swing in variants:
         for w in grid.wind:
             for gname, gust in grid.gusts:
@@ -288,18 +322,99 @@ def expand(grid: Grid) -> Iterator[dict]:
             yield {**cell, "seed": seed}
 
 
-def controller_code(controller: str) -> str:
+def controller_file(controller: str) -> str | None:
+    """The absolute path of the module file of a controller of the user's own, found as the
+    flight finds it (:func:`autopilot.control.external.controller_file`), or None (a built-in,
+    or no file to be found from here)."""
+    if not is_external(controller):
+        return None
+    from qball_flights.inprocess_api import controller_file as find
+
+    return find(controller)
+
+
+def _read(path: str | None) -> bytes | None:
+    if path is None:
+        return None
+    try:
+        with open(path, "rb") as f:
+            return f.read()
+    except OSError:
+        return None
+
+
+def _code(kernels: str, source: bytes | None, external: bool) -> str:
+    h = hashlib.sha256(kernels.encode())
+    if external:
+        h.update(source or b"(no module file)")  # as before: the ids of stored flights
+    return h.hexdigest()[:12]
+
+
+def controller_code(controller: str, path: str | None = None) -> str:
     """What the code of a flight with ``controller`` is, for its identity: the SHA-256 (12 hex)
     of the project's kernel sources (the built-ins, and the estimator and attitude loop every
     controller flies with), and for a controller of the user's own also of its module file
-    (an edit of either is another flight: its result is not reused)."""
+    (``path``, default :func:`controller_file`; an edit of either is another flight: its
+    result is not reused)."""
     from qball_common.jit_cache import source_digest
-    from qball_flights.inprocess_api import controller_source
 
-    h = hashlib.sha256(source_digest().encode())
-    if is_external(controller):
-        h.update(controller_source(controller) or b"(no module file)")
-    return h.hexdigest()[:12]
+    external = is_external(controller)
+    source = _read(path or controller_file(controller)) if external else None
+    return _code(source_digest(), source, external)
+
+
+def code_record(controllers) -> dict:
+    """What the flights of ``controllers`` fly now, as a ``run`` stores it with its campaign:
+    ``{"kernels": the kernel sources' digest, "controllers": {name: {"code":
+    controller_code, "file": its module file (absolute) or None, "sha256": of that file}}}``.
+    ``status`` and ``report`` take the campaign's flights from it (not from the files as they
+    are then, nor from the working directory they run in) and compare it with the files
+    (:func:`code_changes`)."""
+    from qball_common.jit_cache import source_digest
+
+    kernels = source_digest()
+    out: dict = {"kernels": kernels, "controllers": {}}
+    for c in dict.fromkeys(controllers):
+        external = is_external(c)
+        path = controller_file(c) if external else None
+        source = _read(path) if external else None
+        out["controllers"][c] = {
+            "code": _code(kernels, source, external), "file": path,
+            "sha256": None if source is None else hashlib.sha256(source).hexdigest()}
+    return out
+
+
+def record_codes(record: dict | None) -> dict[str, str] | None:
+    """controller -> code of a :func:`code_record` (None for None)."""
+    if not record:
+        return None
+    return {c: v["code"] for c, v in record.get("controllers", {}).items()}
+
+
+def code_changes(record: dict | None) -> list[str]:
+    """How the code a campaign's stored flights flew (its :func:`code_record`) differs from the
+    files as they are now, one phrase each (empty: the same code). A controller's module file
+    is read where the run found it, whatever the working directory."""
+    if not record:
+        return []
+    from qball_common.jit_cache import source_digest
+
+    out = []
+    if record.get("kernels") != source_digest():
+        out.append("the project's kernel sources changed since (every controller's flights)")
+    for c, v in record.get("controllers", {}).items():
+        if not is_external(c):
+            continue
+        path = v.get("file")
+        if path is None:
+            out.append(f"{c}: its module file was not found when it flew")
+            continue
+        source = _read(path)
+        if source is None:
+            out.append(f"{c}: its module file {path} is gone")
+        elif hashlib.sha256(source).hexdigest() != v.get("sha256"):
+            out.append(f"{c}: its module file {path} changed since")
+    return out
 
 
 def flight_id(spec: dict) -> str:

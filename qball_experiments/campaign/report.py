@@ -6,10 +6,11 @@ from __future__ import annotations
 import csv
 from pathlib import Path
 
-from qball_experiments.campaign.grid import Grid, cell_label, cell_of, expand, flight_id, is_plain
+from qball_experiments.campaign.grid import (Grid, cell_label, cell_of, code_changes, expand,
+                                             flight_id, is_plain)
 from qball_experiments.campaign.store import CampaignDB, FINAL_STATUSES, FLIGHT_STATUSES
 
-__all__ = ["TABLE_METRICS", "write_paper_outputs", "write_report"]
+__all__ = ["TABLE_METRICS", "stale_note", "write_paper_outputs", "write_report"]
 
 #: the end of the windows of the cell table's metrics (the paper's [5, 35] s), s
 WINDOW_END_S = 35.0
@@ -19,6 +20,14 @@ TABLE_METRICS = (("mean_abs_err_x_5_35_m", "mean abs err x [5,35] s, m", 4),
                  ("mean_abs_err_z_5_35_m", "mean abs err z [5,35] s, m", 4),
                  ("swing_rms_5_35_deg", "RMS swing [5,35] s, deg", 2),
                  ("saturated_fraction", "saturated fraction", 4))
+
+
+def stale_note(changed: list[str]) -> str:
+    """The note of ``status`` and ``report`` when a campaign's stored flights flew other code
+    than the current files (:func:`.grid.code_changes`)."""
+    return (f"the stored results were flown with code that differs from the current files "
+            f"({'; '.join(changed)}); they are reported as flown, and 'qball-campaign run' with "
+            f"the campaign's command flies the changed flights again with the current code")
 
 
 def _cell_stats(values: dict[str, list[float]]) -> dict:
@@ -78,7 +87,7 @@ def write_report(db: CampaignDB, name: str, out_dir: Path, *, plots: bool = True
     summary and figures of the plain-scenario flights (:func:`write_paper_outputs`). Returns
     (table markdown, summary)."""
     from gcs_tools.figures import group_key, write_cell_figures
-    from gcs_tools.verdict import flight_verdict
+    from qball_flights.inprocess import flight_verdict  # a controller fault fails a flight
     from qball_common.wording import counted
     from qball_common.jsonable import write_json
     from qball_experiments.experiment import FlightSpec, flight_row
@@ -105,7 +114,7 @@ def write_report(db: CampaignDB, name: str, out_dir: Path, *, plots: bool = True
         if float(spec.get("duration_s", WINDOW_END_S)) < WINDOW_END_S:
             short_s.add(float(spec["duration_s"]))
         if metric_names is None and status in FINAL_STATUSES:
-            metric_names = [m for m in metrics if m != "diverged"]
+            metric_names = [m for m in metrics if m not in ("diverged", "controller_fault")]
         label = cell_label(spec)
         c = cells.setdefault(label, {"spec": cell_of(spec), "n_flights": 0,
                                      **{f"n_{s}": 0 for s in FLIGHT_STATUSES},
@@ -153,14 +162,19 @@ def write_report(db: CampaignDB, name: str, out_dir: Path, *, plots: bool = True
 
     n_failed = len(verdict_failures)
     lines = [f"# Campaign {name}", ""]
-    lines.append(f"{counts['done']} of {counts['total']} flights finished: "
+    lines.append(f"{counts['done']} of {counted(counts['total'], 'flight')} finished: "
                  f"{counts['done'] - n_failed} passed the flight verdict, {n_failed} failed it "
-                 f"({counts['diverged']} of them stopped early: diverged or a controller "
-                 f"fault); {counts['failed']} did not finish ({counted(counts['error'], 'error')}"
+                 f"({counts['diverged']} of them diverged, "
+                 f"{counted(counts['fault'], 'controller fault')}: the built-in flew on); "
+                 f"{counts['failed']} did not finish ({counted(counts['error'], 'error')}"
                  f", {counted(counts['timeout'], 'timeout')}: flown again by the next run), "
                  f"{counts['missing']} not flown yet; {counted(len(cells), 'cell')}. Cells: "
                  f"mean ± sample std [95 % CI of the mean, Student t] over the seeds that "
-                 f"finished without stopping early.")
+                 f"finished without diverging or a controller fault.")
+    changed = code_changes(db.code_record(name))
+    if changed:
+        lines.append("")
+        lines.append(f"Note: {stale_note(changed)}.")
     if short_s:
         d = max(short_s)
         lines.append("")
@@ -168,12 +182,12 @@ def write_report(db: CampaignDB, name: str, out_dir: Path, *, plots: bool = True
                      f"before {WINDOW_END_S:g} s: their [5, {WINDOW_END_S:g}] s figures (and "
                      f"the verdict) cover [5, {d:g}] s at most.")
     lines.append("")
-    lines.append("| cell | flights | failed the verdict | stopped early | did not finish | "
-                 + " | ".join(lbl for _, lbl, _ in TABLE_METRICS) + " |")
-    lines.append("|---|---|---|---|---|" + "---|" * len(TABLE_METRICS))
+    lines.append("| cell | flights | failed the verdict | diverged | controller fault | "
+                 "did not finish | " + " | ".join(lbl for _, lbl, _ in TABLE_METRICS) + " |")
+    lines.append("|---|---|---|---|---|---|" + "---|" * len(TABLE_METRICS))
     for label, c in cells.items():
         lines.append(f"| {label} | {c['n_flights']} | {c['n_failed_verdict']} | "
-                     f"{c['n_diverged']} | {c['n_error'] + c['n_timeout']} | "
+                     f"{c['n_diverged']} | {c['n_fault']} | {c['n_error'] + c['n_timeout']} | "
                      + " | ".join(_fmt_stat(c["metrics"].get(m), d) for m, _, d in TABLE_METRICS)
                      + " |")
     lines.append("")
@@ -189,7 +203,8 @@ def write_report(db: CampaignDB, name: str, out_dir: Path, *, plots: bool = True
         lines.append("")
     summary: dict = {"campaign": name, "grid": grid.to_dict(), "counts": counts,
                      "cells": cells, "failures": failures,
-                     "verdict": {"failed": n_failed, "flights": verdict_failures}}
+                     "verdict": {"failed": n_failed, "flights": verdict_failures},
+                     "code_changes": changed}
     if plain_rows:
         ptable, psummary, figures = write_paper_outputs(plain_rows, logs, grid,
                                                         out_dir / "paper", plots=plots)

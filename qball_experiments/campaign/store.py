@@ -12,17 +12,20 @@ import time
 from pathlib import Path
 from typing import Iterable, Iterator
 
-from qball_experiments.campaign.grid import (Grid, GridError, _canonical, expand, flight_id,
-                                             grid_from_dict)
+from qball_experiments.campaign.grid import (Grid, GridError, _canonical, code_record, expand,
+                                             flight_id, grid_from_dict, record_codes)
 
 __all__ = ["DB_SCHEMA_VERSION", "FINAL_STATUSES", "FLIGHT_STATUSES", "PROG", "CampaignDB"]
 
 PROG = "qball-campaign"
 DB_SCHEMA_VERSION = "2"
-#: ``ok`` and ``diverged`` are final; ``error`` (the flight raised, its process died, or Dask
-#: gave up on its task) and ``timeout`` are failure rows, flown again by the next ``run``.
-FLIGHT_STATUSES = ("ok", "diverged", "error", "timeout")
-FINAL_STATUSES = ("ok", "diverged")
+#: ``ok``, ``diverged`` (a non-finite state, or the simulator stopped the flight) and ``fault``
+#: (the user's controller failed, the built-in flew on: its numbers are not the controller's;
+#: a database of an older version stored these as ``diverged``) are final; ``error`` (the
+#: flight raised, its process died, or Dask gave up on its task) and ``timeout`` are failure
+#: rows, flown again by the next ``run``.
+FLIGHT_STATUSES = ("ok", "diverged", "fault", "error", "timeout")
+FINAL_STATUSES = ("ok", "diverged", "fault")
 
 
 class NotACampaignDB(RuntimeError):
@@ -32,7 +35,10 @@ class NotACampaignDB(RuntimeError):
 class CampaignDB:
     """The campaign's SQLite store (one ``run`` per file at a time: a lock file enforces it).
 
-    Tables: ``campaigns(name, grid, n_flights, created, updated)``; ``results(flight_id,
+    Tables: ``campaigns(name, grid, n_flights, created, updated)``; ``flown_code(campaign,
+    record)``: the code its last ``run`` flew (:func:`.grid.code_record`: the kernels' digest,
+    each controller's code and module file), so that ``status`` and ``report`` find the
+    flights that run stored, whatever was edited since or wherever they run; ``results(flight_id,
     status, error, metrics JSON, worker, wall_s, recorded)``: one row per flight, whichever
     campaign flew it; ``logs(flight_id, arrays)``: the figures' time series of the seed-0
     flights (compressed npz). WAL journal: readers (``status``, tests) never block ``run``.
@@ -75,6 +81,8 @@ class CampaignDB:
             CREATE TABLE IF NOT EXISTS results(flight_id TEXT PRIMARY KEY, status TEXT NOT NULL,
                 error TEXT, metrics TEXT NOT NULL, worker TEXT, wall_s REAL, recorded REAL);
             CREATE TABLE IF NOT EXISTS logs(flight_id TEXT PRIMARY KEY, arrays BLOB NOT NULL);
+            CREATE TABLE IF NOT EXISTS flown_code(campaign TEXT PRIMARY KEY, record TEXT NOT NULL,
+                recorded REAL);
         """)
         self.con.execute("INSERT OR IGNORE INTO meta VALUES('schema', ?)", (DB_SCHEMA_VERSION,))
 
@@ -108,11 +116,14 @@ class CampaignDB:
             raise
         self.con.execute("COMMIT")
 
-    def register(self, name: str, grid: Grid) -> None:
+    def register(self, name: str, grid: Grid) -> Grid:
         """Create the campaign, or find it again (resume); another grid under the same name
-        is a GridError."""
+        is a GridError. Stores the code its flights fly now (:func:`.grid.code_record`, in
+        place of an earlier run's: after an edit the changed flights are flown again) and
+        returns the grid with it (:meth:`Grid.with_codes`)."""
         gtext = _canonical(grid.to_dict())
         now = time.time()
+        record = code_record(grid.controllers)
         with self.tx() as c:
             row = c.execute("SELECT grid FROM campaigns WHERE name=?", (name,)).fetchone()
             if row is not None and row[0] != gtext:
@@ -123,12 +134,23 @@ class CampaignDB:
                           (name, gtext, grid.n_flights, now, now))
             else:
                 c.execute("UPDATE campaigns SET updated=? WHERE name=?", (now, name))
+            c.execute("INSERT OR REPLACE INTO flown_code VALUES(?,?,?)",
+                      (name, json.dumps(record, sort_keys=True), now))
+        return grid.with_codes(record_codes(record))
+
+    def code_record(self, name: str) -> dict | None:
+        """The code the campaign's last ``run`` flew (:func:`.grid.code_record`), or None (a
+        campaign of an older version: its flights are those of the current files)."""
+        row = self.con.execute("SELECT record FROM flown_code WHERE campaign=?",
+                               (name,)).fetchone()
+        return None if row is None else json.loads(row[0])
 
     def grid(self, name: str) -> Grid:
+        """The campaign's grid, its flights those its last ``run`` flew (stored code)."""
         row = self.con.execute("SELECT grid FROM campaigns WHERE name=?", (name,)).fetchone()
         if row is None:
             raise KeyError(name)
-        return grid_from_dict(json.loads(row[0]))
+        return grid_from_dict(json.loads(row[0])).with_codes(record_codes(self.code_record(name)))
 
     def campaigns(self) -> list[str]:
         return [r[0] for r in self.con.execute("SELECT name FROM campaigns ORDER BY created")]
@@ -153,12 +175,12 @@ class CampaignDB:
             st = self.status_of(flight_id(spec))
             out["missing" if st is None else st] = out.get(st or "missing", 0) + 1
         out["total"] = grid.n_flights
-        out["done"] = out["ok"] + out["diverged"]
+        out["done"] = out["ok"] + out["diverged"] + out["fault"]
         out["failed"] = out["error"] + out["timeout"]
         return out
 
     def record(self, results: Iterable[dict]) -> tuple[int, int]:
-        """Store results. A final result (ok / diverged) replaces a failure row, never another
+        """Store results. A final result (ok / diverged / fault) replaces a failure row, never another
         final result. Returns (rows written, results ignored because the flight already had a
         final result: duplicates)."""
         written = ignored = 0

@@ -35,7 +35,8 @@ def _plain_number(v):
 
 def fly_job(spec: dict, keep_log: bool = False) -> dict:
     """Fly one flight headless and in-process; returns ``{"status", "error", "metrics",
-    "wall_s", "arrays"}``: status ok / diverged / error (an exception becomes a failure row,
+    "wall_s", "arrays"}``: status ok / diverged / fault (the user's controller failed) / error
+    (an exception becomes a failure row,
     never an exception of the caller). ``metrics`` are :func:`flight_metrics`'s, in its order,
     ``diverged`` included; ``arrays`` (``keep_log``) the compressed time series of the
     experiment's figures."""
@@ -51,7 +52,8 @@ def fly_job(spec: dict, keep_log: bool = False) -> dict:
                            sim_overrides=_sim_overrides(spec) or None,
                            gain_overrides=dict(spec.get("gains", {})) or None)
         metrics = {k: _plain_number(v) for k, v in flight.metrics.items()}
-        out = {"status": "diverged" if metrics.get("diverged") else "ok",
+        out = {"status": ("diverged" if metrics.get("diverged") else
+                          "fault" if metrics.get("controller_fault") else "ok"),
                "error": flight.log.error or "", "metrics": metrics, "arrays": None}
         if keep_log:
             import numpy as np

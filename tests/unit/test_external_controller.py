@@ -229,7 +229,7 @@ def test_an_in_process_flight_of_a_failing_controller_is_a_failed_flight():
     flight = fly_paper(ctrl, "weak", 0, duration_s=4.0)
     assert flight.log.error is not None and "step() raised ZeroDivisionError" in flight.log.error
     assert flight.log.error.startswith("controller fault at t = 2.0")
-    assert flight.metrics["diverged"] is True
+    assert flight.metrics["diverged"] is False and flight.metrics["controller_fault"] is True
     assert np.isfinite(flight.log.state).all()   # the built-in flew it on
     # judged a failed flight, named for what happened (not "diverged")
     verdict = flight_verdict({**flight.metrics, "error": flight.log.error})
