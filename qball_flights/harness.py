@@ -121,7 +121,10 @@ def _speed(speed: str | float) -> tuple[str, float]:
     """('max', inf) or ('5', 5.0) from "max" or a factor > 0."""
     if isinstance(speed, str) and speed.strip().lower() == "max":
         return "max", math.inf
-    v = float(speed)
+    try:
+        v = float(speed) if not isinstance(speed, bool) else math.nan
+    except (TypeError, ValueError):
+        v = math.nan  # "fast", None, a list: the message below
     if math.isinf(v) and v > 0:
         return "max", math.inf
     if not (v > 0.0 and math.isfinite(v)):
@@ -167,6 +170,9 @@ class StackOptions:
                 and self.spin_us >= 0)):
             raise ValueError(f"spin_us must be a number of microseconds >= 0, got "
                              f"{self.spin_us!r}")
+        if self.params is not None and not isinstance(self.params, (str, os.PathLike)):
+            raise ValueError(f"params must be the path of a parameter file (NAME VALUE lines), "
+                             f"got {type(self.params).__name__} {self.params!r}")
         if self.params is not None and not Path(self.params).is_file():
             raise ValueError(f"params: no such parameter file {self.params}")
 

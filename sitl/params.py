@@ -140,7 +140,7 @@ class SensorParams:
 @dataclass(frozen=True)
 class SimParams:
     physics_rate_hz: float = _f(1000.0, ge=50.0, le=100000.0)
-    seed: int = _f(0, ge=0)
+    seed: int = _f(0, ge=0, le=2 ** 63 - 1, doc="turbulence and noise seed (as --seed)")
     vehicle_fixed: bool = False  # test stand: vehicle pose held, payload free
 
 
@@ -214,7 +214,10 @@ def _build(cls, data: Any, prefix: str):
     known, hints = _fields_and_hints(cls)
     for key in data:
         if key not in known:
-            raise ConfigError(f"{prefix}{key}: unknown key (known: {', '.join(known)})")
+            names = list(known)
+            if "direction_to_deg" in names:  # its compass form is taken too (_compass_directions)
+                names.insert(names.index("direction_to_deg") + 1, "direction_from_deg")
+            raise ConfigError(f"{prefix}{key}: unknown key (known: {', '.join(names)})")
     kwargs = {}
     for name, f in known.items():
         if name not in data:

@@ -69,6 +69,11 @@ def test_empty_file_gives_defaults(tmp_path):
     ("[[wind.gusts]]\nstart_s = 5.0\n[[wind.gusts]]\npeak = 3.0\n", "wind.gusts[1].peak",
      "unknown key"),
     ("[wind]\nmean_speed_m_s = 50.0\n", "wind.mean_speed_m_s", "<= 40"),
+    # as --seed refuses it (a seed above int64 was taken, found by review)
+    ("[sim]\nseed = 99999999999999999999\n", "sim.seed", "<= 9223372036854775807"),
+    # the compass form of a direction is among the keys the message lists
+    ("[[wind.gusts]]\nstart_s = 5.0\nbogus = 1\n", "wind.gusts[0].bogus",
+     "direction_to_deg, direction_from_deg, rise_s"),
 ])
 def test_bad_file_raises_config_error_naming_the_field(tmp_path, text, field, what):
     """Given a TOML file with one bad value (negative or zero rope length, NaN / inf, unknown

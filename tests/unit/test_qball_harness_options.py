@@ -22,6 +22,20 @@ def test_options_refused_before_anything_starts(bad):
         StackOptions(**bad)
 
 
+@pytest.mark.parametrize("bad, says", [
+    (dict(speed="fast"), "speed must be 'max' or a factor > 0 of real time, got 'fast'"),
+    (dict(speed=None), "speed must be 'max'"),
+    (dict(speed=True), "speed must be 'max'"),
+    (dict(params={"MPC_XY_VEL_MAX": 1.0}), "params must be the path of a parameter file"),
+])
+def test_a_refused_option_says_which_and_why(bad, says):
+    """The message names the option and what it takes (found by review: 'could not convert
+    string to float' and 'expected str, bytes or os.PathLike object, not dict')."""
+    with pytest.raises(ValueError, match=None) as err:
+        StackOptions(**bad)
+    assert says in str(err.value), str(err.value)
+
+
 def test_log_levels_in_any_case_are_taken():
     assert StackOptions(log_level="warning").log_level == "warning"
 
