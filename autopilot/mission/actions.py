@@ -80,6 +80,17 @@ class _Action:
     redirected = False  # braking toward another item (new mission / set current)
     takeoff = False  # a vertical climb to a takeoff altitude (the landed state TAKEOFF)
 
+    @property
+    def climbing(self) -> bool:
+        """Still taking off: a takeoff action whose item, if it reports one, is not reached
+        yet (the item can be reached a few steps before the action's end, where the speed
+        profile settles: from then on the landed state is IN_AIR, as the MISSION_ITEM_REACHED
+        already sent says)."""
+        return self.takeoff and not self._item_reached()
+
+    def _item_reached(self) -> bool:
+        return False
+
     def fill(self, tau: float, R: np.ndarray) -> list[int]:
         """Write the reference at tau into R; return the seqs reached up to tau."""
         raise NotImplementedError
@@ -140,6 +151,9 @@ class _PathAction(_Action):
             reached.append(self.marks[self._next_mark][1])
             self._next_mark += 1
         return reached
+
+    def _item_reached(self) -> bool:
+        return bool(self.marks) and self._next_mark >= len(self.marks)
 
     def current_seq(self, tau: float) -> int:
         if not self.redirected and self._next_mark < len(self.marks):

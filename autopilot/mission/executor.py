@@ -158,7 +158,7 @@ class MissionExecutor(MissionPlanner):
         (until the item is reached) or the climb to MIS_TAKEOFF_ALT that a mission started on
         the ground flies before its first item (the planner's takeoff actions)."""
         return (self._state == STATE_ACTIVE and not self.landing and self._active is not None
-                and self._active.takeoff)
+                and self._active.climbing)
 
     def touched_down(self) -> None:
         """The commander's landing of the mission's NAV_LAND touched down: the item is reached

@@ -303,6 +303,25 @@ def test_takeoff_loiter_land_hovers_in_place_for_the_loiter_time():
     assert f.ex.mission_state == mavlink.MISSION_STATE_COMPLETE
 
 
+def test_taking_off_ends_at_the_step_its_nav_takeoff_is_reached():
+    """The landed state TAKEOFF comes from ``taking_off``: it must end no later than the step
+    that reports the NAV_TAKEOFF reached (a MISSION_ITEM_REACHED 0 followed by a TAKEOFF sample
+    was seen in a flight through the processes: the item is reached where the climb's speed
+    profile settles, a few steps before the action ends), and be on until then."""
+    items = [enu_item(C.MAV_CMD_NAV_TAKEOFF, (0.0, 0.0, 1.0)),
+             enu_item(C.MAV_CMD_NAV_WAYPOINT, (1.0, 0.0, 1.0))]
+    f = Flight(items)
+    states = []
+    for _ in range(int(30.0 / DT_S)):
+        f.step()
+        states.append((f.ex.taking_off, [s for t, s in f.reached if t == f.t_s - DT_S]))
+        if any(s == 1 for _, s in f.reached):
+            break
+    k0 = next(k for k, (_, r) in enumerate(states) if 0 in r)
+    assert all(on for on, _ in states[1:k0]), "TAKEOFF before the item is reached"
+    assert not any(on for on, _ in states[k0:]), "TAKEOFF after MISSION_ITEM_REACHED 0"
+
+
 def test_square_flies_straight_legs_stopping_at_each_corner():
     mission = load_mission(MISSIONS / "square.plan")
     f = Flight([over_the_wire(it, k) for k, it in enumerate(mission.items)])
