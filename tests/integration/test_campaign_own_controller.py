@@ -83,7 +83,7 @@ def test_a_stored_campaign_of_ones_own_controller_survives_an_edit_and_another_c
 
 
 def test_qball_experiment_draws_the_figures_of_ones_own_controller(tmp_path, monkeypatch,
-                                                                    capsys):
+                                                                    capsys, request):
     """``qball-experiment paper --controllers mypd:PD --seeds 1 --wind strong --jobs 1``
     writes Figs. 4-11 with the PD (before: "note: no figures written (matplotlib
     missing?)")."""
@@ -91,6 +91,10 @@ def test_qball_experiment_draws_the_figures_of_ones_own_controller(tmp_path, mon
 
     shutil.copy(REPO / "examples" / "controllers" / "pd_hover.py", tmp_path / "mypd.py")
     monkeypatch.chdir(tmp_path)
+    # this test imports mypd in this process: another test's is not found, nor is this one
+    # left for another test to find
+    monkeypatch.delitem(sys.modules, "mypd", raising=False)
+    request.addfinalizer(lambda: sys.modules.pop("mypd", None))
     out = tmp_path / "out"
     assert main(["paper", "--controllers", "mypd:PD", "--seeds", "1", "--wind", "strong",
                  "--jobs", "1", "--quiet", "--out", str(out)]) == 0

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import csv
 import json
+import sys
 
 import numpy as np
 import pytest
@@ -36,6 +37,15 @@ class MyPD:
         ez = ref.pos_enu_m[2] - est.pos_enu_m[2]
         return ThrustAttitude(2.0 * self.mt + 4.0 * ez, 0.0, 0.0, 0.0)
 '''
+
+
+@pytest.fixture(autouse=True)
+def _no_mypd_imported(monkeypatch):
+    """Each test's ``mypd`` is its own folder's: a module of that name another test of this
+    process imported (from its folder) would be the one found, its file the one read."""
+    monkeypatch.delitem(sys.modules, "mypd", raising=False)
+    yield
+    sys.modules.pop("mypd", None)
 
 
 def _store_ok(db: CampaignDB, ids) -> None:
