@@ -334,11 +334,9 @@ def controller_file(controller: str) -> str | None:
 
 
 def _read(path: str | None) -> bytes | None:
-    if path is None:
-        return None
+    """The bytes of the file at ``path``; None for None or a file that cannot be read."""
     try:
-        with open(path, "rb") as f:
-            return f.read()
+        return None if path is None else Path(path).read_bytes()
     except OSError:
         return None
 
