@@ -345,3 +345,51 @@ def test_mavsdk_mission_raw_round_trip_of_the_paper_spiral(stack_factory):
                         abs(x - y) <= 1e-6 * max(1.0, abs(x)), f"item {a.seq} {name}: {x} vs {y}"
 
     run(scenario(), 150.0)
+
+
+def test_mavsdk_review_flows_flight_info_odometry_geofence_goto_yaw_and_reboot(stack_factory):
+    """What a review with MAVSDK found missing or wrong, each as MAVSDK does it:
+    ``Info.subscribe_flight_information`` (FLIGHT_INFORMATION at 1 Hz, asked for by SET_MESSAGE_
+    INTERVAL: it was refused), ``set_rate_odometry`` + ``odometry`` (ODOMETRY), a
+    ``clear_geofence`` after an empty download (it raised), ``goto_location`` with a yaw (sent
+    in radians: 90 deg arrived as 1.6 deg), and ``reboot`` lifting a flight termination
+    (nothing but a process restart did)."""
+    from mavsdk.asyncio.plugins.action import ActionError
+    from mavsdk.asyncio.plugins.geofence import GeofenceAsync
+    from mavsdk.asyncio.plugins.info import InfoAsync
+
+    stack = stack_factory()
+
+    async def scenario():
+        async with Client(stack.client_port) as c:
+            info = InfoAsync(c.system)
+            flights = info.subscribe_flight_information()
+            first = await call(flights.__anext__(), 10.0)
+            assert first.flight_uid == 0  # no arming yet
+            await call(c.telemetry.set_rate_odometry(10.0))
+            odo = await call(c.telemetry.odometry(), 10.0)
+            assert abs(odo.position_body.z_m) < 0.05  # on the ground at the origin
+            geofence = GeofenceAsync(c.system)
+            await call(geofence.clear_geofence())
+            # a go-to with a yaw of 90 deg (east): the heading turns there
+            await c.hold_at_1_m()
+            pos = await call(c.telemetry.position())
+            await call(c.action.goto_location(pos.latitude_deg, pos.longitude_deg,
+                                              pos.absolute_altitude_m, 90.0))
+            await until(c.telemetry.heading, lambda h: abs(h.heading_deg - 90.0) < 5.0, 20.0,
+                        "heading 90 deg")
+            await call(c.action.land())
+            await until(c.telemetry.armed, lambda a: a is False, 30.0, "disarmed")
+            # a termination locks arming; a reboot lifts it
+            await call(c.action.terminate())
+            with pytest.raises(ActionError):
+                await call(c.action.arm())
+            await call(c.action.reboot())
+            await c.estimate_ready()
+            await call(c.action.arm())
+            assert await call(c.telemetry.armed()) is True
+            await call(c.action.disarm())
+            later = await call(flights.__anext__(), 10.0)
+            assert later.flight_uid >= 1
+
+    run(scenario(), 150.0)
