@@ -387,7 +387,8 @@ def test_mavsdk_review_flows_flight_info_odometry_geofence_goto_yaw_and_reboot(s
             await call(c.action.reboot())
             await c.estimate_ready()
             await call(c.action.arm())
-            assert await call(c.telemetry.armed()) is True
+            # (the ACK may come before MAVSDK has read the HEARTBEAT that says armed)
+            await until(c.telemetry.armed, lambda a: a is True, 5.0, "armed")
             await call(c.action.disarm())
             later = await call(flights.__anext__(), 10.0)
             assert later.flight_uid >= 1
