@@ -61,7 +61,8 @@ import struct
 from importlib import metadata
 from typing import Callable
 
-from qball_common.frames import euler_enu_flu_to_ned_frd, quat_from_euler
+from qball_common.frames import (euler_enu_flu_to_ned_frd, quat_from_euler,
+                                 rotate_world_to_body)
 from qball_common.geodesy import LocalGeodetic as _LocalGeodetic
 from qball_common.signing import sign_frame
 
@@ -475,17 +476,12 @@ class Telemetry:
         E = self.link.core.E
         (r, p, y), rates = self._attitude_ned()
         x, yy, z = ned3(E[cl.E_POS:cl.E_POS + 3])
-        v = ned3(E[cl.E_VEL:cl.E_VEL + 3])
-        # body FRD <- NED: the transpose of the Z-Y-X rotation body -> NED
-        cr, sr, cp, sp, cy, sy = (math.cos(r), math.sin(r), math.cos(p), math.sin(p),
-                                  math.cos(y), math.sin(y))
-        vb = (cp * cy * v[0] + cp * sy * v[1] - sp * v[2],
-              (sr * sp * cy - cr * sy) * v[0] + (sr * sp * sy + cr * cy) * v[1] + sr * cp * v[2],
-              (cr * sp * cy + sr * sy) * v[0] + (cr * sp * sy - sr * cy) * v[1] + cr * cp * v[2])
+        q = quat_from_euler(r, p, y)  # body FRD -> NED
+        vb = rotate_world_to_body(q, ned3(E[cl.E_VEL:cl.E_VEL + 3]))
         quality = 100 if self.link.commander.estimate_ok else -1
         return [self._tx.odometry_encode(
             self._time_usec(), mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_BODY_FRD, x, yy, z,
-            list(quat_from_euler(r, p, y)), *vb, *rates, _UNKNOWN_COVARIANCE,
+            list(q), *vb, *rates, _UNKNOWN_COVARIANCE,
             _UNKNOWN_COVARIANCE, 0, mavlink.MAV_ESTIMATOR_TYPE_MOCAP, quality)]
 
     def _msg_flight_information(self) -> list:
