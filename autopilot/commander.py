@@ -73,7 +73,7 @@ from __future__ import annotations
 
 import enum
 import math
-from dataclasses import dataclass, field
+from dataclasses import MISSING, dataclass, field, fields
 from typing import Callable
 
 import numpy as np
@@ -312,13 +312,10 @@ class Commander:
         params, executor, messages, flights = (self.params, self.mission_executor,
                                                self.messages, self.flights)
         t_s = self._t_s
-        self.armed = False
-        self.mode = Mode.POSITION
-        self.landed = LandedState.ON_GROUND
-        self.home_enu_m = np.zeros(3)
-        self.yaw_sp_rad = 0.0
-        self.failsafe = ""
-        self.estimate_ok = False
+        for f in fields(self):  # every field as a new Commander has it, the parameters kept
+            if f.name != "params":
+                setattr(self, f.name, f.default if f.default is not MISSING
+                        else f.default_factory())
         self.__post_init__()
         self.params, self.mission_executor, self.messages, self.flights = (params, executor,
                                                                            messages, flights)
