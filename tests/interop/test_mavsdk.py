@@ -385,8 +385,16 @@ def test_mavsdk_review_flows_flight_info_odometry_geofence_goto_yaw_and_reboot(s
             with pytest.raises(ActionError):
                 await call(c.action.arm())
             await call(c.action.reboot())
-            await c.estimate_ready()
-            await call(c.action.arm())
+            # the reboot restarts the estimator: arming is refused (preflight) until it has
+            # converged again, which the 1 Hz SYS_STATUS MAVSDK reads may not say yet
+            deadline = time.monotonic() + 20.0
+            while True:
+                try:
+                    await call(c.action.arm())
+                    break
+                except ActionError:
+                    assert time.monotonic() < deadline, "no arming within 20 s of the reboot"
+                    await asyncio.sleep(0.2)
             # (the ACK may come before MAVSDK has read the HEARTBEAT that says armed)
             await until(c.telemetry.armed, lambda a: a is True, 5.0, "armed")
             await call(c.action.disarm())
