@@ -37,6 +37,35 @@ CHECKED = ("_impl_keys", "get_impl_key", "order_by_target_specificity", "raise_e
 _installed = False
 
 
+def _flags_key(flags):
+    """The compiler flags as a key: the options set on them (a flag left unset has its class's
+    default). numba's own ``Flags.__hash__`` and ``__eq__`` build the dict of all of its ~40
+    options, through a property each, at every look-up, which cost more than the resolutions
+    it saved. Equal keys mean equal flags (an option whose value is not hashable, such as the
+    fastmath options, is keyed by its type and attributes); flags equal by value but with an
+    option set to its default only make a second entry. Anything else: the flags themselves."""
+    values = getattr(flags, "_values", None)
+    if not isinstance(values, dict):
+        return flags
+    items = []
+    for name, value in sorted(values.items()):
+        try:
+            hash(value)
+        except TypeError:
+            attrs = getattr(value, "__dict__", None)
+            if not isinstance(attrs, dict):
+                return flags
+            value = (type(value), tuple(sorted(
+                (k, frozenset(v) if isinstance(v, (set, frozenset)) else v)
+                for k, v in attrs.items())))
+            try:
+                hash(value)
+            except TypeError:
+                return flags
+        items.append((name, value))
+    return (type(flags), tuple(items))
+
+
 def installed() -> bool:
     """Whether the remembered resolution is in use in this process."""
     return _installed
@@ -66,7 +95,7 @@ def install() -> bool:
     def get_call_type(self, context, args, kws):
         try:
             key = (self, context, tuple(args), tuple(sorted(kws.items())),
-                   targetconfig.ConfigStack.top_or_none(), get_local_target(context))
+                   _flags_key(targetconfig.ConfigStack.top_or_none()), get_local_target(context))
             hit = memory.get(key)
         except TypeError:       # an unhashable argument type: numba's own path
             return resolve(self, context, args, kws)

@@ -89,3 +89,31 @@ def test_typing_errors_still_raise_with_numbas_message():
 
     assert mixed(1.5, 2) == 1.5 * 2 + 2 * 3 - 1
     assert mixed(2, 0) == 4
+
+
+def test_flags_key_is_hashable_and_tells_flags_apart():
+    """The memory keys the compiler flags by the options set on them: hashable also with
+    fastmath options (a set inside), equal for equal flags, different for different ones (an
+    unhashable key would send every look-up back to numba's resolution)."""
+    from numba.core.compiler import Flags
+    from numba.core.cpu import FastMathOptions
+
+    def flags(fastmath=None, error_model=None):
+        f = Flags()
+        f.nrt = True
+        if fastmath is not None:
+            f.fastmath = FastMathOptions(fastmath)
+        if error_model is not None:
+            f.error_model = error_model
+        return f
+
+    keys = {name: jit_typing._flags_key(f) for name, f in (
+        ("plain", flags()), ("plain again", flags()), ("fast", flags(True)),
+        ("fast again", flags(True)), ("contract", flags({"contract"})),
+        ("numpy errors", flags(error_model="numpy")))}
+    for key in keys.values():
+        hash(key)
+    assert keys["plain"] == keys["plain again"]
+    assert keys["fast"] == keys["fast again"]
+    assert len({keys[n] for n in ("plain", "fast", "contract", "numpy errors")}) == 4
+    assert jit_typing._flags_key(None) is None
