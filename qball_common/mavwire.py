@@ -14,6 +14,8 @@ messages' ``crc_extra``, and float32 rounding. The one home of each, for every p
   numba compiles; the compiled kernels (the HIL frame codecs) call :data:`x25_accumulate_jit`,
   built on first use (numba is imported only then).
 * :func:`f32`: a float rounded to float32 and back, what a MAVLink ``float`` field carries.
+* :func:`statustext_chunks`: a text cut into STATUSTEXT's 50-character chunks (MAVLink 2
+  ``id`` / ``chunk_seq``).
 """
 from __future__ import annotations
 
@@ -25,7 +27,10 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
 __all__ = ["mavlink", "x25crc", "x25crc_portable", "frame_crc", "x25_accumulate", "f32",
-           "X25_INIT"]
+           "X25_INIT", "STATUSTEXT_LEN", "statustext_chunks"]
+
+#: the characters of one STATUSTEXT's ``text``
+STATUSTEXT_LEN = 50
 
 #: the checksum's initial value
 X25_INIT = 0xFFFF
@@ -87,3 +92,17 @@ def __getattr__(name: str):
             _jit = inner_njit(int64(int64, int64))(x25_accumulate)
         return _jit
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def statustext_chunks(text: str) -> list[bytes]:
+    """``text`` (ASCII, others replaced) as the texts of STATUSTEXTs: one when it fits in
+    :data:`STATUSTEXT_LEN` characters, else the chunks in order (sent with one ``id`` and
+    ``chunk_seq`` 0, 1, ...; a text whose length is a multiple of 50 ends with an empty chunk,
+    so that a receiver knows it is complete)."""
+    raw = text.encode("ascii", errors="replace")
+    if len(raw) <= STATUSTEXT_LEN:
+        return [raw]
+    chunks = [raw[i:i + STATUSTEXT_LEN] for i in range(0, len(raw), STATUSTEXT_LEN)]
+    if len(chunks[-1]) == STATUSTEXT_LEN:
+        chunks.append(b"")
+    return chunks

@@ -6,9 +6,15 @@ parameters, the gust command, FTP refusals, signing). The socket is opened and p
 
 Sim-control endpoint (the SITL listens on ``127.0.0.1:14560+i``; system id 1+i, component
 :data:`~sitl.mavwire.SIM_COMPONENT_ID` = MAV_COMP_ID_USER1 (25), MAVLink 2)
-    HEARTBEAT at 1 Hz (wall clock) to every peer that has talked to it in the last minute; the
-    parameter protocol for the SIM_* parameters of :data:`sitl.simparams.SIM_PARAMS` (every
-    PARAM_SET is answered by PARAM_VALUE, with the old value when rejected); COMMAND_LONG
+    HEARTBEAT at 1 Hz (wall clock) to every peer that has talked to it in the last minute
+    (MAV_TYPE_GENERIC, MAV_AUTOPILOT_INVALID: a component that is not an autopilot, so that a
+    ground station does not take it for a second vehicle); the parameter protocol for the
+    SIM_* parameters of :data:`sitl.simparams.SIM_PARAMS`, all REAL32, answered as the
+    autopilot answers its own: every PARAM_SET of a known name by PARAM_VALUE to every peer,
+    with the old value when refused (then after a PARAM_ERROR VALUE_OUT_OF_RANGE for a value; a
+    ``param_type`` other than REAL32 is not taken either) and with a STATUSTEXT WARNING giving
+    the reason; an unknown name, in a PARAM_SET or a PARAM_REQUEST_READ, and a read by an index
+    out of range by PARAM_ERROR DOES_NOT_EXIST; COMMAND_LONG
     MAV_CMD_USER_1 (31010) = start a 1-cos gust (param1 peak m/s, param2 direction the gust
     comes FROM, compass deg, param3 rise s, param4 hold s, param5 time s, param6 what param5
     counts: 0 = sim seconds from now, 1 = flight time since arming, see :mod:`sitl.flightclock`)
@@ -39,6 +45,7 @@ import math
 import socket
 import time
 
+from qball_common.mavwire import statustext_chunks
 from qball_common.signing import SigningConfig, enable_signing
 
 from .linkstats import LinkCounters
@@ -54,9 +61,10 @@ GUST_COMMAND = mavlink.MAV_CMD_USER_1  # 31010
 
 
 def heartbeat_msg(state: int):
-    """The simulator's HEARTBEAT (MAV_TYPE_GENERIC, MAV_AUTOPILOT_GENERIC) with ``state``."""
+    """The simulator's HEARTBEAT (MAV_TYPE_GENERIC, MAV_AUTOPILOT_INVALID: not an autopilot)
+    with ``state``."""
     M = mavlink
-    return M.MAVLink_heartbeat_message(M.MAV_TYPE_GENERIC, M.MAV_AUTOPILOT_GENERIC, 0, 0,
+    return M.MAVLink_heartbeat_message(M.MAV_TYPE_GENERIC, M.MAV_AUTOPILOT_INVALID, 0, 0,
                                        state, 3)
 
 
@@ -76,6 +84,7 @@ class SimControlLink:
                                  if signing is not None else None)
         self.peers: dict[tuple[str, int], float] = {}
         self._next_heartbeat = 0.0
+        self._statustext_id = 0
 
     def service(self, now: float) -> None:
         """The 1 Hz (wall clock) HEARTBEAT to the peers, when due."""
@@ -119,11 +128,13 @@ class SimControlLink:
                 idx = msg.param_index
                 if idx < 0:
                     idx = PARAM_INDEX.get(msg.param_id, -1)
-                if 0 <= idx < len(SIM_PARAMS):
+                if 0 <= idx < len(SIM_PARAMS) and msg.param_index >= -1:
                     self._send_param(idx, addr)
-                else:
+                else:  # (-1: by name; below -1: none)
                     log.warning("sim-control: PARAM_REQUEST_READ of unknown %r/%d from %s:%d",
                                 msg.param_id, msg.param_index, *addr)
+                    self._param_error(msg, msg.param_index,
+                                      mavlink.MAV_PARAM_ERROR_DOES_NOT_EXIST, addr)
         elif mid == M.MAVLINK_MSG_ID_PARAM_SET:
             if self._targets_me(msg):
                 self._param_set(msg, addr)
@@ -138,16 +149,49 @@ class SimControlLink:
         name = msg.param_id
         idx = PARAM_INDEX.get(name)
         if idx is None:
-            log.warning("sim-control: PARAM_SET of unknown parameter %r from %s:%d ignored",
+            log.warning("sim-control: PARAM_SET of unknown parameter %r from %s:%d refused",
                         name, *addr)
+            self._param_error(msg, -1, mavlink.MAV_PARAM_ERROR_DOES_NOT_EXIST, addr)
+            self._statustext(mavlink.MAV_SEVERITY_WARNING, f"unknown parameter {name}", (addr,))
             return
-        ok, reason = self.control.set(name, float(msg.param_value))
+        error = None
+        if msg.param_type != mavlink.MAV_PARAM_TYPE_REAL32:  # its value would be read wrongly
+            ok = False  # (no PARAM_ERROR: the MAVLink dialect has no code for it; as the
+            # autopilot and PX4, the old value and the reason)
+            entry = mavlink.enums["MAV_PARAM_TYPE"].get(msg.param_type)
+            kind = entry.name.replace("MAV_PARAM_TYPE_", "") if entry else str(msg.param_type)
+            reason = f"param {name}: param_type {kind} does not match its type REAL32: not set"
+        else:
+            ok, reason = self.control.set(name, float(msg.param_value))
+            error = mavlink.MAV_PARAM_ERROR_VALUE_OUT_OF_RANGE
         if ok:
             log.info("sim-control: %s = %g (from %s:%d)", name, self.control.get(name), *addr)
         else:
             log.warning("sim-control: PARAM_SET rejected: %s", reason)
+            if error is not None:
+                self._param_error(msg, idx, error, addr)
         for peer in list(self.peers):  # PARAM_VALUE goes to everyone, as autopilots do
             self._send_param(idx, peer)
+        if not ok:
+            self._statustext(mavlink.MAV_SEVERITY_WARNING, reason, tuple(self.peers))
+
+    def _param_error(self, msg, index: int, error: int, addr) -> None:
+        """The parameter protocol's refusal of ``msg`` (PARAM_SET / PARAM_REQUEST_READ), to
+        its sender."""
+        err = mavlink.MAVLink_param_error_message(
+            msg.get_srcSystem(), msg.get_srcComponent(),
+            msg.param_id.encode("ascii", "replace")[:16], index, error)
+        self._sim_send(err, (addr,))
+
+    def _statustext(self, severity: int, text: str, addrs) -> None:
+        chunks = statustext_chunks(text)
+        if len(chunks) == 1:
+            self._sim_send(mavlink.MAVLink_statustext_message(severity, chunks[0]), addrs)
+            return
+        self._statustext_id = self._statustext_id % 0xFFFF + 1
+        for seq, chunk in enumerate(chunks):
+            self._sim_send(mavlink.MAVLink_statustext_message(severity, chunk,
+                                                              self._statustext_id, seq), addrs)
 
     def _command(self, msg, addr) -> None:
         M = mavlink

@@ -44,6 +44,7 @@ from pathlib import Path
 from typing import Sequence
 
 from qball_common.geodesy import DEFAULT_ORIGIN
+from qball_common.mavwire import statustext_chunks
 from qball_common.ports import GCS_OUT_BASE_PORT, LOOPBACK
 from qball_common.signing import SigningConfig, is_verified
 
@@ -191,14 +192,11 @@ class GcsLink:
 
     def statustext(self, severity: int, text: str) -> None:
         """Send a STATUSTEXT now (chunked with id / chunk_seq when longer than 50 chars)."""
-        raw = text.encode("ascii", errors="replace")
-        if len(raw) <= 50:
-            self._send(self._tx.statustext_encode(severity, raw))
+        chunks = statustext_chunks(text)
+        if len(chunks) == 1:
+            self._send(self._tx.statustext_encode(severity, chunks[0]))
             return
         self._statustext_id = self._statustext_id % 0xFFFF + 1
-        chunks = [raw[i:i + 50] for i in range(0, len(raw), 50)]
-        if len(chunks[-1]) == 50:  # a multiple of 50: an empty chunk terminates the text
-            chunks.append(b"")
         for seq, chunk in enumerate(chunks):
             self._send(self._tx.statustext_encode(severity, chunk, self._statustext_id, seq))
 

@@ -402,6 +402,25 @@ class TestGcs:
                                                     mavlink.MAV_PARAM_TYPE_REAL32))
         return self.recv("PARAM_VALUE", where=lambda m: m.param_id == name)
 
+    def exchange(self, msg, settle_s: float = 0.5, timeout: float = 3.0) -> list:
+        """Send ``msg``; every message received until ``settle_s`` passes without one (at
+        most ``timeout``), HEARTBEATs left out."""
+        self.send(msg)
+        got = []
+        deadline = time.monotonic() + timeout
+        quiet_until = time.monotonic() + settle_s
+        while time.monotonic() < min(deadline, quiet_until):
+            self.sock.settimeout(max(1e-3, min(deadline, quiet_until) - time.monotonic()))
+            try:
+                data, _ = self.sock.recvfrom(65535)
+            except socket.timeout:
+                break
+            new = [m for m in self.mav.parse_buffer(data) or [] if m.get_type() != "HEARTBEAT"]
+            if new:
+                got += new
+                quiet_until = time.monotonic() + settle_s
+        return got
+
     def command(self, command: int, *params: float, sysid: int = 1):
         p = list(params) + [0.0] * (7 - len(params))
         self.send(mavlink.MAVLink_command_long_message(sysid, 0, command, 0, *p))
@@ -823,6 +842,8 @@ def test_heartbeat_and_parameter_protocol(start_sitl, gcs):
     hb = g.recv("HEARTBEAT", timeout=3.0)
     assert hb is not None
     assert hb.get_srcSystem() == 3 and hb.get_srcComponent() == mavlink.MAV_COMP_ID_USER1
+    # not an autopilot: a ground station must not take it for a second vehicle (found by review)
+    assert (hb.type, hb.autopilot) == (mavlink.MAV_TYPE_GENERIC, mavlink.MAV_AUTOPILOT_INVALID)
     # PARAM_REQUEST_LIST returns every SIM_* parameter once, with count and index
     g.send(mavlink.MAVLink_param_request_list_message(3, 0))
     seen = {}
@@ -867,6 +888,38 @@ def test_heartbeat_and_parameter_protocol(start_sitl, gcs):
     nak = g.recv("FILE_TRANSFER_PROTOCOL")
     assert nak is not None
     assert (nak.payload[0], nak.payload[3], nak.payload[5]) == (8, 129, 4)
+    # refusals are answered as the autopilot answers them (found by review): a value out of
+    # range gets PARAM_ERROR, then the old value, then the reason; one of another param_type
+    # (its bytes would be another number) the old value and the reason
+    kinds = lambda got: [m.get_type() for m in got]  # noqa: E731
+    for value, ptype, error, reason in (
+            (100.0, mavlink.MAV_PARAM_TYPE_REAL32, mavlink.MAV_PARAM_ERROR_VALUE_OUT_OF_RANGE,
+             "SIM_WIND_SPD must be in [0, "),
+            (5.0, mavlink.MAV_PARAM_TYPE_INT32, None,
+             "param SIM_WIND_SPD: param_type INT32 does not match its type REAL32")):
+        got = g.exchange(mavlink.MAVLink_param_set_message(3, 0, b"SIM_WIND_SPD", value, ptype))
+        if error is not None:
+            assert kinds(got)[0] == "PARAM_ERROR", kinds(got)
+            assert (got[0].param_id, got[0].param_index, got[0].error) == (
+                "SIM_WIND_SPD", seen["SIM_WIND_SPD"].param_index, error)
+            got = got[1:]
+        assert kinds(got)[0] == "PARAM_VALUE", kinds(got)
+        assert got[0].param_value == spd
+        assert "STATUSTEXT" in kinds(got)
+        text = "".join(m.text for m in got if m.get_type() == "STATUSTEXT")
+        assert reason in text and got[-1].severity == mavlink.MAV_SEVERITY_WARNING, text
+    # an unknown name, set or read, and a read of an index out of range: DOES_NOT_EXIST
+    for msg, index in ((mavlink.MAVLink_param_set_message(3, 0, b"SIM_NOPE", 1.0,
+                                                          mavlink.MAV_PARAM_TYPE_REAL32), -1),
+                       (mavlink.MAVLink_param_request_read_message(3, 0, b"SIM_NOPE", -1), -1),
+                       (mavlink.MAVLink_param_request_read_message(3, 0, b"", 99), 99),
+                       (mavlink.MAVLink_param_request_read_message(3, 0, b"SIM_WIND_SPD", -2),
+                        -2)):
+        got = g.exchange(msg)
+        errors = [m for m in got if m.get_type() == "PARAM_ERROR"]
+        assert [(m.param_index, m.error) for m in errors] == [
+            (index, mavlink.MAV_PARAM_ERROR_DOES_NOT_EXIST)], kinds(got)
+        assert "PARAM_VALUE" not in kinds(got)
     # heartbeats keep coming (1 Hz) to a peer that has talked: two more, each within a
     # generous 10 s (the bound only tells "keeps coming" from "stopped"; no rate on the wall
     # clock of a loaded machine is asserted)
