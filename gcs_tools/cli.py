@@ -556,6 +556,21 @@ def _check_output(path: Path, mission: bool = False) -> None:
             raise InputError(str(exc)) from None
 
 
+def _check_output_dir(path: Path) -> None:
+    """InputError (bad input, exit 2) unless ``path`` is a directory that can be written, made
+    now if it is missing (with its parents), before anything is computed."""
+    from gcs_tools.mavclient import InputError
+    if path.exists() and not path.is_dir():
+        raise InputError(f"--out {path} exists and is not a directory")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise InputError(f"--out {path}: cannot make the directory: "
+                         f"{exc.strerror or exc}") from None
+    if not os.access(path, os.W_OK | os.X_OK):
+        raise InputError(f"--out {path}: the directory is not writable")
+
+
 def _signing(args):
     """The SigningConfig of ``--signing-key`` (None without it); InputError when unusable."""
     path = getattr(args, "signing_key", None)
@@ -969,6 +984,8 @@ def cmd_report(args) -> int:
     if args.paper_figures and (args.truth is None or args.controller is None
                                or args.wind is None):
         raise _Usage("report: --paper-figures needs --truth, --controller and --wind")
+    if args.out is not None:  # before any work, as the other outputs are checked
+        _check_output_dir(args.out)
     windows = args.windows or list(DEFAULT_WINDOWS)
     data = load_flight(args.tlog, args.truth, t0=args.t0)
     report = build_report(data, windows, controller=args.controller, wind=args.wind)
@@ -976,8 +993,6 @@ def cmd_report(args) -> int:
         print(f"{PROG}: warning: {w}", file=sys.stderr)
     print(markdown_table(report))
     if args.out is not None:
-        if args.out.exists() and not args.out.is_dir():
-            raise InputError(f"--out {args.out} exists and is not a directory")
         written = write_outputs(report, data, args.out, plots=args.plots,
                                 paper_figures=args.paper_figures)
         print(f"wrote {counted(len(written), 'file')} to {args.out}", file=sys.stderr)

@@ -310,6 +310,9 @@ class Connection:
                 self.remote = (endpoint.host, endpoint.port)
         except OSError as exc:
             sock.close()
+            if isinstance(exc, socket.gaierror):  # the host named cannot be used: bad input
+                raise InputError(f"cannot open {endpoint}: cannot resolve host "
+                                 f"{endpoint.host!r} ({exc.strerror})") from None
             if exc.errno == errno.EADDRINUSE:
                 raise GcsError(
                     f"cannot listen on {endpoint}: the port is in use (another ground station "

@@ -274,6 +274,11 @@ CASES: list[tuple[str, tuple[str, ...], str]] = [
     ("qball-gcs", ("report", "{missing}"), "missing.plan"),
     ("qball-gcs", ("report", "{garbage.tlog}"), "garbage.tlog"),
     ("qball-gcs", ("report", "x.tlog", "--windows", "35:5"), "--windows"),
+    # an output directory that cannot be made is refused before the log is read (after a
+    # whole report before; found by review)
+    ("qball-gcs", ("report", "{garbage.tlog}", "--out", "{a_file}"), "is not a directory"),
+    ("qball-gcs", ("report", "{garbage.tlog}", "--out", "{a_file}/sub"), "cannot make"),
+    ("qball-gcs", ("arm", "--connect", "udpout:nosuchhost.invalid:5000"), "cannot resolve host"),
     ("qball-gcs", ("paper-flight", "--free-ports"), "qball-paper-flight --free-ports"),
     ("qball-gcs", ("signing",), "action is required"),
     ("qball-gcs", ("signing", "keygen", "{a_file}"), "--force"),
@@ -325,7 +330,8 @@ def results(files, tmp_path_factory) -> dict[int, subprocess.CompletedProcess]:
 
     def run(index: int) -> subprocess.CompletedProcess:
         script, args, _ = CASES[index]
-        args = [files[a[1:-1]] if a.startswith("{") else a for a in args]
+        args = [files[a[1:a.index("}")]] + a[a.index("}") + 1:] if a.startswith("{") else a
+                for a in args]
         args = [str(out_dir / f"{index}.plan") if a == "x.plan" else a for a in args]
         return run_script(script, args)
     with ThreadPoolExecutor(max_workers=4) as pool:
