@@ -250,8 +250,10 @@ def flight_verdict(metrics: Mapping, limits: FlightLimits = FlightLimits()) -> V
     for ax in AXES:
         bound = limits.max_mean_abs_err_z_m if ax == "z" else limits.max_mean_abs_err_xy_m
         v = _number(metrics.get(f"mean_abs_err_{ax}_{k}_m"))
-        if v is None:
-            reasons.append(f"no tracking error over {label}")
+        if v is None:  # (with the reason the flight gave, e.g. its process died)
+            err = metrics.get("error")
+            said = isinstance(err, str) and err and not reasons
+            reasons.append(f"no tracking error over {label}" + (f" ({err})" if said else ""))
             break
         if not math.isfinite(v):
             reasons.append(f"mean |error| {ax.upper()} over {label} is not finite")

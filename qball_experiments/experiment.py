@@ -41,6 +41,7 @@ from __future__ import annotations
 import argparse
 import csv
 import dataclasses
+import io
 import logging
 import math
 import os
@@ -196,7 +197,9 @@ def run_flights(specs: Sequence[FlightSpec], jobs: int = 1, progress: bool = Tru
 
     try:
         jobs = max(1, min(jobs, len(specs)))
-        if jobs == 1:
+        if any(is_external(spec.controller) for spec in specs):
+            _fly_isolated(specs, jobs, collect)
+        elif jobs == 1:
             for spec in specs:
                 collect(fly_one(spec))
         else:
@@ -210,6 +213,82 @@ def run_flights(specs: Sequence[FlightSpec], jobs: int = 1, progress: bool = Tru
         bar.close()
     rows.sort(key=row_order)
     return rows, logs
+
+
+#: wall-time bound of one flight flown in a flight process (a controller of one's own that
+#: hangs, or needs hours, fails its flight instead of the run)
+ISOLATED_FLIGHT_TIMEOUT_S = 600.0
+
+
+def _fly_isolated(specs: Sequence[FlightSpec], jobs: int, collect) -> None:
+    """Fly ``specs`` in flight processes (:class:`~qball_experiments.campaign.worker.
+    FlightProcess`, one per job, each reused from flight to flight), as a campaign flies them:
+    the runs with a controller of one's own, whose code (a C extension, ``os._exit``) can end
+    the process that flies it. A flight whose process dies or that runs longer than
+    :data:`ISOLATED_FLIGHT_TIMEOUT_S` is a failed flight with the reason, and the others fly
+    on (a pool's worker that died would hang the pool; one flight process would end the run).
+    The flights and their rows are the same as in-process."""
+    import queue
+    import threading
+
+    from qball_experiments.campaign.worker import (FlightProcess, FlightProcessDied,
+                                                   FlightTimeout)
+
+    todo: queue.SimpleQueue = queue.SimpleQueue()
+    for spec in specs:
+        todo.put(spec)
+    done: queue.SimpleQueue = queue.SimpleQueue()
+    stop = threading.Event()
+
+    processes = [FlightProcess() for _ in range(jobs)]
+
+    def work(fp: FlightProcess) -> None:
+        try:
+            while not stop.is_set():
+                try:
+                    spec = todo.get_nowait()
+                except queue.Empty:
+                    return
+                job = {"controller": spec.controller, "wind": spec.wind, "seed": spec.seed,
+                       "onset_s": spec.onset_s, "swing_control": spec.swing_control,
+                       "estimator": spec.estimator}
+                try:
+                    r = fp.fly(job, spec.keep_log, ISOLATED_FLIGHT_TIMEOUT_S)
+                except (FlightTimeout, FlightProcessDied) as exc:
+                    r = {"status": "error", "error": f"{type(exc).__name__}: {exc}",
+                         "metrics": {}, "arrays": None}
+                done.put((spec, r))
+        except BaseException as exc:  # noqa: BLE001 - said by the main thread
+            done.put((None, exc))
+        finally:
+            fp.close()
+
+    threads = [threading.Thread(target=work, args=(fp,), name=f"flight-{k}", daemon=True)
+               for k, fp in enumerate(processes)]
+    for t in threads:
+        t.start()
+    try:
+        for _ in range(len(specs)):
+            while True:  # (a bounded wait, so that Ctrl-C is taken at once)
+                try:
+                    spec, r = done.get(timeout=0.5)
+                    break
+                except queue.Empty:
+                    continue
+            if spec is None:
+                raise r
+            row = flight_row(spec, r["metrics"], r["error"])  # (judged with the error)
+            arrays = None
+            if r.get("arrays") is not None:
+                with np.load(io.BytesIO(r["arrays"])) as z:
+                    arrays = {k: z[k] for k in z.files}
+            collect((row, arrays))
+    finally:
+        stop.set()
+        for fp in processes:  # a flight still flying (Ctrl-C, an error) is ended with it
+            fp.close()
+        for t in threads:
+            t.join(10.0)
 
 
 # ---------------------------------------------------------------------------------------------

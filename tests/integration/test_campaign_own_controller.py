@@ -102,3 +102,53 @@ def test_qball_experiment_draws_the_figures_of_ones_own_controller(tmp_path, mon
     assert "no figures written" not in err, err
     figs = {p.name for p in out.glob("fig*.png")}
     assert {"fig04_trajectory_3d_strong.png", "fig07_x_error_strong.png"} <= figs, figs
+
+
+_DIES = '''
+import os
+from autopilot.control.external import ThrustAttitude
+
+
+class Dies:
+    """Hovers, then ends the process that flies it (as a crashing C extension would)."""
+    name = "dies"
+
+    def reset(self, params):
+        pass
+
+    def step(self, t_s, est, ref, dt_s):
+        if t_s > 3.0:
+            os._exit(7)
+        return ThrustAttitude(thrust_n=2.0 * 9.81, roll_rad=0.0, pitch_rad=0.0, yaw_rad=0.0)
+'''
+
+
+@pytest.mark.parametrize("jobs", ["1", "2"])
+def test_qball_experiment_survives_a_controller_that_ends_its_process(tmp_path, jobs):
+    """Given a controller of one's own that calls ``os._exit`` in flight, ``qball-experiment
+    paper`` finishes: its flights fail with the reason (the flight process died), rbf's fly,
+    the tables are written, exit code 1 (before: with --jobs 1 the run died with the
+    controller's exit code and wrote nothing; with --jobs 2 the pool hung; found by review)."""
+    (tmp_path / "mydies.py").write_text(_DIES)
+    out = tmp_path / "out"
+    child = ChildProcess("experiment", [
+        sys.executable, "-m", "qball_experiments.experiment", "paper", "--controllers",
+        "rbf,mydies:Dies", "--seeds", "2", "--wind", "weak", "--no-swing-compare", "--jobs",
+        jobs, "--no-plots", "--quiet", "--out", str(out)], tmp_path / "experiment.log",
+        cwd=tmp_path, new_session=False).start()
+    try:
+        code = child.proc.wait(timeout=CAMPAIGN_S)
+    finally:
+        child.kill()
+    log = child.log_path.read_text(errors="replace")
+    assert code == 1, log
+    import csv
+    with open(out / "results.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == 4, rows
+    died = [r for r in rows if r["controller"] == "mydies:Dies"]
+    assert len(died) == 2 and all(r["failed"] == "True" for r in died), died
+    assert all("FlightProcessDied" in r["failure"] and "exit code 7" in r["failure"]
+               for r in died), died
+    assert all(r["failed"] == "False" for r in rows if r["controller"] == "rbf"), rows
+    assert "flight process died" in (out / "table.md").read_text()
