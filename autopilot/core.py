@@ -11,6 +11,8 @@ from collections import namedtuple
 import numpy as np
 from numba import njit
 
+from qball_common.jit_inner import ERROR_MODEL
+
 from .control import layout as cl
 from .control.laws import cascade_step
 from .control.params import Gains
@@ -27,7 +29,7 @@ from .payload_id import payload_id_step
 CoreArrays = namedtuple("CoreArrays", "ES Q C G E D R u")
 
 
-@njit(cache=True, no_cfunc_wrapper=True)
+@njit(cache=True, no_cfunc_wrapper=True, error_model=ERROR_MODEL)
 def core_step(core, S, dt, armed, use_estimator):
     """Estimate from the sensor input ``S`` (unless ``use_estimator`` is False: ``core.E`` is
     given, e.g. truth) and control toward ``core.R``; ``core`` is a :data:`CoreArrays`.
@@ -37,7 +39,7 @@ def core_step(core, S, dt, armed, use_estimator):
                       armed, use_estimator)
 
 
-@njit(cache=True, no_cfunc_wrapper=True)
+@njit(cache=True, no_cfunc_wrapper=True, error_model=ERROR_MODEL)
 def _core_step(ES, Q, S, C, G, E, D, R, u, dt, armed, use_estimator):
     """The body of :func:`core_step` on separate arrays, for its two callers, which pass every
     array by its name: :func:`core_step` and :meth:`FlightCore.step` (numba's dispatcher types
@@ -63,7 +65,7 @@ def _core_step(ES, Q, S, C, G, E, D, R, u, dt, armed, use_estimator):
     return True
 
 
-@njit(cache=True, no_cfunc_wrapper=True)
+@njit(cache=True, no_cfunc_wrapper=True, error_model=ERROR_MODEL)
 def all_finite(u, E):
     """True when every motor command and every estimate is a finite number."""
     for i in range(u.shape[0]):

@@ -32,7 +32,7 @@ import math
 import numpy as np
 from numba import njit
 
-from qball_common.jit_inner import inner_njit
+from qball_common.jit_inner import ERROR_MODEL, inner_njit
 
 from .control.layout import (
     E_ACC, E_ALPHA, E_ALPHA_D, E_BETA, E_BETA_D, E_EUL, E_OMEGA, E_PAY_L, E_PAY_M, E_POS, E_ROPE,
@@ -150,7 +150,7 @@ def _hist_store(ES, row, t, qw, qx, qy, qz):
     ES[base + H_BETA] = ES[ES_SW + 1]
 
 
-@njit(cache=True, no_cfunc_wrapper=True)
+@njit(cache=True, no_cfunc_wrapper=True, error_model=ERROR_MODEL)
 def estimator_step(ES, Q, S, dt, E_out):
     """Advance the estimate by ``dt`` with the sensor frame ``S``; write the controller's
     estimate vector ``E_out`` (layout E_* of autopilot.control.layout). Returns True while

@@ -34,7 +34,7 @@ import math
 import numpy as np
 from numba import njit, types
 
-from qball_common.jit_inner import inner_njit
+from qball_common.jit_inner import ERROR_MODEL, inner_njit
 from qball_common.mavwire import x25_accumulate_jit as _crc_byte  # the checksum, compiled
 from qball_common.wirebytes import get_i64_le as _get_i64_le, put_le as _put_le
 
@@ -112,7 +112,7 @@ _DECODE_SIG = types.int64(types.Bytes(types.uint8, 1, "C", readonly=True),
                           types.float64[::1], types.int64[::1], types.float64[::1])
 
 
-@njit(_DECODE_SIG, cache=True, no_cfunc_wrapper=True)
+@njit(_DECODE_SIG, cache=True, no_cfunc_wrapper=True, error_model=ERROR_MODEL)
 def decode_frames(data, S, K, F):
     """Apply the frames of ``data`` from its start to ``S`` and the link state in ``K``, ``F``
     until the first one that is not taken here; returns that offset (``len(data)`` when all
@@ -304,7 +304,7 @@ def _f32_ok(v):
 _ENCODE_SIG = types.int64(types.uint8[::1], types.float64[:], types.int64[::1])
 
 
-@njit(_ENCODE_SIG, cache=True, no_cfunc_wrapper=True)
+@njit(_ENCODE_SIG, cache=True, no_cfunc_wrapper=True, error_model=ERROR_MODEL)
 def encode_actuators(buf, u, K):
     """The HIL_ACTUATOR_CONTROLS answering the current frame (time_usec = K_FT, 0 without a
     frame; flags = 1, lockstep) with sequence number K_SEQ and mode K_MODE: controls[0..3] =

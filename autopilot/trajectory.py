@@ -19,7 +19,7 @@ import math
 import numpy as np
 from numba import njit
 
-from qball_common.jit_inner import inner_njit
+from qball_common.jit_inner import ERROR_MODEL, inner_njit
 
 HELIX_START_S = 5.0
 HELIX_OMEGA_RAD_S = math.pi / 10.0
@@ -46,7 +46,7 @@ def _helix(phase, out):
     out[8] = 0.0
 
 
-@njit(cache=True, no_cfunc_wrapper=True)
+@njit(cache=True, no_cfunc_wrapper=True, error_model=ERROR_MODEL)
 def paper_reference(t_s, onset_s, takeoff_start_s, out):
     """Write the paper's reference at ``t_s`` into ``out`` (layout R_* of
     autopilot.control.layout: pos, vel, acc, yaw)."""
@@ -82,7 +82,7 @@ def paper_reference(t_s, onset_s, takeoff_start_s, out):
         out[6 + i] = out[6 + i] * rate * rate + vel * drate
 
 
-@njit(cache=True, no_cfunc_wrapper=True)
+@njit(cache=True, no_cfunc_wrapper=True, error_model=ERROR_MODEL)
 def _reference_rows(t_s, onset_s, takeoff_start_s, out):
     for k in range(t_s.shape[0]):
         paper_reference(t_s[k], onset_s, takeoff_start_s, out[k])

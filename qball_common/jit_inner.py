@@ -48,10 +48,18 @@ from numba.core.compiler_lock import global_compiler_lock
 from numba.core.registry import CPUDispatcher
 
 __all__ = ["inner_njit", "InnerDispatcher", "KernelOnlyLibrary", "KernelOnlyCompiler",
-           "python_calls", "describe_python_calls"]
+           "python_calls", "describe_python_calls", "ERROR_MODEL"]
 
 #: options of a helper beside its own: no CPython and no C entry point
 NO_ENTRY_POINTS = {"no_cpython_wrapper": True, "no_cfunc_wrapper": True}
+#: numba's error model of every kernel and helper of the project: a float division by zero
+#: gives inf or NaN, as in Python's numpy arithmetic and in the kernels' pure-Python twins,
+#: and the kernels' own checks stop the flight at the first non-finite state or command
+#: ("the state became non-finite"); numba's default ("python") raises ZeroDivisionError
+#: from inside a kernel instead, which ended the simulator or the autopilot process on
+#: extreme inputs (a 1e-9 m rope, a 1000 m/s^2 accelerometer noise). Flights that divide by
+#: no zero are the same either way (and compile a little less code: no check per division).
+ERROR_MODEL = "numpy"
 #: calls from Python of each helper in this process, by qualified name (each went to its twin)
 python_calls: Counter[str] = Counter()
 _twin_lock = threading.Lock()
@@ -165,7 +173,8 @@ def inner_njit(*sigs, **options):
             return func
         if extending.is_jitted(func):
             raise TypeError(f"inner_njit on an already jitted function {func}")
-        targetoptions = {"nopython": True, "boundscheck": None, **options, **NO_ENTRY_POINTS}
+        targetoptions = {"nopython": True, "boundscheck": None, "error_model": ERROR_MODEL,
+                         **options, **NO_ENTRY_POINTS}
         # with signatures: one compile each for these only (a literal argument makes no new
         # specialisation), done when a kernel first calls the helper
         return InnerDispatcher(py_func=func, locals={}, targetoptions=targetoptions,

@@ -21,6 +21,8 @@ from typing import Sequence
 import numpy as np
 from numba import njit
 
+from qball_common.jit_inner import ERROR_MODEL
+
 from autopilot.control import layout as cl
 from autopilot.core import FlightCore, core_step
 from autopilot.external_core import controller_gains, is_external, make_flight_core
@@ -54,7 +56,7 @@ class PaperFlight:
     metrics: dict = field(default_factory=dict)
 
 
-@njit(cache=True, no_cfunc_wrapper=True)
+@njit(cache=True, no_cfunc_wrapper=True, error_model=ERROR_MODEL)
 def truth_estimate(X, E, rope_length_m, aux):
     """Controller estimate vector from the simulator's true state and its auxiliary record
     (the vehicle's acceleration; experiments only)."""
@@ -95,7 +97,7 @@ FlightLogArrays = namedtuple("FlightLogArrays", "t_s state aux u diag")
 FlightRun = namedtuple("FlightRun", "n_ctrl n_sub dt_ctrl_s onset_s use_truth rope_m snoise_idx")
 
 
-@njit(cache=True, no_cfunc_wrapper=True)
+@njit(cache=True, no_cfunc_wrapper=True, error_model=ERROR_MODEL)
 def _fly_kernel(sim, core, logs, run):
     """The paper flight as one compiled loop: exactly the steps of ``run_closed_loop`` with
     the flight core as controller (same kernels, same noise streams, same order), without

@@ -49,7 +49,7 @@ import math
 import numpy as np
 from numba import boolean, float64, int64, njit, void
 
-from qball_common.jit_inner import inner_njit
+from qball_common.jit_inner import ERROR_MODEL, inner_njit
 
 from .layout import (
     MB_POS, MB_PPOS, MB_QUAT, MB_T, NZ_MOCAP, NZ_TURB, P_MOCAP_ATT_N, P_MOCAP_EVERY, P_MOCAP_POS_N,
@@ -307,7 +307,7 @@ def _contact_forces(inv_m_p, inv_m_q, nx, ny, nz, apx, apy, apz, aqx, aqy, aqz, 
     return lam[0], lam[1], lam[2]
 
 
-@njit(cache=True, no_cfunc_wrapper=True)
+@njit(cache=True, no_cfunc_wrapper=True, error_model=ERROR_MODEL)
 def rhs(X, P, u, wind, taut, dX, aux, store):
     """Time derivative of the dynamic state X[0:N_DYN] into dX. ``taut``: the rope was taut at the
     start of the step. With ``store`` the tension, acceleration, contacts and normal force are
@@ -507,7 +507,7 @@ def rhs_step(X, P, u, wind, taut, dX, aux, store, v0qx, v0qy, v0px, v0py):
         aux[A_NORMAL] = Nq
 
 
-@njit(cache=True, no_cfunc_wrapper=True)
+@njit(cache=True, no_cfunc_wrapper=True, error_model=ERROR_MODEL)
 def rope_is_taut(X, P):
     """The rope is taut when it is at full length and not shortening by more than ROPE_TOL_M
     per step (a rope at full length whose ends approach each other is going slack: it cannot
@@ -757,7 +757,7 @@ def advance(X, P, W, TD, noise, noise_idx, u, n_steps, aux, MB, scratch):
     return noise_idx, STATUS_OK
 
 
-@njit(cache=True, no_cfunc_wrapper=True)
+@njit(cache=True, no_cfunc_wrapper=True, error_model=ERROR_MODEL)
 def advance_and_sense(X, P, W, TD, noise, noise_idx, u, n_steps, aux, MB, scratch,
                       S, SS, snoise, snoise_idx, sens_out):
     """:func:`advance`, then a sensor read into ``sens_out`` (one call from Python instead of

@@ -34,7 +34,7 @@ import math
 import numpy as np
 from numba import boolean, float32, float64, int64, njit, uint8
 
-from qball_common.jit_inner import inner_njit
+from qball_common.jit_inner import ERROR_MODEL, inner_njit
 from qball_common.mavwire import x25_accumulate_jit as _crc_byte  # the checksum, compiled
 from qball_common.wirebytes import put_le as _put_le  # the integer fields, little-endian
 
@@ -151,7 +151,7 @@ def _norm2(x, y, mx):
     return h / scale
 
 
-@njit(cache=True, no_cfunc_wrapper=True)
+@njit(cache=True, no_cfunc_wrapper=True, error_model=ERROR_MODEL)
 def hypot(x, y):
     """``math.hypot(x, y)`` of CPython >= 3.10 (correctly rounded; libm's may differ by an
     ulp), for use inside kernels that must reproduce Python arithmetic exactly."""
@@ -173,7 +173,7 @@ def hypot(x, y):
     return _norm2(x, y, mx)
 
 
-@njit(cache=True, no_cfunc_wrapper=True)
+@njit(cache=True, no_cfunc_wrapper=True, error_model=ERROR_MODEL)
 def enu_to_geodetic(F, east_m, north_m, up_m):
     """:meth:`qball_common.geodesy.LocalGeodetic.enu_to_geodetic`, operation for operation:
     (east, north, up) m -> (lat_deg, lon_deg, alt_m)."""
@@ -236,7 +236,7 @@ def _emit(buf, o, pay, plen, seq, I, k):
     return o + 12 + n
 
 
-@njit(_F32_SIG, cache=True, no_cfunc_wrapper=True)
+@njit(_F32_SIG, cache=True, no_cfunc_wrapper=True, error_model=ERROR_MODEL)
 def _f32(f4, i, v):
     """Store float32(v) at f4[i]; False when Python would fail or pack a non-finite value."""
     if not math.isfinite(v):
@@ -272,7 +272,7 @@ def _sat_i16(v):
     return np.int64(r), True
 
 
-@njit(cache=True, no_cfunc_wrapper=True)
+@njit(cache=True, no_cfunc_wrapper=True, error_model=ERROR_MODEL)
 def encode_frame(X, aux, s, F, I, buf):
     """Write the frame of the sensor array ``s`` (and the truth ``X``, ``aux``) into ``buf``.
     Returns (length in bytes, HIL_SENSOR time_usec); (-1, 0) when a value cannot be packed

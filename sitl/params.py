@@ -167,12 +167,15 @@ class SimConfig:
 
     def replace(self, **sections: dict[str, Any]) -> "SimConfig":
         """A copy with some fields changed: ``cfg.replace(wind={"mean_speed_m_s": 6.7})``.
-        Values are validated like a TOML file."""
+        Values are validated like a TOML file (a direction as ``direction_to_deg`` or as the
+        compass ``direction_from_deg``, which replaces the copied ``direction_to_deg``)."""
         data = to_dict(self)
         for sec, values in sections.items():
             if sec not in data:
                 raise ConfigError(f"unknown section {sec!r}")
             if isinstance(values, dict):
+                if "direction_from_deg" in values and "direction_to_deg" not in values:
+                    data[sec].pop("direction_to_deg", None)  # the new direction, either way
                 data[sec].update(values)
             else:
                 data[sec] = values

@@ -20,7 +20,7 @@ import math
 
 from numba import njit
 
-from qball_common.jit_inner import inner_njit
+from qball_common.jit_inner import ERROR_MODEL, inner_njit
 
 from .layout import (
     MB_PPOS, MB_POS, MB_QUAT, MB_T, S_ACC, S_ALPHA, S_BARO_ALT, S_BETA, S_GYRO, S_MAG,
@@ -52,7 +52,7 @@ def isa_altitude_m(p0_hpa, p_hpa):
     return (1.0 - (p_hpa / p0_hpa) ** (1.0 / ISA_EXP)) / ISA_LAPSE
 
 
-@njit(cache=True, no_cfunc_wrapper=True)
+@njit(cache=True, no_cfunc_wrapper=True, error_model=ERROR_MODEL)
 def swing_angles(dx, dy, dz):
     """(alpha, beta) of the rope direction d = payload - vehicle (MODEL.md section 1:
     n = (sin b, sin a cos b, -cos a cos b))."""
@@ -67,7 +67,7 @@ def swing_angles(dx, dy, dz):
     return math.atan2(dy, -dz), math.asin(sb)
 
 
-@njit(cache=True, no_cfunc_wrapper=True)
+@njit(cache=True, no_cfunc_wrapper=True, error_model=ERROR_MODEL)
 def swing_rates(dx, dy, dz, vx, vy, vz):
     """(alpha', beta') from the rope vector d = payload - vehicle and its rate d'."""
     r2 = dy * dy + dz * dz
@@ -82,7 +82,7 @@ def swing_rates(dx, dy, dz, vx, vy, vz):
     return alpha_rate, beta_rate
 
 
-@njit(cache=True, no_cfunc_wrapper=True)
+@njit(cache=True, no_cfunc_wrapper=True, error_model=ERROR_MODEL)
 def read_sensors(X, P, S, SS, aux, MB, noise, noise_idx, out):
     """Fill the sensor frame ``out`` for the current state. Consumes one row of ``noise``
     (N_SNOISE standard normals). Returns the new noise index."""

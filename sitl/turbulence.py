@@ -82,7 +82,7 @@ import numpy as np
 import scipy.linalg
 from numba import njit
 
-from qball_common.jit_inner import inner_njit
+from qball_common.jit_inner import ERROR_MODEL, inner_njit
 
 __all__ = [
     "DrydenScales",
@@ -385,7 +385,7 @@ def validate_gust_1cos(start_s: float, rise_s: float, hold_s: float, peak_m_s: f
     _require_finite(where, "peak_m_s", peak_m_s)
 
 
-@njit(cache=True, no_cfunc_wrapper=True, fastmath=False)
+@njit(cache=True, no_cfunc_wrapper=True, error_model=ERROR_MODEL, fastmath=False)
 def _generate_kernel(x, phi, chol_q, c, noise, out, row0):
     for k in range(noise.shape[0]):
         dryden_advance(x, phi, chol_q, c, noise[k], out[row0 + k])

@@ -16,11 +16,13 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from qball_common.jit_inner import ERROR_MODEL
+
 from .laws import G_TILT, _clamp, attitude_to_motors
 from .layout import C_SAT, D_SAT, D_TAU, D_THRUST, N_NODES
 
 
-@njit(cache=True, no_cfunc_wrapper=True)
+@njit(cache=True, no_cfunc_wrapper=True, error_model=ERROR_MODEL)
 def attitude_step(C, G, E, thrust_n, roll_rad, pitch_rad, yaw_rad, dt, u_out, D):
     """One step of the attitude loop toward (``roll_rad``, ``pitch_rad``, ``yaw_rad``) with the
     collective thrust ``thrust_n`` (N, along body z); writes the motor commands ``u_out`` (4,

@@ -240,3 +240,17 @@ payload = "hanging"
     sim = Simulator(again)
     assert sim.dt_s == pytest.approx(0.002)
     assert sim.X[2] == 3.0 and sim.X[19] == pytest.approx(3.0 - 0.55)
+
+
+def test_replace_takes_the_compass_direction_the_wind_comes_from():
+    # as a TOML file takes it (before: refused as "not both", the copy's direction_to_deg
+    # counted as given; found by review): from the east is toward the west (ENU 180 deg)
+    for from_deg, to_deg in ((90.0, -180.0), (0.0, -90.0), (270.0, 0.0)):
+        cfg = SimConfig().replace(wind={"direction_from_deg": from_deg})
+        assert cfg.wind.direction_to_deg == pytest.approx(to_deg)
+        assert cfg.wind.mean_speed_m_s == SimConfig().wind.mean_speed_m_s
+    with pytest.raises(ConfigError, match="not both"):
+        SimConfig().replace(wind={"direction_from_deg": 0.0, "direction_to_deg": 10.0})
+    from qball_flights.inprocess import paper_config
+    assert paper_config("strong", 0, wind={"direction_from_deg": 90.0}).wind.direction_to_deg \
+        == pytest.approx(-180.0)
