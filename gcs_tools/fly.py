@@ -347,16 +347,19 @@ def follow_mission(conn: Connection, items: Sequence[MissionItem], timeout_s: fl
             where = (f"mission interrupted: the vehicle switched to {st.mode} at item "
                      f"{(st.mission_seq or 0) + 1}/{n} ({_fmt_t(conn)})")
             if st.mode == "AUTO.LAND":
-                raise GcsError(f"{where} and is landing there; it disarms after touchdown "
+                err = GcsError(f"{where} and is landing there; it disarms after touchdown "
                                f"('qball-gcs disarm' if it stays armed on the ground)")
-            if st.mode == "AUTO.RTL":
-                raise GcsError(f"{where} and is returning home, where it lands and disarms")
-            raise GcsError(f"{where} and is "
-                           f"{'in the air' if st.landed != 'ON_GROUND' else 'on the ground'}"
-                           f", {'armed' if st.armed else 'disarmed'}: 'qball-gcs land' lands "
-                           f"it; with no ground station left it takes the GCS-loss action "
-                           f"(NAV_GCS_ACT, land by default) COM_GCS_TIMEOUT s after this "
-                           f"command exits")
+            elif st.mode == "AUTO.RTL":
+                err = GcsError(f"{where} and is returning home, where it lands and disarms")
+            else:
+                err = GcsError(f"{where} and is "
+                               f"{'in the air' if st.landed != 'ON_GROUND' else 'on the ground'}"
+                               f", {'armed' if st.armed else 'disarmed'}: 'qball-gcs land' "
+                               f"lands it; with no ground station left it takes the GCS-loss "
+                               f"action (NAV_GCS_ACT, land by default) COM_GCS_TIMEOUT s after "
+                               f"this command exits")
+            err.where = where  # what happened, without the advice (a report's reason)
+            raise err
         if not st.armed and st.heartbeats:
             if at_last:
                 return "disarmed after the last item"
@@ -434,6 +437,7 @@ def fly(conn: Connection, mission: Mission | None, opts: FlyOptions, console: Co
     if not items:
         raise GcsError("the mission is empty: nothing to fly")
     result = FlightResult(n_items=len(items))
+    texts_before = st.statustext_count
     result.arm_time_s = arm(conn, opts, console)
     try:
         if on_armed is not None:
@@ -466,7 +470,19 @@ def fly(conn: Connection, mission: Mission | None, opts: FlyOptions, console: Co
     timeout = opts.mission_timeout_s
     if timeout is None:
         timeout = 2.0 * estimate_duration_s(mission) + 60.0
-    follow_mission(conn, items, timeout, opts, console, result, on_tick, reached_before)
+    try:
+        follow_mission(conn, items, timeout, opts, console, result, on_tick, reached_before)
+    except GcsError as exc:
+        # the vehicle's own reason (a failsafe's STATUSTEXT) beside ours, and the flight so
+        # far for a caller that reports it (exc.result)
+        said = (conn.statustexts_since(texts_before, max_severity=mavlink.MAV_SEVERITY_CRITICAL)
+                or conn.statustexts_since(texts_before,
+                                          max_severity=mavlink.MAV_SEVERITY_WARNING))
+        exc.vehicle_said = said[-1] if said else None
+        if said:
+            exc.args = (f"{exc} (the vehicle said: {said[-1]})",) + exc.args[1:]
+        exc.result = result
+        raise
     # the vehicle lands the mission's NAV_LAND itself (it is reached at touchdown)
     mission_lands = (items[-1].command == mavlink.MAV_CMD_NAV_LAND
                      and (len(items) - 1 in result.reached or st.mode in _LANDING_MODES))

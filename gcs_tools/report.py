@@ -496,6 +496,12 @@ def _f(v, digits: int = 4) -> str:
     return "–" if v is None or not math.isfinite(v) else f"{v:.{digits}f}"
 
 
+def _interrupted(report: dict) -> bool:
+    """Whether the flight left its mission (qball-paper-flight's report: judged failed for
+    that, before its samples were)."""
+    return bool((report.get("flight") or {}).get("interrupted"))
+
+
 def markdown_table(report: dict) -> str:
     """The report as Markdown (what ``table.md`` holds and the CLI prints)."""
     windows = [tuple(w) for w in report["windows_s"]]
@@ -576,8 +582,9 @@ def markdown_table(report: dict) -> str:
             f"{lim['window_s'][1]:g}] s: failed when diverged, mean |error| X or Y > "
             f"{lim['max_mean_abs_err_xy_m']:g} m, Z > {lim['max_mean_abs_err_z_m']:g} m, "
             f"saturated > {100 * lim['max_saturated_fraction']:g} % of the samples "
-            + (f"(this flight: {100 * sat:.2f} %) " if sat is not None else "(no SAT "
-               "telemetry: not judged) ")
+            + (f"(this flight: {100 * sat:.2f} %) " if sat is not None else
+               "(no SAT telemetry: not judged) " if verdict["failed"] is not None
+               and not _interrupted(report) else "")
             + f"or swing > {lim['max_swing_deg']:g} deg.")
     if report.get("events"):
         add("")

@@ -25,7 +25,12 @@
    same ``table.json`` at any ``--speed``.
 4. Stops both processes and writes the error table (``table.md``, ``table.json``), the
    figures and the logs (``flight.tlog``, ``truth.bin``, ``sitl.log``, ``autopilot.log``) to
-   ``--out``, and prints the table.
+   ``--out``, and prints the table. A flight that leaves its mission (a failsafe: the
+   vehicle lands where it is; the vehicle's reason is quoted) is reported all the same, from
+   its landing, and its verdict is FAILED with that reason.
+
+Exit codes: 0 when the flight's verdict is ok or not judged (a mission that does not cover
+[5, 35] s), 1 when it FAILED (and on a fault of the run itself), 2 for bad input.
 
 The simulator runs unpaced (``--speed max``) by default: sim time advances as fast as the
 autopilot answers. How long it took is in ``run.json`` (wall time, speed), kept out of the
@@ -56,7 +61,7 @@ from qball_flights.precompile import precompile
 from sitl.params import ConfigError, load_config
 
 from gcs_tools.errors import print_error, run_command
-from gcs_tools.fly import Console, FlyOptions, fly
+from gcs_tools.fly import Console, FlyOptions, fly, wait_until
 from gcs_tools.mavclient import (Connection, Endpoint, GcsError, InputError, LinkTimeout,
                                  param_read, param_set, request_interval, result_name)
 from gcs_tools.missionfile import MissionFileError, load_mission
@@ -73,6 +78,8 @@ WIND_CONFIGS = {"weak": "paper_weak.toml", "strong": "paper_strong.toml", "none"
 #: sim time at which the simulator holds its clock for the upload, arming and start: the
 #: estimator has converged on the ground by then (motion capture at 100 Hz)
 HOLD_AT_S = 2.0
+#: sim seconds a vehicle that left its mission (a failsafe) is given to land and disarm
+LANDED_WAIT_S = 120.0
 _TELEMETRY_HZ = {mavlink.MAVLINK_MSG_ID_NAMED_VALUE_FLOAT: 50.0,
                  mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 50.0}
 #: what the flight does not need decoded here (it is all in the tlog): spares a CPU core that
@@ -362,8 +369,25 @@ def run_paper_flight(opts: PaperFlightOptions, out=None, err=None) -> int:
         def on_started() -> None:
             param_set(sim, "SIM_HOLD", 0.0)  # release the clock: the flight starts
 
-        result = fly(vehicle, mission, FlyOptions(retry_arm=False), console, on_armed=on_armed,
-                     on_started=on_started)
+        interrupted = None
+        try:
+            result = fly(vehicle, mission, FlyOptions(retry_arm=False), console,
+                         on_armed=on_armed, on_started=on_started)
+        except GcsError as exc:
+            if getattr(exc, "result", None) is None:  # not flying yet: nothing to report
+                raise
+            # the vehicle left the mission (a failsafe: it lands where it is): the flight so
+            # far is reported, judged failed with the reason
+            console.line(f"paper-flight: {exc}")
+            said = getattr(exc, "vehicle_said", None)
+            interrupted = getattr(exc, "where", str(exc)) + (
+                f" (the vehicle said: {said})" if said else "")
+            result = exc.result
+            try:
+                wait_until(vehicle, lambda: not vehicle.state.armed, LANDED_WAIT_S,
+                           "the vehicle to land and disarm")
+            except GcsError as again:
+                console.line(f"note: {again}")
         wall_disarmed = time.monotonic()
         sim_end = vehicle.state.sim_time_s
     finally:
@@ -400,11 +424,18 @@ def run_paper_flight(opts: PaperFlightOptions, out=None, err=None) -> int:
         "nav_items": sum(1 for it in mission.items if it.is_positional),
         "items_reached": len(set(result.reached)),
         "complete": result.how_complete,
+        "interrupted": interrupted,
     }
     report = build_report(data, opts.windows, controller=opts.controller,
                           wind=None if wind == "none" else wind, events=events, flight=flight)
     # the logs beside the table, by name: the table of a flight is the same wherever it is
     report["tlog"], report["truth"] = tlog.name, truth.name
+    verdict = report["verdict"]
+    if interrupted is not None:  # a flight that did not fly its mission failed, whatever it
+        # covered
+        verdict["reasons"] = [interrupted] + (
+            verdict["reasons"] if verdict["failed"] else [])
+        verdict["failed"] = True
     written = write_outputs(report, data, out_dir, plots=opts.plots, paper_figures=True)
     # how this run went on this machine: not part of the flight, so not in the table
     (out_dir / "run.json").write_text(json.dumps({
@@ -417,6 +448,10 @@ def run_paper_flight(opts: PaperFlightOptions, out=None, err=None) -> int:
                  f"{flight_wall_s:.1f} s wall (arming to disarm); {len(written)} files and the "
                  f"logs in {out_dir} ({total_wall_s:.1f} s in all, {start_wall_s:.1f} s of it "
                  f"before the arming)")
+    if verdict["failed"]:  # (not judged, e.g. a short mission: 0)
+        console.line(f"paper-flight: the flight FAILED its verdict: "
+                     f"{'; '.join(verdict['reasons'])}")
+        return 1
     return 0
 
 

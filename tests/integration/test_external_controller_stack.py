@@ -139,3 +139,27 @@ def test_a_controller_that_tips_the_vehicle_over_has_its_motors_cut(tmp_path):
     late = truth.t_s > t_disarm + 0.5
     assert late.sum() > 100
     assert np.all(truth.u[late] == 0.0)  # the motors stay off
+
+
+def test_the_main_job_reports_a_controller_fault_with_its_reason_and_exits_1(tmp_path):
+    """``qball-paper-flight --controller FILE:FailsInFlight``: the failsafe lands the vehicle
+    at t = 6 s; the main job reports the flight (table.md) with the verdict FAILED, the
+    vehicle's reason quoted, and exits 1 (before: exit 1 with "mission interrupted" only, the
+    reason in autopilot.log alone, no table; found by review)."""
+    import subprocess
+    import sys
+
+    ctl = tmp_path / "fails.py"
+    ctl.write_text(_FAILS_IN_FLIGHT, encoding="utf-8")
+    out = tmp_path / "out"
+    r = subprocess.run([sys.executable, "-m", "qball_flights.paper_flight", "--free-ports",
+                        "--controller", f"{ctl}:FailsInFlight", "--out", str(out),
+                        "--no-plots", "-q"], capture_output=True, text=True, timeout=300,
+                       cwd=tmp_path)
+    assert r.returncode == 1, r.stdout + r.stderr
+    table = (out / "table.md").read_text()
+    verdict = table.split("## Verdict", 1)[1]
+    assert "**FAILED**: mission interrupted: the vehicle switched to AUTO.LAND" in verdict
+    assert ("the vehicle said: failsafe: controller 'fails-in-flight': step() returned "
+            "MotorCommands.u1 = nan") in verdict, verdict
+    assert "Traceback" not in r.stderr
