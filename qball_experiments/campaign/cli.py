@@ -312,6 +312,8 @@ def cmd_run(args) -> int:
                       f"{args.scheduler or args.scheduler_file}: {exc}", file=sys.stderr)
                 return 1
             bus = BusStatus(args.zenoh, name)
+            from .worker import allow_flights
+            allow_flights()  # (after a stopped run in the same process)
             stats = run_campaign(db, name, grid, client, batch=args.batch,
                                  flight_timeout_s=args.flight_timeout, timeout_s=args.timeout,
                                  progress=not args.quiet, bus=bus, stop=stop)
@@ -337,6 +339,14 @@ def cmd_run(args) -> int:
               file=sys.stderr)
         return _judged("run", summary, counts, "re-run the same command to fly the rest")
     finally:
+        if cluster is not None:  # the embedded workers' flights end now, not after their
+            # batches (a stop or an error: their results are not wanted any more)
+            from .worker import stop_flights
+            stop_flights()
+            # the workers' threads, cut short, are cancelled by the close: Dask logs that as
+            # errors with tracebacks, which say nothing about the campaign
+            for name_ in ("distributed", "distributed.worker", "distributed.core"):
+                logging.getLogger(name_).setLevel(logging.CRITICAL)
         if client is not None:
             with contextlib.suppress(Exception):
                 client.close(timeout=10)

@@ -19,7 +19,8 @@ from qball_experiments.campaign.grid import _sim_overrides
 log = logging.getLogger(__name__)
 
 __all__ = ["FLIGHT_PROCESS_START_S", "flight_process_main", "FlightProcess", "FlightProcessDied",
-           "FlightTimeout", "fly_batch", "fly_job"]
+           "FlightTimeout", "fly_batch", "fly_job", "stop_flights",
+           "allow_flights"]
 
 #: Bound on starting a flight process (interpreter, imports, loading the compiled kernels;
 #: compiling them on a cold cache takes about a minute on a loaded core).
@@ -181,6 +182,30 @@ class FlightProcess:
 _local = threading.local()
 _all_flight_processes: list[FlightProcess] = []
 _fp_lock = threading.Lock()
+#: set by :func:`stop_flights`: the batches of this process fly no more flights
+_stopping = threading.Event()
+
+
+def allow_flights() -> None:
+    """Let the batches of this process fly again (a new run after :func:`stop_flights`)."""
+    _stopping.clear()
+
+
+def stop_flights() -> int:
+    """End the flights of this process's workers now (a stopped campaign: ``--timeout``,
+    Ctrl-C, with the embedded cluster's workers in this process): every batch flies no further
+    flight and every flight process is killed, so that the worker threads return at once
+    instead of finishing their batch (their results are no longer wanted: the flights are not
+    stored, and the next run flies them). Returns how many flight processes were flying."""
+    _stopping.set()
+    with _fp_lock:
+        fps = list(_all_flight_processes)
+    flying = 0
+    for fp in fps:
+        if fp.proc is not None:
+            flying += 1
+        fp.close()
+    return flying
 
 
 def _flight_process() -> FlightProcess:
@@ -213,6 +238,8 @@ def fly_batch(items: list[tuple[str, dict, bool]], timeout_s: float) -> list[dic
     fp = _flight_process()
     out = []
     for fid, spec, keep_log in items:
+        if _stopping.is_set():  # the campaign stopped (stop_flights): nothing more to fly
+            break
         t0 = time.perf_counter()
         try:
             r = fp.fly(spec, keep_log, timeout_s)

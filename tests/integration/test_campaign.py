@@ -533,6 +533,37 @@ def test_timed_out_flights_are_failure_rows_and_do_not_stop_the_others(cluster, 
     assert "incomplete" in procs.log(run)
 
 
+@pytest.mark.parametrize("how", ["timeout", "sigint"])
+def test_a_stopped_run_of_the_local_cluster_ends_its_flights_at_once(procs, tmp_path, how):
+    """Given 8 flights of 105 s at 100 kHz physics in one task of the embedded cluster (each
+    at least 10 s of CPU on a fast idle core: the batch at least 80 s), when the run is
+    stopped (``--timeout 3``, or SIGINT once flights fly), then it exits (code 1, incomplete)
+    within a 60 s hang bound, its flight processes are gone, and no traceback is printed
+    (before: it flew the batch to its end, 41-82 s after the stop, and printed Dask's
+    CancelledError tracebacks; found by review)."""
+    db, out = tmp_path / "c.sqlite", tmp_path / "out"
+    extra = ("--timeout", "3") if how == "timeout" else ()
+    run = run_campaign(procs, "campaign", db, out, "--workers", "1", "--controllers", "rbf",
+                       "--wind", "weak", "--seeds", "8", "--batch", "8", "--duration", "105",
+                       "--sweep", "sim.sim.physics_rate_hz=100000", *extra)
+    wait_for(lambda: children(run.pid) or run.poll() is not None, CAMPAIGN_S,
+             "the flight process to start")
+    flyers = children(run.pid)
+    assert flyers and run.poll() is None, procs.log(run)
+    if how == "sigint":
+        run.send_signal(signal.SIGINT)
+    try:
+        code = run.wait(timeout=60.0)  # (a hang bound: see the docstring)
+    except subprocess.TimeoutExpired:
+        pytest.fail("the stopped run did not exit within 60 s:\n" + procs.log(run))
+    log = procs.log(run)
+    assert code == 1, log
+    assert "incomplete" in log and "Traceback" not in log, log
+    wait_for(lambda: not any(pid_alive(p) for p in flyers), 30.0,
+             "the run's flight processes to exit", step_s=0.1)
+    assert n_results(db) == 0  # nothing of the cut flights is stored
+
+
 def test_gusts_and_sweeps_fly_every_cell(cluster, procs, tmp_path):
     """Given two gust settings and a gain sweep, then every cell is flown and a gust changes
     the result of the same seed."""
