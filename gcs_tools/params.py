@@ -38,7 +38,7 @@ from gcs_tools.mavclient import (Connection, GcsError, InputError, LinkTimeout, 
                                  param_table, same_param_value)
 from qball_common.wording import counted
 
-__all__ = ["format_value", "cmd_param"]
+__all__ = ["format_value", "cmd_param", "spelling_hint"]
 
 
 def format_value(value: float, param_type: int) -> str:
@@ -91,7 +91,7 @@ def _set_pairs(args) -> list[tuple[str, float]]:
     return out
 
 
-def _spelling_hint(name: str, names=None, conn: Connection | None = None) -> str:
+def spelling_hint(name: str, names=None, conn: Connection | None = None) -> str:
     """``"did you mean NAME?"`` for a ``name`` the vehicle lacks, or "". The same name in
     upper case comes first: looked up in ``names`` (the vehicle's list) when given, else read
     from the vehicle through ``conn`` (one PARAM_REQUEST_READ, not the whole list); with the
@@ -119,7 +119,7 @@ def _read_known(conn: Connection, action: str, name: str):
     try:
         return param_read_message(conn, name)
     except NoSuchParam as exc:
-        hint = _spelling_hint(name, conn=conn)
+        hint = spelling_hint(name, conn=conn)
         raise InputError(f"param {action}: {exc}"
                          + (", nothing was set" if action == "set" else "")
                          + (f": {hint}" if hint else "")) from None
@@ -178,7 +178,7 @@ def cmd_param(args, open_vehicle: Callable[[], Connection], say: Callable[[str],
             unknown = []
             for where, name, _ in entries:
                 if name not in current:
-                    hint = _spelling_hint(name, current)
+                    hint = spelling_hint(name, current)
                     unknown.append(f"{where}: {name}" + (f" ({hint})" if hint else ""))
             if unknown:
                 raise InputError(f"{args.file}: no such parameter on system "

@@ -209,14 +209,27 @@ class GcsClient:
             mission_client.clear_mission(self.conn)
 
     def param_get(self, name: str) -> float:
+        """A parameter's value (NoSuchParam, with a spelling hint, for a name the vehicle
+        lacks)."""
         with self.lock:
-            return mc.param_read(self.conn, name)
+            try:
+                return mc.param_read(self.conn, name)
+            except mc.NoSuchParam as exc:
+                raise self._with_hint(exc, name) from None
 
     def param_set(self, name: str, value: float) -> float:
         """Set a parameter; returns the value the vehicle echoed (ParamRejected when it kept
-        the old one)."""
+        the old one; NoSuchParam, with a spelling hint, for a name the vehicle lacks)."""
         with self.lock:
-            return mc.param_set(self.conn, name, value)
+            try:
+                return mc.param_set(self.conn, name, value)
+            except mc.NoSuchParam as exc:
+                raise self._with_hint(exc, name) from None
+
+    def _with_hint(self, exc: Exception, name: str) -> Exception:
+        from gcs_tools.params import spelling_hint
+        hint = spelling_hint(name, conn=self.conn)  # (as qball-gcs param get / set)
+        return type(exc)(f"{exc}: {hint}" if hint else str(exc))
 
     def request_interval(self, msg_id: int, rate_hz: float) -> int:
         with self.lock:
