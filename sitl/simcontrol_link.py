@@ -7,8 +7,8 @@ parameters, the gust command, FTP refusals, signing). The socket is opened and p
 Sim-control endpoint (the SITL listens on ``127.0.0.1:14560+i``; system id 1+i, component
 :data:`~sitl.mavwire.SIM_COMPONENT_ID` = MAV_COMP_ID_USER1 (25), MAVLink 2)
     HEARTBEAT at 1 Hz (wall clock) to every peer that has talked to it in the last minute
-    (MAV_TYPE_GENERIC, MAV_AUTOPILOT_INVALID: a component that is not an autopilot, so that a
-    ground station does not take it for a second vehicle); the parameter protocol for the
+    (MAV_TYPE_GENERIC, MAV_AUTOPILOT_GENERIC: MAVProxy talks only to an autopilot); the
+    parameter protocol for the
     SIM_* parameters of :data:`sitl.simparams.SIM_PARAMS`, all REAL32, answered as the
     autopilot answers its own: every PARAM_SET of a known name by PARAM_VALUE to every peer,
     with the old value when refused (then after a PARAM_ERROR VALUE_OUT_OF_RANGE for a value; a
@@ -61,10 +61,11 @@ GUST_COMMAND = mavlink.MAV_CMD_USER_1  # 31010
 
 
 def heartbeat_msg(state: int):
-    """The simulator's HEARTBEAT (MAV_TYPE_GENERIC, MAV_AUTOPILOT_INVALID: not an autopilot)
-    with ``state``."""
+    """The simulator's HEARTBEAT (MAV_TYPE_GENERIC, MAV_AUTOPILOT_GENERIC) with ``state``. Not
+    MAV_AUTOPILOT_INVALID, the spec's value for a component that is not an autopilot: MAVProxy
+    then talks to nothing on the endpoint (no parameter list, ``param set`` unanswered)."""
     M = mavlink
-    return M.MAVLink_heartbeat_message(M.MAV_TYPE_GENERIC, M.MAV_AUTOPILOT_INVALID, 0, 0,
+    return M.MAVLink_heartbeat_message(M.MAV_TYPE_GENERIC, M.MAV_AUTOPILOT_GENERIC, 0, 0,
                                        state, 3)
 
 

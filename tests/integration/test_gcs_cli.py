@@ -1130,10 +1130,11 @@ def test_wind_set_is_confirmed_and_the_simulator_then_blows_it(sitl):
     r = run_cli("wind", "set", "--speed", "55", "--sim", sim)
     assert r.returncode == 2 and "[0, 40] m/s (mean wind speed), got '55'" in r.stderr
     # a value the simulator refuses (SIM_WIND_T0 beyond its 1e6 s): exit 1, the echo shows
-    # the value it kept
+    # the value it kept, and the simulator's reason (its PARAM_ERROR and STATUSTEXT)
     r = run_cli("wind", "set", "--onset", "2e6", "--sim", sim)
-    assert r.returncode == 1 and "refused SIM_WIND_T0 = 2e+06: it kept" in error_line(r), \
-        error_line(r)
+    assert r.returncode == 1 and ("refused SIM_WIND_T0 = 2e+06 (VALUE_OUT_OF_RANGE: "
+                                  "SIM_WIND_T0 must be in [0, 1e+06] s, got 2000000.0): it "
+                                  "kept") in error_line(r), error_line(r)
     r = run_cli("wind", "show", "--sim", sim)
     assert ["SIM_WIND_SPD", "5"] in [ln.split() for ln in r.stdout.splitlines()]
     # a direction outside [0, 360) is sent wrapped into it, and the line says so

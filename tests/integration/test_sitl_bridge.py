@@ -842,8 +842,8 @@ def test_heartbeat_and_parameter_protocol(start_sitl, gcs):
     hb = g.recv("HEARTBEAT", timeout=3.0)
     assert hb is not None
     assert hb.get_srcSystem() == 3 and hb.get_srcComponent() == mavlink.MAV_COMP_ID_USER1
-    # not an autopilot: a ground station must not take it for a second vehicle (found by review)
-    assert (hb.type, hb.autopilot) == (mavlink.MAV_TYPE_GENERIC, mavlink.MAV_AUTOPILOT_INVALID)
+    # (MAV_AUTOPILOT_GENERIC, not INVALID: MAVProxy would not talk to it; test_mavproxy.py)
+    assert (hb.type, hb.autopilot) == (mavlink.MAV_TYPE_GENERIC, mavlink.MAV_AUTOPILOT_GENERIC)
     # PARAM_REQUEST_LIST returns every SIM_* parameter once, with count and index
     g.send(mavlink.MAVLink_param_request_list_message(3, 0))
     seen = {}
