@@ -3,18 +3,21 @@ benchmarks use to find the flight processes a campaign worker started), and
 :class:`ChildProcess`, the one way the project starts and stops a child process (launchers,
 campaign workers, benchmarks, test harnesses: argv, environment, output to a log file, to a
 stream or inherited; stop = SIGTERM, then SIGKILL after a timeout, for the child's whole
-process group)."""
+process group; on Linux tied to this process's life, :func:`popen_tied`)."""
 from __future__ import annotations
 
 import os
+import queue
 import signal
 import subprocess
+import sys
 import threading
+import time
 from collections import deque
 from pathlib import Path
 from typing import Mapping, Sequence, TextIO
 
-__all__ = ["children", "descendants", "ChildProcess"]
+__all__ = ["children", "descendants", "ChildProcess", "popen_tied"]
 
 _KEPT_LINES = 5  # lines of forwarded output kept for :meth:`ChildProcess.tail`
 
@@ -41,6 +44,70 @@ def descendants(pid: int) -> list[int]:
     return out
 
 
+def _load_prctl():
+    """libc's prctl, looked up here and not in the forked child (no import after fork)."""
+    if sys.platform != "linux":
+        return None
+    try:
+        import ctypes
+        return ctypes.CDLL(None, use_errno=True).prctl
+    except (OSError, AttributeError):
+        return None
+
+
+_PRCTL = _load_prctl()
+_PR_SET_PDEATHSIG = 1
+
+
+def _die_with_parent() -> None:  # pragma: no cover - runs in the child before exec
+    """SIGTERM to this child when the thread that started it dies (Linux)."""
+    _PRCTL(_PR_SET_PDEATHSIG, int(signal.SIGTERM))
+
+
+_spawn_jobs: "queue.Queue | None" = None
+_spawn_lock = threading.Lock()
+
+
+def _spawner(jobs: "queue.Queue") -> None:  # the spawner thread: forks every child it is given
+    while True:
+        kwargs, done = jobs.get()
+        try:
+            done.append(("ok", subprocess.Popen(**kwargs)))
+        except BaseException as exc:  # handed back to the thread that asked
+            done.append(("error", exc))
+
+
+def popen_tied(**kwargs) -> subprocess.Popen:
+    """``subprocess.Popen(**kwargs)`` with the child tied to this process's life: on Linux
+    it gets SIGTERM (``PR_SET_PDEATHSIG``) when this process dies, even by SIGKILL. The kernel
+    sends that signal when the *thread* that forked the child ends, so a child asked for from
+    any thread other than the main one is forked by one spawner thread that lives as long as
+    the process. Elsewhere: a plain ``Popen``."""
+    global _spawn_jobs
+    if _PRCTL is None:
+        return subprocess.Popen(**kwargs)
+    kwargs["preexec_fn"] = _die_with_parent
+    if threading.current_thread() is threading.main_thread():
+        return subprocess.Popen(**kwargs)
+    with _spawn_lock:
+        if _spawn_jobs is None:
+            _spawn_jobs = queue.Queue()
+            threading.Thread(target=_spawner, args=(_spawn_jobs,), name="qball-spawner",
+                             daemon=True).start()
+        jobs = _spawn_jobs
+    done: list = []
+    jobs.put((kwargs, done))
+    deadline = time.monotonic() + 60.0
+    while not done:  # a fork takes milliseconds; bounded in case the spawner is gone
+        if time.monotonic() > deadline:
+            raise RuntimeError("the process spawner thread did not start the child in 60 s")
+        time.sleep(0.001)
+    kind, value = done[0]
+    if kind == "error":
+        raise value
+    return value
+
+
 class ChildProcess:
     """A program of the stack run as a child, its stdout and stderr in ``log_path``.
 
@@ -61,7 +128,10 @@ class ChildProcess:
     ``pass_fds``: file descriptors the child inherits (the pipes of a campaign's flight
     process). ``new_session=False`` keeps the child in this process's group (Ctrl-C in a
     terminal reaches it as it reaches us): signals then go to the child alone, not a group.
-    A child can be started again after it exited (:meth:`start` once more)."""
+    A child can be started again after it exited (:meth:`start` once more). On Linux every
+    child is tied to this process (:func:`popen_tied`): it gets SIGTERM when this process dies,
+    even by SIGKILL, so a launcher killed outright (``qball-stack`` under a CI runner's
+    ``timeout -s KILL``) leaves no simulator or autopilot flying."""
 
     def __init__(self, name: str, argv: Sequence[str], log_path: Path | str | None = None, *,
                  env: Mapping[str, str] | None = None, cwd: Path | str | None = None,
@@ -98,11 +168,11 @@ class ChildProcess:
         env = None if self.env is None else {**os.environ, **self.env}
         cwd = None if self.cwd is None else str(self.cwd)
         if self.forward_to is not None:
-            self.proc = subprocess.Popen(self.argv, stdin=subprocess.DEVNULL,
-                                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                                         text=True, errors="replace", bufsize=1,
-                                         start_new_session=self.new_session, env=env, cwd=cwd,
-                                         pass_fds=self.pass_fds)
+            self.proc = popen_tied(args=self.argv, stdin=subprocess.DEVNULL,
+                                   stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                                   text=True, errors="replace", bufsize=1,
+                                   start_new_session=self.new_session, env=env, cwd=cwd,
+                                   pass_fds=self.pass_fds)
             self._reader = threading.Thread(target=self._forward, args=(self.proc,),
                                             daemon=True, name=f"{self.name} output")
             self._reader.start()
@@ -111,10 +181,10 @@ class ChildProcess:
             self._close_log()
             self._log = open(self.log_path, "a" if self.append else "w", encoding="utf-8")
         out = self._log  # None: this process's stdout and stderr
-        self.proc = subprocess.Popen(self.argv, stdin=subprocess.DEVNULL, stdout=out,
-                                     stderr=None if out is None else subprocess.STDOUT,
-                                     start_new_session=self.new_session, env=env, cwd=cwd,
-                                     pass_fds=self.pass_fds)
+        self.proc = popen_tied(args=self.argv, stdin=subprocess.DEVNULL, stdout=out,
+                               stderr=None if out is None else subprocess.STDOUT,
+                               start_new_session=self.new_session, env=env, cwd=cwd,
+                               pass_fds=self.pass_fds)
         return self
 
     def _forward(self, proc: subprocess.Popen) -> None:

@@ -14,8 +14,11 @@ and the stack reports the vehicles up only once each has sent a HEARTBEAT and te
 whose sim time (``time_boot_ms``) has advanced, i.e. its simulator is stepping it. A child
 that exits before that, or at any time after (unless ``--restart``), is reported with its last
 log line and the stack stops everything and exits 1; a child that does not come up within
-``--startup-timeout`` wall seconds (the first start compiles the numba kernels) likewise.
-Ctrl-C or SIGTERM stops all of them (exit 0).
+``--startup-timeout`` wall seconds (the first start compiles the numba kernels) likewise. (The
+zenoh router of ``--zenoh`` is the exception once the vehicles are up: the observers' bus
+never stops a flight, so a router that exits is said and the flights go on; ``--restart``
+restarts it.) Ctrl-C or SIGTERM stops all of them (exit 0). The children are tied to the
+stack (Linux, ``PR_SET_PDEATHSIG``): a stack killed outright (SIGKILL) leaves none running.
 
 ``--processes pairs`` (the default) runs one ``qball-sitl`` and one ``qball-autopilot`` per
 vehicle. ``--processes shared`` runs the same vehicles, on the same ports and with the same
@@ -148,7 +151,7 @@ def build_parser():
                    help="wall seconds for every vehicle to come up (default 120: a first "
                         "start compiles the numba kernels)")
     p.add_argument("--zenoh", nargs="?", const="tcp/127.0.0.1:7447", default=None,
-                   metavar="ENDPOINT", help="one zenoh router for the whole fleet (started here)")
+                   type=ca.zenoh_endpoint, metavar="ENDPOINT", help="one zenoh router for the whole fleet (started here)")
     p.add_argument("--signing-key", default=None, metavar="FILE",
                    help="MAVLink 2 signing key for every autopilot's GCS link and every "
                         "simulator's sim-control endpoint (qball-gcs signing keygen FILE)")
@@ -494,6 +497,7 @@ def _supervise(args, kids: list[ChildProcess], vehicles: list[Vehicle], watcher:
     (exit code, what went wrong: None when nothing did, whether a simulator or an autopilot
     exited before the vehicles were up)."""
     restarts = {id(k): 0 for k in kids}
+    gone: set[int] = set()  # routers that exited for good: the flights go on without a bus
     t0 = time.monotonic()
     t_up = None  # when every vehicle was up (--duration counts from there)
     reported = False
@@ -505,7 +509,7 @@ def _supervise(args, kids: list[ChildProcess], vehicles: list[Vehicle], watcher:
             return 0, None, False
         watcher.poll(0.05 if not reported else 0.0)
         for k in kids:
-            if k.alive():
+            if id(k) in gone or k.alive():
                 continue
             rc = k.returncode
             line = _last_line(k)
@@ -514,6 +518,15 @@ def _supervise(args, kids: list[ChildProcess], vehicles: list[Vehicle], watcher:
                 print(f"{PROG}: {k.name} exited with code {rc} ({line}); restart "
                       f"{restarts[id(k)]}/10", file=sys.stderr, flush=True)
                 k.start()
+                continue
+            if reported and k.name.startswith("router"):
+                # the observers' bus is down: that never stops a flight (docs/ZENOH.md); the
+                # processes reconnect by themselves to a router started again on its endpoint
+                gone.add(id(k))
+                print(f"{PROG}: {k.name} exited with code {rc} ({line}); the zenoh bus is "
+                      f"down, the flights go on without it"
+                      + (" (10 restarts used)" if args.restart else
+                         " (--restart restarts it)"), file=sys.stderr, flush=True)
                 continue
             when = "" if reported else " before its vehicle came up"
             return (1, f"{k.name} exited with code {rc}{when}: {line}",

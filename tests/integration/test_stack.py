@@ -729,6 +729,44 @@ def _bind_or_skip(port: int, keep: list) -> None:
     keep.append(s)
 
 
+def _cmdline(pid: int) -> str:
+    try:
+        return Path("/proc", str(pid), "cmdline").read_bytes().replace(b"\0", b" ").decode()
+    except OSError:
+        return ""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc for child pids")
+def test_a_router_that_dies_stops_no_flight_and_a_killed_stack_leaves_no_child(stack_process):
+    """Given ``qball-stack --free-ports --zenoh`` up (router, simulator, autopilot), when its
+    router is SIGKILLed, then the stack says the bus is down and goes on, its simulator and
+    autopilot still running 3 s later (before: the stack stopped every flight and exited 1;
+    docs/ZENOH.md: the bus never stops a flight); when the stack itself is SIGKILLed, then
+    its children exit too (before: they flew on for ever as orphans; found by review)."""
+    from qball_common.net import free_tcp_port
+
+    run, holder = stack_process
+    proc = run("--free-ports", "--zenoh", f"tcp/127.0.0.1:{free_tcp_port()}", "--log-level",
+               "WARNING")
+    proc.wait_log(r"1 vehicle up after", STARTUP_S)
+    kids = _children_of(proc.pid)
+    holder["children"].update(kids)
+    routers = [k for k in kids if "gcs_tools.router" in _cmdline(k)]
+    flyers = [k for k in kids if k not in routers]
+    assert len(routers) == 1 and len(flyers) == 2, [_cmdline(k) for k in kids]
+    os.kill(routers[0], signal.SIGKILL)
+    proc.wait_log(r"router exited with code -9 .*the zenoh bus is down, the flights go on "
+                  r"without it", 30.0)
+    time.sleep(3.0)  # (a lower bound: they must still be running after it)
+    assert proc.alive() and all(_running(k) for k in flyers), proc.text()
+    os.kill(proc.pid, signal.SIGKILL)
+    deadline = time.monotonic() + 20.0  # (a hang bound: SIGTERM, then their clean exit)
+    while time.monotonic() < deadline and any(_running(k) for k in flyers):
+        time.sleep(0.05)
+    left = [_cmdline(k) for k in flyers if _running(k)]
+    assert not left, f"still running after the stack was killed: {left}"
+
+
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc for child pids")
 def test_qball_stack_two_vehicles_distinct_ids_and_sigterm_stops_all(stack_process):
     """Given the default ports of instances 0 and 1 free (HIL 4560/4561, sim-control
