@@ -52,7 +52,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "lines; a bad name or value refuses to start, naming the line")
     p.add_argument("--tlog", default=None, metavar="FILE",
                    help="write a MAVLink telemetry log (.tlog)")
-    p.add_argument("--zenoh", default=None, metavar="ENDPOINT",
+    p.add_argument("--zenoh", type=ca.zenoh_endpoint, default=None, metavar="ENDPOINT",
                    help="publish controller internals on the zenoh bus (e.g. tcp/127.0.0.1:7447)")
     p.add_argument("--signing-key", default=None, metavar="FILE",
                    help="MAVLink 2 signing key of the GCS link (64 hex characters, 32 bytes, or a "

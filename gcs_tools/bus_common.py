@@ -344,9 +344,9 @@ def add_monitor_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--connect", type=ca.zenoh_endpoint, action="append", default=None,
                    metavar="ENDPOINT",
                    help=f"zenoh router to join (default {DEFAULT_ENDPOINT}; repeatable)")
-    p.add_argument("--interval", type=float, default=1.0, metavar="S",
+    p.add_argument("--interval", type=ca.positive_float, default=1.0, metavar="S",
                    help="refresh period in wall seconds (default 1)")
-    p.add_argument("--duration", type=float, default=None, metavar="S",
+    p.add_argument("--duration", type=ca.positive_float, default=None, metavar="S",
                    help="stop after S wall seconds (default: until Ctrl-C)")
     p.add_argument("--once", action="store_true",
                    help="print one snapshot after --duration (default 1 s) and exit")

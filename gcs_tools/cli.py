@@ -438,7 +438,7 @@ def _monitor_parser(sub, link) -> None:
                         f"udpout:{P.LOOPBACK}:{P.SIM_BASE_PORT}+I)")
     p.add_argument("--no-sim", action="store_true", help="do not ask the simulator")
     p.add_argument("--bus", nargs="?", const="tcp/127.0.0.1:7447", default=None,
-                   metavar="ZENOH_ENDPOINT",
+                   type=ca.zenoh_endpoint, metavar="ZENOH_ENDPOINT",
                    help="show every vehicle (and campaign) on the zenoh bus instead of MAVLink")
 
 

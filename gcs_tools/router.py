@@ -40,7 +40,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="zenoh router for qball fleets (qball/<sysid>/...) and campaign progress "
                     "(qball/campaign/<name>/status). Sessions join it with --connect ENDPOINT.",
         epilog="Two machines: on A 'qball-router --listen tcp/0.0.0.0:7447', on B "
-               "'qball-gcs monitor --bus --connect tcp/A:7447' (see docs/ZENOH.md).")
+               "'qball-gcs monitor --bus tcp/A:7447' (see docs/ZENOH.md).")
     p.add_argument("--listen", type=ca.zenoh_endpoint, action="append", default=None,
                    metavar="ENDPOINT",
                    help=f"endpoint to listen on (default {DEFAULT_ENDPOINT}; repeatable)")

@@ -111,7 +111,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--realtime", action="store_true",
                    help="ask for real-time scheduling (SCHED_FIFO, else nice -10; needs the "
                         "privilege, says so otherwise): steadier lockstep on a busy machine")
-    p.add_argument("--zenoh", default=None, metavar="ENDPOINT",
+    p.add_argument("--zenoh", type=ca.zenoh_endpoint, default=None, metavar="ENDPOINT",
                    help="publish truth/wind on the zenoh bus and take wind/gust commands from "
                         "it (e.g. tcp/127.0.0.1:7447)")
     p.add_argument("--log-level", type=ca.log_level, default="INFO", metavar="LEVEL",

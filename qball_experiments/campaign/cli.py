@@ -321,7 +321,7 @@ def cmd_run(args) -> int:
         counts = db.counts(grid)
         finished = counts["done"] == counts["total"]
         if bus is not None:
-            bus.publish(counts, 0, stats.flights_per_min_end_to_end,
+            bus.publish(counts, len(stats.by_worker or {}), stats.flights_per_min_end_to_end,
                         "finished" if finished else "stopped", force=True)
         run_info = {k: getattr(stats, k) for k in RunStats.__dataclass_fields__}
         run_info["command_wall_s"] = round(time.monotonic() - t0, 3)

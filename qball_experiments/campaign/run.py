@@ -77,7 +77,10 @@ class BusStatus:
                "done": counts["done"], "failed": counts["failed"], "total": counts["total"],
                "workers": workers, "flights_per_min": fpm}
         with contextlib.suppress(Exception):
-            self.session.put(self.key, json.dumps(msg).encode())
+            import zenoh
+
+            self.session.put(self.key, json.dumps(msg).encode(),
+                             encoding=zenoh.Encoding.APPLICATION_JSON.with_schema(SCHEMA_STATUS))
 
     def close(self) -> None:
         if self.session is not None:

@@ -271,6 +271,13 @@ CASES: list[tuple[str, tuple[str, ...], str]] = [
     ("qball-gcs", ("param", "load", "{word.params}"), "word.params:1: MPC_XY_VEL_MAX: expected a number"),
     # monitor, report, signing; paper-flight moved to qball-paper-flight
     ("qball-gcs", ("monitor", "--rate", "0"), "--rate"),
+    # a zenoh endpoint that can never be valid: refused while parsing (before: the processes
+    # retried it every 2 s for ever, qball-stack exited 1 after starting the simulators;
+    # found by review)
+    ("qball-gcs", ("monitor", "--bus", "garbage"), "--bus"),
+    ("qball-sitl", ("--zenoh", "garbage"), "--zenoh"),
+    ("qball-autopilot", ("--zenoh", "garbage"), "--zenoh"),
+    ("qball-stack", ("--zenoh", "garbage"), "--zenoh"),
     ("qball-gcs", ("report", "{missing}"), "missing.plan"),
     ("qball-gcs", ("report", "{garbage.tlog}"), "garbage.tlog"),
     ("qball-gcs", ("report", "x.tlog", "--windows", "35:5"), "--windows"),
