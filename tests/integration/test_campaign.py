@@ -616,6 +616,7 @@ def test_local_cluster_equals_qball_experiment(procs, tmp_path):
                  "the campaign's final status on the bus")
         st = mon.state.campaigns["eq"]
         assert st["done"] == st["total"] == 6 and st["failed"] == 0
+        assert st["workers"] == 1  # the workers that flew (before: 0 at the end; review)
     finally:
         mon.close()
         session.close()
