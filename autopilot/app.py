@@ -139,6 +139,7 @@ class Autopilot:
         self._last_hb_wall = 0.0
         self._answered_usec: int | None = None
         self.bus = None
+        self._bus_seen = None  # (mode, armed, est_ok) of the last status queued on the bus
         if opts.zenoh:
             from .bus import AutopilotBus, AutopilotBusSettings
             self.bus = AutopilotBus(opts.sysid, AutopilotBusSettings(connect=(opts.zenoh,)))
@@ -221,8 +222,11 @@ class Autopilot:
         hil.send_actuators(core.u, commander.armed)
         if self.bus is not None:
             self.bus.publish_step(t, self.core, armed=armed, est_ok=self.est_ok)
-            self.bus.publish_status(t, mode=mode.name, armed=armed,
-                                    controller=self.opts.controller, est_ok=self.est_ok)
+            seen = (mode, armed, self.est_ok)  # a change goes out at once, not throttled
+            self.bus.publish_status(t, force=seen != self._bus_seen, mode=mode.name,
+                                    armed=armed, controller=self.opts.controller,
+                                    est_ok=self.est_ok)
+            self._bus_seen = seen
         self.last_t_s = t
         self.steps += 1
 

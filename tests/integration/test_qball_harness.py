@@ -108,6 +108,38 @@ def test_no_process_left_at_interpreter_exit(tmp_path):
     assert _wait_gone(pids) == []
 
 
+def test_the_bus_status_says_an_arming_at_the_step_it_happens(tmp_path):
+    """The autopilot's status on the bus is throttled to 2 per wall second, but a change of
+    mode, armed state or estimate health goes out at once: the first status that says armed
+    carries the sim time of the arming, not one up to half a wall second later (before: at
+    --speed max, many sim seconds later; found by review)."""
+    import json
+
+    from gcs_tools.bus_common import open_session
+
+    with start_stack(zenoh=True, log_dir=tmp_path / "logs") as stack:
+        statuses: list[dict] = []
+        session = open_session("client", [stack.zenoh_endpoint])
+        sub = session.declare_subscriber(
+            "qball/1/autopilot/status",
+            lambda s: statuses.append(json.loads(s.payload.to_bytes())))
+        try:
+            deadline = time.monotonic() + 20.0  # (a hang bound: the bus connects)
+            while not statuses and time.monotonic() < deadline:
+                time.sleep(0.05)
+            assert statuses, "no autopilot status on the bus"
+            stack.gcs.arm()
+            t_acked = stack.gcs.state.sim_time_s  # at or after the arming
+            deadline = time.monotonic() + 20.0
+            while not any(m["armed"] for m in statuses) and time.monotonic() < deadline:
+                time.sleep(0.05)
+            first = next(m for m in statuses if m["armed"])
+            assert first["t_s"] <= t_acked + 0.05, (first, t_acked)
+        finally:
+            sub.undeclare()
+            session.close()
+
+
 def test_signed_links_and_the_zenoh_truth_stream(tmp_path):
     from qball_common.signing import write_key_file
 
