@@ -34,7 +34,7 @@ from gcs_tools.mission_client import MISSION_PATIENCE_S, download_mission, uploa
 from gcs_tools.missionfile import (Mission, MissionItem, command_name, item_position_enu_m)
 from qball_common.wording import counted
 
-__all__ = ["FlyOptions", "FlightResult", "Console", "wait_until", "wait_sim", "arm",
+__all__ = ["FlyOptions", "FlightResult", "MissionInterrupted", "Console", "wait_until", "wait_sim", "arm",
            "takeoff", "start_mission", "follow_mission", "land_and_disarm", "fly",
            "estimate_duration_s", "PX4_MODES", "OPERATOR_WAIT_S", "mode_from_name",
            "operator_command",
@@ -60,6 +60,19 @@ class FlyOptions:
     retry_arm: bool = True  # False: a refused arming is an error at once (e.g. clock held)
     silent_wall_s: float = 5.0  # no message at all from the vehicle
     stall_wall_s: float = 10.0  # sim time not advancing
+
+
+class MissionInterrupted(GcsError):
+    """The mission stopped before its end while the vehicle flew it (it left AUTO.MISSION: a
+    failsafe, another ground station; it disarmed; it went silent): the message says what
+    happened and what to do; ``where`` what happened alone, ``vehicle_said`` the vehicle's
+    last STATUSTEXT of WARNING or worse since the arming (None: none), ``result`` the flight
+    so far (:func:`fly` fills the last two)."""
+
+    def __init__(self, message: str, where: str, vehicle_said: str | None = None,
+                 result: "FlightResult | None" = None):
+        super().__init__(message)
+        self.where, self.vehicle_said, self.result = where, vehicle_said, result
 
 
 @dataclass
@@ -347,19 +360,18 @@ def follow_mission(conn: Connection, items: Sequence[MissionItem], timeout_s: fl
             where = (f"mission interrupted: the vehicle switched to {st.mode} at item "
                      f"{(st.mission_seq or 0) + 1}/{n} ({_fmt_t(conn)})")
             if st.mode == "AUTO.LAND":
-                err = GcsError(f"{where} and is landing there; it disarms after touchdown "
+                msg = (f"{where} and is landing there; it disarms after touchdown "
                                f"('qball-gcs disarm' if it stays armed on the ground)")
             elif st.mode == "AUTO.RTL":
-                err = GcsError(f"{where} and is returning home, where it lands and disarms")
+                msg = f"{where} and is returning home, where it lands and disarms"
             else:
-                err = GcsError(f"{where} and is "
+                msg = (f"{where} and is "
                                f"{'in the air' if st.landed != 'ON_GROUND' else 'on the ground'}"
                                f", {'armed' if st.armed else 'disarmed'}: 'qball-gcs land' "
                                f"lands it; with no ground station left it takes the GCS-loss "
                                f"action (NAV_GCS_ACT, land by default) COM_GCS_TIMEOUT s after "
                                f"this command exits")
-            err.where = where  # what happened, without the advice (a report's reason)
-            raise err
+            raise MissionInterrupted(msg, where)
         if not st.armed and st.heartbeats:
             if at_last:
                 return "disarmed after the last item"
@@ -474,15 +486,14 @@ def fly(conn: Connection, mission: Mission | None, opts: FlyOptions, console: Co
         follow_mission(conn, items, timeout, opts, console, result, on_tick, reached_before)
     except GcsError as exc:
         # the vehicle's own reason (a failsafe's STATUSTEXT) beside ours, and the flight so
-        # far for a caller that reports it (exc.result)
+        # far for a caller that reports it
         said = (conn.statustexts_since(texts_before, max_severity=mavlink.MAV_SEVERITY_CRITICAL)
                 or conn.statustexts_since(texts_before,
                                           max_severity=mavlink.MAV_SEVERITY_WARNING))
-        exc.vehicle_said = said[-1] if said else None
-        if said:
-            exc.args = (f"{exc} (the vehicle said: {said[-1]})",) + exc.args[1:]
-        exc.result = result
-        raise
+        said = said[-1] if said else None
+        where = exc.where if isinstance(exc, MissionInterrupted) else str(exc)
+        raise MissionInterrupted(f"{exc}" + (f" (the vehicle said: {said})" if said else ""),
+                                 where, said, result) from exc
     # the vehicle lands the mission's NAV_LAND itself (it is reached at touchdown)
     mission_lands = (items[-1].command == mavlink.MAV_CMD_NAV_LAND
                      and (len(items) - 1 in result.reached or st.mode in _LANDING_MODES))

@@ -14,8 +14,8 @@ messages' ``crc_extra``, and float32 rounding. The one home of each, for every p
   numba compiles; the compiled kernels (the HIL frame codecs) call :data:`x25_accumulate_jit`,
   built on first use (numba is imported only then).
 * :func:`f32`: a float rounded to float32 and back, what a MAVLink ``float`` field carries.
-* :func:`statustext_chunks`: a text cut into STATUSTEXT's 50-character chunks (MAVLink 2
-  ``id`` / ``chunk_seq``).
+* :func:`statustext_chunks`, :func:`statustext_messages`: a text cut into STATUSTEXT's
+  50-character chunks (MAVLink 2 ``id`` / ``chunk_seq``), and the messages that carry it.
 """
 from __future__ import annotations
 
@@ -27,7 +27,7 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
 __all__ = ["mavlink", "x25crc", "x25crc_portable", "frame_crc", "x25_accumulate", "f32",
-           "X25_INIT", "STATUSTEXT_LEN", "statustext_chunks"]
+           "X25_INIT", "STATUSTEXT_LEN", "statustext_chunks", "statustext_messages"]
 
 #: the characters of one STATUSTEXT's ``text``
 STATUSTEXT_LEN = 50
@@ -92,6 +92,18 @@ def __getattr__(name: str):
             _jit = inner_njit(int64(int64, int64))(x25_accumulate)
         return _jit
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def statustext_messages(severity: int, text: str, text_id: int) -> tuple[list, int]:
+    """The STATUSTEXT messages that carry ``text``, and the ``id`` to pass next time: one
+    message with id 0 when it fits, else its chunks (:func:`statustext_chunks`) under the next
+    id after ``text_id`` (1..65535, wrapping), ``chunk_seq`` 0, 1, ..."""
+    chunks = statustext_chunks(text)
+    if len(chunks) == 1:
+        return [mavlink.MAVLink_statustext_message(severity, chunks[0])], text_id
+    text_id = text_id % 0xFFFF + 1
+    return [mavlink.MAVLink_statustext_message(severity, chunk, text_id, seq)
+            for seq, chunk in enumerate(chunks)], text_id
 
 
 def statustext_chunks(text: str) -> list[bytes]:

@@ -61,7 +61,7 @@ from qball_flights.precompile import precompile
 from sitl.params import ConfigError, load_config
 
 from gcs_tools.errors import print_error, run_command
-from gcs_tools.fly import Console, FlyOptions, fly, wait_until
+from gcs_tools.fly import Console, FlyOptions, MissionInterrupted, fly, wait_until
 from gcs_tools.mavclient import (Connection, Endpoint, GcsError, InputError, LinkTimeout,
                                  param_read, param_set, request_interval, result_name)
 from gcs_tools.missionfile import MissionFileError, load_mission
@@ -373,15 +373,12 @@ def run_paper_flight(opts: PaperFlightOptions, out=None, err=None) -> int:
         try:
             result = fly(vehicle, mission, FlyOptions(retry_arm=False), console,
                          on_armed=on_armed, on_started=on_started)
-        except GcsError as exc:
-            if getattr(exc, "result", None) is None:  # not flying yet: nothing to report
-                raise
+        except MissionInterrupted as exc:
             # the vehicle left the mission (a failsafe: it lands where it is): the flight so
             # far is reported, judged failed with the reason
             console.line(f"paper-flight: {exc}")
-            said = getattr(exc, "vehicle_said", None)
-            interrupted = getattr(exc, "where", str(exc)) + (
-                f" (the vehicle said: {said})" if said else "")
+            interrupted = exc.where + (f" (the vehicle said: {exc.vehicle_said})"
+                                       if exc.vehicle_said else "")
             result = exc.result
             try:
                 wait_until(vehicle, lambda: not vehicle.state.armed, LANDED_WAIT_S,

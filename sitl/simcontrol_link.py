@@ -45,7 +45,7 @@ import math
 import socket
 import time
 
-from qball_common.mavwire import statustext_chunks
+from qball_common.mavwire import statustext_messages
 from qball_common.signing import SigningConfig, enable_signing
 
 from .linkstats import LinkCounters
@@ -185,14 +185,9 @@ class SimControlLink:
         self._sim_send(err, (addr,))
 
     def _statustext(self, severity: int, text: str, addrs) -> None:
-        chunks = statustext_chunks(text)
-        if len(chunks) == 1:
-            self._sim_send(mavlink.MAVLink_statustext_message(severity, chunks[0]), addrs)
-            return
-        self._statustext_id = self._statustext_id % 0xFFFF + 1
-        for seq, chunk in enumerate(chunks):
-            self._sim_send(mavlink.MAVLink_statustext_message(severity, chunk,
-                                                              self._statustext_id, seq), addrs)
+        msgs, self._statustext_id = statustext_messages(severity, text, self._statustext_id)
+        for m in msgs:
+            self._sim_send(m, addrs)
 
     def _command(self, msg, addr) -> None:
         M = mavlink

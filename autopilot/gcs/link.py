@@ -44,7 +44,7 @@ from pathlib import Path
 from typing import Sequence
 
 from qball_common.geodesy import DEFAULT_ORIGIN
-from qball_common.mavwire import statustext_chunks
+from qball_common.mavwire import statustext_messages
 from qball_common.ports import GCS_OUT_BASE_PORT, LOOPBACK
 from qball_common.signing import SigningConfig, is_verified
 
@@ -111,7 +111,7 @@ class GcsLink:
             sysid, compid, bind, outputs if outputs is not None else [(LOOPBACK, GCS_OUT_BASE_PORT)],
             self.stats, self._dispatch, signing=signing, tlog_path=tlog_path)
         self.signing = signing
-        self._tx = self.transport.tx  # the encoder of STATUSTEXT
+        self._tx = self.transport.tx  # the encoder of its own messages
         self._send = self.transport.send
         self._gcs_last_wall: float | None = None
         self._statustext_id = 0
@@ -192,13 +192,9 @@ class GcsLink:
 
     def statustext(self, severity: int, text: str) -> None:
         """Send a STATUSTEXT now (chunked with id / chunk_seq when longer than 50 chars)."""
-        chunks = statustext_chunks(text)
-        if len(chunks) == 1:
-            self._send(self._tx.statustext_encode(severity, chunks[0]))
-            return
-        self._statustext_id = self._statustext_id % 0xFFFF + 1
-        for seq, chunk in enumerate(chunks):
-            self._send(self._tx.statustext_encode(severity, chunk, self._statustext_id, seq))
+        msgs, self._statustext_id = statustext_messages(severity, text, self._statustext_id)
+        for m in msgs:
+            self._send(m)
 
     # ----------------------------------------------------------------------- internals
     def _flush_texts(self) -> None:
