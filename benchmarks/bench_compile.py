@@ -40,6 +40,7 @@ sys.path.insert(0, str(REPO))
 
 from gcs_tools.mavclient import Connection, Endpoint, LinkTimeout  # noqa: E402
 from qball_common.net import free_udp_ports  # noqa: E402
+from qball_common.wording import exited  # noqa: E402
 
 TIMEOUT_S = 300.0  # wall: a generous bound for a first compile on a loaded machine
 MAIN_JOB_FIGURES = ("main job empty", "main job warm")
@@ -56,7 +57,7 @@ def _wait_heartbeat(conn: Connection, proc: subprocess.Popen, what: str) -> None
     deadline = time.monotonic() + TIMEOUT_S
     while time.monotonic() < deadline:
         if proc.poll() is not None:
-            raise RuntimeError(f"{what} exited with code {proc.returncode}")
+            raise RuntimeError(f"{what} {exited(proc.returncode)}")
         conn.refused = False
         try:
             conn.connect(1.0)

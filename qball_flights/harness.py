@@ -78,6 +78,7 @@ from qball_common.controllers import check_controller_spec
 from qball_common.net import (PORT_TAKEN_TRIES, free_tcp_port, free_udp_ports, says_port_taken,
                               wait_udp_bound)
 from qball_common.signing import SigningConfig
+from qball_common.wording import exited
 
 from .gcs_client import GcsClient
 from .processes import Child, stop_children
@@ -559,7 +560,7 @@ class SitlStack(_Running):
         """A line naming a process of the stack that exited (None while all run)."""
         for c in self._res.children:
             if not c.alive() and not self._res.stopped:
-                return f"{c.name} exited with code {c.proc.returncode}: {c.tail(3)}"
+                return f"{c.name} {exited(c.proc.returncode)}: {c.tail(3)}"
         return None
 
     def poll_sim(self) -> None:
@@ -676,7 +677,7 @@ def _wait_heartbeat(conn: mc.Connection, children: Sequence[Child], timeout_s: f
     while True:
         for c in children:
             if not c.alive():
-                raise StackError(f"{c.name} exited with code {c.proc.returncode} at start-up: "
+                raise StackError(f"{c.name} {exited(c.proc.returncode)} at start-up: "
                                  f"{c.tail()}")
         conn.refused = False
         try:
@@ -704,7 +705,7 @@ def _wait_sim_time(conn: mc.Connection, sim: mc.Connection, children: Sequence[C
             return
         for c in children:
             if not c.alive():
-                raise StackError(f"{c.name} exited with code {c.proc.returncode} at start-up: "
+                raise StackError(f"{c.name} {exited(c.proc.returncode)} at start-up: "
                                  f"{c.tail()}")
         if time.monotonic() > deadline:
             raise StackError(f"the vehicle's sim time did not advance within {timeout_s:g} s "
@@ -921,7 +922,7 @@ def _wait_bound(sims: list[Child], ports: list[int], timeout_s: float) -> None:
         return
     for k in sims:
         if not k.alive():
-            raise StackError(f"{k.name} exited with code {k.proc.returncode} at start-up: "
+            raise StackError(f"{k.name} {exited(k.proc.returncode)} at start-up: "
                              f"{k.tail()}")
     raise StackError(f"the simulator did not bind its ports {missing} within {timeout_s:g} s")
 
@@ -931,7 +932,7 @@ def _wait_tcp(port: int, child: Child, timeout_s: float) -> None:
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         if not child.alive():
-            raise StackError(f"{child.name} exited with code {child.proc.returncode} at "
+            raise StackError(f"{child.name} {exited(child.proc.returncode)} at "
                              f"start-up: {child.tail()}")
         with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
             s.settimeout(0.2)

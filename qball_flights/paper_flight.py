@@ -57,6 +57,7 @@ from qball_common.net import PORT_TAKEN_TRIES, free_udp_ports, says_port_taken, 
 from qball_common.ports import ports_for_instance
 from qball_common.proctree import ChildProcess as Child
 from qball_common.wind import GUST_TIME_MAX_S, setting_help
+from qball_common.wording import exited
 from qball_flights.precompile import precompile
 from sitl.params import ConfigError, load_config
 
@@ -188,7 +189,7 @@ def _wait_remote(conn: Connection, children: list[Child], timeout_s: float,
                 tail = c.tail()
                 hint = (" (ports in use? try --free-ports)"
                         if not free_ports and says_port_taken(tail) else "")
-                raise GcsError(f"{c.name} exited with code {c.proc.returncode} at start-up: "
+                raise GcsError(f"{c.name} {exited(c.proc.returncode)} at start-up: "
                                f"{tail}{hint}")
         conn.refused = False
         try:
@@ -207,7 +208,7 @@ def _wait_held(sim: Connection, vehicle: Connection, children: list[Child],
     while True:
         for c in children:
             if not c.alive():
-                raise GcsError(f"{c.name} exited with code {c.proc.returncode}: {c.tail()}")
+                raise GcsError(f"{c.name} {exited(c.proc.returncode)}: {c.tail()}")
         if param_read(sim, "SIM_HOLD") == 1.0:
             return
         if time.monotonic() >= deadline:
@@ -391,7 +392,7 @@ def run_paper_flight(opts: PaperFlightOptions, out=None, err=None) -> int:
         for c in reversed(children):
             code = c.stop()
             if code not in (0, None, -signal.SIGTERM):
-                console.line(f"note: {c.name} exited with code {code}: {c.tail(3)}")
+                console.line(f"note: {c.name} {exited(code)}: {c.tail(3)}")
         vehicle.close()
         if sim is not None:
             sim.close()

@@ -48,7 +48,7 @@ from qball_common import ports as P
 from qball_common.controllers import DEFAULT_CONTROLLER
 from qball_common.net import PORT_TAKEN_TRIES, free_udp_ports, says_port_taken, wait_udp_bound
 from qball_common.proctree import ChildProcess
-from qball_common.wording import counted
+from qball_common.wording import counted, exited
 from qball_flights import fleet_groups
 from qball_flights.precompile import precompile
 
@@ -485,7 +485,7 @@ def _wait_bound(sims: list[ChildProcess], ports: list[int], timeout_s: float,
         return None
     for k in sims:
         if not k.alive():
-            return (f"{k.name} exited with code {k.returncode} before its vehicles came up: "
+            return (f"{k.name} {exited(k.returncode)} before its vehicles came up: "
                     f"{_last_line(k)}")
     return (f"the simulators did not bind their ports within {timeout_s:g} s (missing: "
             f"{', '.join(map(str, missing))})")
@@ -515,7 +515,7 @@ def _supervise(args, kids: list[ChildProcess], vehicles: list[Vehicle], watcher:
             line = _last_line(k)
             if args.restart and reported and restarts[id(k)] < 10:
                 restarts[id(k)] += 1
-                print(f"{PROG}: {k.name} exited with code {rc} ({line}); restart "
+                print(f"{PROG}: {k.name} {exited(rc)} ({line}); restart "
                       f"{restarts[id(k)]}/10", file=sys.stderr, flush=True)
                 k.start()
                 continue
@@ -523,13 +523,13 @@ def _supervise(args, kids: list[ChildProcess], vehicles: list[Vehicle], watcher:
                 # the observers' bus is down: that never stops a flight (docs/ZENOH.md); the
                 # processes reconnect by themselves to a router started again on its endpoint
                 gone.add(id(k))
-                print(f"{PROG}: {k.name} exited with code {rc} ({line}); the zenoh bus is "
+                print(f"{PROG}: {k.name} {exited(rc)} ({line}); the zenoh bus is "
                       f"down, the flights go on without it"
                       + (" (10 restarts used)" if args.restart else
                          " (--restart restarts it)"), file=sys.stderr, flush=True)
                 continue
             when = "" if reported else " before its vehicle came up"
-            return (1, f"{k.name} exited with code {rc}{when}: {line}",
+            return (1, f"{k.name} {exited(rc)}{when}: {line}",
                     not reported and not k.name.startswith("router"))
         if not reported:
             if all(watcher.up):

@@ -755,8 +755,8 @@ def test_a_router_that_dies_stops_no_flight_and_a_killed_stack_leaves_no_child(s
     flyers = [k for k in kids if k not in routers]
     assert len(routers) == 1 and len(flyers) == 2, [_cmdline(k) for k in kids]
     os.kill(routers[0], signal.SIGKILL)
-    proc.wait_log(r"router exited with code -9 .*the zenoh bus is down, the flights go on "
-                  r"without it", 30.0)
+    proc.wait_log(r"router was killed by SIGKILL \(exit code -9\) .*the zenoh bus is down, "
+                  r"the flights go on without it", 30.0)
     time.sleep(3.0)  # (a lower bound: they must still be running after it)
     assert proc.alive() and all(_running(k) for k in flyers), proc.text()
     os.kill(proc.pid, signal.SIGKILL)
