@@ -18,6 +18,7 @@ import json
 import math
 
 from qball_common.bus import decode_batch
+from qball_common.wind import GUST_TIME_MAX_S
 
 # --- the simulator's payloads ----------------------------------------------------------------
 SCHEMA_TRUTH = "qball.truth/1"
@@ -60,6 +61,8 @@ WIND_COMMAND_KEYS = ("mean_speed_m_s", "direction_to_deg", "turbulence_scale", "
 GUST_COMMAND_KEYS = ("peak_m_s", "direction_to_deg", "rise_s", "hold_s", "delay_s",
                      "flight_time_s", "start_s")
 GUST_DEFAULTS = {"rise_s": 0.5, "hold_s": 1.0}
+#: the longest command ``id`` accepted (and echoed in an ack)
+ID_MAX_CHARS = 64
 
 
 def decode_truth(payload: bytes) -> list[dict]:
@@ -89,8 +92,8 @@ def parse_command(kind: str, payload: bytes) -> dict:
     if not isinstance(msg, dict):
         raise ValueError("command must be a JSON object")
     cid = msg.get("id")
-    if cid is not None and (not isinstance(cid, str) or len(cid) > 64):
-        raise ValueError("id must be a string of at most 64 characters")
+    if cid is not None and (not isinstance(cid, str) or len(cid) > ID_MAX_CHARS):
+        raise ValueError(f"id must be a string of at most {ID_MAX_CHARS} characters")
     schemas = {"wind": (SCHEMA_CMD_WIND, WIND_COMMAND_KEYS),
                "gust": (SCHEMA_CMD_GUST, GUST_COMMAND_KEYS)}
     if kind not in schemas:
@@ -118,8 +121,9 @@ def parse_command(kind: str, payload: bytes) -> dict:
             raise ValueError(f"{schema}: give one of delay_s, flight_time_s, start_s, not "
                              f"{' and '.join(when)}")
         for k in ("delay_s", "flight_time_s"):
-            if args.get(k, 0.0) < 0.0:
-                raise ValueError(f"{schema}: {k} must be >= 0, got {args[k]}")
+            if not 0.0 <= args.get(k, 0.0) <= GUST_TIME_MAX_S:
+                raise ValueError(f"{schema}: {k} must be in [0, {GUST_TIME_MAX_S:g}] s, "
+                                 f"got {args[k]}")
         for k, v in GUST_DEFAULTS.items():
             args.setdefault(k, v)
     return {"kind": kind, "id": cid, "args": args}

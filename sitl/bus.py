@@ -68,7 +68,8 @@ from qball_common.bus import (DEFAULT_ENDPOINT, MAX_BATCH_RECORDS, ThreadedPubli
 from qball_common.bus_schema import (  # the schemas (defined there, for every reader)
     FLAG_ON_GROUND, FLAG_PAYLOAD_ON_GROUND, FLAG_ROPE_TAUT, GUST_COMMAND_KEYS, GUST_DEFAULTS,
     SCHEMA_ACK, SCHEMA_CMD_GUST, SCHEMA_CMD_WIND, SCHEMA_TRUTH, SCHEMA_WIND, TRUTH_FIELDS,
-    TRUTH_SLICES, TRUTH_WIDTH, WIND_COMMAND_KEYS, decode_truth, parse_command)
+    ID_MAX_CHARS, TRUTH_SLICES, TRUTH_WIDTH, WIND_COMMAND_KEYS, decode_truth, parse_command)
+from qball_common.wind import GUST_TIME_MAX_S
 
 from . import layout as ly
 
@@ -317,6 +318,9 @@ class SimBus(ThreadedPublisher):
                     else:
                         start = (a["start_s"] if "start_s" in a
                                  else sim.t_s + a.get("delay_s", 0.0))
+                        if start > sim.t_s + GUST_TIME_MAX_S:
+                            raise ValueError(f"start_s must be at most {GUST_TIME_MAX_S:g} s "
+                                             f"after the sim time {sim.t_s:.3f} s, got {start}")
                         ack["start_s"] = sim.trigger_gust(start_s=start, **shape)
                 self.stats.commands_applied += 1
                 log.info("t=%.3f s: bus %s command applied: %s", sim.t_s, cmd["kind"], a)
@@ -367,7 +371,8 @@ class SimBus(ThreadedPublisher):
                 cid = json.loads(sample.payload.to_bytes()).get("id")
             except Exception:  # noqa: BLE001 - the id is best effort on a malformed command
                 pass
-            self._acks.append({"schema": SCHEMA_ACK, "id": cid if isinstance(cid, str) else None,
+            ok_id = isinstance(cid, str) and len(cid) <= ID_MAX_CHARS  # (never echo a huge id)
+            self._acks.append({"schema": SCHEMA_ACK, "id": cid if ok_id else None,
                                "command": kind, "ok": False, "error": str(exc)})
             log.warning("bus command on %s rejected: %s", sample.key_expr, exc)
             return

@@ -211,6 +211,19 @@ def test_truth_and_commands_between_processes(procs, router, session):
             wait_for(lambda: any(w["settings"]["mean_speed_m_s"] == 5.0 for w in winds), 10.0,
                      "a qball.wind/1 message with the new setting")
 
+            acks = []
+            ack_sub = session.declare_subscriber(
+                "qball/7/sim/ack", lambda smp: acks.append(json.loads(smp.payload.to_bytes())))
+            subs.append(ack_sub)
+            session.put("qball/7/sim/cmd/wind", json.dumps(
+                {"schema": "qball.cmd.wind/1", "id": "x" * 100_000, "mean_speed_m_s": 5.0}))
+            huge = wait_for(lambda: [a for a in acks if "at most 64 characters" in
+                                     a.get("error", "")], 10.0, "the ack of a huge id")[0]
+            assert huge["id"] is None and not huge["ok"], huge  # refused, and not echoed
+            far = client.gust(7, peak_m_s=4.0, direction_to_deg=90.0, start_s=1e9,
+                              timeout_s=10.0)  # a gust that would never come: refused
+            assert far is not None and not far["ok"] and "start_s must be at most 1e+06 s" \
+                in far["error"], far
             g = client.gust(7, peak_m_s=4.0, direction_to_deg=90.0, rise_s=0.2, hold_s=2.0,
                             timeout_s=10.0)
             assert g is not None and g["ok"], g

@@ -49,3 +49,13 @@ def test_commands_are_validated_naming_the_field():
         parse_command("wind", json.dumps({"schema": "qball.cmd.wind/1", "speed": 1}).encode())
     with pytest.raises(ValueError, match="direction_to_deg is required"):
         parse_command("gust", json.dumps({"schema": "qball.cmd.gust/1", "peak_m_s": 3}).encode())
+    for when in ("delay_s", "flight_time_s"):
+        with pytest.raises(ValueError, match=rf"{when} must be in \[0, 1e\+06\] s, got 2000000"):
+            parse_command("gust", json.dumps({"schema": "qball.cmd.gust/1", "peak_m_s": 3,
+                                              "direction_to_deg": 0, when: 2e6}).encode())
+        ok = parse_command("gust", json.dumps({"schema": "qball.cmd.gust/1", "peak_m_s": 3,
+                                               "direction_to_deg": 0, when: 1e6}).encode())
+        assert ok["args"][when] == 1e6
+    with pytest.raises(ValueError, match="at most 64 characters"):
+        parse_command("wind", json.dumps({"schema": "qball.cmd.wind/1", "id": "x" * 65,
+                                          "mean_speed_m_s": 1}).encode())
