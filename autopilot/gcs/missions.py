@@ -42,6 +42,16 @@ answered with MISSION_ACK ``MAV_MISSION_UNSUPPORTED``):
 * Atomic replacement: the items of a transfer are kept aside; the stored mission (and so a
   mission being flown) changes only when the whole upload is accepted. Then the executor
   brakes smoothly and flies the new mission from item 0.
+* Partial lists (ArduPilot's; MAVProxy's ``wp changealt``, ``wp move``, ``wp update``):
+  MISSION_WRITE_PARTIAL_LIST(start, end) is an upload of items start..end (inclusive) of the
+  stored mission, requested, re-requested, validated and refused as above, the whole mission
+  checked when the last one has arrived, and then the range replaced at once; ``start`` may
+  be the mission's length (items appended); an empty or reversed range, or one that starts
+  beyond the end, gets MAV_MISSION_ERROR (the message's own rule), one beyond ``max_items``
+  NO_SPACE. A mission being flown (or paused) goes on at the item it was at, as after
+  MISSION_SET_CURRENT; one not started stays so. MISSION_REQUEST_PARTIAL_LIST(start, end)
+  sends items start..end (-1: to the end) as MISSION_ITEM_INT at once (INVALID_SEQUENCE when
+  the range is not in the mission).
 * Download: MISSION_REQUEST_LIST -> MISSION_COUNT; MISSION_REQUEST_INT -> MISSION_ITEM_INT,
   legacy MISSION_REQUEST -> MISSION_ITEM (``current`` 1 on the item flown toward now, the
   executor's MISSION_CURRENT ``seq``), for any ``seq`` < count in any order (the client
@@ -99,17 +109,32 @@ _UINT16_MAX = 0xFFFF
 
 
 class _Upload:
-    __slots__ = ("partner", "count", "items", "next_seq", "sent_wall", "retries",
-                 "progress_wall")
+    """One upload in progress: items ``first`` .. ``end`` - 1 (a whole mission: 0 .. count - 1;
+    a partial write: its range, ``base`` the mission it changes), the mission it makes
+    ``count`` items long."""
+    __slots__ = ("partner", "count", "first", "end", "base", "items", "next_seq", "sent_wall",
+                 "retries", "progress_wall")
 
-    def __init__(self, partner: tuple[int, int], count: int, wall_s: float):
+    def __init__(self, partner: tuple[int, int], count: int, wall_s: float, first: int = 0,
+                 end: int | None = None, base: tuple = ()):
         self.partner = partner
         self.count = count
+        self.first = first
+        self.end = count if end is None else end
+        self.base = base
         self.items: list[StoredItem] = []
-        self.next_seq = 0
+        self.next_seq = first
         self.sent_wall = wall_s
         self.retries = 0  # re-requests since the last progress
         self.progress_wall = wall_s  # wall time of the count or of the newest item
+
+    @property
+    def partial(self) -> bool:
+        return self.base != () or self.first != 0 or self.end != self.count
+
+    def mission(self) -> list[StoredItem]:
+        """The mission once every item of the range has arrived."""
+        return list(self.base[:self.first]) + self.items + list(self.base[self.end:])
 
 
 class MissionServer:
@@ -146,6 +171,8 @@ class MissionServer:
                                     "out_of_sequence"), 0)
         self.handlers: dict[str, Callable] = {
             "MISSION_COUNT": self._on_count,
+            "MISSION_WRITE_PARTIAL_LIST": self._on_write_partial,
+            "MISSION_REQUEST_PARTIAL_LIST": self._on_request_partial,
             "MISSION_ITEM_INT": self._on_item,
             "MISSION_ITEM": self._on_item,
             "MISSION_REQUEST_LIST": self._on_request_list,
@@ -246,7 +273,7 @@ class MissionServer:
                              f"mission type {mt} not supported (missions only)",
                              mavlink.MAV_MISSION_TYPE_MISSION if own else mt)
             elif up is None and done is not None and done[0] == partner and \
-                    m.seq == done[1] - 1:
+                    m.seq == done[1] - 1:  # (done[1]: the end of the range written)
                 self.stats["duplicates"] += 1
                 self._ack(partner, done[2])  # our final ACK was lost: the same answer again
             else:
@@ -279,32 +306,89 @@ class MissionServer:
         up.next_seq += 1
         up.retries = 0
         up.progress_wall = self._wall()
-        if up.next_seq < up.count:
+        if up.next_seq < up.end:
             self._request(up)
             return
         self._upload = None
-        result, reason = validate_mission(up.items)
-        self._done = (partner, up.count, result)
+        mission = up.mission()
+        result, reason = validate_mission(mission)
+        self._done = (partner, up.end, result)
         if result != mavlink.MAV_MISSION_ACCEPTED:
             self.stats["uploads_rejected"] += 1
             self._refuse(partner, result, f"mission rejected: {reason}",
                          mavlink.MAV_MISSION_TYPE_MISSION)
             return
-        why = self._fence_of_flown_upload(up.items)
+        why = self._fence_of_flown_upload(mission)
         if why:  # the vehicle would fly it at once: the geofence is checked now
             # the item's x (horizontal) or z is out of range, as for the mission limits
             result = (mavlink.MAV_MISSION_INVALID_PARAM5_X if "HOR_DIST" in why
                       else mavlink.MAV_MISSION_INVALID_PARAM7)
-            self._done = (partner, up.count, result)
+            self._done = (partner, up.end, result)
             self.stats["uploads_rejected"] += 1
             self._refuse(partner, result,
                          f"mission rejected: flying MISSION, {why} (mission kept)",
                          mavlink.MAV_MISSION_TYPE_MISSION)
             return
-        self.store.replace(up.items)  # atomic: the executor sees the whole new mission
+        if up.partial:
+            self._store_partial(up, mission)
+        else:
+            self.store.replace(mission)  # atomic: the executor sees the whole new mission
         self.stats["uploads_accepted"] += 1
         self._ack(partner, mavlink.MAV_MISSION_ACCEPTED)
-        log.info("mission of %s accepted", counted(len(up.items), "item"))
+        if up.partial:
+            log.info("mission items %d-%d replaced (mission of %s)", up.first, up.end - 1,
+                     counted(len(mission), "item"))
+        else:
+            log.info("mission of %s accepted", counted(len(mission), "item"))
+
+    def _store_partial(self, up: _Upload, mission: list[StoredItem]) -> None:
+        """Store the mission a partial write made: a mission being flown (or paused) goes on
+        at the item it was at, as after MISSION_SET_CURRENT (braking and flying on from
+        there, the changed items as they are now); a mission not started yet stays so."""
+        ex = self.executor
+        started = len(self.store) > 0 and not ex.new_mission_pending
+        seq = ex.current_seq
+        self.store.replace(mission)
+        if started:
+            ex.set_current(min(seq, len(mission) - 1))
+
+    def _on_write_partial(self, m) -> None:
+        """MISSION_WRITE_PARTIAL_LIST: items ``start_index`` .. ``end_index`` of the stored
+        mission are uploaded again (MAVProxy's ``wp changealt``, ``wp move``, ``wp update``
+        ...): requested one by one as in an upload, validated, and replaced together when
+        the last one has arrived. ``start_index`` may be the mission's length (items
+        appended). Refused with MAV_MISSION_ERROR for an empty or reversed range or one that
+        starts beyond the mission's end (the message's own rule), NO_SPACE beyond
+        ``max_items``."""
+        if self._unsupported_type(m):
+            return
+        partner = self._partner(m)
+        up = self._upload
+        if up is not None and up.partner != partner:
+            self._refuse(partner, mavlink.MAV_MISSION_DENIED,
+                         "mission write refused: another upload is in progress",
+                         mavlink.MAV_MISSION_TYPE_MISSION)
+            return
+        self._upload = None  # the same client starting again: restart
+        self._done = None
+        base = self.store.items
+        start, end = int(m.start_index), int(m.end_index)
+        if not 0 <= start <= end or start > len(base):
+            self._refuse(partner, mavlink.MAV_MISSION_ERROR,
+                         f"mission write of items {start}-{end} refused: the range must "
+                         f"start at 0..{len(base)} and not end before it",
+                         mavlink.MAV_MISSION_TYPE_MISSION)
+            return
+        if end >= self.max_items:
+            self._refuse(partner, mavlink.MAV_MISSION_NO_SPACE,
+                         f"mission write of items {start}-{end} refused: at most "
+                         f"{counted(self.max_items, 'item')}",
+                         mavlink.MAV_MISSION_TYPE_MISSION)
+            return
+        count = max(len(base), end + 1)
+        self._upload = _Upload(partner, count, self._wall(), first=start, end=end + 1,
+                               base=base)
+        self._request(self._upload)
 
     def _on_ack(self, m) -> None:
         up = self._upload
@@ -361,6 +445,24 @@ class MissionServer:
         self._send(self._mav.mission_count_encode(p[0], p[1], len(self.store),
                                                   mavlink.MAV_MISSION_TYPE_MISSION))
 
+    def _on_request_partial(self, m) -> None:
+        """MISSION_REQUEST_PARTIAL_LIST: items ``start_index`` .. ``end_index`` (-1: to the
+        end) sent at once as MISSION_ITEM_INT; a range outside the mission gets MISSION_ACK
+        INVALID_SEQUENCE."""
+        if self._unsupported_type(m):
+            return
+        p = self._partner(m)
+        n = len(self.store)
+        start, end = int(m.start_index), int(m.end_index)
+        end = n - 1 if end == -1 else end
+        if not 0 <= start <= end < n:
+            self._refuse(p, mavlink.MAV_MISSION_INVALID_SEQUENCE,
+                         f"mission download of items {start}-{int(m.end_index)} refused: the "
+                         f"mission has {counted(n, 'item')}", mavlink.MAV_MISSION_TYPE_MISSION)
+            return
+        for seq in range(start, end + 1):
+            self._send_item(p, seq, as_int=True)
+
     def _on_request(self, m) -> None:
         if self._unsupported_type(m):
             return
@@ -371,14 +473,16 @@ class MissionServer:
                          f"mission download: item {m.seq} requested, the mission has "
                          f"{counted(len(items), 'item')}", mavlink.MAV_MISSION_TYPE_MISSION)
             return
-        as_int = m.get_type() == "MISSION_REQUEST_INT"
+        self._send_item(p, m.seq, as_int=m.get_type() == "MISSION_REQUEST_INT")
+
+    def _send_item(self, p: tuple[int, int], seq: int, as_int: bool) -> None:
         self.stats["items_sent"] += 1
         # ``current``: whether it is the item flown toward now (not the uploaded flag), but
         # ArduPilot's home row keeps its own (current 1 is how an upload marks it as home)
-        item = items[m.seq]
-        current = (item.current if m.seq == 0 and is_home_item(item, 0, self.origin[2])
-                   else int(m.seq == self.executor.current_seq))
-        self._send(item.encode(self._mav, m.seq, p[0], p[1], as_int, current=current))
+        item = self.store.items[seq]
+        current = (item.current if seq == 0 and is_home_item(item, 0, self.origin[2])
+                   else int(seq == self.executor.current_seq))
+        self._send(item.encode(self._mav, seq, p[0], p[1], as_int, current=current))
 
     # ------------------------------------------------------------------- clear / current
     def _on_clear_all(self, m) -> None:

@@ -558,6 +558,104 @@ def test_a_silent_client_is_cancelled_after_the_retries_and_nothing_changes(benc
     assert len(download(bench)) == len(old.items)
 
 
+# ------------------------------------------------------------------ partial lists
+def write_partial(bench: Bench, start: int, end: int, items: dict, max_steps: int = 3000):
+    """MISSION_WRITE_PARTIAL_LIST(start, end), then every requested item from ``items`` (seq
+    -> MissionItem), until a MISSION_ACK (what MAVProxy's ``wp changealt`` sends)."""
+    out = Upload()
+    bench.send(bench.client.mav.mission_write_partial_list_encode(1, 1, start, end, 0))
+    for _ in range(max_steps):
+        for m in bench.step():
+            kind = m.get_type()
+            if kind == "STATUSTEXT":
+                out.texts.append(m.text)
+            elif kind in ("MISSION_REQUEST_INT", "MISSION_REQUEST"):
+                out.requests.append((kind, m.seq))
+                bench.send(item_msg(bench.client.mav, items[m.seq], m.seq))
+            elif kind == "MISSION_ACK":
+                out.ack = m
+        if out.ack is not None:
+            return out
+    raise AssertionError(f"write_partial: no MISSION_ACK; requests {out.requests[-5:]}")
+
+
+def test_a_partial_write_replaces_only_its_items(bench):
+    # Given the square mission stored
+    square = load_mission(MISSIONS / "square.plan")
+    assert upload(bench, square.items).ack.type == M.MAV_MISSION_ACCEPTED
+    before = download(bench)
+    version = bench.executor.store.version
+    # When item 2 is written again at another altitude (MAVProxy's "wp changealt 2 1.5")
+    old = square.items[2]
+    changed = MissionItem(old.command, old.frame, old.param1, old.param2, old.param3,
+                          old.param4, old.lat_deg, old.lon_deg, 1.5)
+    w = write_partial(bench, 2, 2, {2: changed})
+    # Then only item 2 is requested, the write is ACCEPTED, the stored mission is one new
+    # version in which item 2 has the new altitude and every other item is byte for byte
+    # what it was
+    assert w.ack.type == M.MAV_MISSION_ACCEPTED, w.texts
+    assert w.requests == [("MISSION_REQUEST_INT", 2)]
+    assert bench.executor.store.version == version + 1
+    after = download(bench)
+    assert len(after) == len(before)
+    assert after[2].z == pytest.approx(1.5)
+    for k, (a, b) in enumerate(zip(before, after)):
+        if k != 2:
+            assert content(a, current=False) == content(b, current=False), k
+    # When items are appended at the end (start = the mission's length)
+    n = len(after)
+    extra = {n: square.items[1], n + 1: square.items[2]}
+    w = write_partial(bench, n, n + 1, extra)
+    assert w.ack.type == M.MAV_MISSION_ACCEPTED, w.texts
+    assert [seq for _, seq in w.requests] == [n, n + 1]
+    assert len(download(bench)) == n + 2
+
+
+@pytest.mark.parametrize("start, end, result", [
+    (5, 4, M.MAV_MISSION_ERROR),            # reversed
+    (99, 99, M.MAV_MISSION_ERROR),          # starts beyond the mission's end
+    (-1, 2, M.MAV_MISSION_ERROR),           # negative
+    (0, MAX_ITEMS, M.MAV_MISSION_NO_SPACE),  # beyond the limit
+])
+def test_a_partial_write_of_a_bad_range_is_refused_and_nothing_changes(bench, start, end,
+                                                                        result):
+    square = load_mission(MISSIONS / "square.plan")
+    assert upload(bench, square.items).ack.type == M.MAV_MISSION_ACCEPTED
+    version = bench.executor.store.version
+    w = write_partial(bench, start, end, {})
+    assert w.ack.type == result and w.requests == []
+    assert any("mission write" in t for t in w.texts), w.texts
+    assert bench.executor.store.version == version
+
+
+def test_a_partial_write_with_an_invalid_item_is_rejected_and_the_mission_stays(bench):
+    square = load_mission(MISSIONS / "square.plan")
+    assert upload(bench, square.items).ack.type == M.MAV_MISSION_ACCEPTED
+    before = download(bench)
+    old = square.items[2]
+    too_high = MissionItem(old.command, old.frame, old.param1, old.param2, old.param3,
+                           old.param4, old.lat_deg, old.lon_deg, 5000.0)
+    w = write_partial(bench, 2, 2, {2: too_high})
+    assert w.ack.type == M.MAV_MISSION_INVALID_PARAM7, w.texts
+    assert [content(m) for m in download(bench)] == [content(m) for m in before]
+
+
+def test_a_partial_request_sends_the_items_of_its_range(bench):
+    square = load_mission(MISSIONS / "square.plan")
+    assert upload(bench, square.items).ack.type == M.MAV_MISSION_ACCEPTED
+    full = download(bench)
+    n = len(full)
+    for start, end, want in ((1, 3, [1, 2, 3]), (2, 2, [2]), (n - 2, -1, [n - 2, n - 1])):
+        bench.send(bench.client.mav.mission_request_partial_list_encode(1, 1, start, end, 0))
+        got = of_type(bench.step(3), "MISSION_ITEM_INT")
+        assert [m.seq for m in got] == want
+        assert [content(m) for m in got] == [content(full[k]) for k in want]
+    bench.send(bench.client.mav.mission_request_partial_list_encode(1, 1, 2, n, 0))
+    got = bench.step(3)
+    assert not of_type(got, "MISSION_ITEM_INT")
+    assert of_type(got, "MISSION_ACK")[-1].type == M.MAV_MISSION_INVALID_SEQUENCE
+
+
 # ------------------------------------------------------------------ clear / current
 def test_clear_all_empties_the_mission(bench):
     mission = load_mission(MISSIONS / "square.plan")
@@ -859,3 +957,27 @@ def test_an_upload_during_a_flight_is_atomic(flying_bench):
     assert np.max(np.abs(np.diff(A, axis=0))) < 0.05  # nor in acceleration
     assert hover_point == pytest.approx([0.0, 0.0], abs=0.01)  # hover point
     assert n0 < ack_at
+
+
+def test_a_partial_write_in_flight_goes_on_at_the_current_item(flying_bench):
+    """Given the square flown, heading for item 3, When item 4 is written again (its corner
+    moved), Then the write is ACCEPTED, the vehicle goes on at item 3 (not from item 0, as
+    after a whole new mission), and it flies to the moved corner."""
+    b = flying_bench
+    square = load_mission(MISSIONS / "square.plan")
+    assert upload(b, square.items).ack.type == M.MAV_MISSION_ACCEPTED
+    _arm_and_start(b)
+    _fly_until(b, lambda x: x.executor.current_seq == 3, 60.0)
+    n0 = len(b.received)
+    old = square.items[4]
+    assert old.is_positional
+    moved = MissionItem(old.command, old.frame, old.param1, old.param2, old.param3,
+                        old.param4, old.lat_deg, old.lon_deg, old.alt_m + 0.5)
+    assert write_partial(b, 4, 4, {4: moved}).ack.type == M.MAV_MISSION_ACCEPTED
+    b.step(5)
+    assert b.executor.current_seq == 3
+    _fly_until(b, lambda x: x.executor.current_seq >= 5 or not x.commander.armed, 90.0)
+    reached = [m.seq for m in of_type(b.received[n0:], "MISSION_ITEM_REACHED")]
+    assert reached[:2] == [3, 4], reached
+    z = np.array(b.refs)[:, 1 + cl.R_POS + 2]
+    assert z.max() == pytest.approx(old.alt_m + 0.5, abs=0.05)

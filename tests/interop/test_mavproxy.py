@@ -287,6 +287,38 @@ def test_mavproxy_uploads_and_downloads_the_paper_spiral(stack_factory, mavproxy
             assert (x != x and y != y) or abs(x - y) <= tol, f"item {k} param{i + 1}: {x} vs {y}"
 
 
+def test_mavproxy_changes_one_waypoint_altitude_with_a_partial_write(stack_factory,
+                                                                     mavproxy_factory,
+                                                                     tmp_path):
+    from gcs_tools.missionfile import read_waypoints
+
+    # Given MAVProxy connected to the stack, the square mission loaded from its waypoints file
+    stack = stack_factory()
+    mp, *_ = _connect(mavproxy_factory, stack.client_port)
+    src = MISSIONS / "square.waypoints"
+    mark = mp.send(f"wp load {src}")
+    result = mp.expect(r"Got MISSION_ACK: TYPE_MISSION: (\w+)", 30.0, since=mark)[0].group(1)
+    assert result == "ACCEPTED", mp.tail()
+    # When changing the altitude of waypoint 4 (MISSION_WRITE_PARTIAL_LIST, then the items
+    # the vehicle requests)
+    mark = mp.send("wp changealt 4 2.0")
+    mp.expect(r"Changed alt for WPs 4:4 to 2.0", 10.0, since=mark)
+    result = mp.expect(r"Got MISSION_ACK: TYPE_MISSION: (\w+)", 30.0, since=mark)[0].group(1)
+    assert result == "ACCEPTED", mp.tail()
+    # Then the mission downloaded again has waypoint 4 at 2 m and every other item unchanged
+    # (the file's row 4; its items leave out the home row 0, so it is item 3 of them)
+    dst = tmp_path / "downloaded.waypoints"
+    mark = mp.send(f"wp save {dst}")
+    mp.expect(r"Saved (\d+) waypoints to", 30.0, since=mark)
+    sent, got = read_waypoints(src).items, read_waypoints(dst).items
+    assert len(got) == len(sent)
+    assert sent[3].alt_m == pytest.approx(1.0, abs=1e-5)
+    assert got[3].alt_m == pytest.approx(2.0, abs=1e-6)
+    for k, (a, b) in enumerate(zip(sent, got)):
+        if k != 3:
+            assert a.alt_m == pytest.approx(b.alt_m, abs=1e-5), k
+
+
 @pytest.mark.parametrize("identity", IDENTITIES)
 def test_mavproxy_mission_from_a_waypoints_file_does_not_fly_to_its_home_row(
         stack_factory, mavproxy_factory, identity):
