@@ -130,6 +130,8 @@ class GcsLink:
             **self.offboard.handlers,
             **self.ftp.handlers,
             "TIMESYNC": self._on_timesync,
+            "SET_GPS_GLOBAL_ORIGIN": self._on_set_gps_global_origin,
+            "LOG_REQUEST_LIST": self._on_log_request_list,
             **self.missions.handlers,  # the mission protocol
         }
         log.info("GCS link sysid %d (%s identity) on udp %s:%d, outputs %s", sysid, identity,
@@ -248,6 +250,25 @@ class GcsLink:
             log.warning("t=%.3f GCS lost: no heartbeat for %.1f s wall (%s)", self.t_s, timeout,
                         scale)
             self.statustext(SEV_WARNING, f"GCS heartbeat lost for {timeout:g} s")
+
+    def _on_set_gps_global_origin(self, m) -> None:
+        """SET_GPS_GLOBAL_ORIGIN: the origin is the autopilot's ``--origin``, shared with the
+        simulator's world frame and every mission and position report, so it is not moved;
+        the answer is GPS_GLOBAL_ORIGIN (what the message asks of a vehicle whether the origin
+        changed or not), and a STATUSTEXT when another origin was asked for."""
+        lat, lon, alt = self.origin
+        asked = (m.latitude * 1e-7, m.longitude * 1e-7, m.altitude * 1e-3)
+        if (round(asked[0] * 1e7), round(asked[1] * 1e7), round(asked[2] * 1e3)) != \
+                (round(lat * 1e7), round(lon * 1e7), round(alt * 1e3)):
+            self.statustext(SEV_WARNING, f"global origin not moved: it is fixed at {lat:.7f}, "
+                                         f"{lon:.7f}, {alt:.1f} m (--origin)")
+        for msg in self.telemetry.msg_gps_global_origin():
+            self._send(msg)
+
+    def _on_log_request_list(self, m) -> None:
+        """LOG_REQUEST_LIST: no onboard logs (the logs are the processes' files): one LOG_ENTRY
+        with ``num_logs`` 0, so that a log download page (QGC's) says so at once."""
+        self._send(self._tx.log_entry_encode(0, 0, 0, 0, 0))
 
     def _on_timesync(self, m) -> None:
         if m.tc1 == 0:  # a request: answer with our (sim) clock in ns, never 0 (at sim t = 0

@@ -37,6 +37,8 @@ ODOMETRY              off       (SET_MESSAGE_INTERVAL / REQUEST_MESSAGE, as PX4'
                                 rates, covariances unknown, estimator MOCAP, quality 100 (-1 lost)
 FLIGHT_INFORMATION    off       (as above; MAVSDK's Info asks for 1 Hz) flight_uuid = armings since
                                 start; UTC times 0 (unknown: no wall-clock date, as SYSTEM_TIME)
+GPS_GLOBAL_ORIGIN     off       on request and in answer to SET_GPS_GLOBAL_ORIGIN: the origin
+                                (``--origin``; fixed, a request to move it is refused by STATUSTEXT)
 AUTOPILOT_VERSION     off       on request; PROTOCOL_VERSION (300, MAVLink 2) on request
 STATUSTEXT            -         every commander message, every command refusal but of message
                                 intervals and requests (chunked > 50)
@@ -99,6 +101,7 @@ VFR_HUD = mavlink.MAVLINK_MSG_ID_VFR_HUD
 PROTOCOL_VERSION = 300  # not in pymavlink's common dialect: framed by _ProtocolVersionSpec
 ODOMETRY = mavlink.MAVLINK_MSG_ID_ODOMETRY
 FLIGHT_INFORMATION = mavlink.MAVLINK_MSG_ID_FLIGHT_INFORMATION
+GPS_GLOBAL_ORIGIN = mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN
 _UNKNOWN_COVARIANCE = [math.nan] + [0.0] * 20  # the first element NaN: unknown
 
 
@@ -125,6 +128,7 @@ DEFAULT_INTERVALS_S: dict[int, float] = {
     VFR_HUD: 1.0 / 4.0,
     HOME_POSITION: 2.0,     # as PX4 (0.5 Hz), and at once when the home changes
     ODOMETRY: -1.0,         # off, as in PX4's normal mode: on SET_MESSAGE_INTERVAL
+    GPS_GLOBAL_ORIGIN: -1.0,  # on request (MAVSDK's get_gps_global_origin)
     FLIGHT_INFORMATION: -1.0,
 }
 
@@ -251,6 +255,7 @@ class Telemetry:
             NAMED_VALUE_FLOAT: self._msg_named_values,
             VFR_HUD: self._msg_vfr_hud,
             HOME_POSITION: self.msg_home_position,
+            GPS_GLOBAL_ORIGIN: self.msg_gps_global_origin,
             AUTOPILOT_VERSION: self.msg_autopilot_version,
             PROTOCOL_VERSION: self.msg_protocol_version,
             mavlink.MAVLINK_MSG_ID_SYSTEM_TIME: self.msg_system_time,
@@ -355,7 +360,9 @@ class Telemetry:
             base |= mavlink.MAV_MODE_FLAG_AUTO_ENABLED  # the autopilot chooses the targets
         if c.armed:
             base |= mavlink.MAV_MODE_FLAG_SAFETY_ARMED
-        if c.failsafe:
+        if c.failsafe == "flight terminated":  # (commanded: DO_FLIGHTTERMINATION)
+            status = mavlink.MAV_STATE_FLIGHT_TERMINATION
+        elif c.failsafe:
             status = mavlink.MAV_STATE_CRITICAL
         else:
             status = mavlink.MAV_STATE_ACTIVE if c.armed else mavlink.MAV_STATE_STANDBY
@@ -366,7 +373,8 @@ class Telemetry:
     def _msg_sys_status(self) -> list:
         c = self.link.commander
         health = _SENSORS if c.estimate_ok else _SENSORS & ~_ESTIMATE_SENSORS
-        if c.armed or not c.preflight_ok()[0]:
+        # the pre-arm check bit: "always healthy when armed" (MAV_SYS_STATUS_PREARM_CHECK)
+        if not c.armed and not c.preflight_ok()[0]:
             health &= ~mavlink.MAV_SYS_STATUS_PREARM_CHECK
         # no geofence: report it healthy (as ArduPilot does) so clients see no breach
         health |= mavlink.MAV_SYS_STATUS_GEOFENCE
@@ -507,6 +515,13 @@ class Telemetry:
         x, y, z = ned3(home)
         return [self._tx.home_position_encode(lat, lon, alt, x, y, z, [1.0, 0.0, 0.0, 0.0],
                                               0.0, 0.0, 0.0, self._time_usec())]
+
+    def msg_gps_global_origin(self) -> list:
+        """GPS_GLOBAL_ORIGIN: the geodetic point of the world frame's origin (the autopilot's
+        ``--origin``), on request and in answer to SET_GPS_GLOBAL_ORIGIN."""
+        lat, lon, alt = self.link.origin
+        return [self._tx.gps_global_origin_encode(int(round(lat * 1e7)), int(round(lon * 1e7)),
+                                                  int(round(alt * 1e3)), self._time_usec())]
 
     def msg_autopilot_version(self) -> list:
         """AUTOPILOT_VERSION. flight_sw_version: our package version (generic identity) or

@@ -1334,3 +1334,68 @@ def test_the_quiet_frames_between_samples_send_exactly_what_a_full_pass_sends():
     finally:
         a.close()
         b.close()
+
+
+def test_a_flight_termination_shows_in_the_heartbeat_as_flight_termination(bench):
+    """Given a vehicle whose flight was terminated (DO_FLIGHTTERMINATION), Then its HEARTBEAT
+    says MAV_STATE_FLIGHT_TERMINATION (not CRITICAL, which a GCS-loss failsafe says), until a
+    reboot, after which it is STANDBY again."""
+    got = bench.step(260)
+    assert of_type(got, "HEARTBEAT")[-1].system_status == mavlink.MAV_STATE_STANDBY
+    assert bench.command(mavlink.MAV_CMD_DO_FLIGHTTERMINATION, 1.0)[0] == RESULT_ACCEPTED
+    got = bench.step(260)
+    assert {m.system_status for m in of_type(got, "HEARTBEAT")} == {
+        mavlink.MAV_STATE_FLIGHT_TERMINATION}
+    assert bench.command(mavlink.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN, 1.0)[0] == RESULT_ACCEPTED
+    got = bench.step(260)
+    assert of_type(got, "HEARTBEAT")[-1].system_status == mavlink.MAV_STATE_STANDBY
+
+
+def test_the_pre_arm_check_bit_is_healthy_while_armed(bench):
+    """MAV_SYS_STATUS_PREARM_CHECK is "always healthy when armed": Given the checks passing
+    on the ground, When the vehicle is armed, Then SYS_STATUS keeps the bit healthy (present
+    and enabled throughout)."""
+    bit = mavlink.MAV_SYS_STATUS_PREARM_CHECK
+    got = bench.step(260)
+    ok, why = bench.commander.preflight_ok()
+    s = of_type(got, "SYS_STATUS")[-1]
+    assert s.onboard_control_sensors_present & bit and s.onboard_control_sensors_enabled & bit
+    assert bool(s.onboard_control_sensors_health & bit) == ok, why
+    assert bench.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1.0, 21196.0)[0] == \
+        RESULT_ACCEPTED
+    got = bench.step(260)
+    sys_status = of_type(got, "SYS_STATUS")
+    assert sys_status and all(m.onboard_control_sensors_health & bit for m in sys_status)
+
+
+def test_the_global_origin_on_request_and_in_answer_to_a_set(bench):
+    """Given the link's origin, When a ground station asks for GPS_GLOBAL_ORIGIN (MAVSDK's
+    get_gps_global_origin), Then it gets the origin in degE7 and mm; When it asks to move it
+    (SET_GPS_GLOBAL_ORIGIN), Then the origin stays (shared with the simulator's world frame)
+    and the answer is GPS_GLOBAL_ORIGIN with it, and a STATUSTEXT saying why; the same origin
+    asked again gets no warning."""
+    lat, lon, alt = ORIGIN
+    want = (round(lat * 1e7), round(lon * 1e7), round(alt * 1e3))
+    result, got = bench.command(mavlink.MAV_CMD_REQUEST_MESSAGE,
+                                mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN)
+    assert result == RESULT_ACCEPTED
+    (o,) = of_type(got, "GPS_GLOBAL_ORIGIN")
+    assert (o.latitude, o.longitude, o.altitude) == want
+    bench.send(bench.client.mav.set_gps_global_origin_encode(1, want[0] + 10_000, want[1],
+                                                             want[2], 0))
+    got = bench.step(2)
+    (o,) = of_type(got, "GPS_GLOBAL_ORIGIN")
+    assert (o.latitude, o.longitude, o.altitude) == want
+    assert any("origin not moved" in t for t in texts(got))
+    bench.send(bench.client.mav.set_gps_global_origin_encode(1, *want, 0))
+    got = bench.step(2)
+    assert len(of_type(got, "GPS_GLOBAL_ORIGIN")) == 1
+    assert not any("origin" in t for t in texts(got))
+
+
+def test_a_log_list_request_is_answered_with_no_logs(bench):
+    """LOG_REQUEST_LIST (QGC's log download page) gets one LOG_ENTRY with num_logs 0 at once
+    (there are no onboard logs) instead of a wait for the client's timeout."""
+    bench.send(bench.client.mav.log_request_list_encode(1, 1, 0, 0xFFFF))
+    (e,) = of_type(bench.step(2), "LOG_ENTRY")
+    assert (e.num_logs, e.size) == (0, 0)
