@@ -111,6 +111,12 @@ COMMANDER_PARAMS: tuple[tuple[ParamSpec, str], ...] = (
 LINK_PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("COM_GCS_TIMEOUT", 5.0, 0.5, 600.0, "s",
               "GCS loss: no HEARTBEAT from a ground station for this long (wall clock)"),
+    ParamSpec("SIM_BAT_DRAIN", 60.0, 0.0, 86400.0, "s",
+              "simulated battery (autopilot/battery.py): sim time armed from full to empty; "
+              "0 = never drains; full again when disarmed"),
+    ParamSpec("SIM_BAT_MIN_PCT", 50.0, 0.0, 100.0, "%",
+              "simulated battery: the charge stops falling at this"),
+    ParamSpec("BAT1_N_CELLS", 3, 1, 14, "", "simulated battery: LiPo cells in series", True),
 )
 
 _GAIN, _COMMANDER, _LOCAL = 0, 1, 2

@@ -32,6 +32,9 @@ NAMED_VALUE_FLOAT     10 Hz     SWG_ALPHA, SWG_BETA (rad), ERR_X/Y/Z (m), DHAT_X
                                 WNORM_X, SAT, ROPE (0 on ground, 1 taut, 2 slack): controller internals on the controller's own
                                 axes (x east, y north, z up, as in ``core.D``)
 HOME_POSITION         0.5 Hz    as PX4; also on request and at once whenever the home changes
+BATTERY_STATUS        0.5 Hz    the simulated battery (:mod:`autopilot.battery`): cell voltages,
+                                remaining %; current and consumption unknown (-1). SYS_STATUS
+                                carries its pack voltage and remaining % too
 ODOMETRY              off       (SET_MESSAGE_INTERVAL / REQUEST_MESSAGE, as PX4's normal mode)
                                 the estimate: LOCAL_NED position, attitude, body FRD velocity and
                                 rates, covariances unknown, estimator MOCAP, quality 100 (-1 lost)
@@ -68,6 +71,7 @@ from qball_common.frames import (euler_enu_flu_to_ned_frd, quat_from_euler,
 from qball_common.geodesy import LocalGeodetic as _LocalGeodetic
 from qball_common.signing import sign_frame
 
+from ..battery import BatteryState, battery_state
 from ..commander import Mode
 from ..control import layout as cl
 from ..hil import Mav2Encoder
@@ -102,6 +106,8 @@ PROTOCOL_VERSION = 300  # not in pymavlink's common dialect: framed by _Protocol
 ODOMETRY = mavlink.MAVLINK_MSG_ID_ODOMETRY
 FLIGHT_INFORMATION = mavlink.MAVLINK_MSG_ID_FLIGHT_INFORMATION
 GPS_GLOBAL_ORIGIN = mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN
+BATTERY_STATUS = mavlink.MAVLINK_MSG_ID_BATTERY_STATUS
+INT16_MAX = 0x7FFF  # BATTERY_STATUS temperature: unknown
 _UNKNOWN_COVARIANCE = [math.nan] + [0.0] * 20  # the first element NaN: unknown
 
 
@@ -127,6 +133,7 @@ DEFAULT_INTERVALS_S: dict[int, float] = {
     NAMED_VALUE_FLOAT: 1.0 / 10.0,
     VFR_HUD: 1.0 / 4.0,
     HOME_POSITION: 2.0,     # as PX4 (0.5 Hz), and at once when the home changes
+    BATTERY_STATUS: 2.0,    # as PX4 (0.5 Hz)
     ODOMETRY: -1.0,         # off, as in PX4's normal mode: on SET_MESSAGE_INTERVAL
     GPS_GLOBAL_ORIGIN: -1.0,  # on request (MAVSDK's get_gps_global_origin)
     FLIGHT_INFORMATION: -1.0,
@@ -238,6 +245,7 @@ class Telemetry:
         self._hb_state = None  # (armed, mode, failsafe) of the last HEARTBEAT sent
         self._t_moved_wall = -math.inf  # wall time at which sim time last advanced
         self._home_sent: tuple[float, float, float] | None = None
+        self._armed_since_s: float | None = None  # sim time of the arming, None disarmed
         #: message id -> its stream (interval, next sample); SET_MESSAGE_INTERVAL changes them
         self.streams = {i: _Stream(i, v) for i, v in DEFAULT_INTERVALS_S.items()}
         #: message id -> builder of every message this link sends on its own or on request
@@ -256,6 +264,7 @@ class Telemetry:
             VFR_HUD: self._msg_vfr_hud,
             HOME_POSITION: self.msg_home_position,
             GPS_GLOBAL_ORIGIN: self.msg_gps_global_origin,
+            BATTERY_STATUS: self._msg_battery_status,
             AUTOPILOT_VERSION: self.msg_autopilot_version,
             PROTOCOL_VERSION: self.msg_protocol_version,
             mavlink.MAVLINK_MSG_ID_SYSTEM_TIME: self.msg_system_time,
@@ -275,6 +284,10 @@ class Telemetry:
         self._t_last_update = t_s
         self._t_s = t_s
         c = self.link.commander
+        if not c.armed:
+            self._armed_since_s = None
+        elif self._armed_since_s is None:  # (the simulated battery drains from here)
+            self._armed_since_s = t_s
         hb_state = (c.armed, c.mode, c.failsafe)
         home = c.home_enu_m
         home = (float(home[0]), float(home[1]), float(home[2]))
@@ -378,9 +391,30 @@ class Telemetry:
             health &= ~mavlink.MAV_SYS_STATUS_PREARM_CHECK
         # no geofence: report it healthy (as ArduPilot does) so clients see no breach
         health |= mavlink.MAV_SYS_STATUS_GEOFENCE
-        return [self._tx.sys_status_encode(_SENSORS, _SENSORS, health, 0, UINT16_MAX, -1, -1,
+        bat = self.battery()
+        return [self._tx.sys_status_encode(_SENSORS, _SENSORS, health, 0,
+                                           int(round(bat.voltage_v * 1000.0)), -1,
+                                           int(round(bat.remaining_frac * 100.0)),
                                            0, min(self.link.stats["rx_bad"], UINT16_MAX),
                                            0, 0, 0, 0)]
+
+    def battery(self) -> BatteryState:
+        """The simulated battery now (:mod:`autopilot.battery`; SIM_BAT_* parameters)."""
+        armed_s = 0.0 if self._armed_since_s is None else self._t_s - self._armed_since_s
+        p = self.link.params
+        return battery_state(armed_s, p.get("SIM_BAT_DRAIN"), p.get("SIM_BAT_MIN_PCT") / 100.0,
+                             int(p.get("BAT1_N_CELLS")))
+
+    def _msg_battery_status(self) -> list:
+        bat = self.battery()
+        cell_mv = int(round(bat.cell_v * 1000.0))
+        n = min(bat.n_cells, 14)
+        cells = [cell_mv] * min(n, 10) + [UINT16_MAX] * (10 - min(n, 10))
+        ext = [cell_mv] * (n - 10) + [0] * (4 - max(0, n - 10))  # cells 11-14 (0: none)
+        return [self._tx.battery_status_encode(
+            0, mavlink.MAV_BATTERY_FUNCTION_ALL, mavlink.MAV_BATTERY_TYPE_LIPO, INT16_MAX,
+            cells, -1, -1, -1, int(round(bat.remaining_frac * 100.0)), 0,
+            mavlink.MAV_BATTERY_CHARGE_STATE_OK, ext, 0, 0)]
 
     def _attitude_ned(self) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
         E = self.link.core.E

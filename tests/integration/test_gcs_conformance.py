@@ -247,7 +247,7 @@ def test_get_message_interval_reports_the_interval_the_stream_is_sent_at(
     assert message_interval_us(gcs, LOCAL_POSITION_NED) == -1
     set_interval(gcs, LOCAL_POSITION_NED, 0)
     assert message_interval_us(gcs, LOCAL_POSITION_NED) == 33_333  # 30 Hz
-    assert message_interval_us(gcs, M.MAVLINK_MSG_ID_BATTERY_STATUS) == 0
+    assert message_interval_us(gcs, M.MAVLINK_MSG_ID_DISTANCE_SENSOR) == 0
 
 
 # ================================================================================================

@@ -367,7 +367,7 @@ def test_set_message_interval_changes_disables_and_restores_a_rate(bench):
     assert result == RESULT_ACCEPTED
     assert of_type(got, "MESSAGE_INTERVAL")[0].interval_us == 100_000
     # a message the vehicle never streams: 0, "not available"; no message id at all: DENIED
-    bat = mavlink.MAVLINK_MSG_ID_BATTERY_STATUS
+    bat = mavlink.MAVLINK_MSG_ID_DISTANCE_SENSOR  # (no range finder)
     result, got = bench.command(mavlink.MAV_CMD_GET_MESSAGE_INTERVAL, bat)
     assert result == RESULT_ACCEPTED
     assert [(m.message_id, m.interval_us) for m in of_type(got, "MESSAGE_INTERVAL")] == [(bat, 0)]
@@ -457,7 +457,7 @@ def test_refused_message_interval_requests_are_not_said_but_other_refusals_are(b
     send: MAVSDK and QGC ask for several at connection) is answered by its COMMAND_ACK alone,
     as PX4; each was broadcast as a STATUSTEXT WARNING to every ground station. Other refusals
     are still said."""
-    bat = mavlink.MAVLINK_MSG_ID_BATTERY_STATUS
+    bat = mavlink.MAVLINK_MSG_ID_DISTANCE_SENSOR  # (no range finder)
     for command, params in ((mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, (bat, 1_000_000)),
                             (mavlink.MAV_CMD_REQUEST_MESSAGE, (bat,)),
                             (mavlink.MAV_CMD_GET_MESSAGE_INTERVAL, (-5,))):
@@ -1399,3 +1399,47 @@ def test_a_log_list_request_is_answered_with_no_logs(bench):
     bench.send(bench.client.mav.log_request_list_encode(1, 1, 0, 0xFFFF))
     (e,) = of_type(bench.step(2), "LOG_ENTRY")
     assert (e.num_logs, e.size) == (0, 0)
+
+
+def test_the_simulated_battery_drains_while_armed_and_is_full_when_disarmed(bench):
+    """The simulated battery (autopilot/battery.py): Given SIM_BAT_DRAIN 20 s and
+    SIM_BAT_MIN_PCT 60, When the vehicle is armed for 12 s of sim time, Then BATTERY_STATUS
+    and SYS_STATUS fall from 100 % (3 cells at 4.05 V) by 5 % per sim second to 60 % and stay
+    there, the cell voltage linear in the charge; When it is disarmed, Then it is full again;
+    with SIM_BAT_DRAIN 0 it never falls; BAT1_N_CELLS sets the cells reported."""
+    from autopilot.battery import CELL_V_CHARGED, CELL_V_EMPTY
+
+    p = bench.params
+    p.set("SIM_BAT_DRAIN", 20.0)
+    p.set("SIM_BAT_MIN_PCT", 60.0)
+    got = bench.step(600)
+    b = of_type(got, "BATTERY_STATUS")[-1]
+    assert b.voltages[:4] == [4050, 4050, 4050, 0xFFFF] and b.battery_remaining == 100
+    s = of_type(got, "SYS_STATUS")[-1]
+    assert (s.voltage_battery, s.battery_remaining, s.current_battery) == (12150, 100, -1)
+    assert bench.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1.0, 21196.0)[0] == \
+        RESULT_ACCEPTED
+    t_arm = bench.t_s
+    got = bench.step(int(12.0 / DT_S))
+    samples = of_type(got, "BATTERY_STATUS")
+    assert len(samples) in (6, 7)  # 0.5 Hz over 12 s, on the 2 s grid of sim time
+    # the k-th sample at the k-th grid point after the arming: armed 2k + 2 - (t_arm mod 2) s
+    want = [max(60, 100 - 5 * (2 * k + 2 - (t_arm % 2.0))) for k in range(len(samples))]
+    assert [m.battery_remaining for m in samples] == pytest.approx(want, abs=1)
+    assert samples[-1].battery_remaining == 60
+    frac = samples[-1].battery_remaining / 100.0
+    assert samples[-1].voltages[0] == round(1000 * (CELL_V_EMPTY + frac * (CELL_V_CHARGED
+                                                                           - CELL_V_EMPTY)))
+    assert of_type(got, "SYS_STATUS")[-1].battery_remaining == 60
+    assert bench.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0.0, 21196.0)[0] == \
+        RESULT_ACCEPTED
+    got = bench.step(600)
+    assert of_type(got, "BATTERY_STATUS")[-1].battery_remaining == 100
+    p.set("SIM_BAT_DRAIN", 0.0)
+    p.set("BAT1_N_CELLS", 4)
+    assert bench.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1.0, 21196.0)[0] == \
+        RESULT_ACCEPTED
+    got = bench.step(int(5.0 / DT_S))
+    b = of_type(got, "BATTERY_STATUS")[-1]
+    assert b.battery_remaining == 100 and b.voltages[:5] == [4050] * 4 + [0xFFFF]
+    assert of_type(got, "SYS_STATUS")[-1].voltage_battery == 16200

@@ -321,6 +321,27 @@ def test_mavsdk_health_says_ready_to_fly_when_arming_would_succeed(stack_factory
     run(scenario())
 
 
+def test_mavsdk_reads_the_simulated_battery_and_the_global_origin(stack_factory):
+    """Given the stack on the ground, Then MAVSDK's battery is the simulated 3-cell pack, full
+    (3 x 4.05 V, 100 %: it read 65.5 V from SYS_STATUS's "unknown" before there was one), and
+    ``get_gps_global_origin`` (REQUEST_MESSAGE GPS_GLOBAL_ORIGIN: it was DENIED) gives the
+    origin both processes use."""
+    stack = stack_factory()
+
+    async def scenario():
+        async with Client(stack.client_port) as c:
+            bat = await until(c.telemetry.battery, lambda b: b.voltage_v > 0.0, 10.0,
+                              "a battery reading")
+            assert bat.voltage_v == pytest.approx(3 * 4.05, abs=0.01)
+            assert bat.remaining_percent == pytest.approx(100.0, abs=0.5)
+            origin = await call(c.telemetry.get_gps_global_origin(), 10.0)
+            assert origin.latitude_deg == pytest.approx(ORIGIN[0], abs=1e-7)
+            assert origin.longitude_deg == pytest.approx(ORIGIN[1], abs=1e-7)
+            assert origin.altitude_m == pytest.approx(ORIGIN[2], abs=1e-3)
+
+    run(scenario())
+
+
 def test_mavsdk_mission_raw_round_trip_of_the_paper_spiral(stack_factory):
     stack = stack_factory()
     plan = MISSIONS / "paper_spiral.plan"
