@@ -9,7 +9,9 @@ flight produces, so the two can be compared directly.
 Size limit. The file would otherwise grow without bound (336 bytes per HIL step: 84 kB per
 second of sim time at 250 Hz, 302 MB per hour). A writer with ``max_bytes`` stops at that size:
 the row that would pass it and every later one are dropped, one warning says so (the flight
-goes on), and the header's flags get :data:`FLAG_SIZE_LIMIT`, which the reader reports. It
+goes on), and the header's flags get :data:`FLAG_SIZE_LIMIT`, which the reader reports. A
+write that fails (a full disk, an I/O error) ends the log the same way, with one warning
+naming the error: the flight goes on, and the reader reads the rows that were written. It
 stops rather than rotating to numbered files so that a log is always one file holding the
 start of the flight (take-off, the mission), readable as it is by the reader and by
 ``qball-gcs report``. ``qball-sitl --truth-log-max-mb`` sets the limit (default
@@ -52,7 +54,8 @@ class TruthLogWriter:
         self._fh.write(MAGIC + struct.pack("<II", ROW, 0))
         self._row = np.empty(ROW)
         self.rows = 0  # rows written
-        self.stopped = False  # the size limit was reached: nothing more is written
+        self.stopped = False  # the size limit was reached (or a write failed): nothing more
+        self.error: OSError | None = None  # the write that failed, if one did
 
     def write(self, X: np.ndarray, aux: np.ndarray, u: np.ndarray) -> bool:
         """Append one row; False (and nothing written) once the size limit is reached."""
@@ -65,22 +68,40 @@ class TruthLogWriter:
         r[0:ly.N_STATE] = X
         r[ly.N_STATE:ly.N_STATE + ly.N_AUX] = aux
         r[ly.N_STATE + ly.N_AUX:] = u
-        self._fh.write(r.tobytes())
+        try:
+            self._fh.write(r.tobytes())
+        except OSError as exc:  # a full disk, an I/O error: the log ends, the flight goes on
+            self._fail(exc)
+            return False
         self.rows += 1
         return True
 
+    def _fail(self, exc: OSError) -> None:
+        self.stopped = True
+        self.error = exc
+        log.warning("truth log %s: %s after %d rows: no more rows are written, the flight "
+                    "goes on (the file ends at its last whole row)", self.path, exc, self.rows)
+
     def _stop(self) -> None:
         self.stopped = True
-        self._fh.seek(12)
-        self._fh.write(struct.pack("<I", FLAG_SIZE_LIMIT))
-        self._fh.seek(0, 2)
-        self._fh.flush()
+        try:
+            self._fh.seek(12)
+            self._fh.write(struct.pack("<I", FLAG_SIZE_LIMIT))
+            self._fh.seek(0, 2)
+            self._fh.flush()
+        except OSError as exc:
+            self._fail(exc)
+            return
         log.warning("truth log %s reached its size limit of %.6g MB after %d rows: no more "
                     "rows are written, the flight goes on (raise --truth-log-max-mb to keep "
                     "more)", self.path, self._max_bytes / 1e6, self.rows)
 
     def close(self) -> None:
-        self._fh.close()
+        try:
+            self._fh.close()
+        except OSError as exc:  # the last buffered rows could not be written
+            if self.error is None:
+                self._fail(exc)
 
 
 def read_truth_log(path: str | Path, dt_s: float = 1e-3) -> FlightLog:

@@ -143,15 +143,32 @@ class Transport:
             self._sock.close()
         finally:
             if self._tlog is not None:
-                self._tlog.close()
+                try:
+                    self._tlog.close()
+                except OSError as exc:  # (the last buffered bytes: a full disk)
+                    log.warning("tlog %s: %s (its last messages are lost)", self._tlog.name, exc)
                 self._tlog = None
+
+    def _tlog_write(self, buf: bytes) -> None:
+        """One message into the tlog, stamped with the wall clock in µs. A write that fails
+        (a full disk, an I/O error) ends the tlog with one warning: the link and the flight go
+        on without it."""
+        try:
+            self._tlog.write(struct.pack(">Q", int(time.time() * 1e6)) + buf)
+        except OSError as exc:
+            log.warning("t=%.3f tlog %s: %s; no more messages are logged, the flight goes on",
+                        self.t_s, self._tlog.name, exc)
+            try:
+                self._tlog.close()
+            except OSError:
+                pass
+            self._tlog = None
 
     # ---------------------------------------------------------------------- sending
     def send_all(self, msgs) -> None:
         """Frame ``msgs`` (pymavlink messages or anything with ``pack(mav)``) in order and send
         them to every destination, concatenated into datagrams of at most MAX_DATAGRAM_BYTES."""
         tx = self.tx
-        tlog = self._tlog
         datagrams = []
         part: list[bytes] = []
         size = n = 0
@@ -163,8 +180,8 @@ class Transport:
                 continue
             tx.seq = (tx.seq + 1) & 0xFF
             n += 1
-            if tlog is not None:
-                tlog.write(struct.pack(">Q", int(time.time() * 1e6)) + buf)
+            if self._tlog is not None:
+                self._tlog_write(buf)
             if part and size + len(buf) > MAX_DATAGRAM_BYTES:
                 datagrams.append(b"".join(part))
                 part, size = [], 0
@@ -239,5 +256,5 @@ class Transport:
         for m in good:
             self.stats["rx_msgs"] += 1
             if self._tlog is not None:
-                self._tlog.write(struct.pack(">Q", int(time.time() * 1e6)) + bytes(m.get_msgbuf()))
+                self._tlog_write(bytes(m.get_msgbuf()))
             self._on_message(m, wall_now_s)
