@@ -84,7 +84,7 @@ def decode_sample(key: str, payload: bytes):
             kind, schema = kinds.get(leaf, ("campaign", None))
             try:
                 msg = json.loads(bytes(payload))
-            except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            except (json.JSONDecodeError, UnicodeDecodeError, RecursionError) as exc:
                 raise ValueError(f"{key}: not JSON ({exc})") from None
             if not isinstance(msg, dict) or (schema and msg.get("schema") != schema):
                 raise ValueError(f"{key}: expected schema {schema}, got "
@@ -125,7 +125,7 @@ class BusClient:
     def _on_ack(self, sample) -> None:
         try:
             msg = json.loads(sample.payload.to_bytes())
-        except (json.JSONDecodeError, UnicodeDecodeError):
+        except (json.JSONDecodeError, UnicodeDecodeError, RecursionError):
             return
         if isinstance(msg, dict) and isinstance(msg.get("id"), str):
             with self._cv:

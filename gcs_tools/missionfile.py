@@ -444,6 +444,9 @@ def read_plan(path: PathLike) -> Mission:
     except json.JSONDecodeError as exc:
         raise MissionFileError(f"{name}:{exc.lineno}: not valid JSON: {exc.msg}",
                                path=name, line=exc.lineno, field="json") from None
+    except RecursionError:
+        raise MissionFileError(f"{name}: not valid JSON: nested too deeply", path=name,
+                               field="json") from None
     if not isinstance(doc, dict):
         raise _plan_error(name, "top level", "expected a JSON object")
     file_type = _require(doc, "fileType", (str,), name, "")

@@ -89,6 +89,8 @@ def parse_command(kind: str, payload: bytes) -> dict:
         msg = json.loads(bytes(payload).decode("utf-8"))
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise ValueError(f"command is not JSON: {exc}") from None
+    except RecursionError:
+        raise ValueError("command is not JSON: nested too deeply") from None
     if not isinstance(msg, dict):
         raise ValueError("command must be a JSON object")
     cid = msg.get("id")

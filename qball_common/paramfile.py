@@ -56,6 +56,11 @@ def _read_toml(path: Path) -> list[tuple[str, str, object]]:
         raise ValueError(f"cannot read parameter file {path}: {exc}") from exc
     except tomllib.TOMLDecodeError as exc:
         raise ValueError(f"{path}: invalid TOML: {exc}") from exc
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"{path}: invalid TOML: not UTF-8 text ({exc.reason} at byte "
+                         f"{exc.start})") from None
+    except RecursionError:
+        raise ValueError(f"{path}: invalid TOML: nested too deeply") from None
     table = data["params"] if isinstance(data.get("params"), dict) else data
     out = []
     for name, value in table.items():

@@ -255,8 +255,8 @@ def load_grid(spec: str) -> Grid:
     if not path.is_file():
         raise GridError(f"--grid {spec!r}: neither a built-in grid ({', '.join(BUILTIN_GRIDS)}) "
                         f"nor a file")
-    text = path.read_text(encoding="utf-8")
     try:
+        text = path.read_text(encoding="utf-8")
         if path.suffix.lower() == ".json":
             data = json.loads(text)
         else:

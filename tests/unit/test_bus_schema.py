@@ -56,6 +56,8 @@ def test_commands_are_validated_naming_the_field():
         ok = parse_command("gust", json.dumps({"schema": "qball.cmd.gust/1", "peak_m_s": 3,
                                                "direction_to_deg": 0, when: 1e6}).encode())
         assert ok["args"][when] == 1e6
+    with pytest.raises(ValueError, match="command is not JSON: nested too deeply"):
+        parse_command("gust", b"[" * 100_000 + b"]" * 100_000)
     with pytest.raises(ValueError, match="at most 64 characters"):
         parse_command("wind", json.dumps({"schema": "qball.cmd.wind/1", "id": "x" * 65,
                                           "mean_speed_m_s": 1}).encode())

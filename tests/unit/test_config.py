@@ -100,6 +100,26 @@ def test_not_toml_and_missing_file(tmp_path):
         load_config(tmp_path / "missing.toml")
 
 
+def test_not_utf8_and_too_deep_are_config_errors_naming_the_file(tmp_path):
+    """Given a file that is not UTF-8 text, or TOML nested beyond the parser's recursion, when
+    it is loaded as a config or as a parameter file, then the error names the file and the
+    problem (no UnicodeDecodeError or RecursionError escapes)."""
+    from qball_common.paramfile import read_param_file
+
+    binary = tmp_path / "binary.toml"
+    binary.write_bytes(b"\xff\xfe[wind]\nmean_speed_m_s = 1\n")
+    deep = tmp_path / "deep.toml"
+    deep.write_text("a = " + "[" * 5000 + "]" * 5000 + "\n")
+    with pytest.raises(ConfigError, match=r"binary.toml: not valid TOML: not UTF-8 text"):
+        load_config(binary)
+    with pytest.raises(ConfigError, match=r"deep.toml: not valid TOML: nested too deeply"):
+        load_config(deep)
+    with pytest.raises(ValueError, match=r"binary.toml: invalid TOML: not UTF-8 text"):
+        read_param_file(binary)
+    with pytest.raises(ValueError, match=r"deep.toml: invalid TOML: nested too deeply"):
+        read_param_file(deep)
+
+
 @pytest.mark.parametrize("section, values, field", [
     ("payload", {"rope_length_m": float("nan")}, "payload.rope_length_m"),
     ("payload", {"rope_length_m": -0.4}, "payload.rope_length_m"),

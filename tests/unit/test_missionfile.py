@@ -328,6 +328,7 @@ def without(key):
     ("text", "expected"),
     [
         ('{"fileType": "Plan",\n "version": 1,,}', "bad.plan:2: not valid JSON"),
+        ("[" * 100_000 + "]" * 100_000, "bad.plan: not valid JSON: nested too deeply"),
         (json.dumps({**plan_doc(), "fileType": "GeoFence"}), "fileType: expected 'Plan'"),
         (json.dumps({k: v for k, v in plan_doc().items() if k != "mission"}),
          "mission: missing key"),
@@ -351,7 +352,7 @@ def without(key):
          "mission.items[1].params[0]: DO_JUMP target doJumpId 9.0 matches no item"),
         (broken_item(frame=3.5), "mission.items[1].frame: expected an integer"),
     ],
-    ids=["json", "filetype", "no-mission", "no-items", "no-home", "home-short",
+    ids=["json", "json-deep", "filetype", "no-mission", "no-items", "no-home", "home-short",
          "mission-version", "no-command", "autocontinue", "params-6", "param-text",
          "lat-null", "complex", "unknown-type", "jump-id", "frame-float"],
 )
