@@ -146,6 +146,8 @@ class SimParams:
 
 @dataclass(frozen=True)
 class InitialParams:
+    #: where the vehicle starts, m ENU about the world origin: |x|, |y| at most
+    #: INITIAL_HORIZONTAL_MAX_M, z in [0, INITIAL_ALT_MAX_M] (0: on the ground)
     position_enu_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
     yaw_rad: float = _f(0.0)
     payload: str = _f("ground", doc="'ground' (resting below the vehicle) or 'hanging'")
@@ -265,10 +267,22 @@ def _build(cls, data: Any, prefix: str):
     return obj
 
 
+#: the start position's bounds, m: the world the motion capture and the HIL frames describe
+#: (positions travel as float32 and int32 mm), and no start below the ground (z = 0)
+INITIAL_HORIZONTAL_MAX_M = 10_000.0
+INITIAL_ALT_MAX_M = 1_000.0
+
+
 def _validate_cross(obj, prefix: str) -> None:
     if isinstance(obj, InitialParams):
         if obj.payload not in ("ground", "hanging"):
             raise ConfigError(f"{prefix}payload must be 'ground' or 'hanging', got {obj.payload!r}")
+        x, y, z = obj.position_enu_m
+        if max(abs(x), abs(y)) > INITIAL_HORIZONTAL_MAX_M or not 0.0 <= z <= INITIAL_ALT_MAX_M:
+            raise ConfigError(
+                f"{prefix}position_enu_m must have |x|, |y| <= {INITIAL_HORIZONTAL_MAX_M:g} m "
+                f"and 0 <= z <= {INITIAL_ALT_MAX_M:g} m (z = 0: on the ground), got "
+                f"{list(obj.position_enu_m)!r}")
     if (isinstance(obj, EnvironmentParams)
             and obj.ground_friction_kinetic > obj.ground_friction_static):
         raise ConfigError(

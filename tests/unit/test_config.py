@@ -274,3 +274,18 @@ def test_replace_takes_the_compass_direction_the_wind_comes_from():
     from qball_flights.inprocess import paper_config
     assert paper_config("strong", 0, wind={"direction_from_deg": 90.0}).wind.direction_to_deg \
         == pytest.approx(-180.0)
+
+
+@pytest.mark.parametrize("pos", [[1e7, 0, 0], [0, -20_000, 0], [0, 0, 1e9], [0, 0, -5],
+                                 [1e300, 0, 0]])
+def test_a_start_position_outside_the_world_names_the_field(tmp_path, pos):
+    """Given [initial] position_enu_m far outside the world the HIL frames can describe, or
+    below the ground, when the config is loaded, then ConfigError names the field and its
+    bounds (the simulator crashed encoding the first frame before)."""
+    path = _write(tmp_path, f"[initial]\nposition_enu_m = {pos!r}\n".replace("'", ""))
+    with pytest.raises(ConfigError, match=r"initial.position_enu_m must have \|x\|, \|y\| <= "
+                                          r"10000 m and 0 <= z <= 1000 m"):
+        load_config(path)
+    assert load_config(_write(tmp_path, "[initial]\nposition_enu_m = [9999.0, -9999.0, "
+                                        "1000.0]\n")).initial.position_enu_m == (
+        9999.0, -9999.0, 1000.0)
