@@ -32,7 +32,7 @@ from qball_common import shipped
 from qball_common.controllers import CONTROLLERS
 from qball_common.wind import setting_help
 
-from gcs_tools.errors import print_error, run_command
+from gcs_tools.errors import print_error, run_command, sigterm_interrupts
 from qball_common.wording import counted
 
 PROG = "qball-gcs"
@@ -854,7 +854,7 @@ def cmd_fly(args) -> int:
                      f"{'armed' if st.armed else 'disarmed'}")
         # SIGTERM (a CI job's timeout, a service manager) is an interrupt too: the vehicle is
         # made safe, not left flying the mission without its ground station
-        previous = _sigterm_interrupts()
+        previous = sigterm_interrupts()
         try:
             fly(conn, mission, opts, console)
         except KeyboardInterrupt:
@@ -863,19 +863,6 @@ def cmd_fly(args) -> int:
             if previous is not None:
                 signal.signal(signal.SIGTERM, previous)
     return 0
-
-
-def _sigterm_interrupts():
-    """SIGTERM raises KeyboardInterrupt from now on (main thread only); the old handler, or
-    None when it could not be set."""
-    import threading
-
-    def _raise(signum, frame):
-        raise KeyboardInterrupt()
-
-    if threading.current_thread() is not threading.main_thread():
-        return None
-    return signal.signal(signal.SIGTERM, _raise)
 
 
 def _fly_interrupted(conn, console, *, hold: bool) -> int:

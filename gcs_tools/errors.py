@@ -2,13 +2,16 @@
 script built on it (``qball-gcs``, ``qball-paper-flight``): 0 done, 1 a failure the user did
 not cause (:class:`GcsError`: no answer, a refusal, a file that cannot be written), 2 bad
 usage or an input that cannot be used (:class:`InputError` and the command's own usage
-errors), 130 interrupted. Each error prints one line, ``PROG: error: ...``."""
+errors), 130 interrupted (SIGINT, Ctrl-C, or SIGTERM: a CI job's timeout, a service manager).
+Each error prints one line, ``PROG: error: ...``."""
 from __future__ import annotations
 
+import signal
 import sys
+import threading
 from typing import Callable
 
-__all__ = ["GcsError", "InputError", "print_error", "run_command"]
+__all__ = ["GcsError", "InputError", "print_error", "run_command", "sigterm_interrupts"]
 
 
 class GcsError(Exception):
@@ -23,10 +26,32 @@ def print_error(prog: str, msg: str) -> None:
     print(f"{prog}: error: {msg}", file=sys.stderr)
 
 
+def sigterm_interrupts():
+    """SIGTERM raises KeyboardInterrupt from now on (main thread only), as SIGINT does; the old
+    handler (to put back), or None when it could not be set."""
+    def _raise(signum, frame):
+        raise KeyboardInterrupt()
+
+    if threading.current_thread() is not threading.main_thread():
+        return None
+    return signal.signal(signal.SIGTERM, _raise)
+
+
 def run_command(prog: str, body: Callable[[], int],
                 usage_errors: tuple[type[BaseException], ...] = ()) -> int:
     """``body()``'s exit code, or the exit code of the error it raised (the module doc), its
-    message printed as one line. ``usage_errors``: the command's own bad-usage exceptions."""
+    message printed as one line. ``usage_errors``: the command's own bad-usage exceptions.
+    SIGTERM interrupts ``body`` as SIGINT does (what it cleans up on an interrupt, it cleans up
+    then; exit code 130)."""
+    previous = sigterm_interrupts()
+    try:
+        return _run(prog, body, usage_errors)
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
+
+
+def _run(prog: str, body: Callable[[], int], usage_errors) -> int:
     try:
         return body()
     except (InputError, *usage_errors) as exc:

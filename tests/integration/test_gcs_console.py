@@ -188,6 +188,32 @@ def test_ctrl_c_during_fly_lands_the_vehicle_and_says_what_next(procs, tmp_path,
         assert conn.state.landed == "ON_GROUND"
 
 
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["ctrl-c", "sigterm"])
+def test_every_command_takes_sigterm_as_an_interrupt(sig):
+    """Given ``qball-gcs mission upload`` waiting for a vehicle that does not answer, When it
+    gets SIGINT or SIGTERM (a CI job's timeout), Then it says "interrupted" and exits 130, no
+    traceback (a SIGTERM ended it silently with -15, while only ``fly`` took it)."""
+    from qball_common.net import free_udp_ports
+
+    (port,) = free_udp_ports(1)
+    proc = subprocess.Popen([sys.executable, "-m", "gcs_tools.cli", "mission", "upload",
+                             "square", "--connect", f"udp:127.0.0.1:{port}", "--timeout", "60"],
+                            cwd=REPO, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True,
+                            preexec_fn=_signals_as_at_a_terminal)
+    try:
+        time.sleep(2.0)  # (a lower bound: it is waiting for the vehicle's HEARTBEAT by then)
+        assert proc.poll() is None, proc.communicate()
+        proc.send_signal(sig)
+        out, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(10)
+    assert proc.returncode == 130, out + err
+    assert "qball-gcs: interrupted" in err and "Traceback" not in err, err
+
+
 def test_qball_stack_free_ports_reports_up_after_heartbeats_and_fails_with_the_last_line(
         tmp_path):
     """Given ``qball-stack --free-ports --speed max``
