@@ -227,6 +227,7 @@ class SimBus(ThreadedPublisher):
         self._ground = True
         self._wind_msgs: collections.deque = collections.deque(maxlen=4)
         self._commands: collections.deque = collections.deque()
+        self._clock = None  # the flight clock of the SITL that steps it (apply_pending)
         self._acks: collections.deque = collections.deque(maxlen=256)
         self._start(enabled, f"sim-bus-{self.sysid}")
 
@@ -291,6 +292,8 @@ class SimBus(ThreadedPublisher):
         :class:`sitl.flightclock.FlightClock` of a SITL, which places ``onset_s`` and
         ``flight_time_s`` in flight time (without one, ``onset_s`` is sim time and
         ``flight_time_s`` is refused)."""
+        if clock is not None:
+            self._clock = clock  # (the published settings place the onset on it too)
         if not self._commands:
             return 0
         done = 0
@@ -307,7 +310,7 @@ class SimBus(ThreadedPublisher):
                         clock.set_wind_onset(a.pop("onset_s"))
                     if a:
                         sim.set_wind(**a)
-                    ack["wind"] = _settings(sim)
+                    ack["wind"] = _settings(sim, clock)
                 else:
                     shape = {k: a[k] for k in ("peak_m_s", "direction_to_deg", "rise_s",
                                                "hold_s")}
@@ -355,7 +358,7 @@ class SimBus(ThreadedPublisher):
             "schema": SCHEMA_WIND, "t_s": sim.t_s,
             "wind_enu_m_s": aux[ly.A_WIND:ly.A_WIND + 3].tolist(),
             "mean_wind_enu_m_s": aux[ly.A_MEAN_WIND:ly.A_MEAN_WIND + 3].tolist(),
-            "settings": _settings(sim)})
+            "settings": _settings(sim, self._clock)})
 
     # --- zenoh side ----------------------------------------------------------------------------
     def _on_command(self, sample) -> None:
@@ -454,5 +457,13 @@ class SimBus(ThreadedPublisher):
                 self._put(pubs["ack"], json.dumps(ack).encode())
 
 
-def _settings(sim) -> dict:
-    return {k: float(v) for k, v in sim.wind_settings.items()}
+def _settings(sim, clock=None) -> dict:
+    """The wind settings as published: the simulator's, but in a SITL (``clock``: its flight
+    clock) ``onset_s`` is the flight time of the onset, as a command gives it (the simulator
+    holds 1e9 s of sim time until the first arming), and ``onset_sim_s`` its sim time (None
+    until the arming places it)."""
+    out = {k: float(v) for k, v in sim.wind_settings.items()}
+    if clock is not None:
+        out["onset_s"] = float(clock.wind_onset_flight_s)
+        out["onset_sim_s"] = clock.wind_onset_sim_s()
+    return out

@@ -241,6 +241,27 @@ def test_truth_and_commands_between_processes(procs, router, session):
             s.undeclare()
 
 
+def test_a_sitl_publishes_its_wind_onset_as_a_flight_time(procs, router, session):
+    """Given ``qball-sitl --zenoh`` with the paper's strong-wind config (onset at flight time
+    15 s), not armed (its sim time stands still), When a ground session sends a wind command,
+    Then the ack's settings give the onset as that flight time with no sim time yet (the
+    simulator holds the mean wind off until the arming; it published 1e9 s of sim time), and
+    after a new onset of 20 s the settings say 20 s."""
+    from qball_common.net import free_udp_ports
+
+    hil, sim_port = free_udp_ports(2)
+    procs.start("qball-sitl", [sys.executable, "-m", "sitl.cli", "--hil-port", str(hil),
+                               "--sim-port", str(sim_port), "--zenoh", router, "--config",
+                               "paper_strong"])
+    with BusClient(session=session) as client:
+        ack = client.wind(1, turbulence_scale=1.0, timeout_s=STARTUP_S)
+        assert ack is not None and ack["ok"], ack
+        assert ack["wind"]["onset_s"] == 15.0 and ack["wind"]["onset_sim_s"] is None, ack
+        ack = client.wind(1, onset_s=20.0, timeout_s=10.0)
+        assert ack is not None and ack["ok"], ack
+        assert ack["wind"]["onset_s"] == 20.0 and ack["wind"]["onset_sim_s"] is None, ack
+
+
 def test_gust_command_from_another_process_changes_the_sitl_wind(procs, router):
     """Given a simulator stepped in this process with a SimBus attached (commands applied
     between steps), when another process publishes a gust command toward +y, then the
