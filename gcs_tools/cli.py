@@ -32,7 +32,7 @@ from qball_common import shipped
 from qball_common.controllers import CONTROLLERS
 from qball_common.wind import setting_help
 
-from gcs_tools.errors import print_error, run_command, sigterm_interrupts
+from gcs_tools.errors import check_output_dir, print_error, run_command, sigterm_interrupts
 from qball_common.wording import counted
 
 PROG = "qball-gcs"
@@ -556,21 +556,6 @@ def _check_output(path: Path, mission: bool = False) -> None:
             raise InputError(str(exc)) from None
 
 
-def _check_output_dir(path: Path) -> None:
-    """InputError (bad input, exit 2) unless ``path`` is a directory that can be written, made
-    now if it is missing (with its parents), before anything is computed."""
-    from gcs_tools.mavclient import InputError
-    if path.exists() and not path.is_dir():
-        raise InputError(f"--out {path} exists and is not a directory")
-    try:
-        path.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise InputError(f"--out {path}: cannot make the directory: "
-                         f"{exc.strerror or exc}") from None
-    if not os.access(path, os.W_OK | os.X_OK):
-        raise InputError(f"--out {path}: the directory is not writable")
-
-
 def _signing(args):
     """The SigningConfig of ``--signing-key`` (None without it); InputError when unusable."""
     path = getattr(args, "signing_key", None)
@@ -972,7 +957,7 @@ def cmd_report(args) -> int:
                                or args.wind is None):
         raise _Usage("report: --paper-figures needs --truth, --controller and --wind")
     if args.out is not None:  # before any work, as the other outputs are checked
-        _check_output_dir(args.out)
+        check_output_dir(args.out)
     windows = args.windows or list(DEFAULT_WINDOWS)
     data = load_flight(args.tlog, args.truth, t0=args.t0)
     report = build_report(data, windows, controller=args.controller, wind=args.wind)

@@ -11,7 +11,8 @@ import sys
 import threading
 from typing import Callable
 
-__all__ = ["GcsError", "InputError", "print_error", "run_command", "sigterm_interrupts"]
+__all__ = ["GcsError", "InputError", "print_error", "run_command", "sigterm_interrupts",
+           "check_output_dir"]
 
 
 class GcsError(Exception):
@@ -20,6 +21,24 @@ class GcsError(Exception):
 
 class InputError(GcsError):
     """An input file or value cannot be used (the CLI exits with code 2, as for bad usage)."""
+
+
+def check_output_dir(path, option: str = "--out") -> None:
+    """InputError (bad input, exit 2) unless ``path`` is a directory that can be written, made
+    now if it is missing (with its parents), before anything is computed or flown."""
+    import os
+    from pathlib import Path
+
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise InputError(f"{option} {path} exists and is not a directory")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise InputError(f"{option} {path}: cannot make the directory: "
+                         f"{exc.strerror or exc}") from None
+    if not os.access(path, os.W_OK | os.X_OK):
+        raise InputError(f"{option} {path}: the directory is not writable")
 
 
 def print_error(prog: str, msg: str) -> None:

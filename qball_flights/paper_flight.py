@@ -61,7 +61,7 @@ from qball_common.wording import exited
 from qball_flights.precompile import precompile
 from sitl.params import ConfigError, load_config
 
-from gcs_tools.errors import print_error, run_command
+from gcs_tools.errors import check_output_dir, print_error, run_command
 from gcs_tools.fly import Console, FlyOptions, MissionInterrupted, fly, wait_until
 from gcs_tools.mavclient import (Connection, Endpoint, GcsError, InputError, LinkTimeout,
                                  param_read, param_set, request_interval, result_name)
@@ -291,9 +291,7 @@ def run_paper_flight(opts: PaperFlightOptions, out=None, err=None) -> int:
     sim_config = _sim_config(opts)
     wind = _wind_level(opts, sim_config)
     out_dir = opts.out_dir
-    if out_dir.exists() and not out_dir.is_dir():
-        raise InputError(f"--out {out_dir} exists and is not a directory")
-    out_dir.mkdir(parents=True, exist_ok=True)
+    check_output_dir(out_dir)  # (bad input, exit 2: before anything is started)
     tlog, truth = out_dir / "flight.tlog", out_dir / "truth.bin"
     for stale in (tlog, truth):
         if stale.exists():

@@ -196,6 +196,10 @@ CASES: list[tuple[str, tuple[str, ...], str]] = [
     ("qball-paper-flight", ("--gust-at", "1e9"), "[0, 1e+06] s"),
     ("qball-paper-flight", ("--wind-onset", "2e9"), "--wind-onset"),
     ("qball-paper-flight", ("--wind", "gale"), "--wind"),
+    # an output directory that cannot be made is bad input, as for the other scripts (it was
+    # exit 1; found by review)
+    ("qball-paper-flight", ("--free-ports", "--out", "{a_file}/sub"), "cannot make"),
+    ("qball-paper-flight", ("--free-ports", "--out", "{a_file}"), "is not a directory"),
     # --- qball-gcs: the command itself
     ("qball-gcs", (), "command is required"),
     ("qball-gcs", ("frobnicate",), "invalid choice"),
