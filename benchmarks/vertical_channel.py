@@ -1,6 +1,6 @@
 """The vertical channel before and after the disturbance observer (docs/VERTICAL_CHANNEL.md).
 
-Flies the paper's scenario in-process (``gcs_tools.inprocess.fly_paper``: take-off, helix from
+Flies the paper's scenario in-process (``qball_flights.inprocess.fly_paper``: take-off, helix from
 5 s, wind from 15 s, the autopilot's estimator) with the Rbf controller twice per seed and wind:
 with the previous vertical channel (z gains (k1, k2, mu) = (3, 8, 2), no disturbance observer)
 and with the current defaults. Prints per wind the mean |error| X, Y, Z over [5, 35] s (mean and
@@ -19,7 +19,7 @@ import sys
 import numpy as np
 
 from autopilot.control import layout as cl
-from gcs_tools.inprocess import fly_paper
+from qball_flights.inprocess import fly_paper
 from sitl import layout as sl
 
 # the vertical channel before this change: the z gains of the previous defaults, no observer
