@@ -492,15 +492,17 @@ def build_parser() -> argparse.ArgumentParser:
                     "wind from t = 15 s and a gust, land, stop both, and write the error table "
                     "(Markdown + JSON), figures and logs to --out. Flight time t = 0 at arming "
                     "(the paper's clock).",
-        epilog="Exit codes: 0 flown and reported, 1 the flight failed (no answer, a refusal, "
-               "a process that died), 2 bad usage or an input file that cannot be read, "
-               "130 interrupted.")
+        epilog="Exit codes: 0 flown and reported (verdict ok, or not judged), 1 the flight's "
+               "verdict is FAILED or the run failed (no answer, a refusal, a process that "
+               "died), 2 bad usage or an input that cannot be used, 130 interrupted (SIGINT, "
+               "SIGTERM).")
     p.add_argument("--out", type=Path, default=Path("results") / "sitl", metavar="DIR",
                    help="results directory (default results/sitl)")
     p.add_argument("--controller", type=ca.controller, default=DEFAULT_CONTROLLER,
                    metavar="NAME|MODULE:NAME",
-                   help="flight controller: bks, adp, rbf (default: RBF-IBKS) or module:Name "
-                        "(a controller of your own, autopilot.control.external)")
+                   help="flight controller: bks, adp, rbf (default: RBF-IBKS), or module:Name "
+                        "or path/to/file.py:Name (a controller of your own, "
+                        "autopilot.control.external)")
     p.add_argument("--wind", choices=("none", "weak", "strong"), default="strong",
                    help="the paper's wind level (default strong: 6.7 m/s + turbulence)")
     p.add_argument("--wind-onset", type=ca.wind_setting("wind", "onset_s"), default=15.0, metavar="T",

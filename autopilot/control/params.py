@@ -98,7 +98,7 @@ CONTROL_PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("RBF_LAMBDA", 2.0, 0.0, 500.0, "", "rbf weight adaptation gain (position)"),
     ParamSpec("RBF_LAMBDA_ATT", 0.3, 0.0, 5000.0, "", "rbf weight adaptation gain (attitude)"),
     ParamSpec("RBF_SIGMA", 0.02, 0.0, 10.0, "1/s", "sigma-modification leakage"),
-    ParamSpec("RBF_W_MAX", 1.5, 0.0, 1000.0, "", "norm bound of each weight vector (just above what the nominal flights use; it stops the weights drifting into a saturating limit cycle against motors slower than the model)"),
+    ParamSpec("RBF_W_MAX", 1.5, 0.0, 1000.0, "", "norm bound of each weight vector (above the nominal weak-wind flights' weights, reached by some strong-wind ones; it stops the weights drifting into a saturating limit cycle against motors slower than the model)"),
     ParamSpec("RBF_CENTER", 0.2, 1e-3, 100.0, "", "node centres on a 3x3 grid at {-c, 0, c} of the inputs (k1 e1, e2)"),
     ParamSpec("RBF_WIDTH", 0.3, 1e-3, 100.0, "", "Gaussian width b: h = exp(-|x - c|^2 / (2 b^2))"),
     ParamSpec("RBF_ATT_SCALE", 5.0, 1e-3, 1000.0, "", "input scale of the attitude networks (inputs divided by it)"),

@@ -5,7 +5,7 @@ One run of that command (module fixture) and one test per claim, so that a faili
 itself: the README block is the run's, character for character; Rbf beats the paper's Rbf in
 every column; the ordering Rbf < Adp < Bks; no failed flight. The bounds are the project's
 acceptance targets on the [5, 35] s window (the whole helix, abrupt start included); see
-qball_experiments.experiment for the definitions. The run costs about 116 s of CPU (800
+qball_experiments.experiment for the definitions. The run costs about 80 s of CPU (800
 flights, kernels cached): about a minute on 2 free cores.
 
 When a change to the controllers or the flights moves the figures, ``qball-experiment readme``

@@ -642,7 +642,7 @@ ROBUSTNESS_SEEDS = (0, 1, 2)
 # Off-nominal mean |error| X and Y may grow to this multiple of the nominal flight's of the same
 # seed. Measured over seeds 0-9 (180 pairs, strong wind, observer): the light payload
 # (0.1 kg against the model's 0.2 kg: it swings about twice as much) is the worst case,
-# up to 1.53 (adp, seed 2, Y) and 1.41 (rbf, seed 6); the short rope up to 1.31 (adp), the slow
+# up to 1.54 (adp, seed 2, Y) and 1.41 (rbf, seed 6); the short rope up to 1.31 (adp), the slow
 # motors 1.23 (rbf, seed 2); every other case <= 1.07. 1.75 keeps a 14 % margin over the worst
 # pair and is still a tenth of what the old absolute bound (0.3 m) allowed an rbf flight.
 ROBUST_ERR_RATIO = 1.75
@@ -654,7 +654,7 @@ ROBUST_MAX_SATURATED = 0.05
 # 53 % of 30-35 s) while its x network's weight norm drifted to 1.64 under the old, never
 # active bound of 10. The bound RBF_W_MAX = 1.5 (nominal flights reach 0.9 in weak and up to
 # 1.7 in strong wind over 40 seeds, their means unchanged to 5 digits) stops the drift:
-# seed 2 saturates 2.1 % of its steps, seed 6 1.7 %.
+# seed 2 saturates 1.94 % of its steps, seed 6 1.27 % (strong wind).
 KNOWN_ROBUSTNESS_FAILURES: dict = {}
 
 
