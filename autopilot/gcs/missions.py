@@ -231,18 +231,27 @@ class MissionServer:
                                                         mavlink.MAV_MISSION_TYPE_MISSION))
 
     # ------------------------------------------------------------------------- upload
-    def _on_count(self, m) -> None:
+    def _begin_upload(self, m, what: str) -> tuple[int, int] | None:
+        """The sender of a MISSION_COUNT or MISSION_WRITE_PARTIAL_LIST, its own upload (if one
+        runs) given up to start again; None when refused (another type, or another client's
+        upload in progress: MAV_MISSION_DENIED)."""
         if self._unsupported_type(m):
-            return
+            return None
         partner = self._partner(m)
         up = self._upload
         if up is not None and up.partner != partner:
             self._refuse(partner, mavlink.MAV_MISSION_DENIED,
-                         "mission upload refused: another upload is in progress",
+                         f"mission {what} refused: another upload is in progress",
                          mavlink.MAV_MISSION_TYPE_MISSION)
-            return
+            return None
         self._upload = None  # the same client starting again: restart
         self._done = None
+        return partner
+
+    def _on_count(self, m) -> None:
+        partner = self._begin_upload(m, "upload")
+        if partner is None:
+            return
         if m.count > self.max_items:
             self.stats["uploads_rejected"] += 1
             self._refuse(partner, mavlink.MAV_MISSION_NO_SPACE,
@@ -360,17 +369,9 @@ class MissionServer:
         appended). Refused with MAV_MISSION_ERROR for an empty or reversed range or one that
         starts beyond the mission's end (the message's own rule), NO_SPACE beyond
         ``max_items``."""
-        if self._unsupported_type(m):
+        partner = self._begin_upload(m, "write")
+        if partner is None:
             return
-        partner = self._partner(m)
-        up = self._upload
-        if up is not None and up.partner != partner:
-            self._refuse(partner, mavlink.MAV_MISSION_DENIED,
-                         "mission write refused: another upload is in progress",
-                         mavlink.MAV_MISSION_TYPE_MISSION)
-            return
-        self._upload = None  # the same client starting again: restart
-        self._done = None
         base = self.store.items
         start, end = int(m.start_index), int(m.end_index)
         if not 0 <= start <= end or start > len(base):
