@@ -84,6 +84,8 @@ def main(argv: list[str] | None = None) -> int:
         return args
     logging.basicConfig(level=args.log_level,
                         format="%(asctime)s %(name)s %(levelname)s: %(message)s")
+    if not input_files_ok("qball-autopilot", args.params, args.signing_key):
+        return 2
     # the flight stack's kernels are compiled (or loaded from the cache) on these imports and
     # the warm-up; a first run says so while it compiles them, and marks them compiled
     from qball_common import jit_cache
@@ -127,6 +129,22 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGINT, _stop)
     signal.signal(signal.SIGTERM, _stop)
     return ap.run(stop)
+
+
+def input_files_ok(prog: str, params: str | None, signing_key: str | None) -> bool:
+    """Check the ``--params`` and ``--signing-key`` files before the kernels compile (a minute
+    on a first run): a bad one is refused at once, on one stderr line naming the file."""
+    try:
+        if params is not None:
+            from .params import ParamStore
+            ParamStore().load(params)  # ValueError names the file, line and parameter
+        if signing_key is not None:
+            from qball_common.signing import SigningConfig
+            SigningConfig.from_file(signing_key)
+    except (OSError, ValueError) as exc:
+        print(f"{prog}: error: {_why(exc)}", file=sys.stderr)
+        return False
+    return True
 
 
 def _why(exc: BaseException) -> str:

@@ -192,6 +192,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.instance + n - 1 > ca.MAX_INSTANCE:
         return _error(f"--instance {args.instance} with --count {n} needs instances up to "
                       f"{args.instance + n - 1}; the highest is {ca.MAX_INSTANCE}")
+    from .cli import input_files_ok
+    if not input_files_ok(PROG, args.params, args.signing_key):
+        return 2
     holder: dict = {"fleet": None}
     handler = logging.StreamHandler(sys.stderr)
     handler.setFormatter(logging.Formatter(

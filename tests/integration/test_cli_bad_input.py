@@ -360,3 +360,27 @@ def test_bad_input_exits_2_with_one_line_naming_it(index, script, args, what, re
     assert len(lines) == 1, f"expected one line on stderr, got:\n{r.stderr}"
     assert what in lines[0], lines[0]
     assert "error" in lines[0], lines[0]
+
+
+@pytest.mark.parametrize("script", ["qball-autopilot", "qball-autopilot-fleet"])
+@pytest.mark.parametrize(("option", "file", "what"), [
+    ("--params", "bad.params", ":1: unknown parameter 'NO_SUCH_PARAM'"),
+    ("--signing-key", "bad.key", "")])
+def test_a_bad_input_file_is_refused_before_the_kernels_compile(script, option, file, what,
+                                                                 files, tmp_path):
+    """On an empty kernel cache (a newcomer's first run) a bad ``--params`` or
+    ``--signing-key`` file is refused at once: no "compiling" line, no minute of compiling
+    before the error (found by review)."""
+    module, func = SCRIPTS[script].split(":")
+    code = (f"import sys; sys.argv[0] = {script!r}; from {module} import {func}; "
+            f"sys.exit({func}())")
+    r = subprocess.run([sys.executable, "-c", code, option, files[file]], cwd=REPO,
+                       stdin=subprocess.DEVNULL, capture_output=True, text=True,
+                       timeout=CASE_TIMEOUT_S,
+                       env=dict(os.environ, PYTHONUNBUFFERED="1",
+                                NUMBA_CACHE_DIR=str(tmp_path / "empty_cache")))
+    assert r.returncode == 2, r.stderr
+    assert "compiling" not in r.stderr
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith(f"{script}: error: ") \
+        and f"{files[file]}{what}" in lines[0], r.stderr
