@@ -334,6 +334,14 @@ def read_waypoints(path: PathLike) -> Mission:
                                        path=name, line=line_no, field=column)
 
         if home is None:
+            if command != mavlink.MAV_CMD_NAV_WAYPOINT:
+                # QGC, Mission Planner and MAVProxy write home as a NAV_WAYPOINT; MAVProxy's
+                # 'wp load' sends the row to the vehicle, which checks it as an item
+                raise MissionFileError(
+                    f"{where}: home row: column COMMAND: expected "
+                    f"{mavlink.MAV_CMD_NAV_WAYPOINT} (NAV_WAYPOINT), got {command} "
+                    f"({command_name(command)}); is the first row an item rather than home?",
+                    path=name, line=line_no, field="COMMAND")
             try:
                 home = GeoOrigin(values[4], values[5], values[6])
             except ValueError as exc:
@@ -727,7 +735,22 @@ def validate_mission(
             elif not (0 < speed <= vmax or speed in (-1.0, -2.0)):
                 problems.append(f"{label}: speed {speed!r} m/s must be in (0, {vmax:g}] "
                                 f"(or -1 no change, -2 default)")
-        elif item.command == mavlink.MAV_CMD_NAV_LOITER_TIME:
-            if not item.param1 >= 0:
-                problems.append(f"{label}: loiter time {item.param1!r} s must be >= 0")
+        elif item.command in _TIMED_COMMANDS:
+            what, nan_ok = _TIMED_COMMANDS[item.command]
+            t_s = item.param1
+            ok = 0.0 <= t_s <= limits.HOLD_MAX_S or (nan_ok and math.isnan(t_s))
+            if not ok and not math.isinf(t_s):  # an infinite param is reported above
+                problems.append(f"{label}: {what} {t_s!r} s must be in "
+                                f"[0, {limits.HOLD_MAX_S:g}] s")
+        if item.command == mavlink.MAV_CMD_NAV_WAYPOINT and item.param2 < 0.0:
+            problems.append(f"{label}: acceptance radius {item.param2!r} m must be >= 0")
     return problems
+
+
+#: commands whose param1 is a time, s: (what it is, whether NaN (unset: none) is allowed)
+_TIMED_COMMANDS = {
+    mavlink.MAV_CMD_NAV_WAYPOINT: ("hold time", True),
+    mavlink.MAV_CMD_NAV_SPLINE_WAYPOINT: ("hold time", True),
+    mavlink.MAV_CMD_NAV_LOITER_TIME: ("loiter time", False),
+    mavlink.MAV_CMD_NAV_DELAY: ("delay", False),
+}

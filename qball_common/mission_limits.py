@@ -21,6 +21,10 @@ MAX_DISTANCE_M              100         horizontal distance of a positional item
                                         coordinate long before the vehicle flies off
 SPEED_MAX_M_S               10          DO_CHANGE_SPEED ground / air speed (MPC_XY_VEL_MAX)
 CLIMB_SPEED_MAX_M_S         5           DO_CHANGE_SPEED climb / descent (MPC_Z_VEL_MAX_UP)
+HOLD_MAX_S                  3600        a waypoint's hold, a LOITER_TIME or a NAV_DELAY, s:
+                                        an hour is far beyond a battery; a longer time is a
+                                        unit slip (ms for s) that would park the vehicle
+                                        (LOITER_UNLIM is the way to hold until told)
 ==========================  ==========  =====================================================
 
 The commands and frames both sides take (:data:`SUPPORTED_COMMANDS`): the navigation commands
@@ -37,7 +41,7 @@ from qball_common.geodesy import horizontal_distance_m
 from qball_common.mavwire import mavlink as _M
 
 __all__ = ["MAX_ITEMS", "ALT_MIN_M", "ALT_MAX_M", "MAX_DISTANCE_M", "SPEED_MAX_M_S",
-           "CLIMB_SPEED_MAX_M_S", "MAX_SEQ", "horizontal_distance_m", "describe",
+           "CLIMB_SPEED_MAX_M_S", "HOLD_MAX_S", "MAX_SEQ", "horizontal_distance_m", "describe",
            "POSITIONAL_COMMANDS", "NON_POSITIONAL_COMMANDS", "IGNORED_COMMANDS",
            "SUPPORTED_COMMANDS", "RELATIVE_ALT_FRAMES", "AMSL_FRAMES", "GLOBAL_FRAMES",
            "NON_POSITIONAL_FRAMES"]
@@ -79,6 +83,7 @@ ALT_MAX_M = 50.0
 MAX_DISTANCE_M = 100.0
 SPEED_MAX_M_S = 10.0
 CLIMB_SPEED_MAX_M_S = 5.0
+HOLD_MAX_S = 3600.0
 #: the largest sequence number (and item count) the mission protocol can carry (uint16)
 MAX_SEQ = 0xFFFF
 

@@ -41,6 +41,7 @@ ALT_MAX_M = limits.ALT_MAX_M
 MAX_DISTANCE_M = limits.MAX_DISTANCE_M  # horizontal distance from home (the origin)
 SPEED_MAX_M_S = limits.SPEED_MAX_M_S  # DO_CHANGE_SPEED limit (the range of MPC_XY_VEL_MAX)
 CLIMB_SPEED_MAX_M_S = limits.CLIMB_SPEED_MAX_M_S  # DO_CHANGE_SPEED climb / descent limit
+HOLD_MAX_S = limits.HOLD_MAX_S  # longest hold, loiter time or delay
 
 C = mavlink  # short alias for the enum constants below
 
@@ -255,8 +256,9 @@ def validate_item(item: StoredItem, seq: int, count: int,
     ``MAV_MISSION_ACCEPTED`` and "" when the item can be flown.
 
     Checks, in this order: command supported (UNSUPPORTED), frame (UNSUPPORTED_FRAME),
-    param1..4 not infinite and meaningful for the command (INVALID_PARAMn: negative hold or
-    acceptance radius, negative loiter time, speed type / speed out of range, relative speed,
+    param1..4 not infinite and meaningful for the command (INVALID_PARAMn: hold, loiter time
+    or delay outside [0, HOLD_MAX_S], negative acceptance radius, speed type / speed out of
+    range, relative speed,
     DO_JUMP target not an item of this mission or the jump itself (param1), repeat count not an
     integer >= -1 (param2)), then for positional items latitude finite and in [-90, 90]
     (INVALID_PARAM5_X), longitude finite and in [-180, 180] (INVALID_PARAM6_Y), with
@@ -282,17 +284,17 @@ def validate_item(item: StoredItem, seq: int, count: int,
         return _INVALID_PARAM[k - 1], f"{where}: param{k} {why}"
 
     if cmd in (C.MAV_CMD_NAV_WAYPOINT, C.MAV_CMD_NAV_SPLINE_WAYPOINT):
-        if p[0] < 0.0:
-            return bad(1, f"hold time {p[0]:g} s must be >= 0")
+        if p[0] < 0.0 or p[0] > HOLD_MAX_S:  # NaN: no hold
+            return bad(1, f"hold time {p[0]:g} s must be in [0, {HOLD_MAX_S:g}] s")
         if cmd == C.MAV_CMD_NAV_WAYPOINT and p[1] < 0.0:
             return bad(2, f"acceptance radius {p[1]:g} m must be >= 0")
     elif cmd == C.MAV_CMD_NAV_LOITER_TIME:
-        if not p[0] >= 0.0:  # NaN too: the loiter time is required
-            return bad(1, f"loiter time {p[0]:g} s must be >= 0")
+        if not 0.0 <= p[0] <= HOLD_MAX_S:  # NaN too: the loiter time is required
+            return bad(1, f"loiter time {p[0]:g} s must be in [0, {HOLD_MAX_S:g}] s")
     elif cmd == C.MAV_CMD_NAV_DELAY:
-        if not p[0] >= 0.0:  # -1 (a time of day in param2-4) and NaN
-            return bad(1, f"delay {p[0]:g} s must be >= 0 (a time of day, -1, is not "
-                          f"supported)")
+        if not 0.0 <= p[0] <= HOLD_MAX_S:  # -1 (a time of day in param2-4) and NaN
+            return bad(1, f"delay {p[0]:g} s must be in [0, {HOLD_MAX_S:g}] s (a time of "
+                          f"day, -1, is not supported)")
     elif cmd == C.MAV_CMD_DO_CHANGE_SPEED:
         if p[0] not in (0.0, 1.0, 2.0, 3.0):
             return bad(1, f"speed type {p[0]:g} must be 0 (air), 1 (ground), 2 (climb) or "

@@ -69,6 +69,8 @@ def test_ground_and_vehicle_take_the_same_commands():
 @pytest.mark.parametrize(("command", "params", "ok"), [
     (mavlink.MAV_CMD_NAV_DELAY, (2.0, -1.0, -1.0, -1.0), True),  # MAVSDK's loiter_time_s
     (mavlink.MAV_CMD_NAV_DELAY, (-1.0, 12.0, 0.0, 0.0), False),  # a time of day
+    (mavlink.MAV_CMD_NAV_DELAY, (limits.HOLD_MAX_S, -1.0, -1.0, -1.0), True),
+    (mavlink.MAV_CMD_NAV_DELAY, (limits.HOLD_MAX_S + 0.5, -1.0, -1.0, -1.0), False),
     (mavlink.MAV_CMD_DO_MOUNT_CONTROL, (-30.0, 0.0, 0.0, 0.0), True),  # stored, skipped
     (mavlink.MAV_CMD_IMAGE_START_CAPTURE, (0.0, 0.0, 1.0, 0.0), True),
     (mavlink.MAV_CMD_DO_SET_ROI_LOCATION, (0.0, 0.0, 0.0, 0.0), False),  # not supported
@@ -79,8 +81,22 @@ def test_non_navigation_items_the_vehicle_takes_or_refuses(command, params, ok):
     ground_ok = validate_mission(Mission([before, item], HOME)) == []
     result = vehicle_verdict(item, seq=1, count=2)
     assert (result == mavlink.MAV_MISSION_ACCEPTED) == ok
-    # the ground checks the commands; a NAV_DELAY's parameters are the vehicle's to judge
-    assert ground_ok == (ok or command == mavlink.MAV_CMD_NAV_DELAY)
+    assert ground_ok == ok  # a NAV_DELAY's time included (the ground took any, found by review)
+
+
+@pytest.mark.parametrize("command", [mavlink.MAV_CMD_NAV_WAYPOINT,
+                                     mavlink.MAV_CMD_NAV_SPLINE_WAYPOINT,
+                                     mavlink.MAV_CMD_NAV_LOITER_TIME])
+@pytest.mark.parametrize(("time_s", "ok"), [(0.0, True), (limits.HOLD_MAX_S, True),
+                                            (limits.HOLD_MAX_S + 0.5, False), (-0.5, False),
+                                            (1e30, False)])
+def test_ground_and_vehicle_agree_on_the_hold_time(command, time_s, ok):
+    item = waypoint_at(1.0, 0.0, 1.0)
+    item = MissionItem(command, item.frame, time_s, 0.0, 0.0, math.nan,
+                       item.lat_deg, item.lon_deg, item.alt_m)
+    ground_ok = validate_mission(Mission([item], HOME)) == []
+    vehicle_ok = vehicle_verdict(item) == mavlink.MAV_MISSION_ACCEPTED
+    assert ground_ok == vehicle_ok == ok
 
 
 def test_item_count_limit_is_the_same():

@@ -257,9 +257,12 @@ def test_reads_a_waypoints_file_as_mavproxy_writes_it(tmp_path):
          "column AUTOCONTINUE: must be 0 or 1"),
         ("QGC WPL 110\n0\t1\t0\t16\t0\t0\t0\t0\t95.0\t8.5\t488\t1\n", 2,
          "home row: GeoOrigin.lat_deg must be in [-90, 90]"),
+        # MAVProxy's 'wp load' sends the home row as item 0: it must be a NAV_WAYPOINT
+        ("QGC WPL 110\n0\t1\t0\t9999\t0\t0\t0\t0\t47.3\t8.5\t488\t1\n", 2,
+         "home row: column COMMAND: expected 16 (NAV_WAYPOINT), got 9999"),
     ],
     ids=["empty", "header", "no-home", "columns", "lat-text", "lat-nan", "alt-inf",
-         "command-float", "param-text", "index", "autocontinue", "home-lat"],
+         "command-float", "param-text", "index", "autocontinue", "home-lat", "home-command"],
 )
 def test_malformed_waypoints_name_file_line_and_field(tmp_path, text, line, expected):
     """Given a malformed .waypoints file
@@ -471,11 +474,22 @@ def test_a_good_mission_has_no_problems():
          "item 1 (DO_CHANGE_SPEED): speed 0.0 m/s must be in (0, 10]"),
         (with_item(5, MissionItem(mavlink.MAV_CMD_NAV_LOITER_TIME, REL, -5.0, 0, 0, 0,
                                   47.3978, 8.5456, 2.0)),
-         "item 5 (NAV_LOITER_TIME): loiter time -5.0 s must be >= 0"),
+         "item 5 (NAV_LOITER_TIME): loiter time -5.0 s must be in [0, 3600] s"),
+        # what the vehicle refuses, the ground refuses too (found by review)
+        (with_item(2, wp(47.3978, 8.5456, 2.0, param1=1e30)),
+         "item 2 (NAV_WAYPOINT): hold time 1e+30 s must be in [0, 3600] s"),
+        (with_item(2, wp(47.3978, 8.5456, 2.0, param1=-1.0)),
+         "item 2 (NAV_WAYPOINT): hold time -1.0 s must be in [0, 3600] s"),
+        (with_item(2, wp(47.3978, 8.5456, 2.0, param2=-0.5)),
+         "item 2 (NAV_WAYPOINT): acceptance radius -0.5 m must be >= 0"),
+        (with_item(1, MissionItem(mavlink.MAV_CMD_NAV_DELAY, MISSION_FRAME, math.nan, -1, -1,
+                                  -1, 0, 0, 0)),
+         "item 1 (NAV_DELAY): delay nan s must be in [0, 3600] s"),
     ],
     ids=["command", "frame-local", "frame-mission", "lat-nan", "lon-inf", "param-inf",
          "lat-range", "alt-high", "alt-low", "alt-amsl", "jump-high", "jump-negative",
-         "jump-self", "jump-repeat", "speed", "loiter-time"],
+         "jump-self", "jump-repeat", "speed", "loiter-time", "hold-huge", "hold-negative",
+         "radius-negative", "delay-nan"],
 )
 def test_validation_reports_each_problem(mission, expected):
     """Given a mission with one problem
