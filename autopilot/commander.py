@@ -693,6 +693,10 @@ class Commander:
         self._end_mission_landing()  # a no-op after the touchdown, which reached the item
         self._final_descent = False
         self.armed = False
+        # the next arming is a new flight even when it comes before the next update (a
+        # ground station that re-arms at once): its auto-disarm starts from "never off the
+        # ground" (update sees armings as edges of this flag)
+        self._was_armed = False
         self.trajectory = None
         self.mode = Mode.POSITION
         self.speed_cmd.clear()  # DO_CHANGE_SPEED lasts one flight

@@ -124,3 +124,30 @@ def test_a_takeoff_below_the_vehicle_holds_where_it_is_as_px4(how):
         low = min(low, E[cl.E_POS + 2])
     assert low == pytest.approx(2.5, abs=0.02)
     assert c.mode == Mode.HOLD and not c.taking_off
+
+
+@pytest.mark.parametrize("how", ["land", "sent to the ground"])
+def test_a_re_arm_right_after_a_landing_is_a_new_flight(how):
+    """A ground station that arms again at once after the landing's disarm (before the next
+    update: a loaded machine, a fast script) starts a new flight: it is not disarmed as
+    "sent to the ground" for the last flight's lift-off (it was, on a busy CI runner)."""
+    c, E, t = _flying()
+    if how == "land":
+        assert c.request_mode(Mode.LAND)[0] == RESULT_ACCEPTED
+    else:
+        c.request_reposition(np.array([0.0, 0.0, 0.0]))
+    for _ in range(int(20.0 / DT_S)):
+        t += DT_S
+        c.update(t, DT_S, E, True)
+        E[cl.E_POS:cl.E_POS + 3] = c.R[cl.R_POS:cl.R_POS + 3]
+        E[cl.E_POS + 2] = max(E[cl.E_POS + 2], 0.0)  # the ground
+        E[cl.E_VEL:cl.E_VEL + 3] = c.R[cl.R_VEL:cl.R_VEL + 3] * (E[cl.E_POS + 2] > 0.0)
+        if not c.armed:
+            break
+    assert not c.armed and E[cl.E_POS + 2] < 0.03
+    # When it is armed again before the next update, and waits on the ground (HOLD)
+    assert c.request_arm(True)[0] == RESULT_ACCEPTED
+    E[cl.E_VEL:cl.E_VEL + 3] = 0.0
+    _run(c, E, t, 5.0)
+    # Then it stays armed: it has not taken off in this flight (COM_DISARM_PRFLT 0: never)
+    assert c.armed, c.messages[-3:]
