@@ -403,9 +403,9 @@ def _wind_parsers(sub, simlink, quiet) -> None:
                    help=setting_help("gust", "peak_m_s"))
     p.add_argument("--dir", type=_finite, required=True, metavar="DEG",
                    help=setting_help("gust", "direction_from_deg"))
-    p.add_argument("--rise", type=_positive, default=0.5, metavar="S",
+    p.add_argument("--rise", type=_setting("gust", "rise_s"), default=0.5, metavar="S",
                    help=setting_help("gust", "rise_s", "default 0.5"))
-    p.add_argument("--hold", type=_nonneg, default=1.0, metavar="S",
+    p.add_argument("--hold", type=_setting("gust", "hold_s"), default=1.0, metavar="S",
                    help=setting_help("gust", "hold_s", "default 1"))
     when = p.add_mutually_exclusive_group()
     when.add_argument("--at", type=_when, default=None, metavar="T|+S",

@@ -25,7 +25,8 @@ from dataclasses import dataclass
 from qball_common.mavwire import mavlink  # the MAVLink 2 dialect, set up once
 
 from qball_common.ports import SIM_BASE_PORT
-from qball_common.wind import GUST_PEAK_MAX_M_S, GUST_TIME_MAX_S
+from qball_common.wind import (GUST_HOLD_MAX_S, GUST_PEAK_MAX_M_S, GUST_RISE_MAX_S,
+                               GUST_RISE_MIN_S, GUST_TIME_MAX_S)
 
 from gcs_tools.mavclient import (CommandRejected, Connection, Endpoint, GcsError, command_long,
                                  param_list, param_read, param_set, result_name)
@@ -166,5 +167,7 @@ def gust(conn: Connection, *, peak_m_s: float, dir_from_deg: float, rise_s: floa
         raise CommandRejected(
             f"the simulator answered {result_name(result)} to the gust (peak {peak_m_s:g} m/s, "
             f"from {dir_from_deg:g} deg, rise {rise_s:g} s, hold {hold_s:g} s, "
-            f"{when.describe()}; it needs 0 <= peak <= {GUST_PEAK_MAX_M_S:g}, rise > 0, hold >= 0, and a flight "
+            f"{when.describe()}; it needs 0 <= peak <= {GUST_PEAK_MAX_M_S:g} m/s, "
+            f"{GUST_RISE_MIN_S:g} <= rise <= {GUST_RISE_MAX_S:g} s, "
+            f"0 <= hold <= {GUST_HOLD_MAX_S:g} s, and a flight "
             f"time the current flight has not passed)", result)

@@ -20,6 +20,7 @@ messages' ``crc_extra``, and float32 rounding. The one home of each, for every p
 from __future__ import annotations
 
 import binascii
+import math
 import os
 import struct
 
@@ -27,6 +28,7 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
 __all__ = ["mavlink", "x25crc", "x25crc_portable", "frame_crc", "x25_accumulate", "f32",
+           "f32_decimal",
            "X25_INIT", "STATUSTEXT_LEN", "statustext_chunks", "statustext_messages"]
 
 #: the characters of one STATUSTEXT's ``text``
@@ -73,6 +75,21 @@ _F32 = struct.Struct("<f")
 def f32(v: float) -> float:
     """``v`` rounded to float32 (nearest, as a MAVLink ``float`` field carries it)."""
     return _F32.unpack(_F32.pack(float(v)))[0]
+
+
+def f32_decimal(v: float) -> float:
+    """The number a received ``float`` field stands for: the shortest decimal that rounds to
+    the same float32 (0.01 arrives as 0.009999999776; this gives 0.01 back, so a value a
+    user typed at a range's limit is taken). Not finite: ``v`` as it is."""
+    v = float(v)
+    if not math.isfinite(v):
+        return v
+    x = f32(v)
+    for digits in range(1, 10):  # 9 significant digits always round-trip a float32
+        d = float(f"{x:.{digits}g}")
+        if f32(d) == x:
+            return d
+    return x
 
 
 _jit = None

@@ -27,8 +27,8 @@ direction_from_deg     deg    [-360, 360]   mean wind from, compass (SIM_WIND_DI
 turbulence_scale       -      [0, 10]       Dryden intensity, 1 = MIL-F-8785C with W20 = mean
 onset_s                s      [0, 1e9]      flight time at which the mean wind starts
 gust peak_m_s          m/s    [0, 40]       peak speed of a 1-cos gust
-gust rise_s            s      > 0           1-cos rise time
-gust hold_s            s      >= 0          time at the peak
+gust rise_s            s      [0.01, 60]    1-cos rise time (SIM_GUST_RISE)
+gust hold_s            s      [0, 600]      time at the peak (SIM_GUST_HOLD)
 =====================  =====  ============  ==================================================
 
 40 m/s is a storm (Beaufort 12 begins at 32.7 m/s): far above anything a 3 kg quadrotor
@@ -39,7 +39,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-__all__ = ["MEAN_SPEED_MAX_M_S", "GUST_PEAK_MAX_M_S", "DIRECTION_LIMIT_DEG",
+__all__ = ["MEAN_SPEED_MAX_M_S", "GUST_PEAK_MAX_M_S", "GUST_RISE_MIN_S", "GUST_RISE_MAX_S",
+           "GUST_HOLD_MAX_S", "DIRECTION_LIMIT_DEG",
            "TURBULENCE_SCALE_MAX", "ONSET_MAX_S", "WindSetting", "WIND_SETTINGS",
            "GUST_SETTINGS", "check_setting", "setting_help"]
 
@@ -51,6 +52,12 @@ GUST_PEAK_MAX_M_S = 40.0
 #: sim-control times SIM_WIND_T0 and SIM_HOLD_AT (at most 1e6 s); it travels as a float32
 #: (the gust command's param5), 1/16 s apart at this magnitude
 GUST_TIME_MAX_S = 1.0e6
+#: the 1-cos rise time of a gust, s: at least 10 ms (10 physics steps; a shorter one is a
+#: step the rotor drag cannot resolve), at most a minute
+GUST_RISE_MIN_S = 0.01
+GUST_RISE_MAX_S = 60.0
+#: the longest time a gust holds its peak, s (a longer one is a change of the mean wind)
+GUST_HOLD_MAX_S = 600.0
 #: directions (either convention) are accepted in [-DIRECTION_LIMIT_DEG, DIRECTION_LIMIT_DEG]
 DIRECTION_LIMIT_DEG = 360.0
 TURBULENCE_SCALE_MAX = 10.0
@@ -66,6 +73,9 @@ class WindSetting:
     hi: float
     doc: str
     lo_open: bool = False
+    #: the range in ``--help`` (a direction is normalised, the onset's 1e9 s bound is no
+    #: guide: they show only their unit)
+    range_in_help: bool = True
 
     def check(self, value: float, where: str = "") -> float:
         """``value`` as a float if it is a finite number in range; ValueError naming the
@@ -84,12 +94,11 @@ class WindSetting:
 
     def help(self, extra: str = "") -> str:
         """The ``--help`` text of an option that takes this setting: the description, then the
-        unit and the range of the speeds and of the turbulence scale (the limits that catch a
-        unit mistake), then ``extra`` (the parameter it sets, the default). Times and
-        directions show only their unit: each input that takes them has its own bounds (the
-        SIM_* parameter ranges) or normalises the angle."""
+        unit and the range (the limits that catch a unit mistake), then ``extra`` (the
+        parameter it sets, the default). Directions and the wind's onset show only their unit
+        (``range_in_help``)."""
         text = self.doc
-        if self.unit in ("m/s", ""):
+        if self.range_in_help:
             unit = f"{self.unit}, " if self.unit else ""
             text += f" [{unit}{self.lo:g} to {self.hi:g}]"
         elif self.unit != "deg":  # the direction descriptions name their unit
@@ -100,23 +109,28 @@ class WindSetting:
 WIND_SETTINGS: dict[str, WindSetting] = {s.name: s for s in (
     WindSetting("mean_speed_m_s", "m/s", 0.0, MEAN_SPEED_MAX_M_S, "mean wind speed"),
     WindSetting("direction_to_deg", "deg", -DIRECTION_LIMIT_DEG, DIRECTION_LIMIT_DEG,
-                "direction the air moves TOWARD, deg from +x (east) toward +y (north)"),
+                "direction the air moves TOWARD, deg from +x (east) toward +y (north)",
+                range_in_help=False),
     WindSetting("direction_from_deg", "deg", -DIRECTION_LIMIT_DEG, DIRECTION_LIMIT_DEG,
-                "compass direction the wind comes FROM, deg (0 = from north, 90 = from east)"),
+                "compass direction the wind comes FROM, deg (0 = from north, 90 = from east)",
+                range_in_help=False),
     WindSetting("turbulence_scale", "", 0.0, TURBULENCE_SCALE_MAX,
                 "turbulence intensity scale, 1 = MIL-F-8785C with W20 = mean speed"),
     WindSetting("onset_s", "s", 0.0, ONSET_MAX_S,
-                "flight time (since arming) at which the mean wind starts; calm before"),
+                "flight time (since arming) at which the mean wind starts; calm before",
+                range_in_help=False),
 )}
 
 GUST_SETTINGS: dict[str, WindSetting] = {s.name: s for s in (
     WindSetting("peak_m_s", "m/s", 0.0, GUST_PEAK_MAX_M_S, "peak speed of the gust"),
     WindSetting("direction_to_deg", "deg", -DIRECTION_LIMIT_DEG, DIRECTION_LIMIT_DEG,
-                "direction the gust blows TOWARD, deg from +x (east) toward +y (north)"),
+                "direction the gust blows TOWARD, deg from +x (east) toward +y (north)",
+                range_in_help=False),
     WindSetting("direction_from_deg", "deg", -DIRECTION_LIMIT_DEG, DIRECTION_LIMIT_DEG,
-                "compass direction the gust comes FROM, deg (0 = from north)"),
-    WindSetting("rise_s", "s", 0.0, math.inf, "rise time of the 1-cos", lo_open=True),
-    WindSetting("hold_s", "s", 0.0, math.inf, "time the gust holds its peak"),
+                "compass direction the gust comes FROM, deg (0 = from north)",
+                range_in_help=False),
+    WindSetting("rise_s", "s", GUST_RISE_MIN_S, GUST_RISE_MAX_S, "rise time of the 1-cos"),
+    WindSetting("hold_s", "s", 0.0, GUST_HOLD_MAX_S, "time the gust holds its peak"),
 )}
 
 

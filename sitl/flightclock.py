@@ -33,6 +33,7 @@ import logging
 import math
 from dataclasses import dataclass
 
+from .params import GustParams, build_section
 from .simulation import Simulator
 
 log = logging.getLogger(__name__)
@@ -124,6 +125,9 @@ class FlightClock:
         waits for the next arming. ValueError when the current flight is past that time."""
         if not (math.isfinite(flight_time_s) and flight_time_s >= 0.0):
             raise ValueError(f"gust flight time must be >= 0 s, got {flight_time_s!r}")
+        # a gust that waits for the arming is checked now, not when it is due
+        build_section(GustParams, {"start_s": 0.0, **{k: float(v) for k, v in gust.items()}},
+                      "gust.")
         g = PendingGust(float(flight_time_s), **gust)
         if self.armed:
             start = self.t_arm_s + g.flight_time_s

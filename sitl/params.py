@@ -20,7 +20,8 @@ from pathlib import Path
 from typing import Any, get_type_hints
 
 from qball_common import shipped
-from qball_common.wind import DIRECTION_LIMIT_DEG, GUST_PEAK_MAX_M_S, MEAN_SPEED_MAX_M_S
+from qball_common.wind import (DIRECTION_LIMIT_DEG, GUST_HOLD_MAX_S, GUST_PEAK_MAX_M_S,
+                               GUST_RISE_MAX_S, GUST_RISE_MIN_S, MEAN_SPEED_MAX_M_S)
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -92,8 +93,8 @@ class GustParams:
     peak_m_s: float = _f(3.0, ge=0.0, le=GUST_PEAK_MAX_M_S)
     direction_to_deg: float = _f(90.0, ge=-360.0, le=360.0,
                                  doc="direction the gust blows toward, from +x toward +y")
-    rise_s: float = _f(0.5, gt=0.0)
-    hold_s: float = _f(1.0, ge=0.0)
+    rise_s: float = _f(0.5, ge=GUST_RISE_MIN_S, le=GUST_RISE_MAX_S)
+    hold_s: float = _f(1.0, ge=0.0, le=GUST_HOLD_MAX_S)
 
 
 @dataclass(frozen=True)

@@ -9,7 +9,7 @@ from __future__ import annotations
 import math
 
 from qball_common import frames
-from qball_common.wind import GUST_PEAK_MAX_M_S, GUST_TIME_MAX_S
+from qball_common.wind import GUST_TIME_MAX_S, check_setting
 from .flightclock import FlightClock
 from .params import GustParams
 from .simparams import PARAM_INDEX, SIM_PARAMS
@@ -114,19 +114,15 @@ class SimControl:
         """A 1-cos gust at ``at_s``: sim seconds from now (``reference`` GUST_FROM_NOW) or
         flight time since arming (GUST_FLIGHT_TIME; waits for the next arming while disarmed).
         Returns its sim start time, or None while it waits for an arming. Raises ValueError on
-        invalid arguments (NaN, negative, direction outside [-360, 360], rise 0, a flight time
-        already past)."""
-        for name, v in (("peak", peak_m_s), ("direction", compass_from_deg), ("rise", rise_s),
-                        ("hold", hold_s), ("time", at_s)):
-            if not math.isfinite(v):
-                raise ValueError(f"gust {name} must be finite, got {v!r}")
-        if (peak_m_s < 0 or rise_s <= 0 or hold_s < 0 or not 0 <= at_s <= GUST_TIME_MAX_S
-                or peak_m_s > GUST_PEAK_MAX_M_S):
-            raise ValueError(f"gust needs 0 <= peak <= {GUST_PEAK_MAX_M_S:g} m/s, rise > 0, hold >= 0, "
-                             f"0 <= time <= {GUST_TIME_MAX_S:g} s; "
-                             f"got {peak_m_s}, {rise_s}, {hold_s}, {at_s}")
-        if not -360.0 <= compass_from_deg <= 360.0:
-            raise ValueError(f"gust direction must be in [-360, 360] deg, got {compass_from_deg}")
+        invalid arguments (a setting outside its range of :data:`qball_common.wind.
+        GUST_SETTINGS`, the SIM_GUST_* ranges; a time outside [0, GUST_TIME_MAX_S]; a flight
+        time already past), naming it."""
+        for name, v in (("peak_m_s", peak_m_s), ("direction_from_deg", compass_from_deg),
+                        ("rise_s", rise_s), ("hold_s", hold_s)):
+            check_setting("gust", name, v, "gust ")
+        if not (math.isfinite(at_s) and 0.0 <= at_s <= GUST_TIME_MAX_S):
+            raise ValueError(f"gust time must be a finite number in [0, {GUST_TIME_MAX_S:g}] "
+                             f"s, got {at_s!r}")
         shape = {"peak_m_s": float(peak_m_s), "rise_s": float(rise_s), "hold_s": float(hold_s),
                  "direction_to_deg": frames.direction_to_deg_from_compass_from(compass_from_deg)}
         if reference == GUST_FLIGHT_TIME:

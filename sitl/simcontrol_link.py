@@ -45,7 +45,7 @@ import math
 import socket
 import time
 
-from qball_common.mavwire import statustext_messages
+from qball_common.mavwire import f32_decimal, statustext_messages
 from qball_common.signing import SigningConfig, enable_signing
 
 from .linkstats import LinkCounters
@@ -163,7 +163,9 @@ class SimControlLink:
             kind = entry.name.replace("MAV_PARAM_TYPE_", "") if entry else str(msg.param_type)
             reason = f"param {name}: param_type {kind} does not match its type REAL32: not set"
         else:
-            ok, reason = self.control.set(name, float(msg.param_value))
+            # a float32 is taken as the decimal it stands for (0.01 arrives as 0.0099999998:
+            # a value typed at a range's limit is taken), as the autopilot takes its own
+            ok, reason = self.control.set(name, f32_decimal(msg.param_value))
             error = mavlink.MAV_PARAM_ERROR_VALUE_OUT_OF_RANGE
         if ok:
             log.info("sim-control: %s = %g (from %s:%d)", name, self.control.get(name), *addr)
@@ -198,13 +200,14 @@ class SimControlLink:
                 if not (math.isfinite(ref) and ref in (GUST_FROM_NOW, GUST_FLIGHT_TIME)):
                     raise ValueError(f"gust param6 (time reference) must be {GUST_FROM_NOW} "
                                      f"(from now) or {GUST_FLIGHT_TIME} (flight time), got {ref!r}")
-                start = self.control.gust(msg.param1, msg.param2, msg.param3, msg.param4,
-                                          msg.param5, int(ref))
+                peak, direction, rise, hold, at = (f32_decimal(v) for v in (
+                    msg.param1, msg.param2, msg.param3, msg.param4, msg.param5))
+                start = self.control.gust(peak, direction, rise, hold, at, int(ref))
                 result = M.MAV_RESULT_ACCEPTED
                 log.info("sim-control: gust %.2f m/s from %.0f deg (rise %.2f s, hold %.2f s) "
-                         "%s", msg.param1, msg.param2, msg.param3, msg.param4,
+                         "%s", peak, direction, rise, hold,
                          f"at t = {start:.3f} s" if start is not None else
-                         f"at flight time {msg.param5:g} s of the next flight")
+                         f"at flight time {at:g} s of the next flight")
             except ValueError as exc:
                 result = M.MAV_RESULT_DENIED
                 log.warning("sim-control: gust command denied: %s", exc)

@@ -6,7 +6,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from qball_common.mavwire import f32  # the float32 of a MAVLink float field (re-exported)
-from qball_common.wind import (GUST_PEAK_MAX_M_S, GUST_SETTINGS, MEAN_SPEED_MAX_M_S,
+from qball_common.wind import (GUST_HOLD_MAX_S, GUST_PEAK_MAX_M_S, GUST_RISE_MAX_S,
+                               GUST_RISE_MIN_S, GUST_SETTINGS, MEAN_SPEED_MAX_M_S,
                                TURBULENCE_SCALE_MAX, WIND_SETTINGS)
 
 __all__ = ["SimParam", "SIM_PARAMS", "PARAM_INDEX", "f32"]
@@ -34,8 +35,10 @@ SIM_PARAMS: tuple[SimParam, ...] = (
              GUST_SETTINGS["peak_m_s"].doc + " (the next one)"),
     SimParam("SIM_GUST_DIR", "deg", 0.0, 360.0,
              GUST_SETTINGS["direction_from_deg"].doc + " (the next one)"),
-    SimParam("SIM_GUST_RISE", "s", 0.01, 60.0, GUST_SETTINGS["rise_s"].doc + " (the next gust)"),
-    SimParam("SIM_GUST_HOLD", "s", 0.0, 600.0, GUST_SETTINGS["hold_s"].doc + " (the next one)"),
+    SimParam("SIM_GUST_RISE", "s", GUST_RISE_MIN_S, GUST_RISE_MAX_S,
+             GUST_SETTINGS["rise_s"].doc + " (the next gust)"),
+    SimParam("SIM_GUST_HOLD", "s", 0.0, GUST_HOLD_MAX_S,
+             GUST_SETTINGS["hold_s"].doc + " (the next one)"),
     SimParam("SIM_GUST_NOW", "", 0.0, 1.0,
              "set to 1: start a gust with SIM_GUST_* now (reads 1 while it blows)"),
     SimParam("SIM_HOLD", "", 0.0, 1.0,

@@ -32,12 +32,10 @@ changes made elsewhere (a parameter file, the application) are announced with PA
 from __future__ import annotations
 
 import logging
-import math
 from collections import deque
 
-import numpy as np
-
 from qball_common.mavparam import decode_int, encode_int_bytewise
+from qball_common.mavwire import f32_decimal
 
 from .wire import SEV_WARNING, mavlink
 
@@ -55,9 +53,7 @@ def decode_param_value(value: float, param_type: int) -> float:
     as_int = decode_int(value, param_type)
     if as_int is not None:
         return as_int
-    if math.isfinite(value):
-        return float(str(np.float32(value)))
-    return value
+    return f32_decimal(value)
 
 
 def _type_name(param_type: int) -> str:

@@ -255,6 +255,9 @@ CASES: list[tuple[str, tuple[str, ...], str]] = [
     ("qball-gcs", ("wind", "set", "--turbulence", "11"), "--turbulence"),
     ("qball-gcs", ("wind", "gust", "--peak", "41", "--dir", "0"), "--peak"),
     ("qball-gcs", ("wind", "gust", "--peak", "3"), "--dir"),
+    # the SIM_GUST_RISE / SIM_GUST_HOLD ranges, before anything is sent (found by review)
+    ("qball-gcs", ("wind", "gust", "--peak", "3", "--dir", "0", "--rise", "100"), "--rise"),
+    ("qball-gcs", ("wind", "gust", "--peak", "3", "--dir", "0", "--hold", "1e6"), "--hold"),
     ("qball-gcs", ("wind", "gust", "--peak", "3", "--dir", "0", "--at", "1e12",
                    "--sim-timeout", "0.5"), "--at"),
     ("qball-gcs", ("wind", "gust", "--peak", "3", "--dir", "0", "--at", "+2e6",

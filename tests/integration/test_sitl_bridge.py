@@ -963,6 +963,16 @@ def test_gust_command_and_gust_now_parameter(start_sitl, autopilots, gcs):
     assert g.command(user1, 5.0, 0.0, -0.2, 0.3, 0.0).result == mavlink.MAV_RESULT_DENIED
     assert g.command(user1, 5.0, 0.0, 0.2, 0.3, -1.0).result == mavlink.MAV_RESULT_DENIED
     assert g.command(31011, 5.0).result == mavlink.MAV_RESULT_UNSUPPORTED
+    # the rise and hold take the SIM_GUST_RISE / SIM_GUST_HOLD ranges, at their float32 limits
+    # too (0.01 arrives as 0.0099999998; found by review)
+    for rise_s, hold_s, result in ((61.0, 0.3, mavlink.MAV_RESULT_DENIED),
+                                   (0.005, 0.3, mavlink.MAV_RESULT_DENIED),
+                                   (0.2, 601.0, mavlink.MAV_RESULT_DENIED),
+                                   (0.01, 600.0, mavlink.MAV_RESULT_ACCEPTED)):
+        # (peak 0: the accepted one does not blow)
+        assert g.command(user1, 0.0, 0.0, rise_s, hold_s, 0.0).result == result, rise_s
+    assert g.param_set("SIM_GUST_RISE", 0.01).param_value == pytest.approx(0.01)
+    assert g.param_set("SIM_GUST_RISE", 0.5).param_value == pytest.approx(0.5)
     assert max(airspeed_m_s(f) for f in ap.fly(25)) < 0.01
     # When a 5 m/s gust from the east is commanded now (rise 0.2 s, hold 0.3 s, no delay)
     ack = g.command(user1, 5.0, 90.0, 0.2, 0.3, 0.0)

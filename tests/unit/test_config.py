@@ -65,7 +65,7 @@ def test_empty_file_gives_defaults(tmp_path):
     ("[initial]\nposition_enu_m = [0.0, \"a\", 1.0]\n", "initial.position_enu_m[1]", "number"),
     ("[initial]\npayload = \"dangling\"\n", "initial.payload", "'ground' or 'hanging'"),
     ("vehicle = 3\n", "vehicle", "table"),
-    ("[[wind.gusts]]\nstart_s = 5.0\nrise_s = 0.0\n", "wind.gusts[0].rise_s", "> 0"),
+    ("[[wind.gusts]]\nstart_s = 5.0\nrise_s = 0.0\n", "wind.gusts[0].rise_s", ">= 0.01"),
     ("[[wind.gusts]]\nstart_s = 5.0\n[[wind.gusts]]\npeak = 3.0\n", "wind.gusts[1].peak",
      "unknown key"),
     ("[wind]\nmean_speed_m_s = 50.0\n", "wind.mean_speed_m_s", "<= 40"),

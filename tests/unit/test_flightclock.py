@@ -120,6 +120,36 @@ def test_a_gust_later_than_the_latest_time_is_refused():
 
     ctl = SimControl(_sim())
     for reference in (GUST_FROM_NOW, GUST_FLIGHT_TIME):
-        with pytest.raises(ValueError, match=r"0 <= time <= 1e\+06 s"):
+        with pytest.raises(ValueError, match=r"gust time must be a finite number in \[0, 1e\+06\] s"):
             ctl.gust(3.0, 90.0, 0.5, 1.0, GUST_TIME_MAX_S * 1.000001, reference)
         ctl.gust(3.0, 90.0, 0.5, 1.0, GUST_TIME_MAX_S, reference)  # the latest is taken
+
+
+@pytest.mark.parametrize(("rise_s", "hold_s", "ok"), [
+    (0.01, 0.0, True), (60.0, 600.0, True),  # the SIM_GUST_RISE / SIM_GUST_HOLD limits
+    (0.005, 1.0, False), (60.5, 1.0, False), (0.5, 600.5, False), (0.5, -0.1, False),
+    (1e9, 1.0, False)])
+def test_every_way_to_place_a_gust_takes_the_sim_gust_parameter_ranges(rise_s, hold_s, ok):
+    """The gust command (now and at a flight time, also while it waits for the arming), the
+    simulator's API and the configuration take a gust's rise and hold in the ranges of the
+    SIM_GUST_RISE / SIM_GUST_HOLD parameters (they took any positive rise and hold: found by
+    review)."""
+    from sitl.params import ConfigError, build_section, GustParams
+    from sitl.simparams import SIM_PARAMS
+    bounds = {p.name: (p.min, p.max) for p in SIM_PARAMS}
+    assert ok == (bounds["SIM_GUST_RISE"][0] <= rise_s <= bounds["SIM_GUST_RISE"][1]
+                  and bounds["SIM_GUST_HOLD"][0] <= hold_s <= bounds["SIM_GUST_HOLD"][1])
+    sim = _sim()
+    ctl = SimControl(sim)
+    shape = dict(peak_m_s=3.0, direction_to_deg=90.0, rise_s=rise_s, hold_s=hold_s)
+    ways = [lambda: ctl.gust(3.0, 90.0, rise_s, hold_s, 1.0, GUST_FROM_NOW),
+            lambda: ctl.gust(3.0, 90.0, rise_s, hold_s, 5.0, GUST_FLIGHT_TIME),  # disarmed
+            lambda: ctl.clock.gust_at_flight_time(5.0, **shape),
+            lambda: sim.trigger_gust(**shape, start_s=1.0),
+            lambda: build_section(GustParams, dict(shape, start_s=1.0), "gusts[0].")]
+    for place in ways:
+        if ok:
+            place()
+        else:
+            with pytest.raises((ValueError, ConfigError), match="rise_s|hold_s"):
+                place()
