@@ -54,6 +54,12 @@ in MISSION (:meth:`Commander.mission_fence_violation`: every item the mission fl
 NAV_TAKEOFF by its height, a NAV_LAND by its horizontal position), as PX4's mission
 feasibility check does. A mission outside it is refused with the item and the limit.
 
+Home is where the vehicle arms (on the ground: at the ground's height), as PX4 sets it, unless
+a ground station set it (:meth:`Commander.request_set_home`, MAV_CMD_DO_SET_HOME: here, or a
+position given): that home stays across armings until the next one is set or a reboot, as
+PX4's manual home. RTL returns to home, the geofence is about it and relative altitudes count
+from it; a home set in flight must keep the vehicle inside the geofence about it.
+
 Setpoints for HOLD/TAKEOFF/RTL/LAND/OFFBOARD targets go through a third-order shaper (triple
 pole, velocity limits) so the backstepping feed-forward (velocity, acceleration) is smooth; an
 experiment trajectory (e.g. the paper's helix) or a mission trajectory is passed through as is.
@@ -245,6 +251,9 @@ class Commander:
         #: FLIGHT_INFORMATION's flight_uuid
         self.flights = 0
         self._airborne_since_arm = False  # off the ground since the arming
+        #: the home a ground station set (MAV_CMD_DO_SET_HOME), ENU m; None: home is where
+        #: the vehicle arms
+        self._home_from_user: np.ndarray | None = None
         #: the attitude-failure check's episode (:meth:`_update_attitude_failure`): the time
         #: beyond a limit in it, s; the sim time of its last step beyond; which limits were
         #: passed in it ("R", "P"); None: no episode open
@@ -453,11 +462,41 @@ class Commander:
         return RESULT_ACCEPTED, "returning to launch"
 
     def _home_if_armed_now(self) -> np.ndarray:
-        """The home an arm now would set (:meth:`request_arm`)."""
+        """The home an arm now would set (:meth:`request_arm`): the one a ground station set,
+        else here."""
+        if self._home_from_user is not None:
+            return self._home_from_user.copy()
+        return self._here_as_home()
+
+    def _here_as_home(self) -> np.ndarray:
         home = self._pos.copy()
         if self.landed == LandedState.ON_GROUND:
             home[2] = 0.0
         return home
+
+    def request_set_home(self, pos_enu_m=None) -> tuple[int, str]:
+        """MAV_CMD_DO_SET_HOME: home here (``pos_enu_m`` None; needs a position estimate) or at
+        ``pos_enu_m`` (ENU about the origin, m; the GCS link has checked it against the mission
+        limits). Refused, armed, when the vehicle would be outside the geofence about the new
+        home. Kept across armings (module doc)."""
+        if pos_enu_m is None:
+            if not self.estimate_ok:
+                return RESULT_TEMPORARILY_REJECTED, "set home: no position estimate"
+            home = self._here_as_home()
+        else:
+            home = np.array(pos_enu_m, dtype=float).reshape(3)
+            if not np.all(np.isfinite(home)):
+                return RESULT_DENIED, "set home: the position must be finite"
+        if self.armed:
+            why = self.fence_violation(self._pos, home)
+            if why:
+                return RESULT_DENIED, f"set home refused: vehicle outside its geofence ({why})"
+        self._home_from_user = home.copy()
+        self.home_enu_m = home
+        text = (f"home set: {home[0]:.2f} m east, {home[1]:.2f} m north, {home[2]:.2f} m up "
+                f"of the origin")
+        self.say(6, text)
+        return RESULT_ACCEPTED, text
 
     def mission_fence_violation(self, home_enu_m=None, items=None) -> str:
         """Why the stored mission (or ``items``, a mission about to replace it) leaves the

@@ -15,7 +15,11 @@ REQUEST_AUTOPILOT_CAPABILITIES (520), DO_FLIGHTTERMINATION (185: motors off, lat
 a restart or a reboot, as PX4), PREFLIGHT_REBOOT_SHUTDOWN (246: the reboot of the flight logic
 in place, disarmed only), DO_REPOSITION (192: fly to the position and HOLD there,
 NaN keeps a coordinate: QGC's PX4 "Pause", "Go to location", "Change altitude"; inside the
-geofence only). NaN or inf in a required parameter: DENIED. REQUEST_MESSAGE of a message this
+geofence only), DO_SET_HOME (179: param1 1 here, 0 at param5..7 -- COMMAND_LONG lat, lon,
+alt AMSL; COMMAND_INT in its frame, GLOBAL[_INT] AMSL or GLOBAL_RELATIVE_ALT[_INT] above the
+current home -- within the mission limits about the origin; in flight the vehicle must stay
+inside the geofence about it; kept across armings: ``Commander.request_set_home``). NaN or inf
+in a required parameter: DENIED. REQUEST_MESSAGE of a message this
 link does not send (e.g. COMPONENT_INFORMATION, COMPONENT_METADATA, AVAILABLE_MODES) is DENIED
 at once, so that QGC moves on without waiting for its timeouts. The SET_MODE message (11) is
 answered by a COMMAND_ACK for command 11, as ArduPilot does.
@@ -47,6 +51,8 @@ import math
 from typing import Sequence
 
 import numpy as np
+
+from qball_common import mission_limits as limits
 
 from ..commander import (RESULT_ACCEPTED, RESULT_DENIED, RESULT_FAILED, RESULT_UNSUPPORTED,
                          Commander, LandedState, Mode)
@@ -150,6 +156,7 @@ class Commands:
             mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: self._cmd_capabilities,
             mavlink.MAV_CMD_REQUEST_PROTOCOL_VERSION: self._cmd_protocol_version,
             mavlink.MAV_CMD_DO_REPOSITION: self._cmd_reposition,
+            mavlink.MAV_CMD_DO_SET_HOME: self._cmd_set_home,
             mavlink.MAV_CMD_DO_FLIGHTTERMINATION: self._cmd_terminate,
             mavlink.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN: self._cmd_reboot,
         }
@@ -220,6 +227,32 @@ class Commands:
             self.link.core.reset()  # the estimator and the controller start afresh
             log.warning("rebooted by a ground station (system %d)", m.get_srcSystem())
         return result, reason
+
+    def _cmd_set_home(self, p, m, is_int) -> tuple[int, str]:
+        c, origin = self.link.commander, self.link.origin
+        if p[0] == 1.0:
+            return c.request_set_home(None)
+        if p[0] != 0.0:
+            return RESULT_DENIED, (f"set home: param1 must be 1 (here) or 0 (the position in "
+                                   f"param5..7), got {p[0]!r}")
+        if is_int:
+            lat, lon, frame = p[4] * 1e-7, p[5] * 1e-7, m.frame
+        else:
+            lat, lon, frame = p[4], p[5], mavlink.MAV_FRAME_GLOBAL  # COMMAND_LONG: AMSL
+        alt = p[6]
+        if not all(math.isfinite(v) for v in (lat, lon, alt)):
+            return RESULT_DENIED, "set home: latitude, longitude and altitude must be finite"
+        q = global_to_enu(lat, lon, alt, frame, origin, float(c.home_enu_m[2]))
+        if q is None:
+            return RESULT_DENIED, f"set home: frame {frame} unsupported or not a position on Earth"
+        dist = math.hypot(q[0], q[1])
+        if dist > limits.MAX_DISTANCE_M:
+            return RESULT_DENIED, (f"set home refused: {dist:.0f} m from the origin, more than "
+                                   f"{limits.MAX_DISTANCE_M:g} m")
+        if not limits.ALT_MIN_M <= q[2] <= limits.ALT_MAX_M:
+            return RESULT_DENIED, (f"set home refused: {q[2]:.2f} m above the origin, outside "
+                                   f"[{max(limits.ALT_MIN_M, 0.0):g}, {limits.ALT_MAX_M:g}] m")
+        return c.request_set_home(np.array(q))
 
     def _cmd_takeoff(self, p, m, is_int) -> tuple[int, str]:
         z = p[6]

@@ -1443,3 +1443,64 @@ def test_the_simulated_battery_drains_while_armed_and_is_full_when_disarmed(benc
     b = of_type(got, "BATTERY_STATUS")[-1]
     assert b.battery_remaining == 100 and b.voltages[:5] == [4050] * 4 + [0xFFFF]
     assert of_type(got, "SYS_STATUS")[-1].voltage_battery == 16200
+
+
+def _geodetic(east_m: float, north_m: float, up_m: float) -> tuple[float, float, float]:
+    from qball_common.geodesy import GeoOrigin, enu_to_geodetic
+    return enu_to_geodetic((east_m, north_m, up_m), GeoOrigin(*ORIGIN))
+
+
+def test_do_set_home_moves_home_keeps_it_across_the_arming_and_refuses_what_cannot_be(bench):
+    """MAV_CMD_DO_SET_HOME, as QGC's "Set Home Here" and MAVProxy's 'wp sethome' send it (it
+    was UNSUPPORTED: found by review)."""
+    home_cmd = mavlink.MAV_CMD_DO_SET_HOME
+    # Given the vehicle on the ground 1 m east of the origin, disarmed
+    bench.E[cl.E_POS] = 1.0
+    bench.step()
+    # When home is set 2 m north of the origin (COMMAND_LONG: lat, lon, AMSL, as float32: a
+    # latitude to about 0.4 m)
+    lat, lon, alt = _geodetic(0.0, 2.0, 0.0)
+    result, got = bench.command(home_cmd, 0, 0, 0, 0, lat, lon, alt)
+    # Then it is ACCEPTED, said, and HOME_POSITION goes out at once with the new home
+    assert result == RESULT_ACCEPTED
+    assert any(t.startswith("home set") for t in texts(got)), texts(got)
+    (home,) = of_type(got, "HOME_POSITION")
+    assert (home.x, home.y, home.z) == pytest.approx((2.0, 0.0, 0.0), abs=0.5)  # NED
+    set_home = bench.commander.home_enu_m.copy()
+    # and the arming keeps it (PX4's manual home), where it would have set home at the vehicle
+    assert bench.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)[0] == RESULT_ACCEPTED
+    assert bench.commander.home_enu_m == pytest.approx(set_home)
+    # In flight (armed, 1 m up): "here" sets home at the vehicle, a home whose geofence would
+    # leave the vehicle outside is refused
+    bench.E[cl.E_POS + 2] = 1.0
+    bench.step(5)
+    far = _geodetic(0.0, 2.0 + 8.0, 0.0)  # the vehicle 8 m from it, GF_MAX_HOR_DIST 6 m
+    result, got = bench.command(home_cmd, 0, 0, 0, 0, *far)
+    assert result == RESULT_DENIED and "geofence" in "".join(texts(got)), texts(got)
+    assert bench.command(home_cmd, 1)[0] == RESULT_ACCEPTED
+    assert bench.commander.home_enu_m == pytest.approx([1.0, 0.0, 1.0], abs=1e-3)
+    # COMMAND_INT: degE7, altitude above the current home in GLOBAL_RELATIVE_ALT_INT
+    lat, lon, _ = _geodetic(0.5, 0.5, 0.0)
+    result, _ = bench.command(home_cmd, 0, 0, 0, 0, lat * 1e7, lon * 1e7, -1.0, is_int=True,
+                              frame=mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT)
+    assert result == RESULT_ACCEPTED
+    assert bench.commander.home_enu_m == pytest.approx([0.5, 0.5, 0.0], abs=0.02)  # 1e-7 deg
+    set_home = bench.commander.home_enu_m.copy()
+    # what cannot be a home is DENIED and changes nothing
+    beyond = _geodetic(0.0, 150.0, 0.0)  # beyond the mission limits' 100 m from the origin
+    for params in [(2,), (0, 0, 0, 0, math.nan, lon, alt), (0, 0, 0, 0, *beyond),
+                   (0, 0, 0, 0, 91.0, lon, alt)]:
+        result, got = bench.command(home_cmd, *params)
+        assert result == RESULT_DENIED and texts(got), (params, texts(got))
+    assert bench.commander.home_enu_m == pytest.approx(set_home)
+
+
+def test_a_reboot_forgets_the_home_a_ground_station_set(bench):
+    lat, lon, alt = _geodetic(0.0, 2.0, 0.0)
+    assert bench.command(mavlink.MAV_CMD_DO_SET_HOME, 0, 0, 0, 0, lat, lon, alt)[0] \
+        == RESULT_ACCEPTED
+    assert bench.command(mavlink.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN, 1)[0] == RESULT_ACCEPTED
+    bench.E[cl.E_POS] = 1.0
+    bench.step()
+    assert bench.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)[0] == RESULT_ACCEPTED
+    assert bench.commander.home_enu_m == pytest.approx([1.0, 0.0, 0.0], abs=1e-3)
