@@ -27,7 +27,10 @@ answered by a COMMAND_ACK for command 11, as ArduPilot does.
 Identity: under "px4" NAV_TAKEOFF is accepted on the ground while disarmed and climbs at the
 arm, as QGC sends it, and a COMMAND_LONG param7 at or above home's AMSL altitude is AMSL.
 
-DO_SET_MODE. param1 must carry MAV_MODE_FLAG_CUSTOM_MODE_ENABLED. Under the px4 identity
+DO_SET_MODE. Without MAV_MODE_FLAG_CUSTOM_MODE_ENABLED in param1, the px4 identity reads the
+base-mode flags as PX4 does (AUTO_ENABLED: MISSION; MANUAL_INPUT_ENABLED: POSCTL, the
+manual and stabilised modes flown as position hold as below; neither: DENIED), the generic
+one refuses it, as ArduPilot. Under the px4 identity
 ``(main, sub) = (param2, param3)`` are always PX4 numbers (what QGC's PX4 plugin, MAVSDK and
 pymavlink's ``set_mode_px4`` / MAVProxy send to a PX4 autopilot). Under the generic identity
 both dialects are understood, with ``main = param2`` and ``sub = param3``:
@@ -87,10 +90,14 @@ def mode_from_do_set_mode(params: Sequence[float], px4_only: bool = False
     """DO_SET_MODE param1..param7 -> (mode or None, reason). The rule is in the module doc;
     ``px4_only`` (the px4 identity): always the PX4 layout, as clients then send it."""
     p1, p2, p3 = params[0], params[1], params[2]
-    if not (math.isfinite(p1) and math.isfinite(p2)):
-        return None, "DO_SET_MODE: param1 and param2 must be finite"
+    if not math.isfinite(p1) or p1 != int(p1) or not 0 <= p1 <= 255:
+        return None, "DO_SET_MODE: param1 (the base mode) must be an integer in [0, 255]"
     if not int(p1) & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+        if px4_only:
+            return _px4_base_mode(int(p1), "DO_SET_MODE")
         return None, "DO_SET_MODE: only custom modes (param1 with CUSTOM_MODE_ENABLED)"
+    if not math.isfinite(p2):
+        return None, "DO_SET_MODE: param1 and param2 must be finite"
     if p2 != int(p2) or (math.isfinite(p3) and p3 != int(p3)):
         return None, "DO_SET_MODE: mode numbers must be integers"
     main = int(p2)
@@ -111,6 +118,8 @@ def mode_from_set_mode(base_mode: int, custom_mode: int, px4_only: bool = False
     """SET_MODE (message 11) -> (mode or None, reason). The rule is in the module doc;
     ``px4_only`` (the px4 identity): always the PX4 layout."""
     if not base_mode & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+        if px4_only:
+            return _px4_base_mode(base_mode, "SET_MODE")
         return None, "SET_MODE: only custom modes (MAV_MODE_FLAG_CUSTOM_MODE_ENABLED)"
     if custom_mode >= 1 << 16 or px4_only:
         main, sub = (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
@@ -120,6 +129,20 @@ def mode_from_set_mode(base_mode: int, custom_mode: int, px4_only: bool = False
     mode = Mode.from_ardupilot(custom_mode)
     return mode, f"SET_MODE: ArduCopter mode {custom_mode}" + (
         "" if mode is not None else " not supported")
+
+
+def _px4_base_mode(base_mode: int, what: str) -> tuple[Mode | None, str]:
+    """A mode from the base-mode flags alone, as PX4's commander reads a DO_SET_MODE / SET_MODE
+    without CUSTOM_MODE_ENABLED: AUTO_ENABLED -> the mission, MANUAL_INPUT + GUIDED -> POSCTL,
+    MANUAL_INPUT otherwise (MANUAL, STABILIZED) -> POSCTL too, as PX4's custom MANUAL and
+    STABILIZED are flown here (no manual input: position hold)."""
+    F = mavlink
+    if base_mode & F.MAV_MODE_FLAG_AUTO_ENABLED:
+        return Mode.MISSION, f"{what}: base mode AUTO: MISSION"
+    if base_mode & F.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED:
+        return Mode.POSITION, f"{what}: base mode MANUAL_INPUT: POSCTL"
+    return None, (f"{what}: base mode {base_mode} names no mode (set AUTO_ENABLED, "
+                  f"MANUAL_INPUT_ENABLED, or CUSTOM_MODE_ENABLED with a custom mode)")
 
 
 def _finite(p: Sequence[float], *indices: int) -> bool:

@@ -885,6 +885,24 @@ def test_do_set_mode_rule():
     assert mode_from_do_set_mode([cm, 9, 0, 0, 0, 0, 0], px4_only=True)[0] is None
     assert mode_from_set_mode(cm, 9, px4_only=True)[0] is None
     assert mode_from_set_mode(cm, Mode.RTL.custom_mode, px4_only=True)[0] == Mode.RTL
+    # the px4 identity reads a base mode without the custom flag as PX4's commander does
+    # (it was DENIED: found by review); the generic one refuses it, as ArduPilot
+    F = mavlink
+    base = [(F.MAV_MODE_FLAG_AUTO_ENABLED, Mode.MISSION),
+            (F.MAV_MODE_AUTO_ARMED, Mode.MISSION),  # the MAV_MODE enum, the armed flag in it
+            (F.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED | F.MAV_MODE_FLAG_GUIDED_ENABLED,
+             Mode.POSITION),
+            (F.MAV_MODE_GUIDED_DISARMED, Mode.POSITION),
+            (F.MAV_MODE_MANUAL_DISARMED, Mode.POSITION),  # flown as position hold (no sticks)
+            (F.MAV_MODE_STABILIZE_DISARMED, Mode.POSITION), (0, None),
+            (F.MAV_MODE_FLAG_SAFETY_ARMED, None)]
+    for flags, mode in base:
+        assert mode_from_do_set_mode([flags, 0, 0, 0, 0, 0, 0], px4_only=True)[0] == mode, flags
+        assert mode_from_set_mode(flags, 0, px4_only=True)[0] == mode, flags
+        assert mode_from_do_set_mode([flags, 0, 0, 0, 0, 0, 0])[0] is None
+        assert mode_from_set_mode(flags, 0)[0] is None
+    for bad in (NAN, 256.0, -1.0, 1.5):
+        assert mode_from_do_set_mode([bad, 4, 4, 0, 0, 0, 0], px4_only=True)[0] is None
 
 
 def test_px4_identity_takes_off_from_the_ground_as_qgc_commands_it(bench):
