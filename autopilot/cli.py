@@ -84,6 +84,27 @@ def main(argv: list[str] | None = None) -> int:
         return args
     logging.basicConfig(level=args.log_level,
                         format="%(asctime)s %(name)s %(levelname)s: %(message)s")
+    early = ca.StartupSignals()  # Ctrl-C / SIGTERM while starting: stop without a traceback
+    try:
+        ap = _start(args)
+    except KeyboardInterrupt:
+        return early.said("qball-autopilot")
+    if isinstance(ap, int):
+        return ap
+    stop = threading.Event()
+
+    def _stop(signum, frame):
+        stop.set()
+
+    signal.signal(signal.SIGINT, _stop)
+    signal.signal(signal.SIGTERM, _stop)
+    if early.pending:  # a signal the JIT's C code swallowed while starting
+        stop.set()
+    return ap.run(stop)
+
+
+def _start(args):
+    """The Autopilot of ``args``, or the exit code of a start that failed (its line said)."""
     if not input_files_ok("qball-autopilot", args.params, args.signing_key):
         return 2
     # the flight stack's kernels are compiled (or loaded from the cache) on these imports and
@@ -121,14 +142,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.realtime:
         from qball_common.realtime import raise_priority
         logging.getLogger("autopilot.cli").info("scheduling: %s", raise_priority())
-    stop = threading.Event()
-
-    def _stop(signum, frame):
-        stop.set()
-
-    signal.signal(signal.SIGINT, _stop)
-    signal.signal(signal.SIGTERM, _stop)
-    return ap.run(stop)
+    return ap
 
 
 def input_files_ok(prog: str, params: str | None, signing_key: str | None) -> bool:

@@ -203,19 +203,22 @@ def main(argv: list[str] | None = None) -> int:
     root = logging.getLogger()
     root.setLevel(args.log_level)
     root.addHandler(handler)
-    from qball_common import jit_cache
-    if jit_cache.announce(("autopilot",), PROG):
-        from . import warmup
-        warmup.compile_all()
-        jit_cache.mark_ready("autopilot")
+    early = ca.StartupSignals()  # Ctrl-C / SIGTERM while starting: stop without a traceback
     aps: list[Autopilot] = []
     try:
+        from qball_common import jit_cache
+        if jit_cache.announce(("autopilot",), PROG):
+            from . import warmup
+            warmup.compile_all()
+            jit_cache.mark_ready("autopilot")
         for k in range(n):
             aps.append(Autopilot(options_for(args, k)))
-    except (OSError, ValueError, KeyError) as exc:
+    except (OSError, ValueError, KeyError, KeyboardInterrupt) as exc:
         for ap in aps:
             ap.gcs.close()
             ap.hil.close()
+        if isinstance(exc, KeyboardInterrupt):
+            return early.said(PROG)
         from .cli import _why
         print(f"{PROG}: error: the vehicle of system {1 + args.instance + len(aps)}: "
               f"{_why(exc)}", file=sys.stderr)
@@ -232,6 +235,8 @@ def main(argv: list[str] | None = None) -> int:
 
     signal.signal(signal.SIGINT, _stop)
     signal.signal(signal.SIGTERM, _stop)
+    if early.pending:  # a signal the JIT's C code swallowed while starting
+        stop.set()
     return fleet.run(stop)
 
 

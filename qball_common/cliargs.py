@@ -18,8 +18,10 @@ import argparse
 import contextlib
 import logging
 import math
+import signal
 import socket
 import sys
+import threading
 from typing import Callable, Iterator
 
 __all__ = [
@@ -58,6 +60,44 @@ def parse_or_code(parser: argparse.ArgumentParser,
         return parser.parse_args(argv)
     except SystemExit as exc:
         return exc.code if isinstance(exc.code, int) else 2
+
+
+class StartupSignals:
+    """SIGINT and SIGTERM while a long-running process starts (its imports, compiling or
+    loading its kernels, binding its sockets), from construction until the process installs
+    its own stop handlers: each raises KeyboardInterrupt, which the caller catches to stop with
+    one line and exit 0 (:meth:`said`), as after a stop in flight; and each is remembered
+    (:attr:`pending`): a signal whose KeyboardInterrupt landed in a callback of the JIT's C
+    code, where Python drops it, still stops the process once it runs (and the dropped
+    KeyboardInterrupt is not printed as an "Exception ignored" traceback). Outside the main
+    thread (a process embedded in another) nothing is installed."""
+
+    def __init__(self) -> None:
+        self.signum: int | None = None
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                signal.signal(sig, self._on_signal)
+            previous_hook = sys.unraisablehook
+
+            def _quiet_interrupts(unraisable) -> None:
+                if not isinstance(unraisable.exc_value, KeyboardInterrupt):
+                    previous_hook(unraisable)
+            sys.unraisablehook = _quiet_interrupts
+
+    def _on_signal(self, signum, _frame) -> None:
+        self.signum = signum
+        raise KeyboardInterrupt
+
+    @property
+    def pending(self) -> bool:
+        """A signal arrived while starting."""
+        return self.signum is not None
+
+    def said(self, prog: str) -> int:
+        """The line for a start cut by a signal (on stderr); the exit code, 0."""
+        name = signal.Signals(self.signum).name if self.signum else "SIGINT"
+        print(f"{prog}: {name} while starting: stopped", file=sys.stderr, flush=True)
+        return 0
 
 
 @contextlib.contextmanager

@@ -148,13 +148,17 @@ def main(argv: list[str] | None = None) -> int:
     if isinstance(args, int):  # --help (0) or a usage error (2)
         return args
     holder: dict = {"sim": None}
+    early = ca.StartupSignals()  # Ctrl-C / SIGTERM while starting: stop without a traceback
     with ca.stderr_logging(args.log_level,
                            "%(asctime)s t=%(sim_t).3fs %(levelname)s %(name)s: %(message)s",
                            _SimTimeFilter(holder)):
-        return _run(args, holder)
+        try:
+            return _run(args, holder, early)
+        except KeyboardInterrupt:
+            return early.said(PROG)
 
 
-def _run(args, holder: dict) -> int:
+def _run(args, holder: dict, early: ca.StartupSignals) -> int:
     try:
         cfg = load_config(args.config)
         if args.seed is not None:
@@ -235,6 +239,8 @@ def _run(args, holder: dict) -> int:
             bridge.stop()
         for sig in (signal.SIGINT, signal.SIGTERM):
             previous[sig] = signal.signal(sig, _on_signal)
+    if early.pending:  # a signal the JIT's C code swallowed while starting
+        bridge.stop()
     try:
         return bridge.run()
     finally:

@@ -410,10 +410,14 @@ def main(argv: list[str] | None = None) -> int:
             args.log_level,
             "%(asctime)s t=%(sim_t).3fs %(levelname)s %(name)s%(vehicle)s: %(message)s",
             _VehicleFilter(holder)):
-        return _run(args, holder)
+        early = ca.StartupSignals()  # Ctrl-C / SIGTERM while starting: no traceback
+        try:
+            return _run(args, holder, early)
+        except KeyboardInterrupt:
+            return early.said(PROG)
 
 
-def _run(args, holder: dict) -> int:
+def _run(args, holder: dict, early: ca.StartupSignals) -> int:
     from .params import ConfigError, load_config
     n = args.count
     for name in ("hil_ports", "sim_ports"):
@@ -491,6 +495,9 @@ def _run(args, holder: dict) -> int:
         _close(bridges)
         log.error("%s", exc.strerror or exc)
         return 1
+    except KeyboardInterrupt:
+        _close(bridges)
+        raise
     holder["fleet"] = fleet
     if args.realtime:
         from qball_common.realtime import raise_priority
@@ -502,6 +509,8 @@ def _run(args, holder: dict) -> int:
             fleet.stop()
         for sig in (signal.SIGINT, signal.SIGTERM):
             previous[sig] = signal.signal(sig, _on_signal)
+    if early.pending:  # a signal the JIT's C code swallowed while starting
+        fleet.stop()
     try:
         return fleet.run()
     finally:
