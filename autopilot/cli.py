@@ -4,9 +4,7 @@ from __future__ import annotations
 import argparse
 import errno
 import logging
-import signal
 import sys
-import threading
 
 from qball_common import cliargs as ca
 from qball_common import ports as P
@@ -91,16 +89,7 @@ def main(argv: list[str] | None = None) -> int:
         return early.said("qball-autopilot")
     if isinstance(ap, int):
         return ap
-    stop = threading.Event()
-
-    def _stop(signum, frame):
-        stop.set()
-
-    signal.signal(signal.SIGINT, _stop)
-    signal.signal(signal.SIGTERM, _stop)
-    if early.pending:  # a signal the JIT's C code swallowed while starting
-        stop.set()
-    return ap.run(stop)
+    return ap.run(early.stop_event())
 
 
 def _start(args):

@@ -19,7 +19,6 @@ from __future__ import annotations
 import gc
 import logging
 import selectors
-import signal
 import sys
 import threading
 import time
@@ -228,16 +227,7 @@ def main(argv: list[str] | None = None) -> int:
         log.info("scheduling: %s", raise_priority())
     fleet = AutopilotFleet(aps)
     holder["fleet"] = fleet
-    stop = threading.Event()
-
-    def _stop(signum, frame):
-        stop.set()
-
-    signal.signal(signal.SIGINT, _stop)
-    signal.signal(signal.SIGTERM, _stop)
-    if early.pending:  # a signal the JIT's C code swallowed while starting
-        stop.set()
-    return fleet.run(stop)
+    return fleet.run(early.stop_event())
 
 
 if __name__ == "__main__":

@@ -93,6 +93,20 @@ class StartupSignals:
         """A signal arrived while starting."""
         return self.signum is not None
 
+    def stop_event(self) -> threading.Event:
+        """The started process's stop: from now on SIGINT and SIGTERM set it (and raise no
+        more); set at once when a signal came while starting."""
+        stop = threading.Event()
+
+        def _stop(_signum, _frame) -> None:
+            stop.set()
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                signal.signal(sig, _stop)
+        if self.pending:  # (one the JIT's C code swallowed)
+            stop.set()
+        return stop
+
     def said(self, prog: str) -> int:
         """The line for a start cut by a signal (on stderr); the exit code, 0."""
         name = signal.Signals(self.signum).name if self.signum else "SIGINT"

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import ctypes
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -58,35 +59,39 @@ def test_a_signal_swallowed_by_a_c_callback_is_still_pending_and_not_printed(
     assert "KeyboardInterrupt" not in capsys.readouterr().err
 
 
-def _start_and_signal(script: str, sig: int, after_s: float, tmp_path: Path):
+def _start_and_signal(script: str, sig: int, tmp_path: Path) -> tuple[int, str]:
+    """Start ``script`` on an empty kernel cache, and signal it 1 s after it said it compiles
+    (so the signal lands in its main, while it starts)."""
     code = f"import sys; sys.argv[0] = {script!r}; from {script.replace('qball-', '')}.cli " \
            f"import main; sys.exit(main(['--instance', '47']))"
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path / "empty_cache"), PYTHONUNBUFFERED="1")
     p = subprocess.Popen([sys.executable, "-c", code], cwd=tmp_path, stdin=subprocess.DEVNULL,
-                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
+    lines = []
     try:
-        time.sleep(after_s)
+        deadline = time.monotonic() + 120.0
+        for line in p.stdout:  # (ends when the process does)
+            lines.append(line)
+            if "compiling" in line or time.monotonic() > deadline:
+                break
+        time.sleep(1.0)
         p.send_signal(sig)
-        out, _ = p.communicate(timeout=30.0)
+        out, _ = p.communicate(timeout=60.0)
     finally:
         if p.poll() is None:
             p.kill()
             p.communicate()
-    return p.returncode, out
+    return p.returncode, "".join(lines) + out
 
 
 @pytest.mark.parametrize("script", ["qball-autopilot", "qball-sitl"])
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
-def test_a_signal_at_any_moment_of_the_start_stops_the_process(script, sig, tmp_path):
-    """However early the signal comes, the process ends (it once kept running after a Ctrl-C
-    its JIT swallowed), and once its own code runs, without a traceback and with exit 0."""
-    in_main = 0
-    for after_s in (0.05, 0.8, 1.6, 3.0, 5.0):
-        rc, out = _start_and_signal(script, sig, after_s, tmp_path)
-        if rc != 0 and ", in main\n" not in out:
-            # still importing the packages, before main: the interpreter's default action (a
-            # KeyboardInterrupt there may surface as numpy's ImportError)
-            continue
-        in_main += 1
-        assert rc == 0, (after_s, rc, out[-2000:])
-        assert "Traceback" not in out and "Exception ignored" not in out, (after_s, out[-2000:])
-    assert in_main >= 2  # the later signals came while main started (or ran)
+def test_a_signal_while_the_kernels_compile_stops_the_process_with_one_line(script, sig,
+                                                                           tmp_path):
+    """Ctrl-C (or a CI job's SIGTERM) while a first run compiles: the process stops at once,
+    says so on one line and exits 0 (a traceback and exit -2 or -15 before)."""
+    rc, out = _start_and_signal(script, sig, tmp_path)
+    assert "compiling" in out, out[-2000:]
+    assert rc == 0, (rc, out[-2000:])
+    assert f"{script}: {signal.Signals(sig).name} while starting: stopped" in out, out[-2000:]
+    assert "Traceback" not in out and "Exception ignored" not in out, out[-2000:]
