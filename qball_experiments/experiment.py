@@ -176,6 +176,13 @@ def row_order(row: dict) -> tuple:
             row["seed"])
 
 
+def ignore_interrupts() -> None:
+    """In a worker process: Ctrl-C (SIGINT to the whole process group) is the parent's to
+    handle; it ends the workers (each printed a KeyboardInterrupt traceback before)."""
+    import signal
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
 def run_flights(specs: Sequence[FlightSpec], jobs: int = 1, progress: bool = True
                 ) -> tuple[list[dict], dict[str, dict]]:
     """Fly ``specs`` on ``jobs`` worker processes (spawned; each imports the flight stack once
@@ -206,7 +213,7 @@ def run_flights(specs: Sequence[FlightSpec], jobs: int = 1, progress: bool = Tru
             import multiprocessing as mp
 
             chunk = max(1, min(8, math.ceil(len(specs) / (4 * jobs))))
-            with mp.get_context("spawn").Pool(jobs) as pool:
+            with mp.get_context("spawn").Pool(jobs, initializer=ignore_interrupts) as pool:
                 for result in pool.imap_unordered(fly_one, specs, chunksize=chunk):
                     collect(result)
     finally:
@@ -1120,9 +1127,21 @@ def main(argv: list[str] | None = None) -> int:
               file=sys.stderr)
         return 2
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
-    if args.command == "readme":
-        return run_readme(args, parser)
-    return run_paper(args)
+    from gcs_tools.errors import sigterm_interrupts
+    previous = sigterm_interrupts()  # a CI job's SIGTERM interrupts as Ctrl-C does
+    try:
+        if args.command == "readme":
+            return run_readme(args, parser)
+        return run_paper(args)
+    except KeyboardInterrupt:
+        # the worker processes are ended (the pool's, the flight processes); what was flown
+        # is not written: a table of part of the seeds would read as the whole
+        print("qball-experiment: interrupted (no tables written)", file=sys.stderr)
+        return 130
+    finally:
+        if previous is not None:
+            import signal
+            signal.signal(signal.SIGTERM, previous)
 
 
 if __name__ == "__main__":

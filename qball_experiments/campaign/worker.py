@@ -8,6 +8,7 @@ import contextlib
 import io
 import logging
 import os
+import signal
 import socket
 import sys
 import threading
@@ -77,6 +78,9 @@ def flight_process_main(rx_fd: int, tx_fd: int) -> None:
     flight it is flying)."""
     from multiprocessing.connection import Connection
 
+    # Ctrl-C reaches the whole process group: the parent handles it and ends this process
+    # (each flight process printed a KeyboardInterrupt traceback before)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     rx = Connection(rx_fd, writable=False)
     tx = Connection(tx_fd, readable=False)
     from qball_flights.inprocess_api import fly_paper
