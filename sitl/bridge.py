@@ -149,13 +149,17 @@ class BridgeConfig:
         """ValueError naming the setting when it cannot work with this physics rate."""
         if not 0 <= self.instance <= 254:
             raise ValueError(f"instance must be in [0, 254] (system id 1+i), got {self.instance}")
+        # (the physics rate is the configuration's sim.physics_rate_hz: name both, since the
+        # HIL rate may be the default the user never chose)
+        what = f"hil_rate_hz (--hil-rate) = {self.hil_rate_hz:g} Hz"
+        physics = f"the physics rate sim.physics_rate_hz = {physics_rate_hz:g} Hz"
         if not (math.isfinite(self.hil_rate_hz) and 0 < self.hil_rate_hz <= physics_rate_hz):
-            raise ValueError(f"hil_rate_hz must be in (0, {physics_rate_hz:g}], "
-                             f"got {self.hil_rate_hz}")
+            raise ValueError(f"{what} must be in (0, {physics_rate_hz:g}]: at most {physics}")
         n = physics_rate_hz / self.hil_rate_hz
         if abs(n - round(n)) > 1e-9:
-            raise ValueError(f"hil_rate_hz = {self.hil_rate_hz:g} must divide the physics rate "
-                             f"{physics_rate_hz:g} Hz (e.g. 250, 200, 500)")
+            examples = ", ".join(f"{physics_rate_hz / k:.6g}" for k in range(1, 5))
+            raise ValueError(f"{what} must divide {physics}: {physics_rate_hz:g}/n for a whole "
+                             f"n, e.g. {examples}")
         if self.state_rate_hz is not None:
             r = self.state_rate_hz
             if not (math.isfinite(r) and 0 < r <= self.hil_rate_hz):

@@ -54,6 +54,8 @@ def files(tmp_path_factory) -> dict[str, str]:
     put("not_json.plan", "{ this is not json")
     put("garbage.tlog", b"\x00\x01garbage" * 100)
     put("bad.toml", "[sim]\nphysics_rate_hz = 'x'\n")
+    put("odd_rate.toml", "[sim]\nphysics_rate_hz = 333.0\n")
+    put("slow_rate.toml", "[sim]\nphysics_rate_hz = 100.0\n")
     put("broken.toml", "[sim\n")
     put("not_a_table.toml", "payload = 3\n")
     put("bad.key", "two lines\nare no passphrase\n")
@@ -108,6 +110,14 @@ CASES: list[tuple[str, tuple[str, ...], str]] = [
     ("qball-sitl", ("--bind", "192.0.2.1"), "--bind"),
     ("qball-sitl", ("--config", "{missing}"), "missing.plan"),
     ("qball-sitl", ("--config", "{bad.toml}"), "physics_rate_hz"),
+    # a physics rate the (default) HIL rate does not fit: both settings named, and rates
+    # that do divide it (found by review: "e.g. 250, 200, 500" for 333 Hz)
+    ("qball-sitl", ("--config", "{odd_rate.toml}", "--log-level", "WARNING"),
+     "hil_rate_hz (--hil-rate) = 250 Hz must divide the physics rate sim.physics_rate_hz = "
+     "333 Hz: 333/n for a whole n, e.g. 333, 166.5, 111, 83.25"),
+    ("qball-sitl", ("--config", "{slow_rate.toml}", "--log-level", "WARNING"),
+     "hil_rate_hz (--hil-rate) = 250 Hz must be in (0, 100]: at most the physics rate "
+     "sim.physics_rate_hz = 100 Hz"),
     ("qball-sitl", ("--config", "{broken.toml}"), "broken.toml"),
     ("qball-sitl", ("--config", "{not_a_table.toml}"), "payload must be a table ([payload])"),
     ("qball-sitl", ("--signing-key", "{bad.key}"), "bad.key"),
