@@ -270,8 +270,18 @@ def _host_port(text: str, lo_port: int) -> tuple[str, int]:
 
 
 def host_port(text: str) -> tuple[str, int]:
-    """``HOST:PORT`` (an empty HOST is 127.0.0.1) with a port in 1..65535."""
-    return _host_port(text, 1)
+    """``HOST:PORT`` (an empty HOST is 127.0.0.1) with a port in 1..65535, an address to send
+    to: a host name is resolved here, once, to its IPv4 address (a name that does not resolve
+    is bad input, and a sender never looks a name up again in its loop: each lookup of a name
+    that fails took the autopilot's loop tens of milliseconds)."""
+    host, port = _host_port(text, 1)
+    try:
+        infos = socket.getaddrinfo(host, port, socket.AF_INET, socket.SOCK_DGRAM)
+    except (socket.gaierror, UnicodeError):
+        raise argparse.ArgumentTypeError(
+            f"cannot resolve host {host!r} of {text!r} (an IPv4 address or a host name that "
+            f"resolves)") from None
+    return infos[0][4][0], port
 
 
 def listen_host_port(text: str) -> tuple[str, int]:

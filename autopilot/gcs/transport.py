@@ -66,7 +66,7 @@ class Transport:
                  signing: SigningConfig | None = None, tlog_path: str | Path | None = None):
         self.sysid = sysid
         self.compid = compid
-        self.outputs = [(str(h), int(p)) for h, p in outputs]
+        self.outputs = [_resolved(h, p) for h, p in outputs]
         self.stats = stats
         self.t_s = 0.0
         self._on_message = on_message
@@ -258,3 +258,15 @@ class Transport:
             if self._tlog is not None:
                 self._tlog_write(bytes(m.get_msgbuf()))
             self._on_message(m, wall_now_s)
+
+
+def _resolved(host, port) -> tuple[str, int]:
+    """An output as an IPv4 address, looked up once here: a name looked up on every send
+    stalls the control loop while the lookup fails (ValueError for a name that does not
+    resolve, naming it)."""
+    try:
+        infos = socket.getaddrinfo(str(host), int(port), socket.AF_INET, socket.SOCK_DGRAM)
+    except (socket.gaierror, UnicodeError):
+        raise ValueError(f"GCS output {host}:{port}: cannot resolve host {str(host)!r}") from None
+    return infos[0][4][0], int(port)
+

@@ -294,6 +294,11 @@ CASES: list[tuple[str, tuple[str, ...], str]] = [
     ("qball-gcs", ("monitor", "--bus", "garbage"), "--bus"),
     ("qball-sitl", ("--zenoh", "garbage"), "--zenoh"),
     ("qball-autopilot", ("--zenoh", "garbage"), "--zenoh"),
+    # a host that does not resolve is bad input (it was looked up on every telemetry send,
+    # stalling the control loop; found by review)
+    ("qball-autopilot", ("--out", "nohost.invalid:14550"), "--out: cannot resolve host"),
+    ("qball-autopilot", ("--sitl", "nohost.invalid:4560"), "--sitl: cannot resolve host"),
+    ("qball-stack", ("--out", "nohost.invalid:14550"), "--out: cannot resolve host"),
     ("qball-stack", ("--zenoh", "garbage"), "--zenoh"),
     ("qball-gcs", ("report", "{missing}"), "missing.plan"),
     ("qball-gcs", ("report", "{garbage.tlog}"), "garbage.tlog"),

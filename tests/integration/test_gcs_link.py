@@ -1522,3 +1522,18 @@ def test_a_reboot_forgets_the_home_a_ground_station_set(bench):
     bench.step()
     assert bench.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)[0] == RESULT_ACCEPTED
     assert bench.commander.home_enu_m == pytest.approx([1.0, 0.0, 0.0], abs=1e-3)
+
+
+def test_a_gcs_output_is_resolved_once_and_a_name_that_does_not_resolve_is_refused():
+    """(found by review: a --out name that did not resolve was looked up on every send, and
+    each failed lookup stalled the control loop)"""
+    c = Commander()
+    core = FlightCore()
+    with pytest.raises(ValueError, match="cannot resolve host 'nohost.invalid'"):
+        GcsLink(c, ParamStore(core, c), core, outputs=[("nohost.invalid", 14550)],
+                origin=ORIGIN)
+    link = GcsLink(c, ParamStore(core, c), core, outputs=[("localhost", 14550)], origin=ORIGIN)
+    try:
+        assert link.transport.outputs == [("127.0.0.1", 14550)]
+    finally:
+        link.close()
