@@ -273,16 +273,23 @@ def start_mission(conn: Connection, n_items: int, opts: FlyOptions, console: Con
                           mavlink.MAV_RESULT_DENIED)
 
 
+#: commands whose param1 is a time the vehicle holds, s
+_HOLDING_COMMANDS = frozenset({mavlink.MAV_CMD_NAV_WAYPOINT, mavlink.MAV_CMD_NAV_SPLINE_WAYPOINT,
+                               mavlink.MAV_CMD_NAV_LOITER_TIME, mavlink.MAV_CMD_NAV_DELAY})
+
+
 def estimate_duration_s(mission: Mission) -> float:
-    """Rough flight time of a mission: path length at its speed, loiter times, climbs and
-    descents (used for the default timeout)."""
+    """Rough flight time of a mission: path length at its speed, the times it holds (a
+    waypoint's hold, LOITER_TIME, NAV_DELAY), climbs and descents (used for the default
+    timeout)."""
     speed = _DEFAULT_SPEED_M_S
     total = 0.0
     prev = (0.0, 0.0, 0.0)
     for item in mission.items:
         if item.command == mavlink.MAV_CMD_DO_CHANGE_SPEED and item.param2 > 0:
             speed = item.param2
-        elif item.command == mavlink.MAV_CMD_NAV_LOITER_TIME and item.param1 > 0:
+        elif item.command in _HOLDING_COMMANDS and math.isfinite(item.param1) \
+                and item.param1 > 0:
             total += item.param1
         if item.is_positional:
             try:
@@ -492,8 +499,17 @@ def fly(conn: Connection, mission: Mission | None, opts: FlyOptions, console: Co
                                           max_severity=mavlink.MAV_SEVERITY_WARNING))
         said = said[-1] if said else None
         where = exc.where if isinstance(exc, MissionInterrupted) else str(exc)
-        raise MissionInterrupted(f"{exc}" + (f" (the vehicle said: {said})" if said else ""),
-                                 where, said, result) from exc
+        outcome = ""
+        if isinstance(exc, LinkTimeout) and st.armed:
+            # the mission took longer than --timeout: not left flying it unattended
+            console.close_bar()
+            try:
+                outcome = "; " + make_safe(conn, console)
+            except Exception as again:  # noqa: BLE001 - the timeout is the error to report
+                outcome = (f"; could not make the vehicle safe ({again}): 'qball-gcs land' or "
+                           f"'qball-gcs disarm'")
+        raise MissionInterrupted(f"{exc}" + (f" (the vehicle said: {said})" if said else "")
+                                 + outcome, where, said, result) from exc
     # the vehicle lands the mission's NAV_LAND itself (it is reached at touchdown)
     mission_lands = (items[-1].command == mavlink.MAV_CMD_NAV_LAND
                      and (len(items) - 1 in result.reached or st.mode in _LANDING_MODES))

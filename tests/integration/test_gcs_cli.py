@@ -992,6 +992,10 @@ def test_fly_reports_an_interrupted_mission_and_a_timeout(gcs_port):
                     "--mission-timeout", "5")
         assert r.returncode == 1
         assert "timed out after 5 s of sim time waiting for the mission" in error_line(r)
+        # and the vehicle is not left armed in the mission unattended (found by review): this
+        # fake one reports itself on the ground, so it is disarmed
+        assert error_line(r).endswith("; the vehicle was armed on the ground and is now "
+                                      "disarming"), error_line(r)
 
 
 def test_monitor_once_and_live(gcs_port):

@@ -611,3 +611,20 @@ def test_items_without_a_position_write_their_nan_coordinates_as_0(tmp_path, suf
     bad = [MissionItem(WAYPOINT, REL_INT, 0.0, 0.1, 0.0, nan, nan, 8.5456, 1.0)]
     with pytest.raises(Exception, match="non-finite coordinate"):
         save_mission(Mission(bad, DEFAULT_ORIGIN), path)
+
+
+def test_the_flight_time_estimate_counts_every_hold():
+    """``qball-gcs fly``'s default timeout and ``mission validate``'s estimate count a
+    waypoint's hold, LOITER_TIME and NAV_DELAY (only LOITER_TIME before: a 100 s hold timed
+    out a valid mission; found by review)."""
+    from gcs_tools.fly import estimate_duration_s
+    base = estimate_duration_s(good_mission())
+    for command, frame in ((WAYPOINT, REL_INT), (mavlink.MAV_CMD_NAV_SPLINE_WAYPOINT, REL_INT),
+                           (mavlink.MAV_CMD_NAV_LOITER_TIME, REL_INT)):
+        held = with_item(2, wp(47.3978, 8.5456, 2.0, command=command, frame=frame,
+                               param1=100.0))
+        plain = with_item(2, wp(47.3978, 8.5456, 2.0, command=command, frame=frame))
+        assert estimate_duration_s(held) == pytest.approx(estimate_duration_s(plain) + 100.0)
+    delay = with_item(1, MissionItem(mavlink.MAV_CMD_NAV_DELAY, MISSION_FRAME, 100.0, -1, -1,
+                                     -1, 0, 0, 0))
+    assert estimate_duration_s(delay) >= base + 100.0 - 1e-9
