@@ -113,8 +113,8 @@ class Mode(enum.Enum):
         for m in cls:
             if m.value == (main, sub):
                 return m
-        if main == 4 and sub == 0:
-            return cls.HOLD
+        if main == 4 and sub == 0:  # AUTO without a sub mode: PX4's commander flies the mission
+            return cls.MISSION
         if main in (1, 2, 7):  # MANUAL / ALTCTL / STABILIZED: no stick here, treat as position
             return cls.POSITION
         return None

@@ -883,6 +883,10 @@ def test_do_set_mode_rule():
     for (p1, p2, p3), mode in px4:
         assert mode_from_do_set_mode([p1, p2, p3, 0, 0, 0, 0], px4_only=True)[0] == mode
     assert mode_from_do_set_mode([cm, 9, 0, 0, 0, 0, 0], px4_only=True)[0] is None
+    # AUTO (4) without a sub mode is the mission, as PX4's commander takes it (it was HOLD:
+    # found by review)
+    assert mode_from_do_set_mode([cm, 4, 0, 0, 0, 0, 0], px4_only=True)[0] == Mode.MISSION
+    assert mode_from_set_mode(cm, 4 << 16, px4_only=True)[0] == Mode.MISSION
     assert mode_from_set_mode(cm, 9, px4_only=True)[0] is None
     assert mode_from_set_mode(cm, Mode.RTL.custom_mode, px4_only=True)[0] == Mode.RTL
     # the px4 identity reads a base mode without the custom flag as PX4's commander does
