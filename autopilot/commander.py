@@ -57,8 +57,10 @@ feasibility check does. A mission outside it is refused with the item and the li
 Home is where the vehicle arms (on the ground: at the ground's height), as PX4 sets it, unless
 a ground station set it (:meth:`Commander.request_set_home`, MAV_CMD_DO_SET_HOME: here, or a
 position given): that home stays across armings until the next one is set or a reboot, as
-PX4's manual home. RTL returns to home, the geofence is about it and relative altitudes count
-from it; a home set in flight must keep the vehicle inside the geofence about it.
+PX4's manual home. A home set so is on the ground below the point (home altitude = origin
+altitude, the convention every mission altitude counts from), whatever altitude came with
+it. RTL returns to home, the geofence is about it; a home set in flight must keep the vehicle
+inside the geofence about it.
 
 Setpoints for HOLD/TAKEOFF/RTL/LAND/OFFBOARD targets go through a third-order shaper (triple
 pole, velocity limits) so the backstepping feed-forward (velocity, acceleration) is smooth; an
@@ -475,26 +477,27 @@ class Commander:
         return home
 
     def request_set_home(self, pos_enu_m=None) -> tuple[int, str]:
-        """MAV_CMD_DO_SET_HOME: home here (``pos_enu_m`` None; needs a position estimate) or at
-        ``pos_enu_m`` (ENU about the origin, m; the GCS link has checked it against the mission
-        limits). Refused, armed, when the vehicle would be outside the geofence about the new
-        home. Kept across armings (module doc)."""
+        """MAV_CMD_DO_SET_HOME: home below here (``pos_enu_m`` None; needs a position
+        estimate) or below ``pos_enu_m`` (ENU about the origin, m; its height is not used; the
+        GCS link has checked it against the mission limits), on the ground (module doc).
+        Refused, armed, when the vehicle would be outside the geofence about the new home.
+        Kept across armings."""
         if pos_enu_m is None:
             if not self.estimate_ok:
                 return RESULT_TEMPORARILY_REJECTED, "set home: no position estimate"
-            home = self._here_as_home()
+            home = self._pos.copy()
         else:
             home = np.array(pos_enu_m, dtype=float).reshape(3)
-            if not np.all(np.isfinite(home)):
+            if not np.all(np.isfinite(home[0:2])):
                 return RESULT_DENIED, "set home: the position must be finite"
+        home[2] = 0.0  # on the ground: home altitude = origin altitude
         if self.armed:
             why = self.fence_violation(self._pos, home)
             if why:
                 return RESULT_DENIED, f"set home refused: vehicle outside its geofence ({why})"
         self._home_from_user = home.copy()
         self.home_enu_m = home
-        text = (f"home set: {home[0]:.2f} m east, {home[1]:.2f} m north, {home[2]:.2f} m up "
-                f"of the origin")
+        text = f"home set: {home[0]:.2f} m east, {home[1]:.2f} m north of the origin, on the ground"
         self.say(6, text)
         return RESULT_ACCEPTED, text
 

@@ -15,9 +15,9 @@ REQUEST_AUTOPILOT_CAPABILITIES (520), DO_FLIGHTTERMINATION (185: motors off, lat
 a restart or a reboot, as PX4), PREFLIGHT_REBOOT_SHUTDOWN (246: the reboot of the flight logic
 in place, disarmed only), DO_REPOSITION (192: fly to the position and HOLD there,
 NaN keeps a coordinate: QGC's PX4 "Pause", "Go to location", "Change altitude"; inside the
-geofence only), DO_SET_HOME (179: param1 1 here, 0 at param5..7 -- COMMAND_LONG lat, lon,
-alt AMSL; COMMAND_INT in its frame, GLOBAL[_INT] AMSL or GLOBAL_RELATIVE_ALT[_INT] above the
-current home -- within the mission limits about the origin; in flight the vehicle must stay
+geofence only), DO_SET_HOME (179: param1 1 below the vehicle, 0 at param5/6 -- COMMAND_LONG
+lat, lon; COMMAND_INT x, y degE7 -- within the mission limits' distance of the origin, on the
+ground whatever param7 says (home altitude = origin altitude); in flight the vehicle must stay
 inside the geofence about it; kept across armings: ``Commander.request_set_home``). NaN or inf
 in a required parameter: DENIED. REQUEST_MESSAGE of a message this
 link does not send (e.g. COMPONENT_INFORMATION, COMPONENT_METADATA, AVAILABLE_MODES) is DENIED
@@ -258,23 +258,18 @@ class Commands:
         if p[0] != 0.0:
             return RESULT_DENIED, (f"set home: param1 must be 1 (here) or 0 (the position in "
                                    f"param5..7), got {p[0]!r}")
-        if is_int:
-            lat, lon, frame = p[4] * 1e-7, p[5] * 1e-7, m.frame
-        else:
-            lat, lon, frame = p[4], p[5], mavlink.MAV_FRAME_GLOBAL  # COMMAND_LONG: AMSL
-        alt = p[6]
-        if not all(math.isfinite(v) for v in (lat, lon, alt)):
-            return RESULT_DENIED, "set home: latitude, longitude and altitude must be finite"
-        q = global_to_enu(lat, lon, alt, frame, origin, float(c.home_enu_m[2]))
+        lat, lon = (p[4] * 1e-7, p[5] * 1e-7) if is_int else (p[4], p[5])
+        if not all(math.isfinite(v) for v in (lat, lon)):
+            return RESULT_DENIED, "set home: latitude and longitude must be finite"
+        # the altitude (param7) is not used: home is on the ground (home altitude = origin
+        # altitude); QGC's "Set Home Here" sends its map's terrain height, not this world's
+        q = global_to_enu(lat, lon, origin[2], mavlink.MAV_FRAME_GLOBAL, origin, 0.0)
         if q is None:
-            return RESULT_DENIED, f"set home: frame {frame} unsupported or not a position on Earth"
+            return RESULT_DENIED, "set home: not a position on Earth"
         dist = math.hypot(q[0], q[1])
         if dist > limits.MAX_DISTANCE_M:
             return RESULT_DENIED, (f"set home refused: {dist:.0f} m from the origin, more than "
                                    f"{limits.MAX_DISTANCE_M:g} m")
-        if not limits.ALT_MIN_M <= q[2] <= limits.ALT_MAX_M:
-            return RESULT_DENIED, (f"set home refused: {q[2]:.2f} m above the origin, outside "
-                                   f"[{max(limits.ALT_MIN_M, 0.0):g}, {limits.ALT_MAX_M:g}] m")
         return c.request_set_home(np.array(q))
 
     def _cmd_takeoff(self, p, m, is_int) -> tuple[int, str]:

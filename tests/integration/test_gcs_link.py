@@ -1492,16 +1492,21 @@ def test_do_set_home_moves_home_keeps_it_across_the_arming_and_refuses_what_cann
     # and the arming keeps it (PX4's manual home), where it would have set home at the vehicle
     assert bench.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)[0] == RESULT_ACCEPTED
     assert bench.commander.home_enu_m == pytest.approx(set_home)
-    # In flight (armed, 1 m up): "here" sets home at the vehicle, a home whose geofence would
-    # leave the vehicle outside is refused
+    # In flight (armed, 1 m up): "here" sets home on the ground below the vehicle, a home
+    # whose geofence would leave the vehicle outside is refused
     bench.E[cl.E_POS + 2] = 1.0
     bench.step(5)
     far = _geodetic(0.0, 2.0 + 8.0, 0.0)  # the vehicle 8 m from it, GF_MAX_HOR_DIST 6 m
     result, got = bench.command(home_cmd, 0, 0, 0, 0, *far)
     assert result == RESULT_DENIED and "geofence" in "".join(texts(got)), texts(got)
     assert bench.command(home_cmd, 1)[0] == RESULT_ACCEPTED
-    assert bench.commander.home_enu_m == pytest.approx([1.0, 0.0, 1.0], abs=1e-3)
-    # COMMAND_INT: degE7, altitude above the current home in GLOBAL_RELATIVE_ALT_INT
+    assert bench.commander.home_enu_m == pytest.approx([1.0, 0.0, 0.0], abs=1e-3)
+    # an altitude given is not used: home is on the ground (home altitude = origin altitude,
+    # which every mission's relative altitude counts from; found by review)
+    lat, lon, _ = _geodetic(0.0, 1.0, 0.0)
+    assert bench.command(home_cmd, 0, 0, 0, 0, lat, lon, ORIGIN[2] + 3.0)[0] == RESULT_ACCEPTED
+    assert bench.commander.home_enu_m[2] == 0.0
+    # COMMAND_INT: degE7 (any altitude)
     lat, lon, _ = _geodetic(0.5, 0.5, 0.0)
     result, _ = bench.command(home_cmd, 0, 0, 0, 0, lat * 1e7, lon * 1e7, -1.0, is_int=True,
                               frame=mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT)
