@@ -57,8 +57,9 @@ import numpy as np
 
 from qball_common import mission_limits as limits
 
-from ..commander import (RESULT_ACCEPTED, RESULT_DENIED, RESULT_FAILED, RESULT_UNSUPPORTED,
-                         Commander, LandedState, Mode)
+from ..commander import (RESULT_ACCEPTED, RESULT_DENIED, RESULT_FAILED,
+                         RESULT_TEMPORARILY_REJECTED, RESULT_UNSUPPORTED, Commander,
+                         LandedState, Mode)
 from ..params import COMMANDER_PARAMS
 from ..control import layout as cl
 from .offboard import global_to_enu
@@ -363,7 +364,10 @@ class Commands:
         at the first item not reached, as ArduPilot does: what clients send by default); an
         item > 0 starts there (as MISSION_SET_CURRENT, then MISSION; PX4 does so for any
         item). param2 last_item: 0, -1, NaN or the mission's last item; the mission always
-        runs to its end, so another last item is DENIED rather than silently ignored."""
+        runs to its end, so another last item is DENIED rather than silently ignored. Under
+        the px4 identity a disarmed vehicle is armed too, as PX4's commander does ("switch to
+        AUTO_MISSION and ARM"): TEMPORARILY_REJECTED with the reason when it cannot arm (the
+        mode stays MISSION, as PX4's)."""
         n = len(self.link.missions.store)
         first, last = p[0], p[1]
         if not n:
@@ -375,10 +379,17 @@ class Commands:
         if not math.isnan(last) and last not in (0.0, -1.0, float(n - 1)):
             return RESULT_DENIED, (f"mission start: last_item {last:g}: a mission runs to its "
                                    f"last item ({n - 1}); ending early is not supported")
-        result, reason = self.link.commander.request_mode(Mode.MISSION)
+        c = self.link.commander
+        result, reason = c.request_mode(Mode.MISSION)
         if result == RESULT_ACCEPTED and math.isfinite(first) and first > 0:
             ok, why = self.link.missions.set_current(int(first))
             reason = f"mission started at item {int(first)}" if ok else why
+        if result == RESULT_ACCEPTED and self.link.px4 and not c.armed:
+            armed, why = c.request_arm(True)
+            if armed != RESULT_ACCEPTED:
+                return RESULT_TEMPORARILY_REJECTED, f"mission start denied: {why}"
+            self._followups = self.link.telemetry.msg_system_time()  # dates the arming
+            reason = f"{reason}; armed"
         return result, reason
 
     def _cmd_request_message(self, p, m, is_int) -> tuple[int, str]:

@@ -818,10 +818,12 @@ def test_a_mission_outside_the_geofence_is_refused_at_its_start_and_at_the_arm(b
     got = b.wait_for(lambda m: m.get_type() == "COMMAND_ACK") + b.step(3)
     assert of_type(got, "COMMAND_ACK")[-1].result == M.MAV_RESULT_DENIED
     assert "mission item 1: 7 m up > GF_MAX_VER_DIST 6 m" in _said(got)
-    # a fence of 10 m lets the far mission start (disarmed on the ground: it waits in MISSION)
+    # a fence of 10 m lets the far mission be selected (disarmed on the ground: it waits in
+    # MISSION; MISSION_START would arm it, as PX4's)
     assert upload(b, far).ack.type == M.MAV_MISSION_ACCEPTED
     b.params.set("GF_MAX_HOR_DIST", 10.0)
-    assert b.command(M.MAV_CMD_MISSION_START) == RESULT_ACCEPTED
+    assert b.command(M.MAV_CMD_DO_SET_MODE, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 4, 4) \
+        == RESULT_ACCEPTED
     assert b.commander.mode == Mode.MISSION
     # and when the fence shrinks again before the arm, the arm is refused with the reason
     b.params.set("GF_MAX_HOR_DIST", 5.0)
@@ -989,3 +991,21 @@ def test_a_partial_write_in_flight_goes_on_at_the_current_item(flying_bench):
     assert reached[:2] == [3, 4], reached
     z = np.array(b.refs)[:, 1 + cl.R_POS + 2]
     assert z.max() == pytest.approx(old.alt_m + 0.5, abs=0.05)
+
+
+def test_mission_start_on_the_ground_arms_under_the_px4_identity(bench):
+    """PX4's commander answers MISSION_START with "switch to AUTO_MISSION and ARM" (it only
+    selected the mode here, and a client following PX4's order sat on the ground: found by
+    review); an arm it cannot do is TEMPORARILY_REJECTED with the reason, the mode MISSION."""
+    b = bench
+    assert upload(b, _enu_mission((1.0, 0.0, 1.0))).ack.type == M.MAV_MISSION_ACCEPTED
+    b.E[cl.E_EUL] = 0.6  # tipped over (34 deg of roll): the preflight's tilt check fails
+    b.step(3)
+    b.send(b.client.mav.command_long_encode(1, 1, M.MAV_CMD_MISSION_START, 0, *[0.0] * 7))
+    got = b.wait_for(lambda m: m.get_type() == "COMMAND_ACK") + b.step(3)
+    assert of_type(got, "COMMAND_ACK")[-1].result == M.MAV_RESULT_TEMPORARILY_REJECTED
+    assert not b.commander.armed and "mission start denied" in _said(got), _said(got)
+    b.E[cl.E_EUL] = 0.0  # level again
+    b.step(3)
+    assert b.command(M.MAV_CMD_MISSION_START) == RESULT_ACCEPTED
+    assert b.commander.armed and b.commander.mode == Mode.MISSION
