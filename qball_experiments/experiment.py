@@ -239,7 +239,7 @@ def _fly_isolated(specs: Sequence[FlightSpec], jobs: int, collect) -> None:
     import threading
 
     from qball_experiments.campaign.worker import (FlightProcess, FlightProcessDied,
-                                                   FlightTimeout)
+                                                   FlightTimeout, died_result)
 
     todo: queue.SimpleQueue = queue.SimpleQueue()
     for spec in specs:
@@ -261,7 +261,9 @@ def _fly_isolated(specs: Sequence[FlightSpec], jobs: int, collect) -> None:
                        "estimator": spec.estimator}
                 try:
                     r = fp.fly(job, spec.keep_log, ISOLATED_FLIGHT_TIMEOUT_S)
-                except (FlightTimeout, FlightProcessDied) as exc:
+                except FlightProcessDied as exc:  # a controller fault, as in a campaign
+                    r = died_result(exc, spec.controller)
+                except FlightTimeout as exc:
                     r = {"status": "error", "error": f"{type(exc).__name__}: {exc}",
                          "metrics": {}, "arrays": None}
                 done.put((spec, r))

@@ -14,12 +14,15 @@ import sys
 import threading
 import time
 
+from gcs_tools.verdict import CONTROLLER_FAULT
+from qball_common.controllers import is_external
 from qball_common.proctree import ChildProcess
 from qball_experiments.campaign.grid import _sim_overrides
 
 log = logging.getLogger(__name__)
 
 __all__ = ["FLIGHT_PROCESS_START_S", "flight_process_main", "FlightProcess", "FlightProcessDied",
+           "died_result",
            "FlightTimeout", "fly_batch", "fly_job", "stop_flights",
            "allow_flights"]
 
@@ -103,7 +106,20 @@ class FlightTimeout(Exception):
 
 
 class FlightProcessDied(Exception):
-    """The flight process exited (crashed, was killed) while flying."""
+    """The flight process exited (crashed, was killed) while flying. ``code``: its exit code
+    (negative: the signal), None when unknown."""
+
+    def __init__(self, message: str, code: int | None = None):
+        super().__init__(message)
+        self.code = code
+
+    @property
+    def by_its_code(self) -> bool:
+        """It ended itself (an exit of its own, ``os._exit``; a crash: SIGSEGV, SIGABRT, SIGBUS,
+        SIGFPE, SIGILL), as the code it flew does the same way again: not killed from outside
+        (SIGKILL, SIGTERM: the OOM killer, a stop), which another try may not meet."""
+        crashes = {signal.SIGSEGV, signal.SIGABRT, signal.SIGBUS, signal.SIGFPE, signal.SIGILL}
+        return self.code is not None and (self.code >= 0 or -self.code in crashes)
 
 
 class FlightProcess:
@@ -177,7 +193,7 @@ class FlightProcess:
         except (EOFError, OSError, BrokenPipeError):
             code = self._reap()
             raise FlightProcessDied(f"the flight process died while flying (exit code "
-                                    f"{code})") from None
+                                    f"{code})", code) from None
 
     def close(self) -> None:
         self._reap()
@@ -234,6 +250,18 @@ def _worker_id() -> str:
         return f"{socket.gethostname()}:{os.getpid()}"
 
 
+def died_result(exc: FlightProcessDied, controller: str) -> dict:
+    """The result of a flight whose process died (fly_job's dict, no ``wall_s``): a
+    controller of one's own that ended the process itself (:attr:`FlightProcessDied.
+    by_its_code`) does so again on every try, so the flight is a controller fault, final (it
+    was an error, flown again on every run of a campaign); otherwise an error, flown again."""
+    if exc.by_its_code and is_external(controller):
+        return {"status": "fault", "error": f"{CONTROLLER_FAULT}: FlightProcessDied: {exc}",
+                "metrics": {"diverged": False, "controller_fault": True}, "arrays": None}
+    return {"status": "error", "error": f"FlightProcessDied: {exc}", "metrics": {},
+            "arrays": None}
+
+
 def fly_batch(items: list[tuple[str, dict, bool]], timeout_s: float) -> list[dict]:
     """The Dask task: fly ``items`` (flight id, spec, keep_log) one after the other in this
     thread's :class:`FlightProcess`. Never raises for a flight: each one's result or failure
@@ -251,8 +279,8 @@ def fly_batch(items: list[tuple[str, dict, bool]], timeout_s: float) -> list[dic
             r = {"status": "timeout", "error": f"FlightTimeout: {exc}", "metrics": {},
                  "arrays": None, "wall_s": time.perf_counter() - t0}
         except FlightProcessDied as exc:
-            r = {"status": "error", "error": f"FlightProcessDied: {exc}", "metrics": {},
-                 "arrays": None, "wall_s": time.perf_counter() - t0}
+            r = died_result(exc, spec["controller"])
+            r["wall_s"] = time.perf_counter() - t0
         r["id"] = fid
         r["worker"] = worker
         out.append(r)

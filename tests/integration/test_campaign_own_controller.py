@@ -152,3 +152,24 @@ def test_qball_experiment_survives_a_controller_that_ends_its_process(tmp_path, 
                for r in died), died
     assert all(r["failed"] == "False" for r in rows if r["controller"] == "rbf"), rows
     assert "flight process died" in (out / "table.md").read_text()
+
+
+def test_a_campaign_stores_a_controller_that_ends_its_process_as_a_final_fault(procs, tmp_path):
+    """Given a controller of one's own that calls ``os._exit`` in flight, ``qball-campaign
+    run`` stores its flights as controller faults with the reason, final: the same ``run``
+    again flies nothing (they were error rows, flown again on every run, and the campaign
+    stayed incomplete for ever; found by review)."""
+    (tmp_path / "mydies.py").write_text(_DIES)
+    db = tmp_path / "c.sqlite"
+    run_args = ("run", "--controllers", "rbf,mydies:Dies", "--wind", "weak", "--seeds", "1",
+                "--workers", "1", "--duration", "6", "--db", str(db), "--out",
+                str(tmp_path / "out"), "--quiet", "--no-plots")
+    code, log = procs.run("first", tmp_path, *run_args)
+    assert code == 1, log  # a controller fault fails the verdict
+    assert "1 failed the flight verdict, 0 did not finish" in log, log
+    assert "controller fault: FlightProcessDied" in log and "exit code 7" in log, log
+    code, log = procs.run("again", tmp_path, *run_args)
+    assert code == 1, log
+    assert "(0 flown now, 2 resumed;" in log, log
+    code, log = procs.run("status", tmp_path, "status", "--db", str(db))
+    assert "2/2 done (1 ok, 0 diverged, 1 controller fault" in log, log
