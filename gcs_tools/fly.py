@@ -334,10 +334,22 @@ def follow_mission(conn: Connection, items: Sequence[MissionItem], timeout_s: fl
             post += f" |err| {math.sqrt(sum(e * e for e in err)):.3f} m"
         console.bar(len(announced), post)
 
+    modes_read = [len(st.mode_changes)]
+    left_as = [None]  # the first mode after AUTO.MISSION since the last check
+
     def done() -> str:
         report_progress()
         if on_tick is not None:
             on_tick()
+        # the modes said since the last check, in order: the one the mission was left for
+        # counts, not whichever came last (a short AUTO.LAND, then POSCTL after the disarm)
+        for name in st.mode_changes[modes_read[0]:]:
+            if name == _AUTO_MISSION:
+                seen_auto[0] = True
+                left_as[0] = None
+            elif seen_auto[0] and left_as[0] is None:
+                left_as[0] = name
+        modes_read[0] = len(st.mode_changes)
         if st.mode == _AUTO_MISSION:
             seen_auto[0] = True
         if n - 1 in st.reached[reached_before:]:
@@ -350,26 +362,27 @@ def follow_mission(conn: Connection, items: Sequence[MissionItem], timeout_s: fl
             console.line(f"mission resumed at {_fmt_t(conn)} at item "
                          f"{(st.mission_seq or 0) + 1}/{n}")
         if seen_auto[0] and st.mode != _AUTO_MISSION:
+            mode = left_as[0] or st.mode  # (the mode the mission was left for)
             seq = st.mission_seq
-            own_rtl = (st.mode == "AUTO.RTL" and seq is not None and 0 <= seq < n
+            own_rtl = (mode == "AUTO.RTL" and seq is not None and 0 <= seq < n
                        and items[seq].command == mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH)
             if own_rtl:  # the mission's NAV_RETURN_TO_LAUNCH hands over to RTL
-                return f"switched to {st.mode} at the mission's RTL (item {seq + 1}/{n})"
-            if at_last and st.mode not in _LANDING_MODES:
-                return f"switched to {st.mode} at the last item"
-            if st.mode == _HOLD and st.armed:  # a pause (QGC's "Pause", another GCS's HOLD)
+                return f"switched to {mode} at the mission's RTL (item {seq + 1}/{n})"
+            if at_last and mode not in _LANDING_MODES:
+                return f"switched to {mode} at the last item"
+            if mode == _HOLD and st.armed:  # a pause (QGC's "Pause", another GCS's HOLD)
                 if not paused[0]:
                     paused[0] = True
                     console.line(f"mission paused (AUTO.LOITER) at {_fmt_t(conn)} at item "
                                  f"{(st.mission_seq or 0) + 1}/{n}, by another ground station: "
                                  f"waiting for AUTO.MISSION again (Ctrl-C lands it, or holds with --on-interrupt hold)")
                 return ""
-            where = (f"mission interrupted: the vehicle switched to {st.mode} at item "
+            where = (f"mission interrupted: the vehicle switched to {mode} at item "
                      f"{(st.mission_seq or 0) + 1}/{n} ({_fmt_t(conn)})")
-            if st.mode == "AUTO.LAND":
+            if mode == "AUTO.LAND":
                 msg = (f"{where} and is landing there; it disarms after touchdown "
                                f"('qball-gcs disarm' if it stays armed on the ground)")
-            elif st.mode == "AUTO.RTL":
+            elif mode == "AUTO.RTL":
                 msg = f"{where} and is returning home, where it lands and disarms"
             else:
                 msg = (f"{where} and is "

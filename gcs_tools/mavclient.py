@@ -195,6 +195,9 @@ class VehicleState:
     statustext_count: int = 0
     autopilot: int | None = None  # HEARTBEAT's MAV_AUTOPILOT
     param_types: dict[str, int] = field(default_factory=dict)  # PARAM_VALUE: name -> type
+    #: every mode the HEARTBEATs said, in order, each once per change (a mode that lasted
+    #: less than one poll, e.g. a short AUTO.LAND at --speed max, is still here)
+    mode_changes: list[str] = field(default_factory=list)
 
     @property
     def armed(self) -> bool:
@@ -566,6 +569,8 @@ class Connection:
             st.mav_type = m.type
             st.base_mode = m.base_mode
             st.custom_mode = m.custom_mode
+            if not st.mode_changes or st.mode_changes[-1] != st.mode:
+                st.mode_changes.append(st.mode)
             st.system_status = m.system_status
             st.autopilot = m.autopilot
             st.last_heartbeat_wall_s = now

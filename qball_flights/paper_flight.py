@@ -422,6 +422,9 @@ def run_paper_flight(opts: PaperFlightOptions, out=None, err=None) -> int:
         "complete": result.how_complete,
         "interrupted": interrupted,
     }
+    # the events the flight reached (an interrupted one lands before the wind or the gust)
+    end_s = (result.disarm_time_s if result.disarm_time_s is not None else sim_end) - t_arm[0]
+    events = [(t, what) for t, what in events if t <= end_s]
     report = build_report(data, opts.windows, controller=opts.controller,
                           wind=None if wind == "none" else wind, events=events, flight=flight)
     # the logs beside the table, by name: the table of a flight is the same wherever it is

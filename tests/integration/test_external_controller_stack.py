@@ -163,3 +163,6 @@ def test_the_main_job_reports_a_controller_fault_with_its_reason_and_exits_1(tmp
     assert ("the vehicle said: failsafe: controller 'fails-in-flight': step() returned "
             "MotorCommands.u1 = nan") in verdict, verdict
     assert "Traceback" not in r.stderr
+    # the flight landed before the wind (15 s) and the gust (20 s): the report does not list
+    # them as events of the flight (found by review)
+    assert "t = 15 s wind on" not in table and "t = 20 s gust" not in table, table
