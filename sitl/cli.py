@@ -198,7 +198,11 @@ def _run(args, holder: dict, early: ca.StartupSignals) -> int:
             lat, lon = args.origin[0], args.origin[1]
             alt = (args.origin[2] if len(args.origin) == 3
                    else cfg.environment.ground_altitude_amsl_m)
-            origin = GeoOrigin(lat, lon, alt).check_simulated()
+            try:
+                origin = GeoOrigin(lat, lon, alt).check_simulated()
+            except ValueError as exc:  # named as the option the user gave
+                raise ValueError(f"--origin {','.join(f'{v:g}' for v in args.origin)}: {exc}") \
+                    from None
         bcfg = BridgeConfig(instance=args.instance, bind=args.bind, hil_port=args.hil_port,
                             sim_port=args.sim_port, hil_rate_hz=args.hil_rate,
                             state_rate_hz=args.state_rate, speed=args.speed,

@@ -466,7 +466,11 @@ def _run(args, holder: dict, early: ca.StartupSignals) -> int:
             if args.origin is not None:
                 alt = (args.origin[2] if len(args.origin) == 3
                        else cfg.environment.ground_altitude_amsl_m)
-                origin = GeoOrigin(args.origin[0], args.origin[1], alt).check_simulated()
+                try:
+                    origin = GeoOrigin(args.origin[0], args.origin[1], alt).check_simulated()
+                except ValueError as exc:  # named as the option the user gave
+                    raise ValueError(f"--origin {','.join(f'{v:g}' for v in args.origin)}: "
+                                     f"{exc}") from None
             hil_port = args.hil_ports[k] if args.hil_ports else args.hil_port
             sim_port = args.sim_ports[k] if args.sim_ports else args.sim_port
             bcfg = BridgeConfig(instance=i, bind=args.bind, hil_port=hil_port, sim_port=sim_port,

@@ -194,6 +194,7 @@ class SimControlLink:
     def _command(self, msg, addr) -> None:
         M = mavlink
         result = M.MAV_RESULT_UNSUPPORTED
+        denied = ""
         if msg.get_msgId() == M.MAVLINK_MSG_ID_COMMAND_LONG and msg.command == GUST_COMMAND:
             ref = msg.param6
             try:
@@ -211,9 +212,12 @@ class SimControlLink:
             except ValueError as exc:
                 result = M.MAV_RESULT_DENIED
                 log.warning("sim-control: gust command denied: %s", exc)
+                denied = f"gust denied: {exc}"  # said after the ACK, as a refused PARAM_SET is
         ack = M.MAVLink_command_ack_message(msg.command, result, 0, 0, msg.get_srcSystem(),
                                             msg.get_srcComponent())
         self._sim_send(ack, (addr,))
+        if denied:
+            self._statustext(M.MAV_SEVERITY_WARNING, denied, (addr,))
 
     def _ftp_nak(self, msg, addr) -> None:
         req = bytes(msg.payload)

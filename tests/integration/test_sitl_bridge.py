@@ -971,6 +971,9 @@ def test_gust_command_and_gust_now_parameter(start_sitl, autopilots, gcs):
                                    (0.01, 600.0, mavlink.MAV_RESULT_ACCEPTED)):
         # (peak 0: the accepted one does not blow)
         assert g.command(user1, 0.0, 0.0, rise_s, hold_s, 0.0).result == result, rise_s
+        if result == mavlink.MAV_RESULT_DENIED:  # the reason, as a STATUSTEXT (found by review)
+            said = g.recv("STATUSTEXT", where=lambda m: "gust denied" in m.text)
+            assert said is not None and ("rise_s" in said.text or "hold_s" in said.text), said
     assert g.param_set("SIM_GUST_RISE", 0.01).param_value == pytest.approx(0.01)
     assert g.param_set("SIM_GUST_RISE", 0.5).param_value == pytest.approx(0.5)
     assert max(airspeed_m_s(f) for f in ap.fly(25)) < 0.01
