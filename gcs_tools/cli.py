@@ -20,7 +20,6 @@ import argparse
 import logging
 import math
 import os
-import signal
 import sys
 import time
 from pathlib import Path
@@ -32,7 +31,7 @@ from qball_common import shipped
 from qball_common.controllers import CONTROLLERS
 from qball_common.wind import setting_help
 
-from gcs_tools.errors import check_output_dir, print_error, run_command, sigterm_interrupts
+from gcs_tools.errors import check_output_dir, print_error, run_command
 from qball_common.wording import counted
 
 PROG = "qball-gcs"
@@ -837,16 +836,12 @@ def cmd_fly(args) -> int:
         console = Console(quiet=args.quiet)
         console.line(f"connected to system {st.sysid} on {conn.endpoint}: mode {st.mode}, "
                      f"{'armed' if st.armed else 'disarmed'}")
-        # SIGTERM (a CI job's timeout, a service manager) is an interrupt too: the vehicle is
-        # made safe, not left flying the mission without its ground station
-        previous = sigterm_interrupts()
+        # SIGTERM (a CI job's timeout, a service manager) is an interrupt too (run_command):
+        # the vehicle is made safe, not left flying the mission without its ground station
         try:
             fly(conn, mission, opts, console)
         except KeyboardInterrupt:
             return _fly_interrupted(conn, console, hold=args.on_interrupt == "hold")
-        finally:
-            if previous is not None:
-                signal.signal(signal.SIGTERM, previous)
     return 0
 
 

@@ -6,10 +6,11 @@ errors), 130 interrupted (SIGINT, Ctrl-C, or SIGTERM: a CI job's timeout, a serv
 Each error prints one line, ``PROG: error: ...``."""
 from __future__ import annotations
 
+import contextlib
 import signal
 import sys
 import threading
-from typing import Callable
+from typing import Callable, Iterator
 
 __all__ = ["GcsError", "InputError", "print_error", "run_command", "sigterm_interrupts",
            "check_output_dir"]
@@ -45,15 +46,21 @@ def print_error(prog: str, msg: str) -> None:
     print(f"{prog}: error: {msg}", file=sys.stderr)
 
 
-def sigterm_interrupts():
-    """SIGTERM raises KeyboardInterrupt from now on (main thread only), as SIGINT does; the old
-    handler (to put back), or None when it could not be set."""
+@contextlib.contextmanager
+def sigterm_interrupts() -> Iterator[None]:
+    """Within: SIGTERM raises KeyboardInterrupt, as SIGINT does (main thread only; elsewhere
+    nothing changes); the old handler is put back at the end."""
     def _raise(signum, frame):
         raise KeyboardInterrupt()
 
     if threading.current_thread() is not threading.main_thread():
-        return None
-    return signal.signal(signal.SIGTERM, _raise)
+        yield
+        return
+    previous = signal.signal(signal.SIGTERM, _raise)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def run_command(prog: str, body: Callable[[], int],
@@ -62,12 +69,8 @@ def run_command(prog: str, body: Callable[[], int],
     message printed as one line. ``usage_errors``: the command's own bad-usage exceptions.
     SIGTERM interrupts ``body`` as SIGINT does (what it cleans up on an interrupt, it cleans up
     then; exit code 130)."""
-    previous = sigterm_interrupts()
-    try:
+    with sigterm_interrupts():
         return _run(prog, body, usage_errors)
-    finally:
-        if previous is not None:
-            signal.signal(signal.SIGTERM, previous)
 
 
 def _run(prog: str, body: Callable[[], int], usage_errors) -> int:

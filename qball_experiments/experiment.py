@@ -1130,20 +1130,16 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     from gcs_tools.errors import sigterm_interrupts
-    previous = sigterm_interrupts()  # a CI job's SIGTERM interrupts as Ctrl-C does
     try:
-        if args.command == "readme":
-            return run_readme(args, parser)
-        return run_paper(args)
+        with sigterm_interrupts():  # a CI job's SIGTERM interrupts as Ctrl-C does
+            if args.command == "readme":
+                return run_readme(args, parser)
+            return run_paper(args)
     except KeyboardInterrupt:
         # the worker processes are ended (the pool's, the flight processes); what was flown
         # is not written: a table of part of the seeds would read as the whole
         print("qball-experiment: interrupted (no tables written)", file=sys.stderr)
         return 130
-    finally:
-        if previous is not None:
-            import signal
-            signal.signal(signal.SIGTERM, previous)
 
 
 if __name__ == "__main__":
