@@ -335,7 +335,7 @@ def follow_mission(conn: Connection, items: Sequence[MissionItem], timeout_s: fl
         console.bar(len(announced), post)
 
     modes_read = [len(st.mode_changes)]
-    left_as = [None]  # the first mode after AUTO.MISSION since the last check
+    left_as = [None]  # the first mode after AUTO.MISSION (or after a pause) since the last check
 
     def done() -> str:
         report_progress()
@@ -347,8 +347,8 @@ def follow_mission(conn: Connection, items: Sequence[MissionItem], timeout_s: fl
             if name == _AUTO_MISSION:
                 seen_auto[0] = True
                 left_as[0] = None
-            elif seen_auto[0] and left_as[0] is None:
-                left_as[0] = name
+            elif seen_auto[0] and left_as[0] in (None, _HOLD):
+                left_as[0] = name  # (a mode after a pause ends the pause)
         modes_read[0] = len(st.mode_changes)
         if st.mode == _AUTO_MISSION:
             seen_auto[0] = True

@@ -260,7 +260,8 @@ class FakeVehicle:
     disarms, otherwise it holds. ``interrupt_at``: switch to ``interrupt_mode`` (POSCTL) when
     that item starts;
     ``pause_at``: hold (AUTO.LOITER, as another ground station's "Pause") for 10 sim seconds
-    (1 s of wall time) when that item starts, then fly the mission on.
+    (1 s of wall time) when that item starts, then switch to ``after_pause`` (fly the mission
+    on: AUTO.MISSION).
     Telemetry goes to 127.0.0.1:``gcs_port`` and to every peer that talked to it; the landed
     state (EXTENDED_SYS_STATE) from ``landed_from_s`` of sim time on (a real vehicle sends it
     at its own rate, not with its first HEARTBEAT).
@@ -270,7 +271,7 @@ class FakeVehicle:
                  faults: tuple[str, ...] = (), deny_arm: int = 1, item_s: float = 0.5,
                  rate: float = 10.0, interrupt_at: int | None = None,
                  interrupt_mode: str = "POSCTL", pause_at: int | None = None,
-                 landed_from_s: float = 0.0):
+                 after_pause: str = "AUTO.MISSION", landed_from_s: float = 0.0):
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind(("127.0.0.1", 0))
         self.sock.setblocking(False)
@@ -281,7 +282,7 @@ class FakeVehicle:
         self.sysid = sysid
         self.max_items, self.faults, self.deny_arm = max_items, set(faults), deny_arm
         self.item_s, self.rate, self.interrupt_at = item_s, rate, interrupt_at
-        self.pause_at, self._resume_t = pause_at, None
+        self.pause_at, self._resume_t, self.after_pause = pause_at, None, after_pause
         self.interrupt_mode = interrupt_mode
         self.landed_from_s = landed_from_s
         self.items: list = []  # the stored mission (MISSION_ITEM_INT messages)
@@ -391,8 +392,8 @@ class FakeVehicle:
         if self.mode == "AUTO.LAND" and self.t >= self._event_t:
             self.alt, self.armed, self.mode = 0.0, False, "POSCTL"
         if self._resume_t is not None and self.t >= self._resume_t:
-            self._resume_t, self.mode = None, "AUTO.MISSION"
-            self._event_t = self.t + self.item_s
+            self._resume_t, self.mode = None, self.after_pause
+            self._event_t = self.t + (30.0 if self.mode == "AUTO.LAND" else self.item_s)
             self._mission_current()
         if self.mode != "AUTO.MISSION" or self.t < self._event_t:
             return
@@ -967,6 +968,22 @@ def test_fly_waits_through_a_pause_by_another_ground_station(gcs_port):
         assert r.stdout.index("mission paused") < r.stdout.index("mission resumed") \
             < r.stdout.index("mission complete")
         assert "item 7/7 NAV_LAND reached" in r.stdout
+
+
+def test_fly_reports_a_mode_another_ground_station_selects_after_its_pause(gcs_port):
+    # Given a vehicle that another ground station pauses at item 3, then sends to LAND (found
+    # by review: the pause was taken as the mode the mission was left for, so the landing went
+    # unreported until the mission timeout)
+    with FakeVehicle(gcs_port, deny_arm=0, pause_at=2, after_pause="AUTO.LAND") as v:
+        r = run_cli("fly", MISSIONS / "square.plan", "--connect", v.link,
+                    "--mission-timeout", "60")
+        # Then fly says the mission was left for the landing, at once
+        assert r.returncode == 1, r.stdout + r.stderr
+        assert "mission paused (AUTO.LOITER)" in r.stdout
+        assert "mission interrupted: the vehicle switched to AUTO.LAND at item 3/7" in \
+            error_line(r), error_line(r)
+        assert "is landing there; it disarms after touchdown" in error_line(r)
+        assert "timed out" not in error_line(r)
 
 
 def test_fly_reports_an_interrupted_mission_and_a_timeout(gcs_port):
