@@ -59,8 +59,10 @@ a ground station set it (:meth:`Commander.request_set_home`, MAV_CMD_DO_SET_HOME
 position given): that home stays across armings until the next one is set or a reboot, as
 PX4's manual home. A home set so is on the ground below the point (home altitude = origin
 altitude, the convention every mission altitude counts from), whatever altitude came with
-it. RTL returns to home, the geofence is about it; a home set in flight must keep the vehicle
-inside the geofence about it.
+it. RTL returns to home, the geofence is about it. A new home must keep the vehicle inside the
+geofence about it (where a position estimate places it), and in flight its target and the
+mission it flies too; an arm is refused while the vehicle is outside the geofence about a
+home a ground station set (PX4's "vehicle outside geofence" pre-arm check).
 
 Setpoints for HOLD/TAKEOFF/RTL/LAND/OFFBOARD targets go through a third-order shaper (triple
 pole, velocity limits) so the backstepping feed-forward (velocity, acceleration) is smooth; an
@@ -309,6 +311,10 @@ class Commander:
             return False, "preflight: vehicle not level"
         if self.landed != LandedState.ON_GROUND:
             return False, "preflight: not on the ground"
+        if self._home_from_user is not None:  # as PX4: "vehicle outside geofence"
+            why = self.fence_violation(self._pos, self._home_from_user)
+            if why:
+                return False, f"preflight: vehicle outside its geofence about home ({why})"
         return True, "ready to arm"
 
     def reboot(self) -> tuple[int, str]:
@@ -480,8 +486,9 @@ class Commander:
         """MAV_CMD_DO_SET_HOME: home below here (``pos_enu_m`` None; needs a position
         estimate) or below ``pos_enu_m`` (ENU about the origin, m; its height is not used; the
         GCS link has checked it against the mission limits), on the ground (module doc).
-        Refused, armed, when the vehicle would be outside the geofence about the new home.
-        Kept across armings."""
+        Refused when the vehicle (with a position estimate), or in flight its target or the
+        mission it flies, would be outside the geofence about the new home; an arm is refused
+        while the vehicle is outside it (:meth:`preflight_ok`). Kept across armings."""
         if pos_enu_m is None:
             if not self.estimate_ok:
                 return RESULT_TEMPORARILY_REJECTED, "set home: no position estimate"
@@ -491,15 +498,35 @@ class Commander:
             if not np.all(np.isfinite(home[0:2])):
                 return RESULT_DENIED, "set home: the position must be finite"
         home[2] = 0.0  # on the ground: home altitude = origin altitude
-        if self.armed:
-            why = self.fence_violation(self._pos, home)
-            if why:
-                return RESULT_DENIED, f"set home refused: vehicle outside its geofence ({why})"
+        why = self._fence_about_new_home(home)
+        if why:
+            return RESULT_DENIED, f"set home refused: {why}"
         self._home_from_user = home.copy()
         self.home_enu_m = home
         text = f"home set: {home[0]:.2f} m east, {home[1]:.2f} m north of the origin, on the ground"
         self.say(6, text)
         return RESULT_ACCEPTED, text
+
+    def _fence_about_new_home(self, home: np.ndarray) -> str:
+        """Why home cannot move to ``home``: the vehicle (where an estimate says it is), in
+        flight also its target and, flying a mission, the items left to fly, would be outside
+        the geofence about it ("" when nothing would)."""
+        if self.estimate_ok or self.armed:
+            why = self.fence_violation(self._pos, home)
+            if why:
+                return f"vehicle outside its geofence ({why})"
+        if not self.armed:
+            return ""
+        if self.mode in (Mode.POSITION, Mode.HOLD, Mode.TAKEOFF, Mode.OFFBOARD) \
+                and not self.landing:  # (RTL flies to home, LAND down, MISSION its items)
+            why = self.fence_violation(self.target, home)
+            if why:
+                return f"target outside its geofence ({why})"
+        if self.mode == Mode.MISSION:
+            why = self.mission_fence_violation(home)
+            if why:
+                return f"mission outside its geofence ({why})"
+        return ""
 
     def mission_fence_violation(self, home_enu_m=None, items=None) -> str:
         """Why the stored mission (or ``items``, a mission about to replace it) leaves the

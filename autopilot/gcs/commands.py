@@ -16,9 +16,10 @@ a restart or a reboot, as PX4), PREFLIGHT_REBOOT_SHUTDOWN (246: the reboot of th
 in place, disarmed only), DO_REPOSITION (192: fly to the position and HOLD there,
 NaN keeps a coordinate: QGC's PX4 "Pause", "Go to location", "Change altitude"; inside the
 geofence only), DO_SET_HOME (179: param1 1 below the vehicle, 0 at param5/6 -- COMMAND_LONG
-lat, lon; COMMAND_INT x, y degE7 -- within the mission limits' distance of the origin, on the
-ground whatever param7 says (home altitude = origin altitude); in flight the vehicle must stay
-inside the geofence about it; kept across armings: ``Commander.request_set_home``). NaN or inf
+lat, lon; COMMAND_INT x, y degE7 in a GLOBAL frame -- within the mission limits' distance of
+the origin, on the ground whatever param7 says (home altitude = origin altitude); the vehicle,
+in flight also its target and mission, must stay inside the geofence about it; kept across
+armings: ``Commander.request_set_home``). NaN or inf
 in a required parameter: DENIED. REQUEST_MESSAGE of a message this
 link does not send (e.g. COMPONENT_INFORMATION, COMPONENT_METADATA, AVAILABLE_MODES) is DENIED
 at once, so that QGC moves on without waiting for its timeouts. The SET_MODE message (11) is
@@ -62,7 +63,7 @@ from ..commander import (RESULT_ACCEPTED, RESULT_DENIED, RESULT_FAILED,
                          LandedState, Mode)
 from ..params import COMMANDER_PARAMS
 from ..control import layout as cl
-from .offboard import global_to_enu
+from .offboard import GLOBAL_FRAMES, global_to_enu
 from .telemetry import DEFAULT_INTERVALS_S, HEARTBEAT
 from .wire import SEV_WARNING, mavlink, yaw_ned_from_enu
 
@@ -259,6 +260,9 @@ class Commands:
         if p[0] != 0.0:
             return RESULT_DENIED, (f"set home: param1 must be 1 (here) or 0 (the position in "
                                    f"param5..7), got {p[0]!r}")
+        if is_int and m.frame not in GLOBAL_FRAMES:
+            return RESULT_DENIED, (f"set home: frame {m.frame} unsupported (a GLOBAL frame: "
+                                   f"x, y are latitude and longitude, degE7)")
         lat, lon = (p[4] * 1e-7, p[5] * 1e-7) if is_int else (p[4], p[5])
         if not all(math.isfinite(v) for v in (lat, lon)):
             return RESULT_DENIED, "set home: latitude and longitude must be finite"

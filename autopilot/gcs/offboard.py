@@ -66,6 +66,11 @@ def _masked(values_ned, ignore_bits, mask: int, what: str):
     return np.where(_ned_axes_to_enu(used), enu, np.nan)
 
 
+#: the frames of a global position (x, y latitude and longitude): AMSL and above home
+GLOBAL_FRAMES = (mavlink.MAV_FRAME_GLOBAL, mavlink.MAV_FRAME_GLOBAL_INT,
+                 mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT)
+
+
 def global_to_enu(lat_deg: float, lon_deg: float, alt_m: float, frame: int,
                   origin: tuple[float, float, float], home_up_m: float
                   ) -> tuple[float, float, float] | None:

@@ -1513,6 +1513,14 @@ def test_do_set_home_moves_home_keeps_it_across_the_arming_and_refuses_what_cann
     assert result == RESULT_ACCEPTED
     assert bench.commander.home_enu_m == pytest.approx([0.5, 0.5, 0.0], abs=0.02)  # 1e-7 deg
     set_home = bench.commander.home_enu_m.copy()
+    # COMMAND_INT in a frame whose x, y are not latitude and longitude: DENIED, named (it was
+    # read as degE7 and refused as "more than 100 m from the origin"; found by review)
+    for frame in (mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_LOCAL_ENU):
+        result, got = bench.command(home_cmd, 0, 0, 0, 0, 10000, 10000, 0.0, is_int=True,
+                                    frame=frame)
+        assert result == RESULT_DENIED
+        assert f"set home: frame {frame} unsupported" in "".join(texts(got)), texts(got)
+    assert bench.commander.home_enu_m == pytest.approx(set_home)
     # what cannot be a home is DENIED and changes nothing
     beyond = _geodetic(0.0, 150.0, 0.0)  # beyond the mission limits' 100 m from the origin
     for params in [(2,), (0, 0, 0, 0, math.nan, lon, alt), (0, 0, 0, 0, *beyond),
