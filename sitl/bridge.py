@@ -107,6 +107,32 @@ HELD_HEARTBEAT_S = 0.1
 
 # --- the bridge --------------------------------------------------------------------------------
 
+def _divides(hil_rate_hz: float, physics_rate_hz: float) -> bool:
+    """A whole number of physics steps per HIL step."""
+    n = physics_rate_hz / hil_rate_hz
+    return abs(n - round(n)) <= 1e-9
+
+
+def _exact(x: float) -> str:
+    """``x`` in at most 6 digits when that is ``x``, else every digit it needs."""
+    short = f"{x:.6g}"
+    return short if float(short) == x else repr(x)
+
+
+def _divisors_as_written(physics_rate_hz: float, count: int = 4) -> list[str]:
+    """HIL rates that divide the physics rate as written down (333.333 is not 1000/3): those
+    with at most 6 digits first, then exact ones."""
+    short = [f"{physics_rate_hz / k:.6g}" for k in range(1, 1001)]
+    out = [r for r in short if _divides(float(r), physics_rate_hz)][:count]
+    k = 1
+    while len(out) < count:
+        r = repr(physics_rate_hz / k)
+        if r not in out:
+            out.append(r)
+        k += 1
+    return sorted(out, key=float, reverse=True)
+
+
 @dataclass(frozen=True)
 class BridgeConfig:
     """Network and timing settings of :class:`SitlBridge`."""
@@ -151,15 +177,15 @@ class BridgeConfig:
             raise ValueError(f"instance must be in [0, 254] (system id 1+i), got {self.instance}")
         # (the physics rate is the configuration's sim.physics_rate_hz: name both, since the
         # HIL rate may be the default the user never chose)
-        what = f"hil_rate_hz (--hil-rate) = {self.hil_rate_hz:g} Hz"
-        physics = f"the physics rate sim.physics_rate_hz = {physics_rate_hz:g} Hz"
+        what = f"hil_rate_hz (--hil-rate) = {_exact(self.hil_rate_hz)} Hz"
+        physics = f"the physics rate sim.physics_rate_hz = {_exact(physics_rate_hz)} Hz"
         if not (math.isfinite(self.hil_rate_hz) and 0 < self.hil_rate_hz <= physics_rate_hz):
-            raise ValueError(f"{what} must be in (0, {physics_rate_hz:g}]: at most {physics}")
-        n = physics_rate_hz / self.hil_rate_hz
-        if abs(n - round(n)) > 1e-9:
-            examples = ", ".join(f"{physics_rate_hz / k:.6g}" for k in range(1, 5))
-            raise ValueError(f"{what} must divide {physics}: {physics_rate_hz:g}/n for a whole "
-                             f"n, e.g. {examples}")
+            raise ValueError(f"{what} must be in (0, {_exact(physics_rate_hz)}]: at most "
+                             f"{physics}")
+        if not _divides(self.hil_rate_hz, physics_rate_hz):
+            examples = ", ".join(_divisors_as_written(physics_rate_hz))
+            raise ValueError(f"{what} must divide {physics}: {_exact(physics_rate_hz)}/n for "
+                             f"a whole n, e.g. {examples}")
         if self.state_rate_hz is not None:
             r = self.state_rate_hz
             if not (math.isfinite(r) and 0 < r <= self.hil_rate_hz):

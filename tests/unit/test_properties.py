@@ -334,3 +334,18 @@ def test_every_bounded_field_is_covered():
     assert {sec for sec, *_ in BOUNDED} >= {"vehicle", "payload", "environment", "wind",
                                            "sensors", "sim", "wind.gusts[0]"}
     assert len(FIELDS) > 40 and np.all([f[3] in (float, int) for f in FIELDS])
+
+
+@settings(max_examples=200)
+@given(physics_hz=st.one_of(st.integers(1, 10_000).map(float),
+                            st.floats(1.0, 10_000.0, allow_nan=False, allow_infinity=False)))
+def test_every_hil_rate_a_refusal_suggests_is_taken(physics_hz):
+    """A HIL rate that does not divide the physics rate is refused with rates that do, each
+    taken as written (found by review: 1000 Hz suggested 333.333, which it refused)."""
+    hil_hz = physics_hz / 2.5  # never a whole divisor
+    with pytest.raises(ValueError, match="must divide") as err:
+        BridgeConfig(hil_rate_hz=hil_hz).validate(physics_hz)
+    suggested = str(err.value).split("e.g. ")[1].split(", ")
+    assert len(suggested) >= 2, str(err.value)
+    for rate in suggested:
+        BridgeConfig(hil_rate_hz=float(rate)).validate(physics_hz)
