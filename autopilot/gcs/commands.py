@@ -30,7 +30,8 @@ arm, as QGC sends it, and a COMMAND_LONG param7 at or above home's AMSL altitude
 
 DO_SET_MODE. Without MAV_MODE_FLAG_CUSTOM_MODE_ENABLED in param1, the px4 identity reads the
 base-mode flags as PX4 does (AUTO_ENABLED: MISSION; MANUAL_INPUT_ENABLED: POSCTL, the
-manual and stabilised modes flown as position hold as below; neither: DENIED), the generic
+manual and stabilised modes flown as position hold as below; neither: DENIED, where PX4
+accepts it as a command that changes nothing), the generic
 one refuses it, as ArduPilot. Under the px4 identity
 ``(main, sub) = (param2, param3)`` are always PX4 numbers (what QGC's PX4 plugin, MAVSDK and
 pymavlink's ``set_mode_px4`` / MAVProxy send to a PX4 autopilot). Under the generic identity
