@@ -82,14 +82,18 @@ def main(argv: list[str] | None = None) -> int:
         return args
     logging.basicConfig(level=args.log_level,
                         format="%(asctime)s %(name)s %(levelname)s: %(message)s")
-    early = ca.StartupSignals()  # Ctrl-C / SIGTERM while starting: stop without a traceback
-    try:
-        ap = _start(args)
-    except KeyboardInterrupt:
-        return early.said("qball-autopilot")
-    if isinstance(ap, int):
-        return ap
-    return ap.run(early.stop_event())
+    # Ctrl-C / SIGTERM while starting: stop without a traceback; then: stop the autopilot
+    with ca.StartupSignals() as early:
+        try:
+            ap = _start(args)
+            if isinstance(ap, int):
+                return ap
+            stop = early.stop_event()
+        except BaseException as exc:
+            if early.cut_short(exc):
+                return early.said("qball-autopilot")
+            raise
+        return ap.run(stop)
 
 
 def _start(args):

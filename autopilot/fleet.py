@@ -202,7 +202,11 @@ def main(argv: list[str] | None = None) -> int:
     root = logging.getLogger()
     root.setLevel(args.log_level)
     root.addHandler(handler)
-    early = ca.StartupSignals()  # Ctrl-C / SIGTERM while starting: stop without a traceback
+    with ca.StartupSignals() as early:  # Ctrl-C / SIGTERM while starting: no traceback
+        return _start_and_run(args, n, holder, early)
+
+
+def _start_and_run(args, n: int, holder: dict, early: ca.StartupSignals) -> int:
     aps: list[Autopilot] = []
     try:
         from qball_common import jit_cache
@@ -212,12 +216,15 @@ def main(argv: list[str] | None = None) -> int:
             jit_cache.mark_ready("autopilot")
         for k in range(n):
             aps.append(Autopilot(options_for(args, k)))
-    except (OSError, ValueError, KeyError, KeyboardInterrupt) as exc:
+        stop = early.stop_event()  # from here on a signal stops the fleet
+    except BaseException as exc:
         for ap in aps:
             ap.gcs.close()
             ap.hil.close()
-        if isinstance(exc, KeyboardInterrupt):
+        if early.cut_short(exc):
             return early.said(PROG)
+        if not isinstance(exc, (OSError, ValueError, KeyError)):
+            raise
         from .cli import _why
         print(f"{PROG}: error: the vehicle of system {1 + args.instance + len(aps)}: "
               f"{_why(exc)}", file=sys.stderr)
@@ -227,7 +234,7 @@ def main(argv: list[str] | None = None) -> int:
         log.info("scheduling: %s", raise_priority())
     fleet = AutopilotFleet(aps)
     holder["fleet"] = fleet
-    return fleet.run(early.stop_event())
+    return fleet.run(stop)
 
 
 if __name__ == "__main__":

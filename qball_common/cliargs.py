@@ -63,26 +63,52 @@ def parse_or_code(parser: argparse.ArgumentParser,
 
 
 class StartupSignals:
-    """SIGINT and SIGTERM while a long-running process starts (its imports, compiling or
-    loading its kernels, binding its sockets), from construction until the process installs
-    its own stop handlers: each raises KeyboardInterrupt, which the caller catches to stop with
-    one line and exit 0 (:meth:`said`), as after a stop in flight; and each is remembered
-    (:attr:`pending`): a signal whose KeyboardInterrupt landed in a callback of the JIT's C
-    code, where Python drops it, still stops the process once it runs (and the dropped
-    KeyboardInterrupt is not printed as an "Exception ignored" traceback). Outside the main
-    thread (a process embedded in another) nothing is installed."""
+    """SIGINT and SIGTERM of a long-running process, from its start to its end.
+
+    While it starts (its imports, compiling or loading its kernels, binding its sockets), from
+    construction until :meth:`on_stop` or :meth:`stop_event`: each raises KeyboardInterrupt,
+    which the caller catches to stop with one line and exit 0 (:meth:`said`), as after a stop
+    in flight; and each is remembered (:attr:`pending`): a signal whose KeyboardInterrupt
+    landed in a callback of the JIT's C code, where Python drops it, still stops the process
+    once it has started (:meth:`on_stop`), or the error its unfinished compile raises is taken
+    for the signal (:meth:`cut_short`); the dropped KeyboardInterrupt is not printed as an "Exception
+    ignored" traceback. From :meth:`on_stop` on they stop the running process and raise no more, up
+    to its last line: a signal during the shutdown is one more stop, not a start cut short.
+    Used as a context manager, the handlers and the hook that were there before are put back
+    at the end. Outside the main thread (a process embedded in another) nothing is
+    installed."""
 
     def __init__(self) -> None:
         self.signum: int | None = None
+        self._saved: dict = {}
+        self._saved_hook = None
+        self._hook = None
         if threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGINT, signal.SIGTERM):
-                signal.signal(sig, self._on_signal)
-            previous_hook = sys.unraisablehook
+                self._saved[sig] = signal.signal(sig, self._on_signal)
+            previous_hook = self._saved_hook = sys.unraisablehook
 
             def _quiet_interrupts(unraisable) -> None:
                 if not isinstance(unraisable.exc_value, KeyboardInterrupt):
                     previous_hook(unraisable)
-            sys.unraisablehook = _quiet_interrupts
+            sys.unraisablehook = self._hook = _quiet_interrupts
+
+    def __enter__(self) -> "StartupSignals":
+        return self
+
+    def __exit__(self, *_exc) -> bool:
+        self.restore()
+        return False
+
+    def restore(self) -> None:
+        """Put back the handlers and the unraisable hook that were there before (the second
+        call does nothing)."""
+        for sig, handler in self._saved.items():
+            signal.signal(sig, handler)
+        self._saved = {}
+        if self._hook is not None and sys.unraisablehook is self._hook:
+            sys.unraisablehook = self._saved_hook
+        self._hook = None
 
     def _on_signal(self, signum, _frame) -> None:
         self.signum = signum
@@ -93,19 +119,28 @@ class StartupSignals:
         """A signal arrived while starting."""
         return self.signum is not None
 
-    def stop_event(self) -> threading.Event:
-        """The started process's stop: from now on SIGINT and SIGTERM set it (and raise no
-        more); set at once when a signal came while starting."""
-        stop = threading.Event()
-
-        def _stop(_signum, _frame) -> None:
-            stop.set()
-        if threading.current_thread() is threading.main_thread():
+    def on_stop(self, stop: Callable[[int], None]) -> None:
+        """The started process's stop: from now on SIGINT and SIGTERM call ``stop(signum)``
+        (and raise no more). KeyboardInterrupt instead when a signal came while starting that
+        the JIT's C code swallowed: the start is cut short now, as it would have been then."""
+        if self.pending:
+            raise KeyboardInterrupt
+        if self._saved:  # (in the main thread)
             for sig in (signal.SIGINT, signal.SIGTERM):
-                signal.signal(sig, _stop)
-        if self.pending:  # (one the JIT's C code swallowed)
-            stop.set()
+                signal.signal(sig, lambda signum, _frame: stop(signum))
+
+    def stop_event(self) -> threading.Event:
+        """:meth:`on_stop` that sets the event returned."""
+        stop = threading.Event()
+        self.on_stop(lambda _signum: stop.set())
         return stop
+
+    def cut_short(self, exc: BaseException) -> bool:
+        """Is ``exc`` the start cut short by a signal? A KeyboardInterrupt, or any error while
+        a signal is pending: the JIT's C code that swallowed its KeyboardInterrupt has left a
+        compile unfinished, and numba then fails with an error of its own (seen: RuntimeError
+        "no compiled object yet" when it saves the kernel to its cache)."""
+        return isinstance(exc, KeyboardInterrupt) or (self.pending and isinstance(exc, Exception))
 
     def said(self, prog: str) -> int:
         """The line for a start cut by a signal (on stderr); the exit code, 0."""
@@ -274,14 +309,14 @@ def host_port(text: str) -> tuple[str, int]:
     to: a host name is resolved here, once, to its IPv4 address (a name that does not resolve
     is bad input, and a sender never looks a name up again in its loop: each lookup of a name
     that fails took the autopilot's loop tens of milliseconds)."""
+    from .net import ipv4_of
     host, port = _host_port(text, 1)
-    try:
-        infos = socket.getaddrinfo(host, port, socket.AF_INET, socket.SOCK_DGRAM)
-    except (socket.gaierror, UnicodeError):
+    address = ipv4_of(host, port)
+    if address is None:
         raise argparse.ArgumentTypeError(
             f"cannot resolve host {host!r} of {text!r} (an IPv4 address or a host name that "
-            f"resolves)") from None
-    return infos[0][4][0], port
+            f"resolves)")
+    return address, port
 
 
 def listen_host_port(text: str) -> tuple[str, int]:

@@ -15,7 +15,6 @@ import logging
 import math
 import signal
 import sys
-import threading
 
 from qball_common import cliargs as ca
 from qball_common import ports as P
@@ -148,14 +147,29 @@ def main(argv: list[str] | None = None) -> int:
     if isinstance(args, int):  # --help (0) or a usage error (2)
         return args
     holder: dict = {"sim": None}
-    early = ca.StartupSignals()  # Ctrl-C / SIGTERM while starting: stop without a traceback
-    with ca.stderr_logging(args.log_level,
-                           "%(asctime)s t=%(sim_t).3fs %(levelname)s %(name)s: %(message)s",
-                           _SimTimeFilter(holder)):
+    # Ctrl-C / SIGTERM while starting: stop without a traceback; then: stop the bridge
+    with ca.StartupSignals() as early, ca.stderr_logging(
+            args.log_level, "%(asctime)s t=%(sim_t).3fs %(levelname)s %(name)s: %(message)s",
+            _SimTimeFilter(holder)):
         try:
             return _run(args, holder, early)
-        except KeyboardInterrupt:
-            return early.said(PROG)
+        except BaseException as exc:
+            if early.cut_short(exc):
+                return early.said(PROG)
+            raise
+
+
+def origin_of(option: list[float] | None, cfg):
+    """The world origin ``--origin LAT,LON[,ALT]`` gives (None: the default one), its altitude
+    the configuration's ground by default; ValueError naming the option as the user gave it."""
+    if option is None:
+        return None
+    from qball_common.geodesy import GeoOrigin
+    alt = option[2] if len(option) == 3 else cfg.environment.ground_altitude_amsl_m
+    try:
+        return GeoOrigin(option[0], option[1], alt).check_simulated()
+    except ValueError as exc:
+        raise ValueError(f"--origin {','.join(f'{v:g}' for v in option)}: {exc}") from None
 
 
 def _run(args, holder: dict, early: ca.StartupSignals) -> int:
@@ -192,17 +206,8 @@ def _run(args, holder: dict, early: ca.StartupSignals) -> int:
         warmup.compile_all()
         jit_cache.mark_ready("sitl")
 
-    origin = None
     try:
-        if args.origin is not None:
-            lat, lon = args.origin[0], args.origin[1]
-            alt = (args.origin[2] if len(args.origin) == 3
-                   else cfg.environment.ground_altitude_amsl_m)
-            try:
-                origin = GeoOrigin(lat, lon, alt).check_simulated()
-            except ValueError as exc:  # named as the option the user gave
-                raise ValueError(f"--origin {','.join(f'{v:g}' for v in args.origin)}: {exc}") \
-                    from None
+        origin = origin_of(args.origin, cfg)
         bcfg = BridgeConfig(instance=args.instance, bind=args.bind, hil_port=args.hil_port,
                             sim_port=args.sim_port, hil_rate_hz=args.hil_rate,
                             state_rate_hz=args.state_rate, speed=args.speed,
@@ -221,6 +226,10 @@ def _run(args, holder: dict, early: ca.StartupSignals) -> int:
     except (ConfigError, ValueError) as exc:
         return _error(str(exc))
     holder["sim"] = sim
+
+    def _on_signal(signum: int) -> None:
+        log.info("%s: stopping", signal.Signals(signum).name)
+        bridge.stop()
     if args.realtime:
         from qball_common.realtime import raise_priority
         log.info("scheduling: %s", raise_priority())
@@ -236,23 +245,13 @@ def _run(args, holder: dict, early: ca.StartupSignals) -> int:
         log.error("%s", exc.strerror or exc)
         return 1
 
-    previous = {}
-    if threading.current_thread() is threading.main_thread():
-        def _on_signal(signum, _frame):
-            log.info("%s: stopping", signal.Signals(signum).name)
-            bridge.stop()
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            previous[sig] = signal.signal(sig, _on_signal)
-    if early.pending:  # a signal the JIT's C code swallowed while starting
-        bridge.stop()
     try:
+        early.on_stop(_on_signal)  # (at once for a signal the JIT's C code swallowed)
         return bridge.run()
     finally:
         bridge.close()
         if bridge.bus is not None:
             bridge.bus.close()
-        for sig, h in previous.items():
-            signal.signal(sig, h)
 
 
 if __name__ == "__main__":

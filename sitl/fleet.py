@@ -33,7 +33,6 @@ import selectors
 import signal
 import socket
 import sys
-import threading
 import time
 
 from qball_common import cliargs as ca
@@ -410,11 +409,13 @@ def main(argv: list[str] | None = None) -> int:
             args.log_level,
             "%(asctime)s t=%(sim_t).3fs %(levelname)s %(name)s%(vehicle)s: %(message)s",
             _VehicleFilter(holder)):
-        early = ca.StartupSignals()  # Ctrl-C / SIGTERM while starting: no traceback
-        try:
-            return _run(args, holder, early)
-        except KeyboardInterrupt:
-            return early.said(PROG)
+        with ca.StartupSignals() as early:  # Ctrl-C / SIGTERM while starting: no traceback
+            try:
+                return _run(args, holder, early)
+            except BaseException as exc:
+                if early.cut_short(exc):
+                    return early.said(PROG)
+                raise
 
 
 def _run(args, holder: dict, early: ca.StartupSignals) -> int:
@@ -453,8 +454,7 @@ def _run(args, holder: dict, early: ca.StartupSignals) -> int:
         from . import warmup
         warmup.compile_all()
         jit_cache.mark_ready("sitl")
-    from qball_common.geodesy import GeoOrigin
-    from .cli import link_timeout_for
+    from .cli import link_timeout_for, origin_of
 
     bridges: list[SitlBridge] = []
     fleet = None
@@ -462,15 +462,7 @@ def _run(args, holder: dict, early: ca.StartupSignals) -> int:
         for k in range(n):
             i = args.instance + k
             cfg = base_cfg.replace(sim={"seed": base_seed + k})
-            origin = None
-            if args.origin is not None:
-                alt = (args.origin[2] if len(args.origin) == 3
-                       else cfg.environment.ground_altitude_amsl_m)
-                try:
-                    origin = GeoOrigin(args.origin[0], args.origin[1], alt).check_simulated()
-                except ValueError as exc:  # named as the option the user gave
-                    raise ValueError(f"--origin {','.join(f'{v:g}' for v in args.origin)}: "
-                                     f"{exc}") from None
+            origin = origin_of(args.origin, cfg)
             hil_port = args.hil_ports[k] if args.hil_ports else args.hil_port
             sim_port = args.sim_ports[k] if args.sim_ports else args.sim_port
             bcfg = BridgeConfig(instance=i, bind=args.bind, hil_port=hil_port, sim_port=sim_port,
@@ -499,28 +491,22 @@ def _run(args, holder: dict, early: ca.StartupSignals) -> int:
         _close(bridges)
         log.error("%s", exc.strerror or exc)
         return 1
-    except KeyboardInterrupt:
+    except BaseException:  # (a signal while starting: main says so)
         _close(bridges)
         raise
     holder["fleet"] = fleet
-    if args.realtime:
-        from qball_common.realtime import raise_priority
-        log.info("scheduling: %s", raise_priority())
-    previous = {}
-    if threading.current_thread() is threading.main_thread():
-        def _on_signal(signum, _frame):
-            log.info("%s: stopping", signal.Signals(signum).name)
-            fleet.stop()
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            previous[sig] = signal.signal(sig, _on_signal)
-    if early.pending:  # a signal the JIT's C code swallowed while starting
+
+    def _on_signal(signum: int) -> None:
+        log.info("%s: stopping", signal.Signals(signum).name)
         fleet.stop()
     try:
+        early.on_stop(_on_signal)  # (at once for a signal the JIT's C code swallowed)
+        if args.realtime:
+            from qball_common.realtime import raise_priority
+            log.info("scheduling: %s", raise_priority())
         return fleet.run()
     finally:
         _close(bridges)
-        for sig, h in previous.items():
-            signal.signal(sig, h)
 
 
 def _close(bridges: list[SitlBridge]) -> None:

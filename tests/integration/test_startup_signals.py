@@ -52,11 +52,53 @@ def test_a_signal_swallowed_by_a_c_callback_is_still_pending_and_not_printed(
             time.sleep(0.001)
         seen.append("not interrupted")
 
+    assert not early.cut_short(RuntimeError("an error of its own"))
     # When C code calls it (ctypes drops the callback's exception)
     ctypes.cast(callback, ctypes.CFUNCTYPE(None))()
     # Then the start went on, but the signal is pending, and nothing was printed for it
     assert seen == [] and early.pending
     assert "KeyboardInterrupt" not in capsys.readouterr().err
+    # and the error the unfinished compile raises next is the start cut short by it (seen in
+    # CI: numba's RuntimeError "no compiled object yet for <Library ...>" when its object-code
+    # callback was the one interrupted)
+    assert early.cut_short(RuntimeError("no compiled object yet"))
+    assert not early.cut_short(SystemExit(3))
+
+
+def test_the_stop_handlers_take_over_until_the_end_and_the_old_ones_come_back(
+        restore_handlers):
+    """(found by review: the run phase put back the start's handlers while it shut down, so a
+    signal then said "while starting: stopped" and exit 0 whatever the run returned, and the
+    start's handlers and unraisable hook were never taken away)"""
+    def before(_signum, _frame):
+        raise AssertionError("the handler from before ran")
+    for s in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(s, before)
+    hook = sys.unraisablehook
+    stops = []
+    with StartupSignals() as early:
+        assert sys.unraisablehook is not hook
+        early.on_stop(stops.append)
+        # a signal in the run, and another during the shutdown: each a stop, no interrupt
+        os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(0.05)
+        os.kill(os.getpid(), signal.SIGINT)
+        time.sleep(0.05)
+        assert stops == [signal.SIGTERM, signal.SIGINT] and not early.pending
+    # and once the process is done, the handlers and the hook from before are back
+    assert all(signal.getsignal(s) is before for s in (signal.SIGINT, signal.SIGTERM))
+    assert sys.unraisablehook is hook
+
+
+def test_a_signal_the_start_did_not_see_cuts_it_short_once_it_is_done(restore_handlers):
+    """A signal whose KeyboardInterrupt C code swallowed: the start goes on, and ends as if
+    interrupted when the process would begin its run (seen in CI: the run began, stopped at
+    once, and the process exited without the line that says why)."""
+    with StartupSignals() as early:
+        early.signum = signal.SIGTERM  # (as :meth:`_on_signal` leaves it when swallowed)
+        with pytest.raises(KeyboardInterrupt):
+            early.stop_event()
+        assert early.cut_short(KeyboardInterrupt())
 
 
 def _start_and_signal(script: str, sig: int, tmp_path: Path) -> tuple[int, str]:
