@@ -148,6 +148,17 @@ PORT_TAKEN_TRIES = 3
 _PORT_TAKEN_TEXTS = ("the port is in use", "Address already in use")
 
 
+def ipv4_of(host: str, port: int) -> str | None:
+    """The IPv4 address ``host`` (a name or an address) sends to, looked up once by whoever
+    calls this (a name looked up on every send stalls a loop while each lookup fails); None
+    when it does not resolve."""
+    try:
+        infos = socket.getaddrinfo(str(host), int(port), socket.AF_INET, socket.SOCK_DGRAM)
+    except (socket.gaierror, UnicodeError):
+        return None
+    return infos[0][4][0]
+
+
 def says_port_taken(text: str) -> bool:
     """Whether a process's start-up error ``text`` says that a port it must bind is in use."""
     return any(t in text for t in _PORT_TAKEN_TEXTS)

@@ -36,6 +36,7 @@ import time
 from pathlib import Path
 from typing import Callable, Sequence
 
+from qball_common.net import ipv4_of
 from qball_common.signing import SigningConfig, enable_signing
 
 from .wire import mavlink
@@ -264,9 +265,8 @@ def _resolved(host, port) -> tuple[str, int]:
     """An output as an IPv4 address, looked up once here: a name looked up on every send
     stalls the control loop while the lookup fails (ValueError for a name that does not
     resolve, naming it)."""
-    try:
-        infos = socket.getaddrinfo(str(host), int(port), socket.AF_INET, socket.SOCK_DGRAM)
-    except (socket.gaierror, UnicodeError):
-        raise ValueError(f"GCS output {host}:{port}: cannot resolve host {str(host)!r}") from None
-    return infos[0][4][0], int(port)
+    address = ipv4_of(host, port)
+    if address is None:
+        raise ValueError(f"GCS output {host}:{port}: cannot resolve host {str(host)!r}")
+    return address, int(port)
 
