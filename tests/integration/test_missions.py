@@ -1005,6 +1005,7 @@ def test_mission_start_on_the_ground_arms_under_the_px4_identity(bench):
     got = b.wait_for(lambda m: m.get_type() == "COMMAND_ACK") + b.step(3)
     assert of_type(got, "COMMAND_ACK")[-1].result == M.MAV_RESULT_TEMPORARILY_REJECTED
     assert not b.commander.armed and "mission start denied" in _said(got), _said(got)
+    assert b.commander.mode == Mode.MISSION  # (the mode is taken, as PX4's)
     b.E[cl.E_EUL] = 0.0  # level again
     b.step(3)
     assert b.command(M.MAV_CMD_MISSION_START) == RESULT_ACCEPTED

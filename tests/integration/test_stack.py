@@ -659,6 +659,16 @@ def test_killed_sitl_is_reported_and_a_restarted_one_is_flown_again(stack, groun
 # 5. qball-stack on its default ports
 # ================================================================================================
 
+def _module_of(pid: int) -> bytes | None:
+    """The module a ``python -m MODULE`` process runs (None: not that yet, e.g. a child
+    between its fork and its exec, whose command line is its parent's or empty)."""
+    try:
+        argv = Path("/proc", str(pid), "cmdline").read_bytes().split(b"\0")
+    except OSError:
+        return None
+    return argv[2] if len(argv) > 2 and argv[1] == b"-m" else None
+
+
 def _children_of(pid: int) -> list[int]:
     """Direct children of ``pid`` (Linux /proc)."""
     out = []
@@ -794,8 +804,12 @@ def test_qball_stack_two_vehicles_distinct_ids_and_sigterm_stops_all(stack_proce
                 break
             time.sleep(0.05)
         assert len(kids) == 4, f"children {kids}\n{proc.text()}"
-        cmdlines = sorted(Path("/proc", str(k), "cmdline").read_bytes().split(b"\0")[2]
-                          for k in kids)
+        cmdlines: list = []
+        for _ in range(int(STARTUP_S / 0.05)):  # (a child just forked has not exec'd yet)
+            cmdlines = sorted((_module_of(k) or b"") for k in kids)
+            if all(cmdlines) or time.monotonic() > deadline:
+                break
+            time.sleep(0.05)
         assert cmdlines == [b"autopilot.cli"] * 2 + [b"sitl.cli"] * 2, cmdlines
 
         systems: dict[int, set[int]] = {14550: set(), 14551: set()}

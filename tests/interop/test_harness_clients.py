@@ -34,6 +34,10 @@ def test_mavsdk_sees_the_vehicle_on_the_harness_address(qball_stack):
     assert asyncio.run(asyncio.wait_for(main(), 60.0))
 
 
+# (a client attached: a finite speed, as docs/TESTING.md says; at "max" the telemetry of every
+# simulated second comes in a few milliseconds, and MAVProxy, flooded, lost parameters and
+# took 60 s and more to fetch them on a loaded machine)
+@pytest.mark.qball_stack(speed=5)
 def test_mavproxy_reads_the_parameters_on_the_harness_address(qball_stack, request):
     mp = request.getfixturevalue("mavproxy_factory")(qball_stack.mavproxy_master)
     mp.expect(rf"Detected vehicle {qball_stack.sysid}:1 on link", 60.0)
