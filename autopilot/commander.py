@@ -312,7 +312,7 @@ class Commander:
         if self.landed != LandedState.ON_GROUND:
             return False, "preflight: not on the ground"
         if self._home_from_user is not None:  # as PX4: "vehicle outside geofence"
-            why = self.fence_violation(self._pos, self._home_from_user)
+            why = self._vehicle_outside(self._home_from_user)
             if why:
                 return False, f"preflight: vehicle outside its geofence about home ({why})"
         return True, "ready to arm"
@@ -512,7 +512,7 @@ class Commander:
         flight also its target and, flying a mission, the items left to fly, would be outside
         the geofence about it ("" when nothing would)."""
         if self.estimate_ok or self.armed:
-            why = self.fence_violation(self._pos, home)
+            why = self._vehicle_outside(home)
             if why:
                 return f"vehicle outside its geofence ({why})"
         if not self.armed:
@@ -527,6 +527,13 @@ class Commander:
             if why:
                 return f"mission outside its geofence ({why})"
         return ""
+
+    def _vehicle_outside(self, home: np.ndarray) -> str:
+        """Why the vehicle is outside the geofence about ``home`` ("" when inside); an estimate
+        a little below the ground (its noise, on the ground) counts as on it."""
+        pos = self._pos.copy()
+        pos[2] = max(pos[2], home[2])
+        return self.fence_violation(pos, home)
 
     def mission_fence_violation(self, home_enu_m=None, items=None) -> str:
         """Why the stored mission (or ``items``, a mission about to replace it) leaves the

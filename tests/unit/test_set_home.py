@@ -75,6 +75,7 @@ def test_a_home_that_would_leave_the_vehicle_on_the_ground_outside_its_geofence_
 def test_an_arm_is_refused_while_the_vehicle_is_outside_the_geofence_about_a_home_set_so():
     # Given a home set 2 m east, then the vehicle carried 9 m east of the origin (7 m from it)
     v = Vehicle()
+    v.E[cl.E_POS + 2] = -0.02  # (an estimate a little below the ground, as its noise has it)
     assert v.c.request_set_home([2.0, 0.0, 0.0])[0] == RESULT_ACCEPTED
     v.place(9.0, 0.0)
     # Then it cannot arm, and the pre-arm check (SYS_STATUS' bit) says why
