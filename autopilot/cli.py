@@ -84,12 +84,15 @@ def main(argv: list[str] | None = None) -> int:
                         format="%(asctime)s %(name)s %(levelname)s: %(message)s")
     # Ctrl-C / SIGTERM while starting: stop without a traceback; then: stop the autopilot
     with ca.StartupSignals() as early:
+        ap = None
         try:
             ap = _start(args)
             if isinstance(ap, int):
                 return ap
             stop = early.stop_event()
         except BaseException as exc:
+            if ap is not None and not isinstance(ap, int):
+                ap.finish()  # (started, not run: its links are closed all the same)
             if early.cut_short(exc):
                 return early.said("qball-autopilot")
             raise

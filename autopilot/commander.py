@@ -98,6 +98,14 @@ RESULT_UNSUPPORTED = 3
 RESULT_FAILED = 4
 
 
+def _not_below(pos_enu_m, home_enu_m) -> np.ndarray:
+    """``pos_enu_m`` with its height at least home's: an estimate a little below the ground
+    (its noise, on the ground) is on it, not "below home" for the geofence."""
+    pos = np.array(pos_enu_m, dtype=float)
+    pos[2] = max(pos[2], float(home_enu_m[2]))
+    return pos
+
+
 class Mode(enum.Enum):
     POSITION = (3, 0)
     HOLD = (4, 3)
@@ -312,7 +320,8 @@ class Commander:
         if self.landed != LandedState.ON_GROUND:
             return False, "preflight: not on the ground"
         if self._home_from_user is not None:  # as PX4: "vehicle outside geofence"
-            why = self._vehicle_outside(self._home_from_user)
+            why = self.fence_violation(_not_below(self._pos, self._home_from_user),
+                                       self._home_from_user)
             if why:
                 return False, f"preflight: vehicle outside its geofence about home ({why})"
         return True, "ready to arm"
@@ -509,17 +518,19 @@ class Commander:
 
     def _fence_about_new_home(self, home: np.ndarray) -> str:
         """Why home cannot move to ``home``: the vehicle (where an estimate says it is), in
-        flight also its target and, flying a mission, the items left to fly, would be outside
-        the geofence about it ("" when nothing would)."""
+        flight also the target it flies to and, flying a mission, the mission (every item, as
+        when MISSION is selected) would be outside the geofence about it ("" when nothing
+        would)."""
         if self.estimate_ok or self.armed:
-            why = self._vehicle_outside(home)
+            why = self.fence_violation(_not_below(self._pos, home), home)
             if why:
                 return f"vehicle outside its geofence ({why})"
         if not self.armed:
             return ""
         if self.mode in (Mode.POSITION, Mode.HOLD, Mode.TAKEOFF, Mode.OFFBOARD) \
-                and not self.landing:  # (RTL flies to home, LAND down, MISSION its items)
-            why = self.fence_violation(self.target, home)
+                and not self.landing and self.trajectory is None:
+            # (RTL flies to home, LAND down, MISSION its items, an experiment its trajectory)
+            why = self.fence_violation(_not_below(self.target, home), home)
             if why:
                 return f"target outside its geofence ({why})"
         if self.mode == Mode.MISSION:
@@ -527,13 +538,6 @@ class Commander:
             if why:
                 return f"mission outside its geofence ({why})"
         return ""
-
-    def _vehicle_outside(self, home: np.ndarray) -> str:
-        """Why the vehicle is outside the geofence about ``home`` ("" when inside); an estimate
-        a little below the ground (its noise, on the ground) counts as on it."""
-        pos = self._pos.copy()
-        pos[2] = max(pos[2], home[2])
-        return self.fence_violation(pos, home)
 
     def mission_fence_violation(self, home_enu_m=None, items=None) -> str:
         """Why the stored mission (or ``items``, a mission about to replace it) leaves the

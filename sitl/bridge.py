@@ -110,7 +110,7 @@ HELD_HEARTBEAT_S = 0.1
 def _divides(hil_rate_hz: float, physics_rate_hz: float) -> bool:
     """A whole number of physics steps per HIL step."""
     n = physics_rate_hz / hil_rate_hz
-    return abs(n - round(n)) <= 1e-9
+    return math.isfinite(n) and abs(n - round(n)) <= 1e-9
 
 
 def _exact(x: float) -> str:

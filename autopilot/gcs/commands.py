@@ -16,7 +16,7 @@ a restart or a reboot, as PX4), PREFLIGHT_REBOOT_SHUTDOWN (246: the reboot of th
 in place, disarmed only), DO_REPOSITION (192: fly to the position and HOLD there,
 NaN keeps a coordinate: QGC's PX4 "Pause", "Go to location", "Change altitude"; inside the
 geofence only), DO_SET_HOME (179: param1 1 below the vehicle, 0 at param5/6 -- COMMAND_LONG
-lat, lon; COMMAND_INT x, y degE7 in a GLOBAL frame -- within the mission limits' distance of
+lat, lon; COMMAND_INT x, y degE7 in a GLOBAL or GLOBAL_TERRAIN frame -- within the mission limits' distance of
 the origin, on the ground whatever param7 says (home altitude = origin altitude); the vehicle,
 in flight also its target and mission, must stay inside the geofence about it; kept across
 armings: ``Commander.request_set_home``). NaN or inf
@@ -156,6 +156,11 @@ def _msg_id(value: float) -> int | None:
     return int(value) if math.isfinite(value) and value == int(value) and value >= 0 else None
 
 
+#: COMMAND_INT frames of DO_SET_HOME: x, y latitude and longitude (its altitude is not used)
+_HOME_FRAMES = GLOBAL_FRAMES + (mavlink.MAV_FRAME_GLOBAL_TERRAIN_ALT,
+                                mavlink.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT)
+
+
 class Commands:
     """COMMAND_LONG / COMMAND_INT and SET_MODE of one link (see the module doc). ``link``: the
     :class:`~autopilot.gcs.link.GcsLink` (commander, params, origin, telemetry, sending)."""
@@ -261,7 +266,7 @@ class Commands:
         if p[0] != 0.0:
             return RESULT_DENIED, (f"set home: param1 must be 1 (here) or 0 (the position in "
                                    f"param5..7), got {p[0]!r}")
-        if is_int and m.frame not in GLOBAL_FRAMES:
+        if is_int and m.frame not in _HOME_FRAMES:
             return RESULT_DENIED, (f"set home: frame {m.frame} unsupported (a GLOBAL frame: "
                                    f"x, y are latitude and longitude, degE7)")
         lat, lon = (p[4] * 1e-7, p[5] * 1e-7) if is_int else (p[4], p[5])

@@ -1521,6 +1521,12 @@ def test_do_set_home_moves_home_keeps_it_across_the_arming_and_refuses_what_cann
         assert result == RESULT_DENIED
         assert f"set home: frame {frame} unsupported" in "".join(texts(got)), texts(got)
     assert bench.commander.home_enu_m == pytest.approx(set_home)
+    # a terrain frame's x, y are latitude and longitude too (its altitude is not used)
+    lat, lon, _ = _geodetic(0.25, 0.5, 0.0)
+    assert bench.command(home_cmd, 0, 0, 0, 0, lat * 1e7, lon * 1e7, 2.0, is_int=True,
+                         frame=mavlink.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT)[0] == RESULT_ACCEPTED
+    assert bench.commander.home_enu_m == pytest.approx([0.25, 0.5, 0.0], abs=0.02)
+    set_home = bench.commander.home_enu_m.copy()
     # what cannot be a home is DENIED and changes nothing
     beyond = _geodetic(0.0, 150.0, 0.0)  # beyond the mission limits' 100 m from the origin
     for params in [(2,), (0, 0, 0, 0, math.nan, lon, alt), (0, 0, 0, 0, *beyond),

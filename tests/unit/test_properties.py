@@ -349,3 +349,9 @@ def test_every_hil_rate_a_refusal_suggests_is_taken(physics_hz):
     assert len(suggested) >= 2, str(err.value)
     for rate in suggested:
         BridgeConfig(hil_rate_hz=float(rate)).validate(physics_hz)
+
+
+def test_a_hil_rate_too_small_to_divide_anything_is_refused_not_a_crash():
+    """(found by review: 1e-320 Hz made the step ratio inf, and round(inf) an OverflowError)"""
+    with pytest.raises(ValueError, match="must divide"):
+        BridgeConfig(hil_rate_hz=1e-320).validate(1000.0)

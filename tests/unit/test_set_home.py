@@ -123,3 +123,15 @@ def test_a_home_set_in_flight_must_keep_the_hold_target_inside_the_geofence():
         "set home refused: target outside its geofence (7 m > GF_MAX_HOR_DIST 6 m)"), why
     # and one 1 m west (6 m from it: on the fence) is taken
     assert v.c.request_set_home([-1.0, 0.0, 0.0])[0] == RESULT_ACCEPTED
+
+
+def test_home_here_is_taken_armed_on_the_ground_with_an_estimate_a_little_below_it():
+    """(found by review: the hold target, the estimate at the arm, read as "below home")"""
+    v = Vehicle()
+    v.E[cl.E_POS + 2] = -0.02
+    v.fly(DT_S)
+    assert v.c.request_arm(True)[0] == RESULT_ACCEPTED
+    assert v.c.mode == Mode.POSITION and v.c.target[2] < 0.0
+    assert v.c.request_set_home(None) == (
+        RESULT_ACCEPTED, "home set: 0.00 m east, 0.00 m north of the origin, on the ground")
+    assert v.c.request_set_home([1.0, 0.0, 0.0])[0] == RESULT_ACCEPTED
