@@ -122,12 +122,14 @@ def _exact(x: float) -> str:
 def _divisors_as_written(physics_rate_hz: float, count: int = 4) -> list[str]:
     """HIL rates that divide the physics rate as written down (333.333 is not 1000/3): those
     with at most 6 digits first, then exact ones."""
+    def taken(r: str) -> bool:  # (a 6-digit 2 for 1.999999999998 Hz would be above it)
+        return float(r) <= physics_rate_hz and _divides(float(r), physics_rate_hz)
     short = [f"{physics_rate_hz / k:.6g}" for k in range(1, 1001)]
-    out = [r for r in short if _divides(float(r), physics_rate_hz)][:count]
+    out = [r for r in short if taken(r)][:count]
     k = 1
     while len(out) < count:
         r = repr(physics_rate_hz / k)
-        if r not in out:
+        if r not in out and taken(r):
             out.append(r)
         k += 1
     return sorted(out, key=float, reverse=True)

@@ -28,7 +28,7 @@ from typing import get_type_hints
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from qball_common.mavwire import mavlink  # noqa: E402
@@ -339,6 +339,7 @@ def test_every_bounded_field_is_covered():
 @settings(max_examples=200)
 @given(physics_hz=st.one_of(st.integers(1, 10_000).map(float),
                             st.floats(1.0, 10_000.0, allow_nan=False, allow_infinity=False)))
+@example(physics_hz=1.999999999998181)  # (its 6-digit "2" is above it: found in CI)
 def test_every_hil_rate_a_refusal_suggests_is_taken(physics_hz):
     """A HIL rate that does not divide the physics rate is refused with rates that do, each
     taken as written (found by review: 1000 Hz suggested 333.333, which it refused)."""
