@@ -18,11 +18,12 @@ import argparse
 import contextlib
 import logging
 import math
+import os
 import signal
 import socket
 import sys
 import threading
-from typing import Callable, Iterator
+from typing import Callable, Iterator, NoReturn
 
 __all__ = [
     "MAX_INSTANCE", "LOG_LEVELS", "MAX_RATE_HZ", "OneLineParser",
@@ -142,11 +143,31 @@ class StartupSignals:
         "no compiled object yet" when it saves the kernel to its cache)."""
         return isinstance(exc, KeyboardInterrupt) or (self.pending and isinstance(exc, Exception))
 
-    def said(self, prog: str) -> int:
-        """The line for a start cut by a signal (on stderr); the exit code, 0."""
+    def call(self, prog: str, start_and_run: Callable[..., int], *args) -> int:
+        """``start_and_run(*args)``'s exit code, or :meth:`said`'s when a signal cut the start
+        short (:meth:`cut_short`)."""
+        try:
+            return start_and_run(*args)
+        except BaseException as exc:
+            if self.cut_short(exc):
+                return self.said(prog)
+            raise
+
+    def said(self, prog: str) -> NoReturn:
+        """The line for a start cut by a signal (on stderr), then the process ends with exit
+        code 0 at once, its streams flushed: the interpreter's own finalization is skipped,
+        because the signal may have stopped the JIT in the middle of a compile, and tearing
+        down what it left crashed the process after the line (SIGSEGV, once in 20 starts
+        signalled while compiling). Its caller has closed what it opened."""
         name = signal.Signals(self.signum).name if self.signum else "SIGINT"
         print(f"{prog}: {name} while starting: stopped", file=sys.stderr, flush=True)
-        return 0
+        logging.shutdown()
+        for stream in (sys.stdout, sys.stderr):
+            try:
+                stream.flush()
+            except (OSError, ValueError):
+                pass
+        os._exit(0)
 
 
 @contextlib.contextmanager

@@ -151,12 +151,7 @@ def main(argv: list[str] | None = None) -> int:
     with ca.StartupSignals() as early, ca.stderr_logging(
             args.log_level, "%(asctime)s t=%(sim_t).3fs %(levelname)s %(name)s: %(message)s",
             _SimTimeFilter(holder)):
-        try:
-            return _run(args, holder, early)
-        except BaseException as exc:
-            if early.cut_short(exc):
-                return early.said(PROG)
-            raise
+        return early.call(PROG, _run, args, holder, early)
 
 
 def origin_of(option: list[float] | None, cfg):

@@ -410,12 +410,7 @@ def main(argv: list[str] | None = None) -> int:
             "%(asctime)s t=%(sim_t).3fs %(levelname)s %(name)s%(vehicle)s: %(message)s",
             _VehicleFilter(holder)):
         with ca.StartupSignals() as early:  # Ctrl-C / SIGTERM while starting: no traceback
-            try:
-                return _run(args, holder, early)
-            except BaseException as exc:
-                if early.cut_short(exc):
-                    return early.said(PROG)
-                raise
+            return early.call(PROG, _run, args, holder, early)
 
 
 def _run(args, holder: dict, early: ca.StartupSignals) -> int:
