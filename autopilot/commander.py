@@ -98,6 +98,16 @@ RESULT_UNSUPPORTED = 3
 RESULT_FAILED = 4
 
 
+def _above(value: float, limit: float) -> str:
+    """``value`` (> ``limit``) in 3 significant digits, or as many more as it takes to read as
+    above the limit (6.004 m against 6 m is "6.004", not "6")."""
+    for digits in (3, 4, 5, 6):
+        text = f"{value:.{digits}g}"
+        if float(text) > limit:
+            return text
+    return f"{value:.6g}"
+
+
 def _not_below(pos_enu_m, home_enu_m) -> np.ndarray:
     """``pos_enu_m`` with its height at least home's: an estimate a little below the ground
     (its noise, on the ground) is on it, not "below home" for the geofence."""
@@ -443,8 +453,9 @@ class Commander:
         if alt_m > 50.0:
             return RESULT_DENIED, "takeoff altitude above 50 m"
         if alt_m > self.params.fence_alt_m:
-            return RESULT_DENIED, (f"takeoff {alt_m:.3g} m > GF_MAX_VER_DIST "
-                                   f"{self.params.fence_alt_m:g} m")
+            limit = self.params.fence_alt_m
+            return RESULT_DENIED, (f"takeoff {_above(alt_m, limit)} m > GF_MAX_VER_DIST "
+                                   f"{limit:g} m")
         if not self.estimate_ok:  # it would climb on dead reckoning
             return RESULT_TEMPORARILY_REJECTED, "takeoff: no position estimate"
         if not self.armed:
@@ -573,9 +584,9 @@ class Commander:
         dist = math.hypot(pos[0] - home[0], pos[1] - home[1])
         height = float(pos[2] - home[2])
         if dist > p.fence_radius_m:
-            return f"{dist:.3g} m > GF_MAX_HOR_DIST {p.fence_radius_m:g} m"
+            return f"{_above(dist, p.fence_radius_m)} m > GF_MAX_HOR_DIST {p.fence_radius_m:g} m"
         if height > p.fence_alt_m:
-            return f"{height:.3g} m up > GF_MAX_VER_DIST {p.fence_alt_m:g} m"
+            return f"{_above(height, p.fence_alt_m)} m up > GF_MAX_VER_DIST {p.fence_alt_m:g} m"
         if height < -1e-3:
             return f"{-height:.3g} m below home"
         return ""

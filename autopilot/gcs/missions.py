@@ -376,13 +376,13 @@ class MissionServer:
         start, end = int(m.start_index), int(m.end_index)
         if not 0 <= start <= end or start > len(base):
             self._refuse(partner, mavlink.MAV_MISSION_ERROR,
-                         f"mission write of items {start}-{end} refused: the range must "
+                         f"mission write of items {start} to {end} refused: the range must "
                          f"start at 0..{len(base)} and not end before it",
                          mavlink.MAV_MISSION_TYPE_MISSION)
             return
         if end >= self.max_items:
             self._refuse(partner, mavlink.MAV_MISSION_NO_SPACE,
-                         f"mission write of items {start}-{end} refused: at most "
+                         f"mission write of items {start} to {end} refused: at most "
                          f"{counted(self.max_items, 'item')}",
                          mavlink.MAV_MISSION_TYPE_MISSION)
             return
@@ -458,7 +458,7 @@ class MissionServer:
         end = n - 1 if end == -1 else end
         if not 0 <= start <= end < n:
             self._refuse(p, mavlink.MAV_MISSION_INVALID_SEQUENCE,
-                         f"mission download of items {start}-{int(m.end_index)} refused: the "
+                         f"mission download of items {start} to {int(m.end_index)} refused: the "
                          f"mission has {counted(n, 'item')}", mavlink.MAV_MISSION_TYPE_MISSION)
             return
         for seq in range(start, end + 1):

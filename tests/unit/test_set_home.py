@@ -135,3 +135,13 @@ def test_home_here_is_taken_armed_on_the_ground_with_an_estimate_a_little_below_
     assert v.c.request_set_home(None) == (
         RESULT_ACCEPTED, "home set: 0.00 m east, 0.00 m north of the origin, on the ground")
     assert v.c.request_set_home([1.0, 0.0, 0.0])[0] == RESULT_ACCEPTED
+
+
+def test_a_distance_just_beyond_the_fence_reads_as_beyond_it():
+    """(found by review: 6.04 m was said as "6 m > GF_MAX_HOR_DIST 6 m")"""
+    c = Commander()
+    assert c.fence_violation([6.04, 0.0, 1.0], np.zeros(3)) == "6.04 m > GF_MAX_HOR_DIST 6 m"
+    assert c.fence_violation([6.0004, 0.0, 1.0], np.zeros(3)) == \
+        "6.0004 m > GF_MAX_HOR_DIST 6 m"
+    assert c.fence_violation([0.0, 10.0, 1.0], np.zeros(3)) == "10 m > GF_MAX_HOR_DIST 6 m"
+    assert c.fence_violation([0.0, 0.0, 6.01], np.zeros(3)) == "6.01 m up > GF_MAX_VER_DIST 6 m"
