@@ -130,6 +130,7 @@ class GcsLink:
             **self.offboard.handlers,
             **self.ftp.handlers,
             "TIMESYNC": self._on_timesync,
+            "PING": self._on_ping,
             "SET_GPS_GLOBAL_ORIGIN": self._on_set_gps_global_origin,
             "LOG_REQUEST_LIST": self._on_log_request_list,
             **self.missions.handlers,  # the mission protocol
@@ -269,6 +270,14 @@ class GcsLink:
         """LOG_REQUEST_LIST: no onboard logs (the logs are the processes' files): one LOG_ENTRY
         with ``num_logs`` 0, so that a log download page (QGC's) says so at once."""
         self._send(self._tx.log_entry_encode(0, 0, 0, 0, 0))
+
+    def _on_ping(self, m) -> None:
+        """PING (deprecated, still sent by link-latency tools): a request, addressed to every
+        system (target 0, 0), is answered to its sender with its ``seq`` and ``time_usec``, as
+        PX4 and ArduPilot answer it; one addressed to us would answer a ping we never sent."""
+        if m.target_system == 0 and m.target_component == 0:
+            self._send(self._tx.ping_encode(m.time_usec, m.seq, m.get_srcSystem(),
+                                            m.get_srcComponent()))
 
     def _on_timesync(self, m) -> None:
         if m.tc1 == 0:  # a request: answer with our (sim) clock in ns, never 0 (at sim t = 0

@@ -972,6 +972,17 @@ def test_do_set_mode_both_encodings_reach_the_right_mode(generic_bench):
 
 
 # -------------------------------------------------------------- other protocols
+def test_a_ping_to_every_system_is_answered_to_its_sender_and_an_answer_is_not(bench):
+    """(found by review: PING went unanswered, MAVLink 1 and 2, where PX4 answers it)"""
+    bench.send(bench.client.mav.ping_encode(123456789, 42, 0, 0))
+    got = of_type(bench.wait_for(lambda m: m.get_type() == "PING"), "PING")
+    assert [(m.time_usec, m.seq, m.target_system, m.target_component) for m in got] == \
+        [(123456789, 42, bench.client.mav.srcSystem, bench.client.mav.srcComponent)]
+    # a PING addressed to the vehicle would be an answer to one of its own: no reply
+    bench.send(bench.client.mav.ping_encode(5, 43, 1, 1))
+    assert not of_type(bench.step(20), "PING")
+
+
 def test_timesync_is_answered_with_a_nonzero_clock_and_answers_are_not_answered():
     """TIMESYNC: a request (tc1 0) is answered with ts1 echoed and the vehicle's clock in tc1,
     which is never 0, also at sim time 0 (an answer with tc1 0 would be a request); a message
