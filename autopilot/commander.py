@@ -101,7 +101,7 @@ RESULT_FAILED = 4
 def _above(value: float, limit: float) -> str:
     """``value`` (> ``limit``) in 3 significant digits, or as many more as it takes to read as
     above the limit (6.004 m against 6 m is "6.004", not "6")."""
-    for digits in (3, 4, 5, 6):
+    for digits in (3, 4, 5):
         text = f"{value:.{digits}g}"
         if float(text) > limit:
             return text

@@ -72,9 +72,10 @@ class StartupSignals:
     in flight; and each is remembered (:attr:`pending`): a signal whose KeyboardInterrupt
     landed in a callback of the JIT's C code, where Python drops it, still stops the process
     once it has started (:meth:`on_stop`), or the error its unfinished compile raises is taken
-    for the signal (:meth:`cut_short`); the dropped KeyboardInterrupt is not printed as an "Exception
-    ignored" traceback. From :meth:`on_stop` on they stop the running process and raise no more, up
-    to its last line: a signal during the shutdown is one more stop, not a start cut short.
+    for the signal (:meth:`cut_short`); the dropped KeyboardInterrupt is not printed as an
+    "Exception ignored" traceback. From :meth:`on_stop` on they stop the running process and
+    raise no more, up to its last line: a signal during the shutdown is one more stop, not a
+    start cut short.
     Used as a context manager, the handlers and the hook that were there before are put back
     at the end. Outside the main thread (a process embedded in another) nothing is
     installed."""

@@ -124,14 +124,13 @@ def _divisors_as_written(physics_rate_hz: float, count: int = 4) -> list[str]:
     with at most 6 digits first, then exact ones."""
     def taken(r: str) -> bool:  # (a 6-digit 2 for 1.999999999998 Hz would be above it)
         return float(r) <= physics_rate_hz and _divides(float(r), physics_rate_hz)
-    short = [f"{physics_rate_hz / k:.6g}" for k in range(1, 1001)]
-    out = [r for r in short if taken(r)][:count]
-    k = 1
-    while len(out) < count:
-        r = repr(physics_rate_hz / k)
-        if r not in out and taken(r):
-            out.append(r)
-        k += 1
+    divisors = range(1, 1001)
+    out = [r for r in (f"{physics_rate_hz / k:.6g}" for k in divisors) if taken(r)][:count]
+    for exact in (repr(physics_rate_hz / k) for k in divisors):  # (1/1 is one: never empty)
+        if len(out) >= count:
+            break
+        if exact not in out and taken(exact):
+            out.append(exact)
     return sorted(out, key=float, reverse=True)
 
 

@@ -16,10 +16,10 @@ a restart or a reboot, as PX4), PREFLIGHT_REBOOT_SHUTDOWN (246: the reboot of th
 in place, disarmed only), DO_REPOSITION (192: fly to the position and HOLD there,
 NaN keeps a coordinate: QGC's PX4 "Pause", "Go to location", "Change altitude"; inside the
 geofence only), DO_SET_HOME (179: param1 1 below the vehicle, 0 at param5/6 -- COMMAND_LONG
-lat, lon; COMMAND_INT x, y degE7 in a GLOBAL or GLOBAL_TERRAIN frame -- within the mission limits' distance of
-the origin, on the ground whatever param7 says (home altitude = origin altitude); the vehicle,
-in flight also its target and mission, must stay inside the geofence about it; kept across
-armings: ``Commander.request_set_home``). NaN or inf
+lat, lon; COMMAND_INT x, y degE7 in a GLOBAL or GLOBAL_TERRAIN frame -- within the mission
+limits' distance of the origin, on the ground whatever param7 says (home altitude = origin
+altitude); the vehicle, in flight also its target and mission, must stay inside the geofence
+about it; kept across armings: ``Commander.request_set_home``). NaN or inf
 in a required parameter: DENIED. REQUEST_MESSAGE of a message this
 link does not send (e.g. COMPONENT_INFORMATION, COMPONENT_METADATA, AVAILABLE_MODES) is DENIED
 at once, so that QGC moves on without waiting for its timeouts. The SET_MODE message (11) is
