@@ -19,7 +19,12 @@ sim time. Printed:
   (which leaves out the waits for a core of a shared machine);
 * ``--flights`` flights back to back in this process (seeds 0, 1, ...): flights per second.
 
+* with ``--breakdown``: the flight's parts replayed on their own with the inputs they had in
+  the flight (noise, physics, sensor reads, flight core: ``flight_breakdown.py``), each against
+  the same anchor.
+
     python benchmarks/bench_closed_loop.py [--repeats 7] [--flights 20] [--cold] [--no-pin]
+        [--breakdown]
 """
 from __future__ import annotations
 
@@ -127,6 +132,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--cold", action="store_true",
                         help="compile the kernels into an empty cache (measures a real compile)")
     parser.add_argument("--no-pin", action="store_true", help="do not pin to one CPU core")
+    parser.add_argument("--breakdown", action="store_true",
+                        help="also replay the flight's parts on their own (noise, physics, "
+                             "sensors, flight core) against the physics kernel "
+                             "(flight_breakdown.py)")
     args = parser.parse_args(argv)
     if args.repeats < 1 or args.flights < 1 or not args.duration_s > 0.0:
         parser.error("--repeats and --flights must be >= 1 and --duration-s > 0")
@@ -203,10 +212,20 @@ def main(argv: list[str] | None = None) -> int:
     if metrics is not None:
         print(f"  seed 0 check: mean |error| x {metrics['mean_abs_err_x_5_35_m'] * 100:.2f} cm, "
               f"y {metrics['mean_abs_err_y_5_35_m'] * 100:.2f} cm over [5, 35] s")
+    if args.breakdown:
+        for line in _breakdown(args.repeats, args.duration_s):
+            print(line)
     if cold_dir is not None:
         cold_dir.cleanup()
     return 0
 
+
+def _breakdown(repeats: int, duration_s: float) -> list[str]:
+    """The flight's parts replayed on their own, interleaved with the physics kernel."""
+    import flight_breakdown
+
+    return (flight_breakdown.measure(CONTROLLER, WIND, 0, repeats, duration_s)
+            + [f"machine: {_loadavg()} after the breakdown"])
 
 if __name__ == "__main__":
     raise SystemExit(main())

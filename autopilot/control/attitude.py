@@ -18,8 +18,8 @@ from numba import njit
 
 from qball_common.jit_inner import ERROR_MODEL
 
-from .laws import G_TILT, _clamp, attitude_to_motors
-from .layout import C_SAT, D_SAT, D_TAU, D_THRUST, N_NODES
+from .laws import G_TILT, N_ATT_WORK, _clamp, attitude_to_motors
+from .layout import C_SAT, D_SAT, D_TAU, D_THRUST
 
 
 @njit(cache=True, no_cfunc_wrapper=True, error_model=ERROR_MODEL)
@@ -29,7 +29,7 @@ def attitude_step(C, G, E, thrust_n, roll_rad, pitch_rad, yaw_rad, dt, u_out, D)
     in [0, 1]) and the attitude part of the diagnostics ``D`` (EUL_D, THRUST, TAU, SAT,
     DHAT of roll/pitch/yaw). Returns True if any limit was active."""
     frozen = C[C_SAT] > 0.5
-    h = np.empty(N_NODES)
+    h = np.empty(N_ATT_WORK)
     sat = False
     tmax = G[G_TILT]
     phi_cmd = roll_rad

@@ -118,6 +118,14 @@ VARIANT_ADP = 1
 VARIANT_RBF = 2
 
 
+#: scratch floats of :func:`attitude_to_motors` (the RBF features, the command filter's
+#: setpoint, rate and acceleration, the Euler-angle acceleration command, the rotor thrusts)
+#: and of :func:`cascade_step` (those, the tracked reference, the acceleration command and the
+#: reference acceleration)
+N_ATT_WORK = N_NODES + 16
+N_CASCADE_WORK = N_ATT_WORK + 12
+
+
 @inner_njit
 def rbf_features(x1, x2, center, width, h):
     """Gaussian features on a 3x3 grid of centres {-c, 0, c}^2 over the inputs (x1, x2)."""
@@ -362,7 +370,8 @@ def attitude_to_motors(C, G, E, phi_cmd, theta_cmd, psi_d, thrust, frozen, dt, h
     the Euler angles with the variant's disturbance estimate, the exact rigid-body inversion,
     the mixer with the collective ``thrust`` (N, along body z), and the motor-lag
     pre-compensation around the internal motor model. Writes ``u_out`` (4, in [0, 1]) and the
-    attitude diagnostics (EUL_D, DHAT of roll/pitch/yaw). ``h``: RBF feature scratch.
+    attitude diagnostics (EUL_D, DHAT of roll/pitch/yaw). ``h``: scratch of at least
+    :data:`N_ATT_WORK` floats (the RBF features first; no state).
     Returns (any limit active, body torque x, y, z in N m). Used by :func:`cascade_step` and by
     the thrust + attitude commands of a controller of one's own
     (:mod:`autopilot.control.attitude`)."""
@@ -378,9 +387,10 @@ def attitude_to_motors(C, G, E, phi_cmd, theta_cmd, psi_d, thrust, frozen, dt, h
         for i in range(4):
             C[C_THAT + i] = 0.0
         C[C_INIT] = 1.0
-    eul_d = np.empty(3)
-    rate_d = np.empty(3)
-    acc_d = np.empty(3)
+    # the step's scratch after the RBF features (one array from the caller: no allocation)
+    eul_d = h[N_NODES:N_NODES + 3]
+    rate_d = h[N_NODES + 3:N_NODES + 6]
+    acc_d = h[N_NODES + 6:N_NODES + 9]
     for i in range(2):
         cmd = phi_cmd if i == 0 else theta_cmd
         x = C[C_CF + 2 * i]
@@ -417,7 +427,7 @@ def attitude_to_motors(C, G, E, phi_cmd, theta_cmd, psi_d, thrust, frozen, dt, h
     psid = (q * sphi + r * cphi) / cth
     eta = (phi, theta, psi)
     etad = (phid, thd, psid)
-    etadd = np.empty(3)
+    etadd = h[N_NODES + 9:N_NODES + 12]
     for i in range(3):
         if i < 2:
             k1 = G[G_ATT_K1]
@@ -460,7 +470,7 @@ def attitude_to_motors(C, G, E, phi_cmd, theta_cmd, psi_d, thrust, frozen, dt, h
     ty = iyy * dq_ + (r * ixx * p - p * izz * r)
     tz = izz * dr_ + (p * iyy * q - q * ixx * p)
 
-    t_des = np.empty(4)
+    t_des = h[N_NODES + 12:N_ATT_WORK]
     if mixer(G, thrust, tx, ty, tz, t_des):
         sat = True
 
@@ -507,17 +517,19 @@ def cascade_step(C, G, E, R, dt, u_out, D, armed):
         m = G[G_PM]
         L = G[G_L]
     frozen = C[C_SAT] > 0.5
-    h = np.empty(N_NODES)
+    # the step's scratch, one allocation: the attitude half's (RBF features first), then the
+    # tracked reference, the acceleration command and the reference acceleration
+    h = np.empty(N_CASCADE_WORK)
     sat = False
 
     # ---------------- reference hand-off (horizontal velocity jumps) ----------------
-    r_t = np.empty(6)
+    r_t = h[N_ATT_WORK:N_ATT_WORK + 6]
     omega_p = math.sqrt(g / L * (M + m) / M) if L > 0.0 else math.sqrt(g / G[G_L])
     reference_handoff(C, G, R, omega_p, dt, r_t)
 
     # ---------------- position loop (integral backstepping per axis) ----------------
-    a_cmd = np.empty(3)
-    ref_acc = np.empty(3)
+    a_cmd = h[N_ATT_WORK + 6:N_ATT_WORK + 9]
+    ref_acc = h[N_ATT_WORK + 9:N_CASCADE_WORK]
     for ax in range(3):
         if ax < 2:
             k1 = G[G_XY_K1]
