@@ -41,6 +41,7 @@ from dataclasses import dataclass, field
 from qball_common import cliargs as ca
 from qball_common.bus import DEFAULT_ENDPOINT, parse_endpoint
 from qball_common.bus import open_session as _open_session
+from qball_common.bus import zenoh_error_text
 from qball_common.bus_schema import (SCHEMA_ACK, SCHEMA_CMD_GUST, SCHEMA_CMD_WIND, SCHEMA_STATUS,
                                      SCHEMA_WIND, decode_ctrl, decode_truth)
 from qball_common.frames import direction_to_deg_from_compass_from
@@ -368,7 +369,8 @@ def monitor_bus(connect=(DEFAULT_ENDPOINT,), *, once: bool = False,
     try:
         session = open_session("client", connect)
     except Exception as exc:  # noqa: BLE001 - zenoh.ZError: nobody at the endpoint
-        print(f"monitor: cannot join the zenoh router at {', '.join(connect)}: {exc}\n"
+        print(f"monitor: cannot join the zenoh router at {', '.join(connect)}: "
+              f"{zenoh_error_text(exc)}\n"
               f"  start one with: qball-router --listen {connect[0]}", file=sys.stderr)
         return 1
     mon = Monitor(session)
@@ -467,7 +469,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         client = BusClient(connect)
     except Exception as exc:  # noqa: BLE001
-        print(f"{args.command}: cannot join the zenoh router at {', '.join(connect)}: {exc}",
+        print(f"{args.command}: cannot join the zenoh router at {', '.join(connect)}: "
+              f"{zenoh_error_text(exc)}",
               file=sys.stderr)
         return 1
     with client:

@@ -22,6 +22,8 @@ import time
 
 from qball_common import cliargs as ca
 
+from qball_common.bus import zenoh_error_text
+
 from .bus_common import DEFAULT_ENDPOINT, open_session
 
 PROG = "qball-router"
@@ -32,6 +34,19 @@ def start_router(listen, connect=()):
     """Open a router-mode session listening on ``listen`` (and joining the routers in
     ``connect``). The caller closes it. Raises ``zenoh.ZError`` when it cannot listen."""
     return open_session("router", connect=connect, listen=listen)
+
+
+def _log_router_changes(session, known: set[str]) -> set[str]:
+    """Log each other router that joined or left this one since ``known``; the routers now."""
+    try:
+        now = {str(z) for z in session.info.routers_zid()}
+    except Exception:  # noqa: BLE001 - the session is closing: nothing to report
+        return known
+    for zid in sorted(now - known):
+        log.info("router %s joined", zid)
+    for zid in sorted(known - now):
+        log.info("router %s left", zid)
+    return now
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -60,26 +75,34 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=args.log_level,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     listen = args.listen or [DEFAULT_ENDPOINT]
-    try:
-        session = start_router(listen, args.connect)
-    except Exception as exc:  # noqa: BLE001 - zenoh.ZError: e.g. the port is taken
-        print(f"{PROG}: error: cannot listen on {', '.join(listen)}: {exc}", file=sys.stderr)
-        return 1
+    # SIGINT / SIGTERM stop the router from here on, also while zenoh is imported and binds
+    # its ports (a signal then stops it as soon as the session is open)
     stop = threading.Event()
     previous = {}
     if threading.current_thread() is threading.main_thread():
         for sig in (signal.SIGINT, signal.SIGTERM):
             previous[sig] = signal.signal(sig, lambda *_: stop.set())
-    log.info("zenoh router %s listening on %s%s", session.zid(), ", ".join(listen),
-             f", joined {', '.join(args.connect)}" if args.connect else "")
-    t_end = None if args.duration is None else time.monotonic() + args.duration
     try:
-        while not stop.is_set():
-            if t_end is not None and time.monotonic() >= t_end:
-                break
-            stop.wait(0.2)
+        try:
+            session = start_router(listen, args.connect)
+        except Exception as exc:  # noqa: BLE001 - zenoh.ZError: e.g. the port is taken
+            print(f"{PROG}: error: cannot listen on {', '.join(listen)}: "
+                  f"{zenoh_error_text(exc)}", file=sys.stderr)
+            return 1
+        log.info("zenoh router %s listening on %s%s", session.zid(), ", ".join(listen),
+                 f"; joining {', '.join(args.connect)} (retried until it answers)"
+                 if args.connect else "")
+        t_end = None if args.duration is None else time.monotonic() + args.duration
+        routers: set[str] = set()
+        try:
+            while not stop.is_set():
+                if t_end is not None and time.monotonic() >= t_end:
+                    break
+                routers = _log_router_changes(session, routers)
+                stop.wait(0.2)
+        finally:
+            session.close()
     finally:
-        session.close()
         for sig, h in previous.items():
             signal.signal(sig, h)
     log.info("router stopped")

@@ -63,6 +63,15 @@ def decode_batch(payload: bytes, schema: str) -> np.ndarray:
     return np.frombuffer(data, dtype="<f8", offset=off).reshape(n, width)
 
 
+_RUST_SOURCE = re.compile(r"\s+at \S+\.rs:\d+\.?\s*$")
+
+
+def zenoh_error_text(exc: BaseException) -> str:
+    """A zenoh error's message without the library's own source location (zenoh appends the
+    path and line of its Rust source, e.g. "... not known at /.../lib.rs:62.")."""
+    return _RUST_SOURCE.sub("", str(exc)) or type(exc).__name__
+
+
 def open_session(mode: str, connect, listen=()):
     """A zenoh session in ``mode`` ("client", "peer" or "router") with explicit ``connect``
     endpoints and multicast scouting off; peers and routers listen on ``listen``, or on an
@@ -165,7 +174,7 @@ class ThreadedPublisher:
                         next_try = now + self.settings.retry_s
                         if not warned:
                             log.warning("zenoh bus offline (%s); retrying every %.0f s, %s",
-                                        exc, self.settings.retry_s, self.unaffected)
+                                        zenoh_error_text(exc), self.settings.retry_s, self.unaffected)
                             warned = True
                 self._flush(pubs)
                 if stopping:
@@ -191,5 +200,5 @@ class ThreadedPublisher:
         except Exception as exc:  # noqa: BLE001 - a failing put must never reach the owner
             self.stats.publish_errors += 1
             if self.stats.publish_errors == 1:
-                log.warning("zenoh put failed: %s", exc)
+                log.warning("zenoh put failed: %s", zenoh_error_text(exc))
             return False

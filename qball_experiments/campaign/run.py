@@ -17,6 +17,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator
 
+from qball_common.bus import zenoh_error_text
 from qball_common.wording import counted
 from qball_experiments.campaign.grid import Grid, is_plain
 from qball_experiments.campaign.store import CampaignDB, FINAL_STATUSES, PROG
@@ -65,7 +66,8 @@ class BusStatus:
 
                 self.session = open_session("client", [endpoint])
             except Exception as exc:  # noqa: BLE001 - zenoh.ZError: no router there
-                log.warning("campaign progress not published: zenoh at %s: %s", endpoint, exc)
+                log.warning("campaign progress not published: zenoh at %s: %s", endpoint,
+                            zenoh_error_text(exc))
 
     def publish(self, counts: dict, workers: int, fpm: float | None, state: str,
                 force: bool = False) -> None:

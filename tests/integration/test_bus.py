@@ -13,6 +13,7 @@ import math
 import os
 import signal
 import socket
+import subprocess
 import sys
 import textwrap
 import threading
@@ -434,6 +435,40 @@ def test_bus_connects_when_the_router_comes_up_later(procs):
         assert got and got[-1]["t_s"] > 0.4
     finally:
         bus.close()
+
+
+def test_a_router_says_when_the_router_it_joins_answers_and_when_it_leaves(procs):
+    """Given a qball-router told to join another that is not up yet, then it says it is
+    joining (not that it joined); when the other comes up it logs that router's arrival, and
+    when the other stops, its departure."""
+    port_a, port_b = free_tcp_port(), free_tcp_port()
+    ep_a, ep_b = f"tcp/127.0.0.1:{port_a}", f"tcp/127.0.0.1:{port_b}"
+    a = procs.start("router-a", [sys.executable, "-m", "gcs_tools.router", "--listen", ep_a,
+                                 "--connect", ep_b])
+    wait_tcp(port_a, 20.0)
+    wait_for(lambda: "listening on" in procs.log(a), 20.0, "router a's first line")
+    assert f"joining {ep_b} (retried until it answers)" in procs.log(a), procs.log(a)
+    assert "joined" not in procs.log(a).replace("joining", ""), procs.log(a)
+    b = procs.start("router-b", [sys.executable, "-m", "gcs_tools.router", "--listen", ep_b])
+    wait_tcp(port_b, 20.0)
+    # zenoh retries the connect with a back-off of a few seconds
+    wait_for(lambda: " joined" in procs.log(a), 30.0, "router a to log router b's arrival")
+    b.send_signal(signal.SIGINT)
+    assert b.wait(timeout=20.0) == 0, procs.log(b)
+    wait_for(lambda: " left" in procs.log(a), 20.0, "router a to log router b's departure")
+    zid_b = procs.log(b).split("zenoh router ", 1)[1].split()[0]
+    assert f"router {zid_b} joined" in procs.log(a) and f"router {zid_b} left" in procs.log(a)
+
+
+def test_a_zenoh_error_is_shown_without_the_library_source_location(procs):
+    """Given a listen address that cannot be resolved, qball-router exits 1 with zenoh's
+    reason, without the Rust source path zenoh appends to it."""
+    r = subprocess.run([sys.executable, "-m", "gcs_tools.router", "--listen",
+                        "tcp/256.1.1.1:7447"], cwd=REPO, capture_output=True, text=True,
+                       timeout=60)
+    assert r.returncode == 1, r.stderr
+    assert r.stderr.startswith("qball-router: error: cannot listen on tcp/256.1.1.1:7447: ")
+    assert ".rs:" not in r.stderr and "cargo" not in r.stderr, r.stderr
 
 
 # ================================================================================================
