@@ -295,6 +295,11 @@ class Connection:
         self.compid = compid
         self.heartbeat_period_s = heartbeat_period_s
         self.listeners: list[Callable] = []
+        #: set by a listener (:meth:`pause_after_this`): :meth:`poll` stops after the message
+        #: being delivered and leaves the rest unread (``_unread``: the rest of its datagram,
+        #: delivered first by the next poll; the datagrams behind it stay in the socket)
+        self.pause_requested = False
+        self._unread: deque = deque()
         self.refused = False  # udpout: the OS reported "connection refused" (nothing listens)
         self._queue: deque = deque()
         self._chunks = StatustextAssembler()
@@ -374,11 +379,30 @@ class Connection:
             self._next_heartbeat = now + self.heartbeat_period_s
             self.heartbeat()
 
+    def pause_after_this(self) -> None:
+        """Called by a listener: stop reading after the message it is being given, so that
+        the messages behind it update :attr:`state` only when they are read (a wait that ended
+        at a message leaves the vehicle's later messages for the next wait)."""
+        self.pause_requested = True
+
+    @property
+    def has_unread(self) -> bool:
+        """Decoded messages wait to be delivered (a pause stopped in a datagram)."""
+        return bool(self._unread)
+
     def poll(self) -> list:
         """Read every pending datagram (never blocks); returns the decoded messages (which
-        also went through :meth:`_observe` and the listeners)."""
+        also went through :meth:`_observe` and the listeners). A listener's
+        :meth:`pause_after_this` ends it after that message."""
         out = []
         now = time.monotonic()
+        self.pause_requested = False
+        while self._unread:
+            m, addr = self._unread.popleft()
+            self._deliver(m, addr, now, out)
+            if self.pause_requested:
+                self._service(now)
+                return out
         for _ in range(10000):
             try:
                 data, addr = self.sock.recvfrom(65535)
@@ -411,16 +435,24 @@ class Connection:
                 continue
             if self.endpoint.mode == "udpin":
                 self.remote = addr[:2]
-            for m in good:
-                known = self.state.sysid is not None
-                self._observe(m, now)
-                if not known and self.state.sysid is not None and self.endpoint.mode == "udpin":
-                    self.expect_from = addr[:2]  # the target's address from now on
-                for fn in self.listeners:
-                    fn(m)
-            out += good
+            for i, m in enumerate(good):
+                self._deliver(m, addr, now, out)
+                if self.pause_requested:
+                    self._unread.extend((rest, addr) for rest in good[i + 1:])
+                    break
+            if self.pause_requested:
+                break
         self._service(now)
         return out
+
+    def _deliver(self, m, addr, now: float, out: list) -> None:
+        known = self.state.sysid is not None
+        self._observe(m, now)
+        if not known and self.state.sysid is not None and self.endpoint.mode == "udpin":
+            self.expect_from = addr[:2]  # the target's address from now on
+        for fn in self.listeners:
+            fn(m)
+        out.append(m)
 
     def recv(self, timeout_s: float) -> object | None:
         """The next message, waiting up to ``timeout_s`` wall seconds (None on timeout)."""
@@ -451,11 +483,16 @@ class Connection:
                 return m
 
     def drain(self, duration_s: float = 0.0) -> None:
-        """Process messages for ``duration_s`` (updates the state; discards the queue)."""
+        """Process messages for ``duration_s`` (updates the state; discards the queue), or
+        until a listener pauses the reading (:meth:`pause_after_this`)."""
         deadline = time.monotonic() + duration_s
         while True:
             self._queue.clear()
             if self.recv(max(0.0, deadline - time.monotonic())) is None:
+                return
+            if self.pause_requested:
+                self._queue.clear()
+                self.pause_requested = False
                 return
 
     def await_landed_state(self, timeout_s: float = 1.0) -> bool:

@@ -124,7 +124,8 @@ def wait_for(stack, cond: Callable[[], bool], timeout_s: float, expected: str, *
              held_since: Callable[[], float | None] | None = None) -> float:
     """Watch the vehicle of ``stack`` (a :class:`qball_flights.harness.SitlStack`) until
     ``cond()`` holds after a message; returns the sim time it held at: the vehicle's sim time
-    at that message (the messages queued behind it do not move it on). ``timeout_s`` is sim
+    at that message. The messages queued behind it stay unread (the next wait or call reads
+    them), so :attr:`stack.gcs.state` is the vehicle's state at that message. ``timeout_s`` is sim
     seconds from the vehicle's sim time now; ``fresh`` (optional) must also hold, e.g. "a
     sample arrived since the wait began". When ``cond()`` holds already as the wait begins,
     the sim time returned is ``held_since()`` (optional: e.g. when the awaited message
@@ -152,12 +153,14 @@ def wait_for(stack, cond: Callable[[], bool], timeout_s: float, expected: str, *
         if t_start[0] is None:
             t_start[0] = t
         if cond() and (fresh is None or fresh()):
-            # the drain goes on with the messages queued behind this one: keep the time now
             t_held[0] = t if t is not None else math.nan
             outcome.append("ok")
         elif t is not None and t_start[0] is not None and t - t_start[0] > timeout_s:
             outcome.append(f"not within {timeout_s:g} s of sim time, from t = "
                            f"{t_start[0]:.2f} s")
+        if outcome:
+            # the messages queued behind this one are the next wait's: leave them unread
+            conn.pause_after_this()
 
     with gcs.lock:
         if cond() and (fresh is None or fresh()):
@@ -205,7 +208,7 @@ def wait_for(stack, cond: Callable[[], bool], timeout_s: float, expected: str, *
                     break
             # the lock is free while we wait: another thread's release_hold() goes through
             # (and the harness's pump may queue datagrams: then read them at once)
-            if not getattr(conn.sock, "pending", False):
+            if not getattr(conn.sock, "pending", False) and not conn.has_unread:
                 select.select([conn.sock], [], [], 0.05)
     finally:
         with gcs.lock:

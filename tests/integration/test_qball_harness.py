@@ -194,6 +194,30 @@ def test_a_free_port_taken_before_its_process_bound_it_is_chosen_again(tmp_path,
         pick.close()
 
 
+def test_waits_one_after_another_see_a_flight_that_ran_ahead_of_the_test(tmp_path):
+    """Given an unpaced hover mission that the test does not read while it flies (it polls
+    only the simulator, until the clock holds at the disarm), When the test then waits for
+    the climb, the descent, the landing and the disarm one after the other, Then each wait
+    finds its moment in the queued telemetry, in flight order: a wait leaves the messages
+    behind the one that decided it for the next wait (docs/TESTING.md "Waits"; the descent
+    was not achieved before, the first wait having read the whole queue)."""
+    with start_stack(seed=4, hold_on_disarm=True, log_dir=tmp_path) as stack:
+        stack.gcs.upload_mission(hover_mission(alt_m=0.6, hold_s=1.0))
+        stack.gcs.arm(retry_s=0.0)
+        stack.gcs.start_mission()
+        deadline = time.monotonic() + 120.0  # a hang bound: the flight takes ~10 s of sim time
+        while stack.sim_param_get("SIM_HOLD") != 1.0:
+            assert time.monotonic() < deadline, "the clock did not hold at the disarm"
+            time.sleep(0.05)
+        t_up = stack.wait_altitude(0.6, tol_m=0.05, timeout_s=20)
+        assert stack.gcs.state.armed and stack.sim_time_s == t_up  # the state of that moment
+        t_down = stack.wait_altitude(0.3, tol_m=0.05, timeout_s=20)
+        t_landed = stack.wait_landed(timeout_s=30)
+        t_disarmed = stack.wait_disarmed(timeout_s=30)
+        assert 0.0 < t_up < t_down < t_landed <= t_disarmed, (t_up, t_down, t_landed,
+                                                              t_disarmed)
+
+
 def test_a_held_clock_fails_a_wait_after_the_grace_and_a_release_from_another_thread_passes(
         tmp_path):
     """Given the clock held at t = 2 s and the vehicle armed with a take-off, When nobody
