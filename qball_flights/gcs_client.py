@@ -3,13 +3,14 @@
 its socket so that the waits read every message in order (:class:`GcsClient`)."""
 from __future__ import annotations
 
+import contextlib
 import math
 import numbers
 import os
 import threading
 import time
 from collections import deque
-from typing import Sequence
+from typing import Callable, Sequence
 
 from pymavlink.dialects.v20 import common as mavlink
 
@@ -82,6 +83,10 @@ class GcsClient:
     def __init__(self, conn: mc.Connection):
         self.conn = conn
         self.lock = threading.RLock()
+        #: what to raise instead when the link is silent (None: nothing to add): the stack
+        #: that owns this client names a process of it that exited (checked before each
+        #: exchange, and when one timed out)
+        self.explain_silence: Callable[[], Exception | None] | None = None
         self.buffered = _BufferedSocket(conn.sock)
         conn.sock = self.buffered
         self.swing = SwingTracker()
@@ -91,11 +96,28 @@ class GcsClient:
     def state(self) -> mc.VehicleState:
         return self.conn.state
 
+    @contextlib.contextmanager
+    def exchange(self):
+        """Hold the link (:attr:`lock`) for one request and its answer; a link that timed out
+        (:class:`gcs_tools.mavclient.LinkTimeout`) is explained by :attr:`explain_silence`
+        when it has something to say (e.g. the process that should answer has exited)."""
+        with self.lock:
+            why = self.explain_silence() if self.explain_silence is not None else None
+            if why is not None:
+                raise why
+            try:
+                yield
+            except mc.LinkTimeout as exc:
+                why = self.explain_silence() if self.explain_silence is not None else None
+                if why is None:
+                    raise
+                raise why from exc
+
     # --- commands ---------------------------------------------------------------------
     def command(self, command: int, params: Sequence[float] = (), what: str = "") -> int:
         """COMMAND_LONG; returns MAV_RESULT_ACCEPTED, CommandRejected (with the vehicle's
         STATUSTEXT reason) for any other answer."""
-        with self.lock:
+        with self.exchange():
             st0 = self.state.statustext_count
             r = mc.command_long(self.conn, command, params)
             if r != mavlink.MAV_RESULT_ACCEPTED:
@@ -133,7 +155,7 @@ class GcsClient:
     def _let_pass(self, dt_s: float, wall_limit_s: float = 10.0) -> bool:
         """Read the link until ``dt_s`` of sim time passed (False: it did not within
         ``wall_limit_s``, e.g. the clock is held)."""
-        with self.lock:
+        with self.exchange():
             t0 = self.state.sim_time_s or 0.0
             deadline = time.monotonic() + wall_limit_s
             while (self.state.sim_time_s or 0.0) - t0 < dt_s:
@@ -196,22 +218,22 @@ class GcsClient:
         if not items:
             raise ValueError("upload_mission: the mission is empty, nothing was sent (the "
                              "vehicle keeps its mission; clear_mission() removes it)")
-        with self.lock:
+        with self.exchange():
             mission_client.upload_mission(self.conn, items, patience_s=mission_client.MISSION_PATIENCE_S)
             self.state.mission_total = len(items)
 
     def download_mission(self) -> list[MissionItem]:
-        with self.lock:
+        with self.exchange():
             return mission_client.download_mission(self.conn)
 
     def clear_mission(self) -> None:
-        with self.lock:
+        with self.exchange():
             mission_client.clear_mission(self.conn)
 
     def param_get(self, name: str) -> float:
         """A parameter's value (NoSuchParam, with a spelling hint, for a name the vehicle
         lacks)."""
-        with self.lock:
+        with self.exchange():
             try:
                 return mc.param_read(self.conn, name)
             except mc.NoSuchParam as exc:
@@ -220,7 +242,7 @@ class GcsClient:
     def param_set(self, name: str, value: float) -> float:
         """Set a parameter; returns the value the vehicle echoed (ParamRejected when it kept
         the old one; NoSuchParam, with a spelling hint, for a name the vehicle lacks)."""
-        with self.lock:
+        with self.exchange():
             try:
                 return mc.param_set(self.conn, name, value)
             except mc.NoSuchParam as exc:
@@ -232,7 +254,7 @@ class GcsClient:
         return type(exc)(f"{exc}: {hint}" if hint else str(exc))
 
     def request_interval(self, msg_id: int, rate_hz: float) -> int:
-        with self.lock:
+        with self.exchange():
             return mc.request_interval(self.conn, msg_id, rate_hz)
 
     def pump(self) -> None:

@@ -361,6 +361,18 @@ class SitlStack(_Running):
     _zenoh_session: object | None = field(default=None, repr=False)
     _truth_stream: TruthStream | None = field(default=None, repr=False)
 
+    def __post_init__(self) -> None:
+        # a command to a vehicle whose process exited names the process, as a wait does (a
+        # weak reference: the client must not keep the stack from its garbage collection)
+        ref = weakref.ref(self)
+
+        def explain() -> Exception | None:
+            stack = ref()
+            dead = stack.dead_process() if stack is not None else None
+            return StackError(dead) if dead else None
+
+        self.gcs.explain_silence = explain
+
     # --- identity and addresses ------------------------------------------------------------
     @property
     def sysid(self) -> int:
@@ -455,7 +467,7 @@ class SitlStack(_Running):
         scale, onset in flight time; returns what the simulator echoed. ParamRejected (with
         the parameter's range) when the simulator kept its old value."""
         self._res.check_running()
-        with self.gcs.lock, _with_range():
+        with self.gcs.exchange(), _with_range():
             return _set_wind(self.sim, speed_m_s=speed_m_s, dir_from_deg=dir_from_deg,
                              turbulence=turbulence, t0_s=t0_s)
 
@@ -467,7 +479,7 @@ class SitlStack(_Running):
             raise ValueError("give at_s (flight time) or in_s (from now), not both")
         when = When(at_s) if at_s is not None else When(in_s or 0.0, from_now=True)
         self._res.check_running()
-        with self.gcs.lock:
+        with self.gcs.exchange():
             _gust(self.sim, peak_m_s=peak_m_s, dir_from_deg=dir_from_deg, rise_s=rise_s,
                   hold_s=hold_s, when=when)
 
@@ -476,7 +488,7 @@ class SitlStack(_Running):
         "Sim-control"); NoSuchParam for a name the simulator does not have."""
         self._res.check_running()
         _check_sim_param(name)
-        with self.gcs.lock:
+        with self.gcs.exchange():
             return mc.param_read(self.sim, name)
 
     def sim_param_set(self, name: str, value: float) -> float:
@@ -485,7 +497,7 @@ class SitlStack(_Running):
         ParamRejected (with the parameter's range) when it kept its old value."""
         self._res.check_running()
         _check_sim_param(name)
-        with self.gcs.lock, _with_range():
+        with self.gcs.exchange(), _with_range():
             return mc.param_set(self.sim, name, value)
 
     @property

@@ -218,6 +218,25 @@ def test_waits_one_after_another_see_a_flight_that_ran_ahead_of_the_test(tmp_pat
                                                               t_disarmed)
 
 
+@pytest.mark.parametrize("victim", ["qball-autopilot", "qball-sitl"])
+def test_a_command_to_a_stack_whose_process_died_names_the_process(tmp_path, victim):
+    """Given a stack one of whose processes was killed, When the test sends a command (a
+    vehicle command, a world call, a parameter), Then it raises StackError naming the process
+    and how it ended, as a wait does, not a link timeout about a MAVLink command."""
+    with start_stack(log_dir=tmp_path) as stack:
+        os.kill(stack.pids[victim], signal.SIGKILL)
+        deadline = time.monotonic() + 30.0  # a hang bound: SIGKILL ends it at once
+        while stack.dead_process() is None:
+            assert time.monotonic() < deadline
+            time.sleep(0.02)
+        calls = [lambda: stack.gcs.land(), lambda: stack.gcs.param_get("MPC_XY_VEL_MAX"),
+                 lambda: stack.gust(peak_m_s=1.0, dir_from_deg=0.0),
+                 lambda: stack.sim_param_get("SIM_WIND_SPD")]
+        for call in calls:
+            with pytest.raises(StackError, match=rf"^{victim} was killed by SIGKILL"):
+                call()
+
+
 def test_a_held_clock_fails_a_wait_after_the_grace_and_a_release_from_another_thread_passes(
         tmp_path):
     """Given the clock held at t = 2 s and the vehicle armed with a take-off, When nobody
