@@ -13,7 +13,10 @@ Fixtures
 Logs
     Every stack of a test writes its tlog, truth log and process logs to a folder of its own.
     ``--qball-keep-logs DIR`` puts that folder under ``DIR/<test id>/`` (``stack0``,
-    ``stack1``, ... inside), keeps it when the test failed and deletes it when it passed.
+    ``stack1``, ... inside; the id of a parametrized test, or one with other characters
+    than a path and names hold, gets a short hash of itself appended, so two tests do not
+    share a folder), deletes it when the test passed and
+    keeps it otherwise (failed, errored, skipped, or interrupted by Ctrl-C).
     Without the option the logs go to pytest's temporary directory. A failed test's report
     gets a section "qball logs" with the paths.
 
@@ -22,6 +25,8 @@ that do not fly.
 """
 from __future__ import annotations
 
+import hashlib
+import re
 import shutil
 from pathlib import Path
 
@@ -35,8 +40,9 @@ _TMP_KEY = pytest.StashKey[Path]()  # the item's log folder without --qball-keep
 def pytest_addoption(parser) -> None:
     group = parser.getgroup("qball", "qball-sitl SITL tests")
     group.addoption("--qball-keep-logs", metavar="DIR", default=None,
-                    help="keep the tlog, truth log and process logs of failed tests in "
-                         "DIR/<test id>/ (deleted for tests that pass)")
+                    help="keep the tlog, truth log and process logs of tests in "
+                         "DIR/<test id>/ unless the test passed (failed, errored, skipped or "
+                         "interrupted)")
 
 
 def pytest_configure(config) -> None:
@@ -66,13 +72,27 @@ def _test_dir(request) -> tuple[Path, bool]:
 
     keep = request.config.getoption("--qball-keep-logs")
     if keep:
-        d = Path(keep) / safe_name(request.node.nodeid)
+        d = Path(keep) / _folder_name(request.node.nodeid, safe_name)
         if d.exists():  # a previous run's logs of this test
             shutil.rmtree(d)
         return d, True
     return request.node.stash.setdefault(
         _TMP_KEY, Path(request.getfixturevalue("tmp_path")) / "qball-logs"), False
 
+
+
+#: a test id of a path and names only (``tests/test_x.py::TestA::test_b``)
+_PLAIN_ID = re.compile(r"[A-Za-z0-9_.\-/]+(::[A-Za-z0-9_]+)*")
+
+
+def _folder_name(nodeid: str, safe_name) -> str:
+    """The test's log folder name: its id as a file name, with a hash of the id appended when
+    the id is more than a path and names (parameters: ``[a/b]`` and ``[a_b]`` would
+    otherwise share one)."""
+    name = safe_name(nodeid)
+    if not _PLAIN_ID.fullmatch(nodeid):
+        name += "-" + hashlib.sha1(nodeid.encode("utf-8", "surrogatepass")).hexdigest()[:8]
+    return name
 
 
 @pytest.fixture
@@ -95,10 +115,16 @@ def qball_stack_factory(request):
     yield make
     for s in stacks:
         s.close()
-    reports = request.node.stash.get(_REPORTS_KEY, {})
-    failed = any(r.failed for r in reports.values())
-    if kept and not failed and base.exists():
+    if kept and _passed(request.node) and base.exists():
         shutil.rmtree(base, ignore_errors=True)
+
+
+def _passed(item) -> bool:
+    """The test passed: its call ran and passed, and nothing before it failed (an interrupted
+    or skipped test has no passed call: its logs are kept)."""
+    reports = item.stash.get(_REPORTS_KEY, {})
+    call = reports.get("call")
+    return call is not None and call.passed and not any(r.failed for r in reports.values())
 
 
 @pytest.fixture
@@ -106,8 +132,8 @@ def qball_stack(request, qball_stack_factory):
     """A running stack; options from ``@pytest.mark.qball_stack(...)`` and indirect
     parametrization (see the module doc)."""
     options = {}
-    marker = request.node.get_closest_marker("qball_stack")
-    if marker is not None:
+    # markers of the module, the class and the function merge: the closest one wins per option
+    for marker in reversed(list(request.node.iter_markers("qball_stack"))):
         if marker.args:
             raise pytest.UsageError("@pytest.mark.qball_stack takes keyword options only, "
                                     "e.g. qball_stack(controller='adp', seed=3)")

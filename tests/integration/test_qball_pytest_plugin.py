@@ -139,3 +139,58 @@ def test_a_controller_beside_the_users_test_reaches_the_autopilot_from_another_f
     result = pytester.runpytest_subprocess("proj/test_own.py", "-p", "no:cacheprovider",
                                            timeout=600)
     result.assert_outcomes(passed=1)
+
+
+KINDS_OF_OUTCOME = textwrap.dedent('''
+    import pytest
+
+    pytestmark = pytest.mark.qball_stack(controller="adp", seed=1)
+
+    @pytest.mark.qball_stack(seed=3)
+    def test_markers_merge(qball_stack):
+        assert (qball_stack.options.controller, qball_stack.options.seed) == ("adp", 3)
+
+    @pytest.mark.parametrize("case", ["6.7/240", "6.7_240"])
+    def test_ids_that_read_alike(qball_stack, case):
+        assert False, case
+
+    def test_skipped_in_flight(qball_stack):
+        pytest.skip("not today")
+''')
+
+INTERRUPTED = textwrap.dedent('''
+    def test_interrupted(qball_stack):
+        qball_stack.wait_sim_time(0.5)
+        raise KeyboardInterrupt  # as Ctrl-C on a hung flight
+''')
+
+
+def test_kept_logs_are_deleted_only_for_a_pass_one_folder_per_test_and_markers_merge(
+        pytester, tmp_path, monkeypatch):
+    """Given --qball-keep-logs, Then a passed test's logs are deleted and every other's kept
+    (failed, skipped, interrupted: an interrupted test's logs were deleted), two test ids that
+    read alike as file names (``[6.7/240]``, ``[6.7_240]``) keep two folders (they shared one,
+    the second run's replacing the first's), and a module's qball_stack marker merges with the
+    test's (the test's was the only one read)."""
+    monkeypatch.setenv("XDG_CACHE_HOME", _CACHE_HOME)
+    pytester.makepyfile(test_kinds=KINDS_OF_OUTCOME)
+    keep = tmp_path / "kept"
+    result = pytester.runpytest_subprocess("test_kinds.py", "--qball-keep-logs", str(keep),
+                                           "-p", "no:cacheprovider", timeout=900)
+    result.assert_outcomes(passed=1, failed=2, skipped=1)
+    kept = sorted(p.name for p in keep.iterdir())
+    alike = [n for n in kept if n.startswith("test_kinds.py_test_ids_that_read_alike")]
+    assert len(alike) == 2 and len(set(alike)) == 2, kept
+    assert any(n.startswith("test_kinds.py_test_skipped_in_flight") for n in kept), kept
+    assert not any("markers_merge" in n for n in kept), kept
+    for name in alike:
+        assert (keep / name / "stack0" / "flight.tlog").is_file()
+        assert name in result.stdout.str()  # each report names its own folder
+    pytester.makepyfile(test_interrupted=INTERRUPTED)
+    result = pytester.runpytest_subprocess("test_interrupted.py", "--qball-keep-logs",
+                                           str(keep), "-p", "no:cacheprovider", timeout=900)
+    assert result.ret == 2  # pytest's "interrupted"
+    # (its id, relative to the root pytest chose for this run, may start with a folder)
+    folder = [p for p in keep.iterdir() if p.name.endswith("test_interrupted.py_test_interrupted")]
+    assert len(folder) == 1 and (folder[0] / "stack0" / "flight.tlog").is_file(), \
+        sorted(p.name for p in keep.iterdir())
