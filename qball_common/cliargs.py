@@ -41,7 +41,7 @@ LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR")
 #: an upper bound for rates in Hz (control / HIL / telemetry): above it a "rate" is a typo
 MAX_RATE_HZ = 100_000.0
 #: seeds are used by numpy's SeedSequence / Generator: any non-negative integer below 2**63
-_SEED_MAX = 2 ** 63 - 1
+SEED_MAX = 2 ** 63 - 1
 
 
 class OneLineParser(argparse.ArgumentParser):
@@ -233,7 +233,7 @@ port = int_in(1, 65535, "a UDP port in 1..65535")
 #: a port to listen on: 0 = any free port
 listen_port = int_in(0, 65535, "a UDP port in 0..65535 (0: any free port)")
 instance = int_in(0, MAX_INSTANCE, f"an instance in 0..{MAX_INSTANCE} (system id 1 + I)")
-seed = int_in(0, _SEED_MAX, "a seed: an integer >= 0")
+seed = int_in(0, SEED_MAX, "a seed: an integer >= 0")
 
 
 # -------------------------------------------------------------------------------- floats

@@ -104,7 +104,7 @@ def _start_fleet_once(count: int, groups: int | str, **options) -> SitlFleet:
     if not (isinstance(count, int) and 1 <= count <= 254):
         raise ValueError(f"count must be an integer in 1..254, got {count!r}")
     split = fleet_groups.split(count, groups)  # ValueError for a bad ``groups``
-    opts = h.StackOptions(**options)
+    opts = h.StackOptions.of(**options)
     if opts.zenoh:
         raise ValueError("start_fleet does not start a zenoh router; use start_stack for the "
                          "bus, or qball-stack --processes shared --zenoh")

@@ -52,8 +52,10 @@ arrived (also the wind before the arming: the air is calm, but the setting is no
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import difflib
 import math
+import numbers
 import os
 import re
 import shutil
@@ -73,7 +75,7 @@ from gcs_tools.fly import mode_from_name
 from gcs_tools.mavclient import NoSuchParam, ParamRejected
 from gcs_tools.wind import When, gust as _gust, set_wind as _set_wind
 from qball_common import jit_cache, shipped
-from qball_common.cliargs import LOG_LEVELS
+from qball_common.cliargs import LOG_LEVELS, SEED_MAX
 from qball_common.controllers import check_controller_spec
 from qball_common.net import (PORT_TAKEN_TRIES, free_tcp_port, free_udp_ports, says_port_taken,
                               wait_udp_bound)
@@ -82,7 +84,7 @@ from qball_common.wording import exited
 
 from .gcs_client import GcsClient
 from .processes import Child, stop_children
-from .waits import NotAchieved, Seen, wait_for
+from .waits import NotAchieved, Seen, number_arg, wait_for
 
 __all__ = ["StackOptions", "SitlStack", "GcsClient", "TruthStream", "StackError",
            "NotAchieved", "start_stack", "shipped_config", "TERMINATE_TIMEOUT_S"]
@@ -154,28 +156,64 @@ class StackOptions:
     spin_us: float | None = None
 
     def __post_init__(self):
+        if not isinstance(self.controller, str):
+            raise ValueError(f"controller must be bks, adp, rbf or module:Name, got "
+                             f"{type(self.controller).__name__} {self.controller!r}")
         check_controller_spec(self.controller)
+        for name in ("config", "signing_key", "log_dir", "params"):
+            v = getattr(self, name)
+            if v is not None and not isinstance(v, (str, os.PathLike)):
+                what = ("the path of a parameter file (NAME VALUE lines)" if name == "params"
+                        else "a path (str or os.PathLike) or None")
+                raise ValueError(f"{name} must be {what}, got {type(v).__name__} {v!r}")
         if self.identity not in ("px4", "generic"):
             raise ValueError(f"identity must be px4 or generic, got {self.identity!r}")
-        if isinstance(self.seed, bool) or int(self.seed) != self.seed or self.seed < 0:
-            raise ValueError(f"seed must be an integer >= 0, got {self.seed!r}")
+        if (isinstance(self.seed, bool) or not isinstance(self.seed, numbers.Integral)
+                or not 0 <= self.seed <= SEED_MAX):
+            raise ValueError(f"seed must be an integer in 0..2**63-1, got {self.seed!r}")
         _speed(self.speed)
-        if self.hold_at_s is not None and not (math.isfinite(self.hold_at_s)
+        for name in ("zenoh", "hold_on_disarm"):
+            v = getattr(self, name)
+            if not (isinstance(v, bool) or (v is None and name == "hold_on_disarm")):
+                raise ValueError(f"{name} must be True or False"
+                                 + (" (or None)" if name == "hold_on_disarm" else "")
+                                 + f", got {v!r}")
+        if self.hold_at_s is not None and not (_is_number(self.hold_at_s)
+                                               and math.isfinite(self.hold_at_s)
                                                and self.hold_at_s >= 0.0):
             raise ValueError(f"hold_at_s must be a sim time >= 0 s, got {self.hold_at_s!r}")
+        if not (_is_number(self.startup_timeout_s) and math.isfinite(self.startup_timeout_s)
+                and self.startup_timeout_s > 0.0):
+            raise ValueError(f"startup_timeout_s must be a number of wall seconds > 0, got "
+                             f"{self.startup_timeout_s!r}")
         if not isinstance(self.log_level, str) or self.log_level.upper() not in LOG_LEVELS:
             raise ValueError(f"log_level must be one of {', '.join(LOG_LEVELS)}, got "
                              f"{self.log_level!r}")
-        if self.spin_us is not None and (isinstance(self.spin_us, bool) or not (
-                isinstance(self.spin_us, (int, float)) and math.isfinite(self.spin_us)
-                and self.spin_us >= 0)):
+        if self.spin_us is not None and not (_is_number(self.spin_us)
+                                             and math.isfinite(self.spin_us)
+                                             and self.spin_us >= 0):
             raise ValueError(f"spin_us must be a number of microseconds >= 0, got "
                              f"{self.spin_us!r}")
-        if self.params is not None and not isinstance(self.params, (str, os.PathLike)):
-            raise ValueError(f"params must be the path of a parameter file (NAME VALUE lines), "
-                             f"got {type(self.params).__name__} {self.params!r}")
         if self.params is not None and not Path(self.params).is_file():
             raise ValueError(f"params: no such parameter file {self.params}")
+
+    @classmethod
+    def of(cls, **options) -> "StackOptions":
+        """The options from keywords; TypeError naming an unknown keyword (with the closest
+        option's name) and listing the options."""
+        known = [f.name for f in dataclasses.fields(cls)]
+        for key in options:
+            if key not in known:
+                close = difflib.get_close_matches(key, known, n=1)
+                raise TypeError(f"unknown option {key!r}"
+                                + (f" (did you mean {close[0]!r}?)" if close else "")
+                                + f"; the options are: {', '.join(known)}")
+        return cls(**options)
+
+
+def _is_number(v) -> bool:
+    """A real number (not a bool, not a string)."""
+    return isinstance(v, numbers.Real) and not isinstance(v, bool)
 
 
 @dataclass(frozen=True)
@@ -607,7 +645,8 @@ class SitlStack(_Running):
         of ``enu_m`` (3-D distance)."""
         __tracebackhide__ = True
         self._res.check_running()
-        target = tuple(float(v) for v in enu_m)
+        target = tuple(number_arg("enu_m", v) for v in enu_m)
+        tol_m = number_arg("tol_m", tol_m, lo=0.0)
         if len(target) != 3:
             raise ValueError(f"enu_m needs 3 values (east, north, up), got {enu_m!r}")
         st = self.gcs.state
@@ -620,6 +659,8 @@ class SitlStack(_Running):
         ``tol_m`` of ``alt_m``."""
         __tracebackhide__ = True
         self._res.check_running()
+        alt_m = number_arg("alt_m", alt_m)
+        tol_m = number_arg("tol_m", tol_m, lo=0.0)
         st = self.gcs.state
         return wait_for(self, lambda: abs(st.pos_enu_m[2] - alt_m) <= tol_m, timeout_s,
                         f"altitude {alt_m:g} m within {tol_m:g} m")
@@ -651,6 +692,7 @@ class SitlStack(_Running):
         is below ``deg``, on a sample that arrived after the wait began."""
         __tracebackhide__ = True
         self._res.check_running()
+        deg = number_arg("deg", deg, lo=0.0, lo_open=True)
         sw = self.gcs.swing
         n0 = sw.samples
         return wait_for(self, lambda: sw.deg < deg, timeout_s, f"swing below {deg:g} deg",
@@ -660,6 +702,7 @@ class SitlStack(_Running):
         """Until the vehicle's sim time reaches ``t_s`` (s since the simulator started)."""
         __tracebackhide__ = True
         self._res.check_running()
+        t_s = number_arg("t_s", t_s, lo=0.0)
         st = self.gcs.state
         now = st.sim_time_s or 0.0
         return wait_for(self, lambda: (st.sim_time_s or 0.0) >= t_s, max(0.0, t_s - now) + 1.0,
@@ -840,7 +883,7 @@ def start_stack(**options) -> SitlStack:
 
 def _start_stack_once(**options) -> SitlStack:
     """One start-up of :func:`start_stack` on newly chosen free ports."""
-    opts = StackOptions(**options)
+    opts = StackOptions.of(**options)
     _check_controller_loads(opts.controller)  # before anything starts
     config = _config_path(opts.config)
     speed_text, _ = _speed(opts.speed)

@@ -36,6 +36,58 @@ def test_a_refused_option_says_which_and_why(bad, says):
     assert says in str(err.value), str(err.value)
 
 
+@pytest.mark.parametrize("bad, says", [
+    (dict(seed="abc"), "seed must be an integer in 0..2**63-1, got 'abc'"),
+    (dict(seed=None), "seed must be an integer"),
+    (dict(seed=3.0), "seed must be an integer"),  # the simulator refused '3.0' after starting
+    (dict(seed=2 ** 63), "seed must be an integer"),
+    (dict(hold_at_s="2"), "hold_at_s must be a sim time >= 0 s, got '2'"),
+    (dict(config=42), "config must be a path (str or os.PathLike) or None, got int 42"),
+    (dict(log_dir=123), "log_dir must be a path"),
+    (dict(signing_key=1), "signing_key must be a path"),
+    (dict(startup_timeout_s="10"), "startup_timeout_s must be a number of wall seconds > 0"),
+    (dict(startup_timeout_s=-5), "startup_timeout_s must be a number of wall seconds > 0"),
+    (dict(startup_timeout_s=math.nan), "startup_timeout_s must be"),
+    (dict(zenoh="no"), "zenoh must be True or False, got 'no'"),  # it started a router
+    (dict(hold_on_disarm="yes"), "hold_on_disarm must be True or False (or None)"),
+    (dict(controller=7), "controller must be bks, adp, rbf or module:Name, got int 7"),
+])
+def test_an_option_of_the_wrong_type_is_refused_naming_it(bad, says):
+    """Found by review: tracebacks that named no option ("invalid literal for int()", "expected
+    str, bytes or os.PathLike object, not int", a TypeError from the port wait after the
+    simulator had started) or options taken as they were."""
+    with pytest.raises(ValueError) as err:
+        StackOptions(**bad)
+    assert says in str(err.value), str(err.value)
+
+
+def test_an_unknown_option_is_named_with_the_closest_one_and_the_list():
+    import numpy as np
+
+    with pytest.raises(TypeError, match=r"^unknown option 'sede' \(did you mean 'seed'\?\); "
+                                        r"the options are: controller, config, seed, "):
+        StackOptions.of(sede=3)
+    assert StackOptions.of(seed=np.int64(3)).seed == 3  # numpy integers are integers
+
+
+@pytest.mark.parametrize("call, says", [
+    (lambda s: s.wait_altitude(1.0, timeout_s="5"), "timeout_s must be a finite number"),
+    (lambda s: s.wait_altitude("1"), "alt_m must be a finite number, got '1'"),
+    (lambda s: s.wait_altitude(1.0, tol_m=-0.1), "tol_m must be a finite number >= 0"),
+    (lambda s: s.wait_position((0, 0, "1")), "enu_m must be a finite number"),
+    (lambda s: s.wait_swing_below(0), "deg must be a finite number > 0"),
+    (lambda s: s.wait_sim_time(None), "t_s must be a finite number >= 0"),
+])
+def test_a_wait_with_an_argument_of_the_wrong_type_names_it(tmp_path, call, says):
+    stack = _stack_without_processes(tmp_path)
+    try:
+        with pytest.raises(ValueError) as err:
+            call(stack)
+        assert says in str(err.value), str(err.value)
+    finally:
+        stack.close()
+
+
 def test_log_levels_in_any_case_are_taken():
     assert StackOptions(log_level="warning").log_level == "warning"
 
