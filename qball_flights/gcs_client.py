@@ -249,9 +249,22 @@ class GcsClient:
                 raise self._with_hint(exc, name) from None
 
     def _with_hint(self, exc: Exception, name: str) -> Exception:
+        """``exc`` with the closest name the vehicle has ("did you mean MPC_XY_VEL_MAX?"),
+        from its parameter list (read once, at the first unknown name: the names do not change
+        while it runs)."""
         from gcs_tools.params import spelling_hint
-        hint = spelling_hint(name, conn=self.conn)  # (as qball-gcs param get / set)
+        if self._param_names is None:
+            try:
+                self._param_names = list(mc.param_list(self.conn))
+            except mc.LinkTimeout:
+                pass  # no list: the hint for a name in the wrong case only, as qball-gcs gives
+        if self._param_names:
+            hint = spelling_hint(name, names=self._param_names)
+        else:
+            hint = spelling_hint(name, conn=self.conn)
         return type(exc)(f"{exc}: {hint}" if hint else str(exc))
+
+    _param_names: list[str] | None = None
 
     def request_interval(self, msg_id: int, rate_hz: float) -> int:
         with self.exchange():

@@ -280,12 +280,14 @@ def test_the_simulator_refuses_clearly_and_a_stopped_stack_says_what_stopped_it(
         with pytest.raises(ParamRejected, match=r"refused SIM_WIND_SPD = 1000.*: it kept 0 "
                                                 r"\(SIM_WIND_SPD takes 0 to 40 m/s\)$"):
             stack.set_wind(speed_m_s=1000.0)
-        # a name the vehicle lacks gets qball-gcs's spelling hint (found by review)
-        for call in (lambda: stack.gcs.param_get("mpc_xy_vel_max"),
-                     lambda: stack.gcs.param_set("mpc_xy_vel_max", 1.0)):
-            with pytest.raises(NoSuchParam, match="no parameter mpc_xy_vel_max.*did you mean "
-                                                  "MPC_XY_VEL_MAX\\?$"):
-                call()
+        # a name the vehicle lacks gets a spelling hint: the case, or a close name (found by
+        # review; a typo beyond the case had none)
+        for typo in ("mpc_xy_vel_max", "MPC_XY_VEL_MAXX", "MPC_XYVEL_MAX"):
+            for call in (lambda: stack.gcs.param_get(typo),
+                         lambda: stack.gcs.param_set(typo, 1.0)):
+                with pytest.raises(NoSuchParam, match=f"no parameter {typo} .*did you mean "
+                                                      f"MPC_XY_VEL_MAX\\?$"):
+                    call()
         stack.gcs.arm()
         stack.gcs.takeoff(0.5)
         stack.wait_altitude(0.5, tol_m=0.15, timeout_s=20)
