@@ -572,6 +572,14 @@ class Commander:
                 return f"mission item {seq}: {why}"
         return ""
 
+    def outside_fence(self) -> str:
+        """Why the vehicle, where its estimate places it, is outside the geofence about home
+        ("" when inside, or without an estimate); on the ground a little below home is on
+        it."""
+        if not self.estimate_ok:
+            return ""
+        return self.fence_violation(_not_below(self._pos, self.home_enu_m))
+
     def fence_violation(self, pos_enu_m, home_enu_m=None) -> str:
         """Why ``pos_enu_m`` is outside the geofence about home (or ``home_enu_m``; "" when
         inside or on it); short, so that a STATUSTEXT with a prefix stays one message (50

@@ -23,8 +23,10 @@ identity, as PX4, an integer parameter takes INT32 only and a real one REAL32 on
 that sends an integer as REAL32, e.g. MAVSDK ``set_param_float``, fails here as it would on
 PX4); under the generic identity a real parameter takes REAL32 only (an INT32 or REAL64 there
 would be read as another number) and an integer one any integer type or REAL32. Every PARAM_SET of a known name is answered by PARAM_VALUE (the old value
-when refused, then with a STATUSTEXT giving the reason, and PARAM_ERROR VALUE_OUT_OF_RANGE
-before it for a value out of range); an unknown
+when refused, then with a STATUSTEXT giving the reason, and PARAM_ERROR before it:
+VALUE_OUT_OF_RANGE for a value out of range, TYPE_MISMATCH (7) for a ``param_type`` the
+parameter does not take, TYPE_UNSUPPORTED (6) for one no parameter here is stored in, e.g.
+REAL64); an unknown
 name by PARAM_ERROR (DOES_NOT_EXIST). PARAM_REQUEST_LIST streams ``PARAM_RATE_HZ`` parameters
 per wall second (the list is paced in wall time: a person or a client program waits for it);
 changes made elsewhere (a parameter file, the application) are announced with PARAM_VALUE.
@@ -40,6 +42,16 @@ from qball_common.mavwire import f32_decimal
 from .wire import SEV_WARNING, mavlink
 
 __all__ = ["ParameterProtocol", "decode_param_value", "PARAM_RATE_HZ", "PARAM_BURST"]
+
+
+#: MAV_PARAM_ERROR codes of common.xml that pymavlink's enum may not have yet: a param_type
+#: that is no MAV_PARAM_TYPE this vehicle stores (REAL64, 0, ...), and one that is, but not
+#: the parameter's
+PARAM_ERROR_TYPE_UNSUPPORTED = 6
+PARAM_ERROR_TYPE_MISMATCH = 7
+#: the param_types a parameter here can be set in (integers and REAL32; not REAL64)
+_SUPPORTED_TYPES = frozenset(range(mavlink.MAV_PARAM_TYPE_UINT8,
+                                   mavlink.MAV_PARAM_TYPE_REAL32 + 1))
 
 log = logging.getLogger(__name__)
 
@@ -139,7 +151,13 @@ class ParameterProtocol:
             self.link.statustext(SEV_WARNING, f"unknown parameter {name}")
             return
         why = self._wrong_type(name, m.param_type)
-        if why:  # as PX4: not set (its value would be read wrongly); the old value again
+        if why:  # as PX4: not set (its value would be read wrongly); the old value again,
+            # after the parameter protocol's answer (PX4 sends none; common.xml has both codes)
+            code = (PARAM_ERROR_TYPE_MISMATCH if m.param_type in _SUPPORTED_TYPES
+                    else PARAM_ERROR_TYPE_UNSUPPORTED)
+            self._send(self._tx.param_error_encode(
+                m.get_srcSystem(), m.get_srcComponent(), name.encode("ascii", "replace")[:16],
+                self.params.index(name), code))
             self._send(self._param_value(self.params.index(name)))
             log.warning("t=%.3f param refused: %s", self.link.t_s, why)
             self.link.statustext(SEV_WARNING, why)

@@ -389,10 +389,13 @@ class Telemetry:
         # the pre-arm check bit: "always healthy when armed" (MAV_SYS_STATUS_PREARM_CHECK)
         if not c.armed and not c.preflight_ok()[0]:
             health &= ~mavlink.MAV_SYS_STATUS_PREARM_CHECK
-        # no geofence: report it healthy (as ArduPilot does) so clients see no breach
-        health |= mavlink.MAV_SYS_STATUS_GEOFENCE
+        # the geofence (GF_MAX_HOR_DIST, GF_MAX_VER_DIST) is always on: present and enabled,
+        # healthy while the vehicle's estimate is inside it
+        if not c.outside_fence():
+            health |= mavlink.MAV_SYS_STATUS_GEOFENCE
+        present = _SENSORS | mavlink.MAV_SYS_STATUS_GEOFENCE
         bat = self.battery()
-        return [self._tx.sys_status_encode(_SENSORS, _SENSORS, health, 0,
+        return [self._tx.sys_status_encode(present, present, health, 0,
                                            int(round(bat.voltage_v * 1000.0)), -1,
                                            int(round(bat.remaining_frac * 100.0)),
                                            0, min(self.link.stats["rx_bad"], UINT16_MAX),

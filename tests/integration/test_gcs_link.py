@@ -625,6 +625,13 @@ def test_param_set_of_the_wrong_type_is_not_taken(bench, name, value, param_type
     assert echoed(got, name) == [f32(old)] and bench.params.get(name) == old
     # (one STATUSTEXT in chunks of 50 characters)
     assert f"param {name}: param_type {type_name} does not match" in "".join(texts(got))
+    # and the parameter protocol's answer before the echo (common.xml MAV_PARAM_ERROR: 6 a
+    # type no parameter is stored in, 7 one this parameter is not; found by review)
+    (err,) = of_type(got, "PARAM_ERROR")
+    assert err.param_id == name and err.param_index == bench.params.index(name)
+    assert err.error == (6 if type_name in ("REAL64", "99") else 7)
+    kinds = [m.get_type() for m in got if m.get_type() in ("PARAM_ERROR", "PARAM_VALUE")]
+    assert kinds == ["PARAM_ERROR", "PARAM_VALUE"]
 
 
 def test_the_generic_identity_takes_an_integer_parameter_in_any_integer_type_or_real32():
@@ -1399,6 +1406,27 @@ def test_the_pre_arm_check_bit_is_healthy_while_armed(bench):
     got = bench.step(260)
     sys_status = of_type(got, "SYS_STATUS")
     assert sys_status and all(m.onboard_control_sensors_health & bit for m in sys_status)
+
+
+def test_the_geofence_bit_is_present_enabled_and_healthy_while_the_vehicle_is_inside(bench):
+    """The geofence (GF_MAX_HOR_DIST, GF_MAX_VER_DIST) is always on: SYS_STATUS says so
+    (present and enabled; it said healthy only, a contradictory bitmap: found by review), and
+    healthy while the estimate is inside it, not while it is 10 m east of home (6 m)."""
+    bit = mavlink.MAV_SYS_STATUS_GEOFENCE
+
+    def last_sys_status():
+        return of_type(bench.step(260), "SYS_STATUS")[-1]
+
+    s = last_sys_status()
+    assert s.onboard_control_sensors_present & bit and s.onboard_control_sensors_enabled & bit
+    assert s.onboard_control_sensors_health & bit
+    bench.E[cl.E_POS + 0] = 10.0
+    s = last_sys_status()
+    assert bench.commander.outside_fence() == "10 m > GF_MAX_HOR_DIST 6 m"
+    assert s.onboard_control_sensors_present & bit and s.onboard_control_sensors_enabled & bit
+    assert not s.onboard_control_sensors_health & bit
+    bench.E[cl.E_POS + 0] = 0.0
+    assert last_sys_status().onboard_control_sensors_health & bit
 
 
 def test_the_global_origin_on_request_and_in_answer_to_a_set(bench):
