@@ -16,10 +16,27 @@ from __future__ import annotations
 import math
 import struct
 
-__all__ = ["INT_FORMATS", "decode_int", "encode_int", "encode_int_bytewise"]
+__all__ = ["INT_FORMATS", "PARAM_ERROR_TYPE_MISMATCH", "PARAM_ERROR_TYPE_UNSUPPORTED",
+           "decode_int", "encode_int", "encode_int_bytewise", "type_error_code"]
 
 #: MAV_PARAM_TYPE of the integer types -> their little-endian struct format
 INT_FORMATS = {1: "<B", 2: "<b", 3: "<H", 4: "<h", 5: "<I", 6: "<i"}
+
+#: MAV_PARAM_ERROR codes of common.xml that pymavlink's enum may not have yet: a
+#: ``param_type`` that is no type a parameter of ours is stored in (REAL64, 0, ...), and one
+#: that is, but not the parameter's
+PARAM_ERROR_TYPE_UNSUPPORTED = 6
+PARAM_ERROR_TYPE_MISMATCH = 7
+#: the ``param_type`` values a parameter of ours can be set in: the integers UINT8 (1) to
+#: INT64 (8) and REAL32 (9), not REAL64 (10)
+_STORED_TYPES = frozenset(range(1, 10))
+
+
+def type_error_code(param_type: int) -> int:
+    """The PARAM_ERROR code for a PARAM_SET whose ``param_type`` its parameter does not take:
+    TYPE_MISMATCH for a type parameters are stored in, TYPE_UNSUPPORTED for any other."""
+    return (PARAM_ERROR_TYPE_MISMATCH if param_type in _STORED_TYPES
+            else PARAM_ERROR_TYPE_UNSUPPORTED)
 
 
 def decode_int(value: float, param_type: int) -> float | None:

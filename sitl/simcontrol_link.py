@@ -11,9 +11,9 @@ Sim-control endpoint (the SITL listens on ``127.0.0.1:14560+i``; system id 1+i, 
     parameter protocol for the
     SIM_* parameters of :data:`sitl.simparams.SIM_PARAMS`, all REAL32, answered as the
     autopilot answers its own: every PARAM_SET of a known name by PARAM_VALUE to every peer,
-    with the old value when refused (then after a PARAM_ERROR VALUE_OUT_OF_RANGE for a value; a
-    ``param_type`` other than REAL32 is not taken either) and with a STATUSTEXT WARNING giving
-    the reason; an unknown name, in a PARAM_SET or a PARAM_REQUEST_READ, and a read by an index
+    with the old value when refused (then after a PARAM_ERROR: VALUE_OUT_OF_RANGE for a value;
+    TYPE_MISMATCH or TYPE_UNSUPPORTED for a ``param_type`` other than REAL32, not taken
+    either) and with a STATUSTEXT WARNING giving the reason; an unknown name, in a PARAM_SET or a PARAM_REQUEST_READ, and a read by an index
     out of range by PARAM_ERROR DOES_NOT_EXIST; COMMAND_LONG
     MAV_CMD_USER_1 (31010) = start a 1-cos gust (param1 peak m/s, param2 direction the gust
     comes FROM, compass deg, param3 rise s, param4 hold s, param5 time s, param6 what param5
@@ -45,6 +45,7 @@ import math
 import socket
 import time
 
+from qball_common.mavparam import type_error_code
 from qball_common.mavwire import f32_decimal, statustext_messages
 from qball_common.signing import SigningConfig, enable_signing
 
@@ -157,8 +158,8 @@ class SimControlLink:
             return
         error = None
         if msg.param_type != mavlink.MAV_PARAM_TYPE_REAL32:  # its value would be read wrongly
-            ok = False  # (no PARAM_ERROR: the MAVLink dialect has no code for it; as the
-            # autopilot and PX4, the old value and the reason)
+            ok = False  # as the autopilot: PARAM_ERROR, the old value and the reason
+            error = type_error_code(msg.param_type)
             entry = mavlink.enums["MAV_PARAM_TYPE"].get(msg.param_type)
             kind = entry.name.replace("MAV_PARAM_TYPE_", "") if entry else str(msg.param_type)
             reason = f"param {name}: param_type {kind} does not match its type REAL32: not set"

@@ -36,22 +36,12 @@ from __future__ import annotations
 import logging
 from collections import deque
 
-from qball_common.mavparam import decode_int, encode_int_bytewise
+from qball_common.mavparam import decode_int, encode_int_bytewise, type_error_code
 from qball_common.mavwire import f32_decimal
 
 from .wire import SEV_WARNING, mavlink
 
 __all__ = ["ParameterProtocol", "decode_param_value", "PARAM_RATE_HZ", "PARAM_BURST"]
-
-
-#: MAV_PARAM_ERROR codes of common.xml that pymavlink's enum may not have yet: a param_type
-#: that is no MAV_PARAM_TYPE this vehicle stores (REAL64, 0, ...), and one that is, but not
-#: the parameter's
-PARAM_ERROR_TYPE_UNSUPPORTED = 6
-PARAM_ERROR_TYPE_MISMATCH = 7
-#: the param_types a parameter here can be set in (integers and REAL32; not REAL64)
-_SUPPORTED_TYPES = frozenset(range(mavlink.MAV_PARAM_TYPE_UINT8,
-                                   mavlink.MAV_PARAM_TYPE_REAL32 + 1))
 
 log = logging.getLogger(__name__)
 
@@ -153,11 +143,9 @@ class ParameterProtocol:
         why = self._wrong_type(name, m.param_type)
         if why:  # as PX4: not set (its value would be read wrongly); the old value again,
             # after the parameter protocol's answer (PX4 sends none; common.xml has both codes)
-            code = (PARAM_ERROR_TYPE_MISMATCH if m.param_type in _SUPPORTED_TYPES
-                    else PARAM_ERROR_TYPE_UNSUPPORTED)
             self._send(self._tx.param_error_encode(
                 m.get_srcSystem(), m.get_srcComponent(), name.encode("ascii", "replace")[:16],
-                self.params.index(name), code))
+                self.params.index(name), type_error_code(m.param_type)))
             self._send(self._param_value(self.params.index(name)))
             log.warning("t=%.3f param refused: %s", self.link.t_s, why)
             self.link.statustext(SEV_WARNING, why)

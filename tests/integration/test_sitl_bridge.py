@@ -890,13 +890,16 @@ def test_heartbeat_and_parameter_protocol(start_sitl, gcs):
     assert (nak.payload[0], nak.payload[3], nak.payload[5]) == (8, 129, 4)
     # refusals are answered as the autopilot answers them (found by review): a value out of
     # range gets PARAM_ERROR, then the old value, then the reason; one of another param_type
-    # (its bytes would be another number) the old value and the reason
+    # (its bytes would be another number) too, with TYPE_MISMATCH (7), or TYPE_UNSUPPORTED (6)
+    # for a type no parameter is stored in
     kinds = lambda got: [m.get_type() for m in got]  # noqa: E731
     for value, ptype, error, reason in (
             (100.0, mavlink.MAV_PARAM_TYPE_REAL32, mavlink.MAV_PARAM_ERROR_VALUE_OUT_OF_RANGE,
              "SIM_WIND_SPD must be in [0, "),
-            (5.0, mavlink.MAV_PARAM_TYPE_INT32, None,
-             "param SIM_WIND_SPD: param_type INT32 does not match its type REAL32")):
+            (5.0, mavlink.MAV_PARAM_TYPE_INT32, 7,
+             "param SIM_WIND_SPD: param_type INT32 does not match its type REAL32"),
+            (5.0, mavlink.MAV_PARAM_TYPE_REAL64, 6,
+             "param SIM_WIND_SPD: param_type REAL64 does not match its type REAL32")):
         got = g.exchange(mavlink.MAVLink_param_set_message(3, 0, b"SIM_WIND_SPD", value, ptype))
         if error is not None:
             assert kinds(got)[0] == "PARAM_ERROR", kinds(got)
