@@ -49,7 +49,8 @@ from collections import deque
 from dataclasses import dataclass, field
 from typing import Callable, Sequence
 
-from qball_common.mavparam import INT_FORMATS, decode_int, encode_int
+from qball_common.mavparam import (INT_FORMATS, PARAM_ERROR_TYPE_MISMATCH,
+                                   PARAM_ERROR_TYPE_UNSUPPORTED, decode_int, encode_int)
 from qball_common.mavwire import mavlink  # the MAVLink 2 dialect, set up once
 
 from gcs_tools.errors import GcsError, InputError  # noqa: F401 (raised by every client here)
@@ -732,9 +733,16 @@ def _param_answer_for(conn: Connection, name: str) -> Callable[[object], bool]:
     return pred
 
 
+#: the MAV_PARAM_ERROR codes a pymavlink older than common.xml may not name
+_PARAM_ERROR_NAMES = {PARAM_ERROR_TYPE_UNSUPPORTED: "TYPE_UNSUPPORTED",
+                      PARAM_ERROR_TYPE_MISMATCH: "TYPE_MISMATCH"}
+
+
 def _param_error_name(code: int) -> str:
     entry = mavlink.enums["MAV_PARAM_ERROR"].get(code)
-    return entry.name.replace("MAV_PARAM_ERROR_", "") if entry is not None else str(code)
+    if entry is not None and not entry.name.endswith("_ENUM_END"):
+        return entry.name.replace("MAV_PARAM_ERROR_", "")
+    return _PARAM_ERROR_NAMES.get(code, str(code))
 
 
 class NoSuchParam(GcsError):

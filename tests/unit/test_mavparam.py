@@ -47,3 +47,16 @@ def test_infinities_and_quiet_nans_travel_bytewise(value):
     # the neighbours of those ranges: -inf, a quiet NaN, +inf, a quiet NaN, all ones
     f = encode_int(value, 6, bytewise=True)
     assert decode_int(f, 6) == value
+
+
+def test_a_wrong_param_type_gets_the_common_xml_code_and_clients_name_it():
+    """TYPE_MISMATCH (7) for a type parameters are stored in, TYPE_UNSUPPORTED (6) for any
+    other; the ground station names both, also with a pymavlink whose enum stops before them
+    (it calls 6 ENUM_END)."""
+    from gcs_tools.mavclient import _param_error_name
+    from qball_common.mavparam import type_error_code
+
+    assert [type_error_code(t) for t in (1, 6, 8, 9)] == [7, 7, 7, 7]
+    assert [type_error_code(t) for t in (0, 10, 11, 255)] == [6, 6, 6, 6]
+    assert [_param_error_name(c) for c in (1, 2, 6, 7, 99)] == [
+        "DOES_NOT_EXIST", "VALUE_OUT_OF_RANGE", "TYPE_UNSUPPORTED", "TYPE_MISMATCH", "99"]
