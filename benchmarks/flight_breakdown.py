@@ -197,6 +197,7 @@ def measure(controller: str, wind: str, seed: int, repeats: int,
 
 
 def main(argv: list[str] | None = None) -> int:
+    from bench_closed_loop import _loadavg
     from bench_sim import _pin_to_one_core
     from qball_common.controllers import DEFAULT_CONTROLLER
 
@@ -216,14 +217,6 @@ def main(argv: list[str] | None = None) -> int:
         print(line)
     print(f"{pin}; machine: {load} before, {_loadavg()} at the end")
     return 0
-
-
-def _loadavg() -> str:
-    try:
-        with open("/proc/loadavg") as fh:
-            return "load average " + " ".join(fh.read().split()[:3])
-    except OSError:
-        return "load average not available"
 
 
 if __name__ == "__main__":
