@@ -167,5 +167,12 @@ def _why(exc: BaseException) -> str:
     return str(exc).splitlines()[0] if str(exc) else type(exc).__name__
 
 
+def cli() -> None:
+    """The console script: :func:`main`, then exit without waiting for threads a controller
+    of the user's own left running (:func:`qball_common.cliargs.exit_console`)."""
+    from qball_common.cliargs import exit_console
+    exit_console("qball-autopilot", main())
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    cli()

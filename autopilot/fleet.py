@@ -237,5 +237,12 @@ def _start_and_run(args, n: int, holder: dict, early: ca.StartupSignals) -> int:
     return fleet.run(stop)
 
 
+def cli() -> None:
+    """The console script: :func:`main`, then exit without waiting for threads a controller
+    of the user's own left running (:func:`qball_common.cliargs.exit_console`)."""
+    from qball_common.cliargs import exit_console
+    exit_console(PROG, main())
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    cli()

@@ -23,6 +23,7 @@ import signal
 import socket
 import sys
 import threading
+import time
 from typing import Callable, Iterator, NoReturn
 
 __all__ = [
@@ -62,6 +63,38 @@ def parse_or_code(parser: argparse.ArgumentParser,
     except SystemExit as exc:
         return exc.code if isinstance(exc.code, int) else 2
 
+
+
+#: wall seconds a command's remaining non-daemon threads get to end at its exit
+STRAY_THREAD_GRACE_S = 2.0
+
+
+def exit_console(prog: str, code: int | None) -> NoReturn:
+    """End a console command with ``code`` (None: 0), as ``sys.exit`` does, but without
+    waiting for threads it did not start and nobody stops: a controller of the user's own
+    that started a (non-daemon) thread would keep the interpreter from exiting after the
+    command's work is done (and a process told to stop from stopping). Such threads are
+    named on stderr, and the process then exits at once (stdout and stderr flushed, logging
+    shut down; no atexit handlers: the command has released what it holds). Threads that end
+    within :data:`STRAY_THREAD_GRACE_S` are waited for, as the interpreter would."""
+    code = 0 if code is None else code
+    deadline = time.monotonic() + STRAY_THREAD_GRACE_S
+    strays = []
+    for t in threading.enumerate():  # a thread that is ending gets a moment to end
+        if t is not threading.main_thread() and not t.daemon:
+            t.join(max(0.0, deadline - time.monotonic()))
+            if t.is_alive():
+                strays.append(t)
+    if not strays:
+        sys.exit(code)
+    names = ", ".join(repr(t.name) for t in strays[:5]) + (", ..." if len(strays) > 5 else "")
+    print(f"{prog}: exiting without waiting for {len(strays)} thread(s) still running, not "
+          f"started by {prog} (a controller of your own?): {names}", file=sys.stderr)
+    logging.shutdown()
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(Exception):
+            stream.flush()
+    os._exit(code if isinstance(code, int) else 1)
 
 class StartupSignals:
     """SIGINT and SIGTERM of a long-running process, from its start to its end.

@@ -1142,5 +1142,12 @@ def main(argv: list[str] | None = None) -> int:
         return 130
 
 
+def cli() -> None:
+    """The console script: :func:`main`, then exit without waiting for threads a controller
+    of the user's own left running (:func:`qball_common.cliargs.exit_console`)."""
+    from qball_common.cliargs import exit_console
+    exit_console("qball-experiment", main())
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    cli()

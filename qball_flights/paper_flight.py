@@ -567,5 +567,12 @@ def main(argv: list[str] | None = None) -> int:
     return run_command(PROG, lambda: run_paper_flight(opts))
 
 
+def cli() -> None:
+    """The console script: :func:`main`, then exit without waiting for threads a controller
+    of the user's own left running (:func:`qball_common.cliargs.exit_console`)."""
+    from qball_common.cliargs import exit_console
+    exit_console(PROG, main())
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    cli()

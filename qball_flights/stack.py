@@ -567,5 +567,12 @@ def _stop_all(kids: list[ChildProcess]) -> None:
         k.stop(timeout_s=max(0.1, deadline - time.monotonic()))
 
 
+def cli() -> None:
+    """The console script: :func:`main`, then exit without waiting for threads a controller
+    of the user's own left running (:func:`qball_common.cliargs.exit_console`)."""
+    from qball_common.cliargs import exit_console
+    exit_console(PROG, main())
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    cli()

@@ -443,5 +443,12 @@ def main(argv: list[str] | None = None) -> int:
     return {"run": cmd_run, "status": cmd_status, "report": cmd_report}[args.command](args)
 
 
+def cli() -> None:
+    """The console script: :func:`main`, then exit without waiting for threads a controller
+    of the user's own left running (:func:`qball_common.cliargs.exit_console`)."""
+    from qball_common.cliargs import exit_console
+    exit_console(PROG, main())
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    cli()

@@ -166,3 +166,77 @@ def test_the_main_job_reports_a_controller_fault_with_its_reason_and_exits_1(tmp
     # the flight landed before the wind (15 s) and the gust (20 s): the report does not list
     # them as events of the flight (found by review)
     assert "t = 15 s wind on" not in table and "t = 20 s gust" not in table, table
+
+
+_THREADED = '''
+import threading
+import time
+
+from autopilot.control.external import ThrustAttitude
+
+
+class Threaded:
+    """A researcher's controller with a background logger thread (not a daemon) that it
+    never stops."""
+
+    name = "threaded"
+
+    def __init__(self):
+        threading.Thread(target=self._log, name="user-logger").start()
+
+    def _log(self):
+        while True:
+            time.sleep(0.2)
+
+    def reset(self, params):
+        self.m = params["VEH_MASS"] + params["PAY_MASS"]
+        self.g = params["GRAVITY"]
+
+    def step(self, t_s, est, ref, dt_s):
+        return ThrustAttitude(self.m * self.g, 0.0, 0.0, 0.0)
+'''
+
+
+def test_a_controller_thread_keeps_neither_a_launcher_nor_the_autopilot_from_exiting(tmp_path):
+    """Given a controller that starts a thread and never stops it, Then qball-experiment
+    exits when its work is done and qball-autopilot on SIGTERM, each naming the thread
+    it did not wait for (both hung for as long as one waited: the launcher's check of the
+    controller made an instance, the autopilot its own; found by review)."""
+    import signal
+    import subprocess
+    import sys
+
+    from qball_common.net import free_udp_ports
+
+    (tmp_path / "threaded.py").write_text(_THREADED, encoding="utf-8")
+    said = "exiting without waiting for 1 thread(s) still running"
+    r = subprocess.run([sys.executable, "-m", "qball_experiments.experiment", "paper",
+                        "--seeds", "1", "--controllers", "threaded.py:Threaded", "--wind",
+                        "weak", "--no-swing-compare", "--no-plots", "--jobs", "1", "--out",
+                        str(tmp_path / "exp")],
+                       capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    # (1: the hover-only controller does not track the helix, a failed flight; the point is
+    # that the command ends, its outputs written)
+    assert r.returncode == 1 and (tmp_path / "exp" / "results.csv").is_file(), \
+        r.stdout[-2000:] + r.stderr[-2000:]
+    assert f"qball-experiment: {said}" in r.stderr and "'user-logger'" in r.stderr, r.stderr
+    sitl, gcs, out = free_udp_ports(3)
+    p = subprocess.Popen([sys.executable, "-m", "autopilot.cli", "--controller",
+                          "threaded.py:Threaded", "--sitl", f"127.0.0.1:{sitl}", "--gcs-port",
+                          str(gcs), "--out", f"127.0.0.1:{out}"], cwd=tmp_path,
+                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        lines = []
+        for line in p.stdout:  # (ends when the process does)
+            lines.append(line)
+            if "HIL client on" in line:
+                break
+        p.send_signal(signal.SIGTERM)
+        rest, _ = p.communicate(timeout=60.0)  # a hang bound: it exits within a few seconds
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.communicate()
+    text = "".join(lines) + rest
+    assert p.returncode == 0, text[-2000:]
+    assert f"qball-autopilot: {said}" in text, text[-2000:]
