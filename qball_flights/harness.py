@@ -804,19 +804,20 @@ def _retrying_taken_ports(start_once, *args, **options):
 def _check_controller_loads(controller: str) -> None:
     """StackError with the reason (one line) when ``controller`` is a controller of the user's
     own that does not load: the check of qball-stack and qball-paper-flight
-    (:func:`autopilot.control.external.load_problem`: it imports ``module:Name`` and calls
-    ``Name()`` here), made before anything starts rather than found through
-    qball-autopilot's exit at start-up."""
-    from autopilot.control.external import load_problem
-    why = load_problem(controller)
+    (:func:`autopilot.control.external.load_problem_elsewhere`: it imports ``module:Name``
+    and calls ``Name()`` in a process of its own, so nothing of the instance stays in the
+    test's), made before anything starts rather than found through qball-autopilot's exit
+    at start-up."""
+    from autopilot.control.external import load_problem_elsewhere
+    why = load_problem_elsewhere(controller)
     if why is not None:
         raise StackError(why)
 
 
 def _child_env(controller: str) -> dict[str, str]:
     """The children's environment: this process's, unbuffered, and for a controller of the
-    user's own named ``module:Name`` the ``sys.path`` entry this process imported it from
-    first on ``PYTHONPATH``, so that qball-autopilot imports the same module (pytest puts a
+    user's own named ``module:Name`` the ``sys.path`` entry this process imports it from
+    (or imported it from) first on ``PYTHONPATH``, so that qball-autopilot imports the same module (pytest puts a
     test's folder on ``sys.path``, a child started from another folder would not find it)."""
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     from autopilot.control.external import is_external
@@ -825,8 +826,10 @@ def _child_env(controller: str) -> dict[str, str]:
     module = controller.rpartition(":")[0]
     if module.endswith(".py") or os.sep in module or "/" in module:
         return env  # a file: found by its path
-    top = sys.modules.get(module.partition(".")[0])
-    where = getattr(top, "__file__", None)
+    from autopilot.control.external import controller_file
+    top = module.partition(".")[0]
+    # where this process imported it from, or would (found without importing it)
+    where = getattr(sys.modules.get(top), "__file__", None) or controller_file(f"{top}:_")
     if where is None:
         return env
     entry = os.path.dirname(os.path.abspath(where))

@@ -551,8 +551,8 @@ def main(argv: list[str] | None = None) -> int:
     if isinstance(args, int):  # --help (0) or a usage error (2)
         return args
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
-    from autopilot.control.external import load_problem
-    why = load_problem(args.controller)  # refused at once, not through qball-autopilot's exit
+    from autopilot.control.external import load_problem_elsewhere
+    why = load_problem_elsewhere(args.controller)  # refused at once, not by the autopilot
     if why is not None:
         print_error(PROG, why)
         return 2

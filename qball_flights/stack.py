@@ -356,8 +356,8 @@ def _check_inputs(args) -> str | None:
             fleet_groups.split(args.count, args.groups)
         except ValueError as exc:
             return f"--groups: {exc}"
-    from autopilot.control.external import load_problem
-    why = load_problem(args.controller)  # refused here, once, not by every child
+    from autopilot.control.external import load_problem_elsewhere
+    why = load_problem_elsewhere(args.controller)  # refused here, once, not by every child
     if why is not None:
         return why
     if args.spin_us is not None and args.processes == "shared":

@@ -263,6 +263,43 @@ def load_problem(spec: str) -> str | None:
     return None
 
 
+#: wall seconds :func:`load_problem_elsewhere` lets a controller's module take to load
+LOAD_CHECK_TIMEOUT_S = 120.0
+
+_LOAD_CHECK_MARK = "\x00qball-load-check:"
+_LOAD_CHECK = f"""
+import os, sys
+from autopilot.control.external import load_problem
+why = load_problem(sys.argv[1])
+sys.stdout.write({_LOAD_CHECK_MARK!r} + ("" if why is None else why))
+sys.stdout.flush()
+os._exit(0)  # (threads the instance started: not waited for)
+"""
+
+
+def load_problem_elsewhere(spec: str, timeout_s: float = LOAD_CHECK_TIMEOUT_S) -> str | None:
+    """:func:`load_problem` in a Python process of its own (this one's ``sys.path`` and
+    working directory), for launchers that fly the controller in another process: the
+    instance the check makes (its ``__init__``, a thread it starts, what its module does at
+    import) stays out of the launcher."""
+    import subprocess
+
+    if not is_external(spec):
+        return None
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(p for p in sys.path if p))
+    try:
+        r = subprocess.run([sys.executable, "-c", _LOAD_CHECK, spec], capture_output=True,
+                           text=True, errors="replace", timeout=timeout_s, env=env,
+                           stdin=subprocess.DEVNULL)
+    except subprocess.TimeoutExpired:
+        return f"controller {spec!r}: loading it took more than {timeout_s:g} s"
+    if r.returncode == 0 and _LOAD_CHECK_MARK in r.stdout:
+        # (after whatever the user's module printed)
+        return r.stdout.rsplit(_LOAD_CHECK_MARK, 1)[1] or None
+    tail = (r.stderr.strip().splitlines() or ["no output"])[-1]
+    return f"controller {spec!r}: its check ended with exit code {r.returncode}: {tail}"
+
+
 def load_controller(spec: str) -> Controller:
     """Import ``module:Name`` (or ``path/to/file.py:Name``), call ``Name()`` and check the
     result implements :class:`Controller`. ValueError with a one-line reason otherwise."""

@@ -240,3 +240,16 @@ def test_a_controller_thread_keeps_neither_a_launcher_nor_the_autopilot_from_exi
     text = "".join(lines) + rest
     assert p.returncode == 0, text[-2000:]
     assert f"qball-autopilot: {said}" in text, text[-2000:]
+
+
+def test_the_harness_checks_a_controller_without_an_instance_in_the_test_process(tmp_path):
+    """The harness refuses a controller that does not load before anything starts; the
+    instance that check makes lives in a process of its own: the test's process gets no
+    thread of it (before, the controller's never-ending thread kept pytest from exiting)."""
+    import threading
+
+    ctl = tmp_path / "threaded.py"
+    ctl.write_text(_THREADED, encoding="utf-8")
+    with start_stack(controller=f"{ctl}:Threaded", log_dir=tmp_path / "logs") as stack:
+        stack.wait_sim_time(0.5)
+    assert "user-logger" not in {t.name for t in threading.enumerate()}
