@@ -29,6 +29,7 @@ gravity, inertia, motor constants, ...).
 """
 from __future__ import annotations
 
+import hashlib
 import importlib
 import importlib.util
 import math
@@ -190,11 +191,22 @@ def _import(module: str):
         path = os.path.abspath(module)
         if not os.path.isfile(path):
             raise ValueError(f"no controller module file {module!r}")
+        # one module per file and process, as an import is: the module's state carries over
+        # from one flight to the next as a module:Name's does (it ran again for every flight)
         name = "qball_user_controller_" + "".join(
-            c if c.isalnum() else "_" for c in os.path.splitext(os.path.basename(path))[0])
+            c if c.isalnum() else "_" for c in os.path.splitext(os.path.basename(path))[0]) \
+            + "_" + hashlib.sha1(path.encode("utf-8", "surrogatepass")).hexdigest()[:8]
+        loaded = sys.modules.get(name)
+        if loaded is not None and getattr(loaded, "__file__", None) == path:
+            return loaded
         spec = importlib.util.spec_from_file_location(name, path)
         if spec is None or spec.loader is None:
             raise ValueError(f"controller module file {module!r} is not a Python file (.py)")
+        # its folder on sys.path, as ``python file.py`` puts it: a helper module beside it
+        # imports (it did only in a script run from that folder)
+        folder = os.path.dirname(path)
+        if folder not in sys.path:
+            sys.path.insert(0, folder)
         mod = importlib.util.module_from_spec(spec)
         sys.modules[name] = mod
         try:

@@ -33,6 +33,29 @@ def test_the_example_loads_by_file_and_by_module(monkeypatch):
     assert type(built_in) is FlightCore and built_in.gains.get("CTL_VARIANT") == 1
 
 
+def test_a_controller_file_loads_as_python_runs_it_once_per_process(tmp_path, monkeypatch):
+    """``path/file.py:Name`` imports a helper beside it (its folder on ``sys.path``, as
+    ``python file.py`` has it; it failed from any other folder), and is loaded once per
+    process as a module is: its module state carries over from one flight to the next, as a
+    ``module:Name``'s does (it was run again for every flight); two files of the same name in
+    two folders stay two modules."""
+    monkeypatch.setattr(sys, "path", list(sys.path))
+    for d in ("a", "b"):
+        (tmp_path / d).mkdir()
+        (tmp_path / d / f"helper_{d}.py").write_text(f"LABEL = {d!r}\n")
+        (tmp_path / d / "ctl.py").write_text(
+            f"from helper_{d} import LABEL\nCOUNT = [0]\n"
+            "class C:\n    name = LABEL\n    def __init__(self):\n        COUNT[0] += 1\n"
+            "    def reset(self, p): pass\n    def step(self, t, e, r, dt): return None\n")
+    monkeypatch.chdir(tmp_path.parent)  # elsewhere: not the controller's folder
+    first = load_controller(f"{tmp_path / 'a' / 'ctl.py'}:C")
+    again = load_controller(f"{tmp_path / 'a' / 'ctl.py'}:C")
+    other = load_controller(f"{tmp_path / 'b' / 'ctl.py'}:C")
+    assert (first.name, other.name) == ("a", "b")
+    mod_a, mod_b = sys.modules[type(first).__module__], sys.modules[type(other).__module__]
+    assert type(again) is type(first) and mod_a.COUNT == [2] and mod_b.COUNT == [1]
+
+
 def _write(tmp_path: Path, name: str, text: str) -> str:
     p = tmp_path / name
     p.write_text(text)
