@@ -384,13 +384,17 @@ def follow_mission(conn: Connection, items: Sequence[MissionItem], timeout_s: fl
                                f"('qball-gcs disarm' if it stays armed on the ground)")
             elif mode == "AUTO.RTL":
                 msg = f"{where} and is returning home, where it lands and disarms"
+            elif not st.armed:  # e.g. a failsafe cut the motors: nothing left to land
+                msg = (f"{where} and is disarmed, "
+                       + ("its motors off in the air: it falls to the ground"
+                          if st.landed != "ON_GROUND" else "on the ground")
+                       + " (nothing to land; 'qball-gcs arm' to fly again)")
             else:
                 msg = (f"{where} and is "
-                               f"{'in the air' if st.landed != 'ON_GROUND' else 'on the ground'}"
-                               f", {'armed' if st.armed else 'disarmed'}: 'qball-gcs land' "
-                               f"lands it; with no ground station left it takes the GCS-loss "
-                               f"action (NAV_GCS_ACT, land by default) COM_GCS_TIMEOUT s after "
-                               f"this command exits")
+                       f"{'in the air' if st.landed != 'ON_GROUND' else 'on the ground'}"
+                       f", armed: 'qball-gcs land' lands it; with no ground station left it "
+                       f"takes the GCS-loss action (NAV_GCS_ACT, land by default) "
+                       f"COM_GCS_TIMEOUT s after this command exits")
             raise MissionInterrupted(msg, where)
         if not st.armed and st.heartbeats:
             if at_last:

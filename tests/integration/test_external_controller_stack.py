@@ -253,3 +253,24 @@ def test_the_harness_checks_a_controller_without_an_instance_in_the_test_process
     with start_stack(controller=f"{ctl}:Threaded", log_dir=tmp_path / "logs") as stack:
         stack.wait_sim_time(0.5)
     assert "user-logger" not in {t.name for t in threading.enumerate()}
+
+
+def test_the_main_job_does_not_tell_to_land_a_vehicle_whose_motors_were_cut(tmp_path):
+    """``qball-paper-flight`` with a controller that tips the vehicle over: the attitude
+    failsafe cuts the motors and disarms it; the interruption says so, not "'qball-gcs land'
+    lands it" (which the vehicle then denies: not armed; found by review)."""
+    import subprocess
+    import sys
+
+    ctl = tmp_path / "tips.py"
+    ctl.write_text(_TIPS_OVER, encoding="utf-8")
+    r = subprocess.run([sys.executable, "-m", "qball_flights.paper_flight", "--free-ports",
+                        "--controller", f"{ctl}:TipsOver", "--out", str(tmp_path / "out"),
+                        "--no-plots"], capture_output=True, text=True, timeout=300,
+                       cwd=tmp_path)
+    text = r.stdout + r.stderr
+    assert r.returncode == 1, text[-3000:]
+    assert "mission interrupted: the vehicle switched to" in text, text[-3000:]
+    assert "and is disarmed, its motors off in the air: it falls to the ground (nothing to " \
+           "land; 'qball-gcs arm' to fly again)" in text, text[-3000:]
+    assert "'qball-gcs land' lands it" not in text
