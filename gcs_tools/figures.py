@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import logging
 import math
+import re
 from pathlib import Path
 from typing import Sequence
 
@@ -244,6 +245,13 @@ def write_flight_figures(data, out_dir: Path, *,
     return sheet.written
 
 
+def fault_time_s(error: str | None) -> float | None:
+    """The sim time of a controller fault from a flight's error ("controller fault at t =
+    9.9960 s: ..."), or None."""
+    m = re.search(r"at t = ([0-9.]+) s", error) if isinstance(error, str) else None
+    return float(m.group(1)) if m else None
+
+
 def write_paper_figures(logs: dict[str, dict], winds: Sequence[str],
                         out_dir: Path) -> list[Path]:
     """The paper's Figs. 4-13 (one PNG per figure and wind level) from the kept seed-0 logs:
@@ -266,6 +274,19 @@ def write_paper_figures(logs: dict[str, dict], winds: Sequence[str],
         own = iter(_OWN_COLOURS * (1 + len(flights) // len(_OWN_COLOURS)))
         colour = {c: PAPER_COLOURS.get(c) or next(own) for c in flights}
         label = {c: controller_label(c) for c in flights}
+        # a controller of one's own that failed flew only until its fault: the built-in flew
+        # the rest (its numbers are not the controller's: say so on the curve and mark it)
+        fault_t = {c: fault_time_s(lg.get("controller_fault")) for c, lg in flights.items()}
+        for c, t in fault_t.items():
+            if flights[c].get("controller_fault"):
+                label[c] += (" (controller fault" + (f" at t = {t:.1f} s" if t is not None
+                                                      else "") + ", the built-in flew after)")
+
+        def fault_lines(ax) -> None:
+            for c, t in fault_t.items():
+                if t is not None:
+                    ax.axvline(t, color=colour[c], lw=0.9, ls="-.")
+
         title_wind = f"{wind} wind ({WIND_LEVELS_M_S.get(wind, float('nan')):g} m/s mean)"
         any_log = next(iter(flights.values()))
         t_ref, ref = any_log["t_s"], any_log["ref_pos_enu_m"]
@@ -321,6 +342,7 @@ def write_paper_figures(logs: dict[str, dict], winds: Sequence[str],
                 ax.plot(lg["t_s"], lg["pos_enu_m"][:, i], color=colour[c], lw=1.0,
                         label=label[c])
             wind_line(ax)
+            fault_lines(ax)
             ax.set_xlabel("time (s)")
             ax.set_ylabel(f"{ax_name} (m)")
             ax.set_title(f"Fig. {n_pos}: {ax_name} position, {title_wind}")
@@ -335,6 +357,7 @@ def write_paper_figures(logs: dict[str, dict], winds: Sequence[str],
                         color=colour[c], lw=1.0, label=label[c])
             ax.axhline(0.0, color="k", lw=0.6)
             wind_line(ax)
+            fault_lines(ax)
             ax.set_xlabel("time (s)")
             ax.set_ylabel(f"{ax_name} error, reference - actual (m)")
             ax.set_title(f"Fig. {n_err}: {ax_name} error, {title_wind}")

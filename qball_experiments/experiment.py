@@ -199,6 +199,8 @@ def run_flights(specs: Sequence[FlightSpec], jobs: int = 1, progress: bool = Tru
         row, arrays = result
         rows.append(row)
         if arrays is not None:
+            if row["controller_fault"]:  # the figures say when the built-in took over
+                arrays = dict(arrays, controller_fault=row["error"])
             logs[group_key(row["controller"], row["wind"], row["swing_control"])] = arrays
         bar.update(1)
 

@@ -148,6 +148,8 @@ def write_report(db: CampaignDB, name: str, out_dir: Path, *, plots: bool = True
             if spec["seed"] == 0:
                 arrays = db.arrays(fid)
                 if arrays is not None:
+                    if plain_rows[-1]["controller_fault"]:  # as the experiment's figures
+                        arrays = dict(arrays, controller_fault=plain_rows[-1]["error"])
                     logs[group_key(spec["controller"], spec["wind"],
                                    spec["swing_control"])] = arrays
     # a row of a flight that did not finish (no metrics) is written too, also before the first

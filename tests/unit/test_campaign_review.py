@@ -245,6 +245,24 @@ def test_paper_figures_draw_every_controller_of_the_run(tmp_path, monkeypatch):
     assert legends["fig07_x_error_strong.png"] == ["Rbf", "mypd:MyPD", "pd.py:PD", "wind on"]
 
 
+def test_paper_figures_say_where_a_controller_fault_handed_over_to_the_built_in(tmp_path,
+                                                                              monkeypatch):
+    """A controller of one's own that failed at t = 10 s flew only until then (the built-in
+    flew the rest): its curve is labelled so and the hand-over marked (before: drawn as the
+    controller's whole flight; found by review)."""
+    from gcs_tools.figures import fault_time_s, group_key, write_paper_figures
+
+    legends = _legends(monkeypatch)
+    failed = dict(_logs(offset=0.2), controller_fault="controller fault at t = 9.9960 s: "
+                                                      "step() returned MotorCommands.u1 = nan")
+    logs = {group_key("rbf", "strong"): _logs(), group_key("mypd:MyPD", "strong"): failed}
+    write_paper_figures(logs, ["strong"], tmp_path)
+    want = "mypd:MyPD (controller fault at t = 10.0 s, the built-in flew after)"
+    assert legends["fig06_x_strong.png"] == ["reference", "Rbf", want, "wind on"]
+    assert legends["fig07_x_error_strong.png"] == ["Rbf", want, "wind on"]
+    assert fault_time_s("controller fault: FlightProcessDied: ...") is None
+
+
 def test_the_note_of_no_figures_says_why(monkeypatch):
     import sys
 
