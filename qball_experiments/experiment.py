@@ -183,11 +183,12 @@ def ignore_interrupts() -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
-def run_flights(specs: Sequence[FlightSpec], jobs: int = 1, progress: bool = True
-                ) -> tuple[list[dict], dict[str, dict]]:
+def run_flights(specs: Sequence[FlightSpec], jobs: int = 1, progress: bool = True,
+                flight_timeout_s: float | None = None) -> tuple[list[dict], dict[str, dict]]:
     """Fly ``specs`` on ``jobs`` worker processes (spawned; each imports the flight stack once
     and keeps it for all its flights). Returns the rows (sorted by controller, wind, seed) and
-    the kept logs by :func:`group_key`."""
+    the kept logs by :func:`group_key`. ``flight_timeout_s``: the wall-time bound of a flight
+    of a controller of one's own (default :data:`ISOLATED_FLIGHT_TIMEOUT_S`)."""
     from tqdm import tqdm
 
     rows: list[dict] = []
@@ -207,7 +208,9 @@ def run_flights(specs: Sequence[FlightSpec], jobs: int = 1, progress: bool = Tru
     try:
         jobs = max(1, min(jobs, len(specs)))
         if any(is_external(spec.controller) for spec in specs):
-            _fly_isolated(specs, jobs, collect)
+            _fly_isolated(specs, jobs, collect,
+                          ISOLATED_FLIGHT_TIMEOUT_S if flight_timeout_s is None
+                          else flight_timeout_s)
         elif jobs == 1:
             for spec in specs:
                 collect(fly_one(spec))
@@ -229,12 +232,13 @@ def run_flights(specs: Sequence[FlightSpec], jobs: int = 1, progress: bool = Tru
 ISOLATED_FLIGHT_TIMEOUT_S = 600.0
 
 
-def _fly_isolated(specs: Sequence[FlightSpec], jobs: int, collect) -> None:
+def _fly_isolated(specs: Sequence[FlightSpec], jobs: int, collect,
+                  timeout_s: float = ISOLATED_FLIGHT_TIMEOUT_S) -> None:
     """Fly ``specs`` in flight processes (:class:`~qball_experiments.campaign.worker.
     FlightProcess`, one per job, each reused from flight to flight), as a campaign flies them:
     the runs with a controller of one's own, whose code (a C extension, ``os._exit``) can end
     the process that flies it. A flight whose process dies or that runs longer than
-    :data:`ISOLATED_FLIGHT_TIMEOUT_S` is a failed flight with the reason, and the others fly
+    ``timeout_s`` of wall time is a failed flight with the reason, and the others fly
     on (a pool's worker that died would hang the pool; one flight process would end the run).
     The flights and their rows are the same as in-process."""
     import queue
@@ -262,7 +266,7 @@ def _fly_isolated(specs: Sequence[FlightSpec], jobs: int, collect) -> None:
                        "onset_s": spec.onset_s, "swing_control": spec.swing_control,
                        "estimator": spec.estimator}
                 try:
-                    r = fp.fly(job, spec.keep_log, ISOLATED_FLIGHT_TIMEOUT_S)
+                    r = fp.fly(job, spec.keep_log, timeout_s)
                 except FlightProcessDied as exc:  # a controller fault, as in a campaign
                     r = died_result(exc, spec.controller)
                 except FlightTimeout as exc:
@@ -980,6 +984,10 @@ def _build_parser() -> argparse.ArgumentParser:
     p.add_argument("--jobs", type=ca.int_in(1, 256, "a number of jobs in 1..256"),
                    default=os.cpu_count() or 1, metavar="N",
                    help="worker processes (default: the number of CPUs, %(default)s)")
+    p.add_argument("--flight-timeout", type=ca.float_in(1.0, 86400.0),
+                   default=ISOLATED_FLIGHT_TIMEOUT_S, metavar="S",
+                   help="wall seconds a flight of a controller of your own may take before it "
+                        "is failed and the others fly on (default %(default)g)")
     p.add_argument("--out", type=Path, default=Path("results") / "paper", metavar="DIR",
                    help="output directory (default: %(default)s)")
     p.add_argument("--no-plots", dest="plots", action="store_false",
@@ -1028,7 +1036,8 @@ def run_paper(args: argparse.Namespace) -> int:
               file=sys.stderr)
     jobs = max(1, min(args.jobs, len(specs)))
     t0 = time.perf_counter()
-    rows, logs = run_flights(specs, jobs, progress=not args.quiet)
+    rows, logs = run_flights(specs, jobs, progress=not args.quiet,
+                             flight_timeout_s=args.flight_timeout)
     flight_wall_s = time.perf_counter() - t0
 
     summary = summarise(rows)

@@ -274,3 +274,51 @@ def test_the_main_job_does_not_tell_to_land_a_vehicle_whose_motors_were_cut(tmp_
     assert "and is disarmed, its motors off in the air: it falls to the ground (nothing to " \
            "land; 'qball-gcs arm' to fly again)" in text, text[-3000:]
     assert "'qball-gcs land' lands it" not in text
+
+
+_HANGS_IN_FLIGHT = '''
+import time
+
+from autopilot.control.external import ThrustAttitude
+
+
+class HangsAt3:
+    """Hovers, then from t = 3 s never returns from its step (a researcher's deadlock)."""
+
+    name = "hangs"
+
+    def reset(self, params):
+        self.m = params["VEH_MASS"] + params["PAY_MASS"]
+        self.g = params["GRAVITY"]
+
+    def step(self, t_s, est, ref, dt_s):
+        while t_s > 3.0:
+            time.sleep(1.0)
+        return ThrustAttitude(self.m * self.g, 0.0, 0.0, 0.0)
+'''
+
+
+def test_qball_experiment_fails_a_hung_flight_after_its_flight_timeout(tmp_path):
+    """``qball-experiment paper --flight-timeout 20`` with a controller that hangs: its flight
+    fails with the reason after 20 s of wall time, the others (Rbf) fly, the tables are
+    written (before, only the fixed 600 s or Ctrl-C, which writes no table)."""
+    import csv
+    import subprocess
+    import sys
+    import time
+
+    (tmp_path / "hangs.py").write_text(_HANGS_IN_FLIGHT, encoding="utf-8")
+    t0 = time.monotonic()
+    r = subprocess.run([sys.executable, "-m", "qball_experiments.experiment", "paper",
+                        "--seeds", "1", "--controllers", "rbf,hangs.py:HangsAt3", "--wind",
+                        "weak", "--no-swing-compare", "--no-plots", "--jobs", "1",
+                        "--flight-timeout", "20", "--out", str(tmp_path / "exp"), "--quiet"],
+                       capture_output=True, text=True, timeout=400, cwd=tmp_path)
+    waited_s = time.monotonic() - t0
+    assert r.returncode == 1, r.stdout[-2000:] + r.stderr[-2000:]
+    assert waited_s >= 20.0  # not before its timeout (and well short of the 600 s default)
+    with open(tmp_path / "exp" / "results.csv", newline="") as f:
+        rows = {row["controller"]: row for row in csv.DictReader(f)}
+    assert rows["rbf"]["failed"] == "False"
+    assert "FlightTimeout" in rows["hangs.py:HangsAt3"]["error"]
+    assert rows["hangs.py:HangsAt3"]["failed"] == "True"
