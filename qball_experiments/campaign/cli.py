@@ -348,6 +348,10 @@ def cmd_run(args) -> int:
             for name_ in ("distributed", "distributed.worker", "distributed.core"):
                 logging.getLogger(name_).setLevel(logging.CRITICAL)
         if client is not None:
+            # (so does asyncio, for a comm's future that timed out while the client closes:
+            # "Future exception was never retrieved ... TimeoutError", seen once in six runs
+            # after every flight was stored)
+            logging.getLogger("asyncio").setLevel(logging.CRITICAL)
             with contextlib.suppress(Exception):
                 client.close(timeout=10)
         if cluster is not None:
