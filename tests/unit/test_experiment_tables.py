@@ -321,13 +321,13 @@ def test_a_failed_flight_that_did_not_diverge_exits_1(tmp_path, monkeypatch, cap
     import qball_experiments.experiment as experiment
 
     rows = campaign_rows() + [make_row("rbf", "strong", 4, 0.05, sat=0.3)]
-    monkeypatch.setattr(experiment, "run_flights", lambda specs, jobs, progress: (rows, {}))
+    monkeypatch.setattr(experiment, "run_flights", lambda specs, jobs, progress, **kw: (rows, {}))
     out = tmp_path / "out"
     assert main(["paper", "--seeds", "5", "--out", str(out), "--no-plots", "--quiet"]) == 1
     err = capsys.readouterr().err
     assert "1 flight failed: rbf/strong seed 4: saturated 30.0 % of the steps > 5 %" in err
     monkeypatch.setattr(experiment, "run_flights",
-                        lambda specs, jobs, progress: (campaign_rows(), {}))
+                        lambda specs, jobs, progress, **kw: (campaign_rows(), {}))
     assert main(["paper", "--seeds", "4", "--out", str(out), "--no-plots", "--quiet"]) == 0
 
 
@@ -338,7 +338,7 @@ def test_a_diverged_flight_exits_1_and_still_writes_the_outputs(tmp_path, monkey
     import qball_experiments.experiment as experiment
 
     rows = campaign_rows() + [make_row("bks", "strong", 4, 5.0, diverged=True)]
-    monkeypatch.setattr(experiment, "run_flights", lambda specs, jobs, progress: (rows, {}))
+    monkeypatch.setattr(experiment, "run_flights", lambda specs, jobs, progress, **kw: (rows, {}))
     out = tmp_path / "out"
     assert main(["paper", "--seeds", "5", "--out", str(out), "--no-plots", "--quiet"]) == 1
     assert "bks/strong seed 4" in capsys.readouterr().err

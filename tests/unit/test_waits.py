@@ -84,13 +84,18 @@ def test_the_sim_time_returned_is_that_of_the_awaited_message_not_of_the_queue(l
     stack = _Stack(conn)
     st = conn.state
     # a burst the wait finds queued: telemetry at 1.000 and 1.020 s, the awaited message,
-    # then three more samples the same drain reads (1.040 ... 1.080 s)
+    # then three more samples (1.040 ... 1.080 s)
     send(_attitude(1000), _attitude(1020), mavlink.MAVLink_mission_item_reached_message(0),
          _attitude(1040), _attitude(1060), _attitude(1080))
     # (a sendto on the loopback has queued its datagram at the receiver when it returns)
     t = wait_for(stack, lambda: 0 in st.reached, 5.0, "mission item 0 reached")
     assert t == pytest.approx(1.020)
-    assert st.sim_time_s == pytest.approx(1.080)  # the queue was read to its end
+    # the wait stopped at the message that decided it: the state is that moment's, and the
+    # samples behind it are the next call's (docs/TESTING.md "Waits")
+    assert st.sim_time_s == pytest.approx(1.020)
+    assert wait_for(stack, lambda: st.sim_time_s >= 1.06, 5.0, "t 1.06") == pytest.approx(1.060)
+    conn.drain(0.0)
+    assert st.sim_time_s == pytest.approx(1.080)
 
 
 def test_a_condition_that_holds_at_once_returns_when_it_came_to_hold(link):
