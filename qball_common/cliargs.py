@@ -64,7 +64,6 @@ def parse_or_code(parser: argparse.ArgumentParser,
         return exc.code if isinstance(exc.code, int) else 2
 
 
-
 #: wall seconds a command's remaining non-daemon threads get to end at its exit
 STRAY_THREAD_GRACE_S = 2.0
 
@@ -95,6 +94,7 @@ def exit_console(prog: str, code: int | None) -> NoReturn:
         with contextlib.suppress(Exception):
             stream.flush()
     os._exit(code if isinstance(code, int) else 1)
+
 
 class StartupSignals:
     """SIGINT and SIGTERM of a long-running process, from its start to its end.

@@ -87,6 +87,7 @@ class GcsClient:
         #: that owns this client names a process of it that exited (checked before each
         #: exchange, and when one timed out)
         self.explain_silence: Callable[[], Exception | None] | None = None
+        self._param_names: list[str] | None = None  # the vehicle's, read at the first typo
         self.buffered = _BufferedSocket(conn.sock)
         conn.sock = self.buffered
         self.swing = SwingTracker()
@@ -102,16 +103,19 @@ class GcsClient:
         (:class:`gcs_tools.mavclient.LinkTimeout`) is explained by :attr:`explain_silence`
         when it has something to say (e.g. the process that should answer has exited)."""
         with self.lock:
-            why = self.explain_silence() if self.explain_silence is not None else None
+            why = self._why_silent()
             if why is not None:
                 raise why
             try:
                 yield
             except mc.LinkTimeout as exc:
-                why = self.explain_silence() if self.explain_silence is not None else None
+                why = self._why_silent()
                 if why is None:
                     raise
                 raise why from exc
+
+    def _why_silent(self) -> Exception | None:
+        return self.explain_silence() if self.explain_silence is not None else None
 
     # --- commands ---------------------------------------------------------------------
     def command(self, command: int, params: Sequence[float] = (), what: str = "") -> int:
@@ -263,8 +267,6 @@ class GcsClient:
         else:
             hint = spelling_hint(name, conn=self.conn)
         return type(exc)(f"{exc}: {hint}" if hint else str(exc))
-
-    _param_names: list[str] | None = None
 
     def request_interval(self, msg_id: int, rate_hz: float) -> int:
         with self.exchange():

@@ -84,7 +84,7 @@ from qball_common.wording import exited
 
 from .gcs_client import GcsClient
 from .processes import Child, stop_children
-from .waits import NotAchieved, Seen, number_arg, wait_for
+from .waits import NotAchieved, Seen, is_number, number_arg, wait_for
 
 __all__ = ["StackOptions", "SitlStack", "GcsClient", "TruthStream", "StackError",
            "NotAchieved", "start_stack", "shipped_config", "TERMINATE_TIMEOUT_S"]
@@ -178,18 +178,18 @@ class StackOptions:
                 raise ValueError(f"{name} must be True or False"
                                  + (" (or None)" if name == "hold_on_disarm" else "")
                                  + f", got {v!r}")
-        if self.hold_at_s is not None and not (_is_number(self.hold_at_s)
+        if self.hold_at_s is not None and not (is_number(self.hold_at_s)
                                                and math.isfinite(self.hold_at_s)
                                                and self.hold_at_s >= 0.0):
             raise ValueError(f"hold_at_s must be a sim time >= 0 s, got {self.hold_at_s!r}")
-        if not (_is_number(self.startup_timeout_s) and math.isfinite(self.startup_timeout_s)
+        if not (is_number(self.startup_timeout_s) and math.isfinite(self.startup_timeout_s)
                 and self.startup_timeout_s > 0.0):
             raise ValueError(f"startup_timeout_s must be a number of wall seconds > 0, got "
                              f"{self.startup_timeout_s!r}")
         if not isinstance(self.log_level, str) or self.log_level.upper() not in LOG_LEVELS:
             raise ValueError(f"log_level must be one of {', '.join(LOG_LEVELS)}, got "
                              f"{self.log_level!r}")
-        if self.spin_us is not None and not (_is_number(self.spin_us)
+        if self.spin_us is not None and not (is_number(self.spin_us)
                                              and math.isfinite(self.spin_us)
                                              and self.spin_us >= 0):
             raise ValueError(f"spin_us must be a number of microseconds >= 0, got "
@@ -209,11 +209,6 @@ class StackOptions:
                                 + (f" (did you mean {close[0]!r}?)" if close else "")
                                 + f"; the options are: {', '.join(known)}")
         return cls(**options)
-
-
-def _is_number(v) -> bool:
-    """A real number (not a bool, not a string)."""
-    return isinstance(v, numbers.Real) and not isinstance(v, bool)
 
 
 @dataclass(frozen=True)
@@ -816,9 +811,10 @@ def _check_controller_loads(controller: str) -> None:
 
 def _child_env(controller: str) -> dict[str, str]:
     """The children's environment: this process's, unbuffered, and for a controller of the
-    user's own named ``module:Name`` the ``sys.path`` entry this process imports it from
-    (or imported it from) first on ``PYTHONPATH``, so that qball-autopilot imports the same module (pytest puts a
-    test's folder on ``sys.path``, a child started from another folder would not find it)."""
+    user's own named ``module:Name`` the ``sys.path`` entry this process imports it from (or
+    imported it from) first on ``PYTHONPATH``, so that qball-autopilot imports the same
+    module (pytest puts a test's folder on ``sys.path``, a child started from another folder
+    would not find it)."""
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     from autopilot.control.external import is_external
     if not is_external(controller):

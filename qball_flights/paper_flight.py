@@ -445,8 +445,8 @@ def run_paper_flight(opts: PaperFlightOptions, out=None, err=None) -> int:
     total_wall_s = time.monotonic() - wall0
     console.line(f"paper-flight: flew {sim_end - t_arm[0]:.1f} s of flight time in "
                  f"{flight_wall_s:.1f} s wall (arming to disarm); {len(written)} files, "
-                 f"run.json and the logs in {out_dir} ({total_wall_s:.1f} s in all, {start_wall_s:.1f} s of it "
-                 f"before the arming)")
+                 f"run.json and the logs in {out_dir} ({total_wall_s:.1f} s in all, "
+                 f"{start_wall_s:.1f} s of it before the arming)")
     if verdict["failed"]:  # (not judged, e.g. a short mission: 0)
         console.line(f"paper-flight: the flight FAILED its verdict: "
                      f"{'; '.join(verdict['reasons'])}")

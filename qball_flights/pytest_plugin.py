@@ -68,11 +68,9 @@ def pytest_runtest_makereport(item, call):
 
 def _test_dir(request) -> tuple[Path, bool]:
     """The folder of this test's logs and whether it is the kept one (--qball-keep-logs)."""
-    from qball_flights.harness import safe_name
-
     keep = request.config.getoption("--qball-keep-logs")
     if keep:
-        d = Path(keep) / _folder_name(request.node.nodeid, safe_name)
+        d = Path(keep) / _folder_name(request.node.nodeid)
         if d.exists():  # a previous run's logs of this test
             shutil.rmtree(d)
         return d, True
@@ -85,10 +83,12 @@ def _test_dir(request) -> tuple[Path, bool]:
 _PLAIN_ID = re.compile(r"[A-Za-z0-9_.\-/]+(::[A-Za-z0-9_]+)*")
 
 
-def _folder_name(nodeid: str, safe_name) -> str:
+def _folder_name(nodeid: str) -> str:
     """The test's log folder name: its id as a file name, with a hash of the id appended when
     the id is more than a path and names (parameters: ``[a/b]`` and ``[a_b]`` would
     otherwise share one)."""
+    from qball_flights.harness import safe_name
+
     name = safe_name(nodeid)
     if not _PLAIN_ID.fullmatch(nodeid):
         name += "-" + hashlib.sha1(nodeid.encode("utf-8", "surrogatepass")).hexdigest()[:8]

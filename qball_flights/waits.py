@@ -28,7 +28,8 @@ from typing import Callable, Sequence
 
 from pymavlink.dialects.v20 import common as mavlink
 
-__all__ = ["NotAchieved", "Seen", "SwingTracker", "number_arg", "wait_for", "swing_deg"]
+__all__ = ["NotAchieved", "Seen", "SwingTracker", "is_number", "number_arg", "wait_for",
+           "swing_deg"]
 
 #: wall seconds without a new sim time (clock not held) before a wait calls the simulation
 #: stopped: far beyond any pause of a loaded machine, well short of a hung test run
@@ -47,11 +48,15 @@ WALL_PER_SIM_S = 20.0
 _STATUSTEXTS_SHOWN = 8
 
 
+def is_number(v) -> bool:
+    """A real number (not a bool, not a string)."""
+    return isinstance(v, numbers.Real) and not isinstance(v, bool)
+
+
 def number_arg(name: str, value, *, lo: float = -math.inf, lo_open: bool = False) -> float:
     """``value`` as a float when it is a finite real number (not a bool, not a string) at or
     above ``lo`` (above, with ``lo_open``); ValueError naming ``name`` otherwise."""
-    ok = (isinstance(value, numbers.Real) and not isinstance(value, bool)
-          and math.isfinite(value) and (value > lo if lo_open else value >= lo))
+    ok = is_number(value) and math.isfinite(value) and (value > lo if lo_open else value >= lo)
     if not ok:
         bound = "" if lo == -math.inf else f" {'>' if lo_open else '>='} {lo:g}"
         raise ValueError(f"{name} must be a finite number{bound}, got {value!r}")
@@ -146,8 +151,7 @@ def wait_for(stack, cond: Callable[[], bool], timeout_s: float, expected: str, *
     it waits for the next datagram (another thread's command goes through then; the wait sees
     the messages that command reads, as it sees its own)."""
     __tracebackhide__ = True  # pytest shows the test's line and the message, not this frame
-    if isinstance(timeout_s, bool) or not isinstance(timeout_s, numbers.Real) or not (
-            timeout_s >= 0.0 and math.isfinite(timeout_s)):
+    if not (is_number(timeout_s) and timeout_s >= 0.0 and math.isfinite(timeout_s)):
         raise ValueError(f"timeout_s must be a finite number of sim seconds >= 0, got "
                          f"{timeout_s!r}")
     gcs = stack.gcs
