@@ -153,9 +153,11 @@ def test_mavsdk_discovers_the_vehicle_and_reads_telemetry_and_parameters(stack_f
                 with pytest.raises(ParamError, match="VALUE_OUT_OF_RANGE"):
                     await call(c.param.set_param_int("NAV_GCS_ACT", 7))
                 assert await call(c.param.get_param_int("NAV_GCS_ACT")) == 1
-                # an INT32 parameter set as REAL32: the vehicle's PARAM_ERROR TYPE_MISMATCH
-                # (MAVSDK said WRONG_TYPE of its own before)
-                with pytest.raises(ParamError, match="TYPE_MISMATCH"):
+                # an INT32 parameter set as REAL32 is refused: by MAVSDK itself (WRONG_TYPE)
+                # when its cache already holds the type, else by the vehicle's PARAM_ERROR
+                # TYPE_MISMATCH (which MAVSDK's timing decides; the vehicle's answer is pinned
+                # with pymavlink in the GCS link's tests), and nothing changes
+                with pytest.raises(ParamError, match="TYPE_MISMATCH|WRONG_TYPE"):
                     await call(c.param.set_param_float("NAV_GCS_ACT", 2.0))
                 assert await call(c.param.get_param_int("NAV_GCS_ACT")) == 1
                 await call(c.param.set_param_int("NAV_GCS_ACT", 3))
