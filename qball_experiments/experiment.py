@@ -61,7 +61,7 @@ from qball_common.paper import (PAPER_DURATION_S, PAPER_MEAN_ABS_ERR_M, PAPER_TA
 from qball_common.controllers import CONTROLLER_LABELS, CONTROLLERS  # noqa: F401 (re-exported)
 from qball_common.controllers import check_controller_spec, is_external
 from qball_flights.inprocess import flight_verdict  # a controller fault fails a flight too
-from qball_flights.inprocess_api import fly_paper, load_controller, plot_arrays
+from qball_flights.inprocess_api import fly_paper, plot_arrays
 
 log = logging.getLogger(__name__)
 
@@ -1010,13 +1010,15 @@ def _build_parser() -> argparse.ArgumentParser:
 
 
 def run_paper(args: argparse.Namespace) -> int:
+    from autopilot.control.external import load_problem_elsewhere
+
     for c in args.controllers:
-        if is_external(c):
-            try:
-                load_controller(c)
-            except ValueError as exc:
-                print(f"qball-experiment paper: error: --controllers: {exc}", file=sys.stderr)
-                return 2
+        # checked in a Python process of its own: the instance the check makes (its
+        # __init__, a thread it starts) stays out of this one, which only shares flights out
+        why = load_problem_elsewhere(c)
+        if why is not None:
+            print(f"qball-experiment paper: error: --controllers: {why}", file=sys.stderr)
+            return 2
     out_dir: Path = args.out
     if out_dir.exists() and not out_dir.is_dir():
         print(f"qball-experiment paper: error: --out {out_dir} exists and is not a directory",

@@ -459,15 +459,15 @@ def is_plain(spec: dict, grid: Grid) -> bool:
 
 def validate_grid(grid: Grid) -> None:
     """Build every cell's gains and simulator config once: GridError names a bad entry."""
-    from qball_flights.inprocess_api import (ConfigError, controller_gains, load_controller,
-                                             paper_config)
+    from autopilot.control.external import load_problem_elsewhere
+    from qball_flights.inprocess_api import ConfigError, controller_gains, paper_config
 
     for c in grid.controllers:
-        if is_external(c):
-            try:
-                load_controller(c)
-            except ValueError as exc:
-                raise GridError(f"controllers: {exc}") from None
+        # in a Python process of its own: the check's instance (its __init__, a thread it
+        # starts) stays out of the campaign's client, which flies nothing itself
+        why = load_problem_elsewhere(c)
+        if why is not None:
+            raise GridError(f"controllers: {why}")
     seen = set()
     # expand() is seed-major: the first seed has every cell
     for spec in itertools.islice(expand(grid), grid.n_cells):

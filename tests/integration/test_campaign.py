@@ -760,3 +760,45 @@ def test_the_local_cluster_listens_on_loopback_only_and_not_on_8787():
     loopback = {"0100007F", "00000000000000000000000001000000"}  # 127.0.0.1, ::1
     assert all(addr in loopback for addr, _ in listening), listening
     assert 8787 not in {port for _, port in listening}
+
+
+_RECORDS_ITS_INSTANCE = '''
+import os
+
+
+class C:
+    """Records the process its instance is made in."""
+
+    name = "records"
+
+    def __init__(self):
+        with open(os.environ["QBALL_TEST_PID_FILE"], "a") as f:
+            f.write(f"{os.getpid()}\\n")
+
+    def reset(self, params):
+        pass
+
+    def step(self, t_s, est, ref, dt_s):
+        raise NotImplementedError
+'''
+
+
+def test_grid_validation_checks_a_controller_of_ones_own_in_a_process_of_its_own(
+        tmp_path, monkeypatch):
+    """A grid's own controller is loaded once to check it, in a Python process of its own (the
+    campaign's client flies nothing, so nothing of the instance stays in it); one that does not
+    load is a GridError with the reason."""
+    import os
+
+    ctl = tmp_path / "records.py"
+    ctl.write_text(_RECORDS_ITS_INSTANCE, encoding="utf-8")
+    pids = tmp_path / "pids.txt"
+    monkeypatch.setenv("QBALL_TEST_PID_FILE", str(pids))
+    validate_grid(grid_from_dict({"controllers": ["rbf", f"{ctl}:C"]}))
+    made_in = [int(p) for p in pids.read_text().split()]
+    assert len(made_in) == 1 and made_in[0] != os.getpid()
+    with pytest.raises(GridError, match=r"controllers: controller 'no_such_module_q:C': cannot "
+                                        r"import 'no_such_module_q'"):
+        validate_grid(grid_from_dict({"controllers": ["no_such_module_q:C"]}))
+    with pytest.raises(GridError, match="does not implement the controller"):
+        validate_grid(grid_from_dict({"controllers": ["json:JSONDecoder"]}))

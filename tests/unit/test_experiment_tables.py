@@ -347,3 +347,49 @@ def test_a_diverged_flight_exits_1_and_still_writes_the_outputs(tmp_path, monkey
     summary = json.loads((out / "summary.json").read_text(encoding="utf-8"))
     assert summary["groups"]["bks/strong"]["n_diverged"] == 1
     assert summary["run"]["seeds"] == 5
+
+
+_RECORDS_ITS_INSTANCE = '''
+import os
+import threading
+
+
+class C:
+    """Records the process its instance is made in and starts a thread that never ends."""
+
+    name = "records"
+
+    def __init__(self):
+        with open(os.environ["QBALL_TEST_PID_FILE"], "a") as f:
+            f.write(f"{os.getpid()}\\n")
+        threading.Thread(target=threading.Event().wait, name="user-init-thread",
+                         daemon=True).start()
+
+    def reset(self, params):
+        pass
+
+    def step(self, t_s, est, ref, dt_s):
+        raise NotImplementedError
+'''
+
+
+def test_the_paper_command_checks_a_controller_of_ones_own_in_a_process_of_its_own(
+        tmp_path, monkeypatch, capsys):
+    """``qball-experiment paper`` refuses a controller that does not load before flying, and
+    the instance its check makes lives in another process: nothing of it (its __init__, the
+    thread it starts) runs in the launcher's (before, it did)."""
+    import os
+    import threading
+
+    ctl = tmp_path / "records.py"
+    ctl.write_text(_RECORDS_ITS_INSTANCE, encoding="utf-8")
+    pids = tmp_path / "pids.txt"
+    monkeypatch.setenv("QBALL_TEST_PID_FILE", str(pids))
+    not_a_dir = tmp_path / "file"
+    not_a_dir.write_text("x")
+    # a controller that loads: checked, then the bad --out stops the command before any flight
+    assert main(["paper", "--controllers", f"rbf,{ctl}:C", "--out", str(not_a_dir)]) == 2
+    assert "not a directory" in capsys.readouterr().err
+    made_in = [int(p) for p in pids.read_text().split()]
+    assert len(made_in) == 1 and made_in[0] != os.getpid()
+    assert "user-init-thread" not in {t.name for t in threading.enumerate()}
