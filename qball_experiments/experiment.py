@@ -1010,7 +1010,7 @@ def _build_parser() -> argparse.ArgumentParser:
 
 
 def run_paper(args: argparse.Namespace) -> int:
-    from autopilot.control.external import load_problem_elsewhere
+    from qball_flights.inprocess_api import load_problem_elsewhere
 
     for c in args.controllers:
         # checked in a Python process of its own: the instance the check makes (its

@@ -13,7 +13,8 @@ from __future__ import annotations
 import numpy as np
 
 from autopilot.control import layout as cl
-from autopilot.control.external import controller_file, controller_source, load_controller
+from autopilot.control.external import (controller_file, controller_source, load_controller,
+                                        load_problem_elsewhere)
 from autopilot.control.params import variant_gains
 from autopilot.external_core import controller_gains
 from autopilot.trajectory import paper_reference_array
@@ -24,7 +25,7 @@ from sitl.params import ConfigError
 
 __all__ = ["CONTROLLERS", "ConfigError", "PaperFlight", "controller_gains", "controller_file",
            "controller_source", "flight_metrics",
-           "fly_paper", "load_controller", "paper_config", "paper_reference_array", "plot_arrays", "variant_gains"]
+           "fly_paper", "load_controller", "load_problem_elsewhere", "paper_config", "paper_reference_array", "plot_arrays", "variant_gains"]
 
 #: Controller variants, in the paper's table order ("bks", "adp", "rbf").
 

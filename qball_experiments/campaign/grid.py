@@ -459,8 +459,8 @@ def is_plain(spec: dict, grid: Grid) -> bool:
 
 def validate_grid(grid: Grid) -> None:
     """Build every cell's gains and simulator config once: GridError names a bad entry."""
-    from autopilot.control.external import load_problem_elsewhere
-    from qball_flights.inprocess_api import ConfigError, controller_gains, paper_config
+    from qball_flights.inprocess_api import (ConfigError, controller_gains,
+                                             load_problem_elsewhere, paper_config)
 
     for c in grid.controllers:
         # in a Python process of its own: the check's instance (its __init__, a thread it
