@@ -19,6 +19,9 @@ MISSION       AUTO.MISSION (4, 4)  fly the uploaded mission (mission executor); 
 RTL           AUTO.RTL (4, 5)      climb to the return altitude, fly home, land there (in RTL)
 LAND          AUTO.LAND (4, 6)     brake, descend at the stop point, detect touchdown, disarm
 OFFBOARD      OFFBOARD (6, 0)      follow SET_POSITION_TARGET_LOCAL_NED / an experiment
+ORBIT         POSCTL.ORBIT (3, 1)  fly a circle (MAV_CMD_DO_ORBIT; :mod:`autopilot.orbit`);
+                                   selected as a mode: about a centre one default radius
+                                   ahead (ArduCopter's CIRCLE)
 ============  ===================  ==========================================================
 
 A landing is the same descent in all three (:attr:`Commander.landing`): at ``land_speed_m_s``
@@ -88,6 +91,7 @@ from typing import Callable
 
 import numpy as np
 
+from . import orbit as orb
 from .control import layout as cl
 
 # MAV_RESULT values (kept here so that this module has no MAVLink dependency)
@@ -124,6 +128,7 @@ class Mode(enum.Enum):
     RTL = (4, 5)
     LAND = (4, 6)
     OFFBOARD = (6, 0)
+    ORBIT = (3, 1)
 
     @property
     def custom_mode(self) -> int:
@@ -144,8 +149,8 @@ class Mode(enum.Enum):
     @classmethod
     def from_ardupilot(cls, number: int) -> "Mode | None":
         """ArduCopter mode numbers (what MAVProxy sends)."""
-        return {3: cls.MISSION, 4: cls.OFFBOARD, 5: cls.HOLD, 6: cls.RTL, 9: cls.LAND,
-                16: cls.POSITION, 2: cls.POSITION, 0: cls.POSITION}.get(number)
+        return {3: cls.MISSION, 4: cls.OFFBOARD, 5: cls.HOLD, 6: cls.RTL, 7: cls.ORBIT,
+                9: cls.LAND, 16: cls.POSITION, 2: cls.POSITION, 0: cls.POSITION}.get(number)
 
 
 class LandedState(enum.IntEnum):  # values of MAV_LANDED_STATE
@@ -246,6 +251,7 @@ class Commander:
         self.R = np.zeros(cl.N_REF)
         self.trajectory: TrajectoryFn | None = None  # OFFBOARD experiment / MISSION trajectory
         self.trajectory_t0_s = 0.0
+        self.orbit: orb.Orbit | None = None  # the circle flown in ORBIT
         self.mission_executor = None  # set by the application (missions issue)
         self.messages: list[tuple[int, str]] = []  # (MAV_SEVERITY, text) for STATUSTEXT
         self._t_s = 0.0
@@ -416,7 +422,8 @@ class Commander:
             return RESULT_DENIED, "flight terminated: restart or reboot the autopilot"
         if mode == self.mode and self._final_descent:  # selected again while it lands: as is
             return RESULT_ACCEPTED, f"mode {mode.name} (landing)"
-        if mode in (Mode.MISSION, Mode.OFFBOARD, Mode.TAKEOFF) and not self.estimate_ok:
+        if mode in (Mode.MISSION, Mode.OFFBOARD, Mode.TAKEOFF, Mode.ORBIT) \
+                and not self.estimate_ok:
             # as PX4: no flight that needs a position without one (the loss failsafe lands)
             return RESULT_TEMPORARILY_REJECTED, f"mode {mode.name}: no position estimate"
         if mode == Mode.MISSION:
@@ -438,6 +445,14 @@ class Commander:
             return RESULT_ACCEPTED, "mode OFFBOARD"
         if mode == Mode.TAKEOFF:
             return self.request_takeoff(self.params.takeoff_alt_m, allow_disarmed=True)
+        if mode == Mode.ORBIT:
+            if self.mode == Mode.ORBIT:
+                return RESULT_ACCEPTED, "mode ORBIT"
+            # as ArduCopter's CIRCLE: about a centre one default radius ahead, clockwise
+            yaw = float(self._eul[2])
+            centre = self.R[cl.R_POS:cl.R_POS + 3].copy() if self.armed else self._pos.copy()
+            centre[0:2] += orb.RADIUS_DEFAULT_M * np.array([math.cos(yaw), math.sin(yaw)])
+            return self.request_orbit(centre[0:2], None, orb.RADIUS_DEFAULT_M)
         self._enter(mode)
         return RESULT_ACCEPTED, f"mode {mode.name}"
 
@@ -548,7 +563,22 @@ class Commander:
             why = self.mission_fence_violation(home)
             if why:
                 return f"mission outside its geofence ({why})"
+        if self.mode == Mode.ORBIT and self.orbit is not None:
+            why = self.orbit_fence_violation(self.orbit.center_enu_m, self.orbit.radius_m, home)
+            if why:
+                return f"orbit outside its geofence ({why})"
         return ""
+
+    def orbit_fence_violation(self, centre_enu_m, radius_m: float, home_enu_m=None) -> str:
+        """Why a circle of ``radius_m`` about ``centre_enu_m`` (at its height) is not inside
+        the geofence about home (or ``home_enu_m``) all round: its point farthest from home
+        ("" when inside)."""
+        home = self.home_enu_m if home_enu_m is None else home_enu_m
+        far = np.array(centre_enu_m, dtype=float)
+        away = far[0:2] - home[0:2]
+        n = math.hypot(away[0], away[1])
+        far[0:2] += radius_m * (away / n if n > 1e-9 else np.array([1.0, 0.0]))
+        return self.fence_violation(far, home)
 
     def mission_fence_violation(self, home_enu_m=None, items=None) -> str:
         """Why the stored mission (or ``items``, a mission about to replace it) leaves the
@@ -706,6 +736,107 @@ class Commander:
             self.change_speed("xy", speed_m_s)
         return RESULT_ACCEPTED, "holding at the new position"
 
+    def request_orbit(self, center_xy_enu_m=None, alt_enu_m: float | None = None,
+                      radius_m: float | None = None, speed_m_s: float | None = None,
+                      yaw_behaviour: int | None = None,
+                      sweep_rad: float | None = None) -> tuple[int, str]:
+        """Fly a circle (ORBIT; MAVLink DO_ORBIT). ``radius_m`` signed as MAVLink's (positive
+        clockwise seen from above); each None is the current orbit's value when orbiting, else
+        the default: the centre (x, y ENU) where the reference is, the height the reference's,
+        radius :data:`autopilot.orbit.RADIUS_DEFAULT_M` clockwise, speed
+        :data:`autopilot.orbit.SPEED_DEFAULT_M_S`, yaw front to the centre, forever
+        (``sweep_rad`` 0). The whole circle must lie inside the geofence. A speed above
+        :func:`autopilot.orbit.max_speed_m_s` is flown at that speed (and said so)."""
+        if self.failsafe == "flight terminated":
+            return RESULT_DENIED, "flight terminated: restart or reboot the autopilot"
+        if not self.armed or self.landed == LandedState.ON_GROUND:
+            return RESULT_DENIED, "orbit: not flying"
+        if not self.estimate_ok:
+            return RESULT_TEMPORARILY_REJECTED, "orbit: no position estimate"
+        cur = self.orbit if self.mode == Mode.ORBIT else None
+        ref = self.R[cl.R_POS:cl.R_POS + 3]
+        if radius_m is None:
+            r, clockwise = ((cur.radius_m, cur.clockwise) if cur is not None
+                            else (orb.RADIUS_DEFAULT_M, True))
+        elif not math.isfinite(radius_m) or not (orb.RADIUS_MIN_M <= abs(radius_m)
+                                                 <= orb.RADIUS_MAX_M):
+            return RESULT_DENIED, (f"orbit: radius {radius_m:g} m, not within "
+                                   f"{orb.RADIUS_MIN_M:g}-{orb.RADIUS_MAX_M:g} m")
+        else:
+            r, clockwise = abs(float(radius_m)), radius_m > 0.0
+        if speed_m_s is None:
+            v = cur.requested_speed_m_s if cur is not None else orb.SPEED_DEFAULT_M_S
+        elif not math.isfinite(speed_m_s) or speed_m_s <= 0.0:
+            return RESULT_DENIED, f"orbit: velocity {speed_m_s:g} m/s, not above 0"
+        else:
+            v = float(speed_m_s)
+        if yaw_behaviour is None or yaw_behaviour == orb.YAW_UNCHANGED:
+            yb = cur.yaw_behaviour if cur is not None else orb.YAW_FRONT_TO_CENTER
+        elif yaw_behaviour not in orb.YAW_NAMES:
+            return RESULT_DENIED, f"orbit: yaw behaviour {yaw_behaviour} unknown (0-5)"
+        else:
+            yb = int(yaw_behaviour)
+        if sweep_rad is None:
+            sweep = cur.sweep_rad if cur is not None else 0.0
+        elif not math.isfinite(sweep_rad) or sweep_rad < 0.0:
+            return RESULT_DENIED, f"orbit: orbits (param4) {sweep_rad:g} rad, not 0 or above"
+        else:
+            sweep = float(sweep_rad)
+        centre = np.array([0.0, 0.0, 0.0])
+        centre[0:2] = (center_xy_enu_m if center_xy_enu_m is not None
+                       else cur.center_enu_m[0:2] if cur is not None else ref[0:2])
+        centre[2] = (alt_enu_m if alt_enu_m is not None
+                     else cur.center_enu_m[2] if cur is not None else ref[2])
+        if not np.all(np.isfinite(centre)):
+            return RESULT_DENIED, "orbit: centre not finite"
+        why = self.orbit_fence_violation(centre, r)
+        if why:
+            return RESULT_DENIED, f"orbit refused: {why}"
+        xy_limit = self.speed_limits()[0] if self.speed_cmd else self.params.xy_speed_m_s
+        flown = orb.max_speed_m_s(r, xy_limit)
+        new = orb.Orbit(centre, r, clockwise, min(v, flown), yb, sweep, requested_speed_m_s=v)
+        if cur is not None and new.same_circle(cur):
+            new.continue_from(cur)
+            new.swept_rad = cur.swept_rad if sweep == cur.sweep_rad else 0.0
+            new.initial_yaw_rad = cur.initial_yaw_rad
+        else:
+            new.initial_yaw_rad = self.yaw_sp_rad
+            self._enter(Mode.ORBIT, keep_target=True)
+        self.orbit = new
+        said = (f"orbit: r {r:.3g} m {'clockwise' if clockwise else 'counter-clockwise'}, "
+                f"{min(v, flown):.2g} m/s")
+        if v > flown:
+            said += f" (asked {v:.2g}: the limit)"
+        self.say(6, said)
+        return RESULT_ACCEPTED, said
+
+    def _orbit_update(self, dt_s: float, xy_speed: float, up_speed: float) -> None:
+        """One step of ORBIT (:mod:`autopilot.orbit`): the approach through the shaper, then
+        the circle, whose horizontal state the shaper follows (a switch out continues from
+        it), the height always through the shaper."""
+        o, w = self.orbit, self.params.shaper_bandwidth_rad_s
+        # (a DO_CHANGE_SPEED in the orbit changes the speed flown, as everywhere else)
+        o.speed_m_s = min(o.requested_speed_m_s, orb.max_speed_m_s(o.radius_m, xy_speed))
+        if not o.on_circle:
+            self.target = o.entry_point(self.shaper.pos, float(self._eul[2]))
+            self.shaper.step(self.target, dt_s, w, xy_speed, up_speed)
+            if o.arrived(self.shaper.pos, self.shaper.vel, self.target):
+                o.start_on_circle(self.shaper.pos, self.shaper.vel)
+        else:
+            pos, vel, acc = o.step(dt_s)
+            self.target = np.array([pos[0], pos[1], o.center_enu_m[2]])
+            self.shaper.step(self.target, dt_s, w, math.inf, up_speed)
+            self.shaper.pos[0:2], self.shaper.vel[0:2], self.shaper.acc[0:2] = pos, vel, acc
+        self.yaw_sp_rad = o.yaw_rad(self.shaper.pos, self.yaw_sp_rad)
+        if o.done:
+            self.say(6, "orbit: done, holding")
+            self.R[cl.R_POS:cl.R_POS + 3] = self.shaper.pos
+            self.R[cl.R_VEL:cl.R_VEL + 3] = self.shaper.vel
+            # hold at the stop point of the motion (as LAND: no overshoot, no coming back)
+            self.target = self.shaper.pos.copy()
+            self.target[0:2] += 2.0 * self.shaper.vel[0:2] / w
+            self._enter(Mode.HOLD, keep_target=True)
+
     def take_over_in_flight(self, E: np.ndarray) -> None:
         """A (re)started autopilot that finds the vehicle flying: arm and hold where it is
         (the commander's view of the state is refreshed from ``E`` first: a valid estimate,
@@ -720,6 +851,8 @@ class Commander:
         self.R[:] = 0.0
         self.R[cl.R_POS:cl.R_POS + 3] = self._pos
         self.R[cl.R_VEL:cl.R_VEL + 3] = self._vel
+        self.yaw_sp_rad = float(E[cl.E_EUL + 2])  # holding the heading it has, too
+        self.R[cl.R_YAW] = self.yaw_sp_rad
         self._enter(Mode.HOLD)
         self.target = self._pos.copy()
         self.say(4, "autopilot (re)started in flight: holding position")
@@ -738,6 +871,8 @@ class Commander:
         self.shaper.reset(self._pos, self._vel if self.armed else (0, 0, 0))
 
     def _enter(self, mode: Mode, keep_target: bool = False) -> None:
+        if mode != Mode.ORBIT:
+            self.orbit = None
         if mode != Mode.OFFBOARD:
             self.trajectory = None
             self._offboard_vel = None
@@ -927,7 +1062,10 @@ class Commander:
         xy_speed, up_speed, land_speed = (self.speed_limits() if self.speed_cmd else
                                           (p.xy_speed_m_s, p.climb_speed_m_s, p.land_speed_m_s))
         vz = land_speed if self.landing else up_speed
-        self.shaper.step(self.target, dt_s, p.shaper_bandwidth_rad_s, xy_speed, vz)
+        if mode == Mode.ORBIT and self.orbit is not None:
+            self._orbit_update(dt_s, xy_speed, vz)
+        else:
+            self.shaper.step(self.target, dt_s, p.shaper_bandwidth_rad_s, xy_speed, vz)
         self.R[cl.R_POS:cl.R_POS + 3] = self.shaper.pos
         self.R[cl.R_VEL:cl.R_VEL + 3] = self.shaper.vel
         self.R[cl.R_ACC:cl.R_ACC + 3] = self.shaper.acc

@@ -546,10 +546,10 @@ def fly(conn: Connection, mission: Mission | None, opts: FlyOptions, console: Co
 #: PX4's custom_mode; HOLD and the short names are aliases.
 PX4_MODES = {"POSCTL": (3, 0), "AUTO.LOITER": (4, 3), "AUTO.TAKEOFF": (4, 2),
              "AUTO.MISSION": (4, 4), "AUTO.RTL": (4, 5), "AUTO.LAND": (4, 6),
-             "OFFBOARD": (6, 0)}
+             "OFFBOARD": (6, 0), "POSCTL.ORBIT": (3, 1)}
 _MODE_ALIASES = {"POSITION": "POSCTL", "HOLD": "AUTO.LOITER", "LOITER": "AUTO.LOITER",
                  "TAKEOFF": "AUTO.TAKEOFF", "MISSION": "AUTO.MISSION", "RTL": "AUTO.RTL",
-                 "LAND": "AUTO.LAND"}
+                 "LAND": "AUTO.LAND", "ORBIT": "POSCTL.ORBIT"}
 
 
 #: How long each operator command waits for its state by default (sim seconds).

@@ -74,6 +74,7 @@ VEHICLE_LINK_BASE_PORT = GCS_LINK_BASE_PORT  # qball-autopilot's own GCS-link po
 
 _PX4_MAIN = {1: "MANUAL", 2: "ALTCTL", 3: "POSCTL", 4: "AUTO", 5: "ACRO", 6: "OFFBOARD",
              7: "STABILIZED", 8: "RATTITUDE"}
+_PX4_POSCTL_SUB = {1: "ORBIT", 2: "SLOW"}
 _PX4_AUTO_SUB = {1: "READY", 2: "TAKEOFF", 3: "LOITER", 4: "MISSION", 5: "RTL", 6: "LAND",
                  8: "FOLLOW_TARGET", 9: "PRECLAND"}
 _LANDED = {0: "UNDEFINED", 1: "ON_GROUND", 2: "IN_AIR", 3: "TAKEOFF", 4: "LANDING"}
@@ -112,6 +113,8 @@ def px4_mode_name(custom_mode: int) -> str:
     name = _PX4_MAIN.get(main, f"mode {main}")
     if main == 4:
         return f"AUTO.{_PX4_AUTO_SUB.get(sub, sub)}"
+    if main == 3 and sub in _PX4_POSCTL_SUB:
+        return f"POSCTL.{_PX4_POSCTL_SUB[sub]}"
     return name if sub == 0 else f"{name}.{sub}"
 
 

@@ -174,7 +174,7 @@ class GcsClient:
         self.state.base_mode &= ~mavlink.MAV_MODE_FLAG_SAFETY_ARMED
 
     def set_mode(self, name: str) -> None:
-        """A PX4 mode by name: POSCTL, HOLD, TAKEOFF, MISSION, RTL, LAND, OFFBOARD (or the
+        """A PX4 mode by name: POSCTL, HOLD, TAKEOFF, MISSION, RTL, LAND, OFFBOARD, ORBIT (or the
         AUTO.* names)."""
         canonical = mode_from_name(name)
         main, sub = PX4_MODES[canonical]

@@ -614,7 +614,7 @@ class SitlStack(_Running):
 
     # --- waits (sim-time timeouts; NotAchieved) -------------------------------------------------
     def wait_mode(self, name: str, timeout_s: float = 10.0) -> float:
-        """Until the HEARTBEAT shows mode ``name`` (POSCTL, HOLD, TAKEOFF, MISSION, RTL,
+        """Until the HEARTBEAT shows mode ``name`` (POSCTL, HOLD, TAKEOFF, MISSION, RTL, ORBIT,
         LAND, OFFBOARD or the AUTO.* names); returns the sim time."""
         __tracebackhide__ = True  # pytest shows the test's line and the message
         self._res.check_running()

@@ -15,6 +15,7 @@ REQUEST_AUTOPILOT_CAPABILITIES (520), DO_FLIGHTTERMINATION (185: motors off, lat
 a restart or a reboot, as PX4), PREFLIGHT_REBOOT_SHUTDOWN (246: the reboot of the flight logic
 in place, disarmed only), DO_REPOSITION (192: fly to the position and HOLD there,
 NaN keeps a coordinate: QGC's PX4 "Pause", "Go to location", "Change altitude"; inside the
+geofence only), DO_ORBIT (34: fly a circle, ``_cmd_orbit``; the whole circle inside the
 geofence only), DO_SET_HOME (179: param1 1 below the vehicle, 0 at param5/6 -- COMMAND_LONG
 lat, lon; COMMAND_INT x, y degE7 in a GLOBAL or GLOBAL_TERRAIN frame -- within the mission
 limits' distance of the origin, on the ground whatever param7 says (home altitude = origin
@@ -43,7 +44,7 @@ both dialects are understood, with ``main = param2`` and ``sub = param3``:
    ``set_flight_mode(POSCTL)`` = (3, 0)).
 2. Otherwise (sub == 0 and param4..param7 finite, what pymavlink's ``set_mode`` and so
    MAVProxy send: zeros): ArduCopter numbers (``Mode.from_ardupilot``): 3 AUTO, 4 GUIDED,
-   5 LOITER, 6 RTL, 9 LAND, 0/2/16 position hold.
+   5 LOITER, 6 RTL, 7 CIRCLE (ORBIT), 9 LAND, 0/2/16 position hold.
 
 SET_MODE (11): custom_mode >= 65536 is the PX4 layout (main << 16 | sub << 24: PX4 main modes
 are >= 1, so such values are never ArduCopter numbers), smaller values are ArduCopter numbers
@@ -187,6 +188,7 @@ class Commands:
             mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: self._cmd_capabilities,
             mavlink.MAV_CMD_REQUEST_PROTOCOL_VERSION: self._cmd_protocol_version,
             mavlink.MAV_CMD_DO_REPOSITION: self._cmd_reposition,
+            mavlink.MAV_CMD_DO_ORBIT: self._cmd_orbit,
             mavlink.MAV_CMD_DO_SET_HOME: self._cmd_set_home,
             mavlink.MAV_CMD_DO_FLIGHTTERMINATION: self._cmd_terminate,
             mavlink.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN: self._cmd_reboot,
@@ -426,7 +428,7 @@ class Commands:
         in radians under the px4 identity, as PX4's navigator reads it and as MAVSDK's
         ``goto_location`` and QGC's PX4 plugin send it, in degrees under the generic identity
         (the MAVLink spec's unit). Inside the geofence only."""
-        c, origin = self.link.commander, self.link.origin
+        c = self.link.commander
         if not c.armed or c.landed == LandedState.ON_GROUND:
             return RESULT_DENIED, "reposition: not flying"
         speed = p[0] if math.isfinite(p[0]) and p[0] > 0.0 else None
@@ -434,32 +436,67 @@ class Commands:
             return RESULT_DENIED, "reposition: yaw (param4) must be finite or NaN"
         yaw_ned_rad = p[3] if self.link.px4 else math.radians(p[3])
         yaw_enu = yaw_ned_from_enu(yaw_ned_rad) if math.isfinite(p[3]) else None
-        if is_int:
-            lat = p[4] * 1e-7 if p[4] not in (0.0, float(0x7FFFFFFF)) else math.nan
-            lon = p[5] * 1e-7 if p[5] not in (0.0, float(0x7FFFFFFF)) else math.nan
-            frame = m.frame
-        else:
-            lat, lon, frame = p[4], p[5], mavlink.MAV_FRAME_GLOBAL  # COMMAND_LONG: AMSL
-        alt = p[6]
-        if any(math.isinf(v) for v in (lat, lon, alt)) or math.isnan(lat) != math.isnan(lon):
-            return RESULT_DENIED, "reposition: latitude and longitude both given or both NaN"
+        xy, z, why = self._position_of(p, m, is_int, "reposition")
+        if why:
+            return RESULT_DENIED, why
         pos = np.array(c.R[cl.R_POS:cl.R_POS + 3], dtype=float)  # where the reference is now
-        if not (math.isnan(lat) and math.isnan(alt)):
-            q = global_to_enu(lat if not math.isnan(lat) else origin[0],
-                              lon if not math.isnan(lon) else origin[1],
-                              alt if not math.isnan(alt) else 0.0, frame,
-                              origin, float(c.home_enu_m[2]))
-            if q is None:
-                return RESULT_DENIED, (f"reposition: frame {frame} unsupported or not a "
-                                       f"position on Earth")
-            if not math.isnan(lat):
-                pos[0:2] = q[0:2]
-            if not math.isnan(alt):
-                pos[2] = q[2]
+        if xy is not None:
+            pos[0:2] = xy
+        if z is not None:
+            pos[2] = z
         why = c.fence_violation(pos)
         if why:
             return RESULT_DENIED, f"reposition refused: {why}"
         return c.request_reposition(pos, yaw_enu, speed)
+
+    def _position_of(self, p, m, is_int: bool, what: str, frame_read: bool = True):
+        """A command's position (param5..7; COMMAND_INT x, y, z in its frame, COMMAND_LONG
+        latitude, longitude, AMSL altitude) in ENU about the origin: (x, y) or None, z or None
+        (NaN / INT32_MAX or 0 latitude and longitude, NaN altitude: not given) and "" or why
+        it is not a position. ``frame_read`` False: COMMAND_INT's frame is not read (x, y
+        degE7, z AMSL, as COMMAND_LONG's)."""
+        c, origin = self.link.commander, self.link.origin
+        if is_int:
+            lat = p[4] * 1e-7 if p[4] not in (0.0, float(0x7FFFFFFF)) else math.nan
+            lon = p[5] * 1e-7 if p[5] not in (0.0, float(0x7FFFFFFF)) else math.nan
+            frame = m.frame if frame_read else mavlink.MAV_FRAME_GLOBAL
+        else:
+            lat, lon, frame = p[4], p[5], mavlink.MAV_FRAME_GLOBAL  # COMMAND_LONG: AMSL
+        alt = p[6]
+        if any(math.isinf(v) for v in (lat, lon, alt)) or math.isnan(lat) != math.isnan(lon):
+            return None, None, f"{what}: latitude and longitude both given or both NaN"
+        if math.isnan(lat) and math.isnan(alt):
+            return None, None, ""
+        q = global_to_enu(lat if not math.isnan(lat) else origin[0],
+                          lon if not math.isnan(lon) else origin[1],
+                          alt if not math.isnan(alt) else 0.0, frame,
+                          origin, float(c.home_enu_m[2]))
+        if q is None:
+            return None, None, f"{what}: frame {frame} unsupported or not a position on Earth"
+        return (None if math.isnan(lat) else np.array(q[0:2], dtype=float),
+                None if math.isnan(alt) else float(q[2]), "")
+
+    def _cmd_orbit(self, p, m, is_int) -> tuple[int, str]:
+        """DO_ORBIT (34; MAVSDK's ``do_orbit``, QGC's "Orbit"): fly a circle (ORBIT).
+        param1 the radius (m; positive clockwise, NaN: the current or default one), param2
+        the tangential speed (m/s; NaN: the current or default one), param3 the yaw
+        behaviour (ORBIT_YAW_BEHAVIOUR; NaN: the current or front to the centre), param4 the
+        angle to orbit (rad; 0 or NaN: forever), param5..7 the centre as DO_REPOSITION's
+        position (NaN / INT32_MAX: the current centre, or where the vehicle is; NaN
+        altitude: its height). Under the px4 identity the altitude is AMSL and x, y degE7
+        whatever COMMAND_INT's frame says, as PX4 reads DO_ORBIT (MAVSDK's ``do_orbit`` sends
+        its absolute altitude in GLOBAL_RELATIVE_ALT); under the generic one the frame is
+        read. The whole circle inside the geofence only."""
+        c = self.link.commander
+        if math.isinf(p[2]) or (math.isfinite(p[2]) and p[2] != int(p[2])):
+            return RESULT_DENIED, "orbit: yaw behaviour (param3) must be 0-5 or NaN"
+        xy, z, why = self._position_of(p, m, is_int, "orbit", frame_read=not self.link.px4)
+        if why:
+            return RESULT_DENIED, why
+        return c.request_orbit(xy, z, p[0] if not math.isnan(p[0]) else None,
+                               p[1] if not math.isnan(p[1]) else None,
+                               int(p[2]) if math.isfinite(p[2]) else None,
+                               p[3] if not math.isnan(p[3]) else None)
 
     def _cmd_get_home(self, p, m, is_int) -> tuple[int, str]:
         self._followups = self.link.telemetry.msg_home_position()

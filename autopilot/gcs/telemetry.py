@@ -14,38 +14,42 @@ request is accepted (as PX4 accepts it) and flown at the control rate, and
 GET_MESSAGE_INTERVAL (510) reports the interval the stream is sent at
 (:meth:`Telemetry.effective_interval_s`); REQUEST_MESSAGE (512) sends one now):
 
-====================  ========  ==========================================================
-message               default   content
-====================  ========  ==========================================================
-HEARTBEAT             1 Hz      fixed; QUADROTOR, PX4 or GENERIC (identity), honest
-                                base_mode, PX4 custom_mode
-SYS_STATUS            1 Hz      sensors present/enabled/healthy (vision = estimate valid)
-ATTITUDE (+_QUAT.)    50 Hz     NED/FRD attitude and body rates
-LOCAL_POSITION_NED    30 Hz     position/velocity NED about the world origin
-GLOBAL_POSITION_INT   10 Hz     geodetic about ``origin`` (WGS-84, pymap3d), relative to home
-GPS_RAW_INT           5 Hz      the same position as a 3D fix with 12 satellites
-EXTENDED_SYS_STATE    2 Hz      landed state (commander)
-SERVO_OUTPUT_RAW      10 Hz     1000 + 1000 u µs for motors 1..4
-VFR_HUD               4 Hz      ground speed (also as airspeed), heading, throttle %, AMSL, climb
-MISSION_CURRENT       1 Hz      current item, total, state (also at once on a change)
-NAMED_VALUE_FLOAT     10 Hz     SWG_ALPHA, SWG_BETA (rad), ERR_X/Y/Z (m), DHAT_X/Y/Z (m/s^2),
-                                WNORM_X, SAT, ROPE (0 on ground, 1 taut, 2 slack): controller internals on the controller's own
-                                axes (x east, y north, z up, as in ``core.D``)
-HOME_POSITION         0.5 Hz    as PX4; also on request and at once whenever the home changes
-BATTERY_STATUS        0.5 Hz    the simulated battery (:mod:`autopilot.battery`): cell voltages,
-                                remaining %; current and consumption unknown (-1). SYS_STATUS
-                                carries its pack voltage and remaining % too
-ODOMETRY              off       (SET_MESSAGE_INTERVAL / REQUEST_MESSAGE, as PX4's normal mode)
-                                the estimate: LOCAL_NED position, attitude, body FRD velocity and
-                                rates, covariances unknown, estimator MOCAP, quality 100 (-1 lost)
-FLIGHT_INFORMATION    off       (as above; MAVSDK's Info asks for 1 Hz) flight_uuid = armings since
-                                start; UTC times 0 (unknown: no wall-clock date, as SYSTEM_TIME)
-GPS_GLOBAL_ORIGIN     off       on request and in answer to SET_GPS_GLOBAL_ORIGIN: the origin
-                                (``--origin``; fixed, a request to move it is refused by STATUSTEXT)
-AUTOPILOT_VERSION     off       on request; PROTOCOL_VERSION (300, MAVLink 2) on request
-STATUSTEXT            -         every commander message, every command refusal but of message
-                                intervals and requests (chunked > 50)
-====================  ========  ==========================================================
+======================  ========  ==========================================================
+message                 default   content
+======================  ========  ==========================================================
+HEARTBEAT               1 Hz      fixed; QUADROTOR, PX4 or GENERIC (identity), honest
+                                  base_mode, PX4 custom_mode
+SYS_STATUS              1 Hz      sensors present/enabled/healthy (vision = estimate valid)
+ATTITUDE (+_QUAT.)      50 Hz     NED/FRD attitude and body rates
+LOCAL_POSITION_NED      30 Hz     position/velocity NED about the world origin
+GLOBAL_POSITION_INT     10 Hz     geodetic about ``origin`` (WGS-84, pymap3d), relative to home
+GPS_RAW_INT             5 Hz      the same position as a 3D fix with 12 satellites
+EXTENDED_SYS_STATE      2 Hz      landed state (commander)
+SERVO_OUTPUT_RAW        10 Hz     1000 + 1000 u µs for motors 1..4
+VFR_HUD                 4 Hz      ground speed (also as airspeed), heading, throttle %, AMSL, climb
+MISSION_CURRENT         1 Hz      current item, total, state (also at once on a change)
+NAMED_VALUE_FLOAT       10 Hz     SWG_ALPHA, SWG_BETA (rad), ERR_X/Y/Z (m), DHAT_X/Y/Z (m/s^2),
+                                  WNORM_X, SAT, ROPE (0 on ground, 1 taut, 2 slack):
+                                  controller internals on the controller's own axes (x east,
+                                  y north, z up, as in ``core.D``)
+HOME_POSITION           0.5 Hz    as PX4; also on request and at once whenever the home changes
+BATTERY_STATUS          0.5 Hz    the simulated battery (:mod:`autopilot.battery`): cell voltages,
+                                  remaining %; current and consumption unknown (-1). SYS_STATUS
+                                  carries its pack voltage and remaining % too
+ORBIT_EXECUTION_STATUS  2 Hz      in ORBIT only: the circle's radius (positive clockwise), centre
+ODOMETRY                off       (SET_MESSAGE_INTERVAL / REQUEST_MESSAGE, as PX4's normal mode)
+                                  the estimate: LOCAL_NED position, attitude, body FRD velocity and
+                                  rates, covariances unknown, estimator MOCAP, quality 100 (-1 lost)
+FLIGHT_INFORMATION      off       (as above; MAVSDK's Info asks for 1 Hz) flight_uuid = armings
+                                  since start; UTC times 0 (unknown: no wall-clock date, as
+                                  SYSTEM_TIME)
+GPS_GLOBAL_ORIGIN       off       on request and in answer to SET_GPS_GLOBAL_ORIGIN: the origin
+                                  (``--origin``; fixed, a request to move it is refused by
+                                  STATUSTEXT)
+AUTOPILOT_VERSION       off       on request; PROTOCOL_VERSION (300, MAVLink 2) on request
+STATUSTEXT              -         every commander message, every command refusal but of message
+                                  intervals and requests (chunked > 50)
+======================  ========  ==========================================================
 
 The periodic messages (ATTITUDE, ATTITUDE_QUATERNION, LOCAL_POSITION_NED, GLOBAL_POSITION_INT,
 GPS_RAW_INT, SERVO_OUTPUT_RAW, NAMED_VALUE_FLOAT) are framed by a :mod:`struct` fast path that
@@ -105,6 +109,7 @@ VFR_HUD = mavlink.MAVLINK_MSG_ID_VFR_HUD
 PROTOCOL_VERSION = 300  # not in pymavlink's common dialect: framed by _ProtocolVersionSpec
 ODOMETRY = mavlink.MAVLINK_MSG_ID_ODOMETRY
 FLIGHT_INFORMATION = mavlink.MAVLINK_MSG_ID_FLIGHT_INFORMATION
+ORBIT_EXECUTION_STATUS = mavlink.MAVLINK_MSG_ID_ORBIT_EXECUTION_STATUS
 GPS_GLOBAL_ORIGIN = mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN
 BATTERY_STATUS = mavlink.MAVLINK_MSG_ID_BATTERY_STATUS
 INT16_MAX = 0x7FFF  # BATTERY_STATUS temperature: unknown
@@ -137,6 +142,7 @@ DEFAULT_INTERVALS_S: dict[int, float] = {
     ODOMETRY: -1.0,         # off, as in PX4's normal mode: on SET_MESSAGE_INTERVAL
     GPS_GLOBAL_ORIGIN: -1.0,  # on request (MAVSDK's get_gps_global_origin)
     FLIGHT_INFORMATION: -1.0,
+    ORBIT_EXECUTION_STATUS: 0.5,  # 2 Hz, in ORBIT only (QGC draws the circle from it)
 }
 
 #: NAMED_VALUE_FLOAT names and where they come from: ("E" estimate | "D" diagnostics, index)
@@ -270,6 +276,7 @@ class Telemetry:
             mavlink.MAVLINK_MSG_ID_SYSTEM_TIME: self.msg_system_time,
             ODOMETRY: self._msg_odometry,
             FLIGHT_INFORMATION: self._msg_flight_information,
+            ORBIT_EXECUTION_STATUS: self._msg_orbit_execution_status,
         }
 
     def due(self, t_s: float, wall_now_s: float) -> list:
@@ -545,6 +552,17 @@ class Telemetry:
         time_unix_usec 0 (a simulation has no wall-clock date). Also sent right after the
         COMMAND_ACK of an accepted arm, which dates the arming in a tlog."""
         return [self._tx.system_time_encode(0, self._time_boot_ms())]
+
+    def _msg_orbit_execution_status(self) -> list:
+        """ORBIT_EXECUTION_STATUS while in ORBIT (nothing otherwise): the radius (positive
+        clockwise) and the centre, GLOBAL frame (latitude, longitude 1e7 deg, AMSL m)."""
+        o = self.link.commander.orbit
+        if o is None:
+            return []
+        lat, lon, alt_mm = self._geodetic(o.center_enu_m)
+        return [self._tx.orbit_execution_status_encode(
+            self._time_usec(), o.signed_radius_m, mavlink.MAV_FRAME_GLOBAL, lat, lon,
+            alt_mm / 1000.0)]
 
     def msg_home_position(self) -> list:
         home = self.link.commander.home_enu_m

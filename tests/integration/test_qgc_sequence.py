@@ -20,7 +20,8 @@ and every answer is checked. The sequence follows QGC's own source (mavlink/qgro
    GPS_RAW_INT, ATTITUDE, VFR_HUD and HOME_POSITION;
 4. guided actions of ``PX4FirmwarePlugin``: take-off = NAV_TAKEOFF (COMMAND_LONG, param7 AMSL)
    *before* the arm, then COMPONENT_ARM_DISARM; pause = DO_REPOSITION with NaN position and
-   the CHANGE_MODE flag; Return / Land = the SET_MODE message with PX4's custom mode.
+   the CHANGE_MODE flag; orbit = DO_ORBIT (COMMAND_INT, GLOBAL frame, AMSL); Return / Land =
+   the SET_MODE message with PX4's custom mode.
 
 Every wait is bounded in wall time; the processes are killed at teardown.
 """
@@ -181,12 +182,27 @@ def test_qgc_connection_sequence_fly_view_and_guided_actions(stack, ground_stati
     gcs.wait_hover(-1.0, 40.0, tol=0.08)
     gcs.wait_type("HEARTBEAT", 10.0, lambda m: px4_mode(m.custom_mode) == "AUTO.LOITER")
 
-    # 4b. pause: DO_REPOSITION with NaN position and CHANGE_MODE -> Hold
+    # 4b. Orbit as QGC's Vehicle::guidedModeOrbit sends it to a vehicle with COMMAND_INT: the
+    # GLOBAL frame (AMSL), the radius in param1, NaN speed, yaw and orbits; a centre 1 m north
+    # of where it hovers (1e-5 deg of latitude: 1.11 m). The map draws the circle from
+    # ORBIT_EXECUTION_STATUS
+    here = gcs.wait_type("GLOBAL_POSITION_INT", 5.0)
+    gcs.send(M.MAVLink_command_int_message(1, 1, M.MAV_FRAME_GLOBAL, M.MAV_CMD_DO_ORBIT, 0, 1,
+                                           1.0, NAN, NAN, NAN, here.lat + 100, here.lon,
+                                           here.alt * 1e-3))
+    ack = gcs.wait_type("COMMAND_ACK", 5.0, lambda m: m.command == M.MAV_CMD_DO_ORBIT)
+    assert ack.result == ACCEPTED, gcs.texts[-3:]
+    gcs.wait_type("HEARTBEAT", 5.0, lambda m: px4_mode(m.custom_mode) == "POSCTL.ORBIT")
+    st = gcs.wait_type("ORBIT_EXECUTION_STATUS", 5.0)
+    assert st.radius == 1.0 and (st.x, st.y) == (here.lat + 100, here.lon)
+    assert st.frame == M.MAV_FRAME_GLOBAL and abs(st.z - here.alt * 1e-3) < 0.01
+
+    # 4c. pause: DO_REPOSITION with NaN position and CHANGE_MODE -> Hold (the orbit ends)
     assert gcs.command(M.MAV_CMD_DO_REPOSITION, -1, M.MAV_DO_REPOSITION_FLAGS_CHANGE_MODE, 0,
                        NAN, NAN, NAN, NAN) == ACCEPTED
     gcs.wait_type("HEARTBEAT", 5.0, lambda m: px4_mode(m.custom_mode) == "AUTO.LOITER")
 
-    # 4c. Return: the SET_MODE message with PX4's AUTO_RTL, base mode as QGC builds it; the
+    # 4d. Return: the SET_MODE message with PX4's AUTO_RTL, base mode as QGC builds it; the
     # vehicle is home, so it lands and disarms
     base = (gcs.last["HEARTBEAT"].base_mode & ~M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED) \
         | M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED

@@ -66,7 +66,9 @@ def px4_mode(custom_mode: int) -> str:
     if main == 4:
         assert sub in PX4_AUTO_SUB, f"custom_mode {custom_mode:#x}: AUTO sub mode {sub}?"
         return f"AUTO.{PX4_AUTO_SUB[sub]}"
-    assert sub == 0, f"custom_mode {custom_mode:#x}: sub mode {sub} outside AUTO"
+    if main == 3 and sub == 1:  # PX4_CUSTOM_SUB_MODE_POSCTL_ORBIT
+        return "POSCTL.ORBIT"
+    assert sub == 0, f"custom_mode {custom_mode:#x}: sub mode {sub} outside AUTO, ORBIT"
     return PX4_MAIN[main]
 
 

@@ -15,6 +15,7 @@ from __future__ import annotations
 import asyncio
 import math
 import time
+import numpy as np
 
 import pytest
 
@@ -430,3 +431,49 @@ def test_mavsdk_review_flows_flight_info_odometry_geofence_goto_yaw_and_reboot(s
             assert later.flight_uid >= 1
 
     run(scenario(), 150.0)
+
+
+def test_mavsdk_do_orbit_flies_the_circle_about_its_centre(stack_factory):
+    """MAVSDK's ``do_orbit`` (DO_ORBIT with the centre's latitude, longitude and AMSL
+    altitude): the vehicle circles the centre at the radius, clockwise for MAVSDK's positive
+    radius, facing the centre; ``hold`` ends it."""
+    from mavsdk.asyncio.plugins.action import OrbitYawBehavior
+    from qball_common.geodesy import DEFAULT_ORIGIN, enu_to_geodetic, geodetic_to_enu
+
+    stack = stack_factory()
+
+    async def scenario():
+        async with Client(stack.client_port) as c:
+            await c.hold_at_1_m()
+            pos = await call(c.telemetry.position())
+            e0, n0, _ = geodetic_to_enu(pos.latitude_deg, pos.longitude_deg,
+                                        pos.absolute_altitude_m, DEFAULT_ORIGIN)
+            lat, lon, alt = enu_to_geodetic((e0, n0 + 1.0, 1.0), DEFAULT_ORIGIN)  # 1 m north
+            await call(c.action.do_orbit(1.0, 0.5,
+                                         OrbitYawBehavior.HOLD_FRONT_TO_CIRCLE_CENTER,
+                                         float(lat), float(lon), float(alt)))
+            await asyncio.sleep(0.5)
+            # MAVSDK shows PX4's POSCTL.ORBIT as POSCTL
+            assert await call(c.telemetry.flight_mode()) == FlightMode.POSCTL
+            samples = []
+            deadline = time.monotonic() + 25.0  # 12 s of sim time at --speed 1 and more
+            while time.monotonic() < deadline and len(samples) < 40:
+                p = await call(c.telemetry.position_velocity_ned())
+                h = await call(c.telemetry.heading())
+                samples.append((p.position.north_m, p.position.east_m, p.velocity.north_m_s,
+                                p.velocity.east_m_s, h.heading_deg))
+                await asyncio.sleep(0.3)
+            await call(c.action.hold())
+            await until(c.telemetry.flight_mode, lambda m: m == FlightMode.HOLD, 5.0, "HOLD")
+            return np.array(samples), (n0 + 1.0, e0)
+
+    samples, (cn, ce) = run(scenario(), 120.0)
+    late = samples[len(samples) // 2:]  # after the approach and the ramp
+    dn, de = late[:, 0] - cn, late[:, 1] - ce
+    assert np.max(np.abs(np.hypot(dn, de) - 1.0)) < 0.1
+    # clockwise seen from above: in ENU (east, north), r x v < 0
+    assert np.all(de * late[:, 2] - dn * late[:, 3] < 0.0)
+    # facing the centre: the heading (from north, clockwise) of the line to it
+    to_centre = np.degrees(np.arctan2(-de, -dn)) % 360.0
+    off = (late[:, 4] - to_centre + 180.0) % 360.0 - 180.0
+    assert np.max(np.abs(off)) < 15.0
