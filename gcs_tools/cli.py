@@ -2,7 +2,7 @@
 
     qball-gcs mission spiral|show|validate|upload|download|clear|set-current ...
     qball-gcs fly [MISSION]          arm, (take off,) fly the mission, land
-    qball-gcs arm|disarm|takeoff ALT|land|rtl|hold|mode NAME   one operator command
+    qball-gcs arm|disarm|takeoff ALT|land|rtl|hold|mode NAME|orbit RADIUS   one operator command
     qball-gcs wind set|gust|show     the simulator's wind, through its sim-control endpoint
     qball-gcs monitor [--once]       a live one-screen view of the vehicle
     qball-gcs report LOG.tlog        error table and figures of a recorded flight
@@ -117,7 +117,40 @@ _OPERATOR = (
      "until the vehicle is in AUTO.RTL (or already in AUTO.LAND)"),
     ("hold", "hold the position (PX4 Hold, AUTO.LOITER)", "until the vehicle is in AUTO.LOITER"),
     ("mode", "switch to a PX4 flight mode", "until the vehicle reports the mode"),
+    ("orbit", "fly a circle of RADIUS m (MAV_CMD_DO_ORBIT; positive clockwise seen from above)",
+     "until the vehicle is in POSCTL.ORBIT"),
 )
+
+
+def _orbit_options(p) -> None:
+    """``qball-gcs orbit``'s arguments (gcs_tools.fly.OrbitRequest)."""
+    from gcs_tools.fly import ORBIT_YAW
+    p.add_argument("radius", type=_signed_radius, metavar="RADIUS",
+                   help="m, positive clockwise, negative counter-clockwise (as MAVLink's "
+                        "param1); the vehicle takes 0.5-100 m")
+    p.add_argument("--speed", type=_positive, default=None, metavar="M_S",
+                   help="tangential speed, m/s (default: the current orbit's, or the "
+                        "vehicle's 0.5)")
+    p.add_argument("--around", type=ca.float_in(-1e4, 1e4), nargs=2, default=None,
+                   metavar=("EAST", "NORTH"),
+                   help="the centre, m east and north of home (default: where the vehicle "
+                        "is, or the current orbit's centre)")
+    p.add_argument("--alt", type=ca.float_in(0.0, mission_limits.ALT_MAX_M, lo_open=True),
+                   default=None, metavar="ALT", help="height above home, m (default: as now)")
+    p.add_argument("--turns", type=_positive, default=None, metavar="N",
+                   help="times round, then hold (default: until told otherwise)")
+    p.add_argument("--yaw", choices=tuple(ORBIT_YAW), default="centre",
+                   help="facing the centre (default), keeping the heading, or along the circle")
+
+
+def _signed_radius(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not math.isfinite(value) or value == 0.0:
+        raise argparse.ArgumentTypeError(f"must be a finite number of metres, not 0: {text!r}")
+    return value
 
 
 def _operator_parsers(sub, link, quiet) -> None:
@@ -139,7 +172,9 @@ def _operator_parsers(sub, link, quiet) -> None:
         elif name == "mode":
             p.add_argument("mode", type=_mode_name, metavar="NAME",
                            help=f"one of {', '.join(PX4_MODES)} (any case; HOLD, RTL, LAND, "
-                                f"MISSION, POSITION also work)")
+                                f"MISSION, POSITION, ORBIT also work)")
+        elif name == "orbit":
+            _orbit_options(p)
         _wait_options(p, what, OPERATOR_WAIT_S[name])
 
 
@@ -996,10 +1031,17 @@ def cmd_operator(args) -> int:
     with _vehicle(args) as conn:
         console = Console(quiet=args.quiet, bar=False)
         try:
-            operator_command(conn, args.command, console, alt_m=getattr(args, "alt", None),
+            orbit = None
+            if args.command == "orbit":
+                from gcs_tools.fly import OrbitRequest
+                orbit = OrbitRequest(args.radius, args.speed,
+                                     tuple(args.around) if args.around else None, args.alt,
+                                     args.turns, args.yaw)
+            operator_command(conn, args.command, console,
+                             alt_m=getattr(args, "alt", None) if orbit is None else None,
                              mode=getattr(args, "mode", None),
                              force=getattr(args, "force", False), wait=args.wait,
-                             timeout_s=args.wait_timeout)
+                             timeout_s=args.wait_timeout, orbit=orbit)
         except KeyboardInterrupt:  # only the wait is cut short: say where the vehicle is
             st = conn.state
             print(f"{PROG}: interrupted while waiting; the vehicle goes on as commanded "

@@ -29,7 +29,7 @@ from qball_common.mavwire import mavlink  # the MAVLink 2 dialect, set up once
 
 from qball_common.geodesy import GeoOrigin
 from gcs_tools.mavclient import (CommandRejected, Connection, GcsError, LinkTimeout,
-                                 command_long, result_name)
+                                 command_int, command_long, result_name)
 from gcs_tools.mission_client import MISSION_PATIENCE_S, download_mission, upload_mission
 from gcs_tools.missionfile import (Mission, MissionItem, command_name, item_position_enu_m)
 from qball_common.wording import counted
@@ -37,7 +37,7 @@ from qball_common.wording import counted
 __all__ = ["FlyOptions", "FlightResult", "MissionInterrupted", "Console", "wait_until", "wait_sim", "arm",
            "takeoff", "start_mission", "follow_mission", "land_and_disarm", "fly",
            "estimate_duration_s", "PX4_MODES", "OPERATOR_WAIT_S", "mode_from_name",
-           "operator_command",
+           "operator_command", "OrbitRequest", "ORBIT_YAW",
            "make_safe"]
 
 _ARM = mavlink.MAV_CMD_COMPONENT_ARM_DISARM
@@ -554,7 +554,71 @@ _MODE_ALIASES = {"POSITION": "POSCTL", "HOLD": "AUTO.LOITER", "LOITER": "AUTO.LO
 
 #: How long each operator command waits for its state by default (sim seconds).
 OPERATOR_WAIT_S = {"arm": 5.0, "disarm": 5.0, "takeoff": FlyOptions.takeoff_timeout_s,
-                   "land": FlyOptions.land_timeout_s, "rtl": 5.0, "hold": 5.0, "mode": 5.0}
+                   "land": FlyOptions.land_timeout_s, "rtl": 5.0, "hold": 5.0, "mode": 5.0,
+                   "orbit": 5.0}
+
+#: ``qball-gcs orbit --yaw``: name -> ORBIT_YAW_BEHAVIOUR
+ORBIT_YAW = {"centre": 0, "heading": 1, "tangent": 3}
+
+
+@dataclass(frozen=True)
+class OrbitRequest:
+    """``qball-gcs orbit``: a DO_ORBIT. ``radius_m`` signed as MAVLink's (positive clockwise
+    seen from above); ``around_en_m`` the centre east and north of home, m (None: the
+    vehicle's position, or the current centre when orbiting); ``alt_m`` the height above home
+    (None: as now); ``turns`` how many times round (None: forever)."""
+    radius_m: float
+    speed_m_s: float | None = None
+    around_en_m: tuple[float, float] | None = None
+    alt_m: float | None = None
+    turns: float | None = None
+    yaw: str = "centre"
+
+
+def _home_deg_m(conn: Connection) -> tuple[float, float, float]:
+    """The vehicle's home (latitude, longitude deg, altitude m AMSL): its HOME_POSITION, asked
+    for by REQUEST_MESSAGE. LinkTimeout when none comes."""
+    def is_home(m) -> bool:
+        return m.get_msgId() == mavlink.MAVLINK_MSG_ID_HOME_POSITION and conn.from_target(m)
+
+    r = command_long(conn, mavlink.MAV_CMD_REQUEST_MESSAGE,
+                     (float(mavlink.MAVLINK_MSG_ID_HOME_POSITION),))
+    m = conn.wait(is_home, 3.0) if r == mavlink.MAV_RESULT_ACCEPTED else None
+    if m is None:
+        raise LinkTimeout(f"no HOME_POSITION from the vehicle ({result_name(r)}): the centre "
+                          f"and the height are counted from home")
+    return m.latitude * 1e-7, m.longitude * 1e-7, m.altitude / 1000.0
+
+
+def _send_orbit(conn: Connection, o: OrbitRequest, console: Console) -> None:
+    """DO_ORBIT as COMMAND_INT in the GLOBAL frame (latitude, longitude degE7, AMSL: read the
+    same way under both identities), the centre and the height counted from the vehicle's
+    home (HOME_POSITION)."""
+    st = conn.state
+    int32_max = 0x7FFFFFFF
+    x = y = int32_max
+    z = math.nan
+    if o.around_en_m is not None or o.alt_m is not None:
+        lat, lon, alt = _home_deg_m(conn)
+        if o.around_en_m is not None:
+            import pymap3d
+            c_lat, c_lon, _ = pymap3d.enu2geodetic(o.around_en_m[0], o.around_en_m[1], 0.0,
+                                                   lat, lon, alt, deg=True)
+            x, y = int(round(float(c_lat) * 1e7)), int(round(float(c_lon) * 1e7))
+        if o.alt_m is not None:
+            z = alt + o.alt_m
+    sweep = math.nan if o.turns is None else 2.0 * math.pi * o.turns
+    speed = math.nan if o.speed_m_s is None else o.speed_m_s
+    what = (f"orbit {abs(o.radius_m):g} m {'clockwise' if o.radius_m > 0 else 'counter-clockwise'}"
+            + (f" at {o.speed_m_s:g} m/s" if o.speed_m_s is not None else ""))
+    st0 = st.statustext_count
+    r = command_int(conn, mavlink.MAV_CMD_DO_ORBIT, mavlink.MAV_FRAME_GLOBAL,
+                    (o.radius_m, speed, float(ORBIT_YAW[o.yaw]), sweep), x, y, z)
+    if r != mavlink.MAV_RESULT_ACCEPTED:
+        raise CommandRejected(f"{what}: the vehicle answered {_refusal(conn, st0, r)}", r)
+    conn.drain(0.05)
+    texts = conn.statustexts_since(st0)
+    console.line(f"{what}: {result_name(r)}" + (f" ({'; '.join(texts)})" if texts else ""))
 
 
 def mode_from_name(text: str) -> str:
@@ -590,9 +654,9 @@ def _mode_params(name: str) -> tuple[float, ...]:
 def operator_command(conn: Connection, action: str, console: Console, *,
                      alt_m: float | None = None, mode: str | None = None, force: bool = False,
                      wait: bool = True, timeout_s: float | None = None,
-                     opts: FlyOptions | None = None) -> None:
+                     opts: FlyOptions | None = None, orbit: OrbitRequest | None = None) -> None:
     """One operator command (``arm``, ``disarm``, ``takeoff``, ``land``, ``rtl``, ``hold``,
-    ``mode``): sends it, prints the COMMAND_ACK result (CommandRejected with the vehicle's
+    ``mode``, ``orbit``): sends it, prints the COMMAND_ACK result (CommandRejected with the vehicle's
     STATUSTEXT reason on a refusal) and, with ``wait``, waits in sim time (at most
     ``timeout_s``) for the state it asked for: armed / disarmed, the take-off altitude, the
     touchdown and disarm, the mode."""
@@ -628,6 +692,10 @@ def operator_command(conn: Connection, action: str, console: Console, *,
         name = "AUTO.LOITER" if action == "hold" else mode_from_name(mode or "")
         _send(conn, mavlink.MAV_CMD_DO_SET_MODE, _mode_params(name), f"mode {name}", console)
         target, cond = f"mode {name}", lambda: st.mode == name
+    elif action == "orbit":
+        assert orbit is not None
+        _send_orbit(conn, orbit, console)
+        target, cond = "mode POSCTL.ORBIT", lambda: st.mode == "POSCTL.ORBIT"
     else:
         raise ValueError(action)
     if not wait:

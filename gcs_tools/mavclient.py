@@ -62,7 +62,8 @@ __all__ = [
     "GcsError", "InputError", "LinkTimeout", "CommandRejected", "ParamRejected",
     "Endpoint", "parse_endpoint", "vehicle_endpoint", "sim_endpoint",
     "Connection", "VehicleState", "StatustextAssembler", "px4_mode_name", "result_name",
-    "command_long", "param_set", "param_read", "param_read_message", "param_list",
+    "command_long", "command_int", "param_set", "param_read", "param_read_message",
+    "param_list",
     "param_table", "NoSuchParam", "same_param_value",
     "request_interval", "GCS_SYSID", "GCS_COMPID",
 ]
@@ -686,9 +687,27 @@ def command_long(conn: Connection, command: int, params: Sequence[float] = (), *
     Re-sent (``confirmation`` + 1) after ``timeout_s`` without an ACK, ``retries`` times;
     IN_PROGRESS keeps waiting. LinkTimeout when no ACK comes at all."""
     p = [float(v) for v in params] + [0.0] * (7 - len(params))
+    return _command(conn, command, lambda confirmation: conn.mav.command_long_encode(
+        conn.target_system, conn.target_component, command, confirmation, *p[:7]),
+        timeout_s, retries)
+
+
+def command_int(conn: Connection, command: int, frame: int, params: Sequence[float],
+                x: int, y: int, z: float, *, timeout_s: float = 1.0, retries: int = 3) -> int:
+    """Send COMMAND_INT (``params`` param1..4; ``x``, ``y`` degE7 or as ``frame`` says, ``z``)
+    to the target and return the MAV_RESULT of its COMMAND_ACK, as :func:`command_long`
+    (COMMAND_INT has no confirmation field: a re-send is the same message)."""
+    p = [float(v) for v in params] + [0.0] * (4 - len(params))
+    msg = conn.mav.command_int_encode(conn.target_system, conn.target_component, frame,
+                                      command, 0, 0, *p[:4], int(x), int(y), float(z))
+    return _command(conn, command, lambda confirmation: msg, timeout_s, retries)
+
+
+def _command(conn: Connection, command: int, make, timeout_s: float, retries: int) -> int:
+    """Send ``make(confirmation)`` until its COMMAND_ACK comes (the retry loop of
+    :func:`command_long` and :func:`command_int`)."""
     for confirmation in range(retries + 1):
-        conn.send(conn.mav.command_long_encode(conn.target_system, conn.target_component,
-                                               command, confirmation, *p[:7]))
+        conn.send(make(confirmation))
         deadline = time.monotonic() + timeout_s
         while True:
             m = conn.wait(lambda m: (m.get_msgId() == mavlink.MAVLINK_MSG_ID_COMMAND_ACK

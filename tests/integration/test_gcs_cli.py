@@ -41,6 +41,7 @@ from gcs_tools import mission_client
 from qball_common.proctree import ChildProcess
 from gcs_tools.fly import Console, FlyOptions, arm, takeoff, wait_until
 from gcs_tools.missionfile import load_mission
+from qball_common.geodesy import DEFAULT_ORIGIN, geodetic_to_enu
 
 REPO = Path(__file__).resolve().parents[2]
 MISSIONS = REPO / "missions"
@@ -1567,3 +1568,54 @@ def test_paper_flight_starts_again_when_a_chosen_free_port_was_taken(tmp_path, m
     rep = json.loads((tmp_path / "table.json").read_text())
     assert rep["flight"]["items_reached"] == rep["flight"]["nav_items"] > 0
     assert not rep["verdict"]["failed"], rep["verdict"]["reasons"]
+
+
+def test_qball_gcs_orbit_flies_a_circle_about_a_point_beside_the_vehicle(procs, tmp_path):
+    """``qball-gcs orbit 1 --speed 0.5 --around 0 1``: DO_ORBIT (COMMAND_INT, GLOBAL frame)
+    about a point 1 m north of home (where the vehicle armed); it answers ACCEPTED, waits for
+    POSCTL.ORBIT, and the vehicle then flies the circle clockwise at the radius. A radius the
+    vehicle refuses exits 1 with its reason."""
+    stack = Stack(procs, tmp_path, speed="2")
+    wait_stack_up(stack)
+    console = Console(quiet=True)
+    opts = FlyOptions()
+    with mc.Connection(mc.parse_endpoint(stack.vehicle)) as conn:
+        conn.connect(10.0)
+        arm(conn, opts, console)
+        takeoff(conn, 1.0, opts, console)
+        r = run_cli("orbit", "1", "--speed", "0.5", "--around", "0", "1", "--connect",
+                    stack.vehicle_link)
+        assert r.returncode == 0, r.stdout + r.stderr
+        assert "orbit 1 m clockwise at 0.5 m/s: ACCEPTED" in r.stdout, r.stdout
+        assert "mode POSCTL.ORBIT at sim t = " in r.stdout, r.stdout
+        # the centre the vehicle flies about (ORBIT_EXECUTION_STATUS): 1 m north of home, the
+        # origin here, at the height it had
+        st = conn.wait(lambda m: m.get_type() == "ORBIT_EXECUTION_STATUS", 5.0)
+        assert st is not None and st.radius == 1.0
+        ce, cn, cu = geodetic_to_enu(st.x * 1e-7, st.y * 1e-7, st.z, DEFAULT_ORIGIN)
+        assert (ce, cn) == pytest.approx((0.0, 1.0), abs=1e-3)
+        assert cu == pytest.approx(1.0, abs=0.1)
+        t0 = conn.state.sim_time_s
+        wait_until(conn, lambda: conn.state.sim_time_s - t0 >= 12.0, 60.0, "12 s more", opts)
+        radius, turn = [], []
+        t1 = conn.state.sim_time_s
+        while conn.state.sim_time_s - t1 < 6.0:
+            conn.drain(0.1)
+            (e, n, z), (ve, vn, _) = conn.state.pos_enu_m, conn.state.vel_enu_m_s
+            radius.append(math.hypot(e - ce, n - cn))
+            turn.append((e - ce) * vn - (n - cn) * ve)
+        assert conn.state.mode == "POSCTL.ORBIT"
+        assert max(abs(v - 1.0) for v in radius) < 0.08, radius
+        assert all(v < 0.0 for v in turn)  # clockwise seen from above
+        r = run_cli("orbit", "0.2", "--connect", stack.vehicle_link)
+        assert r.returncode == 1
+        assert "DENIED: orbit: radius 0.2 m, not within 0.5-100 m" in r.stderr, r.stderr
+        # the other way round, 1.5 m above home, about the same centre (none given)
+        r = run_cli("orbit", "-1", "--alt", "1.5", "--connect", stack.vehicle_link)
+        assert r.returncode == 0, r.stdout + r.stderr
+        st = conn.wait(lambda m: m.get_type() == "ORBIT_EXECUTION_STATUS" and m.radius < 0,
+                       5.0)
+        assert st is not None and st.radius == -1.0
+        assert geodetic_to_enu(st.x * 1e-7, st.y * 1e-7, st.z, DEFAULT_ORIGIN) == \
+            pytest.approx((0.0, 1.0, 1.5), abs=1e-3)
+    stack.stop()
