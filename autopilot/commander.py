@@ -11,7 +11,9 @@ decode for any autopilot type:
 ============  ===================  ==========================================================
 mode          PX4 (main, sub)      behaviour
 ============  ===================  ==========================================================
-POSITION      POSCTL (3, 0)        hold the position where the mode was entered
+POSITION      POSCTL (3, 0)        hold the position where the mode was entered; with
+                                   MANUAL_CONTROL sticks, fly at their velocity
+                                   (:meth:`Commander.manual_input`)
 HOLD          AUTO.LOITER (4, 3)   same (PX4's "Hold")
 TAKEOFF       AUTO.TAKEOFF (4, 2)  climb to the takeoff altitude above home, then HOLD
 MISSION       AUTO.MISSION (4, 4)  fly the uploaded mission (mission executor); its NAV_LAND
@@ -233,6 +235,14 @@ SP_REFUSED = "refused"  # out of range or outside the fence: ignored
 
 TrajectoryFn = Callable[[float, np.ndarray], None]  # (t_s, out R) -> fills the reference
 
+#: MANUAL_CONTROL sticks in POSITION (PX4's POSCTL): each axis in [-1, 1] beyond the
+#: deadzone is a fraction of the speed limits (MPC_XY_VEL_MAX forward/right, MPC_Z_VEL_MAX_UP
+#: up, MPC_LAND_SPEED down) or of MANUAL_YAW_RATE; sticks older than MANUAL_TIMEOUT_S of sim
+#: time count as centred (the vehicle brakes and holds where it stops)
+MANUAL_DEADZONE = 0.05
+MANUAL_TIMEOUT_S = 0.5
+MANUAL_YAW_RATE = math.radians(90.0)  # rad/s at full yaw stick
+
 
 @dataclass
 class Commander:
@@ -266,6 +276,10 @@ class Commander:
         self._offboard_sp: tuple | None = None
         self._offboard_vel: np.ndarray | None = None  # OFFBOARD's velocity axes (NaN: others)
         self._offboard_yaw_rate: float | None = None  # OFFBOARD's yaw rate, rad/s ENU
+        #: the last MANUAL_CONTROL sticks (forward, right, up, yaw right, each in [-1, 1])
+        #: and their sim time; None: none yet (POSITION then holds as without sticks)
+        self._sticks: tuple[float, float, float, float] | None = None
+        self._sticks_t_s = -math.inf
         self._takeoff_alt_m: float | None = None  # TAKEOFF selected while disarmed
         #: DO_CHANGE_SPEED's speeds (m/s) until the disarm, by kind ("xy", "up", "land"):
         #: the flight's, not the parameters' (:meth:`change_speed`, :meth:`speed_limits`)
@@ -694,13 +708,49 @@ class Commander:
         if yaw_rad is not None:
             self.yaw_sp_rad = yaw_rad
 
+    def manual_input(self, forward: float, right: float, up: float, yaw_right: float) -> None:
+        """MANUAL_CONTROL sticks (each clipped to [-1, 1]; ``up`` 0 is hover throttle), flown
+        in POSITION as PX4's POSCTL flies them: velocities in the heading's frame, a yaw rate
+        (module constants ``MANUAL_*``); in other modes they change nothing."""
+        self._sticks = tuple(min(1.0, max(-1.0, float(v)))
+                             for v in (forward, right, up, yaw_right))
+        self._sticks_t_s = self._t_s
+
+    def _manual_update(self, t_s: float, dt_s: float) -> None:
+        """POSITION with sticks: the target leads at the stick velocity (the offboard velocity
+        loop, inside the fence and above home); centred or stale sticks brake to a stop."""
+        fresh = t_s - self._sticks_t_s <= MANUAL_TIMEOUT_S
+        fwd, right, up, yaw = (self._sticks if fresh else (0.0, 0.0, 0.0, 0.0))
+
+        def shaped(v: float) -> float:  # the deadzone, the rest rescaled to [0, 1]
+            return 0.0 if abs(v) <= MANUAL_DEADZONE else \
+                math.copysign((abs(v) - MANUAL_DEADZONE) / (1.0 - MANUAL_DEADZONE), v)
+
+        fwd, right, up, yaw = shaped(fwd), shaped(right), shaped(up), shaped(yaw)
+        xy_max, up_max, down_max = (self.speed_limits() if self.speed_cmd else
+                                    (self.params.xy_speed_m_s, self.params.climb_speed_m_s,
+                                     self.params.land_speed_m_s))
+        psi = float(self._eul[2])
+        c, s = math.cos(psi), math.sin(psi)
+        v = np.array([fwd * c + right * s, fwd * s - right * c, 0.0]) * xy_max
+        h = math.hypot(v[0], v[1])
+        if h > xy_max:
+            v[0:2] *= xy_max / h
+        v[2] = up * (up_max if up > 0.0 else down_max)
+        self._velocity_target(v)
+        if yaw != 0.0:  # (yaw right: clockwise seen from above, ENU yaw decreasing)
+            y = self.yaw_sp_rad - yaw * MANUAL_YAW_RATE * dt_s
+            self.yaw_sp_rad = math.atan2(math.sin(y), math.cos(y))
+
     def _offboard_velocity_target(self) -> None:
-        """OFFBOARD axes under velocity control: the target leads the shaper by what makes it
-        move at the setpoint velocity (3 v / w: its jerk is then 3 w^2 (v_sp - v) - 3 w a, a
-        well-damped velocity loop; at v_sp = 0 it brakes to a stop), kept inside the geofence
-        and above home (a velocity cannot fly the vehicle out of the fence or into the
-        ground: it stops at the boundary)."""
-        v = self._offboard_vel
+        self._velocity_target(self._offboard_vel)
+
+    def _velocity_target(self, v: np.ndarray) -> None:
+        """Axes under velocity control (finite ``v``, ENU m/s): the target leads the shaper
+        by what makes it move at that velocity (3 v / w: its jerk is then 3 w^2 (v_sp - v) -
+        3 w a, a well-damped velocity loop; at v_sp = 0 it brakes to a stop), kept inside the
+        geofence and above home (a velocity cannot fly the vehicle out of the fence or into
+        the ground: it stops at the boundary)."""
         w = self.params.shaper_bandwidth_rad_s
         lead = np.where(np.isfinite(v), self.shaper.pos + 3.0 * np.nan_to_num(v) / w,
                         self.target)
@@ -1053,6 +1103,8 @@ class Commander:
                     and t_s - self._landed_since > p.landed_disarm_s:
                 self._disarm("landed: disarmed")
                 return self.R
+        if mode == Mode.POSITION and self._sticks is not None:
+            self._manual_update(t_s, dt_s)
         if mode == Mode.OFFBOARD:
             if self._offboard_vel is not None:
                 self._offboard_velocity_target()

@@ -10,7 +10,13 @@ axis whose position is used flies to it, one whose position is ignored and veloc
 at that velocity (inside the fence, above home), one with neither holds; a yaw rate (yaw
 ignored, yaw rate used) turns the heading setpoint; acceleration fields
 are checked but not used (acceleration alone is refused), and a setpoint that uses no field
-at all (yaw included) is refused. SET_ATTITUDE_TARGET (attitude or rate setpoints) is refused. They must name our system exactly. Counted in the link's
+at all (yaw included) is refused. SET_ATTITUDE_TARGET (attitude or rate setpoints) is refused. They must name our system exactly.
+
+MANUAL_CONTROL (a joystick: QGC's virtual one, MAVSDK's ``ManualControl``) is read as PX4
+reads it: x forward and y right in [-1000, 1000], z the throttle in [0, 1000] (500 hover:
+up = z / 500 - 1), r yaw right; INT16_MAX marks an axis not given (centred). The commander
+flies the sticks in POSITION only (:meth:`~autopilot.commander.Commander.manual_input`).
+It must name our system exactly. Counted in the link's
 ``stats``: ``sp_applied``, ``sp_held`` (another mode), ``sp_refused`` (non-finite, absurd,
 outside the fence, another frame; also counted in ``rx_rejected``). A refusal goes out as a
 STATUSTEXT of at most 50 characters, at most one per ``SP_TEXT_INTERVAL_S`` wall second (the
@@ -118,7 +124,19 @@ class Offboard:
         self._sp_refused_quiet = 0  # refusals since then that got no STATUSTEXT
         self.handlers = {"SET_POSITION_TARGET_LOCAL_NED": self._on_set_position_target,
                          "SET_POSITION_TARGET_GLOBAL_INT": self._on_set_position_target,
-                         "SET_ATTITUDE_TARGET": self._on_set_attitude_target}
+                         "SET_ATTITUDE_TARGET": self._on_set_attitude_target,
+                         "MANUAL_CONTROL": self._on_manual_control}
+
+    def _on_manual_control(self, m) -> None:
+        if m.target != self.link.sysid:
+            self.link.stats["rx_ignored"] += 1
+            return
+
+        def axis(v: int, centre: float = 0.0) -> float:
+            return centre if v == 0x7FFF else v / 1000.0
+
+        up = axis(m.z, 0.5) * 2.0 - 1.0
+        self.link.commander.manual_input(axis(m.x), axis(m.y), up, axis(m.r))
 
     def _on_set_attitude_target(self, m) -> None:
         """Attitude and rate setpoints are not flown (AUTOPILOT_VERSION does not claim

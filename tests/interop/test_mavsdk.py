@@ -477,3 +477,69 @@ def test_mavsdk_do_orbit_flies_the_circle_about_its_centre(stack_factory):
     to_centre = np.degrees(np.arctan2(-de, -dn)) % 360.0
     off = (late[:, 4] - to_centre + 180.0) % 360.0 - 180.0
     assert np.max(np.abs(off)) < 15.0
+
+
+def test_mavsdk_manual_control_flies_the_sticks_in_position_control(stack_factory):
+    """MAVSDK's ``ManualControl``: sticks sent (MANUAL_CONTROL), then
+    ``start_position_control`` (POSCTL): full forward stick flies the vehicle along its heading
+    at the ground speed limit (MPC_XY_VEL_MAX 1 m/s), centred sticks stop it and it holds
+    there; the throttle above centre climbs."""
+    from mavsdk.asyncio.plugins.manual_control import ManualControlAsync
+
+    stack = stack_factory()
+
+    async def scenario():
+        async with Client(stack.client_port) as c:
+            await c.hold_at_1_m()
+            manual = ManualControlAsync(c.system)
+            sticks = [0.0, 0.0, 0.5, 0.0]  # x forward, y right, z throttle (0.5 hover), r
+
+            async def joystick():
+                while True:
+                    await call(manual.set_manual_control_input(*sticks))
+                    await asyncio.sleep(0.05)
+
+            stick_task = asyncio.create_task(joystick())
+            try:
+                await asyncio.sleep(0.5)
+                await call(manual.start_position_control())
+                await until(c.telemetry.flight_mode, lambda m: m == FlightMode.POSCTL, 5.0,
+                            "POSCTL")
+                heading = math.radians((await call(c.telemetry.heading())).heading_deg)
+                p0 = (await call(c.telemetry.position_velocity_ned())).position
+                sticks[0] = 1.0
+
+                def along(pv) -> float:
+                    return ((pv.position.north_m - p0.north_m) * math.cos(heading)
+                            + (pv.position.east_m - p0.east_m) * math.sin(heading))
+
+                # (sim time runs faster than the wall here: wait for the distance, not a time;
+                # the speed limit is reached within about 1.5 m)
+                pv = await until(c.telemetry.position_velocity_ned,
+                                 lambda pv: along(pv) > 2.0, 30.0, "2 m along the heading")
+                speed_along = (pv.velocity.north_m_s * math.cos(heading)
+                               + pv.velocity.east_m_s * math.sin(heading))
+                sticks[0] = 0.0
+                await asyncio.sleep(4.0)
+                p1 = (await call(c.telemetry.position_velocity_ned())).position
+                await asyncio.sleep(2.0)
+                p2 = (await call(c.telemetry.position_velocity_ned())).position
+                sticks[2] = 1.0  # full throttle: climb
+                await asyncio.sleep(2.0)
+                p3 = (await call(c.telemetry.position_velocity_ned())).position
+                sticks[2] = 0.5
+            finally:
+                stick_task.cancel()
+            await call(c.action.land())
+            await until(c.telemetry.armed, lambda a: a is False, 40.0, "disarmed")
+            return heading, speed_along, p0, p1, p2, p3
+
+    heading, speed_along, p0, p1, p2, p3 = run(scenario(), 120.0)
+    moved = ((p1.north_m - p0.north_m) * math.cos(heading)
+             + (p1.east_m - p0.east_m) * math.sin(heading))
+    across = (-(p1.north_m - p0.north_m) * math.sin(heading)
+              + (p1.east_m - p0.east_m) * math.cos(heading))
+    assert speed_along == pytest.approx(1.0, abs=0.15)  # the ground speed limit
+    assert moved > 2.0 and abs(across) < 0.3
+    assert math.hypot(p2.north_m - p1.north_m, p2.east_m - p1.east_m) < 0.1  # it holds
+    assert p2.down_m - p3.down_m > 0.3  # it climbed
