@@ -816,10 +816,12 @@ class Commander:
             r, clockwise = abs(float(radius_m)), radius_m > 0.0
         if speed_m_s is None:
             v = cur.requested_speed_m_s if cur is not None else orb.SPEED_DEFAULT_M_S
-        elif not math.isfinite(speed_m_s) or speed_m_s <= 0.0:
-            return RESULT_DENIED, f"orbit: velocity {speed_m_s:g} m/s, not above 0"
+        elif not math.isfinite(speed_m_s) or speed_m_s == 0.0:
+            return RESULT_DENIED, f"orbit: velocity {speed_m_s:g} m/s, not finite and not 0"
         else:
-            v = float(speed_m_s)
+            v = abs(float(speed_m_s))
+            if speed_m_s < 0.0:  # as PX4: a negative speed turns the other way
+                clockwise = not clockwise
         if yaw_behaviour is None or yaw_behaviour == orb.YAW_UNCHANGED:
             yb = cur.yaw_behaviour if cur is not None else orb.YAW_FRONT_TO_CENTER
         elif yaw_behaviour not in orb.YAW_NAMES:
@@ -842,13 +844,20 @@ class Commander:
         why = self.orbit_fence_violation(centre, r)
         if why:
             return RESULT_DENIED, f"orbit refused: {why}"
+        height = float(centre[2] - self.home_enu_m[2])
+        if height < orb.MIN_HEIGHT_M:
+            return RESULT_DENIED, (f"orbit: {height:.2f} m above home, below "
+                                   f"{orb.MIN_HEIGHT_M:g} m")
         xy_limit = self.speed_limits()[0] if self.speed_cmd else self.params.xy_speed_m_s
         flown = orb.max_speed_m_s(r, xy_limit)
         new = orb.Orbit(centre, r, clockwise, min(v, flown), yb, sweep, requested_speed_m_s=v)
         if cur is not None and new.same_circle(cur):
             new.continue_from(cur)
             new.swept_rad = cur.swept_rad if sweep == cur.sweep_rad else 0.0
-            new.initial_yaw_rad = cur.initial_yaw_rad
+            # a heading to hold is the one the command finds (MAVLink: "when message
+            # received"), unless the behaviour stays as it was
+            new.initial_yaw_rad = (cur.initial_yaw_rad if yb == cur.yaw_behaviour
+                                   else self.yaw_sp_rad)
         else:
             new.initial_yaw_rad = self.yaw_sp_rad
             self._enter(Mode.ORBIT, keep_target=True)
@@ -877,7 +886,7 @@ class Commander:
             self.target = np.array([pos[0], pos[1], o.center_enu_m[2]])
             self.shaper.step(self.target, dt_s, w, math.inf, up_speed)
             self.shaper.pos[0:2], self.shaper.vel[0:2], self.shaper.acc[0:2] = pos, vel, acc
-        self.yaw_sp_rad = o.yaw_rad(self.shaper.pos, self.yaw_sp_rad)
+        self.yaw_sp_rad = o.yaw_step_rad(self.shaper.pos, self.yaw_sp_rad, dt_s)
         if o.done:
             self.say(6, "orbit: done, holding")
             self.R[cl.R_POS:cl.R_POS + 3] = self.shaper.pos
@@ -931,10 +940,11 @@ class Commander:
             self._takeoff_alt_m = None
         if not keep_target and mode in (Mode.POSITION, Mode.HOLD, Mode.LAND):
             self.target = self._pos.copy()
-            if mode == Mode.LAND and self.armed:
-                # as PX4, land at the stop point: where braking from the reference's velocity
-                # ends. The shaper, restarted below from (R pos, R vel) with no acceleration,
-                # reaches R pos + 2 v / w without overshoot or coming back
+            if self.armed and (mode == Mode.LAND or self.landed != LandedState.ON_GROUND):
+                # as PX4, land (and in the air hold) at the stop point: where braking from the
+                # reference's velocity ends. The shaper, restarted below from (R pos, R vel)
+                # with no acceleration, reaches R pos + 2 v / w without overshoot or coming
+                # back (PX4's Loiter brakes to its stop point too)
                 w = self.params.shaper_bandwidth_rad_s
                 self.target[0:2] = (self.R[cl.R_POS:cl.R_POS + 2]
                                     + 2.0 * self.R[cl.R_VEL:cl.R_VEL + 2] / w)
@@ -977,6 +987,7 @@ class Commander:
         self._end_mission_landing()  # a no-op after the touchdown, which reached the item
         self._final_descent = False
         self.armed = False
+        self.orbit = None  # (ORBIT_EXECUTION_STATUS stops with it)
         # the next arming is a new flight even when it comes before the next update (a
         # ground station that re-arms at once): its auto-disarm starts from "never off the
         # ground" (update sees armings as edges of this flag)

@@ -18,8 +18,10 @@ How it is flown (the commander calls :meth:`Orbit.entry_point` and :meth:`Orbit.
    position ``c + r (cos theta, sin theta)``, velocity ``r theta' t`` and acceleration
    ``r theta'' t - r theta'^2 n`` (``t`` the tangent, ``n`` the outward normal): the
    centripetal acceleration is fed forward.
-3. **Sweep.** With ``sweep_rad`` > 0 (param4: the angle to orbit), the orbit ends once the
-   phase has turned that far; the commander then holds where the orbit left it.
+3. **Sweep.** With ``sweep_rad`` > 0 (param4: the angle to orbit), the phase rate ramps down
+   (the same filter, toward 0) once what is left of the sweep is what that ramp-down turns
+   through, so the vehicle comes to rest on the circle that far round; the commander then
+   holds there.
 
 A new command with the same centre and radius keeps the phase and ramps to its speed and
 direction; another centre or radius starts a new approach from the current reference.
@@ -32,7 +34,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 __all__ = ["Orbit", "RADIUS_DEFAULT_M", "RADIUS_MIN_M", "RADIUS_MAX_M", "SPEED_DEFAULT_M_S",
-           "ACC_MAX_M_S2", "RAMP_W_RAD_S", "YAW_FRONT_TO_CENTER", "YAW_INITIAL_HEADING",
+           "ACC_MAX_M_S2", "RAMP_W_RAD_S", "MIN_HEIGHT_M", "YAW_RATE_MAX_RAD_S", "YAW_FRONT_TO_CENTER", "YAW_INITIAL_HEADING",
            "YAW_UNCONTROLLED", "YAW_FRONT_TANGENT", "YAW_RC_CONTROLLED", "YAW_UNCHANGED",
            "max_speed_m_s"]
 
@@ -41,6 +43,10 @@ RADIUS_MIN_M = 0.5  # tighter than this the rope's swing and the position loop's
 RADIUS_MAX_M = 100.0  # (the geofence about home is the tighter bound in practice)
 SPEED_DEFAULT_M_S = 0.5  # tangential, a DO_ORBIT without a velocity
 ACC_MAX_M_S2 = 1.0  # centripetal: the speed is at most sqrt(ACC_MAX_M_S2 radius)
+MIN_HEIGHT_M = 0.5  # above home: lower, the payload (0.4 m rope) drags on the ground
+#: the yaw setpoint turns at most this fast (PX4's MPC_YAWRAUTO_MAX), or 1.5 times the
+#: orbit's own turn rate when that is faster (facing the centre or along the circle)
+YAW_RATE_MAX_RAD_S = math.radians(45.0)
 RAMP_W_RAD_S = 1.5  # bandwidth of the phase-rate filter (critically damped)
 ARRIVED_M = 0.02  # the approach ends with the shaper this close to the entry point
 ARRIVED_M_S = 0.05  # and this slow
@@ -83,6 +89,7 @@ class Orbit:
     rate_rad_s: float = 0.0
     rate_dot_rad_s2: float = 0.0
     swept_rad: float = 0.0
+    stopping: bool = False  # the sweep's ramp-down has begun
     #: what the reference was off the circle when the approach ended (position, velocity,
     #: x y), decayed from then on (:meth:`step`), and the time since, s
     residue_m: np.ndarray = field(default_factory=lambda: np.zeros(2))
@@ -109,7 +116,8 @@ class Orbit:
 
     @property
     def done(self) -> bool:
-        return self.sweep_rad > 0.0 and self.swept_rad >= self.sweep_rad
+        """A sweep flown: braked to rest on the circle."""
+        return self.stopping and abs(self.rate_rad_s) * self.radius_m < 1e-3
 
     def same_circle(self, other: "Orbit") -> bool:
         return (bool(np.allclose(self.center_enu_m, other.center_enu_m, rtol=0.0, atol=1e-3))
@@ -126,14 +134,17 @@ class Orbit:
 
     def entry_point(self, pos_enu_m, heading_enu_rad: float) -> np.ndarray:
         """The point of the circle nearest ``pos_enu_m`` (x, y), at the orbit's height; from
-        the centre itself, the point ahead along ``heading_enu_rad`` (fixed at the first
-        call, so that the target does not turn with the vehicle)."""
+        the centre itself, the point behind along ``heading_enu_rad`` when the vehicle is to
+        face the centre (it backs out, already facing it: no turn), else ahead (fixed at the
+        first call, so that the target does not turn with the vehicle)."""
         d = np.asarray(pos_enu_m, dtype=float)[0:2] - self.center_enu_m[0:2]
         n = math.hypot(d[0], d[1])
         if n > 1e-3:
             self.entry_dir = d / n
         elif not self.entry_fixed:
-            self.entry_dir = np.array([math.cos(heading_enu_rad), math.sin(heading_enu_rad)])
+            back = -1.0 if self.yaw_behaviour == YAW_FRONT_TO_CENTER else 1.0
+            self.entry_dir = back * np.array([math.cos(heading_enu_rad),
+                                              math.sin(heading_enu_rad)])
         self.entry_fixed = True
         out = self.center_enu_m.copy()
         out[0:2] += self.radius_m * self.entry_dir
@@ -162,10 +173,14 @@ class Orbit:
         """Advance the phase by ``dt_s`` on the circle: the reference's horizontal position,
         velocity and acceleration (ENU x, y)."""
         w = RAMP_W_RAD_S
+        if self.sweep_rad > 0.0 and not self.stopping:
+            # what a ramp-down from (rate, rate') to rest turns through: 2 rate / w + rate' / w^2
+            to_stop = abs(2.0 * self.rate_rad_s / w + self.rate_dot_rad_s2 / (w * w))
+            self.stopping = self.sweep_rad - self.swept_rad <= to_stop
+        target = 0.0 if self.stopping else self.target_rate_rad_s
         # the phase rate: critically damped toward the target rate (exact enough at the
         # control rate: w dt = 0.006)
-        rate_ddot = w * w * (self.target_rate_rad_s - self.rate_rad_s) \
-            - 2.0 * w * self.rate_dot_rad_s2
+        rate_ddot = w * w * (target - self.rate_rad_s) - 2.0 * w * self.rate_dot_rad_s2
         self.rate_dot_rad_s2 += rate_ddot * dt_s
         rate_new = self.rate_rad_s + self.rate_dot_rad_s2 * dt_s
         dtheta = 0.5 * (self.rate_rad_s + rate_new) * dt_s
@@ -187,6 +202,15 @@ class Orbit:
             vel = vel + (b - w * (a + b * s_)) * e
             acc = acc + (w * w * (a + b * s_) - 2.0 * w * b) * e
         return pos, vel, acc
+
+    def yaw_step_rad(self, ref_pos_enu_m, yaw_sp_rad: float, dt_s: float) -> float:
+        """The next yaw setpoint: toward :meth:`yaw_rad`, at most
+        :data:`YAW_RATE_MAX_RAD_S` (or 1.5 times the orbit's turn rate) of turn per second,
+        so that a new behaviour or the start of the orbit never steps the heading."""
+        want = self.yaw_rad(ref_pos_enu_m, yaw_sp_rad)
+        limit = max(YAW_RATE_MAX_RAD_S, 1.5 * abs(self.target_rate_rad_s)) * dt_s
+        turn = min(limit, max(-limit, _wrap(want - yaw_sp_rad)))
+        return _wrap(yaw_sp_rad + turn)
 
     def yaw_rad(self, ref_pos_enu_m, current_yaw_rad: float) -> float:
         """The yaw setpoint (ENU) at the reference position for the yaw behaviour."""

@@ -472,7 +472,8 @@ class Commands:
                           alt if not math.isnan(alt) else 0.0, frame,
                           origin, float(c.home_enu_m[2]))
         if q is None:
-            return None, None, f"{what}: frame {frame} unsupported or not a position on Earth"
+            return None, None, (f"{what}: ({lat:.7g}, {lon:.7g}) in frame {frame}: not a "
+                                f"position on Earth or the frame unsupported")
         return (None if math.isnan(lat) else np.array(q[0:2], dtype=float),
                 None if math.isnan(alt) else float(q[2]), "")
 

@@ -556,8 +556,9 @@ class Telemetry:
     def _msg_orbit_execution_status(self) -> list:
         """ORBIT_EXECUTION_STATUS while in ORBIT (nothing otherwise): the radius (positive
         clockwise) and the centre, GLOBAL frame (latitude, longitude 1e7 deg, AMSL m)."""
-        o = self.link.commander.orbit
-        if o is None:
+        c = self.link.commander
+        o = c.orbit
+        if o is None or c.mode != Mode.ORBIT or not c.armed:
             return []
         lat, lon, alt_mm = self._geodetic(o.center_enu_m)
         return [self._tx.orbit_execution_status_encode(

@@ -110,6 +110,7 @@ def test_do_orbit_as_command_int_and_its_defaults(identity):
             # ArduCopter's CIRCLE (7), as MAVProxy's "mode circle" sends it, from HOLD: about a
             # centre one default radius ahead
             assert air.commander.request_mode(Mode.HOLD)[0] == RESULT_ACCEPTED
+            air.step(1500)  # (the bench's reference climbs to its estimate's 1 m first)
             result, _ = air.command(M.MAV_CMD_DO_SET_MODE,
                                     M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 7)
             assert result == RESULT_ACCEPTED and air.commander.mode == Mode.ORBIT
@@ -121,7 +122,7 @@ def test_do_orbit_as_command_int_and_its_defaults(identity):
 @pytest.mark.parametrize("params, reason", [
     ((1.0, 0.5, NAN, NAN, *_geo(5.5, 0.0)[0:2], ORIGIN[2] + 1.0), "GF_MAX_HOR_DIST"),
     ((0.1, 0.5, NAN, NAN, NAN, NAN, NAN), "radius 0.1 m"),
-    ((1.0, -2.0, NAN, NAN, NAN, NAN, NAN), "velocity -2 m/s"),
+    ((1.0, 0.0, NAN, NAN, NAN, NAN, NAN), "velocity 0 m/s"),
     ((1.0, 0.5, 9.0, NAN, NAN, NAN, NAN), "yaw behaviour 9 unknown"),
     ((1.0, 0.5, 1.5, NAN, NAN, NAN, NAN), "yaw behaviour (param3) must be 0-5 or NaN"),
     ((1.0, 0.5, NAN, NAN, NAN, 8.5, NAN), "latitude and longitude both given"),

@@ -120,8 +120,9 @@ def test_a_speed_beyond_the_limits_is_flown_at_the_limit_and_said():
 @pytest.mark.parametrize("args, reason", [
     ((None, None, 0.2, None), "radius 0.2 m, not within 0.5-100 m"),
     ((None, None, math.inf, None), "radius inf m"),
-    ((None, None, 1.0, -1.0), "velocity -1 m/s, not above 0"),
+    ((None, None, 1.0, math.inf), "velocity inf m/s, not finite and not 0"),
     ((None, None, 1.0, 0.0), "velocity 0 m/s"),
+    ((None, 0.3, 1.0, None), "0.30 m above home, below 0.5 m"),
     ((np.array([5.5, 0.0]), None, 1.0, None), "GF_MAX_HOR_DIST"),  # 6.5 m from home
     ((None, 7.0, 1.0, None), "GF_MAX_VER_DIST"),
     ((np.array([math.nan, 0.0]), None, 1.0, None), "centre not finite"),
@@ -154,7 +155,9 @@ def test_yaw_front_to_the_centre_and_along_the_circle():
     d = centre - rows[-1, 0:2]
     assert rows[-1, cl.R_YAW] == pytest.approx(math.atan2(d[1], d[0]), abs=1e-9)
     c.request_orbit(None, None, None, None, orb.YAW_FRONT_TANGENT)
-    t, rows = _fly(c, E, t, 1.0)
+    t, rows = _fly(c, E, t, 3.0)  # (a quarter turn at 45 deg/s at most: 2 s)
+    yaw_rates = np.abs(np.angle(np.exp(1j * np.diff(rows[:, cl.R_YAW])))) / DT_S
+    assert np.max(yaw_rates) <= max(orb.YAW_RATE_MAX_RAD_S, 1.5 * 0.5 / 1.0) + 1e-9
     v = rows[-1, cl.R_VEL:cl.R_VEL + 2]
     assert rows[-1, cl.R_YAW] == pytest.approx(math.atan2(v[1], v[0]), abs=1e-6)
     yaw = rows[-1, cl.R_YAW]
@@ -174,13 +177,12 @@ def test_a_sweep_ends_in_hold_at_the_stop_point_and_the_reference_stays_continuo
     t, rows = _fly(c, E, 0.0, 20.0)
     assert c.mode == Mode.HOLD and c.orbit is None
     assert any(text == "orbit: done, holding" for _, text in c.messages)
+    # it braked on the circle: at rest half a turn on, on the circle (not off along a tangent)
+    assert rows[-1, 0:2] == pytest.approx([2.0, 0.0], abs=0.01)
     jumps = np.linalg.norm(np.diff(rows[:, cl.R_POS:cl.R_POS + 3], axis=0), axis=1)
     assert np.max(jumps) < 0.5 * DT_S * 1.01  # never faster than the orbit's speed
     vjumps = np.linalg.norm(np.diff(rows[:, cl.R_VEL:cl.R_VEL + 3], axis=0), axis=1)
     assert np.max(vjumps) < 0.01
-    # it came to rest about half a turn on from where it joined the circle (clockwise from
-    # (0, 0): the far side, near (2, 0)), within the braking distance
-    assert rows[-1, 0:2] == pytest.approx([2.0, 0.0], abs=0.6)
     assert np.hypot(*rows[-1, cl.R_VEL:cl.R_VEL + 2]) < 1e-3
 
 
@@ -235,3 +237,58 @@ def test_a_new_home_that_leaves_part_of_the_circle_outside_its_geofence_is_refus
     result, why = c.request_set_home([-2.0, 0.0, 0.0])
     assert result == RESULT_DENIED and "orbit outside its geofence" in why, why
     assert c.request_set_home([0.5, 0.0, 0.0])[0] == RESULT_ACCEPTED
+
+
+def test_an_orbit_about_the_vehicle_itself_facing_the_centre_backs_out_without_turning():
+    # (found by review: the entry ahead, then the turn to face the centre, kicked the payload
+    # to 45 deg) the vehicle backs out to the circle already facing its centre, and the yaw
+    # setpoint never turns faster than the limit
+    c, E = _hovering(yaw_rad=0.3)
+    c.yaw_sp_rad = 0.3
+    assert c.request_orbit(None, None, 1.0, 0.5)[0] == RESULT_ACCEPTED
+    t, rows = _fly(c, E, 0.0, 2.5)  # (the approach)
+    back = -rows[-1, 0:2] @ np.array([math.cos(0.3), math.sin(0.3)])
+    assert back > 0.8 and not c.orbit.on_circle
+    t, more = _fly(c, E, t, 6.0)
+    assert c.orbit.on_circle
+    # facing the centre all along: the yaw follows the bearing, no flip
+    assert np.max(np.abs(rows[:, cl.R_YAW] - 0.3)) < math.radians(1.0)
+    yaw_rates = np.abs(np.angle(np.exp(1j * np.diff(more[:, cl.R_YAW])))) / DT_S
+    assert np.max(yaw_rates) <= orb.YAW_RATE_MAX_RAD_S + 1e-9
+
+
+def test_hold_initial_heading_is_the_heading_when_the_command_arrives():
+    c, E = _hovering()
+    c.request_orbit(np.array([1.0, 0.0]), None, 1.0, 0.5, orb.YAW_FRONT_TO_CENTER)
+    t, _ = _fly(c, E, 0.0, 12.0)
+    yaw_now = c.yaw_sp_rad
+    assert abs(yaw_now) > 0.3  # (it has turned with the orbit)
+    c.request_orbit(None, None, None, None, orb.YAW_INITIAL_HEADING)
+    _, rows = _fly(c, E, t, 3.0)
+    assert np.allclose(rows[:, cl.R_YAW], yaw_now)
+
+
+def test_a_negative_speed_turns_the_other_way_as_px4():
+    c, E = _hovering()
+    assert c.request_orbit(np.array([1.0, 0.0]), None, 1.0, -0.5)[0] == RESULT_ACCEPTED
+    assert not c.orbit.clockwise and c.orbit.speed_m_s == pytest.approx(0.5)
+
+
+def test_a_disarm_ends_the_orbit_and_its_status():
+    c, E = _hovering()
+    c.request_orbit(np.array([1.0, 0.0]), None, 1.0, 0.5)
+    assert c.request_arm(False, force=True)[0] == RESULT_ACCEPTED
+    assert c.orbit is None and c.mode == Mode.POSITION
+
+
+def test_hold_selected_in_an_orbit_brakes_to_the_stop_point_without_coming_back():
+    c, E = _hovering()
+    c.request_orbit(np.array([1.0, 0.0]), None, 1.0, 0.8)
+    t, rows = _fly(c, E, 0.0, 15.0)
+    v0 = rows[-1, cl.R_VEL:cl.R_VEL + 2].copy()
+    assert np.linalg.norm(v0) > 0.7
+    assert c.request_mode(Mode.HOLD)[0] == RESULT_ACCEPTED
+    _, rows = _fly(c, E, t, 8.0)
+    along = rows[:, cl.R_VEL:cl.R_VEL + 2] @ v0
+    assert np.min(along) > -1e-6  # never back toward where HOLD was selected
+    assert np.linalg.norm(rows[-1, cl.R_VEL:cl.R_VEL + 2]) < 1e-3
