@@ -762,25 +762,6 @@ def test_the_local_cluster_listens_on_loopback_only_and_not_on_8787():
     assert 8787 not in {port for _, port in listening}
 
 
-_RECORDS_ITS_INSTANCE = '''
-import os
-
-
-class C:
-    """Records the process its instance is made in."""
-
-    name = "records"
-
-    def __init__(self):
-        with open(os.environ["QBALL_TEST_PID_FILE"], "a") as f:
-            f.write(f"{os.getpid()}\\n")
-
-    def reset(self, params):
-        pass
-
-    def step(self, t_s, est, ref, dt_s):
-        raise NotImplementedError
-'''
 
 
 def test_grid_validation_checks_a_controller_of_ones_own_in_a_process_of_its_own(
@@ -790,8 +771,10 @@ def test_grid_validation_checks_a_controller_of_ones_own_in_a_process_of_its_own
     load is a GridError with the reason."""
     import os
 
+    from tests.unit.test_experiment_tables import RECORDS_ITS_INSTANCE
+
     ctl = tmp_path / "records.py"
-    ctl.write_text(_RECORDS_ITS_INSTANCE, encoding="utf-8")
+    ctl.write_text(RECORDS_ITS_INSTANCE, encoding="utf-8")
     pids = tmp_path / "pids.txt"
     monkeypatch.setenv("QBALL_TEST_PID_FILE", str(pids))
     validate_grid(grid_from_dict({"controllers": ["rbf", f"{ctl}:C"]}))

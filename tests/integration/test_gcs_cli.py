@@ -23,6 +23,7 @@ bounded in count and wall time.
 from __future__ import annotations
 
 from qball_common.net import free_udp_ports  # noqa: E402
+import contextlib
 import json
 import math
 import os
@@ -170,6 +171,19 @@ def wait_stack_up(stack: Stack) -> None:
                 for p in (stack.sitl_proc, stack.ap_proc):
                     assert p.proc.poll() is None, f"{p.name} died:\n{p.text()}"
     raise AssertionError("the stack did not come up")
+
+
+@contextlib.contextmanager
+def hovering_at_1_m(stack: Stack):
+    """The stack up and a ground station of its own connected, the vehicle armed and hovering
+    at 1 m: yields (the connection, the fly options, the arming's sim time)."""
+    wait_stack_up(stack)
+    console, opts = Console(quiet=True), FlyOptions()
+    with mc.Connection(mc.parse_endpoint(stack.vehicle)) as conn:
+        conn.connect(10.0)
+        t_arm = arm(conn, opts, console)
+        takeoff(conn, 1.0, opts, console)
+        yield conn, opts, t_arm
 
 
 class HilAutopilot:
@@ -1245,13 +1259,7 @@ def test_gust_from_qball_gcs_raises_the_tracking_error_and_the_controller_recove
     # 5 s of wall time for its start, even on a loaded machine), the vehicle hovering at 1 m in
     # calm air
     stack = Stack(procs, tmp_path, speed="3")
-    wait_stack_up(stack)
-    console = Console(quiet=True)
-    opts = FlyOptions()
-    with mc.Connection(mc.parse_endpoint(stack.vehicle)) as conn:
-        conn.connect(10.0)
-        t_arm = arm(conn, opts, console)
-        takeoff(conn, 1.0, opts, console)
+    with hovering_at_1_m(stack) as (conn, opts, t_arm):
         # the payload's lift-off swing has settled ~10 s after the climb
         assert conn.state.sim_time_s - t_arm < 6.0, "started too late for a gust at 20 s"
         # When qball-gcs triggers a 4 m/s gust from the east at flight time 20 s (the
@@ -1576,13 +1584,7 @@ def test_qball_gcs_orbit_flies_a_circle_about_a_point_beside_the_vehicle(procs, 
     POSCTL.ORBIT, and the vehicle then flies the circle clockwise at the radius. A radius the
     vehicle refuses exits 1 with its reason."""
     stack = Stack(procs, tmp_path, speed="2")
-    wait_stack_up(stack)
-    console = Console(quiet=True)
-    opts = FlyOptions()
-    with mc.Connection(mc.parse_endpoint(stack.vehicle)) as conn:
-        conn.connect(10.0)
-        arm(conn, opts, console)
-        takeoff(conn, 1.0, opts, console)
+    with hovering_at_1_m(stack) as (conn, opts, _):
         r = run_cli("orbit", "1", "--speed", "0.5", "--around", "0", "1", "--connect",
                     stack.vehicle_link)
         assert r.returncode == 0, r.stdout + r.stderr

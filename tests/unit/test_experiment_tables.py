@@ -349,7 +349,7 @@ def test_a_diverged_flight_exits_1_and_still_writes_the_outputs(tmp_path, monkey
     assert summary["run"]["seeds"] == 5
 
 
-_RECORDS_ITS_INSTANCE = '''
+RECORDS_ITS_INSTANCE = '''
 import os
 import threading
 
@@ -382,7 +382,7 @@ def test_the_paper_command_checks_a_controller_of_ones_own_in_a_process_of_its_o
     import threading
 
     ctl = tmp_path / "records.py"
-    ctl.write_text(_RECORDS_ITS_INSTANCE, encoding="utf-8")
+    ctl.write_text(RECORDS_ITS_INSTANCE, encoding="utf-8")
     pids = tmp_path / "pids.txt"
     monkeypatch.setenv("QBALL_TEST_PID_FILE", str(pids))
     not_a_dir = tmp_path / "file"

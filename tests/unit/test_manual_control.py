@@ -15,6 +15,7 @@ import pytest
 from autopilot.commander import (MANUAL_TIMEOUT_S, MANUAL_YAW_RATE, RESULT_ACCEPTED,
                                  Commander, Mode)
 from autopilot.control import layout as cl
+from tests.unit.test_orbit import fly_perfectly
 
 DT_S = 0.004
 
@@ -33,17 +34,8 @@ def _position_mode(yaw_rad: float = 0.0) -> tuple[Commander, np.ndarray]:
 def _fly(c, E, t, seconds, sticks=None):
     """Step ``seconds`` (sticks re-sent every step when given, as a 250 Hz joystick would be
     at worst); the estimate follows the reference. Returns the time and the references."""
-    rows = []
-    for _ in range(int(round(seconds / DT_S))):
-        if sticks is not None:
-            c.manual_input(*sticks)
-        t += DT_S
-        R = c.update(t, DT_S, E, True)
-        E[cl.E_POS:cl.E_POS + 3] = R[cl.R_POS:cl.R_POS + 3]
-        E[cl.E_VEL:cl.E_VEL + 3] = R[cl.R_VEL:cl.R_VEL + 3]
-        E[cl.E_EUL + 2] = R[cl.R_YAW]
-        rows.append(R.copy())
-    return t, np.array(rows)
+    send = None if sticks is None else (lambda: c.manual_input(*sticks))
+    return fly_perfectly(c, E, t, seconds, send)
 
 
 def test_full_forward_stick_flies_along_the_heading_at_the_ground_speed_limit():

@@ -32,11 +32,15 @@ def _hovering(alt_m: float = 1.0, yaw_rad: float = 0.0) -> tuple[Commander, np.n
     return c, E
 
 
-def _fly(c: Commander, E: np.ndarray, t0: float, seconds: float) -> tuple[float, np.ndarray]:
-    """Step ``seconds``; the estimate follows the reference. Returns the time and the
+def fly_perfectly(c: Commander, E: np.ndarray, t0: float, seconds: float,
+                  before_step=None) -> tuple[float, np.ndarray]:
+    """Step ``seconds`` (``before_step()`` first in each step, when given) with the estimate
+    following the reference exactly (a perfect vehicle). Returns the time and the
     references, one row per step."""
     t, rows = t0, []
     for _ in range(int(round(seconds / DT_S))):
+        if before_step is not None:
+            before_step()
         t += DT_S
         R = c.update(t, DT_S, E, True)
         E[cl.E_POS:cl.E_POS + 3] = R[cl.R_POS:cl.R_POS + 3]
@@ -61,7 +65,7 @@ def test_the_reference_flies_the_circle_at_the_speed_in_the_direction_of_the_sig
     assert result == RESULT_ACCEPTED and c.mode == Mode.ORBIT, said
     assert "clockwise" in said
     # the approach: the shaper flies to the circle's nearest point and comes to rest there
-    t, rows = _fly(c, E, 0.0, 16.0)
+    t, rows = fly_perfectly(c, E, 0.0, 16.0)
     assert c.orbit.on_circle
     on = rows[-1500:]  # the last 6 s (the approach and what it left have ended)
     r, h = _about(on, centre)
@@ -71,7 +75,7 @@ def test_the_reference_flies_the_circle_at_the_speed_in_the_direction_of_the_sig
     # and turns the way MAVLink's sign says: positive clockwise seen from above (r x v < 0)
     assert np.all(np.sign(h) == (-1.0 if radius_m > 0 else 1.0))
     # at the speed, with the centripetal acceleration fed forward
-    t, steady = _fly(c, E, t, 8.0)
+    t, steady = fly_perfectly(c, E, t, 8.0)
     speed = np.hypot(steady[:, cl.R_VEL], steady[:, cl.R_VEL + 1])
     assert speed[-1] == pytest.approx(0.6, rel=1e-3)
     d = steady[-1, 0:2] - centre
@@ -84,9 +88,9 @@ def test_the_speed_ramps_without_a_jump_in_acceleration():
     # acceleration (about 0.37 v w at most) that changes step by step, never at once
     c, E = _hovering()
     c.request_orbit(np.array([1.0, 0.0]), None, 1.0, 0.5)  # the vehicle is on the circle
-    t, rows = _fly(c, E, 0.0, 10.0)
+    t, rows = fly_perfectly(c, E, 0.0, 10.0)
     c.request_orbit(None, None, -1.0, None)  # the same circle, the other way
-    t, more = _fly(c, E, t, 12.0)
+    t, more = fly_perfectly(c, E, t, 12.0)
     every = np.vstack([rows, more])
     on = every[np.argmax(np.abs(np.hypot(every[:, 0] - 1.0, every[:, 1]) - 1.0) < 1e-9):]
     acc = on[:, cl.R_ACC:cl.R_ACC + 2]
@@ -113,7 +117,7 @@ def test_a_speed_beyond_the_limits_is_flown_at_the_limit_and_said():
     assert c.orbit.speed_m_s == pytest.approx(0.2)
     # and one sent while it orbits changes the speed flown from the next step
     c.change_speed("xy", 0.4)
-    _fly(c, E, 0.0, 0.1)
+    fly_perfectly(c, E, 0.0, 0.1)
     assert c.orbit.speed_m_s == pytest.approx(0.4)
 
 
@@ -151,11 +155,11 @@ def test_yaw_front_to_the_centre_and_along_the_circle():
     c, E = _hovering()
     centre = np.array([1.0, 0.0])
     c.request_orbit(centre, None, 1.0, 0.5, orb.YAW_FRONT_TO_CENTER)
-    t, rows = _fly(c, E, 0.0, 15.0)
+    t, rows = fly_perfectly(c, E, 0.0, 15.0)
     d = centre - rows[-1, 0:2]
     assert rows[-1, cl.R_YAW] == pytest.approx(math.atan2(d[1], d[0]), abs=1e-9)
     c.request_orbit(None, None, None, None, orb.YAW_FRONT_TANGENT)
-    t, rows = _fly(c, E, t, 3.0)  # (a quarter turn at 45 deg/s at most: 2 s)
+    t, rows = fly_perfectly(c, E, t, 3.0)  # (a quarter turn at 45 deg/s at most: 2 s)
     yaw_rates = np.abs(np.angle(np.exp(1j * np.diff(rows[:, cl.R_YAW])))) / DT_S
     assert np.max(yaw_rates) <= max(orb.YAW_RATE_MAX_RAD_S, 1.5 * 0.5 / 1.0) + 1e-9
     v = rows[-1, cl.R_VEL:cl.R_VEL + 2]
@@ -165,7 +169,7 @@ def test_yaw_front_to_the_centre_and_along_the_circle():
     assert c.orbit.yaw_behaviour == orb.YAW_FRONT_TANGENT
     c2, E2 = _hovering(yaw_rad=0.7)
     c2.request_orbit(np.array([1.0, 0.0]), None, 1.0, 0.5, orb.YAW_INITIAL_HEADING)
-    _, rows2 = _fly(c2, E2, 0.0, 10.0)
+    _, rows2 = fly_perfectly(c2, E2, 0.0, 10.0)
     assert np.allclose(rows2[:, cl.R_YAW], 0.7)
     assert yaw != pytest.approx(0.7)
 
@@ -174,7 +178,7 @@ def test_a_sweep_ends_in_hold_at_the_stop_point_and_the_reference_stays_continuo
     c, E = _hovering()
     centre = np.array([1.0, 0.0])
     c.request_orbit(centre, None, 1.0, 0.5, sweep_rad=math.pi)  # half a turn
-    t, rows = _fly(c, E, 0.0, 20.0)
+    t, rows = fly_perfectly(c, E, 0.0, 20.0)
     assert c.mode == Mode.HOLD and c.orbit is None
     assert any(text == "orbit: done, holding" for _, text in c.messages)
     # it braked on the circle: at rest half a turn on, on the circle (not off along a tangent)
@@ -189,15 +193,15 @@ def test_a_sweep_ends_in_hold_at_the_stop_point_and_the_reference_stays_continuo
 def test_a_new_speed_on_the_same_circle_keeps_the_phase_and_another_centre_approaches():
     c, E = _hovering()
     c.request_orbit(np.array([1.0, 0.0]), None, 1.0, 0.3)
-    t, rows = _fly(c, E, 0.0, 8.0)
+    t, rows = fly_perfectly(c, E, 0.0, 8.0)
     theta = c.orbit.theta_rad
     c.request_orbit(None, None, None, 0.6)
     assert c.orbit.on_circle and c.orbit.theta_rad == theta
-    t, rows = _fly(c, E, t, 8.0)
+    t, rows = fly_perfectly(c, E, t, 8.0)
     assert np.hypot(*rows[-1, cl.R_VEL:cl.R_VEL + 2]) == pytest.approx(0.6, rel=1e-2)
     c.request_orbit(np.array([-1.0, 0.0]), None, None, None)  # another centre
     assert not c.orbit.on_circle and c.orbit.speed_m_s == pytest.approx(0.6)
-    t, rows = _fly(c, E, t, 20.0)
+    t, rows = fly_perfectly(c, E, t, 20.0)
     r, _ = _about(rows[-100:], (-1.0, 0.0))
     assert np.max(np.abs(r - 1.0)) < 1e-6
 
@@ -210,10 +214,10 @@ def test_orbit_selected_as_a_mode_circles_a_centre_one_default_radius_ahead():
     assert c.request_mode(Mode.ORBIT)[0] == RESULT_ACCEPTED
     assert c.orbit.center_enu_m[0:2] == pytest.approx([0.0, orb.RADIUS_DEFAULT_M])
     assert c.orbit.speed_m_s == pytest.approx(orb.SPEED_DEFAULT_M_S) and c.orbit.clockwise
-    t, rows = _fly(c, E, 0.0, 1.0)
+    t, rows = fly_perfectly(c, E, 0.0, 1.0)
     assert c.orbit.on_circle
     # another mode ends it; the reference goes on from where it was
-    _fly(c, E, t, 5.0)
+    fly_perfectly(c, E, t, 5.0)
     assert c.request_mode(Mode.HOLD)[0] == RESULT_ACCEPTED and c.orbit is None
     assert Mode.ORBIT.custom_mode == (3 << 16) | (1 << 24)
 
@@ -233,7 +237,7 @@ def test_a_new_home_that_leaves_part_of_the_circle_outside_its_geofence_is_refus
     # fence; a home 2 m west would put that side 7 m away
     c, E = _hovering()
     assert c.request_orbit(np.array([3.0, 0.0]), None, 2.0, 0.5)[0] == RESULT_ACCEPTED
-    _fly(c, E, 0.0, 3.0)
+    fly_perfectly(c, E, 0.0, 3.0)
     result, why = c.request_set_home([-2.0, 0.0, 0.0])
     assert result == RESULT_DENIED and "orbit outside its geofence" in why, why
     assert c.request_set_home([0.5, 0.0, 0.0])[0] == RESULT_ACCEPTED
@@ -246,10 +250,10 @@ def test_an_orbit_about_the_vehicle_itself_facing_the_centre_backs_out_without_t
     c, E = _hovering(yaw_rad=0.3)
     c.yaw_sp_rad = 0.3
     assert c.request_orbit(None, None, 1.0, 0.5)[0] == RESULT_ACCEPTED
-    t, rows = _fly(c, E, 0.0, 2.5)  # (the approach)
+    t, rows = fly_perfectly(c, E, 0.0, 2.5)  # (the approach)
     back = -rows[-1, 0:2] @ np.array([math.cos(0.3), math.sin(0.3)])
     assert back > 0.8 and not c.orbit.on_circle
-    t, more = _fly(c, E, t, 6.0)
+    t, more = fly_perfectly(c, E, t, 6.0)
     assert c.orbit.on_circle
     # facing the centre all along: the yaw follows the bearing, no flip
     assert np.max(np.abs(rows[:, cl.R_YAW] - 0.3)) < math.radians(1.0)
@@ -260,11 +264,11 @@ def test_an_orbit_about_the_vehicle_itself_facing_the_centre_backs_out_without_t
 def test_hold_initial_heading_is_the_heading_when_the_command_arrives():
     c, E = _hovering()
     c.request_orbit(np.array([1.0, 0.0]), None, 1.0, 0.5, orb.YAW_FRONT_TO_CENTER)
-    t, _ = _fly(c, E, 0.0, 12.0)
+    t, _ = fly_perfectly(c, E, 0.0, 12.0)
     yaw_now = c.yaw_sp_rad
     assert abs(yaw_now) > 0.3  # (it has turned with the orbit)
     c.request_orbit(None, None, None, None, orb.YAW_INITIAL_HEADING)
-    _, rows = _fly(c, E, t, 3.0)
+    _, rows = fly_perfectly(c, E, t, 3.0)
     assert np.allclose(rows[:, cl.R_YAW], yaw_now)
 
 
@@ -284,11 +288,11 @@ def test_a_disarm_ends_the_orbit_and_its_status():
 def test_hold_selected_in_an_orbit_brakes_to_the_stop_point_without_coming_back():
     c, E = _hovering()
     c.request_orbit(np.array([1.0, 0.0]), None, 1.0, 0.8)
-    t, rows = _fly(c, E, 0.0, 15.0)
+    t, rows = fly_perfectly(c, E, 0.0, 15.0)
     v0 = rows[-1, cl.R_VEL:cl.R_VEL + 2].copy()
     assert np.linalg.norm(v0) > 0.7
     assert c.request_mode(Mode.HOLD)[0] == RESULT_ACCEPTED
-    _, rows = _fly(c, E, t, 8.0)
+    _, rows = fly_perfectly(c, E, t, 8.0)
     along = rows[:, cl.R_VEL:cl.R_VEL + 2] @ v0
     assert np.min(along) > -1e-6  # never back toward where HOLD was selected
     assert np.linalg.norm(rows[-1, cl.R_VEL:cl.R_VEL + 2]) < 1e-3
