@@ -258,6 +258,13 @@ CASES: list[tuple[str, tuple[str, ...], str]] = [
     ("qball-gcs", ("hold", "--sysid", "0"), "--sysid"),
     ("qball-gcs", ("mode", "ACRO"), "NAME"),
     ("qball-gcs", ("mode",), "NAME"),
+    ("qball-gcs", ("orbit",), "RADIUS"),
+    ("qball-gcs", ("orbit", "0"), "RADIUS"),
+    ("qball-gcs", ("orbit", "inf"), "RADIUS"),
+    ("qball-gcs", ("orbit", "1", "--around", "nan", "0"), "--around"),
+    ("qball-gcs", ("orbit", "1", "--speed", "-1"), "--speed"),
+    ("qball-gcs", ("orbit", "1", "--alt", "0"), "--alt"),
+    ("qball-gcs", ("orbit", "1", "--yaw", "spin"), "--yaw"),
     # wind
     ("qball-gcs", ("wind",), "action is required"),
     ("qball-gcs", ("wind", "set"), "at least one of"),

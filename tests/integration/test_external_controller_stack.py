@@ -199,9 +199,11 @@ class Threaded:
 
 def test_a_controller_thread_keeps_neither_a_launcher_nor_the_autopilot_from_exiting(tmp_path):
     """Given a controller that starts a thread and never stops it, Then qball-experiment
-    exits when its work is done and qball-autopilot on SIGTERM, each naming the thread
-    it did not wait for (both hung for as long as one waited: the launcher's check of the
-    controller made an instance, the autopilot its own; found by review)."""
+    exits when its work is done (it checks the controller in a process of its own and flies
+    it in flight processes: the thread never runs in it) and qball-autopilot on SIGTERM,
+    naming the thread it did not wait for (both hung for as long as one waited: the
+    launcher's check of the controller made an instance, the autopilot its own; found by
+    review)."""
     import signal
     import subprocess
     import sys
@@ -219,7 +221,7 @@ def test_a_controller_thread_keeps_neither_a_launcher_nor_the_autopilot_from_exi
     # that the command ends, its outputs written)
     assert r.returncode == 1 and (tmp_path / "exp" / "results.csv").is_file(), \
         r.stdout[-2000:] + r.stderr[-2000:]
-    assert f"qball-experiment: {said}" in r.stderr and "'user-logger'" in r.stderr, r.stderr
+    assert said not in r.stderr and "Traceback" not in r.stderr, r.stderr
     sitl, gcs, out = free_udp_ports(3)
     p = subprocess.Popen([sys.executable, "-m", "autopilot.cli", "--controller",
                           "threaded.py:Threaded", "--sitl", f"127.0.0.1:{sitl}", "--gcs-port",
