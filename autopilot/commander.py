@@ -280,6 +280,7 @@ class Commander:
         #: and their sim time; None: none yet (POSITION then holds as without sticks)
         self._sticks: tuple[float, float, float, float] | None = None
         self._sticks_t_s = -math.inf
+        self._stick_flying = False  # a stick was out of its deadzone at the last step
         self._takeoff_alt_m: float | None = None  # TAKEOFF selected while disarmed
         #: DO_CHANGE_SPEED's speeds (m/s) until the disarm, by kind ("xy", "up", "land"):
         #: the flight's, not the parameters' (:meth:`change_speed`, :meth:`speed_limits`)
@@ -717,8 +718,11 @@ class Commander:
         self._sticks_t_s = self._t_s
 
     def _manual_update(self, t_s: float, dt_s: float) -> None:
-        """POSITION with sticks: the target leads at the stick velocity (the offboard velocity
-        loop, inside the fence and above home); centred or stale sticks brake to a stop."""
+        """POSITION with sticks: while a stick is out of its deadzone the target leads at the
+        stick velocity (the offboard velocity loop, inside the fence and above home); when
+        they centre or go stale the vehicle brakes to the stop point and holds there (as
+        when the mode is selected). On the ground only the throttle acts (a climb is a
+        take-off): as PX4, the vehicle neither slides nor turns there."""
         fresh = t_s - self._sticks_t_s <= MANUAL_TIMEOUT_S
         fwd, right, up, yaw = (self._sticks if fresh else (0.0, 0.0, 0.0, 0.0))
 
@@ -727,6 +731,19 @@ class Commander:
                 math.copysign((abs(v) - MANUAL_DEADZONE) / (1.0 - MANUAL_DEADZONE), v)
 
         fwd, right, up, yaw = shaped(fwd), shaped(right), shaped(up), shaped(yaw)
+        if self.landed == LandedState.ON_GROUND:
+            fwd = right = yaw = 0.0
+            up = max(up, 0.0)
+        if fwd == right == up == yaw == 0.0:
+            if self._stick_flying:  # released: brake to the stop point, hold there
+                self._stick_flying = False
+                w = self.params.shaper_bandwidth_rad_s
+                pos, vel = self.R[cl.R_POS:cl.R_POS + 3], self.R[cl.R_VEL:cl.R_VEL + 3]
+                self.target = pos + 2.0 * vel / w
+                self.target[2] = max(self.target[2], float(self.home_enu_m[2]))
+                self.shaper.reset(pos, vel)
+            return
+        self._stick_flying = True
         xy_max, up_max, down_max = (self.speed_limits() if self.speed_cmd else
                                     (self.params.xy_speed_m_s, self.params.climb_speed_m_s,
                                      self.params.land_speed_m_s))
@@ -930,6 +947,7 @@ class Commander:
         self.shaper.reset(self._pos, self._vel if self.armed else (0, 0, 0))
 
     def _enter(self, mode: Mode, keep_target: bool = False) -> None:
+        self._stick_flying = False  # (sticks fly from the target set here, when deflected)
         if mode != Mode.ORBIT:
             self.orbit = None
         if mode != Mode.OFFBOARD:
@@ -988,6 +1006,7 @@ class Commander:
         self._final_descent = False
         self.armed = False
         self.orbit = None  # (ORBIT_EXECUTION_STATUS stops with it)
+        self._sticks, self._stick_flying = None, False
         # the next arming is a new flight even when it comes before the next update (a
         # ground station that re-arms at once): its auto-disarm starts from "never off the
         # ground" (update sees armings as edges of this flag)

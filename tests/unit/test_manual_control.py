@@ -62,7 +62,7 @@ def test_throttle_climbs_and_descends_at_the_vertical_limits_and_not_below_home(
 def test_centred_or_stale_sticks_brake_and_hold_where_the_vehicle_stops():
     c, E = _position_mode()
     t, _ = _fly(c, E, 0.0, 3.0, (1.0, 0.0, 0.0, 0.0))
-    t, rows = _fly(c, E, t, 4.0, (0.03, -0.04, 0.02, 0.0))  # within the deadzone: centred
+    t, rows = _fly(c, E, t, 6.0, (0.03, -0.04, 0.02, 0.0))  # within the deadzone: centred
     assert np.hypot(*rows[-1, cl.R_VEL:cl.R_VEL + 2]) < 1e-3
     here = rows[-1, cl.R_POS:cl.R_POS + 3].copy()
     t, rows = _fly(c, E, t, 2.0, (0.0, 0.0, 0.0, 0.0))
@@ -73,7 +73,7 @@ def test_centred_or_stale_sticks_brake_and_hold_where_the_vehicle_stops():
     t, rows = _fly(c, E, t, MANUAL_TIMEOUT_S, None)
     still_on = rows[int(0.9 * MANUAL_TIMEOUT_S / DT_S), cl.R_VEL]  # (the last sticks fly on)
     assert still_on == pytest.approx(-c.params.xy_speed_m_s, rel=1e-2)
-    t, rows = _fly(c, E, t, 4.0, None)
+    t, rows = _fly(c, E, t, 6.0, None)
     assert np.hypot(*rows[-1, cl.R_VEL:cl.R_VEL + 2]) < 1e-3
 
 
@@ -103,3 +103,40 @@ def test_sticks_change_nothing_in_other_modes(mode):
     _, with_sticks = _fly(c, E, 0.0, 3.0, (1.0, 1.0, 1.0, 1.0))
     _, without = _fly(ref, E2, 0.0, 3.0, None)
     assert np.array_equal(with_sticks, without)
+
+
+def test_on_the_ground_only_the_throttle_acts_and_it_takes_off():
+    # (found by review: armed on the ground, forward and yaw sticks slid and spun the vehicle
+    # along the ground) as PX4: nothing but a climb until it is off the ground
+    c = Commander()
+    E = np.zeros(cl.N_EST)
+    c.update(0.0, DT_S, E, True)
+    assert c.request_arm(True)[0] == RESULT_ACCEPTED and c.mode == Mode.POSITION
+    t, rows = _fly(c, E, 0.0, 3.0, (1.0, 1.0, 0.0, 1.0))
+    assert np.max(np.abs(rows[:, cl.R_POS:cl.R_POS + 3])) < 1e-9
+    assert np.max(np.abs(rows[:, cl.R_YAW])) < 1e-9
+    t, rows = _fly(c, E, t, 3.0, (0.0, 0.0, -1.0, 0.0))  # throttle down: nothing either
+    assert np.max(np.abs(rows[:, cl.R_POS:cl.R_POS + 3])) < 1e-9
+    t, rows = _fly(c, E, t, 3.0, (0.0, 0.0, 1.0, 0.0))  # throttle up: it climbs
+    assert rows[-1, cl.R_POS + 2] > 0.5
+
+
+@pytest.mark.parametrize("how", ["released", "selected"])
+def test_a_stop_brakes_to_the_stop_point_and_never_comes_back(how):
+    # released sticks, or POSCTL selected at speed while centred sticks stream (QGC's idle
+    # joystick; found by review: the velocity loop then replaced the stop point)
+    c, E = _position_mode()
+    if how == "released":
+        t, rows = _fly(c, E, 0.0, 4.0, (-1.0, 0.0, 0.0, 0.0))
+    else:
+        assert c.request_reposition(np.array([-5.0, 0.0, 1.0]))[0] == RESULT_ACCEPTED
+        t, rows = _fly(c, E, 0.0, 3.0, (0.0, 0.0, 0.0, 0.0))
+        assert c.request_mode(Mode.POSITION)[0] == RESULT_ACCEPTED
+    v0 = rows[-1, cl.R_VEL:cl.R_VEL + 3].copy()
+    p0 = rows[-1, cl.R_POS:cl.R_POS + 3].copy()
+    assert np.linalg.norm(v0) > 0.5
+    _, rows = _fly(c, E, t, 8.0, (0.0, 0.0, 0.0, 0.0))
+    along = rows[:, cl.R_VEL:cl.R_VEL + 3] @ v0
+    assert np.min(along) > -1e-6  # never back
+    w = c.params.shaper_bandwidth_rad_s
+    assert rows[-1, cl.R_POS:cl.R_POS + 3] == pytest.approx(p0 + 2.0 * v0 / w, abs=0.02)
