@@ -737,9 +737,8 @@ class Commander:
         if fwd == right == up == yaw == 0.0:
             if self._stick_flying:  # released: brake to the stop point, hold there
                 self._stick_flying = False
-                w = self.params.shaper_bandwidth_rad_s
                 pos, vel = self.R[cl.R_POS:cl.R_POS + 3], self.R[cl.R_VEL:cl.R_VEL + 3]
-                self.target = pos + 2.0 * vel / w
+                self.target = self._stop_point(pos, vel)
                 self.target[2] = max(self.target[2], float(self.home_enu_m[2]))
                 self.shaper.reset(pos, vel)
             return
@@ -910,7 +909,7 @@ class Commander:
             self.R[cl.R_VEL:cl.R_VEL + 3] = self.shaper.vel
             # hold at the stop point of the motion (as LAND: no overshoot, no coming back)
             self.target = self.shaper.pos.copy()
-            self.target[0:2] += 2.0 * self.shaper.vel[0:2] / w
+            self.target[0:2] = self._stop_point(self.shaper.pos, self.shaper.vel)[0:2]
             self._enter(Mode.HOLD, keep_target=True)
 
     def take_over_in_flight(self, E: np.ndarray) -> None:
@@ -946,6 +945,12 @@ class Commander:
             self.target[2] = self._pos[2]
         self.shaper.reset(self._pos, self._vel if self.armed else (0, 0, 0))
 
+    def _stop_point(self, pos_enu_m, vel_enu_m_s) -> np.ndarray:
+        """Where the shaper, restarted at ``pos_enu_m`` moving at ``vel_enu_m_s`` with no
+        acceleration, comes to rest without overshoot when aimed there: pos + 2 v / w."""
+        return (np.asarray(pos_enu_m, dtype=float)
+                + 2.0 * np.asarray(vel_enu_m_s, dtype=float) / self.params.shaper_bandwidth_rad_s)
+
     def _enter(self, mode: Mode, keep_target: bool = False) -> None:
         self._stick_flying = False  # (sticks fly from the target set here, when deflected)
         if mode != Mode.ORBIT:
@@ -963,9 +968,8 @@ class Commander:
                 # reference's velocity ends. The shaper, restarted below from (R pos, R vel)
                 # with no acceleration, reaches R pos + 2 v / w without overshoot or coming
                 # back (PX4's Loiter brakes to its stop point too)
-                w = self.params.shaper_bandwidth_rad_s
-                self.target[0:2] = (self.R[cl.R_POS:cl.R_POS + 2]
-                                    + 2.0 * self.R[cl.R_VEL:cl.R_VEL + 2] / w)
+                self.target[0:2] = self._stop_point(self.R[cl.R_POS:cl.R_POS + 3],
+                                                    self.R[cl.R_VEL:cl.R_VEL + 3])[0:2]
         if self._final_descent:
             self._final_descent = False
             self._end_mission_landing()

@@ -34,9 +34,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 __all__ = ["Orbit", "RADIUS_DEFAULT_M", "RADIUS_MIN_M", "RADIUS_MAX_M", "SPEED_DEFAULT_M_S",
-           "ACC_MAX_M_S2", "RAMP_W_RAD_S", "MIN_HEIGHT_M", "YAW_RATE_MAX_RAD_S", "YAW_FRONT_TO_CENTER", "YAW_INITIAL_HEADING",
-           "YAW_UNCONTROLLED", "YAW_FRONT_TANGENT", "YAW_RC_CONTROLLED", "YAW_UNCHANGED",
-           "max_speed_m_s"]
+           "ACC_MAX_M_S2", "RAMP_W_RAD_S", "MIN_HEIGHT_M", "YAW_RATE_MAX_RAD_S",
+           "YAW_FRONT_TO_CENTER", "YAW_INITIAL_HEADING", "YAW_UNCONTROLLED", "YAW_FRONT_TANGENT",
+           "YAW_RC_CONTROLLED", "YAW_UNCHANGED", "max_speed_m_s"]
 
 RADIUS_DEFAULT_M = 1.0  # a DO_ORBIT without a radius, or ORBIT selected as a mode
 RADIUS_MIN_M = 0.5  # tighter than this the rope's swing and the position loop's lag dominate

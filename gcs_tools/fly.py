@@ -656,8 +656,8 @@ def operator_command(conn: Connection, action: str, console: Console, *,
                      wait: bool = True, timeout_s: float | None = None,
                      opts: FlyOptions | None = None, orbit: OrbitRequest | None = None) -> None:
     """One operator command (``arm``, ``disarm``, ``takeoff``, ``land``, ``rtl``, ``hold``,
-    ``mode``, ``orbit``): sends it, prints the COMMAND_ACK result (CommandRejected with the vehicle's
-    STATUSTEXT reason on a refusal) and, with ``wait``, waits in sim time (at most
+    ``mode``, ``orbit``): sends it, prints the COMMAND_ACK result (CommandRejected with the
+    vehicle's STATUSTEXT reason on a refusal) and, with ``wait``, waits in sim time (at most
     ``timeout_s``) for the state it asked for: armed / disarmed, the take-off altitude, the
     touchdown and disarm, the mode."""
     opts = opts or FlyOptions()
