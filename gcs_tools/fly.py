@@ -594,7 +594,6 @@ def _send_orbit(conn: Connection, o: OrbitRequest, console: Console) -> None:
     """DO_ORBIT as COMMAND_INT in the GLOBAL frame (latitude, longitude degE7, AMSL: read the
     same way under both identities), the centre and the height counted from the vehicle's
     home (HOME_POSITION)."""
-    st = conn.state
     int32_max = 0x7FFFFFFF
     x = y = int32_max
     z = math.nan
@@ -609,16 +608,13 @@ def _send_orbit(conn: Connection, o: OrbitRequest, console: Console) -> None:
             z = alt + o.alt_m
     sweep = math.nan if o.turns is None else 2.0 * math.pi * o.turns
     speed = math.nan if o.speed_m_s is None else o.speed_m_s
-    what = (f"orbit {abs(o.radius_m):g} m {'clockwise' if o.radius_m > 0 else 'counter-clockwise'}"
+    turn = "clockwise" if o.radius_m > 0 else "counter-clockwise"
+    what = (f"orbit {abs(o.radius_m):g} m {turn}"
             + (f" at {o.speed_m_s:g} m/s" if o.speed_m_s is not None else ""))
-    st0 = st.statustext_count
-    r = command_int(conn, mavlink.MAV_CMD_DO_ORBIT, mavlink.MAV_FRAME_GLOBAL,
-                    (o.radius_m, speed, float(ORBIT_YAW[o.yaw]), sweep), x, y, z)
-    if r != mavlink.MAV_RESULT_ACCEPTED:
-        raise CommandRejected(f"{what}: the vehicle answered {_refusal(conn, st0, r)}", r)
-    conn.drain(0.05)
-    texts = conn.statustexts_since(st0)
-    console.line(f"{what}: {result_name(r)}" + (f" ({'; '.join(texts)})" if texts else ""))
+    params = (o.radius_m, speed, float(ORBIT_YAW[o.yaw]), sweep)
+    _send(conn, mavlink.MAV_CMD_DO_ORBIT, params, what, console,
+          send=lambda: command_int(conn, mavlink.MAV_CMD_DO_ORBIT, mavlink.MAV_FRAME_GLOBAL,
+                                   params, x, y, z))
 
 
 def mode_from_name(text: str) -> str:
@@ -632,11 +628,12 @@ def mode_from_name(text: str) -> str:
 
 
 def _send(conn: Connection, command: int, params: Sequence[float], what: str,
-          console: Console) -> None:
-    """COMMAND_LONG; prints the vehicle's answer; CommandRejected (with the STATUSTEXT
-    reason) unless ACCEPTED."""
+          console: Console, send: Callable[[], int] | None = None) -> None:
+    """COMMAND_LONG (or ``send()``, another way of sending that returns the MAV_RESULT);
+    prints the vehicle's answer; CommandRejected (with the STATUSTEXT reason) unless
+    ACCEPTED."""
     st0 = conn.state.statustext_count
-    r = command_long(conn, command, params)
+    r = command_long(conn, command, params) if send is None else send()
     if r != mavlink.MAV_RESULT_ACCEPTED:
         raise CommandRejected(f"{what}: the vehicle answered {_refusal(conn, st0, r)}", r)
     conn.drain(0.05)
